@@ -1,0 +1,347 @@
+//! Headers that travel in front of every payload (DESIGN §2).
+//!
+//! All timestamps are CLOCK_MONOTONIC nanoseconds, comparable across processes on one host.
+//! A header carries every stage timestamp seen so far, so the process at the end of a hop can
+//! compute that hop without asking anyone. Field order is chosen so that no header has padding:
+//! the unit tests pin every size and offset, and the Python client's ctypes mirrors them.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Bumped whenever a header's layout or meaning changes. Readers refuse other versions.
+pub const ABI_VERSION: u32 = 1;
+/// Proprio values a frame header can carry (LIBERO uses 8, RoboTwin 14).
+pub const MAX_PROPRIO: usize = 32;
+/// Prompt text bytes a frame header carries beside the prompt's sha256.
+pub const PROMPT_TEXT_MAX: usize = 255;
+
+/// How the bytes of a frame payload are to be read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum FrameEncoding {
+    /// A latent `[C_in, F, H_l, W_l]` as little-endian f32 bytes.
+    LatentF32 = 0,
+    /// Camera images `[H, W, 3]` u8 (needs the hub's VAE encoder).
+    Rgb8 = 1,
+}
+
+impl FrameEncoding {
+    pub fn from_u32(v: u32) -> Option<Self> {
+        match v {
+            0 => Some(Self::LatentF32),
+            1 => Some(Self::Rgb8),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::LatentF32 => "latent_f32",
+            Self::Rgb8 => "rgb8",
+        }
+    }
+}
+
+/// Header of `<ns>/frames`: one observation from the producer to the hub.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("wam::FrameHeader")]
+pub struct FrameHeader {
+    pub abi_version: u32,
+    /// A [`FrameEncoding`] as u32.
+    pub encoding: u32,
+    /// Consecutive per producer start, from 0.
+    pub seq: u64,
+    /// The caller's own id for this observation (the producer uses the seq).
+    pub frame_id: u64,
+    /// When the fixed-rate schedule intended this frame to be sent (the e2e origin).
+    pub t_intended_ns: u64,
+    /// When the producer published it.
+    pub t_publish_ns: u64,
+    /// Payload shape, `ndim` entries used (latent: C, F, H, W; rgb8: H, W, 3).
+    pub shape: [u32; 4],
+    pub ndim: u32,
+    pub proprio_len: u32,
+    pub proprio: [f32; MAX_PROPRIO],
+    /// Length of the payload in bytes; must equal the product of `shape` times the element size.
+    pub payload_bytes: u64,
+    /// sha256 of the full prompt string (the key of a prompt-embedding file).
+    pub prompt_sha256: [u8; 32],
+    /// Bytes of `prompt_text` in use.
+    pub prompt_len: u32,
+    /// 1 when the prompt was longer than [`PROMPT_TEXT_MAX`] bytes and the text is cut.
+    pub prompt_truncated: u32,
+    /// The prompt's first bytes, UTF-8; the 256th byte is always 0.
+    pub prompt_text: [u8; PROMPT_TEXT_MAX + 1],
+}
+
+impl Default for FrameHeader {
+    fn default() -> Self {
+        Self {
+            abi_version: ABI_VERSION,
+            encoding: FrameEncoding::LatentF32 as u32,
+            seq: 0,
+            frame_id: 0,
+            t_intended_ns: 0,
+            t_publish_ns: 0,
+            shape: [0; 4],
+            ndim: 0,
+            proprio_len: 0,
+            proprio: [0.0; MAX_PROPRIO],
+            payload_bytes: 0,
+            prompt_sha256: [0; 32],
+            prompt_len: 0,
+            prompt_truncated: 0,
+            prompt_text: [0; PROMPT_TEXT_MAX + 1],
+        }
+    }
+}
+
+impl FrameHeader {
+    /// The shape entries in use.
+    pub fn dims(&self) -> &[u32] {
+        &self.shape[..(self.ndim as usize).min(4)]
+    }
+
+    pub fn proprio(&self) -> &[f32] {
+        &self.proprio[..(self.proprio_len as usize).min(MAX_PROPRIO)]
+    }
+
+    /// Stores the prompt's sha256 and as much of its text as fits (cut at a char boundary).
+    pub fn set_prompt(&mut self, prompt: &str) {
+        use sha2::Digest;
+        self.prompt_sha256 = sha2::Sha256::digest(prompt.as_bytes()).into();
+        let mut end = prompt.len().min(PROMPT_TEXT_MAX);
+        while !prompt.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.prompt_text = [0; PROMPT_TEXT_MAX + 1];
+        self.prompt_text[..end].copy_from_slice(&prompt.as_bytes()[..end]);
+        self.prompt_len = end as u32;
+        self.prompt_truncated = u32::from(end < prompt.len());
+    }
+
+    /// The stored prompt text (possibly cut, see `prompt_truncated`).
+    pub fn prompt_text(&self) -> &str {
+        let n = (self.prompt_len as usize).min(PROMPT_TEXT_MAX);
+        std::str::from_utf8(&self.prompt_text[..n]).unwrap_or("<prompt is not UTF-8>")
+    }
+
+    pub fn prompt_sha256_hex(&self) -> String {
+        self.prompt_sha256.iter().map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+/// Header of `<ns>/kv`: the 30-layer KV cache of one frame, published once, read by every head.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("wam::KvHeader")]
+pub struct KvHeader {
+    pub abi_version: u32,
+    /// 0 = f32 (the only dtype so far).
+    pub dtype: u32,
+    /// The frame's sequence number.
+    pub seq: u64,
+    /// Consecutive per hub start: a reader's gaps in it are its drops.
+    pub kv_seq: u64,
+    pub frame_id: u64,
+    pub t_intended_ns: u64,
+    pub t_frame_publish_ns: u64,
+    pub t_hub_receive_ns: u64,
+    pub t_hub_start_ns: u64,
+    pub t_kv_publish_ns: u64,
+    /// [`crate::KvShape::fingerprint`] of the shape below.
+    pub fingerprint: u64,
+    pub rope_theta: f64,
+    pub num_layers: u32,
+    pub num_tokens: u32,
+    /// Token grid (f, h, w); tokens are in (f, h, w) row-major order.
+    pub grid: [u32; 3],
+    /// D'_v = num_heads × head_dim.
+    pub kv_dim: u32,
+    pub num_heads: u32,
+    pub head_dim: u32,
+    /// Channels of each head rotated by t, h and w (3D RoPE, DESIGN §4).
+    pub rope_split: [u32; 3],
+    /// L_t + 1 (prompt rows plus the proprio row; L_t when proprio_dim = 0).
+    pub context_rows: u32,
+    pub text_dim: u32,
+    /// 0 = synthetic pattern, 1 = the Wan2.2 model.
+    pub kv_source: u32,
+    /// Bit 0: the frame was rejected and this KV must not be used (outputs are flagged).
+    pub frame_flags: u32,
+    pub prompt_sha256: [u8; 32],
+    /// Number of f32 values in the payload.
+    pub payload_len: u64,
+}
+
+/// What a head says about one output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum OutputStatus {
+    Ok = 0,
+    /// The checksum head found bytes that differ from the expected pattern.
+    Mismatch = 1,
+    /// The input frame was rejected upstream: the values must not be used.
+    InputRejected = 2,
+}
+
+impl OutputStatus {
+    pub fn from_u32(v: u32) -> Option<Self> {
+        match v {
+            0 => Some(Self::Ok),
+            1 => Some(Self::Mismatch),
+            2 => Some(Self::InputRejected),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Ok => "ok",
+            Self::Mismatch => "mismatch",
+            Self::InputRejected => "input_rejected",
+        }
+    }
+}
+
+/// Header of `<ns>/heads/<name>/out`: one head's output for one frame.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("wam::HeadOutputHeader")]
+pub struct HeadOutputHeader {
+    pub abi_version: u32,
+    /// An [`OutputStatus`] as u32.
+    pub status: u32,
+    pub seq: u64,
+    /// Consecutive per head start: a reader's gaps in it are its drops.
+    pub out_seq: u64,
+    pub frame_id: u64,
+    pub t_intended_ns: u64,
+    pub t_frame_publish_ns: u64,
+    pub t_hub_receive_ns: u64,
+    pub t_hub_start_ns: u64,
+    pub t_kv_publish_ns: u64,
+    pub t_head_receive_ns: u64,
+    pub t_head_publish_ns: u64,
+    /// The fingerprint of the KV this output was computed from.
+    pub hub_fingerprint: u64,
+    /// Bytes of shared-memory KV the head read for this output.
+    pub kv_bytes_read: u64,
+    /// Output shape, `ndim` entries used.
+    pub shape: [u32; 4],
+    pub ndim: u32,
+    pub reserved: u32,
+    /// Number of f32 values in the payload.
+    pub payload_len: u64,
+}
+
+impl HeadOutputHeader {
+    pub fn dims(&self) -> &[u32] {
+        &self.shape[..(self.ndim as usize).min(4)]
+    }
+}
+
+/// Views little-endian f32 bytes in place. `None` when the slice is misaligned or its length is
+/// not a multiple of 4 (frame payloads are 64-byte aligned by [`crate::qos`], so this holds).
+pub fn bytes_as_f32(bytes: &[u8]) -> Option<&[f32]> {
+    // SAFETY: every bit pattern is a valid f32, and `align_to` only puts correctly aligned,
+    // fully contained elements into the middle slice; we reject anything left over.
+    let (head, body, tail) = unsafe { bytes.align_to::<f32>() };
+    (head.is_empty() && tail.is_empty()).then_some(body)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use iceoryx2::prelude::ZeroCopySend;
+    use std::mem::{align_of, offset_of, size_of};
+
+    #[test]
+    fn frame_header_layout_is_pinned() {
+        assert_eq!(size_of::<FrameHeader>(), 496);
+        assert_eq!(align_of::<FrameHeader>(), 8);
+        assert_eq!(offset_of!(FrameHeader, seq), 8);
+        assert_eq!(offset_of!(FrameHeader, t_intended_ns), 24);
+        assert_eq!(offset_of!(FrameHeader, t_publish_ns), 32);
+        assert_eq!(offset_of!(FrameHeader, shape), 40);
+        assert_eq!(offset_of!(FrameHeader, ndim), 56);
+        assert_eq!(offset_of!(FrameHeader, proprio_len), 60);
+        assert_eq!(offset_of!(FrameHeader, proprio), 64);
+        assert_eq!(offset_of!(FrameHeader, payload_bytes), 192);
+        assert_eq!(offset_of!(FrameHeader, prompt_sha256), 200);
+        assert_eq!(offset_of!(FrameHeader, prompt_len), 232);
+        assert_eq!(offset_of!(FrameHeader, prompt_truncated), 236);
+        assert_eq!(offset_of!(FrameHeader, prompt_text), 240);
+    }
+
+    #[test]
+    fn kv_header_layout_is_pinned() {
+        assert_eq!(size_of::<KvHeader>(), 192);
+        assert_eq!(align_of::<KvHeader>(), 8);
+        assert_eq!(offset_of!(KvHeader, seq), 8);
+        assert_eq!(offset_of!(KvHeader, kv_seq), 16);
+        assert_eq!(offset_of!(KvHeader, t_intended_ns), 32);
+        assert_eq!(offset_of!(KvHeader, t_kv_publish_ns), 64);
+        assert_eq!(offset_of!(KvHeader, fingerprint), 72);
+        assert_eq!(offset_of!(KvHeader, rope_theta), 80);
+        assert_eq!(offset_of!(KvHeader, num_layers), 88);
+        assert_eq!(offset_of!(KvHeader, grid), 96);
+        assert_eq!(offset_of!(KvHeader, kv_dim), 108);
+        assert_eq!(offset_of!(KvHeader, rope_split), 120);
+        assert_eq!(offset_of!(KvHeader, context_rows), 132);
+        assert_eq!(offset_of!(KvHeader, frame_flags), 144);
+        assert_eq!(offset_of!(KvHeader, prompt_sha256), 148);
+        assert_eq!(offset_of!(KvHeader, payload_len), 184);
+    }
+
+    #[test]
+    fn head_output_header_layout_is_pinned() {
+        assert_eq!(size_of::<HeadOutputHeader>(), 136);
+        assert_eq!(align_of::<HeadOutputHeader>(), 8);
+        assert_eq!(offset_of!(HeadOutputHeader, out_seq), 16);
+        assert_eq!(offset_of!(HeadOutputHeader, t_head_publish_ns), 80);
+        assert_eq!(offset_of!(HeadOutputHeader, hub_fingerprint), 88);
+        assert_eq!(offset_of!(HeadOutputHeader, kv_bytes_read), 96);
+        assert_eq!(offset_of!(HeadOutputHeader, shape), 104);
+        assert_eq!(offset_of!(HeadOutputHeader, payload_len), 128);
+    }
+
+    #[test]
+    fn type_names_are_stable() {
+        // SAFETY: `type_name` is unsafe only because implementors must return a stable name;
+        // calling it has no preconditions.
+        unsafe {
+            assert_eq!(FrameHeader::type_name(), "wam::FrameHeader");
+            assert_eq!(KvHeader::type_name(), "wam::KvHeader");
+            assert_eq!(HeadOutputHeader::type_name(), "wam::HeadOutputHeader");
+        }
+    }
+
+    #[test]
+    fn prompt_is_hashed_and_cut_at_a_char_boundary() {
+        let mut h = FrameHeader::default();
+        h.set_prompt("pick up the bowl");
+        assert_eq!(h.prompt_text(), "pick up the bowl");
+        assert_eq!(h.prompt_truncated, 0);
+        // sha256("pick up the bowl"), computed independently with Python's hashlib.
+        assert_eq!(
+            h.prompt_sha256_hex(),
+            "5fa570536d60e4cc8315878710eb151720910ba165eda3ac2d8ef985df7ed2c3"
+        );
+        let long = "é".repeat(200); // 400 bytes, 2 bytes per char
+        h.set_prompt(&long);
+        assert_eq!(h.prompt_len, 254);
+        assert_eq!(h.prompt_truncated, 1);
+        assert_eq!(h.prompt_text(), "é".repeat(127));
+    }
+
+    #[test]
+    fn f32_view_refuses_misaligned_bytes() {
+        let v = [1.0f32, 2.0, 3.0];
+        // SAFETY: viewing initialized f32s as bytes is always valid.
+        let bytes = unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), 12) };
+        assert_eq!(bytes_as_f32(bytes), Some(&v[..]));
+        assert_eq!(bytes_as_f32(&bytes[1..5]), None);
+        assert_eq!(bytes_as_f32(&bytes[..6]), None);
+    }
+}

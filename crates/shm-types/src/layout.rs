@@ -1,0 +1,423 @@
+//! Where every K, V and context value lies in a KV payload, and the model fingerprint.
+//!
+//! Layout (DESIGN §2, f32, row-major): for layer ℓ, then K before V, then token j, then
+//! channel c: `offset(ℓ, kv, j, c) = ((ℓ·2 + kv)·S_v + j)·D'_v + c`, followed by the raw
+//! context section `[context_rows, text_dim]`.
+
+use crate::abi::{KvHeader, ABI_VERSION};
+use std::fmt;
+
+/// K or V of one layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KvPart {
+    K = 0,
+    V = 1,
+}
+
+/// The head_dim of a 3D-RoPE split is invalid.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "head_dim {head_dim} has no valid 3D RoPE split: d_h = d_w = head_dim div 3 = {d_hw} must be \
+     even and d_t = head_dim - 2*d_hw = {d_t} must be even and positive; choose a head_dim such as 64 or 128"
+)]
+pub struct RopeSplitError {
+    pub head_dim: u32,
+    pub d_hw: u32,
+    pub d_t: u32,
+}
+
+/// The channels of a head rotated by (t, h, w): d_h = d_w = D div 3, d_t = D − 2·d_h (DESIGN §4).
+pub fn rope3d_split(head_dim: u32) -> Result<[u32; 3], RopeSplitError> {
+    let d_hw = head_dim / 3;
+    let d_t = head_dim.saturating_sub(2 * d_hw);
+    if d_hw % 2 != 0 || d_t % 2 != 0 || d_t == 0 || d_hw == 0 {
+        return Err(RopeSplitError { head_dim, d_hw, d_t });
+    }
+    Ok([d_t, d_hw, d_hw])
+}
+
+/// The shape of the hub's KV cache: what a docked head must agree with before it reads.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KvShape {
+    pub num_layers: u32,
+    /// Token grid (f, h, w).
+    pub grid: [u32; 3],
+    pub num_heads: u32,
+    pub head_dim: u32,
+    pub rope_split: [u32; 3],
+    pub rope_theta: f64,
+    pub context_rows: u32,
+    pub text_dim: u32,
+}
+
+impl KvShape {
+    pub fn num_tokens(&self) -> u32 {
+        self.grid.iter().product()
+    }
+
+    /// D'_v = heads × head_dim.
+    pub fn kv_dim(&self) -> u32 {
+        self.num_heads * self.head_dim
+    }
+
+    pub fn layout(&self) -> KvLayout {
+        KvLayout {
+            num_layers: self.num_layers as usize,
+            num_tokens: self.num_tokens() as usize,
+            kv_dim: self.kv_dim() as usize,
+            context_rows: self.context_rows as usize,
+            text_dim: self.text_dim as usize,
+        }
+    }
+
+    /// FNV-1a 64 over the hub's shape: layers, tokens (and grid), width, heads, head_dim and the
+    /// RoPE layout. The context section is checked beside it (see [`KvShape::check_dock`]).
+    pub fn fingerprint(&self) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |bytes: &[u8]| {
+            for &b in bytes {
+                h ^= u64::from(b);
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        };
+        eat(b"wam-kv-fingerprint-v1");
+        for v in [
+            self.num_layers,
+            self.num_tokens(),
+            self.grid[0],
+            self.grid[1],
+            self.grid[2],
+            self.kv_dim(),
+            self.num_heads,
+            self.head_dim,
+            self.rope_split[0],
+            self.rope_split[1],
+            self.rope_split[2],
+        ] {
+            eat(&v.to_le_bytes());
+        }
+        eat(&self.rope_theta.to_bits().to_le_bytes());
+        h
+    }
+
+    /// Reads the shape a hub wrote into a KV header.
+    pub fn from_header(h: &KvHeader) -> Self {
+        Self {
+            num_layers: h.num_layers,
+            grid: h.grid,
+            num_heads: h.num_heads,
+            head_dim: h.head_dim,
+            rope_split: h.rope_split,
+            rope_theta: h.rope_theta,
+            context_rows: h.context_rows,
+            text_dim: h.text_dim,
+        }
+    }
+
+    /// Writes this shape, its fingerprint and the payload length into a KV header.
+    pub fn write_header(&self, h: &mut KvHeader) {
+        h.abi_version = ABI_VERSION;
+        h.dtype = 0;
+        h.num_layers = self.num_layers;
+        h.num_tokens = self.num_tokens();
+        h.grid = self.grid;
+        h.kv_dim = self.kv_dim();
+        h.num_heads = self.num_heads;
+        h.head_dim = self.head_dim;
+        h.rope_split = self.rope_split;
+        h.rope_theta = self.rope_theta;
+        h.context_rows = self.context_rows;
+        h.text_dim = self.text_dim;
+        h.fingerprint = self.fingerprint();
+        h.payload_len = self.layout().total_len() as u64;
+    }
+
+    /// A head expecting `self` docks on a hub that publishes `header` only if the ABI version, the
+    /// fingerprint and the context section agree and the payload has the length they imply.
+    pub fn check_dock(&self, header: &KvHeader, payload_len: usize) -> Result<(), DockError> {
+        if header.abi_version != ABI_VERSION {
+            return Err(DockError::AbiVersion {
+                expected: ABI_VERSION,
+                found: header.abi_version,
+            });
+        }
+        let found = KvShape::from_header(header);
+        let fingerprint_ok = header.fingerprint == self.fingerprint()
+            && found.fingerprint() == header.fingerprint;
+        if !fingerprint_ok
+            || found.context_rows != self.context_rows
+            || found.text_dim != self.text_dim
+        {
+            return Err(DockError::ShapeMismatch {
+                expected: Box::new(*self),
+                found: Box::new(found),
+            });
+        }
+        let want = self.layout().total_len();
+        if payload_len != want || header.payload_len != want as u64 {
+            return Err(DockError::PayloadLength {
+                expected: want,
+                header: header.payload_len,
+                found: payload_len,
+            });
+        }
+        Ok(())
+    }
+}
+
+impl fmt::Display for KvShape {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let [t, h, w] = self.rope_split;
+        write!(
+            f,
+            "{} layers x {} tokens (grid {}x{}x{}) x {} channels ({} heads x {}, RoPE 3D t{}/h{}/w{} theta {}), \
+             context {} x {} [fingerprint {:016x}]",
+            self.num_layers,
+            self.num_tokens(),
+            self.grid[0],
+            self.grid[1],
+            self.grid[2],
+            self.kv_dim(),
+            self.num_heads,
+            self.head_dim,
+            t,
+            h,
+            w,
+            self.rope_theta,
+            self.context_rows,
+            self.text_dim,
+            self.fingerprint()
+        )
+    }
+}
+
+/// Why a head refuses to read a hub's KV.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DockError {
+    #[error("the hub speaks ABI version {found}, this head speaks {expected}: rebuild both from one checkout")]
+    AbiVersion { expected: u32, found: u32 },
+    #[error(
+        "KV shape mismatch: this head expects {expected}, but the hub publishes {found}; \
+         configure the head for the hub's model (the [hub.model] table and the frame shape) or start the matching hub"
+    )]
+    ShapeMismatch {
+        expected: Box<KvShape>,
+        found: Box<KvShape>,
+    },
+    #[error(
+        "KV payload length mismatch: the shape implies {expected} f32 values, the header says {header} \
+         and the sample holds {found}; the hub is broken or speaks another layout"
+    )]
+    PayloadLength {
+        expected: usize,
+        header: u64,
+        found: usize,
+    },
+}
+
+/// Offsets into a KV payload (in f32 elements).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct KvLayout {
+    pub num_layers: usize,
+    pub num_tokens: usize,
+    pub kv_dim: usize,
+    pub context_rows: usize,
+    pub text_dim: usize,
+}
+
+impl KvLayout {
+    /// `((ℓ·2 + kv)·S_v + j)·D'_v + c`.
+    #[inline]
+    pub fn offset(&self, layer: usize, part: KvPart, token: usize, channel: usize) -> usize {
+        ((layer * 2 + part as usize) * self.num_tokens + token) * self.kv_dim + channel
+    }
+
+    /// Values in one layer's K (or V): `S_v · D'_v`.
+    pub fn section_len(&self) -> usize {
+        self.num_tokens * self.kv_dim
+    }
+
+    /// Values of all layers' K and V, before the context section.
+    pub fn kv_len(&self) -> usize {
+        self.num_layers * 2 * self.section_len()
+    }
+
+    pub fn context_offset(&self) -> usize {
+        self.kv_len()
+    }
+
+    pub fn context_len(&self) -> usize {
+        self.context_rows * self.text_dim
+    }
+
+    /// Values in the whole payload.
+    pub fn total_len(&self) -> usize {
+        self.kv_len() + self.context_len()
+    }
+
+    pub fn total_bytes(&self) -> usize {
+        self.total_len() * std::mem::size_of::<f32>()
+    }
+
+    /// Range of one layer's K or V, `[S_v, D'_v]` row-major.
+    pub fn section(&self, layer: usize, part: KvPart) -> std::ops::Range<usize> {
+        let start = self.offset(layer, part, 0, 0);
+        start..start + self.section_len()
+    }
+
+    pub fn context(&self) -> std::ops::Range<usize> {
+        self.context_offset()..self.total_len()
+    }
+}
+
+/// A zero-copy view of one KV cache as it lies in shared memory.
+#[derive(Debug, Clone, Copy)]
+pub struct KvCacheView<'a> {
+    pub header: &'a KvHeader,
+    pub layout: KvLayout,
+    payload: &'a [f32],
+}
+
+impl<'a> KvCacheView<'a> {
+    /// Checks `payload` against the layout; the caller has checked the shape (`check_dock`).
+    pub fn new(header: &'a KvHeader, layout: KvLayout, payload: &'a [f32]) -> Option<Self> {
+        (payload.len() == layout.total_len()).then_some(Self {
+            header,
+            layout,
+            payload,
+        })
+    }
+
+    /// Layer ℓ's K̂ (normed and 3D-rotated), `[S_v, D'_v]`.
+    pub fn k(&self, layer: usize) -> &'a [f32] {
+        &self.payload[self.layout.section(layer, KvPart::K)]
+    }
+
+    /// Layer ℓ's V, `[S_v, D'_v]`.
+    pub fn v(&self, layer: usize) -> &'a [f32] {
+        &self.payload[self.layout.section(layer, KvPart::V)]
+    }
+
+    /// The raw context rows `[context_rows, text_dim]`.
+    pub fn context(&self) -> &'a [f32] {
+        &self.payload[self.layout.context()]
+    }
+
+    /// The whole payload (all layers, then the context).
+    pub fn payload(&self) -> &'a [f32] {
+        self.payload
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn paper() -> KvShape {
+        KvShape {
+            num_layers: 30,
+            grid: [1, 7, 14],
+            num_heads: 24,
+            head_dim: 128,
+            rope_split: rope3d_split(128).unwrap(),
+            rope_theta: 10000.0,
+            context_rows: 129,
+            text_dim: 4096,
+        }
+    }
+
+    #[test]
+    fn rope_split_matches_design() {
+        // D = 128 gives 22 + 21 + 21 pairs.
+        assert_eq!(rope3d_split(128), Ok([44, 42, 42]));
+        assert_eq!(rope3d_split(32), Ok([12, 10, 10]));
+        // 64 div 3 = 21 is odd: no valid split.
+        assert!(rope3d_split(64).is_err());
+        // 48 div 3 = 16, d_t = 16; 8 div 3 = 2, d_t = 4.
+        assert_eq!(rope3d_split(48), Ok([16, 16, 16]));
+        assert_eq!(rope3d_split(8), Ok([4, 2, 2]));
+        assert!(rope3d_split(9).is_err());
+        // 40 div 3 = 13 is odd.
+        let e = rope3d_split(40).unwrap_err();
+        assert!(e.to_string().contains("head_dim 40"), "{e}");
+    }
+
+    #[test]
+    fn paper_layout_offsets() {
+        let l = paper().layout();
+        assert_eq!(l.section_len(), 98 * 3072);
+        assert_eq!(l.kv_len(), 30 * 2 * 98 * 3072);
+        // 72.2 MB of KV (DESIGN §9) plus the context.
+        assert_eq!(l.kv_len() * 4, 72_253_440);
+        assert_eq!(l.total_len(), 30 * 2 * 98 * 3072 + 129 * 4096);
+        assert_eq!(l.offset(0, KvPart::K, 0, 0), 0);
+        assert_eq!(l.offset(0, KvPart::K, 0, 5), 5);
+        assert_eq!(l.offset(0, KvPart::K, 1, 0), 3072);
+        assert_eq!(l.offset(0, KvPart::V, 0, 0), 98 * 3072);
+        assert_eq!(l.offset(1, KvPart::K, 0, 0), 2 * 98 * 3072);
+        assert_eq!(l.offset(2, KvPart::V, 3, 4), ((2 * 2 + 1) * 98 + 3) * 3072 + 4);
+        assert_eq!(l.offset(29, KvPart::V, 97, 3071) + 1, l.context_offset());
+        assert_eq!(l.context(), l.kv_len()..l.total_len());
+    }
+
+    #[test]
+    fn fingerprint_changes_with_every_shape_field() {
+        let base = paper();
+        let fp = base.fingerprint();
+        assert_eq!(fp, paper().fingerprint());
+        let variants = [
+            KvShape { num_layers: 29, ..base },
+            KvShape { grid: [1, 14, 7], ..base },
+            KvShape { num_heads: 12, head_dim: 256, rope_split: [86, 84, 84], ..base },
+            KvShape { rope_split: [42, 44, 42], ..base },
+            KvShape { rope_theta: 20000.0, ..base },
+        ];
+        for v in variants {
+            assert_ne!(v.fingerprint(), fp, "{v}");
+        }
+    }
+
+    #[test]
+    fn dock_check_names_both_shapes() {
+        let hub = paper();
+        let mut h = KvHeader::default();
+        hub.write_header(&mut h);
+        let n = hub.layout().total_len();
+        assert_eq!(hub.check_dock(&h, n), Ok(()));
+        let head = KvShape { num_layers: 2, ..hub };
+        let err = head.check_dock(&h, n).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("expects 2 layers"), "{msg}");
+        assert!(msg.contains("publishes 30 layers"), "{msg}");
+        // A context section of another size is refused too.
+        let head = KvShape { context_rows: 1, ..hub };
+        assert!(matches!(head.check_dock(&h, n), Err(DockError::ShapeMismatch { .. })));
+        // So is a payload that disagrees with the header.
+        assert!(matches!(hub.check_dock(&h, n - 1), Err(DockError::PayloadLength { .. })));
+        h.abi_version += 1;
+        assert!(matches!(hub.check_dock(&h, n), Err(DockError::AbiVersion { .. })));
+    }
+
+    #[test]
+    fn view_slices_the_sections() {
+        let shape = KvShape {
+            num_layers: 2,
+            grid: [1, 1, 3],
+            num_heads: 1,
+            head_dim: 6,
+            rope_split: rope3d_split(6).unwrap(),
+            rope_theta: 10000.0,
+            context_rows: 2,
+            text_dim: 4,
+        };
+        let layout = shape.layout();
+        let payload: Vec<f32> = (0..layout.total_len()).map(|i| i as f32).collect();
+        let h = KvHeader::default();
+        let view = KvCacheView::new(&h, layout, &payload).unwrap();
+        assert_eq!(view.k(0)[0], 0.0);
+        assert_eq!(view.v(0)[0], 18.0);
+        assert_eq!(view.k(1)[7], (2 * 18 + 7) as f32);
+        assert_eq!(view.context(), &payload[72..80]);
+        assert!(KvCacheView::new(&h, layout, &payload[1..]).is_none());
+    }
+}

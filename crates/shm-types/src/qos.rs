@@ -1,0 +1,267 @@
+//! Delivery modes and the one place that turns them into iceoryx2 settings (DESIGN §2).
+//!
+//! Every process opens every channel through [`open_channel`], so the creator and the openers of
+//! a service always ask for the same settings (iceoryx2 refuses an opener whose overflow mode
+//! differs from the creator's, which turns a delivery-mode mix-up into a clear error).
+//!
+//! Sample pool: a publisher pre-allocates `max_subscribers × (buffer + borrowed) + history +
+//! max_loaned` samples of its maximum size. With iceoryx2's defaults a 72 MB KV sample would
+//! become gigabytes of /dev/shm, so the pool is sized from the configured number of readers:
+//! `(readers + 1 spare) × (buffer + 1) + 1`. For two heads in `latest` mode that is 7 samples.
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+use serde::{Deserialize, Serialize};
+use std::fmt::Debug;
+
+/// The iceoryx2 service flavour every process uses (inter-process, single-threaded ports).
+pub type Ipc = ipc::Service;
+
+/// Readers a channel accepts beyond the configured ones: room for a restarted reader whose dead
+/// predecessor has not been cleaned up yet, or for a profiling tool.
+pub const SPARE_READERS: usize = 1;
+/// Publishers per channel: the configured one plus a restarted one.
+pub const MAX_PUBLISHERS: usize = 2;
+
+/// What happens when a reader falls behind.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Delivery {
+    /// Reader buffer 1 with safe overflow: the newest sample wins, every skipped sequence
+    /// number is a counted drop. For control.
+    #[default]
+    Latest,
+    /// Backpressure: the publisher waits for the slowest reader, nothing is skipped. For
+    /// evaluation and tests; one slow reader throttles the whole pipeline.
+    Lossless,
+}
+
+impl Delivery {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Latest => "latest",
+            Self::Lossless => "lossless",
+        }
+    }
+}
+
+/// The settings of one channel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChannelQos {
+    pub delivery: Delivery,
+    /// Readers the pipeline configures for this channel.
+    pub readers: usize,
+    /// Samples each reader may have queued.
+    pub buffer: usize,
+}
+
+impl ChannelQos {
+    /// `latest`: buffer 1; `lossless`: buffer 2, so the publisher can run one sample ahead.
+    pub fn new(delivery: Delivery, readers: usize) -> Self {
+        let buffer = match delivery {
+            Delivery::Latest => 1,
+            Delivery::Lossless => 2,
+        };
+        Self {
+            delivery,
+            readers,
+            buffer,
+        }
+    }
+
+    pub fn max_subscribers(&self) -> usize {
+        self.readers.max(1) + SPARE_READERS
+    }
+
+    /// Samples the publisher pre-allocates (each of the maximum payload size).
+    pub fn pool_samples(&self) -> usize {
+        // buffer + 1 borrowed per subscriber, no history, 1 loaned.
+        self.max_subscribers() * (self.buffer + 1) + 1
+    }
+
+    fn backpressure(&self) -> BackpressureStrategy {
+        match self.delivery {
+            Delivery::Latest => BackpressureStrategy::DiscardData,
+            Delivery::Lossless => BackpressureStrategy::RetryUntilDelivered,
+        }
+    }
+}
+
+/// Opening a channel or one of its ports failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ChannelError {
+    #[error("invalid service name {name:?}: {detail}")]
+    Name { name: String, detail: String },
+    #[error(
+        "cannot open service {name:?}: {detail}. If another pipeline uses this namespace with other \
+         settings (delivery mode, readers), stop it or choose another namespace (--ns)"
+    )]
+    Open { name: String, detail: String },
+    #[error("cannot create a {port} port on {name:?}: {detail}")]
+    Port {
+        name: String,
+        port: &'static str,
+        detail: String,
+    },
+}
+
+fn service_name(name: &str) -> Result<ServiceName, ChannelError> {
+    ServiceName::new(name).map_err(|e| ChannelError::Name {
+        name: name.to_string(),
+        detail: format!("{e:?}"),
+    })
+}
+
+/// A publish-subscribe channel of `H` + `[T]` under the settings of `qos`.
+pub type Channel<T, H> = publish_subscribe::PortFactory<Ipc, [T], H>;
+
+/// Opens (or creates) the publish-subscribe service `name` with the settings of `qos`.
+pub fn open_channel<T, H>(
+    node: &Node<Ipc>,
+    name: &str,
+    qos: &ChannelQos,
+) -> Result<Channel<T, H>, ChannelError>
+where
+    T: Debug + ZeroCopySend + 'static,
+    H: Debug + ZeroCopySend + Default + 'static,
+{
+    let subscribers = qos.max_subscribers();
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[T]>()
+        .user_header::<H>()
+        // 64-byte alignment: f32 (and wider) views of byte payloads are always aligned.
+        .payload_alignment(Alignment::new(64).expect("64 is a power of two"))
+        .enable_safe_overflow(qos.delivery == Delivery::Latest)
+        .subscriber_max_buffer_size(qos.buffer)
+        .subscriber_max_borrowed_samples(1)
+        .history_size(0)
+        .max_subscribers(subscribers)
+        .max_publishers(MAX_PUBLISHERS)
+        .max_nodes(subscribers + MAX_PUBLISHERS + 2)
+        .open_or_create()
+        .map_err(|e| ChannelError::Open {
+            name: name.to_string(),
+            detail: format!("{e:?}"),
+        })
+}
+
+/// The channel's publisher: a fixed pool of samples of `max_len` elements each.
+pub fn publisher<T, H>(
+    channel: &Channel<T, H>,
+    name: &str,
+    max_len: usize,
+    qos: &ChannelQos,
+) -> Result<Publisher<Ipc, [T], H>, ChannelError>
+where
+    T: Debug + ZeroCopySend + 'static,
+    H: Debug + ZeroCopySend + Default + 'static,
+{
+    channel
+        .publisher_builder()
+        .initial_max_slice_len(max_len.max(1))
+        .allocation_strategy(AllocationStrategy::Static)
+        .max_loaned_samples(1)
+        .backpressure_strategy(qos.backpressure())
+        .create()
+        .map_err(|e| ChannelError::Port {
+            name: name.to_string(),
+            port: "publisher",
+            detail: format!("{e:?}"),
+        })
+}
+
+/// A reader of the channel.
+pub fn subscriber<T, H>(
+    channel: &Channel<T, H>,
+    name: &str,
+    qos: &ChannelQos,
+) -> Result<Subscriber<Ipc, [T], H>, ChannelError>
+where
+    T: Debug + ZeroCopySend + 'static,
+    H: Debug + ZeroCopySend + Default + 'static,
+{
+    channel
+        .subscriber_builder()
+        .buffer_size(qos.buffer)
+        .create()
+        .map_err(|e| ChannelError::Port {
+            name: name.to_string(),
+            port: "subscriber",
+            detail: format!("{e:?}"),
+        })
+}
+
+fn open_event(node: &Node<Ipc>, service: &str) -> Result<event::PortFactory<Ipc>, ChannelError> {
+    let ready = crate::ServiceNames::ready(service);
+    node.service_builder(&service_name(&ready)?)
+        .event()
+        .open_or_create()
+        .map_err(|e| ChannelError::Open {
+            name: ready,
+            detail: format!("{e:?}"),
+        })
+}
+
+/// The notifier that wakes the readers of `service` (`<service>/ready`).
+pub fn notifier(node: &Node<Ipc>, service: &str) -> Result<Notifier<Ipc>, ChannelError> {
+    open_event(node, service)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| ChannelError::Port {
+            name: crate::ServiceNames::ready(service),
+            port: "notifier",
+            detail: format!("{e:?}"),
+        })
+}
+
+/// The listener a reader of `service` blocks on (`<service>/ready`).
+pub fn listener(node: &Node<Ipc>, service: &str) -> Result<Listener<Ipc>, ChannelError> {
+    open_event(node, service)?
+        .listener_builder()
+        .create()
+        .map_err(|e| ChannelError::Port {
+            name: crate::ServiceNames::ready(service),
+            port: "listener",
+            detail: format!("{e:?}"),
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pool_is_sized_from_the_readers() {
+        let q = ChannelQos::new(Delivery::Latest, 2);
+        assert_eq!(q.buffer, 1);
+        assert_eq!(q.max_subscribers(), 3);
+        assert_eq!(q.pool_samples(), 7);
+        let q = ChannelQos::new(Delivery::Lossless, 4);
+        assert_eq!(q.buffer, 2);
+        assert_eq!(q.pool_samples(), 5 * 3 + 1);
+    }
+
+    #[test]
+    fn delivery_parses_from_config_names() {
+        #[derive(serde::Deserialize)]
+        struct T {
+            d: Delivery,
+        }
+        let t: T = toml_like("latest");
+        assert_eq!(t.d, Delivery::Latest);
+        let t: T = toml_like("lossless");
+        assert_eq!(t.d, Delivery::Lossless);
+        fn toml_like<X: serde::de::DeserializeOwned>(v: &str) -> X {
+            serde_json_like(v)
+        }
+        fn serde_json_like<X: serde::de::DeserializeOwned>(v: &str) -> X {
+            use serde::de::value::{Error, MapDeserializer};
+            let it = std::iter::once(("d", v));
+            X::deserialize(MapDeserializer::<_, Error>::new(it)).unwrap()
+        }
+    }
+}

@@ -1,0 +1,720 @@
+//! The pipeline TOML: which processes run, on which cores, with which model shapes.
+//!
+//! One file describes a whole pipeline and every process reads the same file, so the hub and
+//! its heads always agree on shapes and on channel settings. Tables:
+//!
+//! ```toml
+//! [pipeline]            # run control
+//! namespace = "wam"     # iceoryx2 service namespace (wamctl --ns overrides)
+//! frames = 300          # frames the producer publishes (wamctl --frames overrides)
+//! duration_s = 30.0     # alternative to frames: frames = ceil(duration_s * rate_hz)
+//! rate_hz = 10.0        # fixed-rate schedule of the producer
+//! delivery = "latest"   # | "lossless"
+//! wakeup = "waitset"    # | "spin" (busy-poll: lowest latency, one core at 100 %)
+//! ready_timeout_s = 60.0
+//! drain_timeout_s = 5.0 # after the last frame, how long the producer waits for outputs
+//!
+//! [frames]
+//! latent_size = [1, 14, 28]   # F, H_l, W_l of the latent; C_in is hub.model.in_dim
+//!
+//! [producer]
+//! prompt = "..."
+//! outputs = "outputs.jsonl"   # optional, relative to the run directory
+//! cores = [0]
+//!
+//! [hub]
+//! source = "synthetic"  # | "model" (the Wan2.2 DiT)
+//! preset = "paper"      # "paper" | "demo" | "tiny": the [hub.model] values; keys given in
+//!                       # [hub.model] override the preset's
+//! text_len = 128        # prompt rows L_t in the context section
+//! cores = [1]
+//!
+//! [heads.NAME]          # one table per docked head
+//! kind = "checksum"
+//! cores = [0]
+//! hub_preset = "tiny"   # optional: expect another hub shape than [hub] (tests the dock check)
+//! ```
+
+use serde::{Deserialize, Serialize};
+use shm_types::{rope3d_split, services, Delivery, KvShape};
+use std::path::{Path, PathBuf};
+
+use crate::wait::Wakeup;
+
+/// The presets of DESIGN §7, compiled in from `configs/presets/` so they work from any directory.
+pub const PRESETS: [(&str, &str); 3] = [
+    ("paper", include_str!("../../../configs/presets/paper.toml")),
+    ("demo", include_str!("../../../configs/presets/demo.toml")),
+    ("tiny", include_str!("../../../configs/presets/tiny.toml")),
+];
+
+/// Reading or checking a pipeline file failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read pipeline config {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("{path}: `{field}`: {message}")]
+    Invalid {
+        path: PathBuf,
+        field: String,
+        message: String,
+    },
+    #[error("{path}: unknown preset {name:?} in `{field}`; known presets: paper, demo, tiny")]
+    UnknownPreset {
+        path: PathBuf,
+        field: String,
+        name: String,
+    },
+}
+
+/// `[pipeline]`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineSection {
+    pub namespace: String,
+    pub frames: u64,
+    pub duration_s: Option<f64>,
+    pub rate_hz: f64,
+    pub delivery: Delivery,
+    pub wakeup: Wakeup,
+    pub ready_timeout_s: f64,
+    pub drain_timeout_s: f64,
+}
+
+impl Default for PipelineSection {
+    fn default() -> Self {
+        Self {
+            namespace: "wam".into(),
+            frames: 300,
+            duration_s: None,
+            rate_hz: 10.0,
+            delivery: Delivery::Latest,
+            wakeup: Wakeup::Waitset,
+            ready_timeout_s: 60.0,
+            drain_timeout_s: 5.0,
+        }
+    }
+}
+
+/// `[frames]`: the observation geometry.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FramesSection {
+    /// F, H_l, W_l of the latent (C_in comes from `hub.model.in_dim`).
+    pub latent_size: [u32; 3],
+}
+
+impl Default for FramesSection {
+    fn default() -> Self {
+        // LIBERO: two 224x224 cameras side by side -> latent 14x28 -> 98 tokens.
+        Self {
+            latent_size: [1, 14, 28],
+        }
+    }
+}
+
+pub const DEFAULT_PROMPT: &str = "A video recorded from a robot's point of view executing the \
+following instruction: put the black bowl on the plate";
+
+/// `[producer]`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProducerSection {
+    pub prompt: String,
+    /// JSONL file of every head output, relative to the run directory.
+    pub outputs: Option<String>,
+    pub cores: Option<Vec<usize>>,
+    /// Seed of the synthetic observation pattern.
+    pub seed: u64,
+}
+
+impl Default for ProducerSection {
+    fn default() -> Self {
+        Self {
+            prompt: DEFAULT_PROMPT.into(),
+            outputs: None,
+            cores: None,
+            seed: 0,
+        }
+    }
+}
+
+/// Where the hub's KV comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum KvSource {
+    /// A deterministic pattern derived from the frame sequence number (profiling, integrity).
+    Synthetic,
+    /// The Wan2.2 DiT over the conditioning frame.
+    #[default]
+    Model,
+}
+
+/// `[hub]` without its `model` sub-table.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct HubSectionRaw {
+    #[serde(default)]
+    source: KvSource,
+    preset: Option<String>,
+    #[serde(default = "default_text_len")]
+    text_len: u32,
+    cores: Option<Vec<usize>>,
+    model: Option<toml::Table>,
+}
+
+fn default_text_len() -> u32 {
+    128
+}
+
+/// `[hub]`, resolved.
+#[derive(Debug, Clone, Serialize)]
+pub struct HubSection {
+    pub source: KvSource,
+    pub preset: Option<String>,
+    /// L_t: prompt rows in the context section.
+    pub text_len: u32,
+    pub cores: Option<Vec<usize>>,
+    pub model: HubModelConfig,
+}
+
+/// `[hub.model]`: exactly the keys of DESIGN §7 (Wan2.2-TI2V-5B values in the paper preset).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HubModelConfig {
+    pub dim: usize,
+    pub ffn_dim: usize,
+    pub num_heads: usize,
+    pub head_dim: usize,
+    pub num_layers: usize,
+    pub in_dim: usize,
+    pub patch: [usize; 3],
+    pub text_dim: usize,
+    pub freq_dim: usize,
+    pub eps: f64,
+    /// 0: no proprio row in the context.
+    pub proprio_dim: usize,
+    pub rope_theta: f64,
+}
+
+/// One `[heads.NAME]` table: the keys every head has, and the rest for the head's own config.
+#[derive(Debug, Clone, Serialize)]
+pub struct HeadEntry {
+    pub name: String,
+    pub kind: String,
+    pub cores: Option<Vec<usize>>,
+    /// Expect the KV shape of this preset instead of the pipeline's hub.
+    pub hub_preset: Option<String>,
+    /// The remaining keys, for the head kind's own config struct.
+    pub table: toml::Table,
+}
+
+/// A whole pipeline file, checked.
+#[derive(Debug, Clone, Serialize)]
+pub struct PipelineConfig {
+    pub path: PathBuf,
+    pub pipeline: PipelineSection,
+    pub frames: FramesSection,
+    pub producer: ProducerSection,
+    pub hub: HubSection,
+    pub heads: Vec<HeadEntry>,
+}
+
+fn preset_table(name: &str) -> Option<toml::Table> {
+    PRESETS
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, text)| text.parse::<toml::Table>().expect("built-in presets parse"))
+}
+
+/// The `[hub.model]` table of a built-in preset.
+pub fn preset_hub_model(name: &str) -> Option<HubModelConfig> {
+    let t = preset_table(name)?;
+    let model = t.get("hub")?.get("model")?.clone();
+    model.try_into().ok()
+}
+
+impl PipelineConfig {
+    /// Reads and checks a pipeline file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and checks pipeline TOML text; `path` names it in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let p = path.to_path_buf();
+        let parse_err = |message: String| ConfigError::Parse {
+            path: p.clone(),
+            message,
+        };
+        let mut root: toml::Table = text.parse().map_err(|e: toml::de::Error| parse_err(e.to_string()))?;
+        for key in root.keys() {
+            if !matches!(key.as_str(), "pipeline" | "frames" | "producer" | "hub" | "heads") {
+                return Err(ConfigError::Invalid {
+                    path: p.clone(),
+                    field: key.clone(),
+                    message: "unknown table; expected pipeline, frames, producer, hub, heads".into(),
+                });
+            }
+        }
+        fn section<T: serde::de::DeserializeOwned + Default>(
+            root: &mut toml::Table,
+            key: &str,
+            path: &Path,
+        ) -> Result<T, ConfigError> {
+            match root.remove(key) {
+                None => Ok(T::default()),
+                Some(v) => v.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
+                    path: path.to_path_buf(),
+                    message: format!("[{key}]: {}", e.message()),
+                }),
+            }
+        }
+        let pipeline: PipelineSection = section(&mut root, "pipeline", path)?;
+        let frames: FramesSection = section(&mut root, "frames", path)?;
+        let producer: ProducerSection = section(&mut root, "producer", path)?;
+        let hub_raw: HubSectionRaw = match root.remove("hub") {
+            None => {
+                return Err(ConfigError::Invalid {
+                    path: p.clone(),
+                    field: "hub".into(),
+                    message: "missing [hub] table; add one with `preset = \"demo\"` (or a [hub.model] table)".into(),
+                })
+            }
+            Some(v) => v.try_into().map_err(|e: toml::de::Error| parse_err(format!("[hub]: {}", e.message())))?,
+        };
+        let model = resolve_model(&hub_raw, path)?;
+        let hub = HubSection {
+            source: hub_raw.source,
+            preset: hub_raw.preset,
+            text_len: hub_raw.text_len,
+            cores: hub_raw.cores,
+            model,
+        };
+        let heads = match root.remove("heads") {
+            None => Vec::new(),
+            Some(toml::Value::Table(t)) => t
+                .into_iter()
+                .map(|(name, v)| head_entry(name, v, path))
+                .collect::<Result<Vec<_>, _>>()?,
+            Some(_) => return Err(parse_err("`heads` must be a table of [heads.NAME] tables".into())),
+        };
+        let cfg = Self {
+            path: p,
+            pipeline,
+            frames,
+            producer,
+            hub,
+            heads,
+        };
+        cfg.check()?;
+        Ok(cfg)
+    }
+
+    fn invalid(&self, field: &str, message: impl Into<String>) -> ConfigError {
+        ConfigError::Invalid {
+            path: self.path.clone(),
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    fn check(&self) -> Result<(), ConfigError> {
+        let pl = &self.pipeline;
+        services::ServiceNames::new(&pl.namespace)
+            .map_err(|e| self.invalid("pipeline.namespace", e.to_string()))?;
+        if !(pl.rate_hz.is_finite() && pl.rate_hz > 0.0 && pl.rate_hz <= 100_000.0) {
+            return Err(self.invalid("pipeline.rate_hz", format!("{} is not a rate in (0, 100000] Hz", pl.rate_hz)));
+        }
+        if let Some(d) = pl.duration_s {
+            if !(d.is_finite() && d > 0.0) {
+                return Err(self.invalid("pipeline.duration_s", format!("{d} is not a positive duration")));
+            }
+        }
+        if self.frame_count() == 0 {
+            return Err(self.invalid("pipeline.frames", "0 frames: publish at least one"));
+        }
+        for (field, v) in [("pipeline.ready_timeout_s", pl.ready_timeout_s), ("pipeline.drain_timeout_s", pl.drain_timeout_s)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(self.invalid(field, format!("{v} is not a positive number of seconds")));
+            }
+        }
+        let m = &self.hub.model;
+        for (field, v) in [
+            ("dim", m.dim),
+            ("ffn_dim", m.ffn_dim),
+            ("num_heads", m.num_heads),
+            ("head_dim", m.head_dim),
+            ("num_layers", m.num_layers),
+            ("in_dim", m.in_dim),
+            ("text_dim", m.text_dim),
+            ("freq_dim", m.freq_dim),
+        ] {
+            if v == 0 {
+                return Err(self.invalid(&format!("hub.model.{field}"), "must be at least 1"));
+            }
+        }
+        if m.num_heads * m.head_dim != m.dim {
+            return Err(self.invalid(
+                "hub.model.num_heads",
+                format!("num_heads x head_dim = {} x {} must equal dim = {}", m.num_heads, m.head_dim, m.dim),
+            ));
+        }
+        if m.freq_dim % 2 != 0 {
+            return Err(self.invalid("hub.model.freq_dim", format!("{} must be even (cos and sin halves)", m.freq_dim)));
+        }
+        rope3d_split(m.head_dim as u32).map_err(|e| self.invalid("hub.model.head_dim", e.to_string()))?;
+        if !(m.eps > 0.0 && m.rope_theta > 0.0) {
+            return Err(self.invalid("hub.model.eps", "eps and rope_theta must be positive"));
+        }
+        if m.proprio_dim > shm_types::MAX_PROPRIO {
+            return Err(self.invalid(
+                "hub.model.proprio_dim",
+                format!("{} exceeds the {} values a frame header carries", m.proprio_dim, shm_types::MAX_PROPRIO),
+            ));
+        }
+        if m.patch.contains(&0) {
+            return Err(self.invalid("hub.model.patch", "patch sizes must be at least 1"));
+        }
+        for (i, (&s, &p)) in self.frames.latent_size.iter().zip(m.patch.iter()).enumerate() {
+            if s == 0 || s as usize % p != 0 {
+                return Err(self.invalid(
+                    "frames.latent_size",
+                    format!("{:?}: axis {i} ({s}) must be a positive multiple of the patch size {p} (hub.model.patch {:?})", self.frames.latent_size, m.patch),
+                ));
+            }
+        }
+        if self.heads.is_empty() {
+            return Err(self.invalid("heads", "no [heads.NAME] table: dock at least one head (e.g. kind = \"checksum\")"));
+        }
+        for h in &self.heads {
+            if let Some(p) = &h.hub_preset {
+                if preset_hub_model(p).is_none() {
+                    return Err(ConfigError::UnknownPreset {
+                        path: self.path.clone(),
+                        field: format!("heads.{}.hub_preset", h.name),
+                        name: p.clone(),
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Frames the producer publishes: `frames`, or `ceil(duration_s · rate_hz)` when a duration is set.
+    pub fn frame_count(&self) -> u64 {
+        match self.pipeline.duration_s {
+            Some(d) => (d * self.pipeline.rate_hz).ceil() as u64,
+            None => self.pipeline.frames,
+        }
+    }
+
+    /// The latent shape `[C_in, F, H_l, W_l]` that frames carry.
+    pub fn latent_shape(&self) -> [u32; 4] {
+        let [f, h, w] = self.frames.latent_size;
+        [self.hub.model.in_dim as u32, f, h, w]
+    }
+
+    /// Rows of the context section: L_t prompt rows plus the proprio row (when proprio_dim > 0).
+    pub fn context_rows(&self) -> u32 {
+        self.hub.text_len + u32::from(self.hub.model.proprio_dim > 0)
+    }
+
+    /// The KV shape a hub with `model` publishes for this pipeline's frames.
+    pub fn kv_shape_for(&self, model: &HubModelConfig) -> Result<KvShape, ConfigError> {
+        let [f, h, w] = self.frames.latent_size;
+        let grid = [
+            f / model.patch[0] as u32,
+            h / model.patch[1] as u32,
+            w / model.patch[2] as u32,
+        ];
+        let rope_split = rope3d_split(model.head_dim as u32)
+            .map_err(|e| self.invalid("hub.model.head_dim", e.to_string()))?;
+        Ok(KvShape {
+            num_layers: model.num_layers as u32,
+            grid,
+            num_heads: model.num_heads as u32,
+            head_dim: model.head_dim as u32,
+            rope_split,
+            rope_theta: model.rope_theta,
+            context_rows: self.hub.text_len + u32::from(model.proprio_dim > 0),
+            text_dim: model.text_dim as u32,
+        })
+    }
+
+    /// The KV shape the pipeline's hub publishes.
+    pub fn hub_kv_shape(&self) -> Result<KvShape, ConfigError> {
+        self.kv_shape_for(&self.hub.model)
+    }
+
+    /// The KV shape head `name` expects (its `hub_preset`, else the pipeline's hub).
+    pub fn head_expected_kv_shape(&self, head: &HeadEntry) -> Result<KvShape, ConfigError> {
+        match &head.hub_preset {
+            None => self.hub_kv_shape(),
+            Some(p) => {
+                let model = preset_hub_model(p).ok_or_else(|| ConfigError::UnknownPreset {
+                    path: self.path.clone(),
+                    field: format!("heads.{}.hub_preset", head.name),
+                    name: p.clone(),
+                })?;
+                self.kv_shape_for(&model)
+            }
+        }
+    }
+
+    pub fn head(&self, name: &str) -> Option<&HeadEntry> {
+        self.heads.iter().find(|h| h.name == name)
+    }
+
+    /// Checks that every configured core exists among `available` (the cores this process may use).
+    pub fn check_cores(&self, available: &[usize]) -> Result<(), ConfigError> {
+        let mut lists: Vec<(String, &Vec<usize>)> = Vec::new();
+        if let Some(c) = &self.producer.cores {
+            lists.push(("producer.cores".into(), c));
+        }
+        if let Some(c) = &self.hub.cores {
+            lists.push(("hub.cores".into(), c));
+        }
+        for h in &self.heads {
+            if let Some(c) = &h.cores {
+                lists.push((format!("heads.{}.cores", h.name), c));
+            }
+        }
+        for (field, cores) in lists {
+            if cores.is_empty() {
+                return Err(self.invalid(&field, "empty core list: name at least one core or leave the key out"));
+            }
+            if let Some(bad) = cores.iter().find(|c| !available.contains(c)) {
+                return Err(self.invalid(&field, format!("core {bad} does not exist here; available cores: {available:?}")));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn resolve_model(hub: &HubSectionRaw, path: &Path) -> Result<HubModelConfig, ConfigError> {
+    let mut table = match &hub.preset {
+        None => toml::Table::new(),
+        Some(name) => {
+            let t = preset_table(name).ok_or_else(|| ConfigError::UnknownPreset {
+                path: path.to_path_buf(),
+                field: "hub.preset".into(),
+                name: name.clone(),
+            })?;
+            match t.get("hub").and_then(|h| h.get("model")) {
+                Some(toml::Value::Table(m)) => m.clone(),
+                _ => toml::Table::new(),
+            }
+        }
+    };
+    if let Some(over) = &hub.model {
+        for (k, v) in over {
+            table.insert(k.clone(), v.clone());
+        }
+    }
+    if table.is_empty() {
+        return Err(ConfigError::Invalid {
+            path: path.to_path_buf(),
+            field: "hub.model".into(),
+            message: "no model shape: set `preset = \"paper\" | \"demo\" | \"tiny\"` in [hub] or give a full [hub.model] table".into(),
+        });
+    }
+    toml::Value::Table(table)
+        .try_into()
+        .map_err(|e: toml::de::Error| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: format!("[hub.model]: {}", e.message()),
+        })
+}
+
+fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, ConfigError> {
+    let invalid = |field: String, message: String| ConfigError::Invalid {
+        path: path.to_path_buf(),
+        field,
+        message,
+    };
+    services::check_head_name(&name).map_err(|e| invalid(format!("heads.{name}"), e.to_string()))?;
+    let toml::Value::Table(mut table) = v else {
+        return Err(invalid(format!("heads.{name}"), "must be a table".into()));
+    };
+    let kind = match table.remove("kind") {
+        Some(toml::Value::String(k)) => k,
+        Some(_) => return Err(invalid(format!("heads.{name}.kind"), "must be a string".into())),
+        None => {
+            return Err(invalid(
+                format!("heads.{name}.kind"),
+                "missing: every head needs a kind (\"checksum\", \"action\", ...)".into(),
+            ))
+        }
+    };
+    let cores = match table.remove("cores") {
+        None => None,
+        Some(v) => Some(
+            v.try_into::<Vec<usize>>()
+                .map_err(|e| invalid(format!("heads.{name}.cores"), e.message().to_string()))?,
+        ),
+    };
+    let hub_preset = match table.remove("hub_preset") {
+        None => None,
+        Some(toml::Value::String(s)) => Some(s),
+        Some(_) => return Err(invalid(format!("heads.{name}.hub_preset"), "must be a string".into())),
+    };
+    Ok(HeadEntry {
+        name,
+        kind,
+        cores,
+        hub_preset,
+        table,
+    })
+}
+
+/// The process names of a pipeline: `producer`, `hub`, `head-<name>`.
+pub fn head_process_name(head: &str) -> String {
+    format!("head-{head}")
+}
+
+/// Default core placement on `available` cores: the hub gets the last core (it computes the most),
+/// heads are spread round-robin from the first, the producer shares the first.
+pub fn default_cores(available: &[usize], role: CoreRole) -> Vec<usize> {
+    let n = available.len().max(1);
+    let pick = |i: usize| vec![available.get(i % n).copied().unwrap_or(0)];
+    match role {
+        CoreRole::Producer => pick(0),
+        CoreRole::Hub => pick(n - 1),
+        CoreRole::Head(i) => pick(i),
+    }
+}
+
+/// Which process a core placement is for.
+#[derive(Debug, Clone, Copy)]
+pub enum CoreRole {
+    Producer,
+    Hub,
+    /// The i-th configured head.
+    Head(usize),
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<PipelineConfig, ConfigError> {
+        PipelineConfig::parse(text, Path::new("test.toml"))
+    }
+
+    const MIN: &str = r#"
+[hub]
+source = "synthetic"
+preset = "tiny"
+[heads.a]
+kind = "checksum"
+"#;
+
+    #[test]
+    fn presets_match_the_design() {
+        let paper = preset_hub_model("paper").unwrap();
+        assert_eq!(
+            paper,
+            HubModelConfig {
+                dim: 3072,
+                ffn_dim: 14336,
+                num_heads: 24,
+                head_dim: 128,
+                num_layers: 30,
+                in_dim: 48,
+                patch: [1, 2, 2],
+                text_dim: 4096,
+                freq_dim: 256,
+                eps: 1e-6,
+                proprio_dim: 8,
+                rope_theta: 10000.0,
+            }
+        );
+        let demo = preset_hub_model("demo").unwrap();
+        assert_eq!((demo.num_layers, demo.dim, demo.num_heads, demo.head_dim, demo.ffn_dim, demo.text_dim), (30, 128, 4, 32, 512, 128));
+        assert!(preset_hub_model("tiny").is_some());
+    }
+
+    #[test]
+    fn paper_shape_has_98_tokens() {
+        let cfg = parse(&MIN.replace("tiny", "paper")).unwrap();
+        let s = cfg.hub_kv_shape().unwrap();
+        assert_eq!(s.num_tokens(), 98);
+        assert_eq!(s.grid, [1, 7, 14]);
+        assert_eq!(s.kv_dim(), 3072);
+        assert_eq!(s.context_rows, 129);
+        assert_eq!(cfg.latent_shape(), [48, 1, 14, 28]);
+    }
+
+    #[test]
+    fn inline_model_keys_override_the_preset() {
+        let cfg = parse(&format!("{MIN}\n[hub.model]\nnum_layers = 5\n")).unwrap();
+        assert_eq!(cfg.hub.model.num_layers, 5);
+        assert_eq!(cfg.hub.model.dim, preset_hub_model("tiny").unwrap().dim);
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let e = parse(&format!("{MIN}\n[pipeline]\nframez = 3\n")).unwrap_err().to_string();
+        assert!(e.contains("framez"), "{e}");
+        let e = parse(&format!("{MIN}\n[hub.model]\nlayers = 3\n")).unwrap_err().to_string();
+        assert!(e.contains("layers"), "{e}");
+        let e = parse("[hub]\npreset = \"huge\"\n[heads.a]\nkind = \"checksum\"\n").unwrap_err().to_string();
+        assert!(e.contains("huge") && e.contains("hub.preset"), "{e}");
+        let e = parse("[hub]\npreset = \"tiny\"\n").unwrap_err().to_string();
+        assert!(e.contains("dock at least one head"), "{e}");
+        let e = parse("[hub]\npreset = \"tiny\"\n[heads.a]\ncores = [0]\n").unwrap_err().to_string();
+        assert!(e.contains("heads.a.kind"), "{e}");
+        let e = parse(&format!("{MIN}\n[hub.model]\nhead_dim = 40\ndim = 80\n")).unwrap_err().to_string();
+        assert!(e.contains("head_dim 40"), "{e}");
+        let e = parse(&format!("{MIN}\n[frames]\nlatent_size = [1, 3, 4]\n")).unwrap_err().to_string();
+        assert!(e.contains("frames.latent_size"), "{e}");
+        let e = parse(&format!("{MIN}\n[pipeline]\nrate_hz = 0.0\n")).unwrap_err().to_string();
+        assert!(e.contains("pipeline.rate_hz"), "{e}");
+        let e = parse(&format!("{MIN}\n[oops]\n")).unwrap_err().to_string();
+        assert!(e.contains("oops"), "{e}");
+    }
+
+    #[test]
+    fn cores_are_checked_against_the_machine() {
+        let cfg = parse(&MIN.replace("kind = \"checksum\"", "kind = \"checksum\"\ncores = [7]")).unwrap();
+        let e = cfg.check_cores(&[0, 1]).unwrap_err().to_string();
+        assert!(e.contains("heads.a.cores") && e.contains("core 7"), "{e}");
+        assert!(parse(MIN).unwrap().check_cores(&[0, 1]).is_ok());
+    }
+
+    #[test]
+    fn duration_sets_the_frame_count() {
+        let cfg = parse(&format!("{MIN}\n[pipeline]\nduration_s = 2.05\nrate_hz = 10.0\n")).unwrap();
+        assert_eq!(cfg.frame_count(), 21);
+    }
+
+    #[test]
+    fn head_can_expect_another_hub() {
+        let cfg = parse(&MIN.replace("kind = \"checksum\"", "kind = \"checksum\"\nhub_preset = \"demo\"")).unwrap();
+        let head = cfg.head("a").unwrap();
+        let expected = cfg.head_expected_kv_shape(head).unwrap();
+        assert_ne!(expected.fingerprint(), cfg.hub_kv_shape().unwrap().fingerprint());
+        assert_eq!(expected.num_layers, 30);
+    }
+
+    #[test]
+    fn default_cores_fit_two_cores() {
+        let two = [0, 1];
+        assert_eq!(default_cores(&two, CoreRole::Hub), vec![1]);
+        assert_eq!(default_cores(&two, CoreRole::Producer), vec![0]);
+        assert_eq!(default_cores(&two, CoreRole::Head(0)), vec![0]);
+        assert_eq!(default_cores(&two, CoreRole::Head(1)), vec![1]);
+        assert_eq!(default_cores(&[3], CoreRole::Hub), vec![3]);
+    }
+}

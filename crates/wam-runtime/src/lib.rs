@@ -1,0 +1,17 @@
+//! What every process of a WAM pipeline shares: the pipeline configuration, the monotonic
+//! clock, stop signals, core pinning, readiness, the per-hop latency recorder, per-process
+//! counters, the wait loop (WaitSet or spin) and the report that `wamctl` builds from a run.
+
+pub mod clock;
+pub mod config;
+pub mod process;
+pub mod recorder;
+pub mod report;
+pub mod stats;
+pub mod wait;
+
+pub use clock::monotonic_ns;
+pub use config::{ConfigError, PipelineConfig};
+pub use recorder::{HopId, HopRecorder};
+pub use stats::{ProcessStats, SeqTracker};
+pub use wait::{serve_loop, Step, StopFlag, Wakeup};
