@@ -10,6 +10,7 @@
 
 pub mod abi;
 pub mod layout;
+pub mod pattern;
 pub mod qos;
 pub mod services;
 

@@ -16,7 +16,10 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use serde::{Deserialize, Serialize};
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use std::fmt::Debug;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 /// The iceoryx2 service flavour every process uses (inter-process, single-threaded ports).
 pub type Ipc = ipc::Service;
@@ -69,6 +72,22 @@ impl ChannelQos {
         Self {
             delivery,
             readers,
+            buffer,
+        }
+    }
+
+    /// A head's output channel. In `lossless` mode its reader (the producer) may be blocked in
+    /// its own frame `send()` while outputs pile up: a buffer deeper than the frames a pipeline
+    /// can hold in flight (frames buffer 2 + hub 1 + KV buffer 2 + head 1, plus one) keeps the
+    /// producer → hub → head → producer cycle from ever deadlocking.
+    pub fn head_output(delivery: Delivery) -> Self {
+        let buffer = match delivery {
+            Delivery::Latest => 1,
+            Delivery::Lossless => 16,
+        };
+        Self {
+            delivery,
+            readers: 1,
             buffer,
         }
     }
@@ -150,22 +169,40 @@ where
 }
 
 /// The channel's publisher: a fixed pool of samples of `max_len` elements each.
+///
+/// In `lossless` mode `send()` waits for a full reader; it sleeps 50 µs between retries once a
+/// wait passes 100 µs (no core burnt on a slow reader), and gives up on that reader when `stop`
+/// is set, so a process waiting on a dead reader still stops on SIGTERM.
 pub fn publisher<T, H>(
     channel: &Channel<T, H>,
     name: &str,
     max_len: usize,
     qos: &ChannelQos,
+    stop: Arc<AtomicBool>,
 ) -> Result<Publisher<Ipc, [T], H>, ChannelError>
 where
     T: Debug + ZeroCopySend + 'static,
     H: Debug + ZeroCopySend + Default + 'static,
 {
-    channel
+    let builder = channel
         .publisher_builder()
         .initial_max_slice_len(max_len.max(1))
         .allocation_strategy(AllocationStrategy::Static)
         .max_loaned_samples(1)
-        .backpressure_strategy(qos.backpressure())
+        .backpressure_strategy(qos.backpressure());
+    let builder = match qos.delivery {
+        Delivery::Latest => builder,
+        Delivery::Lossless => builder.set_backpressure_handler(move |info: &BackpressureInfo| {
+            if stop.load(Ordering::Relaxed) {
+                return BackpressureAction::DiscardData;
+            }
+            if info.elapsed_time > std::time::Duration::from_micros(100) {
+                std::thread::sleep(std::time::Duration::from_micros(50));
+            }
+            BackpressureAction::Retry
+        }),
+    };
+    builder
         .create()
         .map_err(|e| ChannelError::Port {
             name: name.to_string(),

@@ -6,7 +6,8 @@
 //! ```toml
 //! [pipeline]            # run control
 //! namespace = "wam"     # iceoryx2 service namespace (wamctl --ns overrides)
-//! frames = 300          # frames the producer publishes (wamctl --frames overrides)
+//! frames = 300          # measured frames the producer publishes (wamctl --frames overrides)
+//! warmup_frames = 0     # extra frames first, left out of every histogram and counter
 //! duration_s = 30.0     # alternative to frames: frames = ceil(duration_s * rate_hz)
 //! rate_hz = 10.0        # fixed-rate schedule of the producer
 //! delivery = "latest"   # | "lossless"
@@ -78,6 +79,9 @@ pub enum ConfigError {
 pub struct PipelineSection {
     pub namespace: String,
     pub frames: u64,
+    /// Frames published before the measured ones and recorded nowhere: the first use of each
+    /// shared-memory sample page-faults, which is start-up cost, not steady state.
+    pub warmup_frames: u64,
     pub duration_s: Option<f64>,
     pub rate_hz: f64,
     pub delivery: Delivery,
@@ -91,6 +95,7 @@ impl Default for PipelineSection {
         Self {
             namespace: "wam".into(),
             frames: 300,
+            warmup_frames: 0,
             duration_s: None,
             rate_hz: 10.0,
             delivery: Delivery::Latest,

@@ -8,10 +8,12 @@ pub mod process;
 pub mod recorder;
 pub mod report;
 pub mod stats;
+pub mod telemetry;
 pub mod wait;
 
 pub use clock::monotonic_ns;
 pub use config::{ConfigError, PipelineConfig};
 pub use recorder::{HopId, HopRecorder};
 pub use stats::{ProcessStats, SeqTracker};
+pub use telemetry::Telemetry;
 pub use wait::{serve_loop, Step, StopFlag, Wakeup};

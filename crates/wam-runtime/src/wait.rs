@@ -118,3 +118,10 @@ pub fn serve_loop<E>(
         }
     }
 }
+
+impl StopFlag {
+    /// The shared flag, for callbacks that must see a stop request (lossless backpressure).
+    pub fn shared(&self) -> Arc<AtomicBool> {
+        Arc::clone(&self.0)
+    }
+}

@@ -1,1 +1,83 @@
-fn main() {}
+//! `wamctl`: runs a pipeline as separate processes over shared memory, and reports runs.
+
+mod launch;
+
+use anyhow::{bail, Result};
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use wam_runtime::report::RunReport;
+
+#[derive(Parser)]
+#[command(name = "wamctl", about = "Run and inspect Dock-of-Transformers WAM pipelines", version)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Start every process of a pipeline, run it, stop it, and print the per-hop latency report.
+    Run {
+        /// Pipeline TOML (default: configs/demo.toml).
+        config: Option<PathBuf>,
+        /// Frames to publish (default: the config's [pipeline] frames or duration_s).
+        #[arg(long)]
+        frames: Option<u64>,
+        /// Where logs, histograms and the report go (default: runs/<timestamp>/).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// iceoryx2 service namespace (default: the config's [pipeline] namespace).
+        #[arg(long)]
+        ns: Option<String>,
+    },
+    /// Re-print (and re-write) the report of a past run.
+    Report {
+        run_dir: PathBuf,
+    },
+    /// The benchmark suites (transport, hub, head, pipeline).
+    Bench {
+        suite: Option<String>,
+    },
+}
+
+fn main() {
+    wam_runtime::process::init_logging("wamctl");
+    let cli = Cli::parse();
+    let result = match cli.cmd {
+        Cmd::Run {
+            config,
+            frames,
+            run_dir,
+            ns,
+        } => launch::run(launch::RunArgs {
+            config: config.unwrap_or_else(|| PathBuf::from("configs/demo.toml")),
+            frames,
+            run_dir,
+            ns,
+        }),
+        Cmd::Report { run_dir } => report(&run_dir).map(|()| 0),
+        Cmd::Bench { suite } => bench(suite),
+    };
+    match result {
+        Ok(code) => std::process::exit(code),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::exit(2);
+        }
+    }
+}
+
+fn report(run_dir: &PathBuf) -> Result<()> {
+    let r = RunReport::build(run_dir)?;
+    r.write(run_dir)?;
+    print!("{}", r.table());
+    println!("report: {}", run_dir.join("summary.json").display());
+    Ok(())
+}
+
+fn bench(suite: Option<String>) -> Result<i32> {
+    bail!(
+        "`wamctl bench {}` is not built yet: the benchmark suite (transport, hub, head, pipeline) is still to come",
+        suite.unwrap_or_default()
+    )
+}

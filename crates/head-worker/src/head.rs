@@ -1,0 +1,72 @@
+//! The docking interface every head implements, and the registry of head kinds.
+
+use shm_types::{KvCacheView, KvShape, OutputStatus};
+use wam_runtime::config::HeadEntry;
+
+/// What a head reports about one output besides its values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HeadOutcome {
+    pub status: OutputStatus,
+    /// Bytes of shared-memory KV the head read.
+    pub kv_bytes_read: u64,
+}
+
+/// A head failed on one frame (the process logs it, flags nothing and goes on).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct HeadError(pub String);
+
+/// A head docked on the hub's KV cache.
+pub trait DockedHead {
+    /// The config `kind` that builds it.
+    fn kind(&self) -> &'static str;
+
+    /// The KV shape it needs; the process refuses to dock on any other (naming both shapes).
+    fn expected_kv(&self) -> &KvShape;
+
+    /// The shape of every output (fixed: the output channel's samples are sized from it).
+    fn output_shape(&self) -> &[u32];
+
+    /// Values per output.
+    fn output_len(&self) -> usize {
+        self.output_shape().iter().map(|&d| d as usize).product()
+    }
+
+    /// Reads one frame's KV in place and fills `out` (`output_len()` values, in shared memory).
+    fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError>;
+}
+
+/// Building a head from its table failed.
+#[derive(Debug, thiserror::Error)]
+pub enum HeadBuildError {
+    #[error("heads.{name}: unknown kind {kind:?}; known kinds: {known}")]
+    UnknownKind {
+        name: String,
+        kind: String,
+        known: String,
+    },
+    #[error("heads.{name}: kind {kind:?} is not built yet; use kind = \"checksum\" for now")]
+    NotBuilt { name: String, kind: String },
+    #[error("heads.{name}: {message}")]
+    Config { name: String, message: String },
+}
+
+/// Kinds that this build can run, and the kinds the design names that are still to come.
+pub const KINDS: &[&str] = &["checksum"];
+const PLANNED: &[&str] = &["action", "mot", "affordance", "progress"];
+
+/// Builds the head of `entry`, expecting KV of `kv` shape.
+pub fn build_head(entry: &HeadEntry, kv: KvShape) -> Result<Box<dyn DockedHead>, HeadBuildError> {
+    match entry.kind.as_str() {
+        "checksum" => Ok(Box::new(crate::heads::checksum::ChecksumHead::load(entry, kv)?)),
+        k if PLANNED.contains(&k) => Err(HeadBuildError::NotBuilt {
+            name: entry.name.clone(),
+            kind: k.to_string(),
+        }),
+        k => Err(HeadBuildError::UnknownKind {
+            name: entry.name.clone(),
+            kind: k.to_string(),
+            known: KINDS.join(", "),
+        }),
+    }
+}

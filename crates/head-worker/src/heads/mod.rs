@@ -1,0 +1,3 @@
+//! One file per head kind.
+
+pub mod checksum;

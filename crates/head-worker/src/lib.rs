@@ -1,0 +1,12 @@
+//! Docked heads: processes that read the hub's KV cache in place from shared memory and publish
+//! their outputs.
+//!
+//! - [`head`]: the [`head::DockedHead`] trait every head implements, and the registry that
+//!   builds a head from its `[heads.NAME]` table.
+//! - [`heads`]: the heads themselves, one file each.
+//!
+//! The process plumbing (docking check, transport, timing, configuration) is shared by all heads
+//! and lives in the `head-worker` binary.
+
+pub mod head;
+pub mod heads;

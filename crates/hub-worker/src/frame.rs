@@ -1,0 +1,125 @@
+//! Checking an incoming frame before anything reads it: one bad frame is refused and counted,
+//! never allowed to take the hub down.
+
+use shm_types::{FrameEncoding, FrameHeader, ABI_VERSION};
+
+/// Why a frame was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FrameError {
+    #[error("frame {seq}: ABI version {found}, the hub speaks {ABI_VERSION}; rebuild the producer from this checkout")]
+    Abi { seq: u64, found: u32 },
+    #[error("frame {seq}: encoding {found} is not supported here; this hub takes latent_f32 frames (rgb8 needs the VAE encoder, not built yet)")]
+    Encoding { seq: u64, found: String },
+    #[error("frame {seq}: shape {found:?} differs from the configured latent {expected:?} ([frames] latent_size and hub.model.in_dim)")]
+    Shape {
+        seq: u64,
+        expected: [u32; 4],
+        found: Vec<u32>,
+    },
+    #[error("frame {seq}: the header says {header} payload bytes, the shape needs {expected}, the sample holds {found}")]
+    PayloadLength {
+        seq: u64,
+        header: u64,
+        expected: u64,
+        found: usize,
+    },
+    #[error("frame {seq}: {found} proprio values, the model takes {expected} (hub.model.proprio_dim)")]
+    Proprio { seq: u64, expected: usize, found: u32 },
+}
+
+/// What the hub expects of every frame.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameSpec {
+    pub latent: [u32; 4],
+    pub proprio_dim: usize,
+}
+
+impl FrameSpec {
+    /// Checks a frame's header against the spec and against the payload it came with.
+    pub fn check(&self, h: &FrameHeader, payload_len: usize) -> Result<(), FrameError> {
+        let seq = h.seq;
+        if h.abi_version != ABI_VERSION {
+            return Err(FrameError::Abi { seq, found: h.abi_version });
+        }
+        match FrameEncoding::from_u32(h.encoding) {
+            Some(FrameEncoding::LatentF32) => {}
+            other => {
+                return Err(FrameError::Encoding {
+                    seq,
+                    found: other.map_or_else(|| format!("#{}", h.encoding), |e| e.name().to_string()),
+                })
+            }
+        }
+        if h.dims() != self.latent {
+            return Err(FrameError::Shape {
+                seq,
+                expected: self.latent,
+                found: h.dims().to_vec(),
+            });
+        }
+        let expected = self.latent.iter().map(|&d| u64::from(d)).product::<u64>() * 4;
+        if h.payload_bytes != expected || payload_len as u64 != expected {
+            return Err(FrameError::PayloadLength {
+                seq,
+                header: h.payload_bytes,
+                expected,
+                found: payload_len,
+            });
+        }
+        if h.proprio_len as usize != self.proprio_dim {
+            return Err(FrameError::Proprio {
+                seq,
+                expected: self.proprio_dim,
+                found: h.proprio_len,
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn good() -> (FrameSpec, FrameHeader) {
+        let spec = FrameSpec {
+            latent: [4, 1, 4, 4],
+            proprio_dim: 3,
+        };
+        let h = FrameHeader {
+            shape: [4, 1, 4, 4],
+            ndim: 4,
+            payload_bytes: 256,
+            proprio_len: 3,
+            ..FrameHeader::default()
+        };
+        (spec, h)
+    }
+
+    #[test]
+    fn a_good_frame_passes() {
+        let (spec, h) = good();
+        assert_eq!(spec.check(&h, 256), Ok(()));
+    }
+
+    #[test]
+    fn each_defect_is_named() {
+        let (spec, h) = good();
+        let e = spec.check(&h, 255).unwrap_err();
+        assert!(matches!(e, FrameError::PayloadLength { found: 255, .. }), "{e}");
+        let e = spec.check(&FrameHeader { payload_bytes: 512, ..h }, 256).unwrap_err();
+        assert!(e.to_string().contains("says 512 payload bytes"), "{e}");
+        let e = spec.check(&FrameHeader { shape: [4, 1, 4, 8], ..h }, 256).unwrap_err();
+        assert!(e.to_string().contains("[4, 1, 4, 8]"), "{e}");
+        let e = spec.check(&FrameHeader { ndim: 3, ..h }, 256).unwrap_err();
+        assert!(matches!(e, FrameError::Shape { .. }), "{e}");
+        let e = spec.check(&FrameHeader { encoding: 1, ..h }, 256).unwrap_err();
+        assert!(e.to_string().contains("rgb8"), "{e}");
+        let e = spec.check(&FrameHeader { encoding: 9, ..h }, 256).unwrap_err();
+        assert!(e.to_string().contains("#9"), "{e}");
+        let e = spec.check(&FrameHeader { proprio_len: 2, ..h }, 256).unwrap_err();
+        assert!(matches!(e, FrameError::Proprio { found: 2, .. }), "{e}");
+        let e = spec.check(&FrameHeader { abi_version: 99, ..h }, 256).unwrap_err();
+        assert!(matches!(e, FrameError::Abi { found: 99, .. }), "{e}");
+    }
+}

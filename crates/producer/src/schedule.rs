@@ -1,0 +1,56 @@
+//! The fixed-rate schedule: frame k is *intended* at `t0 + k·period`, whatever happened to the
+//! frames before it. End-to-end latency is measured from that intended time, so a stall shows up
+//! in the latencies of every frame it delayed (coordinated-omission safe, as wrk2 measures).
+
+#[derive(Debug, Clone, Copy)]
+pub struct Schedule {
+    pub t0_ns: u64,
+    pub period_ns: u64,
+    pub frames: u64,
+}
+
+impl Schedule {
+    pub fn new(t0_ns: u64, rate_hz: f64, frames: u64) -> Self {
+        Self {
+            t0_ns,
+            period_ns: (1e9 / rate_hz).round().max(1.0) as u64,
+            frames,
+        }
+    }
+
+    /// When frame `k` is intended to be sent.
+    pub fn intended_ns(&self, k: u64) -> u64 {
+        self.t0_ns + k * self.period_ns
+    }
+
+    /// The next frame due at `now` (sent frames so far: `sent`), if any.
+    pub fn due(&self, sent: u64, now_ns: u64) -> Option<u64> {
+        (sent < self.frames && now_ns >= self.intended_ns(sent)).then_some(sent)
+    }
+
+    /// Time until the next frame is due (0 if it already is, `None` when all are sent).
+    pub fn wait_ns(&self, sent: u64, now_ns: u64) -> Option<u64> {
+        (sent < self.frames).then(|| self.intended_ns(sent).saturating_sub(now_ns))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn intended_times_do_not_drift_after_a_stall() {
+        let s = Schedule::new(1_000, 10.0, 5);
+        assert_eq!(s.period_ns, 100_000_000);
+        assert_eq!(s.due(0, 999), None);
+        assert_eq!(s.due(0, 1_000), Some(0));
+        // A stall of 350 ms: frames 1..3 are all due at once, each keeps its own intended time.
+        let now = 1_000 + 350_000_000;
+        assert_eq!(s.due(1, now), Some(1));
+        assert_eq!(s.intended_ns(3), 1_000 + 300_000_000);
+        assert_eq!(s.due(4, now), None);
+        assert_eq!(s.wait_ns(4, now), Some(50_000_000));
+        assert_eq!(s.due(5, u64::MAX / 2), None);
+        assert_eq!(s.wait_ns(5, now), None);
+    }
+}

@@ -1,0 +1,40 @@
+//! The synthetic observation source: a latent frame with a smooth moving pattern, proprio values
+//! on slow sinusoids, and the configured prompt. Deterministic in (seed, sequence number).
+
+/// Fills latent `[C, F, H, W]` of frame `seq`: a plane wave drifting across the frame, with a
+/// per-channel phase, in [-0.8, 0.8].
+pub fn latent_value(shape: [u32; 4], seed: u64, seq: u64, index: usize) -> f32 {
+    let [_, f, h, w] = shape.map(|d| d as usize);
+    let x = index % w;
+    let y = (index / w) % h;
+    let c = index / (w * h * f);
+    let t = seq as f32 * 0.15 + (seed % 1000) as f32 * 0.01;
+    let tau = std::f32::consts::TAU;
+    0.8 * (tau * x as f32 / w as f32 + t + 0.4 * c as f32).sin()
+        * (tau * y as f32 / h as f32 - 0.5 * t + 0.25 * c as f32).cos()
+}
+
+/// Proprio value `i` of frame `seq`.
+pub fn proprio_value(seed: u64, seq: u64, i: usize) -> f32 {
+    0.5 * (seq as f32 * 0.1 + i as f32 * 0.7 + (seed % 1000) as f32 * 0.01).sin()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pattern_is_smooth_bounded_and_moves() {
+        let shape = [2, 1, 4, 8];
+        let n = 2 * 4 * 8;
+        let a: Vec<f32> = (0..n).map(|i| latent_value(shape, 0, 0, i)).collect();
+        let b: Vec<f32> = (0..n).map(|i| latent_value(shape, 0, 1, i)).collect();
+        assert!(a.iter().all(|v| v.abs() <= 0.8));
+        assert_ne!(a, b);
+        // Neighbouring pixels differ by little (smooth).
+        for i in 0..7 {
+            assert!((a[i + 1] - a[i]).abs() < 0.8 * std::f32::consts::TAU / 8.0 + 1e-6);
+        }
+        assert_eq!(latent_value(shape, 0, 3, 5), latent_value(shape, 0, 3, 5));
+    }
+}
