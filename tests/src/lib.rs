@@ -1,1 +1,139 @@
+//! Helpers for the cross-process tests: find the built binaries, give every test its own
+//! iceoryx2 namespace and scratch directory, run `wamctl` and read what it wrote.
 
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+/// `target/<profile>/`, where cargo put the workspace's binaries.
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    // target/<profile>/deps/<test> -> target/<profile>
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target dir")
+        .to_path_buf();
+    for b in ["wamctl", "hub-worker", "head-worker", "producer"] {
+        assert!(
+            dir.join(b).exists(),
+            "{} is missing: run the tests with `cargo test --workspace` (which builds every binary) \
+             or build them first with `cargo build --workspace` in the same profile",
+            dir.join(b).display()
+        );
+    }
+    dir
+}
+
+/// A scratch directory and an iceoryx2 namespace that no other test (or run) uses. The
+/// directory is removed on drop unless the test failed (then it is kept for the logs).
+pub struct Scratch {
+    pub dir: PathBuf,
+    pub ns: String,
+}
+
+impl Scratch {
+    pub fn new(tag: &str) -> Self {
+        let nanos = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .unwrap_or_default()
+            .subsec_nanos();
+        let ns = format!("t{}-{tag}-{nanos:x}", std::process::id());
+        let dir = std::env::temp_dir().join("wam-tests").join(&ns);
+        std::fs::create_dir_all(&dir).expect("create scratch dir");
+        Self { dir, ns }
+    }
+
+    /// Writes a pipeline config into the scratch directory.
+    pub fn config(&self, text: &str) -> PathBuf {
+        let p = self.dir.join("pipeline.toml");
+        std::fs::write(&p, text).expect("write config");
+        p
+    }
+
+    pub fn run_dir(&self) -> PathBuf {
+        self.dir.join("run")
+    }
+
+    /// `wamctl run CONFIG --ns NS --run-dir DIR ARGS...`, waited for.
+    pub fn wamctl_run(&self, config: &Path, args: &[&str]) -> Output {
+        self.wamctl_command(config, args)
+            .output()
+            .expect("run wamctl")
+    }
+
+    pub fn wamctl_command(&self, config: &Path, args: &[&str]) -> Command {
+        let mut c = Command::new(bin_dir().join("wamctl"));
+        c.arg("run")
+            .arg(config)
+            .args(["--ns", &self.ns, "--run-dir"])
+            .arg(self.run_dir())
+            .args(args)
+            .env("RUST_LOG", "info");
+        c
+    }
+
+    pub fn summary(&self) -> serde_json::Value {
+        let p = self.run_dir().join("summary.json");
+        let text = std::fs::read_to_string(&p)
+            .unwrap_or_else(|e| panic!("cannot read {}: {e}", p.display()));
+        serde_json::from_str(&text).expect("summary.json parses")
+    }
+
+    /// Every line of the producer's outputs file.
+    pub fn outputs(&self, file: &str) -> Vec<serde_json::Value> {
+        let p = self.run_dir().join(file);
+        std::fs::read_to_string(&p)
+            .unwrap_or_else(|e| panic!("cannot read {}: {e}", p.display()))
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("outputs line parses"))
+            .collect()
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        } else {
+            eprintln!("kept {} for inspection", self.dir.display());
+        }
+    }
+}
+
+/// stdout and stderr of a finished command, for assertion messages.
+pub fn describe(out: &Output) -> String {
+    format!(
+        "status {:?}\n--- stdout\n{}\n--- stderr\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// A tiny pipeline: the tiny preset on 1 x 4 x 4 latents (4 tokens), heads as given.
+pub fn tiny_pipeline(delivery: &str, frames: u64, rate_hz: f64, heads: &str) -> String {
+    format!(
+        r#"
+[pipeline]
+frames = {frames}
+rate_hz = {rate_hz}
+delivery = "{delivery}"
+drain_timeout_s = 3.0
+ready_timeout_s = 30.0
+
+[frames]
+latent_size = [1, 4, 4]
+
+[producer]
+outputs = "outputs.jsonl"
+
+[hub]
+source = "synthetic"
+preset = "tiny"
+text_len = 5
+
+{heads}
+"#
+    )
+}

@@ -58,7 +58,9 @@ const PLANNED: &[&str] = &["action", "mot", "affordance", "progress"];
 /// Builds the head of `entry`, expecting KV of `kv` shape.
 pub fn build_head(entry: &HeadEntry, kv: KvShape) -> Result<Box<dyn DockedHead>, HeadBuildError> {
     match entry.kind.as_str() {
-        "checksum" => Ok(Box::new(crate::heads::checksum::ChecksumHead::load(entry, kv)?)),
+        "checksum" => Ok(Box::new(crate::heads::checksum::ChecksumHead::load(
+            entry, kv,
+        )?)),
         k if PLANNED.contains(&k) => Err(HeadBuildError::NotBuilt {
             name: entry.name.clone(),
             kind: k.to_string(),

@@ -23,8 +23,14 @@ pub enum FrameError {
         expected: u64,
         found: usize,
     },
-    #[error("frame {seq}: {found} proprio values, the model takes {expected} (hub.model.proprio_dim)")]
-    Proprio { seq: u64, expected: usize, found: u32 },
+    #[error(
+        "frame {seq}: {found} proprio values, the model takes {expected} (hub.model.proprio_dim)"
+    )]
+    Proprio {
+        seq: u64,
+        expected: usize,
+        found: u32,
+    },
 }
 
 /// What the hub expects of every frame.
@@ -39,14 +45,18 @@ impl FrameSpec {
     pub fn check(&self, h: &FrameHeader, payload_len: usize) -> Result<(), FrameError> {
         let seq = h.seq;
         if h.abi_version != ABI_VERSION {
-            return Err(FrameError::Abi { seq, found: h.abi_version });
+            return Err(FrameError::Abi {
+                seq,
+                found: h.abi_version,
+            });
         }
         match FrameEncoding::from_u32(h.encoding) {
             Some(FrameEncoding::LatentF32) => {}
             other => {
                 return Err(FrameError::Encoding {
                     seq,
-                    found: other.map_or_else(|| format!("#{}", h.encoding), |e| e.name().to_string()),
+                    found: other
+                        .map_or_else(|| format!("#{}", h.encoding), |e| e.name().to_string()),
                 })
             }
         }
@@ -106,20 +116,59 @@ mod tests {
     fn each_defect_is_named() {
         let (spec, h) = good();
         let e = spec.check(&h, 255).unwrap_err();
-        assert!(matches!(e, FrameError::PayloadLength { found: 255, .. }), "{e}");
-        let e = spec.check(&FrameHeader { payload_bytes: 512, ..h }, 256).unwrap_err();
+        assert!(
+            matches!(e, FrameError::PayloadLength { found: 255, .. }),
+            "{e}"
+        );
+        let e = spec
+            .check(
+                &FrameHeader {
+                    payload_bytes: 512,
+                    ..h
+                },
+                256,
+            )
+            .unwrap_err();
         assert!(e.to_string().contains("says 512 payload bytes"), "{e}");
-        let e = spec.check(&FrameHeader { shape: [4, 1, 4, 8], ..h }, 256).unwrap_err();
+        let e = spec
+            .check(
+                &FrameHeader {
+                    shape: [4, 1, 4, 8],
+                    ..h
+                },
+                256,
+            )
+            .unwrap_err();
         assert!(e.to_string().contains("[4, 1, 4, 8]"), "{e}");
         let e = spec.check(&FrameHeader { ndim: 3, ..h }, 256).unwrap_err();
         assert!(matches!(e, FrameError::Shape { .. }), "{e}");
-        let e = spec.check(&FrameHeader { encoding: 1, ..h }, 256).unwrap_err();
+        let e = spec
+            .check(&FrameHeader { encoding: 1, ..h }, 256)
+            .unwrap_err();
         assert!(e.to_string().contains("rgb8"), "{e}");
-        let e = spec.check(&FrameHeader { encoding: 9, ..h }, 256).unwrap_err();
+        let e = spec
+            .check(&FrameHeader { encoding: 9, ..h }, 256)
+            .unwrap_err();
         assert!(e.to_string().contains("#9"), "{e}");
-        let e = spec.check(&FrameHeader { proprio_len: 2, ..h }, 256).unwrap_err();
+        let e = spec
+            .check(
+                &FrameHeader {
+                    proprio_len: 2,
+                    ..h
+                },
+                256,
+            )
+            .unwrap_err();
         assert!(matches!(e, FrameError::Proprio { found: 2, .. }), "{e}");
-        let e = spec.check(&FrameHeader { abi_version: 99, ..h }, 256).unwrap_err();
+        let e = spec
+            .check(
+                &FrameHeader {
+                    abi_version: 99,
+                    ..h
+                },
+                256,
+            )
+            .unwrap_err();
         assert!(matches!(e, FrameError::Abi { found: 99, .. }), "{e}");
     }
 }

@@ -6,13 +6,18 @@ use hub_worker::frame::FrameSpec;
 use hub_worker::synthetic::synthetic_kv;
 use shm_types::qos::{self, ChannelQos};
 use shm_types::{FrameHeader, KvHeader, ServiceNames};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wam_runtime::config::KvSource;
-use wam_runtime::{monotonic_ns, process, serve_loop, PipelineConfig, SeqTracker, Step, StopFlag, Telemetry};
+use wam_runtime::{
+    monotonic_ns, process, serve_loop, PipelineConfig, SeqTracker, Step, StopFlag, Telemetry,
+};
 
 #[derive(Parser)]
-#[command(name = "hub-worker", about = "The WAM hub: frames in, every layer's KV cache out (shared memory)")]
+#[command(
+    name = "hub-worker",
+    about = "The WAM hub: frames in, every layer's KV cache out (shared memory)"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -68,7 +73,12 @@ fn main() {
     }
 }
 
-fn serve(config: &PathBuf, ns: Option<String>, run_dir: PathBuf, cores: Option<Vec<usize>>) -> Result<()> {
+fn serve(
+    config: &Path,
+    ns: Option<String>,
+    run_dir: PathBuf,
+    cores: Option<Vec<usize>>,
+) -> Result<()> {
     let cfg = PipelineConfig::load(config)?;
     let ns = ns.unwrap_or_else(|| cfg.pipeline.namespace.clone());
     let names = ServiceNames::new(&ns)?;
@@ -122,70 +132,84 @@ fn serve(config: &PathBuf, ns: Option<String>, run_dir: PathBuf, cores: Option<V
     );
     process::mark_ready(&run_dir, "hub")?;
 
-    let result = serve_loop(&[&frame_listener], cfg.pipeline.wakeup, &stop, || -> Result<Step> {
-        while let Some(frame) = frame_sub.receive().map_err(|e| anyhow::anyhow!("receiving a frame failed: {e:?}"))? {
-            let t_receive = monotonic_ns();
-            let h: FrameHeader = *frame.user_header();
-            let measured = h.seq >= warmup;
-            if measured {
-                tm.stats.received += 1;
-                tm.recorder.record_span(hop_transport, h.t_publish_ns, t_receive);
-            }
-            let skipped = frame_seq.observe(h.seq);
-            if skipped > 0 {
-                *tm.stats.drops.entry("frame.transport".into()).or_default() += skipped;
-            }
-            if let Err(e) = spec.check(&h, frame.payload().len()) {
-                tm.stats.rejected += 1;
-                // Say the first few, then every hundredth: a flood of bad frames must not flood the log.
-                if rejected_logged < 5 || tm.stats.rejected % 100 == 0 {
-                    tracing::warn!(rejected = tm.stats.rejected, "refused: {e}");
-                    rejected_logged += 1;
+    let result = serve_loop(
+        &[&frame_listener],
+        cfg.pipeline.wakeup,
+        &stop,
+        || -> Result<Step> {
+            while let Some(frame) = frame_sub
+                .receive()
+                .map_err(|e| anyhow::anyhow!("receiving a frame failed: {e:?}"))?
+            {
+                let t_receive = monotonic_ns();
+                let h: FrameHeader = *frame.user_header();
+                let measured = h.seq >= warmup;
+                if measured {
+                    tm.stats.received += 1;
+                    tm.recorder
+                        .record_span(hop_transport, h.t_publish_ns, t_receive);
                 }
-                continue;
-            }
-            let t_start = monotonic_ns();
-            if measured {
-                tm.recorder.record_span(hop_queue, t_receive, t_start);
-            }
-            let sample = kv_pub
-                .loan_slice_uninit(layout.total_len())
-                .map_err(|e| anyhow::anyhow!("cannot loan a KV sample: {e:?}"))?;
-            // The KV is written straight into the loaned shared memory: no intermediate buffer.
-            let mut sample = sample.write_from_fn(synthetic_kv(h.seq));
-            drop(frame);
-            let out: &mut KvHeader = sample.user_header_mut();
-            shape.write_header(out);
-            out.seq = h.seq;
-            out.kv_seq = kv_seq;
-            out.frame_id = h.frame_id;
-            out.t_intended_ns = h.t_intended_ns;
-            out.t_frame_publish_ns = h.t_publish_ns;
-            out.t_hub_receive_ns = t_receive;
-            out.t_hub_start_ns = t_start;
-            out.kv_source = 0;
-            out.prompt_sha256 = h.prompt_sha256;
-            let t_publish = monotonic_ns();
-            out.t_kv_publish_ns = t_publish;
-            match sample.send() {
-                Ok(_) => {
-                    kv_seq += 1;
-                    if measured {
-                        tm.stats.published += 1;
-                        tm.recorder.record_span(hop_compute, t_start, t_publish);
-                    }
-                    if let Err(e) = kv_notifier.notify() {
-                        tracing::warn!("cannot wake the heads: {e:?}");
-                    }
+                let skipped = frame_seq.observe(h.seq);
+                if skipped > 0 {
+                    *tm.stats.drops.entry("frame.transport".into()).or_default() += skipped;
                 }
-                Err(e) => tracing::warn!(seq = h.seq, "publishing KV failed: {e:?}"),
+                if let Err(e) = spec.check(&h, frame.payload().len()) {
+                    tm.stats.rejected += 1;
+                    // Say the first few, then every hundredth: a flood of bad frames must not flood the log.
+                    if rejected_logged < 5 || tm.stats.rejected % 100 == 0 {
+                        tracing::warn!(rejected = tm.stats.rejected, "refused: {e}");
+                        rejected_logged += 1;
+                    }
+                    continue;
+                }
+                let t_start = monotonic_ns();
+                if measured {
+                    tm.recorder.record_span(hop_queue, t_receive, t_start);
+                }
+                let sample = kv_pub
+                    .loan_slice_uninit(layout.total_len())
+                    .map_err(|e| anyhow::anyhow!("cannot loan a KV sample: {e:?}"))?;
+                // The KV is written straight into the loaned shared memory: no intermediate buffer.
+                let mut sample = sample.write_from_fn(synthetic_kv(h.seq));
+                drop(frame);
+                let out: &mut KvHeader = sample.user_header_mut();
+                shape.write_header(out);
+                out.seq = h.seq;
+                out.kv_seq = kv_seq;
+                out.frame_id = h.frame_id;
+                out.t_intended_ns = h.t_intended_ns;
+                out.t_frame_publish_ns = h.t_publish_ns;
+                out.t_hub_receive_ns = t_receive;
+                out.t_hub_start_ns = t_start;
+                out.kv_source = 0;
+                out.prompt_sha256 = h.prompt_sha256;
+                let t_publish = monotonic_ns();
+                out.t_kv_publish_ns = t_publish;
+                match sample.send() {
+                    Ok(_) => {
+                        kv_seq += 1;
+                        if measured {
+                            tm.stats.published += 1;
+                            tm.recorder.record_span(hop_compute, t_start, t_publish);
+                        }
+                        if let Err(e) = kv_notifier.notify() {
+                            tracing::warn!("cannot wake the heads: {e:?}");
+                        }
+                    }
+                    Err(e) => tracing::warn!(seq = h.seq, "publishing KV failed: {e:?}"),
+                }
             }
-        }
-        tm.tick();
-        Ok(Step::Wait(Duration::from_millis(200)))
-    });
+            tm.tick();
+            Ok(Step::Wait(Duration::from_millis(200)))
+        },
+    );
     let error = result.as_ref().err().map(|e| format!("{e:#}"));
     tm.finish(error);
-    tracing::info!(received = tm.stats.received, published = tm.stats.published, rejected = tm.stats.rejected, "hub stopped");
+    tracing::info!(
+        received = tm.stats.received,
+        published = tm.stats.published,
+        rejected = tm.stats.rejected,
+        "hub stopped"
+    );
     result.map_err(|e| anyhow::anyhow!("{e}"))
 }

@@ -8,14 +8,21 @@ use iceoryx2::port::subscriber::Subscriber;
 use producer::schedule::Schedule;
 use producer::source::{latent_value, proprio_value};
 use shm_types::qos::{self, ChannelQos, Ipc};
-use shm_types::{FrameEncoding, FrameHeader, HeadOutputHeader, OutputStatus, ServiceNames, ABI_VERSION};
+use shm_types::{
+    FrameEncoding, FrameHeader, HeadOutputHeader, OutputStatus, ServiceNames, ABI_VERSION,
+};
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
-use wam_runtime::{monotonic_ns, process, serve_loop, HopId, PipelineConfig, SeqTracker, Step, StopFlag, Telemetry};
+use wam_runtime::{
+    monotonic_ns, process, serve_loop, HopId, PipelineConfig, SeqTracker, Step, StopFlag, Telemetry,
+};
 
 #[derive(Parser)]
-#[command(name = "producer", about = "Fixed-rate WAM observation source and output sink")]
+#[command(
+    name = "producer",
+    about = "Fixed-rate WAM observation source and output sink"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -52,13 +59,14 @@ struct HeadLink {
 fn main() {
     process::init_logging("producer");
     let Cli {
-        cmd: Cmd::Serve {
-            config,
-            ns,
-            run_dir,
-            frames,
-            cores,
-        },
+        cmd:
+            Cmd::Serve {
+                config,
+                ns,
+                run_dir,
+                frames,
+                cores,
+            },
     } = Cli::parse();
     if let Err(e) = serve(&config, ns, run_dir, frames, cores) {
         tracing::error!("{e:#}");
@@ -66,7 +74,13 @@ fn main() {
     }
 }
 
-fn serve(config: &PathBuf, ns: Option<String>, run_dir: PathBuf, frames: Option<u64>, cores: Option<Vec<usize>>) -> Result<()> {
+fn serve(
+    config: &Path,
+    ns: Option<String>,
+    run_dir: PathBuf,
+    frames: Option<u64>,
+    cores: Option<Vec<usize>>,
+) -> Result<()> {
     let cfg = PipelineConfig::load(config)?;
     let ns = ns.unwrap_or_else(|| cfg.pipeline.namespace.clone());
     let names = ServiceNames::new(&ns)?;
@@ -87,7 +101,13 @@ fn serve(config: &PathBuf, ns: Option<String>, run_dir: PathBuf, frames: Option<
 
     let frames_qos = ChannelQos::new(delivery, 1);
     let frames_channel = qos::open_channel::<u8, FrameHeader>(&node, &names.frames(), &frames_qos)?;
-    let frame_pub = qos::publisher(&frames_channel, &names.frames(), latent_bytes, &frames_qos, stop.shared())?;
+    let frame_pub = qos::publisher(
+        &frames_channel,
+        &names.frames(),
+        latent_bytes,
+        &frames_qos,
+        stop.shared(),
+    )?;
     let frame_notifier = qos::notifier(&node, &names.frames())?;
 
     let mut tm = Telemetry::new(Some(&run_dir), "producer")?;
@@ -112,7 +132,8 @@ fn serve(config: &PathBuf, ns: Option<String>, run_dir: PathBuf, frames: Option<
         None => None,
         Some(file) => {
             let path = run_dir.join(file);
-            let f = std::fs::File::create(&path).with_context(|| format!("cannot create the outputs file {}", path.display()))?;
+            let f = std::fs::File::create(&path)
+                .with_context(|| format!("cannot create the outputs file {}", path.display()))?;
             Some(std::io::BufWriter::new(f))
         }
     };
@@ -132,82 +153,113 @@ fn serve(config: &PathBuf, ns: Option<String>, run_dir: PathBuf, frames: Option<
     let drain_ns = (cfg.pipeline.drain_timeout_s * 1e9) as u64;
     let mut sent: u64 = 0;
     let mut last_send_ns = 0u64;
-    tracing::info!(frames = measured_frames, warmup, rate_hz = cfg.pipeline.rate_hz, heads = links.len(), namespace = ns, "producing");
+    tracing::info!(
+        frames = measured_frames,
+        warmup,
+        rate_hz = cfg.pipeline.rate_hz,
+        heads = links.len(),
+        namespace = ns,
+        "producing"
+    );
 
     let listener_refs: Vec<&Listener<Ipc>> = listeners.iter().collect();
-    let result = serve_loop(&listener_refs, cfg.pipeline.wakeup, &stop, || -> Result<Step> {
-        let now = monotonic_ns();
-        if let Some(k) = schedule.due(sent, now) {
-            let sample = frame_pub
-                .loan_slice_uninit(latent_bytes)
-                .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
-            // Written in place, byte by byte of each little-endian f32.
-            let mut bytes = [0u8; 4];
-            let mut sample = sample.write_from_fn(|i| {
-                if i % 4 == 0 {
-                    bytes = latent_value(latent, seed, k, i / 4).to_le_bytes();
+    let result = serve_loop(
+        &listener_refs,
+        cfg.pipeline.wakeup,
+        &stop,
+        || -> Result<Step> {
+            let now = monotonic_ns();
+            if let Some(k) = schedule.due(sent, now) {
+                let sample = frame_pub
+                    .loan_slice_uninit(latent_bytes)
+                    .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
+                // Written in place, byte by byte of each little-endian f32.
+                let mut bytes = [0u8; 4];
+                let mut sample = sample.write_from_fn(|i| {
+                    if i % 4 == 0 {
+                        bytes = latent_value(latent, seed, k, i / 4).to_le_bytes();
+                    }
+                    bytes[i % 4]
+                });
+                let h = sample.user_header_mut();
+                *h = base;
+                h.seq = k;
+                h.frame_id = k;
+                for (i, p) in h.proprio[..proprio_dim].iter_mut().enumerate() {
+                    *p = proprio_value(seed, k, i);
                 }
-                bytes[i % 4]
-            });
-            let h = sample.user_header_mut();
-            *h = base;
-            h.seq = k;
-            h.frame_id = k;
-            for (i, p) in h.proprio[..proprio_dim].iter_mut().enumerate() {
-                *p = proprio_value(seed, k, i);
+                h.t_intended_ns = schedule.intended_ns(k);
+                h.t_publish_ns = monotonic_ns();
+                sample
+                    .send()
+                    .map_err(|e| anyhow!("publishing frame {k} failed: {e:?}"))?;
+                frame_notifier
+                    .notify()
+                    .map_err(|e| anyhow!("cannot wake the hub: {e:?}"))?;
+                sent += 1;
+                tm.stats.published += u64::from(k >= warmup);
+                last_send_ns = monotonic_ns();
             }
-            h.t_intended_ns = schedule.intended_ns(k);
-            h.t_publish_ns = monotonic_ns();
-            sample.send().map_err(|e| anyhow!("publishing frame {k} failed: {e:?}"))?;
-            frame_notifier.notify().map_err(|e| anyhow!("cannot wake the hub: {e:?}"))?;
-            sent += 1;
-            tm.stats.published += u64::from(k >= warmup);
-            last_send_ns = monotonic_ns();
-        }
-        for link in links.iter_mut() {
-            while let Some(out) = link.sub.receive().map_err(|e| anyhow!("receiving from head {} failed: {e:?}", link.name))? {
-                let t = monotonic_ns();
-                let h = out.user_header();
-                if h.seq >= warmup {
-                    tm.stats.received += 1;
-                    link.received += 1;
-                    tm.recorder.record_span(link.hop_transport, h.t_head_publish_ns, t);
-                    tm.recorder.record_span(link.hop_e2e, h.t_intended_ns, t);
-                }
-                let skipped = link.seq.observe(h.out_seq);
-                if skipped > 0 {
-                    *tm.stats.drops.entry(format!("output.transport[{}]", link.name)).or_default() += skipped;
-                }
-                if h.seq + 1 >= total {
-                    link.got_last = true;
-                }
-                if let Some(w) = jsonl.as_mut() {
-                    let status = OutputStatus::from_u32(h.status).map_or("unknown", |s| s.name());
-                    let line = serde_json::json!({
-                        "head": link.name, "seq": h.seq, "status": status, "shape": h.dims(),
-                        "kv_bytes_read": h.kv_bytes_read, "e2e_us": (t.saturating_sub(h.t_intended_ns)) as f64 / 1e3,
-                        "values": out.payload(),
-                    });
-                    writeln!(w, "{line}").context("cannot write the outputs file")?;
+            for link in links.iter_mut() {
+                while let Some(out) = link
+                    .sub
+                    .receive()
+                    .map_err(|e| anyhow!("receiving from head {} failed: {e:?}", link.name))?
+                {
+                    let t = monotonic_ns();
+                    let h = out.user_header();
+                    if h.seq >= warmup {
+                        tm.stats.received += 1;
+                        link.received += 1;
+                        tm.recorder
+                            .record_span(link.hop_transport, h.t_head_publish_ns, t);
+                        tm.recorder.record_span(link.hop_e2e, h.t_intended_ns, t);
+                    }
+                    let skipped = link.seq.observe(h.out_seq);
+                    if skipped > 0 {
+                        *tm.stats
+                            .drops
+                            .entry(format!("output.transport[{}]", link.name))
+                            .or_default() += skipped;
+                    }
+                    if h.seq + 1 >= total {
+                        link.got_last = true;
+                    }
+                    if let Some(w) = jsonl.as_mut() {
+                        let status =
+                            OutputStatus::from_u32(h.status).map_or("unknown", |s| s.name());
+                        let line = serde_json::json!({
+                            "head": link.name, "seq": h.seq, "status": status, "shape": h.dims(),
+                            "kv_bytes_read": h.kv_bytes_read, "e2e_us": (t.saturating_sub(h.t_intended_ns)) as f64 / 1e3,
+                            "values": out.payload(),
+                        });
+                        writeln!(w, "{line}").context("cannot write the outputs file")?;
+                    }
                 }
             }
-        }
-        tm.tick();
-        let now = monotonic_ns();
-        if sent == total {
-            if links.iter().all(|l| l.got_last) || now >= last_send_ns + drain_ns {
-                return Ok(Step::Stop);
+            tm.tick();
+            let now = monotonic_ns();
+            if sent == total {
+                if links.iter().all(|l| l.got_last) || now >= last_send_ns + drain_ns {
+                    return Ok(Step::Stop);
+                }
+                return Ok(Step::Wait(Duration::from_nanos(
+                    (last_send_ns + drain_ns).saturating_sub(now).max(1000),
+                )));
             }
-            return Ok(Step::Wait(Duration::from_nanos((last_send_ns + drain_ns).saturating_sub(now).max(1000))));
-        }
-        let wait = schedule.wait_ns(sent, now).unwrap_or(0);
-        Ok(Step::Wait(Duration::from_nanos(wait)))
-    });
+            let wait = schedule.wait_ns(sent, now).unwrap_or(0);
+            Ok(Step::Wait(Duration::from_nanos(wait)))
+        },
+    );
     for l in &links {
         let missing = sent.saturating_sub(warmup).saturating_sub(l.received);
         tm.stats.drops.insert(format!("e2e[{}]", l.name), missing);
         if missing > 0 {
-            tracing::warn!(head = l.name, missing, "frames without an output from this head");
+            tracing::warn!(
+                head = l.name,
+                missing,
+                "frames without an output from this head"
+            );
         }
     }
     if let Some(mut w) = jsonl {

@@ -127,7 +127,10 @@ impl FrameHeader {
     }
 
     pub fn prompt_sha256_hex(&self) -> String {
-        self.prompt_sha256.iter().map(|b| format!("{b:02x}")).collect()
+        self.prompt_sha256
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect()
     }
 }
 

@@ -30,8 +30,12 @@ pub struct RopeSplitError {
 pub fn rope3d_split(head_dim: u32) -> Result<[u32; 3], RopeSplitError> {
     let d_hw = head_dim / 3;
     let d_t = head_dim.saturating_sub(2 * d_hw);
-    if d_hw % 2 != 0 || d_t % 2 != 0 || d_t == 0 || d_hw == 0 {
-        return Err(RopeSplitError { head_dim, d_hw, d_t });
+    if !d_hw.is_multiple_of(2) || !d_t.is_multiple_of(2) || d_t == 0 || d_hw == 0 {
+        return Err(RopeSplitError {
+            head_dim,
+            d_hw,
+            d_t,
+        });
     }
     Ok([d_t, d_hw, d_hw])
 }
@@ -142,8 +146,8 @@ impl KvShape {
             });
         }
         let found = KvShape::from_header(header);
-        let fingerprint_ok = header.fingerprint == self.fingerprint()
-            && found.fingerprint() == header.fingerprint;
+        let fingerprint_ok =
+            header.fingerprint == self.fingerprint() && found.fingerprint() == header.fingerprint;
         if !fingerprint_ok
             || found.context_rows != self.context_rows
             || found.text_dim != self.text_dim
@@ -355,7 +359,10 @@ mod tests {
         assert_eq!(l.offset(0, KvPart::K, 1, 0), 3072);
         assert_eq!(l.offset(0, KvPart::V, 0, 0), 98 * 3072);
         assert_eq!(l.offset(1, KvPart::K, 0, 0), 2 * 98 * 3072);
-        assert_eq!(l.offset(2, KvPart::V, 3, 4), ((2 * 2 + 1) * 98 + 3) * 3072 + 4);
+        assert_eq!(
+            l.offset(2, KvPart::V, 3, 4),
+            ((2 * 2 + 1) * 98 + 3) * 3072 + 4
+        );
         assert_eq!(l.offset(29, KvPart::V, 97, 3071) + 1, l.context_offset());
         assert_eq!(l.context(), l.kv_len()..l.total_len());
     }
@@ -366,11 +373,28 @@ mod tests {
         let fp = base.fingerprint();
         assert_eq!(fp, paper().fingerprint());
         let variants = [
-            KvShape { num_layers: 29, ..base },
-            KvShape { grid: [1, 14, 7], ..base },
-            KvShape { num_heads: 12, head_dim: 256, rope_split: [86, 84, 84], ..base },
-            KvShape { rope_split: [42, 44, 42], ..base },
-            KvShape { rope_theta: 20000.0, ..base },
+            KvShape {
+                num_layers: 29,
+                ..base
+            },
+            KvShape {
+                grid: [1, 14, 7],
+                ..base
+            },
+            KvShape {
+                num_heads: 12,
+                head_dim: 256,
+                rope_split: [86, 84, 84],
+                ..base
+            },
+            KvShape {
+                rope_split: [42, 44, 42],
+                ..base
+            },
+            KvShape {
+                rope_theta: 20000.0,
+                ..base
+            },
         ];
         for v in variants {
             assert_ne!(v.fingerprint(), fp, "{v}");
@@ -384,18 +408,33 @@ mod tests {
         hub.write_header(&mut h);
         let n = hub.layout().total_len();
         assert_eq!(hub.check_dock(&h, n), Ok(()));
-        let head = KvShape { num_layers: 2, ..hub };
+        let head = KvShape {
+            num_layers: 2,
+            ..hub
+        };
         let err = head.check_dock(&h, n).unwrap_err();
         let msg = err.to_string();
         assert!(msg.contains("expects 2 layers"), "{msg}");
         assert!(msg.contains("publishes 30 layers"), "{msg}");
         // A context section of another size is refused too.
-        let head = KvShape { context_rows: 1, ..hub };
-        assert!(matches!(head.check_dock(&h, n), Err(DockError::ShapeMismatch { .. })));
+        let head = KvShape {
+            context_rows: 1,
+            ..hub
+        };
+        assert!(matches!(
+            head.check_dock(&h, n),
+            Err(DockError::ShapeMismatch { .. })
+        ));
         // So is a payload that disagrees with the header.
-        assert!(matches!(hub.check_dock(&h, n - 1), Err(DockError::PayloadLength { .. })));
+        assert!(matches!(
+            hub.check_dock(&h, n - 1),
+            Err(DockError::PayloadLength { .. })
+        ));
         h.abi_version += 1;
-        assert!(matches!(hub.check_dock(&h, n), Err(DockError::AbiVersion { .. })));
+        assert!(matches!(
+            hub.check_dock(&h, n),
+            Err(DockError::AbiVersion { .. })
+        ));
     }
 
     #[test]

@@ -15,8 +15,8 @@ pub mod qos;
 pub mod services;
 
 pub use abi::{
-    FrameEncoding, FrameHeader, HeadOutputHeader, KvHeader, OutputStatus, ABI_VERSION,
-    MAX_PROPRIO, PROMPT_TEXT_MAX,
+    FrameEncoding, FrameHeader, HeadOutputHeader, KvHeader, OutputStatus, ABI_VERSION, MAX_PROPRIO,
+    PROMPT_TEXT_MAX,
 };
 pub use layout::{rope3d_split, DockError, KvCacheView, KvLayout, KvPart, KvShape, RopeSplitError};
 pub use qos::{ChannelError, ChannelQos, Delivery};

@@ -69,7 +69,11 @@ pub fn check(seq: u64, data: &[f32]) -> PatternCheck {
         mismatches += u64::from(bad);
     }
     let first_mismatch = (mismatches > 0)
-        .then(|| data.iter().enumerate().position(|(i, v)| v.to_bits() != value(seed, i).to_bits()))
+        .then(|| {
+            data.iter()
+                .enumerate()
+                .position(|(i, v)| v.to_bits() != value(seed, i).to_bits())
+        })
         .flatten();
     PatternCheck {
         mismatches,
@@ -86,14 +90,28 @@ mod tests {
         let seq = 7;
         let seed = seed_for(seq);
         let data: Vec<f32> = (0..10_000).map(|i| value(seed, i)).collect();
-        assert!(data.iter().all(|v| v.is_finite() && (-0.5..0.5).contains(v)));
-        assert_eq!(check(seq, &data), PatternCheck { mismatches: 0, first_mismatch: None });
+        assert!(data
+            .iter()
+            .all(|v| v.is_finite() && (-0.5..0.5).contains(v)));
+        assert_eq!(
+            check(seq, &data),
+            PatternCheck {
+                mismatches: 0,
+                first_mismatch: None
+            }
+        );
         // Another frame's pattern differs almost everywhere.
         assert!(check(seq + 1, &data).mismatches > 9_900);
         let f = frame_values(seq);
         assert!((0..10_000).all(|i| f(i).to_bits() == data[i].to_bits()));
         let mut bad = data.clone();
         bad[1234] = f32::from_bits(bad[1234].to_bits() ^ 1);
-        assert_eq!(check(seq, &bad), PatternCheck { mismatches: 1, first_mismatch: Some(1234) });
+        assert_eq!(
+            check(seq, &bad),
+            PatternCheck {
+                mismatches: 1,
+                first_mismatch: Some(1234)
+            }
+        );
     }
 }

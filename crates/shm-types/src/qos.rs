@@ -13,10 +13,10 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use serde::{Deserialize, Serialize};
-use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use std::fmt::Debug;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -202,13 +202,11 @@ where
             BackpressureAction::Retry
         }),
     };
-    builder
-        .create()
-        .map_err(|e| ChannelError::Port {
-            name: name.to_string(),
-            port: "publisher",
-            detail: format!("{e:?}"),
-        })
+    builder.create().map_err(|e| ChannelError::Port {
+        name: name.to_string(),
+        port: "publisher",
+        detail: format!("{e:?}"),
+    })
 }
 
 /// A reader of the channel.

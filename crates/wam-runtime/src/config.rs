@@ -261,13 +261,19 @@ impl PipelineConfig {
             path: p.clone(),
             message,
         };
-        let mut root: toml::Table = text.parse().map_err(|e: toml::de::Error| parse_err(e.to_string()))?;
+        let mut root: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| parse_err(e.to_string()))?;
         for key in root.keys() {
-            if !matches!(key.as_str(), "pipeline" | "frames" | "producer" | "hub" | "heads") {
+            if !matches!(
+                key.as_str(),
+                "pipeline" | "frames" | "producer" | "hub" | "heads"
+            ) {
                 return Err(ConfigError::Invalid {
                     path: p.clone(),
                     field: key.clone(),
-                    message: "unknown table; expected pipeline, frames, producer, hub, heads".into(),
+                    message: "unknown table; expected pipeline, frames, producer, hub, heads"
+                        .into(),
                 });
             }
         }
@@ -278,24 +284,28 @@ impl PipelineConfig {
         ) -> Result<T, ConfigError> {
             match root.remove(key) {
                 None => Ok(T::default()),
-                Some(v) => v.try_into().map_err(|e: toml::de::Error| ConfigError::Parse {
-                    path: path.to_path_buf(),
-                    message: format!("[{key}]: {}", e.message()),
-                }),
+                Some(v) => v
+                    .try_into()
+                    .map_err(|e: toml::de::Error| ConfigError::Parse {
+                        path: path.to_path_buf(),
+                        message: format!("[{key}]: {}", e.message()),
+                    }),
             }
         }
         let pipeline: PipelineSection = section(&mut root, "pipeline", path)?;
         let frames: FramesSection = section(&mut root, "frames", path)?;
         let producer: ProducerSection = section(&mut root, "producer", path)?;
         let hub_raw: HubSectionRaw = match root.remove("hub") {
-            None => {
-                return Err(ConfigError::Invalid {
-                    path: p.clone(),
-                    field: "hub".into(),
-                    message: "missing [hub] table; add one with `preset = \"demo\"` (or a [hub.model] table)".into(),
-                })
-            }
-            Some(v) => v.try_into().map_err(|e: toml::de::Error| parse_err(format!("[hub]: {}", e.message())))?,
+            None => return Err(ConfigError::Invalid {
+                path: p.clone(),
+                field: "hub".into(),
+                message:
+                    "missing [hub] table; add one with `preset = \"demo\"` (or a [hub.model] table)"
+                        .into(),
+            }),
+            Some(v) => v
+                .try_into()
+                .map_err(|e: toml::de::Error| parse_err(format!("[hub]: {}", e.message())))?,
         };
         let model = resolve_model(&hub_raw, path)?;
         let hub = HubSection {
@@ -311,7 +321,11 @@ impl PipelineConfig {
                 .into_iter()
                 .map(|(name, v)| head_entry(name, v, path))
                 .collect::<Result<Vec<_>, _>>()?,
-            Some(_) => return Err(parse_err("`heads` must be a table of [heads.NAME] tables".into())),
+            Some(_) => {
+                return Err(parse_err(
+                    "`heads` must be a table of [heads.NAME] tables".into(),
+                ))
+            }
         };
         let cfg = Self {
             path: p,
@@ -338,17 +352,26 @@ impl PipelineConfig {
         services::ServiceNames::new(&pl.namespace)
             .map_err(|e| self.invalid("pipeline.namespace", e.to_string()))?;
         if !(pl.rate_hz.is_finite() && pl.rate_hz > 0.0 && pl.rate_hz <= 100_000.0) {
-            return Err(self.invalid("pipeline.rate_hz", format!("{} is not a rate in (0, 100000] Hz", pl.rate_hz)));
+            return Err(self.invalid(
+                "pipeline.rate_hz",
+                format!("{} is not a rate in (0, 100000] Hz", pl.rate_hz),
+            ));
         }
         if let Some(d) = pl.duration_s {
             if !(d.is_finite() && d > 0.0) {
-                return Err(self.invalid("pipeline.duration_s", format!("{d} is not a positive duration")));
+                return Err(self.invalid(
+                    "pipeline.duration_s",
+                    format!("{d} is not a positive duration"),
+                ));
             }
         }
         if self.frame_count() == 0 {
             return Err(self.invalid("pipeline.frames", "0 frames: publish at least one"));
         }
-        for (field, v) in [("pipeline.ready_timeout_s", pl.ready_timeout_s), ("pipeline.drain_timeout_s", pl.drain_timeout_s)] {
+        for (field, v) in [
+            ("pipeline.ready_timeout_s", pl.ready_timeout_s),
+            ("pipeline.drain_timeout_s", pl.drain_timeout_s),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(self.invalid(field, format!("{v} is not a positive number of seconds")));
             }
@@ -371,27 +394,44 @@ impl PipelineConfig {
         if m.num_heads * m.head_dim != m.dim {
             return Err(self.invalid(
                 "hub.model.num_heads",
-                format!("num_heads x head_dim = {} x {} must equal dim = {}", m.num_heads, m.head_dim, m.dim),
+                format!(
+                    "num_heads x head_dim = {} x {} must equal dim = {}",
+                    m.num_heads, m.head_dim, m.dim
+                ),
             ));
         }
-        if m.freq_dim % 2 != 0 {
-            return Err(self.invalid("hub.model.freq_dim", format!("{} must be even (cos and sin halves)", m.freq_dim)));
+        if !m.freq_dim.is_multiple_of(2) {
+            return Err(self.invalid(
+                "hub.model.freq_dim",
+                format!("{} must be even (cos and sin halves)", m.freq_dim),
+            ));
         }
-        rope3d_split(m.head_dim as u32).map_err(|e| self.invalid("hub.model.head_dim", e.to_string()))?;
+        rope3d_split(m.head_dim as u32)
+            .map_err(|e| self.invalid("hub.model.head_dim", e.to_string()))?;
         if !(m.eps > 0.0 && m.rope_theta > 0.0) {
             return Err(self.invalid("hub.model.eps", "eps and rope_theta must be positive"));
         }
         if m.proprio_dim > shm_types::MAX_PROPRIO {
             return Err(self.invalid(
                 "hub.model.proprio_dim",
-                format!("{} exceeds the {} values a frame header carries", m.proprio_dim, shm_types::MAX_PROPRIO),
+                format!(
+                    "{} exceeds the {} values a frame header carries",
+                    m.proprio_dim,
+                    shm_types::MAX_PROPRIO
+                ),
             ));
         }
         if m.patch.contains(&0) {
             return Err(self.invalid("hub.model.patch", "patch sizes must be at least 1"));
         }
-        for (i, (&s, &p)) in self.frames.latent_size.iter().zip(m.patch.iter()).enumerate() {
-            if s == 0 || s as usize % p != 0 {
+        for (i, (&s, &p)) in self
+            .frames
+            .latent_size
+            .iter()
+            .zip(m.patch.iter())
+            .enumerate()
+        {
+            if s == 0 || !(s as usize).is_multiple_of(p) {
                 return Err(self.invalid(
                     "frames.latent_size",
                     format!("{:?}: axis {i} ({s}) must be a positive multiple of the patch size {p} (hub.model.patch {:?})", self.frames.latent_size, m.patch),
@@ -399,7 +439,10 @@ impl PipelineConfig {
             }
         }
         if self.heads.is_empty() {
-            return Err(self.invalid("heads", "no [heads.NAME] table: dock at least one head (e.g. kind = \"checksum\")"));
+            return Err(self.invalid(
+                "heads",
+                "no [heads.NAME] table: dock at least one head (e.g. kind = \"checksum\")",
+            ));
         }
         for h in &self.heads {
             if let Some(p) = &h.hub_preset {
@@ -496,10 +539,16 @@ impl PipelineConfig {
         }
         for (field, cores) in lists {
             if cores.is_empty() {
-                return Err(self.invalid(&field, "empty core list: name at least one core or leave the key out"));
+                return Err(self.invalid(
+                    &field,
+                    "empty core list: name at least one core or leave the key out",
+                ));
             }
             if let Some(bad) = cores.iter().find(|c| !available.contains(c)) {
-                return Err(self.invalid(&field, format!("core {bad} does not exist here; available cores: {available:?}")));
+                return Err(self.invalid(
+                    &field,
+                    format!("core {bad} does not exist here; available cores: {available:?}"),
+                ));
             }
         }
         Ok(())
@@ -547,13 +596,19 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
         field,
         message,
     };
-    services::check_head_name(&name).map_err(|e| invalid(format!("heads.{name}"), e.to_string()))?;
+    services::check_head_name(&name)
+        .map_err(|e| invalid(format!("heads.{name}"), e.to_string()))?;
     let toml::Value::Table(mut table) = v else {
         return Err(invalid(format!("heads.{name}"), "must be a table".into()));
     };
     let kind = match table.remove("kind") {
         Some(toml::Value::String(k)) => k,
-        Some(_) => return Err(invalid(format!("heads.{name}.kind"), "must be a string".into())),
+        Some(_) => {
+            return Err(invalid(
+                format!("heads.{name}.kind"),
+                "must be a string".into(),
+            ))
+        }
         None => {
             return Err(invalid(
                 format!("heads.{name}.kind"),
@@ -571,7 +626,12 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
     let hub_preset = match table.remove("hub_preset") {
         None => None,
         Some(toml::Value::String(s)) => Some(s),
-        Some(_) => return Err(invalid(format!("heads.{name}.hub_preset"), "must be a string".into())),
+        Some(_) => {
+            return Err(invalid(
+                format!("heads.{name}.hub_preset"),
+                "must be a string".into(),
+            ))
+        }
     };
     Ok(HeadEntry {
         name,
@@ -607,7 +667,6 @@ pub enum CoreRole {
     /// The i-th configured head.
     Head(usize),
 }
-
 
 #[cfg(test)]
 mod tests {
@@ -646,7 +705,17 @@ kind = "checksum"
             }
         );
         let demo = preset_hub_model("demo").unwrap();
-        assert_eq!((demo.num_layers, demo.dim, demo.num_heads, demo.head_dim, demo.ffn_dim, demo.text_dim), (30, 128, 4, 32, 512, 128));
+        assert_eq!(
+            (
+                demo.num_layers,
+                demo.dim,
+                demo.num_heads,
+                demo.head_dim,
+                demo.ffn_dim,
+                demo.text_dim
+            ),
+            (30, 128, 4, 32, 512, 128)
+        );
         assert!(preset_hub_model("tiny").is_some());
     }
 
@@ -670,21 +739,35 @@ kind = "checksum"
 
     #[test]
     fn errors_name_the_field() {
-        let e = parse(&format!("{MIN}\n[pipeline]\nframez = 3\n")).unwrap_err().to_string();
+        let e = parse(&format!("{MIN}\n[pipeline]\nframez = 3\n"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("framez"), "{e}");
-        let e = parse(&format!("{MIN}\n[hub.model]\nlayers = 3\n")).unwrap_err().to_string();
+        let e = parse(&format!("{MIN}\n[hub.model]\nlayers = 3\n"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("layers"), "{e}");
-        let e = parse("[hub]\npreset = \"huge\"\n[heads.a]\nkind = \"checksum\"\n").unwrap_err().to_string();
+        let e = parse("[hub]\npreset = \"huge\"\n[heads.a]\nkind = \"checksum\"\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("huge") && e.contains("hub.preset"), "{e}");
         let e = parse("[hub]\npreset = \"tiny\"\n").unwrap_err().to_string();
         assert!(e.contains("dock at least one head"), "{e}");
-        let e = parse("[hub]\npreset = \"tiny\"\n[heads.a]\ncores = [0]\n").unwrap_err().to_string();
+        let e = parse("[hub]\npreset = \"tiny\"\n[heads.a]\ncores = [0]\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("heads.a.kind"), "{e}");
-        let e = parse(&format!("{MIN}\n[hub.model]\nhead_dim = 40\ndim = 80\n")).unwrap_err().to_string();
+        let e = parse(&format!("{MIN}\n[hub.model]\nhead_dim = 40\ndim = 80\n"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("head_dim 40"), "{e}");
-        let e = parse(&format!("{MIN}\n[frames]\nlatent_size = [1, 3, 4]\n")).unwrap_err().to_string();
+        let e = parse(&format!("{MIN}\n[frames]\nlatent_size = [1, 3, 4]\n"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("frames.latent_size"), "{e}");
-        let e = parse(&format!("{MIN}\n[pipeline]\nrate_hz = 0.0\n")).unwrap_err().to_string();
+        let e = parse(&format!("{MIN}\n[pipeline]\nrate_hz = 0.0\n"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("pipeline.rate_hz"), "{e}");
         let e = parse(&format!("{MIN}\n[oops]\n")).unwrap_err().to_string();
         assert!(e.contains("oops"), "{e}");
@@ -692,7 +775,8 @@ kind = "checksum"
 
     #[test]
     fn cores_are_checked_against_the_machine() {
-        let cfg = parse(&MIN.replace("kind = \"checksum\"", "kind = \"checksum\"\ncores = [7]")).unwrap();
+        let cfg =
+            parse(&MIN.replace("kind = \"checksum\"", "kind = \"checksum\"\ncores = [7]")).unwrap();
         let e = cfg.check_cores(&[0, 1]).unwrap_err().to_string();
         assert!(e.contains("heads.a.cores") && e.contains("core 7"), "{e}");
         assert!(parse(MIN).unwrap().check_cores(&[0, 1]).is_ok());
@@ -700,16 +784,26 @@ kind = "checksum"
 
     #[test]
     fn duration_sets_the_frame_count() {
-        let cfg = parse(&format!("{MIN}\n[pipeline]\nduration_s = 2.05\nrate_hz = 10.0\n")).unwrap();
+        let cfg = parse(&format!(
+            "{MIN}\n[pipeline]\nduration_s = 2.05\nrate_hz = 10.0\n"
+        ))
+        .unwrap();
         assert_eq!(cfg.frame_count(), 21);
     }
 
     #[test]
     fn head_can_expect_another_hub() {
-        let cfg = parse(&MIN.replace("kind = \"checksum\"", "kind = \"checksum\"\nhub_preset = \"demo\"")).unwrap();
+        let cfg = parse(&MIN.replace(
+            "kind = \"checksum\"",
+            "kind = \"checksum\"\nhub_preset = \"demo\"",
+        ))
+        .unwrap();
         let head = cfg.head("a").unwrap();
         let expected = cfg.head_expected_kv_shape(head).unwrap();
-        assert_ne!(expected.fingerprint(), cfg.hub_kv_shape().unwrap().fingerprint());
+        assert_ne!(
+            expected.fingerprint(),
+            cfg.hub_kv_shape().unwrap().fingerprint()
+        );
         assert_eq!(expected.num_layers, 30);
     }
 

@@ -81,12 +81,15 @@ pub fn pin_to_cores(cores: &[usize]) -> Result<(), String> {
         return if core_affinity::set_for_current(core_affinity::CoreId { id: *one }) {
             Ok(())
         } else {
-            Err(format!("cannot pin to core {one}: it does not exist or is not allowed here"))
+            Err(format!(
+                "cannot pin to core {one}: it does not exist or is not allowed here"
+            ))
         };
     }
     let mut set = nix::sched::CpuSet::new();
     for &c in cores {
-        set.set(c).map_err(|e| format!("core {c} is out of range: {e}"))?;
+        set.set(c)
+            .map_err(|e| format!("core {c} is out of range: {e}"))?;
     }
     nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)
         .map_err(|e| format!("cannot pin to cores {cores:?}: {e}"))

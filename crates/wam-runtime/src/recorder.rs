@@ -67,7 +67,10 @@ impl HopRecorder {
 
     /// Registers a hop at start-up. Names must be valid tags (no spaces or commas).
     pub fn hop(&mut self, name: &str) -> HopId {
-        assert!(Tag::new(name).is_some(), "hop name {name:?} is not a valid interval-log tag");
+        assert!(
+            Tag::new(name).is_some(),
+            "hop name {name:?} is not a valid interval-log tag"
+        );
         if let Some(i) = self.hops.iter().position(|(n, _)| n == name) {
             return HopId(i);
         }
@@ -146,9 +149,7 @@ impl HopRecorder {
 }
 
 /// Reads every tagged interval of an interval log and merges them per tag.
-pub fn read_interval_log(
-    bytes: &[u8],
-) -> Result<Vec<(String, Histogram<u64>)>, String> {
+pub fn read_interval_log(bytes: &[u8]) -> Result<Vec<(String, Histogram<u64>)>, String> {
     use base64::Engine;
     use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
     use hdrhistogram::serialization::Deserializer;
@@ -159,7 +160,10 @@ pub fn read_interval_log(
         let LogEntry::Interval(ilh) = entry else {
             continue;
         };
-        let tag = ilh.tag().map(|t| t.as_str().to_string()).unwrap_or_default();
+        let tag = ilh
+            .tag()
+            .map(|t| t.as_str().to_string())
+            .unwrap_or_default();
         let raw = base64::engine::general_purpose::STANDARD
             .decode(ilh.encoded_histogram())
             .map_err(|e| format!("bad base64 in interval log: {e}"))?;
@@ -167,10 +171,13 @@ pub fn read_interval_log(
             .deserialize(&mut raw.as_slice())
             .map_err(|e| format!("bad histogram in interval log: {e:?}"))?;
         match out.iter_mut().find(|(n, _)| *n == tag) {
-            Some((_, acc)) => acc.add(&h).map_err(|e| format!("cannot merge histograms: {e:?}"))?,
+            Some((_, acc)) => acc
+                .add(&h)
+                .map_err(|e| format!("cannot merge histograms: {e:?}"))?,
             None => {
                 let mut acc = new_histogram();
-                acc.add(&h).map_err(|e| format!("cannot merge histograms: {e:?}"))?;
+                acc.add(&h)
+                    .map_err(|e| format!("cannot merge histograms: {e:?}"))?;
                 out.push((tag, acc));
             }
         }

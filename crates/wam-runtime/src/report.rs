@@ -92,7 +92,11 @@ pub enum ReportError {
 
 /// The hops of a pipeline, in the order of DESIGN §3.
 pub fn hop_names(heads: &[String]) -> Vec<String> {
-    let mut v = vec!["frame.transport".to_string(), "hub.queue".into(), "hub.compute".into()];
+    let mut v = vec![
+        "frame.transport".to_string(),
+        "hub.queue".into(),
+        "hub.compute".into(),
+    ];
     for h in heads {
         v.push(format!("kv.transport[{h}]"));
         v.push(format!("head.compute[{h}]"));
@@ -154,16 +158,24 @@ impl RunReport {
         }
         let mut stats = Vec::new();
         for path in list_files(&run_dir.join("stats"), "json") {
-            stats.push(ProcessStats::read(&path).map_err(|detail| ReportError::Read {
-                path: path.clone(),
-                detail,
-            })?);
+            stats.push(
+                ProcessStats::read(&path).map_err(|detail| ReportError::Read {
+                    path: path.clone(),
+                    detail,
+                })?,
+            );
         }
         let drops_of = |hop: &str| -> u64 { stats.iter().filter_map(|s| s.drops.get(hop)).sum() };
         let hops = merged
             .iter()
             .map(|(name, h)| {
-                let q = |p: f64| if h.is_empty() { 0.0 } else { us(h.value_at_quantile(p)) };
+                let q = |p: f64| {
+                    if h.is_empty() {
+                        0.0
+                    } else {
+                        us(h.value_at_quantile(p))
+                    }
+                };
                 (
                     name.clone(),
                     HopSummary {
@@ -188,7 +200,8 @@ impl RunReport {
             .iter()
             .map(|h| {
                 let process = crate::config::head_process_name(h);
-                let mine: Vec<&ProcessStats> = stats.iter().filter(|s| s.process == process).collect();
+                let mine: Vec<&ProcessStats> =
+                    stats.iter().filter(|s| s.process == process).collect();
                 (
                     h.clone(),
                     HeadSummary {
@@ -224,7 +237,9 @@ impl RunReport {
             "hop", "count", "p50 us", "p90 us", "p99 us", "p99.9 us", "max us", "drops"
         );
         for (name, _) in &self.hops {
-            let Some(h) = self.summary.hops.get(name) else { continue };
+            let Some(h) = self.summary.hops.get(name) else {
+                continue;
+            };
             let _ = writeln!(
                 s,
                 "{:<32} {:>7} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>10.1} {:>6}",
@@ -263,9 +278,15 @@ impl RunReport {
             source,
         })?;
         for (name, h) in &self.hops {
-            w(dir.join(format!("{}.hgrm", hgrm_file_stem(name))), percentile_distribution(h).as_bytes())?;
+            w(
+                dir.join(format!("{}.hgrm", hgrm_file_stem(name))),
+                percentile_distribution(h).as_bytes(),
+            )?;
         }
-        w(run_dir.join("percentiles.svg"), percentile_svg(&self.hops, "hop latency by percentile").as_bytes())?;
+        w(
+            run_dir.join("percentiles.svg"),
+            percentile_svg(&self.hops, "hop latency by percentile").as_bytes(),
+        )?;
         Ok(())
     }
 }
@@ -278,9 +299,17 @@ pub fn hgrm_file_stem(hop: &str) -> String {
 /// HdrHistogram's percentile distribution format (values in µs), loadable by its plotter.
 pub fn percentile_distribution(h: &Histogram<u64>) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "{:>12} {:>14} {:>10} {:>14}\n", "Value", "Percentile", "TotalCount", "1/(1-Percentile)");
+    let _ = writeln!(
+        s,
+        "{:>12} {:>14} {:>10} {:>14}\n",
+        "Value", "Percentile", "TotalCount", "1/(1-Percentile)"
+    );
     if h.is_empty() {
-        let _ = writeln!(s, "#[Mean    = {:>12.3}, StdDeviation   = {:>12.3}]", 0.0, 0.0);
+        let _ = writeln!(
+            s,
+            "#[Mean    = {:>12.3}, StdDeviation   = {:>12.3}]",
+            0.0, 0.0
+        );
         let _ = writeln!(s, "#[Max     = {:>12.3}, Total count    = {:>12}]", 0.0, 0);
         return s;
     }
@@ -290,7 +319,14 @@ pub fn percentile_distribution(h: &Histogram<u64>) -> String {
         let p = v.quantile_iterated_to();
         let value = v.value_iterated_to() as f64 / 1000.0;
         if p < 1.0 {
-            let _ = writeln!(s, "{:>12.3} {:>2.12} {:>10} {:>14.2}", value, p, total, 1.0 / (1.0 - p));
+            let _ = writeln!(
+                s,
+                "{:>12.3} {:>2.12} {:>10} {:>14.2}",
+                value,
+                p,
+                total,
+                1.0 / (1.0 - p)
+            );
         } else {
             let _ = writeln!(s, "{:>12.3} {:>2.12} {:>10}", value, p, total);
         }
@@ -301,7 +337,12 @@ pub fn percentile_distribution(h: &Histogram<u64>) -> String {
         h.mean() / 1000.0,
         h.stdev() / 1000.0
     );
-    let _ = writeln!(s, "#[Max     = {:>12.3}, Total count    = {:>12}]", h.max() as f64 / 1000.0, h.len());
+    let _ = writeln!(
+        s,
+        "#[Max     = {:>12.3}, Total count    = {:>12}]",
+        h.max() as f64 / 1000.0,
+        h.len()
+    );
     s
 }
 
@@ -313,8 +354,12 @@ pub fn percentile_svg(series: &[(String, Histogram<u64>)], title: &str) -> Strin
     const R: f64 = 250.0;
     const T: f64 = 40.0;
     const B: f64 = 50.0;
-    let colors = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf"];
-    let nonempty: Vec<&(String, Histogram<u64>)> = series.iter().filter(|(_, h)| !h.is_empty()).collect();
+    let colors = [
+        "#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+        "#bcbd22", "#17becf",
+    ];
+    let nonempty: Vec<&(String, Histogram<u64>)> =
+        series.iter().filter(|(_, h)| !h.is_empty()).collect();
     let (mut lo, mut hi) = (f64::MAX, f64::MIN);
     for (_, h) in &nonempty {
         lo = lo.min((h.min().max(1)) as f64 / 1000.0);
@@ -323,36 +368,89 @@ pub fn percentile_svg(series: &[(String, Histogram<u64>)], title: &str) -> Strin
     if nonempty.is_empty() {
         (lo, hi) = (1.0, 10.0);
     }
-    let (ylo, yhi) = (lo.log10().floor(), hi.log10().ceil().max(lo.log10().floor() + 1.0));
+    let (ylo, yhi) = (
+        lo.log10().floor(),
+        hi.log10().ceil().max(lo.log10().floor() + 1.0),
+    );
     let xmax = 5.0; // 1/(1-p) up to 10^5 = 99.999 %
     let px = |inv: f64| L + (inv.max(1.0).log10().min(xmax) / xmax) * (W - L - R);
     let py = |v: f64| T + (1.0 - (v.max(1e-3).log10() - ylo) / (yhi - ylo)) * (H - T - B);
     let mut s = String::new();
-    let _ = writeln!(s, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif" font-size="12">"#);
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif" font-size="12">"#
+    );
     let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(s, r#"<text x="{}" y="22" font-size="15">{}</text>"#, L, xml_escape(title));
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="22" font-size="15">{}</text>"#,
+        L,
+        xml_escape(title)
+    );
     for i in 0..=xmax as u32 {
         let x = px(10f64.powi(i as i32));
         let label = ["0%", "90%", "99%", "99.9%", "99.99%", "99.999%"][i as usize];
-        let _ = writeln!(s, r##"<line x1="{x:.1}" y1="{T}" x2="{x:.1}" y2="{:.1}" stroke="#ddd"/><text x="{x:.1}" y="{:.1}" text-anchor="middle">{label}</text>"##, H - B, H - B + 18.0);
+        let _ = writeln!(
+            s,
+            r##"<line x1="{x:.1}" y1="{T}" x2="{x:.1}" y2="{:.1}" stroke="#ddd"/><text x="{x:.1}" y="{:.1}" text-anchor="middle">{label}</text>"##,
+            H - B,
+            H - B + 18.0
+        );
     }
     for e in ylo as i32..=yhi as i32 {
         let y = py(10f64.powi(e));
-        let _ = writeln!(s, r##"<line x1="{L}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#ddd"/><text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##, W - R, L - 6.0, y + 4.0, format_us(10f64.powi(e)));
+        let _ = writeln!(
+            s,
+            r##"<line x1="{L}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#ddd"/><text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##,
+            W - R,
+            L - 6.0,
+            y + 4.0,
+            format_us(10f64.powi(e))
+        );
     }
-    let _ = writeln!(s, r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">percentile</text>"#, (L + W - R) / 2.0, H - 8.0);
-    let _ = writeln!(s, r#"<text x="16" y="{:.1}" transform="rotate(-90 16 {:.1})" text-anchor="middle">latency</text>"#, (T + H - B) / 2.0, (T + H - B) / 2.0);
+    let _ = writeln!(
+        s,
+        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">percentile</text>"#,
+        (L + W - R) / 2.0,
+        H - 8.0
+    );
+    let _ = writeln!(
+        s,
+        r#"<text x="16" y="{:.1}" transform="rotate(-90 16 {:.1})" text-anchor="middle">latency</text>"#,
+        (T + H - B) / 2.0,
+        (T + H - B) / 2.0
+    );
     for (i, (name, h)) in nonempty.iter().enumerate() {
         let c = colors[i % colors.len()];
         let mut pts = String::new();
         for v in h.iter_quantiles(5) {
             let p = v.quantile_iterated_to();
-            let inv = if p >= 1.0 { 10f64.powf(xmax) } else { 1.0 / (1.0 - p) };
-            let _ = write!(pts, "{:.1},{:.1} ", px(inv), py(v.value_iterated_to() as f64 / 1000.0));
+            let inv = if p >= 1.0 {
+                10f64.powf(xmax)
+            } else {
+                1.0 / (1.0 - p)
+            };
+            let _ = write!(
+                pts,
+                "{:.1},{:.1} ",
+                px(inv),
+                py(v.value_iterated_to() as f64 / 1000.0)
+            );
         }
-        let _ = writeln!(s, r#"<polyline fill="none" stroke="{c}" stroke-width="1.8" points="{pts}"/>"#);
+        let _ = writeln!(
+            s,
+            r#"<polyline fill="none" stroke="{c}" stroke-width="1.8" points="{pts}"/>"#
+        );
         let ly = T + 10.0 + 18.0 * i as f64;
-        let _ = writeln!(s, r#"<line x1="{:.1}" y1="{ly:.1}" x2="{:.1}" y2="{ly:.1}" stroke="{c}" stroke-width="3"/><text x="{:.1}" y="{:.1}">{}</text>"#, W - R + 12.0, W - R + 32.0, W - R + 38.0, ly + 4.0, xml_escape(name));
+        let _ = writeln!(
+            s,
+            r#"<line x1="{:.1}" y1="{ly:.1}" x2="{:.1}" y2="{ly:.1}" stroke="{c}" stroke-width="3"/><text x="{:.1}" y="{:.1}">{}</text>"#,
+            W - R + 12.0,
+            W - R + 32.0,
+            W - R + 38.0,
+            ly + 4.0,
+            xml_escape(name)
+        );
     }
     s.push_str("</svg>\n");
     s
@@ -369,7 +467,9 @@ fn format_us(v: f64) -> String {
 }
 
 fn xml_escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
 }
 
 #[cfg(test)]
@@ -423,7 +523,15 @@ mod tests {
         // Every hop of the design is present, empty ones with count 0.
         assert_eq!(r.summary.hops.len(), 7);
         assert_eq!(r.summary.hops["e2e[a]"].count, 0);
-        assert_eq!(r.summary.heads["a"], HeadSummary { received: 2, published: 2, drops: 1, restarts: 0 });
+        assert_eq!(
+            r.summary.heads["a"],
+            HeadSummary {
+                received: 2,
+                published: 2,
+                drops: 1,
+                restarts: 0
+            }
+        );
         r.write(&dir).unwrap();
         let hgrm = std::fs::read_to_string(dir.join("hgrm/kv.transport.a.hgrm")).unwrap();
         assert!(hgrm.contains("Total count    =            2"), "{hgrm}");

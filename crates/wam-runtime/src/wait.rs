@@ -103,7 +103,10 @@ pub fn serve_loop<E>(
                 if !timeout.is_zero() {
                     // A signal interrupts the wait (Interrupt); the flag is checked right after.
                     waitset
-                        .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
+                        .wait_and_process_once_with_timeout(
+                            |_| CallbackProgression::Continue,
+                            timeout,
+                        )
                         .map_err(|e| LoopError::WaitSet(format!("{e:?}")))?;
                 }
                 for l in listeners {

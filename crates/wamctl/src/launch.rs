@@ -53,7 +53,10 @@ fn bin_dir() -> Result<PathBuf> {
 
 /// `runs/20261213-034501` (UTC).
 fn timestamp_dir() -> PathBuf {
-    let secs = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().as_secs() as i64;
+    let secs = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or_default()
+        .as_secs() as i64;
     let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
     // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
     let z = days + 719_468;
@@ -111,7 +114,9 @@ fn describe_exit(status: ExitStatus) -> String {
     match (status.code(), status.signal()) {
         (Some(c), _) => format!("exited with status {c}"),
         (None, Some(s)) => {
-            let name = Signal::try_from(s).map(|s| s.as_str().to_string()).unwrap_or_else(|_| format!("signal {s}"));
+            let name = Signal::try_from(s)
+                .map(|s| s.as_str().to_string())
+                .unwrap_or_else(|_| format!("signal {s}"));
             format!("was killed by {name}")
         }
         _ => "ended".into(),
@@ -146,7 +151,14 @@ struct Launcher {
 }
 
 impl Launcher {
-    fn spawn(&mut self, name: &str, role: Role, binary: &'static str, extra: &[String], cores: &[usize]) -> Result<()> {
+    fn spawn(
+        &mut self,
+        name: &str,
+        role: Role,
+        binary: &'static str,
+        extra: &[String],
+        cores: &[usize],
+    ) -> Result<()> {
         let log = self.run_dir.join("logs").join(format!("{name}.log"));
         let out = File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
         let err = out.try_clone()?;
@@ -164,7 +176,12 @@ impl Launcher {
             .with_context(|| {
                 format!("cannot start {} (build the workspace first: cargo build --release; or set WAM_BIN_DIR)", exe.display())
             })?;
-        tracing::info!(process = name, pid = child.id(), cores = cores.join(","), "started");
+        tracing::info!(
+            process = name,
+            pid = child.id(),
+            cores = cores.join(","),
+            "started"
+        );
         self.procs.push(Proc {
             name: name.to_string(),
             role,
@@ -217,7 +234,9 @@ impl Launcher {
     }
 
     fn alive(&self, role: Role) -> bool {
-        self.procs.iter().any(|p| p.role == role && p.status.is_none())
+        self.procs
+            .iter()
+            .any(|p| p.role == role && p.status.is_none())
     }
 
     /// SIGTERM everyone still running, wait up to `grace`, then SIGKILL.
@@ -233,12 +252,18 @@ impl Launcher {
         }
         for p in &mut self.procs {
             if p.status.is_none() {
-                self.failures.push(format!("{} ({}) did not stop within {grace:?} of SIGTERM: killed", p.name, p.binary));
+                self.failures.push(format!(
+                    "{} ({}) did not stop within {grace:?} of SIGTERM: killed",
+                    p.name, p.binary
+                ));
                 p.signal(Signal::SIGKILL);
                 p.status = p.child.wait().ok();
             } else if let Some(status) = p.status {
                 // Stopped on request, but with an error of its own.
-                if p.stopping && !status.success() && status.signal() != Some(Signal::SIGTERM as i32) {
+                if p.stopping
+                    && !status.success()
+                    && status.signal() != Some(Signal::SIGTERM as i32)
+                {
                     let msg = p.failure(status);
                     if !self.failures.contains(&msg) {
                         self.failures.push(msg);
@@ -265,7 +290,8 @@ pub fn run(args: RunArgs) -> Result<i32> {
     }
     let run_dir = args.run_dir.unwrap_or_else(timestamp_dir);
     for sub in ["logs", "hist", "stats", "ready"] {
-        std::fs::create_dir_all(run_dir.join(sub)).with_context(|| format!("cannot create {}", run_dir.join(sub).display()))?;
+        std::fs::create_dir_all(run_dir.join(sub))
+            .with_context(|| format!("cannot create {}", run_dir.join(sub).display()))?;
     }
     for stale in ["ready", "hist", "stats"] {
         for e in std::fs::read_dir(run_dir.join(stale))?.flatten() {
@@ -310,11 +336,24 @@ pub fn run(args: RunArgs) -> Result<i32> {
         cfg.pipeline.delivery.name(),
         run_dir.display()
     );
-    let hub_cores = cfg.hub.cores.clone().unwrap_or_else(|| default_cores(&available, CoreRole::Hub));
+    let hub_cores = cfg
+        .hub
+        .cores
+        .clone()
+        .unwrap_or_else(|| default_cores(&available, CoreRole::Hub));
     l.spawn("hub", Role::Hub, "hub-worker", &[], &hub_cores)?;
     for (i, h) in cfg.heads.iter().enumerate() {
-        let cores = h.cores.clone().unwrap_or_else(|| default_cores(&available, CoreRole::Head(i)));
-        l.spawn(&head_process_name(&h.name), Role::Head, "head-worker", &["--head".into(), h.name.clone()], &cores)?;
+        let cores = h
+            .cores
+            .clone()
+            .unwrap_or_else(|| default_cores(&available, CoreRole::Head(i)));
+        l.spawn(
+            &head_process_name(&h.name),
+            Role::Head,
+            "head-worker",
+            &["--head".into(), h.name.clone()],
+            &cores,
+        )?;
     }
 
     // Phase 1: every hub and head has opened its ports.
@@ -348,8 +387,18 @@ pub fn run(args: RunArgs) -> Result<i32> {
 
     // Phase 2: the producer runs its frames; heads may fail without ending the run.
     if !fatal {
-        let producer_cores = cfg.producer.cores.clone().unwrap_or_else(|| default_cores(&available, CoreRole::Producer));
-        l.spawn("producer", Role::Producer, "producer", &["--frames".into(), frames.to_string()], &producer_cores)?;
+        let producer_cores = cfg
+            .producer
+            .cores
+            .clone()
+            .unwrap_or_else(|| default_cores(&available, CoreRole::Producer));
+        l.spawn(
+            "producer",
+            Role::Producer,
+            "producer",
+            &["--frames".into(), frames.to_string()],
+            &producer_cores,
+        )?;
         loop {
             if l.poll() || stop.is_set() {
                 break;
@@ -362,7 +411,8 @@ pub fn run(args: RunArgs) -> Result<i32> {
     }
     l.stop_all(Duration::from_secs(5));
     if stop.is_set() {
-        l.failures.push("wamctl was interrupted (SIGINT/SIGTERM) before the run finished".into());
+        l.failures
+            .push("wamctl was interrupted (SIGINT/SIGTERM) before the run finished".into());
     }
 
     meta.failures = l.failures.clone();
@@ -370,7 +420,10 @@ pub fn run(args: RunArgs) -> Result<i32> {
     let report = RunReport::build(&run_dir)?;
     report.write(&run_dir)?;
     print!("{}", report.table());
-    println!("report: {}  (plot: percentiles.svg, per hop: hgrm/)", run_dir.join("summary.json").display());
+    println!(
+        "report: {}  (plot: percentiles.svg, per hop: hgrm/)",
+        run_dir.join("summary.json").display()
+    );
     if l.failures.is_empty() {
         Ok(0)
     } else {

@@ -4,11 +4,15 @@ mod launch;
 
 use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use wam_runtime::report::RunReport;
 
 #[derive(Parser)]
-#[command(name = "wamctl", about = "Run and inspect Dock-of-Transformers WAM pipelines", version)]
+#[command(
+    name = "wamctl",
+    about = "Run and inspect Dock-of-Transformers WAM pipelines",
+    version
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -31,13 +35,9 @@ enum Cmd {
         ns: Option<String>,
     },
     /// Re-print (and re-write) the report of a past run.
-    Report {
-        run_dir: PathBuf,
-    },
+    Report { run_dir: PathBuf },
     /// The benchmark suites (transport, hub, head, pipeline).
-    Bench {
-        suite: Option<String>,
-    },
+    Bench { suite: Option<String> },
 }
 
 fn main() {
@@ -67,7 +67,7 @@ fn main() {
     }
 }
 
-fn report(run_dir: &PathBuf) -> Result<()> {
+fn report(run_dir: &Path) -> Result<()> {
     let r = RunReport::build(run_dir)?;
     r.write(run_dir)?;
     print!("{}", r.table());

@@ -18,7 +18,9 @@ impl ChecksumHead {
         if let Some(key) = entry.table.keys().next() {
             return Err(HeadBuildError::Config {
                 name: entry.name.clone(),
-                message: format!("unknown key {key:?}; a checksum head takes kind, cores and hub_preset"),
+                message: format!(
+                    "unknown key {key:?}; a checksum head takes kind, cores and hub_preset"
+                ),
             });
         }
         Ok(Self { kv, shape: [3] })
@@ -97,7 +99,9 @@ mod tests {
         s.write_header(&mut h);
         h.seq = 11;
         let seed = pattern::seed_for(11);
-        let mut data: Vec<f32> = (0..layout.total_len()).map(|i| pattern::value(seed, i)).collect();
+        let mut data: Vec<f32> = (0..layout.total_len())
+            .map(|i| pattern::value(seed, i))
+            .collect();
         let mut head = ChecksumHead::load(&entry(), s).unwrap();
         let mut out = [0.0; 3];
         let view = KvCacheView::new(&h, layout, &data).unwrap();
@@ -118,13 +122,31 @@ mod tests {
     fn unknown_keys_and_kinds_are_refused() {
         let mut e = entry();
         e.table.insert("depth".into(), toml::Value::Integer(3));
-        let msg = crate::head::build_head(&e, shape()).err().unwrap().to_string();
+        let msg = crate::head::build_head(&e, shape())
+            .err()
+            .unwrap()
+            .to_string();
         assert!(msg.contains("depth"), "{msg}");
-        let e = HeadEntry { kind: "telepathy".into(), ..entry() };
-        let msg = crate::head::build_head(&e, shape()).err().unwrap().to_string();
-        assert!(msg.contains("telepathy") && msg.contains("checksum"), "{msg}");
-        let e = HeadEntry { kind: "action".into(), ..entry() };
-        let msg = crate::head::build_head(&e, shape()).err().unwrap().to_string();
+        let e = HeadEntry {
+            kind: "telepathy".into(),
+            ..entry()
+        };
+        let msg = crate::head::build_head(&e, shape())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            msg.contains("telepathy") && msg.contains("checksum"),
+            "{msg}"
+        );
+        let e = HeadEntry {
+            kind: "action".into(),
+            ..entry()
+        };
+        let msg = crate::head::build_head(&e, shape())
+            .err()
+            .unwrap()
+            .to_string();
         assert!(msg.contains("not built yet"), "{msg}");
     }
 }

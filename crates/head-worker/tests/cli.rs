@@ -1,0 +1,57 @@
+//! The head's command line: errors name the problem and what to do.
+
+use std::process::Command;
+
+fn head(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_head-worker"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn config(tag: &str, heads: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("head-cli-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("p.toml");
+    std::fs::write(&cfg, format!("[hub]\nsource = \"synthetic\"\npreset = \"tiny\"\n[frames]\nlatent_size = [1, 4, 4]\n{heads}")).unwrap();
+    cfg
+}
+
+#[test]
+fn an_unknown_head_name_is_named() {
+    let cfg = config("name", "[heads.a]\nkind = \"checksum\"\n");
+    let (ok, err) = head(&[
+        "serve",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--head",
+        "zzz",
+        "--ns",
+        "cli-head-name",
+    ]);
+    assert!(!ok);
+    assert!(err.contains("has no [heads.zzz] table"), "{err}");
+}
+
+#[test]
+fn a_kind_still_to_come_says_so() {
+    let cfg = config("kind", "[heads.act]\nkind = \"action\"\n");
+    let (ok, err) = head(&[
+        "serve",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--head",
+        "act",
+        "--ns",
+        "cli-head-kind",
+    ]);
+    assert!(!ok);
+    assert!(
+        err.contains("heads.act: kind \"action\" is not built yet"),
+        "{err}"
+    );
+}

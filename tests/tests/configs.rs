@@ -1,0 +1,51 @@
+//! The shipped configs run as a new user runs them.
+
+use std::path::PathBuf;
+use std::process::Command;
+use wam_tests::{bin_dir, describe, Scratch};
+
+fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+#[test]
+fn wamctl_run_without_a_config_runs_the_demo() {
+    let s = Scratch::new("demo");
+    let out = Command::new(bin_dir().join("wamctl"))
+        .current_dir(repo_root())
+        .args(["run", "--frames", "5", "--ns", &s.ns, "--run-dir"])
+        .arg(s.run_dir())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", describe(&out));
+    let summary = s.summary();
+    assert_eq!(summary["config"], "configs/demo.toml", "{summary}");
+    assert_eq!(summary["frames"], 5, "{summary}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("kv.transport[integrity]"), "{stdout}");
+}
+
+#[test]
+fn paper_transport_moves_intact_72_mb_caches_to_two_heads() {
+    let s = Scratch::new("paper");
+    let config = repo_root().join("configs/paper-transport.toml");
+    let out = s.wamctl_run(&config, &["--frames", "12"]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let summary = s.summary();
+    assert_eq!(summary["frames"], 12, "{summary}");
+    // 30 layers x 2 x 98 tokens x 3072 channels + 129 x 4096 context values, f32.
+    let bytes = (30 * 2 * 98 * 3072 + 129 * 4096) * 4u64;
+    let lines = s.outputs("outputs.jsonl");
+    for head in ["check_a", "check_b"] {
+        let mine: Vec<_> = lines.iter().filter(|l| l["head"] == head).collect();
+        // `latest` delivery may skip a frame under load: whatever arrived must be intact.
+        assert!(!mine.is_empty(), "{head}: no output");
+        let received = summary["heads"][head]["received"].as_u64().unwrap();
+        let drops = summary["heads"][head]["drops"].as_u64().unwrap();
+        assert!(received + drops >= 12 - 1, "{summary}");
+        for l in mine {
+            assert_eq!(l["status"], "ok", "{l}");
+            assert_eq!(l["kv_bytes_read"], bytes, "{l}");
+        }
+    }
+}

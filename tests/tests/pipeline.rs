@@ -1,0 +1,212 @@
+//! The whole pipeline as separate processes over real iceoryx2 shared memory.
+
+use std::collections::BTreeSet;
+use std::time::{Duration, Instant};
+use wam_runtime::PipelineConfig;
+use wam_tests::{describe, tiny_pipeline, Scratch};
+
+const TWO_CHECKSUM_HEADS: &str = r#"
+[heads.a]
+kind = "checksum"
+
+[heads.b]
+kind = "checksum"
+"#;
+
+#[test]
+fn lossless_run_delivers_every_byte_of_every_frame_to_both_heads() {
+    let s = Scratch::new("lossless");
+    let text = tiny_pipeline("lossless", 50, 200.0, TWO_CHECKSUM_HEADS);
+    let config = s.config(&text);
+    let out = s.wamctl_run(&config, &[]);
+    assert!(out.status.success(), "{}", describe(&out));
+
+    let expected_bytes = PipelineConfig::parse(&text, &config)
+        .unwrap()
+        .hub_kv_shape()
+        .unwrap()
+        .layout()
+        .total_bytes() as u64;
+    let summary = s.summary();
+    assert_eq!(summary["frames"], 50, "{summary}");
+    let hops = summary["hops"].as_object().unwrap();
+    let mut names: Vec<String> = vec![
+        "frame.transport".into(),
+        "hub.queue".into(),
+        "hub.compute".into(),
+    ];
+    for h in ["a", "b"] {
+        for hop in ["kv.transport", "head.compute", "output.transport", "e2e"] {
+            names.push(format!("{hop}[{h}]"));
+        }
+    }
+    assert_eq!(hops.len(), names.len(), "{summary}");
+    for n in &names {
+        let hop = &hops[n];
+        assert_eq!(hop["count"], 50, "hop {n}: {hop}");
+        assert_eq!(hop["drops"], 0, "hop {n}: {hop}");
+        assert!(hop["p50_us"].as_f64().unwrap() > 0.0, "hop {n}: {hop}");
+        assert!(
+            hop["max_us"].as_f64().unwrap() >= hop["p99_us"].as_f64().unwrap(),
+            "hop {n}: {hop}"
+        );
+        let file = s
+            .run_dir()
+            .join("hgrm")
+            .join(format!("{}.hgrm", n.replace('[', ".").replace(']', "")));
+        assert!(file.exists(), "{} missing", file.display());
+    }
+    for h in ["a", "b"] {
+        let head = &summary["heads"][h];
+        assert_eq!(head["received"], 50, "{summary}");
+        assert_eq!(head["published"], 50, "{summary}");
+        assert_eq!(head["drops"], 0, "{summary}");
+    }
+    assert!(s.run_dir().join("percentiles.svg").exists());
+
+    // `wamctl report` re-prints the same run from its logs.
+    let again = std::process::Command::new(wam_tests::bin_dir().join("wamctl"))
+        .arg("report")
+        .arg(s.run_dir())
+        .output()
+        .unwrap();
+    assert!(again.status.success(), "{}", describe(&again));
+    let table = String::from_utf8_lossy(&again.stdout);
+    let row = table.lines().find(|l| l.starts_with("kv.transport[b]")).expect("kv.transport[b] row");
+    assert_eq!(row.split_whitespace().nth(1), Some("50"), "{table}");
+
+    // Every head verified every byte of every frame: one ok line per (head, frame).
+    let lines = s.outputs("outputs.jsonl");
+    assert_eq!(lines.len(), 100);
+    for h in ["a", "b"] {
+        let mine: Vec<_> = lines.iter().filter(|l| l["head"] == h).collect();
+        let seqs: BTreeSet<u64> = mine.iter().map(|l| l["seq"].as_u64().unwrap()).collect();
+        assert_eq!(seqs, (0..50).collect(), "head {h}");
+        for l in mine {
+            assert_eq!(l["status"], "ok", "{l}");
+            assert_eq!(l["values"][0], 1.0, "{l}");
+            assert_eq!(l["values"][1], 0.0, "{l}");
+            assert_eq!(l["kv_bytes_read"], expected_bytes, "{l}");
+        }
+    }
+}
+
+#[test]
+fn a_head_expecting_another_shape_refuses_while_the_hub_serves_the_other() {
+    let s = Scratch::new("mismatch");
+    let heads = r#"
+[heads.good]
+kind = "checksum"
+
+[heads.bad]
+kind = "checksum"
+hub_preset = "demo"
+"#;
+    let config = s.config(&tiny_pipeline("lossless", 30, 100.0, heads));
+    let out = s.wamctl_run(&config, &[]);
+    assert!(!out.status.success(), "{}", describe(&out));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("head-bad"), "{}", describe(&out));
+    assert!(stderr.contains("refuses to dock"), "{}", describe(&out));
+    // Both shapes are named: what the head expects (demo: 30 layers) and what the hub publishes (tiny: 2).
+    assert!(
+        stderr.contains("expects 30 layers x 98 tokens") || stderr.contains("expects 30 layers"),
+        "{}",
+        describe(&out)
+    );
+    assert!(
+        stderr.contains("publishes 2 layers x 4 tokens"),
+        "{}",
+        describe(&out)
+    );
+    assert!(
+        !stderr.contains("head-good ("),
+        "the good head must not fail: {}",
+        describe(&out)
+    );
+
+    let summary = s.summary();
+    assert_eq!(summary["heads"]["good"]["received"], 30, "{summary}");
+    assert_eq!(summary["hops"]["e2e[good]"]["count"], 30, "{summary}");
+    assert_eq!(summary["hops"]["hub.compute"]["count"], 30, "{summary}");
+    assert_eq!(summary["heads"]["bad"]["published"], 0, "{summary}");
+    let failures = summary["failures"].as_array().unwrap();
+    assert_eq!(failures.len(), 1, "{summary}");
+}
+
+#[test]
+fn a_head_killed_mid_run_makes_the_run_fail_naming_it() {
+    let s = Scratch::new("kill");
+    let config = s.config(&tiny_pipeline("lossless", 400, 100.0, TWO_CHECKSUM_HEADS));
+    let mut child = s
+        .wamctl_command(&config, &[])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let ready = s.run_dir().join("ready");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    // Wait until the producer runs, then kill head b with SIGKILL.
+    while !ready.join("producer").exists() {
+        assert!(Instant::now() < deadline, "pipeline never became ready");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(800));
+    let pid: i32 = std::fs::read_to_string(ready.join("head-b"))
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(pid),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .unwrap();
+
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("wamctl did not finish within 60 s after a head was killed");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let out = child.wait_with_output().unwrap();
+    assert!(!status.success(), "{}", describe(&out));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains(&format!(
+            "head-b (head-worker, pid {pid}) was killed by SIGKILL"
+        )),
+        "{}",
+        describe(&out)
+    );
+
+    // The surviving head lost nothing (lossless), and the hub kept serving to the end.
+    let summary = s.summary();
+    assert_eq!(summary["heads"]["a"]["received"], 400, "{summary}");
+    assert_eq!(summary["hops"]["e2e[a]"]["count"], 400, "{summary}");
+    assert!(
+        summary["heads"]["b"]["received"].as_u64().unwrap() < 400,
+        "{summary}"
+    );
+}
+
+#[test]
+fn spin_wakeup_delivers_every_frame_too() {
+    let s = Scratch::new("spin");
+    let text = tiny_pipeline("lossless", 20, 100.0, "[heads.a]\nkind = \"checksum\"\n").replace(
+        "delivery = \"lossless\"",
+        "delivery = \"lossless\"\nwakeup = \"spin\"",
+    );
+    let config = s.config(&text);
+    let out = s.wamctl_run(&config, &[]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let summary = s.summary();
+    assert_eq!(summary["hops"]["e2e[a]"]["count"], 20, "{summary}");
+    assert_eq!(summary["heads"]["a"]["received"], 20, "{summary}");
+    assert!(s.outputs("outputs.jsonl").iter().all(|l| l["status"] == "ok"));
+}
