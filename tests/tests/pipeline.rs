@@ -72,7 +72,10 @@ fn lossless_run_delivers_every_byte_of_every_frame_to_both_heads() {
         .unwrap();
     assert!(again.status.success(), "{}", describe(&again));
     let table = String::from_utf8_lossy(&again.stdout);
-    let row = table.lines().find(|l| l.starts_with("kv.transport[b]")).expect("kv.transport[b] row");
+    let row = table
+        .lines()
+        .find(|l| l.starts_with("kv.transport[b]"))
+        .expect("kv.transport[b] row");
     assert_eq!(row.split_whitespace().nth(1), Some("50"), "{table}");
 
     // Every head verified every byte of every frame: one ok line per (head, frame).
@@ -208,5 +211,8 @@ fn spin_wakeup_delivers_every_frame_too() {
     let summary = s.summary();
     assert_eq!(summary["hops"]["e2e[a]"]["count"], 20, "{summary}");
     assert_eq!(summary["heads"]["a"]["received"], 20, "{summary}");
-    assert!(s.outputs("outputs.jsonl").iter().all(|l| l["status"] == "ok"));
+    assert!(s
+        .outputs("outputs.jsonl")
+        .iter()
+        .all(|l| l["status"] == "ok"));
 }

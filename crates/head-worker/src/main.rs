@@ -1,16 +1,16 @@
 //! `head-worker serve --head NAME`: one docked head process. The plumbing here is the same for
 //! every head: dock check, zero-copy KV view, output loaned from shared memory, hop timing.
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, Result};
 use clap::{Parser, Subcommand};
 use head_worker::head::build_head;
 use shm_types::qos::{self, ChannelQos};
-use shm_types::{HeadOutputHeader, KvCacheView, KvHeader, ServiceNames, ABI_VERSION};
-use std::path::{Path, PathBuf};
+use shm_types::{HeadOutputHeader, KvCacheView, KvHeader, ABI_VERSION};
+use std::path::PathBuf;
 use std::time::Duration;
 use wam_runtime::config::head_process_name;
 use wam_runtime::{
-    monotonic_ns, process, serve_loop, PipelineConfig, SeqTracker, Step, StopFlag, Telemetry,
+    monotonic_ns, process, serve_loop, SeqTracker, ServeArgs, Step, Telemetry, Worker,
 };
 
 #[derive(Parser)]
@@ -27,17 +27,11 @@ struct Cli {
 enum Cmd {
     /// Dock on `<ns>/kv` and publish on `<ns>/heads/<NAME>/out` until SIGINT/SIGTERM.
     Serve {
-        #[arg(long)]
-        config: PathBuf,
         /// The head's name: its `[heads.NAME]` table.
         #[arg(long)]
         head: String,
-        #[arg(long)]
-        ns: Option<String>,
-        #[arg(long, default_value = "runs/standalone")]
-        run_dir: PathBuf,
-        #[arg(long, value_delimiter = ',')]
-        cores: Option<Vec<usize>>,
+        #[command(flatten)]
+        args: ServeArgs,
     },
     /// One KV file without shared memory (parity checks).
     Once {
@@ -60,13 +54,7 @@ fn main() {
     process::init_logging("head");
     let cli = Cli::parse();
     let result = match cli.cmd {
-        Cmd::Serve {
-            config,
-            head,
-            ns,
-            run_dir,
-            cores,
-        } => serve(&config, &head, ns, run_dir, cores),
+        Cmd::Serve { head, args } => serve(&head, &args),
         Cmd::Once { .. } => Err(anyhow!(
             "`head-worker once` needs the model heads (action, mot), which are not built yet; \
              only the checksum head exists so far"
@@ -78,28 +66,23 @@ fn main() {
     }
 }
 
-fn serve(
-    config: &Path,
-    name: &str,
-    ns: Option<String>,
-    run_dir: PathBuf,
-    cores: Option<Vec<usize>>,
-) -> Result<()> {
-    let cfg = PipelineConfig::load(config)?;
+fn serve(name: &str, args: &ServeArgs) -> Result<()> {
+    let process_name = head_process_name(name);
+    let Worker {
+        cfg,
+        names,
+        stop,
+        run_dir,
+        node,
+    } = args.start(&process_name, |cfg| {
+        cfg.head(name).and_then(|h| h.cores.clone())
+    })?;
     let entry = cfg
         .head(name)
-        .ok_or_else(|| anyhow!("{} has no [heads.{name}] table", config.display()))?;
+        .ok_or_else(|| anyhow!("{} has no [heads.{name}] table", args.config.display()))?;
     let expected = cfg.head_expected_kv_shape(entry)?;
     let mut head = build_head(entry, expected)?;
-    let ns = ns.unwrap_or_else(|| cfg.pipeline.namespace.clone());
-    let names = ServiceNames::new(&ns)?;
-    let process_name = head_process_name(name);
-    let stop = StopFlag::install().context("cannot install signal handlers")?;
-    if let Some(c) = cores.as_ref().or(entry.cores.as_ref()) {
-        process::pin_to_cores(c).map_err(anyhow::Error::msg)?;
-    }
     let delivery = cfg.pipeline.delivery;
-    let node = process::create_node(&process_name)?;
 
     let kv_qos = ChannelQos::new(delivery, cfg.heads.len());
     let kv = qos::open_channel::<f32, KvHeader>(&node, &names.kv(), &kv_qos)?;
@@ -131,7 +114,7 @@ fn serve(
     tracing::info!(
         head = name,
         kind = head.kind(),
-        namespace = ns,
+        namespace = names.namespace(),
         "waiting for the hub's KV: expecting {expected}"
     );
     process::mark_ready(&run_dir, &process_name)?;

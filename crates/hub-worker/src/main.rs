@@ -1,16 +1,16 @@
 //! `hub-worker serve`: the hub process of a pipeline (started by `wamctl run`, or by hand).
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::{Parser, Subcommand};
 use hub_worker::frame::FrameSpec;
 use hub_worker::synthetic::synthetic_kv;
 use shm_types::qos::{self, ChannelQos};
-use shm_types::{FrameHeader, KvHeader, ServiceNames};
-use std::path::{Path, PathBuf};
+use shm_types::{FrameHeader, KvHeader};
+use std::path::PathBuf;
 use std::time::Duration;
 use wam_runtime::config::KvSource;
 use wam_runtime::{
-    monotonic_ns, process, serve_loop, PipelineConfig, SeqTracker, Step, StopFlag, Telemetry,
+    monotonic_ns, process, serve_loop, SeqTracker, ServeArgs, Step, Telemetry, Worker,
 };
 
 #[derive(Parser)]
@@ -26,20 +26,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Serve frames from `<ns>/frames`, publish KV on `<ns>/kv` until SIGINT/SIGTERM.
-    Serve {
-        /// Pipeline TOML (the same file every process of the pipeline reads).
-        #[arg(long)]
-        config: PathBuf,
-        /// Service namespace (default: [pipeline] namespace).
-        #[arg(long)]
-        ns: Option<String>,
-        /// Where latency logs, counters and the ready marker go.
-        #[arg(long, default_value = "runs/standalone")]
-        run_dir: PathBuf,
-        /// Cores to pin to, e.g. `1` or `0,1` (default: [hub] cores, else unpinned).
-        #[arg(long, value_delimiter = ',')]
-        cores: Option<Vec<usize>>,
-    },
+    Serve(ServeArgs),
     /// One input without shared memory (parity checks against reference implementations).
     Once {
         #[arg(long)]
@@ -57,12 +44,7 @@ fn main() {
     process::init_logging("hub");
     let cli = Cli::parse();
     let result = match cli.cmd {
-        Cmd::Serve {
-            config,
-            ns,
-            run_dir,
-            cores,
-        } => serve(&config, ns, run_dir, cores),
+        Cmd::Serve(args) => serve(&args),
         Cmd::Once { .. } => Err(anyhow::anyhow!(
             "`hub-worker once` needs the Wan2.2 model, which is not built yet; only the synthetic KV source exists so far"
         )),
@@ -73,15 +55,15 @@ fn main() {
     }
 }
 
-fn serve(
-    config: &Path,
-    ns: Option<String>,
-    run_dir: PathBuf,
-    cores: Option<Vec<usize>>,
-) -> Result<()> {
-    let cfg = PipelineConfig::load(config)?;
-    let ns = ns.unwrap_or_else(|| cfg.pipeline.namespace.clone());
-    let names = ServiceNames::new(&ns)?;
+fn serve(args: &ServeArgs) -> Result<()> {
+    let Worker {
+        cfg,
+        names,
+        stop,
+        run_dir,
+        node,
+    } = args.start("hub", |cfg| cfg.hub.cores.clone())?;
+    let config = &args.config;
     let shape = cfg.hub_kv_shape()?;
     let layout = shape.layout();
     if cfg.hub.source == KvSource::Model {
@@ -98,12 +80,7 @@ fn serve(
         latent: cfg.latent_shape(),
         proprio_dim: cfg.hub.model.proprio_dim,
     };
-    let stop = StopFlag::install().context("cannot install signal handlers")?;
-    if let Some(c) = cores.as_ref().or(cfg.hub.cores.as_ref()) {
-        process::pin_to_cores(c).map_err(anyhow::Error::msg)?;
-    }
     let delivery = cfg.pipeline.delivery;
-    let node = process::create_node("hub")?;
 
     let frames_qos = ChannelQos::new(delivery, 1);
     let frames = qos::open_channel::<u8, FrameHeader>(&node, &names.frames(), &frames_qos)?;
@@ -124,7 +101,7 @@ fn serve(
     let mut rejected_logged = 0u64;
 
     tracing::info!(
-        namespace = ns,
+        namespace = names.namespace(),
         delivery = delivery.name(),
         kv_mb = layout.total_bytes() as f64 / 1e6,
         pool_samples = kv_qos.pool_samples(),

@@ -8,14 +8,11 @@ use iceoryx2::port::subscriber::Subscriber;
 use producer::schedule::Schedule;
 use producer::source::{latent_value, proprio_value};
 use shm_types::qos::{self, ChannelQos, Ipc};
-use shm_types::{
-    FrameEncoding, FrameHeader, HeadOutputHeader, OutputStatus, ServiceNames, ABI_VERSION,
-};
+use shm_types::{FrameEncoding, FrameHeader, HeadOutputHeader, OutputStatus, ABI_VERSION};
 use std::io::Write;
-use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wam_runtime::{
-    monotonic_ns, process, serve_loop, HopId, PipelineConfig, SeqTracker, Step, StopFlag, Telemetry,
+    monotonic_ns, process, serve_loop, HopId, SeqTracker, ServeArgs, Step, Telemetry, Worker,
 };
 
 #[derive(Parser)]
@@ -32,17 +29,11 @@ struct Cli {
 enum Cmd {
     /// Publish frames on `<ns>/frames` and collect every head's output, then exit.
     Serve {
-        #[arg(long)]
-        config: PathBuf,
-        #[arg(long)]
-        ns: Option<String>,
-        #[arg(long, default_value = "runs/standalone")]
-        run_dir: PathBuf,
         /// Frames to publish (default: [pipeline] frames or duration_s).
         #[arg(long)]
         frames: Option<u64>,
-        #[arg(long, value_delimiter = ',')]
-        cores: Option<Vec<usize>>,
+        #[command(flatten)]
+        args: ServeArgs,
     },
 }
 
@@ -59,31 +50,22 @@ struct HeadLink {
 fn main() {
     process::init_logging("producer");
     let Cli {
-        cmd:
-            Cmd::Serve {
-                config,
-                ns,
-                run_dir,
-                frames,
-                cores,
-            },
+        cmd: Cmd::Serve { frames, args },
     } = Cli::parse();
-    if let Err(e) = serve(&config, ns, run_dir, frames, cores) {
+    if let Err(e) = serve(frames, &args) {
         tracing::error!("{e:#}");
         std::process::exit(1);
     }
 }
 
-fn serve(
-    config: &Path,
-    ns: Option<String>,
-    run_dir: PathBuf,
-    frames: Option<u64>,
-    cores: Option<Vec<usize>>,
-) -> Result<()> {
-    let cfg = PipelineConfig::load(config)?;
-    let ns = ns.unwrap_or_else(|| cfg.pipeline.namespace.clone());
-    let names = ServiceNames::new(&ns)?;
+fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
+    let Worker {
+        cfg,
+        names,
+        stop,
+        run_dir,
+        node,
+    } = args.start("producer", |cfg| cfg.producer.cores.clone())?;
     let measured_frames = frames.unwrap_or_else(|| cfg.frame_count());
     let warmup = cfg.pipeline.warmup_frames;
     let total = warmup + measured_frames;
@@ -92,12 +74,7 @@ fn serve(
     let latent_bytes = latent_values * 4;
     let proprio_dim = cfg.hub.model.proprio_dim;
     let seed = cfg.producer.seed;
-    let stop = StopFlag::install().context("cannot install signal handlers")?;
-    if let Some(c) = cores.as_ref().or(cfg.producer.cores.as_ref()) {
-        process::pin_to_cores(c).map_err(anyhow::Error::msg)?;
-    }
     let delivery = cfg.pipeline.delivery;
-    let node = process::create_node("producer")?;
 
     let frames_qos = ChannelQos::new(delivery, 1);
     let frames_channel = qos::open_channel::<u8, FrameHeader>(&node, &names.frames(), &frames_qos)?;
@@ -158,7 +135,7 @@ fn serve(
         warmup,
         rate_hz = cfg.pipeline.rate_hz,
         heads = links.len(),
-        namespace = ns,
+        namespace = names.namespace(),
         "producing"
     );
 

@@ -10,6 +10,7 @@ pub mod report;
 pub mod stats;
 pub mod telemetry;
 pub mod wait;
+pub mod worker;
 
 pub use clock::monotonic_ns;
 pub use config::{ConfigError, PipelineConfig};
@@ -17,3 +18,4 @@ pub use recorder::{HopId, HopRecorder};
 pub use stats::{ProcessStats, SeqTracker};
 pub use telemetry::Telemetry;
 pub use wait::{serve_loop, Step, StopFlag, Wakeup};
+pub use worker::{ServeArgs, Worker};
