@@ -1,6 +1,32 @@
-//! Math shared by the hub and the docked heads (DESIGN §4): linear layers via faer, norms,
-//! RoPE 1D/3D, attention, modulation, the timestep embedding, the safetensors weight store and
-//! the seeded init.
+//! Math shared by the hub and the docked heads (DESIGN §4).
 //!
-//! Not built yet: the model arrives with issue 3 (the Wan2.2 hub). Until then the hub's only KV
-//! source is `synthetic`, and asking for `source = "model"` fails with an error that says so.
+//! - [`linear`]: `Linear(x) = x·Wᵀ + b` through faer, into preallocated outputs;
+//! - [`norm`]: LayerNorm (with and without affine) and full-width RMSNorm;
+//! - [`act`]: GELU (tanh) and SiLU;
+//! - [`embed`]: the sinusoidal timestep embedding;
+//! - [`rope`]: interleaved RoPE, 1D and 3D, and its undo;
+//! - [`attention`]: multi-head attention, parallel over heads, with a stable softmax;
+//! - [`weights`]: the safetensors weight store (memory-mapped; F32, BF16, F16 → f32; sharded) and
+//!   the seeded default init used when there is no weights file.
+
+pub mod act;
+pub mod attention;
+pub mod embed;
+pub mod linear;
+pub mod norm;
+pub mod rope;
+pub mod weights;
+
+pub use faer;
+pub use faer::Par;
+pub use linear::Linear;
+pub use weights::{Init, SafetensorsFile, Seeded, WeightError, WeightSource};
+
+/// The faer parallelism for `threads` threads (`Par::Seq` for one).
+pub fn par(threads: usize) -> Par {
+    if threads <= 1 {
+        Par::Seq
+    } else {
+        Par::rayon(threads)
+    }
+}

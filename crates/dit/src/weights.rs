@@ -1,0 +1,401 @@
+//! Weights: a memory-mapped safetensors store (one file, a sharded checkpoint's
+//! `*.safetensors.index.json`, or a directory of shards; F32, BF16 or F16 on disk, f32 in memory)
+//! and the seeded default init used when there is no weights file (DESIGN §6).
+
+use safetensors::tensor::{Dtype, Metadata, TensorInfo};
+use safetensors::SafeTensors;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Loading a tensor failed. Every variant names the tensor or file and says what to do.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightError {
+    #[error("cannot read weights {path}: {detail}")]
+    Io { path: PathBuf, detail: String },
+    #[error("weights file {path} is truncated or corrupt ({detail}); re-export or re-download it")]
+    Corrupt { path: PathBuf, detail: String },
+    #[error("tensor {name:?} is missing from {source_desc}; is this a checkpoint of this model?")]
+    Missing { name: String, source_desc: String },
+    #[error("tensor {name:?} in {source_desc} has shape {found:?}, expected {expected:?}; does the config match the checkpoint?")]
+    Shape {
+        name: String,
+        source_desc: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
+    #[error("tensor {name:?} in {source_desc} has dtype {dtype}; supported: F32, BF16, F16")]
+    Dtype {
+        name: String,
+        source_desc: String,
+        dtype: String,
+    },
+    #[error("{detail}")]
+    Invalid { detail: String },
+}
+
+/// How a tensor is initialized when there is no weights file.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    /// U(−b, b): PyTorch's default Linear init with b = 1/sqrt(fan_in).
+    Uniform(f32),
+    Normal(f32),
+    Const(f32),
+}
+
+/// Where a model's tensors come from.
+pub trait WeightSource {
+    /// The tensor `name` of `shape`, as f32 (the init applies only to seeded sources).
+    fn tensor(&mut self, name: &str, shape: &[usize], init: Init) -> Result<Vec<f32>, WeightError>;
+
+    /// Whether the source has a tensor of this name (seeded sources have every name).
+    fn contains(&self, name: &str) -> bool;
+
+    /// For messages: a file path, or "seeded init".
+    fn describe(&self) -> String;
+}
+
+struct Shard {
+    path: PathBuf,
+    mmap: memmap2::Mmap,
+    data_start: usize,
+}
+
+/// A memory-mapped safetensors checkpoint, possibly sharded.
+pub struct SafetensorsFile {
+    desc: String,
+    shards: Vec<Shard>,
+    index: HashMap<String, (usize, TensorInfo)>,
+    metadata: HashMap<String, String>,
+}
+
+impl SafetensorsFile {
+    /// Opens `path`: a `.safetensors` file, a `*.safetensors.index.json` (its shards beside it), or
+    /// a directory (every `*.safetensors` in it).
+    pub fn open(path: &Path) -> Result<Self, WeightError> {
+        let io = |detail: String| WeightError::Io { path: path.to_path_buf(), detail };
+        let files: Vec<PathBuf> = if path.is_dir() {
+            let mut v: Vec<PathBuf> = std::fs::read_dir(path)
+                .map_err(|e| io(e.to_string()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+                .collect();
+            v.sort();
+            if v.is_empty() {
+                return Err(io("the directory holds no *.safetensors file".into()));
+            }
+            v
+        } else if path.to_string_lossy().ends_with(".json") {
+            let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
+            let mut v = shard_names(&text).map_err(|detail| WeightError::Corrupt { path: path.to_path_buf(), detail })?;
+            let dir = path.parent().unwrap_or(Path::new("."));
+            v.iter_mut().for_each(|f| *f = dir.join(&*f));
+            v
+        } else {
+            vec![path.to_path_buf()]
+        };
+        let mut store = Self {
+            desc: path.display().to_string(),
+            shards: Vec::new(),
+            index: HashMap::new(),
+            metadata: HashMap::new(),
+        };
+        for f in files {
+            store.add_shard(&f)?;
+        }
+        Ok(store)
+    }
+
+    fn add_shard(&mut self, path: &Path) -> Result<(), WeightError> {
+        let file = std::fs::File::open(path).map_err(|e| WeightError::Io { path: path.to_path_buf(), detail: e.to_string() })?;
+        // SAFETY: the map is read-only and private to this process; a checkpoint must not be
+        // modified while a worker runs (the same contract as every mmap-based model loader).
+        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| WeightError::Io { path: path.to_path_buf(), detail: e.to_string() })?;
+        let (n, meta): (usize, Metadata) = SafeTensors::read_metadata(&mmap).map_err(|e| WeightError::Corrupt {
+            path: path.to_path_buf(),
+            detail: format!("{e:?}"),
+        })?;
+        let shard = self.shards.len();
+        for (name, info) in meta.tensors() {
+            if let Some((other, _)) = self.index.get(&name) {
+                return Err(WeightError::Invalid {
+                    detail: format!(
+                        "tensor {name:?} is in both {} and {}; remove the duplicate shard",
+                        self.shards[*other].path.display(),
+                        path.display()
+                    ),
+                });
+            }
+            self.index.insert(name, (shard, info.clone()));
+        }
+        if let Some(m) = meta.metadata() {
+            self.metadata.extend(m.iter().map(|(k, v)| (k.clone(), v.clone())));
+        }
+        self.shards.push(Shard { path: path.to_path_buf(), mmap, data_start: 8 + n });
+        Ok(())
+    }
+
+    /// The string metadata of the file(s) (`__metadata__`).
+    pub fn metadata(&self) -> &HashMap<String, String> {
+        &self.metadata
+    }
+
+    /// Names of every tensor.
+    pub fn names(&self) -> Vec<&str> {
+        self.index.keys().map(String::as_str).collect()
+    }
+
+    /// The shape of a tensor, if present.
+    pub fn shape(&self, name: &str) -> Option<&[usize]> {
+        self.index.get(name).map(|(_, i)| i.shape.as_slice())
+    }
+
+    /// A tensor of any shape, as f32.
+    pub fn tensor_any_shape(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>), WeightError> {
+        let (shard, info) = self.index.get(name).ok_or_else(|| WeightError::Missing {
+            name: name.to_string(),
+            source_desc: self.desc.clone(),
+        })?;
+        let s = &self.shards[*shard];
+        let bytes = &s.mmap[s.data_start + info.data_offsets.0..s.data_start + info.data_offsets.1];
+        let values = to_f32(bytes, info.dtype).ok_or_else(|| WeightError::Dtype {
+            name: name.to_string(),
+            source_desc: self.desc.clone(),
+            dtype: format!("{:?}", info.dtype),
+        })?;
+        Ok((info.shape.clone(), values))
+    }
+}
+
+fn shard_names(index_json: &str) -> Result<Vec<PathBuf>, String> {
+    // `{"weight_map": {"tensor": "file.safetensors", ...}}`: the distinct files, in order.
+    let start = index_json.find("\"weight_map\"").ok_or("no weight_map in the index")?;
+    let body = &index_json[start..];
+    let mut files: Vec<PathBuf> = Vec::new();
+    let mut rest = body;
+    while let Some(i) = rest.find(".safetensors\"") {
+        let head = &rest[..i];
+        let q = head.rfind('"').ok_or("malformed weight_map")?;
+        let f = PathBuf::from(format!("{}.safetensors", &head[q + 1..]));
+        if !files.contains(&f) {
+            files.push(f);
+        }
+        rest = &rest[i + 1..];
+    }
+    if files.is_empty() {
+        return Err("the weight_map names no .safetensors file".into());
+    }
+    Ok(files)
+}
+
+fn to_f32(bytes: &[u8], dtype: Dtype) -> Option<Vec<f32>> {
+    match dtype {
+        Dtype::F32 => Some(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()),
+        Dtype::BF16 => Some(bytes.chunks_exact(2).map(|b| half::bf16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32()).collect()),
+        Dtype::F16 => Some(bytes.chunks_exact(2).map(|b| half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32()).collect()),
+        _ => None,
+    }
+}
+
+impl WeightSource for SafetensorsFile {
+    fn tensor(&mut self, name: &str, shape: &[usize], _init: Init) -> Result<Vec<f32>, WeightError> {
+        if let Some(found) = self.shape(name) {
+            if found != shape {
+                return Err(WeightError::Shape {
+                    name: name.to_string(),
+                    source_desc: self.desc.clone(),
+                    expected: shape.to_vec(),
+                    found: found.to_vec(),
+                });
+            }
+        }
+        Ok(self.tensor_any_shape(name)?.1)
+    }
+
+    fn contains(&self, name: &str) -> bool {
+        self.index.contains_key(name)
+    }
+
+    fn describe(&self) -> String {
+        self.desc.clone()
+    }
+}
+
+/// Seeded-random weights: every tensor from its own generator, seeded by (seed, tensor name), so a
+/// tensor's values do not depend on which others were loaded before it.
+#[derive(Debug, Clone)]
+pub struct Seeded {
+    pub seed: u64,
+}
+
+impl Seeded {
+    pub fn new(seed: u64) -> Self {
+        Self { seed }
+    }
+
+    /// The generator of one tensor.
+    pub fn rng(&self, name: &str) -> SplitMix64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        for b in name.bytes() {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        SplitMix64(h)
+    }
+}
+
+impl WeightSource for Seeded {
+    fn tensor(&mut self, name: &str, shape: &[usize], init: Init) -> Result<Vec<f32>, WeightError> {
+        let n: usize = shape.iter().product();
+        let mut rng = self.rng(name);
+        Ok(match init {
+            Init::Const(c) => vec![c; n],
+            Init::Uniform(b) => (0..n).map(|_| (rng.next_f64() * 2.0 - 1.0) as f32 * b).collect(),
+            Init::Normal(s) => (0..n).map(|_| rng.next_normal() as f32 * s).collect(),
+        })
+    }
+
+    fn contains(&self, _name: &str) -> bool {
+        true
+    }
+
+    fn describe(&self) -> String {
+        format!("seeded init (seed {})", self.seed)
+    }
+}
+
+/// SplitMix64: small, fast, and reproducible everywhere.
+#[derive(Debug, Clone)]
+pub struct SplitMix64(pub u64);
+
+impl SplitMix64 {
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    pub fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Standard normal (Box–Muller).
+    pub fn next_normal(&mut self) -> f64 {
+        let u1 = self.next_f64().max(f64::MIN_POSITIVE);
+        let u2 = self.next_f64();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+}
+
+/// Writes f32 tensors to a safetensors file (F32, or BF16 rounded to nearest even).
+pub fn save_safetensors(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    bf16: bool,
+    metadata: Option<HashMap<String, String>>,
+) -> Result<(), WeightError> {
+    struct T {
+        dtype: Dtype,
+        shape: Vec<usize>,
+        data: Vec<u8>,
+    }
+    impl safetensors::View for &T {
+        fn dtype(&self) -> Dtype {
+            self.dtype
+        }
+        fn shape(&self) -> &[usize] {
+            &self.shape
+        }
+        fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+            std::borrow::Cow::Borrowed(&self.data)
+        }
+        fn data_len(&self) -> usize {
+            self.data.len()
+        }
+    }
+    let owned: Vec<(String, T)> = tensors
+        .iter()
+        .map(|(name, shape, values)| {
+            let data = if bf16 {
+                values.iter().flat_map(|v| half::bf16::from_f32(*v).to_bits().to_le_bytes()).collect()
+            } else {
+                values.iter().flat_map(|v| v.to_le_bytes()).collect()
+            };
+            (name.clone(), T { dtype: if bf16 { Dtype::BF16 } else { Dtype::F32 }, shape: shape.clone(), data })
+        })
+        .collect();
+    safetensors::serialize_to_file(owned.iter().map(|(n, t)| (n.as_str(), t)), metadata, path)
+        .map_err(|e| WeightError::Io { path: path.to_path_buf(), detail: format!("{e:?}") })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("dit-weights-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d.join(name)
+    }
+
+    #[test]
+    fn seeded_tensors_are_independent_of_load_order() {
+        let mut a = Seeded::new(7);
+        let mut b = Seeded::new(7);
+        let x1 = a.tensor("x", &[4], Init::Uniform(1.0)).unwrap();
+        let _ = b.tensor("y", &[9], Init::Uniform(1.0)).unwrap();
+        let x2 = b.tensor("x", &[4], Init::Uniform(1.0)).unwrap();
+        assert_eq!(x1, x2);
+        assert!(x1.iter().all(|v| v.abs() <= 1.0));
+        assert_ne!(x1, Seeded::new(8).tensor("x", &[4], Init::Uniform(1.0)).unwrap());
+        let n = Seeded::new(1).tensor("n", &[20000], Init::Normal(2.0)).unwrap();
+        let var = n.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>() / 20000.0;
+        assert!((var - 4.0).abs() < 0.2, "{var}");
+    }
+
+    #[test]
+    fn f32_and_bf16_round_trip_and_errors_name_the_tensor() {
+        let vals: Vec<f32> = (0..6).map(|i| i as f32 * 0.3 - 0.7).collect();
+        let p = tmp("w.safetensors");
+        save_safetensors(&p, &[("a.weight".into(), vec![2, 3], vals.clone())], false, None).unwrap();
+        let mut f = SafetensorsFile::open(&p).unwrap();
+        assert_eq!(f.tensor("a.weight", &[2, 3], Init::Const(0.0)).unwrap(), vals);
+        let e = f.tensor("a.weight", &[3, 2], Init::Const(0.0)).unwrap_err().to_string();
+        assert!(e.contains("a.weight") && e.contains("[2, 3]") && e.contains("[3, 2]"), "{e}");
+        let e = f.tensor("b.weight", &[1], Init::Const(0.0)).unwrap_err().to_string();
+        assert!(e.contains("b.weight") && e.contains("missing"), "{e}");
+
+        let p16 = tmp("w16.safetensors");
+        save_safetensors(&p16, &[("a.weight".into(), vec![2, 3], vals.clone())], true, None).unwrap();
+        let got = SafetensorsFile::open(&p16).unwrap().tensor("a.weight", &[2, 3], Init::Const(0.0)).unwrap();
+        for (g, v) in got.iter().zip(&vals) {
+            assert!((g - v).abs() <= v.abs() / 256.0 + 1e-7, "{g} vs {v}");
+        }
+
+        // Truncated: the header promises more bytes than the file holds.
+        let bytes = std::fs::read(&p).unwrap();
+        let pt = tmp("trunc.safetensors");
+        std::fs::write(&pt, &bytes[..bytes.len() - 4]).unwrap();
+        let e = SafetensorsFile::open(&pt).err().unwrap().to_string();
+        assert!(e.contains("truncated or corrupt") && e.contains("trunc.safetensors"), "{e}");
+        std::fs::write(&pt, b"garbage").unwrap();
+        assert!(SafetensorsFile::open(&pt).err().unwrap().to_string().contains("truncated or corrupt"));
+    }
+
+    #[test]
+    fn sharded_checkpoints_load_through_the_index_or_the_directory() {
+        let dir = tmp("sharded");
+        std::fs::create_dir_all(&dir).unwrap();
+        save_safetensors(&dir.join("m-00001-of-00002.safetensors"), &[("a".into(), vec![2], vec![1.0, 2.0])], false, None).unwrap();
+        save_safetensors(&dir.join("m-00002-of-00002.safetensors"), &[("b".into(), vec![1], vec![3.0])], false, None).unwrap();
+        let index = r#"{"metadata": {}, "weight_map": {"a": "m-00001-of-00002.safetensors", "b": "m-00002-of-00002.safetensors"}}"#;
+        std::fs::write(dir.join("m.safetensors.index.json"), index).unwrap();
+        for p in [dir.join("m.safetensors.index.json"), dir.clone()] {
+            let mut f = SafetensorsFile::open(&p).unwrap();
+            assert_eq!(f.tensor("a", &[2], Init::Const(0.0)).unwrap(), vec![1.0, 2.0]);
+            assert_eq!(f.tensor("b", &[1], Init::Const(0.0)).unwrap(), vec![3.0]);
+        }
+    }
+}
