@@ -52,7 +52,10 @@ pub fn attention(
 ) {
     let (heads, hd) = (scratch.heads, scratch.head_dim);
     let sk: usize = segments.iter().map(|s| s.rows).sum();
-    assert!(sq <= scratch.max_q && sk <= scratch.max_k, "attention scratch too small: {sq}x{sk}");
+    assert!(
+        sq <= scratch.max_q && sk <= scratch.max_k,
+        "attention scratch too small: {sq}x{sk}"
+    );
     let scale = 1.0 / (hd as f32).sqrt();
     // Each segment's scores are a contiguous [sq, rows] block: faer's small-matrix kernels
     // (nano-gemm) write past the end of a row-strided destination, so none is ever strided.
@@ -61,8 +64,17 @@ pub fn attention(
         let qh = MatRef::from_row_major_slice_with_stride(&q[h * hd..], sq, hd, q_stride);
         let mut off = 0;
         for seg in segments {
-            let kh = MatRef::from_row_major_slice_with_stride(&seg.k[h * hd..], seg.rows, hd, seg.stride);
-            let dst = MatMut::from_row_major_slice_mut(&mut scores[off..off + sq * seg.rows], sq, seg.rows);
+            let kh = MatRef::from_row_major_slice_with_stride(
+                &seg.k[h * hd..],
+                seg.rows,
+                hd,
+                seg.stride,
+            );
+            let dst = MatMut::from_row_major_slice_mut(
+                &mut scores[off..off + sq * seg.rows],
+                sq,
+                seg.rows,
+            );
             matmul(dst, Accum::Replace, qh, kh.transpose(), scale, Par::Seq);
             off += sq * seg.rows;
         }
@@ -96,7 +108,12 @@ pub fn attention(
         let mut off = 0;
         for (i, seg) in segments.iter().enumerate() {
             let ph = MatRef::from_row_major_slice(&scores[off..off + sq * seg.rows], sq, seg.rows);
-            let vh = MatRef::from_row_major_slice_with_stride(&seg.v[h * hd..], seg.rows, hd, seg.stride);
+            let vh = MatRef::from_row_major_slice_with_stride(
+                &seg.v[h * hd..],
+                seg.rows,
+                hd,
+                seg.stride,
+            );
             let dst = MatMut::from_row_major_slice_mut(&mut oh[..sq * hd], sq, hd);
             let accum = if i == 0 { Accum::Replace } else { Accum::Add };
             matmul(dst, accum, ph, vh, 1.0f32, Par::Seq);
@@ -124,7 +141,8 @@ pub fn attention(
     for h in 0..heads {
         let oh = &scratch.out[h * out_len..];
         for r in 0..sq {
-            out[r * width + h * hd..r * width + (h + 1) * hd].copy_from_slice(&oh[r * hd..(r + 1) * hd]);
+            out[r * width + h * hd..r * width + (h + 1) * hd]
+                .copy_from_slice(&oh[r * hd..(r + 1) * hd]);
         }
     }
 }
@@ -138,19 +156,36 @@ pub fn attention_flops(sq: usize, sk: usize, heads: usize, head_dim: usize) -> f
 mod tests {
     use super::*;
 
-    fn reference(q: &[f32], k: &[f32], v: &[f32], sq: usize, sk: usize, heads: usize, hd: usize) -> Vec<f64> {
+    fn reference(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        sq: usize,
+        sk: usize,
+        heads: usize,
+        hd: usize,
+    ) -> Vec<f64> {
         let w = heads * hd;
         let mut out = vec![0.0; sq * w];
         for h in 0..heads {
             for i in 0..sq {
                 let logits: Vec<f64> = (0..sk)
-                    .map(|j| (0..hd).map(|c| f64::from(q[i * w + h * hd + c]) * f64::from(k[j * w + h * hd + c])).sum::<f64>() / (hd as f64).sqrt())
+                    .map(|j| {
+                        (0..hd)
+                            .map(|c| {
+                                f64::from(q[i * w + h * hd + c]) * f64::from(k[j * w + h * hd + c])
+                            })
+                            .sum::<f64>()
+                            / (hd as f64).sqrt()
+                    })
                     .collect();
                 let m = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                 let e: Vec<f64> = logits.iter().map(|l| (l - m).exp()).collect();
                 let s: f64 = e.iter().sum();
                 for c in 0..hd {
-                    out[i * w + h * hd + c] = (0..sk).map(|j| e[j] / s * f64::from(v[j * w + h * hd + c])).sum();
+                    out[i * w + h * hd + c] = (0..sk)
+                        .map(|j| e[j] / s * f64::from(v[j * w + h * hd + c]))
+                        .sum();
                 }
             }
         }
@@ -161,17 +196,37 @@ mod tests {
     fn segments_equal_one_concatenated_attention() {
         let (heads, hd, sq, s1, s2) = (3, 4, 5, 6, 7);
         let w = heads * hd;
-        let gen = |n: usize, a: f32| -> Vec<f32> { (0..n).map(|i| ((i as f32 + 0.5) * a).sin() * 2.0).collect() };
+        let gen = |n: usize, a: f32| -> Vec<f32> {
+            (0..n).map(|i| ((i as f32 + 0.5) * a).sin() * 2.0).collect()
+        };
         let q = gen(sq * w, 0.31);
         let (k1, v1) = (gen(s1 * w, 0.17), gen(s1 * w, 0.23));
         let (k2, v2) = (gen(s2 * w, 0.41), gen(s2 * w, 0.13));
-        let want = reference(&q, &[k1.clone(), k2.clone()].concat(), &[v1.clone(), v2.clone()].concat(), sq, s1 + s2, heads, hd);
+        let want = reference(
+            &q,
+            &[k1.clone(), k2.clone()].concat(),
+            &[v1.clone(), v2.clone()].concat(),
+            sq,
+            s1 + s2,
+            heads,
+            hd,
+        );
         for parallel in [false, true] {
             let mut scratch = AttentionScratch::new(heads, hd, sq, s1 + s2);
             let mut out = vec![0.0; sq * w];
             let segs = [
-                KvSegment { k: &k1, v: &v1, rows: s1, stride: w },
-                KvSegment { k: &k2, v: &v2, rows: s2, stride: w },
+                KvSegment {
+                    k: &k1,
+                    v: &v1,
+                    rows: s1,
+                    stride: w,
+                },
+                KvSegment {
+                    k: &k2,
+                    v: &v2,
+                    rows: s2,
+                    stride: w,
+                },
             ];
             attention(&q, sq, w, &segs, &mut out, &mut scratch, parallel);
             for (a, b) in out.iter().zip(&want) {
@@ -188,7 +243,20 @@ mod tests {
         let v = [1.0, 0.0, 0.0, 1.0];
         let mut out = [0.0; 2];
         let mut scratch = AttentionScratch::new(heads, hd, 1, 2);
-        attention(&q, 1, 2, &[KvSegment { k: &k, v: &v, rows: 2, stride: 2 }], &mut out, &mut scratch, false);
+        attention(
+            &q,
+            1,
+            2,
+            &[KvSegment {
+                k: &k,
+                v: &v,
+                rows: 2,
+                stride: 2,
+            }],
+            &mut out,
+            &mut scratch,
+            false,
+        );
         assert!(out.iter().all(|v| v.is_finite()));
         assert!(out[0] > 0.999 && out[1] < 1e-3, "{out:?}");
     }

@@ -18,15 +18,30 @@ pub struct Linear {
 impl Linear {
     /// Loads `<prefix>.weight [out, in]` and (with `bias`) `<prefix>.bias [out]`; seeded init is
     /// PyTorch's default (uniform ±1/sqrt(in) for both).
-    pub fn load(w: &mut dyn WeightSource, prefix: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Self, WeightError> {
+    pub fn load(
+        w: &mut dyn WeightSource,
+        prefix: &str,
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+    ) -> Result<Self, WeightError> {
         let bound = 1.0 / (in_dim as f32).sqrt();
-        let weight = w.tensor(&format!("{prefix}.weight"), &[out_dim, in_dim], Init::Uniform(bound))?;
+        let weight = w.tensor(
+            &format!("{prefix}.weight"),
+            &[out_dim, in_dim],
+            Init::Uniform(bound),
+        )?;
         let bias = if bias {
             Some(w.tensor(&format!("{prefix}.bias"), &[out_dim], Init::Uniform(bound))?)
         } else {
             None
         };
-        Ok(Self { weight, bias, in_dim, out_dim })
+        Ok(Self {
+            weight,
+            bias,
+            in_dim,
+            out_dim,
+        })
     }
 
     /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ + b`.
@@ -34,7 +49,8 @@ impl Linear {
         debug_assert!(x.len() >= rows * self.in_dim && out.len() >= rows * self.out_dim);
         let lhs = MatRef::from_row_major_slice(&x[..rows * self.in_dim], rows, self.in_dim);
         let w = MatRef::from_row_major_slice(&self.weight, self.out_dim, self.in_dim);
-        let dst = MatMut::from_row_major_slice_mut(&mut out[..rows * self.out_dim], rows, self.out_dim);
+        let dst =
+            MatMut::from_row_major_slice_mut(&mut out[..rows * self.out_dim], rows, self.out_dim);
         matmul(dst, Accum::Replace, lhs, w.transpose(), 1.0f32, par);
         if let Some(b) = &self.bias {
             for row in out[..rows * self.out_dim].chunks_exact_mut(self.out_dim) {
@@ -69,7 +85,9 @@ mod tests {
         l.forward(&x, rows, &mut out, Par::Seq);
         for r in 0..rows {
             for c in 0..o {
-                let want: f64 = (0..i).map(|k| f64::from(x[r * i + k]) * f64::from(l.weight[c * i + k])).sum::<f64>()
+                let want: f64 = (0..i)
+                    .map(|k| f64::from(x[r * i + k]) * f64::from(l.weight[c * i + k]))
+                    .sum::<f64>()
                     + f64::from(l.bias.as_ref().unwrap()[c]);
                 assert!((f64::from(out[r * o + c]) - want).abs() < 1e-5);
             }

@@ -21,7 +21,14 @@ pub fn layer_norm_affine(x: &[f32], out: &mut [f32], dim: usize, eps: f64, w: &[
 }
 
 /// Modulated LayerNorm: `LN(x)·(1 + scale) + shift` (no affine; DESIGN §5.1).
-pub fn layer_norm_modulated(x: &[f32], out: &mut [f32], dim: usize, eps: f64, shift: &[f32], scale: &[f32]) {
+pub fn layer_norm_modulated(
+    x: &[f32],
+    out: &mut [f32],
+    dim: usize,
+    eps: f64,
+    shift: &[f32],
+    scale: &[f32],
+) {
     for (xr, or) in x.chunks_exact(dim).zip(out.chunks_exact_mut(dim)) {
         let (mean, inv) = moments(xr, eps);
         for i in 0..dim {
@@ -33,14 +40,22 @@ pub fn layer_norm_modulated(x: &[f32], out: &mut [f32], dim: usize, eps: f64, sh
 fn moments(x: &[f32], eps: f64) -> (f64, f64) {
     let n = x.len() as f64;
     let mean = x.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
-    let var = x.iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n;
+    let var = x
+        .iter()
+        .map(|&v| (f64::from(v) - mean).powi(2))
+        .sum::<f64>()
+        / n;
     (mean, 1.0 / (var + eps).sqrt())
 }
 
 /// RMSNorm over the full width, in place: `x / sqrt(mean(x²) + eps) · w`.
 pub fn rms_norm_inplace(x: &mut [f32], dim: usize, eps: f64, w: &[f32]) {
     for row in x.chunks_exact_mut(dim) {
-        let ms = row.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>() / dim as f64;
+        let ms = row
+            .iter()
+            .map(|&v| f64::from(v) * f64::from(v))
+            .sum::<f64>()
+            / dim as f64;
         let inv = (1.0 / (ms + eps).sqrt()) as f32;
         for (v, &g) in row.iter_mut().zip(w) {
             *v = *v * inv * g;

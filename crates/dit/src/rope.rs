@@ -29,7 +29,12 @@ impl RopeTable {
                 sin.push(a.sin() as f32);
             }
         }
-        Self { cos, sin, rows, pairs }
+        Self {
+            cos,
+            sin,
+            rows,
+            pairs,
+        }
     }
 
     /// 1D RoPE at `positions` (one row each).
@@ -96,7 +101,10 @@ mod tests {
     use super::*;
 
     fn dot(a: &[f32], b: &[f32]) -> f64 {
-        a.iter().zip(b).map(|(x, y)| f64::from(*x) * f64::from(*y)).sum()
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| f64::from(*x) * f64::from(*y))
+            .sum()
     }
 
     fn vecs(n: usize, seed: f32) -> Vec<f32> {
@@ -150,7 +158,11 @@ mod tests {
         // The same offset (1, 1, 3) elsewhere gives the same logit...
         assert!((logit(tok(2, 0, 0), tok(3, 1, 3)) - base).abs() < 1e-4);
         // ...and a shift along each axis alone keeps it too.
-        for (a, b) in [(tok(1, 1, 0), tok(2, 2, 3)), (tok(0, 2, 0), tok(1, 3, 3)), (tok(0, 0, 0), tok(1, 1, 3))] {
+        for (a, b) in [
+            (tok(1, 1, 0), tok(2, 2, 3)),
+            (tok(0, 2, 0), tok(1, 3, 3)),
+            (tok(0, 0, 0), tok(1, 1, 3)),
+        ] {
             assert!((logit(a, b) - base).abs() < 1e-4);
         }
         // A different offset on any one axis changes it.
@@ -166,8 +178,14 @@ mod tests {
         let tok = 7; // (t, h, w) = (1, 0, 1)
         let want = [1.0, 100f64.powf(-0.5), 0.0, 0.0, 1.0, 100f64.powf(-0.5)];
         for (r, a) in want.iter().enumerate() {
-            assert!((f64::from(t.cos[tok * 6 + r]) - a.cos()).abs() < 1e-6, "pair {r}");
-            assert!((f64::from(t.sin[tok * 6 + r]) - a.sin()).abs() < 1e-6, "pair {r}");
+            assert!(
+                (f64::from(t.cos[tok * 6 + r]) - a.cos()).abs() < 1e-6,
+                "pair {r}"
+            );
+            assert!(
+                (f64::from(t.sin[tok * 6 + r]) - a.sin()).abs() < 1e-6,
+                "pair {r}"
+            );
         }
         assert!(RopeTable::rope_3d([1, 1, 1], 64, 10000.0).is_err());
     }

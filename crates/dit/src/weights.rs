@@ -72,7 +72,10 @@ impl SafetensorsFile {
     /// Opens `path`: a `.safetensors` file, a `*.safetensors.index.json` (its shards beside it), or
     /// a directory (every `*.safetensors` in it).
     pub fn open(path: &Path) -> Result<Self, WeightError> {
-        let io = |detail: String| WeightError::Io { path: path.to_path_buf(), detail };
+        let io = |detail: String| WeightError::Io {
+            path: path.to_path_buf(),
+            detail,
+        };
         let files: Vec<PathBuf> = if path.is_dir() {
             let mut v: Vec<PathBuf> = std::fs::read_dir(path)
                 .map_err(|e| io(e.to_string()))?
@@ -86,7 +89,10 @@ impl SafetensorsFile {
             v
         } else if path.to_string_lossy().ends_with(".json") {
             let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
-            let mut v = shard_names(&text).map_err(|detail| WeightError::Corrupt { path: path.to_path_buf(), detail })?;
+            let mut v = shard_names(&text).map_err(|detail| WeightError::Corrupt {
+                path: path.to_path_buf(),
+                detail,
+            })?;
             let dir = path.parent().unwrap_or(Path::new("."));
             v.iter_mut().for_each(|f| *f = dir.join(&*f));
             v
@@ -106,14 +112,21 @@ impl SafetensorsFile {
     }
 
     fn add_shard(&mut self, path: &Path) -> Result<(), WeightError> {
-        let file = std::fs::File::open(path).map_err(|e| WeightError::Io { path: path.to_path_buf(), detail: e.to_string() })?;
+        let file = std::fs::File::open(path).map_err(|e| WeightError::Io {
+            path: path.to_path_buf(),
+            detail: e.to_string(),
+        })?;
         // SAFETY: the map is read-only and private to this process; a checkpoint must not be
         // modified while a worker runs (the same contract as every mmap-based model loader).
-        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| WeightError::Io { path: path.to_path_buf(), detail: e.to_string() })?;
-        let (n, meta): (usize, Metadata) = SafeTensors::read_metadata(&mmap).map_err(|e| WeightError::Corrupt {
+        let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| WeightError::Io {
             path: path.to_path_buf(),
-            detail: format!("{e:?}"),
+            detail: e.to_string(),
         })?;
+        let (n, meta): (usize, Metadata) =
+            SafeTensors::read_metadata(&mmap).map_err(|e| WeightError::Corrupt {
+                path: path.to_path_buf(),
+                detail: format!("{e:?}"),
+            })?;
         let shard = self.shards.len();
         for (name, info) in meta.tensors() {
             if let Some((other, _)) = self.index.get(&name) {
@@ -128,9 +141,14 @@ impl SafetensorsFile {
             self.index.insert(name, (shard, info.clone()));
         }
         if let Some(m) = meta.metadata() {
-            self.metadata.extend(m.iter().map(|(k, v)| (k.clone(), v.clone())));
+            self.metadata
+                .extend(m.iter().map(|(k, v)| (k.clone(), v.clone())));
         }
-        self.shards.push(Shard { path: path.to_path_buf(), mmap, data_start: 8 + n });
+        self.shards.push(Shard {
+            path: path.to_path_buf(),
+            mmap,
+            data_start: 8 + n,
+        });
         Ok(())
     }
 
@@ -168,7 +186,9 @@ impl SafetensorsFile {
 
 fn shard_names(index_json: &str) -> Result<Vec<PathBuf>, String> {
     // `{"weight_map": {"tensor": "file.safetensors", ...}}`: the distinct files, in order.
-    let start = index_json.find("\"weight_map\"").ok_or("no weight_map in the index")?;
+    let start = index_json
+        .find("\"weight_map\"")
+        .ok_or("no weight_map in the index")?;
     let body = &index_json[start..];
     let mut files: Vec<PathBuf> = Vec::new();
     let mut rest = body;
@@ -189,15 +209,35 @@ fn shard_names(index_json: &str) -> Result<Vec<PathBuf>, String> {
 
 fn to_f32(bytes: &[u8], dtype: Dtype) -> Option<Vec<f32>> {
     match dtype {
-        Dtype::F32 => Some(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()),
-        Dtype::BF16 => Some(bytes.chunks_exact(2).map(|b| half::bf16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32()).collect()),
-        Dtype::F16 => Some(bytes.chunks_exact(2).map(|b| half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32()).collect()),
+        Dtype::F32 => Some(
+            bytes
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+        ),
+        Dtype::BF16 => Some(
+            bytes
+                .chunks_exact(2)
+                .map(|b| half::bf16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32())
+                .collect(),
+        ),
+        Dtype::F16 => Some(
+            bytes
+                .chunks_exact(2)
+                .map(|b| half::f16::from_bits(u16::from_le_bytes([b[0], b[1]])).to_f32())
+                .collect(),
+        ),
         _ => None,
     }
 }
 
 impl WeightSource for SafetensorsFile {
-    fn tensor(&mut self, name: &str, shape: &[usize], _init: Init) -> Result<Vec<f32>, WeightError> {
+    fn tensor(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        _init: Init,
+    ) -> Result<Vec<f32>, WeightError> {
         if let Some(found) = self.shape(name) {
             if found != shape {
                 return Err(WeightError::Shape {
@@ -249,7 +289,9 @@ impl WeightSource for Seeded {
         let mut rng = self.rng(name);
         Ok(match init {
             Init::Const(c) => vec![c; n],
-            Init::Uniform(b) => (0..n).map(|_| (rng.next_f64() * 2.0 - 1.0) as f32 * b).collect(),
+            Init::Uniform(b) => (0..n)
+                .map(|_| (rng.next_f64() * 2.0 - 1.0) as f32 * b)
+                .collect(),
             Init::Normal(s) => (0..n).map(|_| rng.next_normal() as f32 * s).collect(),
         })
     }
@@ -260,6 +302,38 @@ impl WeightSource for Seeded {
 
     fn describe(&self) -> String {
         format!("seeded init (seed {})", self.seed)
+    }
+}
+
+/// Wraps a source and keeps a copy of every tensor it hands out (to save seeded weights).
+pub struct Recording<W: WeightSource> {
+    pub inner: W,
+    pub tensors: Vec<(String, Vec<usize>, Vec<f32>)>,
+}
+
+impl<W: WeightSource> Recording<W> {
+    pub fn new(inner: W) -> Self {
+        Self {
+            inner,
+            tensors: Vec::new(),
+        }
+    }
+}
+
+impl<W: WeightSource> WeightSource for Recording<W> {
+    fn tensor(&mut self, name: &str, shape: &[usize], init: Init) -> Result<Vec<f32>, WeightError> {
+        let t = self.inner.tensor(name, shape, init)?;
+        self.tensors
+            .push((name.to_string(), shape.to_vec(), t.clone()));
+        Ok(t)
+    }
+
+    fn contains(&self, name: &str) -> bool {
+        self.inner.contains(name)
+    }
+
+    fn describe(&self) -> String {
+        self.inner.describe()
     }
 }
 
@@ -319,15 +393,28 @@ pub fn save_safetensors(
         .iter()
         .map(|(name, shape, values)| {
             let data = if bf16 {
-                values.iter().flat_map(|v| half::bf16::from_f32(*v).to_bits().to_le_bytes()).collect()
+                values
+                    .iter()
+                    .flat_map(|v| half::bf16::from_f32(*v).to_bits().to_le_bytes())
+                    .collect()
             } else {
                 values.iter().flat_map(|v| v.to_le_bytes()).collect()
             };
-            (name.clone(), T { dtype: if bf16 { Dtype::BF16 } else { Dtype::F32 }, shape: shape.clone(), data })
+            (
+                name.clone(),
+                T {
+                    dtype: if bf16 { Dtype::BF16 } else { Dtype::F32 },
+                    shape: shape.clone(),
+                    data,
+                },
+            )
         })
         .collect();
     safetensors::serialize_to_file(owned.iter().map(|(n, t)| (n.as_str(), t)), metadata, path)
-        .map_err(|e| WeightError::Io { path: path.to_path_buf(), detail: format!("{e:?}") })
+        .map_err(|e| WeightError::Io {
+            path: path.to_path_buf(),
+            detail: format!("{e:?}"),
+        })
 }
 
 #[cfg(test)]
@@ -349,8 +436,15 @@ mod tests {
         let x2 = b.tensor("x", &[4], Init::Uniform(1.0)).unwrap();
         assert_eq!(x1, x2);
         assert!(x1.iter().all(|v| v.abs() <= 1.0));
-        assert_ne!(x1, Seeded::new(8).tensor("x", &[4], Init::Uniform(1.0)).unwrap());
-        let n = Seeded::new(1).tensor("n", &[20000], Init::Normal(2.0)).unwrap();
+        assert_ne!(
+            x1,
+            Seeded::new(8)
+                .tensor("x", &[4], Init::Uniform(1.0))
+                .unwrap()
+        );
+        let n = Seeded::new(1)
+            .tensor("n", &[20000], Init::Normal(2.0))
+            .unwrap();
         let var = n.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>() / 20000.0;
         assert!((var - 4.0).abs() < 0.2, "{var}");
     }
@@ -359,17 +453,44 @@ mod tests {
     fn f32_and_bf16_round_trip_and_errors_name_the_tensor() {
         let vals: Vec<f32> = (0..6).map(|i| i as f32 * 0.3 - 0.7).collect();
         let p = tmp("w.safetensors");
-        save_safetensors(&p, &[("a.weight".into(), vec![2, 3], vals.clone())], false, None).unwrap();
+        save_safetensors(
+            &p,
+            &[("a.weight".into(), vec![2, 3], vals.clone())],
+            false,
+            None,
+        )
+        .unwrap();
         let mut f = SafetensorsFile::open(&p).unwrap();
-        assert_eq!(f.tensor("a.weight", &[2, 3], Init::Const(0.0)).unwrap(), vals);
-        let e = f.tensor("a.weight", &[3, 2], Init::Const(0.0)).unwrap_err().to_string();
-        assert!(e.contains("a.weight") && e.contains("[2, 3]") && e.contains("[3, 2]"), "{e}");
-        let e = f.tensor("b.weight", &[1], Init::Const(0.0)).unwrap_err().to_string();
+        assert_eq!(
+            f.tensor("a.weight", &[2, 3], Init::Const(0.0)).unwrap(),
+            vals
+        );
+        let e = f
+            .tensor("a.weight", &[3, 2], Init::Const(0.0))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("a.weight") && e.contains("[2, 3]") && e.contains("[3, 2]"),
+            "{e}"
+        );
+        let e = f
+            .tensor("b.weight", &[1], Init::Const(0.0))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("b.weight") && e.contains("missing"), "{e}");
 
         let p16 = tmp("w16.safetensors");
-        save_safetensors(&p16, &[("a.weight".into(), vec![2, 3], vals.clone())], true, None).unwrap();
-        let got = SafetensorsFile::open(&p16).unwrap().tensor("a.weight", &[2, 3], Init::Const(0.0)).unwrap();
+        save_safetensors(
+            &p16,
+            &[("a.weight".into(), vec![2, 3], vals.clone())],
+            true,
+            None,
+        )
+        .unwrap();
+        let got = SafetensorsFile::open(&p16)
+            .unwrap()
+            .tensor("a.weight", &[2, 3], Init::Const(0.0))
+            .unwrap();
         for (g, v) in got.iter().zip(&vals) {
             assert!((g - v).abs() <= v.abs() / 256.0 + 1e-7, "{g} vs {v}");
         }
@@ -379,22 +500,44 @@ mod tests {
         let pt = tmp("trunc.safetensors");
         std::fs::write(&pt, &bytes[..bytes.len() - 4]).unwrap();
         let e = SafetensorsFile::open(&pt).err().unwrap().to_string();
-        assert!(e.contains("truncated or corrupt") && e.contains("trunc.safetensors"), "{e}");
+        assert!(
+            e.contains("truncated or corrupt") && e.contains("trunc.safetensors"),
+            "{e}"
+        );
         std::fs::write(&pt, b"garbage").unwrap();
-        assert!(SafetensorsFile::open(&pt).err().unwrap().to_string().contains("truncated or corrupt"));
+        assert!(SafetensorsFile::open(&pt)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("truncated or corrupt"));
     }
 
     #[test]
     fn sharded_checkpoints_load_through_the_index_or_the_directory() {
         let dir = tmp("sharded");
         std::fs::create_dir_all(&dir).unwrap();
-        save_safetensors(&dir.join("m-00001-of-00002.safetensors"), &[("a".into(), vec![2], vec![1.0, 2.0])], false, None).unwrap();
-        save_safetensors(&dir.join("m-00002-of-00002.safetensors"), &[("b".into(), vec![1], vec![3.0])], false, None).unwrap();
+        save_safetensors(
+            &dir.join("m-00001-of-00002.safetensors"),
+            &[("a".into(), vec![2], vec![1.0, 2.0])],
+            false,
+            None,
+        )
+        .unwrap();
+        save_safetensors(
+            &dir.join("m-00002-of-00002.safetensors"),
+            &[("b".into(), vec![1], vec![3.0])],
+            false,
+            None,
+        )
+        .unwrap();
         let index = r#"{"metadata": {}, "weight_map": {"a": "m-00001-of-00002.safetensors", "b": "m-00002-of-00002.safetensors"}}"#;
         std::fs::write(dir.join("m.safetensors.index.json"), index).unwrap();
         for p in [dir.join("m.safetensors.index.json"), dir.clone()] {
             let mut f = SafetensorsFile::open(&p).unwrap();
-            assert_eq!(f.tensor("a", &[2], Init::Const(0.0)).unwrap(), vec![1.0, 2.0]);
+            assert_eq!(
+                f.tensor("a", &[2], Init::Const(0.0)).unwrap(),
+                vec![1.0, 2.0]
+            );
             assert_eq!(f.tensor("b", &[1], Init::Const(0.0)).unwrap(), vec![3.0]);
         }
     }

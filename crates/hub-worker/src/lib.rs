@@ -1,8 +1,10 @@
 //! The hub: receives frames, computes the KV cache of every layer directly into the loaned
 //! shared-memory sample, and publishes it once for every docked head.
 //!
-//! KV sources: [`synthetic`] (a deterministic pattern of any shape, for profiling and integrity
-//! checks). The Wan2.2 model source is not built yet.
+//! KV sources: [`wan`] (the Wan2.2-TI2V-5B DiT over the conditioning frame, DESIGN §5.1) and
+//! [`synthetic`] (a deterministic pattern of any shape, for profiling and integrity checks).
 
 pub mod frame;
+pub mod prompts;
 pub mod synthetic;
+pub mod wan;

@@ -170,6 +170,11 @@ struct HubSectionRaw {
     #[serde(default = "default_text_len")]
     text_len: u32,
     cores: Option<Vec<usize>>,
+    weights: Option<PathBuf>,
+    prompts: Option<PathBuf>,
+    #[serde(default)]
+    seed: u64,
+    threads: Option<usize>,
     model: Option<toml::Table>,
 }
 
@@ -185,6 +190,16 @@ pub struct HubSection {
     /// L_t: prompt rows in the context section.
     pub text_len: u32,
     pub cores: Option<Vec<usize>>,
+    /// Safetensors checkpoint (file, index.json or directory), relative to the config file;
+    /// unset: seeded init.
+    pub weights: Option<PathBuf>,
+    /// Prompt-embedding file (one `[L_t, text_dim]` tensor per prompt, named by the hex sha256 of
+    /// the prompt), relative to the config file; unset: embeddings derived from the prompt's hash.
+    pub prompts: Option<PathBuf>,
+    /// Seed of the seeded init.
+    pub seed: u64,
+    /// Compute threads (default: the number of cores the hub is pinned to).
+    pub threads: Option<usize>,
     pub model: HubModelConfig,
 }
 
@@ -307,12 +322,17 @@ impl PipelineConfig {
                 .try_into()
                 .map_err(|e: toml::de::Error| parse_err(format!("[hub]: {}", e.message())))?,
         };
-        let model = resolve_model(&hub_raw, path)?;
+        let model = resolve_model(&hub_raw.preset, &hub_raw.model, path)?;
+        let base = path.parent().unwrap_or(Path::new("."));
         let hub = HubSection {
             source: hub_raw.source,
             preset: hub_raw.preset,
             text_len: hub_raw.text_len,
             cores: hub_raw.cores,
+            weights: hub_raw.weights.map(|p| base.join(p)),
+            prompts: hub_raw.prompts.map(|p| base.join(p)),
+            seed: hub_raw.seed,
+            threads: hub_raw.threads,
             model,
         };
         let heads = match root.remove("heads") {
@@ -555,8 +575,37 @@ impl PipelineConfig {
     }
 }
 
-fn resolve_model(hub: &HubSectionRaw, path: &Path) -> Result<HubModelConfig, ConfigError> {
-    let mut table = match &hub.preset {
+/// The `[hub.model]` of a model file (a preset file, or any file with a `[hub]` table holding a
+/// `preset` key and/or a `[hub.model]` table); other tables are ignored. For `hub-worker once`.
+pub fn load_hub_model(path: &Path) -> Result<HubModelConfig, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let root: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    let hub = root.get("hub").and_then(|h| h.as_table());
+    let preset = hub
+        .and_then(|h| h.get("preset"))
+        .and_then(|p| p.as_str())
+        .map(str::to_string);
+    let model = hub
+        .and_then(|h| h.get("model"))
+        .and_then(|m| m.as_table())
+        .cloned();
+    resolve_model(&preset, &model, path)
+}
+
+fn resolve_model(
+    preset: &Option<String>,
+    inline: &Option<toml::Table>,
+    path: &Path,
+) -> Result<HubModelConfig, ConfigError> {
+    let mut table = match preset {
         None => toml::Table::new(),
         Some(name) => {
             let t = preset_table(name).ok_or_else(|| ConfigError::UnknownPreset {
@@ -570,7 +619,7 @@ fn resolve_model(hub: &HubSectionRaw, path: &Path) -> Result<HubModelConfig, Con
             }
         }
     };
-    if let Some(over) = &hub.model {
+    if let Some(over) = inline {
         for (k, v) in over {
             table.insert(k.clone(), v.clone());
         }

@@ -1,0 +1,97 @@
+//! Prompt embeddings: Fast-WAM deployments cache one `[L_t, text_dim]` UMT5 embedding per prompt,
+//! keyed by the hex sha256 of the prompt string. Without a file, a deterministic stand-in is
+//! derived from the prompt's hash so that the demo runs (and says so in the log).
+
+use dit::{SafetensorsFile, WeightError};
+use std::path::{Path, PathBuf};
+
+/// Looking up a prompt failed.
+#[derive(Debug, thiserror::Error)]
+pub enum PromptError {
+    #[error(transparent)]
+    File(#[from] WeightError),
+    #[error("unknown prompt {prompt:?} (sha256 {sha}): {file} has no tensor of that name; add its embedding (a [L_t, text_dim] tensor named by the hex sha256) or send a known prompt")]
+    Unknown {
+        prompt: String,
+        sha: String,
+        file: PathBuf,
+    },
+    #[error("prompt embedding {sha} in {file} has shape {found:?}; expected [L_t <= {text_len}, {text_dim}]")]
+    Shape {
+        sha: String,
+        file: PathBuf,
+        found: Vec<usize>,
+        text_len: usize,
+        text_dim: usize,
+    },
+}
+
+/// Where prompt embeddings come from.
+pub struct PromptBook {
+    file: Option<(PathBuf, SafetensorsFile)>,
+    text_len: usize,
+    text_dim: usize,
+}
+
+pub fn sha_hex(sha: &[u8; 32]) -> String {
+    sha.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+impl PromptBook {
+    /// With a file: look prompts up there; without: derive them from the hash.
+    pub fn open(
+        file: Option<&Path>,
+        text_len: usize,
+        text_dim: usize,
+    ) -> Result<Self, PromptError> {
+        let file = match file {
+            None => None,
+            Some(p) => Some((p.to_path_buf(), SafetensorsFile::open(p)?)),
+        };
+        Ok(Self {
+            file,
+            text_len,
+            text_dim,
+        })
+    }
+
+    pub fn is_derived(&self) -> bool {
+        self.file.is_none()
+    }
+
+    /// The `[text_len, text_dim]` rows of a prompt; shorter embeddings are padded with zero rows
+    /// (as Fast-WAM pads its 128 UMT5 tokens).
+    pub fn embedding(&self, prompt: &str, sha: &[u8; 32]) -> Result<Vec<f32>, PromptError> {
+        let hex = sha_hex(sha);
+        let (lt, td) = (self.text_len, self.text_dim);
+        match &self.file {
+            None => {
+                let mut rng = dit::Seeded::new(0).rng(&hex);
+                Ok((0..lt * td)
+                    .map(|_| (rng.next_normal() * 0.5) as f32)
+                    .collect())
+            }
+            Some((path, f)) => {
+                let Some(shape) = f.shape(&hex) else {
+                    return Err(PromptError::Unknown {
+                        prompt: prompt.to_string(),
+                        sha: hex,
+                        file: path.clone(),
+                    });
+                };
+                if shape.len() != 2 || shape[0] > lt || shape[1] != td {
+                    return Err(PromptError::Shape {
+                        sha: hex,
+                        file: path.clone(),
+                        found: shape.to_vec(),
+                        text_len: lt,
+                        text_dim: td,
+                    });
+                }
+                let (_, mut rows) = f.tensor_any_shape(&hex)?;
+                rows.resize(lt * td, 0.0);
+                Ok(rows)
+            }
+        }
+    }
+}

@@ -1,0 +1,582 @@
+//! The Wan2.2-TI2V-5B DiT over the conditioning frame (DESIGN §5.1), writing every layer's K
+//! (normed and 3D-rotated) and V straight into the caller's KV buffer: in the hub that buffer is
+//! the loaned shared-memory sample, so there is no intermediate KV buffer and no copy.
+//!
+//! Weights use the native Wan2.2 names (DESIGN §6) plus `proprio_encoder`; `head.*` is never run.
+
+use dit::attention::{attention, AttentionScratch, KvSegment};
+use dit::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
+use dit::rope::{RopeSplitError, RopeTable};
+use dit::{act, embed, Init, Linear, Par, WeightError, WeightSource};
+use shm_types::{KvLayout, KvPart};
+
+pub use wam_runtime::config::HubModelConfig as Config;
+
+/// Building or running the hub failed.
+#[derive(Debug, thiserror::Error)]
+pub enum HubError {
+    #[error(transparent)]
+    Weights(#[from] WeightError),
+    #[error("hub.model.head_dim: {0}")]
+    Rope(#[from] RopeSplitError),
+    #[error("{what}: expected {expected} values, found {found}")]
+    Input {
+        what: &'static str,
+        expected: usize,
+        found: usize,
+    },
+    #[error("latent grid {latent:?} is not divisible by the patch {patch:?}")]
+    Grid {
+        latent: [usize; 3],
+        patch: [usize; 3],
+    },
+}
+
+/// The norm weight `<name> [dim]` (init 1).
+fn norm_weight(w: &mut dyn WeightSource, name: &str, dim: usize) -> Result<Vec<f32>, WeightError> {
+    w.tensor(name, &[dim], Init::Const(1.0))
+}
+
+/// Self-attention projections with full-width q/k RMSNorm.
+pub struct SelfAttention {
+    pub q: Linear,
+    pub k: Linear,
+    pub v: Linear,
+    pub o: Linear,
+    pub norm_q: Vec<f32>,
+    pub norm_k: Vec<f32>,
+}
+
+impl SelfAttention {
+    pub fn load(w: &mut dyn WeightSource, prefix: &str, dim: usize) -> Result<Self, WeightError> {
+        Ok(Self {
+            q: Linear::load(w, &format!("{prefix}.q"), dim, dim, true)?,
+            k: Linear::load(w, &format!("{prefix}.k"), dim, dim, true)?,
+            v: Linear::load(w, &format!("{prefix}.v"), dim, dim, true)?,
+            o: Linear::load(w, &format!("{prefix}.o"), dim, dim, true)?,
+            norm_q: norm_weight(w, &format!("{prefix}.norm_q.weight"), dim)?,
+            norm_k: norm_weight(w, &format!("{prefix}.norm_k.weight"), dim)?,
+        })
+    }
+}
+
+/// `FFN = Linear(dim→ffn) → GELU → Linear(ffn→dim)`.
+pub struct FeedForward {
+    pub up: Linear,
+    pub down: Linear,
+}
+
+impl FeedForward {
+    pub fn load(
+        w: &mut dyn WeightSource,
+        prefix: &str,
+        dim: usize,
+        ffn: usize,
+    ) -> Result<Self, WeightError> {
+        Ok(Self {
+            up: Linear::load(w, &format!("{prefix}.0"), dim, ffn, true)?,
+            down: Linear::load(w, &format!("{prefix}.2"), ffn, dim, true)?,
+        })
+    }
+}
+
+/// One Wan block: self-attention, cross-attention over the context, FFN, 6-way modulation.
+pub struct Block {
+    pub self_attn: SelfAttention,
+    pub cross_attn: SelfAttention,
+    pub norm3_w: Vec<f32>,
+    pub norm3_b: Vec<f32>,
+    pub ffn: FeedForward,
+    /// `modulation [1, 6, dim]`.
+    pub modulation: Vec<f32>,
+}
+
+impl Block {
+    pub fn load(w: &mut dyn WeightSource, i: usize, cfg: &Config) -> Result<Self, WeightError> {
+        let d = cfg.dim;
+        let p = format!("blocks.{i}");
+        Ok(Self {
+            self_attn: SelfAttention::load(w, &format!("{p}.self_attn"), d)?,
+            cross_attn: SelfAttention::load(w, &format!("{p}.cross_attn"), d)?,
+            norm3_w: norm_weight(w, &format!("{p}.norm3.weight"), d)?,
+            norm3_b: w.tensor(&format!("{p}.norm3.bias"), &[d], Init::Const(0.0))?,
+            ffn: FeedForward::load(w, &format!("{p}.ffn"), d, cfg.ffn_dim)?,
+            modulation: w.tensor(
+                &format!("{p}.modulation"),
+                &[1, 6, d],
+                Init::Normal(1.0 / (d as f32).sqrt()),
+            )?,
+        })
+    }
+}
+
+/// `time_embedding = Linear(freq→dim) → SiLU → Linear(dim→dim)`, `time_projection = SiLU → Linear(dim→6·dim)`.
+pub struct TimeEmbedding {
+    pub l0: Linear,
+    pub l2: Linear,
+    pub proj: Linear,
+}
+
+impl TimeEmbedding {
+    pub fn load(
+        w: &mut dyn WeightSource,
+        freq_dim: usize,
+        dim: usize,
+    ) -> Result<Self, WeightError> {
+        Ok(Self {
+            l0: Linear::load(w, "time_embedding.0", freq_dim, dim, true)?,
+            l2: Linear::load(w, "time_embedding.2", dim, dim, true)?,
+            proj: Linear::load(w, "time_projection.1", dim, 6 * dim, true)?,
+        })
+    }
+
+    /// `t_mod = time_projection(time_embedding(sinusoidal(freq_dim, τ)))`, `[6·dim]`.
+    pub fn t_mod(&self, tau: f64) -> Vec<f32> {
+        let mut f = vec![0.0; self.l0.in_dim];
+        embed::sinusoidal(self.l0.in_dim, tau, &mut f);
+        let mut h = vec![0.0; self.l0.out_dim];
+        self.l0.forward(&f, 1, &mut h, Par::Seq);
+        act::silu_inplace(&mut h);
+        let mut t = vec![0.0; self.l2.out_dim];
+        self.l2.forward(&h, 1, &mut t, Par::Seq);
+        act::silu_inplace(&mut t);
+        let mut out = vec![0.0; self.proj.out_dim];
+        self.proj.forward(&t, 1, &mut out, Par::Seq);
+        out
+    }
+}
+
+/// `text_embedding = Linear(text_dim→dim) → GELU → Linear(dim→dim)`.
+pub struct TextEmbedding {
+    pub l0: Linear,
+    pub l2: Linear,
+}
+
+impl TextEmbedding {
+    pub fn load(
+        w: &mut dyn WeightSource,
+        text_dim: usize,
+        dim: usize,
+    ) -> Result<Self, WeightError> {
+        Ok(Self {
+            l0: Linear::load(w, "text_embedding.0", text_dim, dim, true)?,
+            l2: Linear::load(w, "text_embedding.2", dim, dim, true)?,
+        })
+    }
+
+    /// `out [rows, dim]`; `tmp` holds `rows·dim`.
+    pub fn forward(&self, x: &[f32], rows: usize, tmp: &mut [f32], out: &mut [f32], par: Par) {
+        self.l0.forward(x, rows, tmp, par);
+        act::gelu_tanh_inplace(&mut tmp[..rows * self.l0.out_dim]);
+        self.l2.forward(tmp, rows, out, par);
+    }
+}
+
+/// One prompt's cached part of the context: the raw rows, and every block's cross-attention K/V
+/// of those rows, with one more row per layer kept free for the frame's proprio token.
+pub struct PromptContext {
+    pub sha256: [u8; 32],
+    /// `[L_t, text_dim]`.
+    pub raw: Vec<f32>,
+    /// Per block `[L_t + 1, dim]` (the last row is the proprio row, rewritten every frame).
+    pub cross_k: Vec<Vec<f32>>,
+    pub cross_v: Vec<Vec<f32>>,
+}
+
+/// Scratch buffers, sized once from the config and the token grid.
+struct Scratch {
+    patches: Vec<f32>,
+    x: Vec<f32>,
+    h: Vec<f32>,
+    q: Vec<f32>,
+    attn: Vec<f32>,
+    tmp: Vec<f32>,
+    ffn: Vec<f32>,
+    proprio_raw: Vec<f32>,
+    ctx_row: Vec<f32>,
+    ctx_tmp: Vec<f32>,
+    self_scratch: AttentionScratch,
+    cross_scratch: AttentionScratch,
+}
+
+/// The hub model for one token grid.
+pub struct WanHub {
+    pub cfg: Config,
+    pub grid: [usize; 3],
+    pub tokens: usize,
+    pub text_len: usize,
+    pub patch_embedding: Linear,
+    pub time: TimeEmbedding,
+    pub text_embedding: TextEmbedding,
+    pub proprio_encoder: Option<Linear>,
+    pub blocks: Vec<Block>,
+    /// Per block `modulation_ℓ + t_mod`: constant, since every conditioning-frame token has t = 0.
+    block_mod: Vec<Vec<f32>>,
+    rope: RopeTable,
+    scratch: Scratch,
+    par: Par,
+    parallel_heads: bool,
+}
+
+impl WanHub {
+    /// Loads the hub for latents of grid `latent_size` (F, H_l, W_l) and `text_len` prompt rows,
+    /// computing with `threads` threads.
+    pub fn load(
+        w: &mut dyn WeightSource,
+        cfg: &Config,
+        latent_size: [usize; 3],
+        text_len: usize,
+        threads: usize,
+    ) -> Result<Self, HubError> {
+        let d = cfg.dim;
+        let p = cfg.patch;
+        if latent_size.iter().zip(p).any(|(&s, p)| s % p != 0) {
+            return Err(HubError::Grid {
+                latent: latent_size,
+                patch: p,
+            });
+        }
+        let grid = [
+            latent_size[0] / p[0],
+            latent_size[1] / p[1],
+            latent_size[2] / p[2],
+        ];
+        let tokens: usize = grid.iter().product();
+        let rope = RopeTable::rope_3d(grid, cfg.head_dim, cfg.rope_theta)?;
+        let patch_len = cfg.in_dim * p[0] * p[1] * p[2];
+        let bound = 1.0 / (patch_len as f32).sqrt();
+        let patch_embedding = Linear {
+            weight: w.tensor(
+                "patch_embedding.weight",
+                &[d, cfg.in_dim, p[0], p[1], p[2]],
+                Init::Uniform(bound),
+            )?,
+            bias: Some(w.tensor("patch_embedding.bias", &[d], Init::Uniform(bound))?),
+            in_dim: patch_len,
+            out_dim: d,
+        };
+        let time = TimeEmbedding::load(w, cfg.freq_dim, d)?;
+        let text_embedding = TextEmbedding::load(w, cfg.text_dim, d)?;
+        let proprio_encoder = if cfg.proprio_dim > 0 {
+            Some(Linear::load(
+                w,
+                "proprio_encoder",
+                cfg.proprio_dim,
+                cfg.text_dim,
+                true,
+            )?)
+        } else {
+            None
+        };
+        let blocks = (0..cfg.num_layers)
+            .map(|i| Block::load(w, i, cfg))
+            .collect::<Result<Vec<_>, _>>()?;
+        let t_mod = time.t_mod(0.0);
+        let block_mod = blocks
+            .iter()
+            .map(|b| {
+                b.modulation
+                    .iter()
+                    .zip(&t_mod)
+                    .map(|(m, t)| m + t)
+                    .collect()
+            })
+            .collect();
+        let ctx_rows = text_len + usize::from(cfg.proprio_dim > 0);
+        let scratch = Scratch {
+            patches: vec![0.0; tokens * patch_len],
+            x: vec![0.0; tokens * d],
+            h: vec![0.0; tokens * d],
+            q: vec![0.0; tokens * d],
+            attn: vec![0.0; tokens * d],
+            tmp: vec![0.0; tokens * d],
+            ffn: vec![0.0; tokens * cfg.ffn_dim],
+            proprio_raw: vec![0.0; cfg.text_dim],
+            ctx_row: vec![0.0; d],
+            ctx_tmp: vec![0.0; d],
+            self_scratch: AttentionScratch::new(cfg.num_heads, cfg.head_dim, tokens, tokens),
+            cross_scratch: AttentionScratch::new(
+                cfg.num_heads,
+                cfg.head_dim,
+                tokens,
+                ctx_rows.max(1),
+            ),
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            grid,
+            tokens,
+            text_len,
+            patch_embedding,
+            time,
+            text_embedding,
+            proprio_encoder,
+            blocks,
+            block_mod,
+            rope,
+            scratch,
+            par: dit::par(threads),
+            parallel_heads: threads > 1,
+        })
+    }
+
+    /// The KV payload layout this hub writes.
+    pub fn layout(&self) -> KvLayout {
+        KvLayout {
+            num_layers: self.cfg.num_layers,
+            num_tokens: self.tokens,
+            kv_dim: self.cfg.num_heads * self.cfg.head_dim,
+            context_rows: self.context_rows(),
+            text_dim: self.cfg.text_dim,
+        }
+    }
+
+    /// L_t + 1 with a proprio row, else L_t.
+    pub fn context_rows(&self) -> usize {
+        self.text_len + usize::from(self.cfg.proprio_dim > 0)
+    }
+
+    /// Caches a prompt: `text_embedding` of its rows and each block's cross-attention K/V of them.
+    /// `rows` is `[L_t, text_dim]`.
+    pub fn prepare_prompt(
+        &self,
+        sha256: [u8; 32],
+        rows: Vec<f32>,
+    ) -> Result<PromptContext, HubError> {
+        let (lt, d) = (self.text_len, self.cfg.dim);
+        if rows.len() != lt * self.cfg.text_dim {
+            return Err(HubError::Input {
+                what: "prompt embedding [text_len, text_dim]",
+                expected: lt * self.cfg.text_dim,
+                found: rows.len(),
+            });
+        }
+        let n = self.context_rows();
+        let mut ctx = vec![0.0; lt * d];
+        let mut tmp = vec![0.0; lt * d];
+        self.text_embedding
+            .forward(&rows, lt, &mut tmp, &mut ctx, self.par);
+        let mut cross_k = Vec::with_capacity(self.blocks.len());
+        let mut cross_v = Vec::with_capacity(self.blocks.len());
+        for b in &self.blocks {
+            let ca = &b.cross_attn;
+            let mut k = vec![0.0; n * d];
+            let mut v = vec![0.0; n * d];
+            ca.k.forward(&ctx, lt, &mut k, self.par);
+            rms_norm_inplace(&mut k[..lt * d], d, self.cfg.eps, &ca.norm_k);
+            ca.v.forward(&ctx, lt, &mut v, self.par);
+            cross_k.push(k);
+            cross_v.push(v);
+        }
+        Ok(PromptContext {
+            sha256,
+            raw: rows,
+            cross_k,
+            cross_v,
+        })
+    }
+
+    /// Runs the frame: `latent [C_in, F, H_l, W_l]`, `proprio [P]`, the prompt's cached context;
+    /// writes every layer's K̂ and V, then the raw context section, into `kv` (the layout's length).
+    pub fn forward(
+        &mut self,
+        latent: &[f32],
+        proprio: &[f32],
+        prompt: &mut PromptContext,
+        kv: &mut [f32],
+    ) -> Result<(), HubError> {
+        let cfg = &self.cfg;
+        let (d, s, heads) = (cfg.dim, self.tokens, cfg.num_heads);
+        let layout = self.layout();
+        let [p0, p1, p2] = cfg.patch;
+        let [lf, lh, lw] = [self.grid[0] * p0, self.grid[1] * p1, self.grid[2] * p2];
+        for (what, expected, found) in [
+            (
+                "latent [C_in, F, H_l, W_l]",
+                cfg.in_dim * lf * lh * lw,
+                latent.len(),
+            ),
+            ("proprio [P]", cfg.proprio_dim, proprio.len()),
+            ("KV buffer", layout.total_len(), kv.len()),
+        ] {
+            if expected != found {
+                return Err(HubError::Input {
+                    what,
+                    expected,
+                    found,
+                });
+            }
+        }
+        let ctx_rows = self.context_rows();
+        let sc = &mut self.scratch;
+        // 1. Patch embedding: Conv3d with kernel = stride = patch is a matmul over patches,
+        //    each patch flattened as (c, kt, kh, kw) like the weight [dim, C_in, pt, ph, pw].
+        let patch_len = self.patch_embedding.in_dim;
+        let [gf, gh, gw] = self.grid;
+        for f in 0..gf {
+            for y in 0..gh {
+                for x in 0..gw {
+                    let tok = (f * gh + y) * gw + x;
+                    let dst = &mut sc.patches[tok * patch_len..(tok + 1) * patch_len];
+                    let mut i = 0;
+                    for c in 0..cfg.in_dim {
+                        for kt in 0..p0 {
+                            for ky in 0..p1 {
+                                let row = ((c * lf + f * p0 + kt) * lh + y * p1 + ky) * lw + x * p2;
+                                dst[i..i + p2].copy_from_slice(&latent[row..row + p2]);
+                                i += p2;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        self.patch_embedding
+            .forward(&sc.patches, s, &mut sc.x, self.par);
+
+        // 3. Context: the proprio row, through text_embedding, and each block's cross K/V of it.
+        let lt = self.text_len;
+        if let Some(enc) = &self.proprio_encoder {
+            enc.forward(proprio, 1, &mut sc.proprio_raw, Par::Seq);
+            self.text_embedding.forward(
+                &sc.proprio_raw,
+                1,
+                &mut sc.ctx_tmp,
+                &mut sc.ctx_row,
+                Par::Seq,
+            );
+            // The last block runs no cross-attention: its row is not needed.
+            let with_cross = self.blocks.len().saturating_sub(1);
+            let cross = prompt.cross_k.iter_mut().zip(prompt.cross_v.iter_mut());
+            for (b, (k, v)) in self.blocks.iter().zip(cross).take(with_cross) {
+                let ca = &b.cross_attn;
+                let krow = &mut k[lt * d..(lt + 1) * d];
+                ca.k.forward(&sc.ctx_row, 1, krow, Par::Seq);
+                rms_norm_inplace(krow, d, cfg.eps, &ca.norm_k);
+                ca.v.forward(&sc.ctx_row, 1, &mut v[lt * d..(lt + 1) * d], Par::Seq);
+            }
+        }
+
+        // 4. The blocks; each writes its K̂ and V in place into the KV buffer.
+        let last = self.blocks.len().saturating_sub(1);
+        for (l, b) in self.blocks.iter().enumerate() {
+            let e = &self.block_mod[l];
+            let (sh1, sc1, g1) = (&e[0..d], &e[d..2 * d], &e[2 * d..3 * d]);
+            let (sh2, sc2, g2) = (&e[3 * d..4 * d], &e[4 * d..5 * d], &e[5 * d..6 * d]);
+            layer_norm_modulated(&sc.x, &mut sc.h, d, cfg.eps, sh1, sc1);
+            let start = layout.offset(l, KvPart::K, 0, 0);
+            debug_assert_eq!(
+                layout.offset(l, KvPart::V, 0, 0),
+                start + layout.section_len()
+            );
+            let (k, v) =
+                kv[start..start + 2 * layout.section_len()].split_at_mut(layout.section_len());
+            let sa = &b.self_attn;
+            sa.k.forward(&sc.h, s, k, self.par);
+            rms_norm_inplace(k, d, cfg.eps, &sa.norm_k);
+            self.rope.apply(k, heads);
+            sa.v.forward(&sc.h, s, v, self.par);
+            if l == last {
+                // The last block is needed only up to its K and V.
+                break;
+            }
+            sa.q.forward(&sc.h, s, &mut sc.q, self.par);
+            rms_norm_inplace(&mut sc.q, d, cfg.eps, &sa.norm_q);
+            self.rope.apply(&mut sc.q, heads);
+            let seg = [KvSegment {
+                k,
+                v,
+                rows: s,
+                stride: d,
+            }];
+            attention(
+                &sc.q,
+                s,
+                d,
+                &seg,
+                &mut sc.attn,
+                &mut sc.self_scratch,
+                self.parallel_heads,
+            );
+            sa.o.forward(&sc.attn, s, &mut sc.tmp, self.par);
+            add_gated(&mut sc.x, &sc.tmp, g1);
+
+            // Cross-attention over the context: LN3 with affine, no RoPE, no gate.
+            let ca = &b.cross_attn;
+            layer_norm_affine(&sc.x, &mut sc.h, d, cfg.eps, &b.norm3_w, &b.norm3_b);
+            ca.q.forward(&sc.h, s, &mut sc.q, self.par);
+            rms_norm_inplace(&mut sc.q, d, cfg.eps, &ca.norm_q);
+            let seg = [KvSegment {
+                k: &prompt.cross_k[l],
+                v: &prompt.cross_v[l],
+                rows: ctx_rows,
+                stride: d,
+            }];
+            attention(
+                &sc.q,
+                s,
+                d,
+                &seg,
+                &mut sc.attn,
+                &mut sc.cross_scratch,
+                self.parallel_heads,
+            );
+            ca.o.forward(&sc.attn, s, &mut sc.tmp, self.par);
+            for (xv, t) in sc.x.iter_mut().zip(&sc.tmp) {
+                *xv += t;
+            }
+
+            layer_norm_modulated(&sc.x, &mut sc.h, d, cfg.eps, sh2, sc2);
+            b.ffn.up.forward(&sc.h, s, &mut sc.ffn, self.par);
+            act::gelu_tanh_inplace(&mut sc.ffn);
+            b.ffn.down.forward(&sc.ffn, s, &mut sc.tmp, self.par);
+            add_gated(&mut sc.x, &sc.tmp, g2);
+        }
+
+        // The raw context section: the prompt rows, then the proprio token row.
+        let ctx = &mut kv[layout.context()];
+        let td = cfg.text_dim;
+        ctx[..lt * td].copy_from_slice(&prompt.raw);
+        if self.proprio_encoder.is_some() {
+            ctx[lt * td..(lt + 1) * td].copy_from_slice(&sc.proprio_raw);
+        }
+        Ok(())
+    }
+
+    /// FLOPs of one frame (prompt K/V cached): the matmuls of the patch embedding, the proprio
+    /// context row, every block, and attention.
+    pub fn flops(&self) -> f64 {
+        let (s, d, f) = (
+            self.tokens as f64,
+            self.cfg.dim as f64,
+            self.cfg.ffn_dim as f64,
+        );
+        let l = self.cfg.num_layers as f64;
+        let heads = self.cfg.num_heads;
+        let full = 2.0 * s * d * d * 4.0 // q, k, v, o
+            + 2.0 * s * d * d * 2.0 // cross q, o
+            + 2.0 * s * d * f * 2.0 // ffn
+            + dit::attention::attention_flops(self.tokens, self.tokens, heads, self.cfg.head_dim)
+            + dit::attention::attention_flops(self.tokens, self.context_rows(), heads, self.cfg.head_dim);
+        let last = 2.0 * s * d * d * 2.0; // k, v
+        let proprio = if self.proprio_encoder.is_some() {
+            2.0 * (self.cfg.proprio_dim as f64 * self.cfg.text_dim as f64
+                + self.cfg.text_dim as f64 * d
+                + d * d)
+                + (l - 1.0).max(0.0) * 2.0 * 2.0 * d * d
+        } else {
+            0.0
+        };
+        self.patch_embedding.flops(self.tokens) + (l - 1.0).max(0.0) * full + last + proprio
+    }
+}
+
+/// `x += g · y`, with the gate `g [dim]` broadcast over rows.
+fn add_gated(x: &mut [f32], y: &[f32], g: &[f32]) {
+    let d = g.len();
+    for (xr, yr) in x.chunks_exact_mut(d).zip(y.chunks_exact(d)) {
+        for i in 0..d {
+            xr[i] += g[i] * yr[i];
+        }
+    }
+}
