@@ -216,3 +216,28 @@ fn spin_wakeup_delivers_every_frame_too() {
         .iter()
         .all(|l| l["status"] == "ok"));
 }
+
+#[test]
+fn the_model_hub_serves_finite_kv_to_a_docked_head() {
+    let s = Scratch::new("model");
+    let text = tiny_pipeline("lossless", 20, 100.0, "[heads.a]\nkind = \"checksum\"\n")
+        .replace("source = \"synthetic\"", "source = \"model\"");
+    let config = s.config(&text);
+    let out = s.wamctl_run(&config, &[]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let summary = s.summary();
+    assert_eq!(summary["hops"]["hub.compute"]["count"], 20, "{summary}");
+    assert_eq!(summary["heads"]["a"]["received"], 20, "{summary}");
+    let lines = s.outputs("outputs.jsonl");
+    assert_eq!(lines.len(), 20);
+    assert!(
+        lines.iter().all(|l| l["status"] == "ok"),
+        "every KV value finite"
+    );
+    let hub_log = std::fs::read_to_string(s.run_dir().join("logs/hub.log")).unwrap();
+    assert!(hub_log.contains("seeded-random init"), "{hub_log}");
+    assert!(
+        hub_log.contains("derived from the prompt's hash"),
+        "{hub_log}"
+    );
+}

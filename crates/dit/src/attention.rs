@@ -78,6 +78,7 @@ pub fn attention(
             matmul(dst, Accum::Replace, qh, kh.transpose(), scale, Par::Seq);
             off += sq * seg.rows;
         }
+        crate::simd::clear_upper_state();
         // Row i of the logits is spread over the segment blocks: max, exp and sum across them.
         for i in 0..sq {
             let mut m = f32::NEG_INFINITY;
@@ -90,10 +91,12 @@ pub fn attention(
             let mut sum = 0.0f32;
             let mut off = 0;
             for seg in segments {
-                for v in &mut scores[off + i * seg.rows..off + (i + 1) * seg.rows] {
-                    *v = (*v - m).exp();
-                    sum += *v;
+                let row = &mut scores[off + i * seg.rows..off + (i + 1) * seg.rows];
+                // The exp pass alone, so that it vectorizes; then the sum.
+                for v in row.iter_mut() {
+                    *v = crate::act::exp(*v - m);
                 }
+                sum += row.iter().sum::<f32>();
                 off += sq * seg.rows;
             }
             let inv = 1.0 / sum;
@@ -119,6 +122,7 @@ pub fn attention(
             matmul(dst, accum, ph, vh, 1.0f32, Par::Seq);
             off += sq * seg.rows;
         }
+        crate::simd::clear_upper_state();
     };
     let score_len = scratch.max_q * scratch.max_k;
     let out_len = scratch.max_q * hd;

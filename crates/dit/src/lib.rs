@@ -15,6 +15,7 @@ pub mod embed;
 pub mod linear;
 pub mod norm;
 pub mod rope;
+pub mod simd;
 pub mod weights;
 
 pub use faer;

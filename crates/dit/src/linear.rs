@@ -52,6 +52,7 @@ impl Linear {
         let dst =
             MatMut::from_row_major_slice_mut(&mut out[..rows * self.out_dim], rows, self.out_dim);
         matmul(dst, Accum::Replace, lhs, w.transpose(), 1.0f32, par);
+        crate::simd::clear_upper_state();
         if let Some(b) = &self.bias {
             for row in out[..rows * self.out_dim].chunks_exact_mut(self.out_dim) {
                 for (o, &bi) in row.iter_mut().zip(b) {

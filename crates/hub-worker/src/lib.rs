@@ -4,6 +4,7 @@
 //! KV sources: [`wan`] (the Wan2.2-TI2V-5B DiT over the conditioning frame, DESIGN §5.1) and
 //! [`synthetic`] (a deterministic pattern of any shape, for profiling and integrity checks).
 
+pub mod engine;
 pub mod frame;
 pub mod prompts;
 pub mod synthetic;

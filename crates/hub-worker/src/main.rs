@@ -1,12 +1,12 @@
 //! `hub-worker serve`: the hub process of a pipeline (started by `wamctl run`, or by hand).
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
+use hub_worker::engine::{load_model, KvEngine};
 use hub_worker::frame::FrameSpec;
-use hub_worker::synthetic::synthetic_kv;
 use shm_types::qos::{self, ChannelQos};
 use shm_types::{FrameHeader, KvHeader};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wam_runtime::config::KvSource;
 use wam_runtime::{
@@ -45,9 +45,12 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.cmd {
         Cmd::Serve(args) => serve(&args),
-        Cmd::Once { .. } => Err(anyhow::anyhow!(
-            "`hub-worker once` needs the Wan2.2 model, which is not built yet; only the synthetic KV source exists so far"
-        )),
+        Cmd::Once {
+            config,
+            weights,
+            input,
+            output,
+        } => once(&config, weights.as_deref(), &input, &output),
     };
     if let Err(e) = result {
         tracing::error!("{e:#}");
@@ -66,12 +69,24 @@ fn serve(args: &ServeArgs) -> Result<()> {
     let config = &args.config;
     let shape = cfg.hub_kv_shape()?;
     let layout = shape.layout();
-    if cfg.hub.source == KvSource::Model {
-        bail!(
-            "[hub] source = \"model\": the Wan2.2 model KV source is not built yet; set source = \"synthetic\" in {}",
-            config.display()
-        );
-    }
+    let threads = cfg.hub.threads.unwrap_or_else(|| {
+        args.cores
+            .as_ref()
+            .or(cfg.hub.cores.as_ref())
+            .map_or_else(|| process::available_cores().len(), Vec::len)
+    });
+    // Every thread the model spawns (rayon's pool) inherits this process's core mask.
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .build_global();
+    let mut engine = match cfg.hub.source {
+        KvSource::Synthetic => KvEngine::Synthetic,
+        KvSource::Model => {
+            KvEngine::Model(Box::new(load_model(&cfg, threads).with_context(|| {
+                format!("cannot load the hub model of {}", config.display())
+            })?))
+        }
+    };
     if layout.total_len() > u32::MAX as usize {
         bail!("a KV payload of {} values exceeds the 2^32 a sample may hold; shrink the model or the frame", layout.total_len());
     }
@@ -105,7 +120,9 @@ fn serve(args: &ServeArgs) -> Result<()> {
         delivery = delivery.name(),
         kv_mb = layout.total_bytes() as f64 / 1e6,
         pool_samples = kv_qos.pool_samples(),
-        "hub ready: synthetic KV source, {shape}"
+        threads,
+        "hub ready: {} KV source, {shape}",
+        engine.name()
     );
     process::mark_ready(&run_dir, "hub")?;
 
@@ -147,7 +164,14 @@ fn serve(args: &ServeArgs) -> Result<()> {
                     .loan_slice_uninit(layout.total_len())
                     .map_err(|e| anyhow::anyhow!("cannot loan a KV sample: {e:?}"))?;
                 // The KV is written straight into the loaned shared memory: no intermediate buffer.
-                let mut sample = sample.write_from_fn(synthetic_kv(h.seq));
+                let mut sample = sample;
+                if let Err(e) = engine.fill(&h, frame.payload(), sample.payload_mut()) {
+                    tm.stats.rejected += 1;
+                    tracing::warn!(seq = h.seq, "refused: {e}");
+                    continue;
+                }
+                // SAFETY: `fill` returned Ok, so it wrote every element of the payload.
+                let mut sample = unsafe { sample.assume_init() };
                 drop(frame);
                 let out: &mut KvHeader = sample.user_header_mut();
                 shape.write_header(out);
@@ -158,7 +182,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 out.t_frame_publish_ns = h.t_publish_ns;
                 out.t_hub_receive_ns = t_receive;
                 out.t_hub_start_ns = t_start;
-                out.kv_source = 0;
+                out.kv_source = engine.source_id();
                 out.prompt_sha256 = h.prompt_sha256;
                 let t_publish = monotonic_ns();
                 out.t_kv_publish_ns = t_publish;
@@ -189,4 +213,91 @@ fn serve(args: &ServeArgs) -> Result<()> {
         "hub stopped"
     );
     result.map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+/// `hub-worker once`: one observation file in, one KV file out (DESIGN §8).
+fn once(config: &Path, weights: Option<&Path>, input: &Path, output: &Path) -> Result<()> {
+    use dit::weights::save_safetensors;
+    use dit::{SafetensorsFile, Seeded};
+    use hub_worker::wan::WanHub;
+    use shm_types::KvPart;
+    let model = wam_runtime::config::load_hub_model(config)?;
+    let obs = SafetensorsFile::open(input)?;
+    let (lshape, latent) = obs.tensor_any_shape("latent")?;
+    if lshape.len() != 4 || lshape[0] != model.in_dim {
+        bail!(
+            "{}: `latent` has shape {lshape:?}, expected [{}, F, H_l, W_l]",
+            input.display(),
+            model.in_dim
+        );
+    }
+    let (cshape, context) = obs.tensor_any_shape("context")?;
+    if cshape.len() != 2 || cshape[1] != model.text_dim {
+        bail!(
+            "{}: `context` has shape {cshape:?}, expected [L_t, {}]",
+            input.display(),
+            model.text_dim
+        );
+    }
+    let proprio = if model.proprio_dim > 0 {
+        let (pshape, p) = obs.tensor_any_shape("proprio")?;
+        if pshape != [model.proprio_dim] {
+            bail!(
+                "{}: `proprio` has shape {pshape:?}, expected [{}]",
+                input.display(),
+                model.proprio_dim
+            );
+        }
+        p
+    } else {
+        Vec::new()
+    };
+    let latent_size = [lshape[1], lshape[2], lshape[3]];
+    let threads = process::available_cores().len();
+    let mut hub = match weights {
+        Some(p) => WanHub::load(
+            &mut SafetensorsFile::open(p)?,
+            &model,
+            latent_size,
+            cshape[0],
+            threads,
+        )?,
+        None => {
+            tracing::info!("no --weights: seeded-random init (seed 0)");
+            WanHub::load(&mut Seeded::new(0), &model, latent_size, cshape[0], threads)?
+        }
+    };
+    let mut prompt = hub.prepare_prompt([0; 32], context)?;
+    let layout = hub.layout();
+    let mut kv = vec![0.0f32; layout.total_len()];
+    hub.forward(&latent, &proprio, &mut prompt, &mut kv)?;
+    let (l, s, d) = (layout.num_layers, layout.num_tokens, layout.kv_dim);
+    let gather = |part: KvPart| -> Vec<f32> {
+        (0..l)
+            .flat_map(|i| kv[layout.section(i, part)].iter().copied())
+            .collect()
+    };
+    let [gf, gh, gw] = hub.grid;
+    let meta = std::collections::HashMap::from([("grid".to_string(), format!("{gf},{gh},{gw}"))]);
+    save_safetensors(
+        output,
+        &[
+            ("k".into(), vec![l, s, d], gather(KvPart::K)),
+            ("v".into(), vec![l, s, d], gather(KvPart::V)),
+            (
+                "context".into(),
+                vec![layout.context_rows, layout.text_dim],
+                kv[layout.context()].to_vec(),
+            ),
+        ],
+        false,
+        Some(meta),
+    )?;
+    tracing::info!(
+        "wrote {} (k, v [{l}, {s}, {d}], context [{}, {}], grid {gf},{gh},{gw})",
+        output.display(),
+        layout.context_rows,
+        layout.text_dim
+    );
+    Ok(())
 }

@@ -95,3 +95,64 @@ impl PromptBook {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sha(s: &str) -> [u8; 32] {
+        let mut h = shm_types::FrameHeader::default();
+        h.set_prompt(s);
+        h.prompt_sha256
+    }
+
+    #[test]
+    fn file_prompts_are_padded_and_unknown_ones_named() {
+        let dir = std::env::temp_dir().join(format!("prompts-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("prompts.safetensors");
+        let known = sha("pick up the bowl");
+        dit::weights::save_safetensors(
+            &p,
+            &[(
+                sha_hex(&known),
+                vec![2, 3],
+                vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+            )],
+            false,
+            None,
+        )
+        .unwrap();
+        let book = PromptBook::open(Some(&p), 4, 3).unwrap();
+        let rows = book.embedding("pick up the bowl", &known).unwrap();
+        assert_eq!(
+            rows,
+            vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        );
+        let e = book
+            .embedding("open the drawer", &sha("open the drawer"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("\"open the drawer\"") && e.contains("prompts.safetensors"),
+            "{e}"
+        );
+        // Longer than text_len: refused with the shape.
+        let short = PromptBook::open(Some(&p), 1, 3).unwrap();
+        assert!(matches!(
+            short.embedding("pick up the bowl", &known),
+            Err(PromptError::Shape { .. })
+        ));
+        // Without a file: deterministic per prompt.
+        let derived = PromptBook::open(None, 4, 3).unwrap();
+        assert_eq!(
+            derived.embedding("a", &sha("a")).unwrap(),
+            derived.embedding("a", &sha("a")).unwrap()
+        );
+        assert_ne!(
+            derived.embedding("a", &sha("a")).unwrap(),
+            derived.embedding("b", &sha("b")).unwrap()
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

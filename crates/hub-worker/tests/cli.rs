@@ -30,39 +30,103 @@ fn a_missing_config_is_named() {
 }
 
 #[test]
-fn the_model_source_says_it_is_not_built_yet() {
-    let dir = std::env::temp_dir().join(format!("hub-cli-{}", std::process::id()));
+fn once_refuses_an_observation_without_a_latent() {
+    let dir = std::env::temp_dir().join(format!("hub-cli-once-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let cfg = dir.join("p.toml");
-    std::fs::write(&cfg, "[hub]\nsource = \"model\"\npreset = \"tiny\"\n[frames]\nlatent_size = [1, 4, 4]\n[heads.a]\nkind = \"checksum\"\n").unwrap();
+    let obs = dir.join("obs.safetensors");
+    dit::weights::save_safetensors(
+        &obs,
+        &[("context".into(), vec![2, 16], vec![0.0; 32])],
+        false,
+        None,
+    )
+    .unwrap();
+    let preset = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../configs/presets/tiny.toml"
+    );
+    let out = dir.join("kv.safetensors");
     let (ok, err) = hub(&[
-        "serve",
+        "once",
         "--config",
-        cfg.to_str().unwrap(),
-        "--ns",
-        "cli-hub-model",
-        "--run-dir",
-        dir.to_str().unwrap(),
+        preset,
+        "--input",
+        obs.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
     ]);
     std::fs::remove_dir_all(&dir).unwrap();
     assert!(!ok);
     assert!(
-        err.contains("not built yet") && err.contains("source = \"synthetic\""),
+        err.contains("\"latent\"") && err.contains("missing"),
         "{err}"
     );
 }
 
 #[test]
-fn once_says_it_is_not_built_yet() {
+fn once_writes_the_kv_that_the_model_computes() {
+    use dit::{SafetensorsFile, Seeded};
+    use hub_worker::wan::WanHub;
+    let dir = std::env::temp_dir().join(format!("hub-cli-once-ok-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let model = wam_runtime::config::preset_hub_model("tiny").unwrap();
+    let latent: Vec<f32> = (0..4 * 4 * 4).map(|i| (i as f32 * 0.37).sin()).collect();
+    let context: Vec<f32> = (0..3 * 16).map(|i| (i as f32 * 0.11).cos()).collect();
+    let proprio = vec![0.1, -0.2, 0.3];
+    let obs = dir.join("obs.safetensors");
+    dit::weights::save_safetensors(
+        &obs,
+        &[
+            ("latent".into(), vec![4, 1, 4, 4], latent.clone()),
+            ("context".into(), vec![3, 16], context.clone()),
+            ("proprio".into(), vec![3], proprio.clone()),
+        ],
+        false,
+        None,
+    )
+    .unwrap();
+    let preset = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../configs/presets/tiny.toml"
+    );
+    let out = dir.join("kv.safetensors");
     let (ok, err) = hub(&[
         "once",
         "--config",
-        "c.toml",
+        preset,
         "--input",
-        "obs.safetensors",
+        obs.to_str().unwrap(),
         "--output",
-        "kv.safetensors",
+        out.to_str().unwrap(),
     ]);
-    assert!(!ok);
-    assert!(err.contains("not built yet"), "{err}");
+    assert!(ok, "{err}");
+
+    let mut hub_model = WanHub::load(&mut Seeded::new(0), &model, [1, 4, 4], 3, 1).unwrap();
+    let mut prompt = hub_model.prepare_prompt([0; 32], context).unwrap();
+    let layout = hub_model.layout();
+    let mut kv = vec![0.0; layout.total_len()];
+    hub_model
+        .forward(&latent, &proprio, &mut prompt, &mut kv)
+        .unwrap();
+
+    let f = SafetensorsFile::open(&out).unwrap();
+    assert_eq!(f.metadata().get("grid").map(String::as_str), Some("1,2,2"));
+    let (ks, k) = f.tensor_any_shape("k").unwrap();
+    let (vs, v) = f.tensor_any_shape("v").unwrap();
+    let (cs, c) = f.tensor_any_shape("context").unwrap();
+    assert_eq!(ks, vec![2, 4, 24]);
+    assert_eq!(vs, vec![2, 4, 24]);
+    assert_eq!(cs, vec![4, 16]);
+    for l in 0..2 {
+        assert_eq!(
+            &k[l * 96..(l + 1) * 96],
+            &kv[layout.section(l, shm_types::KvPart::K)]
+        );
+        assert_eq!(
+            &v[l * 96..(l + 1) * 96],
+            &kv[layout.section(l, shm_types::KvPart::V)]
+        );
+    }
+    assert_eq!(&c[..], &kv[layout.context()]);
+    std::fs::remove_dir_all(&dir).unwrap();
 }

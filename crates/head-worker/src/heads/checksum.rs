@@ -1,7 +1,8 @@
 //! `kind = "checksum"`: the integrity head. Against the hub's `synthetic` source it verifies
-//! every byte of every KV cache (all layers and the context section) and publishes
-//! `[ok, mismatched values, first mismatched index or -1]`, status `mismatch` when any differ.
-//! It reads the whole cache in place, so it is also the transport profiling head.
+//! every byte of every KV cache (all layers and the context section); against the model it checks
+//! that every value is finite. It publishes `[ok, bad values, first bad index or -1]`, status
+//! `mismatch` when any is bad. It reads the whole cache in place, so it is also the transport
+//! profiling head.
 
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use shm_types::{pattern, KvCacheView, KvShape, OutputStatus};
@@ -27,6 +28,17 @@ impl ChecksumHead {
     }
 }
 
+/// Counts the values that are NaN or infinite.
+fn finite_check(data: &[f32]) -> pattern::PatternCheck {
+    let mismatches = data.iter().map(|v| u64::from(!v.is_finite())).sum();
+    pattern::PatternCheck {
+        mismatches,
+        first_mismatch: (mismatches > 0)
+            .then(|| data.iter().position(|v| !v.is_finite()))
+            .flatten(),
+    }
+}
+
 impl DockedHead for ChecksumHead {
     fn kind(&self) -> &'static str {
         "checksum"
@@ -41,14 +53,15 @@ impl DockedHead for ChecksumHead {
     }
 
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
-        if kv.header.kv_source != 0 {
-            return Err(HeadError(
-                "the checksum head verifies the synthetic pattern, but this hub runs the model; \
-                 set [hub] source = \"synthetic\""
-                    .into(),
-            ));
-        }
-        let check = pattern::check(kv.header.seq, kv.payload());
+        let check = match kv.header.kv_source {
+            0 => pattern::check(kv.header.seq, kv.payload()),
+            1 => finite_check(kv.payload()),
+            other => {
+                return Err(HeadError(format!(
+                    "unknown KV source {other} in the KV header"
+                )))
+            }
+        };
         out[0] = if check.mismatches == 0 { 1.0 } else { 0.0 };
         out[1] = check.mismatches as f32;
         out[2] = check.first_mismatch.map_or(-1.0, |i| i as f32);
@@ -116,6 +129,20 @@ mod tests {
         let o = head.forward(&view, &mut out).unwrap();
         assert_eq!(o.status, OutputStatus::Mismatch);
         assert_eq!(out, [0.0, 1.0, last as f32]);
+        // Model KV: any finite values pass, a NaN does not.
+        h.kv_source = 1;
+        let view = KvCacheView::new(&h, layout, &data).unwrap();
+        assert_eq!(
+            head.forward(&view, &mut out).unwrap().status,
+            OutputStatus::Ok
+        );
+        data[5] = f32::NAN;
+        let view = KvCacheView::new(&h, layout, &data).unwrap();
+        assert_eq!(
+            head.forward(&view, &mut out).unwrap().status,
+            OutputStatus::Mismatch
+        );
+        assert_eq!(out, [0.0, 1.0, 5.0]);
     }
 
     #[test]
