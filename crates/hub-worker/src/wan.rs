@@ -386,7 +386,7 @@ impl WanHub {
         kv: &mut [f32],
     ) -> Result<(), HubError> {
         let cfg = &self.cfg;
-        let (d, s, heads) = (cfg.dim, self.tokens, cfg.num_heads);
+        let (d, s) = (cfg.dim, self.tokens);
         let layout = self.layout();
         let [p0, p1, p2] = cfg.patch;
         let [lf, lh, lw] = [self.grid[0] * p0, self.grid[1] * p1, self.grid[2] * p2];
@@ -458,12 +458,16 @@ impl WanHub {
         }
 
         // 4. The blocks; each writes its K̂ and V in place into the KV buffer.
+        let step = BlockStep {
+            cfg,
+            rope: &self.rope,
+            par: self.par,
+            parallel_heads: self.parallel_heads,
+            tokens: s,
+            ctx_rows,
+        };
         let last = self.blocks.len().saturating_sub(1);
         for (l, b) in self.blocks.iter().enumerate() {
-            let e = &self.block_mod[l];
-            let (sh1, sc1, g1) = (&e[0..d], &e[d..2 * d], &e[2 * d..3 * d]);
-            let (sh2, sc2, g2) = (&e[3 * d..4 * d], &e[4 * d..5 * d], &e[5 * d..6 * d]);
-            layer_norm_modulated(&sc.x, &mut sc.h, d, cfg.eps, sh1, sc1);
             let start = layout.offset(l, KvPart::K, 0, 0);
             debug_assert_eq!(
                 layout.offset(l, KvPart::V, 0, 0),
@@ -471,66 +475,9 @@ impl WanHub {
             );
             let (k, v) =
                 kv[start..start + 2 * layout.section_len()].split_at_mut(layout.section_len());
-            let sa = &b.self_attn;
-            sa.k.forward(&sc.h, s, k, self.par);
-            rms_norm_inplace(k, d, cfg.eps, &sa.norm_k);
-            self.rope.apply(k, heads);
-            sa.v.forward(&sc.h, s, v, self.par);
-            if l == last {
-                // The last block is needed only up to its K and V.
-                break;
-            }
-            sa.q.forward(&sc.h, s, &mut sc.q, self.par);
-            rms_norm_inplace(&mut sc.q, d, cfg.eps, &sa.norm_q);
-            self.rope.apply(&mut sc.q, heads);
-            let seg = [KvSegment {
-                k,
-                v,
-                rows: s,
-                stride: d,
-            }];
-            attention(
-                &sc.q,
-                s,
-                d,
-                &seg,
-                &mut sc.attn,
-                &mut sc.self_scratch,
-                self.parallel_heads,
-            );
-            sa.o.forward(&sc.attn, s, &mut sc.tmp, self.par);
-            add_gated(&mut sc.x, &sc.tmp, g1);
-
-            // Cross-attention over the context: LN3 with affine, no RoPE, no gate.
-            let ca = &b.cross_attn;
-            layer_norm_affine(&sc.x, &mut sc.h, d, cfg.eps, &b.norm3_w, &b.norm3_b);
-            ca.q.forward(&sc.h, s, &mut sc.q, self.par);
-            rms_norm_inplace(&mut sc.q, d, cfg.eps, &ca.norm_q);
-            let seg = [KvSegment {
-                k: &prompt.cross_k[l],
-                v: &prompt.cross_v[l],
-                rows: ctx_rows,
-                stride: d,
-            }];
-            attention(
-                &sc.q,
-                s,
-                d,
-                &seg,
-                &mut sc.attn,
-                &mut sc.cross_scratch,
-                self.parallel_heads,
-            );
-            ca.o.forward(&sc.attn, s, &mut sc.tmp, self.par);
-            for (xv, t) in sc.x.iter_mut().zip(&sc.tmp) {
-                *xv += t;
-            }
-
-            layer_norm_modulated(&sc.x, &mut sc.h, d, cfg.eps, sh2, sc2);
-            b.ffn.up.forward(&sc.h, s, &mut sc.ffn, self.par);
-            act::gelu_tanh_inplace(&mut sc.ffn);
-            b.ffn.down.forward(&sc.ffn, s, &mut sc.tmp, self.par);
-            add_gated(&mut sc.x, &sc.tmp, g2);
+            // The last block is needed only up to its K and V.
+            let cross = (l != last).then(|| (&prompt.cross_k[l][..], &prompt.cross_v[l][..]));
+            step.run(b, &self.block_mod[l], sc, k, v, cross);
         }
 
         // The raw context section: the prompt rows, then the proprio token row.
@@ -546,18 +493,9 @@ impl WanHub {
     /// FLOPs of one frame (prompt K/V cached): the matmuls of the patch embedding, the proprio
     /// context row, every block, and attention.
     pub fn flops(&self) -> f64 {
-        let (s, d, f) = (
-            self.tokens as f64,
-            self.cfg.dim as f64,
-            self.cfg.ffn_dim as f64,
-        );
+        let (s, d) = (self.tokens as f64, self.cfg.dim as f64);
         let l = self.cfg.num_layers as f64;
-        let heads = self.cfg.num_heads;
-        let full = 2.0 * s * d * d * 4.0 // q, k, v, o
-            + 2.0 * s * d * d * 2.0 // cross q, o
-            + 2.0 * s * d * f * 2.0 // ffn
-            + dit::attention::attention_flops(self.tokens, self.tokens, heads, self.cfg.head_dim)
-            + dit::attention::attention_flops(self.tokens, self.context_rows(), heads, self.cfg.head_dim);
+        let full = self.block_flops();
         let last = 2.0 * s * d * d * 2.0; // k, v
         let proprio = if self.proprio_encoder.is_some() {
             2.0 * (self.cfg.proprio_dim as f64 * self.cfg.text_dim as f64
@@ -568,6 +506,136 @@ impl WanHub {
             0.0
         };
         self.patch_embedding.flops(self.tokens) + (l - 1.0).max(0.0) * full + last + proprio
+    }
+}
+
+/// What every block step shares.
+struct BlockStep<'a> {
+    cfg: &'a Config,
+    rope: &'a RopeTable,
+    par: Par,
+    parallel_heads: bool,
+    tokens: usize,
+    ctx_rows: usize,
+}
+
+impl BlockStep<'_> {
+    /// One block on `sc.x`: writes K̂ into `k` and V into `v`; with the block's cross-attention
+    /// K/V (`cross`), runs the rest of the block too (self-attention, cross-attention, FFN).
+    fn run(
+        &self,
+        b: &Block,
+        e: &[f32],
+        sc: &mut Scratch,
+        k: &mut [f32],
+        v: &mut [f32],
+        cross: Option<(&[f32], &[f32])>,
+    ) {
+        let (cfg, s) = (self.cfg, self.tokens);
+        let (d, heads) = (cfg.dim, cfg.num_heads);
+        let (sh1, sc1, g1) = (&e[0..d], &e[d..2 * d], &e[2 * d..3 * d]);
+        let (sh2, sc2, g2) = (&e[3 * d..4 * d], &e[4 * d..5 * d], &e[5 * d..6 * d]);
+        // h = LN(x)·(1 + sc1) + sh1; k = RMSNorm(W_k h + b), RoPE3D; v = W_v h + b.
+        layer_norm_modulated(&sc.x, &mut sc.h, d, cfg.eps, sh1, sc1);
+        let sa = &b.self_attn;
+        sa.k.forward(&sc.h, s, k, self.par);
+        rms_norm_inplace(k, d, cfg.eps, &sa.norm_k);
+        self.rope.apply(k, heads);
+        sa.v.forward(&sc.h, s, v, self.par);
+        let Some((cross_k, cross_v)) = cross else {
+            return;
+        };
+        // x += g1 · (W_o · attn(q, k, v) + b_o), q = RoPE3D(RMSNorm(W_q h + b)).
+        sa.q.forward(&sc.h, s, &mut sc.q, self.par);
+        rms_norm_inplace(&mut sc.q, d, cfg.eps, &sa.norm_q);
+        self.rope.apply(&mut sc.q, heads);
+        let seg = [KvSegment {
+            k,
+            v,
+            rows: s,
+            stride: d,
+        }];
+        attention(
+            &sc.q,
+            s,
+            d,
+            &seg,
+            &mut sc.attn,
+            &mut sc.self_scratch,
+            self.parallel_heads,
+        );
+        sa.o.forward(&sc.attn, s, &mut sc.tmp, self.par);
+        add_gated(&mut sc.x, &sc.tmp, g1);
+        // x += CrossAttn(LN3(x), ctx): LN3 with affine, no RoPE, no gate.
+        let ca = &b.cross_attn;
+        layer_norm_affine(&sc.x, &mut sc.h, d, cfg.eps, &b.norm3_w, &b.norm3_b);
+        ca.q.forward(&sc.h, s, &mut sc.q, self.par);
+        rms_norm_inplace(&mut sc.q, d, cfg.eps, &ca.norm_q);
+        let seg = [KvSegment {
+            k: cross_k,
+            v: cross_v,
+            rows: self.ctx_rows,
+            stride: d,
+        }];
+        attention(
+            &sc.q,
+            s,
+            d,
+            &seg,
+            &mut sc.attn,
+            &mut sc.cross_scratch,
+            self.parallel_heads,
+        );
+        ca.o.forward(&sc.attn, s, &mut sc.tmp, self.par);
+        for (xv, t) in sc.x.iter_mut().zip(&sc.tmp) {
+            *xv += t;
+        }
+        // x += g2 · FFN(LN(x)·(1 + sc2) + sh2).
+        layer_norm_modulated(&sc.x, &mut sc.h, d, cfg.eps, sh2, sc2);
+        b.ffn.up.forward(&sc.h, s, &mut sc.ffn, self.par);
+        act::gelu_tanh_inplace(&mut sc.ffn);
+        b.ffn.down.forward(&sc.ffn, s, &mut sc.tmp, self.par);
+        add_gated(&mut sc.x, &sc.tmp, g2);
+    }
+}
+
+impl WanHub {
+    /// Runs block `l` in full (self-attention, cross-attention with the prompt's cached K/V, FFN)
+    /// on the current hidden state, writing its K and V into `kv`: the unit the benchmark times.
+    pub fn run_full_block(&mut self, l: usize, prompt: &PromptContext, kv: &mut [f32]) {
+        let layout = self.layout();
+        let step = BlockStep {
+            cfg: &self.cfg,
+            rope: &self.rope,
+            par: self.par,
+            parallel_heads: self.parallel_heads,
+            tokens: self.tokens,
+            ctx_rows: self.context_rows(),
+        };
+        let start = layout.offset(l, KvPart::K, 0, 0);
+        let (k, v) = kv[start..start + 2 * layout.section_len()].split_at_mut(layout.section_len());
+        step.run(
+            &self.blocks[l],
+            &self.block_mod[l],
+            &mut self.scratch,
+            k,
+            v,
+            Some((&prompt.cross_k[l], &prompt.cross_v[l])),
+        );
+    }
+
+    /// FLOPs of one full block.
+    pub fn block_flops(&self) -> f64 {
+        let (s, d, f) = (
+            self.tokens as f64,
+            self.cfg.dim as f64,
+            self.cfg.ffn_dim as f64,
+        );
+        let (heads, hd) = (self.cfg.num_heads, self.cfg.head_dim);
+        2.0 * s * d * d * 6.0
+            + 2.0 * s * d * f * 2.0
+            + dit::attention::attention_flops(self.tokens, self.tokens, heads, hd)
+            + dit::attention::attention_flops(self.tokens, self.context_rows(), heads, hd)
     }
 }
 

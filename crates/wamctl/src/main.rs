@@ -1,8 +1,9 @@
 //! `wamctl`: runs a pipeline as separate processes over shared memory, and reports runs.
 
+mod bench;
 mod launch;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
 use std::path::{Path, PathBuf};
 use wam_runtime::report::RunReport;
@@ -36,8 +37,14 @@ enum Cmd {
     },
     /// Re-print (and re-write) the report of a past run.
     Report { run_dir: PathBuf },
-    /// The benchmark suites (transport, hub, head, pipeline).
-    Bench { suite: Option<String> },
+    /// Benchmarks as ratios to a baseline measured in the same run (suites: hub; transport, head
+    /// and pipeline are still to come).
+    Bench {
+        suite: Option<String>,
+        /// JSON results (default: runs/bench/<suite>.json).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 fn main() {
@@ -56,7 +63,7 @@ fn main() {
             ns,
         }),
         Cmd::Report { run_dir } => report(&run_dir).map(|()| 0),
-        Cmd::Bench { suite } => bench(suite),
+        Cmd::Bench { suite, out } => bench::run(suite, out),
     };
     match result {
         Ok(code) => std::process::exit(code),
@@ -73,11 +80,4 @@ fn report(run_dir: &Path) -> Result<()> {
     print!("{}", r.table());
     println!("report: {}", run_dir.join("summary.json").display());
     Ok(())
-}
-
-fn bench(suite: Option<String>) -> Result<i32> {
-    bail!(
-        "`wamctl bench {}` is not built yet: the benchmark suite (transport, hub, head, pipeline) is still to come",
-        suite.unwrap_or_default()
-    )
 }

@@ -46,8 +46,11 @@ fn a_core_that_does_not_exist_is_refused_before_anything_starts() {
 }
 
 #[test]
-fn bench_says_it_is_not_built_yet() {
+fn bench_suites_still_to_come_say_so() {
     let (code, err) = wamctl(&["bench", "transport"]);
     assert_eq!(code, 2);
     assert!(err.contains("not built yet"), "{err}");
+    let (code, err) = wamctl(&["bench", "nonsense"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("unknown benchmark suite"), "{err}");
 }
