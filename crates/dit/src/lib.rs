@@ -13,6 +13,7 @@ pub mod act;
 pub mod attention;
 pub mod embed;
 pub mod linear;
+pub mod modules;
 pub mod norm;
 pub mod rope;
 pub mod simd;

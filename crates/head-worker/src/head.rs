@@ -45,15 +45,15 @@ pub enum HeadBuildError {
         kind: String,
         known: String,
     },
-    #[error("heads.{name}: kind {kind:?} is not built yet; use kind = \"checksum\" for now")]
+    #[error("heads.{name}: kind {kind:?} is not built yet; built kinds: checksum, action")]
     NotBuilt { name: String, kind: String },
     #[error("heads.{name}: {message}")]
     Config { name: String, message: String },
 }
 
 /// Kinds that this build can run, and the kinds the design names that are still to come.
-pub const KINDS: &[&str] = &["checksum"];
-const PLANNED: &[&str] = &["action", "mot", "affordance", "progress"];
+pub const KINDS: &[&str] = &["checksum", "action"];
+const PLANNED: &[&str] = &["mot", "affordance", "progress"];
 
 /// Builds the head of `entry`, expecting KV of `kv` shape.
 pub fn build_head(entry: &HeadEntry, kv: KvShape) -> Result<Box<dyn DockedHead>, HeadBuildError> {

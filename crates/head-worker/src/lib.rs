@@ -8,5 +8,6 @@
 //! The process plumbing (docking check, transport, timing, configuration) is shared by all heads
 //! and lives in the `head-worker` binary.
 
+pub mod dock;
 pub mod head;
 pub mod heads;

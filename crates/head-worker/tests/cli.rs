@@ -39,7 +39,7 @@ fn an_unknown_head_name_is_named() {
 
 #[test]
 fn a_kind_still_to_come_says_so() {
-    let cfg = config("kind", "[heads.act]\nkind = \"action\"\n");
+    let cfg = config("kind", "[heads.act]\nkind = \"mot\"\n");
     let (ok, err) = head(&[
         "serve",
         "--config",
@@ -51,7 +51,7 @@ fn a_kind_still_to_come_says_so() {
     ]);
     assert!(!ok);
     assert!(
-        err.contains("heads.act: kind \"action\" is not built yet"),
+        err.contains("heads.act: kind \"mot\" is not built yet"),
         "{err}"
     );
 }

@@ -5,9 +5,10 @@
 //! Weights use the native Wan2.2 names (DESIGN §6) plus `proprio_encoder`; `head.*` is never run.
 
 use dit::attention::{attention, AttentionScratch, KvSegment};
+use dit::modules::{add_gated, norm_weight, AttnProjections, FeedForward, TimeEmbedding};
 use dit::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
 use dit::rope::{RopeSplitError, RopeTable};
-use dit::{act, embed, Init, Linear, Par, WeightError, WeightSource};
+use dit::{act, Init, Linear, Par, WeightError, WeightSource};
 use shm_types::{KvLayout, KvPart};
 
 pub use wam_runtime::config::HubModelConfig as Config;
@@ -32,58 +33,10 @@ pub enum HubError {
     },
 }
 
-/// The norm weight `<name> [dim]` (init 1).
-fn norm_weight(w: &mut dyn WeightSource, name: &str, dim: usize) -> Result<Vec<f32>, WeightError> {
-    w.tensor(name, &[dim], Init::Const(1.0))
-}
-
-/// Self-attention projections with full-width q/k RMSNorm.
-pub struct SelfAttention {
-    pub q: Linear,
-    pub k: Linear,
-    pub v: Linear,
-    pub o: Linear,
-    pub norm_q: Vec<f32>,
-    pub norm_k: Vec<f32>,
-}
-
-impl SelfAttention {
-    pub fn load(w: &mut dyn WeightSource, prefix: &str, dim: usize) -> Result<Self, WeightError> {
-        Ok(Self {
-            q: Linear::load(w, &format!("{prefix}.q"), dim, dim, true)?,
-            k: Linear::load(w, &format!("{prefix}.k"), dim, dim, true)?,
-            v: Linear::load(w, &format!("{prefix}.v"), dim, dim, true)?,
-            o: Linear::load(w, &format!("{prefix}.o"), dim, dim, true)?,
-            norm_q: norm_weight(w, &format!("{prefix}.norm_q.weight"), dim)?,
-            norm_k: norm_weight(w, &format!("{prefix}.norm_k.weight"), dim)?,
-        })
-    }
-}
-
-/// `FFN = Linear(dim→ffn) → GELU → Linear(ffn→dim)`.
-pub struct FeedForward {
-    pub up: Linear,
-    pub down: Linear,
-}
-
-impl FeedForward {
-    pub fn load(
-        w: &mut dyn WeightSource,
-        prefix: &str,
-        dim: usize,
-        ffn: usize,
-    ) -> Result<Self, WeightError> {
-        Ok(Self {
-            up: Linear::load(w, &format!("{prefix}.0"), dim, ffn, true)?,
-            down: Linear::load(w, &format!("{prefix}.2"), ffn, dim, true)?,
-        })
-    }
-}
-
 /// One Wan block: self-attention, cross-attention over the context, FFN, 6-way modulation.
 pub struct Block {
-    pub self_attn: SelfAttention,
-    pub cross_attn: SelfAttention,
+    pub self_attn: AttnProjections,
+    pub cross_attn: AttnProjections,
     pub norm3_w: Vec<f32>,
     pub norm3_b: Vec<f32>,
     pub ffn: FeedForward,
@@ -96,8 +49,8 @@ impl Block {
         let d = cfg.dim;
         let p = format!("blocks.{i}");
         Ok(Self {
-            self_attn: SelfAttention::load(w, &format!("{p}.self_attn"), d)?,
-            cross_attn: SelfAttention::load(w, &format!("{p}.cross_attn"), d)?,
+            self_attn: AttnProjections::load(w, &format!("{p}.self_attn"), d, d)?,
+            cross_attn: AttnProjections::load(w, &format!("{p}.cross_attn"), d, d)?,
             norm3_w: norm_weight(w, &format!("{p}.norm3.weight"), d)?,
             norm3_b: w.tensor(&format!("{p}.norm3.bias"), &[d], Init::Const(0.0))?,
             ffn: FeedForward::load(w, &format!("{p}.ffn"), d, cfg.ffn_dim)?,
@@ -107,42 +60,6 @@ impl Block {
                 Init::Normal(1.0 / (d as f32).sqrt()),
             )?,
         })
-    }
-}
-
-/// `time_embedding = Linear(freq→dim) → SiLU → Linear(dim→dim)`, `time_projection = SiLU → Linear(dim→6·dim)`.
-pub struct TimeEmbedding {
-    pub l0: Linear,
-    pub l2: Linear,
-    pub proj: Linear,
-}
-
-impl TimeEmbedding {
-    pub fn load(
-        w: &mut dyn WeightSource,
-        freq_dim: usize,
-        dim: usize,
-    ) -> Result<Self, WeightError> {
-        Ok(Self {
-            l0: Linear::load(w, "time_embedding.0", freq_dim, dim, true)?,
-            l2: Linear::load(w, "time_embedding.2", dim, dim, true)?,
-            proj: Linear::load(w, "time_projection.1", dim, 6 * dim, true)?,
-        })
-    }
-
-    /// `t_mod = time_projection(time_embedding(sinusoidal(freq_dim, τ)))`, `[6·dim]`.
-    pub fn t_mod(&self, tau: f64) -> Vec<f32> {
-        let mut f = vec![0.0; self.l0.in_dim];
-        embed::sinusoidal(self.l0.in_dim, tau, &mut f);
-        let mut h = vec![0.0; self.l0.out_dim];
-        self.l0.forward(&f, 1, &mut h, Par::Seq);
-        act::silu_inplace(&mut h);
-        let mut t = vec![0.0; self.l2.out_dim];
-        self.l2.forward(&h, 1, &mut t, Par::Seq);
-        act::silu_inplace(&mut t);
-        let mut out = vec![0.0; self.proj.out_dim];
-        self.proj.forward(&t, 1, &mut out, Par::Seq);
-        out
     }
 }
 
@@ -592,9 +509,7 @@ impl BlockStep<'_> {
         }
         // x += g2 · FFN(LN(x)·(1 + sc2) + sh2).
         layer_norm_modulated(&sc.x, &mut sc.h, d, cfg.eps, sh2, sc2);
-        b.ffn.up.forward(&sc.h, s, &mut sc.ffn, self.par);
-        act::gelu_tanh_inplace(&mut sc.ffn);
-        b.ffn.down.forward(&sc.ffn, s, &mut sc.tmp, self.par);
+        b.ffn.forward(&sc.h, s, &mut sc.ffn, &mut sc.tmp, self.par);
         add_gated(&mut sc.x, &sc.tmp, g2);
     }
 }
@@ -636,15 +551,5 @@ impl WanHub {
             + 2.0 * s * d * f * 2.0
             + dit::attention::attention_flops(self.tokens, self.tokens, heads, hd)
             + dit::attention::attention_flops(self.tokens, self.context_rows(), heads, hd)
-    }
-}
-
-/// `x += g · y`, with the gate `g [dim]` broadcast over rows.
-fn add_gated(x: &mut [f32], y: &[f32], g: &[f32]) {
-    let d = g.len();
-    for (xr, yr) in x.chunks_exact_mut(d).zip(y.chunks_exact(d)) {
-        for i in 0..d {
-            xr[i] += g[i] * yr[i];
-        }
     }
 }

@@ -230,8 +230,11 @@ pub struct HeadEntry {
     pub cores: Option<Vec<usize>>,
     /// Expect the KV shape of this preset instead of the pipeline's hub.
     pub hub_preset: Option<String>,
-    /// The remaining keys, for the head kind's own config struct.
+    /// The remaining keys, for the head kind's own config struct (a `preset = "NAME"` key is
+    /// replaced by the `[heads.<kind>]` table of that preset, the entry's own keys winning).
     pub table: toml::Table,
+    /// The directory of the pipeline file: relative paths in the table are relative to it.
+    pub base_dir: PathBuf,
 }
 
 /// A whole pipeline file, checked.
@@ -682,12 +685,39 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
             ))
         }
     };
+    if let Some(p) = table.remove("preset") {
+        let toml::Value::String(p) = p else {
+            return Err(invalid(
+                format!("heads.{name}.preset"),
+                "must be a string".into(),
+            ));
+        };
+        let preset = preset_table(&p).ok_or_else(|| ConfigError::UnknownPreset {
+            path: path.to_path_buf(),
+            field: format!("heads.{name}.preset"),
+            name: p.clone(),
+        })?;
+        let Some(toml::Value::Table(base)) =
+            preset.get("heads").and_then(|h| h.get(&kind)).cloned()
+        else {
+            return Err(invalid(
+                format!("heads.{name}.preset"),
+                format!("preset {p:?} has no [heads.{kind}] table"),
+            ));
+        };
+        let mut merged = base;
+        for (k, v) in table {
+            merged.insert(k, v);
+        }
+        table = merged;
+    }
     Ok(HeadEntry {
         name,
         kind,
         cores,
         hub_preset,
         table,
+        base_dir: path.parent().unwrap_or(Path::new(".")).to_path_buf(),
     })
 }
 

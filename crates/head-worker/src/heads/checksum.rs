@@ -101,6 +101,7 @@ mod tests {
             cores: None,
             hub_preset: None,
             table: toml::Table::new(),
+            base_dir: ".".into(),
         }
     }
 
@@ -167,7 +168,7 @@ mod tests {
             "{msg}"
         );
         let e = HeadEntry {
-            kind: "action".into(),
+            kind: "progress".into(),
             ..entry()
         };
         let msg = crate::head::build_head(&e, shape())

@@ -1,3 +1,4 @@
 //! One file per head kind.
 
+pub mod action;
 pub mod checksum;

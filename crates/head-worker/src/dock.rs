@@ -1,0 +1,293 @@
+//! The docking interface (DESIGN §5.2): KV-Fusion and video–action RoPE realignment, for any
+//! head that wants the hub's cache in its own feature space.
+//!
+//! Literal definition, per head layer j = 0..L_a−1 (the reference every fast path is tested
+//! against): undo the 3D RoPE of every layer's K̂; channel-mix with `dock.w_k`, `dock.w_v`
+//! `[D'_a, D'_v]`; mix layers per action head h with `A = dock.layer_mix [H_a, L_a, L_v]`;
+//! RMSNorm the keys with `dock.norm_k.weight[j]`; re-rotate with the head's 1D RoPE at the
+//! token's frame index.
+//!
+//! Fast path: steps 1–3 are linear and step 1 is the same rotation in every layer, so
+//! `K̃_j[:, h] = RoPE3D⁻¹(Σ_ℓ A[h,j,ℓ]·K̂_ℓ)·W_k[h rows]ᵀ`: mix layers first (one GEMM over the
+//! cache as it lies in shared memory), undo RoPE once per mixed matrix, then project per head.
+
+use dit::faer::linalg::matmul::matmul;
+use dit::faer::{Accum, MatMut, MatRef};
+use dit::norm::rms_norm_inplace;
+use dit::rope::{RopeSplitError, RopeTable};
+use dit::{Init, Par, WeightError, WeightSource};
+use serde::{Deserialize, Serialize};
+use shm_types::{KvCacheView, KvShape};
+
+/// How the hub's layers are fused (the paper's ablation ladder).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Fusion {
+    /// `dock.layer_mix` over all hub layers.
+    #[default]
+    KvFusion,
+    /// A one-hot on the last hub layer (everything else unchanged).
+    FinalLayer,
+}
+
+/// The head side of the interface.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DockConfig {
+    /// H_a.
+    pub num_heads: usize,
+    /// D_a.
+    pub head_dim: usize,
+    /// L_a.
+    pub num_layers: usize,
+    pub fusion: Fusion,
+    pub rope_align: bool,
+    pub eps: f64,
+    /// θ of the head's 1D RoPE.
+    pub rope_theta: f64,
+}
+
+impl DockConfig {
+    /// D'_a = H_a · D_a.
+    pub fn width(&self) -> usize {
+        self.num_heads * self.head_dim
+    }
+}
+
+/// Building the dock failed.
+#[derive(Debug, thiserror::Error)]
+pub enum DockBuildError {
+    #[error(transparent)]
+    Weights(#[from] WeightError),
+    #[error("the hub's RoPE layout: {0}")]
+    Rope(#[from] RopeSplitError),
+}
+
+/// KV-Fusion weights, RoPE tables and the scratch of the fast path.
+pub struct Dock {
+    pub cfg: DockConfig,
+    pub hub: KvShape,
+    /// `[D'_a, D'_v]`.
+    pub w_k: Vec<f32>,
+    pub w_v: Vec<f32>,
+    /// `[H_a, L_a, L_v]` (one-hot on the last layer for `final_layer`).
+    pub layer_mix: Vec<f32>,
+    /// `[L_a, D'_a]`.
+    pub norm_k: Vec<f32>,
+    rope3d: RopeTable,
+    rope1d: RopeTable,
+    mixed_k: Vec<f32>,
+    mixed_v: Vec<f32>,
+    tmp: Vec<f32>,
+    par: Par,
+}
+
+impl Dock {
+    pub fn load(
+        w: &mut dyn WeightSource,
+        cfg: DockConfig,
+        hub: KvShape,
+        threads: usize,
+    ) -> Result<Self, DockBuildError> {
+        let (da, dv) = (cfg.width(), hub.kv_dim() as usize);
+        let (ha, la, lv) = (cfg.num_heads, cfg.num_layers, hub.num_layers as usize);
+        let bound = 1.0 / (dv as f32).sqrt();
+        let w_k = w.tensor("dock.w_k", &[da, dv], Init::Uniform(bound))?;
+        let w_v = w.tensor("dock.w_v", &[da, dv], Init::Uniform(bound))?;
+        let layer_mix = match cfg.fusion {
+            Fusion::KvFusion => w.tensor(
+                "dock.layer_mix",
+                &[ha, la, lv],
+                Init::Const(1.0 / lv as f32),
+            )?,
+            Fusion::FinalLayer => (0..ha * la * lv)
+                .map(|i| if i % lv == lv - 1 { 1.0 } else { 0.0 })
+                .collect(),
+        };
+        let norm_k = w.tensor("dock.norm_k.weight", &[la, da], Init::Const(1.0))?;
+        let grid = hub.grid.map(|g| g as usize);
+        let s = hub.num_tokens() as usize;
+        let rope3d = RopeTable::rope_3d(grid, hub.head_dim as usize, hub.rope_theta)?;
+        // b_j: the token's frame index t (0 for every token of the conditioning frame).
+        let frame_of: Vec<f64> = (0..s)
+            .map(|tok| (tok / (grid[1] * grid[2])) as f64)
+            .collect();
+        let rope1d = RopeTable::rope_1d(&frame_of, cfg.head_dim, cfg.rope_theta);
+        Ok(Self {
+            cfg,
+            hub,
+            w_k,
+            w_v,
+            layer_mix,
+            norm_k,
+            rope3d,
+            rope1d,
+            mixed_k: vec![0.0; ha * la * s * dv],
+            mixed_v: vec![0.0; ha * la * s * dv],
+            tmp: vec![0.0; s * cfg.head_dim],
+            par: dit::par(threads),
+        })
+    }
+
+    /// Tokens of the fused cache.
+    pub fn tokens(&self) -> usize {
+        self.hub.num_tokens() as usize
+    }
+
+    /// Values of one fused K (or V) output: `[L_a, S_v, D'_a]`.
+    pub fn fused_len(&self) -> usize {
+        self.cfg.num_layers * self.tokens() * self.cfg.width()
+    }
+
+    /// Steps 4 and 5 on the mixed keys of every head layer.
+    fn norm_and_rerotate(&self, fused_k: &mut [f32]) {
+        let (s, da) = (self.tokens(), self.cfg.width());
+        for (j, kj) in fused_k.chunks_exact_mut(s * da).enumerate() {
+            rms_norm_inplace(kj, da, self.cfg.eps, &self.norm_k[j * da..(j + 1) * da]);
+            if self.cfg.rope_align {
+                self.rope1d.apply(kj, self.cfg.num_heads);
+            }
+        }
+    }
+
+    /// The fast path: fills `fused_k`, `fused_v` (`[L_a, S_v, D'_a]` each) from the cache in place.
+    pub fn fuse(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
+        let (s, dv, da, d) = (
+            self.tokens(),
+            self.hub.kv_dim() as usize,
+            self.cfg.width(),
+            self.cfg.head_dim,
+        );
+        let (ha, la, lv) = (
+            self.cfg.num_heads,
+            self.cfg.num_layers,
+            self.hub.num_layers as usize,
+        );
+        let section = s * dv;
+        let payload = kv.payload();
+        let a = MatRef::from_row_major_slice(&self.layer_mix, ha * la, lv);
+        for (offset, mixed) in [(0, &mut self.mixed_k), (section, &mut self.mixed_v)] {
+            // Layer ℓ's K̂ (V) rows lie 2·S_v·D'_v apart in the payload: read them where they are.
+            let stack = MatRef::from_row_major_slice_with_stride(
+                &payload[offset..],
+                lv,
+                section,
+                2 * section,
+            );
+            let dst = MatMut::from_row_major_slice_mut(&mut mixed[..], ha * la, section);
+            matmul(dst, Accum::Replace, a, stack, 1.0f32, self.par);
+            dit::simd::clear_upper_state();
+        }
+        if self.cfg.rope_align {
+            for m in self.mixed_k.chunks_exact_mut(section) {
+                self.rope3d.undo(m, self.hub.num_heads as usize);
+            }
+        }
+        for (mixed, w, out) in [
+            (&self.mixed_k, &self.w_k, &mut *fused_k),
+            (&self.mixed_v, &self.w_v, &mut *fused_v),
+        ] {
+            for h in 0..ha {
+                let wh = MatRef::from_row_major_slice(&w[h * d * dv..(h + 1) * d * dv], d, dv);
+                for j in 0..la {
+                    let m = MatRef::from_row_major_slice(
+                        &mixed[(h * la + j) * section..(h * la + j + 1) * section],
+                        s,
+                        dv,
+                    );
+                    // Into a contiguous [S, D_a] block, then into head h's columns (faer's small
+                    // kernels must never write a row-strided destination).
+                    let dst = MatMut::from_row_major_slice_mut(&mut self.tmp[..], s, d);
+                    matmul(dst, Accum::Replace, m, wh.transpose(), 1.0f32, self.par);
+                    dit::simd::clear_upper_state();
+                    let oj = &mut out[j * s * da..(j + 1) * s * da];
+                    for t in 0..s {
+                        oj[t * da + h * d..t * da + (h + 1) * d]
+                            .copy_from_slice(&self.tmp[t * d..(t + 1) * d]);
+                    }
+                }
+            }
+        }
+        self.norm_and_rerotate(fused_k);
+    }
+
+    /// The literal definition, in the order of DESIGN §5.2 (allocates: a reference, not a hot path).
+    pub fn fuse_literal(&self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
+        let (s, dv, da, d) = (
+            self.tokens(),
+            self.hub.kv_dim() as usize,
+            self.cfg.width(),
+            self.cfg.head_dim,
+        );
+        let (ha, la, lv) = (
+            self.cfg.num_heads,
+            self.cfg.num_layers,
+            self.hub.num_layers as usize,
+        );
+        fused_k.fill(0.0);
+        fused_v.fill(0.0);
+        let project = |x: &[f32], w: &[f32]| -> Vec<f32> {
+            let mut y = vec![0.0; s * da];
+            let dst = MatMut::from_row_major_slice_mut(&mut y, s, da);
+            let w = MatRef::from_row_major_slice(w, da, dv);
+            matmul(
+                dst,
+                Accum::Replace,
+                MatRef::from_row_major_slice(x, s, dv),
+                w.transpose(),
+                1.0f32,
+                self.par,
+            );
+            dit::simd::clear_upper_state();
+            y
+        };
+        for l in 0..lv {
+            // 1. Undo the 3D RoPE; 2. channel mixing.
+            let mut kc = kv.k(l).to_vec();
+            if self.cfg.rope_align {
+                self.rope3d.undo(&mut kc, self.hub.num_heads as usize);
+            }
+            let kbar = project(&kc, &self.w_k);
+            let vbar = project(kv.v(l), &self.w_v);
+            // 3. Layer mixing per action head.
+            for h in 0..ha {
+                for j in 0..la {
+                    let coef = self.layer_mix[(h * la + j) * lv + l];
+                    for t in 0..s {
+                        for c in h * d..(h + 1) * d {
+                            fused_k[(j * s + t) * da + c] += coef * kbar[t * da + c];
+                            fused_v[(j * s + t) * da + c] += coef * vbar[t * da + c];
+                        }
+                    }
+                }
+            }
+        }
+        // 4. Key norm; 5. re-rotation.
+        self.norm_and_rerotate(fused_k);
+    }
+
+    /// FLOPs of the fast path: the two layer-mix GEMMs and the per-head projections.
+    pub fn flops_fast(&self) -> f64 {
+        let (s, dv, da) = (
+            self.tokens() as f64,
+            self.hub.kv_dim() as f64,
+            self.cfg.width() as f64,
+        );
+        let (ha, la, lv) = (
+            self.cfg.num_heads as f64,
+            self.cfg.num_layers as f64,
+            self.hub.num_layers as f64,
+        );
+        2.0 * (2.0 * ha * la * lv * s * dv) + 2.0 * (2.0 * ha * la * s * dv * (da / ha))
+    }
+
+    /// FLOPs of the literal path: channel mixing of every layer, then the layer mix.
+    pub fn flops_literal(&self) -> f64 {
+        let (s, dv, da) = (
+            self.tokens() as f64,
+            self.hub.kv_dim() as f64,
+            self.cfg.width() as f64,
+        );
+        let (la, lv) = (self.cfg.num_layers as f64, self.hub.num_layers as f64);
+        2.0 * (2.0 * lv * s * dv * da) + 2.0 * (2.0 * lv * la * s * da)
+    }
+}

@@ -1,0 +1,513 @@
+//! `kind = "action"`: the Faster-WAM action head (DESIGN §5.3). One DiT block per head layer
+//! (no cross-attention) whose self-attention is mixed-context over `[k; K̃_j]`, `[v; Ṽ_j]`, the
+//! fused hub cache of the docking interface; 10-step shift-5 Euler flow matching over a
+//! horizon of 32 actions. Docking runs once per frame; every step reuses the fused K̃, Ṽ.
+//!
+//! Output: `[H, action_dim]` normalized actions, or `[2, H, action_dim]` (normalized, then
+//! denormalized) when dataset statistics are configured.
+
+use crate::dock::{Dock, DockBuildError, DockConfig, Fusion};
+use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
+use dit::attention::{attention, AttentionScratch, KvSegment};
+use dit::modules::{add_gated, AttnProjections, FeedForward, TimeEmbedding};
+use dit::norm::{layer_norm_modulated, rms_norm_inplace};
+use dit::rope::RopeTable;
+use dit::{Init, Linear, Par, SafetensorsFile, Seeded, WeightError, WeightSource};
+use serde::Deserialize;
+use shm_types::{KvCacheView, KvShape, OutputStatus};
+use std::path::PathBuf;
+use wam_runtime::config::HeadEntry;
+
+/// `[heads.NAME]` of an action head: the keys of DESIGN §7, plus where its weights, statistics
+/// and noise seed come from.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ActionConfig {
+    pub dim: usize,
+    pub ffn_dim: usize,
+    pub num_heads: usize,
+    pub head_dim: usize,
+    pub num_layers: usize,
+    pub action_dim: usize,
+    pub horizon: usize,
+    pub freq_dim: usize,
+    pub eps: f64,
+    pub steps: usize,
+    pub shift: f64,
+    #[serde(default)]
+    pub fusion: Fusion,
+    #[serde(default = "yes")]
+    pub rope_align: bool,
+    /// Safetensors checkpoint (relative to the pipeline file); unset: seeded init.
+    #[serde(default)]
+    pub weights: Option<PathBuf>,
+    /// Dataset statistics JSON (`{"min": [...], "max": [...]}` or `{"mean": [...], "std": [...]}`).
+    #[serde(default)]
+    pub stats: Option<PathBuf>,
+    /// Seeds the init (without weights) and, with the frame sequence number, the noise.
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub threads: Option<usize>,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// Dataset statistics for denormalized actions (Fast-WAM: LIBERO min/max, RoboTwin mean/std).
+#[derive(Debug, Clone, PartialEq)]
+pub enum ActionStats {
+    /// `[-1, 1]` ↔ `[min, max]`, the normalized value clamped to ±5 first.
+    MinMax {
+        min: Vec<f32>,
+        max: Vec<f32>,
+    },
+    MeanStd {
+        mean: Vec<f32>,
+        std: Vec<f32>,
+    },
+}
+
+impl ActionStats {
+    /// Reads `{"min", "max"}` or `{"mean", "std"}` (each `[action_dim]`) from a JSON file.
+    pub fn load(path: &std::path::Path, action_dim: usize) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("cannot read statistics {}: {e}", path.display()))?;
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
+        let get = |k: &str| -> Option<Result<Vec<f32>, String>> {
+            v.get(k).map(|x| {
+                let xs: Vec<f32> = serde_json::from_value(x.clone())
+                    .map_err(|e| format!("{}: `{k}`: {e}", path.display()))?;
+                if xs.len() == action_dim {
+                    Ok(xs)
+                } else {
+                    Err(format!(
+                        "{}: `{k}` has {} values, the head has action_dim {action_dim}",
+                        path.display(),
+                        xs.len()
+                    ))
+                }
+            })
+        };
+        match (get("min"), get("max"), get("mean"), get("std")) {
+            (Some(min), Some(max), _, _) => Ok(Self::MinMax {
+                min: min?,
+                max: max?,
+            }),
+            (_, _, Some(mean), Some(std)) => Ok(Self::MeanStd {
+                mean: mean?,
+                std: std?,
+            }),
+            _ => Err(format!(
+                "{}: needs `min` and `max`, or `mean` and `std`",
+                path.display()
+            )),
+        }
+    }
+
+    /// Normalized → dataset units for action dimension `i`.
+    pub fn denormalize(&self, i: usize, x: f32) -> f32 {
+        match self {
+            Self::MinMax { min, max } => {
+                (x.clamp(-5.0, 5.0) + 1.0) * 0.5 * (max[i] - min[i]) + min[i]
+            }
+            Self::MeanStd { mean, std } => x * std[i] + mean[i],
+        }
+    }
+}
+
+/// The shift-s schedule: `σ_k = s·u_k / (1 + (s−1)·u_k)`, `u_k = 1 − k/N`, k = 0..N.
+pub fn sigmas(steps: usize, shift: f64) -> Vec<f64> {
+    (0..=steps)
+        .map(|k| {
+            let u = 1.0 - k as f64 / steps as f64;
+            shift * u / (1.0 + (shift - 1.0) * u)
+        })
+        .collect()
+}
+
+/// One action DiT block: mixed-context self-attention and an FFN, 6-way modulation.
+pub struct ActionBlock {
+    pub attn: AttnProjections,
+    pub ffn: FeedForward,
+    /// `modulation [1, 6, dim]`.
+    pub modulation: Vec<f32>,
+}
+
+struct Scratch {
+    x: Vec<f32>,
+    a: Vec<f32>,
+    h: Vec<f32>,
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    attn: Vec<f32>,
+    tmp: Vec<f32>,
+    ffn: Vec<f32>,
+    vel: Vec<f32>,
+    attention: AttentionScratch,
+}
+
+/// The Faster-WAM action head.
+pub struct ActionHead {
+    pub cfg: ActionConfig,
+    pub dock: Dock,
+    pub action_encoder: Linear,
+    pub time: TimeEmbedding,
+    pub blocks: Vec<ActionBlock>,
+    pub head: Linear,
+    pub stats: Option<ActionStats>,
+    /// Per step k, per block: `modulation + t_mod(τ_k)`, computed once.
+    step_mod: Vec<Vec<Vec<f32>>>,
+    sigmas: Vec<f64>,
+    rope_actions: RopeTable,
+    /// `[L_a, S_v, D'_a]`: the docking interface's output, reused by every step.
+    pub fused_k: Vec<f32>,
+    pub fused_v: Vec<f32>,
+    kv: KvShape,
+    shape: Vec<u32>,
+    noise_buf: Vec<f32>,
+    sc: Scratch,
+    par: Par,
+    parallel_heads: bool,
+}
+
+/// Building an action head failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ActionBuildError {
+    #[error(transparent)]
+    Weights(#[from] WeightError),
+    #[error(transparent)]
+    Dock(#[from] DockBuildError),
+    #[error("{0}")]
+    Config(String),
+}
+
+impl ActionHead {
+    /// Builds the head from its config, weights and the hub's KV shape.
+    pub fn load(
+        w: &mut dyn WeightSource,
+        cfg: ActionConfig,
+        kv: KvShape,
+        threads: usize,
+    ) -> Result<Self, ActionBuildError> {
+        let (d, width) = (cfg.dim, cfg.num_heads * cfg.head_dim);
+        if !cfg.head_dim.is_multiple_of(2)
+            || cfg.steps == 0
+            || cfg.horizon == 0
+            || cfg.num_layers == 0
+            || cfg.action_dim == 0
+        {
+            return Err(ActionBuildError::Config(format!(
+                "head_dim must be even and steps, horizon, num_layers, action_dim at least 1 (got head_dim {}, steps {}, horizon {}, num_layers {}, action_dim {})",
+                cfg.head_dim, cfg.steps, cfg.horizon, cfg.num_layers, cfg.action_dim
+            )));
+        }
+        let dock_cfg = DockConfig {
+            num_heads: cfg.num_heads,
+            head_dim: cfg.head_dim,
+            num_layers: cfg.num_layers,
+            fusion: cfg.fusion,
+            rope_align: cfg.rope_align,
+            eps: cfg.eps,
+            rope_theta: 10000.0,
+        };
+        let dock = Dock::load(w, dock_cfg, kv, threads)?;
+        let action_encoder = Linear::load(w, "action_encoder", cfg.action_dim, d, true)?;
+        let time = TimeEmbedding::load(w, cfg.freq_dim, d)?;
+        let blocks = (0..cfg.num_layers)
+            .map(|i| -> Result<ActionBlock, WeightError> {
+                let p = format!("blocks.{i}");
+                Ok(ActionBlock {
+                    attn: AttnProjections::load(w, &format!("{p}.self_attn"), d, width)?,
+                    ffn: FeedForward::load(w, &format!("{p}.ffn"), d, cfg.ffn_dim)?,
+                    modulation: w.tensor(
+                        &format!("{p}.modulation"),
+                        &[1, 6, d],
+                        Init::Normal(1.0 / (d as f32).sqrt()),
+                    )?,
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let head = Linear::load(w, "head", d, cfg.action_dim, true)?;
+        let sigmas = sigmas(cfg.steps, cfg.shift);
+        let step_mod = sigmas[..cfg.steps]
+            .iter()
+            .map(|&s| {
+                let t = time.t_mod(1000.0 * s);
+                blocks
+                    .iter()
+                    .map(|b| b.modulation.iter().zip(&t).map(|(m, t)| m + t).collect())
+                    .collect()
+            })
+            .collect();
+        let positions: Vec<f64> = (0..cfg.horizon).map(|i| i as f64).collect();
+        let rope_actions = RopeTable::rope_1d(&positions, cfg.head_dim, 10000.0);
+        let (hz, s) = (cfg.horizon, kv.num_tokens() as usize);
+        let sc = Scratch {
+            x: vec![0.0; hz * cfg.action_dim],
+            a: vec![0.0; hz * d],
+            h: vec![0.0; hz * d],
+            q: vec![0.0; hz * width],
+            k: vec![0.0; hz * width],
+            v: vec![0.0; hz * width],
+            attn: vec![0.0; hz * width],
+            tmp: vec![0.0; hz * d],
+            ffn: vec![0.0; hz * cfg.ffn_dim],
+            vel: vec![0.0; hz * cfg.action_dim],
+            attention: AttentionScratch::new(cfg.num_heads, cfg.head_dim, hz, hz + s),
+        };
+        let fused = dock.fused_len();
+        let stats = match &cfg.stats {
+            None => None,
+            Some(p) => {
+                Some(ActionStats::load(p, cfg.action_dim).map_err(ActionBuildError::Config)?)
+            }
+        };
+        let shape = if stats.is_some() {
+            vec![2, hz as u32, cfg.action_dim as u32]
+        } else {
+            vec![hz as u32, cfg.action_dim as u32]
+        };
+        Ok(Self {
+            dock,
+            action_encoder,
+            time,
+            blocks,
+            head,
+            stats,
+            step_mod,
+            sigmas,
+            rope_actions,
+            fused_k: vec![0.0; fused],
+            fused_v: vec![0.0; fused],
+            kv,
+            shape,
+            noise_buf: vec![0.0; hz * cfg.action_dim],
+            sc,
+            par: dit::par(threads),
+            parallel_heads: threads > 1,
+            cfg,
+        })
+    }
+
+    /// The N timesteps `τ_k = 1000·σ_k`, k = 0..N−1.
+    pub fn timesteps(&self) -> Vec<f64> {
+        self.sigmas[..self.cfg.steps]
+            .iter()
+            .map(|s| 1000.0 * s)
+            .collect()
+    }
+
+    /// The frame's noise `x_0 ~ N(0, I)` `[H, action_dim]`, seeded from (seed, frame sequence).
+    pub fn noise(&self, seq: u64, out: &mut [f32]) {
+        let mut rng = Seeded::new(self.cfg.seed).rng(&format!("noise/{seq}"));
+        for v in out {
+            *v = rng.next_normal() as f32;
+        }
+    }
+
+    /// `v(x, τ_k)` into `sc.vel`, from `sc.x` and the fused cache.
+    fn velocity(&mut self, step: usize) {
+        let cfg = &self.cfg;
+        let (d, width, hz) = (cfg.dim, cfg.num_heads * cfg.head_dim, cfg.horizon);
+        let s = self.dock.tokens();
+        let sc = &mut self.sc;
+        self.action_encoder.forward(&sc.x, hz, &mut sc.a, self.par);
+        for (j, b) in self.blocks.iter().enumerate() {
+            let e = &self.step_mod[step][j];
+            let (sh1, sc1, g1) = (&e[0..d], &e[d..2 * d], &e[2 * d..3 * d]);
+            let (sh2, sc2, g2) = (&e[3 * d..4 * d], &e[4 * d..5 * d], &e[5 * d..6 * d]);
+            layer_norm_modulated(&sc.a, &mut sc.h, d, cfg.eps, sh1, sc1);
+            b.attn.q.forward(&sc.h, hz, &mut sc.q, self.par);
+            rms_norm_inplace(&mut sc.q, width, cfg.eps, &b.attn.norm_q);
+            b.attn.k.forward(&sc.h, hz, &mut sc.k, self.par);
+            rms_norm_inplace(&mut sc.k, width, cfg.eps, &b.attn.norm_k);
+            b.attn.v.forward(&sc.h, hz, &mut sc.v, self.par);
+            self.rope_actions.apply(&mut sc.q, cfg.num_heads);
+            self.rope_actions.apply(&mut sc.k, cfg.num_heads);
+            let fk = &self.fused_k[j * s * width..(j + 1) * s * width];
+            let fv = &self.fused_v[j * s * width..(j + 1) * s * width];
+            // Mixed-context attention over [k; K̃_j] and [v; Ṽ_j].
+            let segs = [
+                KvSegment {
+                    k: &sc.k,
+                    v: &sc.v,
+                    rows: hz,
+                    stride: width,
+                },
+                KvSegment {
+                    k: fk,
+                    v: fv,
+                    rows: s,
+                    stride: width,
+                },
+            ];
+            attention(
+                &sc.q,
+                hz,
+                width,
+                &segs,
+                &mut sc.attn,
+                &mut sc.attention,
+                self.parallel_heads,
+            );
+            b.attn.o.forward(&sc.attn, hz, &mut sc.tmp, self.par);
+            add_gated(&mut sc.a, &sc.tmp, g1);
+            layer_norm_modulated(&sc.a, &mut sc.h, d, cfg.eps, sh2, sc2);
+            b.ffn.forward(&sc.h, hz, &mut sc.ffn, &mut sc.tmp, self.par);
+            add_gated(&mut sc.a, &sc.tmp, g2);
+        }
+        self.head.forward(&sc.a, hz, &mut sc.vel, self.par);
+    }
+
+    /// The Euler sampler from `noise`: `x ← x + v(x, τ_k)·(σ_{k+1} − σ_k)`; writes `[H, action_dim]`.
+    pub fn sample(&mut self, noise: &[f32], actions: &mut [f32]) {
+        self.sc.x.copy_from_slice(noise);
+        for k in 0..self.cfg.steps {
+            self.velocity(k);
+            let dt = (self.sigmas[k + 1] - self.sigmas[k]) as f32;
+            for (x, v) in self.sc.x.iter_mut().zip(&self.sc.vel) {
+                *x += v * dt;
+            }
+        }
+        actions[..self.sc.x.len()].copy_from_slice(&self.sc.x);
+    }
+
+    /// Docking, then sampling from `noise`: the whole head on one frame.
+    pub fn run(&mut self, kv: &KvCacheView<'_>, noise: &[f32], actions: &mut [f32]) {
+        let (mut fk, mut fv) = (
+            std::mem::take(&mut self.fused_k),
+            std::mem::take(&mut self.fused_v),
+        );
+        self.dock.fuse(kv, &mut fk, &mut fv);
+        self.fused_k = fk;
+        self.fused_v = fv;
+        self.sample(noise, actions);
+    }
+
+    /// FLOPs of the N denoising steps.
+    pub fn flops_denoise(&self) -> f64 {
+        let c = &self.cfg;
+        let (hz, d, w, f) = (
+            c.horizon as f64,
+            c.dim as f64,
+            (c.num_heads * c.head_dim) as f64,
+            c.ffn_dim as f64,
+        );
+        let s = self.dock.tokens();
+        let per_block = 2.0 * hz * d * w * 4.0
+            + 2.0 * hz * d * f * 2.0
+            + dit::attention::attention_flops(c.horizon, c.horizon + s, c.num_heads, c.head_dim);
+        let per_step = 2.0 * hz * c.action_dim as f64 * d * 2.0 + c.num_layers as f64 * per_block;
+        c.steps as f64 * per_step
+    }
+
+    pub fn output_values(&self) -> usize {
+        self.shape.iter().map(|&d| d as usize).product()
+    }
+}
+
+/// Builds an action head from its `[heads.NAME]` table.
+pub fn from_entry(entry: &HeadEntry, kv: KvShape) -> Result<ActionHead, HeadBuildError> {
+    let config_err = |message: String| HeadBuildError::Config {
+        name: entry.name.clone(),
+        message,
+    };
+    let mut cfg: ActionConfig = toml::Value::Table(entry.table.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| config_err(e.message().to_string()))?;
+    cfg.weights = cfg.weights.map(|p| entry.base_dir.join(p));
+    cfg.stats = cfg.stats.map(|p| entry.base_dir.join(p));
+    let threads = cfg
+        .threads
+        .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
+    let built = match &cfg.weights {
+        Some(p) => {
+            let mut f = SafetensorsFile::open(p).map_err(|e| config_err(e.to_string()))?;
+            tracing::info!(head = entry.name, "action head weights: {}", p.display());
+            ActionHead::load(&mut f, cfg.clone(), kv, threads)
+        }
+        None => {
+            tracing::info!(
+                head = entry.name,
+                seed = cfg.seed,
+                "action head weights: none given (weights): seeded-random init"
+            );
+            ActionHead::load(&mut Seeded::new(cfg.seed), cfg.clone(), kv, threads)
+        }
+    };
+    built.map_err(|e| config_err(e.to_string()))
+}
+
+impl DockedHead for ActionHead {
+    fn kind(&self) -> &'static str {
+        "action"
+    }
+
+    fn expected_kv(&self) -> &KvShape {
+        &self.kv
+    }
+
+    fn output_shape(&self) -> &[u32] {
+        &self.shape
+    }
+
+    fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
+        let n = self.cfg.horizon * self.cfg.action_dim;
+        let mut noise = std::mem::take(&mut self.noise_buf);
+        self.noise(kv.header.seq, &mut noise);
+        self.run(kv, &noise, &mut out[..n]);
+        self.noise_buf = noise;
+        if let Some(stats) = &self.stats {
+            let a = self.cfg.action_dim;
+            for i in 0..n {
+                out[n + i] = stats.denormalize(i % a, out[i]);
+            }
+        }
+        Ok(HeadOutcome {
+            status: OutputStatus::Ok,
+            kv_bytes_read: std::mem::size_of_val(kv.payload()) as u64
+                - (kv.layout.context_len() * std::mem::size_of::<f32>()) as u64,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_ten_timesteps_of_the_design() {
+        let want = [
+            1000.0, 978.26, 952.38, 921.05, 882.35, 833.33, 769.23, 681.82, 555.56, 357.14,
+        ];
+        let s = sigmas(10, 5.0);
+        assert_eq!(s.len(), 11);
+        assert_eq!(s[10], 0.0);
+        for (k, w) in want.iter().enumerate() {
+            assert!(
+                (1000.0 * s[k] - w).abs() < 0.005,
+                "step {k}: {} vs {w}",
+                1000.0 * s[k]
+            );
+        }
+    }
+
+    #[test]
+    fn statistics_denormalize() {
+        let mm = ActionStats::MinMax {
+            min: vec![-2.0],
+            max: vec![2.0],
+        };
+        assert_eq!(mm.denormalize(0, 0.5), 1.0);
+        assert_eq!(mm.denormalize(0, 9.0), mm.denormalize(0, 5.0));
+        let ms = ActionStats::MeanStd {
+            mean: vec![1.0],
+            std: vec![0.5],
+        };
+        assert_eq!(ms.denormalize(0, 2.0), 2.0);
+    }
+}

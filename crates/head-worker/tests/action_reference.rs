@@ -1,0 +1,479 @@
+//! The docking interface and the action head against literal references (DESIGN §5.2, §5.3).
+
+use dit::rope::RopeTable;
+use dit::{Init, WeightError, WeightSource};
+use head_worker::dock::{Dock, DockConfig, Fusion};
+use head_worker::heads::action::{ActionConfig, ActionHead};
+use shm_types::{rope3d_split, KvCacheView, KvHeader, KvShape};
+
+/// Random values for every tensor (norm weights around 1), so that no weight is trivially uniform.
+struct RandomSource(u64);
+
+impl WeightSource for RandomSource {
+    fn tensor(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        _init: Init,
+    ) -> Result<Vec<f32>, WeightError> {
+        let mut rng = dit::Seeded::new(self.0).rng(name);
+        let n: usize = shape.iter().product();
+        let fan_in = if shape.len() >= 2 {
+            *shape.last().unwrap()
+        } else {
+            1
+        };
+        Ok((0..n)
+            .map(|_| {
+                let u = rng.next_f64() * 2.0 - 1.0;
+                (if name.contains("norm") {
+                    1.0 + 0.3 * u
+                } else if name.ends_with("modulation") || name.ends_with("layer_mix") {
+                    0.5 * u
+                } else if shape.len() >= 2 {
+                    u / (fan_in as f64).sqrt()
+                } else {
+                    0.2 * u
+                }) as f32
+            })
+            .collect())
+    }
+    fn contains(&self, _: &str) -> bool {
+        true
+    }
+    fn describe(&self) -> String {
+        "random".into()
+    }
+}
+
+fn hub_shape(grid: [u32; 3], layers: u32) -> KvShape {
+    KvShape {
+        num_layers: layers,
+        grid,
+        num_heads: 2,
+        head_dim: 12,
+        rope_split: rope3d_split(12).unwrap(),
+        rope_theta: 10000.0,
+        context_rows: 3,
+        text_dim: 16,
+    }
+}
+
+fn random_kv(shape: &KvShape, seed: u64) -> (KvHeader, Vec<f32>) {
+    let mut h = KvHeader::default();
+    shape.write_header(&mut h);
+    h.kv_source = 1;
+    let mut rng = dit::Seeded::new(seed).rng("kv");
+    let payload = (0..shape.layout().total_len())
+        .map(|_| rng.next_normal() as f32)
+        .collect();
+    (h, payload)
+}
+
+fn max_rel(got: &[f32], want: &[f32]) -> f64 {
+    let scale = want.iter().fold(0.0f64, |m, v| m.max(f64::from(v.abs())));
+    got.iter()
+        .zip(want)
+        .fold(0.0f64, |m, (g, w)| m.max(f64::from((g - w).abs())))
+        / scale
+}
+
+fn dock_cfg(fusion: Fusion, rope_align: bool, layers: usize) -> DockConfig {
+    DockConfig {
+        num_heads: 2,
+        head_dim: 8,
+        num_layers: layers,
+        fusion,
+        rope_align,
+        eps: 1e-6,
+        rope_theta: 10000.0,
+    }
+}
+
+#[test]
+fn fast_docking_equals_the_literal_definition_for_every_variant() {
+    // D'_a = 16 differs from D'_v = 24; L_a = 2; two frames so that b_j moves.
+    let hub = hub_shape([2, 2, 3], 4);
+    let (h, payload) = random_kv(&hub, 1);
+    let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
+    for fusion in [Fusion::KvFusion, Fusion::FinalLayer] {
+        for rope_align in [true, false] {
+            for threads in [1, 2] {
+                let mut dock = Dock::load(
+                    &mut RandomSource(9),
+                    dock_cfg(fusion, rope_align, 2),
+                    hub,
+                    threads,
+                )
+                .unwrap();
+                let n = dock.fused_len();
+                let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
+                let (mut lk, mut lv) = (vec![0.0; n], vec![0.0; n]);
+                dock.fuse(&view, &mut fk, &mut fv);
+                dock.fuse_literal(&view, &mut lk, &mut lv);
+                let (ek, ev) = (max_rel(&fk, &lk), max_rel(&fv, &lv));
+                assert!(
+                    ek <= 1e-4 && ev <= 1e-4,
+                    "{fusion:?} rope_align={rope_align}: K {ek:e}, V {ev:e}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn final_layer_fusion_uses_only_the_last_hub_layer() {
+    let hub = hub_shape([1, 2, 2], 3);
+    let (h, mut payload) = random_kv(&hub, 2);
+    let mut dock = Dock::load(
+        &mut RandomSource(3),
+        dock_cfg(Fusion::FinalLayer, true, 1),
+        hub,
+        1,
+    )
+    .unwrap();
+    let n = dock.fused_len();
+    let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+    let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
+    dock.fuse(&view, &mut a, &mut b);
+    // Scrambling layers 0 and 1 changes nothing.
+    let l = hub.layout();
+    for i in l.section(0, shm_types::KvPart::K).start..l.section(1, shm_types::KvPart::V).end {
+        payload[i] *= -3.0;
+    }
+    let (mut c, mut d) = (vec![0.0; n], vec![0.0; n]);
+    let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
+    dock.fuse(&view, &mut c, &mut d);
+    assert_eq!(a, c);
+    assert_eq!(b, d);
+}
+
+/// Query at position a, fused key of a token at frame t: with `rope_align` the logit depends only
+/// on t − a. Two frames hold the same content (before the hub's rotation); query a vs frame 0 must
+/// equal query a + 1 vs frame 1.
+#[test]
+fn realigned_logits_depend_only_on_the_position_difference() {
+    let hub = hub_shape([2, 1, 1], 2);
+    let layout = hub.layout();
+    let mut rng = dit::Seeded::new(4).rng("content");
+    let mut payload = vec![0.0f32; layout.total_len()];
+    let rope3d = RopeTable::rope_3d([2, 1, 1], 12, 10000.0).unwrap();
+    for l in 0..2 {
+        for part in [shm_types::KvPart::K, shm_types::KvPart::V] {
+            let sec = layout.section(l, part);
+            let content: Vec<f32> = (0..24).map(|_| rng.next_normal() as f32).collect();
+            payload[sec.start..sec.start + 24].copy_from_slice(&content);
+            payload[sec.start + 24..sec.start + 48].copy_from_slice(&content);
+            if part == shm_types::KvPart::K {
+                rope3d.apply(&mut payload[sec.clone()], 2); // what the hub caches: K̂
+            }
+        }
+    }
+    let mut h = KvHeader::default();
+    hub.write_header(&mut h);
+    let view = KvCacheView::new(&h, layout, &payload).unwrap();
+    let q: Vec<f32> = (0..16).map(|_| rng.next_normal() as f32).collect();
+    let logit_gap = |rope_align: bool| -> f64 {
+        let mut dock = Dock::load(
+            &mut RandomSource(5),
+            dock_cfg(Fusion::KvFusion, rope_align, 1),
+            hub,
+            1,
+        )
+        .unwrap();
+        let n = dock.fused_len();
+        let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
+        dock.fuse(&view, &mut fk, &mut fv);
+        let mut worst = 0.0f64;
+        for a in [0.0, 3.0, 17.0] {
+            let mut qs = [q.clone(), q.clone()].concat();
+            RopeTable::rope_1d(&[a, a + 1.0], 8, 10000.0).apply(&mut qs, 2);
+            for head in 0..2 {
+                let dot = |qi: &[f32], k: &[f32]| -> f64 {
+                    (0..8)
+                        .map(|c| f64::from(qi[head * 8 + c]) * f64::from(k[head * 8 + c]))
+                        .sum()
+                };
+                let l0 = dot(&qs[..16], &fk[..16]);
+                let l1 = dot(&qs[16..], &fk[16..32]);
+                worst = worst.max((l0 - l1).abs());
+            }
+        }
+        worst
+    };
+    assert!(logit_gap(true) < 1e-4, "aligned: {}", logit_gap(true));
+    assert!(
+        logit_gap(false) > 1e-3,
+        "without realignment the 3D basis leaks in: {}",
+        logit_gap(false)
+    );
+}
+
+fn tiny_action(fusion: Fusion, rope_align: bool) -> ActionConfig {
+    ActionConfig {
+        dim: 16,
+        ffn_dim: 32,
+        num_heads: 2,
+        head_dim: 8,
+        num_layers: 2,
+        action_dim: 3,
+        horizon: 4,
+        freq_dim: 256,
+        eps: 1e-6,
+        steps: 3,
+        shift: 5.0,
+        fusion,
+        rope_align,
+        weights: None,
+        stats: None,
+        seed: 7,
+        threads: None,
+    }
+}
+
+// ---- the literal f64 reference of the whole head ------------------------------------------------
+
+fn t(w: &mut RandomSource, name: &str, shape: &[usize]) -> Vec<f64> {
+    w.tensor(name, shape, Init::Const(0.0))
+        .unwrap()
+        .iter()
+        .map(|&v| f64::from(v))
+        .collect()
+}
+
+fn linear(x: &[f64], rows: usize, w: &[f64], b: &[f64]) -> Vec<f64> {
+    let out = b.len();
+    let inp = w.len() / out;
+    (0..rows * out)
+        .map(|i| {
+            let (r, o) = (i / out, i % out);
+            b[o] + (0..inp)
+                .map(|k| x[r * inp + k] * w[o * inp + k])
+                .sum::<f64>()
+        })
+        .collect()
+}
+
+fn lin(w: &mut RandomSource, x: &[f64], rows: usize, name: &str, i: usize, o: usize) -> Vec<f64> {
+    let wt = t(w, &format!("{name}.weight"), &[o, i]);
+    let b = t(w, &format!("{name}.bias"), &[o]);
+    linear(x, rows, &wt, &b)
+}
+
+fn rms(x: &mut [f64], dim: usize, eps: f64, g: &[f64]) {
+    for row in x.chunks_mut(dim) {
+        let ms = row.iter().map(|v| v * v).sum::<f64>() / dim as f64;
+        for (v, gi) in row.iter_mut().zip(g) {
+            *v = *v / (ms + eps).sqrt() * gi;
+        }
+    }
+}
+
+fn ln_mod(x: &[f64], dim: usize, eps: f64, sh: &[f64], sc: &[f64]) -> Vec<f64> {
+    let mut y = x.to_vec();
+    for row in y.chunks_mut(dim) {
+        let mean = row.iter().sum::<f64>() / dim as f64;
+        let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / dim as f64;
+        for (i, v) in row.iter_mut().enumerate() {
+            *v = (*v - mean) / (var + eps).sqrt() * (1.0 + sc[i]) + sh[i];
+        }
+    }
+    y
+}
+
+fn rope1d(x: &mut [f64], pos: &[f64], heads: usize, hd: usize) {
+    for (r, p) in pos.iter().enumerate() {
+        for h in 0..heads {
+            for i in 0..hd / 2 {
+                let a = p * 10000f64.powf(-2.0 * i as f64 / hd as f64);
+                let j = r * heads * hd + h * hd + 2 * i;
+                let (u, v) = (x[j], x[j + 1]);
+                x[j] = u * a.cos() - v * a.sin();
+                x[j + 1] = u * a.sin() + v * a.cos();
+            }
+        }
+    }
+}
+
+fn silu(x: f64) -> f64 {
+    x / (1.0 + (-x).exp())
+}
+
+fn gelu(x: f64) -> f64 {
+    0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x.powi(3))).tanh())
+}
+
+/// DESIGN §5.3 step by step, on fused K̃, Ṽ taken from the (already verified) literal docking.
+fn reference_actions(
+    c: &ActionConfig,
+    fused_k: &[f32],
+    fused_v: &[f32],
+    s: usize,
+    noise: &[f32],
+) -> Vec<f64> {
+    let mut w = RandomSource(11);
+    let (d, width, hz, a_dim) = (c.dim, c.num_heads * c.head_dim, c.horizon, c.action_dim);
+    let (heads, hd) = (c.num_heads, c.head_dim);
+    let sig: Vec<f64> = (0..=c.steps)
+        .map(|k| {
+            let u = 1.0 - k as f64 / c.steps as f64;
+            c.shift * u / (1.0 + (c.shift - 1.0) * u)
+        })
+        .collect();
+    let mut x: Vec<f64> = noise.iter().map(|&v| f64::from(v)).collect();
+    for k in 0..c.steps {
+        let tau = 1000.0 * sig[k];
+        let half = c.freq_dim / 2;
+        let mut f = vec![0.0; c.freq_dim];
+        for i in 0..half {
+            let fr = 10000f64.powf(-(i as f64) / half as f64);
+            f[i] = (tau * fr).cos();
+            f[half + i] = (tau * fr).sin();
+        }
+        let te: Vec<f64> = lin(&mut w, &f, 1, "time_embedding.0", c.freq_dim, d)
+            .into_iter()
+            .map(silu)
+            .collect();
+        let te = lin(&mut w, &te, 1, "time_embedding.2", d, d);
+        let tm = lin(
+            &mut w,
+            &te.into_iter().map(silu).collect::<Vec<_>>(),
+            1,
+            "time_projection.1",
+            d,
+            6 * d,
+        );
+        let mut a = lin(&mut w, &x, hz, "action_encoder", a_dim, d);
+        for j in 0..c.num_layers {
+            let p = format!("blocks.{j}");
+            let m = t(&mut w, &format!("{p}.modulation"), &[1, 6, d]);
+            let e: Vec<f64> = (0..6 * d).map(|i| m[i] + tm[i]).collect();
+            let ch = |i: usize| e[i * d..(i + 1) * d].to_vec();
+            let h = ln_mod(&a, d, c.eps, &ch(0), &ch(1));
+            let mut q = lin(&mut w, &h, hz, &format!("{p}.self_attn.q"), d, width);
+            rms(
+                &mut q,
+                width,
+                c.eps,
+                &t(&mut w, &format!("{p}.self_attn.norm_q.weight"), &[width]),
+            );
+            let mut kk = lin(&mut w, &h, hz, &format!("{p}.self_attn.k"), d, width);
+            rms(
+                &mut kk,
+                width,
+                c.eps,
+                &t(&mut w, &format!("{p}.self_attn.norm_k.weight"), &[width]),
+            );
+            let vv = lin(&mut w, &h, hz, &format!("{p}.self_attn.v"), d, width);
+            let pos: Vec<f64> = (0..hz).map(|i| i as f64).collect();
+            rope1d(&mut q, &pos, heads, hd);
+            rope1d(&mut kk, &pos, heads, hd);
+            // Mixed-context keys and values: [k; K̃_j], [v; Ṽ_j].
+            let fk: Vec<f64> = fused_k[j * s * width..(j + 1) * s * width]
+                .iter()
+                .map(|&v| f64::from(v))
+                .collect();
+            let fv: Vec<f64> = fused_v[j * s * width..(j + 1) * s * width]
+                .iter()
+                .map(|&v| f64::from(v))
+                .collect();
+            let keys = [kk, fk].concat();
+            let vals = [vv, fv].concat();
+            let n = hz + s;
+            let mut att = vec![0.0; hz * width];
+            for hh in 0..heads {
+                for i in 0..hz {
+                    let lg: Vec<f64> = (0..n)
+                        .map(|r| {
+                            (0..hd)
+                                .map(|cc| {
+                                    q[i * width + hh * hd + cc] * keys[r * width + hh * hd + cc]
+                                })
+                                .sum::<f64>()
+                                / (hd as f64).sqrt()
+                        })
+                        .collect();
+                    let mx = lg.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let ex: Vec<f64> = lg.iter().map(|l| (l - mx).exp()).collect();
+                    let sum: f64 = ex.iter().sum();
+                    for cc in 0..hd {
+                        att[i * width + hh * hd + cc] = (0..n)
+                            .map(|r| ex[r] / sum * vals[r * width + hh * hd + cc])
+                            .sum();
+                    }
+                }
+            }
+            let o = lin(&mut w, &att, hz, &format!("{p}.self_attn.o"), width, d);
+            for i in 0..hz * d {
+                a[i] += ch(2)[i % d] * o[i];
+            }
+            let h2 = ln_mod(&a, d, c.eps, &ch(3), &ch(4));
+            let f1: Vec<f64> = lin(&mut w, &h2, hz, &format!("{p}.ffn.0"), d, c.ffn_dim)
+                .into_iter()
+                .map(gelu)
+                .collect();
+            let f2 = lin(&mut w, &f1, hz, &format!("{p}.ffn.2"), c.ffn_dim, d);
+            for i in 0..hz * d {
+                a[i] += ch(5)[i % d] * f2[i];
+            }
+        }
+        let v = lin(&mut w, &a, hz, "head", d, a_dim);
+        for i in 0..x.len() {
+            x[i] += v[i] * (sig[k + 1] - sig[k]);
+        }
+    }
+    x
+}
+
+#[test]
+fn the_whole_head_matches_a_literal_f64_reference() {
+    let hub = hub_shape([2, 2, 2], 3);
+    let (h, payload) = random_kv(&hub, 6);
+    let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
+    for (fusion, rope_align) in [(Fusion::KvFusion, true), (Fusion::FinalLayer, false)] {
+        let cfg = tiny_action(fusion, rope_align);
+        let mut head = ActionHead::load(&mut RandomSource(11), cfg.clone(), hub, 1).unwrap();
+        let noise: Vec<f32> = (0..12).map(|i| ((i as f32) * 0.7).sin()).collect();
+        let mut actions = vec![0.0; 12];
+        head.run(&view, &noise, &mut actions);
+        // The reference docks literally, then samples in f64.
+        let n = head.dock.fused_len();
+        let (mut lk, mut lv) = (vec![0.0; n], vec![0.0; n]);
+        head.dock.fuse_literal(&view, &mut lk, &mut lv);
+        assert!(max_rel(&head.fused_k, &lk) <= 1e-4);
+        let want = reference_actions(&cfg, &lk, &lv, 8, &noise);
+        let want32: Vec<f32> = want.iter().map(|&v| v as f32).collect();
+        let e = max_rel(&actions, &want32);
+        assert!(
+            e <= 1e-4,
+            "{fusion:?}: actions differ from the reference by {e:e}: {actions:?} vs {want:?}"
+        );
+        assert_eq!(head.timesteps().len(), 3);
+    }
+}
+
+#[test]
+fn the_same_seed_and_frame_give_bit_identical_actions() {
+    use head_worker::head::DockedHead;
+    let hub = hub_shape([1, 2, 2], 2);
+    let (mut h, payload) = random_kv(&hub, 8);
+    let run = |seq: u64, h: &mut KvHeader| -> Vec<f32> {
+        h.seq = seq;
+        let mut head = ActionHead::load(
+            &mut dit::Seeded::new(3),
+            tiny_action(Fusion::KvFusion, true),
+            hub,
+            1,
+        )
+        .unwrap();
+        let view = KvCacheView::new(h, hub.layout(), &payload).unwrap();
+        let mut out = vec![0.0; head.output_len()];
+        head.forward(&view, &mut out).unwrap();
+        out
+    };
+    let a = run(5, &mut h);
+    let b = run(5, &mut h);
+    assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+    assert!(a.iter().all(|v| v.is_finite()));
+    assert_ne!(a, run(6, &mut h), "another frame draws other noise");
+}
