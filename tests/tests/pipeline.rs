@@ -241,3 +241,39 @@ fn the_model_hub_serves_finite_kv_to_a_docked_head() {
         "{hub_log}"
     );
 }
+
+#[test]
+fn the_action_head_docks_on_the_model_hub_and_publishes_action_chunks() {
+    let s = Scratch::new("action");
+    let heads =
+        "[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n\n[heads.a]\nkind = \"checksum\"\n";
+    let text = tiny_pipeline("lossless", 15, 50.0, heads)
+        .replace("source = \"synthetic\"", "source = \"model\"");
+    let config = s.config(&text);
+    let out = s.wamctl_run(&config, &[]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let summary = s.summary();
+    for hop in [
+        "kv.transport[act]",
+        "head.compute[act]",
+        "output.transport[act]",
+        "e2e[act]",
+    ] {
+        assert_eq!(summary["hops"][hop]["count"], 15, "{hop}: {summary}");
+    }
+    let lines = s.outputs("outputs.jsonl");
+    let chunks: Vec<_> = lines.iter().filter(|l| l["head"] == "act").collect();
+    assert_eq!(chunks.len(), 15);
+    for l in &chunks {
+        // The tiny preset: horizon 4 x action_dim 3, normalized actions.
+        assert_eq!(l["shape"], serde_json::json!([4, 3]), "{l}");
+        let v = l["values"].as_array().unwrap();
+        assert_eq!(v.len(), 12);
+        assert!(
+            v.iter().all(|x| x.as_f64().is_some_and(f64::is_finite)),
+            "{l}"
+        );
+    }
+    // Every frame draws its own noise: chunks differ.
+    assert_ne!(chunks[0]["values"], chunks[1]["values"]);
+}

@@ -61,6 +61,7 @@ pub fn build_head(entry: &HeadEntry, kv: KvShape) -> Result<Box<dyn DockedHead>,
         "checksum" => Ok(Box::new(crate::heads::checksum::ChecksumHead::load(
             entry, kv,
         )?)),
+        "action" => Ok(Box::new(crate::heads::action::from_entry(entry, kv)?)),
         k if PLANNED.contains(&k) => Err(HeadBuildError::NotBuilt {
             name: entry.name.clone(),
             kind: k.to_string(),

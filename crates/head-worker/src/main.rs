@@ -55,10 +55,14 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.cmd {
         Cmd::Serve { head, args } => serve(&head, &args),
-        Cmd::Once { .. } => Err(anyhow!(
-            "`head-worker once` needs the model heads (action, mot), which are not built yet; \
-             only the checksum head exists so far"
-        )),
+        Cmd::Once {
+            config,
+            head,
+            weights,
+            kv,
+            noise,
+            output,
+        } => once(&config, &head, weights, &kv, noise.as_deref(), &output),
     };
     if let Err(e) = result {
         tracing::error!("{e:#}");
@@ -220,4 +224,118 @@ fn serve(name: &str, args: &ServeArgs) -> Result<()> {
         "head stopped"
     );
     result.map_err(|e| anyhow!("{e}"))
+}
+
+/// `head-worker once`: one KV file in, the head's output file out (DESIGN §8).
+fn once(
+    config: &std::path::Path,
+    name: &str,
+    weights: Option<PathBuf>,
+    kv: &std::path::Path,
+    noise: Option<&std::path::Path>,
+    output: &std::path::Path,
+) -> Result<()> {
+    use dit::weights::save_safetensors;
+    use dit::SafetensorsFile;
+    use head_worker::heads::action::{from_entry, ActionHead};
+    use shm_types::{KvCacheView, KvPart};
+    let cfg = wam_runtime::PipelineConfig::load(config)?;
+    let mut entry = cfg
+        .head(name)
+        .ok_or_else(|| anyhow!("{} has no [heads.{name}] table", config.display()))?
+        .clone();
+    if entry.kind != "action" {
+        return Err(anyhow!(
+            "`head-worker once` runs action heads; heads.{name} is a {:?} head",
+            entry.kind
+        ));
+    }
+    if let Some(w) = weights {
+        let abs =
+            std::fs::canonicalize(&w).map_err(|e| anyhow!("--weights {}: {e}", w.display()))?;
+        entry.table.insert(
+            "weights".into(),
+            toml::Value::String(abs.display().to_string()),
+        );
+    }
+    let file = SafetensorsFile::open(kv)?;
+    let (kshape, k) = file.tensor_any_shape("k")?;
+    let (vshape, v) = file.tensor_any_shape("v")?;
+    let (cshape, context) = file.tensor_any_shape("context")?;
+    if kshape.len() != 3 || vshape != kshape || cshape.len() != 2 {
+        return Err(anyhow!("{}: k, v must be [L_v, S_v, D'_v] and context [rows, text_dim]; found {kshape:?}, {vshape:?}, {cshape:?}", kv.display()));
+    }
+    let grid: Vec<u32> = file
+        .metadata()
+        .get("grid")
+        .ok_or_else(|| anyhow!("{}: no `grid = \"f,h,w\"` metadata", kv.display()))?
+        .split(',')
+        .map(|x| x.trim().parse::<u32>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| anyhow!("{}: bad grid metadata: {e}", kv.display()))?;
+    let mut shape = cfg.head_expected_kv_shape(&entry)?;
+    shape.num_layers = kshape[0] as u32;
+    shape.grid = [grid[0], grid[1], grid[2]];
+    shape.context_rows = cshape[0] as u32;
+    shape.text_dim = cshape[1] as u32;
+    if shape.num_tokens() as usize != kshape[1] || shape.kv_dim() as usize != kshape[2] {
+        return Err(anyhow!(
+            "{}: k is {kshape:?}, but grid {grid:?} and the hub's {} x {} heads imply [_, {}, {}]",
+            kv.display(),
+            shape.num_heads,
+            shape.head_dim,
+            shape.num_tokens(),
+            shape.kv_dim()
+        ));
+    }
+    let layout = shape.layout();
+    let mut payload = vec![0.0f32; layout.total_len()];
+    let sec = layout.section_len();
+    for l in 0..layout.num_layers {
+        payload[layout.section(l, KvPart::K)].copy_from_slice(&k[l * sec..(l + 1) * sec]);
+        payload[layout.section(l, KvPart::V)].copy_from_slice(&v[l * sec..(l + 1) * sec]);
+    }
+    payload[layout.context()].copy_from_slice(&context);
+    let mut header = shm_types::KvHeader::default();
+    shape.write_header(&mut header);
+    let view = KvCacheView::new(&header, layout, &payload)
+        .ok_or_else(|| anyhow!("KV payload does not match its layout"))?;
+    let mut head: ActionHead = from_entry(&entry, shape)?;
+    let (hz, a) = (head.cfg.horizon, head.cfg.action_dim);
+    let mut x0 = vec![0.0f32; hz * a];
+    match noise {
+        Some(p) => {
+            let (ns, n) = SafetensorsFile::open(p)?.tensor_any_shape("noise")?;
+            if ns != [hz, a] {
+                return Err(anyhow!(
+                    "{}: `noise` is {ns:?}, the head needs [{hz}, {a}]",
+                    p.display()
+                ));
+            }
+            x0 = n;
+        }
+        None => head.noise(0, &mut x0),
+    }
+    let mut actions = vec![0.0f32; hz * a];
+    head.run(&view, &x0, &mut actions);
+    let (la, s, da) = (
+        head.cfg.num_layers,
+        layout.num_tokens,
+        head.dock.cfg.width(),
+    );
+    save_safetensors(
+        output,
+        &[
+            ("actions".into(), vec![hz, a], actions),
+            ("fused_k".into(), vec![la, s, da], head.fused_k.clone()),
+            ("fused_v".into(), vec![la, s, da], head.fused_v.clone()),
+        ],
+        false,
+        None,
+    )?;
+    tracing::info!(
+        "wrote {} (actions [{hz}, {a}], fused_k/fused_v [{la}, {s}, {da}])",
+        output.display()
+    );
+    Ok(())
 }
