@@ -138,8 +138,10 @@ fn final_layer_fusion_uses_only_the_last_hub_layer() {
     dock.fuse(&view, &mut a, &mut b);
     // Scrambling layers 0 and 1 changes nothing.
     let l = hub.layout();
-    for i in l.section(0, shm_types::KvPart::K).start..l.section(1, shm_types::KvPart::V).end {
-        payload[i] *= -3.0;
+    let scrambled =
+        l.section(0, shm_types::KvPart::K).start..l.section(1, shm_types::KvPart::V).end;
+    for v in &mut payload[scrambled] {
+        *v *= -3.0;
     }
     let (mut c, mut d) = (vec![0.0; n], vec![0.0; n]);
     let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();

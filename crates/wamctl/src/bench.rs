@@ -146,6 +146,108 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
     Ok(())
 }
 
+fn print_rows(rows: &[Row]) {
+    println!(
+        "{:<56} {:>9} {:>10} {:>10} {:>9} {:>12} {:>7}",
+        "stage", "GFLOP", "median ms", "p99 ms", "GFLOP/s", "roofline ms", "ratio"
+    );
+    for r in rows {
+        println!(
+            "{:<56} {:>9.3} {:>10.2} {:>10.2} {:>9.1} {:>12.2} {:>7.2}",
+            r.stage, r.gflop, r.timing.median_ms, r.timing.p99_ms, r.gflops, r.roofline_ms, r.ratio
+        );
+    }
+}
+
+/// The action head at the paper shape: L_v = 30, S_v = 98, D'_v = 3072; head dim 1024, ffn 4096,
+/// 24 x 128, 10 steps.
+fn head(threads: usize, out: &PathBuf) -> Result<()> {
+    use head_worker::heads::action::{ActionConfig, ActionHead};
+    use shm_types::{KvCacheView, KvHeader};
+    println!("bench head: {threads} threads; roofline = a 2048^3 faer GEMM measured in this run");
+    let (gemm, gt) = gemm_gflops(2048, threads);
+    println!(
+        "GEMM 2048^3: {gemm:.1} GFLOP/s (median of {} runs, {:.1} ms)",
+        gt.iters, gt.median_ms
+    );
+    let paper_preset = wam_runtime::config::PRESETS
+        .iter()
+        .find(|(n, _)| *n == "paper")
+        .expect("built-in preset")
+        .1;
+    let table: toml::Table = paper_preset.parse()?;
+    let cfg: ActionConfig = table["heads"]["action"].clone().try_into()?;
+    let model = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
+    let kv = shm_types::KvShape {
+        num_layers: model.num_layers as u32,
+        grid: [1, 7, 14],
+        num_heads: model.num_heads as u32,
+        head_dim: model.head_dim as u32,
+        rope_split: shm_types::rope3d_split(model.head_dim as u32)?,
+        rope_theta: model.rope_theta,
+        context_rows: 129,
+        text_dim: model.text_dim as u32,
+    };
+    let layout = kv.layout();
+    let mut rng = dit::Seeded::new(1).rng("kv");
+    let payload: Vec<f32> = (0..layout.total_len())
+        .map(|_| rng.next_normal() as f32 * 0.5)
+        .collect();
+    let mut header = KvHeader::default();
+    kv.write_header(&mut header);
+    let view = KvCacheView::new(&header, layout, &payload).expect("layout-sized payload");
+    let mut head = ActionHead::load(&mut dit::Seeded::new(0), cfg.clone(), kv, threads)?;
+    let n = head.dock.fused_len();
+    let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
+    let mut rows = Vec::new();
+    let fast = time(2, 10, || head.dock.fuse(&view, &mut fk, &mut fv));
+    rows.push(row(
+        "docking, fast path (layer mix first)",
+        head.dock.flops_fast(),
+        fast,
+        gemm,
+    ));
+    let literal = time(1, 3, || head.dock.fuse_literal(&view, &mut fk, &mut fv));
+    rows.push(row(
+        "docking, literal path (channel mix every layer)",
+        head.dock.flops_literal(),
+        literal,
+        gemm,
+    ));
+    let noise = vec![0.1; cfg.horizon * cfg.action_dim];
+    let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
+    head.dock.fuse(&view, &mut fk, &mut fv);
+    head.fused_k.copy_from_slice(&fk);
+    head.fused_v.copy_from_slice(&fv);
+    let denoise = time(2, 10, || head.sample(&noise, &mut actions));
+    rows.push(row(
+        "denoising, 10 steps (horizon 32)",
+        head.flops_denoise(),
+        denoise,
+        gemm,
+    ));
+    let whole = time(2, 10, || head.run(&view, &noise, &mut actions));
+    rows.push(row(
+        "whole head (fast docking + 10 steps)",
+        head.dock.flops_fast() + head.flops_denoise(),
+        whole,
+        gemm,
+    ));
+    print_rows(&rows);
+    println!(
+        "fast docking is {:.1}x faster than literal",
+        literal.median_ms / fast.median_ms
+    );
+    let json = serde_json::json!({"suite": "head", "threads": threads, "gemm_gflops": gemm, "rows": rows,
+        "docking_speedup": literal.median_ms / fast.median_ms});
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(out, serde_json::to_vec_pretty(&json)?)?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
 pub fn run(suite: Option<String>, out: Option<PathBuf>) -> Result<i32> {
     let threads = wam_runtime::process::available_cores().len().max(1);
     let _ = rayon::ThreadPoolBuilder::new()
@@ -155,8 +257,9 @@ pub fn run(suite: Option<String>, out: Option<PathBuf>) -> Result<i32> {
     let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/bench/{suite}.json")));
     match suite.as_str() {
         "hub" => hub(threads, &out)?,
-        "transport" | "head" | "pipeline" => {
-            bail!("`wamctl bench {suite}` is not built yet; `wamctl bench hub` is")
+        "head" => head(threads, &out)?,
+        "transport" | "pipeline" => {
+            bail!("`wamctl bench {suite}` is not built yet; `wamctl bench hub` and `wamctl bench head` are")
         }
         other => bail!("unknown benchmark suite {other:?}; suites: hub, transport, head, pipeline"),
     }
