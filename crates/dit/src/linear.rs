@@ -45,26 +45,79 @@ impl Linear {
     }
 
     /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ + b`.
+    ///
+    /// faer writes a column-major `[rows, out_dim]` result with W read in place; a row-major
+    /// destination would make it repack all of W on every call (measured: 98×3072×14336 at 140
+    /// GFLOP/s row-major against 190 column-major on 2 threads). So the product lands in a
+    /// per-thread scratch, column-major, and a blocked transpose writes `out` with the bias added.
+    /// The scratch grows to the largest layer once and is reused: no allocation per frame.
     pub fn forward(&self, x: &[f32], rows: usize, out: &mut [f32], par: Par) {
-        debug_assert!(x.len() >= rows * self.in_dim && out.len() >= rows * self.out_dim);
-        let lhs = MatRef::from_row_major_slice(&x[..rows * self.in_dim], rows, self.in_dim);
-        let w = MatRef::from_row_major_slice(&self.weight, self.out_dim, self.in_dim);
-        let dst =
-            MatMut::from_row_major_slice_mut(&mut out[..rows * self.out_dim], rows, self.out_dim);
-        matmul(dst, Accum::Replace, lhs, w.transpose(), 1.0f32, par);
-        crate::simd::clear_upper_state();
-        if let Some(b) = &self.bias {
-            for row in out[..rows * self.out_dim].chunks_exact_mut(self.out_dim) {
-                for (o, &bi) in row.iter_mut().zip(b) {
-                    *o += bi;
-                }
-            }
-        }
+        matmul_xwt(
+            x,
+            rows,
+            &self.weight,
+            self.in_dim,
+            self.out_dim,
+            self.bias.as_deref(),
+            out,
+            par,
+        );
     }
 
     /// FLOPs of one forward over `rows` rows (multiply-adds count 2).
     pub fn flops(&self, rows: usize) -> f64 {
         2.0 * rows as f64 * self.in_dim as f64 * self.out_dim as f64
+    }
+}
+
+/// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)` for W `[out_dim, in_dim]` row-major: the
+/// kernel of [`Linear::forward`], for callers that hold W in a slice.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_xwt(
+    x: &[f32],
+    rows: usize,
+    w: &[f32],
+    in_dim: usize,
+    out_dim: usize,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    par: Par,
+) {
+    debug_assert!(
+        x.len() >= rows * in_dim && out.len() >= rows * out_dim && w.len() == in_dim * out_dim
+    );
+    let (m, n) = (rows, out_dim);
+    SCRATCH.with(|cell| {
+        let mut tmp = cell.borrow_mut();
+        if tmp.len() < m * n {
+            tmp.resize(m * n, 0.0);
+        }
+        let lhs = MatRef::from_row_major_slice(&x[..m * in_dim], m, in_dim);
+        let w = MatRef::from_row_major_slice(w, n, in_dim);
+        let dst = MatMut::from_column_major_slice_mut(&mut tmp[..m * n], m, n);
+        matmul(dst, Accum::Replace, lhs, w.transpose(), 1.0f32, par);
+        crate::simd::clear_upper_state();
+        transpose_add_bias(&tmp[..m * n], m, n, bias, &mut out[..m * n]);
+    });
+}
+
+thread_local! {
+    /// The column-major product of [`Linear::forward`], reused across calls on this thread.
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `out[r, c] = t[c·m + r] + b[c]` (row-major `out` from column-major `t`), in 32×32 tiles.
+fn transpose_add_bias(t: &[f32], m: usize, n: usize, bias: Option<&[f32]>, out: &mut [f32]) {
+    const B: usize = 32;
+    for r0 in (0..m).step_by(B) {
+        for c0 in (0..n).step_by(B) {
+            for r in r0..(r0 + B).min(m) {
+                let row = &mut out[r * n..(r + 1) * n];
+                for c in c0..(c0 + B).min(n) {
+                    row[c] = t[c * m + r] + bias.map_or(0.0, |b| b[c]);
+                }
+            }
+        }
     }
 }
 
@@ -74,10 +127,15 @@ mod tests {
 
     #[test]
     fn matches_plain_loops() {
-        let (rows, i, o) = (5, 7, 3);
+        for (rows, i, o) in [(5, 7, 3), (40, 9, 70), (1, 4, 33)] {
+            check(rows, i, o);
+        }
+    }
+
+    fn check(rows: usize, i: usize, o: usize) {
         let l = Linear {
             weight: (0..o * i).map(|v| (v as f32 * 0.37).sin()).collect(),
-            bias: Some(vec![0.5, -1.0, 2.0]),
+            bias: Some((0..o).map(|c| c as f32 * 0.25 - 1.0).collect()),
             in_dim: i,
             out_dim: o,
         };

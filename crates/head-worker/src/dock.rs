@@ -13,9 +13,11 @@
 
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
+use dit::linear::matmul_xwt;
 use dit::norm::rms_norm_inplace;
 use dit::rope::{RopeSplitError, RopeTable};
 use dit::{Init, Par, WeightError, WeightSource};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use shm_types::{KvCacheView, KvShape};
 
@@ -79,6 +81,7 @@ pub struct Dock {
     mixed_v: Vec<f32>,
     tmp: Vec<f32>,
     par: Par,
+    parallel: bool,
 }
 
 impl Dock {
@@ -123,8 +126,9 @@ impl Dock {
             rope1d,
             mixed_k: vec![0.0; ha * la * s * dv],
             mixed_v: vec![0.0; ha * la * s * dv],
-            tmp: vec![0.0; s * cfg.head_dim],
+            tmp: vec![0.0; ha * la * s * cfg.head_dim],
             par: dit::par(threads),
+            parallel: threads > 1,
         })
     }
 
@@ -177,33 +181,55 @@ impl Dock {
             matmul(dst, Accum::Replace, a, stack, 1.0f32, self.par);
             dit::simd::clear_upper_state();
         }
+        let heads_v = self.hub.num_heads as usize;
+        let rope3d = &self.rope3d;
+        let parallel = self.parallel;
         if self.cfg.rope_align {
-            for m in self.mixed_k.chunks_exact_mut(section) {
-                self.rope3d.undo(m, self.hub.num_heads as usize);
+            let undo = |m: &mut [f32]| rope3d.undo(m, heads_v);
+            if parallel {
+                self.mixed_k.par_chunks_exact_mut(section).for_each(undo);
+            } else {
+                self.mixed_k.chunks_exact_mut(section).for_each(undo);
             }
         }
         for (mixed, w, out) in [
             (&self.mixed_k, &self.w_k, &mut *fused_k),
             (&self.mixed_v, &self.w_v, &mut *fused_v),
         ] {
-            for h in 0..ha {
-                let wh = MatRef::from_row_major_slice(&w[h * d * dv..(h + 1) * d * dv], d, dv);
-                for j in 0..la {
-                    let m = MatRef::from_row_major_slice(
-                        &mixed[(h * la + j) * section..(h * la + j + 1) * section],
-                        s,
-                        dv,
-                    );
-                    // Into a contiguous [S, D_a] block, then into head h's columns (faer's small
-                    // kernels must never write a row-strided destination).
-                    let dst = MatMut::from_row_major_slice_mut(&mut self.tmp[..], s, d);
-                    matmul(dst, Accum::Replace, m, wh.transpose(), 1.0f32, self.par);
-                    dit::simd::clear_upper_state();
-                    let oj = &mut out[j * s * da..(j + 1) * s * da];
-                    for t in 0..s {
-                        oj[t * da + h * d..t * da + (h + 1) * d]
-                            .copy_from_slice(&self.tmp[t * d..(t + 1) * d]);
-                    }
+            // One [S, D'_v] x [D'_v, D_a] GEMM per (head, layer) pair, the pairs spread over the
+            // threads, each into its own contiguous [S, D_a] block (faer's small kernels must
+            // never write a row-strided destination); then each block into head h's columns.
+            let project = |(hj, t): (usize, &mut [f32])| {
+                let h = hj / la;
+                let wh = &w[h * d * dv..(h + 1) * d * dv];
+                matmul_xwt(
+                    &mixed[hj * section..(hj + 1) * section],
+                    s,
+                    wh,
+                    dv,
+                    d,
+                    None,
+                    t,
+                    Par::Seq,
+                );
+            };
+            if parallel {
+                self.tmp
+                    .par_chunks_exact_mut(s * d)
+                    .enumerate()
+                    .for_each(project);
+            } else {
+                self.tmp
+                    .chunks_exact_mut(s * d)
+                    .enumerate()
+                    .for_each(project);
+            }
+            for (hj, t) in self.tmp.chunks_exact(s * d).enumerate() {
+                let (h, j) = (hj / la, hj % la);
+                let oj = &mut out[j * s * da..(j + 1) * s * da];
+                for r in 0..s {
+                    oj[r * da + h * d..r * da + (h + 1) * d]
+                        .copy_from_slice(&t[r * d..(r + 1) * d]);
                 }
             }
         }

@@ -1,8 +1,11 @@
 //! `wamctl bench`: benchmarks reported as ratios to a baseline measured in the same run.
 //!
-//! `hub`: the demo-preset hub forward and one paper-width block (S_v = 98, prompt K/V cached),
-//! each beside its FLOP count and the GFLOP/s of a large faer GEMM measured in the same run (the
-//! roofline); the ratio is measured time / (FLOPs / GEMM GFLOP/s).
+//! Roofline (DESIGN §9): a stage's FLOPs over the GFLOP/s of a large faer GEMM measured in the same
+//! run, or the bytes it must stream over the read bandwidth measured in the same run, whichever
+//! binds; the ratio is measured time / roofline time.
+//!
+//! `hub`: the demo-preset hub forward and one paper-width block (S_v = 98, prompt K/V cached).
+//! `head`: the action head at the paper shape: fast and literal docking, 10 denoising steps.
 
 use anyhow::{bail, Result};
 use dit::faer::linalg::matmul::matmul;
@@ -62,35 +65,131 @@ pub fn gemm_gflops(n: usize, threads: usize) -> (f64, Timing) {
     (2.0 * (n as f64).powi(3) / (t.median_ms * 1e-3) / 1e9, t)
 }
 
+/// GB/s of streaming reads over a buffer far larger than the caches (the bandwidth roofline).
+pub fn read_gbps() -> (f64, Timing) {
+    let n = 64 << 20; // 256 MB of f32
+    let buf: Vec<f32> = (0..n).map(|i| (i % 7) as f32).collect();
+    let mut sink = 0.0f32;
+    let t = time(1, 5, || {
+        // Eight independent sums: the loop vectorizes and is limited by memory, not by add latency.
+        let mut acc = [0.0f32; 8];
+        for c in buf.chunks_exact(8) {
+            for i in 0..8 {
+                acc[i] += c[i];
+            }
+        }
+        sink += acc.iter().sum::<f32>();
+    });
+    std::hint::black_box(sink);
+    ((n * 4) as f64 / (t.median_ms * 1e-3) / 1e9, t)
+}
+
+/// The machine's two ceilings, measured in this run.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct Roofline {
+    pub gemm_gflops: f64,
+    pub read_gbps: f64,
+}
+
+impl Roofline {
+    pub fn measure(threads: usize) -> Self {
+        let (gemm, gt) = gemm_gflops(2048, threads);
+        let (bw, bt) = read_gbps();
+        println!("roofline: GEMM 2048^3 {gemm:.1} GFLOP/s ({:.1} ms), streaming read {bw:.1} GB/s ({:.1} ms), {threads} threads", gt.median_ms, bt.median_ms);
+        Self {
+            gemm_gflops: gemm,
+            read_gbps: bw,
+        }
+    }
+}
+
 #[derive(Debug, serde::Serialize)]
 struct Row {
     stage: String,
     gflop: f64,
+    /// Bytes the stage must stream from memory (weights and KV larger than the caches).
+    mbytes: f64,
     timing: Timing,
     gflops: f64,
     roofline_ms: f64,
+    bound: &'static str,
     ratio: f64,
 }
 
-fn row(stage: &str, flops: f64, timing: Timing, gemm: f64) -> Row {
-    let roofline_ms = flops / (gemm * 1e9) * 1e3;
+fn row(stage: &str, flops: f64, bytes: f64, timing: Timing, roof: Roofline) -> Row {
+    let compute_ms = flops / (roof.gemm_gflops * 1e9) * 1e3;
+    let memory_ms = bytes / (roof.read_gbps * 1e9) * 1e3;
+    let (roofline_ms, bound) = if memory_ms > compute_ms {
+        (memory_ms, "memory")
+    } else {
+        (compute_ms, "compute")
+    };
     Row {
         stage: stage.into(),
         gflop: flops / 1e9,
+        mbytes: bytes / 1e6,
         gflops: flops / (timing.median_ms * 1e-3) / 1e9,
         roofline_ms,
+        bound,
         ratio: timing.median_ms / roofline_ms,
         timing,
     }
 }
 
-fn hub(threads: usize, out: &PathBuf) -> Result<()> {
-    println!("bench hub: {threads} threads; roofline = a 2048^3 faer GEMM measured in this run");
-    let (gemm, gt) = gemm_gflops(2048, threads);
+fn linear_bytes(l: &dit::Linear) -> f64 {
+    (l.weight.len() * 4) as f64
+}
+
+fn print_rows(rows: &[Row]) {
     println!(
-        "GEMM 2048^3: {gemm:.1} GFLOP/s (median of {} runs, {:.1} ms)",
-        gt.iters, gt.median_ms
+        "{:<50} {:>8} {:>8} {:>10} {:>9} {:>8} {:>12} {:>8} {:>6}",
+        "stage", "GFLOP", "MB", "median ms", "p99 ms", "GFLOP/s", "roofline ms", "bound", "ratio"
     );
+    for r in rows {
+        println!(
+            "{:<50} {:>8.3} {:>8.1} {:>10.2} {:>9.2} {:>8.1} {:>12.2} {:>8} {:>6.2}",
+            r.stage,
+            r.gflop,
+            r.mbytes,
+            r.timing.median_ms,
+            r.timing.p99_ms,
+            r.gflops,
+            r.roofline_ms,
+            r.bound,
+            r.ratio
+        );
+    }
+}
+
+fn write_json(out: &PathBuf, json: serde_json::Value) -> Result<()> {
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(out, serde_json::to_vec_pretty(&json)?)?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// Weight bytes of a Wan block's matmuls (self q, k, v, o; cross q, o; FFN).
+fn block_weight_bytes(b: &hub_worker::wan::Block) -> f64 {
+    [
+        &b.self_attn.q,
+        &b.self_attn.k,
+        &b.self_attn.v,
+        &b.self_attn.o,
+        &b.cross_attn.q,
+        &b.cross_attn.o,
+        &b.ffn.up,
+        &b.ffn.down,
+    ]
+    .into_iter()
+    .map(linear_bytes)
+    .sum()
+}
+
+fn hub(threads: usize, out: &PathBuf) -> Result<()> {
+    println!("bench hub");
+    let roof = Roofline::measure(threads);
     let mut rows = Vec::new();
 
     let demo = wam_runtime::config::preset_hub_model("demo").expect("built-in preset");
@@ -103,11 +202,14 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
         hub.forward(&latent, &proprio, &mut prompt, &mut kv)
             .expect("shapes fixed above")
     });
+    let bytes =
+        hub.blocks.iter().map(block_weight_bytes).sum::<f64>() + hub.layout().total_bytes() as f64;
     rows.push(row(
         "hub forward, demo preset (30 layers, dim 128, S_v 98)",
         hub.flops(),
+        bytes,
         t,
-        gemm,
+        roof,
     ));
     drop(hub);
 
@@ -119,44 +221,19 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
     let proprio = vec![0.1; paper.proprio_dim];
     hub.forward(&latent, &proprio, &mut prompt, &mut kv)?;
     let t = time(2, 10, || hub.run_full_block(0, &prompt, &mut kv));
+    let bytes = block_weight_bytes(&hub.blocks[0]);
     rows.push(row(
         "one block, paper width (dim 3072, ffn 14336, S_v 98)",
         hub.block_flops(),
+        bytes,
         t,
-        gemm,
+        roof,
     ));
-
-    println!(
-        "{:<56} {:>9} {:>10} {:>10} {:>9} {:>12} {:>7}",
-        "stage", "GFLOP", "median ms", "p99 ms", "GFLOP/s", "roofline ms", "ratio"
-    );
-    for r in &rows {
-        println!(
-            "{:<56} {:>9.3} {:>10.2} {:>10.2} {:>9.1} {:>12.2} {:>7.2}",
-            r.stage, r.gflop, r.timing.median_ms, r.timing.p99_ms, r.gflops, r.roofline_ms, r.ratio
-        );
-    }
-    let json =
-        serde_json::json!({"suite": "hub", "threads": threads, "gemm_gflops": gemm, "rows": rows});
-    if let Some(dir) = out.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    std::fs::write(out, serde_json::to_vec_pretty(&json)?)?;
-    println!("wrote {}", out.display());
-    Ok(())
-}
-
-fn print_rows(rows: &[Row]) {
-    println!(
-        "{:<56} {:>9} {:>10} {:>10} {:>9} {:>12} {:>7}",
-        "stage", "GFLOP", "median ms", "p99 ms", "GFLOP/s", "roofline ms", "ratio"
-    );
-    for r in rows {
-        println!(
-            "{:<56} {:>9.3} {:>10.2} {:>10.2} {:>9.1} {:>12.2} {:>7.2}",
-            r.stage, r.gflop, r.timing.median_ms, r.timing.p99_ms, r.gflops, r.roofline_ms, r.ratio
-        );
-    }
+    print_rows(&rows);
+    write_json(
+        out,
+        serde_json::json!({"suite": "hub", "threads": threads, "roofline": roof, "rows": rows}),
+    )
 }
 
 /// The action head at the paper shape: L_v = 30, S_v = 98, D'_v = 3072; head dim 1024, ffn 4096,
@@ -164,12 +241,8 @@ fn print_rows(rows: &[Row]) {
 fn head(threads: usize, out: &PathBuf) -> Result<()> {
     use head_worker::heads::action::{ActionConfig, ActionHead};
     use shm_types::{KvCacheView, KvHeader};
-    println!("bench head: {threads} threads; roofline = a 2048^3 faer GEMM measured in this run");
-    let (gemm, gt) = gemm_gflops(2048, threads);
-    println!(
-        "GEMM 2048^3: {gemm:.1} GFLOP/s (median of {} runs, {:.1} ms)",
-        gt.iters, gt.median_ms
-    );
+    println!("bench head");
+    let roof = Roofline::measure(threads);
     let paper_preset = wam_runtime::config::PRESETS
         .iter()
         .find(|(n, _)| *n == "paper")
@@ -200,52 +273,82 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     let n = head.dock.fused_len();
     let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
     let mut rows = Vec::new();
+    // Bytes: the fast path reads every layer's K and V once, writes and re-reads the mixed
+    // matrices, and reads W_k, W_v once; the literal path reads the cache and W_k, W_v per layer.
+    let kv_bytes = (layout.kv_len() * 4) as f64;
+    let mixed = (2 * cfg.num_heads * cfg.num_layers * layout.section_len() * 4) as f64;
+    let dock_w = ((head.dock.w_k.len() + head.dock.w_v.len()) * 4) as f64;
     let fast = time(2, 10, || head.dock.fuse(&view, &mut fk, &mut fv));
     rows.push(row(
         "docking, fast path (layer mix first)",
         head.dock.flops_fast(),
+        kv_bytes + 2.0 * mixed + dock_w,
         fast,
-        gemm,
+        roof,
     ));
     let literal = time(1, 3, || head.dock.fuse_literal(&view, &mut fk, &mut fv));
+    let lv = layout.num_layers as f64;
     rows.push(row(
         "docking, literal path (channel mix every layer)",
         head.dock.flops_literal(),
+        kv_bytes + lv * dock_w,
         literal,
-        gemm,
+        roof,
     ));
     let noise = vec![0.1; cfg.horizon * cfg.action_dim];
     let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
     head.dock.fuse(&view, &mut fk, &mut fv);
     head.fused_k.copy_from_slice(&fk);
     head.fused_v.copy_from_slice(&fv);
+    // Every step streams all block weights once (they exceed the caches), plus the fused cache.
+    let step_bytes = head
+        .blocks
+        .iter()
+        .map(|b| {
+            [
+                &b.attn.q,
+                &b.attn.k,
+                &b.attn.v,
+                &b.attn.o,
+                &b.ffn.up,
+                &b.ffn.down,
+            ]
+            .into_iter()
+            .map(linear_bytes)
+            .sum::<f64>()
+        })
+        .sum::<f64>()
+        + ((head.fused_k.len() + head.fused_v.len()) * 4) as f64;
+    let steps = cfg.steps as f64;
     let denoise = time(2, 10, || head.sample(&noise, &mut actions));
     rows.push(row(
         "denoising, 10 steps (horizon 32)",
         head.flops_denoise(),
+        steps * step_bytes,
         denoise,
-        gemm,
+        roof,
     ));
     let whole = time(2, 10, || head.run(&view, &noise, &mut actions));
-    rows.push(row(
+    let flops = head.dock.flops_fast() + head.flops_denoise();
+    let mut w = row(
         "whole head (fast docking + 10 steps)",
-        head.dock.flops_fast() + head.flops_denoise(),
+        flops,
+        kv_bytes + 2.0 * mixed + dock_w + steps * step_bytes,
         whole,
-        gemm,
-    ));
-    print_rows(&rows);
-    println!(
-        "fast docking is {:.1}x faster than literal",
-        literal.median_ms / fast.median_ms
+        roof,
     );
-    let json = serde_json::json!({"suite": "head", "threads": threads, "gemm_gflops": gemm, "rows": rows,
-        "docking_speedup": literal.median_ms / fast.median_ms});
-    if let Some(dir) = out.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    std::fs::write(out, serde_json::to_vec_pretty(&json)?)?;
-    println!("wrote {}", out.display());
-    Ok(())
+    // Its roofline is the sum of its stages' rooflines: each stage binds on its own ceiling.
+    w.roofline_ms = rows[0].roofline_ms + rows[2].roofline_ms;
+    w.bound = "stages";
+    w.ratio = whole.median_ms / w.roofline_ms;
+    rows.push(w);
+    print_rows(&rows);
+    let speedup = literal.median_ms / fast.median_ms;
+    println!("fast docking is {speedup:.1}x faster than literal");
+    write_json(
+        out,
+        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "docking_speedup": speedup}),
+    )
 }
 
 pub fn run(suite: Option<String>, out: Option<PathBuf>) -> Result<i32> {
