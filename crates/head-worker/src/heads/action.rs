@@ -497,6 +497,39 @@ mod tests {
     }
 
     #[test]
+    fn statistics_files_load_and_bad_ones_are_named() {
+        let dir = std::env::temp_dir().join(format!("action-stats-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("stats.json");
+        std::fs::write(&p, r#"{"min": [-1, 0], "max": [1, 4]}"#).unwrap();
+        assert_eq!(
+            ActionStats::load(&p, 2).unwrap(),
+            ActionStats::MinMax {
+                min: vec![-1.0, 0.0],
+                max: vec![1.0, 4.0]
+            }
+        );
+        std::fs::write(&p, r#"{"mean": [0.5], "std": [2.0]}"#).unwrap();
+        assert_eq!(
+            ActionStats::load(&p, 1).unwrap(),
+            ActionStats::MeanStd {
+                mean: vec![0.5],
+                std: vec![2.0]
+            }
+        );
+        let e = ActionStats::load(&p, 7).unwrap_err();
+        assert!(
+            e.contains("`mean` has 1 values") && e.contains("action_dim 7"),
+            "{e}"
+        );
+        std::fs::write(&p, r#"{"q01": [0.0]}"#).unwrap();
+        assert!(ActionStats::load(&p, 1)
+            .unwrap_err()
+            .contains("needs `min` and `max`"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn statistics_denormalize() {
         let mm = ActionStats::MinMax {
             min: vec![-2.0],
