@@ -277,3 +277,39 @@ fn the_action_head_docks_on_the_model_hub_and_publishes_action_chunks() {
     // Every frame draws its own noise: chunks differ.
     assert_ne!(chunks[0]["values"], chunks[1]["values"]);
 }
+
+#[test]
+fn four_heads_on_one_hub_get_every_frame_in_lossless_mode() {
+    let s = Scratch::new("four");
+    let heads = "[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n\n[heads.aff]\nkind = \"affordance\"\npreset = \"tiny\"\n\n[heads.prog]\nkind = \"progress\"\npreset = \"tiny\"\n\n[heads.sum]\nkind = \"checksum\"\n";
+    let text = tiny_pipeline("lossless", 12, 50.0, heads)
+        .replace("source = \"synthetic\"", "source = \"model\"");
+    let config = s.config(&text);
+    let out = s.wamctl_run(&config, &[]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let summary = s.summary();
+    for h in ["act", "aff", "prog", "sum"] {
+        assert_eq!(summary["heads"][h]["received"], 12, "{h}: {summary}");
+        assert_eq!(
+            summary["hops"][format!("e2e[{h}]")]["count"],
+            12,
+            "{h}: {summary}"
+        );
+    }
+    let lines = s.outputs("outputs.jsonl");
+    for l in lines.iter().filter(|l| l["head"] == "aff") {
+        // tiny frames: latent 1 x 4 x 4 -> grid 1 x 2 x 2 -> a 2 x 2 heatmap summing to 1.
+        assert_eq!(l["shape"], serde_json::json!([2, 2]), "{l}");
+        let sum: f64 = l["values"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .sum();
+        assert!((sum - 1.0).abs() < 1e-4, "{l}");
+    }
+    for l in lines.iter().filter(|l| l["head"] == "prog") {
+        let p = l["values"][0].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&p), "{l}");
+    }
+}

@@ -168,7 +168,7 @@ mod tests {
             "{msg}"
         );
         let e = HeadEntry {
-            kind: "progress".into(),
+            kind: "mot".into(),
             ..entry()
         };
         let msg = crate::head::build_head(&e, shape())

@@ -1,4 +1,7 @@
 //! One file per head kind.
 
 pub mod action;
+pub mod affordance;
 pub mod checksum;
+pub mod progress;
+pub mod small;

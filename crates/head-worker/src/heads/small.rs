@@ -1,0 +1,91 @@
+//! What the small docked heads (progress, affordance) share: their config table and the dock.
+
+use crate::dock::{Dock, DockConfig, Fusion};
+use crate::head::HeadBuildError;
+use dit::{SafetensorsFile, Seeded, WeightSource};
+use serde::Deserialize;
+use shm_types::KvShape;
+use std::path::PathBuf;
+use wam_runtime::config::HeadEntry;
+
+/// `[heads.NAME]` of a small docked head: the docking interface's width and variants.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SmallHeadConfig {
+    pub num_heads: usize,
+    pub head_dim: usize,
+    pub eps: f64,
+    #[serde(default)]
+    pub fusion: Fusion,
+    #[serde(default = "yes")]
+    pub rope_align: bool,
+    #[serde(default)]
+    pub weights: Option<PathBuf>,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub threads: Option<usize>,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl SmallHeadConfig {
+    /// One fused layer (L_a = 1) of this width.
+    pub fn dock_config(&self) -> DockConfig {
+        DockConfig {
+            num_heads: self.num_heads,
+            head_dim: self.head_dim,
+            num_layers: 1,
+            fusion: self.fusion,
+            rope_align: self.rope_align,
+            eps: self.eps,
+            rope_theta: 10000.0,
+        }
+    }
+}
+
+/// Parses the table and opens the weights (file or seeded), then lets `build` load the head.
+pub fn build_small<T>(
+    entry: &HeadEntry,
+    kv: KvShape,
+    build: impl FnOnce(&mut dyn WeightSource, &SmallHeadConfig, KvShape, usize) -> Result<T, String>,
+) -> Result<T, HeadBuildError> {
+    let err = |message: String| HeadBuildError::Config {
+        name: entry.name.clone(),
+        message,
+    };
+    let cfg: SmallHeadConfig = toml::Value::Table(entry.table.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| err(e.message().to_string()))?;
+    let threads = cfg
+        .threads
+        .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
+    match &cfg.weights {
+        Some(p) => {
+            let p = entry.base_dir.join(p);
+            let mut f = SafetensorsFile::open(&p).map_err(|e| err(e.to_string()))?;
+            tracing::info!(head = entry.name, "weights: {}", p.display());
+            build(&mut f, &cfg, kv, threads).map_err(err)
+        }
+        None => {
+            tracing::info!(
+                head = entry.name,
+                seed = cfg.seed,
+                "weights: none given (weights): seeded-random init"
+            );
+            build(&mut Seeded::new(cfg.seed), &cfg, kv, threads).map_err(err)
+        }
+    }
+}
+
+/// The dock of a small head.
+pub fn load_dock(
+    w: &mut dyn WeightSource,
+    cfg: &SmallHeadConfig,
+    kv: KvShape,
+    threads: usize,
+) -> Result<Dock, String> {
+    Dock::load(w, cfg.dock_config(), kv, threads).map_err(|e| e.to_string())
+}

@@ -1,0 +1,137 @@
+//! The progress and affordance heads against literal f64 references on the literal docking.
+
+use head_worker::head::DockedHead;
+use head_worker::heads::{affordance::AffordanceHead, progress::ProgressHead};
+use shm_types::{rope3d_split, KvCacheView, KvHeader, KvShape};
+use wam_runtime::config::HeadEntry;
+
+fn hub() -> KvShape {
+    KvShape {
+        num_layers: 3,
+        grid: [2, 2, 3],
+        num_heads: 2,
+        head_dim: 12,
+        rope_split: rope3d_split(12).unwrap(),
+        rope_theta: 10000.0,
+        context_rows: 3,
+        text_dim: 16,
+    }
+}
+
+fn entry(kind: &str) -> HeadEntry {
+    let table: toml::Table = "num_heads = 2\nhead_dim = 8\neps = 1e-6\nseed = 4\n"
+        .parse()
+        .unwrap();
+    HeadEntry {
+        name: kind.into(),
+        kind: kind.into(),
+        cores: None,
+        hub_preset: None,
+        table,
+        base_dir: ".".into(),
+    }
+}
+
+fn kv(shape: &KvShape) -> (KvHeader, Vec<f32>) {
+    let mut h = KvHeader::default();
+    shape.write_header(&mut h);
+    let mut rng = dit::Seeded::new(2).rng("kv");
+    (
+        h,
+        (0..shape.layout().total_len())
+            .map(|_| rng.next_normal() as f32)
+            .collect(),
+    )
+}
+
+#[test]
+fn progress_matches_the_literal_reference_and_lies_in_0_1() {
+    let shape = hub();
+    let (h, payload) = kv(&shape);
+    let view = KvCacheView::new(&h, shape.layout(), &payload).unwrap();
+    let mut head = ProgressHead::from_entry(&entry("progress"), shape).unwrap();
+    let mut out = [0.0f32];
+    head.forward(&view, &mut out).unwrap();
+    let n = head.dock.fused_len();
+    let (mut k, mut v) = (vec![0.0; n], vec![0.0; n]);
+    head.dock.fuse_literal(&view, &mut k, &mut v);
+    // p = sigmoid(out(softmax(q·K̃ᵀ/sqrt(8))·Ṽ)), per head of 8 channels.
+    let (s, w) = (12, 16);
+    let mut o = vec![0.0f64; w];
+    for hh in 0..2 {
+        let logits: Vec<f64> = (0..s)
+            .map(|t| {
+                (0..8)
+                    .map(|c| f64::from(head.query[hh * 8 + c]) * f64::from(k[t * w + hh * 8 + c]))
+                    .sum::<f64>()
+                    / 8f64.sqrt()
+            })
+            .collect();
+        let m = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let e: Vec<f64> = logits.iter().map(|l| (l - m).exp()).collect();
+        let z: f64 = e.iter().sum();
+        for c in 0..8 {
+            o[hh * 8 + c] = (0..s)
+                .map(|t| e[t] / z * f64::from(v[t * w + hh * 8 + c]))
+                .sum();
+        }
+    }
+    let logit: f64 = f64::from(head.out.bias.as_ref().unwrap()[0])
+        + (0..w)
+            .map(|c| o[c] * f64::from(head.out.weight[c]))
+            .sum::<f64>();
+    let want = 1.0 / (1.0 + (-logit).exp());
+    assert!(
+        (f64::from(out[0]) - want).abs() < 1e-5,
+        "{} vs {want}",
+        out[0]
+    );
+    assert!((0.0..=1.0).contains(&out[0]));
+    assert_eq!(head.output_shape(), &[1]);
+}
+
+#[test]
+fn affordance_is_a_softmax_heatmap_of_the_newest_frame() {
+    let shape = hub();
+    let (h, payload) = kv(&shape);
+    let view = KvCacheView::new(&h, shape.layout(), &payload).unwrap();
+    let mut head = AffordanceHead::from_entry(&entry("affordance"), shape).unwrap();
+    assert_eq!(head.output_shape(), &[2, 3]);
+    let mut out = vec![0.0f32; 6];
+    head.forward(&view, &mut out).unwrap();
+    let n = head.dock.fused_len();
+    let (mut k, mut v) = (vec![0.0; n], vec![0.0; n]);
+    head.dock.fuse_literal(&view, &mut k, &mut v);
+    // Scores of the last frame's 6 tokens (tokens 6..12 of the 2 x 2 x 3 grid), then softmax.
+    let w = 16;
+    let scores: Vec<f64> = (6..12)
+        .map(|t| {
+            f64::from(head.score.bias.as_ref().unwrap()[0])
+                + (0..w)
+                    .map(|c| f64::from(v[t * w + c]) * f64::from(head.score.weight[c]))
+                    .sum::<f64>()
+        })
+        .collect();
+    let m = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let e: Vec<f64> = scores.iter().map(|x| (x - m).exp()).collect();
+    let z: f64 = e.iter().sum();
+    for (i, o) in out.iter().enumerate() {
+        assert!(
+            (f64::from(*o) - e[i] / z).abs() < 1e-5,
+            "cell {i}: {o} vs {}",
+            e[i] / z
+        );
+    }
+    assert!((out.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+}
+
+#[test]
+fn small_heads_refuse_unknown_keys() {
+    let mut e = entry("progress");
+    e.table.insert("depth".into(), toml::Value::Integer(2));
+    let msg = ProgressHead::from_entry(&e, hub())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(msg.contains("depth"), "{msg}");
+}
