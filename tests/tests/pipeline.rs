@@ -281,14 +281,14 @@ fn the_action_head_docks_on_the_model_hub_and_publishes_action_chunks() {
 #[test]
 fn four_heads_on_one_hub_get_every_frame_in_lossless_mode() {
     let s = Scratch::new("four");
-    let heads = "[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n\n[heads.aff]\nkind = \"affordance\"\npreset = \"tiny\"\n\n[heads.prog]\nkind = \"progress\"\npreset = \"tiny\"\n\n[heads.sum]\nkind = \"checksum\"\n";
+    let heads = "[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n\n[heads.aff]\nkind = \"affordance\"\npreset = \"tiny\"\n\n[heads.prog]\nkind = \"progress\"\npreset = \"tiny\"\n\n[heads.mot]\nkind = \"mot\"\npreset = \"tiny\"\n";
     let text = tiny_pipeline("lossless", 12, 50.0, heads)
         .replace("source = \"synthetic\"", "source = \"model\"");
     let config = s.config(&text);
     let out = s.wamctl_run(&config, &[]);
     assert!(out.status.success(), "{}", describe(&out));
     let summary = s.summary();
-    for h in ["act", "aff", "prog", "sum"] {
+    for h in ["act", "mot", "aff", "prog"] {
         assert_eq!(summary["heads"][h]["received"], 12, "{h}: {summary}");
         assert_eq!(
             summary["hops"][format!("e2e[{h}]")]["count"],

@@ -45,15 +45,12 @@ pub enum HeadBuildError {
         kind: String,
         known: String,
     },
-    #[error("heads.{name}: kind {kind:?} is not built yet; built kinds: checksum, action, affordance, progress")]
-    NotBuilt { name: String, kind: String },
     #[error("heads.{name}: {message}")]
     Config { name: String, message: String },
 }
 
-/// Kinds that this build can run, and the kinds the design names that are still to come.
-pub const KINDS: &[&str] = &["checksum", "action", "affordance", "progress"];
-const PLANNED: &[&str] = &["mot"];
+/// Kinds that this build can run.
+pub const KINDS: &[&str] = &["checksum", "action", "mot", "affordance", "progress"];
 
 /// Builds the head of `entry`, expecting KV of `kv` shape.
 pub fn build_head(entry: &HeadEntry, kv: KvShape) -> Result<Box<dyn DockedHead>, HeadBuildError> {
@@ -62,16 +59,13 @@ pub fn build_head(entry: &HeadEntry, kv: KvShape) -> Result<Box<dyn DockedHead>,
             entry, kv,
         )?)),
         "action" => Ok(Box::new(crate::heads::action::from_entry(entry, kv)?)),
+        "mot" => Ok(Box::new(crate::heads::mot::from_entry(entry, kv)?)),
         "affordance" => Ok(Box::new(
             crate::heads::affordance::AffordanceHead::from_entry(entry, kv)?,
         )),
         "progress" => Ok(Box::new(crate::heads::progress::ProgressHead::from_entry(
             entry, kv,
         )?)),
-        k if PLANNED.contains(&k) => Err(HeadBuildError::NotBuilt {
-            name: entry.name.clone(),
-            kind: k.to_string(),
-        }),
         k => Err(HeadBuildError::UnknownKind {
             name: entry.name.clone(),
             kind: k.to_string(),

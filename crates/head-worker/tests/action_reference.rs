@@ -479,3 +479,242 @@ fn the_same_seed_and_frame_give_bit_identical_actions() {
     assert!(a.iter().all(|v| v.is_finite()));
     assert_ne!(a, run(6, &mut h), "another frame draws other noise");
 }
+
+// ---- the MoT baseline head (DESIGN §5.4) against its literal f64 reference -----------------------
+
+fn mha(
+    q: &[f64],
+    keys: &[f64],
+    vals: &[f64],
+    sq: usize,
+    sk: usize,
+    heads: usize,
+    hd: usize,
+) -> Vec<f64> {
+    let w = heads * hd;
+    let mut out = vec![0.0; sq * w];
+    for hh in 0..heads {
+        for i in 0..sq {
+            let lg: Vec<f64> = (0..sk)
+                .map(|r| {
+                    (0..hd)
+                        .map(|c| q[i * w + hh * hd + c] * keys[r * w + hh * hd + c])
+                        .sum::<f64>()
+                        / (hd as f64).sqrt()
+                })
+                .collect();
+            let mx = lg.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let ex: Vec<f64> = lg.iter().map(|l| (l - mx).exp()).collect();
+            let sum: f64 = ex.iter().sum();
+            for c in 0..hd {
+                out[i * w + hh * hd + c] = (0..sk)
+                    .map(|r| ex[r] / sum * vals[r * w + hh * hd + c])
+                    .sum();
+            }
+        }
+    }
+    out
+}
+
+fn reference_mot(
+    c: &head_worker::heads::mot::MotConfig,
+    view: &KvCacheView<'_>,
+    noise: &[f32],
+) -> Vec<f64> {
+    let mut w = RandomSource(13);
+    let (d, width, hz, a_dim) = (c.dim, c.num_heads * c.head_dim, c.horizon, c.action_dim);
+    let (heads, hd) = (c.num_heads, c.head_dim);
+    let (s, rows, td) = (
+        view.layout.num_tokens,
+        view.layout.context_rows,
+        view.layout.text_dim,
+    );
+    let raw: Vec<f64> = view.context().iter().map(|&v| f64::from(v)).collect();
+    let ctx: Vec<f64> = lin(&mut w, &raw, rows, "text_embedding.0", td, d)
+        .into_iter()
+        .map(gelu)
+        .collect();
+    let ctx = lin(&mut w, &ctx, rows, "text_embedding.2", d, d);
+    let mut ck = Vec::new();
+    let mut cv = Vec::new();
+    for i in 0..c.num_layers {
+        let mut k = lin(
+            &mut w,
+            &ctx,
+            rows,
+            &format!("blocks.{i}.cross_attn.k"),
+            d,
+            width,
+        );
+        rms(
+            &mut k,
+            width,
+            c.eps,
+            &t(
+                &mut w,
+                &format!("blocks.{i}.cross_attn.norm_k.weight"),
+                &[width],
+            ),
+        );
+        ck.push(k);
+        cv.push(lin(
+            &mut w,
+            &ctx,
+            rows,
+            &format!("blocks.{i}.cross_attn.v"),
+            d,
+            width,
+        ));
+    }
+    let sig: Vec<f64> = (0..=c.steps)
+        .map(|k| {
+            let u = 1.0 - k as f64 / c.steps as f64;
+            c.shift * u / (1.0 + (c.shift - 1.0) * u)
+        })
+        .collect();
+    let mut x: Vec<f64> = noise.iter().map(|&v| f64::from(v)).collect();
+    for k in 0..c.steps {
+        let half = c.freq_dim / 2;
+        let mut f = vec![0.0; c.freq_dim];
+        for i in 0..half {
+            let fr = 10000f64.powf(-(i as f64) / half as f64);
+            f[i] = (1000.0 * sig[k] * fr).cos();
+            f[half + i] = (1000.0 * sig[k] * fr).sin();
+        }
+        let te: Vec<f64> = lin(&mut w, &f, 1, "time_embedding.0", c.freq_dim, d)
+            .into_iter()
+            .map(silu)
+            .collect();
+        let te = lin(&mut w, &te, 1, "time_embedding.2", d, d);
+        let tm = lin(
+            &mut w,
+            &te.into_iter().map(silu).collect::<Vec<_>>(),
+            1,
+            "time_projection.1",
+            d,
+            6 * d,
+        );
+        let mut a = lin(&mut w, &x, hz, "action_encoder", a_dim, d);
+        for i in 0..c.num_layers {
+            let p = format!("blocks.{i}");
+            let m = t(&mut w, &format!("{p}.modulation"), &[1, 6, d]);
+            let e: Vec<f64> = (0..6 * d).map(|j| m[j] + tm[j]).collect();
+            let ch = |j: usize| e[j * d..(j + 1) * d].to_vec();
+            let h = ln_mod(&a, d, c.eps, &ch(0), &ch(1));
+            let mut q = lin(&mut w, &h, hz, &format!("{p}.self_attn.q"), d, width);
+            rms(
+                &mut q,
+                width,
+                c.eps,
+                &t(&mut w, &format!("{p}.self_attn.norm_q.weight"), &[width]),
+            );
+            let mut kk = lin(&mut w, &h, hz, &format!("{p}.self_attn.k"), d, width);
+            rms(
+                &mut kk,
+                width,
+                c.eps,
+                &t(&mut w, &format!("{p}.self_attn.norm_k.weight"), &[width]),
+            );
+            let vv = lin(&mut w, &h, hz, &format!("{p}.self_attn.v"), d, width);
+            let pos: Vec<f64> = (0..hz).map(|j| j as f64).collect();
+            rope1d(&mut q, &pos, heads, hd);
+            rope1d(&mut kk, &pos, heads, hd);
+            // Hub layer i's keys as they are (3D-rotated), and its values.
+            let hub_k: Vec<f64> = view.k(i).iter().map(|&v| f64::from(v)).collect();
+            let hub_v: Vec<f64> = view.v(i).iter().map(|&v| f64::from(v)).collect();
+            let att = mha(
+                &q,
+                &[kk, hub_k].concat(),
+                &[vv, hub_v].concat(),
+                hz,
+                hz + s,
+                heads,
+                hd,
+            );
+            let o = lin(&mut w, &att, hz, &format!("{p}.self_attn.o"), width, d);
+            for j in 0..hz * d {
+                a[j] += ch(2)[j % d] * o[j];
+            }
+            let n3 = ln_mod(&a, d, c.eps, &vec![0.0; d], &vec![0.0; d]);
+            let (nw, nb) = (
+                t(&mut w, &format!("{p}.norm3.weight"), &[d]),
+                t(&mut w, &format!("{p}.norm3.bias"), &[d]),
+            );
+            let hn: Vec<f64> = (0..hz * d).map(|j| n3[j] * nw[j % d] + nb[j % d]).collect();
+            let mut cq = lin(&mut w, &hn, hz, &format!("{p}.cross_attn.q"), d, width);
+            rms(
+                &mut cq,
+                width,
+                c.eps,
+                &t(&mut w, &format!("{p}.cross_attn.norm_q.weight"), &[width]),
+            );
+            let ca = mha(&cq, &ck[i], &cv[i], hz, rows, heads, hd);
+            let co = lin(&mut w, &ca, hz, &format!("{p}.cross_attn.o"), width, d);
+            for j in 0..hz * d {
+                a[j] += co[j];
+            }
+            let h2 = ln_mod(&a, d, c.eps, &ch(3), &ch(4));
+            let f1: Vec<f64> = lin(&mut w, &h2, hz, &format!("{p}.ffn.0"), d, c.ffn_dim)
+                .into_iter()
+                .map(gelu)
+                .collect();
+            let f2 = lin(&mut w, &f1, hz, &format!("{p}.ffn.2"), c.ffn_dim, d);
+            for j in 0..hz * d {
+                a[j] += ch(5)[j % d] * f2[j];
+            }
+        }
+        let v = lin(&mut w, &a, hz, "head", d, a_dim);
+        for j in 0..x.len() {
+            x[j] += v[j] * (sig[k + 1] - sig[k]);
+        }
+    }
+    x
+}
+
+#[test]
+fn the_mot_head_matches_a_literal_f64_reference() {
+    use head_worker::heads::mot::{MotConfig, MotHead};
+    let hub = hub_shape([1, 2, 2], 3);
+    let (h, payload) = random_kv(&hub, 12);
+    let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
+    let cfg = MotConfig {
+        dim: 16,
+        ffn_dim: 32,
+        num_heads: 2,
+        head_dim: 12,
+        num_layers: 3,
+        action_dim: 3,
+        horizon: 4,
+        freq_dim: 256,
+        eps: 1e-6,
+        steps: 3,
+        shift: 5.0,
+        weights: None,
+        seed: 0,
+        threads: None,
+    };
+    for threads in [1, 2] {
+        let mut head = MotHead::load(&mut RandomSource(13), cfg.clone(), hub, threads).unwrap();
+        let noise: Vec<f32> = (0..12).map(|i| ((i as f32) * 0.9).cos()).collect();
+        let mut actions = vec![0.0; 12];
+        head.run(&view, &noise, &mut actions);
+        let want: Vec<f32> = reference_mot(&cfg, &view, &noise)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        let e = max_rel(&actions, &want);
+        assert!(
+            e <= 1e-4,
+            "MoT differs from the reference by {e:e}: {actions:?} vs {want:?}"
+        );
+    }
+    // It uses the hub's layers, heads and head_dim as they are: anything else is refused.
+    let wrong = MotConfig {
+        num_layers: 2,
+        ..cfg
+    };
+    let e = MotHead::load(&mut RandomSource(13), wrong, hub, 1)
+        .err()
+        .unwrap();
+    assert!(e.contains("2 x 2 x 12") && e.contains("3 x 2 x 12"), "{e}");
+}

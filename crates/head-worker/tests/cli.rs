@@ -38,8 +38,8 @@ fn an_unknown_head_name_is_named() {
 }
 
 #[test]
-fn a_kind_still_to_come_says_so() {
-    let cfg = config("kind", "[heads.act]\nkind = \"mot\"\n");
+fn an_unknown_kind_lists_the_known_ones() {
+    let cfg = config("kind", "[heads.act]\nkind = \"telepathy\"\n");
     let (ok, err) = head(&[
         "serve",
         "--config",
@@ -51,7 +51,8 @@ fn a_kind_still_to_come_says_so() {
     ]);
     assert!(!ok);
     assert!(
-        err.contains("heads.act: kind \"mot\" is not built yet"),
+        err.contains("heads.act: unknown kind \"telepathy\"")
+            && err.contains("mot, affordance, progress"),
         "{err}"
     );
 }

@@ -342,12 +342,54 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     w.bound = "stages";
     w.ratio = whole.median_ms / w.roofline_ms;
     rows.push(w);
+    // The MoT baseline on the same cache: 30 blocks, 10 steps, hub keys as they are.
+    drop(head);
+    let mot_cfg: head_worker::heads::mot::MotConfig = table["heads"]["mot"].clone().try_into()?;
+    let mut mot = head_worker::heads::mot::MotHead::load(
+        &mut dit::Seeded::new(0),
+        mot_cfg.clone(),
+        kv,
+        threads,
+    )
+    .map_err(anyhow::Error::msg)?;
+    let mot_bytes = mot_cfg.steps as f64
+        * mot
+            .blocks
+            .iter()
+            .map(|b| {
+                [
+                    &b.self_attn.q,
+                    &b.self_attn.k,
+                    &b.self_attn.v,
+                    &b.self_attn.o,
+                    &b.cross_attn.q,
+                    &b.cross_attn.o,
+                    &b.ffn.up,
+                    &b.ffn.down,
+                ]
+                .into_iter()
+                .map(linear_bytes)
+                .sum::<f64>()
+            })
+            .sum::<f64>();
+    let mot_t = time(1, 3, || mot.run(&view, &noise, &mut actions));
+    rows.push(row(
+        "MoT baseline head (30 blocks, 10 steps)",
+        mot.flops(),
+        mot_bytes,
+        mot_t,
+        roof,
+    ));
     print_rows(&rows);
     let speedup = literal.median_ms / fast.median_ms;
     println!("fast docking is {speedup:.1}x faster than literal");
+    println!(
+        "the DoT action head is {:.1}x faster than the MoT baseline on the same cache",
+        mot_t.median_ms / whole.median_ms
+    );
     write_json(
         out,
-        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "docking_speedup": speedup}),
+        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "docking_speedup": speedup, "dot_vs_mot": mot_t.median_ms / whole.median_ms}),
     )
 }
 

@@ -167,6 +167,7 @@ mod tests {
             msg.contains("telepathy") && msg.contains("checksum"),
             "{msg}"
         );
+        // A model head without its keys names the missing one.
         let e = HeadEntry {
             kind: "mot".into(),
             ..entry()
@@ -175,6 +176,9 @@ mod tests {
             .err()
             .unwrap()
             .to_string();
-        assert!(msg.contains("not built yet"), "{msg}");
+        assert!(
+            msg.contains("heads.c") && msg.contains("missing field"),
+            "{msg}"
+        );
     }
 }

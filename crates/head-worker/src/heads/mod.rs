@@ -3,5 +3,6 @@
 pub mod action;
 pub mod affordance;
 pub mod checksum;
+pub mod mot;
 pub mod progress;
 pub mod small;
