@@ -11,3 +11,4 @@
 pub mod dock;
 pub mod head;
 pub mod heads;
+pub mod serve;

@@ -4,14 +4,9 @@
 use anyhow::{anyhow, Result};
 use clap::{Parser, Subcommand};
 use head_worker::head::build_head;
-use shm_types::qos::{self, ChannelQos};
-use shm_types::{HeadOutputHeader, KvCacheView, KvHeader, ABI_VERSION};
 use std::path::PathBuf;
-use std::time::Duration;
 use wam_runtime::config::head_process_name;
-use wam_runtime::{
-    monotonic_ns, process, serve_loop, SeqTracker, ServeArgs, Step, Telemetry, Worker,
-};
+use wam_runtime::{process, ServeArgs, Worker};
 
 #[derive(Parser)]
 #[command(
@@ -86,144 +81,18 @@ fn serve(name: &str, args: &ServeArgs) -> Result<()> {
         .ok_or_else(|| anyhow!("{} has no [heads.{name}] table", args.config.display()))?;
     let expected = cfg.head_expected_kv_shape(entry)?;
     let mut head = build_head(entry, expected)?;
-    let delivery = cfg.pipeline.delivery;
-
-    let kv_qos = ChannelQos::new(delivery, cfg.heads.len());
-    let kv = qos::open_channel::<f32, KvHeader>(&node, &names.kv(), &kv_qos)?;
-    let kv_sub = qos::subscriber(&kv, &names.kv(), &kv_qos)?;
-    let kv_listener = qos::listener(&node, &names.kv())?;
-
-    let out_name = names.head_out(name);
-    let out_qos = ChannelQos::head_output(delivery);
-    let out_channel = qos::open_channel::<f32, HeadOutputHeader>(&node, &out_name, &out_qos)?;
-    let out_len = head.output_len();
-    let out_pub = qos::publisher(&out_channel, &out_name, out_len, &out_qos, stop.shared())?;
-    let out_notifier = qos::notifier(&node, &out_name)?;
-    let mut out_shape = [0u32; 4];
-    let dims = head.output_shape();
-    out_shape[..dims.len()].copy_from_slice(dims);
-    let ndim = dims.len() as u32;
-
-    let mut tm = Telemetry::new(Some(&run_dir), &process_name)?;
-    let hop_transport = tm.recorder.hop(&format!("kv.transport[{name}]"));
-    let hop_compute = tm.recorder.hop(&format!("head.compute[{name}]"));
-    let drops_key = format!("kv.transport[{name}]");
-    let mut kv_seq = SeqTracker::default();
-    let mut out_seq: u64 = 0;
-    let mut docked = false;
-    let layout = expected.layout();
-    let fingerprint = expected.fingerprint();
-    let warmup = cfg.pipeline.warmup_frames;
-
-    tracing::info!(
-        head = name,
-        kind = head.kind(),
-        namespace = names.namespace(),
-        "waiting for the hub's KV: expecting {expected}"
-    );
-    process::mark_ready(&run_dir, &process_name)?;
-
-    let result = serve_loop(
-        &[&kv_listener],
-        cfg.pipeline.wakeup,
-        &stop,
-        || -> Result<Step> {
-            while let Some(sample) = kv_sub
-                .receive()
-                .map_err(|e| anyhow!("receiving KV failed: {e:?}"))?
-            {
-                let t_receive = monotonic_ns();
-                let h: &KvHeader = sample.user_header();
-                let measured = h.seq >= warmup;
-                if measured {
-                    tm.stats.received += 1;
-                    tm.recorder
-                        .record_span(hop_transport, h.t_kv_publish_ns, t_receive);
-                }
-                let skipped = kv_seq.observe(h.kv_seq);
-                if skipped > 0 {
-                    *tm.stats.drops.entry(drops_key.clone()).or_default() += skipped;
-                }
-                // The full check once; afterwards the fingerprint (the hub may restart with another shape).
-                if !docked || h.fingerprint != fingerprint || h.abi_version != ABI_VERSION {
-                    expected
-                        .check_dock(h, sample.payload().len())
-                        .map_err(|e| anyhow!("head {name:?} refuses to dock: {e}"))?;
-                    if !docked {
-                        tracing::info!(
-                            head = name,
-                            "docked on the hub's KV ({} MB per frame)",
-                            layout.total_bytes() as f64 / 1e6
-                        );
-                    }
-                    docked = true;
-                }
-                let view = KvCacheView::new(h, layout, sample.payload()).ok_or_else(|| {
-                    anyhow!(
-                        "KV sample of {} values, the layout needs {}",
-                        sample.payload().len(),
-                        layout.total_len()
-                    )
-                })?;
-                let out = out_pub
-                    .loan_slice_uninit(out_len)
-                    .map_err(|e| anyhow!("cannot loan an output sample: {e:?}"))?;
-                let mut out = out.write_from_fn(|_| 0.0);
-                let outcome = match head.forward(&view, out.payload_mut()) {
-                    Ok(o) => o,
-                    Err(e) => {
-                        tm.stats.rejected += u64::from(measured);
-                        tracing::warn!(head = name, seq = h.seq, "no output for this frame: {e}");
-                        continue;
-                    }
-                };
-                let oh: &mut HeadOutputHeader = out.user_header_mut();
-                oh.abi_version = ABI_VERSION;
-                oh.status = outcome.status as u32;
-                oh.seq = h.seq;
-                oh.out_seq = out_seq;
-                oh.frame_id = h.frame_id;
-                oh.t_intended_ns = h.t_intended_ns;
-                oh.t_frame_publish_ns = h.t_frame_publish_ns;
-                oh.t_hub_receive_ns = h.t_hub_receive_ns;
-                oh.t_hub_start_ns = h.t_hub_start_ns;
-                oh.t_kv_publish_ns = h.t_kv_publish_ns;
-                oh.t_head_receive_ns = t_receive;
-                oh.hub_fingerprint = h.fingerprint;
-                oh.kv_bytes_read = outcome.kv_bytes_read;
-                oh.shape = out_shape;
-                oh.ndim = ndim;
-                oh.payload_len = out_len as u64;
-                drop(sample);
-                let t_publish = monotonic_ns();
-                out.user_header_mut().t_head_publish_ns = t_publish;
-                match out.send() {
-                    Ok(_) => {
-                        out_seq += 1;
-                        if measured {
-                            tm.stats.published += 1;
-                            tm.recorder.record_span(hop_compute, t_receive, t_publish);
-                        }
-                        if let Err(e) = out_notifier.notify() {
-                            tracing::warn!("cannot wake the output readers: {e:?}");
-                        }
-                    }
-                    Err(e) => tracing::warn!(head = name, "publishing the output failed: {e:?}"),
-                }
-            }
-            tm.tick();
-            Ok(Step::Wait(Duration::from_millis(200)))
+    head_worker::serve::run_head(
+        name,
+        head.as_mut(),
+        Worker {
+            cfg,
+            names,
+            stop,
+            run_dir,
+            node,
         },
-    );
-    let error = result.as_ref().err().map(|e| format!("{e:#}"));
-    tm.finish(error);
-    tracing::info!(
-        head = name,
-        received = tm.stats.received,
-        published = tm.stats.published,
-        "head stopped"
-    );
-    result.map_err(|e| anyhow!("{e}"))
+    )?;
+    Ok(())
 }
 
 /// `head-worker once`: one KV file in, the head's output file out (DESIGN §8).
