@@ -8,6 +8,7 @@
 
 use crate::dock::{Dock, DockBuildError, DockConfig, Fusion};
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
+use crate::heads::flow::{euler_step, seeded_noise, step_modulations};
 use dit::attention::{attention, AttentionScratch, KvSegment};
 use dit::modules::{add_gated, AttnProjections, FeedForward, TimeEmbedding};
 use dit::norm::{layer_norm_modulated, rms_norm_inplace};
@@ -118,15 +119,7 @@ impl ActionStats {
     }
 }
 
-/// The shift-s schedule: `σ_k = s·u_k / (1 + (s−1)·u_k)`, `u_k = 1 − k/N`, k = 0..N.
-pub fn sigmas(steps: usize, shift: f64) -> Vec<f64> {
-    (0..=steps)
-        .map(|k| {
-            let u = 1.0 - k as f64 / steps as f64;
-            shift * u / (1.0 + (shift - 1.0) * u)
-        })
-        .collect()
-}
+pub use crate::heads::flow::sigmas;
 
 /// One action DiT block: mixed-context self-attention and an FFN, 6-way modulation.
 pub struct ActionBlock {
@@ -233,16 +226,7 @@ impl ActionHead {
             .collect::<Result<Vec<_>, _>>()?;
         let head = Linear::load(w, "head", d, cfg.action_dim, true)?;
         let sigmas = sigmas(cfg.steps, cfg.shift);
-        let step_mod = sigmas[..cfg.steps]
-            .iter()
-            .map(|&s| {
-                let t = time.t_mod(1000.0 * s);
-                blocks
-                    .iter()
-                    .map(|b| b.modulation.iter().zip(&t).map(|(m, t)| m + t).collect())
-                    .collect()
-            })
-            .collect();
+        let step_mod = step_modulations(&time, blocks.iter().map(|b| &b.modulation[..]), &sigmas);
         let positions: Vec<f64> = (0..cfg.horizon).map(|i| i as f64).collect();
         let rope_actions = RopeTable::rope_1d(&positions, cfg.head_dim, 10000.0);
         let (hz, s) = (cfg.horizon, kv.num_tokens() as usize);
@@ -303,10 +287,7 @@ impl ActionHead {
 
     /// The frame's noise `x_0 ~ N(0, I)` `[H, action_dim]`, seeded from (seed, frame sequence).
     pub fn noise(&self, seq: u64, out: &mut [f32]) {
-        let mut rng = Seeded::new(self.cfg.seed).rng(&format!("noise/{seq}"));
-        for v in out {
-            *v = rng.next_normal() as f32;
-        }
+        seeded_noise(self.cfg.seed, seq, out);
     }
 
     /// `v(x, τ_k)` into `sc.vel`, from `sc.x` and the fused cache.
@@ -368,10 +349,12 @@ impl ActionHead {
         self.sc.x.copy_from_slice(noise);
         for k in 0..self.cfg.steps {
             self.velocity(k);
-            let dt = (self.sigmas[k + 1] - self.sigmas[k]) as f32;
-            for (x, v) in self.sc.x.iter_mut().zip(&self.sc.vel) {
-                *x += v * dt;
-            }
+            euler_step(
+                &mut self.sc.x,
+                &self.sc.vel,
+                self.sigmas[k],
+                self.sigmas[k + 1],
+            );
         }
         actions[..self.sc.x.len()].copy_from_slice(&self.sc.x);
     }

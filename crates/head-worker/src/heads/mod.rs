@@ -3,6 +3,7 @@
 pub mod action;
 pub mod affordance;
 pub mod checksum;
+pub mod flow;
 pub mod mot;
 pub mod progress;
 pub mod small;

@@ -7,7 +7,7 @@
 //! the action head; weights under Fast-WAM's ActionDiT names.
 
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
-use crate::heads::action::sigmas;
+use crate::heads::flow::{euler_step, seeded_noise, sigmas, step_modulations};
 use dit::attention::{attention, AttentionScratch, KvSegment};
 use dit::modules::{add_gated, norm_weight, AttnProjections, FeedForward, TimeEmbedding};
 use dit::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
@@ -138,16 +138,7 @@ impl MotHead {
             .map_err(e)?;
         let head = Linear::load(w, "head", d, cfg.action_dim, true).map_err(e)?;
         let sigmas = sigmas(cfg.steps, cfg.shift);
-        let step_mod = sigmas[..cfg.steps]
-            .iter()
-            .map(|&s| {
-                let t = time.t_mod(1000.0 * s);
-                blocks
-                    .iter()
-                    .map(|b| b.modulation.iter().zip(&t).map(|(m, t)| m + t).collect())
-                    .collect()
-            })
-            .collect();
+        let step_mod = step_modulations(&time, blocks.iter().map(|b| &b.modulation[..]), &sigmas);
         let positions: Vec<f64> = (0..cfg.horizon).map(|i| i as f64).collect();
         let rope_actions = RopeTable::rope_1d(&positions, cfg.head_dim, 10000.0);
         let (hz, s, rows) = (
@@ -195,10 +186,7 @@ impl MotHead {
 
     /// The frame's noise, seeded from (seed, frame sequence) like the action head's.
     pub fn noise(&self, seq: u64, out: &mut [f32]) {
-        let mut rng = Seeded::new(self.cfg.seed).rng(&format!("noise/{seq}"));
-        for v in out {
-            *v = rng.next_normal() as f32;
-        }
+        seeded_noise(self.cfg.seed, seq, out);
     }
 
     /// `text_embedding(C)` of the raw context section, then every block's cross K (normed) and V.
@@ -308,10 +296,12 @@ impl MotHead {
         self.sc.x.copy_from_slice(noise);
         for k in 0..self.cfg.steps {
             self.velocity(k, kv);
-            let dt = (self.sigmas[k + 1] - self.sigmas[k]) as f32;
-            for (x, v) in self.sc.x.iter_mut().zip(&self.sc.vel) {
-                *x += v * dt;
-            }
+            euler_step(
+                &mut self.sc.x,
+                &self.sc.vel,
+                self.sigmas[k],
+                self.sigmas[k + 1],
+            );
         }
         actions[..self.sc.x.len()].copy_from_slice(&self.sc.x);
     }

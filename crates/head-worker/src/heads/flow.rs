@@ -1,0 +1,48 @@
+//! The flow-matching sampler shared by the action head and the MoT baseline (DESIGN §5.3).
+
+use dit::modules::TimeEmbedding;
+use dit::Seeded;
+
+/// The shift-s schedule: `σ_k = s·u_k / (1 + (s−1)·u_k)`, `u_k = 1 − k/N`, k = 0..N.
+pub fn sigmas(steps: usize, shift: f64) -> Vec<f64> {
+    (0..=steps)
+        .map(|k| {
+            let u = 1.0 - k as f64 / steps as f64;
+            shift * u / (1.0 + (shift - 1.0) * u)
+        })
+        .collect()
+}
+
+/// `x_0 ~ N(0, I)` for frame `seq`, seeded from (seed, seq) so that runs reproduce bit for bit.
+pub fn seeded_noise(seed: u64, seq: u64, out: &mut [f32]) {
+    let mut rng = Seeded::new(seed).rng(&format!("noise/{seq}"));
+    for v in out {
+        *v = rng.next_normal() as f32;
+    }
+}
+
+/// Per step k (τ_k = 1000·σ_k, k = 0..N−1) and per block: `modulation + t_mod(τ_k)`, computed once.
+pub fn step_modulations<'a>(
+    time: &TimeEmbedding,
+    modulations: impl Iterator<Item = &'a [f32]> + Clone,
+    sigmas: &[f64],
+) -> Vec<Vec<Vec<f32>>> {
+    sigmas[..sigmas.len() - 1]
+        .iter()
+        .map(|&s| {
+            let t = time.t_mod(1000.0 * s);
+            modulations
+                .clone()
+                .map(|m| m.iter().zip(&t).map(|(m, t)| m + t).collect())
+                .collect()
+        })
+        .collect()
+}
+
+/// One Euler step `x ← x + v·(σ_{k+1} − σ_k)`.
+pub fn euler_step(x: &mut [f32], v: &[f32], sigma: f64, sigma_next: f64) {
+    let dt = (sigma_next - sigma) as f32;
+    for (x, v) in x.iter_mut().zip(v) {
+        *x += v * dt;
+    }
+}
