@@ -313,3 +313,47 @@ fn four_heads_on_one_hub_get_every_frame_in_lossless_mode() {
         assert!((0.0..=1.0).contains(&p), "{l}");
     }
 }
+
+#[test]
+fn a_frame_with_a_nan_is_refused_and_every_head_flags_its_output() {
+    let s = Scratch::new("nan");
+    let heads =
+        "[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n\n[heads.sum]\nkind = \"checksum\"\n";
+    let text = tiny_pipeline("lossless", 20, 50.0, heads)
+        .replace("source = \"synthetic\"", "source = \"model\"")
+        .replace(
+            "outputs = \"outputs.jsonl\"",
+            "outputs = \"outputs.jsonl\"\ninject_nan_every = 5",
+        );
+    let config = s.config(&text);
+    let out = s.wamctl_run(&config, &[]);
+    assert!(
+        out.status.success(),
+        "one bad frame must not fail the run: {}",
+        describe(&out)
+    );
+    let lines = s.outputs("outputs.jsonl");
+    assert_eq!(lines.len(), 40, "every frame answered by both heads");
+    for l in &lines {
+        let seq = l["seq"].as_u64().unwrap();
+        let values = l["values"].as_array().unwrap();
+        if seq % 5 == 4 {
+            assert_eq!(l["status"], "input_rejected", "{l}");
+            assert!(values.iter().all(|v| v.as_f64() == Some(0.0)), "{l}");
+        } else {
+            assert_eq!(l["status"], "ok", "{l}");
+            assert!(
+                values
+                    .iter()
+                    .all(|v| v.as_f64().is_some_and(f64::is_finite)),
+                "no NaN reaches an action: {l}"
+            );
+        }
+    }
+    let hub: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(s.run_dir().join("stats/hub.json")).unwrap())
+            .unwrap();
+    assert_eq!(hub["rejected"], 4, "{hub}");
+    let log = std::fs::read_to_string(s.run_dir().join("logs/hub.log")).unwrap();
+    assert!(log.contains("latent[0] is NaN"), "{log}");
+}

@@ -2,9 +2,10 @@
 //! memory, hop timing, drops, counters. A head only implements [`crate::head::DockedHead`]; any
 //! crate can run its own head as a docked process with [`run_head`].
 
-use crate::head::DockedHead;
+use crate::head::{DockedHead, HeadOutcome};
+use shm_types::abi::FRAME_REJECTED;
 use shm_types::qos::{self, ChannelError, ChannelQos};
-use shm_types::{HeadOutputHeader, KvCacheView, KvHeader, ABI_VERSION};
+use shm_types::{HeadOutputHeader, KvCacheView, KvHeader, OutputStatus, ABI_VERSION};
 use std::time::Duration;
 use wam_runtime::config::head_process_name;
 use wam_runtime::wait::LoopError;
@@ -121,7 +122,16 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                     ServeError::Other(format!("cannot loan an output sample: {e:?}"))
                 })?;
                 let mut out = out.write_from_fn(|_| 0.0);
-                let outcome = match head.forward(&view, out.payload_mut()) {
+                // A refused frame gets a flagged, all-zero output: never a value computed from it.
+                let rejected = h.frame_flags & FRAME_REJECTED != 0;
+                let outcome = match rejected {
+                    true => Ok(HeadOutcome {
+                        status: OutputStatus::InputRejected,
+                        kv_bytes_read: 0,
+                    }),
+                    false => head.forward(&view, out.payload_mut()),
+                };
+                let outcome = match outcome {
                     Ok(o) => o,
                     Err(e) => {
                         tm.stats.rejected += u64::from(measured);

@@ -31,6 +31,13 @@ pub enum FrameError {
         expected: usize,
         found: u32,
     },
+    #[error("frame {seq}: {what}[{index}] is {value} (NaN or infinite); the frame is refused and its outputs flagged")]
+    NonFinite {
+        seq: u64,
+        what: &'static str,
+        index: usize,
+        value: f32,
+    },
 }
 
 /// What the hub expects of every frame.
@@ -85,6 +92,26 @@ impl FrameSpec {
         }
         Ok(())
     }
+
+    /// Checks that every latent and proprio value is finite (after [`FrameSpec::check`]): no NaN
+    /// may reach the model, and so none an action.
+    pub fn check_values(&self, h: &FrameHeader, latent: &[f32]) -> Result<(), FrameError> {
+        let bad = |what: &'static str, values: &[f32]| {
+            values
+                .iter()
+                .position(|v| !v.is_finite())
+                .map(|index| FrameError::NonFinite {
+                    seq: h.seq,
+                    what,
+                    index,
+                    value: values[index],
+                })
+        };
+        match bad("latent", latent).or_else(|| bad("proprio", h.proprio())) {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -104,6 +131,30 @@ mod tests {
             ..FrameHeader::default()
         };
         (spec, h)
+    }
+
+    #[test]
+    fn non_finite_values_are_named() {
+        let (spec, mut h) = good();
+        let mut latent = vec![0.5f32; 64];
+        assert_eq!(spec.check_values(&h, &latent), Ok(()));
+        latent[17] = f32::NAN;
+        let e = spec.check_values(&h, &latent).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                FrameError::NonFinite {
+                    what: "latent",
+                    index: 17,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        latent[17] = 0.0;
+        h.proprio[2] = f32::INFINITY;
+        let e = spec.check_values(&h, &latent).unwrap_err();
+        assert!(e.to_string().contains("proprio[2] is inf"), "{e}");
     }
 
     #[test]

@@ -4,6 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use hub_worker::engine::{load_model, KvEngine};
 use hub_worker::frame::FrameSpec;
+use shm_types::abi::{bytes_as_f32, FRAME_REJECTED};
 use shm_types::qos::{self, ChannelQos};
 use shm_types::{FrameHeader, KvHeader};
 use std::path::{Path, PathBuf};
@@ -147,12 +148,43 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 if skipped > 0 {
                     *tm.stats.drops.entry("frame.transport".into()).or_default() += skipped;
                 }
-                if let Err(e) = spec.check(&h, frame.payload().len()) {
+                let verdict =
+                    spec.check(&h, frame.payload().len()).and_then(|()| {
+                        match bytes_as_f32(frame.payload()) {
+                            Some(latent) => spec.check_values(&h, latent),
+                            None => Ok(()), // misaligned: the engine refuses it with its own error
+                        }
+                    });
+                if let Err(e) = verdict {
                     tm.stats.rejected += 1;
                     // Say the first few, then every hundredth: a flood of bad frames must not flood the log.
                     if rejected_logged < 5 || tm.stats.rejected % 100 == 0 {
                         tracing::warn!(rejected = tm.stats.rejected, "refused: {e}");
                         rejected_logged += 1;
+                    }
+                    // Tell the heads: a KV sample flagged as rejected, whose payload nobody reads,
+                    // so every head answers this frame with a flagged output instead of silence.
+                    let sample = kv_pub
+                        .loan_slice_uninit(layout.total_len())
+                        .map_err(|e| anyhow::anyhow!("cannot loan a KV sample: {e:?}"))?;
+                    // SAFETY: the payload lies in shared memory the OS handed out zero-filled and
+                    // that only ever holds f32 values; a sample flagged rejected is never read.
+                    let mut sample = unsafe { sample.assume_init() };
+                    let out: &mut KvHeader = sample.user_header_mut();
+                    shape.write_header(out);
+                    out.seq = h.seq;
+                    out.kv_seq = kv_seq;
+                    out.frame_id = h.frame_id;
+                    out.t_intended_ns = h.t_intended_ns;
+                    out.t_frame_publish_ns = h.t_publish_ns;
+                    out.t_hub_receive_ns = t_receive;
+                    out.t_hub_start_ns = t_receive;
+                    out.kv_source = engine.source_id();
+                    out.frame_flags = FRAME_REJECTED;
+                    out.t_kv_publish_ns = monotonic_ns();
+                    if sample.send().is_ok() {
+                        kv_seq += 1;
+                        let _ = kv_notifier.notify();
                     }
                     continue;
                 }

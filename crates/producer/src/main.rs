@@ -74,6 +74,8 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
     let latent_bytes = latent_values * 4;
     let proprio_dim = cfg.hub.model.proprio_dim;
     let seed = cfg.producer.seed;
+    let nan_every = cfg.producer.inject_nan_every.filter(|&n| n > 0);
+    let inject_nan = |k: u64| nan_every.is_some_and(|n| k % n == n - 1);
     let delivery = cfg.pipeline.delivery;
 
     let frames_qos = ChannelQos::new(delivery, 1);
@@ -154,7 +156,12 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
                 let mut bytes = [0u8; 4];
                 let mut sample = sample.write_from_fn(|i| {
                     if i % 4 == 0 {
-                        bytes = latent_value(latent, seed, k, i / 4).to_le_bytes();
+                        let v = if i == 0 && inject_nan(k) {
+                            f32::NAN
+                        } else {
+                            latent_value(latent, seed, k, i / 4)
+                        };
+                        bytes = v.to_le_bytes();
                     }
                     bytes[i % 4]
                 });

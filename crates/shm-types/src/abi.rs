@@ -177,6 +177,10 @@ pub struct KvHeader {
     pub payload_len: u64,
 }
 
+/// `KvHeader::frame_flags` bit: the frame was refused; the payload must not be read, and every
+/// head answers with an [`OutputStatus::InputRejected`] output.
+pub const FRAME_REJECTED: u32 = 1;
+
 /// What a head says about one output.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]

@@ -136,6 +136,9 @@ pub struct ProducerSection {
     pub cores: Option<Vec<usize>>,
     /// Seed of the synthetic observation pattern.
     pub seed: u64,
+    /// Fault injection for tests and drills: every N-th frame (seq % N == N − 1) carries a NaN in
+    /// its latent. The hub must refuse it and every head answer with a flagged output.
+    pub inject_nan_every: Option<u64>,
 }
 
 impl Default for ProducerSection {
@@ -145,6 +148,7 @@ impl Default for ProducerSection {
             outputs: None,
             cores: None,
             seed: 0,
+            inject_nan_every: None,
         }
     }
 }
