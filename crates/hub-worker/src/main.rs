@@ -148,13 +148,12 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 if skipped > 0 {
                     *tm.stats.drops.entry("frame.transport".into()).or_default() += skipped;
                 }
-                let verdict =
-                    spec.check(&h, frame.payload().len()).and_then(|()| {
-                        match bytes_as_f32(frame.payload()) {
-                            Some(latent) => spec.check_values(&h, latent),
-                            None => Ok(()), // misaligned: the engine refuses it with its own error
-                        }
-                    });
+                let verdict = spec.check(&h, frame.payload().len()).and_then(|()| {
+                    match bytes_as_f32(frame.payload()) {
+                        Some(latent) => spec.check_values(&h, latent),
+                        None => Ok(()), // misaligned: the engine refuses it with its own error
+                    }
+                });
                 if let Err(e) = verdict {
                     tm.stats.rejected += 1;
                     // Say the first few, then every hundredth: a flood of bad frames must not flood the log.
