@@ -104,6 +104,41 @@ impl TimeEmbedding {
     }
 }
 
+/// The weights of one Wan-style block (`blocks.N.*`): self-attention, cross-attention over a
+/// context, `norm3` (LayerNorm with affine), FFN and the 6-way `modulation [1, 6, dim]`. The hub's
+/// blocks use width = dim; the MoT action expert's use the hub's attention width.
+pub struct WanBlockWeights {
+    pub self_attn: AttnProjections,
+    pub cross_attn: AttnProjections,
+    pub norm3_w: Vec<f32>,
+    pub norm3_b: Vec<f32>,
+    pub ffn: FeedForward,
+    pub modulation: Vec<f32>,
+}
+
+impl WanBlockWeights {
+    pub fn load(
+        w: &mut dyn WeightSource,
+        prefix: &str,
+        dim: usize,
+        width: usize,
+        ffn_dim: usize,
+    ) -> Result<Self, WeightError> {
+        Ok(Self {
+            self_attn: AttnProjections::load(w, &format!("{prefix}.self_attn"), dim, width)?,
+            cross_attn: AttnProjections::load(w, &format!("{prefix}.cross_attn"), dim, width)?,
+            norm3_w: norm_weight(w, &format!("{prefix}.norm3.weight"), dim)?,
+            norm3_b: w.tensor(&format!("{prefix}.norm3.bias"), &[dim], Init::Const(0.0))?,
+            ffn: FeedForward::load(w, &format!("{prefix}.ffn"), dim, ffn_dim)?,
+            modulation: w.tensor(
+                &format!("{prefix}.modulation"),
+                &[1, 6, dim],
+                Init::Normal(1.0 / (dim as f32).sqrt()),
+            )?,
+        })
+    }
+}
+
 /// `x += g · y`, with the gate `g [dim]` broadcast over rows.
 pub fn add_gated(x: &mut [f32], y: &[f32], g: &[f32]) {
     let d = g.len();

@@ -5,7 +5,7 @@
 //! Weights use the native Wan2.2 names (DESIGN §6) plus `proprio_encoder`; `head.*` is never run.
 
 use dit::attention::{attention, AttentionScratch, KvSegment};
-use dit::modules::{add_gated, norm_weight, AttnProjections, FeedForward, TimeEmbedding};
+use dit::modules::{add_gated, TimeEmbedding};
 use dit::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
 use dit::rope::{RopeSplitError, RopeTable};
 use dit::{act, Init, Linear, Par, WeightError, WeightSource};
@@ -34,34 +34,7 @@ pub enum HubError {
 }
 
 /// One Wan block: self-attention, cross-attention over the context, FFN, 6-way modulation.
-pub struct Block {
-    pub self_attn: AttnProjections,
-    pub cross_attn: AttnProjections,
-    pub norm3_w: Vec<f32>,
-    pub norm3_b: Vec<f32>,
-    pub ffn: FeedForward,
-    /// `modulation [1, 6, dim]`.
-    pub modulation: Vec<f32>,
-}
-
-impl Block {
-    pub fn load(w: &mut dyn WeightSource, i: usize, cfg: &Config) -> Result<Self, WeightError> {
-        let d = cfg.dim;
-        let p = format!("blocks.{i}");
-        Ok(Self {
-            self_attn: AttnProjections::load(w, &format!("{p}.self_attn"), d, d)?,
-            cross_attn: AttnProjections::load(w, &format!("{p}.cross_attn"), d, d)?,
-            norm3_w: norm_weight(w, &format!("{p}.norm3.weight"), d)?,
-            norm3_b: w.tensor(&format!("{p}.norm3.bias"), &[d], Init::Const(0.0))?,
-            ffn: FeedForward::load(w, &format!("{p}.ffn"), d, cfg.ffn_dim)?,
-            modulation: w.tensor(
-                &format!("{p}.modulation"),
-                &[1, 6, d],
-                Init::Normal(1.0 / (d as f32).sqrt()),
-            )?,
-        })
-    }
-}
+pub type Block = dit::modules::WanBlockWeights;
 
 /// `text_embedding = Linear(text_dim→dim) → GELU → Linear(dim→dim)`.
 pub struct TextEmbedding {
@@ -186,7 +159,7 @@ impl WanHub {
             None
         };
         let blocks = (0..cfg.num_layers)
-            .map(|i| Block::load(w, i, cfg))
+            .map(|i| Block::load(w, &format!("blocks.{i}"), cfg.dim, cfg.dim, cfg.ffn_dim))
             .collect::<Result<Vec<_>, _>>()?;
         let t_mod = time.t_mod(0.0);
         let block_mod = blocks

@@ -9,10 +9,10 @@
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, sigmas, step_modulations};
 use dit::attention::{attention, AttentionScratch, KvSegment};
-use dit::modules::{add_gated, norm_weight, AttnProjections, FeedForward, TimeEmbedding};
+use dit::modules::{add_gated, TimeEmbedding};
 use dit::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
 use dit::rope::RopeTable;
-use dit::{act, Init, Linear, Par, SafetensorsFile, Seeded, WeightError, WeightSource};
+use dit::{act, Linear, Par, SafetensorsFile, Seeded, WeightError, WeightSource};
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
@@ -42,15 +42,9 @@ pub struct MotConfig {
     pub threads: Option<usize>,
 }
 
-/// One MoT block: self-attention mixed with hub layer i, cross-attention over the context, FFN.
-pub struct MotBlock {
-    pub self_attn: AttnProjections,
-    pub cross_attn: AttnProjections,
-    pub norm3_w: Vec<f32>,
-    pub norm3_b: Vec<f32>,
-    pub ffn: FeedForward,
-    pub modulation: Vec<f32>,
-}
+/// One MoT block: self-attention mixed with hub layer i, cross-attention over the context, FFN
+/// (the Wan block's weights at the hub's attention width).
+pub type MotBlock = dit::modules::WanBlockWeights;
 
 struct Scratch {
     x: Vec<f32>,
@@ -119,21 +113,7 @@ impl MotHead {
         let text_l0 = Linear::load(w, "text_embedding.0", text_dim, d, true).map_err(e)?;
         let text_l2 = Linear::load(w, "text_embedding.2", d, d, true).map_err(e)?;
         let blocks = (0..cfg.num_layers)
-            .map(|i| -> Result<MotBlock, WeightError> {
-                let p = format!("blocks.{i}");
-                Ok(MotBlock {
-                    self_attn: AttnProjections::load(w, &format!("{p}.self_attn"), d, width)?,
-                    cross_attn: AttnProjections::load(w, &format!("{p}.cross_attn"), d, width)?,
-                    norm3_w: norm_weight(w, &format!("{p}.norm3.weight"), d)?,
-                    norm3_b: w.tensor(&format!("{p}.norm3.bias"), &[d], Init::Const(0.0))?,
-                    ffn: FeedForward::load(w, &format!("{p}.ffn"), d, cfg.ffn_dim)?,
-                    modulation: w.tensor(
-                        &format!("{p}.modulation"),
-                        &[1, 6, d],
-                        Init::Normal(1.0 / (d as f32).sqrt()),
-                    )?,
-                })
-            })
+            .map(|i| MotBlock::load(w, &format!("blocks.{i}"), d, width, cfg.ffn_dim))
             .collect::<Result<Vec<_>, _>>()
             .map_err(e)?;
         let head = Linear::load(w, "head", d, cfg.action_dim, true).map_err(e)?;
