@@ -357,3 +357,45 @@ fn a_frame_with_a_nan_is_refused_and_every_head_flags_its_output() {
     let log = std::fs::read_to_string(s.run_dir().join("logs/hub.log")).unwrap();
     assert!(log.contains("latent[0] is NaN"), "{log}");
 }
+
+#[test]
+fn an_unknown_prompt_refuses_its_frames_and_the_heads_say_so() {
+    let s = Scratch::new("prompt");
+    // A prompts file that knows another prompt only (tiny: text_dim 16, text_len 5).
+    let prompts = s.dir.join("prompts.safetensors");
+    dit::weights::save_safetensors(
+        &prompts,
+        &[("00".repeat(32), vec![5, 16], vec![0.1; 80])],
+        false,
+        None,
+    )
+    .unwrap();
+    let text = tiny_pipeline(
+        "lossless",
+        6,
+        50.0,
+        "[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n",
+    )
+    .replace(
+        "source = \"synthetic\"",
+        "source = \"model\"\nprompts = \"prompts.safetensors\"",
+    );
+    let config = s.config(&text);
+    let out = s.wamctl_run(&config, &[]);
+    assert!(
+        out.status.success(),
+        "refused frames must not fail the run: {}",
+        describe(&out)
+    );
+    let lines = s.outputs("outputs.jsonl");
+    assert_eq!(lines.len(), 6);
+    assert!(
+        lines.iter().all(|l| l["status"] == "input_rejected"),
+        "{lines:?}"
+    );
+    let log = std::fs::read_to_string(s.run_dir().join("logs/hub.log")).unwrap();
+    assert!(
+        log.contains("unknown prompt") && log.contains("prompts.safetensors"),
+        "{log}"
+    );
+}

@@ -154,56 +154,36 @@ fn serve(args: &ServeArgs) -> Result<()> {
                         None => Ok(()), // misaligned: the engine refuses it with its own error
                     }
                 });
-                if let Err(e) = verdict {
+                let t_start = monotonic_ns();
+                if measured && verdict.is_ok() {
+                    tm.recorder.record_span(hop_queue, t_receive, t_start);
+                }
+                // The KV is written straight into the loaned shared memory: no intermediate buffer.
+                let mut sample = kv_pub
+                    .loan_slice_uninit(layout.total_len())
+                    .map_err(|e| anyhow::anyhow!("cannot loan a KV sample: {e:?}"))?;
+                let refusal = match verdict {
+                    Err(e) => Some(e.to_string()),
+                    Ok(()) => engine
+                        .fill(&h, frame.payload(), sample.payload_mut())
+                        .err()
+                        .map(|e| e.to_string()),
+                };
+                drop(frame);
+                // SAFETY: either `fill` returned Ok and wrote every element, or the sample is flagged
+                // FRAME_REJECTED and no head reads its payload (which lies in shared memory the OS
+                // handed out zero-filled and that only ever holds f32 values).
+                let mut sample = unsafe { sample.assume_init() };
+                if let Some(e) = &refusal {
                     tm.stats.rejected += 1;
                     // Say the first few, then every hundredth: a flood of bad frames must not flood the log.
                     if rejected_logged < 5 || tm.stats.rejected % 100 == 0 {
                         tracing::warn!(rejected = tm.stats.rejected, "refused: {e}");
                         rejected_logged += 1;
                     }
-                    // Tell the heads: a KV sample flagged as rejected, whose payload nobody reads,
-                    // so every head answers this frame with a flagged output instead of silence.
-                    let sample = kv_pub
-                        .loan_slice_uninit(layout.total_len())
-                        .map_err(|e| anyhow::anyhow!("cannot loan a KV sample: {e:?}"))?;
-                    // SAFETY: the payload lies in shared memory the OS handed out zero-filled and
-                    // that only ever holds f32 values; a sample flagged rejected is never read.
-                    let mut sample = unsafe { sample.assume_init() };
-                    let out: &mut KvHeader = sample.user_header_mut();
-                    shape.write_header(out);
-                    out.seq = h.seq;
-                    out.kv_seq = kv_seq;
-                    out.frame_id = h.frame_id;
-                    out.t_intended_ns = h.t_intended_ns;
-                    out.t_frame_publish_ns = h.t_publish_ns;
-                    out.t_hub_receive_ns = t_receive;
-                    out.t_hub_start_ns = t_receive;
-                    out.kv_source = engine.source_id();
-                    out.frame_flags = FRAME_REJECTED;
-                    out.t_kv_publish_ns = monotonic_ns();
-                    if sample.send().is_ok() {
-                        kv_seq += 1;
-                        let _ = kv_notifier.notify();
-                    }
-                    continue;
                 }
-                let t_start = monotonic_ns();
-                if measured {
-                    tm.recorder.record_span(hop_queue, t_receive, t_start);
-                }
-                let sample = kv_pub
-                    .loan_slice_uninit(layout.total_len())
-                    .map_err(|e| anyhow::anyhow!("cannot loan a KV sample: {e:?}"))?;
-                // The KV is written straight into the loaned shared memory: no intermediate buffer.
-                let mut sample = sample;
-                if let Err(e) = engine.fill(&h, frame.payload(), sample.payload_mut()) {
-                    tm.stats.rejected += 1;
-                    tracing::warn!(seq = h.seq, "refused: {e}");
-                    continue;
-                }
-                // SAFETY: `fill` returned Ok, so it wrote every element of the payload.
-                let mut sample = unsafe { sample.assume_init() };
-                drop(frame);
+                // A refused frame is still published, flagged, so that every head answers it with a
+                // flagged output instead of silence.
                 let out: &mut KvHeader = sample.user_header_mut();
                 shape.write_header(out);
                 out.seq = h.seq;
@@ -214,13 +194,14 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 out.t_hub_receive_ns = t_receive;
                 out.t_hub_start_ns = t_start;
                 out.kv_source = engine.source_id();
+                out.frame_flags = if refusal.is_some() { FRAME_REJECTED } else { 0 };
                 out.prompt_sha256 = h.prompt_sha256;
                 let t_publish = monotonic_ns();
                 out.t_kv_publish_ns = t_publish;
                 match sample.send() {
                     Ok(_) => {
                         kv_seq += 1;
-                        if measured {
+                        if measured && refusal.is_none() {
                             tm.stats.published += 1;
                             tm.recorder.record_span(hop_compute, t_start, t_publish);
                         }
