@@ -49,6 +49,33 @@ pub enum HeadBuildError {
     Config { name: String, message: String },
 }
 
+/// The weights of head `entry`: its checkpoint (`path`, already resolved against the pipeline
+/// file), else the seeded init with `seed`; the log says which.
+pub fn open_weights(
+    entry: &HeadEntry,
+    path: Option<&std::path::Path>,
+    seed: u64,
+) -> Result<Box<dyn dit::WeightSource>, HeadBuildError> {
+    match path {
+        Some(p) => {
+            let f = dit::SafetensorsFile::open(p).map_err(|e| HeadBuildError::Config {
+                name: entry.name.clone(),
+                message: e.to_string(),
+            })?;
+            tracing::info!(head = entry.name, "weights: {}", p.display());
+            Ok(Box::new(f))
+        }
+        None => {
+            tracing::info!(
+                head = entry.name,
+                seed,
+                "weights: none given (weights): seeded-random init"
+            );
+            Ok(Box::new(dit::Seeded::new(seed)))
+        }
+    }
+}
+
 /// Kinds that this build can run.
 pub const KINDS: &[&str] = &["checksum", "action", "mot", "affordance", "progress"];
 

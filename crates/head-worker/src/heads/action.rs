@@ -7,13 +7,13 @@
 //! denormalized) when dataset statistics are configured.
 
 use crate::dock::{Dock, DockBuildError, DockConfig, Fusion};
-use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
+use crate::head::{open_weights, DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, step_modulations};
 use dit::attention::{attention, AttentionScratch, KvSegment};
 use dit::modules::{add_gated, AttnProjections, FeedForward, TimeEmbedding};
 use dit::norm::{layer_norm_modulated, rms_norm_inplace};
 use dit::rope::RopeTable;
-use dit::{Init, Linear, Par, SafetensorsFile, Seeded, WeightError, WeightSource};
+use dit::{Init, Linear, Par, WeightError, WeightSource};
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
@@ -407,22 +407,8 @@ pub fn from_entry(entry: &HeadEntry, kv: KvShape) -> Result<ActionHead, HeadBuil
     let threads = cfg
         .threads
         .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
-    let built = match &cfg.weights {
-        Some(p) => {
-            let mut f = SafetensorsFile::open(p).map_err(|e| config_err(e.to_string()))?;
-            tracing::info!(head = entry.name, "action head weights: {}", p.display());
-            ActionHead::load(&mut f, cfg.clone(), kv, threads)
-        }
-        None => {
-            tracing::info!(
-                head = entry.name,
-                seed = cfg.seed,
-                "action head weights: none given (weights): seeded-random init"
-            );
-            ActionHead::load(&mut Seeded::new(cfg.seed), cfg.clone(), kv, threads)
-        }
-    };
-    built.map_err(|e| config_err(e.to_string()))
+    let mut w = open_weights(entry, cfg.weights.as_deref(), cfg.seed)?;
+    ActionHead::load(w.as_mut(), cfg, kv, threads).map_err(|e| config_err(e.to_string()))
 }
 
 impl DockedHead for ActionHead {

@@ -6,13 +6,13 @@
 //! memory at every denoising step. Same sampler, action_encoder, time embedding and plain head as
 //! the action head; weights under Fast-WAM's ActionDiT names.
 
-use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
+use crate::head::{open_weights, DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, sigmas, step_modulations};
 use dit::attention::{attention, AttentionScratch, KvSegment};
 use dit::modules::{add_gated, TimeEmbedding};
 use dit::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
 use dit::rope::RopeTable;
-use dit::{act, Linear, Par, SafetensorsFile, Seeded, WeightError, WeightSource};
+use dit::{act, Linear, Par, WeightError, WeightSource};
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
@@ -321,21 +321,8 @@ pub fn from_entry(entry: &HeadEntry, kv: KvShape) -> Result<MotHead, HeadBuildEr
     let threads = cfg
         .threads
         .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
-    match &cfg.weights {
-        Some(p) => {
-            let mut f = SafetensorsFile::open(p).map_err(|e| err(e.to_string()))?;
-            tracing::info!(head = entry.name, "MoT weights: {}", p.display());
-            MotHead::load(&mut f, cfg.clone(), kv, threads).map_err(err)
-        }
-        None => {
-            tracing::info!(
-                head = entry.name,
-                seed = cfg.seed,
-                "MoT weights: none given (weights): seeded-random init"
-            );
-            MotHead::load(&mut Seeded::new(cfg.seed), cfg.clone(), kv, threads).map_err(err)
-        }
-    }
+    let mut w = open_weights(entry, cfg.weights.as_deref(), cfg.seed)?;
+    MotHead::load(w.as_mut(), cfg, kv, threads).map_err(err)
 }
 
 impl DockedHead for MotHead {

@@ -1,8 +1,9 @@
 //! What the small docked heads (progress, affordance) share: their config table and the dock.
 
 use crate::dock::{Dock, DockConfig, Fusion};
+use crate::head::open_weights;
 use crate::head::HeadBuildError;
-use dit::{SafetensorsFile, Seeded, WeightSource};
+use dit::WeightSource;
 use serde::Deserialize;
 use shm_types::KvShape;
 use std::path::PathBuf;
@@ -62,22 +63,9 @@ pub fn build_small<T>(
     let threads = cfg
         .threads
         .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
-    match &cfg.weights {
-        Some(p) => {
-            let p = entry.base_dir.join(p);
-            let mut f = SafetensorsFile::open(&p).map_err(|e| err(e.to_string()))?;
-            tracing::info!(head = entry.name, "weights: {}", p.display());
-            build(&mut f, &cfg, kv, threads).map_err(err)
-        }
-        None => {
-            tracing::info!(
-                head = entry.name,
-                seed = cfg.seed,
-                "weights: none given (weights): seeded-random init"
-            );
-            build(&mut Seeded::new(cfg.seed), &cfg, kv, threads).map_err(err)
-        }
-    }
+    let path = cfg.weights.as_ref().map(|p| entry.base_dir.join(p));
+    let mut w = open_weights(entry, path.as_deref(), cfg.seed)?;
+    build(w.as_mut(), &cfg, kv, threads).map_err(err)
 }
 
 /// The dock of a small head.
