@@ -11,6 +11,9 @@ use wam_runtime::config::head_process_name;
 use wam_runtime::wait::LoopError;
 use wam_runtime::{monotonic_ns, process, serve_loop, SeqTracker, Step, Telemetry, Worker};
 
+/// After this long without KV a docked head logs, once, that it is waiting.
+const HUB_SILENCE: Duration = Duration::from_secs(2);
+
 /// Serving a head failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
@@ -65,6 +68,20 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     let layout = expected.layout();
     let fingerprint = expected.fingerprint();
     let warmup = cfg.pipeline.warmup_frames;
+    let test_delay = cfg
+        .head(name)
+        .map(|h| h.test_delay_ms)
+        .filter(|&ms| ms > 0.0)
+        .map(|ms| Duration::from_secs_f64(ms / 1e3));
+    if let Some(d) = test_delay {
+        tracing::warn!(
+            head = name,
+            "test_delay_ms: every forward is made {d:?} slower on purpose"
+        );
+    }
+    // A silent hub (crashed, restarting, or no frames) is waited for quietly: one line, no retries.
+    let mut last_kv = std::time::Instant::now();
+    let mut silent_logged = false;
 
     tracing::info!(
         head = name,
@@ -84,6 +101,15 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 .map_err(|e| ServeError::Other(format!("receiving KV failed: {e:?}")))?
             {
                 let t_receive = monotonic_ns();
+                if silent_logged {
+                    tracing::info!(
+                        head = name,
+                        "KV flowing again after {:.1} s",
+                        last_kv.elapsed().as_secs_f64()
+                    );
+                    silent_logged = false;
+                }
+                last_kv = std::time::Instant::now();
                 let h: &KvHeader = sample.user_header();
                 let measured = h.seq >= warmup;
                 if measured {
@@ -131,6 +157,9 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                     }),
                     false => head.forward(&view, out.payload_mut()),
                 };
+                if let Some(d) = test_delay {
+                    std::thread::sleep(d);
+                }
                 let outcome = match outcome {
                     Ok(o) => o,
                     Err(e) => {
@@ -172,6 +201,14 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                     }
                     Err(e) => tracing::warn!(head = name, "publishing the output failed: {e:?}"),
                 }
+            }
+            if docked && !silent_logged && last_kv.elapsed() >= HUB_SILENCE {
+                tracing::info!(
+                    head = name,
+                    "no KV from the hub for {} s; waiting (a restarted hub is picked up as it publishes)",
+                    HUB_SILENCE.as_secs()
+                );
+                silent_logged = true;
             }
             tm.tick();
             Ok(Step::Wait(Duration::from_millis(200)))

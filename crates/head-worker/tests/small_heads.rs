@@ -29,6 +29,7 @@ fn entry(kind: &str) -> HeadEntry {
         hub_preset: None,
         table,
         base_dir: ".".into(),
+        ..HeadEntry::default()
     }
 }
 

@@ -47,6 +47,54 @@ struct HeadLink {
     got_last: bool,
 }
 
+/// Frames that reached no hub (none subscribed: it crashed or is restarting). Logged once when an
+/// outage starts and once when it ends; the measured ones count as `frame.transport` drops.
+#[derive(Default)]
+struct Outage {
+    /// First undelivered frame and when the outage began.
+    since: Option<(u64, std::time::Instant)>,
+    undelivered: u64,
+}
+
+impl Outage {
+    fn observe(
+        &mut self,
+        k: u64,
+        delivered: usize,
+        measured: bool,
+        stats: &mut wam_runtime::ProcessStats,
+    ) {
+        match (delivered, self.since) {
+            (0, None) => {
+                tracing::warn!(
+                    frame = k,
+                    "hub outage: no hub is subscribed to the frames; publishing on at the schedule and counting undelivered frames"
+                );
+                self.since = Some((k, std::time::Instant::now()));
+                self.undelivered = 1;
+            }
+            (0, Some(_)) => self.undelivered += 1,
+            (_, Some(_)) => self.finish(),
+            (_, None) => {}
+        }
+        if delivered == 0 && measured {
+            *stats.drops.entry("frame.transport".into()).or_default() += 1;
+        }
+    }
+
+    fn finish(&mut self) {
+        if let Some((first, at)) = self.since.take() {
+            tracing::warn!(
+                first_frame = first,
+                undelivered = self.undelivered,
+                "hub outage over: {} frames reached no hub during {:.2} s",
+                self.undelivered,
+                at.elapsed().as_secs_f64()
+            );
+        }
+    }
+}
+
 fn main() {
     process::init_logging("producer");
     let Cli {
@@ -76,6 +124,8 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
     let seed = cfg.producer.seed;
     let nan_every = cfg.producer.inject_nan_every.filter(|&n| n > 0);
     let inject_nan = |k: u64| nan_every.is_some_and(|n| k % n == n - 1);
+    let bad_length_every = cfg.producer.inject_bad_length_every.filter(|&n| n > 0);
+    let inject_bad_length = |k: u64| bad_length_every.is_some_and(|n| k % n == n - 1);
     let delivery = cfg.pipeline.delivery;
 
     let frames_qos = ChannelQos::new(delivery, 1);
@@ -141,6 +191,7 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
         "producing"
     );
 
+    let mut outage = Outage::default();
     let listener_refs: Vec<&Listener<Ipc>> = listeners.iter().collect();
     let result = serve_loop(
         &listener_refs,
@@ -169,14 +220,18 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
                 *h = base;
                 h.seq = k;
                 h.frame_id = k;
+                if inject_bad_length(k) {
+                    h.payload_bytes += 4;
+                }
                 for (i, p) in h.proprio[..proprio_dim].iter_mut().enumerate() {
                     *p = proprio_value(seed, k, i);
                 }
                 h.t_intended_ns = schedule.intended_ns(k);
                 h.t_publish_ns = monotonic_ns();
-                sample
+                let delivered = sample
                     .send()
                     .map_err(|e| anyhow!("publishing frame {k} failed: {e:?}"))?;
+                outage.observe(k, delivered, k >= warmup, &mut tm.stats);
                 frame_notifier
                     .notify()
                     .map_err(|e| anyhow!("cannot wake the hub: {e:?}"))?;
@@ -235,6 +290,7 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
             Ok(Step::Wait(Duration::from_nanos(wait)))
         },
     );
+    outage.finish();
     for l in &links {
         let missing = sent.saturating_sub(warmup).saturating_sub(l.received);
         tm.stats.drops.insert(format!("e2e[{}]", l.name), missing);

@@ -29,11 +29,16 @@
 //!                       # [hub.model] override the preset's
 //! text_len = 128        # prompt rows L_t in the context section
 //! cores = [1]
+//! restart = "on-failure"   # supervision by `wamctl run`: "never" (default) | "on-failure" | "always"
+//! max_restarts = 3         # restarts allowed over the run
+//! restart_backoff_s = 0.2  # wait before the first restart, doubling after each (at most 10 s)
 //!
 //! [heads.NAME]          # one table per docked head
 //! kind = "checksum"
 //! cores = [0]
 //! hub_preset = "tiny"   # optional: expect another hub shape than [hub] (tests the dock check)
+//! restart = "always"    # the same three supervision keys as [hub]
+//! test_delay_ms = 0.0   # test-only: sleep after every forward (a slow consumer on purpose)
 //! ```
 
 use serde::{Deserialize, Serialize};
@@ -139,6 +144,8 @@ pub struct ProducerSection {
     /// Fault injection for tests and drills: every N-th frame (seq % N == N − 1) carries a NaN in
     /// its latent. The hub must refuse it and every head answer with a flagged output.
     pub inject_nan_every: Option<u64>,
+    /// Fault injection: every N-th frame's header claims 4 payload bytes more than it carries.
+    pub inject_bad_length_every: Option<u64>,
 }
 
 impl Default for ProducerSection {
@@ -149,6 +156,7 @@ impl Default for ProducerSection {
             cores: None,
             seed: 0,
             inject_nan_every: None,
+            inject_bad_length_every: None,
         }
     }
 }
@@ -162,6 +170,106 @@ pub enum KvSource {
     /// The Wan2.2 DiT over the conditioning frame.
     #[default]
     Model,
+}
+
+/// When `wamctl run` restarts a process that ended without being asked to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    /// An unexpected exit is recorded as a failure (the default).
+    #[default]
+    Never,
+    /// Restart after a crash, a signal or a non-zero exit status.
+    OnFailure,
+    /// Restart after any exit wamctl did not ask for, a clean one included.
+    Always,
+}
+
+impl Restart {
+    pub fn name(self) -> &'static str {
+        match self {
+            Restart::Never => "never",
+            Restart::OnFailure => "on-failure",
+            Restart::Always => "always",
+        }
+    }
+}
+
+/// The supervision keys of `[hub]` and of every `[heads.NAME]`: `restart`, `max_restarts`,
+/// `restart_backoff_s`. The n-th restart waits `restart_backoff_s · 2^(n−1)`, at most 10 s.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Supervision {
+    pub restart: Restart,
+    /// Restarts allowed over the run; one more exit is a failure.
+    pub max_restarts: u32,
+    /// The wait before the first restart (doubling after each one).
+    pub restart_backoff_s: f64,
+}
+
+impl Default for Supervision {
+    fn default() -> Self {
+        Self {
+            restart: Restart::Never,
+            max_restarts: 3,
+            restart_backoff_s: 0.2,
+        }
+    }
+}
+
+impl Supervision {
+    /// Longest wait between an exit and the restart.
+    pub const MAX_BACKOFF_S: f64 = 10.0;
+
+    /// The wait before restart number `n` (1-based).
+    pub fn backoff(&self, n: u32) -> std::time::Duration {
+        let factor = 2f64.powi(n.saturating_sub(1).min(30) as i32);
+        std::time::Duration::from_secs_f64(
+            (self.restart_backoff_s * factor).min(Self::MAX_BACKOFF_S),
+        )
+    }
+
+    /// Takes the supervision keys out of `table` (a `[hub]` or `[heads.NAME]` table); `field`
+    /// names the table in errors.
+    fn take(table: &mut toml::Table, field: &str, path: &Path) -> Result<Self, ConfigError> {
+        let invalid = |key: &str, message: String| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            field: format!("{field}.{key}"),
+            message,
+        };
+        let mut s = Self::default();
+        if let Some(v) = table.remove("restart") {
+            s.restart = v.try_into().map_err(|_| {
+                invalid(
+                    "restart",
+                    "must be \"never\", \"on-failure\" or \"always\"".into(),
+                )
+            })?;
+        }
+        if let Some(v) = table.remove("max_restarts") {
+            s.max_restarts = match v {
+                toml::Value::Integer(n) if (0..=1_000_000).contains(&n) => n as u32,
+                other => {
+                    return Err(invalid(
+                        "max_restarts",
+                        format!("{other} is not a count in 0..=1000000"),
+                    ))
+                }
+            };
+        }
+        if let Some(v) = table.remove("restart_backoff_s") {
+            s.restart_backoff_s = match v {
+                toml::Value::Float(f) if f.is_finite() && (0.0..=60.0).contains(&f) => f,
+                toml::Value::Integer(n) if (0..=60).contains(&n) => n as f64,
+                other => {
+                    return Err(invalid(
+                        "restart_backoff_s",
+                        format!("{other} is not a number of seconds in [0, 60]"),
+                    ))
+                }
+            };
+        }
+        Ok(s)
+    }
 }
 
 /// `[hub]` without its `model` sub-table.
@@ -204,6 +312,8 @@ pub struct HubSection {
     pub seed: u64,
     /// Compute threads (default: the number of cores the hub is pinned to).
     pub threads: Option<usize>,
+    /// What `wamctl run` does when the hub exits on its own.
+    pub supervision: Supervision,
     pub model: HubModelConfig,
 }
 
@@ -227,13 +337,17 @@ pub struct HubModelConfig {
 }
 
 /// One `[heads.NAME]` table: the keys every head has, and the rest for the head's own config.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Default)]
 pub struct HeadEntry {
     pub name: String,
     pub kind: String,
     pub cores: Option<Vec<usize>>,
     /// Expect the KV shape of this preset instead of the pipeline's hub.
     pub hub_preset: Option<String>,
+    /// What `wamctl run` does when this head exits on its own.
+    pub supervision: Supervision,
+    /// Test-only: sleep this long after every forward (a slow consumer on purpose; 0: off).
+    pub test_delay_ms: f64,
     /// The remaining keys, for the head kind's own config struct (a `preset = "NAME"` key is
     /// replaced by the `[heads.<kind>]` table of that preset, the entry's own keys winning).
     pub table: toml::Table,
@@ -317,7 +431,7 @@ impl PipelineConfig {
         let pipeline: PipelineSection = section(&mut root, "pipeline", path)?;
         let frames: FramesSection = section(&mut root, "frames", path)?;
         let producer: ProducerSection = section(&mut root, "producer", path)?;
-        let hub_raw: HubSectionRaw = match root.remove("hub") {
+        let (hub_raw, hub_supervision) = match root.remove("hub") {
             None => return Err(ConfigError::Invalid {
                 path: p.clone(),
                 field: "hub".into(),
@@ -325,9 +439,14 @@ impl PipelineConfig {
                     "missing [hub] table; add one with `preset = \"demo\"` (or a [hub.model] table)"
                         .into(),
             }),
-            Some(v) => v
-                .try_into()
-                .map_err(|e: toml::de::Error| parse_err(format!("[hub]: {}", e.message())))?,
+            Some(toml::Value::Table(mut t)) => {
+                let supervision = Supervision::take(&mut t, "hub", path)?;
+                let raw: HubSectionRaw = toml::Value::Table(t)
+                    .try_into()
+                    .map_err(|e: toml::de::Error| parse_err(format!("[hub]: {}", e.message())))?;
+                (raw, supervision)
+            }
+            Some(_) => return Err(parse_err("`hub` must be a table".into())),
         };
         let model = resolve_model(&hub_raw.preset, &hub_raw.model, path)?;
         let base = path.parent().unwrap_or(Path::new("."));
@@ -340,6 +459,7 @@ impl PipelineConfig {
             prompts: hub_raw.prompts.map(|p| base.join(p)),
             seed: hub_raw.seed,
             threads: hub_raw.threads,
+            supervision: hub_supervision,
             model,
         };
         let heads = match root.remove("heads") {
@@ -689,6 +809,18 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
             ))
         }
     };
+    let supervision = Supervision::take(&mut table, &format!("heads.{name}"), path)?;
+    let test_delay_ms = match table.remove("test_delay_ms") {
+        None => 0.0,
+        Some(toml::Value::Float(f)) if f.is_finite() && (0.0..=60_000.0).contains(&f) => f,
+        Some(toml::Value::Integer(n)) if (0..=60_000).contains(&n) => n as f64,
+        Some(other) => {
+            return Err(invalid(
+                format!("heads.{name}.test_delay_ms"),
+                format!("{other} is not a delay in [0, 60000] ms"),
+            ))
+        }
+    };
     if let Some(p) = table.remove("preset") {
         let toml::Value::String(p) = p else {
             return Err(invalid(
@@ -720,6 +852,8 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
         kind,
         cores,
         hub_preset,
+        supervision,
+        test_delay_ms,
         table,
         base_dir: path.parent().unwrap_or(Path::new(".")).to_path_buf(),
     })
@@ -863,6 +997,54 @@ kind = "checksum"
         let e = cfg.check_cores(&[0, 1]).unwrap_err().to_string();
         assert!(e.contains("heads.a.cores") && e.contains("core 7"), "{e}");
         assert!(parse(MIN).unwrap().check_cores(&[0, 1]).is_ok());
+    }
+
+    #[test]
+    fn supervision_keys_parse_and_are_checked() {
+        let cfg = parse(&MIN.replace(
+            "kind = \"checksum\"",
+            "kind = \"checksum\"\nrestart = \"on-failure\"\nmax_restarts = 5\nrestart_backoff_s = 0.5\ntest_delay_ms = 20",
+        ))
+        .unwrap();
+        let h = cfg.head("a").unwrap();
+        assert_eq!(h.supervision.restart, Restart::OnFailure);
+        assert_eq!(h.supervision.max_restarts, 5);
+        assert_eq!(h.test_delay_ms, 20.0);
+        assert!(
+            !h.table.contains_key("restart"),
+            "supervision keys are not the head's"
+        );
+        assert_eq!(h.supervision.backoff(1).as_secs_f64(), 0.5);
+        assert_eq!(h.supervision.backoff(3).as_secs_f64(), 2.0);
+        assert_eq!(
+            h.supervision.backoff(40).as_secs_f64(),
+            Supervision::MAX_BACKOFF_S
+        );
+        assert_eq!(cfg.hub.supervision, Supervision::default());
+        let cfg = parse(&MIN.replace(
+            "preset = \"tiny\"",
+            "preset = \"tiny\"\nrestart = \"always\"",
+        ))
+        .unwrap();
+        assert_eq!(cfg.hub.supervision.restart, Restart::Always);
+        for (bad, field) in [
+            ("restart = \"sometimes\"", "heads.a.restart"),
+            ("max_restarts = -1", "heads.a.max_restarts"),
+            ("restart_backoff_s = -2.0", "heads.a.restart_backoff_s"),
+            ("test_delay_ms = \"slow\"", "heads.a.test_delay_ms"),
+        ] {
+            let e = parse(&MIN.replace(
+                "kind = \"checksum\"",
+                &format!("kind = \"checksum\"\n{bad}"),
+            ))
+            .unwrap_err()
+            .to_string();
+            assert!(e.contains(field), "{bad}: {e}");
+        }
+        let e = parse(&MIN.replace("preset = \"tiny\"", "preset = \"tiny\"\nrestart = 1"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("hub.restart"), "{e}");
     }
 
     #[test]

@@ -65,6 +65,13 @@ impl HopRecorder {
         })
     }
 
+    /// The file stem of this start's log (`head-a`, `head-a.1`, ...): the counters of the same
+    /// start use it too, so that a restart never overwrites what its predecessor counted.
+    pub fn instance_stem(&self) -> Option<String> {
+        let name = self.path.as_ref()?.file_name()?.to_str()?;
+        name.strip_suffix(".hlog").map(str::to_string)
+    }
+
     /// Registers a hop at start-up. Names must be valid tags (no spaces or commas).
     pub fn hop(&mut self, name: &str) -> HopId {
         assert!(

@@ -25,6 +25,42 @@ pub struct RunMeta {
     /// Failures seen during the run, one line each (`process: what happened`).
     #[serde(default)]
     pub failures: Vec<String>,
+    /// What the supervisor did: restarts, stops and starts on request, give-ups.
+    #[serde(default)]
+    pub events: Vec<SupervisionEvent>,
+    /// Resident memory, open files and /dev/shm use of every process, sampled after warm-up and
+    /// at the end (a leak shows as growth between the two).
+    #[serde(default)]
+    pub resources: Vec<ResourceSample>,
+}
+
+/// One thing the supervisor of `wamctl run` did.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct SupervisionEvent {
+    pub process: String,
+    /// Seconds since the run started.
+    pub at_s: f64,
+    /// `restarted`, `gave_up`, `stopped_on_request`, `started_on_request`.
+    pub action: String,
+    /// Why: the exit (`was killed by SIGKILL`, `exited with status 1`) or the request.
+    pub reason: String,
+    /// Seconds from the exit (or the request) until the new process had opened its ports.
+    pub back_after_s: Option<f64>,
+}
+
+/// Resource use of one process at one moment.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ResourceSample {
+    pub process: String,
+    /// The two samples of a process compare only when it is the same start (same pid).
+    #[serde(default)]
+    pub pid: u32,
+    /// `warm` (after warm-up) or `end`.
+    pub when: String,
+    pub rss_kib: u64,
+    pub open_fds: u64,
+    /// Bytes of files under /dev/shm (every process of the host: iceoryx2's segments).
+    pub dev_shm_bytes: u64,
 }
 
 impl RunMeta {
@@ -65,6 +101,10 @@ pub struct HeadSummary {
     pub published: u64,
     pub drops: u64,
     pub restarts: u64,
+    /// Measured frames that got no output from this head (the producer's count): frames skipped
+    /// in `latest` mode, and frames published while the head was down.
+    #[serde(default)]
+    pub missed: u64,
 }
 
 /// `summary.json`.
@@ -74,6 +114,13 @@ pub struct Summary {
     pub frames: u64,
     pub hops: BTreeMap<String, HopSummary>,
     pub heads: BTreeMap<String, HeadSummary>,
+    /// Restarts per process (`hub`, `head-NAME`).
+    #[serde(default)]
+    pub restarts: BTreeMap<String, u64>,
+    #[serde(default)]
+    pub events: Vec<SupervisionEvent>,
+    #[serde(default)]
+    pub resources: Vec<ResourceSample>,
     #[serde(default)]
     pub failures: Vec<String>,
 }
@@ -209,6 +256,7 @@ impl RunReport {
                         published: mine.iter().map(|s| s.published).sum(),
                         drops: drops_of(&format!("kv.transport[{h}]")),
                         restarts: meta.restarts.get(&process).copied().unwrap_or(0),
+                        missed: drops_of(&format!("e2e[{h}]")),
                     },
                 )
             })
@@ -218,6 +266,9 @@ impl RunReport {
             frames,
             hops,
             heads,
+            restarts: meta.restarts.clone(),
+            events: meta.events.clone(),
+            resources: meta.resources.clone(),
             failures: meta.failures.clone(),
         };
         Ok(Self {
@@ -254,8 +305,42 @@ impl RunReport {
         for (name, h) in &self.summary.heads {
             let _ = writeln!(
                 s,
-                "head {name}: received {}, published {}, drops {}, restarts {}",
-                h.received, h.published, h.drops, h.restarts
+                "head {name}: received {}, published {}, drops {}, missed {}, restarts {}",
+                h.received, h.published, h.drops, h.missed, h.restarts
+            );
+        }
+        for end in self.summary.resources.iter().filter(|r| r.when == "end") {
+            let Some(warm) = self
+                .summary
+                .resources
+                .iter()
+                .find(|r| r.when == "warm" && r.process == end.process && r.pid == end.pid)
+            else {
+                continue;
+            };
+            let growth =
+                100.0 * (end.rss_kib as f64 - warm.rss_kib as f64) / warm.rss_kib.max(1) as f64;
+            let _ = writeln!(
+                s,
+                "resources {}: rss {:.1} -> {:.1} MiB ({growth:+.2} %), open files {} -> {}, /dev/shm {:.1} -> {:.1} MB",
+                end.process,
+                warm.rss_kib as f64 / 1024.0,
+                end.rss_kib as f64 / 1024.0,
+                warm.open_fds,
+                end.open_fds,
+                warm.dev_shm_bytes as f64 / 1e6,
+                end.dev_shm_bytes as f64 / 1e6,
+            );
+        }
+        for e in &self.summary.events {
+            let back = e
+                .back_after_s
+                .map(|b| format!("; serving again after {b:.2} s"))
+                .unwrap_or_default();
+            let _ = writeln!(
+                s,
+                "{:>8.2} s  {} {}: {}{back}",
+                e.at_s, e.process, e.action, e.reason
             );
         }
         for f in &self.summary.failures {
@@ -508,8 +593,14 @@ mod tests {
         s.published = 2;
         s.drops.insert("kv.transport[a]".into(), 1);
         s.write(&dir).unwrap();
+        // A restarted head counts into its own file; the report adds both starts up.
+        let mut again = ProcessStats::new("head-a");
+        again.received = 1;
+        again.published = 1;
+        again.write_as(&dir, "head-a.1").unwrap();
         let mut p = ProcessStats::new("producer");
         p.published = 3;
+        p.drops.insert("e2e[a]".into(), 1);
         p.write(&dir).unwrap();
 
         let r = RunReport::build(&dir).unwrap();
@@ -526,10 +617,11 @@ mod tests {
         assert_eq!(
             r.summary.heads["a"],
             HeadSummary {
-                received: 2,
-                published: 2,
+                received: 3,
+                published: 3,
                 drops: 1,
-                restarts: 0
+                restarts: 0,
+                missed: 1,
             }
         );
         r.write(&dir).unwrap();

@@ -54,12 +54,17 @@ impl ProcessStats {
 
     /// Writes `<run_dir>/stats/<process>.json` (atomically: a temp file, then rename).
     pub fn write(&self, run_dir: &Path) -> std::io::Result<()> {
+        self.write_as(run_dir, &self.process)
+    }
+
+    /// Writes `<run_dir>/stats/<stem>.json`: a restarted process writes `head-a.1.json`, ...
+    pub fn write_as(&self, run_dir: &Path, stem: &str) -> std::io::Result<()> {
         let dir = run_dir.join("stats");
         std::fs::create_dir_all(&dir)?;
-        let tmp = dir.join(format!(".{}.json.tmp", self.process));
+        let tmp = dir.join(format!(".{stem}.json.tmp"));
         let json = serde_json::to_vec_pretty(self).map_err(std::io::Error::other)?;
         std::fs::write(&tmp, json)?;
-        std::fs::rename(tmp, dir.join(format!("{}.json", self.process)))
+        std::fs::rename(tmp, dir.join(format!("{stem}.json")))
     }
 
     pub fn read(path: &Path) -> Result<Self, String> {

@@ -9,6 +9,8 @@ use std::time::{Duration, Instant};
 pub struct Telemetry {
     pub recorder: HopRecorder,
     pub stats: ProcessStats,
+    /// `<process>` or `<process>.<n>` for the n-th restart: the file stem of logs and counters.
+    stem: String,
     run_dir: Option<PathBuf>,
     last: Instant,
     warned: bool,
@@ -16,8 +18,13 @@ pub struct Telemetry {
 
 impl Telemetry {
     pub fn new(run_dir: Option<&Path>, process: &str) -> std::io::Result<Self> {
+        let recorder = HopRecorder::create(run_dir, process)?;
+        let stem = recorder
+            .instance_stem()
+            .unwrap_or_else(|| process.to_string());
         Ok(Self {
-            recorder: HopRecorder::create(run_dir, process)?,
+            recorder,
+            stem,
             stats: ProcessStats::new(process),
             run_dir: run_dir.map(Path::to_path_buf),
             last: Instant::now(),
@@ -35,7 +42,7 @@ impl Telemetry {
     pub fn flush(&mut self) {
         self.last = Instant::now();
         let result = self.recorder.flush().and_then(|()| match &self.run_dir {
-            Some(dir) => self.stats.write(dir),
+            Some(dir) => self.stats.write_as(dir, &self.stem),
             None => Ok(()),
         });
         if let Err(e) = result {

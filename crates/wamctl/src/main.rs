@@ -35,6 +35,12 @@ enum Cmd {
         #[arg(long)]
         ns: Option<String>,
     },
+    /// Stop or start one docked head of a running `wamctl run` (the hub and the other heads keep
+    /// serving).
+    Head {
+        #[command(subcommand)]
+        op: HeadOp,
+    },
     /// Re-print (and re-write) the report of a past run.
     Report { run_dir: PathBuf },
     /// Benchmarks as ratios to a baseline measured in the same run (suites: hub; transport, head
@@ -44,6 +50,23 @@ enum Cmd {
         /// JSON results (default: runs/bench/<suite>.json).
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum HeadOp {
+    /// Stop head NAME (SIGTERM); it stays down until `wamctl head start NAME`.
+    Stop {
+        name: String,
+        /// The run's directory (default: runs/latest, the newest run started without --run-dir).
+        #[arg(long, default_value = "runs/latest")]
+        run_dir: PathBuf,
+    },
+    /// Start head NAME again; it re-docks on the hub's KV by itself.
+    Start {
+        name: String,
+        #[arg(long, default_value = "runs/latest")]
+        run_dir: PathBuf,
     },
 }
 
@@ -62,6 +85,10 @@ fn main() {
             run_dir,
             ns,
         }),
+        Cmd::Head { op } => match op {
+            HeadOp::Stop { name, run_dir } => launch::head_control("stop", &name, &run_dir),
+            HeadOp::Start { name, run_dir } => launch::head_control("start", &name, &run_dir),
+        },
         Cmd::Report { run_dir } => report(&run_dir).map(|()| 0),
         Cmd::Bench { suite, out } => bench::run(suite, out),
     };

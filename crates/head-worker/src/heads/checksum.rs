@@ -102,6 +102,7 @@ mod tests {
             hub_preset: None,
             table: toml::Table::new(),
             base_dir: ".".into(),
+            ..HeadEntry::default()
         }
     }
 
