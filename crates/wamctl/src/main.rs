@@ -43,14 +43,23 @@ enum Cmd {
     },
     /// Re-print (and re-write) the report of a past run.
     Report { run_dir: PathBuf },
-    /// Benchmarks as ratios to a baseline measured in the same run (suites: hub; transport, head
-    /// and pipeline are still to come).
+    /// Benchmarks as ratios to a baseline measured in the same run. Suites: transport, hub, head,
+    /// pipeline (default hub); each prints a table and writes JSON (and a plot beside it).
     Bench {
         suite: Option<String>,
         /// JSON results (default: runs/bench/<suite>.json).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// `pipeline`: the pipeline to run.
+        #[arg(long, default_value = "configs/demo.toml")]
+        config: PathBuf,
+        /// `pipeline`: how long to run it.
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
     },
+    /// The reader process of `wamctl bench transport` (internal).
+    #[command(hide = true)]
+    BenchPeer(bench::transport::PeerArgs),
 }
 
 #[derive(Subcommand)]
@@ -90,7 +99,18 @@ fn main() {
             HeadOp::Start { name, run_dir } => launch::head_control("start", &name, &run_dir),
         },
         Cmd::Report { run_dir } => report(&run_dir).map(|()| 0),
-        Cmd::Bench { suite, out } => bench::run(suite, out),
+        Cmd::Bench {
+            suite,
+            out,
+            config,
+            seconds,
+        } => bench::run(bench::BenchArgs {
+            suite,
+            out,
+            config,
+            seconds,
+        }),
+        Cmd::BenchPeer(args) => bench::transport::peer(args),
     };
     match result {
         Ok(code) => std::process::exit(code),

@@ -5,7 +5,13 @@
 //! binds; the ratio is measured time / roofline time.
 //!
 //! `hub`: the demo-preset hub forward and one paper-width block (S_v = 98, prompt K/V cached).
-//! `head`: the action head at the paper shape: fast and literal docking, 10 denoising steps.
+//! `head`: the action head at the paper shape: fast and literal docking, 10 denoising steps, the
+//! MoT baseline on the same cache, and the hub's publish cost with 1 and 4 docked heads.
+//! `transport`: one KV hop over five transports at four sizes ([`transport`]).
+//! `pipeline`: the demo pipeline end to end at 10 Hz for 60 s ([`pipeline`]).
+
+pub mod pipeline;
+pub mod transport;
 
 use anyhow::{bail, Result};
 use dit::faer::linalg::matmul::matmul;
@@ -381,6 +387,11 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         roof,
     ));
     print_rows(&rows);
+    let fan = transport::fan_out()?;
+    println!(
+        "hub publish at 72.2 MB (loan, write the cache, send, notify): {:.0} us with 1 docked head, {:.0} us with 4 ({:+.1} %; target within 5 %); of it send {:.2} / {:.2} us, notify {:.1} / {:.1} us",
+        fan.one_us, fan.four_us, fan.change_pct, fan.send_one_us, fan.send_four_us, fan.notify_one_us, fan.notify_four_us
+    );
     let speedup = literal.median_ms / fast.median_ms;
     println!("fast docking is {speedup:.1}x faster than literal");
     println!(
@@ -389,11 +400,26 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     );
     write_json(
         out,
-        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "docking_speedup": speedup, "dot_vs_mot": mot_t.median_ms / whole.median_ms}),
+        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "docking_speedup": speedup, "dot_vs_mot": mot_t.median_ms / whole.median_ms, "fan_out": fan}),
     )
 }
 
-pub fn run(suite: Option<String>, out: Option<PathBuf>) -> Result<i32> {
+/// What `wamctl bench` was asked for.
+pub struct BenchArgs {
+    pub suite: Option<String>,
+    pub out: Option<PathBuf>,
+    /// `pipeline` only: the pipeline file and how long to run it.
+    pub config: PathBuf,
+    pub seconds: f64,
+}
+
+pub fn run(args: BenchArgs) -> Result<i32> {
+    let BenchArgs {
+        suite,
+        out,
+        config,
+        seconds,
+    } = args;
     let threads = wam_runtime::process::available_cores().len().max(1);
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -403,9 +429,8 @@ pub fn run(suite: Option<String>, out: Option<PathBuf>) -> Result<i32> {
     match suite.as_str() {
         "hub" => hub(threads, &out)?,
         "head" => head(threads, &out)?,
-        "transport" | "pipeline" => {
-            bail!("`wamctl bench {suite}` is not built yet; `wamctl bench hub` and `wamctl bench head` are")
-        }
+        "transport" => transport::run(&out)?,
+        "pipeline" => pipeline::run(&config, seconds, &out)?,
         other => bail!("unknown benchmark suite {other:?}; suites: hub, transport, head, pipeline"),
     }
     Ok(0)
