@@ -32,14 +32,11 @@ fn soak_100k_frames_keeps_memory_files_and_shm_flat_and_loses_nothing() {
     };
     for process in ["hub", "head-action", "head-integrity", "producer"] {
         let (warm, end) = (sample(process, "warm"), sample(process, "end"));
-        let (rss0, rss1) = (
-            warm["rss_kib"].as_f64().unwrap(),
-            end["rss_kib"].as_f64().unwrap(),
-        );
-        assert!(
-            rss1 <= rss0 * 1.01,
-            "{process}: resident memory grew from {rss0} to {rss1} KiB"
-        );
+        for key in ["rss_kib", "rss_anon_kib"] {
+            let (a, b) = (warm[key].as_f64().unwrap(), end[key].as_f64().unwrap());
+            assert!(a > 0.0, "{process}: no {key} sampled");
+            assert!(b <= a * 1.01, "{process}: {key} grew from {a} to {b} KiB");
+        }
         assert!(
             end["open_fds"].as_u64() <= warm["open_fds"].as_u64(),
             "{process}: open files grew: {warm} -> {end}"

@@ -128,16 +128,26 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
     let inject_bad_length = |k: u64| bad_length_every.is_some_and(|n| k % n == n - 1);
     let delivery = cfg.pipeline.delivery;
 
+    let external = cfg.producer.external;
     let frames_qos = ChannelQos::new(delivery, 1);
     let frames_channel = qos::open_channel::<u8, FrameHeader>(&node, &names.frames(), &frames_qos)?;
-    let frame_pub = qos::publisher(
-        &frames_channel,
-        &names.frames(),
-        latent_bytes,
-        &frames_qos,
-        stop.shared(),
-    )?;
-    let frame_notifier = qos::notifier(&node, &names.frames())?;
+    // Ours to publish, or (external producer) watched as a second reader, to count them.
+    let (frame_port, frame_watch) = if external {
+        let sub = qos::subscriber(&frames_channel, &names.frames(), &frames_qos)?;
+        (None, Some((sub, qos::listener(&node, &names.frames())?)))
+    } else {
+        let publisher = qos::publisher(
+            &frames_channel,
+            &names.frames(),
+            latent_bytes,
+            &frames_qos,
+            stop.shared(),
+        )?;
+        (
+            Some((publisher, qos::notifier(&node, &names.frames())?)),
+            None,
+        )
+    };
 
     let mut tm = Telemetry::new(Some(&run_dir), "producer")?;
     let out_qos = ChannelQos::head_output(delivery);
@@ -191,15 +201,38 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
         "producing"
     );
 
+    if external {
+        tracing::info!(
+            namespace = names.namespace(),
+            "waiting for an external producer (e.g. the Python client) to publish {total} frames"
+        );
+    }
     let mut outage = Outage::default();
-    let listener_refs: Vec<&Listener<Ipc>> = listeners.iter().collect();
+    let mut listener_refs: Vec<&Listener<Ipc>> = listeners.iter().collect();
+    if let Some((_, l)) = &frame_watch {
+        listener_refs.push(l);
+    }
     let result = serve_loop(
         &listener_refs,
         cfg.pipeline.wakeup,
         &stop,
         || -> Result<Step> {
             let now = monotonic_ns();
-            if let Some(k) = schedule.due(sent, now) {
+            if let Some((sub, _)) = &frame_watch {
+                while let Some(f) = sub
+                    .receive()
+                    .map_err(|e| anyhow!("watching the external frames failed: {e:?}"))?
+                {
+                    sent += 1;
+                    tm.stats.published += u64::from(f.user_header().seq >= warmup);
+                    last_send_ns = monotonic_ns();
+                }
+            }
+            let due = match frame_port {
+                Some(_) => schedule.due(sent, now),
+                None => None,
+            };
+            if let (Some(k), Some((frame_pub, frame_notifier))) = (due, &frame_port) {
                 let sample = frame_pub
                     .loan_slice_uninit(latent_bytes)
                     .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
@@ -285,6 +318,9 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
                 return Ok(Step::Wait(Duration::from_nanos(
                     (last_send_ns + drain_ns).saturating_sub(now).max(1000),
                 )));
+            }
+            if external {
+                return Ok(Step::Wait(Duration::from_millis(100)));
             }
             let wait = schedule.wait_ns(sent, now).unwrap_or(0);
             Ok(Step::Wait(Duration::from_nanos(wait)))

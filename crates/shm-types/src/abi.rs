@@ -173,6 +173,8 @@ pub struct KvHeader {
     /// Bit 0: the frame was rejected and this KV must not be used (outputs are flagged).
     pub frame_flags: u32,
     pub prompt_sha256: [u8; 32],
+    /// Zero; names the 4 bytes that align `payload_len`.
+    pub reserved: u32,
     /// Number of f32 values in the payload.
     pub payload_len: u64,
 }
@@ -248,6 +250,125 @@ impl HeadOutputHeader {
     }
 }
 
+/// One field of a header, for other languages' mirrors of the ABI (`wamctl abi`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FieldLayout {
+    pub name: &'static str,
+    pub offset: usize,
+    pub size: usize,
+}
+
+/// One header's layout: what the Python client's ctypes structures are checked against.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StructLayout {
+    pub name: &'static str,
+    pub type_name: &'static str,
+    pub size: usize,
+    pub align: usize,
+    pub fields: Vec<FieldLayout>,
+}
+
+macro_rules! layout {
+    ($t:ty, $type_name:expr, [$($f:ident),* $(,)?]) => {{
+        let d = <$t>::default();
+        StructLayout {
+            name: stringify!($t),
+            type_name: $type_name,
+            size: std::mem::size_of::<$t>(),
+            align: std::mem::align_of::<$t>(),
+            fields: vec![$(FieldLayout {
+                name: stringify!($f),
+                offset: std::mem::offset_of!($t, $f),
+                size: std::mem::size_of_val(&d.$f),
+            }),*],
+        }
+    }};
+}
+
+/// Every header of the ABI with every field, in declaration order (a test checks that the fields
+/// tile each struct exactly, so none can be missing here).
+pub fn layouts() -> Vec<StructLayout> {
+    vec![
+        layout!(
+            FrameHeader,
+            "wam::FrameHeader",
+            [
+                abi_version,
+                encoding,
+                seq,
+                frame_id,
+                t_intended_ns,
+                t_publish_ns,
+                shape,
+                ndim,
+                proprio_len,
+                proprio,
+                payload_bytes,
+                prompt_sha256,
+                prompt_len,
+                prompt_truncated,
+                prompt_text,
+            ]
+        ),
+        layout!(
+            KvHeader,
+            "wam::KvHeader",
+            [
+                abi_version,
+                dtype,
+                seq,
+                kv_seq,
+                frame_id,
+                t_intended_ns,
+                t_frame_publish_ns,
+                t_hub_receive_ns,
+                t_hub_start_ns,
+                t_kv_publish_ns,
+                fingerprint,
+                rope_theta,
+                num_layers,
+                num_tokens,
+                grid,
+                kv_dim,
+                num_heads,
+                head_dim,
+                rope_split,
+                context_rows,
+                text_dim,
+                kv_source,
+                frame_flags,
+                prompt_sha256,
+                reserved,
+                payload_len,
+            ]
+        ),
+        layout!(
+            HeadOutputHeader,
+            "wam::HeadOutputHeader",
+            [
+                abi_version,
+                status,
+                seq,
+                out_seq,
+                frame_id,
+                t_intended_ns,
+                t_frame_publish_ns,
+                t_hub_receive_ns,
+                t_hub_start_ns,
+                t_kv_publish_ns,
+                t_head_receive_ns,
+                t_head_publish_ns,
+                hub_fingerprint,
+                kv_bytes_read,
+                shape,
+                ndim,
+                reserved,
+                payload_len,
+            ]
+        ),
+    ]
+}
+
 /// Views little-endian f32 bytes in place. `None` when the slice is misaligned or its length is
 /// not a multiple of 4 (frame payloads are 64-byte aligned by [`crate::qos`], so this holds).
 pub fn bytes_as_f32(bytes: &[u8]) -> Option<&[f32]> {
@@ -311,6 +432,36 @@ mod tests {
         assert_eq!(offset_of!(HeadOutputHeader, kv_bytes_read), 96);
         assert_eq!(offset_of!(HeadOutputHeader, shape), 104);
         assert_eq!(offset_of!(HeadOutputHeader, payload_len), 128);
+    }
+
+    #[test]
+    fn layouts_list_every_field_without_gaps() {
+        for l in layouts() {
+            let mut end = 0;
+            for f in &l.fields {
+                assert_eq!(
+                    f.offset, end,
+                    "{}.{} does not follow its predecessor",
+                    l.name, f.name
+                );
+                end = f.offset + f.size;
+            }
+            assert_eq!(
+                end, l.size,
+                "{}: the fields do not cover the struct",
+                l.name
+            );
+        }
+        // SAFETY: `type_name` has no preconditions (see below).
+        let names = unsafe {
+            [
+                FrameHeader::type_name(),
+                KvHeader::type_name(),
+                HeadOutputHeader::type_name(),
+            ]
+        };
+        let listed: Vec<&str> = layouts().iter().map(|l| l.type_name).collect();
+        assert_eq!(listed, names);
     }
 
     #[test]

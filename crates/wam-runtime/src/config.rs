@@ -146,6 +146,9 @@ pub struct ProducerSection {
     pub inject_nan_every: Option<u64>,
     /// Fault injection: every N-th frame's header claims 4 payload bytes more than it carries.
     pub inject_bad_length_every: Option<u64>,
+    /// Frames come from an external producer (e.g. the Python client): `wamctl run` starts the
+    /// producer as a sink only, which counts the frames and records the output hops.
+    pub external: bool,
 }
 
 impl Default for ProducerSection {
@@ -157,6 +160,7 @@ impl Default for ProducerSection {
             seed: 0,
             inject_nan_every: None,
             inject_bad_length_every: None,
+            external: false,
         }
     }
 }

@@ -58,6 +58,10 @@ pub struct ResourceSample {
     /// `warm` (after warm-up) or `end`.
     pub when: String,
     pub rss_kib: u64,
+    /// The private (anonymous) part of `rss_kib`: heap and stacks. Shared-memory pages a reader
+    /// touches for the first time raise `rss_kib` but not this; a leak raises this.
+    #[serde(default)]
+    pub rss_anon_kib: u64,
     pub open_fds: u64,
     /// Bytes of files under /dev/shm (every process of the host: iceoryx2's segments).
     pub dev_shm_bytes: u64,

@@ -449,7 +449,7 @@ impl Launcher {
                 continue;
             }
             let pid = p.child.id();
-            let Some(rss_kib) = rss_kib(pid) else {
+            let Some((rss_kib, rss_anon_kib)) = rss_kib(pid) else {
                 continue;
             };
             out.push(ResourceSample {
@@ -457,6 +457,7 @@ impl Launcher {
                 pid,
                 when: when.into(),
                 rss_kib,
+                rss_anon_kib,
                 open_fds: std::fs::read_dir(format!("/proc/{pid}/fd"))
                     .map(|d| d.count() as u64)
                     .unwrap_or(0),
@@ -512,10 +513,14 @@ impl Launcher {
     }
 }
 
-fn rss_kib(pid: u32) -> Option<u64> {
+/// `VmRSS` and `RssAnon` of a process, in KiB.
+fn rss_kib(pid: u32) -> Option<(u64, u64)> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
-    line.split_whitespace().nth(1)?.parse().ok()
+    let field = |key: &str| -> Option<u64> {
+        let line = status.lines().find(|l| l.starts_with(key))?;
+        line.split_whitespace().nth(1)?.parse().ok()
+    };
+    Some((field("VmRSS:")?, field("RssAnon:").unwrap_or(0)))
 }
 
 fn dev_shm_bytes() -> u64 {
@@ -682,6 +687,11 @@ pub fn run(args: RunArgs) -> Result<i32> {
             cores: producer_cores,
             supervision: Supervision::default(),
         })?;
+        if cfg.producer.external {
+            println!(
+                "[producer] external = true: waiting for an external producer (e.g. the Python client: WamClient({ns:?})) to publish {frames} frames; Ctrl-C ends the run"
+            );
+        }
         // Resources are sampled once warm (warm-up frames done, plus a tenth of the run) and at
         // the end: growth between the two is a leak.
         let rate = cfg.pipeline.rate_hz;

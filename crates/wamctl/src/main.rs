@@ -57,6 +57,9 @@ enum Cmd {
         #[arg(long, default_value_t = 60.0)]
         seconds: f64,
     },
+    /// Print the shared-memory ABI (every header's size, alignment, type name and field offsets)
+    /// as JSON, for clients in other languages and their layout tests.
+    Abi,
     /// The reader process of `wamctl bench transport` (internal).
     #[command(hide = true)]
     BenchPeer(bench::transport::PeerArgs),
@@ -111,6 +114,10 @@ fn main() {
             seconds,
         }),
         Cmd::BenchPeer(args) => bench::transport::peer(args),
+        Cmd::Abi => {
+            print_abi();
+            Ok(0)
+        }
     };
     match result {
         Ok(code) => std::process::exit(code),
@@ -119,6 +126,20 @@ fn main() {
             std::process::exit(2);
         }
     }
+}
+
+fn print_abi() {
+    let headers: Vec<serde_json::Value> = shm_types::abi::layouts()
+        .into_iter()
+        .map(|l| {
+            serde_json::json!({
+                "name": l.name, "type_name": l.type_name, "size": l.size, "align": l.align,
+                "fields": l.fields.iter().map(|f| serde_json::json!({"name": f.name, "offset": f.offset, "size": f.size})).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    let abi = serde_json::json!({"abi_version": shm_types::ABI_VERSION, "headers": headers});
+    println!("{}", serde_json::to_string_pretty(&abi).unwrap_or_default());
 }
 
 fn report(run_dir: &Path) -> Result<()> {

@@ -314,50 +314,69 @@ fn iterations(mode: Mode, bytes: usize) -> (usize, usize) {
     }
 }
 
-/// Publishes `iters` messages of `len` f32 to `readers` reader processes over iceoryx2.
-fn run_iceoryx(
-    mode: Mode,
+/// One iceoryx2 hop set up for repeated use: the service, its publisher and notifier, and the
+/// reader processes.
+struct IceoryxHop {
     len: usize,
-    readers: usize,
     warmup: usize,
-    iters: usize,
-    tag: &str,
-    write_full: bool,
-) -> Result<Cell> {
-    let name = format!("wam-bench-{}-{tag}/kv", std::process::id());
-    let node = wam_runtime::process::create_node("bench-publisher")?;
-    let q = ChannelQos::new(Delivery::Latest, readers);
-    let ch = qos::open_channel::<f32, KvHeader>(&node, &name, &q)?;
-    let stop = StopFlag::manual();
-    let publisher = qos::publisher(&ch, &name, len, &q, stop.shared())?;
-    let notifier = qos::notifier(&node, &name)?;
-    // Every pool sample's first use page-faults its pages in: warm up through the whole pool.
-    let warmup = warmup.max(q.pool_samples() + 2);
-    let mut peers = (0..readers)
-        .map(|_| Peer::spawn(mode, &name, len, readers))
-        .collect::<Result<Vec<_>>>()?;
-    for p in &mut peers {
-        p.wait_ready()?;
+    publisher: iceoryx2::port::publisher::Publisher<shm_types::qos::Ipc, [f32], KvHeader>,
+    notifier: iceoryx2::port::notifier::Notifier<shm_types::qos::Ipc>,
+    peers: Vec<Peer>,
+    full: Vec<f32>,
+    // Dropped last: the ports above belong to it.
+    _node: iceoryx2::node::Node<shm_types::qos::Ipc>,
+}
+
+/// One message's timings, ns.
+struct Once {
+    hop: u64,
+    send: u64,
+    notify: u64,
+    publish: u64,
+}
+
+impl IceoryxHop {
+    /// `readers` reader processes on a service whose pool is sized for `pool_readers`.
+    fn new(mode: Mode, len: usize, readers: usize, pool_readers: usize, tag: &str) -> Result<Self> {
+        let name = format!("wam-bench-{}-{tag}/kv", std::process::id());
+        let node = wam_runtime::process::create_node("bench-publisher")?;
+        let q = ChannelQos::new(Delivery::Latest, pool_readers.max(readers));
+        let ch = qos::open_channel::<f32, KvHeader>(&node, &name, &q)?;
+        let stop = StopFlag::manual();
+        let publisher = qos::publisher(&ch, &name, len, &q, stop.shared())?;
+        let notifier = qos::notifier(&node, &name)?;
+        let mut peers = (0..readers)
+            .map(|_| Peer::spawn(mode, &name, len, pool_readers.max(readers)))
+            .collect::<Result<Vec<_>>>()?;
+        for p in &mut peers {
+            p.wait_ready()?;
+        }
+        // Let the subscribers connect before the first sample (no history).
+        std::thread::sleep(Duration::from_millis(100));
+        Ok(Self {
+            len,
+            // Every pool sample's first use page-faults its pages in: warm up through the pool.
+            warmup: q.pool_samples() + 2,
+            publisher,
+            notifier,
+            peers,
+            full: vec![0.25; len],
+            _node: node,
+        })
     }
-    // Let the subscribers connect before the first sample (no history).
-    std::thread::sleep(Duration::from_millis(100));
-    let mut cell = Cell {
-        hops: Vec::new(),
-        send: Vec::new(),
-        notify: Vec::new(),
-        publish: Vec::new(),
-    };
-    let full = vec![0.25f32; len];
-    for k in 0..(warmup + iters) as u64 {
+
+    fn once(&mut self, k: u64, write_full: bool) -> Result<Once> {
+        let len = self.len;
         // Readers sleep between frames in deployment (10 Hz): let them fall asleep here too.
         std::thread::sleep(GAP);
         let t_loan = monotonic_ns();
-        let sample = publisher
+        let sample = self
+            .publisher
             .loan_slice_uninit(len)
             .map_err(|e| anyhow!("loan: {e:?}"))?;
         let mut sample = if write_full {
             // The fan-out figure: the hub's whole publish, its stores into the sample included.
-            sample.write_from_slice(&full)
+            sample.write_from_slice(&self.full)
         } else {
             // Only the values the reader checks are written: a payload's contents do not matter
             // to the transport, and writing 144 MB just before the send would charge its cache
@@ -379,31 +398,58 @@ fn run_iceoryx(
         sample.user_header_mut().t_kv_publish_ns = t0;
         sample.send().map_err(|e| anyhow!("send: {e:?}"))?;
         let t_sent = monotonic_ns();
-        notifier.notify().map_err(|e| anyhow!("notify: {e:?}"))?;
+        self.notifier
+            .notify()
+            .map_err(|e| anyhow!("notify: {e:?}"))?;
         let t_notified = monotonic_ns();
         let mut worst = 0;
-        for p in &mut peers {
+        for p in &mut self.peers {
             worst = worst.max(p.hop_ns()?);
         }
-        if k as usize >= warmup {
-            cell.hops.push(worst);
-            cell.send.push(t_sent - t0);
-            cell.notify.push(t_notified - t_sent);
-            cell.publish.push(t_notified - t_loan);
+        Ok(Once {
+            hop: worst,
+            send: t_sent - t0,
+            notify: t_notified - t_sent,
+            publish: t_notified - t_loan,
+        })
+    }
+}
+
+impl Cell {
+    fn push(&mut self, o: Once) {
+        self.hops.push(o.hop);
+        self.send.push(o.send);
+        self.notify.push(o.notify);
+        self.publish.push(o.publish);
+    }
+
+    fn new() -> Self {
+        Self {
+            hops: Vec::new(),
+            send: Vec::new(),
+            notify: Vec::new(),
+            publish: Vec::new(),
         }
     }
-    drop(peers);
+}
+
+/// Publishes `iters` messages of `len` f32 to one reader process over iceoryx2.
+fn run_iceoryx(mode: Mode, len: usize, warmup: usize, iters: usize, tag: &str) -> Result<Cell> {
+    let mut hop = IceoryxHop::new(mode, len, 1, 1, tag)?;
+    let warmup = warmup.max(hop.warmup);
+    let mut cell = Cell::new();
+    for k in 0..(warmup + iters) as u64 {
+        let o = hop.once(k, false)?;
+        if k as usize >= warmup {
+            cell.push(o);
+        }
+    }
     Ok(cell)
 }
 
 fn run_socket(mode: Mode, len: usize, warmup: usize, iters: usize) -> Result<Cell> {
     let mut payload = vec![0.25f32; len];
-    let mut cell = Cell {
-        hops: Vec::new(),
-        send: Vec::new(),
-        notify: Vec::new(),
-        publish: Vec::new(),
-    };
+    let mut cell = Cell::new();
     let bytes_of = |p: &[f32]| -> Vec<u8> { p.iter().flat_map(|v| v.to_le_bytes()).collect() };
     match mode {
         Mode::UnixSocket => {
@@ -520,7 +566,7 @@ pub fn run(out: &Path) -> Result<()> {
         for &mode in &modes {
             let (warmup, iters) = iterations(mode, len * 4);
             let cell = if mode.iceoryx() {
-                run_iceoryx(mode, len, 1, warmup, iters, &format!("{len}"), false)?
+                run_iceoryx(mode, len, warmup, iters, &format!("{len}"))?
             } else {
                 run_socket(mode, len, warmup, iters)?
             };
@@ -637,9 +683,27 @@ pub struct FanOut {
 
 pub fn fan_out() -> Result<FanOut> {
     let len = (72.2 * MB as f64 / 4.0) as usize;
-    let iters = 40;
-    let one = run_iceoryx(Mode::ZeroCopyWaitset, len, 1, 8, iters, "fan1", true)?;
-    let four = run_iceoryx(Mode::ZeroCopyWaitset, len, 4, 8, iters, "fan4", true)?;
+    let iters = 60;
+    // Both set-ups at once, messages alternating between them: drift in the machine's state
+    // (memory bandwidth, the other tenants of the VM) lands on both alike.
+    // The same pool for both (sized for 4 readers), so that only the number of readers differs.
+    let mut one_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, 1, 4, "fan1")?;
+    let mut four_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, 4, 4, "fan4")?;
+    let warmup = one_hop.warmup.max(four_hop.warmup);
+    let (mut one, mut four) = (Cell::new(), Cell::new());
+    for k in 0..(warmup + iters) as u64 {
+        let (a, b) = if k % 2 == 0 {
+            let a = one_hop.once(k, true)?;
+            (a, four_hop.once(k, true)?)
+        } else {
+            let b = four_hop.once(k, true)?;
+            (one_hop.once(k, true)?, b)
+        };
+        if k as usize >= warmup {
+            one.push(a);
+            four.push(b);
+        }
+    }
     let med = |v: &[u64]| quantile(v, 0.5) / 1e3;
     let (a, b) = (med(&one.publish), med(&four.publish));
     Ok(FanOut {

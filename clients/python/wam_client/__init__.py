@@ -1,0 +1,17 @@
+"""Python robot client of the WAM runtime (see the README's "Python client" section)."""
+
+from .abi import HEADERS, FrameHeader, HeadOutputHeader, KvHeader
+from .broker import ActionChunkBroker
+from .client import LoanedFrame, Output, WamClient, WamClientError
+
+__all__ = [
+    "ActionChunkBroker",
+    "FrameHeader",
+    "HEADERS",
+    "HeadOutputHeader",
+    "KvHeader",
+    "LoanedFrame",
+    "Output",
+    "WamClient",
+    "WamClientError",
+]

@@ -1,0 +1,304 @@
+"""`WamClient`: a robot or simulator loop talking to a WAM pipeline over iceoryx2 shared memory.
+
+Frames are written straight into a loaned shared-memory sample (one copy from the caller's array,
+none with `loan_latent`); head outputs are numpy arrays that view the received sample in place.
+Service names and channel settings mirror `crates/shm-types/src/services.rs` and `qos.rs`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import time
+from dataclasses import dataclass
+from typing import Dict, Optional, Sequence, Tuple
+
+import iceoryx2 as iox2
+import numpy as np
+
+from . import abi
+
+
+class WamClientError(RuntimeError):
+    """A pipeline is not there, or does not take what was sent; the message says what to do."""
+
+
+@dataclass
+class Output:
+    """One head output: `values` views the shared-memory sample (valid while this object lives)."""
+
+    seq: int
+    status: str
+    values: np.ndarray
+    timestamps: Dict[str, int]
+    header: abi.HeadOutputHeader
+    _sample: object = None
+
+    def release(self) -> None:
+        """Hands the sample back to the head's pool; `values` is empty afterwards."""
+        self.values = np.empty(0, dtype=np.float32)
+        if self._sample is not None:
+            self._sample.delete()
+            self._sample = None
+
+
+def _service(name: str) -> "iox2.ServiceName":
+    return iox2.ServiceName.new(name)
+
+
+class LoanedFrame:
+    """A frame sample loaned from the frames publisher: fill `latent` in place, then `publish`."""
+
+    def __init__(self, client: "WamClient", sample, shape: Tuple[int, ...]):
+        self._client = client
+        self._sample = sample
+        n = int(np.prod(shape))
+        buf = (ctypes.c_float * n).from_address(sample.payload_ptr)
+        self.latent = np.ctypeslib.as_array(buf).reshape(shape)
+        self.shape = shape
+
+
+class WamClient:
+    """Connects to the pipeline in `namespace` (the `[pipeline] namespace` or `wamctl run --ns`).
+
+    `heads`: the head names whose outputs this client receives. `lossless`: use the pipeline's
+    `delivery = "lossless"` (the publisher waits for the hub instead of replacing a queued frame).
+    `connect_timeout_s`: how long to wait for the pipeline to come up; a client may start first.
+    """
+
+    def __init__(
+        self,
+        namespace: str,
+        heads: Sequence[str] = (),
+        lossless: bool = False,
+        connect_timeout_s: float = 60.0,
+        node_name: str = "python-client",
+    ):
+        iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+        self.namespace = namespace
+        self.heads = list(heads)
+        self.lossless = lossless
+        self._seq = 0
+        self._t0 = None
+        self._node = (
+            iox2.NodeBuilder.new()
+            .name(iox2.NodeName.new(node_name))
+            .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+            .create(iox2.ServiceType.Ipc)
+        )
+        deadline = time.monotonic() + connect_timeout_s
+        self._frames = self._open(f"{namespace}/frames", ctypes.c_uint8, abi.FrameHeader, deadline)
+        pub = self._frames.publisher_builder().initial_max_slice_len(1 << 20)
+        pub = pub.allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+        if lossless:
+            pub = pub.backpressure_strategy(iox2.BackpressureStrategy.RetryUntilDelivered)
+        self._frame_pub = pub.create()
+        self._frame_notifier = self._event(f"{namespace}/frames", deadline).notifier_builder().create()
+        self._outs = {}
+        self._listeners = {}
+        self._held = {}
+        factories = {}
+        for h in self.heads:
+            service = f"{namespace}/heads/{h}/out"
+            factories[h] = self._open(service, ctypes.c_float, abi.HeadOutputHeader, deadline)
+            self._outs[h] = factories[h].subscriber_builder().create()
+            self._listeners[h] = self._event(service, deadline).listener_builder().create()
+        # The pipeline is up once the hub reads frames and every head publishes its outputs.
+        self._wait_for(
+            deadline, lambda: self._frames.dynamic_config.number_of_subscribers() >= 1, "the hub"
+        )
+        for h, f in factories.items():
+            self._wait_for(
+                deadline, lambda f=f: f.dynamic_config.number_of_publishers() >= 1, f"head {h!r}"
+            )
+        self._frame_pub.update_connections()
+
+    # -- connection ---------------------------------------------------------------------------
+
+    def _open(self, name, payload, header, deadline):
+        last = None
+        while True:
+            try:
+                return (
+                    self._node.service_builder(_service(name))
+                    .publish_subscribe(iox2.Slice[payload])
+                    .user_header(header)
+                    .open()
+                )
+            except Exception as e:  # iceoryx2 raises its own error classes
+                last = e
+            if time.monotonic() > deadline:
+                raise WamClientError(
+                    f"no pipeline serves {name!r} ({last}); start it with "
+                    f"`wamctl run CONFIG --ns {self.namespace}` (with [producer] external = true "
+                    f"when this client is the producer), or check the namespace"
+                )
+            time.sleep(0.05)
+
+    def _event(self, service, deadline):
+        name = f"{service}/ready"
+        while True:
+            try:
+                return self._node.service_builder(_service(name)).event().open_or_create()
+            except Exception as e:
+                if time.monotonic() > deadline:
+                    raise WamClientError(f"cannot open event service {name!r}: {e}")
+                time.sleep(0.05)
+
+    def _wait_for(self, deadline, ready, what):
+        while not ready():
+            if time.monotonic() > deadline:
+                raise WamClientError(f"{what} did not come up in namespace {self.namespace!r}")
+            time.sleep(0.05)
+
+    # -- frames -------------------------------------------------------------------------------
+
+    def loan_latent(self, shape: Sequence[int]) -> LoanedFrame:
+        """A frame sample of latent `shape` ([C_in, F, H_l, W_l]) to fill in place (zero-copy)."""
+        shape = tuple(int(d) for d in shape)
+        if len(shape) != 4:
+            raise WamClientError(f"a latent is [C_in, F, H_l, W_l]; got shape {shape}")
+        nbytes = int(np.prod(shape)) * 4
+        sample = self._frame_pub.loan_slice_uninit(nbytes)
+        return LoanedFrame(self, sample, shape)
+
+    def send(
+        self,
+        latent: Optional[np.ndarray] = None,
+        images: Optional[np.ndarray] = None,
+        proprio: Optional[Sequence[float]] = None,
+        prompt: str = "",
+        frame: Optional[LoanedFrame] = None,
+        t_intended_ns: Optional[int] = None,
+    ) -> int:
+        """Publishes one observation and returns its sequence number.
+
+        `latent`: float32 [C_in, F, H_l, W_l] (copied once into shared memory), or `frame` from
+        `loan_latent` (already in place). `images`: rgb8 [H, W, 3] frames need the hub's VAE
+        encoder, which is not built yet: refused here with that message. `t_intended_ns`: the
+        control loop's intended send time (CLOCK_MONOTONIC; the e2e origin), default now.
+        """
+        if images is not None:
+            raise WamClientError(
+                "rgb8 frames need the hub's VAE encoder (DESIGN §5.6), which is not built yet; "
+                "send latent=[C_in, F, H_l, W_l] float32 frames"
+            )
+        if frame is None:
+            if latent is None:
+                raise WamClientError("send() needs latent=... (or frame= from loan_latent)")
+            latent = np.ascontiguousarray(latent, dtype=np.float32)
+            frame = self.loan_latent(latent.shape)
+            frame.latent[...] = latent
+        sample = frame._sample
+        h = sample.user_header().contents
+        ctypes.memset(ctypes.addressof(h), 0, ctypes.sizeof(h))
+        h.abi_version = abi.ABI_VERSION
+        h.encoding = abi.ENCODING_LATENT_F32
+        h.seq = self._seq
+        h.frame_id = self._seq
+        for i, d in enumerate(frame.shape):
+            h.shape[i] = d
+        h.ndim = len(frame.shape)
+        p = list(proprio or [])
+        if len(p) > abi.MAX_PROPRIO:
+            raise WamClientError(f"{len(p)} proprio values; a frame carries at most {abi.MAX_PROPRIO}")
+        h.proprio_len = len(p)
+        for i, v in enumerate(p):
+            h.proprio[i] = float(v)
+        h.payload_bytes = int(np.prod(frame.shape)) * 4
+        raw = prompt.encode("utf-8")
+        digest = hashlib.sha256(raw).digest()
+        ctypes.memmove(h.prompt_sha256, digest, 32)
+        cut = raw[: abi.PROMPT_TEXT_MAX]
+        while cut and len(cut) < len(raw):
+            try:
+                cut.decode("utf-8")
+                break
+            except UnicodeDecodeError:
+                cut = cut[:-1]
+        ctypes.memmove(h.prompt_text, cut, len(cut))
+        h.prompt_len = len(cut)
+        h.prompt_truncated = int(len(cut) < len(raw))
+        now = time.monotonic_ns()
+        h.t_intended_ns = now if t_intended_ns is None else int(t_intended_ns)
+        h.t_publish_ns = time.monotonic_ns()
+        sample.assume_init().send()
+        self._frame_notifier.notify()
+        frame._sample = None
+        seq = self._seq
+        self._seq += 1
+        return seq
+
+    # -- outputs ------------------------------------------------------------------------------
+
+    def receive(self, head: str, timeout: float = 1.0) -> Optional[Output]:
+        """The next output of `head`, waiting at most `timeout` seconds; None on timeout.
+
+        `values` is a float32 numpy array of the output's shape viewing the shared-memory sample
+        in place. It stays valid until the next `receive` from the same head, which hands the
+        sample back to the head's pool (a reader may borrow one sample at a time); copy what you
+        need longer (`values.copy()`).
+        """
+        if head not in self._outs:
+            raise WamClientError(f"head {head!r} was not given to WamClient(heads=...): {self.heads}")
+        held = self._held.pop(head, None)
+        if held is not None:
+            held.release()
+        sub = self._outs[head]
+        deadline = time.monotonic() + timeout
+        while True:
+            sample = sub.receive()
+            if sample is not None:
+                out = self._output(sample)
+                self._held[head] = out
+                return out
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self._listeners[head].timed_wait(iox2.Duration.from_secs_f64(min(left, 0.1)))
+
+    @staticmethod
+    def _output(sample) -> Output:
+        h = sample.user_header().contents
+        dims = tuple(h.shape[i] for i in range(min(h.ndim, 4)))
+        n = int(h.payload_len)
+        buf = (ctypes.c_float * n).from_address(sample.payload_ptr)
+        values = np.ctypeslib.as_array(buf)
+        if int(np.prod(dims)) == n:
+            values = values.reshape(dims)
+        stamps = {
+            k: int(getattr(h, k))
+            for k in (
+                "t_intended_ns",
+                "t_frame_publish_ns",
+                "t_hub_receive_ns",
+                "t_hub_start_ns",
+                "t_kv_publish_ns",
+                "t_head_receive_ns",
+                "t_head_publish_ns",
+            )
+        }
+        return Output(
+            seq=int(h.seq),
+            status=abi.STATUS_NAMES.get(int(h.status), f"#{h.status}"),
+            values=values,
+            timestamps=stamps,
+            header=h,
+            _sample=sample,
+        )
+
+    def close(self) -> None:
+        for out in self._held.values():
+            out.release()
+        self._held.clear()
+        self._outs.clear()
+        self._listeners.clear()
+        self._frame_pub = None
+        self._frames = None
+        self._node = None
+
+    def __enter__(self) -> "WamClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
