@@ -105,11 +105,11 @@ class WamClient:
             self._listeners[h] = self._event(service, deadline).listener_builder().create()
         # The pipeline is up once the hub reads frames and every head publishes its outputs.
         self._wait_for(
-            deadline, lambda: self._frames.dynamic_config.number_of_subscribers() >= 1, "the hub"
+            deadline, lambda: self._frames.dynamic_config.number_of_subscribers >= 1, "the hub"
         )
         for h, f in factories.items():
             self._wait_for(
-                deadline, lambda f=f: f.dynamic_config.number_of_publishers() >= 1, f"head {h!r}"
+                deadline, lambda f=f: f.dynamic_config.number_of_publishers >= 1, f"head {h!r}"
             )
         self._frame_pub.update_connections()
 
@@ -199,7 +199,7 @@ class WamClient:
         for i, d in enumerate(frame.shape):
             h.shape[i] = d
         h.ndim = len(frame.shape)
-        p = list(proprio or [])
+        p = [] if proprio is None else [float(v) for v in np.asarray(proprio).ravel()]
         if len(p) > abi.MAX_PROPRIO:
             raise WamClientError(f"{len(p)} proprio values; a frame carries at most {abi.MAX_PROPRIO}")
         h.proprio_len = len(p)

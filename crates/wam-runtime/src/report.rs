@@ -322,14 +322,17 @@ impl RunReport {
             else {
                 continue;
             };
-            let growth =
-                100.0 * (end.rss_kib as f64 - warm.rss_kib as f64) / warm.rss_kib.max(1) as f64;
+            let growth = |a: u64, b: u64| 100.0 * (b as f64 - a as f64) / a.max(1) as f64;
             let _ = writeln!(
                 s,
-                "resources {}: rss {:.1} -> {:.1} MiB ({growth:+.2} %), open files {} -> {}, /dev/shm {:.1} -> {:.1} MB",
+                "resources {}: private memory {:.1} -> {:.1} MiB ({:+.2} %), rss with shared pages {:.1} -> {:.1} MiB ({:+.2} %), open files {} -> {}, /dev/shm {:.1} -> {:.1} MB",
                 end.process,
+                warm.rss_anon_kib as f64 / 1024.0,
+                end.rss_anon_kib as f64 / 1024.0,
+                growth(warm.rss_anon_kib, end.rss_anon_kib),
                 warm.rss_kib as f64 / 1024.0,
                 end.rss_kib as f64 / 1024.0,
+                growth(warm.rss_kib, end.rss_kib),
                 warm.open_fds,
                 end.open_fds,
                 warm.dev_shm_bytes as f64 / 1e6,

@@ -1,0 +1,141 @@
+//! The Python client (`clients/python`) against the real pipeline: its ctypes headers match
+//! shm-types, it takes the producer's place (`[producer] external = true`) and receives every
+//! output, and it may start before the pipeline. Needs Python with the package installed:
+//! `WAM_PYTHON`, else `.venv/bin/python` at the repository root (`.ci/run` creates it:
+//! `python3 -m venv .venv && .venv/bin/pip install -e clients/python`).
+
+use std::path::PathBuf;
+use std::process::{Command, Output, Stdio};
+use std::time::Duration;
+use wam_tests::{bin_dir, describe, Scratch};
+
+fn repo_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("repo root")
+        .to_path_buf()
+}
+
+fn python() -> PathBuf {
+    if let Some(p) = std::env::var_os("WAM_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let venv = repo_root().join(".venv/bin/python");
+    assert!(
+        venv.exists(),
+        "no Python with the client installed: run `python3 -m venv .venv && .venv/bin/pip install -e clients/python` \
+         at the repository root (or set WAM_PYTHON)"
+    );
+    venv
+}
+
+fn script(name: &str) -> PathBuf {
+    repo_root().join("clients/python/tests").join(name)
+}
+
+const PIPELINE: &str = r#"
+[pipeline]
+frames = 20
+rate_hz = 50.0
+delivery = "lossless"
+drain_timeout_s = 3.0
+ready_timeout_s = 30.0
+
+[frames]
+latent_size = [1, 4, 4]
+
+[producer]
+external = true
+
+[hub]
+source = "model"
+preset = "tiny"
+text_len = 5
+
+[heads.act]
+kind = "action"
+preset = "tiny"
+
+[heads.sum]
+kind = "checksum"
+"#;
+
+fn drive(s: &Scratch) -> Command {
+    let mut c = Command::new(python());
+    c.arg(script("drive_pipeline.py"))
+        .args([&s.ns, "20", "act", "sum"])
+        .env("WAM_LATENT", "4,1,4,4")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    c
+}
+
+fn check_run(s: &Scratch, wamctl: Output, client: Output) {
+    assert!(client.status.success(), "client: {}", describe(&client));
+    let said = String::from_utf8_lossy(&client.stdout);
+    assert!(
+        said.contains("head act: received 20 outputs of shape (4, 3)"),
+        "{said}"
+    );
+    assert!(said.contains("head sum: received 20 outputs"), "{said}");
+    assert!(wamctl.status.success(), "wamctl: {}", describe(&wamctl));
+    // The latency report stays whole with an external producer.
+    let summary = s.summary();
+    assert_eq!(summary["frames"], 20, "{summary}");
+    for hop in [
+        "frame.transport",
+        "hub.compute",
+        "kv.transport[act]",
+        "head.compute[act]",
+        "output.transport[act]",
+        "e2e[act]",
+        "e2e[sum]",
+    ] {
+        assert_eq!(summary["hops"][hop]["count"], 20, "{hop}: {summary}");
+    }
+    assert_eq!(summary["heads"]["act"]["missed"], 0, "{summary}");
+}
+
+#[test]
+fn python_headers_match_shm_types() {
+    let out = Command::new(python())
+        .arg(script("check_abi.py"))
+        .arg(bin_dir().join("wamctl"))
+        .output()
+        .expect("run python");
+    assert!(out.status.success(), "{}", describe(&out));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("ABI matches: 3 headers"));
+}
+
+#[test]
+fn a_python_client_drives_the_tiny_pipeline_and_gets_every_action_chunk() {
+    let s = Scratch::new("py");
+    let config = s.config(PIPELINE);
+    let wamctl = s
+        .wamctl_command(&config, &[])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start wamctl");
+    let client = drive(&s).output().expect("run the client");
+    let wamctl = wamctl.wait_with_output().expect("wamctl output");
+    check_run(&s, wamctl, client);
+}
+
+#[test]
+fn a_python_client_started_before_the_pipeline_waits_and_connects() {
+    let s = Scratch::new("py-early");
+    let config = s.config(PIPELINE);
+    let client = drive(&s).spawn().expect("start the client");
+    std::thread::sleep(Duration::from_millis(1500));
+    let wamctl = s.wamctl_run(&config, &[]);
+    let client = client.wait_with_output().expect("client output");
+    let said = String::from_utf8_lossy(&client.stdout).to_string();
+    let waited: f64 = said
+        .lines()
+        .find_map(|l| l.strip_prefix("connected after "))
+        .and_then(|l| l.trim_end_matches(" s").parse().ok())
+        .unwrap_or_else(|| panic!("{}", describe(&client)));
+    assert!(waited >= 1.0, "the client waited for the pipeline: {said}");
+    check_run(&s, wamctl, client);
+}
