@@ -112,17 +112,17 @@ fn last_error(log: &Path, offset: u64) -> String {
         .map(strip_ansi)
         .filter(|l| !l.trim().is_empty())
         .collect();
-    let line = match clean.iter().rev().find(|l| l.contains("ERROR")) {
+    match clean.iter().rev().find(|l| l.contains("ERROR")) {
         Some(error) => error.clone(),
         None => match clean.last() {
-            Some(last) => format!("no error logged; last line: {last}"),
+            // Not an error, only context: kept to one readable line (the log has the rest).
+            Some(last) => {
+                let cut = last.char_indices().nth(200).map_or(last.len(), |(i, _)| i);
+                let more = if cut < last.len() { "..." } else { "" };
+                format!("no error logged; last line: {}{more}", &last[..cut])
+            }
             None => format!("nothing logged (see {})", log.display()),
         },
-    };
-    // Keep one line readable in the report; the log has the rest.
-    match line.char_indices().nth(240) {
-        Some((cut, _)) => format!("{}...", &line[..cut]),
-        None => line,
     }
 }
 

@@ -46,11 +46,32 @@ fn a_core_that_does_not_exist_is_refused_before_anything_starts() {
 }
 
 #[test]
-fn bench_suites_still_to_come_say_so() {
-    let (code, err) = wamctl(&["bench", "transport"]);
-    assert_eq!(code, 2);
-    assert!(err.contains("not built yet"), "{err}");
+fn unknown_bench_suites_are_refused_by_name() {
     let (code, err) = wamctl(&["bench", "nonsense"]);
     assert_eq!(code, 2);
-    assert!(err.contains("unknown benchmark suite"), "{err}");
+    assert!(
+        err.contains("unknown benchmark suite \"nonsense\"") && err.contains("transport"),
+        "{err}"
+    );
+}
+
+#[test]
+fn abi_lists_every_header() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_wamctl"))
+        .arg("abi")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let abi: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let names: Vec<&str> = abi["headers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|h| h["type_name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        ["wam::FrameHeader", "wam::KvHeader", "wam::HeadOutputHeader"]
+    );
+    assert_eq!(abi["headers"][0]["size"], 496);
 }
