@@ -433,6 +433,29 @@ impl Cell {
     }
 }
 
+/// The zero-copy hop of `mode` at every size of [`SIZES_MB`], one message per size in turn.
+fn run_interleaved(mode: Mode) -> Result<Vec<Cell>> {
+    let (warmup, iters) = iterations(mode, MB);
+    let mut hops = SIZES_MB
+        .iter()
+        .map(|&size| {
+            let len = (size * MB as f64 / 4.0) as usize;
+            IceoryxHop::new(mode, len, 1, 1, &format!("i{len}"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let warmup = hops.iter().map(|h| h.warmup).max().unwrap_or(0).max(warmup);
+    let mut cells: Vec<Cell> = hops.iter().map(|_| Cell::new()).collect();
+    for k in 0..(warmup + iters) as u64 {
+        for (hop, cell) in hops.iter_mut().zip(cells.iter_mut()) {
+            let o = hop.once(k, false)?;
+            if k as usize >= warmup {
+                cell.push(o);
+            }
+        }
+    }
+    Ok(cells)
+}
+
 /// Publishes `iters` messages of `len` f32 to one reader process over iceoryx2.
 fn run_iceoryx(mode: Mode, len: usize, warmup: usize, iters: usize, tag: &str) -> Result<Cell> {
     let mut hop = IceoryxHop::new(mode, len, 1, 1, tag)?;
@@ -560,16 +583,28 @@ pub fn run(out: &Path) -> Result<()> {
     ];
     let mut rows: Vec<Row> = Vec::new();
     let mut plots: Vec<(String, Histogram<u64>)> = Vec::new();
+    // The WaitSet hop costs tens of microseconds at every size, and this VM's wake-up latency
+    // drifts between runs by as much: its four sizes are measured interleaved, one message each
+    // in turn, so that every size sees the same machine and their ratio means something. (Not the
+    // busy-poll readers: four spinning on one core would share it.)
+    let mut zero_copy: Vec<(Mode, f64, Cell)> = Vec::new();
+    for (size, cell) in SIZES_MB.iter().zip(run_interleaved(Mode::ZeroCopyWaitset)?) {
+        zero_copy.push((Mode::ZeroCopyWaitset, *size, cell));
+    }
     for &size in &SIZES_MB {
         let len = (size * MB as f64 / 4.0) as usize;
         let mut zero_copy_median = 0.0;
         for &mode in &modes {
             let (warmup, iters) = iterations(mode, len * 4);
-            let cell = if mode.iceoryx() {
-                run_iceoryx(mode, len, warmup, iters, &format!("{len}"))?
-            } else {
-                run_socket(mode, len, warmup, iters)?
+            let cell = match zero_copy
+                .iter()
+                .position(|(m, sz, _)| *m == mode && *sz == size)
+            {
+                Some(i) => zero_copy.swap_remove(i).2,
+                None if mode.iceoryx() => run_iceoryx(mode, len, warmup, iters, &format!("{len}"))?,
+                None => run_socket(mode, len, warmup, iters)?,
             };
+            let iters = cell.hops.len();
             let median = quantile(&cell.hops, 0.5) / 1e3;
             if mode == Mode::ZeroCopyWaitset {
                 zero_copy_median = median;
@@ -683,7 +718,7 @@ pub struct FanOut {
 
 pub fn fan_out() -> Result<FanOut> {
     let len = (72.2 * MB as f64 / 4.0) as usize;
-    let iters = 60;
+    let iters = 100;
     // Both set-ups at once, messages alternating between them: drift in the machine's state
     // (memory bandwidth, the other tenants of the VM) lands on both alike.
     // The same pool for both (sized for 4 readers), so that only the number of readers differs.
