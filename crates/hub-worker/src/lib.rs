@@ -3,9 +3,11 @@
 //!
 //! KV sources: [`wan`] (the Wan2.2-TI2V-5B DiT over the conditioning frame, DESIGN §5.1) and
 //! [`synthetic`] (a deterministic pattern of any shape, for profiling and integrity checks).
+//! [`vae`]: the Wan2.2 VAE encoder that turns an RGB8 camera frame into the latent (DESIGN §5.6).
 
 pub mod engine;
 pub mod frame;
 pub mod prompts;
 pub mod synthetic;
+pub mod vae;
 pub mod wan;

@@ -340,6 +340,30 @@ pub struct HubModelConfig {
     pub rope_theta: f64,
 }
 
+/// `[hub.vae]`: the Wan2.2 VAE encoder of DESIGN §5.6 and §7 (absent: frames carry latents).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VaeConfig {
+    pub dim: usize,
+    pub z_dim: usize,
+    pub dim_mult: Vec<usize>,
+    pub num_res_blocks: usize,
+    pub temporal_downsample: Vec<bool>,
+}
+
+impl VaeConfig {
+    /// Wan2.2's encoder (DESIGN §7).
+    pub fn wan22() -> Self {
+        Self {
+            dim: 160,
+            z_dim: 48,
+            dim_mult: vec![1, 2, 4, 4],
+            num_res_blocks: 2,
+            temporal_downsample: vec![false, true, true],
+        }
+    }
+}
+
 /// One `[heads.NAME]` table: the keys every head has, and the rest for the head's own config.
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct HeadEntry {
