@@ -4,7 +4,8 @@
 //! run, or the bytes it must stream over the read bandwidth measured in the same run, whichever
 //! binds; the ratio is measured time / roofline time.
 //!
-//! `hub`: the demo-preset hub forward and one paper-width block (S_v = 98, prompt K/V cached).
+//! `hub`: the demo-preset hub forward, one paper-width block (S_v = 98, prompt K/V cached), and the
+//! VAE encoder on a 224×448 frame (Wan2.2's dim 160, and the demo preset's dim 8).
 //! `head`: the action head at the paper shape: fast and literal docking, 10 denoising steps, the
 //! MoT baseline on the same cache, and the hub's publish cost with 1 and 4 docked heads.
 //! `transport`: one KV hop over five transports at four sizes ([`transport`]).
@@ -235,6 +236,34 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
         t,
         roof,
     ));
+    // The VAE encoder (DESIGN 5.6): Wan2.2's (dim 160) on a LIBERO frame, and the demo preset's.
+    for (label, cfg) in [
+        (
+            "VAE encoder, Wan2.2 (dim 160), 224x448 frame",
+            wam_runtime::config::VaeConfig::wan22(),
+        ),
+        (
+            "VAE encoder, demo preset (dim 8), 224x448 frame",
+            wam_runtime::config::VaeConfig {
+                dim: 8,
+                ..wam_runtime::config::VaeConfig::wan22()
+            },
+        ),
+    ] {
+        let mut vae = hub_worker::vae::VaeEncoder::load(
+            &mut dit::Seeded::new(0),
+            &cfg,
+            (224, 448),
+            false,
+            threads,
+        )?;
+        let rgb: Vec<u8> = (0..224 * 448 * 3).map(|i| (i * 31 % 251) as u8).collect();
+        let (lh, lw) = vae.latent_size();
+        let mut z = vec![0.0; cfg.z_dim * lh * lw];
+        let iters = if cfg.dim >= 64 { 3 } else { 20 };
+        let t = time(1, iters, || vae.encode(&rgb, &mut z).expect("sizes fixed above"));
+        rows.push(row(label, vae.flops(), 0.0, t, roof));
+    }
     print_rows(&rows);
     write_json(
         out,
