@@ -73,3 +73,79 @@ fn hub_once_then_head_once_give_actions_and_fused_kv() {
         .unwrap();
     assert_eq!(a1, a2);
 }
+
+#[test]
+fn hub_once_encodes_an_image_with_the_vae_and_writes_its_latent() {
+    let s = Scratch::new("once-image");
+    let text = "[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[hub.vae]\n[frames]\nlatent_size = [1, 4, 4]\n[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n";
+    let config = s.config(text);
+    let obs = s.dir.join("obs.safetensors");
+    let image: Vec<f32> = (0..3 * 64 * 64)
+        .map(|i| ((i as f32) * 0.01).sin())
+        .collect();
+    let context = vec![0.1; 48];
+    let proprio = vec![0.5, -0.5, 0.25];
+    dit::weights::save_safetensors(
+        &obs,
+        &[
+            ("image".into(), vec![3, 64, 64], image),
+            ("context".into(), vec![3, 16], context.clone()),
+            ("proprio".into(), vec![3], proprio.clone()),
+        ],
+        false,
+        None,
+    )
+    .unwrap();
+    let hub_once = |config: &std::path::Path, input: &std::path::Path, output: &std::path::Path| {
+        Command::new(bin_dir().join("hub-worker"))
+            .args(["once", "--config"])
+            .arg(config)
+            .arg("--input")
+            .arg(input)
+            .arg("--output")
+            .arg(output)
+            .output()
+            .unwrap()
+    };
+    let kv = s.dir.join("kv.safetensors");
+    let out = hub_once(&config, &obs, &kv);
+    assert!(out.status.success(), "{}", describe(&out));
+    let f = dit::SafetensorsFile::open(&kv).unwrap();
+    let (shape, latent) = f.tensor_any_shape("latent").unwrap();
+    assert_eq!(shape, [4, 1, 4, 4], "latent [z_dim, 1, H/16, W/16]");
+    assert!(latent.iter().all(|v| v.is_finite()));
+    // The same latent given directly gives the same KV: the image path is the VAE, then the DiT.
+    let obs2 = s.dir.join("obs2.safetensors");
+    dit::weights::save_safetensors(
+        &obs2,
+        &[
+            ("latent".into(), shape, latent),
+            ("context".into(), vec![3, 16], context),
+            ("proprio".into(), vec![3], proprio),
+        ],
+        false,
+        None,
+    )
+    .unwrap();
+    let kv2 = s.dir.join("kv2.safetensors");
+    let out = hub_once(&config, &obs2, &kv2);
+    assert!(out.status.success(), "{}", describe(&out));
+    let f2 = dit::SafetensorsFile::open(&kv2).unwrap();
+    for t in ["k", "v"] {
+        assert_eq!(
+            f.tensor_any_shape(t).unwrap(),
+            f2.tensor_any_shape(t).unwrap(),
+            "{t}"
+        );
+    }
+    // Without [hub.vae] an image is refused, naming what to add.
+    let plain = s.dir.join("plain.toml");
+    std::fs::write(&plain, text.replace("[hub.vae]\n", "")).unwrap();
+    let out = hub_once(&plain, &obs, &s.dir.join("kv3.safetensors"));
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("needs a [hub.vae] table"),
+        "{}",
+        describe(&out)
+    );
+}

@@ -399,3 +399,55 @@ fn an_unknown_prompt_refuses_its_frames_and_the_heads_say_so() {
         "{log}"
     );
 }
+
+#[test]
+fn rgb8_camera_frames_are_encoded_by_the_hub_vae_and_bad_ones_refused() {
+    let s = Scratch::new("rgb8");
+    let heads =
+        "[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n\n[heads.sum]\nkind = \"checksum\"\n";
+    // [hub.vae] empty: the tiny preset's VAE; frames become RGB8 64 x 64 (16 x the 4 x 4 grid).
+    let text = tiny_pipeline("lossless", 12, 50.0, heads)
+        .replace("source = \"synthetic\"", "source = \"model\"")
+        .replace("text_len = 5", "text_len = 5\n\n[hub.vae]")
+        .replace(
+            "outputs = \"outputs.jsonl\"",
+            "outputs = \"outputs.jsonl\"\ninject_bad_length_every = 6",
+        );
+    let config = s.config(&text);
+    let out = s.wamctl_run(&config, &[]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let summary = s.summary();
+    // 12 frames, 2 of them with a header that lies about the payload: refused, flagged.
+    for hop in ["hub.vae", "hub.dit"] {
+        assert_eq!(summary["hops"][hop]["count"], 10, "{hop}: {summary}");
+    }
+    let table = String::from_utf8_lossy(&out.stdout);
+    let rows: Vec<&str> = table
+        .lines()
+        .map(|l| l.split_whitespace().next().unwrap_or(""))
+        .collect();
+    let at = |name: &str| rows.iter().position(|r| *r == name).unwrap();
+    assert!(
+        at("hub.compute") + 1 == at("hub.vae") && at("hub.vae") + 1 == at("hub.dit"),
+        "{table}"
+    );
+    let lines = s.outputs("outputs.jsonl");
+    assert_eq!(lines.len(), 24, "every frame answered by both heads");
+    for l in &lines {
+        let seq = l["seq"].as_u64().unwrap();
+        let expected = if seq % 6 == 5 { "input_rejected" } else { "ok" };
+        assert_eq!(l["status"], expected, "{l}");
+        if expected == "ok" {
+            let v = l["values"].as_array().unwrap();
+            assert!(
+                v.iter().all(|x| x.as_f64().is_some_and(f64::is_finite)),
+                "{l}"
+            );
+        }
+    }
+    let log = std::fs::read_to_string(s.run_dir().join("logs/hub.log")).unwrap();
+    assert!(
+        log.contains("payload bytes") && log.contains("12288"),
+        "{log}"
+    );
+}

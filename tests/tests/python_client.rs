@@ -123,6 +123,25 @@ fn a_python_client_drives_the_tiny_pipeline_and_gets_every_action_chunk() {
 }
 
 #[test]
+fn a_python_client_sends_camera_frames_to_a_hub_with_a_vae() {
+    let s = Scratch::new("py-rgb");
+    let config = s.config(&PIPELINE.replace("text_len = 5", "text_len = 5\n\n[hub.vae]"));
+    let wamctl = s
+        .wamctl_command(&config, &[])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start wamctl");
+    let client = drive(&s)
+        .env("WAM_IMAGES", "64,64")
+        .output()
+        .expect("run the client");
+    let wamctl = wamctl.wait_with_output().expect("wamctl output");
+    check_run(&s, wamctl, client);
+    assert_eq!(s.summary()["hops"]["hub.vae"]["count"], 20);
+}
+
+#[test]
 fn a_python_client_started_before_the_pipeline_waits_and_connects() {
     let s = Scratch::new("py-early");
     let config = s.config(PIPELINE);

@@ -16,13 +16,19 @@ from wam_client import WamClient
 def main() -> int:
     ns, n, heads = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
     shape = tuple(int(d) for d in os.environ.get("WAM_LATENT", "4,1,4,4").split(","))
+    # WAM_IMAGES=H,W: send RGB8 camera frames (for a hub with [hub.vae]) instead of latents.
+    images = os.environ.get("WAM_IMAGES")
+    image_shape = tuple(int(d) for d in images.split(",")) + (3,) if images else None
     t = time.monotonic()
     client = WamClient(ns, heads=heads, lossless=True, connect_timeout_s=60)
     print(f"connected after {time.monotonic() - t:.2f} s", flush=True)
     got = {h: [] for h in heads}
     rng = np.random.default_rng(0)
     for k in range(n):
-        if k % 2 == 0:
+        if image_shape is not None:
+            rgb = rng.integers(0, 256, size=image_shape, dtype=np.uint8)
+            seq = client.send(images=rgb, proprio=[0.1, 0.2, 0.3], prompt="pick up the bowl")
+        elif k % 2 == 0:
             seq = client.send(latent=rng.standard_normal(shape, dtype=np.float32), proprio=[0.1, 0.2, 0.3], prompt="pick up the bowl")
         else:
             # Zero-copy: write the latent straight into the loaned shared-memory sample.

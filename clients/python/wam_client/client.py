@@ -174,15 +174,24 @@ class WamClient:
         """Publishes one observation and returns its sequence number.
 
         `latent`: float32 [C_in, F, H_l, W_l] (copied once into shared memory), or `frame` from
-        `loan_latent` (already in place). `images`: rgb8 [H, W, 3] frames need the hub's VAE
-        encoder, which is not built yet: refused here with that message. `t_intended_ns`: the
-        control loop's intended send time (CLOCK_MONOTONIC; the e2e origin), default now.
+        `loan_latent` (already in place). `images`: one uint8 RGB frame [H, W, 3] with the cameras
+        already composed (LIBERO: two 224x224 views side by side), for a hub with `[hub.vae]`.
+        `t_intended_ns`: the control loop's intended send time (CLOCK_MONOTONIC; the e2e
+        origin), default now.
         """
         if images is not None:
-            raise WamClientError(
-                "rgb8 frames need the hub's VAE encoder (DESIGN §5.6), which is not built yet; "
-                "send latent=[C_in, F, H_l, W_l] float32 frames"
-            )
+            if latent is not None or frame is not None:
+                raise WamClientError("send() takes images= or latent= (or frame=), not both")
+            images = np.ascontiguousarray(images)
+            if images.dtype != np.uint8 or images.ndim != 3 or images.shape[2] != 3:
+                raise WamClientError(
+                    f"images must be uint8 [H, W, 3] (cameras composed); got {images.dtype} {images.shape}"
+                )
+            sample = self._frame_pub.loan_slice_uninit(images.nbytes)
+            ctypes.memmove(sample.payload_ptr, images.ctypes.data, images.nbytes)
+            frame = LoanedFrame.__new__(LoanedFrame)
+            frame._client, frame._sample, frame.shape = self, sample, tuple(images.shape)
+            frame.latent = None
         if frame is None:
             if latent is None:
                 raise WamClientError("send() needs latent=... (or frame= from loan_latent)")
@@ -193,7 +202,8 @@ class WamClient:
         h = sample.user_header().contents
         ctypes.memset(ctypes.addressof(h), 0, ctypes.sizeof(h))
         h.abi_version = abi.ABI_VERSION
-        h.encoding = abi.ENCODING_LATENT_F32
+        rgb = images is not None
+        h.encoding = abi.ENCODING_RGB8 if rgb else abi.ENCODING_LATENT_F32
         h.seq = self._seq
         h.frame_id = self._seq
         for i, d in enumerate(frame.shape):
@@ -205,7 +215,7 @@ class WamClient:
         h.proprio_len = len(p)
         for i, v in enumerate(p):
             h.proprio[i] = float(v)
-        h.payload_bytes = int(np.prod(frame.shape)) * 4
+        h.payload_bytes = int(np.prod(frame.shape)) * (1 if rgb else 4)
         raw = prompt.encode("utf-8")
         digest = hashlib.sha256(raw).digest()
         ctypes.memmove(h.prompt_sha256, digest, 32)

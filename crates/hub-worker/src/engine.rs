@@ -2,8 +2,10 @@
 
 use crate::prompts::{sha_hex, PromptBook, PromptError};
 use crate::synthetic::synthetic_kv;
+use crate::vae::VaeEncoder;
 use crate::wan::{HubError, PromptContext, WanHub};
 use shm_types::abi::bytes_as_f32;
+use shm_types::FrameEncoding;
 use shm_types::FrameHeader;
 use std::collections::VecDeque;
 use std::mem::MaybeUninit;
@@ -20,6 +22,10 @@ pub enum EngineError {
     Model(#[from] HubError),
     #[error("frame {seq}: the latent payload is not a whole, aligned number of f32 values")]
     Latent { seq: u64 },
+    #[error("frame {seq}: {detail}")]
+    Vae { seq: u64, detail: String },
+    #[error("frame {seq}: an RGB8 camera frame needs the model source with a [hub.vae] table")]
+    NoVae { seq: u64 },
 }
 
 /// Where the hub's KV comes from.
@@ -35,6 +41,8 @@ pub struct ModelEngine {
     pub hub: WanHub,
     pub book: PromptBook,
     cache: VecDeque<PromptContext>,
+    /// The VAE encoder and the latent it writes (sized once), when frames are RGB8.
+    pub vae: Option<(VaeEncoder, Vec<f32>)>,
 }
 
 impl ModelEngine {
@@ -43,6 +51,7 @@ impl ModelEngine {
             hub,
             book,
             cache: VecDeque::with_capacity(PROMPT_CACHE),
+            vae: None,
         }
     }
 }
@@ -93,23 +102,42 @@ impl KvEngine {
         }
     }
 
-    /// Fills `out` for `frame`. On `Ok`, every element of `out` has been written.
+    /// Fills `out` for `frame`. On `Ok`, every element of `out` has been written; the value is
+    /// when the VAE finished encoding an RGB8 frame (the `hub.vae` | `hub.dit` split).
     pub fn fill(
         &mut self,
         frame: &FrameHeader,
         payload: &[u8],
         out: &mut [MaybeUninit<f32>],
-    ) -> Result<(), EngineError> {
+    ) -> Result<Option<u64>, EngineError> {
         match self {
             Self::Synthetic => {
                 let f = synthetic_kv(frame.seq);
                 for (i, v) in out.iter_mut().enumerate() {
                     v.write(f(i));
                 }
-                Ok(())
+                Ok(None)
             }
             Self::Model(m) => {
-                let latent = bytes_as_f32(payload).ok_or(EngineError::Latent { seq: frame.seq })?;
+                let seq = frame.seq;
+                let mut vae_done = None;
+                let ModelEngine {
+                    hub,
+                    book,
+                    cache,
+                    vae,
+                } = &mut **m;
+                let latent: &[f32] = if frame.encoding == FrameEncoding::Rgb8 as u32 {
+                    let (vae, latent) = vae.as_mut().ok_or(EngineError::NoVae { seq })?;
+                    vae.encode(payload, latent).map_err(|e| EngineError::Vae {
+                        seq,
+                        detail: e.to_string(),
+                    })?;
+                    vae_done = Some(wam_runtime::monotonic_ns());
+                    latent
+                } else {
+                    bytes_as_f32(payload).ok_or(EngineError::Latent { seq })?
+                };
                 let proprio = frame.proprio();
                 // SAFETY: `out` lies in an iceoryx2 shared-memory segment: memory the OS handed out
                 // zero-filled and that only ever holds f32 values, so every element is an
@@ -117,10 +145,9 @@ impl KvEngine {
                 // (all layers' K and V, then the whole context section) before returning Ok.
                 let kv: &mut [f32] =
                     unsafe { &mut *(out as *mut [MaybeUninit<f32>] as *mut [f32]) };
-                let ModelEngine { hub, book, cache } = &mut **m;
                 let ctx = context(hub, book, cache, frame)?;
                 hub.forward(latent, proprio, ctx, kv)?;
-                Ok(())
+                Ok(vae_done)
             }
         }
     }
@@ -135,6 +162,8 @@ pub enum LoadError {
     Model(#[from] HubError),
     #[error(transparent)]
     Prompt(#[from] PromptError),
+    #[error(transparent)]
+    Vae(#[from] crate::vae::VaeError),
 }
 
 /// The model source of a pipeline's hub: weights from `[hub] weights` or seeded, prompts from
@@ -168,5 +197,29 @@ pub fn load_model(
             "prompt embeddings: none given ([hub] prompts): derived from each prompt's sha256"
         );
     }
-    Ok(ModelEngine::new(hub, book))
+    let mut engine = ModelEngine::new(hub, book);
+    if let (Some(vcfg), Some([ih, iw])) = (&h.vae, cfg.image_size()) {
+        let image = (ih as usize, iw as usize);
+        let vae = match &h.vae_weights {
+            Some(p) => {
+                let mut f = dit::SafetensorsFile::open(p)?;
+                tracing::info!("VAE weights: {}", p.display());
+                VaeEncoder::load(&mut f, vcfg, image, true, threads)?
+            }
+            None => {
+                tracing::info!(seed = h.seed, "VAE weights: none given ([hub] vae_weights): seeded-random init; Wan2.2's latent statistics");
+                VaeEncoder::load(
+                    &mut dit::Seeded::new(h.seed ^ 0x7661_6500),
+                    vcfg,
+                    image,
+                    false,
+                    threads,
+                )?
+            }
+        };
+        let (lh, lw) = vae.latent_size();
+        let latent = vec![0.0; vcfg.z_dim * lh * lw];
+        engine.vae = Some((vae, latent));
+    }
+    Ok(engine)
 }

@@ -8,12 +8,17 @@ use shm_types::{FrameEncoding, FrameHeader, ABI_VERSION};
 pub enum FrameError {
     #[error("frame {seq}: ABI version {found}, the hub speaks {ABI_VERSION}; rebuild the producer from this checkout")]
     Abi { seq: u64, found: u32 },
-    #[error("frame {seq}: encoding {found} is not supported here; this hub takes latent_f32 frames (rgb8 needs the VAE encoder, not built yet)")]
-    Encoding { seq: u64, found: String },
-    #[error("frame {seq}: shape {found:?} differs from the configured latent {expected:?} ([frames] latent_size and hub.model.in_dim)")]
+    #[error("frame {seq}: encoding {found}, but this hub takes {expected} frames ({why})")]
+    Encoding {
+        seq: u64,
+        found: String,
+        expected: &'static str,
+        why: &'static str,
+    },
+    #[error("frame {seq}: shape {found:?} differs from the configured {expected:?} ([frames] latent_size and hub.model.in_dim; with [hub.vae], [H, W, 3] = 16 x the latent grid)")]
     Shape {
         seq: u64,
-        expected: [u32; 4],
+        expected: Vec<u32>,
         found: Vec<u32>,
     },
     #[error("frame {seq}: the header says {header} payload bytes, the shape needs {expected}, the sample holds {found}")]
@@ -45,6 +50,8 @@ pub enum FrameError {
 pub struct FrameSpec {
     pub latent: [u32; 4],
     pub proprio_dim: usize,
+    /// With the hub's VAE: frames are RGB8 `[H, W, 3]` of this size.
+    pub image: Option<[u32; 2]>,
 }
 
 impl FrameSpec {
@@ -57,24 +64,37 @@ impl FrameSpec {
                 found: h.abi_version,
             });
         }
-        match FrameEncoding::from_u32(h.encoding) {
-            Some(FrameEncoding::LatentF32) => {}
-            other => {
-                return Err(FrameError::Encoding {
-                    seq,
-                    found: other
-                        .map_or_else(|| format!("#{}", h.encoding), |e| e.name().to_string()),
-                })
-            }
+        let (encoding, dims, bytes_per_value, why) = match self.image {
+            None => (
+                FrameEncoding::LatentF32,
+                self.latent.to_vec(),
+                4,
+                "no [hub.vae]: frames carry latents",
+            ),
+            Some([ih, iw]) => (
+                FrameEncoding::Rgb8,
+                vec![ih, iw, 3],
+                1,
+                "the hub encodes camera frames with its VAE ([hub.vae])",
+            ),
+        };
+        if FrameEncoding::from_u32(h.encoding) != Some(encoding) {
+            return Err(FrameError::Encoding {
+                seq,
+                found: FrameEncoding::from_u32(h.encoding)
+                    .map_or_else(|| format!("#{}", h.encoding), |e| e.name().to_string()),
+                expected: encoding.name(),
+                why,
+            });
         }
-        if h.dims() != self.latent {
+        if h.dims() != dims.as_slice() {
             return Err(FrameError::Shape {
                 seq,
-                expected: self.latent,
+                expected: dims,
                 found: h.dims().to_vec(),
             });
         }
-        let expected = self.latent.iter().map(|&d| u64::from(d)).product::<u64>() * 4;
+        let expected = dims.iter().map(|&d| u64::from(d)).product::<u64>() * bytes_per_value;
         if h.payload_bytes != expected || payload_len as u64 != expected {
             return Err(FrameError::PayloadLength {
                 seq,
@@ -122,6 +142,7 @@ mod tests {
         let spec = FrameSpec {
             latent: [4, 1, 4, 4],
             proprio_dim: 3,
+            image: None,
         };
         let h = FrameHeader {
             shape: [4, 1, 4, 4],
@@ -155,6 +176,38 @@ mod tests {
         h.proprio[2] = f32::INFINITY;
         let e = spec.check_values(&h, &latent).unwrap_err();
         assert!(e.to_string().contains("proprio[2] is inf"), "{e}");
+    }
+
+    #[test]
+    fn rgb8_frames_are_checked_against_the_image_size() {
+        let (mut spec, _) = good();
+        spec.image = Some([64, 128]);
+        let h = FrameHeader {
+            encoding: 1,
+            shape: [64, 128, 3, 0],
+            ndim: 3,
+            payload_bytes: 64 * 128 * 3,
+            proprio_len: 3,
+            ..FrameHeader::default()
+        };
+        assert_eq!(spec.check(&h, 64 * 128 * 3), Ok(()));
+        let e = spec.check(&h, 64 * 128 * 3 - 1).unwrap_err();
+        assert!(matches!(e, FrameError::PayloadLength { .. }), "{e}");
+        let e = spec
+            .check(
+                &FrameHeader {
+                    shape: [60, 128, 3, 0],
+                    payload_bytes: 60 * 128 * 3,
+                    ..h
+                },
+                60 * 128 * 3,
+            )
+            .unwrap_err();
+        assert!(e.to_string().contains("[60, 128, 3]"), "{e}");
+        let e = spec
+            .check(&FrameHeader { encoding: 0, ..h }, 64 * 128 * 3)
+            .unwrap_err();
+        assert!(e.to_string().contains("takes rgb8"), "{e}");
     }
 
     #[test]
@@ -196,7 +249,10 @@ mod tests {
         let e = spec
             .check(&FrameHeader { encoding: 1, ..h }, 256)
             .unwrap_err();
-        assert!(e.to_string().contains("rgb8"), "{e}");
+        assert!(
+            e.to_string().contains("rgb8") && e.to_string().contains("[hub.vae]"),
+            "{e}"
+        );
         let e = spec
             .check(&FrameHeader { encoding: 9, ..h }, 256)
             .unwrap_err();

@@ -34,6 +34,9 @@ enum Cmd {
         config: PathBuf,
         #[arg(long)]
         weights: Option<PathBuf>,
+        /// The VAE's weights, for an `image` input (config with [hub.vae]); unset: seeded.
+        #[arg(long)]
+        vae_weights: Option<PathBuf>,
         #[arg(long)]
         input: PathBuf,
         #[arg(long)]
@@ -51,7 +54,14 @@ fn main() {
             weights,
             input,
             output,
-        } => once(&config, weights.as_deref(), &input, &output),
+            vae_weights,
+        } => once(
+            &config,
+            weights.as_deref(),
+            vae_weights.as_deref(),
+            &input,
+            &output,
+        ),
     };
     if let Err(e) = result {
         tracing::error!("{e:#}");
@@ -95,7 +105,11 @@ fn serve(args: &ServeArgs) -> Result<()> {
     let spec = FrameSpec {
         latent: cfg.latent_shape(),
         proprio_dim: cfg.hub.model.proprio_dim,
+        image: cfg.image_size(),
     };
+    if cfg.hub.vae.is_some() && cfg.hub.source != KvSource::Model {
+        bail!("[hub.vae] needs `source = \"model\"`: the synthetic KV source does not read frames");
+    }
     let delivery = cfg.pipeline.delivery;
 
     let frames_qos = ChannelQos::new(delivery, 1);
@@ -112,6 +126,10 @@ fn serve(args: &ServeArgs) -> Result<()> {
     let hop_transport = tm.recorder.hop("frame.transport");
     let hop_queue = tm.recorder.hop("hub.queue");
     let hop_compute = tm.recorder.hop("hub.compute");
+    // With the VAE, hub.compute splits into hub.vae (encode) and hub.dit (the transformer).
+    let vae_hops = spec
+        .image
+        .map(|_| (tm.recorder.hop("hub.vae"), tm.recorder.hop("hub.dit")));
     let mut frame_seq = SeqTracker::default();
     let mut kv_seq: u64 = 0;
     let mut rejected_logged = 0u64;
@@ -149,6 +167,10 @@ fn serve(args: &ServeArgs) -> Result<()> {
                     *tm.stats.drops.entry("frame.transport".into()).or_default() += skipped;
                 }
                 let verdict = spec.check(&h, frame.payload().len()).and_then(|()| {
+                    if spec.image.is_some() {
+                        // RGB8 has no non-finite values; its proprio may.
+                        return spec.check_values(&h, &[]);
+                    }
                     match bytes_as_f32(frame.payload()) {
                         Some(latent) => spec.check_values(&h, latent),
                         None => Ok(()), // misaligned: the engine refuses it with its own error
@@ -162,12 +184,16 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 let mut sample = kv_pub
                     .loan_slice_uninit(layout.total_len())
                     .map_err(|e| anyhow::anyhow!("cannot loan a KV sample: {e:?}"))?;
+                let mut vae_done = None;
                 let refusal = match verdict {
                     Err(e) => Some(e.to_string()),
-                    Ok(()) => engine
-                        .fill(&h, frame.payload(), sample.payload_mut())
-                        .err()
-                        .map(|e| e.to_string()),
+                    Ok(()) => match engine.fill(&h, frame.payload(), sample.payload_mut()) {
+                        Ok(t) => {
+                            vae_done = t;
+                            None
+                        }
+                        Err(e) => Some(e.to_string()),
+                    },
                 };
                 drop(frame);
                 // SAFETY: either `fill` returned Ok and wrote every element, or the sample is flagged
@@ -204,6 +230,10 @@ fn serve(args: &ServeArgs) -> Result<()> {
                         if measured && refusal.is_none() {
                             tm.stats.published += 1;
                             tm.recorder.record_span(hop_compute, t_start, t_publish);
+                            if let (Some((vae, dit)), Some(t)) = (vae_hops, vae_done) {
+                                tm.recorder.record_span(vae, t_start, t);
+                                tm.recorder.record_span(dit, t, t_publish);
+                            }
                         }
                         if let Err(e) = kv_notifier.notify() {
                             tracing::warn!("cannot wake the heads: {e:?}");
@@ -228,14 +258,59 @@ fn serve(args: &ServeArgs) -> Result<()> {
 }
 
 /// `hub-worker once`: one observation file in, one KV file out (DESIGN §8).
-fn once(config: &Path, weights: Option<&Path>, input: &Path, output: &Path) -> Result<()> {
+fn once(
+    config: &Path,
+    weights: Option<&Path>,
+    vae_weights: Option<&Path>,
+    input: &Path,
+    output: &Path,
+) -> Result<()> {
     use dit::weights::save_safetensors;
     use dit::{SafetensorsFile, Seeded};
     use hub_worker::wan::WanHub;
     use shm_types::KvPart;
     let model = wam_runtime::config::load_hub_model(config)?;
     let obs = SafetensorsFile::open(input)?;
-    let (lshape, latent) = obs.tensor_any_shape("latent")?;
+    let threads = process::available_cores().len();
+    // `image [3, H, W]` in [−1, 1] instead of `latent` when the config has a [hub.vae].
+    let mut encoded = None;
+    let (lshape, latent) = if obs.shape("image").is_some() {
+        let Some(vcfg) = wam_runtime::config::load_hub_vae(config)? else {
+            bail!(
+                "{}: `image` needs a [hub.vae] table in {} (or give `latent` instead)",
+                input.display(),
+                config.display()
+            );
+        };
+        let (ishape, image) = obs.tensor_any_shape("image")?;
+        if ishape.len() != 3 || ishape[0] != 3 {
+            bail!(
+                "{}: `image` has shape {ishape:?}, expected [3, H, W]",
+                input.display()
+            );
+        }
+        let size = (ishape[1], ishape[2]);
+        let mut vae = match vae_weights {
+            Some(p) => hub_worker::vae::VaeEncoder::load(
+                &mut SafetensorsFile::open(p)?,
+                &vcfg,
+                size,
+                true,
+                threads,
+            )?,
+            None => {
+                tracing::info!("no --vae-weights: seeded-random VAE (seed 0)");
+                hub_worker::vae::VaeEncoder::load(&mut Seeded::new(0), &vcfg, size, false, threads)?
+            }
+        };
+        let (lh, lw) = vae.latent_size();
+        let mut z = vec![0.0; vcfg.z_dim * lh * lw];
+        vae.encode_image(&image, &mut z)?;
+        encoded = Some((vec![vcfg.z_dim, 1, lh, lw], z.clone()));
+        (vec![vcfg.z_dim, 1, lh, lw], z)
+    } else {
+        obs.tensor_any_shape("latent")?
+    };
     if lshape.len() != 4 || lshape[0] != model.in_dim {
         bail!(
             "{}: `latent` has shape {lshape:?}, expected [{}, F, H_l, W_l]",
@@ -265,7 +340,6 @@ fn once(config: &Path, weights: Option<&Path>, input: &Path, output: &Path) -> R
         Vec::new()
     };
     let latent_size = [lshape[1], lshape[2], lshape[3]];
-    let threads = process::available_cores().len();
     let mut hub = match weights {
         Some(p) => WanHub::load(
             &mut SafetensorsFile::open(p)?,
@@ -291,20 +365,19 @@ fn once(config: &Path, weights: Option<&Path>, input: &Path, output: &Path) -> R
     };
     let [gf, gh, gw] = hub.grid;
     let meta = std::collections::HashMap::from([("grid".to_string(), format!("{gf},{gh},{gw}"))]);
-    save_safetensors(
-        output,
-        &[
-            ("k".into(), vec![l, s, d], gather(KvPart::K)),
-            ("v".into(), vec![l, s, d], gather(KvPart::V)),
-            (
-                "context".into(),
-                vec![layout.context_rows, layout.text_dim],
-                kv[layout.context()].to_vec(),
-            ),
-        ],
-        false,
-        Some(meta),
-    )?;
+    let mut tensors = vec![
+        ("k".into(), vec![l, s, d], gather(KvPart::K)),
+        ("v".into(), vec![l, s, d], gather(KvPart::V)),
+        (
+            "context".into(),
+            vec![layout.context_rows, layout.text_dim],
+            kv[layout.context()].to_vec(),
+        ),
+    ];
+    if let Some((shape, z)) = encoded {
+        tensors.push(("latent".into(), shape, z));
+    }
+    save_safetensors(output, &tensors, false, Some(meta))?;
     tracing::info!(
         "wrote {} (k, v [{l}, {s}, {d}], context [{}, {}], grid {gf},{gh},{gw})",
         output.display(),

@@ -32,8 +32,10 @@ pub const LATENT_STD: [f32; 48] = [
 pub fn rms_norm_channels(x: &[f32], out: &mut [f32], gamma: &[f32]) {
     let c = gamma.len();
     let scale = (c as f32).sqrt();
+    // Pixels in runs of at least 256: a pixel's few channels are far too little work for a task.
     out.par_chunks_mut(c)
         .zip(x.par_chunks(c))
+        .with_min_len(256)
         .for_each(|(o, xi)| {
             let norm = xi.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
             let s = scale / norm;
@@ -47,6 +49,18 @@ pub fn rms_norm_channels(x: &[f32], out: &mut [f32], gamma: &[f32]) {
 /// (2i + q, 2j + r) of channel c (q the row offset, r the column offset). `rgb` is `[H, W, 3]`;
 /// `out` is `[(H/2)·(W/2), 12]`.
 pub fn patchify_rgb(rgb: &[u8], h: usize, w: usize, out: &mut [f32]) {
+    patchify_with(h, w, out, |c, y, x| {
+        rgb[(y * w + x) * 3 + c] as f32 / 127.5 - 1.0
+    });
+}
+
+/// Patchify by 2 (as [`patchify_rgb`]) from any source of `x[c][y][x]` in [−1, 1].
+pub fn patchify_with(
+    h: usize,
+    w: usize,
+    out: &mut [f32],
+    pixel: impl Fn(usize, usize, usize) -> f32,
+) {
     let (ho, wo) = (h / 2, w / 2);
     for i in 0..ho {
         for j in 0..wo {
@@ -54,8 +68,7 @@ pub fn patchify_rgb(rgb: &[u8], h: usize, w: usize, out: &mut [f32]) {
             for c in 0..3 {
                 for r in 0..2 {
                     for q in 0..2 {
-                        let v = rgb[((2 * i + q) * w + 2 * j + r) * 3 + c];
-                        o[c * 4 + r * 2 + q] = v as f32 / 127.5 - 1.0;
+                        o[c * 4 + r * 2 + q] = pixel(c, 2 * i + q, 2 * j + r);
                     }
                 }
             }
@@ -82,23 +95,26 @@ pub fn add_avg_shortcut(
     let total = c * ft * fs * fs;
     let group = total / out_c;
     let inv = 1.0 / group as f32;
-    acc.par_chunks_mut(out_c).enumerate().for_each(|(p, a)| {
-        let (i, j) = (p / wo, p % wo);
-        for (g, slot) in a.iter_mut().enumerate() {
-            let mut sum = 0.0f32;
-            for k in g * group..(g + 1) * group {
-                let col = k % fs;
-                let row = (k / fs) % fs;
-                let t = (k / (fs * fs)) % ft;
-                let ch = k / (fs * fs * ft);
-                // The frame is the last of the ft time steps; the ones before it are zero.
-                if t == ft - 1 {
-                    sum += x[((i * fs + row) * w + j * fs + col) * c + ch];
+    acc.par_chunks_mut(out_c)
+        .enumerate()
+        .with_min_len(256)
+        .for_each(|(p, a)| {
+            let (i, j) = (p / wo, p % wo);
+            for (g, slot) in a.iter_mut().enumerate() {
+                let mut sum = 0.0f32;
+                for k in g * group..(g + 1) * group {
+                    let col = k % fs;
+                    let row = (k / fs) % fs;
+                    let t = (k / (fs * fs)) % ft;
+                    let ch = k / (fs * fs * ft);
+                    // The frame is the last of the ft time steps; the ones before it are zero.
+                    if t == ft - 1 {
+                        sum += x[((i * fs + row) * w + j * fs + col) * c + ch];
+                    }
                 }
+                *slot += sum * inv;
             }
-            *slot += sum * inv;
-        }
-    });
+        });
 }
 
 /// A convolution of a causal 3D conv (or a 2D conv) on one frame, as a GEMM.
@@ -594,6 +610,34 @@ impl VaeEncoder {
                 ),
             });
         }
+        self.encode_from(latent, |c, y, x| {
+            rgb[(y * w0 + x) * 3 + c] as f32 / 127.5 - 1.0
+        })
+    }
+
+    /// Encodes an image `[3, H, W]` already in [−1, 1] (`hub-worker once`'s `image` tensor).
+    pub fn encode_image(&mut self, chw: &[f32], latent: &mut [f32]) -> Result<(), VaeError> {
+        let (h0, w0) = self.image;
+        if chw.len() != 3 * h0 * w0 {
+            return Err(VaeError::Frame {
+                h: h0,
+                w: w0,
+                what: format!(
+                    "{} values; an image [3, H, W] has {}",
+                    chw.len(),
+                    3 * h0 * w0
+                ),
+            });
+        }
+        self.encode_from(latent, |c, y, x| chw[(c * h0 + y) * w0 + x])
+    }
+
+    fn encode_from(
+        &mut self,
+        latent: &mut [f32],
+        pixel: impl Fn(usize, usize, usize) -> f32,
+    ) -> Result<(), VaeError> {
+        let (h0, w0) = self.image;
         let (lh, lw) = self.latent_size();
         let z = self.cfg.z_dim;
         if latent.len() != z * lh * lw {
@@ -613,7 +657,7 @@ impl VaeEncoder {
         let [mut cur, mut nxt, mut keep, mut t, mut u] = std::mem::take(&mut self.bufs);
         let mut cols = std::mem::take(&mut self.cols);
         let (mut h, mut w) = (h0 / 2, w0 / 2);
-        patchify_rgb(rgb, h0, w0, &mut t);
+        patchify_with(h0, w0, &mut t, pixel);
         self.conv_in.forward(&t, h, w, &mut cols, &mut cur, par);
         for s in &self.stages {
             let (hin, win) = (h, w);

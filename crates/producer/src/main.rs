@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use producer::schedule::Schedule;
-use producer::source::{latent_value, proprio_value};
+use producer::source::{latent_value, proprio_value, rgb_value};
 use shm_types::qos::{self, ChannelQos, Ipc};
 use shm_types::{FrameEncoding, FrameHeader, HeadOutputHeader, OutputStatus, ABI_VERSION};
 use std::io::Write;
@@ -119,7 +119,12 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
     let total = warmup + measured_frames;
     let latent = cfg.latent_shape();
     let latent_values: usize = latent.iter().map(|&d| d as usize).product();
-    let latent_bytes = latent_values * 4;
+    // With the hub's VAE, frames are RGB8 camera frames [H, W, 3]; otherwise f32 latents.
+    let image = cfg.image_size().map(|[h, w]| (h as usize, w as usize));
+    let latent_bytes = match image {
+        Some((h, w)) => h * w * 3,
+        None => latent_values * 4,
+    };
     let proprio_dim = cfg.hub.model.proprio_dim;
     let seed = cfg.producer.seed;
     let nan_every = cfg.producer.inject_nan_every.filter(|&n| n > 0);
@@ -185,6 +190,11 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
         payload_bytes: latent_bytes as u64,
         ..FrameHeader::default()
     };
+    if let Some((h, w)) = image {
+        base.encoding = FrameEncoding::Rgb8 as u32;
+        base.shape = [h as u32, w as u32, 3, 0];
+        base.ndim = 3;
+    }
     base.set_prompt(&cfg.producer.prompt);
 
     process::mark_ready(&run_dir, "producer")?;
@@ -239,6 +249,9 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
                 // Written in place, byte by byte of each little-endian f32.
                 let mut bytes = [0u8; 4];
                 let mut sample = sample.write_from_fn(|i| {
+                    if let Some((h, w)) = image {
+                        return rgb_value(h, w, seed, k, i);
+                    }
                     if i % 4 == 0 {
                         let v = if i == 0 && inject_nan(k) {
                             f32::NAN

@@ -14,6 +14,29 @@ pub fn latent_value(shape: [u32; 4], seed: u64, seq: u64, index: usize) -> f32 {
         * (tau * y as f32 / h as f32 - 0.5 * t + 0.25 * c as f32).cos()
 }
 
+/// Byte `index` of the RGB8 frame `[h, w, 3]` of frame `seq`: the cameras side by side (one view
+/// per `h` columns, as LIBERO's two 224x224 views make 224x448), each a soft colour gradient with a
+/// disc that circles the view, a different colour and phase per camera.
+pub fn rgb_value(h: usize, w: usize, seed: u64, seq: u64, index: usize) -> u8 {
+    let c = index % 3;
+    let x = (index / 3) % w;
+    let y = index / (3 * w);
+    let view_w = h.min(w).max(1);
+    let view = x / view_w;
+    let vx = (x % view_w) as f32 / view_w as f32;
+    let vy = y as f32 / h.max(1) as f32;
+    let t = seq as f32 * 0.12 + view as f32 * 1.7 + (seed % 1000) as f32 * 0.01;
+    let (cx, cy) = (0.5 + 0.3 * t.cos(), 0.5 + 0.3 * t.sin());
+    let inside = (vx - cx).powi(2) + (vy - cy).powi(2) < 0.02;
+    let base = match c {
+        0 => 60.0 + 120.0 * vx,
+        1 => 60.0 + 120.0 * vy,
+        _ => 90.0 + 40.0 * view as f32,
+    };
+    let disc = [230.0, 70.0 + 60.0 * view as f32, 40.0][c];
+    (if inside { disc } else { base }) as u8
+}
+
 /// Proprio value `i` of frame `seq`.
 pub fn proprio_value(seed: u64, seq: u64, i: usize) -> f32 {
     0.5 * (seq as f32 * 0.1 + i as f32 * 0.7 + (seed % 1000) as f32 * 0.01).sin()

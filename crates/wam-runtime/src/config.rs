@@ -292,6 +292,8 @@ struct HubSectionRaw {
     seed: u64,
     threads: Option<usize>,
     model: Option<toml::Table>,
+    vae: Option<toml::Table>,
+    vae_weights: Option<PathBuf>,
 }
 
 fn default_text_len() -> u32 {
@@ -319,6 +321,11 @@ pub struct HubSection {
     /// What `wamctl run` does when the hub exits on its own.
     pub supervision: Supervision,
     pub model: HubModelConfig,
+    /// `[hub.vae]`: with it, frames are RGB8 camera frames the hub encodes (DESIGN §5.6); an
+    /// empty table takes the preset's values, keys given override them.
+    pub vae: Option<VaeConfig>,
+    /// The VAE's safetensors file (Wan2.2's names), relative to the config file; unset: seeded.
+    pub vae_weights: Option<PathBuf>,
 }
 
 /// `[hub.model]`: exactly the keys of DESIGN §7 (Wan2.2-TI2V-5B values in the paper preset).
@@ -477,6 +484,10 @@ impl PipelineConfig {
             Some(_) => return Err(parse_err("`hub` must be a table".into())),
         };
         let model = resolve_model(&hub_raw.preset, &hub_raw.model, path)?;
+        let vae = match &hub_raw.vae {
+            None => None,
+            Some(over) => Some(resolve_vae(&hub_raw.preset, over, path)?),
+        };
         let base = path.parent().unwrap_or(Path::new("."));
         let hub = HubSection {
             source: hub_raw.source,
@@ -489,6 +500,8 @@ impl PipelineConfig {
             threads: hub_raw.threads,
             supervision: hub_supervision,
             model,
+            vae,
+            vae_weights: hub_raw.vae_weights.map(|p| base.join(p)),
         };
         let heads = match root.remove("heads") {
             None => Vec::new(),
@@ -613,6 +626,35 @@ impl PipelineConfig {
                 ));
             }
         }
+        if let Some(v) = &self.hub.vae {
+            if v.z_dim != m.in_dim {
+                return Err(self.invalid(
+                    "hub.vae.z_dim",
+                    format!(
+                        "{} latent channels, but the DiT takes in_dim = {} (hub.model.in_dim)",
+                        v.z_dim, m.in_dim
+                    ),
+                ));
+            }
+            if v.dim_mult.len() != 4 || v.temporal_downsample.len() != 3 {
+                return Err(self.invalid(
+                    "hub.vae.dim_mult",
+                    "Wan2.2's encoder has 4 stages: dim_mult takes 4 values and temporal_downsample 3",
+                ));
+            }
+            if v.dim == 0 || v.num_res_blocks == 0 || v.dim_mult.contains(&0) {
+                return Err(self.invalid(
+                    "hub.vae.dim",
+                    "dim, num_res_blocks and dim_mult must be at least 1",
+                ));
+            }
+            if self.frames.latent_size[0] != 1 {
+                return Err(self.invalid(
+                    "frames.latent_size",
+                    "the VAE encodes one conditioning frame: the latent's F must be 1",
+                ));
+            }
+        }
         if self.heads.is_empty() {
             return Err(self.invalid(
                 "heads",
@@ -641,7 +683,16 @@ impl PipelineConfig {
         }
     }
 
-    /// The latent shape `[C_in, F, H_l, W_l]` that frames carry.
+    /// With `[hub.vae]`: the RGB8 frame size `[H, W]` (16 pixels per latent cell, DESIGN §10).
+    pub fn image_size(&self) -> Option<[u32; 2]> {
+        self.hub.vae.as_ref().map(|_| {
+            let [_, h, w] = self.frames.latent_size;
+            [h * 16, w * 16]
+        })
+    }
+
+    /// The latent shape `[C_in, F, H_l, W_l]` the hub's DiT consumes (frames carry it unless the
+    /// hub has a VAE; then they carry RGB8 `[H, W, 3]`).
     pub fn latent_shape(&self) -> [u32; 4] {
         let [f, h, w] = self.frames.latent_size;
         [self.hub.model.in_dim as u32, f, h, w]
@@ -791,6 +842,54 @@ fn resolve_model(
         .map_err(|e: toml::de::Error| ConfigError::Parse {
             path: path.to_path_buf(),
             message: format!("[hub.model]: {}", e.message()),
+        })
+}
+
+/// The `[hub.vae]` of a model file (preset values under an inline `[hub.vae]` table), if it has
+/// one. For `hub-worker once`.
+pub fn load_hub_vae(path: &Path) -> Result<Option<VaeConfig>, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let root: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    let hub = root.get("hub").and_then(|h| h.as_table());
+    let preset = hub
+        .and_then(|h| h.get("preset"))
+        .and_then(|p| p.as_str())
+        .map(str::to_string);
+    match hub.and_then(|h| h.get("vae")).and_then(|v| v.as_table()) {
+        None => Ok(None),
+        Some(over) => resolve_vae(&preset, over, path).map(Some),
+    }
+}
+
+fn resolve_vae(
+    preset: &Option<String>,
+    over: &toml::Table,
+    path: &Path,
+) -> Result<VaeConfig, ConfigError> {
+    let mut table = preset
+        .as_deref()
+        .and_then(preset_table)
+        .and_then(|t| t.get("hub")?.get("vae")?.as_table().cloned())
+        .unwrap_or_default();
+    for (k, v) in over {
+        table.insert(k.clone(), v.clone());
+    }
+    toml::Value::Table(table)
+        .try_into()
+        .map_err(|e: toml::de::Error| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: format!(
+                "[hub.vae]: {} (keys: dim, z_dim, dim_mult, num_res_blocks, temporal_downsample; an empty table takes the preset's)",
+                e.message()
+            ),
         })
 }
 

@@ -207,6 +207,17 @@ impl RunReport {
                 }
             }
         }
+        // A hub with a VAE splits hub.compute into hub.vae and hub.dit: list them right below it.
+        for (k, name) in ["hub.vae", "hub.dit"].iter().enumerate() {
+            if let Some(i) = merged.iter().position(|(n, _)| n == name) {
+                let item = merged.remove(i);
+                let at = merged
+                    .iter()
+                    .position(|(n, _)| n == "hub.compute")
+                    .map_or(merged.len(), |p| p + 1 + k);
+                merged.insert(at.min(merged.len()), item);
+            }
+        }
         let mut stats = Vec::new();
         for path in list_files(&run_dir.join("stats"), "json") {
             stats.push(
