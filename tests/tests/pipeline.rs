@@ -451,3 +451,58 @@ fn rgb8_camera_frames_are_encoded_by_the_hub_vae_and_bad_ones_refused() {
         "{log}"
     );
 }
+
+#[test]
+fn camera_images_from_a_directory_feed_the_hub_and_heatmaps_are_saved() {
+    let s = Scratch::new("images");
+    // Two cameras side by side: 64 x 128 frames (a 4 x 8 latent grid).
+    let cams = s.dir.join("cams");
+    for (cam, shade) in [("0_agentview", 40u8), ("1_wrist", 200u8)] {
+        std::fs::create_dir_all(cams.join(cam)).unwrap();
+        for i in 0..3u8 {
+            image::RgbImage::from_fn(96, 80, |x, y| {
+                image::Rgb([
+                    shade,
+                    (x as u8).wrapping_mul(3),
+                    (y as u8).wrapping_add(40 * i),
+                ])
+            })
+            .save(cams.join(cam).join(format!("{i:04}.png")))
+            .unwrap();
+        }
+    }
+    let heads = "[heads.aff]\nkind = \"affordance\"\npreset = \"tiny\"\n\n[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n";
+    let text = tiny_pipeline("lossless", 6, 50.0, heads)
+        .replace("latent_size = [1, 4, 4]", "latent_size = [1, 4, 8]")
+        .replace("source = \"synthetic\"", "source = \"model\"")
+        .replace("text_len = 5", "text_len = 5\n\n[hub.vae]")
+        .replace(
+            "outputs = \"outputs.jsonl\"",
+            "outputs = \"outputs.jsonl\"\nimage_dir = \"cams\"\nheatmaps = \"heatmaps\"",
+        );
+    let config = s.config(&text);
+    let out = s.wamctl_run(&config, &[]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let log = std::fs::read_to_string(s.run_dir().join("logs/producer.log")).unwrap();
+    assert!(
+        log.contains("camera frames from image files") && log.contains("frames=3"),
+        "{log}"
+    );
+    let lines = s.outputs("outputs.jsonl");
+    assert_eq!(lines.len(), 12, "every frame answered by both heads");
+    assert!(lines.iter().all(|l| l["status"] == "ok"), "{lines:?}");
+    // One heatmap per frame, [h, w] = [2, 4] cells of 16 px.
+    let mut maps: Vec<_> = std::fs::read_dir(s.run_dir().join("heatmaps"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    maps.sort();
+    assert_eq!(maps.len(), 6, "{maps:?}");
+    let img = image::open(&maps[0]).unwrap().to_luma8();
+    assert_eq!(img.dimensions(), (64, 32));
+    assert!(
+        img.pixels().any(|p| p[0] == 255),
+        "the hottest cell is white"
+    );
+}

@@ -134,6 +134,36 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
     let delivery = cfg.pipeline.delivery;
 
     let external = cfg.producer.external;
+    let camera_frames = match (&cfg.producer.image_dir, image) {
+        (Some(dir), Some((h, w))) => {
+            let frames =
+                producer::images::load_frames(dir, &cfg.producer.layout, h as u32, w as u32)?;
+            tracing::info!(
+                dir = %dir.display(),
+                frames = frames.len(),
+                layout = cfg.producer.layout,
+                "camera frames from image files"
+            );
+            Some(frames)
+        }
+        (Some(dir), None) => anyhow::bail!(
+            "[producer] image_dir = {:?} needs a [hub.vae] table: without it frames carry latents",
+            dir.display()
+        ),
+        (None, _) => None,
+    };
+    // Affordance heads whose heatmaps are saved as PNG.
+    let heatmap_dir = cfg.producer.heatmaps.as_ref().map(|d| run_dir.join(d));
+    if let Some(d) = &heatmap_dir {
+        std::fs::create_dir_all(d)
+            .with_context(|| format!("cannot create the heatmap directory {}", d.display()))?;
+    }
+    let heatmap_heads: Vec<String> = cfg
+        .heads
+        .iter()
+        .filter(|h| h.kind == "affordance")
+        .map(|h| h.name.clone())
+        .collect();
     let frames_qos = ChannelQos::new(delivery, 1);
     let frames_channel = qos::open_channel::<u8, FrameHeader>(&node, &names.frames(), &frames_qos)?;
     // Ours to publish, or (external producer) watched as a second reader, to count them.
@@ -249,6 +279,9 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
                 // Written in place, byte by byte of each little-endian f32.
                 let mut bytes = [0u8; 4];
                 let mut sample = sample.write_from_fn(|i| {
+                    if let Some(frames) = &camera_frames {
+                        return frames[k as usize % frames.len()][i];
+                    }
                     if let Some((h, w)) = image {
                         return rgb_value(h, w, seed, k, i);
                     }
@@ -309,6 +342,23 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
                     }
                     if h.seq + 1 >= total {
                         link.got_last = true;
+                    }
+                    if let (Some(dir), true, [gh, gw]) = (
+                        &heatmap_dir,
+                        heatmap_heads.contains(&link.name) && h.status == OutputStatus::Ok as u32,
+                        h.dims(),
+                    ) {
+                        // Opt-in debugging output: one small PNG per frame, off the hot path.
+                        let path = dir.join(format!("{}-{:06}.png", link.name, h.seq));
+                        if let Err(e) = producer::images::save_heatmap(
+                            &path,
+                            out.payload(),
+                            *gh as usize,
+                            *gw as usize,
+                            16,
+                        ) {
+                            tracing::warn!("cannot save a heatmap: {e}");
+                        }
                     }
                     if let Some(w) = jsonl.as_mut() {
                         let status =

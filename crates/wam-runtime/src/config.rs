@@ -149,6 +149,13 @@ pub struct ProducerSection {
     /// Frames come from an external producer (e.g. the Python client): `wamctl run` starts the
     /// producer as a sink only, which counts the frames and records the output hops.
     pub external: bool,
+    /// With `[hub.vae]`: camera images from this directory (one subdirectory per camera, PNG or
+    /// JPEG files), relative to the config file, instead of the synthetic scene.
+    pub image_dir: Option<PathBuf>,
+    /// How the cameras are composed into one frame: "side_by_side" (LIBERO) or "robotwin".
+    pub layout: String,
+    /// Save every affordance head's heatmap as `<dir>/<head>-<seq>.png` in the run directory.
+    pub heatmaps: Option<String>,
 }
 
 impl Default for ProducerSection {
@@ -161,6 +168,9 @@ impl Default for ProducerSection {
             inject_nan_every: None,
             inject_bad_length_every: None,
             external: false,
+            image_dir: None,
+            layout: "side_by_side".into(),
+            heatmaps: None,
         }
     }
 }
@@ -465,7 +475,9 @@ impl PipelineConfig {
         }
         let pipeline: PipelineSection = section(&mut root, "pipeline", path)?;
         let frames: FramesSection = section(&mut root, "frames", path)?;
-        let producer: ProducerSection = section(&mut root, "producer", path)?;
+        let mut producer: ProducerSection = section(&mut root, "producer", path)?;
+        let base_dir = path.parent().unwrap_or(Path::new("."));
+        producer.image_dir = producer.image_dir.map(|d| base_dir.join(d));
         let (hub_raw, hub_supervision) = match root.remove("hub") {
             None => return Err(ConfigError::Invalid {
                 path: p.clone(),

@@ -1,0 +1,273 @@
+//! Camera frames from image files, and affordance heatmaps to PNG.
+//!
+//! `[producer] image_dir = "DIR"`: one subdirectory per camera (sorted by name: the first is the
+//! left or top view), PNG or JPEG files in each, sorted by name; frame k shows file k mod n of every
+//! camera. Each image is resized so that it covers the view (keeping its aspect) and
+//! center-cropped to it, then the views are composed as DESIGN §10 describes:
+//! `layout = "side_by_side"` (LIBERO: two 224x224 views make 224x448; as many views as fit) or
+//! `"robotwin"` (a head view on top, two wrist views of half its size below: 256x320 over
+//! 2 x 128x160 make 384x320). Every frame is decoded and composed once at start-up.
+
+use image::imageops::FilterType;
+use image::RgbImage;
+use std::path::{Path, PathBuf};
+
+/// Reading or composing camera images failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ImageSourceError {
+    #[error("cannot read the image directory {path}: {detail}")]
+    Dir { path: PathBuf, detail: String },
+    #[error("{path}: {detail}")]
+    Image { path: PathBuf, detail: String },
+    #[error("[producer] layout {layout:?} for a {h}x{w} frame: {detail}")]
+    Layout {
+        layout: String,
+        h: u32,
+        w: u32,
+        detail: String,
+    },
+}
+
+/// Where each camera's view goes in the frame: (top, left, height, width).
+pub fn views(layout: &str, h: u32, w: u32) -> Result<Vec<(u32, u32, u32, u32)>, ImageSourceError> {
+    let err = |detail: &str| ImageSourceError::Layout {
+        layout: layout.into(),
+        h,
+        w,
+        detail: detail.into(),
+    };
+    match layout {
+        "side_by_side" => {
+            if w % h != 0 {
+                return Err(err(
+                    "the width must be a whole number of square views (H x n·H)",
+                ));
+            }
+            Ok((0..w / h).map(|i| (0, i * h, h, h)).collect())
+        }
+        "robotwin" => {
+            // A head view of height 2h/3 over two wrist views of half its size (256x320 / 2x128x160).
+            if h % 3 != 0 || w % 2 != 0 {
+                return Err(err("the height must split 2:1 and the width in two halves"));
+            }
+            let top = h * 2 / 3;
+            Ok(vec![
+                (0, 0, top, w),
+                (top, 0, h - top, w / 2),
+                (top, w / 2, h - top, w / 2),
+            ])
+        }
+        _ => Err(err(
+            "known layouts: \"side_by_side\" (LIBERO), \"robotwin\"",
+        )),
+    }
+}
+
+/// Resize `img` to cover `vh x vw` (aspect kept), then center-crop it to exactly that.
+pub fn cover_and_crop(img: &RgbImage, vh: u32, vw: u32) -> RgbImage {
+    let (iw, ih) = img.dimensions();
+    let scale = (vw as f64 / iw as f64).max(vh as f64 / ih as f64);
+    let (rw, rh) = (
+        ((iw as f64 * scale).round() as u32).max(vw),
+        ((ih as f64 * scale).round() as u32).max(vh),
+    );
+    let resized = image::imageops::resize(img, rw, rh, FilterType::Triangle);
+    image::imageops::crop_imm(&resized, (rw - vw) / 2, (rh - vh) / 2, vw, vh).to_image()
+}
+
+fn sorted_entries(dir: &Path, want_dirs: bool) -> Result<Vec<PathBuf>, ImageSourceError> {
+    let rd = std::fs::read_dir(dir).map_err(|e| ImageSourceError::Dir {
+        path: dir.to_path_buf(),
+        detail: e.to_string(),
+    })?;
+    let mut v: Vec<PathBuf> = rd
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            if want_dirs {
+                p.is_dir()
+            } else {
+                p.extension().and_then(|x| x.to_str()).is_some_and(|x| {
+                    matches!(x.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")
+                })
+            }
+        })
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
+/// Every composed frame of `dir` as `[h, w, 3]` bytes.
+pub fn load_frames(
+    dir: &Path,
+    layout: &str,
+    h: u32,
+    w: u32,
+) -> Result<Vec<Vec<u8>>, ImageSourceError> {
+    let places = views(layout, h, w)?;
+    let cameras = sorted_entries(dir, true)?;
+    if cameras.len() != places.len() {
+        return Err(ImageSourceError::Dir {
+            path: dir.to_path_buf(),
+            detail: format!(
+                "{} camera subdirectories, the {layout} layout of a {h}x{w} frame has {} views",
+                cameras.len(),
+                places.len()
+            ),
+        });
+    }
+    let files: Vec<Vec<PathBuf>> = cameras
+        .iter()
+        .map(|c| sorted_entries(c, false))
+        .collect::<Result<_, _>>()?;
+    let n = files.iter().map(Vec::len).max().unwrap_or(0);
+    if let Some((cam, _)) = cameras.iter().zip(&files).find(|(_, f)| f.is_empty()) {
+        return Err(ImageSourceError::Dir {
+            path: cam.clone(),
+            detail: "no PNG or JPEG files".into(),
+        });
+    }
+    let mut frames = Vec::with_capacity(n);
+    for k in 0..n {
+        let mut frame = RgbImage::new(w, h);
+        for (cam, &(top, left, vh, vw)) in files.iter().zip(&places) {
+            let path = &cam[k % cam.len()];
+            let img = image::open(path)
+                .map_err(|e| ImageSourceError::Image {
+                    path: path.clone(),
+                    detail: e.to_string(),
+                })?
+                .to_rgb8();
+            image::imageops::replace(
+                &mut frame,
+                &cover_and_crop(&img, vh, vw),
+                left as i64,
+                top as i64,
+            );
+        }
+        frames.push(frame.into_raw());
+    }
+    Ok(frames)
+}
+
+/// Writes a heatmap `[h, w]` (values summing to 1) as a grayscale PNG, scaled so that its
+/// largest value is white, each cell `scale` pixels wide.
+pub fn save_heatmap(
+    path: &Path,
+    values: &[f32],
+    h: usize,
+    w: usize,
+    scale: u32,
+) -> Result<(), ImageSourceError> {
+    let max = values
+        .iter()
+        .cloned()
+        .fold(0.0f32, f32::max)
+        .max(f32::MIN_POSITIVE);
+    let img = image::GrayImage::from_fn(w as u32 * scale, h as u32 * scale, |x, y| {
+        let v = values[(y / scale) as usize * w + (x / scale) as usize];
+        image::Luma([((v / max).clamp(0.0, 1.0) * 255.0).round() as u8])
+    });
+    img.save(path).map_err(|e| ImageSourceError::Image {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layouts_place_the_views_of_design_section_10() {
+        assert_eq!(
+            views("side_by_side", 224, 448).unwrap(),
+            [(0, 0, 224, 224), (0, 224, 224, 224)]
+        );
+        assert_eq!(
+            views("robotwin", 384, 320).unwrap(),
+            [(0, 0, 256, 320), (256, 0, 128, 160), (256, 160, 128, 160)]
+        );
+        assert!(views("side_by_side", 224, 300).is_err());
+        assert!(views("mosaic", 224, 448)
+            .unwrap_err()
+            .to_string()
+            .contains("known layouts"));
+    }
+
+    #[test]
+    fn frames_are_composed_from_each_cameras_files_in_order() {
+        let dir = std::env::temp_dir().join(format!("wam-images-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        for (cam, colours) in [
+            ("a_left", [[255, 0, 0], [0, 255, 0]]),
+            ("b_right", [[0, 0, 255], [9, 9, 9]]),
+        ] {
+            std::fs::create_dir_all(dir.join(cam)).unwrap();
+            for (i, c) in colours.iter().enumerate() {
+                // Different sizes and aspects: each is resized to cover its view and cropped.
+                RgbImage::from_pixel(30 + 10 * i as u32, 20, image::Rgb(*c))
+                    .save(dir.join(cam).join(format!("{i:03}.png")))
+                    .unwrap();
+            }
+        }
+        std::fs::write(dir.join("a_left").join("notes.txt"), b"ignored").unwrap();
+        let frames = load_frames(&dir, "side_by_side", 16, 32).unwrap();
+        assert_eq!(frames.len(), 2);
+        let px = |f: &Vec<u8>, y: usize, x: usize| {
+            [
+                f[(y * 32 + x) * 3],
+                f[(y * 32 + x) * 3 + 1],
+                f[(y * 32 + x) * 3 + 2],
+            ]
+        };
+        assert_eq!(px(&frames[0], 8, 4), [255, 0, 0], "camera a on the left");
+        assert_eq!(px(&frames[0], 8, 28), [0, 0, 255], "camera b on the right");
+        assert_eq!(px(&frames[1], 8, 4), [0, 255, 0], "second file of camera a");
+        assert_eq!(px(&frames[1], 2, 20), [9, 9, 9]);
+        let e = load_frames(&dir, "robotwin", 48, 32)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("2 camera subdirectories") && e.contains("3 views"),
+            "{e}"
+        );
+        std::fs::write(dir.join("b_right").join("002.png"), b"not a png").unwrap();
+        let e = load_frames(&dir, "side_by_side", 16, 32)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("002.png"), "a corrupt file is named: {e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn heatmaps_are_written_as_scaled_grayscale() {
+        let path = std::env::temp_dir().join(format!("wam-heatmap-{}.png", std::process::id()));
+        save_heatmap(&path, &[0.1, 0.2, 0.3, 0.4], 2, 2, 4).unwrap();
+        let img = image::open(&path).unwrap().to_luma8();
+        assert_eq!(img.dimensions(), (8, 8));
+        assert_eq!(img.get_pixel(7, 7)[0], 255, "the largest cell is white");
+        assert_eq!(img.get_pixel(0, 0)[0], 64);
+        std::fs::remove_file(&path).unwrap();
+    }
+
+    #[test]
+    fn cover_and_crop_keeps_the_center() {
+        // 40x20 (w x h): a red left half, a blue right half, a green 8-px band in the middle.
+        let img = RgbImage::from_fn(40, 20, |x, _| {
+            if (16..24).contains(&x) {
+                image::Rgb([0, 255, 0])
+            } else if x < 20 {
+                image::Rgb([255, 0, 0])
+            } else {
+                image::Rgb([0, 0, 255])
+            }
+        });
+        let out = cover_and_crop(&img, 10, 10);
+        assert_eq!(out.dimensions(), (10, 10));
+        // Scaled to 20x10 and cropped to the middle 10 columns: green in the centre.
+        assert_eq!(out.get_pixel(5, 5)[1], 255);
+        assert!(out.get_pixel(0, 5)[0] > 200, "left of centre is red");
+        assert!(out.get_pixel(9, 5)[2] > 200, "right of centre is blue");
+    }
+}
