@@ -38,7 +38,7 @@ pub fn views(layout: &str, h: u32, w: u32) -> Result<Vec<(u32, u32, u32, u32)>, 
     };
     match layout {
         "side_by_side" => {
-            if w % h != 0 {
+            if !w.is_multiple_of(h) {
                 return Err(err(
                     "the width must be a whole number of square views (H x n·H)",
                 ));
@@ -47,7 +47,7 @@ pub fn views(layout: &str, h: u32, w: u32) -> Result<Vec<(u32, u32, u32, u32)>, 
         }
         "robotwin" => {
             // A head view of height 2h/3 over two wrist views of half its size (256x320 / 2x128x160).
-            if h % 3 != 0 || w % 2 != 0 {
+            if !h.is_multiple_of(3) || !w.is_multiple_of(2) {
                 return Err(err("the height must split 2:1 and the width in two halves"));
             }
             let top = h * 2 / 3;
