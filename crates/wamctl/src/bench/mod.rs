@@ -18,16 +18,18 @@ use anyhow::{bail, Result};
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, Mat};
 use hub_worker::wan::WanHub;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Median and worst of repeated timings, in ms.
-#[derive(Debug, Clone, Copy, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize)]
 pub struct Timing {
     pub iters: usize,
     pub median_ms: f64,
     pub p99_ms: f64,
     pub min_ms: f64,
+    /// Every timed iteration, sorted (for the plot).
+    pub samples_ms: Vec<f64>,
 }
 
 /// Runs `f` `warmup` times, then `iters` times timed.
@@ -49,6 +51,7 @@ pub fn time(warmup: usize, iters: usize, mut f: impl FnMut()) -> Timing {
         median_ms: q(0.5),
         p99_ms: q(0.99),
         min_ms: t[0],
+        samples_ms: t,
     }
 }
 
@@ -168,6 +171,24 @@ fn print_rows(rows: &[Row]) {
     }
 }
 
+/// The suite's percentile plot beside its JSON (`<out>.svg`): one line per stage.
+fn write_plot(out: &Path, rows: &[Row], title: &str) -> Result<()> {
+    let series: Vec<(String, hdrhistogram::Histogram<u64>)> = rows
+        .iter()
+        .map(|r| {
+            let mut h = wam_runtime::recorder::new_histogram();
+            for &ms in &r.timing.samples_ms {
+                let _ = h.record(((ms * 1e6) as u64).max(1));
+            }
+            (r.stage.clone(), h)
+        })
+        .collect();
+    let path = out.with_extension("svg");
+    std::fs::write(&path, wam_runtime::report::percentile_svg(&series, title))?;
+    println!("plot: {}", path.display());
+    Ok(())
+}
+
 fn write_json(out: &PathBuf, json: serde_json::Value) -> Result<()> {
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir)?;
@@ -267,6 +288,7 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
         rows.push(row(label, vae.flops(), 0.0, t, roof));
     }
     print_rows(&rows);
+    write_plot(out, &rows, "hub stages: time by percentile")?;
     write_json(
         out,
         serde_json::json!({"suite": "hub", "threads": threads, "roofline": roof, "rows": rows}),
@@ -320,7 +342,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         "docking, fast path (layer mix first)",
         head.dock.flops_fast(),
         kv_bytes + 2.0 * mixed + dock_w,
-        fast,
+        fast.clone(),
         roof,
     ));
     let literal = time(1, 3, || head.dock.fuse_literal(&view, &mut fk, &mut fv));
@@ -329,7 +351,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         "docking, literal path (channel mix every layer)",
         head.dock.flops_literal(),
         kv_bytes + lv * dock_w,
-        literal,
+        literal.clone(),
         roof,
     ));
     let noise = vec![0.1; cfg.horizon * cfg.action_dim];
@@ -371,7 +393,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         "whole head (fast docking + 10 steps)",
         flops,
         kv_bytes + 2.0 * mixed + dock_w + steps * step_bytes,
-        whole,
+        whole.clone(),
         roof,
     );
     // Its roofline is the sum of its stages' rooflines: each stage binds on its own ceiling.
@@ -414,10 +436,11 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         "MoT baseline head (30 blocks, 10 steps)",
         mot.flops(),
         mot_bytes,
-        mot_t,
+        mot_t.clone(),
         roof,
     ));
     print_rows(&rows);
+    write_plot(out, &rows, "action head and MoT stages: time by percentile")?;
     let fan = transport::fan_out()?;
     println!(
         "hub publish at 72.2 MB (loan, write the cache, send, notify): {:.0} us with 1 docked head, {:.0} us with 4 ({:+.1} %; target within 5 %); of it send {:.2} / {:.2} us, notify {:.1} / {:.1} us",
