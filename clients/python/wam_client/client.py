@@ -64,6 +64,8 @@ class WamClient:
     `heads`: the head names whose outputs this client receives. `lossless`: use the pipeline's
     `delivery = "lossless"` (the publisher waits for the hub instead of replacing a queued frame).
     `connect_timeout_s`: how long to wait for the pipeline to come up; a client may start first.
+    `wait_for_sink`: also wait for the sink of `wamctl run` ([producer] external = true), so that
+    the latency report sees the first frame too; False for pipelines started some other way.
     """
 
     def __init__(
@@ -73,6 +75,7 @@ class WamClient:
         lossless: bool = False,
         connect_timeout_s: float = 60.0,
         node_name: str = "python-client",
+        wait_for_sink: bool = True,
     ):
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         self.namespace = namespace
@@ -111,6 +114,10 @@ class WamClient:
             self._wait_for(
                 deadline, lambda f=f: f.dynamic_config.number_of_publishers >= 1, f"head {h!r}"
             )
+        if wait_for_sink:
+            # `wamctl run` with [producer] external = true starts its sink (which records the
+            # output hops) after the hub and heads; it opens `<ns>/pipeline/ready` when subscribed.
+            self._ready_beacon = self._open_event(f"{namespace}/pipeline/ready", deadline)
         self._frame_pub.update_connections()
 
     # -- connection ---------------------------------------------------------------------------
@@ -143,6 +150,18 @@ class WamClient:
             except Exception as e:
                 if time.monotonic() > deadline:
                     raise WamClientError(f"cannot open event service {name!r}: {e}")
+                time.sleep(0.05)
+
+    def _open_event(self, name, deadline):
+        while True:
+            try:
+                return self._node.service_builder(_service(name)).event().open()
+            except Exception as e:
+                if time.monotonic() > deadline:
+                    raise WamClientError(
+                        f"the pipeline's sink ({name!r}) did not come up: is `[producer] external = true` "
+                        f"set in the pipeline file? ({e}); or pass wait_for_sink=False"
+                    )
                 time.sleep(0.05)
 
     def _wait_for(self, deadline, ready, what):

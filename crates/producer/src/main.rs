@@ -241,6 +241,13 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
         "producing"
     );
 
+    // With an external producer, the sink's readiness is the pipeline's: every output reader is
+    // subscribed once this service exists, and a client waits for it before its first frame.
+    let _external_ready = if external {
+        Some(qos::notifier(&node, &names.external_ready())?)
+    } else {
+        None
+    };
     if external {
         tracing::info!(
             namespace = names.namespace(),

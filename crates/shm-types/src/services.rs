@@ -72,6 +72,12 @@ impl ServiceNames {
         format!("{}/heads/{head}/out", self.ns)
     }
 
+    /// Exists while an external producer's sink is up: the pipeline takes frames from outside
+    /// (its event service `<ns>/pipeline/ready` is what a client waits for).
+    pub fn external_ready(&self) -> String {
+        format!("{}/pipeline", self.ns)
+    }
+
     /// The event service that wakes the readers of `service`.
     pub fn ready(service: &str) -> String {
         format!("{service}/ready")
