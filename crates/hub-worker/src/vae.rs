@@ -117,6 +117,33 @@ pub fn add_avg_shortcut(
         });
 }
 
+/// `out [p, o] = x [p, k] · Wᵀ + b`, channels-last, as the product `outᵀ = W · xᵀ`: `outᵀ` is
+/// `out` read column-major and `xᵀ` is `x` read column-major, so faer gets a column-major
+/// destination and no transpose pass is needed (the bias is written first, the product added).
+#[allow(clippy::too_many_arguments)]
+fn gemm_channels_last(
+    x: &[f32],
+    p: usize,
+    k: usize,
+    w: &[f32],
+    o: usize,
+    bias: &[f32],
+    out: &mut [f32],
+    par: Par,
+) {
+    use dit::faer::linalg::matmul::matmul;
+    use dit::faer::{Accum, MatMut, MatRef};
+    let out = &mut out[..p * o];
+    out.par_chunks_mut(o)
+        .with_min_len(1024)
+        .for_each(|px| px.copy_from_slice(bias));
+    let dst = MatMut::from_column_major_slice_mut(out, o, p);
+    let lhs = MatRef::from_row_major_slice(w, o, k);
+    let rhs = MatRef::from_column_major_slice(&x[..p * k], k, p);
+    matmul(dst, Accum::Add, lhs, rhs, 1.0f32, par);
+    dit::simd::clear_upper_state();
+}
+
 /// A convolution of a causal 3D conv (or a 2D conv) on one frame, as a GEMM.
 #[derive(Debug, Clone)]
 pub struct Conv2d {
@@ -211,16 +238,7 @@ impl Conv2d {
         let n = ho * wo;
         let out = &mut out[..n * self.out_c];
         if k == 1 && self.stride == 1 {
-            matmul_xwt(
-                &x[..n * c],
-                n,
-                &self.weight,
-                c,
-                self.out_c,
-                Some(&self.bias),
-                out,
-                par,
-            );
+            gemm_channels_last(x, n, c, &self.weight, self.out_c, &self.bias, out, par);
             return;
         }
         let row_len = k * k * c;
@@ -245,13 +263,13 @@ impl Conv2d {
                     }
                 }
             });
-        matmul_xwt(
+        gemm_channels_last(
             cols,
             n,
-            &self.weight,
             row_len,
+            &self.weight,
             self.out_c,
-            Some(&self.bias),
+            &self.bias,
             out,
             par,
         );
