@@ -52,3 +52,28 @@ fn paper_transport_moves_intact_72_mb_caches_to_two_heads() {
         }
     }
 }
+
+#[test]
+fn every_shipped_config_parses_and_the_camera_demo_runs() {
+    // Every pipeline file in configs/ is valid (the soak and the Python client one included).
+    for e in std::fs::read_dir(repo_root().join("configs"))
+        .unwrap()
+        .flatten()
+    {
+        let p = e.path();
+        if p.extension().is_some_and(|x| x == "toml") {
+            wam_runtime::PipelineConfig::load(&p)
+                .unwrap_or_else(|err| panic!("{}: {err}", p.display()));
+        }
+    }
+    let s = Scratch::new("demo-rgb");
+    let config = repo_root().join("configs/demo-rgb.toml");
+    let out = s.wamctl_run(&config, &["--frames", "4"]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let summary = s.summary();
+    assert_eq!(summary["frames"], 4, "{summary}");
+    assert!(
+        summary["hops"]["hub.vae"]["count"].as_u64().unwrap() >= 3,
+        "{summary}"
+    );
+}
