@@ -156,6 +156,9 @@ pub struct Conv2d {
     pub stride: usize,
 }
 
+/// Up to this many input channels a stride-1 convolution skips im2col ([`Conv2d::forward`]).
+pub const SHIFTED_MAX_IN: usize = 64;
+
 /// Where the zero padding of a convolution goes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Pad {
@@ -242,6 +245,10 @@ impl Conv2d {
             return;
         }
         let row_len = k * k * c;
+        if self.stride == 1 && c <= SHIFTED_MAX_IN && self.forward_shifted(x, h, w, cols, out, par)
+        {
+            return;
+        }
         let cols = &mut cols[..n * row_len];
         let (pad, stride) = (self.pad(), self.stride);
         let off = if pad == Pad::Same { k / 2 } else { 0 };
@@ -273,6 +280,59 @@ impl Conv2d {
             out,
             par,
         );
+    }
+
+    /// A stride-1 convolution without im2col: on a zero-padded copy of the input, the input rows
+    /// of tap (ky, kx) for every output pixel of a `h × (w + 2k')` grid are one contiguous slice,
+    /// so the convolution is k² GEMMs accumulating into that grid, which is then compacted to
+    /// `h × w`. Returns false (nothing written) when `scratch` is too small.
+    fn forward_shifted(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        scratch: &mut [f32],
+        out: &mut [f32],
+        par: Par,
+    ) -> bool {
+        use dit::faer::linalg::matmul::matmul;
+        use dit::faer::{Accum, MatMut, MatRef};
+        let (k, c, o) = (self.k, self.in_c, self.out_c);
+        let pad = k / 2;
+        let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+        // The last tap reads up to 2·pad pixels past the padded image: zero slack.
+        let padded_len = (hp * wp + 2 * pad) * c;
+        let grid = h * wp;
+        if scratch.len() < padded_len + grid * o {
+            return false;
+        }
+        let (padded, rest) = scratch.split_at_mut(padded_len);
+        let wide = &mut rest[..grid * o];
+        padded.fill(0.0);
+        for y in 0..h {
+            let dst = &mut padded[((y + pad) * wp + pad) * c..][..w * c];
+            dst.copy_from_slice(&x[y * w * c..(y + 1) * w * c]);
+        }
+        for px in wide.chunks_exact_mut(o) {
+            px.copy_from_slice(&self.bias);
+        }
+        let weight = MatRef::from_row_major_slice(&self.weight, o, k * k * c);
+        for ky in 0..k {
+            for kx in 0..k {
+                let tap = ky * k + kx;
+                let start = (ky * wp + kx) * c;
+                let rhs =
+                    MatRef::from_column_major_slice(&padded[start..start + grid * c], c, grid);
+                let lhs = weight.subcols(tap * c, c);
+                let dst = MatMut::from_column_major_slice_mut(wide, o, grid);
+                matmul(dst, Accum::Add, lhs, rhs, 1.0f32, par);
+            }
+        }
+        dit::simd::clear_upper_state();
+        for y in 0..h {
+            out[y * w * o..(y + 1) * w * o].copy_from_slice(&wide[y * wp * o..][..w * o]);
+        }
+        true
     }
 
     pub fn flops(&self, h: usize, w: usize) -> f64 {

@@ -297,7 +297,18 @@ fn frame(h: usize, w: usize) -> Vec<u8> {
 
 #[test]
 fn the_encoder_matches_the_literal_reference() {
-    let cfg = tiny();
+    check_against_reference(tiny());
+}
+
+#[test]
+fn wide_stages_take_the_im2col_path_and_match_too() {
+    // dim 24: stages of 48 and 96 channels exceed SHIFTED_MAX_IN, so their 3x3 convolutions go
+    // through im2col while the narrow ones skip it; both must agree with the reference.
+    assert!(24 * 4 > hub_worker::vae::SHIFTED_MAX_IN && 24 < hub_worker::vae::SHIFTED_MAX_IN);
+    check_against_reference(VaeConfig { dim: 24, ..tiny() });
+}
+
+fn check_against_reference(cfg: VaeConfig) {
     let (h, w) = (32, 48);
     let mut rec = Recording::new(Jittered(Seeded::new(3)));
     let mut enc = VaeEncoder::load(&mut rec, &cfg, (h, w), false, 2).unwrap();
