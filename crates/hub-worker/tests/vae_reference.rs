@@ -304,7 +304,7 @@ fn the_encoder_matches_the_literal_reference() {
 fn wide_stages_take_the_im2col_path_and_match_too() {
     // dim 24: stages of 48 and 96 channels exceed SHIFTED_MAX_IN, so their 3x3 convolutions go
     // through im2col while the narrow ones skip it; both must agree with the reference.
-    assert!(24 * 4 > hub_worker::vae::SHIFTED_MAX_IN && 24 < hub_worker::vae::SHIFTED_MAX_IN);
+    const { assert!(24 * 4 > hub_worker::vae::SHIFTED_MAX_IN && 24 < hub_worker::vae::SHIFTED_MAX_IN) };
     check_against_reference(VaeConfig { dim: 24, ..tiny() });
 }
 
