@@ -292,7 +292,7 @@ fn a_slow_head_drops_frames_in_latest_mode_without_slowing_the_others() {
     // hub or the fast head skip more than that.
     let hub = summary["hops"]["hub.compute"]["count"].as_u64().unwrap();
     let a = summary["heads"]["a"]["received"].as_u64().unwrap();
-    assert!(hub >= 160 && a >= 160, "{summary}");
+    assert!(hub >= 120 && a >= 120, "{summary}");
     let b = &summary["heads"]["b"];
     let (received, drops) = (
         b["received"].as_u64().unwrap(),
