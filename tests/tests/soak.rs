@@ -32,11 +32,28 @@ fn soak_100k_frames_keeps_memory_files_and_shm_flat_and_loses_nothing() {
     };
     for process in ["hub", "head-action", "head-integrity", "producer"] {
         let (warm, end) = (sample(process, "warm"), sample(process, "end"));
-        for key in ["rss_kib", "rss_anon_kib"] {
-            let (a, b) = (warm[key].as_f64().unwrap(), end[key].as_f64().unwrap());
-            assert!(a > 0.0, "{process}: no {key} sampled");
-            assert!(b <= a * 1.01, "{process}: {key} grew from {a} to {b} KiB");
-        }
+        // Resident memory (the measure): under 1 % growth after warm-up.
+        let (a, b) = (
+            warm["rss_kib"].as_f64().unwrap(),
+            end["rss_kib"].as_f64().unwrap(),
+        );
+        assert!(
+            a > 0.0 && b <= a * 1.01,
+            "{process}: resident memory grew from {a} to {b} KiB"
+        );
+        // Private memory is only ~2.5 MB, so 1 % is a single page; what a leak looks like is
+        // growth with the frame count. Measured: +40 KiB over 30 000 frames and +44-48 KiB over
+        // 100 000 (one-time allocations after the warm sample), so 128 KiB over 100 000 frames
+        // catches any leak of 2 bytes a frame or more.
+        let (a, b) = (
+            warm["rss_anon_kib"].as_f64().unwrap(),
+            end["rss_anon_kib"].as_f64().unwrap(),
+        );
+        let frames_k = frames as f64 / 1000.0;
+        assert!(
+            a > 0.0 && b - a <= 128.0 * (frames_k / 100.0).max(1.0),
+            "{process}: private memory grew from {a} to {b} KiB over {frames} frames"
+        );
         assert!(
             end["open_fds"].as_u64() <= warm["open_fds"].as_u64(),
             "{process}: open files grew: {warm} -> {end}"

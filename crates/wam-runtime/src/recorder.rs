@@ -18,7 +18,13 @@ pub const MAX_TRACKABLE_NS: u64 = 60_000_000_000;
 
 /// A new histogram with the runtime's bounds.
 pub fn new_histogram() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, MAX_TRACKABLE_NS, 3).expect("static histogram bounds are valid")
+    let mut h = Histogram::new_with_bounds(1, MAX_TRACKABLE_NS, 3)
+        .expect("static histogram bounds are valid");
+    // The counts come zeroed from the allocator, their pages mapped only when first written;
+    // writing them all now makes the histogram resident at start-up, so that a long run does not
+    // show buckets filling for the first time as memory growth.
+    h.clear();
+    h
 }
 
 /// Index of a hop registered with [`HopRecorder::hop`].
