@@ -1,15 +1,7 @@
 //! The shipped configs run as a new user runs them.
 
-use std::path::PathBuf;
 use std::process::Command;
-use wam_tests::{bin_dir, describe, Scratch};
-
-fn repo_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf()
-}
+use wam_tests::{bin_dir, describe, repo_root, Scratch};
 
 #[test]
 fn wamctl_run_without_a_config_runs_the_demo() {

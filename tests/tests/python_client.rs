@@ -7,14 +7,7 @@
 use std::path::PathBuf;
 use std::process::{Command, Output, Stdio};
 use std::time::Duration;
-use wam_tests::{bin_dir, describe, Scratch};
-
-fn repo_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("repo root")
-        .to_path_buf()
-}
+use wam_tests::{bin_dir, describe, repo_root, Scratch};
 
 fn python() -> PathBuf {
     if let Some(p) = std::env::var_os("WAM_PYTHON") {

@@ -793,25 +793,37 @@ impl PipelineConfig {
     }
 }
 
-/// The `[hub.model]` of a model file (a preset file, or any file with a `[hub]` table holding a
-/// `preset` key and/or a `[hub.model]` table); other tables are ignored. For `hub-worker once`.
-pub fn load_hub_model(path: &Path) -> Result<HubModelConfig, ConfigError> {
+/// The `[hub]` table of a model file and its `preset` key (other tables are ignored), for the
+/// loaders below.
+fn read_hub_table(path: &Path) -> Result<(Option<String>, Option<toml::Table>), ConfigError> {
     let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
         path: path.to_path_buf(),
         source,
     })?;
-    let root: toml::Table = text
+    let mut root: toml::Table = text
         .parse()
         .map_err(|e: toml::de::Error| ConfigError::Parse {
             path: path.to_path_buf(),
             message: e.to_string(),
         })?;
-    let hub = root.get("hub").and_then(|h| h.as_table());
+    let hub = match root.remove("hub") {
+        Some(toml::Value::Table(t)) => Some(t),
+        _ => None,
+    };
     let preset = hub
+        .as_ref()
         .and_then(|h| h.get("preset"))
         .and_then(|p| p.as_str())
         .map(str::to_string);
+    Ok((preset, hub))
+}
+
+/// The `[hub.model]` of a model file (a preset file, or any file with a `[hub]` table holding a
+/// `preset` key and/or a `[hub.model]` table); other tables are ignored. For `hub-worker once`.
+pub fn load_hub_model(path: &Path) -> Result<HubModelConfig, ConfigError> {
+    let (preset, hub) = read_hub_table(path)?;
     let model = hub
+        .as_ref()
         .and_then(|h| h.get("model"))
         .and_then(|m| m.as_table())
         .cloned();
@@ -860,22 +872,12 @@ fn resolve_model(
 /// The `[hub.vae]` of a model file (preset values under an inline `[hub.vae]` table), if it has
 /// one. For `hub-worker once`.
 pub fn load_hub_vae(path: &Path) -> Result<Option<VaeConfig>, ConfigError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let root: toml::Table = text
-        .parse()
-        .map_err(|e: toml::de::Error| ConfigError::Parse {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-    let hub = root.get("hub").and_then(|h| h.as_table());
-    let preset = hub
-        .and_then(|h| h.get("preset"))
-        .and_then(|p| p.as_str())
-        .map(str::to_string);
-    match hub.and_then(|h| h.get("vae")).and_then(|v| v.as_table()) {
+    let (preset, hub) = read_hub_table(path)?;
+    match hub
+        .as_ref()
+        .and_then(|h| h.get("vae"))
+        .and_then(|v| v.as_table())
+    {
         None => Ok(None),
         Some(over) => resolve_vae(&preset, over, path).map(Some),
     }
