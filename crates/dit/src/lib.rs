@@ -1,6 +1,7 @@
 //! Math shared by the hub and the docked heads (DESIGN §4).
 //!
-//! - [`linear`]: `Linear(x) = x·Wᵀ + b` through faer, into preallocated outputs;
+//! - [`linear`]: `Linear(x) = x·Wᵀ + b` into preallocated outputs;
+//! - [`gemm`]: the packed-weight AVX-512 product behind [`Linear`] (skinny: rows = tokens);
 //! - [`norm`]: LayerNorm (with and without affine) and full-width RMSNorm;
 //! - [`act`]: GELU (tanh) and SiLU;
 //! - [`embed`]: the sinusoidal timestep embedding;
@@ -12,6 +13,7 @@
 pub mod act;
 pub mod attention;
 pub mod embed;
+pub mod gemm;
 pub mod linear;
 pub mod modules;
 pub mod norm;

@@ -1,6 +1,9 @@
-//! `Linear(x) = x·Wᵀ + b` with W stored `[out, in]` as in PyTorch, through faer into a
-//! preallocated output.
+//! `Linear(x) = x·Wᵀ + b` with W given `[out, in]` as in PyTorch, into a preallocated output.
+//!
+//! [`Linear`] keeps W packed for [`crate::gemm`] (32-feature panels, packed once at load);
+//! [`matmul_xwt`] is the faer product for callers that hold W `[out, in]` in a slice.
 
+use crate::gemm::{matmul_packed, PackedWeight};
 use crate::weights::{Init, WeightError, WeightSource};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
@@ -8,14 +11,25 @@ use faer::{Accum, MatMut, MatRef, Par};
 /// A dense layer with its weights in f32.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    /// `[out_dim, in_dim]`, row-major.
-    pub weight: Vec<f32>,
+    /// W `[out_dim, in_dim]`, packed for the product.
+    pub weight: PackedWeight,
     pub bias: Option<Vec<f32>>,
     pub in_dim: usize,
     pub out_dim: usize,
 }
 
 impl Linear {
+    /// A layer from W `[out_dim, in_dim]` row-major and an optional bias `[out_dim]`.
+    pub fn new(weight: &[f32], bias: Option<Vec<f32>>, in_dim: usize, out_dim: usize) -> Self {
+        assert!(bias.as_ref().is_none_or(|b| b.len() == out_dim));
+        Self {
+            weight: PackedWeight::pack(weight, out_dim, in_dim),
+            bias,
+            in_dim,
+            out_dim,
+        }
+    }
+
     /// Loads `<prefix>.weight [out, in]` and (with `bias`) `<prefix>.bias [out]`; seeded init is
     /// PyTorch's default (uniform ±1/sqrt(in) for both).
     pub fn load(
@@ -36,32 +50,12 @@ impl Linear {
         } else {
             None
         };
-        Ok(Self {
-            weight,
-            bias,
-            in_dim,
-            out_dim,
-        })
+        Ok(Self::new(&weight, bias, in_dim, out_dim))
     }
 
-    /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ + b`.
-    ///
-    /// faer writes a column-major `[rows, out_dim]` result with W read in place; a row-major
-    /// destination would make it repack all of W on every call (measured: 98×3072×14336 at 140
-    /// GFLOP/s row-major against 190 column-major on 2 threads). So the product lands in a
-    /// per-thread scratch, column-major, and a blocked transpose writes `out` with the bias added.
-    /// The scratch grows to the largest layer once and is reused: no allocation per frame.
+    /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ + b`, no allocation.
     pub fn forward(&self, x: &[f32], rows: usize, out: &mut [f32], par: Par) {
-        matmul_xwt(
-            x,
-            rows,
-            &self.weight,
-            self.in_dim,
-            self.out_dim,
-            self.bias.as_deref(),
-            out,
-            par,
-        );
+        matmul_packed(x, rows, &self.weight, self.bias.as_deref(), out, par);
     }
 
     /// FLOPs of one forward over `rows` rows (multiply-adds count 2).
@@ -70,8 +64,14 @@ impl Linear {
     }
 }
 
-/// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)` for W `[out_dim, in_dim]` row-major: the
-/// kernel of [`Linear::forward`], for callers that hold W in a slice.
+/// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)` for W `[out_dim, in_dim]` row-major in a
+/// slice (the docking's per-layer mixing weights, the VAE's attention), through faer.
+///
+/// faer writes a column-major `[rows, out_dim]` result with W read in place; a row-major
+/// destination would make it repack all of W on every call (measured: 98×3072×14336 at 140
+/// GFLOP/s row-major against 190 column-major on 2 threads). So the product lands in a
+/// per-thread scratch, column-major, and a blocked transpose writes `out` with the bias added.
+/// The scratch grows to the largest product once and is reused: no allocation per frame.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_xwt(
     x: &[f32],
@@ -133,22 +133,31 @@ mod tests {
     }
 
     fn check(rows: usize, i: usize, o: usize) {
-        let l = Linear {
-            weight: (0..o * i).map(|v| (v as f32 * 0.37).sin()).collect(),
-            bias: Some((0..o).map(|c| c as f32 * 0.25 - 1.0).collect()),
-            in_dim: i,
-            out_dim: o,
-        };
+        let weight: Vec<f32> = (0..o * i).map(|v| (v as f32 * 0.37).sin()).collect();
+        let bias: Vec<f32> = (0..o).map(|c| c as f32 * 0.25 - 1.0).collect();
+        let l = Linear::new(&weight, Some(bias.clone()), i, o);
         let x: Vec<f32> = (0..rows * i).map(|v| (v as f32 * 0.11).cos()).collect();
         let mut out = vec![0.0; rows * o];
         l.forward(&x, rows, &mut out, Par::Seq);
         for r in 0..rows {
             for c in 0..o {
                 let want: f64 = (0..i)
-                    .map(|k| f64::from(x[r * i + k]) * f64::from(l.weight[c * i + k]))
+                    .map(|k| f64::from(x[r * i + k]) * f64::from(weight[c * i + k]))
                     .sum::<f64>()
-                    + f64::from(l.bias.as_ref().unwrap()[c]);
+                    + f64::from(bias[c]);
                 assert!((f64::from(out[r * o + c]) - want).abs() < 1e-5);
+                let mut faer_out = vec![0.0; rows * o];
+                matmul_xwt(
+                    &x,
+                    rows,
+                    &weight,
+                    i,
+                    o,
+                    Some(&bias),
+                    &mut faer_out,
+                    Par::Seq,
+                );
+                assert!((f64::from(faer_out[r * o + c]) - want).abs() < 1e-5);
             }
         }
     }

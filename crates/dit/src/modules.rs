@@ -156,24 +156,14 @@ mod tests {
     #[test]
     fn t0_time_embedding_by_hand() {
         // freq 4, dim 2: sinusoidal(4, 0) = [1, 1, 0, 0].
-        let l0 = Linear {
-            weight: vec![1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0],
-            bias: Some(vec![0.0, -1.0]),
-            in_dim: 4,
-            out_dim: 2,
-        };
-        let l2 = Linear {
-            weight: vec![1.0, 0.0, 0.0, 1.0],
-            bias: Some(vec![0.0, 0.0]),
-            in_dim: 2,
-            out_dim: 2,
-        };
-        let proj = Linear {
-            weight: vec![1.0; 24],
-            bias: Some(vec![0.5; 12]),
-            in_dim: 2,
-            out_dim: 12,
-        };
+        let l0 = Linear::new(
+            &[1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0],
+            Some(vec![0.0, -1.0]),
+            4,
+            2,
+        );
+        let l2 = Linear::new(&[1.0, 0.0, 0.0, 1.0], Some(vec![0.0, 0.0]), 2, 2);
+        let proj = Linear::new(&[1.0; 24], Some(vec![0.5; 12]), 2, 12);
         let t = TimeEmbedding { l0, l2, proj }.t_mod(0.0);
         // h = [1, 1 + 0 - 1 = 0] -> silu -> [0.7310586, 0] -> identity -> silu -> [0.4993...]
         let s1 = 1.0f64 / (1.0 + (-1.0f64).exp());

@@ -79,7 +79,7 @@ fn progress_matches_the_literal_reference_and_lies_in_0_1() {
     }
     let logit: f64 = f64::from(head.out.bias.as_ref().unwrap()[0])
         + (0..w)
-            .map(|c| o[c] * f64::from(head.out.weight[c]))
+            .map(|c| o[c] * f64::from(head.out.weight.get(0, c)))
             .sum::<f64>();
     let want = 1.0 / (1.0 + (-logit).exp());
     assert!(
@@ -109,7 +109,7 @@ fn affordance_is_a_softmax_heatmap_of_the_newest_frame() {
         .map(|t| {
             f64::from(head.score.bias.as_ref().unwrap()[0])
                 + (0..w)
-                    .map(|c| f64::from(v[t * w + c]) * f64::from(head.score.weight[c]))
+                    .map(|c| f64::from(v[t * w + c]) * f64::from(head.score.weight.get(0, c)))
                     .sum::<f64>()
         })
         .collect();

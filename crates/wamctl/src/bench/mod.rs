@@ -147,7 +147,7 @@ fn row(stage: &str, flops: f64, bytes: f64, timing: Timing, roof: Roofline) -> R
 }
 
 fn linear_bytes(l: &dit::Linear) -> f64 {
-    (l.weight.len() * 4) as f64
+    l.weight.bytes() as f64
 }
 
 fn print_rows(rows: &[Row]) {

@@ -1,0 +1,565 @@
+//! `out [rows, out_dim] = x [rows, in_dim] · Wᵀ + b` for the skinny products of the hub and the
+//! heads (rows = tokens: 98 in the hub, 32 in the action head), with W packed once at load time.
+//!
+//! Why not faer for these: with the 98 rows as faer's M dimension its 96-row micro-kernel leaves a
+//! 2-row tail that runs a 16-row kernel (perf on the paper block: 16 % of the time for 2 % of the
+//! rows), and its fast destination is column-major, so a transpose pass follows every product.
+//! Here rows are the broadcast side instead: the AVX-512 micro-kernel keeps 14 rows × 32 output
+//! features in 28 accumulators, rows are split evenly into blocks of at most 14 (98 = 7 × 14,
+//! 32 = 11 + 11 + 10), and results are stored row-major, bias included, with no transpose.
+//!
+//! Layout of a [`PackedWeight`]: 32-feature panels, each `[in_dim, 32]` contiguous (panel `p`
+//! holds features `32p..32p+32`, zero-padded past `out_dim`), 64-byte aligned, so the kernel
+//! streams one panel linearly. The products run over `in_dim` in chunks of [`K_CHUNK`] so that a
+//! chunk of a panel (64 KiB) stays in L2 while every row block reuses it.
+//!
+//! Without AVX-512 (other CPUs) a portable loop over the same layout computes the same sums.
+
+use faer::Par;
+use rayon::prelude::*;
+
+/// Output features per panel (two AVX-512 registers of f32).
+pub const PANEL: usize = 32;
+/// Most rows one micro-kernel call handles (2 × 14 accumulators + 2 weight registers + 1
+/// broadcast fit the 32 vector registers).
+const MAX_ROWS: usize = 14;
+/// `in_dim` chunk: one chunk of a panel is 512 × 32 × 4 B = 64 KiB.
+const K_CHUNK: usize = 512;
+/// Products below this many FLOPs run on the calling thread (a parallel split costs more).
+const PARALLEL_MIN_FLOPS: f64 = 4.0e6;
+
+/// W `[out_dim, in_dim]` (PyTorch's layout) re-laid as 32-feature panels for [`matmul_packed`].
+#[derive(Debug, Clone)]
+pub struct PackedWeight {
+    buf: Vec<f32>,
+    /// Index of the first panel value in `buf` (the 64-byte aligned one).
+    start: usize,
+    in_dim: usize,
+    out_dim: usize,
+}
+
+impl PackedWeight {
+    /// Packs a row-major `w [out_dim, in_dim]`.
+    pub fn pack(w: &[f32], out_dim: usize, in_dim: usize) -> Self {
+        assert_eq!(
+            w.len(),
+            out_dim * in_dim,
+            "weight is not [{out_dim}, {in_dim}]"
+        );
+        let panels = out_dim.div_ceil(PANEL);
+        let len = panels * in_dim * PANEL;
+        // 16 spare floats so that the panels can start on a 64-byte boundary.
+        let mut buf = vec![0.0f32; len + 16];
+        let start = buf.as_ptr().align_offset(64).min(15);
+        let data = &mut buf[start..start + len];
+        for p in 0..panels {
+            let panel = &mut data[p * in_dim * PANEL..(p + 1) * in_dim * PANEL];
+            for j in 0..PANEL.min(out_dim - p * PANEL) {
+                let row = &w[(p * PANEL + j) * in_dim..(p * PANEL + j + 1) * in_dim];
+                for (i, &v) in row.iter().enumerate() {
+                    panel[i * PANEL + j] = v;
+                }
+            }
+        }
+        Self {
+            buf,
+            start,
+            in_dim,
+            out_dim,
+        }
+    }
+
+    pub fn in_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.out_dim
+    }
+
+    /// `W[o, i]`.
+    pub fn get(&self, o: usize, i: usize) -> f32 {
+        assert!(o < self.out_dim && i < self.in_dim);
+        self.panels()[(o / PANEL) * self.in_dim * PANEL + i * PANEL + o % PANEL]
+    }
+
+    /// W back in its `[out_dim, in_dim]` row-major layout.
+    pub fn to_row_major(&self) -> Vec<f32> {
+        let mut w = vec![0.0; self.out_dim * self.in_dim];
+        for o in 0..self.out_dim {
+            for i in 0..self.in_dim {
+                w[o * self.in_dim + i] = self.get(o, i);
+            }
+        }
+        w
+    }
+
+    /// Bytes of the weights (without the panel padding): what one product streams.
+    pub fn bytes(&self) -> usize {
+        self.out_dim * self.in_dim * std::mem::size_of::<f32>()
+    }
+
+    fn panels(&self) -> &[f32] {
+        let len = self.out_dim.div_ceil(PANEL) * self.in_dim * PANEL;
+        &self.buf[self.start..self.start + len]
+    }
+}
+
+/// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)`, spreading the panels over `par`'s threads.
+pub fn matmul_packed(
+    x: &[f32],
+    rows: usize,
+    w: &PackedWeight,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    par: Par,
+) {
+    let (k, n) = (w.in_dim, w.out_dim);
+    assert!(
+        x.len() >= rows * k && out.len() >= rows * n,
+        "matmul_packed: x holds {} of {rows}x{k}, out {} of {rows}x{n}",
+        x.len(),
+        out.len()
+    );
+    assert!(bias.is_none_or(|b| b.len() == n), "bias is not [{n}]");
+    if rows == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        for row in out[..rows * n].chunks_exact_mut(n) {
+            match bias {
+                Some(b) => row.copy_from_slice(b),
+                None => row.fill(0.0),
+            }
+        }
+        return;
+    }
+    product(x, rows, w, bias, out, par, Kernel::best());
+}
+
+/// Which micro-kernel computes the tiles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kernel {
+    Avx512,
+    Portable,
+}
+
+impl Kernel {
+    fn best() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Kernel::Avx512;
+            }
+        }
+        Kernel::Portable
+    }
+}
+
+/// [`matmul_packed`] for `rows, in_dim, out_dim > 0` with a chosen kernel.
+fn product(
+    x: &[f32],
+    rows: usize,
+    w: &PackedWeight,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    par: Par,
+    kernel: Kernel,
+) {
+    let (k, n) = (w.in_dim, w.out_dim);
+    let panels = n.div_ceil(PANEL);
+    let threads = match par {
+        Par::Seq => 1,
+        Par::Rayon(t) => t.get(),
+    };
+    let flops = 2.0 * (rows * k * n) as f64;
+    let threads = if flops < PARALLEL_MIN_FLOPS {
+        1
+    } else {
+        threads.min(panels)
+    };
+    PACKED_X.with(|cell| {
+        let mut xp = cell.borrow_mut();
+        if xp.len() < rows * k {
+            xp.resize(rows * k, 0.0);
+        }
+        pack_rows(&x[..rows * k], rows, k, &mut xp[..rows * k]);
+        let xp = &xp[..rows * k];
+        let dst = OutPtr(out.as_mut_ptr());
+        let run = |range: std::ops::Range<usize>| {
+            // SAFETY: `out` holds rows·n values (asserted by the caller) and outlives this
+            // call; each thread writes only the columns of its own panels, so no two threads
+            // touch one value.
+            unsafe { panels_product(xp, rows, w, bias, dst, range, kernel) }
+        };
+        if threads <= 1 {
+            run(0..panels);
+        } else {
+            let per = panels.div_ceil(threads);
+            (0..threads)
+                .into_par_iter()
+                .for_each(|t| run(t * per..((t + 1) * per).min(panels)));
+        }
+    });
+    crate::simd::clear_upper_state();
+}
+
+thread_local! {
+    /// x re-laid by [`pack_rows`], reused across calls on this thread (grown to the largest x
+    /// once: no allocation per frame).
+    static PACKED_X: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The row blocks of [`panels_product`]: `blocks` blocks of at most 14 rows, split evenly (the
+/// first `rows % blocks` get one more); yields (first row, rows).
+fn row_blocks(rows: usize) -> impl Iterator<Item = (usize, usize)> {
+    let blocks = rows.div_ceil(MAX_ROWS);
+    (0..blocks).scan(0, move |r0, b| {
+        let r = rows / blocks + usize::from(b < rows % blocks);
+        let first = *r0;
+        *r0 += r;
+        Some((first, r))
+    })
+}
+
+/// x `[rows, k]` re-laid block by block as `[k, r]` (a block of r rows starts at `r0 · k`), so
+/// that one `in_dim` step of the kernel reads its r broadcasts from one cache line. Read in place,
+/// x's rows lie `k` floats apart, which for k a multiple of 1024 puts every row of a block in one
+/// L1 set (4 KiB aliasing).
+fn pack_rows(x: &[f32], rows: usize, k: usize, xp: &mut [f32]) {
+    for (r0, r) in row_blocks(rows) {
+        let block = &mut xp[r0 * k..(r0 + r) * k];
+        for i in 0..r {
+            for (kk, &v) in x[(r0 + i) * k..(r0 + i + 1) * k].iter().enumerate() {
+                block[kk * r + i] = v;
+            }
+        }
+    }
+}
+
+/// The output pointer, shared by the threads that write disjoint columns of it.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: the threads of one `matmul_packed` write disjoint panels' columns (see its comment).
+unsafe impl Send for OutPtr {}
+// SAFETY: as above; the pointer itself is only copied.
+unsafe impl Sync for OutPtr {}
+
+/// Computes the panels `range` of the product into `out` (`rows × out_dim`, row-major).
+///
+/// # Safety
+/// `out` must point at `rows · w.out_dim` writable values that no other thread reads or writes in
+/// the columns of these panels during the call.
+unsafe fn panels_product(
+    x: &[f32],
+    rows: usize,
+    w: &PackedWeight,
+    bias: Option<&[f32]>,
+    out: OutPtr,
+    range: std::ops::Range<usize>,
+    kernel: Kernel,
+) {
+    let (k, n) = (w.in_dim, w.out_dim);
+    let panels = w.panels();
+    // k-chunks outside, panels inside: one chunk of x (rows × 512, 200 KB at 98 rows) stays in
+    // L2 while every panel of this thread uses it; panel-outer order would stream all of x from
+    // L3 once per panel (5.6 MB per panel for the FFN's down projection).
+    let chunks = k.div_ceil(K_CHUNK);
+    let order = (0..chunks).flat_map(|c| range.clone().map(move |p| (c * K_CHUNK, p)));
+    let mut next_order = order.clone().skip(1);
+    for (k0, p) in order {
+        let cols = PANEL.min(n - p * PANEL);
+        let bias = bias.map(|b| &b[p * PANEL..p * PANEL + cols]);
+        let kc = K_CHUNK.min(k - k0);
+        let wp = &panels[(p * k + k0) * PANEL..(p * k + k0 + kc) * PANEL];
+        // The chunk this thread takes next, fetched into L2 while the first row block runs: the
+        // first touch of a chunk (from L3 or DRAM) is what stalls the kernel.
+        let next: &[f32] = match next_order.next() {
+            Some((nk0, np)) => {
+                let nkc = K_CHUNK.min(k - nk0).min(kc);
+                &panels[(np * k + nk0) * PANEL..(np * k + nk0 + nkc) * PANEL]
+            }
+            None => &[],
+        };
+        for (r0, r) in row_blocks(rows) {
+            let tile = Tile {
+                x: &x[r0 * k + k0 * r..(r0 + r) * k],
+                w: wp,
+                kc,
+                prefetch: if r0 == 0 { next } else { &[] },
+                // SAFETY: row r0 + r - 1 < rows and column p·PANEL + cols ≤ n, inside `out`.
+                out: unsafe { out.0.add(r0 * n + p * PANEL) },
+                out_stride: n,
+                cols,
+                start: if k0 == 0 {
+                    Start::Bias(bias)
+                } else {
+                    Start::Accumulate
+                },
+                kernel,
+            };
+            // SAFETY: the tile's rows and columns lie inside `out` (above), which the
+            // caller gives this thread alone for these panels.
+            unsafe { tile.run(r) };
+        }
+    }
+}
+
+/// Where a tile's sums start: the bias (or zero) on the first `in_dim` chunk, else what `out`
+/// already holds.
+#[derive(Clone, Copy)]
+enum Start<'a> {
+    Bias(Option<&'a [f32]>),
+    Accumulate,
+}
+
+/// Up to 14 rows × one panel over one `in_dim` chunk.
+struct Tile<'a> {
+    /// The block's packed x from `in_dim` step k0 on: `[kc.., rows]`.
+    x: &'a [f32],
+    /// The panel chunk `[kc, PANEL]`.
+    w: &'a [f32],
+    kc: usize,
+    /// Weights to fetch into L2 meanwhile, `PANEL` values per step (empty: none).
+    prefetch: &'a [f32],
+    /// `out[r0, 32p]`, rows `out_stride` apart.
+    out: *mut f32,
+    out_stride: usize,
+    /// Valid columns of this panel (32, or fewer in the last one).
+    cols: usize,
+    start: Start<'a>,
+    kernel: Kernel,
+}
+
+impl Tile<'_> {
+    /// # Safety
+    /// `out` must point at `rows` rows of `cols` values, `out_stride` apart, that only this call
+    /// reads and writes.
+    unsafe fn run(&self, rows: usize) {
+        debug_assert!((1..=MAX_ROWS).contains(&rows));
+        debug_assert!(self.x.len() >= rows * self.kc);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if self.kernel == Kernel::Avx512 {
+                // SAFETY: `Kernel::Avx512` is only chosen where AVX-512F is present, and the caller's guarantee on `out`
+                // is the kernel's.
+                unsafe {
+                    match rows {
+                        1 => self.avx512::<1>(),
+                        2 => self.avx512::<2>(),
+                        3 => self.avx512::<3>(),
+                        4 => self.avx512::<4>(),
+                        5 => self.avx512::<5>(),
+                        6 => self.avx512::<6>(),
+                        7 => self.avx512::<7>(),
+                        8 => self.avx512::<8>(),
+                        9 => self.avx512::<9>(),
+                        10 => self.avx512::<10>(),
+                        11 => self.avx512::<11>(),
+                        12 => self.avx512::<12>(),
+                        13 => self.avx512::<13>(),
+                        _ => self.avx512::<14>(),
+                    }
+                }
+                return;
+            }
+        }
+        // SAFETY: the caller's guarantee on `out` is the portable kernel's.
+        unsafe { self.portable(rows) }
+    }
+
+    /// The same sums in plain loops (CPUs without AVX-512, and the test of the kernel).
+    ///
+    /// # Safety
+    /// As [`Tile::run`].
+    unsafe fn portable(&self, rows: usize) {
+        let mut acc = [[0.0f32; PANEL]; MAX_ROWS];
+        for (i, a) in acc.iter_mut().enumerate().take(rows) {
+            for (j, v) in a.iter_mut().enumerate().take(self.cols) {
+                *v = match self.start {
+                    Start::Bias(b) => b.map_or(0.0, |b| b[j]),
+                    // SAFETY: inside the tile (caller's guarantee).
+                    Start::Accumulate => unsafe { *self.out.add(i * self.out_stride + j) },
+                };
+            }
+        }
+        for kk in 0..self.kc {
+            let wk = &self.w[kk * PANEL..(kk + 1) * PANEL];
+            for (i, a) in acc.iter_mut().enumerate().take(rows) {
+                let xv = self.x[kk * rows + i];
+                for (v, &wv) in a.iter_mut().zip(wk) {
+                    *v += xv * wv;
+                }
+            }
+        }
+        for (i, a) in acc.iter().enumerate().take(rows) {
+            for (j, &v) in a.iter().enumerate().take(self.cols) {
+                // SAFETY: inside the tile (caller's guarantee).
+                unsafe { *self.out.add(i * self.out_stride + j) = v };
+            }
+        }
+    }
+
+    /// # Safety
+    /// The CPU must have AVX-512F; `out` as [`Tile::run`].
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn avx512<const R: usize>(&self) {
+        use std::arch::x86_64::*;
+        // Masks for the two 16-feature halves: only the panel's valid columns are read or
+        // written, so the last panel never touches memory past `out_dim`.
+        let full = |c: usize| -> __mmask16 {
+            if c >= 16 {
+                0xFFFF
+            } else {
+                ((1u32 << c) - 1) as __mmask16
+            }
+        };
+        let m0 = full(self.cols);
+        let m1 = full(self.cols.saturating_sub(16));
+        let mut acc = [[_mm512_setzero_ps(); 2]; R];
+        match self.start {
+            Start::Bias(Some(b)) => {
+                // SAFETY: `b` holds `cols` values; masked-off lanes are not read.
+                let (b0, b1) = unsafe {
+                    (
+                        _mm512_maskz_loadu_ps(m0, b.as_ptr()),
+                        _mm512_maskz_loadu_ps(m1, b.as_ptr().wrapping_add(16)),
+                    )
+                };
+                for a in acc.iter_mut() {
+                    *a = [b0, b1];
+                }
+            }
+            Start::Bias(None) => {}
+            Start::Accumulate => {
+                for (i, a) in acc.iter_mut().enumerate() {
+                    let row = self.out.wrapping_add(i * self.out_stride);
+                    // SAFETY: row i of the tile, its valid columns only (masks).
+                    *a = unsafe {
+                        [
+                            _mm512_maskz_loadu_ps(m0, row),
+                            _mm512_maskz_loadu_ps(m1, row.wrapping_add(16)),
+                        ]
+                    };
+                }
+            }
+        }
+        let xp = self.x.as_ptr();
+        let wp = self.w.as_ptr();
+        assert!(self.w.len() >= self.kc * PANEL);
+        assert!(self.x.len() >= R * self.kc);
+        let fetch = self.prefetch.len() / PANEL;
+        let pp = self.prefetch.as_ptr();
+        for kk in 0..self.kc {
+            if kk < fetch {
+                // SAFETY: kk < fetch, so both addresses lie inside `prefetch`; a prefetch
+                // reads nothing into registers.
+                unsafe {
+                    _mm_prefetch::<_MM_HINT_T1>(pp.add(kk * PANEL).cast());
+                    _mm_prefetch::<_MM_HINT_T1>(pp.add(kk * PANEL + 16).cast());
+                }
+            }
+            // SAFETY: kk < kc, so both loads lie inside the panel chunk (asserted above).
+            let (w0, w1) = unsafe {
+                (
+                    _mm512_loadu_ps(wp.add(kk * PANEL)),
+                    _mm512_loadu_ps(wp.add(kk * PANEL + 16)),
+                )
+            };
+            for (i, a) in acc.iter_mut().enumerate() {
+                // SAFETY: row i < R, column kk < kc: inside `x` (asserted above).
+                let xv = _mm512_set1_ps(unsafe { *xp.add(kk * R + i) });
+                a[0] = _mm512_fmadd_ps(xv, w0, a[0]);
+                a[1] = _mm512_fmadd_ps(xv, w1, a[1]);
+            }
+        }
+        for (i, a) in acc.iter().enumerate() {
+            let row = self.out.wrapping_add(i * self.out_stride);
+            // SAFETY: row i of the tile, its valid columns only (masks).
+            unsafe {
+                _mm512_mask_storeu_ps(row, m0, a[0]);
+                _mm512_mask_storeu_ps(row.wrapping_add(16), m1, a[1]);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(x: &[f32], rows: usize, w: &[f32], n: usize, k: usize, b: &[f32]) -> Vec<f64> {
+        let mut y = vec![0.0f64; rows * n];
+        for r in 0..rows {
+            for o in 0..n {
+                let mut acc = f64::from(b[o]);
+                for i in 0..k {
+                    acc += f64::from(x[r * k + i]) * f64::from(w[o * k + i]);
+                }
+                y[r * n + o] = acc;
+            }
+        }
+        y
+    }
+
+    /// Every row-block size, partial panels, `in_dim` past one chunk, and both thread counts.
+    #[test]
+    fn matches_plain_loops_f64() {
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build_global();
+        for &(rows, k, n) in &[
+            (1, 3, 1),
+            (5, 7, 3),
+            (14, 16, 32),
+            (15, 33, 47),
+            (29, 600, 70),
+            (98, 64, 96),
+            (32, 1100, 130),
+            (3, 0, 5),
+        ] {
+            let x: Vec<f32> = (0..rows * k).map(|v| (v as f32 * 0.37).sin()).collect();
+            let w: Vec<f32> = (0..n * k).map(|v| (v as f32 * 0.11).cos()).collect();
+            let b: Vec<f32> = (0..n).map(|c| c as f32 * 0.25 - 1.0).collect();
+            let want = reference(&x, rows, &w, n, k, &b);
+            let packed = PackedWeight::pack(&w, n, k);
+            assert_eq!(packed.to_row_major(), w);
+            let kernels = [Kernel::best(), Kernel::Portable];
+            for (par, kernel) in [Par::Seq, Par::rayon(2)]
+                .into_iter()
+                .flat_map(|p| kernels.map(|k| (p, k)))
+            {
+                let mut out = vec![f32::NAN; rows * n];
+                if k == 0 {
+                    matmul_packed(&x, rows, &packed, Some(&b), &mut out, par);
+                } else {
+                    product(&x, rows, &packed, Some(&b), &mut out, par, kernel);
+                }
+                let scale = (k as f64).sqrt().max(1.0);
+                for (i, (&o, &e)) in out.iter().zip(&want).enumerate() {
+                    let err = (f64::from(o) - e).abs();
+                    assert!(
+                        err <= 1e-5 * scale,
+                        "{kernel:?} {rows}x{k}x{n} at {i}: {o} vs {e} (err {err:e})"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn without_bias_and_leaves_the_rest_of_out_alone() {
+        let (rows, k, n) = (3, 40, 20);
+        let x: Vec<f32> = (0..rows * k).map(|v| v as f32 * 0.01).collect();
+        let w: Vec<f32> = (0..n * k).map(|v| (v % 7) as f32 - 3.0).collect();
+        let packed = PackedWeight::pack(&w, n, k);
+        let mut out = vec![7.0; rows * n + 5];
+        matmul_packed(&x, rows, &packed, None, &mut out, Par::Seq);
+        let want = reference(&x, rows, &w, n, k, &vec![0.0; n]);
+        for (o, e) in out.iter().zip(&want) {
+            assert!((f64::from(*o) - e).abs() < 1e-4);
+        }
+        assert!(out[rows * n..].iter().all(|&v| v == 7.0));
+    }
+}
