@@ -4,8 +4,12 @@
 //! `cargo run --release -p dit --example gemm_compare`.
 use faer::Par;
 use std::time::Instant;
+
 fn main() {
-    let threads = 2;
+    let threads: usize = std::env::var("THREADS")
+        .ok()
+        .and_then(|t| t.parse().ok())
+        .unwrap_or(2);
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global();
@@ -14,55 +18,74 @@ fn main() {
         (98, 3072, 3072),
         (98, 3072, 14336),
         (98, 14336, 3072),
+        (32, 1024, 3072),
+        (32, 3072, 1024),
         (32, 1024, 4096),
-        (32, 1024, 1024),
+        (32, 4096, 1024),
     ] {
         let x: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.01).sin()).collect();
-        let mut w: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.013).cos()).collect();
-        if std::env::var("HUGE").is_ok() {
-            let mut m = memmap2::MmapOptions::new()
-                .len(n * k * 4 + (2 << 20))
-                .map_anon()
-                .unwrap();
-            let off = (2usize << 20) - (m.as_ptr() as usize % (2 << 20));
-            m.advise(memmap2::Advice::HugePage).unwrap();
-            let s: &mut [f32] = unsafe {
-                std::slice::from_raw_parts_mut(
-                    m.as_mut_ptr().add(off % (2 << 20)) as *mut f32,
-                    n * k,
-                )
-            };
-            s.copy_from_slice(&w);
-            let v = s.as_ptr();
-            std::mem::forget(m);
-            w = unsafe { Vec::from_raw_parts(v as *mut f32, n * k, n * k) };
-        }
-        let mut out = vec![0.0f32; m * n];
+        let w: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.013).cos()).collect();
         let packed = dit::gemm::PackedWeight::pack(&w, n, k);
+        let mut out = vec![0.0f32; m * n];
         let flops = 2.0 * (m * n * k) as f64;
-        let mut t_a = Vec::new();
-        let mut t_b = Vec::new();
+        let (mut faer_t, mut packed_t) = (Vec::new(), Vec::new());
         for it in 0..16 {
             let t = Instant::now();
             dit::linear::matmul_xwt(&x, m, &w, k, n, None, &mut out, par);
             if it >= 2 {
-                t_a.push(t.elapsed().as_secs_f64());
+                faer_t.push(t.elapsed().as_secs_f64());
             }
             let t = Instant::now();
             dit::gemm::matmul_packed(&x, m, &packed, None, &mut out, par);
             if it >= 2 {
-                t_b.push(t.elapsed().as_secs_f64());
+                packed_t.push(t.elapsed().as_secs_f64());
             }
         }
-        t_a.sort_by(f64::total_cmp);
-        t_b.sort_by(f64::total_cmp);
-        let (a, b) = (t_a[t_a.len() / 2], t_b[t_b.len() / 2]);
+        faer_t.sort_by(f64::total_cmp);
+        packed_t.sort_by(f64::total_cmp);
+        let (a, b) = (faer_t[faer_t.len() / 2], packed_t[packed_t.len() / 2]);
         println!(
-            "{m}x{k}x{n}: xwt {:.2} ms {:.0} GF/s | packed {:.2} ms {:.0} GF/s",
+            "{m}x{k}x{n}: faer {:.2} ms {:.0} GFLOP/s | packed {:.2} ms {:.0} GFLOP/s",
             a * 1e3,
             flops / a / 1e9,
             b * 1e3,
             flops / b / 1e9
+        );
+    }
+    // Cold weights: one product over each of several distinct weights (more bytes than the
+    // caches hold), as a denoising step or a block meets them.
+    for (m, k, n, copies) in [
+        (32, 1024, 4096, 16),
+        (32, 4096, 1024, 16),
+        (98, 3072, 3072, 8),
+    ] {
+        let x: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.01).sin()).collect();
+        let ws: Vec<_> = (0..copies)
+            .map(|c| {
+                let w: Vec<f32> = (0..n * k).map(|i| ((i + c) as f32 * 0.013).cos()).collect();
+                dit::gemm::PackedWeight::pack(&w, n, k)
+            })
+            .collect();
+        let mut out = vec![0.0f32; m * n];
+        let mut t_all = Vec::new();
+        for it in 0..8 {
+            let t = Instant::now();
+            for w in &ws {
+                dit::gemm::matmul_packed(&x, m, w, None, &mut out, par);
+            }
+            if it >= 1 {
+                t_all.push(t.elapsed().as_secs_f64() / copies as f64);
+            }
+        }
+        t_all.sort_by(f64::total_cmp);
+        let t = t_all[t_all.len() / 2];
+        let flops = 2.0 * (m * n * k) as f64;
+        println!(
+            "cold {m}x{k}x{n} ({} MB of weights): packed {:.2} ms {:.0} GFLOP/s, {:.1} GB/s of weights",
+            copies * n * k * 4 >> 20,
+            t * 1e3,
+            flops / t / 1e9,
+            (n * k * 4) as f64 / t / 1e9
         );
     }
 }

@@ -8,10 +8,11 @@
 //! features in 28 accumulators, rows are split evenly into blocks of at most 14 (98 = 7 × 14,
 //! 32 = 11 + 11 + 10), and results are stored row-major, bias included, with no transpose.
 //!
-//! Layout of a [`PackedWeight`]: 32-feature panels, each `[in_dim, 32]` contiguous (panel `p`
-//! holds features `32p..32p+32`, zero-padded past `out_dim`), 64-byte aligned, so the kernel
-//! streams one panel linearly. The products run over `in_dim` in chunks of [`K_CHUNK`] so that a
-//! chunk of a panel (64 KiB) stays in L2 while every row block reuses it.
+//! Layout of a [`PackedWeight`]: 32-feature panels (panel `p` holds features `32p..32p+32`,
+//! zero-padded past `out_dim`) cut along `in_dim` into chunks of [`K_CHUNK`]; one chunk of one
+//! panel is `[kc, 32]` contiguous (64 KiB, so it stays in L2 while every row block reuses it), the
+//! panels of one chunk follow each other, then the next chunk's: 64-byte aligned, and read as one
+//! stream by each thread.
 //!
 //! Without AVX-512 (other CPUs) a portable loop over the same layout computes the same sums.
 
@@ -49,24 +50,28 @@ impl PackedWeight {
         let panels = out_dim.div_ceil(PANEL);
         let len = panels * in_dim * PANEL;
         // 16 spare floats so that the panels can start on a 64-byte boundary.
-        let mut buf = vec![0.0f32; len + 16];
+        let buf = vec![0.0f32; len + 16];
         let start = buf.as_ptr().align_offset(64).min(15);
-        let data = &mut buf[start..start + len];
-        for p in 0..panels {
-            let panel = &mut data[p * in_dim * PANEL..(p + 1) * in_dim * PANEL];
-            for j in 0..PANEL.min(out_dim - p * PANEL) {
-                let row = &w[(p * PANEL + j) * in_dim..(p * PANEL + j + 1) * in_dim];
-                for (i, &v) in row.iter().enumerate() {
-                    panel[i * PANEL + j] = v;
-                }
-            }
-        }
-        Self {
+        let mut packed = Self {
             buf,
             start,
             in_dim,
             out_dim,
+        };
+        for k0 in (0..in_dim).step_by(K_CHUNK) {
+            let kc = K_CHUNK.min(in_dim - k0);
+            for p in 0..panels {
+                let at = packed.start + chunk_offset(k0, p, in_dim, panels);
+                let chunk = &mut packed.buf[at..at + kc * PANEL];
+                for j in 0..PANEL.min(out_dim - p * PANEL) {
+                    let row = &w[(p * PANEL + j) * in_dim + k0..(p * PANEL + j) * in_dim + k0 + kc];
+                    for (kk, &v) in row.iter().enumerate() {
+                        chunk[kk * PANEL + j] = v;
+                    }
+                }
+            }
         }
+        packed
     }
 
     pub fn in_dim(&self) -> usize {
@@ -80,7 +85,10 @@ impl PackedWeight {
     /// `W[o, i]`.
     pub fn get(&self, o: usize, i: usize) -> f32 {
         assert!(o < self.out_dim && i < self.in_dim);
-        self.panels()[(o / PANEL) * self.in_dim * PANEL + i * PANEL + o % PANEL]
+        let k0 = i / K_CHUNK * K_CHUNK;
+        let panels = self.out_dim.div_ceil(PANEL);
+        self.panels()
+            [chunk_offset(k0, o / PANEL, self.in_dim, panels) + (i - k0) * PANEL + o % PANEL]
     }
 
     /// W back in its `[out_dim, in_dim]` row-major layout.
@@ -103,6 +111,14 @@ impl PackedWeight {
         let len = self.out_dim.div_ceil(PANEL) * self.in_dim * PANEL;
         &self.buf[self.start..self.start + len]
     }
+}
+
+/// Where the chunk `[k0, k0 + kc)` of panel `p` starts: chunks lie one after the other, and
+/// inside a chunk the panels do, so that a thread working through its panels chunk by chunk
+/// reads one stream (what the hardware prefetchers follow best).
+fn chunk_offset(k0: usize, p: usize, in_dim: usize, panels: usize) -> usize {
+    let kc = K_CHUNK.min(in_dim - k0);
+    (k0 * panels + p * kc) * PANEL
 }
 
 /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)`, spreading the panels over `par`'s threads.
@@ -271,13 +287,15 @@ unsafe fn panels_product(
         let cols = PANEL.min(n - p * PANEL);
         let bias = bias.map(|b| &b[p * PANEL..p * PANEL + cols]);
         let kc = K_CHUNK.min(k - k0);
-        let wp = &panels[(p * k + k0) * PANEL..(p * k + k0 + kc) * PANEL];
+        let at = chunk_offset(k0, p, k, n.div_ceil(PANEL));
+        let wp = &panels[at..at + kc * PANEL];
         // The chunk this thread takes next, fetched into L2 while the first row block runs: the
         // first touch of a chunk (from L3 or DRAM) is what stalls the kernel.
         let next: &[f32] = match next_order.next() {
             Some((nk0, np)) => {
                 let nkc = K_CHUNK.min(k - nk0).min(kc);
-                &panels[(np * k + nk0) * PANEL..(np * k + nk0 + nkc) * PANEL]
+                let at = chunk_offset(nk0, np, k, n.div_ceil(PANEL));
+                &panels[at..at + nkc * PANEL]
             }
             None => &[],
         };
