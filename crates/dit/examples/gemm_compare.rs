@@ -82,7 +82,7 @@ fn main() {
         let flops = 2.0 * (m * n * k) as f64;
         println!(
             "cold {m}x{k}x{n} ({} MB of weights): packed {:.2} ms {:.0} GFLOP/s, {:.1} GB/s of weights",
-            copies * n * k * 4 >> 20,
+            (copies * n * k * 4) >> 20,
             t * 1e3,
             flops / t / 1e9,
             (n * k * 4) as f64 / t / 1e9
