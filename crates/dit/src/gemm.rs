@@ -304,7 +304,12 @@ unsafe fn panels_product(
                 x: &x[r0 * k + k0 * r..(r0 + r) * k],
                 w: wp,
                 kc,
-                prefetch: if r0 == 0 { next } else { &[] },
+                // Each row block fetches its share of the next chunk's cache lines.
+                prefetch: {
+                    let lines = next.len() / 16;
+                    let (a, b) = (lines * r0 / rows, lines * (r0 + r) / rows);
+                    &next[a * 16..b * 16]
+                },
                 // SAFETY: row r0 + r - 1 < rows and column p·PANEL + cols ≤ n, inside `out`.
                 out: unsafe { out.0.add(r0 * n + p * PANEL) },
                 out_stride: n,
@@ -467,16 +472,19 @@ impl Tile<'_> {
         let wp = self.w.as_ptr();
         assert!(self.w.len() >= self.kc * PANEL);
         assert!(self.x.len() >= R * self.kc);
-        let fetch = self.prefetch.len() / PANEL;
+        // Spread the prefetches evenly over the steps (Bresenham): a burst of them would hold
+        // the line-fill buffers that the weight loads need.
+        let lines = self.prefetch.len() / 16;
         let pp = self.prefetch.as_ptr();
+        let (mut line, mut credit) = (0usize, 0usize);
         for kk in 0..self.kc {
-            if kk < fetch {
-                // SAFETY: kk < fetch, so both addresses lie inside `prefetch`; a prefetch
+            credit += lines;
+            while credit >= self.kc && line < lines {
+                credit -= self.kc;
+                // SAFETY: line < lines, so the address lies inside `prefetch`; a prefetch
                 // reads nothing into registers.
-                unsafe {
-                    _mm_prefetch::<_MM_HINT_T1>(pp.add(kk * PANEL).cast());
-                    _mm_prefetch::<_MM_HINT_T1>(pp.add(kk * PANEL + 16).cast());
-                }
+                unsafe { _mm_prefetch::<_MM_HINT_T1>(pp.add(line * 16).cast()) };
+                line += 1;
             }
             // SAFETY: kk < kc, so both loads lie inside the panel chunk (asserted above).
             let (w0, w1) = unsafe {

@@ -75,23 +75,39 @@ pub fn gemm_gflops(n: usize, threads: usize) -> (f64, Timing) {
     (2.0 * (n as f64).powi(3) / (t.median_ms * 1e-3) / 1e9, t)
 }
 
-/// GB/s of streaming reads over a buffer far larger than the caches (the bandwidth roofline).
-pub fn read_gbps() -> (f64, Timing) {
-    let n = 64 << 20; // 256 MB of f32
+/// GB/s of streaming reads over a buffer far larger than the caches, read by `threads` threads
+/// at once (each its own part): the bandwidth roofline of a stage that runs on those threads.
+/// One thread alone pulls about half of what two do on this machine (10 against 20 GB/s).
+pub fn read_gbps(threads: usize) -> (f64, Timing) {
+    let n: usize = 64 << 20; // 256 MB of f32
     let buf: Vec<f32> = (0..n).map(|i| (i % 7) as f32).collect();
+    let part = n.div_ceil(threads.max(1));
     let mut sink = 0.0f32;
     let t = time(1, 5, || {
-        // Eight independent sums: the loop vectorizes and is limited by memory, not by add latency.
-        let mut acc = [0.0f32; 8];
-        for c in buf.chunks_exact(8) {
-            for i in 0..8 {
-                acc[i] += c[i];
+        std::thread::scope(|scope| {
+            let sums: Vec<_> = buf
+                .chunks(part)
+                .map(|c| scope.spawn(move || stream_sum(c)))
+                .collect();
+            for s in sums {
+                sink += s.join().unwrap_or(0.0);
             }
-        }
-        sink += acc.iter().sum::<f32>();
+        });
     });
     std::hint::black_box(sink);
     ((n * 4) as f64 / (t.median_ms * 1e-3) / 1e9, t)
+}
+
+/// Sum of `buf` with sixteen independent partial sums: the loop vectorizes and is limited by
+/// memory, not by add latency.
+fn stream_sum(buf: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    for c in buf.chunks_exact(16) {
+        for i in 0..16 {
+            acc[i] += c[i];
+        }
+    }
+    acc.iter().sum()
 }
 
 /// The machine's two ceilings, measured in this run.
@@ -104,7 +120,7 @@ pub struct Roofline {
 impl Roofline {
     pub fn measure(threads: usize) -> Self {
         let (gemm, gt) = gemm_gflops(2048, threads);
-        let (bw, bt) = read_gbps();
+        let (bw, bt) = read_gbps(threads);
         println!("roofline: GEMM 2048^3 {gemm:.1} GFLOP/s ({:.1} ms), streaming read {bw:.1} GB/s ({:.1} ms), {threads} threads", gt.median_ms, bt.median_ms);
         Self {
             gemm_gflops: gemm,
