@@ -18,6 +18,11 @@ fn wamctl_run_without_a_config_runs_the_demo() {
     assert_eq!(summary["frames"], 5, "{summary}");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("kv.transport[integrity]"), "{stdout}");
+    // The default demo runs on camera frames: every frame through the VAE.
+    assert!(
+        summary["hops"]["hub.vae"]["count"].as_u64().unwrap() >= 4,
+        "{summary}"
+    );
 }
 
 #[test]
@@ -46,7 +51,7 @@ fn paper_transport_moves_intact_72_mb_caches_to_two_heads() {
 }
 
 #[test]
-fn every_shipped_config_parses_and_the_camera_demo_runs() {
+fn every_shipped_config_parses_and_the_latent_demo_runs() {
     // Every pipeline file in configs/ is valid (the soak and the Python client one included).
     for e in std::fs::read_dir(repo_root().join("configs"))
         .unwrap()
@@ -58,14 +63,14 @@ fn every_shipped_config_parses_and_the_camera_demo_runs() {
                 .unwrap_or_else(|err| panic!("{}: {err}", p.display()));
         }
     }
-    let s = Scratch::new("demo-rgb");
-    let config = repo_root().join("configs/demo-rgb.toml");
+    let s = Scratch::new("demo-latent");
+    let config = repo_root().join("configs/demo-latent.toml");
     let out = s.wamctl_run(&config, &["--frames", "4"]);
     assert!(out.status.success(), "{}", describe(&out));
     let summary = s.summary();
     assert_eq!(summary["frames"], 4, "{summary}");
     assert!(
-        summary["hops"]["hub.vae"]["count"].as_u64().unwrap() >= 3,
-        "{summary}"
+        summary["hops"]["hub.vae"].is_null(),
+        "latent frames go through no VAE: {summary}"
     );
 }
