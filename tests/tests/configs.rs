@@ -18,9 +18,13 @@ fn wamctl_run_without_a_config_runs_the_demo() {
     assert_eq!(summary["frames"], 5, "{summary}");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("kv.transport[integrity]"), "{stdout}");
-    // The default demo runs on camera frames: every frame through the VAE.
-    assert!(
-        summary["hops"]["hub.vae"]["count"].as_u64().unwrap() >= 4,
+    // The default demo runs on camera frames: every frame the hub computed went through the VAE
+    // (`latest` delivery may skip frames on a loaded machine, so not necessarily all five).
+    let vae = summary["hops"]["hub.vae"]["count"].as_u64().unwrap_or(0);
+    assert!(vae >= 1, "{summary}");
+    assert_eq!(
+        summary["hops"]["hub.compute"]["count"].as_u64(),
+        Some(vae),
         "{summary}"
     );
 }
