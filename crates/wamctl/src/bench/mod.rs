@@ -214,8 +214,9 @@ fn write_json(out: &PathBuf, json: serde_json::Value) -> Result<()> {
     Ok(())
 }
 
-/// Weight bytes of a Wan block's matmuls (self q, k, v, o; cross q, o; FFN).
-fn block_weight_bytes(b: &hub_worker::wan::Block) -> f64 {
+/// Weight bytes of a Wan block's matmuls (self q, k, v, o; cross q, o; FFN): the hub's blocks and
+/// the MoT expert's.
+fn block_weight_bytes(b: &dit::modules::WanBlockWeights) -> f64 {
     [
         &b.self_attn.q,
         &b.self_attn.k,
@@ -427,26 +428,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         threads,
     )
     .map_err(anyhow::Error::msg)?;
-    let mot_bytes = mot_cfg.steps as f64
-        * mot
-            .blocks
-            .iter()
-            .map(|b| {
-                [
-                    &b.self_attn.q,
-                    &b.self_attn.k,
-                    &b.self_attn.v,
-                    &b.self_attn.o,
-                    &b.cross_attn.q,
-                    &b.cross_attn.o,
-                    &b.ffn.up,
-                    &b.ffn.down,
-                ]
-                .into_iter()
-                .map(linear_bytes)
-                .sum::<f64>()
-            })
-            .sum::<f64>();
+    let mot_bytes = mot_cfg.steps as f64 * mot.blocks.iter().map(block_weight_bytes).sum::<f64>();
     let mot_t = time(1, 3, || mot.run(&view, &noise, &mut actions));
     rows.push(row(
         "MoT baseline head (30 blocks, 10 steps)",
