@@ -11,11 +11,9 @@ use faer::{Accum, MatMut, MatRef, Par};
 /// A dense layer with its weights in f32.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    /// W `[out_dim, in_dim]`, packed for the product.
+    /// W `[out_dim, in_dim]`, packed for the product (it carries both dimensions).
     pub weight: PackedWeight,
     pub bias: Option<Vec<f32>>,
-    pub in_dim: usize,
-    pub out_dim: usize,
 }
 
 impl Linear {
@@ -25,9 +23,15 @@ impl Linear {
         Self {
             weight: PackedWeight::pack(weight, out_dim, in_dim),
             bias,
-            in_dim,
-            out_dim,
         }
+    }
+
+    pub fn in_dim(&self) -> usize {
+        self.weight.in_dim()
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.weight.out_dim()
     }
 
     /// Loads `<prefix>.weight [out, in]` and (with `bias`) `<prefix>.bias [out]`; seeded init is
@@ -60,7 +64,7 @@ impl Linear {
 
     /// FLOPs of one forward over `rows` rows (multiply-adds count 2).
     pub fn flops(&self, rows: usize) -> f64 {
-        2.0 * rows as f64 * self.in_dim as f64 * self.out_dim as f64
+        2.0 * rows as f64 * self.in_dim() as f64 * self.out_dim() as f64
     }
 }
 

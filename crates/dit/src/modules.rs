@@ -62,7 +62,7 @@ impl FeedForward {
     /// `out [rows, dim]`; `hidden` holds `rows · ffn`.
     pub fn forward(&self, x: &[f32], rows: usize, hidden: &mut [f32], out: &mut [f32], par: Par) {
         self.up.forward(x, rows, hidden, par);
-        act::gelu_tanh_inplace(&mut hidden[..rows * self.up.out_dim]);
+        act::gelu_tanh_inplace(&mut hidden[..rows * self.up.out_dim()]);
         self.down.forward(hidden, rows, out, par);
     }
 }
@@ -90,15 +90,15 @@ impl TimeEmbedding {
 
     /// `t_mod = time_projection(time_embedding(sinusoidal(freq_dim, τ)))`, `[6·dim]`.
     pub fn t_mod(&self, tau: f64) -> Vec<f32> {
-        let mut f = vec![0.0; self.l0.in_dim];
-        embed::sinusoidal(self.l0.in_dim, tau, &mut f);
-        let mut h = vec![0.0; self.l0.out_dim];
+        let mut f = vec![0.0; self.l0.in_dim()];
+        embed::sinusoidal(self.l0.in_dim(), tau, &mut f);
+        let mut h = vec![0.0; self.l0.out_dim()];
         self.l0.forward(&f, 1, &mut h, Par::Seq);
         act::silu_inplace(&mut h);
-        let mut t = vec![0.0; self.l2.out_dim];
+        let mut t = vec![0.0; self.l2.out_dim()];
         self.l2.forward(&h, 1, &mut t, Par::Seq);
         act::silu_inplace(&mut t);
-        let mut out = vec![0.0; self.proj.out_dim];
+        let mut out = vec![0.0; self.proj.out_dim()];
         self.proj.forward(&t, 1, &mut out, Par::Seq);
         out
     }

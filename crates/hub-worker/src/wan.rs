@@ -57,7 +57,7 @@ impl TextEmbedding {
     /// `out [rows, dim]`; `tmp` holds `rows·dim`.
     pub fn forward(&self, x: &[f32], rows: usize, tmp: &mut [f32], out: &mut [f32], par: Par) {
         self.l0.forward(x, rows, tmp, par);
-        act::gelu_tanh_inplace(&mut tmp[..rows * self.l0.out_dim]);
+        act::gelu_tanh_inplace(&mut tmp[..rows * self.l0.out_dim()]);
         self.l2.forward(tmp, rows, out, par);
     }
 }
@@ -301,7 +301,7 @@ impl WanHub {
         let sc = &mut self.scratch;
         // 1. Patch embedding: Conv3d with kernel = stride = patch is a matmul over patches,
         //    each patch flattened as (c, kt, kh, kw) like the weight [dim, C_in, pt, ph, pw].
-        let patch_len = self.patch_embedding.in_dim;
+        let patch_len = self.patch_embedding.in_dim();
         let [gf, gh, gw] = self.grid;
         for f in 0..gf {
             for y in 0..gh {
