@@ -30,7 +30,7 @@ const K_CHUNK: usize = 512;
 const PARALLEL_MIN_FLOPS: f64 = 4.0e6;
 
 /// W `[out_dim, in_dim]` (PyTorch's layout) re-laid as 32-feature panels for [`matmul_packed`].
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct PackedWeight {
     buf: Vec<f32>,
     /// Index of the first panel value in `buf` (the 64-byte aligned one).
@@ -47,22 +47,11 @@ impl PackedWeight {
             out_dim * in_dim,
             "weight is not [{out_dim}, {in_dim}]"
         );
-        let panels = out_dim.div_ceil(PANEL);
-        let len = panels * in_dim * PANEL;
-        // 16 spare floats so that the panels can start on a 64-byte boundary.
-        let buf = vec![0.0f32; len + 16];
-        let start = buf.as_ptr().align_offset(64).min(15);
-        let mut packed = Self {
-            buf,
-            start,
-            in_dim,
-            out_dim,
-        };
+        let mut packed = Self::zeroed(in_dim, out_dim);
         for k0 in (0..in_dim).step_by(K_CHUNK) {
             let kc = K_CHUNK.min(in_dim - k0);
-            for p in 0..panels {
-                let at = packed.start + chunk_offset(k0, p, in_dim, panels);
-                let chunk = &mut packed.buf[at..at + kc * PANEL];
+            for p in 0..out_dim.div_ceil(PANEL) {
+                let chunk = packed.chunk_mut(k0, p);
                 for j in 0..PANEL.min(out_dim - p * PANEL) {
                     let row = &w[(p * PANEL + j) * in_dim + k0..(p * PANEL + j) * in_dim + k0 + kc];
                     for (kk, &v) in row.iter().enumerate() {
@@ -72,6 +61,18 @@ impl PackedWeight {
             }
         }
         packed
+    }
+
+    /// All zeros, the panels starting on a 64-byte boundary (16 spare floats make room for it).
+    fn zeroed(in_dim: usize, out_dim: usize) -> Self {
+        let buf = vec![0.0f32; out_dim.div_ceil(PANEL) * in_dim * PANEL + 16];
+        let start = buf.as_ptr().align_offset(64).min(15);
+        Self {
+            buf,
+            start,
+            in_dim,
+            out_dim,
+        }
     }
 
     pub fn in_dim(&self) -> usize {
@@ -86,9 +87,7 @@ impl PackedWeight {
     pub fn get(&self, o: usize, i: usize) -> f32 {
         assert!(o < self.out_dim && i < self.in_dim);
         let k0 = i / K_CHUNK * K_CHUNK;
-        let panels = self.out_dim.div_ceil(PANEL);
-        self.panels()
-            [chunk_offset(k0, o / PANEL, self.in_dim, panels) + (i - k0) * PANEL + o % PANEL]
+        self.chunk(k0, o / PANEL)[(i - k0) * PANEL + o % PANEL]
     }
 
     /// W back in its `[out_dim, in_dim]` row-major layout.
@@ -107,18 +106,37 @@ impl PackedWeight {
         self.out_dim * self.in_dim * std::mem::size_of::<f32>()
     }
 
-    fn panels(&self) -> &[f32] {
-        let len = self.out_dim.div_ceil(PANEL) * self.in_dim * PANEL;
-        &self.buf[self.start..self.start + len]
+    /// The `[kc, PANEL]` values of panel `p` for `in_dim` steps `k0..k0 + kc` (`k0` a multiple of
+    /// [`K_CHUNK`]). Chunks lie one after the other, and inside a chunk the panels do, so that a
+    /// thread working through its panels chunk by chunk reads one stream (what the hardware
+    /// prefetchers follow best).
+    fn chunk(&self, k0: usize, p: usize) -> &[f32] {
+        let (at, len) = self.chunk_span(k0, p);
+        &self.buf[at..at + len]
+    }
+
+    fn chunk_mut(&mut self, k0: usize, p: usize) -> &mut [f32] {
+        let (at, len) = self.chunk_span(k0, p);
+        &mut self.buf[at..at + len]
+    }
+
+    fn chunk_span(&self, k0: usize, p: usize) -> (usize, usize) {
+        let kc = K_CHUNK.min(self.in_dim - k0);
+        let panels = self.out_dim.div_ceil(PANEL);
+        (self.start + (k0 * panels + p * kc) * PANEL, kc * PANEL)
     }
 }
 
-/// Where the chunk `[k0, k0 + kc)` of panel `p` starts: chunks lie one after the other, and
-/// inside a chunk the panels do, so that a thread working through its panels chunk by chunk
-/// reads one stream (what the hardware prefetchers follow best).
-fn chunk_offset(k0: usize, p: usize, in_dim: usize, panels: usize) -> usize {
-    let kc = K_CHUNK.min(in_dim - k0);
-    (k0 * panels + p * kc) * PANEL
+impl Clone for PackedWeight {
+    /// A copy whose panels start on a 64-byte boundary of its own buffer (a plain copy of `buf`
+    /// would keep the offset of the original's alignment).
+    fn clone(&self) -> Self {
+        let mut copy = Self::zeroed(self.in_dim, self.out_dim);
+        let len = self.buf.len() - 16;
+        copy.buf[copy.start..copy.start + len]
+            .copy_from_slice(&self.buf[self.start..self.start + len]);
+        copy
+    }
 }
 
 /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)`, spreading the panels over `par`'s threads.
@@ -276,7 +294,6 @@ unsafe fn panels_product(
     kernel: Kernel,
 ) {
     let (k, n) = (w.in_dim, w.out_dim);
-    let panels = w.panels();
     // k-chunks outside, panels inside: one chunk of x (rows × 512, 200 KB at 98 rows) stays in
     // L2 while every panel of this thread uses it; panel-outer order would stream all of x from
     // L3 once per panel (5.6 MB per panel for the FFN's down projection).
@@ -286,16 +303,15 @@ unsafe fn panels_product(
     for (k0, p) in order {
         let cols = PANEL.min(n - p * PANEL);
         let bias = bias.map(|b| &b[p * PANEL..p * PANEL + cols]);
-        let kc = K_CHUNK.min(k - k0);
-        let at = chunk_offset(k0, p, k, n.div_ceil(PANEL));
-        let wp = &panels[at..at + kc * PANEL];
+        let wp = w.chunk(k0, p);
+        let kc = wp.len() / PANEL;
         // The chunk this thread takes next, fetched into L2 while the first row block runs: the
         // first touch of a chunk (from L3 or DRAM) is what stalls the kernel.
         let next: &[f32] = match next_order.next() {
+            // No more of it than this chunk's own size: its steps are what spread the prefetches.
             Some((nk0, np)) => {
-                let nkc = K_CHUNK.min(k - nk0).min(kc);
-                let at = chunk_offset(nk0, np, k, n.div_ceil(PANEL));
-                &panels[at..at + nkc * PANEL]
+                let next = w.chunk(nk0, np);
+                &next[..next.len().min(kc * PANEL)]
             }
             None => &[],
         };
@@ -364,8 +380,8 @@ impl Tile<'_> {
         #[cfg(target_arch = "x86_64")]
         {
             if self.kernel == Kernel::Avx512 {
-                // SAFETY: `Kernel::Avx512` is only chosen where AVX-512F is present, and the caller's guarantee on `out`
-                // is the kernel's.
+                // SAFETY: `Kernel::Avx512` is only chosen where AVX-512F is present, and the
+                // caller's guarantee on `out` is the kernel's.
                 unsafe {
                     match rows {
                         1 => self.avx512::<1>(),
@@ -551,6 +567,7 @@ mod tests {
             let want = reference(&x, rows, &w, n, k, &b);
             let packed = PackedWeight::pack(&w, n, k);
             assert_eq!(packed.to_row_major(), w);
+            assert_eq!(packed.clone().to_row_major(), w);
             let kernels = [Kernel::best(), Kernel::Portable];
             for (par, kernel) in [Par::Seq, Par::rayon(2)]
                 .into_iter()
