@@ -157,6 +157,18 @@ pub fn hop_names(heads: &[String]) -> Vec<String> {
     v
 }
 
+/// Every hop a report may list, in the order it lists them: [`hop_names`], with the split of
+/// `hub.compute` that a hub with a VAE records (`hub.vae`, `hub.dit`) right below it.
+pub fn listing_order(heads: &[String]) -> Vec<String> {
+    let mut v = hop_names(heads);
+    let at = v
+        .iter()
+        .position(|n| n == "hub.compute")
+        .map_or(v.len(), |i| i + 1);
+    v.splice(at..at, ["hub.vae".to_string(), "hub.dit".to_string()]);
+    v
+}
+
 /// A merged run: one histogram per hop and every process's counters.
 pub struct RunReport {
     pub meta: RunMeta,
@@ -207,17 +219,9 @@ impl RunReport {
                 }
             }
         }
-        // A hub with a VAE splits hub.compute into hub.vae and hub.dit: list them right below it.
-        for (k, name) in ["hub.vae", "hub.dit"].iter().enumerate() {
-            if let Some(i) = merged.iter().position(|(n, _)| n == name) {
-                let item = merged.remove(i);
-                let at = merged
-                    .iter()
-                    .position(|(n, _)| n == "hub.compute")
-                    .map_or(merged.len(), |p| p + 1 + k);
-                merged.insert(at.min(merged.len()), item);
-            }
-        }
+        // Listed in `listing_order`; hops it does not name keep their order, after it.
+        let order = listing_order(&meta.heads);
+        merged.sort_by_key(|(n, _)| order.iter().position(|o| o == n).unwrap_or(usize::MAX));
         let mut stats = Vec::new();
         for path in list_files(&run_dir.join("stats"), "json") {
             stats.push(

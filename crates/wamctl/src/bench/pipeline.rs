@@ -32,16 +32,10 @@ pub fn run(config: &Path, seconds: f64, out: &Path) -> Result<()> {
     );
     let mut rows = Vec::new();
     if let Some(hops) = summary["hops"].as_object() {
-        let mut names = wam_runtime::report::hop_names(
+        // Hops the run did not record (hub.vae and hub.dit without a VAE) are skipped.
+        for name in wam_runtime::report::listing_order(
             &cfg.heads.iter().map(|h| h.name.clone()).collect::<Vec<_>>(),
-        );
-        // A hub with a VAE splits hub.compute (absent hops are skipped below).
-        let at = names
-            .iter()
-            .position(|n| n == "hub.compute")
-            .map_or(0, |i| i + 1);
-        names.splice(at..at, ["hub.vae".to_string(), "hub.dit".to_string()]);
-        for name in names {
+        ) {
             let Some(h) = hops.get(&name) else { continue };
             println!(
                 "{:<32} {:>7} {:>10.1} {:>10.1}",
