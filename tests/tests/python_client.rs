@@ -4,7 +4,7 @@
 //! `WAM_PYTHON`, else `.venv/bin/python` at the repository root (`.ci/run` creates it:
 //! `python3 -m venv .venv && .venv/bin/pip install -e clients/python`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::Duration;
 use wam_tests::{bin_dir, describe, repo_root, Scratch};
@@ -63,6 +63,18 @@ fn drive(s: &Scratch) -> Command {
     c
 }
 
+/// Starts `wamctl run config`, runs `client` to its end meanwhile, and returns both outputs.
+fn run_beside_pipeline(s: &Scratch, config: &Path, client: &mut Command) -> (Output, Output) {
+    let wamctl = s
+        .wamctl_command(config, &[])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start wamctl");
+    let client = client.output().expect("run the client");
+    (wamctl.wait_with_output().expect("wamctl output"), client)
+}
+
 fn check_run(s: &Scratch, wamctl: Output, client: Output) {
     assert!(client.status.success(), "client: {}", describe(&client));
     let said = String::from_utf8_lossy(&client.stdout);
@@ -104,14 +116,7 @@ fn python_headers_match_shm_types() {
 fn a_python_client_drives_the_tiny_pipeline_and_gets_every_action_chunk() {
     let s = Scratch::new("py");
     let config = s.config(PIPELINE);
-    let wamctl = s
-        .wamctl_command(&config, &[])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start wamctl");
-    let client = drive(&s).output().expect("run the client");
-    let wamctl = wamctl.wait_with_output().expect("wamctl output");
+    let (wamctl, client) = run_beside_pipeline(&s, &config, &mut drive(&s));
     check_run(&s, wamctl, client);
 }
 
@@ -119,17 +124,7 @@ fn a_python_client_drives_the_tiny_pipeline_and_gets_every_action_chunk() {
 fn a_python_client_sends_camera_frames_to_a_hub_with_a_vae() {
     let s = Scratch::new("py-rgb");
     let config = s.config(&PIPELINE.replace("text_len = 5", "text_len = 5\n\n[hub.vae]"));
-    let wamctl = s
-        .wamctl_command(&config, &[])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start wamctl");
-    let client = drive(&s)
-        .env("WAM_IMAGES", "64,64")
-        .output()
-        .expect("run the client");
-    let wamctl = wamctl.wait_with_output().expect("wamctl output");
+    let (wamctl, client) = run_beside_pipeline(&s, &config, drive(&s).env("WAM_IMAGES", "64,64"));
     check_run(&s, wamctl, client);
     assert_eq!(s.summary()["hops"]["hub.vae"]["count"], 20);
 }
