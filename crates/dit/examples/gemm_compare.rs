@@ -88,4 +88,37 @@ fn main() {
             (n * k * 4) as f64 / t / 1e9
         );
     }
+    // The docking's per-head projection: [98 x 3072] x [3072 x 128] on one thread (the heads
+    // are what is spread over the threads), faer against the packed kernel reading x in place at
+    // the dock's padded stride.
+    let (m, k, n, stride) = (98, 3072, 128, 3088);
+    let x: Vec<f32> = (0..m * stride).map(|i| (i as f32 * 0.01).sin()).collect();
+    let xc: Vec<f32> = (0..m)
+        .flat_map(|r| x[r * stride..r * stride + k].to_vec())
+        .collect();
+    let w: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.013).cos()).collect();
+    let packed = dit::gemm::PackedWeight::pack(&w, n, k);
+    let mut out = vec![0.0f32; m * n];
+    let (mut faer_t, mut packed_t) = (Vec::new(), Vec::new());
+    for it in 0..30 {
+        let t = Instant::now();
+        dit::linear::matmul_xwt(&xc, m, &w, k, n, None, &mut out, Par::Seq);
+        if it >= 2 {
+            faer_t.push(t.elapsed().as_secs_f64());
+        }
+        let t = Instant::now();
+        dit::gemm::matmul_packed_rows(&x, stride, m, &packed, None, &mut out, n, Par::Seq);
+        if it >= 2 {
+            packed_t.push(t.elapsed().as_secs_f64());
+        }
+    }
+    faer_t.sort_by(f64::total_cmp);
+    packed_t.sort_by(f64::total_cmp);
+    let (a, b) = (faer_t[faer_t.len() / 2], packed_t[packed_t.len() / 2]);
+    let flops = 2.0 * (m * n * k) as f64;
+    println!(
+        "dock projection {m}x{k}x{n}, one thread: faer {:.0} GFLOP/s | packed, x in place at stride {stride}, {:.0} GFLOP/s",
+        flops / a / 1e9,
+        flops / b / 1e9
+    );
 }

@@ -168,7 +168,71 @@ pub fn matmul_packed(
         }
         return;
     }
-    product(x, rows, w, bias, out, par, Kernel::best());
+    product(XIn::Relaid(x), rows, w, bias, (out, n), par, Kernel::best());
+}
+
+/// [`matmul_packed`] with x and out read and written where they lie, rows `x_stride` and
+/// `out_stride` values apart (out's other columns untouched): for an x written by the caller
+/// with a padded row stride (not a multiple of 1024 floats, which would put the rows of a block
+/// in one L1 set), as the docking's mixed matrices are, and an out that is one head's columns of
+/// a wider matrix. The re-lay of x is what costs at few panels (4 for a 128-wide head).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_packed_rows(
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    w: &PackedWeight,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    out_stride: usize,
+    par: Par,
+) {
+    let (k, n) = (w.in_dim, w.out_dim);
+    assert!(
+        x_stride >= k && (rows == 0 || x.len() >= (rows - 1) * x_stride + k),
+        "matmul_packed_rows: x holds {} values, not {rows} rows of {k} at stride {x_stride}",
+        x.len()
+    );
+    assert!(
+        out_stride >= n && (rows == 0 || out.len() >= (rows - 1) * out_stride + n),
+        "matmul_packed_rows: out holds {} values, not {rows} rows of {n} at stride {out_stride}",
+        out.len()
+    );
+    assert!(bias.is_none_or(|b| b.len() == n), "bias is not [{n}]");
+    if rows == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        for r in 0..rows {
+            let row = &mut out[r * out_stride..r * out_stride + n];
+            match bias {
+                Some(b) => row.copy_from_slice(b),
+                None => row.fill(0.0),
+            }
+        }
+        return;
+    }
+    product(
+        XIn::Rows {
+            x,
+            stride: x_stride,
+        },
+        rows,
+        w,
+        bias,
+        (out, out_stride),
+        par,
+        Kernel::best(),
+    );
+}
+
+/// How the kernel reads x.
+#[derive(Clone, Copy)]
+enum XIn<'a> {
+    /// Row-major `[rows, in_dim]`, re-laid by [`pack_rows`] before the product.
+    Relaid(&'a [f32]),
+    /// Read in place, rows `stride` apart.
+    Rows { x: &'a [f32], stride: usize },
 }
 
 /// Which micro-kernel computes the tiles.
@@ -190,13 +254,14 @@ impl Kernel {
     }
 }
 
-/// [`matmul_packed`] for `rows, in_dim, out_dim > 0` with a chosen kernel.
+/// [`matmul_packed`] for `rows, in_dim, out_dim > 0` with a chosen kernel; `out` with its row
+/// stride (at least `rows - 1` strides and `out_dim` values, checked by the callers).
 fn product(
-    x: &[f32],
+    x: XIn<'_>,
     rows: usize,
     w: &PackedWeight,
     bias: Option<&[f32]>,
-    out: &mut [f32],
+    (out, out_stride): (&mut [f32], usize),
     par: Par,
     kernel: Kernel,
 ) {
@@ -212,19 +277,13 @@ fn product(
     } else {
         threads.min(panels)
     };
-    PACKED_X.with(|cell| {
-        let mut xp = cell.borrow_mut();
-        if xp.len() < rows * k {
-            xp.resize(rows * k, 0.0);
-        }
-        pack_rows(&x[..rows * k], rows, k, &mut xp[..rows * k]);
-        let xp = &xp[..rows * k];
-        let dst = OutPtr(out.as_mut_ptr());
+    let dst = OutPtr(out.as_mut_ptr());
+    let spread = |x: XRows<'_>| {
         let run = |range: std::ops::Range<usize>| {
-            // SAFETY: `out` holds rows·n values (asserted by the caller) and outlives this
-            // call; each thread writes only the columns of its own panels, so no two threads
-            // touch one value.
-            unsafe { panels_product(xp, rows, w, bias, dst, range, kernel) }
+            // SAFETY: `out` holds `rows` rows of n values `out_stride` apart (asserted by the
+            // caller) and outlives this call; each thread writes only the columns of its own
+            // panels, so no two threads touch one value.
+            unsafe { panels_product(x, rows, w, bias, (dst, out_stride), range, kernel) }
         };
         if threads <= 1 {
             run(0..panels);
@@ -234,7 +293,21 @@ fn product(
                 .into_par_iter()
                 .for_each(|t| run(t * per..((t + 1) * per).min(panels)));
         }
-    });
+    };
+    match x {
+        XIn::Relaid(x) => PACKED_X.with(|cell| {
+            let mut xp = cell.borrow_mut();
+            if xp.len() < rows * k {
+                xp.resize(rows * k, 0.0);
+            }
+            pack_rows(&x[..rows * k], rows, k, &mut xp[..rows * k]);
+            spread(XRows {
+                x: &xp[..rows * k],
+                stride: 0,
+            });
+        }),
+        XIn::Rows { x, stride } => spread(XRows { x, stride }),
+    }
     crate::simd::clear_upper_state();
 }
 
@@ -271,6 +344,24 @@ fn pack_rows(x: &[f32], rows: usize, k: usize, xp: &mut [f32]) {
     }
 }
 
+/// x as the tiles read it: re-laid by [`pack_rows`] (`stride` 0) or rows `stride` apart.
+#[derive(Clone, Copy)]
+struct XRows<'a> {
+    x: &'a [f32],
+    stride: usize,
+}
+
+impl<'a> XRows<'a> {
+    /// The x of row block (r0, r) from `in_dim` step k0 on.
+    fn block(&self, r0: usize, r: usize, k: usize, k0: usize) -> &'a [f32] {
+        if self.stride == 0 {
+            &self.x[r0 * k + k0 * r..(r0 + r) * k]
+        } else {
+            &self.x[r0 * self.stride + k0..(r0 + r - 1) * self.stride + k]
+        }
+    }
+}
+
 /// The output pointer, shared by the threads that write disjoint columns of it.
 #[derive(Clone, Copy)]
 struct OutPtr(*mut f32);
@@ -279,17 +370,18 @@ unsafe impl Send for OutPtr {}
 // SAFETY: as above; the pointer itself is only copied.
 unsafe impl Sync for OutPtr {}
 
-/// Computes the panels `range` of the product into `out` (`rows × out_dim`, row-major).
+/// Computes the panels `range` of the product into `out` (`rows × out_dim`, rows `out_stride`
+/// apart).
 ///
 /// # Safety
-/// `out` must point at `rows · w.out_dim` writable values that no other thread reads or writes in
-/// the columns of these panels during the call.
+/// `out` must point at `rows` rows of `w.out_dim` writable values, `out_stride` apart, that no
+/// other thread reads or writes in the columns of these panels during the call.
 unsafe fn panels_product(
-    x: &[f32],
+    x: XRows<'_>,
     rows: usize,
     w: &PackedWeight,
     bias: Option<&[f32]>,
-    out: OutPtr,
+    (out, out_stride): (OutPtr, usize),
     range: std::ops::Range<usize>,
     kernel: Kernel,
 ) {
@@ -317,7 +409,8 @@ unsafe fn panels_product(
         };
         for (r0, r) in row_blocks(rows) {
             let tile = Tile {
-                x: &x[r0 * k + k0 * r..(r0 + r) * k],
+                x: x.block(r0, r, k, k0),
+                x_stride: x.stride,
                 w: wp,
                 kc,
                 // Each row block fetches its share of the next chunk's cache lines.
@@ -327,8 +420,8 @@ unsafe fn panels_product(
                     &next[a * 16..b * 16]
                 },
                 // SAFETY: row r0 + r - 1 < rows and column p·PANEL + cols ≤ n, inside `out`.
-                out: unsafe { out.0.add(r0 * n + p * PANEL) },
-                out_stride: n,
+                out: unsafe { out.0.add(r0 * out_stride + p * PANEL) },
+                out_stride,
                 cols,
                 start: if k0 == 0 {
                     Start::Bias(bias)
@@ -354,8 +447,10 @@ enum Start<'a> {
 
 /// Up to 14 rows × one panel over one `in_dim` chunk.
 struct Tile<'a> {
-    /// The block's packed x from `in_dim` step k0 on: `[kc.., rows]`.
+    /// The block's x from `in_dim` step k0 on: re-laid `[kc.., rows]` (`x_stride` 0), or
+    /// `rows` rows `x_stride` apart.
     x: &'a [f32],
+    x_stride: usize,
     /// The panel chunk `[kc, PANEL]`.
     w: &'a [f32],
     kc: usize,
@@ -383,21 +478,10 @@ impl Tile<'_> {
                 // SAFETY: `Kernel::Avx512` is only chosen where AVX-512F is present, and the
                 // caller's guarantee on `out` is the kernel's.
                 unsafe {
-                    match rows {
-                        1 => self.avx512::<1>(),
-                        2 => self.avx512::<2>(),
-                        3 => self.avx512::<3>(),
-                        4 => self.avx512::<4>(),
-                        5 => self.avx512::<5>(),
-                        6 => self.avx512::<6>(),
-                        7 => self.avx512::<7>(),
-                        8 => self.avx512::<8>(),
-                        9 => self.avx512::<9>(),
-                        10 => self.avx512::<10>(),
-                        11 => self.avx512::<11>(),
-                        12 => self.avx512::<12>(),
-                        13 => self.avx512::<13>(),
-                        _ => self.avx512::<14>(),
+                    if self.x_stride == 0 {
+                        self.avx512_rows::<false>(rows)
+                    } else {
+                        self.avx512_rows::<true>(rows)
                     }
                 }
                 return;
@@ -425,7 +509,11 @@ impl Tile<'_> {
         for kk in 0..self.kc {
             let wk = &self.w[kk * PANEL..(kk + 1) * PANEL];
             for (i, a) in acc.iter_mut().enumerate().take(rows) {
-                let xv = self.x[kk * rows + i];
+                let xv = if self.x_stride == 0 {
+                    self.x[kk * rows + i]
+                } else {
+                    self.x[i * self.x_stride + kk]
+                };
                 for (v, &wv) in a.iter_mut().zip(wk) {
                     *v += xv * wv;
                 }
@@ -439,11 +527,40 @@ impl Tile<'_> {
         }
     }
 
+    /// One monomorphized kernel per row count (its accumulators live in registers).
+    ///
+    /// # Safety
+    /// As [`Tile::avx512`].
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn avx512_rows<const STRIDED: bool>(&self, rows: usize) {
+        // SAFETY: the caller's guarantees are the kernel's.
+        unsafe {
+            match rows {
+                1 => self.avx512::<1, STRIDED>(),
+                2 => self.avx512::<2, STRIDED>(),
+                3 => self.avx512::<3, STRIDED>(),
+                4 => self.avx512::<4, STRIDED>(),
+                5 => self.avx512::<5, STRIDED>(),
+                6 => self.avx512::<6, STRIDED>(),
+                7 => self.avx512::<7, STRIDED>(),
+                8 => self.avx512::<8, STRIDED>(),
+                9 => self.avx512::<9, STRIDED>(),
+                10 => self.avx512::<10, STRIDED>(),
+                11 => self.avx512::<11, STRIDED>(),
+                12 => self.avx512::<12, STRIDED>(),
+                13 => self.avx512::<13, STRIDED>(),
+                _ => self.avx512::<14, STRIDED>(),
+            }
+        }
+    }
+
+    /// `STRIDED`: x rows `x_stride` apart, else re-laid `[kc, R]`.
+    ///
     /// # Safety
     /// The CPU must have AVX-512F; `out` as [`Tile::run`].
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn avx512<const R: usize>(&self) {
+    unsafe fn avx512<const R: usize, const STRIDED: bool>(&self) {
         use std::arch::x86_64::*;
         // Masks for the two 16-feature halves: only the panel's valid columns are read or
         // written, so the last panel never touches memory past `out_dim`.
@@ -487,7 +604,13 @@ impl Tile<'_> {
         let xp = self.x.as_ptr();
         let wp = self.w.as_ptr();
         assert!(self.w.len() >= self.kc * PANEL);
-        assert!(self.x.len() >= R * self.kc);
+        if STRIDED {
+            assert!(self.x.len() >= (R - 1) * self.x_stride + self.kc);
+        } else {
+            assert!(self.x.len() >= R * self.kc);
+        }
+        // Each row's start, so that a step reads row i at `row_at[i] + kk`.
+        let row_at: [usize; R] = std::array::from_fn(|i| i * self.x_stride);
         // Spread the prefetches evenly over the steps (Bresenham): a burst of them would hold
         // the line-fill buffers that the weight loads need.
         let lines = self.prefetch.len() / 16;
@@ -511,7 +634,13 @@ impl Tile<'_> {
             };
             for (i, a) in acc.iter_mut().enumerate() {
                 // SAFETY: row i < R, column kk < kc: inside `x` (asserted above).
-                let xv = _mm512_set1_ps(unsafe { *xp.add(kk * R + i) });
+                let xv = _mm512_set1_ps(unsafe {
+                    if STRIDED {
+                        *xp.add(row_at[i] + kk)
+                    } else {
+                        *xp.add(kk * R + i)
+                    }
+                });
                 a[0] = _mm512_fmadd_ps(xv, w0, a[0]);
                 a[1] = _mm512_fmadd_ps(xv, w1, a[1]);
             }
@@ -573,19 +702,35 @@ mod tests {
                 .into_iter()
                 .flat_map(|p| kernels.map(|k| (p, k)))
             {
-                let mut out = vec![f32::NAN; rows * n];
-                if k == 0 {
-                    matmul_packed(&x, rows, &packed, Some(&b), &mut out, par);
-                } else {
-                    product(&x, rows, &packed, Some(&b), &mut out, par, kernel);
+                // x re-laid, and x read in place at a padded stride whose padding is NaN
+                // (a read of it would show in every sum).
+                let stride = k + 5;
+                let mut strided = vec![f32::NAN; rows * stride];
+                for r in 0..rows {
+                    strided[r * stride..r * stride + k].copy_from_slice(&x[r * k..(r + 1) * k]);
                 }
-                let scale = (k as f64).sqrt().max(1.0);
-                for (i, (&o, &e)) in out.iter().zip(&want).enumerate() {
-                    let err = (f64::from(o) - e).abs();
-                    assert!(
-                        err <= 1e-5 * scale,
-                        "{kernel:?} {rows}x{k}x{n} at {i}: {o} vs {e} (err {err:e})"
-                    );
+                for layout in ["relaid", "rows"] {
+                    let mut out = vec![f32::NAN; rows * n];
+                    let xin = match layout {
+                        "relaid" => XIn::Relaid(&x),
+                        _ => XIn::Rows {
+                            x: &strided,
+                            stride,
+                        },
+                    };
+                    if k == 0 {
+                        matmul_packed(&x, rows, &packed, Some(&b), &mut out, par);
+                    } else {
+                        product(xin, rows, &packed, Some(&b), (&mut out, n), par, kernel);
+                    }
+                    let scale = (k as f64).sqrt().max(1.0);
+                    for (i, (&o, &e)) in out.iter().zip(&want).enumerate() {
+                        let err = (f64::from(o) - e).abs();
+                        assert!(
+                            err <= 1e-5 * scale,
+                            "{kernel:?} {layout} {rows}x{k}x{n} at {i}: {o} vs {e} (err {err:e})"
+                        );
+                    }
                 }
             }
         }
@@ -604,5 +749,19 @@ mod tests {
             assert!((f64::from(*o) - e).abs() < 1e-4);
         }
         assert!(out[rows * n..].iter().all(|&v| v == 7.0));
+        // The same through the in-place entry: x rows 3 values further apart, out rows 4
+        // (the 4 columns between them, and what follows the last row, untouched).
+        let (xs, os) = (k + 3, n + 4);
+        let mut strided = vec![0.0; (rows - 1) * xs + k];
+        for r in 0..rows {
+            strided[r * xs..r * xs + k].copy_from_slice(&x[r * k..(r + 1) * k]);
+        }
+        let mut out2 = vec![7.0; rows * os + 5];
+        matmul_packed_rows(&strided, xs, rows, &packed, None, &mut out2, os, Par::Seq);
+        for r in 0..rows {
+            assert_eq!(out2[r * os..r * os + n], out[r * n..(r + 1) * n]);
+            assert!(out2[r * os + n..(r + 1) * os].iter().all(|&v| v == 7.0));
+        }
+        assert!(out2[rows * os..].iter().all(|&v| v == 7.0));
     }
 }

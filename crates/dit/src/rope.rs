@@ -70,19 +70,35 @@ impl RopeTable {
     /// Rotates `x [rows, heads·head_dim]` in place by `e^{iθ}` (`conj`: by `e^{−iθ}`).
     fn rotate(&self, x: &mut [f32], heads: usize, conj: bool) {
         let width = heads * self.pairs * 2;
-        let sign = if conj { -1.0 } else { 1.0 };
         for (row, xr) in x.chunks_exact_mut(width).take(self.rows).enumerate() {
-            let cos = &self.cos[row * self.pairs..(row + 1) * self.pairs];
-            let sin = &self.sin[row * self.pairs..(row + 1) * self.pairs];
-            for head in xr.chunks_exact_mut(self.pairs * 2) {
-                for (p, pair) in head.chunks_exact_mut(2).enumerate() {
-                    let (c, s) = (cos[p], sign * sin[p]);
-                    let (a, b) = (pair[0], pair[1]);
-                    pair[0] = a * c - b * s;
-                    pair[1] = a * s + b * c;
-                }
+            self.rotate_row(row, xr, conj);
+        }
+    }
+
+    /// Rotates one row `x [heads·head_dim]` by the angles of table row `row`.
+    fn rotate_row(&self, row: usize, x: &mut [f32], conj: bool) {
+        let sign = if conj { -1.0 } else { 1.0 };
+        let cos = &self.cos[row * self.pairs..(row + 1) * self.pairs];
+        let sin = &self.sin[row * self.pairs..(row + 1) * self.pairs];
+        for head in x.chunks_exact_mut(self.pairs * 2) {
+            for (p, pair) in head.chunks_exact_mut(2).enumerate() {
+                let (c, s) = (cos[p], sign * sin[p]);
+                let (a, b) = (pair[0], pair[1]);
+                pair[0] = a * c - b * s;
+                pair[1] = a * s + b * c;
             }
         }
+    }
+
+    /// Undoes the rotation of table row `row` on one row `x [heads·head_dim]` in place (for
+    /// rows that do not lie back to back).
+    pub fn undo_row(&self, row: usize, x: &mut [f32]) {
+        assert!(
+            row < self.rows,
+            "row {row} of a {}-row RoPE table",
+            self.rows
+        );
+        self.rotate_row(row, x, true);
     }
 
     /// Applies the rotation in place.
@@ -118,10 +134,15 @@ mod tests {
         let mut x = orig.clone();
         t.apply(&mut x, 2);
         assert!(x.iter().zip(&orig).any(|(a, b)| (a - b).abs() > 1e-3));
+        let mut by_rows = x.clone();
         t.undo(&mut x, 2);
         for (a, b) in x.iter().zip(&orig) {
             assert!((a - b).abs() < 1e-5);
         }
+        for (row, xr) in by_rows.chunks_exact_mut(24).enumerate() {
+            t.undo_row(row, xr);
+        }
+        assert_eq!(by_rows, x);
     }
 
     #[test]

@@ -8,12 +8,16 @@
 //! token's frame index.
 //!
 //! Fast path: steps 1–3 are linear and step 1 is the same rotation in every layer, so
-//! `K̃_j[:, h] = RoPE3D⁻¹(Σ_ℓ A[h,j,ℓ]·K̂_ℓ)·W_k[h rows]ᵀ`: mix layers first (one GEMM over the
-//! cache as it lies in shared memory), undo RoPE once per mixed matrix, then project per head.
+//! `K̃_j[:, h] = RoPE3D⁻¹(Σ_ℓ A[h,j,ℓ]·K̂_ℓ)·W_k[h rows]ᵀ`: mix layers first (one small GEMM per
+//! token over the cache as it lies in shared memory, K on one thread and V on the other), undo
+//! RoPE once per mixed row while it is still in cache, then project per head with the packed
+//! kernel reading the mixed rows in place. The mixed matrices are stored with a padded row stride
+//! (`D'_v + 16` rounded to 16, never a multiple of 1024 floats) so that the projection needs no
+//! re-lay: rows 12 KiB apart would all fall in one L1 set.
 
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
-use dit::linear::matmul_xwt;
+use dit::gemm::{matmul_packed_rows, PackedWeight};
 use dit::norm::rms_norm_inplace;
 use dit::rope::{RopeSplitError, RopeTable};
 use dit::{Init, Par, WeightError, WeightSource};
@@ -68,18 +72,23 @@ pub enum DockBuildError {
 pub struct Dock {
     pub cfg: DockConfig,
     pub hub: KvShape,
-    /// `[D'_a, D'_v]`.
-    pub w_k: Vec<f32>,
-    pub w_v: Vec<f32>,
+    /// `dock.w_k [D'_a, D'_v]`, packed once per action head (rows `h·D_a..(h+1)·D_a`).
+    pub w_k: Vec<PackedWeight>,
+    pub w_v: Vec<PackedWeight>,
     /// `[H_a, L_a, L_v]` (one-hot on the last layer for `final_layer`).
     pub layer_mix: Vec<f32>,
     /// `[L_a, D'_a]`.
     pub norm_k: Vec<f32>,
     rope3d: RopeTable,
     rope1d: RopeTable,
+    /// `[H_a·L_a, S_v, mixed_stride]`: `Σ_ℓ A[h,j,ℓ]·K̂_ℓ` (then RoPE undone) and the same of V̂.
     mixed_k: Vec<f32>,
     mixed_v: Vec<f32>,
-    tmp: Vec<f32>,
+    mixed_stride: usize,
+    /// `[H_a·L_a, D'_v]` per token, one for K and one for V: faer writes only contiguous
+    /// row-major destinations correctly (a row-strided one corrupted the heap).
+    token_k: Vec<f32>,
+    token_v: Vec<f32>,
     par: Par,
     parallel: bool,
 }
@@ -94,8 +103,14 @@ impl Dock {
         let (da, dv) = (cfg.width(), hub.kv_dim() as usize);
         let (ha, la, lv) = (cfg.num_heads, cfg.num_layers, hub.num_layers as usize);
         let bound = 1.0 / (dv as f32).sqrt();
-        let w_k = w.tensor("dock.w_k", &[da, dv], Init::Uniform(bound))?;
-        let w_v = w.tensor("dock.w_v", &[da, dv], Init::Uniform(bound))?;
+        let d = cfg.head_dim;
+        let per_head = |m: Vec<f32>| -> Vec<PackedWeight> {
+            m.chunks_exact(d * dv)
+                .map(|wh| PackedWeight::pack(wh, d, dv))
+                .collect()
+        };
+        let w_k = per_head(w.tensor("dock.w_k", &[da, dv], Init::Uniform(bound))?);
+        let w_v = per_head(w.tensor("dock.w_v", &[da, dv], Init::Uniform(bound))?);
         let layer_mix = match cfg.fusion {
             Fusion::KvFusion => w.tensor(
                 "dock.layer_mix",
@@ -115,6 +130,7 @@ impl Dock {
             .map(|tok| (tok / (grid[1] * grid[2])) as f64)
             .collect();
         let rope1d = RopeTable::rope_1d(&frame_of, cfg.head_dim, cfg.rope_theta);
+        let mixed_stride = dv.div_ceil(16) * 16 + 16;
         Ok(Self {
             cfg,
             hub,
@@ -124,9 +140,11 @@ impl Dock {
             norm_k,
             rope3d,
             rope1d,
-            mixed_k: vec![0.0; ha * la * s * dv],
-            mixed_v: vec![0.0; ha * la * s * dv],
-            tmp: vec![0.0; ha * la * s * cfg.head_dim],
+            mixed_k: vec![0.0; ha * la * s * mixed_stride],
+            mixed_v: vec![0.0; ha * la * s * mixed_stride],
+            mixed_stride,
+            token_k: vec![0.0; ha * la * dv],
+            token_v: vec![0.0; ha * la * dv],
             par: dit::par(threads),
             parallel: threads > 1,
         })
@@ -166,71 +184,74 @@ impl Dock {
             self.cfg.num_layers,
             self.hub.num_layers as usize,
         );
-        let section = s * dv;
+        let (section, stride) = (s * dv, self.mixed_stride);
         let payload = kv.payload();
         let a = MatRef::from_row_major_slice(&self.layer_mix, ha * la, lv);
-        for (offset, mixed) in [(0, &mut self.mixed_k), (section, &mut self.mixed_v)] {
-            // Layer ℓ's K̂ (V) rows lie 2·S_v·D'_v apart in the payload: read them where they are.
-            let stack = MatRef::from_row_major_slice_with_stride(
-                &payload[offset..],
-                lv,
-                section,
-                2 * section,
+        let rope3d = self.cfg.rope_align.then_some(&self.rope3d);
+        // Token t of every mixed matrix: [H_a·L_a, D'_v] = A · [K̂_0[t]; …; K̂_{L_v−1}[t]], the
+        // layers' rows read where they lie, 2·S_v·D'_v apart.
+        let mix =
+            |offset: usize, token: &mut [f32], mixed: &mut [f32], undo: Option<&RopeTable>| {
+                for t in 0..s {
+                    let stack = MatRef::from_row_major_slice_with_stride(
+                        &payload[offset + t * dv..],
+                        lv,
+                        dv,
+                        2 * section,
+                    );
+                    let dst = MatMut::from_row_major_slice_mut(token, ha * la, dv);
+                    matmul(dst, Accum::Replace, a, stack, 1.0f32, Par::Seq);
+                    for (hj, row) in token.chunks_exact(dv).enumerate() {
+                        let m = &mut mixed[(hj * s + t) * stride..(hj * s + t) * stride + dv];
+                        m.copy_from_slice(row);
+                        if let Some(rope) = undo {
+                            rope.undo_row(t, m);
+                        }
+                    }
+                }
+                dit::simd::clear_upper_state();
+            };
+        let (mixed_k, mixed_v) = (&mut self.mixed_k, &mut self.mixed_v);
+        let (token_k, token_v) = (&mut self.token_k, &mut self.token_v);
+        if self.parallel {
+            rayon::join(
+                || mix(0, token_k, mixed_k, rope3d),
+                || mix(section, token_v, mixed_v, None),
             );
-            let dst = MatMut::from_row_major_slice_mut(&mut mixed[..], ha * la, section);
-            matmul(dst, Accum::Replace, a, stack, 1.0f32, self.par);
-            dit::simd::clear_upper_state();
+        } else {
+            mix(0, token_k, mixed_k, rope3d);
+            mix(section, token_v, mixed_v, None);
         }
-        let heads_v = self.hub.num_heads as usize;
-        let rope3d = &self.rope3d;
-        let parallel = self.parallel;
-        if self.cfg.rope_align {
-            let undo = |m: &mut [f32]| rope3d.undo(m, heads_v);
-            if parallel {
-                self.mixed_k.par_chunks_exact_mut(section).for_each(undo);
-            } else {
-                self.mixed_k.chunks_exact_mut(section).for_each(undo);
-            }
-        }
+        // K̃_j[:, h] = mixed_{h,j} · W[h rows]ᵀ, straight into head h's columns of layer j.
+        // Threads split the tokens (each owns whole output rows, and both read every head's
+        // weights at about the same time, the second from L3).
+        let threads = if self.parallel { 2 } else { 1 };
+        let rows_per = s.div_ceil(threads);
         for (mixed, w, out) in [
             (&self.mixed_k, &self.w_k, &mut *fused_k),
             (&self.mixed_v, &self.w_v, &mut *fused_v),
         ] {
-            // One [S, D'_v] x [D'_v, D_a] GEMM per (head, layer) pair, the pairs spread over the
-            // threads, each into its own contiguous [S, D_a] block (faer's small kernels must
-            // never write a row-strided destination); then each block into head h's columns.
-            let project = |(hj, t): (usize, &mut [f32])| {
-                let h = hj / la;
-                let wh = &w[h * d * dv..(h + 1) * d * dv];
-                matmul_xwt(
-                    &mixed[hj * section..(hj + 1) * section],
-                    s,
-                    wh,
-                    dv,
-                    d,
-                    None,
-                    t,
-                    Par::Seq,
-                );
-            };
-            if parallel {
-                self.tmp
-                    .par_chunks_exact_mut(s * d)
-                    .enumerate()
-                    .for_each(project);
-            } else {
-                self.tmp
-                    .chunks_exact_mut(s * d)
-                    .enumerate()
-                    .for_each(project);
-            }
-            for (hj, t) in self.tmp.chunks_exact(s * d).enumerate() {
-                let (h, j) = (hj / la, hj % la);
-                let oj = &mut out[j * s * da..(j + 1) * s * da];
-                for r in 0..s {
-                    oj[r * da + h * d..r * da + (h + 1) * d]
-                        .copy_from_slice(&t[r * d..(r + 1) * d]);
+            let project = |(j, r0, rows): (usize, usize, &mut [f32])| {
+                let n = rows.len() / da;
+                for h in 0..ha {
+                    let hj = h * la + j;
+                    let m = &mixed[(hj * s + r0) * stride..(hj * s + r0 + n) * stride];
+                    let o = &mut rows[h * d..];
+                    matmul_packed_rows(m, stride, n, &w[h], None, o, da, Par::Seq);
                 }
+            };
+            let parts = out
+                .chunks_exact_mut(s * da)
+                .enumerate()
+                .flat_map(|(j, oj)| {
+                    oj.chunks_mut(rows_per * da)
+                        .enumerate()
+                        .map(move |(b, rows)| (j, b * rows_per, rows))
+                });
+            if self.parallel {
+                parts.par_bridge().for_each(project);
+            } else {
+                parts.for_each(project);
             }
         }
         self.norm_and_rerotate(fused_k);
@@ -251,6 +272,7 @@ impl Dock {
         );
         fused_k.fill(0.0);
         fused_v.fill(0.0);
+        let (w_k, w_v) = (self.w_rows(&self.w_k), self.w_rows(&self.w_v));
         let project = |x: &[f32], w: &[f32]| -> Vec<f32> {
             let mut y = vec![0.0; s * da];
             let dst = MatMut::from_row_major_slice_mut(&mut y, s, da);
@@ -272,8 +294,8 @@ impl Dock {
             if self.cfg.rope_align {
                 self.rope3d.undo(&mut kc, self.hub.num_heads as usize);
             }
-            let kbar = project(&kc, &self.w_k);
-            let vbar = project(kv.v(l), &self.w_v);
+            let kbar = project(&kc, &w_k);
+            let vbar = project(kv.v(l), &w_v);
             // 3. Layer mixing per action head.
             for h in 0..ha {
                 for j in 0..la {
@@ -289,6 +311,20 @@ impl Dock {
         }
         // 4. Key norm; 5. re-rotation.
         self.norm_and_rerotate(fused_k);
+    }
+
+    /// `W [D'_a, D'_v]` row-major from its per-head panels.
+    fn w_rows(&self, heads: &[PackedWeight]) -> Vec<f32> {
+        heads.iter().flat_map(PackedWeight::to_row_major).collect()
+    }
+
+    /// Bytes of `dock.w_k` and `dock.w_v`.
+    pub fn weight_bytes(&self) -> usize {
+        self.w_k
+            .iter()
+            .chain(&self.w_v)
+            .map(PackedWeight::bytes)
+            .sum()
     }
 
     /// FLOPs of the fast path: the two layer-mix GEMMs and the per-head projections.

@@ -353,7 +353,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     // matrices, and reads W_k, W_v once; the literal path reads the cache and W_k, W_v per layer.
     let kv_bytes = (layout.kv_len() * 4) as f64;
     let mixed = (2 * cfg.num_heads * cfg.num_layers * layout.section_len() * 4) as f64;
-    let dock_w = ((head.dock.w_k.len() + head.dock.w_v.len()) * 4) as f64;
+    let dock_w = head.dock.weight_bytes() as f64;
     let fast = time(2, 10, || head.dock.fuse(&view, &mut fk, &mut fv));
     rows.push(row(
         "docking, fast path (layer mix first)",

@@ -1,0 +1,108 @@
+//! Runs one stage of the paper-shape action head in a loop, for `perf record`:
+//! `cargo run --release -p head-worker --example head_profile -- fuse|sample|run [iters]`.
+use head_worker::heads::action::{ActionConfig, ActionHead};
+use shm_types::{KvCacheView, KvHeader};
+use std::time::Instant;
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let stage = args.get(1).map(String::as_str).unwrap_or("run");
+    let iters: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(20);
+    let threads = 2;
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global();
+    let preset = wam_runtime::config::PRESETS
+        .iter()
+        .find(|(n, _)| *n == "paper")
+        .expect("built-in preset")
+        .1;
+    let table: toml::Table = preset.parse()?;
+    let cfg: ActionConfig = table["heads"]["action"].clone().try_into()?;
+    let model = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
+    let kv = shm_types::KvShape {
+        num_layers: model.num_layers as u32,
+        grid: [1, 7, 14],
+        num_heads: model.num_heads as u32,
+        head_dim: model.head_dim as u32,
+        rope_split: shm_types::rope3d_split(model.head_dim as u32)?,
+        rope_theta: model.rope_theta,
+        context_rows: 129,
+        text_dim: model.text_dim as u32,
+    };
+    let layout = kv.layout();
+    let mut rng = dit::Seeded::new(1).rng("kv");
+    let payload: Vec<f32> = (0..layout.total_len())
+        .map(|_| rng.next_normal() as f32 * 0.5)
+        .collect();
+    let mut header = KvHeader::default();
+    kv.write_header(&mut header);
+    let view = KvCacheView::new(&header, layout, &payload).expect("layout-sized payload");
+    let mut head = ActionHead::load(&mut dit::Seeded::new(0), cfg.clone(), kv, threads)?;
+    let n = head.dock.fused_len();
+    let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
+    let noise = vec![0.1; cfg.horizon * cfg.action_dim];
+    let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
+    if stage == "linears" {
+        // The step's products in the step's order, each timed on its own.
+        let par = dit::par(threads);
+        let hz = cfg.horizon;
+        let x = vec![0.1f32; hz * 4096];
+        let mut out = vec![0.0f32; hz * 4096];
+        let b = &head.blocks[0];
+        let names = ["q", "k", "v", "o", "up", "down"];
+        let ls = [
+            &b.attn.q,
+            &b.attn.k,
+            &b.attn.v,
+            &b.attn.o,
+            &b.ffn.up,
+            &b.ffn.down,
+        ];
+        let mut sums = [0.0f64; 6];
+        let mut total = Vec::new();
+        for it in 0..iters {
+            let t0 = Instant::now();
+            for (i, l) in ls.iter().enumerate() {
+                let t = Instant::now();
+                l.forward(&x, hz, &mut out, par);
+                if it >= 2 {
+                    sums[i] += t.elapsed().as_secs_f64() * 1e3;
+                }
+            }
+            if it >= 2 {
+                total.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        let n = (iters - 2) as f64;
+        for (i, name) in names.iter().enumerate() {
+            let gf = ls[i].flops(hz) / (sums[i] / n * 1e-3) / 1e9;
+            println!("{name}: {:.3} ms {gf:.0} GFLOP/s", sums[i] / n);
+        }
+        total.sort_by(f64::total_cmp);
+        let fl: f64 = ls.iter().map(|l| l.flops(hz)).sum();
+        println!(
+            "step linears: median {:.2} ms, {:.0} GFLOP/s",
+            total[total.len() / 2],
+            fl / (total[total.len() / 2] * 1e-3) / 1e9
+        );
+        return Ok(());
+    }
+    let mut times = Vec::new();
+    for _ in 0..iters {
+        let t = Instant::now();
+        match stage {
+            "fuse" => head.dock.fuse(&view, &mut fk, &mut fv),
+            "sample" => head.sample(&noise, &mut actions),
+            _ => head.run(&view, &noise, &mut actions),
+        }
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    println!(
+        "{stage}: median {:.2} ms, min {:.2} ms",
+        times[times.len() / 2],
+        times[0]
+    );
+    Ok(())
+}
