@@ -26,11 +26,86 @@ pub use faer::Par;
 pub use linear::Linear;
 pub use weights::{Init, SafetensorsFile, Seeded, WeightError, WeightSource};
 
+/// `f(first_row, rows)` over the two halves of `x`'s rows (`width` values a row), both at once
+/// when `parallel`: for the element-wise steps between the products. A rayon worker idle for
+/// about 50 us goes to sleep, and waking it costs about 80 us on these VMs (measured), so a
+/// serial stretch between two parallel products costs more than the stretch itself.
+pub fn split_rows<F>(x: &mut [f32], width: usize, parallel: bool, f: F)
+where
+    F: Fn(usize, &mut [f32]) + Sync,
+{
+    let rows = x.len() / width.max(1);
+    if !parallel || rows < 2 {
+        f(0, x);
+        return;
+    }
+    let half = rows.div_ceil(2);
+    let (a, b) = x.split_at_mut(half * width);
+    rayon::join(|| f(0, a), || f(half, b));
+}
+
+/// [`split_rows`] over two matrices of the same row count at once (`x` rows of `x_width`, `y`
+/// rows of `y_width`): `f(first_row, x rows, y rows)`.
+pub fn split_rows_pair<F>(
+    (x, x_width): (&mut [f32], usize),
+    (y, y_width): (&mut [f32], usize),
+    parallel: bool,
+    f: F,
+) where
+    F: Fn(usize, &mut [f32], &mut [f32]) + Sync,
+{
+    let rows = x.len() / x_width.max(1);
+    if !parallel || rows < 2 {
+        f(0, x, y);
+        return;
+    }
+    let half = rows.div_ceil(2);
+    let (xa, xb) = x.split_at_mut(half * x_width);
+    let (ya, yb) = y.split_at_mut(half * y_width);
+    rayon::join(|| f(0, xa, ya), || f(half, xb, yb));
+}
+
+/// Whether `par` has more than one thread.
+pub fn is_parallel(par: Par) -> bool {
+    matches!(par, Par::Rayon(n) if n.get() > 1)
+}
+
 /// The faer parallelism for `threads` threads (`Par::Seq` for one).
 pub fn par(threads: usize) -> Par {
     if threads <= 1 {
         Par::Seq
     } else {
         Par::rayon(threads)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// Every row is visited once, with its own index, whether split or not.
+    #[test]
+    fn split_rows_visits_every_row_once_with_its_index() {
+        for rows in [0usize, 1, 2, 5] {
+            for parallel in [false, true] {
+                let mut x = vec![0.0f32; rows * 3];
+                super::split_rows(&mut x, 3, parallel, |r0, part| {
+                    for (i, row) in part.chunks_exact_mut(3).enumerate() {
+                        row.iter_mut().for_each(|v| *v += (r0 + i) as f32 + 1.0);
+                    }
+                });
+                let want: Vec<f32> = (0..rows).flat_map(|r| [r as f32 + 1.0; 3]).collect();
+                assert_eq!(x, want, "{rows} rows, parallel {parallel}");
+                let (mut a, mut b) = (vec![0.0f32; rows * 2], vec![0.0f32; rows * 4]);
+                super::split_rows_pair((&mut a, 2), (&mut b, 4), parallel, |r0, pa, pb| {
+                    assert_eq!(pa.len() / 2, pb.len() / 4);
+                    pa.iter_mut().for_each(|v| *v = r0 as f32);
+                    for (i, row) in pb.chunks_exact_mut(4).enumerate() {
+                        row.fill((r0 + i) as f32);
+                    }
+                });
+                let want_b: Vec<f32> = (0..rows).flat_map(|r| [r as f32; 4]).collect();
+                assert_eq!(b, want_b);
+                assert!(a.iter().all(|&v| v == 0.0 || v == rows.div_ceil(2) as f32));
+            }
+        }
     }
 }

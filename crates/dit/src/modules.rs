@@ -62,7 +62,13 @@ impl FeedForward {
     /// `out [rows, dim]`; `hidden` holds `rows · ffn`.
     pub fn forward(&self, x: &[f32], rows: usize, hidden: &mut [f32], out: &mut [f32], par: Par) {
         self.up.forward(x, rows, hidden, par);
-        act::gelu_tanh_inplace(&mut hidden[..rows * self.up.out_dim()]);
+        let f = self.up.out_dim();
+        crate::split_rows(
+            &mut hidden[..rows * f],
+            f,
+            crate::is_parallel(par),
+            |_, h| act::gelu_tanh_inplace(h),
+        );
         self.down.forward(hidden, rows, out, par);
     }
 }

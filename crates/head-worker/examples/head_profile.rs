@@ -60,12 +60,20 @@ fn main() -> anyhow::Result<()> {
             &b.ffn.down,
         ];
         let mut sums = [0.0f64; 6];
+        // GAP_US: a serial stretch after each product, as the norms between them are.
+        let gap_us: Option<u128> = std::env::var("GAP_US").ok().and_then(|v| v.parse().ok());
         let mut total = Vec::new();
         for it in 0..iters {
             let t0 = Instant::now();
             for (i, l) in ls.iter().enumerate() {
                 let t = Instant::now();
                 l.forward(&x, hz, &mut out, par);
+                if let Some(gap) = gap_us {
+                    let t = Instant::now();
+                    while t.elapsed().as_micros() < gap {
+                        std::hint::spin_loop();
+                    }
+                }
                 if it >= 2 {
                     sums[i] += t.elapsed().as_secs_f64() * 1e3;
                 }
@@ -85,6 +93,47 @@ fn main() -> anyhow::Result<()> {
             "step linears: median {:.2} ms, {:.0} GFLOP/s",
             total[total.len() / 2],
             fl / (total[total.len() / 2] * 1e-3) / 1e9
+        );
+        return Ok(());
+    }
+    if stage == "attention" {
+        // One step's mixed-context attention: 32 queries over [32 action; 98 video] keys.
+        use dit::attention::{attention, AttentionScratch, KvSegment};
+        let (hz, w, s) = (
+            cfg.horizon,
+            cfg.num_heads * cfg.head_dim,
+            head.dock.tokens(),
+        );
+        let q: Vec<f32> = (0..hz * w).map(|i| (i as f32 * 0.01).sin()).collect();
+        let kv: Vec<f32> = (0..s * w).map(|i| (i as f32 * 0.02).cos()).collect();
+        let mut out = vec![0.0; hz * w];
+        let mut scratch = AttentionScratch::new(cfg.num_heads, cfg.head_dim, hz, hz + s);
+        let segs = [
+            KvSegment {
+                k: &q,
+                v: &q,
+                rows: hz,
+                stride: w,
+            },
+            KvSegment {
+                k: &kv,
+                v: &kv,
+                rows: s,
+                stride: w,
+            },
+        ];
+        let mut times = Vec::new();
+        for _ in 0..iters {
+            let t = Instant::now();
+            attention(&q, hz, w, &segs, &mut out, &mut scratch, threads > 1);
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        times.sort_by(f64::total_cmp);
+        let fl = dit::attention::attention_flops(hz, hz + s, cfg.num_heads, cfg.head_dim);
+        let med = times[times.len() / 2];
+        println!(
+            "attention: median {med:.3} ms, {:.1} GFLOP/s",
+            fl / (med * 1e-3) / 1e9
         );
         return Ok(());
     }

@@ -13,7 +13,7 @@ use dit::attention::{attention, AttentionScratch, KvSegment};
 use dit::modules::{add_gated, AttnProjections, FeedForward, TimeEmbedding};
 use dit::norm::{layer_norm_modulated, rms_norm_inplace};
 use dit::rope::RopeTable;
-use dit::{Init, Linear, Par, WeightError, WeightSource};
+use dit::{split_rows, split_rows_pair, Init, Linear, Par, WeightError, WeightSource};
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
@@ -296,19 +296,35 @@ impl ActionHead {
         let (d, width, hz) = (cfg.dim, cfg.num_heads * cfg.head_dim, cfg.horizon);
         let s = self.dock.tokens();
         let sc = &mut self.sc;
+        let par = self.parallel_heads;
         self.action_encoder.forward(&sc.x, hz, &mut sc.a, self.par);
         for (j, b) in self.blocks.iter().enumerate() {
             let e = &self.step_mod[step][j];
             let (sh1, sc1, g1) = (&e[0..d], &e[d..2 * d], &e[2 * d..3 * d]);
             let (sh2, sc2, g2) = (&e[3 * d..4 * d], &e[4 * d..5 * d], &e[5 * d..6 * d]);
-            layer_norm_modulated(&sc.a, &mut sc.h, d, cfg.eps, sh1, sc1);
+            // The element-wise steps run on both threads too (see `dit::split_rows`).
+            let a = &sc.a;
+            split_rows(&mut sc.h, d, par, |r0, h| {
+                let x = &a[r0 * d..r0 * d + h.len()];
+                layer_norm_modulated(x, h, d, cfg.eps, sh1, sc1);
+            });
             b.attn.q.forward(&sc.h, hz, &mut sc.q, self.par);
-            rms_norm_inplace(&mut sc.q, width, cfg.eps, &b.attn.norm_q);
             b.attn.k.forward(&sc.h, hz, &mut sc.k, self.par);
-            rms_norm_inplace(&mut sc.k, width, cfg.eps, &b.attn.norm_k);
             b.attn.v.forward(&sc.h, hz, &mut sc.v, self.par);
-            self.rope_actions.apply(&mut sc.q, cfg.num_heads);
-            self.rope_actions.apply(&mut sc.k, cfg.num_heads);
+            let rope = &self.rope_actions;
+            let qk_norm = |x: &mut [f32], w: &[f32]| {
+                rms_norm_inplace(x, width, cfg.eps, w);
+                rope.apply(x, cfg.num_heads);
+            };
+            if par {
+                rayon::join(
+                    || qk_norm(&mut sc.q, &b.attn.norm_q),
+                    || qk_norm(&mut sc.k, &b.attn.norm_k),
+                );
+            } else {
+                qk_norm(&mut sc.q, &b.attn.norm_q);
+                qk_norm(&mut sc.k, &b.attn.norm_k);
+            }
             let fk = &self.fused_k[j * s * width..(j + 1) * s * width];
             let fv = &self.fused_v[j * s * width..(j + 1) * s * width];
             // Mixed-context attention over [k; K̃_j] and [v; Ṽ_j].
@@ -336,10 +352,16 @@ impl ActionHead {
                 self.parallel_heads,
             );
             b.attn.o.forward(&sc.attn, hz, &mut sc.tmp, self.par);
-            add_gated(&mut sc.a, &sc.tmp, g1);
-            layer_norm_modulated(&sc.a, &mut sc.h, d, cfg.eps, sh2, sc2);
+            let tmp = &sc.tmp;
+            split_rows_pair((&mut sc.a, d), (&mut sc.h, d), par, |r0, a, h| {
+                add_gated(a, &tmp[r0 * d..r0 * d + a.len()], g1);
+                layer_norm_modulated(a, h, d, cfg.eps, sh2, sc2);
+            });
             b.ffn.forward(&sc.h, hz, &mut sc.ffn, &mut sc.tmp, self.par);
-            add_gated(&mut sc.a, &sc.tmp, g2);
+            let tmp = &sc.tmp;
+            split_rows(&mut sc.a, d, par, |r0, a| {
+                add_gated(a, &tmp[r0 * d..r0 * d + a.len()], g2)
+            });
         }
         self.head.forward(&sc.a, hz, &mut sc.vel, self.par);
     }
