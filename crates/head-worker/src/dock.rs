@@ -11,9 +11,10 @@
 //! `K̃_j[:, h] = RoPE3D⁻¹(Σ_ℓ A[h,j,ℓ]·K̂_ℓ)·W_k[h rows]ᵀ`: mix layers first (one small GEMM per
 //! token over the cache as it lies in shared memory, K on one thread and V on the other), undo
 //! RoPE once per mixed row while it is still in cache, then project per head with the packed
-//! kernel reading the mixed rows in place. The mixed matrices are stored with a padded row stride
-//! (`D'_v + 16` rounded to 16, never a multiple of 1024 floats) so that the projection needs no
-//! re-lay: rows 12 KiB apart would all fall in one L1 set.
+//! kernel reading the mixed rows in place. The mixed matrices are stored token-major, each token's
+//! `[H_a·L_a, D'_v]` block contiguous (faer writes it there directly) and the blocks 16 floats
+//! further apart than their size, so that a head's rows, one per token, never lie a multiple of
+//! 4 KiB apart (rows that do all fall in one L1 set) and the projection reads them with no re-lay.
 
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
@@ -81,14 +82,11 @@ pub struct Dock {
     pub norm_k: Vec<f32>,
     rope3d: RopeTable,
     rope1d: RopeTable,
-    /// `[H_a·L_a, S_v, mixed_stride]`: `Σ_ℓ A[h,j,ℓ]·K̂_ℓ` (then RoPE undone) and the same of V̂.
+    /// `[S_v, H_a·L_a, D'_v]`, tokens `token_stride` apart: `Σ_ℓ A[h,j,ℓ]·K̂_ℓ` (then RoPE
+    /// undone) and the same of V̂.
     mixed_k: Vec<f32>,
     mixed_v: Vec<f32>,
-    mixed_stride: usize,
-    /// `[H_a·L_a, D'_v]` per token, one for K and one for V: faer writes only contiguous
-    /// row-major destinations correctly (a row-strided one corrupted the heap).
-    token_k: Vec<f32>,
-    token_v: Vec<f32>,
+    token_stride: usize,
     par: Par,
     parallel: bool,
 }
@@ -130,7 +128,7 @@ impl Dock {
             .map(|tok| (tok / (grid[1] * grid[2])) as f64)
             .collect();
         let rope1d = RopeTable::rope_1d(&frame_of, cfg.head_dim, cfg.rope_theta);
-        let mixed_stride = dv.div_ceil(16) * 16 + 16;
+        let token_stride = ha * la * dv + 16;
         Ok(Self {
             cfg,
             hub,
@@ -140,11 +138,9 @@ impl Dock {
             norm_k,
             rope3d,
             rope1d,
-            mixed_k: vec![0.0; ha * la * s * mixed_stride],
-            mixed_v: vec![0.0; ha * la * s * mixed_stride],
-            mixed_stride,
-            token_k: vec![0.0; ha * la * dv],
-            token_v: vec![0.0; ha * la * dv],
+            mixed_k: vec![0.0; s * token_stride],
+            mixed_v: vec![0.0; s * token_stride],
+            token_stride,
             par: dit::par(threads),
             parallel: threads > 1,
         })
@@ -184,43 +180,39 @@ impl Dock {
             self.cfg.num_layers,
             self.hub.num_layers as usize,
         );
-        let (section, stride) = (s * dv, self.mixed_stride);
+        let (section, stride) = (s * dv, self.token_stride);
         let payload = kv.payload();
         let a = MatRef::from_row_major_slice(&self.layer_mix, ha * la, lv);
         let rope3d = self.cfg.rope_align.then_some(&self.rope3d);
         // Token t of every mixed matrix: [H_a·L_a, D'_v] = A · [K̂_0[t]; …; K̂_{L_v−1}[t]], the
         // layers' rows read where they lie, 2·S_v·D'_v apart.
-        let mix =
-            |offset: usize, token: &mut [f32], mixed: &mut [f32], undo: Option<&RopeTable>| {
-                for t in 0..s {
-                    let stack = MatRef::from_row_major_slice_with_stride(
-                        &payload[offset + t * dv..],
-                        lv,
-                        dv,
-                        2 * section,
-                    );
-                    let dst = MatMut::from_row_major_slice_mut(token, ha * la, dv);
-                    matmul(dst, Accum::Replace, a, stack, 1.0f32, Par::Seq);
-                    for (hj, row) in token.chunks_exact(dv).enumerate() {
-                        let m = &mut mixed[(hj * s + t) * stride..(hj * s + t) * stride + dv];
-                        m.copy_from_slice(row);
-                        if let Some(rope) = undo {
-                            rope.undo_row(t, m);
-                        }
+        // (faer writes only contiguous row-major destinations correctly: a row-strided one
+        // corrupted the heap, so each token's block is written whole.)
+        let mix = |offset: usize, mixed: &mut [f32], undo: Option<&RopeTable>| {
+            for (t, block) in mixed.chunks_exact_mut(stride).enumerate() {
+                let stack = MatRef::from_row_major_slice_with_stride(
+                    &payload[offset + t * dv..],
+                    lv,
+                    dv,
+                    2 * section,
+                );
+                let block = &mut block[..ha * la * dv];
+                let dst = MatMut::from_row_major_slice_mut(block, ha * la, dv);
+                matmul(dst, Accum::Replace, a, stack, 1.0f32, Par::Seq);
+                if let Some(rope) = undo {
+                    for row in block.chunks_exact_mut(dv) {
+                        rope.undo_row(t, row);
                     }
                 }
-                dit::simd::clear_upper_state();
-            };
+            }
+            dit::simd::clear_upper_state();
+        };
         let (mixed_k, mixed_v) = (&mut self.mixed_k, &mut self.mixed_v);
-        let (token_k, token_v) = (&mut self.token_k, &mut self.token_v);
         if self.parallel {
-            rayon::join(
-                || mix(0, token_k, mixed_k, rope3d),
-                || mix(section, token_v, mixed_v, None),
-            );
+            rayon::join(|| mix(0, mixed_k, rope3d), || mix(section, mixed_v, None));
         } else {
-            mix(0, token_k, mixed_k, rope3d);
-            mix(section, token_v, mixed_v, None);
+            mix(0, mixed_k, rope3d);
+            mix(section, mixed_v, None);
         }
         // K̃_j[:, h] = mixed_{h,j} · W[h rows]ᵀ, straight into head h's columns of layer j.
         // Threads split the tokens (each owns whole output rows, and both read every head's
@@ -235,7 +227,7 @@ impl Dock {
                 let n = rows.len() / da;
                 for h in 0..ha {
                     let hj = h * la + j;
-                    let m = &mixed[(hj * s + r0) * stride..(hj * s + r0 + n) * stride];
+                    let m = &mixed[r0 * stride + hj * dv..(r0 + n - 1) * stride + (hj + 1) * dv];
                     let o = &mut rows[h * d..];
                     matmul_packed_rows(m, stride, n, &w[h], None, o, da, Par::Seq);
                 }
