@@ -441,8 +441,8 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     write_plot(out, &rows, "action head and MoT stages: time by percentile")?;
     let fan = transport::fan_out()?;
     println!(
-        "hub publish at 72.2 MB (loan, write the cache, send, notify): {:.0} us with 1 docked head, {:.0} us with 4 ({:+.1} %; target within 5 %); of it send {:.2} / {:.2} us, notify {:.1} / {:.1} us",
-        fan.one_us, fan.four_us, fan.change_pct, fan.send_one_us, fan.send_four_us, fan.notify_one_us, fan.notify_four_us
+        "hub publish at 72.2 MB (loan, write the cache, send, notify): {}",
+        fan.summary()
     );
     let speedup = literal.median_ms / fast.median_ms;
     println!("fast docking is {speedup:.1}x faster than literal");
@@ -453,6 +453,40 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     write_json(
         out,
         serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "docking_speedup": speedup, "dot_vs_mot": mot_t.median_ms / whole.median_ms, "fan_out": fan}),
+    )
+}
+
+/// The hub's publish cost with 1 and with 4 docked readers, measured in several rounds (each
+/// its own pair of set-ups, messages alternating between them): whether the fan-out target holds
+/// run after run on this machine, not just once.
+fn fanout(out: &PathBuf) -> Result<()> {
+    const ROUNDS: usize = 5;
+    println!("bench fanout: {ROUNDS} rounds of 100 messages per set-up at 72.2 MB");
+    let mut rounds = Vec::new();
+    for r in 0..ROUNDS {
+        let f = transport::fan_out()?;
+        println!("round {}: {}", r + 1, f.summary());
+        rounds.push(f);
+    }
+    let sorted = |f: fn(&transport::FanOut) -> f64| {
+        let mut v: Vec<f64> = rounds.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let changes = sorted(|f| f.change_pct);
+    let of_medians = sorted(|f| f.change_of_medians_pct);
+    let within = changes.iter().filter(|c| c.abs() <= 5.0).count();
+    println!(
+        "change with 4 readers over the message pairs: median {:+.1} %, range {:+.1} to {:+.1} %, within 5 % in {within} of {ROUNDS} rounds (between the medians: {:+.1} to {:+.1} %)",
+        changes[ROUNDS / 2],
+        changes[0],
+        changes[ROUNDS - 1],
+        of_medians[0],
+        of_medians[ROUNDS - 1]
+    );
+    write_json(
+        out,
+        serde_json::json!({"suite": "fanout", "rounds": rounds, "median_change_pct": changes[ROUNDS / 2], "within_5pct": within}),
     )
 }
 
@@ -483,7 +517,10 @@ pub fn run(args: BenchArgs) -> Result<i32> {
         "head" => head(threads, &out)?,
         "transport" => transport::run(&out)?,
         "pipeline" => pipeline::run(&config, seconds, &out)?,
-        other => bail!("unknown benchmark suite {other:?}; suites: hub, transport, head, pipeline"),
+        "fanout" => fanout(&out)?,
+        other => bail!(
+            "unknown benchmark suite {other:?}; suites: hub, transport, head, pipeline, fanout"
+        ),
     }
     Ok(0)
 }

@@ -666,8 +666,8 @@ pub fn run(out: &Path) -> Result<()> {
         at72(Mode::TcpMsgpack)
     );
     println!(
-        "fan-out at 72.2 MB: the hub's publish (loan, write the cache, send, notify) median {:.0} us with 1 reader, {:.0} us with 4 ({:+.1} %; target within 5 %); of it send {:.2} / {:.2} us, notify {:.1} / {:.1} us",
-        fanout.one_us, fanout.four_us, fanout.change_pct, fanout.send_one_us, fanout.send_four_us, fanout.notify_one_us, fanout.notify_four_us
+        "fan-out at 72.2 MB, the hub's publish (loan, write the cache, send, notify): {}",
+        fanout.summary()
     );
     let svg_path = out.with_extension("svg");
     std::fs::create_dir_all(out.parent().unwrap_or(Path::new(".")))?;
@@ -706,7 +706,10 @@ pub struct FanOut {
     /// hub's stores), `send()`, notify; what one frame's publish costs the hub.
     pub one_us: f64,
     pub four_us: f64,
+    /// Median over the message pairs of (publish with 4) / (publish with 1) − 1, in percent.
     pub change_pct: f64,
+    /// The same from the two medians (moved by drift between the messages of a pair's run).
+    pub change_of_medians_pct: f64,
     /// Its parts that depend on the readers: `send()` and the event notification.
     pub send_one_us: f64,
     pub send_four_us: f64,
@@ -714,6 +717,23 @@ pub struct FanOut {
     pub notify_four_us: f64,
     pub hop_one_us: f64,
     pub hop_four_worst_us: f64,
+}
+
+impl FanOut {
+    /// One line: both medians, the change (paired and between the medians), and the parts.
+    pub fn summary(&self) -> String {
+        format!(
+            "median {:.0} us with 1 docked head, {:.0} us with 4: {:+.1} % over the message pairs ({:+.1} % between the medians; target within 5 %); of it send {:.2} / {:.2} us, notify {:.1} / {:.1} us",
+            self.one_us,
+            self.four_us,
+            self.change_pct,
+            self.change_of_medians_pct,
+            self.send_one_us,
+            self.send_four_us,
+            self.notify_one_us,
+            self.notify_four_us
+        )
+    }
 }
 
 pub fn fan_out() -> Result<FanOut> {
@@ -741,12 +761,24 @@ pub fn fan_out() -> Result<FanOut> {
     }
     let med = |v: &[u64]| quantile(v, 0.5) / 1e3;
     let (a, b) = (med(&one.publish), med(&four.publish));
+    // Message k of each set-up ran back to back: their ratio sees one machine state, so the
+    // median of the pairs' ratios is not moved by drift over the run (the VM's memory
+    // bandwidth swings by 2x within minutes), where the ratio of the two medians is.
+    let mut pairs: Vec<f64> = one
+        .publish
+        .iter()
+        .zip(&four.publish)
+        .map(|(&x, &y)| y as f64 / x.max(1) as f64)
+        .collect();
+    pairs.sort_by(f64::total_cmp);
+    let paired = pairs[pairs.len() / 2];
     Ok(FanOut {
         size_mb: 72.2,
         iters,
         one_us: a,
         four_us: b,
-        change_pct: 100.0 * (b - a) / a,
+        change_pct: 100.0 * (paired - 1.0),
+        change_of_medians_pct: 100.0 * (b - a) / a,
         send_one_us: med(&one.send),
         send_four_us: med(&four.send),
         notify_one_us: med(&one.notify),
