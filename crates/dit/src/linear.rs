@@ -69,7 +69,7 @@ impl Linear {
 }
 
 /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)` for W `[out_dim, in_dim]` row-major in a
-/// slice (the docking's per-layer mixing weights, the VAE's attention), through faer.
+/// slice (the VAE's attention), through faer.
 ///
 /// faer writes a column-major `[rows, out_dim]` result with W read in place; a row-major
 /// destination would make it repack all of W on every call (measured: 98×3072×14336 at 140
