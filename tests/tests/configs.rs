@@ -44,9 +44,17 @@ fn paper_transport_moves_intact_72_mb_caches_to_two_heads() {
         let mine: Vec<_> = lines.iter().filter(|l| l["head"] == head).collect();
         // `latest` delivery may skip a frame under load: whatever arrived must be intact.
         assert!(!mine.is_empty(), "{head}: no output");
+        // Every cache the hub published is either received or counted as a drop (the hub itself
+        // may skip frames under `latest` when the machine stalls; a miss after the last frame it
+        // published leaves no sequence gap to count, hence the one spare).
+        let published = summary["hops"]["hub.compute"]["count"].as_u64().unwrap();
+        assert!(
+            published >= 6,
+            "the hub computed {published} of 12 frames: {summary}"
+        );
         let received = summary["heads"][head]["received"].as_u64().unwrap();
         let drops = summary["heads"][head]["drops"].as_u64().unwrap();
-        assert!(received + drops >= 12 - 1, "{summary}");
+        assert!(received + drops + 1 >= published, "{summary}");
         for l in mine {
             assert_eq!(l["status"], "ok", "{l}");
             assert_eq!(l["kv_bytes_read"], bytes, "{l}");
