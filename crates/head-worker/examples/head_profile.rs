@@ -1,7 +1,6 @@
 //! Runs one stage of the paper-shape action head in a loop, for `perf record`:
 //! `cargo run --release -p head-worker --example head_profile -- fuse|sample|run [iters]`.
 use head_worker::heads::action::{ActionConfig, ActionHead};
-use shm_types::{KvCacheView, KvHeader};
 use std::time::Instant;
 
 fn main() -> anyhow::Result<()> {
@@ -12,32 +11,9 @@ fn main() -> anyhow::Result<()> {
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global();
-    let preset = wam_runtime::config::PRESETS
-        .iter()
-        .find(|(n, _)| *n == "paper")
-        .expect("built-in preset")
-        .1;
-    let table: toml::Table = preset.parse()?;
-    let cfg: ActionConfig = table["heads"]["action"].clone().try_into()?;
-    let model = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
-    let kv = shm_types::KvShape {
-        num_layers: model.num_layers as u32,
-        grid: [1, 7, 14],
-        num_heads: model.num_heads as u32,
-        head_dim: model.head_dim as u32,
-        rope_split: shm_types::rope3d_split(model.head_dim as u32)?,
-        rope_theta: model.rope_theta,
-        context_rows: 129,
-        text_dim: model.text_dim as u32,
-    };
-    let layout = kv.layout();
-    let mut rng = dit::Seeded::new(1).rng("kv");
-    let payload: Vec<f32> = (0..layout.total_len())
-        .map(|_| rng.next_normal() as f32 * 0.5)
-        .collect();
-    let mut header = KvHeader::default();
-    kv.write_header(&mut header);
-    let view = KvCacheView::new(&header, layout, &payload).expect("layout-sized payload");
+    let case = head_worker::paper::PaperCase::new();
+    let cfg: ActionConfig = case.head_table("action").try_into()?;
+    let (kv, view) = (case.kv, case.view());
     let mut head = ActionHead::load(&mut dit::Seeded::new(0), cfg.clone(), kv, threads)?;
     let n = head.dock.fused_len();
     let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);

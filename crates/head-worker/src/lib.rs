@@ -4,6 +4,7 @@
 //! - [`head`]: the [`head::DockedHead`] trait every head implements, and the registry that
 //!   builds a head from its `[heads.NAME]` table.
 //! - [`heads`]: the heads themselves, one file each.
+//! - [`paper`]: the paper-shape case the benchmarks run.
 //!
 //! The process plumbing (docking check, transport, timing, configuration) is shared by all heads
 //! and lives in the `head-worker` binary.
@@ -11,4 +12,5 @@
 pub mod dock;
 pub mod head;
 pub mod heads;
+pub mod paper;
 pub mod serve;

@@ -316,35 +316,12 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
 /// 24 x 128, 10 steps.
 fn head(threads: usize, out: &PathBuf) -> Result<()> {
     use head_worker::heads::action::{ActionConfig, ActionHead};
-    use shm_types::{KvCacheView, KvHeader};
     println!("bench head");
     let roof = Roofline::measure(threads);
-    let paper_preset = wam_runtime::config::PRESETS
-        .iter()
-        .find(|(n, _)| *n == "paper")
-        .expect("built-in preset")
-        .1;
-    let table: toml::Table = paper_preset.parse()?;
-    let cfg: ActionConfig = table["heads"]["action"].clone().try_into()?;
-    let model = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
-    let kv = shm_types::KvShape {
-        num_layers: model.num_layers as u32,
-        grid: [1, 7, 14],
-        num_heads: model.num_heads as u32,
-        head_dim: model.head_dim as u32,
-        rope_split: shm_types::rope3d_split(model.head_dim as u32)?,
-        rope_theta: model.rope_theta,
-        context_rows: 129,
-        text_dim: model.text_dim as u32,
-    };
+    let case = head_worker::paper::PaperCase::new();
+    let cfg: ActionConfig = case.head_table("action").try_into()?;
+    let (kv, view) = (case.kv, case.view());
     let layout = kv.layout();
-    let mut rng = dit::Seeded::new(1).rng("kv");
-    let payload: Vec<f32> = (0..layout.total_len())
-        .map(|_| rng.next_normal() as f32 * 0.5)
-        .collect();
-    let mut header = KvHeader::default();
-    kv.write_header(&mut header);
-    let view = KvCacheView::new(&header, layout, &payload).expect("layout-sized payload");
     let mut head = ActionHead::load(&mut dit::Seeded::new(0), cfg.clone(), kv, threads)?;
     let n = head.dock.fused_len();
     let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
@@ -420,7 +397,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     rows.push(w);
     // The MoT baseline on the same cache: 30 blocks, 10 steps, hub keys as they are.
     drop(head);
-    let mot_cfg: head_worker::heads::mot::MotConfig = table["heads"]["mot"].clone().try_into()?;
+    let mot_cfg: head_worker::heads::mot::MotConfig = case.head_table("mot").try_into()?;
     let mut mot = head_worker::heads::mot::MotHead::load(
         &mut dit::Seeded::new(0),
         mot_cfg.clone(),
