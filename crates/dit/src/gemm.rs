@@ -155,20 +155,7 @@ pub fn matmul_packed(
         x.len(),
         out.len()
     );
-    assert!(bias.is_none_or(|b| b.len() == n), "bias is not [{n}]");
-    if rows == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        for row in out[..rows * n].chunks_exact_mut(n) {
-            match bias {
-                Some(b) => row.copy_from_slice(b),
-                None => row.fill(0.0),
-            }
-        }
-        return;
-    }
-    product(XIn::Relaid(x), rows, w, bias, (out, n), par, Kernel::best());
+    dispatch(XIn::Relaid(x), rows, w, bias, (out, n), par);
 }
 
 /// [`matmul_packed`] with x and out read and written where they lie, rows `x_stride` and
@@ -198,6 +185,24 @@ pub fn matmul_packed_rows(
         "matmul_packed_rows: out holds {} values, not {rows} rows of {n} at stride {out_stride}",
         out.len()
     );
+    let x = XIn::Rows {
+        x,
+        stride: x_stride,
+    };
+    dispatch(x, rows, w, bias, (out, out_stride), par);
+}
+
+/// What both entries share once x and out are checked: the bias check, the empty products, and
+/// the product on the best kernel.
+fn dispatch(
+    x: XIn<'_>,
+    rows: usize,
+    w: &PackedWeight,
+    bias: Option<&[f32]>,
+    (out, out_stride): (&mut [f32], usize),
+    par: Par,
+) {
+    let (k, n) = (w.in_dim, w.out_dim);
     assert!(bias.is_none_or(|b| b.len() == n), "bias is not [{n}]");
     if rows == 0 || n == 0 {
         return;
@@ -212,18 +217,7 @@ pub fn matmul_packed_rows(
         }
         return;
     }
-    product(
-        XIn::Rows {
-            x,
-            stride: x_stride,
-        },
-        rows,
-        w,
-        bias,
-        (out, out_stride),
-        par,
-        Kernel::best(),
-    );
+    product(x, rows, w, bias, (out, out_stride), par, Kernel::best());
 }
 
 /// How the kernel reads x.
@@ -267,10 +261,7 @@ fn product(
 ) {
     let (k, n) = (w.in_dim, w.out_dim);
     let panels = n.div_ceil(PANEL);
-    let threads = match par {
-        Par::Seq => 1,
-        Par::Rayon(t) => t.get(),
-    };
+    let threads = crate::threads(par);
     let flops = 2.0 * (rows * k * n) as f64;
     let threads = if flops < PARALLEL_MIN_FLOPS {
         1

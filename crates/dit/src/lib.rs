@@ -34,14 +34,7 @@ pub fn split_rows<F>(x: &mut [f32], width: usize, parallel: bool, f: F)
 where
     F: Fn(usize, &mut [f32]) + Sync,
 {
-    let rows = x.len() / width.max(1);
-    if !parallel || rows < 2 {
-        f(0, x);
-        return;
-    }
-    let half = rows.div_ceil(2);
-    let (a, b) = x.split_at_mut(half * width);
-    rayon::join(|| f(0, a), || f(half, b));
+    split_rows_pair((x, width), (&mut [], 0), parallel, |r0, x, _| f(r0, x));
 }
 
 /// [`split_rows`] over two matrices of the same row count at once (`x` rows of `x_width`, `y`
@@ -65,9 +58,17 @@ pub fn split_rows_pair<F>(
     rayon::join(|| f(0, xa, ya), || f(half, xb, yb));
 }
 
+/// The threads of `par`.
+pub fn threads(par: Par) -> usize {
+    match par {
+        Par::Seq => 1,
+        Par::Rayon(n) => n.get(),
+    }
+}
+
 /// Whether `par` has more than one thread.
 pub fn is_parallel(par: Par) -> bool {
-    matches!(par, Par::Rayon(n) if n.get() > 1)
+    threads(par) > 1
 }
 
 /// The faer parallelism for `threads` threads (`Par::Seq` for one).

@@ -217,8 +217,7 @@ impl Dock {
         // K̃_j[:, h] = mixed_{h,j} · W[h rows]ᵀ, straight into head h's columns of layer j.
         // Threads split the tokens (each owns whole output rows, and both read every head's
         // weights at about the same time, the second from L3).
-        let threads = if self.parallel { 2 } else { 1 };
-        let rows_per = s.div_ceil(threads);
+        let rows_per = s.div_ceil(dit::threads(self.par));
         for (mixed, w, out) in [
             (&self.mixed_k, &self.w_k, &mut *fused_k),
             (&self.mixed_v, &self.w_v, &mut *fused_v),
