@@ -28,22 +28,12 @@ fn main() {
         let packed = dit::gemm::PackedWeight::pack(&w, n, k);
         let mut out = vec![0.0f32; m * n];
         let flops = 2.0 * (m * n * k) as f64;
-        let (mut faer_t, mut packed_t) = (Vec::new(), Vec::new());
-        for it in 0..16 {
-            let t = Instant::now();
-            dit::linear::matmul_xwt(&x, m, &w, k, n, None, &mut out, par);
-            if it >= 2 {
-                faer_t.push(t.elapsed().as_secs_f64());
-            }
-            let t = Instant::now();
-            dit::gemm::matmul_packed(&x, m, &packed, None, &mut out, par);
-            if it >= 2 {
-                packed_t.push(t.elapsed().as_secs_f64());
-            }
-        }
-        faer_t.sort_by(f64::total_cmp);
-        packed_t.sort_by(f64::total_cmp);
-        let (a, b) = (faer_t[faer_t.len() / 2], packed_t[packed_t.len() / 2]);
+        let (a, b) = alternating_medians(
+            16,
+            &mut out,
+            |out| dit::linear::matmul_xwt(&x, m, &w, k, n, None, out, par),
+            |out| dit::gemm::matmul_packed(&x, m, &packed, None, out, par),
+        );
         println!(
             "{m}x{k}x{n}: faer {:.2} ms {:.0} GFLOP/s | packed {:.2} ms {:.0} GFLOP/s",
             a * 1e3,
@@ -99,26 +89,42 @@ fn main() {
     let w: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.013).cos()).collect();
     let packed = dit::gemm::PackedWeight::pack(&w, n, k);
     let mut out = vec![0.0f32; m * n];
-    let (mut faer_t, mut packed_t) = (Vec::new(), Vec::new());
-    for it in 0..30 {
-        let t = Instant::now();
-        dit::linear::matmul_xwt(&xc, m, &w, k, n, None, &mut out, Par::Seq);
-        if it >= 2 {
-            faer_t.push(t.elapsed().as_secs_f64());
-        }
-        let t = Instant::now();
-        dit::gemm::matmul_packed_rows(&x, stride, m, &packed, None, &mut out, n, Par::Seq);
-        if it >= 2 {
-            packed_t.push(t.elapsed().as_secs_f64());
-        }
-    }
-    faer_t.sort_by(f64::total_cmp);
-    packed_t.sort_by(f64::total_cmp);
-    let (a, b) = (faer_t[faer_t.len() / 2], packed_t[packed_t.len() / 2]);
+    let (a, b) = alternating_medians(
+        30,
+        &mut out,
+        |out| dit::linear::matmul_xwt(&xc, m, &w, k, n, None, out, Par::Seq),
+        |out| dit::gemm::matmul_packed_rows(&x, stride, m, &packed, None, out, n, Par::Seq),
+    );
     let flops = 2.0 * (m * n * k) as f64;
     println!(
         "dock projection {m}x{k}x{n}, one thread: faer {:.0} GFLOP/s | packed, x in place at stride {stride}, {:.0} GFLOP/s",
         flops / a / 1e9,
         flops / b / 1e9
     );
+}
+
+/// Median seconds of `faer` and of `packed` over `iters` alternating runs (the first two of each
+/// are warm-up).
+fn alternating_medians(
+    iters: usize,
+    out: &mut [f32],
+    faer: impl Fn(&mut [f32]),
+    packed: impl Fn(&mut [f32]),
+) -> (f64, f64) {
+    let (mut faer_t, mut packed_t) = (Vec::new(), Vec::new());
+    for it in 0..iters {
+        for (f, times) in [
+            (&faer as &dyn Fn(&mut [f32]), &mut faer_t),
+            (&packed, &mut packed_t),
+        ] {
+            let t = Instant::now();
+            f(out);
+            if it >= 2 {
+                times.push(t.elapsed().as_secs_f64());
+            }
+        }
+    }
+    faer_t.sort_by(f64::total_cmp);
+    packed_t.sort_by(f64::total_cmp);
+    (faer_t[faer_t.len() / 2], packed_t[packed_t.len() / 2])
 }
