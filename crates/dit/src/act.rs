@@ -68,6 +68,80 @@ pub fn silu_inplace(x: &mut [f32]) {
     }
 }
 
+/// Softmax of every row of `x` (rows of `cols`) in place, of the logits times `scale > 0`:
+/// `exp((l − max)·scale) / Σ`, the max subtracted for stability (the same softmax as of
+/// `scale·l`, since the scale is positive).
+///
+/// Why its own loops: a max or sum folded value by value is one dependency chain (4 cycles a
+/// value), and this crate is compiled for baseline x86-64 (SSE2); here max and sum keep 16
+/// independent lanes, and on CPUs with AVX-512 the same code runs compiled for it (the exp pass
+/// 16 wide).
+pub fn softmax_rows(x: &mut [f32], cols: usize, scale: f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F (checked just above).
+            unsafe { softmax_rows_avx512(x, cols, scale) };
+            crate::simd::clear_upper_state();
+            return;
+        }
+    }
+    softmax_rows_generic(x, cols, scale);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn softmax_rows_avx512(x: &mut [f32], cols: usize, scale: f32) {
+    softmax_rows_generic(x, cols, scale);
+}
+
+#[inline(always)]
+fn softmax_rows_generic(x: &mut [f32], cols: usize, scale: f32) {
+    if cols == 0 {
+        return;
+    }
+    for row in x.chunks_exact_mut(cols) {
+        let m = lanes_max(row);
+        for v in row.iter_mut() {
+            *v = exp((*v - m) * scale);
+        }
+        let inv = 1.0 / lanes_sum(row);
+        for v in row.iter_mut() {
+            *v *= inv;
+        }
+    }
+}
+
+/// The largest value (NaNs ignored), over 16 independent lanes.
+#[inline(always)]
+fn lanes_max(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 16];
+    let chunks = x.chunks_exact(16);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = if v > *a { v } else { *a };
+        }
+    }
+    acc.iter()
+        .chain(rest)
+        .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m })
+}
+
+/// The sum, over 16 independent lanes.
+#[inline(always)]
+fn lanes_sum(x: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 16];
+    let chunks = x.chunks_exact(16);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += v;
+        }
+    }
+    acc.iter().sum::<f32>() + rest.iter().sum::<f32>()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -89,6 +163,39 @@ mod tests {
         assert!(exp(1000.0).is_finite());
         assert_eq!(tanh(0.0), 0.0);
         assert!((tanh(30.0) - 1.0).abs() < 1e-7 && (tanh(-30.0) + 1.0).abs() < 1e-7);
+    }
+
+    /// Against f64 loops: rows shorter and longer than the 16 lanes, a scale, large logits.
+    #[test]
+    fn softmax_rows_match_f64() {
+        for &(rows, cols, scale) in &[
+            (1, 1, 1.0),
+            (3, 5, 0.5),
+            (2, 16, 1.0),
+            (4, 130, 0.088),
+            (2, 37, 3.0),
+        ] {
+            let mut x: Vec<f32> = (0..rows * cols)
+                .map(|i| ((i as f32) * 0.77).sin() * 40.0 + if i % 7 == 0 { 900.0 } else { 0.0 })
+                .collect();
+            let want: Vec<f64> = x
+                .chunks(cols)
+                .flat_map(|r| {
+                    let l: Vec<f64> = r.iter().map(|&v| f64::from(v) * f64::from(scale)).collect();
+                    let m = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = l.iter().map(|v| (v - m).exp()).collect();
+                    let s: f64 = e.iter().sum();
+                    e.into_iter().map(move |v| v / s)
+                })
+                .collect();
+            softmax_rows(&mut x, cols, scale);
+            for (a, b) in x.iter().zip(&want) {
+                assert!(
+                    (f64::from(*a) - b).abs() < 1e-6,
+                    "{rows}x{cols}: {a} vs {b}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //! with a max-subtracted softmax. Keys and values may come in several segments (mixed-context
 //! attention over `[k_action; K̃_video]`) without being concatenated. Heads run in parallel.
 
+use crate::gemm::{matmul_packed_rows, PackedWeight};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -24,6 +25,8 @@ pub struct AttentionScratch {
     max_k: usize,
     scores: Vec<f32>,
     out: Vec<f32>,
+    /// Each head's queries, copied out for [`attention_packed`].
+    q: Vec<f32>,
 }
 
 impl AttentionScratch {
@@ -35,6 +38,7 @@ impl AttentionScratch {
             max_k,
             scores: vec![0.0; heads * max_q * max_k],
             out: vec![0.0; heads * max_q * head_dim],
+            q: vec![0.0; heads * max_q * head_dim],
         }
     }
 }
@@ -141,7 +145,143 @@ pub fn attention(
             .enumerate()
             .for_each(|(h, (s, o))| per_head(h, s, o));
     }
-    let width = heads * hd;
+    gather_heads(scratch, sq, out);
+}
+
+/// One head's keys and values packed for the product kernel ([`crate::gemm`]): `K_h` as a
+/// `[keys, head_dim]` weight (logits = q_h · K_hᵀ) and `V_hᵀ` as `[head_dim, keys]`
+/// (out = P · V_h).
+#[derive(Debug, Clone)]
+struct PackedHead {
+    k: PackedWeight,
+    vt: PackedWeight,
+}
+
+/// Keys and values of every head packed once for [`attention_packed`], filled segment by
+/// segment with [`PackedKv::write`]: a head packs the keys that stay fixed over its denoising
+/// steps once per frame (the fused video cache) and rewrites only those that change every step
+/// (its own). Why: at 32 queries the two products per head are too small for faer's kernels
+/// (72 GFLOP/s at the paper shape), and the packed kernel needs its weight side re-laid anyway.
+#[derive(Debug, Clone)]
+pub struct PackedKv {
+    heads: Vec<PackedHead>,
+    head_dim: usize,
+    keys: usize,
+}
+
+impl PackedKv {
+    /// `keys` keys (all zero until written) of `heads` heads of `head_dim`.
+    pub fn new(heads: usize, head_dim: usize, keys: usize) -> Self {
+        let head = PackedHead {
+            k: PackedWeight::zeros(keys, head_dim),
+            vt: PackedWeight::zeros(head_dim, keys),
+        };
+        Self {
+            heads: vec![head; heads],
+            head_dim,
+            keys,
+        }
+    }
+
+    pub fn keys(&self) -> usize {
+        self.keys
+    }
+
+    /// Keys and values `first..first + seg.rows` from `seg` (rows of `heads·head_dim`).
+    pub fn write(&mut self, first: usize, seg: &KvSegment<'_>, parallel: bool) {
+        let hd = self.head_dim;
+        assert!(
+            first + seg.rows <= self.keys,
+            "keys {first}..{} of {}",
+            first + seg.rows,
+            self.keys
+        );
+        let pack = |(h, head): (usize, &mut PackedHead)| {
+            for r in 0..seg.rows {
+                let at = r * seg.stride + h * hd;
+                head.k.set_row(first + r, &seg.k[at..at + hd]);
+                head.vt.set_col(first + r, &seg.v[at..at + hd]);
+            }
+        };
+        if parallel {
+            self.heads.par_iter_mut().enumerate().for_each(pack);
+        } else {
+            self.heads.iter_mut().enumerate().for_each(pack);
+        }
+    }
+}
+
+/// [`attention`] over keys and values packed in a [`PackedKv`] (all its keys), on the packed
+/// product kernel: per head, q_h is copied out (rows 128 floats apart, not a multiple of 4 KiB),
+/// the logits `[sq, keys]` computed, softmax-ed in place (the `1/sqrt(head_dim)` scale folded
+/// into the exponent: `exp((l − max)·scale)`, the same softmax since the scale is positive), and
+/// multiplied by V_h.
+pub fn attention_packed(
+    q: &[f32],
+    sq: usize,
+    q_stride: usize,
+    kv: &PackedKv,
+    out: &mut [f32],
+    scratch: &mut AttentionScratch,
+    parallel: bool,
+) {
+    let (heads, hd, sk) = (scratch.heads, scratch.head_dim, kv.keys);
+    assert!(
+        kv.heads.len() == heads && kv.head_dim == hd,
+        "packed keys of {} heads x {} for attention of {heads} x {hd}",
+        kv.heads.len(),
+        kv.head_dim
+    );
+    assert!(
+        sq <= scratch.max_q && sk <= scratch.max_k,
+        "attention scratch too small: {sq}x{sk}"
+    );
+    let scale = 1.0 / (hd as f32).sqrt();
+    let per_head = |h: usize, scores: &mut [f32], oh: &mut [f32], qh: &mut [f32]| {
+        let (scores, qh) = (&mut scores[..sq * sk], &mut qh[..sq * hd]);
+        for (r, row) in qh.chunks_exact_mut(hd).enumerate() {
+            row.copy_from_slice(&q[r * q_stride + h * hd..r * q_stride + (h + 1) * hd]);
+        }
+        let head = &kv.heads[h];
+        matmul_packed_rows(qh, hd, sq, &head.k, None, scores, sk, Par::Seq);
+        crate::act::softmax_rows(scores, sk, scale);
+        matmul_packed_rows(
+            scores,
+            sk,
+            sq,
+            &head.vt,
+            None,
+            &mut oh[..sq * hd],
+            hd,
+            Par::Seq,
+        );
+    };
+    let score_len = scratch.max_q * scratch.max_k;
+    let out_len = scratch.max_q * hd;
+    if parallel && heads > 1 {
+        scratch
+            .scores
+            .par_chunks_mut(score_len)
+            .zip(scratch.out.par_chunks_mut(out_len))
+            .zip(scratch.q.par_chunks_mut(out_len))
+            .enumerate()
+            .for_each(|(h, ((s, o), qh))| per_head(h, s, o, qh));
+    } else {
+        scratch
+            .scores
+            .chunks_mut(score_len)
+            .zip(scratch.out.chunks_mut(out_len))
+            .zip(scratch.q.chunks_mut(out_len))
+            .enumerate()
+            .for_each(|(h, ((s, o), qh))| per_head(h, s, o, qh));
+    }
+    gather_heads(scratch, sq, out);
+}
+
+/// Each head's `[sq, head_dim]` output into its columns of `out [sq, heads·head_dim]`.
+fn gather_heads(scratch: &AttentionScratch, sq: usize, out: &mut [f32]) {
+    let (heads, hd) = (scratch.heads, scratch.head_dim);
+    let (width, out_len) = (heads * hd, scratch.max_q * hd);
     for h in 0..heads {
         let oh = &scratch.out[h * out_len..];
         for r in 0..sq {
@@ -235,6 +375,64 @@ mod tests {
             attention(&q, sq, w, &segs, &mut out, &mut scratch, parallel);
             for (a, b) in out.iter().zip(&want) {
                 assert!((f64::from(*a) - b).abs() < 1e-5, "{a} vs {b}");
+            }
+        }
+    }
+
+    /// Packed keys written segment by segment, then the first segment rewritten (a head's own
+    /// keys change every step while the video's stay): equal to the reference each time. Sizes
+    /// past one 32-key panel and one 512-key chunk, and a head_dim that is not a panel multiple.
+    #[test]
+    fn packed_keys_equal_the_reference_and_follow_rewrites() {
+        for &(heads, hd, sq, s1, s2) in &[(3, 4, 5, 6, 7), (2, 40, 33, 32, 98), (1, 8, 3, 20, 600)]
+        {
+            let w = heads * hd;
+            let gen = |n: usize, a: f32| -> Vec<f32> {
+                (0..n).map(|i| ((i as f32 + 0.5) * a).sin() * 2.0).collect()
+            };
+            let q = gen(sq * w, 0.31);
+            let (k2, v2) = (gen(s2 * w, 0.41), gen(s2 * w, 0.13));
+            for parallel in [false, true] {
+                let mut kv = PackedKv::new(heads, hd, s1 + s2);
+                let mut scratch = AttentionScratch::new(heads, hd, sq, s1 + s2);
+                kv.write(
+                    s1,
+                    &KvSegment {
+                        k: &k2,
+                        v: &v2,
+                        rows: s2,
+                        stride: w,
+                    },
+                    parallel,
+                );
+                for step in 0..2 {
+                    let a = 0.1 + step as f32 * 0.05;
+                    let (k1, v1) = (gen(s1 * w, 0.17 + a), gen(s1 * w, 0.23 + a));
+                    kv.write(
+                        0,
+                        &KvSegment {
+                            k: &k1,
+                            v: &v1,
+                            rows: s1,
+                            stride: w,
+                        },
+                        parallel,
+                    );
+                    let want = reference(
+                        &q,
+                        &[k1.clone(), k2.clone()].concat(),
+                        &[v1.clone(), v2.clone()].concat(),
+                        sq,
+                        s1 + s2,
+                        heads,
+                        hd,
+                    );
+                    let mut out = vec![f32::NAN; sq * w];
+                    attention_packed(&q, sq, w, &kv, &mut out, &mut scratch, parallel);
+                    for (a, b) in out.iter().zip(&want) {
+                        assert!((f64::from(*a) - b).abs() < 1e-5, "{a} vs {b}");
+                    }
+                }
             }
         }
     }

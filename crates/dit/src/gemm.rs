@@ -75,6 +75,45 @@ impl PackedWeight {
         }
     }
 
+    /// W = 0 `[out_dim, in_dim]`, to be filled by [`PackedWeight::set_row`] and
+    /// [`PackedWeight::set_col`] (a matrix that changes at run time: attention's keys and values).
+    pub fn zeros(out_dim: usize, in_dim: usize) -> Self {
+        Self::zeroed(in_dim, out_dim)
+    }
+
+    /// `W[o, :] = row` (`in_dim` values).
+    pub fn set_row(&mut self, o: usize, row: &[f32]) {
+        assert!(
+            o < self.out_dim && row.len() == self.in_dim,
+            "set_row {o} of {} values in a [{}, {}] weight",
+            row.len(),
+            self.out_dim,
+            self.in_dim
+        );
+        for k0 in (0..self.in_dim).step_by(K_CHUNK) {
+            let chunk = self.chunk_mut(k0, o / PANEL);
+            for (kk, &v) in row[k0..].iter().take(K_CHUNK).enumerate() {
+                chunk[kk * PANEL + o % PANEL] = v;
+            }
+        }
+    }
+
+    /// `W[:, i] = col` (`out_dim` values): one contiguous run of 32 per panel.
+    pub fn set_col(&mut self, i: usize, col: &[f32]) {
+        assert!(
+            i < self.in_dim && col.len() == self.out_dim,
+            "set_col {i} of {} values in a [{}, {}] weight",
+            col.len(),
+            self.out_dim,
+            self.in_dim
+        );
+        let k0 = i / K_CHUNK * K_CHUNK;
+        for (p, part) in col.chunks(PANEL).enumerate() {
+            let at = (i - k0) * PANEL;
+            self.chunk_mut(k0, p)[at..at + part.len()].copy_from_slice(part);
+        }
+    }
+
     pub fn in_dim(&self) -> usize {
         self.in_dim
     }
@@ -663,6 +702,28 @@ mod tests {
             }
         }
         y
+    }
+
+    /// Filled row by row or column by column, a zero weight equals the packed matrix.
+    #[test]
+    fn set_row_and_set_col_fill_the_packed_layout() {
+        for &(n, k) in &[(1, 1), (33, 5), (130, 128), (128, 130), (40, 1100)] {
+            let w: Vec<f32> = (0..n * k).map(|v| (v as f32 * 0.7).sin()).collect();
+            let mut by_rows = PackedWeight::zeros(n, k);
+            for o in 0..n {
+                by_rows.set_row(o, &w[o * k..(o + 1) * k]);
+            }
+            let mut by_cols = PackedWeight::zeros(n, k);
+            for i in 0..k {
+                let col: Vec<f32> = (0..n).map(|o| w[o * k + i]).collect();
+                by_cols.set_col(i, &col);
+            }
+            // The panels as laid out, padding included (each buffer has its own alignment).
+            let panels = |p: &PackedWeight| p.buf[p.start..p.start + p.buf.len() - 16].to_vec();
+            let packed = PackedWeight::pack(&w, n, k);
+            assert_eq!(panels(&by_rows), panels(&packed), "{n}x{k} by rows");
+            assert_eq!(panels(&by_cols), panels(&packed), "{n}x{k} by columns");
+        }
     }
 
     /// Every row-block size, partial panels, `in_dim` past one chunk, and both thread counts.

@@ -73,8 +73,10 @@ fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     if stage == "attention" {
-        // One step's mixed-context attention: 32 queries over [32 action; 98 video] keys.
-        use dit::attention::{attention, AttentionScratch, KvSegment};
+        // One step's mixed-context attention: 32 queries over [32 action; 98 video] keys, on
+        // faer's kernels (segments read in place) and on the packed kernel (the action keys
+        // packed every step, as the head does), alternating.
+        use dit::attention::{attention, attention_packed, AttentionScratch, KvSegment, PackedKv};
         let (hz, w, s) = (
             cfg.horizon,
             cfg.num_heads * cfg.head_dim,
@@ -98,19 +100,33 @@ fn main() -> anyhow::Result<()> {
                 stride: w,
             },
         ];
-        let mut times = Vec::new();
+        let parallel = threads > 1;
+        let mut packed = PackedKv::new(cfg.num_heads, cfg.head_dim, hz + s);
+        packed.write(hz, &segs[1], parallel);
+        let (mut faer_ms, mut packed_ms, mut write_ms) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..iters {
             let t = Instant::now();
-            attention(&q, hz, w, &segs, &mut out, &mut scratch, threads > 1);
-            times.push(t.elapsed().as_secs_f64() * 1e3);
+            attention(&q, hz, w, &segs, &mut out, &mut scratch, parallel);
+            faer_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            packed.write(0, &segs[0], parallel);
+            write_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            attention_packed(&q, hz, w, &packed, &mut out, &mut scratch, parallel);
+            packed_ms.push(t.elapsed().as_secs_f64() * 1e3);
         }
-        times.sort_by(f64::total_cmp);
         let fl = dit::attention::attention_flops(hz, hz + s, cfg.num_heads, cfg.head_dim);
-        let med = times[times.len() / 2];
-        println!(
-            "attention: median {med:.3} ms, {:.1} GFLOP/s",
-            fl / (med * 1e-3) / 1e9
-        );
+        for (name, mut t) in [
+            ("faer", faer_ms),
+            ("packed", packed_ms),
+            ("packed: the action keys' write", write_ms),
+        ] {
+            t.sort_by(f64::total_cmp);
+            let med = t[t.len() / 2];
+            println!(
+                "attention, {name}: median {med:.3} ms, {:.1} GFLOP/s",
+                fl / (med * 1e-3) / 1e9
+            );
+        }
         return Ok(());
     }
     let mut times = Vec::new();

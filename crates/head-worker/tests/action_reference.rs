@@ -432,11 +432,18 @@ fn the_whole_head_matches_a_literal_f64_reference() {
     let hub = hub_shape([2, 2, 2], 3);
     let (h, payload) = random_kv(&hub, 6);
     let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
-    for (fusion, rope_align) in [(Fusion::KvFusion, true), (Fusion::FinalLayer, false)] {
+    // Another frame first: nothing of it (the packed video keys) may leak into the next.
+    let (h0, payload0) = random_kv(&hub, 7);
+    let earlier = KvCacheView::new(&h0, hub.layout(), &payload0).unwrap();
+    let cases = [(Fusion::KvFusion, true), (Fusion::FinalLayer, false)]
+        .into_iter()
+        .flat_map(|c| [1, 2].map(|t| (c, t)));
+    for ((fusion, rope_align), threads) in cases {
         let cfg = tiny_action(fusion, rope_align);
-        let mut head = ActionHead::load(&mut RandomSource(11), cfg.clone(), hub, 1).unwrap();
+        let mut head = ActionHead::load(&mut RandomSource(11), cfg.clone(), hub, threads).unwrap();
         let noise: Vec<f32> = (0..12).map(|i| ((i as f32) * 0.7).sin()).collect();
         let mut actions = vec![0.0; 12];
+        head.run(&earlier, &noise, &mut actions);
         head.run(&view, &noise, &mut actions);
         // The reference docks literally, then samples in f64.
         let n = head.dock.fused_len();
@@ -448,7 +455,7 @@ fn the_whole_head_matches_a_literal_f64_reference() {
         let e = max_rel(&actions, &want32);
         assert!(
             e <= 1e-4,
-            "{fusion:?}: actions differ from the reference by {e:e}: {actions:?} vs {want:?}"
+            "{fusion:?}, {threads} threads: actions differ from the reference by {e:e}: {actions:?} vs {want:?}"
         );
         assert_eq!(head.timesteps().len(), 3);
     }

@@ -9,7 +9,7 @@
 use crate::dock::{Dock, DockBuildError, DockConfig, Fusion};
 use crate::head::{open_weights, DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, step_modulations};
-use dit::attention::{attention, AttentionScratch, KvSegment};
+use dit::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
 use dit::modules::{add_gated, AttnProjections, FeedForward, TimeEmbedding};
 use dit::norm::{layer_norm_modulated, rms_norm_inplace};
 use dit::rope::RopeTable;
@@ -141,6 +141,9 @@ struct Scratch {
     ffn: Vec<f32>,
     vel: Vec<f32>,
     attention: AttentionScratch,
+    /// Per block: `[k; K̃_j]`, `[v; Ṽ_j]` packed for the attention kernel; the video keys are
+    /// packed once per frame ([`ActionHead::sample`]), the action keys every step.
+    keys: Vec<PackedKv>,
 }
 
 /// The Faster-WAM action head.
@@ -242,6 +245,9 @@ impl ActionHead {
             ffn: vec![0.0; hz * cfg.ffn_dim],
             vel: vec![0.0; hz * cfg.action_dim],
             attention: AttentionScratch::new(cfg.num_heads, cfg.head_dim, hz, hz + s),
+            keys: (0..cfg.num_layers)
+                .map(|_| PackedKv::new(cfg.num_heads, cfg.head_dim, hz + s))
+                .collect(),
         };
         let fused = dock.fused_len();
         let stats = match &cfg.stats {
@@ -290,11 +296,10 @@ impl ActionHead {
         seeded_noise(self.cfg.seed, seq, out);
     }
 
-    /// `v(x, τ_k)` into `sc.vel`, from `sc.x` and the fused cache.
+    /// `v(x, τ_k)` into `sc.vel`, from `sc.x` and the fused cache (packed into `sc.keys`).
     fn velocity(&mut self, step: usize) {
         let cfg = &self.cfg;
         let (d, width, hz) = (cfg.dim, cfg.num_heads * cfg.head_dim, cfg.horizon);
-        let s = self.dock.tokens();
         let sc = &mut self.sc;
         let par = self.parallel_heads;
         self.action_encoder.forward(&sc.x, hz, &mut sc.a, self.par);
@@ -325,31 +330,22 @@ impl ActionHead {
                 qk_norm(&mut sc.q, &b.attn.norm_q);
                 qk_norm(&mut sc.k, &b.attn.norm_k);
             }
-            let fk = &self.fused_k[j * s * width..(j + 1) * s * width];
-            let fv = &self.fused_v[j * s * width..(j + 1) * s * width];
-            // Mixed-context attention over [k; K̃_j] and [v; Ṽ_j].
-            let segs = [
-                KvSegment {
-                    k: &sc.k,
-                    v: &sc.v,
-                    rows: hz,
-                    stride: width,
-                },
-                KvSegment {
-                    k: fk,
-                    v: fv,
-                    rows: s,
-                    stride: width,
-                },
-            ];
-            attention(
+            // Mixed-context attention over [k; K̃_j] and [v; Ṽ_j] (K̃_j, Ṽ_j packed by `sample`).
+            let own = KvSegment {
+                k: &sc.k,
+                v: &sc.v,
+                rows: hz,
+                stride: width,
+            };
+            sc.keys[j].write(0, &own, par);
+            attention_packed(
                 &sc.q,
                 hz,
                 width,
-                &segs,
+                &sc.keys[j],
                 &mut sc.attn,
                 &mut sc.attention,
-                self.parallel_heads,
+                par,
             );
             b.attn.o.forward(&sc.attn, hz, &mut sc.tmp, self.par);
             let tmp = &sc.tmp;
@@ -368,6 +364,22 @@ impl ActionHead {
 
     /// The Euler sampler from `noise`: `x ← x + v(x, τ_k)·(σ_{k+1} − σ_k)`; writes `[H, action_dim]`.
     pub fn sample(&mut self, noise: &[f32], actions: &mut [f32]) {
+        let (hz, width, s) = (
+            self.cfg.horizon,
+            self.cfg.num_heads * self.cfg.head_dim,
+            self.dock.tokens(),
+        );
+        // The fused video keys and values stay fixed over the steps: packed once, after the
+        // action keys (rows hz..hz + S_v of every block's attention).
+        for (j, keys) in self.sc.keys.iter_mut().enumerate() {
+            let video = KvSegment {
+                k: &self.fused_k[j * s * width..(j + 1) * s * width],
+                v: &self.fused_v[j * s * width..(j + 1) * s * width],
+                rows: s,
+                stride: width,
+            };
+            keys.write(hz, &video, self.parallel_heads);
+        }
         self.sc.x.copy_from_slice(noise);
         for k in 0..self.cfg.steps {
             self.velocity(k);

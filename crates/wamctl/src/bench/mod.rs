@@ -55,37 +55,60 @@ pub fn time(warmup: usize, iters: usize, mut f: impl FnMut()) -> Timing {
     }
 }
 
-/// GFLOP/s of a large square faer GEMM on `threads` threads (the roofline of this run).
-pub fn gemm_gflops(n: usize, threads: usize) -> (f64, Timing) {
-    let a = Mat::<f32>::from_fn(n, n, |i, j| ((i * 7 + j * 13) % 17) as f32 * 0.01);
-    let b = Mat::<f32>::from_fn(n, n, |i, j| ((i * 5 + j * 3) % 11) as f32 * 0.01);
-    let mut c = Mat::<f32>::zeros(n, n);
-    let par = dit::par(threads);
-    let t = time(1, 5, || {
+/// The two ceilings' fixtures, allocated once: a square faer GEMM's operands and a streaming-read
+/// buffer far larger than the caches. [`RooflineProbe::sample`] measures both once, so that a
+/// benchmark can measure the ceilings beside each of its runs (the VM's speed drifts by up to 1.6x
+/// within minutes: a ratio to a roofline measured minutes earlier carries that drift).
+pub struct RooflineProbe {
+    a: Mat<f32>,
+    b: Mat<f32>,
+    c: Mat<f32>,
+    buf: Vec<f32>,
+    threads: usize,
+}
+
+impl RooflineProbe {
+    /// GEMM `n`³ and a 256 MB read, on `threads` threads.
+    pub fn new(n: usize, threads: usize) -> Self {
+        let read_len: usize = 64 << 20; // 256 MB of f32
+        Self {
+            a: Mat::<f32>::from_fn(n, n, |i, j| ((i * 7 + j * 13) % 17) as f32 * 0.01),
+            b: Mat::<f32>::from_fn(n, n, |i, j| ((i * 5 + j * 3) % 11) as f32 * 0.01),
+            c: Mat::<f32>::zeros(n, n),
+            buf: (0..read_len).map(|i| (i % 7) as f32).collect(),
+            threads,
+        }
+    }
+
+    fn gemm_flops(&self) -> f64 {
+        2.0 * (self.a.nrows() as f64).powi(3)
+    }
+
+    /// One GEMM, timed in ms.
+    fn gemm_ms(&mut self) -> f64 {
+        let par = dit::par(self.threads);
+        let s = Instant::now();
         matmul(
-            c.as_mut(),
+            self.c.as_mut(),
             Accum::Replace,
-            a.as_ref(),
-            b.as_ref(),
+            self.a.as_ref(),
+            self.b.as_ref(),
             1.0f32,
             par,
         );
         dit::simd::clear_upper_state();
-    });
-    (2.0 * (n as f64).powi(3) / (t.median_ms * 1e-3) / 1e9, t)
-}
+        s.elapsed().as_secs_f64() * 1e3
+    }
 
-/// GB/s of streaming reads over a buffer far larger than the caches, read by `threads` threads
-/// at once (each its own part): the bandwidth roofline of a stage that runs on those threads.
-/// One thread alone pulls about half of what two do on this machine (10 against 20 GB/s).
-pub fn read_gbps(threads: usize) -> (f64, Timing) {
-    let n: usize = 64 << 20; // 256 MB of f32
-    let buf: Vec<f32> = (0..n).map(|i| (i % 7) as f32).collect();
-    let part = n.div_ceil(threads.max(1));
-    let mut sink = 0.0f32;
-    let t = time(1, 5, || {
+    /// One read of the whole buffer by `threads` threads at once (each its own part), in ms.
+    /// One thread alone pulls about half of what two do on this machine (10 against 20 GB/s).
+    fn read_ms(&self) -> f64 {
+        let part = self.buf.len().div_ceil(self.threads.max(1));
+        let s = Instant::now();
+        let mut sink = 0.0f32;
         std::thread::scope(|scope| {
-            let sums: Vec<_> = buf
+            let sums: Vec<_> = self
+                .buf
                 .chunks(part)
                 .map(|c| scope.spawn(move || stream_sum(c)))
                 .collect();
@@ -93,9 +116,44 @@ pub fn read_gbps(threads: usize) -> (f64, Timing) {
                 sink += s.join().unwrap_or(0.0);
             }
         });
-    });
-    std::hint::black_box(sink);
-    ((n * 4) as f64 / (t.median_ms * 1e-3) / 1e9, t)
+        std::hint::black_box(sink);
+        s.elapsed().as_secs_f64() * 1e3
+    }
+
+    fn ceilings(&self, gemm_ms: f64, read_ms: f64) -> Roofline {
+        Roofline {
+            gemm_gflops: self.gemm_flops() / (gemm_ms * 1e-3) / 1e9,
+            read_gbps: (self.buf.len() * 4) as f64 / (read_ms * 1e-3) / 1e9,
+        }
+    }
+
+    /// Both ceilings from one GEMM and one read, now.
+    pub fn sample(&mut self) -> Roofline {
+        let g = self.gemm_ms();
+        let r = self.read_ms();
+        self.ceilings(g, r)
+    }
+
+    /// Both ceilings from the medians of five GEMMs and five reads (one warm-up each), printed.
+    pub fn measure(&mut self) -> Roofline {
+        let gt = time(1, 5, || {
+            self.gemm_ms();
+        });
+        let bt = time(1, 5, || {
+            self.read_ms();
+        });
+        let roof = self.ceilings(gt.median_ms, bt.median_ms);
+        println!(
+            "roofline: GEMM {n}^3 {:.1} GFLOP/s ({:.1} ms), streaming read {:.1} GB/s ({:.1} ms), {} threads",
+            roof.gemm_gflops,
+            gt.median_ms,
+            roof.read_gbps,
+            bt.median_ms,
+            self.threads,
+            n = self.a.nrows(),
+        );
+        roof
+    }
 }
 
 /// Sum of `buf` with sixteen independent partial sums: the loop vectorizes and is limited by
@@ -118,13 +176,20 @@ pub struct Roofline {
 }
 
 impl Roofline {
+    /// Both ceilings, measured now on `threads` threads (GEMM 2048³, medians of five).
     pub fn measure(threads: usize) -> Self {
-        let (gemm, gt) = gemm_gflops(2048, threads);
-        let (bw, bt) = read_gbps(threads);
-        println!("roofline: GEMM 2048^3 {gemm:.1} GFLOP/s ({:.1} ms), streaming read {bw:.1} GB/s ({:.1} ms), {threads} threads", gt.median_ms, bt.median_ms);
-        Self {
-            gemm_gflops: gemm,
-            read_gbps: bw,
+        RooflineProbe::new(2048, threads).measure()
+    }
+
+    /// The time a stage of `flops` that streams `bytes` takes at these ceilings, in ms, and which
+    /// ceiling binds.
+    fn stage_ms(&self, flops: f64, bytes: f64) -> (f64, &'static str) {
+        let compute_ms = flops / (self.gemm_gflops * 1e9) * 1e3;
+        let memory_ms = bytes / (self.read_gbps * 1e9) * 1e3;
+        if memory_ms > compute_ms {
+            (memory_ms, "memory")
+        } else {
+            (compute_ms, "compute")
         }
     }
 }
@@ -143,13 +208,7 @@ struct Row {
 }
 
 fn row(stage: &str, flops: f64, bytes: f64, timing: Timing, roof: Roofline) -> Row {
-    let compute_ms = flops / (roof.gemm_gflops * 1e9) * 1e3;
-    let memory_ms = bytes / (roof.read_gbps * 1e9) * 1e3;
-    let (roofline_ms, bound) = if memory_ms > compute_ms {
-        (memory_ms, "memory")
-    } else {
-        (compute_ms, "compute")
-    };
+    let (roofline_ms, bound) = roof.stage_ms(flops, bytes);
     Row {
         stage: stage.into(),
         gflop: flops / 1e9,
@@ -317,7 +376,8 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
 fn head(threads: usize, out: &PathBuf) -> Result<()> {
     use head_worker::heads::action::{ActionConfig, ActionHead};
     println!("bench head");
-    let roof = Roofline::measure(threads);
+    let mut probe = RooflineProbe::new(2048, threads);
+    let roof = probe.measure();
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
     let (kv, view) = (case.kv, case.view());
@@ -395,6 +455,10 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     w.bound = "stages";
     w.ratio = whole.median_ms / w.roofline_ms;
     rows.push(w);
+    let paired = paired_whole_head(&mut probe, &rows[0], &rows[2], || {
+        head.run(&view, &noise, &mut actions)
+    });
+    println!("{}", paired.summary());
     // The MoT baseline on the same cache: 30 blocks, 10 steps, hub keys as they are.
     drop(head);
     let mot_cfg: head_worker::heads::mot::MotConfig = case.head_table("mot").try_into()?;
@@ -429,8 +493,85 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     );
     write_json(
         out,
-        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "docking_speedup": speedup, "dot_vs_mot": mot_t.median_ms / whole.median_ms, "fan_out": fan}),
+        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "whole_paired": paired, "docking_speedup": speedup, "dot_vs_mot": mot_t.median_ms / whole.median_ms, "fan_out": fan}),
     )
+}
+
+/// The whole head against a roofline measured beside each run: [`PAIRS`] runs, each between two
+/// samples of both ceilings (one GEMM, one read), its roofline the mean of the two around it.
+#[derive(Debug, serde::Serialize)]
+struct PairedRatio {
+    /// Sorted.
+    ratios: Vec<f64>,
+    median: f64,
+    /// Runs within the 1.5x target.
+    within_target: usize,
+    /// The ceilings measured around the runs: lowest and highest GEMM GFLOP/s and read GB/s.
+    gemm_gflops: (f64, f64),
+    read_gbps: (f64, f64),
+}
+
+const PAIRS: usize = 10;
+const HEAD_TARGET: f64 = 1.5;
+
+impl PairedRatio {
+    fn summary(&self) -> String {
+        format!(
+            "whole head against the roofline measured around each of {} runs: median {:.2}x (range {:.2} to {:.2}), within {HEAD_TARGET}x in {} of {}; GEMM {:.0}-{:.0} GFLOP/s, read {:.1}-{:.1} GB/s around the runs",
+            self.ratios.len(),
+            self.median,
+            self.ratios[0],
+            self.ratios[self.ratios.len() - 1],
+            self.within_target,
+            self.ratios.len(),
+            self.gemm_gflops.0,
+            self.gemm_gflops.1,
+            self.read_gbps.0,
+            self.read_gbps.1,
+        )
+    }
+}
+
+/// `run` (the whole head) timed [`PAIRS`] times, each against the stages' rooflines (docking and
+/// denoising: their FLOPs and bytes as in their rows) at the ceilings measured just before and
+/// just after it.
+fn paired_whole_head(
+    probe: &mut RooflineProbe,
+    docking: &Row,
+    denoising: &Row,
+    mut run: impl FnMut(),
+) -> PairedRatio {
+    let whole_ms = |roof: &Roofline| {
+        let stage = |r: &Row| roof.stage_ms(r.gflop * 1e9, r.mbytes * 1e6).0;
+        stage(docking) + stage(denoising)
+    };
+    let mut before = probe.sample();
+    let mut ceilings = vec![before];
+    let mut ratios = Vec::with_capacity(PAIRS);
+    for _ in 0..PAIRS {
+        let s = Instant::now();
+        run();
+        let ms = s.elapsed().as_secs_f64() * 1e3;
+        let after = probe.sample();
+        ratios.push(ms / (0.5 * (whole_ms(&before) + whole_ms(&after))));
+        ceilings.push(after);
+        before = after;
+    }
+    ratios.sort_by(f64::total_cmp);
+    let range = |f: fn(&Roofline) -> f64| {
+        let v = ceilings.iter().map(f);
+        (
+            v.clone().fold(f64::INFINITY, f64::min),
+            v.fold(0.0, f64::max),
+        )
+    };
+    PairedRatio {
+        median: ratios[PAIRS / 2],
+        within_target: ratios.iter().filter(|&&r| r <= HEAD_TARGET).count(),
+        gemm_gflops: range(|r| r.gemm_gflops),
+        read_gbps: range(|r| r.read_gbps),
+        ratios,
+    }
 }
 
 /// The hub's publish cost with 1 and with 4 docked readers, measured in several rounds (each
