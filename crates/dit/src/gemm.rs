@@ -194,7 +194,22 @@ pub fn matmul_packed(
         x.len(),
         out.len()
     );
-    dispatch(XIn::Relaid(x), rows, w, bias, (out, n), par);
+    let x = if relay_pays(rows, k) {
+        XIn::Relaid(x)
+    } else {
+        XIn::Rows { x, stride: k }
+    };
+    dispatch(x, rows, w, bias, (out, n), par);
+}
+
+/// Whether [`matmul_packed`] re-lays x ([`pack_rows`]) rather than reading its rows in place:
+/// only for more than three row blocks whose rows lie a multiple of 1024 floats apart (one L1 set).
+/// Measured side by side (alternating runs, 2 threads, session 5): 98 rows at stride 3072 run 3-7 %
+/// faster re-laid; 32 rows at stride 3072 or 4096 run 20 % faster in place (the re-lay runs on
+/// the calling thread while the other waits, and three row blocks' rows still fit the L1's ways);
+/// any stride that is not a multiple of 1024 is as fast or faster in place.
+fn relay_pays(rows: usize, k: usize) -> bool {
+    rows > 3 * MAX_ROWS && k.is_multiple_of(1024)
 }
 
 /// [`matmul_packed`] with x and out read and written where they lie, rows `x_stride` and
