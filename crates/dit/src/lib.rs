@@ -2,6 +2,8 @@
 //!
 //! - [`linear`]: `Linear(x) = x·Wᵀ + b` into preallocated outputs;
 //! - [`gemm`]: the packed-weight AVX-512 product behind [`Linear`] (skinny: rows = tokens);
+//! - [`mix`]: the docking's layer mix of one token (a small fixed matrix times the token's row in
+//!   every layer, RoPE undone in registers, streamed out);
 //! - [`norm`]: LayerNorm (with and without affine) and full-width RMSNorm;
 //! - [`act`]: GELU (tanh) and SiLU;
 //! - [`embed`]: the sinusoidal timestep embedding;
@@ -15,6 +17,7 @@ pub mod attention;
 pub mod embed;
 pub mod gemm;
 pub mod linear;
+pub mod mix;
 pub mod modules;
 pub mod norm;
 pub mod rope;

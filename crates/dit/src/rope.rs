@@ -101,6 +101,31 @@ impl RopeTable {
         self.rotate_row(row, x, true);
     }
 
+    /// The undo of table row `row` over a row of `width` values (`heads·head_dim`) as two
+    /// factors per value: `undo(x)[c] = x[c]·cos[c] + x[c ^ 1]·sin[c]` (each pair's cosine on
+    /// both of its values, its sine with + on the first and − on the second). For kernels that
+    /// undo the rotation while the values are in registers ([`crate::mix`]).
+    pub fn undo_factors(&self, row: usize, width: usize, cos: &mut [f32], sin: &mut [f32]) {
+        assert!(
+            row < self.rows
+                && width.is_multiple_of(2 * self.pairs)
+                && cos.len() == width
+                && sin.len() == width,
+            "undo factors of row {row} over {width} values (table of {} rows, head_dim {})",
+            self.rows,
+            2 * self.pairs
+        );
+        let (tc, ts) = (
+            &self.cos[row * self.pairs..(row + 1) * self.pairs],
+            &self.sin[row * self.pairs..(row + 1) * self.pairs],
+        );
+        for c in 0..width {
+            let p = (c / 2) % self.pairs;
+            cos[c] = tc[p];
+            sin[c] = if c % 2 == 0 { ts[p] } else { -ts[p] };
+        }
+    }
+
     /// Applies the rotation in place.
     pub fn apply(&self, x: &mut [f32], heads: usize) {
         self.rotate(x, heads, false);
@@ -139,10 +164,23 @@ mod tests {
         for (a, b) in x.iter().zip(&orig) {
             assert!((a - b).abs() < 1e-5);
         }
+        let mut by_factors = by_rows.clone();
         for (row, xr) in by_rows.chunks_exact_mut(24).enumerate() {
             t.undo_row(row, xr);
         }
         assert_eq!(by_rows, x);
+        // The same undo as two factors per value.
+        let (mut cos, mut sin) = (vec![0.0; 24], vec![0.0; 24]);
+        for (row, xr) in by_factors.chunks_exact_mut(24).enumerate() {
+            t.undo_factors(row, 24, &mut cos, &mut sin);
+            let y: Vec<f32> = (0..24)
+                .map(|c| xr[c] * cos[c] + xr[c ^ 1] * sin[c])
+                .collect();
+            xr.copy_from_slice(&y);
+        }
+        for (a, b) in by_factors.iter().zip(&x) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
     }
 
     #[test]

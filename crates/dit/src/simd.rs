@@ -22,3 +22,50 @@ pub fn clear_upper_state() {
 unsafe fn zero_upper() {
     std::arch::x86_64::_mm256_zeroupper();
 }
+
+/// `len` f32 values whose first lies on a 64-byte boundary (one cache line): for rows written
+/// with aligned streaming stores ([`crate::mix`]). A `Vec<f32>` only guarantees 4-byte alignment.
+#[derive(Debug, Clone)]
+pub struct Aligned64 {
+    buf: Vec<f32>,
+    start: usize,
+    len: usize,
+}
+
+impl Aligned64 {
+    pub fn zeros(len: usize) -> Self {
+        let buf = vec![0.0f32; len + 16];
+        let start = buf.as_ptr().align_offset(64).min(15);
+        Self { buf, start, len }
+    }
+}
+
+impl std::ops::Deref for Aligned64 {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.buf[self.start..self.start + self.len]
+    }
+}
+
+impl std::ops::DerefMut for Aligned64 {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        &mut self.buf[self.start..self.start + self.len]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn aligned64_starts_on_a_cache_line() {
+        for len in [0, 1, 17, 1000] {
+            let mut a = super::Aligned64::zeros(len);
+            assert_eq!(a.len(), len);
+            assert!(a.iter().all(|&v| v == 0.0));
+            if len > 0 {
+                assert_eq!(a.as_ptr() as usize % 64, 0);
+                a[len - 1] = 1.0;
+                assert_eq!(a.clone()[len - 1], 1.0);
+            }
+        }
+    }
+}

@@ -1,5 +1,6 @@
 //! Runs one stage of the paper-shape action head in a loop, for `perf record`:
-//! `cargo run --release -p head-worker --example head_profile -- fuse|sample|run [iters]`.
+//! `cargo run --release -p head-worker --example head_profile -- STAGE [iters]`, STAGE one of
+//! fuse | fuse_stream (mix streamed vs stored, alternating) | sample | run | linears | attention.
 use head_worker::heads::action::{ActionConfig, ActionHead};
 use std::time::Instant;
 
@@ -127,6 +128,29 @@ fn main() -> anyhow::Result<()> {
                 fl / (med * 1e-3) / 1e9
             );
         }
+        return Ok(());
+    }
+    if stage == "fuse_stream" {
+        // The docking with the layer mix's streamed stores on and off, alternating.
+        let (mut on, mut off) = (Vec::new(), Vec::new());
+        for _ in 0..iters {
+            for (stream, times) in [(true, &mut on), (false, &mut off)] {
+                head.dock.stream_mix = stream;
+                let t = Instant::now();
+                head.dock.fuse(&view, &mut fk, &mut fv);
+                times.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        let mut ratio: Vec<f64> = on.iter().zip(&off).map(|(a, b)| a / b).collect();
+        ratio.sort_by(f64::total_cmp);
+        on.sort_by(f64::total_cmp);
+        off.sort_by(f64::total_cmp);
+        println!(
+            "fuse, mix streamed: median {:.2} ms; stored: {:.2} ms; paired ratio {:.3}",
+            on[iters / 2],
+            off[iters / 2],
+            ratio[iters / 2]
+        );
         return Ok(());
     }
     let mut times = Vec::new();

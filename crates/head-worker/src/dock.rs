@@ -8,19 +8,25 @@
 //! token's frame index.
 //!
 //! Fast path: steps 1–3 are linear and step 1 is the same rotation in every layer, so
-//! `K̃_j[:, h] = RoPE3D⁻¹(Σ_ℓ A[h,j,ℓ]·K̂_ℓ)·W_k[h rows]ᵀ`: mix layers first (one small GEMM per
-//! token over the cache as it lies in shared memory, K on one thread and V on the other), undo
-//! RoPE once per mixed row while it is still in cache, then project per head with the packed
-//! kernel reading the mixed rows in place. The mixed matrices are stored token-major, each token's
-//! `[H_a·L_a, D'_v]` block contiguous (faer writes it there directly) and the blocks 16 floats
+//! `K̃_j[:, h] = RoPE3D⁻¹(Σ_ℓ A[h,j,ℓ]·K̂_ℓ)·W_k[h rows]ᵀ`: mix layers first (per token, over the
+//! cache as it lies in shared memory, K on one thread and V on the other, on [`dit::mix`]'s kernel:
+//! the RoPE undone in registers, the rows streamed to memory), then project per head with the
+//! packed kernel reading the mixed rows in place. The mixed matrices are stored token-major, each
+//! token's `[H_a·L_a, D'_v]` block contiguous and 64-byte aligned, and the blocks 16 floats
 //! further apart than their size, so that a head's rows, one per token, never lie a multiple of
 //! 4 KiB apart (rows that do all fall in one L1 set) and the projection reads them with no re-lay.
+//!
+//! Measured side by side (session 5): the mix on its own kernel took 12-17 ms where faer's GEMM
+//! and the undo pass took 17-25 ms (slow phase of the VM, memory-bound: 72 MB read, 58 MB
+//! written); the whole docking with the mix streamed 0.77-0.81x as long as with it stored.
 
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
 use dit::gemm::{matmul_packed_rows, PackedWeight};
+use dit::mix::{mix_rows, PairRotation};
 use dit::norm::rms_norm_inplace;
 use dit::rope::{RopeSplitError, RopeTable};
+use dit::simd::Aligned64;
 use dit::{Init, Par, WeightError, WeightSource};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -84,9 +90,16 @@ pub struct Dock {
     rope1d: RopeTable,
     /// `[S_v, H_a·L_a, D'_v]`, tokens `token_stride` apart: `Σ_ℓ A[h,j,ℓ]·K̂_ℓ` (then RoPE
     /// undone) and the same of V̂.
-    mixed_k: Vec<f32>,
-    mixed_v: Vec<f32>,
+    mixed_k: Aligned64,
+    mixed_v: Aligned64,
     token_stride: usize,
+    /// Per token `[S_v, D'_v]`: the 3D RoPE's undo as two factors per value
+    /// ([`RopeTable::undo_factors`]), applied by the mix kernel (empty without `rope_align`).
+    undo_factors: (Vec<f32>, Vec<f32>),
+    /// Write the mixed matrices with streaming stores (they are read back from memory by the
+    /// projections, 58 MB later at the paper shape); off only to measure the difference
+    /// (`head_profile fuse_stream`).
+    pub stream_mix: bool,
     par: Par,
     parallel: bool,
 }
@@ -129,6 +142,18 @@ impl Dock {
             .collect();
         let rope1d = RopeTable::rope_1d(&frame_of, cfg.head_dim, cfg.rope_theta);
         let token_stride = ha * la * dv + 16;
+        let mut undo_factors = (Vec::new(), Vec::new());
+        if cfg.rope_align {
+            undo_factors = (vec![0.0; s * dv], vec![0.0; s * dv]);
+            for t in 0..s {
+                rope3d.undo_factors(
+                    t,
+                    dv,
+                    &mut undo_factors.0[t * dv..(t + 1) * dv],
+                    &mut undo_factors.1[t * dv..(t + 1) * dv],
+                );
+            }
+        }
         Ok(Self {
             cfg,
             hub,
@@ -138,8 +163,10 @@ impl Dock {
             norm_k,
             rope3d,
             rope1d,
-            mixed_k: vec![0.0; s * token_stride],
-            mixed_v: vec![0.0; s * token_stride],
+            mixed_k: Aligned64::zeros(s * token_stride),
+            mixed_v: Aligned64::zeros(s * token_stride),
+            undo_factors,
+            stream_mix: true,
             token_stride,
             par: dit::par(threads),
             parallel: threads > 1,
@@ -182,37 +209,37 @@ impl Dock {
         );
         let (section, stride) = (s * dv, self.token_stride);
         let payload = kv.payload();
-        let a = MatRef::from_row_major_slice(&self.layer_mix, ha * la, lv);
-        let rope3d = self.cfg.rope_align.then_some(&self.rope3d);
+        let undo = &self.undo_factors;
+        let stream = self.stream_mix;
         // Token t of every mixed matrix: [H_a·L_a, D'_v] = A · [K̂_0[t]; …; K̂_{L_v−1}[t]], the
-        // layers' rows read where they lie, 2·S_v·D'_v apart.
-        // (faer writes only contiguous row-major destinations correctly: a row-strided one
-        // corrupted the heap, so each token's block is written whole.)
-        let mix = |offset: usize, mixed: &mut [f32], undo: Option<&RopeTable>| {
+        // layers' rows read where they lie, 2·S_v·D'_v apart; for K the RoPE undone in registers.
+        let mix = |offset: usize, mixed: &mut Aligned64, rope: bool| {
             for (t, block) in mixed.chunks_exact_mut(stride).enumerate() {
-                let stack = MatRef::from_row_major_slice_with_stride(
-                    &payload[offset + t * dv..],
+                let rot = rope.then(|| PairRotation {
+                    cos: &undo.0[t * dv..(t + 1) * dv],
+                    sin: &undo.1[t * dv..(t + 1) * dv],
+                });
+                mix_rows(
+                    &self.layer_mix,
+                    ha * la,
                     lv,
-                    dv,
+                    &payload[offset + t * dv..],
                     2 * section,
+                    dv,
+                    rot,
+                    block,
+                    dv,
+                    stream,
                 );
-                let block = &mut block[..ha * la * dv];
-                let dst = MatMut::from_row_major_slice_mut(block, ha * la, dv);
-                matmul(dst, Accum::Replace, a, stack, 1.0f32, Par::Seq);
-                if let Some(rope) = undo {
-                    for row in block.chunks_exact_mut(dv) {
-                        rope.undo_row(t, row);
-                    }
-                }
             }
-            dit::simd::clear_upper_state();
         };
+        let rope = self.cfg.rope_align;
         let (mixed_k, mixed_v) = (&mut self.mixed_k, &mut self.mixed_v);
         if self.parallel {
-            rayon::join(|| mix(0, mixed_k, rope3d), || mix(section, mixed_v, None));
+            rayon::join(|| mix(0, mixed_k, rope), || mix(section, mixed_v, false));
         } else {
-            mix(0, mixed_k, rope3d);
-            mix(section, mixed_v, None);
+            mix(0, mixed_k, rope);
+            mix(section, mixed_v, false);
         }
         // K̃_j[:, h] = mixed_{h,j} · W[h rows]ᵀ, straight into head h's columns of layer j.
         // Threads split the tokens (each owns whole output rows, and both read every head's

@@ -1,0 +1,384 @@
+//! Layer mixing, the docking's first step on its fast path (DESIGN §5.2): for one token,
+//! `out[i] = undo(Σ_ℓ A[i, ℓ] · x_ℓ)` with A small and fixed (`[H_a·L_a, L_v]`), `x_ℓ` the token's
+//! row in hub layer ℓ read where it lies in the KV cache (rows `x_stride` apart), and `undo` an
+//! optional pairwise rotation (the 3D RoPE's undo) applied while the sums are in registers.
+//!
+//! Why a kernel of its own: the mix reads the whole cache (72 MB at the paper shape) and writes
+//! 80 % of that, so it is bound by memory; faer's small-matrix GEMM wrote the rows through the
+//! caches (each line read for ownership first) and the undo re-read them. Here the AVX-512
+//! kernel keeps up to 24 output rows of 16 values in registers over all layers, undoes the
+//! rotation there, and can stream the results to memory (non-temporal stores: no read for
+//! ownership, no eviction of the cache that the next step reads).
+//!
+//! Without AVX-512 a portable loop computes the same sums.
+
+/// The undo of a pairwise rotation over one row, as two factors per value:
+/// `y[c] = s[c]·cos[c] + s[c ^ 1]·sin[c]` (see [`crate::rope::RopeTable::undo_factors`]).
+#[derive(Debug, Clone, Copy)]
+pub struct PairRotation<'a> {
+    pub cos: &'a [f32],
+    pub sin: &'a [f32],
+}
+
+/// How far ahead of its loads the kernel fetches each layer row, in 64-byte lines: measured
+/// side by side at the paper shape (alternating runs of the docking, session 5), it took 0.73-0.80x as long
+/// with 4 to 32 lines as with none, 16 among the best.
+const PREFETCH_LINES: usize = 16;
+
+/// Most rows the AVX-512 kernel keeps in registers at once (24 accumulators, the layer row, the
+/// two rotation factors and a temporary: 28 of the 32).
+const MAX_ROWS: usize = 24;
+
+/// One token's mix: `out[i·out_stride + c] = rot(Σ_ℓ a[i·layers + ℓ] · x[ℓ·x_stride + c])` for
+/// `i < rows`, `c < width`. `stream`: write `out` with non-temporal stores where a row is 64-byte
+/// aligned (the caller reads it back much later, from memory); the stores are fenced before
+/// returning.
+#[allow(clippy::too_many_arguments)]
+pub fn mix_rows(
+    a: &[f32],
+    rows: usize,
+    layers: usize,
+    x: &[f32],
+    x_stride: usize,
+    width: usize,
+    rot: Option<PairRotation<'_>>,
+    out: &mut [f32],
+    out_stride: usize,
+    stream: bool,
+) {
+    assert!(
+        a.len() >= rows * layers,
+        "mix: A holds {} of {rows}x{layers}",
+        a.len()
+    );
+    assert!(
+        layers == 0 || (x_stride >= width && x.len() >= (layers - 1) * x_stride + width),
+        "mix: x holds {} values, not {layers} rows of {width} at stride {x_stride}",
+        x.len()
+    );
+    assert!(
+        rows == 0 || (out_stride >= width && out.len() >= (rows - 1) * out_stride + width),
+        "mix: out holds {} values, not {rows} rows of {width} at stride {out_stride}",
+        out.len()
+    );
+    if let Some(r) = rot {
+        assert!(
+            r.cos.len() >= width && r.sin.len() >= width && width.is_multiple_of(2),
+            "mix: rotation factors of {}/{} values for rows of {width}",
+            r.cos.len(),
+            r.sin.len()
+        );
+    }
+    if rows == 0 || width == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            let groups = rows.div_ceil(MAX_ROWS);
+            let mut r0 = 0;
+            for g in 0..groups {
+                let r = rows / groups + usize::from(g < rows % groups);
+                // SAFETY: AVX-512F is present (checked above); rows r0..r0 + r of A and out lie
+                // inside the slices (asserted above), and x's layer rows do.
+                unsafe {
+                    avx512_group(
+                        &a[r0 * layers..],
+                        r,
+                        layers,
+                        x,
+                        x_stride,
+                        width,
+                        rot,
+                        &mut out[r0 * out_stride..],
+                        out_stride,
+                        stream,
+                    )
+                };
+                r0 += r;
+            }
+            crate::simd::clear_upper_state();
+            return;
+        }
+    }
+    portable(a, rows, layers, x, x_stride, width, rot, out, out_stride);
+}
+
+/// The same sums in plain loops (CPUs without AVX-512, and the test of the kernel).
+#[allow(clippy::too_many_arguments)]
+fn portable(
+    a: &[f32],
+    rows: usize,
+    layers: usize,
+    x: &[f32],
+    x_stride: usize,
+    width: usize,
+    rot: Option<PairRotation<'_>>,
+    out: &mut [f32],
+    out_stride: usize,
+) {
+    let mut sums = vec![0.0f32; width];
+    for i in 0..rows {
+        sums.fill(0.0);
+        for l in 0..layers {
+            let c = a[i * layers + l];
+            for (s, &v) in sums.iter_mut().zip(&x[l * x_stride..l * x_stride + width]) {
+                *s += c * v;
+            }
+        }
+        let o = &mut out[i * out_stride..i * out_stride + width];
+        match rot {
+            Some(r) => {
+                for c in 0..width {
+                    o[c] = sums[c] * r.cos[c] + sums[c ^ 1] * r.sin[c];
+                }
+            }
+            None => o.copy_from_slice(&sums),
+        }
+    }
+}
+
+/// Rows `0..rows` (at most [`MAX_ROWS`]) on the kernel of that many accumulators.
+///
+/// # Safety
+/// The CPU must have AVX-512F; the slices as asserted by [`mix_rows`].
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+unsafe fn avx512_group(
+    a: &[f32],
+    rows: usize,
+    layers: usize,
+    x: &[f32],
+    x_stride: usize,
+    width: usize,
+    rot: Option<PairRotation<'_>>,
+    out: &mut [f32],
+    out_stride: usize,
+    stream: bool,
+) {
+    let k = Kernel {
+        a,
+        layers,
+        x,
+        x_stride,
+        width,
+        rot,
+        out: out.as_mut_ptr(),
+        out_stride,
+        stream,
+    };
+    macro_rules! by_rows {
+        ($($r:literal)*) => {
+            match rows {
+                // SAFETY: the caller's guarantees are the kernel's.
+                $($r => unsafe { k.run::<$r>() },)*
+                _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows"),
+            }
+        };
+    }
+    by_rows!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23 24);
+}
+
+#[cfg(target_arch = "x86_64")]
+struct Kernel<'a> {
+    a: &'a [f32],
+    layers: usize,
+    x: &'a [f32],
+    x_stride: usize,
+    width: usize,
+    rot: Option<PairRotation<'a>>,
+    out: *mut f32,
+    out_stride: usize,
+    stream: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Kernel<'_> {
+    /// # Safety
+    /// The CPU must have AVX-512F; `out` holds `R` rows of `width` values `out_stride` apart, `a`
+    /// `R · layers` values, x `layers` rows (asserted by [`mix_rows`]).
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run<const R: usize>(&self) {
+        use std::arch::x86_64::*;
+        assert!(self.a.len() >= R * self.layers);
+        let (xp, ap) = (self.x.as_ptr(), self.a.as_ptr());
+        // Each output row streams only if it starts on a 64-byte boundary (then every full
+        // 16-value chunk of it does).
+        let aligned: [bool; R] = std::array::from_fn(|i| {
+            self.stream && (self.out.wrapping_add(i * self.out_stride) as usize).is_multiple_of(64)
+        });
+        for c in (0..self.width).step_by(16) {
+            let n = (self.width - c).min(16);
+            let m: __mmask16 = if n == 16 {
+                0xFFFF
+            } else {
+                ((1u32 << n) - 1) as __mmask16
+            };
+            let mut acc = [_mm512_setzero_ps(); R];
+            for l in 0..self.layers {
+                // The layers' rows are 30 streams at once (more than the hardware prefetchers
+                // follow well): each fetched PREFETCH_LINES ahead. A prefetch never faults, so
+                // the address past the end of x needs no check.
+                _mm_prefetch::<_MM_HINT_T0>(
+                    xp.wrapping_add(l * self.x_stride + c + PREFETCH_LINES * 16)
+                        .cast(),
+                );
+                // SAFETY: c + n <= width and layer l < layers: inside x (asserted by the caller);
+                // masked-off lanes are not read.
+                let xv = unsafe { _mm512_maskz_loadu_ps(m, xp.add(l * self.x_stride + c)) };
+                for (i, s) in acc.iter_mut().enumerate() {
+                    // SAFETY: i < R and l < layers: inside a (asserted above).
+                    let coef = _mm512_set1_ps(unsafe { *ap.add(i * self.layers + l) });
+                    *s = _mm512_fmadd_ps(coef, xv, *s);
+                }
+            }
+            if let Some(r) = self.rot {
+                // SAFETY: c + n <= width <= the factors' length (asserted by the caller).
+                let (cv, sv) = unsafe {
+                    (
+                        _mm512_maskz_loadu_ps(m, r.cos.as_ptr().add(c)),
+                        _mm512_maskz_loadu_ps(m, r.sin.as_ptr().add(c)),
+                    )
+                };
+                for s in acc.iter_mut() {
+                    // Each pair's two values swapped: (s1, s0, s3, s2, ...).
+                    let swapped = _mm512_permute_ps::<0b10_11_00_01>(*s);
+                    *s = _mm512_fmadd_ps(swapped, sv, _mm512_mul_ps(*s, cv));
+                }
+            }
+            for (i, s) in acc.iter().enumerate() {
+                let dst = self.out.wrapping_add(i * self.out_stride + c);
+                // SAFETY: row i < R, columns c..c + n inside out (caller's guarantee); a
+                // streamed store is a full aligned chunk (row aligned, c a multiple of 16).
+                unsafe {
+                    if aligned[i] && n == 16 {
+                        _mm512_stream_ps(dst, *s);
+                    } else {
+                        _mm512_mask_storeu_ps(dst, m, *s);
+                    }
+                }
+            }
+        }
+        if self.stream {
+            // Streamed stores are weakly ordered: fence them before another thread reads.
+            _mm_sfence();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[allow(clippy::too_many_arguments)]
+    fn reference(
+        a: &[f32],
+        rows: usize,
+        layers: usize,
+        x: &[f32],
+        x_stride: usize,
+        width: usize,
+        rot: Option<(&[f32], &[f32])>,
+    ) -> Vec<f64> {
+        let mut y = vec![0.0f64; rows * width];
+        for i in 0..rows {
+            let s: Vec<f64> = (0..width)
+                .map(|c| {
+                    (0..layers)
+                        .map(|l| f64::from(a[i * layers + l]) * f64::from(x[l * x_stride + c]))
+                        .sum()
+                })
+                .collect();
+            for c in 0..width {
+                y[i * width + c] = match rot {
+                    Some((cos, sin)) => s[c] * f64::from(cos[c]) + s[c ^ 1] * f64::from(sin[c]),
+                    None => s[c],
+                };
+            }
+        }
+        y
+    }
+
+    /// Against f64 loops: every row count up to two groups, widths with a tail, with and
+    /// without the rotation, streamed and not, out rows at a padded stride (left untouched
+    /// between the rows), and the portable loop too.
+    #[test]
+    fn matches_f64_loops() {
+        for &(rows, layers, width) in &[
+            (1, 1, 2),
+            (3, 5, 18),
+            (24, 30, 64),
+            (25, 7, 40),
+            (48, 3, 16),
+            (13, 30, 130),
+        ] {
+            let a: Vec<f32> = (0..rows * layers)
+                .map(|v| (v as f32 * 0.37).sin())
+                .collect();
+            let x_stride = width + 3;
+            let x: Vec<f32> = (0..layers * x_stride)
+                .map(|v| (v as f32 * 0.11).cos())
+                .collect();
+            let cos: Vec<f32> = (0..width).map(|c| ((c / 2) as f32 * 0.3).cos()).collect();
+            let sin: Vec<f32> = (0..width)
+                .map(|c| ((c / 2) as f32 * 0.3).sin() * if c % 2 == 0 { 1.0 } else { -1.0 })
+                .collect();
+            for with_rot in [false, true] {
+                let want = reference(
+                    &a,
+                    rows,
+                    layers,
+                    &x,
+                    x_stride,
+                    width,
+                    with_rot.then_some((&cos[..], &sin[..])),
+                );
+                let rot = with_rot.then_some(PairRotation {
+                    cos: &cos,
+                    sin: &sin,
+                });
+                // out rows 16 apart past the width, so that streamed rows can be aligned.
+                let out_stride = width.next_multiple_of(16) + 16;
+                for variant in ["streamed", "stored", "portable"] {
+                    // Rows start on 64-byte boundaries, so that the streamed stores run.
+                    let mut buf = vec![7.0f32; rows * out_stride + 32 + 16];
+                    let off = buf.as_ptr().align_offset(64).min(15);
+                    let out = &mut buf[off..off + rows * out_stride + 32];
+                    match variant {
+                        "portable" => {
+                            portable(&a, rows, layers, &x, x_stride, width, rot, out, out_stride)
+                        }
+                        v => mix_rows(
+                            &a,
+                            rows,
+                            layers,
+                            &x,
+                            x_stride,
+                            width,
+                            rot,
+                            out,
+                            out_stride,
+                            v == "streamed",
+                        ),
+                    }
+                    for i in 0..rows {
+                        for c in 0..out_stride {
+                            let o = out[i * out_stride + c];
+                            if c < width {
+                                let e = want[i * width + c];
+                                assert!(
+                                    (f64::from(o) - e).abs() <= 1e-5 * (layers as f64).sqrt(),
+                                    "{variant} rot {with_rot} {rows}x{layers}x{width} [{i}, {c}]: {o} vs {e}"
+                                );
+                            } else {
+                                assert_eq!(o, 7.0, "{variant}: wrote past the row at [{i}, {c}]");
+                            }
+                        }
+                    }
+                    assert!(out[rows * out_stride..].iter().all(|&v| v == 7.0));
+                }
+            }
+        }
+    }
+}
