@@ -90,6 +90,17 @@ impl RopeTable {
         }
     }
 
+    /// Applies the rotation of table row `row` to one row `x [heads·head_dim]` in place (for
+    /// rows handled one at a time).
+    pub fn apply_row(&self, row: usize, x: &mut [f32]) {
+        assert!(
+            row < self.rows,
+            "row {row} of a {}-row RoPE table",
+            self.rows
+        );
+        self.rotate_row(row, x, false);
+    }
+
     /// Undoes the rotation of table row `row` on one row `x [heads·head_dim]` in place (for
     /// rows that do not lie back to back).
     pub fn undo_row(&self, row: usize, x: &mut [f32]) {
@@ -158,6 +169,11 @@ mod tests {
         let orig = vecs(24 * 2 * 12, 0.7);
         let mut x = orig.clone();
         t.apply(&mut x, 2);
+        let mut row_by_row = orig.clone();
+        for (row, xr) in row_by_row.chunks_exact_mut(24).enumerate() {
+            t.apply_row(row, xr);
+        }
+        assert_eq!(row_by_row, x);
         assert!(x.iter().zip(&orig).any(|(a, b)| (a - b).abs() > 1e-3));
         let mut by_rows = x.clone();
         t.undo(&mut x, 2);

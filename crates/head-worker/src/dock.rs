@@ -11,14 +11,18 @@
 //! `K̃_j[:, h] = RoPE3D⁻¹(Σ_ℓ A[h,j,ℓ]·K̂_ℓ)·W_k[h rows]ᵀ`: mix layers first (per token, over the
 //! cache as it lies in shared memory, K on one thread and V on the other, on [`dit::mix`]'s kernel:
 //! the RoPE undone in registers, the rows streamed to memory), then project per head with the
-//! packed kernel reading the mixed rows in place. The mixed matrices are stored token-major, each
+//! packed kernel reading the mixed rows in place (the threads split the heads), gather each fused
+//! row from the heads' blocks and norm and re-rotate it while in cache. The mixed matrices are stored token-major, each
 //! token's `[H_a·L_a, D'_v]` block contiguous and 64-byte aligned, and the blocks 16 floats
 //! further apart than their size, so that a head's rows, one per token, never lie a multiple of
 //! 4 KiB apart (rows that do all fall in one L1 set) and the projection reads them with no re-lay.
 //!
 //! Measured side by side (session 5): the mix on its own kernel took 12-17 ms where faer's GEMM
 //! and the undo pass took 17-25 ms (slow phase of the VM, memory-bound: 72 MB read, 58 MB
-//! written); the whole docking with the mix streamed 0.77-0.81x as long as with it stored.
+//! written); the whole docking with the mix streamed 0.75-0.81x as long as with it stored; the
+//! projections with the heads split over the threads 0.84-1.03x (median 0.95) as long as with the
+//! tokens split. The docking as a whole: 0.82-0.91x the time of session 4's (faer mix, tokens
+//! split).
 
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
@@ -100,6 +104,9 @@ pub struct Dock {
     /// projections, 58 MB later at the paper shape); off only to measure the difference
     /// (`head_profile fuse_stream`).
     pub stream_mix: bool,
+    /// `[H_a·L_a, S_v, D_a]`: each head's projection, before it is gathered into the fused rows.
+    projected_k: Vec<f32>,
+    projected_v: Vec<f32>,
     par: Par,
     parallel: bool,
 }
@@ -167,6 +174,8 @@ impl Dock {
             mixed_v: Aligned64::zeros(s * token_stride),
             undo_factors,
             stream_mix: true,
+            projected_k: vec![0.0; la * s * da],
+            projected_v: vec![0.0; la * s * da],
             token_stride,
             par: dit::par(threads),
             parallel: threads > 1,
@@ -241,38 +250,60 @@ impl Dock {
             mix(0, mixed_k, rope);
             mix(section, mixed_v, false);
         }
-        // K̃_j[:, h] = mixed_{h,j} · W[h rows]ᵀ, straight into head h's columns of layer j.
-        // Threads split the tokens (each owns whole output rows, and both read every head's
-        // weights at about the same time, the second from L3).
-        let rows_per = s.div_ceil(dit::threads(self.par));
-        for (mixed, w, out) in [
-            (&self.mixed_k, &self.w_k, &mut *fused_k),
-            (&self.mixed_v, &self.w_v, &mut *fused_v),
-        ] {
-            let project = |(j, r0, rows): (usize, usize, &mut [f32])| {
-                let n = rows.len() / da;
-                for h in 0..ha {
-                    let hj = h * la + j;
-                    let m = &mixed[r0 * stride + hj * dv..(r0 + n - 1) * stride + (hj + 1) * dv];
-                    let o = &mut rows[h * d..];
-                    matmul_packed_rows(m, stride, n, &w[h], None, o, da, Par::Seq);
-                }
-            };
-            let parts = out
-                .chunks_exact_mut(s * da)
+        // K̃_j[:, h] = mixed_{h,j} · W[h rows]ᵀ into head h's own [S_v, D_a] block: the threads
+        // split the heads (each weight read once; splitting the tokens had both threads read
+        // every weight, and measured 1.03-1.16x as long).
+        let project = |(hj, out): (usize, &mut [f32]), mixed: &[f32], w: &[PackedWeight]| {
+            let m = &mixed[hj * dv..(s - 1) * stride + (hj + 1) * dv];
+            matmul_packed_rows(m, stride, s, &w[hj / la], None, out, d, Par::Seq);
+        };
+        let (mk, mv, wk, wv) = (&*self.mixed_k, &*self.mixed_v, &self.w_k, &self.w_v);
+        let (pk, pv) = (&mut self.projected_k, &mut self.projected_v);
+        if self.parallel {
+            pk.par_chunks_mut(s * d)
                 .enumerate()
-                .flat_map(|(j, oj)| {
-                    oj.chunks_mut(rows_per * da)
-                        .enumerate()
-                        .map(move |(b, rows)| (j, b * rows_per, rows))
+                .map(|p| (p, true))
+                .chain(pv.par_chunks_mut(s * d).enumerate().map(|p| (p, false)))
+                .with_max_len(1)
+                .for_each(|(p, is_k)| {
+                    if is_k {
+                        project(p, mk, wk)
+                    } else {
+                        project(p, mv, wv)
+                    }
                 });
-            if self.parallel {
-                parts.par_bridge().for_each(project);
-            } else {
-                parts.for_each(project);
-            }
+        } else {
+            pk.chunks_mut(s * d)
+                .enumerate()
+                .for_each(|p| project(p, mk, wk));
+            pv.chunks_mut(s * d)
+                .enumerate()
+                .for_each(|p| project(p, mv, wv));
         }
-        self.norm_and_rerotate(fused_k);
+        // Each fused row gathered from the heads' blocks; a key row then normed (step 4) and
+        // re-rotated (step 5) while it is in cache.
+        let (eps, norm_k, rope1d) = (self.cfg.eps, &self.norm_k, &self.rope1d);
+        let rerotate = self.cfg.rope_align;
+        for (proj, out, is_k) in [
+            (&self.projected_k, &mut *fused_k, true),
+            (&self.projected_v, &mut *fused_v, false),
+        ] {
+            dit::split_rows(out, da, self.parallel, |r0, rows| {
+                for (i, row) in rows.chunks_exact_mut(da).enumerate() {
+                    let (j, t) = ((r0 + i) / s, (r0 + i) % s);
+                    for h in 0..ha {
+                        let src = ((h * la + j) * s + t) * d;
+                        row[h * d..(h + 1) * d].copy_from_slice(&proj[src..src + d]);
+                    }
+                    if is_k {
+                        rms_norm_inplace(row, da, eps, &norm_k[j * da..(j + 1) * da]);
+                        if rerotate {
+                            rope1d.apply_row(t, row);
+                        }
+                    }
+                }
+            });
+        }
     }
 
     /// The literal definition, in the order of DESIGN §5.2 (allocates: a reference, not a hot path).
