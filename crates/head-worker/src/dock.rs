@@ -21,7 +21,7 @@
 //! and the undo pass took 17-25 ms (slow phase of the VM, memory-bound: 72 MB read, 58 MB
 //! written); the whole docking with the mix streamed 0.75-0.81x as long as with it stored; the
 //! projections with the heads split over the threads 0.84-1.03x (median 0.95) as long as with the
-//! tokens split. The docking as a whole: 0.82-0.91x the time of session 4's (faer mix, tokens
+//! tokens split. The docking as a whole: 0.81-0.91x the time of session 4's (faer mix, tokens
 //! split).
 
 use dit::faer::linalg::matmul::matmul;
