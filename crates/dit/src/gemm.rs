@@ -30,11 +30,10 @@ const K_CHUNK: usize = 512;
 const PARALLEL_MIN_FLOPS: f64 = 4.0e6;
 
 /// W `[out_dim, in_dim]` (PyTorch's layout) re-laid as 32-feature panels for [`matmul_packed`].
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct PackedWeight {
-    buf: Vec<f32>,
-    /// Index of the first panel value in `buf` (the 64-byte aligned one).
-    start: usize,
+    /// The panels, from a 64-byte boundary on (and on huge pages where granted).
+    buf: crate::simd::HugePageBuf,
     in_dim: usize,
     out_dim: usize,
 }
@@ -63,13 +62,10 @@ impl PackedWeight {
         packed
     }
 
-    /// All zeros, the panels starting on a 64-byte boundary (16 spare floats make room for it).
+    /// All zeros.
     fn zeroed(in_dim: usize, out_dim: usize) -> Self {
-        let buf = vec![0.0f32; out_dim.div_ceil(PANEL) * in_dim * PANEL + 16];
-        let start = buf.as_ptr().align_offset(64).min(15);
         Self {
-            buf,
-            start,
+            buf: crate::simd::HugePageBuf::zeros(out_dim.div_ceil(PANEL) * in_dim * PANEL),
             in_dim,
             out_dim,
         }
@@ -162,19 +158,7 @@ impl PackedWeight {
     fn chunk_span(&self, k0: usize, p: usize) -> (usize, usize) {
         let kc = K_CHUNK.min(self.in_dim - k0);
         let panels = self.out_dim.div_ceil(PANEL);
-        (self.start + (k0 * panels + p * kc) * PANEL, kc * PANEL)
-    }
-}
-
-impl Clone for PackedWeight {
-    /// A copy whose panels start on a 64-byte boundary of its own buffer (a plain copy of `buf`
-    /// would keep the offset of the original's alignment).
-    fn clone(&self) -> Self {
-        let mut copy = Self::zeroed(self.in_dim, self.out_dim);
-        let len = self.buf.len() - 16;
-        copy.buf[copy.start..copy.start + len]
-            .copy_from_slice(&self.buf[self.start..self.start + len]);
-        copy
+        ((k0 * panels + p * kc) * PANEL, kc * PANEL)
     }
 }
 
@@ -734,7 +718,7 @@ mod tests {
                 by_cols.set_col(i, &col);
             }
             // The panels as laid out, padding included (each buffer has its own alignment).
-            let panels = |p: &PackedWeight| p.buf[p.start..p.start + p.buf.len() - 16].to_vec();
+            let panels = |p: &PackedWeight| p.buf.to_vec();
             let packed = PackedWeight::pack(&w, n, k);
             assert_eq!(panels(&by_rows), panels(&packed), "{n}x{k} by rows");
             assert_eq!(panels(&by_cols), panels(&packed), "{n}x{k} by columns");

@@ -23,48 +23,141 @@ unsafe fn zero_upper() {
     std::arch::x86_64::_mm256_zeroupper();
 }
 
-/// `len` f32 values whose first lies on a 64-byte boundary (one cache line): for rows written
-/// with aligned streaming stores ([`crate::mix`]). A `Vec<f32>` only guarantees 4-byte alignment.
-#[derive(Debug, Clone)]
-pub struct Aligned64 {
-    buf: Vec<f32>,
-    start: usize,
+/// Bytes of a transparent huge page (x86-64 and aarch64 Linux with 4 KiB base pages).
+const HUGE_PAGE: usize = 2 << 20;
+
+/// `len` zeroed f32 values that start on a cache line, and, from 1 MiB on, on transparent huge
+/// pages where the kernel grants them (Linux, `madvise(MADV_HUGEPAGE)` before the first touch).
+///
+/// Why: the weights, the docking's mixed matrices and the packed attention keys are streamed from
+/// memory every frame or step, and on this VM (nested paging makes every TLB miss a long walk) a
+/// streaming read of 86 MB ran at 19.7 GB/s on huge pages against 12.3 GB/s on 4 KiB pages
+/// (measured side by side, session 5). A `Vec<f32>` only guarantees 4-byte alignment and gets
+/// whatever pages malloc has.
+pub struct HugePageBuf {
+    ptr: std::ptr::NonNull<f32>,
     len: usize,
+    layout: std::alloc::Layout,
 }
 
-impl Aligned64 {
+// SAFETY: the buffer owns its allocation exclusively, like a `Vec<f32>`; f32 is Send and Sync.
+unsafe impl Send for HugePageBuf {}
+// SAFETY: as above: shared access only reads through `&[f32]`.
+unsafe impl Sync for HugePageBuf {}
+
+impl HugePageBuf {
     pub fn zeros(len: usize) -> Self {
-        let buf = vec![0.0f32; len + 16];
-        let start = buf.as_ptr().align_offset(64).min(15);
-        Self { buf, start, len }
+        let bytes = len.checked_mul(4).expect("buffer size overflows usize");
+        // From half a huge page on, rounded up to whole ones (a 1.5 MB per-head weight of the
+        // docking takes one page: a third more memory, every access on one TLB entry).
+        let align = if bytes >= HUGE_PAGE / 2 {
+            HUGE_PAGE
+        } else {
+            64
+        };
+        let size = bytes.next_multiple_of(align);
+        let layout = std::alloc::Layout::from_size_align(size, align)
+            .expect("a multiple of a power-of-two alignment is a valid layout");
+        if size == 0 {
+            return Self {
+                ptr: std::ptr::NonNull::dangling(),
+                len: 0,
+                layout,
+            };
+        }
+        // SAFETY: the layout's size is not zero (checked just above).
+        let raw = unsafe { std::alloc::alloc(layout) };
+        if raw.is_null() {
+            std::alloc::handle_alloc_error(layout);
+        }
+        #[cfg(target_os = "linux")]
+        if align == HUGE_PAGE {
+            // SAFETY: `raw` points at `size` bytes this buffer owns, 2 MiB aligned; the advice
+            // changes how their pages are backed, never their contents. A refusal (a kernel
+            // without THP) leaves 4 KiB pages, so the result is ignored.
+            let _ = unsafe { libc::madvise(raw.cast(), size, libc::MADV_HUGEPAGE) };
+        }
+        // SAFETY: `raw` is valid for `size` bytes; zeroing them is the pages' first touch (after
+        // the advice, so that the kernel can back them with huge pages), and all-zero bytes are
+        // the f32 0.0.
+        unsafe { std::ptr::write_bytes(raw, 0, size) };
+        Self {
+            // SAFETY: `raw` is not null (checked above).
+            ptr: unsafe { std::ptr::NonNull::new_unchecked(raw.cast()) },
+            len,
+            layout,
+        }
+    }
+
+    /// A buffer holding a copy of `values`.
+    pub fn from_slice(values: &[f32]) -> Self {
+        let mut b = Self::zeros(values.len());
+        b.copy_from_slice(values);
+        b
     }
 }
 
-impl std::ops::Deref for Aligned64 {
+impl Drop for HugePageBuf {
+    fn drop(&mut self) {
+        if self.layout.size() != 0 {
+            // SAFETY: allocated in `zeros` with this layout, and freed only here.
+            unsafe { std::alloc::dealloc(self.ptr.as_ptr().cast(), self.layout) };
+        }
+    }
+}
+
+impl Clone for HugePageBuf {
+    fn clone(&self) -> Self {
+        Self::from_slice(self)
+    }
+}
+
+impl std::fmt::Debug for HugePageBuf {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "HugePageBuf({} f32, {}-byte aligned)",
+            self.len,
+            self.layout.align()
+        )
+    }
+}
+
+impl std::ops::Deref for HugePageBuf {
     type Target = [f32];
     fn deref(&self) -> &[f32] {
-        &self.buf[self.start..self.start + self.len]
+        // SAFETY: `ptr` points at `len` initialized f32 (zeroed in `zeros`) owned by `self`, or
+        // is dangling with `len` 0, which a slice allows.
+        unsafe { std::slice::from_raw_parts(self.ptr.as_ptr(), self.len) }
     }
 }
 
-impl std::ops::DerefMut for Aligned64 {
+impl std::ops::DerefMut for HugePageBuf {
     fn deref_mut(&mut self) -> &mut [f32] {
-        &mut self.buf[self.start..self.start + self.len]
+        // SAFETY: as in `deref`, and `&mut self` makes the access exclusive.
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.as_ptr(), self.len) }
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::HugePageBuf;
+
     #[test]
-    fn aligned64_starts_on_a_cache_line() {
-        for len in [0, 1, 17, 1000] {
-            let mut a = super::Aligned64::zeros(len);
+    fn zeroed_aligned_and_owned() {
+        for len in [0, 1, 17, 1000, (2 << 20) / 4, 3 << 20] {
+            let mut a = HugePageBuf::zeros(len);
             assert_eq!(a.len(), len);
             assert!(a.iter().all(|&v| v == 0.0));
             if len > 0 {
                 assert_eq!(a.as_ptr() as usize % 64, 0);
+                if len * 4 >= 1 << 20 {
+                    assert_eq!(a.as_ptr() as usize % (2 << 20), 0);
+                }
                 a[len - 1] = 1.0;
-                assert_eq!(a.clone()[len - 1], 1.0);
+                let b = a.clone();
+                assert_eq!(b[len - 1], 1.0);
+                assert_ne!(b.as_ptr(), a.as_ptr());
             }
         }
     }

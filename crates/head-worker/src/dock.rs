@@ -30,7 +30,7 @@ use dit::gemm::{matmul_packed_rows, PackedWeight};
 use dit::mix::{mix_rows, PairRotation};
 use dit::norm::rms_norm_inplace;
 use dit::rope::{RopeSplitError, RopeTable};
-use dit::simd::Aligned64;
+use dit::simd::HugePageBuf;
 use dit::{Init, Par, WeightError, WeightSource};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -94,8 +94,8 @@ pub struct Dock {
     rope1d: RopeTable,
     /// `[S_v, H_a·L_a, D'_v]`, tokens `token_stride` apart: `Σ_ℓ A[h,j,ℓ]·K̂_ℓ` (then RoPE
     /// undone) and the same of V̂.
-    mixed_k: Aligned64,
-    mixed_v: Aligned64,
+    mixed_k: HugePageBuf,
+    mixed_v: HugePageBuf,
     token_stride: usize,
     /// Per token `[S_v, D'_v]`: the 3D RoPE's undo as two factors per value
     /// ([`RopeTable::undo_factors`]), applied by the mix kernel (empty without `rope_align`).
@@ -170,8 +170,8 @@ impl Dock {
             norm_k,
             rope3d,
             rope1d,
-            mixed_k: Aligned64::zeros(s * token_stride),
-            mixed_v: Aligned64::zeros(s * token_stride),
+            mixed_k: HugePageBuf::zeros(s * token_stride),
+            mixed_v: HugePageBuf::zeros(s * token_stride),
             undo_factors,
             stream_mix: true,
             projected_k: vec![0.0; la * s * da],
@@ -222,7 +222,7 @@ impl Dock {
         let stream = self.stream_mix;
         // Token t of every mixed matrix: [H_a·L_a, D'_v] = A · [K̂_0[t]; …; K̂_{L_v−1}[t]], the
         // layers' rows read where they lie, 2·S_v·D'_v apart; for K the RoPE undone in registers.
-        let mix = |offset: usize, mixed: &mut Aligned64, rope: bool| {
+        let mix = |offset: usize, mixed: &mut HugePageBuf, rope: bool| {
             for (t, block) in mixed.chunks_exact_mut(stride).enumerate() {
                 let rot = rope.then(|| PairRotation {
                     cos: &undo.0[t * dv..(t + 1) * dv],

@@ -16,7 +16,8 @@ pub mod transport;
 
 use anyhow::{bail, Result};
 use dit::faer::linalg::matmul::matmul;
-use dit::faer::{Accum, Mat};
+use dit::faer::{Accum, MatMut, MatRef};
+use dit::simd::HugePageBuf;
 use hub_worker::wan::WanHub;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -59,11 +60,16 @@ pub fn time(warmup: usize, iters: usize, mut f: impl FnMut()) -> Timing {
 /// buffer far larger than the caches. [`RooflineProbe::sample`] measures both once, so that a
 /// benchmark can measure the ceilings beside each of its runs (the VM's speed drifts by up to 1.6x
 /// within minutes: a ratio to a roofline measured minutes earlier carries that drift).
+/// Both on transparent huge pages, as the weights and scratch the stages stream are
+/// ([`dit::simd::HugePageBuf`]: on this VM a streaming read runs ~1.6x faster on them), so that the
+/// ceilings are the machine's best, not its 4 KiB-page figure.
 pub struct RooflineProbe {
-    a: Mat<f32>,
-    b: Mat<f32>,
-    c: Mat<f32>,
-    buf: Vec<f32>,
+    /// Column-major `n × n` each.
+    a: HugePageBuf,
+    b: HugePageBuf,
+    c: HugePageBuf,
+    n: usize,
+    buf: HugePageBuf,
     threads: usize,
 }
 
@@ -71,28 +77,37 @@ impl RooflineProbe {
     /// GEMM `n`³ and a 256 MB read, on `threads` threads.
     pub fn new(n: usize, threads: usize) -> Self {
         let read_len: usize = 64 << 20; // 256 MB of f32
+        let filled = |len: usize, f: &dyn Fn(usize) -> f32| {
+            let mut m = HugePageBuf::zeros(len);
+            for (k, v) in m.iter_mut().enumerate() {
+                *v = f(k);
+            }
+            m
+        };
         Self {
-            a: Mat::<f32>::from_fn(n, n, |i, j| ((i * 7 + j * 13) % 17) as f32 * 0.01),
-            b: Mat::<f32>::from_fn(n, n, |i, j| ((i * 5 + j * 3) % 11) as f32 * 0.01),
-            c: Mat::<f32>::zeros(n, n),
-            buf: (0..read_len).map(|i| (i % 7) as f32).collect(),
+            a: filled(n * n, &|k| ((k % n * 7 + k / n * 13) % 17) as f32 * 0.01),
+            b: filled(n * n, &|k| ((k % n * 5 + k / n * 3) % 11) as f32 * 0.01),
+            c: HugePageBuf::zeros(n * n),
+            n,
+            buf: filled(read_len, &|k| (k % 7) as f32),
             threads,
         }
     }
 
     fn gemm_flops(&self) -> f64 {
-        2.0 * (self.a.nrows() as f64).powi(3)
+        2.0 * (self.n as f64).powi(3)
     }
 
     /// One GEMM, timed in ms.
     fn gemm_ms(&mut self) -> f64 {
         let par = dit::par(self.threads);
         let s = Instant::now();
+        let n = self.n;
         matmul(
-            self.c.as_mut(),
+            MatMut::from_column_major_slice_mut(&mut self.c, n, n),
             Accum::Replace,
-            self.a.as_ref(),
-            self.b.as_ref(),
+            MatRef::from_column_major_slice(&self.a, n, n),
+            MatRef::from_column_major_slice(&self.b, n, n),
             1.0f32,
             par,
         );
@@ -150,7 +165,7 @@ impl RooflineProbe {
             roof.read_gbps,
             bt.median_ms,
             self.threads,
-            n = self.a.nrows(),
+            n = self.n,
         );
         roof
     }
@@ -498,7 +513,8 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
 }
 
 /// The whole head against a roofline measured beside each run: [`PAIRS`] runs, each between two
-/// samples of both ceilings (one GEMM, one read), its roofline the mean of the two around it.
+/// samples of both ceilings (one GEMM, one read), its roofline from the higher sample of each
+/// ceiling around it (the machine at its best then: the ratio errs on the high side).
 #[derive(Debug, serde::Serialize)]
 struct PairedRatio {
     /// Sorted.
@@ -533,8 +549,8 @@ impl PairedRatio {
 }
 
 /// `run` (the whole head) timed [`PAIRS`] times, each against the stages' rooflines (docking and
-/// denoising: their FLOPs and bytes as in their rows) at the ceilings measured just before and
-/// just after it.
+/// denoising: their FLOPs and bytes as in their rows) at the better of the ceilings measured just
+/// before and just after it.
 fn paired_whole_head(
     probe: &mut RooflineProbe,
     docking: &Row,
@@ -553,7 +569,13 @@ fn paired_whole_head(
         run();
         let ms = s.elapsed().as_secs_f64() * 1e3;
         let after = probe.sample();
-        ratios.push(ms / (0.5 * (whole_ms(&before) + whole_ms(&after))));
+        // The faster of the two samples of each ceiling: the machine at its best around the
+        // run, so the ratio errs on the high side.
+        let best = Roofline {
+            gemm_gflops: before.gemm_gflops.max(after.gemm_gflops),
+            read_gbps: before.read_gbps.max(after.read_gbps),
+        };
+        ratios.push(ms / whole_ms(&best));
         ceilings.push(after);
         before = after;
     }
