@@ -322,7 +322,6 @@ struct IceoryxHop {
     publisher: iceoryx2::port::publisher::Publisher<shm_types::qos::Ipc, [f32], KvHeader>,
     notifier: iceoryx2::port::notifier::Notifier<shm_types::qos::Ipc>,
     peers: Vec<Peer>,
-    full: Vec<f32>,
     // Dropped last: the ports above belong to it.
     _node: iceoryx2::node::Node<shm_types::qos::Ipc>,
 }
@@ -360,12 +359,13 @@ impl IceoryxHop {
             publisher,
             notifier,
             peers,
-            full: vec![0.25; len],
             _node: node,
         })
     }
 
-    fn once(&mut self, k: u64, write_full: bool) -> Result<Once> {
+    /// One message; `full`: the whole payload to write into the sample first (the fan-out
+    /// figure), else only the two values the reader checks.
+    fn once(&mut self, k: u64, full: Option<&[f32]>) -> Result<Once> {
         let len = self.len;
         // Readers sleep between frames in deployment (10 Hz): let them fall asleep here too.
         std::thread::sleep(GAP);
@@ -374,9 +374,9 @@ impl IceoryxHop {
             .publisher
             .loan_slice_uninit(len)
             .map_err(|e| anyhow!("loan: {e:?}"))?;
-        let mut sample = if write_full {
+        let mut sample = if let Some(full) = full {
             // The fan-out figure: the hub's whole publish, its stores into the sample included.
-            sample.write_from_slice(&self.full)
+            sample.write_from_slice(full)
         } else {
             // Only the values the reader checks are written: a payload's contents do not matter
             // to the transport, and writing 144 MB just before the send would charge its cache
@@ -447,7 +447,7 @@ fn run_interleaved(mode: Mode) -> Result<Vec<Cell>> {
     let mut cells: Vec<Cell> = hops.iter().map(|_| Cell::new()).collect();
     for k in 0..(warmup + iters) as u64 {
         for (hop, cell) in hops.iter_mut().zip(cells.iter_mut()) {
-            let o = hop.once(k, false)?;
+            let o = hop.once(k, None)?;
             if k as usize >= warmup {
                 cell.push(o);
             }
@@ -462,7 +462,7 @@ fn run_iceoryx(mode: Mode, len: usize, warmup: usize, iters: usize, tag: &str) -
     let warmup = warmup.max(hop.warmup);
     let mut cell = Cell::new();
     for k in 0..(warmup + iters) as u64 {
-        let o = hop.once(k, false)?;
+        let o = hop.once(k, None)?;
         if k as usize >= warmup {
             cell.push(o);
         }
@@ -700,6 +700,8 @@ fn mode_tag(m: Mode) -> &'static str {
 /// The hub's publish cost at the paper's cache size with 1 and with 4 docked readers.
 #[derive(Debug, serde::Serialize)]
 pub struct FanOut {
+    /// Readers of the second set-up (4; 1 for the A/A control).
+    pub readers: usize,
     pub size_mb: f64,
     pub iters: usize,
     /// Median publish with 1 and with 4 readers: loan, write the whole cache into the sample (the
@@ -723,9 +725,10 @@ impl FanOut {
     /// One line: both medians, the change (paired and between the medians), and the parts.
     pub fn summary(&self) -> String {
         format!(
-            "median {:.0} us with 1 docked head, {:.0} us with 4: {:+.1} % over the message pairs ({:+.1} % between the medians; target within 5 %); of it send {:.2} / {:.2} us, notify {:.1} / {:.1} us",
+            "median {:.0} us with 1 docked head, {:.0} us with {}: {:+.1} % over the message pairs ({:+.1} % between the medians; target within 5 %); of it send {:.2} / {:.2} us, notify {:.1} / {:.1} us",
             self.one_us,
             self.four_us,
+            self.readers,
             self.change_pct,
             self.change_of_medians_pct,
             self.send_one_us,
@@ -737,22 +740,37 @@ impl FanOut {
 }
 
 pub fn fan_out() -> Result<FanOut> {
+    fan_out_between(4)
+}
+
+/// The same measurement with 1 reader on both sides: an A/A control, whose change is the noise
+/// floor of [`fan_out`]'s (two services' pools lie in different physical memory, which moves a
+/// 72 MB copy by a few percent either way).
+pub fn fan_out_control() -> Result<FanOut> {
+    fan_out_between(1)
+}
+
+/// Publish with 1 reader against publish with `readers` (on pools of the same size), messages
+/// alternating, both written from one source buffer.
+fn fan_out_between(readers: usize) -> Result<FanOut> {
     let len = (72.2 * MB as f64 / 4.0) as usize;
     let iters = 100;
     // Both set-ups at once, messages alternating between them: drift in the machine's state
     // (memory bandwidth, the other tenants of the VM) lands on both alike.
     // The same pool for both (sized for 4 readers), so that only the number of readers differs.
     let mut one_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, 1, 4, "fan1")?;
-    let mut four_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, 4, 4, "fan4")?;
+    let mut four_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, readers, 4, "fan4")?;
+    let full = vec![0.25f32; len];
+    let full = Some(&full[..]);
     let warmup = one_hop.warmup.max(four_hop.warmup);
     let (mut one, mut four) = (Cell::new(), Cell::new());
     for k in 0..(warmup + iters) as u64 {
         let (a, b) = if k % 2 == 0 {
-            let a = one_hop.once(k, true)?;
-            (a, four_hop.once(k, true)?)
+            let a = one_hop.once(k, full)?;
+            (a, four_hop.once(k, full)?)
         } else {
-            let b = four_hop.once(k, true)?;
-            (one_hop.once(k, true)?, b)
+            let b = four_hop.once(k, full)?;
+            (one_hop.once(k, full)?, b)
         };
         if k as usize >= warmup {
             one.push(a);
@@ -773,6 +791,7 @@ pub fn fan_out() -> Result<FanOut> {
     pairs.sort_by(f64::total_cmp);
     let paired = pairs[pairs.len() / 2];
     Ok(FanOut {
+        readers,
         size_mb: 72.2,
         iters,
         one_us: a,
