@@ -1,6 +1,7 @@
 //! Runs one stage of the paper-shape action head in a loop, for `perf record`:
 //! `cargo run --release -p head-worker --example head_profile -- STAGE [iters]`, STAGE one of
-//! fuse | fuse_stream (mix streamed vs stored, alternating) | sample | run | linears | attention.
+//! fuse | fuse_stream (mix streamed vs stored, alternating) | sample | run | run_parts (run against
+//! fuse + sample timed apart, alternating) | linears | attention.
 use head_worker::heads::action::{ActionConfig, ActionHead};
 use std::time::Instant;
 
@@ -128,6 +129,31 @@ fn main() -> anyhow::Result<()> {
                 fl / (med * 1e-3) / 1e9
             );
         }
+        return Ok(());
+    }
+    if stage == "run_parts" {
+        // The whole head against its two stages timed on their own, alternating.
+        let (mut whole, mut parts) = (Vec::new(), Vec::new());
+        for _ in 0..iters {
+            let t = Instant::now();
+            head.run(&view, &noise, &mut actions);
+            whole.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            head.dock.fuse(&view, &mut fk, &mut fv);
+            let f = t.elapsed().as_secs_f64() * 1e3;
+            head.fused_k.copy_from_slice(&fk);
+            head.fused_v.copy_from_slice(&fv);
+            let t = Instant::now();
+            head.sample(&noise, &mut actions);
+            parts.push(f + t.elapsed().as_secs_f64() * 1e3);
+        }
+        whole.sort_by(f64::total_cmp);
+        parts.sort_by(f64::total_cmp);
+        println!(
+            "run: median {:.2} ms; fuse + sample timed apart: {:.2} ms",
+            whole[iters / 2],
+            parts[iters / 2]
+        );
         return Ok(());
     }
     if stage == "fuse_stream" {
