@@ -72,6 +72,16 @@ pub fn mix_rows(
     if rows == 0 || width == 0 {
         return;
     }
+    let m = Mix {
+        a,
+        layers,
+        x,
+        x_stride,
+        width,
+        rot,
+        out_stride,
+        stream,
+    };
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
@@ -79,134 +89,95 @@ pub fn mix_rows(
             let mut r0 = 0;
             for g in 0..groups {
                 let r = rows / groups + usize::from(g < rows % groups);
+                let group = Mix {
+                    a: &a[r0 * layers..],
+                    ..m
+                };
                 // SAFETY: AVX-512F is present (checked above); rows r0..r0 + r of A and out lie
                 // inside the slices (asserted above), and x's layer rows do.
-                unsafe {
-                    avx512_group(
-                        &a[r0 * layers..],
-                        r,
-                        layers,
-                        x,
-                        x_stride,
-                        width,
-                        rot,
-                        &mut out[r0 * out_stride..],
-                        out_stride,
-                        stream,
-                    )
-                };
+                unsafe { group.avx512(r, &mut out[r0 * out_stride..]) };
                 r0 += r;
             }
             crate::simd::clear_upper_state();
             return;
         }
     }
-    portable(a, rows, layers, x, x_stride, width, rot, out, out_stride);
+    m.portable(rows, out);
 }
 
-/// The same sums in plain loops (CPUs without AVX-512, and the test of the kernel).
-#[allow(clippy::too_many_arguments)]
-fn portable(
-    a: &[f32],
-    rows: usize,
-    layers: usize,
-    x: &[f32],
-    x_stride: usize,
-    width: usize,
-    rot: Option<PairRotation<'_>>,
-    out: &mut [f32],
-    out_stride: usize,
-) {
-    let mut sums = vec![0.0f32; width];
-    for i in 0..rows {
-        sums.fill(0.0);
-        for l in 0..layers {
-            let c = a[i * layers + l];
-            for (s, &v) in sums.iter_mut().zip(&x[l * x_stride..l * x_stride + width]) {
-                *s += c * v;
-            }
-        }
-        let o = &mut out[i * out_stride..i * out_stride + width];
-        match rot {
-            Some(r) => {
-                for c in 0..width {
-                    o[c] = sums[c] * r.cos[c] + sums[c ^ 1] * r.sin[c];
-                }
-            }
-            None => o.copy_from_slice(&sums),
-        }
-    }
-}
-
-/// Rows `0..rows` (at most [`MAX_ROWS`]) on the kernel of that many accumulators.
-///
-/// # Safety
-/// The CPU must have AVX-512F; the slices as asserted by [`mix_rows`].
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-#[target_feature(enable = "avx512f")]
-unsafe fn avx512_group(
-    a: &[f32],
-    rows: usize,
-    layers: usize,
-    x: &[f32],
-    x_stride: usize,
-    width: usize,
-    rot: Option<PairRotation<'_>>,
-    out: &mut [f32],
-    out_stride: usize,
-    stream: bool,
-) {
-    let k = Kernel {
-        a,
-        layers,
-        x,
-        x_stride,
-        width,
-        rot,
-        out: out.as_mut_ptr(),
-        out_stride,
-        stream,
-    };
-    macro_rules! by_rows {
-        ($($r:literal)*) => {
-            match rows {
-                // SAFETY: the caller's guarantees are the kernel's.
-                $($r => unsafe { k.run::<$r>() },)*
-                _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows"),
-            }
-        };
-    }
-    by_rows!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23 24);
-}
-
-#[cfg(target_arch = "x86_64")]
-struct Kernel<'a> {
+/// One token's mix, its arguments checked by [`mix_rows`] (`out` apart: the kernels write it).
+#[derive(Clone, Copy)]
+struct Mix<'a> {
     a: &'a [f32],
     layers: usize,
     x: &'a [f32],
     x_stride: usize,
     width: usize,
     rot: Option<PairRotation<'a>>,
-    out: *mut f32,
     out_stride: usize,
     stream: bool,
 }
 
-#[cfg(target_arch = "x86_64")]
-impl Kernel<'_> {
+impl Mix<'_> {
+    /// The same sums in plain loops (CPUs without AVX-512, and the test of the kernel).
+    fn portable(&self, rows: usize, out: &mut [f32]) {
+        let (layers, width, x_stride) = (self.layers, self.width, self.x_stride);
+        let mut sums = vec![0.0f32; width];
+        for i in 0..rows {
+            sums.fill(0.0);
+            for l in 0..layers {
+                let c = self.a[i * layers + l];
+                for (s, &v) in sums
+                    .iter_mut()
+                    .zip(&self.x[l * x_stride..l * x_stride + width])
+                {
+                    *s += c * v;
+                }
+            }
+            let o = &mut out[i * self.out_stride..i * self.out_stride + width];
+            match self.rot {
+                Some(r) => {
+                    for c in 0..width {
+                        o[c] = sums[c] * r.cos[c] + sums[c ^ 1] * r.sin[c];
+                    }
+                }
+                None => o.copy_from_slice(&sums),
+            }
+        }
+    }
+
+    /// Rows `0..rows` (at most [`MAX_ROWS`]) on the kernel of that many accumulators.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F; A, x and `out` as asserted by [`mix_rows`].
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn avx512(&self, rows: usize, out: &mut [f32]) {
+        let out = out.as_mut_ptr();
+        macro_rules! by_rows {
+            ($($r:literal)*) => {
+                match rows {
+                    // SAFETY: the caller's guarantees are the kernel's.
+                    $($r => unsafe { self.run::<$r>(out) },)*
+                    _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows"),
+                }
+            };
+        }
+        by_rows!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23 24);
+    }
+
     /// # Safety
     /// The CPU must have AVX-512F; `out` holds `R` rows of `width` values `out_stride` apart, `a`
     /// `R · layers` values, x `layers` rows (asserted by [`mix_rows`]).
+    #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn run<const R: usize>(&self) {
+    unsafe fn run<const R: usize>(&self, out: *mut f32) {
         use std::arch::x86_64::*;
         assert!(self.a.len() >= R * self.layers);
         let (xp, ap) = (self.x.as_ptr(), self.a.as_ptr());
         // Each output row streams only if it starts on a 64-byte boundary (then every full
         // 16-value chunk of it does).
         let aligned: [bool; R] = std::array::from_fn(|i| {
-            self.stream && (self.out.wrapping_add(i * self.out_stride) as usize).is_multiple_of(64)
+            self.stream && (out.wrapping_add(i * self.out_stride) as usize).is_multiple_of(64)
         });
         for c in (0..self.width).step_by(16) {
             let n = (self.width - c).min(16);
@@ -248,7 +219,7 @@ impl Kernel<'_> {
                 }
             }
             for (i, s) in acc.iter().enumerate() {
-                let dst = self.out.wrapping_add(i * self.out_stride + c);
+                let dst = out.wrapping_add(i * self.out_stride + c);
                 // SAFETY: row i < R, columns c..c + n inside out (caller's guarantee); a
                 // streamed store is a full aligned chunk (row aligned, c a multiple of 16).
                 unsafe {
@@ -346,9 +317,17 @@ mod tests {
                     let off = buf.as_ptr().align_offset(64).min(15);
                     let out = &mut buf[off..off + rows * out_stride + 32];
                     match variant {
-                        "portable" => {
-                            portable(&a, rows, layers, &x, x_stride, width, rot, out, out_stride)
+                        "portable" => Mix {
+                            a: &a,
+                            layers,
+                            x: &x,
+                            x_stride,
+                            width,
+                            rot,
+                            out_stride,
+                            stream: false,
                         }
+                        .portable(rows, out),
                         v => mix_rows(
                             &a,
                             rows,
