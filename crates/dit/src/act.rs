@@ -56,58 +56,44 @@ pub fn silu(x: f32) -> f32 {
     x / (1.0 + exp(-x))
 }
 
-pub fn gelu_tanh_inplace(x: &mut [f32]) {
-    for v in x {
-        *v = gelu_tanh(*v);
+crate::simd::multiversion! {
+    pub fn gelu_tanh_inplace(x: &mut [f32]) {
+        for v in x {
+            *v = gelu_tanh(*v);
+        }
     }
 }
 
-pub fn silu_inplace(x: &mut [f32]) {
-    for v in x {
-        *v = silu(*v);
+crate::simd::multiversion! {
+    pub fn silu_inplace(x: &mut [f32]) {
+        for v in x {
+            *v = silu(*v);
+        }
     }
 }
 
-/// Softmax of every row of `x` (rows of `cols`) in place, of the logits times `scale > 0`:
-/// `exp((l − max)·scale) / Σ`, the max subtracted for stability (the same softmax as of
-/// `scale·l`, since the scale is positive).
-///
-/// Why its own loops: a max or sum folded value by value is one dependency chain (4 cycles a
-/// value), and this crate is compiled for baseline x86-64 (SSE2); here max and sum keep 16
-/// independent lanes, and on CPUs with AVX-512 the same code runs compiled for it (the exp pass
-/// 16 wide).
-pub fn softmax_rows(x: &mut [f32], cols: usize, scale: f32) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F (checked just above).
-            unsafe { softmax_rows_avx512(x, cols, scale) };
-            crate::simd::clear_upper_state();
+crate::simd::multiversion! {
+    /// Softmax of every row of `x` (rows of `cols`) in place, of the logits times `scale > 0`:
+    /// `exp((l − max)·scale) / Σ`, the max subtracted for stability (the same softmax as of
+    /// `scale·l`, since the scale is positive).
+    ///
+    /// Why its own loops: a max or sum folded value by value is one dependency chain (4 cycles a
+    /// value), and this crate is compiled for baseline x86-64 (SSE2); here max and sum keep 16
+    /// independent lanes, and on CPUs with AVX-512 the same code runs compiled for it (the exp
+    /// pass 16 wide).
+    pub fn softmax_rows(x: &mut [f32], cols: usize, scale: f32) {
+        if cols == 0 {
             return;
         }
-    }
-    softmax_rows_generic(x, cols, scale);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn softmax_rows_avx512(x: &mut [f32], cols: usize, scale: f32) {
-    softmax_rows_generic(x, cols, scale);
-}
-
-#[inline(always)]
-fn softmax_rows_generic(x: &mut [f32], cols: usize, scale: f32) {
-    if cols == 0 {
-        return;
-    }
-    for row in x.chunks_exact_mut(cols) {
-        let m = lanes_max(row);
-        for v in row.iter_mut() {
-            *v = exp((*v - m) * scale);
-        }
-        let inv = 1.0 / lanes_sum(row);
-        for v in row.iter_mut() {
-            *v *= inv;
+        for row in x.chunks_exact_mut(cols) {
+            let m = lanes_max(row);
+            for v in row.iter_mut() {
+                *v = exp((*v - m) * scale);
+            }
+            let inv = 1.0 / lanes_sum(row);
+            for v in row.iter_mut() {
+                *v *= inv;
+            }
         }
     }
 }

@@ -197,9 +197,12 @@ impl PackedKv {
             self.keys
         );
         let pack = |(h, head): (usize, &mut PackedHead)| {
+            if seg.rows > 0 {
+                let k = &seg.k[h * hd..(seg.rows - 1) * seg.stride + (h + 1) * hd];
+                head.k.set_rows(first, seg.rows, k, seg.stride);
+            }
             for r in 0..seg.rows {
                 let at = r * seg.stride + h * hd;
-                head.k.set_row(first + r, &seg.k[at..at + hd]);
                 head.vt.set_col(first + r, &seg.v[at..at + hd]);
             }
         };

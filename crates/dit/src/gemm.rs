@@ -94,6 +94,37 @@ impl PackedWeight {
         }
     }
 
+    /// `W[first + r, :] = src[r·stride..r·stride + in_dim]` for `r < rows`: [`PackedWeight::set_row`]
+    /// for a block of rows, written panel row by panel row (each write run contiguous, the reads
+    /// strided: a head's 32 keys of the step, rewritten in place).
+    pub fn set_rows(&mut self, first: usize, rows: usize, src: &[f32], stride: usize) {
+        let k = self.in_dim;
+        assert!(
+            first + rows <= self.out_dim
+                && (rows == 0 || (stride >= k && src.len() >= (rows - 1) * stride + k)),
+            "set_rows {first}..{} of a [{}, {k}] weight from {} values at stride {stride}",
+            first + rows,
+            self.out_dim,
+            src.len()
+        );
+        for k0 in (0..k).step_by(K_CHUNK) {
+            let kc = K_CHUNK.min(k - k0);
+            let mut o = first;
+            while o < first + rows {
+                let p = o / PANEL;
+                let end = ((p + 1) * PANEL).min(first + rows);
+                let chunk = self.chunk_mut(k0, p);
+                for kk in 0..kc {
+                    let line = &mut chunk[kk * PANEL..(kk + 1) * PANEL];
+                    for oo in o..end {
+                        line[oo % PANEL] = src[(oo - first) * stride + k0 + kk];
+                    }
+                }
+                o = end;
+            }
+        }
+    }
+
     /// `W[:, i] = col` (`out_dim` values): one contiguous run of 32 per panel.
     pub fn set_col(&mut self, i: usize, col: &[f32]) {
         assert!(
@@ -705,13 +736,28 @@ mod tests {
 
     /// Filled row by row or column by column, a zero weight equals the packed matrix.
     #[test]
-    fn set_row_and_set_col_fill_the_packed_layout() {
+    fn set_row_set_rows_and_set_col_fill_the_packed_layout() {
         for &(n, k) in &[(1, 1), (33, 5), (130, 128), (128, 130), (40, 1100)] {
             let w: Vec<f32> = (0..n * k).map(|v| (v as f32 * 0.7).sin()).collect();
             let mut by_rows = PackedWeight::zeros(n, k);
             for o in 0..n {
                 by_rows.set_row(o, &w[o * k..(o + 1) * k]);
             }
+            // In two blocks of rows read from a padded source (the second starting mid-panel).
+            let mut by_blocks = PackedWeight::zeros(n, k);
+            let stride = k + 3;
+            let mut src = vec![f32::NAN; n * stride];
+            for o in 0..n {
+                src[o * stride..o * stride + k].copy_from_slice(&w[o * k..(o + 1) * k]);
+            }
+            let half = n / 2 + 1;
+            by_blocks.set_rows(0, half.min(n), &src, stride);
+            by_blocks.set_rows(
+                half.min(n),
+                n - half.min(n),
+                &src[half.min(n) * stride..],
+                stride,
+            );
             let mut by_cols = PackedWeight::zeros(n, k);
             for i in 0..k {
                 let col: Vec<f32> = (0..n).map(|o| w[o * k + i]).collect();
@@ -722,6 +768,11 @@ mod tests {
             let packed = PackedWeight::pack(&w, n, k);
             assert_eq!(panels(&by_rows), panels(&packed), "{n}x{k} by rows");
             assert_eq!(panels(&by_cols), panels(&packed), "{n}x{k} by columns");
+            assert_eq!(
+                panels(&by_blocks),
+                panels(&packed),
+                "{n}x{k} by blocks of rows"
+            );
         }
     }
 

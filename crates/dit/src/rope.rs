@@ -80,14 +80,7 @@ impl RopeTable {
         let sign = if conj { -1.0 } else { 1.0 };
         let cos = &self.cos[row * self.pairs..(row + 1) * self.pairs];
         let sin = &self.sin[row * self.pairs..(row + 1) * self.pairs];
-        for head in x.chunks_exact_mut(self.pairs * 2) {
-            for (p, pair) in head.chunks_exact_mut(2).enumerate() {
-                let (c, s) = (cos[p], sign * sin[p]);
-                let (a, b) = (pair[0], pair[1]);
-                pair[0] = a * c - b * s;
-                pair[1] = a * s + b * c;
-            }
-        }
+        rotate_pairs(x, cos, sin, sign);
     }
 
     /// Applies the rotation of table row `row` to one row `x [heads·head_dim]` in place (for
@@ -145,6 +138,21 @@ impl RopeTable {
     /// Undoes the rotation in place (multiplies by the conjugate).
     pub fn undo(&self, x: &mut [f32], heads: usize) {
         self.rotate(x, heads, true);
+    }
+}
+
+crate::simd::multiversion! {
+    /// Each head's adjacent pairs `(a, b)` of `x` (heads of `2·cos.len()` values) rotated by the
+    /// angles whose cosines and sines are given: `(a·c − b·s, a·s + b·c)`, `s` times `sign`.
+    fn rotate_pairs(x: &mut [f32], cos: &[f32], sin: &[f32], sign: f32) {
+        for head in x.chunks_exact_mut(cos.len() * 2) {
+            for ((pair, &c), &s) in head.chunks_exact_mut(2).zip(cos).zip(sin) {
+                let s = sign * s;
+                let (a, b) = (pair[0], pair[1]);
+                pair[0] = a * c - b * s;
+                pair[1] = a * s + b * c;
+            }
+        }
     }
 }
 

@@ -139,6 +139,35 @@ impl std::ops::DerefMut for HugePageBuf {
     }
 }
 
+/// Defines `fn $name` twice over one body: as built (baseline x86-64: its loops vectorize 4 wide)
+/// and for AVX-512 (16 wide), the second chosen at run time where the CPU has it. For the
+/// element-wise passes between the products (norms, RoPE, GELU, softmax), which would otherwise
+/// run at a quarter of the width the products run at.
+macro_rules! multiversion {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        $vis fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn generic($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f")]
+            unsafe fn avx512($($arg: $ty),*) {
+                generic($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has AVX-512F (checked just above).
+                    unsafe { avx512($($arg),*) };
+                    return;
+                }
+            }
+            generic($($arg),*)
+        }
+    };
+}
+pub(crate) use multiversion;
+
 #[cfg(test)]
 mod tests {
     use super::HugePageBuf;
