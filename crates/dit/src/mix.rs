@@ -121,27 +121,30 @@ struct Mix<'a> {
 impl Mix<'_> {
     /// The same sums in plain loops (CPUs without AVX-512, and the test of the kernel).
     fn portable(&self, rows: usize, out: &mut [f32]) {
+        // Columns in blocks of 64 (even, so that a pair never straddles two): the sums live on
+        // the stack, nothing is allocated per token.
+        const BLOCK: usize = 64;
         let (layers, width, x_stride) = (self.layers, self.width, self.x_stride);
-        let mut sums = vec![0.0f32; width];
         for i in 0..rows {
-            sums.fill(0.0);
-            for l in 0..layers {
-                let c = self.a[i * layers + l];
-                for (s, &v) in sums
-                    .iter_mut()
-                    .zip(&self.x[l * x_stride..l * x_stride + width])
-                {
-                    *s += c * v;
-                }
-            }
-            let o = &mut out[i * self.out_stride..i * self.out_stride + width];
-            match self.rot {
-                Some(r) => {
-                    for c in 0..width {
-                        o[c] = sums[c] * r.cos[c] + sums[c ^ 1] * r.sin[c];
+            for c0 in (0..width).step_by(BLOCK) {
+                let n = BLOCK.min(width - c0);
+                let mut sums = [0.0f32; BLOCK];
+                for l in 0..layers {
+                    let c = self.a[i * layers + l];
+                    let xl = &self.x[l * x_stride + c0..l * x_stride + c0 + n];
+                    for (s, &v) in sums.iter_mut().zip(xl) {
+                        *s += c * v;
                     }
                 }
-                None => o.copy_from_slice(&sums),
+                let o = &mut out[i * self.out_stride + c0..i * self.out_stride + c0 + n];
+                match self.rot {
+                    Some(r) => {
+                        for c in 0..n {
+                            o[c] = sums[c] * r.cos[c0 + c] + sums[c ^ 1] * r.sin[c0 + c];
+                        }
+                    }
+                    None => o.copy_from_slice(&sums[..n]),
+                }
             }
         }
     }
