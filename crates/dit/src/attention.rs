@@ -339,13 +339,15 @@ mod tests {
         out
     }
 
+    /// `n` test values, `sin((i + 0.5)·a)·2`.
+    fn gen(n: usize, a: f32) -> Vec<f32> {
+        (0..n).map(|i| ((i as f32 + 0.5) * a).sin() * 2.0).collect()
+    }
+
     #[test]
     fn segments_equal_one_concatenated_attention() {
         let (heads, hd, sq, s1, s2) = (3, 4, 5, 6, 7);
         let w = heads * hd;
-        let gen = |n: usize, a: f32| -> Vec<f32> {
-            (0..n).map(|i| ((i as f32 + 0.5) * a).sin() * 2.0).collect()
-        };
         let q = gen(sq * w, 0.31);
         let (k1, v1) = (gen(s1 * w, 0.17), gen(s1 * w, 0.23));
         let (k2, v2) = (gen(s2 * w, 0.41), gen(s2 * w, 0.13));
@@ -390,9 +392,6 @@ mod tests {
         for &(heads, hd, sq, s1, s2) in &[(3, 4, 5, 6, 7), (2, 40, 33, 32, 98), (1, 8, 3, 20, 600)]
         {
             let w = heads * hd;
-            let gen = |n: usize, a: f32| -> Vec<f32> {
-                (0..n).map(|i| ((i as f32 + 0.5) * a).sin() * 2.0).collect()
-            };
             let q = gen(sq * w, 0.31);
             let (k2, v2) = (gen(s2 * w, 0.41), gen(s2 * w, 0.13));
             for parallel in [false, true] {

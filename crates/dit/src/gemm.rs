@@ -86,17 +86,12 @@ impl PackedWeight {
             self.out_dim,
             self.in_dim
         );
-        for k0 in (0..self.in_dim).step_by(K_CHUNK) {
-            let chunk = self.chunk_mut(k0, o / PANEL);
-            for (kk, &v) in row[k0..].iter().take(K_CHUNK).enumerate() {
-                chunk[kk * PANEL + o % PANEL] = v;
-            }
-        }
+        self.set_rows(o, 1, row, self.in_dim);
     }
 
-    /// `W[first + r, :] = src[r·stride..r·stride + in_dim]` for `r < rows`: [`PackedWeight::set_row`]
-    /// for a block of rows, written panel row by panel row (each write run contiguous, the reads
-    /// strided: a head's 32 keys of the step, rewritten in place).
+    /// `W[first + r, :] = src[r·stride..r·stride + in_dim]` for `r < rows`, written panel row by
+    /// panel row (each write run contiguous, the reads strided: a head's 32 keys of the step,
+    /// rewritten in place).
     pub fn set_rows(&mut self, first: usize, rows: usize, src: &[f32], stride: usize) {
         let k = self.in_dim;
         assert!(

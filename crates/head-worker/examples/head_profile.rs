@@ -29,14 +29,7 @@ fn main() -> anyhow::Result<()> {
         let mut out = vec![0.0f32; hz * 4096];
         let b = &head.blocks[0];
         let names = ["q", "k", "v", "o", "up", "down"];
-        let ls = [
-            &b.attn.q,
-            &b.attn.k,
-            &b.attn.v,
-            &b.attn.o,
-            &b.ffn.up,
-            &b.ffn.down,
-        ];
+        let ls = b.linears();
         let mut sums = [0.0f64; 6];
         // GAP_US: a serial stretch after each product, as the norms between them are.
         let gap_us: Option<u128> = std::env::var("GAP_US").ok().and_then(|v| v.parse().ok());

@@ -129,6 +129,20 @@ pub struct ActionBlock {
     pub modulation: Vec<f32>,
 }
 
+impl ActionBlock {
+    /// The block's six products in the order a step runs them: q, k, v, o, FFN up, FFN down.
+    pub fn linears(&self) -> [&Linear; 6] {
+        [
+            &self.attn.q,
+            &self.attn.k,
+            &self.attn.v,
+            &self.attn.o,
+            &self.ffn.up,
+            &self.ffn.down,
+        ]
+    }
+}
+
 struct Scratch {
     x: Vec<f32>,
     a: Vec<f32>,

@@ -432,19 +432,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     let step_bytes = head
         .blocks
         .iter()
-        .map(|b| {
-            [
-                &b.attn.q,
-                &b.attn.k,
-                &b.attn.v,
-                &b.attn.o,
-                &b.ffn.up,
-                &b.ffn.down,
-            ]
-            .into_iter()
-            .map(linear_bytes)
-            .sum::<f64>()
-        })
+        .map(|b| b.linears().into_iter().map(linear_bytes).sum::<f64>())
         .sum::<f64>()
         + ((head.fused_k.len() + head.fused_v.len()) * 4) as f64;
     let steps = cfg.steps as f64;

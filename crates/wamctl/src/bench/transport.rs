@@ -759,17 +759,17 @@ fn fan_out_between(readers: usize) -> Result<FanOut> {
     // (memory bandwidth, the other tenants of the VM) lands on both alike.
     // The same pool for both (sized for 4 readers), so that only the number of readers differs.
     let mut one_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, 1, 4, "fan1")?;
-    let mut four_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, readers, 4, "fan4")?;
+    let mut other_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, readers, 4, "fan4")?;
     let full = vec![0.25f32; len];
     let full = Some(&full[..]);
-    let warmup = one_hop.warmup.max(four_hop.warmup);
+    let warmup = one_hop.warmup.max(other_hop.warmup);
     let (mut one, mut four) = (Cell::new(), Cell::new());
     for k in 0..(warmup + iters) as u64 {
         let (a, b) = if k % 2 == 0 {
             let a = one_hop.once(k, full)?;
-            (a, four_hop.once(k, full)?)
+            (a, other_hop.once(k, full)?)
         } else {
-            let b = four_hop.once(k, full)?;
+            let b = other_hop.once(k, full)?;
             (one_hop.once(k, full)?, b)
         };
         if k as usize >= warmup {
