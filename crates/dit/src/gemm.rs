@@ -609,7 +609,13 @@ impl Tile<'_> {
         }
     }
 
-    /// `STRIDED`: x rows `x_stride` apart, else re-laid `[kc, R]`.
+    /// `STRIDED`: x rows `x_stride` apart, else re-laid `[kc, R]`. The `in_dim` loop is unrolled
+    /// four steps deep and every row is spelled out (`each_row!`), so that the accumulators stay
+    /// in registers at every R (a loop over the rows inside the unrolled steps is past LLVM's
+    /// unroll budget at 14 rows, which then keeps them on the stack), and the loop and prefetch
+    /// bookkeeping runs once per four steps instead of every step.
+    /// Measured side by side (one thread, weights in L2): 0.65-0.72 -> 0.70-0.86 of the FMA peak;
+    /// a denoising step's six products 0.93-0.955x the time, the hub block's 0.92x.
     ///
     /// # Safety
     /// The CPU must have AVX-512F; `out` as [`Tile::run`].
@@ -617,6 +623,25 @@ impl Tile<'_> {
     #[target_feature(enable = "avx512f")]
     unsafe fn avx512<const R: usize, const STRIDED: bool>(&self) {
         use std::arch::x86_64::*;
+        /// `$m!(i)` for every row index a tile can have (those at or past R compile to nothing).
+        macro_rules! each_row {
+            ($m:ident) => {
+                $m!(0);
+                $m!(1);
+                $m!(2);
+                $m!(3);
+                $m!(4);
+                $m!(5);
+                $m!(6);
+                $m!(7);
+                $m!(8);
+                $m!(9);
+                $m!(10);
+                $m!(11);
+                $m!(12);
+                $m!(13);
+            };
+        }
         // Masks for the two 16-feature halves: only the panel's valid columns are read or
         // written, so the last panel never touches memory past `out_dim`.
         let full = |c: usize| -> __mmask16 {
@@ -628,7 +653,7 @@ impl Tile<'_> {
         };
         let m0 = full(self.cols);
         let m1 = full(self.cols.saturating_sub(16));
-        let mut acc = [[_mm512_setzero_ps(); 2]; R];
+        let mut acc = [[_mm512_setzero_ps(); 2]; MAX_ROWS];
         match self.start {
             Start::Bias(Some(b)) => {
                 // SAFETY: `b` holds `cols` values; masked-off lanes are not read.
@@ -638,76 +663,126 @@ impl Tile<'_> {
                         _mm512_maskz_loadu_ps(m1, b.as_ptr().wrapping_add(16)),
                     )
                 };
-                for a in acc.iter_mut() {
-                    *a = [b0, b1];
+                macro_rules! init {
+                    ($i:literal) => {
+                        if $i < R {
+                            acc[$i] = [b0, b1];
+                        }
+                    };
                 }
+                each_row!(init);
             }
             Start::Bias(None) => {}
             Start::Accumulate => {
-                for (i, a) in acc.iter_mut().enumerate() {
-                    let row = self.out.wrapping_add(i * self.out_stride);
-                    // SAFETY: row i of the tile, its valid columns only (masks).
-                    *a = unsafe {
-                        [
-                            _mm512_maskz_loadu_ps(m0, row),
-                            _mm512_maskz_loadu_ps(m1, row.wrapping_add(16)),
-                        ]
+                macro_rules! load {
+                    ($i:literal) => {
+                        if $i < R {
+                            let row = self.out.wrapping_add($i * self.out_stride);
+                            // SAFETY: row i of the tile, its valid columns only (masks).
+                            acc[$i] = unsafe {
+                                [
+                                    _mm512_maskz_loadu_ps(m0, row),
+                                    _mm512_maskz_loadu_ps(m1, row.wrapping_add(16)),
+                                ]
+                            };
+                        }
                     };
                 }
+                each_row!(load);
             }
         }
-        let xp = self.x.as_ptr();
-        let wp = self.w.as_ptr();
-        assert!(self.w.len() >= self.kc * PANEL);
+        let (kc, s) = (self.kc, self.x_stride);
+        assert!(self.w.len() >= kc * PANEL);
         if STRIDED {
-            assert!(self.x.len() >= (R - 1) * self.x_stride + self.kc);
+            assert!(self.x.len() >= (R - 1) * s + kc);
         } else {
-            assert!(self.x.len() >= R * self.kc);
+            assert!(self.x.len() >= R * kc);
         }
-        // Each row's start, so that a step reads row i at `row_at[i] + kk`.
-        let row_at: [usize; R] = std::array::from_fn(|i| i * self.x_stride);
-        // Spread the prefetches evenly over the steps (Bresenham): a burst of them would hold
-        // the line-fill buffers that the weight loads need.
+        const U: usize = 4;
+        let iters = kc / U;
+        // Row i of step kk: `base[i / 3] + (i % 3)·s + kk` (strided: five moving pointers, each
+        // addressing its three rows as base, base + s, base + 2s), or `base[0] + kk·R + i`.
+        let xp = self.x.as_ptr();
+        let mut base: [*const f32; 5] = std::array::from_fn(|j| xp.wrapping_add(3 * j * s));
+        let mut wq = self.w.as_ptr();
         let lines = self.prefetch.len() / 16;
         let pp = self.prefetch.as_ptr();
         let (mut line, mut credit) = (0usize, 0usize);
-        for kk in 0..self.kc {
+        // One `in_dim` step `u` ahead of `base` / `wq`.
+        macro_rules! step {
+            ($u:expr) => {{
+                let u: usize = $u;
+                // SAFETY: the step lies below kc, inside the panel chunk (asserted above).
+                let (w0, w1) = unsafe {
+                    (
+                        _mm512_loadu_ps(wq.add(u * PANEL)),
+                        _mm512_loadu_ps(wq.add(u * PANEL + 16)),
+                    )
+                };
+                macro_rules! fma {
+                    ($i:literal) => {
+                        if $i < R {
+                            // SAFETY: row i < R at a step below kc: inside `x` (asserted above).
+                            let xv = _mm512_set1_ps(unsafe {
+                                if STRIDED {
+                                    *base[$i / 3].add(($i % 3) * s + u)
+                                } else {
+                                    *base[0].add(u * R + $i)
+                                }
+                            });
+                            acc[$i][0] = _mm512_fmadd_ps(xv, w0, acc[$i][0]);
+                            acc[$i][1] = _mm512_fmadd_ps(xv, w1, acc[$i][1]);
+                        }
+                    };
+                }
+                each_row!(fma);
+            }};
+        }
+        macro_rules! advance {
+            ($n:expr) => {{
+                wq = wq.wrapping_add($n * PANEL);
+                if STRIDED {
+                    for b in base.iter_mut() {
+                        *b = b.wrapping_add($n);
+                    }
+                } else {
+                    base[0] = base[0].wrapping_add($n * R);
+                }
+            }};
+        }
+        for _ in 0..iters {
+            // The prefetches spread evenly over the iterations (Bresenham).
             credit += lines;
-            while credit >= self.kc && line < lines {
-                credit -= self.kc;
+            while credit >= iters && line < lines {
+                credit -= iters;
                 // SAFETY: line < lines, so the address lies inside `prefetch`; a prefetch
                 // reads nothing into registers.
                 unsafe { _mm_prefetch::<_MM_HINT_T1>(pp.add(line * 16).cast()) };
                 line += 1;
             }
-            // SAFETY: kk < kc, so both loads lie inside the panel chunk (asserted above).
-            let (w0, w1) = unsafe {
-                (
-                    _mm512_loadu_ps(wp.add(kk * PANEL)),
-                    _mm512_loadu_ps(wp.add(kk * PANEL + 16)),
-                )
-            };
-            for (i, a) in acc.iter_mut().enumerate() {
-                // SAFETY: row i < R, column kk < kc: inside `x` (asserted above).
-                let xv = _mm512_set1_ps(unsafe {
-                    if STRIDED {
-                        *xp.add(row_at[i] + kk)
-                    } else {
-                        *xp.add(kk * R + i)
+            step!(0);
+            step!(1);
+            step!(2);
+            step!(3);
+            advance!(U);
+        }
+        for _ in iters * U..kc {
+            step!(0);
+            advance!(1);
+        }
+        macro_rules! store {
+            ($i:literal) => {
+                if $i < R {
+                    let row = self.out.wrapping_add($i * self.out_stride);
+                    // SAFETY: row i of the tile, its valid columns only (masks).
+                    unsafe {
+                        _mm512_mask_storeu_ps(row, m0, acc[$i][0]);
+                        _mm512_mask_storeu_ps(row.wrapping_add(16), m1, acc[$i][1]);
                     }
-                });
-                a[0] = _mm512_fmadd_ps(xv, w0, a[0]);
-                a[1] = _mm512_fmadd_ps(xv, w1, a[1]);
-            }
+                }
+            };
         }
-        for (i, a) in acc.iter().enumerate() {
-            let row = self.out.wrapping_add(i * self.out_stride);
-            // SAFETY: row i of the tile, its valid columns only (masks).
-            unsafe {
-                _mm512_mask_storeu_ps(row, m0, a[0]);
-                _mm512_mask_storeu_ps(row.wrapping_add(16), m1, a[1]);
-            }
-        }
+        each_row!(store);
     }
 }
 
@@ -777,7 +852,10 @@ mod tests {
         let _ = rayon::ThreadPoolBuilder::new()
             .num_threads(2)
             .build_global();
-        for &(rows, k, n) in &[
+        // Every row-block size (each its own kernel) at k = 4·2 + 1 (unrolled steps and one
+        // left over), then the shapes that split rows, panels and `in_dim` chunks.
+        let every_block = (1..=MAX_ROWS).map(|rows| (rows, 9, 40));
+        for (rows, k, n) in every_block.chain([
             (1, 3, 1),
             (5, 7, 3),
             (14, 16, 32),
@@ -786,7 +864,7 @@ mod tests {
             (98, 64, 96),
             (32, 1100, 130),
             (3, 0, 5),
-        ] {
+        ]) {
             let x: Vec<f32> = (0..rows * k).map(|v| (v as f32 * 0.37).sin()).collect();
             let w: Vec<f32> = (0..n * k).map(|v| (v as f32 * 0.11).cos()).collect();
             let b: Vec<f32> = (0..n).map(|c| c as f32 * 0.25 - 1.0).collect();
