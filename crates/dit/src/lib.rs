@@ -61,6 +61,20 @@ pub fn split_rows_pair<F>(
     rayon::join(|| f(0, xa, ya), || f(half, xb, yb));
 }
 
+/// Runs `f` on a thread of rayon's pool (the calling thread itself when it is one of them), so
+/// that every parallel split inside it is a fork on a worker, not an injection from outside.
+///
+/// Why: a `rayon::join` from a thread outside the pool queues both halves for the workers and
+/// puts the caller to sleep until they are done: 16-20 µs a split on this VM, against 0.5-1 µs
+/// for a split made on a worker (measured side by side); a denoising step makes a dozen splits.
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        f()
+    } else {
+        rayon::scope(|_| f())
+    }
+}
+
 /// The threads of `par`.
 pub fn threads(par: Par) -> usize {
     match par {

@@ -205,6 +205,10 @@ impl Dock {
 
     /// The fast path: fills `fused_k`, `fused_v` (`[L_a, S_v, D'_a]` each) from the cache in place.
     pub fn fuse(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
+        dit::on_pool(|| self.fuse_on_pool(kv, fused_k, fused_v));
+    }
+
+    fn fuse_on_pool(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
         let (s, dv, da, d) = (
             self.tokens(),
             self.hub.kv_dim() as usize,

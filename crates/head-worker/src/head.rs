@@ -16,8 +16,9 @@ pub struct HeadOutcome {
 #[error("{0}")]
 pub struct HeadError(pub String);
 
-/// A head docked on the hub's KV cache.
-pub trait DockedHead {
+/// A head docked on the hub's KV cache. `Send`: the serve loop runs `forward` on a thread of
+/// rayon's pool (`dit::on_pool`), so that the head's own parallel splits are cheap forks.
+pub trait DockedHead: Send {
     /// The config `kind` that builds it.
     fn kind(&self) -> &'static str;
 

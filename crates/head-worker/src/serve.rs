@@ -155,7 +155,11 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                         status: OutputStatus::InputRejected,
                         kv_bytes_read: 0,
                     }),
-                    false => head.forward(&view, out.payload_mut()),
+                    false => {
+                        let (head, payload) = (&mut *head, out.payload_mut());
+                        // On the pool: the head's parallel splits are then forks on a worker.
+                        dit::on_pool(|| head.forward(&view, payload))
+                    }
                 };
                 if let Some(d) = test_delay {
                     std::thread::sleep(d);

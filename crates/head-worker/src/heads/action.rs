@@ -378,6 +378,10 @@ impl ActionHead {
 
     /// The Euler sampler from `noise`: `x ← x + v(x, τ_k)·(σ_{k+1} − σ_k)`; writes `[H, action_dim]`.
     pub fn sample(&mut self, noise: &[f32], actions: &mut [f32]) {
+        dit::on_pool(|| self.sample_on_pool(noise, actions));
+    }
+
+    fn sample_on_pool(&mut self, noise: &[f32], actions: &mut [f32]) {
         let (hz, width, s) = (
             self.cfg.horizon,
             self.cfg.num_heads * self.cfg.head_dim,
@@ -409,6 +413,10 @@ impl ActionHead {
 
     /// Docking, then sampling from `noise`: the whole head on one frame.
     pub fn run(&mut self, kv: &KvCacheView<'_>, noise: &[f32], actions: &mut [f32]) {
+        dit::on_pool(|| self.run_on_pool(kv, noise, actions));
+    }
+
+    fn run_on_pool(&mut self, kv: &KvCacheView<'_>, noise: &[f32], actions: &mut [f32]) {
         let (mut fk, mut fv) = (
             std::mem::take(&mut self.fused_k),
             std::mem::take(&mut self.fused_v),

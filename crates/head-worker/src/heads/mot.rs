@@ -272,6 +272,10 @@ impl MotHead {
 
     /// The whole head on one frame from `noise`: context, then the Euler sampler.
     pub fn run(&mut self, kv: &KvCacheView<'_>, noise: &[f32], actions: &mut [f32]) {
+        dit::on_pool(|| self.run_on_pool(kv, noise, actions));
+    }
+
+    fn run_on_pool(&mut self, kv: &KvCacheView<'_>, noise: &[f32], actions: &mut [f32]) {
         self.prepare_context(kv);
         self.sc.x.copy_from_slice(noise);
         for k in 0..self.cfg.steps {
