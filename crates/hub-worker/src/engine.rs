@@ -118,39 +118,47 @@ impl KvEngine {
                 }
                 Ok(None)
             }
-            Self::Model(m) => {
-                let seq = frame.seq;
-                let mut vae_done = None;
-                let ModelEngine {
-                    hub,
-                    book,
-                    cache,
-                    vae,
-                } = &mut **m;
-                let latent: &[f32] = if frame.encoding == FrameEncoding::Rgb8 as u32 {
-                    let (vae, latent) = vae.as_mut().ok_or(EngineError::NoVae { seq })?;
-                    vae.encode(payload, latent).map_err(|e| EngineError::Vae {
-                        seq,
-                        detail: e.to_string(),
-                    })?;
-                    vae_done = Some(wam_runtime::monotonic_ns());
-                    latent
-                } else {
-                    bytes_as_f32(payload).ok_or(EngineError::Latent { seq })?
-                };
-                let proprio = frame.proprio();
-                // SAFETY: `out` lies in an iceoryx2 shared-memory segment: memory the OS handed out
-                // zero-filled and that only ever holds f32 values, so every element is an
-                // initialized f32 (any bit pattern is valid). The model writes every element
-                // (all layers' K and V, then the whole context section) before returning Ok.
-                let kv: &mut [f32] =
-                    unsafe { &mut *(out as *mut [MaybeUninit<f32>] as *mut [f32]) };
-                let ctx = context(hub, book, cache, frame)?;
-                hub.forward(latent, proprio, ctx, kv)?;
-                Ok(vae_done)
-            }
+            // On the pool: the model's parallel splits are then forks on a worker.
+            Self::Model(m) => dit::on_pool(|| fill_model(m, frame, payload, out)),
         }
     }
+}
+
+/// [`KvEngine::fill`] for the model source.
+fn fill_model(
+    m: &mut ModelEngine,
+    frame: &FrameHeader,
+    payload: &[u8],
+    out: &mut [MaybeUninit<f32>],
+) -> Result<Option<u64>, EngineError> {
+    let seq = frame.seq;
+    let mut vae_done = None;
+    let ModelEngine {
+        hub,
+        book,
+        cache,
+        vae,
+    } = m;
+    let latent: &[f32] = if frame.encoding == FrameEncoding::Rgb8 as u32 {
+        let (vae, latent) = vae.as_mut().ok_or(EngineError::NoVae { seq })?;
+        vae.encode(payload, latent).map_err(|e| EngineError::Vae {
+            seq,
+            detail: e.to_string(),
+        })?;
+        vae_done = Some(wam_runtime::monotonic_ns());
+        latent
+    } else {
+        bytes_as_f32(payload).ok_or(EngineError::Latent { seq })?
+    };
+    let proprio = frame.proprio();
+    // SAFETY: `out` lies in an iceoryx2 shared-memory segment: memory the OS handed out
+    // zero-filled and that only ever holds f32 values, so every element is an
+    // initialized f32 (any bit pattern is valid). The model writes every element
+    // (all layers' K and V, then the whole context section) before returning Ok.
+    let kv: &mut [f32] = unsafe { &mut *(out as *mut [MaybeUninit<f32>] as *mut [f32]) };
+    let ctx = context(hub, book, cache, frame)?;
+    hub.forward(latent, proprio, ctx, kv)?;
+    Ok(vae_done)
 }
 
 /// Loading the model source failed.

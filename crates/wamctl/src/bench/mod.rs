@@ -317,8 +317,9 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
     let mut kv = vec![0.0; hub.layout().total_len()];
     let latent: Vec<f32> = (0..48 * 14 * 28).map(|i| (i as f32 * 0.01).sin()).collect();
     let proprio = vec![0.1; demo.proprio_dim];
+    // On rayon's pool, as the hub process runs it (`dit::on_pool`).
     let t = time(3, 30, || {
-        hub.forward(&latent, &proprio, &mut prompt, &mut kv)
+        dit::on_pool(|| hub.forward(&latent, &proprio, &mut prompt, &mut kv))
             .expect("shapes fixed above")
     });
     let bytes =
@@ -339,7 +340,9 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
     let mut kv = vec![0.0; hub.layout().total_len()];
     let proprio = vec![0.1; paper.proprio_dim];
     hub.forward(&latent, &proprio, &mut prompt, &mut kv)?;
-    let t = time(2, 10, || hub.run_full_block(0, &prompt, &mut kv));
+    let t = time(2, 10, || {
+        dit::on_pool(|| hub.run_full_block(0, &prompt, &mut kv))
+    });
     let bytes = block_weight_bytes(&hub.blocks[0]);
     rows.push(row(
         "one block, paper width (dim 3072, ffn 14336, S_v 98)",
