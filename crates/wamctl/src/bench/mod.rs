@@ -377,7 +377,7 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
         let mut z = vec![0.0; cfg.z_dim * lh * lw];
         let iters = if cfg.dim >= 64 { 3 } else { 20 };
         let t = time(1, iters, || {
-            vae.encode(&rgb, &mut z).expect("sizes fixed above")
+            dit::on_pool(|| vae.encode(&rgb, &mut z)).expect("sizes fixed above")
         });
         rows.push(row(label, vae.flops(), 0.0, t, roof));
     }
