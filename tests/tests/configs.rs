@@ -47,9 +47,13 @@ fn paper_transport_moves_intact_72_mb_caches_to_two_heads() {
         // Every cache the hub published is either received or counted as a drop (the hub itself
         // may skip frames under `latest` when the machine stalls; a miss after the last frame it
         // published leaves no sequence gap to count, hence the one spare).
+        // The floor is only there so that the integrity checks below see several caches: this
+        // test runs beside the demo tests (VAE, DiT and heads on the same two cores), and once
+        // in a local run the hub got fewer than 6 of 12 frames out under that load (21 ms a frame
+        // alone).
         let published = summary["hops"]["hub.compute"]["count"].as_u64().unwrap();
         assert!(
-            published >= 6,
+            published >= 4,
             "the hub computed {published} of 12 frames: {summary}"
         );
         let received = summary["heads"][head]["received"].as_u64().unwrap();
