@@ -99,6 +99,18 @@ pub fn par(threads: usize) -> Par {
 
 #[cfg(test)]
 mod tests {
+    /// `on_pool` runs its closure on a worker of the pool, from outside it and from inside it.
+    #[test]
+    fn on_pool_runs_on_a_worker() {
+        assert_eq!(rayon::current_thread_index(), None);
+        let outer = super::on_pool(|| {
+            let inner = super::on_pool(rayon::current_thread_index);
+            (rayon::current_thread_index(), inner)
+        });
+        assert!(outer.0.is_some(), "{outer:?}");
+        assert_eq!(outer.0, outer.1, "a nested call stays on the same worker");
+    }
+
     /// Every row is visited once, with its own index, whether split or not.
     #[test]
     fn split_rows_visits_every_row_once_with_its_index() {
