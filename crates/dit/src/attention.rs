@@ -339,6 +339,19 @@ mod tests {
         out
     }
 
+    /// [`reference`] over the keys and values of two segments, one after the other.
+    fn reference_of_two(
+        q: &[f32],
+        (k1, v1): (&[f32], &[f32]),
+        (k2, v2): (&[f32], &[f32]),
+        sq: usize,
+        heads: usize,
+        hd: usize,
+    ) -> Vec<f64> {
+        let sk = (k1.len() + k2.len()) / (heads * hd);
+        reference(q, &[k1, k2].concat(), &[v1, v2].concat(), sq, sk, heads, hd)
+    }
+
     /// `n` test values, `sin((i + 0.5)·a)·2`.
     fn gen(n: usize, a: f32) -> Vec<f32> {
         (0..n).map(|i| ((i as f32 + 0.5) * a).sin() * 2.0).collect()
@@ -351,15 +364,7 @@ mod tests {
         let q = gen(sq * w, 0.31);
         let (k1, v1) = (gen(s1 * w, 0.17), gen(s1 * w, 0.23));
         let (k2, v2) = (gen(s2 * w, 0.41), gen(s2 * w, 0.13));
-        let want = reference(
-            &q,
-            &[k1.clone(), k2.clone()].concat(),
-            &[v1.clone(), v2.clone()].concat(),
-            sq,
-            s1 + s2,
-            heads,
-            hd,
-        );
+        let want = reference_of_two(&q, (&k1, &v1), (&k2, &v2), sq, heads, hd);
         for parallel in [false, true] {
             let mut scratch = AttentionScratch::new(heads, hd, sq, s1 + s2);
             let mut out = vec![0.0; sq * w];
@@ -420,15 +425,7 @@ mod tests {
                         },
                         parallel,
                     );
-                    let want = reference(
-                        &q,
-                        &[k1.clone(), k2.clone()].concat(),
-                        &[v1.clone(), v2.clone()].concat(),
-                        sq,
-                        s1 + s2,
-                        heads,
-                        hd,
-                    );
+                    let want = reference_of_two(&q, (&k1, &v1), (&k2, &v2), sq, heads, hd);
                     let mut out = vec![f32::NAN; sq * w];
                     attention_packed(&q, sq, w, &kv, &mut out, &mut scratch, parallel);
                     for (a, b) in out.iter().zip(&want) {

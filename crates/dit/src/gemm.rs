@@ -624,6 +624,7 @@ impl Tile<'_> {
     unsafe fn avx512<const R: usize, const STRIDED: bool>(&self) {
         use std::arch::x86_64::*;
         /// `$m!(i)` for every row index a tile can have (those at or past R compile to nothing).
+        const _: () = assert!(MAX_ROWS == 14, "each_row! spells out rows 0..14");
         macro_rules! each_row {
             ($m:ident) => {
                 $m!(0);
@@ -700,10 +701,11 @@ impl Tile<'_> {
         }
         const U: usize = 4;
         let iters = kc / U;
-        // Row i of step kk: `base[i / 3] + (i % 3)·s + kk` (strided: five moving pointers, each
-        // addressing its three rows as base, base + s, base + 2s), or `base[0] + kk·R + i`.
+        // Row i of step kk: `base[i / 3] + (i % 3)·s + kk` (strided: one moving pointer per
+        // three rows, addressing them as base, base + s, base + 2s), or `base[0] + kk·R + i`.
         let xp = self.x.as_ptr();
-        let mut base: [*const f32; 5] = std::array::from_fn(|j| xp.wrapping_add(3 * j * s));
+        let mut base: [*const f32; MAX_ROWS.div_ceil(3)] =
+            std::array::from_fn(|j| xp.wrapping_add(3 * j * s));
         let mut wq = self.w.as_ptr();
         let lines = self.prefetch.len() / 16;
         let pp = self.prefetch.as_ptr();
@@ -751,7 +753,8 @@ impl Tile<'_> {
             }};
         }
         for _ in 0..iters {
-            // The prefetches spread evenly over the iterations (Bresenham).
+            // The prefetches spread evenly over the iterations (Bresenham): a burst of them
+            // would hold the line-fill buffers that the weight loads need.
             credit += lines;
             while credit >= iters && line < lines {
                 credit -= iters;

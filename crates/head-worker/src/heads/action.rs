@@ -424,7 +424,7 @@ impl ActionHead {
         self.dock.fuse(kv, &mut fk, &mut fv);
         self.fused_k = fk;
         self.fused_v = fv;
-        self.sample(noise, actions);
+        self.sample_on_pool(noise, actions);
     }
 
     /// FLOPs of the N denoising steps.
