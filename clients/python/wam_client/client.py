@@ -2,7 +2,7 @@
 
 Frames are written straight into a loaned shared-memory sample (one copy from the caller's array,
 none with `loan_latent`); head outputs are numpy arrays that view the received sample in place.
-Service names and channel settings mirror `crates/shm-types/src/services.rs` and `qos.rs`.
+Service names and channel settings mirror `shm-types/src/services.rs` and `qos.rs`.
 """
 
 from __future__ import annotations

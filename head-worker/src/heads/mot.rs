@@ -9,10 +9,10 @@
 use crate::head::{open_weights, DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, sigmas, step_modulations};
 use dit::attention::{attention, AttentionScratch, KvSegment};
-use dit::modules::{add_gated, TimeEmbedding};
-use dit::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
+use dit::block::{BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
+use dit::modules::{TextEmbedding, TimeEmbedding};
 use dit::rope::RopeTable;
-use dit::{act, Linear, Par, WeightError, WeightSource};
+use dit::{Linear, Par, WeightError, WeightSource};
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
@@ -44,31 +44,25 @@ pub struct MotConfig {
 
 /// One MoT block: self-attention mixed with hub layer i, cross-attention over the context, FFN
 /// (the Wan block's weights at the hub's attention width).
-pub type MotBlock = dit::modules::WanBlockWeights;
+pub type MotBlock = DitBlock;
 
 struct Scratch {
     x: Vec<f32>,
     a: Vec<f32>,
-    h: Vec<f32>,
-    q: Vec<f32>,
     k: Vec<f32>,
     v: Vec<f32>,
-    attn: Vec<f32>,
-    tmp: Vec<f32>,
-    ffn: Vec<f32>,
     vel: Vec<f32>,
     ctx: Vec<f32>,
     ctx_tmp: Vec<f32>,
+    block: BlockScratch,
     self_scratch: AttentionScratch,
-    cross_scratch: AttentionScratch,
 }
 
 pub struct MotHead {
     pub cfg: MotConfig,
     pub action_encoder: Linear,
     pub time: TimeEmbedding,
-    pub text_l0: Linear,
-    pub text_l2: Linear,
+    pub text_embedding: TextEmbedding,
     pub blocks: Vec<MotBlock>,
     pub head: Linear,
     step_mod: Vec<Vec<Vec<f32>>>,
@@ -110,10 +104,9 @@ impl MotHead {
             Linear::load(w, "action_encoder", cfg.action_dim, d, true).map_err(e)?;
         let time = TimeEmbedding::load(w, cfg.freq_dim, d).map_err(e)?;
         let text_dim = kv.text_dim as usize;
-        let text_l0 = Linear::load(w, "text_embedding.0", text_dim, d, true).map_err(e)?;
-        let text_l2 = Linear::load(w, "text_embedding.2", d, d, true).map_err(e)?;
+        let text_embedding = TextEmbedding::load(w, text_dim, d).map_err(e)?;
         let blocks = (0..cfg.num_layers)
-            .map(|i| MotBlock::load(w, &format!("blocks.{i}"), d, width, cfg.ffn_dim))
+            .map(|i| MotBlock::load(w, &format!("blocks.{i}"), (d, width, cfg.ffn_dim), true))
             .collect::<Result<Vec<_>, _>>()
             .map_err(e)?;
         let head = Linear::load(w, "head", d, cfg.action_dim, true).map_err(e)?;
@@ -129,24 +122,18 @@ impl MotHead {
         let sc = Scratch {
             x: vec![0.0; hz * cfg.action_dim],
             a: vec![0.0; hz * d],
-            h: vec![0.0; hz * d],
-            q: vec![0.0; hz * width],
             k: vec![0.0; hz * width],
             v: vec![0.0; hz * width],
-            attn: vec![0.0; hz * width],
-            tmp: vec![0.0; hz * d],
-            ffn: vec![0.0; hz * cfg.ffn_dim],
             vel: vec![0.0; hz * cfg.action_dim],
             ctx: vec![0.0; rows * d],
             ctx_tmp: vec![0.0; rows * d],
+            block: BlockScratch::new(&blocks[0], cfg.num_heads, hz, rows),
             self_scratch: AttentionScratch::new(cfg.num_heads, cfg.head_dim, hz, hz + s),
-            cross_scratch: AttentionScratch::new(cfg.num_heads, cfg.head_dim, hz, rows.max(1)),
         };
         Ok(Self {
             action_encoder,
             time,
-            text_l0,
-            text_l2,
+            text_embedding,
             cross_k: vec![vec![0.0; rows * width]; cfg.num_layers],
             cross_v: vec![vec![0.0; rows * width]; cfg.num_layers],
             blocks,
@@ -171,27 +158,17 @@ impl MotHead {
 
     /// `text_embedding(C)` of the raw context section, then every block's cross K (normed) and V.
     fn prepare_context(&mut self, kv: &KvCacheView<'_>) {
-        let (d, width) = (self.cfg.dim, self.cfg.num_heads * self.cfg.head_dim);
         let rows = kv.layout.context_rows;
         let sc = &mut self.sc;
-        self.text_l0
-            .forward(kv.context(), rows, &mut sc.ctx_tmp, self.par);
-        act::gelu_tanh_inplace(&mut sc.ctx_tmp[..rows * d]);
-        self.text_l2
-            .forward(&sc.ctx_tmp, rows, &mut sc.ctx, self.par);
-        for (b, (k, v)) in self
-            .blocks
-            .iter()
-            .zip(self.cross_k.iter_mut().zip(self.cross_v.iter_mut()))
-        {
-            b.cross_attn.k.forward(&sc.ctx, rows, k, self.par);
-            rms_norm_inplace(
-                &mut k[..rows * width],
-                width,
-                self.cfg.eps,
-                &b.cross_attn.norm_k,
-            );
-            b.cross_attn.v.forward(&sc.ctx, rows, v, self.par);
+        self.text_embedding
+            .forward(kv.context(), rows, &mut sc.ctx_tmp, &mut sc.ctx, self.par);
+        let cross = self.cross_k.iter_mut().zip(self.cross_v.iter_mut());
+        for (b, (k, v)) in self.blocks.iter().zip(cross) {
+            let ca = b
+                .cross
+                .as_ref()
+                .expect("MoT blocks load their cross-attention");
+            ca.context_kv(&sc.ctx, rows, self.cfg.eps, (k, v), self.par);
         }
     }
 
@@ -200,20 +177,17 @@ impl MotHead {
         let (d, width, hz) = (cfg.dim, cfg.num_heads * cfg.head_dim, cfg.horizon);
         let (s, rows) = (kv.layout.num_tokens, kv.layout.context_rows);
         let sc = &mut self.sc;
+        let cx = BlockContext {
+            eps: cfg.eps,
+            heads: cfg.num_heads,
+            rope: &self.rope_actions,
+            par: self.par,
+        };
         self.action_encoder.forward(&sc.x, hz, &mut sc.a, self.par);
         for (i, b) in self.blocks.iter().enumerate() {
-            let e = &self.step_mod[step][i];
-            let (sh1, sc1, g1) = (&e[0..d], &e[d..2 * d], &e[2 * d..3 * d]);
-            let (sh2, sc2, g2) = (&e[3 * d..4 * d], &e[4 * d..5 * d], &e[5 * d..6 * d]);
-            layer_norm_modulated(&sc.a, &mut sc.h, d, cfg.eps, sh1, sc1);
-            let sa = &b.self_attn;
-            sa.q.forward(&sc.h, hz, &mut sc.q, self.par);
-            rms_norm_inplace(&mut sc.q, width, cfg.eps, &sa.norm_q);
-            sa.k.forward(&sc.h, hz, &mut sc.k, self.par);
-            rms_norm_inplace(&mut sc.k, width, cfg.eps, &sa.norm_k);
-            sa.v.forward(&sc.h, hz, &mut sc.v, self.par);
-            self.rope_actions.apply(&mut sc.q, cfg.num_heads);
-            self.rope_actions.apply(&mut sc.k, cfg.num_heads);
+            let m = Modulation::split(&self.step_mod[step][i], d);
+            let blk = &mut sc.block;
+            b.pre_attention(&sc.a, hz, &m, &cx, blk, (&mut sc.k, &mut sc.v), true);
             // Hub layer i's K̂ and V, as they are, where they lie in shared memory.
             let segs = [
                 KvSegment {
@@ -230,42 +204,20 @@ impl MotHead {
                 },
             ];
             attention(
-                &sc.q,
+                &blk.q,
                 hz,
                 width,
                 &segs,
-                &mut sc.attn,
+                &mut blk.attn,
                 &mut sc.self_scratch,
                 self.parallel_heads,
             );
-            sa.o.forward(&sc.attn, hz, &mut sc.tmp, self.par);
-            add_gated(&mut sc.a, &sc.tmp, g1);
-            let ca = &b.cross_attn;
-            layer_norm_affine(&sc.a, &mut sc.h, d, cfg.eps, &b.norm3_w, &b.norm3_b);
-            ca.q.forward(&sc.h, hz, &mut sc.q, self.par);
-            rms_norm_inplace(&mut sc.q, width, cfg.eps, &ca.norm_q);
-            let seg = [KvSegment {
+            let context = ContextKv {
                 k: &self.cross_k[i],
                 v: &self.cross_v[i],
                 rows,
-                stride: width,
-            }];
-            attention(
-                &sc.q,
-                hz,
-                width,
-                &seg,
-                &mut sc.attn,
-                &mut sc.cross_scratch,
-                self.parallel_heads,
-            );
-            ca.o.forward(&sc.attn, hz, &mut sc.tmp, self.par);
-            for (x, t) in sc.a.iter_mut().zip(&sc.tmp) {
-                *x += t;
-            }
-            layer_norm_modulated(&sc.a, &mut sc.h, d, cfg.eps, sh2, sc2);
-            b.ffn.forward(&sc.h, hz, &mut sc.ffn, &mut sc.tmp, self.par);
-            add_gated(&mut sc.a, &sc.tmp, g2);
+            };
+            b.post_attention(&mut sc.a, hz, &m, &cx, blk, Some(context));
         }
         self.head.forward(&sc.a, hz, &mut sc.vel, self.par);
     }
@@ -293,20 +245,16 @@ impl MotHead {
     /// FLOPs of one frame: the context's cross K/V, then N steps of L_v blocks.
     pub fn flops(&self) -> f64 {
         let c = &self.cfg;
-        let (hz, d, w, f) = (
+        let (hz, d, w) = (
             c.horizon as f64,
             c.dim as f64,
             (c.num_heads * c.head_dim) as f64,
-            c.ffn_dim as f64,
         );
         let (s, rows) = (self.kv.num_tokens() as usize, self.kv.context_rows as usize);
         let td = self.kv.text_dim as f64;
         let ctx = 2.0 * rows as f64 * (td * d + d * d)
             + c.num_layers as f64 * 2.0 * 2.0 * rows as f64 * d * w;
-        let block = 2.0 * hz * d * w * 6.0
-            + 2.0 * hz * d * f * 2.0
-            + dit::attention::attention_flops(c.horizon, c.horizon + s, c.num_heads, c.head_dim)
-            + dit::attention::attention_flops(c.horizon, rows, c.num_heads, c.head_dim);
+        let block = self.blocks[0].flops(c.horizon, c.horizon + s, rows, c.num_heads);
         ctx + c.steps as f64
             * (2.0 * hz * c.action_dim as f64 * d * 2.0 + c.num_layers as f64 * block)
     }

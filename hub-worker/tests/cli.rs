@@ -41,10 +41,7 @@ fn once_refuses_an_observation_without_a_latent() {
         None,
     )
     .unwrap();
-    let preset = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../configs/presets/tiny.toml"
-    );
+    let preset = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/presets/tiny.toml");
     let out = dir.join("kv.safetensors");
     let (ok, err) = hub(&[
         "once",
@@ -85,10 +82,7 @@ fn once_writes_the_kv_that_the_model_computes() {
         None,
     )
     .unwrap();
-    let preset = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../configs/presets/tiny.toml"
-    );
+    let preset = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/presets/tiny.toml");
     let out = dir.join("kv.safetensors");
     let (ok, err) = hub(&[
         "once",

@@ -290,20 +290,9 @@ fn write_json(out: &PathBuf, json: serde_json::Value) -> Result<()> {
 
 /// Weight bytes of a Wan block's matmuls (self q, k, v, o; cross q, o; FFN): the hub's blocks and
 /// the MoT expert's.
-fn block_weight_bytes(b: &dit::modules::WanBlockWeights) -> f64 {
-    [
-        &b.self_attn.q,
-        &b.self_attn.k,
-        &b.self_attn.v,
-        &b.self_attn.o,
-        &b.cross_attn.q,
-        &b.cross_attn.o,
-        &b.ffn.up,
-        &b.ffn.down,
-    ]
-    .into_iter()
-    .map(linear_bytes)
-    .sum()
+fn block_weight_bytes(b: &dit::block::DitBlock) -> f64 {
+    let cross = b.cross.iter().flat_map(|c| [&c.attn.q, &c.attn.o]);
+    b.linears().into_iter().chain(cross).map(linear_bytes).sum()
 }
 
 fn hub(threads: usize, out: &PathBuf) -> Result<()> {

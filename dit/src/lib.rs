@@ -8,12 +8,14 @@
 //! - [`act`]: GELU (tanh) and SiLU;
 //! - [`embed`]: the sinusoidal timestep embedding;
 //! - [`rope`]: interleaved RoPE, 1D and 3D, and its undo;
+//! - [`block`]: the one Wan2.2 DiT block forward of the hub, MoT and the action head;
 //! - [`attention`]: multi-head attention, parallel over heads, with a stable softmax;
 //! - [`weights`]: the safetensors weight store (memory-mapped; F32, BF16, F16 → f32; sharded) and
 //!   the seeded default init used when there is no weights file.
 
 pub mod act;
 pub mod attention;
+pub mod block;
 pub mod embed;
 pub mod gemm;
 pub mod linear;

@@ -10,10 +10,10 @@ use crate::dock::{Dock, DockBuildError, DockConfig, Fusion};
 use crate::head::{open_weights, DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, step_modulations};
 use dit::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
-use dit::modules::{add_gated, AttnProjections, FeedForward, TimeEmbedding};
-use dit::norm::{layer_norm_modulated, rms_norm_inplace};
+use dit::block::{BlockContext, BlockScratch, DitBlock, Modulation};
+use dit::modules::TimeEmbedding;
 use dit::rope::RopeTable;
-use dit::{split_rows, split_rows_pair, Init, Linear, Par, WeightError, WeightSource};
+use dit::{Linear, Par, WeightError, WeightSource};
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
@@ -121,39 +121,17 @@ impl ActionStats {
 
 pub use crate::heads::flow::sigmas;
 
-/// One action DiT block: mixed-context self-attention and an FFN, 6-way modulation.
-pub struct ActionBlock {
-    pub attn: AttnProjections,
-    pub ffn: FeedForward,
-    /// `modulation [1, 6, dim]`.
-    pub modulation: Vec<f32>,
-}
-
-impl ActionBlock {
-    /// The block's six products in the order a step runs them: q, k, v, o, FFN up, FFN down.
-    pub fn linears(&self) -> [&Linear; 6] {
-        [
-            &self.attn.q,
-            &self.attn.k,
-            &self.attn.v,
-            &self.attn.o,
-            &self.ffn.up,
-            &self.ffn.down,
-        ]
-    }
-}
+/// One action DiT block: mixed-context self-attention and an FFN, 6-way modulation (a
+/// [`DitBlock`] without cross-attention).
+pub type ActionBlock = DitBlock;
 
 struct Scratch {
     x: Vec<f32>,
     a: Vec<f32>,
-    h: Vec<f32>,
-    q: Vec<f32>,
     k: Vec<f32>,
     v: Vec<f32>,
-    attn: Vec<f32>,
-    tmp: Vec<f32>,
-    ffn: Vec<f32>,
     vel: Vec<f32>,
+    block: BlockScratch,
     attention: AttentionScratch,
     /// Per block: `[k; K̃_j]`, `[v; Ṽ_j]` packed for the attention kernel; the video keys are
     /// packed once per frame ([`ActionHead::sample`]), the action keys every step.
@@ -228,19 +206,8 @@ impl ActionHead {
         let action_encoder = Linear::load(w, "action_encoder", cfg.action_dim, d, true)?;
         let time = TimeEmbedding::load(w, cfg.freq_dim, d)?;
         let blocks = (0..cfg.num_layers)
-            .map(|i| -> Result<ActionBlock, WeightError> {
-                let p = format!("blocks.{i}");
-                Ok(ActionBlock {
-                    attn: AttnProjections::load(w, &format!("{p}.self_attn"), d, width)?,
-                    ffn: FeedForward::load(w, &format!("{p}.ffn"), d, cfg.ffn_dim)?,
-                    modulation: w.tensor(
-                        &format!("{p}.modulation"),
-                        &[1, 6, d],
-                        Init::Normal(1.0 / (d as f32).sqrt()),
-                    )?,
-                })
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+            .map(|i| ActionBlock::load(w, &format!("blocks.{i}"), (d, width, cfg.ffn_dim), false))
+            .collect::<Result<Vec<_>, WeightError>>()?;
         let head = Linear::load(w, "head", d, cfg.action_dim, true)?;
         let sigmas = sigmas(cfg.steps, cfg.shift);
         let step_mod = step_modulations(&time, blocks.iter().map(|b| &b.modulation[..]), &sigmas);
@@ -250,14 +217,10 @@ impl ActionHead {
         let sc = Scratch {
             x: vec![0.0; hz * cfg.action_dim],
             a: vec![0.0; hz * d],
-            h: vec![0.0; hz * d],
-            q: vec![0.0; hz * width],
             k: vec![0.0; hz * width],
             v: vec![0.0; hz * width],
-            attn: vec![0.0; hz * width],
-            tmp: vec![0.0; hz * d],
-            ffn: vec![0.0; hz * cfg.ffn_dim],
             vel: vec![0.0; hz * cfg.action_dim],
+            block: BlockScratch::new(&blocks[0], cfg.num_heads, hz, 0),
             attention: AttentionScratch::new(cfg.num_heads, cfg.head_dim, hz, hz + s),
             keys: (0..cfg.num_layers)
                 .map(|_| PackedKv::new(cfg.num_heads, cfg.head_dim, hz + s))
@@ -316,34 +279,17 @@ impl ActionHead {
         let (d, width, hz) = (cfg.dim, cfg.num_heads * cfg.head_dim, cfg.horizon);
         let sc = &mut self.sc;
         let par = self.parallel_heads;
+        let cx = BlockContext {
+            eps: cfg.eps,
+            heads: cfg.num_heads,
+            rope: &self.rope_actions,
+            par: self.par,
+        };
         self.action_encoder.forward(&sc.x, hz, &mut sc.a, self.par);
         for (j, b) in self.blocks.iter().enumerate() {
-            let e = &self.step_mod[step][j];
-            let (sh1, sc1, g1) = (&e[0..d], &e[d..2 * d], &e[2 * d..3 * d]);
-            let (sh2, sc2, g2) = (&e[3 * d..4 * d], &e[4 * d..5 * d], &e[5 * d..6 * d]);
-            // The element-wise steps run on both threads too (see `dit::split_rows`).
-            let a = &sc.a;
-            split_rows(&mut sc.h, d, par, |r0, h| {
-                let x = &a[r0 * d..r0 * d + h.len()];
-                layer_norm_modulated(x, h, d, cfg.eps, sh1, sc1);
-            });
-            b.attn.q.forward(&sc.h, hz, &mut sc.q, self.par);
-            b.attn.k.forward(&sc.h, hz, &mut sc.k, self.par);
-            b.attn.v.forward(&sc.h, hz, &mut sc.v, self.par);
-            let rope = &self.rope_actions;
-            let qk_norm = |x: &mut [f32], w: &[f32]| {
-                rms_norm_inplace(x, width, cfg.eps, w);
-                rope.apply(x, cfg.num_heads);
-            };
-            if par {
-                rayon::join(
-                    || qk_norm(&mut sc.q, &b.attn.norm_q),
-                    || qk_norm(&mut sc.k, &b.attn.norm_k),
-                );
-            } else {
-                qk_norm(&mut sc.q, &b.attn.norm_q);
-                qk_norm(&mut sc.k, &b.attn.norm_k);
-            }
+            let m = Modulation::split(&self.step_mod[step][j], d);
+            let blk = &mut sc.block;
+            b.pre_attention(&sc.a, hz, &m, &cx, blk, (&mut sc.k, &mut sc.v), true);
             // Mixed-context attention over [k; K̃_j] and [v; Ṽ_j] (K̃_j, Ṽ_j packed by `sample`).
             let own = KvSegment {
                 k: &sc.k,
@@ -353,25 +299,15 @@ impl ActionHead {
             };
             sc.keys[j].write(0, &own, par);
             attention_packed(
-                &sc.q,
+                &blk.q,
                 hz,
                 width,
                 &sc.keys[j],
-                &mut sc.attn,
+                &mut blk.attn,
                 &mut sc.attention,
                 par,
             );
-            b.attn.o.forward(&sc.attn, hz, &mut sc.tmp, self.par);
-            let tmp = &sc.tmp;
-            split_rows_pair((&mut sc.a, d), (&mut sc.h, d), par, |r0, a, h| {
-                add_gated(a, &tmp[r0 * d..r0 * d + a.len()], g1);
-                layer_norm_modulated(a, h, d, cfg.eps, sh2, sc2);
-            });
-            b.ffn.forward(&sc.h, hz, &mut sc.ffn, &mut sc.tmp, self.par);
-            let tmp = &sc.tmp;
-            split_rows(&mut sc.a, d, par, |r0, a| {
-                add_gated(a, &tmp[r0 * d..r0 * d + a.len()], g2)
-            });
+            b.post_attention(&mut sc.a, hz, &m, &cx, blk, None);
         }
         self.head.forward(&sc.a, hz, &mut sc.vel, self.par);
     }
@@ -430,17 +366,14 @@ impl ActionHead {
     /// FLOPs of the N denoising steps.
     pub fn flops_denoise(&self) -> f64 {
         let c = &self.cfg;
-        let (hz, d, w, f) = (
-            c.horizon as f64,
-            c.dim as f64,
-            (c.num_heads * c.head_dim) as f64,
-            c.ffn_dim as f64,
-        );
-        let s = self.dock.tokens();
-        let per_block = 2.0 * hz * d * w * 4.0
-            + 2.0 * hz * d * f * 2.0
-            + dit::attention::attention_flops(c.horizon, c.horizon + s, c.num_heads, c.head_dim);
-        let per_step = 2.0 * hz * c.action_dim as f64 * d * 2.0 + c.num_layers as f64 * per_block;
+        let (hz, d) = (c.horizon as f64, c.dim as f64);
+        let keys = c.horizon + self.dock.tokens();
+        let per_block: f64 = self
+            .blocks
+            .iter()
+            .map(|b| b.flops(c.horizon, keys, 0, c.num_heads))
+            .sum();
+        let per_step = 2.0 * hz * c.action_dim as f64 * d * 2.0 + per_block;
         c.steps as f64 * per_step
     }
 

@@ -49,9 +49,9 @@ use crate::wait::Wakeup;
 
 /// The presets of DESIGN §7, compiled in from `configs/presets/` so they work from any directory.
 pub const PRESETS: [(&str, &str); 3] = [
-    ("paper", include_str!("../../../configs/presets/paper.toml")),
-    ("demo", include_str!("../../../configs/presets/demo.toml")),
-    ("tiny", include_str!("../../../configs/presets/tiny.toml")),
+    ("paper", include_str!("../../configs/presets/paper.toml")),
+    ("demo", include_str!("../../configs/presets/demo.toml")),
+    ("tiny", include_str!("../../configs/presets/tiny.toml")),
 ];
 
 /// Reading or checking a pipeline file failed.

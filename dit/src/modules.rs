@@ -110,38 +110,33 @@ impl TimeEmbedding {
     }
 }
 
-/// The weights of one Wan-style block (`blocks.N.*`): self-attention, cross-attention over a
-/// context, `norm3` (LayerNorm with affine), FFN and the 6-way `modulation [1, 6, dim]`. The hub's
-/// blocks use width = dim; the MoT action expert's use the hub's attention width.
-pub struct WanBlockWeights {
-    pub self_attn: AttnProjections,
-    pub cross_attn: AttnProjections,
-    pub norm3_w: Vec<f32>,
-    pub norm3_b: Vec<f32>,
-    pub ffn: FeedForward,
-    pub modulation: Vec<f32>,
+/// `text_embedding = Linear(text_dim→dim) → GELU → Linear(dim→dim)` (DESIGN §5.1 step 3): the
+/// hub's over the prompt and proprio rows, MoT's over the raw context section.
+pub struct TextEmbedding {
+    pub l0: Linear,
+    pub l2: Linear,
 }
 
-impl WanBlockWeights {
+impl TextEmbedding {
     pub fn load(
         w: &mut dyn WeightSource,
-        prefix: &str,
+        text_dim: usize,
         dim: usize,
-        width: usize,
-        ffn_dim: usize,
     ) -> Result<Self, WeightError> {
         Ok(Self {
-            self_attn: AttnProjections::load(w, &format!("{prefix}.self_attn"), dim, width)?,
-            cross_attn: AttnProjections::load(w, &format!("{prefix}.cross_attn"), dim, width)?,
-            norm3_w: norm_weight(w, &format!("{prefix}.norm3.weight"), dim)?,
-            norm3_b: w.tensor(&format!("{prefix}.norm3.bias"), &[dim], Init::Const(0.0))?,
-            ffn: FeedForward::load(w, &format!("{prefix}.ffn"), dim, ffn_dim)?,
-            modulation: w.tensor(
-                &format!("{prefix}.modulation"),
-                &[1, 6, dim],
-                Init::Normal(1.0 / (dim as f32).sqrt()),
-            )?,
+            l0: Linear::load(w, "text_embedding.0", text_dim, dim, true)?,
+            l2: Linear::load(w, "text_embedding.2", dim, dim, true)?,
         })
+    }
+
+    /// `out [rows, dim]`; `tmp` holds `rows·dim`.
+    pub fn forward(&self, x: &[f32], rows: usize, tmp: &mut [f32], out: &mut [f32], par: Par) {
+        let d = self.l0.out_dim();
+        self.l0.forward(x, rows, tmp, par);
+        crate::split_rows(&mut tmp[..rows * d], d, crate::is_parallel(par), |_, t| {
+            act::gelu_tanh_inplace(t)
+        });
+        self.l2.forward(tmp, rows, out, par);
     }
 }
 

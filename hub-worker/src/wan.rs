@@ -5,10 +5,10 @@
 //! Weights use the native Wan2.2 names (DESIGN §6) plus `proprio_encoder`; `head.*` is never run.
 
 use dit::attention::{attention, AttentionScratch, KvSegment};
-use dit::modules::{add_gated, TimeEmbedding};
-use dit::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
+use dit::block::{add_modulation, BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
+use dit::modules::{TextEmbedding, TimeEmbedding};
 use dit::rope::{RopeSplitError, RopeTable};
-use dit::{act, Init, Linear, Par, WeightError, WeightSource};
+use dit::{Init, Linear, Par, WeightError, WeightSource};
 use shm_types::{KvLayout, KvPart};
 
 pub use wam_runtime::config::HubModelConfig as Config;
@@ -26,6 +26,8 @@ pub enum HubError {
         expected: usize,
         found: usize,
     },
+    #[error("hub.model.num_layers must be at least 1")]
+    NoLayers,
     #[error("latent grid {latent:?} is not divisible by the patch {patch:?}")]
     Grid {
         latent: [usize; 3],
@@ -34,33 +36,7 @@ pub enum HubError {
 }
 
 /// One Wan block: self-attention, cross-attention over the context, FFN, 6-way modulation.
-pub type Block = dit::modules::WanBlockWeights;
-
-/// `text_embedding = Linear(text_dim→dim) → GELU → Linear(dim→dim)`.
-pub struct TextEmbedding {
-    pub l0: Linear,
-    pub l2: Linear,
-}
-
-impl TextEmbedding {
-    pub fn load(
-        w: &mut dyn WeightSource,
-        text_dim: usize,
-        dim: usize,
-    ) -> Result<Self, WeightError> {
-        Ok(Self {
-            l0: Linear::load(w, "text_embedding.0", text_dim, dim, true)?,
-            l2: Linear::load(w, "text_embedding.2", dim, dim, true)?,
-        })
-    }
-
-    /// `out [rows, dim]`; `tmp` holds `rows·dim`.
-    pub fn forward(&self, x: &[f32], rows: usize, tmp: &mut [f32], out: &mut [f32], par: Par) {
-        self.l0.forward(x, rows, tmp, par);
-        act::gelu_tanh_inplace(&mut tmp[..rows * self.l0.out_dim()]);
-        self.l2.forward(tmp, rows, out, par);
-    }
-}
+pub type Block = DitBlock;
 
 /// One prompt's cached part of the context: the raw rows, and every block's cross-attention K/V
 /// of those rows, with one more row per layer kept free for the frame's proprio token.
@@ -77,16 +53,11 @@ pub struct PromptContext {
 struct Scratch {
     patches: Vec<f32>,
     x: Vec<f32>,
-    h: Vec<f32>,
-    q: Vec<f32>,
-    attn: Vec<f32>,
-    tmp: Vec<f32>,
-    ffn: Vec<f32>,
+    block: BlockScratch,
     proprio_raw: Vec<f32>,
     ctx_row: Vec<f32>,
     ctx_tmp: Vec<f32>,
     self_scratch: AttentionScratch,
-    cross_scratch: AttentionScratch,
 }
 
 /// The hub model for one token grid.
@@ -120,6 +91,9 @@ impl WanHub {
     ) -> Result<Self, HubError> {
         let d = cfg.dim;
         let p = cfg.patch;
+        if cfg.num_layers == 0 {
+            return Err(HubError::NoLayers);
+        }
         if latent_size.iter().zip(p).any(|(&s, p)| s % p != 0) {
             return Err(HubError::Grid {
                 latent: latent_size,
@@ -159,38 +133,25 @@ impl WanHub {
             None
         };
         let blocks = (0..cfg.num_layers)
-            .map(|i| Block::load(w, &format!("blocks.{i}"), cfg.dim, cfg.dim, cfg.ffn_dim))
+            .map(|i| {
+                let shape = (cfg.dim, cfg.dim, cfg.ffn_dim);
+                Block::load(w, &format!("blocks.{i}"), shape, true)
+            })
             .collect::<Result<Vec<_>, _>>()?;
         let t_mod = time.t_mod(0.0);
         let block_mod = blocks
             .iter()
-            .map(|b| {
-                b.modulation
-                    .iter()
-                    .zip(&t_mod)
-                    .map(|(m, t)| m + t)
-                    .collect()
-            })
+            .map(|b| add_modulation(&b.modulation, &t_mod))
             .collect();
         let ctx_rows = text_len + usize::from(cfg.proprio_dim > 0);
         let scratch = Scratch {
             patches: vec![0.0; tokens * patch_len],
             x: vec![0.0; tokens * d],
-            h: vec![0.0; tokens * d],
-            q: vec![0.0; tokens * d],
-            attn: vec![0.0; tokens * d],
-            tmp: vec![0.0; tokens * d],
-            ffn: vec![0.0; tokens * cfg.ffn_dim],
+            block: BlockScratch::new(&blocks[0], cfg.num_heads, tokens, ctx_rows),
             proprio_raw: vec![0.0; cfg.text_dim],
             ctx_row: vec![0.0; d],
             ctx_tmp: vec![0.0; d],
             self_scratch: AttentionScratch::new(cfg.num_heads, cfg.head_dim, tokens, tokens),
-            cross_scratch: AttentionScratch::new(
-                cfg.num_heads,
-                cfg.head_dim,
-                tokens,
-                ctx_rows.max(1),
-            ),
         };
         Ok(Self {
             cfg: cfg.clone(),
@@ -249,12 +210,9 @@ impl WanHub {
         let mut cross_k = Vec::with_capacity(self.blocks.len());
         let mut cross_v = Vec::with_capacity(self.blocks.len());
         for b in &self.blocks {
-            let ca = &b.cross_attn;
             let mut k = vec![0.0; n * d];
             let mut v = vec![0.0; n * d];
-            ca.k.forward(&ctx, lt, &mut k, self.par);
-            rms_norm_inplace(&mut k[..lt * d], d, self.cfg.eps, &ca.norm_k);
-            ca.v.forward(&ctx, lt, &mut v, self.par);
+            cross(b).context_kv(&ctx, lt, self.cfg.eps, (&mut k, &mut v), self.par);
             cross_k.push(k);
             cross_v.push(v);
         }
@@ -337,13 +295,10 @@ impl WanHub {
             );
             // The last block runs no cross-attention: its row is not needed.
             let with_cross = self.blocks.len().saturating_sub(1);
-            let cross = prompt.cross_k.iter_mut().zip(prompt.cross_v.iter_mut());
-            for (b, (k, v)) in self.blocks.iter().zip(cross).take(with_cross) {
-                let ca = &b.cross_attn;
-                let krow = &mut k[lt * d..(lt + 1) * d];
-                ca.k.forward(&sc.ctx_row, 1, krow, Par::Seq);
-                rms_norm_inplace(krow, d, cfg.eps, &ca.norm_k);
-                ca.v.forward(&sc.ctx_row, 1, &mut v[lt * d..(lt + 1) * d], Par::Seq);
+            let rows = prompt.cross_k.iter_mut().zip(prompt.cross_v.iter_mut());
+            for (b, (k, v)) in self.blocks.iter().zip(rows).take(with_cross) {
+                let row = (&mut k[lt * d..(lt + 1) * d], &mut v[lt * d..(lt + 1) * d]);
+                cross(b).context_kv(&sc.ctx_row, 1, cfg.eps, row, Par::Seq);
             }
         }
 
@@ -399,6 +354,13 @@ impl WanHub {
     }
 }
 
+/// The cross-attention of a hub block (every hub block loads one).
+fn cross(b: &Block) -> &dit::block::CrossAttention {
+    b.cross
+        .as_ref()
+        .expect("hub blocks are loaded with their cross-attention")
+}
+
 /// What every block step shares.
 struct BlockStep<'a> {
     cfg: &'a Config,
@@ -422,68 +384,42 @@ impl BlockStep<'_> {
         cross: Option<(&[f32], &[f32])>,
     ) {
         let (cfg, s) = (self.cfg, self.tokens);
-        let (d, heads) = (cfg.dim, cfg.num_heads);
-        let (sh1, sc1, g1) = (&e[0..d], &e[d..2 * d], &e[2 * d..3 * d]);
-        let (sh2, sc2, g2) = (&e[3 * d..4 * d], &e[4 * d..5 * d], &e[5 * d..6 * d]);
-        // h = LN(x)·(1 + sc1) + sh1; k = RMSNorm(W_k h + b), RoPE3D; v = W_v h + b.
-        layer_norm_modulated(&sc.x, &mut sc.h, d, cfg.eps, sh1, sc1);
-        let sa = &b.self_attn;
-        sa.k.forward(&sc.h, s, k, self.par);
-        rms_norm_inplace(k, d, cfg.eps, &sa.norm_k);
-        self.rope.apply(k, heads);
-        sa.v.forward(&sc.h, s, v, self.par);
+        let d = cfg.dim;
+        let m = Modulation::split(e, d);
+        let cx = BlockContext {
+            eps: cfg.eps,
+            heads: cfg.num_heads,
+            rope: self.rope,
+            par: self.par,
+        };
+        // The last block is needed only up to its K and V: no queries, nothing after them.
+        let with_q = cross.is_some();
+        b.pre_attention(&sc.x, s, &m, &cx, &mut sc.block, (k, v), with_q);
         let Some((cross_k, cross_v)) = cross else {
             return;
         };
-        // x += g1 · (W_o · attn(q, k, v) + b_o), q = RoPE3D(RMSNorm(W_q h + b)).
-        sa.q.forward(&sc.h, s, &mut sc.q, self.par);
-        rms_norm_inplace(&mut sc.q, d, cfg.eps, &sa.norm_q);
-        self.rope.apply(&mut sc.q, heads);
         let seg = [KvSegment {
             k,
             v,
             rows: s,
             stride: d,
         }];
+        let blk = &mut sc.block;
         attention(
-            &sc.q,
+            &blk.q,
             s,
             d,
             &seg,
-            &mut sc.attn,
+            &mut blk.attn,
             &mut sc.self_scratch,
             self.parallel_heads,
         );
-        sa.o.forward(&sc.attn, s, &mut sc.tmp, self.par);
-        add_gated(&mut sc.x, &sc.tmp, g1);
-        // x += CrossAttn(LN3(x), ctx): LN3 with affine, no RoPE, no gate.
-        let ca = &b.cross_attn;
-        layer_norm_affine(&sc.x, &mut sc.h, d, cfg.eps, &b.norm3_w, &b.norm3_b);
-        ca.q.forward(&sc.h, s, &mut sc.q, self.par);
-        rms_norm_inplace(&mut sc.q, d, cfg.eps, &ca.norm_q);
-        let seg = [KvSegment {
+        let context = ContextKv {
             k: cross_k,
             v: cross_v,
             rows: self.ctx_rows,
-            stride: d,
-        }];
-        attention(
-            &sc.q,
-            s,
-            d,
-            &seg,
-            &mut sc.attn,
-            &mut sc.cross_scratch,
-            self.parallel_heads,
-        );
-        ca.o.forward(&sc.attn, s, &mut sc.tmp, self.par);
-        for (xv, t) in sc.x.iter_mut().zip(&sc.tmp) {
-            *xv += t;
-        }
-        // x += g2 · FFN(LN(x)·(1 + sc2) + sh2).
-        layer_norm_modulated(&sc.x, &mut sc.h, d, cfg.eps, sh2, sc2);
-        b.ffn.forward(&sc.h, s, &mut sc.ffn, &mut sc.tmp, self.par);
-        add_gated(&mut sc.x, &sc.tmp, g2);
+        };
+        b.post_attention(&mut sc.x, s, &m, &cx, blk, Some(context));
     }
 }
 
@@ -514,15 +450,11 @@ impl WanHub {
 
     /// FLOPs of one full block.
     pub fn block_flops(&self) -> f64 {
-        let (s, d, f) = (
-            self.tokens as f64,
-            self.cfg.dim as f64,
-            self.cfg.ffn_dim as f64,
-        );
-        let (heads, hd) = (self.cfg.num_heads, self.cfg.head_dim);
-        2.0 * s * d * d * 6.0
-            + 2.0 * s * d * f * 2.0
-            + dit::attention::attention_flops(self.tokens, self.tokens, heads, hd)
-            + dit::attention::attention_flops(self.tokens, self.context_rows(), heads, hd)
+        self.blocks[0].flops(
+            self.tokens,
+            self.tokens,
+            self.context_rows(),
+            self.cfg.num_heads,
+        )
     }
 }
