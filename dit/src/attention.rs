@@ -24,6 +24,8 @@ pub struct AttentionScratch {
     max_q: usize,
     max_k: usize,
     scores: Vec<f32>,
+    /// The logits of several key segments gathered into rows, for [`attention`].
+    probs: Vec<f32>,
     out: Vec<f32>,
     /// Each head's queries, copied out for [`attention_packed`].
     q: Vec<f32>,
@@ -37,6 +39,7 @@ impl AttentionScratch {
             max_q,
             max_k,
             scores: vec![0.0; heads * max_q * max_k],
+            probs: vec![0.0; heads * max_q * max_k],
             out: vec![0.0; heads * max_q * head_dim],
             q: vec![0.0; heads * max_q * head_dim],
         }
@@ -63,7 +66,7 @@ pub fn attention(
     let scale = 1.0 / (hd as f32).sqrt();
     // Each segment's scores are a contiguous [sq, rows] block: faer's small-matrix kernels
     // (nano-gemm) write past the end of a row-strided destination, so none is ever strided.
-    let per_head = |h: usize, scores: &mut [f32], oh: &mut [f32]| {
+    let per_head = |h: usize, scores: &mut [f32], oh: &mut [f32], probs: &mut [f32]| {
         let scores = &mut scores[..sq * sk];
         let qh = MatRef::from_row_major_slice_with_stride(&q[h * hd..], sq, hd, q_stride);
         let mut off = 0;
@@ -83,38 +86,28 @@ pub fn attention(
             off += sq * seg.rows;
         }
         crate::simd::clear_upper_state();
-        // Row i of the logits is spread over the segment blocks: max, exp and sum across them.
-        for i in 0..sq {
-            let mut m = f32::NEG_INFINITY;
+        // One segment's block is the logits row-major already; several are gathered into
+        // rows first, so that one softmax (`act::softmax_rows`) serves every attention.
+        let probs = if segments.len() == 1 {
+            crate::act::softmax_rows(scores, sk, 1.0);
+            &*scores
+        } else {
+            let probs = &mut probs[..sq * sk];
             let mut off = 0;
             for seg in segments {
-                let row = &scores[off + i * seg.rows..off + (i + 1) * seg.rows];
-                m = row.iter().copied().fold(m, f32::max);
-                off += sq * seg.rows;
-            }
-            let mut sum = 0.0f32;
-            let mut off = 0;
-            for seg in segments {
-                let row = &mut scores[off + i * seg.rows..off + (i + 1) * seg.rows];
-                // The exp pass alone, so that it vectorizes; then the sum.
-                for v in row.iter_mut() {
-                    *v = crate::act::exp(*v - m);
+                for i in 0..sq {
+                    probs[i * sk + off..i * sk + off + seg.rows].copy_from_slice(
+                        &scores[off * sq + i * seg.rows..off * sq + (i + 1) * seg.rows],
+                    );
                 }
-                sum += row.iter().sum::<f32>();
-                off += sq * seg.rows;
+                off += seg.rows;
             }
-            let inv = 1.0 / sum;
-            let mut off = 0;
-            for seg in segments {
-                for v in &mut scores[off + i * seg.rows..off + (i + 1) * seg.rows] {
-                    *v *= inv;
-                }
-                off += sq * seg.rows;
-            }
-        }
+            crate::act::softmax_rows(probs, sk, 1.0);
+            &*probs
+        };
         let mut off = 0;
         for (i, seg) in segments.iter().enumerate() {
-            let ph = MatRef::from_row_major_slice(&scores[off..off + sq * seg.rows], sq, seg.rows);
+            let ph = MatRef::from_row_major_slice_with_stride(&probs[off..], sq, seg.rows, sk);
             let vh = MatRef::from_row_major_slice_with_stride(
                 &seg.v[h * hd..],
                 seg.rows,
@@ -124,7 +117,7 @@ pub fn attention(
             let dst = MatMut::from_row_major_slice_mut(&mut oh[..sq * hd], sq, hd);
             let accum = if i == 0 { Accum::Replace } else { Accum::Add };
             matmul(dst, accum, ph, vh, 1.0f32, Par::Seq);
-            off += sq * seg.rows;
+            off += seg.rows;
         }
         crate::simd::clear_upper_state();
     };
@@ -135,15 +128,17 @@ pub fn attention(
             .scores
             .par_chunks_mut(score_len)
             .zip(scratch.out.par_chunks_mut(out_len))
+            .zip(scratch.probs.par_chunks_mut(score_len))
             .enumerate()
-            .for_each(|(h, (s, o))| per_head(h, s, o));
+            .for_each(|(h, ((s, o), p))| per_head(h, s, o, p));
     } else {
         scratch
             .scores
             .chunks_mut(score_len)
             .zip(scratch.out.chunks_mut(out_len))
+            .zip(scratch.probs.chunks_mut(score_len))
             .enumerate()
-            .for_each(|(h, (s, o))| per_head(h, s, o));
+            .for_each(|(h, ((s, o), p))| per_head(h, s, o, p));
     }
     gather_heads(scratch, sq, out);
 }

@@ -22,6 +22,8 @@ pub mod linear;
 pub mod mix;
 pub mod modules;
 pub mod norm;
+#[cfg(any(test, feature = "reference"))]
+pub mod reference;
 pub mod rope;
 pub mod simd;
 pub mod weights;

@@ -1,5 +1,8 @@
 //! The docking interface and the action head against literal references (DESIGN §5.2, §5.3).
 
+use dit::reference::{
+    attention, f64s, gelu, layer_norm_modulated, linear, max_rel, rms_norm, rope_1d, silu,
+};
 use dit::rope::RopeTable;
 use dit::{Init, WeightError, WeightSource};
 use head_worker::dock::{Dock, DockConfig, Fusion};
@@ -70,14 +73,6 @@ fn random_kv(shape: &KvShape, seed: u64) -> (KvHeader, Vec<f32>) {
     (h, payload)
 }
 
-fn max_rel(got: &[f32], want: &[f32]) -> f64 {
-    let scale = want.iter().fold(0.0f64, |m, v| m.max(f64::from(v.abs())));
-    got.iter()
-        .zip(want)
-        .fold(0.0f64, |m, (g, w)| m.max(f64::from((g - w).abs())))
-        / scale
-}
-
 fn dock_cfg(fusion: Fusion, rope_align: bool, layers: usize) -> DockConfig {
     DockConfig {
         num_heads: 2,
@@ -111,7 +106,7 @@ fn fast_docking_equals_the_literal_definition_for_every_variant() {
                 let (mut lk, mut lv) = (vec![0.0; n], vec![0.0; n]);
                 dock.fuse(&view, &mut fk, &mut fv);
                 dock.fuse_literal(&view, &mut lk, &mut lv);
-                let (ek, ev) = (max_rel(&fk, &lk), max_rel(&fv, &lv));
+                let (ek, ev) = (max_rel(&fk, &f64s(&lk)), max_rel(&fv, &f64s(&lv)));
                 assert!(
                     ek <= 1e-4 && ev <= 1e-4,
                     "{fusion:?} rope_align={rope_align}: K {ek:e}, V {ev:e}"
@@ -243,66 +238,10 @@ fn t(w: &mut RandomSource, name: &str, shape: &[usize]) -> Vec<f64> {
         .collect()
 }
 
-fn linear(x: &[f64], rows: usize, w: &[f64], b: &[f64]) -> Vec<f64> {
-    let out = b.len();
-    let inp = w.len() / out;
-    (0..rows * out)
-        .map(|i| {
-            let (r, o) = (i / out, i % out);
-            b[o] + (0..inp)
-                .map(|k| x[r * inp + k] * w[o * inp + k])
-                .sum::<f64>()
-        })
-        .collect()
-}
-
 fn lin(w: &mut RandomSource, x: &[f64], rows: usize, name: &str, i: usize, o: usize) -> Vec<f64> {
     let wt = t(w, &format!("{name}.weight"), &[o, i]);
     let b = t(w, &format!("{name}.bias"), &[o]);
-    linear(x, rows, &wt, &b)
-}
-
-fn rms(x: &mut [f64], dim: usize, eps: f64, g: &[f64]) {
-    for row in x.chunks_mut(dim) {
-        let ms = row.iter().map(|v| v * v).sum::<f64>() / dim as f64;
-        for (v, gi) in row.iter_mut().zip(g) {
-            *v = *v / (ms + eps).sqrt() * gi;
-        }
-    }
-}
-
-fn ln_mod(x: &[f64], dim: usize, eps: f64, sh: &[f64], sc: &[f64]) -> Vec<f64> {
-    let mut y = x.to_vec();
-    for row in y.chunks_mut(dim) {
-        let mean = row.iter().sum::<f64>() / dim as f64;
-        let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / dim as f64;
-        for (i, v) in row.iter_mut().enumerate() {
-            *v = (*v - mean) / (var + eps).sqrt() * (1.0 + sc[i]) + sh[i];
-        }
-    }
-    y
-}
-
-fn rope1d(x: &mut [f64], pos: &[f64], heads: usize, hd: usize) {
-    for (r, p) in pos.iter().enumerate() {
-        for h in 0..heads {
-            for i in 0..hd / 2 {
-                let a = p * 10000f64.powf(-2.0 * i as f64 / hd as f64);
-                let j = r * heads * hd + h * hd + 2 * i;
-                let (u, v) = (x[j], x[j + 1]);
-                x[j] = u * a.cos() - v * a.sin();
-                x[j + 1] = u * a.sin() + v * a.cos();
-            }
-        }
-    }
-}
-
-fn silu(x: f64) -> f64 {
-    x / (1.0 + (-x).exp())
-}
-
-fn gelu(x: f64) -> f64 {
-    0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x.powi(3))).tanh())
+    linear(x, rows, &wt, &b, o)
 }
 
 /// DESIGN §5.3 step by step, on fused K̃, Ṽ taken from the (already verified) literal docking.
@@ -351,16 +290,16 @@ fn reference_actions(
             let m = t(&mut w, &format!("{p}.modulation"), &[1, 6, d]);
             let e: Vec<f64> = (0..6 * d).map(|i| m[i] + tm[i]).collect();
             let ch = |i: usize| e[i * d..(i + 1) * d].to_vec();
-            let h = ln_mod(&a, d, c.eps, &ch(0), &ch(1));
+            let h = layer_norm_modulated(&a, d, c.eps, &ch(0), &ch(1));
             let mut q = lin(&mut w, &h, hz, &format!("{p}.self_attn.q"), d, width);
-            rms(
+            rms_norm(
                 &mut q,
                 width,
                 c.eps,
                 &t(&mut w, &format!("{p}.self_attn.norm_q.weight"), &[width]),
             );
             let mut kk = lin(&mut w, &h, hz, &format!("{p}.self_attn.k"), d, width);
-            rms(
+            rms_norm(
                 &mut kk,
                 width,
                 c.eps,
@@ -368,8 +307,8 @@ fn reference_actions(
             );
             let vv = lin(&mut w, &h, hz, &format!("{p}.self_attn.v"), d, width);
             let pos: Vec<f64> = (0..hz).map(|i| i as f64).collect();
-            rope1d(&mut q, &pos, heads, hd);
-            rope1d(&mut kk, &pos, heads, hd);
+            rope_1d(&mut q, &pos, heads, hd, 10000.0);
+            rope_1d(&mut kk, &pos, heads, hd, 10000.0);
             // Mixed-context keys and values: [k; K̃_j], [v; Ṽ_j].
             let fk: Vec<f64> = fused_k[j * s * width..(j + 1) * s * width]
                 .iter()
@@ -409,7 +348,7 @@ fn reference_actions(
             for i in 0..hz * d {
                 a[i] += ch(2)[i % d] * o[i];
             }
-            let h2 = ln_mod(&a, d, c.eps, &ch(3), &ch(4));
+            let h2 = layer_norm_modulated(&a, d, c.eps, &ch(3), &ch(4));
             let f1: Vec<f64> = lin(&mut w, &h2, hz, &format!("{p}.ffn.0"), d, c.ffn_dim)
                 .into_iter()
                 .map(gelu)
@@ -449,10 +388,9 @@ fn the_whole_head_matches_a_literal_f64_reference() {
         let n = head.dock.fused_len();
         let (mut lk, mut lv) = (vec![0.0; n], vec![0.0; n]);
         head.dock.fuse_literal(&view, &mut lk, &mut lv);
-        assert!(max_rel(&head.fused_k, &lk) <= 1e-4);
+        assert!(max_rel(&head.fused_k, &f64s(&lk)) <= 1e-4);
         let want = reference_actions(&cfg, &lk, &lv, 8, &noise);
-        let want32: Vec<f32> = want.iter().map(|&v| v as f32).collect();
-        let e = max_rel(&actions, &want32);
+        let e = max_rel(&actions, &want);
         assert!(
             e <= 1e-4,
             "{fusion:?}, {threads} threads: actions differ from the reference by {e:e}: {actions:?} vs {want:?}"
@@ -489,40 +427,6 @@ fn the_same_seed_and_frame_give_bit_identical_actions() {
 
 // ---- the MoT baseline head (DESIGN §5.4) against its literal f64 reference -----------------------
 
-fn mha(
-    q: &[f64],
-    keys: &[f64],
-    vals: &[f64],
-    sq: usize,
-    sk: usize,
-    heads: usize,
-    hd: usize,
-) -> Vec<f64> {
-    let w = heads * hd;
-    let mut out = vec![0.0; sq * w];
-    for hh in 0..heads {
-        for i in 0..sq {
-            let lg: Vec<f64> = (0..sk)
-                .map(|r| {
-                    (0..hd)
-                        .map(|c| q[i * w + hh * hd + c] * keys[r * w + hh * hd + c])
-                        .sum::<f64>()
-                        / (hd as f64).sqrt()
-                })
-                .collect();
-            let mx = lg.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-            let ex: Vec<f64> = lg.iter().map(|l| (l - mx).exp()).collect();
-            let sum: f64 = ex.iter().sum();
-            for c in 0..hd {
-                out[i * w + hh * hd + c] = (0..sk)
-                    .map(|r| ex[r] / sum * vals[r * w + hh * hd + c])
-                    .sum();
-            }
-        }
-    }
-    out
-}
-
 fn reference_mot(
     c: &head_worker::heads::mot::MotConfig,
     view: &KvCacheView<'_>,
@@ -553,7 +457,7 @@ fn reference_mot(
             d,
             width,
         );
-        rms(
+        rms_norm(
             &mut k,
             width,
             c.eps,
@@ -607,16 +511,16 @@ fn reference_mot(
             let m = t(&mut w, &format!("{p}.modulation"), &[1, 6, d]);
             let e: Vec<f64> = (0..6 * d).map(|j| m[j] + tm[j]).collect();
             let ch = |j: usize| e[j * d..(j + 1) * d].to_vec();
-            let h = ln_mod(&a, d, c.eps, &ch(0), &ch(1));
+            let h = layer_norm_modulated(&a, d, c.eps, &ch(0), &ch(1));
             let mut q = lin(&mut w, &h, hz, &format!("{p}.self_attn.q"), d, width);
-            rms(
+            rms_norm(
                 &mut q,
                 width,
                 c.eps,
                 &t(&mut w, &format!("{p}.self_attn.norm_q.weight"), &[width]),
             );
             let mut kk = lin(&mut w, &h, hz, &format!("{p}.self_attn.k"), d, width);
-            rms(
+            rms_norm(
                 &mut kk,
                 width,
                 c.eps,
@@ -624,12 +528,12 @@ fn reference_mot(
             );
             let vv = lin(&mut w, &h, hz, &format!("{p}.self_attn.v"), d, width);
             let pos: Vec<f64> = (0..hz).map(|j| j as f64).collect();
-            rope1d(&mut q, &pos, heads, hd);
-            rope1d(&mut kk, &pos, heads, hd);
+            rope_1d(&mut q, &pos, heads, hd, 10000.0);
+            rope_1d(&mut kk, &pos, heads, hd, 10000.0);
             // Hub layer i's keys as they are (3D-rotated), and its values.
             let hub_k: Vec<f64> = view.k(i).iter().map(|&v| f64::from(v)).collect();
             let hub_v: Vec<f64> = view.v(i).iter().map(|&v| f64::from(v)).collect();
-            let att = mha(
+            let att = attention(
                 &q,
                 &[kk, hub_k].concat(),
                 &[vv, hub_v].concat(),
@@ -642,25 +546,25 @@ fn reference_mot(
             for j in 0..hz * d {
                 a[j] += ch(2)[j % d] * o[j];
             }
-            let n3 = ln_mod(&a, d, c.eps, &vec![0.0; d], &vec![0.0; d]);
+            let n3 = layer_norm_modulated(&a, d, c.eps, &vec![0.0; d], &vec![0.0; d]);
             let (nw, nb) = (
                 t(&mut w, &format!("{p}.norm3.weight"), &[d]),
                 t(&mut w, &format!("{p}.norm3.bias"), &[d]),
             );
             let hn: Vec<f64> = (0..hz * d).map(|j| n3[j] * nw[j % d] + nb[j % d]).collect();
             let mut cq = lin(&mut w, &hn, hz, &format!("{p}.cross_attn.q"), d, width);
-            rms(
+            rms_norm(
                 &mut cq,
                 width,
                 c.eps,
                 &t(&mut w, &format!("{p}.cross_attn.norm_q.weight"), &[width]),
             );
-            let ca = mha(&cq, &ck[i], &cv[i], hz, rows, heads, hd);
+            let ca = attention(&cq, &ck[i], &cv[i], hz, rows, heads, hd);
             let co = lin(&mut w, &ca, hz, &format!("{p}.cross_attn.o"), width, d);
             for j in 0..hz * d {
                 a[j] += co[j];
             }
-            let h2 = ln_mod(&a, d, c.eps, &ch(3), &ch(4));
+            let h2 = layer_norm_modulated(&a, d, c.eps, &ch(3), &ch(4));
             let f1: Vec<f64> = lin(&mut w, &h2, hz, &format!("{p}.ffn.0"), d, c.ffn_dim)
                 .into_iter()
                 .map(gelu)
@@ -705,10 +609,7 @@ fn the_mot_head_matches_a_literal_f64_reference() {
         let noise: Vec<f32> = (0..12).map(|i| ((i as f32) * 0.9).cos()).collect();
         let mut actions = vec![0.0; 12];
         head.run(&view, &noise, &mut actions);
-        let want: Vec<f32> = reference_mot(&cfg, &view, &noise)
-            .iter()
-            .map(|&v| v as f32)
-            .collect();
+        let want = reference_mot(&cfg, &view, &noise);
         let e = max_rel(&actions, &want);
         assert!(
             e <= 1e-4,

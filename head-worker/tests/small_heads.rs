@@ -1,5 +1,6 @@
 //! The progress and affordance heads against literal f64 references on the literal docking.
 
+use dit::reference::{self, f64s};
 use head_worker::head::DockedHead;
 use head_worker::heads::{affordance::AffordanceHead, progress::ProgressHead};
 use shm_types::{rope3d_split, KvCacheView, KvHeader, KvShape};
@@ -58,25 +59,7 @@ fn progress_matches_the_literal_reference_and_lies_in_0_1() {
     head.dock.fuse_literal(&view, &mut k, &mut v);
     // p = sigmoid(out(softmax(q·K̃ᵀ/sqrt(8))·Ṽ)), per head of 8 channels.
     let (s, w) = (12, 16);
-    let mut o = vec![0.0f64; w];
-    for hh in 0..2 {
-        let logits: Vec<f64> = (0..s)
-            .map(|t| {
-                (0..8)
-                    .map(|c| f64::from(head.query[hh * 8 + c]) * f64::from(k[t * w + hh * 8 + c]))
-                    .sum::<f64>()
-                    / 8f64.sqrt()
-            })
-            .collect();
-        let m = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        let e: Vec<f64> = logits.iter().map(|l| (l - m).exp()).collect();
-        let z: f64 = e.iter().sum();
-        for c in 0..8 {
-            o[hh * 8 + c] = (0..s)
-                .map(|t| e[t] / z * f64::from(v[t * w + hh * 8 + c]))
-                .sum();
-        }
-    }
+    let o = reference::attention(&f64s(&head.query), &f64s(&k), &f64s(&v), 1, s, 2, 8);
     let logit: f64 = f64::from(head.out.bias.as_ref().unwrap()[0])
         + (0..w)
             .map(|c| o[c] * f64::from(head.out.weight.get(0, c)))
@@ -113,14 +96,12 @@ fn affordance_is_a_softmax_heatmap_of_the_newest_frame() {
                     .sum::<f64>()
         })
         .collect();
-    let m = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-    let e: Vec<f64> = scores.iter().map(|x| (x - m).exp()).collect();
-    let z: f64 = e.iter().sum();
+    let want = reference::softmax(&scores);
     for (i, o) in out.iter().enumerate() {
         assert!(
-            (f64::from(*o) - e[i] / z).abs() < 1e-5,
+            (f64::from(*o) - want[i]).abs() < 1e-5,
             "cell {i}: {o} vs {}",
-            e[i] / z
+            want[i]
         );
     }
     assert!((out.iter().sum::<f32>() - 1.0).abs() < 1e-5);

@@ -841,20 +841,9 @@ impl AttentionBlock {
         }
         matmul_xwt(q, p, k, c, p, None, scores, par);
         let scale = 1.0 / (c as f32).sqrt();
-        scores.par_chunks_mut(p).for_each(|row| {
-            let mut max = f32::NEG_INFINITY;
-            for v in row.iter_mut() {
-                *v *= scale;
-                max = max.max(*v);
-            }
-            let mut sum = 0.0;
-            for v in row.iter_mut() {
-                *v = dit::act::exp(*v - max);
-                sum += *v;
-            }
-            let inv = 1.0 / sum;
-            row.iter_mut().for_each(|v| *v *= inv);
-        });
+        scores
+            .par_chunks_mut(p)
+            .for_each(|row| dit::act::softmax_rows(row, p, scale));
         matmul_xwt(scores, p, vt, p, c, None, &mut t[..p * c], par);
         self.proj.forward(t, h, w, &mut [], out, par);
         add(&mut out[..p * c], &x[..p * c]);

@@ -1,6 +1,7 @@
 //! The optimized hub against a literal f64 reference of DESIGN §5.1, written here with plain
 //! loops, on the tiny preset (3 layers, a 2 x 2 x 3 token grid so that every RoPE axis moves).
 
+use dit::reference::{attention, gelu, layer_norm, linear, max_rel, rms_norm, rope_3d, silu};
 use dit::weights::{save_safetensors, Recording};
 use dit::{Init, SafetensorsFile, Seeded, WeightSource};
 use hub_worker::wan::{Config, HubError, WanHub};
@@ -99,121 +100,9 @@ impl W {
     }
 }
 
-/// `x·Wᵀ + b` with W `[out, in]`.
-fn linear(x: &[f64], rows: usize, w: &[f64], b: &[f64]) -> Vec<f64> {
-    let out = b.len();
-    let inp = w.len() / out;
-    let mut y = vec![0.0; rows * out];
-    for r in 0..rows {
-        for o in 0..out {
-            let mut acc = b[o];
-            for i in 0..inp {
-                acc += x[r * inp + i] * w[o * inp + i];
-            }
-            y[r * out + o] = acc;
-        }
-    }
-    y
-}
-
 fn lin(w: &W, x: &[f64], rows: usize, name: &str) -> Vec<f64> {
-    linear(
-        x,
-        rows,
-        &w.t(&format!("{name}.weight")),
-        &w.t(&format!("{name}.bias")),
-    )
-}
-
-fn layer_norm(x: &[f64], dim: usize, eps: f64) -> Vec<f64> {
-    let mut y = x.to_vec();
-    for row in y.chunks_mut(dim) {
-        let mean = row.iter().sum::<f64>() / dim as f64;
-        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / dim as f64;
-        for v in row.iter_mut() {
-            *v = (*v - mean) / (var + eps).sqrt();
-        }
-    }
-    y
-}
-
-fn rms_norm(x: &mut [f64], dim: usize, eps: f64, w: &[f64]) {
-    for row in x.chunks_mut(dim) {
-        let ms = row.iter().map(|v| v * v).sum::<f64>() / dim as f64;
-        for (v, g) in row.iter_mut().zip(w) {
-            *v = *v / (ms + eps).sqrt() * g;
-        }
-    }
-}
-
-fn gelu(x: f64) -> f64 {
-    0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)).tanh())
-}
-
-fn silu(x: f64) -> f64 {
-    x / (1.0 + (-x).exp())
-}
-
-/// 3D RoPE of DESIGN §4, straight from the formula.
-fn rope3d(x: &mut [f64], grid: [usize; 3], heads: usize, hd: usize, theta: f64) {
-    let d_hw = hd / 3;
-    let d_t = hd - 2 * d_hw;
-    for tok in 0..grid.iter().product() {
-        let (t, h, w) = (
-            tok / (grid[1] * grid[2]),
-            (tok / grid[2]) % grid[1],
-            tok % grid[2],
-        );
-        for head in 0..heads {
-            for r in 0..hd / 2 {
-                let angle = if r < d_t / 2 {
-                    t as f64 * theta.powf(-2.0 * r as f64 / d_t as f64)
-                } else if r < d_t / 2 + d_hw / 2 {
-                    h as f64 * theta.powf(-2.0 * (r - d_t / 2) as f64 / d_hw as f64)
-                } else {
-                    w as f64 * theta.powf(-2.0 * (r - d_t / 2 - d_hw / 2) as f64 / d_hw as f64)
-                };
-                let i = tok * heads * hd + head * hd + 2 * r;
-                let (a, b) = (x[i], x[i + 1]);
-                x[i] = a * angle.cos() - b * angle.sin();
-                x[i + 1] = a * angle.sin() + b * angle.cos();
-            }
-        }
-    }
-}
-
-fn attention(
-    q: &[f64],
-    k: &[f64],
-    v: &[f64],
-    sq: usize,
-    sk: usize,
-    heads: usize,
-    hd: usize,
-) -> Vec<f64> {
-    let w = heads * hd;
-    let mut out = vec![0.0; sq * w];
-    for h in 0..heads {
-        for i in 0..sq {
-            let logits: Vec<f64> = (0..sk)
-                .map(|j| {
-                    (0..hd)
-                        .map(|c| q[i * w + h * hd + c] * k[j * w + h * hd + c])
-                        .sum::<f64>()
-                        / (hd as f64).sqrt()
-                })
-                .collect();
-            let m = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-            let e: Vec<f64> = logits.iter().map(|l| (l - m).exp()).collect();
-            let s: f64 = e.iter().sum();
-            for c in 0..hd {
-                out[i * w + h * hd + c] = (0..sk)
-                    .map(|j| e[j] / s * v[j * w + h * hd + c])
-                    .sum::<f64>();
-            }
-        }
-    }
-    out
+    let b = w.t(&format!("{name}.bias"));
+    linear(x, rows, &w.t(&format!("{name}.weight")), &b, b.len())
 }
 
 /// DESIGN §5.1 step by step. Returns (K̂ per layer, V per layer, context section).
@@ -315,8 +204,8 @@ fn reference(w: &W, c: &Config, x: &Inputs) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Ve
             &w.t(&format!("{p}.self_attn.norm_k.weight")),
         );
         let v = lin(w, &h, s, &format!("{p}.self_attn.v"));
-        rope3d(&mut q, grid, heads, hd, c.rope_theta);
-        rope3d(&mut k, grid, heads, hd, c.rope_theta);
+        rope_3d(&mut q, grid, heads, hd, c.rope_theta);
+        rope_3d(&mut k, grid, heads, hd, c.rope_theta);
         ks.push(k.clone());
         vs.push(v.clone());
         if l == c.num_layers - 1 {
@@ -364,14 +253,6 @@ fn reference(w: &W, c: &Config, x: &Inputs) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Ve
         }
     }
     (ks, vs, cc)
-}
-
-fn max_rel(got: &[f32], want: &[f64]) -> f64 {
-    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    got.iter()
-        .zip(want)
-        .fold(0.0f64, |m, (g, w)| m.max((f64::from(*g) - w).abs()))
-        / scale
 }
 
 #[test]

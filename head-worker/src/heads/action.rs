@@ -7,7 +7,7 @@
 //! denormalized) when dataset statistics are configured.
 
 use crate::dock::{Dock, DockBuildError, DockConfig, Fusion};
-use crate::head::{open_weights, DockedHead, HeadBuildError, HeadError, HeadOutcome};
+use crate::head::{construct, DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, step_modulations};
 use dit::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
 use dit::block::{BlockContext, BlockScratch, DitBlock, Modulation};
@@ -382,22 +382,15 @@ impl ActionHead {
     }
 }
 
+crate::head_table!(ActionConfig, |cfg, base| {
+    cfg.stats = cfg.stats.take().map(|p| base.join(p));
+});
+
 /// Builds an action head from its `[heads.NAME]` table.
 pub fn from_entry(entry: &HeadEntry, kv: KvShape) -> Result<ActionHead, HeadBuildError> {
-    let config_err = |message: String| HeadBuildError::Config {
-        name: entry.name.clone(),
-        message,
-    };
-    let mut cfg: ActionConfig = toml::Value::Table(entry.table.clone())
-        .try_into()
-        .map_err(|e: toml::de::Error| config_err(e.message().to_string()))?;
-    cfg.weights = cfg.weights.map(|p| entry.base_dir.join(p));
-    cfg.stats = cfg.stats.map(|p| entry.base_dir.join(p));
-    let threads = cfg
-        .threads
-        .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
-    let mut w = open_weights(entry, cfg.weights.as_deref(), cfg.seed)?;
-    ActionHead::load(w.as_mut(), cfg, kv, threads).map_err(|e| config_err(e.to_string()))
+    construct(entry, kv, |w, cfg, kv, threads| {
+        ActionHead::load(w, cfg, kv, threads)
+    })
 }
 
 impl DockedHead for ActionHead {

@@ -46,16 +46,8 @@ impl AffordanceHead {
         self.score
             .forward(&self.fused_v, s, &mut self.scores, Par::Seq);
         let hw = (self.shape[0] * self.shape[1]) as usize;
-        let last = &self.scores[s - hw..];
-        let m = last.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0;
-        for (o, &v) in out.iter_mut().zip(last) {
-            *o = dit::act::exp(v - m);
-            sum += *o;
-        }
-        for o in out.iter_mut().take(hw) {
-            *o /= sum;
-        }
+        out[..hw].copy_from_slice(&self.scores[s - hw..]);
+        dit::act::softmax_rows(&mut out[..hw], hw, 1.0);
     }
 }
 

@@ -6,7 +6,7 @@
 //! memory at every denoising step. Same sampler, action_encoder, time embedding and plain head as
 //! the action head; weights under Fast-WAM's ActionDiT names.
 
-use crate::head::{open_weights, DockedHead, HeadBuildError, HeadError, HeadOutcome};
+use crate::head::{construct, DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, sigmas, step_modulations};
 use dit::attention::{attention, AttentionScratch, KvSegment};
 use dit::block::{BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
@@ -260,21 +260,13 @@ impl MotHead {
     }
 }
 
+crate::head_table!(MotConfig);
+
 /// Builds a MoT head from its `[heads.NAME]` table.
 pub fn from_entry(entry: &HeadEntry, kv: KvShape) -> Result<MotHead, HeadBuildError> {
-    let err = |message: String| HeadBuildError::Config {
-        name: entry.name.clone(),
-        message,
-    };
-    let mut cfg: MotConfig = toml::Value::Table(entry.table.clone())
-        .try_into()
-        .map_err(|e: toml::de::Error| err(e.message().to_string()))?;
-    cfg.weights = cfg.weights.map(|p| entry.base_dir.join(p));
-    let threads = cfg
-        .threads
-        .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
-    let mut w = open_weights(entry, cfg.weights.as_deref(), cfg.seed)?;
-    MotHead::load(w.as_mut(), cfg, kv, threads).map_err(err)
+    construct(entry, kv, |w, cfg, kv, threads| {
+        MotHead::load(w, cfg, kv, threads)
+    })
 }
 
 impl DockedHead for MotHead {

@@ -1,8 +1,7 @@
 //! What the small docked heads (progress, affordance) share: their config table and the dock.
 
 use crate::dock::{Dock, DockConfig, Fusion};
-use crate::head::open_weights;
-use crate::head::HeadBuildError;
+use crate::head::{construct, HeadBuildError};
 use dit::WeightSource;
 use serde::Deserialize;
 use shm_types::KvShape;
@@ -47,25 +46,17 @@ impl SmallHeadConfig {
     }
 }
 
-/// Parses the table and opens the weights (file or seeded), then lets `build` load the head.
+crate::head_table!(SmallHeadConfig);
+
+/// Builds a small head through the one construction path ([`construct`]).
 pub fn build_small<T>(
     entry: &HeadEntry,
     kv: KvShape,
     build: impl FnOnce(&mut dyn WeightSource, &SmallHeadConfig, KvShape, usize) -> Result<T, String>,
 ) -> Result<T, HeadBuildError> {
-    let err = |message: String| HeadBuildError::Config {
-        name: entry.name.clone(),
-        message,
-    };
-    let cfg: SmallHeadConfig = toml::Value::Table(entry.table.clone())
-        .try_into()
-        .map_err(|e: toml::de::Error| err(e.message().to_string()))?;
-    let threads = cfg
-        .threads
-        .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
-    let path = cfg.weights.as_ref().map(|p| entry.base_dir.join(p));
-    let mut w = open_weights(entry, path.as_deref(), cfg.seed)?;
-    build(w.as_mut(), &cfg, kv, threads).map_err(err)
+    construct(entry, kv, |w, cfg: SmallHeadConfig, kv, threads| {
+        build(w, &cfg, kv, threads)
+    })
 }
 
 /// The dock of a small head.
