@@ -32,7 +32,7 @@ pub fn max_rel(got: &[f32], want: &[f64]) -> f64 {
 
 /// `x [rows, in] · Wᵀ + b` with `W [out, in]` (PyTorch's layout); `b` empty: no bias.
 pub fn linear(x: &[f64], rows: usize, w: &[f64], b: &[f64], out: usize) -> Vec<f64> {
-    let inp = if out == 0 { 0 } else { w.len() / out };
+    let inp = w.len().checked_div(out).unwrap_or(0);
     assert!(
         b.is_empty() || b.len() == out,
         "bias of {} for {out} outputs",
