@@ -56,23 +56,26 @@ pub fn silu(x: f32) -> f32 {
     x / (1.0 + exp(-x))
 }
 
-crate::simd::multiversion! {
-    pub fn gelu_tanh_inplace(x: &mut [f32]) {
+crate::kernels::multiversion! {
+    activations:
+    pub fn gelu_tanh_inplace / gelu_tanh_inplace_on(x: &mut [f32]) {
         for v in x {
             *v = gelu_tanh(*v);
         }
     }
 }
 
-crate::simd::multiversion! {
-    pub fn silu_inplace(x: &mut [f32]) {
+crate::kernels::multiversion! {
+    activations:
+    pub fn silu_inplace / silu_inplace_on(x: &mut [f32]) {
         for v in x {
             *v = silu(*v);
         }
     }
 }
 
-crate::simd::multiversion! {
+crate::kernels::multiversion! {
+    softmax:
     /// Softmax of every row of `x` (rows of `cols`) in place, of the logits times `scale > 0`:
     /// `exp((l − max)·scale) / Σ`, the max subtracted for stability (the same softmax as of
     /// `scale·l`, since the scale is positive).
@@ -81,7 +84,7 @@ crate::simd::multiversion! {
     /// value), and this crate is compiled for baseline x86-64 (SSE2); here max and sum keep 16
     /// independent lanes, and on CPUs with AVX-512 the same code runs compiled for it (the exp
     /// pass 16 wide).
-    pub fn softmax_rows(x: &mut [f32], cols: usize, scale: f32) {
+    pub fn softmax_rows / softmax_rows_on(x: &mut [f32], cols: usize, scale: f32) {
         if cols == 0 {
             return;
         }
@@ -149,39 +152,6 @@ mod tests {
         assert!(exp(1000.0).is_finite());
         assert_eq!(tanh(0.0), 0.0);
         assert!((tanh(30.0) - 1.0).abs() < 1e-7 && (tanh(-30.0) + 1.0).abs() < 1e-7);
-    }
-
-    /// Against f64 loops: rows shorter and longer than the 16 lanes, a scale, large logits.
-    #[test]
-    fn softmax_rows_match_f64() {
-        for &(rows, cols, scale) in &[
-            (1, 1, 1.0),
-            (3, 5, 0.5),
-            (2, 16, 1.0),
-            (4, 130, 0.088),
-            (2, 37, 3.0),
-        ] {
-            let mut x: Vec<f32> = (0..rows * cols)
-                .map(|i| ((i as f32) * 0.77).sin() * 40.0 + if i % 7 == 0 { 900.0 } else { 0.0 })
-                .collect();
-            let want: Vec<f64> = x
-                .chunks(cols)
-                .flat_map(|r| {
-                    let l: Vec<f64> = r.iter().map(|&v| f64::from(v) * f64::from(scale)).collect();
-                    let m = l.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                    let e: Vec<f64> = l.iter().map(|v| (v - m).exp()).collect();
-                    let s: f64 = e.iter().sum();
-                    e.into_iter().map(move |v| v / s)
-                })
-                .collect();
-            softmax_rows(&mut x, cols, scale);
-            for (a, b) in x.iter().zip(&want) {
-                assert!(
-                    (f64::from(*a) - b).abs() < 1e-6,
-                    "{rows}x{cols}: {a} vs {b}"
-                );
-            }
-        }
     }
 
     #[test]

@@ -214,7 +214,7 @@ pub fn matmul_packed(
 
 /// Whether [`matmul_packed`] re-lays x ([`pack_rows`]) rather than reading its rows in place:
 /// only for more than three row blocks whose rows lie a multiple of 1024 floats apart (one L1 set).
-/// Measured side by side (alternating runs, 2 threads, session 5): 98 rows at stride 3072 run 3-7 %
+/// Measured side by side (alternating runs, 2 threads, 2026-12): 98 rows at stride 3072 run 3-7 %
 /// faster re-laid; 32 rows at stride 3072 or 4096 run 20 % faster in place (the re-lay runs on
 /// the calling thread while the other waits, and three row blocks' rows still fit the L1's ways);
 /// any stride that is not a multiple of 1024 is as fast or faster in place.
@@ -281,7 +281,15 @@ fn dispatch(
         }
         return;
     }
-    product(x, rows, w, bias, (out, out_stride), par, Kernel::best());
+    product(
+        x,
+        rows,
+        w,
+        bias,
+        (out, out_stride),
+        par,
+        crate::kernels::table().products,
+    );
 }
 
 /// How the kernel reads x.
@@ -293,24 +301,8 @@ enum XIn<'a> {
     Rows { x: &'a [f32], stride: usize },
 }
 
-/// Which micro-kernel computes the tiles.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Kernel {
-    Avx512,
-    Portable,
-}
-
-impl Kernel {
-    fn best() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Kernel::Avx512;
-            }
-        }
-        Kernel::Portable
-    }
-}
+/// Which micro-kernel computes the tiles: the table's `products` family.
+type Kernel = crate::kernels::Variant;
 
 /// [`matmul_packed`] for `rows, in_dim, out_dim > 0` with a chosen kernel; `out` with its row
 /// stride (at least `rows - 1` strides and `out_dim` values, checked by the callers).
@@ -529,8 +521,8 @@ impl Tile<'_> {
         debug_assert!(self.x.len() >= rows * self.kc);
         #[cfg(target_arch = "x86_64")]
         {
-            if self.kernel == Kernel::Avx512 {
-                // SAFETY: `Kernel::Avx512` is only chosen where AVX-512F is present, and the
+            if self.kernel == Kernel::Avx512 && self.kernel.available() {
+                // SAFETY: the CPU has AVX-512F (`available` checked it just above), and the
                 // caller's guarantee on `out` is the kernel's.
                 unsafe {
                     if self.x_stride == 0 {
@@ -793,18 +785,9 @@ impl Tile<'_> {
 mod tests {
     use super::*;
 
-    fn reference(x: &[f32], rows: usize, w: &[f32], n: usize, k: usize, b: &[f32]) -> Vec<f64> {
-        let mut y = vec![0.0f64; rows * n];
-        for r in 0..rows {
-            for o in 0..n {
-                let mut acc = f64::from(b[o]);
-                for i in 0..k {
-                    acc += f64::from(x[r * k + i]) * f64::from(w[o * k + i]);
-                }
-                y[r * n + o] = acc;
-            }
-        }
-        y
+    fn reference(x: &[f32], rows: usize, w: &[f32], n: usize, _k: usize, b: &[f32]) -> Vec<f64> {
+        use crate::reference::{f64s, linear};
+        linear(&f64s(x), rows, &f64s(w), &f64s(b), n)
     }
 
     /// Filled row by row or column by column, a zero weight equals the packed matrix.
@@ -875,10 +858,9 @@ mod tests {
             let packed = PackedWeight::pack(&w, n, k);
             assert_eq!(packed.to_row_major(), w);
             assert_eq!(packed.clone().to_row_major(), w);
-            let kernels = [Kernel::best(), Kernel::Portable];
             for (par, kernel) in [Par::Seq, Par::rayon(2)]
                 .into_iter()
-                .flat_map(|p| kernels.map(|k| (p, k)))
+                .flat_map(|p| Kernel::available_all().map(move |k| (p, k)))
             {
                 // x re-laid, and x read in place at a padded stride whose padding is NaN
                 // (a read of it would show in every sum).

@@ -1,6 +1,8 @@
 //! Math shared by the hub and the docked heads (DESIGN §4).
 //!
 //! - [`linear`]: `Linear(x) = x·Wᵀ + b` into preallocated outputs;
+//! - [`kernels`]: the one table of kernel variants, chosen once per process and logged;
+//! - [`bf16`]: the bf16 products (AMX-BF16, AVX512-BF16, portable) on one packed layout;
 //! - [`gemm`]: the packed-weight AVX-512 product behind [`Linear`] (skinny: rows = tokens);
 //! - [`mix`]: the docking's layer mix of one token (a small fixed matrix times the token's row in
 //!   every layer, RoPE undone in registers, streamed out);
@@ -15,9 +17,11 @@
 
 pub mod act;
 pub mod attention;
+pub mod bf16;
 pub mod block;
 pub mod embed;
 pub mod gemm;
+pub mod kernels;
 pub mod linear;
 pub mod mix;
 pub mod modules;

@@ -21,7 +21,7 @@ pub struct PairRotation<'a> {
 }
 
 /// How far ahead of its loads the kernel fetches each layer row, in 64-byte lines: measured
-/// side by side at the paper shape (alternating runs of the docking, session 5), it took 0.73-0.80x as long
+/// side by side at the paper shape (alternating runs of the docking, `wamctl bench head`), it took 0.73-0.80x as long
 /// with 4 to 32 lines as with none, 16 among the best.
 const PREFETCH_LINES: usize = 16;
 
@@ -35,6 +35,27 @@ const MAX_ROWS: usize = 24;
 /// returning.
 #[allow(clippy::too_many_arguments)]
 pub fn mix_rows(
+    a: &[f32],
+    rows: usize,
+    layers: usize,
+    x: &[f32],
+    x_stride: usize,
+    width: usize,
+    rot: Option<PairRotation<'_>>,
+    out: &mut [f32],
+    out_stride: usize,
+    stream: bool,
+) {
+    let variant = crate::kernels::table().mix;
+    #[rustfmt::skip]
+    mix_rows_on(variant, a, rows, layers, x, x_stride, width, rot, out, out_stride, stream);
+}
+
+/// [`mix_rows`] on variant `variant` of the `mix` family (the portable loop where the CPU lacks
+/// it).
+#[allow(clippy::too_many_arguments)]
+pub fn mix_rows_on(
+    variant: crate::kernels::Variant,
     a: &[f32],
     rows: usize,
     layers: usize,
@@ -84,7 +105,7 @@ pub fn mix_rows(
     };
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        if variant == crate::kernels::Variant::Avx512 && variant.available() {
             let groups = rows.div_ceil(MAX_ROWS);
             let mut r0 = 0;
             for g in 0..groups {
@@ -93,7 +114,7 @@ pub fn mix_rows(
                     a: &a[r0 * layers..],
                     ..m
                 };
-                // SAFETY: AVX-512F is present (checked above); rows r0..r0 + r of A and out lie
+                // SAFETY: AVX-512F is present (`available` checked it above); rows r0..r0 + r of A and out lie
                 // inside the slices (asserted above), and x's layer rows do.
                 unsafe { group.avx512(r, &mut out[r0 * out_stride..]) };
                 r0 += r;
@@ -314,36 +335,14 @@ mod tests {
                 });
                 // out rows 16 apart past the width, so that streamed rows can be aligned.
                 let out_stride = width.next_multiple_of(16) + 16;
-                for variant in ["streamed", "stored", "portable"] {
+                let variants = crate::kernels::Variant::available_all();
+                for (variant, stream) in variants.flat_map(|v| [(v, false), (v, true)]) {
                     // Rows start on 64-byte boundaries, so that the streamed stores run.
                     let mut buf = vec![7.0f32; rows * out_stride + 32 + 16];
                     let off = buf.as_ptr().align_offset(64).min(15);
                     let out = &mut buf[off..off + rows * out_stride + 32];
-                    match variant {
-                        "portable" => Mix {
-                            a: &a,
-                            layers,
-                            x: &x,
-                            x_stride,
-                            width,
-                            rot,
-                            out_stride,
-                            stream: false,
-                        }
-                        .portable(rows, out),
-                        v => mix_rows(
-                            &a,
-                            rows,
-                            layers,
-                            &x,
-                            x_stride,
-                            width,
-                            rot,
-                            out,
-                            out_stride,
-                            v == "streamed",
-                        ),
-                    }
+                    #[rustfmt::skip]
+                    mix_rows_on(variant, &a, rows, layers, &x, x_stride, width, rot, out, out_stride, stream);
                     for i in 0..rows {
                         for c in 0..out_stride {
                             let o = out[i * out_stride + c];
@@ -351,10 +350,13 @@ mod tests {
                                 let e = want[i * width + c];
                                 assert!(
                                     (f64::from(o) - e).abs() <= 1e-5 * (layers as f64).sqrt(),
-                                    "{variant} rot {with_rot} {rows}x{layers}x{width} [{i}, {c}]: {o} vs {e}"
+                                    "{variant} stream {stream} rot {with_rot} {rows}x{layers}x{width} [{i}, {c}]: {o} vs {e}"
                                 );
                             } else {
-                                assert_eq!(o, 7.0, "{variant}: wrote past the row at [{i}, {c}]");
+                                assert_eq!(
+                                    o, 7.0,
+                                    "{variant} stream {stream}: wrote past the row at [{i}, {c}]"
+                                );
                             }
                         }
                     }

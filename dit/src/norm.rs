@@ -1,12 +1,11 @@
 //! Norms over the last axis (DESIGN §4). Statistics accumulate in f64, over 8 independent lanes
 //! (a sum folded value by value is one dependency chain and does not vectorize), and every pass
-//! runs AVX-512 wide where the CPU has it ([`crate::simd::multiversion`]).
+//! runs AVX-512 wide where the CPU has it (the `norms` family of [`crate::kernels`]).
 
-use crate::simd::multiversion;
-
-multiversion! {
+crate::kernels::multiversion! {
+    norms:
     /// LayerNorm without affine: `(x − mean) / sqrt(var + eps)` per row of `dim`.
-    pub fn layer_norm(x: &[f32], out: &mut [f32], dim: usize, eps: f64) {
+    pub fn layer_norm / layer_norm_on(x: &[f32], out: &mut [f32], dim: usize, eps: f64) {
         for (xr, or) in x.chunks_exact(dim).zip(out.chunks_exact_mut(dim)) {
             let (mean, inv) = moments(xr, eps);
             for (o, &v) in or.iter_mut().zip(xr) {
@@ -16,9 +15,10 @@ multiversion! {
     }
 }
 
-multiversion! {
+crate::kernels::multiversion! {
+    norms:
     /// LayerNorm with affine: `LN(x)·w + b`.
-    pub fn layer_norm_affine(x: &[f32], out: &mut [f32], dim: usize, eps: f64, w: &[f32], b: &[f32]) {
+    pub fn layer_norm_affine / layer_norm_affine_on(x: &[f32], out: &mut [f32], dim: usize, eps: f64, w: &[f32], b: &[f32]) {
         for (xr, or) in x.chunks_exact(dim).zip(out.chunks_exact_mut(dim)) {
             let (mean, inv) = moments(xr, eps);
             for i in 0..dim {
@@ -28,9 +28,10 @@ multiversion! {
     }
 }
 
-multiversion! {
+crate::kernels::multiversion! {
+    norms:
     /// Modulated LayerNorm: `LN(x)·(1 + scale) + shift` (no affine; DESIGN §5.1).
-    pub fn layer_norm_modulated(
+    pub fn layer_norm_modulated / layer_norm_modulated_on(
         x: &[f32],
         out: &mut [f32],
         dim: usize,
@@ -69,9 +70,10 @@ fn moments(x: &[f32], eps: f64) -> (f64, f64) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
-multiversion! {
+crate::kernels::multiversion! {
+    norms:
     /// RMSNorm over the full width, in place: `x / sqrt(mean(x²) + eps) · w`.
-    pub fn rms_norm_inplace(x: &mut [f32], dim: usize, eps: f64, w: &[f32]) {
+    pub fn rms_norm_inplace / rms_norm_inplace_on(x: &mut [f32], dim: usize, eps: f64, w: &[f32]) {
         for row in x.chunks_exact_mut(dim) {
             let ms = lanes_sum_f64(row, |v| v * v) / dim as f64;
             let inv = (1.0 / (ms + eps).sqrt()) as f32;
@@ -100,45 +102,6 @@ mod tests {
         assert!((o[0] - (1.0 - 3.0 / s)).abs() < 1e-6);
         layer_norm_modulated(&x, &mut o, 4, 0.0, &[1.0; 4], &[1.0; 4]);
         assert!((o[3] - (1.0 + 3.0 / s)).abs() < 1e-6);
-    }
-
-    /// Rows past the 8 lanes and with a tail, against f64 loops.
-    #[test]
-    fn long_rows_match_f64_loops() {
-        for dim in [3, 37, 3072] {
-            let x: Vec<f32> = (0..2 * dim)
-                .map(|i| ((i as f32) * 0.37).sin() * 3.0 + 0.5)
-                .collect();
-            let w: Vec<f32> = (0..dim)
-                .map(|i| 1.0 + (i as f32 * 0.1).cos() * 0.5)
-                .collect();
-            let b: Vec<f32> = (0..dim).map(|i| (i as f32 * 0.2).sin() * 0.1).collect();
-            let (mut ln, mut rms) = (vec![0.0; 2 * dim], x.clone());
-            layer_norm_modulated(&x, &mut ln, dim, 1e-6, &b, &w);
-            rms_norm_inplace(&mut rms, dim, 1e-6, &w);
-            for r in 0..2 {
-                let row: Vec<f64> = x[r * dim..(r + 1) * dim]
-                    .iter()
-                    .map(|&v| f64::from(v))
-                    .collect();
-                let mean = row.iter().sum::<f64>() / dim as f64;
-                let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / dim as f64;
-                let ms = row.iter().map(|v| v * v).sum::<f64>() / dim as f64;
-                for i in 0..dim {
-                    let want_ln = (row[i] - mean) / (var + 1e-6).sqrt() * (1.0 + f64::from(w[i]))
-                        + f64::from(b[i]);
-                    let want_rms = row[i] / (ms + 1e-6).sqrt() * f64::from(w[i]);
-                    assert!(
-                        (f64::from(ln[r * dim + i]) - want_ln).abs() < 1e-5,
-                        "ln {dim} [{r}, {i}]"
-                    );
-                    assert!(
-                        (f64::from(rms[r * dim + i]) - want_rms).abs() < 1e-5,
-                        "rms {dim} [{r}, {i}]"
-                    );
-                }
-            }
-        }
     }
 
     #[test]

@@ -77,10 +77,21 @@ impl RopeTable {
 
     /// Rotates one row `x [heads·head_dim]` by the angles of table row `row`.
     fn rotate_row(&self, row: usize, x: &mut [f32], conj: bool) {
+        self.rotate_row_on(crate::kernels::table().rope, row, x, conj);
+    }
+
+    /// [`Self::rotate_row`] on one variant of the `rope` family.
+    pub(crate) fn rotate_row_on(
+        &self,
+        variant: crate::kernels::Variant,
+        row: usize,
+        x: &mut [f32],
+        conj: bool,
+    ) {
         let sign = if conj { -1.0 } else { 1.0 };
         let cos = &self.cos[row * self.pairs..(row + 1) * self.pairs];
         let sin = &self.sin[row * self.pairs..(row + 1) * self.pairs];
-        rotate_pairs(x, cos, sin, sign);
+        rotate_pairs_on(variant, x, cos, sin, sign);
     }
 
     /// Applies the rotation of table row `row` to one row `x [heads·head_dim]` in place (for
@@ -141,10 +152,11 @@ impl RopeTable {
     }
 }
 
-crate::simd::multiversion! {
+crate::kernels::multiversion! {
+    rope:
     /// Each head's adjacent pairs `(a, b)` of `x` (heads of `2·cos.len()` values) rotated by the
     /// angles whose cosines and sines are given: `(a·c − b·s, a·s + b·c)`, `s` times `sign`.
-    fn rotate_pairs(x: &mut [f32], cos: &[f32], sin: &[f32], sign: f32) {
+    fn rotate_pairs / rotate_pairs_on(x: &mut [f32], cos: &[f32], sin: &[f32], sign: f32) {
         for head in x.chunks_exact_mut(cos.len() * 2) {
             for ((pair, &c), &s) in head.chunks_exact_mut(2).zip(cos).zip(sin) {
                 let s = sign * s;

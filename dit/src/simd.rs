@@ -26,28 +26,40 @@ unsafe fn zero_upper() {
 /// Bytes of a transparent huge page (x86-64 and aarch64 Linux with 4 KiB base pages).
 const HUGE_PAGE: usize = 2 << 20;
 
-/// `len` zeroed f32 values that start on a cache line, and, from 1 MiB on, on transparent huge
+/// `len` zeroed values (f32 by default) that start on a cache line, and, from 1 MiB on, on transparent huge
 /// pages where the kernel grants them (Linux, `madvise(MADV_HUGEPAGE)` before the first touch).
 ///
 /// Why: the weights, the docking's mixed matrices and the packed attention keys are streamed from
 /// memory every frame or step, and on this VM (nested paging makes every TLB miss a long walk) a
 /// streaming read of 86 MB ran at 19.7 GB/s on huge pages against 12.3 GB/s on 4 KiB pages
-/// (measured side by side, session 5). A `Vec<f32>` only guarantees 4-byte alignment and gets
+/// (measured side by side). A `Vec<f32>` only guarantees 4-byte alignment and gets
 /// whatever pages malloc has.
-pub struct HugePageBuf {
-    ptr: std::ptr::NonNull<f32>,
+pub struct HugePageBuf<T: Plain = f32> {
+    ptr: std::ptr::NonNull<T>,
     len: usize,
     layout: std::alloc::Layout,
 }
 
-// SAFETY: the buffer owns its allocation exclusively, like a `Vec<f32>`; f32 is Send and Sync.
-unsafe impl Send for HugePageBuf {}
-// SAFETY: as above: shared access only reads through `&[f32]`.
-unsafe impl Sync for HugePageBuf {}
+/// Element types a [`HugePageBuf`] holds: plain numbers for which all-zero bytes are a value.
+///
+/// # Safety
+/// The all-zero bit pattern must be a valid `Self`, and `Self` must have no drop glue.
+pub unsafe trait Plain: Copy + Send + Sync + 'static {}
+// SAFETY: all-zero bytes are the f32 0.0; f32 is Copy.
+unsafe impl Plain for f32 {}
+// SAFETY: all-zero bytes are the u16 0 (bf16 +0.0); u16 is Copy.
+unsafe impl Plain for u16 {}
 
-impl HugePageBuf {
+// SAFETY: the buffer owns its allocation exclusively, like a `Vec<T>`; T is Send and Sync.
+unsafe impl<T: Plain> Send for HugePageBuf<T> {}
+// SAFETY: as above: shared access only reads through `&[T]`.
+unsafe impl<T: Plain> Sync for HugePageBuf<T> {}
+
+impl<T: Plain> HugePageBuf<T> {
     pub fn zeros(len: usize) -> Self {
-        let bytes = len.checked_mul(4).expect("buffer size overflows usize");
+        let bytes = len
+            .checked_mul(std::mem::size_of::<T>())
+            .expect("buffer size overflows usize");
         // From half a huge page on, rounded up to whole ones (a 1.5 MB per-head weight of the
         // docking takes one page: a third more memory, every access on one TLB entry).
         let align = if bytes >= HUGE_PAGE / 2 {
@@ -56,6 +68,7 @@ impl HugePageBuf {
             64
         };
         let size = bytes.next_multiple_of(align);
+        let align = align.max(std::mem::align_of::<T>());
         let layout = std::alloc::Layout::from_size_align(size, align)
             .expect("a multiple of a power-of-two alignment is a valid layout");
         if size == 0 {
@@ -79,7 +92,7 @@ impl HugePageBuf {
         }
         // SAFETY: `raw` is valid for `size` bytes; zeroing them is the pages' first touch (after
         // the advice, so that the kernel can back them with huge pages), and all-zero bytes are
-        // the f32 0.0.
+        // a valid T (`Plain`).
         unsafe { std::ptr::write_bytes(raw, 0, size) };
         Self {
             // SAFETY: `raw` is not null (checked above).
@@ -90,14 +103,14 @@ impl HugePageBuf {
     }
 
     /// A buffer holding a copy of `values`.
-    pub fn from_slice(values: &[f32]) -> Self {
+    pub fn from_slice(values: &[T]) -> Self {
         let mut b = Self::zeros(values.len());
         b.copy_from_slice(values);
         b
     }
 }
 
-impl Drop for HugePageBuf {
+impl<T: Plain> Drop for HugePageBuf<T> {
     fn drop(&mut self) {
         if self.layout.size() != 0 {
             // SAFETY: allocated in `zeros` with this layout, and freed only here.
@@ -106,67 +119,39 @@ impl Drop for HugePageBuf {
     }
 }
 
-impl Clone for HugePageBuf {
+impl<T: Plain> Clone for HugePageBuf<T> {
     fn clone(&self) -> Self {
         Self::from_slice(self)
     }
 }
 
-impl std::fmt::Debug for HugePageBuf {
+impl<T: Plain> std::fmt::Debug for HugePageBuf<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "HugePageBuf({} f32, {}-byte aligned)",
+            "HugePageBuf({} x {}, {}-byte aligned)",
             self.len,
+            std::any::type_name::<T>(),
             self.layout.align()
         )
     }
 }
 
-impl std::ops::Deref for HugePageBuf {
-    type Target = [f32];
-    fn deref(&self) -> &[f32] {
-        // SAFETY: `ptr` points at `len` initialized f32 (zeroed in `zeros`) owned by `self`, or
+impl<T: Plain> std::ops::Deref for HugePageBuf<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        // SAFETY: `ptr` points at `len` initialized T (zeroed in `zeros`) owned by `self`, or
         // is dangling with `len` 0, which a slice allows.
         unsafe { std::slice::from_raw_parts(self.ptr.as_ptr(), self.len) }
     }
 }
 
-impl std::ops::DerefMut for HugePageBuf {
-    fn deref_mut(&mut self) -> &mut [f32] {
+impl<T: Plain> std::ops::DerefMut for HugePageBuf<T> {
+    fn deref_mut(&mut self) -> &mut [T] {
         // SAFETY: as in `deref`, and `&mut self` makes the access exclusive.
         unsafe { std::slice::from_raw_parts_mut(self.ptr.as_ptr(), self.len) }
     }
 }
-
-/// Defines `fn $name` twice over one body: as built (baseline x86-64: its loops vectorize 4 wide)
-/// and for AVX-512 (16 wide), the second chosen at run time where the CPU has it. For the
-/// element-wise passes between the products (norms, RoPE, GELU, softmax), which would otherwise
-/// run at a quarter of the width the products run at.
-macro_rules! multiversion {
-    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
-        $(#[$m])*
-        $vis fn $name($($arg: $ty),*) {
-            #[inline(always)]
-            fn generic($($arg: $ty),*) $body
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx512f")]
-            unsafe fn avx512($($arg: $ty),*) {
-                generic($($arg),*)
-            }
-            #[cfg(target_arch = "x86_64")]
-            {
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F (checked just above).
-                    unsafe { avx512($($arg),*) };
-                    return;
-                }
-            }
-            generic($($arg),*)
-        }
-    };
-}
-pub(crate) use multiversion;
 
 #[cfg(test)]
 mod tests {
@@ -175,7 +160,7 @@ mod tests {
     #[test]
     fn zeroed_aligned_and_owned() {
         for len in [0, 1, 17, 1000, (2 << 20) / 4, 3 << 20] {
-            let mut a = HugePageBuf::zeros(len);
+            let mut a = HugePageBuf::<f32>::zeros(len);
             assert_eq!(a.len(), len);
             assert!(a.iter().all(|&v| v == 0.0));
             if len > 0 {

@@ -17,12 +17,12 @@
 //! further apart than their size, so that a head's rows, one per token, never lie a multiple of
 //! 4 KiB apart (rows that do all fall in one L1 set) and the projection reads them with no re-lay.
 //!
-//! Measured side by side (session 5): the mix on its own kernel took 12-17 ms where faer's GEMM
-//! and the undo pass took 17-25 ms (slow phase of the VM, memory-bound: 72 MB read, 58 MB
-//! written); the whole docking with the mix streamed 0.75-0.81x as long as with it stored; the
-//! projections with the heads split over the threads 0.84-1.03x (median 0.95) as long as with the
-//! tokens split. The docking as a whole: 0.81-0.91x the time of session 4's (faer mix, tokens
-//! split).
+//! Measured side by side at the paper shape (`wamctl bench head`, alternating builds, 2026-12): the
+//! mix on its own kernel took 12-17 ms where faer's GEMM and the undo pass took 17-25 ms
+//! (memory-bound: 72 MB read, 58 MB written); the whole docking with the mix streamed
+//! 0.75-0.81x as long as with it stored; the projections with the heads split over the threads
+//! 0.84-1.03x (median 0.95) as long as with the tokens split; the docking as a whole 0.81-0.91x
+//! as long as with faer's mix and the tokens split.
 
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};

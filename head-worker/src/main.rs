@@ -48,6 +48,11 @@ enum Cmd {
 fn main() {
     process::init_logging("head");
     let cli = Cli::parse();
+    // The kernel table, chosen once from the CPU and WAM_KERNEL, logged before any work.
+    if let Err(e) = dit::kernels::log() {
+        tracing::error!("{e}");
+        std::process::exit(1);
+    }
     let result = match cli.cmd {
         Cmd::Serve { head, args } => serve(&head, &args),
         Cmd::Once {

@@ -47,6 +47,11 @@ enum Cmd {
 fn main() {
     process::init_logging("hub");
     let cli = Cli::parse();
+    // The kernel table, chosen once from the CPU and WAM_KERNEL, logged before any work.
+    if let Err(e) = dit::kernels::log() {
+        tracing::error!("{e}");
+        std::process::exit(1);
+    }
     let result = match cli.cmd {
         Cmd::Serve(args) => serve(&args),
         Cmd::Once {

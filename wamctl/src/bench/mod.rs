@@ -636,6 +636,8 @@ pub fn run(args: BenchArgs) -> Result<i32> {
         config,
         seconds,
     } = args;
+    let kernels = dit::kernels::init()?;
+    println!("kernels: {}", kernels.describe());
     let threads = wam_runtime::process::available_cores().len().max(1);
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)

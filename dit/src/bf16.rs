@@ -1,0 +1,747 @@
+//! bf16 products (DESIGN §11): `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)` with W held as
+//! bf16, x rounded to bf16 as it is packed, and every sum accumulated in f32.
+//!
+//! One packed layout serves all three kernels of the table's `products_bf16` family:
+//! - AMX-BF16 (`TDPBF16PS` through `asm!`: the AMX intrinsics are unstable): C tiles of 16 rows
+//!   × 16 features in f32, A tiles of 16 rows × 32 bf16 of x, B tiles of 32 `in_dim` steps × 16
+//!   features stored VNNI-paired (16 rows of 16 pairs);
+//! - AVX512-BF16 (`VDPBF16PS`): one B tile row is exactly one register of 16 features × one pair
+//!   of `in_dim` steps, multiplied by a broadcast pair of x;
+//! - a portable loop over the same layout.
+//!
+//! Layout of a [`PackedBf16`]: `in_dim` padded with zeros to a multiple of 32 and cut into chunks
+//! of [`K_CHUNK`], `out_dim` padded to blocks of 32 features; a chunk holds its blocks one after
+//! the other, a block its 32-step groups, a group its two B tiles (features 0..16 and 16..32 of the
+//! block), a tile its 16 pairs of steps, each 16 features × 2 bf16. One block of one chunk is a
+//! contiguous run of `kc × 32` bf16 (256 KiB at `kc` = 4096, so it stays in L2 while every row
+//! group reuses it), read as one stream by the thread that owns the block.
+
+use crate::kernels::Bf16Variant;
+use crate::simd::HugePageBuf;
+use faer::Par;
+use rayon::prelude::*;
+
+/// `in_dim` steps of one AMX step (one A tile row: 32 bf16, 64 bytes).
+pub const K_STEP: usize = 32;
+/// Output features of one block (two B tiles of 16).
+pub const BLOCK: usize = 32;
+/// `in_dim` steps per chunk: x's chunk (rows × 4096 bf16, 0.9 MB at 112 rows) and one block of
+/// W's chunk (256 KiB) stay in L2 while they are reused.
+pub const K_CHUNK: usize = 4096;
+/// Rows of one tile.
+const TILE_ROWS: usize = 16;
+/// Rows of one AVX512-BF16 register block (2 × 8 accumulators, 2 weight registers, 1 broadcast).
+const DP_ROWS: usize = 8;
+/// bf16 values of one B tile (16 pairs × 16 features × 2).
+const TILE: usize = 512;
+/// Products below this many FLOPs run on the calling thread (a parallel split costs more).
+const PARALLEL_MIN_FLOPS: f64 = 4.0e6;
+
+/// `x` rounded to the nearest bf16, ties to even (NaN stays NaN, quieted).
+#[inline(always)]
+pub fn to_bf16(x: f32) -> u16 {
+    let b = x.to_bits();
+    let rounded = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
+    if x.is_nan() {
+        ((b >> 16) as u16) | 0x40
+    } else {
+        rounded
+    }
+}
+
+/// The f32 value of bf16 bits.
+#[inline(always)]
+pub fn from_bf16(b: u16) -> f32 {
+    f32::from_bits(u32::from(b) << 16)
+}
+
+crate::kernels::multiversion! {
+    products:
+    /// `dst[i] = to_bf16(src[i])` (at the width of the table's f32 products).
+    pub fn round_into / round_into_on(src: &[f32], dst: &mut [u16]) {
+        for (d, &s) in dst.iter_mut().zip(src) {
+            *d = to_bf16(s);
+        }
+    }
+}
+
+/// W `[out_dim, in_dim]` as bf16 in the layout of the module doc.
+#[derive(Debug, Clone)]
+pub struct PackedBf16 {
+    buf: HugePageBuf<u16>,
+    in_dim: usize,
+    out_dim: usize,
+    /// `in_dim` rounded up to [`K_STEP`].
+    k_pad: usize,
+    /// `out_dim` rounded up to [`BLOCK`].
+    n_pad: usize,
+}
+
+impl PackedBf16 {
+    /// Packs a row-major f32 `w [out_dim, in_dim]`, each value rounded to bf16 once.
+    pub fn from_f32(w: &[f32], out_dim: usize, in_dim: usize) -> Self {
+        assert_eq!(
+            w.len(),
+            out_dim * in_dim,
+            "weight is not [{out_dim}, {in_dim}]"
+        );
+        let mut p = Self::zeros(out_dim, in_dim);
+        for o in 0..out_dim {
+            p.set_row_with(o, |i| to_bf16(w[o * in_dim + i]));
+        }
+        p
+    }
+
+    /// Packs row-major bf16 bits `w [out_dim, in_dim]` as they are.
+    pub fn from_bits(w: &[u16], out_dim: usize, in_dim: usize) -> Self {
+        assert_eq!(
+            w.len(),
+            out_dim * in_dim,
+            "weight is not [{out_dim}, {in_dim}]"
+        );
+        let mut p = Self::zeros(out_dim, in_dim);
+        for o in 0..out_dim {
+            p.set_row_with(o, |i| w[o * in_dim + i]);
+        }
+        p
+    }
+
+    /// W = 0.
+    pub fn zeros(out_dim: usize, in_dim: usize) -> Self {
+        let (k_pad, n_pad) = (
+            in_dim.next_multiple_of(K_STEP),
+            out_dim.next_multiple_of(BLOCK),
+        );
+        Self {
+            buf: HugePageBuf::zeros(k_pad * n_pad),
+            in_dim,
+            out_dim,
+            k_pad,
+            n_pad,
+        }
+    }
+
+    /// `W[o, i] = f(i)` for every `i`.
+    fn set_row_with(&mut self, o: usize, f: impl Fn(usize) -> u16) {
+        let (nb, t, j) = (o / BLOCK, (o % BLOCK) / TILE_ROWS, o % TILE_ROWS);
+        for c in 0..self.chunks() {
+            let k0 = c * K_CHUNK;
+            let region = self.region_start(c, nb);
+            for k in 0..K_CHUNK.min(self.in_dim.saturating_sub(k0)) {
+                let (s, r, p) = (k / K_STEP, (k % K_STEP) / 2, k % 2);
+                self.buf[region + s * 2 * TILE + t * TILE + r * 32 + j * 2 + p] = f(k0 + k);
+            }
+        }
+    }
+
+    pub fn in_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.out_dim
+    }
+
+    /// `W[o, i]` as bf16 bits.
+    pub fn get_bits(&self, o: usize, i: usize) -> u16 {
+        assert!(o < self.out_dim && i < self.in_dim);
+        let (c, k) = (i / K_CHUNK, i % K_CHUNK);
+        let (nb, t, j) = (o / BLOCK, (o % BLOCK) / TILE_ROWS, o % TILE_ROWS);
+        let (s, r, p) = (k / K_STEP, (k % K_STEP) / 2, k % 2);
+        self.buf[self.region_start(c, nb) + s * 2 * TILE + t * TILE + r * 32 + j * 2 + p]
+    }
+
+    /// `W[o, i]`.
+    pub fn get(&self, o: usize, i: usize) -> f32 {
+        from_bf16(self.get_bits(o, i))
+    }
+
+    /// Bytes of the weights (without padding): what one product streams.
+    pub fn bytes(&self) -> usize {
+        self.out_dim * self.in_dim * 2
+    }
+
+    fn chunks(&self) -> usize {
+        self.k_pad.div_ceil(K_CHUNK)
+    }
+
+    /// `in_dim` steps of chunk `c` (a multiple of [`K_STEP`]).
+    fn chunk_len(&self, c: usize) -> usize {
+        K_CHUNK.min(self.k_pad - c * K_CHUNK)
+    }
+
+    /// Where block `nb` of chunk `c` starts.
+    fn region_start(&self, c: usize, nb: usize) -> usize {
+        c * K_CHUNK * self.n_pad + nb * self.chunk_len(c) * BLOCK
+    }
+
+    fn blocks(&self) -> usize {
+        self.n_pad / BLOCK
+    }
+}
+
+thread_local! {
+    /// x rounded to bf16 `[rows rounded up to 32, k_pad]` and the f32 sums `[rows rounded up to
+    /// 32, n_pad]`, grown to the largest product once (no allocation per frame).
+    static SCRATCH: std::cell::RefCell<(Vec<u16>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// `out [rows, out_dim] = x · Wᵀ (+ b)` on the table's bf16 product kernel, x rows `x_stride`
+/// values apart, out rows `out_stride` apart (out's other columns untouched); the blocks of
+/// features spread over `par`'s threads.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bf16(
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    w: &PackedBf16,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    out_stride: usize,
+    par: Par,
+) {
+    let variant = crate::kernels::table().products_bf16;
+    #[rustfmt::skip]
+    matmul_bf16_on(variant, x, x_stride, rows, w, bias, out, out_stride, par);
+}
+
+/// [`matmul_bf16`] on one variant of the family (the portable loop where the CPU lacks it).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bf16_on(
+    variant: Bf16Variant,
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    w: &PackedBf16,
+    bias: Option<&[f32]>,
+    out: &mut [f32],
+    out_stride: usize,
+    par: Par,
+) {
+    let (k, n) = (w.in_dim, w.out_dim);
+    assert!(
+        x_stride >= k && (rows == 0 || x.len() >= (rows - 1) * x_stride + k),
+        "matmul_bf16: x holds {} values, not {rows} rows of {k} at stride {x_stride}",
+        x.len()
+    );
+    assert!(
+        out_stride >= n && (rows == 0 || out.len() >= (rows - 1) * out_stride + n),
+        "matmul_bf16: out holds {} values, not {rows} rows of {n} at stride {out_stride}",
+        out.len()
+    );
+    assert!(bias.is_none_or(|b| b.len() == n), "bias is not [{n}]");
+    if rows == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        for r in 0..rows {
+            let row = &mut out[r * out_stride..r * out_stride + n];
+            match bias {
+                Some(b) => row.copy_from_slice(b),
+                None => row.fill(0.0),
+            }
+        }
+        return;
+    }
+    let variant = if variant.available() {
+        variant
+    } else {
+        Bf16Variant::Portable
+    };
+    let rows_pad = rows.next_multiple_of(2 * TILE_ROWS);
+    SCRATCH.with(|cell| {
+        let mut scratch = cell.borrow_mut();
+        let (xb, acc) = &mut *scratch;
+        let (xb_len, acc_len) = (rows_pad * w.k_pad, rows_pad * w.n_pad);
+        if xb.len() < xb_len {
+            xb.resize(xb_len, 0);
+        }
+        if acc.len() < acc_len {
+            acc.resize(acc_len, 0.0);
+        }
+        let xb = &mut xb[..xb_len];
+        // Rows past `rows` and steps past `in_dim` are zero, so that whole tiles add nothing.
+        for r in 0..rows_pad {
+            let dst = &mut xb[r * w.k_pad..(r + 1) * w.k_pad];
+            if r < rows {
+                round_into(&x[r * x_stride..r * x_stride + k], &mut dst[..k]);
+                dst[k..].fill(0);
+            } else {
+                dst.fill(0);
+            }
+        }
+        let xb = &*xb;
+        let acc = SharedOut(acc[..acc_len].as_mut_ptr());
+        let dst = SharedOut(out.as_mut_ptr());
+        let blocks = w.blocks();
+        let flops = 2.0 * (rows * k * n) as f64;
+        let threads = if flops < PARALLEL_MIN_FLOPS {
+            1
+        } else {
+            crate::threads(par).min(blocks)
+        };
+        let run = |range: std::ops::Range<usize>| {
+            // SAFETY: `acc` holds rows_pad × n_pad sums and `out` `rows` rows of `n` values
+            // `out_stride` apart (asserted above), both outlive this call; each thread writes only
+            // the columns of its own blocks, so no two threads touch one value.
+            unsafe {
+                blocks_product(variant, xb, rows, rows_pad, w, acc, range.clone());
+                epilogue(rows, w, bias, acc, (dst, out_stride), range);
+            }
+        };
+        if threads <= 1 {
+            run(0..blocks);
+        } else {
+            let per = blocks.div_ceil(threads);
+            (0..threads)
+                .into_par_iter()
+                .for_each(|t| run(t * per..((t + 1) * per).min(blocks)));
+        }
+    });
+    crate::simd::clear_upper_state();
+}
+
+/// A pointer to f32 values that the threads of one product write in disjoint columns.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+// SAFETY: the threads of one product write disjoint blocks' columns (see `matmul_bf16_on`).
+unsafe impl Send for SharedOut {}
+// SAFETY: as above; the pointer itself is only copied.
+unsafe impl Sync for SharedOut {}
+
+/// The sums of blocks `range` over every chunk into `acc` (`[rows_pad, n_pad]`).
+///
+/// # Safety
+/// `acc` must hold `rows_pad × w.n_pad` values that no other thread touches in these blocks'
+/// columns; `xb` holds `rows_pad × w.k_pad` values; `variant` is available on this CPU.
+unsafe fn blocks_product(
+    variant: Bf16Variant,
+    xb: &[u16],
+    rows: usize,
+    rows_pad: usize,
+    w: &PackedBf16,
+    acc: SharedOut,
+    range: std::ops::Range<usize>,
+) {
+    debug_assert!(xb.len() >= rows_pad * w.k_pad);
+    match variant {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the caller's guarantees are the kernel's; AMX is granted (`available`).
+        Bf16Variant::Amx => unsafe { amx::blocks(xb, rows_pad, w, acc.0, range) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above; the CPU has AVX512-BF16 (`available`).
+        Bf16Variant::Avx512Bf16 => unsafe { dp::blocks(xb, rows, w, acc.0, range) },
+        // SAFETY: as above.
+        _ => unsafe { portable_blocks(xb, rows, w, acc.0, range) },
+    }
+}
+
+/// `out[r, c] = acc[r, c] + b[c]` over the columns of blocks `range`.
+///
+/// # Safety
+/// As for [`blocks_product`]; `out` holds `rows` rows of `w.out_dim` values `out_stride` apart
+/// that no other thread touches in these columns.
+unsafe fn epilogue(
+    rows: usize,
+    w: &PackedBf16,
+    bias: Option<&[f32]>,
+    acc: SharedOut,
+    (out, out_stride): (SharedOut, usize),
+    range: std::ops::Range<usize>,
+) {
+    let c0 = range.start * BLOCK;
+    let c1 = (range.end * BLOCK).min(w.out_dim);
+    if c0 >= c1 {
+        return;
+    }
+    for r in 0..rows {
+        // SAFETY: row r's columns c0..c1 of acc and out lie inside them (caller) and are this
+        // thread's alone.
+        let (a, o) = unsafe {
+            (
+                std::slice::from_raw_parts(acc.0.add(r * w.n_pad + c0), c1 - c0),
+                std::slice::from_raw_parts_mut(out.0.add(r * out_stride + c0), c1 - c0),
+            )
+        };
+        match bias {
+            Some(b) => o
+                .iter_mut()
+                .zip(a)
+                .zip(&b[c0..c1])
+                .for_each(|((o, a), b)| *o = a + b),
+            None => o.copy_from_slice(a),
+        }
+    }
+}
+
+/// The portable kernel: the same sums, one value at a time.
+///
+/// # Safety
+/// As for [`blocks_product`].
+unsafe fn portable_blocks(
+    xb: &[u16],
+    rows: usize,
+    w: &PackedBf16,
+    acc: *mut f32,
+    range: std::ops::Range<usize>,
+) {
+    for c in 0..w.chunks() {
+        let (k0, kc) = (c * K_CHUNK, w.chunk_len(c));
+        for nb in range.clone() {
+            let region = &w.buf[w.region_start(c, nb)..][..kc * BLOCK];
+            for r in 0..rows {
+                let xr = &xb[r * w.k_pad + k0..][..kc];
+                let mut sums = [0.0f32; BLOCK];
+                for s in 0..kc / K_STEP {
+                    let group = &region[s * 2 * TILE..(s + 1) * 2 * TILE];
+                    for pair in 0..K_STEP / 2 {
+                        let (x0, x1) = (
+                            from_bf16(xr[s * K_STEP + 2 * pair]),
+                            from_bf16(xr[s * K_STEP + 2 * pair + 1]),
+                        );
+                        for (f, sum) in sums.iter_mut().enumerate() {
+                            let at = (f / TILE_ROWS) * TILE + pair * 32 + (f % TILE_ROWS) * 2;
+                            *sum += x0 * from_bf16(group[at]) + x1 * from_bf16(group[at + 1]);
+                        }
+                    }
+                }
+                // SAFETY: row r's 32 columns of block nb lie inside acc (rows_pad × n_pad) and
+                // are this thread's alone (caller).
+                let dst = unsafe {
+                    std::slice::from_raw_parts_mut(acc.add(r * w.n_pad + nb * BLOCK), BLOCK)
+                };
+                if c == 0 {
+                    dst.copy_from_slice(&sums);
+                } else {
+                    dst.iter_mut().zip(&sums).for_each(|(d, s)| *d += s);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod dp {
+    //! The AVX512-BF16 kernel: up to [`DP_ROWS`] rows × one block of 32 features in 16
+    //! accumulators; per pair of `in_dim` steps, two weight registers (one B tile row each) and
+    //! one broadcast pair of x per row.
+    use super::{PackedBf16, BLOCK, DP_ROWS, K_CHUNK, K_STEP, TILE};
+    use std::arch::x86_64::*;
+
+    /// # Safety
+    /// As for `blocks_product`; the CPU has AVX-512F and AVX512-BF16.
+    pub(super) unsafe fn blocks(
+        xb: &[u16],
+        rows: usize,
+        w: &PackedBf16,
+        acc: *mut f32,
+        range: std::ops::Range<usize>,
+    ) {
+        let groups = rows.div_ceil(DP_ROWS);
+        for c in 0..w.chunks() {
+            for nb in range.clone() {
+                let mut r0 = 0;
+                for g in 0..groups {
+                    let r = rows / groups + usize::from(g < rows % groups);
+                    // SAFETY: the caller's guarantees; rows r0..r0 + r lie inside rows.
+                    unsafe { block(xb, r0, r, w, c, nb, acc) };
+                    r0 += r;
+                }
+            }
+        }
+    }
+
+    /// Rows `r0..r0 + rows` of block `nb`, chunk `c`.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn block(
+        xb: &[u16],
+        r0: usize,
+        rows: usize,
+        w: &PackedBf16,
+        c: usize,
+        nb: usize,
+        acc: *mut f32,
+    ) {
+        macro_rules! rows {
+            ($($n:literal)*) => {
+                match rows {
+                    // SAFETY: the caller's guarantees.
+                    $($n => unsafe { block_rows::<$n>(xb, r0, w, c, nb, acc) },)*
+                    _ => unreachable!("row groups hold 1 to {DP_ROWS} rows"),
+                }
+            };
+        }
+        rows!(1 2 3 4 5 6 7 8);
+    }
+
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn block_rows<const R: usize>(
+        xb: &[u16],
+        r0: usize,
+        w: &PackedBf16,
+        c: usize,
+        nb: usize,
+        acc: *mut f32,
+    ) {
+        let (k0, kc) = (c * K_CHUNK, w.chunk_len(c));
+        let region = w.buf[w.region_start(c, nb)..][..kc * BLOCK].as_ptr();
+        let mut lo = [_mm512_setzero_ps(); R];
+        let mut hi = [_mm512_setzero_ps(); R];
+        let xrows: [*const u16; R] =
+            std::array::from_fn(|i| xb[(r0 + i) * w.k_pad + k0..][..kc].as_ptr());
+        for s in 0..kc / K_STEP {
+            for pair in 0..K_STEP / 2 {
+                // SAFETY: the group of step s lies inside the region (kc × 32 values), and each
+                // x row holds kc values from k0 on.
+                unsafe {
+                    let at = region.add(s * 2 * TILE + pair * 32);
+                    let w0: __m512bh = std::mem::transmute(_mm512_loadu_si512(at.cast()));
+                    let w1: __m512bh = std::mem::transmute(_mm512_loadu_si512(at.add(TILE).cast()));
+                    for i in 0..R {
+                        let p = xrows[i]
+                            .add(s * K_STEP + 2 * pair)
+                            .cast::<i32>()
+                            .read_unaligned();
+                        let xv: __m512bh = std::mem::transmute(_mm512_set1_epi32(p));
+                        lo[i] = _mm512_dpbf16_ps(lo[i], xv, w0);
+                        hi[i] = _mm512_dpbf16_ps(hi[i], xv, w1);
+                    }
+                }
+            }
+        }
+        for i in 0..R {
+            // SAFETY: row r0 + i's 32 columns of block nb lie inside acc and are this thread's.
+            unsafe {
+                let dst = acc.add((r0 + i) * w.n_pad + nb * BLOCK);
+                if c > 0 {
+                    lo[i] = _mm512_add_ps(lo[i], _mm512_loadu_ps(dst));
+                    hi[i] = _mm512_add_ps(hi[i], _mm512_loadu_ps(dst.add(16)));
+                }
+                _mm512_storeu_ps(dst, lo[i]);
+                _mm512_storeu_ps(dst.add(16), hi[i]);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod amx {
+    //! The AMX-BF16 kernel. Tiles: 0-3 the f32 sums of 32 rows × 32 features (two row tiles ×
+    //! two feature tiles), 4-5 the A tiles of x (rows 0..16 and 16..32 of the group), 6-7 the B
+    //! tiles of W (features 0..16 and 16..32 of the block). The tile registers keep their values
+    //! between `asm!` blocks (the compiler never allocates them: the AMX target features are not
+    //! enabled for Rust code).
+    use super::{PackedBf16, BLOCK, K_CHUNK, K_STEP, TILE, TILE_ROWS};
+    use std::arch::asm;
+
+    /// The tile configuration: palette 1, eight tiles of 16 rows × 64 bytes.
+    #[repr(C, align(64))]
+    struct TileConfig([u8; 64]);
+
+    impl TileConfig {
+        fn full() -> Self {
+            let mut c = [0u8; 64];
+            c[0] = 1;
+            for t in 0..8 {
+                c[16 + 2 * t] = 64;
+                c[48 + t] = TILE_ROWS as u8;
+            }
+            Self(c)
+        }
+    }
+
+    /// # Safety
+    /// As for `blocks_product`; AMX is granted to this process; `rows_pad` is a multiple of 32.
+    pub(super) unsafe fn blocks(
+        xb: &[u16],
+        rows_pad: usize,
+        w: &PackedBf16,
+        acc: *mut f32,
+        range: std::ops::Range<usize>,
+    ) {
+        let cfg = TileConfig::full();
+        // SAFETY: the configuration is a valid palette-1 layout; the tile state is granted.
+        unsafe { asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly)) };
+        let (a_stride, c_stride) = (w.k_pad * 2, w.n_pad * 4);
+        for c in 0..w.chunks() {
+            let (k0, kc) = (c * K_CHUNK, w.chunk_len(c));
+            for nb in range.clone() {
+                let region = w.buf[w.region_start(c, nb)..][..kc * BLOCK].as_ptr();
+                for r0 in (0..rows_pad).step_by(2 * TILE_ROWS) {
+                    let a = xb[r0 * w.k_pad + k0..].as_ptr();
+                    // SAFETY: rows r0..r0 + 32 of acc's block nb are this thread's (caller); the
+                    // tile reads stay inside xb (rows_pad × k_pad) and the region.
+                    unsafe {
+                        let cp = acc.add(r0 * w.n_pad + nb * BLOCK);
+                        let cp_lo = cp.add(TILE_ROWS * w.n_pad);
+                        if c == 0 {
+                            asm!(
+                                "tilezero tmm0",
+                                "tilezero tmm1",
+                                "tilezero tmm2",
+                                "tilezero tmm3",
+                                options(nostack, nomem)
+                            );
+                        } else {
+                            asm!(
+                                "tileloadd tmm0, [{c0} + {cs}*1]",
+                                "tileloadd tmm1, [{c1} + {cs}*1]",
+                                "tileloadd tmm2, [{c2} + {cs}*1]",
+                                "tileloadd tmm3, [{c3} + {cs}*1]",
+                                c0 = in(reg) cp,
+                                c1 = in(reg) cp.add(16),
+                                c2 = in(reg) cp_lo,
+                                c3 = in(reg) cp_lo.add(16),
+                                cs = in(reg) c_stride,
+                                options(nostack, readonly)
+                            );
+                        }
+                        for s in 0..kc / K_STEP {
+                            let (a0, b0) = (a.add(s * K_STEP), region.add(s * 2 * TILE));
+                            asm!(
+                                "tileloadd tmm4, [{a0} + {as_}*1]",
+                                "tileloadd tmm5, [{a1} + {as_}*1]",
+                                "tileloadd tmm6, [{b0} + {bs}*1]",
+                                "tileloadd tmm7, [{b1} + {bs}*1]",
+                                "tdpbf16ps tmm0, tmm4, tmm6",
+                                "tdpbf16ps tmm1, tmm4, tmm7",
+                                "tdpbf16ps tmm2, tmm5, tmm6",
+                                "tdpbf16ps tmm3, tmm5, tmm7",
+                                a0 = in(reg) a0,
+                                a1 = in(reg) a0.add(TILE_ROWS * w.k_pad),
+                                b0 = in(reg) b0,
+                                b1 = in(reg) b0.add(TILE),
+                                as_ = in(reg) a_stride,
+                                bs = in(reg) 64usize,
+                                options(nostack, readonly)
+                            );
+                        }
+                        asm!(
+                            "tilestored [{c0} + {cs}*1], tmm0",
+                            "tilestored [{c1} + {cs}*1], tmm1",
+                            "tilestored [{c2} + {cs}*1], tmm2",
+                            "tilestored [{c3} + {cs}*1], tmm3",
+                            c0 = in(reg) cp,
+                            c1 = in(reg) cp.add(16),
+                            c2 = in(reg) cp_lo,
+                            c3 = in(reg) cp_lo.add(16),
+                            cs = in(reg) c_stride,
+                            options(nostack)
+                        );
+                    }
+                }
+            }
+        }
+        // SAFETY: releases the tile state this call configured.
+        unsafe { asm!("tilerelease", options(nostack, nomem)) };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reference::{f64s, linear};
+
+    #[test]
+    fn rounding_is_to_nearest_even() {
+        assert_eq!(to_bf16(1.0), 0x3f80);
+        // 1 + 2^-8 is halfway between 1 and 1 + 2^-7: ties to the even 1.0.
+        assert_eq!(to_bf16(f32::from_bits(0x3f80_8000)), 0x3f80);
+        // Just above halfway rounds up; 1 + 3·2^-8 (halfway, odd below) rounds up to even.
+        assert_eq!(to_bf16(f32::from_bits(0x3f80_8001)), 0x3f81);
+        assert_eq!(to_bf16(f32::from_bits(0x3f81_8000)), 0x3f82);
+        assert_eq!(to_bf16(-2.5), 0xc020);
+        assert!(from_bf16(to_bf16(f32::NAN)).is_nan());
+        assert_eq!(from_bf16(to_bf16(f32::INFINITY)), f32::INFINITY);
+        for v in [0.1f32, -3.7, 1e-3, 12345.0] {
+            assert!(((from_bf16(to_bf16(v)) - v) / v).abs() <= 1.0 / 256.0);
+        }
+    }
+
+    #[test]
+    fn packing_round_trips_every_value() {
+        for &(n, k) in &[(1, 1), (33, 5), (40, 65), (64, K_CHUNK + 40)] {
+            let w: Vec<f32> = (0..n * k).map(|v| (v as f32 * 0.7).sin()).collect();
+            let p = PackedBf16::from_f32(&w, n, k);
+            let bits: Vec<u16> = w.iter().map(|&v| to_bf16(v)).collect();
+            let q = PackedBf16::from_bits(&bits, n, k);
+            for o in 0..n {
+                for i in 0..k {
+                    assert_eq!(p.get_bits(o, i), bits[o * k + i], "[{o}, {i}]");
+                    assert_eq!(q.get_bits(o, i), bits[o * k + i]);
+                }
+            }
+            // Padding is zero.
+            assert_eq!(
+                p.buf.iter().filter(|&&b| b != 0).count(),
+                bits.iter().filter(|&&b| b != 0).count()
+            );
+        }
+    }
+
+    /// Every variant this CPU runs against f64 loops on the bf16-rounded operands: every row
+    /// count from 1 to a tile group's 32 + 1 and past, partial blocks, several chunks, odd
+    /// in_dim, strided x and out (their padding NaN or untouched), with and without bias, on
+    /// one thread and two.
+    #[test]
+    fn every_variant_matches_f64_over_every_edge() {
+        let every_rows = (1..=2 * TILE_ROWS + 1).map(|r| (r, 37, 40));
+        let cases: Vec<(usize, usize, usize)> = every_rows
+            .chain([
+                (1, 1, 1),
+                (5, 7, 3),
+                (16, 64, 32),
+                (17, 33, 47),
+                (98, 96, 70),
+                (40, 2 * K_CHUNK + 72, 33),
+                (3, 0, 5),
+            ])
+            .collect();
+        for &(rows, k, n) in &cases {
+            let x: Vec<f32> = (0..rows * k).map(|v| (v as f32 * 0.37).sin()).collect();
+            let w: Vec<f32> = (0..n * k).map(|v| (v as f32 * 0.11).cos()).collect();
+            let b: Vec<f32> = (0..n).map(|c| c as f32 * 0.25 - 1.0).collect();
+            let packed = PackedBf16::from_f32(&w, n, k);
+            // The reference multiplies the rounded operands exactly, in f64.
+            let xr: Vec<f32> = x.iter().map(|&v| from_bf16(to_bf16(v))).collect();
+            let wr: Vec<f32> = w.iter().map(|&v| from_bf16(to_bf16(v))).collect();
+            let want = linear(&f64s(&xr), rows, &f64s(&wr), &f64s(&b), n);
+            let want_nb = linear(&f64s(&xr), rows, &f64s(&wr), &[], n);
+            let (xs, os) = (k + 5, n + 3);
+            let mut strided = vec![f32::NAN; rows * xs];
+            for r in 0..rows {
+                strided[r * xs..r * xs + k].copy_from_slice(&x[r * k..(r + 1) * k]);
+            }
+            for variant in Bf16Variant::available_all() {
+                for par in [Par::Seq, Par::rayon(2)] {
+                    for with_bias in [true, false] {
+                        let mut out = vec![7.0f32; rows * os];
+                        let bias = with_bias.then_some(&b[..]);
+                        #[rustfmt::skip]
+                        matmul_bf16_on(variant, &strided, xs, rows, &packed, bias, &mut out, os, par);
+                        let want = if with_bias { &want } else { &want_nb };
+                        let tol = 1e-5 * (k as f64).sqrt().max(1.0);
+                        for r in 0..rows {
+                            for c in 0..os {
+                                let o = out[r * os + c];
+                                if c < n {
+                                    let e = want[r * n + c];
+                                    assert!(
+                                        (f64::from(o) - e).abs() <= tol,
+                                        "{variant} {rows}x{k}x{n} bias {with_bias} [{r}, {c}]: {o} vs {e}"
+                                    );
+                                } else {
+                                    assert_eq!(
+                                        o, 7.0,
+                                        "{variant}: wrote past the row at [{r}, {c}]"
+                                    );
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
