@@ -249,7 +249,7 @@ pub fn matmul_bf16_on(
     } else {
         Bf16Variant::Portable
     };
-    let rows_pad = rows.next_multiple_of(2 * TILE_ROWS);
+    let rows_pad = rows.next_multiple_of(TILE_ROWS);
     SCRATCH.with(|cell| {
         let mut scratch = cell.borrow_mut();
         let (xb, acc) = &mut *scratch;
@@ -261,14 +261,22 @@ pub fn matmul_bf16_on(
             acc.resize(acc_len, 0.0);
         }
         let xb = &mut xb[..xb_len];
-        // Rows past `rows` and steps past `in_dim` are zero, so that whole tiles add nothing.
+        // x as A tiles ([`x_tile`]); rows past `rows` and steps past `in_dim` are zero, so that
+        // whole tiles add nothing.
+        let steps = w.k_pad / K_STEP;
         for r in 0..rows_pad {
-            let dst = &mut xb[r * w.k_pad..(r + 1) * w.k_pad];
-            if r < rows {
-                round_into(&x[r * x_stride..r * x_stride + k], &mut dst[..k]);
-                dst[k..].fill(0);
-            } else {
-                dst.fill(0);
+            let row = (r < rows).then(|| &x[r * x_stride..r * x_stride + k]);
+            for s in 0..steps {
+                let at = x_tile(r / TILE_ROWS, s, steps) + (r % TILE_ROWS) * K_STEP;
+                let dst = &mut xb[at..at + K_STEP];
+                let (k0, k1) = (s * K_STEP, ((s + 1) * K_STEP).min(k));
+                match row {
+                    Some(row) if k0 < k => {
+                        round_into(&row[k0..k1], &mut dst[..k1 - k0]);
+                        dst[k1 - k0..].fill(0);
+                    }
+                    _ => dst.fill(0),
+                }
             }
         }
         let xb = &*xb;
@@ -287,7 +295,7 @@ pub fn matmul_bf16_on(
             // the columns of its own blocks, so no two threads touch one value.
             unsafe {
                 blocks_product(variant, xb, rows, rows_pad, w, acc, range.clone());
-                epilogue(rows, w, bias, acc, (dst, out_stride), range);
+                epilogue(rows, rows_pad, w, bias, acc, (dst, out_stride), range);
             }
         };
         if threads <= 1 {
@@ -302,6 +310,15 @@ pub fn matmul_bf16_on(
     crate::simd::clear_upper_state();
 }
 
+/// Where A tile (row tile `rt`, step `s`) of x starts in the packed x: x is stored as tiles of 16
+/// rows × 32 bf16 (1 KiB, one tile load of 16 consecutive lines), a row tile's steps one after
+/// the other. Read in place with rows `in_dim` apart, a tile's 16 rows would fall in two L1 sets
+/// at in_dim = 3072 (rows 6 KiB apart).
+#[inline(always)]
+fn x_tile(rt: usize, s: usize, steps: usize) -> usize {
+    (rt * steps + s) * TILE_ROWS * K_STEP
+}
+
 /// A pointer to f32 values that the threads of one product write in disjoint columns.
 #[derive(Clone, Copy)]
 struct SharedOut(*mut f32);
@@ -310,11 +327,20 @@ unsafe impl Send for SharedOut {}
 // SAFETY: as above; the pointer itself is only copied.
 unsafe impl Sync for SharedOut {}
 
-/// The sums of blocks `range` over every chunk into `acc` (`[rows_pad, n_pad]`).
+/// Where C tile (block `nb`, row tile `rt`, feature half `t`) of the sums starts: the sums are
+/// stored as tiles of 16 rows × 16 f32 (1 KiB, one tile load or store of 16 consecutive lines), a
+/// block's row tiles one after the other. Stored row-major, a tile's rows would lie `n_pad` floats
+/// apart (12 KiB at 3072 features: all 16 in one L1 set).
+#[inline(always)]
+fn acc_tile(nb: usize, rt: usize, t: usize, row_tiles: usize) -> usize {
+    ((nb * row_tiles + rt) * 2 + t) * TILE_ROWS * 16
+}
+
+/// The sums of blocks `range` over every chunk into `acc` (tiles of [`acc_tile`]).
 ///
 /// # Safety
 /// `acc` must hold `rows_pad × w.n_pad` values that no other thread touches in these blocks'
-/// columns; `xb` holds `rows_pad × w.k_pad` values; `variant` is available on this CPU.
+/// tiles; `xb` holds `rows_pad × w.k_pad` values; `variant` is available on this CPU.
 unsafe fn blocks_product(
     variant: Bf16Variant,
     xb: &[u16],
@@ -325,15 +351,16 @@ unsafe fn blocks_product(
     range: std::ops::Range<usize>,
 ) {
     debug_assert!(xb.len() >= rows_pad * w.k_pad);
+    let row_tiles = rows_pad / TILE_ROWS;
     match variant {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the caller's guarantees are the kernel's; AMX is granted (`available`).
-        Bf16Variant::Amx => unsafe { amx::blocks(xb, rows_pad, w, acc.0, range) },
+        Bf16Variant::Amx => unsafe { amx::blocks(xb, row_tiles, w, acc.0, range) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above; the CPU has AVX512-BF16 (`available`).
-        Bf16Variant::Avx512Bf16 => unsafe { dp::blocks(xb, rows, w, acc.0, range) },
+        Bf16Variant::Avx512Bf16 => unsafe { dp::blocks(xb, rows, row_tiles, w, acc.0, range) },
         // SAFETY: as above.
-        _ => unsafe { portable_blocks(xb, rows, w, acc.0, range) },
+        _ => unsafe { portable_blocks(xb, rows, row_tiles, w, acc.0, range) },
     }
 }
 
@@ -344,33 +371,40 @@ unsafe fn blocks_product(
 /// that no other thread touches in these columns.
 unsafe fn epilogue(
     rows: usize,
+    rows_pad: usize,
     w: &PackedBf16,
     bias: Option<&[f32]>,
     acc: SharedOut,
     (out, out_stride): (SharedOut, usize),
     range: std::ops::Range<usize>,
 ) {
-    let c0 = range.start * BLOCK;
-    let c1 = (range.end * BLOCK).min(w.out_dim);
-    if c0 >= c1 {
-        return;
-    }
-    for r in 0..rows {
-        // SAFETY: row r's columns c0..c1 of acc and out lie inside them (caller) and are this
-        // thread's alone.
-        let (a, o) = unsafe {
-            (
-                std::slice::from_raw_parts(acc.0.add(r * w.n_pad + c0), c1 - c0),
-                std::slice::from_raw_parts_mut(out.0.add(r * out_stride + c0), c1 - c0),
-            )
-        };
-        match bias {
-            Some(b) => o
-                .iter_mut()
-                .zip(a)
-                .zip(&b[c0..c1])
-                .for_each(|((o, a), b)| *o = a + b),
-            None => o.copy_from_slice(a),
+    let row_tiles = rows_pad / TILE_ROWS;
+    for nb in range {
+        for t in 0..2 {
+            let c0 = nb * BLOCK + t * 16;
+            let c1 = (c0 + 16).min(w.out_dim);
+            if c0 >= c1 {
+                break;
+            }
+            for r in 0..rows {
+                let at = acc_tile(nb, r / TILE_ROWS, t, row_tiles) + (r % TILE_ROWS) * 16;
+                // SAFETY: the tile row lies inside acc, and row r's columns c0..c1 inside out
+                // (caller); both are this thread's alone.
+                let (a, o) = unsafe {
+                    (
+                        std::slice::from_raw_parts(acc.0.add(at), c1 - c0),
+                        std::slice::from_raw_parts_mut(out.0.add(r * out_stride + c0), c1 - c0),
+                    )
+                };
+                match bias {
+                    Some(b) => o
+                        .iter_mut()
+                        .zip(a)
+                        .zip(&b[c0..c1])
+                        .for_each(|((o, a), b)| *o = a + b),
+                    None => o.copy_from_slice(a),
+                }
+            }
         }
     }
 }
@@ -382,39 +416,40 @@ unsafe fn epilogue(
 unsafe fn portable_blocks(
     xb: &[u16],
     rows: usize,
+    row_tiles: usize,
     w: &PackedBf16,
     acc: *mut f32,
     range: std::ops::Range<usize>,
 ) {
+    let steps = w.k_pad / K_STEP;
     for c in 0..w.chunks() {
         let (k0, kc) = (c * K_CHUNK, w.chunk_len(c));
         for nb in range.clone() {
             let region = &w.buf[w.region_start(c, nb)..][..kc * BLOCK];
             for r in 0..rows {
-                let xr = &xb[r * w.k_pad + k0..][..kc];
                 let mut sums = [0.0f32; BLOCK];
                 for s in 0..kc / K_STEP {
+                    let at =
+                        x_tile(r / TILE_ROWS, k0 / K_STEP + s, steps) + (r % TILE_ROWS) * K_STEP;
+                    let xr = &xb[at..at + K_STEP];
                     let group = &region[s * 2 * TILE..(s + 1) * 2 * TILE];
                     for pair in 0..K_STEP / 2 {
-                        let (x0, x1) = (
-                            from_bf16(xr[s * K_STEP + 2 * pair]),
-                            from_bf16(xr[s * K_STEP + 2 * pair + 1]),
-                        );
+                        let (x0, x1) = (from_bf16(xr[2 * pair]), from_bf16(xr[2 * pair + 1]));
                         for (f, sum) in sums.iter_mut().enumerate() {
                             let at = (f / TILE_ROWS) * TILE + pair * 32 + (f % TILE_ROWS) * 2;
                             *sum += x0 * from_bf16(group[at]) + x1 * from_bf16(group[at + 1]);
                         }
                     }
                 }
-                // SAFETY: row r's 32 columns of block nb lie inside acc (rows_pad × n_pad) and
-                // are this thread's alone (caller).
-                let dst = unsafe {
-                    std::slice::from_raw_parts_mut(acc.add(r * w.n_pad + nb * BLOCK), BLOCK)
-                };
-                if c == 0 {
-                    dst.copy_from_slice(&sums);
-                } else {
-                    dst.iter_mut().zip(&sums).for_each(|(d, s)| *d += s);
+                for (t, half) in sums.chunks_exact(16).enumerate() {
+                    let at = acc_tile(nb, r / TILE_ROWS, t, row_tiles) + (r % TILE_ROWS) * 16;
+                    // SAFETY: the tile row lies inside acc and is this thread's alone (caller).
+                    let dst = unsafe { std::slice::from_raw_parts_mut(acc.add(at), 16) };
+                    if c == 0 {
+                        dst.copy_from_slice(half);
+                    } else {
+                        dst.iter_mut().zip(half).for_each(|(d, s)| *d += s);
+                    }
                 }
             }
         }
@@ -426,7 +461,7 @@ mod dp {
     //! The AVX512-BF16 kernel: up to [`DP_ROWS`] rows × one block of 32 features in 16
     //! accumulators; per pair of `in_dim` steps, two weight registers (one B tile row each) and
     //! one broadcast pair of x per row.
-    use super::{PackedBf16, BLOCK, DP_ROWS, K_CHUNK, K_STEP, TILE};
+    use super::{acc_tile, x_tile, PackedBf16, BLOCK, DP_ROWS, K_CHUNK, K_STEP, TILE, TILE_ROWS};
     use std::arch::x86_64::*;
 
     /// # Safety
@@ -434,6 +469,7 @@ mod dp {
     pub(super) unsafe fn blocks(
         xb: &[u16],
         rows: usize,
+        row_tiles: usize,
         w: &PackedBf16,
         acc: *mut f32,
         range: std::ops::Range<usize>,
@@ -445,7 +481,7 @@ mod dp {
                 for g in 0..groups {
                     let r = rows / groups + usize::from(g < rows % groups);
                     // SAFETY: the caller's guarantees; rows r0..r0 + r lie inside rows.
-                    unsafe { block(xb, r0, r, w, c, nb, acc) };
+                    unsafe { block(xb, (r0, r), row_tiles, w, c, nb, acc) };
                     r0 += r;
                 }
             }
@@ -456,8 +492,8 @@ mod dp {
     #[allow(clippy::too_many_arguments)]
     unsafe fn block(
         xb: &[u16],
-        r0: usize,
-        rows: usize,
+        (r0, rows): (usize, usize),
+        row_tiles: usize,
         w: &PackedBf16,
         c: usize,
         nb: usize,
@@ -467,7 +503,7 @@ mod dp {
             ($($n:literal)*) => {
                 match rows {
                     // SAFETY: the caller's guarantees.
-                    $($n => unsafe { block_rows::<$n>(xb, r0, w, c, nb, acc) },)*
+                    $($n => unsafe { block_rows::<$n>(xb, r0, row_tiles, w, c, nb, acc) },)*
                     _ => unreachable!("row groups hold 1 to {DP_ROWS} rows"),
                 }
             };
@@ -479,6 +515,7 @@ mod dp {
     unsafe fn block_rows<const R: usize>(
         xb: &[u16],
         r0: usize,
+        row_tiles: usize,
         w: &PackedBf16,
         c: usize,
         nb: usize,
@@ -488,8 +525,13 @@ mod dp {
         let region = w.buf[w.region_start(c, nb)..][..kc * BLOCK].as_ptr();
         let mut lo = [_mm512_setzero_ps(); R];
         let mut hi = [_mm512_setzero_ps(); R];
-        let xrows: [*const u16; R] =
-            std::array::from_fn(|i| xb[(r0 + i) * w.k_pad + k0..][..kc].as_ptr());
+        let steps = w.k_pad / K_STEP;
+        // Row r's step s lies at xrows[r] + s·TILE_ROWS·K_STEP (see `x_tile`).
+        let xrows: [*const u16; R] = std::array::from_fn(|i| {
+            let r = r0 + i;
+            let at = x_tile(r / TILE_ROWS, k0 / K_STEP, steps) + (r % TILE_ROWS) * K_STEP;
+            xb[at..].as_ptr()
+        });
         for s in 0..kc / K_STEP {
             for pair in 0..K_STEP / 2 {
                 // SAFETY: the group of step s lies inside the region (kc × 32 values), and each
@@ -500,7 +542,7 @@ mod dp {
                     let w1: __m512bh = std::mem::transmute(_mm512_loadu_si512(at.add(TILE).cast()));
                     for i in 0..R {
                         let p = xrows[i]
-                            .add(s * K_STEP + 2 * pair)
+                            .add(s * TILE_ROWS * K_STEP + 2 * pair)
                             .cast::<i32>()
                             .read_unaligned();
                         let xv: __m512bh = std::mem::transmute(_mm512_set1_epi32(p));
@@ -513,13 +555,15 @@ mod dp {
         for i in 0..R {
             // SAFETY: row r0 + i's 32 columns of block nb lie inside acc and are this thread's.
             unsafe {
-                let dst = acc.add((r0 + i) * w.n_pad + nb * BLOCK);
+                let (rt, ri) = ((r0 + i) / TILE_ROWS, (r0 + i) % TILE_ROWS);
+                let dlo = acc.add(acc_tile(nb, rt, 0, row_tiles) + ri * 16);
+                let dhi = acc.add(acc_tile(nb, rt, 1, row_tiles) + ri * 16);
                 if c > 0 {
-                    lo[i] = _mm512_add_ps(lo[i], _mm512_loadu_ps(dst));
-                    hi[i] = _mm512_add_ps(hi[i], _mm512_loadu_ps(dst.add(16)));
+                    lo[i] = _mm512_add_ps(lo[i], _mm512_loadu_ps(dlo));
+                    hi[i] = _mm512_add_ps(hi[i], _mm512_loadu_ps(dhi));
                 }
-                _mm512_storeu_ps(dst, lo[i]);
-                _mm512_storeu_ps(dst.add(16), hi[i]);
+                _mm512_storeu_ps(dlo, lo[i]);
+                _mm512_storeu_ps(dhi, hi[i]);
             }
         }
     }
@@ -532,7 +576,7 @@ mod amx {
     //! tiles of W (features 0..16 and 16..32 of the block). The tile registers keep their values
     //! between `asm!` blocks (the compiler never allocates them: the AMX target features are not
     //! enabled for Rust code).
-    use super::{PackedBf16, BLOCK, K_CHUNK, K_STEP, TILE, TILE_ROWS};
+    use super::{acc_tile, x_tile, PackedBf16, BLOCK, K_CHUNK, K_STEP, TILE, TILE_ROWS};
     use std::arch::asm;
 
     /// The tile configuration: palette 1, eight tiles of 16 rows × 64 bytes.
@@ -552,10 +596,10 @@ mod amx {
     }
 
     /// # Safety
-    /// As for `blocks_product`; AMX is granted to this process; `rows_pad` is a multiple of 32.
+    /// As for `blocks_product`; AMX is granted to this process.
     pub(super) unsafe fn blocks(
         xb: &[u16],
-        rows_pad: usize,
+        row_tiles: usize,
         w: &PackedBf16,
         acc: *mut f32,
         range: std::ops::Range<usize>,
@@ -563,72 +607,129 @@ mod amx {
         let cfg = TileConfig::full();
         // SAFETY: the configuration is a valid palette-1 layout; the tile state is granted.
         unsafe { asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly)) };
-        let (a_stride, c_stride) = (w.k_pad * 2, w.n_pad * 4);
+        let steps = w.k_pad / K_STEP;
+        let c_stride = 64usize;
+        let xb = xb.as_ptr();
         for c in 0..w.chunks() {
-            let (k0, kc) = (c * K_CHUNK, w.chunk_len(c));
+            let (s0, kc) = (c * K_CHUNK / K_STEP, w.chunk_len(c));
             for nb in range.clone() {
                 let region = w.buf[w.region_start(c, nb)..][..kc * BLOCK].as_ptr();
-                for r0 in (0..rows_pad).step_by(2 * TILE_ROWS) {
-                    let a = xb[r0 * w.k_pad + k0..].as_ptr();
-                    // SAFETY: rows r0..r0 + 32 of acc's block nb are this thread's (caller); the
-                    // tile reads stay inside xb (rows_pad × k_pad) and the region.
-                    unsafe {
-                        let cp = acc.add(r0 * w.n_pad + nb * BLOCK);
-                        let cp_lo = cp.add(TILE_ROWS * w.n_pad);
-                        if c == 0 {
+                // The block after this one: the next of the range, else the first of the next
+                // chunk (none after the last); its kc × 64 bytes are kc lines.
+                let (next, next_lines) = if nb + 1 < range.end {
+                    (w.region_start(c, nb + 1), kc)
+                } else if c + 1 < w.chunks() {
+                    (w.region_start(c + 1, range.start), w.chunk_len(c + 1))
+                } else {
+                    (0, 0)
+                };
+                let next = w.buf[next..].as_ptr().cast::<i8>();
+                let groups = row_tiles.div_ceil(2);
+                let pf_per_step = next_lines.div_ceil(groups * (kc / K_STEP));
+                let mut pf = 0;
+                {
+                    let (kb, kb_end) = (0, kc / K_STEP);
+                    let first = c == 0;
+                    for rt in (0..row_tiles).step_by(2) {
+                        let two = rt + 1 < row_tiles;
+                        // SAFETY: rows rt·16.. of acc's block nb are this thread's (caller); the
+                        // tile reads stay inside xb (row_tiles × steps tiles) and the region.
+                        unsafe {
+                            let cp = acc.add(acc_tile(nb, rt, 0, row_tiles));
+                            let cp2 = acc.add(acc_tile(nb, rt + 1, 0, row_tiles));
+                            if first {
+                                asm!("tilezero tmm0", "tilezero tmm1", options(nostack, nomem));
+                                if two {
+                                    asm!("tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
+                                }
+                            } else {
+                                asm!(
+                                    "tileloadd tmm0, [{c0} + {cs}*1]",
+                                    "tileloadd tmm1, [{c1} + {cs}*1]",
+                                    c0 = in(reg) cp,
+                                    c1 = in(reg) cp.add(TILE_ROWS * 16),
+                                    cs = in(reg) c_stride,
+                                    options(nostack, readonly)
+                                );
+                                if two {
+                                    asm!(
+                                        "tileloadd tmm2, [{c0} + {cs}*1]",
+                                        "tileloadd tmm3, [{c1} + {cs}*1]",
+                                        c0 = in(reg) cp2,
+                                        c1 = in(reg) cp2.add(TILE_ROWS * 16),
+                                        cs = in(reg) c_stride,
+                                        options(nostack, readonly)
+                                    );
+                                }
+                            }
+                            let a = xb.add(x_tile(rt, s0, steps));
+                            let a2 = xb.add(x_tile(rt + 1, s0, steps));
+                            for s in kb..kb_end {
+                                let b0 = region.add(s * 2 * TILE);
+                                let a0 = a.add(s * TILE_ROWS * K_STEP);
+                                // The next block's weights, from memory into L2, spread
+                                // evenly over this block's steps (every row group's).
+                                let until = (pf + pf_per_step).min(next_lines);
+                                while pf < until {
+                                    std::arch::x86_64::_mm_prefetch::<
+                                        { std::arch::x86_64::_MM_HINT_T1 },
+                                    >(next.add(pf * 64));
+                                    pf += 1;
+                                }
+                                if two {
+                                    // Each load just before the first product that
+                                    // reads it: tiles are not renamed, so a load waits
+                                    // for the last product that read its tile.
+                                    asm!(
+                                        "tileloadd tmm4, [{a0} + {st}*1]",
+                                        "tileloadd tmm6, [{b0} + {st}*1]",
+                                        "tdpbf16ps tmm0, tmm4, tmm6",
+                                        "tileloadd tmm7, [{b1} + {st}*1]",
+                                        "tdpbf16ps tmm1, tmm4, tmm7",
+                                        "tileloadd tmm5, [{a1} + {st}*1]",
+                                        "tdpbf16ps tmm2, tmm5, tmm6",
+                                        "tdpbf16ps tmm3, tmm5, tmm7",
+                                        a0 = in(reg) a0,
+                                        a1 = in(reg) a2.add(s * TILE_ROWS * K_STEP),
+                                        b0 = in(reg) b0,
+                                        b1 = in(reg) b0.add(TILE),
+                                        st = in(reg) 64usize,
+                                        options(nostack, readonly)
+                                    );
+                                } else {
+                                    asm!(
+                                        "tileloadd tmm4, [{a0} + {st}*1]",
+                                        "tileloadd tmm6, [{b0} + {st}*1]",
+                                        "tdpbf16ps tmm0, tmm4, tmm6",
+                                        "tileloadd tmm7, [{b1} + {st}*1]",
+                                        "tdpbf16ps tmm1, tmm4, tmm7",
+                                        a0 = in(reg) a0,
+                                        b0 = in(reg) b0,
+                                        b1 = in(reg) b0.add(TILE),
+                                        st = in(reg) 64usize,
+                                        options(nostack, readonly)
+                                    );
+                                }
+                            }
                             asm!(
-                                "tilezero tmm0",
-                                "tilezero tmm1",
-                                "tilezero tmm2",
-                                "tilezero tmm3",
-                                options(nostack, nomem)
-                            );
-                        } else {
-                            asm!(
-                                "tileloadd tmm0, [{c0} + {cs}*1]",
-                                "tileloadd tmm1, [{c1} + {cs}*1]",
-                                "tileloadd tmm2, [{c2} + {cs}*1]",
-                                "tileloadd tmm3, [{c3} + {cs}*1]",
+                                "tilestored [{c0} + {cs}*1], tmm0",
+                                "tilestored [{c1} + {cs}*1], tmm1",
                                 c0 = in(reg) cp,
-                                c1 = in(reg) cp.add(16),
-                                c2 = in(reg) cp_lo,
-                                c3 = in(reg) cp_lo.add(16),
+                                c1 = in(reg) cp.add(TILE_ROWS * 16),
                                 cs = in(reg) c_stride,
-                                options(nostack, readonly)
+                                options(nostack)
                             );
+                            if two {
+                                asm!(
+                                    "tilestored [{c0} + {cs}*1], tmm2",
+                                    "tilestored [{c1} + {cs}*1], tmm3",
+                                    c0 = in(reg) cp2,
+                                    c1 = in(reg) cp2.add(TILE_ROWS * 16),
+                                    cs = in(reg) c_stride,
+                                    options(nostack)
+                                );
+                            }
                         }
-                        for s in 0..kc / K_STEP {
-                            let (a0, b0) = (a.add(s * K_STEP), region.add(s * 2 * TILE));
-                            asm!(
-                                "tileloadd tmm4, [{a0} + {as_}*1]",
-                                "tileloadd tmm5, [{a1} + {as_}*1]",
-                                "tileloadd tmm6, [{b0} + {bs}*1]",
-                                "tileloadd tmm7, [{b1} + {bs}*1]",
-                                "tdpbf16ps tmm0, tmm4, tmm6",
-                                "tdpbf16ps tmm1, tmm4, tmm7",
-                                "tdpbf16ps tmm2, tmm5, tmm6",
-                                "tdpbf16ps tmm3, tmm5, tmm7",
-                                a0 = in(reg) a0,
-                                a1 = in(reg) a0.add(TILE_ROWS * w.k_pad),
-                                b0 = in(reg) b0,
-                                b1 = in(reg) b0.add(TILE),
-                                as_ = in(reg) a_stride,
-                                bs = in(reg) 64usize,
-                                options(nostack, readonly)
-                            );
-                        }
-                        asm!(
-                            "tilestored [{c0} + {cs}*1], tmm0",
-                            "tilestored [{c1} + {cs}*1], tmm1",
-                            "tilestored [{c2} + {cs}*1], tmm2",
-                            "tilestored [{c3} + {cs}*1], tmm3",
-                            c0 = in(reg) cp,
-                            c1 = in(reg) cp.add(16),
-                            c2 = in(reg) cp_lo,
-                            c3 = in(reg) cp_lo.add(16),
-                            cs = in(reg) c_stride,
-                            options(nostack)
-                        );
                     }
                 }
             }
