@@ -34,8 +34,8 @@ pub mod weights;
 
 pub use faer;
 pub use faer::Par;
-pub use linear::Linear;
-pub use weights::{Init, SafetensorsFile, Seeded, WeightError, WeightSource};
+pub use linear::{Linear, Precision, Weight};
+pub use weights::{Init, SafetensorsFile, Seeded, WeightError, WeightSource, WithPrecision};
 
 /// `f(first_row, rows)` over the two halves of `x`'s rows (`width` values a row), both at once
 /// when `parallel`: for the element-wise steps between the products. A rayon worker idle for

@@ -3,25 +3,176 @@
 //! [`Linear`] keeps W packed for [`crate::gemm`] (32-feature panels, packed once at load);
 //! [`matmul_xwt`] is the faer product for callers that hold W `[out, in]` in a slice.
 
-use crate::gemm::{matmul_packed, PackedWeight};
+use crate::bf16::{matmul_bf16, PackedBf16};
+use crate::gemm::{matmul_packed, matmul_packed_rows, PackedWeight};
 use crate::weights::{Init, WeightError, WeightSource};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
-/// A dense layer with its weights in f32.
+/// How a process holds its weights and multiplies (DESIGN §11; `[hub] precision`,
+/// `[heads.NAME] precision`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// Weights as bf16 (a BF16 file's values as they are, others rounded once while loading);
+    /// products with bf16 operands and f32 sums; everything between products in f32.
+    #[default]
+    Bf16,
+    /// Weights and products in f32.
+    F32,
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::Bf16 => "bf16",
+            Precision::F32 => "f32",
+        })
+    }
+}
+
+/// A product's weight W `[out_dim, in_dim]`, packed once for its kernel family.
+#[derive(Debug, Clone)]
+pub enum Weight {
+    /// For the f32 products ([`crate::gemm`]).
+    F32(PackedWeight),
+    /// For the bf16 products ([`crate::bf16`]).
+    Bf16(PackedBf16),
+}
+
+impl Weight {
+    /// Packs a row-major f32 `w [out_dim, in_dim]` at `precision` (bf16: rounded once).
+    pub fn pack(w: &[f32], out_dim: usize, in_dim: usize, precision: Precision) -> Self {
+        match precision {
+            Precision::F32 => Weight::F32(PackedWeight::pack(w, out_dim, in_dim)),
+            Precision::Bf16 => Weight::Bf16(PackedBf16::from_f32(w, out_dim, in_dim)),
+        }
+    }
+
+    /// Loads tensor `name` of `shape` (its elements `[out_dim, in_dim]` row-major, e.g. a
+    /// convolution's `[out, in, kt, kh, kw]`) at the source's precision: as bf16 the tensor comes
+    /// as bf16 bits (a BF16 file's as they are), so no f32 copy of it is ever made.
+    pub fn load(
+        w: &mut dyn WeightSource,
+        name: &str,
+        shape: &[usize],
+        (out_dim, in_dim): (usize, usize),
+        init: Init,
+    ) -> Result<Self, WeightError> {
+        debug_assert_eq!(shape.iter().product::<usize>(), out_dim * in_dim);
+        Ok(match w.precision() {
+            Precision::F32 => Weight::F32(PackedWeight::pack(
+                &w.tensor(name, shape, init)?,
+                out_dim,
+                in_dim,
+            )),
+            Precision::Bf16 => Weight::Bf16(PackedBf16::from_bits(
+                &w.tensor_bf16(name, shape, init)?,
+                out_dim,
+                in_dim,
+            )),
+        })
+    }
+
+    pub fn in_dim(&self) -> usize {
+        match self {
+            Weight::F32(w) => w.in_dim(),
+            Weight::Bf16(w) => w.in_dim(),
+        }
+    }
+
+    pub fn out_dim(&self) -> usize {
+        match self {
+            Weight::F32(w) => w.out_dim(),
+            Weight::Bf16(w) => w.out_dim(),
+        }
+    }
+
+    pub fn precision(&self) -> Precision {
+        match self {
+            Weight::F32(_) => Precision::F32,
+            Weight::Bf16(_) => Precision::Bf16,
+        }
+    }
+
+    /// `W[o, i]`.
+    pub fn get(&self, o: usize, i: usize) -> f32 {
+        match self {
+            Weight::F32(w) => w.get(o, i),
+            Weight::Bf16(w) => w.get(o, i),
+        }
+    }
+
+    /// W back as row-major f32 `[out_dim, in_dim]`.
+    pub fn to_row_major(&self) -> Vec<f32> {
+        match self {
+            Weight::F32(w) => w.to_row_major(),
+            Weight::Bf16(w) => {
+                let (n, k) = (w.out_dim(), w.in_dim());
+                (0..n * k).map(|i| w.get(i / k, i % k)).collect()
+            }
+        }
+    }
+
+    /// Bytes one product streams (no padding).
+    pub fn bytes(&self) -> usize {
+        match self {
+            Weight::F32(w) => w.bytes(),
+            Weight::Bf16(w) => w.bytes(),
+        }
+    }
+
+    /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)` on the table's kernel of the weight's
+    /// precision, x rows `x_stride` apart and out rows `out_stride` apart (out's other columns
+    /// untouched).
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul_rows(
+        &self,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+        out_stride: usize,
+        par: Par,
+    ) {
+        match self {
+            Weight::F32(w) if x_stride == w.in_dim() && out_stride == w.out_dim() => {
+                matmul_packed(x, rows, w, bias, out, par)
+            }
+            #[rustfmt::skip]
+            Weight::F32(w) => matmul_packed_rows(x, x_stride, rows, w, bias, out, out_stride, par),
+            #[rustfmt::skip]
+            Weight::Bf16(w) => matmul_bf16(x, x_stride, rows, w, bias, out, out_stride, par),
+        }
+    }
+}
+
+/// A dense layer.
 #[derive(Debug, Clone)]
 pub struct Linear {
     /// W `[out_dim, in_dim]`, packed for the product (it carries both dimensions).
-    pub weight: PackedWeight,
+    pub weight: Weight,
     pub bias: Option<Vec<f32>>,
 }
 
 impl Linear {
-    /// A layer from W `[out_dim, in_dim]` row-major and an optional bias `[out_dim]`.
+    /// An f32 layer from W `[out_dim, in_dim]` row-major and an optional bias `[out_dim]`.
     pub fn new(weight: &[f32], bias: Option<Vec<f32>>, in_dim: usize, out_dim: usize) -> Self {
+        Self::with_precision(weight, bias, in_dim, out_dim, Precision::F32)
+    }
+
+    /// [`Linear::new`] at `precision`.
+    pub fn with_precision(
+        weight: &[f32],
+        bias: Option<Vec<f32>>,
+        in_dim: usize,
+        out_dim: usize,
+        precision: Precision,
+    ) -> Self {
         assert!(bias.as_ref().is_none_or(|b| b.len() == out_dim));
         Self {
-            weight: PackedWeight::pack(weight, out_dim, in_dim),
+            weight: Weight::pack(weight, out_dim, in_dim, precision),
             bias,
         }
     }
@@ -34,8 +185,9 @@ impl Linear {
         self.weight.out_dim()
     }
 
-    /// Loads `<prefix>.weight [out, in]` and (with `bias`) `<prefix>.bias [out]`; seeded init is
-    /// PyTorch's default (uniform ±1/sqrt(in) for both).
+    /// Loads `<prefix>.weight [out, in]` (at the source's precision) and (with `bias`)
+    /// `<prefix>.bias [out]` (f32); seeded init is PyTorch's default (uniform ±1/sqrt(in) for
+    /// both).
     pub fn load(
         w: &mut dyn WeightSource,
         prefix: &str,
@@ -44,9 +196,11 @@ impl Linear {
         bias: bool,
     ) -> Result<Self, WeightError> {
         let bound = 1.0 / (in_dim as f32).sqrt();
-        let weight = w.tensor(
+        let weight = Weight::load(
+            w,
             &format!("{prefix}.weight"),
             &[out_dim, in_dim],
+            (out_dim, in_dim),
             Init::Uniform(bound),
         )?;
         let bias = if bias {
@@ -54,12 +208,14 @@ impl Linear {
         } else {
             None
         };
-        Ok(Self::new(&weight, bias, in_dim, out_dim))
+        Ok(Self { weight, bias })
     }
 
     /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ + b`, no allocation.
     pub fn forward(&self, x: &[f32], rows: usize, out: &mut [f32], par: Par) {
-        matmul_packed(x, rows, &self.weight, self.bias.as_deref(), out, par);
+        let (k, n) = (self.in_dim(), self.out_dim());
+        self.weight
+            .matmul_rows(x, k, rows, self.bias.as_deref(), out, n, par);
     }
 
     /// FLOPs of one forward over `rows` rows (multiply-adds count 2).

@@ -52,6 +52,67 @@ pub trait WeightSource {
 
     /// For messages: a file path, or "seeded init".
     fn describe(&self) -> String;
+
+    /// The tensor `name` of `shape` as bf16 bits: a BF16 file's values as they are, any other's
+    /// rounded to nearest-even once.
+    fn tensor_bf16(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        init: Init,
+    ) -> Result<Vec<u16>, WeightError> {
+        Ok(self
+            .tensor(name, shape, init)?
+            .into_iter()
+            .map(crate::bf16::to_bf16)
+            .collect())
+    }
+
+    /// The precision of the products of layers loaded from this source (f32 unless wrapped in
+    /// [`WithPrecision`]).
+    fn precision(&self) -> crate::Precision {
+        crate::Precision::F32
+    }
+}
+
+/// A source whose layers load at `precision` (DESIGN §11): the processes wrap their weight
+/// source in it with their `precision` key.
+pub struct WithPrecision<'a> {
+    pub inner: &'a mut dyn WeightSource,
+    pub precision: crate::Precision,
+}
+
+impl<'a> WithPrecision<'a> {
+    pub fn new(inner: &'a mut dyn WeightSource, precision: crate::Precision) -> Self {
+        Self { inner, precision }
+    }
+}
+
+impl WeightSource for WithPrecision<'_> {
+    fn tensor(&mut self, name: &str, shape: &[usize], init: Init) -> Result<Vec<f32>, WeightError> {
+        self.inner.tensor(name, shape, init)
+    }
+
+    fn tensor_bf16(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        init: Init,
+    ) -> Result<Vec<u16>, WeightError> {
+        self.inner.tensor_bf16(name, shape, init)
+    }
+
+    fn contains(&self, name: &str) -> bool {
+        self.inner.contains(name)
+    }
+
+    fn describe(&self) -> String {
+        self.inner.describe()
+    }
+
+    fn precision(&self) -> crate::Precision {
+        self.precision
+    }
 }
 
 struct Shard {
@@ -231,6 +292,21 @@ fn to_f32(bytes: &[u8], dtype: Dtype) -> Option<Vec<f32>> {
     }
 }
 
+impl SafetensorsFile {
+    /// The shape check of [`WeightSource::tensor`].
+    fn check_shape(&self, name: &str, shape: &[usize]) -> Result<(), WeightError> {
+        match self.shape(name) {
+            Some(found) if found != shape => Err(WeightError::Shape {
+                name: name.to_string(),
+                source_desc: self.desc.clone(),
+                expected: shape.to_vec(),
+                found: found.to_vec(),
+            }),
+            _ => Ok(()),
+        }
+    }
+}
+
 impl WeightSource for SafetensorsFile {
     fn tensor(
         &mut self,
@@ -238,17 +314,33 @@ impl WeightSource for SafetensorsFile {
         shape: &[usize],
         _init: Init,
     ) -> Result<Vec<f32>, WeightError> {
-        if let Some(found) = self.shape(name) {
-            if found != shape {
-                return Err(WeightError::Shape {
-                    name: name.to_string(),
-                    source_desc: self.desc.clone(),
-                    expected: shape.to_vec(),
-                    found: found.to_vec(),
-                });
-            }
-        }
+        self.check_shape(name, shape)?;
         Ok(self.tensor_any_shape(name)?.1)
+    }
+
+    fn tensor_bf16(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        init: Init,
+    ) -> Result<Vec<u16>, WeightError> {
+        self.check_shape(name, shape)?;
+        match self.index.get(name) {
+            Some((shard, info)) if info.dtype == Dtype::BF16 => {
+                let s = &self.shards[*shard];
+                let at = s.data_start;
+                let bytes = &s.mmap[at + info.data_offsets.0..at + info.data_offsets.1];
+                Ok(bytes
+                    .chunks_exact(2)
+                    .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                    .collect())
+            }
+            _ => Ok(self
+                .tensor(name, shape, init)?
+                .into_iter()
+                .map(crate::bf16::to_bf16)
+                .collect()),
+        }
     }
 
     fn contains(&self, name: &str) -> bool {

@@ -24,14 +24,16 @@
 //! 0.84-1.03x (median 0.95) as long as with the tokens split; the docking as a whole 0.81-0.91x
 //! as long as with faer's mix and the tokens split.
 
+use dit::bf16::PackedBf16;
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
-use dit::gemm::{matmul_packed_rows, PackedWeight};
+use dit::gemm::PackedWeight;
 use dit::mix::{mix_rows, PairRotation};
 use dit::norm::rms_norm_inplace;
 use dit::rope::{RopeSplitError, RopeTable};
 use dit::simd::HugePageBuf;
 use dit::{Init, Par, WeightError, WeightSource};
+use dit::{Precision, Weight};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use shm_types::{KvCacheView, KvShape};
@@ -84,8 +86,8 @@ pub struct Dock {
     pub cfg: DockConfig,
     pub hub: KvShape,
     /// `dock.w_k [D'_a, D'_v]`, packed once per action head (rows `h·D_a..(h+1)·D_a`).
-    pub w_k: Vec<PackedWeight>,
-    pub w_v: Vec<PackedWeight>,
+    pub w_k: Vec<Weight>,
+    pub w_v: Vec<Weight>,
     /// `[H_a, L_a, L_v]` (one-hot on the last layer for `final_layer`).
     pub layer_mix: Vec<f32>,
     /// `[L_a, D'_a]`.
@@ -122,13 +124,24 @@ impl Dock {
         let (ha, la, lv) = (cfg.num_heads, cfg.num_layers, hub.num_layers as usize);
         let bound = 1.0 / (dv as f32).sqrt();
         let d = cfg.head_dim;
-        let per_head = |m: Vec<f32>| -> Vec<PackedWeight> {
-            m.chunks_exact(d * dv)
-                .map(|wh| PackedWeight::pack(wh, d, dv))
-                .collect()
+        // Each head's rows of the projection, packed at the source's precision.
+        let mut per_head = |name: &str| -> Result<Vec<Weight>, WeightError> {
+            let init = Init::Uniform(bound);
+            Ok(match w.precision() {
+                Precision::F32 => w
+                    .tensor(name, &[da, dv], init)?
+                    .chunks_exact(d * dv)
+                    .map(|wh| Weight::F32(PackedWeight::pack(wh, d, dv)))
+                    .collect(),
+                Precision::Bf16 => w
+                    .tensor_bf16(name, &[da, dv], init)?
+                    .chunks_exact(d * dv)
+                    .map(|wh| Weight::Bf16(PackedBf16::from_bits(wh, d, dv)))
+                    .collect(),
+            })
         };
-        let w_k = per_head(w.tensor("dock.w_k", &[da, dv], Init::Uniform(bound))?);
-        let w_v = per_head(w.tensor("dock.w_v", &[da, dv], Init::Uniform(bound))?);
+        let w_k = per_head("dock.w_k")?;
+        let w_v = per_head("dock.w_v")?;
         let layer_mix = match cfg.fusion {
             Fusion::KvFusion => w.tensor(
                 "dock.layer_mix",
@@ -257,9 +270,9 @@ impl Dock {
         // K̃_j[:, h] = mixed_{h,j} · W[h rows]ᵀ into head h's own [S_v, D_a] block: the threads
         // split the heads (each weight read once; splitting the tokens had both threads read
         // every weight, and measured 1.03-1.16x as long).
-        let project = |(hj, out): (usize, &mut [f32]), mixed: &[f32], w: &[PackedWeight]| {
+        let project = |(hj, out): (usize, &mut [f32]), mixed: &[f32], w: &[Weight]| {
             let m = &mixed[hj * dv..(s - 1) * stride + (hj + 1) * dv];
-            matmul_packed_rows(m, stride, s, &w[hj / la], None, out, d, Par::Seq);
+            w[hj / la].matmul_rows(m, stride, s, None, out, d, Par::Seq);
         };
         let (mk, mv, wk, wv) = (&*self.mixed_k, &*self.mixed_v, &self.w_k, &self.w_v);
         let (pk, pv) = (&mut self.projected_k, &mut self.projected_v);
@@ -367,17 +380,13 @@ impl Dock {
     }
 
     /// `W [D'_a, D'_v]` row-major from its per-head panels.
-    fn w_rows(&self, heads: &[PackedWeight]) -> Vec<f32> {
-        heads.iter().flat_map(PackedWeight::to_row_major).collect()
+    fn w_rows(&self, heads: &[Weight]) -> Vec<f32> {
+        heads.iter().flat_map(Weight::to_row_major).collect()
     }
 
     /// Bytes of `dock.w_k` and `dock.w_v`.
     pub fn weight_bytes(&self) -> usize {
-        self.w_k
-            .iter()
-            .chain(&self.w_v)
-            .map(PackedWeight::bytes)
-            .sum()
+        self.w_k.iter().chain(&self.w_v).map(Weight::bytes).sum()
     }
 
     /// FLOPs of the fast path: the two layer-mix GEMMs and the per-head projections.

@@ -64,7 +64,8 @@ pub trait HeadTable: serde::de::DeserializeOwned {
 
 /// The one construction path of the computing heads: parses `entry`'s table into `C`, resolves
 /// its paths against the pipeline file, picks its threads, opens its weights (checkpoint or
-/// seeded init) and hands all of it to `load` with the hub's KV shape `kv`.
+/// seeded init) at the head's `precision` and hands all of it to `load` with the hub's KV shape
+/// `kv`.
 pub fn construct<C, T, E>(
     entry: &HeadEntry,
     kv: KvShape,
@@ -88,7 +89,9 @@ where
         .threads()
         .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
     let mut w = open_weights(entry, cfg.weights_mut().clone().as_deref(), cfg.seed())?;
-    load(w.as_mut(), cfg, kv, threads).map_err(|e| err(e.to_string()))
+    tracing::info!(head = entry.name, "precision: {}", entry.precision);
+    let mut w = dit::WithPrecision::new(w.as_mut(), entry.precision);
+    load(&mut w, cfg, kv, threads).map_err(|e| err(e.to_string()))
 }
 
 /// The weights of head `entry`: its checkpoint (`path`, already resolved against the pipeline

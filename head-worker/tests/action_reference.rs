@@ -4,7 +4,7 @@ use dit::reference::{
     attention, f64s, gelu, layer_norm_modulated, linear, max_rel, rms_norm, rope_1d, silu,
 };
 use dit::rope::RopeTable;
-use dit::{Init, WeightError, WeightSource};
+use dit::{Init, Precision, WeightError, WeightSource, WithPrecision};
 use head_worker::dock::{Dock, DockConfig, Fusion};
 use head_worker::heads::action::{ActionConfig, ActionHead};
 use shm_types::{rope3d_split, KvCacheView, KvHeader, KvShape};
@@ -374,12 +374,16 @@ fn the_whole_head_matches_a_literal_f64_reference() {
     // Another frame first: nothing of it (the packed video keys) may leak into the next.
     let (h0, payload0) = random_kv(&hub, 7);
     let earlier = KvCacheView::new(&h0, hub.layout(), &payload0).unwrap();
+    // DESIGN §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
     let cases = [(Fusion::KvFusion, true), (Fusion::FinalLayer, false)]
         .into_iter()
-        .flat_map(|c| [1, 2].map(|t| (c, t)));
-    for ((fusion, rope_align), threads) in cases {
+        .flat_map(|c| [1, 2].map(|t| (c, t)))
+        .flat_map(|c| [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)].map(|p| (c, p)));
+    for (((fusion, rope_align), threads), (precision, tol)) in cases {
         let cfg = tiny_action(fusion, rope_align);
-        let mut head = ActionHead::load(&mut RandomSource(11), cfg.clone(), hub, threads).unwrap();
+        let mut source = RandomSource(11);
+        let mut w = WithPrecision::new(&mut source, precision);
+        let mut head = ActionHead::load(&mut w, cfg.clone(), hub, threads).unwrap();
         let noise: Vec<f32> = (0..12).map(|i| ((i as f32) * 0.7).sin()).collect();
         let mut actions = vec![0.0; 12];
         head.run(&earlier, &noise, &mut actions);
@@ -388,12 +392,13 @@ fn the_whole_head_matches_a_literal_f64_reference() {
         let n = head.dock.fused_len();
         let (mut lk, mut lv) = (vec![0.0; n], vec![0.0; n]);
         head.dock.fuse_literal(&view, &mut lk, &mut lv);
-        assert!(max_rel(&head.fused_k, &f64s(&lk)) <= 1e-4);
+        let ef = max_rel(&head.fused_k, &f64s(&lk));
+        assert!(ef <= tol, "{precision} fast vs literal docking: {ef:e}");
         let want = reference_actions(&cfg, &lk, &lv, 8, &noise);
         let e = max_rel(&actions, &want);
         assert!(
-            e <= 1e-4,
-            "{fusion:?}, {threads} threads: actions differ from the reference by {e:e}: {actions:?} vs {want:?}"
+            e <= tol,
+            "{precision} {fusion:?}, {threads} threads: actions differ from the reference by {e:e}: {actions:?} vs {want:?}"
         );
         assert_eq!(head.timesteps().len(), 3);
     }
@@ -426,6 +431,10 @@ fn the_same_seed_and_frame_give_bit_identical_actions() {
 }
 
 // ---- the MoT baseline head (DESIGN §5.4) against its literal f64 reference -----------------------
+
+fn noise_mot() -> Vec<f32> {
+    (0..12).map(|i| ((i as f32) * 0.9).cos()).collect()
+}
 
 fn reference_mot(
     c: &head_worker::heads::mot::MotConfig,
@@ -604,17 +613,20 @@ fn the_mot_head_matches_a_literal_f64_reference() {
         seed: 0,
         threads: None,
     };
+    let want = reference_mot(&cfg, &view, &noise_mot());
     for threads in [1, 2] {
-        let mut head = MotHead::load(&mut RandomSource(13), cfg.clone(), hub, threads).unwrap();
-        let noise: Vec<f32> = (0..12).map(|i| ((i as f32) * 0.9).cos()).collect();
-        let mut actions = vec![0.0; 12];
-        head.run(&view, &noise, &mut actions);
-        let want = reference_mot(&cfg, &view, &noise);
-        let e = max_rel(&actions, &want);
-        assert!(
-            e <= 1e-4,
-            "MoT differs from the reference by {e:e}: {actions:?} vs {want:?}"
-        );
+        for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
+            let mut source = RandomSource(13);
+            let mut w = WithPrecision::new(&mut source, precision);
+            let mut head = MotHead::load(&mut w, cfg.clone(), hub, threads).unwrap();
+            let mut actions = vec![0.0; 12];
+            head.run(&view, &noise_mot(), &mut actions);
+            let e = max_rel(&actions, &want);
+            assert!(
+                e <= tol,
+                "{precision} MoT differs from the reference by {e:e}: {actions:?} vs {want:?}"
+            );
+        }
     }
     // It uses the hub's layers, heads and head_dim as they are: anything else is refused.
     let wrong = MotConfig {

@@ -4,7 +4,7 @@ use dit::reference::{self, f64s};
 use head_worker::head::DockedHead;
 use head_worker::heads::{affordance::AffordanceHead, progress::ProgressHead};
 use shm_types::{rope3d_split, KvCacheView, KvHeader, KvShape};
-use wam_runtime::config::HeadEntry;
+use wam_runtime::config::{HeadEntry, Precision};
 
 fn hub() -> KvShape {
     KvShape {
@@ -18,6 +18,9 @@ fn hub() -> KvShape {
         text_dim: 16,
     }
 }
+
+/// The tolerance of each precision against the f64 reference (DESIGN §11).
+const PRECISIONS: [(Precision, f64); 2] = [(Precision::F32, 1e-5), (Precision::Bf16, 2e-2)];
 
 fn entry(kind: &str) -> HeadEntry {
     let table: toml::Table = "num_heads = 2\nhead_dim = 8\neps = 1e-6\nseed = 4\n"
@@ -48,10 +51,20 @@ fn kv(shape: &KvShape) -> (KvHeader, Vec<f32>) {
 
 #[test]
 fn progress_matches_the_literal_reference_and_lies_in_0_1() {
+    for (precision, tol) in PRECISIONS {
+        progress_at(precision, tol);
+    }
+}
+
+fn progress_at(precision: Precision, tol: f64) {
     let shape = hub();
     let (h, payload) = kv(&shape);
     let view = KvCacheView::new(&h, shape.layout(), &payload).unwrap();
-    let mut head = ProgressHead::from_entry(&entry("progress"), shape).unwrap();
+    let e = HeadEntry {
+        precision,
+        ..entry("progress")
+    };
+    let mut head = ProgressHead::from_entry(&e, shape).unwrap();
     let mut out = [0.0f32];
     head.forward(&view, &mut out).unwrap();
     let n = head.dock.fused_len();
@@ -66,8 +79,8 @@ fn progress_matches_the_literal_reference_and_lies_in_0_1() {
             .sum::<f64>();
     let want = 1.0 / (1.0 + (-logit).exp());
     assert!(
-        (f64::from(out[0]) - want).abs() < 1e-5,
-        "{} vs {want}",
+        (f64::from(out[0]) - want).abs() < tol,
+        "{precision}: {} vs {want}",
         out[0]
     );
     assert!((0.0..=1.0).contains(&out[0]));
@@ -76,10 +89,20 @@ fn progress_matches_the_literal_reference_and_lies_in_0_1() {
 
 #[test]
 fn affordance_is_a_softmax_heatmap_of_the_newest_frame() {
+    for (precision, tol) in PRECISIONS {
+        affordance_at(precision, tol);
+    }
+}
+
+fn affordance_at(precision: Precision, tol: f64) {
     let shape = hub();
     let (h, payload) = kv(&shape);
     let view = KvCacheView::new(&h, shape.layout(), &payload).unwrap();
-    let mut head = AffordanceHead::from_entry(&entry("affordance"), shape).unwrap();
+    let e = HeadEntry {
+        precision,
+        ..entry("affordance")
+    };
+    let mut head = AffordanceHead::from_entry(&e, shape).unwrap();
     assert_eq!(head.output_shape(), &[2, 3]);
     let mut out = vec![0.0f32; 6];
     head.forward(&view, &mut out).unwrap();
@@ -99,8 +122,8 @@ fn affordance_is_a_softmax_heatmap_of_the_newest_frame() {
     let want = reference::softmax(&scores);
     for (i, o) in out.iter().enumerate() {
         assert!(
-            (f64::from(*o) - want[i]).abs() < 1e-5,
-            "cell {i}: {o} vs {}",
+            (f64::from(*o) - want[i]).abs() < tol * want.iter().fold(0.0f64, |m, v| m.max(*v)),
+            "{precision} cell {i}: {o} vs {}",
             want[i]
         );
     }

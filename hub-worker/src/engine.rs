@@ -182,23 +182,20 @@ pub fn load_model(
 ) -> Result<ModelEngine, LoadError> {
     let h = &cfg.hub;
     let latent = cfg.frames.latent_size.map(|d| d as usize);
-    let hub = match &h.weights {
+    let mut source: Box<dyn dit::WeightSource> = match &h.weights {
         Some(p) => {
-            let mut f = dit::SafetensorsFile::open(p)?;
+            let f = dit::SafetensorsFile::open(p)?;
             tracing::info!("hub weights: {}", p.display());
-            WanHub::load(&mut f, &h.model, latent, h.text_len as usize, threads)?
+            Box::new(f)
         }
         None => {
             tracing::info!(seed = h.seed, "hub weights: none given ([hub] weights): seeded-random init (PyTorch's default Linear init)");
-            WanHub::load(
-                &mut dit::Seeded::new(h.seed),
-                &h.model,
-                latent,
-                h.text_len as usize,
-                threads,
-            )?
+            Box::new(dit::Seeded::new(h.seed))
         }
     };
+    tracing::info!("hub precision: {}", h.precision);
+    let mut w = dit::WithPrecision::new(source.as_mut(), h.precision);
+    let hub = WanHub::load(&mut w, &h.model, latent, h.text_len as usize, threads)?;
     let book = PromptBook::open(h.prompts.as_deref(), h.text_len as usize, h.model.text_dim)?;
     if book.is_derived() {
         tracing::info!(

@@ -345,19 +345,17 @@ fn once(
         Vec::new()
     };
     let latent_size = [lshape[1], lshape[2], lshape[3]];
-    let mut hub = match weights {
-        Some(p) => WanHub::load(
-            &mut SafetensorsFile::open(p)?,
-            &model,
-            latent_size,
-            cshape[0],
-            threads,
-        )?,
+    let mut source: Box<dyn dit::WeightSource> = match weights {
+        Some(p) => Box::new(SafetensorsFile::open(p)?),
         None => {
             tracing::info!("no --weights: seeded-random init (seed 0)");
-            WanHub::load(&mut Seeded::new(0), &model, latent_size, cshape[0], threads)?
+            Box::new(Seeded::new(0))
         }
     };
+    let precision = wam_runtime::config::load_hub_precision(config)?;
+    tracing::info!("hub precision: {precision}");
+    let mut w = dit::WithPrecision::new(source.as_mut(), precision);
+    let mut hub = WanHub::load(&mut w, &model, latent_size, cshape[0], threads)?;
     let mut prompt = hub.prepare_prompt([0; 32], context)?;
     let layout = hub.layout();
     let mut kv = vec![0.0f32; layout.total_len()];

@@ -109,16 +109,16 @@ impl WanHub {
         let rope = RopeTable::rope_3d(grid, cfg.head_dim, cfg.rope_theta)?;
         let patch_len = cfg.in_dim * p[0] * p[1] * p[2];
         let bound = 1.0 / (patch_len as f32).sqrt();
-        let patch_embedding = Linear::new(
-            &w.tensor(
+        let patch_embedding = Linear {
+            weight: dit::Weight::load(
+                w,
                 "patch_embedding.weight",
                 &[d, cfg.in_dim, p[0], p[1], p[2]],
+                (d, patch_len),
                 Init::Uniform(bound),
             )?,
-            Some(w.tensor("patch_embedding.bias", &[d], Init::Uniform(bound))?),
-            patch_len,
-            d,
-        );
+            bias: Some(w.tensor("patch_embedding.bias", &[d], Init::Uniform(bound))?),
+        };
         let time = TimeEmbedding::load(w, cfg.freq_dim, d)?;
         let text_embedding = TextEmbedding::load(w, cfg.text_dim, d)?;
         let proprio_encoder = if cfg.proprio_dim > 0 {

@@ -3,7 +3,7 @@
 
 use dit::reference::{attention, gelu, layer_norm, linear, max_rel, rms_norm, rope_3d, silu};
 use dit::weights::{save_safetensors, Recording};
-use dit::{Init, SafetensorsFile, Seeded, WeightSource};
+use dit::{Init, Precision, SafetensorsFile, Seeded, WeightSource, WithPrecision};
 use hub_worker::wan::{Config, HubError, WanHub};
 use shm_types::KvPart;
 use std::path::PathBuf;
@@ -261,34 +261,38 @@ fn optimized_hub_matches_the_literal_f64_reference() {
     let path = tmp("ref.safetensors");
     save_safetensors(&path, &random_weights(&c), false, None).unwrap();
     let x = inputs(&c);
-    for threads in [1, 2] {
-        let mut hub = WanHub::load(
-            &mut SafetensorsFile::open(&path).unwrap(),
-            &c,
-            LATENT,
-            TEXT_LEN,
-            threads,
-        )
-        .unwrap();
-        let layout = hub.layout();
-        let kv = run(&mut hub, &x);
-        let (ks, vs, ctx) = reference(&W(SafetensorsFile::open(&path).unwrap()), &c, &x);
-        for l in 0..c.num_layers {
-            let ek = max_rel(&kv[layout.section(l, KvPart::K)], &ks[l]);
-            let ev = max_rel(&kv[layout.section(l, KvPart::V)], &vs[l]);
-            assert!(
-                ek <= 1e-4,
-                "layer {l} K: max relative error {ek:e} ({threads} threads)"
-            );
-            assert!(
-                ev <= 1e-4,
-                "layer {l} V: max relative error {ev:e} ({threads} threads)"
-            );
+    let (ks, vs, ctx) = reference(&W(SafetensorsFile::open(&path).unwrap()), &c, &x);
+    // DESIGN §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
+    for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
+        for threads in [1, 2] {
+            let mut file = SafetensorsFile::open(&path).unwrap();
+            let mut w = WithPrecision::new(&mut file, precision);
+            let mut hub = WanHub::load(&mut w, &c, LATENT, TEXT_LEN, threads).unwrap();
+            let layout = hub.layout();
+            let kv = run(&mut hub, &x);
+            let mut worst = 0.0f64;
+            for l in 0..c.num_layers {
+                let ek = max_rel(&kv[layout.section(l, KvPart::K)], &ks[l]);
+                let ev = max_rel(&kv[layout.section(l, KvPart::V)], &vs[l]);
+                assert!(
+                    ek <= tol && ev <= tol,
+                    "{precision} layer {l}: K {ek:e}, V {ev:e} ({threads} threads)"
+                );
+                worst = worst.max(ek).max(ev);
+            }
+            // The bf16 path really rounds (an f32 path would sit near 1e-6).
+            if precision == Precision::Bf16 {
+                assert!(worst > 1e-4, "bf16 deviation only {worst:e}");
+            }
+            // The prompt rows as they are; the proprio row through a product.
+            let ctx_tol = if precision == Precision::F32 {
+                1e-6
+            } else {
+                tol
+            };
+            let ec = max_rel(&kv[layout.context()], &ctx);
+            assert!(ec <= ctx_tol, "{precision} context section: {ec:e}");
         }
-        assert!(
-            max_rel(&kv[layout.context()], &ctx) <= 1e-6,
-            "context section"
-        );
     }
 }
 

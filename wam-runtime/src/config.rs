@@ -41,6 +41,7 @@
 //! test_delay_ms = 0.0   # test-only: sleep after every forward (a slow consumer on purpose)
 //! ```
 
+pub use dit::Precision;
 use serde::{Deserialize, Serialize};
 use shm_types::{rope3d_split, services, Delivery, KvShape};
 use std::path::{Path, PathBuf};
@@ -301,6 +302,8 @@ struct HubSectionRaw {
     #[serde(default)]
     seed: u64,
     threads: Option<usize>,
+    #[serde(default)]
+    precision: Precision,
     model: Option<toml::Table>,
     vae: Option<toml::Table>,
     vae_weights: Option<PathBuf>,
@@ -328,6 +331,8 @@ pub struct HubSection {
     pub seed: u64,
     /// Compute threads (default: the number of cores the hub is pinned to).
     pub threads: Option<usize>,
+    /// `bf16` (default) or `f32`: how the hub holds its weights and multiplies (DESIGN §11).
+    pub precision: Precision,
     /// What `wamctl run` does when the hub exits on its own.
     pub supervision: Supervision,
     pub model: HubModelConfig,
@@ -393,6 +398,9 @@ pub struct HeadEntry {
     pub supervision: Supervision,
     /// Test-only: sleep this long after every forward (a slow consumer on purpose; 0: off).
     pub test_delay_ms: f64,
+    /// `bf16` (default) or `f32`: how the head holds its weights and multiplies (DESIGN §11;
+    /// heads that multiply nothing, such as `checksum`, ignore it).
+    pub precision: Precision,
     /// The remaining keys, for the head kind's own config struct (a `preset = "NAME"` key is
     /// replaced by the `[heads.<kind>]` table of that preset, the entry's own keys winning).
     pub table: toml::Table,
@@ -510,6 +518,7 @@ impl PipelineConfig {
             prompts: hub_raw.prompts.map(|p| base.join(p)),
             seed: hub_raw.seed,
             threads: hub_raw.threads,
+            precision: hub_raw.precision,
             supervision: hub_supervision,
             model,
             vae,
@@ -830,6 +839,19 @@ pub fn load_hub_model(path: &Path) -> Result<HubModelConfig, ConfigError> {
     resolve_model(&preset, &model, path)
 }
 
+/// `[hub] precision` of a pipeline or model file (`bf16` when unset), for `hub-worker once`.
+pub fn load_hub_precision(path: &Path) -> Result<Precision, ConfigError> {
+    let (_, hub) = read_hub_table(path)?;
+    match hub.as_ref().and_then(|h| h.get("precision")) {
+        None => Ok(Precision::default()),
+        Some(v) => v.clone().try_into().map_err(|_| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            field: "hub.precision".into(),
+            message: "must be \"bf16\" or \"f32\"".into(),
+        }),
+    }
+}
+
 fn resolve_model(
     preset: &Option<String>,
     inline: &Option<toml::Table>,
@@ -962,6 +984,15 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
             ))
         }
     };
+    let precision = match table.remove("precision") {
+        None => Precision::default(),
+        Some(v) => v.try_into::<Precision>().map_err(|_| {
+            invalid(
+                format!("heads.{name}.precision"),
+                "must be \"bf16\" or \"f32\"".into(),
+            )
+        })?,
+    };
     if let Some(p) = table.remove("preset") {
         let toml::Value::String(p) = p else {
             return Err(invalid(
@@ -995,6 +1026,7 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
         hub_preset,
         supervision,
         test_delay_ms,
+        precision,
         table,
         base_dir: path.parent().unwrap_or(Path::new(".")).to_path_buf(),
     })
