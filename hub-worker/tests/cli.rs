@@ -95,7 +95,10 @@ fn once_writes_the_kv_that_the_model_computes() {
     ]);
     assert!(ok, "{err}");
 
-    let mut hub_model = WanHub::load(&mut Seeded::new(0), &model, [1, 4, 4], 3, 1).unwrap();
+    // The tiny preset leaves `[hub] precision` at its default, bf16.
+    let mut seeded = Seeded::new(0);
+    let mut w = dit::WithPrecision::new(&mut seeded, dit::Precision::Bf16);
+    let mut hub_model = WanHub::load(&mut w, &model, [1, 4, 4], 3, 1).unwrap();
     let mut prompt = hub_model.prepare_prompt([0; 32], context).unwrap();
     let layout = hub_model.layout();
     let mut kv = vec![0.0; layout.total_len()];

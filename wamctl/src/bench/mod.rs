@@ -18,6 +18,7 @@ use anyhow::{bail, Result};
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
 use dit::simd::HugePageBuf;
+use dit::Precision;
 use hub_worker::wan::WanHub;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -70,6 +71,9 @@ pub struct RooflineProbe {
     c: HugePageBuf,
     n: usize,
     buf: HugePageBuf,
+    /// The bf16 ceiling's operands: W `n × n` packed for the table's bf16 kernel, x `n × n`.
+    bf16_w: dit::bf16::PackedBf16,
+    bf16_x: Vec<f32>,
     threads: usize,
 }
 
@@ -90,8 +94,26 @@ impl RooflineProbe {
             c: HugePageBuf::zeros(n * n),
             n,
             buf: filled(read_len, &|k| (k % 7) as f32),
+            bf16_w: dit::bf16::PackedBf16::from_f32(
+                &(0..n * n)
+                    .map(|k| ((k % 13) as f32 - 6.0) * 0.01)
+                    .collect::<Vec<_>>(),
+                n,
+                n,
+            ),
+            bf16_x: (0..n * n).map(|k| ((k % 11) as f32 - 5.0) * 0.01).collect(),
             threads,
         }
+    }
+
+    /// One `n × n × n` product on the table's bf16 kernel (weights hot), timed in ms: the bf16
+    /// ceiling of DESIGN §11.
+    fn bf16_gemm_ms(&mut self) -> f64 {
+        let par = dit::par(self.threads);
+        let n = self.n;
+        let s = Instant::now();
+        dit::bf16::matmul_bf16(&self.bf16_x, n, n, &self.bf16_w, None, &mut self.c, n, par);
+        s.elapsed().as_secs_f64() * 1e3
     }
 
     fn gemm_flops(&self) -> f64 {
@@ -135,9 +157,10 @@ impl RooflineProbe {
         s.elapsed().as_secs_f64() * 1e3
     }
 
-    fn ceilings(&self, gemm_ms: f64, read_ms: f64) -> Roofline {
+    fn ceilings(&self, gemm_ms: f64, bf16_ms: f64, read_ms: f64) -> Roofline {
         Roofline {
             gemm_gflops: self.gemm_flops() / (gemm_ms * 1e-3) / 1e9,
+            bf16_gflops: self.gemm_flops() / (bf16_ms * 1e-3) / 1e9,
             read_gbps: (self.buf.len() * 4) as f64 / (read_ms * 1e-3) / 1e9,
         }
     }
@@ -145,8 +168,9 @@ impl RooflineProbe {
     /// Both ceilings from one GEMM and one read, now.
     pub fn sample(&mut self) -> Roofline {
         let g = self.gemm_ms();
+        let b = self.bf16_gemm_ms();
         let r = self.read_ms();
-        self.ceilings(g, r)
+        self.ceilings(g, b, r)
     }
 
     /// Both ceilings from the medians of five GEMMs and five reads (one warm-up each), printed.
@@ -154,14 +178,20 @@ impl RooflineProbe {
         let gt = time(1, 5, || {
             self.gemm_ms();
         });
+        let ht = time(1, 5, || {
+            self.bf16_gemm_ms();
+        });
         let bt = time(1, 5, || {
             self.read_ms();
         });
-        let roof = self.ceilings(gt.median_ms, bt.median_ms);
+        let roof = self.ceilings(gt.median_ms, ht.median_ms, bt.median_ms);
         println!(
-            "roofline: GEMM {n}^3 {:.1} GFLOP/s ({:.1} ms), streaming read {:.1} GB/s ({:.1} ms), {} threads",
+            "roofline: f32 GEMM {n}^3 (faer) {:.1} GFLOP/s ({:.1} ms), bf16 product {n}^3 ({}) {:.1} GFLOP/s ({:.1} ms), streaming read {:.1} GB/s ({:.1} ms), {} threads",
             roof.gemm_gflops,
             gt.median_ms,
+            dit::kernels::table().products_bf16,
+            roof.bf16_gflops,
+            ht.median_ms,
             roof.read_gbps,
             bt.median_ms,
             self.threads,
@@ -186,7 +216,10 @@ fn stream_sum(buf: &[f32]) -> f32 {
 /// The machine's two ceilings, measured in this run.
 #[derive(Debug, Clone, Copy, serde::Serialize)]
 pub struct Roofline {
+    /// f32: a large faer GEMM.
     pub gemm_gflops: f64,
+    /// bf16: the bf16 product kernel's own rate on a large product (DESIGN §11).
+    pub bf16_gflops: f64,
     pub read_gbps: f64,
 }
 
@@ -196,10 +229,14 @@ impl Roofline {
         RooflineProbe::new(2048, threads).measure()
     }
 
-    /// The time a stage of `flops` that streams `bytes` takes at these ceilings, in ms, and which
-    /// ceiling binds.
-    fn stage_ms(&self, flops: f64, bytes: f64) -> (f64, &'static str) {
-        let compute_ms = flops / (self.gemm_gflops * 1e9) * 1e3;
+    /// The time a stage of `flops` at `precision` that streams `bytes` takes at these ceilings,
+    /// in ms, and which ceiling binds.
+    fn stage_ms(&self, flops: f64, bytes: f64, precision: Precision) -> (f64, &'static str) {
+        let gflops = match precision {
+            Precision::F32 => self.gemm_gflops,
+            Precision::Bf16 => self.bf16_gflops,
+        };
+        let compute_ms = flops / (gflops * 1e9) * 1e3;
         let memory_ms = bytes / (self.read_gbps * 1e9) * 1e3;
         if memory_ms > compute_ms {
             (memory_ms, "memory")
@@ -212,6 +249,7 @@ impl Roofline {
 #[derive(Debug, serde::Serialize)]
 struct Row {
     stage: String,
+    precision: Precision,
     gflop: f64,
     /// Bytes the stage must stream from memory (weights and KV larger than the caches).
     mbytes: f64,
@@ -222,10 +260,17 @@ struct Row {
     ratio: f64,
 }
 
-fn row(stage: &str, flops: f64, bytes: f64, timing: Timing, roof: Roofline) -> Row {
-    let (roofline_ms, bound) = roof.stage_ms(flops, bytes);
+fn row(
+    (stage, precision): (&str, Precision),
+    flops: f64,
+    bytes: f64,
+    timing: Timing,
+    roof: Roofline,
+) -> Row {
+    let (roofline_ms, bound) = roof.stage_ms(flops, bytes, precision);
     Row {
         stage: stage.into(),
+        precision,
         gflop: flops / 1e9,
         mbytes: bytes / 1e6,
         gflops: flops / (timing.median_ms * 1e-3) / 1e9,
@@ -242,13 +287,23 @@ fn linear_bytes(l: &dit::Linear) -> f64 {
 
 fn print_rows(rows: &[Row]) {
     println!(
-        "{:<50} {:>8} {:>8} {:>10} {:>9} {:>8} {:>12} {:>8} {:>6}",
-        "stage", "GFLOP", "MB", "median ms", "p99 ms", "GFLOP/s", "roofline ms", "bound", "ratio"
+        "{:<55} {:>5} {:>8} {:>8} {:>10} {:>9} {:>8} {:>12} {:>8} {:>6}",
+        "stage",
+        "prec",
+        "GFLOP",
+        "MB",
+        "median ms",
+        "p99 ms",
+        "GFLOP/s",
+        "roofline ms",
+        "bound",
+        "ratio"
     );
     for r in rows {
         println!(
-            "{:<50} {:>8.3} {:>8.1} {:>10.2} {:>9.2} {:>8.1} {:>12.2} {:>8} {:>6.2}",
+            "{:<55} {:>5} {:>8.3} {:>8.1} {:>10.2} {:>9.2} {:>8.1} {:>12.2} {:>8} {:>6.2}",
             r.stage,
+            r.precision.to_string(),
             r.gflop,
             r.mbytes,
             r.timing.median_ms,
@@ -300,46 +355,58 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
     let roof = Roofline::measure(threads);
     let mut rows = Vec::new();
 
-    let demo = wam_runtime::config::preset_hub_model("demo").expect("built-in preset");
-    let mut hub = WanHub::load(&mut dit::Seeded::new(0), &demo, [1, 14, 28], 128, threads)?;
-    let mut prompt = hub.prepare_prompt([1; 32], vec![0.1; 128 * demo.text_dim])?;
-    let mut kv = vec![0.0; hub.layout().total_len()];
-    let latent: Vec<f32> = (0..48 * 14 * 28).map(|i| (i as f32 * 0.01).sin()).collect();
-    let proprio = vec![0.1; demo.proprio_dim];
-    // On rayon's pool, as the hub process runs it (`dit::on_pool`).
-    let t = time(3, 30, || {
-        dit::on_pool(|| hub.forward(&latent, &proprio, &mut prompt, &mut kv))
-            .expect("shapes fixed above")
-    });
-    let bytes =
-        hub.blocks.iter().map(block_weight_bytes).sum::<f64>() + hub.layout().total_bytes() as f64;
-    rows.push(row(
-        "hub forward, demo preset (30 layers, dim 128, S_v 98)",
-        hub.flops(),
-        bytes,
-        t,
-        roof,
-    ));
-    drop(hub);
+    // Every stage in both precisions, side by side (DESIGN §11), each against its own ceiling.
+    for precision in [Precision::F32, Precision::Bf16] {
+        let demo = wam_runtime::config::preset_hub_model("demo").expect("built-in preset");
+        let mut seeded = dit::Seeded::new(0);
+        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut hub = WanHub::load(&mut w, &demo, [1, 14, 28], 128, threads)?;
+        let mut prompt = hub.prepare_prompt([1; 32], vec![0.1; 128 * demo.text_dim])?;
+        let mut kv = vec![0.0; hub.layout().total_len()];
+        let latent: Vec<f32> = (0..48 * 14 * 28).map(|i| (i as f32 * 0.01).sin()).collect();
+        let proprio = vec![0.1; demo.proprio_dim];
+        // On rayon's pool, as the hub process runs it (`dit::on_pool`).
+        let t = time(3, 30, || {
+            dit::on_pool(|| hub.forward(&latent, &proprio, &mut prompt, &mut kv))
+                .expect("shapes fixed above")
+        });
+        let bytes = hub.blocks.iter().map(block_weight_bytes).sum::<f64>()
+            + hub.layout().total_bytes() as f64;
+        rows.push(row(
+            (
+                "hub forward, demo preset (30 layers, dim 128, S_v 98)",
+                precision,
+            ),
+            hub.flops(),
+            bytes,
+            t,
+            roof,
+        ));
+        drop(hub);
 
-    let mut paper = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
-    paper.num_layers = 1;
-    let mut hub = WanHub::load(&mut dit::Seeded::new(0), &paper, [1, 14, 28], 128, threads)?;
-    let mut prompt = hub.prepare_prompt([2; 32], vec![0.1; 128 * paper.text_dim])?;
-    let mut kv = vec![0.0; hub.layout().total_len()];
-    let proprio = vec![0.1; paper.proprio_dim];
-    hub.forward(&latent, &proprio, &mut prompt, &mut kv)?;
-    let t = time(2, 10, || {
-        dit::on_pool(|| hub.run_full_block(0, &prompt, &mut kv))
-    });
-    let bytes = block_weight_bytes(&hub.blocks[0]);
-    rows.push(row(
-        "one block, paper width (dim 3072, ffn 14336, S_v 98)",
-        hub.block_flops(),
-        bytes,
-        t,
-        roof,
-    ));
+        let mut paper = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
+        paper.num_layers = 1;
+        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut hub = WanHub::load(&mut w, &paper, [1, 14, 28], 128, threads)?;
+        let mut prompt = hub.prepare_prompt([2; 32], vec![0.1; 128 * paper.text_dim])?;
+        let mut kv = vec![0.0; hub.layout().total_len()];
+        let proprio = vec![0.1; paper.proprio_dim];
+        hub.forward(&latent, &proprio, &mut prompt, &mut kv)?;
+        let t = time(2, 10, || {
+            dit::on_pool(|| hub.run_full_block(0, &prompt, &mut kv))
+        });
+        let bytes = block_weight_bytes(&hub.blocks[0]);
+        rows.push(row(
+            (
+                "one block, paper width (dim 3072, ffn 14336, S_v 98)",
+                precision,
+            ),
+            hub.block_flops(),
+            bytes,
+            t,
+            roof,
+        ));
+    }
     // The VAE encoder (DESIGN 5.6): Wan2.2's (dim 160) on a LIBERO frame, and the demo preset's.
     for (label, cfg) in [
         (
@@ -368,7 +435,7 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
         let t = time(1, iters, || {
             dit::on_pool(|| vae.encode(&rgb, &mut z)).expect("sizes fixed above")
         });
-        rows.push(row(label, vae.flops(), 0.0, t, roof));
+        rows.push(row((label, Precision::F32), vae.flops(), 0.0, t, roof));
     }
     print_rows(&rows);
     write_plot(out, &rows, "hub stages: time by percentile")?;
@@ -376,6 +443,42 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
         out,
         serde_json::json!({"suite": "hub", "threads": threads, "roofline": roof, "rows": rows}),
     )
+}
+
+/// The stages `bench/peer_torch.py` times in PyTorch, ours, in both precisions: the paper-width
+/// block (prompt K/V cached) and the whole action head (fast docking + 10 steps) on the paper
+/// cache. One JSON line of medians in ms, for the peer script to read.
+fn peer(threads: usize) -> Result<()> {
+    use head_worker::heads::action::{ActionConfig, ActionHead};
+    let mut res = serde_json::Map::new();
+    let case = head_worker::paper::PaperCase::new();
+    let cfg: ActionConfig = case.head_table("action").try_into()?;
+    let (kv, view) = (case.kv, case.view());
+    for precision in [Precision::F32, Precision::Bf16] {
+        let mut paper = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
+        paper.num_layers = 1;
+        let mut seeded = dit::Seeded::new(0);
+        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut hub = WanHub::load(&mut w, &paper, [1, 14, 28], 128, threads)?;
+        let mut prompt = hub.prepare_prompt([2; 32], vec![0.1; 128 * paper.text_dim])?;
+        let mut kvbuf = vec![0.0; hub.layout().total_len()];
+        let latent: Vec<f32> = (0..48 * 14 * 28).map(|i| (i as f32 * 0.01).sin()).collect();
+        let proprio = vec![0.1; paper.proprio_dim];
+        hub.forward(&latent, &proprio, &mut prompt, &mut kvbuf)?;
+        let t = time(2, 7, || {
+            dit::on_pool(|| hub.run_full_block(0, &prompt, &mut kvbuf))
+        });
+        res.insert(format!("block {precision}"), t.median_ms.into());
+        drop(hub);
+        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut head = ActionHead::load(&mut w, cfg.clone(), kv, threads)?;
+        let noise = vec![0.1; cfg.horizon * cfg.action_dim];
+        let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
+        let t = time(2, 7, || head.run(&view, &noise, &mut actions));
+        res.insert(format!("action head {precision}"), t.median_ms.into());
+    }
+    println!("{}", serde_json::Value::Object(res));
+    Ok(())
 }
 
 /// The action head at the paper shape: L_v = 30, S_v = 98, D'_v = 3072; head dim 1024, ffn 4096,
@@ -387,92 +490,111 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     let roof = probe.measure();
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
+    let mot_cfg: head_worker::heads::mot::MotConfig = case.head_table("mot").try_into()?;
     let (kv, view) = (case.kv, case.view());
     let layout = kv.layout();
-    let mut head = ActionHead::load(&mut dit::Seeded::new(0), cfg.clone(), kv, threads)?;
-    let n = head.dock.fused_len();
-    let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
     let mut rows = Vec::new();
+    let mut summary = serde_json::Map::new();
+    let noise = vec![0.1; cfg.horizon * cfg.action_dim];
+    let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
     // Bytes: the fast path reads every layer's K and V once, writes and re-reads the mixed
     // matrices, and reads W_k, W_v once; the literal path reads the cache and W_k, W_v per layer.
     let kv_bytes = (layout.kv_len() * 4) as f64;
     let mixed = (2 * cfg.num_heads * cfg.num_layers * layout.section_len() * 4) as f64;
-    let dock_w = head.dock.weight_bytes() as f64;
-    let fast = time(2, 10, || head.dock.fuse(&view, &mut fk, &mut fv));
-    rows.push(row(
-        "docking, fast path (layer mix first)",
-        head.dock.flops_fast(),
-        kv_bytes + 2.0 * mixed + dock_w,
-        fast.clone(),
-        roof,
-    ));
-    let literal = time(1, 3, || head.dock.fuse_literal(&view, &mut fk, &mut fv));
-    let lv = layout.num_layers as f64;
-    rows.push(row(
-        "docking, literal path (channel mix every layer)",
-        head.dock.flops_literal(),
-        kv_bytes + lv * dock_w,
-        literal.clone(),
-        roof,
-    ));
-    let noise = vec![0.1; cfg.horizon * cfg.action_dim];
-    let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
-    head.dock.fuse(&view, &mut fk, &mut fv);
-    head.fused_k.copy_from_slice(&fk);
-    head.fused_v.copy_from_slice(&fv);
-    // Every step streams all block weights once (they exceed the caches), plus the fused cache.
-    let step_bytes = head
-        .blocks
-        .iter()
-        .map(|b| b.linears().into_iter().map(linear_bytes).sum::<f64>())
-        .sum::<f64>()
-        + ((head.fused_k.len() + head.fused_v.len()) * 4) as f64;
-    let steps = cfg.steps as f64;
-    let denoise = time(2, 10, || head.sample(&noise, &mut actions));
-    rows.push(row(
-        "denoising, 10 steps (horizon 32)",
-        head.flops_denoise(),
-        steps * step_bytes,
-        denoise,
-        roof,
-    ));
-    let whole = time(2, 10, || head.run(&view, &noise, &mut actions));
-    let flops = head.dock.flops_fast() + head.flops_denoise();
-    let mut w = row(
-        "whole head (fast docking + 10 steps)",
-        flops,
-        kv_bytes + 2.0 * mixed + dock_w + steps * step_bytes,
-        whole.clone(),
-        roof,
-    );
-    // Its roofline is the sum of its stages' rooflines: each stage binds on its own ceiling.
-    w.roofline_ms = rows[0].roofline_ms + rows[2].roofline_ms;
-    w.bound = "stages";
-    w.ratio = whole.median_ms / w.roofline_ms;
-    rows.push(w);
-    let paired = paired_whole_head(&mut probe, &rows[0], &rows[2], || {
-        head.run(&view, &noise, &mut actions)
-    });
-    println!("{}", paired.summary());
-    // The MoT baseline on the same cache: 30 blocks, 10 steps, hub keys as they are.
-    drop(head);
-    let mot_cfg: head_worker::heads::mot::MotConfig = case.head_table("mot").try_into()?;
-    let mut mot = head_worker::heads::mot::MotHead::load(
-        &mut dit::Seeded::new(0),
-        mot_cfg.clone(),
-        kv,
-        threads,
-    )
-    .map_err(anyhow::Error::msg)?;
-    let mot_bytes = mot_cfg.steps as f64 * mot.blocks.iter().map(block_weight_bytes).sum::<f64>();
-    let mot_t = time(1, 3, || mot.run(&view, &noise, &mut actions));
-    rows.push(row(
-        "MoT baseline head (30 blocks, 10 steps)",
-        mot.flops(),
-        mot_bytes,
-        mot_t.clone(),
-        roof,
-    ));
+    // Every stage in both precisions, side by side (DESIGN §11), each against its own ceiling.
+    for precision in [Precision::F32, Precision::Bf16] {
+        let mut seeded = dit::Seeded::new(0);
+        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut head = ActionHead::load(&mut w, cfg.clone(), kv, threads)?;
+        let n = head.dock.fused_len();
+        let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
+        let dock_w = head.dock.weight_bytes() as f64;
+        let fast = time(2, 10, || head.dock.fuse(&view, &mut fk, &mut fv));
+        let fast_row = row(
+            ("docking, fast path (layer mix first)", precision),
+            head.dock.flops_fast(),
+            kv_bytes + 2.0 * mixed + dock_w,
+            fast.clone(),
+            roof,
+        );
+        let literal = time(1, 3, || head.dock.fuse_literal(&view, &mut fk, &mut fv));
+        let lv = layout.num_layers as f64;
+        rows.push(fast_row);
+        rows.push(row(
+            ("docking, literal path (channel mix every layer)", precision),
+            head.dock.flops_literal(),
+            kv_bytes + lv * dock_w,
+            literal.clone(),
+            roof,
+        ));
+        head.dock.fuse(&view, &mut fk, &mut fv);
+        head.fused_k.copy_from_slice(&fk);
+        head.fused_v.copy_from_slice(&fv);
+        // Every step streams all block weights once (they exceed the caches), plus the fused
+        // cache.
+        let step_bytes = head
+            .blocks
+            .iter()
+            .map(|b| b.linears().into_iter().map(linear_bytes).sum::<f64>())
+            .sum::<f64>()
+            + ((head.fused_k.len() + head.fused_v.len()) * 4) as f64;
+        let steps = cfg.steps as f64;
+        let denoise = time(2, 10, || head.sample(&noise, &mut actions));
+        let denoise_row = row(
+            ("denoising, 10 steps (horizon 32)", precision),
+            head.flops_denoise(),
+            steps * step_bytes,
+            denoise,
+            roof,
+        );
+        let whole = time(2, 10, || head.run(&view, &noise, &mut actions));
+        let flops = head.dock.flops_fast() + head.flops_denoise();
+        let mut w = row(
+            ("whole head (fast docking + 10 steps)", precision),
+            flops,
+            kv_bytes + 2.0 * mixed + dock_w + steps * step_bytes,
+            whole.clone(),
+            roof,
+        );
+        // Its roofline is the sum of its stages' rooflines: each stage binds on its own ceiling.
+        let fast_row = &rows[rows.len() - 2];
+        w.roofline_ms = fast_row.roofline_ms + denoise_row.roofline_ms;
+        w.bound = "stages";
+        w.ratio = whole.median_ms / w.roofline_ms;
+        let paired = paired_whole_head(&mut probe, fast_row, &denoise_row, || {
+            head.run(&view, &noise, &mut actions)
+        });
+        println!("{precision}: {}", paired.summary());
+        rows.push(denoise_row);
+        rows.push(w);
+        drop(head);
+        // The MoT baseline on the same cache: 30 blocks, 10 steps, hub keys as they are.
+        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut mot = head_worker::heads::mot::MotHead::load(&mut w, mot_cfg.clone(), kv, threads)
+            .map_err(anyhow::Error::msg)?;
+        let mot_bytes =
+            mot_cfg.steps as f64 * mot.blocks.iter().map(block_weight_bytes).sum::<f64>();
+        let mot_t = time(1, 3, || mot.run(&view, &noise, &mut actions));
+        let mot_flops = mot.flops();
+        rows.push(row(
+            ("MoT baseline head (30 blocks, 10 steps)", precision),
+            mot_flops,
+            mot_bytes,
+            mot_t.clone(),
+            roof,
+        ));
+        let speedup = literal.median_ms / fast.median_ms;
+        let dot_vs_mot = mot_t.median_ms / whole.median_ms;
+        let flop_ratio = mot_flops / flops;
+        println!("{precision}: fast docking is {speedup:.1}x faster than literal");
+        println!(
+            "{precision}: the DoT action head is {dot_vs_mot:.1}x faster than the MoT baseline on the same cache (FLOP ratio {flop_ratio:.1}x)"
+        );
+        summary.insert(
+            precision.to_string(),
+            serde_json::json!({"whole_paired": paired, "docking_speedup": speedup, "dot_vs_mot": dot_vs_mot, "flop_ratio": flop_ratio}),
+        );
+    }
     print_rows(&rows);
     write_plot(out, &rows, "action head and MoT stages: time by percentile")?;
     let fan = transport::fan_out()?;
@@ -480,15 +602,9 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         "hub publish at 72.2 MB (loan, write the cache, send, notify): {}",
         fan.summary()
     );
-    let speedup = literal.median_ms / fast.median_ms;
-    println!("fast docking is {speedup:.1}x faster than literal");
-    println!(
-        "the DoT action head is {:.1}x faster than the MoT baseline on the same cache",
-        mot_t.median_ms / whole.median_ms
-    );
     write_json(
         out,
-        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "whole_paired": paired, "docking_speedup": speedup, "dot_vs_mot": mot_t.median_ms / whole.median_ms, "fan_out": fan}),
+        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "precisions": summary, "fan_out": fan}),
     )
 }
 
@@ -538,7 +654,7 @@ fn paired_whole_head(
     mut run: impl FnMut(),
 ) -> PairedRatio {
     let whole_ms = |roof: &Roofline| {
-        let stage = |r: &Row| roof.stage_ms(r.gflop * 1e9, r.mbytes * 1e6).0;
+        let stage = |r: &Row| roof.stage_ms(r.gflop * 1e9, r.mbytes * 1e6, r.precision).0;
         stage(docking) + stage(denoising)
     };
     let mut before = probe.sample();
@@ -553,6 +669,7 @@ fn paired_whole_head(
         // run, so the ratio errs on the high side.
         let best = Roofline {
             gemm_gflops: before.gemm_gflops.max(after.gemm_gflops),
+            bf16_gflops: before.bf16_gflops.max(after.bf16_gflops),
             read_gbps: before.read_gbps.max(after.read_gbps),
         };
         ratios.push(ms / whole_ms(&best));
@@ -650,8 +767,9 @@ pub fn run(args: BenchArgs) -> Result<i32> {
         "transport" => transport::run(&out)?,
         "pipeline" => pipeline::run(&config, seconds, &out)?,
         "fanout" => fanout(&out)?,
+        "peer" => peer(threads)?,
         other => bail!(
-            "unknown benchmark suite {other:?}; suites: hub, transport, head, pipeline, fanout"
+            "unknown benchmark suite {other:?}; suites: hub, transport, head, pipeline, fanout, peer"
         ),
     }
     Ok(0)
