@@ -135,7 +135,8 @@ class ActionHead(torch.nn.Module):
         s = 5.0
         u = [1 - k / STEPS for k in range(STEPS + 1)]
         self.sigmas = [s * x / (1 + (s - 1) * x) for x in u]
-        self.t_mods = torch.randn(STEPS, 6, A_DIM) * 0.1  # precomputed once, as ours are
+        # The N steps' t_mod, precomputed once as ours are.
+        self.register_buffer("t_mods", torch.randn(STEPS, 6, A_DIM) * 0.1)
 
     def dock(self, k_cache, v_cache, cos3, sin3, cos1, sin1):
         width = HEADS * HD

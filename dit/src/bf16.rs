@@ -55,16 +55,6 @@ pub fn from_bf16(b: u16) -> f32 {
     f32::from_bits(u32::from(b) << 16)
 }
 
-crate::kernels::multiversion! {
-    products:
-    /// `dst[i] = to_bf16(src[i])` (at the width of the table's f32 products).
-    pub fn round_into / round_into_on(src: &[f32], dst: &mut [u16]) {
-        for (d, &s) in dst.iter_mut().zip(src) {
-            *d = to_bf16(s);
-        }
-    }
-}
-
 /// W `[out_dim, in_dim]` as bf16 in the layout of the module doc.
 #[derive(Debug, Clone)]
 pub struct PackedBf16 {
@@ -261,53 +251,116 @@ pub fn matmul_bf16_on(
             acc.resize(acc_len, 0.0);
         }
         let xb = &mut xb[..xb_len];
-        // x as A tiles ([`x_tile`]); rows past `rows` and steps past `in_dim` are zero, so that
-        // whole tiles add nothing.
+        let flops = 2.0 * (rows * k * n) as f64;
+        let threads = if flops < PARALLEL_MIN_FLOPS {
+            1
+        } else {
+            crate::threads(par)
+        };
+        // x as A tiles ([`x_tile`]): one row tile after the other, on every thread when there
+        // are many (a convolution's pixels).
         let steps = w.k_pad / K_STEP;
-        for r in 0..rows_pad {
-            let row = (r < rows).then(|| &x[r * x_stride..r * x_stride + k]);
-            for s in 0..steps {
-                let at = x_tile(r / TILE_ROWS, s, steps) + (r % TILE_ROWS) * K_STEP;
-                let dst = &mut xb[at..at + K_STEP];
-                let (k0, k1) = (s * K_STEP, ((s + 1) * K_STEP).min(k));
-                match row {
-                    Some(row) if k0 < k => {
-                        round_into(&row[k0..k1], &mut dst[..k1 - k0]);
-                        dst[k1 - k0..].fill(0);
-                    }
-                    _ => dst.fill(0),
-                }
-            }
+        let row_tiles = rows_pad / TILE_ROWS;
+        let tile_len = steps * TILE_ROWS * K_STEP;
+        let pack = |(rt, dst): (usize, &mut [u16])| pack_row_tile(x, x_stride, rows, k, rt, dst);
+        if threads > 1 && row_tiles >= 4 * threads {
+            xb.par_chunks_mut(tile_len).enumerate().for_each(pack);
+        } else {
+            xb.chunks_mut(tile_len).enumerate().for_each(pack);
         }
         let xb = &*xb;
         let acc = SharedOut(acc[..acc_len].as_mut_ptr());
         let dst = SharedOut(out.as_mut_ptr());
         let blocks = w.blocks();
-        let flops = 2.0 * (rows * k * n) as f64;
-        let threads = if flops < PARALLEL_MIN_FLOPS {
-            1
-        } else {
-            crate::threads(par).min(blocks)
-        };
-        let run = |range: std::ops::Range<usize>| {
+        // The threads split the blocks of features (each weight read once) while there are
+        // enough of them; a product with few features and many rows (a convolution) splits its
+        // row tiles instead.
+        let split_rows = blocks < 4 * threads && row_tiles >= 4 * threads;
+        let run = |part: Part| {
             // SAFETY: `acc` holds rows_pad × n_pad sums and `out` `rows` rows of `n` values
-            // `out_stride` apart (asserted above), both outlive this call; each thread writes only
-            // the columns of its own blocks, so no two threads touch one value.
+            // `out_stride` apart (asserted above), both outlive this call; the parts of the
+            // threads are disjoint (blocks, or row tiles), so no two threads touch one value.
             unsafe {
-                blocks_product(variant, xb, rows, rows_pad, w, acc, range.clone());
-                epilogue(rows, rows_pad, w, bias, acc, (dst, out_stride), range);
+                blocks_product(variant, xb, rows, w, acc, &part);
+                epilogue(rows, w, bias, acc, (dst, out_stride), &part);
             }
         };
+        let all = Part {
+            blocks: 0..blocks,
+            row_tiles: 0..row_tiles,
+        };
         if threads <= 1 {
-            run(0..blocks);
+            run(all);
+        } else if split_rows {
+            let per = row_tiles.div_ceil(threads).next_multiple_of(2);
+            (0..threads).into_par_iter().for_each(|t| {
+                let r = (t * per).min(row_tiles)..((t + 1) * per).min(row_tiles);
+                run(Part {
+                    blocks: 0..blocks,
+                    row_tiles: r,
+                })
+            });
         } else {
+            let threads = threads.min(blocks);
             let per = blocks.div_ceil(threads);
-            (0..threads)
-                .into_par_iter()
-                .for_each(|t| run(t * per..((t + 1) * per).min(blocks)));
+            (0..threads).into_par_iter().for_each(|t| {
+                run(Part {
+                    blocks: t * per..((t + 1) * per).min(blocks),
+                    row_tiles: 0..row_tiles,
+                })
+            });
         }
     });
     crate::simd::clear_upper_state();
+}
+
+/// One thread's share of a product: blocks of features × row tiles.
+struct Part {
+    blocks: std::ops::Range<usize>,
+    row_tiles: std::ops::Range<usize>,
+}
+
+impl Part {
+    /// The rows of its row tiles that exist (`< rows`).
+    fn rows(&self, rows: usize) -> std::ops::Range<usize> {
+        (self.row_tiles.start * TILE_ROWS).min(rows)..(self.row_tiles.end * TILE_ROWS).min(rows)
+    }
+}
+
+/// Row tile `rt` of x (rows `x_stride` apart, `k` values each) rounded to bf16 into `dst` (its
+/// `steps` A tiles); rows past `rows` and steps past `k` are zero, so that whole tiles add
+/// nothing.
+fn pack_row_tile(x: &[f32], x_stride: usize, rows: usize, k: usize, rt: usize, dst: &mut [u16]) {
+    let r0 = rt * TILE_ROWS;
+    let present = rows.saturating_sub(r0).min(TILE_ROWS);
+    let src = if present == 0 {
+        &[][..]
+    } else {
+        &x[r0 * x_stride..(r0 + present - 1) * x_stride + k]
+    };
+    round_tile_rows(src, x_stride, present, k, dst);
+}
+
+crate::kernels::multiversion! {
+    products:
+    /// `rows` rows of `src` (`x_stride` apart, `k` values each) rounded into the A tiles `dst`,
+    /// the rows past them and the steps past `k` zero (at the width of the table's products).
+    fn round_tile_rows / round_tile_rows_on(src: &[f32], x_stride: usize, rows: usize, k: usize, dst: &mut [u16]) {
+        for (s, tile) in dst.chunks_exact_mut(TILE_ROWS * K_STEP).enumerate() {
+            let (k0, k1) = (s * K_STEP, ((s + 1) * K_STEP).min(k));
+            for (i, d) in tile.chunks_exact_mut(K_STEP).enumerate() {
+                if i < rows && k0 < k {
+                    let row = &src[i * x_stride + k0..i * x_stride + k1];
+                    for (d, &v) in d.iter_mut().zip(row) {
+                        *d = to_bf16(v);
+                    }
+                    d[k1 - k0..].fill(0);
+                } else {
+                    d.fill(0);
+                }
+            }
+        }
+    }
 }
 
 /// Where A tile (row tile `rt`, step `s`) of x starts in the packed x: x is stored as tiles of 16
@@ -336,57 +389,55 @@ fn acc_tile(nb: usize, rt: usize, t: usize, row_tiles: usize) -> usize {
     ((nb * row_tiles + rt) * 2 + t) * TILE_ROWS * 16
 }
 
-/// The sums of blocks `range` over every chunk into `acc` (tiles of [`acc_tile`]).
+/// The sums of `part` over every chunk into `acc` (tiles of [`acc_tile`]).
 ///
 /// # Safety
-/// `acc` must hold `rows_pad × w.n_pad` values that no other thread touches in these blocks'
+/// `acc` must hold `rows_pad × w.n_pad` values that no other thread touches in this part's
 /// tiles; `xb` holds `rows_pad × w.k_pad` values; `variant` is available on this CPU.
 unsafe fn blocks_product(
     variant: Bf16Variant,
     xb: &[u16],
     rows: usize,
-    rows_pad: usize,
     w: &PackedBf16,
     acc: SharedOut,
-    range: std::ops::Range<usize>,
+    part: &Part,
 ) {
-    debug_assert!(xb.len() >= rows_pad * w.k_pad);
-    let row_tiles = rows_pad / TILE_ROWS;
+    let row_tiles = rows.div_ceil(TILE_ROWS);
+    debug_assert!(xb.len() >= row_tiles * TILE_ROWS * w.k_pad);
     match variant {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the caller's guarantees are the kernel's; AMX is granted (`available`).
-        Bf16Variant::Amx => unsafe { amx::blocks(xb, row_tiles, w, acc.0, range) },
+        Bf16Variant::Amx => unsafe { amx::blocks(xb, row_tiles, w, acc.0, part) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above; the CPU has AVX512-BF16 (`available`).
-        Bf16Variant::Avx512Bf16 => unsafe { dp::blocks(xb, rows, row_tiles, w, acc.0, range) },
+        Bf16Variant::Avx512Bf16 => unsafe { dp::blocks(xb, rows, row_tiles, w, acc.0, part) },
         // SAFETY: as above.
-        _ => unsafe { portable_blocks(xb, rows, row_tiles, w, acc.0, range) },
+        _ => unsafe { portable_blocks(xb, rows, row_tiles, w, acc.0, part) },
     }
 }
 
-/// `out[r, c] = acc[r, c] + b[c]` over the columns of blocks `range`.
+/// `out[r, c] = acc[r, c] + b[c]` over the rows and columns of `part`.
 ///
 /// # Safety
 /// As for [`blocks_product`]; `out` holds `rows` rows of `w.out_dim` values `out_stride` apart
-/// that no other thread touches in these columns.
+/// that no other thread touches in this part.
 unsafe fn epilogue(
     rows: usize,
-    rows_pad: usize,
     w: &PackedBf16,
     bias: Option<&[f32]>,
     acc: SharedOut,
     (out, out_stride): (SharedOut, usize),
-    range: std::ops::Range<usize>,
+    part: &Part,
 ) {
-    let row_tiles = rows_pad / TILE_ROWS;
-    for nb in range {
+    let row_tiles = rows.div_ceil(TILE_ROWS);
+    for nb in part.blocks.clone() {
         for t in 0..2 {
             let c0 = nb * BLOCK + t * 16;
             let c1 = (c0 + 16).min(w.out_dim);
             if c0 >= c1 {
                 break;
             }
-            for r in 0..rows {
+            for r in part.rows(rows) {
                 let at = acc_tile(nb, r / TILE_ROWS, t, row_tiles) + (r % TILE_ROWS) * 16;
                 // SAFETY: the tile row lies inside acc, and row r's columns c0..c1 inside out
                 // (caller); both are this thread's alone.
@@ -419,14 +470,14 @@ unsafe fn portable_blocks(
     row_tiles: usize,
     w: &PackedBf16,
     acc: *mut f32,
-    range: std::ops::Range<usize>,
+    part: &Part,
 ) {
     let steps = w.k_pad / K_STEP;
     for c in 0..w.chunks() {
         let (k0, kc) = (c * K_CHUNK, w.chunk_len(c));
-        for nb in range.clone() {
+        for nb in part.blocks.clone() {
             let region = &w.buf[w.region_start(c, nb)..][..kc * BLOCK];
-            for r in 0..rows {
+            for r in part.rows(rows) {
                 let mut sums = [0.0f32; BLOCK];
                 for s in 0..kc / K_STEP {
                     let at =
@@ -461,7 +512,9 @@ mod dp {
     //! The AVX512-BF16 kernel: up to [`DP_ROWS`] rows × one block of 32 features in 16
     //! accumulators; per pair of `in_dim` steps, two weight registers (one B tile row each) and
     //! one broadcast pair of x per row.
-    use super::{acc_tile, x_tile, PackedBf16, BLOCK, DP_ROWS, K_CHUNK, K_STEP, TILE, TILE_ROWS};
+    use super::{
+        acc_tile, x_tile, PackedBf16, Part, BLOCK, DP_ROWS, K_CHUNK, K_STEP, TILE, TILE_ROWS,
+    };
     use std::arch::x86_64::*;
 
     /// # Safety
@@ -472,12 +525,14 @@ mod dp {
         row_tiles: usize,
         w: &PackedBf16,
         acc: *mut f32,
-        range: std::ops::Range<usize>,
+        part: &Part,
     ) {
+        let mine = part.rows(rows);
+        let (first, rows) = (mine.start, mine.len());
         let groups = rows.div_ceil(DP_ROWS);
         for c in 0..w.chunks() {
-            for nb in range.clone() {
-                let mut r0 = 0;
+            for nb in part.blocks.clone() {
+                let mut r0 = first;
                 for g in 0..groups {
                     let r = rows / groups + usize::from(g < rows % groups);
                     // SAFETY: the caller's guarantees; rows r0..r0 + r lie inside rows.
@@ -576,8 +631,12 @@ mod amx {
     //! tiles of W (features 0..16 and 16..32 of the block). The tile registers keep their values
     //! between `asm!` blocks (the compiler never allocates them: the AMX target features are not
     //! enabled for Rust code).
-    use super::{acc_tile, x_tile, PackedBf16, BLOCK, K_CHUNK, K_STEP, TILE, TILE_ROWS};
+    use super::{acc_tile, x_tile, PackedBf16, Part, BLOCK, K_CHUNK, K_STEP, TILE, TILE_ROWS};
     use std::arch::asm;
+
+    /// Row tiles of one panel: a panel's x (128 rows × a chunk, up to 1 MiB) stays in L2 while
+    /// every block of the part reuses it.
+    const PANEL_TILES: usize = 8;
 
     /// The tile configuration: palette 1, eight tiles of 16 rows × 64 bytes.
     #[repr(C, align(64))]
@@ -602,8 +661,9 @@ mod amx {
         row_tiles: usize,
         w: &PackedBf16,
         acc: *mut f32,
-        range: std::ops::Range<usize>,
+        part: &Part,
     ) {
+        let range = &part.blocks;
         let cfg = TileConfig::full();
         // SAFETY: the configuration is a valid palette-1 layout; the tile state is granted.
         unsafe { asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly)) };
@@ -612,122 +672,129 @@ mod amx {
         let xb = xb.as_ptr();
         for c in 0..w.chunks() {
             let (s0, kc) = (c * K_CHUNK / K_STEP, w.chunk_len(c));
-            for nb in range.clone() {
-                let region = w.buf[w.region_start(c, nb)..][..kc * BLOCK].as_ptr();
-                // The block after this one: the next of the range, else the first of the next
-                // chunk (none after the last); its kc × 64 bytes are kc lines.
-                let (next, next_lines) = if nb + 1 < range.end {
-                    (w.region_start(c, nb + 1), kc)
-                } else if c + 1 < w.chunks() {
-                    (w.region_start(c + 1, range.start), w.chunk_len(c + 1))
-                } else {
-                    (0, 0)
-                };
-                let next = w.buf[next..].as_ptr().cast::<i8>();
-                let groups = row_tiles.div_ceil(2);
-                let pf_per_step = next_lines.div_ceil(groups * (kc / K_STEP));
-                let mut pf = 0;
-                {
-                    let (kb, kb_end) = (0, kc / K_STEP);
-                    let first = c == 0;
-                    for rt in (0..row_tiles).step_by(2) {
-                        let two = rt + 1 < row_tiles;
-                        // SAFETY: rows rt·16.. of acc's block nb are this thread's (caller); the
-                        // tile reads stay inside xb (row_tiles × steps tiles) and the region.
-                        unsafe {
-                            let cp = acc.add(acc_tile(nb, rt, 0, row_tiles));
-                            let cp2 = acc.add(acc_tile(nb, rt + 1, 0, row_tiles));
-                            if first {
-                                asm!("tilezero tmm0", "tilezero tmm1", options(nostack, nomem));
-                                if two {
-                                    asm!("tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
-                                }
-                            } else {
-                                asm!(
-                                    "tileloadd tmm0, [{c0} + {cs}*1]",
-                                    "tileloadd tmm1, [{c1} + {cs}*1]",
-                                    c0 = in(reg) cp,
-                                    c1 = in(reg) cp.add(TILE_ROWS * 16),
-                                    cs = in(reg) c_stride,
-                                    options(nostack, readonly)
-                                );
-                                if two {
+            for panel in part.row_tiles.clone().step_by(PANEL_TILES) {
+                let panel = panel..(panel + PANEL_TILES).min(part.row_tiles.end);
+                for nb in range.clone() {
+                    let region = w.buf[w.region_start(c, nb)..][..kc * BLOCK].as_ptr();
+                    // The block after this one: the next of the range, else the first of the next
+                    // chunk (none after the last); its kc × 64 bytes are kc lines.
+                    let (next, next_lines) = if nb + 1 < range.end {
+                        (w.region_start(c, nb + 1), kc)
+                    } else if c + 1 < w.chunks() {
+                        (w.region_start(c + 1, range.start), w.chunk_len(c + 1))
+                    } else {
+                        (0, 0)
+                    };
+                    let next = w.buf[next..].as_ptr().cast::<i8>();
+                    let groups = panel.len().div_ceil(2);
+                    let pf_per_step = next_lines.div_ceil(groups * (kc / K_STEP));
+                    let mut pf = 0;
+                    {
+                        let (kb, kb_end) = (0, kc / K_STEP);
+                        let first = c == 0;
+                        for rt in panel.clone().step_by(2) {
+                            let two = rt + 1 < panel.end;
+                            // SAFETY: rows rt·16.. of acc's block nb are this thread's (caller); the
+                            // tile reads stay inside xb (row_tiles × steps tiles) and the region.
+                            unsafe {
+                                let cp = acc.add(acc_tile(nb, rt, 0, row_tiles));
+                                let cp2 = acc.add(acc_tile(nb, rt + 1, 0, row_tiles));
+                                if first {
+                                    asm!("tilezero tmm0", "tilezero tmm1", options(nostack, nomem));
+                                    if two {
+                                        asm!(
+                                            "tilezero tmm2",
+                                            "tilezero tmm3",
+                                            options(nostack, nomem)
+                                        );
+                                    }
+                                } else {
                                     asm!(
-                                        "tileloadd tmm2, [{c0} + {cs}*1]",
-                                        "tileloadd tmm3, [{c1} + {cs}*1]",
-                                        c0 = in(reg) cp2,
-                                        c1 = in(reg) cp2.add(TILE_ROWS * 16),
+                                        "tileloadd tmm0, [{c0} + {cs}*1]",
+                                        "tileloadd tmm1, [{c1} + {cs}*1]",
+                                        c0 = in(reg) cp,
+                                        c1 = in(reg) cp.add(TILE_ROWS * 16),
                                         cs = in(reg) c_stride,
                                         options(nostack, readonly)
                                     );
+                                    if two {
+                                        asm!(
+                                            "tileloadd tmm2, [{c0} + {cs}*1]",
+                                            "tileloadd tmm3, [{c1} + {cs}*1]",
+                                            c0 = in(reg) cp2,
+                                            c1 = in(reg) cp2.add(TILE_ROWS * 16),
+                                            cs = in(reg) c_stride,
+                                            options(nostack, readonly)
+                                        );
+                                    }
                                 }
-                            }
-                            let a = xb.add(x_tile(rt, s0, steps));
-                            let a2 = xb.add(x_tile(rt + 1, s0, steps));
-                            for s in kb..kb_end {
-                                let b0 = region.add(s * 2 * TILE);
-                                let a0 = a.add(s * TILE_ROWS * K_STEP);
-                                // The next block's weights, from memory into L2, spread
-                                // evenly over this block's steps (every row group's).
-                                let until = (pf + pf_per_step).min(next_lines);
-                                while pf < until {
-                                    std::arch::x86_64::_mm_prefetch::<
-                                        { std::arch::x86_64::_MM_HINT_T1 },
-                                    >(next.add(pf * 64));
-                                    pf += 1;
+                                let a = xb.add(x_tile(rt, s0, steps));
+                                let a2 = xb.add(x_tile(rt + 1, s0, steps));
+                                for s in kb..kb_end {
+                                    let b0 = region.add(s * 2 * TILE);
+                                    let a0 = a.add(s * TILE_ROWS * K_STEP);
+                                    // The next block's weights, from memory into L2, spread
+                                    // evenly over this block's steps (every row group's).
+                                    let until = (pf + pf_per_step).min(next_lines);
+                                    while pf < until {
+                                        std::arch::x86_64::_mm_prefetch::<
+                                            { std::arch::x86_64::_MM_HINT_T1 },
+                                        >(next.add(pf * 64));
+                                        pf += 1;
+                                    }
+                                    if two {
+                                        // Each load just before the first product that
+                                        // reads it: tiles are not renamed, so a load waits
+                                        // for the last product that read its tile.
+                                        asm!(
+                                            "tileloadd tmm4, [{a0} + {st}*1]",
+                                            "tileloadd tmm6, [{b0} + {st}*1]",
+                                            "tdpbf16ps tmm0, tmm4, tmm6",
+                                            "tileloadd tmm7, [{b1} + {st}*1]",
+                                            "tdpbf16ps tmm1, tmm4, tmm7",
+                                            "tileloadd tmm5, [{a1} + {st}*1]",
+                                            "tdpbf16ps tmm2, tmm5, tmm6",
+                                            "tdpbf16ps tmm3, tmm5, tmm7",
+                                            a0 = in(reg) a0,
+                                            a1 = in(reg) a2.add(s * TILE_ROWS * K_STEP),
+                                            b0 = in(reg) b0,
+                                            b1 = in(reg) b0.add(TILE),
+                                            st = in(reg) 64usize,
+                                            options(nostack, readonly)
+                                        );
+                                    } else {
+                                        asm!(
+                                            "tileloadd tmm4, [{a0} + {st}*1]",
+                                            "tileloadd tmm6, [{b0} + {st}*1]",
+                                            "tdpbf16ps tmm0, tmm4, tmm6",
+                                            "tileloadd tmm7, [{b1} + {st}*1]",
+                                            "tdpbf16ps tmm1, tmm4, tmm7",
+                                            a0 = in(reg) a0,
+                                            b0 = in(reg) b0,
+                                            b1 = in(reg) b0.add(TILE),
+                                            st = in(reg) 64usize,
+                                            options(nostack, readonly)
+                                        );
+                                    }
                                 }
-                                if two {
-                                    // Each load just before the first product that
-                                    // reads it: tiles are not renamed, so a load waits
-                                    // for the last product that read its tile.
-                                    asm!(
-                                        "tileloadd tmm4, [{a0} + {st}*1]",
-                                        "tileloadd tmm6, [{b0} + {st}*1]",
-                                        "tdpbf16ps tmm0, tmm4, tmm6",
-                                        "tileloadd tmm7, [{b1} + {st}*1]",
-                                        "tdpbf16ps tmm1, tmm4, tmm7",
-                                        "tileloadd tmm5, [{a1} + {st}*1]",
-                                        "tdpbf16ps tmm2, tmm5, tmm6",
-                                        "tdpbf16ps tmm3, tmm5, tmm7",
-                                        a0 = in(reg) a0,
-                                        a1 = in(reg) a2.add(s * TILE_ROWS * K_STEP),
-                                        b0 = in(reg) b0,
-                                        b1 = in(reg) b0.add(TILE),
-                                        st = in(reg) 64usize,
-                                        options(nostack, readonly)
-                                    );
-                                } else {
-                                    asm!(
-                                        "tileloadd tmm4, [{a0} + {st}*1]",
-                                        "tileloadd tmm6, [{b0} + {st}*1]",
-                                        "tdpbf16ps tmm0, tmm4, tmm6",
-                                        "tileloadd tmm7, [{b1} + {st}*1]",
-                                        "tdpbf16ps tmm1, tmm4, tmm7",
-                                        a0 = in(reg) a0,
-                                        b0 = in(reg) b0,
-                                        b1 = in(reg) b0.add(TILE),
-                                        st = in(reg) 64usize,
-                                        options(nostack, readonly)
-                                    );
-                                }
-                            }
-                            asm!(
-                                "tilestored [{c0} + {cs}*1], tmm0",
-                                "tilestored [{c1} + {cs}*1], tmm1",
-                                c0 = in(reg) cp,
-                                c1 = in(reg) cp.add(TILE_ROWS * 16),
-                                cs = in(reg) c_stride,
-                                options(nostack)
-                            );
-                            if two {
                                 asm!(
-                                    "tilestored [{c0} + {cs}*1], tmm2",
-                                    "tilestored [{c1} + {cs}*1], tmm3",
-                                    c0 = in(reg) cp2,
-                                    c1 = in(reg) cp2.add(TILE_ROWS * 16),
+                                    "tilestored [{c0} + {cs}*1], tmm0",
+                                    "tilestored [{c1} + {cs}*1], tmm1",
+                                    c0 = in(reg) cp,
+                                    c1 = in(reg) cp.add(TILE_ROWS * 16),
                                     cs = in(reg) c_stride,
                                     options(nostack)
                                 );
+                                if two {
+                                    asm!(
+                                        "tilestored [{c0} + {cs}*1], tmm2",
+                                        "tilestored [{c1} + {cs}*1], tmm3",
+                                        c0 = in(reg) cp2,
+                                        c1 = in(reg) cp2.add(TILE_ROWS * 16),
+                                        cs = in(reg) c_stride,
+                                        options(nostack)
+                                    );
+                                }
                             }
                         }
                     }
@@ -784,7 +851,7 @@ mod tests {
     /// Every variant this CPU runs against f64 loops on the bf16-rounded operands: every row
     /// count from 1 to a tile group's 32 + 1 and past, partial blocks, several chunks, odd
     /// in_dim, strided x and out (their padding NaN or untouched), with and without bias, on
-    /// one thread and two.
+    /// one thread and two (splitting blocks, or row tiles).
     #[test]
     fn every_variant_matches_f64_over_every_edge() {
         let every_rows = (1..=2 * TILE_ROWS + 1).map(|r| (r, 37, 40));
@@ -797,6 +864,10 @@ mod tests {
                 (98, 96, 70),
                 (40, 2 * K_CHUNK + 72, 33),
                 (3, 0, 5),
+                // Many rows, few features (a convolution): the threads split the row tiles, the
+                // AMX kernel walks several panels.
+                (600, 200, 20),
+                (1000, 70, 40),
             ])
             .collect();
         for &(rows, k, n) in &cases {

@@ -1,4 +1,5 @@
-//! Times the VAE encoder on a 224x448 frame: `vae_time [DIM] [THREADS]` (seeded weights).
+//! Times the VAE encoder on a 224x448 frame: `vae_time [DIM] [THREADS] [bf16|f32]` (seeded
+//! weights).
 use hub_worker::vae::VaeEncoder;
 use std::time::Instant;
 fn main() {
@@ -17,8 +18,13 @@ fn main() {
         dim,
         ..wam_runtime::config::VaeConfig::wan22()
     };
-    let mut vae = match VaeEncoder::load(&mut dit::Seeded::new(0), &cfg, (224, 448), false, threads)
-    {
+    let precision = match std::env::args().nth(3).as_deref() {
+        Some("f32") => dit::Precision::F32,
+        _ => dit::Precision::Bf16,
+    };
+    let mut seeded = dit::Seeded::new(0);
+    let mut w = dit::WithPrecision::new(&mut seeded, precision);
+    let mut vae = match VaeEncoder::load(&mut w, &cfg, (224, 448), false, threads) {
         Ok(v) => v,
         Err(e) => return eprintln!("{e}"),
     };

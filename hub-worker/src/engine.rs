@@ -205,23 +205,19 @@ pub fn load_model(
     let mut engine = ModelEngine::new(hub, book);
     if let (Some(vcfg), Some([ih, iw])) = (&h.vae, cfg.image_size()) {
         let image = (ih as usize, iw as usize);
-        let vae = match &h.vae_weights {
+        let (mut source, from_file): (Box<dyn dit::WeightSource>, bool) = match &h.vae_weights {
             Some(p) => {
-                let mut f = dit::SafetensorsFile::open(p)?;
+                let f = dit::SafetensorsFile::open(p)?;
                 tracing::info!("VAE weights: {}", p.display());
-                VaeEncoder::load(&mut f, vcfg, image, true, threads)?
+                (Box::new(f), true)
             }
             None => {
                 tracing::info!(seed = h.seed, "VAE weights: none given ([hub] vae_weights): seeded-random init; Wan2.2's latent statistics");
-                VaeEncoder::load(
-                    &mut dit::Seeded::new(h.seed ^ 0x7661_6500),
-                    vcfg,
-                    image,
-                    false,
-                    threads,
-                )?
+                (Box::new(dit::Seeded::new(h.seed ^ 0x7661_6500)), false)
             }
         };
+        let mut w = dit::WithPrecision::new(source.as_mut(), h.precision);
+        let vae = VaeEncoder::load(&mut w, vcfg, image, from_file, threads)?;
         let (lh, lw) = vae.latent_size();
         let latent = vec![0.0; vcfg.z_dim * lh * lw];
         engine.vae = Some((vae, latent));

@@ -295,19 +295,16 @@ fn once(
             );
         }
         let size = (ishape[1], ishape[2]);
-        let mut vae = match vae_weights {
-            Some(p) => hub_worker::vae::VaeEncoder::load(
-                &mut SafetensorsFile::open(p)?,
-                &vcfg,
-                size,
-                true,
-                threads,
-            )?,
+        let (mut source, from_file): (Box<dyn dit::WeightSource>, bool) = match vae_weights {
+            Some(p) => (Box::new(SafetensorsFile::open(p)?), true),
             None => {
                 tracing::info!("no --vae-weights: seeded-random VAE (seed 0)");
-                hub_worker::vae::VaeEncoder::load(&mut Seeded::new(0), &vcfg, size, false, threads)?
+                (Box::new(Seeded::new(0)), false)
             }
         };
+        let precision = wam_runtime::config::load_hub_precision(config)?;
+        let mut w = dit::WithPrecision::new(source.as_mut(), precision);
+        let mut vae = hub_worker::vae::VaeEncoder::load(&mut w, &vcfg, size, from_file, threads)?;
         let (lh, lw) = vae.latent_size();
         let mut z = vec![0.0; vcfg.z_dim * lh * lw];
         vae.encode_image(&image, &mut z)?;

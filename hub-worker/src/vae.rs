@@ -147,8 +147,11 @@ fn gemm_channels_last(
 /// A convolution of a causal 3D conv (or a 2D conv) on one frame, as a GEMM.
 #[derive(Debug, Clone)]
 pub struct Conv2d {
-    /// `[out, k·k·in]`, columns ordered (ky, kx, c).
+    /// `[out, k·k·in]`, columns ordered (ky, kx, c) (empty when the convolution runs in bf16).
     pub weight: Vec<f32>,
+    /// The same weight packed for the bf16 products, when the source's precision is bf16
+    /// (DESIGN §11): the convolution is then im2col and one bf16 product.
+    pub packed: Option<dit::bf16::PackedBf16>,
     pub bias: Vec<f32>,
     pub in_c: usize,
     pub out_c: usize,
@@ -203,8 +206,21 @@ impl Conv2d {
             }
         }
         let bias = w.tensor(&format!("{prefix}.bias"), &[out_c], Init::Uniform(bound))?;
+        // A BF16 file's values come back exactly from f32, so rounding here keeps them as they are.
+        let (weight, packed) = match w.precision() {
+            dit::Precision::F32 => (weight, None),
+            dit::Precision::Bf16 => (
+                Vec::new(),
+                Some(dit::bf16::PackedBf16::from_f32(
+                    &weight,
+                    out_c,
+                    k * k * in_c,
+                )),
+            ),
+        };
         Ok(Self {
             weight,
+            packed,
             bias,
             in_c,
             out_c,
@@ -240,12 +256,21 @@ impl Conv2d {
         let (k, c) = (self.k, self.in_c);
         let n = ho * wo;
         let out = &mut out[..n * self.out_c];
+        let row_len = k * k * c;
         if k == 1 && self.stride == 1 {
-            gemm_channels_last(x, n, c, &self.weight, self.out_c, &self.bias, out, par);
+            match &self.packed {
+                Some(p) => {
+                    let o = self.out_c;
+                    dit::bf16::matmul_bf16(x, c, n, p, Some(&self.bias), out, o, par)
+                }
+                None => gemm_channels_last(x, n, c, &self.weight, self.out_c, &self.bias, out, par),
+            }
             return;
         }
-        let row_len = k * k * c;
-        if self.stride == 1 && c <= SHIFTED_MAX_IN && self.forward_shifted(x, h, w, cols, out, par)
+        if self.packed.is_none()
+            && self.stride == 1
+            && c <= SHIFTED_MAX_IN
+            && self.forward_shifted(x, h, w, cols, out, par)
         {
             return;
         }
@@ -270,16 +295,21 @@ impl Conv2d {
                     }
                 }
             });
-        gemm_channels_last(
-            cols,
-            n,
-            row_len,
-            &self.weight,
-            self.out_c,
-            &self.bias,
-            out,
-            par,
-        );
+        match &self.packed {
+            Some(p) => {
+                dit::bf16::matmul_bf16(cols, row_len, n, p, Some(&self.bias), out, self.out_c, par)
+            }
+            None => gemm_channels_last(
+                cols,
+                n,
+                row_len,
+                &self.weight,
+                self.out_c,
+                &self.bias,
+                out,
+                par,
+            ),
+        }
     }
 
     /// A stride-1 convolution without im2col: on a zero-padded copy of the input, the input rows

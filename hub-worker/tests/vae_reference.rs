@@ -6,6 +6,7 @@
 
 use dit::weights::Recording;
 use dit::{Init, Seeded, WeightError, WeightSource};
+use dit::{Precision, WithPrecision};
 use hub_worker::vae::{add_avg_shortcut, patchify_rgb, VaeEncoder, LATENT_MEAN, LATENT_STD};
 use std::collections::HashMap;
 use wam_runtime::config::VaeConfig;
@@ -309,9 +310,17 @@ fn wide_stages_take_the_im2col_path_and_match_too() {
 }
 
 fn check_against_reference(cfg: VaeConfig) {
+    // DESIGN §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
+    for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
+        check_at(cfg.clone(), precision, tol);
+    }
+}
+
+fn check_at(cfg: VaeConfig, precision: Precision, tol: f64) {
     let (h, w) = (32, 48);
     let mut rec = Recording::new(Jittered(Seeded::new(3)));
-    let mut enc = VaeEncoder::load(&mut rec, &cfg, (h, w), false, 2).unwrap();
+    let mut src = WithPrecision::new(&mut rec, precision);
+    let mut enc = VaeEncoder::load(&mut src, &cfg, (h, w), false, 2).unwrap();
     let weights = Weights(
         rec.tensors
             .into_iter()
@@ -330,8 +339,14 @@ fn check_against_reference(cfg: VaeConfig) {
         .zip(&r)
         .fold(0.0f64, |m, (a, b)| m.max((*a as f64 - b).abs()));
     assert!(scale > 0.1, "a degenerate latent tests nothing: {scale}");
-    assert!(err / scale <= 1e-4, "max error {err} against scale {scale}");
-    eprintln!("encoder vs f64 reference: max error {err:.3e} at scale {scale:.3}");
+    assert!(
+        err / scale <= tol,
+        "{precision}: max error {err} against scale {scale}"
+    );
+    if precision == Precision::Bf16 {
+        assert!(err / scale > 1e-5, "the bf16 path rounds: {err:e}");
+    }
+    eprintln!("{precision} encoder vs f64 reference: max error {err:.3e} at scale {scale:.3}");
     // A second frame through the same buffers gives the same answer as a fresh encoder.
     let rgb2 = frame(h, w)
         .iter()
