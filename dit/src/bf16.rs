@@ -220,6 +220,120 @@ pub fn matmul_bf16_on(
         "matmul_bf16: out holds {} values, not {rows} rows of {n} at stride {out_stride}",
         out.len()
     );
+    let pack = |rt: usize, dst: &mut [u16]| pack_row_tile(x, x_stride, rows, k, rt, dst);
+    product(variant, rows, &pack, w, bias, (out, out_stride), par);
+}
+
+/// One row tile of x as A tiles, written by the caller of [`matmul_bf16_gather`]: row `i`
+/// (0..16) of the tile takes its `in_dim` values run by run ([`RowTile::put`],
+/// [`RowTile::put_zeros`]), every position `0..in_dim` of every row below the product's row
+/// count exactly once.
+pub struct RowTile<'a> {
+    dst: &'a mut [u16],
+}
+
+impl RowTile<'_> {
+    /// Rounds `values` to bf16 into row `i`, positions `k0..k0 + values.len()`.
+    #[inline]
+    pub fn put(&mut self, i: usize, k0: usize, values: &[f32]) {
+        put_run(self.dst, i, k0, values);
+    }
+
+    /// Zeros row `i`, positions `k0..k0 + n`.
+    #[inline]
+    pub fn put_zeros(&mut self, i: usize, k0: usize, n: usize) {
+        let mut k = k0;
+        let end = k0 + n;
+        while k < end {
+            let (s, within) = (k / K_STEP, k % K_STEP);
+            let m = (K_STEP - within).min(end - k);
+            let at = s * TILE_ROWS * K_STEP + i * K_STEP + within;
+            self.dst[at..at + m].fill(0);
+            k += m;
+        }
+    }
+}
+
+crate::kernels::multiversion! {
+    products:
+    /// [`RowTile::put`] (at the width of the table's products).
+    fn put_run / put_run_on(dst: &mut [u16], i: usize, k0: usize, values: &[f32]) {
+        let mut k = k0;
+        let mut rest = values;
+        while !rest.is_empty() {
+            let (s, within) = (k / K_STEP, k % K_STEP);
+            let n = (K_STEP - within).min(rest.len());
+            let at = s * TILE_ROWS * K_STEP + i * K_STEP + within;
+            for (d, &v) in dst[at..at + n].iter_mut().zip(&rest[..n]) {
+                *d = to_bf16(v);
+            }
+            rest = &rest[n..];
+            k += n;
+        }
+    }
+}
+
+crate::kernels::multiversion! {
+    products:
+    /// `out = acc + b` (or `acc`) over one row's columns (at the width of the table's products).
+    fn add_bias_row / add_bias_row_on(out: &mut [f32], acc: &[f32], bias: Option<&[f32]>) {
+        match bias {
+            Some(b) => out
+                .iter_mut()
+                .zip(acc)
+                .zip(b)
+                .for_each(|((o, a), b)| *o = a + b),
+            None => out.copy_from_slice(acc),
+        }
+    }
+}
+
+/// [`matmul_bf16`] with x never held in f32: `fill(rt, tile)` writes row tile `rt` (rows
+/// `16·rt..`) straight into its bf16 A tiles, on whichever thread packs it (a convolution's
+/// im2col rows, gathered from the input as they are packed). Rows past `rows` and positions past
+/// `in_dim` are zeroed here.
+pub fn matmul_bf16_gather(
+    rows: usize,
+    fill: impl Fn(usize, &mut RowTile<'_>) + Sync,
+    w: &PackedBf16,
+    bias: Option<&[f32]>,
+    (out, out_stride): (&mut [f32], usize),
+    par: Par,
+) {
+    let (k, n) = (w.in_dim, w.out_dim);
+    assert!(
+        out_stride >= n && (rows == 0 || out.len() >= (rows - 1) * out_stride + n),
+        "matmul_bf16_gather: out holds {} values, not {rows} rows of {n} at stride {out_stride}",
+        out.len()
+    );
+    let pack = |rt: usize, dst: &mut [u16]| {
+        let present = rows.saturating_sub(rt * TILE_ROWS).min(TILE_ROWS);
+        let mut tile = RowTile { dst };
+        fill(rt, &mut tile);
+        for i in 0..TILE_ROWS {
+            if i < present {
+                tile.put_zeros(i, k, w.k_pad - k);
+            } else {
+                tile.put_zeros(i, 0, w.k_pad);
+            }
+        }
+    };
+    let variant = crate::kernels::table().products_bf16;
+    product(variant, rows, &pack, w, bias, (out, out_stride), par);
+}
+
+/// The product of both entries once x's packing is chosen: `pack(rt, dst)` writes row tile
+/// `rt`'s A tiles (all `k_pad` positions of all 16 rows).
+fn product(
+    variant: Bf16Variant,
+    rows: usize,
+    pack: &(dyn Fn(usize, &mut [u16]) + Sync),
+    w: &PackedBf16,
+    bias: Option<&[f32]>,
+    (out, out_stride): (&mut [f32], usize),
+    par: Par,
+) {
+    let (k, n) = (w.in_dim, w.out_dim);
     assert!(bias.is_none_or(|b| b.len() == n), "bias is not [{n}]");
     if rows == 0 || n == 0 {
         return;
@@ -262,7 +376,7 @@ pub fn matmul_bf16_on(
         let steps = w.k_pad / K_STEP;
         let row_tiles = rows_pad / TILE_ROWS;
         let tile_len = steps * TILE_ROWS * K_STEP;
-        let pack = |(rt, dst): (usize, &mut [u16])| pack_row_tile(x, x_stride, rows, k, rt, dst);
+        let pack = |(rt, dst): (usize, &mut [u16])| pack(rt, dst);
         if threads > 1 && row_tiles >= 4 * threads {
             xb.par_chunks_mut(tile_len).enumerate().for_each(pack);
         } else {
@@ -447,14 +561,7 @@ unsafe fn epilogue(
                         std::slice::from_raw_parts_mut(out.0.add(r * out_stride + c0), c1 - c0),
                     )
                 };
-                match bias {
-                    Some(b) => o
-                        .iter_mut()
-                        .zip(a)
-                        .zip(&b[c0..c1])
-                        .for_each(|((o, a), b)| *o = a + b),
-                    None => o.copy_from_slice(a),
-                }
+                add_bias_row(o, a, bias.map(|b| &b[c0..c1]));
             }
         }
     }

@@ -274,9 +274,40 @@ impl Conv2d {
         {
             return;
         }
-        let cols = &mut cols[..n * row_len];
         let (pad, stride) = (self.pad(), self.stride);
         let off = if pad == Pad::Same { k / 2 } else { 0 };
+        // The input pixel of tap (ky, kx) of output pixel p, or None in the zero padding.
+        let source = |p: usize, ky: usize, kx: usize| -> Option<usize> {
+            let (i, j) = (p / wo, p % wo);
+            let y = (i * stride + ky) as isize - off as isize;
+            let xx = (j * stride + kx) as isize - off as isize;
+            (y >= 0 && xx >= 0 && y < h as isize && xx < w as isize)
+                .then(|| y as usize * w + xx as usize)
+        };
+        if let Some(packed) = &self.packed {
+            // im2col rows gathered from x straight into the bf16 product's tiles: no f32 copy.
+            let fill = |rt: usize, tile: &mut dit::bf16::RowTile<'_>| {
+                for i in 0..16 {
+                    let p = rt * 16 + i;
+                    if p >= n {
+                        break;
+                    }
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            let at = (ky * k + kx) * c;
+                            match source(p, ky, kx) {
+                                Some(px) => tile.put(i, at, &x[px * c..(px + 1) * c]),
+                                None => tile.put_zeros(i, at, c),
+                            }
+                        }
+                    }
+                }
+            };
+            let o = self.out_c;
+            dit::bf16::matmul_bf16_gather(n, fill, packed, Some(&self.bias), (out, o), par);
+            return;
+        }
+        let cols = &mut cols[..n * row_len];
         cols.par_chunks_mut(row_len)
             .enumerate()
             .for_each(|(p, row)| {
