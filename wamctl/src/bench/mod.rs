@@ -329,6 +329,9 @@ fn write_plot(out: &Path, rows: &[Row], title: &str) -> Result<()> {
         })
         .collect();
     let path = out.with_extension("svg");
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
     std::fs::write(&path, wam_runtime::report::percentile_svg(&series, title))?;
     println!("plot: {}", path.display());
     Ok(())
@@ -421,21 +424,20 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
             },
         ),
     ] {
-        let mut vae = hub_worker::vae::VaeEncoder::load(
-            &mut dit::Seeded::new(0),
-            &cfg,
-            (224, 448),
-            false,
-            threads,
-        )?;
-        let rgb: Vec<u8> = (0..224 * 448 * 3).map(|i| (i * 31 % 251) as u8).collect();
-        let (lh, lw) = vae.latent_size();
-        let mut z = vec![0.0; cfg.z_dim * lh * lw];
-        let iters = if cfg.dim >= 64 { 3 } else { 20 };
-        let t = time(1, iters, || {
-            dit::on_pool(|| vae.encode(&rgb, &mut z)).expect("sizes fixed above")
-        });
-        rows.push(row((label, Precision::F32), vae.flops(), 0.0, t, roof));
+        for precision in [Precision::F32, Precision::Bf16] {
+            let mut seeded = dit::Seeded::new(0);
+            let mut w = dit::WithPrecision::new(&mut seeded, precision);
+            let mut vae =
+                hub_worker::vae::VaeEncoder::load(&mut w, &cfg, (224, 448), false, threads)?;
+            let rgb: Vec<u8> = (0..224 * 448 * 3).map(|i| (i * 31 % 251) as u8).collect();
+            let (lh, lw) = vae.latent_size();
+            let mut z = vec![0.0; cfg.z_dim * lh * lw];
+            let iters = if cfg.dim >= 64 { 3 } else { 20 };
+            let t = time(1, iters, || {
+                dit::on_pool(|| vae.encode(&rgb, &mut z)).expect("sizes fixed above")
+            });
+            rows.push(row((label, precision), vae.flops(), 0.0, t, roof));
+        }
     }
     print_rows(&rows);
     write_plot(out, &rows, "hub stages: time by percentile")?;
