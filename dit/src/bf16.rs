@@ -221,7 +221,13 @@ pub fn matmul_bf16_on(
         out.len()
     );
     let pack = |rt: usize, dst: &mut [u16]| pack_row_tile(x, x_stride, rows, k, rt, dst);
-    product(variant, rows, &pack, w, bias, (out, out_stride), par);
+    let mut outs = [Out {
+        w,
+        bias,
+        out,
+        stride: out_stride,
+    }];
+    product(variant, rows, &pack, &mut outs, par);
 }
 
 /// One row tile of x as A tiles, written by the caller of [`matmul_bf16_gather`]: row `i`
@@ -319,31 +325,79 @@ pub fn matmul_bf16_gather(
         }
     };
     let variant = crate::kernels::table().products_bf16;
-    product(variant, rows, &pack, w, bias, (out, out_stride), par);
+    let mut outs = [Out {
+        w,
+        bias,
+        out,
+        stride: out_stride,
+    }];
+    product(variant, rows, &pack, &mut outs, par);
 }
 
-/// The product of both entries once x's packing is chosen: `pack(rt, dst)` writes row tile
-/// `rt`'s A tiles (all `k_pad` positions of all 16 rows).
+/// One product of [`matmul_bf16_shared`]: its weight, bias and output (rows `stride` apart).
+pub struct Out<'a> {
+    pub w: &'a PackedBf16,
+    pub bias: Option<&'a [f32]>,
+    pub out: &'a mut [f32],
+    pub stride: usize,
+}
+
+/// Several products of one x (the q, k and v projections of one normed input): x is rounded
+/// and packed once, then each weight runs over it. Every weight must have x's `in_dim`.
+pub fn matmul_bf16_shared(x: &[f32], x_stride: usize, rows: usize, outs: &mut [Out<'_>], par: Par) {
+    let Some(k) = outs.first().map(|o| o.w.in_dim) else {
+        return;
+    };
+    assert!(
+        outs.iter().all(|o| o.w.in_dim == k),
+        "matmul_bf16_shared: weights of different in_dim"
+    );
+    assert!(
+        x_stride >= k && (rows == 0 || x.len() >= (rows - 1) * x_stride + k),
+        "matmul_bf16_shared: x holds {} values, not {rows} rows of {k} at stride {x_stride}",
+        x.len()
+    );
+    let pack = |rt: usize, dst: &mut [u16]| pack_row_tile(x, x_stride, rows, k, rt, dst);
+    let variant = crate::kernels::table().products_bf16;
+    product(variant, rows, &pack, outs, par);
+}
+
+/// The products of every entry once x's packing is chosen: `pack(rt, dst)` writes row tile
+/// `rt`'s A tiles (all `k_pad` positions of all 16 rows), once for all of `outs` (which share
+/// `in_dim`).
 fn product(
     variant: Bf16Variant,
     rows: usize,
     pack: &(dyn Fn(usize, &mut [u16]) + Sync),
-    w: &PackedBf16,
-    bias: Option<&[f32]>,
-    (out, out_stride): (&mut [f32], usize),
+    outs: &mut [Out<'_>],
     par: Par,
 ) {
-    let (k, n) = (w.in_dim, w.out_dim);
-    assert!(bias.is_none_or(|b| b.len() == n), "bias is not [{n}]");
-    if rows == 0 || n == 0 {
+    for o in outs.iter() {
+        let n = o.w.out_dim;
+        assert!(o.bias.is_none_or(|b| b.len() == n), "bias is not [{n}]");
+        assert!(
+            o.stride >= n && (rows == 0 || o.out.len() >= (rows - 1) * o.stride + n),
+            "bf16 product: out holds {} values, not {rows} rows of {n} at stride {}",
+            o.out.len(),
+            o.stride
+        );
+    }
+    let Some(first) = outs.first() else {
+        return;
+    };
+    let (k, k_pad) = (first.w.in_dim, first.w.k_pad);
+    if rows == 0 {
         return;
     }
     if k == 0 {
-        for r in 0..rows {
-            let row = &mut out[r * out_stride..r * out_stride + n];
-            match bias {
-                Some(b) => row.copy_from_slice(b),
-                None => row.fill(0.0),
+        for o in outs.iter_mut() {
+            let n = o.w.out_dim;
+            for r in 0..rows {
+                let row = &mut o.out[r * o.stride..r * o.stride + n];
+                match o.bias {
+                    Some(b) => row.copy_from_slice(b),
+                    None => row.fill(0.0),
+                }
             }
         }
         return;
@@ -357,7 +411,8 @@ fn product(
     SCRATCH.with(|cell| {
         let mut scratch = cell.borrow_mut();
         let (xb, acc) = &mut *scratch;
-        let (xb_len, acc_len) = (rows_pad * w.k_pad, rows_pad * w.n_pad);
+        let n_pad_max = outs.iter().map(|o| o.w.n_pad).max().unwrap_or(0);
+        let (xb_len, acc_len) = (rows_pad * k_pad, rows_pad * n_pad_max);
         if xb.len() < xb_len {
             xb.resize(xb_len, 0);
         }
@@ -365,64 +420,78 @@ fn product(
             acc.resize(acc_len, 0.0);
         }
         let xb = &mut xb[..xb_len];
-        let flops = 2.0 * (rows * k * n) as f64;
+        let flops: f64 = outs
+            .iter()
+            .map(|o| 2.0 * (rows * k * o.w.out_dim) as f64)
+            .sum();
         let threads = if flops < PARALLEL_MIN_FLOPS {
             1
         } else {
             crate::threads(par)
         };
-        // x as A tiles ([`x_tile`]): one row tile after the other, on every thread when there
-        // are many (a convolution's pixels).
-        let steps = w.k_pad / K_STEP;
+        // x as A tiles ([`x_tile`]): one row tile after the other, on every thread (on one, the
+        // others would wait for it).
+        let steps = k_pad / K_STEP;
         let row_tiles = rows_pad / TILE_ROWS;
         let tile_len = steps * TILE_ROWS * K_STEP;
         let pack = |(rt, dst): (usize, &mut [u16])| pack(rt, dst);
-        if threads > 1 && row_tiles >= 4 * threads {
+        if threads > 1 && row_tiles > 1 {
             xb.par_chunks_mut(tile_len).enumerate().for_each(pack);
         } else {
             xb.chunks_mut(tile_len).enumerate().for_each(pack);
         }
         let xb = &*xb;
-        let acc = SharedOut(acc[..acc_len].as_mut_ptr());
-        let dst = SharedOut(out.as_mut_ptr());
-        let blocks = w.blocks();
-        // The threads split the blocks of features (each weight read once) while there are
-        // enough of them; a product with few features and many rows (a convolution) splits its
-        // row tiles instead.
-        let split_rows = blocks < 4 * threads && row_tiles >= 4 * threads;
-        let run = |part: Part| {
-            // SAFETY: `acc` holds rows_pad × n_pad sums and `out` `rows` rows of `n` values
-            // `out_stride` apart (asserted above), both outlive this call; the parts of the
-            // threads are disjoint (blocks, or row tiles), so no two threads touch one value.
-            unsafe {
-                blocks_product(variant, xb, rows, w, acc, &part);
-                epilogue(rows, w, bias, acc, (dst, out_stride), &part);
+        for o in outs.iter_mut() {
+            let (w, bias, out_stride) = (o.w, o.bias, o.stride);
+            if w.out_dim == 0 {
+                continue;
             }
-        };
-        let all = Part {
-            blocks: 0..blocks,
-            row_tiles: 0..row_tiles,
-        };
-        if threads <= 1 {
-            run(all);
-        } else if split_rows {
-            let per = row_tiles.div_ceil(threads).next_multiple_of(2);
-            (0..threads).into_par_iter().for_each(|t| {
-                let r = (t * per).min(row_tiles)..((t + 1) * per).min(row_tiles);
-                run(Part {
-                    blocks: 0..blocks,
-                    row_tiles: r,
-                })
-            });
-        } else {
-            let threads = threads.min(blocks);
-            let per = blocks.div_ceil(threads);
-            (0..threads).into_par_iter().for_each(|t| {
-                run(Part {
-                    blocks: t * per..((t + 1) * per).min(blocks),
-                    row_tiles: 0..row_tiles,
-                })
-            });
+            let acc = SharedOut(acc[..rows_pad * w.n_pad].as_mut_ptr());
+            let dst = SharedOut(o.out.as_mut_ptr());
+            let blocks = w.blocks();
+            let threads = if 2.0 * ((rows * k * w.out_dim) as f64) < PARALLEL_MIN_FLOPS {
+                1
+            } else {
+                threads
+            };
+            // The threads split the blocks of features (each weight read once) while there are
+            // enough of them; a product with few features and many rows (a convolution) splits
+            // its row tiles instead.
+            let split_rows = blocks < 4 * threads && row_tiles >= 4 * threads;
+            let run = |part: Part| {
+                // SAFETY: `acc` holds rows_pad × n_pad sums and `out` `rows` rows of `n` values
+                // `out_stride` apart (asserted above), both outlive this call; the parts of the
+                // threads are disjoint (blocks, or row tiles), so no two threads touch one value.
+                unsafe {
+                    blocks_product(variant, xb, rows, w, acc, &part);
+                    epilogue(rows, w, bias, acc, (dst, out_stride), &part);
+                }
+            };
+            let all = Part {
+                blocks: 0..blocks,
+                row_tiles: 0..row_tiles,
+            };
+            if threads <= 1 {
+                run(all);
+            } else if split_rows {
+                let per = row_tiles.div_ceil(threads).next_multiple_of(2);
+                (0..threads).into_par_iter().for_each(|t| {
+                    let r = (t * per).min(row_tiles)..((t + 1) * per).min(row_tiles);
+                    run(Part {
+                        blocks: 0..blocks,
+                        row_tiles: r,
+                    })
+                });
+            } else {
+                let threads = threads.min(blocks);
+                let per = blocks.div_ceil(threads);
+                (0..threads).into_par_iter().for_each(|t| {
+                    run(Part {
+                        blocks: t * per..((t + 1) * per).min(blocks),
+                        row_tiles: 0..row_tiles,
+                    })
+                });
+            }
         }
     });
     crate::simd::clear_upper_state();
@@ -931,6 +1000,50 @@ mod tests {
         assert_eq!(from_bf16(to_bf16(f32::INFINITY)), f32::INFINITY);
         for v in [0.1f32, -3.7, 1e-3, 12345.0] {
             assert!(((from_bf16(to_bf16(v)) - v) / v).abs() <= 1.0 / 256.0);
+        }
+    }
+
+    /// Several weights over one packed x give what each gives alone, bit for bit.
+    #[test]
+    fn shared_x_products_equal_single_ones() {
+        let (rows, k) = (50, 96);
+        let x: Vec<f32> = (0..rows * k).map(|v| (v as f32 * 0.21).sin()).collect();
+        let ws: Vec<PackedBf16> = [40, 7, 96]
+            .iter()
+            .map(|&n| {
+                let w: Vec<f32> = (0..n * k)
+                    .map(|v| (v as f32 * 0.05 + n as f32).cos())
+                    .collect();
+                PackedBf16::from_f32(&w, n, k)
+            })
+            .collect();
+        let bias: Vec<f32> = (0..7).map(|c| c as f32).collect();
+        for par in [Par::Seq, Par::rayon(2)] {
+            let mut alone: Vec<Vec<f32>> = Vec::new();
+            for (i, w) in ws.iter().enumerate() {
+                let mut out = vec![0.0; rows * w.out_dim()];
+                let b = (i == 1).then_some(&bias[..]);
+                matmul_bf16(&x, k, rows, w, b, &mut out, w.out_dim(), par);
+                alone.push(out);
+            }
+            let mut bufs: Vec<Vec<f32>> = ws
+                .iter()
+                .map(|w| vec![f32::NAN; rows * w.out_dim()])
+                .collect();
+            let mut outs: Vec<Out<'_>> = ws
+                .iter()
+                .zip(bufs.iter_mut())
+                .enumerate()
+                .map(|(i, (w, out))| Out {
+                    w,
+                    bias: (i == 1).then_some(&bias[..]),
+                    out,
+                    stride: w.out_dim(),
+                })
+                .collect();
+            matmul_bf16_shared(&x, k, rows, &mut outs, par);
+            drop(outs);
+            assert_eq!(bufs, alone);
         }
     }
 

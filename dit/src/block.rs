@@ -16,6 +16,7 @@
 //! than the stretch itself.
 
 use crate::attention::{attention, AttentionScratch, KvSegment};
+use crate::linear::forward_shared;
 use crate::modules::{add_gated, AttnProjections, FeedForward};
 use crate::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
 use crate::rope::RopeTable;
@@ -227,11 +228,18 @@ impl DitBlock {
         });
         let sa = &self.self_attn;
         let q = &mut sc.q[..rows * width];
+        // One input, three products: in bf16 h is packed once for all of them.
         if with_q {
-            sa.q.forward(h, rows, q, cx.par);
+            forward_shared(
+                h,
+                rows,
+                [(&sa.q, q), (&sa.k, &mut *k), (&sa.v, &mut *v)],
+                cx.par,
+            );
+        } else {
+            forward_shared(h, rows, [(&sa.k, &mut *k), (&sa.v, &mut *v)], cx.par);
         }
-        sa.k.forward(h, rows, k, cx.par);
-        sa.v.forward(h, rows, v, cx.par);
+        let q = &mut sc.q[..rows * width];
         let qk_norm = |x: &mut [f32], w: &[f32]| {
             rms_norm_inplace(x, width, cx.eps, w);
             cx.rope.apply(x, cx.heads);

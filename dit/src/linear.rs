@@ -224,6 +224,37 @@ impl Linear {
     }
 }
 
+/// `out_i = x · W_iᵀ + b_i` for several layers of one input (the q, k, v projections): in bf16
+/// x is rounded and packed once for all of them ([`crate::bf16::matmul_bf16_shared`]); in f32,
+/// or with mixed precisions or widths, one product after the other. Allocates nothing.
+pub fn forward_shared<const N: usize>(
+    x: &[f32],
+    rows: usize,
+    layers: [(&Linear, &mut [f32]); N],
+    par: Par,
+) {
+    let k = layers.first().map_or(0, |(l, _)| l.in_dim());
+    let shared = layers
+        .iter()
+        .all(|(l, _)| matches!(l.weight, Weight::Bf16(_)) && l.in_dim() == k);
+    if !shared {
+        for (l, out) in layers {
+            l.forward(x, rows, out, par);
+        }
+        return;
+    }
+    let mut outs = layers.map(|(l, out)| match &l.weight {
+        Weight::Bf16(w) => crate::bf16::Out {
+            w,
+            bias: l.bias.as_deref(),
+            out,
+            stride: w.out_dim(),
+        },
+        Weight::F32(_) => unreachable!("checked above: every weight is bf16"),
+    });
+    crate::bf16::matmul_bf16_shared(x, k, rows, &mut outs, par);
+}
+
 /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)` for W `[out_dim, in_dim]` row-major in a
 /// slice (the VAE's attention), through faer.
 ///
