@@ -307,31 +307,8 @@ mod tests {
         heads: usize,
         hd: usize,
     ) -> Vec<f64> {
-        let w = heads * hd;
-        let mut out = vec![0.0; sq * w];
-        for h in 0..heads {
-            for i in 0..sq {
-                let logits: Vec<f64> = (0..sk)
-                    .map(|j| {
-                        (0..hd)
-                            .map(|c| {
-                                f64::from(q[i * w + h * hd + c]) * f64::from(k[j * w + h * hd + c])
-                            })
-                            .sum::<f64>()
-                            / (hd as f64).sqrt()
-                    })
-                    .collect();
-                let m = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let e: Vec<f64> = logits.iter().map(|l| (l - m).exp()).collect();
-                let s: f64 = e.iter().sum();
-                for c in 0..hd {
-                    out[i * w + h * hd + c] = (0..sk)
-                        .map(|j| e[j] / s * f64::from(v[j * w + h * hd + c]))
-                        .sum();
-                }
-            }
-        }
-        out
+        use crate::reference::{attention, f64s};
+        attention(&f64s(q), &f64s(k), &f64s(v), sq, sk, heads, hd)
     }
 
     /// [`reference`] over the keys and values of two segments, one after the other.

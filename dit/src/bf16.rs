@@ -209,16 +209,11 @@ pub fn matmul_bf16_on(
     out_stride: usize,
     par: Par,
 ) {
-    let (k, n) = (w.in_dim, w.out_dim);
+    let k = w.in_dim;
     assert!(
         x_stride >= k && (rows == 0 || x.len() >= (rows - 1) * x_stride + k),
         "matmul_bf16: x holds {} values, not {rows} rows of {k} at stride {x_stride}",
         x.len()
-    );
-    assert!(
-        out_stride >= n && (rows == 0 || out.len() >= (rows - 1) * out_stride + n),
-        "matmul_bf16: out holds {} values, not {rows} rows of {n} at stride {out_stride}",
-        out.len()
     );
     let pack = |rt: usize, dst: &mut [u16]| pack_row_tile(x, x_stride, rows, k, rt, dst);
     let mut outs = [Out {
@@ -306,12 +301,7 @@ pub fn matmul_bf16_gather(
     (out, out_stride): (&mut [f32], usize),
     par: Par,
 ) {
-    let (k, n) = (w.in_dim, w.out_dim);
-    assert!(
-        out_stride >= n && (rows == 0 || out.len() >= (rows - 1) * out_stride + n),
-        "matmul_bf16_gather: out holds {} values, not {rows} rows of {n} at stride {out_stride}",
-        out.len()
-    );
+    let k = w.in_dim;
     let pack = |rt: usize, dst: &mut [u16]| {
         let present = rows.saturating_sub(rt * TILE_ROWS).min(TILE_ROWS);
         let mut tile = RowTile { dst };

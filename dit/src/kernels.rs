@@ -277,7 +277,12 @@ pub fn init() -> Result<&'static KernelTable, KernelError> {
 
 /// The process's table. A kernel that runs before [`init`] builds it; a bad `WAM_KERNEL` then
 /// falls back to the detected table (the processes' own `init` has already refused it).
+#[inline]
 pub fn table() -> &'static KernelTable {
+    // Every kernel call asks: the built table is one load away.
+    if let Some(t) = TABLE.get() {
+        return t;
+    }
     match init() {
         Ok(t) => t,
         Err(_) => TABLE.get_or_init(KernelTable::detect),

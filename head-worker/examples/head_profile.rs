@@ -1,7 +1,8 @@
 //! Runs one stage of the paper-shape action head in a loop, for `perf record`:
 //! `cargo run --release -p head-worker --example head_profile -- STAGE [iters]`, STAGE one of
 //! fuse | fuse_stream (mix streamed vs stored, alternating) | sample | run | run_parts (run against
-//! fuse + sample timed apart, alternating) | linears | attention.
+//! fuse + sample timed apart, alternating) | linears | attention; `PRECISION=f32` for the f32
+//! path (default bf16).
 use head_worker::heads::action::{ActionConfig, ActionHead};
 use std::time::Instant;
 
@@ -16,7 +17,13 @@ fn main() -> anyhow::Result<()> {
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
     let (kv, view) = (case.kv, case.view());
-    let mut head = ActionHead::load(&mut dit::Seeded::new(0), cfg.clone(), kv, threads)?;
+    let precision = match std::env::var("PRECISION").as_deref() {
+        Ok("f32") => dit::Precision::F32,
+        _ => dit::Precision::Bf16,
+    };
+    let mut seeded = dit::Seeded::new(0);
+    let mut w = dit::WithPrecision::new(&mut seeded, precision);
+    let mut head = ActionHead::load(&mut w, cfg.clone(), kv, threads)?;
     let n = head.dock.fused_len();
     let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
     let noise = vec![0.1; cfg.horizon * cfg.action_dim];
