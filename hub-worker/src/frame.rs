@@ -116,21 +116,22 @@ impl FrameSpec {
     /// Checks that every latent and proprio value is finite (after [`FrameSpec::check`]): no NaN
     /// may reach the model, and so none an action.
     pub fn check_values(&self, h: &FrameHeader, latent: &[f32]) -> Result<(), FrameError> {
-        let bad = |what: &'static str, values: &[f32]| {
-            values
-                .iter()
-                .position(|v| !v.is_finite())
-                .map(|index| FrameError::NonFinite {
-                    seq: h.seq,
-                    what,
-                    index,
-                    value: values[index],
-                })
-        };
-        match bad("latent", latent).or_else(|| bad("proprio", h.proprio())) {
-            Some(e) => Err(e),
-            None => Ok(()),
-        }
+        check_finite(h.seq, "latent", latent)?;
+        check_finite(h.seq, "proprio", h.proprio())
+    }
+}
+
+/// The frame check of every value: the first NaN or infinite value of `what` refuses frame `seq`
+/// (the pipeline's check, and `hub-worker once`'s on its input tensors).
+pub fn check_finite(seq: u64, what: &'static str, values: &[f32]) -> Result<(), FrameError> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(FrameError::NonFinite {
+            seq,
+            what,
+            index,
+            value: values[index],
+        }),
+        None => Ok(()),
     }
 }
 

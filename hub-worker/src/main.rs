@@ -288,6 +288,8 @@ fn once(
             );
         };
         let (ishape, image) = obs.tensor_any_shape("image")?;
+        hub_worker::frame::check_finite(0, "image", &image)
+            .with_context(|| format!("{}", input.display()))?;
         if ishape.len() != 3 || ishape[0] != 3 {
             bail!(
                 "{}: `image` has shape {ishape:?}, expected [3, H, W]",
@@ -341,6 +343,15 @@ fn once(
     } else {
         Vec::new()
     };
+    // The pipeline's value checks: no NaN or infinity reaches the model.
+    for (what, values) in [
+        ("latent", &latent[..]),
+        ("context", &context[..]),
+        ("proprio", &proprio[..]),
+    ] {
+        hub_worker::frame::check_finite(0, what, values)
+            .with_context(|| format!("{}", input.display()))?;
+    }
     let latent_size = [lshape[1], lshape[2], lshape[3]];
     let mut source: Box<dyn dit::WeightSource> = match weights {
         Some(p) => Box::new(SafetensorsFile::open(p)?),

@@ -127,3 +127,53 @@ fn once_writes_the_kv_that_the_model_computes() {
     assert_eq!(&c[..], &kv[layout.context()]);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `once` applies the pipeline's value checks: a NaN or an infinity in any input tensor is
+/// refused with the tensor and index named, a non-zero exit, and no output written.
+#[test]
+fn once_refuses_non_finite_inputs_like_the_pipeline() {
+    let model = wam_runtime::config::preset_hub_model("tiny").unwrap();
+    let preset = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/presets/tiny.toml");
+    for (bad, index, value) in [
+        ("latent", 5, f32::NAN),
+        ("context", 7, f32::INFINITY),
+        ("proprio", 1, f32::NEG_INFINITY),
+    ] {
+        let dir = std::env::temp_dir().join(format!("hub-cli-once-{bad}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut tensors = vec![
+            ("latent".to_string(), vec![4, 1, 4, 4], vec![0.25f32; 64]),
+            ("context".to_string(), vec![3, 16], vec![0.5f32; 48]),
+            (
+                "proprio".to_string(),
+                vec![model.proprio_dim],
+                vec![0.1f32; model.proprio_dim],
+            ),
+        ];
+        for (name, _, values) in &mut tensors {
+            if name == bad {
+                values[index] = value;
+            }
+        }
+        let obs = dir.join("obs.safetensors");
+        dit::weights::save_safetensors(&obs, &tensors, false, None).unwrap();
+        let out = dir.join("kv.safetensors");
+        let (ok, err) = hub(&[
+            "once",
+            "--config",
+            preset,
+            "--input",
+            obs.to_str().unwrap(),
+            "--output",
+            out.to_str().unwrap(),
+        ]);
+        let written = out.exists();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(!ok, "{bad}: accepted");
+        assert!(
+            err.contains(&format!("{bad}[{index}]")) && err.contains("NaN or infinite"),
+            "{bad}: {err}"
+        );
+        assert!(!written, "{bad}: an output was written");
+    }
+}
