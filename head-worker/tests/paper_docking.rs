@@ -27,7 +27,7 @@ fn paper_shape_fast_docking_matches_the_literal_path_in_both_precisions() {
     for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
         let mut seeded = Seeded::new(5);
         let mut w = WithPrecision::new(&mut seeded, precision);
-        let mut dock = Dock::load(&mut w, cfg.clone(), case.kv, 2).unwrap();
+        let mut dock = Dock::load(&mut w, cfg, case.kv, 2).unwrap();
         let n = dock.fused_len();
         let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
         let (mut lk, mut lv) = (vec![0.0; n], vec![0.0; n]);
