@@ -3,7 +3,7 @@
 
 use anyhow::{anyhow, Result};
 use clap::{Parser, Subcommand};
-use head_worker::head::build_head;
+use head_worker::registry::build_head;
 use std::path::PathBuf;
 use wam_runtime::config::head_process_name;
 use wam_runtime::{process, ServeArgs, Worker};

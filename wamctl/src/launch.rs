@@ -539,7 +539,7 @@ pub fn run(args: RunArgs) -> Result<i32> {
     let available = process::available_cores();
     cfg.check_cores(&available)?;
     for h in &cfg.heads {
-        head_worker::head::build_head(h, cfg.head_expected_kv_shape(h)?)?;
+        head_worker::registry::build_head(h, cfg.head_expected_kv_shape(h)?)?;
     }
     let ns = args.ns.unwrap_or_else(|| cfg.pipeline.namespace.clone());
     shm_types::ServiceNames::new(&ns)?;

@@ -6,8 +6,9 @@
 //! Output: `[H, action_dim]` normalized actions, or `[2, H, action_dim]` (normalized, then
 //! denormalized) when dataset statistics are configured.
 
+use crate::construct::construct;
 use crate::dock::{Dock, DockBuildError, DockConfig, Fusion};
-use crate::head::{construct, DockedHead, HeadBuildError, HeadError, HeadOutcome};
+use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, step_modulations};
 use dit::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
 use dit::block::{BlockContext, BlockScratch, DitBlock, Modulation};

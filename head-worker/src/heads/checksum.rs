@@ -151,7 +151,7 @@ mod tests {
     fn unknown_keys_and_kinds_are_refused() {
         let mut e = entry();
         e.table.insert("depth".into(), toml::Value::Integer(3));
-        let msg = crate::head::build_head(&e, shape())
+        let msg = crate::registry::build_head(&e, shape())
             .err()
             .unwrap()
             .to_string();
@@ -160,7 +160,7 @@ mod tests {
             kind: "telepathy".into(),
             ..entry()
         };
-        let msg = crate::head::build_head(&e, shape())
+        let msg = crate::registry::build_head(&e, shape())
             .err()
             .unwrap()
             .to_string();
@@ -173,7 +173,7 @@ mod tests {
             kind: "mot".into(),
             ..entry()
         };
-        let msg = crate::head::build_head(&e, shape())
+        let msg = crate::registry::build_head(&e, shape())
             .err()
             .unwrap()
             .to_string();

@@ -6,7 +6,8 @@
 //! memory at every denoising step. Same sampler, action_encoder, time embedding and plain head as
 //! the action head; weights under Fast-WAM's ActionDiT names.
 
-use crate::head::{construct, DockedHead, HeadBuildError, HeadError, HeadOutcome};
+use crate::construct::construct;
+use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, sigmas, step_modulations};
 use dit::attention::{attention, AttentionScratch, KvSegment};
 use dit::block::{BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};

@@ -1,7 +1,8 @@
 //! What the small docked heads (progress, affordance) share: their config table and the dock.
 
+use crate::construct::construct;
 use crate::dock::{Dock, DockConfig, Fusion};
-use crate::head::{construct, HeadBuildError};
+use crate::head::HeadBuildError;
 use dit::WeightSource;
 use serde::Deserialize;
 use shm_types::KvShape;

@@ -1,0 +1,103 @@
+//! The one construction path of the computing heads: a `[heads.NAME]` table parsed into the
+//! head's config, its paths resolved against the pipeline file, its threads picked, its weights
+//! opened at the head's `precision`, then the head's own load.
+
+use crate::head::HeadBuildError;
+use shm_types::KvShape;
+use wam_runtime::config::HeadEntry;
+
+/// The keys every computing head's table shares: where its weights come from, the seed of its
+/// init (and noise), and its threads.
+pub trait HeadTable: serde::de::DeserializeOwned {
+    /// `weights`: a checkpoint path, relative to the pipeline file until [`construct`] resolves it.
+    fn weights_mut(&mut self) -> &mut Option<std::path::PathBuf>;
+    fn seed(&self) -> u64;
+    /// `threads`; unset: one per pinned core, else one.
+    fn threads(&self) -> Option<usize>;
+    /// Resolves the table's other relative paths against the pipeline file's directory.
+    fn resolve_paths(&mut self, _base_dir: &std::path::Path) {}
+}
+
+/// The one construction path of the computing heads: parses `entry`'s table into `C`, resolves
+/// its paths against the pipeline file, picks its threads, opens its weights (checkpoint or
+/// seeded init) at the head's `precision` and hands all of it to `load` with the hub's KV shape
+/// `kv`.
+pub fn construct<C, T, E>(
+    entry: &HeadEntry,
+    kv: KvShape,
+    load: impl FnOnce(&mut dyn dit::WeightSource, C, KvShape, usize) -> Result<T, E>,
+) -> Result<T, HeadBuildError>
+where
+    C: HeadTable,
+    E: std::fmt::Display,
+{
+    let err = |message: String| HeadBuildError::Config {
+        name: entry.name.clone(),
+        message,
+    };
+    let mut cfg: C = toml::Value::Table(entry.table.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| err(e.message().to_string()))?;
+    let weights = cfg.weights_mut();
+    *weights = weights.take().map(|p| entry.base_dir.join(p));
+    cfg.resolve_paths(&entry.base_dir);
+    let threads = cfg
+        .threads()
+        .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
+    let mut w = open_weights(entry, cfg.weights_mut().clone().as_deref(), cfg.seed())?;
+    tracing::info!(head = entry.name, "precision: {}", entry.precision);
+    let mut w = dit::WithPrecision::new(w.as_mut(), entry.precision);
+    load(&mut w, cfg, kv, threads).map_err(|e| err(e.to_string()))
+}
+
+/// The weights of head `entry`: its checkpoint (`path`, already resolved against the pipeline
+/// file), else the seeded init with `seed`; the log says which.
+fn open_weights(
+    entry: &HeadEntry,
+    path: Option<&std::path::Path>,
+    seed: u64,
+) -> Result<Box<dyn dit::WeightSource>, HeadBuildError> {
+    match path {
+        Some(p) => {
+            let f = dit::SafetensorsFile::open(p).map_err(|e| HeadBuildError::Config {
+                name: entry.name.clone(),
+                message: e.to_string(),
+            })?;
+            tracing::info!(head = entry.name, "weights: {}", p.display());
+            Ok(Box::new(f))
+        }
+        None => {
+            tracing::info!(
+                head = entry.name,
+                seed,
+                "weights: none given (weights): seeded-random init"
+            );
+            Ok(Box::new(dit::Seeded::new(seed)))
+        }
+    }
+}
+
+/// [`HeadTable`] for a config struct with `weights`, `seed` and `threads` fields.
+#[macro_export]
+macro_rules! head_table {
+    ($t:ty) => {
+        $crate::head_table!($t, |_cfg, _base| {});
+    };
+    ($t:ty, |$cfg:ident, $base:ident| $resolve:block) => {
+        impl $crate::construct::HeadTable for $t {
+            fn weights_mut(&mut self) -> &mut Option<std::path::PathBuf> {
+                &mut self.weights
+            }
+            fn seed(&self) -> u64 {
+                self.seed
+            }
+            fn threads(&self) -> Option<usize> {
+                self.threads
+            }
+            fn resolve_paths(&mut self, base_dir: &std::path::Path) {
+                let ($cfg, $base) = (self, base_dir);
+                $resolve
+            }
+        }
+    };
+}
