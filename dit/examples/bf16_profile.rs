@@ -1,8 +1,7 @@
 //! One bf16 product shape on one kernel, repeated, for a profiler:
-//! `perf record -- target/release/examples/bf16_profile 98 3072 3072 amx`.
+//! `perf record -- target/release/examples/bf16_profile 98 3072 3072 amx [reps] [threads]`.
 use dit::bf16::{matmul_bf16_on, PackedBf16};
 use dit::kernels::Bf16Variant;
-use faer::Par;
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
@@ -14,13 +13,18 @@ fn main() {
         _ => Bf16Variant::Amx,
     };
     let reps = arg(5, 200);
+    let threads = arg(6, 1);
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global();
+    let par = dit::par(threads);
     let x: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.01).sin()).collect();
     let w: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.013).cos()).collect();
     let bw = PackedBf16::from_f32(&w, n, k);
     let mut out = vec![0.0f32; m * n];
     let t = std::time::Instant::now();
     for _ in 0..reps {
-        matmul_bf16_on(v, &x, k, m, &bw, None, &mut out, n, Par::Seq);
+        matmul_bf16_on(v, &x, k, m, &bw, None, &mut out, n, par);
     }
     let dt = t.elapsed().as_secs_f64() / reps as f64;
     println!(
