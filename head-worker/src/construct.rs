@@ -16,6 +16,28 @@ pub trait HeadTable: serde::de::DeserializeOwned {
     fn threads(&self) -> Option<usize>;
     /// Resolves the table's other relative paths against the pipeline file's directory.
     fn resolve_paths(&mut self, _base_dir: &std::path::Path) {}
+    /// The table's own checks against the hub's KV shape (zero dims, parities, the hub's
+    /// shape where the head must match it): an error names the key and the value.
+    fn validate(&self, _kv: &KvShape) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+/// `entry`'s table parsed into `C` (unknown keys refused), its paths resolved against the
+/// pipeline file, and checked against `kv`: everything of the construction but the weights.
+pub fn parse<C: HeadTable>(entry: &HeadEntry, kv: &KvShape) -> Result<C, HeadBuildError> {
+    let err = |message: String| HeadBuildError::Config {
+        name: entry.name.clone(),
+        message,
+    };
+    let mut cfg: C = toml::Value::Table(entry.table.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| err(e.message().to_string()))?;
+    let weights = cfg.weights_mut();
+    *weights = weights.take().map(|p| entry.base_dir.join(p));
+    cfg.resolve_paths(&entry.base_dir);
+    cfg.validate(kv).map_err(err)?;
+    Ok(cfg)
 }
 
 /// The one construction path of the computing heads: parses `entry`'s table into `C`, resolves
@@ -35,12 +57,7 @@ where
         name: entry.name.clone(),
         message,
     };
-    let mut cfg: C = toml::Value::Table(entry.table.clone())
-        .try_into()
-        .map_err(|e: toml::de::Error| err(e.message().to_string()))?;
-    let weights = cfg.weights_mut();
-    *weights = weights.take().map(|p| entry.base_dir.join(p));
-    cfg.resolve_paths(&entry.base_dir);
+    let mut cfg: C = parse(entry, &kv)?;
     let threads = cfg
         .threads()
         .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
@@ -77,7 +94,8 @@ fn open_weights(
     }
 }
 
-/// [`HeadTable`] for a config struct with `weights`, `seed` and `threads` fields.
+/// [`HeadTable`] for a config struct with `weights`, `seed` and `threads` fields and an inherent
+/// `fn check_table(&self, kv: &KvShape) -> Result<(), String>`.
 #[macro_export]
 macro_rules! head_table {
     ($t:ty) => {
@@ -98,6 +116,18 @@ macro_rules! head_table {
                 let ($cfg, $base) = (self, base_dir);
                 $resolve
             }
+            fn validate(&self, kv: &shm_types::KvShape) -> Result<(), String> {
+                <$t>::check_table(self, kv)
+            }
         }
     };
+}
+
+/// The first of `keys` (name, value) that is zero, as the error of a table that needs them at
+/// least 1.
+pub fn at_least_one(keys: &[(&str, usize)]) -> Result<(), String> {
+    match keys.iter().find(|(_, v)| *v == 0) {
+        Some((k, v)) => Err(format!("{k} = {v}: must be at least 1")),
+        None => Ok(()),
+    }
 }

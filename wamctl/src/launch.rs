@@ -538,8 +538,10 @@ pub fn run(args: RunArgs) -> Result<i32> {
     let cfg = PipelineConfig::load(&args.config)?;
     let available = process::available_cores();
     cfg.check_cores(&available)?;
+    // Every head table checked (keys, values, expected shape) before anything starts; no head
+    // is built and no weights are loaded here.
     for h in &cfg.heads {
-        head_worker::registry::build_head(h, cfg.head_expected_kv_shape(h)?)?;
+        head_worker::registry::check_head(h, cfg.head_expected_kv_shape(h)?)?;
     }
     let ns = args.ns.unwrap_or_else(|| cfg.pipeline.namespace.clone());
     shm_types::ServiceNames::new(&ns)?;

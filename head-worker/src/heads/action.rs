@@ -57,6 +57,30 @@ fn yes() -> bool {
     true
 }
 
+impl ActionConfig {
+    /// Every dimension at least 1, `head_dim` even (RoPE pairs).
+    pub fn check_table(&self, _kv: &KvShape) -> Result<(), String> {
+        crate::construct::at_least_one(&[
+            ("dim", self.dim),
+            ("ffn_dim", self.ffn_dim),
+            ("num_heads", self.num_heads),
+            ("head_dim", self.head_dim),
+            ("num_layers", self.num_layers),
+            ("action_dim", self.action_dim),
+            ("horizon", self.horizon),
+            ("freq_dim", self.freq_dim),
+            ("steps", self.steps),
+        ])?;
+        if !self.head_dim.is_multiple_of(2) {
+            return Err(format!(
+                "head_dim = {}: must be even (RoPE pairs)",
+                self.head_dim
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Dataset statistics for denormalized actions (Fast-WAM: LIBERO min/max, RoboTwin mean/std).
 #[derive(Debug, Clone, PartialEq)]
 pub enum ActionStats {
@@ -183,17 +207,7 @@ impl ActionHead {
         threads: usize,
     ) -> Result<Self, ActionBuildError> {
         let (d, width) = (cfg.dim, cfg.num_heads * cfg.head_dim);
-        if !cfg.head_dim.is_multiple_of(2)
-            || cfg.steps == 0
-            || cfg.horizon == 0
-            || cfg.num_layers == 0
-            || cfg.action_dim == 0
-        {
-            return Err(ActionBuildError::Config(format!(
-                "head_dim must be even and steps, horizon, num_layers, action_dim at least 1 (got head_dim {}, steps {}, horizon {}, num_layers {}, action_dim {})",
-                cfg.head_dim, cfg.steps, cfg.horizon, cfg.num_layers, cfg.action_dim
-            )));
-        }
+        cfg.check_table(&kv).map_err(ActionBuildError::Config)?;
         let dock_cfg = DockConfig {
             num_heads: cfg.num_heads,
             head_dim: cfg.head_dim,

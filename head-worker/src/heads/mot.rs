@@ -43,6 +43,30 @@ pub struct MotConfig {
     pub threads: Option<usize>,
 }
 
+impl MotConfig {
+    /// Every dimension at least 1, and the hub's layers, heads and head_dim as they are.
+    pub fn check_table(&self, kv: &KvShape) -> Result<(), String> {
+        crate::construct::at_least_one(&[
+            ("dim", self.dim),
+            ("ffn_dim", self.ffn_dim),
+            ("action_dim", self.action_dim),
+            ("horizon", self.horizon),
+            ("freq_dim", self.freq_dim),
+            ("steps", self.steps),
+        ])?;
+        if self.num_heads != kv.num_heads as usize
+            || self.head_dim != kv.head_dim as usize
+            || self.num_layers != kv.num_layers as usize
+        {
+            return Err(format!(
+                "a MoT head uses the hub's layers, heads and head_dim as they are: it has {} x {} x {}, the hub {} x {} x {}",
+                self.num_layers, self.num_heads, self.head_dim, kv.num_layers, kv.num_heads, kv.head_dim
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// One MoT block: self-attention mixed with hub layer i, cross-attention over the context, FFN
 /// (the Wan block's weights at the hub's attention width).
 pub type MotBlock = DitBlock;
@@ -88,18 +112,7 @@ impl MotHead {
         threads: usize,
     ) -> Result<Self, String> {
         let (d, width) = (cfg.dim, cfg.num_heads * cfg.head_dim);
-        if cfg.num_heads != kv.num_heads as usize
-            || cfg.head_dim != kv.head_dim as usize
-            || cfg.num_layers != kv.num_layers as usize
-        {
-            return Err(format!(
-                "a MoT head uses the hub's layers, heads and head_dim as they are: it has {} x {} x {}, the hub {} x {} x {}",
-                cfg.num_layers, cfg.num_heads, cfg.head_dim, kv.num_layers, kv.num_heads, kv.head_dim
-            ));
-        }
-        if cfg.steps == 0 || cfg.horizon == 0 {
-            return Err("steps and horizon must be at least 1".into());
-        }
+        cfg.check_table(&kv)?;
         let e = |e: WeightError| e.to_string();
         let action_encoder =
             Linear::load(w, "action_encoder", cfg.action_dim, d, true).map_err(e)?;

@@ -33,6 +33,21 @@ fn yes() -> bool {
 }
 
 impl SmallHeadConfig {
+    /// Heads and head_dim at least 1, head_dim even (RoPE pairs).
+    pub fn check_table(&self, _kv: &KvShape) -> Result<(), String> {
+        crate::construct::at_least_one(&[
+            ("num_heads", self.num_heads),
+            ("head_dim", self.head_dim),
+        ])?;
+        if !self.head_dim.is_multiple_of(2) {
+            return Err(format!(
+                "head_dim = {}: must be even (RoPE pairs)",
+                self.head_dim
+            ));
+        }
+        Ok(())
+    }
+
     /// One fused layer (L_a = 1) of this width.
     pub fn dock_config(&self) -> DockConfig {
         DockConfig {
