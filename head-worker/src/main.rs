@@ -118,12 +118,6 @@ fn once(
         .head(name)
         .ok_or_else(|| anyhow!("{} has no [heads.{name}] table", config.display()))?
         .clone();
-    if entry.kind != "action" {
-        return Err(anyhow!(
-            "`head-worker once` runs action heads; heads.{name} is a {:?} head",
-            entry.kind
-        ));
-    }
     if let Some(w) = weights {
         let abs =
             std::fs::canonicalize(&w).map_err(|e| anyhow!("--weights {}: {e}", w.display()))?;
@@ -139,14 +133,22 @@ fn once(
     if kshape.len() != 3 || vshape != kshape || cshape.len() != 2 {
         return Err(anyhow!("{}: k, v must be [L_v, S_v, D'_v] and context [rows, text_dim]; found {kshape:?}, {vshape:?}, {cshape:?}", kv.display()));
     }
-    let grid: Vec<u32> = file
+    let grid_text = file
         .metadata()
         .get("grid")
-        .ok_or_else(|| anyhow!("{}: no `grid = \"f,h,w\"` metadata", kv.display()))?
+        .ok_or_else(|| anyhow!("{}: no `grid = \"f,h,w\"` metadata", kv.display()))?;
+    let grid: Vec<u32> = grid_text
         .split(',')
         .map(|x| x.trim().parse::<u32>())
         .collect::<Result<_, _>>()
-        .map_err(|e| anyhow!("{}: bad grid metadata: {e}", kv.display()))?;
+        .map_err(|e| anyhow!("{}: bad grid metadata {grid_text:?}: {e}", kv.display()))?;
+    if grid.len() != 3 {
+        return Err(anyhow!(
+            "{}: grid metadata {grid_text:?} has {} values, not the three of \"f,h,w\"",
+            kv.display(),
+            grid.len()
+        ));
+    }
     let mut shape = cfg.head_expected_kv_shape(&entry)?;
     shape.num_layers = kshape[0] as u32;
     shape.grid = [grid[0], grid[1], grid[2]];
@@ -172,44 +174,82 @@ fn once(
     payload[layout.context()].copy_from_slice(&context);
     let mut header = shm_types::KvHeader::default();
     shape.write_header(&mut header);
+    // The file is a model's cache (`hub-worker once`), not the synthetic pattern.
+    header.kv_source = 1;
     let view = KvCacheView::new(&header, layout, &payload)
         .ok_or_else(|| anyhow!("KV payload does not match its layout"))?;
-    let mut head: ActionHead = from_entry(&entry, shape)?;
-    let (hz, a) = (head.cfg.horizon, head.cfg.action_dim);
-    let mut x0 = vec![0.0f32; hz * a];
-    match noise {
-        Some(p) => {
-            let (ns, n) = SafetensorsFile::open(p)?.tensor_any_shape("noise")?;
-            if ns != [hz, a] {
+    // The noise `[H, action_dim]` of the sampling heads: `--noise`, else the head's own seed for
+    // frame 0.
+    let noise_for = |hz: usize, a: usize, seeded: &dyn Fn(&mut [f32])| -> Result<Vec<f32>> {
+        let mut x0 = vec![0.0f32; hz * a];
+        match noise {
+            Some(p) => {
+                let (ns, n) = SafetensorsFile::open(p)?.tensor_any_shape("noise")?;
+                if ns != [hz, a] {
+                    return Err(anyhow!(
+                        "{}: `noise` is {ns:?}, the head needs [{hz}, {a}]",
+                        p.display()
+                    ));
+                }
+                x0 = n;
+            }
+            None => seeded(&mut x0),
+        }
+        Ok(x0)
+    };
+    type Tensors = Vec<(String, Vec<usize>, Vec<f32>)>;
+    let tensors: Tensors = match entry.kind.as_str() {
+        "action" => {
+            let mut head: ActionHead = from_entry(&entry, shape)?;
+            let (hz, a) = (head.cfg.horizon, head.cfg.action_dim);
+            let x0 = noise_for(hz, a, &|x| head.noise(0, x))?;
+            let mut actions = vec![0.0f32; hz * a];
+            head.run(&view, &x0, &mut actions);
+            let (la, s, da) = (
+                head.cfg.num_layers,
+                layout.num_tokens,
+                head.dock.cfg.width(),
+            );
+            vec![
+                ("actions".into(), vec![hz, a], actions),
+                ("fused_k".into(), vec![la, s, da], head.fused_k.clone()),
+                ("fused_v".into(), vec![la, s, da], head.fused_v.clone()),
+            ]
+        }
+        "mot" => {
+            let mut head = head_worker::heads::mot::from_entry(&entry, shape)?;
+            let (hz, a) = (head.cfg.horizon, head.cfg.action_dim);
+            let x0 = noise_for(hz, a, &|x| head.noise(0, x))?;
+            let mut actions = vec![0.0f32; hz * a];
+            head.run(&view, &x0, &mut actions);
+            vec![("actions".into(), vec![hz, a], actions)]
+        }
+        kind => {
+            if let Some(p) = noise {
                 return Err(anyhow!(
-                    "{}: `noise` is {ns:?}, the head needs [{hz}, {a}]",
+                    "--noise {}: heads.{name} is a {kind:?} head, which draws no noise",
                     p.display()
                 ));
             }
-            x0 = n;
+            let mut head = head_worker::registry::build_head(&entry, shape)?;
+            let mut out = vec![0.0f32; head.output_len()];
+            head.forward(&view, &mut out)
+                .map_err(|e| anyhow!("heads.{name}: {e}"))?;
+            let dims = head.output_shape().iter().map(|&d| d as usize).collect();
+            let tensor = match kind {
+                "affordance" => "heatmap",
+                "progress" => "progress",
+                "checksum" => "check",
+                _ => "output",
+            };
+            vec![(tensor.into(), dims, out)]
         }
-        None => head.noise(0, &mut x0),
-    }
-    let mut actions = vec![0.0f32; hz * a];
-    head.run(&view, &x0, &mut actions);
-    let (la, s, da) = (
-        head.cfg.num_layers,
-        layout.num_tokens,
-        head.dock.cfg.width(),
-    );
-    save_safetensors(
-        output,
-        &[
-            ("actions".into(), vec![hz, a], actions),
-            ("fused_k".into(), vec![la, s, da], head.fused_k.clone()),
-            ("fused_v".into(), vec![la, s, da], head.fused_v.clone()),
-        ],
-        false,
-        None,
-    )?;
-    tracing::info!(
-        "wrote {} (actions [{hz}, {a}], fused_k/fused_v [{la}, {s}, {da}])",
-        output.display()
-    );
+    };
+    save_safetensors(output, &tensors, false, None)?;
+    let written: Vec<String> = tensors
+        .iter()
+        .map(|(n, s, _)| format!("{n} {s:?}"))
+        .collect();
+    tracing::info!("wrote {} ({})", output.display(), written.join(", "));
     Ok(())
 }

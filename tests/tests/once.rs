@@ -149,3 +149,110 @@ fn hub_once_encodes_an_image_with_the_vae_and_writes_its_latent() {
         describe(&out)
     );
 }
+
+/// `head-worker once` runs every kind on one `hub-worker once` cache: MoT's actions, the
+/// affordance heatmap (sums to 1 over the frame's 2 x 2 grid), progress in [0, 1], the checksum
+/// head's verdict on a model cache (every value finite); and a cache whose `grid` metadata is
+/// short is refused naming it.
+#[test]
+fn head_once_runs_every_kind() {
+    let s = Scratch::new("once-kinds");
+    let heads = ["mot", "affordance", "progress", "checksum"]
+        .map(|k| {
+            let preset = if k == "checksum" {
+                ""
+            } else {
+                "preset = \"tiny\"\n"
+            };
+            format!("[heads.{k}]\nkind = \"{k}\"\n{preset}")
+        })
+        .join("");
+    let config = s.config(&format!(
+        "[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n{heads}"
+    ));
+    let obs = s.dir.join("obs.safetensors");
+    let latent: Vec<f32> = (0..64).map(|i| (i as f32 * 0.3).sin()).collect();
+    dit::weights::save_safetensors(
+        &obs,
+        &[
+            ("latent".into(), vec![4, 1, 4, 4], latent),
+            ("context".into(), vec![3, 16], vec![0.1; 48]),
+            ("proprio".into(), vec![3], vec![0.5, -0.5, 0.25]),
+        ],
+        false,
+        None,
+    )
+    .unwrap();
+    let kv = s.dir.join("kv.safetensors");
+    let out = Command::new(bin_dir().join("hub-worker"))
+        .args(["once", "--config"])
+        .arg(&config)
+        .arg("--input")
+        .arg(&obs)
+        .arg("--output")
+        .arg(&kv)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", describe(&out));
+    let head_once = |head: &str, kv: &std::path::Path| {
+        let output = s.dir.join(format!("{head}.safetensors"));
+        let out = Command::new(bin_dir().join("head-worker"))
+            .args(["once", "--config"])
+            .arg(&config)
+            .args(["--head", head, "--kv"])
+            .arg(kv)
+            .arg("--output")
+            .arg(&output)
+            .output()
+            .unwrap();
+        (out, output)
+    };
+    let read = |p: &std::path::Path, name: &str| {
+        dit::SafetensorsFile::open(p)
+            .unwrap()
+            .tensor_any_shape(name)
+            .unwrap()
+    };
+    let (out, p) = head_once("mot", &kv);
+    assert!(out.status.success(), "{}", describe(&out));
+    let (shape, actions) = read(&p, "actions");
+    assert_eq!(shape, vec![4, 3]);
+    assert!(actions.iter().all(|v| v.is_finite()) && actions.iter().any(|&v| v != 0.0));
+    let (out, p) = head_once("affordance", &kv);
+    assert!(out.status.success(), "{}", describe(&out));
+    let (shape, heat) = read(&p, "heatmap");
+    assert_eq!(shape, vec![2, 2]);
+    assert!((heat.iter().sum::<f32>() - 1.0).abs() < 1e-5, "{heat:?}");
+    assert!(heat.iter().all(|&v| v > 0.0));
+    let (out, p) = head_once("progress", &kv);
+    assert!(out.status.success(), "{}", describe(&out));
+    let (shape, progress) = read(&p, "progress");
+    assert_eq!(shape, vec![1]);
+    assert!((0.0..=1.0).contains(&progress[0]), "{progress:?}");
+    let (out, p) = head_once("checksum", &kv);
+    assert!(out.status.success(), "{}", describe(&out));
+    let (_, check) = read(&p, "check");
+    assert_eq!(
+        check,
+        vec![1.0, 0.0, -1.0],
+        "a model cache of finite values"
+    );
+
+    // The same cache with a short grid: refused, naming the metadata.
+    let f = dit::SafetensorsFile::open(&kv).unwrap();
+    let tensors: Vec<(String, Vec<usize>, Vec<f32>)> = ["k", "v", "context"]
+        .iter()
+        .map(|n| {
+            let (shape, v) = f.tensor_any_shape(n).unwrap();
+            (n.to_string(), shape, v)
+        })
+        .collect();
+    drop(f);
+    let bad = s.dir.join("bad-grid.safetensors");
+    let meta = std::collections::HashMap::from([("grid".to_string(), "1,2".to_string())]);
+    dit::weights::save_safetensors(&bad, &tensors, false, Some(meta)).unwrap();
+    let (out, _) = head_once("progress", &bad);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("grid metadata \"1,2\" has 2 values"), "{err}");
+}
