@@ -27,6 +27,21 @@ pub enum ServeError {
     Other(String),
 }
 
+/// The zero-copy view of one sample, or why it does not fit the layout.
+fn view_of<'a>(
+    h: &'a KvHeader,
+    layout: shm_types::KvLayout,
+    payload: &'a [f32],
+) -> Result<KvCacheView<'a>, String> {
+    KvCacheView::new(h, layout, payload).ok_or_else(|| {
+        format!(
+            "KV sample of {} values, the layout needs {}",
+            payload.len(),
+            layout.total_len()
+        )
+    })
+}
+
 /// Docks `head` (configured as `[heads.<name>]` of `worker`'s pipeline) on the hub's KV and
 /// publishes its outputs on `<ns>/heads/<name>/out` until the worker's stop flag is set. Returns an
 /// error naming both shapes when the hub's KV is not the shape the head expects.
@@ -82,6 +97,8 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     // A silent hub (crashed, restarting, or no frames) is waited for quietly: one line, no retries.
     let mut last_kv = std::time::Instant::now();
     let mut silent_logged = false;
+    // KV samples refused after docking (logged: the first three, then every hundredth).
+    let mut bad_samples: u64 = 0;
 
     tracing::info!(
         head = name,
@@ -121,44 +138,61 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 if skipped > 0 {
                     *tm.stats.drops.entry(drops_key.clone()).or_default() += skipped;
                 }
-                // The full check once; afterwards the fingerprint (the hub may restart with another shape).
-                if !docked || h.fingerprint != fingerprint || h.abi_version != ABI_VERSION {
+                // The first sample docks the head: a hub of another shape is refused, naming both.
+                if !docked {
                     expected
                         .check_dock(h, sample.payload().len())
                         .map_err(|e| {
                             ServeError::Other(format!("head {name:?} refuses to dock: {e}"))
                         })?;
-                    if !docked {
-                        tracing::info!(
-                            head = name,
-                            "docked on the hub's KV ({} MB per frame)",
-                            layout.total_bytes() as f64 / 1e6
-                        );
-                    }
+                    tracing::info!(
+                        head = name,
+                        "docked on the hub's KV ({} MB per frame)",
+                        layout.total_bytes() as f64 / 1e6
+                    );
                     docked = true;
                 }
-                let view = KvCacheView::new(h, layout, sample.payload()).ok_or_else(|| {
-                    ServeError::Other(format!(
-                        "KV sample of {} values, the layout needs {}",
-                        sample.payload().len(),
-                        layout.total_len()
-                    ))
-                })?;
+                // Afterwards a sample that does not fit (its shape changed, its length disagrees
+                // with its header) is answered with an `input_rejected` output, and the head
+                // serves the next one.
+                let view = if h.fingerprint != fingerprint || h.abi_version != ABI_VERSION {
+                    expected
+                        .check_dock(h, sample.payload().len())
+                        .map_err(|e| e.to_string())
+                        .and_then(|()| view_of(h, layout, sample.payload()))
+                } else {
+                    view_of(h, layout, sample.payload())
+                };
+                if let Err(why) = &view {
+                    bad_samples += 1;
+                    if bad_samples <= 3 || bad_samples.is_multiple_of(100) {
+                        tracing::warn!(
+                            head = name,
+                            seq = h.seq,
+                            "KV sample refused ({bad_samples} so far): {why}"
+                        );
+                    }
+                }
                 let out = out_pub.loan_slice_uninit(out_len).map_err(|e| {
                     ServeError::Other(format!("cannot loan an output sample: {e:?}"))
                 })?;
                 let mut out = out.write_from_fn(|_| 0.0);
                 // A refused frame gets a flagged, all-zero output: never a value computed from it.
                 let rejected = h.frame_flags & FRAME_REJECTED != 0;
-                let outcome = match rejected {
-                    true => Ok(HeadOutcome {
-                        status: OutputStatus::InputRejected,
-                        kv_bytes_read: 0,
-                    }),
-                    false => {
+                let outcome = match (&view, rejected) {
+                    (Ok(view), false) => {
                         let (head, payload) = (&mut *head, out.payload_mut());
                         // On the pool: the head's parallel splits are then forks on a worker.
-                        dit::on_pool(|| head.forward(&view, payload))
+                        dit::on_pool(|| head.forward(view, payload))
+                    }
+                    (Err(_), _) | (_, true) => {
+                        if view.is_err() {
+                            tm.stats.rejected += u64::from(measured);
+                        }
+                        Ok(HeadOutcome {
+                            status: OutputStatus::InputRejected,
+                            kv_bytes_read: 0,
+                        })
                     }
                 };
                 if let Some(d) = test_delay {
