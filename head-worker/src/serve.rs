@@ -135,7 +135,8 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                         .record_span(hop_transport, h.t_kv_publish_ns, t_receive);
                 }
                 let skipped = kv_seq.observe(h.kv_seq);
-                if skipped > 0 {
+                // Warm-up frames leave every counter, drops included.
+                if skipped > 0 && measured {
                     *tm.stats.drops.entry(drops_key.clone()).or_default() += skipped;
                 }
                 // The first sample docks the head: a hub of another shape is refused, naming both.

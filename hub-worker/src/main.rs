@@ -168,7 +168,8 @@ fn serve(args: &ServeArgs) -> Result<()> {
                         .record_span(hop_transport, h.t_publish_ns, t_receive);
                 }
                 let skipped = frame_seq.observe(h.seq);
-                if skipped > 0 {
+                // Warm-up frames leave every counter, drops included.
+                if skipped > 0 && measured {
                     *tm.stats.drops.entry("frame.transport".into()).or_default() += skipped;
                 }
                 let verdict = spec.check(&h, frame.payload().len()).and_then(|()| {

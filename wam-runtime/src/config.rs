@@ -58,7 +58,7 @@ pub const PRESETS: [(&str, &str); 3] = [
 /// Reading or checking a pipeline file failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read pipeline config {path}: {source}")]
+    #[error("cannot read pipeline config {path}")]
     Read {
         path: PathBuf,
         source: std::io::Error,

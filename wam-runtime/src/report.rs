@@ -529,6 +529,8 @@ pub fn percentile_svg(series: &[(String, Histogram<u64>)], title: &str) -> Strin
     );
     for (i, (name, h)) in nonempty.iter().enumerate() {
         let c = colors[i % colors.len()];
+        // Past the palette, the same colours come back dashed, then dotted: every line its own.
+        let dash = ["", "7 4", "2 3", "9 3 2 3"][(i / colors.len()) % 4];
         let mut pts = String::new();
         for v in h.iter_quantiles(5) {
             let p = v.quantile_iterated_to();
@@ -546,12 +548,12 @@ pub fn percentile_svg(series: &[(String, Histogram<u64>)], title: &str) -> Strin
         }
         let _ = writeln!(
             s,
-            r#"<polyline fill="none" stroke="{c}" stroke-width="1.8" points="{pts}"/>"#
+            r#"<polyline fill="none" stroke="{c}" stroke-dasharray="{dash}" stroke-width="1.8" points="{pts}"/>"#
         );
         let ly = T + 10.0 + 18.0 * i as f64;
         let _ = writeln!(
             s,
-            r#"<line x1="{:.1}" y1="{ly:.1}" x2="{:.1}" y2="{ly:.1}" stroke="{c}" stroke-width="3"/><text x="{:.1}" y="{:.1}">{}</text>"#,
+            r#"<line x1="{:.1}" y1="{ly:.1}" x2="{:.1}" y2="{ly:.1}" stroke="{c}" stroke-dasharray="{dash}" stroke-width="3"/><text x="{:.1}" y="{:.1}">{}</text>"#,
             W - R + 12.0,
             W - R + 32.0,
             W - R + 38.0,
@@ -654,5 +656,35 @@ mod tests {
         let table = r.table();
         assert!(table.lines().nth(1).unwrap().starts_with("frame.transport"));
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+#[cfg(test)]
+mod plot_tests {
+    /// Every line of the plot has its own colour and dash, past the palette too.
+    #[test]
+    fn every_hop_gets_its_own_line_style() {
+        let series: Vec<(String, hdrhistogram::Histogram<u64>)> = (0..14)
+            .map(|i| {
+                let mut h = crate::recorder::new_histogram();
+                h.record(1000 + i).unwrap();
+                (format!("hop{i}"), h)
+            })
+            .collect();
+        let svg = super::percentile_svg(&series, "t");
+        let styles: Vec<String> = svg
+            .lines()
+            .filter(|l| l.starts_with("<polyline"))
+            .map(|l| {
+                let attr = |a: &str| {
+                    let at = l.find(&format!("{a}=\"")).unwrap() + a.len() + 2;
+                    l[at..at + l[at..].find('"').unwrap()].to_string()
+                };
+                format!("{} {}", attr("stroke"), attr("stroke-dasharray"))
+            })
+            .collect();
+        assert_eq!(styles.len(), 14);
+        let unique: std::collections::HashSet<&String> = styles.iter().collect();
+        assert_eq!(unique.len(), 14, "{styles:?}");
     }
 }
