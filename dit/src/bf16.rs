@@ -448,13 +448,39 @@ fn product(
             // enough of them; a product with few features and many rows (a convolution) splits
             // its row tiles instead.
             let split_rows = blocks < 4 * threads && row_tiles >= 4 * threads;
+            // AMX with whole feature blocks keeps the sums of every whole row tile in `out`
+            // itself (its rows start as the bias, its C tiles are loaded from and stored to
+            // it): no pass over the sums afterwards. The last, partial row tile goes through
+            // `acc`.
+            let direct_tiles = if variant == Bf16Variant::Amx && w.out_dim == w.n_pad {
+                rows / TILE_ROWS
+            } else {
+                0
+            };
             let run = |part: Part| {
                 // SAFETY: `acc` holds rows_pad × n_pad sums and `out` `rows` rows of `n` values
                 // `out_stride` apart (asserted above), both outlive this call; the parts of the
                 // threads are disjoint (blocks, or row tiles), so no two threads touch one value.
                 unsafe {
-                    blocks_product(variant, xb, rows, w, acc, &part);
-                    epilogue(rows, w, bias, acc, (dst, out_stride), &part);
+                    let mine = part.rows(rows);
+                    let direct_end = (direct_tiles * TILE_ROWS).min(mine.end).max(mine.start);
+                    if direct_tiles > 0 {
+                        let c0 = part.blocks.start * BLOCK;
+                        let c1 = (part.blocks.end * BLOCK).min(w.out_dim);
+                        for r in mine.start..direct_end {
+                            let row = std::slice::from_raw_parts_mut(
+                                dst.0.add(r * out_stride + c0),
+                                c1 - c0,
+                            );
+                            match bias {
+                                Some(b) => row.copy_from_slice(&b[c0..c1]),
+                                None => row.fill(0.0),
+                            }
+                        }
+                    }
+                    let direct = (direct_tiles > 0).then_some((dst, out_stride, direct_tiles));
+                    blocks_product(variant, xb, rows, w, acc, direct, &part);
+                    epilogue(rows, w, bias, acc, (dst, out_stride), &part, direct_end);
                 }
             };
             let all = Part {
@@ -566,13 +592,17 @@ fn acc_tile(nb: usize, rt: usize, t: usize, row_tiles: usize) -> usize {
 ///
 /// # Safety
 /// `acc` must hold `rows_pad × w.n_pad` values that no other thread touches in this part's
-/// tiles; `xb` holds `rows_pad × w.k_pad` values; `variant` is available on this CPU.
+/// tiles; `xb` holds `rows_pad × w.k_pad` values; `variant` is available on this CPU. With
+/// `direct = (out, out_stride, tiles)` (AMX only, whole feature blocks), the sums of row tiles
+/// below `tiles` go to `out` (`rows` rows `out_stride` apart, this part's columns this thread's
+/// alone, already holding the bias) instead of `acc`.
 unsafe fn blocks_product(
     variant: Bf16Variant,
     xb: &[u16],
     rows: usize,
     w: &PackedBf16,
     acc: SharedOut,
+    direct: Option<(SharedOut, usize, usize)>,
     part: &Part,
 ) {
     let row_tiles = rows.div_ceil(TILE_ROWS);
@@ -580,7 +610,7 @@ unsafe fn blocks_product(
     match variant {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the caller's guarantees are the kernel's; AMX is granted (`available`).
-        Bf16Variant::Amx => unsafe { amx::blocks(xb, row_tiles, w, acc.0, part) },
+        Bf16Variant::Amx => unsafe { amx::blocks(xb, row_tiles, w, acc.0, direct, part) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above; the CPU has AVX512-BF16 (`available`).
         Bf16Variant::Avx512Bf16 => unsafe { dp::blocks(xb, rows, row_tiles, w, acc.0, part) },
@@ -589,7 +619,7 @@ unsafe fn blocks_product(
     }
 }
 
-/// `out[r, c] = acc[r, c] + b[c]` over the rows and columns of `part`.
+/// `out[r, c] = acc[r, c] + b[c]` over the rows (from `from_row` on) and columns of `part`.
 ///
 /// # Safety
 /// As for [`blocks_product`]; `out` holds `rows` rows of `w.out_dim` values `out_stride` apart
@@ -601,6 +631,7 @@ unsafe fn epilogue(
     acc: SharedOut,
     (out, out_stride): (SharedOut, usize),
     part: &Part,
+    from_row: usize,
 ) {
     let row_tiles = rows.div_ceil(TILE_ROWS);
     for nb in part.blocks.clone() {
@@ -610,7 +641,7 @@ unsafe fn epilogue(
             if c0 >= c1 {
                 break;
             }
-            for r in part.rows(rows) {
+            for r in part.rows(rows).filter(|&r| r >= from_row) {
                 let at = acc_tile(nb, r / TILE_ROWS, t, row_tiles) + (r % TILE_ROWS) * 16;
                 // SAFETY: the tile row lies inside acc, and row r's columns c0..c1 inside out
                 // (caller); both are this thread's alone.
@@ -827,14 +858,34 @@ mod amx {
         row_tiles: usize,
         w: &PackedBf16,
         acc: *mut f32,
+        direct: Option<(super::SharedOut, usize, usize)>,
         part: &Part,
     ) {
         let range = &part.blocks;
+        // Where the C tile (block nb, row tile rt, half t) lives, its row stride in bytes, and
+        // whether it starts from what is stored there (the bias in `out`) rather than from zero.
+        let c_tile = |nb: usize, rt: usize, t: usize| -> (*mut f32, usize, bool) {
+            match direct {
+                Some((out, stride, tiles)) if rt < tiles => (
+                    // SAFETY: row tile rt (< tiles, whole) of out holds 16 rows of this block's
+                    // 32 columns (the caller's guarantee).
+                    unsafe { out.0.add(rt * TILE_ROWS * stride + nb * BLOCK + t * 16) },
+                    stride * 4,
+                    true,
+                ),
+                // SAFETY: the tile lies inside acc (the caller's guarantee).
+                _ => (
+                    unsafe { acc.add(acc_tile(nb, rt, t, row_tiles)) },
+                    64,
+                    false,
+                ),
+            }
+        };
         let cfg = TileConfig::full();
         // SAFETY: the configuration is a valid palette-1 layout; the tile state is granted.
         unsafe { asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly)) };
         let steps = w.k_pad / K_STEP;
-        let c_stride = 64usize;
+
         let xb = xb.as_ptr();
         for c in 0..w.chunks() {
             let (s0, kc) = (c * K_CHUNK / K_STEP, w.chunk_len(c));
@@ -863,36 +914,38 @@ mod amx {
                             // SAFETY: rows rt·16.. of acc's block nb are this thread's (caller); the
                             // tile reads stay inside xb (row_tiles × steps tiles) and the region.
                             unsafe {
-                                let cp = acc.add(acc_tile(nb, rt, 0, row_tiles));
-                                let cp2 = acc.add(acc_tile(nb, rt + 1, 0, row_tiles));
-                                if first {
+                                let (cp, cs, kept) = c_tile(nb, rt, 0);
+                                let cp1 = c_tile(nb, rt, 1).0;
+                                // The second row tile only where there is one.
+                                let (cp2, cs2, kept2) = if two {
+                                    c_tile(nb, rt + 1, 0)
+                                } else {
+                                    (cp, cs, kept)
+                                };
+                                let cp3 = if two { c_tile(nb, rt + 1, 1).0 } else { cp1 };
+                                if first && !kept {
                                     asm!("tilezero tmm0", "tilezero tmm1", options(nostack, nomem));
-                                    if two {
-                                        asm!(
-                                            "tilezero tmm2",
-                                            "tilezero tmm3",
-                                            options(nostack, nomem)
-                                        );
-                                    }
                                 } else {
                                     asm!(
                                         "tileloadd tmm0, [{c0} + {cs}*1]",
                                         "tileloadd tmm1, [{c1} + {cs}*1]",
                                         c0 = in(reg) cp,
-                                        c1 = in(reg) cp.add(TILE_ROWS * 16),
-                                        cs = in(reg) c_stride,
+                                        c1 = in(reg) cp1,
+                                        cs = in(reg) cs,
                                         options(nostack, readonly)
                                     );
-                                    if two {
-                                        asm!(
-                                            "tileloadd tmm2, [{c0} + {cs}*1]",
-                                            "tileloadd tmm3, [{c1} + {cs}*1]",
-                                            c0 = in(reg) cp2,
-                                            c1 = in(reg) cp2.add(TILE_ROWS * 16),
-                                            cs = in(reg) c_stride,
-                                            options(nostack, readonly)
-                                        );
-                                    }
+                                }
+                                if two && first && !kept2 {
+                                    asm!("tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
+                                } else if two {
+                                    asm!(
+                                        "tileloadd tmm2, [{c0} + {cs}*1]",
+                                        "tileloadd tmm3, [{c1} + {cs}*1]",
+                                        c0 = in(reg) cp2,
+                                        c1 = in(reg) cp3,
+                                        cs = in(reg) cs2,
+                                        options(nostack, readonly)
+                                    );
                                 }
                                 let a = xb.add(x_tile(rt, s0, steps));
                                 let a2 = xb.add(x_tile(rt + 1, s0, steps));
@@ -947,8 +1000,8 @@ mod amx {
                                     "tilestored [{c0} + {cs}*1], tmm0",
                                     "tilestored [{c1} + {cs}*1], tmm1",
                                     c0 = in(reg) cp,
-                                    c1 = in(reg) cp.add(TILE_ROWS * 16),
-                                    cs = in(reg) c_stride,
+                                    c1 = in(reg) cp1,
+                                    cs = in(reg) cs,
                                     options(nostack)
                                 );
                                 if two {
@@ -956,8 +1009,8 @@ mod amx {
                                         "tilestored [{c0} + {cs}*1], tmm2",
                                         "tilestored [{c1} + {cs}*1], tmm3",
                                         c0 = in(reg) cp2,
-                                        c1 = in(reg) cp2.add(TILE_ROWS * 16),
-                                        cs = in(reg) c_stride,
+                                        c1 = in(reg) cp3,
+                                        cs = in(reg) cs2,
                                         options(nostack)
                                     );
                                 }
@@ -1078,6 +1131,12 @@ mod tests {
                 // AMX kernel walks several panels.
                 (600, 200, 20),
                 (1000, 70, 40),
+                // Whole feature blocks: AMX keeps whole row tiles' sums in out itself (the
+                // partial last row tile, and several chunks, through acc).
+                (5, 37, 32),
+                (98, 96, 64),
+                (33, 2 * K_CHUNK + 72, 64),
+                (600, 200, 64),
             ])
             .collect();
         for &(rows, k, n) in &cases {
