@@ -451,12 +451,14 @@ fn product(
             // AMX with whole feature blocks keeps the sums of every whole row tile in `out`
             // itself (its rows start as the bias, its C tiles are loaded from and stored to
             // it): no pass over the sums afterwards. The last, partial row tile goes through
-            // `acc`.
-            let direct_tiles = if variant == Bf16Variant::Amx && w.out_dim == w.n_pad {
-                rows / TILE_ROWS
-            } else {
-                0
-            };
+            // `acc`. Only where out's 16 rows of a tile fall in different L1 sets: at 3072
+            // features (rows 12 KiB apart, one set) the paper block ran 1.1x as long so.
+            let direct_tiles =
+                if variant == Bf16Variant::Amx && w.out_dim == w.n_pad && spread_rows(out_stride) {
+                    rows / TILE_ROWS
+                } else {
+                    0
+                };
             let run = |part: Part| {
                 // SAFETY: `acc` holds rows_pad × n_pad sums and `out` `rows` rows of `n` values
                 // `out_stride` apart (asserted above), both outlive this call; the parts of the
@@ -511,6 +513,23 @@ fn product(
         }
     });
     crate::simd::clear_upper_state();
+}
+
+/// Whether 16 rows `stride` f32 apart fall in at least 4 of the L1's 64 sets (of 64-byte
+/// lines), at most 4 rows a set: a tile load or store of 16 rows in one set (more than its ways)
+/// thrashes it.
+fn spread_rows(stride: usize) -> bool {
+    let bytes = stride * 4;
+    if !bytes.is_multiple_of(64) {
+        return true;
+    }
+    let lines = bytes / 64;
+    let mut g = 64usize;
+    let mut l = lines % 64;
+    while l != 0 {
+        (g, l) = (l, g % l);
+    }
+        g <= 16
 }
 
 /// One thread's share of a product: blocks of features × row tiles.
@@ -1043,6 +1062,17 @@ mod tests {
         assert_eq!(from_bf16(to_bf16(f32::INFINITY)), f32::INFINITY);
         for v in [0.1f32, -3.7, 1e-3, 12345.0] {
             assert!(((from_bf16(to_bf16(v)) - v) / v).abs() <= 1.0 / 256.0);
+        }
+    }
+
+    /// Rows 3072 or 1024 floats apart share one L1 set; 160, 640 or an odd stride spread.
+    #[test]
+    fn row_spread_by_stride() {
+        for stride in [1024, 3072, 4096, 14336] {
+            assert!(!spread_rows(stride), "{stride}");
+        }
+        for stride in [160, 640, 67, 3, 48] {
+            assert!(spread_rows(stride), "{stride}");
         }
     }
 
