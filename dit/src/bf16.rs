@@ -529,7 +529,7 @@ fn spread_rows(stride: usize) -> bool {
     while l != 0 {
         (g, l) = (l, g % l);
     }
-        g <= 16
+    g <= 16
 }
 
 /// One thread's share of a product: blocks of features × row tiles.
