@@ -209,20 +209,13 @@ pub fn matmul_bf16_on(
     out_stride: usize,
     par: Par,
 ) {
-    let k = w.in_dim;
-    assert!(
-        x_stride >= k && (rows == 0 || x.len() >= (rows - 1) * x_stride + k),
-        "matmul_bf16: x holds {} values, not {rows} rows of {k} at stride {x_stride}",
-        x.len()
-    );
-    let pack = |rt: usize, dst: &mut [u16]| pack_row_tile(x, x_stride, rows, k, rt, dst);
     let mut outs = [Out {
         w,
         bias,
         out,
         stride: out_stride,
     }];
-    product(variant, rows, &pack, &mut outs, par);
+    shared_on(variant, x, x_stride, rows, &mut outs, par);
 }
 
 /// One row tile of x as A tiles, written by the caller of [`matmul_bf16_gather`]: row `i`
@@ -243,34 +236,44 @@ impl RowTile<'_> {
     /// Zeros row `i`, positions `k0..k0 + n`.
     #[inline]
     pub fn put_zeros(&mut self, i: usize, k0: usize, n: usize) {
-        let mut k = k0;
-        let end = k0 + n;
-        while k < end {
-            let (s, within) = (k / K_STEP, k % K_STEP);
-            let m = (K_STEP - within).min(end - k);
-            let at = s * TILE_ROWS * K_STEP + i * K_STEP + within;
-            self.dst[at..at + m].fill(0);
-            k += m;
+        for_each_run(i, k0, n, |at, _, m| self.dst[at..at + m].fill(0));
+    }
+
+    /// Zeros what the products must see as zero: positions `k..k_pad` of the `present` rows,
+    /// and every position of the rows past them.
+    fn zero_padding(&mut self, present: usize, k: usize, k_pad: usize) {
+        for i in 0..TILE_ROWS {
+            if i < present {
+                self.put_zeros(i, k, k_pad - k);
+            } else {
+                self.put_zeros(i, 0, k_pad);
+            }
         }
+    }
+}
+
+/// Row `i`'s positions `k0..k0 + n` of a row tile as runs inside its A tiles: `f(at, offset,
+/// len)` for each run, `at` in the tile's values, `offset` into the positions from `k0`.
+#[inline(always)]
+fn for_each_run(i: usize, k0: usize, n: usize, mut f: impl FnMut(usize, usize, usize)) {
+    let mut k = k0;
+    while k < k0 + n {
+        let (s, within) = (k / K_STEP, k % K_STEP);
+        let m = (K_STEP - within).min(k0 + n - k);
+        f(s * TILE_ROWS * K_STEP + i * K_STEP + within, k - k0, m);
+        k += m;
     }
 }
 
 crate::kernels::multiversion! {
     products:
     /// [`RowTile::put`] (at the width of the table's products).
-    fn put_run / put_run_on(dst: &mut [u16], i: usize, k0: usize, values: &[f32]) {
-        let mut k = k0;
-        let mut rest = values;
-        while !rest.is_empty() {
-            let (s, within) = (k / K_STEP, k % K_STEP);
-            let n = (K_STEP - within).min(rest.len());
-            let at = s * TILE_ROWS * K_STEP + i * K_STEP + within;
-            for (d, &v) in dst[at..at + n].iter_mut().zip(&rest[..n]) {
+        fn put_run / put_run_on(dst: &mut [u16], i: usize, k0: usize, values: &[f32]) {
+        for_each_run(i, k0, values.len(), |at, off, n| {
+            for (d, &v) in dst[at..at + n].iter_mut().zip(&values[off..off + n]) {
                 *d = to_bf16(v);
             }
-            rest = &rest[n..];
-            k += n;
-        }
+        });
     }
 }
 
@@ -306,13 +309,7 @@ pub fn matmul_bf16_gather(
         let present = rows.saturating_sub(rt * TILE_ROWS).min(TILE_ROWS);
         let mut tile = RowTile { dst };
         fill(rt, &mut tile);
-        for i in 0..TILE_ROWS {
-            if i < present {
-                tile.put_zeros(i, k, w.k_pad - k);
-            } else {
-                tile.put_zeros(i, 0, w.k_pad);
-            }
-        }
+        tile.zero_padding(present, k, w.k_pad);
     };
     let variant = crate::kernels::table().products_bf16;
     let mut outs = [Out {
@@ -335,6 +332,19 @@ pub struct Out<'a> {
 /// Several products of one x (the q, k and v projections of one normed input): x is rounded
 /// and packed once, then each weight runs over it. Every weight must have x's `in_dim`.
 pub fn matmul_bf16_shared(x: &[f32], x_stride: usize, rows: usize, outs: &mut [Out<'_>], par: Par) {
+    let variant = crate::kernels::table().products_bf16;
+    shared_on(variant, x, x_stride, rows, outs, par);
+}
+
+/// [`matmul_bf16_shared`] on one variant (both entries over an f32 x).
+fn shared_on(
+    variant: Bf16Variant,
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    outs: &mut [Out<'_>],
+    par: Par,
+) {
     let Some(k) = outs.first().map(|o| o.w.in_dim) else {
         return;
     };
@@ -344,11 +354,19 @@ pub fn matmul_bf16_shared(x: &[f32], x_stride: usize, rows: usize, outs: &mut [O
     );
     assert!(
         x_stride >= k && (rows == 0 || x.len() >= (rows - 1) * x_stride + k),
-        "matmul_bf16_shared: x holds {} values, not {rows} rows of {k} at stride {x_stride}",
+        "matmul_bf16: x holds {} values, not {rows} rows of {k} at stride {x_stride}",
         x.len()
     );
-    let pack = |rt: usize, dst: &mut [u16]| pack_row_tile(x, x_stride, rows, k, rt, dst);
-    let variant = crate::kernels::table().products_bf16;
+    let k_pad = outs[0].w.k_pad;
+    let pack = |rt: usize, dst: &mut [u16]| {
+        let mut tile = RowTile { dst };
+        let present = rows.saturating_sub(rt * TILE_ROWS).min(TILE_ROWS);
+        for i in 0..present {
+            let r = rt * TILE_ROWS + i;
+            tile.put(i, 0, &x[r * x_stride..r * x_stride + k]);
+        }
+        tile.zero_padding(present, k, k_pad);
+    };
     product(variant, rows, &pack, outs, par);
 }
 
@@ -542,42 +560,6 @@ impl Part {
     /// The rows of its row tiles that exist (`< rows`).
     fn rows(&self, rows: usize) -> std::ops::Range<usize> {
         (self.row_tiles.start * TILE_ROWS).min(rows)..(self.row_tiles.end * TILE_ROWS).min(rows)
-    }
-}
-
-/// Row tile `rt` of x (rows `x_stride` apart, `k` values each) rounded to bf16 into `dst` (its
-/// `steps` A tiles); rows past `rows` and steps past `k` are zero, so that whole tiles add
-/// nothing.
-fn pack_row_tile(x: &[f32], x_stride: usize, rows: usize, k: usize, rt: usize, dst: &mut [u16]) {
-    let r0 = rt * TILE_ROWS;
-    let present = rows.saturating_sub(r0).min(TILE_ROWS);
-    let src = if present == 0 {
-        &[][..]
-    } else {
-        &x[r0 * x_stride..(r0 + present - 1) * x_stride + k]
-    };
-    round_tile_rows(src, x_stride, present, k, dst);
-}
-
-crate::kernels::multiversion! {
-    products:
-    /// `rows` rows of `src` (`x_stride` apart, `k` values each) rounded into the A tiles `dst`,
-    /// the rows past them and the steps past `k` zero (at the width of the table's products).
-    fn round_tile_rows / round_tile_rows_on(src: &[f32], x_stride: usize, rows: usize, k: usize, dst: &mut [u16]) {
-        for (s, tile) in dst.chunks_exact_mut(TILE_ROWS * K_STEP).enumerate() {
-            let (k0, k1) = (s * K_STEP, ((s + 1) * K_STEP).min(k));
-            for (i, d) in tile.chunks_exact_mut(K_STEP).enumerate() {
-                if i < rows && k0 < k {
-                    let row = &src[i * x_stride + k0..i * x_stride + k1];
-                    for (d, &v) in d.iter_mut().zip(row) {
-                        *d = to_bf16(v);
-                    }
-                    d[k1 - k0..].fill(0);
-                } else {
-                    d.fill(0);
-                }
-            }
-        }
     }
 }
 
@@ -925,114 +907,111 @@ mod amx {
                     let groups = panel.len().div_ceil(2);
                     let pf_per_step = next_lines.div_ceil(groups * (kc / K_STEP));
                     let mut pf = 0;
-                    {
-                        let (kb, kb_end) = (0, kc / K_STEP);
-                        let first = c == 0;
-                        for rt in panel.clone().step_by(2) {
-                            let two = rt + 1 < panel.end;
-                            // SAFETY: rows rt·16.. of acc's block nb are this thread's (caller); the
-                            // tile reads stay inside xb (row_tiles × steps tiles) and the region.
-                            unsafe {
-                                let (cp, cs, kept) = c_tile(nb, rt, 0);
-                                let cp1 = c_tile(nb, rt, 1).0;
-                                // The second row tile only where there is one.
-                                let (cp2, cs2, kept2) = if two {
-                                    c_tile(nb, rt + 1, 0)
-                                } else {
-                                    (cp, cs, kept)
-                                };
-                                let cp3 = if two { c_tile(nb, rt + 1, 1).0 } else { cp1 };
-                                if first && !kept {
-                                    asm!("tilezero tmm0", "tilezero tmm1", options(nostack, nomem));
-                                } else {
-                                    asm!(
-                                        "tileloadd tmm0, [{c0} + {cs}*1]",
-                                        "tileloadd tmm1, [{c1} + {cs}*1]",
-                                        c0 = in(reg) cp,
-                                        c1 = in(reg) cp1,
-                                        cs = in(reg) cs,
-                                        options(nostack, readonly)
-                                    );
-                                }
-                                if two && first && !kept2 {
-                                    asm!("tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
-                                } else if two {
-                                    asm!(
-                                        "tileloadd tmm2, [{c0} + {cs}*1]",
-                                        "tileloadd tmm3, [{c1} + {cs}*1]",
-                                        c0 = in(reg) cp2,
-                                        c1 = in(reg) cp3,
-                                        cs = in(reg) cs2,
-                                        options(nostack, readonly)
-                                    );
-                                }
-                                let a = xb.add(x_tile(rt, s0, steps));
-                                let a2 = xb.add(x_tile(rt + 1, s0, steps));
-                                for s in kb..kb_end {
-                                    let b0 = region.add(s * 2 * TILE);
-                                    let a0 = a.add(s * TILE_ROWS * K_STEP);
-                                    // The next block's weights, from memory into L2, spread
-                                    // evenly over this block's steps (every row group's).
-                                    let until = (pf + pf_per_step).min(next_lines);
-                                    while pf < until {
-                                        std::arch::x86_64::_mm_prefetch::<
-                                            { std::arch::x86_64::_MM_HINT_T1 },
-                                        >(next.add(pf * 64));
-                                        pf += 1;
-                                    }
-                                    if two {
-                                        // Each load just before the first product that
-                                        // reads it: tiles are not renamed, so a load waits
-                                        // for the last product that read its tile.
-                                        asm!(
-                                            "tileloadd tmm4, [{a0} + {st}*1]",
-                                            "tileloadd tmm6, [{b0} + {st}*1]",
-                                            "tdpbf16ps tmm0, tmm4, tmm6",
-                                            "tileloadd tmm7, [{b1} + {st}*1]",
-                                            "tdpbf16ps tmm1, tmm4, tmm7",
-                                            "tileloadd tmm5, [{a1} + {st}*1]",
-                                            "tdpbf16ps tmm2, tmm5, tmm6",
-                                            "tdpbf16ps tmm3, tmm5, tmm7",
-                                            a0 = in(reg) a0,
-                                            a1 = in(reg) a2.add(s * TILE_ROWS * K_STEP),
-                                            b0 = in(reg) b0,
-                                            b1 = in(reg) b0.add(TILE),
-                                            st = in(reg) 64usize,
-                                            options(nostack, readonly)
-                                        );
-                                    } else {
-                                        asm!(
-                                            "tileloadd tmm4, [{a0} + {st}*1]",
-                                            "tileloadd tmm6, [{b0} + {st}*1]",
-                                            "tdpbf16ps tmm0, tmm4, tmm6",
-                                            "tileloadd tmm7, [{b1} + {st}*1]",
-                                            "tdpbf16ps tmm1, tmm4, tmm7",
-                                            a0 = in(reg) a0,
-                                            b0 = in(reg) b0,
-                                            b1 = in(reg) b0.add(TILE),
-                                            st = in(reg) 64usize,
-                                            options(nostack, readonly)
-                                        );
-                                    }
-                                }
+                    let first = c == 0;
+                    for rt in panel.clone().step_by(2) {
+                        let two = rt + 1 < panel.end;
+                        // SAFETY: rows rt·16.. of acc's block nb are this thread's (caller); the
+                        // tile reads stay inside xb (row_tiles × steps tiles) and the region.
+                        unsafe {
+                            let (cp, cs, kept) = c_tile(nb, rt, 0);
+                            let cp1 = c_tile(nb, rt, 1).0;
+                            // The second row tile only where there is one.
+                            let (cp2, cs2, kept2) = if two {
+                                c_tile(nb, rt + 1, 0)
+                            } else {
+                                (cp, cs, kept)
+                            };
+                            let cp3 = if two { c_tile(nb, rt + 1, 1).0 } else { cp1 };
+                            if first && !kept {
+                                asm!("tilezero tmm0", "tilezero tmm1", options(nostack, nomem));
+                            } else {
                                 asm!(
-                                    "tilestored [{c0} + {cs}*1], tmm0",
-                                    "tilestored [{c1} + {cs}*1], tmm1",
+                                    "tileloadd tmm0, [{c0} + {cs}*1]",
+                                    "tileloadd tmm1, [{c1} + {cs}*1]",
                                     c0 = in(reg) cp,
                                     c1 = in(reg) cp1,
                                     cs = in(reg) cs,
-                                    options(nostack)
+                                    options(nostack, readonly)
                                 );
+                            }
+                            if two && first && !kept2 {
+                                asm!("tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
+                            } else if two {
+                                asm!(
+                                    "tileloadd tmm2, [{c0} + {cs}*1]",
+                                    "tileloadd tmm3, [{c1} + {cs}*1]",
+                                    c0 = in(reg) cp2,
+                                    c1 = in(reg) cp3,
+                                    cs = in(reg) cs2,
+                                    options(nostack, readonly)
+                                );
+                            }
+                            let a = xb.add(x_tile(rt, s0, steps));
+                            let a2 = xb.add(x_tile(rt + 1, s0, steps));
+                            for s in 0..kc / K_STEP {
+                                let b0 = region.add(s * 2 * TILE);
+                                let a0 = a.add(s * TILE_ROWS * K_STEP);
+                                // The next block's weights, from memory into L2, spread
+                                // evenly over this block's steps (every row group's).
+                                let until = (pf + pf_per_step).min(next_lines);
+                                while pf < until {
+                                    std::arch::x86_64::_mm_prefetch::<
+                                        { std::arch::x86_64::_MM_HINT_T1 },
+                                    >(next.add(pf * 64));
+                                    pf += 1;
+                                }
                                 if two {
+                                    // Each load just before the first product that
+                                    // reads it: tiles are not renamed, so a load waits
+                                    // for the last product that read its tile.
                                     asm!(
-                                        "tilestored [{c0} + {cs}*1], tmm2",
-                                        "tilestored [{c1} + {cs}*1], tmm3",
-                                        c0 = in(reg) cp2,
-                                        c1 = in(reg) cp3,
-                                        cs = in(reg) cs2,
-                                        options(nostack)
+                                        "tileloadd tmm4, [{a0} + {st}*1]",
+                                        "tileloadd tmm6, [{b0} + {st}*1]",
+                                        "tdpbf16ps tmm0, tmm4, tmm6",
+                                        "tileloadd tmm7, [{b1} + {st}*1]",
+                                        "tdpbf16ps tmm1, tmm4, tmm7",
+                                        "tileloadd tmm5, [{a1} + {st}*1]",
+                                        "tdpbf16ps tmm2, tmm5, tmm6",
+                                        "tdpbf16ps tmm3, tmm5, tmm7",
+                                        a0 = in(reg) a0,
+                                        a1 = in(reg) a2.add(s * TILE_ROWS * K_STEP),
+                                        b0 = in(reg) b0,
+                                        b1 = in(reg) b0.add(TILE),
+                                        st = in(reg) 64usize,
+                                        options(nostack, readonly)
+                                    );
+                                } else {
+                                    asm!(
+                                        "tileloadd tmm4, [{a0} + {st}*1]",
+                                        "tileloadd tmm6, [{b0} + {st}*1]",
+                                        "tdpbf16ps tmm0, tmm4, tmm6",
+                                        "tileloadd tmm7, [{b1} + {st}*1]",
+                                        "tdpbf16ps tmm1, tmm4, tmm7",
+                                        a0 = in(reg) a0,
+                                        b0 = in(reg) b0,
+                                        b1 = in(reg) b0.add(TILE),
+                                        st = in(reg) 64usize,
+                                        options(nostack, readonly)
                                     );
                                 }
+                            }
+                            asm!(
+                                "tilestored [{c0} + {cs}*1], tmm0",
+                                "tilestored [{c1} + {cs}*1], tmm1",
+                                c0 = in(reg) cp,
+                                c1 = in(reg) cp1,
+                                cs = in(reg) cs,
+                                options(nostack)
+                            );
+                            if two {
+                                asm!(
+                                    "tilestored [{c0} + {cs}*1], tmm2",
+                                    "tilestored [{c1} + {cs}*1], tmm3",
+                                    c0 = in(reg) cp2,
+                                    c1 = in(reg) cp3,
+                                    cs = in(reg) cs2,
+                                    options(nostack)
+                                );
                             }
                         }
                     }

@@ -311,36 +311,26 @@ impl Conv2d {
         cols.par_chunks_mut(row_len)
             .enumerate()
             .for_each(|(p, row)| {
-                let (i, j) = (p / wo, p % wo);
                 for ky in 0..k {
                     for kx in 0..k {
                         let dst = &mut row[(ky * k + kx) * c..][..c];
-                        let y = (i * stride + ky) as isize - off as isize;
-                        let xx = (j * stride + kx) as isize - off as isize;
-                        if y < 0 || xx < 0 || y >= h as isize || xx >= w as isize {
-                            dst.fill(0.0);
-                        } else {
-                            let src = (y as usize * w + xx as usize) * c;
-                            dst.copy_from_slice(&x[src..src + c]);
+                        match source(p, ky, kx) {
+                            Some(px) => dst.copy_from_slice(&x[px * c..(px + 1) * c]),
+                            None => dst.fill(0.0),
                         }
                     }
                 }
             });
-        match &self.packed {
-            Some(p) => {
-                dit::bf16::matmul_bf16(cols, row_len, n, p, Some(&self.bias), out, self.out_c, par)
-            }
-            None => gemm_channels_last(
-                cols,
-                n,
-                row_len,
-                &self.weight,
-                self.out_c,
-                &self.bias,
-                out,
-                par,
-            ),
-        }
+        gemm_channels_last(
+            cols,
+            n,
+            row_len,
+            &self.weight,
+            self.out_c,
+            &self.bias,
+            out,
+            par,
+        );
     }
 
     /// A stride-1 convolution without im2col: on a zero-padded copy of the input, the input rows
@@ -684,14 +674,17 @@ impl VaeEncoder {
                 std[bad]
             )));
         }
-        // Scratch for the largest activation and im2col of any layer at this frame size.
+        // Scratch for the largest activation and im2col of any layer at this frame size
+        // (`widest(conv_in)` covers the first convolution's im2col).
         let (mut h, mut wd) = (image.0 / 2, image.1 / 2);
         let mut act = h * wd * 12;
-        let mut cols = h * wd * 9 * 12;
+        let mut cols = 0;
         let widest = |h: usize, w: usize, conv: &Conv2d, act: &mut usize, cols: &mut usize| {
             let (ho, wo) = conv.out_size(h, w);
             *act = (*act).max(h * w * conv.in_c).max(ho * wo * conv.out_c);
-            if conv.k > 1 {
+            // Only an f32 convolution uses the im2col scratch; bf16 ones gather into the
+            // product's own tiles.
+            if conv.k > 1 && conv.packed.is_none() {
                 *cols = (*cols).max(ho * wo * conv.k * conv.k * conv.in_c);
             }
         };

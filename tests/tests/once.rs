@@ -3,12 +3,8 @@
 use std::process::Command;
 use wam_tests::{bin_dir, describe, Scratch};
 
-#[test]
-fn hub_once_then_head_once_give_actions_and_fused_kv() {
-    let s = Scratch::new("once");
-    let config = s.config(
-        "[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n",
-    );
+/// `hub-worker once` of the tiny hub on one fixed observation: the cache file it writes.
+fn tiny_kv(s: &Scratch, config: &std::path::Path) -> std::path::PathBuf {
     let obs = s.dir.join("obs.safetensors");
     let latent: Vec<f32> = (0..64).map(|i| (i as f32 * 0.3).sin()).collect();
     dit::weights::save_safetensors(
@@ -25,7 +21,7 @@ fn hub_once_then_head_once_give_actions_and_fused_kv() {
     let kv = s.dir.join("kv.safetensors");
     let out = Command::new(bin_dir().join("hub-worker"))
         .args(["once", "--config"])
-        .arg(&config)
+        .arg(config)
         .arg("--input")
         .arg(&obs)
         .arg("--output")
@@ -33,6 +29,16 @@ fn hub_once_then_head_once_give_actions_and_fused_kv() {
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", describe(&out));
+    kv
+}
+
+#[test]
+fn hub_once_then_head_once_give_actions_and_fused_kv() {
+    let s = Scratch::new("once");
+    let config = s.config(
+        "[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n",
+    );
+    let kv = tiny_kv(&s, &config);
     let noise = s.dir.join("noise.safetensors");
     dit::weights::save_safetensors(
         &noise,
@@ -170,30 +176,7 @@ fn head_once_runs_every_kind() {
     let config = s.config(&format!(
         "[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n{heads}"
     ));
-    let obs = s.dir.join("obs.safetensors");
-    let latent: Vec<f32> = (0..64).map(|i| (i as f32 * 0.3).sin()).collect();
-    dit::weights::save_safetensors(
-        &obs,
-        &[
-            ("latent".into(), vec![4, 1, 4, 4], latent),
-            ("context".into(), vec![3, 16], vec![0.1; 48]),
-            ("proprio".into(), vec![3], vec![0.5, -0.5, 0.25]),
-        ],
-        false,
-        None,
-    )
-    .unwrap();
-    let kv = s.dir.join("kv.safetensors");
-    let out = Command::new(bin_dir().join("hub-worker"))
-        .args(["once", "--config"])
-        .arg(&config)
-        .arg("--input")
-        .arg(&obs)
-        .arg("--output")
-        .arg(&kv)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", describe(&out));
+    let kv = tiny_kv(&s, &config);
     let head_once = |head: &str, kv: &std::path::Path| {
         let output = s.dir.join(format!("{head}.safetensors"));
         let out = Command::new(bin_dir().join("head-worker"))
