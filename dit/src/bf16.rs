@@ -37,23 +37,8 @@ const TILE: usize = 512;
 /// Products below this many FLOPs run on the calling thread (a parallel split costs more).
 const PARALLEL_MIN_FLOPS: f64 = 4.0e6;
 
-/// `x` rounded to the nearest bf16, ties to even (NaN stays NaN, quieted).
-#[inline(always)]
-pub fn to_bf16(x: f32) -> u16 {
-    let b = x.to_bits();
-    let rounded = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
-    if x.is_nan() {
-        ((b >> 16) as u16) | 0x40
-    } else {
-        rounded
-    }
-}
-
-/// The f32 value of bf16 bits.
-#[inline(always)]
-pub fn from_bf16(b: u16) -> f32 {
-    f32::from_bits(u32::from(b) << 16)
-}
+/// The one bf16 rounding and widening, shared with the KV cache's writers and readers.
+pub use shm_types::dtype::{from_bf16, to_bf16};
 
 /// W `[out_dim, in_dim]` as bf16 in the layout of the module doc.
 #[derive(Debug, Clone)]

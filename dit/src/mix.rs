@@ -10,7 +10,13 @@
 //! rotation there, and can stream the results to memory (non-temporal stores: no read for
 //! ownership, no eviction of the cache that the next step reads).
 //!
+//! The layer rows are read in the cache's own dtype ([`KvValues`]): bf16 rows are widened to f32
+//! in registers (a shift of each 16-bit value into the top half of its lane), so a bf16 cache is
+//! mixed from half the bytes with the same f32 sums.
+//!
 //! Without AVX-512 a portable loop computes the same sums.
+
+use shm_types::dtype::{from_bf16, KvValues};
 
 /// The undo of a pairwise rotation over one row, as two factors per value:
 /// `y[c] = s[c]·cos[c] + s[c ^ 1]·sin[c]` (see [`crate::rope::RopeTable::undo_factors`]).
@@ -30,7 +36,7 @@ const PREFETCH_LINES: usize = 16;
 const MAX_ROWS: usize = 24;
 
 /// One token's mix: `out[i·out_stride + c] = rot(Σ_ℓ a[i·layers + ℓ] · x[ℓ·x_stride + c])` for
-/// `i < rows`, `c < width`. `stream`: write `out` with non-temporal stores where a row is 64-byte
+/// `i < rows`, `c < width`, `x` f32 or bf16 (widened exactly). `stream`: write `out` with non-temporal stores where a row is 64-byte
 /// aligned (the caller reads it back much later, from memory); the stores are fenced before
 /// returning.
 #[allow(clippy::too_many_arguments)]
@@ -38,7 +44,7 @@ pub fn mix_rows(
     a: &[f32],
     rows: usize,
     layers: usize,
-    x: &[f32],
+    x: KvValues<'_>,
     x_stride: usize,
     width: usize,
     rot: Option<PairRotation<'_>>,
@@ -59,7 +65,7 @@ pub fn mix_rows_on(
     a: &[f32],
     rows: usize,
     layers: usize,
-    x: &[f32],
+    x: KvValues<'_>,
     x_stride: usize,
     width: usize,
     rot: Option<PairRotation<'_>>,
@@ -131,7 +137,7 @@ pub fn mix_rows_on(
 struct Mix<'a> {
     a: &'a [f32],
     layers: usize,
-    x: &'a [f32],
+    x: KvValues<'a>,
     x_stride: usize,
     width: usize,
     rot: Option<PairRotation<'a>>,
@@ -142,6 +148,15 @@ struct Mix<'a> {
 impl Mix<'_> {
     /// The same sums in plain loops (CPUs without AVX-512, and the test of the kernel).
     fn portable(&self, rows: usize, out: &mut [f32]) {
+        match self.x {
+            KvValues::F32(x) => self.portable_over(rows, out, |i| x[i]),
+            KvValues::Bf16(x) => self.portable_over(rows, out, |i| from_bf16(x[i])),
+        }
+    }
+
+    /// [`Mix::portable`] with x's value `i` read by `x`.
+    #[inline(always)]
+    fn portable_over(&self, rows: usize, out: &mut [f32], x: impl Fn(usize) -> f32) {
         // Columns in blocks of 64 (even, so that a pair never straddles two): the sums live on
         // the stack, nothing is allocated per token.
         const BLOCK: usize = 64;
@@ -152,9 +167,9 @@ impl Mix<'_> {
                 let mut sums = [0.0f32; BLOCK];
                 for l in 0..layers {
                     let c = self.a[i * layers + l];
-                    let xl = &self.x[l * x_stride + c0..l * x_stride + c0 + n];
-                    for (s, &v) in sums.iter_mut().zip(xl) {
-                        *s += c * v;
+                    let row = l * x_stride + c0;
+                    for (j, s) in sums[..n].iter_mut().enumerate() {
+                        *s += c * x(row + j);
                     }
                 }
                 let o = &mut out[i * self.out_stride + c0..i * self.out_stride + c0 + n];
@@ -177,11 +192,13 @@ impl Mix<'_> {
     #[cfg(target_arch = "x86_64")]
     unsafe fn avx512(&self, rows: usize, out: &mut [f32]) {
         let out = out.as_mut_ptr();
+        let bf16 = matches!(self.x, KvValues::Bf16(_));
         macro_rules! by_rows {
             ($($r:literal)*) => {
-                match rows {
+                match (rows, bf16) {
                     // SAFETY: the caller's guarantees are the kernel's.
-                    $($r => unsafe { self.run::<$r>(out) },)*
+                    $(($r, false) => unsafe { self.run::<$r, false>(out) },
+                      ($r, true) => unsafe { self.run::<$r, true>(out) },)*
                     _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows"),
                 }
             };
@@ -189,15 +206,47 @@ impl Mix<'_> {
         by_rows!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23 24);
     }
 
+    /// `BF16`: x holds bf16 bits (`KvValues::Bf16`), else f32.
+    ///
     /// # Safety
     /// The CPU must have AVX-512F; `out` holds `R` rows of `width` values `out_stride` apart, `a`
     /// `R · layers` values, x `layers` rows (asserted by [`mix_rows`]).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn run<const R: usize>(&self, out: *mut f32) {
+    unsafe fn run<const R: usize, const BF16: bool>(&self, out: *mut f32) {
         use std::arch::x86_64::*;
         assert!(self.a.len() >= R * self.layers);
-        let (xp, ap) = (self.x.as_ptr(), self.a.as_ptr());
+        assert_eq!(BF16, matches!(self.x, KvValues::Bf16(_)));
+        let (xb, size): (*const u8, usize) = match self.x {
+            KvValues::F32(x) => (x.as_ptr().cast(), 4),
+            KvValues::Bf16(x) => (x.as_ptr().cast(), 2),
+        };
+        let ap = self.a.as_ptr();
+        // The 16 values of x from value `at`, n of them (the lanes past n are zero). A macro,
+        // not a closure, so that the intrinsics sit in this AVX-512 function's own body.
+        macro_rules! load {
+            ($at:expr, $n:expr, $m:expr) => {{
+                let (at, n, m): (usize, usize, __mmask16) = ($at, $n, $m);
+                // SAFETY (of every read here): values at..at + n lie inside x (the caller
+                // checked the rows), and only those are read.
+                if BF16 {
+                    let p = xb.wrapping_add(at * 2);
+                    let half = if n == 16 {
+                        unsafe { _mm256_loadu_si256(p.cast()) }
+                    } else {
+                        let mut tail = [0u16; 16];
+                        unsafe {
+                            std::ptr::copy_nonoverlapping(p.cast::<u16>(), tail.as_mut_ptr(), n)
+                        };
+                        unsafe { _mm256_loadu_si256(tail.as_ptr().cast()) }
+                    };
+                    // bf16 bits to f32: each 16-bit value shifted into the top half of its lane.
+                    _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(half)))
+                } else {
+                    unsafe { _mm512_maskz_loadu_ps(m, xb.wrapping_add(at * 4).cast()) }
+                }
+            }};
+        }
         // Each output row streams only if it starts on a 64-byte boundary (then every full
         // 16-value chunk of it does).
         let aligned: [bool; R] = std::array::from_fn(|i| {
@@ -216,12 +265,11 @@ impl Mix<'_> {
                 // follow well): each fetched PREFETCH_LINES ahead. A prefetch never faults, so
                 // the address past the end of x needs no check.
                 _mm_prefetch::<_MM_HINT_T0>(
-                    xp.wrapping_add(l * self.x_stride + c + PREFETCH_LINES * 16)
+                    xb.wrapping_add((l * self.x_stride + c) * size + PREFETCH_LINES * 64)
                         .cast(),
                 );
-                // SAFETY: c + n <= width and layer l < layers: inside x (asserted by the caller);
-                // masked-off lanes are not read.
-                let xv = unsafe { _mm512_maskz_loadu_ps(m, xp.add(l * self.x_stride + c)) };
+                // c + n <= width and layer l < layers: inside x (asserted by the caller).
+                let xv = load!(l * self.x_stride + c, n, m);
                 for (i, s) in acc.iter_mut().enumerate() {
                     // SAFETY: i < R and l < layers: inside a (asserted above).
                     let coef = _mm512_set1_ps(unsafe { *ap.add(i * self.layers + l) });
@@ -297,9 +345,16 @@ mod tests {
 
     /// Against f64 loops: every row count up to two groups, widths with a tail, with and
     /// without the rotation, streamed and not, out rows at a padded stride (left untouched
-    /// between the rows), and the portable loop too.
+    /// between the rows), x in f32 and in bf16 (the reference reads the same values, widened),
+    /// and the portable loop too.
     #[test]
     fn matches_f64_loops() {
+        for bf16 in [false, true] {
+            check_against_f64(bf16);
+        }
+    }
+
+    fn check_against_f64(bf16: bool) {
         for &(rows, layers, width) in &[
             (1, 1, 2),
             (3, 5, 18),
@@ -315,6 +370,13 @@ mod tests {
             let x: Vec<f32> = (0..layers * x_stride)
                 .map(|v| (v as f32 * 0.11).cos())
                 .collect();
+            let bits: Vec<u16> = x.iter().map(|&v| shm_types::dtype::to_bf16(v)).collect();
+            let widened: Vec<f32> = bits.iter().map(|&b| from_bf16(b)).collect();
+            let (x, xv) = if bf16 {
+                (&widened[..], KvValues::Bf16(&bits))
+            } else {
+                (&x[..], KvValues::F32(&x))
+            };
             let cos: Vec<f32> = (0..width).map(|c| ((c / 2) as f32 * 0.3).cos()).collect();
             let sin: Vec<f32> = (0..width)
                 .map(|c| ((c / 2) as f32 * 0.3).sin() * if c % 2 == 0 { 1.0 } else { -1.0 })
@@ -324,7 +386,7 @@ mod tests {
                     &a,
                     rows,
                     layers,
-                    &x,
+                    x,
                     x_stride,
                     width,
                     with_rot.then_some((&cos[..], &sin[..])),
@@ -342,7 +404,7 @@ mod tests {
                     let off = buf.as_ptr().align_offset(64).min(15);
                     let out = &mut buf[off..off + rows * out_stride + 32];
                     #[rustfmt::skip]
-                    mix_rows_on(variant, &a, rows, layers, &x, x_stride, width, rot, out, out_stride, stream);
+                    mix_rows_on(variant, &a, rows, layers, xv, x_stride, width, rot, out, out_stride, stream);
                     for i in 0..rows {
                         for c in 0..out_stride {
                             let o = out[i * out_stride + c];
@@ -350,7 +412,7 @@ mod tests {
                                 let e = want[i * width + c];
                                 assert!(
                                     (f64::from(o) - e).abs() <= 1e-5 * (layers as f64).sqrt(),
-                                    "{variant} stream {stream} rot {with_rot} {rows}x{layers}x{width} [{i}, {c}]: {o} vs {e}"
+                                    "{variant} bf16 {bf16} stream {stream} rot {with_rot} {rows}x{layers}x{width} [{i}, {c}]: {o} vs {e}"
                                 );
                             } else {
                                 assert_eq!(

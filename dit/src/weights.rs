@@ -228,6 +228,13 @@ impl SafetensorsFile {
         self.index.get(name).map(|(_, i)| i.shape.as_slice())
     }
 
+    /// Whether a tensor is stored as BF16 (`false` when it is absent).
+    pub fn is_bf16(&self, name: &str) -> bool {
+        self.index
+            .get(name)
+            .is_some_and(|(_, i)| i.dtype == Dtype::BF16)
+    }
+
     /// A tensor of any shape, as f32.
     pub fn tensor_any_shape(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>), WeightError> {
         let (shard, info) = self.index.get(name).ok_or_else(|| WeightError::Missing {
@@ -462,6 +469,16 @@ pub fn save_safetensors(
     bf16: bool,
     metadata: Option<HashMap<String, String>>,
 ) -> Result<(), WeightError> {
+    save_safetensors_as(path, tensors, |_| bf16, metadata)
+}
+
+/// [`save_safetensors`] with the dtype chosen per tensor: BF16 where `bf16(name)`, else F32.
+pub fn save_safetensors_as(
+    path: &Path,
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+    bf16: impl Fn(&str) -> bool,
+    metadata: Option<HashMap<String, String>>,
+) -> Result<(), WeightError> {
     struct T {
         dtype: Dtype,
         shape: Vec<usize>,
@@ -484,6 +501,7 @@ pub fn save_safetensors(
     let owned: Vec<(String, T)> = tensors
         .iter()
         .map(|(name, shape, values)| {
+            let bf16 = bf16(name);
             let data = if bf16 {
                 values
                     .iter()

@@ -2,7 +2,7 @@
 //! `cargo run --release -p head-worker --example head_profile -- STAGE [iters]`, STAGE one of
 //! fuse | fuse_stream (mix streamed vs stored, alternating) | sample | run | run_parts (run against
 //! fuse + sample timed apart, alternating) | linears | attention; `PRECISION=f32` for the f32
-//! path (default bf16).
+//! path (default bf16), `KV=f32` for an f32 cache (default bf16).
 use head_worker::heads::action::{ActionConfig, ActionHead};
 use std::time::Instant;
 
@@ -16,7 +16,11 @@ fn main() -> anyhow::Result<()> {
         .build_global();
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
-    let (kv, view) = (case.kv, case.view());
+    let kv_dtype = match std::env::var("KV").as_deref() {
+        Ok("f32") => shm_types::KvDtype::F32,
+        _ => shm_types::KvDtype::Bf16,
+    };
+    let (kv, view) = (case.kv, case.view(kv_dtype));
     let precision = match std::env::var("PRECISION").as_deref() {
         Ok("f32") => dit::Precision::F32,
         _ => dit::Precision::Bf16,

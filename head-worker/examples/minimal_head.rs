@@ -37,12 +37,13 @@ impl DockedHead for MeanOfFirstV {
     }
 
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
-        // A zero-copy view of the hub's cache in shared memory.
+        // A zero-copy view of the hub's cache in shared memory, f32 or bf16 as the pipeline's
+        // `kv_dtype` says (`iter` widens bf16 values as it reads them).
         let v = kv.v(0);
-        out[0] = (v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len() as f64) as f32;
+        out[0] = (v.iter().map(f64::from).sum::<f64>() / v.len() as f64) as f32;
         Ok(HeadOutcome {
             status: OutputStatus::Ok,
-            kv_bytes_read: std::mem::size_of_val(v) as u64,
+            kv_bytes_read: v.bytes() as u64,
         })
     }
 }

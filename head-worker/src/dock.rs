@@ -249,7 +249,7 @@ impl Dock {
                     &self.layer_mix,
                     ha * la,
                     lv,
-                    &payload[offset + t * dv..],
+                    payload.slice(offset + t * dv..payload.len()),
                     2 * section,
                     dv,
                     rot,
@@ -356,12 +356,12 @@ impl Dock {
         };
         for l in 0..lv {
             // 1. Undo the 3D RoPE; 2. channel mixing.
-            let mut kc = kv.k(l).to_vec();
+            let mut kc = kv.k(l).to_f32_vec();
             if self.cfg.rope_align {
                 self.rope3d.undo(&mut kc, self.hub.num_heads as usize);
             }
             let kbar = project(&kc, &w_k);
-            let vbar = project(kv.v(l), &w_v);
+            let vbar = project(&kv.v(l).to_f32_vec(), &w_v);
             // 3. Layer mixing per action head.
             for h in 0..ha {
                 for j in 0..la {

@@ -1,7 +1,7 @@
 //! The interface every docked head implements, and its types. The heads themselves live in
 //! `heads/`, their one construction path in `construct.rs`, the table of kinds in `registry.rs`.
 
-use shm_types::{KvCacheView, KvShape, OutputStatus};
+use shm_types::{KvCacheView, KvDtype, KvShape, OutputStatus};
 
 /// What a head reports about one output besides its values.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -31,6 +31,13 @@ pub trait DockedHead: Send {
     /// Values per output.
     fn output_len(&self) -> usize {
         self.output_shape().iter().map(|&d| d as usize).product()
+    }
+
+    /// Whether it reads a cache of `dtype` (`pipeline.kv_dtype`). Every built-in head reads
+    /// both; a head that answers `false` is refused at docking with a message naming both dtypes.
+    fn reads(&self, dtype: KvDtype) -> bool {
+        let _ = dtype;
+        true
     }
 
     /// Reads one frame's KV in place and fills `out` (`output_len()` values, in shared memory).

@@ -111,8 +111,9 @@ fn once(
 ) -> Result<()> {
     use dit::weights::save_safetensors;
     use dit::SafetensorsFile;
+    use dit::WeightSource;
     use head_worker::heads::action::{from_entry, ActionHead};
-    use shm_types::{KvCacheView, KvPart};
+    use shm_types::{KvBuffer, KvCacheView, KvDtype, KvLayout, KvPart};
     let cfg = wam_runtime::PipelineConfig::load(config)?;
     let mut entry = cfg
         .head(name)
@@ -126,7 +127,7 @@ fn once(
             toml::Value::String(abs.display().to_string()),
         );
     }
-    let file = SafetensorsFile::open(kv)?;
+    let mut file = SafetensorsFile::open(kv)?;
     let (kshape, k) = file.tensor_any_shape("k")?;
     let (vshape, v) = file.tensor_any_shape("v")?;
     let (cshape, context) = file.tensor_any_shape("context")?;
@@ -164,20 +165,41 @@ fn once(
             shape.kv_dim()
         ));
     }
+    // The cache in the file's own dtype: BF16 tensors (`hub-worker once` of a bf16 pipeline)
+    // are read bit for bit, so that the head runs its bf16 read path; anything else as f32.
+    let names = ["k", "v", "context"];
+    let dtype = if names.iter().all(|n| file.is_bf16(n)) {
+        KvDtype::Bf16
+    } else {
+        KvDtype::F32
+    };
     let layout = shape.layout();
-    let mut payload = vec![0.0f32; layout.total_len()];
-    let sec = layout.section_len();
-    for l in 0..layout.num_layers {
-        payload[layout.section(l, KvPart::K)].copy_from_slice(&k[l * sec..(l + 1) * sec]);
-        payload[layout.section(l, KvPart::V)].copy_from_slice(&v[l * sec..(l + 1) * sec]);
+    let mut payload = KvBuffer::zeros(dtype, layout.total_len());
+    // The file's [L_v, S_v, D'_v] tensors into the payload's layer-interleaved layout.
+    fn assemble<T: Copy>(layout: &KvLayout, k: &[T], v: &[T], context: &[T], out: &mut [T]) {
+        let sec = layout.section_len();
+        for l in 0..layout.num_layers {
+            out[layout.section(l, KvPart::K)].copy_from_slice(&k[l * sec..(l + 1) * sec]);
+            out[layout.section(l, KvPart::V)].copy_from_slice(&v[l * sec..(l + 1) * sec]);
+        }
+        out[layout.context()].copy_from_slice(context);
     }
-    payload[layout.context()].copy_from_slice(&context);
+    match &mut payload {
+        KvBuffer::F32(p) => assemble(&layout, &k, &v, &context, p),
+        KvBuffer::Bf16(p) => {
+            let mut bits =
+                |name: &str, shape: &[usize]| file.tensor_bf16(name, shape, dit::Init::Const(0.0));
+            let (k, v) = (bits("k", &kshape)?, bits("v", &vshape)?);
+            assemble(&layout, &k, &v, &bits("context", &cshape)?, p);
+        }
+    }
     let mut header = shm_types::KvHeader::default();
-    shape.write_header(&mut header);
+    shape.write_header(&mut header, dtype);
     // The file is a model's cache (`hub-worker once`), not the synthetic pattern.
     header.kv_source = 1;
-    let view = KvCacheView::new(&header, layout, &payload)
+    let view = KvCacheView::new(&header, layout, payload.values())
         .ok_or_else(|| anyhow!("KV payload does not match its layout"))?;
+    tracing::info!("{}: a {dtype} cache", kv.display());
     // The noise `[H, action_dim]` of the sampling heads: `--noise`, else the head's own seed for
     // frame 0.
     let noise_for = |hz: usize, a: usize, seeded: &dyn Fn(&mut [f32])| -> Result<Vec<f32>> {

@@ -1,16 +1,16 @@
 //! The paper-shape case that `wamctl bench head` and the `head_profile` example run: the `paper`
 //! preset's head tables over a seeded KV cache of the paper's hub (L_v = 30, S_v = 98 on a
-//! 1 × 7 × 14 grid, D'_v = 3072, 129 context rows).
+//! 1 × 7 × 14 grid, D'_v = 3072, 129 context rows), in f32 and the same values rounded to bf16.
 
-use shm_types::{KvCacheView, KvHeader, KvShape};
+use shm_types::{KvBuffer, KvCacheView, KvDtype, KvHeader, KvShape};
 
 /// The preset's tables, the cache's shape, and the cache itself.
 pub struct PaperCase {
     /// The `paper` preset (its `[heads.*]` tables are the heads of the case).
     pub table: toml::Table,
     pub kv: KvShape,
-    header: KvHeader,
-    payload: Vec<f32>,
+    /// Per dtype (f32, bf16) the header and the payload.
+    caches: [(KvHeader, KvBuffer); 2],
 }
 
 impl PaperCase {
@@ -36,17 +36,15 @@ impl PaperCase {
             text_dim: model.text_dim as u32,
         };
         let mut rng = dit::Seeded::new(1).rng("kv");
-        let payload = (0..kv.layout().total_len())
+        let payload: Vec<f32> = (0..kv.layout().total_len())
             .map(|_| rng.next_normal() as f32 * 0.5)
             .collect();
-        let mut header = KvHeader::default();
-        kv.write_header(&mut header);
-        Self {
-            table,
-            kv,
-            header,
-            payload,
-        }
+        let caches = KvDtype::ALL.map(|dtype| {
+            let mut header = KvHeader::default();
+            kv.write_header(&mut header, dtype);
+            (header, KvBuffer::from_f32(dtype, &payload))
+        });
+        Self { table, kv, caches }
     }
 
     /// `[heads.NAME]` of the preset.
@@ -54,9 +52,10 @@ impl PaperCase {
         self.table["heads"][name].clone()
     }
 
-    /// The cache as a docked head sees it.
-    pub fn view(&self) -> KvCacheView<'_> {
-        KvCacheView::new(&self.header, self.kv.layout(), &self.payload)
+    /// The cache in `dtype` as a docked head sees it.
+    pub fn view(&self, dtype: KvDtype) -> KvCacheView<'_> {
+        let (header, payload) = &self.caches[dtype as usize];
+        KvCacheView::new(header, self.kv.layout(), payload.values())
             .expect("the payload is sized from the layout")
     }
 }

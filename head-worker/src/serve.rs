@@ -5,7 +5,7 @@
 use crate::head::{DockedHead, HeadOutcome};
 use shm_types::abi::FRAME_REJECTED;
 use shm_types::qos::{self, ChannelError, ChannelQos};
-use shm_types::{HeadOutputHeader, KvCacheView, KvHeader, OutputStatus, ABI_VERSION};
+use shm_types::{HeadOutputHeader, KvCacheView, KvDtype, KvHeader, OutputStatus, ABI_VERSION};
 use std::time::Duration;
 use wam_runtime::config::head_process_name;
 use wam_runtime::wait::LoopError;
@@ -27,19 +27,41 @@ pub enum ServeError {
     Other(String),
 }
 
-/// The zero-copy view of one sample, or why it does not fit the layout.
+/// The zero-copy view of one sample (storage `words`) in its header's dtype, or why it does not
+/// fit the layout or the head.
 fn view_of<'a>(
     h: &'a KvHeader,
     layout: shm_types::KvLayout,
-    payload: &'a [f32],
+    words: &'a [f32],
+    head: &dyn DockedHead,
 ) -> Result<KvCacheView<'a>, String> {
-    KvCacheView::new(h, layout, payload).ok_or_else(|| {
+    let dtype = KvDtype::from_u32(h.dtype)
+        .ok_or_else(|| format!("KV dtype code {} is unknown to this head", h.dtype))?;
+    if !head.reads(dtype) {
+        return Err(refuses_dtype(head, dtype));
+    }
+    KvCacheView::from_words(h, layout, words).ok_or_else(|| {
         format!(
-            "KV sample of {} values, the layout needs {}",
-            payload.len(),
+            "KV sample of {} storage words, the layout needs {} ({} {dtype} values)",
+            words.len(),
+            dtype.words(layout.total_len()),
             layout.total_len()
         )
     })
+}
+
+/// Why `head` cannot read a cache of `dtype`: both dtypes named.
+fn refuses_dtype(head: &dyn DockedHead, dtype: KvDtype) -> String {
+    let other = KvDtype::ALL
+        .into_iter()
+        .find(|&d| d != dtype && head.reads(d));
+    match other {
+        Some(o) => format!(
+            "a {} head reads a {o} KV cache only, and the hub publishes {dtype}: set `[pipeline] kv_dtype = \"{o}\"`",
+            head.kind()
+        ),
+        None => format!("a {} head reads no KV dtype (the hub publishes {dtype})", head.kind()),
+    }
 }
 
 /// Docks `head` (configured as `[heads.<name>]` of `worker`'s pipeline) on the hub's KV and
@@ -141,15 +163,21 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 }
                 // The first sample docks the head: a hub of another shape is refused, naming both.
                 if !docked {
+                    let refuse = |e: String| {
+                        ServeError::Other(format!("head {name:?} refuses to dock: {e}"))
+                    };
                     expected
                         .check_dock(h, sample.payload().len())
-                        .map_err(|e| {
-                            ServeError::Other(format!("head {name:?} refuses to dock: {e}"))
-                        })?;
+                        .map_err(|e| refuse(e.to_string()))?;
+                    // check_dock accepted the dtype code: it is a known one.
+                    let dtype = KvDtype::from_u32(h.dtype).unwrap_or_default();
+                    if !head.reads(dtype) {
+                        return Err(refuse(refuses_dtype(head, dtype)));
+                    }
                     tracing::info!(
                         head = name,
-                        "docked on the hub's KV ({} MB per frame)",
-                        layout.total_bytes() as f64 / 1e6
+                        "docked on the hub's KV ({} MB per frame, {dtype})",
+                        layout.total_bytes(dtype) as f64 / 1e6
                     );
                     docked = true;
                 }
@@ -160,9 +188,9 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                     expected
                         .check_dock(h, sample.payload().len())
                         .map_err(|e| e.to_string())
-                        .and_then(|()| view_of(h, layout, sample.payload()))
+                        .and_then(|()| view_of(h, layout, sample.payload(), head))
                 } else {
-                    view_of(h, layout, sample.payload())
+                    view_of(h, layout, sample.payload(), head)
                 };
                 if let Err(why) = &view {
                     bad_samples += 1;
@@ -265,4 +293,71 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
         LoopError::Step(e) => e,
         LoopError::WaitSet(w) => ServeError::Other(format!("cannot set up the WaitSet: {w}")),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shm_types::{rope3d_split, KvShape};
+
+    /// A head that reads f32 caches only.
+    struct F32Only(KvShape);
+
+    impl DockedHead for F32Only {
+        fn kind(&self) -> &'static str {
+            "f32-only"
+        }
+        fn expected_kv(&self) -> &KvShape {
+            &self.0
+        }
+        fn output_shape(&self) -> &[u32] {
+            &[1]
+        }
+        fn reads(&self, dtype: KvDtype) -> bool {
+            dtype == KvDtype::F32
+        }
+        fn forward(
+            &mut self,
+            _: &KvCacheView<'_>,
+            _: &mut [f32],
+        ) -> Result<crate::head::HeadOutcome, crate::head::HeadError> {
+            unreachable!("never docked in this test")
+        }
+    }
+
+    #[test]
+    fn a_head_refuses_a_dtype_it_cannot_read_naming_both() {
+        let shape = KvShape {
+            num_layers: 1,
+            grid: [1, 1, 2],
+            num_heads: 1,
+            head_dim: 6,
+            rope_split: rope3d_split(6).unwrap(),
+            rope_theta: 10000.0,
+            context_rows: 1,
+            text_dim: 4,
+        };
+        let head = F32Only(shape);
+        let layout = shape.layout();
+        let words = vec![0.0f32; layout.total_len()];
+        let mut h = KvHeader::default();
+        shape.write_header(&mut h, KvDtype::F32);
+        assert!(view_of(&h, layout, &words, &head).is_ok());
+        shape.write_header(&mut h, KvDtype::Bf16);
+        let half = &words[..KvDtype::Bf16.words(layout.total_len())];
+        let msg = view_of(&h, layout, half, &head).unwrap_err();
+        assert!(
+            msg.contains("f32 KV cache only") && msg.contains("publishes bf16"),
+            "{msg}"
+        );
+        // A sample of the wrong size for its dtype is refused with both counts.
+        shape.write_header(&mut h, KvDtype::F32);
+        let msg = view_of(&h, layout, half, &head).unwrap_err();
+        let want = format!(
+            "{} storage words, the layout needs {}",
+            half.len(),
+            words.len()
+        );
+        assert!(msg.contains(&want), "{msg}");
+    }
 }

@@ -7,7 +7,7 @@ use dit::rope::RopeTable;
 use dit::{Init, Precision, WeightError, WeightSource, WithPrecision};
 use head_worker::dock::{Dock, DockConfig, Fusion};
 use head_worker::heads::action::{ActionConfig, ActionHead};
-use shm_types::{rope3d_split, KvCacheView, KvHeader, KvShape};
+use shm_types::{rope3d_split, KvCacheView, KvDtype, KvHeader, KvShape, KvValues};
 
 /// Random values for every tensor (norm weights around 1), so that no weight is trivially uniform.
 struct RandomSource(u64);
@@ -62,9 +62,34 @@ fn hub_shape(grid: [u32; 3], layers: u32) -> KvShape {
     }
 }
 
+/// The same cache rounded to bf16 (`pipeline.kv_dtype = "bf16"`), with its own header.
+fn as_bf16(shape: &KvShape, h: &KvHeader, payload: &[f32]) -> (KvHeader, Vec<u16>) {
+    let mut hb = *h;
+    shape.write_header(&mut hb, KvDtype::Bf16);
+    let bits = payload
+        .iter()
+        .map(|&v| shm_types::dtype::to_bf16(v))
+        .collect();
+    (hb, bits)
+}
+
+/// `got` (from a bf16 cache) within 2e-2 of `want` (the same head from the f32 cache, DESIGN
+/// §11); at f32 precision also not equal to it: the head read the rounded values. (At bf16
+/// precision a product may round its input to the same bf16 values: a one-hot layer mix does.)
+fn assert_close_to_f32_cache(got: &[f32], want: &[f32], precision: Precision, what: &str) {
+    let e = max_rel(got, &f64s(want));
+    assert!(
+        e <= 2e-2,
+        "{what}: actions from the bf16 cache differ from the f32 cache's by {e:e}"
+    );
+    if precision == Precision::F32 {
+        assert!(e > 0.0, "{what}: the bf16 cache changed nothing");
+    }
+}
+
 fn random_kv(shape: &KvShape, seed: u64) -> (KvHeader, Vec<f32>) {
     let mut h = KvHeader::default();
-    shape.write_header(&mut h);
+    shape.write_header(&mut h, KvDtype::F32);
     h.kv_source = 1;
     let mut rng = dit::Seeded::new(seed).rng("kv");
     let payload = (0..shape.layout().total_len())
@@ -90,8 +115,15 @@ fn fast_docking_equals_the_literal_definition_for_every_variant() {
     // D'_a = 16 differs from D'_v = 24; L_a = 2; two frames so that b_j moves.
     let hub = hub_shape([2, 2, 3], 4);
     let (h, payload) = random_kv(&hub, 1);
-    let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
-    for fusion in [Fusion::KvFusion, Fusion::FinalLayer] {
+    let (hb, bits) = as_bf16(&hub, &h, &payload);
+    let views = [
+        KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap(),
+        KvCacheView::new(&hb, hub.layout(), KvValues::Bf16(&bits)).unwrap(),
+    ];
+    for (fusion, view) in [Fusion::KvFusion, Fusion::FinalLayer]
+        .into_iter()
+        .flat_map(|f| views.iter().map(move |v| (f, v)))
+    {
         for rope_align in [true, false] {
             for threads in [1, 2] {
                 let mut dock = Dock::load(
@@ -104,12 +136,13 @@ fn fast_docking_equals_the_literal_definition_for_every_variant() {
                 let n = dock.fused_len();
                 let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
                 let (mut lk, mut lv) = (vec![0.0; n], vec![0.0; n]);
-                dock.fuse(&view, &mut fk, &mut fv);
-                dock.fuse_literal(&view, &mut lk, &mut lv);
+                dock.fuse(view, &mut fk, &mut fv);
+                dock.fuse_literal(view, &mut lk, &mut lv);
                 let (ek, ev) = (max_rel(&fk, &f64s(&lk)), max_rel(&fv, &f64s(&lv)));
                 assert!(
                     ek <= 1e-4 && ev <= 1e-4,
-                    "{fusion:?} rope_align={rope_align}: K {ek:e}, V {ev:e}"
+                    "{fusion:?} rope_align={rope_align}, {} cache: K {ek:e}, V {ev:e}",
+                    view.dtype()
                 );
             }
         }
@@ -129,7 +162,7 @@ fn final_layer_fusion_uses_only_the_last_hub_layer() {
     .unwrap();
     let n = dock.fused_len();
     let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
-    let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
+    let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
     dock.fuse(&view, &mut a, &mut b);
     // Scrambling layers 0 and 1 changes nothing.
     let l = hub.layout();
@@ -139,7 +172,7 @@ fn final_layer_fusion_uses_only_the_last_hub_layer() {
         *v *= -3.0;
     }
     let (mut c, mut d) = (vec![0.0; n], vec![0.0; n]);
-    let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
+    let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
     dock.fuse(&view, &mut c, &mut d);
     assert_eq!(a, c);
     assert_eq!(b, d);
@@ -167,8 +200,8 @@ fn realigned_logits_depend_only_on_the_position_difference() {
         }
     }
     let mut h = KvHeader::default();
-    hub.write_header(&mut h);
-    let view = KvCacheView::new(&h, layout, &payload).unwrap();
+    hub.write_header(&mut h, KvDtype::F32);
+    let view = KvCacheView::new(&h, layout, KvValues::F32(&payload)).unwrap();
     let q: Vec<f32> = (0..16).map(|_| rng.next_normal() as f32).collect();
     let logit_gap = |rope_align: bool| -> f64 {
         let mut dock = Dock::load(
@@ -370,10 +403,12 @@ fn reference_actions(
 fn the_whole_head_matches_a_literal_f64_reference() {
     let hub = hub_shape([2, 2, 2], 3);
     let (h, payload) = random_kv(&hub, 6);
-    let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
+    let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
+    let (hb, bits) = as_bf16(&hub, &h, &payload);
+    let view_bf16 = KvCacheView::new(&hb, hub.layout(), KvValues::Bf16(&bits)).unwrap();
     // Another frame first: nothing of it (the packed video keys) may leak into the next.
     let (h0, payload0) = random_kv(&hub, 7);
-    let earlier = KvCacheView::new(&h0, hub.layout(), &payload0).unwrap();
+    let earlier = KvCacheView::new(&h0, hub.layout(), KvValues::F32(&payload0)).unwrap();
     // DESIGN §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
     let cases = [(Fusion::KvFusion, true), (Fusion::FinalLayer, false)]
         .into_iter()
@@ -401,6 +436,14 @@ fn the_whole_head_matches_a_literal_f64_reference() {
             "{precision} {fusion:?}, {threads} threads: actions differ from the reference by {e:e}: {actions:?} vs {want:?}"
         );
         assert_eq!(head.timesteps().len(), 3);
+        let mut from_bf16 = vec![0.0; 12];
+        head.run(&view_bf16, &noise, &mut from_bf16);
+        assert_close_to_f32_cache(
+            &from_bf16,
+            &actions,
+            precision,
+            &format!("{precision} {fusion:?}"),
+        );
     }
 }
 
@@ -418,7 +461,7 @@ fn the_same_seed_and_frame_give_bit_identical_actions() {
             1,
         )
         .unwrap();
-        let view = KvCacheView::new(h, hub.layout(), &payload).unwrap();
+        let view = KvCacheView::new(h, hub.layout(), KvValues::F32(&payload)).unwrap();
         let mut out = vec![0.0; head.output_len()];
         head.forward(&view, &mut out).unwrap();
         out
@@ -449,7 +492,7 @@ fn reference_mot(
         view.layout.context_rows,
         view.layout.text_dim,
     );
-    let raw: Vec<f64> = view.context().iter().map(|&v| f64::from(v)).collect();
+    let raw: Vec<f64> = view.context().iter().map(f64::from).collect();
     let ctx: Vec<f64> = lin(&mut w, &raw, rows, "text_embedding.0", td, d)
         .into_iter()
         .map(gelu)
@@ -540,8 +583,8 @@ fn reference_mot(
             rope_1d(&mut q, &pos, heads, hd, 10000.0);
             rope_1d(&mut kk, &pos, heads, hd, 10000.0);
             // Hub layer i's keys as they are (3D-rotated), and its values.
-            let hub_k: Vec<f64> = view.k(i).iter().map(|&v| f64::from(v)).collect();
-            let hub_v: Vec<f64> = view.v(i).iter().map(|&v| f64::from(v)).collect();
+            let hub_k: Vec<f64> = view.k(i).iter().map(f64::from).collect();
+            let hub_v: Vec<f64> = view.v(i).iter().map(f64::from).collect();
             let att = attention(
                 &q,
                 &[kk, hub_k].concat(),
@@ -596,7 +639,9 @@ fn the_mot_head_matches_a_literal_f64_reference() {
     use head_worker::heads::mot::{MotConfig, MotHead};
     let hub = hub_shape([1, 2, 2], 3);
     let (h, payload) = random_kv(&hub, 12);
-    let view = KvCacheView::new(&h, hub.layout(), &payload).unwrap();
+    let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
+    let (hb, bits) = as_bf16(&hub, &h, &payload);
+    let view_bf16 = KvCacheView::new(&hb, hub.layout(), KvValues::Bf16(&bits)).unwrap();
     let cfg = MotConfig {
         dim: 16,
         ffn_dim: 32,
@@ -626,6 +671,9 @@ fn the_mot_head_matches_a_literal_f64_reference() {
                 e <= tol,
                 "{precision} MoT differs from the reference by {e:e}: {actions:?} vs {want:?}"
             );
+            let mut from_bf16 = vec![0.0; 12];
+            head.run(&view_bf16, &noise_mot(), &mut from_bf16);
+            assert_close_to_f32_cache(&from_bf16, &actions, precision, &format!("{precision} MoT"));
         }
     }
     // It uses the hub's layers, heads and head_dim as they are: anything else is refused.

@@ -2,17 +2,18 @@
 //! L_a = 1), fast path against the literal definition of DESIGN §5.2, in both precisions: f32 to
 //! 1e-4 (the fast path reorders exact linear maps), bf16 to 2e-2 (DESIGN §11; the two paths
 //! round different intermediates: the mixed rows on the fast path, each layer's rows on the
-//! literal one).
+//! literal one); each from an f32 and from a bf16 cache (the same values rounded: both paths
+//! read the bf16 values exactly, so the tolerances stay).
 
 use dit::reference::{f64s, max_rel};
 use dit::{Precision, Seeded, WithPrecision};
 use head_worker::dock::{Dock, DockConfig, Fusion};
 use head_worker::paper::PaperCase;
+use shm_types::KvDtype;
 
 #[test]
 fn paper_shape_fast_docking_matches_the_literal_path_in_both_precisions() {
     let case = PaperCase::new();
-    let view = case.view();
     let head = case.head_table("action");
     let num = |k: &str| head[k].as_integer().unwrap() as usize;
     let cfg = DockConfig {
@@ -24,7 +25,11 @@ fn paper_shape_fast_docking_matches_the_literal_path_in_both_precisions() {
         eps: 1e-6,
         rope_theta: 10000.0,
     };
-    for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
+    let cases = [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)]
+        .into_iter()
+        .flat_map(|p| KvDtype::ALL.map(|d| (p, d)));
+    for ((precision, tol), kv_dtype) in cases {
+        let view = case.view(kv_dtype);
         let mut seeded = Seeded::new(5);
         let mut w = WithPrecision::new(&mut seeded, precision);
         let mut dock = Dock::load(&mut w, cfg, case.kv, 2).unwrap();
@@ -35,11 +40,11 @@ fn paper_shape_fast_docking_matches_the_literal_path_in_both_precisions() {
         dock.fuse_literal(&view, &mut lk, &mut lv);
         let (ek, ev) = (max_rel(&fk, &f64s(&lk)), max_rel(&fv, &f64s(&lv)));
         eprintln!(
-            "{precision}: fast vs literal docking at the paper shape: K {ek:.2e}, V {ev:.2e}"
+            "{precision}, {kv_dtype} cache: fast vs literal docking at the paper shape: K {ek:.2e}, V {ev:.2e}"
         );
         assert!(
             ek <= tol && ev <= tol,
-            "{precision}: K {ek:e}, V {ev:e} (tolerance {tol:e})"
+            "{precision}, {kv_dtype} cache: K {ek:e}, V {ev:e} (tolerance {tol:e})"
         );
     }
 }

@@ -3,7 +3,7 @@
 use dit::reference::{self, f64s};
 use head_worker::head::DockedHead;
 use head_worker::heads::{affordance::AffordanceHead, progress::ProgressHead};
-use shm_types::{rope3d_split, KvCacheView, KvHeader, KvShape};
+use shm_types::{rope3d_split, KvCacheView, KvDtype, KvHeader, KvShape, KvValues};
 use wam_runtime::config::{HeadEntry, Precision};
 
 fn hub() -> KvShape {
@@ -39,7 +39,7 @@ fn entry(kind: &str) -> HeadEntry {
 
 fn kv(shape: &KvShape) -> (KvHeader, Vec<f32>) {
     let mut h = KvHeader::default();
-    shape.write_header(&mut h);
+    shape.write_header(&mut h, KvDtype::F32);
     let mut rng = dit::Seeded::new(2).rng("kv");
     (
         h,
@@ -59,7 +59,7 @@ fn progress_matches_the_literal_reference_and_lies_in_0_1() {
 fn progress_at(precision: Precision, tol: f64) {
     let shape = hub();
     let (h, payload) = kv(&shape);
-    let view = KvCacheView::new(&h, shape.layout(), &payload).unwrap();
+    let view = KvCacheView::new(&h, shape.layout(), KvValues::F32(&payload)).unwrap();
     let e = HeadEntry {
         precision,
         ..entry("progress")
@@ -97,7 +97,7 @@ fn affordance_is_a_softmax_heatmap_of_the_newest_frame() {
 fn affordance_at(precision: Precision, tol: f64) {
     let shape = hub();
     let (h, payload) = kv(&shape);
-    let view = KvCacheView::new(&h, shape.layout(), &payload).unwrap();
+    let view = KvCacheView::new(&h, shape.layout(), KvValues::F32(&payload)).unwrap();
     let e = HeadEntry {
         precision,
         ..entry("affordance")

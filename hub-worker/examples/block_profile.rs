@@ -22,11 +22,16 @@ fn main() -> anyhow::Result<()> {
     let mut prompt = hub.prepare_prompt([2; 32], vec![0.1; 128 * paper.text_dim])?;
     let mut kv = vec![0.0; hub.layout().total_len()];
     let latent: Vec<f32> = (0..48 * 14 * 28).map(|i| (i as f32 * 0.01).sin()).collect();
-    hub.forward(&latent, &[0.1; 8], &mut prompt, &mut kv)?;
+    hub.forward(
+        &latent,
+        &[0.1; 8],
+        &mut prompt,
+        shm_types::KvValuesMut::F32(&mut kv),
+    )?;
     let mut t = Vec::new();
     for _ in 0..reps {
         let s = std::time::Instant::now();
-        dit::on_pool(|| hub.run_full_block(0, &prompt, &mut kv));
+        dit::on_pool(|| hub.run_full_block(0, &prompt, shm_types::KvValuesMut::F32(&mut kv)));
         t.push(s.elapsed().as_secs_f64() * 1e3);
     }
     t.sort_by(f64::total_cmp);

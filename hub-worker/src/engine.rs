@@ -7,6 +7,7 @@ use crate::wan::{HubError, PromptContext, WanHub};
 use shm_types::abi::bytes_as_f32;
 use shm_types::FrameEncoding;
 use shm_types::FrameHeader;
+use shm_types::{KvDtype, KvValuesMut};
 use std::collections::VecDeque;
 use std::mem::MaybeUninit;
 
@@ -26,6 +27,13 @@ pub enum EngineError {
     Vae { seq: u64, detail: String },
     #[error("frame {seq}: an RGB8 camera frame needs the model source with a [hub.vae] table")]
     NoVae { seq: u64 },
+    /// The loaned sample is smaller than the payload (a bug of the hub's set-up).
+    #[error("a KV sample of {words} storage words cannot hold {values} {dtype} values")]
+    Sample {
+        values: usize,
+        dtype: KvDtype,
+        words: usize,
+    },
 }
 
 /// Where the hub's KV comes from.
@@ -102,24 +110,36 @@ impl KvEngine {
         }
     }
 
-    /// Fills `out` for `frame`. On `Ok`, every element of `out` has been written; the value is
-    /// when the VAE finished encoding an RGB8 frame (the `hub.vae` | `hub.dit` split).
+    /// Fills the sample's storage words `out` with `values` values of `dtype` for `frame`. On
+    /// `Ok`, every value has been written; the value returned is when the VAE finished encoding
+    /// an RGB8 frame (the `hub.vae` | `hub.dit` split).
     pub fn fill(
         &mut self,
         frame: &FrameHeader,
         payload: &[u8],
         out: &mut [MaybeUninit<f32>],
+        dtype: KvDtype,
+        values: usize,
     ) -> Result<Option<u64>, EngineError> {
+        // SAFETY: `out` lies in an iceoryx2 shared-memory segment: memory the OS handed out
+        // zero-filled and that only ever holds f32 storage words, so every word is initialized
+        // (any bit pattern is a valid f32 and, as two halves, two valid u16s). Both sources write
+        // every value (all layers' K and V, then the whole context section) before Ok.
+        let words: &mut [f32] = unsafe { &mut *(out as *mut [MaybeUninit<f32>] as *mut [f32]) };
+        let found = words.len();
+        let kv = KvValuesMut::from_words(words, dtype, values).ok_or(EngineError::Sample {
+            values,
+            dtype,
+            words: found,
+        })?;
         match self {
             Self::Synthetic => {
-                let f = synthetic_kv(frame.seq);
-                for (i, v) in out.iter_mut().enumerate() {
-                    v.write(f(i));
-                }
+                let mut kv = kv;
+                kv.fill_with(synthetic_kv(frame.seq));
                 Ok(None)
             }
             // On the pool: the model's parallel splits are then forks on a worker.
-            Self::Model(m) => dit::on_pool(|| fill_model(m, frame, payload, out)),
+            Self::Model(m) => dit::on_pool(|| fill_model(m, frame, payload, kv)),
         }
     }
 }
@@ -129,7 +149,7 @@ fn fill_model(
     m: &mut ModelEngine,
     frame: &FrameHeader,
     payload: &[u8],
-    out: &mut [MaybeUninit<f32>],
+    kv: KvValuesMut<'_>,
 ) -> Result<Option<u64>, EngineError> {
     let seq = frame.seq;
     let mut vae_done = None;
@@ -151,11 +171,6 @@ fn fill_model(
         bytes_as_f32(payload).ok_or(EngineError::Latent { seq })?
     };
     let proprio = frame.proprio();
-    // SAFETY: `out` lies in an iceoryx2 shared-memory segment: memory the OS handed out
-    // zero-filled and that only ever holds f32 values, so every element is an
-    // initialized f32 (any bit pattern is valid). The model writes every element
-    // (all layers' K and V, then the whole context section) before returning Ok.
-    let kv: &mut [f32] = unsafe { &mut *(out as *mut [MaybeUninit<f32>] as *mut [f32]) };
     let ctx = context(hub, book, cache, frame)?;
     hub.forward(latent, proprio, ctx, kv)?;
     Ok(vae_done)

@@ -85,6 +85,8 @@ fn serve(args: &ServeArgs) -> Result<()> {
     let config = &args.config;
     let shape = cfg.hub_kv_shape()?;
     let layout = shape.layout();
+    let kv_dtype = cfg.pipeline.kv_dtype;
+    let kv_words = kv_dtype.words(layout.total_len());
     let threads = cfg.hub.threads.unwrap_or_else(|| {
         args.cores
             .as_ref()
@@ -103,8 +105,8 @@ fn serve(args: &ServeArgs) -> Result<()> {
             })?))
         }
     };
-    if layout.total_len() > u32::MAX as usize {
-        bail!("a KV payload of {} values exceeds the 2^32 a sample may hold; shrink the model or the frame", layout.total_len());
+    if kv_words > u32::MAX as usize {
+        bail!("a KV payload of {} values ({kv_words} storage words) exceeds the 2^32 words a sample may hold; shrink the model or the frame", layout.total_len());
     }
     let warmup = cfg.pipeline.warmup_frames;
     let spec = FrameSpec {
@@ -124,7 +126,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
 
     let kv_qos = ChannelQos::new(delivery, cfg.heads.len());
     let kv = qos::open_channel::<f32, KvHeader>(&node, &names.kv(), &kv_qos)?;
-    let kv_pub = qos::publisher(&kv, &names.kv(), layout.total_len(), &kv_qos, stop.shared())?;
+    let kv_pub = qos::publisher(&kv, &names.kv(), kv_words, &kv_qos, stop.shared())?;
     let kv_notifier = qos::notifier(&node, &names.kv())?;
 
     let mut tm = Telemetry::new(Some(&run_dir), "hub")?;
@@ -142,7 +144,8 @@ fn serve(args: &ServeArgs) -> Result<()> {
     tracing::info!(
         namespace = names.namespace(),
         delivery = delivery.name(),
-        kv_mb = layout.total_bytes() as f64 / 1e6,
+        kv_mb = layout.total_bytes(kv_dtype) as f64 / 1e6,
+        kv_dtype = kv_dtype.name(),
         pool_samples = kv_qos.pool_samples(),
         threads,
         "hub ready: {} KV source, {shape}",
@@ -188,12 +191,18 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 }
                 // The KV is written straight into the loaned shared memory: no intermediate buffer.
                 let mut sample = kv_pub
-                    .loan_slice_uninit(layout.total_len())
+                    .loan_slice_uninit(kv_words)
                     .map_err(|e| anyhow::anyhow!("cannot loan a KV sample: {e:?}"))?;
                 let mut vae_done = None;
                 let refusal = match verdict {
                     Err(e) => Some(e.to_string()),
-                    Ok(()) => match engine.fill(&h, frame.payload(), sample.payload_mut()) {
+                    Ok(()) => match engine.fill(
+                        &h,
+                        frame.payload(),
+                        sample.payload_mut(),
+                        kv_dtype,
+                        layout.total_len(),
+                    ) {
                         Ok(t) => {
                             vae_done = t;
                             None
@@ -217,7 +226,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 // A refused frame is still published, flagged, so that every head answers it with a
                 // flagged output instead of silence.
                 let out: &mut KvHeader = sample.user_header_mut();
-                shape.write_header(out);
+                shape.write_header(out, kv_dtype);
                 out.seq = h.seq;
                 out.kv_seq = kv_seq;
                 out.frame_id = h.frame_id;
@@ -271,7 +280,7 @@ fn once(
     input: &Path,
     output: &Path,
 ) -> Result<()> {
-    use dit::weights::save_safetensors;
+    use dit::weights::save_safetensors_as;
     use dit::{SafetensorsFile, Seeded};
     use hub_worker::wan::WanHub;
     use shm_types::KvPart;
@@ -367,8 +376,12 @@ fn once(
     let mut hub = WanHub::load(&mut w, &model, latent_size, cshape[0], threads)?;
     let mut prompt = hub.prepare_prompt([0; 32], context)?;
     let layout = hub.layout();
-    let mut kv = vec![0.0f32; layout.total_len()];
-    hub.forward(&latent, &proprio, &mut prompt, &mut kv)?;
+    let kv_dtype = wam_runtime::config::load_kv_dtype(config)?;
+    let mut kv = shm_types::KvBuffer::zeros(kv_dtype, layout.total_len());
+    hub.forward(&latent, &proprio, &mut prompt, kv.values_mut())?;
+    // The file holds the cache's own values: BF16 tensors for a bf16 cache (widened here and
+    // rounded again by the writer, which is exact), F32 for an f32 one.
+    let kv = kv.values().to_f32_vec();
     let (l, s, d) = (layout.num_layers, layout.num_tokens, layout.kv_dim);
     let gather = |part: KvPart| -> Vec<f32> {
         (0..l)
@@ -389,9 +402,16 @@ fn once(
     if let Some((shape, z)) = encoded {
         tensors.push(("latent".into(), shape, z));
     }
-    save_safetensors(output, &tensors, false, Some(meta))?;
+    // The encoded latent stays F32 whatever the cache's dtype.
+    let bf16 = kv_dtype == shm_types::KvDtype::Bf16;
+    save_safetensors_as(
+        output,
+        &tensors,
+        |name| bf16 && name != "latent",
+        Some(meta),
+    )?;
     tracing::info!(
-        "wrote {} (k, v [{l}, {s}, {d}], context [{}, {}], grid {gf},{gh},{gw})",
+        "wrote {} ({kv_dtype} k, v [{l}, {s}, {d}], context [{}, {}], grid {gf},{gh},{gw})",
         output.display(),
         layout.context_rows,
         layout.text_dim

@@ -1,6 +1,9 @@
 //! The Wan2.2-TI2V-5B DiT over the conditioning frame (DESIGN §5.1), writing every layer's K
 //! (normed and 3D-rotated) and V straight into the caller's KV buffer: in the hub that buffer is
-//! the loaned shared-memory sample, so there is no intermediate KV buffer and no copy.
+//! the loaned shared-memory sample, so there is no intermediate KV buffer and no copy. An f32
+//! cache is written by the blocks themselves; a bf16 cache (`pipeline.kv_dtype = "bf16"`) gets
+//! each layer's K and V rounded in as soon as the block has computed them in a one-layer f32
+//! scratch, which the block's own attention reads (so the hub computes on f32 keys either way).
 //!
 //! Weights use the native Wan2.2 names (DESIGN §6) plus `proprio_encoder`; `head.*` is never run.
 
@@ -9,7 +12,7 @@ use dit::block::{add_modulation, BlockContext, BlockScratch, ContextKv, DitBlock
 use dit::modules::{TextEmbedding, TimeEmbedding};
 use dit::rope::{RopeSplitError, RopeTable};
 use dit::{Init, Linear, Par, WeightError, WeightSource};
-use shm_types::{KvLayout, KvPart};
+use shm_types::{KvLayout, KvPart, KvValuesMut};
 
 pub use wam_runtime::config::HubModelConfig as Config;
 
@@ -58,6 +61,8 @@ struct Scratch {
     ctx_row: Vec<f32>,
     ctx_tmp: Vec<f32>,
     self_scratch: AttentionScratch,
+    /// One layer's K then V `[2, S_v, D'_v]` in f32, for a bf16 cache.
+    layer_kv: Vec<f32>,
 }
 
 /// The hub model for one token grid.
@@ -152,6 +157,7 @@ impl WanHub {
             ctx_row: vec![0.0; d],
             ctx_tmp: vec![0.0; d],
             self_scratch: AttentionScratch::new(cfg.num_heads, cfg.head_dim, tokens, tokens),
+            layer_kv: vec![0.0; 2 * tokens * d],
         };
         Ok(Self {
             cfg: cfg.clone(),
@@ -225,13 +231,14 @@ impl WanHub {
     }
 
     /// Runs the frame: `latent [C_in, F, H_l, W_l]`, `proprio [P]`, the prompt's cached context;
-    /// writes every layer's K̂ and V, then the raw context section, into `kv` (the layout's length).
+    /// writes every layer's K̂ and V, then the raw context section, into `kv` (the layout's
+    /// length, f32 or bf16).
     pub fn forward(
         &mut self,
         latent: &[f32],
         proprio: &[f32],
         prompt: &mut PromptContext,
-        kv: &mut [f32],
+        mut kv: KvValuesMut<'_>,
     ) -> Result<(), HubError> {
         let cfg = &self.cfg;
         let (d, s) = (cfg.dim, self.tokens);
@@ -313,24 +320,16 @@ impl WanHub {
         };
         let last = self.blocks.len().saturating_sub(1);
         for (l, b) in self.blocks.iter().enumerate() {
-            let start = layout.offset(l, KvPart::K, 0, 0);
-            debug_assert_eq!(
-                layout.offset(l, KvPart::V, 0, 0),
-                start + layout.section_len()
-            );
-            let (k, v) =
-                kv[start..start + 2 * layout.section_len()].split_at_mut(layout.section_len());
             // The last block is needed only up to its K and V.
             let cross = (l != last).then(|| (&prompt.cross_k[l][..], &prompt.cross_v[l][..]));
-            step.run(b, &self.block_mod[l], sc, k, v, cross);
+            step.run_into(b, &self.block_mod[l], sc, &layout, l, &mut kv, cross);
         }
 
         // The raw context section: the prompt rows, then the proprio token row.
-        let ctx = &mut kv[layout.context()];
-        let td = cfg.text_dim;
-        ctx[..lt * td].copy_from_slice(&prompt.raw);
+        let (ctx, td) = (layout.context_offset(), cfg.text_dim);
+        kv.store(ctx, &prompt.raw);
         if self.proprio_encoder.is_some() {
-            ctx[lt * td..(lt + 1) * td].copy_from_slice(&sc.proprio_raw);
+            kv.store(ctx + lt * td, &sc.proprio_raw);
         }
         Ok(())
     }
@@ -354,6 +353,19 @@ impl WanHub {
     }
 }
 
+/// `src` rounded to bf16 into `dst`, split over the pool's threads where `par` has several.
+fn round_parallel(src: &[f32], dst: &mut [u16], par: Par) {
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 15;
+    if matches!(par, Par::Seq) {
+        shm_types::dtype::round_into(src, dst);
+    } else {
+        dst.par_chunks_mut(CHUNK)
+            .zip(src.par_chunks(CHUNK))
+            .for_each(|(d, s)| shm_types::dtype::round_into(s, d));
+    }
+}
+
 /// The cross-attention of a hub block (every hub block loads one).
 fn cross(b: &Block) -> &dit::block::CrossAttention {
     b.cross
@@ -372,6 +384,36 @@ struct BlockStep<'a> {
 }
 
 impl BlockStep<'_> {
+    /// [`BlockStep::run`] for layer `l`, its K and V written into `kv`: in place for an f32
+    /// cache, through the one-layer scratch and rounded for a bf16 one.
+    #[allow(clippy::too_many_arguments)]
+    fn run_into(
+        &self,
+        b: &Block,
+        e: &[f32],
+        sc: &mut Scratch,
+        layout: &KvLayout,
+        l: usize,
+        kv: &mut KvValuesMut<'_>,
+        cross: Option<(&[f32], &[f32])>,
+    ) {
+        let (start, section) = (layout.offset(l, KvPart::K, 0, 0), layout.section_len());
+        debug_assert_eq!(layout.offset(l, KvPart::V, 0, 0), start + section);
+        match kv {
+            KvValuesMut::F32(kv) => {
+                let (k, v) = kv[start..start + 2 * section].split_at_mut(section);
+                self.run(b, e, sc, k, v, cross);
+            }
+            KvValuesMut::Bf16(kv) => {
+                let mut layer = std::mem::take(&mut sc.layer_kv);
+                let (k, v) = layer.split_at_mut(section);
+                self.run(b, e, sc, k, v, cross);
+                round_parallel(&layer, &mut kv[start..start + 2 * section], self.par);
+                sc.layer_kv = layer;
+            }
+        }
+    }
+
     /// One block on `sc.x`: writes K̂ into `k` and V into `v`; with the block's cross-attention
     /// K/V (`cross`), runs the rest of the block too (self-attention, cross-attention, FFN).
     fn run(
@@ -426,7 +468,7 @@ impl BlockStep<'_> {
 impl WanHub {
     /// Runs block `l` in full (self-attention, cross-attention with the prompt's cached K/V, FFN)
     /// on the current hidden state, writing its K and V into `kv`: the unit the benchmark times.
-    pub fn run_full_block(&mut self, l: usize, prompt: &PromptContext, kv: &mut [f32]) {
+    pub fn run_full_block(&mut self, l: usize, prompt: &PromptContext, mut kv: KvValuesMut<'_>) {
         let layout = self.layout();
         let step = BlockStep {
             cfg: &self.cfg,
@@ -436,14 +478,13 @@ impl WanHub {
             tokens: self.tokens,
             ctx_rows: self.context_rows(),
         };
-        let start = layout.offset(l, KvPart::K, 0, 0);
-        let (k, v) = kv[start..start + 2 * layout.section_len()].split_at_mut(layout.section_len());
-        step.run(
+        step.run_into(
             &self.blocks[l],
             &self.block_mod[l],
             &mut self.scratch,
-            k,
-            v,
+            &layout,
+            l,
+            &mut kv,
             Some((&prompt.cross_k[l], &prompt.cross_v[l])),
         );
     }

@@ -60,11 +60,20 @@ fn once_refuses_an_observation_without_a_latent() {
     );
 }
 
+/// In the pipeline's `kv_dtype`: F32 tensors for `"f32"`, BF16 for `"bf16"` (the default, the
+/// tiny preset's), each value the model's rounded.
 #[test]
 fn once_writes_the_kv_that_the_model_computes() {
+    for kv_dtype in ["f32", "bf16"] {
+        once_writes_in(kv_dtype);
+    }
+}
+
+fn once_writes_in(kv_dtype: &str) {
     use dit::{SafetensorsFile, Seeded};
     use hub_worker::wan::WanHub;
-    let dir = std::env::temp_dir().join(format!("hub-cli-once-ok-{}", std::process::id()));
+    let dir =
+        std::env::temp_dir().join(format!("hub-cli-once-ok-{kv_dtype}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let model = wam_runtime::config::preset_hub_model("tiny").unwrap();
     let latent: Vec<f32> = (0..4 * 4 * 4).map(|i| (i as f32 * 0.37).sin()).collect();
@@ -82,12 +91,19 @@ fn once_writes_the_kv_that_the_model_computes() {
         None,
     )
     .unwrap();
-    let preset = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/presets/tiny.toml");
+    let preset = include_str!("../../configs/presets/tiny.toml");
+    let config = dir.join("tiny.toml");
+    let text = if kv_dtype == "bf16" {
+        preset.to_string()
+    } else {
+        format!("[pipeline]\nkv_dtype = \"{kv_dtype}\"\n\n{preset}")
+    };
+    std::fs::write(&config, text).unwrap();
     let out = dir.join("kv.safetensors");
     let (ok, err) = hub(&[
         "once",
         "--config",
-        preset,
+        config.to_str().unwrap(),
         "--input",
         obs.to_str().unwrap(),
         "--output",
@@ -103,11 +119,23 @@ fn once_writes_the_kv_that_the_model_computes() {
     let layout = hub_model.layout();
     let mut kv = vec![0.0; layout.total_len()];
     hub_model
-        .forward(&latent, &proprio, &mut prompt, &mut kv)
+        .forward(
+            &latent,
+            &proprio,
+            &mut prompt,
+            shm_types::KvValuesMut::F32(&mut kv),
+        )
         .unwrap();
+    if kv_dtype == "bf16" {
+        let round = |v: f32| shm_types::dtype::from_bf16(shm_types::dtype::to_bf16(v));
+        kv.iter_mut().for_each(|v| *v = round(*v));
+    }
 
     let f = SafetensorsFile::open(&out).unwrap();
     assert_eq!(f.metadata().get("grid").map(String::as_str), Some("1,2,2"));
+    for name in ["k", "v", "context"] {
+        assert_eq!(f.is_bf16(name), kv_dtype == "bf16", "{kv_dtype}: {name}");
+    }
     let (ks, k) = f.tensor_any_shape("k").unwrap();
     let (vs, v) = f.tensor_any_shape("v").unwrap();
     let (cs, c) = f.tensor_any_shape("context").unwrap();
@@ -117,14 +145,16 @@ fn once_writes_the_kv_that_the_model_computes() {
     for l in 0..2 {
         assert_eq!(
             &k[l * 96..(l + 1) * 96],
-            &kv[layout.section(l, shm_types::KvPart::K)]
+            &kv[layout.section(l, shm_types::KvPart::K)],
+            "{kv_dtype}"
         );
         assert_eq!(
             &v[l * 96..(l + 1) * 96],
-            &kv[layout.section(l, shm_types::KvPart::V)]
+            &kv[layout.section(l, shm_types::KvPart::V)],
+            "{kv_dtype}"
         );
     }
-    assert_eq!(&c[..], &kv[layout.context()]);
+    assert_eq!(&c[..], &kv[layout.context()], "{kv_dtype}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

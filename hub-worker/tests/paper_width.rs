@@ -36,7 +36,13 @@ fn a_paper_width_layer_in_bf16_matches_f64_on_a_few_tokens() {
     let mut cache = hub.prepare_prompt([3; 32], prompt).unwrap();
     let layout = hub.layout();
     let mut kv = vec![f32::NAN; layout.total_len()];
-    hub.forward(&latent, &proprio, &mut cache, &mut kv).unwrap();
+    hub.forward(
+        &latent,
+        &proprio,
+        &mut cache,
+        shm_types::KvValuesMut::F32(&mut kv),
+    )
+    .unwrap();
 
     // t_mod = time_projection(time_embedding(sinusoidal(256, 0))): cos(0) = 1, sin(0) = 0.
     let d = c.dim;

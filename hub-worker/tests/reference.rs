@@ -6,6 +6,7 @@ use dit::weights::{save_safetensors, Recording};
 use dit::{Init, Precision, SafetensorsFile, Seeded, WeightSource, WithPrecision};
 use hub_worker::wan::{Config, HubError, WanHub};
 use shm_types::KvPart;
+use shm_types::KvValuesMut;
 use std::path::PathBuf;
 
 const LATENT: [usize; 3] = [2, 4, 6];
@@ -79,8 +80,27 @@ fn inputs(c: &Config) -> Inputs {
 fn run(hub: &mut WanHub, x: &Inputs) -> Vec<f32> {
     let mut prompt = hub.prepare_prompt([7; 32], x.prompt.clone()).unwrap();
     let mut kv = vec![f32::NAN; hub.layout().total_len()];
-    hub.forward(&x.latent, &x.proprio, &mut prompt, &mut kv)
-        .unwrap();
+    hub.forward(
+        &x.latent,
+        &x.proprio,
+        &mut prompt,
+        KvValuesMut::F32(&mut kv),
+    )
+    .unwrap();
+    kv
+}
+
+/// The frame into a bf16 cache (every value starts as a NaN's bits, so none is left unwritten).
+fn run_bf16(hub: &mut WanHub, x: &Inputs) -> Vec<u16> {
+    let mut prompt = hub.prepare_prompt([7; 32], x.prompt.clone()).unwrap();
+    let mut kv = vec![0x7fc0u16; hub.layout().total_len()];
+    hub.forward(
+        &x.latent,
+        &x.proprio,
+        &mut prompt,
+        KvValuesMut::Bf16(&mut kv),
+    )
+    .unwrap();
     kv
 }
 
@@ -292,6 +312,16 @@ fn optimized_hub_matches_the_literal_f64_reference() {
             };
             let ec = max_rel(&kv[layout.context()], &ctx);
             assert!(ec <= ctx_tol, "{precision} context section: {ec:e}");
+            // A bf16 cache (`pipeline.kv_dtype = "bf16"`) holds exactly these values rounded:
+            // the hub computes in f32 either way and rounds as it stores.
+            let kv16 = run_bf16(&mut hub, &x);
+            let rounded: Vec<u16> = kv.iter().map(|&v| shm_types::dtype::to_bf16(v)).collect();
+            if let Some(i) = (0..kv.len()).find(|&i| kv16[i] != rounded[i]) {
+                panic!(
+                    "{precision}: bf16 cache value {i} is {:#06x}, the f32 cache's {} rounds to {:#06x}",
+                    kv16[i], kv[i], rounded[i]
+                );
+            }
         }
     }
 }

@@ -8,7 +8,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Bumped whenever a header's layout or meaning changes. Readers refuse other versions.
-pub const ABI_VERSION: u32 = 1;
+pub const ABI_VERSION: u32 = 2;
 /// Proprio values a frame header can carry (LIBERO uses 8, RoboTwin 14).
 pub const MAX_PROPRIO: usize = 32;
 /// Prompt text bytes a frame header carries beside the prompt's sha256.
@@ -140,7 +140,7 @@ impl FrameHeader {
 #[type_name("wam::KvHeader")]
 pub struct KvHeader {
     pub abi_version: u32,
-    /// 0 = f32 (the only dtype so far).
+    /// A [`crate::KvDtype`] as u32: 0 = f32, 1 = bf16 (two values a storage word).
     pub dtype: u32,
     /// The frame's sequence number.
     pub seq: u64,
@@ -175,7 +175,8 @@ pub struct KvHeader {
     pub prompt_sha256: [u8; 32],
     /// Zero; names the 4 bytes that align `payload_len`.
     pub reserved: u32,
-    /// Number of f32 values in the payload.
+    /// Number of values (of `dtype`) in the payload; the sample holds
+    /// [`crate::KvDtype::words`] of them as `[f32]` storage words.
     pub payload_len: u64,
 }
 

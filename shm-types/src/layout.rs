@@ -1,10 +1,11 @@
 //! Where every K, V and context value lies in a KV payload, and the model fingerprint.
 //!
-//! Layout (DESIGN §2, f32, row-major): for layer ℓ, then K before V, then token j, then
+//! Layout (DESIGN §2, in values of the header's dtype, row-major): for layer ℓ, then K before V, then token j, then
 //! channel c: `offset(ℓ, kv, j, c) = ((ℓ·2 + kv)·S_v + j)·D'_v + c`, followed by the raw
 //! context section `[context_rows, text_dim]`.
 
 use crate::abi::{KvHeader, ABI_VERSION};
+use crate::dtype::{KvDtype, KvValues};
 use std::fmt;
 
 /// K or V of one layer.
@@ -118,10 +119,10 @@ impl KvShape {
         }
     }
 
-    /// Writes this shape, its fingerprint and the payload length into a KV header.
-    pub fn write_header(&self, h: &mut KvHeader) {
+    /// Writes this shape, its fingerprint, the dtype and the payload length into a KV header.
+    pub fn write_header(&self, h: &mut KvHeader, dtype: KvDtype) {
         h.abi_version = ABI_VERSION;
-        h.dtype = 0;
+        h.dtype = dtype as u32;
         h.num_layers = self.num_layers;
         h.num_tokens = self.num_tokens();
         h.grid = self.grid;
@@ -137,8 +138,9 @@ impl KvShape {
     }
 
     /// A head expecting `self` docks on a hub that publishes `header` only if the ABI version, the
-    /// fingerprint and the context section agree and the payload has the length they imply.
-    pub fn check_dock(&self, header: &KvHeader, payload_len: usize) -> Result<(), DockError> {
+    /// fingerprint and the context section agree, the dtype is one this build knows, and the
+    /// sample's `sample_words` storage words hold the values they imply.
+    pub fn check_dock(&self, header: &KvHeader, sample_words: usize) -> Result<(), DockError> {
         if header.abi_version != ABI_VERSION {
             return Err(DockError::AbiVersion {
                 expected: ABI_VERSION,
@@ -157,12 +159,16 @@ impl KvShape {
                 found: Box::new(found),
             });
         }
+        let dtype = KvDtype::from_u32(header.dtype).ok_or(DockError::Dtype {
+            found: header.dtype,
+        })?;
         let want = self.layout().total_len();
-        if payload_len != want || header.payload_len != want as u64 {
+        if sample_words != dtype.words(want) || header.payload_len != want as u64 {
             return Err(DockError::PayloadLength {
                 expected: want,
+                dtype,
                 header: header.payload_len,
-                found: payload_len,
+                words: sample_words,
             });
         }
         Ok(())
@@ -208,18 +214,24 @@ pub enum DockError {
         expected: Box<KvShape>,
         found: Box<KvShape>,
     },
+    /// The header names a dtype this build does not know.
+    #[error("the hub publishes KV of dtype code {found}; this head knows 0 (f32) and 1 (bf16): rebuild both from one checkout")]
+    Dtype { found: u32 },
+    /// The header's value count or the sample's size disagrees with the shape.
     #[error(
-        "KV payload length mismatch: the shape implies {expected} f32 values, the header says {header} \
-         and the sample holds {found}; the hub is broken or speaks another layout"
+        "KV payload length mismatch: the shape implies {expected} {dtype} values ({} storage words), \
+         the header says {header} values and the sample holds {words} words; the hub is broken or speaks another layout",
+        dtype.words(*expected)
     )]
     PayloadLength {
         expected: usize,
+        dtype: KvDtype,
         header: u64,
-        found: usize,
+        words: usize,
     },
 }
 
-/// Offsets into a KV payload (in f32 elements).
+/// Offsets into a KV payload (in values, whatever their dtype).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct KvLayout {
     pub num_layers: usize,
@@ -259,8 +271,9 @@ impl KvLayout {
         self.kv_len() + self.context_len()
     }
 
-    pub fn total_bytes(&self) -> usize {
-        self.total_len() * std::mem::size_of::<f32>()
+    /// Bytes of the whole payload in `dtype`.
+    pub fn total_bytes(&self, dtype: KvDtype) -> usize {
+        self.total_len() * dtype.size()
     }
 
     /// Range of one layer's K or V, `[S_v, D'_v]` row-major.
@@ -274,17 +287,17 @@ impl KvLayout {
     }
 }
 
-/// A zero-copy view of one KV cache as it lies in shared memory.
+/// A zero-copy view of one KV cache as it lies in shared memory, in the header's dtype.
 #[derive(Debug, Clone, Copy)]
 pub struct KvCacheView<'a> {
     pub header: &'a KvHeader,
     pub layout: KvLayout,
-    payload: &'a [f32],
+    payload: KvValues<'a>,
 }
 
 impl<'a> KvCacheView<'a> {
     /// Checks `payload` against the layout; the caller has checked the shape (`check_dock`).
-    pub fn new(header: &'a KvHeader, layout: KvLayout, payload: &'a [f32]) -> Option<Self> {
+    pub fn new(header: &'a KvHeader, layout: KvLayout, payload: KvValues<'a>) -> Option<Self> {
         (payload.len() == layout.total_len()).then_some(Self {
             header,
             layout,
@@ -292,24 +305,48 @@ impl<'a> KvCacheView<'a> {
         })
     }
 
+    /// Views a sample's storage `words` as the header's dtype: `None` when the dtype is unknown
+    /// or the words are not exactly the layout's.
+    pub fn from_words(header: &'a KvHeader, layout: KvLayout, words: &'a [f32]) -> Option<Self> {
+        let dtype = KvDtype::from_u32(header.dtype)?;
+        if words.len() != dtype.words(layout.total_len()) {
+            return None;
+        }
+        Self::new(
+            header,
+            layout,
+            KvValues::from_words(words, dtype, layout.total_len())?,
+        )
+    }
+
+    /// The dtype of every value.
+    pub fn dtype(&self) -> KvDtype {
+        self.payload.dtype()
+    }
+
     /// Layer ℓ's K̂ (normed and 3D-rotated), `[S_v, D'_v]`.
-    pub fn k(&self, layer: usize) -> &'a [f32] {
-        &self.payload[self.layout.section(layer, KvPart::K)]
+    pub fn k(&self, layer: usize) -> KvValues<'a> {
+        self.payload.slice(self.layout.section(layer, KvPart::K))
     }
 
     /// Layer ℓ's V, `[S_v, D'_v]`.
-    pub fn v(&self, layer: usize) -> &'a [f32] {
-        &self.payload[self.layout.section(layer, KvPart::V)]
+    pub fn v(&self, layer: usize) -> KvValues<'a> {
+        self.payload.slice(self.layout.section(layer, KvPart::V))
     }
 
     /// The raw context rows `[context_rows, text_dim]`.
-    pub fn context(&self) -> &'a [f32] {
-        &self.payload[self.layout.context()]
+    pub fn context(&self) -> KvValues<'a> {
+        self.payload.slice(self.layout.context())
     }
 
     /// The whole payload (all layers, then the context).
-    pub fn payload(&self) -> &'a [f32] {
+    pub fn payload(&self) -> KvValues<'a> {
         self.payload
+    }
+
+    /// Bytes of every layer's K and V (the context section left out).
+    pub fn kv_bytes(&self) -> u64 {
+        (self.layout.kv_len() * self.dtype().size()) as u64
     }
 }
 
@@ -405,9 +442,21 @@ mod tests {
     fn dock_check_names_both_shapes() {
         let hub = paper();
         let mut h = KvHeader::default();
-        hub.write_header(&mut h);
+        hub.write_header(&mut h, KvDtype::F32);
         let n = hub.layout().total_len();
         assert_eq!(hub.check_dock(&h, n), Ok(()));
+        // bf16: half the words for the same values; the f32 word count is refused then.
+        let mut hb = h;
+        hub.write_header(&mut hb, KvDtype::Bf16);
+        assert_eq!(hb.dtype, 1);
+        assert_eq!(hub.check_dock(&hb, n.div_ceil(2)), Ok(()));
+        let msg = hub.check_dock(&hb, n).unwrap_err().to_string();
+        assert!(msg.contains("bf16 values"), "{msg}");
+        hb.dtype = 7;
+        assert_eq!(
+            hub.check_dock(&hb, n.div_ceil(2)),
+            Err(DockError::Dtype { found: 7 })
+        );
         let head = KvShape {
             num_layers: 2,
             ..hub
@@ -451,12 +500,28 @@ mod tests {
         };
         let layout = shape.layout();
         let payload: Vec<f32> = (0..layout.total_len()).map(|i| i as f32).collect();
-        let h = KvHeader::default();
-        let view = KvCacheView::new(&h, layout, &payload).unwrap();
-        assert_eq!(view.k(0)[0], 0.0);
-        assert_eq!(view.v(0)[0], 18.0);
-        assert_eq!(view.k(1)[7], (2 * 18 + 7) as f32);
-        assert_eq!(view.context(), &payload[72..80]);
-        assert!(KvCacheView::new(&h, layout, &payload[1..]).is_none());
+        let mut h = KvHeader::default();
+        shape.write_header(&mut h, KvDtype::F32);
+        let view = KvCacheView::from_words(&h, layout, &payload).unwrap();
+        assert_eq!(view.k(0).get(0), 0.0);
+        assert_eq!(view.v(0).get(0), 18.0);
+        assert_eq!(view.k(1).get(7), (2 * 18 + 7) as f32);
+        assert_eq!(view.context().as_f32(), Some(&payload[72..80]));
+        assert_eq!(view.kv_bytes(), 72 * 4);
+        assert!(KvCacheView::from_words(&h, layout, &payload[1..]).is_none());
+        // The same values as bf16 (small integers are exact), two a word.
+        let bits: Vec<u16> = payload.iter().map(|&v| crate::dtype::to_bf16(v)).collect();
+        let words: Vec<f32> = bits
+            .chunks(2)
+            .map(|p| f32::from_bits(u32::from(p[0]) | u32::from(p[1]) << 16))
+            .collect();
+        shape.write_header(&mut h, KvDtype::Bf16);
+        let view = KvCacheView::from_words(&h, layout, &words).unwrap();
+        assert_eq!(view.dtype(), KvDtype::Bf16);
+        assert_eq!(view.v(0).get(0), 18.0);
+        assert_eq!(view.k(1).get(7), (2 * 18 + 7) as f32);
+        assert_eq!(view.context().to_f32_vec(), &payload[72..80]);
+        assert_eq!(view.kv_bytes(), 72 * 2);
+        assert!(KvCacheView::from_words(&h, layout, &payload).is_none());
     }
 }

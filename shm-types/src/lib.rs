@@ -4,11 +4,13 @@
 //! - [`abi`]: the `#[repr(C)]` headers that travel in front of every payload,
 //! - [`layout`]: where layer ℓ's K or V of token j, channel c lies in a KV payload, and the
 //!   model fingerprint that a docked head checks before it reads a byte,
+//! - [`dtype`]: the KV payload's element type (f32 or bf16) and typed views of it,
 //! - [`services`]: the iceoryx2 service names under a namespace,
 //! - [`qos`]: the delivery modes (`latest`, `lossless`) and the one function that turns them
 //!   into iceoryx2 service and port settings, plus typed helpers that open the channels.
 
 pub mod abi;
+pub mod dtype;
 pub mod layout;
 pub mod pattern;
 pub mod qos;
@@ -18,6 +20,7 @@ pub use abi::{
     FrameEncoding, FrameHeader, HeadOutputHeader, KvHeader, OutputStatus, ABI_VERSION, MAX_PROPRIO,
     PROMPT_TEXT_MAX,
 };
+pub use dtype::{KvBuffer, KvDtype, KvValues, KvValuesMut};
 pub use layout::{rope3d_split, DockError, KvCacheView, KvLayout, KvPart, KvShape, RopeSplitError};
 pub use qos::{ChannelError, ChannelQos, Delivery};
 pub use services::{ServiceNameError, ServiceNames};

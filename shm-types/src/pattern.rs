@@ -1,7 +1,8 @@
 //! The integrity pattern of the `synthetic` KV source, checked byte for byte by the `checksum`
 //! head. Every f32 of a frame's KV payload is a hash of (frame sequence number, element index)
 //! mapped into [-0.5, 0.5): finite values, so any head may read them, and a different pattern
-//! for every frame, so a stale or torn sample is caught.
+//! for every frame, so a stale or torn sample is caught. A bf16 payload holds each value rounded
+//! to bf16 ([`crate::dtype::to_bf16`]), and is checked against those bits.
 
 /// The per-frame seed: a 64-bit mix of the sequence number.
 #[inline]
@@ -53,6 +54,17 @@ pub fn frame_values(seq: u64) -> impl Fn(usize) -> f32 + Copy {
 
 /// Compares every element's bits with the pattern of frame `seq`.
 pub fn check(seq: u64, data: &[f32]) -> PatternCheck {
+    check_with(seq, data, |v, want| v.to_bits() == want.to_bits())
+}
+
+/// [`check`] for a bf16 payload: every element's bits against the pattern rounded to bf16.
+pub fn check_bf16(seq: u64, data: &[u16]) -> PatternCheck {
+    check_with(seq, data, |v, want| v == crate::dtype::to_bf16(want))
+}
+
+/// Counts the elements `v` for which `same(v, pattern value)` fails.
+#[inline(always)]
+fn check_with<T: Copy>(seq: u64, data: &[T], same: impl Fn(T, f32) -> bool) -> PatternCheck {
     const CHUNK: usize = 1 << 16;
     let seed = seed_for(seq);
     let mut mismatches = 0u64;
@@ -64,7 +76,7 @@ pub fn check(seq: u64, data: &[f32]) -> PatternCheck {
         let bad: u32 = chunk
             .iter()
             .zip(0u32..)
-            .map(|(v, j)| u32::from(v.to_bits() != value_lo(s, lo.wrapping_add(j)).to_bits()))
+            .map(|(&v, j)| u32::from(!same(v, value_lo(s, lo.wrapping_add(j)))))
             .sum();
         mismatches += u64::from(bad);
     }
@@ -72,12 +84,20 @@ pub fn check(seq: u64, data: &[f32]) -> PatternCheck {
         .then(|| {
             data.iter()
                 .enumerate()
-                .position(|(i, v)| v.to_bits() != value(seed, i).to_bits())
+                .position(|(i, &v)| !same(v, value(seed, i)))
         })
         .flatten();
     PatternCheck {
         mismatches,
         first_mismatch,
+    }
+}
+
+/// [`check`] or [`check_bf16`], as the values' dtype says.
+pub fn check_values(seq: u64, data: crate::dtype::KvValues<'_>) -> PatternCheck {
+    match data {
+        crate::dtype::KvValues::F32(v) => check(seq, v),
+        crate::dtype::KvValues::Bf16(v) => check_bf16(seq, v),
     }
 }
 
@@ -111,6 +131,20 @@ mod tests {
             PatternCheck {
                 mismatches: 1,
                 first_mismatch: Some(1234)
+            }
+        );
+        // The bf16 pattern: each value rounded; one flipped bit is found, another frame's
+        // pattern differs almost everywhere (bf16 keeps 8 of the 23 random bits).
+        let bits: Vec<u16> = data.iter().map(|&v| crate::dtype::to_bf16(v)).collect();
+        assert_eq!(check_bf16(seq, &bits).mismatches, 0);
+        assert!(check_bf16(seq + 1, &bits).mismatches > 9_000);
+        let mut bad = bits.clone();
+        bad[77] ^= 1;
+        assert_eq!(
+            check_bf16(seq, &bad),
+            PatternCheck {
+                mismatches: 1,
+                first_mismatch: Some(77)
             }
         );
     }

@@ -30,15 +30,16 @@ fn wamctl_run_without_a_config_runs_the_demo() {
 }
 
 #[test]
-fn paper_transport_moves_intact_72_mb_caches_to_two_heads() {
+fn paper_transport_moves_intact_paper_caches_to_two_heads() {
     let s = Scratch::new("paper");
     let config = repo_root().join("configs/paper-transport.toml");
     let out = s.wamctl_run(&config, &["--frames", "12"]);
     assert!(out.status.success(), "{}", describe(&out));
     let summary = s.summary();
     assert_eq!(summary["frames"], 12, "{summary}");
-    // 30 layers x 2 x 98 tokens x 3072 channels + 129 x 4096 context values, f32.
-    let bytes = (30 * 2 * 98 * 3072 + 129 * 4096) * 4u64;
+    // 30 layers x 2 x 98 tokens x 3072 channels + 129 x 4096 context values, in bf16 (the
+    // default `pipeline.kv_dtype`): 36.1 MB of K and V plus 1.1 MB of context.
+    let bytes = (30 * 2 * 98 * 3072 + 129 * 4096) * 2u64;
     let lines = s.outputs("outputs.jsonl");
     for head in ["check_a", "check_b"] {
         let mine: Vec<_> = lines.iter().filter(|l| l["head"] == head).collect();

@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 use wam_runtime::{PipelineConfig, ServeArgs};
 use wam_tests::{bin_dir, describe, tiny_pipeline, Scratch};
 
-/// Publishes the mean of layer 0's V: small enough to check by hand.
+/// Publishes the mean of layer 0's V: small enough to check by hand (from the pipeline's default
+/// bf16 cache: `iter` widens each value as it reads it).
 struct MeanOfFirstV {
     kv: KvShape,
 }
@@ -25,10 +26,10 @@ impl DockedHead for MeanOfFirstV {
     }
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
         let v = kv.v(0);
-        out[0] = (v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len() as f64) as f32;
+        out[0] = (v.iter().map(f64::from).sum::<f64>() / v.len() as f64) as f32;
         Ok(HeadOutcome {
             status: OutputStatus::Ok,
-            kv_bytes_read: std::mem::size_of_val(v) as u64,
+            kv_bytes_read: v.bytes() as u64,
         })
     }
 }
@@ -95,7 +96,9 @@ fn a_head_defined_outside_head_worker_docks_through_the_trait() {
         let seq = l["seq"].as_u64().unwrap();
         let f = pattern::frame_values(seq);
         let v0 = layout.section(0, shm_types::KvPart::V);
-        let want = v0.clone().map(|i| f64::from(f(i))).sum::<f64>() / v0.len() as f64;
+        // The hub stores the pattern rounded to bf16 (`pipeline.kv_dtype` defaults to bf16).
+        let bf16 = |x: f32| shm_types::dtype::from_bf16(shm_types::dtype::to_bf16(x));
+        let want = v0.clone().map(|i| f64::from(bf16(f(i)))).sum::<f64>() / v0.len() as f64;
         let got = l["values"][0].as_f64().unwrap();
         assert!((got - want).abs() < 1e-6, "frame {seq}: {got} vs {want}");
     }

@@ -32,13 +32,32 @@ fn tiny_kv(s: &Scratch, config: &std::path::Path) -> std::path::PathBuf {
     kv
 }
 
+/// Both once modes chained in both cache dtypes (`[pipeline] kv_dtype`): the cache file holds
+/// that dtype, the head reads it as it is, and the actions from the bf16 cache lie within 2e-2
+/// of those from the f32 cache (DESIGN §11).
 #[test]
 fn hub_once_then_head_once_give_actions_and_fused_kv() {
-    let s = Scratch::new("once");
-    let config = s.config(
-        "[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n",
+    let from_f32 = chain("f32");
+    let from_bf16 = chain("bf16");
+    let e = dit::reference::max_rel(&from_bf16, &dit::reference::f64s(&from_f32));
+    assert!(
+        e <= 2e-2,
+        "actions from the bf16 cache differ by {e:e}: {from_bf16:?} vs {from_f32:?}"
     );
+}
+
+/// `hub-worker once` then `head-worker once` with the pipeline's cache in `kv_dtype`: the actions.
+fn chain(kv_dtype: &str) -> Vec<f32> {
+    let s = Scratch::new(&format!("once-{kv_dtype}"));
+    let config = s.config(&format!(
+        "[pipeline]\nkv_dtype = \"{kv_dtype}\"\n[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n",
+    ));
     let kv = tiny_kv(&s, &config);
+    let file = dit::SafetensorsFile::open(&kv).unwrap();
+    assert!(["k", "v", "context"]
+        .iter()
+        .all(|n| file.is_bf16(n) == (kv_dtype == "bf16")));
+    drop(file);
     let noise = s.dir.join("noise.safetensors");
     dit::weights::save_safetensors(
         &noise,
@@ -63,6 +82,8 @@ fn hub_once_then_head_once_give_actions_and_fused_kv() {
     };
     let out = run_head();
     assert!(out.status.success(), "{}", describe(&out));
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains(&format!("a {kv_dtype} cache")), "{log}");
     let f = dit::SafetensorsFile::open(&actions).unwrap();
     let (shape, a1) = f.tensor_any_shape("actions").unwrap();
     assert_eq!(shape, vec![4, 3]);
@@ -78,6 +99,7 @@ fn hub_once_then_head_once_give_actions_and_fused_kv() {
         .tensor_any_shape("actions")
         .unwrap();
     assert_eq!(a1, a2);
+    a1
 }
 
 #[test]

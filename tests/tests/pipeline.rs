@@ -1,5 +1,6 @@
 //! The whole pipeline as separate processes over real iceoryx2 shared memory.
 
+use shm_types::KvDtype;
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 use wam_runtime::PipelineConfig;
@@ -13,10 +14,23 @@ kind = "checksum"
 kind = "checksum"
 "#;
 
+/// The default cache (bf16): every head checks the bf16 pattern bit for bit.
 #[test]
 fn lossless_run_delivers_every_byte_of_every_frame_to_both_heads() {
-    let s = Scratch::new("lossless");
-    let text = tiny_pipeline("lossless", 50, 200.0, TWO_CHECKSUM_HEADS);
+    lossless_run_in(KvDtype::Bf16);
+}
+
+#[test]
+fn lossless_run_delivers_every_byte_of_an_f32_cache_too() {
+    lossless_run_in(KvDtype::F32);
+}
+
+fn lossless_run_in(kv_dtype: KvDtype) {
+    let s = Scratch::new(&format!("lossless-{kv_dtype}"));
+    let text = tiny_pipeline("lossless", 50, 200.0, TWO_CHECKSUM_HEADS).replace(
+        "[pipeline]\n",
+        &format!("[pipeline]\nkv_dtype = \"{kv_dtype}\"\n"),
+    );
     let config = s.config(&text);
     let out = s.wamctl_run(&config, &[]);
     assert!(out.status.success(), "{}", describe(&out));
@@ -26,7 +40,7 @@ fn lossless_run_delivers_every_byte_of_every_frame_to_both_heads() {
         .hub_kv_shape()
         .unwrap()
         .layout()
-        .total_bytes() as u64;
+        .total_bytes(kv_dtype) as u64;
     let summary = s.summary();
     assert_eq!(summary["frames"], 50, "{summary}");
     let hops = summary["hops"].as_object().unwrap();

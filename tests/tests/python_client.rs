@@ -72,6 +72,13 @@ fn run_beside_pipeline(s: &Scratch, config: &Path, client: &mut Command) -> (Out
         .spawn()
         .expect("start wamctl");
     let client = client.output().expect("run the client");
+    if !client.status.success() {
+        // A failed client sends no more frames: stop the pipeline rather than wait for them.
+        let _ = nix::sys::signal::kill(
+            nix::unistd::Pid::from_raw(wamctl.id() as i32),
+            nix::sys::signal::Signal::SIGTERM,
+        );
+    }
     (wamctl.wait_with_output().expect("wamctl output"), client)
 }
 
@@ -145,4 +152,33 @@ fn a_python_client_started_before_the_pipeline_waits_and_connects() {
         .unwrap_or_else(|| panic!("{}", describe(&client)));
     assert!(waited >= 1.0, "the client waited for the pipeline: {said}");
     check_run(&s, wamctl, client);
+}
+
+/// The KV cache of a synthetic hub in both dtypes, read by Python in place: every value's bits
+/// against the integrity pattern (recomputed with numpy), the views' shapes, and the float32
+/// conversion (`read_kv.py`).
+#[test]
+fn a_python_client_reads_the_kv_cache_in_place_in_both_dtypes() {
+    for dtype in ["bf16", "f32"] {
+        let s = Scratch::new(&format!("py-kv-{dtype}"));
+        let text = PIPELINE
+            .replace(
+                "[pipeline]\n",
+                &format!("[pipeline]\nkv_dtype = \"{dtype}\"\n"),
+            )
+            .replace("source = \"model\"", "source = \"synthetic\"")
+            .replace("[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n", "");
+        let config = s.config(&text);
+        let mut client = Command::new(python());
+        client
+            .arg(script("read_kv.py"))
+            .args([&s.ns, "20", dtype, "sum"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        let (wamctl, client) = run_beside_pipeline(&s, &config, &mut client);
+        assert!(client.status.success(), "client: {}", describe(&client));
+        let said = String::from_utf8_lossy(&client.stdout);
+        assert!(said.contains(&format!("read 20 {dtype} caches")), "{said}");
+        assert!(wamctl.status.success(), "wamctl: {}", describe(&wamctl));
+    }
 }

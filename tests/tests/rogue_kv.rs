@@ -1,11 +1,12 @@
 //! A bad KV sample never kills a head: a rogue publisher on the KV service (this test, standing
 //! in for the hub) sends a good sample, one whose header claims another shape after the head has
-//! docked, one whose payload is shorter than its header's layout, and a good one again. The
+//! docked, one whose payload is shorter than its header's layout, one of a dtype code no build
+//! knows, and a good one again. The
 //! head (a real `head-worker` process) answers every one, the bad ones with `input_rejected`,
 //! and is still serving afterwards.
 
 use shm_types::qos::{self, ChannelQos};
-use shm_types::{pattern, HeadOutputHeader, KvHeader, OutputStatus, ServiceNames};
+use shm_types::{pattern, HeadOutputHeader, KvDtype, KvHeader, OutputStatus, ServiceNames};
 use std::process::{Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -59,12 +60,13 @@ fn bad_kv_samples_are_answered_and_the_head_keeps_serving() {
     // Until the head's subscriber is connected, a sample could reach nobody.
     std::thread::sleep(Duration::from_millis(300));
 
-    let send = |seq: u64, len: usize, fingerprint_off: bool| {
+    let send = |seq: u64, len: usize, fingerprint_off: bool, dtype_code: u32| {
         let sample = kv_pub.loan_slice_uninit(len).unwrap();
         let values = pattern::frame_values(seq);
         let mut sample = sample.write_from_fn(values);
         let h: &mut KvHeader = sample.user_header_mut();
-        shape.write_header(h);
+        shape.write_header(h, KvDtype::F32);
+        h.dtype = dtype_code;
         h.seq = seq;
         h.kv_seq = seq;
         h.kv_source = 0;
@@ -72,7 +74,7 @@ fn bad_kv_samples_are_answered_and_the_head_keeps_serving() {
             // The shape of another hub: one more layer.
             let mut other = shape;
             other.num_layers += 1;
-            other.write_header(h);
+            other.write_header(h, KvDtype::F32);
             h.seq = seq;
             h.kv_seq = seq;
         }
@@ -80,15 +82,17 @@ fn bad_kv_samples_are_answered_and_the_head_keeps_serving() {
         kv_notifier.notify().unwrap();
     };
     let total = layout.total_len();
+    let (f32_code, unknown) = (KvDtype::F32 as u32, 9);
     let plan = [
-        (0, total, false, OutputStatus::Ok),
-        (1, total, true, OutputStatus::InputRejected),
-        (2, total - 7, false, OutputStatus::InputRejected),
-        (3, total, false, OutputStatus::Ok),
+        (0, total, false, f32_code, OutputStatus::Ok),
+        (1, total, true, f32_code, OutputStatus::InputRejected),
+        (2, total - 7, false, f32_code, OutputStatus::InputRejected),
+        (3, total, false, unknown, OutputStatus::InputRejected),
+        (4, total, false, f32_code, OutputStatus::Ok),
     ];
     let mut got = Vec::new();
-    for &(seq, len, off, _) in &plan {
-        send(seq, len, off);
+    for &(seq, len, off, code, _) in &plan {
+        send(seq, len, off, code);
         let deadline = Instant::now() + Duration::from_secs(10);
         loop {
             if let Some(sample) = out_sub.receive().unwrap() {
@@ -109,7 +113,7 @@ fn bad_kv_samples_are_answered_and_the_head_keeps_serving() {
     let output = head.wait_with_output().unwrap();
     let log = String::from_utf8_lossy(&output.stderr);
     assert!(still_running, "the head exited on a bad sample: {log}");
-    for ((seq, status, values), (want_seq, _, _, want)) in got.iter().zip(&plan) {
+    for ((seq, status, values), (want_seq, _, _, _, want)) in got.iter().zip(&plan) {
         assert_eq!(*seq, *want_seq);
         assert_eq!(*status, *want as u32, "sample {seq}: {log}");
         if *want == OutputStatus::Ok {
@@ -119,4 +123,5 @@ fn bad_kv_samples_are_answered_and_the_head_keeps_serving() {
     }
     assert!(log.contains("KV sample refused (1 so far)"), "{log}");
     assert!(log.contains("KV sample refused (2 so far)"), "{log}");
+    assert!(log.contains("KV dtype code 9 is unknown"), "{log}");
 }

@@ -11,6 +11,7 @@
 //! duration_s = 30.0     # alternative to frames: frames = ceil(duration_s * rate_hz)
 //! rate_hz = 10.0        # fixed-rate schedule of the producer
 //! delivery = "latest"   # | "lossless"
+//! kv_dtype = "bf16"     # | "f32": the KV cache's values in shared memory
 //! wakeup = "waitset"    # | "spin" (busy-poll: lowest latency, one core at 100 %)
 //! ready_timeout_s = 60.0
 //! drain_timeout_s = 5.0 # after the last frame, how long the producer waits for outputs
@@ -43,7 +44,7 @@
 
 pub use dit::Precision;
 use serde::{Deserialize, Serialize};
-use shm_types::{rope3d_split, services, Delivery, KvShape};
+use shm_types::{rope3d_split, services, Delivery, KvDtype, KvShape};
 use std::path::{Path, PathBuf};
 
 use crate::wait::Wakeup;
@@ -91,6 +92,8 @@ pub struct PipelineSection {
     pub duration_s: Option<f64>,
     pub rate_hz: f64,
     pub delivery: Delivery,
+    /// The KV cache's values in shared memory (DESIGN §11): bf16 halves every hop's bytes.
+    pub kv_dtype: KvDtype,
     pub wakeup: Wakeup,
     pub ready_timeout_s: f64,
     pub drain_timeout_s: f64,
@@ -105,6 +108,7 @@ impl Default for PipelineSection {
             duration_s: None,
             rate_hz: 10.0,
             delivery: Delivery::Latest,
+            kv_dtype: KvDtype::Bf16,
             wakeup: Wakeup::Waitset,
             ready_timeout_s: 60.0,
             drain_timeout_s: 5.0,
@@ -804,17 +808,21 @@ impl PipelineConfig {
 
 /// The `[hub]` table of a model file and its `preset` key (other tables are ignored), for the
 /// loaders below.
-fn read_hub_table(path: &Path) -> Result<(Option<String>, Option<toml::Table>), ConfigError> {
+/// A TOML file's root table.
+fn read_root(path: &Path) -> Result<toml::Table, ConfigError> {
     let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
         path: path.to_path_buf(),
         source,
     })?;
-    let mut root: toml::Table = text
-        .parse()
+    text.parse()
         .map_err(|e: toml::de::Error| ConfigError::Parse {
             path: path.to_path_buf(),
             message: e.to_string(),
-        })?;
+        })
+}
+
+fn read_hub_table(path: &Path) -> Result<(Option<String>, Option<toml::Table>), ConfigError> {
+    let mut root = read_root(path)?;
     let hub = match root.remove("hub") {
         Some(toml::Value::Table(t)) => Some(t),
         _ => None,
@@ -847,6 +855,21 @@ pub fn load_hub_precision(path: &Path) -> Result<Precision, ConfigError> {
         Some(v) => v.clone().try_into().map_err(|_| ConfigError::Invalid {
             path: path.to_path_buf(),
             field: "hub.precision".into(),
+            message: "must be \"bf16\" or \"f32\"".into(),
+        }),
+    }
+}
+
+/// `[pipeline] kv_dtype` of a pipeline or model file (`bf16` when unset), for `hub-worker once`.
+pub fn load_kv_dtype(path: &Path) -> Result<KvDtype, ConfigError> {
+    match read_root(path)?
+        .get("pipeline")
+        .and_then(|p| p.get("kv_dtype"))
+    {
+        None => Ok(KvDtype::default()),
+        Some(v) => v.clone().try_into().map_err(|_| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            field: "pipeline.kv_dtype".into(),
             message: "must be \"bf16\" or \"f32\"".into(),
         }),
     }

@@ -139,7 +139,11 @@ fn print_abi() {
             })
         })
         .collect();
-    let abi = serde_json::json!({"abi_version": shm_types::ABI_VERSION, "headers": headers});
+    let kv_dtypes: serde_json::Map<String, serde_json::Value> = shm_types::KvDtype::ALL
+        .iter()
+        .map(|d| (d.name().to_string(), (*d as u32).into()))
+        .collect();
+    let abi = serde_json::json!({"abi_version": shm_types::ABI_VERSION, "headers": headers, "kv_dtypes": kv_dtypes});
     println!("{}", serde_json::to_string_pretty(&abi).unwrap_or_default());
 }
 

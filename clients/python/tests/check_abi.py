@@ -16,6 +16,9 @@ def main() -> int:
     errors = []
     if rust["abi_version"] != abi.ABI_VERSION:
         errors.append(f"ABI version: Rust {rust['abi_version']}, Python {abi.ABI_VERSION}")
+    py_dtypes = {name: code for code, name in abi.KV_DTYPES.items()}
+    if rust.get("kv_dtypes") != py_dtypes:
+        errors.append(f"KV dtypes: Rust {rust.get('kv_dtypes')}, Python {py_dtypes}")
     py = {h.__name__: h for h in abi.HEADERS}
     for r in rust["headers"]:
         name = r["name"]

@@ -2,13 +2,14 @@
 
 from .abi import HEADERS, FrameHeader, HeadOutputHeader, KvHeader
 from .broker import ActionChunkBroker
-from .client import LoanedFrame, Output, WamClient, WamClientError
+from .client import KvCache, LoanedFrame, Output, WamClient, WamClientError
 
 __all__ = [
     "ActionChunkBroker",
     "FrameHeader",
     "HEADERS",
     "HeadOutputHeader",
+    "KvCache",
     "KvHeader",
     "LoanedFrame",
     "Output",

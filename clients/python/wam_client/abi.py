@@ -6,7 +6,7 @@ side reports (`wamctl abi`): the test fails when the two drift. Keep the field o
 
 import ctypes
 
-ABI_VERSION = 1
+ABI_VERSION = 2
 MAX_PROPRIO = 32
 PROMPT_TEXT_MAX = 255
 
@@ -14,6 +14,10 @@ ENCODING_LATENT_F32 = 0
 ENCODING_RGB8 = 1
 
 STATUS_NAMES = {0: "ok", 1: "mismatch", 2: "input_rejected"}
+
+# `KvHeader.dtype` (shm-types `KvDtype`): how the KV payload's values are stored. A bf16 payload
+# packs two values per 4-byte storage word; `payload_len` counts values.
+KV_DTYPES = {0: "f32", 1: "bf16"}
 
 
 class FrameHeader(ctypes.Structure):

@@ -42,6 +42,89 @@ class Output:
             self._sample = None
 
 
+class KvCache:
+    """One frame's KV cache as the hub published it, viewed in shared memory (zero-copy).
+
+    `dtype` is "f32" or "bf16" (the pipeline's `kv_dtype`). `payload` views every value in place:
+    float32 for f32; for bf16 `ml_dtypes.bfloat16` where that package is installed, else uint16
+    (the raw bits). `k(layer)`, `v(layer)` ([S_v, D'_v]) and `context()` ([rows, text_dim]) are
+    views of it; `to_float32(a)` widens any of them into a new float32 array (for bf16, a shift of
+    each value into the top half of a float32: exact). Valid until `release()` or the next
+    `receive_kv()`; copy what you keep longer.
+    """
+
+    def __init__(self, sample, header: abi.KvHeader):
+        self.header = header
+        self.seq = int(header.seq)
+        code = int(header.dtype)
+        if code not in abi.KV_DTYPES:
+            raise WamClientError(f"KV dtype code {code} is unknown to this client (knows {abi.KV_DTYPES})")
+        self.dtype = abi.KV_DTYPES[code]
+        self.num_layers = int(header.num_layers)
+        self.num_tokens = int(header.num_tokens)
+        self.kv_dim = int(header.kv_dim)
+        self.context_rows = int(header.context_rows)
+        self.text_dim = int(header.text_dim)
+        n = int(header.payload_len)
+        want = 2 * self.num_layers * self.num_tokens * self.kv_dim + self.context_rows * self.text_dim
+        if n != want:
+            raise WamClientError(f"KV header says {n} values, its shape implies {want}")
+        ctype = ctypes.c_float if self.dtype == "f32" else ctypes.c_uint16
+        raw = np.ctypeslib.as_array((ctype * n).from_address(sample.payload_ptr))
+        if self.dtype == "bf16" and _BFLOAT16 is not None:
+            raw = raw.view(_BFLOAT16)
+        self.payload = raw
+        self._sample = sample
+
+    def _section(self, index: int) -> np.ndarray:
+        sec = self.num_tokens * self.kv_dim
+        return self.payload[index * sec : (index + 1) * sec].reshape(self.num_tokens, self.kv_dim)
+
+    def k(self, layer: int) -> np.ndarray:
+        """Layer `layer`'s keys (normed, 3D-rotated), [S_v, D'_v], in place."""
+        return self._section(2 * self._layer(layer))
+
+    def v(self, layer: int) -> np.ndarray:
+        """Layer `layer`'s values, [S_v, D'_v], in place."""
+        return self._section(2 * self._layer(layer) + 1)
+
+    def context(self) -> np.ndarray:
+        """The raw context rows (prompt rows, then the proprio row), [rows, text_dim], in place."""
+        start = 2 * self.num_layers * self.num_tokens * self.kv_dim
+        return self.payload[start:].reshape(self.context_rows, self.text_dim)
+
+    def _layer(self, layer: int) -> int:
+        if not 0 <= layer < self.num_layers:
+            raise WamClientError(f"layer {layer}: the cache has layers 0..{self.num_layers - 1}")
+        return layer
+
+    def bits(self, a: np.ndarray) -> np.ndarray:
+        """A bf16 view `a` as its uint16 bits (in place); an f32 view as it is."""
+        return a.view(np.uint16) if self.dtype == "bf16" else a
+
+    def to_float32(self, a: Optional[np.ndarray] = None) -> np.ndarray:
+        """`a` (default: the whole payload) as a new float32 array."""
+        a = self.payload if a is None else a
+        if self.dtype == "f32":
+            return np.array(a, dtype=np.float32)
+        return (a.view(np.uint16).astype(np.uint32) << 16).view(np.float32)
+
+    def release(self) -> None:
+        """Hands the sample back to the hub's pool; the views must not be used afterwards."""
+        self.payload = np.empty(0, dtype=np.float32)
+        if self._sample is not None:
+            self._sample.delete()
+            self._sample = None
+
+
+try:  # the bfloat16 numpy dtype, where the package is installed
+    import ml_dtypes as _ml_dtypes
+
+    _BFLOAT16 = np.dtype(_ml_dtypes.bfloat16)
+except ImportError:
+    _BFLOAT16 = None
+
+
 def _service(name: str) -> "iox2.ServiceName":
     return iox2.ServiceName.new(name)
 
@@ -66,6 +149,9 @@ class WamClient:
     `connect_timeout_s`: how long to wait for the pipeline to come up; a client may start first.
     `wait_for_sink`: also wait for the sink of `wamctl run` ([producer] external = true), so that
     the latency report sees the first frame too; False for pipelines started some other way.
+    `kv`: also read the hub's KV cache (`receive_kv`); the KV channel keeps one spare reader slot
+    for this. In a `lossless` pipeline the hub then waits for this client too: call `receive_kv`
+    for every frame.
     """
 
     def __init__(
@@ -76,6 +162,7 @@ class WamClient:
         connect_timeout_s: float = 60.0,
         node_name: str = "python-client",
         wait_for_sink: bool = True,
+        kv: bool = False,
     ):
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         self.namespace = namespace
@@ -106,6 +193,13 @@ class WamClient:
             factories[h] = self._open(service, ctypes.c_float, abi.HeadOutputHeader, deadline)
             self._outs[h] = factories[h].subscriber_builder().create()
             self._listeners[h] = self._event(service, deadline).listener_builder().create()
+        self._kv_sub = None
+        self._kv_held = None
+        if kv:
+            service = f"{namespace}/kv"
+            self._kv = self._open(service, ctypes.c_float, abi.KvHeader, deadline)
+            self._kv_sub = self._kv.subscriber_builder().create()
+            self._kv_listener = self._event(service, deadline).listener_builder().create()
         # The pipeline is up once the hub reads frames and every head publishes its outputs.
         self._wait_for(
             deadline, lambda: self._frames.dynamic_config.number_of_subscribers >= 1, "the hub"
@@ -286,6 +380,31 @@ class WamClient:
                 return None
             self._listeners[head].timed_wait(iox2.Duration.from_secs_f64(min(left, 0.1)))
 
+    def receive_kv(self, timeout: float = 1.0) -> Optional[KvCache]:
+        """The next KV cache the hub published, waiting at most `timeout` seconds; None on
+        timeout. Needs `WamClient(kv=True)`. Hands the previous one back to the hub's pool."""
+        if self._kv_sub is None:
+            raise WamClientError("receive_kv() needs WamClient(..., kv=True)")
+        if self._kv_held is not None:
+            self._kv_held.release()
+            self._kv_held = None
+        deadline = time.monotonic() + timeout
+        while True:
+            sample = self._kv_sub.receive()
+            if sample is not None:
+                h = sample.user_header().contents
+                if int(h.abi_version) != abi.ABI_VERSION:
+                    sample.delete()
+                    raise WamClientError(
+                        f"the hub speaks ABI version {h.abi_version}, this client {abi.ABI_VERSION}"
+                    )
+                self._kv_held = KvCache(sample, h)
+                return self._kv_held
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self._kv_listener.timed_wait(iox2.Duration.from_secs_f64(min(left, 0.1)))
+
     @staticmethod
     def _output(sample) -> Output:
         h = sample.user_header().contents
@@ -320,6 +439,10 @@ class WamClient:
         for out in self._held.values():
             out.release()
         self._held.clear()
+        if self._kv_held is not None:
+            self._kv_held.release()
+            self._kv_held = None
+        self._kv_sub = None
         self._outs.clear()
         self._listeners.clear()
         self._frame_pub = None

@@ -435,8 +435,7 @@ impl DockedHead for ActionHead {
         }
         Ok(HeadOutcome {
             status: OutputStatus::Ok,
-            kv_bytes_read: std::mem::size_of_val(kv.payload()) as u64
-                - (kv.layout.context_len() * std::mem::size_of::<f32>()) as u64,
+            kv_bytes_read: kv.kv_bytes(),
         })
     }
 }

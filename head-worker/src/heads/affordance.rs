@@ -69,7 +69,7 @@ impl DockedHead for AffordanceHead {
         self.heatmap(out);
         Ok(HeadOutcome {
             status: OutputStatus::Ok,
-            kv_bytes_read: (kv.layout.kv_len() * 4) as u64,
+            kv_bytes_read: kv.kv_bytes(),
         })
     }
 }

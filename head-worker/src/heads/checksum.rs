@@ -5,7 +5,7 @@
 //! profiling head.
 
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
-use shm_types::{pattern, KvCacheView, KvShape, OutputStatus};
+use shm_types::{pattern, KvCacheView, KvShape, KvValues, OutputStatus};
 use wam_runtime::config::HeadEntry;
 
 pub struct ChecksumHead {
@@ -28,13 +28,20 @@ impl ChecksumHead {
     }
 }
 
-/// Counts the values that are NaN or infinite.
-fn finite_check(data: &[f32]) -> pattern::PatternCheck {
-    let mismatches = data.iter().map(|v| u64::from(!v.is_finite())).sum();
+/// Counts the values that are NaN or infinite (bf16: all exponent bits set, as in f32).
+fn finite_check(data: KvValues<'_>) -> pattern::PatternCheck {
+    match data {
+        KvValues::F32(v) => count_bad(v, |x| !x.is_finite()),
+        KvValues::Bf16(v) => count_bad(v, |&b| b & 0x7f80 == 0x7f80),
+    }
+}
+
+fn count_bad<T>(data: &[T], bad: impl Fn(&T) -> bool) -> pattern::PatternCheck {
+    let mismatches = data.iter().map(|v| u64::from(bad(v))).sum();
     pattern::PatternCheck {
         mismatches,
         first_mismatch: (mismatches > 0)
-            .then(|| data.iter().position(|v| !v.is_finite()))
+            .then(|| data.iter().position(bad))
             .flatten(),
     }
 }
@@ -54,7 +61,7 @@ impl DockedHead for ChecksumHead {
 
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
         let check = match kv.header.kv_source {
-            0 => pattern::check(kv.header.seq, kv.payload()),
+            0 => pattern::check_values(kv.header.seq, kv.payload()),
             1 => finite_check(kv.payload()),
             other => {
                 return Err(HeadError(format!(
@@ -71,7 +78,7 @@ impl DockedHead for ChecksumHead {
             } else {
                 OutputStatus::Mismatch
             },
-            kv_bytes_read: std::mem::size_of_val(kv.payload()) as u64,
+            kv_bytes_read: kv.payload().bytes() as u64,
         })
     }
 }
@@ -79,7 +86,7 @@ impl DockedHead for ChecksumHead {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use shm_types::{rope3d_split, KvHeader};
+    use shm_types::{rope3d_split, KvBuffer, KvDtype, KvHeader};
 
     fn shape() -> KvShape {
         KvShape {
@@ -108,43 +115,58 @@ mod tests {
 
     #[test]
     fn verifies_every_value_and_finds_a_flipped_bit() {
+        for dtype in KvDtype::ALL {
+            verify_in(dtype);
+        }
+    }
+
+    /// The pattern in `dtype`: all of it accepted, one flipped bit and one NaN found.
+    fn verify_in(dtype: KvDtype) {
         let s = shape();
         let layout = s.layout();
         let mut h = KvHeader::default();
-        s.write_header(&mut h);
+        s.write_header(&mut h, dtype);
         h.seq = 11;
         let seed = pattern::seed_for(11);
-        let mut data: Vec<f32> = (0..layout.total_len())
+        let values: Vec<f32> = (0..layout.total_len())
             .map(|i| pattern::value(seed, i))
             .collect();
+        let mut data = KvBuffer::from_f32(dtype, &values);
         let mut head = ChecksumHead::load(&entry(), s).unwrap();
         let mut out = [0.0; 3];
-        let view = KvCacheView::new(&h, layout, &data).unwrap();
+        let view = KvCacheView::new(&h, layout, data.values()).unwrap();
         let o = head.forward(&view, &mut out).unwrap();
-        assert_eq!(o.status, OutputStatus::Ok);
-        assert_eq!(o.kv_bytes_read, layout.total_bytes() as u64);
-        assert_eq!(out, [1.0, 0.0, -1.0]);
+        assert_eq!(o.status, OutputStatus::Ok, "{dtype}");
+        assert_eq!(o.kv_bytes_read, layout.total_bytes(dtype) as u64);
+        assert_eq!(out, [1.0, 0.0, -1.0], "{dtype}");
         // One flipped bit in the last context value.
-        let last = data.len() - 1;
-        data[last] = f32::from_bits(data[last].to_bits() ^ 0x10);
-        let view = KvCacheView::new(&h, layout, &data).unwrap();
+        let last = layout.total_len() - 1;
+        let set =
+            |data: &mut KvBuffer, i: usize, f32_bits: fn(u32) -> u32, bf16_bits: fn(u16) -> u16| {
+                match data {
+                    KvBuffer::F32(v) => v[i] = f32::from_bits(f32_bits(v[i].to_bits())),
+                    KvBuffer::Bf16(v) => v[i] = bf16_bits(v[i]),
+                }
+            };
+        set(&mut data, last, |b| b ^ 0x10, |b| b ^ 0x10);
+        let view = KvCacheView::new(&h, layout, data.values()).unwrap();
         let o = head.forward(&view, &mut out).unwrap();
-        assert_eq!(o.status, OutputStatus::Mismatch);
-        assert_eq!(out, [0.0, 1.0, last as f32]);
+        assert_eq!(o.status, OutputStatus::Mismatch, "{dtype}");
+        assert_eq!(out, [0.0, 1.0, last as f32], "{dtype}");
         // Model KV: any finite values pass, a NaN does not.
         h.kv_source = 1;
-        let view = KvCacheView::new(&h, layout, &data).unwrap();
+        let view = KvCacheView::new(&h, layout, data.values()).unwrap();
         assert_eq!(
             head.forward(&view, &mut out).unwrap().status,
             OutputStatus::Ok
         );
-        data[5] = f32::NAN;
-        let view = KvCacheView::new(&h, layout, &data).unwrap();
+        set(&mut data, 5, |_| f32::NAN.to_bits(), |_| 0x7fc0);
+        let view = KvCacheView::new(&h, layout, data.values()).unwrap();
         assert_eq!(
             head.forward(&view, &mut out).unwrap().status,
             OutputStatus::Mismatch
         );
-        assert_eq!(out, [0.0, 1.0, 5.0]);
+        assert_eq!(out, [0.0, 1.0, 5.0], "{dtype}");
     }
 
     #[test]

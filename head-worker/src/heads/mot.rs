@@ -81,6 +81,11 @@ struct Scratch {
     ctx_tmp: Vec<f32>,
     block: BlockScratch,
     self_scratch: AttentionScratch,
+    /// One hub layer's K and V `[S_v, D'_v]` widened to f32, and the raw context rows, for a
+    /// bf16 cache (an f32 cache is read where it lies).
+    hub_k: Vec<f32>,
+    hub_v: Vec<f32>,
+    context_raw: Vec<f32>,
 }
 
 pub struct MotHead {
@@ -143,6 +148,9 @@ impl MotHead {
             ctx_tmp: vec![0.0; rows * d],
             block: BlockScratch::new(&blocks[0], cfg.num_heads, hz, rows),
             self_scratch: AttentionScratch::new(cfg.num_heads, cfg.head_dim, hz, hz + s),
+            hub_k: vec![0.0; s * width],
+            hub_v: vec![0.0; s * width],
+            context_raw: vec![0.0; rows * text_dim],
         };
         Ok(Self {
             action_encoder,
@@ -174,8 +182,9 @@ impl MotHead {
     fn prepare_context(&mut self, kv: &KvCacheView<'_>) {
         let rows = kv.layout.context_rows;
         let sc = &mut self.sc;
+        let context = kv.context().as_f32_or_widen(&mut sc.context_raw);
         self.text_embedding
-            .forward(kv.context(), rows, &mut sc.ctx_tmp, &mut sc.ctx, self.par);
+            .forward(context, rows, &mut sc.ctx_tmp, &mut sc.ctx, self.par);
         let cross = self.cross_k.iter_mut().zip(self.cross_v.iter_mut());
         for (b, (k, v)) in self.blocks.iter().zip(cross) {
             let ca = b
@@ -202,7 +211,10 @@ impl MotHead {
             let m = Modulation::split(&self.step_mod[step][i], d);
             let blk = &mut sc.block;
             b.pre_attention(&sc.a, hz, &m, &cx, blk, (&mut sc.k, &mut sc.v), true);
-            // Hub layer i's K̂ and V, as they are, where they lie in shared memory.
+            // Hub layer i's K̂ and V, as they are, where they lie in shared memory (f32), or
+            // widened into the one-layer scratch (bf16: the attention's products read f32).
+            let hub_k = kv.k(i).as_f32_or_widen(&mut sc.hub_k);
+            let hub_v = kv.v(i).as_f32_or_widen(&mut sc.hub_v);
             let segs = [
                 KvSegment {
                     k: &sc.k,
@@ -211,8 +223,8 @@ impl MotHead {
                     stride: width,
                 },
                 KvSegment {
-                    k: kv.k(i),
-                    v: kv.v(i),
+                    k: hub_k,
+                    v: hub_v,
                     rows: s,
                     stride: width,
                 },
@@ -303,7 +315,7 @@ impl DockedHead for MotHead {
         self.noise_buf = noise;
         Ok(HeadOutcome {
             status: OutputStatus::Ok,
-            kv_bytes_read: std::mem::size_of_val(kv.payload()) as u64,
+            kv_bytes_read: kv.payload().bytes() as u64,
         })
     }
 }

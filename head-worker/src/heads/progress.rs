@@ -89,7 +89,7 @@ impl DockedHead for ProgressHead {
         out[0] = self.score();
         Ok(HeadOutcome {
             status: OutputStatus::Ok,
-            kv_bytes_read: (kv.layout.kv_len() * 4) as u64,
+            kv_bytes_read: kv.kv_bytes(),
         })
     }
 }

@@ -20,6 +20,7 @@ use dit::faer::{Accum, MatMut, MatRef};
 use dit::simd::HugePageBuf;
 use dit::Precision;
 use hub_worker::wan::WanHub;
+use shm_types::{KvBuffer, KvDtype};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -39,13 +40,46 @@ pub fn time(warmup: usize, iters: usize, mut f: impl FnMut()) -> Timing {
     for _ in 0..warmup {
         f();
     }
-    let mut t: Vec<f64> = (0..iters.max(1))
+    let t: Vec<f64> = (0..iters.max(1))
         .map(|_| {
             let s = Instant::now();
             f();
             s.elapsed().as_secs_f64() * 1e3
         })
         .collect();
+    timing_of(t)
+}
+
+/// Runs `f(0)` and `f(1)` alternately, `warmup` times each and then `iters` times each timed:
+/// drift in the machine's state lands on both alike. Returns both timings and the median over
+/// the pairs of `f(1)`'s time over `f(0)`'s (each pair ran back to back).
+pub fn time_alternating(
+    warmup: usize,
+    iters: usize,
+    mut f: impl FnMut(usize),
+) -> (Timing, Timing, f64) {
+    for _ in 0..warmup {
+        f(0);
+        f(1);
+    }
+    let mut ms = [Vec::new(), Vec::new()];
+    for i in 0..iters.max(1) {
+        // Each variant goes first in every other pair.
+        for which in [i % 2, 1 - i % 2] {
+            let s = Instant::now();
+            f(which);
+            ms[which].push(s.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let mut ratios: Vec<f64> = ms[1].iter().zip(&ms[0]).map(|(b, a)| b / a).collect();
+    ratios.sort_by(f64::total_cmp);
+    let ratio = ratios[ratios.len() / 2];
+    let [a, b] = ms.map(timing_of);
+    (a, b, ratio)
+}
+
+/// The timing of `t` (milliseconds, any order).
+fn timing_of(mut t: Vec<f64>) -> Timing {
     t.sort_by(f64::total_cmp);
     let q = |p: f64| t[((t.len() - 1) as f64 * p).round() as usize];
     Timing {
@@ -365,16 +399,17 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
         let mut w = dit::WithPrecision::new(&mut seeded, precision);
         let mut hub = WanHub::load(&mut w, &demo, [1, 14, 28], 128, threads)?;
         let mut prompt = hub.prepare_prompt([1; 32], vec![0.1; 128 * demo.text_dim])?;
-        let mut kv = vec![0.0; hub.layout().total_len()];
+        // The cache in the pipeline's default dtype (`pipeline.kv_dtype = "bf16"`).
+        let mut kv = KvBuffer::zeros(KvDtype::Bf16, hub.layout().total_len());
         let latent: Vec<f32> = (0..48 * 14 * 28).map(|i| (i as f32 * 0.01).sin()).collect();
         let proprio = vec![0.1; demo.proprio_dim];
         // On rayon's pool, as the hub process runs it (`dit::on_pool`).
         let t = time(3, 30, || {
-            dit::on_pool(|| hub.forward(&latent, &proprio, &mut prompt, &mut kv))
+            dit::on_pool(|| hub.forward(&latent, &proprio, &mut prompt, kv.values_mut()))
                 .expect("shapes fixed above")
         });
         let bytes = hub.blocks.iter().map(block_weight_bytes).sum::<f64>()
-            + hub.layout().total_bytes() as f64;
+            + hub.layout().total_bytes(KvDtype::Bf16) as f64;
         rows.push(row(
             (
                 "hub forward, demo preset (30 layers, dim 128, S_v 98)",
@@ -392,11 +427,11 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
         let mut w = dit::WithPrecision::new(&mut seeded, precision);
         let mut hub = WanHub::load(&mut w, &paper, [1, 14, 28], 128, threads)?;
         let mut prompt = hub.prepare_prompt([2; 32], vec![0.1; 128 * paper.text_dim])?;
-        let mut kv = vec![0.0; hub.layout().total_len()];
+        let mut kv = KvBuffer::zeros(KvDtype::Bf16, hub.layout().total_len());
         let proprio = vec![0.1; paper.proprio_dim];
-        hub.forward(&latent, &proprio, &mut prompt, &mut kv)?;
+        hub.forward(&latent, &proprio, &mut prompt, kv.values_mut())?;
         let t = time(2, 10, || {
-            dit::on_pool(|| hub.run_full_block(0, &prompt, &mut kv))
+            dit::on_pool(|| hub.run_full_block(0, &prompt, kv.values_mut()))
         });
         let bytes = block_weight_bytes(&hub.blocks[0]);
         rows.push(row(
@@ -455,7 +490,7 @@ fn peer(threads: usize) -> Result<()> {
     let mut res = serde_json::Map::new();
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
-    let (kv, view) = (case.kv, case.view());
+    let (kv, view) = (case.kv, case.view(KvDtype::Bf16));
     for precision in [Precision::F32, Precision::Bf16] {
         let mut paper = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
         paper.num_layers = 1;
@@ -463,12 +498,12 @@ fn peer(threads: usize) -> Result<()> {
         let mut w = dit::WithPrecision::new(&mut seeded, precision);
         let mut hub = WanHub::load(&mut w, &paper, [1, 14, 28], 128, threads)?;
         let mut prompt = hub.prepare_prompt([2; 32], vec![0.1; 128 * paper.text_dim])?;
-        let mut kvbuf = vec![0.0; hub.layout().total_len()];
+        let mut kvbuf = KvBuffer::zeros(KvDtype::Bf16, hub.layout().total_len());
         let latent: Vec<f32> = (0..48 * 14 * 28).map(|i| (i as f32 * 0.01).sin()).collect();
         let proprio = vec![0.1; paper.proprio_dim];
-        hub.forward(&latent, &proprio, &mut prompt, &mut kvbuf)?;
+        hub.forward(&latent, &proprio, &mut prompt, kvbuf.values_mut())?;
         let t = time(2, 7, || {
-            dit::on_pool(|| hub.run_full_block(0, &prompt, &mut kvbuf))
+            dit::on_pool(|| hub.run_full_block(0, &prompt, kvbuf.values_mut()))
         });
         res.insert(format!("block {precision}"), t.median_ms.into());
         drop(hub);
@@ -493,15 +528,17 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
     let mot_cfg: head_worker::heads::mot::MotConfig = case.head_table("mot").try_into()?;
-    let (kv, view) = (case.kv, case.view());
+    // The pipeline's default cache (bf16), and the same values in f32 for the side-by-side rows.
+    let (kv, view, view_f32) = (case.kv, case.view(KvDtype::Bf16), case.view(KvDtype::F32));
     let layout = kv.layout();
     let mut rows = Vec::new();
     let mut summary = serde_json::Map::new();
+    let mut summary_cache = serde_json::Map::new();
     let noise = vec![0.1; cfg.horizon * cfg.action_dim];
     let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
     // Bytes: the fast path reads every layer's K and V once, writes and re-reads the mixed
     // matrices, and reads W_k, W_v once; the literal path reads the cache and W_k, W_v per layer.
-    let kv_bytes = (layout.kv_len() * 4) as f64;
+    let kv_bytes = layout.kv_len() as f64 * 2.0;
     let mixed = (2 * cfg.num_heads * cfg.num_layers * layout.section_len() * 4) as f64;
     // Every stage in both precisions, side by side (DESIGN §11), each against its own ceiling.
     for precision in [Precision::F32, Precision::Bf16] {
@@ -511,7 +548,21 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         let n = head.dock.fused_len();
         let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
         let dock_w = head.dock.weight_bytes() as f64;
-        let fast = time(2, 10, || head.dock.fuse(&view, &mut fk, &mut fv));
+        // From an f32 cache and from a bf16 cache, alternating (DESIGN §11: `kv_dtype`).
+        let views = [&view_f32, &view];
+        let (fast_f32, fast, bf16_over_f32) =
+            time_alternating(2, 10, |i| head.dock.fuse(views[i], &mut fk, &mut fv));
+        println!(
+            "{precision}: the fast docking from a bf16 cache takes {bf16_over_f32:.2}x its time from an f32 cache (median of paired runs)"
+        );
+        summary_cache.insert(precision.to_string(), bf16_over_f32.into());
+        rows.push(row(
+            ("docking, fast path, from an f32 cache", precision),
+            head.dock.flops_fast(),
+            2.0 * kv_bytes + 2.0 * mixed + dock_w,
+            fast_f32,
+            roof,
+        ));
         let fast_row = row(
             ("docking, fast path (layer mix first)", precision),
             head.dock.flops_fast(),
@@ -604,9 +655,13 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         "hub publish at 72.2 MB (loan, write the cache, send, notify): {}",
         fan.summary()
     );
+    let publish = transport::publish_by_dtype()?;
+    println!("{}", publish.summary());
     write_json(
         out,
-        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows, "precisions": summary, "fan_out": fan}),
+        serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows,
+            "precisions": summary, "docking_bf16_over_f32_cache": summary_cache,
+            "fan_out": fan, "publish_by_dtype": publish}),
     )
 }
 

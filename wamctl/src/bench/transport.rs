@@ -326,6 +326,23 @@ struct IceoryxHop {
     _node: iceoryx2::node::Node<shm_types::qos::Ipc>,
 }
 
+/// What one message writes into its sample before the send.
+#[derive(Clone, Copy)]
+enum Fill<'a> {
+    /// Only the two values the reader checks: a payload's contents do not matter to the
+    /// transport, and writing 144 MB just before the send would charge its cache write-back to
+    /// the hop (in the hub that cost belongs to the compute that fills it).
+    Ends,
+    /// The whole payload, copied from this buffer.
+    Copy(&'a [f32]),
+    /// The whole payload as `dtype` values, `layer` stored again and again (the hub writes one
+    /// layer's K and V at a time).
+    Layers {
+        dtype: shm_types::KvDtype,
+        layer: &'a [f32],
+    },
+}
+
 /// One message's timings, ns.
 struct Once {
     hop: u64,
@@ -363,9 +380,8 @@ impl IceoryxHop {
         })
     }
 
-    /// One message; `full`: the whole payload to write into the sample first (the fan-out
-    /// figure), else only the two values the reader checks.
-    fn once(&mut self, k: u64, full: Option<&[f32]>) -> Result<Once> {
+    /// One message, its payload written as `fill` says.
+    fn once(&mut self, k: u64, fill: Fill<'_>) -> Result<Once> {
         let len = self.len;
         // Readers sleep between frames in deployment (10 Hz): let them fall asleep here too.
         std::thread::sleep(GAP);
@@ -374,21 +390,34 @@ impl IceoryxHop {
             .publisher
             .loan_slice_uninit(len)
             .map_err(|e| anyhow!("loan: {e:?}"))?;
-        let mut sample = if let Some(full) = full {
+        let mut sample = match fill {
             // The fan-out figure: the hub's whole publish, its stores into the sample included.
-            sample.write_from_slice(full)
-        } else {
-            // Only the values the reader checks are written: a payload's contents do not matter
-            // to the transport, and writing 144 MB just before the send would charge its cache
-            // write-back to the hop (in the hub that cost belongs to the compute that fills it).
-            let mut sample = sample;
-            let p = sample.payload_mut();
-            p[0].write(0.0);
-            p[len - 1].write(0.0);
-            // SAFETY: the data segment is a shared-memory mapping that the OS zero-fills, and
-            // earlier samples only ever stored f32 values in it, so every element already holds
-            // initialized bytes, and any bit pattern is a valid f32.
-            unsafe { sample.assume_init() }
+            Fill::Copy(full) => sample.write_from_slice(full),
+            Fill::Ends | Fill::Layers { .. } => {
+                let mut sample = sample;
+                let p = sample.payload_mut();
+                p[0].write(0.0);
+                p[len - 1].write(0.0);
+                // SAFETY: the data segment is a shared-memory mapping that the OS zero-fills,
+                // and earlier samples only ever stored f32 storage words in it, so every element
+                // already holds initialized bytes, and any bit pattern is a valid f32.
+                let mut sample = unsafe { sample.assume_init() };
+                if let Fill::Layers { dtype, layer } = fill {
+                    // The hub's stores: one layer's K and V at a time from a cache-warm f32
+                    // buffer, copied (f32) or rounded (bf16) into the sample.
+                    let values = len * 4 / dtype.size();
+                    let mut kv =
+                        shm_types::KvValuesMut::from_words(sample.payload_mut(), dtype, values)
+                            .ok_or_else(|| {
+                                anyhow!("a sample of {len} words is not {values} {dtype} values")
+                            })?;
+                    for at in (0..values).step_by(layer.len()) {
+                        let n = layer.len().min(values - at);
+                        kv.store(at, &layer[..n]);
+                    }
+                }
+                sample
+            }
         };
         let p = sample.payload_mut();
         p[0] = sentinel(k);
@@ -447,7 +476,7 @@ fn run_interleaved(mode: Mode) -> Result<Vec<Cell>> {
     let mut cells: Vec<Cell> = hops.iter().map(|_| Cell::new()).collect();
     for k in 0..(warmup + iters) as u64 {
         for (hop, cell) in hops.iter_mut().zip(cells.iter_mut()) {
-            let o = hop.once(k, None)?;
+            let o = hop.once(k, Fill::Ends)?;
             if k as usize >= warmup {
                 cell.push(o);
             }
@@ -462,7 +491,7 @@ fn run_iceoryx(mode: Mode, len: usize, warmup: usize, iters: usize, tag: &str) -
     let warmup = warmup.max(hop.warmup);
     let mut cell = Cell::new();
     for k in 0..(warmup + iters) as u64 {
-        let o = hop.once(k, None)?;
+        let o = hop.once(k, Fill::Ends)?;
         if k as usize >= warmup {
             cell.push(o);
         }
@@ -739,6 +768,85 @@ impl FanOut {
     }
 }
 
+/// The hub's publish at the paper shape (30 layers x 98 tokens x 3072 channels, K and V) in
+/// both cache dtypes, messages alternating: loan, store every layer's K and V from a cache-warm
+/// one-layer f32 buffer (copied for f32, rounded for bf16), send, notify; one reader each.
+#[derive(Debug, serde::Serialize)]
+pub struct PublishByDtype {
+    pub values: usize,
+    pub iters: usize,
+    pub f32_mb: f64,
+    pub bf16_mb: f64,
+    pub f32_us: f64,
+    pub bf16_us: f64,
+    /// Median over the message pairs of bf16's publish over f32's (target at most 0.55).
+    pub bf16_over_f32: f64,
+}
+
+impl PublishByDtype {
+    pub fn summary(&self) -> String {
+        format!(
+            "hub publish at the paper shape (loan, store every layer, send, notify): f32 {:.1} MB median {:.0} us, bf16 {:.1} MB median {:.0} us: bf16 takes {:.2}x the f32 time over the message pairs (target <= 0.55x)",
+            self.f32_mb, self.f32_us, self.bf16_mb, self.bf16_us, self.bf16_over_f32
+        )
+    }
+}
+
+pub fn publish_by_dtype() -> Result<PublishByDtype> {
+    use shm_types::KvDtype;
+    let (layers, tokens, dim) = (30, 98, 3072);
+    let values = layers * 2 * tokens * dim;
+    let layer: Vec<f32> = (0..2 * tokens * dim)
+        .map(|i| ((i % 977) as f32 * 0.013).sin())
+        .collect();
+    let iters = 60;
+    let dtypes = KvDtype::ALL;
+    let mut set_ups = Vec::new();
+    for dtype in dtypes {
+        let tag = format!("pub-{dtype}");
+        set_ups.push(IceoryxHop::new(
+            Mode::ZeroCopyWaitset,
+            dtype.words(values),
+            1,
+            4,
+            &tag,
+        )?);
+    }
+    let warmup = set_ups.iter().map(|h| h.warmup).max().unwrap_or(0);
+    let mut cells = [Cell::new(), Cell::new()];
+    for k in 0..(warmup + iters) as u64 {
+        // Each dtype goes first in every other pair.
+        let order = if k % 2 == 0 { [0, 1] } else { [1, 0] };
+        for i in order {
+            let fill = Fill::Layers {
+                dtype: dtypes[i],
+                layer: &layer,
+            };
+            let o = set_ups[i].once(k, fill)?;
+            if k as usize >= warmup {
+                cells[i].push(o);
+            }
+        }
+    }
+    let med = |v: &[u64]| quantile(v, 0.5) / 1e3;
+    let mut pairs: Vec<f64> = cells[1]
+        .publish
+        .iter()
+        .zip(&cells[0].publish)
+        .map(|(&b, &a)| b as f64 / a.max(1) as f64)
+        .collect();
+    pairs.sort_by(f64::total_cmp);
+    Ok(PublishByDtype {
+        values,
+        iters,
+        f32_mb: (values * 4) as f64 / MB as f64,
+        bf16_mb: (values * 2) as f64 / MB as f64,
+        f32_us: med(&cells[0].publish),
+        bf16_us: med(&cells[1].publish),
+        bf16_over_f32: pairs[pairs.len() / 2],
+    })
+}
+
 pub fn fan_out() -> Result<FanOut> {
     fan_out_between(4)
 }
@@ -761,7 +869,7 @@ fn fan_out_between(readers: usize) -> Result<FanOut> {
     let mut one_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, 1, 4, "fan1")?;
     let mut other_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, readers, 4, "fan4")?;
     let full = vec![0.25f32; len];
-    let full = Some(&full[..]);
+    let full = Fill::Copy(&full);
     let warmup = one_hop.warmup.max(other_hop.warmup);
     let (mut one, mut four) = (Cell::new(), Cell::new());
     for k in 0..(warmup + iters) as u64 {
