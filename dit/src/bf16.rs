@@ -40,6 +40,90 @@ const PARALLEL_MIN_FLOPS: f64 = 4.0e6;
 /// The one bf16 rounding and widening, shared with the KV cache's writers and readers.
 pub use shm_types::dtype::{from_bf16, to_bf16};
 
+/// `src` rounded to bf16 (to nearest, ties to even; NaN stays NaN) into `dst`, the bits of
+/// [`to_bf16`] exactly: the hub's stores of a layer's K and V into a bf16 KV cache. On AVX-512
+/// (the table's `mix` variant: the KV cache's kernels) 32 values a step, and where `dst` lies in
+/// whole 64-byte lines, streaming stores (the heads read the cache from other cores, later: no
+/// line is read for ownership first, none evicts the hub's working set); fenced before returning.
+pub fn store_bf16(src: &[f32], dst: &mut [u16]) {
+    store_bf16_on(crate::kernels::table().mix, src, dst)
+}
+
+/// [`store_bf16`] split over rayon's pool in 64 KiB pieces where `par` has several threads.
+pub fn store_bf16_par(src: &[f32], dst: &mut [u16], par: Par) {
+    const PIECE: usize = 1 << 15;
+    if crate::is_parallel(par) && src.len() > PIECE {
+        dst.par_chunks_mut(PIECE)
+            .zip(src.par_chunks(PIECE))
+            .for_each(|(d, s)| store_bf16(s, d));
+    } else {
+        store_bf16(src, dst);
+    }
+}
+
+/// [`store_bf16`] on `variant` (the portable loop where the CPU lacks it).
+pub fn store_bf16_on(variant: crate::kernels::Variant, src: &[f32], dst: &mut [u16]) {
+    assert_eq!(
+        src.len(),
+        dst.len(),
+        "bf16 store of {} values into {}",
+        src.len(),
+        dst.len()
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        if variant == crate::kernels::Variant::Avx512 && variant.available() {
+            // SAFETY: AVX-512F is present (checked just above); the slices have equal lengths.
+            unsafe { store_bf16_avx512(src, dst) };
+            crate::simd::clear_upper_state();
+            return;
+        }
+    }
+    let _ = variant;
+    shm_types::dtype::round_into(src, dst);
+}
+
+/// # Safety
+/// The CPU must have AVX-512F; `src` and `dst` have the same length.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn store_bf16_avx512(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let n = src.len();
+    // Scalar up to the first 64-byte line of dst, so that the body's stores stream.
+    let head = dst.as_ptr().align_offset(64).min(n);
+    shm_types::dtype::round_into(&src[..head], &mut dst[..head]);
+    let body = (n - head) / 32 * 32;
+    let (sp, dp) = (src.as_ptr().add(head), dst.as_mut_ptr().add(head));
+    let (bias, one, quiet) = (
+        _mm512_set1_epi32(0x7fff),
+        _mm512_set1_epi32(1),
+        _mm512_set1_epi32(0x40),
+    );
+    // Each 16 values: b + 0x7fff + ((b >> 16) & 1), >> 16; NaN lanes: (b >> 16) | 0x40.
+    let round16 = |x: __m512| -> __m256i {
+        let b = _mm512_castps_si512(x);
+        let odd = _mm512_and_si512(_mm512_srli_epi32::<16>(b), one);
+        let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(b, _mm512_add_epi32(bias, odd)));
+        let nan = _mm512_or_si512(_mm512_srli_epi32::<16>(b), quiet);
+        let is_nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
+        _mm512_cvtepi32_epi16(_mm512_mask_blend_epi32(is_nan, rounded, nan))
+    };
+    for i in (0..body).step_by(32) {
+        // SAFETY: i + 32 <= body <= n - head: inside both slices; dp + i is 64-byte aligned
+        // (head aligned it, and 32 u16 are 64 bytes).
+        unsafe {
+            let lo = round16(_mm512_loadu_ps(sp.add(i)));
+            let hi = round16(_mm512_loadu_ps(sp.add(i + 16)));
+            let v = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(lo), hi);
+            _mm512_stream_si512(dp.add(i).cast(), v);
+        }
+    }
+    _mm_sfence();
+    let done = head + body;
+    shm_types::dtype::round_into(&src[done..], &mut dst[done..]);
+}
+
 /// W `[out_dim, in_dim]` as bf16 in the layout of the module doc.
 #[derive(Debug, Clone)]
 pub struct PackedBf16 {

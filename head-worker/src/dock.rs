@@ -222,12 +222,18 @@ impl Dock {
     }
 
     fn fuse_on_pool(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
-        let (s, dv, da, d) = (
-            self.tokens(),
-            self.hub.kv_dim() as usize,
-            self.cfg.width(),
-            self.cfg.head_dim,
-        );
+        self.mix_on_pool(kv);
+        self.project_and_gather(fused_k, fused_v);
+    }
+
+    /// Step one of the fast path on its own: the layer mix into the mixed matrices (for the
+    /// benchmarks that time the stages apart).
+    pub fn mix(&mut self, kv: &KvCacheView<'_>) {
+        dit::on_pool(|| self.mix_on_pool(kv));
+    }
+
+    fn mix_on_pool(&mut self, kv: &KvCacheView<'_>) {
+        let (s, dv) = (self.tokens(), self.hub.kv_dim() as usize);
         let (ha, la, lv) = (
             self.cfg.num_heads,
             self.cfg.num_layers,
@@ -267,6 +273,19 @@ impl Dock {
             mix(0, mixed_k, rope);
             mix(section, mixed_v, false);
         }
+    }
+
+    /// Steps two to five of the fast path on the mixed matrices: the projections per head, then
+    /// each fused row gathered, normed and re-rotated.
+    fn project_and_gather(&mut self, fused_k: &mut [f32], fused_v: &mut [f32]) {
+        let (s, dv, da, d) = (
+            self.tokens(),
+            self.hub.kv_dim() as usize,
+            self.cfg.width(),
+            self.cfg.head_dim,
+        );
+        let (ha, la) = (self.cfg.num_heads, self.cfg.num_layers);
+        let stride = self.token_stride;
         // K̃_j[:, h] = mixed_{h,j} · W[h rows]ᵀ into head h's own [S_v, D_a] block: the threads
         // split the heads (each weight read once; splitting the tokens had both threads read
         // every weight, and measured 1.03-1.16x as long).

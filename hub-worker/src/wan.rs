@@ -353,19 +353,6 @@ impl WanHub {
     }
 }
 
-/// `src` rounded to bf16 into `dst`, split over the pool's threads where `par` has several.
-fn round_parallel(src: &[f32], dst: &mut [u16], par: Par) {
-    use rayon::prelude::*;
-    const CHUNK: usize = 1 << 15;
-    if matches!(par, Par::Seq) {
-        shm_types::dtype::round_into(src, dst);
-    } else {
-        dst.par_chunks_mut(CHUNK)
-            .zip(src.par_chunks(CHUNK))
-            .for_each(|(d, s)| shm_types::dtype::round_into(s, d));
-    }
-}
-
 /// The cross-attention of a hub block (every hub block loads one).
 fn cross(b: &Block) -> &dit::block::CrossAttention {
     b.cross
@@ -408,7 +395,7 @@ impl BlockStep<'_> {
                 let mut layer = std::mem::take(&mut sc.layer_kv);
                 let (k, v) = layer.split_at_mut(section);
                 self.run(b, e, sc, k, v, cross);
-                round_parallel(&layer, &mut kv[start..start + 2 * section], self.par);
+                dit::bf16::store_bf16_par(&layer, &mut kv[start..start + 2 * section], self.par);
                 sc.layer_kv = layer;
             }
         }

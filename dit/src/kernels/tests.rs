@@ -178,3 +178,43 @@ fn rope_matches_f64_on_every_variant() {
         }
     }
 }
+
+/// The bf16 store against the scalar rounding (itself tested against f64 in shm-types) on every
+/// variant: every length up to a few steps, every start offset within a line, ties, NaN,
+/// infinities and subnormals, and nothing written outside the destination.
+#[test]
+fn bf16_store_matches_the_scalar_rounding_on_every_variant() {
+    let mut specials = vec![
+        f32::NAN,
+        -f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        0.0,
+        -0.0,
+        1.0 + 2f32.powi(-8),
+        1.0 + 3.0 * 2f32.powi(-8),
+        f32::MIN_POSITIVE / 3.0,
+        f32::MAX,
+    ];
+    specials.extend(values(200, 0.3).iter().map(|v| v * 1e3));
+    for variant in Variant::available_all() {
+        for len in (0..=70).chain([97, 200]) {
+            for offset in [0usize, 1, 7, 31] {
+                let src: Vec<f32> = (0..len)
+                    .map(|i| specials[(i * 7) % specials.len()])
+                    .collect();
+                let mut buf = vec![0xABCDu16; len + offset + 40];
+                let start = buf.as_ptr().align_offset(64) + offset;
+                crate::bf16::store_bf16_on(variant, &src, &mut buf[start..start + len]);
+                for (i, &b) in buf.iter().enumerate() {
+                    let want = if (start..start + len).contains(&i) {
+                        crate::bf16::to_bf16(src[i - start])
+                    } else {
+                        0xABCD
+                    };
+                    assert_eq!(b, want, "{variant} len {len} offset {offset} at {i}");
+                }
+            }
+        }
+    }
+}

@@ -8,6 +8,8 @@
 //! VAE encoder on a 224×448 frame (Wan2.2's dim 160, and the demo preset's dim 8).
 //! `head`: the action head at the paper shape: fast and literal docking, 10 denoising steps, the
 //! MoT baseline on the same cache, and the hub's publish cost with 1 and 4 docked heads.
+//! `kv`: the bf16 cache against the f32 cache side by side: the hub's publish at the paper shape
+//! and the fast docking from each (DESIGN §11, `pipeline.kv_dtype`).
 //! `transport`: one KV hop over five transports at four sizes ([`transport`]).
 //! `pipeline`: the demo pipeline end to end at 10 Hz for 60 s ([`pipeline`]).
 
@@ -750,6 +752,48 @@ fn paired_whole_head(
     }
 }
 
+/// The bf16 cache against the f32 cache, each pair of runs back to back: the hub's publish at the
+/// paper shape ([`transport::publish_by_dtype`]) and the action head's fast docking from the
+/// paper cache in each dtype, at both precisions.
+fn kv(threads: usize, out: &PathBuf) -> Result<()> {
+    use head_worker::heads::action::{ActionConfig, ActionHead};
+    println!("bench kv: the bf16 KV cache against the f32 one, side by side");
+    let publish = transport::publish_by_dtype()?;
+    println!("{}", publish.summary());
+    let case = head_worker::paper::PaperCase::new();
+    let cfg: ActionConfig = case.head_table("action").try_into()?;
+    let views = KvDtype::ALL.map(|d| case.view(d));
+    let mut docking = serde_json::Map::new();
+    for precision in [Precision::F32, Precision::Bf16] {
+        let mut seeded = dit::Seeded::new(0);
+        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut head = ActionHead::load(&mut w, cfg.clone(), case.kv, threads)?;
+        let n = head.dock.fused_len();
+        let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
+        let (from_f32, from_bf16, ratio) =
+            time_alternating(3, 20, |i| head.dock.fuse(&views[i], &mut fk, &mut fv));
+        println!(
+            "{precision} weights: the fast docking from the f32 cache median {:.1} ms, from the bf16 cache {:.1} ms: {ratio:.2}x over the run pairs (target <= 0.6x)",
+            from_f32.median_ms, from_bf16.median_ms
+        );
+        // Its first step alone, the only one that reads the cache.
+        let (mix_f32, mix_bf16, mix_ratio) = time_alternating(3, 20, |i| head.dock.mix(&views[i]));
+        println!(
+            "{precision} weights: of it the layer mix (the one step that reads the cache) from the f32 cache {:.1} ms, from the bf16 cache {:.1} ms: {mix_ratio:.2}x",
+            mix_f32.median_ms, mix_bf16.median_ms
+        );
+        docking.insert(
+            precision.to_string(),
+            serde_json::json!({"f32_cache_ms": from_f32.median_ms, "bf16_cache_ms": from_bf16.median_ms, "bf16_over_f32": ratio,
+                "mix_f32_cache_ms": mix_f32.median_ms, "mix_bf16_cache_ms": mix_bf16.median_ms, "mix_bf16_over_f32": mix_ratio}),
+        );
+    }
+    write_json(
+        out,
+        serde_json::json!({"suite": "kv", "threads": threads, "publish": publish, "docking": docking}),
+    )
+}
+
 /// The hub's publish cost with 1 and with 4 docked readers, measured in several rounds (each
 /// its own pair of set-ups, messages alternating between them): whether the fan-out target holds
 /// run after run on this machine, not just once.
@@ -824,9 +868,10 @@ pub fn run(args: BenchArgs) -> Result<i32> {
         "transport" => transport::run(&out)?,
         "pipeline" => pipeline::run(&config, seconds, &out)?,
         "fanout" => fanout(&out)?,
+        "kv" => kv(threads, &out)?,
         "peer" => peer(threads)?,
         other => bail!(
-            "unknown benchmark suite {other:?}; suites: hub, transport, head, pipeline, fanout, peer"
+            "unknown benchmark suite {other:?}; suites: hub, transport, head, kv, pipeline, fanout, peer"
         ),
     }
     Ok(0)

@@ -411,9 +411,25 @@ impl IceoryxHop {
                             .ok_or_else(|| {
                                 anyhow!("a sample of {len} words is not {values} {dtype} values")
                             })?;
+                    // The hub's own stores on the machine's cores: `store_bf16_par` for bf16
+                    // (as `hub_worker::wan` rounds each layer), a parallel copy for f32 (the
+                    // products' stores of K and V).
+                    let par = dit::par(wam_runtime::process::available_cores().len());
                     for at in (0..values).step_by(layer.len()) {
                         let n = layer.len().min(values - at);
-                        kv.store(at, &layer[..n]);
+                        match &mut kv {
+                            shm_types::KvValuesMut::F32(v) => {
+                                use rayon::prelude::*;
+                                let piece = (1 << 15).min(n);
+                                v[at..at + n]
+                                    .par_chunks_mut(piece)
+                                    .zip(layer[..n].par_chunks(piece))
+                                    .for_each(|(d, s)| d.copy_from_slice(s));
+                            }
+                            shm_types::KvValuesMut::Bf16(v) => {
+                                dit::bf16::store_bf16_par(&layer[..n], &mut v[at..at + n], par)
+                            }
+                        }
                     }
                 }
                 sample
