@@ -654,7 +654,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     write_plot(out, &rows, "action head and MoT stages: time by percentile")?;
     let fan = transport::fan_out()?;
     println!(
-        "hub publish at 72.2 MB (loan, write the cache, send, notify): {}",
+        "hub publish of the paper cache (bf16; loan, store every layer, send, notify): {}",
         fan.summary()
     );
     let publish = transport::publish_by_dtype()?;
@@ -800,7 +800,7 @@ fn kv(threads: usize, out: &PathBuf) -> Result<()> {
 fn fanout(out: &PathBuf) -> Result<()> {
     const ROUNDS: usize = 5;
     println!(
-        "bench fanout: {ROUNDS} rounds of 100 message pairs at 72.2 MB, 1 vs 4 readers and the A/A control 1 vs 1"
+        "bench fanout: {ROUNDS} rounds of 100 message pairs of the paper cache in bf16 (36.1 MB), 1 vs 4 readers and the A/A control 1 vs 1"
     );
     let (mut rounds, mut controls) = (Vec::new(), Vec::new());
     for r in 0..ROUNDS {

@@ -333,8 +333,6 @@ enum Fill<'a> {
     /// transport, and writing 144 MB just before the send would charge its cache write-back to
     /// the hop (in the hub that cost belongs to the compute that fills it).
     Ends,
-    /// The whole payload, copied from this buffer.
-    Copy(&'a [f32]),
     /// The whole payload as `dtype` values, `layer` stored again and again (the hub writes one
     /// layer's K and V at a time).
     Layers {
@@ -390,51 +388,40 @@ impl IceoryxHop {
             .publisher
             .loan_slice_uninit(len)
             .map_err(|e| anyhow!("loan: {e:?}"))?;
-        let mut sample = match fill {
-            // The fan-out figure: the hub's whole publish, its stores into the sample included.
-            Fill::Copy(full) => sample.write_from_slice(full),
-            Fill::Ends | Fill::Layers { .. } => {
-                let mut sample = sample;
-                let p = sample.payload_mut();
-                p[0].write(0.0);
-                p[len - 1].write(0.0);
-                // SAFETY: the data segment is a shared-memory mapping that the OS zero-fills,
-                // and earlier samples only ever stored f32 storage words in it, so every element
-                // already holds initialized bytes, and any bit pattern is a valid f32.
-                let mut sample = unsafe { sample.assume_init() };
-                if let Fill::Layers { dtype, layer } = fill {
-                    // The hub's stores: one layer's K and V at a time from a cache-warm f32
-                    // buffer, copied (f32) or rounded (bf16) into the sample.
-                    let values = len * 4 / dtype.size();
-                    let mut kv =
-                        shm_types::KvValuesMut::from_words(sample.payload_mut(), dtype, values)
-                            .ok_or_else(|| {
-                                anyhow!("a sample of {len} words is not {values} {dtype} values")
-                            })?;
-                    // The hub's own stores on the machine's cores: `store_bf16_par` for bf16
-                    // (as `hub_worker::wan` rounds each layer), a parallel copy for f32 (the
-                    // products' stores of K and V).
-                    let par = dit::par(wam_runtime::process::available_cores().len());
-                    for at in (0..values).step_by(layer.len()) {
-                        let n = layer.len().min(values - at);
-                        match &mut kv {
-                            shm_types::KvValuesMut::F32(v) => {
-                                use rayon::prelude::*;
-                                let piece = (1 << 15).min(n);
-                                v[at..at + n]
-                                    .par_chunks_mut(piece)
-                                    .zip(layer[..n].par_chunks(piece))
-                                    .for_each(|(d, s)| d.copy_from_slice(s));
-                            }
-                            shm_types::KvValuesMut::Bf16(v) => {
-                                dit::bf16::store_bf16_par(&layer[..n], &mut v[at..at + n], par)
-                            }
-                        }
+        let mut sample = sample;
+        let p = sample.payload_mut();
+        p[0].write(0.0);
+        p[len - 1].write(0.0);
+        // SAFETY: the data segment is a shared-memory mapping that the OS zero-fills, and earlier
+        // samples only ever stored f32 storage words in it, so every element already holds
+        // initialized bytes, and any bit pattern is a valid f32.
+        let mut sample = unsafe { sample.assume_init() };
+        if let Fill::Layers { dtype, layer } = fill {
+            // The fan-out figure: the hub's whole publish, its stores into the sample included,
+            // made as the hub makes them on the machine's cores: one layer's K and V at a time
+            // from a cache-warm f32 buffer, rounded by `store_bf16_par` for bf16 (as
+            // `hub_worker::wan` does), copied in parallel for f32 (the products' stores).
+            let values = len * 4 / dtype.size();
+            let mut kv = shm_types::KvValuesMut::from_words(sample.payload_mut(), dtype, values)
+                .ok_or_else(|| anyhow!("a sample of {len} words is not {values} {dtype} values"))?;
+            let par = dit::par(wam_runtime::process::available_cores().len());
+            for at in (0..values).step_by(layer.len()) {
+                let n = layer.len().min(values - at);
+                match &mut kv {
+                    shm_types::KvValuesMut::F32(v) => {
+                        use rayon::prelude::*;
+                        let piece = (1 << 15).min(n);
+                        v[at..at + n]
+                            .par_chunks_mut(piece)
+                            .zip(layer[..n].par_chunks(piece))
+                            .for_each(|(d, s)| d.copy_from_slice(s));
+                    }
+                    shm_types::KvValuesMut::Bf16(v) => {
+                        dit::bf16::store_bf16_par(&layer[..n], &mut v[at..at + n], par)
                     }
                 }
-                sample
             }
-        };
+        }
         let p = sample.payload_mut();
         p[0] = sentinel(k);
         p[len - 1] = -sentinel(k);
@@ -711,7 +698,7 @@ pub fn run(out: &Path) -> Result<()> {
         at72(Mode::TcpMsgpack)
     );
     println!(
-        "fan-out at 72.2 MB, the hub's publish (loan, write the cache, send, notify): {}",
+        "fan-out of the paper cache (bf16), the hub's publish (loan, store every layer, send, notify): {}",
         fanout.summary()
     );
     let svg_path = out.with_extension("svg");
@@ -808,13 +795,19 @@ impl PublishByDtype {
     }
 }
 
-pub fn publish_by_dtype() -> Result<PublishByDtype> {
-    use shm_types::KvDtype;
+/// Values of the paper cache's K and V (30 layers x 2 x 98 tokens x 3072 channels), and one
+/// layer's K and V as the hub holds them in f32 before storing them.
+fn paper_cache_and_layer() -> (usize, Vec<f32>) {
     let (layers, tokens, dim) = (30, 98, 3072);
-    let values = layers * 2 * tokens * dim;
-    let layer: Vec<f32> = (0..2 * tokens * dim)
+    let layer = (0..2 * tokens * dim)
         .map(|i| ((i % 977) as f32 * 0.013).sin())
         .collect();
+    (layers * 2 * tokens * dim, layer)
+}
+
+pub fn publish_by_dtype() -> Result<PublishByDtype> {
+    use shm_types::KvDtype;
+    let (values, layer) = paper_cache_and_layer();
     let iters = 60;
     let dtypes = KvDtype::ALL;
     let mut set_ups = Vec::new();
@@ -877,15 +870,21 @@ pub fn fan_out_control() -> Result<FanOut> {
 /// Publish with 1 reader against publish with `readers` (on pools of the same size), messages
 /// alternating, both written from one source buffer.
 fn fan_out_between(readers: usize) -> Result<FanOut> {
-    let len = (72.2 * MB as f64 / 4.0) as usize;
+    // The paper cache in the pipeline's default dtype (bf16: 36.1 MB), stored layer by layer as
+    // the hub stores it.
+    let dtype = shm_types::KvDtype::default();
+    let (values, layer) = paper_cache_and_layer();
+    let len = dtype.words(values);
     let iters = 100;
     // Both set-ups at once, messages alternating between them: drift in the machine's state
     // (memory bandwidth, the other tenants of the VM) lands on both alike.
     // The same pool for both (sized for 4 readers), so that only the number of readers differs.
     let mut one_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, 1, 4, "fan1")?;
     let mut other_hop = IceoryxHop::new(Mode::ZeroCopyWaitset, len, readers, 4, "fan4")?;
-    let full = vec![0.25f32; len];
-    let full = Fill::Copy(&full);
+    let full = Fill::Layers {
+        dtype,
+        layer: &layer,
+    };
     let warmup = one_hop.warmup.max(other_hop.warmup);
     let (mut one, mut four) = (Cell::new(), Cell::new());
     for k in 0..(warmup + iters) as u64 {
@@ -916,7 +915,7 @@ fn fan_out_between(readers: usize) -> Result<FanOut> {
     let paired = pairs[pairs.len() / 2];
     Ok(FanOut {
         readers,
-        size_mb: 72.2,
+        size_mb: (values * dtype.size()) as f64 / MB as f64,
         iters,
         one_us: a,
         four_us: b,
