@@ -72,8 +72,12 @@ pub fn store_bf16_on(variant: crate::kernels::Variant, src: &[f32], dst: &mut [u
     );
     #[cfg(target_arch = "x86_64")]
     {
-        if variant == crate::kernels::Variant::Avx512 && variant.available() {
-            // SAFETY: AVX-512F is present (checked just above); the slices have equal lengths.
+        if variant == crate::kernels::Variant::Avx512
+            && variant.available()
+            && std::arch::is_x86_feature_detected!("avx512bw")
+        {
+            // SAFETY: AVX-512F and BW are present (checked just above); the slices have equal
+            // lengths.
             unsafe { store_bf16_avx512(src, dst) };
             crate::simd::clear_upper_state();
             return;
@@ -84,9 +88,9 @@ pub fn store_bf16_on(variant: crate::kernels::Variant, src: &[f32], dst: &mut [u
 }
 
 /// # Safety
-/// The CPU must have AVX-512F; `src` and `dst` have the same length.
+/// The CPU must have AVX-512F and AVX-512BW; `src` and `dst` have the same length.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,avx512bw")]
 unsafe fn store_bf16_avx512(src: &[f32], dst: &mut [u16]) {
     use std::arch::x86_64::*;
     let n = src.len();
@@ -100,22 +104,31 @@ unsafe fn store_bf16_avx512(src: &[f32], dst: &mut [u16]) {
         _mm512_set1_epi32(1),
         _mm512_set1_epi32(0x40),
     );
-    // Each 16 values: b + 0x7fff + ((b >> 16) & 1), >> 16; NaN lanes: (b >> 16) | 0x40.
-    let round16 = |x: __m512| -> __m256i {
+    // Each 16 values: b + 0x7fff + ((b >> 16) & 1), >> 16; NaN lanes (rare: a blend only where
+    // the vector has one): (b >> 16) | 0x40.
+    let round16 = |x: __m512| -> __m512i {
         let b = _mm512_castps_si512(x);
-        let odd = _mm512_and_si512(_mm512_srli_epi32::<16>(b), one);
-        let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(b, _mm512_add_epi32(bias, odd)));
-        let nan = _mm512_or_si512(_mm512_srli_epi32::<16>(b), quiet);
+        let top = _mm512_srli_epi32::<16>(b);
+        let odd = _mm512_and_si512(top, one);
+        let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(_mm512_add_epi32(b, bias), odd));
         let is_nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
-        _mm512_cvtepi32_epi16(_mm512_mask_blend_epi32(is_nan, rounded, nan))
+        if is_nan == 0 {
+            rounded
+        } else {
+            _mm512_mask_blend_epi32(is_nan, rounded, _mm512_or_si512(top, quiet))
+        }
     };
+    // packus interleaves the two vectors' 128-bit lanes: this puts the 64-bit pieces back in
+    // order (lo 0-3, hi 0-3, lo 4-7, ... → lo 0-15, hi 0-15).
+    let order = _mm512_set_epi64(7, 5, 3, 1, 6, 4, 2, 0);
     for i in (0..body).step_by(32) {
         // SAFETY: i + 32 <= body <= n - head: inside both slices; dp + i is 64-byte aligned
         // (head aligned it, and 32 u16 are 64 bytes).
         unsafe {
             let lo = round16(_mm512_loadu_ps(sp.add(i)));
             let hi = round16(_mm512_loadu_ps(sp.add(i + 16)));
-            let v = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(lo), hi);
+            // Every lane holds a value below 2^16: the unsigned saturation never clips.
+            let v = _mm512_permutexvar_epi64(order, _mm512_packus_epi32(lo, hi));
             _mm512_stream_si512(dp.add(i).cast(), v);
         }
     }
