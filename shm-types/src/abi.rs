@@ -371,7 +371,7 @@ pub fn layouts() -> Vec<StructLayout> {
 }
 
 /// Views little-endian f32 bytes in place. `None` when the slice is misaligned or its length is
-/// not a multiple of 4 (frame payloads are 64-byte aligned by [`crate::qos`], so this holds).
+/// not a multiple of 4 (frame payloads start 8-aligned behind their 8-aligned header, so this holds).
 pub fn bytes_as_f32(bytes: &[u8]) -> Option<&[f32]> {
     // SAFETY: every bit pattern is a valid f32, and `align_to` only puts correctly aligned,
     // fully contained elements into the middle slice; we reject anything left over.

@@ -152,8 +152,10 @@ where
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<[T]>()
         .user_header::<H>()
-        // 64-byte alignment: f32 (and wider) views of byte payloads are always aligned.
-        .payload_alignment(Alignment::new(64).expect("64 is a power of two"))
+        // No `payload_alignment`: iceoryx2 0.10 pads every *element* of a slice payload to it
+        // (`chunk_layout`: `align(size, alignment) * len`), so 64 made a KV sample of f32 16x
+        // and a frame of bytes 64x its size in /dev/shm. Every header is a multiple of 8 bytes
+        // long and 8-aligned, so payloads start 8-aligned: f32 views of byte payloads hold.
         .enable_safe_overflow(qos.delivery == Delivery::Latest)
         .subscriber_max_buffer_size(qos.buffer)
         .subscriber_max_borrowed_samples(1)
@@ -268,6 +270,56 @@ pub fn listener(node: &Node<Ipc>, service: &str) -> Result<Listener<Ipc>, Channe
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The `*.data` files of /dev/shm (iceoryx2's publisher data segments) and their sizes.
+    fn data_segments() -> std::collections::HashMap<std::path::PathBuf, u64> {
+        std::fs::read_dir("/dev/shm")
+            .map(|d| {
+                d.flatten()
+                    .filter(|e| e.file_name().to_string_lossy().ends_with(".data"))
+                    .filter_map(|e| Some((e.path(), e.metadata().ok()?.len())))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    /// A publisher's data segment holds the pool and no more (within 10 % for iceoryx2's own
+    /// chunk headers), for the f32 KV payload and the byte frame payload alike, and payloads
+    /// start 8-aligned (f32 views of byte payloads hold).
+    #[test]
+    fn a_data_segment_is_the_pool_and_payloads_are_8_aligned() {
+        fn check<T, H>(node: &Node<Ipc>, tag: &str, len: usize)
+        where
+            T: Debug + ZeroCopySend + Default + Copy + 'static,
+            H: Debug + ZeroCopySend + Default + 'static,
+        {
+            let name = format!("shm-types-test-{}-{tag}/seg", std::process::id());
+            let q = ChannelQos::new(Delivery::Latest, 2);
+            let before = data_segments();
+            let ch = open_channel::<T, H>(node, &name, &q).unwrap();
+            let stop = Arc::new(AtomicBool::new(false));
+            let publisher = publisher(&ch, &name, len, &q, stop).unwrap();
+            let new: Vec<u64> = data_segments()
+                .into_iter()
+                .filter(|(p, _)| !before.contains_key(p))
+                .map(|(_, size)| size)
+                .collect();
+            let pool = (q.pool_samples() * len * std::mem::size_of::<T>()) as f64;
+            let size = new.iter().copied().max().unwrap_or(0) as f64;
+            assert!(
+                size >= pool && size <= 1.1 * pool,
+                "{tag}: data segment of {size} bytes for a pool of {pool} ({new:?})"
+            );
+            let sample = publisher.loan_slice_uninit(len).unwrap();
+            assert!(
+                (sample.payload().as_ptr() as usize).is_multiple_of(8),
+                "{tag}: payload not 8-aligned"
+            );
+        }
+        let node = NodeBuilder::new().create::<Ipc>().unwrap();
+        check::<f32, crate::KvHeader>(&node, "kv", 1 << 20);
+        check::<u8, crate::FrameHeader>(&node, "frames", 3 << 20);
+    }
 
     #[test]
     fn pool_is_sized_from_the_readers() {

@@ -63,8 +63,13 @@ pub struct ResourceSample {
     #[serde(default)]
     pub rss_anon_kib: u64,
     pub open_fds: u64,
-    /// Bytes of files under /dev/shm (every process of the host: iceoryx2's segments).
+    /// Bytes of files under /dev/shm (every process of the host: iceoryx2's segments), by
+    /// their apparent size.
     pub dev_shm_bytes: u64,
+    /// The same files' pages actually held in memory (tmpfs allocates a page when it is first
+    /// written): what the segments cost.
+    #[serde(default)]
+    pub dev_shm_resident_bytes: u64,
 }
 
 impl RunMeta {
@@ -340,7 +345,7 @@ impl RunReport {
             let growth = |a: u64, b: u64| 100.0 * (b as f64 - a as f64) / a.max(1) as f64;
             let _ = writeln!(
                 s,
-                "resources {}: private memory {:.1} -> {:.1} MiB ({:+.2} %), rss with shared pages {:.1} -> {:.1} MiB ({:+.2} %), open files {} -> {}, /dev/shm {:.1} -> {:.1} MB",
+                "resources {}: private memory {:.1} -> {:.1} MiB ({:+.2} %), rss with shared pages {:.1} -> {:.1} MiB ({:+.2} %), open files {} -> {}, /dev/shm {:.1} -> {:.1} MB ({:.1} -> {:.1} MB resident)",
                 end.process,
                 warm.rss_anon_kib as f64 / 1024.0,
                 end.rss_anon_kib as f64 / 1024.0,
@@ -352,6 +357,8 @@ impl RunReport {
                 end.open_fds,
                 warm.dev_shm_bytes as f64 / 1e6,
                 end.dev_shm_bytes as f64 / 1e6,
+                warm.dev_shm_resident_bytes as f64 / 1e6,
+                end.dev_shm_resident_bytes as f64 / 1e6,
             );
         }
         for e in &self.summary.events {

@@ -442,7 +442,7 @@ impl Launcher {
 
     /// Resource use of every running process (Linux /proc), tagged `when`.
     fn sample_resources(&self, when: &str) -> Vec<ResourceSample> {
-        let shm = dev_shm_bytes();
+        let (shm, shm_resident) = dev_shm_bytes();
         let mut out = Vec::new();
         for p in &self.procs {
             if !p.running() {
@@ -462,6 +462,7 @@ impl Launcher {
                     .map(|d| d.count() as u64)
                     .unwrap_or(0),
                 dev_shm_bytes: shm,
+                dev_shm_resident_bytes: shm_resident,
             });
         }
         out
@@ -523,15 +524,17 @@ fn rss_kib(pid: u32) -> Option<(u64, u64)> {
     Some((field("VmRSS:")?, field("RssAnon:").unwrap_or(0)))
 }
 
-fn dev_shm_bytes() -> u64 {
+/// Bytes of the files under /dev/shm: apparent (their lengths) and resident (their allocated
+/// blocks).
+fn dev_shm_bytes() -> (u64, u64) {
+    use std::os::unix::fs::MetadataExt;
     std::fs::read_dir("/dev/shm")
         .map(|d| {
             d.flatten()
                 .filter_map(|e| e.metadata().ok())
-                .map(|m| m.len())
-                .sum()
+                .fold((0, 0), |(a, r), m| (a + m.len(), r + m.blocks() * 512))
         })
-        .unwrap_or(0)
+        .unwrap_or((0, 0))
 }
 
 pub fn run(args: RunArgs) -> Result<i32> {
