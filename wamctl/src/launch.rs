@@ -546,6 +546,10 @@ pub fn run(args: RunArgs) -> Result<i32> {
     for h in &cfg.heads {
         head_worker::registry::check_head(h, cfg.head_expected_kv_shape(h)?)?;
     }
+    // The shared-memory pools fit in /dev/shm, or nothing starts.
+    if let Some(free) = crate::shm::free_bytes("/dev/shm") {
+        crate::shm::check(&crate::shm::pools(&cfg)?, free).map_err(anyhow::Error::msg)?;
+    }
     let ns = args.ns.unwrap_or_else(|| cfg.pipeline.namespace.clone());
     shm_types::ServiceNames::new(&ns)?;
     let frames = args.frames.unwrap_or_else(|| cfg.frame_count());

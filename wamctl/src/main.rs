@@ -2,6 +2,7 @@
 
 mod bench;
 mod launch;
+mod shm;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
