@@ -1,8 +1,9 @@
 //! The Python client (`clients/python`) against the real pipeline: its ctypes headers match
 //! shm-types, it takes the producer's place (`[producer] external = true`) and receives every
 //! output, and it may start before the pipeline. Needs Python with the package installed:
-//! `WAM_PYTHON`, else `.venv/bin/python` at the repository root (`.ci/run` creates it:
-//! `python3 -m venv .venv && .venv/bin/pip install -e clients/python`).
+//! `WAM_PYTHON`, else `.venv/bin/python` at the repository root, which these tests create where
+//! it is missing (`python3 -m venv .venv && .venv/bin/pip install -e clients/python`, as
+//! `.ci/run` does; that needs Python 3.9+ with venv, and PyPI for iceoryx2 and numpy).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -13,13 +14,55 @@ fn python() -> PathBuf {
     if let Some(p) = std::env::var_os("WAM_PYTHON") {
         return PathBuf::from(p);
     }
-    let venv = repo_root().join(".venv/bin/python");
-    assert!(
-        venv.exists(),
-        "no Python with the client installed: run `python3 -m venv .venv && .venv/bin/pip install -e clients/python` \
-         at the repository root (or set WAM_PYTHON)"
-    );
-    venv
+    // Prepared once per run of this file (every test of it shares one process): a fresh clone
+    // gets the client's environment the first time its tests run, as `.ci/run` makes it.
+    static VENV: std::sync::OnceLock<Result<PathBuf, String>> = std::sync::OnceLock::new();
+    VENV.get_or_init(prepare_venv)
+        .clone()
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// `.venv/bin/python` at the repository root, with the client installed: created with
+/// `python3 -m venv .venv && .venv/bin/pip install -e clients/python` where it is missing.
+fn prepare_venv() -> Result<PathBuf, String> {
+    let root = repo_root();
+    let venv = root.join(".venv/bin/python");
+    let installed = |py: &Path| {
+        Command::new(py)
+            .args(["-c", "import wam_client, iceoryx2, numpy"])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if venv.exists() && installed(&venv) {
+        return Ok(venv);
+    }
+    let run = |cmd: &mut Command, what: &str| -> Result<(), String> {
+        let out = cmd
+            .current_dir(&root)
+            .output()
+            .map_err(|e| format!("{what}: {e}"))?;
+        if out.status.success() {
+            Ok(())
+        } else {
+            Err(format!(
+                "{what} failed ({}); run `python3 -m venv .venv && .venv/bin/pip install -e clients/python` \
+                 at the repository root (or set WAM_PYTHON): {}",
+                out.status,
+                String::from_utf8_lossy(&out.stderr)
+            ))
+        }
+    };
+    if !venv.exists() {
+        run(
+            Command::new("python3").args(["-m", "venv", ".venv"]),
+            "python3 -m venv .venv",
+        )?;
+    }
+    run(
+        Command::new(&venv).args(["-m", "pip", "install", "--quiet", "-e", "clients/python"]),
+        "pip install -e clients/python",
+    )?;
+    Ok(venv)
 }
 
 fn script(name: &str) -> PathBuf {
