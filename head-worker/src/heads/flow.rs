@@ -15,7 +15,14 @@ pub fn sigmas(steps: usize, shift: f64) -> Vec<f64> {
 
 /// `x_0 ~ N(0, I)` for frame `seq`, seeded from (seed, seq) so that runs reproduce bit for bit.
 pub fn seeded_noise(seed: u64, seq: u64, out: &mut [f32]) {
-    let mut rng = Seeded::new(seed).rng(&format!("noise/{seq}"));
+    // The generator's name `noise/<seq>`, written on the stack: a frame allocates nothing.
+    let mut name = [0u8; 32];
+    let mut cursor = std::io::Cursor::new(&mut name[..]);
+    use std::io::Write;
+    write!(cursor, "noise/{seq}").expect("26 bytes hold \"noise/\" and any u64");
+    let len = cursor.position() as usize;
+    let name = std::str::from_utf8(&name[..len]).expect("ASCII digits");
+    let mut rng = Seeded::new(seed).rng(name);
     for v in out {
         *v = rng.next_normal() as f32;
     }

@@ -1,0 +1,128 @@
+//! Nothing is allocated per frame on the heads' hot path: after three warm-up frames, 100 frames
+//! through every kind's `forward` (action, mot, progress, affordance, checksum; from an f32 and
+//! from a bf16 cache, on two threads) allocate nothing, on any thread: a counting global
+//! allocator sees every allocation of this test binary.
+//!
+//! The serve loop enters rayon's pool once a frame (`dit::on_pool`, from the thread that owns
+//! the iceoryx2 ports, which cannot move to a worker): rayon queues that job on its injector,
+//! whose queue (crossbeam's) allocates one block of 63 slots every 63 jobs. That is the one
+//! allocation left, a block every 63 frames; the second half of the test bounds it.
+
+use shm_types::{rope3d_split, KvBuffer, KvCacheView, KvDtype, KvHeader, KvShape};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+use wam_runtime::config::HeadEntry;
+
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+// SAFETY: every call is forwarded to the system allocator unchanged; the counter is a relaxed
+// atomic, which allocates nothing.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: the caller's contract is System's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: as above.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: as above.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: as above.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// The tiny preset's hub shape (2 layers, 2 x 12, a 1 x 2 x 2 grid, 4 context rows).
+fn tiny_hub() -> KvShape {
+    KvShape {
+        num_layers: 2,
+        grid: [1, 2, 2],
+        num_heads: 2,
+        head_dim: 12,
+        rope_split: rope3d_split(12).unwrap(),
+        rope_theta: 10000.0,
+        context_rows: 4,
+        text_dim: 16,
+    }
+}
+
+fn entry(kind: &str) -> HeadEntry {
+    let preset = if kind == "checksum" {
+        ""
+    } else {
+        "preset = \"tiny\"\nthreads = 2\n"
+    };
+    let text = format!("[heads.{kind}]\nkind = \"{kind}\"\n{preset}");
+    let text = format!(
+        "[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n{text}"
+    );
+    let cfg =
+        wam_runtime::PipelineConfig::parse(&text, std::path::Path::new("no_alloc.toml")).unwrap();
+    cfg.head(kind).unwrap().clone()
+}
+
+#[test]
+fn no_head_allocates_per_frame() {
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build_global();
+    let shape = tiny_hub();
+    let mut rng = dit::Seeded::new(5).rng("kv");
+    let values: Vec<f32> = (0..shape.layout().total_len())
+        .map(|_| rng.next_normal() as f32)
+        .collect();
+    for kind in ["action", "mot", "progress", "affordance", "checksum"] {
+        let e = entry(kind);
+        let mut head = head_worker::registry::build_head(&e, shape).unwrap();
+        let mut out = vec![0.0f32; head.output_len()];
+        for dtype in KvDtype::ALL {
+            let payload = KvBuffer::from_f32(dtype, &values);
+            let mut header = KvHeader::default();
+            shape.write_header(&mut header, dtype);
+            header.kv_source = 1;
+            let mut run = |seq: u64, out: &mut [f32]| {
+                header.seq = seq;
+                let view = KvCacheView::new(&header, shape.layout(), payload.values()).unwrap();
+                head.forward(&view, out).unwrap();
+            };
+            // The hot path itself, inside the pool: nothing.
+            let allocations = dit::on_pool(|| {
+                for seq in 0..3 {
+                    run(seq, &mut out);
+                }
+                let before = ALLOCATIONS.load(Ordering::Relaxed);
+                for seq in 3..103 {
+                    run(seq, &mut out);
+                }
+                ALLOCATIONS.load(Ordering::Relaxed) - before
+            });
+            assert_eq!(
+                allocations, 0,
+                "{kind} head, {dtype} cache: {allocations} allocations over 100 frames"
+            );
+            // Entering the pool once a frame, as the serve loop does: rayon's injector blocks.
+            let before = ALLOCATIONS.load(Ordering::Relaxed);
+            for seq in 103..203 {
+                let out = &mut out[..];
+                dit::on_pool(|| run(seq, out));
+            }
+            let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+            assert!(
+                allocations <= 100u64.div_ceil(63) + 1,
+                "{kind} head, {dtype} cache: {allocations} allocations over 100 frames entered one by one"
+            );
+        }
+    }
+}

@@ -1,0 +1,92 @@
+//! Nothing is allocated per frame on the hub's hot path: after three warm-up frames, 100 frames
+//! through `KvEngine::fill` (the prompt's cached context looked up, the model's forward, every
+//! layer's K and V and the context stored into the sample), for the synthetic source and the
+//! tiny model, into an f32 and a bf16 cache, on two threads, allocate nothing on any thread. The
+//! loop runs inside rayon's pool: entering it from outside costs rayon's injector one block every
+//! 63 entries (see head-worker's `no_alloc` test).
+
+use hub_worker::engine::{load_model, KvEngine};
+use shm_types::{FrameHeader, KvDtype};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::mem::MaybeUninit;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+// SAFETY: every call is forwarded to the system allocator unchanged; the counter is a relaxed
+// atomic, which allocates nothing.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: the caller's contract is System's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: as above.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: as above.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: as above.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn the_hub_allocates_nothing_per_frame() {
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build_global();
+    let text = "[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n[heads.c]\nkind = \"checksum\"\n";
+    let cfg =
+        wam_runtime::PipelineConfig::parse(text, std::path::Path::new("no_alloc.toml")).unwrap();
+    let layout = cfg.hub_kv_shape().unwrap().layout();
+    let latent: Vec<f32> = (0..4 * 16).map(|i| (i as f32 * 0.3).sin()).collect();
+    // SAFETY: viewing initialized f32s as bytes is always valid.
+    let bytes =
+        unsafe { std::slice::from_raw_parts(latent.as_ptr().cast::<u8>(), latent.len() * 4) };
+    let mut frame = FrameHeader::default();
+    frame.set_prompt("pick up the bowl");
+    frame.proprio_len = 3;
+    for (source, mut engine) in [
+        ("synthetic", KvEngine::Synthetic),
+        (
+            "model",
+            KvEngine::Model(Box::new(load_model(&cfg, 2).unwrap())),
+        ),
+    ] {
+        for dtype in KvDtype::ALL {
+            let mut sample = vec![MaybeUninit::<f32>::new(0.0); dtype.words(layout.total_len())];
+            let allocations = dit::on_pool(|| {
+                let mut fill = |seq: u64| {
+                    frame.seq = seq;
+                    engine
+                        .fill(&frame, bytes, &mut sample, dtype, layout.total_len())
+                        .unwrap();
+                };
+                for seq in 0..3 {
+                    fill(seq);
+                }
+                let before = ALLOCATIONS.load(Ordering::Relaxed);
+                for seq in 3..103 {
+                    fill(seq);
+                }
+                ALLOCATIONS.load(Ordering::Relaxed) - before
+            });
+            assert_eq!(
+                allocations, 0,
+                "{source} hub, {dtype} cache: {allocations} allocations over 100 frames"
+            );
+        }
+    }
+}
