@@ -64,19 +64,24 @@ impl FrameSpec {
                 found: h.abi_version,
             });
         }
-        let (encoding, dims, bytes_per_value, why) = match self.image {
+        // The expected shape on the stack: a frame that passes allocates nothing.
+        let image_dims;
+        let (encoding, dims, bytes_per_value, why): (_, &[u32], u64, _) = match self.image {
             None => (
                 FrameEncoding::LatentF32,
-                self.latent.to_vec(),
+                &self.latent[..],
                 4,
                 "no [hub.vae]: frames carry latents",
             ),
-            Some([ih, iw]) => (
-                FrameEncoding::Rgb8,
-                vec![ih, iw, 3],
-                1,
-                "the hub encodes camera frames with its VAE ([hub.vae])",
-            ),
+            Some([ih, iw]) => {
+                image_dims = [ih, iw, 3];
+                (
+                    FrameEncoding::Rgb8,
+                    &image_dims[..],
+                    1,
+                    "the hub encodes camera frames with its VAE ([hub.vae])",
+                )
+            }
         };
         if FrameEncoding::from_u32(h.encoding) != Some(encoding) {
             return Err(FrameError::Encoding {
@@ -87,10 +92,10 @@ impl FrameSpec {
                 why,
             });
         }
-        if h.dims() != dims.as_slice() {
+        if h.dims() != dims {
             return Err(FrameError::Shape {
                 seq,
-                expected: dims,
+                expected: dims.to_vec(),
                 found: h.dims().to_vec(),
             });
         }

@@ -1,5 +1,5 @@
 //! Nothing is allocated per frame on the hub's hot path: after three warm-up frames, 100 frames
-//! through `KvEngine::fill` (the prompt's cached context looked up, the model's forward, every
+//! through the frame checks and `KvEngine::fill` (the prompt's cached context looked up, the model's forward, every
 //! layer's K and V and the context stored into the sample), for the synthetic source and the
 //! tiny model, into an f32 and a bf16 cache, on two threads, allocate nothing on any thread. The
 //! loop runs inside rayon's pool: entering it from outside costs rayon's injector one block every
@@ -58,6 +58,14 @@ fn the_hub_allocates_nothing_per_frame() {
     let mut frame = FrameHeader::default();
     frame.set_prompt("pick up the bowl");
     frame.proprio_len = 3;
+    frame.shape = [4, 1, 4, 4];
+    frame.ndim = 4;
+    frame.payload_bytes = bytes.len() as u64;
+    let spec = hub_worker::frame::FrameSpec {
+        latent: cfg.latent_shape(),
+        proprio_dim: 3,
+        image: None,
+    };
     for (source, mut engine) in [
         ("synthetic", KvEngine::Synthetic),
         (
@@ -70,6 +78,9 @@ fn the_hub_allocates_nothing_per_frame() {
             let allocations = dit::on_pool(|| {
                 let mut fill = |seq: u64| {
                     frame.seq = seq;
+                    // The serve loop's checks first, as it runs them.
+                    spec.check(&frame, bytes.len()).unwrap();
+                    spec.check_values(&frame, &latent).unwrap();
                     engine
                         .fill(&frame, bytes, &mut sample, dtype, layout.total_len())
                         .unwrap();
