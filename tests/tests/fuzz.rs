@@ -133,11 +133,13 @@ fn frame_headers_and_payloads() {
             image: Some([224, 448]),
         },
     ];
-    let mut valid = FrameHeader::default();
-    valid.shape = [4, 1, 4, 4];
-    valid.ndim = 4;
-    valid.proprio_len = 3;
-    valid.payload_bytes = 256;
+    let mut valid = FrameHeader {
+        shape: [4, 1, 4, 4],
+        ndim: 4,
+        proprio_len: 3,
+        payload_bytes: 256,
+        ..Default::default()
+    };
     valid.set_prompt("pick up the bowl");
     let base = header_bytes(&valid);
     let mut m = Mutator::new(1);
