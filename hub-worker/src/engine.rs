@@ -11,9 +11,6 @@ use shm_types::{KvDtype, KvValuesMut};
 use std::collections::VecDeque;
 use std::mem::MaybeUninit;
 
-/// Prompts whose context (raw rows and every block's cross K/V) stays cached.
-pub const PROMPT_CACHE: usize = 4;
-
 /// Filling one KV sample failed: the frame is refused, the hub goes on.
 #[derive(Debug, thiserror::Error)]
 pub enum EngineError {
@@ -48,32 +45,48 @@ pub enum KvEngine {
 pub struct ModelEngine {
     pub hub: WanHub,
     pub book: PromptBook,
+    /// The contexts of the `capacity` most recently used prompts, the most recent last.
     cache: VecDeque<PromptContext>,
+    capacity: usize,
     /// The VAE encoder and the latent it writes (sized once), when frames are RGB8.
     pub vae: Option<(VaeEncoder, Vec<f32>)>,
 }
 
 impl ModelEngine {
-    pub fn new(hub: WanHub, book: PromptBook) -> Self {
+    /// `prompt_cache`: how many prompts' contexts stay cached (`hub.prompt_cache`, at least 1).
+    pub fn new(hub: WanHub, book: PromptBook, prompt_cache: usize) -> Self {
+        let capacity = prompt_cache.max(1);
         Self {
             hub,
             book,
-            cache: VecDeque::with_capacity(PROMPT_CACHE),
+            cache: VecDeque::with_capacity(capacity),
+            capacity,
             vae: None,
         }
+    }
+
+    /// The sha256 of every cached prompt, least recently used first.
+    pub fn cached_prompts(&self) -> impl Iterator<Item = &[u8; 32]> {
+        self.cache.iter().map(|c| &c.sha256)
     }
 }
 
 /// The cached context of a prompt, computing (and caching) it on first use.
+/// A hit moves the prompt to the back (most recently used); a miss evicts the front when full.
 fn context<'c>(
     hub: &WanHub,
     book: &PromptBook,
     cache: &'c mut VecDeque<PromptContext>,
+    capacity: usize,
     frame: &FrameHeader,
 ) -> Result<&'c mut PromptContext, EngineError> {
     let sha = frame.prompt_sha256;
     if let Some(i) = cache.iter().position(|c| c.sha256 == sha) {
-        return Ok(&mut cache[i]);
+        // Rotating the deque moves no context's buffers: nothing is allocated on a hit.
+        if let Some(hit) = cache.remove(i) {
+            cache.push_back(hit);
+        }
+        return Ok(cache.back_mut().expect("just pushed"));
     }
     let rows = book.embedding(frame.prompt_text(), &sha)?;
     let ctx = hub.prepare_prompt(sha, rows)?;
@@ -87,7 +100,7 @@ fn context<'c>(
             ""
         }
     );
-    if cache.len() == PROMPT_CACHE {
+    if cache.len() >= capacity {
         cache.pop_front();
     }
     cache.push_back(ctx);
@@ -157,6 +170,7 @@ fn fill_model(
         hub,
         book,
         cache,
+        capacity,
         vae,
     } = m;
     let latent: &[f32] = if frame.encoding == FrameEncoding::Rgb8 as u32 {
@@ -171,7 +185,7 @@ fn fill_model(
         bytes_as_f32(payload).ok_or(EngineError::Latent { seq })?
     };
     let proprio = frame.proprio();
-    let ctx = context(hub, book, cache, frame)?;
+    let ctx = context(hub, book, cache, *capacity, frame)?;
     hub.forward(latent, proprio, ctx, kv)?;
     Ok(vae_done)
 }
@@ -217,7 +231,7 @@ pub fn load_model(
             "prompt embeddings: none given ([hub] prompts): derived from each prompt's sha256"
         );
     }
-    let mut engine = ModelEngine::new(hub, book);
+    let mut engine = ModelEngine::new(hub, book, h.prompt_cache);
     if let (Some(vcfg), Some([ih, iw])) = (&h.vae, cfg.image_size()) {
         let image = (ih as usize, iw as usize);
         let (mut source, from_file): (Box<dyn dit::WeightSource>, bool) = match &h.vae_weights {
@@ -238,4 +252,42 @@ pub fn load_model(
         engine.vae = Some((vae, latent));
     }
     Ok(engine)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `hub.prompt_cache = 2`: prompts A, B, A, C leave A and C cached (B was the least recently
+    /// used), and each miss is a new context, each hit none.
+    #[test]
+    fn the_prompt_cache_evicts_the_least_recently_used() {
+        let text = "[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\nprompt_cache = 2\n[frames]\nlatent_size = [1, 4, 4]\n[heads.c]\nkind = \"checksum\"\n";
+        let cfg =
+            wam_runtime::PipelineConfig::parse(text, std::path::Path::new("lru.toml")).unwrap();
+        assert_eq!(cfg.hub.prompt_cache, 2);
+        let mut m = load_model(&cfg, 1).unwrap();
+        let layout = m.hub.layout();
+        let latent = vec![0.1f32; 64];
+        // SAFETY: viewing initialized f32s as bytes is always valid.
+        let bytes = unsafe { std::slice::from_raw_parts(latent.as_ptr().cast::<u8>(), 256) };
+        let mut kv = vec![0.0f32; layout.total_len()];
+        let frame = |prompt: &str| {
+            let mut h = FrameHeader::default();
+            h.set_prompt(prompt);
+            h.proprio_len = 3;
+            h
+        };
+        for prompt in ["a", "b", "a", "c"] {
+            fill_model(&mut m, &frame(prompt), bytes, KvValuesMut::F32(&mut kv)).unwrap();
+        }
+        let (a, c) = (frame("a").prompt_sha256, frame("c").prompt_sha256);
+        let cached: Vec<[u8; 32]> = m.cached_prompts().copied().collect();
+        assert_eq!(cached, vec![a, c], "b was the least recently used");
+        let refused = wam_runtime::PipelineConfig::parse(
+            &text.replace("prompt_cache = 2", "prompt_cache = 0"),
+            std::path::Path::new("lru.toml"),
+        );
+        assert!(refused.is_err_and(|e| e.to_string().contains("hub.prompt_cache")));
+    }
 }

@@ -308,6 +308,8 @@ struct HubSectionRaw {
     threads: Option<usize>,
     #[serde(default)]
     precision: Precision,
+    #[serde(default = "default_prompt_cache")]
+    prompt_cache: usize,
     model: Option<toml::Table>,
     vae: Option<toml::Table>,
     vae_weights: Option<PathBuf>,
@@ -315,6 +317,10 @@ struct HubSectionRaw {
 
 fn default_text_len() -> u32 {
     128
+}
+
+fn default_prompt_cache() -> usize {
+    4
 }
 
 /// `[hub]`, resolved.
@@ -337,6 +343,9 @@ pub struct HubSection {
     pub threads: Option<usize>,
     /// `bf16` (default) or `f32`: how the hub holds its weights and multiplies (DESIGN §11).
     pub precision: Precision,
+    /// Prompts whose context (raw rows and every block's cross K/V) the model keeps, least
+    /// recently used first out: a frame with a prompt outside them recomputes its context.
+    pub prompt_cache: usize,
     /// What `wamctl run` does when the hub exits on its own.
     pub supervision: Supervision,
     pub model: HubModelConfig,
@@ -523,6 +532,7 @@ impl PipelineConfig {
             seed: hub_raw.seed,
             threads: hub_raw.threads,
             precision: hub_raw.precision,
+            prompt_cache: hub_raw.prompt_cache,
             supervision: hub_supervision,
             model,
             vae,
@@ -588,6 +598,12 @@ impl PipelineConfig {
             if !(v.is_finite() && v > 0.0) {
                 return Err(self.invalid(field, format!("{v} is not a positive number of seconds")));
             }
+        }
+        if self.hub.prompt_cache == 0 {
+            return Err(self.invalid(
+                "hub.prompt_cache",
+                "0: keep at least the current prompt's context",
+            ));
         }
         let m = &self.hub.model;
         for (field, v) in [
