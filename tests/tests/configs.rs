@@ -69,17 +69,26 @@ fn paper_transport_moves_intact_paper_caches_to_two_heads() {
 
 #[test]
 fn every_shipped_config_parses_and_the_latent_demo_runs() {
-    // Every pipeline file in configs/ is valid (the soak and the Python client one included).
+    // Every pipeline file in configs/ is valid (the soak and the Python client one included),
+    // every head table of it too, checked as `wamctl run` checks it before starting anything.
+    let mut heads = 0;
     for e in std::fs::read_dir(repo_root().join("configs"))
         .unwrap()
         .flatten()
     {
         let p = e.path();
         if p.extension().is_some_and(|x| x == "toml") {
-            wam_runtime::PipelineConfig::load(&p)
+            let cfg = wam_runtime::PipelineConfig::load(&p)
                 .unwrap_or_else(|err| panic!("{}: {err}", p.display()));
+            for h in &cfg.heads {
+                let kv = cfg.head_expected_kv_shape(h).unwrap();
+                head_worker::registry::check_head(h, kv)
+                    .unwrap_or_else(|err| panic!("{}: {err}", p.display()));
+                heads += 1;
+            }
         }
     }
+    assert!(heads >= 10, "only {heads} head tables in configs/");
     let s = Scratch::new("demo-latent");
     let config = repo_root().join("configs/demo-latent.toml");
     let out = s.wamctl_run(&config, &["--frames", "4"]);

@@ -326,6 +326,33 @@ fn four_heads_on_one_hub_get_every_frame_in_lossless_mode() {
         let p = l["values"][0].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&p), "{l}");
     }
+    // The sampling heads (the action head and the MoT baseline): every chunk ok, [H, action_dim]
+    // of finite values, not all zero, and each frame's its own (the noise is seeded per frame).
+    for h in ["act", "mot"] {
+        let chunks: Vec<Vec<f64>> = lines
+            .iter()
+            .filter(|l| l["head"] == h)
+            .map(|l| {
+                assert_eq!(l["status"], "ok", "{l}");
+                assert_eq!(l["shape"], serde_json::json!([4, 3]), "{l}");
+                l["values"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect()
+            })
+            .collect();
+        assert_eq!(chunks.len(), 12, "{h}");
+        for c in &chunks {
+            assert!(
+                c.iter().all(|v| v.is_finite()) && c.iter().any(|&v| v != 0.0),
+                "{h}: {c:?}"
+            );
+        }
+        let distinct: BTreeSet<String> = chunks.iter().map(|c| format!("{c:?}")).collect();
+        assert_eq!(distinct.len(), 12, "{h}: chunks repeat across frames");
+    }
 }
 
 #[test]
