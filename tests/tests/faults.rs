@@ -98,11 +98,23 @@ fn a_killed_head_is_restarted_and_serves_again_while_the_other_loses_nothing() {
     );
     let missed = b["missed"].as_u64().unwrap();
     assert!(missed > 0 && missed < 400, "{summary}");
+    let answered = summary["hops"]["e2e[b]"]["count"].as_u64().unwrap();
     assert_eq!(
-        summary["hops"]["e2e[b]"]["count"].as_u64().unwrap() + missed,
+        answered + missed,
         400,
         "every frame b missed is counted: {summary}"
     );
+    // The killed start's last second of counters is lost: b's own figures are lower bounds, and
+    // the report says so; the producer's count of b's outputs is exact. At 100 Hz a second is
+    // at most 100 outputs.
+    assert_eq!(b["lower_bound"], true, "{summary}");
+    let published = b["published"].as_u64().unwrap();
+    assert!(
+        published <= answered && answered - published <= 110,
+        "b says it published {published}, the producer got {answered}: {summary}"
+    );
+    assert_eq!(summary["heads"]["a"]["lower_bound"], false, "{summary}");
+    assert_eq!(summary["heads"]["a"]["published"], 400, "{summary}");
     let events = summary["events"].as_array().unwrap();
     assert_eq!(events.len(), 1, "{summary}");
     assert_eq!(events[0]["process"], "head-b");
@@ -116,6 +128,7 @@ fn a_killed_head_is_restarted_and_serves_again_while_the_other_loses_nothing() {
     );
     assert!(events[0]["back_after_s"].as_f64().is_some(), "{summary}");
     let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("published at least"), "{stdout}");
     assert!(
         stdout.contains("head-b restarted") && stdout.contains("serving again after"),
         "{stdout}"

@@ -114,6 +114,11 @@ pub struct HeadSummary {
     /// in `latest` mode, and frames published while the head was down.
     #[serde(default)]
     pub missed: u64,
+    /// `received` and `published` are lower bounds: an instance of the head was killed before
+    /// its last flush (counters are flushed about once a second), so up to a second of its
+    /// counts is missing. `missed` and the `e2e` hop, counted by the producer, stay exact.
+    #[serde(default)]
+    pub lower_bound: bool,
 }
 
 /// `summary.json`.
@@ -273,14 +278,18 @@ impl RunReport {
                 let process = crate::config::head_process_name(h);
                 let mine: Vec<&ProcessStats> =
                     stats.iter().filter(|s| s.process == process).collect();
+                let restarts = meta.restarts.get(&process).copied().unwrap_or(0);
+                // An instance killed before its first flush left no file at all.
+                let unflushed = (mine.len() as u64) < restarts + 1;
                 (
                     h.clone(),
                     HeadSummary {
                         received: mine.iter().map(|s| s.received).sum(),
                         published: mine.iter().map(|s| s.published).sum(),
                         drops: drops_of(&format!("kv.transport[{h}]")),
-                        restarts: meta.restarts.get(&process).copied().unwrap_or(0),
+                        restarts,
                         missed: drops_of(&format!("e2e[{h}]")),
+                        lower_bound: unflushed || mine.iter().any(|s| !s.finished),
                     },
                 )
             })
@@ -327,9 +336,15 @@ impl RunReport {
             self.summary.frames, self.meta.delivery, self.meta.namespace
         );
         for (name, h) in &self.summary.heads {
+            let bound = if h.lower_bound {
+                " (received and published at least: an instance was killed before its last \
+                 flush, losing up to a second of its counts; missed and e2e are the producer's, exact)"
+            } else {
+                ""
+            };
             let _ = writeln!(
                 s,
-                "head {name}: received {}, published {}, drops {}, missed {}, restarts {}",
+                "head {name}: received {}, published {}, drops {}, missed {}, restarts {}{bound}",
                 h.received, h.published, h.drops, h.missed, h.restarts
             );
         }
@@ -625,9 +640,12 @@ mod tests {
         s.drops.insert("kv.transport[a]".into(), 1);
         s.write(&dir).unwrap();
         // A restarted head counts into its own file; the report adds both starts up.
+        // The first start was killed (no last flush), the restart ended cleanly: the head's
+        // counts are lower bounds.
         let mut again = ProcessStats::new("head-a");
         again.received = 1;
         again.published = 1;
+        again.finished = true;
         again.write_as(&dir, "head-a.1").unwrap();
         let mut p = ProcessStats::new("producer");
         p.published = 3;
@@ -653,8 +671,10 @@ mod tests {
                 drops: 1,
                 restarts: 0,
                 missed: 1,
+                lower_bound: true,
             }
         );
+        assert!(r.table().contains("published at least"), "{}", r.table());
         r.write(&dir).unwrap();
         let hgrm = std::fs::read_to_string(dir.join("hgrm/kv.transport.a.hgrm")).unwrap();
         assert!(hgrm.contains("Total count    =            2"), "{hgrm}");

@@ -41,6 +41,10 @@ pub struct ProcessStats {
     pub drops: BTreeMap<String, u64>,
     /// Set when the process ends with an error.
     pub last_error: Option<String>,
+    /// Set by the process's last flush on its way out: a process killed before it (SIGKILL, a
+    /// crash) leaves the counts of its last flush, up to a second old.
+    #[serde(default)]
+    pub finished: bool,
 }
 
 impl ProcessStats {

@@ -56,6 +56,7 @@ impl Telemetry {
     /// Records the process's final error (if any) and flushes.
     pub fn finish(&mut self, error: Option<String>) {
         self.stats.last_error = error;
+        self.stats.finished = true;
         self.flush();
     }
 }
