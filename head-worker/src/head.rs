@@ -40,6 +40,14 @@ pub trait DockedHead: Send {
         true
     }
 
+    /// Whether it computes from the model's cache (the default): such a head answers a cache of
+    /// the hub's `synthetic` source (`kv_source = 0`, an integrity pattern, not a model's K and V)
+    /// with `input_rejected` unless its table says `accept_synthetic = true`. The `checksum`
+    /// head reads either.
+    fn needs_model_kv(&self) -> bool {
+        true
+    }
+
     /// Reads one frame's KV in place and fills `out` (`output_len()` values, in shared memory).
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError>;
 }

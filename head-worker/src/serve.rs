@@ -105,6 +105,8 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     let layout = expected.layout();
     let fingerprint = expected.fingerprint();
     let warmup = cfg.pipeline.warmup_frames;
+    let refuse_synthetic =
+        head.needs_model_kv() && !cfg.head(name).is_some_and(|h| h.accept_synthetic);
     let test_delay = cfg
         .head(name)
         .map(|h| h.test_delay_ms)
@@ -184,7 +186,14 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 // Afterwards a sample that does not fit (its shape changed, its length disagrees
                 // with its header) is answered with an `input_rejected` output, and the head
                 // serves the next one.
-                let view = if h.fingerprint != fingerprint || h.abi_version != ABI_VERSION {
+                let view = if h.kv_source == 0 && refuse_synthetic {
+                    Err(format!(
+                        "a cache of the hub's synthetic source (an integrity pattern, not a model's K and V); \
+                         a {} head computes from the model's: set `source = \"model\"` in [hub], or \
+                         `accept_synthetic = true` in [heads.{name}] for a transport drill",
+                        head.kind()
+                    ))
+                } else if h.fingerprint != fingerprint || h.abi_version != ABI_VERSION {
                     expected
                         .check_dock(h, sample.payload().len())
                         .map_err(|e| e.to_string())

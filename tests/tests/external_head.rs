@@ -38,7 +38,13 @@ impl DockedHead for MeanOfFirstV {
 fn a_head_defined_outside_head_worker_docks_through_the_trait() {
     let s = Scratch::new("external");
     // `kind` is not in head-worker's registry: only this test knows the head.
-    let text = tiny_pipeline("lossless", 10, 50.0, "[heads.ext]\nkind = \"mean-test\"\n");
+    // The hub's synthetic source: the head says it reads that (it checks the pattern's mean).
+    let text = tiny_pipeline(
+        "lossless",
+        10,
+        50.0,
+        "[heads.ext]\nkind = \"mean-test\"\naccept_synthetic = true\n",
+    );
     let config = s.config(&text);
     let cfg = PipelineConfig::parse(&text, &config).unwrap();
     let shape = cfg.hub_kv_shape().unwrap();

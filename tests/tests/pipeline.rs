@@ -547,3 +547,30 @@ fn camera_images_from_a_directory_feed_the_hub_and_heatmaps_are_saved() {
         "the hottest cell is white"
     );
 }
+
+/// A model head on the synthetic source's cache (an integrity pattern, not a model's K and V)
+/// answers every frame `input_rejected` and counts it, unless its table says
+/// `accept_synthetic = true`; the checksum head beside it reads the pattern as always.
+#[test]
+fn a_model_head_refuses_the_synthetic_cache_unless_told_to_accept_it() {
+    let s = Scratch::new("synthetic-refused");
+    let heads = "[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n\n[heads.drill]\nkind = \"action\"\npreset = \"tiny\"\naccept_synthetic = true\n\n[heads.sum]\nkind = \"checksum\"\n";
+    let config = s.config(&tiny_pipeline("lossless", 8, 50.0, heads));
+    let out = s.wamctl_run(&config, &[]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let lines = s.outputs("outputs.jsonl");
+    for (head, status) in [("act", "input_rejected"), ("drill", "ok"), ("sum", "ok")] {
+        let mine: Vec<_> = lines.iter().filter(|l| l["head"] == head).collect();
+        assert_eq!(mine.len(), 8, "{head}");
+        assert!(
+            mine.iter().all(|l| l["status"] == status),
+            "{head}: {mine:?}"
+        );
+    }
+    let stats: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(s.run_dir().join("stats/head-act.json")).unwrap())
+            .unwrap();
+    assert_eq!(stats["rejected"], 8, "{stats}");
+    let log = std::fs::read_to_string(s.run_dir().join("logs/head-act.log")).unwrap();
+    assert!(log.contains("accept_synthetic = true"), "{log}");
+}

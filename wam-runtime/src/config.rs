@@ -40,6 +40,7 @@
 //! hub_preset = "tiny"   # optional: expect another hub shape than [hub] (tests the dock check)
 //! restart = "always"    # the same three supervision keys as [hub]
 //! test_delay_ms = 0.0   # test-only: sleep after every forward (a slow consumer on purpose)
+//! accept_synthetic = false  # model heads refuse the synthetic source's cache unless set
 //! ```
 
 pub use dit::Precision;
@@ -414,6 +415,9 @@ pub struct HeadEntry {
     /// `bf16` (default) or `f32`: how the head holds its weights and multiplies (DESIGN §11;
     /// heads that multiply nothing, such as `checksum`, ignore it).
     pub precision: Precision,
+    /// A head that reads the model's cache (every kind but `checksum`) answers a cache of the
+    /// hub's `synthetic` source with `input_rejected` unless this is set (transport drills).
+    pub accept_synthetic: bool,
     /// The remaining keys, for the head kind's own config struct (a `preset = "NAME"` key is
     /// replaced by the `[heads.<kind>]` table of that preset, the entry's own keys winning).
     pub table: toml::Table,
@@ -1032,6 +1036,16 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
             )
         })?,
     };
+    let accept_synthetic = match table.remove("accept_synthetic") {
+        None => false,
+        Some(toml::Value::Boolean(b)) => b,
+        Some(other) => {
+            return Err(invalid(
+                format!("heads.{name}.accept_synthetic"),
+                format!("{other} is not true or false"),
+            ))
+        }
+    };
     if let Some(p) = table.remove("preset") {
         let toml::Value::String(p) = p else {
             return Err(invalid(
@@ -1066,6 +1080,7 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
         supervision,
         test_delay_ms,
         precision,
+        accept_synthetic,
         table,
         base_dir: path.parent().unwrap_or(Path::new(".")).to_path_buf(),
     })

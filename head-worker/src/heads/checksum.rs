@@ -59,6 +59,10 @@ impl DockedHead for ChecksumHead {
         &self.shape
     }
 
+    fn needs_model_kv(&self) -> bool {
+        false
+    }
+
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
         let check = match kv.header.kv_source {
             0 => pattern::check_values(kv.header.seq, kv.payload()),
