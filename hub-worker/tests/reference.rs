@@ -509,17 +509,56 @@ fn bad_weights_are_refused_with_the_tensor_named() {
 #[test]
 fn the_last_block_stops_at_its_kv_and_unused_head_tensors_are_ignored() {
     let c = cfg();
-    let mut all = random_weights(&c);
-    // The video output head (`head.*`) may be in a checkpoint: it is ignored.
-    all.push(("head.head.weight".into(), vec![4, 24], vec![0.0; 96]));
-    let p = tmp("withhead.safetensors");
-    save_safetensors(&p, &all, false, None).unwrap();
-    let mut f = SafetensorsFile::open(&p).unwrap();
-    assert!(f.contains("head.head.weight"));
-    let mut hub = WanHub::load(&mut f, &c, LATENT, TEXT_LEN, 1).unwrap();
-    let kv = run(&mut hub, &inputs(&c));
+    let base = random_weights(&c);
+    let kv_of = |tensors: &[(String, Vec<usize>, Vec<f32>)], name: &str| {
+        let p = tmp(name);
+        save_safetensors(&p, tensors, false, None).unwrap();
+        let mut f = SafetensorsFile::open(&p).unwrap();
+        let mut hub = WanHub::load(&mut f, &c, LATENT, TEXT_LEN, 1).unwrap();
+        (run(&mut hub, &inputs(&c)), f.contains("head.head.weight"))
+    };
+    let (want, _) = kv_of(&base, "base.safetensors");
     assert!(
-        kv.iter().all(|v| v.is_finite()),
+        want.iter().all(|v| v.is_finite()),
         "every KV value is written"
+    );
+    // The video output head (`head.*`) may be in a checkpoint: it is ignored.
+    let mut with_head = base.clone();
+    with_head.push(("head.head.weight".into(), vec![4, 24], vec![0.5; 96]));
+    let (got, has_head) = kv_of(&with_head, "withhead.safetensors");
+    assert!(has_head);
+    assert_eq!(got, want, "head.* changed the cache");
+    // Everything of the last block after its K and V (output projection, cross-attention, FFN)
+    // is never run: scrambling it changes no bit of the cache.
+    let last = format!("blocks.{}.", c.num_layers - 1);
+    let mut scrambled = base.clone();
+    let mut touched = 0;
+    for (name, _, values) in &mut scrambled {
+        let after_kv = ["self_attn.o.", "cross_attn.", "ffn.", "norm3."]
+            .iter()
+            .any(|part| name.starts_with(&last) && name.contains(part));
+        if after_kv {
+            values.iter_mut().for_each(|v| *v = -3.0 * *v + 0.25);
+            touched += 1;
+        }
+    }
+    assert!(
+        touched >= 6,
+        "only {touched} tensors of the last block scrambled"
+    );
+    let (got, _) = kv_of(&scrambled, "scrambled.safetensors");
+    assert_eq!(got, want, "the last block ran past its K and V");
+    // The same scrambling one block earlier does change the cache (the check can fail).
+    let earlier = format!("blocks.{}.", c.num_layers - 2);
+    let mut moved = base.clone();
+    for (name, _, values) in &mut moved {
+        if name.starts_with(&earlier) && name.contains("ffn.") {
+            values.iter_mut().for_each(|v| *v = -3.0 * *v + 0.25);
+        }
+    }
+    let (got, _) = kv_of(&moved, "moved.safetensors");
+    assert_ne!(
+        got, want,
+        "an earlier block's FFN does reach the last K and V"
     );
 }
