@@ -6,9 +6,10 @@
 //! ./target/release/examples/minimal_head --config my-pipeline.toml --ns wam
 //! ```
 //!
-//! Start it beside a hub and a producer of the same pipeline file and namespace (`hub-worker
-//! serve`, `producer serve`, as `tests/tests/external_head.rs` does with the same head); `wamctl
-//! run` does not start heads from outside head-worker yet. The process around `forward` (the dock
+//! `wamctl run` starts it from a head table with `command = ["target/release/examples/minimal_head"]`
+//! (as `tests/tests/external_head.rs` does), appending `--config --ns --run-dir --head --cores`;
+//! or start it by hand beside a hub and a producer of the same pipeline file and namespace. The
+//! process around `forward` (the dock
 //! check naming both shapes, transport, wake-ups, hop timing, drops, counters, SIGTERM) is
 //! `head_worker::serve::run_head`, shared by every head; the producer records its outputs like
 //! any head's when the pipeline file has a `[heads.mean]` table.

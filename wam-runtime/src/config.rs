@@ -41,6 +41,7 @@
 //! restart = "always"    # the same three supervision keys as [hub]
 //! test_delay_ms = 0.0   # test-only: sleep after every forward (a slow consumer on purpose)
 //! accept_synthetic = false  # model heads refuse the synthetic source's cache unless set
+//! command = ["path/to/head", "arg"]  # a head built outside head-worker (run_head)
 //! ```
 
 pub use dit::Precision;
@@ -418,6 +419,11 @@ pub struct HeadEntry {
     /// A head that reads the model's cache (every kind but `checksum`) answers a cache of the
     /// hub's `synthetic` source with `input_rejected` unless this is set (transport drills).
     pub accept_synthetic: bool,
+    /// A head built outside head-worker (on `head_worker::serve::run_head`): the program and
+    /// its own arguments; `wamctl run` appends `--config --ns --run-dir --head --cores`. A
+    /// relative program path with a `/` is relative to the pipeline file. Unset: `head-worker`
+    /// runs the registry's `kind`.
+    pub command: Option<Vec<String>>,
     /// The remaining keys, for the head kind's own config struct (a `preset = "NAME"` key is
     /// replaced by the `[heads.<kind>]` table of that preset, the entry's own keys winning).
     pub table: toml::Table,
@@ -1036,6 +1042,28 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
             )
         })?,
     };
+    let command =
+        match table.remove("command") {
+            None => None,
+            Some(toml::Value::Array(a)) if !a.is_empty() && a.iter().all(|v| v.is_str()) => {
+                let base = path.parent().unwrap_or(Path::new("."));
+                let mut argv: Vec<String> = a
+                    .iter()
+                    .filter_map(|v| v.as_str().map(str::to_string))
+                    .collect();
+                let program = Path::new(&argv[0]);
+                if program.is_relative() && argv[0].contains('/') {
+                    argv[0] = base.join(program).display().to_string();
+                }
+                Some(argv)
+            }
+            Some(other) => return Err(invalid(
+                format!("heads.{name}.command"),
+                format!(
+                    "{other} is not a non-empty array of strings (the program, then its arguments)"
+                ),
+            )),
+        };
     let accept_synthetic = match table.remove("accept_synthetic") {
         None => false,
         Some(toml::Value::Boolean(b)) => b,
@@ -1081,6 +1109,7 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
         test_delay_ms,
         precision,
         accept_synthetic,
+        command,
         table,
         base_dir: path.parent().unwrap_or(Path::new(".")).to_path_buf(),
     })

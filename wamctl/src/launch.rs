@@ -39,12 +39,30 @@ enum Role {
     Producer,
 }
 
+/// What a process runs.
+#[derive(Debug, Clone)]
+enum Program {
+    /// One of the workspace's binaries, as `<binary> serve`.
+    Worker(&'static str),
+    /// A head of its own (`[heads.NAME] command`): the program and its arguments.
+    Command(Vec<String>),
+}
+
+impl std::fmt::Display for Program {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Program::Worker(b) => f.write_str(b),
+            Program::Command(argv) => f.write_str(&argv[0]),
+        }
+    }
+}
+
 /// How to start one process (again).
 #[derive(Debug, Clone)]
 struct Spec {
     name: String,
     role: Role,
-    binary: &'static str,
+    program: Program,
     extra: Vec<String>,
     cores: Vec<usize>,
     supervision: Supervision,
@@ -161,7 +179,7 @@ impl Proc {
         format!(
             "{} ({}, pid {}) {}: {}",
             self.spec.name,
-            self.spec.binary,
+            self.spec.program,
             self.child.id(),
             describe_exit(status),
             last_error(&self.log, self.log_offset)
@@ -205,10 +223,17 @@ impl Launcher {
         let offset = out.metadata().map(|m| m.len()).unwrap_or(0);
         let err = out.try_clone()?;
         let _ = std::fs::remove_file(self.run_dir.join("ready").join(&spec.name));
-        let exe = self.bins.join(spec.binary);
+        let (exe, own_args): (PathBuf, &[String]) = match &spec.program {
+            Program::Worker(b) => (self.bins.join(b), &[]),
+            Program::Command(argv) => (PathBuf::from(&argv[0]), &argv[1..]),
+        };
         let cores: Vec<String> = spec.cores.iter().map(|c| c.to_string()).collect();
-        let child = Command::new(&exe)
-            .arg("serve")
+        let mut command = Command::new(&exe);
+        match &spec.program {
+            Program::Worker(_) => command.arg("serve"),
+            Program::Command(_) => command.args(own_args),
+        };
+        let child = command
             .args(&self.common)
             .args(&spec.extra)
             .args(["--cores".to_string(), cores.join(",")])
@@ -484,7 +509,7 @@ impl Launcher {
             if p.running() {
                 self.failures.push(format!(
                     "{} ({}) did not stop within {grace:?} of SIGTERM: killed",
-                    p.spec.name, p.spec.binary
+                    p.spec.name, p.spec.program
                 ));
                 p.signal(Signal::SIGKILL);
                 p.status = p.child.wait().ok();
@@ -544,7 +569,10 @@ pub fn run(args: RunArgs) -> Result<i32> {
     // Every head table checked (keys, values, expected shape) before anything starts; no head
     // is built and no weights are loaded here.
     for h in &cfg.heads {
-        head_worker::registry::check_head(h, cfg.head_expected_kv_shape(h)?)?;
+        // A head of its own (`command`) checks its own table when it starts.
+        if h.command.is_none() {
+            head_worker::registry::check_head(h, cfg.head_expected_kv_shape(h)?)?;
+        }
     }
     // The shared-memory pools fit in /dev/shm, or nothing starts.
     if let Some(free) = crate::shm::free_bytes("/dev/shm") {
@@ -626,7 +654,7 @@ pub fn run(args: RunArgs) -> Result<i32> {
     l.spawn(Spec {
         name: "hub".into(),
         role: Role::Hub,
-        binary: "hub-worker",
+        program: Program::Worker("hub-worker"),
         extra: Vec::new(),
         cores: hub_cores,
         supervision: cfg.hub.supervision,
@@ -639,7 +667,10 @@ pub fn run(args: RunArgs) -> Result<i32> {
         l.spawn(Spec {
             name: head_process_name(&h.name),
             role: Role::Head,
-            binary: "head-worker",
+            program: h
+                .command
+                .clone()
+                .map_or(Program::Worker("head-worker"), Program::Command),
             extra: vec!["--head".into(), h.name.clone()],
             cores,
             supervision: h.supervision,
@@ -691,7 +722,7 @@ pub fn run(args: RunArgs) -> Result<i32> {
         l.spawn(Spec {
             name: "producer".into(),
             role: Role::Producer,
-            binary: "producer",
+            program: Program::Worker("producer"),
             extra: vec!["--frames".into(), frames.to_string()],
             cores: producer_cores,
             supervision: Supervision::default(),
