@@ -1042,28 +1042,29 @@ fn head_entry(name: String, v: toml::Value, path: &Path) -> Result<HeadEntry, Co
             )
         })?,
     };
-    let command =
-        match table.remove("command") {
-            None => None,
-            Some(toml::Value::Array(a)) if !a.is_empty() && a.iter().all(|v| v.is_str()) => {
-                let base = path.parent().unwrap_or(Path::new("."));
-                let mut argv: Vec<String> = a
-                    .iter()
-                    .filter_map(|v| v.as_str().map(str::to_string))
-                    .collect();
-                let program = Path::new(&argv[0]);
-                if program.is_relative() && argv[0].contains('/') {
-                    argv[0] = base.join(program).display().to_string();
-                }
-                Some(argv)
+    let command = match table.remove("command") {
+        None => None,
+        Some(toml::Value::Array(a)) if !a.is_empty() && a.iter().all(|v| v.is_str()) => {
+            let base = path.parent().unwrap_or(Path::new("."));
+            let mut argv: Vec<String> = a
+                .iter()
+                .filter_map(|v| v.as_str().map(str::to_string))
+                .collect();
+            let program = Path::new(&argv[0]);
+            if program.is_relative() && argv[0].contains('/') {
+                argv[0] = base.join(program).display().to_string();
             }
-            Some(other) => return Err(invalid(
+            Some(argv)
+        }
+        Some(other) => {
+            return Err(invalid(
                 format!("heads.{name}.command"),
                 format!(
                     "{other} is not a non-empty array of strings (the program, then its arguments)"
                 ),
-            )),
-        };
+            ))
+        }
+    };
     let accept_synthetic = match table.remove("accept_synthetic") {
         None => false,
         Some(toml::Value::Boolean(b)) => b,
