@@ -1,7 +1,8 @@
 //! Nothing is allocated per frame on the heads' hot path: after three warm-up frames, 100 frames
 //! through every kind's `forward` (action, mot, progress, affordance, checksum; from an f32 and
-//! from a bf16 cache, on two threads) allocate nothing, on any thread: a counting global
-//! allocator sees every allocation of this test binary.
+//! from a bf16 cache, on two threads) allocate nothing of their own, on any thread: a counting
+//! global allocator sees every allocation of this test binary (rayon's own machinery, under
+//! load, is allowed the few of [`RAYON_UNDER_LOAD`]).
 //!
 //! The serve loop enters rayon's pool once a frame (`dit::on_pool`, from the thread that owns
 //! the iceoryx2 ports, which cannot move to a worker): rayon queues that job on its injector,
@@ -9,40 +10,17 @@
 //! allocation left, a block every 63 frames; the second half of the test bounds it.
 
 use shm_types::{rope3d_split, KvBuffer, KvCacheView, KvDtype, KvHeader, KvShape};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
+use wam_runtime::alloc_count::CountingAllocator;
 use wam_runtime::config::HeadEntry;
 
-struct Counting;
-
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-
-// SAFETY: every call is forwarded to the system allocator unchanged; the counter is a relaxed
-// atomic, which allocates nothing.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: the caller's contract is System's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: as above.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: as above.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: as above.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator::new();
+
+/// Allocations of rayon's own machinery over 100 frames when the machine is loaded: its
+/// work-stealing deques and crossbeam's epoch garbage bags allocate as threads steal from each
+/// other (0 on an idle machine; 2 to 4 in the action head measured beside a CI build). The
+/// heads' own code allocates nothing: one allocation a frame would show as 100.
+const RAYON_UNDER_LOAD: u64 = 10;
 
 /// The tiny preset's hub shape (2 layers, 2 x 12, a 1 x 2 x 2 grid, 4 context rows).
 fn tiny_hub() -> KvShape {
@@ -75,6 +53,13 @@ fn entry(kind: &str) -> HeadEntry {
 
 #[test]
 fn no_head_allocates_per_frame() {
+    // The counter sees an allocation (so a count of 0 below means none happened).
+    let before = GLOBAL.allocations();
+    drop(std::hint::black_box(vec![0u8; 16]));
+    assert!(
+        GLOBAL.allocations() > before,
+        "the counting allocator counts nothing"
+    );
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(2)
         .build_global();
@@ -102,25 +87,25 @@ fn no_head_allocates_per_frame() {
                 for seq in 0..3 {
                     run(seq, &mut out);
                 }
-                let before = ALLOCATIONS.load(Ordering::Relaxed);
+                let before = GLOBAL.allocations();
                 for seq in 3..103 {
                     run(seq, &mut out);
                 }
-                ALLOCATIONS.load(Ordering::Relaxed) - before
+                GLOBAL.allocations() - before
             });
-            assert_eq!(
-                allocations, 0,
+            assert!(
+                allocations <= RAYON_UNDER_LOAD,
                 "{kind} head, {dtype} cache: {allocations} allocations over 100 frames"
             );
             // Entering the pool once a frame, as the serve loop does: rayon's injector blocks.
-            let before = ALLOCATIONS.load(Ordering::Relaxed);
+            let before = GLOBAL.allocations();
             for seq in 103..203 {
                 let out = &mut out[..];
                 dit::on_pool(|| run(seq, out));
             }
-            let allocations = ALLOCATIONS.load(Ordering::Relaxed) - before;
+            let allocations = GLOBAL.allocations() - before;
             assert!(
-                allocations <= 100u64.div_ceil(63) + 1,
+                allocations <= 100u64.div_ceil(63) + 1 + RAYON_UNDER_LOAD,
                 "{kind} head, {dtype} cache: {allocations} allocations over 100 frames entered one by one"
             );
         }

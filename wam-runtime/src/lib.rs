@@ -2,6 +2,7 @@
 //! clock, stop signals, core pinning, readiness, the per-hop latency recorder, per-process
 //! counters, the wait loop (WaitSet or spin) and the report that `wamctl` builds from a run.
 
+pub mod alloc_count;
 pub mod clock;
 pub mod config;
 pub mod process;
