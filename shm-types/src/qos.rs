@@ -110,28 +110,61 @@ impl ChannelQos {
     }
 }
 
-/// Opening a channel or one of its ports failed.
+/// Opening a channel or one of its ports failed: one variant per operation, iceoryx2's own error
+/// kept as the source.
 #[derive(Debug, thiserror::Error)]
 pub enum ChannelError {
-    #[error("invalid service name {name:?}: {detail}")]
-    Name { name: String, detail: String },
+    /// The name is not a valid iceoryx2 service name.
+    #[error("invalid service name {name:?}: {source}")]
+    Name {
+        name: String,
+        source: iceoryx2::service::service_name::ServiceNameError,
+    },
+    /// The publish-subscribe service could not be opened or created with these settings.
     #[error(
-        "cannot open service {name:?}: {detail}. If another pipeline uses this namespace with other \
+        "cannot open service {name:?}: {source}. If another pipeline uses this namespace with other \
          settings (delivery mode, readers), stop it or choose another namespace (--ns)"
     )]
-    Open { name: String, detail: String },
-    #[error("cannot create a {port} port on {name:?}: {detail}")]
-    Port {
+    Open {
         name: String,
-        port: &'static str,
-        detail: String,
+        source: iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError,
+    },
+    /// The event service that wakes the channel's readers could not be opened or created.
+    #[error("cannot open event service {name:?}: {source}")]
+    OpenEvent {
+        name: String,
+        source: iceoryx2::service::builder::event::EventOpenOrCreateError,
+    },
+    /// The publisher port could not be created (its data segment in /dev/shm, most often).
+    #[error("cannot create a publisher port on {name:?}: {source}")]
+    Publisher {
+        name: String,
+        source: iceoryx2::port::publisher::PublisherCreateError,
+    },
+    /// The subscriber port could not be created (every reader slot taken, most often).
+    #[error("cannot create a subscriber port on {name:?}: {source}")]
+    Subscriber {
+        name: String,
+        source: iceoryx2::port::subscriber::SubscriberCreateError,
+    },
+    /// The notifier port could not be created.
+    #[error("cannot create a notifier port on {name:?}: {source}")]
+    Notifier {
+        name: String,
+        source: iceoryx2::port::notifier::NotifierCreateError,
+    },
+    /// The listener port could not be created.
+    #[error("cannot create a listener port on {name:?}: {source}")]
+    Listener {
+        name: String,
+        source: iceoryx2::port::listener::ListenerCreateError,
     },
 }
 
 fn service_name(name: &str) -> Result<ServiceName, ChannelError> {
-    ServiceName::new(name).map_err(|e| ChannelError::Name {
+    ServiceName::new(name).map_err(|source| ChannelError::Name {
         name: name.to_string(),
-        detail: format!("{e:?}"),
+        source,
     })
 }
 
@@ -164,9 +197,9 @@ where
         .max_publishers(MAX_PUBLISHERS)
         .max_nodes(subscribers + MAX_PUBLISHERS + 2)
         .open_or_create()
-        .map_err(|e| ChannelError::Open {
+        .map_err(|source| ChannelError::Open {
             name: name.to_string(),
-            detail: format!("{e:?}"),
+            source,
         })
 }
 
@@ -204,10 +237,9 @@ where
             BackpressureAction::Retry
         }),
     };
-    builder.create().map_err(|e| ChannelError::Port {
+    builder.create().map_err(|source| ChannelError::Publisher {
         name: name.to_string(),
-        port: "publisher",
-        detail: format!("{e:?}"),
+        source,
     })
 }
 
@@ -225,10 +257,9 @@ where
         .subscriber_builder()
         .buffer_size(qos.buffer)
         .create()
-        .map_err(|e| ChannelError::Port {
+        .map_err(|source| ChannelError::Subscriber {
             name: name.to_string(),
-            port: "subscriber",
-            detail: format!("{e:?}"),
+            source,
         })
 }
 
@@ -237,9 +268,9 @@ fn open_event(node: &Node<Ipc>, service: &str) -> Result<event::PortFactory<Ipc>
     node.service_builder(&service_name(&ready)?)
         .event()
         .open_or_create()
-        .map_err(|e| ChannelError::Open {
+        .map_err(|source| ChannelError::OpenEvent {
             name: ready,
-            detail: format!("{e:?}"),
+            source,
         })
 }
 
@@ -248,10 +279,9 @@ pub fn notifier(node: &Node<Ipc>, service: &str) -> Result<Notifier<Ipc>, Channe
     open_event(node, service)?
         .notifier_builder()
         .create()
-        .map_err(|e| ChannelError::Port {
+        .map_err(|source| ChannelError::Notifier {
             name: crate::ServiceNames::ready(service),
-            port: "notifier",
-            detail: format!("{e:?}"),
+            source,
         })
 }
 
@@ -260,10 +290,9 @@ pub fn listener(node: &Node<Ipc>, service: &str) -> Result<Listener<Ipc>, Channe
     open_event(node, service)?
         .listener_builder()
         .create()
-        .map_err(|e| ChannelError::Port {
+        .map_err(|source| ChannelError::Listener {
             name: crate::ServiceNames::ready(service),
-            port: "listener",
-            detail: format!("{e:?}"),
+            source,
         })
 }
 
@@ -319,6 +348,34 @@ mod tests {
         let node = NodeBuilder::new().create::<Ipc>().unwrap();
         check::<f32, crate::KvHeader>(&node, "kv", 1 << 20);
         check::<u8, crate::FrameHeader>(&node, "frames", 3 << 20);
+    }
+
+    /// A port that cannot be made says which, on which service, and keeps iceoryx2's error as
+    /// its source: here a second reader on a channel with room for one.
+    #[test]
+    fn a_port_error_names_the_service_and_keeps_its_source() {
+        use std::error::Error;
+        let node = NodeBuilder::new().create::<Ipc>().unwrap();
+        let name = format!("shm-types-test-{}-full/kv", std::process::id());
+        let q = ChannelQos::new(Delivery::Latest, 0);
+        assert_eq!(q.max_subscribers(), 1 + SPARE_READERS);
+        let ch = open_channel::<f32, crate::KvHeader>(&node, &name, &q).unwrap();
+        let _held: Vec<_> = (0..q.max_subscribers())
+            .map(|_| subscriber(&ch, &name, &q).unwrap())
+            .collect();
+        let err = subscriber(&ch, &name, &q).unwrap_err();
+        assert!(matches!(err, ChannelError::Subscriber { .. }), "{err:?}");
+        let msg = err.to_string();
+        assert!(
+            msg.contains("subscriber port") && msg.contains(&name),
+            "{msg}"
+        );
+        assert!(
+            err.source().is_some(),
+            "iceoryx2's error is kept as the source"
+        );
+        let bad = open_channel::<f32, crate::KvHeader>(&node, "", &q).unwrap_err();
+        assert!(matches!(bad, ChannelError::Name { .. }) && bad.source().is_some());
     }
 
     #[test]
