@@ -53,13 +53,7 @@ fn entry(kind: &str) -> HeadEntry {
 
 #[test]
 fn no_head_allocates_per_frame() {
-    // The counter sees an allocation (so a count of 0 below means none happened).
-    let before = GLOBAL.allocations();
-    drop(std::hint::black_box(vec![0u8; 16]));
-    assert!(
-        GLOBAL.allocations() > before,
-        "the counting allocator counts nothing"
-    );
+    GLOBAL.assert_counts();
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(2)
         .build_global();

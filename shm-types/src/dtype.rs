@@ -255,14 +255,6 @@ impl<'a> KvValuesMut<'a> {
         self.len() == 0
     }
 
-    /// Values `range`, borrowed mutably.
-    pub fn slice_mut(&mut self, range: std::ops::Range<usize>) -> KvValuesMut<'_> {
-        match self {
-            Self::F32(v) => KvValuesMut::F32(&mut v[range]),
-            Self::Bf16(v) => KvValuesMut::Bf16(&mut v[range]),
-        }
-    }
-
     /// Stores f32 `src` at values `at..at + src.len()` (rounded to bf16 where the dtype is bf16).
     pub fn store(&mut self, at: usize, src: &[f32]) {
         match self {

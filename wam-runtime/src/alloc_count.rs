@@ -22,6 +22,17 @@ impl CountingAllocator {
         self.allocations.load(Ordering::Relaxed)
     }
 
+    /// Panics unless this allocator is the one in use and counts: a test calls it first, so
+    /// that a count of 0 afterwards means nothing was allocated.
+    pub fn assert_counts(&self) {
+        let before = self.allocations();
+        drop(std::hint::black_box(vec![0u8; 16]));
+        assert!(
+            self.allocations() > before,
+            "the counting allocator counts nothing: is it the #[global_allocator]?"
+        );
+    }
+
     fn count(&self) {
         self.allocations.fetch_add(1, Ordering::Relaxed);
     }

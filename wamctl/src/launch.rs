@@ -223,15 +223,18 @@ impl Launcher {
         let offset = out.metadata().map(|m| m.len()).unwrap_or(0);
         let err = out.try_clone()?;
         let _ = std::fs::remove_file(self.run_dir.join("ready").join(&spec.name));
-        let (exe, own_args): (PathBuf, &[String]) = match &spec.program {
-            Program::Worker(b) => (self.bins.join(b), &[]),
-            Program::Command(argv) => (PathBuf::from(&argv[0]), &argv[1..]),
-        };
         let cores: Vec<String> = spec.cores.iter().map(|c| c.to_string()).collect();
-        let mut command = Command::new(&exe);
-        match &spec.program {
-            Program::Worker(_) => command.arg("serve"),
-            Program::Command(_) => command.args(own_args),
+        let mut command = match &spec.program {
+            Program::Worker(b) => {
+                let mut c = Command::new(self.bins.join(b));
+                c.arg("serve");
+                c
+            }
+            Program::Command(argv) => {
+                let mut c = Command::new(&argv[0]);
+                c.args(&argv[1..]);
+                c
+            }
         };
         let child = command
             .args(&self.common)
@@ -242,7 +245,7 @@ impl Launcher {
             .stderr(err)
             .spawn()
             .with_context(|| {
-                format!("cannot start {} (build the workspace first: cargo build --release; or set WAM_BIN_DIR)", exe.display())
+                format!("cannot start {:?} (build the workspace first: cargo build --release; or set WAM_BIN_DIR)", command.get_program())
             })?;
         tracing::info!(
             process = spec.name,

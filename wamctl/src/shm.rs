@@ -80,16 +80,16 @@ pub fn check(pools: &[Pool], free: u64) -> Result<(), String> {
             )
         })
         .collect();
+    // The size to ask for, in MiB: the pools and 64 MiB for everything else.
+    let ask = (need as u64).div_ceil(1 << 20) + 64;
     Err(format!(
         "/dev/shm has {:.1} MB free, and this pipeline's shared-memory pools need {:.1} MB ({}); \
-         give /dev/shm more room (a container: `docker run --shm-size={}m`; a host: \
-         `mount -o remount,size={}M /dev/shm`), stop other pipelines, or shrink this one \
+         give /dev/shm more room (a container: `docker run --shm-size={ask}m`; a host: \
+         `mount -o remount,size={ask}M /dev/shm`), stop other pipelines, or shrink this one \
          (`pipeline.kv_dtype = \"bf16\"` halves the KV pool)",
         free as f64 / 1e6,
         need as f64 / 1e6,
         parts.join(", "),
-        (need as u64).div_ceil(1 << 20) + 64,
-        (need as u64).div_ceil(1 << 20) + 64,
     ))
 }
 
