@@ -170,8 +170,9 @@ fn serve(args: &ServeArgs) -> Result<()> {
                     tm.recorder
                         .record_span(hop_transport, h.t_publish_ns, t_receive);
                 }
-                let skipped = frame_seq.observe(h.seq);
-                // Warm-up frames leave every counter, drops included.
+                // Warm-up frames leave every counter, drops included: of the frames skipped
+                // before this one, only those at or after the first measured one count.
+                let skipped = frame_seq.observe(h.seq).min(h.seq.saturating_sub(warmup));
                 if skipped > 0 && measured {
                     *tm.stats.drops.entry("frame.transport".into()).or_default() += skipped;
                 }

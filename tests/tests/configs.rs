@@ -18,14 +18,22 @@ fn wamctl_run_without_a_config_runs_the_demo() {
     assert_eq!(summary["frames"], 5, "{summary}");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("kv.transport[integrity]"), "{stdout}");
-    // The default demo runs on camera frames: every frame the hub computed went through the VAE
-    // (`latest` delivery may skip frames on a loaded machine, so not necessarily all five).
+    // The default demo runs on camera frames: every frame the hub computed went through the VAE,
+    // and every frame the producer published was either computed or counted as skipped by the
+    // hub (`latest` delivery keeps the newest frame when the hub is busy; the gap in sequence
+    // numbers is counted as `frame.transport` drops).
     let vae = summary["hops"]["hub.vae"]["count"].as_u64().unwrap_or(0);
-    assert!(vae >= 1, "{summary}");
+    let computed = summary["hops"]["hub.compute"]["count"]
+        .as_u64()
+        .unwrap_or(0);
+    let skipped = summary["hops"]["frame.transport"]["drops"]
+        .as_u64()
+        .unwrap_or(0);
+    assert_eq!(vae, computed, "{summary}");
     assert_eq!(
-        summary["hops"]["hub.compute"]["count"].as_u64(),
-        Some(vae),
-        "{summary}"
+        computed + skipped,
+        5,
+        "frames computed + skipped by the hub: {summary}"
     );
 }
 
@@ -45,17 +53,19 @@ fn paper_transport_moves_intact_paper_caches_to_two_heads() {
         let mine: Vec<_> = lines.iter().filter(|l| l["head"] == head).collect();
         // `latest` delivery may skip a frame under load: whatever arrived must be intact.
         assert!(!mine.is_empty(), "{head}: no output");
-        // Every cache the hub published is either received or counted as a drop (the hub itself
-        // may skip frames under `latest` when the machine stalls; a miss after the last frame it
-        // published leaves no sequence gap to count, hence the one spare).
-        // The floor is only there so that the integrity checks below see several caches: this
-        // test runs beside the demo tests (VAE, DiT and heads on the same two cores), and once
-        // in a local run the hub got fewer than 6 of 12 frames out under that load (21 ms a frame
-        // alone).
+        // Every frame the producer published was computed by the hub or counted as skipped (the
+        // gap in sequence numbers that `latest` delivery leaves when the hub is busy: this test
+        // runs beside the demo tests on two cores), and every cache the hub published was either
+        // received or counted as a drop by the head (a miss after the last cache leaves no gap
+        // to count, hence the one spare).
         let published = summary["hops"]["hub.compute"]["count"].as_u64().unwrap();
-        assert!(
-            published >= 4,
-            "the hub computed {published} of 12 frames: {summary}"
+        let skipped = summary["hops"]["frame.transport"]["drops"]
+            .as_u64()
+            .unwrap();
+        assert_eq!(
+            published + skipped,
+            12,
+            "frames computed + skipped by the hub: {summary}"
         );
         let received = summary["heads"][head]["received"].as_u64().unwrap();
         let drops = summary["heads"][head]["drops"].as_u64().unwrap();
