@@ -12,7 +12,8 @@
 //! - [`rope`]: interleaved RoPE, 1D and 3D, and its undo;
 //! - [`block`]: the one Wan2.2 DiT block forward of the hub, MoT and the action head;
 //! - [`attention`]: multi-head attention, parallel over heads, with a stable softmax;
-//! - [`weights`]: the safetensors weight store (memory-mapped; F32, BF16, F16 → f32; sharded) and
+//! - [`weights`]: the checkpoint store (memory-mapped safetensors, sharded or not, and torch zip
+//!   files through [`torch`]; F32, BF16, F16; several merged, renamed from diffusers names) and
 //!   the seeded default init used when there is no weights file.
 
 pub mod act;
@@ -25,17 +26,20 @@ pub mod kernels;
 pub mod linear;
 pub mod mix;
 pub mod modules;
+pub mod names;
 pub mod norm;
+pub mod published;
 #[cfg(any(test, feature = "reference"))]
 pub mod reference;
 pub mod rope;
 pub mod simd;
+pub mod torch;
 pub mod weights;
 
 pub use faer;
 pub use faer::Par;
 pub use linear::{Linear, Precision, Weight};
-pub use weights::{Init, SafetensorsFile, Seeded, WeightError, WeightSource, WithPrecision};
+pub use weights::{Checkpoint, Dtype, Init, Seeded, WeightError, WeightSource, WithPrecision};
 
 /// `f(first_row, rows)` over the two halves of `x`'s rows (`width` values a row), both at once
 /// when `parallel`: for the element-wise steps between the products. A rayon worker idle for

@@ -1,8 +1,9 @@
-//! Weights: a memory-mapped safetensors store (one file, a sharded checkpoint's
-//! `*.safetensors.index.json`, or a directory of shards; F32, BF16 or F16 on disk, f32 in memory)
-//! and the seeded default init used when there is no weights file (DESIGN §6).
+//! Weights: a memory-mapped checkpoint store ([`Checkpoint`]: safetensors as one file, a sharded
+//! checkpoint's `*.safetensors.index.json` or a directory of shards, and torch `.pt`/`.pth` zip
+//! files; several merged; tensors renamed from other namings; F32, BF16 or F16 on disk) and the
+//! seeded default init used when there is no weights file (DESIGN §6, §12).
 
-use safetensors::tensor::{Dtype, Metadata, TensorInfo};
+use safetensors::tensor::{Metadata, TensorInfo};
 use safetensors::SafeTensors;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -115,23 +116,136 @@ impl WeightSource for WithPrecision<'_> {
     }
 }
 
-struct Shard {
-    path: PathBuf,
-    mmap: memmap2::Mmap,
-    data_start: usize,
+/// The element type of a stored tensor.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Dtype {
+    F64,
+    F32,
+    F16,
+    BF16,
+    I64,
+    I32,
+    I16,
+    I8,
+    U8,
+    Bool,
+    /// A type this store does not read (FP8, complex, ...), by its name in the file.
+    Other(String),
 }
 
-/// A memory-mapped safetensors checkpoint, possibly sharded.
-pub struct SafetensorsFile {
+impl Dtype {
+    /// Its name as safetensors spells it (`F32`, `BF16`, `BOOL`, ...).
+    pub fn name(&self) -> &str {
+        match self {
+            Dtype::F64 => "F64",
+            Dtype::F32 => "F32",
+            Dtype::F16 => "F16",
+            Dtype::BF16 => "BF16",
+            Dtype::I64 => "I64",
+            Dtype::I32 => "I32",
+            Dtype::I16 => "I16",
+            Dtype::I8 => "I8",
+            Dtype::U8 => "U8",
+            Dtype::Bool => "BOOL",
+            Dtype::Other(s) => s,
+        }
+    }
+
+    fn from_safetensors(d: safetensors::Dtype) -> Self {
+        use safetensors::Dtype as S;
+        match d {
+            S::F64 => Dtype::F64,
+            S::F32 => Dtype::F32,
+            S::F16 => Dtype::F16,
+            S::BF16 => Dtype::BF16,
+            S::I64 => Dtype::I64,
+            S::I32 => Dtype::I32,
+            S::I16 => Dtype::I16,
+            S::I8 => Dtype::I8,
+            S::U8 => Dtype::U8,
+            S::BOOL => Dtype::Bool,
+            other => Dtype::Other(format!("{other:?}")),
+        }
+    }
+
+    fn from_torch(d: crate::torch::StorageType) -> Self {
+        use crate::torch::StorageType as T;
+        match d {
+            T::F64 => Dtype::F64,
+            T::F32 => Dtype::F32,
+            T::F16 => Dtype::F16,
+            T::BF16 => Dtype::BF16,
+            T::I64 => Dtype::I64,
+            T::I32 => Dtype::I32,
+            T::I16 => Dtype::I16,
+            T::I8 => Dtype::I8,
+            T::U8 => Dtype::U8,
+            T::Bool => Dtype::Bool,
+        }
+    }
+
+    /// The safetensors dtype of the same name (`None` for [`Dtype::Other`]).
+    pub fn to_safetensors(&self) -> Option<safetensors::Dtype> {
+        use safetensors::Dtype as S;
+        Some(match self {
+            Dtype::F64 => S::F64,
+            Dtype::F32 => S::F32,
+            Dtype::F16 => S::F16,
+            Dtype::BF16 => S::BF16,
+            Dtype::I64 => S::I64,
+            Dtype::I32 => S::I32,
+            Dtype::I16 => S::I16,
+            Dtype::I8 => S::I8,
+            Dtype::U8 => S::U8,
+            Dtype::Bool => S::BOOL,
+            Dtype::Other(_) => return None,
+        })
+    }
+}
+
+impl std::fmt::Display for Dtype {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// One file of a checkpoint, memory-mapped.
+struct MappedFile {
+    path: PathBuf,
+    /// `None` for a file whose tensors were parsed from it (a `config.json`'s statistics).
+    mmap: Option<memmap2::Mmap>,
+}
+
+/// Where one tensor's row-major little-endian bytes are.
+enum Bytes {
+    /// `mmap[range]` of one file.
+    Mapped(std::ops::Range<usize>),
+    /// Gathered once at open: a strided view in a torch file.
+    Owned(Vec<u8>),
+}
+
+struct Entry {
+    file: usize,
+    bytes: Bytes,
+    dtype: Dtype,
+    shape: Vec<usize>,
+}
+
+/// A memory-mapped checkpoint: safetensors (one file, a sharded checkpoint's
+/// `*.safetensors.index.json`, or a directory of shards) or a torch `.pt` / `.pth` file
+/// ([`crate::torch`]), or several of them merged ([`Checkpoint::open_all`]). Tensors are named as
+/// in the files until [`Checkpoint::rename`] maps them.
+pub struct Checkpoint {
     desc: String,
-    shards: Vec<Shard>,
-    index: HashMap<String, (usize, TensorInfo)>,
+    files: Vec<MappedFile>,
+    index: HashMap<String, Entry>,
     metadata: HashMap<String, String>,
 }
 
-impl SafetensorsFile {
-    /// Opens `path`: a `.safetensors` file, a `*.safetensors.index.json` (its shards beside it), or
-    /// a directory (every `*.safetensors` in it).
+impl Checkpoint {
+    /// Opens `path`: a `.safetensors` file, a `*.safetensors.index.json` (its shards beside it), a
+    /// directory (every `*.safetensors` in it), or a torch zip file (`.pt`, `.pth`; any file
+    /// that starts with a zip signature).
     pub fn open(path: &Path) -> Result<Self, WeightError> {
         let io = |detail: String| WeightError::Io {
             path: path.to_path_buf(),
@@ -162,17 +276,83 @@ impl SafetensorsFile {
         };
         let mut store = Self {
             desc: path.display().to_string(),
-            shards: Vec::new(),
+            files: Vec::new(),
             index: HashMap::new(),
             metadata: HashMap::new(),
         };
         for f in files {
-            store.add_shard(&f)?;
+            store.add_file(&f)?;
         }
         Ok(store)
     }
 
-    fn add_shard(&mut self, path: &Path) -> Result<(), WeightError> {
+    /// Opens every path ([`Checkpoint::open`]) into one store: a tensor name in two of them is an
+    /// error naming both files.
+    pub fn open_all(paths: &[PathBuf]) -> Result<Self, WeightError> {
+        let Some((first, rest)) = paths.split_first() else {
+            return Err(WeightError::Invalid {
+                detail: "no weights file given".into(),
+            });
+        };
+        let mut store = Self::open(first)?;
+        for p in rest {
+            store.merge(Self::open(p)?)?;
+        }
+        Ok(store)
+    }
+
+    /// Adds every tensor of `other`; a name in both is an error naming both files.
+    pub fn merge(&mut self, other: Checkpoint) -> Result<(), WeightError> {
+        let base = self.files.len();
+        for (name, e) in &other.index {
+            if let Some(mine) = self.index.get(name) {
+                return Err(WeightError::Invalid {
+                    detail: format!(
+                        "tensor {name:?} is in both {} and {}; give each tensor once",
+                        self.files[mine.file].path.display(),
+                        other.files[e.file].path.display()
+                    ),
+                });
+            }
+        }
+        self.desc = format!("{} + {}", self.desc, other.desc);
+        self.files.extend(other.files);
+        self.metadata.extend(other.metadata);
+        for (name, mut e) in other.index {
+            e.file += base;
+            self.index.insert(name, e);
+        }
+        Ok(())
+    }
+
+    /// Renames every tensor through `f` (`None` drops it); two tensors given one name is an error
+    /// naming both.
+    pub fn rename(
+        mut self,
+        mut f: impl FnMut(&str) -> Option<String>,
+    ) -> Result<Self, WeightError> {
+        let mut index = HashMap::with_capacity(self.index.len());
+        let mut from: HashMap<String, String> = HashMap::new();
+        let mut old: Vec<(String, Entry)> = self.index.drain().collect();
+        old.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, e) in old {
+            let Some(new) = f(&name) else { continue };
+            if let Some(first) = from.get(&new) {
+                return Err(WeightError::Invalid {
+                    detail: format!(
+                        "{}: tensors {first:?} and {name:?} both map to {new:?}",
+                        self.desc
+                    ),
+                });
+            }
+            from.insert(new.clone(), name);
+            index.insert(new, e);
+        }
+        self.index = index;
+        Ok(self)
+    }
+
+    fn add_file(&mut self, path: &Path) -> Result<(), WeightError> {
         let file = std::fs::File::open(path).map_err(|e| WeightError::Io {
             path: path.to_path_buf(),
             detail: e.to_string(),
@@ -183,34 +363,95 @@ impl SafetensorsFile {
             path: path.to_path_buf(),
             detail: e.to_string(),
         })?;
-        let (n, meta): (usize, Metadata) =
-            SafeTensors::read_metadata(&mmap).map_err(|e| WeightError::Corrupt {
-                path: path.to_path_buf(),
-                detail: format!("{e:?}"),
-            })?;
-        let shard = self.shards.len();
-        for (name, info) in meta.tensors() {
-            if let Some((other, _)) = self.index.get(&name) {
+        let corrupt = |detail: String| WeightError::Corrupt {
+            path: path.to_path_buf(),
+            detail,
+        };
+        let file = self.files.len();
+        let mut tensors: Vec<(String, Entry)> = Vec::new();
+        if mmap.starts_with(b"PK") {
+            let t = crate::torch::parse(&mmap).map_err(corrupt)?;
+            for (name, tensor) in t.tensors {
+                let bytes = match &tensor.contiguous {
+                    Some(r) => Bytes::Mapped(r.clone()),
+                    None => Bytes::Owned(tensor.bytes(&mmap).into_owned()),
+                };
+                let (dtype, shape) = (Dtype::from_torch(tensor.dtype), tensor.shape);
+                tensors.push((name, Entry { file, bytes, dtype, shape }));
+            }
+        } else {
+            let (n, meta): (usize, Metadata) =
+                SafeTensors::read_metadata(&mmap).map_err(|e| corrupt(format!("{e:?}")))?;
+            let at = 8 + n;
+            for (name, info) in meta.tensors() {
+                let TensorInfo {
+                    dtype,
+                    shape,
+                    data_offsets: (s, e),
+                } = info.clone();
+                let bytes = Bytes::Mapped(at + s..at + e);
+                let dtype = Dtype::from_safetensors(dtype);
+                tensors.push((name, Entry { file, bytes, dtype, shape }));
+            }
+            if let Some(m) = meta.metadata() {
+                self.metadata
+                    .extend(m.iter().map(|(k, v)| (k.clone(), v.clone())));
+            }
+        }
+        for (name, e) in tensors {
+            if let Some(other) = self.index.get(&name) {
                 return Err(WeightError::Invalid {
                     detail: format!(
                         "tensor {name:?} is in both {} and {}; remove the duplicate shard",
-                        self.shards[*other].path.display(),
+                        self.files[other.file].path.display(),
                         path.display()
                     ),
                 });
             }
-            self.index.insert(name, (shard, info.clone()));
+            self.index.insert(name, e);
         }
-        if let Some(m) = meta.metadata() {
-            self.metadata
-                .extend(m.iter().map(|(k, v)| (k.clone(), v.clone())));
-        }
-        self.shards.push(Shard {
+        self.files.push(MappedFile {
             path: path.to_path_buf(),
-            mmap,
-            data_start: 8 + n,
+            mmap: Some(mmap),
         });
         Ok(())
+    }
+
+    /// Adds an f32 tensor read from `from` (a `config.json`'s statistics); a name already
+    /// present is an error naming both files.
+    pub fn insert_f32(
+        &mut self,
+        name: &str,
+        values: &[f32],
+        from: &Path,
+    ) -> Result<(), WeightError> {
+        if let Some(e) = self.index.get(name) {
+            return Err(WeightError::Invalid {
+                detail: format!(
+                    "tensor {name:?} is in both {} and {}; give it once",
+                    self.files[e.file].path.display(),
+                    from.display()
+                ),
+            });
+        }
+        self.files.push(MappedFile {
+            path: from.to_path_buf(),
+            mmap: None,
+        });
+        let bytes = Bytes::Owned(values.iter().flat_map(|v| v.to_le_bytes()).collect());
+        let entry = Entry {
+            file: self.files.len() - 1,
+            bytes,
+            dtype: Dtype::F32,
+            shape: vec![values.len()],
+        };
+        self.index.insert(name.to_string(), entry);
+        Ok(())
+    }
+
+    /// The files it was opened from, for messages (`a.safetensors + b.pt`).
+    pub fn describe_sources(&self) -> &str {
+        &self.desc
     }
 
     /// The string metadata of the file(s) (`__metadata__`).
@@ -225,30 +466,69 @@ impl SafetensorsFile {
 
     /// The shape of a tensor, if present.
     pub fn shape(&self, name: &str) -> Option<&[usize]> {
-        self.index.get(name).map(|(_, i)| i.shape.as_slice())
+        self.index.get(name).map(|e| e.shape.as_slice())
+    }
+
+    /// The stored dtype of a tensor, if present.
+    pub fn dtype(&self, name: &str) -> Option<&Dtype> {
+        self.index.get(name).map(|e| &e.dtype)
     }
 
     /// Whether a tensor is stored as BF16 (`false` when it is absent).
     pub fn is_bf16(&self, name: &str) -> bool {
+        self.dtype(name) == Some(&Dtype::BF16)
+    }
+
+    /// The file a tensor comes from.
+    pub fn file_of(&self, name: &str) -> Option<&Path> {
         self.index
             .get(name)
-            .is_some_and(|(_, i)| i.dtype == Dtype::BF16)
+            .map(|e| self.files[e.file].path.as_path())
+    }
+
+    /// A tensor's bytes as stored (row-major, little-endian), if present.
+    pub fn bytes(&self, name: &str) -> Option<&[u8]> {
+        self.index.get(name).map(|e| match &e.bytes {
+            Bytes::Mapped(r) => self.files[e.file]
+                .mmap
+                .as_deref()
+                .and_then(|m| m.get(r.clone()))
+                .unwrap_or_default(),
+            Bytes::Owned(v) => v.as_slice(),
+        })
+    }
+
+    fn entry(&self, name: &str) -> Result<&Entry, WeightError> {
+        self.index.get(name).ok_or_else(|| WeightError::Missing {
+            name: name.to_string(),
+            source_desc: self.desc.clone(),
+        })
     }
 
     /// A tensor of any shape, as f32.
     pub fn tensor_any_shape(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>), WeightError> {
-        let (shard, info) = self.index.get(name).ok_or_else(|| WeightError::Missing {
+        let e = self.entry(name)?;
+        let bytes = self.bytes(name).unwrap_or_default();
+        let values = to_f32(bytes, &e.dtype).ok_or_else(|| WeightError::Dtype {
             name: name.to_string(),
             source_desc: self.desc.clone(),
+            dtype: e.dtype.to_string(),
         })?;
-        let s = &self.shards[*shard];
-        let bytes = &s.mmap[s.data_start + info.data_offsets.0..s.data_start + info.data_offsets.1];
-        let values = to_f32(bytes, info.dtype).ok_or_else(|| WeightError::Dtype {
-            name: name.to_string(),
-            source_desc: self.desc.clone(),
-            dtype: format!("{:?}", info.dtype),
-        })?;
-        Ok((info.shape.clone(), values))
+        Ok((e.shape.clone(), values))
+    }
+
+    /// A BOOL or U8 tensor of any shape, as booleans (non-zero is true).
+    pub fn bools_any_shape(&self, name: &str) -> Result<(Vec<usize>, Vec<bool>), WeightError> {
+        let e = self.entry(name)?;
+        if !matches!(e.dtype, Dtype::Bool | Dtype::U8) {
+            return Err(WeightError::Dtype {
+                name: name.to_string(),
+                source_desc: self.desc.clone(),
+                dtype: format!("{} (expected BOOL)", e.dtype),
+            });
+        }
+        let bytes = self.bytes(name).unwrap_or_default();
+        Ok((e.shape.clone(), bytes.iter().map(|&b| b != 0).collect()))
     }
 }
 
@@ -275,7 +555,7 @@ fn shard_names(index_json: &str) -> Result<Vec<PathBuf>, String> {
     Ok(files)
 }
 
-fn to_f32(bytes: &[u8], dtype: Dtype) -> Option<Vec<f32>> {
+fn to_f32(bytes: &[u8], dtype: &Dtype) -> Option<Vec<f32>> {
     match dtype {
         Dtype::F32 => Some(
             bytes
@@ -299,7 +579,7 @@ fn to_f32(bytes: &[u8], dtype: Dtype) -> Option<Vec<f32>> {
     }
 }
 
-impl SafetensorsFile {
+impl Checkpoint {
     /// The shape check of [`WeightSource::tensor`].
     fn check_shape(&self, name: &str, shape: &[usize]) -> Result<(), WeightError> {
         match self.shape(name) {
@@ -314,7 +594,7 @@ impl SafetensorsFile {
     }
 }
 
-impl WeightSource for SafetensorsFile {
+impl WeightSource for Checkpoint {
     fn tensor(
         &mut self,
         name: &str,
@@ -332,22 +612,18 @@ impl WeightSource for SafetensorsFile {
         init: Init,
     ) -> Result<Vec<u16>, WeightError> {
         self.check_shape(name, shape)?;
-        match self.index.get(name) {
-            Some((shard, info)) if info.dtype == Dtype::BF16 => {
-                let s = &self.shards[*shard];
-                let at = s.data_start;
-                let bytes = &s.mmap[at + info.data_offsets.0..at + info.data_offsets.1];
-                Ok(bytes
-                    .chunks_exact(2)
-                    .map(|b| u16::from_le_bytes([b[0], b[1]]))
-                    .collect())
-            }
-            _ => Ok(self
-                .tensor(name, shape, init)?
-                .into_iter()
-                .map(crate::bf16::to_bf16)
-                .collect()),
+        if self.is_bf16(name) {
+            let bytes = self.bytes(name).unwrap_or_default();
+            return Ok(bytes
+                .chunks_exact(2)
+                .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                .collect());
         }
+        Ok(self
+            .tensor(name, shape, init)?
+            .into_iter()
+            .map(crate::bf16::to_bf16)
+            .collect())
     }
 
     fn contains(&self, name: &str) -> bool {
@@ -480,12 +756,12 @@ pub fn save_safetensors_as(
     metadata: Option<HashMap<String, String>>,
 ) -> Result<(), WeightError> {
     struct T {
-        dtype: Dtype,
+        dtype: safetensors::Dtype,
         shape: Vec<usize>,
         data: Vec<u8>,
     }
     impl safetensors::View for &T {
-        fn dtype(&self) -> Dtype {
+        fn dtype(&self) -> safetensors::Dtype {
             self.dtype
         }
         fn shape(&self) -> &[usize] {
@@ -513,7 +789,11 @@ pub fn save_safetensors_as(
             (
                 name.clone(),
                 T {
-                    dtype: if bf16 { Dtype::BF16 } else { Dtype::F32 },
+                    dtype: if bf16 {
+                        safetensors::Dtype::BF16
+                    } else {
+                        safetensors::Dtype::F32
+                    },
                     shape: shape.clone(),
                     data,
                 },
@@ -521,6 +801,46 @@ pub fn save_safetensors_as(
         })
         .collect();
     safetensors::serialize_to_file(owned.iter().map(|(n, t)| (n.as_str(), t)), metadata, path)
+        .map_err(|e| WeightError::Io {
+            path: path.to_path_buf(),
+            detail: format!("{e:?}"),
+        })
+}
+
+/// One tensor to write as it is: its dtype, shape and row-major little-endian bytes.
+pub struct RawTensor<'a> {
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub bytes: std::borrow::Cow<'a, [u8]>,
+}
+
+impl safetensors::View for &RawTensor<'_> {
+    fn dtype(&self) -> safetensors::Dtype {
+        self.dtype.to_safetensors().unwrap_or(safetensors::Dtype::U8)
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        std::borrow::Cow::Borrowed(&self.bytes)
+    }
+    fn data_len(&self) -> usize {
+        self.bytes.len()
+    }
+}
+
+/// Writes tensors to a safetensors file keeping each one's dtype (a BF16 tensor stays BF16).
+pub fn save_raw(
+    path: &Path,
+    tensors: &[(String, RawTensor<'_>)],
+    metadata: Option<HashMap<String, String>>,
+) -> Result<(), WeightError> {
+    if let Some((name, t)) = tensors.iter().find(|(_, t)| t.dtype.to_safetensors().is_none()) {
+        return Err(WeightError::Invalid {
+            detail: format!("tensor {name:?} has dtype {}, which safetensors cannot hold", t.dtype),
+        });
+    }
+    safetensors::serialize_to_file(tensors.iter().map(|(n, t)| (n.as_str(), t)), metadata, path)
         .map_err(|e| WeightError::Io {
             path: path.to_path_buf(),
             detail: format!("{e:?}"),
@@ -570,7 +890,7 @@ mod tests {
             None,
         )
         .unwrap();
-        let mut f = SafetensorsFile::open(&p).unwrap();
+        let mut f = Checkpoint::open(&p).unwrap();
         assert_eq!(
             f.tensor("a.weight", &[2, 3], Init::Const(0.0)).unwrap(),
             vals
@@ -597,7 +917,7 @@ mod tests {
             None,
         )
         .unwrap();
-        let got = SafetensorsFile::open(&p16)
+        let got = Checkpoint::open(&p16)
             .unwrap()
             .tensor("a.weight", &[2, 3], Init::Const(0.0))
             .unwrap();
@@ -609,13 +929,13 @@ mod tests {
         let bytes = std::fs::read(&p).unwrap();
         let pt = tmp("trunc.safetensors");
         std::fs::write(&pt, &bytes[..bytes.len() - 4]).unwrap();
-        let e = SafetensorsFile::open(&pt).err().unwrap().to_string();
+        let e = Checkpoint::open(&pt).err().unwrap().to_string();
         assert!(
             e.contains("truncated or corrupt") && e.contains("trunc.safetensors"),
             "{e}"
         );
         std::fs::write(&pt, b"garbage").unwrap();
-        assert!(SafetensorsFile::open(&pt)
+        assert!(Checkpoint::open(&pt)
             .err()
             .unwrap()
             .to_string()
@@ -643,7 +963,7 @@ mod tests {
         let index = r#"{"metadata": {}, "weight_map": {"a": "m-00001-of-00002.safetensors", "b": "m-00002-of-00002.safetensors"}}"#;
         std::fs::write(dir.join("m.safetensors.index.json"), index).unwrap();
         for p in [dir.join("m.safetensors.index.json"), dir.clone()] {
-            let mut f = SafetensorsFile::open(&p).unwrap();
+            let mut f = Checkpoint::open(&p).unwrap();
             assert_eq!(
                 f.tensor("a", &[2], Init::Const(0.0)).unwrap(),
                 vec![1.0, 2.0]

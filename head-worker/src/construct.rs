@@ -68,7 +68,8 @@ where
 }
 
 /// The weights of head `entry`: its checkpoint (`path`, already resolved against the pipeline
-/// file), else the seeded init with `seed`; the log says which.
+/// file; a Fast-WAM `.pt` gives its action expert, `mot.mixtures.action.*`), else the seeded
+/// init with `seed`; the log says which.
 fn open_weights(
     entry: &HeadEntry,
     path: Option<&std::path::Path>,
@@ -76,7 +77,7 @@ fn open_weights(
 ) -> Result<Box<dyn dit::WeightSource>, HeadBuildError> {
     match path {
         Some(p) => {
-            let f = dit::SafetensorsFile::open(p).map_err(|e| HeadBuildError::Config {
+            let f = dit::published::open_action_expert(p).map_err(|e| HeadBuildError::Config {
                 name: entry.name.clone(),
                 message: e.to_string(),
             })?;

@@ -110,7 +110,7 @@ fn once(
     output: &std::path::Path,
 ) -> Result<()> {
     use dit::weights::save_safetensors;
-    use dit::SafetensorsFile;
+    use dit::Checkpoint;
     use dit::WeightSource;
     use head_worker::heads::action::{from_entry, ActionHead};
     use shm_types::{KvBuffer, KvCacheView, KvDtype, KvLayout, KvPart};
@@ -127,7 +127,7 @@ fn once(
             toml::Value::String(abs.display().to_string()),
         );
     }
-    let mut file = SafetensorsFile::open(kv)?;
+    let mut file = Checkpoint::open(kv)?;
     let (kshape, k) = file.tensor_any_shape("k")?;
     let (vshape, v) = file.tensor_any_shape("v")?;
     let (cshape, context) = file.tensor_any_shape("context")?;
@@ -206,7 +206,7 @@ fn once(
         let mut x0 = vec![0.0f32; hz * a];
         match noise {
             Some(p) => {
-                let (ns, n) = SafetensorsFile::open(p)?.tensor_any_shape("noise")?;
+                let (ns, n) = Checkpoint::open(p)?.tensor_any_shape("noise")?;
                 if ns != [hz, a] {
                     return Err(anyhow!(
                         "{}: `noise` is {ns:?}, the head needs [{hz}, {a}]",

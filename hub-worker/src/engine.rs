@@ -211,16 +211,11 @@ pub fn load_model(
 ) -> Result<ModelEngine, LoadError> {
     let h = &cfg.hub;
     let latent = cfg.frames.latent_size.map(|d| d as usize);
-    let mut source: Box<dyn dit::WeightSource> = match &h.weights {
-        Some(p) => {
-            let f = dit::SafetensorsFile::open(p)?;
-            tracing::info!("hub weights: {}", p.display());
-            Box::new(f)
-        }
-        None => {
-            tracing::info!(seed = h.seed, "hub weights: none given ([hub] weights): seeded-random init (PyTorch's default Linear init)");
-            Box::new(dit::Seeded::new(h.seed))
-        }
+    let mut source: Box<dyn dit::WeightSource> = if h.weights.is_empty() {
+        tracing::info!(seed = h.seed, "hub weights: none given ([hub] weights): seeded-random init (PyTorch's default Linear init)");
+        Box::new(dit::Seeded::new(h.seed))
+    } else {
+        Box::new(dit::published::open_dit(&h.weights)?)
     };
     tracing::info!("hub precision: {}", h.precision);
     let mut w = dit::WithPrecision::new(source.as_mut(), h.precision);
@@ -235,11 +230,7 @@ pub fn load_model(
     if let (Some(vcfg), Some([ih, iw])) = (&h.vae, cfg.image_size()) {
         let image = (ih as usize, iw as usize);
         let (mut source, from_file): (Box<dyn dit::WeightSource>, bool) = match &h.vae_weights {
-            Some(p) => {
-                let f = dit::SafetensorsFile::open(p)?;
-                tracing::info!("VAE weights: {}", p.display());
-                (Box::new(f), true)
-            }
+            Some(p) => (Box::new(dit::published::open_vae(p)?), true),
             None => {
                 tracing::info!(seed = h.seed, "VAE weights: none given ([hub] vae_weights): seeded-random init; Wan2.2's latent statistics");
                 (Box::new(dit::Seeded::new(h.seed ^ 0x7661_6500)), false)

@@ -32,8 +32,10 @@ enum Cmd {
     Once {
         #[arg(long)]
         config: PathBuf,
+        /// The DiT's checkpoint; several `--weights` are merged (e.g. a Wan2.2 DiT and a
+        /// proprio encoder); none: seeded.
         #[arg(long)]
-        weights: Option<PathBuf>,
+        weights: Vec<PathBuf>,
         /// The VAE's weights, for an `image` input (config with [hub.vae]); unset: seeded.
         #[arg(long)]
         vae_weights: Option<PathBuf>,
@@ -62,7 +64,7 @@ fn main() {
             vae_weights,
         } => once(
             &config,
-            weights.as_deref(),
+            &weights,
             vae_weights.as_deref(),
             &input,
             &output,
@@ -276,17 +278,17 @@ fn serve(args: &ServeArgs) -> Result<()> {
 /// `hub-worker once`: one observation file in, one KV file out (DESIGN §8).
 fn once(
     config: &Path,
-    weights: Option<&Path>,
+    weights: &[PathBuf],
     vae_weights: Option<&Path>,
     input: &Path,
     output: &Path,
 ) -> Result<()> {
     use dit::weights::save_safetensors_as;
-    use dit::{SafetensorsFile, Seeded};
+    use dit::{Checkpoint, Seeded};
     use hub_worker::wan::WanHub;
     use shm_types::KvPart;
     let model = wam_runtime::config::load_hub_model(config)?;
-    let obs = SafetensorsFile::open(input)?;
+    let obs = Checkpoint::open(input)?;
     let threads = process::available_cores().len();
     // `image [3, H, W]` in [−1, 1] instead of `latent` when the config has a [hub.vae].
     let mut encoded = None;
@@ -309,7 +311,7 @@ fn once(
         }
         let size = (ishape[1], ishape[2]);
         let (mut source, from_file): (Box<dyn dit::WeightSource>, bool) = match vae_weights {
-            Some(p) => (Box::new(SafetensorsFile::open(p)?), true),
+            Some(p) => (Box::new(dit::published::open_vae(p)?), true),
             None => {
                 tracing::info!("no --vae-weights: seeded-random VAE (seed 0)");
                 (Box::new(Seeded::new(0)), false)
@@ -364,12 +366,11 @@ fn once(
             .with_context(|| format!("{}", input.display()))?;
     }
     let latent_size = [lshape[1], lshape[2], lshape[3]];
-    let mut source: Box<dyn dit::WeightSource> = match weights {
-        Some(p) => Box::new(SafetensorsFile::open(p)?),
-        None => {
-            tracing::info!("no --weights: seeded-random init (seed 0)");
-            Box::new(Seeded::new(0))
-        }
+    let mut source: Box<dyn dit::WeightSource> = if weights.is_empty() {
+        tracing::info!("no --weights: seeded-random init (seed 0)");
+        Box::new(Seeded::new(0))
+    } else {
+        Box::new(dit::published::open_dit(weights)?)
     };
     let precision = wam_runtime::config::load_hub_precision(config)?;
     tracing::info!("hub precision: {precision}");

@@ -2,7 +2,7 @@
 //! keyed by the hex sha256 of the prompt string. Without a file, a deterministic stand-in is
 //! derived from the prompt's hash so that the demo runs (and says so in the log).
 
-use dit::{SafetensorsFile, WeightError};
+use dit::{Checkpoint, WeightError};
 use std::path::{Path, PathBuf};
 
 /// Looking up a prompt failed.
@@ -28,7 +28,7 @@ pub enum PromptError {
 
 /// Where prompt embeddings come from.
 pub struct PromptBook {
-    file: Option<(PathBuf, SafetensorsFile)>,
+    file: Option<(PathBuf, Checkpoint)>,
     text_len: usize,
     text_dim: usize,
 }
@@ -46,7 +46,7 @@ impl PromptBook {
     ) -> Result<Self, PromptError> {
         let file = match file {
             None => None,
-            Some(p) => Some((p.to_path_buf(), SafetensorsFile::open(p)?)),
+            Some(p) => Some((p.to_path_buf(), Checkpoint::open(p)?)),
         };
         Ok(Self {
             file,

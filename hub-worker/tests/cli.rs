@@ -70,7 +70,7 @@ fn once_writes_the_kv_that_the_model_computes() {
 }
 
 fn once_writes_in(kv_dtype: &str) {
-    use dit::{SafetensorsFile, Seeded};
+    use dit::{Checkpoint, Seeded};
     use hub_worker::wan::WanHub;
     let dir =
         std::env::temp_dir().join(format!("hub-cli-once-ok-{kv_dtype}-{}", std::process::id()));
@@ -131,7 +131,7 @@ fn once_writes_in(kv_dtype: &str) {
         kv.iter_mut().for_each(|v| *v = round(*v));
     }
 
-    let f = SafetensorsFile::open(&out).unwrap();
+    let f = Checkpoint::open(&out).unwrap();
     assert_eq!(f.metadata().get("grid").map(String::as_str), Some("1,2,2"));
     for name in ["k", "v", "context"] {
         assert_eq!(f.is_bf16(name), kv_dtype == "bf16", "{kv_dtype}: {name}");

@@ -3,7 +3,7 @@
 
 use dit::reference::{attention, gelu, layer_norm, linear, max_rel, rms_norm, rope_3d, silu};
 use dit::weights::{save_safetensors, Recording};
-use dit::{Init, Precision, SafetensorsFile, Seeded, WeightSource, WithPrecision};
+use dit::{Init, Precision, Checkpoint, Seeded, WeightSource, WithPrecision};
 use hub_worker::wan::{Config, HubError, WanHub};
 use shm_types::KvPart;
 use shm_types::KvValuesMut;
@@ -106,7 +106,7 @@ fn run_bf16(hub: &mut WanHub, x: &Inputs) -> Vec<u16> {
 
 // ---- the literal reference, f64 ---------------------------------------------------------------
 
-struct W(SafetensorsFile);
+struct W(Checkpoint);
 
 impl W {
     fn t(&self, name: &str) -> Vec<f64> {
@@ -281,11 +281,11 @@ fn optimized_hub_matches_the_literal_f64_reference() {
     let path = tmp("ref.safetensors");
     save_safetensors(&path, &random_weights(&c), false, None).unwrap();
     let x = inputs(&c);
-    let (ks, vs, ctx) = reference(&W(SafetensorsFile::open(&path).unwrap()), &c, &x);
+    let (ks, vs, ctx) = reference(&W(Checkpoint::open(&path).unwrap()), &c, &x);
     // DESIGN §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
     for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
         for threads in [1, 2] {
-            let mut file = SafetensorsFile::open(&path).unwrap();
+            let mut file = Checkpoint::open(&path).unwrap();
             let mut w = WithPrecision::new(&mut file, precision);
             let mut hub = WanHub::load(&mut w, &c, LATENT, TEXT_LEN, threads).unwrap();
             let layout = hub.layout();
@@ -337,7 +337,7 @@ fn seeded_weights_saved_and_loaded_give_identical_f32_and_bf16_rounded_outputs()
     let p32 = tmp("seeded32.safetensors");
     save_safetensors(&p32, &rec.tensors, false, None).unwrap();
     let mut from_file = WanHub::load(
-        &mut SafetensorsFile::open(&p32).unwrap(),
+        &mut Checkpoint::open(&p32).unwrap(),
         &c,
         LATENT,
         TEXT_LEN,
@@ -356,7 +356,7 @@ fn seeded_weights_saved_and_loaded_give_identical_f32_and_bf16_rounded_outputs()
     let p16 = tmp("seeded16.safetensors");
     save_safetensors(&p16, &rec.tensors, true, None).unwrap();
     let mut bf16 = WanHub::load(
-        &mut SafetensorsFile::open(&p16).unwrap(),
+        &mut Checkpoint::open(&p16).unwrap(),
         &c,
         LATENT,
         TEXT_LEN,
@@ -380,7 +380,7 @@ fn seeded_weights_saved_and_loaded_give_identical_f32_and_bf16_rounded_outputs()
     let pr = tmp("rounded32.safetensors");
     save_safetensors(&pr, &rounded, false, None).unwrap();
     let mut r = WanHub::load(
-        &mut SafetensorsFile::open(&pr).unwrap(),
+        &mut Checkpoint::open(&pr).unwrap(),
         &c,
         LATENT,
         TEXT_LEN,
@@ -409,7 +409,7 @@ fn bad_weights_are_refused_with_the_tensor_named() {
         let p = tmp(name);
         save_safetensors(&p, tensors, false, None).unwrap();
         match WanHub::load(
-            &mut SafetensorsFile::open(&p).unwrap(),
+            &mut Checkpoint::open(&p).unwrap(),
             &c,
             LATENT,
             TEXT_LEN,
@@ -464,7 +464,7 @@ fn bad_weights_are_refused_with_the_tensor_named() {
         }
         let t = I32(vec![0; 24 * 4], vec![24]);
         safetensors::serialize_to_file([("patch_embedding.bias", &t)], None, &p).unwrap();
-        let mut f = SafetensorsFile::open(&p).unwrap();
+        let mut f = Checkpoint::open(&p).unwrap();
         let e = f
             .tensor("patch_embedding.bias", &[24], Init::Const(0.0))
             .unwrap_err()
@@ -481,7 +481,7 @@ fn bad_weights_are_refused_with_the_tensor_named() {
     let bytes = std::fs::read(&good).unwrap();
     let cut = tmp("cut.safetensors");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-    let e = SafetensorsFile::open(&cut)
+    let e = Checkpoint::open(&cut)
         .err()
         .expect("truncated file must be refused")
         .to_string();
@@ -492,7 +492,7 @@ fn bad_weights_are_refused_with_the_tensor_named() {
     let mut bad = bytes.clone();
     bad[8] = b'#'; // the header's opening brace: no longer JSON
     std::fs::write(&cut, &bad).unwrap();
-    assert!(SafetensorsFile::open(&cut).is_err());
+    assert!(Checkpoint::open(&cut).is_err());
 
     // A head_dim whose 3D split is invalid.
     let mut c40 = c.clone();
@@ -513,7 +513,7 @@ fn the_last_block_stops_at_its_kv_and_unused_head_tensors_are_ignored() {
     let kv_of = |tensors: &[(String, Vec<usize>, Vec<f32>)], name: &str| {
         let p = tmp(name);
         save_safetensors(&p, tensors, false, None).unwrap();
-        let mut f = SafetensorsFile::open(&p).unwrap();
+        let mut f = Checkpoint::open(&p).unwrap();
         let mut hub = WanHub::load(&mut f, &c, LATENT, TEXT_LEN, 1).unwrap();
         (run(&mut hub, &inputs(&c)), f.contains("head.head.weight"))
     };

@@ -210,7 +210,7 @@ fn kv_headers_and_samples() {
 
 #[test]
 fn safetensors_files_and_shard_indexes() {
-    use dit::{SafetensorsFile, WeightSource};
+    use dit::{Checkpoint, WeightSource};
     let s = Scratch::new("fuzz-st");
     let good = s.dir.join("good.safetensors");
     dit::weights::save_safetensors_as(
@@ -237,7 +237,7 @@ fn safetensors_files_and_shard_indexes() {
             std::fs::write(&path, m.mutate(&file_bytes)).unwrap();
             &path
         };
-        let Ok(mut f) = SafetensorsFile::open(target) else {
+        let Ok(mut f) = Checkpoint::open(target) else {
             return false;
         };
         let _ = f.metadata().get("grid");

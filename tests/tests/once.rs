@@ -53,7 +53,7 @@ fn chain(kv_dtype: &str) -> Vec<f32> {
         "[pipeline]\nkv_dtype = \"{kv_dtype}\"\n[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n",
     ));
     let kv = tiny_kv(&s, &config);
-    let file = dit::SafetensorsFile::open(&kv).unwrap();
+    let file = dit::Checkpoint::open(&kv).unwrap();
     assert!(["k", "v", "context"]
         .iter()
         .all(|n| file.is_bf16(n) == (kv_dtype == "bf16")));
@@ -84,7 +84,7 @@ fn chain(kv_dtype: &str) -> Vec<f32> {
     assert!(out.status.success(), "{}", describe(&out));
     let log = String::from_utf8_lossy(&out.stderr);
     assert!(log.contains(&format!("a {kv_dtype} cache")), "{log}");
-    let f = dit::SafetensorsFile::open(&actions).unwrap();
+    let f = dit::Checkpoint::open(&actions).unwrap();
     let (shape, a1) = f.tensor_any_shape("actions").unwrap();
     assert_eq!(shape, vec![4, 3]);
     assert!(a1.iter().all(|v| v.is_finite()));
@@ -94,7 +94,7 @@ fn chain(kv_dtype: &str) -> Vec<f32> {
     drop(f);
     // Deterministic: the same inputs give the same actions.
     assert!(run_head().status.success());
-    let (_, a2) = dit::SafetensorsFile::open(&actions)
+    let (_, a2) = dit::Checkpoint::open(&actions)
         .unwrap()
         .tensor_any_shape("actions")
         .unwrap();
@@ -138,7 +138,7 @@ fn hub_once_encodes_an_image_with_the_vae_and_writes_its_latent() {
     let kv = s.dir.join("kv.safetensors");
     let out = hub_once(&config, &obs, &kv);
     assert!(out.status.success(), "{}", describe(&out));
-    let f = dit::SafetensorsFile::open(&kv).unwrap();
+    let f = dit::Checkpoint::open(&kv).unwrap();
     let (shape, latent) = f.tensor_any_shape("latent").unwrap();
     assert_eq!(shape, [4, 1, 4, 4], "latent [z_dim, 1, H/16, W/16]");
     assert!(latent.iter().all(|v| v.is_finite()));
@@ -158,7 +158,7 @@ fn hub_once_encodes_an_image_with_the_vae_and_writes_its_latent() {
     let kv2 = s.dir.join("kv2.safetensors");
     let out = hub_once(&config, &obs2, &kv2);
     assert!(out.status.success(), "{}", describe(&out));
-    let f2 = dit::SafetensorsFile::open(&kv2).unwrap();
+    let f2 = dit::Checkpoint::open(&kv2).unwrap();
     for t in ["k", "v"] {
         assert_eq!(
             f.tensor_any_shape(t).unwrap(),
@@ -213,7 +213,7 @@ fn head_once_runs_every_kind() {
         (out, output)
     };
     let read = |p: &std::path::Path, name: &str| {
-        dit::SafetensorsFile::open(p)
+        dit::Checkpoint::open(p)
             .unwrap()
             .tensor_any_shape(name)
             .unwrap()
@@ -244,7 +244,7 @@ fn head_once_runs_every_kind() {
     );
 
     // The same cache with a short grid: refused, naming the metadata.
-    let f = dit::SafetensorsFile::open(&kv).unwrap();
+    let f = dit::Checkpoint::open(&kv).unwrap();
     let tensors: Vec<(String, Vec<usize>, Vec<f32>)> = ["k", "v", "context"]
         .iter()
         .map(|n| {

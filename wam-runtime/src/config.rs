@@ -303,7 +303,7 @@ struct HubSectionRaw {
     #[serde(default = "default_text_len")]
     text_len: u32,
     cores: Option<Vec<usize>>,
-    weights: Option<PathBuf>,
+    weights: Option<OneOrMany>,
     prompts: Option<PathBuf>,
     #[serde(default)]
     seed: u64,
@@ -315,6 +315,23 @@ struct HubSectionRaw {
     model: Option<toml::Table>,
     vae: Option<toml::Table>,
     vae_weights: Option<PathBuf>,
+}
+
+/// `weights = "a.safetensors"` or `weights = ["a", "b"]`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(untagged)]
+enum OneOrMany {
+    One(PathBuf),
+    Many(Vec<PathBuf>),
+}
+
+impl OneOrMany {
+    fn into_vec(self) -> Vec<PathBuf> {
+        match self {
+            OneOrMany::One(p) => vec![p],
+            OneOrMany::Many(v) => v,
+        }
+    }
 }
 
 fn default_text_len() -> u32 {
@@ -333,9 +350,10 @@ pub struct HubSection {
     /// L_t: prompt rows in the context section.
     pub text_len: u32,
     pub cores: Option<Vec<usize>>,
-    /// Safetensors checkpoint (file, index.json or directory), relative to the config file;
-    /// unset: seeded init.
-    pub weights: Option<PathBuf>,
+    /// The DiT's checkpoint sources, merged (each a safetensors file, index.json or directory,
+    /// or a torch `.pt`; native or diffusers names; a Fast-WAM checkpoint as it is), relative to
+    /// the config file; empty: seeded init.
+    pub weights: Vec<PathBuf>,
     /// Prompt-embedding file (one `[L_t, text_dim]` tensor per prompt, named by the hex sha256 of
     /// the prompt), relative to the config file; unset: embeddings derived from the prompt's hash.
     pub prompts: Option<PathBuf>,
@@ -354,7 +372,8 @@ pub struct HubSection {
     /// `[hub.vae]`: with it, frames are RGB8 camera frames the hub encodes (DESIGN §5.6); an
     /// empty table takes the preset's values, keys given override them.
     pub vae: Option<VaeConfig>,
-    /// The VAE's safetensors file (Wan2.2's names), relative to the config file; unset: seeded.
+    /// The VAE's checkpoint (`Wan2.2_VAE.pth`, a safetensors file in native or `model.`-prefixed
+    /// names, or a diffusers `vae/` directory), relative to the config file; unset: seeded.
     pub vae_weights: Option<PathBuf>,
 }
 
@@ -537,7 +556,13 @@ impl PipelineConfig {
             preset: hub_raw.preset,
             text_len: hub_raw.text_len,
             cores: hub_raw.cores,
-            weights: hub_raw.weights.map(|p| base.join(p)),
+            weights: hub_raw
+                .weights
+                .map(OneOrMany::into_vec)
+                .unwrap_or_default()
+                .into_iter()
+                .map(|p| base.join(p))
+                .collect(),
             prompts: hub_raw.prompts.map(|p| base.join(p)),
             seed: hub_raw.seed,
             threads: hub_raw.threads,

@@ -1,0 +1,163 @@
+//! The published checkpoints (DESIGN §12) opened as the loaders ask for them: every tensor under
+//! its native Wan2.2 name, whatever file it came in.
+//!
+//! - the DiT ([`open_dit`]): native or diffusers names (detected; a mix is an error), one file,
+//!   a sharded index or a directory, several sources merged (the proprio encoder comes from a
+//!   file of its own or a Fast-WAM checkpoint); a Fast-WAM `.pt` as it is (`mot.mixtures.video.*`,
+//!   or a legacy `dit.*`, plus its top-level `proprio_encoder.*`);
+//! - the VAE ([`open_vae`]): native names (a `model.` prefix stripped) in a `.pth` or safetensors
+//!   file, or diffusers' `AutoencoderKLWan` directory (`vae/`), its `latents_mean` /
+//!   `latents_std` taken from that directory's `config.json`;
+//! - a MoT action expert ([`open_action_expert`]): ActionDiT names, or a Fast-WAM `.pt` as it is
+//!   (`mot.mixtures.action.*`).
+//!
+//! Each logs what it found, naming and sources.
+
+use crate::names::{self, Naming};
+use crate::weights::{Checkpoint, WeightError};
+use std::path::{Path, PathBuf};
+
+/// A Fast-WAM checkpoint's expert prefix, if `c` is one: `mot.mixtures.<expert>.`, or for the
+/// video expert of a legacy file `dit.`.
+fn fastwam_prefix(c: &Checkpoint, expert: &str) -> Option<String> {
+    let mot = format!("mot.mixtures.{expert}.");
+    let names = c.names();
+    if names.iter().any(|n| n.starts_with(&mot)) {
+        return Some(mot);
+    }
+    if expert == "video" && names.iter().any(|n| n.starts_with("dit.")) {
+        let nested = "dit.mixtures.video.";
+        return Some(if names.iter().any(|n| n.starts_with(nested)) {
+            nested.into()
+        } else {
+            "dit.".into()
+        });
+    }
+    None
+}
+
+fn invalid(detail: String) -> WeightError {
+    WeightError::Invalid { detail }
+}
+
+/// One source of the hub's DiT: a Fast-WAM checkpoint reduced to its video expert and proprio
+/// encoder, anything else as it is.
+fn open_dit_source(path: &Path) -> Result<Checkpoint, WeightError> {
+    let c = Checkpoint::open(path)?;
+    match fastwam_prefix(&c, "video") {
+        Some(prefix) => {
+            tracing::info!(
+                "{}: a Fast-WAM checkpoint: the hub takes {prefix}* and proprio_encoder.*",
+                path.display()
+            );
+            c.rename(|n| {
+                if let Some(rest) = n.strip_prefix(prefix.as_str()) {
+                    Some(rest.to_string())
+                } else {
+                    n.starts_with("proprio_encoder.").then(|| n.to_string())
+                }
+            })
+        }
+        None => Ok(c),
+    }
+}
+
+/// The hub's DiT weights from `paths`, merged, every tensor under its native name.
+pub fn open_dit(paths: &[PathBuf]) -> Result<Checkpoint, WeightError> {
+    let Some((first, rest)) = paths.split_first() else {
+        return Err(invalid("no weights file given".into()));
+    };
+    let mut c = open_dit_source(first)?;
+    for p in rest {
+        c.merge(open_dit_source(p)?)?;
+    }
+    let naming = names::dit_naming(c.names()).map_err(|e| invalid(format!("{}: {e}", c.describe_sources())))?;
+    tracing::info!(
+        "hub weights: {} ({})",
+        c.describe_sources(),
+        naming.map_or("no naming-specific tensor", Naming::name)
+    );
+    if naming == Some(Naming::Diffusers) {
+        c = c.rename(|n| Some(names::dit_from_diffusers(n)))?;
+    }
+    Ok(c)
+}
+
+/// The `latents_mean` and `latents_std` of a diffusers VAE directory's `config.json`.
+fn diffusers_vae_stats(config: &Path) -> Result<Option<(Vec<f32>, Vec<f32>)>, WeightError> {
+    let io = |detail: String| WeightError::Io {
+        path: config.to_path_buf(),
+        detail,
+    };
+    let text = std::fs::read_to_string(config).map_err(|e| io(e.to_string()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| WeightError::Corrupt {
+        path: config.to_path_buf(),
+        detail: e.to_string(),
+    })?;
+    let list = |key: &str| -> Result<Option<Vec<f32>>, WeightError> {
+        match v.get(key) {
+            None | Some(serde_json::Value::Null) => Ok(None),
+            Some(serde_json::Value::Array(a)) => a
+                .iter()
+                .map(|x| {
+                    x.as_f64().map(|f| f as f32).ok_or_else(|| {
+                        io(format!("`{key}` holds {x}, which is not a number"))
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()
+                .map(Some),
+            Some(other) => Err(io(format!("`{key}` is {other}, not a list of numbers"))),
+        }
+    };
+    Ok(match (list("latents_mean")?, list("latents_std")?) {
+        (Some(m), Some(s)) => Some((m, s)),
+        (None, None) => None,
+        _ => return Err(io("gives one of latents_mean / latents_std without the other".into())),
+    })
+}
+
+/// The VAE's weights from `path`, every tensor under its native name (the decoder's are kept
+/// under theirs; the encoder never asks for them).
+pub fn open_vae(path: &Path) -> Result<Checkpoint, WeightError> {
+    let config = path.join("config.json");
+    let stats = if path.is_dir() && config.is_file() {
+        diffusers_vae_stats(&config)?
+    } else {
+        None
+    };
+    let mut c = Checkpoint::open(path)?;
+    if c.names().iter().any(|n| n.starts_with("model.")) {
+        c = c.rename(|n| Some(n.strip_prefix("model.").unwrap_or(n).to_string()))?;
+    }
+    let naming = names::vae_naming(c.names()).map_err(|e| invalid(format!("{}: {e}", path.display())))?;
+    tracing::info!(
+        "VAE weights: {} ({})",
+        path.display(),
+        naming.map_or("no naming-specific tensor", Naming::name)
+    );
+    if naming == Some(Naming::Diffusers) {
+        let resnets = names::vae_resnets_per_block(c.names());
+        c = c.rename(|n| Some(names::vae_from_diffusers(n, resnets)))?;
+    }
+    if let Some((mean, std)) = stats {
+        c.insert_f32("latents_mean", &mean, &config)?;
+        c.insert_f32("latents_std", &std, &config)?;
+    }
+    Ok(c)
+}
+
+/// A MoT head's action expert from `path`: ActionDiT names, or a Fast-WAM checkpoint's
+/// `mot.mixtures.action.*`.
+pub fn open_action_expert(path: &Path) -> Result<Checkpoint, WeightError> {
+    let c = Checkpoint::open(path)?;
+    match fastwam_prefix(&c, "action") {
+        Some(prefix) => {
+            tracing::info!(
+                "{}: a Fast-WAM checkpoint: the head takes {prefix}*",
+                path.display()
+            );
+            c.rename(|n| n.strip_prefix(prefix.as_str()).map(str::to_string))
+        }
+        None => Ok(c),
+    }
+}

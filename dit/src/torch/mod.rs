@@ -1,0 +1,285 @@
+//! `.pt` / `.pth` files as `torch.save` writes them, read without Python and without executing
+//! anything: a zip archive ([`zip`]) holding `<name>/data.pkl` (the object, a pickle: [`pickle`])
+//! and `<name>/data/<key>` (each storage's raw little-endian bytes).
+//!
+//! No crate does this in the project's terms: `serde-pickle` has no persistent ids (the storages)
+//! and no refusal of globals, candle's reader comes with candle. The reader is these three files;
+//! `tests/tests/fuzz.rs` feeds it 10 000 mutated archives and pickles a run.
+
+pub mod pickle;
+pub mod zip;
+
+pub use pickle::{StorageType, TensorRef, Value};
+
+/// One tensor of a torch file: where its bytes are, or that they are strided.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TorchTensor {
+    pub dtype: StorageType,
+    pub shape: Vec<usize>,
+    /// The tensor's bytes in the archive when it is contiguous (row-major, as `state_dict`s are).
+    pub contiguous: Option<std::ops::Range<usize>>,
+    /// A strided view: the storage's bytes, the offset and strides in elements.
+    pub strided: Option<(std::ops::Range<usize>, u64, Vec<usize>)>,
+}
+
+impl TorchTensor {
+    /// The tensor's bytes, row-major: borrowed from `archive` when contiguous, else gathered.
+    pub fn bytes<'a>(&self, archive: &'a [u8]) -> std::borrow::Cow<'a, [u8]> {
+        if let Some(r) = &self.contiguous {
+            return std::borrow::Cow::Borrowed(&archive[r.clone()]);
+        }
+        let Some((storage, offset, strides)) = &self.strided else {
+            return std::borrow::Cow::Borrowed(&[]);
+        };
+        let es = self.dtype.size();
+        let data = &archive[storage.clone()];
+        let n: usize = self.shape.iter().product();
+        let mut out = Vec::with_capacity(n * es);
+        let mut index = vec![0usize; self.shape.len()];
+        for _ in 0..n {
+            let e = *offset as usize
+                + index
+                    .iter()
+                    .zip(strides)
+                    .map(|(i, s)| i * s)
+                    .sum::<usize>();
+            out.extend_from_slice(&data[e * es..(e + 1) * es]);
+            for d in (0..index.len()).rev() {
+                index[d] += 1;
+                if index[d] < self.shape[d] {
+                    break;
+                }
+                index[d] = 0;
+            }
+        }
+        std::borrow::Cow::Owned(out)
+    }
+}
+
+/// Most tensors one file may name (the Wan2.2 DiT has 825, a Fast-WAM checkpoint with its
+/// optimizer a few thousand); a pickle that shares containers into more is refused.
+pub const MAX_TENSORS: usize = 1_000_000;
+
+/// A parsed torch file: its object and its tensors, flattened to dotted names.
+#[derive(Debug)]
+pub struct TorchFile {
+    /// The archive's top-level name (`<name>/data.pkl`).
+    pub prefix: String,
+    pub root: Value,
+    pub tensors: Vec<(String, TorchTensor)>,
+}
+
+/// Parses a torch zip archive held in `b` (usually a memory map). Tensors inside nested dicts
+/// (string or int keys) are named by their dotted path (`mot.mixtures.video.blocks.0.ffn.0.weight`);
+/// lists and tuples are skipped (an optimizer's `param_groups`).
+pub fn parse(b: &[u8]) -> Result<TorchFile, String> {
+    if !b.starts_with(b"PK") {
+        return Err(if b.starts_with(&[0x80]) {
+            "a legacy (pre-1.6, non-zip) torch file: re-save it with a current torch.save".into()
+        } else {
+            "not a torch zip archive (no PK signature)".into()
+        });
+    }
+    let entries = zip::entries(b)?;
+    let pkl: Vec<&String> = entries
+        .keys()
+        .filter(|n| n.ends_with("/data.pkl") && n.matches('/').count() == 1)
+        .collect();
+    let [pkl] = pkl[..] else {
+        return Err(format!(
+            "expected one <name>/data.pkl in the archive, found {}",
+            pkl.len()
+        ));
+    };
+    let prefix = pkl.trim_end_matches("/data.pkl").to_string();
+    if let Some(e) = entries.get(&format!("{prefix}/byteorder")) {
+        let order = &b[e.start..e.start + e.len];
+        if order != b"little" {
+            return Err(format!(
+                "storages saved {:?}-endian; only little-endian files are read",
+                String::from_utf8_lossy(order)
+            ));
+        }
+    }
+    let e = entries[pkl];
+    let root = pickle::load(&b[e.start..e.start + e.len]).map_err(|m| format!("{pkl}: {m}"))?;
+    let mut tensors = Vec::new();
+    let mut stack: Vec<(String, &Value)> = vec![(String::new(), &root)];
+    let mut visited = 0usize;
+    while let Some((path, v)) = stack.pop() {
+        visited += 1;
+        if visited > MAX_TENSORS {
+            return Err(format!(
+                "more than {MAX_TENSORS} tensors and dicts (containers shared into a huge tree)"
+            ));
+        }
+        match v {
+            Value::Dict(d) => {
+                for (k, v) in d.items.iter().rev() {
+                    let key = match k {
+                        Value::Str(s) => s.to_string(),
+                        Value::Int(i) => i.to_string(),
+                        _ => continue,
+                    };
+                    let name = if path.is_empty() {
+                        key
+                    } else {
+                        format!("{path}.{key}")
+                    };
+                    stack.push((name, v));
+                }
+            }
+            Value::Tensor(t) => {
+                let t = locate(&entries, &prefix, t).map_err(|m| format!("tensor {path:?}: {m}"))?;
+                tensors.push((path, t));
+            }
+            _ => {}
+        }
+    }
+    Ok(TorchFile {
+        prefix,
+        root,
+        tensors,
+    })
+}
+
+fn locate(
+    entries: &std::collections::HashMap<String, zip::Entry>,
+    prefix: &str,
+    t: &TensorRef,
+) -> Result<TorchTensor, String> {
+    let key = format!("{prefix}/data/{}", t.storage.key);
+    let e = entries
+        .get(&key)
+        .ok_or_else(|| format!("its storage {key} is missing from the archive"))?;
+    let es = t.storage.dtype.size();
+    let numel = usize::try_from(t.storage.numel).map_err(|_| "a huge storage".to_string())?;
+    if numel.checked_mul(es).is_none_or(|n| n > e.len) {
+        return Err(format!(
+            "its storage {key} holds {} bytes, fewer than {numel} elements of {es} bytes",
+            e.len
+        ));
+    }
+    let n = t
+        .shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or("a shape whose size overflows")?;
+    let offset = usize::try_from(t.offset).map_err(|_| "a huge offset".to_string())?;
+    let storage = e.start..e.start + numel * es;
+    if n == 0 {
+        return Ok(TorchTensor {
+            dtype: t.storage.dtype,
+            shape: t.shape.clone(),
+            contiguous: Some(e.start..e.start),
+            strided: None,
+        });
+    }
+    // The last element the view reaches must lie inside the storage.
+    let extent = t
+        .shape
+        .iter()
+        .zip(&t.strides)
+        .try_fold(offset, |a, (&d, &s)| (d - 1).checked_mul(s).and_then(|x| a.checked_add(x)))
+        .ok_or("strides that overflow")?;
+    if extent >= numel {
+        return Err(format!(
+            "the view (offset {offset}, shape {:?}, strides {:?}) reaches past its storage of {numel} elements",
+            t.shape, t.strides
+        ));
+    }
+    let mut expected = 1usize;
+    let mut contiguous = true;
+    for (&d, &s) in t.shape.iter().zip(&t.strides).rev() {
+        if d != 1 && s != expected {
+            contiguous = false;
+        }
+        expected *= d;
+    }
+    Ok(if contiguous {
+        let start = e.start + offset * es;
+        TorchTensor {
+            dtype: t.storage.dtype,
+            shape: t.shape.clone(),
+            contiguous: Some(start..start + n * es),
+            strided: None,
+        }
+    } else {
+        TorchTensor {
+            dtype: t.storage.dtype,
+            shape: t.shape.clone(),
+            contiguous: None,
+            strided: Some((storage, t.offset, t.strides.clone())),
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `torch.save({"w": torch.arange(6.).reshape(2, 3).t(), "b": ...})`-like archive: one
+    /// transposed view and one contiguous slice of the same storage.
+    fn archive(pickle: &[u8], storage: &[u8]) -> Vec<u8> {
+        zip::tests::write(&[("m/data.pkl", pickle), ("m/data/0", storage), ("m/version", b"3\n")])
+    }
+
+    fn tensor_pickle(key: &str, offset: u8, shape: &[u8], strides: &[u8], numel: u8) -> Vec<u8> {
+        let mut p = b"\x80\x02}(X\x01\x00\x00\x00t".to_vec();
+        p.extend_from_slice(b"ctorch._utils\n_rebuild_tensor_v2\n((X\x07\x00\x00\x00storage");
+        p.extend_from_slice(b"ctorch\nFloatStorage\n");
+        p.push(b'X');
+        p.extend_from_slice(&(key.len() as u32).to_le_bytes());
+        p.extend_from_slice(key.as_bytes());
+        p.extend_from_slice(b"X\x03\x00\x00\x00cpuK");
+        p.push(numel);
+        p.extend_from_slice(b"tQK");
+        p.push(offset);
+        for dims in [shape, strides] {
+            p.push(b'(');
+            for &d in dims {
+                p.extend_from_slice(&[b'K', d]);
+            }
+            p.push(b't');
+        }
+        p.extend_from_slice(b"\x89ccollections\nOrderedDict\n)RtRu.");
+        p
+    }
+
+    #[test]
+    fn a_transposed_view_is_gathered_and_a_slice_is_borrowed() {
+        let values: Vec<u8> = (0..6).flat_map(|i| (i as f32).to_le_bytes()).collect();
+        let a = archive(&tensor_pickle("0", 0, &[3, 2], &[1, 3], 6), &values);
+        let f = parse(&a).unwrap();
+        let (name, t) = &f.tensors[0];
+        assert_eq!(name, "t");
+        assert!(t.contiguous.is_none());
+        let got: Vec<f32> = t
+            .bytes(&a)
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        assert_eq!(got, [0.0, 3.0, 1.0, 4.0, 2.0, 5.0]);
+        let a = archive(&tensor_pickle("0", 2, &[2, 2], &[2, 1], 6), &values);
+        let f = parse(&a).unwrap();
+        let t = &f.tensors[0].1;
+        assert!(t.contiguous.is_some());
+        assert_eq!(t.bytes(&a)[..4], 2f32.to_le_bytes());
+    }
+
+    #[test]
+    fn missing_storages_and_views_past_them_are_refused() {
+        let values: Vec<u8> = (0..6).flat_map(|i| (i as f32).to_le_bytes()).collect();
+        let a = archive(&tensor_pickle("7", 0, &[2, 3], &[3, 1], 6), &values);
+        assert!(parse(&a).unwrap_err().contains("m/data/7 is missing"));
+        let a = archive(&tensor_pickle("0", 1, &[2, 3], &[3, 1], 6), &values);
+        assert!(parse(&a).unwrap_err().contains("reaches past"));
+        let a = archive(&tensor_pickle("0", 0, &[2, 3], &[3, 1], 9), &values);
+        assert!(parse(&a).unwrap_err().contains("fewer than 9 elements"));
+        let mut unknown = tensor_pickle("0", 0, &[2, 3], &[3, 1], 6);
+        let at = unknown.windows(12).position(|w| w == b"FloatStorage").unwrap();
+        unknown.splice(at..at + 12, b"ComplexFloatStorage".iter().copied());
+        let a = archive(&unknown, &values);
+        assert!(parse(&a).unwrap_err().contains("torch.ComplexFloatStorage"));
+    }
+}
