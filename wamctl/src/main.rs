@@ -1,6 +1,7 @@
 //! `wamctl`: runs a pipeline as separate processes over shared memory, and reports runs.
 
 mod bench;
+mod convert;
 mod launch;
 mod shm;
 
@@ -59,6 +60,11 @@ enum Cmd {
         #[arg(long, default_value_t = 60.0)]
         seconds: f64,
     },
+    /// Convert a published checkpoint into the files the runtime reads (fastwam, vae, prompts).
+    Convert {
+        #[command(subcommand)]
+        what: convert::ConvertCmd,
+    },
     /// Print the shared-memory ABI (every header's size, alignment, type name and field offsets)
     /// as JSON, for clients in other languages and their layout tests.
     Abi,
@@ -116,6 +122,7 @@ fn main() {
             seconds,
         }),
         Cmd::BenchPeer(args) => bench::transport::peer(args),
+        Cmd::Convert { what } => convert::run(what),
         Cmd::Abi => {
             print_abi();
             Ok(0)

@@ -1,0 +1,235 @@
+//! `wamctl convert fastwam`: a Fast-WAM training checkpoint (`{"mot": {mixtures.video.*,
+//! mixtures.action.*}, "step", "torch_dtype", "proprio_encoder": {weight, bias}, ["optimizer"]}`,
+//! or a legacy `{"dit": ...}` with the video expert only; DESIGN §12) into the hub's and the MoT
+//! head's files, and a pipeline that runs them.
+//!
+//! The model's dimensions come from the tensors' shapes; two are not in them: the attention
+//! heads (`--num-heads`, default dim / 128: Wan2.2's head width in every released size) and the
+//! MoT's chunk length (`--horizon`, default 32).
+
+use super::{describe, write_tensors};
+use anyhow::{bail, Context, Result};
+use dit::Checkpoint;
+use std::collections::BTreeSet;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+pub struct Args {
+    pub checkpoint: PathBuf,
+    pub out: PathBuf,
+    pub stats: Option<PathBuf>,
+    pub num_heads: Option<usize>,
+    pub horizon: usize,
+    pub normalization: String,
+}
+
+/// Axis `axis` of tensor `name`'s shape, or an error naming both.
+fn axis(c: &Checkpoint, name: &str, axis: usize) -> Result<usize> {
+    let shape = c
+        .shape(name)
+        .with_context(|| format!("{}: no tensor {name:?}", c.describe_sources()))?;
+    shape.get(axis).copied().with_context(|| {
+        format!(
+            "{}: tensor {name:?} has shape {shape:?}, no axis {axis}",
+            c.describe_sources()
+        )
+    })
+}
+
+/// How many `{prefix}blocks.N.` there are (N from 0, contiguous).
+fn layers(c: &Checkpoint, prefix: &str) -> Result<usize> {
+    let found: BTreeSet<usize> = c
+        .names()
+        .iter()
+        .filter_map(|n| {
+            let rest = n.strip_prefix(prefix)?.strip_prefix("blocks.")?;
+            rest.split_once('.')?.0.parse().ok()
+        })
+        .collect();
+    let n = found.len();
+    if n == 0 || found.iter().copied().ne(0..n) {
+        bail!(
+            "{}: the {prefix}blocks.N are {found:?}, not 0..N",
+            c.describe_sources()
+        );
+    }
+    Ok(n)
+}
+
+/// The `[hub.model]` table of the video expert under `prefix`.
+fn hub_model(c: &Checkpoint, prefix: &str, num_heads: Option<usize>) -> Result<(String, [usize; 3])> {
+    let p = |n: &str| format!("{prefix}{n}");
+    let dim = axis(c, &p("patch_embedding.weight"), 0)?;
+    let in_dim = axis(c, &p("patch_embedding.weight"), 1)?;
+    let pe = p("patch_embedding.weight");
+    let patch = [axis(c, &pe, 2)?, axis(c, &pe, 3)?, axis(c, &pe, 4)?];
+    let ffn_dim = axis(c, &p("blocks.0.ffn.0.weight"), 0)?;
+    let text_dim = axis(c, &p("text_embedding.0.weight"), 1)?;
+    let freq_dim = axis(c, &p("time_embedding.0.weight"), 1)?;
+    let num_layers = layers(c, prefix)?;
+    let proprio_dim = if c.shape("proprio_encoder.weight").is_some() {
+        axis(c, "proprio_encoder.weight", 1)?
+    } else {
+        0
+    };
+    let num_heads = match num_heads {
+        Some(h) => h,
+        None if dim % 128 == 0 => dim / 128,
+        None => bail!("the video expert's dim is {dim}, not a multiple of Wan2.2's head width 128: give --num-heads"),
+    };
+    if num_heads == 0 || dim % num_heads != 0 {
+        bail!("--num-heads {num_heads} does not divide the video expert's dim {dim}");
+    }
+    let head_dim = dim / num_heads;
+    let mut t = String::new();
+    let _ = writeln!(t, "dim = {dim}\nffn_dim = {ffn_dim}\nnum_heads = {num_heads}\nhead_dim = {head_dim}");
+    let _ = writeln!(t, "num_layers = {num_layers}\nin_dim = {in_dim}\npatch = {patch:?}\ntext_dim = {text_dim}");
+    let _ = writeln!(t, "freq_dim = {freq_dim}\neps = 1e-6\nproprio_dim = {proprio_dim}\nrope_theta = 10000.0");
+    Ok((t, [num_layers, num_heads, head_dim]))
+}
+
+/// The `[heads.mot]` keys of the action expert under `prefix`, docked on a hub of
+/// `[layers, heads, head_dim]`.
+fn mot_table(c: &Checkpoint, prefix: &str, hub: [usize; 3], horizon: usize) -> Result<String> {
+    let p = |n: &str| format!("{prefix}{n}");
+    let dim = axis(c, &p("action_encoder.weight"), 0)?;
+    let action_dim = axis(c, &p("action_encoder.weight"), 1)?;
+    let ffn_dim = axis(c, &p("blocks.0.ffn.0.weight"), 0)?;
+    let freq_dim = axis(c, &p("time_embedding.0.weight"), 1)?;
+    let num_layers = layers(c, prefix)?;
+    let [hub_layers, num_heads, head_dim] = hub;
+    if num_layers != hub_layers {
+        bail!("the action expert has {num_layers} blocks, the video expert {hub_layers}: a MoT head runs one block per hub layer");
+    }
+    let inner = axis(c, &p("blocks.0.self_attn.q.weight"), 0)?;
+    if inner != num_heads * head_dim {
+        bail!("the action expert's attention is {inner} wide, the video expert's {num_heads} x {head_dim}: check --num-heads");
+    }
+    let mut t = String::new();
+    let _ = writeln!(t, "dim = {dim}\nffn_dim = {ffn_dim}\nnum_heads = {num_heads}\nhead_dim = {head_dim}");
+    let _ = writeln!(t, "num_layers = {num_layers}\naction_dim = {action_dim}\nhorizon = {horizon}\nfreq_dim = {freq_dim}");
+    let _ = writeln!(t, "eps = 1e-6\nsteps = 10\nshift = 5.0");
+    Ok(t)
+}
+
+/// Fast-WAM's `*_dataset_stats.json` `action` entry as the action head's `stats` file.
+fn action_stats(path: &Path, normalization: &str) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let action = v
+        .get("action")
+        .with_context(|| format!("{}: no `action` entry (keys: {:?})", path.display(), v.as_object().map(|o| o.keys().collect::<Vec<_>>())))?;
+    let keys = match normalization {
+        "min_max" => ["min", "max"],
+        "mean_std" => ["mean", "std"],
+        other => bail!("--normalization {other:?}: expected min_max or mean_std"),
+    };
+    let mut out = serde_json::Map::new();
+    for k in keys {
+        let list = action
+            .get(k)
+            .filter(|x| x.as_array().is_some_and(|a| a.iter().all(serde_json::Value::is_number)))
+            .with_context(|| format!("{}: `action.{k}` is missing or not a list of numbers", path.display()))?;
+        out.insert(k.into(), list.clone());
+    }
+    Ok(serde_json::Value::Object(out))
+}
+
+pub fn convert(a: &Args) -> Result<()> {
+    let c = Checkpoint::open(&a.checkpoint)?;
+    println!("read {}: {}", a.checkpoint.display(), describe(&c));
+    let names = c.names();
+    let (video, action) = if names.iter().any(|n| n.starts_with("mot.mixtures.video.")) {
+        (
+            "mot.mixtures.video.",
+            names
+                .iter()
+                .any(|n| n.starts_with("mot.mixtures.action."))
+                .then_some("mot.mixtures.action."),
+        )
+    } else if names.iter().any(|n| n.starts_with("dit.")) {
+        ("dit.", None)
+    } else {
+        let tops: BTreeSet<&str> = names.iter().map(|n| n.split('.').next().unwrap_or(n)).collect();
+        bail!(
+            "{}: not a Fast-WAM checkpoint: no mot.mixtures.video.* or dit.* tensors (its top-level keys with tensors: {tops:?})",
+            a.checkpoint.display()
+        );
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let (hub_table, hub_shape) = hub_model(&c, video, a.num_heads)?;
+    let mut hub: Vec<(String, String)> = names
+        .iter()
+        .filter_map(|n| n.strip_prefix(video).map(|r| (n.to_string(), r.to_string())))
+        .collect();
+    let proprio: Vec<(String, String)> = names
+        .iter()
+        .filter(|n| n.starts_with("proprio_encoder."))
+        .map(|n| (n.to_string(), n.to_string()))
+        .collect();
+    if proprio.is_empty() {
+        println!("note: no proprio_encoder.* in the checkpoint: the hub runs without a proprio row (proprio_dim = 0)");
+    }
+    hub.extend(proprio);
+    write_tensors(&c, &hub, &a.out.join("hub.safetensors"))?;
+    let mot = match action {
+        Some(prefix) => {
+            let table = mot_table(&c, prefix, hub_shape, a.horizon)?;
+            let list: Vec<(String, String)> = names
+                .iter()
+                .filter_map(|n| n.strip_prefix(prefix).map(|r| (n.to_string(), r.to_string())))
+                .collect();
+            write_tensors(&c, &list, &a.out.join("mot.safetensors"))?;
+            Some(table)
+        }
+        None => {
+            println!("note: a legacy checkpoint (dit.*): the video expert only, no MoT head");
+            None
+        }
+    };
+    let left: Vec<&str> = names
+        .iter()
+        .filter(|n| !n.starts_with("mot.mixtures.") && !n.starts_with("dit.") && !n.starts_with("proprio_encoder."))
+        .copied()
+        .collect();
+    if !left.is_empty() {
+        let tops: BTreeSet<&str> = left.iter().map(|n| n.split('.').next().unwrap_or(n)).collect();
+        println!("left out: {} tensors under {tops:?} (not model weights)", left.len());
+    }
+    if let Some(stats) = &a.stats {
+        let s = action_stats(stats, &a.normalization)?;
+        let path = a.out.join("stats.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&s)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        println!("wrote {}: the `action` {} of {}", path.display(), a.normalization, stats.display());
+    }
+    let pipeline = pipeline_toml(&a.checkpoint, &hub_table, mot.as_deref());
+    let path = a.out.join("pipeline.toml");
+    std::fs::write(&path, pipeline).with_context(|| format!("cannot write {}", path.display()))?;
+    println!("wrote {}: run it with `wamctl run {}`", path.display(), path.display());
+    Ok(())
+}
+
+fn pipeline_toml(checkpoint: &Path, hub_model: &str, mot: Option<&str>) -> String {
+    let mut t = format!(
+        "# Written by `wamctl convert fastwam {}`: the checkpoint's video expert as the hub and its\n\
+         # action expert as a docked MoT head. Frames are synthetic latents (LIBERO's 224 x 448 views,\n\
+         # 14 x 28 latent cells); give `[hub] prompts` (from `wamctl convert prompts`) for real prompt\n\
+         # embeddings, and `[hub.vae]` + `vae_weights` for camera frames (README, \"Using the published\n\
+         # checkpoints\").\n\n",
+        checkpoint.display()
+    );
+    t.push_str("[pipeline]\nframes = 20\nrate_hz = 1.0\ndelivery = \"latest\"\nready_timeout_s = 300.0\ndrain_timeout_s = 30.0\n\n");
+    t.push_str("[frames]\nlatent_size = [1, 14, 28]\n\n[producer]\noutputs = \"outputs.jsonl\"\n\n");
+    t.push_str("[hub]\nsource = \"model\"\nweights = \"hub.safetensors\"\nprecision = \"bf16\"\n\n[hub.model]\n");
+    t.push_str(hub_model);
+    match mot {
+        Some(m) => {
+            t.push_str("\n[heads.mot]\nkind = \"mot\"\nweights = \"mot.safetensors\"\nprecision = \"bf16\"\n");
+            t.push_str(m);
+        }
+        None => t.push_str("\n[heads.integrity]\nkind = \"checksum\"\n"),
+    }
+    t
+}

@@ -1,0 +1,163 @@
+//! `wamctl convert`: the published checkpoints (DESIGN §12) into the files the runtime reads,
+//! each keeping its dtype (a BF16 checkpoint stays BF16) and printing what it read and wrote.
+//!
+//! - `fastwam CKPT.pt --out DIR [--stats STATS.json]`: a Fast-WAM checkpoint into
+//!   `DIR/hub.safetensors` (native Wan names + `proprio_encoder.*`), `DIR/mot.safetensors`
+//!   (ActionDiT names), `DIR/stats.json` and `DIR/pipeline.toml` ([`fastwam`]);
+//! - `vae FILE --out vae.safetensors`: `Wan2.2_VAE.pth` (or a safetensors file in native or
+//!   `model.`-prefixed names, or a diffusers `vae/` directory) into the encoder's tensors in native
+//!   names ([`vae`]);
+//! - `prompts CACHE_DIR --out prompts.safetensors`: Fast-WAM's text-embedding cache into the hub's
+//!   prompts file ([`prompts`]).
+
+pub mod fastwam;
+pub mod prompts;
+pub mod vae;
+
+use anyhow::{Context, Result};
+use clap::Subcommand;
+use dit::weights::{save_raw, RawTensor};
+use dit::Checkpoint;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Subcommand)]
+pub enum ConvertCmd {
+    /// A Fast-WAM training checkpoint (.pt) into hub.safetensors, mot.safetensors, stats.json and
+    /// pipeline.toml in DIR.
+    Fastwam {
+        checkpoint: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Fast-WAM's `*_dataset_stats.json`: its `action` entry becomes DIR/stats.json.
+        #[arg(long)]
+        stats: Option<PathBuf>,
+        /// Attention heads of the video expert (not in the weights' shapes; default dim / 128,
+        /// Wan2.2's head width).
+        #[arg(long)]
+        num_heads: Option<usize>,
+        /// Actions per chunk of the MoT head (not in the weights; default 32, DESIGN §7).
+        #[arg(long, default_value_t = 32)]
+        horizon: usize,
+        /// Which statistics normalize the actions: `min_max` (LIBERO) or `mean_std` (RoboTwin).
+        #[arg(long, default_value = "min_max")]
+        normalization: String,
+    },
+    /// The Wan2.2 VAE (Wan2.2_VAE.pth, a native or `model.`-prefixed safetensors file, or a
+    /// diffusers vae/ directory) into one safetensors file of the encoder in native names.
+    Vae {
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Fast-WAM's prompt cache ({sha256}.t5_len{L}.*.pt files) into the hub's prompts file.
+    Prompts {
+        cache_dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// A pipeline whose hub the embeddings must fit (text_len and text_dim checked).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+}
+
+pub fn run(cmd: ConvertCmd) -> Result<i32> {
+    match cmd {
+        ConvertCmd::Fastwam {
+            checkpoint,
+            out,
+            stats,
+            num_heads,
+            horizon,
+            normalization,
+        } => fastwam::convert(&fastwam::Args {
+            checkpoint,
+            out,
+            stats,
+            num_heads,
+            horizon,
+            normalization,
+        }),
+        ConvertCmd::Vae { input, out } => vae::convert(&input, &out),
+        ConvertCmd::Prompts {
+            cache_dir,
+            out,
+            config,
+        } => prompts::convert(&cache_dir, &out, config.as_deref()),
+    }
+    .map(|()| 0)
+}
+
+/// What a file holds, by dtype: `193 tensors: 193 F32 (1.5 MB)`.
+pub fn summary<'a>(tensors: impl IntoIterator<Item = (&'a str, &'a str, usize)>) -> String {
+    let mut by_dtype: BTreeMap<&str, (usize, usize)> = BTreeMap::new();
+    let mut n = 0;
+    let mut bytes = 0;
+    for (_, dtype, b) in tensors {
+        let e = by_dtype.entry(dtype).or_default();
+        e.0 += 1;
+        e.1 += b;
+        n += 1;
+        bytes += b;
+    }
+    let parts: Vec<String> = by_dtype
+        .iter()
+        .map(|(d, (c, _))| format!("{c} {d}"))
+        .collect();
+    format!(
+        "{n} tensors: {} ({:.1} MB)",
+        parts.join(", "),
+        bytes as f64 / 1e6
+    )
+}
+
+/// The summary of every tensor of a checkpoint.
+pub fn describe(c: &Checkpoint) -> String {
+    let names = c.names();
+    let rows: Vec<(&str, String, usize)> = names
+        .iter()
+        .map(|n| {
+            (
+                *n,
+                c.dtype(n).map(|d| d.to_string()).unwrap_or_default(),
+                c.bytes(n).map_or(0, <[u8]>::len),
+            )
+        })
+        .collect();
+    summary(rows.iter().map(|(n, d, b)| (*n, d.as_str(), *b)))
+}
+
+/// Writes `names` of `c` (each as `(name in c, name written)`) to `path` keeping their dtypes,
+/// and prints what it wrote.
+pub fn write_tensors(c: &Checkpoint, names: &[(String, String)], path: &Path) -> Result<()> {
+    let mut tensors: Vec<(String, RawTensor<'_>)> = Vec::with_capacity(names.len());
+    for (from, to) in names {
+        let (Some(dtype), Some(shape), Some(bytes)) = (c.dtype(from), c.shape(from), c.bytes(from))
+        else {
+            anyhow::bail!("tensor {from:?} is missing from {}", c.describe_sources());
+        };
+        tensors.push((
+            to.clone(),
+            RawTensor {
+                dtype: dtype.clone(),
+                shape: shape.to_vec(),
+                bytes: std::borrow::Cow::Borrowed(bytes),
+            },
+        ));
+    }
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    save_raw(path, &tensors, None)?;
+    let rows: Vec<(&str, String, usize)> = tensors
+        .iter()
+        .map(|(n, t)| (n.as_str(), t.dtype.to_string(), t.bytes.len()))
+        .collect();
+    println!(
+        "wrote {}: {}",
+        path.display(),
+        summary(rows.iter().map(|(n, d, b)| (*n, d.as_str(), *b)))
+    );
+    Ok(())
+}
