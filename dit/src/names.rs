@@ -104,10 +104,22 @@ pub fn vae_naming<'a>(names: impl IntoIterator<Item = &'a str>) -> Result<Option
 
 /// Native → diffusers pieces of the DiT, in DESIGN §12's order (applied to dotted segments).
 const DIT_PAIRS: [(&str, &str); 18] = [
-    ("time_embedding.0.", "condition_embedder.time_embedder.linear_1."),
-    ("time_embedding.2.", "condition_embedder.time_embedder.linear_2."),
-    ("text_embedding.0.", "condition_embedder.text_embedder.linear_1."),
-    ("text_embedding.2.", "condition_embedder.text_embedder.linear_2."),
+    (
+        "time_embedding.0.",
+        "condition_embedder.time_embedder.linear_1.",
+    ),
+    (
+        "time_embedding.2.",
+        "condition_embedder.time_embedder.linear_2.",
+    ),
+    (
+        "text_embedding.0.",
+        "condition_embedder.text_embedder.linear_1.",
+    ),
+    (
+        "text_embedding.2.",
+        "condition_embedder.text_embedder.linear_2.",
+    ),
     ("time_projection.1.", "condition_embedder.time_proj."),
     ("head.head.", "proj_out."),
     (".ffn.0.", ".ffn.net.0.proj."),
@@ -301,8 +313,14 @@ mod tests {
         for (n, d) in [
             ("blocks.3.self_attn.q.weight", "blocks.3.attn1.to_q.weight"),
             ("blocks.3.self_attn.o.bias", "blocks.3.attn1.to_out.0.bias"),
-            ("blocks.3.self_attn.norm_k.weight", "blocks.3.attn1.norm_k.weight"),
-            ("blocks.0.cross_attn.norm_q.weight", "blocks.0.attn2.norm_q.weight"),
+            (
+                "blocks.3.self_attn.norm_k.weight",
+                "blocks.3.attn1.norm_k.weight",
+            ),
+            (
+                "blocks.0.cross_attn.norm_q.weight",
+                "blocks.0.attn2.norm_q.weight",
+            ),
             ("blocks.0.cross_attn.v.weight", "blocks.0.attn2.to_v.weight"),
             ("blocks.1.ffn.0.weight", "blocks.1.ffn.net.0.proj.weight"),
             ("blocks.1.ffn.2.bias", "blocks.1.ffn.net.2.bias"),
@@ -310,20 +328,39 @@ mod tests {
             ("blocks.1.modulation", "blocks.1.scale_shift_table"),
             ("head.modulation", "scale_shift_table"),
             ("head.head.weight", "proj_out.weight"),
-            ("time_embedding.0.weight", "condition_embedder.time_embedder.linear_1.weight"),
-            ("text_embedding.2.bias", "condition_embedder.text_embedder.linear_2.bias"),
-            ("time_projection.1.weight", "condition_embedder.time_proj.weight"),
+            (
+                "time_embedding.0.weight",
+                "condition_embedder.time_embedder.linear_1.weight",
+            ),
+            (
+                "text_embedding.2.bias",
+                "condition_embedder.text_embedder.linear_2.bias",
+            ),
+            (
+                "time_projection.1.weight",
+                "condition_embedder.time_proj.weight",
+            ),
             ("patch_embedding.weight", "patch_embedding.weight"),
             ("proprio_encoder.weight", "proprio_encoder.weight"),
         ] {
             assert_eq!(dit_to_diffusers(n), d);
             assert_eq!(dit_from_diffusers(d), n);
         }
-        assert_eq!(dit_naming(["blocks.0.attn1.to_q.weight"]), Ok(Some(Naming::Diffusers)));
-        assert_eq!(dit_naming(["head.head.bias", "patch_embedding.weight"]), Ok(Some(Naming::Native)));
+        assert_eq!(
+            dit_naming(["blocks.0.attn1.to_q.weight"]),
+            Ok(Some(Naming::Diffusers))
+        );
+        assert_eq!(
+            dit_naming(["head.head.bias", "patch_embedding.weight"]),
+            Ok(Some(Naming::Native))
+        );
         assert_eq!(dit_naming(["proprio_encoder.weight"]), Ok(None));
-        let e = dit_naming(["blocks.0.attn1.to_q.weight", "blocks.0.self_attn.q.weight"]).unwrap_err();
-        assert!(e.contains("blocks.0.attn1.to_q.weight") && e.contains("blocks.0.self_attn.q.weight"), "{e}");
+        let e =
+            dit_naming(["blocks.0.attn1.to_q.weight", "blocks.0.self_attn.q.weight"]).unwrap_err();
+        assert!(
+            e.contains("blocks.0.attn1.to_q.weight") && e.contains("blocks.0.self_attn.q.weight"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -334,17 +371,41 @@ mod tests {
             ("conv2.weight", "post_quant_conv.weight"),
             ("encoder.head.0.gamma", "encoder.norm_out.gamma"),
             ("encoder.head.2.bias", "encoder.conv_out.bias"),
-            ("encoder.middle.0.residual.0.gamma", "encoder.mid_block.resnets.0.norm1.gamma"),
-            ("encoder.middle.2.residual.6.weight", "encoder.mid_block.resnets.1.conv2.weight"),
-            ("encoder.middle.1.to_qkv.weight", "encoder.mid_block.attentions.0.to_qkv.weight"),
-            ("encoder.downsamples.1.downsamples.0.shortcut.bias", "encoder.down_blocks.1.resnets.0.conv_shortcut.bias"),
-            ("encoder.downsamples.1.downsamples.1.residual.3.gamma", "encoder.down_blocks.1.resnets.1.norm2.gamma"),
-            ("encoder.downsamples.2.downsamples.2.time_conv.weight", "encoder.down_blocks.2.downsampler.time_conv.weight"),
-            ("encoder.downsamples.0.downsamples.2.resample.1.bias", "encoder.down_blocks.0.downsampler.resample.1.bias"),
+            (
+                "encoder.middle.0.residual.0.gamma",
+                "encoder.mid_block.resnets.0.norm1.gamma",
+            ),
+            (
+                "encoder.middle.2.residual.6.weight",
+                "encoder.mid_block.resnets.1.conv2.weight",
+            ),
+            (
+                "encoder.middle.1.to_qkv.weight",
+                "encoder.mid_block.attentions.0.to_qkv.weight",
+            ),
+            (
+                "encoder.downsamples.1.downsamples.0.shortcut.bias",
+                "encoder.down_blocks.1.resnets.0.conv_shortcut.bias",
+            ),
+            (
+                "encoder.downsamples.1.downsamples.1.residual.3.gamma",
+                "encoder.down_blocks.1.resnets.1.norm2.gamma",
+            ),
+            (
+                "encoder.downsamples.2.downsamples.2.time_conv.weight",
+                "encoder.down_blocks.2.downsampler.time_conv.weight",
+            ),
+            (
+                "encoder.downsamples.0.downsamples.2.resample.1.bias",
+                "encoder.down_blocks.0.downsampler.resample.1.bias",
+            ),
         ] {
             assert_eq!(vae_to_diffusers(n, 2), d);
             assert_eq!(vae_from_diffusers(d, 2), n);
         }
-        assert_eq!(vae_resnets_per_block(["encoder.down_blocks.3.resnets.1.conv1.weight"]), 2);
+        assert_eq!(
+            vae_resnets_per_block(["encoder.down_blocks.3.resnets.1.conv1.weight"]),
+            2
+        );
     }
 }

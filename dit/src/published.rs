@@ -62,29 +62,50 @@ fn open_dit_source(path: &Path) -> Result<Checkpoint, WeightError> {
     }
 }
 
-/// The hub's DiT weights from `paths`, merged, every tensor under its native name.
+/// The hub's DiT weights from `paths`, merged, every tensor under its native name. Each
+/// source's naming is detected on its own; sources of two namings are an error naming both.
 pub fn open_dit(paths: &[PathBuf]) -> Result<Checkpoint, WeightError> {
-    let Some((first, rest)) = paths.split_first() else {
-        return Err(invalid("no weights file given".into()));
-    };
-    let mut c = open_dit_source(first)?;
-    for p in rest {
-        c.merge(open_dit_source(p)?)?;
+    let mut merged: Option<Checkpoint> = None;
+    let mut named: Option<(Naming, &Path)> = None;
+    for p in paths {
+        let mut c = open_dit_source(p)?;
+        let naming =
+            names::dit_naming(c.names()).map_err(|e| invalid(format!("{}: {e}", p.display())))?;
+        if let Some(n) = naming {
+            match named {
+                Some((m, q)) if m != n => {
+                    return Err(invalid(format!(
+                        "{} holds {} names and {} {} names: the sources mix native Wan2.2 names and diffusers names; give one checkpoint in one naming",
+                        q.display(),
+                        m.name(),
+                        p.display(),
+                        n.name()
+                    )))
+                }
+                _ => named = Some((n, p)),
+            }
+        }
+        tracing::info!(
+            "hub weights: {} ({})",
+            p.display(),
+            naming.map_or("no naming-specific tensor", Naming::name)
+        );
+        if naming == Some(Naming::Diffusers) {
+            c = c.rename(|n| Some(names::dit_from_diffusers(n)))?;
+        }
+        match &mut merged {
+            None => merged = Some(c),
+            Some(m) => m.merge(c)?,
+        }
     }
-    let naming = names::dit_naming(c.names()).map_err(|e| invalid(format!("{}: {e}", c.describe_sources())))?;
-    tracing::info!(
-        "hub weights: {} ({})",
-        c.describe_sources(),
-        naming.map_or("no naming-specific tensor", Naming::name)
-    );
-    if naming == Some(Naming::Diffusers) {
-        c = c.rename(|n| Some(names::dit_from_diffusers(n)))?;
-    }
-    Ok(c)
+    merged.ok_or_else(|| invalid("no weights file given".into()))
 }
 
+/// `(latents_mean, latents_std)`.
+type LatentStats = (Vec<f32>, Vec<f32>);
+
 /// The `latents_mean` and `latents_std` of a diffusers VAE directory's `config.json`.
-fn diffusers_vae_stats(config: &Path) -> Result<Option<(Vec<f32>, Vec<f32>)>, WeightError> {
+fn diffusers_vae_stats(config: &Path) -> Result<Option<LatentStats>, WeightError> {
     let io = |detail: String| WeightError::Io {
         path: config.to_path_buf(),
         detail,
@@ -100,9 +121,9 @@ fn diffusers_vae_stats(config: &Path) -> Result<Option<(Vec<f32>, Vec<f32>)>, We
             Some(serde_json::Value::Array(a)) => a
                 .iter()
                 .map(|x| {
-                    x.as_f64().map(|f| f as f32).ok_or_else(|| {
-                        io(format!("`{key}` holds {x}, which is not a number"))
-                    })
+                    x.as_f64()
+                        .map(|f| f as f32)
+                        .ok_or_else(|| io(format!("`{key}` holds {x}, which is not a number")))
                 })
                 .collect::<Result<Vec<_>, _>>()
                 .map(Some),
@@ -112,7 +133,11 @@ fn diffusers_vae_stats(config: &Path) -> Result<Option<(Vec<f32>, Vec<f32>)>, We
     Ok(match (list("latents_mean")?, list("latents_std")?) {
         (Some(m), Some(s)) => Some((m, s)),
         (None, None) => None,
-        _ => return Err(io("gives one of latents_mean / latents_std without the other".into())),
+        _ => {
+            return Err(io(
+                "gives one of latents_mean / latents_std without the other".into(),
+            ))
+        }
     })
 }
 
@@ -129,7 +154,8 @@ pub fn open_vae(path: &Path) -> Result<Checkpoint, WeightError> {
     if c.names().iter().any(|n| n.starts_with("model.")) {
         c = c.rename(|n| Some(n.strip_prefix("model.").unwrap_or(n).to_string()))?;
     }
-    let naming = names::vae_naming(c.names()).map_err(|e| invalid(format!("{}: {e}", path.display())))?;
+    let naming =
+        names::vae_naming(c.names()).map_err(|e| invalid(format!("{}: {e}", path.display())))?;
     tracing::info!(
         "VAE weights: {} ({})",
         path.display(),

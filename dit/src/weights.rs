@@ -377,7 +377,15 @@ impl Checkpoint {
                     None => Bytes::Owned(tensor.bytes(&mmap).into_owned()),
                 };
                 let (dtype, shape) = (Dtype::from_torch(tensor.dtype), tensor.shape);
-                tensors.push((name, Entry { file, bytes, dtype, shape }));
+                tensors.push((
+                    name,
+                    Entry {
+                        file,
+                        bytes,
+                        dtype,
+                        shape,
+                    },
+                ));
             }
         } else {
             let (n, meta): (usize, Metadata) =
@@ -391,7 +399,15 @@ impl Checkpoint {
                 } = info.clone();
                 let bytes = Bytes::Mapped(at + s..at + e);
                 let dtype = Dtype::from_safetensors(dtype);
-                tensors.push((name, Entry { file, bytes, dtype, shape }));
+                tensors.push((
+                    name,
+                    Entry {
+                        file,
+                        bytes,
+                        dtype,
+                        shape,
+                    },
+                ));
             }
             if let Some(m) = meta.metadata() {
                 self.metadata
@@ -816,7 +832,9 @@ pub struct RawTensor<'a> {
 
 impl safetensors::View for &RawTensor<'_> {
     fn dtype(&self) -> safetensors::Dtype {
-        self.dtype.to_safetensors().unwrap_or(safetensors::Dtype::U8)
+        self.dtype
+            .to_safetensors()
+            .unwrap_or(safetensors::Dtype::U8)
     }
     fn shape(&self) -> &[usize] {
         &self.shape
@@ -835,9 +853,15 @@ pub fn save_raw(
     tensors: &[(String, RawTensor<'_>)],
     metadata: Option<HashMap<String, String>>,
 ) -> Result<(), WeightError> {
-    if let Some((name, t)) = tensors.iter().find(|(_, t)| t.dtype.to_safetensors().is_none()) {
+    if let Some((name, t)) = tensors
+        .iter()
+        .find(|(_, t)| t.dtype.to_safetensors().is_none())
+    {
         return Err(WeightError::Invalid {
-            detail: format!("tensor {name:?} has dtype {}, which safetensors cannot hold", t.dtype),
+            detail: format!(
+                "tensor {name:?} has dtype {}, which safetensors cannot hold",
+                t.dtype
+            ),
         });
     }
     safetensors::serialize_to_file(tensors.iter().map(|(n, t)| (n.as_str(), t)), metadata, path)

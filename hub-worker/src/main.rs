@@ -62,13 +62,7 @@ fn main() {
             input,
             output,
             vae_weights,
-        } => once(
-            &config,
-            &weights,
-            vae_weights.as_deref(),
-            &input,
-            &output,
-        ),
+        } => once(&config, &weights, vae_weights.as_deref(), &input, &output),
     };
     if let Err(e) = result {
         tracing::error!("{e:#}");

@@ -3,7 +3,7 @@
 
 use dit::reference::{attention, gelu, layer_norm, linear, max_rel, rms_norm, rope_3d, silu};
 use dit::weights::{save_safetensors, Recording};
-use dit::{Init, Precision, Checkpoint, Seeded, WeightSource, WithPrecision};
+use dit::{Checkpoint, Init, Precision, Seeded, WeightSource, WithPrecision};
 use hub_worker::wan::{Config, HubError, WanHub};
 use shm_types::KvPart;
 use shm_types::KvValuesMut;
@@ -379,14 +379,7 @@ fn seeded_weights_saved_and_loaded_give_identical_f32_and_bf16_rounded_outputs()
         .collect();
     let pr = tmp("rounded32.safetensors");
     save_safetensors(&pr, &rounded, false, None).unwrap();
-    let mut r = WanHub::load(
-        &mut Checkpoint::open(&pr).unwrap(),
-        &c,
-        LATENT,
-        TEXT_LEN,
-        1,
-    )
-    .unwrap();
+    let mut r = WanHub::load(&mut Checkpoint::open(&pr).unwrap(), &c, LATENT, TEXT_LEN, 1).unwrap();
     let want16 = run(&mut r, &x);
     assert!(
         got16
@@ -408,13 +401,7 @@ fn bad_weights_are_refused_with_the_tensor_named() {
     let load = |tensors: &[(String, Vec<usize>, Vec<f32>)], name: &str| -> String {
         let p = tmp(name);
         save_safetensors(&p, tensors, false, None).unwrap();
-        match WanHub::load(
-            &mut Checkpoint::open(&p).unwrap(),
-            &c,
-            LATENT,
-            TEXT_LEN,
-            1,
-        ) {
+        match WanHub::load(&mut Checkpoint::open(&p).unwrap(), &c, LATENT, TEXT_LEN, 1) {
             Ok(_) => panic!("{name} must be refused"),
             Err(e) => e.to_string(),
         }

@@ -225,7 +225,7 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
         base.shape = [h as u32, w as u32, 3, 0];
         base.ndim = 3;
     }
-    base.set_prompt(&cfg.producer.prompt);
+    base.set_prompt(&cfg.producer.prompt());
 
     process::mark_ready(&run_dir, "producer")?;
     let schedule = Schedule::new(monotonic_ns(), cfg.pipeline.rate_hz, total);

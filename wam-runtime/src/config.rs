@@ -20,7 +20,9 @@
 //! latent_size = [1, 14, 28]   # F, H_l, W_l of the latent; C_in is hub.model.in_dim
 //!
 //! [producer]
-//! prompt = "..."
+//! task = "put the black bowl on the plate"   # put into prompt_template (Fast-WAM's by default)
+//! prompt_template = "A video recorded from a robot's point of view executing the following instruction: {task}"
+//! prompt = "..."        # or the whole prompt string instead of task
 //! outputs = "outputs.jsonl"   # optional, relative to the run directory
 //! cores = [0]
 //!
@@ -135,14 +137,25 @@ impl Default for FramesSection {
     }
 }
 
-pub const DEFAULT_PROMPT: &str = "A video recorded from a robot's point of view executing the \
-following instruction: put the black bowl on the plate";
+/// Fast-WAM's prompt template (DESIGN §10): `{task}` is replaced by `[producer] task`.
+pub const DEFAULT_PROMPT_TEMPLATE: &str =
+    "A video recorded from a robot's point of view executing the following instruction: {task}";
+
+/// The task of the default prompt (a LIBERO task).
+pub const DEFAULT_TASK: &str = "put the black bowl on the plate";
 
 /// `[producer]`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ProducerSection {
-    pub prompt: String,
+    /// The whole prompt string, as given (its sha256 names its embedding); unset: the template
+    /// applied to the task. Give `prompt` or `task`, not both.
+    pub prompt: Option<String>,
+    /// The instruction alone (`put the black bowl on the plate`), put into `prompt_template`.
+    pub task: Option<String>,
+    /// `{task}` is replaced by the task: Fast-WAM's template by default (DESIGN §10), so that a
+    /// frame's prompt hashes exactly like Fast-WAM's cache names.
+    pub prompt_template: String,
     /// JSONL file of every head output, relative to the run directory.
     pub outputs: Option<String>,
     pub cores: Option<Vec<usize>>,
@@ -165,10 +178,31 @@ pub struct ProducerSection {
     pub heatmaps: Option<String>,
 }
 
+impl ProducerSection {
+    /// The prompt every frame carries: `prompt` as given, else the template applied to `task`
+    /// (the default task when neither is given).
+    pub fn prompt(&self) -> String {
+        match &self.prompt {
+            Some(p) => p.clone(),
+            None => apply_template(
+                &self.prompt_template,
+                self.task.as_deref().unwrap_or(DEFAULT_TASK),
+            ),
+        }
+    }
+}
+
+/// `template` with `{task}` replaced by `task`.
+pub fn apply_template(template: &str, task: &str) -> String {
+    template.replace("{task}", task)
+}
+
 impl Default for ProducerSection {
     fn default() -> Self {
         Self {
-            prompt: DEFAULT_PROMPT.into(),
+            prompt: None,
+            task: None,
+            prompt_template: DEFAULT_PROMPT_TEMPLATE.into(),
             outputs: None,
             cores: None,
             seed: 0,
@@ -638,6 +672,21 @@ impl PipelineConfig {
             return Err(self.invalid(
                 "hub.prompt_cache",
                 "0: keep at least the current prompt's context",
+            ));
+        }
+        if self.producer.prompt.is_some() && self.producer.task.is_some() {
+            return Err(self.invalid(
+                "producer.task",
+                "give `prompt` (the whole string) or `task` (put into `prompt_template`), not both",
+            ));
+        }
+        if !self.producer.prompt_template.contains("{task}") {
+            return Err(self.invalid(
+                "producer.prompt_template",
+                format!(
+                    "{:?} has no {{task}} to put the task in",
+                    self.producer.prompt_template
+                ),
             ));
         }
         let m = &self.hub.model;

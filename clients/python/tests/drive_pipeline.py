@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from wam_client import WamClient
+from wam_client import WamClient, WamClientError
 
 
 def main() -> int:
@@ -24,6 +24,12 @@ def main() -> int:
     print(f"connected after {time.monotonic() - t:.2f} s", flush=True)
     got = {h: [] for h in heads}
     rng = np.random.default_rng(0)
+    try:
+        client.send(latent=np.zeros((1, 1, 1, 1), np.float32), prompt="a prompt", task="a task")
+        print("send() took both prompt= and task=")
+        return 1
+    except WamClientError:
+        pass
     for k in range(n):
         if image_shape is not None:
             rgb = rng.integers(0, 256, size=image_shape, dtype=np.uint8)
@@ -34,7 +40,8 @@ def main() -> int:
             # Zero-copy: write the latent straight into the loaned shared-memory sample.
             frame = client.loan_latent(shape)
             frame.latent[...] = 0.5
-            seq = client.send(frame=frame, proprio=[0.1, 0.2, 0.3], prompt="pick up the bowl")
+            # The task alone, put into Fast-WAM's prompt template (as [producer] task).
+            seq = client.send(frame=frame, proprio=[0.1, 0.2, 0.3], task="pick up the bowl")
         assert seq == k, (seq, k)
         for h in heads:
             out = client.receive(h, timeout=10.0)

@@ -2,7 +2,7 @@
 
 from .abi import HEADERS, FrameHeader, HeadOutputHeader, KvHeader
 from .broker import ActionChunkBroker
-from .client import KvCache, LoanedFrame, Output, WamClient, WamClientError
+from .client import PROMPT_TEMPLATE, KvCache, LoanedFrame, Output, WamClient, WamClientError
 
 __all__ = [
     "ActionChunkBroker",
@@ -12,6 +12,7 @@ __all__ = [
     "KvCache",
     "KvHeader",
     "LoanedFrame",
+    "PROMPT_TEMPLATE",
     "Output",
     "WamClient",
     "WamClientError",

@@ -19,6 +19,9 @@ import numpy as np
 from . import abi
 
 
+#: Fast-WAM's prompt template (DESIGN §10), the default of `[producer] prompt_template`.
+PROMPT_TEMPLATE = "A video recorded from a robot's point of view executing the following instruction: {task}"
+
 class WamClientError(RuntimeError):
     """A pipeline is not there, or does not take what was sent; the message says what to do."""
 
@@ -283,6 +286,8 @@ class WamClient:
         prompt: str = "",
         frame: Optional[LoanedFrame] = None,
         t_intended_ns: Optional[int] = None,
+        task: Optional[str] = None,
+        prompt_template: str = PROMPT_TEMPLATE,
     ) -> int:
         """Publishes one observation and returns its sequence number.
 
@@ -290,8 +295,16 @@ class WamClient:
         `loan_latent` (already in place). `images`: one uint8 RGB frame [H, W, 3] with the cameras
         already composed (LIBERO: two 224x224 views side by side), for a hub with `[hub.vae]`.
         `t_intended_ns`: the control loop's intended send time (CLOCK_MONOTONIC; the e2e
-        origin), default now.
+        origin), default now. `task`: the instruction alone, put into `prompt_template`
+        (Fast-WAM's, as `[producer] prompt_template`) so that the prompt hashes like Fast-WAM's
+        cache names; give `prompt` (the whole string) or `task`, not both.
         """
+        if task is not None:
+            if prompt:
+                raise WamClientError("send() takes prompt= (the whole string) or task=, not both")
+            if "{task}" not in prompt_template:
+                raise WamClientError(f"prompt_template {prompt_template!r} has no {{task}}")
+            prompt = prompt_template.replace("{task}", task)
         if images is not None:
             if latent is not None or frame is not None:
                 raise WamClientError("send() takes images= or latent= (or frame=), not both")

@@ -37,12 +37,7 @@ impl TorchTensor {
         let mut out = Vec::with_capacity(n * es);
         let mut index = vec![0usize; self.shape.len()];
         for _ in 0..n {
-            let e = *offset as usize
-                + index
-                    .iter()
-                    .zip(strides)
-                    .map(|(i, s)| i * s)
-                    .sum::<usize>();
+            let e = *offset as usize + index.iter().zip(strides).map(|(i, s)| i * s).sum::<usize>();
             out.extend_from_slice(&data[e * es..(e + 1) * es]);
             for d in (0..index.len()).rev() {
                 index[d] += 1;
@@ -130,7 +125,8 @@ pub fn parse(b: &[u8]) -> Result<TorchFile, String> {
                 }
             }
             Value::Tensor(t) => {
-                let t = locate(&entries, &prefix, t).map_err(|m| format!("tensor {path:?}: {m}"))?;
+                let t =
+                    locate(&entries, &prefix, t).map_err(|m| format!("tensor {path:?}: {m}"))?;
                 tensors.push((path, t));
             }
             _ => {}
@@ -180,7 +176,9 @@ fn locate(
         .shape
         .iter()
         .zip(&t.strides)
-        .try_fold(offset, |a, (&d, &s)| (d - 1).checked_mul(s).and_then(|x| a.checked_add(x)))
+        .try_fold(offset, |a, (&d, &s)| {
+            (d - 1).checked_mul(s).and_then(|x| a.checked_add(x))
+        })
         .ok_or("strides that overflow")?;
     if extent >= numel {
         return Err(format!(
@@ -221,7 +219,11 @@ mod tests {
     /// `torch.save({"w": torch.arange(6.).reshape(2, 3).t(), "b": ...})`-like archive: one
     /// transposed view and one contiguous slice of the same storage.
     fn archive(pickle: &[u8], storage: &[u8]) -> Vec<u8> {
-        zip::tests::write(&[("m/data.pkl", pickle), ("m/data/0", storage), ("m/version", b"3\n")])
+        zip::tests::write(&[
+            ("m/data.pkl", pickle),
+            ("m/data/0", storage),
+            ("m/version", b"3\n"),
+        ])
     }
 
     fn tensor_pickle(key: &str, offset: u8, shape: &[u8], strides: &[u8], numel: u8) -> Vec<u8> {
@@ -277,7 +279,10 @@ mod tests {
         let a = archive(&tensor_pickle("0", 0, &[2, 3], &[3, 1], 9), &values);
         assert!(parse(&a).unwrap_err().contains("fewer than 9 elements"));
         let mut unknown = tensor_pickle("0", 0, &[2, 3], &[3, 1], 6);
-        let at = unknown.windows(12).position(|w| w == b"FloatStorage").unwrap();
+        let at = unknown
+            .windows(12)
+            .position(|w| w == b"FloatStorage")
+            .unwrap();
         unknown.splice(at..at + 12, b"ComplexFloatStorage".iter().copied());
         let a = archive(&unknown, &values);
         assert!(parse(&a).unwrap_err().contains("torch.ComplexFloatStorage"));

@@ -294,7 +294,7 @@ impl<'a> Machine<'a> {
     }
 
     fn set_items(&mut self, items: Vec<Value>) -> Result<(), String> {
-        if items.len() % 2 != 0 {
+        if !items.len().is_multiple_of(2) {
             return Err("SETITEMS with an odd number of values".into());
         }
         let Value::Dict(d) = self.top()? else {
@@ -372,7 +372,10 @@ impl<'a> Machine<'a> {
                 _ => return Err("_rebuild_parameter without a tensor".into()),
             },
             other => {
-                return Err(format!("REDUCE calls a {}, which is not callable here", other.kind()))
+                return Err(format!(
+                    "REDUCE calls a {}, which is not callable here",
+                    other.kind()
+                ))
             }
         };
         self.push(v);
@@ -401,7 +404,10 @@ impl<'a> Machine<'a> {
                 })));
                 Ok(())
             }
-            _ => Err("a persistent id that is not ('storage', torch.*Storage, key, location, size)".into()),
+            _ => Err(
+                "a persistent id that is not ('storage', torch.*Storage, key, location, size)"
+                    .into(),
+            ),
         }
     }
 
@@ -484,7 +490,9 @@ impl<'a> Machine<'a> {
                 }
                 b'J' => {
                     let b = self.take(4)?;
-                    self.push(Value::Int(i64::from(i32::from_le_bytes([b[0], b[1], b[2], b[3]]))));
+                    self.push(Value::Int(i64::from(i32::from_le_bytes([
+                        b[0], b[1], b[2], b[3],
+                    ]))));
                 }
                 b'K' => {
                     let v = self.u8()?;

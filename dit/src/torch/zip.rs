@@ -60,7 +60,9 @@ pub fn entries(b: &[u8]) -> Result<HashMap<String, Entry>, String> {
     if eocd >= 20 && u32_at(b, eocd - 20)? == EOCD64_LOCATOR {
         let at = to_usize(u64_at(b, eocd - 20 + 8)?, "zip64 record offset")?;
         if u32_at(b, at)? != EOCD64 {
-            return Err(format!("the zip64 locator points at byte {at}, which holds no zip64 record"));
+            return Err(format!(
+                "the zip64 locator points at byte {at}, which holds no zip64 record"
+            ));
         }
         count = u64_at(b, at + 32)?;
         cd_size = u64_at(b, at + 40)?;
@@ -130,7 +132,8 @@ pub fn entries(b: &[u8]) -> Result<HashMap<String, Entry>, String> {
                 "entry {name:?}: no local header at byte {local} (corrupt)"
             ));
         }
-        let start = local + 30 + usize::from(u16_at(b, local + 26)?) + usize::from(u16_at(b, local + 28)?);
+        let start =
+            local + 30 + usize::from(u16_at(b, local + 26)?) + usize::from(u16_at(b, local + 28)?);
         let len = to_usize(size, "entry size")?;
         if start.checked_add(len).is_none_or(|end| end > b.len()) {
             return Err(format!(

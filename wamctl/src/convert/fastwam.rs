@@ -57,7 +57,11 @@ fn layers(c: &Checkpoint, prefix: &str) -> Result<usize> {
 }
 
 /// The `[hub.model]` table of the video expert under `prefix`.
-fn hub_model(c: &Checkpoint, prefix: &str, num_heads: Option<usize>) -> Result<(String, [usize; 3])> {
+fn hub_model(
+    c: &Checkpoint,
+    prefix: &str,
+    num_heads: Option<usize>,
+) -> Result<(String, [usize; 3])> {
     let p = |n: &str| format!("{prefix}{n}");
     let dim = axis(c, &p("patch_embedding.weight"), 0)?;
     let in_dim = axis(c, &p("patch_embedding.weight"), 1)?;
@@ -82,9 +86,18 @@ fn hub_model(c: &Checkpoint, prefix: &str, num_heads: Option<usize>) -> Result<(
     }
     let head_dim = dim / num_heads;
     let mut t = String::new();
-    let _ = writeln!(t, "dim = {dim}\nffn_dim = {ffn_dim}\nnum_heads = {num_heads}\nhead_dim = {head_dim}");
-    let _ = writeln!(t, "num_layers = {num_layers}\nin_dim = {in_dim}\npatch = {patch:?}\ntext_dim = {text_dim}");
-    let _ = writeln!(t, "freq_dim = {freq_dim}\neps = 1e-6\nproprio_dim = {proprio_dim}\nrope_theta = 10000.0");
+    let _ = writeln!(
+        t,
+        "dim = {dim}\nffn_dim = {ffn_dim}\nnum_heads = {num_heads}\nhead_dim = {head_dim}"
+    );
+    let _ = writeln!(
+        t,
+        "num_layers = {num_layers}\nin_dim = {in_dim}\npatch = {patch:?}\ntext_dim = {text_dim}"
+    );
+    let _ = writeln!(
+        t,
+        "freq_dim = {freq_dim}\neps = 1e-6\nproprio_dim = {proprio_dim}\nrope_theta = 10000.0"
+    );
     Ok((t, [num_layers, num_heads, head_dim]))
 }
 
@@ -106,7 +119,10 @@ fn mot_table(c: &Checkpoint, prefix: &str, hub: [usize; 3], horizon: usize) -> R
         bail!("the action expert's attention is {inner} wide, the video expert's {num_heads} x {head_dim}: check --num-heads");
     }
     let mut t = String::new();
-    let _ = writeln!(t, "dim = {dim}\nffn_dim = {ffn_dim}\nnum_heads = {num_heads}\nhead_dim = {head_dim}");
+    let _ = writeln!(
+        t,
+        "dim = {dim}\nffn_dim = {ffn_dim}\nnum_heads = {num_heads}\nhead_dim = {head_dim}"
+    );
     let _ = writeln!(t, "num_layers = {num_layers}\naction_dim = {action_dim}\nhorizon = {horizon}\nfreq_dim = {freq_dim}");
     let _ = writeln!(t, "eps = 1e-6\nsteps = 10\nshift = 5.0");
     Ok(t)
@@ -114,12 +130,17 @@ fn mot_table(c: &Checkpoint, prefix: &str, hub: [usize; 3], horizon: usize) -> R
 
 /// Fast-WAM's `*_dataset_stats.json` `action` entry as the action head's `stats` file.
 fn action_stats(path: &Path, normalization: &str) -> Result<serde_json::Value> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let v: serde_json::Value =
         serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
-    let action = v
-        .get("action")
-        .with_context(|| format!("{}: no `action` entry (keys: {:?})", path.display(), v.as_object().map(|o| o.keys().collect::<Vec<_>>())))?;
+    let action = v.get("action").with_context(|| {
+        format!(
+            "{}: no `action` entry (keys: {:?})",
+            path.display(),
+            v.as_object().map(|o| o.keys().collect::<Vec<_>>())
+        )
+    })?;
     let keys = match normalization {
         "min_max" => ["min", "max"],
         "mean_std" => ["mean", "std"],
@@ -129,8 +150,16 @@ fn action_stats(path: &Path, normalization: &str) -> Result<serde_json::Value> {
     for k in keys {
         let list = action
             .get(k)
-            .filter(|x| x.as_array().is_some_and(|a| a.iter().all(serde_json::Value::is_number)))
-            .with_context(|| format!("{}: `action.{k}` is missing or not a list of numbers", path.display()))?;
+            .filter(|x| {
+                x.as_array()
+                    .is_some_and(|a| a.iter().all(serde_json::Value::is_number))
+            })
+            .with_context(|| {
+                format!(
+                    "{}: `action.{k}` is missing or not a list of numbers",
+                    path.display()
+                )
+            })?;
         out.insert(k.into(), list.clone());
     }
     Ok(serde_json::Value::Object(out))
@@ -151,17 +180,24 @@ pub fn convert(a: &Args) -> Result<()> {
     } else if names.iter().any(|n| n.starts_with("dit.")) {
         ("dit.", None)
     } else {
-        let tops: BTreeSet<&str> = names.iter().map(|n| n.split('.').next().unwrap_or(n)).collect();
+        let tops: BTreeSet<&str> = names
+            .iter()
+            .map(|n| n.split('.').next().unwrap_or(n))
+            .collect();
         bail!(
             "{}: not a Fast-WAM checkpoint: no mot.mixtures.video.* or dit.* tensors (its top-level keys with tensors: {tops:?})",
             a.checkpoint.display()
         );
     };
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
     let (hub_table, hub_shape) = hub_model(&c, video, a.num_heads)?;
     let mut hub: Vec<(String, String)> = names
         .iter()
-        .filter_map(|n| n.strip_prefix(video).map(|r| (n.to_string(), r.to_string())))
+        .filter_map(|n| {
+            n.strip_prefix(video)
+                .map(|r| (n.to_string(), r.to_string()))
+        })
         .collect();
     let proprio: Vec<(String, String)> = names
         .iter()
@@ -178,7 +214,10 @@ pub fn convert(a: &Args) -> Result<()> {
             let table = mot_table(&c, prefix, hub_shape, a.horizon)?;
             let list: Vec<(String, String)> = names
                 .iter()
-                .filter_map(|n| n.strip_prefix(prefix).map(|r| (n.to_string(), r.to_string())))
+                .filter_map(|n| {
+                    n.strip_prefix(prefix)
+                        .map(|r| (n.to_string(), r.to_string()))
+                })
                 .collect();
             write_tensors(&c, &list, &a.out.join("mot.safetensors"))?;
             Some(table)
@@ -190,24 +229,43 @@ pub fn convert(a: &Args) -> Result<()> {
     };
     let left: Vec<&str> = names
         .iter()
-        .filter(|n| !n.starts_with("mot.mixtures.") && !n.starts_with("dit.") && !n.starts_with("proprio_encoder."))
+        .filter(|n| {
+            !n.starts_with("mot.mixtures.")
+                && !n.starts_with("dit.")
+                && !n.starts_with("proprio_encoder.")
+        })
         .copied()
         .collect();
     if !left.is_empty() {
-        let tops: BTreeSet<&str> = left.iter().map(|n| n.split('.').next().unwrap_or(n)).collect();
-        println!("left out: {} tensors under {tops:?} (not model weights)", left.len());
+        let tops: BTreeSet<&str> = left
+            .iter()
+            .map(|n| n.split('.').next().unwrap_or(n))
+            .collect();
+        println!(
+            "left out: {} tensors under {tops:?} (not model weights)",
+            left.len()
+        );
     }
     if let Some(stats) = &a.stats {
         let s = action_stats(stats, &a.normalization)?;
         let path = a.out.join("stats.json");
         std::fs::write(&path, serde_json::to_string_pretty(&s)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
-        println!("wrote {}: the `action` {} of {}", path.display(), a.normalization, stats.display());
+        println!(
+            "wrote {}: the `action` {} of {}",
+            path.display(),
+            a.normalization,
+            stats.display()
+        );
     }
     let pipeline = pipeline_toml(&a.checkpoint, &hub_table, mot.as_deref());
     let path = a.out.join("pipeline.toml");
     std::fs::write(&path, pipeline).with_context(|| format!("cannot write {}", path.display()))?;
-    println!("wrote {}: run it with `wamctl run {}`", path.display(), path.display());
+    println!(
+        "wrote {}: run it with `wamctl run {}`",
+        path.display(),
+        path.display()
+    );
     Ok(())
 }
 
@@ -221,7 +279,9 @@ fn pipeline_toml(checkpoint: &Path, hub_model: &str, mot: Option<&str>) -> Strin
         checkpoint.display()
     );
     t.push_str("[pipeline]\nframes = 20\nrate_hz = 1.0\ndelivery = \"latest\"\nready_timeout_s = 300.0\ndrain_timeout_s = 30.0\n\n");
-    t.push_str("[frames]\nlatent_size = [1, 14, 28]\n\n[producer]\noutputs = \"outputs.jsonl\"\n\n");
+    t.push_str(
+        "[frames]\nlatent_size = [1, 14, 28]\n\n[producer]\noutputs = \"outputs.jsonl\"\n\n",
+    );
     t.push_str("[hub]\nsource = \"model\"\nweights = \"hub.safetensors\"\nprecision = \"bf16\"\n\n[hub.model]\n");
     t.push_str(hub_model);
     match mot {

@@ -13,7 +13,12 @@ use std::path::Path;
 /// The sha256 and L of a cache file's name, if it is one.
 fn parse_name(name: &str) -> Option<(String, usize)> {
     let (sha, rest) = name.split_once('.')?;
-    let len = rest.strip_prefix("t5_len")?.split('.').next()?.parse().ok()?;
+    let len = rest
+        .strip_prefix("t5_len")?
+        .split('.')
+        .next()?
+        .parse()
+        .ok()?;
     let hex = sha.len() == 64 && sha.bytes().all(|b| b.is_ascii_hexdigit());
     (hex && name.ends_with(".pt")).then(|| (sha.to_ascii_lowercase(), len))
 }
@@ -33,29 +38,52 @@ pub fn convert(dir: &Path, out: &Path, config: Option<&Path>) -> Result<()> {
         .collect();
     files.sort();
     if files.is_empty() {
-        bail!("{}: no *.pt files (Fast-WAM's cache holds {{sha256}}.t5_len{{L}}.*.pt)", dir.display());
+        bail!(
+            "{}: no *.pt files (Fast-WAM's cache holds {{sha256}}.t5_len{{L}}.*.pt)",
+            dir.display()
+        );
     }
     let mut tensors: Vec<(String, RawTensor<'static>)> = Vec::new();
     let mut width = None;
     let mut zeroed = 0usize;
     for f in &files {
-        let file_name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let file_name = f
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let Some((sha, len)) = parse_name(&file_name) else {
-            bail!("{}: not named {{sha256}}.t5_len{{L}}.<model>.pt", f.display());
+            bail!(
+                "{}: not named {{sha256}}.t5_len{{L}}.<model>.pt",
+                f.display()
+            );
         };
         let c = Checkpoint::open(f)?;
-        let (Some(shape), Some(dtype), Some(bytes)) = (c.shape("context"), c.dtype("context"), c.bytes("context")) else {
-            bail!("{}: no `context` tensor (found: {:?})", f.display(), c.names());
+        let (Some(shape), Some(dtype), Some(bytes)) =
+            (c.shape("context"), c.dtype("context"), c.bytes("context"))
+        else {
+            bail!(
+                "{}: no `context` tensor (found: {:?})",
+                f.display(),
+                c.names()
+            );
         };
         let shape = shape.to_vec();
         if shape.len() != 2 || shape[0] != len {
             bail!("{}: `context` has shape {shape:?}; the name says L = {len}: expected [{len}, text_dim]", f.display());
         }
         if !matches!(dtype, Dtype::F32 | Dtype::BF16 | Dtype::F16) {
-            bail!("{}: `context` has dtype {dtype}; expected F32, BF16 or F16", f.display());
+            bail!(
+                "{}: `context` has dtype {dtype}; expected F32, BF16 or F16",
+                f.display()
+            );
         }
         if *width.get_or_insert(shape[1]) != shape[1] {
-            bail!("{}: `context` is {} wide, the files before it {}", f.display(), shape[1], width.unwrap_or(0));
+            bail!(
+                "{}: `context` is {} wide, the files before it {}",
+                f.display(),
+                shape[1],
+                width.unwrap_or(0)
+            );
         }
         if let Some((text_len, text_dim)) = fit {
             if len > text_len || shape[1] != text_dim {
@@ -69,7 +97,10 @@ pub fn convert(dir: &Path, out: &Path, config: Option<&Path>) -> Result<()> {
         }
         let (mshape, mask) = c.bools_any_shape("mask")?;
         if mshape != [len] {
-            bail!("{}: `mask` has shape {mshape:?}, expected [{len}]", f.display());
+            bail!(
+                "{}: `mask` has shape {mshape:?}, expected [{len}]",
+                f.display()
+            );
         }
         let row = bytes.len() / len.max(1);
         let mut owned = bytes.to_vec();
@@ -88,13 +119,21 @@ pub fn convert(dir: &Path, out: &Path, config: Option<&Path>) -> Result<()> {
             },
         ));
     }
-    println!("read {} prompt files from {} ({zeroed} masked rows zeroed)", files.len(), dir.display());
+    println!(
+        "read {} prompt files from {} ({zeroed} masked rows zeroed)",
+        files.len(),
+        dir.display()
+    );
     save_raw(out, &tensors, None)?;
     let rows: Vec<(&str, String, usize)> = tensors
         .iter()
         .map(|(n, t)| (n.as_str(), t.dtype.to_string(), t.bytes.len()))
         .collect();
-    println!("wrote {}: {}", out.display(), summary(rows.iter().map(|(n, d, b)| (*n, d.as_str(), *b))));
+    println!(
+        "wrote {}: {}",
+        out.display(),
+        summary(rows.iter().map(|(n, d, b)| (*n, d.as_str(), *b)))
+    );
     Ok(())
 }
 

@@ -14,7 +14,11 @@ pub fn convert(input: &Path, out: &Path) -> Result<()> {
     let mut keep = Vec::new();
     let mut left = 0usize;
     for n in c.names() {
-        if n.starts_with("encoder.") || n.starts_with("conv1.") || n == "latents_mean" || n == "latents_std" {
+        if n.starts_with("encoder.")
+            || n.starts_with("conv1.")
+            || n == "latents_mean"
+            || n == "latents_std"
+        {
             keep.push((n.to_string(), n.to_string()));
         } else {
             left += 1;

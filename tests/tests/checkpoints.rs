@@ -1,0 +1,539 @@
+//! The published checkpoint formats (DESIGN §12), on the fixtures of `tests/data/checkpoints/`
+//! (tiny models written with the real `torch.save` and diffusers' conventions; its README): every
+//! format loads, and the same weights in every format give the same hub K/V, VAE latent and MoT
+//! actions: the f32 ones bit for bit, the bf16 checkpoint to bf16 rounding.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use wam_tests::{bin_dir, describe, repo_root, Scratch};
+
+fn fixtures() -> PathBuf {
+    repo_root().join("tests/data/checkpoints")
+}
+
+/// The fixtures' hub (dim 64, 2 x 32, 3 layers, in_dim 16, text_dim 32, proprio 8) and MoT head
+/// (dim 48, action 7), in f32 so that equal weights give equal bits.
+const PIPELINE: &str = r#"
+[pipeline]
+kv_dtype = "f32"
+[frames]
+latent_size = [1, 4, 4]
+[hub]
+source = "model"
+text_len = 5
+precision = "f32"
+[hub.model]
+dim = 64
+ffn_dim = 128
+num_heads = 2
+head_dim = 32
+num_layers = 3
+in_dim = 16
+patch = [1, 2, 2]
+text_dim = 32
+freq_dim = 256
+eps = 1e-6
+proprio_dim = 8
+rope_theta = 10000.0
+[hub.vae]
+dim = 8
+z_dim = 16
+dim_mult = [1, 2, 4, 4]
+num_res_blocks = 2
+temporal_downsample = [false, true, true]
+[heads.mot]
+kind = "mot"
+precision = "f32"
+dim = 48
+ffn_dim = 96
+num_heads = 2
+head_dim = 32
+num_layers = 3
+action_dim = 7
+horizon = 4
+freq_dim = 256
+eps = 1e-6
+steps = 3
+shift = 5.0
+"#;
+
+/// An observation file: a latent (or, with `image`, a 64 x 64 RGB image in [-1, 1]), a prompt
+/// context and the proprio.
+fn observation(s: &Scratch, image: bool) -> PathBuf {
+    let p = s.dir.join(if image {
+        "image.safetensors"
+    } else {
+        "obs.safetensors"
+    });
+    let first = if image {
+        let v: Vec<f32> = (0..3 * 64 * 64)
+            .map(|i| ((i as f32) * 0.013).sin())
+            .collect();
+        ("image".to_string(), vec![3, 64, 64], v)
+    } else {
+        let v: Vec<f32> = (0..16 * 16).map(|i| ((i as f32) * 0.37).cos()).collect();
+        ("latent".to_string(), vec![16, 1, 4, 4], v)
+    };
+    let context: Vec<f32> = (0..5 * 32)
+        .map(|i| ((i as f32) * 0.11).sin() * 0.5)
+        .collect();
+    let proprio: Vec<f32> = (0..8).map(|i| i as f32 * 0.1 - 0.3).collect();
+    dit::weights::save_safetensors(
+        &p,
+        &[
+            first,
+            ("context".into(), vec![5, 32], context),
+            ("proprio".into(), vec![8], proprio),
+        ],
+        false,
+        None,
+    )
+    .unwrap();
+    p
+}
+
+fn hub_once(
+    config: &Path,
+    weights: &[PathBuf],
+    vae: Option<&Path>,
+    input: &Path,
+    out: &Path,
+) -> Output {
+    let mut c = Command::new(bin_dir().join("hub-worker"));
+    c.args(["once", "--config"]).arg(config);
+    for w in weights {
+        c.arg("--weights").arg(w);
+    }
+    if let Some(v) = vae {
+        c.arg("--vae-weights").arg(v);
+    }
+    c.arg("--input").arg(input).arg("--output").arg(out);
+    c.output().unwrap()
+}
+
+fn wamctl(args: &[&std::ffi::OsStr]) -> Output {
+    Command::new(bin_dir().join("wamctl"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+/// Every tensor of `names` in `file`, as stored bytes.
+fn tensors(file: &Path, names: &[&str]) -> Vec<Vec<u8>> {
+    let c = dit::Checkpoint::open(file).unwrap();
+    names
+        .iter()
+        .map(|n| {
+            c.bytes(n)
+                .unwrap_or_else(|| panic!("{}: no {n}", file.display()))
+                .to_vec()
+        })
+        .collect()
+}
+
+fn values(file: &Path, name: &str) -> Vec<f32> {
+    dit::Checkpoint::open(file)
+        .unwrap()
+        .tensor_any_shape(name)
+        .unwrap()
+        .1
+}
+
+fn max_rel(a: &[f32], b: &[f32]) -> f64 {
+    let scale = b.iter().fold(0f64, |m, &v| m.max(f64::from(v).abs()));
+    let diff = a.iter().zip(b).fold(0f64, |m, (&x, &y)| {
+        m.max((f64::from(x) - f64::from(y)).abs())
+    });
+    diff / scale
+}
+
+/// `wamctl convert fastwam` of a fixture into `dir`.
+fn convert_fastwam(fixture: &str, dir: &Path) -> Output {
+    let f = fixtures();
+    wamctl(&[
+        "convert".as_ref(),
+        "fastwam".as_ref(),
+        f.join(fixture).as_os_str(),
+        "--out".as_ref(),
+        dir.as_os_str(),
+        "--stats".as_ref(),
+        f.join("fastwam_tiny_dataset_stats.json").as_os_str(),
+        "--num-heads".as_ref(),
+        "2".as_ref(),
+    ])
+}
+
+#[test]
+fn every_published_dit_format_gives_the_same_hub_cache() {
+    let s = Scratch::new("ckpt-dit");
+    let config = s.config(PIPELINE);
+    let obs = observation(&s, false);
+    let f = fixtures();
+    let converted = s.dir.join("converted");
+    let out = convert_fastwam("fastwam_tiny_f32.pt", &converted);
+    assert!(out.status.success(), "{}", describe(&out));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("193 tensors: 193 F32") && stdout.contains("hub.safetensors: 98 tensors"),
+        "{stdout}"
+    );
+    let diffusers = f.join("diffusers/transformer");
+    let proprio = f.join("proprio_encoder.safetensors");
+    let sources: Vec<(&str, Vec<PathBuf>)> = vec![
+        ("fast-wam .pt", vec![f.join("fastwam_tiny_f32.pt")]),
+        (
+            "diffusers directory + proprio",
+            vec![diffusers.clone(), proprio.clone()],
+        ),
+        (
+            "diffusers index + proprio",
+            vec![
+                diffusers.join("diffusion_pytorch_model.safetensors.index.json"),
+                proprio.clone(),
+            ],
+        ),
+        ("converted", vec![converted.join("hub.safetensors")]),
+    ];
+    let mut first: Option<Vec<Vec<u8>>> = None;
+    for (what, weights) in &sources {
+        let kv = s
+            .dir
+            .join(format!("kv-{}.safetensors", what.replace(' ', "_")));
+        let out = hub_once(&config, weights, None, &obs, &kv);
+        assert!(out.status.success(), "{what}: {}", describe(&out));
+        let got = tensors(&kv, &["k", "v", "context"]);
+        match &first {
+            None => first = Some(got),
+            Some(want) => assert!(&got == want, "{what}: K/V differ from the .pt's"),
+        }
+    }
+    // Seeded weights give another cache: the files were read.
+    let seeded = s.dir.join("kv-seeded.safetensors");
+    assert!(hub_once(&config, &[], None, &obs, &seeded).status.success());
+    assert!(tensors(&seeded, &["k"]) != first.as_ref().unwrap()[..1]);
+    // The same weights in bf16: within bf16 rounding of the f32 cache, and not the same bits.
+    let kv = s.dir.join("kv-bf16.safetensors");
+    let out = hub_once(&config, &[f.join("fastwam_tiny_bf16.pt")], None, &obs, &kv);
+    assert!(out.status.success(), "{}", describe(&out));
+    let want = s.dir.join("kv-fast-wam_.pt.safetensors");
+    for name in ["k", "v"] {
+        let (a, b) = (values(&kv, name), values(&want, name));
+        let e = max_rel(&a, &b);
+        assert!(
+            e <= 2e-2 && e > 0.0,
+            "{name}: the bf16 checkpoint's cache differs by {e:e}"
+        );
+    }
+}
+
+#[test]
+fn a_mix_of_namings_and_a_tensor_in_two_sources_are_refused_naming_them() {
+    let s = Scratch::new("ckpt-bad");
+    let config = s.config(PIPELINE);
+    let obs = observation(&s, false);
+    let f = fixtures();
+    let kv = s.dir.join("kv.safetensors");
+    let out = hub_once(
+        &config,
+        &[
+            f.join("diffusers/transformer"),
+            f.join("fastwam_tiny_f32.pt"),
+        ],
+        None,
+        &obs,
+        &kv,
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("mix native Wan2.2 names and diffusers names"),
+        "{err}"
+    );
+    let out = hub_once(
+        &config,
+        &[
+            f.join("fastwam_tiny_f32.pt"),
+            f.join("proprio_encoder.safetensors"),
+        ],
+        None,
+        &obs,
+        &kv,
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains("\"proprio_encoder.weight\" is in both")
+            && err.contains("fastwam_tiny_f32.pt")
+            && err.contains("proprio_encoder.safetensors"),
+        "{err}"
+    );
+    // Without a proprio encoder the hub names the missing tensor.
+    let out = hub_once(&config, &[f.join("diffusers/transformer")], None, &obs, &kv);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("proprio_encoder.weight"),
+        "{err}"
+    );
+    // A pickle naming a callable outside torch's rebuild functions is refused, naming it; a
+    // truncated archive is refused too.
+    let mut bytes = std::fs::read(f.join("fastwam_tiny_f32.pt")).unwrap();
+    let at = bytes
+        .windows(18)
+        .position(|w| w == b"_rebuild_tensor_v2")
+        .unwrap();
+    bytes[at..at + 18].copy_from_slice(b"_rebuild_tensor_v9");
+    let rogue = s.dir.join("rogue.pt");
+    std::fs::write(&rogue, &bytes).unwrap();
+    let out = hub_once(&config, &[rogue], None, &obs, &kv);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains("torch._utils._rebuild_tensor_v9")
+            && err.contains("refused"),
+        "{err}"
+    );
+    let whole = std::fs::read(f.join("fastwam_tiny_f32.pt")).unwrap();
+    let cut = s.dir.join("cut.pt");
+    std::fs::write(&cut, &whole[..whole.len() / 2]).unwrap();
+    let out = hub_once(&config, &[cut], None, &obs, &kv);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("cut.pt") && err.contains("truncated"),
+        "{err}"
+    );
+    // `wamctl convert` refuses what it does not understand.
+    let out = wamctl(&[
+        "convert".as_ref(),
+        "fastwam".as_ref(),
+        f.join("proprio_encoder.safetensors").as_os_str(),
+        "--out".as_ref(),
+        s.dir.join("x").as_os_str(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("not a Fast-WAM checkpoint"),
+        "{err}"
+    );
+    let out = wamctl(&[
+        "convert".as_ref(),
+        "vae".as_ref(),
+        f.join("proprio_encoder.safetensors").as_os_str(),
+        "--out".as_ref(),
+        s.dir.join("x.safetensors").as_os_str(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("not a Wan2.2 VAE"),
+        "{err}"
+    );
+}
+
+#[test]
+fn every_published_vae_format_gives_the_same_latent() {
+    let s = Scratch::new("ckpt-vae");
+    let config = s.config(PIPELINE);
+    let obs = observation(&s, true);
+    let f = fixtures();
+    let converted = s.dir.join("vae.safetensors");
+    let out = wamctl(&[
+        "convert".as_ref(),
+        "vae".as_ref(),
+        f.join("Wan2.2_VAE_tiny.pth").as_os_str(),
+        "--out".as_ref(),
+        converted.as_os_str(),
+    ]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("left out: 110 decoder tensors"), "{stdout}");
+    let converted_d = s.dir.join("vae-d.safetensors");
+    let out = wamctl(&[
+        "convert".as_ref(),
+        "vae".as_ref(),
+        f.join("diffusers/vae").as_os_str(),
+        "--out".as_ref(),
+        converted_d.as_os_str(),
+    ]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let hub = [f.join("fastwam_tiny_f32.pt")];
+    let mut first: Option<(String, Vec<Vec<u8>>)> = None;
+    for (what, vae) in [
+        ("pth", f.join("Wan2.2_VAE_tiny.pth")),
+        ("diffusers", f.join("diffusers/vae")),
+        ("converted pth", converted),
+        ("converted diffusers", converted_d),
+    ] {
+        let kv = s
+            .dir
+            .join(format!("kv-{}.safetensors", what.replace(' ', "_")));
+        let out = hub_once(&config, &hub, Some(&vae), &obs, &kv);
+        assert!(out.status.success(), "{what}: {}", describe(&out));
+        let got = tensors(&kv, &["latent", "k", "v"]);
+        assert!(got[0].iter().any(|&b| b != 0), "{what}: an all-zero latent");
+        match &first {
+            None => first = Some((what.to_string(), got)),
+            Some((w, want)) => assert!(&got == want, "{what}: latent or K/V differ from {w}'s"),
+        }
+    }
+    // A seeded VAE gives another latent: the files were read.
+    let kv = s.dir.join("kv-seeded.safetensors");
+    assert!(hub_once(&config, &hub, None, &obs, &kv).status.success());
+    assert!(tensors(&kv, &["latent"])[0] != first.unwrap().1[0]);
+}
+
+#[test]
+fn the_mot_head_runs_on_fastwam_and_converted_weights_alike() {
+    let s = Scratch::new("ckpt-mot");
+    let f = fixtures();
+    let converted = s.dir.join("converted");
+    let out = convert_fastwam("fastwam_tiny_f32.pt", &converted);
+    assert!(out.status.success(), "{}", describe(&out));
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(converted.join("stats.json")).unwrap())
+            .unwrap();
+    assert_eq!(stats["min"][6], -1.6, "{stats}");
+    assert_eq!(stats["max"][6], 2.2, "{stats}");
+    let obs = observation(&s, false);
+    let kv = s.dir.join("kv.safetensors");
+    let hub_config = s.config(PIPELINE);
+    let out = hub_once(
+        &hub_config,
+        &[converted.join("hub.safetensors")],
+        None,
+        &obs,
+        &kv,
+    );
+    assert!(out.status.success(), "{}", describe(&out));
+    let actions = |weights: &Path, precision: &str| -> Vec<f32> {
+        let text = PIPELINE.replace(
+            "kind = \"mot\"\nprecision = \"f32\"",
+            &format!(
+                "kind = \"mot\"\nprecision = \"{precision}\"\nweights = {:?}",
+                weights.display().to_string()
+            ),
+        );
+        let config = s.dir.join(format!("mot-{precision}.toml"));
+        std::fs::write(&config, text).unwrap();
+        let output = s.dir.join("actions.safetensors");
+        let out = Command::new(bin_dir().join("head-worker"))
+            .args(["once", "--config"])
+            .arg(&config)
+            .args(["--head", "mot", "--kv"])
+            .arg(&kv)
+            .arg("--output")
+            .arg(&output)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}: {}",
+            weights.display(),
+            describe(&out)
+        );
+        values(&output, "actions")
+    };
+    let from_pt = actions(&f.join("fastwam_tiny_f32.pt"), "f32");
+    let from_converted = actions(&converted.join("mot.safetensors"), "f32");
+    assert_eq!(from_pt, from_converted);
+    assert!(from_pt.iter().all(|v| v.is_finite()) && from_pt.iter().any(|&v| v != 0.0));
+    let from_bf16 = actions(&f.join("fastwam_tiny_bf16.pt"), "f32");
+    let e = max_rel(&from_bf16, &from_pt);
+    assert!(
+        e <= 2e-2 && e > 0.0,
+        "the bf16 checkpoint's actions differ by {e:e}"
+    );
+    // A bf16 checkpoint converts to bf16 files.
+    let converted16 = s.dir.join("converted16");
+    let out = convert_fastwam("fastwam_tiny_bf16.pt", &converted16);
+    assert!(out.status.success(), "{}", describe(&out));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("mot.safetensors: 95 tensors: 95 BF16"));
+    let c = dit::Checkpoint::open(&converted16.join("hub.safetensors")).unwrap();
+    assert!(c.names().iter().all(|n| c.is_bf16(n)));
+}
+
+#[test]
+fn a_converted_fastwam_pipeline_runs_with_its_prompt_cache() {
+    let s = Scratch::new("ckpt-run");
+    let f = fixtures();
+    let dir = s.dir.join("converted");
+    let out = convert_fastwam("fastwam_tiny_bf16.pt", &dir);
+    assert!(out.status.success(), "{}", describe(&out));
+    let prompts = dir.join("prompts.safetensors");
+    let out = wamctl(&[
+        "convert".as_ref(),
+        "prompts".as_ref(),
+        f.join("text_embeds").as_os_str(),
+        "--out".as_ref(),
+        prompts.as_os_str(),
+        "--config".as_ref(),
+        dir.join("pipeline.toml").as_os_str(),
+    ]);
+    assert!(out.status.success(), "{}", describe(&out));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("3 masked rows zeroed"));
+    // Each embedding is named by its file's sha256; rows whose mask is false are zero.
+    let cache = dit::Checkpoint::open(&f.join(
+        "text_embeds/2376ca802337eaec665c246fd7b15bd5db47355d751bc7f021b13f8a4bb8ad5f.t5_len5.wan22ti2v5b.pt",
+    ))
+    .unwrap();
+    let (_, mask) = cache.bools_any_shape("mask").unwrap();
+    let (_, raw) = cache.tensor_any_shape("context").unwrap();
+    let (shape, got) = dit::Checkpoint::open(&prompts)
+        .unwrap()
+        .tensor_any_shape("2376ca802337eaec665c246fd7b15bd5db47355d751bc7f021b13f8a4bb8ad5f")
+        .unwrap();
+    assert_eq!(shape, vec![5, 32]);
+    assert!(
+        mask.iter().any(|&m| !m) && mask.iter().any(|&m| m),
+        "{mask:?}"
+    );
+    for (r, keep) in mask.iter().enumerate() {
+        let (g, w) = (&got[r * 32..(r + 1) * 32], &raw[r * 32..(r + 1) * 32]);
+        if *keep {
+            assert_eq!(g, w, "row {r}");
+        } else {
+            assert!(
+                g.iter().all(|&v| v == 0.0),
+                "row {r} is masked out but not zero"
+            );
+        }
+    }
+    // The pipeline `convert fastwam` wrote, with the prompts and the task whose templated
+    // prompt (DESIGN §10) is one of the cache's: every frame gets its MoT actions.
+    let text = std::fs::read_to_string(dir.join("pipeline.toml"))
+        .unwrap()
+        .replace(
+            "weights = \"hub.safetensors\"",
+            "weights = \"hub.safetensors\"\nprompts = \"prompts.safetensors\"\ntext_len = 5",
+        )
+        .replace(
+            "[producer]",
+            "[producer]\ntask = \"put the black bowl on the plate\"",
+        );
+    let config = dir.join("run.toml");
+    std::fs::write(&config, &text).unwrap();
+    let out = s.wamctl_run(&config, &["--frames", "3"]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let lines = s.outputs("outputs.jsonl");
+    assert_eq!(lines.len(), 3, "{lines:?}");
+    for l in &lines {
+        assert_eq!(l["status"], "ok", "{l}");
+        assert_eq!(l["shape"], serde_json::json!([32, 7]), "{l}");
+    }
+    // A task the cache does not hold: the hub refuses those frames, naming the prompt.
+    std::fs::write(
+        &config,
+        text.replace("put the black bowl on the plate", "open the drawer"),
+    )
+    .unwrap();
+    let s2 = Scratch::new("ckpt-run-unknown");
+    let out = s2.wamctl_run(&config, &["--frames", "2"]);
+    let lines = s2.outputs("outputs.jsonl");
+    assert!(!lines.is_empty(), "{}", describe(&out));
+    assert!(
+        lines.iter().all(|l| l["status"] == "input_rejected"),
+        "{lines:?}"
+    );
+    let hub_log = std::fs::read_to_string(s2.run_dir().join("logs/hub.log")).unwrap_or_default();
+    assert!(
+        hub_log.contains("unknown prompt") && hub_log.contains("open the drawer"),
+        "{hub_log}"
+    );
+}
