@@ -284,3 +284,35 @@ fn pipeline_toml_and_head_tables() {
         ok
     });
 }
+
+#[test]
+fn torch_zip_archives_and_pickles() {
+    // Two real `torch.save` files of the fixtures: a prompt-cache entry (a bf16 tensor and a bool
+    // mask) and a Fast-WAM checkpoint's pickle (193 tensors in nested dicts).
+    let dir = wam_tests::repo_root().join("tests/data/checkpoints");
+    let small = std::fs::read(dir.join(
+        "text_embeds/2376ca802337eaec665c246fd7b15bd5db47355d751bc7f021b13f8a4bb8ad5f.t5_len5.wan22ti2v5b.pt",
+    ))
+    .unwrap();
+    let big = std::fs::read(dir.join("fastwam_tiny_bf16.pt")).unwrap();
+    let entries = dit::torch::zip::entries(&big).unwrap();
+    let pkl = entries["fastwam_tiny_bf16/data.pkl"];
+    let pickle = big[pkl.start..pkl.start + pkl.len].to_vec();
+    assert!(dit::torch::parse(&small).is_ok() && dit::torch::pickle::load(&pickle).is_ok());
+    let mut m = Mutator::new(5);
+    every_case("torch zip archives and pickles", |i| {
+        if i % 2 == 0 {
+            let bytes = m.mutate(&small);
+            let Ok(f) = dit::torch::parse(&bytes) else {
+                return false;
+            };
+            for (_, t) in &f.tensors {
+                let n: usize = t.shape.iter().product();
+                assert_eq!(t.bytes(&bytes).len(), n * t.dtype.size());
+            }
+            true
+        } else {
+            dit::torch::pickle::load(&m.mutate(&pickle)).is_ok()
+        }
+    });
+}
