@@ -304,7 +304,10 @@ impl Checkpoint {
     /// Adds every tensor of `other`; a name in both is an error naming both files.
     pub fn merge(&mut self, other: Checkpoint) -> Result<(), WeightError> {
         let base = self.files.len();
-        for (name, e) in &other.index {
+        let mut names: Vec<&String> = other.index.keys().collect();
+        names.sort();
+        for name in names {
+            let e = &other.index[name];
             if let Some(mine) = self.index.get(name) {
                 return Err(WeightError::Invalid {
                     detail: format!(

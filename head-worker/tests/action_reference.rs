@@ -655,6 +655,7 @@ fn the_mot_head_matches_a_literal_f64_reference() {
         steps: 3,
         shift: 5.0,
         weights: None,
+        stats: None,
         seed: 0,
         threads: None,
     };

@@ -261,7 +261,7 @@ fn a_mix_of_namings_and_a_tensor_in_two_sources_are_refused_naming_them() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success()
-            && err.contains("\"proprio_encoder.weight\" is in both")
+            && err.contains("\"proprio_encoder.bias\" is in both")
             && err.contains("fastwam_tiny_f32.pt")
             && err.contains("proprio_encoder.safetensors"),
         "{err}"
@@ -353,6 +353,24 @@ fn every_published_vae_format_gives_the_same_latent() {
         converted_d.as_os_str(),
     ]);
     assert!(out.status.success(), "{}", describe(&out));
+    // DiffSynth's layout: native names under a `model.` prefix.
+    let prefixed = s.dir.join("vae-model-prefix.safetensors");
+    {
+        let c = dit::Checkpoint::open(&converted).unwrap();
+        let tensors: Vec<(String, dit::weights::RawTensor<'_>)> = c
+            .names()
+            .iter()
+            .map(|n| {
+                let t = dit::weights::RawTensor {
+                    dtype: c.dtype(n).unwrap().clone(),
+                    shape: c.shape(n).unwrap().to_vec(),
+                    bytes: std::borrow::Cow::Borrowed(c.bytes(n).unwrap()),
+                };
+                (format!("model.{n}"), t)
+            })
+            .collect();
+        dit::weights::save_raw(&prefixed, &tensors, None).unwrap();
+    }
     let hub = [f.join("fastwam_tiny_f32.pt")];
     let mut first: Option<(String, Vec<Vec<u8>>)> = None;
     for (what, vae) in [
@@ -360,6 +378,7 @@ fn every_published_vae_format_gives_the_same_latent() {
         ("diffusers", f.join("diffusers/vae")),
         ("converted pth", converted),
         ("converted diffusers", converted_d),
+        ("model. prefix", prefixed),
     ] {
         let kv = s
             .dir
@@ -468,6 +487,24 @@ fn a_converted_fastwam_pipeline_runs_with_its_prompt_cache() {
     ]);
     assert!(out.status.success(), "{}", describe(&out));
     assert!(String::from_utf8_lossy(&out.stdout).contains("3 masked rows zeroed"));
+    // Embeddings that do not fit the pipeline's hub are refused, naming both.
+    let narrow = s.config("[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[heads.c]\nkind = \"checksum\"\n");
+    let out = wamctl(&[
+        "convert".as_ref(),
+        "prompts".as_ref(),
+        f.join("text_embeds").as_os_str(),
+        "--out".as_ref(),
+        s.dir.join("p.safetensors").as_os_str(),
+        "--config".as_ref(),
+        narrow.as_os_str(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains("[5, 32] does not fit")
+            && err.contains("text_len 3, text_dim 16"),
+        "{err}"
+    );
     // Each embedding is named by its file's sha256; rows whose mask is false are zero.
     let cache = dit::Checkpoint::open(&f.join(
         "text_embeds/2376ca802337eaec665c246fd7b15bd5db47355d751bc7f021b13f8a4bb8ad5f.t5_len5.wan22ti2v5b.pt",
@@ -515,7 +552,18 @@ fn a_converted_fastwam_pipeline_runs_with_its_prompt_cache() {
     assert_eq!(lines.len(), 3, "{lines:?}");
     for l in &lines {
         assert_eq!(l["status"], "ok", "{l}");
-        assert_eq!(l["shape"], serde_json::json!([32, 7]), "{l}");
+        // With the converted stats.json: the normalized chunk, then the chunk in dataset units.
+        assert_eq!(l["shape"], serde_json::json!([2, 32, 7]), "{l}");
+        let v: Vec<f64> = l["values"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        let (norm, units) = v.split_at(32 * 7);
+        // Gripper (dimension 6): min -1.6, max 2.2 in the fixture's statistics.
+        let want = (norm[6].clamp(-5.0, 5.0) + 1.0) * 0.5 * 3.8 - 1.6;
+        assert!((units[6] - want).abs() < 1e-4, "{} vs {want}", units[6]);
     }
     // A task the cache does not hold: the hub refuses those frames, naming the prompt.
     std::fs::write(

@@ -37,6 +37,10 @@ pub struct MotConfig {
     pub shift: f64,
     #[serde(default)]
     pub weights: Option<PathBuf>,
+    /// Dataset statistics JSON, as the action head's `stats` (`wamctl convert fastwam --stats`
+    /// writes one): the output then holds the normalized and the denormalized chunk.
+    #[serde(default)]
+    pub stats: Option<PathBuf>,
     #[serde(default)]
     pub seed: u64,
     #[serde(default)]
@@ -103,7 +107,8 @@ pub struct MotHead {
     cross_v: Vec<Vec<f32>>,
     noise_buf: Vec<f32>,
     kv: KvShape,
-    shape: [u32; 2],
+    stats: Option<super::action::ActionStats>,
+    shape: Vec<u32>,
     sc: Scratch,
     par: Par,
     parallel_heads: bool,
@@ -119,6 +124,10 @@ impl MotHead {
         let (d, width) = (cfg.dim, cfg.num_heads * cfg.head_dim);
         cfg.check_table(&kv)?;
         let e = |e: WeightError| e.to_string();
+        let stats = match &cfg.stats {
+            None => None,
+            Some(p) => Some(super::action::ActionStats::load(p, cfg.action_dim)?),
+        };
         let action_encoder =
             Linear::load(w, "action_encoder", cfg.action_dim, d, true).map_err(e)?;
         let time = TimeEmbedding::load(w, cfg.freq_dim, d).map_err(e)?;
@@ -165,7 +174,12 @@ impl MotHead {
             rope_actions,
             noise_buf: vec![0.0; hz * cfg.action_dim],
             kv,
-            shape: [hz as u32, cfg.action_dim as u32],
+            shape: if stats.is_some() {
+                vec![2, hz as u32, cfg.action_dim as u32]
+            } else {
+                vec![hz as u32, cfg.action_dim as u32]
+            },
+            stats,
             sc,
             par: dit::par(threads),
             parallel_heads: threads > 1,
@@ -286,7 +300,9 @@ impl MotHead {
     }
 }
 
-crate::head_table!(MotConfig);
+crate::head_table!(MotConfig, |cfg, base| {
+    cfg.stats = cfg.stats.take().map(|p| base.join(p));
+});
 
 /// Builds a MoT head from its `[heads.NAME]` table.
 pub fn from_entry(entry: &HeadEntry, kv: KvShape) -> Result<MotHead, HeadBuildError> {
@@ -311,8 +327,15 @@ impl DockedHead for MotHead {
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
         let mut noise = std::mem::take(&mut self.noise_buf);
         self.noise(kv.header.seq, &mut noise);
-        self.run(kv, &noise, out);
+        let n = self.cfg.horizon * self.cfg.action_dim;
+        self.run(kv, &noise, &mut out[..n]);
         self.noise_buf = noise;
+        if let Some(stats) = &self.stats {
+            let a = self.cfg.action_dim;
+            for i in 0..n {
+                out[n + i] = stats.denormalize(i % a, out[i]);
+            }
+        }
         Ok(HeadOutcome {
             status: OutputStatus::Ok,
             kv_bytes_read: kv.payload().bytes() as u64,

@@ -258,7 +258,7 @@ pub fn convert(a: &Args) -> Result<()> {
             stats.display()
         );
     }
-    let pipeline = pipeline_toml(&a.checkpoint, &hub_table, mot.as_deref());
+    let pipeline = pipeline_toml(&a.checkpoint, &hub_table, mot.as_deref(), a.stats.is_some());
     let path = a.out.join("pipeline.toml");
     std::fs::write(&path, pipeline).with_context(|| format!("cannot write {}", path.display()))?;
     println!(
@@ -269,7 +269,7 @@ pub fn convert(a: &Args) -> Result<()> {
     Ok(())
 }
 
-fn pipeline_toml(checkpoint: &Path, hub_model: &str, mot: Option<&str>) -> String {
+fn pipeline_toml(checkpoint: &Path, hub_model: &str, mot: Option<&str>, stats: bool) -> String {
     let mut t = format!(
         "# Written by `wamctl convert fastwam {}`: the checkpoint's video expert as the hub and its\n\
          # action expert as a docked MoT head. Frames are synthetic latents (LIBERO's 224 x 448 views,\n\
@@ -287,6 +287,9 @@ fn pipeline_toml(checkpoint: &Path, hub_model: &str, mot: Option<&str>) -> Strin
     match mot {
         Some(m) => {
             t.push_str("\n[heads.mot]\nkind = \"mot\"\nweights = \"mot.safetensors\"\nprecision = \"bf16\"\n");
+            if stats {
+                t.push_str("stats = \"stats.json\"   # outputs [2, horizon, action_dim]: normalized, then in dataset units\n");
+            }
             t.push_str(m);
         }
         None => t.push_str("\n[heads.integrity]\nkind = \"checksum\"\n"),
