@@ -104,11 +104,12 @@ pub fn summary<'a>(tensors: impl IntoIterator<Item = (&'a str, &'a str, usize)>)
         .iter()
         .map(|(d, (c, _))| format!("{c} {d}"))
         .collect();
-    format!(
-        "{n} tensors: {} ({:.1} MB)",
-        parts.join(", "),
-        bytes as f64 / 1e6
-    )
+    let size = if bytes >= 1_000_000 {
+        format!("{:.1} MB", bytes as f64 / 1e6)
+    } else {
+        format!("{:.1} KB", bytes as f64 / 1e3)
+    };
+    format!("{n} tensors: {} ({size})", parts.join(", "))
 }
 
 /// The summary of every tensor of a checkpoint.
