@@ -2,7 +2,7 @@
 //! head's config, its paths resolved against the pipeline file, its threads picked, its weights
 //! opened at the head's `precision`, then the head's own load.
 
-use crate::head::HeadBuildError;
+use crate::head::{HeadBuildError, HeadLoadError};
 use shm_types::KvShape;
 use wam_runtime::config::HeadEntry;
 
@@ -44,19 +44,14 @@ pub fn parse<C: HeadTable>(entry: &HeadEntry, kv: &KvShape) -> Result<C, HeadBui
 /// its paths against the pipeline file, picks its threads, opens its weights (checkpoint or
 /// seeded init) at the head's `precision` and hands all of it to `load` with the hub's KV shape
 /// `kv`.
-pub fn construct<C, T, E>(
+pub fn construct<C, T>(
     entry: &HeadEntry,
     kv: KvShape,
-    load: impl FnOnce(&mut dyn dit::WeightSource, C, KvShape, usize) -> Result<T, E>,
+    load: impl FnOnce(&mut dyn dit::WeightSource, C, KvShape, usize) -> Result<T, HeadLoadError>,
 ) -> Result<T, HeadBuildError>
 where
     C: HeadTable,
-    E: std::fmt::Display,
 {
-    let err = |message: String| HeadBuildError::Config {
-        name: entry.name.clone(),
-        message,
-    };
     let mut cfg: C = parse(entry, &kv)?;
     let threads = cfg
         .threads()
@@ -64,7 +59,10 @@ where
     let mut w = open_weights(entry, cfg.weights_mut().clone().as_deref(), cfg.seed())?;
     tracing::info!(head = entry.name, "precision: {}", entry.precision);
     let mut w = dit::WithPrecision::new(w.as_mut(), entry.precision);
-    load(&mut w, cfg, kv, threads).map_err(|e| err(e.to_string()))
+    load(&mut w, cfg, kv, threads).map_err(|source| HeadBuildError::Load {
+        name: entry.name.clone(),
+        source: Box::new(source),
+    })
 }
 
 /// The weights of head `entry`: its checkpoint (`path`, already resolved against the pipeline

@@ -52,6 +52,24 @@ pub trait DockedHead: Send {
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError>;
 }
 
+/// Loading a head's model (its weights, dock and statistics) for a hub failed.
+#[derive(Debug, thiserror::Error)]
+pub enum HeadLoadError {
+    /// A tensor is missing, of the wrong shape or of an unsupported dtype (the error names the
+    /// tensor, the file and both shapes).
+    #[error(transparent)]
+    Weights(#[from] dit::WeightError),
+    /// The docking interface does not fit the hub (the error names both widths).
+    #[error(transparent)]
+    Dock(#[from] crate::dock::DockBuildError),
+    /// The head's table disagrees with itself or with the hub (the message names the key).
+    #[error("{0}")]
+    Table(String),
+    /// The dataset statistics file cannot be read or does not fit the head.
+    #[error("{0}")]
+    Stats(String),
+}
+
 /// Building a head from its table failed.
 #[derive(Debug, thiserror::Error)]
 pub enum HeadBuildError {
@@ -61,6 +79,14 @@ pub enum HeadBuildError {
         kind: String,
         known: String,
     },
+    /// The table does not parse or its weights file cannot be opened.
     #[error("heads.{name}: {message}")]
     Config { name: String, message: String },
+    /// The head's model could not be loaded for this hub.
+    #[error("heads.{name}: {source}")]
+    Load {
+        name: String,
+        #[source]
+        source: Box<HeadLoadError>,
+    },
 }

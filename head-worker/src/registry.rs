@@ -157,4 +157,39 @@ mod tests {
             check_head(&e, hub()).unwrap();
         }
     }
+
+    /// A load failure keeps its typed cause: a weights file without the head's tensors gives
+    /// `HeadBuildError::Load` over the dock's missing-tensor error, naming the tensor.
+    #[test]
+    fn a_head_load_error_keeps_its_typed_cause() {
+        let dir = std::env::temp_dir().join(format!("head-load-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("other.safetensors");
+        dit::weights::save_safetensors(&path, &[("x".into(), vec![1], vec![0.0])], false, None)
+            .unwrap();
+        let mut e = entry("progress", "seed", 1);
+        e.table.insert(
+            "weights".into(),
+            toml::Value::String(path.display().to_string()),
+        );
+        let err = build_head(&e, hub()).err().unwrap();
+        let crate::head::HeadBuildError::Load { name, source } = &err else {
+            panic!("{err:?}");
+        };
+        assert_eq!(name, "h");
+        assert!(
+            matches!(
+                **source,
+                crate::head::HeadLoadError::Dock(crate::dock::DockBuildError::Weights(
+                    dit::WeightError::Missing { .. }
+                ))
+            ),
+            "{source:?}"
+        );
+        assert!(std::error::Error::source(&err).is_some());
+        assert!(
+            err.to_string().contains("heads.h") && err.to_string().contains("missing"),
+            "{err}"
+        );
+    }
 }

@@ -685,5 +685,10 @@ fn the_mot_head_matches_a_literal_f64_reference() {
     let e = MotHead::load(&mut RandomSource(13), wrong, hub, 1)
         .err()
         .unwrap();
+    assert!(
+        matches!(e, head_worker::head::HeadLoadError::Table(_)),
+        "{e:?}"
+    );
+    let e = e.to_string();
     assert!(e.contains("2 x 2 x 12") && e.contains("3 x 2 x 12"), "{e}");
 }

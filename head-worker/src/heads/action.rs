@@ -7,7 +7,8 @@
 //! denormalized) when dataset statistics are configured.
 
 use crate::construct::construct;
-use crate::dock::{Dock, DockBuildError, DockConfig, Fusion};
+use crate::dock::{Dock, DockConfig, Fusion};
+use crate::head::HeadLoadError;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, step_modulations};
 use dit::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
@@ -187,17 +188,6 @@ pub struct ActionHead {
     parallel_heads: bool,
 }
 
-/// Building an action head failed.
-#[derive(Debug, thiserror::Error)]
-pub enum ActionBuildError {
-    #[error(transparent)]
-    Weights(#[from] WeightError),
-    #[error(transparent)]
-    Dock(#[from] DockBuildError),
-    #[error("{0}")]
-    Config(String),
-}
-
 impl ActionHead {
     /// Builds the head from its config, weights and the hub's KV shape.
     pub fn load(
@@ -205,9 +195,9 @@ impl ActionHead {
         cfg: ActionConfig,
         kv: KvShape,
         threads: usize,
-    ) -> Result<Self, ActionBuildError> {
+    ) -> Result<Self, HeadLoadError> {
         let (d, width) = (cfg.dim, cfg.num_heads * cfg.head_dim);
-        cfg.check_table(&kv).map_err(ActionBuildError::Config)?;
+        cfg.check_table(&kv).map_err(HeadLoadError::Table)?;
         let dock_cfg = DockConfig {
             num_heads: cfg.num_heads,
             head_dim: cfg.head_dim,
@@ -244,9 +234,7 @@ impl ActionHead {
         let fused = dock.fused_len();
         let stats = match &cfg.stats {
             None => None,
-            Some(p) => {
-                Some(ActionStats::load(p, cfg.action_dim).map_err(ActionBuildError::Config)?)
-            }
+            Some(p) => Some(ActionStats::load(p, cfg.action_dim).map_err(HeadLoadError::Stats)?),
         };
         let shape = if stats.is_some() {
             vec![2, hz as u32, cfg.action_dim as u32]

@@ -25,8 +25,7 @@ impl AffordanceHead {
         build_small(entry, kv, |w, cfg, kv, threads| {
             let dock = load_dock(w, cfg, kv, threads)?;
             let width = cfg.num_heads * cfg.head_dim;
-            let score =
-                Linear::load(w, "affordance.score", width, 1, true).map_err(|e| e.to_string())?;
+            let score = Linear::load(w, "affordance.score", width, 1, true)?;
             let n = dock.fused_len();
             Ok(Self {
                 scores: vec![0.0; dock.tokens()],

@@ -7,13 +7,13 @@
 //! the action head; weights under Fast-WAM's ActionDiT names.
 
 use crate::construct::construct;
-use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
+use crate::head::{DockedHead, HeadBuildError, HeadError, HeadLoadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, sigmas, step_modulations};
 use dit::attention::{attention, AttentionScratch, KvSegment};
 use dit::block::{BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
 use dit::modules::{TextEmbedding, TimeEmbedding};
 use dit::rope::RopeTable;
-use dit::{Linear, Par, WeightError, WeightSource};
+use dit::{Linear, Par, WeightSource};
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
@@ -120,24 +120,24 @@ impl MotHead {
         cfg: MotConfig,
         kv: KvShape,
         threads: usize,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, HeadLoadError> {
         let (d, width) = (cfg.dim, cfg.num_heads * cfg.head_dim);
-        cfg.check_table(&kv)?;
-        let e = |e: WeightError| e.to_string();
+        cfg.check_table(&kv).map_err(HeadLoadError::Table)?;
         let stats = match &cfg.stats {
             None => None,
-            Some(p) => Some(super::action::ActionStats::load(p, cfg.action_dim)?),
+            Some(p) => Some(
+                super::action::ActionStats::load(p, cfg.action_dim)
+                    .map_err(HeadLoadError::Stats)?,
+            ),
         };
-        let action_encoder =
-            Linear::load(w, "action_encoder", cfg.action_dim, d, true).map_err(e)?;
-        let time = TimeEmbedding::load(w, cfg.freq_dim, d).map_err(e)?;
+        let action_encoder = Linear::load(w, "action_encoder", cfg.action_dim, d, true)?;
+        let time = TimeEmbedding::load(w, cfg.freq_dim, d)?;
         let text_dim = kv.text_dim as usize;
-        let text_embedding = TextEmbedding::load(w, text_dim, d).map_err(e)?;
+        let text_embedding = TextEmbedding::load(w, text_dim, d)?;
         let blocks = (0..cfg.num_layers)
             .map(|i| MotBlock::load(w, &format!("blocks.{i}"), (d, width, cfg.ffn_dim), true))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(e)?;
-        let head = Linear::load(w, "head", d, cfg.action_dim, true).map_err(e)?;
+            .collect::<Result<Vec<_>, _>>()?;
+        let head = Linear::load(w, "head", d, cfg.action_dim, true)?;
         let sigmas = sigmas(cfg.steps, cfg.shift);
         let step_mod = step_modulations(&time, blocks.iter().map(|b| &b.modulation[..]), &sigmas);
         let positions: Vec<f64> = (0..cfg.horizon).map(|i| i as f64).collect();

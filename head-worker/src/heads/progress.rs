@@ -28,10 +28,8 @@ impl ProgressHead {
         build_small(entry, kv, |w, cfg, kv, threads| {
             let dock = load_dock(w, cfg, kv, threads)?;
             let width = cfg.num_heads * cfg.head_dim;
-            let query = w
-                .tensor("progress.query", &[width], Init::Normal(1.0))
-                .map_err(|e| e.to_string())?;
-            let out = Linear::load(w, "progress.out", width, 1, true).map_err(|e| e.to_string())?;
+            let query = w.tensor("progress.query", &[width], Init::Normal(1.0))?;
+            let out = Linear::load(w, "progress.out", width, 1, true)?;
             let n = dock.fused_len();
             Ok(Self {
                 scratch: AttentionScratch::new(cfg.num_heads, cfg.head_dim, 1, dock.tokens()),

@@ -2,7 +2,7 @@
 
 use crate::construct::construct;
 use crate::dock::{Dock, DockConfig, Fusion};
-use crate::head::HeadBuildError;
+use crate::head::{HeadBuildError, HeadLoadError};
 use dit::WeightSource;
 use serde::Deserialize;
 use shm_types::KvShape;
@@ -68,7 +68,12 @@ crate::head_table!(SmallHeadConfig);
 pub fn build_small<T>(
     entry: &HeadEntry,
     kv: KvShape,
-    build: impl FnOnce(&mut dyn WeightSource, &SmallHeadConfig, KvShape, usize) -> Result<T, String>,
+    build: impl FnOnce(
+        &mut dyn WeightSource,
+        &SmallHeadConfig,
+        KvShape,
+        usize,
+    ) -> Result<T, HeadLoadError>,
 ) -> Result<T, HeadBuildError> {
     construct(entry, kv, |w, cfg: SmallHeadConfig, kv, threads| {
         build(w, &cfg, kv, threads)
@@ -81,6 +86,6 @@ pub fn load_dock(
     cfg: &SmallHeadConfig,
     kv: KvShape,
     threads: usize,
-) -> Result<Dock, String> {
-    Dock::load(w, cfg.dock_config(), kv, threads).map_err(|e| e.to_string())
+) -> Result<Dock, HeadLoadError> {
+    Ok(Dock::load(w, cfg.dock_config(), kv, threads)?)
 }
