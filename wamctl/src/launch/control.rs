@@ -1,0 +1,147 @@
+//! `wamctl head stop|start NAME` while a run goes: request files under `<run_dir>/control/`,
+//! answered by the supervisor.
+
+use super::child::Role;
+use super::supervisor::Launcher;
+use anyhow::{bail, Context, Result};
+use nix::sys::signal::{kill, Signal};
+use nix::unistd::Pid;
+use std::path::Path;
+use std::time::{Duration, Instant};
+use wam_runtime::config::head_process_name;
+
+/// Requests that `wamctl head stop|start` leave for the supervisor.
+pub(super) const CONTROL_DIR: &str = "control";
+
+impl Launcher {
+    /// Answers `wamctl head stop|start NAME`: a request file `<op>.<head>` gets a reply file
+    /// `<op>.<head>.done` holding `ok: ...` or `error: ...`.
+    pub(super) fn poll_control(&mut self) {
+        let dir = self.run_dir.join(CONTROL_DIR);
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            return;
+        };
+        for e in entries.flatten() {
+            let file = e.file_name().to_string_lossy().to_string();
+            let Some((op, head)) = file.split_once('.') else {
+                continue;
+            };
+            if head.contains('.') || !matches!(op, "stop" | "start") {
+                continue;
+            }
+            let reply = self.control(op, head);
+            let _ = std::fs::write(dir.join(format!("{file}.done")), &reply);
+            let _ = std::fs::remove_file(e.path());
+            tracing::info!("control request {op} {head}: {reply}");
+        }
+    }
+
+    pub(super) fn control(&mut self, op: &str, head: &str) -> String {
+        let name = head_process_name(head);
+        let Some(i) = self.procs.iter().position(|p| p.spec.name == name) else {
+            let known: Vec<&str> = self
+                .procs
+                .iter()
+                .filter(|p| p.spec.role == Role::Head)
+                .filter_map(|p| p.spec.name.strip_prefix("head-"))
+                .collect();
+            return format!("error: no head {head:?} in this run; its heads: {known:?}");
+        };
+        let grace = Duration::from_secs(5);
+        match op {
+            "stop" => {
+                let p = &mut self.procs[i];
+                if !p.running() {
+                    return format!("error: head {head:?} is not running");
+                }
+                p.stopping = true;
+                p.held = true;
+                p.restart_at = None;
+                p.kill_at = Some(Instant::now() + grace);
+                p.signal(Signal::SIGTERM);
+                self.event(&name, "stopped_on_request", "wamctl head stop".into());
+                format!("ok: stopping head {head:?} (SIGTERM; SIGKILL after {grace:?})")
+            }
+            _ => {
+                if self.procs[i].running() {
+                    return format!("error: head {head:?} is already running");
+                }
+                if let Err(e) = self.respawn(i) {
+                    return format!("error: cannot start head {head:?}: {e:#}");
+                }
+                let e = self.event(&name, "started_on_request", "wamctl head start".into());
+                self.procs[i].down_since = Some((Instant::now(), e));
+                format!(
+                    "ok: started head {head:?} (pid {})",
+                    self.procs[i].child.id()
+                )
+            }
+        }
+    }
+}
+
+/// `wamctl head stop|start NAME`: asks the supervisor of a running `wamctl run` and waits for
+/// its answer (and, for `start`, for the head to have opened its ports).
+pub fn head_control(op: &str, head: &str, run_dir: &Path) -> Result<i32> {
+    shm_types::services::check_head_name(head)?;
+    let pid_file = run_dir.join("wamctl.pid");
+    let pid: i32 = std::fs::read_to_string(&pid_file)
+        .ok()
+        .and_then(|s| s.trim().parse().ok())
+        .with_context(|| {
+            format!(
+                "no `wamctl run` is serving {} (no {}); pass the run's --run-dir",
+                run_dir.display(),
+                pid_file.display()
+            )
+        })?;
+    if kill(Pid::from_raw(pid), None).is_err() {
+        bail!(
+            "the `wamctl run` of {} (pid {pid}) is not running any more",
+            run_dir.display()
+        );
+    }
+    let dir = run_dir.join(CONTROL_DIR);
+    std::fs::create_dir_all(&dir)?;
+    let request = dir.join(format!("{op}.{head}"));
+    let done = dir.join(format!("{op}.{head}.done"));
+    let _ = std::fs::remove_file(&done);
+    std::fs::write(&request, b"").with_context(|| format!("cannot write {}", request.display()))?;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let reply = loop {
+        if let Ok(r) = std::fs::read_to_string(&done) {
+            let _ = std::fs::remove_file(&done);
+            break r;
+        }
+        if Instant::now() > deadline {
+            let _ = std::fs::remove_file(&request);
+            bail!("the supervisor (pid {pid}) did not answer within 10 s");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    println!("{reply}");
+    if reply.starts_with("error") {
+        return Ok(1);
+    }
+    let ready = run_dir.join("ready").join(head_process_name(head));
+    let deadline = Instant::now() + Duration::from_secs(30);
+    match op {
+        "start" => {
+            while !ready.exists() {
+                if Instant::now() > deadline {
+                    bail!(
+                        "head {head:?} started but did not open its ports within 30 s; see {}",
+                        run_dir
+                            .join("logs")
+                            .join(format!("head-{head}.log"))
+                            .display()
+                    );
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            println!("head {head:?} is docked and serving");
+        }
+        _ => println!("head {head:?} stopped; `wamctl head start {head}` starts it again"),
+    }
+    Ok(0)
+}

@@ -1,0 +1,295 @@
+//! `wamctl run`: spawn, pin, wait for readiness, supervise, stop, merge, report.
+//!
+//! Supervision: every hub and head has a restart policy (`restart = "never" | "on-failure" |
+//! "always"`, `max_restarts`, `restart_backoff_s`; DESIGN §7 leaves the keys to us, see the
+//! README). A process that exits without being asked to is restarted under its policy after its
+//! backoff, and the restart is an event in the report, not a failure; without a policy (or past
+//! `max_restarts`) it is a failure. A failed head never ends the run: the hub and the other heads
+//! keep serving, and its stale iceoryx2 resources are removed at once so that no publisher waits
+//! on it. A hub that fails for good, or a producer that fails, ends the run. `wamctl run` exits
+//! non-zero when anything failed, naming every failed process and its last logged error.
+//!
+//! While a run goes, `wamctl head stop NAME` / `wamctl head start NAME` stop one head and start it
+//! again (request files under `<run_dir>/control/`, answered by this supervisor).
+
+mod child;
+mod control;
+mod resources;
+mod supervisor;
+
+use child::{bin_dir, last_error, Program, Role, Spec};
+pub use control::head_control;
+use control::CONTROL_DIR;
+use supervisor::Launcher;
+
+use anyhow::{bail, Context, Result};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use wam_runtime::config::{default_cores, head_process_name, CoreRole, Supervision};
+use wam_runtime::report::{ResourceSample, RunMeta, RunReport};
+use wam_runtime::{process, PipelineConfig, StopFlag};
+
+pub struct RunArgs {
+    pub config: PathBuf,
+    pub frames: Option<u64>,
+    pub run_dir: Option<PathBuf>,
+    pub ns: Option<String>,
+}
+
+/// `runs/20261213-034501` (UTC).
+fn timestamp_dir() -> PathBuf {
+    let secs = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or_default()
+        .as_secs() as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    PathBuf::from(format!(
+        "runs/{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        (rem / 60) % 60,
+        rem % 60
+    ))
+}
+
+pub fn run(args: RunArgs) -> Result<i32> {
+    let cfg = PipelineConfig::load(&args.config)?;
+    let available = process::available_cores();
+    cfg.check_cores(&available)?;
+    // Every head table checked (keys, values, expected shape) before anything starts; no head
+    // is built and no weights are loaded here.
+    for h in &cfg.heads {
+        // A head of its own (`command`) checks its own table when it starts.
+        if h.command.is_none() {
+            head_worker::registry::check_head(h, cfg.head_expected_kv_shape(h)?)?;
+        }
+    }
+    // The shared-memory pools fit in /dev/shm, or nothing starts.
+    if let Some(free) = crate::shm::free_bytes("/dev/shm") {
+        crate::shm::check(&crate::shm::pools(&cfg)?, free).map_err(anyhow::Error::msg)?;
+    }
+    let ns = args.ns.unwrap_or_else(|| cfg.pipeline.namespace.clone());
+    shm_types::ServiceNames::new(&ns)?;
+    let frames = args.frames.unwrap_or_else(|| cfg.frame_count());
+    if frames == 0 {
+        bail!("--frames 0: publish at least one frame");
+    }
+    let default_dir = args.run_dir.is_none();
+    let run_dir = args.run_dir.unwrap_or_else(timestamp_dir);
+    for sub in ["logs", "hist", "stats", "ready", CONTROL_DIR] {
+        std::fs::create_dir_all(run_dir.join(sub))
+            .with_context(|| format!("cannot create {}", run_dir.join(sub).display()))?;
+    }
+    for stale in ["ready", "hist", "stats", CONTROL_DIR] {
+        for e in std::fs::read_dir(run_dir.join(stale))?.flatten() {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+    if default_dir {
+        // `runs/latest` -> this run, for `wamctl head` and `wamctl report` without --run-dir.
+        if let Some(name) = run_dir.file_name() {
+            let link = run_dir.with_file_name("latest");
+            let _ = std::fs::remove_file(&link);
+            let _ = std::os::unix::fs::symlink(name, &link);
+        }
+    }
+    let config_abs = std::fs::canonicalize(&args.config)?;
+    std::fs::copy(&config_abs, run_dir.join("config.toml"))?;
+    let heads: Vec<String> = cfg.heads.iter().map(|h| h.name.clone()).collect();
+    let mut meta = RunMeta {
+        config: args.config.display().to_string(),
+        namespace: ns.clone(),
+        frames,
+        rate_hz: cfg.pipeline.rate_hz,
+        delivery: cfg.pipeline.delivery.name().into(),
+        heads: heads.clone(),
+        ..RunMeta::default()
+    };
+    meta.write(&run_dir)?;
+    let stop = StopFlag::install()?;
+    process::cleanup_stale_nodes();
+    let pid_file = run_dir.join("wamctl.pid");
+    std::fs::write(&pid_file, format!("{}\n", std::process::id()))?;
+
+    let mut l = Launcher {
+        procs: Vec::new(),
+        failures: Vec::new(),
+        events: Vec::new(),
+        resources: Vec::new(),
+        bins: bin_dir()?,
+        common: vec![
+            "--config".into(),
+            config_abs.display().to_string(),
+            "--ns".into(),
+            ns.clone(),
+            "--run-dir".into(),
+            run_dir.display().to_string(),
+        ],
+        run_dir: run_dir.clone(),
+        t0: Instant::now(),
+    };
+    println!(
+        "running {} ({} frames at {} Hz, {} delivery, namespace {ns}) -> {}",
+        args.config.display(),
+        frames,
+        cfg.pipeline.rate_hz,
+        cfg.pipeline.delivery.name(),
+        run_dir.display()
+    );
+    let hub_cores = cfg
+        .hub
+        .cores
+        .clone()
+        .unwrap_or_else(|| default_cores(&available, CoreRole::Hub));
+    l.spawn(Spec {
+        name: "hub".into(),
+        role: Role::Hub,
+        program: Program::Worker("hub-worker"),
+        extra: Vec::new(),
+        cores: hub_cores,
+        supervision: cfg.hub.supervision,
+    })?;
+    for (i, h) in cfg.heads.iter().enumerate() {
+        let cores = h
+            .cores
+            .clone()
+            .unwrap_or_else(|| default_cores(&available, CoreRole::Head(i)));
+        l.spawn(Spec {
+            name: head_process_name(&h.name),
+            role: Role::Head,
+            program: h
+                .command
+                .clone()
+                .map_or(Program::Worker("head-worker"), Program::Command),
+            extra: vec!["--head".into(), h.name.clone()],
+            cores,
+            supervision: h.supervision,
+        })?;
+    }
+
+    // Phase 1: every hub and head has opened its ports.
+    let ready_deadline = Instant::now() + Duration::from_secs_f64(cfg.pipeline.ready_timeout_s);
+    let mut fatal = false;
+    loop {
+        if l.poll() || stop.is_set() {
+            fatal = true;
+            break;
+        }
+        if l.all_ready() {
+            break;
+        }
+        if Instant::now() > ready_deadline {
+            let waiting: Vec<String> = l
+                .procs
+                .iter()
+                .filter(|p| !run_dir.join("ready").join(&p.spec.name).exists())
+                .map(|p| {
+                    format!(
+                        "{} (last log line: {})",
+                        p.spec.name,
+                        last_error(&p.log, p.log_offset)
+                    )
+                })
+                .collect();
+            l.failures.push(format!(
+                "not ready within {} s: {}",
+                cfg.pipeline.ready_timeout_s,
+                waiting.join("; ")
+            ));
+            fatal = true;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+
+    // Phase 2: the producer runs its frames; heads (and a supervised hub) may fail and come back.
+    if !fatal {
+        let producer_cores = cfg
+            .producer
+            .cores
+            .clone()
+            .unwrap_or_else(|| default_cores(&available, CoreRole::Producer));
+        l.spawn(Spec {
+            name: "producer".into(),
+            role: Role::Producer,
+            program: Program::Worker("producer"),
+            extra: vec!["--frames".into(), frames.to_string()],
+            cores: producer_cores,
+            supervision: Supervision::default(),
+        })?;
+        if cfg.producer.external {
+            println!(
+                "[producer] external = true: waiting for an external producer (e.g. the Python client: WamClient({ns:?})) to publish {frames} frames; Ctrl-C ends the run"
+            );
+        }
+        // Resources are sampled once warm (warm-up frames done, plus a tenth of the run) and at
+        // the end: growth between the two is a leak.
+        let rate = cfg.pipeline.rate_hz;
+        let warm_after = Duration::from_secs_f64(
+            (cfg.pipeline.warmup_frames as f64 / rate + 0.1 * frames as f64 / rate).max(0.5),
+        );
+        // The `end` figures are the last ones sampled (each second) while the process ran.
+        let producer_start = Instant::now();
+        let mut warm_sampled = false;
+        let mut last_sample = Instant::now();
+        let mut latest: BTreeMap<u32, ResourceSample> = BTreeMap::new();
+        loop {
+            if l.poll() || stop.is_set() {
+                break;
+            }
+            if !l.alive(Role::Producer) {
+                break;
+            }
+            if !warm_sampled && producer_start.elapsed() >= warm_after {
+                let warm = l.sample_resources("warm");
+                l.resources.extend(warm);
+                warm_sampled = true;
+            }
+            if warm_sampled && last_sample.elapsed() >= Duration::from_secs(1) {
+                for r in l.sample_resources("end") {
+                    latest.insert(r.pid, r);
+                }
+                last_sample = Instant::now();
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        l.resources.extend(latest.into_values());
+    }
+    l.stop_all(Duration::from_secs(5));
+    let _ = std::fs::remove_file(&pid_file);
+    if stop.is_set() {
+        l.failures
+            .push("wamctl was interrupted (SIGINT/SIGTERM) before the run finished".into());
+    }
+
+    meta.failures = l.failures.clone();
+    meta.restarts = l.restarts();
+    meta.events = l.events.clone();
+    meta.resources = l.resources.clone();
+    meta.write(&run_dir)?;
+    let report = RunReport::build(&run_dir)?;
+    report.write(&run_dir)?;
+    print!("{}", report.table());
+    println!(
+        "report: {}  (plot: percentiles.svg, per hop: hgrm/)",
+        run_dir.join("summary.json").display()
+    );
+    if l.failures.is_empty() {
+        Ok(0)
+    } else {
+        for f in &l.failures {
+            eprintln!("error: {f}");
+        }
+        Ok(1)
+    }
+}

@@ -1,0 +1,263 @@
+//! The supervisor: starts every process, watches it, restarts it under its policy, stops them all.
+
+use super::child::{Proc, Program, Role, Spec};
+use anyhow::{Context, Result};
+use nix::sys::signal::Signal;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::os::unix::process::ExitStatusExt;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use wam_runtime::config::Restart;
+use wam_runtime::process;
+use wam_runtime::report::{ResourceSample, SupervisionEvent};
+
+pub(super) struct Launcher {
+    pub(super) procs: Vec<Proc>,
+    pub(super) failures: Vec<String>,
+    pub(super) events: Vec<SupervisionEvent>,
+    pub(super) resources: Vec<ResourceSample>,
+    pub(super) bins: PathBuf,
+    pub(super) common: Vec<String>,
+    pub(super) run_dir: PathBuf,
+    pub(super) t0: Instant,
+}
+
+impl Launcher {
+    pub(super) fn start_child(&self, spec: &Spec, fresh: bool) -> Result<(Child, PathBuf, u64)> {
+        let log = self.run_dir.join("logs").join(format!("{}.log", spec.name));
+        let out = if fresh {
+            File::create(&log)
+        } else {
+            File::options().append(true).create(true).open(&log)
+        }
+        .with_context(|| format!("cannot open {}", log.display()))?;
+        let offset = out.metadata().map(|m| m.len()).unwrap_or(0);
+        let err = out.try_clone()?;
+        let _ = std::fs::remove_file(self.run_dir.join("ready").join(&spec.name));
+        let cores: Vec<String> = spec.cores.iter().map(|c| c.to_string()).collect();
+        let mut command = match &spec.program {
+            Program::Worker(b) => {
+                let mut c = Command::new(self.bins.join(b));
+                c.arg("serve");
+                c
+            }
+            Program::Command(argv) => {
+                let mut c = Command::new(&argv[0]);
+                c.args(&argv[1..]);
+                c
+            }
+        };
+        let child = command
+            .args(&self.common)
+            .args(&spec.extra)
+            .args(["--cores".to_string(), cores.join(",")])
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .spawn()
+            .with_context(|| {
+                format!("cannot start {:?} (build the workspace first: cargo build --release; or set WAM_BIN_DIR)", command.get_program())
+            })?;
+        tracing::info!(
+            process = spec.name,
+            pid = child.id(),
+            cores = cores.join(","),
+            "started"
+        );
+        Ok((child, log, offset))
+    }
+
+    pub(super) fn spawn(&mut self, spec: Spec) -> Result<()> {
+        let (child, log, log_offset) = self.start_child(&spec, true)?;
+        self.procs.push(Proc {
+            spec,
+            child,
+            log,
+            log_offset,
+            status: None,
+            stopping: false,
+            kill_at: None,
+            held: false,
+            restarts: 0,
+            restart_at: None,
+            down_since: None,
+        });
+        Ok(())
+    }
+
+    pub(super) fn event(&mut self, process: &str, action: &str, reason: String) -> usize {
+        self.events.push(SupervisionEvent {
+            process: process.to_string(),
+            at_s: self.t0.elapsed().as_secs_f64(),
+            action: action.into(),
+            reason,
+            back_after_s: None,
+        });
+        self.events.len() - 1
+    }
+
+    /// Starts process `i` again from its spec (a restart, or a start on request).
+    pub(super) fn respawn(&mut self, i: usize) -> Result<()> {
+        let spec = self.procs[i].spec.clone();
+        let (child, log, offset) = self.start_child(&spec, false)?;
+        let p = &mut self.procs[i];
+        p.child = child;
+        p.log = log;
+        p.log_offset = offset;
+        p.status = None;
+        p.stopping = false;
+        p.kill_at = None;
+        p.held = false;
+        p.restart_at = None;
+        Ok(())
+    }
+
+    /// Reaps exited children, restarts those whose policy says so, answers control requests.
+    /// Returns true when a hub or producer failed for good (the run must end).
+    pub(super) fn poll(&mut self) -> bool {
+        let mut fatal = false;
+        let mut died = false;
+        let now = Instant::now();
+        for i in 0..self.procs.len() {
+            let p = &mut self.procs[i];
+            if !p.running() {
+                continue;
+            }
+            if p.kill_at.is_some_and(|t| now >= t) {
+                p.signal(Signal::SIGKILL);
+            }
+            let Ok(Some(status)) = p.child.try_wait() else {
+                continue;
+            };
+            p.status = Some(status);
+            died = true;
+            let expected = p.stopping || (p.spec.role == Role::Producer && status.success());
+            if expected {
+                continue;
+            }
+            let msg = p.failure(status);
+            let sup = p.spec.supervision;
+            let wants = p.spec.role != Role::Producer
+                && match sup.restart {
+                    Restart::Never => false,
+                    Restart::OnFailure => !status.success(),
+                    Restart::Always => true,
+                };
+            if wants && p.restarts < sup.max_restarts {
+                p.restarts += 1;
+                let backoff = sup.backoff(p.restarts);
+                p.restart_at = Some(now + backoff);
+                let (name, n) = (p.spec.name.clone(), p.restarts);
+                tracing::warn!(
+                    "{msg}; restarting in {:.2} s (restart {n} of at most {})",
+                    backoff.as_secs_f64(),
+                    sup.max_restarts
+                );
+                let e = self.event(&name, "restarted", msg);
+                self.procs[i].down_since = Some((now, e));
+            } else {
+                let msg = if wants {
+                    format!("{msg} (gave up after {} restarts)", p.restarts)
+                } else {
+                    msg
+                };
+                let (name, role) = (p.spec.name.clone(), p.spec.role);
+                tracing::error!("{msg}");
+                if wants {
+                    self.event(&name, "gave_up", msg.clone());
+                }
+                self.failures.push(msg);
+                if role != Role::Head {
+                    fatal = true;
+                }
+            }
+        }
+        if died {
+            // Its ports stay registered until someone removes them: a lossless publisher would
+            // wait for a dead reader forever, and a restarted process would meet its leftovers.
+            process::cleanup_stale_nodes();
+        }
+        for i in 0..self.procs.len() {
+            if self.procs[i].restart_at.is_some_and(|t| now >= t) {
+                if let Err(e) = self.respawn(i) {
+                    let msg = format!("{}: restart failed: {e:#}", self.procs[i].spec.name);
+                    tracing::error!("{msg}");
+                    self.procs[i].restart_at = None;
+                    fatal |= self.procs[i].spec.role != Role::Head;
+                    self.failures.push(msg);
+                }
+            }
+            let p = &mut self.procs[i];
+            if let Some((since, e)) = p.down_since {
+                if p.running() && self.run_dir.join("ready").join(&p.spec.name).exists() {
+                    let back = since.elapsed().as_secs_f64();
+                    tracing::info!(process = p.spec.name, "serving again after {back:.2} s");
+                    self.events[e].back_after_s = Some(back);
+                    p.down_since = None;
+                }
+            }
+        }
+        self.poll_control();
+        fatal
+    }
+
+    pub(super) fn all_ready(&self) -> bool {
+        self.procs
+            .iter()
+            .filter(|p| !p.held)
+            .all(|p| self.run_dir.join("ready").join(&p.spec.name).exists() && p.running())
+    }
+
+    pub(super) fn alive(&self, role: Role) -> bool {
+        self.procs
+            .iter()
+            .any(|p| p.spec.role == role && p.running())
+    }
+
+    /// SIGTERM everyone still running, wait up to `grace`, then SIGKILL.
+    pub(super) fn stop_all(&mut self, grace: Duration) {
+        for p in &mut self.procs {
+            p.stopping = true;
+            p.restart_at = None;
+            p.signal(Signal::SIGTERM);
+        }
+        let deadline = Instant::now() + grace;
+        while Instant::now() < deadline && self.procs.iter().any(Proc::running) {
+            self.poll();
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        for p in &mut self.procs {
+            if p.running() {
+                self.failures.push(format!(
+                    "{} ({}) did not stop within {grace:?} of SIGTERM: killed",
+                    p.spec.name, p.spec.program
+                ));
+                p.signal(Signal::SIGKILL);
+                p.status = p.child.wait().ok();
+            } else if let Some(status) = p.status {
+                // Stopped on request, but with an error of its own.
+                if p.stopping
+                    && !p.held
+                    && !status.success()
+                    && status.signal() != Some(Signal::SIGTERM as i32)
+                {
+                    let msg = p.failure(status);
+                    if !self.failures.contains(&msg) {
+                        self.failures.push(msg);
+                    }
+                }
+            }
+        }
+        process::cleanup_stale_nodes();
+    }
+
+    pub(super) fn restarts(&self) -> BTreeMap<String, u64> {
+        self.procs
+            .iter()
+            .filter(|p| p.spec.role != Role::Producer)
+            .map(|p| (p.spec.name.clone(), u64::from(p.restarts)))
+            .collect()
+    }
+}
