@@ -1,7 +1,7 @@
 //! One Wan2.2 DiT block, the forward that the hub (DESIGN §5.1), the MoT baseline (§5.4) and the
 //! action head (§5.3) all run. It follows Wan2.2's `WanAttentionBlock.forward`
 //! (`wan/modules/model.py`) and Fast-WAM's action expert, which reuses that block on the action
-//! tokens (`fastwam/models/mot.py`, the `mixtures.action` expert).
+//! tokens (`src/fastwam/models/wan22/mot.py`, `MoT`, the `mixtures.action` expert).
 //!
 //! As in candle's `mmdit/blocks.rs`, the block is split around its self-attention:
 //! [`DitBlock::pre_attention`] (modulated LayerNorm, then q, k, v with their norms and RoPE) and

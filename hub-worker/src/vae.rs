@@ -5,6 +5,9 @@
 //! contiguous reduction per pixel, and every convolution is one GEMM — im2col rows of
 //! `(ky, kx, c)` times the kernel permuted once at load to the same order — into buffers sized
 //! at load for the configured frame size. Nothing is allocated per frame.
+//!
+//! Upstream: Wan2.2's `Encoder3d.forward` and `WanVAE_.encode` (`wan/modules/vae2_2.py`) on a
+//! single frame (the first chunk of a video, so the temporal `time_conv`s are never reached).
 
 use dit::act::silu_inplace;
 use dit::linear::matmul_xwt;

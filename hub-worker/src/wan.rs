@@ -6,6 +6,10 @@
 //! scratch, which the block's own attention reads (so the hub computes on f32 keys either way).
 //!
 //! Weights use the native Wan2.2 names (DESIGN §6) plus `proprio_encoder`; `head.*` is never run.
+//!
+//! Upstream: Wan2.2's `WanModel.forward` (`wan/modules/model.py`) up to each block's K and V, as
+//! Fast-WAM runs the video expert once per frame (`MoT.prefill_video_cache`,
+//! `src/fastwam/models/wan22/mot.py`).
 
 use dit::attention::{attention, AttentionScratch, KvSegment};
 use dit::block::{add_modulation, BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};

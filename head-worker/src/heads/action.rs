@@ -3,6 +3,10 @@
 //! fused hub cache of the docking interface; 10-step shift-5 Euler flow matching over a
 //! horizon of 32 actions. Docking runs once per frame; every step reuses the fused K̃, Ṽ.
 //!
+//! Upstream: the Faster-WAM paper's action head (its DoT section); its blocks are Fast-WAM's
+//! `ActionDiT` blocks (`src/fastwam/models/wan22/action_dit.py`) without cross-attention, and its
+//! sampler Fast-WAM's.
+//!
 //! Output: `[H, action_dim]` normalized actions, or `[2, H, action_dim]` (normalized, then
 //! denormalized) when dataset statistics are configured.
 

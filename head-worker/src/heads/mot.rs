@@ -5,6 +5,9 @@
 //! hub layer i's cached keys used as they are (still 3D-rotated), read in place from shared
 //! memory at every denoising step. Same sampler, action_encoder, time embedding and plain head as
 //! the action head; weights under Fast-WAM's ActionDiT names.
+//!
+//! Upstream: Fast-WAM's `MoT.forward_action_with_video_cache` (`src/fastwam/models/wan22/mot.py`)
+//! over the `ActionDiT` expert (`src/fastwam/models/wan22/action_dit.py`).
 
 use crate::construct::construct;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadLoadError, HeadOutcome};
