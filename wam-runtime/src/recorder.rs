@@ -31,14 +31,64 @@ pub fn new_histogram() -> Histogram<u64> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct HopId(usize);
 
-/// The histograms of one process.
-pub struct HopRecorder {
-    path: Option<PathBuf>,
-    hops: Vec<(String, Histogram<u64>)>,
-    interval_start: SystemTime,
-    last_flush: std::time::Instant,
+/// One hop's name and the histogram of its current interval.
+pub type HopHistograms = Vec<(String, Histogram<u64>)>;
+
+/// The interval log file of one process start, and what writing it needs.
+pub struct IntervalLog {
+    path: PathBuf,
     header_written: bool,
     serializer: V2DeflateSerializer,
+}
+
+impl IntervalLog {
+    /// Appends one interval (`start` .. `end`) per non-empty hop.
+    pub fn write(
+        &mut self,
+        hops: &HopHistograms,
+        start: SystemTime,
+        end: SystemTime,
+    ) -> std::io::Result<()> {
+        if hops.iter().all(|(_, h)| h.is_empty()) && self.header_written {
+            return Ok(());
+        }
+        let mut file = OpenOptions::new()
+            .append(true)
+            .create(true)
+            .open(&self.path)?;
+        let mut buf = Vec::new();
+        {
+            let mut builder = IntervalLogWriterBuilder::new();
+            if !self.header_written {
+                builder.with_start_time(start);
+                builder.add_comment("wam-runtime hop latencies in ns; one tag per hop");
+            }
+            let mut writer = builder.begin_log_with(&mut buf, &mut self.serializer)?;
+            let from = start.duration_since(UNIX_EPOCH).unwrap_or_default();
+            let length = end.duration_since(start).unwrap_or_default();
+            for (name, h) in hops {
+                if !h.is_empty() {
+                    writer
+                        .write_histogram(h, from, length, Tag::new(name))
+                        .map_err(|e| std::io::Error::other(format!("{e}")))?;
+                }
+            }
+        }
+        file.write_all(&buf)?;
+        file.flush()?;
+        self.header_written = true;
+        Ok(())
+    }
+}
+
+/// The histograms of one process.
+pub struct HopRecorder {
+    hops: HopHistograms,
+    interval_start: SystemTime,
+    last_flush: std::time::Instant,
+    /// `None` in memory, or once [`HopRecorder::take_log`] handed it to a writer thread.
+    log: Option<IntervalLog>,
+    stem: Option<String>,
 }
 
 impl HopRecorder {
@@ -61,21 +111,29 @@ impl HopRecorder {
             }
             None => None,
         };
+        let stem = path.as_ref().and_then(|p| {
+            p.file_name()?
+                .to_str()?
+                .strip_suffix(".hlog")
+                .map(str::to_string)
+        });
         Ok(Self {
-            path,
             hops: Vec::new(),
             interval_start: SystemTime::now(),
             last_flush: std::time::Instant::now(),
-            header_written: false,
-            serializer: V2DeflateSerializer::new(),
+            log: path.map(|path| IntervalLog {
+                path,
+                header_written: false,
+                serializer: V2DeflateSerializer::new(),
+            }),
+            stem,
         })
     }
 
     /// The file stem of this start's log (`head-a`, `head-a.1`, ...): the counters of the same
     /// start use it too, so that a restart never overwrites what its predecessor counted.
     pub fn instance_stem(&self) -> Option<String> {
-        let name = self.path.as_ref()?.file_name()?.to_str()?;
-        name.strip_suffix(".hlog").map(str::to_string)
+        self.stem.clone()
     }
 
     /// Registers a hop at start-up. Names must be valid tags (no spaces or commas).
@@ -117,47 +175,51 @@ impl HopRecorder {
         Ok(())
     }
 
-    /// Appends one interval per non-empty hop to the log and starts new intervals.
+    /// Appends one interval per non-empty hop to the log and starts new intervals (on this
+    /// thread; [`crate::telemetry::Telemetry`] writes on a thread of its own instead).
     pub fn flush(&mut self) -> std::io::Result<()> {
         let now = SystemTime::now();
         self.last_flush = std::time::Instant::now();
-        let Some(path) = &self.path else {
+        let Some(log) = &mut self.log else {
             return Ok(());
         };
-        if self.hops.iter().all(|(_, h)| h.is_empty()) && self.header_written {
-            self.interval_start = now;
-            return Ok(());
-        }
-        let mut file = OpenOptions::new().append(true).create(true).open(path)?;
-        let mut buf = Vec::new();
-        {
-            let mut builder = IntervalLogWriterBuilder::new();
-            if !self.header_written {
-                builder.with_start_time(self.interval_start);
-                builder.add_comment("wam-runtime hop latencies in ns; one tag per hop");
-            }
-            let mut writer = builder.begin_log_with(&mut buf, &mut self.serializer)?;
-            let start = self
-                .interval_start
-                .duration_since(UNIX_EPOCH)
-                .unwrap_or_default();
-            let length = now.duration_since(self.interval_start).unwrap_or_default();
-            for (name, h) in &self.hops {
-                if !h.is_empty() {
-                    writer
-                        .write_histogram(h, start, length, Tag::new(name))
-                        .map_err(|e| std::io::Error::other(format!("{e}")))?;
-                }
-            }
-        }
-        file.write_all(&buf)?;
-        file.flush()?;
-        self.header_written = true;
+        log.write(&self.hops, self.interval_start, now)?;
         for (_, h) in &mut self.hops {
             h.reset();
         }
         self.interval_start = now;
         Ok(())
+    }
+
+    /// Hands the log file to a writer (`None` in memory): from then on the caller writes the
+    /// intervals it takes with [`HopRecorder::swap_interval`].
+    pub fn take_log(&mut self) -> Option<IntervalLog> {
+        self.log.take()
+    }
+
+    /// Ends the current interval: its histograms go into `spare` (which must hold the same hops,
+    /// emptied) and recording goes on into `spare`'s old ones, with no allocation. Returns the
+    /// interval's start and end.
+    pub fn swap_interval(&mut self, spare: &mut HopHistograms) -> (SystemTime, SystemTime) {
+        let now = SystemTime::now();
+        self.last_flush = std::time::Instant::now();
+        std::mem::swap(&mut self.hops, spare);
+        let start = std::mem::replace(&mut self.interval_start, now);
+        (start, now)
+    }
+
+    /// An empty set of this recorder's hops, to swap with (allocates: at start-up, or when hops
+    /// were added since).
+    pub fn empty_like(&self) -> HopHistograms {
+        self.hops
+            .iter()
+            .map(|(n, _)| (n.clone(), new_histogram()))
+            .collect()
+    }
+
+    /// Whether `set` holds exactly this recorder's hops, in order.
+    pub fn same_hops(&self, set: &HopHistograms) -> bool {
+        set.len() == self.hops.len() && set.iter().zip(&self.hops).all(|(a, b)| a.0 == b.0)
     }
 }
 
