@@ -18,8 +18,8 @@ use crate::weights::{Checkpoint, WeightError};
 use std::path::{Path, PathBuf};
 
 /// A Fast-WAM checkpoint's expert prefix, if `c` is one: `mot.mixtures.<expert>.`, or for the
-/// video expert of a legacy file `dit.`.
-fn fastwam_prefix(c: &Checkpoint, expert: &str) -> Option<String> {
+/// video expert of a legacy file `dit.` (`dit.mixtures.video.` where it nests so).
+pub fn fastwam_prefix(c: &Checkpoint, expert: &str) -> Option<String> {
     let mot = format!("mot.mixtures.{expert}.");
     let names = c.names();
     if names.iter().any(|n| n.starts_with(&mot)) {

@@ -207,6 +207,42 @@ fn every_published_dit_format_gives_the_same_hub_cache() {
             Some(want) => assert!(&got == want, "{what}: K/V differ from the .pt's"),
         }
     }
+    // A legacy Fast-WAM checkpoint, the video expert under `dit` instead of `mot` (the fixture
+    // with its top-level key renamed in place: same length, so the archive stays valid).
+    let mut legacy = std::fs::read(f.join("fastwam_tiny_f32.pt")).unwrap();
+    let key = b"X\x03\x00\x00\x00mot";
+    let at = legacy.windows(key.len()).position(|w| w == key).unwrap();
+    legacy[at + 5..at + 8].copy_from_slice(b"dit");
+    let legacy_pt = s.dir.join("legacy.pt");
+    std::fs::write(&legacy_pt, &legacy).unwrap();
+    let kv = s.dir.join("kv-legacy.safetensors");
+    let out = hub_once(&config, &[legacy_pt.clone()], None, &obs, &kv);
+    assert!(out.status.success(), "legacy: {}", describe(&out));
+    assert!(
+        tensors(&kv, &["k", "v", "context"]) == *first.as_ref().unwrap(),
+        "legacy: K/V differ"
+    );
+    let out = wamctl(&[
+        "convert".as_ref(),
+        "fastwam".as_ref(),
+        legacy_pt.as_os_str(),
+        "--out".as_ref(),
+        s.dir.join("legacy").as_os_str(),
+        "--num-heads".as_ref(),
+        "2".as_ref(),
+    ]);
+    assert!(out.status.success(), "{}", describe(&out));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("a legacy checkpoint (dit.*)")
+            && stdout.contains("hub.safetensors: 98 tensors"),
+        "{stdout}"
+    );
+    let pipeline = std::fs::read_to_string(s.dir.join("legacy/pipeline.toml")).unwrap();
+    assert!(
+        pipeline.contains("kind = \"checksum\"") && !pipeline.contains("kind = \"mot\""),
+        "{pipeline}"
+    );
     // Seeded weights give another cache: the files were read.
     let seeded = s.dir.join("kv-seeded.safetensors");
     assert!(hub_once(&config, &[], None, &obs, &seeded).status.success());

@@ -169,17 +169,7 @@ pub fn convert(a: &Args) -> Result<()> {
     let c = Checkpoint::open(&a.checkpoint)?;
     println!("read {}: {}", a.checkpoint.display(), describe(&c));
     let names = c.names();
-    let (video, action) = if names.iter().any(|n| n.starts_with("mot.mixtures.video.")) {
-        (
-            "mot.mixtures.video.",
-            names
-                .iter()
-                .any(|n| n.starts_with("mot.mixtures.action."))
-                .then_some("mot.mixtures.action."),
-        )
-    } else if names.iter().any(|n| n.starts_with("dit.")) {
-        ("dit.", None)
-    } else {
+    let Some(video) = dit::published::fastwam_prefix(&c, "video") else {
         let tops: BTreeSet<&str> = names
             .iter()
             .map(|n| n.split('.').next().unwrap_or(n))
@@ -189,6 +179,9 @@ pub fn convert(a: &Args) -> Result<()> {
             a.checkpoint.display()
         );
     };
+    // A legacy checkpoint (`dit`) holds the video expert only.
+    let action = dit::published::fastwam_prefix(&c, "action");
+    let video = video.as_str();
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
     let (hub_table, hub_shape) = hub_model(&c, video, a.num_heads)?;
@@ -211,6 +204,7 @@ pub fn convert(a: &Args) -> Result<()> {
     write_tensors(&c, &hub, &a.out.join("hub.safetensors"))?;
     let mot = match action {
         Some(prefix) => {
+            let prefix = prefix.as_str();
             let table = mot_table(&c, prefix, hub_shape, a.horizon)?;
             let list: Vec<(String, String)> = names
                 .iter()
