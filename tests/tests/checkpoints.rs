@@ -216,7 +216,7 @@ fn every_published_dit_format_gives_the_same_hub_cache() {
     let legacy_pt = s.dir.join("legacy.pt");
     std::fs::write(&legacy_pt, &legacy).unwrap();
     let kv = s.dir.join("kv-legacy.safetensors");
-    let out = hub_once(&config, &[legacy_pt.clone()], None, &obs, &kv);
+    let out = hub_once(&config, std::slice::from_ref(&legacy_pt), None, &obs, &kv);
     assert!(out.status.success(), "legacy: {}", describe(&out));
     assert!(
         tensors(&kv, &["k", "v", "context"]) == *first.as_ref().unwrap(),
