@@ -16,6 +16,7 @@ pub type Build = fn(&HeadEntry, KvShape) -> Result<Box<dyn DockedHead>, HeadBuil
 pub type Check = fn(&HeadEntry, KvShape) -> Result<(), HeadBuildError>;
 
 /// One kind of head.
+#[derive(Clone, Copy)]
 pub struct Kind {
     pub name: &'static str,
     pub build: Build,
@@ -56,25 +57,40 @@ pub fn kinds() -> impl Iterator<Item = &'static str> {
     REGISTRY.iter().map(|k| k.name)
 }
 
-fn kind(entry: &HeadEntry) -> Result<&'static Kind, HeadBuildError> {
-    REGISTRY
+fn kind<'a>(kinds: &'a [Kind], entry: &HeadEntry) -> Result<&'a Kind, HeadBuildError> {
+    kinds
         .iter()
         .find(|k| k.name == entry.kind)
         .ok_or_else(|| HeadBuildError::UnknownKind {
             name: entry.name.clone(),
             kind: entry.kind.clone(),
-            known: kinds().collect::<Vec<_>>().join(", "),
+            known: kinds.iter().map(|k| k.name).collect::<Vec<_>>().join(", "),
         })
 }
 
 /// Builds the head of `entry`, expecting KV of `kv` shape.
 pub fn build_head(entry: &HeadEntry, kv: KvShape) -> Result<Box<dyn DockedHead>, HeadBuildError> {
-    (kind(entry)?.build)(entry, kv)
+    build_head_in(REGISTRY, entry, kv)
 }
 
 /// Checks the table of `entry` against `kv` without building the head or loading weights.
 pub fn check_head(entry: &HeadEntry, kv: KvShape) -> Result<(), HeadBuildError> {
-    (kind(entry)?.check)(entry, kv)
+    check_head_in(REGISTRY, entry, kv)
+}
+
+/// [`build_head`] over a table of kinds of the caller's (a program of its own extending
+/// [`REGISTRY`]).
+pub fn build_head_in(
+    kinds: &[Kind],
+    entry: &HeadEntry,
+    kv: KvShape,
+) -> Result<Box<dyn DockedHead>, HeadBuildError> {
+    (kind(kinds, entry)?.build)(entry, kv)
+}
+
+/// [`check_head`] over a table of kinds of the caller's.
+pub fn check_head_in(kinds: &[Kind], entry: &HeadEntry, kv: KvShape) -> Result<(), HeadBuildError> {
+    (kind(kinds, entry)?.check)(entry, kv)
 }
 
 #[cfg(test)]
