@@ -115,7 +115,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
     }
     let delivery = cfg.pipeline.delivery;
 
-    let frames_qos = ChannelQos::frames(delivery);
+    let frames_qos = ChannelQos::new(delivery, 1);
     let frames = qos::open_channel::<u8, FrameHeader>(&node, &names.frames(), &frames_qos)?;
     let frame_sub = qos::subscriber(&frames, &names.frames(), &frames_qos)?;
     let frame_listener = qos::listener(&node, &names.frames())?;

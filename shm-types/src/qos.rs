@@ -21,11 +21,8 @@ use std::fmt::Debug;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-/// The iceoryx2 service flavour every process uses: inter-process, with thread-safe ports, so
-/// that a sample can be handed from the thread that received it to the one that computes on it
-/// (the hub's receive thread) and a port can live on any thread. It shares its shared-memory
-/// layout with `ipc::Service` (the Python client's).
-pub type Ipc = ipc_threadsafe::Service;
+/// The iceoryx2 service flavour every process uses (inter-process, single-threaded ports).
+pub type Ipc = ipc::Service;
 
 /// Readers a channel accepts beyond the configured ones: room for a restarted reader whose dead
 /// predecessor has not been cleaned up yet, or for a profiling tool.
@@ -63,8 +60,6 @@ pub struct ChannelQos {
     pub readers: usize,
     /// Samples each reader may have queued.
     pub buffer: usize,
-    /// Samples each reader may hold at once (received and not yet dropped).
-    pub borrowed: usize,
 }
 
 impl ChannelQos {
@@ -78,16 +73,6 @@ impl ChannelQos {
             delivery,
             readers,
             buffer,
-            borrowed: 1,
-        }
-    }
-
-    /// The frames channel: its reader (the hub) holds two frames at once, the one its compute
-    /// thread works on and the next, waiting in its receive thread.
-    pub fn frames(delivery: Delivery) -> Self {
-        Self {
-            borrowed: 2,
-            ..Self::new(delivery, 1)
         }
     }
 
@@ -104,7 +89,6 @@ impl ChannelQos {
             delivery,
             readers: 1,
             buffer,
-            borrowed: 1,
         }
     }
 
@@ -114,8 +98,8 @@ impl ChannelQos {
 
     /// Samples the publisher pre-allocates (each of the maximum payload size).
     pub fn pool_samples(&self) -> usize {
-        // buffer + borrowed per subscriber, no history, 1 loaned.
-        self.max_subscribers() * (self.buffer + self.borrowed) + 1
+        // buffer + 1 borrowed per subscriber, no history, 1 loaned.
+        self.max_subscribers() * (self.buffer + 1) + 1
     }
 
     fn backpressure(&self) -> BackpressureStrategy {
@@ -207,7 +191,7 @@ where
         // long and 8-aligned, so payloads start 8-aligned: f32 views of byte payloads hold.
         .enable_safe_overflow(qos.delivery == Delivery::Latest)
         .subscriber_max_buffer_size(qos.buffer)
-        .subscriber_max_borrowed_samples(qos.borrowed)
+        .subscriber_max_borrowed_samples(1)
         .history_size(0)
         .max_subscribers(subscribers)
         .max_publishers(MAX_PUBLISHERS)
