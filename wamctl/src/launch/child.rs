@@ -5,7 +5,7 @@ use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, ExitStatus};
+use std::process::ExitStatus;
 use std::time::Instant;
 use wam_runtime::config::Supervision;
 
@@ -47,7 +47,10 @@ pub(super) struct Spec {
 
 pub(super) struct Proc {
     pub(super) spec: Spec,
-    pub(super) child: Child,
+    /// The current start's pid; its `Child` is owned by the reaper thread that waits on it.
+    pub(super) pid: u32,
+    /// Starts so far: an exit report names the start it is of.
+    pub(super) generation: u64,
     pub(super) log: PathBuf,
     /// Where this start's lines begin in the log (a restart appends to it).
     pub(super) log_offset: u64,
@@ -132,7 +135,7 @@ impl Proc {
             "{} ({}, pid {}) {}: {}",
             self.spec.name,
             self.spec.program,
-            self.child.id(),
+            self.pid,
             describe_exit(status),
             last_error(&self.log, self.log_offset)
         )
@@ -140,7 +143,7 @@ impl Proc {
 
     pub(super) fn signal(&mut self, sig: Signal) {
         if self.status.is_none() {
-            let _ = kill(Pid::from_raw(self.child.id() as i32), sig);
+            let _ = kill(Pid::from_raw(self.pid as i32), sig);
         }
     }
 

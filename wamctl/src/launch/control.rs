@@ -71,10 +71,7 @@ impl Launcher {
                 }
                 let e = self.event(&name, "started_on_request", "wamctl head start".into());
                 self.procs[i].down_since = Some((Instant::now(), e));
-                format!(
-                    "ok: started head {head:?} (pid {})",
-                    self.procs[i].child.id()
-                )
+                format!("ok: started head {head:?} (pid {})", self.procs[i].pid)
             }
         }
     }

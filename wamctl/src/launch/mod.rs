@@ -121,6 +121,7 @@ pub fn run(args: RunArgs) -> Result<i32> {
     let pid_file = run_dir.join("wamctl.pid");
     std::fs::write(&pid_file, format!("{}\n", std::process::id()))?;
 
+    let (exits_tx, exits) = crossbeam_channel::unbounded();
     let mut l = Launcher {
         procs: Vec::new(),
         failures: Vec::new(),
@@ -137,6 +138,10 @@ pub fn run(args: RunArgs) -> Result<i32> {
         ],
         run_dir: run_dir.clone(),
         t0: Instant::now(),
+        exits_tx,
+        exits,
+        ticker: crossbeam_channel::tick(supervisor::TICK),
+        exited: Vec::new(),
     };
     println!(
         "running {} ({} frames at {} Hz, {} delivery, namespace {ns}) -> {}",
@@ -209,7 +214,7 @@ pub fn run(args: RunArgs) -> Result<i32> {
             fatal = true;
             break;
         }
-        std::thread::sleep(Duration::from_millis(10));
+        l.wait();
     }
 
     // Phase 2: the producer runs its frames; heads (and a supervised hub) may fail and come back.
@@ -261,7 +266,7 @@ pub fn run(args: RunArgs) -> Result<i32> {
                 }
                 last_sample = Instant::now();
             }
-            std::thread::sleep(Duration::from_millis(10));
+            l.wait();
         }
         l.resources.extend(latest.into_values());
     }

@@ -12,7 +12,7 @@ impl Launcher {
             if !p.running() {
                 continue;
             }
-            let pid = p.child.id();
+            let pid = p.pid;
             let Some((rss_kib, rss_anon_kib)) = rss_kib(pid) else {
                 continue;
             };

@@ -1,17 +1,33 @@
 //! The supervisor: starts every process, watches it, restarts it under its policy, stops them all.
+//!
+//! Each child is waited on by a reaper thread of its own, which reports the exit over a crossbeam
+//! channel; the supervisor blocks in `select!` on those reports and its ticker (restart backoffs,
+//! kill deadlines, control requests, resource samples), so an exit is handled the moment it
+//! happens and nothing sleeps in a loop.
 
 use super::child::{Proc, Program, Role, Spec};
 use anyhow::{Context, Result};
+use crossbeam_channel::{Receiver, Sender};
 use nix::sys::signal::Signal;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::os::unix::process::ExitStatusExt;
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 use wam_runtime::config::Restart;
 use wam_runtime::process;
 use wam_runtime::report::{ResourceSample, SupervisionEvent};
+
+/// A child's exit, from its reaper thread.
+pub(super) struct Exit {
+    idx: usize,
+    generation: u64,
+    status: ExitStatus,
+}
+
+/// How often the supervisor looks at its timers and control requests when nothing exits.
+pub(super) const TICK: Duration = Duration::from_millis(10);
 
 pub(super) struct Launcher {
     pub(super) procs: Vec<Proc>,
@@ -22,10 +38,22 @@ pub(super) struct Launcher {
     pub(super) common: Vec<String>,
     pub(super) run_dir: PathBuf,
     pub(super) t0: Instant,
+    pub(super) exits_tx: Sender<Exit>,
+    pub(super) exits: Receiver<Exit>,
+    pub(super) ticker: Receiver<Instant>,
+    /// Exits received by [`Launcher::wait`], handled by the next [`Launcher::poll`].
+    pub(super) exited: Vec<Exit>,
 }
 
 impl Launcher {
-    pub(super) fn start_child(&self, spec: &Spec, fresh: bool) -> Result<(Child, PathBuf, u64)> {
+    /// Starts `spec` as process `idx`'s start number `generation`; a reaper thread waits on it.
+    pub(super) fn start_child(
+        &self,
+        spec: &Spec,
+        fresh: bool,
+        idx: usize,
+        generation: u64,
+    ) -> Result<(u32, PathBuf, u64)> {
         let log = self.run_dir.join("logs").join(format!("{}.log", spec.name));
         let out = if fresh {
             File::create(&log)
@@ -49,7 +77,7 @@ impl Launcher {
                 c
             }
         };
-        let child = command
+        let mut child = command
             .args(&self.common)
             .args(&spec.extra)
             .args(["--cores".to_string(), cores.join(",")])
@@ -60,20 +88,33 @@ impl Launcher {
             .with_context(|| {
                 format!("cannot start {:?} (build the workspace first: cargo build --release; or set WAM_BIN_DIR)", command.get_program())
             })?;
-        tracing::info!(
-            process = spec.name,
-            pid = child.id(),
-            cores = cores.join(","),
-            "started"
-        );
-        Ok((child, log, offset))
+        let pid = child.id();
+        tracing::info!(process = spec.name, pid, cores = cores.join(","), "started");
+        let tx = self.exits_tx.clone();
+        std::thread::Builder::new()
+            .name(format!("reap-{pid}"))
+            .spawn(move || {
+                // `wait` fails only for a child already reaped; report it as killed.
+                let status = child
+                    .wait()
+                    .unwrap_or_else(|_| ExitStatus::from_raw(Signal::SIGKILL as i32));
+                let _ = tx.send(Exit {
+                    idx,
+                    generation,
+                    status,
+                });
+            })
+            .context("cannot start a reaper thread")?;
+        Ok((pid, log, offset))
     }
 
     pub(super) fn spawn(&mut self, spec: Spec) -> Result<()> {
-        let (child, log, log_offset) = self.start_child(&spec, true)?;
+        let idx = self.procs.len();
+        let (pid, log, log_offset) = self.start_child(&spec, true, idx, 0)?;
         self.procs.push(Proc {
             spec,
-            child,
+            pid,
+            generation: 0,
             log,
             log_offset,
             status: None,
@@ -101,9 +142,11 @@ impl Launcher {
     /// Starts process `i` again from its spec (a restart, or a start on request).
     pub(super) fn respawn(&mut self, i: usize) -> Result<()> {
         let spec = self.procs[i].spec.clone();
-        let (child, log, offset) = self.start_child(&spec, false)?;
+        let generation = self.procs[i].generation + 1;
+        let (pid, log, offset) = self.start_child(&spec, false, i, generation)?;
         let p = &mut self.procs[i];
-        p.child = child;
+        p.pid = pid;
+        p.generation = generation;
         p.log = log;
         p.log_offset = offset;
         p.status = None;
@@ -120,7 +163,19 @@ impl Launcher {
         let mut fatal = false;
         let mut died = false;
         let now = Instant::now();
-        for i in 0..self.procs.len() {
+        // The exits reported since the last poll, by process (an older start's report is moot).
+        let mut exited: Vec<Option<ExitStatus>> = vec![None; self.procs.len()];
+        self.exited.extend(self.exits.try_iter());
+        for e in self.exited.drain(..) {
+            if self
+                .procs
+                .get(e.idx)
+                .is_some_and(|p| p.generation == e.generation)
+            {
+                exited[e.idx] = Some(e.status);
+            }
+        }
+        for (i, exit) in exited.into_iter().enumerate() {
             let p = &mut self.procs[i];
             if !p.running() {
                 continue;
@@ -128,7 +183,7 @@ impl Launcher {
             if p.kill_at.is_some_and(|t| now >= t) {
                 p.signal(Signal::SIGKILL);
             }
-            let Ok(Some(status)) = p.child.try_wait() else {
+            let Some(status) = exit else {
                 continue;
             };
             p.status = Some(status);
@@ -203,6 +258,14 @@ impl Launcher {
         fatal
     }
 
+    /// Blocks until a child exits or the ticker fires (at most [`TICK`]).
+    pub(super) fn wait(&mut self) {
+        crossbeam_channel::select! {
+            recv(self.exits) -> e => self.exited.extend(e.ok()),
+            recv(self.ticker) -> _ => {}
+        }
+    }
+
     pub(super) fn all_ready(&self) -> bool {
         self.procs
             .iter()
@@ -226,17 +289,24 @@ impl Launcher {
         let deadline = Instant::now() + grace;
         while Instant::now() < deadline && self.procs.iter().any(Proc::running) {
             self.poll();
-            std::thread::sleep(Duration::from_millis(10));
+            self.wait();
         }
-        for p in &mut self.procs {
-            if p.running() {
+        for i in 0..self.procs.len() {
+            if self.procs[i].running() {
+                let p = &mut self.procs[i];
                 self.failures.push(format!(
                     "{} ({}) did not stop within {grace:?} of SIGTERM: killed",
                     p.spec.name, p.spec.program
                 ));
                 p.signal(Signal::SIGKILL);
-                p.status = p.child.wait().ok();
-            } else if let Some(status) = p.status {
+                // Its reaper reports the exit; a process SIGKILL cannot end is reported killed.
+                let generation = p.generation;
+                let status = std::iter::from_fn(|| self.exits.recv_timeout(grace).ok())
+                    .find(|e| e.idx == i && e.generation == generation)
+                    .map_or(ExitStatus::from_raw(Signal::SIGKILL as i32), |e| e.status);
+                self.procs[i].status = Some(status);
+            } else if let Some(status) = self.procs[i].status {
+                let p = &self.procs[i];
                 // Stopped on request, but with an error of its own.
                 if p.stopping
                     && !p.held
