@@ -115,7 +115,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
     }
     let delivery = cfg.pipeline.delivery;
 
-    let frames_qos = ChannelQos::new(delivery, 1);
+    let frames_qos = ChannelQos::frames(delivery);
     let frames = qos::open_channel::<u8, FrameHeader>(&node, &names.frames(), &frames_qos)?;
     let frame_sub = qos::subscriber(&frames, &names.frames(), &frames_qos)?;
     let frame_listener = qos::listener(&node, &names.frames())?;
@@ -255,7 +255,11 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 }
             }
             tm.tick();
-            Ok(Step::Wait(Duration::from_millis(200)))
+            // Until the first frame, poll every millisecond: the subscriber attaches its side of
+            // a new publisher's connection only when it looks (`receive`), and a lossless
+            // publisher that finds the queue full before that drops the frame as undeliverable.
+            let wait = if frame_seq.last().is_none() { 1 } else { 200 };
+            Ok(Step::Wait(Duration::from_millis(wait)))
         },
     );
     let error = result.as_ref().err().map(|e| format!("{e:#}"));

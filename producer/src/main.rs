@@ -164,7 +164,7 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
         .filter(|h| h.kind == "affordance")
         .map(|h| h.name.clone())
         .collect();
-    let frames_qos = ChannelQos::new(delivery, 1);
+    let frames_qos = ChannelQos::frames(delivery);
     let frames_channel = qos::open_channel::<u8, FrameHeader>(&node, &names.frames(), &frames_qos)?;
     // Ours to publish, or (external producer) watched as a second reader, to count them.
     let (frame_port, frame_watch) = if external {

@@ -76,9 +76,24 @@ impl ChannelQos {
         }
     }
 
+    /// The frames channel: in `lossless` mode a deeper buffer (8), so that the frames a fast
+    /// producer publishes before the hub's subscriber has attached its side of the connection
+    /// (it does so when it next looks) queue up instead of finding a full queue with nobody
+    /// attached, which iceoryx2 drops as undeliverable.
+    pub fn frames(delivery: Delivery) -> Self {
+        let buffer = match delivery {
+            Delivery::Latest => 1,
+            Delivery::Lossless => 8,
+        };
+        Self {
+            buffer,
+            ..Self::new(delivery, 1)
+        }
+    }
+
     /// A head's output channel. In `lossless` mode its reader (the producer) may be blocked in
     /// its own frame `send()` while outputs pile up: a buffer deeper than the frames a pipeline
-    /// can hold in flight (frames buffer 2 + hub 1 + KV buffer 2 + head 1, plus one) keeps the
+    /// can hold in flight (frames buffer 8 + hub 1 + KV buffer 2 + head 1, plus one) keeps the
     /// producer → hub → head → producer cycle from ever deadlocking.
     pub fn head_output(delivery: Delivery) -> Self {
         let buffer = match delivery {
