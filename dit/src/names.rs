@@ -186,6 +186,15 @@ pub fn dit_from_diffusers(diffusers: &str) -> String {
     n.replace(".attn2.", ".cross_attn.")
 }
 
+/// The VAE's top-level pieces, native → diffusers.
+const VAE_TOP: [(&str, &str); 5] = [
+    ("encoder.conv1.", "encoder.conv_in."),
+    ("encoder.head.0.", "encoder.norm_out."),
+    ("encoder.head.2.", "encoder.conv_out."),
+    ("conv1.", "quant_conv."),
+    ("conv2.", "post_quant_conv."),
+];
+
 /// A resnet's pieces, native `residual.*` → diffusers.
 const RESNET_PAIRS: [(&str, &str); 5] = [
     ("residual.0.", "norm1."),
@@ -212,14 +221,7 @@ fn index_and_rest(s: &str) -> Option<(usize, &str)> {
 /// blocks per down block (2 in Wan2.2), after which a block's entry is its downsampler.
 /// Decoder names and names no mapping covers come back unchanged.
 pub fn vae_to_diffusers(native: &str, resnets: usize) -> String {
-    let top = [
-        ("encoder.conv1.", "encoder.conv_in."),
-        ("encoder.head.0.", "encoder.norm_out."),
-        ("encoder.head.2.", "encoder.conv_out."),
-        ("conv1.", "quant_conv."),
-        ("conv2.", "post_quant_conv."),
-    ];
-    if let Some(n) = map_piece(native, &top, true) {
+    if let Some(n) = map_piece(native, &VAE_TOP, true) {
         return n;
     }
     if let Some(rest) = native.strip_prefix("encoder.middle.") {
@@ -252,14 +254,7 @@ pub fn vae_to_diffusers(native: &str, resnets: usize) -> String {
 
 /// A VAE tensor's native name from its diffusers one ([`vae_to_diffusers`] undone).
 pub fn vae_from_diffusers(diffusers: &str, resnets: usize) -> String {
-    let top = [
-        ("encoder.conv1.", "encoder.conv_in."),
-        ("encoder.head.0.", "encoder.norm_out."),
-        ("encoder.head.2.", "encoder.conv_out."),
-        ("conv1.", "quant_conv."),
-        ("conv2.", "post_quant_conv."),
-    ];
-    if let Some(n) = map_piece(diffusers, &top, false) {
+    if let Some(n) = map_piece(diffusers, &VAE_TOP, false) {
         return n;
     }
     if let Some(r) = diffusers.strip_prefix("encoder.mid_block.attentions.0.") {

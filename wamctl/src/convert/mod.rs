@@ -150,7 +150,12 @@ pub fn write_tensors(c: &Checkpoint, names: &[(String, String)], path: &Path) ->
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    save_raw(path, &tensors, None)?;
+    save_written(path, &tensors)
+}
+
+/// Writes `tensors` to `path` as they are and prints what it wrote.
+pub fn save_written(path: &Path, tensors: &[(String, RawTensor<'_>)]) -> Result<()> {
+    save_raw(path, tensors, None)?;
     let rows: Vec<(&str, String, usize)> = tensors
         .iter()
         .map(|(n, t)| (n.as_str(), t.dtype.to_string(), t.bytes.len()))

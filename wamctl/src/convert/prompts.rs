@@ -4,9 +4,8 @@
 //! by the sha256 of its file name, the rows whose mask is false zeroed (as Fast-WAM zeroes them
 //! when it loads them), the dtype kept.
 
-use super::summary;
 use anyhow::{bail, Context, Result};
-use dit::weights::{save_raw, RawTensor};
+use dit::weights::RawTensor;
 use dit::{Checkpoint, Dtype};
 use std::path::Path;
 
@@ -124,17 +123,7 @@ pub fn convert(dir: &Path, out: &Path, config: Option<&Path>) -> Result<()> {
         files.len(),
         dir.display()
     );
-    save_raw(out, &tensors, None)?;
-    let rows: Vec<(&str, String, usize)> = tensors
-        .iter()
-        .map(|(n, t)| (n.as_str(), t.dtype.to_string(), t.bytes.len()))
-        .collect();
-    println!(
-        "wrote {}: {}",
-        out.display(),
-        summary(rows.iter().map(|(n, d, b)| (*n, d.as_str(), *b)))
-    );
-    Ok(())
+    super::save_written(out, &tensors)
 }
 
 #[cfg(test)]
