@@ -21,8 +21,11 @@ use std::fmt::Debug;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-/// The iceoryx2 service flavour every process uses (inter-process, single-threaded ports).
-pub type Ipc = ipc::Service;
+/// The iceoryx2 service flavour every process uses: inter-process, with thread-safe ports, so
+/// that a sample can be handed from the thread that received it to the one that computes on it
+/// (the hub's receive thread) and a port can live on any thread. It shares its shared-memory
+/// layout with `ipc::Service` (the Python client's).
+pub type Ipc = ipc_threadsafe::Service;
 
 /// Readers a channel accepts beyond the configured ones: room for a restarted reader whose dead
 /// predecessor has not been cleaned up yet, or for a profiling tool.
@@ -60,6 +63,8 @@ pub struct ChannelQos {
     pub readers: usize,
     /// Samples each reader may have queued.
     pub buffer: usize,
+    /// Samples each reader may hold at once (received and not yet dropped).
+    pub borrowed: usize,
 }
 
 impl ChannelQos {
@@ -73,6 +78,16 @@ impl ChannelQos {
             delivery,
             readers,
             buffer,
+            borrowed: 1,
+        }
+    }
+
+    /// The frames channel: its reader (the hub) holds two frames at once, the one its compute
+    /// thread works on and the next, waiting in its receive thread.
+    pub fn frames(delivery: Delivery) -> Self {
+        Self {
+            borrowed: 2,
+            ..Self::new(delivery, 1)
         }
     }
 
@@ -104,6 +119,7 @@ impl ChannelQos {
             delivery,
             readers: 1,
             buffer,
+            borrowed: 1,
         }
     }
 
@@ -113,8 +129,8 @@ impl ChannelQos {
 
     /// Samples the publisher pre-allocates (each of the maximum payload size).
     pub fn pool_samples(&self) -> usize {
-        // buffer + 1 borrowed per subscriber, no history, 1 loaned.
-        self.max_subscribers() * (self.buffer + 1) + 1
+        // buffer + borrowed per subscriber, no history, 1 loaned.
+        self.max_subscribers() * (self.buffer + self.borrowed) + 1
     }
 
     fn backpressure(&self) -> BackpressureStrategy {
@@ -206,7 +222,7 @@ where
         // long and 8-aligned, so payloads start 8-aligned: f32 views of byte payloads hold.
         .enable_safe_overflow(qos.delivery == Delivery::Latest)
         .subscriber_max_buffer_size(qos.buffer)
-        .subscriber_max_borrowed_samples(1)
+        .subscriber_max_borrowed_samples(qos.borrowed)
         .history_size(0)
         .max_subscribers(subscribers)
         .max_publishers(MAX_PUBLISHERS)
