@@ -82,19 +82,12 @@ impl ChannelQos {
         }
     }
 
-    /// The frames channel: its reader (the hub) holds two frames at once, the one its compute
-    /// thread works on and the next, waiting in its receive thread.
-    pub fn frames(delivery: Delivery) -> Self {
-        Self {
-            borrowed: 2,
-            ..Self::new(delivery, 1)
-        }
-    }
-
-    /// The frames channel: in `lossless` mode a deeper buffer (8), so that the frames a fast
-    /// producer publishes before the hub's subscriber has attached its side of the connection
-    /// (it does so when it next looks) queue up instead of finding a full queue with nobody
-    /// attached, which iceoryx2 drops as undeliverable.
+    /// The frames channel. Its reader (the hub) holds two frames at once: the one its compute
+    /// thread works on and the next, waiting in its receive thread. In `lossless` mode the
+    /// buffer is 8 deep, so that the frames a fast producer publishes before the hub's
+    /// subscriber has attached its side of the connection (it does so when it next looks) queue
+    /// up instead of finding a full queue with nobody attached, which iceoryx2 drops as
+    /// undeliverable.
     pub fn frames(delivery: Delivery) -> Self {
         let buffer = match delivery {
             Delivery::Latest => 1,
@@ -102,6 +95,7 @@ impl ChannelQos {
         };
         Self {
             buffer,
+            borrowed: 2,
             ..Self::new(delivery, 1)
         }
     }
