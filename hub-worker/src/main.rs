@@ -149,16 +149,34 @@ fn serve(args: &ServeArgs) -> Result<()> {
     );
     process::mark_ready(&run_dir, "hub")?;
 
-    let result = serve_loop(
-        &[&frame_listener],
-        cfg.pipeline.wakeup,
-        &stop,
-        || -> Result<Step> {
-            while let Some(frame) = frame_sub
-                .receive()
-                .map_err(|e| anyhow::anyhow!("receiving a frame failed: {e:?}"))?
+    // Frames are received on a thread of their own and handed to this (compute) thread over a
+    // rendezvous channel: hub.queue is then the wait for the compute thread.
+    let (frame_tx, frame_rx) = crossbeam_channel::bounded::<Handoff>(0);
+    let receiver = {
+        let (stop, wakeup) = (stop.clone(), cfg.pipeline.wakeup);
+        std::thread::Builder::new()
+            .name("hub-receive".into())
+            .spawn(move || {
+                receive_frames(
+                    &frame_sub,
+                    &frame_listener,
+                    wakeup,
+                    &stop,
+                    delivery,
+                    &frame_tx,
+                )
+            })?
+    };
+    let result = (|| -> Result<()> {
+        while !stop.is_set() {
+            tm.tick();
+            let (frame, t_receive) = match frame_rx.recv_timeout(Duration::from_millis(200)) {
+                Ok(handoff) => handoff,
+                Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
+                // The receive thread ended: its result says why.
+                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
+            };
             {
-                let t_receive = monotonic_ns();
                 let h: FrameHeader = *frame.user_header();
                 let measured = h.seq >= warmup;
                 if measured {
@@ -254,14 +272,17 @@ fn serve(args: &ServeArgs) -> Result<()> {
                     Err(e) => tracing::warn!(seq = h.seq, "publishing KV failed: {e:?}"),
                 }
             }
-            tm.tick();
-            // Until the first frame, poll every millisecond: the subscriber attaches its side of
-            // a new publisher's connection only when it looks (`receive`), and a lossless
-            // publisher that finds the queue full before that drops the frame as undeliverable.
-            let wait = if frame_seq.last().is_none() { 1 } else { 200 };
-            Ok(Step::Wait(Duration::from_millis(wait)))
-        },
-    );
+        }
+        Ok(())
+    })();
+    // The receive thread stops with the flag, or once this side hung up.
+    stop.set();
+    drop(frame_rx);
+    let received = match receiver.join() {
+        Ok(r) => r,
+        Err(_) => Err(anyhow::anyhow!("the hub's receive thread panicked")),
+    };
+    let result = result.and(received);
     let error = result.as_ref().err().map(|e| format!("{e:#}"));
     tm.finish(error);
     tracing::info!(
@@ -270,7 +291,66 @@ fn serve(args: &ServeArgs) -> Result<()> {
         rejected = tm.stats.rejected,
         "hub stopped"
     );
-    result.map_err(|e| anyhow::anyhow!("{e}"))
+    result
+}
+
+/// A frame on its way from the receive thread to the compute thread, with its receive time.
+type Handoff = (
+    iceoryx2::sample::Sample<shm_types::qos::Ipc, [u8], FrameHeader>,
+    u64,
+);
+
+/// The hub's receive thread: wakes on the frames channel, takes each frame, stamps it and hands
+/// it to the compute thread, waiting while that one is busy. In `latest` delivery a newer frame
+/// replaces the one waiting (the skipped one is counted by its sequence gap); in `lossless` the
+/// wait holds the channel's backpressure. At most two frames are held at once (the frames
+/// channel's `borrowed`): the one computed on and the one waiting here.
+fn receive_frames(
+    sub: &iceoryx2::port::subscriber::Subscriber<shm_types::qos::Ipc, [u8], FrameHeader>,
+    listener: &iceoryx2::port::listener::Listener<shm_types::qos::Ipc>,
+    wakeup: wam_runtime::Wakeup,
+    stop: &wam_runtime::StopFlag,
+    delivery: shm_types::Delivery,
+    tx: &crossbeam_channel::Sender<Handoff>,
+) -> Result<()> {
+    let receive = || {
+        sub.receive()
+            .map_err(|e| anyhow::anyhow!("receiving a frame failed: {e:?}"))
+    };
+    let newer_waiting = || sub.has_samples().unwrap_or(false);
+    let mut got_any = false;
+    serve_loop(&[listener], wakeup, stop, || -> Result<Step> {
+        let mut next = receive()?;
+        got_any |= next.is_some();
+        while let Some(frame) = next.take() {
+            let mut handoff = (frame, monotonic_ns());
+            loop {
+                match tx.send_timeout(handoff, Duration::from_millis(1)) {
+                    Ok(()) => break,
+                    Err(crossbeam_channel::SendTimeoutError::Timeout(back)) => {
+                        if stop.is_set() {
+                            return Ok(Step::Stop);
+                        }
+                        if delivery == shm_types::Delivery::Latest && newer_waiting() {
+                            drop(back); // superseded: its borrow goes back before the next one
+                            break;
+                        }
+                        handoff = back;
+                    }
+                    Err(crossbeam_channel::SendTimeoutError::Disconnected(_)) => {
+                        return Ok(Step::Stop)
+                    }
+                }
+            }
+            next = receive()?;
+        }
+        // Until the first frame, look every millisecond: the subscriber attaches its side of a
+        // new publisher's connection only when it looks (`receive`), and a lossless publisher
+        // that finds the queue full before that drops the frame as undeliverable.
+        let wait = if got_any { 200 } else { 1 };
+        Ok(Step::Wait(Duration::from_millis(wait)))
+    })
+    .map_err(|e| anyhow::anyhow!("{e}"))
 }
 
 /// `hub-worker once`: one observation file in, one KV file out (DESIGN §8).

@@ -12,10 +12,6 @@ pub struct SeqTracker {
 }
 
 impl SeqTracker {
-    /// The last sequence number observed, if any.
-    pub fn last(&self) -> Option<u64> {
-        self.last
-    }
 
     /// Observes `seq`; returns how many sequence numbers were skipped since the last one. A seq
     /// at or below the last means the publisher restarted: counting starts over from it.
