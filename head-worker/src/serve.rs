@@ -287,7 +287,12 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 silent_logged = true;
             }
             tm.tick();
-            Ok(Step::Wait(Duration::from_millis(200)))
+            // While waiting for a hub (before docking, or after a silence), look every
+            // millisecond: the subscriber attaches its side of a new publisher's connection only
+            // when it looks, and a lossless publisher that finds the queue full before that drops
+            // the sample as undeliverable.
+            let wait = if !docked || silent_logged { 1 } else { 200 };
+            Ok(Step::Wait(Duration::from_millis(wait)))
         },
     );
     let error = result.as_ref().err().map(|e| format!("{e:#}"));

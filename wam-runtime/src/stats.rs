@@ -12,7 +12,6 @@ pub struct SeqTracker {
 }
 
 impl SeqTracker {
-
     /// Observes `seq`; returns how many sequence numbers were skipped since the last one. A seq
     /// at or below the last means the publisher restarted: counting starts over from it.
     pub fn observe(&mut self, seq: u64) -> u64 {
