@@ -40,26 +40,34 @@ fn invalid(detail: String) -> WeightError {
     WeightError::Invalid { detail }
 }
 
+/// The checkpoint at `path`: when it is a Fast-WAM checkpoint, reduced to its `expert`
+/// (`video` or `action`, the prefix stripped) and the top-level tensors under `also`; else as it is.
+fn open_fastwam_expert(
+    path: &Path,
+    expert: &str,
+    also: Option<&str>,
+) -> Result<Checkpoint, WeightError> {
+    let c = Checkpoint::open(path)?;
+    let Some(prefix) = fastwam_prefix(&c, expert) else {
+        return Ok(c);
+    };
+    let extra = also.map(|a| format!(" and {a}*")).unwrap_or_default();
+    tracing::info!(
+        "{}: a Fast-WAM checkpoint: taking {prefix}*{extra}",
+        path.display()
+    );
+    c.rename(|n| match n.strip_prefix(prefix.as_str()) {
+        Some(rest) => Some(rest.to_string()),
+        None => also
+            .is_some_and(|a| n.starts_with(a))
+            .then(|| n.to_string()),
+    })
+}
+
 /// One source of the hub's DiT: a Fast-WAM checkpoint reduced to its video expert and proprio
 /// encoder, anything else as it is.
 fn open_dit_source(path: &Path) -> Result<Checkpoint, WeightError> {
-    let c = Checkpoint::open(path)?;
-    match fastwam_prefix(&c, "video") {
-        Some(prefix) => {
-            tracing::info!(
-                "{}: a Fast-WAM checkpoint: the hub takes {prefix}* and proprio_encoder.*",
-                path.display()
-            );
-            c.rename(|n| {
-                if let Some(rest) = n.strip_prefix(prefix.as_str()) {
-                    Some(rest.to_string())
-                } else {
-                    n.starts_with("proprio_encoder.").then(|| n.to_string())
-                }
-            })
-        }
-        None => Ok(c),
-    }
+    open_fastwam_expert(path, "video", Some("proprio_encoder."))
 }
 
 /// The hub's DiT weights from `paths`, merged, every tensor under its native name. Each
@@ -175,15 +183,5 @@ pub fn open_vae(path: &Path) -> Result<Checkpoint, WeightError> {
 /// A MoT head's action expert from `path`: ActionDiT names, or a Fast-WAM checkpoint's
 /// `mot.mixtures.action.*`.
 pub fn open_action_expert(path: &Path) -> Result<Checkpoint, WeightError> {
-    let c = Checkpoint::open(path)?;
-    match fastwam_prefix(&c, "action") {
-        Some(prefix) => {
-            tracing::info!(
-                "{}: a Fast-WAM checkpoint: the head takes {prefix}*",
-                path.display()
-            );
-            c.rename(|n| n.strip_prefix(prefix.as_str()).map(str::to_string))
-        }
-        None => Ok(c),
-    }
+    open_fastwam_expert(path, "action", None)
 }

@@ -168,20 +168,15 @@ impl Dtype {
         }
     }
 
-    fn from_torch(d: crate::torch::StorageType) -> Self {
-        use crate::torch::StorageType as T;
-        match d {
-            T::F64 => Dtype::F64,
-            T::F32 => Dtype::F32,
-            T::F16 => Dtype::F16,
-            T::BF16 => Dtype::BF16,
-            T::I64 => Dtype::I64,
-            T::I32 => Dtype::I32,
-            T::I16 => Dtype::I16,
-            T::I8 => Dtype::I8,
-            T::U8 => Dtype::U8,
-            T::Bool => Dtype::Bool,
-        }
+    /// Bytes per element (`None` for [`Dtype::Other`]).
+    pub fn size(&self) -> Option<usize> {
+        Some(match self {
+            Dtype::F64 | Dtype::I64 => 8,
+            Dtype::F32 | Dtype::I32 => 4,
+            Dtype::F16 | Dtype::BF16 | Dtype::I16 => 2,
+            Dtype::I8 | Dtype::U8 | Dtype::Bool => 1,
+            Dtype::Other(_) => return None,
+        })
     }
 
     /// The safetensors dtype of the same name (`None` for [`Dtype::Other`]).
@@ -233,7 +228,7 @@ struct Entry {
 
 /// A memory-mapped checkpoint: safetensors (one file, a sharded checkpoint's
 /// `*.safetensors.index.json`, or a directory of shards) or a torch `.pt` / `.pth` file
-/// ([`crate::torch`]), or several of them merged ([`Checkpoint::open_all`]). Tensors are named as
+/// ([`crate::torch`]), or several of them merged ([`Checkpoint::merge`]). Tensors are named as
 /// in the files until [`Checkpoint::rename`] maps them.
 pub struct Checkpoint {
     desc: String,
@@ -282,21 +277,6 @@ impl Checkpoint {
         };
         for f in files {
             store.add_file(&f)?;
-        }
-        Ok(store)
-    }
-
-    /// Opens every path ([`Checkpoint::open`]) into one store: a tensor name in two of them is an
-    /// error naming both files.
-    pub fn open_all(paths: &[PathBuf]) -> Result<Self, WeightError> {
-        let Some((first, rest)) = paths.split_first() else {
-            return Err(WeightError::Invalid {
-                detail: "no weights file given".into(),
-            });
-        };
-        let mut store = Self::open(first)?;
-        for p in rest {
-            store.merge(Self::open(p)?)?;
         }
         Ok(store)
     }
@@ -375,11 +355,13 @@ impl Checkpoint {
         if mmap.starts_with(b"PK") {
             let t = crate::torch::parse(&mmap).map_err(corrupt)?;
             for (name, tensor) in t.tensors {
-                let bytes = match &tensor.contiguous {
-                    Some(r) => Bytes::Mapped(r.clone()),
-                    None => Bytes::Owned(tensor.bytes(&mmap).into_owned()),
+                let bytes = match &tensor.placement {
+                    crate::torch::Placement::Contiguous(r) => Bytes::Mapped(r.clone()),
+                    crate::torch::Placement::Strided { .. } => {
+                        Bytes::Owned(tensor.bytes(&mmap).into_owned())
+                    }
                 };
-                let (dtype, shape) = (Dtype::from_torch(tensor.dtype), tensor.shape);
+                let (dtype, shape) = (tensor.dtype, tensor.shape);
                 tensors.push((
                     name,
                     Entry {
@@ -774,56 +756,30 @@ pub fn save_safetensors_as(
     bf16: impl Fn(&str) -> bool,
     metadata: Option<HashMap<String, String>>,
 ) -> Result<(), WeightError> {
-    struct T {
-        dtype: safetensors::Dtype,
-        shape: Vec<usize>,
-        data: Vec<u8>,
-    }
-    impl safetensors::View for &T {
-        fn dtype(&self) -> safetensors::Dtype {
-            self.dtype
-        }
-        fn shape(&self) -> &[usize] {
-            &self.shape
-        }
-        fn data(&self) -> std::borrow::Cow<'_, [u8]> {
-            std::borrow::Cow::Borrowed(&self.data)
-        }
-        fn data_len(&self) -> usize {
-            self.data.len()
-        }
-    }
-    let owned: Vec<(String, T)> = tensors
+    let raw: Vec<(String, RawTensor<'static>)> = tensors
         .iter()
         .map(|(name, shape, values)| {
-            let bf16 = bf16(name);
-            let data = if bf16 {
-                values
+            let (dtype, bytes): (Dtype, Vec<u8>) = if bf16(name) {
+                let bytes = values
                     .iter()
                     .flat_map(|v| half::bf16::from_f32(*v).to_bits().to_le_bytes())
-                    .collect()
+                    .collect();
+                (Dtype::BF16, bytes)
             } else {
-                values.iter().flat_map(|v| v.to_le_bytes()).collect()
+                (
+                    Dtype::F32,
+                    values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                )
             };
-            (
-                name.clone(),
-                T {
-                    dtype: if bf16 {
-                        safetensors::Dtype::BF16
-                    } else {
-                        safetensors::Dtype::F32
-                    },
-                    shape: shape.clone(),
-                    data,
-                },
-            )
+            let t = RawTensor {
+                dtype,
+                shape: shape.clone(),
+                bytes: std::borrow::Cow::Owned(bytes),
+            };
+            (name.clone(), t)
         })
         .collect();
-    safetensors::serialize_to_file(owned.iter().map(|(n, t)| (n.as_str(), t)), metadata, path)
-        .map_err(|e| WeightError::Io {
-            path: path.to_path_buf(),
-            detail: format!("{e:?}"),
-        })
+    save_raw(path, &raw, metadata)
 }
 
 /// One tensor to write as it is: its dtype, shape and row-major little-endian bytes.

@@ -111,9 +111,14 @@ fn hub_once(
     c.output().unwrap()
 }
 
-fn wamctl(args: &[&std::ffi::OsStr]) -> Output {
+/// `wamctl convert WHAT INPUT --out OUT EXTRA...`.
+fn convert(what: &str, input: &Path, out: &Path, extra: &[&std::ffi::OsStr]) -> Output {
     Command::new(bin_dir().join("wamctl"))
-        .args(args)
+        .args(["convert", what])
+        .arg(input)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
         .output()
         .unwrap()
 }
@@ -150,17 +155,17 @@ fn max_rel(a: &[f32], b: &[f32]) -> f64 {
 /// `wamctl convert fastwam` of a fixture into `dir`.
 fn convert_fastwam(fixture: &str, dir: &Path) -> Output {
     let f = fixtures();
-    wamctl(&[
-        "convert".as_ref(),
-        "fastwam".as_ref(),
-        f.join(fixture).as_os_str(),
-        "--out".as_ref(),
-        dir.as_os_str(),
-        "--stats".as_ref(),
-        f.join("fastwam_tiny_dataset_stats.json").as_os_str(),
-        "--num-heads".as_ref(),
-        "2".as_ref(),
-    ])
+    convert(
+        "fastwam",
+        &f.join(fixture),
+        dir,
+        &[
+            "--stats".as_ref(),
+            f.join("fastwam_tiny_dataset_stats.json").as_os_str(),
+            "--num-heads".as_ref(),
+            "2".as_ref(),
+        ],
+    )
 }
 
 #[test]
@@ -222,15 +227,12 @@ fn every_published_dit_format_gives_the_same_hub_cache() {
         tensors(&kv, &["k", "v", "context"]) == *first.as_ref().unwrap(),
         "legacy: K/V differ"
     );
-    let out = wamctl(&[
-        "convert".as_ref(),
-        "fastwam".as_ref(),
-        legacy_pt.as_os_str(),
-        "--out".as_ref(),
-        s.dir.join("legacy").as_os_str(),
-        "--num-heads".as_ref(),
-        "2".as_ref(),
-    ]);
+    let out = convert(
+        "fastwam",
+        &legacy_pt,
+        &s.dir.join("legacy"),
+        &["--num-heads".as_ref(), "2".as_ref()],
+    );
     assert!(out.status.success(), "{}", describe(&out));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
@@ -337,25 +339,23 @@ fn a_mix_of_namings_and_a_tensor_in_two_sources_are_refused_naming_them() {
         "{err}"
     );
     // `wamctl convert` refuses what it does not understand.
-    let out = wamctl(&[
-        "convert".as_ref(),
-        "fastwam".as_ref(),
-        f.join("proprio_encoder.safetensors").as_os_str(),
-        "--out".as_ref(),
-        s.dir.join("x").as_os_str(),
-    ]);
+    let out = convert(
+        "fastwam",
+        &f.join("proprio_encoder.safetensors"),
+        &s.dir.join("x"),
+        &[],
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success() && err.contains("not a Fast-WAM checkpoint"),
         "{err}"
     );
-    let out = wamctl(&[
-        "convert".as_ref(),
-        "vae".as_ref(),
-        f.join("proprio_encoder.safetensors").as_os_str(),
-        "--out".as_ref(),
-        s.dir.join("x.safetensors").as_os_str(),
-    ]);
+    let out = convert(
+        "vae",
+        &f.join("proprio_encoder.safetensors"),
+        &s.dir.join("x.safetensors"),
+        &[],
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success() && err.contains("not a Wan2.2 VAE"),
@@ -370,24 +370,12 @@ fn every_published_vae_format_gives_the_same_latent() {
     let obs = observation(&s, true);
     let f = fixtures();
     let converted = s.dir.join("vae.safetensors");
-    let out = wamctl(&[
-        "convert".as_ref(),
-        "vae".as_ref(),
-        f.join("Wan2.2_VAE_tiny.pth").as_os_str(),
-        "--out".as_ref(),
-        converted.as_os_str(),
-    ]);
+    let out = convert("vae", &f.join("Wan2.2_VAE_tiny.pth"), &converted, &[]);
     assert!(out.status.success(), "{}", describe(&out));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("left out: 110 decoder tensors"), "{stdout}");
     let converted_d = s.dir.join("vae-d.safetensors");
-    let out = wamctl(&[
-        "convert".as_ref(),
-        "vae".as_ref(),
-        f.join("diffusers/vae").as_os_str(),
-        "--out".as_ref(),
-        converted_d.as_os_str(),
-    ]);
+    let out = convert("vae", &f.join("diffusers/vae"), &converted_d, &[]);
     assert!(out.status.success(), "{}", describe(&out));
     // DiffSynth's layout: native names under a `model.` prefix.
     let prefixed = s.dir.join("vae-model-prefix.safetensors");
@@ -512,28 +500,22 @@ fn a_converted_fastwam_pipeline_runs_with_its_prompt_cache() {
     let out = convert_fastwam("fastwam_tiny_bf16.pt", &dir);
     assert!(out.status.success(), "{}", describe(&out));
     let prompts = dir.join("prompts.safetensors");
-    let out = wamctl(&[
-        "convert".as_ref(),
-        "prompts".as_ref(),
-        f.join("text_embeds").as_os_str(),
-        "--out".as_ref(),
-        prompts.as_os_str(),
-        "--config".as_ref(),
-        dir.join("pipeline.toml").as_os_str(),
-    ]);
+    let out = convert(
+        "prompts",
+        &f.join("text_embeds"),
+        &prompts,
+        &["--config".as_ref(), dir.join("pipeline.toml").as_os_str()],
+    );
     assert!(out.status.success(), "{}", describe(&out));
     assert!(String::from_utf8_lossy(&out.stdout).contains("3 masked rows zeroed"));
     // Embeddings that do not fit the pipeline's hub are refused, naming both.
     let narrow = s.config("[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[heads.c]\nkind = \"checksum\"\n");
-    let out = wamctl(&[
-        "convert".as_ref(),
-        "prompts".as_ref(),
-        f.join("text_embeds").as_os_str(),
-        "--out".as_ref(),
-        s.dir.join("p.safetensors").as_os_str(),
-        "--config".as_ref(),
-        narrow.as_os_str(),
-    ]);
+    let out = convert(
+        "prompts",
+        &f.join("text_embeds"),
+        &s.dir.join("p.safetensors"),
+        &["--config".as_ref(), narrow.as_os_str()],
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success()

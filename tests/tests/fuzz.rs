@@ -308,7 +308,7 @@ fn torch_zip_archives_and_pickles() {
             };
             for (_, t) in &f.tensors {
                 let n: usize = t.shape.iter().product();
-                assert_eq!(t.bytes(&bytes).len(), n * t.dtype.size());
+                assert_eq!(Some(t.bytes(&bytes).len()), t.dtype.size().map(|s| n * s));
             }
             true
         } else {

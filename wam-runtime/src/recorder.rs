@@ -11,7 +11,7 @@ use hdrhistogram::Histogram;
 use std::fs::OpenOptions;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 /// Highest value a histogram tracks: 60 s in ns.
 pub const MAX_TRACKABLE_NS: u64 = 60_000_000_000;
@@ -85,7 +85,6 @@ impl IntervalLog {
 pub struct HopRecorder {
     hops: HopHistograms,
     interval_start: SystemTime,
-    last_flush: std::time::Instant,
     /// `None` in memory, or once [`HopRecorder::take_log`] handed it to a writer thread.
     log: Option<IntervalLog>,
     stem: Option<String>,
@@ -120,7 +119,6 @@ impl HopRecorder {
         Ok(Self {
             hops: Vec::new(),
             interval_start: SystemTime::now(),
-            last_flush: std::time::Instant::now(),
             log: path.map(|path| IntervalLog {
                 path,
                 header_written: false,
@@ -167,19 +165,10 @@ impl HopRecorder {
         &self.hops[hop.0].1
     }
 
-    /// Flushes when the last flush is more than a second ago.
-    pub fn maybe_flush(&mut self) -> std::io::Result<()> {
-        if self.last_flush.elapsed() >= Duration::from_secs(1) {
-            self.flush()?;
-        }
-        Ok(())
-    }
-
     /// Appends one interval per non-empty hop to the log and starts new intervals (on this
     /// thread; [`crate::telemetry::Telemetry`] writes on a thread of its own instead).
     pub fn flush(&mut self) -> std::io::Result<()> {
         let now = SystemTime::now();
-        self.last_flush = std::time::Instant::now();
         let Some(log) = &mut self.log else {
             return Ok(());
         };
@@ -202,7 +191,6 @@ impl HopRecorder {
     /// interval's start and end.
     pub fn swap_interval(&mut self, spare: &mut HopHistograms) -> (SystemTime, SystemTime) {
         let now = SystemTime::now();
-        self.last_flush = std::time::Instant::now();
         std::mem::swap(&mut self.hops, spare);
         let start = std::mem::replace(&mut self.interval_start, now);
         (start, now)

@@ -9,35 +9,48 @@
 pub mod pickle;
 pub mod zip;
 
-pub use pickle::{StorageType, TensorRef, Value};
+use crate::weights::Dtype;
+pub use pickle::{TensorRef, Value};
 
-/// One tensor of a torch file: where its bytes are, or that they are strided.
+/// Where a tensor's elements lie in the archive.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Placement {
+    /// Row-major in one run of bytes (as `state_dict`s are).
+    Contiguous(std::ops::Range<usize>),
+    /// A strided view: the storage's bytes, the view's offset and strides in elements.
+    Strided {
+        storage: std::ops::Range<usize>,
+        offset: usize,
+        strides: Vec<usize>,
+    },
+}
+
+/// One tensor of a torch file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TorchTensor {
-    pub dtype: StorageType,
+    pub dtype: Dtype,
     pub shape: Vec<usize>,
-    /// The tensor's bytes in the archive when it is contiguous (row-major, as `state_dict`s are).
-    pub contiguous: Option<std::ops::Range<usize>>,
-    /// A strided view: the storage's bytes, the offset and strides in elements.
-    pub strided: Option<(std::ops::Range<usize>, u64, Vec<usize>)>,
+    pub placement: Placement,
 }
 
 impl TorchTensor {
     /// The tensor's bytes, row-major: borrowed from `archive` when contiguous, else gathered.
     pub fn bytes<'a>(&self, archive: &'a [u8]) -> std::borrow::Cow<'a, [u8]> {
-        if let Some(r) = &self.contiguous {
-            return std::borrow::Cow::Borrowed(&archive[r.clone()]);
-        }
-        let Some((storage, offset, strides)) = &self.strided else {
-            return std::borrow::Cow::Borrowed(&[]);
+        let (storage, offset, strides) = match &self.placement {
+            Placement::Contiguous(r) => return std::borrow::Cow::Borrowed(&archive[r.clone()]),
+            Placement::Strided {
+                storage,
+                offset,
+                strides,
+            } => (storage, *offset, strides),
         };
-        let es = self.dtype.size();
+        let es = self.dtype.size().unwrap_or(1);
         let data = &archive[storage.clone()];
         let n: usize = self.shape.iter().product();
         let mut out = Vec::with_capacity(n * es);
         let mut index = vec![0usize; self.shape.len()];
         for _ in 0..n {
-            let e = *offset as usize + index.iter().zip(strides).map(|(i, s)| i * s).sum::<usize>();
+            let e = offset + index.iter().zip(strides).map(|(i, s)| i * s).sum::<usize>();
             out.extend_from_slice(&data[e * es..(e + 1) * es]);
             for d in (0..index.len()).rev() {
                 index[d] += 1;
@@ -148,7 +161,11 @@ fn locate(
     let e = entries
         .get(&key)
         .ok_or_else(|| format!("its storage {key} is missing from the archive"))?;
-    let es = t.storage.dtype.size();
+    let es = t
+        .storage
+        .dtype
+        .size()
+        .ok_or_else(|| format!("its storage {key} has dtype {}", t.storage.dtype))?;
     let numel = usize::try_from(t.storage.numel).map_err(|_| "a huge storage".to_string())?;
     if numel.checked_mul(es).is_none_or(|n| n > e.len) {
         return Err(format!(
@@ -162,14 +179,13 @@ fn locate(
         .try_fold(1usize, |a, &d| a.checked_mul(d))
         .ok_or("a shape whose size overflows")?;
     let offset = usize::try_from(t.offset).map_err(|_| "a huge offset".to_string())?;
-    let storage = e.start..e.start + numel * es;
+    let tensor = |placement| TorchTensor {
+        dtype: t.storage.dtype.clone(),
+        shape: t.shape.clone(),
+        placement,
+    };
     if n == 0 {
-        return Ok(TorchTensor {
-            dtype: t.storage.dtype,
-            shape: t.shape.clone(),
-            contiguous: Some(e.start..e.start),
-            strided: None,
-        });
+        return Ok(tensor(Placement::Contiguous(e.start..e.start)));
     }
     // The last element the view reaches must lie inside the storage.
     let extent = t
@@ -194,22 +210,16 @@ fn locate(
         }
         expected *= d;
     }
-    Ok(if contiguous {
+    Ok(tensor(if contiguous {
         let start = e.start + offset * es;
-        TorchTensor {
-            dtype: t.storage.dtype,
-            shape: t.shape.clone(),
-            contiguous: Some(start..start + n * es),
-            strided: None,
-        }
+        Placement::Contiguous(start..start + n * es)
     } else {
-        TorchTensor {
-            dtype: t.storage.dtype,
-            shape: t.shape.clone(),
-            contiguous: None,
-            strided: Some((storage, t.offset, t.strides.clone())),
+        Placement::Strided {
+            storage: e.start..e.start + numel * es,
+            offset,
+            strides: t.strides.clone(),
         }
-    })
+    }))
 }
 
 #[cfg(test)]
@@ -255,7 +265,7 @@ mod tests {
         let f = parse(&a).unwrap();
         let (name, t) = &f.tensors[0];
         assert_eq!(name, "t");
-        assert!(t.contiguous.is_none());
+        assert!(matches!(t.placement, Placement::Strided { .. }));
         let got: Vec<f32> = t
             .bytes(&a)
             .chunks_exact(4)
@@ -265,7 +275,7 @@ mod tests {
         let a = archive(&tensor_pickle("0", 2, &[2, 2], &[2, 1], 6), &values);
         let f = parse(&a).unwrap();
         let t = &f.tensors[0].1;
-        assert!(t.contiguous.is_some());
+        assert!(matches!(t.placement, Placement::Contiguous(_)));
         assert_eq!(t.bytes(&a)[..4], 2f32.to_le_bytes());
     }
 

@@ -8,56 +8,31 @@
 //! a memo entry fetched many times costs nothing; nesting deeper than [`MAX_DEPTH`] is refused
 //! (so that neither evaluation nor dropping the result can overflow the stack).
 
+use crate::weights::Dtype;
 use std::rc::Rc;
 
 /// Nesting limit of containers (state dicts nest 2-4 deep).
 pub const MAX_DEPTH: u32 = 200;
 
-/// The element types of torch storages (`torch.FloatStorage` etc.).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StorageType {
-    F64,
-    F32,
-    F16,
-    BF16,
-    I64,
-    I32,
-    I16,
-    I8,
-    U8,
-    Bool,
-}
-
-impl StorageType {
-    fn from_name(name: &str) -> Option<Self> {
-        Some(match name {
-            "DoubleStorage" => Self::F64,
-            "FloatStorage" => Self::F32,
-            "HalfStorage" => Self::F16,
-            "BFloat16Storage" => Self::BF16,
-            "LongStorage" => Self::I64,
-            "IntStorage" => Self::I32,
-            "ShortStorage" => Self::I16,
-            "CharStorage" => Self::I8,
-            "ByteStorage" => Self::U8,
-            "BoolStorage" => Self::Bool,
-            _ => return None,
-        })
-    }
-
-    /// Bytes per element.
-    pub fn size(self) -> usize {
-        match self {
-            Self::F64 | Self::I64 => 8,
-            Self::F32 | Self::I32 => 4,
-            Self::F16 | Self::BF16 | Self::I16 => 2,
-            Self::I8 | Self::U8 | Self::Bool => 1,
-        }
-    }
+/// The element type of a torch storage type's name (`FloatStorage` etc.).
+fn storage_dtype(name: &str) -> Option<Dtype> {
+    Some(match name {
+        "DoubleStorage" => Dtype::F64,
+        "FloatStorage" => Dtype::F32,
+        "HalfStorage" => Dtype::F16,
+        "BFloat16Storage" => Dtype::BF16,
+        "LongStorage" => Dtype::I64,
+        "IntStorage" => Dtype::I32,
+        "ShortStorage" => Dtype::I16,
+        "CharStorage" => Dtype::I8,
+        "ByteStorage" => Dtype::U8,
+        "BoolStorage" => Dtype::Bool,
+        _ => return None,
+    })
 }
 
 /// The callables a torch pickle may name.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Global {
     /// `torch._utils._rebuild_tensor_v2(storage, offset, size, stride, requires_grad, hooks[, metadata])`.
     RebuildTensor,
@@ -66,23 +41,22 @@ pub enum Global {
     /// `collections.OrderedDict()`: state dicts.
     OrderedDict,
     /// `torch.FloatStorage` etc., named inside a persistent id.
-    Storage(StorageType),
+    Storage(Dtype),
 }
 
 impl Global {
     fn resolve(module: &str, name: &str) -> Result<Self, String> {
-        Ok(match (module, name) {
-            ("torch._utils", "_rebuild_tensor_v2") => Self::RebuildTensor,
-            ("torch._utils", "_rebuild_parameter") => Self::RebuildParameter,
-            ("collections", "OrderedDict") => Self::OrderedDict,
-            ("torch", s) if StorageType::from_name(s).is_some() => {
-                Self::Storage(StorageType::from_name(s).unwrap_or(StorageType::U8))
-            }
-            _ => {
-                return Err(format!(
-                    "the pickle names the global {module}.{name}, which a tensor checkpoint never needs; refused (nothing in the file is executed)"
-                ))
-            }
+        let known = match (module, name) {
+            ("torch._utils", "_rebuild_tensor_v2") => Some(Self::RebuildTensor),
+            ("torch._utils", "_rebuild_parameter") => Some(Self::RebuildParameter),
+            ("collections", "OrderedDict") => Some(Self::OrderedDict),
+            ("torch", s) => storage_dtype(s).map(Self::Storage),
+            _ => None,
+        };
+        known.ok_or_else(|| {
+            format!(
+                "the pickle names the global {module}.{name}, which a tensor checkpoint never needs; refused (nothing in the file is executed)"
+            )
         })
     }
 }
@@ -90,7 +64,7 @@ impl Global {
 /// A storage named by a persistent id: `('storage', type, key, location, numel)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StorageRef {
-    pub dtype: StorageType,
+    pub dtype: Dtype,
     /// The archive entry `<prefix>/data/<key>`.
     pub key: String,
     pub numel: u64,
@@ -129,8 +103,6 @@ pub enum Value {
     Global(Global),
     Storage(Rc<StorageRef>),
     Tensor(Rc<TensorRef>),
-    /// The MARK opcode's place on the stack.
-    Mark,
 }
 
 impl Value {
@@ -156,7 +128,6 @@ impl Value {
             Value::Global(_) => "global",
             Value::Storage(_) => "storage",
             Value::Tensor(_) => "tensor",
-            Value::Mark => "mark",
         }
     }
 
@@ -397,7 +368,7 @@ impl<'a> Machine<'a> {
             ) if &**tag == "storage" => {
                 let numel = numel.as_int("storage size")?;
                 self.push(Value::Storage(Rc::new(StorageRef {
-                    dtype: *dtype,
+                    dtype: dtype.clone(),
                     key: key.to_string(),
                     numel: u64::try_from(numel)
                         .map_err(|_| format!("negative storage size {numel}"))?,

@@ -14,13 +14,32 @@ use std::collections::BTreeSet;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+#[derive(clap::Args)]
 pub struct Args {
     pub checkpoint: PathBuf,
+    #[arg(long)]
     pub out: PathBuf,
+    /// Fast-WAM's `*_dataset_stats.json`: its `action` entry becomes DIR/stats.json.
+    #[arg(long)]
     pub stats: Option<PathBuf>,
+    /// Attention heads of the video expert (not in the weights' shapes; default dim / 128,
+    /// Wan2.2's head width).
+    #[arg(long)]
     pub num_heads: Option<usize>,
+    /// Actions per chunk of the MoT head (not in the weights; default 32, DESIGN §7).
+    #[arg(long, default_value_t = 32)]
     pub horizon: usize,
+    /// Which statistics normalize the actions: `min_max` (LIBERO) or `mean_std` (RoboTwin).
+    #[arg(long, default_value = "min_max")]
     pub normalization: String,
+}
+
+/// The distinct first segments of `names` (`mot`, `optimizer`, ...), for messages.
+fn top_keys<'a>(names: &[&'a str]) -> BTreeSet<&'a str> {
+    names
+        .iter()
+        .map(|n| n.split('.').next().unwrap_or(n))
+        .collect()
 }
 
 /// Axis `axis` of tensor `name`'s shape, or an error naming both.
@@ -170,10 +189,7 @@ pub fn convert(a: &Args) -> Result<()> {
     println!("read {}: {}", a.checkpoint.display(), describe(&c));
     let names = c.names();
     let Some(video) = dit::published::fastwam_prefix(&c, "video") else {
-        let tops: BTreeSet<&str> = names
-            .iter()
-            .map(|n| n.split('.').next().unwrap_or(n))
-            .collect();
+        let tops = top_keys(&names);
         bail!(
             "{}: not a Fast-WAM checkpoint: no mot.mixtures.video.* or dit.* tensors (its top-level keys with tensors: {tops:?})",
             a.checkpoint.display()
@@ -231,10 +247,7 @@ pub fn convert(a: &Args) -> Result<()> {
         .copied()
         .collect();
     if !left.is_empty() {
-        let tops: BTreeSet<&str> = left
-            .iter()
-            .map(|n| n.split('.').next().unwrap_or(n))
-            .collect();
+        let tops = top_keys(&left);
         println!(
             "left out: {} tensors under {tops:?} (not model weights)",
             left.len()

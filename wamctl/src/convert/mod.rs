@@ -25,24 +25,7 @@ use std::path::{Path, PathBuf};
 pub enum ConvertCmd {
     /// A Fast-WAM training checkpoint (.pt) into hub.safetensors, mot.safetensors, stats.json and
     /// pipeline.toml in DIR.
-    Fastwam {
-        checkpoint: PathBuf,
-        #[arg(long)]
-        out: PathBuf,
-        /// Fast-WAM's `*_dataset_stats.json`: its `action` entry becomes DIR/stats.json.
-        #[arg(long)]
-        stats: Option<PathBuf>,
-        /// Attention heads of the video expert (not in the weights' shapes; default dim / 128,
-        /// Wan2.2's head width).
-        #[arg(long)]
-        num_heads: Option<usize>,
-        /// Actions per chunk of the MoT head (not in the weights; default 32, DESIGN §7).
-        #[arg(long, default_value_t = 32)]
-        horizon: usize,
-        /// Which statistics normalize the actions: `min_max` (LIBERO) or `mean_std` (RoboTwin).
-        #[arg(long, default_value = "min_max")]
-        normalization: String,
-    },
+    Fastwam(fastwam::Args),
     /// The Wan2.2 VAE (Wan2.2_VAE.pth, a native or `model.`-prefixed safetensors file, or a
     /// diffusers vae/ directory) into one safetensors file of the encoder in native names.
     Vae {
@@ -63,21 +46,7 @@ pub enum ConvertCmd {
 
 pub fn run(cmd: ConvertCmd) -> Result<i32> {
     match cmd {
-        ConvertCmd::Fastwam {
-            checkpoint,
-            out,
-            stats,
-            num_heads,
-            horizon,
-            normalization,
-        } => fastwam::convert(&fastwam::Args {
-            checkpoint,
-            out,
-            stats,
-            num_heads,
-            horizon,
-            normalization,
-        }),
+        ConvertCmd::Fastwam(args) => fastwam::convert(&args),
         ConvertCmd::Vae { input, out } => vae::convert(&input, &out),
         ConvertCmd::Prompts {
             cache_dir,
