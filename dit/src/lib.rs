@@ -11,6 +11,8 @@
 //! - [`embed`]: the sinusoidal timestep embedding;
 //! - [`rope`]: interleaved RoPE, 1D and 3D, and its undo;
 //! - [`block`]: the one Wan2.2 DiT block forward of the hub, MoT and the action head;
+//! - [`wan`]: the hub's Wan2.2-TI2V-5B DiT over the conditioning frame and its `[hub.model]`
+//!   config; [`vae`]: the Wan2.2 VAE encoder and its `[hub.vae]` config;
 //! - [`attention`]: multi-head attention, parallel over heads, with a stable softmax;
 //! - [`weights`]: the checkpoint store (memory-mapped safetensors, sharded or not, and torch zip
 //!   files through [`torch`]; F32, BF16, F16; several merged, renamed from diffusers names) and
@@ -34,6 +36,8 @@ pub mod reference;
 pub mod rope;
 pub mod simd;
 pub mod torch;
+pub mod vae;
+pub mod wan;
 pub mod weights;
 
 pub use faer;

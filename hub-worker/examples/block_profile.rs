@@ -1,7 +1,7 @@
 //! One paper-width Wan block (dim 3072, ffn 14336, 98 tokens, prompt K/V cached) repeated, at a
 //! precision, for a profiler:
 //! `perf record -- target/release/examples/block_profile bf16 20`.
-use hub_worker::wan::WanHub;
+use dit::wan::WanHub;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();

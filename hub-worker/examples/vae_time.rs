@@ -1,6 +1,6 @@
 //! Times the VAE encoder on a 224x448 frame: `vae_time [DIM] [THREADS] [bf16|f32]` (seeded
 //! weights).
-use hub_worker::vae::VaeEncoder;
+use dit::vae::VaeEncoder;
 use std::time::Instant;
 fn main() {
     let dim: usize = std::env::args()
@@ -14,9 +14,9 @@ fn main() {
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global();
-    let cfg = wam_runtime::config::VaeConfig {
+    let cfg = dit::vae::Config {
         dim,
-        ..wam_runtime::config::VaeConfig::wan22()
+        ..dit::vae::Config::wan22()
     };
     let precision = match std::env::args().nth(3).as_deref() {
         Some("f32") => dit::Precision::F32,

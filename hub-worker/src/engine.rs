@@ -2,8 +2,8 @@
 
 use crate::prompts::{sha_hex, PromptBook, PromptError};
 use crate::synthetic::synthetic_kv;
-use crate::vae::VaeEncoder;
-use crate::wan::{HubError, PromptContext, WanHub};
+use dit::vae::VaeEncoder;
+use dit::wan::{HubError, PromptContext, WanHub};
 use shm_types::abi::bytes_as_f32;
 use shm_types::FrameEncoding;
 use shm_types::FrameHeader;
@@ -200,7 +200,7 @@ pub enum LoadError {
     #[error(transparent)]
     Prompt(#[from] PromptError),
     #[error(transparent)]
-    Vae(#[from] crate::vae::VaeError),
+    Vae(#[from] dit::vae::VaeError),
 }
 
 /// The model source of a pipeline's hub: weights from `[hub] weights` or seeded, prompts from

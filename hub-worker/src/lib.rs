@@ -1,13 +1,12 @@
 //! The hub: receives frames, computes the KV cache of every layer directly into the loaned
 //! shared-memory sample, and publishes it once for every docked head.
 //!
-//! KV sources: [`wan`] (the Wan2.2-TI2V-5B DiT over the conditioning frame, DESIGN §5.1) and
+//! KV sources: [`dit::wan`] (the Wan2.2-TI2V-5B DiT over the conditioning frame, DESIGN §5.1) and
 //! [`synthetic`] (a deterministic pattern of any shape, for profiling and integrity checks).
-//! [`vae`]: the Wan2.2 VAE encoder that turns an RGB8 camera frame into the latent (DESIGN §5.6).
+//! [`dit::vae`]: the Wan2.2 VAE encoder that turns an RGB8 camera frame into the latent (DESIGN
+//! §5.6). Both models live in `dit` beside their configs (`[hub.model]`, `[hub.vae]`).
 
 pub mod engine;
 pub mod frame;
 pub mod prompts;
 pub mod synthetic;
-pub mod vae;
-pub mod wan;

@@ -361,9 +361,9 @@ fn once(
     input: &Path,
     output: &Path,
 ) -> Result<()> {
+    use dit::wan::WanHub;
     use dit::weights::save_safetensors_as;
     use dit::{Checkpoint, Seeded};
-    use hub_worker::wan::WanHub;
     use shm_types::KvPart;
     let model = wam_runtime::config::load_hub_model(config)?;
     let obs = Checkpoint::open(input)?;
@@ -397,7 +397,7 @@ fn once(
         };
         let precision = wam_runtime::config::load_hub_precision(config)?;
         let mut w = dit::WithPrecision::new(source.as_mut(), precision);
-        let mut vae = hub_worker::vae::VaeEncoder::load(&mut w, &vcfg, size, from_file, threads)?;
+        let mut vae = dit::vae::VaeEncoder::load(&mut w, &vcfg, size, from_file, threads)?;
         let (lh, lw) = vae.latent_size();
         let mut z = vec![0.0; vcfg.z_dim * lh * lw];
         vae.encode_image(&image, &mut z)?;

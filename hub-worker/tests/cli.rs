@@ -70,8 +70,8 @@ fn once_writes_the_kv_that_the_model_computes() {
 }
 
 fn once_writes_in(kv_dtype: &str) {
+    use dit::wan::WanHub;
     use dit::{Checkpoint, Seeded};
-    use hub_worker::wan::WanHub;
     let dir =
         std::env::temp_dir().join(format!("hub-cli-once-ok-{kv_dtype}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

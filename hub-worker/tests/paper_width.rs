@@ -6,9 +6,9 @@
 //! layout are what this exercises at the real shape.
 
 use dit::reference::{f64s, layer_norm_modulated, linear, max_rel, rms_norm, rope_3d, silu};
+use dit::wan::WanHub;
 use dit::weights::Recording;
 use dit::{Precision, Seeded, WithPrecision};
-use hub_worker::wan::WanHub;
 use shm_types::KvPart;
 use std::collections::HashMap;
 

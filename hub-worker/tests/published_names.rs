@@ -79,7 +79,7 @@ fn the_hub_asks_for_exactly_the_published_dit_tensors_in_both_namings() {
     assert_eq!(layers, 30);
     model.num_layers = 1;
     let mut w = Requests::default();
-    let _hub = hub_worker::wan::WanHub::load(&mut w, &model, [1, 14, 28], 128, 1).unwrap();
+    let _hub = dit::wan::WanHub::load(&mut w, &model, [1, 14, 28], 128, 1).unwrap();
     // The requests of 30 blocks: block 0's under every index.
     let mut expected = Manifest::new();
     for (name, shape) in &w.asked {
@@ -134,12 +134,12 @@ fn the_vae_encoder_asks_for_exactly_the_published_encoder_tensors_in_both_naming
     let native = manifest("wan2.2-ti2v-5b.vae.native.json");
     let diffusers = manifest("wan2.2-ti2v-5b.vae.diffusers.json");
     assert_eq!(params(&native), 704_688_668);
-    let cfg = wam_runtime::config::VaeConfig::wan22();
+    let cfg = dit::vae::Config::wan22();
     let mut w = Requests {
         published: Some(native.clone()),
         asked: Vec::new(),
     };
-    let _vae = hub_worker::vae::VaeEncoder::load(&mut w, &cfg, (32, 32), false, 1).unwrap();
+    let _vae = dit::vae::VaeEncoder::load(&mut w, &cfg, (32, 32), false, 1).unwrap();
     let asked: Manifest = w.asked.into_iter().collect();
     let mut encoder: Manifest = native
         .iter()

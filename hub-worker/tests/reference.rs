@@ -2,9 +2,9 @@
 //! loops, on the tiny preset (3 layers, a 2 x 2 x 3 token grid so that every RoPE axis moves).
 
 use dit::reference::{attention, gelu, layer_norm, linear, max_rel, rms_norm, rope_3d, silu};
+use dit::wan::{Config, HubError, WanHub};
 use dit::weights::{save_safetensors, Recording};
 use dit::{Checkpoint, Init, Precision, Seeded, WeightSource, WithPrecision};
-use hub_worker::wan::{Config, HubError, WanHub};
 use shm_types::KvPart;
 use shm_types::KvValuesMut;
 use std::path::PathBuf;

@@ -248,7 +248,7 @@ impl PipelineConfig {
     }
 
     /// The KV shape a hub with `model` publishes for this pipeline's frames.
-    pub fn kv_shape_for(&self, model: &HubModelConfig) -> Result<KvShape, ConfigError> {
+    pub fn kv_shape_for(&self, model: &dit::wan::Config) -> Result<KvShape, ConfigError> {
         let [f, h, w] = self.frames.latent_size;
         let grid = [
             f / model.patch[0] as u32,
@@ -315,7 +315,7 @@ kind = "checksum"
         let paper = preset_hub_model("paper").unwrap();
         assert_eq!(
             paper,
-            HubModelConfig {
+            dit::wan::Config {
                 dim: 3072,
                 ffn_dim: 14336,
                 num_heads: 24,
@@ -330,6 +330,7 @@ kind = "checksum"
                 rope_theta: 10000.0,
             }
         );
+        assert_eq!(paper, dit::wan::Config::wan22_ti2v_5b());
         let demo = preset_hub_model("demo").unwrap();
         assert_eq!(
             (

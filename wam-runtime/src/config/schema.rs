@@ -325,56 +325,14 @@ pub struct HubSection {
     pub prompt_cache: usize,
     /// What `wamctl run` does when the hub exits on its own.
     pub supervision: Supervision,
-    pub model: HubModelConfig,
+    /// `[hub.model]`: the DiT's dimensions, defined beside the model (`dit::wan::Config`).
+    pub model: dit::wan::Config,
     /// `[hub.vae]`: with it, frames are RGB8 camera frames the hub encodes (DESIGN §5.6); an
     /// empty table takes the preset's values, keys given override them.
-    pub vae: Option<VaeConfig>,
+    pub vae: Option<dit::vae::Config>,
     /// The VAE's checkpoint (`Wan2.2_VAE.pth`, a safetensors file in native or `model.`-prefixed
     /// names, or a diffusers `vae/` directory), relative to the config file; unset: seeded.
     pub vae_weights: Option<PathBuf>,
-}
-
-/// `[hub.model]`: exactly the keys of DESIGN §7 (Wan2.2-TI2V-5B values in the paper preset).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct HubModelConfig {
-    pub dim: usize,
-    pub ffn_dim: usize,
-    pub num_heads: usize,
-    pub head_dim: usize,
-    pub num_layers: usize,
-    pub in_dim: usize,
-    pub patch: [usize; 3],
-    pub text_dim: usize,
-    pub freq_dim: usize,
-    pub eps: f64,
-    /// 0: no proprio row in the context.
-    pub proprio_dim: usize,
-    pub rope_theta: f64,
-}
-
-/// `[hub.vae]`: the Wan2.2 VAE encoder of DESIGN §5.6 and §7 (absent: frames carry latents).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct VaeConfig {
-    pub dim: usize,
-    pub z_dim: usize,
-    pub dim_mult: Vec<usize>,
-    pub num_res_blocks: usize,
-    pub temporal_downsample: Vec<bool>,
-}
-
-impl VaeConfig {
-    /// Wan2.2's encoder (DESIGN §7).
-    pub fn wan22() -> Self {
-        Self {
-            dim: 160,
-            z_dim: 48,
-            dim_mult: vec![1, 2, 4, 4],
-            num_res_blocks: 2,
-            temporal_downsample: vec![false, true, true],
-        }
-    }
 }
 
 /// One `[heads.NAME]` table: the keys every head has, and the rest for the head's own config.

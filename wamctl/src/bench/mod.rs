@@ -20,8 +20,8 @@ use anyhow::{bail, Result};
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
 use dit::simd::HugePageBuf;
+use dit::wan::WanHub;
 use dit::Precision;
-use hub_worker::wan::WanHub;
 use shm_types::{KvBuffer, KvDtype};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -451,21 +451,20 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
     for (label, cfg) in [
         (
             "VAE encoder, Wan2.2 (dim 160), 224x448 frame",
-            wam_runtime::config::VaeConfig::wan22(),
+            dit::vae::Config::wan22(),
         ),
         (
             "VAE encoder, demo preset (dim 8), 224x448 frame",
-            wam_runtime::config::VaeConfig {
+            dit::vae::Config {
                 dim: 8,
-                ..wam_runtime::config::VaeConfig::wan22()
+                ..dit::vae::Config::wan22()
             },
         ),
     ] {
         for precision in [Precision::F32, Precision::Bf16] {
             let mut seeded = dit::Seeded::new(0);
             let mut w = dit::WithPrecision::new(&mut seeded, precision);
-            let mut vae =
-                hub_worker::vae::VaeEncoder::load(&mut w, &cfg, (224, 448), false, threads)?;
+            let mut vae = dit::vae::VaeEncoder::load(&mut w, &cfg, (224, 448), false, threads)?;
             let rgb: Vec<u8> = (0..224 * 448 * 3).map(|i| (i * 31 % 251) as u8).collect();
             let (lh, lw) = vae.latent_size();
             let mut z = vec![0.0; cfg.z_dim * lh * lw];

@@ -400,7 +400,7 @@ impl IceoryxHop {
             // The fan-out figure: the hub's whole publish, its stores into the sample included,
             // made as the hub makes them on the machine's cores: one layer's K and V at a time
             // from a cache-warm f32 buffer, rounded by `store_bf16_par` for bf16 (as
-            // `hub_worker::wan` does), copied in parallel for f32 (the products' stores).
+            // `dit::wan` does), copied in parallel for f32 (the products' stores).
             let values = len * 4 / dtype.size();
             let mut kv = shm_types::KvValuesMut::from_words(sample.payload_mut(), dtype, values)
                 .ok_or_else(|| anyhow!("a sample of {len} words is not {values} {dtype} values"))?;

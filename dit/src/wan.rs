@@ -11,14 +11,57 @@
 //! Fast-WAM runs the video expert once per frame (`MoT.prefill_video_cache`,
 //! `src/fastwam/models/wan22/mot.py`).
 
-use dit::attention::{attention, AttentionScratch, KvSegment};
-use dit::block::{add_modulation, BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
-use dit::modules::{TextEmbedding, TimeEmbedding};
-use dit::rope::{RopeSplitError, RopeTable};
-use dit::{Init, Linear, Par, WeightError, WeightSource};
+use crate::attention::{attention, AttentionScratch, KvSegment};
+use crate::block::{add_modulation, BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
+use crate::modules::{TextEmbedding, TimeEmbedding};
+use crate::rope::{RopeSplitError, RopeTable};
+use crate::{Init, Linear, Par, WeightError, WeightSource};
 use shm_types::{KvLayout, KvPart, KvValuesMut};
 
-pub use wam_runtime::config::HubModelConfig as Config;
+use serde::{Deserialize, Serialize};
+
+/// The DiT's dimensions: the `[hub.model]` table of a pipeline file, exactly the keys of DESIGN §7.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub dim: usize,
+    pub ffn_dim: usize,
+    pub num_heads: usize,
+    pub head_dim: usize,
+    pub num_layers: usize,
+    pub in_dim: usize,
+    pub patch: [usize; 3],
+    pub text_dim: usize,
+    pub freq_dim: usize,
+    pub eps: f64,
+    /// 0: no proprio row in the context.
+    pub proprio_dim: usize,
+    pub rope_theta: f64,
+}
+
+impl Config {
+    /// Wan2.2-TI2V-5B, the paper's video expert: Wan2.2's `wan/configs/wan_ti2v_5B.py` (dim 3072,
+    /// ffn_dim 14336, 24 heads of 128, 30 layers, freq_dim 256, text_dim 4096, eps 1e-6, the
+    /// 48-channel latent of its VAE in patches of (1, 2, 2)), RoPE's θ = 10000 of `rope_params` in
+    /// `wan/modules/model.py`, and Fast-WAM's 8-dimensional proprio row (`proprio_encoder`,
+    /// `src/fastwam/models/wan22/wan_video_dit.py`). The `paper` preset's `[hub.model]`.
+    pub fn wan22_ti2v_5b() -> Self {
+        Self {
+            dim: 3072,
+            ffn_dim: 14336,
+            num_heads: 24,
+            head_dim: 128,
+            num_layers: 30,
+            in_dim: 48,
+            patch: [1, 2, 2],
+            text_dim: 4096,
+            freq_dim: 256,
+            eps: 1e-6,
+            proprio_dim: 8,
+            rope_theta: 10000.0,
+        }
+    }
+}
 
 /// Building or running the hub failed.
 #[derive(Debug, thiserror::Error)]
@@ -119,7 +162,7 @@ impl WanHub {
         let patch_len = cfg.in_dim * p[0] * p[1] * p[2];
         let bound = 1.0 / (patch_len as f32).sqrt();
         let patch_embedding = Linear {
-            weight: dit::Weight::load(
+            weight: crate::Weight::load(
                 w,
                 "patch_embedding.weight",
                 &[d, cfg.in_dim, p[0], p[1], p[2]],
@@ -176,7 +219,7 @@ impl WanHub {
             block_mod,
             rope,
             scratch,
-            par: dit::par(threads),
+            par: crate::par(threads),
             parallel_heads: threads > 1,
         })
     }
@@ -358,7 +401,7 @@ impl WanHub {
 }
 
 /// The cross-attention of a hub block (every hub block loads one).
-fn cross(b: &Block) -> &dit::block::CrossAttention {
+fn cross(b: &Block) -> &crate::block::CrossAttention {
     b.cross
         .as_ref()
         .expect("hub blocks are loaded with their cross-attention")
@@ -399,7 +442,7 @@ impl BlockStep<'_> {
                 let mut layer = std::mem::take(&mut sc.layer_kv);
                 let (k, v) = layer.split_at_mut(section);
                 self.run(b, e, sc, k, v, cross);
-                dit::bf16::store_bf16_par(&layer, &mut kv[start..start + 2 * section], self.par);
+                crate::bf16::store_bf16_par(&layer, &mut kv[start..start + 2 * section], self.par);
                 sc.layer_kv = layer;
             }
         }

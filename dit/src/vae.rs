@@ -9,11 +9,36 @@
 //! Upstream: Wan2.2's `Encoder3d.forward` and `WanVAE_.encode` (`wan/modules/vae2_2.py`) on a
 //! single frame (the first chunk of a video, so the temporal `time_conv`s are never reached).
 
-use dit::act::silu_inplace;
-use dit::linear::matmul_xwt;
-use dit::{Init, Par, WeightError, WeightSource};
+use crate::act::silu_inplace;
+use crate::linear::matmul_xwt;
+use crate::{Init, Par, WeightError, WeightSource};
 use rayon::prelude::*;
-use wam_runtime::config::VaeConfig;
+use serde::{Deserialize, Serialize};
+
+/// The encoder's dimensions: the `[hub.vae]` table of a pipeline file (DESIGN §5.6 and §7).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub dim: usize,
+    pub z_dim: usize,
+    pub dim_mult: Vec<usize>,
+    pub num_res_blocks: usize,
+    pub temporal_downsample: Vec<bool>,
+}
+
+impl Config {
+    /// Wan2.2's encoder: `_video_vae`'s defaults in `wan/modules/vae2_2.py` (dim 160, z_dim 48,
+    /// dim_mult [1, 2, 4, 4], 2 residual blocks, temporal downsampling [False, True, True]).
+    pub fn wan22() -> Self {
+        Self {
+            dim: 160,
+            z_dim: 48,
+            dim_mult: vec![1, 2, 4, 4],
+            num_res_blocks: 2,
+            temporal_downsample: vec![false, true, true],
+        }
+    }
+}
 
 /// Wan2.2's per-channel latent statistics (DESIGN §10), used unless the weights file has
 /// `latents_mean` / `latents_std`.
@@ -134,8 +159,8 @@ fn gemm_channels_last(
     out: &mut [f32],
     par: Par,
 ) {
-    use dit::faer::linalg::matmul::matmul;
-    use dit::faer::{Accum, MatMut, MatRef};
+    use crate::faer::linalg::matmul::matmul;
+    use crate::faer::{Accum, MatMut, MatRef};
     let out = &mut out[..p * o];
     out.par_chunks_mut(o)
         .with_min_len(1024)
@@ -144,7 +169,7 @@ fn gemm_channels_last(
     let lhs = MatRef::from_row_major_slice(w, o, k);
     let rhs = MatRef::from_column_major_slice(&x[..p * k], k, p);
     matmul(dst, Accum::Add, lhs, rhs, 1.0f32, par);
-    dit::simd::clear_upper_state();
+    crate::simd::clear_upper_state();
 }
 
 /// A convolution of a causal 3D conv (or a 2D conv) on one frame, as a GEMM.
@@ -154,7 +179,7 @@ pub struct Conv2d {
     pub weight: Vec<f32>,
     /// The same weight packed for the bf16 products, when the source's precision is bf16
     /// (DESIGN §11): the convolution is then im2col and one bf16 product.
-    pub packed: Option<dit::bf16::PackedBf16>,
+    pub packed: Option<crate::bf16::PackedBf16>,
     pub bias: Vec<f32>,
     pub in_c: usize,
     pub out_c: usize,
@@ -211,10 +236,10 @@ impl Conv2d {
         let bias = w.tensor(&format!("{prefix}.bias"), &[out_c], Init::Uniform(bound))?;
         // A BF16 file's values come back exactly from f32, so rounding here keeps them as they are.
         let (weight, packed) = match w.precision() {
-            dit::Precision::F32 => (weight, None),
-            dit::Precision::Bf16 => (
+            crate::Precision::F32 => (weight, None),
+            crate::Precision::Bf16 => (
                 Vec::new(),
-                Some(dit::bf16::PackedBf16::from_f32(
+                Some(crate::bf16::PackedBf16::from_f32(
                     &weight,
                     out_c,
                     k * k * in_c,
@@ -264,7 +289,7 @@ impl Conv2d {
             match &self.packed {
                 Some(p) => {
                     let o = self.out_c;
-                    dit::bf16::matmul_bf16(x, c, n, p, Some(&self.bias), out, o, par)
+                    crate::bf16::matmul_bf16(x, c, n, p, Some(&self.bias), out, o, par)
                 }
                 None => gemm_channels_last(x, n, c, &self.weight, self.out_c, &self.bias, out, par),
             }
@@ -289,7 +314,7 @@ impl Conv2d {
         };
         if let Some(packed) = &self.packed {
             // im2col rows gathered from x straight into the bf16 product's tiles: no f32 copy.
-            let fill = |rt: usize, tile: &mut dit::bf16::RowTile<'_>| {
+            let fill = |rt: usize, tile: &mut crate::bf16::RowTile<'_>| {
                 for i in 0..16 {
                     let p = rt * 16 + i;
                     if p >= n {
@@ -307,7 +332,7 @@ impl Conv2d {
                 }
             };
             let o = self.out_c;
-            dit::bf16::matmul_bf16_gather(n, fill, packed, Some(&self.bias), (out, o), par);
+            crate::bf16::matmul_bf16_gather(n, fill, packed, Some(&self.bias), (out, o), par);
             return;
         }
         let cols = &mut cols[..n * row_len];
@@ -349,8 +374,8 @@ impl Conv2d {
         out: &mut [f32],
         par: Par,
     ) -> bool {
-        use dit::faer::linalg::matmul::matmul;
-        use dit::faer::{Accum, MatMut, MatRef};
+        use crate::faer::linalg::matmul::matmul;
+        use crate::faer::{Accum, MatMut, MatRef};
         let (k, c, o) = (self.k, self.in_c, self.out_c);
         let pad = k / 2;
         let (hp, wp) = (h + 2 * pad, w + 2 * pad);
@@ -382,7 +407,7 @@ impl Conv2d {
                 matmul(dst, Accum::Add, lhs, rhs, 1.0f32, par);
             }
         }
-        dit::simd::clear_upper_state();
+        crate::simd::clear_upper_state();
         for y in 0..h {
             out[y * w * o..(y + 1) * w * o].copy_from_slice(&wide[y * wp * o..][..w * o]);
         }
@@ -528,7 +553,7 @@ pub struct Stage {
 
 /// The encoder, with its scratch sized for one frame size.
 pub struct VaeEncoder {
-    pub cfg: VaeConfig,
+    pub cfg: Config,
     pub conv_in: Conv2d,
     pub stages: Vec<Stage>,
     pub middle: (ResBlock, AttentionBlock, ResBlock),
@@ -562,7 +587,7 @@ impl VaeEncoder {
     /// `latents_std` from the source when it has them (false for seeded init).
     pub fn load(
         w: &mut dyn WeightSource,
-        cfg: &VaeConfig,
+        cfg: &Config,
         image: (usize, usize),
         file_stats: bool,
         threads: usize,
@@ -717,7 +742,7 @@ impl VaeEncoder {
             mean,
             std,
             image,
-            par: dit::par(threads),
+            par: crate::par(threads),
             bufs: std::array::from_fn(|_| vec![0.0; act]),
             cols: vec![0.0; cols],
             // q, k, v and vᵀ (each pixels × c) and the scores (pixels²).
@@ -900,7 +925,7 @@ impl AttentionBlock {
         let scale = 1.0 / (c as f32).sqrt();
         scores
             .par_chunks_mut(p)
-            .for_each(|row| dit::act::softmax_rows(row, p, scale));
+            .for_each(|row| crate::act::softmax_rows(row, p, scale));
         matmul_xwt(scores, p, vt, p, c, None, &mut t[..p * c], par);
         self.proj.forward(t, h, w, &mut [], out, par);
         add(&mut out[..p * c], &x[..p * c]);
