@@ -32,6 +32,15 @@ enum Cmd {
         /// Frames to publish (default: [pipeline] frames or duration_s).
         #[arg(long)]
         frames: Option<u64>,
+        /// Publish the frames of this recording (`wamctl run --record`) instead of our own.
+        #[arg(long)]
+        replay: Option<std::path::PathBuf>,
+        /// With --replay: times the pipeline's rate.
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// With --replay: one frame right after the other (lossless delivery paces them).
+        #[arg(long)]
+        as_fast_as_possible: bool,
         #[command(flatten)]
         args: ServeArgs,
     },
@@ -98,15 +107,56 @@ impl Outage {
 fn main() {
     process::init_logging("producer");
     let Cli {
-        cmd: Cmd::Serve { frames, args },
+        cmd:
+            Cmd::Serve {
+                frames,
+                replay,
+                speed,
+                as_fast_as_possible,
+                args,
+            },
     } = Cli::parse();
-    if let Err(e) = serve(frames, &args) {
+    let replay = replay.map(|dir| Replay {
+        dir,
+        rate_scale: if as_fast_as_possible {
+            None
+        } else {
+            Some(speed)
+        },
+    });
+    if let Err(e) = serve(frames, replay.as_ref(), &args) {
         tracing::error!("{e:#}");
         std::process::exit(1);
     }
 }
 
-fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
+/// `--replay`: the recording whose frames are published, and the pace.
+struct Replay {
+    dir: std::path::PathBuf,
+    /// Times the pipeline's rate; `None`: as fast as possible.
+    rate_scale: Option<f64>,
+}
+
+/// A recording's frames, read into memory before the first one is published (no disk on the
+/// schedule's path): each one's header as recorded and its payload.
+fn load_replay(r: &Replay) -> Result<Vec<(FrameHeader, Vec<u8>)>> {
+    use wam_runtime::recording::{FrameMeta, Indexed, Recording, FRAMES};
+    let rec = Recording::open(&r.dir)?;
+    let index: Vec<Indexed<FrameMeta>> = rec.index(FRAMES)?;
+    let mut payloads = rec.payloads(FRAMES)?;
+    let mut out = Vec::with_capacity(index.len());
+    for line in &index {
+        let mut bytes = Vec::new();
+        payloads.read(line, &mut bytes)?;
+        out.push((line.meta.header(), bytes));
+    }
+    if out.is_empty() {
+        anyhow::bail!("{}: the recording holds no frames", r.dir.display());
+    }
+    Ok(out)
+}
+
+fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Result<()> {
     let Worker {
         cfg,
         names,
@@ -114,9 +164,18 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
         run_dir,
         node,
     } = args.start("producer", |cfg| cfg.producer.cores.clone())?;
-    let measured_frames = frames.unwrap_or_else(|| cfg.frame_count());
+    let replayed = replay.map(load_replay).transpose()?;
     let warmup = cfg.pipeline.warmup_frames;
-    let total = warmup + measured_frames;
+    let total = match &replayed {
+        Some(r) => r.len() as u64,
+        None => warmup + frames.unwrap_or_else(|| cfg.frame_count()),
+    };
+    let measured_frames = total.saturating_sub(warmup);
+    // The last frame's sequence number: its outputs end the drain.
+    let last_seq = replayed
+        .as_ref()
+        .and_then(|r| r.last().map(|(h, _)| h.seq))
+        .unwrap_or(total.saturating_sub(1));
     let latent = cfg.latent_shape();
     let latent_values: usize = latent.iter().map(|&d| d as usize).product();
     // With the hub's VAE, frames are RGB8 camera frames [H, W, 3]; otherwise f32 latents.
@@ -125,6 +184,11 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
         Some((h, w)) => h * w * 3,
         None => latent_values * 4,
     };
+    let latent_bytes = replayed
+        .iter()
+        .flatten()
+        .map(|(_, b)| b.len())
+        .fold(latent_bytes, usize::max);
     let proprio_dim = cfg.hub.model.proprio_dim;
     let seed = cfg.producer.seed;
     let nan_every = cfg.producer.inject_nan_every.filter(|&n| n > 0);
@@ -228,7 +292,12 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
     base.set_prompt(&cfg.producer.prompt());
 
     process::mark_ready(&run_dir, "producer")?;
-    let schedule = Schedule::new(monotonic_ns(), cfg.pipeline.rate_hz, total);
+    let rate_hz = match replay.map(|r| r.rate_scale) {
+        None => cfg.pipeline.rate_hz,
+        Some(Some(scale)) => cfg.pipeline.rate_hz * scale,
+        Some(None) => 1e9,
+    };
+    let schedule = Schedule::new(monotonic_ns(), rate_hz, total);
     let drain_ns = (cfg.pipeline.drain_timeout_s * 1e9) as u64;
     let mut sent: u64 = 0;
     let mut last_send_ns = 0u64;
@@ -279,7 +348,30 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
                 Some(_) => schedule.due(sent, now),
                 None => None,
             };
-            if let (Some(k), Some((frame_pub, frame_notifier))) = (due, &frame_port) {
+            if let (Some(k), Some((frame_pub, frame_notifier)), Some(frames)) =
+                (due, &frame_port, &replayed)
+            {
+                let (header, bytes) = &frames[k as usize];
+                let sample = frame_pub
+                    .loan_slice_uninit(bytes.len())
+                    .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
+                let mut sample = sample.write_from_slice(bytes);
+                let h = sample.user_header_mut();
+                *h = *header;
+                h.t_intended_ns = schedule.intended_ns(k);
+                h.t_publish_ns = monotonic_ns();
+                let seq = h.seq;
+                let delivered = sample
+                    .send()
+                    .map_err(|e| anyhow!("publishing recorded frame {seq} failed: {e:?}"))?;
+                outage.observe(seq, delivered, seq >= warmup, &mut tm.stats);
+                frame_notifier
+                    .notify()
+                    .map_err(|e| anyhow!("cannot wake the hub: {e:?}"))?;
+                sent += 1;
+                tm.stats.published += u64::from(seq >= warmup);
+                last_send_ns = monotonic_ns();
+            } else if let (Some(k), Some((frame_pub, frame_notifier))) = (due, &frame_port) {
                 let sample = frame_pub
                     .loan_slice_uninit(latent_bytes)
                     .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
@@ -347,7 +439,7 @@ fn serve(frames: Option<u64>, args: &ServeArgs) -> Result<()> {
                             .entry(format!("output.transport[{}]", link.name))
                             .or_default() += skipped;
                     }
-                    if h.seq + 1 >= total {
+                    if h.seq >= last_seq {
                         link.got_last = true;
                     }
                     if let (Some(dir), true, [gh, gw]) = (

@@ -379,6 +379,15 @@ pub fn bytes_as_f32(bytes: &[u8]) -> Option<&[f32]> {
     (head.is_empty() && tail.is_empty()).then_some(body)
 }
 
+/// The bytes of `values` (little-endian on every target this runs on), for writing them out.
+pub fn f32_as_bytes(values: &[f32]) -> &[u8] {
+    // SAFETY: f32 has no padding and no invalid bit patterns as bytes; u8's alignment is 1 and
+    // the byte length is exactly the slice's, so the view covers the same memory, borrowed.
+    unsafe {
+        std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -117,6 +117,16 @@ impl ChannelQos {
         }
     }
 
+    /// The same channel with one more reader: `wamctl run --record` creates every channel this
+    /// way before any process starts, so its recorder takes no process's reader slot (an opener
+    /// asking for fewer readers than the service has is accepted).
+    pub fn plus_reader(self) -> Self {
+        Self {
+            readers: self.readers.max(1) + 1,
+            ..self
+        }
+    }
+
     pub fn max_subscribers(&self) -> usize {
         self.readers.max(1) + SPARE_READERS
     }

@@ -7,6 +7,7 @@ pub mod clock;
 pub mod config;
 pub mod process;
 pub mod recorder;
+pub mod recording;
 pub mod report;
 pub mod stats;
 pub mod telemetry;

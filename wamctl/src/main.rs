@@ -3,6 +3,8 @@
 mod bench;
 mod convert;
 mod launch;
+mod record;
+mod replay;
 mod shm;
 
 use anyhow::Result;
@@ -34,6 +36,36 @@ enum Cmd {
         #[arg(long)]
         run_dir: Option<PathBuf>,
         /// iceoryx2 service namespace (default: the config's [pipeline] namespace).
+        #[arg(long)]
+        ns: Option<String>,
+        /// Record the run into DIR: frames, every head's outputs and, with `[pipeline]
+        /// record_kv = true`, every KV cache (default: the config's `[pipeline] record`).
+        #[arg(long, value_name = "DIR")]
+        record: Option<PathBuf>,
+    },
+    /// Run a recorded pipeline again on its recorded frames (or, with --kv, its recorded KV
+    /// caches straight to the heads, no hub) and compare every head's outputs with the recording.
+    Replay {
+        /// A directory written by `wamctl run --record`.
+        dir: PathBuf,
+        /// Run this pipeline instead of the recorded one (other heads, other weights).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Times the recorded rate.
+        #[arg(long, default_value_t = 1.0, conflicts_with = "as_fast_as_possible")]
+        speed: f64,
+        /// Publish as fast as the pipeline takes the samples (with `latest` delivery the hub
+        /// then skips frames; skipped frames are not compared).
+        #[arg(long)]
+        as_fast_as_possible: bool,
+        /// Publish the recorded KV caches to the heads, with no hub.
+        #[arg(long)]
+        kv: bool,
+        /// Largest max|a − b| / max|b| of a frame's outputs that still passes (0: bit-identical).
+        #[arg(long, default_value_t = 0.0)]
+        tolerance: f64,
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
         #[arg(long)]
         ns: Option<String>,
     },
@@ -99,9 +131,30 @@ fn main() {
             frames,
             run_dir,
             ns,
+            record,
         } => launch::run(launch::RunArgs {
             config: config.unwrap_or_else(|| PathBuf::from("configs/demo.toml")),
             frames,
+            run_dir,
+            ns,
+            record,
+            replay: None,
+        }),
+        Cmd::Replay {
+            dir,
+            config,
+            speed,
+            as_fast_as_possible,
+            kv,
+            tolerance,
+            run_dir,
+            ns,
+        } => replay::replay(replay::ReplayArgs {
+            dir,
+            config,
+            speed: (!as_fast_as_possible).then_some(speed),
+            kv,
+            tolerance,
             run_dir,
             ns,
         }),

@@ -24,13 +24,14 @@ impl Pool {
 }
 
 /// The pools of `cfg`: the KV channel (the hub's), the frames channel (the producer's), and the
-/// heads' output channels.
-pub fn pools(cfg: &PipelineConfig) -> Result<Vec<Pool>, wam_runtime::ConfigError> {
+/// heads' output channels; `recorded`: each with the recorder's reader slot too.
+pub fn pools(cfg: &PipelineConfig, recorded: bool) -> Result<Vec<Pool>, wam_runtime::ConfigError> {
     let delivery = cfg.pipeline.delivery;
+    let qos = |q: ChannelQos| if recorded { q.plus_reader() } else { q };
     let layout = cfg.hub_kv_shape()?.layout();
     let kv = Pool {
         channel: "kv",
-        samples: ChannelQos::new(delivery, cfg.heads.len()).pool_samples(),
+        samples: qos(ChannelQos::new(delivery, cfg.heads.len())).pool_samples(),
         sample_bytes: cfg.pipeline.kv_dtype.words(layout.total_len()) * 4,
     };
     let frame_bytes = match cfg.image_size() {
@@ -45,13 +46,13 @@ pub fn pools(cfg: &PipelineConfig) -> Result<Vec<Pool>, wam_runtime::ConfigError
     };
     let frames = Pool {
         channel: "frames",
-        samples: ChannelQos::new(delivery, 1).pool_samples(),
+        samples: qos(ChannelQos::frames(delivery)).pool_samples(),
         sample_bytes: frame_bytes,
     };
     // Head outputs are small (an action chunk is a few KB): one page-sized sample bounds them.
     let outputs = Pool {
         channel: "head outputs",
-        samples: cfg.heads.len() * ChannelQos::head_output(delivery).pool_samples(),
+        samples: cfg.heads.len() * qos(ChannelQos::head_output(delivery)).pool_samples(),
         sample_bytes: 4096,
     };
     Ok(vec![kv, frames, outputs])
@@ -108,7 +109,7 @@ mod tests {
     #[test]
     fn the_paper_transport_pools_are_sized_from_the_config_and_refused_in_64_mb() {
         let cfg = paper_transport();
-        let bf16 = pools(&cfg).unwrap();
+        let bf16 = pools(&cfg, false).unwrap();
         // Two checksum heads, latest delivery: 3 subscribers x (buffer 1 + borrowed 1) + 1 loan.
         assert_eq!(bf16[0].samples, 7);
         assert_eq!(bf16[0].sample_bytes, (30 * 2 * 98 * 3072 + 129 * 4096) * 2);
@@ -122,9 +123,11 @@ mod tests {
         let mut f32_cfg = cfg.clone();
         f32_cfg.pipeline.kv_dtype = shm_types::KvDtype::F32;
         assert_eq!(
-            pools(&f32_cfg).unwrap()[0].sample_bytes,
+            pools(&f32_cfg, false).unwrap()[0].sample_bytes,
             2 * bf16[0].sample_bytes
         );
+        // A recorded run's recorder takes one more reader slot on every channel: 4 x 2 + 1.
+        assert_eq!(pools(&cfg, true).unwrap()[0].samples, 9);
     }
 
     #[test]

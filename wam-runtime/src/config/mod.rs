@@ -15,6 +15,9 @@
 //! wakeup = "waitset"    # | "spin" (busy-poll: lowest latency, one core at 100 %)
 //! ready_timeout_s = 60.0
 //! drain_timeout_s = 5.0 # after the last frame, how long the producer waits for outputs
+//! record = "recording"  # optional: record the run there (relative to the run directory;
+//!                       # `wamctl run --record DIR` overrides), format in `recording.rs`
+//! record_kv = false     # record every KV cache too (in the pipeline's kv_dtype)
 //!
 //! [frames]
 //! latent_size = [1, 14, 28]   # F, H_l, W_l of the latent; C_in is hub.model.in_dim

@@ -20,6 +20,10 @@ pub struct PipelineSection {
     pub wakeup: Wakeup,
     pub ready_timeout_s: f64,
     pub drain_timeout_s: f64,
+    /// Where `wamctl run` records the run (relative to the run directory); unset: not recorded.
+    pub record: Option<PathBuf>,
+    /// Record every KV cache too (`record` or `--record` must be set).
+    pub record_kv: bool,
 }
 
 impl Default for PipelineSection {
@@ -35,6 +39,8 @@ impl Default for PipelineSection {
             wakeup: Wakeup::Waitset,
             ready_timeout_s: 60.0,
             drain_timeout_s: 5.0,
+            record: None,
+            record_kv: false,
         }
     }
 }

@@ -17,10 +17,11 @@ mod control;
 mod resources;
 mod supervisor;
 
+use crate::record::{RecordSpec, Recorder};
 use child::{bin_dir, last_error, Program, Role, Spec};
 pub use control::head_control;
 use control::CONTROL_DIR;
-use supervisor::Launcher;
+pub(crate) use supervisor::Launcher;
 
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
@@ -35,6 +36,17 @@ pub struct RunArgs {
     pub frames: Option<u64>,
     pub run_dir: Option<PathBuf>,
     pub ns: Option<String>,
+    /// `--record DIR` (else the config's `[pipeline] record`, relative to the run directory).
+    pub record: Option<PathBuf>,
+    /// `wamctl replay`: what is replayed instead of the producer's own frames.
+    pub replay: Option<crate::replay::Source>,
+}
+
+/// How a run ended, for `wamctl replay` to compare.
+pub struct RunOutcome {
+    pub code: i32,
+    /// Where this run's recording went, if it recorded.
+    pub recording: Option<PathBuf>,
 }
 
 /// `runs/20261213-034501` (UTC).
@@ -63,7 +75,13 @@ fn timestamp_dir() -> PathBuf {
 }
 
 pub fn run(args: RunArgs) -> Result<i32> {
+    Ok(run_pipeline(args)?.code)
+}
+
+pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
     let cfg = PipelineConfig::load(&args.config)?;
+    let replay = args.replay.as_ref();
+    let kv_replay = replay.is_some_and(|r| r.kv);
     let available = process::available_cores();
     cfg.check_cores(&available)?;
     // Every head table checked (keys, values, expected shape) before anything starts; no head
@@ -75,12 +93,17 @@ pub fn run(args: RunArgs) -> Result<i32> {
         }
     }
     // The shared-memory pools fit in /dev/shm, or nothing starts.
+    let recording = args.record.is_some() || cfg.pipeline.record.is_some() || replay.is_some();
     if let Some(free) = crate::shm::free_bytes("/dev/shm") {
-        crate::shm::check(&crate::shm::pools(&cfg)?, free).map_err(anyhow::Error::msg)?;
+        crate::shm::check(&crate::shm::pools(&cfg, recording)?, free)
+            .map_err(anyhow::Error::msg)?;
     }
     let ns = args.ns.unwrap_or_else(|| cfg.pipeline.namespace.clone());
     shm_types::ServiceNames::new(&ns)?;
-    let frames = args.frames.unwrap_or_else(|| cfg.frame_count());
+    let frames = match replay {
+        Some(r) => r.frames,
+        None => args.frames.unwrap_or_else(|| cfg.frame_count()),
+    };
     if frames == 0 {
         bail!("--frames 0: publish at least one frame");
     }
@@ -118,6 +141,32 @@ pub fn run(args: RunArgs) -> Result<i32> {
     meta.write(&run_dir)?;
     let stop = StopFlag::install()?;
     process::cleanup_stale_nodes();
+    // The recorder opens every channel first, with a reader slot of its own.
+    let record = match (replay, &args.record, &cfg.pipeline.record) {
+        (Some(_), _, _) => Some(RecordSpec {
+            dir: run_dir.join("recording"),
+            frames: false,
+            kv: false,
+        }),
+        (None, Some(dir), _) => Some(RecordSpec {
+            dir: dir.clone(),
+            frames: true,
+            kv: cfg.pipeline.record_kv,
+        }),
+        (None, None, Some(dir)) => Some(RecordSpec {
+            dir: run_dir.join(dir),
+            frames: true,
+            kv: cfg.pipeline.record_kv,
+        }),
+        (None, None, None) => None,
+    };
+    let recorder = match &record {
+        Some(spec) => {
+            println!("recording into {}", spec.dir.display());
+            Some(Recorder::start(&cfg, &config_abs, &ns, spec)?)
+        }
+        None => None,
+    };
     let pid_file = run_dir.join("wamctl.pid");
     std::fs::write(&pid_file, format!("{}\n", std::process::id()))?;
 
@@ -156,14 +205,17 @@ pub fn run(args: RunArgs) -> Result<i32> {
         .cores
         .clone()
         .unwrap_or_else(|| default_cores(&available, CoreRole::Hub));
-    l.spawn(Spec {
-        name: "hub".into(),
-        role: Role::Hub,
-        program: Program::Worker("hub-worker"),
-        extra: Vec::new(),
-        cores: hub_cores,
-        supervision: cfg.hub.supervision,
-    })?;
+    // Replaying recorded caches: no hub computes, wamctl publishes them.
+    if !kv_replay {
+        l.spawn(Spec {
+            name: "hub".into(),
+            role: Role::Hub,
+            program: Program::Worker("hub-worker"),
+            extra: Vec::new(),
+            cores: hub_cores,
+            supervision: cfg.hub.supervision,
+        })?;
+    }
     for (i, h) in cfg.heads.iter().enumerate() {
         let cores = h
             .cores
@@ -218,17 +270,26 @@ pub fn run(args: RunArgs) -> Result<i32> {
     }
 
     // Phase 2: the producer runs its frames; heads (and a supervised hub) may fail and come back.
-    if !fatal {
+    if !fatal && kv_replay {
+        if let (Some(r), Some(rec)) = (replay, &recorder) {
+            let published = crate::replay::publish_kv(r, &cfg, &ns, &stop, &mut l)?;
+            crate::replay::drain_outputs(rec, published, &cfg, &stop, &mut l);
+        }
+    } else if !fatal {
         let producer_cores = cfg
             .producer
             .cores
             .clone()
             .unwrap_or_else(|| default_cores(&available, CoreRole::Producer));
+        let mut extra = vec!["--frames".into(), frames.to_string()];
+        if let Some(r) = replay {
+            extra.extend(r.producer_args());
+        }
         l.spawn(Spec {
             name: "producer".into(),
             role: Role::Producer,
             program: Program::Worker("producer"),
-            extra: vec!["--frames".into(), frames.to_string()],
+            extra,
             cores: producer_cores,
             supervision: Supervision::default(),
         })?;
@@ -272,6 +333,28 @@ pub fn run(args: RunArgs) -> Result<i32> {
     }
     l.stop_all(Duration::from_secs(5));
     let _ = std::fs::remove_file(&pid_file);
+    if let (Some(rec), Some(spec)) = (recorder, &record) {
+        match rec.finish() {
+            Ok(streams) => {
+                let parts: Vec<String> = streams
+                    .iter()
+                    .map(|(name, s)| format!("{name} {} ({} dropped)", s.records, s.dropped))
+                    .collect();
+                println!("recorded into {}: {}", spec.dir.display(), parts.join(", "));
+                let dropped: u64 = streams.values().map(|s| s.dropped).sum();
+                if dropped > 0 {
+                    l.event(
+                        "recorder",
+                        "dropped",
+                        format!("{dropped} samples not recorded: the disk was behind"),
+                    );
+                }
+            }
+            Err(e) => l
+                .failures
+                .push(format!("recording into {}: {e:#}", spec.dir.display())),
+        }
+    }
     if stop.is_set() {
         l.failures
             .push("wamctl was interrupted (SIGINT/SIGTERM) before the run finished".into());
@@ -289,12 +372,11 @@ pub fn run(args: RunArgs) -> Result<i32> {
         "report: {}  (plot: percentiles.svg, per hop: hgrm/)",
         run_dir.join("summary.json").display()
     );
-    if l.failures.is_empty() {
-        Ok(0)
-    } else {
-        for f in &l.failures {
-            eprintln!("error: {f}");
-        }
-        Ok(1)
+    for f in &l.failures {
+        eprintln!("error: {f}");
     }
+    Ok(RunOutcome {
+        code: i32::from(!l.failures.is_empty()),
+        recording: record.map(|r| r.dir),
+    })
 }

@@ -29,7 +29,7 @@ pub(super) struct Exit {
 /// How often the supervisor looks at its timers and control requests when nothing exits.
 pub(super) const TICK: Duration = Duration::from_millis(10);
 
-pub(super) struct Launcher {
+pub(crate) struct Launcher {
     pub(super) procs: Vec<Proc>,
     pub(super) failures: Vec<String>,
     pub(super) events: Vec<SupervisionEvent>,
@@ -128,7 +128,7 @@ impl Launcher {
         Ok(())
     }
 
-    pub(super) fn event(&mut self, process: &str, action: &str, reason: String) -> usize {
+    pub(crate) fn event(&mut self, process: &str, action: &str, reason: String) -> usize {
         self.events.push(SupervisionEvent {
             process: process.to_string(),
             at_s: self.t0.elapsed().as_secs_f64(),
@@ -159,7 +159,7 @@ impl Launcher {
 
     /// Reaps exited children, restarts those whose policy says so, answers control requests.
     /// Returns true when a hub or producer failed for good (the run must end).
-    pub(super) fn poll(&mut self) -> bool {
+    pub(crate) fn poll(&mut self) -> bool {
         let mut fatal = false;
         let mut died = false;
         let now = Instant::now();
@@ -259,7 +259,7 @@ impl Launcher {
     }
 
     /// Blocks until a child exits or the ticker fires (at most [`TICK`]).
-    pub(super) fn wait(&mut self) {
+    pub(crate) fn wait(&mut self) {
         crossbeam_channel::select! {
             recv(self.exits) -> e => self.exited.extend(e.ok()),
             recv(self.ticker) -> _ => {}

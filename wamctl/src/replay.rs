@@ -1,0 +1,361 @@
+//! `wamctl replay DIR`: runs a recorded pipeline again on its recorded inputs and compares every
+//! head's outputs with the recorded ones.
+//!
+//! Two sources: the recorded frames, which the producer publishes to a hub in place of its own
+//! (`producer serve --replay DIR`), or with `--kv` the recorded KV caches, which wamctl publishes
+//! straight to the heads with no hub running. Either way this run records its heads' outputs
+//! into `<run_dir>/recording` and compares them frame by frame (by sequence number) with the
+//! recording's. The heads' noise derives from their seed and the frame's sequence number, so the
+//! same weights and seed give bit-identical outputs.
+
+use crate::launch::{Launcher, RunArgs};
+use crate::record::Recorder;
+use anyhow::{anyhow, bail, Context, Result};
+use iceoryx2::service::port_factory::PortFactory;
+use shm_types::qos::{self, ChannelQos};
+use shm_types::{KvHeader, ServiceNames};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+use wam_runtime::recording::{
+    f32s, head_stream, FrameMeta, Indexed, KvMeta, OutputMeta, Recording, FRAMES, KV,
+};
+use wam_runtime::{monotonic_ns, PipelineConfig, StopFlag};
+
+/// What a replay publishes.
+#[derive(Debug, Clone)]
+pub struct Source {
+    pub dir: PathBuf,
+    /// The recorded KV caches straight to the heads (no hub) instead of the frames to a hub.
+    pub kv: bool,
+    /// Times the recorded rate; `None`: as fast as the pipeline takes them.
+    pub speed: Option<f64>,
+    /// The samples to publish.
+    pub frames: u64,
+}
+
+impl Source {
+    /// The producer's arguments for a frame replay.
+    pub fn producer_args(&self) -> Vec<String> {
+        let mut a = vec!["--replay".into(), self.dir.display().to_string()];
+        match self.speed {
+            Some(s) => a.extend(["--speed".into(), s.to_string()]),
+            None => a.push("--as-fast-as-possible".into()),
+        }
+        a
+    }
+}
+
+pub struct ReplayArgs {
+    pub dir: PathBuf,
+    pub config: Option<PathBuf>,
+    pub speed: Option<f64>,
+    pub kv: bool,
+    pub tolerance: f64,
+    pub run_dir: Option<PathBuf>,
+    pub ns: Option<String>,
+}
+
+pub fn replay(args: ReplayArgs) -> Result<i32> {
+    let rec = Recording::open(&args.dir)
+        .with_context(|| format!("{} is not a recording", args.dir.display()))?;
+    // The recorded pipeline file where it was (its relative paths resolve there), else its copy.
+    let config = match args.config {
+        Some(c) => c,
+        None if rec.manifest.config_source.exists() => rec.manifest.config_source.clone(),
+        None => args.dir.join("config.toml"),
+    };
+    let frames = if args.kv {
+        if !rec.has(KV) {
+            bail!(
+                "{}: recorded without its KV caches: record with `[pipeline] record_kv = true` to replay with --kv",
+                args.dir.display()
+            );
+        }
+        rec.index::<KvMeta>(KV)?.len() as u64
+    } else {
+        if !rec.has(FRAMES) {
+            bail!("{}: no recorded frames", args.dir.display());
+        }
+        rec.index::<FrameMeta>(FRAMES)?.len() as u64
+    };
+    if frames == 0 {
+        bail!("{}: the recording holds no samples", args.dir.display());
+    }
+    let cfg = PipelineConfig::load(&config)?;
+    println!(
+        "replaying {} ({frames} {} {}) through {}",
+        args.dir.display(),
+        if args.kv { "KV caches" } else { "frames" },
+        match args.speed {
+            Some(s) => format!("at {s}x the recorded rate"),
+            None => "as fast as possible".into(),
+        },
+        config.display()
+    );
+    let outcome = crate::launch::run_pipeline(RunArgs {
+        config,
+        frames: None,
+        run_dir: args.run_dir,
+        ns: args.ns,
+        record: None,
+        replay: Some(Source {
+            dir: args.dir.clone(),
+            kv: args.kv,
+            speed: args.speed,
+            frames,
+        }),
+    })?;
+    let Some(replayed) = outcome.recording else {
+        bail!("the replay recorded nothing");
+    };
+    let replayed = Recording::open(&replayed)?;
+    let inputs = replayed_inputs(&rec, args.kv)?;
+    let lossless = cfg.pipeline.delivery == shm_types::Delivery::Lossless;
+    let mut ok = outcome.code == 0;
+    println!("outputs against {}:", args.dir.display());
+    for h in &cfg.heads {
+        let d = compare_head(&rec, &replayed, &h.name, &inputs)?;
+        println!("  {}", d.line());
+        ok &= d.passes(args.tolerance, lossless);
+    }
+    Ok(if ok { 0 } else { 1 })
+}
+
+/// The sequence numbers this replay published.
+fn replayed_inputs(rec: &Recording, kv: bool) -> Result<std::collections::BTreeSet<u64>> {
+    Ok(if kv {
+        rec.index::<KvMeta>(KV)?
+            .iter()
+            .map(|l| l.meta.seq)
+            .collect()
+    } else {
+        rec.index::<FrameMeta>(FRAMES)?
+            .iter()
+            .map(|l| l.meta.seq)
+            .collect()
+    })
+}
+
+/// One head's outputs in a replay against the recording.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeadDiff {
+    pub head: String,
+    /// The head is not in the recording (a new head): nothing to compare.
+    pub new_head: bool,
+    pub compared: u64,
+    /// Recorded outputs (of published inputs) the replay did not produce.
+    pub missing: u64,
+    /// Frames whose status, shape or any value bit differs.
+    pub differing: u64,
+    pub first_differing: Option<u64>,
+    pub max_abs: f64,
+    /// max over frames of max|a − b| / max|b| (DESIGN §11's measure).
+    pub max_rel: f64,
+}
+
+impl HeadDiff {
+    pub fn line(&self) -> String {
+        if self.new_head {
+            return format!(
+                "{}: not in the recording ({} outputs)",
+                self.head, self.compared
+            );
+        }
+        let missing = if self.missing > 0 {
+            format!(", {} recorded outputs missing", self.missing)
+        } else {
+            String::new()
+        };
+        match self.first_differing {
+            None => format!("{}: identical ({} frames{missing})", self.head, self.compared),
+            Some(first) => format!(
+                "{}: {} of {} frames differ, max abs {:.3e}, rel {:.3e}, first differing frame {first}{missing}",
+                self.head, self.differing, self.compared, self.max_abs, self.max_rel
+            ),
+        }
+    }
+
+    /// Identical, or within `tolerance` (relative); in lossless delivery nothing missing.
+    pub fn passes(&self, tolerance: f64, lossless: bool) -> bool {
+        if self.new_head {
+            return true;
+        }
+        let close = self.first_differing.is_none() || self.max_rel <= tolerance;
+        close && self.compared > 0 && !(lossless && self.missing > 0)
+    }
+}
+
+type Outputs = BTreeMap<u64, (OutputMeta, Vec<f32>)>;
+
+fn outputs(rec: &Recording, head: &str) -> Result<Option<Outputs>> {
+    let stream = head_stream(head);
+    if !rec.has(&stream) {
+        return Ok(None);
+    }
+    let index: Vec<Indexed<OutputMeta>> = rec.index(&stream)?;
+    let mut payloads = rec.payloads(&stream)?;
+    let mut buf = Vec::new();
+    let mut out = BTreeMap::new();
+    for line in index {
+        payloads.read(&line, &mut buf)?;
+        out.insert(line.meta.seq, (line.meta, f32s(&buf)));
+    }
+    Ok(Some(out))
+}
+
+pub fn compare_head(
+    recorded: &Recording,
+    replayed: &Recording,
+    head: &str,
+    inputs: &std::collections::BTreeSet<u64>,
+) -> Result<HeadDiff> {
+    let new = outputs(replayed, head)?.unwrap_or_default();
+    let mut d = HeadDiff {
+        head: head.into(),
+        new_head: false,
+        compared: 0,
+        missing: 0,
+        differing: 0,
+        first_differing: None,
+        max_abs: 0.0,
+        max_rel: 0.0,
+    };
+    let Some(old) = outputs(recorded, head)? else {
+        d.new_head = true;
+        d.compared = new.len() as u64;
+        return Ok(d);
+    };
+    for (seq, (om, ov)) in old.iter().filter(|(s, _)| inputs.contains(s)) {
+        let Some((nm, nv)) = new.get(seq) else {
+            d.missing += 1;
+            continue;
+        };
+        d.compared += 1;
+        let same_kind = om.status == nm.status && om.shape == nm.shape && ov.len() == nv.len();
+        let same_bits = same_kind && ov.iter().zip(nv).all(|(a, b)| a.to_bits() == b.to_bits());
+        if same_bits {
+            continue;
+        }
+        d.differing += 1;
+        d.first_differing.get_or_insert(*seq);
+        if !same_kind {
+            d.max_abs = f64::INFINITY;
+            d.max_rel = f64::INFINITY;
+            continue;
+        }
+        let (abs, scale) = ov
+            .iter()
+            .zip(nv)
+            .fold((0.0f64, 0.0f64), |(m, s), (&a, &b)| {
+                let diff = (f64::from(b) - f64::from(a)).abs();
+                (
+                    if diff.is_nan() {
+                        f64::INFINITY
+                    } else {
+                        m.max(diff)
+                    },
+                    s.max(f64::from(a).abs()),
+                )
+            });
+        d.max_abs = d.max_abs.max(abs);
+        d.max_rel = d.max_rel.max(if scale > 0.0 { abs / scale } else { abs });
+    }
+    Ok(d)
+}
+
+/// `--kv`: publishes the recorded caches on the KV channel at the recorded pace times `speed`
+/// (or as fast as the heads take them), while the supervisor keeps watching the heads. Returns
+/// the number published.
+pub(crate) fn publish_kv(
+    src: &Source,
+    cfg: &PipelineConfig,
+    ns: &str,
+    stop: &StopFlag,
+    l: &mut Launcher,
+) -> Result<u64> {
+    let rec = Recording::open(&src.dir)?;
+    let index: Vec<Indexed<KvMeta>> = rec.index(KV)?;
+    let mut payloads = rec.payloads(KV)?;
+    let names = ServiceNames::new(ns)?;
+    let node = wam_runtime::process::create_node("wamctl-replay")?;
+    let q = ChannelQos::new(cfg.pipeline.delivery, cfg.heads.len());
+    let channel = qos::open_channel::<f32, KvHeader>(&node, &names.kv(), &q)?;
+    let max_words = index.iter().map(|l| l.bytes / 4).max().unwrap_or(1) as usize;
+    let publisher = qos::publisher(&channel, &names.kv(), max_words, &q, stop.shared())?;
+    let notifier = qos::notifier(&node, &names.kv())?;
+    // Every head subscribes before the first cache goes out (lossless: none missed).
+    let deadline = Instant::now() + Duration::from_secs_f64(cfg.pipeline.ready_timeout_s);
+    while channel.dynamic_config().number_of_subscribers() < cfg.heads.len() {
+        if stop.is_set() || Instant::now() > deadline || l.poll() {
+            bail!("the heads did not subscribe to the KV channel");
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mut bytes = Vec::new();
+    let mut words: Vec<f32> = Vec::with_capacity(max_words);
+    let t0 = monotonic_ns();
+    let first_ns = index.first().map_or(0, |l| l.meta.t_kv_publish_ns);
+    let mut published = 0u64;
+    for (k, line) in index.iter().enumerate() {
+        if stop.is_set() || l.poll() {
+            break;
+        }
+        payloads.read(line, &mut bytes)?;
+        words.clear();
+        words.extend(f32s(&bytes));
+        let due = match src.speed {
+            Some(speed) => {
+                t0 + ((line.meta.t_kv_publish_ns.saturating_sub(first_ns)) as f64 / speed) as u64
+            }
+            None => t0,
+        };
+        let now = monotonic_ns();
+        if due > now {
+            std::thread::sleep(Duration::from_nanos(due - now));
+        }
+        let sample = publisher
+            .loan_slice_uninit(words.len())
+            .map_err(|e| anyhow!("cannot loan a KV sample: {e:?}"))?;
+        let mut sample = sample.write_from_slice(&words);
+        let h = sample.user_header_mut();
+        *h = line.meta.header();
+        let now = monotonic_ns();
+        h.kv_seq = k as u64;
+        h.t_intended_ns = due.min(now);
+        h.t_frame_publish_ns = now;
+        h.t_hub_receive_ns = now;
+        h.t_hub_start_ns = now;
+        h.t_kv_publish_ns = now;
+        sample
+            .send()
+            .map_err(|e| anyhow!("publishing recorded KV {k} failed: {e:?}"))?;
+        notifier
+            .notify()
+            .map_err(|e| anyhow!("cannot wake the heads: {e:?}"))?;
+        published += 1;
+    }
+    Ok(published)
+}
+
+/// Waits until every head's outputs for the `published` caches are recorded, or the drain timeout.
+pub(crate) fn drain_outputs(
+    rec: &Recorder,
+    published: u64,
+    cfg: &PipelineConfig,
+    stop: &StopFlag,
+    l: &mut Launcher,
+) {
+    let deadline = Instant::now() + Duration::from_secs_f64(cfg.pipeline.drain_timeout_s);
+    while Instant::now() < deadline && !stop.is_set() && !l.poll() {
+        if rec
+            .outputs_received
+            .values()
+            .all(|n| n.load(Ordering::Relaxed) >= published)
+        {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
