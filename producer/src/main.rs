@@ -252,7 +252,8 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
     let out_qos = ChannelQos::head_output(delivery);
     let mut links = Vec::new();
     let mut listeners: Vec<Listener<Ipc>> = Vec::new();
-    for h in &cfg.heads {
+    // A shadow head's outputs go to wamctl's recorder only, never to the producer.
+    for h in cfg.heads.iter().filter(|h| h.shadow_of.is_none()) {
         let service = names.head_out(&h.name);
         let channel = qos::open_channel::<f32, HeadOutputHeader>(&node, &service, &out_qos)?;
         links.push(HeadLink {

@@ -32,6 +32,33 @@ pub struct RunMeta {
     /// at the end (a leak shows as growth between the two).
     #[serde(default)]
     pub resources: Vec<ResourceSample>,
+    /// Shadow heads (`[heads.NAME] shadow_of`): name → the head each shadows.
+    #[serde(default)]
+    pub shadow_of: BTreeMap<String, String>,
+    /// Each shadow head's outputs against its head's, computed when the run ends.
+    #[serde(default)]
+    pub shadows: Vec<ShadowComparison>,
+}
+
+/// A shadow head's outputs against the outputs of the head it shadows, frame by frame.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ShadowComparison {
+    pub head: String,
+    pub shadow_of: String,
+    /// Frames both answered.
+    pub compared: u64,
+    /// Frames the shadowed head answered and the shadow did not.
+    pub missing: u64,
+    /// Frames whose outputs differ in any bit.
+    pub differing: u64,
+    pub first_differing: Option<u64>,
+    /// Over the compared frames, of each frame's max|a − b| and max|a − b| / max|b| (b: the
+    /// shadowed head's output). `f64::MAX` stands for a status or shape that differs.
+    pub max_abs: f64,
+    pub max_rel: f64,
+    pub median_rel: f64,
+    /// One JSON line per frame (`{seq, max_abs, rel}`), in the run directory.
+    pub frames_file: String,
 }
 
 /// One thing the supervisor of `wamctl run` did.
@@ -137,6 +164,8 @@ pub struct Summary {
     pub resources: Vec<ResourceSample>,
     #[serde(default)]
     pub failures: Vec<String>,
+    #[serde(default)]
+    pub shadows: Vec<ShadowComparison>,
 }
 
 /// Building a report failed.
@@ -207,7 +236,16 @@ impl RunReport {
     /// Merges everything under `run_dir`.
     pub fn build(run_dir: &Path) -> Result<Self, ReportError> {
         let meta = RunMeta::read(run_dir)?;
-        let names = hop_names(&meta.heads);
+        // A shadow's outputs never reach the producer: it has no output or e2e hop.
+        let names: Vec<String> = hop_names(&meta.heads)
+            .into_iter()
+            .filter(|n| {
+                !meta
+                    .shadow_of
+                    .keys()
+                    .any(|s| *n == format!("output.transport[{s}]") || *n == format!("e2e[{s}]"))
+            })
+            .collect();
         let mut merged: Vec<(String, Histogram<u64>)> =
             names.iter().map(|n| (n.clone(), new_histogram())).collect();
         for path in list_files(&run_dir.join("hist"), "hlog") {
@@ -303,6 +341,7 @@ impl RunReport {
             events: meta.events.clone(),
             resources: meta.resources.clone(),
             failures: meta.failures.clone(),
+            shadows: meta.shadows.clone(),
         };
         Ok(Self {
             meta,
@@ -348,6 +387,9 @@ impl RunReport {
                 h.received, h.published, h.drops, h.missed, h.restarts
             );
         }
+        for sh in &self.summary.shadows {
+            let _ = writeln!(s, "{}", self.shadow_line(sh));
+        }
         for end in self.summary.resources.iter().filter(|r| r.when == "end") {
             let Some(warm) = self
                 .summary
@@ -391,6 +433,50 @@ impl RunReport {
             let _ = writeln!(s, "FAILED {f}");
         }
         s
+    }
+
+    /// A shadow head beside its head: the output difference, then each hop's p50 / p99 of both.
+    fn shadow_line(&self, sh: &ShadowComparison) -> String {
+        let size = |v: f64| {
+            if v == f64::MAX {
+                "status or shape differs".to_string()
+            } else {
+                format!("{v:.3e}")
+            }
+        };
+        let difference = match sh.first_differing {
+            None => format!("identical over {} frames", sh.compared),
+            Some(first) => format!(
+                "{} of {} frames differ (first {first}): max abs {}, rel {} (median rel {})",
+                sh.differing,
+                sh.compared,
+                size(sh.max_abs),
+                size(sh.max_rel),
+                size(sh.median_rel)
+            ),
+        };
+        let missing = if sh.missing > 0 {
+            format!(", {} frames unanswered by the shadow", sh.missing)
+        } else {
+            String::new()
+        };
+        let mut hops = Vec::new();
+        for hop in ["kv.transport", "head.compute"] {
+            let of = |h: &str| self.summary.hops.get(&format!("{hop}[{h}]"));
+            if let (Some(a), Some(b)) = (of(&sh.head), of(&sh.shadow_of)) {
+                hops.push(format!(
+                    "{hop} p50 {:.1} vs {:.1} us, p99 {:.1} vs {:.1} us",
+                    a.p50_us, b.p50_us, a.p99_us, b.p99_us
+                ));
+            }
+        }
+        format!(
+            "shadow {} of {}: {difference}{missing} (per frame: {}); {}",
+            sh.head,
+            sh.shadow_of,
+            sh.frames_file,
+            hops.join("; ")
+        )
     }
 
     /// Writes `summary.json`, `report.txt`, `hgrm/<hop>.hgrm` and `percentiles.svg`.

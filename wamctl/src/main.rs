@@ -1,6 +1,7 @@
 //! `wamctl`: runs a pipeline as separate processes over shared memory, and reports runs.
 
 mod bench;
+mod compare;
 mod convert;
 mod launch;
 mod record;

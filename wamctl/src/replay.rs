@@ -8,19 +8,17 @@
 //! recording's. The heads' noise derives from their seed and the frame's sequence number, so the
 //! same weights and seed give bit-identical outputs.
 
+use crate::compare::{diff, outputs, Diff};
 use crate::launch::{Launcher, RunArgs};
 use crate::record::Recorder;
 use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::service::port_factory::PortFactory;
 use shm_types::qos::{self, ChannelQos};
 use shm_types::{KvHeader, ServiceNames};
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
-use wam_runtime::recording::{
-    f32s, head_stream, FrameMeta, Indexed, KvMeta, OutputMeta, Recording, FRAMES, KV,
-};
+use wam_runtime::recording::{f32s, FrameMeta, Indexed, KvMeta, Recording, FRAMES, KV};
 use wam_runtime::{monotonic_ns, PipelineConfig, StopFlag};
 
 /// What a replay publishes.
@@ -144,65 +142,41 @@ pub struct HeadDiff {
     pub head: String,
     /// The head is not in the recording (a new head): nothing to compare.
     pub new_head: bool,
-    pub compared: u64,
-    /// Recorded outputs (of published inputs) the replay did not produce.
-    pub missing: u64,
-    /// Frames whose status, shape or any value bit differs.
-    pub differing: u64,
-    pub first_differing: Option<u64>,
-    pub max_abs: f64,
-    /// max over frames of max|a − b| / max|b| (DESIGN §11's measure).
-    pub max_rel: f64,
+    pub diff: Diff,
 }
 
 impl HeadDiff {
     pub fn line(&self) -> String {
+        let d = &self.diff;
         if self.new_head {
             return format!(
                 "{}: not in the recording ({} outputs)",
-                self.head, self.compared
+                self.head, d.compared
             );
         }
-        let missing = if self.missing > 0 {
-            format!(", {} recorded outputs missing", self.missing)
+        let missing = if d.missing > 0 {
+            format!(", {} recorded outputs missing", d.missing)
         } else {
             String::new()
         };
-        match self.first_differing {
-            None => format!("{}: identical ({} frames{missing})", self.head, self.compared),
+        match d.first_differing {
+            None => format!("{}: identical ({} frames{missing})", self.head, d.compared),
             Some(first) => format!(
                 "{}: {} of {} frames differ, max abs {:.3e}, rel {:.3e}, first differing frame {first}{missing}",
-                self.head, self.differing, self.compared, self.max_abs, self.max_rel
+                self.head, d.differing, d.compared, d.max_abs, d.max_rel
             ),
         }
     }
 
     /// Identical, or within `tolerance` (relative); in lossless delivery nothing missing.
     pub fn passes(&self, tolerance: f64, lossless: bool) -> bool {
+        let d = &self.diff;
         if self.new_head {
             return true;
         }
-        let close = self.first_differing.is_none() || self.max_rel <= tolerance;
-        close && self.compared > 0 && !(lossless && self.missing > 0)
+        let close = d.first_differing.is_none() || d.max_rel <= tolerance;
+        close && d.compared > 0 && !(lossless && d.missing > 0)
     }
-}
-
-type Outputs = BTreeMap<u64, (OutputMeta, Vec<f32>)>;
-
-fn outputs(rec: &Recording, head: &str) -> Result<Option<Outputs>> {
-    let stream = head_stream(head);
-    if !rec.has(&stream) {
-        return Ok(None);
-    }
-    let index: Vec<Indexed<OutputMeta>> = rec.index(&stream)?;
-    let mut payloads = rec.payloads(&stream)?;
-    let mut buf = Vec::new();
-    let mut out = BTreeMap::new();
-    for line in index {
-        payloads.read(&line, &mut buf)?;
-        out.insert(line.meta.seq, (line.meta, f32s(&buf)));
-    }
-    Ok(Some(out))
 }
 
 pub fn compare_head(
@@ -212,57 +186,21 @@ pub fn compare_head(
     inputs: &std::collections::BTreeSet<u64>,
 ) -> Result<HeadDiff> {
     let new = outputs(replayed, head)?.unwrap_or_default();
-    let mut d = HeadDiff {
-        head: head.into(),
-        new_head: false,
-        compared: 0,
-        missing: 0,
-        differing: 0,
-        first_differing: None,
-        max_abs: 0.0,
-        max_rel: 0.0,
-    };
-    let Some(old) = outputs(recorded, head)? else {
-        d.new_head = true;
-        d.compared = new.len() as u64;
-        return Ok(d);
-    };
-    for (seq, (om, ov)) in old.iter().filter(|(s, _)| inputs.contains(s)) {
-        let Some((nm, nv)) = new.get(seq) else {
-            d.missing += 1;
-            continue;
-        };
-        d.compared += 1;
-        let same_kind = om.status == nm.status && om.shape == nm.shape && ov.len() == nv.len();
-        let same_bits = same_kind && ov.iter().zip(nv).all(|(a, b)| a.to_bits() == b.to_bits());
-        if same_bits {
-            continue;
-        }
-        d.differing += 1;
-        d.first_differing.get_or_insert(*seq);
-        if !same_kind {
-            d.max_abs = f64::INFINITY;
-            d.max_rel = f64::INFINITY;
-            continue;
-        }
-        let (abs, scale) = ov
-            .iter()
-            .zip(nv)
-            .fold((0.0f64, 0.0f64), |(m, s), (&a, &b)| {
-                let diff = (f64::from(b) - f64::from(a)).abs();
-                (
-                    if diff.is_nan() {
-                        f64::INFINITY
-                    } else {
-                        m.max(diff)
-                    },
-                    s.max(f64::from(a).abs()),
-                )
-            });
-        d.max_abs = d.max_abs.max(abs);
-        d.max_rel = d.max_rel.max(if scale > 0.0 { abs / scale } else { abs });
-    }
-    Ok(d)
+    Ok(match outputs(recorded, head)? {
+        None => HeadDiff {
+            head: head.into(),
+            new_head: true,
+            diff: Diff {
+                compared: new.len() as u64,
+                ..Diff::default()
+            },
+        },
+        Some(old) => HeadDiff {
+            head: head.into(),
+            new_head: false,
+            diff: diff(&old, &new, |s| inputs.contains(&s)),
+        },
+    })
 }
 
 /// `--kv`: publishes the recorded caches on the KV channel at the recorded pace times `speed`

@@ -168,6 +168,37 @@ impl PipelineConfig {
                     });
                 }
             }
+            if let Some(of) = &h.shadow_of {
+                let field = format!("heads.{}.shadow_of", h.name);
+                match self.heads.iter().find(|o| &o.name == of) {
+                    None => {
+                        let names: Vec<&str> = self.heads.iter().map(|o| o.name.as_str()).collect();
+                        return Err(self.invalid(
+                            &field,
+                            format!(
+                                "{of:?} is not a head of this pipeline (heads: {})",
+                                names.join(", ")
+                            ),
+                        ));
+                    }
+                    Some(o) if o.name == h.name => {
+                        return Err(self.invalid(&field, "a head cannot shadow itself"));
+                    }
+                    Some(o) if o.shadow_of.is_some() => {
+                        return Err(self.invalid(
+                            &field,
+                            format!("{of:?} is itself a shadow: shadow the head it shadows"),
+                        ));
+                    }
+                    Some(_) => {}
+                }
+            }
+        }
+        if self.heads.iter().all(|h| h.shadow_of.is_some()) {
+            return Err(self.invalid(
+                "heads",
+                "every head is a shadow: at least one must answer the producer",
+            ));
         }
         Ok(())
     }

@@ -93,6 +93,16 @@ pub(crate) fn head_entry(
             ))
         }
     };
+    let shadow_of = match table.remove("shadow_of") {
+        None => None,
+        Some(toml::Value::String(s)) => Some(s),
+        Some(other) => {
+            return Err(invalid(
+                format!("heads.{name}.shadow_of"),
+                format!("{other} is not the name of a head"),
+            ))
+        }
+    };
     let accept_synthetic = match table.remove("accept_synthetic") {
         None => false,
         Some(toml::Value::Boolean(b)) => b,
@@ -139,6 +149,7 @@ pub(crate) fn head_entry(
         precision,
         accept_synthetic,
         command,
+        shadow_of,
         table,
         base_dir: path.parent().unwrap_or(Path::new(".")).to_path_buf(),
     })

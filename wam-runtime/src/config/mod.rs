@@ -494,4 +494,46 @@ kind = "checksum"
         assert_eq!(default_cores(&two, CoreRole::Head(1)), vec![1]);
         assert_eq!(default_cores(&[3], CoreRole::Hub), vec![3]);
     }
+
+    #[test]
+    fn shadow_heads_name_a_head_that_answers_the_producer() {
+        let base =
+            "[hub]\nsource = \"synthetic\"\npreset = \"tiny\"\n[heads.a]\nkind = \"checksum\"\n";
+        let ok = parse(&format!(
+            "{base}[heads.b]\nkind = \"checksum\"\nshadow_of = \"a\"\n"
+        ))
+        .unwrap();
+        assert_eq!(ok.heads[1].shadow_of.as_deref(), Some("a"));
+        assert_eq!(ok.heads[0].shadow_of, None);
+        let err = |extra: &str| parse(&format!("{base}{extra}")).unwrap_err().to_string();
+        let e = err("[heads.b]\nkind = \"checksum\"\nshadow_of = \"b\"\n");
+        assert!(
+            e.contains("heads.b.shadow_of") && e.contains("cannot shadow itself"),
+            "{e}"
+        );
+        let e = err("[heads.b]\nkind = \"checksum\"\nshadow_of = \"a\"\n[heads.c]\nkind = \"checksum\"\nshadow_of = \"b\"\n");
+        assert!(
+            e.contains("heads.c.shadow_of") && e.contains("itself a shadow"),
+            "{e}"
+        );
+        let e = err("[heads.b]\nkind = \"checksum\"\nshadow_of = 3\n");
+        assert!(e.contains("heads.b.shadow_of"), "{e}");
+        let lone = "[hub]\nsource = \"synthetic\"\npreset = \"tiny\"\n[heads.a]\nkind = \"checksum\"\nshadow_of = \"a\"\n";
+        assert!(parse(lone).is_err());
+    }
+
+    #[test]
+    fn the_recording_keys_parse_and_default_off() {
+        let cfg = parse(MIN).unwrap();
+        assert_eq!(
+            (cfg.pipeline.record.clone(), cfg.pipeline.record_kv),
+            (None, false)
+        );
+        let cfg = parse(&format!(
+            "[pipeline]\nrecord = \"rec\"\nrecord_kv = true\n{MIN}"
+        ))
+        .unwrap();
+        assert_eq!(cfg.pipeline.record.as_deref(), Some(Path::new("rec")));
+        assert!(cfg.pipeline.record_kv);
+    }
 }

@@ -364,6 +364,9 @@ pub struct HeadEntry {
     /// relative program path with a `/` is relative to the pipeline file. Unset: `head-worker`
     /// runs the registry's `kind`.
     pub command: Option<Vec<String>>,
+    /// A shadow head: docked beside this head on the same cache, its outputs recorded and
+    /// compared with that head's frame by frame in the report, never sent to the producer.
+    pub shadow_of: Option<String>,
     /// The remaining keys, for the head kind's own config struct (a `preset = "NAME"` key is
     /// replaced by the `[heads.<kind>]` table of that preset, the entry's own keys winning).
     pub table: toml::Table,

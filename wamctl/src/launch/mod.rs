@@ -93,7 +93,10 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
         }
     }
     // The shared-memory pools fit in /dev/shm, or nothing starts.
-    let recording = args.record.is_some() || cfg.pipeline.record.is_some() || replay.is_some();
+    let recording = args.record.is_some()
+        || cfg.pipeline.record.is_some()
+        || replay.is_some()
+        || cfg.heads.iter().any(|h| h.shadow_of.is_some());
     if let Some(free) = crate::shm::free_bytes("/dev/shm") {
         crate::shm::check(&crate::shm::pools(&cfg, recording)?, free)
             .map_err(anyhow::Error::msg)?;
@@ -136,6 +139,11 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
         rate_hz: cfg.pipeline.rate_hz,
         delivery: cfg.pipeline.delivery.name().into(),
         heads: heads.clone(),
+        shadow_of: cfg
+            .heads
+            .iter()
+            .filter_map(|h| h.shadow_of.clone().map(|of| (h.name.clone(), of)))
+            .collect(),
         ..RunMeta::default()
     };
     meta.write(&run_dir)?;
@@ -157,6 +165,12 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
             dir: run_dir.join(dir),
             frames: true,
             kv: cfg.pipeline.record_kv,
+        }),
+        // Shadow heads answer nobody but the recorder: record the heads' outputs only.
+        (None, None, None) if !meta.shadow_of.is_empty() => Some(RecordSpec {
+            dir: run_dir.join("shadow"),
+            frames: false,
+            kv: false,
         }),
         (None, None, None) => None,
     };
@@ -353,6 +367,12 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
             Err(e) => l
                 .failures
                 .push(format!("recording into {}: {e:#}", spec.dir.display())),
+        }
+        match crate::compare::shadows(&spec.dir, &meta.shadow_of, &run_dir) {
+            Ok(shadows) => meta.shadows = shadows,
+            Err(e) => l
+                .failures
+                .push(format!("comparing the shadow heads: {e:#}")),
         }
     }
     if stop.is_set() {
