@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 use head_worker::registry::build_head;
 use std::path::PathBuf;
 use wam_runtime::config::head_process_name;
-use wam_runtime::{process, ServeArgs, Worker};
+use wam_runtime::{process, ServeArgs};
 
 #[derive(Parser)]
 #[command(
@@ -25,6 +25,9 @@ enum Cmd {
         /// The head's name: its `[heads.NAME]` table.
         #[arg(long)]
         head: String,
+        /// The head's weights instead of its table's `weights` (`wamctl head swap --weights`).
+        #[arg(long)]
+        weights: Option<PathBuf>,
         #[command(flatten)]
         args: ServeArgs,
     },
@@ -54,7 +57,11 @@ fn main() {
         std::process::exit(1);
     }
     let result = match cli.cmd {
-        Cmd::Serve { head, args } => serve(&head, &args),
+        Cmd::Serve {
+            head,
+            weights,
+            args,
+        } => serve(&head, weights.as_deref(), &args),
         Cmd::Once {
             config,
             head,
@@ -70,33 +77,24 @@ fn main() {
     }
 }
 
-fn serve(name: &str, args: &ServeArgs) -> Result<()> {
+fn serve(name: &str, weights: Option<&std::path::Path>, args: &ServeArgs) -> Result<()> {
     let process_name = head_process_name(name);
-    let Worker {
-        cfg,
-        names,
-        stop,
-        run_dir,
-        node,
-    } = args.start(&process_name, |cfg| {
+    let worker = args.start(&process_name, |cfg| {
         cfg.head(name).and_then(|h| h.cores.clone())
     })?;
-    let entry = cfg
+    let mut entry = worker
+        .cfg
         .head(name)
+        .cloned()
         .ok_or_else(|| anyhow!("{} has no [heads.{name}] table", args.config.display()))?;
-    let expected = cfg.head_expected_kv_shape(entry)?;
-    let mut head = build_head(entry, expected)?;
-    head_worker::serve::run_head(
-        name,
-        head.as_mut(),
-        Worker {
-            cfg,
-            names,
-            stop,
-            run_dir,
-            node,
-        },
-    )?;
+    if let Some(w) = weights {
+        entry
+            .table
+            .insert("weights".into(), w.display().to_string().into());
+    }
+    let expected = worker.cfg.head_expected_kv_shape(&entry)?;
+    let mut head = build_head(&entry, expected)?;
+    head_worker::serve::run_head(name, head.as_mut(), worker)?;
     Ok(())
 }
 

@@ -13,6 +13,79 @@ use wam_runtime::{monotonic_ns, process, serve_loop, SeqTracker, Step, Telemetry
 
 /// After this long without KV a docked head logs, once, that it is waiting.
 const HUB_SILENCE: Duration = Duration::from_secs(2);
+/// Outputs a process started by `wamctl head swap` keeps while it waits to take over: the frames
+/// it has computed that the serving process may not have answered yet.
+const STANDBY_OUTPUTS: usize = 16;
+
+/// The swap service of one head: how its serving process and a new one started by `wamctl head
+/// swap` agree on the frame between which the new one takes over. The new one computes every
+/// frame from its first (`s0`) on, keeping its outputs, and says so (ready); the serving one,
+/// before its next frame `x`, fixes the takeover frame `S = max(x, s0)`, answers every frame
+/// before it, then tells the new one (takeover: `S` and its next `out_seq`) and stops; the new
+/// one publishes its kept outputs from `S` on and serves. In `lossless` delivery both read every
+/// frame, so none is missed and none is answered twice.
+struct Swap {
+    publisher: iceoryx2::port::publisher::Publisher<qos::Ipc, shm_types::SwapMessage, ()>,
+    subscriber: iceoryx2::port::subscriber::Subscriber<qos::Ipc, shm_types::SwapMessage, ()>,
+    pid: u32,
+}
+
+impl Swap {
+    fn open(node: &iceoryx2::prelude::Node<qos::Ipc>, service: &str) -> Result<Self, ServeError> {
+        let channel = qos::swap_channel(node, service)?;
+        let publisher = channel
+            .publisher_builder()
+            .create()
+            .map_err(|e| ServeError::Other(format!("cannot publish on {service}: {e}")))?;
+        let subscriber = channel
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ServeError::Other(format!("cannot subscribe to {service}: {e}")))?;
+        Ok(Self {
+            publisher,
+            subscriber,
+            pid: std::process::id(),
+        })
+    }
+
+    fn send(&self, kind: u32, to_pid: u32, seq: u64, out_seq: u64) -> Result<(), ServeError> {
+        let msg = shm_types::SwapMessage {
+            kind,
+            from_pid: self.pid,
+            to_pid,
+            reserved: 0,
+            seq,
+            out_seq,
+        };
+        self.publisher
+            .send_copy(msg)
+            .map(|_| ())
+            .map_err(|e| ServeError::Other(format!("cannot send a swap message: {e:?}")))
+    }
+
+    /// The newest message of `kind` from another process (for takeovers: addressed to us).
+    fn take(&self, kind: u32) -> Result<Option<shm_types::SwapMessage>, ServeError> {
+        let mut found = None;
+        while let Some(m) = self
+            .subscriber
+            .receive()
+            .map_err(|e| ServeError::Other(format!("cannot read the swap service: {e:?}")))?
+        {
+            let m = *m.payload();
+            let to_us = kind != shm_types::SWAP_TAKEOVER || m.to_pid == self.pid;
+            if m.kind == kind && m.from_pid != self.pid && to_us {
+                found = Some(m);
+            }
+        }
+        Ok(found)
+    }
+}
+
+/// An output a standby process computed, kept until it takes over.
+struct Kept {
+    header: HeadOutputHeader,
+    values: Vec<f32>,
+}
 
 /// Serving a head failed.
 #[derive(Debug, thiserror::Error)]
@@ -69,6 +142,7 @@ fn refuses_dtype(head: &dyn DockedHead, dtype: KvDtype) -> String {
 /// error naming both shapes when the hub's KV is not the shape the head expects.
 pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result<(), ServeError> {
     let Worker {
+        takeover: worker_takeover,
         cfg,
         names,
         stop,
@@ -90,6 +164,14 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     let out_len = head.output_len();
     let out_pub = qos::publisher(&out_channel, &out_name, out_len, &out_qos, stop.shared())?;
     let out_notifier = qos::notifier(&node, &out_name)?;
+    let swap = Swap::open(&node, &names.head_swap(name))?;
+    // `--takeover`: computing beside the serving process until it hands over.
+    let mut standby = worker_takeover;
+    let mut ready_sent = false;
+    let mut kept: std::collections::VecDeque<Kept> = std::collections::VecDeque::new();
+    let mut spare: Vec<Kept> = Vec::new();
+    // The serving side: the frame before which it hands over, and to whom.
+    let mut handover: Option<(u64, u32)> = None;
     let mut out_shape = [0u32; 4];
     let dims = head.output_shape();
     out_shape[..dims.len()].copy_from_slice(dims);
@@ -130,6 +212,18 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
         namespace = names.namespace(),
         "waiting for the hub's KV: expecting {expected}"
     );
+    if standby {
+        tracing::info!(
+            head = name,
+            "started by `wamctl head swap`: computing beside the serving process until it hands over"
+        );
+        spare = (0..STANDBY_OUTPUTS)
+            .map(|_| Kept {
+                header: HeadOutputHeader::default(),
+                values: vec![0.0; out_len],
+            })
+            .collect();
+    }
     process::mark_ready(&run_dir, &process_name)?;
 
     let result = serve_loop(
@@ -152,7 +246,32 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 }
                 last_kv = std::time::Instant::now();
                 let h: &KvHeader = sample.user_header();
-                let measured = h.seq >= warmup;
+                if !standby {
+                    if handover.is_none() {
+                        if let Some(m) = swap.take(shm_types::SWAP_READY)? {
+                            let at = h.seq.max(m.seq);
+                            tracing::info!(
+                                head = name,
+                                "a new process (pid {}) computes from frame {}: handing over before frame {at}",
+                                m.from_pid,
+                                m.seq
+                            );
+                            handover = Some((at, m.from_pid));
+                        }
+                    }
+                    if let Some((at, to)) = handover {
+                        if h.seq >= at {
+                            swap.send(shm_types::SWAP_TAKEOVER, to, at, out_seq)?;
+                            tracing::info!(
+                                head = name,
+                                "handed over to pid {to} before frame {at} (output {out_seq}); stopping"
+                            );
+                            return Ok(Step::Stop);
+                        }
+                    }
+                }
+                // Standby frames are the serving process's to count.
+                let measured = h.seq >= warmup && !standby;
                 if measured {
                     tm.stats.received += 1;
                     tm.recorder
@@ -264,6 +383,22 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 drop(sample);
                 let t_publish = monotonic_ns();
                 out.user_header_mut().t_head_publish_ns = t_publish;
+                if standby {
+                    let mut k = spare.pop().or_else(|| kept.pop_front()).unwrap_or(Kept {
+                        header: HeadOutputHeader::default(),
+                        values: vec![0.0; out_len],
+                    });
+                    k.header = *out.user_header();
+                    k.values.copy_from_slice(out.payload());
+                    let seq = k.header.seq;
+                    kept.push_back(k);
+                    if !ready_sent {
+                        swap.send(shm_types::SWAP_READY, 0, seq, 0)?;
+                        ready_sent = true;
+                        tracing::info!(head = name, "ready to take over from frame {seq}");
+                    }
+                    continue;
+                }
                 match out.send() {
                     Ok(_) => {
                         out_seq += 1;
@@ -276,6 +411,45 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                         }
                     }
                     Err(e) => tracing::warn!(head = name, "publishing the output failed: {e:?}"),
+                }
+            }
+            if standby && ready_sent {
+                if let Some(m) = swap.take(shm_types::SWAP_TAKEOVER)? {
+                    out_seq = m.out_seq;
+                    let mut published_kept = 0;
+                    while let Some(k) = kept.pop_front() {
+                        if k.header.seq >= m.seq {
+                            let out = out_pub.loan_slice_uninit(out_len).map_err(|e| {
+                                ServeError::Other(format!("cannot loan an output sample: {e:?}"))
+                            })?;
+                            let mut out = out.write_from_slice(&k.values);
+                            *out.user_header_mut() = k.header;
+                            out.user_header_mut().out_seq = out_seq;
+                            out.user_header_mut().t_head_publish_ns = monotonic_ns();
+                            out.send().map_err(|e| {
+                                ServeError::Other(format!("publishing a kept output failed: {e:?}"))
+                            })?;
+                            out_seq += 1;
+                            published_kept += 1;
+                            if k.header.seq >= warmup {
+                                tm.stats.received += 1;
+                                tm.stats.published += 1;
+                            }
+                        }
+                        spare.push(k);
+                    }
+                    if let Err(e) = out_notifier.notify() {
+                        tracing::warn!("cannot wake the output readers: {e:?}");
+                    }
+                    tracing::info!(
+                        head = name,
+                        "took over from frame {} (pid {} stopped; {published_kept} kept outputs published)",
+                        m.seq,
+                        m.from_pid
+                    );
+                    standby = false;
+                    // The loop is still draining samples: look again at once.
+                    return Ok(Step::Wait(Duration::ZERO));
                 }
             }
             if docked && !silent_logged && last_kv.elapsed() >= HUB_SILENCE {
@@ -291,7 +465,11 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
             // millisecond: the subscriber attaches its side of a new publisher's connection only
             // when it looks, and a lossless publisher that finds the queue full before that drops
             // the sample as undeliverable.
-            let wait = if !docked || silent_logged { 1 } else { 200 };
+            let wait = if !docked || silent_logged || standby {
+                1
+            } else {
+                200
+            };
             Ok(Step::Wait(Duration::from_millis(wait)))
         },
     );

@@ -72,6 +72,7 @@ fn main() {
 
 fn serve(args: &ServeArgs) -> Result<()> {
     let Worker {
+        takeover: _,
         cfg,
         names,
         stop,

@@ -158,6 +158,7 @@ fn load_replay(r: &Replay) -> Result<Vec<(FrameHeader, Vec<u8>)>> {
 
 fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Result<()> {
     let Worker {
+        takeover: _,
         cfg,
         names,
         stop,

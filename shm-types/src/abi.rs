@@ -379,6 +379,29 @@ pub fn bytes_as_f32(bytes: &[u8]) -> Option<&[f32]> {
     (head.is_empty() && tail.is_empty()).then_some(body)
 }
 
+/// `SwapMessage::kind`: a new process of a head has docked and computes every frame from `seq` on.
+pub const SWAP_READY: u32 = 1;
+/// `SwapMessage::kind`: the head's serving process stops before frame `seq`; the new one
+/// (`to_pid`) publishes from `seq` on, continuing `out_seq`.
+pub const SWAP_TAKEOVER: u32 = 2;
+
+/// Payload of `<ns>/heads/<name>/swap`: the two processes of one head agreeing on the frame
+/// between which the new one takes over (`wamctl head swap`).
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("wam::SwapMessage")]
+pub struct SwapMessage {
+    /// [`SWAP_READY`] or [`SWAP_TAKEOVER`].
+    pub kind: u32,
+    pub from_pid: u32,
+    /// The process a takeover is for (0 in a ready message).
+    pub to_pid: u32,
+    pub reserved: u32,
+    pub seq: u64,
+    /// The next output sequence number (a takeover continues the old process's).
+    pub out_seq: u64,
+}
+
 /// The bytes of `values` (little-endian on every target this runs on), for writing them out.
 pub fn f32_as_bytes(values: &[f32]) -> &[u8] {
     // SAFETY: f32 has no padding and no invalid bit patterns as bytes; u8's alignment is 1 and

@@ -17,8 +17,8 @@ pub mod qos;
 pub mod services;
 
 pub use abi::{
-    FrameEncoding, FrameHeader, HeadOutputHeader, KvHeader, OutputStatus, ABI_VERSION, MAX_PROPRIO,
-    PROMPT_TEXT_MAX,
+    FrameEncoding, FrameHeader, HeadOutputHeader, KvHeader, OutputStatus, SwapMessage, ABI_VERSION,
+    MAX_PROPRIO, PROMPT_TEXT_MAX, SWAP_READY, SWAP_TAKEOVER,
 };
 pub use dtype::{KvBuffer, KvDtype, KvValues, KvValuesMut};
 pub use layout::{rope3d_split, DockError, KvCacheView, KvLayout, KvPart, KvShape, RopeSplitError};

@@ -203,6 +203,28 @@ fn service_name(name: &str) -> Result<ServiceName, ChannelError> {
     })
 }
 
+/// The swap service of one head (`ServiceNames::head_swap`): both processes of the head publish
+/// and read it; the last message of each publisher stays in its history, so a process that
+/// connects late still sees it.
+pub fn swap_channel(
+    node: &Node<Ipc>,
+    name: &str,
+) -> Result<publish_subscribe::PortFactory<Ipc, crate::SwapMessage, ()>, ChannelError> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<crate::SwapMessage>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(4)
+        .history_size(1)
+        .max_subscribers(3)
+        .max_publishers(3)
+        .max_nodes(4)
+        .open_or_create()
+        .map_err(|source| ChannelError::Open {
+            name: name.to_string(),
+            source,
+        })
+}
+
 /// A publish-subscribe channel of `H` + `[T]` under the settings of `qos`.
 pub type Channel<T, H> = publish_subscribe::PortFactory<Ipc, [T], H>;
 

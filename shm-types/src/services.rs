@@ -72,6 +72,11 @@ impl ServiceNames {
         format!("{}/heads/{head}/out", self.ns)
     }
 
+    /// Where two processes of head `head` agree on a takeover (`wamctl head swap`).
+    pub fn head_swap(&self, head: &str) -> String {
+        format!("{}/heads/{head}/swap", self.ns)
+    }
+
     /// Exists while an external producer's sink is up: the pipeline takes frames from outside
     /// (its event service `<ns>/pipeline/ready` is what a client waits for).
     pub fn external_ready(&self) -> String {

@@ -24,10 +24,16 @@ pub struct ServeArgs {
     /// Cores to pin to, e.g. `1` or `0,1` (default: the process's `cores` key, else unpinned).
     #[arg(long, value_delimiter = ',')]
     pub cores: Option<Vec<usize>>,
+    /// A head started by `wamctl head swap`: docks, computes beside the head's serving process
+    /// and publishes only once that process hands over between two frames.
+    #[arg(long)]
+    pub takeover: bool,
 }
 
 /// A started worker: its config, service names, stop flag and iceoryx2 node.
 pub struct Worker {
+    /// `--takeover` (a head started by `wamctl head swap`).
+    pub takeover: bool,
     pub cfg: PipelineConfig,
     pub names: ServiceNames,
     pub stop: StopFlag,
@@ -70,6 +76,7 @@ impl ServeArgs {
         }
         let node = process::create_node(process_name)?;
         Ok(Worker {
+            takeover: self.takeover,
             cfg,
             names,
             stop,

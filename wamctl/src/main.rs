@@ -121,6 +121,20 @@ enum HeadOp {
         #[arg(long, default_value = "runs/latest")]
         run_dir: PathBuf,
     },
+    /// Replace head NAME's process while the run goes: a new one starts (other weights or another
+    /// pipeline file), docks, and takes over between two frames; then the old one exits
+    /// (`lossless`: no frame missed; `latest`: none beyond the one in flight).
+    Swap {
+        name: String,
+        /// The new process's weights (instead of the head table's `weights`).
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// The new process reads its `[heads.NAME]` table from this pipeline file.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long, default_value = "runs/latest")]
+        run_dir: PathBuf,
+    },
 }
 
 fn main() {
@@ -162,6 +176,12 @@ fn main() {
         Cmd::Head { op } => match op {
             HeadOp::Stop { name, run_dir } => launch::head_control("stop", &name, &run_dir),
             HeadOp::Start { name, run_dir } => launch::head_control("start", &name, &run_dir),
+            HeadOp::Swap {
+                name,
+                weights,
+                config,
+                run_dir,
+            } => launch::head_swap(&name, weights.as_deref(), config.as_deref(), &run_dir),
         },
         Cmd::Report { run_dir } => report(&run_dir).map(|()| 0),
         Cmd::Bench {

@@ -43,6 +43,8 @@ pub(super) struct Spec {
     pub(super) extra: Vec<String>,
     pub(super) cores: Vec<usize>,
     pub(super) supervision: Supervision,
+    /// Another pipeline file than the run's (`wamctl head swap --config`).
+    pub(super) config: Option<PathBuf>,
 }
 
 pub(super) struct Proc {
@@ -65,6 +67,10 @@ pub(super) struct Proc {
     pub(super) restart_at: Option<Instant>,
     /// Since when it has been down; cleared (and the event completed) once it is ready again.
     pub(super) down_since: Option<(Instant, usize)>,
+    /// `wamctl head swap`: for the new process, the index of the one it takes over from; for
+    /// that one, the index of its successor.
+    pub(super) swap_of: Option<usize>,
+    pub(super) swapped_by: Option<usize>,
 }
 
 /// Where the worker binaries are: `WAM_BIN_DIR`, else beside this executable.

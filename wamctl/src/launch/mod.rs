@@ -19,8 +19,8 @@ mod supervisor;
 
 use crate::record::{RecordSpec, Recorder};
 use child::{bin_dir, last_error, Program, Role, Spec};
-pub use control::head_control;
 use control::CONTROL_DIR;
+pub use control::{head_control, head_swap};
 pub(crate) use supervisor::Launcher;
 
 use anyhow::{bail, Context, Result};
@@ -228,6 +228,7 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
             extra: Vec::new(),
             cores: hub_cores,
             supervision: cfg.hub.supervision,
+            config: None,
         })?;
     }
     for (i, h) in cfg.heads.iter().enumerate() {
@@ -245,6 +246,7 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
             extra: vec!["--head".into(), h.name.clone()],
             cores,
             supervision: h.supervision,
+            config: None,
         })?;
     }
 
@@ -306,6 +308,7 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
             extra,
             cores: producer_cores,
             supervision: Supervision::default(),
+            config: None,
         })?;
         if cfg.producer.external {
             println!(

@@ -5,7 +5,7 @@
 //! kill deadlines, control requests, resource samples), so an exit is handled the moment it
 //! happens and nothing sleeps in a loop.
 
-use super::child::{Proc, Program, Role, Spec};
+use super::child::{describe_exit, Proc, Program, Role, Spec};
 use anyhow::{Context, Result};
 use crossbeam_channel::{Receiver, Sender};
 use nix::sys::signal::Signal;
@@ -65,6 +65,10 @@ impl Launcher {
         let err = out.try_clone()?;
         let _ = std::fs::remove_file(self.run_dir.join("ready").join(&spec.name));
         let cores: Vec<String> = spec.cores.iter().map(|c| c.to_string()).collect();
+        let mut common = self.common.clone();
+        if let (Some(c), Some(i)) = (&spec.config, common.iter().position(|a| a == "--config")) {
+            common[i + 1] = c.display().to_string();
+        }
         let mut command = match &spec.program {
             Program::Worker(b) => {
                 let mut c = Command::new(self.bins.join(b));
@@ -78,7 +82,7 @@ impl Launcher {
             }
         };
         let mut child = command
-            .args(&self.common)
+            .args(&common)
             .args(&spec.extra)
             .args(["--cores".to_string(), cores.join(",")])
             .stdin(Stdio::null())
@@ -109,8 +113,13 @@ impl Launcher {
     }
 
     pub(super) fn spawn(&mut self, spec: Spec) -> Result<()> {
+        self.spawn_with(spec, true)
+    }
+
+    /// Starts `spec` as a new process; `fresh`: its log starts empty (else it is appended to).
+    pub(super) fn spawn_with(&mut self, spec: Spec, fresh: bool) -> Result<()> {
         let idx = self.procs.len();
-        let (pid, log, log_offset) = self.start_child(&spec, true, idx, 0)?;
+        let (pid, log, log_offset) = self.start_child(&spec, fresh, idx, 0)?;
         self.procs.push(Proc {
             spec,
             pid,
@@ -124,6 +133,8 @@ impl Launcher {
             restarts: 0,
             restart_at: None,
             down_since: None,
+            swap_of: None,
+            swapped_by: None,
         });
         Ok(())
     }
@@ -176,7 +187,7 @@ impl Launcher {
             }
         }
         for (i, exit) in exited.into_iter().enumerate() {
-            let p = &mut self.procs[i];
+            let mut p = &mut self.procs[i];
             if !p.running() {
                 continue;
             }
@@ -188,6 +199,37 @@ impl Launcher {
             };
             p.status = Some(status);
             died = true;
+            if let Some(j) = p.swapped_by {
+                // The old process of a swap hands over and exits by itself.
+                let (name, old, new) = (p.spec.name.clone(), p.pid, self.procs[j].pid);
+                let how = if status.success() {
+                    format!("pid {old} handed over between two frames to pid {new} and exited")
+                } else {
+                    format!(
+                        "pid {old} {} during the swap; pid {new} serves",
+                        describe_exit(status)
+                    )
+                };
+                tracing::info!(process = name, "{how}");
+                self.event(&name, "swapped", how);
+                continue;
+            }
+            if let Some(old) = p.swap_of.take() {
+                let msg = p.failure(status);
+                let name = p.spec.name.clone();
+                let o = &mut self.procs[old];
+                if o.running() && o.swapped_by.is_some() {
+                    // The new process died before taking over: the old one serves on, supervised.
+                    o.swapped_by = None;
+                    o.stopping = false;
+                    o.held = false;
+                    tracing::error!("{msg}; the swap is abandoned");
+                    self.event(&name, "swap_failed", msg.clone());
+                    self.failures.push(msg);
+                    continue;
+                }
+                p = &mut self.procs[i];
+            }
             let expected = p.stopping || (p.spec.role == Role::Producer && status.success());
             if expected {
                 continue;
