@@ -14,15 +14,36 @@ fn pipeline(delivery: &str, seed: u64) -> String {
         .replace("source = \"synthetic\"", "source = \"model\"")
 }
 
-/// Starts the run, swaps `act` to `other` once the producer is publishing, waits for the run.
+/// The tiny action head's seeded init at `seed`, written as a weights file.
+fn seeded_weights(s: &Scratch, seed: u64) -> std::path::PathBuf {
+    use head_worker::heads::action::{ActionConfig, ActionHead};
+    let text = pipeline("lossless", seed);
+    let cfg = wam_runtime::PipelineConfig::parse(&text, Path::new("p.toml")).unwrap();
+    let entry = cfg.head("act").unwrap();
+    let kv = cfg.head_expected_kv_shape(entry).unwrap();
+    let table: ActionConfig = head_worker::construct::parse(entry, &kv).unwrap();
+    let mut rec = dit::weights::Recording::new(dit::Seeded::new(seed));
+    ActionHead::load(&mut rec, table, kv, 1).unwrap();
+    let path = s.dir.join(format!("act-{seed}.safetensors"));
+    dit::weights::save_safetensors(&path, &rec.tensors, false, None).unwrap();
+    path
+}
+
+/// Starts the run, swaps `act` (`--config` with another seed, or `--weights`) once the producer
+/// is publishing, waits for the run.
 fn run_with_a_swap(
     s: &Scratch,
     delivery: &str,
     record: Option<&Path>,
+    weights: Option<&Path>,
 ) -> (std::process::Output, String) {
     let config = s.config(&pipeline(delivery, 0));
     let other = s.dir.join("other.toml");
     std::fs::write(&other, pipeline(delivery, 7)).unwrap();
+    let how: Vec<&std::ffi::OsStr> = match weights {
+        Some(w) => vec!["--weights".as_ref(), w.as_os_str()],
+        None => vec!["--config".as_ref(), other.as_os_str()],
+    };
     let mut args = Vec::new();
     if let Some(r) = record {
         args.extend(["--record", r.to_str().unwrap()]);
@@ -41,8 +62,8 @@ fn run_with_a_swap(
     }
     std::thread::sleep(Duration::from_millis(800));
     let swap = std::process::Command::new(bin_dir().join("wamctl"))
-        .args(["head", "swap", "act", "--config"])
-        .arg(&other)
+        .args(["head", "swap", "act"])
+        .args(&how)
         .arg("--run-dir")
         .arg(&run_dir)
         .output()
@@ -72,7 +93,7 @@ fn swapped_event(summary: &serde_json::Value) -> bool {
 fn a_swap_in_lossless_mode_loses_no_frame_and_answers_none_twice() {
     let s = Scratch::new("swap-lossless");
     let rec = s.dir.join("rec");
-    let (out, swap) = run_with_a_swap(&s, "lossless", Some(&rec));
+    let (out, swap) = run_with_a_swap(&s, "lossless", Some(&rec), None);
     assert!(swap.contains("ok: started pid"), "{swap}");
     assert!(out.status.success(), "{}\n{swap}", describe(&out));
     let seqs = act_seqs(&s);
@@ -113,10 +134,14 @@ fn a_swap_in_lossless_mode_loses_no_frame_and_answers_none_twice() {
 }
 
 #[test]
-fn a_swap_in_latest_mode_misses_at_most_the_frame_in_flight() {
+fn a_swap_in_latest_mode_to_other_weights_misses_at_most_the_frame_in_flight() {
     let s = Scratch::new("swap-latest");
-    let (out, swap) = run_with_a_swap(&s, "latest", None);
-    assert!(swap.contains("ok: started pid"), "{swap}");
+    let weights = seeded_weights(&s, 7);
+    let (out, swap) = run_with_a_swap(&s, "latest", None, Some(&weights));
+    assert!(
+        swap.contains("ok: started pid") && swap.contains("act-7.safetensors"),
+        "{swap}"
+    );
     assert!(out.status.success(), "{}\n{swap}", describe(&out));
     let seqs = act_seqs(&s);
     let mut unique = seqs.clone();
