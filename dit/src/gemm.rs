@@ -533,8 +533,25 @@ impl Tile<'_> {
                 }
                 return;
             }
+            if self.kernel == Kernel::Avx2 && self.kernel.available() {
+                // SAFETY: the CPU has AVX2 and FMA (`available` checked it just above), and the
+                // caller's guarantee on `out` is the kernel's.
+                unsafe { self.portable_avx2(rows) };
+                return;
+            }
         }
         // SAFETY: the caller's guarantee on `out` is the portable kernel's.
+        unsafe { self.portable(rows) }
+    }
+
+    /// The portable sums compiled for AVX2 + FMA (their loops vectorize 8 wide).
+    ///
+    /// # Safety
+    /// As [`Tile::run`]; the CPU has AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn portable_avx2(&self, rows: usize) {
+        // SAFETY: the caller's guarantees.
         unsafe { self.portable(rows) }
     }
 
@@ -542,6 +559,7 @@ impl Tile<'_> {
     ///
     /// # Safety
     /// As [`Tile::run`].
+    #[inline(always)]
     unsafe fn portable(&self, rows: usize) {
         let mut acc = [[0.0f32; PANEL]; MAX_ROWS];
         for (i, a) in acc.iter_mut().enumerate().take(rows) {

@@ -18,6 +18,9 @@ use std::sync::OnceLock;
 pub enum Variant {
     /// Plain Rust compiled for the build's baseline (x86-64: SSE2, 4 lanes).
     Portable,
+    /// The portable bodies compiled again with AVX2 and FMA enabled (8 lanes): the CPUs without
+    /// AVX-512 (AMD Zen 1 to 3, many laptops).
+    Avx2,
     /// AVX-512F: the packed product's and the mix's own micro-kernels; the element-wise loops
     /// compiled again with AVX-512 enabled (16 lanes).
     Avx512,
@@ -25,12 +28,13 @@ pub enum Variant {
 
 impl Variant {
     /// Every variant, in the order of preference (best last).
-    pub const ALL: [Variant; 2] = [Variant::Portable, Variant::Avx512];
+    pub const ALL: [Variant; 3] = [Variant::Portable, Variant::Avx2, Variant::Avx512];
 
     /// Whether this CPU runs it.
     pub fn available(self) -> bool {
         match self {
             Variant::Portable => true,
+            Variant::Avx2 => cpu_has_avx2_fma(),
             Variant::Avx512 => cpu_has_avx512f(),
         }
     }
@@ -44,6 +48,7 @@ impl Variant {
     pub fn name(self) -> &'static str {
         match self {
             Variant::Portable => "portable",
+            Variant::Avx2 => "avx2",
             Variant::Avx512 => "avx512",
         }
     }
@@ -56,6 +61,17 @@ impl Variant {
 impl std::fmt::Display for Variant {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
+    }
+}
+
+fn cpu_has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
@@ -75,6 +91,9 @@ fn cpu_has_avx512f() -> bool {
 pub enum Bf16Variant {
     /// Plain Rust over the packed layout.
     Portable,
+    /// AVX2 + FMA: each bf16 pair widened exactly to f32 in registers (a shift and a mask), f32
+    /// FMAs: the same sums as `VDPBF16PS` on CPUs without AVX512-BF16.
+    Avx2,
     /// AVX512-BF16 (`VDPBF16PS`).
     Avx512Bf16,
     /// AMX-BF16 tiles (`TDPBF16PS`), the tile state granted by Linux.
@@ -83,8 +102,9 @@ pub enum Bf16Variant {
 
 impl Bf16Variant {
     /// Every variant, in the order of preference (best last).
-    pub const ALL: [Bf16Variant; 3] = [
+    pub const ALL: [Bf16Variant; 4] = [
         Bf16Variant::Portable,
+        Bf16Variant::Avx2,
         Bf16Variant::Avx512Bf16,
         Bf16Variant::Amx,
     ];
@@ -93,6 +113,7 @@ impl Bf16Variant {
     pub fn available(self) -> bool {
         match self {
             Bf16Variant::Portable => true,
+            Bf16Variant::Avx2 => cpu_has_avx2_fma(),
             Bf16Variant::Avx512Bf16 => cpu_has_avx512bf16(),
             Bf16Variant::Amx => amx_granted(),
         }
@@ -107,6 +128,7 @@ impl Bf16Variant {
     pub fn name(self) -> &'static str {
         match self {
             Bf16Variant::Portable => "portable",
+            Bf16Variant::Avx2 => "avx2",
             Bf16Variant::Avx512Bf16 => "avx512bf16",
             Bf16Variant::Amx => "amx",
         }
@@ -196,7 +218,9 @@ pub struct KernelTable {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum KernelError {
     /// The value names no variant.
-    #[error("WAM_KERNEL={0:?}: unknown kernel variant; known: portable, avx512, avx512bf16, amx")]
+    #[error(
+        "WAM_KERNEL={0:?}: unknown kernel variant; known: portable, avx2, avx512, avx512bf16, amx"
+    )]
     Unknown(String),
     /// The variant exists but this CPU lacks the instructions it needs.
     #[error("WAM_KERNEL={0}: this CPU does not have the instructions it needs")]
@@ -233,6 +257,7 @@ impl KernelTable {
         // other families at their best.
         let (f32s, bf16) = match request {
             "portable" => (Variant::Portable, Bf16Variant::Portable),
+            "avx2" => (Variant::Avx2, Bf16Variant::Avx2),
             "avx512" => (Variant::Avx512, Bf16Variant::Avx512Bf16),
             "avx512bf16" => (best.products, Bf16Variant::Avx512Bf16),
             "amx" => (best.products, Bf16Variant::Amx),
@@ -297,8 +322,8 @@ pub fn log() -> Result<&'static KernelTable, KernelError> {
 }
 
 /// Defines `fn $name` (dispatching on the table's `$family`) and `fn $name_on` (one chosen
-/// variant, for the tests) over one body, compiled twice: as built (baseline x86-64: its loops
-/// vectorize 4 wide) and for AVX-512 (16 wide). For the element-wise passes between the products
+/// variant, for the tests) over one body, compiled three times: as built (baseline x86-64: its
+/// loops vectorize 4 wide), for AVX2 + FMA (8 wide) and for AVX-512 (16 wide). For the element-wise passes between the products
 /// (norms, RoPE, GELU, softmax), which would otherwise run at a quarter of the products' width.
 macro_rules! multiversion {
     ($family:ident: $(#[$m:meta])* $vis:vis fn $name:ident / $on:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
@@ -319,10 +344,20 @@ macro_rules! multiversion {
                 generic($($arg),*)
             }
             #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2($($arg: $ty),*) {
+                generic($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
             {
                 if variant == $crate::kernels::Variant::Avx512 && variant.available() {
                     // SAFETY: the CPU has AVX-512F (`available` checked it just above).
                     unsafe { avx512($($arg),*) };
+                    return;
+                }
+                if variant == $crate::kernels::Variant::Avx2 && variant.available() {
+                    // SAFETY: the CPU has AVX2 and FMA (`available` checked it just above).
+                    unsafe { avx2($($arg),*) };
                     return;
                 }
             }

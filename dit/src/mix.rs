@@ -128,6 +128,11 @@ pub fn mix_rows_on(
             crate::simd::clear_upper_state();
             return;
         }
+        if variant == crate::kernels::Variant::Avx2 && variant.available() {
+            // SAFETY: the CPU has AVX2 and FMA (`available` checked it just above).
+            unsafe { m.portable_avx2(rows, out) };
+            return;
+        }
     }
     m.portable(rows, out);
 }
@@ -146,7 +151,18 @@ struct Mix<'a> {
 }
 
 impl Mix<'_> {
+    /// [`Mix::portable`] compiled for AVX2 + FMA (its loops vectorize 8 wide).
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn portable_avx2(&self, rows: usize, out: &mut [f32]) {
+        self.portable(rows, out)
+    }
+
     /// The same sums in plain loops (CPUs without AVX-512, and the test of the kernel).
+    #[inline(always)]
     fn portable(&self, rows: usize, out: &mut [f32]) {
         match self.x {
             KvValues::F32(x) => self.portable_over(rows, out, |i| x[i]),
