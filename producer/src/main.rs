@@ -350,73 +350,67 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                 Some(_) => schedule.due(sent, now),
                 None => None,
             };
-            if let (Some(k), Some((frame_pub, frame_notifier)), Some(frames)) =
-                (due, &frame_port, &replayed)
-            {
-                let (header, bytes) = &frames[k as usize];
-                let sample = frame_pub
-                    .loan_slice_uninit(bytes.len())
-                    .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
-                let mut sample = sample.write_from_slice(bytes);
+            if let (Some(k), Some((frame_pub, frame_notifier))) = (due, &frame_port) {
+                let mut sample = match &replayed {
+                    // A recorded frame: its payload and header as recorded (seq included).
+                    Some(frames) => {
+                        let (header, bytes) = &frames[k as usize];
+                        let sample = frame_pub
+                            .loan_slice_uninit(bytes.len())
+                            .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
+                        let mut sample = sample.write_from_slice(bytes);
+                        *sample.user_header_mut() = *header;
+                        sample
+                    }
+                    None => {
+                        let sample = frame_pub
+                            .loan_slice_uninit(latent_bytes)
+                            .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
+                        // Written in place, byte by byte of each little-endian f32.
+                        let mut bytes = [0u8; 4];
+                        let mut sample = sample.write_from_fn(|i| {
+                            if let Some(frames) = &camera_frames {
+                                return frames[k as usize % frames.len()][i];
+                            }
+                            if let Some((h, w)) = image {
+                                return rgb_value(h, w, seed, k, i);
+                            }
+                            if i % 4 == 0 {
+                                let v = if i == 0 && inject_nan(k) {
+                                    f32::NAN
+                                } else {
+                                    latent_value(latent, seed, k, i / 4)
+                                };
+                                bytes = v.to_le_bytes();
+                            }
+                            bytes[i % 4]
+                        });
+                        let h = sample.user_header_mut();
+                        *h = base;
+                        h.seq = k;
+                        h.frame_id = k;
+                        if inject_bad_length(k) {
+                            h.payload_bytes += 4;
+                        }
+                        for (i, p) in h.proprio[..proprio_dim].iter_mut().enumerate() {
+                            *p = proprio_value(seed, k, i);
+                        }
+                        sample
+                    }
+                };
                 let h = sample.user_header_mut();
-                *h = *header;
                 h.t_intended_ns = schedule.intended_ns(k);
                 h.t_publish_ns = monotonic_ns();
                 let seq = h.seq;
                 let delivered = sample
                     .send()
-                    .map_err(|e| anyhow!("publishing recorded frame {seq} failed: {e:?}"))?;
+                    .map_err(|e| anyhow!("publishing frame {seq} failed: {e:?}"))?;
                 outage.observe(seq, delivered, seq >= warmup, &mut tm.stats);
                 frame_notifier
                     .notify()
                     .map_err(|e| anyhow!("cannot wake the hub: {e:?}"))?;
                 sent += 1;
                 tm.stats.published += u64::from(seq >= warmup);
-                last_send_ns = monotonic_ns();
-            } else if let (Some(k), Some((frame_pub, frame_notifier))) = (due, &frame_port) {
-                let sample = frame_pub
-                    .loan_slice_uninit(latent_bytes)
-                    .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
-                // Written in place, byte by byte of each little-endian f32.
-                let mut bytes = [0u8; 4];
-                let mut sample = sample.write_from_fn(|i| {
-                    if let Some(frames) = &camera_frames {
-                        return frames[k as usize % frames.len()][i];
-                    }
-                    if let Some((h, w)) = image {
-                        return rgb_value(h, w, seed, k, i);
-                    }
-                    if i % 4 == 0 {
-                        let v = if i == 0 && inject_nan(k) {
-                            f32::NAN
-                        } else {
-                            latent_value(latent, seed, k, i / 4)
-                        };
-                        bytes = v.to_le_bytes();
-                    }
-                    bytes[i % 4]
-                });
-                let h = sample.user_header_mut();
-                *h = base;
-                h.seq = k;
-                h.frame_id = k;
-                if inject_bad_length(k) {
-                    h.payload_bytes += 4;
-                }
-                for (i, p) in h.proprio[..proprio_dim].iter_mut().enumerate() {
-                    *p = proprio_value(seed, k, i);
-                }
-                h.t_intended_ns = schedule.intended_ns(k);
-                h.t_publish_ns = monotonic_ns();
-                let delivered = sample
-                    .send()
-                    .map_err(|e| anyhow!("publishing frame {k} failed: {e:?}"))?;
-                outage.observe(k, delivered, k >= warmup, &mut tm.stats);
-                frame_notifier
-                    .notify()
-                    .map_err(|e| anyhow!("cannot wake the hub: {e:?}"))?;
-                sent += 1;
-                tm.stats.published += u64::from(k >= warmup);
                 last_send_ns = monotonic_ns();
             }
             for link in links.iter_mut() {

@@ -93,7 +93,13 @@ pub struct Manifest {
 }
 
 impl Manifest {
-    pub fn new(config_source: &Path, cfg: &crate::PipelineConfig, namespace: &str) -> Self {
+    /// `record_kv`: whether this recording takes the KV caches (a replay's never does).
+    pub fn new(
+        config_source: &Path,
+        cfg: &crate::PipelineConfig,
+        namespace: &str,
+        record_kv: bool,
+    ) -> Self {
         Self {
             format: FORMAT.into(),
             version: VERSION,
@@ -102,7 +108,7 @@ impl Manifest {
             namespace: namespace.into(),
             delivery: cfg.pipeline.delivery.name().into(),
             kv_dtype: cfg.pipeline.kv_dtype.name().into(),
-            record_kv: cfg.pipeline.record_kv,
+            record_kv,
             heads: cfg.heads.iter().map(|h| h.name.clone()).collect(),
             streams: BTreeMap::new(),
         }

@@ -124,7 +124,6 @@ pub fn shadows(
         std::fs::write(run_dir.join(&frames_file), lines)?;
         let mut rels: Vec<f64> = d.frames.iter().map(|f| f.rel).collect();
         rels.sort_by(f64::total_cmp);
-        let cap = |v: f64| if v.is_finite() { v } else { f64::MAX };
         out.push(ShadowComparison {
             head: head.clone(),
             shadow_of: of.clone(),
@@ -142,8 +141,16 @@ pub fn shadows(
 }
 
 /// JSON has no infinity: a status or shape difference is written as `f64::MAX`.
+fn cap(v: f64) -> f64 {
+    if v.is_finite() {
+        v
+    } else {
+        f64::MAX
+    }
+}
+
+/// [`FrameDiff`] with its infinities [`cap`]ped, for JSON.
 fn finite(f: &FrameDiff) -> FrameDiff {
-    let cap = |v: f64| if v.is_finite() { v } else { f64::MAX };
     FrameDiff {
         seq: f.seq,
         max_abs: cap(f.max_abs),

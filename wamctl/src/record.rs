@@ -127,8 +127,7 @@ impl Recorder {
             .with_context(|| format!("cannot read {}", config_source.display()))?;
         std::fs::write(dir.join("config.toml"), text)
             .with_context(|| format!("cannot write into {}", dir.display()))?;
-        let mut manifest = Manifest::new(config_source, cfg, ns);
-        manifest.record_kv = spec.kv;
+        let manifest = Manifest::new(config_source, cfg, ns, spec.kv);
         manifest.write(&dir)?;
 
         let names = ServiceNames::new(ns)?;
@@ -247,7 +246,7 @@ fn receive_records(
     listeners.extend(ports.frames.iter().map(|(_, l)| l));
     listeners.extend(ports.kv.iter().map(|(_, l)| l));
     listeners.extend(ports.outputs.iter().map(|(_, l)| l));
-    let poll = |lanes: &mut Vec<Lane>| -> Result<()> {
+    let poll = |lanes: &mut [Lane]| -> Result<()> {
         if let Some((sub, _)) = &ports.frames {
             while let Some(s) = sub
                 .receive()
@@ -255,7 +254,7 @@ fn receive_records(
             {
                 send(
                     &tx,
-                    &mut lanes[0],
+                    lanes,
                     0,
                     Meta::Frame(FrameMeta::of(s.user_header())),
                     s.payload(),
@@ -268,13 +267,7 @@ fn receive_records(
                 .map_err(|e| anyhow!("recording the KV: {e:?}"))?
             {
                 let bytes = shm_types::abi::f32_as_bytes(s.payload());
-                send(
-                    &tx,
-                    &mut lanes[1],
-                    1,
-                    Meta::Kv(KvMeta::of(s.user_header())),
-                    bytes,
-                );
+                send(&tx, lanes, 1, Meta::Kv(KvMeta::of(s.user_header())), bytes);
             }
         }
         for (i, (sub, _)) in ports.outputs.iter().enumerate() {
@@ -284,7 +277,7 @@ fn receive_records(
             {
                 let bytes = shm_types::abi::f32_as_bytes(s.payload());
                 let meta = Meta::Output(OutputMeta::of(s.user_header()));
-                send(&tx, &mut lanes[2 + i], 2 + i, meta, bytes);
+                send(&tx, lanes, 2 + i, meta, bytes);
             }
         }
         Ok(())
@@ -299,7 +292,8 @@ fn receive_records(
 }
 
 /// Hands one sample to the writer, or counts it dropped when no buffer is free.
-fn send(tx: &Sender<Record>, lane: &mut Lane, stream: usize, meta: Meta, bytes: &[u8]) {
+fn send(tx: &Sender<Record>, lanes: &mut [Lane], stream: usize, meta: Meta, bytes: &[u8]) {
+    let lane = &mut lanes[stream];
     lane.received.fetch_add(1, Ordering::Relaxed);
     let Some(mut buf) = lane.buffer() else {
         lane.dropped += 1;
@@ -325,45 +319,35 @@ fn write_records(
     give_backs: Vec<Sender<Vec<u8>>>,
     names: Vec<String>,
 ) -> Result<BTreeMap<String, StreamSummary>> {
+    // After a failed write the rest is only drained (buffers given back), never written: the
+    // recording is reported incomplete.
     let mut failed: Option<anyhow::Error> = None;
-    let mut lost = vec![0u64; writers.len()];
     for rec in rx {
         let stream = rec.stream;
-        if failed.is_none() {
-            if let Some(w) = writers[stream].as_mut() {
-                let r = match rec.meta {
-                    Meta::Frame(m) => w.append(m, &rec.payload, rec.t_recorded_ns),
-                    Meta::Output(m) => w.append(m, &rec.payload, rec.t_recorded_ns),
-                    Meta::Kv(m) => w.append(m, &rec.payload, rec.t_recorded_ns),
-                };
-                if let Err(e) = r {
-                    tracing::error!("recording stopped: {e}");
-                    failed = Some(e.into());
-                }
+        if let (None, Some(w)) = (&failed, writers[stream].as_mut()) {
+            let r = match rec.meta {
+                Meta::Frame(m) => w.append(m, &rec.payload, rec.t_recorded_ns),
+                Meta::Output(m) => w.append(m, &rec.payload, rec.t_recorded_ns),
+                Meta::Kv(m) => w.append(m, &rec.payload, rec.t_recorded_ns),
+            };
+            if let Err(e) = r {
+                tracing::error!("recording stopped: {e}");
+                failed = Some(e.into());
             }
         }
-        if failed.is_some() {
-            lost[stream] += 1;
-        }
         let _ = give_backs[stream].try_send(rec.payload);
+    }
+    if let Some(e) = failed {
+        return Err(e.context("the recording is incomplete"));
     }
     let mut out = BTreeMap::new();
     for (i, w) in writers.iter_mut().enumerate() {
         if let Some(w) = w {
-            if failed.is_none() {
-                if let Err(e) = w.flush() {
-                    failed = Some(e.into());
-                }
-            }
-            let mut s = w.summary.clone();
-            s.dropped += lost[i];
-            out.insert(names[i].clone(), s);
+            w.flush().context("the recording is incomplete")?;
+            out.insert(names[i].clone(), w.summary.clone());
         }
     }
-    match failed {
-        Some(e) => Err(e.context("the recording is incomplete")),
-        None => Ok(out),
-    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -380,7 +364,13 @@ mod tests {
         let (tx, rx) = crossbeam_channel::bounded::<Record>(1);
         let mut lane = Lane::new("heads/a".into(), 2);
         for _ in 0..5 {
-            send(&tx, &mut lane, 0, meta(), &[1, 2, 3, 4]);
+            send(
+                &tx,
+                std::slice::from_mut(&mut lane),
+                0,
+                meta(),
+                &[1, 2, 3, 4],
+            );
         }
         // One queued, one buffer back in the pool after a full channel, the rest dropped.
         assert_eq!(rx.len(), 1);
@@ -390,13 +380,13 @@ mod tests {
         let r = rx.try_recv().unwrap();
         assert_eq!(r.payload, [1, 2, 3, 4]);
         lane.give_back.send(r.payload).unwrap();
-        send(&tx, &mut lane, 0, meta(), &[5, 6]);
+        send(&tx, std::slice::from_mut(&mut lane), 0, meta(), &[5, 6]);
         assert_eq!(rx.try_recv().unwrap().payload, [5, 6]);
         assert_eq!(lane.allocated, 2);
     }
 
     #[test]
-    fn the_writer_writes_every_record_and_counts_what_it_lost() {
+    fn the_writer_writes_every_record_and_gives_every_buffer_back() {
         let dir = std::env::temp_dir().join(format!("wam-record-{}", std::process::id()));
         let (tx, rx) = crossbeam_channel::bounded::<Record>(8);
         let lane = Lane::new("heads/a".into(), 4);

@@ -64,20 +64,28 @@ pub fn replay(args: ReplayArgs) -> Result<i32> {
         None if rec.manifest.config_source.exists() => rec.manifest.config_source.clone(),
         None => args.dir.join("config.toml"),
     };
-    let frames = if args.kv {
+    // The sequence numbers this replay publishes, one per recorded sample.
+    let seqs: Vec<u64> = if args.kv {
         if !rec.has(KV) {
             bail!(
                 "{}: recorded without its KV caches: record with `[pipeline] record_kv = true` to replay with --kv",
                 args.dir.display()
             );
         }
-        rec.index::<KvMeta>(KV)?.len() as u64
+        rec.index::<KvMeta>(KV)?
+            .iter()
+            .map(|l| l.meta.seq)
+            .collect()
     } else {
         if !rec.has(FRAMES) {
             bail!("{}: no recorded frames", args.dir.display());
         }
-        rec.index::<FrameMeta>(FRAMES)?.len() as u64
+        rec.index::<FrameMeta>(FRAMES)?
+            .iter()
+            .map(|l| l.meta.seq)
+            .collect()
     };
+    let frames = seqs.len() as u64;
     if frames == 0 {
         bail!("{}: the recording holds no samples", args.dir.display());
     }
@@ -109,7 +117,7 @@ pub fn replay(args: ReplayArgs) -> Result<i32> {
         bail!("the replay recorded nothing");
     };
     let replayed = Recording::open(&replayed)?;
-    let inputs = replayed_inputs(&rec, args.kv)?;
+    let inputs: std::collections::BTreeSet<u64> = seqs.into_iter().collect();
     let lossless = cfg.pipeline.delivery == shm_types::Delivery::Lossless;
     let mut ok = outcome.code == 0;
     println!("outputs against {}:", args.dir.display());
@@ -119,21 +127,6 @@ pub fn replay(args: ReplayArgs) -> Result<i32> {
         ok &= d.passes(args.tolerance, lossless);
     }
     Ok(if ok { 0 } else { 1 })
-}
-
-/// The sequence numbers this replay published.
-fn replayed_inputs(rec: &Recording, kv: bool) -> Result<std::collections::BTreeSet<u64>> {
-    Ok(if kv {
-        rec.index::<KvMeta>(KV)?
-            .iter()
-            .map(|l| l.meta.seq)
-            .collect()
-    } else {
-        rec.index::<FrameMeta>(FRAMES)?
-            .iter()
-            .map(|l| l.meta.seq)
-            .collect()
-    })
 }
 
 /// One head's outputs in a replay against the recording.
