@@ -178,7 +178,10 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     let ndim = dims.len() as u32;
 
     let mut tm = Telemetry::new(Some(&run_dir), &process_name)?;
-    let hop_transport = tm.recorder.hop(&format!("kv.transport[{name}]"));
+    // A head on another host than the hub reads stamps of another clock: its KV hop is measured
+    // by the producer as part of `link.transport[NAME]` instead.
+    let remote = cfg.head(name).is_some_and(|h| cfg.head_is_remote(h));
+    let hop_transport = (!remote).then(|| tm.recorder.hop(&format!("kv.transport[{name}]")));
     let hop_compute = tm.recorder.hop(&format!("head.compute[{name}]"));
     let drops_key = format!("kv.transport[{name}]");
     let mut kv_seq = SeqTracker::default();
@@ -274,8 +277,9 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 let measured = h.seq >= warmup && !standby;
                 if measured {
                     tm.stats.received += 1;
-                    tm.recorder
-                        .record_span(hop_transport, h.t_kv_publish_ns, t_receive);
+                    if let Some(hop) = hop_transport {
+                        tm.recorder.record_span(hop, h.t_kv_publish_ns, t_receive);
+                    }
                 }
                 let skipped = kv_seq.observe(h.kv_seq);
                 // Warm-up frames leave every counter, drops included.

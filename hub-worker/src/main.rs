@@ -127,7 +127,9 @@ fn serve(args: &ServeArgs) -> Result<()> {
     let kv_notifier = qos::notifier(&node, &names.kv())?;
 
     let mut tm = Telemetry::new(Some(&run_dir), "hub")?;
-    let hop_transport = tm.recorder.hop("frame.transport");
+    // A producer on another host stamps with another clock: `link.transport[NAME]` covers it.
+    let hop_transport =
+        (cfg.producer_host() == cfg.hub_host()).then(|| tm.recorder.hop("frame.transport"));
     let hop_queue = tm.recorder.hop("hub.queue");
     let hop_compute = tm.recorder.hop("hub.compute");
     // With the VAE, hub.compute splits into hub.vae (encode) and hub.dit (the transformer).
@@ -182,8 +184,9 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 let measured = h.seq >= warmup;
                 if measured {
                     tm.stats.received += 1;
-                    tm.recorder
-                        .record_span(hop_transport, h.t_publish_ns, t_receive);
+                    if let Some(hop) = hop_transport {
+                        tm.recorder.record_span(hop, h.t_publish_ns, t_receive);
+                    }
                 }
                 // Warm-up frames leave every counter, drops included: of the frames skipped
                 // before this one, only those at or after the first measured one count.

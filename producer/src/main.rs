@@ -49,11 +49,28 @@ enum Cmd {
 struct HeadLink {
     name: String,
     sub: Subscriber<Ipc, [f32], HeadOutputHeader>,
-    hop_transport: HopId,
+    /// `output.transport[NAME]`, where the head shares this host's clock.
+    hop_transport: Option<HopId>,
     hop_e2e: HopId,
+    /// `link.transport[NAME]`, where the head's path crosses the link (see [`link_transport_ns`]).
+    hop_link: Option<HopId>,
     seq: SeqTracker,
     received: u64,
     got_last: bool,
+}
+
+/// The transport of one head output's path (frame, KV and output hops together) from
+/// differences of stamps of one clock each: the time from the frame's publish to the output's
+/// arrival here (this host's clock), less the hub's time from receiving the frame to publishing
+/// its KV (the hub's clock) and the head's from receiving the KV to publishing the output (the
+/// head's clock). Hosts' clocks are not shared, so the one-way hops across a link cannot be
+/// measured; their sum can. On one host it equals `frame.transport + kv.transport +
+/// output.transport`.
+fn link_transport_ns(h: &HeadOutputHeader, t_receive: u64) -> u64 {
+    let path = t_receive.saturating_sub(h.t_frame_publish_ns);
+    let hub = h.t_kv_publish_ns.saturating_sub(h.t_hub_receive_ns);
+    let head = h.t_head_publish_ns.saturating_sub(h.t_head_receive_ns);
+    path.saturating_sub(hub).saturating_sub(head)
 }
 
 /// Frames that reached no hub (none subscribed: it crashed or is restarting). Logged once when an
@@ -260,8 +277,11 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
         links.push(HeadLink {
             name: h.name.clone(),
             sub: qos::subscriber(&channel, &service, &out_qos)?,
-            hop_transport: tm.recorder.hop(&format!("output.transport[{}]", h.name)),
+            hop_transport: (cfg.head_host(h) == cfg.producer_host())
+                .then(|| tm.recorder.hop(&format!("output.transport[{}]", h.name))),
             hop_e2e: tm.recorder.hop(&format!("e2e[{}]", h.name)),
+            hop_link: (cfg.head_is_remote(h) || cfg.producer_host() != cfg.hub_host())
+                .then(|| tm.recorder.hop(&format!("link.transport[{}]", h.name))),
             seq: SeqTracker::default(),
             received: 0,
             got_last: false,
@@ -424,9 +444,13 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                     if h.seq >= warmup {
                         tm.stats.received += 1;
                         link.received += 1;
-                        tm.recorder
-                            .record_span(link.hop_transport, h.t_head_publish_ns, t);
+                        if let Some(hop) = link.hop_transport {
+                            tm.recorder.record_span(hop, h.t_head_publish_ns, t);
+                        }
                         tm.recorder.record_span(link.hop_e2e, h.t_intended_ns, t);
+                        if let Some(hop) = link.hop_link {
+                            tm.recorder.record(hop, link_transport_ns(h, t));
+                        }
                     }
                     let skipped = link.seq.observe(h.out_seq);
                     if skipped > 0 {

@@ -65,6 +65,8 @@ pub struct ChannelQos {
     pub buffer: usize,
     /// Samples each reader may hold at once (received and not yet dropped).
     pub borrowed: usize,
+    /// Publishers the channel accepts ([`MAX_PUBLISHERS`], one more where a link publishes).
+    pub publishers: usize,
 }
 
 impl ChannelQos {
@@ -79,6 +81,7 @@ impl ChannelQos {
             readers,
             buffer,
             borrowed: 1,
+            publishers: MAX_PUBLISHERS,
         }
     }
 
@@ -114,6 +117,7 @@ impl ChannelQos {
             readers: 1,
             buffer,
             borrowed: 1,
+            publishers: MAX_PUBLISHERS,
         }
     }
 
@@ -124,6 +128,16 @@ impl ChannelQos {
         Self {
             readers: self.readers.max(1) + 1,
             ..self
+        }
+    }
+
+    /// The same channel with room for a link (`wamctl link`): it reads the channel to carry
+    /// its samples to other hosts and publishes what it receives from them, so it takes one
+    /// reader slot and one publisher slot on every host the channel crosses to.
+    pub fn plus_link(self) -> Self {
+        Self {
+            publishers: self.publishers + 1,
+            ..self.plus_reader()
         }
     }
 
@@ -251,8 +265,8 @@ where
         .subscriber_max_borrowed_samples(qos.borrowed)
         .history_size(0)
         .max_subscribers(subscribers)
-        .max_publishers(MAX_PUBLISHERS)
-        .max_nodes(subscribers + MAX_PUBLISHERS + 2)
+        .max_publishers(qos.publishers)
+        .max_nodes(subscribers + qos.publishers + 2)
         .open_or_create()
         .map_err(|source| ChannelError::Open {
             name: name.to_string(),

@@ -20,11 +20,36 @@ pub fn init_logging(process: &str) {
     tracing::debug!(process, "logging started");
 }
 
+/// The environment variable that puts a process in an iceoryx2 domain of its own: its value is
+/// the prefix (`global.prefix`) of every iceoryx2 file the process creates or looks for, so two
+/// domains on one machine share nothing in /dev/shm (`[pipeline.link.hosts.NAME] domain`;
+/// `wamctl run --host NAME` sets it for itself and every process it starts).
+pub const DOMAIN_ENV: &str = "WAM_IOX2_DOMAIN";
+
+/// The iceoryx2 configuration of this process: iceoryx2's own, in the domain of
+/// [`DOMAIN_ENV`] when it is set.
+pub fn iox2_config() -> &'static Config {
+    static CONFIG: std::sync::OnceLock<Config> = std::sync::OnceLock::new();
+    CONFIG.get_or_init(|| {
+        let mut config = Config::global_config().clone();
+        if let Ok(prefix) = std::env::var(DOMAIN_ENV) {
+            match FileName::new(prefix.as_bytes()) {
+                Ok(p) => config.global.prefix = p,
+                Err(e) => tracing::error!(
+                    "{DOMAIN_ENV}={prefix:?} is not an iceoryx2 prefix ({e:?}); using {:?}",
+                    config.global.prefix
+                ),
+            }
+        }
+        config
+    })
+}
+
 /// Removes the iceoryx2 resources of every dead node (a crashed process leaves its ports, shared
 /// memory and connections behind). Returns how many dead nodes were cleaned.
 pub fn cleanup_stale_nodes() -> usize {
     let mut cleaned = 0;
-    let result = Node::<Ipc>::list(Config::global_config(), |state| {
+    let result = Node::<Ipc>::list(iox2_config(), |state| {
         if let NodeState::Dead(view) = state {
             if view.try_remove_stale_resources().is_ok() {
                 cleaned += 1;
@@ -59,6 +84,7 @@ pub fn create_node(name: &str) -> Result<Node<Ipc>, NodeError> {
     };
     let node_name = NodeName::new(name).map_err(|e| err(format!("{e:?}")))?;
     NodeBuilder::new()
+        .config(iox2_config())
         .name(&node_name)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()

@@ -38,6 +38,13 @@ pub struct RunMeta {
     /// Each shadow head's outputs against its head's, computed when the run ends.
     #[serde(default)]
     pub shadows: Vec<ShadowComparison>,
+    /// A pipeline across hosts (`wamctl run --host`): the host this run is.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub host: Option<String>,
+    /// Processes of the pipeline that run on other hosts: process → host. Their hops and
+    /// counters are in those hosts' reports.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub elsewhere: BTreeMap<String, String>,
 }
 
 /// A shadow head's outputs against the outputs of the head it shadows, frame by frame.
@@ -146,6 +153,10 @@ pub struct HeadSummary {
     /// counts is missing. `missed` and the `e2e` hop, counted by the producer, stay exact.
     #[serde(default)]
     pub lower_bound: bool,
+    /// The host it runs on, when that is not this run's: its own counters are in that host's
+    /// report (`missed` here is still this host's producer's count).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub host: Option<String>,
 }
 
 /// `summary.json`.
@@ -268,6 +279,10 @@ impl RunReport {
             }
         }
         // Listed in `listing_order`; hops it does not name keep their order, after it.
+        // Across hosts, each host measures its own hops: the others' stay out of its report.
+        if meta.host.is_some() {
+            merged.retain(|(_, h)| !h.is_empty());
+        }
         let order = listing_order(&meta.heads);
         merged.sort_by_key(|(n, _)| order.iter().position(|o| o == n).unwrap_or(usize::MAX));
         let mut stats = Vec::new();
@@ -327,7 +342,9 @@ impl RunReport {
                         drops: drops_of(&format!("kv.transport[{h}]")),
                         restarts,
                         missed: drops_of(&format!("e2e[{h}]")),
-                        lower_bound: unflushed || mine.iter().any(|s| !s.finished),
+                        lower_bound: !meta.elsewhere.contains_key(&process)
+                            && (unflushed || mine.iter().any(|s| !s.finished)),
+                        host: meta.elsewhere.get(&process).cloned(),
                     },
                 )
             })
@@ -375,6 +392,14 @@ impl RunReport {
             self.summary.frames, self.meta.delivery, self.meta.namespace
         );
         for (name, h) in &self.summary.heads {
+            if let Some(host) = &h.host {
+                let _ = writeln!(
+                    s,
+                    "head {name}: runs on host {host} (its counters are in that host's report); missed {} (this host's producer's count)",
+                    h.missed
+                );
+                continue;
+            }
             let bound = if h.lower_bound {
                 " (received and published at least: an instance was killed before its last \
                  flush, losing up to a second of its counts; missed and e2e are the producer's, exact)"
@@ -758,6 +783,7 @@ mod tests {
                 restarts: 0,
                 missed: 1,
                 lower_bound: true,
+                host: None,
             }
         );
         assert!(r.table().contains("published at least"), "{}", r.table());

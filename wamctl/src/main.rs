@@ -4,6 +4,7 @@ mod bench;
 mod compare;
 mod convert;
 mod launch;
+mod link;
 mod record;
 mod replay;
 mod shm;
@@ -43,6 +44,25 @@ enum Cmd {
         /// record_kv = true`, every KV cache (default: the config's `[pipeline] record`).
         #[arg(long, value_name = "DIR")]
         record: Option<PathBuf>,
+        /// A pipeline across hosts (`[pipeline.link]`): start this host's processes and its
+        /// end of the link (run `wamctl run CONFIG --host NAME` once on every host).
+        #[arg(long)]
+        host: Option<String>,
+    },
+    /// This host's end of a pipeline across hosts: iceoryx2's link over Zenoh for the services
+    /// that cross (`wamctl run --host` starts and supervises it).
+    Link {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        host: String,
+        #[arg(long)]
+        ns: String,
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Cores to pin to (comma-separated; empty: not pinned).
+        #[arg(long, default_value = "")]
+        cores: String,
     },
     /// Run a recorded pipeline again on its recorded frames (or, with --kv, its recorded KV
     /// caches straight to the heads, no hub) and compare every head's outputs with the recording.
@@ -147,6 +167,7 @@ fn main() {
             run_dir,
             ns,
             record,
+            host,
         } => launch::run(launch::RunArgs {
             config: config.unwrap_or_else(|| PathBuf::from("configs/demo.toml")),
             frames,
@@ -154,6 +175,22 @@ fn main() {
             ns,
             record,
             replay: None,
+            host,
+        }),
+        Cmd::Link {
+            config,
+            host,
+            ns,
+            run_dir,
+            cores,
+        } => parse_cores(&cores).and_then(|cores| {
+            link::run(link::LinkArgs {
+                config,
+                host,
+                ns,
+                run_dir,
+                cores,
+            })
         }),
         Cmd::Replay {
             dir,
@@ -209,6 +246,18 @@ fn main() {
             std::process::exit(2);
         }
     }
+}
+
+/// `--cores 0,1` (empty: none).
+fn parse_cores(list: &str) -> Result<Vec<usize>> {
+    list.split(',')
+        .filter(|c| !c.trim().is_empty())
+        .map(|c| {
+            c.trim()
+                .parse()
+                .map_err(|_| anyhow::anyhow!("--cores {list:?}: {c:?} is not a core number"))
+        })
+        .collect()
 }
 
 fn print_abi() {

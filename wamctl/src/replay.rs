@@ -112,6 +112,7 @@ pub fn replay(args: ReplayArgs) -> Result<i32> {
             speed: args.speed,
             frames,
         }),
+        host: None,
     })?;
     let Some(replayed) = outcome.recording else {
         bail!("the replay recorded nothing");

@@ -13,6 +13,7 @@ impl PipelineConfig {
 
     pub(crate) fn check(&self) -> Result<(), ConfigError> {
         let pl = &self.pipeline;
+        self.check_link()?;
         services::ServiceNames::new(&pl.namespace)
             .map_err(|e| self.invalid("pipeline.namespace", e.to_string()))?;
         if !(pl.rate_hz.is_finite() && pl.rate_hz > 0.0 && pl.rate_hz <= 100_000.0) {

@@ -103,6 +103,16 @@ pub(crate) fn head_entry(
             ))
         }
     };
+    let host = match table.remove("host") {
+        None => None,
+        Some(toml::Value::String(s)) => Some(s),
+        Some(other) => {
+            return Err(invalid(
+                format!("heads.{name}.host"),
+                format!("{other} is not the name of a host of [pipeline.link.hosts]"),
+            ))
+        }
+    };
     let accept_synthetic = match table.remove("accept_synthetic") {
         None => false,
         Some(toml::Value::Boolean(b)) => b,
@@ -150,6 +160,7 @@ pub(crate) fn head_entry(
         accept_synthetic,
         command,
         shadow_of,
+        host,
         table,
         base_dir: path.parent().unwrap_or(Path::new(".")).to_path_buf(),
     })

@@ -58,10 +58,12 @@ use crate::wait::Wakeup;
 
 mod checks;
 mod heads;
+mod link;
 mod presets;
 mod schema;
 
 pub use heads::*;
+pub use link::*;
 pub use presets::*;
 pub use schema::*;
 
@@ -98,6 +100,8 @@ pub struct PipelineConfig {
     pub producer: ProducerSection,
     pub hub: HubSection,
     pub heads: Vec<HeadEntry>,
+    /// `[pipeline.link]`: the hosts of a pipeline across hosts; `None`: one host.
+    pub link: Option<LinkSection>,
 }
 
 impl PipelineConfig {
@@ -148,6 +152,13 @@ impl PipelineConfig {
                     }),
             }
         }
+        // `[pipeline.link]` is parsed on its own (its hosts are a table of tables).
+        let link = match root.get_mut("pipeline") {
+            Some(toml::Value::Table(t)) => t.remove("link"),
+            _ => None,
+        }
+        .map(|v| LinkSection::parse(v, path))
+        .transpose()?;
         let pipeline: PipelineSection = section(&mut root, "pipeline", path)?;
         let frames: FramesSection = section(&mut root, "frames", path)?;
         let mut producer: ProducerSection = section(&mut root, "producer", path)?;
@@ -197,6 +208,7 @@ impl PipelineConfig {
             model,
             vae,
             vae_weights: hub_raw.vae_weights.map(|p| base.join(p)),
+            host: hub_raw.host,
         };
         let heads = match root.remove("heads") {
             None => Vec::new(),
@@ -217,6 +229,7 @@ impl PipelineConfig {
             producer,
             hub,
             heads,
+            link,
         };
         cfg.check()?;
         Ok(cfg)

@@ -101,6 +101,8 @@ pub struct ProducerSection {
     pub layout: String,
     /// Save every affordance head's heatmap as `<dir>/<head>-<seq>.png` in the run directory.
     pub heatmaps: Option<String>,
+    /// The host it runs on (a name of `[pipeline.link.hosts]`); unset: the hub's host.
+    pub host: Option<String>,
 }
 
 impl ProducerSection {
@@ -137,6 +139,7 @@ impl Default for ProducerSection {
             image_dir: None,
             layout: "side_by_side".into(),
             heatmaps: None,
+            host: None,
         }
     }
 }
@@ -278,6 +281,7 @@ pub(crate) struct HubSectionRaw {
     pub(crate) model: Option<toml::Table>,
     pub(crate) vae: Option<toml::Table>,
     pub(crate) vae_weights: Option<PathBuf>,
+    pub(crate) host: Option<String>,
 }
 
 /// `weights = "a.safetensors"` or `weights = ["a", "b"]`.
@@ -339,6 +343,8 @@ pub struct HubSection {
     /// The VAE's checkpoint (`Wan2.2_VAE.pth`, a safetensors file in native or `model.`-prefixed
     /// names, or a diffusers `vae/` directory), relative to the config file; unset: seeded.
     pub vae_weights: Option<PathBuf>,
+    /// The host it runs on (a name of `[pipeline.link.hosts]`; required with a link).
+    pub host: Option<String>,
 }
 
 /// One `[heads.NAME]` table: the keys every head has, and the rest for the head's own config.
@@ -367,6 +373,8 @@ pub struct HeadEntry {
     /// A shadow head: docked beside this head on the same cache, its outputs recorded and
     /// compared with that head's frame by frame in the report, never sent to the producer.
     pub shadow_of: Option<String>,
+    /// The host it runs on (a name of `[pipeline.link.hosts]`); unset: the hub's host.
+    pub host: Option<String>,
     /// The remaining keys, for the head kind's own config struct (a `preset = "NAME"` key is
     /// replaced by the `[heads.<kind>]` table of that preset, the entry's own keys winning).
     pub table: toml::Table,

@@ -21,6 +21,7 @@ pub fn run(config: &Path, seconds: f64, out: &Path) -> Result<()> {
         ns: Some(format!("wam-bench-pipeline-{}", std::process::id())),
         record: None,
         replay: None,
+        host: None,
     })?;
     let summary: serde_json::Value = serde_json::from_slice(
         &std::fs::read(run_dir.join("summary.json")).context("the run wrote no summary.json")?,

@@ -14,6 +14,8 @@ pub(super) enum Role {
     Hub,
     Head,
     Producer,
+    /// This host's end of a pipeline across hosts (`wamctl link`).
+    Link,
 }
 
 /// What a process runs.
@@ -23,6 +25,8 @@ pub(super) enum Program {
     Worker(&'static str),
     /// A head of its own (`[heads.NAME] command`): the program and its arguments.
     Command(Vec<String>),
+    /// `wamctl link --host NAME`.
+    Link(String),
 }
 
 impl std::fmt::Display for Program {
@@ -30,6 +34,7 @@ impl std::fmt::Display for Program {
         match self {
             Program::Worker(b) => f.write_str(b),
             Program::Command(argv) => f.write_str(&argv[0]),
+            Program::Link(_) => f.write_str("wamctl link"),
         }
     }
 }

@@ -40,6 +40,8 @@ pub struct RunArgs {
     pub record: Option<PathBuf>,
     /// `wamctl replay`: what is replayed instead of the producer's own frames.
     pub replay: Option<crate::replay::Source>,
+    /// `--host NAME`: this host of a pipeline across hosts (`[pipeline.link]`).
+    pub host: Option<String>,
 }
 
 /// How a run ended, for `wamctl replay` to compare.
@@ -74,12 +76,54 @@ fn timestamp_dir() -> PathBuf {
     ))
 }
 
+/// `--host` against `[pipeline.link]`: required with a link (and naming one of its hosts),
+/// refused without one. Sets this process's iceoryx2 domain, which every process it starts
+/// inherits.
+fn check_host<'a>(
+    cfg: &PipelineConfig,
+    host: Option<&'a str>,
+    replay: bool,
+) -> Result<Option<&'a str>> {
+    let Some(link) = &cfg.link else {
+        if let Some(h) = host {
+            bail!(
+                "--host {h}: {} has no [pipeline.link] table (it runs on one host)",
+                cfg.path.display()
+            );
+        }
+        return Ok(None);
+    };
+    let hosts = link.hosts.keys().cloned().collect::<Vec<_>>().join(", ");
+    let Some(h) = host else {
+        bail!(
+            "{} runs across hosts ({hosts}): pass --host NAME on each of them",
+            cfg.path.display()
+        );
+    };
+    let Some(entry) = link.hosts.get(h) else {
+        bail!("--host {h}: not a host of {} ({hosts})", cfg.path.display());
+    };
+    if replay {
+        bail!(
+            "wamctl replay runs on one host; {} spans {hosts}",
+            cfg.path.display()
+        );
+    }
+    if let Some(d) = &entry.domain {
+        // Single-threaded here: no thread reads the environment yet.
+        std::env::set_var(process::DOMAIN_ENV, d);
+    }
+    Ok(Some(h))
+}
+
 pub fn run(args: RunArgs) -> Result<i32> {
     Ok(run_pipeline(args)?.code)
 }
 
 pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
     let cfg = PipelineConfig::load(&args.config)?;
+    let host = check_host(&cfg, args.host.as_deref(), args.replay.is_some())?;
+    let here = |h: Option<&str>| host.is_none() || h == host;
     let replay = args.replay.as_ref();
     let kv_replay = replay.is_some_and(|r| r.kv);
     let available = process::available_cores();
@@ -93,8 +137,8 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
         }
     }
     // The shared-memory pools fit in /dev/shm, or nothing starts.
-    let recording = args.record.is_some()
-        || cfg.pipeline.record.is_some()
+    let records_here = here(cfg.producer_host());
+    let recording = (records_here && (args.record.is_some() || cfg.pipeline.record.is_some()))
         || replay.is_some()
         || cfg.heads.iter().any(|h| h.shadow_of.is_some());
     if let Some(free) = crate::shm::free_bytes("/dev/shm") {
@@ -144,13 +188,36 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
             .iter()
             .filter_map(|h| h.shadow_of.clone().map(|of| (h.name.clone(), of)))
             .collect(),
+        host: host.map(str::to_string),
+        elsewhere: match host {
+            Some(h) => crate::link::processes_by_host(&cfg)
+                .into_iter()
+                .filter(|(_, on)| on != h)
+                .collect(),
+            None => BTreeMap::new(),
+        },
         ..RunMeta::default()
     };
     meta.write(&run_dir)?;
     let stop = StopFlag::install()?;
     process::cleanup_stale_nodes();
-    // The recorder opens every channel first, with a reader slot of its own.
-    let record = match (replay, &args.record, &cfg.pipeline.record) {
+    // The channels that cross the link are opened first, with room for the link's ports.
+    let _crossing = match host {
+        Some(h) => {
+            let node = process::create_node("wamctl-link-channels")?;
+            let names = shm_types::ServiceNames::new(&ns)?;
+            let channels = crate::link::CrossingChannels::open(&cfg, &node, &names, h, recording)?;
+            Some((node, channels))
+        }
+        None => None,
+    };
+    // The recorder opens every channel next, with a reader slot of its own.
+    let (record_arg, record_cfg) = if records_here {
+        (&args.record, &cfg.pipeline.record)
+    } else {
+        (&None, &None)
+    };
+    let record = match (replay, record_arg, record_cfg) {
         (Some(_), _, _) => Some(RecordSpec {
             dir: run_dir.join("recording"),
             frames: false,
@@ -220,7 +287,7 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
         .clone()
         .unwrap_or_else(|| default_cores(&available, CoreRole::Hub));
     // Replaying recorded caches: no hub computes, wamctl publishes them.
-    if !kv_replay {
+    if !kv_replay && here(cfg.hub_host()) {
         l.spawn(Spec {
             name: "hub".into(),
             role: Role::Hub,
@@ -232,6 +299,9 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
         })?;
     }
     for (i, h) in cfg.heads.iter().enumerate() {
+        if !here(cfg.head_host(h)) {
+            continue;
+        }
         let cores = h
             .cores
             .clone()
@@ -250,7 +320,26 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
         })?;
     }
 
-    // Phase 1: every hub and head has opened its ports.
+    if let (Some(h), Some(link)) = (host, &cfg.link) {
+        l.spawn(Spec {
+            name: crate::link::LINK_PROCESS.into(),
+            role: Role::Link,
+            program: Program::Link(h.to_string()),
+            extra: Vec::new(),
+            cores: Vec::new(),
+            supervision: link.supervision,
+            config: None,
+        })?;
+    }
+    let producer_here = here(cfg.producer_host());
+
+    // Phase 1: every hub and head has opened its ports (and, on the producer's host of a
+    // pipeline across hosts, every other host is reachable over the link and serving).
+    let others: Vec<&str> = match host {
+        Some(h) if producer_here => cfg.busy_hosts().into_iter().filter(|o| *o != h).collect(),
+        _ => Vec::new(),
+    };
+    let peers_dir = run_dir.join(crate::link::PEERS_DIR);
     let ready_deadline = Instant::now() + Duration::from_secs_f64(cfg.pipeline.ready_timeout_s);
     let mut fatal = false;
     loop {
@@ -258,7 +347,7 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
             fatal = true;
             break;
         }
-        if l.all_ready() {
+        if l.all_ready() && others.iter().all(|o| peers_dir.join(o).exists()) {
             break;
         }
         if Instant::now() > ready_deadline {
@@ -273,6 +362,17 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
                         last_error(&p.log, p.log_offset)
                     )
                 })
+                .chain(
+                    others
+                        .iter()
+                        .filter(|o| !peers_dir.join(o).exists())
+                        .map(|o| {
+                            format!(
+                                "host {o} (not reachable over the link, or its processes not ready: run `wamctl run {} --host {o}` there)",
+                                args.config.display()
+                            )
+                        }),
+                )
                 .collect();
             l.failures.push(format!(
                 "not ready within {} s: {}",
@@ -290,6 +390,19 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
         if let (Some(r), Some(rec)) = (replay, &recorder) {
             let published = crate::replay::publish_kv(r, &cfg, &ns, &stop, &mut l)?;
             crate::replay::drain_outputs(rec, published, &cfg, &stop, &mut l);
+        }
+    } else if !fatal && !producer_here {
+        // No producer here: serve until the producer's host has gone (the link then exits).
+        println!(
+            "host {}: serving until the producer's host {} ends the run (Ctrl-C stops here)",
+            host.unwrap_or("?"),
+            cfg.producer_host().unwrap_or("?")
+        );
+        loop {
+            if l.poll() || stop.is_set() || l.finished(Role::Link) {
+                break;
+            }
+            l.wait();
         }
     } else if !fatal {
         let producer_cores = cfg

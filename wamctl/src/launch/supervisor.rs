@@ -80,6 +80,11 @@ impl Launcher {
                 c.args(&argv[1..]);
                 c
             }
+            Program::Link(host) => {
+                let mut c = Command::new(self.bins.join("wamctl"));
+                c.args(["link", "--host", host]);
+                c
+            }
         };
         let mut child = command
             .args(&common)
@@ -230,7 +235,9 @@ impl Launcher {
                 }
                 p = &mut self.procs[i];
             }
-            let expected = p.stopping || (p.spec.role == Role::Producer && status.success());
+            // The producer ends the run; a link exits by itself only once the run is over.
+            let expected = p.stopping
+                || (matches!(p.spec.role, Role::Producer | Role::Link) && status.success());
             if expected {
                 continue;
             }
@@ -266,7 +273,7 @@ impl Launcher {
                     self.event(&name, "gave_up", msg.clone());
                 }
                 self.failures.push(msg);
-                if role != Role::Head {
+                if matches!(role, Role::Hub | Role::Producer) {
                     fatal = true;
                 }
             }
@@ -282,7 +289,7 @@ impl Launcher {
                     let msg = format!("{}: restart failed: {e:#}", self.procs[i].spec.name);
                     tracing::error!("{msg}");
                     self.procs[i].restart_at = None;
-                    fatal |= self.procs[i].spec.role != Role::Head;
+                    fatal |= matches!(self.procs[i].spec.role, Role::Hub | Role::Producer);
                     self.failures.push(msg);
                 }
             }
@@ -313,6 +320,16 @@ impl Launcher {
             .iter()
             .filter(|p| !p.held)
             .all(|p| self.run_dir.join("ready").join(&p.spec.name).exists() && p.running())
+    }
+
+    /// Whether a process of `role` exited by itself with success (a link at the end of a run).
+    pub(super) fn finished(&self, role: Role) -> bool {
+        self.procs.iter().any(|p| {
+            p.spec.role == role
+                && !p.stopping
+                && p.restart_at.is_none()
+                && p.status.is_some_and(|s| s.success())
+        })
     }
 
     pub(super) fn alive(&self, role: Role) -> bool {
