@@ -314,3 +314,91 @@ impl PipelineConfig {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BASE: &str = "[hub]\nsource = \"synthetic\"\npreset = \"tiny\"\nhost = \"gpu\"\n\
+        [heads.a]\nkind = \"checksum\"\nhost = \"robot\"\n[heads.b]\nkind = \"checksum\"\n";
+    const LINK: &str =
+        "[pipeline.link]\n[pipeline.link.hosts.gpu]\nlisten = [\"tcp/127.0.0.1:7447\"]\n\
+        [pipeline.link.hosts.robot]\nconnect = [\"tcp/127.0.0.1:7447\"]\ndomain = \"r_\"\n";
+
+    fn parse(text: &str) -> Result<PipelineConfig, String> {
+        PipelineConfig::parse(text, Path::new("p.toml")).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn the_crossing_services_follow_the_hosts() {
+        let cfg = parse(&format!("{LINK}{BASE}")).unwrap();
+        let link = cfg.link.as_ref().unwrap();
+        assert_eq!(link.hosts["robot"].domain.as_deref(), Some("r_"));
+        assert_eq!(link.supervision.restart, Restart::OnFailure);
+        assert_eq!(link.peer_timeout_s, 10.0);
+        assert_eq!(
+            cfg.head_host(&cfg.heads[1]),
+            Some("gpu"),
+            "b sits with the hub"
+        );
+        assert!(cfg.head_is_remote(&cfg.heads[0]) && !cfg.head_is_remote(&cfg.heads[1]));
+        assert_eq!(
+            cfg.crossings(),
+            vec![Crossing::Kv, Crossing::HeadOutput("a".into())]
+        );
+        assert_eq!(cfg.busy_hosts(), vec!["gpu", "robot"]);
+        assert!(cfg.crossing_touches(&Crossing::Kv, "robot"));
+        // The producer beside the heads: the frames cross, a's output does not, b's does.
+        let cfg = parse(&format!("{LINK}[producer]\nhost = \"robot\"\n{BASE}")).unwrap();
+        assert_eq!(
+            cfg.crossings(),
+            vec![
+                Crossing::Frames,
+                Crossing::Kv,
+                Crossing::HeadOutput("b".into())
+            ]
+        );
+        // One host: nothing crosses.
+        let one = BASE
+            .replace("host = \"gpu\"\n", "")
+            .replace("host = \"robot\"\n", "");
+        assert!(parse(&one).unwrap().crossings().is_empty());
+    }
+
+    #[test]
+    fn link_errors_name_the_key() {
+        let err = |text: &str| parse(text).unwrap_err();
+        let e = err(BASE);
+        assert!(
+            e.contains("hub.host") && e.contains("[pipeline.link]"),
+            "{e}"
+        );
+        let e = err(&format!("{LINK}{}", BASE.replace("host = \"gpu\"\n", "")));
+        assert!(e.contains("hub.host") && e.contains("missing"), "{e}");
+        let e = err(&format!(
+            "{LINK}{}",
+            BASE.replace("\"robot\"\n[heads.b]", "\"moon\"\n[heads.b]")
+        ));
+        assert!(e.contains("heads.a.host") && e.contains("\"moon\""), "{e}");
+        let e = err(&format!("{}{BASE}", LINK.replace("listen", "connect")));
+        assert!(e.contains("no host listens"), "{e}");
+        let e = err(&format!("{}{BASE}", LINK.replace("\"r_\"", "\"r-1\"")));
+        assert!(e.contains("pipeline.link.hosts.robot.domain"), "{e}");
+        let same = LINK.replace(
+            "listen = [\"tcp/127.0.0.1:7447\"]\n",
+            "listen = [\"tcp/127.0.0.1:7447\"]\ndomain = \"r_\"\n",
+        );
+        let e = err(&format!("{same}{BASE}"));
+        assert!(e.contains("one domain per host"), "{e}");
+        let e = err(&format!(
+            "{}{BASE}",
+            LINK.replace("[pipeline.link]\n", "[pipeline.link]\nport = 3\n")
+        ));
+        assert!(e.contains("pipeline.link.port"), "{e}");
+        let e = err(&format!(
+            "{}{BASE}",
+            LINK.replace("tcp/127.0.0.1:7447\"]\n[", "7447\"]\n[")
+        ));
+        assert!(e.contains("not a Zenoh endpoint"), "{e}");
+    }
+}
