@@ -201,6 +201,22 @@ impl Dock {
     }
 
     /// Values of one fused K (or V) output: `[L_a, S_v, D'_a]`.
+    /// The shape of the docked view (`dock_at = "hub"`): `L_a` layers of fused K̃ and Ṽ, each
+    /// `[S_v, D'_a]`, on the hub's token grid, with no context section and no RoPE layout left
+    /// to undo (re-rotation is part of the docking).
+    pub fn docked_shape(&self) -> KvShape {
+        KvShape {
+            num_layers: self.cfg.num_layers as u32,
+            grid: self.hub.grid,
+            num_heads: self.cfg.num_heads as u32,
+            head_dim: self.cfg.head_dim as u32,
+            rope_split: [0; 3],
+            rope_theta: self.hub.rope_theta,
+            context_rows: 0,
+            text_dim: 0,
+        }
+    }
+
     pub fn fused_len(&self) -> usize {
         self.cfg.num_layers * self.tokens() * self.cfg.width()
     }

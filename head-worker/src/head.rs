@@ -50,6 +50,70 @@ pub trait DockedHead: Send {
 
     /// Reads one frame's KV in place and fills `out` (`output_len()` values, in shared memory).
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError>;
+
+    /// Heads whose docking can run beside the hub (`dock_at = "hub"`): the shape of their docked
+    /// view, a cache of `L_a` layers of `[S_v, D'_a]` K̃ and Ṽ with no context section. `None`
+    /// (the default): the head docks in its own process only.
+    fn docked_shape(&self) -> Option<KvShape> {
+        None
+    }
+
+    /// The docking alone (the dock process's half): writes the fused K̃ and Ṽ of `kv` into
+    /// `docked` in the layout of [`DockedHead::docked_shape`].
+    fn dock(&mut self, kv: &KvCacheView<'_>, docked: &mut [f32]) -> Result<(), HeadError> {
+        let _ = (kv, docked);
+        Err(HeadError(format!(
+            "a {} head docks in its own process only",
+            self.kind()
+        )))
+    }
+
+    /// The rest of [`DockedHead::forward`] from a docked view (the head's half): the same
+    /// output, bit for bit, as `forward` on the cache the view was docked from.
+    fn forward_docked(
+        &mut self,
+        docked: &KvCacheView<'_>,
+        out: &mut [f32],
+    ) -> Result<HeadOutcome, HeadError> {
+        let _ = (docked, out);
+        Err(HeadError(format!(
+            "a {} head docks in its own process only",
+            self.kind()
+        )))
+    }
+}
+
+/// A head with `dock_at = "hub"` as its process serves it: it reads the docked view (its
+/// [`DockedHead::docked_shape`], f32) and runs [`DockedHead::forward_docked`].
+pub struct DockedAtHub<'h> {
+    pub head: &'h mut dyn DockedHead,
+    pub shape: KvShape,
+}
+
+impl DockedHead for DockedAtHub<'_> {
+    fn kind(&self) -> &'static str {
+        self.head.kind()
+    }
+
+    fn expected_kv(&self) -> &KvShape {
+        &self.shape
+    }
+
+    fn output_shape(&self) -> &[u32] {
+        self.head.output_shape()
+    }
+
+    fn reads(&self, dtype: KvDtype) -> bool {
+        dtype == KvDtype::F32
+    }
+
+    fn needs_model_kv(&self) -> bool {
+        self.head.needs_model_kv()
+    }
+
+    fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
+        self.head.forward_docked(kv, out)
+    }
 }
 
 /// Loading a head's model (its weights, dock and statistics) for a hub failed.

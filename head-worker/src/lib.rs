@@ -12,6 +12,7 @@
 
 pub mod construct;
 pub mod dock;
+pub mod docking;
 pub mod head;
 pub mod heads;
 pub mod paper;

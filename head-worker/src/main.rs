@@ -5,7 +5,7 @@ use anyhow::{anyhow, Result};
 use clap::{Parser, Subcommand};
 use head_worker::registry::build_head;
 use std::path::PathBuf;
-use wam_runtime::config::head_process_name;
+use wam_runtime::config::{dock_process_name, head_process_name, DockAt};
 use wam_runtime::{process, ServeArgs};
 
 #[derive(Parser)]
@@ -28,6 +28,10 @@ enum Cmd {
         /// The head's weights instead of its table's `weights` (`wamctl head swap --weights`).
         #[arg(long)]
         weights: Option<PathBuf>,
+        /// Run the head's dock process (`dock_at = "hub"`): dock on `<ns>/kv` and publish the
+        /// docked view on `<ns>/heads/<NAME>/docked`.
+        #[arg(long)]
+        dock: bool,
         #[command(flatten)]
         args: ServeArgs,
     },
@@ -60,8 +64,9 @@ fn main() {
         Cmd::Serve {
             head,
             weights,
+            dock,
             args,
-        } => serve(&head, weights.as_deref(), &args),
+        } => serve(&head, weights.as_deref(), dock, &args),
         Cmd::Once {
             config,
             head,
@@ -77,8 +82,17 @@ fn main() {
     }
 }
 
-fn serve(name: &str, weights: Option<&std::path::Path>, args: &ServeArgs) -> Result<()> {
-    let process_name = head_process_name(name);
+fn serve(
+    name: &str,
+    weights: Option<&std::path::Path>,
+    dock: bool,
+    args: &ServeArgs,
+) -> Result<()> {
+    let process_name = if dock {
+        dock_process_name(name)
+    } else {
+        head_process_name(name)
+    };
     let worker = args.start(&process_name, |cfg| {
         cfg.head(name).and_then(|h| h.cores.clone())
     })?;
@@ -94,7 +108,23 @@ fn serve(name: &str, weights: Option<&std::path::Path>, args: &ServeArgs) -> Res
     }
     let expected = worker.cfg.head_expected_kv_shape(&entry)?;
     let mut head = build_head(&entry, expected)?;
-    head_worker::serve::run_head(name, head.as_mut(), worker)?;
+    if dock {
+        head_worker::docking::run_dock(name, head.as_mut(), worker)?;
+    } else if entry.dock_at == DockAt::Hub {
+        let shape = head.docked_shape().ok_or_else(|| {
+            anyhow!(
+                "heads.{name}.dock_at = \"hub\": a {} head docks in its own process only (set dock_at = \"head\")",
+                head.kind()
+            )
+        })?;
+        let mut at_hub = head_worker::head::DockedAtHub {
+            head: head.as_mut(),
+            shape,
+        };
+        head_worker::serve::run_head(name, &mut at_hub, worker)?;
+    } else {
+        head_worker::serve::run_head(name, head.as_mut(), worker)?;
+    }
     Ok(())
 }
 

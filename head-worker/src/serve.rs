@@ -7,7 +7,7 @@ use shm_types::abi::FRAME_REJECTED;
 use shm_types::qos::{self, ChannelError, ChannelQos};
 use shm_types::{HeadOutputHeader, KvCacheView, KvDtype, KvHeader, OutputStatus, ABI_VERSION};
 use std::time::Duration;
-use wam_runtime::config::head_process_name;
+use wam_runtime::config::{head_process_name, DockAt};
 use wam_runtime::wait::LoopError;
 use wam_runtime::{monotonic_ns, process, serve_loop, SeqTracker, Step, Telemetry, Worker};
 
@@ -153,10 +153,16 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     let expected = *head.expected_kv();
     let delivery = cfg.pipeline.delivery;
 
-    let kv_qos = ChannelQos::new(delivery, cfg.heads.len());
-    let kv = qos::open_channel::<f32, KvHeader>(&node, &names.kv(), &kv_qos)?;
-    let kv_sub = qos::subscriber(&kv, &names.kv(), &kv_qos)?;
-    let kv_listener = qos::listener(&node, &names.kv())?;
+    // Its input: the hub's whole cache, or its docked view from its dock process beside the hub.
+    let at_hub = cfg.head(name).is_some_and(|h| h.dock_at == DockAt::Hub);
+    let (input, kv_qos) = if at_hub {
+        (names.head_docked(name), ChannelQos::docked(delivery))
+    } else {
+        (names.kv(), ChannelQos::new(delivery, cfg.heads.len()))
+    };
+    let kv = qos::open_channel::<f32, KvHeader>(&node, &input, &kv_qos)?;
+    let kv_sub = qos::subscriber(&kv, &input, &kv_qos)?;
+    let kv_listener = qos::listener(&node, &input)?;
 
     let out_name = names.head_out(name);
     let out_qos = ChannelQos::head_output(delivery);
@@ -181,9 +187,11 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     // A head on another host than the hub reads stamps of another clock: its KV hop is measured
     // by the producer as part of `link.transport[NAME]` instead.
     let remote = cfg.head(name).is_some_and(|h| cfg.head_is_remote(h));
-    let hop_transport = (!remote).then(|| tm.recorder.hop(&format!("kv.transport[{name}]")));
+    let input_hop = if at_hub { "docked" } else { "kv" };
+    let hop_transport =
+        (!remote).then(|| tm.recorder.hop(&format!("{input_hop}.transport[{name}]")));
     let hop_compute = tm.recorder.hop(&format!("head.compute[{name}]"));
-    let drops_key = format!("kv.transport[{name}]");
+    let drops_key = format!("{input_hop}.transport[{name}]");
     let mut kv_seq = SeqTracker::default();
     let mut out_seq: u64 = 0;
     let mut docked = false;

@@ -121,6 +121,11 @@ impl ChannelQos {
         }
     }
 
+    /// A head's docked view (`<ns>/heads/NAME/docked`, `dock_at = "hub"`): one reader, the head.
+    pub fn docked(delivery: Delivery) -> Self {
+        Self::new(delivery, 1)
+    }
+
     /// The same channel with one more reader: `wamctl run --record` creates every channel this
     /// way before any process starts, so its recorder takes no process's reader slot (an opener
     /// asking for fewer readers than the service has is accepted).

@@ -5,6 +5,7 @@
 //! | `<ns>/frames` | [`crate::FrameHeader`] + `[u8]` |
 //! | `<ns>/kv` | [`crate::KvHeader`] + `[f32]` |
 //! | `<ns>/heads/<name>/out` | [`crate::HeadOutputHeader`] + `[f32]` |
+//! | `<ns>/heads/<name>/docked` | [`crate::KvHeader`] + `[f32]`: a head's fused K̃, Ṽ (`dock_at = "hub"`) |
 //!
 //! Each has an event service of the same name plus `/ready` for wake-ups.
 
@@ -70,6 +71,12 @@ impl ServiceNames {
 
     pub fn head_out(&self, head: &str) -> String {
         format!("{}/heads/{head}/out", self.ns)
+    }
+
+    /// The docked view of head `head` (`[heads.NAME] dock_at = "hub"`): its fused K̃ and Ṽ,
+    /// published by its dock process beside the hub, read by the head.
+    pub fn head_docked(&self, head: &str) -> String {
+        format!("{}/heads/{head}/docked", self.ns)
     }
 
     /// Where two processes of head `head` agree on a takeover (`wamctl head swap`).

@@ -56,9 +56,24 @@ impl Drop for Domains {
 }
 
 fn pipeline(delivery: &str, frames: u64, rate_hz: f64, d: &Domains, port: u16) -> String {
-    let heads = "[heads.act]\nkind = \"action\"\npreset = \"tiny\"\naccept_synthetic = true\nhost = \"robot\"\n\
-                 [heads.integrity]\nkind = \"checksum\"\nhost = \"robot\"\n";
-    let text = tiny_pipeline(delivery, frames, rate_hz, heads)
+    pipeline_docking(delivery, frames, rate_hz, d, port, "head")
+}
+
+/// The action head docking at `dock_at` ("head": in its process on the whole cache; "hub": in
+/// a dock process on the gpu host, only its docked view crossing).
+fn pipeline_docking(
+    delivery: &str,
+    frames: u64,
+    rate_hz: f64,
+    d: &Domains,
+    port: u16,
+    dock_at: &str,
+) -> String {
+    let heads = format!(
+        "[heads.act]\nkind = \"action\"\npreset = \"tiny\"\naccept_synthetic = true\nhost = \"robot\"\ndock_at = \"{dock_at}\"\n\
+         [heads.integrity]\nkind = \"checksum\"\nhost = \"robot\"\n"
+    );
+    let text = tiny_pipeline(delivery, frames, rate_hz, &heads)
         .replace("text_len = 5", "text_len = 5\nhost = \"gpu\"");
     format!(
         "{text}\n[pipeline.link]\npeer_timeout_s = 2.0\n\
@@ -159,6 +174,62 @@ fn heads_on_another_host_answer_every_frame_over_the_link() {
     assert!(
         robot_log.contains("serving until the producer's host gpu"),
         "{robot_log}"
+    );
+}
+
+/// A head that docks at the hub: its dock process runs on the gpu host, only its docked view
+/// crosses to the robot (the integrity head still reads the whole cache over the link), and its
+/// outputs are those of the same head docking the whole cache itself on the robot.
+#[test]
+fn a_head_docked_at_the_hub_gets_its_docked_view_over_the_link() {
+    const FRAMES: u64 = 20;
+    let mut outputs = Vec::new();
+    for dock_at in ["hub", "head"] {
+        let s = Scratch::new(&format!("link-dock-{dock_at}"));
+        let d = Domains::new(&format!("d{dock_at}"));
+        let config = s.config(&pipeline_docking(
+            "lossless",
+            FRAMES,
+            20.0,
+            &d,
+            free_port(),
+            dock_at,
+        ));
+        let robot = start(&s, &config, "robot");
+        let gpu = start(&s, &config, "gpu");
+        let gpu_out = wait(gpu, "gpu");
+        let robot_out = wait(robot, "robot");
+        let g = summary(&s, "gpu");
+        let r = summary(&s, "robot");
+        assert_eq!(
+            outputs_of(&s, "act"),
+            (0..FRAMES).collect::<Vec<_>>(),
+            "{}",
+            describe(&gpu_out)
+        );
+        if dock_at == "hub" {
+            assert_eq!(g["hops"]["dock.compute[act]"]["count"], FRAMES, "{g}");
+            assert_eq!(
+                r["heads"]["act"]["received"],
+                FRAMES,
+                "{r}\n{}",
+                describe(&robot_out)
+            );
+            assert!(g["hops"].get("head.compute[act]").is_none(), "{g}");
+        }
+        let p = s.dir.join("gpu").join("outputs.jsonl");
+        let values: Vec<serde_json::Value> = std::fs::read_to_string(&p)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|v| v["head"] == "act")
+            .map(|v| v["values"].clone())
+            .collect();
+        outputs.push(values);
+    }
+    assert_eq!(
+        outputs[0], outputs[1],
+        "docking at the hub changed the outputs"
     );
 }
 

@@ -339,7 +339,9 @@ impl RunReport {
                     HeadSummary {
                         received: mine.iter().map(|s| s.received).sum(),
                         published: mine.iter().map(|s| s.published).sum(),
-                        drops: drops_of(&format!("kv.transport[{h}]")),
+                        // A head that docks at the hub: the dock's drops, then the head's own.
+                        drops: drops_of(&format!("kv.transport[{h}]"))
+                            + drops_of(&format!("docked.transport[{h}]")),
                         restarts,
                         missed: drops_of(&format!("e2e[{h}]")),
                         lower_bound: !meta.elsewhere.contains_key(&process)

@@ -31,7 +31,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use wam_runtime::config::{head_process_name, Crossing, PipelineConfig};
+use wam_runtime::config::{dock_process_name, head_process_name, Crossing, DockAt, PipelineConfig};
 use wam_runtime::process;
 use wam_runtime::wait::{serve_loop, Step, Wakeup};
 use wam_runtime::StopFlag;
@@ -60,6 +60,7 @@ pub struct CrossingChannels {
     pub hashes: Vec<(String, ServiceHash)>,
     _frames: Option<qos::Channel<u8, FrameHeader>>,
     _kv: Option<qos::Channel<f32, KvHeader>>,
+    _docked: Vec<qos::Channel<f32, KvHeader>>,
     _outputs: Vec<qos::Channel<f32, HeadOutputHeader>>,
 }
 
@@ -84,6 +85,7 @@ impl CrossingChannels {
             hashes: Vec::new(),
             _frames: None,
             _kv: None,
+            _docked: Vec::new(),
             _outputs: Vec::new(),
         };
         for c in crossings_of(cfg, host) {
@@ -107,6 +109,16 @@ impl CrossingChannels {
                     )?;
                     let h = *ch.service_hash();
                     held._kv = Some(ch);
+                    h
+                }
+                Crossing::Docked(_) => {
+                    let ch = qos::open_channel::<f32, KvHeader>(
+                        node,
+                        &name,
+                        &room(ChannelQos::docked(delivery)),
+                    )?;
+                    let h = *ch.service_hash();
+                    held._docked.push(ch);
                     h
                 }
                 Crossing::HeadOutput(_) => {
@@ -146,6 +158,9 @@ pub fn processes_by_host(cfg: &PipelineConfig) -> BTreeMap<String, String> {
     put("producer".into(), cfg.producer_host());
     for h in &cfg.heads {
         put(head_process_name(&h.name), cfg.head_host(h));
+        if h.dock_at == DockAt::Hub {
+            put(dock_process_name(&h.name), cfg.hub_host());
+        }
     }
     m
 }

@@ -21,7 +21,7 @@ use dit::modules::TimeEmbedding;
 use dit::rope::RopeTable;
 use dit::{Linear, Par, WeightError, WeightSource};
 use serde::Deserialize;
-use shm_types::{KvCacheView, KvShape, OutputStatus};
+use shm_types::{KvCacheView, KvPart, KvShape, KvValues, OutputStatus};
 use std::path::PathBuf;
 use wam_runtime::config::HeadEntry;
 
@@ -384,6 +384,16 @@ impl ActionHead {
         c.steps as f64 * per_step
     }
 
+    /// With statistics, the second half of `out` is the first half denormalized.
+    fn denormalize_into(&self, out: &mut [f32]) {
+        if let Some(stats) = &self.stats {
+            let (n, a) = (self.cfg.horizon * self.cfg.action_dim, self.cfg.action_dim);
+            for i in 0..n {
+                out[n + i] = stats.denormalize(i % a, out[i]);
+            }
+        }
+    }
+
     pub fn output_values(&self) -> usize {
         self.shape.iter().map(|&d| d as usize).product()
     }
@@ -419,15 +429,59 @@ impl DockedHead for ActionHead {
         self.noise(kv.header.seq, &mut noise);
         self.run(kv, &noise, &mut out[..n]);
         self.noise_buf = noise;
-        if let Some(stats) = &self.stats {
-            let a = self.cfg.action_dim;
-            for i in 0..n {
-                out[n + i] = stats.denormalize(i % a, out[i]);
-            }
-        }
+        self.denormalize_into(out);
         Ok(HeadOutcome {
             status: OutputStatus::Ok,
             kv_bytes_read: kv.kv_bytes(),
+        })
+    }
+
+    fn docked_shape(&self) -> Option<KvShape> {
+        Some(self.dock.docked_shape())
+    }
+
+    fn dock(&mut self, kv: &KvCacheView<'_>, docked: &mut [f32]) -> Result<(), HeadError> {
+        let (mut fk, mut fv) = (
+            std::mem::take(&mut self.fused_k),
+            std::mem::take(&mut self.fused_v),
+        );
+        dit::on_pool(|| self.dock.fuse(kv, &mut fk, &mut fv));
+        let layout = self.dock.docked_shape().layout();
+        let section = layout.section_len();
+        for j in 0..layout.num_layers {
+            let rows = j * section..(j + 1) * section;
+            docked[layout.section(j, KvPart::K)].copy_from_slice(&fk[rows.clone()]);
+            docked[layout.section(j, KvPart::V)].copy_from_slice(&fv[rows]);
+        }
+        self.fused_k = fk;
+        self.fused_v = fv;
+        Ok(())
+    }
+
+    fn forward_docked(
+        &mut self,
+        docked: &KvCacheView<'_>,
+        out: &mut [f32],
+    ) -> Result<HeadOutcome, HeadError> {
+        let KvValues::F32(values) = docked.payload() else {
+            return Err(HeadError("a docked view is f32".into()));
+        };
+        let layout = docked.layout;
+        let section = layout.section_len();
+        for j in 0..layout.num_layers {
+            let rows = j * section..(j + 1) * section;
+            self.fused_k[rows.clone()].copy_from_slice(&values[layout.section(j, KvPart::K)]);
+            self.fused_v[rows].copy_from_slice(&values[layout.section(j, KvPart::V)]);
+        }
+        let n = self.cfg.horizon * self.cfg.action_dim;
+        let mut noise = std::mem::take(&mut self.noise_buf);
+        self.noise(docked.header.seq, &mut noise);
+        self.sample(&noise, &mut out[..n]);
+        self.noise_buf = noise;
+        self.denormalize_into(out);
+        Ok(HeadOutcome {
+            status: OutputStatus::Ok,
+            kv_bytes_read: docked.kv_bytes(),
         })
     }
 }

@@ -113,6 +113,21 @@ pub(crate) fn head_entry(
             ))
         }
     };
+    let dock_at = match table.remove("dock_at") {
+        None => DockAt::default(),
+        Some(v) => v.try_into::<DockAt>().map_err(|_| {
+            invalid(
+                format!("heads.{name}.dock_at"),
+                "must be \"head\" or \"hub\"".into(),
+            )
+        })?,
+    };
+    if dock_at == DockAt::Hub && command.is_some() {
+        return Err(invalid(
+            format!("heads.{name}.dock_at"),
+            "a head of its own (`command`) docks in its own process".into(),
+        ));
+    }
     let accept_synthetic = match table.remove("accept_synthetic") {
         None => false,
         Some(toml::Value::Boolean(b)) => b,
@@ -161,9 +176,15 @@ pub(crate) fn head_entry(
         command,
         shadow_of,
         host,
+        dock_at,
         table,
         base_dir: path.parent().unwrap_or(Path::new(".")).to_path_buf(),
     })
+}
+
+/// The process that docks head `head` beside the hub (`dock_at = "hub"`).
+pub fn dock_process_name(head: &str) -> String {
+    format!("dock-{head}")
 }
 
 /// The process names of a pipeline: `producer`, `hub`, `head-<name>`.

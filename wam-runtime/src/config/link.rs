@@ -130,6 +130,9 @@ pub enum Crossing {
     Kv,
     /// `<ns>/heads/NAME/out`: head NAME is on another host than the producer.
     HeadOutput(String),
+    /// `<ns>/heads/NAME/docked`: head NAME docks at the hub (`dock_at = "hub"`) and runs on
+    /// another host.
+    Docked(String),
 }
 
 impl Crossing {
@@ -139,6 +142,7 @@ impl Crossing {
             Self::Frames => names.frames(),
             Self::Kv => names.kv(),
             Self::HeadOutput(h) => names.head_out(h),
+            Self::Docked(h) => names.head_docked(h),
         }
     }
 }
@@ -173,8 +177,17 @@ impl PipelineConfig {
         if self.producer_host() != self.hub_host() {
             v.push(Crossing::Frames);
         }
-        if self.heads.iter().any(|h| self.head_is_remote(h)) {
+        if self
+            .heads
+            .iter()
+            .any(|h| self.head_is_remote(h) && h.dock_at == DockAt::Head)
+        {
             v.push(Crossing::Kv);
+        }
+        for h in &self.heads {
+            if self.head_is_remote(h) && h.dock_at == DockAt::Hub {
+                v.push(Crossing::Docked(h.name.clone()));
+            }
         }
         for h in &self.heads {
             if self.head_host(h) != self.producer_host() {
@@ -190,6 +203,13 @@ impl PipelineConfig {
         match crossing {
             Crossing::Frames => on(self.producer_host()) || on(self.hub_host()),
             Crossing::Kv => on(self.hub_host()) || self.heads.iter().any(|h| on(self.head_host(h))),
+            Crossing::Docked(name) => {
+                on(self.hub_host())
+                    || self
+                        .heads
+                        .iter()
+                        .any(|h| h.name == *name && on(self.head_host(h)))
+            }
             Crossing::HeadOutput(name) => {
                 on(self.producer_host())
                     || self

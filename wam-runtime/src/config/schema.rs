@@ -347,6 +347,20 @@ pub struct HubSection {
     pub host: Option<String>,
 }
 
+/// `[heads.NAME] dock_at`: where a head's docking (layer mix, projections, key norm,
+/// re-rotation; DESIGN §5.2) runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DockAt {
+    /// In the head's own process, on the whole cache read in place.
+    #[default]
+    Head,
+    /// In a dock process `dock-NAME` beside the hub, which publishes the fused K̃, Ṽ
+    /// (`<ns>/heads/NAME/docked`, `[L_a, S_v, D'_a]` each, f32) for the head: the bytes a head on
+    /// another host needs, 30x fewer than the whole cache at the paper shape.
+    Hub,
+}
+
 /// One `[heads.NAME]` table: the keys every head has, and the rest for the head's own config.
 #[derive(Debug, Clone, Serialize, Default)]
 pub struct HeadEntry {
@@ -375,6 +389,9 @@ pub struct HeadEntry {
     pub shadow_of: Option<String>,
     /// The host it runs on (a name of `[pipeline.link.hosts]`); unset: the hub's host.
     pub host: Option<String>,
+    /// Where its docking runs: in the head's process on the whole cache (`"head"`, the default),
+    /// or in a dock process beside the hub that publishes only the fused K̃, Ṽ (`"hub"`).
+    pub dock_at: DockAt,
     /// The remaining keys, for the head kind's own config struct (a `preset = "NAME"` key is
     /// replaced by the `[heads.<kind>]` table of that preset, the entry's own keys winning).
     pub table: toml::Table,

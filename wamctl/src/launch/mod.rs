@@ -27,7 +27,9 @@ use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-use wam_runtime::config::{default_cores, head_process_name, CoreRole, Supervision};
+use wam_runtime::config::{
+    default_cores, dock_process_name, head_process_name, CoreRole, DockAt, Supervision,
+};
 use wam_runtime::report::{ResourceSample, RunMeta, RunReport};
 use wam_runtime::{process, PipelineConfig, StopFlag};
 
@@ -293,7 +295,7 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
             role: Role::Hub,
             program: Program::Worker("hub-worker"),
             extra: Vec::new(),
-            cores: hub_cores,
+            cores: hub_cores.clone(),
             supervision: cfg.hub.supervision,
             config: None,
         })?;
@@ -320,6 +322,20 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
         })?;
     }
 
+    // The dock processes of the heads that dock at the hub, beside it, on its cores.
+    if !kv_replay && here(cfg.hub_host()) {
+        for h in cfg.heads.iter().filter(|h| h.dock_at == DockAt::Hub) {
+            l.spawn(Spec {
+                name: dock_process_name(&h.name),
+                role: Role::Head,
+                program: Program::Worker("head-worker"),
+                extra: vec!["--head".into(), h.name.clone(), "--dock".into()],
+                cores: hub_cores.clone(),
+                supervision: h.supervision,
+                config: None,
+            })?;
+        }
+    }
     if let (Some(h), Some(link)) = (host, &cfg.link) {
         l.spawn(Spec {
             name: crate::link::LINK_PROCESS.into(),
