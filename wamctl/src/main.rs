@@ -99,7 +99,7 @@ enum Cmd {
     /// Re-print (and re-write) the report of a past run.
     Report { run_dir: PathBuf },
     /// Benchmarks as ratios to a baseline measured in the same run. Suites: transport, hub, head,
-    /// kv, pipeline, fanout, peer (default hub); each prints a table and writes JSON (and a plot
+    /// kv, pipeline, fanout, link, peer (default hub); each prints a table and writes JSON (and a plot
     /// beside it); `peer` prints one JSON line for `bench/peer_torch.py`.
     Bench {
         suite: Option<String>,

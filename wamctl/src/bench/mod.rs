@@ -13,6 +13,7 @@
 //! `transport`: one KV hop over five transports at four sizes ([`transport`]).
 //! `pipeline`: the demo pipeline end to end at 10 Hz for 60 s ([`pipeline`]).
 
+pub mod link;
 pub mod pipeline;
 pub mod transport;
 
@@ -866,11 +867,12 @@ pub fn run(args: BenchArgs) -> Result<i32> {
         "head" => head(threads, &out)?,
         "transport" => transport::run(&out)?,
         "pipeline" => pipeline::run(&config, seconds, &out)?,
+        "link" => link::run(&out)?,
         "fanout" => fanout(&out)?,
         "kv" => kv(threads, &out)?,
         "peer" => peer(threads)?,
         other => bail!(
-            "unknown benchmark suite {other:?}; suites: hub, transport, head, kv, pipeline, fanout, peer"
+            "unknown benchmark suite {other:?}; suites: hub, transport, head, kv, pipeline, fanout, link, peer"
         ),
     }
     Ok(0)
