@@ -73,7 +73,9 @@ struct Layout {
 }
 
 fn run_layout(dir: &Path, dock_at: &'static str, tag: &str) -> Result<Layout> {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
     let path = dir.join(format!("link-{dock_at}.toml"));
     std::fs::write(&path, config(dock_at, port, tag))?;
     let wamctl = std::env::current_exe()?;
@@ -109,7 +111,11 @@ fn run_layout(dir: &Path, dock_at: &'static str, tag: &str) -> Result<Layout> {
     let hop = &summary["hops"]["link.transport[action]"];
     let frames = hop["count"].as_u64().unwrap_or(0);
     for prefix in [format!("wbl{tag}g_"), format!("wbl{tag}r_")] {
-        for e in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+        for e in std::fs::read_dir("/dev/shm")
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
             if e.file_name().to_string_lossy().starts_with(&prefix) {
                 let _ = std::fs::remove_file(e.path());
             }
