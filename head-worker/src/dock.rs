@@ -36,7 +36,7 @@ use dit::{Init, Par, WeightError, WeightSource};
 use dit::{Precision, Weight};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use shm_types::{KvCacheView, KvShape};
+use shm_types::{KvCacheView, KvPart, KvShape};
 
 /// How the hub's layers are fused (the paper's ablation ladder).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -215,6 +215,57 @@ impl Dock {
             context_rows: 0,
             text_dim: 0,
         }
+    }
+
+    /// Docks `kv` (into the head's `fused_k`, `fused_v`, `[L_a, S_v, D'_a]` each) and writes
+    /// the result into `docked`, a payload of [`Dock::docked_shape`]'s layout: the dock
+    /// process's half of a head with `dock_at = "hub"`.
+    pub fn fuse_docked(
+        &mut self,
+        kv: &KvCacheView<'_>,
+        fused_k: &mut [f32],
+        fused_v: &mut [f32],
+        docked: &mut [f32],
+    ) {
+        dit::on_pool(|| self.fuse(kv, fused_k, fused_v));
+        let layout = self.docked_shape().layout();
+        let section = layout.section_len();
+        for j in 0..layout.num_layers {
+            let rows = j * section..(j + 1) * section;
+            docked[layout.section(j, KvPart::K)].copy_from_slice(&fused_k[rows.clone()]);
+            docked[layout.section(j, KvPart::V)].copy_from_slice(&fused_v[rows]);
+        }
+    }
+
+    /// Reads a docked view back into `fused_k`, `fused_v`: the head's half. The view is f32
+    /// and of [`Dock::docked_shape`] (its process checked the shape when it docked).
+    pub fn read_docked(
+        &self,
+        docked: &KvCacheView<'_>,
+        fused_k: &mut [f32],
+        fused_v: &mut [f32],
+    ) -> Result<(), crate::head::HeadError> {
+        let shm_types::KvValues::F32(values) = docked.payload() else {
+            return Err(crate::head::HeadError(format!(
+                "a docked view is f32, this one is {}",
+                docked.dtype()
+            )));
+        };
+        let layout = docked.layout;
+        let section = layout.section_len();
+        if layout.num_layers * section != fused_k.len() || values.len() < layout.total_len() {
+            return Err(crate::head::HeadError(format!(
+                "a docked view of {} values, the head fuses {} per K and V",
+                values.len(),
+                fused_k.len()
+            )));
+        }
+        for j in 0..layout.num_layers {
+            let rows = j * section..(j + 1) * section;
+            fused_k[rows.clone()].copy_from_slice(&values[layout.section(j, KvPart::K)]);
+            fused_v[rows].copy_from_slice(&values[layout.section(j, KvPart::V)]);
+        }
+        Ok(())
     }
 
     pub fn fused_len(&self) -> usize {

@@ -8,13 +8,22 @@ use wam_tests::{describe, tiny_pipeline, Scratch};
 fn docking_at_the_hub_gives_the_outputs_of_docking_in_the_head() {
     const FRAMES: u64 = 12;
     let s = Scratch::new("dock-at-hub");
-    let head = |name: &str, at: &str| {
+    let head = |name: &str, kind: &str, at: &str| {
         format!(
-            "[heads.{name}]\nkind = \"action\"\npreset = \"tiny\"\nseed = 3\ndock_at = \"{at}\"\n"
+            "[heads.{name}]\nkind = \"{kind}\"\npreset = \"tiny\"\nseed = 3\ndock_at = \"{at}\"\n"
         )
     };
     for kv_dtype in ["f32", "bf16"] {
-        let heads = format!("{}{}", head("own", "head"), head("at_hub", "hub"));
+        // Each kind built on the docking interface, once docking itself and once at the hub.
+        let heads = format!(
+            "{}{}{}{}{}{}",
+            head("own", "action", "head"),
+            head("at_hub", "action", "hub"),
+            head("progress_own", "progress", "head"),
+            head("progress_at_hub", "progress", "hub"),
+            head("affordance_own", "affordance", "head"),
+            head("affordance_at_hub", "affordance", "hub"),
+        );
         let text = tiny_pipeline("lossless", FRAMES, 20.0, &heads)
             .replace("source = \"synthetic\"", "source = \"model\"")
             .replace(
@@ -41,6 +50,15 @@ fn docking_at_the_hub_gives_the_outputs_of_docking_in_the_head() {
         let (own, at_hub) = (of("own"), of("at_hub"));
         assert_eq!(own.len() as u64, FRAMES, "{kv_dtype}: {}", describe(&out));
         assert_eq!(own, at_hub, "{kv_dtype}: the outputs differ");
+        for kind in ["progress", "affordance"] {
+            let own = of(&format!("{kind}_own"));
+            assert_eq!(own.len() as u64, FRAMES, "{kind} {kv_dtype}");
+            assert_eq!(
+                own,
+                of(&format!("{kind}_at_hub")),
+                "{kind} {kv_dtype}: the outputs differ"
+            );
+        }
         assert!(own.iter().all(|(_, st, _)| st == "\"ok\""), "{own:?}");
         let summary = s.summary();
         // The head read its docked view, not the cache: fewer bytes, its own transport hop.

@@ -21,7 +21,7 @@ use dit::modules::TimeEmbedding;
 use dit::rope::RopeTable;
 use dit::{Linear, Par, WeightError, WeightSource};
 use serde::Deserialize;
-use shm_types::{KvCacheView, KvPart, KvShape, KvValues, OutputStatus};
+use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
 use wam_runtime::config::HeadEntry;
 
@@ -441,20 +441,8 @@ impl DockedHead for ActionHead {
     }
 
     fn dock(&mut self, kv: &KvCacheView<'_>, docked: &mut [f32]) -> Result<(), HeadError> {
-        let (mut fk, mut fv) = (
-            std::mem::take(&mut self.fused_k),
-            std::mem::take(&mut self.fused_v),
-        );
-        dit::on_pool(|| self.dock.fuse(kv, &mut fk, &mut fv));
-        let layout = self.dock.docked_shape().layout();
-        let section = layout.section_len();
-        for j in 0..layout.num_layers {
-            let rows = j * section..(j + 1) * section;
-            docked[layout.section(j, KvPart::K)].copy_from_slice(&fk[rows.clone()]);
-            docked[layout.section(j, KvPart::V)].copy_from_slice(&fv[rows]);
-        }
-        self.fused_k = fk;
-        self.fused_v = fv;
+        self.dock
+            .fuse_docked(kv, &mut self.fused_k, &mut self.fused_v, docked);
         Ok(())
     }
 
@@ -463,16 +451,8 @@ impl DockedHead for ActionHead {
         docked: &KvCacheView<'_>,
         out: &mut [f32],
     ) -> Result<HeadOutcome, HeadError> {
-        let KvValues::F32(values) = docked.payload() else {
-            return Err(HeadError("a docked view is f32".into()));
-        };
-        let layout = docked.layout;
-        let section = layout.section_len();
-        for j in 0..layout.num_layers {
-            let rows = j * section..(j + 1) * section;
-            self.fused_k[rows.clone()].copy_from_slice(&values[layout.section(j, KvPart::K)]);
-            self.fused_v[rows].copy_from_slice(&values[layout.section(j, KvPart::V)]);
-        }
+        self.dock
+            .read_docked(docked, &mut self.fused_k, &mut self.fused_v)?;
         let n = self.cfg.horizon * self.cfg.action_dim;
         let mut noise = std::mem::take(&mut self.noise_buf);
         self.noise(docked.header.seq, &mut noise);
