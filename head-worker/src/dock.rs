@@ -81,6 +81,45 @@ pub enum DockBuildError {
     Rope(#[from] RopeSplitError),
 }
 
+/// The `dock_at = "hub"` half of [`crate::head::DockedHead`] for a head that docks through a
+/// [`Dock`] into its `dock`, `fused_k` and `fused_v` fields: `docked_shape`, `dock` (the dock
+/// process fuses and writes the docked view) and `forward_docked` (the head reads the view back
+/// into its fused buffers and runs `$rest(self, seq, out)`, the part of its `forward` after the
+/// fuse). Used inside the head's `impl DockedHead`.
+#[macro_export]
+macro_rules! docks_at_hub {
+    ($rest:expr) => {
+        fn docked_shape(&self) -> Option<shm_types::KvShape> {
+            Some(self.dock.docked_shape())
+        }
+
+        fn dock(
+            &mut self,
+            kv: &shm_types::KvCacheView<'_>,
+            docked: &mut [f32],
+        ) -> Result<(), $crate::head::HeadError> {
+            self.dock
+                .fuse_docked(kv, &mut self.fused_k, &mut self.fused_v, docked);
+            Ok(())
+        }
+
+        fn forward_docked(
+            &mut self,
+            docked: &shm_types::KvCacheView<'_>,
+            out: &mut [f32],
+        ) -> Result<$crate::head::HeadOutcome, $crate::head::HeadError> {
+            self.dock
+                .read_docked(docked, &mut self.fused_k, &mut self.fused_v)?;
+            let rest: fn(&mut Self, u64, &mut [f32]) = $rest;
+            rest(self, docked.header.seq, out);
+            Ok($crate::head::HeadOutcome {
+                status: shm_types::OutputStatus::Ok,
+                kv_bytes_read: docked.kv_bytes(),
+            })
+        }
+    };
+}
+
 /// KV-Fusion weights, RoPE tables and the scratch of the fast path.
 pub struct Dock {
     pub cfg: DockConfig,

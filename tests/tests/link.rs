@@ -109,6 +109,15 @@ fn wait(child: Child, what: &str) -> Output {
     out
 }
 
+/// Both hosts run to the end: the robot first (the gpu host's first frame waits for it; the
+/// other order works too). Returns (gpu, robot).
+fn run_hosts(s: &Scratch, config: &Path) -> (Output, Output) {
+    let robot = start(s, config, "robot");
+    let gpu = start(s, config, "gpu");
+    let gpu_out = wait(gpu, "gpu");
+    (gpu_out, wait(robot, "robot"))
+}
+
 fn outputs_of(s: &Scratch, head: &str) -> Vec<u64> {
     let p = s.dir.join("gpu").join("outputs.jsonl");
     std::fs::read_to_string(&p)
@@ -128,11 +137,7 @@ fn heads_on_another_host_answer_every_frame_over_the_link() {
     let s = Scratch::new("link-all");
     let d = Domains::new("a");
     let config = s.config(&pipeline("lossless", FRAMES, 20.0, &d, free_port()));
-    // The robot first: the gpu host's first frame waits for it (and the other order works too).
-    let robot = start(&s, &config, "robot");
-    let gpu = start(&s, &config, "gpu");
-    let gpu_out = wait(gpu, "gpu");
-    let robot_out = wait(robot, "robot");
+    let (gpu_out, robot_out) = run_hosts(&s, &config);
     let g = summary(&s, "gpu");
     let r = summary(&s, "robot");
     for head in ["act", "integrity"] {
@@ -195,10 +200,7 @@ fn a_head_docked_at_the_hub_gets_its_docked_view_over_the_link() {
             free_port(),
             dock_at,
         ));
-        let robot = start(&s, &config, "robot");
-        let gpu = start(&s, &config, "gpu");
-        let gpu_out = wait(gpu, "gpu");
-        let robot_out = wait(robot, "robot");
+        let (gpu_out, robot_out) = run_hosts(&s, &config);
         let g = summary(&s, "gpu");
         let r = summary(&s, "robot");
         assert_eq!(

@@ -384,6 +384,17 @@ impl ActionHead {
         c.steps as f64 * per_step
     }
 
+    /// The output of frame `seq` from already fused K̃, Ṽ (a docked view read back): its noise,
+    /// the sampler, the denormalized half.
+    fn sample_from_fused(&mut self, seq: u64, out: &mut [f32]) {
+        let n = self.cfg.horizon * self.cfg.action_dim;
+        let mut noise = std::mem::take(&mut self.noise_buf);
+        self.noise(seq, &mut noise);
+        self.sample(&noise, &mut out[..n]);
+        self.noise_buf = noise;
+        self.denormalize_into(out);
+    }
+
     /// With statistics, the second half of `out` is the first half denormalized.
     fn denormalize_into(&self, out: &mut [f32]) {
         if let Some(stats) = &self.stats {
@@ -436,34 +447,7 @@ impl DockedHead for ActionHead {
         })
     }
 
-    fn docked_shape(&self) -> Option<KvShape> {
-        Some(self.dock.docked_shape())
-    }
-
-    fn dock(&mut self, kv: &KvCacheView<'_>, docked: &mut [f32]) -> Result<(), HeadError> {
-        self.dock
-            .fuse_docked(kv, &mut self.fused_k, &mut self.fused_v, docked);
-        Ok(())
-    }
-
-    fn forward_docked(
-        &mut self,
-        docked: &KvCacheView<'_>,
-        out: &mut [f32],
-    ) -> Result<HeadOutcome, HeadError> {
-        self.dock
-            .read_docked(docked, &mut self.fused_k, &mut self.fused_v)?;
-        let n = self.cfg.horizon * self.cfg.action_dim;
-        let mut noise = std::mem::take(&mut self.noise_buf);
-        self.noise(docked.header.seq, &mut noise);
-        self.sample(&noise, &mut out[..n]);
-        self.noise_buf = noise;
-        self.denormalize_into(out);
-        Ok(HeadOutcome {
-            status: OutputStatus::Ok,
-            kv_bytes_read: docked.kv_bytes(),
-        })
-    }
+    crate::docks_at_hub!(|h, seq, out| h.sample_from_fused(seq, out));
 }
 
 #[cfg(test)]

@@ -91,27 +91,5 @@ impl DockedHead for ProgressHead {
         })
     }
 
-    fn docked_shape(&self) -> Option<KvShape> {
-        Some(self.dock.docked_shape())
-    }
-
-    fn dock(&mut self, kv: &KvCacheView<'_>, docked: &mut [f32]) -> Result<(), HeadError> {
-        self.dock
-            .fuse_docked(kv, &mut self.fused_k, &mut self.fused_v, docked);
-        Ok(())
-    }
-
-    fn forward_docked(
-        &mut self,
-        docked: &KvCacheView<'_>,
-        out: &mut [f32],
-    ) -> Result<HeadOutcome, HeadError> {
-        self.dock
-            .read_docked(docked, &mut self.fused_k, &mut self.fused_v)?;
-        out[0] = self.score();
-        Ok(HeadOutcome {
-            status: OutputStatus::Ok,
-            kv_bytes_read: docked.kv_bytes(),
-        })
-    }
+    crate::docks_at_hub!(|h, _seq, out| out[0] = h.score());
 }
