@@ -13,10 +13,11 @@
 //!   is behind (`qos/publication` congestion control `block`), so nothing is lost on the wire;
 //!   a host that falls behind by more than the carrier's inbox (64 samples a service) loses the
 //!   excess (logged by the carrier, counted as drops by the reader).
-//! - Readiness: once every process of this host is ready and every crossing service is bridged
-//!   (its Zenoh subscriber declared), the link declares the liveliness token
-//!   `wam/<ns>/host/<host>`; it follows the other hosts' tokens into `<run_dir>/peers/<host>`,
-//!   which `wamctl run` on the producer's host waits for before the first frame.
+//! - Readiness: once every process of this host (the producer aside) is ready and every crossing
+//!   service is bridged (its ports open, its Zenoh subscriber declared), the link declares the
+//!   liveliness token `wam/<ns>/host/<host>`; it follows every host's token, its own included,
+//!   into `<run_dir>/peers/<host>`, which `wamctl run` on the producer's host waits for, for
+//!   every host, before it starts the producer.
 //! - End of a run: on a host without the producer the run ends when the producer's host has
 //!   been gone `[pipeline.link] peer_timeout_s` after having been seen: the link exits 0.
 
@@ -322,7 +323,11 @@ pub fn run(args: LinkArgs) -> Result<i32> {
     }
     process::mark_ready(&args.run_dir, LINK_PROCESS)?;
 
-    let local = processes_on(&cfg, &args.host);
+    // The producer starts only once every host serves: it is not waited for.
+    let local: Vec<String> = processes_on(&cfg, &args.host)
+        .into_iter()
+        .filter(|p| p != "producer")
+        .collect();
     let producer_host = cfg.producer_host().map(str::to_string);
     let waits_for_producer = producer_host.as_deref() != Some(args.host.as_str());
     let peer_timeout = Duration::from_secs_f64(link_cfg.peer_timeout_s);

@@ -350,9 +350,11 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
     let producer_here = here(cfg.producer_host());
 
     // Phase 1: every hub and head has opened its ports (and, on the producer's host of a
-    // pipeline across hosts, every other host is reachable over the link and serving).
-    let others: Vec<&str> = match host {
-        Some(h) if producer_here => cfg.busy_hosts().into_iter().filter(|o| *o != h).collect(),
+    // pipeline across hosts, every host serves: its processes are ready and its link has
+    // bridged every crossing service, this host's own link included, so that no first frame
+    // finds a link without its ports).
+    let hosts_serving: Vec<&str> = match host {
+        Some(_) if producer_here => cfg.busy_hosts(),
         _ => Vec::new(),
     };
     let peers_dir = run_dir.join(crate::link::PEERS_DIR);
@@ -363,7 +365,7 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
             fatal = true;
             break;
         }
-        if l.all_ready() && others.iter().all(|o| peers_dir.join(o).exists()) {
+        if l.all_ready() && hosts_serving.iter().all(|o| peers_dir.join(o).exists()) {
             break;
         }
         if Instant::now() > ready_deadline {
@@ -379,14 +381,18 @@ pub fn run_pipeline(args: RunArgs) -> Result<RunOutcome> {
                     )
                 })
                 .chain(
-                    others
+                    hosts_serving
                         .iter()
                         .filter(|o| !peers_dir.join(o).exists())
                         .map(|o| {
-                            format!(
-                                "host {o} (not reachable over the link, or its processes not ready: run `wamctl run {} --host {o}` there)",
-                                args.config.display()
-                            )
+                            if Some(*o) == host {
+                                format!("host {o}'s own link (its crossing services are not bridged yet: see logs/link.log)")
+                            } else {
+                                format!(
+                                    "host {o} (not reachable over the link, or its processes not ready: run `wamctl run {} --host {o}` there)",
+                                    args.config.display()
+                                )
+                            }
                         }),
                 )
                 .collect();
