@@ -10,12 +10,12 @@
 //! refused) goes on flagged `FRAME_REJECTED`, so that the head answers it with a flagged output.
 
 use crate::head::DockedHead;
-use crate::serve::ServeError;
+use crate::serve::{DockTarget, InputCount, ServeError};
 use shm_types::abi::FRAME_REJECTED;
 use shm_types::qos::{self, ChannelQos};
-use shm_types::{KvCacheView, KvDtype, KvHeader, ABI_VERSION};
+use shm_types::{KvDtype, KvHeader, ABI_VERSION};
 use wam_runtime::config::dock_process_name;
-use wam_runtime::{monotonic_ns, process, serve_loop, SeqTracker, Step, Telemetry, Worker};
+use wam_runtime::{monotonic_ns, process, serve_loop, Step, Telemetry, Worker};
 
 /// Runs the docking of head `name` beside the hub until the worker's stop flag is set.
 pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result<(), ServeError> {
@@ -49,12 +49,13 @@ pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     let out_notifier = qos::notifier(&node, &out_name)?;
 
     let mut tm = Telemetry::new(Some(&run_dir), &process_name)?;
-    let hop_transport = tm.recorder.hop(&format!("kv.transport[{name}]"));
+    let mut input = InputCount::new(
+        Some(tm.recorder.hop(&format!("kv.transport[{name}]"))),
+        format!("kv.transport[{name}]"),
+    );
     let hop_compute = tm.recorder.hop(&format!("dock.compute[{name}]"));
-    let drops_key = format!("kv.transport[{name}]");
-    let layout = expected.layout();
+    let target = DockTarget::new(expected);
     let warmup = cfg.pipeline.warmup_frames;
-    let mut kv_seq = SeqTracker::default();
     let mut checked = false;
     let mut bad_samples: u64 = 0;
     tracing::info!(
@@ -76,41 +77,12 @@ pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 let t_receive = monotonic_ns();
                 let h: &KvHeader = sample.user_header();
                 let measured = h.seq >= warmup;
-                if measured {
-                    tm.stats.received += 1;
-                    tm.recorder
-                        .record_span(hop_transport, h.t_kv_publish_ns, t_receive);
-                }
-                let skipped = kv_seq.observe(h.kv_seq);
-                if skipped > 0 && measured {
-                    *tm.stats.drops.entry(drops_key.clone()).or_default() += skipped;
-                }
+                input.observe(&mut tm, h, t_receive, measured);
                 if !checked {
-                    expected
-                        .check_dock(h, sample.payload().len())
-                        .map_err(|e| {
-                            ServeError::Other(format!("head {name:?} refuses to dock: {e}"))
-                        })?;
+                    target.dock(name, h, sample.payload().len(), head)?;
                     checked = true;
                 }
-                let view = expected
-                    .check_dock(h, sample.payload().len())
-                    .map_err(|e| e.to_string())
-                    .and_then(|()| {
-                        KvCacheView::from_words(h, layout, sample.payload())
-                            .ok_or_else(|| "the sample does not hold its layout".to_string())
-                    })
-                    .and_then(|v| {
-                        if head.reads(v.dtype()) {
-                            Ok(v)
-                        } else {
-                            Err(format!(
-                                "a {} head does not read {}",
-                                head.kind(),
-                                v.dtype()
-                            ))
-                        }
-                    });
+                let view = target.view(h, sample.payload(), head);
                 let out = out_pub.loan_slice_uninit(out_len).map_err(|e| {
                     ServeError::Other(format!("cannot loan a docked sample: {e:?}"))
                 })?;

@@ -5,11 +5,13 @@
 use crate::head::{DockedHead, HeadOutcome};
 use shm_types::abi::FRAME_REJECTED;
 use shm_types::qos::{self, ChannelError, ChannelQos};
-use shm_types::{HeadOutputHeader, KvCacheView, KvDtype, KvHeader, OutputStatus, ABI_VERSION};
+use shm_types::{
+    HeadOutputHeader, KvCacheView, KvDtype, KvHeader, KvShape, OutputStatus, ABI_VERSION,
+};
 use std::time::Duration;
 use wam_runtime::config::{head_process_name, DockAt};
 use wam_runtime::wait::LoopError;
-use wam_runtime::{monotonic_ns, process, serve_loop, SeqTracker, Step, Telemetry, Worker};
+use wam_runtime::{monotonic_ns, process, serve_loop, HopId, SeqTracker, Step, Telemetry, Worker};
 
 /// After this long without KV a docked head logs, once, that it is waiting.
 const HUB_SILENCE: Duration = Duration::from_secs(2);
@@ -123,6 +125,99 @@ fn view_of<'a>(
     })
 }
 
+/// The cache a process docks on: its shape, and the layout and fingerprint derived from it once.
+pub(crate) struct DockTarget {
+    pub(crate) shape: KvShape,
+    pub(crate) layout: shm_types::KvLayout,
+    fingerprint: u64,
+}
+
+impl DockTarget {
+    pub(crate) fn new(shape: KvShape) -> Self {
+        Self {
+            layout: shape.layout(),
+            fingerprint: shape.fingerprint(),
+            shape,
+        }
+    }
+
+    /// The first sample docks: a cache of another shape, or of a dtype `head` cannot read, is
+    /// refused (the process exits naming both). Returns the dtype docked on.
+    pub(crate) fn dock(
+        &self,
+        name: &str,
+        h: &KvHeader,
+        words: usize,
+        head: &dyn DockedHead,
+    ) -> Result<KvDtype, ServeError> {
+        let refuse = |e: String| ServeError::Other(format!("head {name:?} refuses to dock: {e}"));
+        self.shape
+            .check_dock(h, words)
+            .map_err(|e| refuse(e.to_string()))?;
+        // check_dock accepted the dtype code: it is a known one.
+        let dtype = KvDtype::from_u32(h.dtype).unwrap_or_default();
+        if !head.reads(dtype) {
+            return Err(refuse(refuses_dtype(head, dtype)));
+        }
+        Ok(dtype)
+    }
+
+    /// The view of a sample after docking, checked against the shape again only when its header
+    /// says something changed (another fingerprint or ABI version).
+    pub(crate) fn view<'a>(
+        &self,
+        h: &'a KvHeader,
+        words: &'a [f32],
+        head: &dyn DockedHead,
+    ) -> Result<KvCacheView<'a>, String> {
+        if h.fingerprint != self.fingerprint || h.abi_version != ABI_VERSION {
+            self.shape
+                .check_dock(h, words.len())
+                .map_err(|e| e.to_string())?;
+        }
+        view_of(h, self.layout, words, head)
+    }
+}
+
+/// The counters of one process's KV input: the transport hop (where this process shares the
+/// publisher's clock) and the gaps in the publisher's sequence, as drops of `drops_key`.
+pub(crate) struct InputCount {
+    hop: Option<HopId>,
+    drops_key: String,
+    seq: SeqTracker,
+}
+
+impl InputCount {
+    pub(crate) fn new(hop: Option<HopId>, drops_key: String) -> Self {
+        Self {
+            hop,
+            drops_key,
+            seq: SeqTracker::default(),
+        }
+    }
+
+    /// Counts one sample received at `t_receive`; warm-up frames (not `measured`) leave every
+    /// counter, drops included.
+    pub(crate) fn observe(
+        &mut self,
+        tm: &mut Telemetry,
+        h: &KvHeader,
+        t_receive: u64,
+        measured: bool,
+    ) {
+        if measured {
+            tm.stats.received += 1;
+            if let Some(hop) = self.hop {
+                tm.recorder.record_span(hop, h.t_kv_publish_ns, t_receive);
+            }
+        }
+        let skipped = self.seq.observe(h.kv_seq);
+        if skipped > 0 && measured {
+            *tm.stats.drops.entry(self.drops_key.clone()).or_default() += skipped;
+        }
+    }
+}
+
 /// Why `head` cannot read a cache of `dtype`: both dtypes named.
 fn refuses_dtype(head: &dyn DockedHead, dtype: KvDtype) -> String {
     let other = KvDtype::ALL
@@ -188,15 +283,15 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     // by the producer as part of `link.transport[NAME]` instead.
     let remote = cfg.head(name).is_some_and(|h| cfg.head_is_remote(h));
     let input_hop = if at_hub { "docked" } else { "kv" };
-    let hop_transport =
-        (!remote).then(|| tm.recorder.hop(&format!("{input_hop}.transport[{name}]")));
+    let mut input = InputCount::new(
+        (!remote).then(|| tm.recorder.hop(&format!("{input_hop}.transport[{name}]"))),
+        format!("{input_hop}.transport[{name}]"),
+    );
     let hop_compute = tm.recorder.hop(&format!("head.compute[{name}]"));
-    let drops_key = format!("{input_hop}.transport[{name}]");
-    let mut kv_seq = SeqTracker::default();
     let mut out_seq: u64 = 0;
     let mut docked = false;
-    let layout = expected.layout();
-    let fingerprint = expected.fingerprint();
+    let target = DockTarget::new(expected);
+    let layout = target.layout;
     let warmup = cfg.pipeline.warmup_frames;
     let refuse_synthetic =
         head.needs_model_kv() && !cfg.head(name).is_some_and(|h| h.accept_synthetic);
@@ -283,30 +378,10 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 }
                 // Standby frames are the serving process's to count.
                 let measured = h.seq >= warmup && !standby;
-                if measured {
-                    tm.stats.received += 1;
-                    if let Some(hop) = hop_transport {
-                        tm.recorder.record_span(hop, h.t_kv_publish_ns, t_receive);
-                    }
-                }
-                let skipped = kv_seq.observe(h.kv_seq);
-                // Warm-up frames leave every counter, drops included.
-                if skipped > 0 && measured {
-                    *tm.stats.drops.entry(drops_key.clone()).or_default() += skipped;
-                }
+                input.observe(&mut tm, h, t_receive, measured);
                 // The first sample docks the head: a hub of another shape is refused, naming both.
                 if !docked {
-                    let refuse = |e: String| {
-                        ServeError::Other(format!("head {name:?} refuses to dock: {e}"))
-                    };
-                    expected
-                        .check_dock(h, sample.payload().len())
-                        .map_err(|e| refuse(e.to_string()))?;
-                    // check_dock accepted the dtype code: it is a known one.
-                    let dtype = KvDtype::from_u32(h.dtype).unwrap_or_default();
-                    if !head.reads(dtype) {
-                        return Err(refuse(refuses_dtype(head, dtype)));
-                    }
+                    let dtype = target.dock(name, h, sample.payload().len(), head)?;
                     tracing::info!(
                         head = name,
                         "docked on the hub's KV ({} MB per frame, {dtype})",
@@ -324,13 +399,8 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                          `accept_synthetic = true` in [heads.{name}] for a transport drill",
                         head.kind()
                     ))
-                } else if h.fingerprint != fingerprint || h.abi_version != ABI_VERSION {
-                    expected
-                        .check_dock(h, sample.payload().len())
-                        .map_err(|e| e.to_string())
-                        .and_then(|()| view_of(h, layout, sample.payload(), head))
                 } else {
-                    view_of(h, layout, sample.payload(), head)
+                    target.view(h, sample.payload(), head)
                 };
                 if let Err(why) = &view {
                     bad_samples += 1;

@@ -118,13 +118,21 @@ fn run_hosts(s: &Scratch, config: &Path) -> (Output, Output) {
     (gpu_out, wait(robot, "robot"))
 }
 
-fn outputs_of(s: &Scratch, head: &str) -> Vec<u64> {
+/// Every output line of `head` the gpu host's producer wrote, in order.
+fn output_lines(s: &Scratch, head: &str) -> Vec<serde_json::Value> {
     let p = s.dir.join("gpu").join("outputs.jsonl");
     std::fs::read_to_string(&p)
         .unwrap_or_else(|e| panic!("cannot read {}: {e}", p.display()))
         .lines()
         .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("outputs line parses"))
         .filter(|v| v["head"] == head)
+        .collect()
+}
+
+/// The frame of each output of `head`, in order.
+fn outputs_of(s: &Scratch, head: &str) -> Vec<u64> {
+    output_lines(s, head)
+        .iter()
         .map(|v| v["seq"].as_u64().expect("seq"))
         .collect()
 }
@@ -219,12 +227,8 @@ fn a_head_docked_at_the_hub_gets_its_docked_view_over_the_link() {
             );
             assert!(g["hops"].get("head.compute[act]").is_none(), "{g}");
         }
-        let p = s.dir.join("gpu").join("outputs.jsonl");
-        let values: Vec<serde_json::Value> = std::fs::read_to_string(&p)
-            .unwrap()
-            .lines()
-            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-            .filter(|v| v["head"] == "act")
+        let values: Vec<serde_json::Value> = output_lines(&s, "act")
+            .into_iter()
             .map(|v| v["values"].clone())
             .collect();
         outputs.push(values);

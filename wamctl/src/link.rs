@@ -59,10 +59,27 @@ pub struct LinkArgs {
 /// hub, the heads and the producer open them, not create them.
 pub struct CrossingChannels {
     pub hashes: Vec<(String, ServiceHash)>,
-    _frames: Option<qos::Channel<u8, FrameHeader>>,
-    _kv: Option<qos::Channel<f32, KvHeader>>,
-    _docked: Vec<qos::Channel<f32, KvHeader>>,
+    /// Frames (bytes), then the KV and docked caches (f32 words), then head outputs.
+    _bytes: Vec<qos::Channel<u8, FrameHeader>>,
+    _caches: Vec<qos::Channel<f32, KvHeader>>,
     _outputs: Vec<qos::Channel<f32, HeadOutputHeader>>,
+}
+
+/// Opens `name` under `qos`, keeps its port factory in `into`, and returns its hash.
+fn hold<T, H>(
+    node: &Node<qos::Ipc>,
+    name: &str,
+    qos: &ChannelQos,
+    into: &mut Vec<qos::Channel<T, H>>,
+) -> Result<ServiceHash>
+where
+    T: std::fmt::Debug + ZeroCopySend + 'static,
+    H: std::fmt::Debug + ZeroCopySend + Default + 'static,
+{
+    let channel = qos::open_channel::<T, H>(node, name, qos)?;
+    let hash = *channel.service_hash();
+    into.push(channel);
+    Ok(hash)
 }
 
 impl CrossingChannels {
@@ -84,54 +101,37 @@ impl CrossingChannels {
         };
         let mut held = Self {
             hashes: Vec::new(),
-            _frames: None,
-            _kv: None,
-            _docked: Vec::new(),
+            _bytes: Vec::new(),
+            _caches: Vec::new(),
             _outputs: Vec::new(),
         };
         for c in crossings_of(cfg, host) {
             let name = c.service(names);
             let hash = match &c {
-                Crossing::Frames => {
-                    let ch = qos::open_channel::<u8, FrameHeader>(
-                        node,
-                        &name,
-                        &room(ChannelQos::frames(delivery)),
-                    )?;
-                    let h = *ch.service_hash();
-                    held._frames = Some(ch);
-                    h
-                }
-                Crossing::Kv => {
-                    let ch = qos::open_channel::<f32, KvHeader>(
-                        node,
-                        &name,
-                        &room(ChannelQos::new(delivery, cfg.heads.len())),
-                    )?;
-                    let h = *ch.service_hash();
-                    held._kv = Some(ch);
-                    h
-                }
-                Crossing::Docked(_) => {
-                    let ch = qos::open_channel::<f32, KvHeader>(
-                        node,
-                        &name,
-                        &room(ChannelQos::docked(delivery)),
-                    )?;
-                    let h = *ch.service_hash();
-                    held._docked.push(ch);
-                    h
-                }
-                Crossing::HeadOutput(_) => {
-                    let ch = qos::open_channel::<f32, HeadOutputHeader>(
-                        node,
-                        &name,
-                        &room(ChannelQos::head_output(delivery)),
-                    )?;
-                    let h = *ch.service_hash();
-                    held._outputs.push(ch);
-                    h
-                }
+                Crossing::Frames => hold(
+                    node,
+                    &name,
+                    &room(ChannelQos::frames(delivery)),
+                    &mut held._bytes,
+                )?,
+                Crossing::Kv => hold(
+                    node,
+                    &name,
+                    &room(ChannelQos::new(delivery, cfg.heads.len())),
+                    &mut held._caches,
+                )?,
+                Crossing::Docked(_) => hold(
+                    node,
+                    &name,
+                    &room(ChannelQos::docked(delivery)),
+                    &mut held._caches,
+                )?,
+                Crossing::HeadOutput(_) => hold(
+                    node,
+                    &name,
+                    &room(ChannelQos::head_output(delivery)),
+                    &mut held._outputs,
+                )?,
             };
             held.hashes.push((name, hash));
         }

@@ -93,26 +93,18 @@ pub(crate) fn head_entry(
             ))
         }
     };
-    let shadow_of = match table.remove("shadow_of") {
-        None => None,
-        Some(toml::Value::String(s)) => Some(s),
-        Some(other) => {
-            return Err(invalid(
-                format!("heads.{name}.shadow_of"),
-                format!("{other} is not the name of a head"),
-            ))
-        }
+    // A key naming another entry of the pipeline (a head, a host): a string, or an error that
+    // names the key and what it should name.
+    let mut take_name = |key: &str, what: &str| match table.remove(key) {
+        None => Ok(None),
+        Some(toml::Value::String(s)) => Ok(Some(s)),
+        Some(other) => Err(invalid(
+            format!("heads.{name}.{key}"),
+            format!("{other} is not the name of {what}"),
+        )),
     };
-    let host = match table.remove("host") {
-        None => None,
-        Some(toml::Value::String(s)) => Some(s),
-        Some(other) => {
-            return Err(invalid(
-                format!("heads.{name}.host"),
-                format!("{other} is not the name of a host of [pipeline.link.hosts]"),
-            ))
-        }
-    };
+    let shadow_of = take_name("shadow_of", "a head")?;
+    let host = take_name("host", "a host of [pipeline.link.hosts]")?;
     let dock_at = match table.remove("dock_at") {
         None => DockAt::default(),
         Some(v) => v.try_into::<DockAt>().map_err(|_| {

@@ -200,23 +200,16 @@ impl PipelineConfig {
     /// Whether the pub-sub service of `crossing` is read or written on `host`.
     pub fn crossing_touches(&self, crossing: &Crossing, host: &str) -> bool {
         let on = |h: Option<&str>| h == Some(host);
+        let head_here = |name: &str| {
+            self.heads
+                .iter()
+                .any(|h| h.name == name && on(self.head_host(h)))
+        };
         match crossing {
             Crossing::Frames => on(self.producer_host()) || on(self.hub_host()),
             Crossing::Kv => on(self.hub_host()) || self.heads.iter().any(|h| on(self.head_host(h))),
-            Crossing::Docked(name) => {
-                on(self.hub_host())
-                    || self
-                        .heads
-                        .iter()
-                        .any(|h| h.name == *name && on(self.head_host(h)))
-            }
-            Crossing::HeadOutput(name) => {
-                on(self.producer_host())
-                    || self
-                        .heads
-                        .iter()
-                        .any(|h| h.name == *name && on(self.head_host(h)))
-            }
+            Crossing::Docked(name) => on(self.hub_host()) || head_here(name),
+            Crossing::HeadOutput(name) => on(self.producer_host()) || head_here(name),
         }
     }
 
