@@ -42,8 +42,8 @@ pub use shm_types::dtype::{from_bf16, to_bf16};
 
 /// `src` rounded to bf16 (to nearest, ties to even; NaN stays NaN) into `dst`, the bits of
 /// [`to_bf16`] exactly: the hub's stores of a layer's K and V into a bf16 KV cache. On AVX-512
-/// (the table's `mix` variant: the KV cache's kernels) 32 values a step, and where `dst` lies in
-/// whole 64-byte lines, streaming stores (the heads read the cache from other cores, later: no
+/// (the table's `mix` variant: the KV cache's kernels) 32 values a step, on AVX2 16, and where
+/// `dst` lies in whole 64-byte lines, streaming stores (the heads read the cache from other cores, later: no
 /// line is read for ownership first, none evicts the hub's working set); fenced before returning.
 pub fn store_bf16(src: &[f32], dst: &mut [u16]) {
     store_bf16_on(crate::kernels::table().mix, src, dst)
@@ -79,6 +79,12 @@ pub fn store_bf16_on(variant: crate::kernels::Variant, src: &[f32], dst: &mut [u
             // SAFETY: AVX-512F and BW are present (checked just above); the slices have equal
             // lengths.
             unsafe { store_bf16_avx512(src, dst) };
+            crate::simd::clear_upper_state();
+            return;
+        }
+        if variant == crate::kernels::Variant::Avx2 && variant.available() {
+            // SAFETY: AVX2 is present (checked just above); the slices have equal lengths.
+            unsafe { store_bf16_avx2(src, dst) };
             crate::simd::clear_upper_state();
             return;
         }
@@ -130,6 +136,58 @@ unsafe fn store_bf16_avx512(src: &[f32], dst: &mut [u16]) {
             // Every lane holds a value below 2^16: the unsigned saturation never clips.
             let v = _mm512_permutexvar_epi64(order, _mm512_packus_epi32(lo, hi));
             _mm512_stream_si512(dp.add(i).cast(), v);
+        }
+    }
+    _mm_sfence();
+    let done = head + body;
+    shm_types::dtype::round_into(&src[done..], &mut dst[done..]);
+}
+
+/// [`store_bf16_avx512`] in 8-lane registers: the same rounding in integer lanes, one pack and one
+/// permute per 16 values, streaming stores from the first 64-byte line of `dst` on.
+///
+/// # Safety
+/// The CPU must have AVX2; `src` and `dst` have the same length.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn store_bf16_avx2(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let n = src.len();
+    let head = dst.as_ptr().align_offset(64).min(n);
+    shm_types::dtype::round_into(&src[..head], &mut dst[..head]);
+    let body = (n - head) / 16 * 16;
+    let (sp, dp) = (src.as_ptr().add(head), dst.as_mut_ptr().add(head));
+    let (bias, one, quiet) = (
+        _mm256_set1_epi32(0x7fff),
+        _mm256_set1_epi32(1),
+        _mm256_set1_epi32(0x40),
+    );
+    let round8 = |x: __m256| -> __m256i {
+        let b = _mm256_castps_si256(x);
+        let top = _mm256_srli_epi32::<16>(b);
+        let odd = _mm256_and_si256(top, one);
+        let rounded = _mm256_srli_epi32::<16>(_mm256_add_epi32(_mm256_add_epi32(b, bias), odd));
+        let is_nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x);
+        if _mm256_movemask_ps(is_nan) == 0 {
+            rounded
+        } else {
+            _mm256_blendv_epi8(
+                rounded,
+                _mm256_or_si256(top, quiet),
+                _mm256_castps_si256(is_nan),
+            )
+        }
+    };
+    for i in (0..body).step_by(16) {
+        // SAFETY: i + 16 <= body <= n - head: inside both slices; dp + i is 32-byte aligned
+        // (head aligned it to 64, and 16 u16 are 32 bytes).
+        unsafe {
+            let lo = round8(_mm256_loadu_ps(sp.add(i)));
+            let hi = round8(_mm256_loadu_ps(sp.add(i + 8)));
+            // packus works within 128-bit lanes (lo 0-3, hi 0-3, lo 4-7, hi 4-7): the permute
+            // puts the 64-bit pieces back in order. No lane reaches 2^16: nothing saturates.
+            let v = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packus_epi32(lo, hi));
+            _mm256_stream_si256(dp.add(i).cast(), v);
         }
     }
     _mm_sfence();

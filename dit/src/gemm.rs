@@ -14,7 +14,9 @@
 //! panels of one chunk follow each other, then the next chunk's: 64-byte aligned, and read as one
 //! stream by each thread.
 //!
-//! Without AVX-512 (other CPUs) a portable loop over the same layout computes the same sums.
+//! With AVX2 + FMA and no AVX-512 (AMD Zen 1 to 3, many laptops) a 6-row × 16-feature
+//! micro-kernel ([`Tile::avx2`], BLIS's AVX2 shape) computes the same sums over the same layout,
+//! each 32-feature panel in two halves; elsewhere a portable loop does.
 
 use faer::Par;
 use rayon::prelude::*;
@@ -24,6 +26,9 @@ pub const PANEL: usize = 32;
 /// Most rows one micro-kernel call handles (2 × 14 accumulators + 2 weight registers + 1
 /// broadcast fit the 32 vector registers).
 const MAX_ROWS: usize = 14;
+/// Most rows one AVX2 micro-kernel call handles (2 × 6 accumulators + 2 weight registers + 1
+/// broadcast fit the 16 ymm registers).
+const AVX2_ROWS: usize = 6;
 /// `in_dim` chunk: one chunk of a panel is 512 × 32 × 4 B = 64 KiB.
 const K_CHUNK: usize = 512;
 /// Products below this many FLOPs run on the calling thread (a parallel split costs more).
@@ -492,6 +497,16 @@ enum Start<'a> {
     Accumulate,
 }
 
+/// One call of [`Tile::avx2`]: the rows from `r0` of a tile of `rows` rows, the panel's
+/// 16-feature `half`, and the share of the next chunk it prefetches.
+#[derive(Clone, Copy)]
+struct Avx2Group<'a> {
+    r0: usize,
+    rows: usize,
+    half: usize,
+    prefetch: &'a [f32],
+}
+
 /// Up to 14 rows × one panel over one `in_dim` chunk.
 struct Tile<'a> {
     /// The block's x from `in_dim` step k0 on: re-laid `[kc.., rows]` (`x_stride` 0), or
@@ -536,7 +551,13 @@ impl Tile<'_> {
             if self.kernel == Kernel::Avx2 && self.kernel.available() {
                 // SAFETY: the CPU has AVX2 and FMA (`available` checked it just above), and the
                 // caller's guarantee on `out` is the kernel's.
-                unsafe { self.portable_avx2(rows) };
+                unsafe {
+                    if self.x_stride == 0 {
+                        self.avx2_tile::<false>(rows)
+                    } else {
+                        self.avx2_tile::<true>(rows)
+                    }
+                }
                 return;
             }
         }
@@ -544,18 +565,166 @@ impl Tile<'_> {
         unsafe { self.portable(rows) }
     }
 
-    /// The portable sums compiled for AVX2 + FMA (their loops vectorize 8 wide).
+    /// The tile on the AVX2 + FMA micro-kernel ([`Tile::avx2`]): its rows in even groups of at
+    /// most [`AVX2_ROWS`], each group over one 16-feature half of the panel at a time; the next
+    /// chunk's prefetches are shared out over the passes.
     ///
     /// # Safety
     /// As [`Tile::run`]; the CPU has AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn portable_avx2(&self, rows: usize) {
-        // SAFETY: the caller's guarantees.
-        unsafe { self.portable(rows) }
+    unsafe fn avx2_tile<const STRIDED: bool>(&self, rows: usize) {
+        let groups = rows.div_ceil(AVX2_ROWS);
+        let halves = self.cols.div_ceil(16);
+        let passes = groups * halves;
+        let lines = self.prefetch.len() / 16;
+        let mut r0 = 0;
+        for g in 0..groups {
+            let r = rows / groups + usize::from(g < rows % groups);
+            for half in 0..halves {
+                let pass = g * halves + half;
+                let prefetch = &self.prefetch[lines * pass / passes * 16..]
+                    [..(lines * (pass + 1) / passes - lines * pass / passes) * 16];
+                let group = Avx2Group {
+                    r0,
+                    rows,
+                    half,
+                    prefetch,
+                };
+                // SAFETY: rows r0..r0 + r of the tile, one half of its panel: the caller's
+                // guarantees are the kernel's; the CPU has AVX2 and FMA (the caller's).
+                unsafe {
+                    match r {
+                        1 => self.avx2::<1, STRIDED>(group),
+                        2 => self.avx2::<2, STRIDED>(group),
+                        3 => self.avx2::<3, STRIDED>(group),
+                        4 => self.avx2::<4, STRIDED>(group),
+                        5 => self.avx2::<5, STRIDED>(group),
+                        _ => self.avx2::<6, STRIDED>(group),
+                    }
+                }
+            }
+            r0 += r;
+        }
     }
 
-    /// The same sums in plain loops (CPUs without AVX-512, and the test of the kernel).
+    /// `R` rows (from the group's `r0`) × 16 features (the group's half of the panel) over the
+    /// chunk, in 2·R accumulators of 8 f32: BLIS's 6 × 16 shape for AVX2, where 12 accumulators,
+    /// the two weight registers and a broadcast fit the 16 ymm registers and 12 independent FMAs
+    /// a step cover two FMA pipes of 4-5 cycles' latency. `STRIDED` as in [`Tile::avx512`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA; `out` as [`Tile::run`]; rows `r0..r0 + R` lie in the tile.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn avx2<const R: usize, const STRIDED: bool>(&self, group: Avx2Group<'_>) {
+        use std::arch::x86_64::*;
+        let Avx2Group {
+            r0,
+            rows,
+            half,
+            prefetch,
+        } = group;
+        let c0 = half * 16;
+        let valid = (self.cols - c0).min(16);
+        // Lane masks of the half's two registers: only its valid columns are read or written.
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let m0 = _mm256_cmpgt_epi32(_mm256_set1_epi32(valid.min(8) as i32), lane);
+        let m1 = _mm256_cmpgt_epi32(_mm256_set1_epi32(valid.saturating_sub(8) as i32), lane);
+        let out = self.out.wrapping_add(r0 * self.out_stride + c0);
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        match self.start {
+            Start::Bias(Some(b)) => {
+                // SAFETY: `b` holds `cols` values; masked-off lanes are not read.
+                let (b0, b1) = unsafe {
+                    (
+                        _mm256_maskload_ps(b.as_ptr().wrapping_add(c0), m0),
+                        _mm256_maskload_ps(b.as_ptr().wrapping_add(c0 + 8), m1),
+                    )
+                };
+                for a in acc.iter_mut() {
+                    *a = [b0, b1];
+                }
+            }
+            Start::Bias(None) => {}
+            Start::Accumulate => {
+                for (i, a) in acc.iter_mut().enumerate() {
+                    let row = out.wrapping_add(i * self.out_stride);
+                    // SAFETY: row r0 + i of the tile, its valid columns only (masks).
+                    *a = unsafe {
+                        [
+                            _mm256_maskload_ps(row, m0),
+                            _mm256_maskload_ps(row.wrapping_add(8), m1),
+                        ]
+                    };
+                }
+            }
+        }
+        let (kc, s) = (self.kc, self.x_stride);
+        assert!(self.w.len() >= kc * PANEL && r0 + R <= rows);
+        if STRIDED {
+            assert!(self.x.len() >= (r0 + R - 1) * s + kc);
+        } else {
+            assert!(self.x.len() >= rows * kc);
+        }
+        // Row i of step kk: `xp + i·s + kk` (strided) or `xp + kk·rows + i` (re-laid).
+        let xp = if STRIDED {
+            self.x.as_ptr().wrapping_add(r0 * s)
+        } else {
+            self.x.as_ptr().wrapping_add(r0)
+        };
+        let wq = self.w.as_ptr().wrapping_add(c0);
+        let lines = prefetch.len() / 16;
+        let pp = prefetch.as_ptr();
+        const U: usize = 4;
+        let iters = kc / U;
+        let (mut line, mut credit) = (0usize, 0usize);
+        let step = |kk: usize, acc: &mut [[__m256; 2]; R]| {
+            // SAFETY: step kk < kc lies inside the panel chunk, and rows below R inside x
+            // (asserted above).
+            unsafe {
+                let w0 = _mm256_loadu_ps(wq.add(kk * PANEL));
+                let w1 = _mm256_loadu_ps(wq.add(kk * PANEL + 8));
+                for (i, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm256_broadcast_ss(&*if STRIDED {
+                        xp.add(i * s + kk)
+                    } else {
+                        xp.add(kk * rows + i)
+                    });
+                    a[0] = _mm256_fmadd_ps(xv, w0, a[0]);
+                    a[1] = _mm256_fmadd_ps(xv, w1, a[1]);
+                }
+            }
+        };
+        for it in 0..iters {
+            // The prefetches spread evenly over the iterations, as in `Tile::avx512`.
+            credit += lines;
+            while credit >= iters && line < lines {
+                credit -= iters;
+                // SAFETY: line < lines lies inside `prefetch`; a prefetch reads nothing into
+                // registers.
+                unsafe { _mm_prefetch::<_MM_HINT_T1>(pp.add(line * 16).cast()) };
+                line += 1;
+            }
+            let kk = it * U;
+            step(kk, &mut acc);
+            step(kk + 1, &mut acc);
+            step(kk + 2, &mut acc);
+            step(kk + 3, &mut acc);
+        }
+        for kk in iters * U..kc {
+            step(kk, &mut acc);
+        }
+        for (i, a) in acc.iter().enumerate() {
+            let row = out.wrapping_add(i * self.out_stride);
+            // SAFETY: row r0 + i of the tile, its valid columns only (masks).
+            unsafe {
+                _mm256_maskstore_ps(row, m0, a[0]);
+                _mm256_maskstore_ps(row.wrapping_add(8), m1, a[1]);
+            }
+        }
+    }
+
+    /// The same sums in plain loops (CPUs without AVX2, and the test of the kernels).
     ///
     /// # Safety
     /// As [`Tile::run`].

@@ -14,7 +14,8 @@
 //! in registers (a shift of each 16-bit value into the top half of its lane), so a bf16 cache is
 //! mixed from half the bytes with the same f32 sums.
 //!
-//! Without AVX-512 a portable loop computes the same sums.
+//! With AVX2 and no AVX-512 the same kernel runs in 8-lane registers, 12 rows at a time;
+//! elsewhere a portable loop computes the same sums.
 
 use shm_types::dtype::{from_bf16, KvValues};
 
@@ -34,6 +35,10 @@ const PREFETCH_LINES: usize = 16;
 /// Most rows the AVX-512 kernel keeps in registers at once (24 accumulators, the layer row, the
 /// two rotation factors and a temporary: 28 of the 32).
 const MAX_ROWS: usize = 24;
+
+/// Most rows the AVX2 kernel keeps in registers at once (12 accumulators, the layer row, the two
+/// rotation factors and a temporary: the 16 ymm registers).
+const MAX_ROWS_AVX2: usize = 12;
 
 /// One token's mix: `out[i·out_stride + c] = rot(Σ_ℓ a[i·layers + ℓ] · x[ℓ·x_stride + c])` for
 /// `i < rows`, `c < width`, `x` f32 or bf16 (widened exactly). `stream`: write `out` with non-temporal stores where a row is 64-byte
@@ -111,8 +116,9 @@ pub fn mix_rows_on(
     };
     #[cfg(target_arch = "x86_64")]
     {
-        if variant == crate::kernels::Variant::Avx512 && variant.available() {
-            let groups = rows.div_ceil(MAX_ROWS);
+        // Rows in even groups of at most `max` (the kernel's accumulators), each group on `run`.
+        let in_groups = |max: usize, out: &mut [f32], run: &dyn Fn(&Mix<'_>, usize, &mut [f32])| {
+            let groups = rows.div_ceil(max);
             let mut r0 = 0;
             for g in 0..groups {
                 let r = rows / groups + usize::from(g < rows % groups);
@@ -120,17 +126,20 @@ pub fn mix_rows_on(
                     a: &a[r0 * layers..],
                     ..m
                 };
-                // SAFETY: AVX-512F is present (`available` checked it above); rows r0..r0 + r of A and out lie
-                // inside the slices (asserted above), and x's layer rows do.
-                unsafe { group.avx512(r, &mut out[r0 * out_stride..]) };
+                run(&group, r, &mut out[r0 * out_stride..]);
                 r0 += r;
             }
             crate::simd::clear_upper_state();
+        };
+        if variant == crate::kernels::Variant::Avx512 && variant.available() {
+            // SAFETY: AVX-512F is present (`available` checked it just above); rows r0..r0 + r
+            // of A and out lie inside the slices (asserted above), and x's layer rows do.
+            in_groups(MAX_ROWS, out, &|g, r, o| unsafe { g.avx512(r, o) });
             return;
         }
         if variant == crate::kernels::Variant::Avx2 && variant.available() {
-            // SAFETY: the CPU has AVX2 and FMA (`available` checked it just above).
-            unsafe { m.portable_avx2(rows, out) };
+            // SAFETY: AVX2 and FMA are present (`available` checked it just above); as above.
+            in_groups(MAX_ROWS_AVX2, out, &|g, r, o| unsafe { g.avx2(r, o) });
             return;
         }
     }
@@ -151,17 +160,7 @@ struct Mix<'a> {
 }
 
 impl Mix<'_> {
-    /// [`Mix::portable`] compiled for AVX2 + FMA (its loops vectorize 8 wide).
-    ///
-    /// # Safety
-    /// The CPU has AVX2 and FMA.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn portable_avx2(&self, rows: usize, out: &mut [f32]) {
-        self.portable(rows, out)
-    }
-
-    /// The same sums in plain loops (CPUs without AVX-512, and the test of the kernel).
+    /// The same sums in plain loops (CPUs without AVX2, and the test of the kernels).
     #[inline(always)]
     fn portable(&self, rows: usize, out: &mut [f32]) {
         match self.x {
@@ -324,6 +323,119 @@ impl Mix<'_> {
             _mm_sfence();
         }
     }
+
+    /// Rows `0..rows` (at most [`MAX_ROWS_AVX2`]) on the AVX2 kernel of that many accumulators.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA; A, x and `out` as asserted by [`mix_rows`].
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn avx2(&self, rows: usize, out: &mut [f32]) {
+        let out = out.as_mut_ptr();
+        let bf16 = matches!(self.x, KvValues::Bf16(_));
+        macro_rules! by_rows {
+            ($($r:literal)*) => {
+                match (rows, bf16) {
+                    // SAFETY: the caller's guarantees are the kernel's.
+                    $(($r, false) => unsafe { self.run_avx2::<$r, false>(out) },
+                      ($r, true) => unsafe { self.run_avx2::<$r, true>(out) },)*
+                    _ => unreachable!("row groups hold 1 to {MAX_ROWS_AVX2} rows"),
+                }
+            };
+        }
+        by_rows!(1 2 3 4 5 6 7 8 9 10 11 12);
+    }
+
+    /// [`Mix::run`] in 8-lane registers.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA; as [`Mix::run`] otherwise.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_avx2<const R: usize, const BF16: bool>(&self, out: *mut f32) {
+        use std::arch::x86_64::*;
+        assert!(self.a.len() >= R * self.layers);
+        assert_eq!(BF16, matches!(self.x, KvValues::Bf16(_)));
+        let (xb, size): (*const u8, usize) = match self.x {
+            KvValues::F32(x) => (x.as_ptr().cast(), 4),
+            KvValues::Bf16(x) => (x.as_ptr().cast(), 2),
+        };
+        let ap = self.a.as_ptr();
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        // The 8 values of x from value `at`, n of them (the lanes past n are zero).
+        macro_rules! load {
+            ($at:expr, $n:expr, $m:expr) => {{
+                let (at, n, m): (usize, usize, __m256i) = ($at, $n, $m);
+                // SAFETY (of every read here): values at..at + n lie inside x (the caller
+                // checked the rows), and only those are read.
+                if BF16 {
+                    let p = xb.wrapping_add(at * 2);
+                    let half = if n == 8 {
+                        unsafe { _mm_loadu_si128(p.cast()) }
+                    } else {
+                        let mut tail = [0u16; 8];
+                        unsafe {
+                            std::ptr::copy_nonoverlapping(p.cast::<u16>(), tail.as_mut_ptr(), n)
+                        };
+                        unsafe { _mm_loadu_si128(tail.as_ptr().cast()) }
+                    };
+                    // bf16 bits to f32: each 16-bit value shifted into the top half of its lane.
+                    _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(half)))
+                } else {
+                    unsafe { _mm256_maskload_ps(xb.wrapping_add(at * 4).cast(), m) }
+                }
+            }};
+        }
+        let aligned: [bool; R] = std::array::from_fn(|i| {
+            self.stream && (out.wrapping_add(i * self.out_stride) as usize).is_multiple_of(64)
+        });
+        for c in (0..self.width).step_by(8) {
+            let n = (self.width - c).min(8);
+            let m = _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lane);
+            let mut acc = [_mm256_setzero_ps(); R];
+            for l in 0..self.layers {
+                // As in `Mix::run`: each layer row fetched PREFETCH_LINES ahead.
+                _mm_prefetch::<_MM_HINT_T0>(
+                    xb.wrapping_add((l * self.x_stride + c) * size + PREFETCH_LINES * 64)
+                        .cast(),
+                );
+                let xv = load!(l * self.x_stride + c, n, m);
+                for (i, s) in acc.iter_mut().enumerate() {
+                    // SAFETY: i < R and l < layers: inside a (asserted above).
+                    let coef = _mm256_broadcast_ss(unsafe { &*ap.add(i * self.layers + l) });
+                    *s = _mm256_fmadd_ps(coef, xv, *s);
+                }
+            }
+            if let Some(r) = self.rot {
+                // SAFETY: c + n <= width <= the factors' length (asserted by the caller).
+                let (cv, sv) = unsafe {
+                    (
+                        _mm256_maskload_ps(r.cos.as_ptr().add(c), m),
+                        _mm256_maskload_ps(r.sin.as_ptr().add(c), m),
+                    )
+                };
+                for s in acc.iter_mut() {
+                    // Each pair's two values swapped: (s1, s0, s3, s2, ...).
+                    let swapped = _mm256_permute_ps::<0b10_11_00_01>(*s);
+                    *s = _mm256_fmadd_ps(swapped, sv, _mm256_mul_ps(*s, cv));
+                }
+            }
+            for (i, s) in acc.iter().enumerate() {
+                let dst = out.wrapping_add(i * self.out_stride + c);
+                // SAFETY: row i < R, columns c..c + n inside out (caller's guarantee); a
+                // streamed store is a full aligned chunk (row 64-byte aligned, c a multiple of 8).
+                unsafe {
+                    if aligned[i] && n == 8 {
+                        _mm256_stream_ps(dst, *s);
+                    } else {
+                        _mm256_maskstore_ps(dst, m, *s);
+                    }
+                }
+            }
+        }
+        if self.stream {
+            _mm_sfence();
+        }
+    }
 }
 
 #[cfg(test)]
@@ -378,6 +490,7 @@ mod tests {
             (25, 7, 40),
             (48, 3, 16),
             (13, 30, 130),
+            (12, 4, 22),
         ] {
             let a: Vec<f32> = (0..rows * layers)
                 .map(|v| (v as f32 * 0.37).sin())
