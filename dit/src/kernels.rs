@@ -18,8 +18,9 @@ use std::sync::OnceLock;
 pub enum Variant {
     /// Plain Rust compiled for the build's baseline (x86-64: SSE2, 4 lanes).
     Portable,
-    /// The portable bodies compiled again with AVX2 and FMA enabled (8 lanes): the CPUs without
-    /// AVX-512 (AMD Zen 1 to 3, many laptops).
+    /// AVX2 + FMA (8 lanes): the CPUs without AVX-512 (AMD Zen 1 to 3, many laptops). The
+    /// packed products, the mix and the bf16 store have micro-kernels of their own; the
+    /// element-wise loops are the portable bodies compiled again with AVX2 and FMA enabled.
     Avx2,
     /// AVX-512F: the packed product's and the mix's own micro-kernels; the element-wise loops
     /// compiled again with AVX-512 enabled (16 lanes).
