@@ -990,20 +990,36 @@ mod avx2 {
     ) {
         let mine = part.rows(rows);
         let (first, rows) = (mine.start, mine.len());
+        // SAFETY (of each call): the caller's guarantees; rows r0..r0 + r lie inside rows.
+        let run = |r0: usize, r: usize, c: usize, nb: usize| unsafe {
+            if r == 2 {
+                block_rows::<2>(xb, r0, row_tiles, w, c, nb, acc)
+            } else {
+                block_rows::<1>(xb, r0, row_tiles, w, c, nb, acc)
+            }
+        };
+        // Few blocks of features and many rows (a convolution): every block of the chunk stays
+        // in L2 while each pair of rows goes over all of them, so that x streams in once, not
+        // once per block.
+        let blocks_fit_l2 = part.blocks.len() * w.chunk_len(0) * BLOCK * 2 <= 256 << 10;
         for c in 0..w.chunks() {
-            for nb in part.blocks.clone() {
+            if blocks_fit_l2 {
                 let mut r0 = first;
                 while r0 < first + rows {
                     let r = ROWS.min(first + rows - r0);
-                    // SAFETY: the caller's guarantees; rows r0..r0 + r lie inside rows.
-                    unsafe {
-                        if r == 2 {
-                            block_rows::<2>(xb, r0, row_tiles, w, c, nb, acc)
-                        } else {
-                            block_rows::<1>(xb, r0, row_tiles, w, c, nb, acc)
-                        }
-                    };
+                    for nb in part.blocks.clone() {
+                        run(r0, r, c, nb);
+                    }
                     r0 += r;
+                }
+            } else {
+                for nb in part.blocks.clone() {
+                    let mut r0 = first;
+                    while r0 < first + rows {
+                        let r = ROWS.min(first + rows - r0);
+                        run(r0, r, c, nb);
+                        r0 += r;
+                    }
                 }
             }
         }
