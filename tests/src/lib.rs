@@ -109,6 +109,27 @@ impl Drop for Scratch {
     }
 }
 
+/// Removes every file of the iceoryx2 domains `prefixes` (their `global.prefix`) from /dev/shm
+/// and iceoryx2's directory: what a test that runs processes in a domain of its own leaves.
+pub fn remove_iox2_domains(prefixes: &[&str]) {
+    fn remove_prefixed(dir: &Path, prefixes: &[&str]) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in entries.flatten() {
+            let path = e.path();
+            let name = e.file_name().to_string_lossy().to_string();
+            if prefixes.iter().any(|p| name.starts_with(p)) {
+                let _ = std::fs::remove_file(&path).or_else(|_| std::fs::remove_dir_all(&path));
+            } else if path.is_dir() {
+                remove_prefixed(&path, prefixes);
+            }
+        }
+    }
+    remove_prefixed(Path::new("/dev/shm"), prefixes);
+    remove_prefixed(Path::new("/tmp/iceoryx2"), prefixes);
+}
+
 /// stdout and stderr of a finished command, for assertion messages.
 pub fn describe(out: &Output) -> String {
     format!(

@@ -32,26 +32,9 @@ impl Domains {
     }
 }
 
-fn remove_prefixed(dir: &Path, prefixes: &[&str]) {
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for e in entries.flatten() {
-        let path = e.path();
-        let name = e.file_name().to_string_lossy().to_string();
-        if prefixes.iter().any(|p| name.starts_with(p)) {
-            let _ = std::fs::remove_file(&path).or_else(|_| std::fs::remove_dir_all(&path));
-        } else if path.is_dir() {
-            remove_prefixed(&path, prefixes);
-        }
-    }
-}
-
 impl Drop for Domains {
     fn drop(&mut self) {
-        let prefixes = [self.gpu.as_str(), self.robot.as_str()];
-        remove_prefixed(Path::new("/dev/shm"), &prefixes);
-        remove_prefixed(Path::new("/tmp/iceoryx2"), &prefixes);
+        wam_tests::remove_iox2_domains(&[self.gpu.as_str(), self.robot.as_str()]);
     }
 }
 

@@ -197,6 +197,43 @@ fn a_python_client_started_before_the_pipeline_waits_and_connects() {
     check_run(&s, wamctl, client);
 }
 
+/// A pipeline in an iceoryx2 domain of its own (`WAM_IOX2_DOMAIN`, as `wamctl run --host` sets
+/// it): the client given that domain (`WamClient(..., domain=...)`) finds it and gets every
+/// output; in iceoryx2's default domain it would see no pipeline at all.
+#[test]
+fn a_python_client_in_the_pipelines_domain_drives_it() {
+    let s = Scratch::new("py-domain");
+    let domain = format!("wt{}py_", std::process::id());
+    struct Cleanup<'a>(&'a str);
+    impl Drop for Cleanup<'_> {
+        fn drop(&mut self) {
+            wam_tests::remove_iox2_domains(&[self.0]);
+        }
+    }
+    let _cleanup = Cleanup(&domain);
+    let config = s.config(PIPELINE);
+    let wamctl = s
+        .wamctl_command(&config, &[])
+        .env("WAM_IOX2_DOMAIN", &domain)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start wamctl");
+    let client = drive(&s)
+        .env("WAM_CLIENT_DOMAIN", &domain)
+        .env_remove("WAM_IOX2_DOMAIN")
+        .output()
+        .expect("run the client");
+    let wamctl = wamctl.wait_with_output().expect("wamctl output");
+    let said = String::from_utf8_lossy(&client.stdout);
+    assert!(
+        said.contains(&format!("client domain {domain}")),
+        "{}",
+        describe(&client)
+    );
+    check_run(&s, wamctl, client);
+}
+
 /// The KV cache of a synthetic hub in both dtypes, read by Python in place: every value's bits
 /// against the integrity pattern (recomputed with numpy), the views' shapes, and the float32
 /// conversion (`read_kv.py`).

@@ -20,8 +20,13 @@ def main() -> int:
     images = os.environ.get("WAM_IMAGES")
     image_shape = tuple(int(d) for d in images.split(",")) + (3,) if images else None
     t = time.monotonic()
-    client = WamClient(ns, heads=heads, lossless=True, connect_timeout_s=60)
+    # WAM_CLIENT_DOMAIN: the pipeline's iceoryx2 domain, passed as the `domain` argument.
+    client = WamClient(
+        ns, heads=heads, lossless=True, connect_timeout_s=60, domain=os.environ.get("WAM_CLIENT_DOMAIN")
+    )
     print(f"connected after {time.monotonic() - t:.2f} s", flush=True)
+    if client.domain:
+        print(f"client domain {client.domain}", flush=True)
     got = {h: [] for h in heads}
     rng = np.random.default_rng(0)
     try:

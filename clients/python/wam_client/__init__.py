@@ -2,10 +2,20 @@
 
 from .abi import HEADERS, FrameHeader, HeadOutputHeader, KvHeader
 from .broker import ActionChunkBroker
-from .client import PROMPT_TEMPLATE, KvCache, LoanedFrame, Output, WamClient, WamClientError
+from .client import (
+    DOMAIN_ENV,
+    PROMPT_TEMPLATE,
+    KvCache,
+    LoanedFrame,
+    Output,
+    WamClient,
+    WamClientError,
+    domain_config,
+)
 
 __all__ = [
     "ActionChunkBroker",
+    "DOMAIN_ENV",
     "FrameHeader",
     "HEADERS",
     "HeadOutputHeader",
@@ -16,4 +26,5 @@ __all__ = [
     "Output",
     "WamClient",
     "WamClientError",
+    "domain_config",
 ]

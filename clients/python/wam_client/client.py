@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import os
 import time
 from dataclasses import dataclass
 from typing import Dict, Optional, Sequence, Tuple
@@ -21,6 +22,22 @@ from . import abi
 
 #: Fast-WAM's prompt template (DESIGN §10), the default of `[producer] prompt_template`.
 PROMPT_TEMPLATE = "A video recorded from a robot's point of view executing the following instruction: {task}"
+
+#: The environment variable that names the iceoryx2 domain of a host's processes (the runtime's
+#: `wam_runtime::process::DOMAIN_ENV`).
+DOMAIN_ENV = "WAM_IOX2_DOMAIN"
+
+
+def domain_config(domain: str) -> "iox2.config.Config":
+    """iceoryx2's default config in the domain `domain` (its `global.prefix`, as the runtime's
+    `process::iox2_config` sets it). Raises WamClientError for a prefix iceoryx2 refuses."""
+    config = iox2.config.default()
+    try:
+        config.global_cfg.prefix = iox2.FileName.new(domain)
+    except Exception as e:  # iceoryx2 raises its own error types for a bad file name
+        raise WamClientError(f"domain {domain!r} is not an iceoryx2 prefix: {e}") from e
+    return config
+
 
 class WamClientError(RuntimeError):
     """A pipeline is not there, or does not take what was sent; the message says what to do."""
@@ -155,6 +172,10 @@ class WamClient:
     `kv`: also read the hub's KV cache (`receive_kv`); the KV channel keeps one spare reader slot
     for this. In a `lossless` pipeline the hub then waits for this client too: call `receive_kv`
     for every frame.
+    `domain`: the iceoryx2 domain (its `global.prefix`) of the host's pipeline: a config with
+    `[pipeline.link.hosts.NAME] domain = "..."` runs each host's processes in that domain. Default:
+    the `WAM_IOX2_DOMAIN` environment variable (what `wamctl run --host NAME` gives the processes
+    it starts), else iceoryx2's default domain.
     """
 
     def __init__(
@@ -166,6 +187,7 @@ class WamClient:
         node_name: str = "python-client",
         wait_for_sink: bool = True,
         kv: bool = False,
+        domain: Optional[str] = None,
     ):
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         self.namespace = namespace
@@ -173,12 +195,16 @@ class WamClient:
         self.lossless = lossless
         self._seq = 0
         self._t0 = None
-        self._node = (
+        builder = (
             iox2.NodeBuilder.new()
             .name(iox2.NodeName.new(node_name))
             .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
-            .create(iox2.ServiceType.Ipc)
         )
+        domain = os.environ.get(DOMAIN_ENV) if domain is None else domain
+        if domain:
+            builder = builder.config(domain_config(domain))
+        self.domain = domain or None
+        self._node = builder.create(iox2.ServiceType.Ipc)
         deadline = time.monotonic() + connect_timeout_s
         self._frames = self._open(f"{namespace}/frames", ctypes.c_uint8, abi.FrameHeader, deadline)
         pub = self._frames.publisher_builder().initial_max_slice_len(1 << 20)
