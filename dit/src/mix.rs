@@ -14,8 +14,9 @@
 //! in registers (a shift of each 16-bit value into the top half of its lane), so a bf16 cache is
 //! mixed from half the bytes with the same f32 sums.
 //!
-//! With AVX2 and no AVX-512 the same kernel runs in 8-lane registers, 12 rows at a time;
-//! elsewhere a portable loop computes the same sums.
+//! With AVX2 and no AVX-512 a 6-row × 16-channel kernel computes the same sums (the rows in
+//! groups over each 16 channels, the rotation undone in registers); elsewhere a portable loop
+//! does.
 
 use shm_types::dtype::{from_bf16, KvValues};
 
@@ -36,9 +37,9 @@ const PREFETCH_LINES: usize = 16;
 /// two rotation factors and a temporary: 28 of the 32).
 const MAX_ROWS: usize = 24;
 
-/// Most rows the AVX2 kernel keeps in registers at once (12 accumulators, the layer row, the two
-/// rotation factors and a temporary: the 16 ymm registers).
-const MAX_ROWS_AVX2: usize = 12;
+/// Most rows the AVX2 kernel keeps in registers at once (12 accumulators of 8, the layer's two
+/// registers of 8 and a broadcast: 15 of the 16 ymm registers).
+const MAX_ROWS_AVX2: usize = 6;
 
 /// One token's mix: `out[i·out_stride + c] = rot(Σ_ℓ a[i·layers + ℓ] · x[ℓ·x_stride + c])` for
 /// `i < rows`, `c < width`, `x` f32 or bf16 (widened exactly). `stream`: write `out` with non-temporal stores where a row is 64-byte
@@ -139,7 +140,7 @@ pub fn mix_rows_on(
         }
         if variant == crate::kernels::Variant::Avx2 && variant.available() {
             // SAFETY: AVX2 and FMA are present (`available` checked it just above); as above.
-            in_groups(MAX_ROWS_AVX2, out, &|g, r, o| unsafe { g.avx2(r, o) });
+            in_groups(MAX_ROWS, out, &|g, r, o| unsafe { g.avx2(r, o) });
             return;
         }
     }
@@ -324,116 +325,152 @@ impl Mix<'_> {
         }
     }
 
-    /// Rows `0..rows` (at most [`MAX_ROWS_AVX2`]) on the AVX2 kernel of that many accumulators.
+    /// Rows `0..rows` (at most [`MAX_ROWS`]) on the AVX2 kernel: 16 channels at a time, and for
+    /// each 16 the rows in even groups of at most [`MAX_ROWS_AVX2`] ([`Mix::block_avx2`]), so
+    /// that the layers' 16 values (30 × 64 bytes) stay in L1 while every group reads them.
     ///
     /// # Safety
     /// The CPU must have AVX2 and FMA; A, x and `out` as asserted by [`mix_rows`].
     #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
     unsafe fn avx2(&self, rows: usize, out: &mut [f32]) {
         let out = out.as_mut_ptr();
         let bf16 = matches!(self.x, KvValues::Bf16(_));
-        macro_rules! by_rows {
-            ($($r:literal)*) => {
-                match (rows, bf16) {
-                    // SAFETY: the caller's guarantees are the kernel's.
-                    $(($r, false) => unsafe { self.run_avx2::<$r, false>(out) },
-                      ($r, true) => unsafe { self.run_avx2::<$r, true>(out) },)*
-                    _ => unreachable!("row groups hold 1 to {MAX_ROWS_AVX2} rows"),
+        let groups = rows.div_ceil(MAX_ROWS_AVX2);
+        for c in (0..self.width).step_by(16) {
+            let mut r0 = 0;
+            for g in 0..groups {
+                let r = rows / groups + usize::from(g < rows % groups);
+                macro_rules! by_rows {
+                    ($($r:literal)*) => {
+                        match (r, bf16) {
+                            // SAFETY: rows r0..r0 + r < rows and channels c.. lie inside A, x
+                            // and out (the caller's guarantees).
+                            $(($r, false) => unsafe { self.block_avx2::<$r, false>(c, r0, out) },
+                              ($r, true) => unsafe { self.block_avx2::<$r, true>(c, r0, out) },)*
+                            _ => unreachable!("row groups hold 1 to {MAX_ROWS_AVX2} rows"),
+                        }
+                    };
                 }
-            };
+                by_rows!(1 2 3 4 5 6);
+                r0 += r;
+            }
         }
-        by_rows!(1 2 3 4 5 6 7 8 9 10 11 12);
+        if self.stream {
+            // Streamed stores are weakly ordered: fence them before another thread reads.
+            std::arch::x86_64::_mm_sfence();
+        }
     }
 
-    /// [`Mix::run`] in 8-lane registers.
+    /// Rows `r0..r0 + R` × channels `c..c + 16` (fewer at the end of the row): 2·R accumulators
+    /// of 8, one load of each layer's 16 values and R broadcasts of A per layer (BLIS's 6 × 16
+    /// shape: 8 loads per 12 FMAs), the rotation undone in registers, then stored (streamed
+    /// where the row is 64-byte aligned).
     ///
     /// # Safety
-    /// The CPU must have AVX2 and FMA; as [`Mix::run`] otherwise.
+    /// The CPU must have AVX2 and FMA; `out` holds rows `r0..r0 + R` of `width` values
+    /// `out_stride` apart, `a` their `R · layers` values, x `layers` rows (asserted by
+    /// [`mix_rows`]).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn run_avx2<const R: usize, const BF16: bool>(&self, out: *mut f32) {
+    #[inline]
+    unsafe fn block_avx2<const R: usize, const BF16: bool>(
+        &self,
+        c: usize,
+        r0: usize,
+        out: *mut f32,
+    ) {
         use std::arch::x86_64::*;
-        assert!(self.a.len() >= R * self.layers);
+        assert!(self.a.len() >= (r0 + R) * self.layers);
         assert_eq!(BF16, matches!(self.x, KvValues::Bf16(_)));
         let (xb, size): (*const u8, usize) = match self.x {
             KvValues::F32(x) => (x.as_ptr().cast(), 4),
             KvValues::Bf16(x) => (x.as_ptr().cast(), 2),
         };
-        let ap = self.a.as_ptr();
+        let ap = self.a.as_ptr().wrapping_add(r0 * self.layers);
+        let out = out.wrapping_add(r0 * self.out_stride);
+        let n = (self.width - c).min(16);
         let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-        // The 8 values of x from value `at`, n of them (the lanes past n are zero).
-        macro_rules! load {
-            ($at:expr, $n:expr, $m:expr) => {{
-                let (at, n, m): (usize, usize, __m256i) = ($at, $n, $m);
-                // SAFETY (of every read here): values at..at + n lie inside x (the caller
-                // checked the rows), and only those are read.
-                if BF16 {
-                    let p = xb.wrapping_add(at * 2);
-                    let half = if n == 8 {
-                        unsafe { _mm_loadu_si128(p.cast()) }
-                    } else {
-                        let mut tail = [0u16; 8];
-                        unsafe {
-                            std::ptr::copy_nonoverlapping(p.cast::<u16>(), tail.as_mut_ptr(), n)
-                        };
-                        unsafe { _mm_loadu_si128(tail.as_ptr().cast()) }
-                    };
-                    // bf16 bits to f32: each 16-bit value shifted into the top half of its lane.
-                    _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(half)))
-                } else {
-                    unsafe { _mm256_maskload_ps(xb.wrapping_add(at * 4).cast(), m) }
-                }
-            }};
-        }
-        let aligned: [bool; R] = std::array::from_fn(|i| {
-            self.stream && (out.wrapping_add(i * self.out_stride) as usize).is_multiple_of(64)
-        });
-        for c in (0..self.width).step_by(8) {
-            let n = (self.width - c).min(8);
-            let m = _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), lane);
-            let mut acc = [_mm256_setzero_ps(); R];
-            for l in 0..self.layers {
-                // As in `Mix::run`: each layer row fetched PREFETCH_LINES ahead.
+        let m0 = _mm256_cmpgt_epi32(_mm256_set1_epi32(n.min(8) as i32), lane);
+        let m1 = _mm256_cmpgt_epi32(_mm256_set1_epi32(n.saturating_sub(8) as i32), lane);
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for l in 0..self.layers {
+            let at = l * self.x_stride + c;
+            // As in `Mix::run`: each layer row fetched PREFETCH_LINES ahead (once per group of
+            // rows is enough: the first).
+            if r0 == 0 {
                 _mm_prefetch::<_MM_HINT_T0>(
-                    xb.wrapping_add((l * self.x_stride + c) * size + PREFETCH_LINES * 64)
-                        .cast(),
+                    xb.wrapping_add(at * size + PREFETCH_LINES * 64).cast(),
                 );
-                let xv = load!(l * self.x_stride + c, n, m);
-                for (i, s) in acc.iter_mut().enumerate() {
-                    // SAFETY: i < R and l < layers: inside a (asserted above).
-                    let coef = _mm256_broadcast_ss(unsafe { &*ap.add(i * self.layers + l) });
-                    *s = _mm256_fmadd_ps(coef, xv, *s);
-                }
             }
-            if let Some(r) = self.rot {
-                // SAFETY: c + n <= width <= the factors' length (asserted by the caller).
+            // SAFETY (of the reads): values at..at + n lie inside x (the caller checked the
+            // rows), and only those are read.
+            let (x0, x1) = if BF16 {
+                let p = xb.wrapping_add(at * 2);
+                let v = if n == 16 {
+                    unsafe { _mm256_loadu_si256(p.cast()) }
+                } else {
+                    let mut tail = [0u16; 16];
+                    unsafe { std::ptr::copy_nonoverlapping(p.cast::<u16>(), tail.as_mut_ptr(), n) };
+                    unsafe { _mm256_loadu_si256(tail.as_ptr().cast()) }
+                };
+                // bf16 bits to f32: each 16-bit value shifted into the top half of its lane.
+                let widen = |h: __m128i| {
+                    _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(h)))
+                };
+                (
+                    widen(_mm256_castsi256_si128(v)),
+                    widen(_mm256_extracti128_si256::<1>(v)),
+                )
+            } else {
+                let p = xb.wrapping_add(at * 4).cast::<f32>();
+                unsafe {
+                    (
+                        _mm256_maskload_ps(p, m0),
+                        _mm256_maskload_ps(p.wrapping_add(8), m1),
+                    )
+                }
+            };
+            for (i, s) in acc.iter_mut().enumerate() {
+                // SAFETY: i < R and l < layers: inside a (asserted above).
+                let coef = _mm256_broadcast_ss(unsafe { &*ap.add(i * self.layers + l) });
+                s[0] = _mm256_fmadd_ps(coef, x0, s[0]);
+                s[1] = _mm256_fmadd_ps(coef, x1, s[1]);
+            }
+        }
+        if let Some(r) = self.rot {
+            for (h, m) in [m0, m1].into_iter().enumerate() {
+                // SAFETY: channels c + 8h.. (their valid lanes: m) lie inside the factors
+                // (asserted by the caller).
                 let (cv, sv) = unsafe {
                     (
-                        _mm256_maskload_ps(r.cos.as_ptr().add(c), m),
-                        _mm256_maskload_ps(r.sin.as_ptr().add(c), m),
+                        _mm256_maskload_ps(r.cos.as_ptr().add(c + 8 * h), m),
+                        _mm256_maskload_ps(r.sin.as_ptr().add(c + 8 * h), m),
                     )
                 };
                 for s in acc.iter_mut() {
                     // Each pair's two values swapped: (s1, s0, s3, s2, ...).
-                    let swapped = _mm256_permute_ps::<0b10_11_00_01>(*s);
-                    *s = _mm256_fmadd_ps(swapped, sv, _mm256_mul_ps(*s, cv));
-                }
-            }
-            for (i, s) in acc.iter().enumerate() {
-                let dst = out.wrapping_add(i * self.out_stride + c);
-                // SAFETY: row i < R, columns c..c + n inside out (caller's guarantee); a
-                // streamed store is a full aligned chunk (row 64-byte aligned, c a multiple of 8).
-                unsafe {
-                    if aligned[i] && n == 8 {
-                        _mm256_stream_ps(dst, *s);
-                    } else {
-                        _mm256_maskstore_ps(dst, m, *s);
-                    }
+                    let swapped = _mm256_permute_ps::<0b10_11_00_01>(s[h]);
+                    s[h] = _mm256_fmadd_ps(swapped, sv, _mm256_mul_ps(s[h], cv));
                 }
             }
         }
-        if self.stream {
-            _mm_sfence();
+        for (i, s) in acc.iter().enumerate() {
+            let row = out.wrapping_add(i * self.out_stride);
+            let stream = self.stream && n == 16 && (row as usize).is_multiple_of(64);
+            for (h, m) in [m0, m1].into_iter().enumerate() {
+                let dst = row.wrapping_add(c + 8 * h);
+                // SAFETY: row i < R, columns c..c + n inside out (caller's guarantee); a
+                // streamed store is a full chunk, 32-byte aligned (row 64-byte aligned, c a
+                // multiple of 16).
+                unsafe {
+                    if stream {
+                        _mm256_stream_ps(dst, s[h]);
+                    } else {
+                        _mm256_maskstore_ps(dst, m, s[h]);
+                    }
+                }
+            }
         }
     }
 }
