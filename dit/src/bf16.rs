@@ -43,8 +43,9 @@ pub use shm_types::dtype::{from_bf16, to_bf16};
 /// `src` rounded to bf16 (to nearest, ties to even; NaN stays NaN) into `dst`, the bits of
 /// [`to_bf16`] exactly: the hub's stores of a layer's K and V into a bf16 KV cache. On AVX-512
 /// (the table's `mix` variant: the KV cache's kernels) 32 values a step, on AVX2 16, and where
-/// `dst` lies in whole 64-byte lines, streaming stores (the heads read the cache from other cores, later: no
-/// line is read for ownership first, none evicts the hub's working set); fenced before returning.
+/// `dst` lies in whole 64-byte lines, streaming stores (the heads read the cache from other
+/// cores, later: no line is read for ownership first, none evicts the hub's working set); fenced
+/// before returning.
 pub fn store_bf16(src: &[f32], dst: &mut [u16]) {
     store_bf16_on(crate::kernels::table().mix, src, dst)
 }
@@ -870,15 +871,11 @@ mod dp {
     ) {
         let mine = part.rows(rows);
         let (first, rows) = (mine.start, mine.len());
-        let groups = rows.div_ceil(DP_ROWS);
         for c in 0..w.chunks() {
             for nb in part.blocks.clone() {
-                let mut r0 = first;
-                for g in 0..groups {
-                    let r = rows / groups + usize::from(g < rows % groups);
-                    // SAFETY: the caller's guarantees; rows r0..r0 + r lie inside rows.
-                    unsafe { block(xb, (r0, r), row_tiles, w, c, nb, acc) };
-                    r0 += r;
+                for (r0, r) in crate::even_runs(rows, DP_ROWS) {
+                    // SAFETY: the caller's guarantees; rows first + r0.. + r lie inside rows.
+                    unsafe { block(xb, (first + r0, r), row_tiles, w, c, nb, acc) };
                 }
             }
         }

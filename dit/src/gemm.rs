@@ -369,16 +369,10 @@ thread_local! {
     static PACKED_X: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// The row blocks of [`panels_product`]: `blocks` blocks of at most 14 rows, split evenly (the
-/// first `rows % blocks` get one more); yields (first row, rows).
+/// The row blocks of [`panels_product`]: blocks of at most 14 rows, split evenly; yields (first
+/// row, rows).
 fn row_blocks(rows: usize) -> impl Iterator<Item = (usize, usize)> {
-    let blocks = rows.div_ceil(MAX_ROWS);
-    (0..blocks).scan(0, move |r0, b| {
-        let r = rows / blocks + usize::from(b < rows % blocks);
-        let first = *r0;
-        *r0 += r;
-        Some((first, r))
-    })
+    crate::even_runs(rows, MAX_ROWS)
 }
 
 /// x `[rows, k]` re-laid block by block as `[k, r]` (a block of r rows starts at `r0 · k`), so
@@ -577,9 +571,7 @@ impl Tile<'_> {
         let halves = self.cols.div_ceil(16);
         let passes = groups * halves;
         let lines = self.prefetch.len() / 16;
-        let mut r0 = 0;
-        for g in 0..groups {
-            let r = rows / groups + usize::from(g < rows % groups);
+        for (g, (r0, r)) in crate::even_runs(rows, AVX2_ROWS).enumerate() {
             for half in 0..halves {
                 let pass = g * halves + half;
                 let prefetch = &self.prefetch[lines * pass / passes * 16..]
@@ -603,7 +595,6 @@ impl Tile<'_> {
                     }
                 }
             }
-            r0 += r;
         }
     }
 
@@ -627,9 +618,8 @@ impl Tile<'_> {
         let c0 = half * 16;
         let valid = (self.cols - c0).min(16);
         // Lane masks of the half's two registers: only its valid columns are read or written.
-        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-        let m0 = _mm256_cmpgt_epi32(_mm256_set1_epi32(valid.min(8) as i32), lane);
-        let m1 = _mm256_cmpgt_epi32(_mm256_set1_epi32(valid.saturating_sub(8) as i32), lane);
+        let m0 = crate::simd::lanes_below(valid);
+        let m1 = crate::simd::lanes_below(valid.saturating_sub(8));
         let out = self.out.wrapping_add(r0 * self.out_stride + c0);
         let mut acc = [[_mm256_setzero_ps(); 2]; R];
         match self.start {

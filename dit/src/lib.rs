@@ -45,6 +45,19 @@ pub use faer::Par;
 pub use linear::{Linear, Precision, Weight};
 pub use weights::{Checkpoint, Dtype, Init, Seeded, WeightError, WeightSource, WithPrecision};
 
+/// `n` items in `n.div_ceil(max)` runs of at most `max`, split evenly (the first `n % runs` get
+/// one more): (first, len) of each. How the kernels cut rows into the groups their registers
+/// hold (98 rows at 14: 7 × 14; 14 at 6: 5, 5, 4).
+pub(crate) fn even_runs(n: usize, max: usize) -> impl Iterator<Item = (usize, usize)> {
+    let runs = n.div_ceil(max);
+    (0..runs).scan(0, move |first, i| {
+        let len = n / runs + usize::from(i < n % runs);
+        let at = *first;
+        *first += len;
+        Some((at, len))
+    })
+}
+
 /// `f(first_row, rows)` over the two halves of `x`'s rows (`width` values a row), both at once
 /// when `parallel`: for the element-wise steps between the products. A rayon worker idle for
 /// about 50 us goes to sleep, and waking it costs about 80 us on these VMs (measured), so a
@@ -151,6 +164,33 @@ mod tests {
                 let want_b: Vec<f32> = (0..rows).flat_map(|r| [r as f32; 4]).collect();
                 assert_eq!(b, want_b);
                 assert!(a.iter().all(|&v| v == 0.0 || v == rows.div_ceil(2) as f32));
+            }
+        }
+    }
+
+    /// The runs cover 0..n in order, each at most `max` long, their lengths one apart at most.
+    #[test]
+    fn even_runs_split_evenly_and_cover_every_item() {
+        assert_eq!(
+            crate::even_runs(14, 6).collect::<Vec<_>>(),
+            [(0, 5), (5, 5), (10, 4)]
+        );
+        assert_eq!(crate::even_runs(98, 14).count(), 7);
+        assert_eq!(crate::even_runs(0, 4).count(), 0);
+        for n in 0..60 {
+            for max in 1..20 {
+                let runs: Vec<_> = crate::even_runs(n, max).collect();
+                let mut next = 0;
+                for &(at, len) in &runs {
+                    assert_eq!(at, next, "{n} in runs of {max}: {runs:?}");
+                    assert!((1..=max).contains(&len), "{n} in runs of {max}: {runs:?}");
+                    next += len;
+                }
+                assert_eq!(next, n);
+                let lens = runs.iter().map(|r| r.1);
+                let (lo, hi) = (lens.clone().min(), lens.max());
+                assert!(hi.zip(lo).is_none_or(|(h, l)| h - l <= 1), "{runs:?}");
+                assert_eq!(runs.len(), n.div_ceil(max));
             }
         }
     }

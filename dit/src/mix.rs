@@ -117,30 +117,25 @@ pub fn mix_rows_on(
     };
     #[cfg(target_arch = "x86_64")]
     {
-        // Rows in even groups of at most `max` (the kernel's accumulators), each group on `run`.
-        let in_groups = |max: usize, out: &mut [f32], run: &dyn Fn(&Mix<'_>, usize, &mut [f32])| {
-            let groups = rows.div_ceil(max);
-            let mut r0 = 0;
-            for g in 0..groups {
-                let r = rows / groups + usize::from(g < rows % groups);
+        if variant == crate::kernels::Variant::Avx512 && variant.available() {
+            for (r0, r) in crate::even_runs(rows, MAX_ROWS) {
                 let group = Mix {
                     a: &a[r0 * layers..],
                     ..m
                 };
-                run(&group, r, &mut out[r0 * out_stride..]);
-                r0 += r;
+                // SAFETY: AVX-512F is present (`available` checked it just above); rows
+                // r0..r0 + r of A and out lie inside the slices (asserted above), and x's layer
+                // rows do.
+                unsafe { group.avx512(r, &mut out[r0 * out_stride..]) };
             }
             crate::simd::clear_upper_state();
-        };
-        if variant == crate::kernels::Variant::Avx512 && variant.available() {
-            // SAFETY: AVX-512F is present (`available` checked it just above); rows r0..r0 + r
-            // of A and out lie inside the slices (asserted above), and x's layer rows do.
-            in_groups(MAX_ROWS, out, &|g, r, o| unsafe { g.avx512(r, o) });
             return;
         }
         if variant == crate::kernels::Variant::Avx2 && variant.available() {
-            // SAFETY: AVX2 and FMA are present (`available` checked it just above); as above.
-            in_groups(MAX_ROWS, out, &|g, r, o| unsafe { g.avx2(r, o) });
+            // SAFETY: AVX2 and FMA are present (`available` checked it just above); A, x and out
+            // as asserted above.
+            unsafe { m.avx2(rows, out) };
+            crate::simd::clear_upper_state();
             return;
         }
     }
@@ -325,9 +320,9 @@ impl Mix<'_> {
         }
     }
 
-    /// Rows `0..rows` (at most [`MAX_ROWS`]) on the AVX2 kernel: 16 channels at a time, and for
-    /// each 16 the rows in even groups of at most [`MAX_ROWS_AVX2`] ([`Mix::block_avx2`]), so
-    /// that the layers' 16 values (30 × 64 bytes) stay in L1 while every group reads them.
+    /// Rows `0..rows` on the AVX2 kernel: 16 channels at a time, and for each 16 the rows in even
+    /// groups of at most [`MAX_ROWS_AVX2`] ([`Mix::block_avx2`]), so that the layers' 16 values
+    /// (30 × 64 bytes) stay in L1 while every group reads them.
     ///
     /// # Safety
     /// The CPU must have AVX2 and FMA; A, x and `out` as asserted by [`mix_rows`].
@@ -336,11 +331,8 @@ impl Mix<'_> {
     unsafe fn avx2(&self, rows: usize, out: &mut [f32]) {
         let out = out.as_mut_ptr();
         let bf16 = matches!(self.x, KvValues::Bf16(_));
-        let groups = rows.div_ceil(MAX_ROWS_AVX2);
         for c in (0..self.width).step_by(16) {
-            let mut r0 = 0;
-            for g in 0..groups {
-                let r = rows / groups + usize::from(g < rows % groups);
+            for (r0, r) in crate::even_runs(rows, MAX_ROWS_AVX2) {
                 macro_rules! by_rows {
                     ($($r:literal)*) => {
                         match (r, bf16) {
@@ -353,7 +345,6 @@ impl Mix<'_> {
                     };
                 }
                 by_rows!(1 2 3 4 5 6);
-                r0 += r;
             }
         }
         if self.stream {
@@ -390,9 +381,8 @@ impl Mix<'_> {
         let ap = self.a.as_ptr().wrapping_add(r0 * self.layers);
         let out = out.wrapping_add(r0 * self.out_stride);
         let n = (self.width - c).min(16);
-        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-        let m0 = _mm256_cmpgt_epi32(_mm256_set1_epi32(n.min(8) as i32), lane);
-        let m1 = _mm256_cmpgt_epi32(_mm256_set1_epi32(n.saturating_sub(8) as i32), lane);
+        let m0 = crate::simd::lanes_below(n);
+        let m1 = crate::simd::lanes_below(n.saturating_sub(8));
         let mut acc = [[_mm256_setzero_ps(); 2]; R];
         for l in 0..self.layers {
             let at = l * self.x_stride + c;

@@ -17,6 +17,17 @@ pub fn clear_upper_state() {
     }
 }
 
+/// The lanes of 8 f32 below `n` (all of them from 8 on), as the mask of `_mm256_maskload_ps` and
+/// `_mm256_maskstore_ps`: the AVX2 kernels' partial rows.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(crate) fn lanes_below(n: usize) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    _mm256_cmpgt_epi32(_mm256_set1_epi32(n.min(8) as i32), lane)
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx")]
 unsafe fn zero_upper() {
