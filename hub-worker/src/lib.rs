@@ -8,5 +8,6 @@
 
 pub mod engine;
 pub mod frame;
+pub mod handoff;
 pub mod prompts;
 pub mod synthetic;

@@ -152,11 +152,11 @@ fn serve(args: &ServeArgs) -> Result<()> {
     );
     process::mark_ready(&run_dir, "hub")?;
 
-    // Frames are received on a thread of their own and handed to this (compute) thread over a
-    // rendezvous channel: hub.queue is then the wait for the compute thread.
-    let (frame_tx, frame_rx) = crossbeam_channel::bounded::<Handoff>(0);
+    // Frames are received on a thread of their own and handed to this (compute) thread through
+    // a one-slot channel: hub.queue is then the wait for the compute thread.
+    let (frame_tx, frame_rx) = crossbeam_channel::bounded::<Handoff>(1);
     let receiver = {
-        let (stop, wakeup) = (stop.clone(), cfg.pipeline.wakeup);
+        let (stop, wakeup, back) = (stop.clone(), cfg.pipeline.wakeup, frame_rx.clone());
         std::thread::Builder::new()
             .name("hub-receive".into())
             .spawn(move || {
@@ -167,13 +167,16 @@ fn serve(args: &ServeArgs) -> Result<()> {
                     &stop,
                     delivery,
                     &frame_tx,
+                    &back,
                 )
             })?
     };
+    let mut frame_wait =
+        hub_worker::handoff::FrameWait::new(|h: &Handoff| h.1, cfg.hub.poll_window_us);
     let result = (|| -> Result<()> {
         while !stop.is_set() {
             tm.tick();
-            let (frame, t_receive) = match frame_rx.recv_timeout(Duration::from_millis(200)) {
+            let (frame, t_receive) = match frame_wait.recv(&frame_rx, Duration::from_millis(200)) {
                 Ok(handoff) => handoff,
                 Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
                 // The receive thread ended: its result says why.
@@ -304,11 +307,12 @@ type Handoff = (
     u64,
 );
 
-/// The hub's receive thread: wakes on the frames channel, takes each frame, stamps it and hands
-/// it to the compute thread, waiting while that one is busy. In `latest` delivery a newer frame
-/// replaces the one waiting (the skipped one is counted by its sequence gap); in `lossless` the
-/// wait holds the channel's backpressure. At most two frames are held at once (the frames
-/// channel's `borrowed`): the one computed on and the one waiting here.
+/// The hub's receive thread: wakes on the frames channel, takes each frame, stamps it and puts
+/// it in the one-slot hand-off channel. In `latest` delivery a newer frame replaces the one
+/// still waiting there (taken back through `back`; the skipped one is counted by its sequence
+/// gap), so this thread never waits on the compute thread; in `lossless` it waits for the slot,
+/// which holds the channel's backpressure. At most three frames are held at once (the frames
+/// channel's `borrowed`): the one computed on, the one in the slot and the one in hand.
 fn receive_frames(
     sub: &iceoryx2::port::subscriber::Subscriber<shm_types::qos::Ipc, [u8], FrameHeader>,
     listener: &iceoryx2::port::listener::Listener<shm_types::qos::Ipc>,
@@ -316,37 +320,38 @@ fn receive_frames(
     stop: &wam_runtime::StopFlag,
     delivery: shm_types::Delivery,
     tx: &crossbeam_channel::Sender<Handoff>,
+    back: &crossbeam_channel::Receiver<Handoff>,
 ) -> Result<()> {
     let receive = || {
         sub.receive()
             .map_err(|e| anyhow::anyhow!("receiving a frame failed: {e:?}"))
     };
-    let newer_waiting = || sub.has_samples().unwrap_or(false);
     let mut got_any = false;
     serve_loop(&[listener], wakeup, stop, || -> Result<Step> {
-        let mut next = receive()?;
-        got_any |= next.is_some();
-        while let Some(frame) = next.take() {
+        while let Some(frame) = receive()? {
+            got_any = true;
             let mut handoff = (frame, monotonic_ns());
+            if delivery == shm_types::Delivery::Latest {
+                // Superseded: its borrow goes back before this one waits in the slot.
+                drop(back.try_recv());
+            }
             loop {
                 match tx.send_timeout(handoff, Duration::from_millis(1)) {
                     Ok(()) => break,
-                    Err(crossbeam_channel::SendTimeoutError::Timeout(back)) => {
+                    Err(crossbeam_channel::SendTimeoutError::Timeout(again)) => {
                         if stop.is_set() {
                             return Ok(Step::Stop);
                         }
-                        if delivery == shm_types::Delivery::Latest && newer_waiting() {
-                            drop(back); // superseded: its borrow goes back before the next one
-                            break;
-                        }
-                        handoff = back;
+                        handoff = again;
                     }
                     Err(crossbeam_channel::SendTimeoutError::Disconnected(_)) => {
                         return Ok(Step::Stop)
                     }
                 }
             }
-            next = receive()?;
+            // Where this thread shares a core with the compute thread, let that one take the
+            // frame now rather than after this one has gone back to waiting.
+            std::thread::yield_now();
         }
         // Until the first frame, look every millisecond: the subscriber attaches its side of a
         // new publisher's connection only when it looks (`receive`), and a lossless publisher

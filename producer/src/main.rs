@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use producer::schedule::Schedule;
-use producer::source::{latent_value, proprio_value, rgb_value};
+use producer::source::{latent_value, proprio_value, RgbScene};
 use shm_types::qos::{self, ChannelQos, Ipc};
 use shm_types::{FrameEncoding, FrameHeader, HeadOutputHeader, OutputStatus, ABI_VERSION};
 use std::io::Write;
@@ -209,6 +209,7 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
         .fold(latent_bytes, usize::max);
     let proprio_dim = cfg.hub.model.proprio_dim;
     let seed = cfg.producer.seed;
+    let mut scene = image.map(|(h, w)| RgbScene::new(h, w, seed));
     let nan_every = cfg.producer.inject_nan_every.filter(|&n| n > 0);
     let inject_nan = |k: u64| nan_every.is_some_and(|n| k % n == n - 1);
     let bad_length_every = cfg.producer.inject_bad_length_every.filter(|&n| n > 0);
@@ -388,12 +389,15 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                             .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
                         // Written in place, byte by byte of each little-endian f32.
                         let mut bytes = [0u8; 4];
+                        if let Some(scene) = &mut scene {
+                            scene.set_frame(k);
+                        }
                         let mut sample = sample.write_from_fn(|i| {
                             if let Some(frames) = &camera_frames {
                                 return frames[k as usize % frames.len()][i];
                             }
-                            if let Some((h, w)) = image {
-                                return rgb_value(h, w, seed, k, i);
+                            if let Some(scene) = &scene {
+                                return scene.value(i);
                             }
                             if i % 4 == 0 {
                                 let v = if i == 0 && inject_nan(k) {

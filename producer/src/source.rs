@@ -14,27 +14,60 @@ pub fn latent_value(shape: [u32; 4], seed: u64, seq: u64, index: usize) -> f32 {
         * (tau * y as f32 / h as f32 - 0.5 * t + 0.25 * c as f32).cos()
 }
 
-/// Byte `index` of the RGB8 frame `[h, w, 3]` of frame `seq`: the cameras side by side (one view
-/// per `h` columns, as LIBERO's two 224x224 views make 224x448), each a soft colour gradient with a
-/// disc that circles the view, a different colour and phase per camera.
-pub fn rgb_value(h: usize, w: usize, seed: u64, seq: u64, index: usize) -> u8 {
-    let c = index % 3;
-    let x = (index / 3) % w;
-    let y = index / (3 * w);
-    let view_w = h.min(w).max(1);
-    let view = x / view_w;
-    let vx = (x % view_w) as f32 / view_w as f32;
-    let vy = y as f32 / h.max(1) as f32;
-    let t = seq as f32 * 0.12 + view as f32 * 1.7 + (seed % 1000) as f32 * 0.01;
-    let (cx, cy) = (0.5 + 0.3 * t.cos(), 0.5 + 0.3 * t.sin());
-    let inside = (vx - cx).powi(2) + (vy - cy).powi(2) < 0.02;
-    let base = match c {
-        0 => 60.0 + 120.0 * vx,
-        1 => 60.0 + 120.0 * vy,
-        _ => 90.0 + 40.0 * view as f32,
-    };
-    let disc = [230.0, 70.0 + 60.0 * view as f32, 40.0][c];
-    (if inside { disc } else { base }) as u8
+/// The RGB8 frames `[h, w, 3]`: the cameras side by side (one view per `h` columns, as LIBERO's
+/// two 224x224 views make 224x448), each a soft colour gradient with a disc that circles the view,
+/// a different colour and phase per camera. Each frame's disc centres are computed once
+/// ([`RgbScene::set_frame`]), so a byte costs no trigonometry (a 224x448 frame in about 1 ms).
+#[derive(Debug, Clone)]
+pub struct RgbScene {
+    h: usize,
+    w: usize,
+    seed: u64,
+    view_w: usize,
+    /// The disc's centre in each view, for the current frame.
+    centres: Vec<(f32, f32)>,
+}
+
+impl RgbScene {
+    pub fn new(h: usize, w: usize, seed: u64) -> Self {
+        let view_w = h.min(w).max(1);
+        let mut scene = Self {
+            h,
+            w,
+            seed,
+            view_w,
+            centres: vec![(0.0, 0.0); w.div_ceil(view_w).max(1)],
+        };
+        scene.set_frame(0);
+        scene
+    }
+
+    /// Moves the discs to frame `seq`.
+    pub fn set_frame(&mut self, seq: u64) {
+        for (view, centre) in self.centres.iter_mut().enumerate() {
+            let t = seq as f32 * 0.12 + view as f32 * 1.7 + (self.seed % 1000) as f32 * 0.01;
+            *centre = (0.5 + 0.3 * t.cos(), 0.5 + 0.3 * t.sin());
+        }
+    }
+
+    /// Byte `index` of the current frame.
+    pub fn value(&self, index: usize) -> u8 {
+        let c = index % 3;
+        let x = (index / 3) % self.w;
+        let y = index / (3 * self.w);
+        let view = x / self.view_w;
+        let vx = (x % self.view_w) as f32 / self.view_w as f32;
+        let vy = y as f32 / self.h.max(1) as f32;
+        let (cx, cy) = self.centres[view];
+        let inside = (vx - cx).powi(2) + (vy - cy).powi(2) < 0.02;
+        let base = match c {
+            0 => 60.0 + 120.0 * vx,
+            1 => 60.0 + 120.0 * vy,
+            _ => 90.0 + 40.0 * view as f32,
+        };
+        let disc = [230.0, 70.0 + 60.0 * view as f32, 40.0][c];
+        (if inside { disc } else { base }) as u8
+    }
 }
 
 /// Proprio value `i` of frame `seq`.
@@ -59,5 +92,44 @@ mod tests {
             assert!((a[i + 1] - a[i]).abs() < 0.8 * std::f32::consts::TAU / 8.0 + 1e-6);
         }
         assert_eq!(latent_value(shape, 0, 3, 5), latent_value(shape, 0, 3, 5));
+    }
+
+    /// The scene against the formula written out per byte (f64 would round differently: the
+    /// frames are defined by these f32 steps).
+    #[test]
+    fn the_scene_matches_its_formula_byte_for_byte() {
+        fn literal(h: usize, w: usize, seed: u64, seq: u64, index: usize) -> u8 {
+            let c = index % 3;
+            let x = (index / 3) % w;
+            let y = index / (3 * w);
+            let view_w = h.min(w).max(1);
+            let view = x / view_w;
+            let vx = (x % view_w) as f32 / view_w as f32;
+            let vy = y as f32 / h.max(1) as f32;
+            let t = seq as f32 * 0.12 + view as f32 * 1.7 + (seed % 1000) as f32 * 0.01;
+            let (cx, cy) = (0.5 + 0.3 * t.cos(), 0.5 + 0.3 * t.sin());
+            let inside = (vx - cx).powi(2) + (vy - cy).powi(2) < 0.02;
+            let base = match c {
+                0 => 60.0 + 120.0 * vx,
+                1 => 60.0 + 120.0 * vy,
+                _ => 90.0 + 40.0 * view as f32,
+            };
+            let disc = [230.0, 70.0 + 60.0 * view as f32, 40.0][c];
+            (if inside { disc } else { base }) as u8
+        }
+        for (h, w) in [(16, 32), (16, 40), (20, 16), (1, 1)] {
+            let mut scene = RgbScene::new(h, w, 7);
+            for seq in [0, 1, 13] {
+                scene.set_frame(seq);
+                let got: Vec<u8> = (0..h * w * 3).map(|i| scene.value(i)).collect();
+                let want: Vec<u8> = (0..h * w * 3).map(|i| literal(h, w, 7, seq, i)).collect();
+                assert_eq!(got, want, "{h}x{w}, frame {seq}");
+            }
+            // The disc moves.
+            let a: Vec<u8> = (0..h * w * 3).map(|i| literal(h, w, 7, 0, i)).collect();
+            scene.set_frame(5);
+            let b: Vec<u8> = (0..h * w * 3).map(|i| scene.value(i)).collect();
+            assert!(h * w < 4 || a != b, "{h}x{w}");
+        }
     }
 }

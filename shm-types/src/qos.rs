@@ -85,8 +85,9 @@ impl ChannelQos {
         }
     }
 
-    /// The frames channel. Its reader (the hub) holds two frames at once: the one its compute
-    /// thread works on and the next, waiting in its receive thread. In `lossless` mode the
+    /// The frames channel. Its reader (the hub) holds three frames at once: the one its compute
+    /// thread works on, the next in the hand-off slot, and the one its receive thread took last
+    /// (in `latest`, a moment before it replaces the one in the slot). In `lossless` mode the
     /// buffer is 8 deep, so that the frames a fast producer publishes before the hub's
     /// subscriber has attached its side of the connection (it does so when it next looks) queue
     /// up instead of finding a full queue with nobody attached, which iceoryx2 drops as
@@ -98,14 +99,14 @@ impl ChannelQos {
         };
         Self {
             buffer,
-            borrowed: 2,
+            borrowed: 3,
             ..Self::new(delivery, 1)
         }
     }
 
     /// A head's output channel. In `lossless` mode its reader (the producer) may be blocked in
     /// its own frame `send()` while outputs pile up: a buffer deeper than the frames a pipeline
-    /// can hold in flight (frames buffer 8 + hub 1 + KV buffer 2 + head 1, plus one) keeps the
+    /// can hold in flight (frames buffer 8 + hub 3 + KV buffer 2 + head 1, plus one) keeps the
     /// producer → hub → head → producer cycle from ever deadlocking.
     pub fn head_output(delivery: Delivery) -> Self {
         let buffer = match delivery {

@@ -92,9 +92,15 @@ impl LinkSection {
                     services::check_head_name(&name).map_err(|e| {
                         invalid(&field, e.to_string().replace("head name", "host name"))
                     })?;
-                    let host: LinkHost = v
-                        .try_into()
-                        .map_err(|e: toml::de::Error| invalid(&field, e.message().to_string()))?;
+                    let host: LinkHost = serde_path_to_error::deserialize(v).map_err(
+                        |e: serde_path_to_error::Error<toml::de::Error>| {
+                            let key = match e.path().to_string() {
+                                k if k.is_empty() || k == "." => field.clone(),
+                                k => format!("{field}.{k}"),
+                            };
+                            invalid(&key, e.into_inner().message().to_string())
+                        },
+                    )?;
                     Ok((name, host))
                 })
                 .collect::<Result<BTreeMap<_, _>, ConfigError>>()?,

@@ -144,12 +144,7 @@ impl PipelineConfig {
         ) -> Result<T, ConfigError> {
             match root.remove(key) {
                 None => Ok(T::default()),
-                Some(v) => v
-                    .try_into()
-                    .map_err(|e: toml::de::Error| ConfigError::Parse {
-                        path: path.to_path_buf(),
-                        message: format!("[{key}]: {}", e.message()),
-                    }),
+                Some(v) => from_toml(v, key, path),
             }
         }
         // `[pipeline.link]` is parsed on its own (its hosts are a table of tables).
@@ -174,9 +169,7 @@ impl PipelineConfig {
             }),
             Some(toml::Value::Table(mut t)) => {
                 let supervision = Supervision::take(&mut t, "hub", path)?;
-                let raw: HubSectionRaw = toml::Value::Table(t)
-                    .try_into()
-                    .map_err(|e: toml::de::Error| parse_err(format!("[hub]: {}", e.message())))?;
+                let raw: HubSectionRaw = from_toml(toml::Value::Table(t), "hub", path)?;
                 (raw, supervision)
             }
             Some(_) => return Err(parse_err("`hub` must be a table".into())),
@@ -204,6 +197,7 @@ impl PipelineConfig {
             threads: hub_raw.threads,
             precision: hub_raw.precision,
             prompt_cache: hub_raw.prompt_cache,
+            poll_window_us: hub_raw.poll_window_us,
             supervision: hub_supervision,
             model,
             vae,
@@ -310,6 +304,27 @@ impl PipelineConfig {
     }
 }
 
+/// Deserializes the TOML table `[table]`, naming the key that failed in the error
+/// (`[hub] poll_window_us: invalid value: integer `-1`, expected u64`).
+pub(crate) fn from_toml<T: serde::de::DeserializeOwned>(
+    value: toml::Value,
+    table: &str,
+    path: &Path,
+) -> Result<T, ConfigError> {
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        let key = e.path().to_string();
+        let inner = e.into_inner();
+        let message = match key.as_str() {
+            "" | "." => format!("[{table}]: {}", inner.message()),
+            key => format!("[{table}] {key}: {}", inner.message()),
+        };
+        ConfigError::Parse {
+            path: path.to_path_buf(),
+            message,
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -371,6 +386,20 @@ kind = "checksum"
         assert_eq!(s.kv_dim(), 3072);
         assert_eq!(s.context_rows, 129);
         assert_eq!(cfg.latent_shape(), [48, 1, 14, 28]);
+    }
+
+    #[test]
+    fn the_hubs_poll_window_defaults_to_a_millisecond_and_zero_parks() {
+        assert_eq!(parse(MIN).unwrap().hub.poll_window_us, 1000);
+        let cfg = parse(&MIN.replace("preset = \"tiny\"", "preset = \"tiny\"\npoll_window_us = 0"));
+        assert_eq!(cfg.unwrap().hub.poll_window_us, 0);
+        let e = parse(&MIN.replace(
+            "preset = \"tiny\"",
+            "preset = \"tiny\"\npoll_window_us = -1",
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("poll_window_us"), "{e}");
     }
 
     #[test]

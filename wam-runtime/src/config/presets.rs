@@ -126,12 +126,7 @@ pub(crate) fn resolve_model(
             message: "no model shape: set `preset = \"paper\" | \"demo\" | \"tiny\"` in [hub] or give a full [hub.model] table".into(),
         });
     }
-    toml::Value::Table(table)
-        .try_into()
-        .map_err(|e: toml::de::Error| ConfigError::Parse {
-            path: path.to_path_buf(),
-            message: format!("[hub.model]: {}", e.message()),
-        })
+    super::from_toml(toml::Value::Table(table), "hub.model", path)
 }
 
 /// The `[hub.vae]` of a model file (preset values under an inline `[hub.vae]` table), if it has
@@ -161,13 +156,13 @@ pub(crate) fn resolve_vae(
     for (k, v) in over {
         table.insert(k.clone(), v.clone());
     }
-    toml::Value::Table(table)
-        .try_into()
-        .map_err(|e: toml::de::Error| ConfigError::Parse {
-            path: path.to_path_buf(),
+    super::from_toml(toml::Value::Table(table), "hub.vae", path).map_err(|e| match e {
+        ConfigError::Parse { path, message } => ConfigError::Parse {
+            path,
             message: format!(
-                "[hub.vae]: {} (keys: dim, z_dim, dim_mult, num_res_blocks, temporal_downsample; an empty table takes the preset's)",
-                e.message()
+                "{message} (keys: dim, z_dim, dim_mult, num_res_blocks, temporal_downsample; an empty table takes the preset's)"
             ),
-        })
+        },
+        other => other,
+    })
 }

@@ -278,6 +278,8 @@ pub(crate) struct HubSectionRaw {
     pub(crate) precision: Precision,
     #[serde(default = "default_prompt_cache")]
     pub(crate) prompt_cache: usize,
+    #[serde(default = "default_poll_window_us")]
+    pub(crate) poll_window_us: u64,
     pub(crate) model: Option<toml::Table>,
     pub(crate) vae: Option<toml::Table>,
     pub(crate) vae_weights: Option<PathBuf>,
@@ -303,6 +305,10 @@ impl OneOrMany {
 
 pub(crate) fn default_text_len() -> u32 {
     128
+}
+
+pub(crate) fn default_poll_window_us() -> u64 {
+    1000
 }
 
 pub(crate) fn default_prompt_cache() -> usize {
@@ -333,6 +339,9 @@ pub struct HubSection {
     /// Prompts whose context (raw rows and every block's cross K/V) the model keeps, least
     /// recently used first out: a frame with a prompt outside them recomputes its context.
     pub prompt_cache: usize,
+    /// The most the compute thread polls for the next frame on either side of its expected
+    /// arrival, in µs, instead of parking (`hub_worker::handoff`); 0: it always parks.
+    pub poll_window_us: u64,
     /// What `wamctl run` does when the hub exits on its own.
     pub supervision: Supervision,
     /// `[hub.model]`: the DiT's dimensions, defined beside the model (`dit::wan::Config`).
