@@ -28,7 +28,7 @@ fn case(sender_core: usize, receiver_core: usize, poll_window_us: u64, rate_hz: 
         let _ = pin_to_cores(&[receiver_core]);
         let mut wait = FrameWait::new(|t: &u64| *t, poll_window_us);
         let mut taken = Vec::with_capacity(n);
-        while let Ok(t) = wait.recv(&rx, Duration::from_secs(1)) {
+        while let Ok(t) = wait.recv(&rx, Duration::from_secs(1), || None) {
             taken.push(monotonic_ns() - t);
         }
         taken

@@ -8,9 +8,11 @@
 //! a steady period, so [`FrameWait`] learns it from their receive stamps, parks until a window
 //! around the next expected arrival opens, and through the window polls the channel, yielding the
 //! core between polls (the receive thread may share that core: a poll that spun without yielding
-//! starves it, and the frame with it). A timed park wakes late (110–190 µs on that VM), so the
-//! park ends early by twice the lateness it has seen. A frame that comes outside the window is
-//! taken by an ordinary parked wait.
+//! starves it, and the frame with it). While it polls it also looks at the frames' subscriber
+//! itself (`direct`, when the receive thread is not taking a frame): a frame published inside
+//! the window is then taken a few µs after its publish, with no hand-off at all. A timed park
+//! wakes late (110–190 µs on that VM), so the park ends early by twice the lateness it has seen.
+//! A frame that comes outside the window goes through the receive thread and the slot.
 //!
 //! Polling costs at most `2 × (half-window + lateness) / period` of one core: the half-window is
 //! at most `hub.poll_window_us` (default 1000) and a 32nd of the period, the lateness at most
@@ -105,9 +107,17 @@ impl<T, F: Fn(&T) -> u64> FrameWait<T, F> {
 
     /// The next frame, or `Timeout` once `idle` passed without one (`Disconnected` once the
     /// sending side is gone).
-    pub fn recv(&mut self, rx: &Receiver<T>, idle: Duration) -> Result<T, RecvTimeoutError> {
+    ///
+    /// While it polls, `direct` is asked too after an empty slot: a frame taken straight from
+    /// the source when the receive thread is not taking one (`None`: none to take now).
+    pub fn recv(
+        &mut self,
+        rx: &Receiver<T>,
+        idle: Duration,
+        direct: impl FnMut() -> Option<T>,
+    ) -> Result<T, RecvTimeoutError> {
         let got = self
-            .poll_window(rx)
+            .poll_window(rx, direct)
             .unwrap_or_else(|| rx.recv_timeout(idle));
         if let Ok(item) = &got {
             self.clock.observe((self.stamp)(item));
@@ -116,7 +126,11 @@ impl<T, F: Fn(&T) -> u64> FrameWait<T, F> {
     }
 
     /// A frame waiting already, or one taken before or inside the window; `None` to park.
-    fn poll_window(&mut self, rx: &Receiver<T>) -> Option<Result<T, RecvTimeoutError>> {
+    fn poll_window(
+        &mut self,
+        rx: &Receiver<T>,
+        mut direct: impl FnMut() -> Option<T>,
+    ) -> Option<Result<T, RecvTimeoutError>> {
         match rx.try_recv() {
             Ok(item) => return Some(Ok(item)),
             Err(TryRecvError::Disconnected) => return Some(Err(RecvTimeoutError::Disconnected)),
@@ -146,7 +160,10 @@ impl<T, F: Fn(&T) -> u64> FrameWait<T, F> {
                 Err(TryRecvError::Disconnected) => {
                     return Some(Err(RecvTimeoutError::Disconnected))
                 }
-                Err(TryRecvError::Empty) => std::thread::yield_now(),
+                Err(TryRecvError::Empty) => match direct() {
+                    Some(item) => return Some(Ok(item)),
+                    None => std::thread::yield_now(),
+                },
             }
         }
         None
@@ -244,9 +261,42 @@ mod tests {
     }
 
     #[test]
-    fn frames_pass_in_order_through_a_rendezvous_and_the_end_is_seen() {
+    fn while_polling_a_frame_is_taken_directly_and_the_slot_goes_first() {
+        let (tx, rx) = crossbeam_channel::bounded::<u64>(1);
+        let mut wait = FrameWait::new(|t: &u64| *t, 1000);
+        // Learn a 2 ms period through the slot.
+        for _ in 0..6 {
+            std::thread::sleep(Duration::from_millis(2));
+            tx.send(monotonic_ns()).expect("the receiver is alive");
+            wait.recv(&rx, Duration::from_millis(500), || None)
+                .expect("a frame in the slot");
+        }
+        assert!(wait.clock.period_ns().is_some());
+        // The next frame comes only from the direct source: taken in the window.
+        let mut asked = 0;
+        let got = wait.recv(&rx, Duration::from_millis(50), || {
+            asked += 1;
+            Some(monotonic_ns())
+        });
+        assert!(got.is_ok() && asked == 1, "{got:?}, asked {asked}");
+        // A frame in the slot is older: taken without asking the direct source.
+        tx.send(7).expect("the receiver is alive");
+        let got = wait.recv(&rx, Duration::from_millis(50), || -> Option<u64> {
+            panic!("asked with a frame in the slot")
+        });
+        assert_eq!(got, Ok(7));
+        // Parked (no window), the direct source is never asked.
+        let mut parked = FrameWait::new(|t: &u64| *t, 0);
+        let got = parked.recv(&rx, Duration::from_millis(5), || -> Option<u64> {
+            panic!("asked while parked")
+        });
+        assert_eq!(got, Err(RecvTimeoutError::Timeout));
+    }
+
+    #[test]
+    fn frames_pass_in_order_through_the_slot_and_the_end_is_seen() {
         for poll_window_us in [0, 1000] {
-            let (tx, rx) = crossbeam_channel::bounded::<u64>(0);
+            let (tx, rx) = crossbeam_channel::bounded::<u64>(1);
             let sender = std::thread::spawn(move || {
                 for _ in 0..20 {
                     std::thread::sleep(Duration::from_millis(2));
@@ -256,7 +306,7 @@ mod tests {
             let mut wait = FrameWait::new(|t: &u64| *t, poll_window_us);
             let mut got = Vec::new();
             loop {
-                match wait.recv(&rx, Duration::from_millis(500)) {
+                match wait.recv(&rx, Duration::from_millis(500), || None) {
                     Ok(t) => got.push(t),
                     Err(RecvTimeoutError::Timeout) => panic!("a frame was lost"),
                     Err(RecvTimeoutError::Disconnected) => break,

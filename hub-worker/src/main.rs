@@ -154,15 +154,22 @@ fn serve(args: &ServeArgs) -> Result<()> {
 
     // Frames are received on a thread of their own and handed to this (compute) thread through
     // a one-slot channel: hub.queue is then the wait for the compute thread.
+    // An idle compute thread polling for the next frame takes it straight from the subscriber
+    // when the receive thread is not taking one (`receiving`): no hand-off, and frames stay in
+    // order, since a frame is taken from the subscriber only under that lock with the slot empty.
     let (frame_tx, frame_rx) = crossbeam_channel::bounded::<Handoff>(1);
+    let frame_sub = std::sync::Arc::new(frame_sub);
+    let receiving = std::sync::Arc::new(std::sync::Mutex::new(()));
     let receiver = {
         let (stop, wakeup, back) = (stop.clone(), cfg.pipeline.wakeup, frame_rx.clone());
+        let (sub, receiving) = (frame_sub.clone(), receiving.clone());
         std::thread::Builder::new()
             .name("hub-receive".into())
             .spawn(move || {
                 receive_frames(
-                    &frame_sub,
+                    &sub,
                     &frame_listener,
+                    &receiving,
                     wakeup,
                     &stop,
                     delivery,
@@ -171,17 +178,26 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 )
             })?
     };
+    let take_direct = || -> Option<Handoff> {
+        let _receiving = receiving.try_lock().ok()?;
+        if !frame_rx.is_empty() {
+            return None; // the slot's frame is older: the next poll takes it
+        }
+        let frame = frame_sub.receive().ok()??;
+        Some((frame, monotonic_ns()))
+    };
     let mut frame_wait =
         hub_worker::handoff::FrameWait::new(|h: &Handoff| h.1, cfg.hub.poll_window_us);
     let result = (|| -> Result<()> {
         while !stop.is_set() {
             tm.tick();
-            let (frame, t_receive) = match frame_wait.recv(&frame_rx, Duration::from_millis(200)) {
-                Ok(handoff) => handoff,
-                Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
-                // The receive thread ended: its result says why.
-                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
-            };
+            let (frame, t_receive) =
+                match frame_wait.recv(&frame_rx, Duration::from_millis(200), take_direct) {
+                    Ok(handoff) => handoff,
+                    Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
+                    // The receive thread ended: its result says why.
+                    Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
+                };
             {
                 let h: FrameHeader = *frame.user_header();
                 let measured = h.seq >= warmup;
@@ -313,9 +329,11 @@ type Handoff = (
 /// gap), so this thread never waits on the compute thread; in `lossless` it waits for the slot,
 /// which holds the channel's backpressure. At most three frames are held at once (the frames
 /// channel's `borrowed`): the one computed on, the one in the slot and the one in hand.
+#[allow(clippy::too_many_arguments)]
 fn receive_frames(
     sub: &iceoryx2::port::subscriber::Subscriber<shm_types::qos::Ipc, [u8], FrameHeader>,
     listener: &iceoryx2::port::listener::Listener<shm_types::qos::Ipc>,
+    receiving: &std::sync::Mutex<()>,
     wakeup: wam_runtime::Wakeup,
     stop: &wam_runtime::StopFlag,
     delivery: shm_types::Delivery,
@@ -328,7 +346,11 @@ fn receive_frames(
     };
     let mut got_any = false;
     serve_loop(&[listener], wakeup, stop, || -> Result<Step> {
-        while let Some(frame) = receive()? {
+        loop {
+            // Held from the receive until the frame is in the slot (the compute thread takes
+            // frames straight from the subscriber only when it can take this).
+            let held = receiving.lock().unwrap_or_else(|e| e.into_inner());
+            let Some(frame) = receive()? else { break };
             got_any = true;
             let mut handoff = (frame, monotonic_ns());
             if delivery == shm_types::Delivery::Latest {
@@ -349,6 +371,7 @@ fn receive_frames(
                     }
                 }
             }
+            drop(held);
             // Where this thread shares a core with the compute thread, let that one take the
             // frame now rather than after this one has gone back to waiting.
             std::thread::yield_now();

@@ -387,28 +387,42 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                         let sample = frame_pub
                             .loan_slice_uninit(latent_bytes)
                             .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
-                        // Written in place, byte by byte of each little-endian f32.
+                        // Written in place: a camera frame copied, the synthetic scene row by
+                        // row, a latent byte by byte of each little-endian f32.
                         let mut bytes = [0u8; 4];
-                        if let Some(scene) = &mut scene {
+                        let mut sample = if let Some(frames) = &camera_frames {
+                            let frame = &frames[k as usize % frames.len()];
+                            if frame.len() != latent_bytes {
+                                anyhow::bail!(
+                                    "camera frame {k}: {} bytes, the frame is {latent_bytes}",
+                                    frame.len()
+                                );
+                            }
+                            sample.write_from_slice(frame)
+                        } else if let Some(scene) = &mut scene {
+                            let mut sample = sample;
                             scene.set_frame(k);
-                        }
-                        let mut sample = sample.write_from_fn(|i| {
-                            if let Some(frames) = &camera_frames {
-                                return frames[k as usize % frames.len()][i];
+                            let written = scene.fill(sample.payload_mut());
+                            if written != latent_bytes {
+                                anyhow::bail!(
+                                    "the synthetic scene wrote {written} of {latent_bytes} bytes"
+                                );
                             }
-                            if let Some(scene) = &scene {
-                                return scene.value(i);
-                            }
-                            if i % 4 == 0 {
-                                let v = if i == 0 && inject_nan(k) {
-                                    f32::NAN
-                                } else {
-                                    latent_value(latent, seed, k, i / 4)
-                                };
-                                bytes = v.to_le_bytes();
-                            }
-                            bytes[i % 4]
-                        });
+                            // SAFETY: `fill` wrote every byte of the payload, checked just above.
+                            unsafe { sample.assume_init() }
+                        } else {
+                            sample.write_from_fn(|i| {
+                                if i % 4 == 0 {
+                                    let v = if i == 0 && inject_nan(k) {
+                                        f32::NAN
+                                    } else {
+                                        latent_value(latent, seed, k, i / 4)
+                                    };
+                                    bytes = v.to_le_bytes();
+                                }
+                                bytes[i % 4]
+                            })
+                        };
                         let h = sample.user_header_mut();
                         *h = base;
                         h.seq = k;

@@ -55,18 +55,41 @@ impl RgbScene {
         let c = index % 3;
         let x = (index / 3) % self.w;
         let y = index / (3 * self.w);
+        self.pixel(x, y)[c]
+    }
+
+    /// The current frame's pixel at column `x`, row `y`.
+    fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
         let view = x / self.view_w;
         let vx = (x % self.view_w) as f32 / self.view_w as f32;
         let vy = y as f32 / self.h.max(1) as f32;
         let (cx, cy) = self.centres[view];
-        let inside = (vx - cx).powi(2) + (vy - cy).powi(2) < 0.02;
-        let base = match c {
-            0 => 60.0 + 120.0 * vx,
-            1 => 60.0 + 120.0 * vy,
-            _ => 90.0 + 40.0 * view as f32,
-        };
-        let disc = [230.0, 70.0 + 60.0 * view as f32, 40.0][c];
-        (if inside { disc } else { base }) as u8
+        if (vx - cx).powi(2) + (vy - cy).powi(2) < 0.02 {
+            [230.0, 70.0 + 60.0 * view as f32, 40.0].map(|v| v as u8)
+        } else {
+            [
+                60.0 + 120.0 * vx,
+                60.0 + 120.0 * vy,
+                90.0 + 40.0 * view as f32,
+            ]
+            .map(|v| v as u8)
+        }
+    }
+
+    /// Writes the current frame into `out`, row by row: the bytes [`value`](Self::value) gives,
+    /// for every byte of `out` (at most the frame's `h × w × 3`; returns how many it wrote).
+    pub fn fill(&self, out: &mut [std::mem::MaybeUninit<u8>]) -> usize {
+        let mut written = 0;
+        let rows = out.chunks_mut(3 * self.w.max(1)).take(self.h);
+        for (y, row) in rows.enumerate() {
+            for (x, px) in row.chunks_mut(3).enumerate() {
+                for (byte, v) in px.iter_mut().zip(self.pixel(x, y)) {
+                    byte.write(v);
+                    written += 1;
+                }
+            }
+        }
+        written
     }
 }
 
@@ -124,6 +147,11 @@ mod tests {
                 let got: Vec<u8> = (0..h * w * 3).map(|i| scene.value(i)).collect();
                 let want: Vec<u8> = (0..h * w * 3).map(|i| literal(h, w, 7, seq, i)).collect();
                 assert_eq!(got, want, "{h}x{w}, frame {seq}");
+                let mut filled = vec![std::mem::MaybeUninit::new(0u8); h * w * 3];
+                assert_eq!(scene.fill(&mut filled), h * w * 3);
+                // SAFETY: every element was made initialised (`MaybeUninit::new`).
+                let filled: Vec<u8> = filled.iter().map(|b| unsafe { b.assume_init() }).collect();
+                assert_eq!(filled, want, "{h}x{w}, frame {seq}, filled");
             }
             // The disc moves.
             let a: Vec<u8> = (0..h * w * 3).map(|i| literal(h, w, 7, 0, i)).collect();
