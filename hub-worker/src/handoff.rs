@@ -131,11 +131,11 @@ impl<T, F: Fn(&T) -> u64> FrameWait<T, F> {
         rx: &Receiver<T>,
         mut direct: impl FnMut() -> Option<T>,
     ) -> Option<Result<T, RecvTimeoutError>> {
-        match rx.try_recv() {
-            Ok(item) => return Some(Ok(item)),
-            Err(TryRecvError::Disconnected) => return Some(Err(RecvTimeoutError::Disconnected)),
-            Err(TryRecvError::Empty) if self.max_half_window_ns == 0 => return None,
-            Err(TryRecvError::Empty) => {}
+        if let Some(taken) = take(rx) {
+            return Some(taken);
+        }
+        if self.max_half_window_ns == 0 {
+            return None;
         }
         let (open, close) = self.clock.window(monotonic_ns(), self.max_half_window_ns)?;
         // A timed park wakes late (timer slack, the hypervisor): 110–190 µs on a 2-core VM. A
@@ -155,18 +155,24 @@ impl<T, F: Fn(&T) -> u64> FrameWait<T, F> {
             }
         }
         while monotonic_ns() < close {
-            match rx.try_recv() {
-                Ok(item) => return Some(Ok(item)),
-                Err(TryRecvError::Disconnected) => {
-                    return Some(Err(RecvTimeoutError::Disconnected))
-                }
-                Err(TryRecvError::Empty) => match direct() {
-                    Some(item) => return Some(Ok(item)),
-                    None => std::thread::yield_now(),
-                },
+            if let Some(taken) = take(rx) {
+                return Some(taken);
+            }
+            match direct() {
+                Some(item) => return Some(Ok(item)),
+                None => std::thread::yield_now(),
             }
         }
         None
+    }
+}
+
+/// The frame in the slot, or that the sending side is gone; `None` while the slot is empty.
+fn take<T>(rx: &Receiver<T>) -> Option<Result<T, RecvTimeoutError>> {
+    match rx.try_recv() {
+        Ok(item) => Some(Ok(item)),
+        Err(TryRecvError::Disconnected) => Some(Err(RecvTimeoutError::Disconnected)),
+        Err(TryRecvError::Empty) => None,
     }
 }
 

@@ -183,6 +183,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
         if !frame_rx.is_empty() {
             return None; // the slot's frame is older: the next poll takes it
         }
+        // A receive error is met and reported by the receive thread too, on its next receive.
         let frame = frame_sub.receive().ok()??;
         Some((frame, monotonic_ns()))
     };

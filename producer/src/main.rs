@@ -389,7 +389,6 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                             .map_err(|e| anyhow!("cannot loan a frame sample: {e:?}"))?;
                         // Written in place: a camera frame copied, the synthetic scene row by
                         // row, a latent byte by byte of each little-endian f32.
-                        let mut bytes = [0u8; 4];
                         let mut sample = if let Some(frames) = &camera_frames {
                             let frame = &frames[k as usize % frames.len()];
                             if frame.len() != latent_bytes {
@@ -411,6 +410,7 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                             // SAFETY: `fill` wrote every byte of the payload, checked just above.
                             unsafe { sample.assume_init() }
                         } else {
+                            let mut bytes = [0u8; 4];
                             sample.write_from_fn(|i| {
                                 if i % 4 == 0 {
                                     let v = if i == 0 && inject_nan(k) {

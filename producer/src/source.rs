@@ -50,14 +50,6 @@ impl RgbScene {
         }
     }
 
-    /// Byte `index` of the current frame.
-    pub fn value(&self, index: usize) -> u8 {
-        let c = index % 3;
-        let x = (index / 3) % self.w;
-        let y = index / (3 * self.w);
-        self.pixel(x, y)[c]
-    }
-
     /// The current frame's pixel at column `x`, row `y`.
     fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
         let view = x / self.view_w;
@@ -76,8 +68,8 @@ impl RgbScene {
         }
     }
 
-    /// Writes the current frame into `out`, row by row: the bytes [`value`](Self::value) gives,
-    /// for every byte of `out` (at most the frame's `h × w × 3`; returns how many it wrote).
+    /// Writes the current frame into `out`, row by row (at most the frame's `h × w × 3` bytes;
+    /// returns how many it wrote).
     pub fn fill(&self, out: &mut [std::mem::MaybeUninit<u8>]) -> usize {
         let mut written = 0;
         let rows = out.chunks_mut(3 * self.w.max(1)).take(self.h);
@@ -142,22 +134,23 @@ mod tests {
         }
         for (h, w) in [(16, 32), (16, 40), (20, 16), (1, 1)] {
             let mut scene = RgbScene::new(h, w, 7);
+            let filled = |scene: &RgbScene| {
+                let mut out = vec![std::mem::MaybeUninit::new(0u8); h * w * 3];
+                assert_eq!(scene.fill(&mut out), h * w * 3);
+                // SAFETY: every element was made initialised (`MaybeUninit::new`).
+                out.iter()
+                    .map(|b| unsafe { b.assume_init() })
+                    .collect::<Vec<u8>>()
+            };
             for seq in [0, 1, 13] {
                 scene.set_frame(seq);
-                let got: Vec<u8> = (0..h * w * 3).map(|i| scene.value(i)).collect();
                 let want: Vec<u8> = (0..h * w * 3).map(|i| literal(h, w, 7, seq, i)).collect();
-                assert_eq!(got, want, "{h}x{w}, frame {seq}");
-                let mut filled = vec![std::mem::MaybeUninit::new(0u8); h * w * 3];
-                assert_eq!(scene.fill(&mut filled), h * w * 3);
-                // SAFETY: every element was made initialised (`MaybeUninit::new`).
-                let filled: Vec<u8> = filled.iter().map(|b| unsafe { b.assume_init() }).collect();
-                assert_eq!(filled, want, "{h}x{w}, frame {seq}, filled");
+                assert_eq!(filled(&scene), want, "{h}x{w}, frame {seq}");
             }
             // The disc moves.
             let a: Vec<u8> = (0..h * w * 3).map(|i| literal(h, w, 7, 0, i)).collect();
             scene.set_frame(5);
-            let b: Vec<u8> = (0..h * w * 3).map(|i| scene.value(i)).collect();
-            assert!(h * w < 4 || a != b, "{h}x{w}");
+            assert!(h * w < 4 || a != filled(&scene), "{h}x{w}");
         }
     }
 }

@@ -92,15 +92,11 @@ impl LinkSection {
                     services::check_head_name(&name).map_err(|e| {
                         invalid(&field, e.to_string().replace("head name", "host name"))
                     })?;
-                    let host: LinkHost = serde_path_to_error::deserialize(v).map_err(
-                        |e: serde_path_to_error::Error<toml::de::Error>| {
-                            let key = match e.path().to_string() {
-                                k if k.is_empty() || k == "." => field.clone(),
-                                k => format!("{field}.{k}"),
-                            };
-                            invalid(&key, e.into_inner().message().to_string())
-                        },
-                    )?;
+                    let host: LinkHost =
+                        super::deserialize_keyed(v).map_err(|(key, why)| match key {
+                            None => invalid(&field, why),
+                            Some(key) => invalid(&format!("{field}.{key}"), why),
+                        })?;
                     Ok((name, host))
                 })
                 .collect::<Result<BTreeMap<_, _>, ConfigError>>()?,

@@ -304,6 +304,17 @@ impl PipelineConfig {
     }
 }
 
+/// Deserializes a TOML value; on failure, the key under it that failed (`None`: the value
+/// itself) and why.
+pub(crate) fn deserialize_keyed<T: serde::de::DeserializeOwned>(
+    value: toml::Value,
+) -> Result<T, (Option<String>, String)> {
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        let key = Some(e.path().to_string()).filter(|k| !k.is_empty() && k != ".");
+        (key, e.into_inner().message().to_string())
+    })
+}
+
 /// Deserializes the TOML table `[table]`, naming the key that failed in the error
 /// (`[hub] poll_window_us: invalid value: integer `-1`, expected u64`).
 pub(crate) fn from_toml<T: serde::de::DeserializeOwned>(
@@ -311,17 +322,12 @@ pub(crate) fn from_toml<T: serde::de::DeserializeOwned>(
     table: &str,
     path: &Path,
 ) -> Result<T, ConfigError> {
-    serde_path_to_error::deserialize(value).map_err(|e| {
-        let key = e.path().to_string();
-        let inner = e.into_inner();
-        let message = match key.as_str() {
-            "" | "." => format!("[{table}]: {}", inner.message()),
-            key => format!("[{table}] {key}: {}", inner.message()),
-        };
-        ConfigError::Parse {
-            path: path.to_path_buf(),
-            message,
-        }
+    deserialize_keyed(value).map_err(|(key, why)| ConfigError::Parse {
+        path: path.to_path_buf(),
+        message: match key {
+            None => format!("[{table}]: {why}"),
+            Some(key) => format!("[{table}] {key}: {why}"),
+        },
     })
 }
 
