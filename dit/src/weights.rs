@@ -834,12 +834,6 @@ pub fn save_raw(
 mod tests {
     use super::*;
 
-    fn tmp(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("dit-weights-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        d.join(name)
-    }
-
     #[test]
     fn seeded_tensors_are_independent_of_load_order() {
         let mut a = Seeded::new(7);
@@ -864,6 +858,8 @@ mod tests {
 
     #[test]
     fn f32_and_bf16_round_trip_and_errors_name_the_tensor() {
+        let scratch = tempfile::tempdir().unwrap();
+        let tmp = |name: &str| scratch.path().join(name);
         let vals: Vec<f32> = (0..6).map(|i| i as f32 * 0.3 - 0.7).collect();
         let p = tmp("w.safetensors");
         save_safetensors(
@@ -927,8 +923,8 @@ mod tests {
 
     #[test]
     fn sharded_checkpoints_load_through_the_index_or_the_directory() {
-        let dir = tmp("sharded");
-        std::fs::create_dir_all(&dir).unwrap();
+        let scratch = tempfile::tempdir().unwrap();
+        let dir = scratch.path();
         save_safetensors(
             &dir.join("m-00001-of-00002.safetensors"),
             &[("a".into(), vec![2], vec![1.0, 2.0])],
@@ -945,7 +941,7 @@ mod tests {
         .unwrap();
         let index = r#"{"metadata": {}, "weight_map": {"a": "m-00001-of-00002.safetensors", "b": "m-00002-of-00002.safetensors"}}"#;
         std::fs::write(dir.join("m.safetensors.index.json"), index).unwrap();
-        for p in [dir.join("m.safetensors.index.json"), dir.clone()] {
+        for p in [dir.join("m.safetensors.index.json"), dir.to_path_buf()] {
             let mut f = Checkpoint::open(&p).unwrap();
             assert_eq!(
                 f.tensor("a", &[2], Init::Const(0.0)).unwrap(),

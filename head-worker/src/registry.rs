@@ -178,9 +178,8 @@ mod tests {
     /// `HeadBuildError::Load` over the dock's missing-tensor error, naming the tensor.
     #[test]
     fn a_head_load_error_keeps_its_typed_cause() {
-        let dir = std::env::temp_dir().join(format!("head-load-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("other.safetensors");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("other.safetensors");
         dit::weights::save_safetensors(&path, &[("x".into(), vec![1], vec![0.0])], false, None)
             .unwrap();
         let mut e = entry("progress", "seed", 1);

@@ -13,17 +13,20 @@ fn head(args: &[&str]) -> (bool, String) {
     )
 }
 
-fn config(tag: &str, heads: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("head-cli-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let cfg = dir.join("p.toml");
+/// A pipeline config with `heads`, in a directory removed when the returned guard drops.
+fn config(heads: &str) -> (tempfile::TempDir, std::path::PathBuf) {
+    let dir = tempfile::Builder::new()
+        .prefix("head-cli-")
+        .tempdir()
+        .unwrap();
+    let cfg = dir.path().join("p.toml");
     std::fs::write(&cfg, format!("[hub]\nsource = \"synthetic\"\npreset = \"tiny\"\n[frames]\nlatent_size = [1, 4, 4]\n{heads}")).unwrap();
-    cfg
+    (dir, cfg)
 }
 
 #[test]
 fn an_unknown_head_name_is_named() {
-    let cfg = config("name", "[heads.a]\nkind = \"checksum\"\n");
+    let (_dir, cfg) = config("[heads.a]\nkind = \"checksum\"\n");
     let (ok, err) = head(&[
         "serve",
         "--config",
@@ -39,7 +42,7 @@ fn an_unknown_head_name_is_named() {
 
 #[test]
 fn an_unknown_kind_lists_the_known_ones() {
-    let cfg = config("kind", "[heads.act]\nkind = \"telepathy\"\n");
+    let (_dir, cfg) = config("[heads.act]\nkind = \"telepathy\"\n");
     let (ok, err) = head(&[
         "serve",
         "--config",

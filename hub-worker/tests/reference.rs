@@ -7,7 +7,6 @@ use dit::weights::{save_safetensors, Recording};
 use dit::{Checkpoint, Init, Precision, Seeded, WeightSource, WithPrecision};
 use shm_types::KvPart;
 use shm_types::KvValuesMut;
-use std::path::PathBuf;
 
 const LATENT: [usize; 3] = [2, 4, 6];
 const TEXT_LEN: usize = 5;
@@ -18,10 +17,12 @@ fn cfg() -> Config {
     c
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("hub-ref-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
+/// A directory of this test's own, removed when it is dropped.
+fn scratch() -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix("hub-ref-")
+        .tempdir()
+        .unwrap()
 }
 
 /// Every tensor the hub loads, with random values (norm weights away from 1, so that they count).
@@ -277,6 +278,8 @@ fn reference(w: &W, c: &Config, x: &Inputs) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Ve
 
 #[test]
 fn optimized_hub_matches_the_literal_f64_reference() {
+    let dir = scratch();
+    let tmp = |name: &str| dir.path().join(name);
     let c = cfg();
     let path = tmp("ref.safetensors");
     save_safetensors(&path, &random_weights(&c), false, None).unwrap();
@@ -328,6 +331,8 @@ fn optimized_hub_matches_the_literal_f64_reference() {
 
 #[test]
 fn seeded_weights_saved_and_loaded_give_identical_f32_and_bf16_rounded_outputs() {
+    let dir = scratch();
+    let tmp = |name: &str| dir.path().join(name);
     let c = cfg();
     let x = inputs(&c);
     let mut rec = Recording::new(Seeded::new(5));
@@ -396,6 +401,8 @@ fn seeded_weights_saved_and_loaded_give_identical_f32_and_bf16_rounded_outputs()
 
 #[test]
 fn bad_weights_are_refused_with_the_tensor_named() {
+    let dir = scratch();
+    let tmp = |name: &str| dir.path().join(name);
     let c = cfg();
     let all = random_weights(&c);
     let load = |tensors: &[(String, Vec<usize>, Vec<f32>)], name: &str| -> String {
@@ -495,6 +502,8 @@ fn bad_weights_are_refused_with_the_tensor_named() {
 
 #[test]
 fn the_last_block_stops_at_its_kv_and_unused_head_tensors_are_ignored() {
+    let dir = scratch();
+    let tmp = |name: &str| dir.path().join(name);
     let c = cfg();
     let base = random_weights(&c);
     let kv_of = |tensors: &[(String, Vec<usize>, Vec<f32>)], name: &str| {
