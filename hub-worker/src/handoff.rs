@@ -27,27 +27,60 @@ pub const MIN_HALF_WINDOW_NS: u64 = 100_000;
 /// Arrivals seen before the period is trusted.
 const WARM_ARRIVALS: u32 = 3;
 
-/// A frame period learnt from arrival stamps: an exponential average of the gaps (weight 1/8),
-/// with each gap held to half to twice the current estimate so that one skipped frame or one
-/// stall moves it little, and the average absolute deviation of the gaps beside it.
+/// The frames' arrival clock, learnt from their stamps.
+///
+/// The period is an exponential average of the gaps (weight 1/8), each gap held to half to
+/// twice the current estimate so that one skipped frame or one stall moves it little; until it
+/// is learnt the clock can go by an expected period (the producer's configured rate). The phase
+/// is a smoothed arrival time (`anchor`): each arrival moves it a quarter of the way from where
+/// the period put it to the stamp (that miss held to a quarter period), so that one late frame
+/// shifts the next window by a quarter of its lateness, not all of it. The jitter is the
+/// average absolute miss (weight 1/8).
 #[derive(Debug, Clone, Default)]
 pub struct ArrivalClock {
     last_ns: Option<u64>,
+    anchor_ns: Option<f64>,
     period_ns: f64,
     jitter_ns: f64,
     gaps: u32,
+    expected_ns: f64,
 }
 
 impl ArrivalClock {
-    /// Notes a frame received at `t_ns` (monotonic).
+    /// A clock that expects a frame every `period_ns` until it has learnt the period from the
+    /// frames themselves: the second frame's window is then known from the first frame alone.
+    pub fn expecting(period_ns: f64) -> Self {
+        Self {
+            expected_ns: period_ns,
+            ..Self::default()
+        }
+    }
+
+    /// Whether the period is learnt from the frames (rather than expected).
+    fn learnt(&self) -> bool {
+        self.gaps >= WARM_ARRIVALS && self.period_ns >= 1.0
+    }
+
+    /// Notes a frame that arrived at `t_ns` (monotonic).
     pub fn observe(&mut self, t_ns: u64) {
+        // The phase first, by the period the frame was expected with.
+        let t = t_ns as f64;
+        self.anchor_ns = Some(match (self.anchor_ns, self.period_ns()) {
+            (Some(anchor), Some(period)) => {
+                let slots = ((t - anchor) / period).round().max(1.0);
+                let predicted = anchor + slots * period;
+                let miss = (t - predicted).clamp(-period / 4.0, period / 4.0);
+                self.jitter_ns += (miss.abs() - self.jitter_ns) / 8.0;
+                predicted + miss / 4.0
+            }
+            _ => t,
+        });
         if let Some(last) = self.last_ns {
             let gap = t_ns.saturating_sub(last) as f64;
             if self.gaps == 0 {
                 self.period_ns = gap;
             } else {
                 let held = gap.clamp(self.period_ns / 2.0, self.period_ns * 2.0);
-                self.jitter_ns += ((held - self.period_ns).abs() - self.jitter_ns) / 8.0;
                 self.period_ns += (held - self.period_ns) / 8.0;
             }
             self.gaps = self.gaps.saturating_add(1);
@@ -55,33 +88,78 @@ impl ArrivalClock {
         self.last_ns = Some(t_ns);
     }
 
-    /// The learnt period in ns, once enough frames came at a nonzero rate.
+    /// The period in ns: the learnt one once enough frames came at a nonzero rate, the
+    /// expected one before that (if any).
     pub fn period_ns(&self) -> Option<f64> {
-        (self.gaps >= WARM_ARRIVALS && self.period_ns >= 1.0).then_some(self.period_ns)
+        if self.learnt() {
+            Some(self.period_ns)
+        } else {
+            (self.expected_ns >= 1.0).then_some(self.expected_ns)
+        }
     }
 
     /// The half-width of the polling window: four average deviations plus
-    /// [`MIN_HALF_WINDOW_NS`], at most `max_ns` and a 32nd of the period.
+    /// [`MIN_HALF_WINDOW_NS`] once the period is learnt (all of `max_ns` while it is only
+    /// expected: nothing is known of the frames' jitter yet), at most `max_ns` and a 32nd of the
+    /// period.
     pub fn half_window_ns(&self, max_ns: u64) -> Option<u64> {
         let period = self.period_ns()?;
-        let wanted = MIN_HALF_WINDOW_NS as f64 + 4.0 * self.jitter_ns;
+        let wanted = if self.learnt() {
+            MIN_HALF_WINDOW_NS as f64 + 4.0 * self.jitter_ns
+        } else {
+            max_ns as f64
+        };
         Some(wanted.min(max_ns as f64).min(period / 32.0) as u64)
     }
 
     /// The polling window `[open, close)` (monotonic ns) around the first expected arrival whose
     /// window has not closed by `now_ns`: arrivals are expected a whole number of periods after
-    /// the last one, so a skipped frame moves the window to the next slot.
+    /// the phase, so a skipped frame moves the window to the next slot.
     pub fn window(&self, now_ns: u64, max_half_ns: u64) -> Option<(u64, u64)> {
-        let (period, last) = (self.period_ns()?, self.last_ns?);
+        let (period, anchor) = (self.period_ns()?, self.anchor_ns?);
         let half = self.half_window_ns(max_half_ns)? as f64;
-        let after_last = now_ns.saturating_sub(last) as f64 - half;
-        let slots = (after_last / period).floor().max(0.0) + 1.0;
-        let expected = last as f64 + slots * period;
+        let after_anchor = (now_ns as f64 - anchor - half).max(0.0);
+        let slots = (after_anchor / period).floor() + 1.0;
+        let expected = anchor + slots * period;
         Some(((expected - half).max(0.0) as u64, (expected + half) as u64))
     }
 }
 
-/// Waits on the hand-off channel as the module says; `stamp` reads an item's receive time.
+/// What a look at the frames' source itself found.
+#[derive(Debug)]
+pub enum Look<T> {
+    /// A frame, taken.
+    Frame(T),
+    /// None to take.
+    Empty,
+    /// The receive thread is taking one: it is in the slot a moment later.
+    Busy,
+}
+
+/// Where the compute thread's frames come from: the hand-off slot, the source itself, and a
+/// park that a frame's coming ends.
+pub trait FrameSource<T> {
+    /// The frame in the slot, or that the receive thread is gone; `None` while it is empty.
+    fn slot(&mut self) -> Option<Result<T, RecvTimeoutError>>;
+    /// A frame straight from the source, when the receive thread is not taking one.
+    fn look(&mut self) -> Look<T>;
+    /// Blocks for at most `d`, and ends as soon as a frame may have come: with the frame if it
+    /// took one, else `None`, after which the slot and the source are looked at again.
+    fn park(&mut self, d: Duration) -> Option<Result<T, RecvTimeoutError>>;
+    /// The compute thread starts (`true`) or stops waiting for frames.
+    fn idle(&mut self, _idle: bool) {}
+}
+
+/// A receiver's slot, as [`FrameSource::slot`] takes it.
+pub fn try_slot<T>(rx: &Receiver<T>) -> Option<Result<T, RecvTimeoutError>> {
+    match rx.try_recv() {
+        Ok(item) => Some(Ok(item)),
+        Err(TryRecvError::Disconnected) => Some(Err(RecvTimeoutError::Disconnected)),
+        Err(TryRecvError::Empty) => None,
+    }
+}
+
+/// Waits for the next frame as the module says; `stamp` reads an item's arrival time.
 #[derive(Debug)]
 pub struct FrameWait<T, F: Fn(&T) -> u64> {
     clock: ArrivalClock,
@@ -89,90 +167,126 @@ pub struct FrameWait<T, F: Fn(&T) -> u64> {
     max_half_window_ns: u64,
     /// How late a timed park wakes, on average (weight 1/8), at most 1 ms.
     oversleep_ns: u64,
+    idle: bool,
     _item: std::marker::PhantomData<fn(T)>,
 }
 
+/// The longest one park lasts: a wake-up lost would cost at most this.
+pub const MAX_PARK: Duration = Duration::from_millis(10);
+
 impl<T, F: Fn(&T) -> u64> FrameWait<T, F> {
     /// `poll_window_us`: the most half-width of the polling window (`hub.poll_window_us`); 0
-    /// parks on every wait.
-    pub fn new(stamp: F, poll_window_us: u64) -> Self {
+    /// parks on every wait. `expected`: the frames' period as configured (`pipeline.rate_hz`),
+    /// gone by until the period is learnt from them (`None`: the first frames are parked for).
+    pub fn new(stamp: F, poll_window_us: u64, expected: Option<Duration>) -> Self {
         Self {
-            clock: ArrivalClock::default(),
+            clock: expected.map_or_else(ArrivalClock::default, |p| {
+                ArrivalClock::expecting(p.as_nanos() as f64)
+            }),
             stamp,
             max_half_window_ns: poll_window_us.saturating_mul(1000),
             oversleep_ns: 0,
+            idle: false,
             _item: std::marker::PhantomData,
         }
     }
 
     /// The next frame, or `Timeout` once `idle` passed without one (`Disconnected` once the
-    /// sending side is gone).
-    ///
-    /// While it polls, `direct` is asked too after an empty slot: a frame taken straight from
-    /// the source when the receive thread is not taking one (`None`: none to take now).
+    /// receive thread is gone). The slot goes first, then the source; the source is told when
+    /// this thread starts and stops waiting.
     pub fn recv(
         &mut self,
-        rx: &Receiver<T>,
+        source: &mut impl FrameSource<T>,
         idle: Duration,
-        direct: impl FnMut() -> Option<T>,
     ) -> Result<T, RecvTimeoutError> {
-        let got = self
-            .poll_window(rx, direct)
-            .unwrap_or_else(|| rx.recv_timeout(idle));
+        let got = self.wait(source, idle);
+        if !matches!(got, Err(RecvTimeoutError::Timeout)) && self.idle {
+            self.idle = false;
+            source.idle(false);
+        }
         if let Ok(item) = &got {
             self.clock.observe((self.stamp)(item));
         }
         got
     }
 
-    /// A frame waiting already, or one taken before or inside the window; `None` to park.
-    fn poll_window(
+    fn wait(
         &mut self,
-        rx: &Receiver<T>,
-        mut direct: impl FnMut() -> Option<T>,
-    ) -> Option<Result<T, RecvTimeoutError>> {
-        if let Some(taken) = take(rx) {
-            return Some(taken);
+        source: &mut impl FrameSource<T>,
+        idle: Duration,
+    ) -> Result<T, RecvTimeoutError> {
+        if let Some(taken) = take(source) {
+            return taken;
         }
-        if self.max_half_window_ns == 0 {
-            return None;
+        if !self.idle {
+            self.idle = true;
+            source.idle(true);
         }
-        let (open, close) = self.clock.window(monotonic_ns(), self.max_half_window_ns)?;
-        // A timed park wakes late (timer slack, the hypervisor): 110–190 µs on a 2-core VM. A
-        // frame that comes in that lateness would be taken by the wake-up the window is there
-        // to spare, so the park ends early by twice the lateness seen.
-        let wake_at = open.saturating_sub(2 * self.oversleep_ns);
         let now = monotonic_ns();
-        if now < wake_at {
-            match rx.recv_timeout(Duration::from_nanos(wake_at - now)) {
-                Err(RecvTimeoutError::Timeout) => {
-                    let late = monotonic_ns().saturating_sub(wake_at) as i64;
-                    let step = (late - self.oversleep_ns as i64) / 8;
-                    self.oversleep_ns =
-                        (self.oversleep_ns as i64 + step).clamp(0, 1_000_000) as u64;
+        let window = (self.max_half_window_ns > 0)
+            .then(|| self.clock.window(now, self.max_half_window_ns))
+            .flatten();
+        if let Some((open, close)) = window {
+            // A timed park wakes late (timer slack, the hypervisor): 110–190 µs on a 2-core VM.
+            // A frame that comes in that lateness would be taken by the wake-up the window is
+            // there to spare, so the park ends early by twice the lateness seen.
+            let wake_at = open.saturating_sub(2 * self.oversleep_ns);
+            if now < wake_at {
+                match park_until(wake_at, source) {
+                    Ok(taken) => return taken,
+                    Err(late) => {
+                        let step = (late as i64 - self.oversleep_ns as i64) / 8;
+                        self.oversleep_ns =
+                            (self.oversleep_ns as i64 + step).clamp(0, 1_000_000) as u64;
+                    }
                 }
-                done => return Some(done),
+            }
+            while monotonic_ns() < close {
+                if let Some(taken) = take(source) {
+                    return taken;
+                }
+                std::thread::yield_now();
             }
         }
-        while monotonic_ns() < close {
-            if let Some(taken) = take(rx) {
-                return Some(taken);
-            }
-            match direct() {
-                Some(item) => return Some(Ok(item)),
-                None => std::thread::yield_now(),
-            }
-        }
-        None
+        let deadline = now.saturating_add(idle.as_nanos() as u64);
+        park_until(deadline, source).unwrap_or(Err(RecvTimeoutError::Timeout))
     }
 }
 
-/// The frame in the slot, or that the sending side is gone; `None` while the slot is empty.
-fn take<T>(rx: &Receiver<T>) -> Option<Result<T, RecvTimeoutError>> {
-    match rx.try_recv() {
-        Ok(item) => Some(Ok(item)),
-        Err(TryRecvError::Disconnected) => Some(Err(RecvTimeoutError::Disconnected)),
-        Err(TryRecvError::Empty) => None,
+/// Parks until `deadline_ns`, taking a frame whenever a park ends; `Err(lateness)`: none came and
+/// the deadline passed `lateness` ns ago.
+fn park_until<T>(
+    deadline_ns: u64,
+    source: &mut impl FrameSource<T>,
+) -> Result<Result<T, RecvTimeoutError>, u64> {
+    let mut now = monotonic_ns();
+    loop {
+        if now >= deadline_ns {
+            return Err(now - deadline_ns);
+        }
+        if let Some(taken) = source.park(Duration::from_nanos(deadline_ns - now).min(MAX_PARK)) {
+            return Ok(taken);
+        }
+        if let Some(taken) = take(source) {
+            return Ok(taken);
+        }
+        now = monotonic_ns();
+    }
+}
+
+/// The frame in the slot, else one taken from the source (waiting out a receive thread that is
+/// taking one: it is in the slot a moment later), or that the receive thread is gone; `None`
+/// while there is no frame.
+fn take<T>(source: &mut impl FrameSource<T>) -> Option<Result<T, RecvTimeoutError>> {
+    loop {
+        if let Some(taken) = source.slot() {
+            return Some(taken);
+        }
+        match source.look() {
+            Look::Frame(item) => return Some(Ok(item)),
+            Look::Empty => return None,
+            Look::Busy => std::thread::yield_now(),
+        }
     }
 }
 
@@ -197,6 +311,49 @@ mod tests {
         assert_eq!(c.period_ns(), Some(100e6));
         // A steady rate has no jitter: the least window.
         assert_eq!(c.half_window_ns(1_000_000), Some(MIN_HALF_WINDOW_NS));
+    }
+
+    #[test]
+    fn an_expected_period_opens_the_second_frames_window_until_the_period_is_learnt() {
+        let mut c = ArrivalClock::expecting(100e6);
+        assert_eq!(c.window(5 * MS, MS), None, "no frame seen yet");
+        c.observe(1_000 * MS);
+        // The second frame's window, around the expected period, as wide as allowed.
+        let next = 1_100 * MS;
+        assert_eq!(c.window(1_001 * MS, MS), Some((next - MS, next + MS)));
+        assert_eq!(c.half_window_ns(300_000), Some(300_000));
+        // Frames at another rate: once learnt, the frames' own period rules, and once the
+        // phase has settled on them, their (nil) jitter.
+        for i in 1..=WARM_ARRIVALS as u64 {
+            c.observe(1_000 * MS + i * 40 * MS);
+        }
+        assert_eq!(c.period_ns(), Some(40e6));
+        for i in WARM_ARRIVALS as u64 + 1..200 {
+            c.observe(1_000 * MS + i * 40 * MS);
+        }
+        let next = 1_000 * MS + 200 * 40 * MS;
+        let (open, close) = c.window(next - 10 * MS, MS).unwrap();
+        assert!(open.abs_diff(next - MIN_HALF_WINDOW_NS) < 1_000, "{open}");
+        assert!(close.abs_diff(next + MIN_HALF_WINDOW_NS) < 1_000, "{close}");
+    }
+
+    #[test]
+    fn one_late_frame_moves_the_next_window_by_a_quarter_of_its_lateness() {
+        let mut c = clock_at(100 * MS, 20);
+        let late = 1_000 * MS + 20 * 100 * MS + 2 * MS;
+        c.observe(late);
+        let (open, close) = c.window(late + MS, 10 * MS).unwrap();
+        let centre = (open + close) / 2;
+        let on_time = 1_000 * MS + 21 * 100 * MS;
+        // The period moved by an eighth of the 2 ms, the phase by a quarter.
+        let want = on_time + MS / 2 + MS / 4;
+        assert!(centre.abs_diff(want) < 10_000, "{centre} vs {want}");
+        // The jitter grew by an eighth of the miss: the window widened by half a millisecond.
+        assert!(
+            close - open > 2 * (MIN_HALF_WINDOW_NS + 900_000),
+            "{}",
+            close - open
+        );
     }
 
     #[test]
@@ -266,37 +423,121 @@ mod tests {
         assert_eq!(clock_at(100 * MS, 3).window(last, MS), None);
     }
 
+    /// A slot, a source that `look` plays, and a park that ends early (as a park on the frames'
+    /// event may) and takes nothing; what was asked of it is kept.
+    struct Source<L> {
+        rx: Receiver<u64>,
+        look: L,
+        looks: usize,
+        parks: Vec<Duration>,
+        idles: Vec<bool>,
+    }
+
+    fn source<L: FnMut(usize) -> Look<u64>>(rx: Receiver<u64>, look: L) -> Source<L> {
+        Source {
+            rx,
+            look,
+            looks: 0,
+            parks: Vec::new(),
+            idles: Vec::new(),
+        }
+    }
+
+    impl<L: FnMut(usize) -> Look<u64>> FrameSource<u64> for Source<L> {
+        fn slot(&mut self) -> Option<Result<u64, RecvTimeoutError>> {
+            try_slot(&self.rx)
+        }
+        fn look(&mut self) -> Look<u64> {
+            self.looks += 1;
+            (self.look)(self.parks.len())
+        }
+        fn park(&mut self, d: Duration) -> Option<Result<u64, RecvTimeoutError>> {
+            self.parks.push(d);
+            std::thread::sleep(d.min(Duration::from_micros(200)));
+            None
+        }
+        fn idle(&mut self, idle: bool) {
+            self.idles.push(idle);
+        }
+    }
+
     #[test]
     fn while_polling_a_frame_is_taken_directly_and_the_slot_goes_first() {
         let (tx, rx) = crossbeam_channel::bounded::<u64>(1);
-        let mut wait = FrameWait::new(|t: &u64| *t, 1000);
+        let mut wait = FrameWait::new(|t: &u64| *t, 1000, None);
+        let mut through_slot = source(rx.clone(), |_| Look::Empty);
         // Learn a 2 ms period through the slot.
         for _ in 0..6 {
             std::thread::sleep(Duration::from_millis(2));
             tx.send(monotonic_ns()).expect("the receiver is alive");
-            wait.recv(&rx, Duration::from_millis(500), || None)
+            wait.recv(&mut through_slot, Duration::from_millis(500))
                 .expect("a frame in the slot");
         }
         assert!(wait.clock.period_ns().is_some());
-        // The next frame comes only from the direct source: taken in the window.
-        let mut asked = 0;
-        let got = wait.recv(&rx, Duration::from_millis(50), || {
-            asked += 1;
-            Some(monotonic_ns())
+        // The next frame comes only from the source: taken in the window, once it opened,
+        // with no park after the first look there.
+        let mut direct = source(rx.clone(), |parks| {
+            if parks == 0 {
+                Look::Empty
+            } else {
+                Look::Frame(monotonic_ns())
+            }
         });
-        assert!(got.is_ok() && asked == 1, "{got:?}, asked {asked}");
-        // A frame in the slot is older: taken without asking the direct source.
+        let got = wait.recv(&mut direct, Duration::from_millis(50));
+        assert!(got.is_ok(), "{got:?}");
+        assert!(direct.parks.len() <= 1 + 2_000_000 / MAX_PARK.as_nanos() as usize);
+        assert_eq!(direct.idles, [true, false]);
+        // A frame in the slot is older: taken without looking at the source.
         tx.send(7).expect("the receiver is alive");
-        let got = wait.recv(&rx, Duration::from_millis(50), || -> Option<u64> {
-            panic!("asked with a frame in the slot")
+        let mut slot_first = source(rx, |_| panic!("looked with a frame in the slot"));
+        assert_eq!(wait.recv(&mut slot_first, Duration::from_millis(50)), Ok(7));
+        assert!(slot_first.idles.is_empty(), "not idle: a frame was waiting");
+    }
+
+    #[test]
+    fn a_busy_receive_thread_is_waited_out_until_its_frame_is_in_the_slot() {
+        let (tx, rx) = crossbeam_channel::bounded::<u64>(1);
+        let mut wait = FrameWait::new(|t: &u64| *t, 0, None);
+        let mut looks = 0;
+        let mut busy = source(rx, |_| {
+            looks += 1;
+            if looks == 3 {
+                tx.send(42).expect("the receiver is alive");
+            }
+            Look::Busy
         });
-        assert_eq!(got, Ok(7));
-        // Parked (no window), the direct source is never asked.
-        let mut parked = FrameWait::new(|t: &u64| *t, 0);
-        let got = parked.recv(&rx, Duration::from_millis(5), || -> Option<u64> {
-            panic!("asked while parked")
+        assert_eq!(wait.recv(&mut busy, Duration::from_millis(50)), Ok(42));
+        assert_eq!((busy.looks, busy.parks.len()), (3, 0));
+    }
+
+    #[test]
+    fn parked_a_frame_is_taken_when_a_park_ends_and_idle_ends_in_timeout() {
+        let (_tx, rx) = crossbeam_channel::bounded::<u64>(1);
+        let mut wait = FrameWait::new(|t: &u64| *t, 0, None);
+        let mut third = source(rx.clone(), |parks| {
+            if parks >= 3 {
+                Look::Frame(5)
+            } else {
+                Look::Empty
+            }
         });
+        assert_eq!(wait.recv(&mut third, Duration::from_millis(30)), Ok(5));
+        // Looked at once before the first park, then after each: the frame came with the third.
+        assert_eq!((third.looks, third.parks.len()), (4, 3));
+        assert!(
+            third.parks.iter().all(|d| *d <= MAX_PARK),
+            "{:?}",
+            third.parks
+        );
+        assert_eq!(third.idles, [true, false]);
+        let mut none = source(rx, |_| Look::Empty);
+        let t0 = monotonic_ns();
+        let got = wait.recv(&mut none, Duration::from_millis(30));
         assert_eq!(got, Err(RecvTimeoutError::Timeout));
+        assert!(monotonic_ns() - t0 >= 30_000_000);
+        // Still idle after a timeout: told once.
+        assert!(wait.recv(&mut none, Duration::from_millis(1)).is_err());
+        assert_eq!(none.idles, [true]);
     }
 
     #[test]
@@ -309,10 +550,11 @@ mod tests {
                     tx.send(monotonic_ns()).expect("the receiver is alive");
                 }
             });
-            let mut wait = FrameWait::new(|t: &u64| *t, poll_window_us);
+            let mut wait = FrameWait::new(|t: &u64| *t, poll_window_us, None);
+            let mut slot = source(rx, |_| Look::Empty);
             let mut got = Vec::new();
             loop {
-                match wait.recv(&rx, Duration::from_millis(500), || None) {
+                match wait.recv(&mut slot, Duration::from_millis(500)) {
                     Ok(t) => got.push(t),
                     Err(RecvTimeoutError::Timeout) => panic!("a frame was lost"),
                     Err(RecvTimeoutError::Disconnected) => break,

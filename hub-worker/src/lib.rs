@@ -10,4 +10,5 @@ pub mod engine;
 pub mod frame;
 pub mod handoff;
 pub mod prompts;
+pub mod receive;
 pub mod synthetic;

@@ -4,15 +4,14 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use hub_worker::engine::{load_model, KvEngine};
 use hub_worker::frame::FrameSpec;
+use hub_worker::receive::{receive_frames, Handoff, HubFrames, Receiving};
 use shm_types::abi::{bytes_as_f32, FRAME_REJECTED};
 use shm_types::qos::{self, ChannelQos};
 use shm_types::{FrameHeader, KvHeader};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 use wam_runtime::config::KvSource;
-use wam_runtime::{
-    monotonic_ns, process, serve_loop, SeqTracker, ServeArgs, Step, Telemetry, Worker,
-};
+use wam_runtime::{monotonic_ns, process, SeqTracker, ServeArgs, Telemetry, Worker};
 
 #[derive(Parser)]
 #[command(
@@ -152,24 +151,31 @@ fn serve(args: &ServeArgs) -> Result<()> {
     );
     process::mark_ready(&run_dir, "hub")?;
 
-    // Frames are received on a thread of their own and handed to this (compute) thread through
-    // a one-slot channel: hub.queue is then the wait for the compute thread.
-    // An idle compute thread polling for the next frame takes it straight from the subscriber
-    // when the receive thread is not taking one (`receiving`): no hand-off, and frames stay in
-    // order, since a frame is taken from the subscriber only under that lock with the slot empty.
+    // Frames are received on a thread of their own while this (compute) thread is busy, and
+    // taken by this thread itself while it is idle (hub_worker::receive).
     let (frame_tx, frame_rx) = crossbeam_channel::bounded::<Handoff>(1);
     let frame_sub = std::sync::Arc::new(frame_sub);
-    let receiving = std::sync::Arc::new(std::sync::Mutex::new(()));
+    let shared = std::sync::Arc::new(Receiving::default());
+    let frame_event = qos::listener(&node, &names.frames())?;
+    let stand_aside = cfg.pipeline.wakeup == wam_runtime::Wakeup::Waitset;
+    let pull = if stand_aside {
+        let pulled = qos::listener(&node, &names.hub_receive())?;
+        Some((qos::notifier(&node, &names.hub_receive())?, pulled))
+    } else {
+        None
+    };
+    let (pull_notifier, pulled) = pull.unzip();
     let receiver = {
         let (stop, wakeup, back) = (stop.clone(), cfg.pipeline.wakeup, frame_rx.clone());
-        let (sub, receiving) = (frame_sub.clone(), receiving.clone());
+        let (sub, shared) = (frame_sub.clone(), shared.clone());
         std::thread::Builder::new()
             .name("hub-receive".into())
             .spawn(move || {
                 receive_frames(
                     &sub,
                     &frame_listener,
-                    &receiving,
+                    pulled.as_ref(),
+                    &shared,
                     wakeup,
                     &stop,
                     delivery,
@@ -178,27 +184,45 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 )
             })?
     };
-    let take_direct = || -> Option<Handoff> {
-        let _receiving = receiving.try_lock().ok()?;
-        if !frame_rx.is_empty() {
-            return None; // the slot's frame is older: the next poll takes it
-        }
-        // A receive error is met and reported by the receive thread too, on its next receive.
-        let frame = frame_sub.receive().ok()??;
-        Some((frame, monotonic_ns()))
-    };
-    let mut frame_wait =
-        hub_worker::handoff::FrameWait::new(|h: &Handoff| h.1, cfg.hub.poll_window_us);
+    let receive_thread = receiver.thread().clone();
+    let mut frames = HubFrames::new(
+        &frame_rx,
+        &frame_sub,
+        &shared,
+        &frame_event,
+        pull_notifier.as_ref().map(|n| (n, &receive_thread)),
+    );
+    // The producer's configured rate: the first frames' windows, before their own period is learnt.
+    let expected_period = Duration::from_secs_f64(1.0 / cfg.pipeline.rate_hz);
+    // The frames' clock goes by their publish stamps where the producer shares this host's clock:
+    // a receive stamp is late by the receive thread's wake-up whenever a frame missed the window,
+    // and the next window would be late by as much.
+    let same_clock = hop_transport.is_some();
+    let mut frame_wait = hub_worker::handoff::FrameWait::new(
+        move |h: &Handoff| {
+            if same_clock {
+                h.0.user_header().t_publish_ns
+            } else {
+                h.1
+            }
+        },
+        cfg.hub.poll_window_us,
+        Some(expected_period),
+    );
     let result = (|| -> Result<()> {
         while !stop.is_set() {
             tm.tick();
-            let (frame, t_receive) =
-                match frame_wait.recv(&frame_rx, Duration::from_millis(200), take_direct) {
-                    Ok(handoff) => handoff,
-                    Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
-                    // The receive thread ended: its result says why.
-                    Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
-                };
+            let (frame, t_receive) = match frame_wait.recv(&mut frames, Duration::from_millis(200))
+            {
+                Ok(handoff) => handoff,
+                Err(crossbeam_channel::RecvTimeoutError::Timeout) => continue,
+                // The receive thread ended: its result says why.
+                Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
+            };
+            // The frame is in the compute thread's hands: what follows, its checks included, is
+            // hub.compute.
+            let t_start = monotonic_ns();
+            frames.resume_receiving();
             {
                 let h: FrameHeader = *frame.user_header();
                 let measured = h.seq >= warmup;
@@ -224,7 +248,6 @@ fn serve(args: &ServeArgs) -> Result<()> {
                         None => Ok(()), // misaligned: the engine refuses it with its own error
                     }
                 });
-                let t_start = monotonic_ns();
                 if measured && verdict.is_ok() {
                     tm.recorder.record_span(hop_queue, t_receive, t_start);
                 }
@@ -301,6 +324,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
     })();
     // The receive thread stops with the flag, or once this side hung up.
     stop.set();
+    receive_thread.unpark();
     drop(frame_rx);
     let received = match receiver.join() {
         Ok(r) => r,
@@ -316,74 +340,6 @@ fn serve(args: &ServeArgs) -> Result<()> {
         "hub stopped"
     );
     result
-}
-
-/// A frame on its way from the receive thread to the compute thread, with its receive time.
-type Handoff = (
-    iceoryx2::sample::Sample<shm_types::qos::Ipc, [u8], FrameHeader>,
-    u64,
-);
-
-/// The hub's receive thread: wakes on the frames channel, takes each frame, stamps it and puts
-/// it in the one-slot hand-off channel. In `latest` delivery a newer frame replaces the one
-/// still waiting there (taken back through `back`; the skipped one is counted by its sequence
-/// gap), so this thread never waits on the compute thread; in `lossless` it waits for the slot,
-/// which holds the channel's backpressure. At most three frames are held at once (the frames
-/// channel's `borrowed`): the one computed on, the one in the slot and the one in hand.
-#[allow(clippy::too_many_arguments)]
-fn receive_frames(
-    sub: &iceoryx2::port::subscriber::Subscriber<shm_types::qos::Ipc, [u8], FrameHeader>,
-    listener: &iceoryx2::port::listener::Listener<shm_types::qos::Ipc>,
-    receiving: &std::sync::Mutex<()>,
-    wakeup: wam_runtime::Wakeup,
-    stop: &wam_runtime::StopFlag,
-    delivery: shm_types::Delivery,
-    tx: &crossbeam_channel::Sender<Handoff>,
-    back: &crossbeam_channel::Receiver<Handoff>,
-) -> Result<()> {
-    let receive = || {
-        sub.receive()
-            .map_err(|e| anyhow::anyhow!("receiving a frame failed: {e:?}"))
-    };
-    let mut got_any = false;
-    serve_loop(&[listener], wakeup, stop, || -> Result<Step> {
-        loop {
-            // Held from the receive until the frame is in the slot (the compute thread takes
-            // frames straight from the subscriber only when it can take this).
-            let held = receiving.lock().unwrap_or_else(|e| e.into_inner());
-            let Some(frame) = receive()? else { break };
-            got_any = true;
-            let mut handoff = (frame, monotonic_ns());
-            if delivery == shm_types::Delivery::Latest {
-                // Superseded: its borrow goes back before this one waits in the slot.
-                drop(back.try_recv());
-            }
-            loop {
-                match tx.send_timeout(handoff, Duration::from_millis(1)) {
-                    Ok(()) => break,
-                    Err(crossbeam_channel::SendTimeoutError::Timeout(again)) => {
-                        if stop.is_set() {
-                            return Ok(Step::Stop);
-                        }
-                        handoff = again;
-                    }
-                    Err(crossbeam_channel::SendTimeoutError::Disconnected(_)) => {
-                        return Ok(Step::Stop)
-                    }
-                }
-            }
-            drop(held);
-            // Where this thread shares a core with the compute thread, let that one take the
-            // frame now rather than after this one has gone back to waiting.
-            std::thread::yield_now();
-        }
-        // Until the first frame, look every millisecond: the subscriber attaches its side of a
-        // new publisher's connection only when it looks (`receive`), and a lossless publisher
-        // that finds the queue full before that drops the frame as undeliverable.
-        let wait = if got_any { 200 } else { 1 };
-        Ok(Step::Wait(Duration::from_millis(wait)))
-    })
-    .map_err(|e| anyhow::anyhow!("{e}"))
 }
 
 /// `hub-worker once`: one observation file in, one KV file out (DESIGN §8).

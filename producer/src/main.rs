@@ -320,7 +320,9 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
         Some(Some(scale)) => cfg.pipeline.rate_hz * scale,
         Some(None) => 1e9,
     };
-    let schedule = Schedule::new(monotonic_ns(), rate_hz, total);
+    // Frame 0 is intended one lead from now, so that it too is written ahead and sent on time.
+    let mut lead = producer::schedule::Lead::default();
+    let schedule = Schedule::new(monotonic_ns() + lead.ns(), rate_hz, total);
     let drain_ns = (cfg.pipeline.drain_timeout_s * 1e9) as u64;
     let mut sent: u64 = 0;
     let mut last_send_ns = 0u64;
@@ -367,11 +369,15 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                     last_send_ns = monotonic_ns();
                 }
             }
+            // A frame is written ahead of its intended time and sent at that time: the wait on the
+            // WaitSet ends up to 1 ms late (epoll's timeout is whole milliseconds, rounded up),
+            // and writing a camera frame takes 0.75 ms (224 x 448 RGB8).
             let due = match frame_port {
-                Some(_) => schedule.due(sent, now),
+                Some(_) => schedule.due(sent, now + lead.ns()),
                 None => None,
             };
             if let (Some(k), Some((frame_pub, frame_notifier))) = (due, &frame_port) {
+                let t_write = monotonic_ns();
                 let mut sample = match &replayed {
                     // A recorded frame: its payload and header as recorded (seq included).
                     Some(frames) => {
@@ -436,8 +442,11 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                         sample
                     }
                 };
+                let intended = schedule.intended_ns(k);
+                lead.wrote(monotonic_ns().saturating_sub(t_write));
+                wam_runtime::clock::sleep_until_ns(intended);
                 let h = sample.user_header_mut();
-                h.t_intended_ns = schedule.intended_ns(k);
+                h.t_intended_ns = intended;
                 h.t_publish_ns = monotonic_ns();
                 let seq = h.seq;
                 let delivered = sample
@@ -523,7 +532,9 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                 return Ok(Step::Wait(Duration::from_millis(100)));
             }
             let wait = schedule.wait_ns(sent, now).unwrap_or(0);
-            Ok(Step::Wait(Duration::from_nanos(wait)))
+            Ok(Step::Wait(Duration::from_nanos(
+                wait.saturating_sub(lead.ns()),
+            )))
         },
     );
     outage.finish();

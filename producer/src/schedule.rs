@@ -34,6 +34,34 @@ impl Schedule {
     }
 }
 
+/// How long before its intended time a frame is written, so that it can be sent at that time:
+/// the WaitSet's wake-up slack (its timeout is whole milliseconds, rounded up, so a wait ends up
+/// to 1 ms late, and later under load) and twice the time writing a frame takes (an exponential
+/// average of the writes, weight 1/8).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Lead {
+    write_ns: u64,
+}
+
+impl Lead {
+    /// The wake-up slack allowed for.
+    pub const WAKE_SLACK_NS: u64 = 1_500_000;
+    /// The most a write counts for (a stall must not move the lead by seconds).
+    const MAX_WRITE_NS: u64 = 500_000_000;
+
+    /// The lead in ns.
+    pub fn ns(&self) -> u64 {
+        Self::WAKE_SLACK_NS + 2 * self.write_ns
+    }
+
+    /// Notes that writing a frame took `ns`.
+    pub fn wrote(&mut self, ns: u64) {
+        let ns = ns.min(Self::MAX_WRITE_NS) as i64;
+        let step = (ns - self.write_ns as i64) / 8;
+        self.write_ns = (self.write_ns as i64 + step).max(0) as u64;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -52,5 +80,19 @@ mod tests {
         assert_eq!(s.wait_ns(4, now), Some(50_000_000));
         assert_eq!(s.due(5, u64::MAX / 2), None);
         assert_eq!(s.wait_ns(5, now), None);
+    }
+
+    #[test]
+    fn the_lead_covers_the_wake_slack_and_twice_the_writes() {
+        let mut lead = Lead::default();
+        assert_eq!(lead.ns(), Lead::WAKE_SLACK_NS);
+        for _ in 0..200 {
+            lead.wrote(800_000);
+        }
+        let want = Lead::WAKE_SLACK_NS + 1_600_000;
+        assert!(lead.ns().abs_diff(want) <= 16, "{}", lead.ns());
+        // One stalled write moves it by an eighth of at most half a second.
+        lead.wrote(u64::MAX);
+        assert!(lead.ns() <= want + 2 * 500_000_000 / 8, "{}", lead.ns());
     }
 }

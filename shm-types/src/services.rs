@@ -6,6 +6,7 @@
 //! | `<ns>/kv` | [`crate::KvHeader`] + `[f32]` |
 //! | `<ns>/heads/<name>/out` | [`crate::HeadOutputHeader`] + `[f32]` |
 //! | `<ns>/heads/<name>/docked` | [`crate::KvHeader`] + `[f32]`: a head's fused K̃, Ṽ (`dock_at = "hub"`) |
+//! | `<ns>/hub/receive` | an event only: the hub's threads among themselves |
 //!
 //! Each has an event service of the same name plus `/ready` for wake-ups.
 
@@ -88,6 +89,12 @@ impl ServiceNames {
     /// (its event service `<ns>/pipeline/ready` is what a client waits for).
     pub fn external_ready(&self) -> String {
         format!("{}/pipeline", self.ns)
+    }
+
+    /// The hub's own: its compute thread pulls its receive thread out of its wait on the
+    /// frames' event through this event (`hub_worker::receive`).
+    pub fn hub_receive(&self) -> String {
+        format!("{}/hub/receive", self.ns)
     }
 
     /// The event service that wakes the readers of `service`.
