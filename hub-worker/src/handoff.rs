@@ -1,18 +1,21 @@
-//! The compute thread's side of the frame hand-off: wait for the next frame so that taking it
-//! costs no thread wake-up when frames come at a steady rate.
+//! The compute thread's side of taking frames: wait for the next frame so that taking it costs
+//! no thread wake-up when frames come at a steady rate, and one when they do not.
 //!
-//! The receive thread puts each frame in a one-slot crossbeam channel. A compute thread parked on
-//! that channel pays a futex wake and a context switch before it can start: 25 µs with both
-//! threads on one core of a 2-core VM, 80 µs across its two cores, against 5 and 2.4 µs polled
-//! (`cargo run --release -p hub-worker --example handoff_latency`). Frames from a camera come at
-//! a steady period, so [`FrameWait`] learns it from their receive stamps, parks until a window
-//! around the next expected arrival opens, and through the window polls the channel, yielding the
-//! core between polls (the receive thread may share that core: a poll that spun without yielding
-//! starves it, and the frame with it). While it polls it also looks at the frames' subscriber
-//! itself (`direct`, when the receive thread is not taking a frame): a frame published inside
-//! the window is then taken a few µs after its publish, with no hand-off at all. A timed park
-//! wakes late (110–190 µs on that VM), so the park ends early by twice the lateness it has seen.
-//! A frame that comes outside the window goes through the receive thread and the slot.
+//! A frame can come three ways ([`FrameSource`]): in the one-slot hand-off channel, from the
+//! receive thread (a frame that came while this thread computed); straight from the frames'
+//! subscriber ([`FrameSource::look`]); or by ending a park ([`FrameSource::park`]: the hub
+//! parks on the frames' event, `crate::receive`). A thread parked on the slot would pay a futex
+//! wake and a context switch before it could start: 25 µs with both threads on one core of a
+//! 2-core VM, 80 µs across its two cores, against 5 and 2.4 µs polled (`cargo run --release -p
+//! hub-worker --example handoff_latency`). Frames from a camera come at a steady period, so
+//! [`FrameWait`] learns their period and phase ([`ArrivalClock`]), parks until a window around
+//! the next expected arrival opens, and through the window polls the slot and the subscriber,
+//! yielding the core between polls (the receive thread may share that core: a poll that spun
+//! without yielding starves it, and the frame with it). A frame published inside the window is
+//! taken a few µs after its publish, with no wake-up at all. A timed park wakes late (110–190 µs
+//! on that VM), so the park ends early by twice the lateness it has seen. The source is told
+//! when this thread starts and stops waiting ([`FrameSource::idle`]): the hub's receive thread
+//! stands aside meanwhile.
 //!
 //! Polling costs at most `2 × (half-window + lateness) / period` of one core: the half-window is
 //! at most `hub.poll_window_us` (default 1000) and a 32nd of the period, the lateness at most
@@ -172,7 +175,7 @@ pub struct FrameWait<T, F: Fn(&T) -> u64> {
 }
 
 /// The longest one park lasts: a wake-up lost would cost at most this.
-pub const MAX_PARK: Duration = Duration::from_millis(10);
+pub const MAX_PARK: Duration = Duration::from_millis(50);
 
 impl<T, F: Fn(&T) -> u64> FrameWait<T, F> {
     /// `poll_window_us`: the most half-width of the polling window (`hub.poll_window_us`); 0
@@ -189,6 +192,17 @@ impl<T, F: Fn(&T) -> u64> FrameWait<T, F> {
             idle: false,
             _item: std::marker::PhantomData,
         }
+    }
+
+    /// When a thread that is to take the next frame should be awake, and the period: the
+    /// opening of the next frame's window (at least a millisecond wide on either side), early by
+    /// twice the timed parks' lateness; `None` while nothing is known of the frames' clock.
+    pub fn next_wake(&self, now_ns: u64) -> Option<(u64, u64)> {
+        let (open, _) = self
+            .clock
+            .window(now_ns, self.max_half_window_ns.max(1_000_000))?;
+        let period = self.clock.period_ns()? as u64;
+        Some((open.saturating_sub(2 * self.oversleep_ns), period))
     }
 
     /// The next frame, or `Timeout` once `idle` passed without one (`Disconnected` once the

@@ -222,7 +222,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
             // The frame is in the compute thread's hands: what follows, its checks included, is
             // hub.compute.
             let t_start = monotonic_ns();
-            frames.resume_receiving();
+            frames.resume_receiving(frame_wait.next_wake(t_start));
             {
                 let h: FrameHeader = *frame.user_header();
                 let measured = h.seq >= warmup;

@@ -25,7 +25,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::FileDescriptorBased;
 use shm_types::qos::Ipc;
 use shm_types::{Delivery, FrameHeader};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Mutex, TryLockError};
 use std::time::Duration;
 use wam_runtime::{monotonic_ns, serve_loop, Step, StopFlag, Wakeup};
@@ -47,6 +47,10 @@ pub struct Receiving {
     /// A frame was taken, by either thread: until then the receive thread looks at the
     /// subscriber every millisecond (see [`receive_frames`]) and never stands aside.
     connected: AtomicBool,
+    /// When the receive thread is to look whether the hub still computes as the next frame is
+    /// due (monotonic ns; 0: at once), and the frames' period.
+    resume_at_ns: AtomicU64,
+    period_ns: AtomicU64,
 }
 
 /// The compute thread's frames: the slot, the subscriber under [`Receiving`]'s lock, and a park
@@ -82,15 +86,26 @@ impl<'a> HubFrames<'a> {
         }
     }
 
-    /// Wakes the receive thread once the compute thread has a frame, to take the next ones while
-    /// it computes. Called after the frame's start is stamped: on a shared core that wake-up
-    /// runs the receive thread first (60–80 µs on a 2-core VM), which belongs to neither the
-    /// frame's transport nor its queue.
-    pub fn resume_receiving(&mut self) {
-        if std::mem::take(&mut self.resume_pending) {
-            if let Some((_, receive_thread)) = self.pull {
-                receive_thread.unpark();
-            }
+    /// Tells the receive thread, once the compute thread has a frame, when to take the next
+    /// ones should the hub still compute then: at `next_wake` (the next frame's window opening
+    /// and the period, [`crate::handoff::FrameWait::next_wake`]) it looks by itself, so that a
+    /// hub done before its next frame wakes no thread for it; with nothing known of the frames'
+    /// clock it is woken now. Called after the frame's start is stamped: a wake-up on a shared
+    /// core runs the receive thread first (about 0.1 ms of `hub.compute` on a 2-core VM).
+    pub fn resume_receiving(&mut self, next_wake: Option<(u64, u64)>) {
+        if !std::mem::take(&mut self.resume_pending) {
+            return;
+        }
+        let Some((_, receive_thread)) = self.pull else {
+            return;
+        };
+        let (at, period) = next_wake.unwrap_or((0, 0));
+        self.shared.period_ns.store(period, Ordering::SeqCst);
+        let before = self.shared.resume_at_ns.swap(at, Ordering::SeqCst);
+        // With no clock it waits to be woken; else it sleeps until the time it last read: wake
+        // it if that is now too late.
+        if at == 0 || at < before {
+            receive_thread.unpark();
         }
     }
 }
@@ -154,6 +169,33 @@ impl FrameSource<Handoff> for HubFrames<'_> {
     }
 }
 
+/// Parks while the compute thread takes frames itself: until the hub computes as the next frame
+/// is due (or the stop). Awake once a period in steady state, at the next frame's window
+/// opening, while the compute thread is idle.
+fn stand_aside(shared: &Receiving, stop: &StopFlag) {
+    const IDLE_PARK_NS: u64 = 200_000_000;
+    while !stop.is_set() {
+        let now = monotonic_ns();
+        let at = shared.resume_at_ns.load(Ordering::SeqCst);
+        if now < at {
+            std::thread::park_timeout(Duration::from_nanos(at - now));
+            continue;
+        }
+        if !shared.compute_idle.load(Ordering::SeqCst) {
+            return; // the hub computes as the next frame is due: take it
+        }
+        // The compute thread takes the next frame and moves `at` on; look again a period after
+        // this one (or unparked by it, with no clock, when it has a frame).
+        let period = shared.period_ns.load(Ordering::SeqCst);
+        let wait = if at > 0 && period > 0 {
+            (at + period).saturating_sub(now).clamp(1, IDLE_PARK_NS)
+        } else {
+            IDLE_PARK_NS
+        };
+        std::thread::park_timeout(Duration::from_nanos(wait));
+    }
+}
+
 /// The hub's receive thread: wakes on the frames' event, takes each frame, stamps it and puts
 /// it in the one-slot hand-off channel `tx`. In `latest` delivery a newer frame replaces the
 /// one still waiting there (taken back through `back`; the skipped one is counted by its
@@ -209,9 +251,7 @@ pub fn receive_frames(
         }
         let connected = shared.connected.load(Ordering::Relaxed);
         if pulled.is_some() && connected {
-            while shared.compute_idle.load(Ordering::SeqCst) && !stop.is_set() {
-                std::thread::park_timeout(Duration::from_millis(200));
-            }
+            stand_aside(shared, stop);
         }
         // Until the first frame, look every millisecond: the subscriber attaches its side of a
         // new publisher's connection only when it looks (`receive`), and a lossless publisher

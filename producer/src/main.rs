@@ -444,7 +444,7 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                 };
                 let intended = schedule.intended_ns(k);
                 lead.wrote(monotonic_ns().saturating_sub(t_write));
-                wam_runtime::clock::sleep_until_ns(intended);
+                producer::schedule::wait_until(intended);
                 let h = sample.user_header_mut();
                 h.t_intended_ns = intended;
                 h.t_publish_ns = monotonic_ns();

@@ -1,5 +1,5 @@
 //! The fixed-rate schedule: frame k is *intended* at `t0 + k·period`, whatever happened to the
-//! frames before it. End-to-end latency is measured from that intended time, so a stall shows up
+//! frames before it; it is written a [`Lead`] ahead and sent at that time. End-to-end latency is measured from that intended time, so a stall shows up
 //! in the latencies of every frame it delayed (coordinated-omission safe, as wrk2 measures).
 
 #[derive(Debug, Clone, Copy)]
@@ -62,6 +62,19 @@ impl Lead {
     }
 }
 
+/// The last part of the wait for a frame's intended time that is spun, not slept: a sleep wakes
+/// up to 0.15 ms late on a 2-core VM, and a send right after a sleep took 2–3 µs longer to reach
+/// the hub (`frame.transport` p50, `wamctl bench pipeline`, BENCHMARKS.md "threads").
+pub const SPIN_NS: u64 = 250_000;
+
+/// Waits until the monotonic clock reads `t_ns`: sleeps until [`SPIN_NS`] before it, then spins.
+pub fn wait_until(t_ns: u64) {
+    wam_runtime::clock::sleep_until_ns(t_ns.saturating_sub(SPIN_NS));
+    while wam_runtime::clock::monotonic_ns() < t_ns {
+        std::hint::spin_loop();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -94,5 +107,14 @@ mod tests {
         // One stalled write moves it by an eighth of at most half a second.
         lead.wrote(u64::MAX);
         assert!(lead.ns() <= want + 2 * 500_000_000 / 8, "{}", lead.ns());
+    }
+
+    #[test]
+    fn a_wait_ends_at_its_time_not_before() {
+        for ahead in [0, 100_000, 2 * SPIN_NS] {
+            let t = wam_runtime::clock::monotonic_ns() + ahead;
+            wait_until(t);
+            assert!(wam_runtime::clock::monotonic_ns() >= t);
+        }
     }
 }
