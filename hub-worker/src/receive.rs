@@ -7,10 +7,14 @@
 //! waiting there). While the compute thread is idle it takes frames itself: polling through the
 //! window around the next expected arrival, else parked on a listener of its own on the frames'
 //! event. The receive thread then stands aside: the compute thread pulls it out of its wait on
-//! the frames' event (through the hub's private event, [`ServiceNames::hub_receive`]) and it
-//! parks until the compute thread has a frame again. So a frame that comes to an idle hub wakes
-//! one thread, as a hub of one thread would: two woken on one core cost a second context switch
-//! (20–25 µs on a 2-core VM, `cargo run --release -p hub-worker --example handoff_latency`).
+//! the frames' event (through the hub's private event, `ServiceNames::hub_receive`) and it parks
+//! until the next frame's window opens, when it takes frames again only if the hub still computes
+//! ([`HubFrames::resume_receiving`]). So a frame that comes to an idle hub wakes one thread, as a
+//! hub of one thread would: two woken on one core cost a second context switch (20–25 µs on a
+//! 2-core VM, `cargo run --release -p hub-worker --example handoff_latency`), and a hub done
+//! before its next frame wakes no thread for the hand-off. A frame that comes earlier than its
+//! window while the hub computes is taken when the hub is done (its wait then counts in
+//! `frame.transport`, not `hub.queue`).
 //!
 //! Frames stay in order: the compute thread takes one from the subscriber only under
 //! [`Receiving`]'s lock, which the receive thread holds from its receive until the frame is in
