@@ -37,11 +37,9 @@ impl FrameSource<u64> for Slot {
     fn look(&mut self) -> Look<u64> {
         Look::Empty
     }
-    fn park(&mut self, d: Duration) -> Option<Result<u64, RecvTimeoutError>> {
-        match self.signal.recv_timeout(d) {
-            Err(RecvTimeoutError::Disconnected) => Some(Err(RecvTimeoutError::Disconnected)),
-            _ => None,
-        }
+    fn park(&mut self, d: Duration) {
+        // Ends with the signal, a timeout or the sender gone (the slot then says so).
+        let _ = self.signal.recv_timeout(d);
     }
 }
 

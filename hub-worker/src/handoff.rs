@@ -146,9 +146,9 @@ pub trait FrameSource<T> {
     fn slot(&mut self) -> Option<Result<T, RecvTimeoutError>>;
     /// A frame straight from the source, when the receive thread is not taking one.
     fn look(&mut self) -> Look<T>;
-    /// Blocks for at most `d`, and ends as soon as a frame may have come: with the frame if it
-    /// took one, else `None`, after which the slot and the source are looked at again.
-    fn park(&mut self, d: Duration) -> Option<Result<T, RecvTimeoutError>>;
+    /// Blocks for at most `d`, and ends as soon as a frame may have come; the slot and the
+    /// source are looked at next.
+    fn park(&mut self, d: Duration);
     /// The compute thread starts (`true`) or stops waiting for frames.
     fn idle(&mut self, _idle: bool) {}
 }
@@ -278,9 +278,7 @@ fn park_until<T>(
         if now >= deadline_ns {
             return Err(now - deadline_ns);
         }
-        if let Some(taken) = source.park(Duration::from_nanos(deadline_ns - now).min(MAX_PARK)) {
-            return Ok(taken);
-        }
+        source.park(Duration::from_nanos(deadline_ns - now).min(MAX_PARK));
         if let Some(taken) = take(source) {
             return Ok(taken);
         }
@@ -465,10 +463,9 @@ mod tests {
             self.looks += 1;
             (self.look)(self.parks.len())
         }
-        fn park(&mut self, d: Duration) -> Option<Result<u64, RecvTimeoutError>> {
+        fn park(&mut self, d: Duration) {
             self.parks.push(d);
             std::thread::sleep(d.min(Duration::from_micros(200)));
-            None
         }
         fn idle(&mut self, idle: bool) {
             self.idles.push(idle);

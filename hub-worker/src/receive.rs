@@ -139,7 +139,7 @@ impl FrameSource<Handoff> for HubFrames<'_> {
         }
     }
 
-    fn park(&mut self, d: Duration) -> Option<Result<Handoff, RecvTimeoutError>> {
+    fn park(&mut self, d: Duration) {
         // ppoll's timeout is exact to the timer's slack; the listener's own timed wait is a
         // socket timeout, counted in scheduler ticks (up to 4 ms late).
         // SAFETY: the descriptor belongs to `self.event`, which outlives the borrow (this call)
@@ -158,7 +158,6 @@ impl FrameSource<Handoff> for HubFrames<'_> {
         }
         // The event's notifications are spent; the slot and the subscriber are looked at next.
         let _ = self.event.try_wait(|_| {});
-        None
     }
 
     fn idle(&mut self, idle: bool) {
