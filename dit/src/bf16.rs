@@ -29,7 +29,7 @@ pub const BLOCK: usize = 32;
 /// W's chunk (256 KiB) stay in L2 while they are reused.
 pub const K_CHUNK: usize = 4096;
 /// Rows of one tile.
-const TILE_ROWS: usize = 16;
+pub const TILE_ROWS: usize = 16;
 /// Rows of one AVX512-BF16 register block (2 × 8 accumulators, 2 weight registers, 1 broadcast).
 const DP_ROWS: usize = 8;
 /// bf16 values of one B tile (16 pairs × 16 features × 2).
@@ -94,6 +94,83 @@ pub fn store_bf16_on(variant: crate::kernels::Variant, src: &[f32], dst: &mut [u
     shm_types::dtype::round_into(src, dst);
 }
 
+/// 16 f32 rounded to bf16 as [`to_bf16`] rounds them, each in the low 16 bits of its 32-bit lane
+/// (the high bits zero): `b + 0x7fff + ((b >> 16) & 1)`, `>> 16`; NaN lanes (rare: a blend only
+/// where the vector has one) `(b >> 16) | 0x40`.
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) unsafe fn round_x16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512i {
+    use std::arch::x86_64::*;
+    let b = _mm512_castps_si512(x);
+    let top = _mm512_srli_epi32::<16>(b);
+    let odd = _mm512_and_si512(top, _mm512_set1_epi32(1));
+    let biased = _mm512_add_epi32(_mm512_add_epi32(b, _mm512_set1_epi32(0x7fff)), odd);
+    let rounded = _mm512_srli_epi32::<16>(biased);
+    let is_nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
+    if is_nan == 0 {
+        rounded
+    } else {
+        _mm512_mask_blend_epi32(
+            is_nan,
+            rounded,
+            _mm512_or_si512(top, _mm512_set1_epi32(0x40)),
+        )
+    }
+}
+
+/// [`round_x16`] with no branch (the NaN lanes always blended): for a kernel's unrolled loop over
+/// its accumulators, which a branch per register would keep rolled (its registers then live on
+/// the stack).
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) unsafe fn round_x16_branchless(
+    x: std::arch::x86_64::__m512,
+) -> std::arch::x86_64::__m512i {
+    use std::arch::x86_64::*;
+    let b = _mm512_castps_si512(x);
+    let top = _mm512_srli_epi32::<16>(b);
+    let odd = _mm512_and_si512(top, _mm512_set1_epi32(1));
+    let biased = _mm512_add_epi32(_mm512_add_epi32(b, _mm512_set1_epi32(0x7fff)), odd);
+    let rounded = _mm512_srli_epi32::<16>(biased);
+    let is_nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
+    _mm512_mask_blend_epi32(
+        is_nan,
+        rounded,
+        _mm512_or_si512(top, _mm512_set1_epi32(0x40)),
+    )
+}
+
+/// [`round_x16`] over 8 lanes.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(crate) unsafe fn round_x8(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    let b = _mm256_castps_si256(x);
+    let top = _mm256_srli_epi32::<16>(b);
+    let odd = _mm256_and_si256(top, _mm256_set1_epi32(1));
+    let biased = _mm256_add_epi32(_mm256_add_epi32(b, _mm256_set1_epi32(0x7fff)), odd);
+    let rounded = _mm256_srli_epi32::<16>(biased);
+    let is_nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x);
+    if _mm256_movemask_ps(is_nan) == 0 {
+        rounded
+    } else {
+        let quiet = _mm256_or_si256(top, _mm256_set1_epi32(0x40));
+        _mm256_blendv_epi8(rounded, quiet, _mm256_castps_si256(is_nan))
+    }
+}
+
 /// # Safety
 /// The CPU must have AVX-512F and AVX-512BW; `src` and `dst` have the same length.
 #[cfg(target_arch = "x86_64")]
@@ -106,25 +183,6 @@ unsafe fn store_bf16_avx512(src: &[f32], dst: &mut [u16]) {
     shm_types::dtype::round_into(&src[..head], &mut dst[..head]);
     let body = (n - head) / 32 * 32;
     let (sp, dp) = (src.as_ptr().add(head), dst.as_mut_ptr().add(head));
-    let (bias, one, quiet) = (
-        _mm512_set1_epi32(0x7fff),
-        _mm512_set1_epi32(1),
-        _mm512_set1_epi32(0x40),
-    );
-    // Each 16 values: b + 0x7fff + ((b >> 16) & 1), >> 16; NaN lanes (rare: a blend only where
-    // the vector has one): (b >> 16) | 0x40.
-    let round16 = |x: __m512| -> __m512i {
-        let b = _mm512_castps_si512(x);
-        let top = _mm512_srli_epi32::<16>(b);
-        let odd = _mm512_and_si512(top, one);
-        let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(_mm512_add_epi32(b, bias), odd));
-        let is_nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
-        if is_nan == 0 {
-            rounded
-        } else {
-            _mm512_mask_blend_epi32(is_nan, rounded, _mm512_or_si512(top, quiet))
-        }
-    };
     // packus interleaves the two vectors' 128-bit lanes: this puts the 64-bit pieces back in
     // order (lo 0-3, hi 0-3, lo 4-7, ... → lo 0-15, hi 0-15).
     let order = _mm512_set_epi64(7, 5, 3, 1, 6, 4, 2, 0);
@@ -132,8 +190,8 @@ unsafe fn store_bf16_avx512(src: &[f32], dst: &mut [u16]) {
         // SAFETY: i + 32 <= body <= n - head: inside both slices; dp + i is 64-byte aligned
         // (head aligned it, and 32 u16 are 64 bytes).
         unsafe {
-            let lo = round16(_mm512_loadu_ps(sp.add(i)));
-            let hi = round16(_mm512_loadu_ps(sp.add(i + 16)));
+            let lo = round_x16(_mm512_loadu_ps(sp.add(i)));
+            let hi = round_x16(_mm512_loadu_ps(sp.add(i + 16)));
             // Every lane holds a value below 2^16: the unsigned saturation never clips.
             let v = _mm512_permutexvar_epi64(order, _mm512_packus_epi32(lo, hi));
             _mm512_stream_si512(dp.add(i).cast(), v);
@@ -158,33 +216,12 @@ unsafe fn store_bf16_avx2(src: &[f32], dst: &mut [u16]) {
     shm_types::dtype::round_into(&src[..head], &mut dst[..head]);
     let body = (n - head) / 16 * 16;
     let (sp, dp) = (src.as_ptr().add(head), dst.as_mut_ptr().add(head));
-    let (bias, one, quiet) = (
-        _mm256_set1_epi32(0x7fff),
-        _mm256_set1_epi32(1),
-        _mm256_set1_epi32(0x40),
-    );
-    let round8 = |x: __m256| -> __m256i {
-        let b = _mm256_castps_si256(x);
-        let top = _mm256_srli_epi32::<16>(b);
-        let odd = _mm256_and_si256(top, one);
-        let rounded = _mm256_srli_epi32::<16>(_mm256_add_epi32(_mm256_add_epi32(b, bias), odd));
-        let is_nan = _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x);
-        if _mm256_movemask_ps(is_nan) == 0 {
-            rounded
-        } else {
-            _mm256_blendv_epi8(
-                rounded,
-                _mm256_or_si256(top, quiet),
-                _mm256_castps_si256(is_nan),
-            )
-        }
-    };
     for i in (0..body).step_by(16) {
         // SAFETY: i + 16 <= body <= n - head: inside both slices; dp + i is 32-byte aligned
         // (head aligned it to 64, and 16 u16 are 32 bytes).
         unsafe {
-            let lo = round8(_mm256_loadu_ps(sp.add(i)));
-            let hi = round8(_mm256_loadu_ps(sp.add(i + 8)));
+            let lo = round_x8(_mm256_loadu_ps(sp.add(i)));
+            let hi = round_x8(_mm256_loadu_ps(sp.add(i + 8)));
             // packus works within 128-bit lanes (lo 0-3, hi 0-3, lo 4-7, hi 4-7): the permute
             // puts the 64-bit pieces back in order. No lane reaches 2^16: nothing saturates.
             let v = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packus_epi32(lo, hi));
@@ -372,6 +409,15 @@ impl RowTile<'_> {
     #[inline]
     pub fn put(&mut self, i: usize, k0: usize, values: &[f32]) {
         put_run(self.dst, i, k0, values);
+    }
+
+    /// Copies bf16 `bits` into row `i`, positions `k0..k0 + bits.len()` (an input already
+    /// rounded: the docking's mixed matrices at bf16 precision).
+    #[inline]
+    pub fn put_bits(&mut self, i: usize, k0: usize, bits: &[u16]) {
+        for_each_run(i, k0, bits.len(), |at, off, n| {
+            self.dst[at..at + n].copy_from_slice(&bits[off..off + n]);
+        });
     }
 
     /// Zeros row `i`, positions `k0..k0 + n`.

@@ -205,6 +205,11 @@ pub struct KernelTable {
     pub products_bf16: Bf16Variant,
     /// The docking's layer mix ([`crate::mix`]).
     pub mix: Variant,
+    /// The layer mix of a bf16 cache by bf16 coefficients (a head at bf16 precision):
+    /// `avx512bf16` runs `VDPBF16PS` (also where the bf16 products run on AMX: every AMX CPU has
+    /// AVX512-BF16); `avx2` and `portable` the `mix` kernel of that name, widening both operands
+    /// ([`crate::mix`]).
+    pub mix_bf16: Bf16Variant,
     /// LayerNorm and RMSNorm ([`crate::norm`]).
     pub norms: Variant,
     /// GELU and SiLU ([`crate::act`]).
@@ -235,6 +240,10 @@ impl KernelTable {
             products: v,
             products_bf16: bf16,
             mix: v,
+            mix_bf16: match bf16 {
+                Bf16Variant::Amx => Bf16Variant::Avx512Bf16,
+                other => other,
+            },
             norms: v,
             activations: v,
             softmax: v,
@@ -276,10 +285,11 @@ impl KernelTable {
     /// One line for the log: `products avx512, mix avx512, ...`.
     pub fn describe(&self) -> String {
         format!(
-            "products: {} (f32), {} (bf16), mix: {}, norms: {}, activations: {}, softmax: {}, rope: {}",
+            "products: {} (f32), {} (bf16), mix: {} (f32), {} (bf16), norms: {}, activations: {}, softmax: {}, rope: {}",
             self.products,
             self.products_bf16,
             self.mix,
+            self.mix_bf16,
             self.norms,
             self.activations,
             self.softmax,

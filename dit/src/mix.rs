@@ -3,22 +3,31 @@
 //! row in hub layer ℓ read where it lies in the KV cache (rows `x_stride` apart), and `undo` an
 //! optional pairwise rotation (the 3D RoPE's undo) applied while the sums are in registers.
 //!
-//! Why a kernel of its own: the mix reads the whole cache (72 MB at the paper shape) and writes
-//! 80 % of that, so it is bound by memory; faer's small-matrix GEMM wrote the rows through the
-//! caches (each line read for ownership first) and the undo re-read them. Here the AVX-512
-//! kernel keeps up to 24 output rows of 16 values in registers over all layers, undoes the
+//! Why a kernel of its own: the mix reads the whole cache (72 MB at the paper shape in f32) and
+//! writes 80 % of that, so it is bound by memory; faer's small-matrix GEMM wrote the rows through
+//! the caches (each line read for ownership first) and the undo re-read them. Here the AVX-512
+//! kernel keeps up to 16 output rows of 16 values in registers over all layers, undoes the
 //! rotation there, and can stream the results to memory (non-temporal stores: no read for
 //! ownership, no eviction of the cache that the next step reads).
 //!
-//! The layer rows are read in the cache's own dtype ([`KvValues`]): bf16 rows are widened to f32
-//! in registers (a shift of each 16-bit value into the top half of its lane), so a bf16 cache is
-//! mixed from half the bytes with the same f32 sums.
+//! The layer rows are read in the cache's own dtype ([`KvValues`]), and the sums are written in
+//! f32 or rounded to bf16 ([`MixOut`]: a head at bf16 precision, whose projections round their
+//! input to bf16 anyway, writes and reads half the bytes). The coefficients are f32 or bf16
+//! ([`MixWeights`]):
+//! - f32 coefficients, or an f32 cache: bf16 rows are widened to f32 in registers (a shift of each
+//!   16-bit value into the top half of its lane), f32 multiply-adds: the same sums from half the
+//!   bytes;
+//! - bf16 coefficients over a bf16 cache (the table's `mix_bf16` family): with AVX512-BF16, one
+//!   `VDPBF16PS` multiplies two layers at once (each channel's pair of layer values against the
+//!   row's pair of coefficients, exactly, summed in f32): half the multiply instructions of the
+//!   f32 kernel and no widening; elsewhere the widening kernel computes the same products.
 //!
 //! With AVX2 and no AVX-512 a 6-row × 16-channel kernel computes the same sums (the rows in
 //! groups over each 16 channels, the rotation undone in registers); elsewhere a portable loop
 //! does.
 
-use shm_types::dtype::{from_bf16, KvValues};
+use crate::kernels::{Bf16Variant, Variant};
+use shm_types::dtype::{from_bf16, to_bf16, KvValues};
 
 /// The undo of a pairwise rotation over one row, as two factors per value:
 /// `y[c] = s[c]·cos[c] + s[c ^ 1]·sin[c]` (see [`crate::rope::RopeTable::undo_factors`]).
@@ -33,57 +42,176 @@ pub struct PairRotation<'a> {
 /// with 4 to 32 lines as with none, 16 among the best.
 const PREFETCH_LINES: usize = 16;
 
-/// Most rows the AVX-512 kernel keeps in registers at once (24 accumulators, the layer row, the
-/// two rotation factors and a temporary: 28 of the 32).
-const MAX_ROWS: usize = 24;
+/// Most rows the AVX-512 kernels keep in registers at once (16 accumulators, the layer row, the
+/// two rotation factors and temporaries). Not 24, which the 32 registers would hold: from 17 rows
+/// on, LLVM leaves the loops over the accumulators rolled, which puts them on the stack (a
+/// memset of them every 16 channels, a load and a store around every multiply-add; seen in the
+/// disassembly). The paper's 24 rows run as two groups of 12, the second reading the layers'
+/// rows from L2; side by side (`head_profile mix`, paper shape, bf16 cache) the mix took 6.3-6.6
+/// ms so against 12-19 ms as one group of 24.
+const MAX_ROWS: usize = 16;
 
 /// Most rows the AVX2 kernel keeps in registers at once (12 accumulators of 8, the layer's two
 /// registers of 8 and a broadcast: 15 of the 16 ymm registers).
 const MAX_ROWS_AVX2: usize = 6;
 
-/// One token's mix: `out[i·out_stride + c] = rot(Σ_ℓ a[i·layers + ℓ] · x[ℓ·x_stride + c])` for
-/// `i < rows`, `c < width`, `x` f32 or bf16 (widened exactly). `stream`: write `out` with non-temporal stores where a row is 64-byte
+/// The coefficients `A [rows, layers]` of a mix, held once per head.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MixWeights {
+    rows: usize,
+    layers: usize,
+    values: Vec<f32>,
+    /// bf16 coefficients only: row i's layers `2p, 2p + 1` as one 32-bit pair (layer 2p in the
+    /// low half, a zero past the last layer), `[layers.div_ceil(2), rows]`: `VDPBF16PS`'s
+    /// operand, the rows of one pair side by side (each a fixed offset from one pointer).
+    pairs: Option<Vec<u32>>,
+}
+
+impl MixWeights {
+    /// f32 coefficients `[rows, layers]` row-major.
+    pub fn f32(values: Vec<f32>, rows: usize, layers: usize) -> Self {
+        assert_eq!(
+            values.len(),
+            rows * layers,
+            "mix weights of {rows}x{layers}"
+        );
+        Self {
+            rows,
+            layers,
+            values,
+            pairs: None,
+        }
+    }
+
+    /// bf16 coefficients `[rows, layers]` row-major, as bits.
+    pub fn bf16(bits: &[u16], rows: usize, layers: usize) -> Self {
+        assert_eq!(bits.len(), rows * layers, "mix weights of {rows}x{layers}");
+        let half = layers.div_ceil(2);
+        let pairs = (0..half * rows)
+            .map(|q| {
+                let (p, i) = (q / rows, q % rows);
+                let at = |l: usize| if l < layers { bits[i * layers + l] } else { 0 };
+                u32::from(at(2 * p)) | (u32::from(at(2 * p + 1)) << 16)
+            })
+            .collect();
+        Self {
+            rows,
+            layers,
+            values: bits.iter().map(|&b| from_bf16(b)).collect(),
+            pairs: Some(pairs),
+        }
+    }
+
+    /// The coefficients as f32 (for bf16 ones, their exact values).
+    pub fn values(&self) -> &[f32] {
+        &self.values
+    }
+
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    pub fn layers(&self) -> usize {
+        self.layers
+    }
+
+    /// Whether they are bf16.
+    pub fn is_bf16(&self) -> bool {
+        self.pairs.is_some()
+    }
+}
+
+/// Where a mix writes its sums: f32, or rounded to bf16 ([`to_bf16`]'s bits).
+pub enum MixOut<'a> {
+    F32(&'a mut [f32]),
+    Bf16(&'a mut [u16]),
+}
+
+impl MixOut<'_> {
+    fn len(&self) -> usize {
+        match self {
+            MixOut::F32(o) => o.len(),
+            MixOut::Bf16(o) => o.len(),
+        }
+    }
+
+    /// The values from `at` on.
+    fn from(&mut self, at: usize) -> MixOut<'_> {
+        match self {
+            MixOut::F32(o) => MixOut::F32(&mut o[at..]),
+            MixOut::Bf16(o) => MixOut::Bf16(&mut o[at..]),
+        }
+    }
+
+    /// A pointer to value `at` (inside the slice: the caller checks).
+    fn at(&mut self, at: usize) -> OutPtr {
+        match self {
+            MixOut::F32(o) => OutPtr::F32(o[at..].as_mut_ptr()),
+            MixOut::Bf16(o) => OutPtr::Bf16(o[at..].as_mut_ptr()),
+        }
+    }
+}
+
+/// [`MixOut`] as the kernels write it.
+#[derive(Clone, Copy)]
+enum OutPtr {
+    F32(*mut f32),
+    Bf16(*mut u16),
+}
+
+impl OutPtr {
+    /// Value `n` further on (a pointer never dereferenced out of bounds by the kernels).
+    fn add(self, n: usize) -> Self {
+        match self {
+            OutPtr::F32(p) => OutPtr::F32(p.wrapping_add(n)),
+            OutPtr::Bf16(p) => OutPtr::Bf16(p.wrapping_add(n)),
+        }
+    }
+
+    fn addr(self) -> usize {
+        match self {
+            OutPtr::F32(p) => p as usize,
+            OutPtr::Bf16(p) => p as usize,
+        }
+    }
+}
+
+/// One token's mix: `out[i·out_stride + c] = rot(Σ_ℓ a[i, ℓ] · x[ℓ·x_stride + c])` for
+/// `i < a.rows()`, `c < width`, `x` f32 or bf16 (widened exactly), `out` f32 or bf16 (rounded
+/// to nearest even). `stream`: write `out` with non-temporal stores where a row is 64-byte
 /// aligned (the caller reads it back much later, from memory); the stores are fenced before
 /// returning.
 #[allow(clippy::too_many_arguments)]
 pub fn mix_rows(
-    a: &[f32],
-    rows: usize,
-    layers: usize,
+    a: &MixWeights,
     x: KvValues<'_>,
     x_stride: usize,
     width: usize,
     rot: Option<PairRotation<'_>>,
-    out: &mut [f32],
+    out: MixOut<'_>,
     out_stride: usize,
     stream: bool,
 ) {
-    let variant = crate::kernels::table().mix;
+    let t = crate::kernels::table();
     #[rustfmt::skip]
-    mix_rows_on(variant, a, rows, layers, x, x_stride, width, rot, out, out_stride, stream);
+    mix_rows_on((t.mix, t.mix_bf16), a, x, x_stride, width, rot, out, out_stride, stream);
 }
 
-/// [`mix_rows`] on variant `variant` of the `mix` family (the portable loop where the CPU lacks
-/// it).
+/// [`mix_rows`] on the variants `(f32, bf16)` of the `mix` and `mix_bf16` families (the portable
+/// loop where the CPU lacks one).
 #[allow(clippy::too_many_arguments)]
 pub fn mix_rows_on(
-    variant: crate::kernels::Variant,
-    a: &[f32],
-    rows: usize,
-    layers: usize,
+    (variant, dot): (Variant, Bf16Variant),
+    a: &MixWeights,
     x: KvValues<'_>,
     x_stride: usize,
     width: usize,
     rot: Option<PairRotation<'_>>,
-    out: &mut [f32],
+    mut out: MixOut<'_>,
     out_stride: usize,
     stream: bool,
 ) {
-    assert!(
-        a.len() >= rows * layers,
-        "mix: A holds {} of {rows}x{layers}",
-        a.len()
-    );
+    let (rows, layers) = (a.rows, a.layers);
     assert!(
         layers == 0 || (x_stride >= width && x.len() >= (layers - 1) * x_stride + width),
         "mix: x holds {} values, not {layers} rows of {width} at stride {x_stride}",
@@ -105,8 +233,19 @@ pub fn mix_rows_on(
     if rows == 0 || width == 0 {
         return;
     }
+    // The bf16 products where both operands are bf16 and the table asks for them.
+    let pairs = match (&a.pairs, x) {
+        (Some(p), KvValues::Bf16(_)) => Some(&p[..]),
+        _ => None,
+    };
+    let variant = match (pairs, dot) {
+        (Some(_), Bf16Variant::Avx512Bf16 | Bf16Variant::Amx) => Kernel::Dot,
+        (Some(_), Bf16Variant::Avx2) => Kernel::Widen(Variant::Avx2),
+        (Some(_), Bf16Variant::Portable) => Kernel::Widen(Variant::Portable),
+        (None, _) => Kernel::Widen(variant),
+    };
     let m = Mix {
-        a,
+        a: &a.values,
         layers,
         x,
         x_stride,
@@ -117,29 +256,132 @@ pub fn mix_rows_on(
     };
     #[cfg(target_arch = "x86_64")]
     {
-        if variant == crate::kernels::Variant::Avx512 && variant.available() {
+        let widen = match variant {
+            Kernel::Widen(v) => v,
+            // VDPBF16PS absent: the widening kernel of the best f32 variant.
+            Kernel::Dot => Variant::available_all().last().unwrap_or(Variant::Portable),
+        };
+        let dot = matches!(variant, Kernel::Dot) && Bf16Variant::Avx512Bf16.available();
+        if dot || (widen == Variant::Avx512 && widen.available()) {
+            // The AVX-512 kernels run whole chunks of 16 channels (no tail code in their loops,
+            // which would keep them rolled, the accumulators on the stack); the last width % 16
+            // channels (none at the paper shape) run on the portable loop.
+            let whole = width / 16 * 16;
+            let body = Mix { width: whole, ..m };
             for (r0, r) in crate::even_runs(rows, MAX_ROWS) {
-                let group = Mix {
-                    a: &a[r0 * layers..],
-                    ..m
-                };
-                // SAFETY: AVX-512F is present (`available` checked it just above); rows
-                // r0..r0 + r of A and out lie inside the slices (asserted above), and x's layer
-                // rows do.
-                unsafe { group.avx512(r, &mut out[r0 * out_stride..]) };
+                let dst = out.at(r0 * out_stride);
+                match pairs {
+                    // SAFETY: AVX512-BF16 is present (`available` checked it just above); rows
+                    // r0..r0 + r of the pairs and of out lie inside them (the weights' shape, and
+                    // asserted above), and x's layer rows do.
+                    Some(pairs) if dot => unsafe { body.avx512_dot(r, (&pairs[r0..], rows), dst) },
+                    _ => {
+                        let group = Mix {
+                            a: &m.a[r0 * layers..],
+                            ..body
+                        };
+                        // SAFETY: AVX-512F is present (`available` checked it just above); rows
+                        // r0..r0 + r of A and out lie inside the slices (asserted above), and x's
+                        // layer rows do.
+                        unsafe { group.avx512(r, dst) };
+                    }
+                }
             }
             crate::simd::clear_upper_state();
+            if whole < width {
+                let tail = Mix {
+                    x: x.slice(whole..x.len()),
+                    width: width - whole,
+                    rot: rot.map(|r| PairRotation {
+                        cos: &r.cos[whole..],
+                        sin: &r.sin[whole..],
+                    }),
+                    ..m
+                };
+                tail.portable(rows, &mut out.from(whole));
+            }
             return;
         }
-        if variant == crate::kernels::Variant::Avx2 && variant.available() {
+        if widen == Variant::Avx2 && widen.available() {
+            let dst = out.at(0);
             // SAFETY: AVX2 and FMA are present (`available` checked it just above); A, x and out
             // as asserted above.
-            unsafe { m.avx2(rows, out) };
+            unsafe { m.avx2(rows, dst) };
             crate::simd::clear_upper_state();
             return;
         }
     }
-    m.portable(rows, out);
+    let _ = variant;
+    m.portable(rows, &mut out);
+}
+
+/// Which body a mix runs.
+#[derive(Clone, Copy)]
+enum Kernel {
+    /// `VDPBF16PS` over bf16 coefficients and a bf16 cache.
+    Dot,
+    /// The f32 multiply-adds of this variant (bf16 operands widened).
+    Widen(Variant),
+}
+
+/// The end of 16 channels `$c..` of the accumulators `$acc` (one per row of `$mix`'s out): the
+/// rotation undone in registers, then each row stored in out's dtype (streamed where `$aligned`
+/// says). A macro, not a function, so that the accumulators stay in the registers of the
+/// AVX-512 kernel it ends (a call would take them through memory). Inside an `unsafe` AVX-512F
+/// function whose `out` holds the rows' `width` values `out_stride` apart, with `$c + 16 <=
+/// width`, `$c` a multiple of 16.
+#[cfg(target_arch = "x86_64")]
+macro_rules! finish_x16 {
+    ($mix:expr, $acc:expr, $c:expr, $out:expr, $aligned:expr) => {{
+        let (mix, c, out, aligned): (&Mix<'_>, usize, OutPtr, &[bool]) = ($mix, $c, $out, $aligned);
+        debug_assert!(c + 16 <= mix.width);
+        if let Some(r) = mix.rot {
+            // SAFETY: c + 16 <= width <= the factors' length (asserted by `mix_rows`).
+            let (cv, sv) = unsafe {
+                (
+                    _mm512_loadu_ps(r.cos.as_ptr().add(c)),
+                    _mm512_loadu_ps(r.sin.as_ptr().add(c)),
+                )
+            };
+            for s in $acc.iter_mut() {
+                // Each pair's two values swapped: (s1, s0, s3, s2, ...).
+                let swapped = _mm512_permute_ps::<0b10_11_00_01>(*s);
+                *s = _mm512_fmadd_ps(swapped, sv, _mm512_mul_ps(*s, cv));
+            }
+        }
+        // One loop per dtype, each small enough to unroll fully: the accumulators then stay in
+        // registers (a loop left rolled indexes them, which puts them on the stack).
+        match out {
+            OutPtr::F32(base) => {
+                for (i, s) in $acc.iter().enumerate() {
+                    let dst = base.wrapping_add(i * mix.out_stride + c);
+                    // SAFETY: row i, columns c..c + 16 inside out (the kernel's guarantee); a
+                    // streamed store is 64 bytes of an aligned row (c a multiple of 16).
+                    unsafe {
+                        if aligned[i] {
+                            _mm512_stream_ps(dst, *s);
+                        } else {
+                            _mm512_storeu_ps(dst, *s);
+                        }
+                    }
+                }
+            }
+            OutPtr::Bf16(base) => {
+                for (i, s) in $acc.iter().enumerate() {
+                    let dst = base.wrapping_add(i * mix.out_stride + c);
+                    let bits = _mm512_cvtepi32_epi16(crate::bf16::round_x16_branchless(*s));
+                    // SAFETY: as above (32 bytes of bf16 at c).
+                    unsafe {
+                        if aligned[i] {
+                            _mm256_stream_si256(dst.cast(), bits);
+                        } else {
+                            _mm256_storeu_si256(dst.cast(), bits);
+                        }
+                    }
+                }
+            }
+        }
+    }};
 }
 
 /// One token's mix, its arguments checked by [`mix_rows`] (`out` apart: the kernels write it).
@@ -158,7 +400,7 @@ struct Mix<'a> {
 impl Mix<'_> {
     /// The same sums in plain loops (CPUs without AVX2, and the test of the kernels).
     #[inline(always)]
-    fn portable(&self, rows: usize, out: &mut [f32]) {
+    fn portable(&self, rows: usize, out: &mut MixOut<'_>) {
         match self.x {
             KvValues::F32(x) => self.portable_over(rows, out, |i| x[i]),
             KvValues::Bf16(x) => self.portable_over(rows, out, |i| from_bf16(x[i])),
@@ -167,7 +409,7 @@ impl Mix<'_> {
 
     /// [`Mix::portable`] with x's value `i` read by `x`.
     #[inline(always)]
-    fn portable_over(&self, rows: usize, out: &mut [f32], x: impl Fn(usize) -> f32) {
+    fn portable_over(&self, rows: usize, out: &mut MixOut<'_>, x: impl Fn(usize) -> f32) {
         // Columns in blocks of 64 (even, so that a pair never straddles two): the sums live on
         // the stack, nothing is allocated per token.
         const BLOCK: usize = 64;
@@ -183,14 +425,21 @@ impl Mix<'_> {
                         *s += c * x(row + j);
                     }
                 }
-                let o = &mut out[i * self.out_stride + c0..i * self.out_stride + c0 + n];
-                match self.rot {
-                    Some(r) => {
-                        for c in 0..n {
-                            o[c] = sums[c] * r.cos[c0 + c] + sums[c ^ 1] * r.sin[c0 + c];
+                let mut done = [0.0f32; BLOCK];
+                for c in 0..n {
+                    done[c] = match self.rot {
+                        Some(r) => sums[c] * r.cos[c0 + c] + sums[c ^ 1] * r.sin[c0 + c],
+                        None => sums[c],
+                    };
+                }
+                let at = i * self.out_stride + c0;
+                match out {
+                    MixOut::F32(o) => o[at..at + n].copy_from_slice(&done[..n]),
+                    MixOut::Bf16(o) => {
+                        for (d, &v) in o[at..at + n].iter_mut().zip(&done[..n]) {
+                            *d = to_bf16(v);
                         }
                     }
-                    None => o.copy_from_slice(&sums[..n]),
                 }
             }
         }
@@ -201,8 +450,7 @@ impl Mix<'_> {
     /// # Safety
     /// The CPU must have AVX-512F; A, x and `out` as asserted by [`mix_rows`].
     #[cfg(target_arch = "x86_64")]
-    unsafe fn avx512(&self, rows: usize, out: &mut [f32]) {
-        let out = out.as_mut_ptr();
+    unsafe fn avx512(&self, rows: usize, out: OutPtr) {
         let bf16 = matches!(self.x, KvValues::Bf16(_));
         macro_rules! by_rows {
             ($($r:literal)*) => {
@@ -214,62 +462,54 @@ impl Mix<'_> {
                 }
             };
         }
-        by_rows!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23 24);
+        by_rows!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16);
+    }
+
+    /// Rows `0..rows` (at most [`MAX_ROWS`]) of a bf16 cache by bf16 coefficients on the
+    /// `VDPBF16PS` kernel; `pairs` the rows' coefficient pairs ([`MixWeights`]: pair p of row i
+    /// at `p · stride + i`).
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F and AVX512-BF16; x is bf16; `pairs` holds the rows' pairs;
+    /// x and `out` as asserted by [`mix_rows`].
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn avx512_dot(&self, rows: usize, pairs: (&[u32], usize), out: OutPtr) {
+        macro_rules! by_rows {
+            ($($r:literal)*) => {
+                match rows {
+                    // SAFETY: the caller's guarantees are the kernel's.
+                    $($r => unsafe { self.run_dot::<$r>(pairs, out) },)*
+                    _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows"),
+                }
+            };
+        }
+        by_rows!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16);
+    }
+
+    /// Which of `R` rows from `out` stream: only a row that starts on a 64-byte boundary (then
+    /// every full 16-value chunk of it does).
+    fn streamed<const R: usize>(&self, out: OutPtr) -> [bool; R] {
+        std::array::from_fn(|i| {
+            self.stream && out.add(i * self.out_stride).addr().is_multiple_of(64)
+        })
     }
 
     /// `BF16`: x holds bf16 bits (`KvValues::Bf16`), else f32.
     ///
     /// # Safety
-    /// The CPU must have AVX-512F; `out` holds `R` rows of `width` values `out_stride` apart, `a`
-    /// `R · layers` values, x `layers` rows (asserted by [`mix_rows`]).
+    /// The CPU must have AVX-512F; `width` is a multiple of 16; `out` holds `R` rows of `width`
+    /// values `out_stride` apart, `a` `R · layers` values, x `layers` rows (asserted by
+    /// [`mix_rows`]).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    unsafe fn run<const R: usize, const BF16: bool>(&self, out: *mut f32) {
+    unsafe fn run<const R: usize, const BF16: bool>(&self, out: OutPtr) {
         use std::arch::x86_64::*;
-        assert!(self.a.len() >= R * self.layers);
+        assert!(self.a.len() >= R * self.layers && self.width.is_multiple_of(16));
         assert_eq!(BF16, matches!(self.x, KvValues::Bf16(_)));
-        let (xb, size): (*const u8, usize) = match self.x {
-            KvValues::F32(x) => (x.as_ptr().cast(), 4),
-            KvValues::Bf16(x) => (x.as_ptr().cast(), 2),
-        };
+        let (xb, size) = self.x_bytes();
         let ap = self.a.as_ptr();
-        // The 16 values of x from value `at`, n of them (the lanes past n are zero). A macro,
-        // not a closure, so that the intrinsics sit in this AVX-512 function's own body.
-        macro_rules! load {
-            ($at:expr, $n:expr, $m:expr) => {{
-                let (at, n, m): (usize, usize, __mmask16) = ($at, $n, $m);
-                // SAFETY (of every read here): values at..at + n lie inside x (the caller
-                // checked the rows), and only those are read.
-                if BF16 {
-                    let p = xb.wrapping_add(at * 2);
-                    let half = if n == 16 {
-                        unsafe { _mm256_loadu_si256(p.cast()) }
-                    } else {
-                        let mut tail = [0u16; 16];
-                        unsafe {
-                            std::ptr::copy_nonoverlapping(p.cast::<u16>(), tail.as_mut_ptr(), n)
-                        };
-                        unsafe { _mm256_loadu_si256(tail.as_ptr().cast()) }
-                    };
-                    // bf16 bits to f32: each 16-bit value shifted into the top half of its lane.
-                    _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(half)))
-                } else {
-                    unsafe { _mm512_maskz_loadu_ps(m, xb.wrapping_add(at * 4).cast()) }
-                }
-            }};
-        }
-        // Each output row streams only if it starts on a 64-byte boundary (then every full
-        // 16-value chunk of it does).
-        let aligned: [bool; R] = std::array::from_fn(|i| {
-            self.stream && (out.wrapping_add(i * self.out_stride) as usize).is_multiple_of(64)
-        });
+        let aligned = self.streamed::<R>(out);
         for c in (0..self.width).step_by(16) {
-            let n = (self.width - c).min(16);
-            let m: __mmask16 = if n == 16 {
-                0xFFFF
-            } else {
-                ((1u32 << n) - 1) as __mmask16
-            };
             let mut acc = [_mm512_setzero_ps(); R];
             for l in 0..self.layers {
                 // The layers' rows are 30 streams at once (more than the hardware prefetchers
@@ -279,44 +519,102 @@ impl Mix<'_> {
                     xb.wrapping_add((l * self.x_stride + c) * size + PREFETCH_LINES * 64)
                         .cast(),
                 );
-                // c + n <= width and layer l < layers: inside x (asserted by the caller).
-                let xv = load!(l * self.x_stride + c, n, m);
+                let at = l * self.x_stride + c;
+                // SAFETY: c + 16 <= width and layer l < layers: values at..at + 16 lie inside x
+                // (the caller checked the rows).
+                let xv = unsafe {
+                    if BF16 {
+                        // bf16 bits to f32: each 16-bit value shifted into the top half of its
+                        // lane.
+                        let half = _mm256_loadu_si256(xb.cast::<u16>().add(at).cast());
+                        let bits = _mm512_cvtepu16_epi32(half);
+                        _mm512_castsi512_ps(_mm512_slli_epi32::<16>(bits))
+                    } else {
+                        _mm512_loadu_ps(xb.cast::<f32>().add(at))
+                    }
+                };
                 for (i, s) in acc.iter_mut().enumerate() {
                     // SAFETY: i < R and l < layers: inside a (asserted above).
                     let coef = _mm512_set1_ps(unsafe { *ap.add(i * self.layers + l) });
                     *s = _mm512_fmadd_ps(coef, xv, *s);
                 }
             }
-            if let Some(r) = self.rot {
-                // SAFETY: c + n <= width <= the factors' length (asserted by the caller).
-                let (cv, sv) = unsafe {
-                    (
-                        _mm512_maskz_loadu_ps(m, r.cos.as_ptr().add(c)),
-                        _mm512_maskz_loadu_ps(m, r.sin.as_ptr().add(c)),
-                    )
-                };
-                for s in acc.iter_mut() {
-                    // Each pair's two values swapped: (s1, s0, s3, s2, ...).
-                    let swapped = _mm512_permute_ps::<0b10_11_00_01>(*s);
-                    *s = _mm512_fmadd_ps(swapped, sv, _mm512_mul_ps(*s, cv));
-                }
-            }
-            for (i, s) in acc.iter().enumerate() {
-                let dst = out.wrapping_add(i * self.out_stride + c);
-                // SAFETY: row i < R, columns c..c + n inside out (caller's guarantee); a
-                // streamed store is a full aligned chunk (row aligned, c a multiple of 16).
-                unsafe {
-                    if aligned[i] && n == 16 {
-                        _mm512_stream_ps(dst, *s);
-                    } else {
-                        _mm512_mask_storeu_ps(dst, m, *s);
-                    }
-                }
-            }
+            finish_x16!(self, acc, c, out, &aligned);
         }
         if self.stream {
             // Streamed stores are weakly ordered: fence them before another thread reads.
             _mm_sfence();
+        }
+    }
+
+    /// The `VDPBF16PS` kernel: per 16 channels and pair of layers, the two layers' bf16 values
+    /// of each channel packed into one 32-bit lane (layer 2p low, as the coefficient pairs) and
+    /// one `VDPBF16PS` per row against the row's broadcast pair; an odd last layer pairs with a
+    /// zero.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F and AVX512-BF16; x is bf16; `width` is a multiple of 16;
+    /// `pairs` holds pair p of row i at `p · stride + i` (`stride >= R`); `out` holds `R` rows of `width` values `out_stride`
+    /// apart, x `layers` rows (asserted by [`mix_rows`]).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn run_dot<const R: usize>(&self, (pairs, stride): (&[u32], usize), out: OutPtr) {
+        use std::arch::x86_64::*;
+        let half = self.layers.div_ceil(2);
+        assert!(stride >= R && (half == 0 || pairs.len() >= (half - 1) * stride + R));
+        assert!(self.width.is_multiple_of(16));
+        let KvValues::Bf16(x) = self.x else {
+            unreachable!("the VDPBF16PS mix reads a bf16 cache")
+        };
+        let (xb, pp) = (x.as_ptr(), pairs.as_ptr());
+        let aligned = self.streamed::<R>(out);
+        for c in (0..self.width).step_by(16) {
+            let mut acc = [_mm512_setzero_ps(); R];
+            for p in 0..half {
+                let (l0, l1) = (2 * p, 2 * p + 1);
+                for l in [l0, l1].into_iter().filter(|&l| l < self.layers) {
+                    // As in `Mix::run`: every layer row fetched PREFETCH_LINES ahead.
+                    _mm_prefetch::<_MM_HINT_T0>(
+                        xb.wrapping_add(l * self.x_stride + c + PREFETCH_LINES * 32)
+                            .cast(),
+                    );
+                }
+                // SAFETY: layers l0 (and l1 where it exists) < layers, channels c..c + 16: inside
+                // x (the caller checked the rows).
+                let both = unsafe {
+                    let load = |l: usize| _mm256_loadu_si256(xb.add(l * self.x_stride + c).cast());
+                    let even = _mm512_cvtepu16_epi32(load(l0));
+                    if l1 < self.layers {
+                        let odd = load(l1);
+                        let odd = _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(odd));
+                        _mm512_or_si512(even, odd)
+                    } else {
+                        even
+                    }
+                };
+                let both: __m512bh = std::mem::transmute(both);
+                // Pair p of every row: R values side by side.
+                let row_pairs = pp.wrapping_add(p * stride);
+                for (i, s) in acc.iter_mut().enumerate() {
+                    // SAFETY: i < R and p < half: inside pairs (asserted above).
+                    let pair = unsafe { *row_pairs.add(i) };
+                    let coef: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair as i32));
+                    *s = _mm512_dpbf16_ps(*s, coef, both);
+                }
+            }
+            finish_x16!(self, acc, c, out, &aligned);
+        }
+        if self.stream {
+            // Streamed stores are weakly ordered: fence them before another thread reads.
+            _mm_sfence();
+        }
+    }
+
+    /// x's first byte and the bytes of one value.
+    fn x_bytes(&self) -> (*const u8, usize) {
+        match self.x {
+            KvValues::F32(x) => (x.as_ptr().cast(), 4),
+            KvValues::Bf16(x) => (x.as_ptr().cast(), 2),
         }
     }
 
@@ -328,8 +626,7 @@ impl Mix<'_> {
     /// The CPU must have AVX2 and FMA; A, x and `out` as asserted by [`mix_rows`].
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn avx2(&self, rows: usize, out: &mut [f32]) {
-        let out = out.as_mut_ptr();
+    unsafe fn avx2(&self, rows: usize, out: OutPtr) {
         let bf16 = matches!(self.x, KvValues::Bf16(_));
         for c in (0..self.width).step_by(16) {
             for (r0, r) in crate::even_runs(rows, MAX_ROWS_AVX2) {
@@ -369,17 +666,14 @@ impl Mix<'_> {
         &self,
         c: usize,
         r0: usize,
-        out: *mut f32,
+        out: OutPtr,
     ) {
         use std::arch::x86_64::*;
         assert!(self.a.len() >= (r0 + R) * self.layers);
         assert_eq!(BF16, matches!(self.x, KvValues::Bf16(_)));
-        let (xb, size): (*const u8, usize) = match self.x {
-            KvValues::F32(x) => (x.as_ptr().cast(), 4),
-            KvValues::Bf16(x) => (x.as_ptr().cast(), 2),
-        };
+        let (xb, size) = self.x_bytes();
         let ap = self.a.as_ptr().wrapping_add(r0 * self.layers);
-        let out = out.wrapping_add(r0 * self.out_stride);
+        let out = out.add(r0 * self.out_stride);
         let n = (self.width - c).min(16);
         let m0 = crate::simd::lanes_below(n);
         let m1 = crate::simd::lanes_below(n.saturating_sub(8));
@@ -446,18 +740,37 @@ impl Mix<'_> {
             }
         }
         for (i, s) in acc.iter().enumerate() {
-            let row = out.wrapping_add(i * self.out_stride);
-            let stream = self.stream && n == 16 && (row as usize).is_multiple_of(64);
+            let row = out.add(i * self.out_stride);
+            let stream = self.stream && n == 16 && row.addr().is_multiple_of(64);
             for (h, m) in [m0, m1].into_iter().enumerate() {
-                let dst = row.wrapping_add(c + 8 * h);
+                let valid = n.saturating_sub(8 * h).min(8);
+                if valid == 0 {
+                    break;
+                }
                 // SAFETY: row i < R, columns c..c + n inside out (caller's guarantee); a
-                // streamed store is a full chunk, 32-byte aligned (row 64-byte aligned, c a
-                // multiple of 16).
+                // streamed store is a full chunk of an aligned row (row 64-byte aligned, c a
+                // multiple of 16: 32 bytes of f32, 16 of bf16 apart).
                 unsafe {
-                    if stream {
-                        _mm256_stream_ps(dst, s[h]);
-                    } else {
-                        _mm256_maskstore_ps(dst, m, s[h]);
+                    match row.add(c + 8 * h) {
+                        OutPtr::F32(dst) if stream => _mm256_stream_ps(dst, s[h]),
+                        OutPtr::F32(dst) => _mm256_maskstore_ps(dst, m, s[h]),
+                        OutPtr::Bf16(dst) => {
+                            // The 8 rounded values' low halves, packed in order into 128 bits.
+                            let r = crate::bf16::round_x8(s[h]);
+                            let packed = _mm256_packus_epi32(r, r);
+                            let bits = _mm256_castsi256_si128(_mm256_permute4x64_epi64::<
+                                0b00_00_10_00,
+                            >(packed));
+                            if stream {
+                                _mm_stream_si128(dst.cast(), bits);
+                            } else if valid == 8 {
+                                _mm_storeu_si128(dst.cast(), bits);
+                            } else {
+                                let mut tail = [0u16; 8];
+                                _mm_storeu_si128(tail.as_mut_ptr().cast(), bits);
+                                std::ptr::copy_nonoverlapping(tail.as_ptr(), dst, valid);
+                            }
+                        }
                     }
                 }
             }
@@ -498,18 +811,38 @@ mod tests {
         y
     }
 
-    /// Against f64 loops: every row count up to two groups, widths with a tail, with and
-    /// without the rotation, streamed and not, out rows at a padded stride (left untouched
-    /// between the rows), x in f32 and in bf16 (the reference reads the same values, widened),
-    /// and the portable loop too.
+    /// The (f32, bf16) kernel pairs this CPU runs: every f32 variant with the widening bf16
+    /// family of the same name, and the `VDPBF16PS` kernel with the best f32 variant.
+    fn kernel_pairs() -> Vec<(Variant, Bf16Variant)> {
+        let mut pairs: Vec<(Variant, Bf16Variant)> = Variant::available_all()
+            .map(|v| match v {
+                Variant::Portable => (v, Bf16Variant::Portable),
+                Variant::Avx2 | Variant::Avx512 => (v, Bf16Variant::Avx2),
+            })
+            .collect();
+        if Bf16Variant::Avx512Bf16.available() {
+            let best = Variant::available_all().last().unwrap();
+            pairs.push((best, Bf16Variant::Avx512Bf16));
+        }
+        pairs
+    }
+
+    /// Against f64 loops: every row count up to two groups, widths with a tail, odd and even
+    /// layer counts, with and without the rotation, streamed and not, out rows at a padded
+    /// stride (left untouched between the rows), x in f32 and in bf16 (the reference reads the
+    /// same values, widened), coefficients in f32 and in bf16 (the reference reads their
+    /// values), out in f32 and in bf16 (each value exactly the f32 sum's rounding where the
+    /// kernel wrote both), on every kernel pair this CPU runs, the portable loop too.
     #[test]
     fn matches_f64_loops() {
         for bf16 in [false, true] {
-            check_against_f64(bf16);
+            for bf16_weights in [false, true] {
+                check_against_f64(bf16, bf16_weights);
+            }
         }
     }
 
-    fn check_against_f64(bf16: bool) {
+    fn check_against_f64(bf16: bool, bf16_weights: bool) {
         for &(rows, layers, width) in &[
             (1, 1, 2),
             (3, 5, 18),
@@ -522,11 +855,17 @@ mod tests {
             let a: Vec<f32> = (0..rows * layers)
                 .map(|v| (v as f32 * 0.37).sin())
                 .collect();
+            let a_bits: Vec<u16> = a.iter().map(|&v| to_bf16(v)).collect();
+            let weights = if bf16_weights {
+                MixWeights::bf16(&a_bits, rows, layers)
+            } else {
+                MixWeights::f32(a.clone(), rows, layers)
+            };
             let x_stride = width + 3;
             let x: Vec<f32> = (0..layers * x_stride)
                 .map(|v| (v as f32 * 0.11).cos())
                 .collect();
-            let bits: Vec<u16> = x.iter().map(|&v| shm_types::dtype::to_bf16(v)).collect();
+            let bits: Vec<u16> = x.iter().map(|&v| to_bf16(v)).collect();
             let widened: Vec<f32> = bits.iter().map(|&b| from_bf16(b)).collect();
             let (x, xv) = if bf16 {
                 (&widened[..], KvValues::Bf16(&bits))
@@ -538,47 +877,48 @@ mod tests {
                 .map(|c| ((c / 2) as f32 * 0.3).sin() * if c % 2 == 0 { 1.0 } else { -1.0 })
                 .collect();
             for with_rot in [false, true] {
-                let want = reference(
-                    &a,
-                    rows,
-                    layers,
-                    x,
-                    x_stride,
-                    width,
-                    with_rot.then_some((&cos[..], &sin[..])),
-                );
+                #[rustfmt::skip]
+                let want = reference(weights.values(), rows, layers, x, x_stride, width, with_rot.then_some((&cos[..], &sin[..])));
                 let rot = with_rot.then_some(PairRotation {
                     cos: &cos,
                     sin: &sin,
                 });
                 // out rows 16 apart past the width, so that streamed rows can be aligned.
                 let out_stride = width.next_multiple_of(16) + 16;
-                let variants = crate::kernels::Variant::available_all();
-                for (variant, stream) in variants.flat_map(|v| [(v, false), (v, true)]) {
+                let cases = kernel_pairs()
+                    .into_iter()
+                    .flat_map(|k| [(k, false), (k, true)]);
+                for (kernels, stream) in cases {
+                    let what = format!("{kernels:?} x bf16 {bf16} A bf16 {bf16_weights} stream {stream} rot {with_rot} {rows}x{layers}x{width}");
                     // Rows start on 64-byte boundaries, so that the streamed stores run.
                     let mut buf = vec![7.0f32; rows * out_stride + 32 + 16];
                     let off = buf.as_ptr().align_offset(64).min(15);
                     let out = &mut buf[off..off + rows * out_stride + 32];
                     #[rustfmt::skip]
-                    mix_rows_on(variant, &a, rows, layers, xv, x_stride, width, rot, out, out_stride, stream);
+                    mix_rows_on(kernels, &weights, xv, x_stride, width, rot, MixOut::F32(out), out_stride, stream);
+                    let mut buf16 = vec![7u16; rows * out_stride + 64 + 32];
+                    let off = buf16.as_ptr().align_offset(64).min(31);
+                    let out16 = &mut buf16[off..off + rows * out_stride + 64];
+                    #[rustfmt::skip]
+                    mix_rows_on(kernels, &weights, xv, x_stride, width, rot, MixOut::Bf16(out16), out_stride, stream);
                     for i in 0..rows {
                         for c in 0..out_stride {
-                            let o = out[i * out_stride + c];
+                            let (o, o16) = (out[i * out_stride + c], out16[i * out_stride + c]);
                             if c < width {
                                 let e = want[i * width + c];
                                 assert!(
                                     (f64::from(o) - e).abs() <= 1e-5 * (layers as f64).sqrt(),
-                                    "{variant} bf16 {bf16} stream {stream} rot {with_rot} {rows}x{layers}x{width} [{i}, {c}]: {o} vs {e}"
+                                    "{what} [{i}, {c}]: {o} vs {e}"
                                 );
+                                assert_eq!(o16, to_bf16(o), "{what}: bf16 out [{i}, {c}] of {o}");
                             } else {
-                                assert_eq!(
-                                    o, 7.0,
-                                    "{variant} stream {stream}: wrote past the row at [{i}, {c}]"
-                                );
+                                assert_eq!(o, 7.0, "{what}: wrote past the row at [{i}, {c}]");
+                                assert_eq!(o16, 7, "{what}: wrote bf16 past the row at [{i}, {c}]");
                             }
                         }
                     }
                     assert!(out[rows * out_stride..].iter().all(|&v| v == 7.0));
+                    assert!(out16[rows * out_stride..].iter().all(|&v| v == 7));
                 }
             }
         }

@@ -24,11 +24,11 @@
 //! 0.84-1.03x (median 0.95) as long as with the tokens split; the docking as a whole 0.81-0.91x
 //! as long as with faer's mix and the tokens split.
 
-use dit::bf16::PackedBf16;
+use dit::bf16::{PackedBf16, TILE_ROWS};
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
 use dit::gemm::PackedWeight;
-use dit::mix::{mix_rows, PairRotation};
+use dit::mix::{mix_rows, MixOut, MixWeights, PairRotation};
 use dit::norm::rms_norm_inplace;
 use dit::rope::{RopeSplitError, RopeTable};
 use dit::simd::HugePageBuf;
@@ -120,6 +120,25 @@ macro_rules! docks_at_hub {
     };
 }
 
+/// The mixed matrices of the fast path: f32, or bf16 at bf16 precision, where the projections
+/// round their input to bf16 anyway: the mix rounds it instead, and the matrices (58 MB in f32
+/// at the paper shape, written once and read once a frame) take half the bytes, with the same
+/// projections' result.
+enum Mixed {
+    F32(HugePageBuf<f32>),
+    Bf16(HugePageBuf<u16>),
+}
+
+impl Mixed {
+    fn zeros(bf16: bool, len: usize) -> Self {
+        if bf16 {
+            Mixed::Bf16(HugePageBuf::zeros(len))
+        } else {
+            Mixed::F32(HugePageBuf::zeros(len))
+        }
+    }
+}
+
 /// KV-Fusion weights, RoPE tables and the scratch of the fast path.
 pub struct Dock {
     pub cfg: DockConfig,
@@ -127,16 +146,17 @@ pub struct Dock {
     /// `dock.w_k [D'_a, D'_v]`, packed once per action head (rows `h·D_a..(h+1)·D_a`).
     pub w_k: Vec<Weight>,
     pub w_v: Vec<Weight>,
-    /// `[H_a, L_a, L_v]` (one-hot on the last layer for `final_layer`).
-    pub layer_mix: Vec<f32>,
+    /// `[H_a, L_a, L_v]` (one-hot on the last layer for `final_layer`), as `[H_a·L_a, L_v]`
+    /// rows; bf16 at bf16 precision (a weight of the mix's product, DESIGN §11).
+    pub layer_mix: MixWeights,
     /// `[L_a, D'_a]`.
     pub norm_k: Vec<f32>,
     rope3d: RopeTable,
     rope1d: RopeTable,
     /// `[S_v, H_a·L_a, D'_v]`, tokens `token_stride` apart: `Σ_ℓ A[h,j,ℓ]·K̂_ℓ` (then RoPE
-    /// undone) and the same of V̂.
-    mixed_k: HugePageBuf,
-    mixed_v: HugePageBuf,
+    /// undone) and the same of V̂; bf16 at bf16 precision (see [`Mixed`]).
+    mixed_k: Mixed,
+    mixed_v: Mixed,
     token_stride: usize,
     /// Per token `[S_v, D'_v]`: the 3D RoPE's undo as two factors per value
     /// ([`RopeTable::undo_factors`]), applied by the mix kernel (empty without `rope_align`).
@@ -181,15 +201,32 @@ impl Dock {
         };
         let w_k = per_head("dock.w_k")?;
         let w_v = per_head("dock.w_v")?;
-        let layer_mix = match cfg.fusion {
-            Fusion::KvFusion => w.tensor(
-                "dock.layer_mix",
-                &[ha, la, lv],
-                Init::Const(1.0 / lv as f32),
-            )?,
-            Fusion::FinalLayer => (0..ha * la * lv)
-                .map(|i| if i % lv == lv - 1 { 1.0 } else { 0.0 })
-                .collect(),
+        let bf16 = w.precision() == Precision::Bf16;
+        let (rows, one_hot) = (ha * la, |i: usize| i % lv == lv - 1);
+        let layer_mix = match (cfg.fusion, bf16) {
+            (Fusion::KvFusion, false) => {
+                let a = w.tensor(
+                    "dock.layer_mix",
+                    &[ha, la, lv],
+                    Init::Const(1.0 / lv as f32),
+                )?;
+                MixWeights::f32(a, rows, lv)
+            }
+            (Fusion::KvFusion, true) => {
+                let init = Init::Const(1.0 / lv as f32);
+                let a = w.tensor_bf16("dock.layer_mix", &[ha, la, lv], init)?;
+                MixWeights::bf16(&a, rows, lv)
+            }
+            (Fusion::FinalLayer, false) => {
+                let a = (0..rows * lv).map(|i| f32::from(u8::from(one_hot(i))));
+                MixWeights::f32(a.collect(), rows, lv)
+            }
+            (Fusion::FinalLayer, true) => {
+                let a: Vec<u16> = (0..rows * lv)
+                    .map(|i| dit::bf16::to_bf16(f32::from(u8::from(one_hot(i)))))
+                    .collect();
+                MixWeights::bf16(&a, rows, lv)
+            }
         };
         let norm_k = w.tensor("dock.norm_k.weight", &[la, da], Init::Const(1.0))?;
         let grid = hub.grid.map(|g| g as usize);
@@ -200,7 +237,8 @@ impl Dock {
             .map(|tok| (tok / (grid[1] * grid[2])) as f64)
             .collect();
         let rope1d = RopeTable::rope_1d(&frame_of, cfg.head_dim, cfg.rope_theta);
-        let token_stride = ha * la * dv + 16;
+        // 64 bytes past the block: each token's block stays 64-byte aligned in either dtype.
+        let token_stride = ha * la * dv + if bf16 { 32 } else { 16 };
         let mut undo_factors = (Vec::new(), Vec::new());
         if cfg.rope_align {
             undo_factors = (vec![0.0; s * dv], vec![0.0; s * dv]);
@@ -222,8 +260,8 @@ impl Dock {
             norm_k,
             rope3d,
             rope1d,
-            mixed_k: HugePageBuf::zeros(s * token_stride),
-            mixed_v: HugePageBuf::zeros(s * token_stride),
+            mixed_k: Mixed::zeros(bf16, s * token_stride),
+            mixed_v: Mixed::zeros(bf16, s * token_stride),
             undo_factors,
             stream_mix: true,
             projected_k: vec![0.0; la * s * da],
@@ -340,35 +378,25 @@ impl Dock {
 
     fn mix_on_pool(&mut self, kv: &KvCacheView<'_>) {
         let (s, dv) = (self.tokens(), self.hub.kv_dim() as usize);
-        let (ha, la, lv) = (
-            self.cfg.num_heads,
-            self.cfg.num_layers,
-            self.hub.num_layers as usize,
-        );
         let (section, stride) = (s * dv, self.token_stride);
         let payload = kv.payload();
         let undo = &self.undo_factors;
         let stream = self.stream_mix;
         // Token t of every mixed matrix: [H_a·L_a, D'_v] = A · [K̂_0[t]; …; K̂_{L_v−1}[t]], the
         // layers' rows read where they lie, 2·S_v·D'_v apart; for K the RoPE undone in registers.
-        let mix = |offset: usize, mixed: &mut HugePageBuf, rope: bool| {
-            for (t, block) in mixed.chunks_exact_mut(stride).enumerate() {
+        let mix = |offset: usize, mixed: &mut Mixed, rope: bool| {
+            for t in 0..s {
                 let rot = rope.then(|| PairRotation {
                     cos: &undo.0[t * dv..(t + 1) * dv],
                     sin: &undo.1[t * dv..(t + 1) * dv],
                 });
-                mix_rows(
-                    &self.layer_mix,
-                    ha * la,
-                    lv,
-                    payload.slice(offset + t * dv..payload.len()),
-                    2 * section,
-                    dv,
-                    rot,
-                    block,
-                    dv,
-                    stream,
-                );
+                let block = t * stride..(t + 1) * stride;
+                let out = match mixed {
+                    Mixed::F32(m) => MixOut::F32(&mut m[block]),
+                    Mixed::Bf16(m) => MixOut::Bf16(&mut m[block]),
+                };
+                let x = payload.slice(offset + t * dv..payload.len());
+                mix_rows(&self.layer_mix, x, 2 * section, dv, rot, out, dv, stream);
             }
         };
         let rope = self.cfg.rope_align;
@@ -395,11 +423,29 @@ impl Dock {
         // K̃_j[:, h] = mixed_{h,j} · W[h rows]ᵀ into head h's own [S_v, D_a] block: the threads
         // split the heads (each weight read once; splitting the tokens had both threads read
         // every weight, and measured 1.03-1.16x as long).
-        let project = |(hj, out): (usize, &mut [f32]), mixed: &[f32], w: &[Weight]| {
-            let m = &mixed[hj * dv..(s - 1) * stride + (hj + 1) * dv];
-            w[hj / la].matmul_rows(m, stride, s, None, out, d, Par::Seq);
+        let project = |(hj, out): (usize, &mut [f32]), mixed: &Mixed, w: &[Weight]| {
+            let rows = hj * dv..(s - 1) * stride + (hj + 1) * dv;
+            match (mixed, &w[hj / la]) {
+                (Mixed::F32(m), w) => w.matmul_rows(&m[rows], stride, s, None, out, d, Par::Seq),
+                (Mixed::Bf16(m), Weight::Bf16(w)) => {
+                    // The mixed rows are bf16 already: copied into the product's tiles as they
+                    // are (the rounding the product would do as it packs them, done by the mix).
+                    let m = &m[rows];
+                    let fill = |rt: usize, tile: &mut dit::bf16::RowTile<'_>| {
+                        let first = rt * TILE_ROWS;
+                        for i in 0..TILE_ROWS.min(s.saturating_sub(first)) {
+                            let t = first + i;
+                            tile.put_bits(i, 0, &m[t * stride..t * stride + dv]);
+                        }
+                    };
+                    dit::bf16::matmul_bf16_gather(s, fill, w, None, (out, d), Par::Seq);
+                }
+                (Mixed::Bf16(_), Weight::F32(_)) => {
+                    unreachable!("the mixed matrices are bf16 only at bf16 weights")
+                }
+            }
         };
-        let (mk, mv, wk, wv) = (&*self.mixed_k, &*self.mixed_v, &self.w_k, &self.w_v);
+        let (mk, mv, wk, wv) = (&self.mixed_k, &self.mixed_v, &self.w_k, &self.w_v);
         let (pk, pv) = (&mut self.projected_k, &mut self.projected_v);
         if self.parallel {
             pk.par_chunks_mut(s * d)
@@ -490,7 +536,7 @@ impl Dock {
             // 3. Layer mixing per action head.
             for h in 0..ha {
                 for j in 0..la {
-                    let coef = self.layer_mix[(h * la + j) * lv + l];
+                    let coef = self.layer_mix.values()[(h * la + j) * lv + l];
                     for t in 0..s {
                         for c in h * d..(h + 1) * d {
                             fused_k[(j * s + t) * da + c] += coef * kbar[t * da + c];
