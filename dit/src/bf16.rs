@@ -416,7 +416,16 @@ impl RowTile<'_> {
     #[inline]
     pub fn put_bits(&mut self, i: usize, k0: usize, bits: &[u16]) {
         for_each_run(i, k0, bits.len(), |at, off, n| {
-            self.dst[at..at + n].copy_from_slice(&bits[off..off + n]);
+            if let (Ok(dst), Ok(src)) = (
+                <&mut [u16; K_STEP]>::try_from(&mut self.dst[at..at + n]),
+                <&[u16; K_STEP]>::try_from(&bits[off..off + n]),
+            ) {
+                // A whole step: a copy of known length, inlined (a call to memmove per 64
+                // bytes took a tenth of the docking's projections).
+                *dst = *src;
+            } else {
+                self.dst[at..at + n].copy_from_slice(&bits[off..off + n]);
+            }
         });
     }
 

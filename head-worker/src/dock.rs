@@ -12,7 +12,11 @@
 //! cache as it lies in shared memory, K on one thread and V on the other, on [`dit::mix`]'s kernel:
 //! the RoPE undone in registers, the rows streamed to memory), then project per head with the
 //! packed kernel reading the mixed rows in place (the threads split the heads), gather each fused
-//! row from the heads' blocks and norm and re-rotate it while in cache. The mixed matrices are stored token-major, each
+//! row from the heads' blocks and norm and re-rotate it while in cache. At bf16 precision the
+//! mix's coefficients are bf16 (over a bf16 cache the mix multiplies the bf16 values as they
+//! are, `VDPBF16PS`) and the mixed matrices are bf16: the projections round their input to bf16
+//! as they pack it, so the mix rounds it instead and the matrices take half the bytes (29 MB
+//! written and read at the paper shape instead of 58). The mixed matrices are stored token-major, each
 //! token's `[H_a·L_a, D'_v]` block contiguous and 64-byte aligned, and the blocks 16 floats
 //! further apart than their size, so that a head's rows, one per token, never lie a multiple of
 //! 4 KiB apart (rows that do all fall in one L1 set) and the projection reads them with no re-lay.
@@ -553,6 +557,18 @@ impl Dock {
     /// `W [D'_a, D'_v]` row-major from its per-head panels.
     fn w_rows(&self, heads: &[Weight]) -> Vec<f32> {
         heads.iter().flat_map(Weight::to_row_major).collect()
+    }
+
+    /// Bytes of the mixed matrices of K and V in their dtype (f32, or bf16 at bf16 precision):
+    /// each written once and read once a frame.
+    pub fn mixed_bytes(&self) -> usize {
+        let (ha, la) = (self.cfg.num_heads, self.cfg.num_layers);
+        let values = 2 * ha * la * self.tokens() * self.hub.kv_dim() as usize;
+        values
+            * match self.mixed_k {
+                Mixed::F32(_) => 4,
+                Mixed::Bf16(_) => 2,
+            }
     }
 
     /// Bytes of `dock.w_k` and `dock.w_v`.

@@ -541,7 +541,6 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     // Bytes: the fast path reads every layer's K and V once, writes and re-reads the mixed
     // matrices, and reads W_k, W_v once; the literal path reads the cache and W_k, W_v per layer.
     let kv_bytes = layout.kv_len() as f64 * 2.0;
-    let mixed = (2 * cfg.num_heads * cfg.num_layers * layout.section_len() * 4) as f64;
     // Every stage in both precisions, side by side (DESIGN §11), each against its own ceiling.
     for precision in [Precision::F32, Precision::Bf16] {
         let mut seeded = dit::Seeded::new(0);
@@ -550,6 +549,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         let n = head.dock.fused_len();
         let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
         let dock_w = head.dock.weight_bytes() as f64;
+        let mixed = head.dock.mixed_bytes() as f64;
         // From an f32 cache and from a bf16 cache, alternating (DESIGN §11: `kv_dtype`).
         let views = [&view_f32, &view];
         let (fast_f32, fast, bf16_over_f32) =
