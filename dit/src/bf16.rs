@@ -95,8 +95,9 @@ pub fn store_bf16_on(variant: crate::kernels::Variant, src: &[f32], dst: &mut [u
 }
 
 /// 16 f32 rounded to bf16 as [`to_bf16`] rounds them, each in the low 16 bits of its 32-bit lane
-/// (the high bits zero): `b + 0x7fff + ((b >> 16) & 1)`, `>> 16`; NaN lanes (rare: a blend only
-/// where the vector has one) `(b >> 16) | 0x40`.
+/// (the high bits zero): `b + 0x7fff + ((b >> 16) & 1)`, `>> 16`, and NaN lanes `(b >> 16) |
+/// 0x40`, blended in with no branch (a branch per register would keep the mix's loops over its
+/// accumulators rolled, the accumulators then on the stack).
 ///
 /// # Safety
 /// The CPU must have AVX-512F.
@@ -111,36 +112,6 @@ pub(crate) unsafe fn round_x16(x: std::arch::x86_64::__m512) -> std::arch::x86_6
     let biased = _mm512_add_epi32(_mm512_add_epi32(b, _mm512_set1_epi32(0x7fff)), odd);
     let rounded = _mm512_srli_epi32::<16>(biased);
     let is_nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
-    if is_nan == 0 {
-        rounded
-    } else {
-        _mm512_mask_blend_epi32(
-            is_nan,
-            rounded,
-            _mm512_or_si512(top, _mm512_set1_epi32(0x40)),
-        )
-    }
-}
-
-/// [`round_x16`] with no branch (the NaN lanes always blended): for a kernel's unrolled loop over
-/// its accumulators, which a branch per register would keep rolled (its registers then live on
-/// the stack).
-///
-/// # Safety
-/// The CPU must have AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-pub(crate) unsafe fn round_x16_branchless(
-    x: std::arch::x86_64::__m512,
-) -> std::arch::x86_64::__m512i {
-    use std::arch::x86_64::*;
-    let b = _mm512_castps_si512(x);
-    let top = _mm512_srli_epi32::<16>(b);
-    let odd = _mm512_and_si512(top, _mm512_set1_epi32(1));
-    let biased = _mm512_add_epi32(_mm512_add_epi32(b, _mm512_set1_epi32(0x7fff)), odd);
-    let rounded = _mm512_srli_epi32::<16>(biased);
-    let is_nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
     _mm512_mask_blend_epi32(
         is_nan,
         rounded,
@@ -148,7 +119,7 @@ pub(crate) unsafe fn round_x16_branchless(
     )
 }
 
-/// [`round_x16`] over 8 lanes.
+/// [`round_x16`] over 8 lanes (NaN lanes blended only where the vector has one).
 ///
 /// # Safety
 /// The CPU must have AVX2.

@@ -268,13 +268,22 @@ pub fn mix_rows_on(
             // channels (none at the paper shape) run on the portable loop.
             let whole = width / 16 * 16;
             let body = Mix { width: whole, ..m };
-            for (r0, r) in crate::even_runs(rows, MAX_ROWS) {
+            // The VDPBF16PS kernel takes two chunks a pass where the width allows, so that each
+            // broadcast coefficient pair feeds two products (half the rows a group).
+            let chunks = if dot && pairs.is_some() && whole.is_multiple_of(32) {
+                2
+            } else {
+                1
+            };
+            for (r0, r) in crate::even_runs(rows, MAX_ROWS / chunks) {
                 let dst = out.at(r0 * out_stride);
                 match pairs {
                     // SAFETY: AVX512-BF16 is present (`available` checked it just above); rows
                     // r0..r0 + r of the pairs and of out lie inside them (the weights' shape, and
-                    // asserted above), and x's layer rows do.
-                    Some(pairs) if dot => unsafe { body.avx512_dot(r, (&pairs[r0..], rows), dst) },
+                    // asserted above), and x's layer rows do; whole is a multiple of 16·chunks.
+                    Some(pairs) if dot => unsafe {
+                        body.avx512_dot(r, chunks, (&pairs[r0..], rows), dst)
+                    },
                     _ => {
                         let group = Mix {
                             a: &m.a[r0 * layers..],
@@ -369,7 +378,7 @@ macro_rules! finish_x16 {
             OutPtr::Bf16(base) => {
                 for (i, s) in $acc.iter().enumerate() {
                     let dst = base.wrapping_add(i * mix.out_stride + c);
-                    let bits = _mm512_cvtepi32_epi16(crate::bf16::round_x16_branchless(*s));
+                    let bits = _mm512_cvtepi32_epi16(crate::bf16::round_x16(*s));
                     // SAFETY: as above (32 bytes of bf16 at c).
                     unsafe {
                         if aligned[i] {
@@ -473,13 +482,14 @@ impl Mix<'_> {
     /// The CPU must have AVX-512F and AVX512-BF16; x is bf16; `pairs` holds the rows' pairs;
     /// x and `out` as asserted by [`mix_rows`].
     #[cfg(target_arch = "x86_64")]
-    unsafe fn avx512_dot(&self, rows: usize, pairs: (&[u32], usize), out: OutPtr) {
+    unsafe fn avx512_dot(&self, rows: usize, chunks: usize, pairs: (&[u32], usize), out: OutPtr) {
         macro_rules! by_rows {
             ($($r:literal)*) => {
-                match rows {
+                match (rows, chunks) {
                     // SAFETY: the caller's guarantees are the kernel's.
-                    $($r => unsafe { self.run_dot::<$r>(pairs, out) },)*
-                    _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows"),
+                    $(($r, 1) => unsafe { self.run_dot::<$r, 1>(pairs, out) },)*
+                    $(($r, 2) if $r <= MAX_ROWS / 2 => unsafe { self.run_dot::<$r, 2>(pairs, out) },)*
+                    _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows of one chunk, half of two"),
                 }
             };
         }
@@ -547,29 +557,35 @@ impl Mix<'_> {
         }
     }
 
-    /// The `VDPBF16PS` kernel: per 16 channels and pair of layers, the two layers' bf16 values
-    /// of each channel packed into one 32-bit lane (layer 2p low, as the coefficient pairs) and
-    /// one `VDPBF16PS` per row against the row's broadcast pair; an odd last layer pairs with a
-    /// zero.
+    /// The `VDPBF16PS` kernel: per `C` chunks of 16 channels and pair of layers, the two layers'
+    /// bf16 values of each channel packed into one 32-bit lane (layer 2p low, as the coefficient
+    /// pairs), and per row one broadcast of its pair and one `VDPBF16PS` per chunk; an odd last
+    /// layer pairs with a zero. With `C = 2` (8 rows at most) each broadcast feeds two products:
+    /// side by side at the paper shape (`head_profile mix`, bf16 cache, four alternations) the
+    /// mix took 6.1-6.7 ms against 6.5-7.6 ms with one chunk of 16 rows.
     ///
     /// # Safety
-    /// The CPU must have AVX-512F and AVX512-BF16; x is bf16; `width` is a multiple of 16;
-    /// `pairs` holds pair p of row i at `p · stride + i` (`stride >= R`); `out` holds `R` rows of `width` values `out_stride`
-    /// apart, x `layers` rows (asserted by [`mix_rows`]).
+    /// The CPU must have AVX-512F and AVX512-BF16; x is bf16; `width` is a multiple of `16·C`;
+    /// `pairs` holds pair p of row i at `p · stride + i` (`stride >= R`); `out` holds `R` rows of
+    /// `width` values `out_stride` apart, x `layers` rows (asserted by [`mix_rows`]).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bf16")]
-    unsafe fn run_dot<const R: usize>(&self, (pairs, stride): (&[u32], usize), out: OutPtr) {
+    unsafe fn run_dot<const R: usize, const C: usize>(
+        &self,
+        (pairs, stride): (&[u32], usize),
+        out: OutPtr,
+    ) {
         use std::arch::x86_64::*;
         let half = self.layers.div_ceil(2);
         assert!(stride >= R && (half == 0 || pairs.len() >= (half - 1) * stride + R));
-        assert!(self.width.is_multiple_of(16));
+        assert!((C == 1 || C == 2) && self.width.is_multiple_of(16 * C));
         let KvValues::Bf16(x) = self.x else {
             unreachable!("the VDPBF16PS mix reads a bf16 cache")
         };
         let (xb, pp) = (x.as_ptr(), pairs.as_ptr());
         let aligned = self.streamed::<R>(out);
-        for c in (0..self.width).step_by(16) {
-            let mut acc = [_mm512_setzero_ps(); R];
+        for c in (0..self.width).step_by(16 * C) {
+            let mut acc = [[_mm512_setzero_ps(); R]; C];
             for p in 0..half {
                 let (l0, l1) = (2 * p, 2 * p + 1);
                 for l in [l0, l1].into_iter().filter(|&l| l < self.layers) {
@@ -579,30 +595,36 @@ impl Mix<'_> {
                             .cast(),
                     );
                 }
-                // SAFETY: layers l0 (and l1 where it exists) < layers, channels c..c + 16: inside
-                // x (the caller checked the rows).
-                let both = unsafe {
-                    let load = |l: usize| _mm256_loadu_si256(xb.add(l * self.x_stride + c).cast());
-                    let even = _mm512_cvtepu16_epi32(load(l0));
-                    if l1 < self.layers {
-                        let odd = load(l1);
-                        let odd = _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(odd));
-                        _mm512_or_si512(even, odd)
+                // SAFETY: layers l0 (and l1 where it exists) < layers, channels c..c + 16·C:
+                // inside x (the caller checked the rows).
+                let both: [__m512bh; C] = std::array::from_fn(|k| unsafe {
+                    let at = |l: usize| xb.add(l * self.x_stride + c + 16 * k);
+                    let even = _mm512_cvtepu16_epi32(_mm256_loadu_si256(at(l0).cast()));
+                    let both = if l1 < self.layers {
+                        let odd = _mm512_cvtepu16_epi32(_mm256_loadu_si256(at(l1).cast()));
+                        _mm512_or_si512(even, _mm512_slli_epi32::<16>(odd))
                     } else {
                         even
-                    }
-                };
-                let both: __m512bh = std::mem::transmute(both);
+                    };
+                    std::mem::transmute::<__m512i, __m512bh>(both)
+                });
                 // Pair p of every row: R values side by side.
                 let row_pairs = pp.wrapping_add(p * stride);
-                for (i, s) in acc.iter_mut().enumerate() {
+                // Row i's pair feeds acc[k][i] of every chunk k: an index over both dimensions.
+                #[allow(clippy::needless_range_loop)]
+                for i in 0..R {
                     // SAFETY: i < R and p < half: inside pairs (asserted above).
                     let pair = unsafe { *row_pairs.add(i) };
                     let coef: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair as i32));
-                    *s = _mm512_dpbf16_ps(*s, coef, both);
+                    for k in 0..C {
+                        acc[k][i] = _mm512_dpbf16_ps(acc[k][i], coef, both[k]);
+                    }
                 }
             }
-            finish_x16!(self, acc, c, out, &aligned);
+            finish_x16!(self, acc[0], c, out, &aligned);
+            if C == 2 {
+                finish_x16!(self, acc[C - 1], c + 16, out, &aligned);
+            }
         }
         if self.stream {
             // Streamed stores are weakly ordered: fence them before another thread reads.
