@@ -335,13 +335,13 @@ enum Kernel {
 
 /// The end of 16 channels `$c..` of the accumulators `$acc` (one per row of `$mix`'s out): the
 /// rotation undone in registers, then each row stored in out's dtype (streamed where `$aligned`
-/// says). A macro, not a function, so that the accumulators stay in the registers of the
+/// says; bf16 rounded by `$to_bf16`). A macro, not a function, so that the accumulators stay in the registers of the
 /// AVX-512 kernel it ends (a call would take them through memory). Inside an `unsafe` AVX-512F
 /// function whose `out` holds the rows' `width` values `out_stride` apart, with `$c + 16 <=
 /// width`, `$c` a multiple of 16.
 #[cfg(target_arch = "x86_64")]
 macro_rules! finish_x16 {
-    ($mix:expr, $acc:expr, $c:expr, $out:expr, $aligned:expr) => {{
+    ($mix:expr, $acc:expr, $c:expr, $out:expr, $aligned:expr, $to_bf16:path) => {{
         let (mix, c, out, aligned): (&Mix<'_>, usize, OutPtr, &[bool]) = ($mix, $c, $out, $aligned);
         debug_assert!(c + 16 <= mix.width);
         if let Some(r) = mix.rot {
@@ -378,7 +378,7 @@ macro_rules! finish_x16 {
             OutPtr::Bf16(base) => {
                 for (i, s) in $acc.iter().enumerate() {
                     let dst = base.wrapping_add(i * mix.out_stride + c);
-                    let bits = _mm512_cvtepi32_epi16(crate::bf16::round_x16(*s));
+                    let bits = $to_bf16(*s);
                     // SAFETY: as above (32 bytes of bf16 at c).
                     unsafe {
                         if aligned[i] {
@@ -549,12 +549,37 @@ impl Mix<'_> {
                     *s = _mm512_fmadd_ps(coef, xv, *s);
                 }
             }
-            finish_x16!(self, acc, c, out, &aligned);
+            finish_x16!(self, acc, c, out, &aligned, Self::bits_x16);
         }
         if self.stream {
             // Streamed stores are weakly ordered: fence them before another thread reads.
             _mm_sfence();
         }
+    }
+
+    /// 16 sums as bf16 bits, rounded as [`to_bf16`] rounds them.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn bits_x16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m256i {
+        // SAFETY: the CPU has AVX-512F (the caller's guarantee).
+        std::arch::x86_64::_mm512_cvtepi32_epi16(unsafe { crate::bf16::round_x16(x) })
+    }
+
+    /// 16 sums as bf16 bits by `VCVTNEPS2BF16`, one instruction: to nearest even and NaN quieted
+    /// as [`to_bf16`] does, f32 denormals (below 1.2e-38) to zero.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F and AVX512-BF16.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    #[inline]
+    unsafe fn bits_x16_cvtne(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m256i {
+        // SAFETY: __m256bh and __m256i are both 32 bytes of plain bits.
+        unsafe { std::mem::transmute(std::arch::x86_64::_mm512_cvtneps_pbh(x)) }
     }
 
     /// The `VDPBF16PS` kernel: per `C` chunks of 16 channels and pair of layers, the two layers'
@@ -621,9 +646,16 @@ impl Mix<'_> {
                     }
                 }
             }
-            finish_x16!(self, acc[0], c, out, &aligned);
+            finish_x16!(self, acc[0], c, out, &aligned, Self::bits_x16_cvtne);
             if C == 2 {
-                finish_x16!(self, acc[C - 1], c + 16, out, &aligned);
+                finish_x16!(
+                    self,
+                    acc[C - 1],
+                    c + 16,
+                    out,
+                    &aligned,
+                    Self::bits_x16_cvtne
+                );
             }
         }
         if self.stream {
