@@ -4,8 +4,11 @@
 //! optional pairwise rotation (the 3D RoPE's undo) applied while the sums are in registers.
 //!
 //! Why a kernel of its own: the mix reads the whole cache (72 MB at the paper shape in f32) and
-//! writes 80 % of that, so it is bound by memory; faer's small-matrix GEMM wrote the rows through
-//! the caches (each line read for ownership first) and the undo re-read them. Here the AVX-512
+//! writes 80 % of that; faer's small-matrix GEMM wrote the rows through the caches (each line read
+//! for ownership first) and the undo re-read them. With those passes gone, the kernel's own
+//! instructions bound it: each output value takes only 30 multiply-adds (one per hub layer) and
+//! then its rounding and store; on one thread it mixes K's 98 tokens as fast from rows kept hot
+//! as from the cache (`cargo run --release -p dit --example mix_time`). Here the AVX-512
 //! kernel keeps up to 16 output rows of 16 values in registers over all layers, undoes the
 //! rotation there, and can stream the results to memory (non-temporal stores: no read for
 //! ownership, no eviction of the cache that the next step reads).
