@@ -117,11 +117,6 @@ impl MixWeights {
     pub fn layers(&self) -> usize {
         self.layers
     }
-
-    /// Whether they are bf16.
-    pub fn is_bf16(&self) -> bool {
-        self.pairs.is_some()
-    }
 }
 
 /// Where a mix writes its sums: f32, or rounded to bf16 ([`to_bf16`]'s bits).
@@ -236,17 +231,6 @@ pub fn mix_rows_on(
     if rows == 0 || width == 0 {
         return;
     }
-    // The bf16 products where both operands are bf16 and the table asks for them.
-    let pairs = match (&a.pairs, x) {
-        (Some(p), KvValues::Bf16(_)) => Some(&p[..]),
-        _ => None,
-    };
-    let variant = match (pairs, dot) {
-        (Some(_), Bf16Variant::Avx512Bf16 | Bf16Variant::Amx) => Kernel::Dot,
-        (Some(_), Bf16Variant::Avx2) => Kernel::Widen(Variant::Avx2),
-        (Some(_), Bf16Variant::Portable) => Kernel::Widen(Variant::Portable),
-        (None, _) => Kernel::Widen(variant),
-    };
     let m = Mix {
         a: &a.values,
         layers,
@@ -259,13 +243,22 @@ pub fn mix_rows_on(
     };
     #[cfg(target_arch = "x86_64")]
     {
-        let widen = match variant {
-            Kernel::Widen(v) => v,
-            // VDPBF16PS absent: the widening kernel of the best f32 variant.
-            Kernel::Dot => Variant::available_all().last().unwrap_or(Variant::Portable),
+        // Both operands bf16: the bf16 coefficients' pairs, read by VDPBF16PS where the table
+        // asks for it and the CPU has it; else the widening kernel of the table's choice (the
+        // best f32 one where VDPBF16PS was asked for and is absent).
+        let pairs = match (&a.pairs, x) {
+            (Some(p), KvValues::Bf16(_)) => Some(&p[..]),
+            _ => None,
         };
-        let dot = matches!(variant, Kernel::Dot) && Bf16Variant::Avx512Bf16.available();
-        if dot || (widen == Variant::Avx512 && widen.available()) {
+        let asks_dot = matches!(dot, Bf16Variant::Avx512Bf16 | Bf16Variant::Amx);
+        let dot_pairs = pairs.filter(|_| asks_dot && Bf16Variant::Avx512Bf16.available());
+        let widen = match (pairs, dot) {
+            (None, _) => variant,
+            (Some(_), Bf16Variant::Avx2) => Variant::Avx2,
+            (Some(_), Bf16Variant::Portable) => Variant::Portable,
+            (Some(_), _) => Variant::available_all().last().unwrap_or(Variant::Portable),
+        };
+        if dot_pairs.is_some() || (widen == Variant::Avx512 && widen.available()) {
             // The AVX-512 kernels run whole chunks of 16 channels (no tail code in their loops,
             // which would keep them rolled, the accumulators on the stack); the last width % 16
             // channels (none at the paper shape) run on the portable loop.
@@ -273,20 +266,18 @@ pub fn mix_rows_on(
             let body = Mix { width: whole, ..m };
             // The VDPBF16PS kernel takes two chunks a pass where the width allows, so that each
             // broadcast coefficient pair feeds two products (half the rows a group).
-            let chunks = if dot && pairs.is_some() && whole.is_multiple_of(32) {
+            let chunks = if dot_pairs.is_some() && whole.is_multiple_of(32) {
                 2
             } else {
                 1
             };
             for (r0, r) in crate::even_runs(rows, MAX_ROWS / chunks) {
                 let dst = out.at(r0 * out_stride);
-                match pairs {
+                match dot_pairs {
                     // SAFETY: AVX512-BF16 is present (`available` checked it just above); rows
                     // r0..r0 + r of the pairs and of out lie inside them (the weights' shape, and
                     // asserted above), and x's layer rows do; whole is a multiple of 16·chunks.
-                    Some(pairs) if dot => unsafe {
-                        body.avx512_dot(r, chunks, (&pairs[r0..], rows), dst)
-                    },
+                    Some(pairs) => unsafe { body.avx512_dot(r, chunks, (&pairs[r0..], rows), dst) },
                     _ => {
                         let group = Mix {
                             a: &m.a[r0 * layers..],
@@ -323,25 +314,16 @@ pub fn mix_rows_on(
             return;
         }
     }
-    let _ = variant;
+    let _ = (variant, dot);
     m.portable(rows, &mut out);
-}
-
-/// Which body a mix runs.
-#[derive(Clone, Copy)]
-enum Kernel {
-    /// `VDPBF16PS` over bf16 coefficients and a bf16 cache.
-    Dot,
-    /// The f32 multiply-adds of this variant (bf16 operands widened).
-    Widen(Variant),
 }
 
 /// The end of 16 channels `$c..` of the accumulators `$acc` (one per row of `$mix`'s out): the
 /// rotation undone in registers, then each row stored in out's dtype (streamed where `$aligned`
-/// says; bf16 rounded by `$to_bf16`). A macro, not a function, so that the accumulators stay in the registers of the
-/// AVX-512 kernel it ends (a call would take them through memory). Inside an `unsafe` AVX-512F
-/// function whose `out` holds the rows' `width` values `out_stride` apart, with `$c + 16 <=
-/// width`, `$c` a multiple of 16.
+/// says; bf16 rounded by `$to_bf16`). A macro, not a function, so that the accumulators stay in
+/// the registers of the AVX-512 kernel it ends (a call would take them through memory). Inside
+/// an `unsafe` AVX-512F function whose `out` holds the rows' `width` values `out_stride` apart,
+/// with `$c + 16 <= width`, `$c` a multiple of 16.
 #[cfg(target_arch = "x86_64")]
 macro_rules! finish_x16 {
     ($mix:expr, $acc:expr, $c:expr, $out:expr, $aligned:expr, $to_bf16:path) => {{

@@ -1,7 +1,8 @@
 //! Runs one stage of the paper-shape action head in a loop, for `perf record`:
 //! `cargo run --release -p head-worker --example head_profile -- STAGE [iters]`, STAGE one of
-//! fuse | mix (the docking's layer mix alone) | fuse_stream (mix streamed vs stored, alternating) | sample | run | run_parts (run against
-//! fuse + sample timed apart, alternating) | linears | attention; `PRECISION=f32` for the f32
+//! fuse | mix (the docking's layer mix alone) | fuse_stream (mix streamed vs stored,
+//! alternating) | sample | run | run_parts (run against fuse + sample timed apart, alternating)
+//! | linears | attention; `PRECISION=f32` for the f32
 //! path (default bf16), `KV=f32` for an f32 cache (default bf16).
 use head_worker::heads::action::{ActionConfig, ActionHead};
 use std::time::Instant;

@@ -16,10 +16,10 @@
 //! mix's coefficients are bf16 (over a bf16 cache the mix multiplies the bf16 values as they
 //! are, `VDPBF16PS`) and the mixed matrices are bf16: the projections round their input to bf16
 //! as they pack it, so the mix rounds it instead and the matrices take half the bytes (29 MB
-//! written and read at the paper shape instead of 58). The mixed matrices are stored token-major, each
-//! token's `[H_a·L_a, D'_v]` block contiguous and 64-byte aligned, and the blocks 16 floats
-//! further apart than their size, so that a head's rows, one per token, never lie a multiple of
-//! 4 KiB apart (rows that do all fall in one L1 set) and the projection reads them with no re-lay.
+//! written and read at the paper shape instead of 58). The mixed matrices are stored
+//! token-major, each token's `[H_a·L_a, D'_v]` block contiguous and 64-byte aligned, and the
+//! blocks 64 bytes further apart than their size, so that a head's rows, one per token, never lie
+//! a multiple of 4 KiB apart (rows that do all fall in one L1 set) and the projection reads them with no re-lay.
 //!
 //! Measured side by side at the paper shape (`wamctl bench head`, alternating builds, 2026-12): the
 //! mix on its own kernel took 12-17 ms where faer's GEMM and the undo pass took 17-25 ms
@@ -206,30 +206,27 @@ impl Dock {
         let w_k = per_head("dock.w_k")?;
         let w_v = per_head("dock.w_v")?;
         let bf16 = w.precision() == Precision::Bf16;
-        let (rows, one_hot) = (ha * la, |i: usize| i % lv == lv - 1);
+        let rows = ha * la;
+        let init = Init::Const(1.0 / lv as f32);
         let layer_mix = match (cfg.fusion, bf16) {
             (Fusion::KvFusion, false) => {
-                let a = w.tensor(
-                    "dock.layer_mix",
-                    &[ha, la, lv],
-                    Init::Const(1.0 / lv as f32),
-                )?;
-                MixWeights::f32(a, rows, lv)
+                MixWeights::f32(w.tensor("dock.layer_mix", &[ha, la, lv], init)?, rows, lv)
             }
             (Fusion::KvFusion, true) => {
-                let init = Init::Const(1.0 / lv as f32);
                 let a = w.tensor_bf16("dock.layer_mix", &[ha, la, lv], init)?;
                 MixWeights::bf16(&a, rows, lv)
             }
-            (Fusion::FinalLayer, false) => {
-                let a = (0..rows * lv).map(|i| f32::from(u8::from(one_hot(i))));
-                MixWeights::f32(a.collect(), rows, lv)
-            }
-            (Fusion::FinalLayer, true) => {
-                let a: Vec<u16> = (0..rows * lv)
-                    .map(|i| dit::bf16::to_bf16(f32::from(u8::from(one_hot(i)))))
+            (Fusion::FinalLayer, _) => {
+                // A one-hot on the last hub layer: exact in either dtype.
+                let a: Vec<f32> = (0..rows * lv)
+                    .map(|i| if i % lv == lv - 1 { 1.0 } else { 0.0 })
                     .collect();
-                MixWeights::bf16(&a, rows, lv)
+                if bf16 {
+                    let bits: Vec<u16> = a.iter().map(|&v| dit::bf16::to_bf16(v)).collect();
+                    MixWeights::bf16(&bits, rows, lv)
+                } else {
+                    MixWeights::f32(a, rows, lv)
+                }
             }
         };
         let norm_k = w.tensor("dock.norm_k.weight", &[la, da], Init::Const(1.0))?;
