@@ -485,7 +485,101 @@ pub fn matmul_bf16_gather(
         out,
         stride: out_stride,
     }];
-    product(variant, rows, &pack, &mut outs, par);
+    product(variant, rows, XInput::Pack(&pack), &mut outs, par);
+}
+
+/// [`matmul_bf16`] of an x already in bf16 (`x_bits`, rows `x_stride` values apart): the
+/// docking's mixed matrices. On the AVX512-BF16 kernel, where `in_dim` is a whole number of
+/// [`K_STEP`]s, the kernel broadcasts each row's pairs from where they lie and nothing is
+/// packed; elsewhere the rows are copied into A tiles as they are (the AMX tiles' layout). The
+/// same sums either way, bit for bit.
+pub fn matmul_bf16_bits(
+    (x_bits, x_stride): (&[u16], usize),
+    rows: usize,
+    w: &PackedBf16,
+    bias: Option<&[f32]>,
+    (out, out_stride): (&mut [f32], usize),
+    par: Par,
+) {
+    let variant = crate::kernels::table().products_bf16;
+    matmul_bf16_bits_on(
+        variant,
+        (x_bits, x_stride),
+        rows,
+        w,
+        bias,
+        (out, out_stride),
+        par,
+    );
+}
+
+/// [`matmul_bf16_bits`] on one variant of the family (the portable loop where the CPU lacks it).
+pub fn matmul_bf16_bits_on(
+    variant: Bf16Variant,
+    (x_bits, x_stride): (&[u16], usize),
+    rows: usize,
+    w: &PackedBf16,
+    bias: Option<&[f32]>,
+    (out, out_stride): (&mut [f32], usize),
+    par: Par,
+) {
+    let k = w.in_dim;
+    assert!(
+        x_stride >= k && (rows == 0 || x_bits.len() >= (rows - 1) * x_stride + k),
+        "matmul_bf16_bits: x holds {} values, not {rows} rows of {k} at stride {x_stride}",
+        x_bits.len()
+    );
+    let mut outs = [Out {
+        w,
+        bias,
+        out,
+        stride: out_stride,
+    }];
+    let x = XInput::Bits {
+        bits: x_bits,
+        stride: x_stride,
+    };
+    product(variant, rows, x, &mut outs, par);
+}
+
+/// What [`product`] multiplies: a packer that writes each row tile, or bf16 rows as they lie.
+#[derive(Clone, Copy)]
+enum XInput<'a> {
+    /// `pack(rt, dst)` writes row tile `rt`'s A tiles (all `k_pad` positions of all 16 rows).
+    Pack(&'a (dyn Fn(usize, &mut [u16]) + Sync)),
+    /// Rows of `in_dim` bf16 values, `stride` apart.
+    Bits { bits: &'a [u16], stride: usize },
+}
+
+/// Where the kernels read x from: the packed A tiles ([`x_tile`]), or bf16 rows in place (the
+/// AVX512-BF16 kernel only, `in_dim` a multiple of [`K_STEP`], so that no step needs padding).
+#[derive(Clone, Copy)]
+enum XSource<'a> {
+    Tiles(&'a [u16]),
+    Rows { bits: &'a [u16], stride: usize },
+}
+
+impl XSource<'_> {
+    /// Row `r` from position `k` (a multiple of [`K_STEP`]) on, `steps` = `k_pad / K_STEP`;
+    /// the row's next step lies [`XSource::step_len`] values further.
+    #[inline(always)]
+    fn row_at(&self, r: usize, k: usize, steps: usize) -> *const u16 {
+        match *self {
+            XSource::Tiles(xb) => {
+                xb[x_tile(r / TILE_ROWS, k / K_STEP, steps) + (r % TILE_ROWS) * K_STEP..].as_ptr()
+            }
+            XSource::Rows { bits, stride } => bits[r * stride + k..].as_ptr(),
+        }
+    }
+
+    /// Values from one step of a row to its next.
+    #[inline(always)]
+    fn step_len(&self) -> usize {
+        match self {
+            XSource::Tiles(_) => TILE_ROWS * K_STEP,
+            XSource::Rows { .. } => K_STEP,
+        }
+    }
 }
 
 /// One product of [`matmul_bf16_shared`]: its weight, bias and output (rows `stride` apart).
@@ -534,19 +628,12 @@ fn shared_on(
         }
         tile.zero_padding(present, k, k_pad);
     };
-    product(variant, rows, &pack, outs, par);
+    product(variant, rows, XInput::Pack(&pack), outs, par);
 }
 
-/// The products of every entry once x's packing is chosen: `pack(rt, dst)` writes row tile
-/// `rt`'s A tiles (all `k_pad` positions of all 16 rows), once for all of `outs` (which share
-/// `in_dim`).
-fn product(
-    variant: Bf16Variant,
-    rows: usize,
-    pack: &(dyn Fn(usize, &mut [u16]) + Sync),
-    outs: &mut [Out<'_>],
-    par: Par,
-) {
+/// The products of every entry of `outs` (which share `in_dim`) over one x: packed once for all
+/// of them, or read in place ([`XInput::Bits`] on the AVX512-BF16 kernel).
+fn product(variant: Bf16Variant, rows: usize, x: XInput<'_>, outs: &mut [Out<'_>], par: Par) {
     for o in outs.iter() {
         let n = o.w.out_dim;
         assert!(o.bias.is_none_or(|b| b.len() == n), "bias is not [{n}]");
@@ -583,11 +670,43 @@ fn product(
         Bf16Variant::Portable
     };
     let rows_pad = rows.next_multiple_of(TILE_ROWS);
+    // bf16 rows are read where they lie by the kernel that broadcasts them pair by pair; the AMX
+    // kernel loads whole A tiles and the others read the tiles' layout: for them the rows are
+    // copied in.
+    let in_place = match x {
+        XInput::Bits { bits, stride }
+            if variant == Bf16Variant::Avx512Bf16 && k.is_multiple_of(K_STEP) =>
+        {
+            Some(XSource::Rows { bits, stride })
+        }
+        _ => None,
+    };
+    let copy_bits;
+    let pack: &(dyn Fn(usize, &mut [u16]) + Sync) = match x {
+        XInput::Pack(pack) => pack,
+        XInput::Bits { bits, stride } => {
+            copy_bits = move |rt: usize, dst: &mut [u16]| {
+                let mut tile = RowTile { dst };
+                let present = rows.saturating_sub(rt * TILE_ROWS).min(TILE_ROWS);
+                for i in 0..present {
+                    let r = rt * TILE_ROWS + i;
+                    tile.put_bits(i, 0, &bits[r * stride..r * stride + k]);
+                }
+                tile.zero_padding(present, k, k_pad);
+            };
+            &copy_bits
+        }
+    };
     SCRATCH.with(|cell| {
         let mut scratch = cell.borrow_mut();
         let (xb, acc) = &mut *scratch;
         let n_pad_max = outs.iter().map(|o| o.w.n_pad).max().unwrap_or(0);
-        let (xb_len, acc_len) = (rows_pad * k_pad, rows_pad * n_pad_max);
+        let xb_len = if in_place.is_some() {
+            0
+        } else {
+            rows_pad * k_pad
+        };
+        let acc_len = rows_pad * n_pad_max;
         if xb.len() < xb_len {
             xb.resize(xb_len, 0);
         }
@@ -610,12 +729,13 @@ fn product(
         let row_tiles = rows_pad / TILE_ROWS;
         let tile_len = steps * TILE_ROWS * K_STEP;
         let pack = |(rt, dst): (usize, &mut [u16])| pack(rt, dst);
-        if threads > 1 && row_tiles > 1 {
+        if in_place.is_some() {
+        } else if threads > 1 && row_tiles > 1 {
             xb.par_chunks_mut(tile_len).enumerate().for_each(pack);
         } else {
             xb.chunks_mut(tile_len).enumerate().for_each(pack);
         }
-        let xb = &*xb;
+        let x = in_place.unwrap_or(XSource::Tiles(&*xb));
         for o in outs.iter_mut() {
             let (w, bias, out_stride) = (o.w, o.bias, o.stride);
             if w.out_dim == 0 {
@@ -666,7 +786,7 @@ fn product(
                         }
                     }
                     let direct = (direct_tiles > 0).then_some((dst, out_stride, direct_tiles));
-                    blocks_product(variant, xb, rows, w, acc, direct, &part);
+                    blocks_product(variant, x, rows, w, acc, direct, &part);
                     epilogue(rows, w, bias, acc, (dst, out_stride), &part, direct_end);
                 }
             };
@@ -766,7 +886,7 @@ fn acc_tile(nb: usize, rt: usize, t: usize, row_tiles: usize) -> usize {
 /// alone, already holding the bias) instead of `acc`.
 unsafe fn blocks_product(
     variant: Bf16Variant,
-    xb: &[u16],
+    x: XSource<'_>,
     rows: usize,
     w: &PackedBf16,
     acc: SharedOut,
@@ -774,6 +894,14 @@ unsafe fn blocks_product(
     part: &Part,
 ) {
     let row_tiles = rows.div_ceil(TILE_ROWS);
+    let xb = match x {
+        XSource::Tiles(xb) => xb,
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the caller's guarantees; rows in place come only with AVX512-BF16 (`product`).
+        XSource::Rows { .. } => return unsafe { dp::blocks(x, rows, w, acc.0, part) },
+        #[cfg(not(target_arch = "x86_64"))]
+        XSource::Rows { .. } => unreachable!("bf16 rows are read in place only by AVX512-BF16"),
+    };
     debug_assert!(xb.len() >= row_tiles * TILE_ROWS * w.k_pad);
     match variant {
         #[cfg(target_arch = "x86_64")]
@@ -781,7 +909,7 @@ unsafe fn blocks_product(
         Bf16Variant::Amx => unsafe { amx::blocks(xb, row_tiles, w, acc.0, direct, part) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above; the CPU has AVX512-BF16 (`available`).
-        Bf16Variant::Avx512Bf16 => unsafe { dp::blocks(xb, rows, row_tiles, w, acc.0, part) },
+        Bf16Variant::Avx512Bf16 => unsafe { dp::blocks(x, rows, w, acc.0, part) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above; the CPU has AVX2 and FMA (`available`).
         Bf16Variant::Avx2 => unsafe { avx2::blocks(xb, rows, row_tiles, w, acc.0, part) },
@@ -881,27 +1009,27 @@ mod dp {
     //! accumulators; per pair of `in_dim` steps, two weight registers (one B tile row each) and
     //! one broadcast pair of x per row.
     use super::{
-        acc_tile, x_tile, PackedBf16, Part, BLOCK, DP_ROWS, K_CHUNK, K_STEP, TILE, TILE_ROWS,
+        acc_tile, PackedBf16, Part, XSource, BLOCK, DP_ROWS, K_CHUNK, K_STEP, TILE, TILE_ROWS,
     };
     use std::arch::x86_64::*;
 
     /// # Safety
     /// As for `blocks_product`; the CPU has AVX-512F and AVX512-BF16.
     pub(super) unsafe fn blocks(
-        xb: &[u16],
+        x: XSource<'_>,
         rows: usize,
-        row_tiles: usize,
         w: &PackedBf16,
         acc: *mut f32,
         part: &Part,
     ) {
+        let row_tiles = rows.div_ceil(TILE_ROWS);
         let mine = part.rows(rows);
         let (first, rows) = (mine.start, mine.len());
         for c in 0..w.chunks() {
             for nb in part.blocks.clone() {
                 for (r0, r) in crate::even_runs(rows, DP_ROWS) {
                     // SAFETY: the caller's guarantees; rows first + r0.. + r lie inside rows.
-                    unsafe { block(xb, (first + r0, r), row_tiles, w, c, nb, acc) };
+                    unsafe { block(x, (first + r0, r), row_tiles, w, c, nb, acc) };
                 }
             }
         }
@@ -910,7 +1038,7 @@ mod dp {
     /// Rows `r0..r0 + rows` of block `nb`, chunk `c`.
     #[allow(clippy::too_many_arguments)]
     unsafe fn block(
-        xb: &[u16],
+        x: XSource<'_>,
         (r0, rows): (usize, usize),
         row_tiles: usize,
         w: &PackedBf16,
@@ -922,7 +1050,7 @@ mod dp {
             ($($n:literal)*) => {
                 match rows {
                     // SAFETY: the caller's guarantees.
-                    $($n => unsafe { block_rows::<$n>(xb, r0, row_tiles, w, c, nb, acc) },)*
+                    $($n => unsafe { block_rows::<$n>(x, r0, row_tiles, w, c, nb, acc) },)*
                     _ => unreachable!("row groups hold 1 to {DP_ROWS} rows"),
                 }
             };
@@ -932,7 +1060,7 @@ mod dp {
 
     #[target_feature(enable = "avx512f,avx512bf16")]
     unsafe fn block_rows<const R: usize>(
-        xb: &[u16],
+        x: XSource<'_>,
         r0: usize,
         row_tiles: usize,
         w: &PackedBf16,
@@ -945,12 +1073,9 @@ mod dp {
         let mut lo = [_mm512_setzero_ps(); R];
         let mut hi = [_mm512_setzero_ps(); R];
         let steps = w.k_pad / K_STEP;
-        // Row r's step s lies at xrows[r] + s·TILE_ROWS·K_STEP (see `x_tile`).
-        let xrows: [*const u16; R] = std::array::from_fn(|i| {
-            let r = r0 + i;
-            let at = x_tile(r / TILE_ROWS, k0 / K_STEP, steps) + (r % TILE_ROWS) * K_STEP;
-            xb[at..].as_ptr()
-        });
+        // Row r's step s lies at xrows[r] + s·step (packed tiles or the rows in place).
+        let step = x.step_len();
+        let xrows: [*const u16; R] = std::array::from_fn(|i| x.row_at(r0 + i, k0, steps));
         for s in 0..kc / K_STEP {
             for pair in 0..K_STEP / 2 {
                 // SAFETY: the group of step s lies inside the region (kc × 32 values), and each
@@ -961,7 +1086,7 @@ mod dp {
                     let w1: __m512bh = std::mem::transmute(_mm512_loadu_si512(at.add(TILE).cast()));
                     for i in 0..R {
                         let p = xrows[i]
-                            .add(s * TILE_ROWS * K_STEP + 2 * pair)
+                            .add(s * step + 2 * pair)
                             .cast::<i32>()
                             .read_unaligned();
                         let xv: __m512bh = std::mem::transmute(_mm512_set1_epi32(p));
@@ -1444,6 +1569,9 @@ mod tests {
                 (98, 96, 64),
                 (33, 2 * K_CHUNK + 72, 64),
                 (600, 200, 64),
+                // in_dim a whole number of steps: AVX512-BF16 reads bf16 rows in place.
+                (98, 3 * K_STEP, 128),
+                (13, 2 * K_CHUNK + K_STEP, 40),
             ])
             .collect();
         for &(rows, k, n) in &cases {
@@ -1461,6 +1589,8 @@ mod tests {
             for r in 0..rows {
                 strided[r * xs..r * xs + k].copy_from_slice(&x[r * k..(r + 1) * k]);
             }
+            // NaN past each row: a kernel reading past in_dim would spread it.
+            let strided_bits: Vec<u16> = strided.iter().map(|&v| to_bf16(v)).collect();
             for variant in Bf16Variant::available_all() {
                 for par in [Par::Seq, Par::rayon(2)] {
                     for with_bias in [true, false] {
@@ -1468,6 +1598,20 @@ mod tests {
                         let bias = with_bias.then_some(&b[..]);
                         #[rustfmt::skip]
                         matmul_bf16_on(variant, &strided, xs, rows, &packed, bias, &mut out, os, par);
+                        // The same x as bf16 rows (read in place where the kernel can):
+                        // the same sums, bit for bit, and nothing written past a row.
+                        let mut from_bits = vec![7.0f32; rows * os];
+                        #[rustfmt::skip]
+                        matmul_bf16_bits_on(variant, (&strided_bits, xs), rows, &packed, bias, (&mut from_bits, os), par);
+                        for (i, (a, b)) in from_bits.iter().zip(&out).enumerate() {
+                            assert_eq!(
+                                a.to_bits(),
+                                b.to_bits(),
+                                "{variant} {rows}x{k}x{n} from bf16 rows [{}, {}]: {a} vs {b}",
+                                i / os,
+                                i % os
+                            );
+                        }
                         let want = if with_bias { &want } else { &want_nb };
                         let tol = 1e-5 * (k as f64).sqrt().max(1.0);
                         for r in 0..rows {

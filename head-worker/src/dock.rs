@@ -16,7 +16,10 @@
 //! mix's coefficients are bf16 (over a bf16 cache the mix multiplies the bf16 values as they
 //! are, `VDPBF16PS`) and the mixed matrices are bf16: the projections round their input to bf16
 //! as they pack it, so the mix rounds it instead and the matrices take half the bytes (29 MB
-//! written and read at the paper shape instead of 58). The mixed matrices are stored
+//! written and read at the paper shape instead of 58), and the AVX512-BF16 product broadcasts
+//! their pairs from where they lie, with nothing packed ([`matmul_bf16_bits`]; copying them
+//! into tiles took 7.5 % of `perf record`'s samples of `head_profile fuse`, the product kernel
+//! 40 %). The mixed matrices are stored
 //! token-major, each token's `[H_a·L_a, D'_v]` block contiguous and 64-byte aligned, and the
 //! blocks 64 bytes further apart than their size, so that a head's rows, one per token, never lie
 //! a multiple of 4 KiB apart (rows that do all fall in one L1 set) and the projection reads them with no re-lay.
@@ -28,7 +31,7 @@
 //! 0.84-1.03x (median 0.95) as long as with the tokens split; the docking as a whole 0.81-0.91x
 //! as long as with faer's mix and the tokens split.
 
-use dit::bf16::{PackedBf16, TILE_ROWS};
+use dit::bf16::{matmul_bf16_bits, PackedBf16};
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
 use dit::gemm::PackedWeight;
@@ -429,17 +432,9 @@ impl Dock {
             match (mixed, &w[hj / la]) {
                 (Mixed::F32(m), w) => w.matmul_rows(&m[rows], stride, s, None, out, d, Par::Seq),
                 (Mixed::Bf16(m), Weight::Bf16(w)) => {
-                    // The mixed rows are bf16 already: copied into the product's tiles as they
-                    // are (the rounding the product would do as it packs them, done by the mix).
-                    let m = &m[rows];
-                    let fill = |rt: usize, tile: &mut dit::bf16::RowTile<'_>| {
-                        let first = rt * TILE_ROWS;
-                        for i in 0..TILE_ROWS.min(s.saturating_sub(first)) {
-                            let t = first + i;
-                            tile.put_bits(i, 0, &m[t * stride..t * stride + dv]);
-                        }
-                    };
-                    dit::bf16::matmul_bf16_gather(s, fill, w, None, (out, d), Par::Seq);
+                    // The mixed rows are bf16 already (the rounding the product would do as it
+                    // packs them, done by the mix): multiplied where they lie.
+                    matmul_bf16_bits((&m[rows], stride), s, w, None, (out, d), Par::Seq);
                 }
                 (Mixed::Bf16(_), Weight::F32(_)) => {
                     unreachable!("the mixed matrices are bf16 only at bf16 weights")
