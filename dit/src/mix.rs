@@ -464,7 +464,7 @@ impl Mix<'_> {
     /// at `p · stride + i`).
     ///
     /// # Safety
-    /// The CPU must have AVX-512F and AVX512-BF16; x is bf16; `pairs` holds the rows' pairs;
+    /// The CPU must have AVX-512F, BW and AVX512-BF16; x is bf16; `pairs` holds the rows' pairs;
     /// x and `out` as asserted by [`mix_rows`].
     #[cfg(target_arch = "x86_64")]
     unsafe fn avx512_dot(&self, rows: usize, chunks: usize, pairs: (&[u32], usize), out: OutPtr) {
@@ -569,17 +569,19 @@ impl Mix<'_> {
 
     /// The `VDPBF16PS` kernel: per `C` chunks of 16 channels and pair of layers, the two layers'
     /// bf16 values of each channel packed into one 32-bit lane (layer 2p low, as the coefficient
-    /// pairs), and per row one broadcast of its pair and one `VDPBF16PS` per chunk; an odd last
+    /// pairs: per pair of layers two loads and one word permute per chunk, where widening each
+    /// layer and merging them took 4 instructions per chunk), and per row one broadcast of its
+    /// pair and one `VDPBF16PS` per chunk; an odd last
     /// layer pairs with a zero. With `C = 2` (8 rows at most) each broadcast feeds two products:
     /// side by side at the paper shape (`head_profile mix`, bf16 cache, four alternations) the
     /// mix took 6.1-6.7 ms against 6.5-7.6 ms with one chunk of 16 rows.
     ///
     /// # Safety
-    /// The CPU must have AVX-512F and AVX512-BF16; x is bf16; `width` is a multiple of `16·C`;
+    /// The CPU must have AVX-512F, BW and AVX512-BF16; x is bf16; `width` is a multiple of `16·C`;
     /// `pairs` holds pair p of row i at `p · stride + i` (`stride >= R`); `out` holds `R` rows of
     /// `width` values `out_stride` apart, x `layers` rows (asserted by [`mix_rows`]).
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,avx512bf16")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
     unsafe fn run_dot<const R: usize, const C: usize>(
         &self,
         (pairs, stride): (&[u32], usize),
@@ -594,6 +596,13 @@ impl Mix<'_> {
         };
         let (xb, pp) = (x.as_ptr(), pairs.as_ptr());
         let aligned = self.streamed::<R>(out);
+        // Word j of chunk k's pairs: channel 16·k + j/2 of the even layer (word indices 0..32)
+        // for even j, of the odd layer (32..64) for odd j.
+        let interleave: [__m512i; C] = std::array::from_fn(|k| {
+            let words: [i16; 32] = std::array::from_fn(|j| (16 * k + j / 2 + 32 * (j % 2)) as i16);
+            // SAFETY: 32 i16 are the 64 bytes of one __m512i.
+            unsafe { std::mem::transmute::<[i16; 32], __m512i>(words) }
+        });
         for c in (0..self.width).step_by(16 * C) {
             let mut acc = [[_mm512_setzero_ps(); R]; C];
             for p in 0..half {
@@ -605,18 +614,29 @@ impl Mix<'_> {
                             .cast(),
                     );
                 }
+                // The two layers' 16·C channels, then each channel's pair (l0 low, l1 high)
+                // in one 32-bit lane: one two-source word permute per 16 channels.
                 // SAFETY: layers l0 (and l1 where it exists) < layers, channels c..c + 16·C:
                 // inside x (the caller checked the rows).
-                let both: [__m512bh; C] = std::array::from_fn(|k| unsafe {
-                    let at = |l: usize| xb.add(l * self.x_stride + c + 16 * k);
-                    let even = _mm512_cvtepu16_epi32(_mm256_loadu_si256(at(l0).cast()));
-                    let both = if l1 < self.layers {
-                        let odd = _mm512_cvtepu16_epi32(_mm256_loadu_si256(at(l1).cast()));
-                        _mm512_or_si512(even, _mm512_slli_epi32::<16>(odd))
-                    } else {
-                        even
+                let (even, odd) = unsafe {
+                    let load = |l: usize| {
+                        let at = xb.add(l * self.x_stride + c);
+                        if C == 2 {
+                            _mm512_loadu_si512(at.cast())
+                        } else {
+                            _mm512_zextsi256_si512(_mm256_loadu_si256(at.cast()))
+                        }
                     };
-                    std::mem::transmute::<__m512i, __m512bh>(both)
+                    let odd = if l1 < self.layers {
+                        load(l1)
+                    } else {
+                        _mm512_setzero_si512()
+                    };
+                    (load(l0), odd)
+                };
+                let both: [__m512bh; C] = std::array::from_fn(|k| {
+                    let pairs = _mm512_permutex2var_epi16(even, interleave[k], odd);
+                    std::mem::transmute::<__m512i, __m512bh>(pairs)
                 });
                 // Pair p of every row: R values side by side.
                 let row_pairs = pp.wrapping_add(p * stride);
