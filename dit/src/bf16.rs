@@ -620,15 +620,30 @@ fn shared_on(
     );
     let k_pad = outs[0].w.k_pad;
     let pack = |rt: usize, dst: &mut [u16]| {
-        let mut tile = RowTile { dst };
-        let present = rows.saturating_sub(rt * TILE_ROWS).min(TILE_ROWS);
-        for i in 0..present {
-            let r = rt * TILE_ROWS + i;
-            tile.put(i, 0, &x[r * x_stride..r * x_stride + k]);
-        }
-        tile.zero_padding(present, k, k_pad);
+        pack_rows(dst, rt, rows, (k, k_pad), |tile, i, r| {
+            tile.put(i, 0, &x[r * x_stride..r * x_stride + k])
+        })
     };
     product(variant, rows, XInput::Pack(&pack), outs, par);
+}
+
+/// Row tile `rt` of a product of `rows` rows: `put(tile, i, r)` writes tile row `i` from x's row
+/// `r` for every row that exists, then the padding is zeroed (positions `k..k_pad`, and the
+/// rows past the last).
+#[inline]
+fn pack_rows(
+    dst: &mut [u16],
+    rt: usize,
+    rows: usize,
+    (k, k_pad): (usize, usize),
+    put: impl Fn(&mut RowTile<'_>, usize, usize),
+) {
+    let mut tile = RowTile { dst };
+    let present = rows.saturating_sub(rt * TILE_ROWS).min(TILE_ROWS);
+    for i in 0..present {
+        put(&mut tile, i, rt * TILE_ROWS + i);
+    }
+    tile.zero_padding(present, k, k_pad);
 }
 
 /// The products of every entry of `outs` (which share `in_dim`) over one x: packed once for all
@@ -686,13 +701,9 @@ fn product(variant: Bf16Variant, rows: usize, x: XInput<'_>, outs: &mut [Out<'_>
         XInput::Pack(pack) => pack,
         XInput::Bits { bits, stride } => {
             copy_bits = move |rt: usize, dst: &mut [u16]| {
-                let mut tile = RowTile { dst };
-                let present = rows.saturating_sub(rt * TILE_ROWS).min(TILE_ROWS);
-                for i in 0..present {
-                    let r = rt * TILE_ROWS + i;
-                    tile.put_bits(i, 0, &bits[r * stride..r * stride + k]);
-                }
-                tile.zero_padding(present, k, k_pad);
+                pack_rows(dst, rt, rows, (k, k_pad), |tile, i, r| {
+                    tile.put_bits(i, 0, &bits[r * stride..r * stride + k])
+                })
             };
             &copy_bits
         }
