@@ -740,11 +740,12 @@ fn product(variant: Bf16Variant, rows: usize, x: XInput<'_>, outs: &mut [Out<'_>
         let row_tiles = rows_pad / TILE_ROWS;
         let tile_len = steps * TILE_ROWS * K_STEP;
         let pack = |(rt, dst): (usize, &mut [u16])| pack(rt, dst);
-        if in_place.is_some() {
-        } else if threads > 1 && row_tiles > 1 {
-            xb.par_chunks_mut(tile_len).enumerate().for_each(pack);
-        } else {
-            xb.chunks_mut(tile_len).enumerate().for_each(pack);
+        if in_place.is_none() {
+            if threads > 1 && row_tiles > 1 {
+                xb.par_chunks_mut(tile_len).enumerate().for_each(pack);
+            } else {
+                xb.chunks_mut(tile_len).enumerate().for_each(pack);
+            }
         }
         let x = in_place.unwrap_or(XSource::Tiles(&*xb));
         for o in outs.iter_mut() {
@@ -891,7 +892,8 @@ fn acc_tile(nb: usize, rt: usize, t: usize, row_tiles: usize) -> usize {
 ///
 /// # Safety
 /// `acc` must hold `rows_pad × w.n_pad` values that no other thread touches in this part's
-/// tiles; `xb` holds `rows_pad × w.k_pad` values; `variant` is available on this CPU. With
+/// tiles; x's tiles hold `rows_pad × w.k_pad` values, or its rows `rows` rows of `in_dim`
+/// (a multiple of [`K_STEP`], AVX512-BF16 only); `variant` is available on this CPU. With
 /// `direct = (out, out_stride, tiles)` (AMX only, whole feature blocks), the sums of row tiles
 /// below `tiles` go to `out` (`rows` rows `out_stride` apart, this part's columns this thread's
 /// alone, already holding the bias) instead of `acc`.
@@ -905,27 +907,26 @@ unsafe fn blocks_product(
     part: &Part,
 ) {
     let row_tiles = rows.div_ceil(TILE_ROWS);
-    let xb = match x {
-        XSource::Tiles(xb) => xb,
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the caller's guarantees; rows in place come only with AVX512-BF16 (`product`).
-        XSource::Rows { .. } => return unsafe { dp::blocks(x, rows, w, acc.0, part) },
-        #[cfg(not(target_arch = "x86_64"))]
+    // Only the AVX512-BF16 kernel reads bf16 rows in place; `product` packs tiles for the others.
+    let tiles = || match x {
+        XSource::Tiles(xb) => {
+            debug_assert!(xb.len() >= row_tiles * TILE_ROWS * w.k_pad);
+            xb
+        }
         XSource::Rows { .. } => unreachable!("bf16 rows are read in place only by AVX512-BF16"),
     };
-    debug_assert!(xb.len() >= row_tiles * TILE_ROWS * w.k_pad);
     match variant {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the caller's guarantees are the kernel's; AMX is granted (`available`).
-        Bf16Variant::Amx => unsafe { amx::blocks(xb, row_tiles, w, acc.0, direct, part) },
+        Bf16Variant::Amx => unsafe { amx::blocks(tiles(), row_tiles, w, acc.0, direct, part) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above; the CPU has AVX512-BF16 (`available`).
         Bf16Variant::Avx512Bf16 => unsafe { dp::blocks(x, rows, w, acc.0, part) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above; the CPU has AVX2 and FMA (`available`).
-        Bf16Variant::Avx2 => unsafe { avx2::blocks(xb, rows, row_tiles, w, acc.0, part) },
+        Bf16Variant::Avx2 => unsafe { avx2::blocks(tiles(), rows, row_tiles, w, acc.0, part) },
         // SAFETY: as above.
-        _ => unsafe { portable_blocks(xb, rows, row_tiles, w, acc.0, part) },
+        _ => unsafe { portable_blocks(tiles(), rows, row_tiles, w, acc.0, part) },
     }
 }
 

@@ -569,10 +569,9 @@ impl Mix<'_> {
 
     /// The `VDPBF16PS` kernel: per `C` chunks of 16 channels and pair of layers, the two layers'
     /// bf16 values of each channel packed into one 32-bit lane (layer 2p low, as the coefficient
-    /// pairs: per pair of layers two loads and one word permute per chunk, where widening each
-    /// layer and merging them took 4 instructions per chunk), and per row one broadcast of its
-    /// pair and one `VDPBF16PS` per chunk; an odd last
-    /// layer pairs with a zero. With `C = 2` (8 rows at most) each broadcast feeds two products:
+    /// pairs; two loads, then one two-source word permute per chunk), and per row one broadcast
+    /// of its pair and one `VDPBF16PS` per chunk; an odd last layer pairs with a zero. With
+    /// `C = 2` (8 rows at most) each broadcast feeds two products:
     /// side by side at the paper shape (`head_profile mix`, bf16 cache, four alternations) the
     /// mix took 6.1-6.7 ms against 6.5-7.6 ms with one chunk of 16 rows.
     ///

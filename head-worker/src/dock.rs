@@ -17,12 +17,12 @@
 //! are, `VDPBF16PS`) and the mixed matrices are bf16: the projections round their input to bf16
 //! as they pack it, so the mix rounds it instead and the matrices take half the bytes (29 MB
 //! written and read at the paper shape instead of 58), and the AVX512-BF16 product broadcasts
-//! their pairs from where they lie, with nothing packed ([`matmul_bf16_bits`]; copying them
-//! into tiles took 7.5 % of `perf record`'s samples of `head_profile fuse`, the product kernel
-//! 40 %). The mixed matrices are stored
-//! token-major, each token's `[H_a·L_a, D'_v]` block contiguous and 64-byte aligned, and the
-//! blocks 64 bytes further apart than their size, so that a head's rows, one per token, never lie
-//! a multiple of 4 KiB apart (rows that do all fall in one L1 set) and the projection reads them with no re-lay.
+//! their pairs from where they lie, with nothing packed ([`matmul_bf16_bits`]; a copy into
+//! tiles costs 7.5 % of `perf record`'s samples of `head_profile fuse`, the product kernel
+//! 40 %). The mixed matrices are stored token-major, each token's `[H_a·L_a, D'_v]` block
+//! contiguous and 64-byte aligned, and the blocks 64 bytes further apart than their size, so
+//! that a head's rows, one per token, never lie a multiple of 4 KiB apart (rows that do all fall
+//! in one L1 set) and the projection reads them with no re-lay.
 //!
 //! Measured side by side at the paper shape (`wamctl bench head`, alternating builds, 2026-12): the
 //! mix on its own kernel took 12-17 ms where faer's GEMM and the undo pass took 17-25 ms
