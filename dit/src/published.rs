@@ -183,5 +183,16 @@ pub fn open_vae(path: &Path) -> Result<Checkpoint, WeightError> {
 /// A MoT head's action expert from `path`: ActionDiT names, or a Fast-WAM checkpoint's
 /// `mot.mixtures.action.*`.
 pub fn open_action_expert(path: &Path) -> Result<Checkpoint, WeightError> {
-    open_fastwam_expert(path, "action", None)
+    let c = open_fastwam_expert(path, "action", Some("mot."))?;
+    // A Faster-WAM policy's readout weights sit beside the experts, at the top of `mot`
+    // (DESIGN §13): `lite_kv_fusion_logits`, `k_fused_norm.{j}.weight`.
+    c.rename(|n| match n.strip_prefix("mot.") {
+        Some(rest)
+            if rest.starts_with("lite_kv_fusion_logits") || rest.starts_with("k_fused_norm.") =>
+        {
+            Some(rest.to_string())
+        }
+        Some(_) => None,
+        None => Some(n.to_string()),
+    })
 }

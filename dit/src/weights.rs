@@ -74,6 +74,12 @@ pub trait WeightSource {
     fn precision(&self) -> crate::Precision {
         crate::Precision::F32
     }
+
+    /// A string the source's file carries beside its tensors (safetensors `__metadata__`, a
+    /// torch file's `model_options` as `model_options.<key>`); seeded sources carry none.
+    fn metadata_value(&self, _key: &str) -> Option<String> {
+        None
+    }
 }
 
 /// A source whose layers load at `precision` (DESIGN §11): the processes wrap their weight
@@ -113,6 +119,10 @@ impl WeightSource for WithPrecision<'_> {
 
     fn precision(&self) -> crate::Precision {
         self.precision
+    }
+
+    fn metadata_value(&self, key: &str) -> Option<String> {
+        self.inner.metadata_value(key)
     }
 }
 
@@ -354,6 +364,9 @@ impl Checkpoint {
         let mut tensors: Vec<(String, Entry)> = Vec::new();
         if mmap.starts_with(b"PK") {
             let t = crate::torch::parse(&mmap).map_err(corrupt)?;
+            // A released Faster-WAM policy's `model_options` (DESIGN §13), as metadata
+            // `model_options.<key>` (strings as they are, booleans `true`/`false`).
+            self.metadata.extend(crate::torch::model_options(&t.root));
             for (name, tensor) in t.tensors {
                 let bytes = match &tensor.placement {
                     crate::torch::Placement::Contiguous(r) => Bytes::Mapped(r.clone()),
@@ -629,6 +642,10 @@ impl WeightSource for Checkpoint {
 
     fn contains(&self, name: &str) -> bool {
         self.index.contains_key(name)
+    }
+
+    fn metadata_value(&self, key: &str) -> Option<String> {
+        self.metadata.get(key).cloned()
     }
 
     fn describe(&self) -> String {

@@ -17,6 +17,11 @@ fn main() -> anyhow::Result<()> {
         .build_global();
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
+    // The paper's full KV-Fusion, whose stages this profiles.
+    let cfg = ActionConfig {
+        readout: Some(head_worker::lite::Readout::KvFusion),
+        ..cfg
+    };
     let kv_dtype = match std::env::var("KV").as_deref() {
         Ok("f32") => shm_types::KvDtype::F32,
         _ => shm_types::KvDtype::Bf16,
@@ -166,7 +171,7 @@ fn main() -> anyhow::Result<()> {
         let (mut on, mut off) = (Vec::new(), Vec::new());
         for _ in 0..iters {
             for (stream, times) in [(true, &mut on), (false, &mut off)] {
-                head.dock.stream_mix = stream;
+                full(&mut head.dock).stream_mix = stream;
                 let t = Instant::now();
                 head.dock.fuse(&view, &mut fk, &mut fv);
                 times.push(t.elapsed().as_secs_f64() * 1e3);
@@ -189,7 +194,7 @@ fn main() -> anyhow::Result<()> {
         let t = Instant::now();
         match stage {
             "fuse" => head.dock.fuse(&view, &mut fk, &mut fv),
-            "mix" => head.dock.mix(&view),
+            "mix" => full(&mut head.dock).mix(&view),
             "sample" => head.sample(&noise, &mut actions),
             _ => head.run(&view, &noise, &mut actions),
         }
@@ -202,4 +207,10 @@ fn main() -> anyhow::Result<()> {
         times[0]
     );
     Ok(())
+}
+
+/// The full KV-Fusion dock of the profiled head (built with `readout = "kv_fusion"`).
+fn full(d: &mut head_worker::lite::ActionDock) -> &mut head_worker::dock::Dock {
+    d.full()
+        .expect("the profile builds its head with readout = \"kv_fusion\"")
 }

@@ -127,6 +127,62 @@ macro_rules! docks_at_hub {
     };
 }
 
+/// The docked view's shape of a docking into `layers` fused layers of `heads × head_dim` on
+/// `hub`'s token grid (no context section, no RoPE layout left to undo).
+pub fn docked_shape_of(hub: &KvShape, layers: usize, heads: u32, head_dim: u32) -> KvShape {
+    KvShape {
+        num_layers: layers as u32,
+        grid: hub.grid,
+        num_heads: heads,
+        head_dim,
+        rope_split: [0; 3],
+        rope_theta: hub.rope_theta,
+        context_rows: 0,
+        text_dim: 0,
+    }
+}
+
+/// Writes the fused `[L_a, S_v, D'_a]` K and V into `docked`, a payload of `shape`'s layout.
+pub fn write_docked(shape: &KvShape, fused_k: &[f32], fused_v: &[f32], docked: &mut [f32]) {
+    let layout = shape.layout();
+    let section = layout.section_len();
+    for j in 0..layout.num_layers {
+        let rows = j * section..(j + 1) * section;
+        docked[layout.section(j, KvPart::K)].copy_from_slice(&fused_k[rows.clone()]);
+        docked[layout.section(j, KvPart::V)].copy_from_slice(&fused_v[rows]);
+    }
+}
+
+/// Reads a docked view back into `fused_k`, `fused_v`. The view is f32 (its process checked
+/// the shape when it docked).
+pub fn read_docked(
+    docked: &KvCacheView<'_>,
+    fused_k: &mut [f32],
+    fused_v: &mut [f32],
+) -> Result<(), crate::head::HeadError> {
+    let shm_types::KvValues::F32(values) = docked.payload() else {
+        return Err(crate::head::HeadError(format!(
+            "a docked view is f32, this one is {}",
+            docked.dtype()
+        )));
+    };
+    let layout = docked.layout;
+    let section = layout.section_len();
+    if layout.num_layers * section != fused_k.len() || values.len() < layout.total_len() {
+        return Err(crate::head::HeadError(format!(
+            "a docked view of {} values, the head fuses {} per K and V",
+            values.len(),
+            fused_k.len()
+        )));
+    }
+    for j in 0..layout.num_layers {
+        let rows = j * section..(j + 1) * section;
+        fused_k[rows.clone()].copy_from_slice(&values[layout.section(j, KvPart::K)]);
+        fused_v[rows].copy_from_slice(&values[layout.section(j, KvPart::V)]);
+    }
+    Ok(())
+}
+
 /// The mixed matrices of the fast path: f32, or bf16 at bf16 precision, where the projections
 /// round their input to bf16 anyway: the mix rounds it instead, and the matrices (58 MB in f32
 /// at the paper shape, written once and read once a frame) take half the bytes, with the same
@@ -281,21 +337,16 @@ impl Dock {
         self.hub.num_tokens() as usize
     }
 
-    /// Values of one fused K (or V) output: `[L_a, S_v, D'_a]`.
     /// The shape of the docked view (`dock_at = "hub"`): `L_a` layers of fused K̃ and Ṽ, each
     /// `[S_v, D'_a]`, on the hub's token grid, with no context section and no RoPE layout left
     /// to undo (re-rotation is part of the docking).
     pub fn docked_shape(&self) -> KvShape {
-        KvShape {
-            num_layers: self.cfg.num_layers as u32,
-            grid: self.hub.grid,
-            num_heads: self.cfg.num_heads as u32,
-            head_dim: self.cfg.head_dim as u32,
-            rope_split: [0; 3],
-            rope_theta: self.hub.rope_theta,
-            context_rows: 0,
-            text_dim: 0,
-        }
+        docked_shape_of(
+            &self.hub,
+            self.cfg.num_layers,
+            self.cfg.num_heads as u32,
+            self.cfg.head_dim as u32,
+        )
     }
 
     /// Docks `kv` (into the head's `fused_k`, `fused_v`, `[L_a, S_v, D'_a]` each) and writes
@@ -309,44 +360,17 @@ impl Dock {
         docked: &mut [f32],
     ) {
         dit::on_pool(|| self.fuse(kv, fused_k, fused_v));
-        let layout = self.docked_shape().layout();
-        let section = layout.section_len();
-        for j in 0..layout.num_layers {
-            let rows = j * section..(j + 1) * section;
-            docked[layout.section(j, KvPart::K)].copy_from_slice(&fused_k[rows.clone()]);
-            docked[layout.section(j, KvPart::V)].copy_from_slice(&fused_v[rows]);
-        }
+        write_docked(&self.docked_shape(), fused_k, fused_v, docked);
     }
 
-    /// Reads a docked view back into `fused_k`, `fused_v`: the head's half. The view is f32
-    /// and of [`Dock::docked_shape`] (its process checked the shape when it docked).
+    /// Reads a docked view back into `fused_k`, `fused_v`: the head's half.
     pub fn read_docked(
         &self,
         docked: &KvCacheView<'_>,
         fused_k: &mut [f32],
         fused_v: &mut [f32],
     ) -> Result<(), crate::head::HeadError> {
-        let shm_types::KvValues::F32(values) = docked.payload() else {
-            return Err(crate::head::HeadError(format!(
-                "a docked view is f32, this one is {}",
-                docked.dtype()
-            )));
-        };
-        let layout = docked.layout;
-        let section = layout.section_len();
-        if layout.num_layers * section != fused_k.len() || values.len() < layout.total_len() {
-            return Err(crate::head::HeadError(format!(
-                "a docked view of {} values, the head fuses {} per K and V",
-                values.len(),
-                fused_k.len()
-            )));
-        }
-        for j in 0..layout.num_layers {
-            let rows = j * section..(j + 1) * section;
-            fused_k[rows.clone()].copy_from_slice(&values[layout.section(j, KvPart::K)]);
-            fused_v[rows].copy_from_slice(&values[layout.section(j, KvPart::V)]);
-        }
-        Ok(())
+        read_docked(docked, fused_k, fused_v)
     }
 
     pub fn fused_len(&self) -> usize {

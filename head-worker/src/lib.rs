@@ -15,6 +15,7 @@ pub mod dock;
 pub mod docking;
 pub mod head;
 pub mod heads;
+pub mod lite;
 pub mod paper;
 pub mod registry;
 pub mod serve;

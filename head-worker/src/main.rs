@@ -255,11 +255,7 @@ fn once(
             let x0 = noise_for(hz, a, &|x| head.noise(0, x))?;
             let mut actions = vec![0.0f32; hz * a];
             head.run(&view, &x0, &mut actions);
-            let (la, s, da) = (
-                head.cfg.num_layers,
-                layout.num_tokens,
-                head.dock.cfg.width(),
-            );
+            let (la, s, da) = (head.cfg.num_layers, layout.num_tokens, head.dock.width());
             vec![
                 ("actions".into(), vec![hz, a], actions),
                 ("fused_k".into(), vec![la, s, da], head.fused_k.clone()),

@@ -7,6 +7,7 @@ use dit::rope::RopeTable;
 use dit::{Init, Precision, WeightError, WeightSource, WithPrecision};
 use head_worker::dock::{Dock, DockConfig, Fusion};
 use head_worker::heads::action::{ActionConfig, ActionHead};
+use head_worker::lite::{PositionInterface, Readout};
 use shm_types::{rope3d_split, KvCacheView, KvDtype, KvHeader, KvShape, KvValues};
 
 /// Random values for every tensor (norm weights around 1), so that no weight is trivially uniform.
@@ -252,10 +253,18 @@ fn tiny_action(fusion: Fusion, rope_align: bool) -> ActionConfig {
         eps: 1e-6,
         steps: 3,
         shift: 5.0,
+        readout: Some(head_worker::lite::Readout::KvFusion),
+        key_aggregation_order: None,
+        position_interface: None,
+        action_text_cross_attn: None,
+        camera_layout: None,
         fusion,
         rope_align,
+        noise: Default::default(),
         weights: None,
         stats: None,
+        normalization: Default::default(),
+        stepwise_action_norm: false,
         seed: 7,
         threads: None,
     }
@@ -426,7 +435,10 @@ fn the_whole_head_matches_a_literal_f64_reference() {
         // The reference docks literally, then samples in f64.
         let n = head.dock.fused_len();
         let (mut lk, mut lv) = (vec![0.0; n], vec![0.0; n]);
-        head.dock.fuse_literal(&view, &mut lk, &mut lv);
+        head.dock
+            .full()
+            .expect("readout = kv_fusion")
+            .fuse_literal(&view, &mut lk, &mut lv);
         let ef = max_rel(&head.fused_k, &f64s(&lk));
         assert!(ef <= tol, "{precision} fast vs literal docking: {ef:e}");
         let want = reference_actions(&cfg, &lk, &lv, 8, &noise);
@@ -656,6 +668,8 @@ fn the_mot_head_matches_a_literal_f64_reference() {
         shift: 5.0,
         weights: None,
         stats: None,
+        normalization: Default::default(),
+        stepwise_action_norm: false,
         seed: 0,
         threads: None,
     };
@@ -691,4 +705,265 @@ fn the_mot_head_matches_a_literal_f64_reference() {
     );
     let e = e.to_string();
     assert!(e.contains("2 x 2 x 12") && e.contains("3 x 2 x 12"), "{e}");
+}
+
+// ---- the authors' readouts (DESIGN §13) against a literal f64 reference -------------------------
+
+/// The released head's table at the tiny hub's heads (2 x 12), three steps, two action layers.
+fn tiny_released(readout: Readout, position: PositionInterface) -> ActionConfig {
+    ActionConfig {
+        head_dim: 12,
+        readout: Some(readout),
+        position_interface: Some(position),
+        action_text_cross_attn: Some(false),
+        key_aggregation_order: Some(head_worker::lite::KeyAggregationOrder::NormRopeThenFuse),
+        ..tiny_action(Fusion::KvFusion, true)
+    }
+}
+
+/// The 3D rotation of DESIGN §4 undone in f64 on every `[S_v, D']` row block of `k`.
+fn undo_rope3d(k: &mut [f64], hub: &KvShape) {
+    let [gf, gh, gw] = hub.grid.map(|g| g as usize);
+    let (heads, d) = (hub.num_heads as usize, hub.head_dim as usize);
+    let [d_t, d_h, _] = rope3d_split(hub.head_dim).unwrap().map(|x| x as usize);
+    let width = heads * d;
+    let s = gf * gh * gw;
+    for (row, x) in k.chunks_exact_mut(width).enumerate() {
+        let t = row % s;
+        let pos = [
+            (t / (gh * gw)) as f64,
+            (t / gw % gh) as f64,
+            (t % gw) as f64,
+        ];
+        for p in 0..d / 2 {
+            let (axis, r, dim) = if p < d_t / 2 {
+                (0, p, d_t)
+            } else if p < (d_t + d_h) / 2 {
+                (1, p - d_t / 2, d_h)
+            } else {
+                (2, p - (d_t + d_h) / 2, d - d_t - d_h)
+            };
+            let angle = pos[axis] * hub.rope_theta.powf(-2.0 * r as f64 / dim as f64);
+            let (sn, cs) = angle.sin_cos();
+            for h in 0..heads {
+                let c = h * d + 2 * p;
+                let (a, b) = (x[c], x[c + 1]);
+                x[c] = a * cs + b * sn;
+                x[c + 1] = b * cs - a * sn;
+            }
+        }
+    }
+}
+
+/// The readout of DESIGN §13 written out: per head the softmax over the layers of
+/// `lite_kv_fusion_logits[h, ℓ, j]` (in f64, each weight rounded as the precision holds it),
+/// the mix of K̂ and V, the retraction; or the last layer as it is.
+fn reference_readout(
+    cfg: &ActionConfig,
+    hub: &KvShape,
+    view: &KvCacheView<'_>,
+    precision: Precision,
+) -> (Vec<f64>, Vec<f64>) {
+    let (heads, d, lv) = (
+        hub.num_heads as usize,
+        hub.head_dim as usize,
+        hub.num_layers as usize,
+    );
+    let (s, la, width) = (hub.num_tokens() as usize, cfg.num_layers, heads * d);
+    let mut w = RandomSource(11);
+    let logits = t(&mut w, "lite_kv_fusion_logits", &[heads, lv, la]);
+    let weight = |h: usize, l: usize, j: usize| -> f64 {
+        if cfg.readout == Some(Readout::FinalLayer) {
+            return f64::from(u8::from(l == lv - 1));
+        }
+        let z: Vec<f64> = (0..lv).map(|m| logits[(h * lv + m) * la + j]).collect();
+        let max = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let sum: f64 = z.iter().map(|v| (v - max).exp()).sum();
+        let w = (z[l] - max).exp() / sum;
+        match precision {
+            Precision::F32 => w,
+            Precision::Bf16 => f64::from(shm_types::dtype::from_bf16(shm_types::dtype::to_bf16(
+                w as f32,
+            ))),
+        }
+    };
+    let (mut fk, mut fv) = (vec![0.0; la * s * width], vec![0.0; la * s * width]);
+    for l in 0..lv {
+        let (k, v) = (view.k(l).to_f32_vec(), view.v(l).to_f32_vec());
+        for j in 0..la {
+            for tok in 0..s {
+                for c in 0..width {
+                    let wl = weight(c / d, l, j);
+                    fk[(j * s + tok) * width + c] += wl * f64::from(k[tok * width + c]);
+                    fv[(j * s + tok) * width + c] += wl * f64::from(v[tok * width + c]);
+                }
+            }
+        }
+    }
+    if cfg.readout == Some(Readout::LiteKvFusion)
+        && cfg.position_interface == Some(PositionInterface::Retracted1d)
+    {
+        undo_rope3d(&mut fk, hub);
+    }
+    (fk, fv)
+}
+
+#[test]
+fn the_authors_readouts_match_a_literal_f64_reference() {
+    let hub = hub_shape([1, 2, 3], 3);
+    let (h, payload) = random_kv(&hub, 21);
+    let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
+    let (hb, bits) = as_bf16(&hub, &h, &payload);
+    let view_bf16 = KvCacheView::new(&hb, hub.layout(), KvValues::Bf16(&bits)).unwrap();
+    let readouts = [
+        (Readout::LiteKvFusion, PositionInterface::Retracted1d),
+        (Readout::LiteKvFusion, PositionInterface::Native3d),
+        (Readout::FinalLayer, PositionInterface::Native3d),
+    ];
+    let noise: Vec<f32> = (0..12).map(|i| ((i as f32) * 0.3).cos()).collect();
+    for (readout, position) in readouts {
+        for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
+            for threads in [1, 2] {
+                for (cache, v) in [("f32", &view), ("bf16", &view_bf16)] {
+                    let what = format!(
+                        "{readout:?} {position:?} {precision} {threads} threads, {cache} cache"
+                    );
+                    let cfg = tiny_released(readout, position);
+                    // The final-layer row of the authors' table has TextCA; the readout alone
+                    // is the same without it.
+                    let mut source = RandomSource(11);
+                    let mut w = WithPrecision::new(&mut source, precision);
+                    let loaded = ActionHead::load(&mut w, cfg.clone(), hub, threads);
+                    let mut head = match (readout, loaded) {
+                        (Readout::FinalLayer, Err(e)) => {
+                            assert!(e.to_string().contains("authors' seven"), "{what}: {e}");
+                            let cfg = ActionConfig {
+                                action_text_cross_attn: Some(true),
+                                ..cfg.clone()
+                            };
+                            let mut w = WithPrecision::new(&mut source, precision);
+                            let head = ActionHead::load(&mut w, cfg.clone(), hub, threads).unwrap();
+                            // Only the readout is compared for it here.
+                            let mut head = head;
+                            let (mut fk, mut fv) =
+                                (vec![0.0; head.fused_k.len()], vec![0.0; head.fused_v.len()]);
+                            head.dock.fuse(v, &mut fk, &mut fv);
+                            let (rk, rv) = reference_readout(&cfg_final(&cfg), &hub, v, precision);
+                            assert_eq!(max_rel(&fk, &rk), 0.0, "{what}: the last layer as it is");
+                            assert_eq!(max_rel(&fv, &rv), 0.0, "{what}");
+                            continue;
+                        }
+                        (_, loaded) => loaded.unwrap(),
+                    };
+                    let mut actions = vec![0.0; 12];
+                    head.run(v, &noise, &mut actions);
+                    let (rk, rv) = reference_readout(&cfg, &hub, v, precision);
+                    let ek = max_rel(&head.fused_k, &rk);
+                    let ev = max_rel(&head.fused_v, &rv);
+                    assert!(ek <= tol && ev <= tol, "{what}: fused K {ek:e}, V {ev:e}");
+                    let rk32: Vec<f32> = rk.iter().map(|&x| x as f32).collect();
+                    let rv32: Vec<f32> = rv.iter().map(|&x| x as f32).collect();
+                    let want =
+                        reference_actions(&cfg, &rk32, &rv32, hub.num_tokens() as usize, &noise);
+                    let e = max_rel(&actions, &want);
+                    assert!(
+                        e <= tol,
+                        "{what}: actions differ from the reference by {e:e}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+fn cfg_final(cfg: &ActionConfig) -> ActionConfig {
+    ActionConfig {
+        readout: Some(Readout::FinalLayer),
+        ..cfg.clone()
+    }
+}
+
+#[test]
+fn lite_docking_at_the_paper_shape_matches_the_reference() {
+    // 30 layers, 98 tokens (7 x 14), 24 x 128.
+    let hub = KvShape {
+        num_layers: 30,
+        grid: [1, 7, 14],
+        num_heads: 24,
+        head_dim: 128,
+        rope_split: rope3d_split(128).unwrap(),
+        rope_theta: 10000.0,
+        context_rows: 0,
+        text_dim: 0,
+    };
+    let (h, payload) = random_kv(&hub, 5);
+    let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
+    let (hb, bits) = as_bf16(&hub, &h, &payload);
+    let view_bf16 = KvCacheView::new(&hb, hub.layout(), KvValues::Bf16(&bits)).unwrap();
+    let cfg = ActionConfig {
+        num_heads: 24,
+        head_dim: 128,
+        num_layers: 1,
+        ..tiny_released(Readout::LiteKvFusion, PositionInterface::Retracted1d)
+    };
+    for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
+        let mut source = RandomSource(11);
+        let mut w = WithPrecision::new(&mut source, precision);
+        let mut head = ActionHead::load(&mut w, cfg.clone(), hub, 2).unwrap();
+        let n = head.dock.fused_len();
+        let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
+        for v in [&view, &view_bf16] {
+            head.dock.fuse(v, &mut fk, &mut fv);
+            let (rk, rv) = reference_readout(&cfg, &hub, v, precision);
+            let (ek, ev) = (max_rel(&fk, &rk), max_rel(&fv, &rv));
+            assert!(
+                ek <= tol && ev <= tol,
+                "{precision}: fused K {ek:e}, V {ev:e}"
+            );
+        }
+    }
+}
+
+#[test]
+fn released_options_are_checked_against_the_hub_and_the_seven() {
+    let hub = hub_shape([1, 2, 2], 3);
+    let load = |cfg: ActionConfig| {
+        let mut source = RandomSource(11);
+        ActionHead::load(&mut source, cfg, hub, 1)
+            .err()
+            .map(|e| e.to_string())
+    };
+    // The hub's heads are 2 x 12; the paper's full form projects to 2 x 8, Lite cannot.
+    let e = load(ActionConfig {
+        readout: None,
+        ..tiny_action(Fusion::KvFusion, true)
+    })
+    .unwrap();
+    assert!(e.contains("2 x 8") && e.contains("the hub 2 x 12"), "{e}");
+    let e = load(ActionConfig {
+        position_interface: Some(PositionInterface::Native3d),
+        action_text_cross_attn: Some(true),
+        readout: Some(Readout::FinalLayer),
+        key_aggregation_order: Some(head_worker::lite::KeyAggregationOrder::FuseThenNormRope),
+        ..tiny_released(Readout::FinalLayer, PositionInterface::Native3d)
+    })
+    .unwrap();
+    assert!(
+        e.contains("none of the authors' seven") && e.contains("Faster-WAM"),
+        "{e}"
+    );
+    let e = load(tiny_released(
+        Readout::LiteKvFusion,
+        PositionInterface::Lifted3d,
+    ))
+    .unwrap();
+    assert!(
+        e.contains("Lifted 3D") && e.contains("not built yet"),
+        "{e}"
+    );
+    assert!(load(tiny_released(
+        Readout::LiteKvFusion,
+        PositionInterface::Retracted1d
+    ))
+    .is_none());
 }

@@ -10,6 +10,7 @@ use shm_types::FrameHeader;
 use shm_types::{KvDtype, KvValuesMut};
 use std::collections::VecDeque;
 use std::mem::MaybeUninit;
+use wam_runtime::normalizer::{DatasetStats, Normalizer};
 
 /// Filling one KV sample failed: the frame is refused, the hub goes on.
 #[derive(Debug, thiserror::Error)]
@@ -50,6 +51,8 @@ pub struct ModelEngine {
     capacity: usize,
     /// The VAE encoder and the latent it writes (sized once), when frames are RGB8.
     pub vae: Option<(VaeEncoder, Vec<f32>)>,
+    /// With `[hub] stats`: the state's normalizer and the normalized state (sized once).
+    pub state_norm: Option<(Normalizer, Vec<f32>)>,
 }
 
 impl ModelEngine {
@@ -62,6 +65,7 @@ impl ModelEngine {
             cache: VecDeque::with_capacity(capacity),
             capacity,
             vae: None,
+            state_norm: None,
         }
     }
 
@@ -172,6 +176,7 @@ fn fill_model(
         cache,
         capacity,
         vae,
+        state_norm,
     } = m;
     let latent: &[f32] = if frame.encoding == FrameEncoding::Rgb8 as u32 {
         let (vae, latent) = vae.as_mut().ok_or(EngineError::NoVae { seq })?;
@@ -184,7 +189,15 @@ fn fill_model(
     } else {
         bytes_as_f32(payload).ok_or(EngineError::Latent { seq })?
     };
-    let proprio = frame.proprio();
+    let proprio = match state_norm {
+        // Their policies see the state normalized with the dataset's statistics (DESIGN §12).
+        Some((norm, state)) => {
+            state.copy_from_slice(frame.proprio());
+            norm.normalize(state);
+            &state[..]
+        }
+        None => frame.proprio(),
+    };
     let ctx = context(hub, book, cache, *capacity, frame)?;
     hub.forward(latent, proprio, ctx, kv)?;
     Ok(vae_done)
@@ -201,6 +214,9 @@ pub enum LoadError {
     Prompt(#[from] PromptError),
     #[error(transparent)]
     Vae(#[from] dit::vae::VaeError),
+    /// `[hub] stats` could not give the state's normalizer.
+    #[error("[hub] stats: {0}")]
+    Stats(#[source] wam_runtime::normalizer::StatsError),
 }
 
 /// The model source of a pipeline's hub: weights from `[hub] weights` or seeded, prompts from
@@ -227,6 +243,18 @@ pub fn load_model(
         );
     }
     let mut engine = ModelEngine::new(hub, book, h.prompt_cache);
+    if let Some(path) = &h.stats {
+        let p = h.model.proprio_dim;
+        let norm = DatasetStats::load(path)
+            .and_then(|s| s.normalizer("state", h.normalization, p, None))
+            .map_err(LoadError::Stats)?;
+        tracing::info!(
+            "proprio state: normalized with the `state` statistics of {} ({})",
+            path.display(),
+            h.normalization.name()
+        );
+        engine.state_norm = Some((norm, vec![0.0; p]));
+    }
     if let (Some(vcfg), Some([ih, iw])) = (&h.vae, cfg.image_size()) {
         let image = (ih as usize, iw as usize);
         let (mut source, from_file): (Box<dyn dit::WeightSource>, bool) = match &h.vae_weights {

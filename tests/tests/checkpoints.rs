@@ -429,11 +429,23 @@ fn the_mot_head_runs_on_fastwam_and_converted_weights_alike() {
     let converted = s.dir.join("converted");
     let out = convert_fastwam("fastwam_tiny_f32.pt", &converted);
     assert!(out.status.success(), "{}", describe(&out));
-    let stats: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(converted.join("stats.json")).unwrap())
-            .unwrap();
-    assert_eq!(stats["min"][6], -1.6, "{stats}");
-    assert_eq!(stats["max"][6], 2.2, "{stats}");
+    // The published statistics, copied as they are (the nested layout of DESIGN §12).
+    let read = |p: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let stats = read(&converted.join("stats.json"));
+    assert_eq!(stats, read(&f.join("fastwam_tiny_dataset_stats.json")));
+    let pipeline = std::fs::read_to_string(converted.join("pipeline.toml")).unwrap();
+    assert_eq!(
+        pipeline.matches("stats = \"stats.json\"").count(),
+        2,
+        "{pipeline}"
+    );
+    assert_eq!(
+        pipeline.matches("normalization = \"min/max\"").count(),
+        2,
+        "{pipeline}"
+    );
     let obs = observation(&s, false);
     let kv = s.dir.join("kv.safetensors");
     let hub_config = s.config(PIPELINE);
@@ -579,8 +591,11 @@ fn a_converted_fastwam_pipeline_runs_with_its_prompt_cache() {
             .map(|x| x.as_f64().unwrap())
             .collect();
         let (norm, units) = v.split_at(32 * 7);
-        // Gripper (dimension 6): min -1.6, max 2.2 in the fixture's statistics.
-        let want = (norm[6].clamp(-5.0, 5.0) + 1.0) * 0.5 * 3.8 - 1.6;
+        // Their min/max normalizer undone (DESIGN §12): scale = 2 / range, offset = −1 −
+        // scale·min, x = (y − offset) / scale, with no clamp.
+        let (min, max) = (-1.906392365400257, 1.8306406734119918);
+        let scale = 2.0 / (max - min);
+        let want = (norm[6] - (-1.0 - scale * min)) / scale;
         assert!((units[6] - want).abs() < 1e-4, "{} vs {want}", units[6]);
     }
     // A task the cache does not hold: the hub refuses those frames, naming the prompt.

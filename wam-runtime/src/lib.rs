@@ -5,6 +5,7 @@
 pub mod alloc_count;
 pub mod clock;
 pub mod config;
+pub mod normalizer;
 pub mod process;
 pub mod recorder;
 pub mod recording;

@@ -77,6 +77,35 @@ pub struct TorchFile {
     pub tensors: Vec<(String, TorchTensor)>,
 }
 
+/// The entries of a top-level `model_options` dict of strings and booleans, as
+/// `("model_options.<key>", value)` (none when the file has no such dict).
+pub fn model_options(root: &Value) -> Vec<(String, String)> {
+    let Value::Dict(d) = root else {
+        return Vec::new();
+    };
+    let options = d.items.iter().find_map(|(k, v)| match (k, v) {
+        (Value::Str(k), Value::Dict(o)) if &**k == "model_options" => Some(o),
+        _ => None,
+    });
+    let Some(options) = options else {
+        return Vec::new();
+    };
+    options
+        .items
+        .iter()
+        .filter_map(|(k, v)| {
+            let Value::Str(k) = k else { return None };
+            let v = match v {
+                Value::Str(s) => s.to_string(),
+                Value::Bool(b) => b.to_string(),
+                Value::Int(i) => i.to_string(),
+                _ => return None,
+            };
+            Some((format!("model_options.{k}"), v))
+        })
+        .collect()
+}
+
 /// Parses a torch zip archive held in `b` (usually a memory map). Tensors inside nested dicts
 /// (string or int keys) are named by their dotted path (`mot.mixtures.video.blocks.0.ffn.0.weight`);
 /// lists and tuples are skipped (an optimizer's `param_groups`).

@@ -1,11 +1,15 @@
-//! `kind = "action"`: the Faster-WAM action head (DESIGN §5.3). One DiT block per head layer
-//! (no cross-attention) whose self-attention is mixed-context over `[k; K̃_j]`, `[v; Ṽ_j]`, the
-//! fused hub cache of the docking interface; 10-step shift-5 Euler flow matching over a
-//! horizon of 32 actions. Docking runs once per frame; every step reuses the fused K̃, Ṽ.
+//! `kind = "action"`: the Faster-WAM action head (DESIGN §5.3, §13). One DiT block per head
+//! layer whose self-attention is mixed-context over `[k; K_j]`, `[v; V_j]`, the hub's cache read
+//! through the head's `readout`: the released Lite KV-Fusion (default), the final layer, or the
+//! paper's full KV-Fusion ([`crate::lite`], [`crate::dock`]); with `action_text_cross_attn` a
+//! cross-attention over `text_embedding(C)` of the cache's context section; 10-step shift-5
+//! Euler flow matching over a horizon of 32 actions. Docking runs once per frame; every step
+//! reuses the fused K, V.
 //!
-//! Upstream: the Faster-WAM paper's action head (its DoT section); its blocks are Fast-WAM's
-//! `ActionDiT` blocks (`src/fastwam/models/wan22/action_dit.py`) without cross-attention, and its
-//! sampler Fast-WAM's.
+//! Upstream: the authors' `ActionDiT` blocks (`src/fasterwam/models/wan22/action_dit.py`) and
+//! readouts (`mot_decoupled.py`, `fasterwam_decoupled.py`), and their sampler
+//! (`fastwam_decoupled.py`, `infer_action`): at bf16 precision the timesteps and the step
+//! deltas are rounded to bf16 as their bf16 runtime feeds them.
 //!
 //! Output: `[H, action_dim]` normalized actions, or `[2, H, action_dim]` (normalized, then
 //! denormalized) when dataset statistics are configured.
@@ -14,16 +18,21 @@ use crate::construct::construct;
 use crate::dock::{Dock, DockConfig, Fusion};
 use crate::head::HeadLoadError;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
-use crate::heads::flow::{euler_step, seeded_noise, step_modulations};
+use crate::heads::flow::{frame_noise, step_modulations_at, NoiseSource};
+use crate::lite::{
+    ActionDock, CameraLayout, FileOptions, KeyAggregationOrder, LiteDock, ModelOptions,
+    PositionInterface, Readout,
+};
 use dit::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
-use dit::block::{BlockContext, BlockScratch, DitBlock, Modulation};
-use dit::modules::TimeEmbedding;
+use dit::block::{BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
+use dit::modules::{TextEmbedding, TimeEmbedding};
 use dit::rope::RopeTable;
 use dit::{Linear, Par, WeightError, WeightSource};
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
 use wam_runtime::config::HeadEntry;
+use wam_runtime::normalizer::{DatasetStats, NormMode, Normalizer};
 
 /// `[heads.NAME]` of an action head: the keys of DESIGN §7, plus where its weights, statistics
 /// and noise seed come from.
@@ -41,16 +50,47 @@ pub struct ActionConfig {
     pub eps: f64,
     pub steps: usize,
     pub shift: f64,
+    /// `lite_kv_fusion` (default, the released Faster-WAM), `final_layer`, or `kv_fusion` (the
+    /// paper's full form, with `fusion` and `rope_align`). Unset: the checkpoint's
+    /// `model_options`, else the default; set and contradicting the checkpoint: an error.
+    #[serde(default)]
+    pub readout: Option<Readout>,
+    /// `norm_rope_then_fuse` (default) or `fuse_then_norm_rope`.
+    #[serde(default)]
+    pub key_aggregation_order: Option<KeyAggregationOrder>,
+    /// `retracted_1d` (default), `native_3d` or `lifted_3d`.
+    #[serde(default)]
+    pub position_interface: Option<PositionInterface>,
+    /// A cross-attention over the context in every block (default false).
+    #[serde(default)]
+    pub action_text_cross_attn: Option<bool>,
+    /// `horizontal` (default), `libero`, `robotwin` or `center`.
+    #[serde(default)]
+    pub camera_layout: Option<CameraLayout>,
+    /// `readout = "kv_fusion"` only: `kv_fusion` or the paper's `final_layer` ablation.
     #[serde(default)]
     pub fusion: Fusion,
+    /// `readout = "kv_fusion"` only: undo the 3D RoPE and re-rotate in 1D.
     #[serde(default = "yes")]
     pub rope_align: bool,
+    /// `seeded` (default: per frame from `seed` and the frame sequence) or `torch` (the
+    /// authors' `torch.randn` from `seed`, the same every frame).
+    #[serde(default)]
+    pub noise: NoiseSource,
     /// Safetensors checkpoint (relative to the pipeline file); unset: seeded init.
     #[serde(default)]
     pub weights: Option<PathBuf>,
-    /// Dataset statistics JSON (`{"min": [...], "max": [...]}` or `{"mean": [...], "std": [...]}`).
+    /// The published dataset statistics (`dataset_stats.json`, DESIGN §12): the output then
+    /// holds the normalized chunk and the chunk in dataset units.
     #[serde(default)]
     pub stats: Option<PathBuf>,
+    /// How `stats` normalizes the actions: `"min/max"` (LIBERO), `"q01/q99"`, `"z-score"`
+    /// (RoboTwin) or a constant range `"a/b"`.
+    #[serde(default)]
+    pub normalization: NormMode,
+    /// The stepwise statistics, one row per horizon step (their `use_stepwise_action_norm`).
+    #[serde(default)]
+    pub stepwise_action_norm: bool,
     /// Seeds the init (without weights) and, with the frame sequence number, the noise.
     #[serde(default)]
     pub seed: u64,
@@ -63,6 +103,17 @@ fn yes() -> bool {
 }
 
 impl ActionConfig {
+    /// The model options the table sets (unset keys `None`).
+    pub fn options(&self) -> FileOptions {
+        FileOptions {
+            readout: self.readout,
+            key_aggregation_order: self.key_aggregation_order,
+            position_interface: self.position_interface,
+            action_text_cross_attn: self.action_text_cross_attn,
+            camera_layout: self.camera_layout,
+        }
+    }
+
     /// Every dimension at least 1, `head_dim` even (RoPE pairs).
     pub fn check_table(&self, _kv: &KvShape) -> Result<(), String> {
         crate::construct::at_least_one(&[
@@ -86,70 +137,64 @@ impl ActionConfig {
     }
 }
 
-/// Dataset statistics for denormalized actions (Fast-WAM: LIBERO min/max, RoboTwin mean/std).
-#[derive(Debug, Clone, PartialEq)]
-pub enum ActionStats {
-    /// `[-1, 1]` ↔ `[min, max]`, the normalized value clamped to ±5 first.
-    MinMax {
-        min: Vec<f32>,
-        max: Vec<f32>,
-    },
-    MeanStd {
-        mean: Vec<f32>,
-        std: Vec<f32>,
-    },
+/// The action head's statistics (`stats`, `normalization`, `stepwise_action_norm`): the
+/// published dataset statistics' `action` field (DESIGN §12), global or one row per horizon step.
+pub fn action_normalizer(
+    path: &std::path::Path,
+    mode: NormMode,
+    stepwise: bool,
+    action_dim: usize,
+    horizon: usize,
+) -> Result<Normalizer, String> {
+    DatasetStats::load(path)
+        .and_then(|s| s.normalizer("action", mode, action_dim, stepwise.then_some(horizon)))
+        .map_err(|e| e.to_string())
 }
 
-impl ActionStats {
-    /// Reads `{"min", "max"}` or `{"mean", "std"}` (each `[action_dim]`) from a JSON file.
-    pub fn load(path: &std::path::Path, action_dim: usize) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("cannot read statistics {}: {e}", path.display()))?;
-        let v: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| format!("{}: not JSON: {e}", path.display()))?;
-        let get = |k: &str| -> Option<Result<Vec<f32>, String>> {
-            v.get(k).map(|x| {
-                let xs: Vec<f32> = serde_json::from_value(x.clone())
-                    .map_err(|e| format!("{}: `{k}`: {e}", path.display()))?;
-                if xs.len() == action_dim {
-                    Ok(xs)
-                } else {
-                    Err(format!(
-                        "{}: `{k}` has {} values, the head has action_dim {action_dim}",
-                        path.display(),
-                        xs.len()
-                    ))
-                }
-            })
-        };
-        match (get("min"), get("max"), get("mean"), get("std")) {
-            (Some(min), Some(max), _, _) => Ok(Self::MinMax {
-                min: min?,
-                max: max?,
-            }),
-            (_, _, Some(mean), Some(std)) => Ok(Self::MeanStd {
-                mean: mean?,
-                std: std?,
-            }),
-            _ => Err(format!(
-                "{}: needs `min` and `max`, or `mean` and `std`",
-                path.display()
-            )),
-        }
-    }
-
-    /// Normalized → dataset units for action dimension `i`.
-    pub fn denormalize(&self, i: usize, x: f32) -> f32 {
-        match self {
-            Self::MinMax { min, max } => {
-                (x.clamp(-5.0, 5.0) + 1.0) * 0.5 * (max[i] - min[i]) + min[i]
-            }
-            Self::MeanStd { mean, std } => x * std[i] + mean[i],
-        }
+/// With statistics, the second half of `out` (`[2, H, A]`) is the first half denormalized.
+pub fn denormalize_half(stats: Option<&Normalizer>, out: &mut [f32]) {
+    if let Some(stats) = stats {
+        let (normalized, units) = out.split_at_mut(out.len() / 2);
+        stats.denormalize(normalized, units);
     }
 }
 
 pub use crate::heads::flow::sigmas;
+
+/// The sampler's timesteps `τ_k = 1000·σ_k` and Euler deltas `σ_{k+1} − σ_k`, k = 0..N−1; at
+/// bf16 precision each rounded to bf16 (from their f32 values), as the authors' bf16 runtime
+/// casts them to the latent's dtype (DESIGN §13: 1000, 980, 952, 920, 884, 832, 768, 680, 556,
+/// 358 for N = 10).
+pub fn schedule(steps: usize, shift: f64, bf16: bool) -> (Vec<f64>, Vec<f32>) {
+    let s = sigmas(steps, shift);
+    let round = |x: f32| {
+        if bf16 {
+            dit::bf16::from_bf16(dit::bf16::to_bf16(x))
+        } else {
+            x
+        }
+    };
+    let taus = s[..steps]
+        .iter()
+        .map(|&x| {
+            if bf16 {
+                f64::from(round((1000.0 * x) as f32))
+            } else {
+                1000.0 * x
+            }
+        })
+        .collect();
+    let deltas = (0..steps)
+        .map(|k| {
+            if bf16 {
+                round(s[k + 1] as f32 - s[k] as f32)
+            } else {
+                (s[k + 1] - s[k]) as f32
+            }
+        })
+        .collect();
+    (taus, deltas)
+}
 
 /// One action DiT block: mixed-context self-attention and an FFN, 6-way modulation (a
 /// [`DitBlock`] without cross-attention).
@@ -168,18 +213,35 @@ struct Scratch {
     keys: Vec<PackedKv>,
 }
 
+/// The cross-attention of `action_text_cross_attn`: `text_embedding` and, per frame, every
+/// block's context K (normed) and V.
+struct TextCrossAttention {
+    text_embedding: TextEmbedding,
+    cross_k: Vec<Vec<f32>>,
+    cross_v: Vec<Vec<f32>>,
+    ctx: Vec<f32>,
+    ctx_tmp: Vec<f32>,
+    context_raw: Vec<f32>,
+    rows: usize,
+}
+
 /// The Faster-WAM action head.
 pub struct ActionHead {
     pub cfg: ActionConfig,
-    pub dock: Dock,
+    /// The options it runs (the table's and the checkpoint's `model_options`).
+    pub options: ModelOptions,
+    pub dock: ActionDock,
+    text: Option<TextCrossAttention>,
     pub action_encoder: Linear,
     pub time: TimeEmbedding,
     pub blocks: Vec<ActionBlock>,
     pub head: Linear,
-    pub stats: Option<ActionStats>,
+    pub stats: Option<Normalizer>,
     /// Per step k, per block: `modulation + t_mod(τ_k)`, computed once.
     step_mod: Vec<Vec<Vec<f32>>>,
-    sigmas: Vec<f64>,
+    /// τ_k and the Euler deltas σ_{k+1} − σ_k (bf16-rounded at bf16 precision).
+    timesteps: Vec<f64>,
+    deltas: Vec<f32>,
     rope_actions: RopeTable,
     /// `[L_a, S_v, D'_a]`: the docking interface's output, reused by every step.
     pub fused_k: Vec<f32>,
@@ -202,24 +264,76 @@ impl ActionHead {
     ) -> Result<Self, HeadLoadError> {
         let (d, width) = (cfg.dim, cfg.num_heads * cfg.head_dim);
         cfg.check_table(&kv).map_err(HeadLoadError::Table)?;
-        let dock_cfg = DockConfig {
-            num_heads: cfg.num_heads,
-            head_dim: cfg.head_dim,
-            num_layers: cfg.num_layers,
-            fusion: cfg.fusion,
-            rope_align: cfg.rope_align,
-            eps: cfg.eps,
-            rope_theta: 10000.0,
+        let file = FileOptions::read(|k| w.metadata_value(k)).map_err(HeadLoadError::Table)?;
+        let options = file
+            .merge(&cfg.options(), &w.describe())
+            .map_err(HeadLoadError::Table)?;
+        let row = options.check().map_err(HeadLoadError::Table)?;
+        tracing::info!("action head readout: {row} ({options:?})");
+        let not_built = |what: &str| {
+            Err(HeadLoadError::Table(format!(
+                "{row}: {what} is not built yet (the readouts built: Faster-WAM, No TextCA, N+R→F, Final-layer, and readout = \"kv_fusion\")"
+            )))
         };
-        let dock = Dock::load(w, dock_cfg, kv, threads)?;
+        if options.key_aggregation_order == KeyAggregationOrder::FuseThenNormRope {
+            return not_built("fuse_then_norm_rope (the hub's keys before their norm and RoPE)");
+        }
+        if options.position_interface == PositionInterface::Lifted3d {
+            return not_built("position_interface = \"lifted_3d\"");
+        }
+        let dock = if options.readout == Readout::KvFusion {
+            let dock_cfg = DockConfig {
+                num_heads: cfg.num_heads,
+                head_dim: cfg.head_dim,
+                num_layers: cfg.num_layers,
+                fusion: cfg.fusion,
+                rope_align: cfg.rope_align,
+                eps: cfg.eps,
+                rope_theta: 10000.0,
+            };
+            ActionDock::Full(Box::new(Dock::load(w, dock_cfg, kv, threads)?))
+        } else {
+            // No channel is projected: the action expert attends with the hub's heads.
+            if (cfg.num_heads, cfg.head_dim) != (kv.num_heads as usize, kv.head_dim as usize) {
+                return Err(HeadLoadError::Table(format!(
+                    "readout = {:?} reads the hub's heads as they are: the action head has {} x {}, the hub {} x {} (num_heads x head_dim)",
+                    options.readout, cfg.num_heads, cfg.head_dim, kv.num_heads, kv.head_dim
+                )));
+            }
+            let lite = LiteDock::load(w, &options, cfg.num_layers, kv, threads)
+                .map_err(|e| HeadLoadError::Table(e.to_string()))?;
+            ActionDock::Lite(lite)
+        };
         let action_encoder = Linear::load(w, "action_encoder", cfg.action_dim, d, true)?;
         let time = TimeEmbedding::load(w, cfg.freq_dim, d)?;
+        let cross = options.action_text_cross_attn;
         let blocks = (0..cfg.num_layers)
-            .map(|i| ActionBlock::load(w, &format!("blocks.{i}"), (d, width, cfg.ffn_dim), false))
+            .map(|i| ActionBlock::load(w, &format!("blocks.{i}"), (d, width, cfg.ffn_dim), cross))
             .collect::<Result<Vec<_>, WeightError>>()?;
         let head = Linear::load(w, "head", d, cfg.action_dim, true)?;
-        let sigmas = sigmas(cfg.steps, cfg.shift);
-        let step_mod = step_modulations(&time, blocks.iter().map(|b| &b.modulation[..]), &sigmas);
+        let rows = kv.context_rows as usize;
+        let text = if cross {
+            if rows == 0 {
+                return Err(HeadLoadError::Table(
+                    "action_text_cross_attn = true needs the cache's context section, and this cache has none (a docked view, or a hub without a context)".into(),
+                ));
+            }
+            Some(TextCrossAttention {
+                text_embedding: TextEmbedding::load(w, kv.text_dim as usize, d)?,
+                cross_k: vec![vec![0.0; rows * width]; cfg.num_layers],
+                cross_v: vec![vec![0.0; rows * width]; cfg.num_layers],
+                ctx: vec![0.0; rows * d],
+                ctx_tmp: vec![0.0; rows * d],
+                context_raw: vec![0.0; rows * kv.text_dim as usize],
+                rows,
+            })
+        } else {
+            None
+        };
+        let bf16 = w.precision() == dit::Precision::Bf16;
+        let (timesteps, deltas) = schedule(cfg.steps, cfg.shift, bf16);
+        let step_mod =
+            step_modulations_at(&time, blocks.iter().map(|b| &b.modulation[..]), &timesteps);
         let positions: Vec<f64> = (0..cfg.horizon).map(|i| i as f64).collect();
         let rope_actions = RopeTable::rope_1d(&positions, cfg.head_dim, 10000.0);
         let (hz, s) = (cfg.horizon, kv.num_tokens() as usize);
@@ -229,7 +343,7 @@ impl ActionHead {
             k: vec![0.0; hz * width],
             v: vec![0.0; hz * width],
             vel: vec![0.0; hz * cfg.action_dim],
-            block: BlockScratch::new(&blocks[0], cfg.num_heads, hz, 0),
+            block: BlockScratch::new(&blocks[0], cfg.num_heads, hz, if cross { rows } else { 0 }),
             attention: AttentionScratch::new(cfg.num_heads, cfg.head_dim, hz, hz + s),
             keys: (0..cfg.num_layers)
                 .map(|_| PackedKv::new(cfg.num_heads, cfg.head_dim, hz + s))
@@ -238,7 +352,16 @@ impl ActionHead {
         let fused = dock.fused_len();
         let stats = match &cfg.stats {
             None => None,
-            Some(p) => Some(ActionStats::load(p, cfg.action_dim).map_err(HeadLoadError::Stats)?),
+            Some(p) => Some(
+                action_normalizer(
+                    p,
+                    cfg.normalization,
+                    cfg.stepwise_action_norm,
+                    cfg.action_dim,
+                    cfg.horizon,
+                )
+                .map_err(HeadLoadError::Stats)?,
+            ),
         };
         let shape = if stats.is_some() {
             vec![2, hz as u32, cfg.action_dim as u32]
@@ -246,14 +369,17 @@ impl ActionHead {
             vec![hz as u32, cfg.action_dim as u32]
         };
         Ok(Self {
+            options,
             dock,
+            text,
             action_encoder,
             time,
             blocks,
             head,
             stats,
             step_mod,
-            sigmas,
+            timesteps,
+            deltas,
             rope_actions,
             fused_k: vec![0.0; fused],
             fused_v: vec![0.0; fused],
@@ -267,17 +393,33 @@ impl ActionHead {
         })
     }
 
-    /// The N timesteps `τ_k = 1000·σ_k`, k = 0..N−1.
+    /// The N timesteps `τ_k = 1000·σ_k`, k = 0..N−1, as the blocks see them.
     pub fn timesteps(&self) -> Vec<f64> {
-        self.sigmas[..self.cfg.steps]
-            .iter()
-            .map(|s| 1000.0 * s)
-            .collect()
+        self.timesteps.clone()
     }
 
-    /// The frame's noise `x_0 ~ N(0, I)` `[H, action_dim]`, seeded from (seed, frame sequence).
+    /// The frame's noise `x_0 ~ N(0, I)` `[H, action_dim]` from the head's `noise` source.
     pub fn noise(&self, seq: u64, out: &mut [f32]) {
-        seeded_noise(self.cfg.seed, seq, out);
+        frame_noise(self.cfg.noise, self.cfg.seed, seq, out);
+    }
+
+    /// `text_embedding(C)` of the cache's context section, then every block's cross K and V.
+    fn prepare_context(&mut self, kv: &KvCacheView<'_>) {
+        let Some(t) = &mut self.text else { return };
+        let context = kv.context().as_f32_or_widen(&mut t.context_raw);
+        t.text_embedding
+            .forward(context, t.rows, &mut t.ctx_tmp, &mut t.ctx, self.par);
+        for (b, (k, v)) in self
+            .blocks
+            .iter()
+            .zip(t.cross_k.iter_mut().zip(t.cross_v.iter_mut()))
+        {
+            let ca = b
+                .cross
+                .as_ref()
+                .expect("blocks load their cross-attention with TextCA");
+            ca.context_kv(&t.ctx, t.rows, self.cfg.eps, (k, v), self.par);
+        }
     }
 
     /// `v(x, τ_k)` into `sc.vel`, from `sc.x` and the fused cache (packed into `sc.keys`).
@@ -314,7 +456,12 @@ impl ActionHead {
                 &mut sc.attention,
                 par,
             );
-            b.post_attention(&mut sc.a, hz, &m, &cx, blk, None);
+            let context = self.text.as_ref().map(|t| ContextKv {
+                k: &t.cross_k[j],
+                v: &t.cross_v[j],
+                rows: t.rows,
+            });
+            b.post_attention(&mut sc.a, hz, &m, &cx, blk, context);
         }
         self.head.forward(&sc.a, hz, &mut sc.vel, self.par);
     }
@@ -344,12 +491,10 @@ impl ActionHead {
         self.sc.x.copy_from_slice(noise);
         for k in 0..self.cfg.steps {
             self.velocity(k);
-            euler_step(
-                &mut self.sc.x,
-                &self.sc.vel,
-                self.sigmas[k],
-                self.sigmas[k + 1],
-            );
+            let dt = self.deltas[k];
+            for (x, v) in self.sc.x.iter_mut().zip(&self.sc.vel) {
+                *x += v * dt;
+            }
         }
         actions[..self.sc.x.len()].copy_from_slice(&self.sc.x);
     }
@@ -367,6 +512,7 @@ impl ActionHead {
         self.dock.fuse(kv, &mut fk, &mut fv);
         self.fused_k = fk;
         self.fused_v = fv;
+        self.prepare_context(kv);
         self.sample_on_pool(noise, actions);
     }
 
@@ -397,12 +543,7 @@ impl ActionHead {
 
     /// With statistics, the second half of `out` is the first half denormalized.
     fn denormalize_into(&self, out: &mut [f32]) {
-        if let Some(stats) = &self.stats {
-            let (n, a) = (self.cfg.horizon * self.cfg.action_dim, self.cfg.action_dim);
-            for i in 0..n {
-                out[n + i] = stats.denormalize(i % a, out[i]);
-            }
-        }
+        denormalize_half(self.stats.as_ref(), &mut out[..self.output_values()]);
     }
 
     pub fn output_values(&self) -> usize {
@@ -455,6 +596,26 @@ mod tests {
     use super::*;
 
     #[test]
+    fn at_bf16_the_timesteps_are_the_authors() {
+        let (taus, deltas) = schedule(10, 5.0, true);
+        assert_eq!(
+            taus,
+            [1000.0, 980.0, 952.0, 920.0, 884.0, 832.0, 768.0, 680.0, 556.0, 358.0]
+        );
+        let s = sigmas(10, 5.0);
+        for (k, d) in deltas.iter().enumerate() {
+            let exact = (s[k + 1] - s[k]) as f32;
+            assert_eq!(
+                *d,
+                dit::bf16::from_bf16(dit::bf16::to_bf16(exact)),
+                "step {k}"
+            );
+        }
+        let (taus, _) = schedule(10, 5.0, false);
+        assert!((taus[1] - 978.26).abs() < 0.01, "{}", taus[1]);
+    }
+
+    #[test]
     fn the_ten_timesteps_of_the_design() {
         let want = [
             1000.0, 978.26, 952.38, 921.05, 882.35, 833.33, 769.23, 681.82, 555.56, 357.14,
@@ -469,53 +630,5 @@ mod tests {
                 1000.0 * s[k]
             );
         }
-    }
-
-    #[test]
-    fn statistics_files_load_and_bad_ones_are_named() {
-        let dir = std::env::temp_dir().join(format!("action-stats-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join("stats.json");
-        std::fs::write(&p, r#"{"min": [-1, 0], "max": [1, 4]}"#).unwrap();
-        assert_eq!(
-            ActionStats::load(&p, 2).unwrap(),
-            ActionStats::MinMax {
-                min: vec![-1.0, 0.0],
-                max: vec![1.0, 4.0]
-            }
-        );
-        std::fs::write(&p, r#"{"mean": [0.5], "std": [2.0]}"#).unwrap();
-        assert_eq!(
-            ActionStats::load(&p, 1).unwrap(),
-            ActionStats::MeanStd {
-                mean: vec![0.5],
-                std: vec![2.0]
-            }
-        );
-        let e = ActionStats::load(&p, 7).unwrap_err();
-        assert!(
-            e.contains("`mean` has 1 values") && e.contains("action_dim 7"),
-            "{e}"
-        );
-        std::fs::write(&p, r#"{"q01": [0.0]}"#).unwrap();
-        assert!(ActionStats::load(&p, 1)
-            .unwrap_err()
-            .contains("needs `min` and `max`"));
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    #[test]
-    fn statistics_denormalize() {
-        let mm = ActionStats::MinMax {
-            min: vec![-2.0],
-            max: vec![2.0],
-        };
-        assert_eq!(mm.denormalize(0, 0.5), 1.0);
-        assert_eq!(mm.denormalize(0, 9.0), mm.denormalize(0, 5.0));
-        let ms = ActionStats::MeanStd {
-            mean: vec![1.0],
-            std: vec![0.5],
-        };
-        assert_eq!(ms.denormalize(0, 2.0), 2.0);
     }
 }

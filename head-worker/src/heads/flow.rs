@@ -13,6 +13,26 @@ pub fn sigmas(steps: usize, shift: f64) -> Vec<f64> {
         .collect()
 }
 
+/// Where a head's noise `x_0` comes from (`[heads.NAME] noise`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseSource {
+    /// Seeded from (seed, frame sequence): every frame its own noise, every run the same.
+    #[default]
+    Seeded,
+    /// `torch.randn((1, H, A), generator=torch.Generator("cpu").manual_seed(seed))`, the same
+    /// for every frame, as the authors' evaluation draws it (DESIGN §13; their seed is 42).
+    Torch,
+}
+
+/// The noise of frame `seq` from `source` and the head's `seed`.
+pub fn frame_noise(source: NoiseSource, seed: u64, seq: u64, out: &mut [f32]) {
+    match source {
+        NoiseSource::Seeded => seeded_noise(seed, seq, out),
+        NoiseSource::Torch => super::torch_randn::torch_randn(seed, out),
+    }
+}
+
 /// `x_0 ~ N(0, I)` for frame `seq`, seeded from (seed, seq) so that runs reproduce bit for bit.
 pub fn seeded_noise(seed: u64, seq: u64, out: &mut [f32]) {
     // The generator's name `noise/<seq>`, written on the stack: a frame allocates nothing.
@@ -38,6 +58,23 @@ pub fn step_modulations<'a>(
         .iter()
         .map(|&s| {
             let t = time.t_mod(1000.0 * s);
+            modulations
+                .clone()
+                .map(|m| m.iter().zip(&t).map(|(m, t)| m + t).collect())
+                .collect()
+        })
+        .collect()
+}
+
+/// Per step k and per block: `modulation + t_mod(τ_k)` at the timesteps `taus`, computed once.
+pub fn step_modulations_at<'a>(
+    time: &TimeEmbedding,
+    modulations: impl Iterator<Item = &'a [f32]> + Clone,
+    taus: &[f64],
+) -> Vec<Vec<Vec<f32>>> {
+    taus.iter()
+        .map(|&tau| {
+            let t = time.t_mod(tau);
             modulations
                 .clone()
                 .map(|m| m.iter().zip(&t).map(|(m, t)| m + t).collect())

@@ -7,3 +7,4 @@ pub mod flow;
 pub mod mot;
 pub mod progress;
 pub mod small;
+pub mod torch_randn;

@@ -40,10 +40,16 @@ pub struct MotConfig {
     pub shift: f64,
     #[serde(default)]
     pub weights: Option<PathBuf>,
-    /// Dataset statistics JSON, as the action head's `stats` (`wamctl convert fastwam --stats`
-    /// writes one): the output then holds the normalized and the denormalized chunk.
+    /// The published dataset statistics, as the action head's `stats` (`wamctl convert fastwam
+    /// --stats` copies one): the output then holds the normalized and the denormalized chunk.
     #[serde(default)]
     pub stats: Option<PathBuf>,
+    /// As the action head's.
+    #[serde(default)]
+    pub normalization: wam_runtime::normalizer::NormMode,
+    /// As the action head's.
+    #[serde(default)]
+    pub stepwise_action_norm: bool,
     #[serde(default)]
     pub seed: u64,
     #[serde(default)]
@@ -110,7 +116,7 @@ pub struct MotHead {
     cross_v: Vec<Vec<f32>>,
     noise_buf: Vec<f32>,
     kv: KvShape,
-    stats: Option<super::action::ActionStats>,
+    stats: Option<wam_runtime::normalizer::Normalizer>,
     shape: Vec<u32>,
     sc: Scratch,
     par: Par,
@@ -129,8 +135,14 @@ impl MotHead {
         let stats = match &cfg.stats {
             None => None,
             Some(p) => Some(
-                super::action::ActionStats::load(p, cfg.action_dim)
-                    .map_err(HeadLoadError::Stats)?,
+                super::action::action_normalizer(
+                    p,
+                    cfg.normalization,
+                    cfg.stepwise_action_norm,
+                    cfg.action_dim,
+                    cfg.horizon,
+                )
+                .map_err(HeadLoadError::Stats)?,
             ),
         };
         let action_encoder = Linear::load(w, "action_encoder", cfg.action_dim, d, true)?;
@@ -333,11 +345,8 @@ impl DockedHead for MotHead {
         let n = self.cfg.horizon * self.cfg.action_dim;
         self.run(kv, &noise, &mut out[..n]);
         self.noise_buf = noise;
-        if let Some(stats) = &self.stats {
-            let a = self.cfg.action_dim;
-            for i in 0..n {
-                out[n + i] = stats.denormalize(i % a, out[i]);
-            }
+        if self.stats.is_some() {
+            super::action::denormalize_half(self.stats.as_ref(), &mut out[..2 * n]);
         }
         Ok(HeadOutcome {
             status: OutputStatus::Ok,

@@ -203,6 +203,8 @@ impl PipelineConfig {
             vae,
             vae_weights: hub_raw.vae_weights.map(|p| base.join(p)),
             host: hub_raw.host,
+            stats: hub_raw.stats.map(|p| base.join(p)),
+            normalization: hub_raw.normalization,
         };
         let heads = match root.remove("heads") {
             None => Vec::new(),

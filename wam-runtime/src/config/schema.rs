@@ -284,6 +284,9 @@ pub(crate) struct HubSectionRaw {
     pub(crate) vae: Option<toml::Table>,
     pub(crate) vae_weights: Option<PathBuf>,
     pub(crate) host: Option<String>,
+    pub(crate) stats: Option<PathBuf>,
+    #[serde(default)]
+    pub(crate) normalization: crate::normalizer::NormMode,
 }
 
 /// `weights = "a.safetensors"` or `weights = ["a", "b"]`.
@@ -354,6 +357,13 @@ pub struct HubSection {
     pub vae_weights: Option<PathBuf>,
     /// The host it runs on (a name of `[pipeline.link.hosts]`; required with a link).
     pub host: Option<String>,
+    /// The published dataset statistics (`dataset_stats.json`, DESIGN §12), relative to the
+    /// config file: each frame's proprio state is normalized with their `state` field before the
+    /// `proprio_encoder`; unset: the state goes in as it arrives.
+    pub stats: Option<PathBuf>,
+    /// How `stats` normalizes the state: `"min/max"` (default; LIBERO), `"q01/q99"`,
+    /// `"z-score"` (RoboTwin) or a constant range `"a/b"`.
+    pub normalization: crate::normalizer::NormMode,
 }
 
 /// `[heads.NAME] dock_at`: where a head's docking (layer mix, projections, key norm,

@@ -492,6 +492,11 @@ fn peer(threads: usize) -> Result<()> {
     let mut res = serde_json::Map::new();
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
+    // The paper's full KV-Fusion docking (DESIGN §5.2), whose stages these rows time.
+    let cfg = ActionConfig {
+        readout: Some(head_worker::lite::Readout::KvFusion),
+        ..cfg
+    };
     let (kv, view) = (case.kv, case.view(KvDtype::Bf16));
     for precision in [Precision::F32, Precision::Bf16] {
         let mut paper = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
@@ -520,6 +525,12 @@ fn peer(threads: usize) -> Result<()> {
     Ok(())
 }
 
+/// The full KV-Fusion dock of a head built with `readout = "kv_fusion"`.
+fn full_dock(d: &mut head_worker::lite::ActionDock) -> &mut head_worker::dock::Dock {
+    d.full()
+        .expect("the benchmark builds its head with readout = \"kv_fusion\"")
+}
+
 /// The action head at the paper shape: L_v = 30, S_v = 98, D'_v = 3072; head dim 1024, ffn 4096,
 /// 24 x 128, 10 steps.
 fn head(threads: usize, out: &PathBuf) -> Result<()> {
@@ -529,6 +540,11 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     let roof = probe.measure();
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
+    // The paper's full KV-Fusion docking (DESIGN §5.2), whose stages these rows time.
+    let cfg = ActionConfig {
+        readout: Some(head_worker::lite::Readout::KvFusion),
+        ..cfg
+    };
     let mot_cfg: head_worker::heads::mot::MotConfig = case.head_table("mot").try_into()?;
     // The pipeline's default cache (bf16), and the same values in f32 for the side-by-side rows.
     let (kv, view, view_f32) = (case.kv, case.view(KvDtype::Bf16), case.view(KvDtype::F32));
@@ -548,8 +564,8 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         let mut head = ActionHead::load(&mut w, cfg.clone(), kv, threads)?;
         let n = head.dock.fused_len();
         let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
-        let dock_w = head.dock.weight_bytes() as f64;
-        let mixed = head.dock.mixed_bytes() as f64;
+        let dock_w = full_dock(&mut head.dock).weight_bytes() as f64;
+        let mixed = full_dock(&mut head.dock).mixed_bytes() as f64;
         // From an f32 cache and from a bf16 cache, alternating (DESIGN §11: `kv_dtype`).
         let views = [&view_f32, &view];
         let (fast_f32, fast, bf16_over_f32) =
@@ -560,24 +576,26 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         summary_cache.insert(precision.to_string(), bf16_over_f32.into());
         rows.push(row(
             ("docking, fast path, from an f32 cache", precision),
-            head.dock.flops_fast(),
+            full_dock(&mut head.dock).flops_fast(),
             2.0 * kv_bytes + 2.0 * mixed + dock_w,
             fast_f32,
             roof,
         ));
         let fast_row = row(
             ("docking, fast path (layer mix first)", precision),
-            head.dock.flops_fast(),
+            full_dock(&mut head.dock).flops_fast(),
             kv_bytes + 2.0 * mixed + dock_w,
             fast.clone(),
             roof,
         );
-        let literal = time(1, 3, || head.dock.fuse_literal(&view, &mut fk, &mut fv));
+        let literal = time(1, 3, || {
+            full_dock(&mut head.dock).fuse_literal(&view, &mut fk, &mut fv)
+        });
         let lv = layout.num_layers as f64;
         rows.push(fast_row);
         rows.push(row(
             ("docking, literal path (channel mix every layer)", precision),
-            head.dock.flops_literal(),
+            full_dock(&mut head.dock).flops_literal(),
             kv_bytes + lv * dock_w,
             literal.clone(),
             roof,
@@ -603,7 +621,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
             roof,
         );
         let whole = time(2, 10, || head.run(&view, &noise, &mut actions));
-        let flops = head.dock.flops_fast() + head.flops_denoise();
+        let flops = full_dock(&mut head.dock).flops_fast() + head.flops_denoise();
         let mut w = row(
             ("whole head (fast docking + 10 steps)", precision),
             flops,
@@ -762,6 +780,11 @@ fn kv(threads: usize, out: &PathBuf) -> Result<()> {
     println!("{}", publish.summary());
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
+    // The paper's full KV-Fusion docking (DESIGN §5.2), whose stages these rows time.
+    let cfg = ActionConfig {
+        readout: Some(head_worker::lite::Readout::KvFusion),
+        ..cfg
+    };
     let views = KvDtype::ALL.map(|d| case.view(d));
     let mut docking = serde_json::Map::new();
     for precision in [Precision::F32, Precision::Bf16] {
@@ -777,7 +800,8 @@ fn kv(threads: usize, out: &PathBuf) -> Result<()> {
             from_f32.median_ms, from_bf16.median_ms
         );
         // Its first step alone, the only one that reads the cache.
-        let (mix_f32, mix_bf16, mix_ratio) = time_alternating(3, 20, |i| head.dock.mix(&views[i]));
+        let (mix_f32, mix_bf16, mix_ratio) =
+            time_alternating(3, 20, |i| full_dock(&mut head.dock).mix(&views[i]));
         println!(
             "{precision} weights: of it the layer mix (the one step that reads the cache) from the f32 cache {:.1} ms, from the bf16 cache {:.1} ms: {mix_ratio:.2}x",
             mix_f32.median_ms, mix_bf16.median_ms

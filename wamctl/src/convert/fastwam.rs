@@ -13,13 +13,15 @@ use dit::Checkpoint;
 use std::collections::BTreeSet;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use wam_runtime::normalizer::{DatasetStats, NormMode};
 
 #[derive(clap::Args)]
 pub struct Args {
     pub checkpoint: PathBuf,
     #[arg(long)]
     pub out: PathBuf,
-    /// Fast-WAM's `*_dataset_stats.json`: its `action` entry becomes DIR/stats.json.
+    /// Fast-WAM's `*_dataset_stats.json` (nested `action` / `state` statistics, DESIGN §12):
+    /// copied as DIR/stats.json, which the hub (the state) and the head (the actions) read.
     #[arg(long)]
     pub stats: Option<PathBuf>,
     /// Attention heads of the video expert (not in the weights' shapes; default dim / 128,
@@ -29,9 +31,14 @@ pub struct Args {
     /// Actions per chunk of the MoT head (not in the weights; default 32, DESIGN §7).
     #[arg(long, default_value_t = 32)]
     pub horizon: usize,
-    /// Which statistics normalize the actions: `min_max` (LIBERO) or `mean_std` (RoboTwin).
-    #[arg(long, default_value = "min_max")]
-    pub normalization: String,
+    /// Their normalization mode: `min/max` (LIBERO), `z-score` (RoboTwin), `q01/q99` or a
+    /// constant range `a/b`.
+    #[arg(long, default_value = "min/max", value_parser = parse_mode)]
+    pub normalization: NormMode,
+}
+
+fn parse_mode(s: &str) -> Result<NormMode, String> {
+    NormMode::parse(s).map_err(|e| e.to_string())
 }
 
 /// The distinct first segments of `names` (`mot`, `optimizer`, ...), for messages.
@@ -75,6 +82,15 @@ fn layers(c: &Checkpoint, prefix: &str) -> Result<usize> {
     Ok(n)
 }
 
+/// The proprio encoder's input width (0 without one).
+fn proprio_dim(c: &Checkpoint) -> Result<usize> {
+    if c.shape("proprio_encoder.weight").is_some() {
+        axis(c, "proprio_encoder.weight", 1)
+    } else {
+        Ok(0)
+    }
+}
+
 /// The `[hub.model]` table of the video expert under `prefix`.
 fn hub_model(
     c: &Checkpoint,
@@ -90,11 +106,7 @@ fn hub_model(
     let text_dim = axis(c, &p("text_embedding.0.weight"), 1)?;
     let freq_dim = axis(c, &p("time_embedding.0.weight"), 1)?;
     let num_layers = layers(c, prefix)?;
-    let proprio_dim = if c.shape("proprio_encoder.weight").is_some() {
-        axis(c, "proprio_encoder.weight", 1)?
-    } else {
-        0
-    };
+    let proprio_dim = proprio_dim(c)?;
     let num_heads = match num_heads {
         Some(h) => h,
         None if dim % 128 == 0 => dim / 128,
@@ -147,41 +159,37 @@ fn mot_table(c: &Checkpoint, prefix: &str, hub: [usize; 3], horizon: usize) -> R
     Ok(t)
 }
 
-/// Fast-WAM's `*_dataset_stats.json` `action` entry as the action head's `stats` file.
-fn action_stats(path: &Path, normalization: &str) -> Result<serde_json::Value> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
-    let action = v.get("action").with_context(|| {
-        format!(
-            "{}: no `action` entry (keys: {:?})",
-            path.display(),
-            v.as_object().map(|o| o.keys().collect::<Vec<_>>())
-        )
-    })?;
-    let keys = match normalization {
-        "min_max" => ["min", "max"],
-        "mean_std" => ["mean", "std"],
-        other => bail!("--normalization {other:?}: expected min_max or mean_std"),
-    };
-    let mut out = serde_json::Map::new();
-    for k in keys {
-        let list = action
-            .get(k)
-            .filter(|x| {
-                x.as_array()
-                    .is_some_and(|a| a.iter().all(serde_json::Value::is_number))
-            })
-            .with_context(|| {
-                format!(
-                    "{}: `action.{k}` is missing or not a list of numbers",
-                    path.display()
-                )
-            })?;
-        out.insert(k.into(), list.clone());
+/// Checks the published statistics (`*_dataset_stats.json`, DESIGN §12) against the model's
+/// widths under `mode` (the actions at `action_dim`; the state at `proprio_dim` where the hub
+/// has a proprio row), and returns them to be written as they are.
+pub fn checked_stats(
+    path: &Path,
+    mode: NormMode,
+    action_dim: Option<usize>,
+    proprio_dim: usize,
+) -> Result<DatasetStats> {
+    let stats = DatasetStats::load(path)?;
+    if let Some(a) = action_dim {
+        stats.normalizer("action", mode, a, None)?;
     }
-    Ok(serde_json::Value::Object(out))
+    if proprio_dim > 0 {
+        stats.normalizer("state", mode, proprio_dim, None)?;
+    }
+    Ok(stats)
+}
+
+/// Writes `stats` into `DIR/stats.json` as they were published.
+pub fn write_stats(stats: &DatasetStats, dir: &Path, mode: NormMode) -> Result<()> {
+    let path = dir.join("stats.json");
+    std::fs::write(&path, serde_json::to_string_pretty(stats.json())?)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    println!(
+        "wrote {}: the statistics of {} as published (normalization {:?})",
+        path.display(),
+        stats.path().display(),
+        mode.name()
+    );
+    Ok(())
 }
 
 pub fn convert(a: &Args) -> Result<()> {
@@ -254,18 +262,15 @@ pub fn convert(a: &Args) -> Result<()> {
         );
     }
     if let Some(stats) = &a.stats {
-        let s = action_stats(stats, &a.normalization)?;
-        let path = a.out.join("stats.json");
-        std::fs::write(&path, serde_json::to_string_pretty(&s)?)
-            .with_context(|| format!("cannot write {}", path.display()))?;
-        println!(
-            "wrote {}: the `action` {} of {}",
-            path.display(),
-            a.normalization,
-            stats.display()
-        );
+        let action_dim = match dit::published::fastwam_prefix(&c, "action") {
+            Some(p) => Some(axis(&c, &format!("{p}action_encoder.weight"), 1)?),
+            None => None,
+        };
+        let stats = checked_stats(stats, a.normalization, action_dim, proprio_dim(&c)?)?;
+        write_stats(&stats, &a.out, a.normalization)?;
     }
-    let pipeline = pipeline_toml(&a.checkpoint, &hub_table, mot.as_deref(), a.stats.is_some());
+    let stats = a.stats.is_some().then_some(a.normalization);
+    let pipeline = pipeline_toml(&a.checkpoint, &hub_table, mot.as_deref(), stats);
     let path = a.out.join("pipeline.toml");
     std::fs::write(&path, pipeline).with_context(|| format!("cannot write {}", path.display()))?;
     println!(
@@ -276,7 +281,12 @@ pub fn convert(a: &Args) -> Result<()> {
     Ok(())
 }
 
-fn pipeline_toml(checkpoint: &Path, hub_model: &str, mot: Option<&str>, stats: bool) -> String {
+fn pipeline_toml(
+    checkpoint: &Path,
+    hub_model: &str,
+    mot: Option<&str>,
+    stats: Option<NormMode>,
+) -> String {
     let mut t = format!(
         "# Written by `wamctl convert fastwam {}`: the checkpoint's video expert as the hub and its\n\
          # action expert as a docked MoT head. Frames are synthetic latents (LIBERO's 224 x 448 views,\n\
@@ -289,13 +299,18 @@ fn pipeline_toml(checkpoint: &Path, hub_model: &str, mot: Option<&str>, stats: b
     t.push_str(
         "[frames]\nlatent_size = [1, 14, 28]\n\n[producer]\noutputs = \"outputs.jsonl\"\n\n",
     );
-    t.push_str("[hub]\nsource = \"model\"\nweights = \"hub.safetensors\"\nprecision = \"bf16\"\n\n[hub.model]\n");
+    t.push_str("[hub]\nsource = \"model\"\nweights = \"hub.safetensors\"\nprecision = \"bf16\"\n");
+    if let Some(mode) = stats {
+        let _ = writeln!(t, "stats = \"stats.json\"   # the proprio state is normalized with its `state` statistics\nnormalization = \"{}\"", mode.name());
+    }
+    t.push_str("\n[hub.model]\n");
     t.push_str(hub_model);
     match mot {
         Some(m) => {
             t.push_str("\n[heads.mot]\nkind = \"mot\"\nweights = \"mot.safetensors\"\nprecision = \"bf16\"\n");
-            if stats {
+            if let Some(mode) = stats {
                 t.push_str("stats = \"stats.json\"   # outputs [2, horizon, action_dim]: normalized, then in dataset units\n");
+                let _ = writeln!(t, "normalization = \"{}\"", mode.name());
             }
             t.push_str(m);
         }
