@@ -967,3 +967,118 @@ fn released_options_are_checked_against_the_hub_and_the_seven() {
     ))
     .is_none());
 }
+
+/// The released layout (DESIGN §13) as it is: the fixture's Faster-WAM `.pt`, its action expert,
+/// its logits and its `model_options`.
+#[test]
+fn the_released_checkpoint_loads_as_it_is() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../tests/data/checkpoints/fasterwam");
+    let pt = dir.join("faster_wam_tiny_f32.pt");
+    let raw = dit::Checkpoint::open(&pt).unwrap();
+    assert_eq!(
+        raw.metadata()
+            .get("model_options.readout")
+            .map(String::as_str),
+        Some("lite_kv_fusion")
+    );
+    let (lshape, logits) = raw.tensor_any_shape("mot.lite_kv_fusion_logits").unwrap();
+    assert_eq!(lshape, [2, 3, 2]);
+    let shape = |n: &str| {
+        raw.shape(&format!("mot.mixtures.action.{n}"))
+            .unwrap()
+            .to_vec()
+    };
+    let hub = KvShape {
+        num_layers: 3,
+        grid: [1, 2, 2],
+        num_heads: 2,
+        head_dim: 32,
+        rope_split: rope3d_split(32).unwrap(),
+        rope_theta: 10000.0,
+        context_rows: 0,
+        text_dim: 0,
+    };
+    let cfg = ActionConfig {
+        dim: shape("action_encoder.weight")[0],
+        ffn_dim: shape("blocks.0.ffn.0.weight")[0],
+        num_heads: 2,
+        head_dim: 32,
+        num_layers: 2,
+        action_dim: shape("action_encoder.weight")[1],
+        horizon: 8,
+        freq_dim: shape("time_embedding.0.weight")[1],
+        readout: None,
+        position_interface: None,
+        action_text_cross_attn: None,
+        key_aggregation_order: None,
+        ..tiny_action(Fusion::KvFusion, true)
+    };
+    let (h, payload) = random_kv(&hub, 3);
+    let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
+    let mut fused = Vec::new();
+    for (file, precision, tol) in [
+        ("faster_wam_tiny_f32.pt", Precision::F32, 1e-4),
+        ("faster_wam_tiny_bf16.pt", Precision::Bf16, 2e-2),
+    ] {
+        let mut w = dit::published::open_action_expert(&dir.join(file)).unwrap();
+        let mut w = WithPrecision::new(&mut w, precision);
+        let mut head = ActionHead::load(&mut w, cfg.clone(), hub, 1).unwrap();
+        assert_eq!(
+            head.options,
+            head_worker::lite::ModelOptions::default(),
+            "{file}"
+        );
+        let (mut fk, mut fv) = (head.fused_k.clone(), head.fused_v.clone());
+        head.dock.fuse(&view, &mut fk, &mut fv);
+        // The file's logits, softmaxed here in f64, head by head: K_j = RoPE3D⁻¹(Σ w·K̂_ℓ).
+        let (s, width) = (4, 64);
+        let mut want = vec![0.0f64; 2 * s * width];
+        for j in 0..2 {
+            for hh in 0..2 {
+                let z: Vec<f64> = (0..3)
+                    .map(|l| f64::from(logits[(hh * 3 + l) * 2 + j]))
+                    .collect();
+                let sum: f64 = z.iter().map(|v| v.exp()).sum();
+                for (l, zl) in z.iter().enumerate() {
+                    let k = view.k(l).to_f32_vec();
+                    for tok in 0..s {
+                        for c in hh * 32..(hh + 1) * 32 {
+                            want[(j * s + tok) * width + c] +=
+                                zl.exp() / sum * f64::from(k[tok * width + c]);
+                        }
+                    }
+                }
+            }
+        }
+        undo_rope3d(&mut want, &hub);
+        let e = max_rel(&fk, &want);
+        assert!(
+            e <= tol,
+            "{file}: fused K {e:e} from the reference of the file's logits"
+        );
+        let mut actions = vec![0.0; 8 * cfg.action_dim];
+        let noise: Vec<f32> = (0..actions.len()).map(|i| (i as f32 * 0.1).sin()).collect();
+        head.run(&view, &noise, &mut actions);
+        assert!(actions.iter().all(|a| a.is_finite()), "{file}");
+        fused.push(fk);
+        // A table that contradicts the file is refused, naming both.
+        let mut w = dit::published::open_action_expert(&dir.join(file)).unwrap();
+        let bad = ActionConfig {
+            readout: Some(Readout::FinalLayer),
+            ..cfg.clone()
+        };
+        let e = ActionHead::load(&mut w, bad, hub, 1)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("\"final_layer\" in the head's table") && e.contains("lite_kv_fusion"),
+            "{e}"
+        );
+    }
+    assert!(
+        max_rel(&fused[1], &f64s(&fused[0])) <= 2e-2,
+        "bf16 file vs f32 file"
+    );
+}

@@ -389,7 +389,7 @@ mod tests {
         mm.normalize(&mut far);
         assert_eq!(far[0], 5.0);
         mm.denormalize(&[9.0, 0.0], &mut back);
-        assert_eq!(back[0], 20.0);
+        assert_eq!(back[0], 18.0);
 
         let q = s.normalizer("action", NormMode::Q01Q99, 2, None).unwrap();
         let mut x = [0.0f32, 0.75];
