@@ -5,6 +5,8 @@
 //! - 3D: d_h = d_w = D div 3 (even), d_t = D − 2·d_h; the first d_t/2 pairs rotate with the frame
 //!   index t at `θ^(−2r/d_t)`, the next d_h/2 with the row h at `θ^(−2r/d_h)`, the last d_w/2 with
 //!   the column w at `θ^(−2r/d_w)` (r restarts at 0 in each group). Every head uses the same table.
+//! - Per head ([`RopeTable::per_head`]): each head of a row at angles of its own (the released
+//!   Faster-WAM's `lifted_3d` action positions).
 
 /// The 3D split is defined beside the KV fingerprint (the hub's RoPE layout is part of it).
 pub use shm_types::{rope3d_split, RopeSplitError};
@@ -15,7 +17,10 @@ pub struct RopeTable {
     cos: Vec<f32>,
     sin: Vec<f32>,
     rows: usize,
+    /// Pairs of one table row: head_dim / 2, or heads · head_dim / 2 for a per-head table.
     pairs: usize,
+    /// Heads one table row covers: 1 (the row applies to every head) or all of them.
+    row_heads: usize,
 }
 
 impl RopeTable {
@@ -34,7 +39,24 @@ impl RopeTable {
             sin,
             rows,
             pairs,
+            row_heads: 1,
         }
+    }
+
+    /// A table whose every head has angles of its own: `angle(row, head, pair)` for pairs
+    /// `0..head_dim / 2`. Applied to rows of exactly `heads` heads.
+    pub fn per_head(
+        rows: usize,
+        heads: usize,
+        head_dim: usize,
+        angle: impl Fn(usize, usize, usize) -> f64,
+    ) -> Self {
+        let pairs = head_dim / 2;
+        let mut table = Self::from_angles(rows, heads * pairs, |row, p| {
+            angle(row, p / pairs, p % pairs)
+        });
+        table.row_heads = heads;
+        table
     }
 
     /// 1D RoPE at `positions` (one row each).
@@ -69,7 +91,12 @@ impl RopeTable {
 
     /// Rotates `x [rows, heads·head_dim]` in place by `e^{iθ}` (`conj`: by `e^{−iθ}`).
     fn rotate(&self, x: &mut [f32], heads: usize, conj: bool) {
-        let width = heads * self.pairs * 2;
+        assert!(
+            self.row_heads == 1 || self.row_heads == heads,
+            "a per-head RoPE table of {} heads applied to rows of {heads}",
+            self.row_heads
+        );
+        let width = heads / self.row_heads * self.pairs * 2;
         for (row, xr) in x.chunks_exact_mut(width).take(self.rows).enumerate() {
             self.rotate_row(row, xr, conj);
         }
@@ -139,6 +166,20 @@ impl RopeTable {
             cos[c] = tc[p];
             sin[c] = if c % 2 == 0 { ts[p] } else { -ts[p] };
         }
+    }
+
+    /// [`Self::undo_factors`] of every row, each over `width` values: `[rows · width]` cosines
+    /// and sines.
+    pub fn undo_factor_rows(&self, width: usize) -> (Vec<f32>, Vec<f32>) {
+        let (mut cos, mut sin) = (vec![0.0; self.rows * width], vec![0.0; self.rows * width]);
+        for (row, (c, s)) in cos
+            .chunks_exact_mut(width)
+            .zip(sin.chunks_exact_mut(width))
+            .enumerate()
+        {
+            self.undo_factors(row, width, c, s);
+        }
+        (cos, sin)
     }
 
     /// Applies the rotation in place.

@@ -82,10 +82,20 @@ impl DockConfig {
 /// Building the dock failed.
 #[derive(Debug, thiserror::Error)]
 pub enum DockBuildError {
+    /// A weight is missing or of the wrong shape (`dock.*`, `lite_kv_fusion_logits [H, L_v, L_a]`).
     #[error(transparent)]
     Weights(#[from] WeightError),
+    /// The hub's RoPE layout cannot be undone.
     #[error("the hub's RoPE layout: {0}")]
     Rope(#[from] RopeSplitError),
+    /// A Lite KV-Fusion logit is not finite.
+    #[error("lite_kv_fusion_logits[{head}, {layer}, {action_layer}] = {value}: not finite")]
+    Logit {
+        head: usize,
+        layer: usize,
+        action_layer: usize,
+        value: f32,
+    },
 }
 
 /// The `dock_at = "hub"` half of [`crate::head::DockedHead`] for a head that docks through a
@@ -299,18 +309,11 @@ impl Dock {
         let rope1d = RopeTable::rope_1d(&frame_of, cfg.head_dim, cfg.rope_theta);
         // 64 bytes past the block: each token's block stays 64-byte aligned in either dtype.
         let token_stride = ha * la * dv + if bf16 { 32 } else { 16 };
-        let mut undo_factors = (Vec::new(), Vec::new());
-        if cfg.rope_align {
-            undo_factors = (vec![0.0; s * dv], vec![0.0; s * dv]);
-            for t in 0..s {
-                rope3d.undo_factors(
-                    t,
-                    dv,
-                    &mut undo_factors.0[t * dv..(t + 1) * dv],
-                    &mut undo_factors.1[t * dv..(t + 1) * dv],
-                );
-            }
-        }
+        let undo_factors = if cfg.rope_align {
+            rope3d.undo_factor_rows(dv)
+        } else {
+            (Vec::new(), Vec::new())
+        };
         Ok(Self {
             cfg,
             hub,

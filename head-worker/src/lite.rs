@@ -18,9 +18,10 @@
 //! once and multiplied once per action layer (18 M multiply-adds per action layer for K and V),
 //! against 3.7 GFLOP of projections in the full KV-Fusion (`wamctl bench head`).
 
+use crate::dock::DockBuildError;
 use dit::mix::{mix_rows, MixOut, MixWeights, PairRotation};
-use dit::rope::{RopeSplitError, RopeTable};
-use dit::{Init, WeightError, WeightSource};
+use dit::rope::RopeTable;
+use dit::{Init, WeightSource};
 use serde::{Deserialize, Serialize};
 use shm_types::{KvCacheView, KvShape, KvValues};
 
@@ -74,6 +75,104 @@ pub enum CameraLayout {
     Libero,
     Robotwin,
     Center,
+}
+
+impl CameraLayout {
+    /// The views' pseudo-anchors `(a_h, a_w)` in fractions of the frame's height and width
+    /// (their `aligned_3d_action_spatial_anchor_presets`): the two side-by-side views of
+    /// LIBERO, RoboTwin's head camera over its two wrist cameras, or one centred view.
+    pub fn anchors(&self) -> &'static [(f64, f64)] {
+        match self {
+            Self::Horizontal | Self::Libero => &[(0.5, 0.25), (0.5, 0.75)],
+            Self::Robotwin => &[(1.0 / 3.0, 0.5), (5.0 / 6.0, 0.25), (5.0 / 6.0, 0.75)],
+            Self::Center => &[(0.5, 0.5)],
+        }
+    }
+}
+
+/// The six orders of three views that the heads cycle through with three cameras.
+const THREE_VIEW_ORDERS: [[usize; 3]; 6] = [
+    [0, 1, 2],
+    [0, 2, 1],
+    [1, 2, 0],
+    [1, 0, 2],
+    [2, 0, 1],
+    [2, 1, 0],
+];
+
+/// The view whose anchor spatial frequency pair `r` of head `head` sits at, of `views`:
+/// `(r + head) mod C`, and with three views the order `head mod 6` of [`THREE_VIEW_ORDERS`] at
+/// `r mod 3` (so each view takes a third of the heads at every frequency).
+pub fn anchor_view(head: usize, r: usize, views: usize) -> usize {
+    if views == 3 {
+        THREE_VIEW_ORDERS[head % 6][r % 3]
+    } else {
+        (r + head) % views
+    }
+}
+
+/// The action queries' and keys' rotation of `position_interface = "lifted_3d"` (DESIGN §13),
+/// per token i of the horizon and per head h, in the hub's 3D split `(d_t, d_h, d_w)` of the
+/// head dim: the temporal pairs at the action's index i (`θ^(−2k/d_t)`, the video's frame
+/// frequencies); height pair r at `a_h·H − 0.5` and width pair r at `a_w·W − 0.5` times the
+/// video's row and column frequencies, `(a_h, a_w)` the anchor of view
+/// [`anchor_view`]`(h, r, C)` on the hub's `H × W` token grid.
+pub fn lifted_action_rope(
+    horizon: usize,
+    hub: &KvShape,
+    layout: CameraLayout,
+) -> Result<RopeTable, String> {
+    let anchors = layout.anchors();
+    let views = anchors.len();
+    let heads = hub.num_heads as usize;
+    let [d_t, d_h, d_w] = hub.rope_split.map(|d| d as usize);
+    let [_, grid_h, grid_w] = hub.grid.map(|g| g as usize);
+    if views < 2 {
+        return Err(format!(
+            "position_interface = \"lifted_3d\" places the action at the anchors of several cameras; camera_layout = {:?} has {views} view: use horizontal, libero or robotwin",
+            name_of(&layout)
+        ));
+    }
+    if views == 3 && !heads.is_multiple_of(6) {
+        return Err(format!(
+            "lifted_3d with camera_layout = \"robotwin\" cycles the heads through the six orders of its three views: the hub's {heads} heads are not a multiple of 6"
+        ));
+    }
+    if d_h != d_w {
+        return Err(format!(
+            "lifted_3d pairs each height frequency with the width frequency of the same rank: the hub's RoPE split {:?} has d_h = {d_h}, d_w = {d_w}",
+            hub.rope_split
+        ));
+    }
+    if grid_h < 2 || grid_w < 2 {
+        return Err(format!(
+            "lifted_3d places the cameras on the hub's token grid: {grid_h} x {grid_w} (height x width) needs at least 2 x 2"
+        ));
+    }
+    let theta = hub.rope_theta;
+    let (pt, ph) = (d_t / 2, d_h / 2);
+    Ok(RopeTable::per_head(
+        horizon,
+        heads,
+        hub.head_dim as usize,
+        |i, h, p| {
+            if p < pt {
+                return i as f64 * theta.powf(-2.0 * p as f64 / d_t as f64);
+            }
+            let (r, along_h) = if p < pt + ph {
+                (p - pt, true)
+            } else {
+                (p - pt - ph, false)
+            };
+            let (a_h, a_w) = anchors[anchor_view(h, r, views)];
+            let (position, group) = if along_h {
+                (a_h * grid_h as f64 - 0.5, d_h)
+            } else {
+                (a_w * grid_w as f64 - 0.5, d_w)
+            };
+            position * theta.powf(-2.0 * r as f64 / group as f64)
+        },
+    ))
 }
 
 fn name_of<T: Serialize>(v: &T) -> String {
@@ -332,25 +431,6 @@ impl FileOptions {
     }
 }
 
-/// Building a Lite or final-layer readout failed.
-#[derive(Debug, thiserror::Error)]
-pub enum LiteBuildError {
-    /// A weight is missing or of the wrong shape (`lite_kv_fusion_logits [H, L_v, L_a]`).
-    #[error(transparent)]
-    Weights(#[from] WeightError),
-    /// The hub's RoPE layout cannot be undone.
-    #[error("the hub's RoPE layout: {0}")]
-    Rope(#[from] RopeSplitError),
-    /// A logit is not finite.
-    #[error("lite_kv_fusion_logits[{head}, {layer}, {action_layer}] = {value}: not finite")]
-    Logit {
-        head: usize,
-        layer: usize,
-        action_layer: usize,
-        value: f32,
-    },
-}
-
 /// The per-head layer mix of Lite KV-Fusion, or the final layer, over the hub's cache.
 pub struct LiteDock {
     pub hub: KvShape,
@@ -399,7 +479,7 @@ impl LiteDock {
         num_layers: usize,
         hub: KvShape,
         threads: usize,
-    ) -> Result<Self, LiteBuildError> {
+    ) -> Result<Self, DockBuildError> {
         let (heads, lv) = (hub.num_heads as usize, hub.num_layers as usize);
         let bf16 = w.precision() == dit::Precision::Bf16;
         let weights = match options.readout {
@@ -410,7 +490,7 @@ impl LiteDock {
                     Init::Const(0.0),
                 )?;
                 if let Some(i) = logits.iter().position(|v| !v.is_finite()) {
-                    return Err(LiteBuildError::Logit {
+                    return Err(DockBuildError::Logit {
                         head: i / (lv * num_layers),
                         layer: i / num_layers % lv,
                         action_layer: i % num_layers,
@@ -437,13 +517,7 @@ impl LiteDock {
         let undo_factors = if retract {
             let grid = hub.grid.map(|g| g as usize);
             let rope3d = RopeTable::rope_3d(grid, hub.head_dim as usize, hub.rope_theta)?;
-            let (s, dv) = (hub.num_tokens() as usize, hub.kv_dim() as usize);
-            let (mut cos, mut sin) = (vec![0.0; s * dv], vec![0.0; s * dv]);
-            for t in 0..s {
-                let row = t * dv..(t + 1) * dv;
-                rope3d.undo_factors(t, dv, &mut cos[row.clone()], &mut sin[row]);
-            }
-            Some((cos, sin))
+            Some(rope3d.undo_factor_rows(hub.kv_dim() as usize))
         } else {
             None
         };

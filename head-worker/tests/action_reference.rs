@@ -7,7 +7,7 @@ use dit::rope::RopeTable;
 use dit::{Init, Precision, WeightError, WeightSource, WithPrecision};
 use head_worker::dock::{Dock, DockConfig, Fusion};
 use head_worker::heads::action::{ActionConfig, ActionHead};
-use head_worker::lite::{PositionInterface, Readout};
+use head_worker::lite::{CameraLayout, PositionInterface, Readout};
 use shm_types::{rope3d_split, KvCacheView, KvDtype, KvHeader, KvShape, KvValues};
 
 /// Random values for every tensor (norm weights around 1), so that no weight is trivially uniform.
@@ -286,14 +286,69 @@ fn lin(w: &mut RandomSource, x: &[f64], rows: usize, name: &str, i: usize, o: us
     linear(x, rows, &wt, &b, o)
 }
 
+/// The action queries' and keys' rotation `x [H, heads·hd]` in f64: 1D at positions 0..H−1,
+/// or with `lifted_3d` DESIGN §13's per-head angles on the hub's `grid`, written out here.
+fn action_rope(x: &mut [f64], c: &ActionConfig, grid: [usize; 3]) {
+    let (heads, hd) = (c.num_heads, c.head_dim);
+    if c.position_interface != Some(PositionInterface::Lifted3d) {
+        let pos: Vec<f64> = (0..c.horizon).map(|i| i as f64).collect();
+        return rope_1d(x, &pos, heads, hd, 10000.0);
+    }
+    let anchors: &[(f64, f64)] = match c.camera_layout.unwrap_or_default() {
+        CameraLayout::Robotwin => &[(1.0 / 3.0, 0.5), (5.0 / 6.0, 0.25), (5.0 / 6.0, 0.75)],
+        CameraLayout::Center => panic!("lifted_3d has no single-view layout"),
+        _ => &[(0.5, 0.25), (0.5, 0.75)],
+    };
+    let views = anchors.len();
+    let orders = [
+        [0, 1, 2],
+        [0, 2, 1],
+        [1, 2, 0],
+        [1, 0, 2],
+        [2, 0, 1],
+        [2, 1, 0],
+    ];
+    let d_hw = hd / 3;
+    let d_t = hd - 2 * d_hw;
+    for i in 0..c.horizon {
+        for h in 0..heads {
+            for p in 0..hd / 2 {
+                let angle = if p < d_t / 2 {
+                    i as f64 * 10000f64.powf(-2.0 * p as f64 / d_t as f64)
+                } else {
+                    let r = (p - d_t / 2) % (d_hw / 2);
+                    let view = if views == 3 {
+                        orders[h % 6][r % 3]
+                    } else {
+                        (r + h) % views
+                    };
+                    let (a_h, a_w) = anchors[view];
+                    let at = if p < d_t / 2 + d_hw / 2 {
+                        a_h * grid[1] as f64 - 0.5
+                    } else {
+                        a_w * grid[2] as f64 - 0.5
+                    };
+                    at * 10000f64.powf(-2.0 * r as f64 / d_hw as f64)
+                };
+                let c0 = (i * heads + h) * hd + 2 * p;
+                let (a, b) = (x[c0], x[c0 + 1]);
+                let (sn, cs) = angle.sin_cos();
+                x[c0] = a * cs - b * sn;
+                x[c0 + 1] = a * sn + b * cs;
+            }
+        }
+    }
+}
+
 /// DESIGN §5.3 step by step, on fused K̃, Ṽ taken from the (already verified) literal docking.
 fn reference_actions(
     c: &ActionConfig,
     fused_k: &[f32],
     fused_v: &[f32],
-    s: usize,
+    grid: [usize; 3],
     noise: &[f32],
 ) -> Vec<f64> {
+    let s = grid.iter().product::<usize>();
     let mut w = RandomSource(11);
     let (d, width, hz, a_dim) = (c.dim, c.num_heads * c.head_dim, c.horizon, c.action_dim);
     let (heads, hd) = (c.num_heads, c.head_dim);
@@ -348,9 +403,8 @@ fn reference_actions(
                 &t(&mut w, &format!("{p}.self_attn.norm_k.weight"), &[width]),
             );
             let vv = lin(&mut w, &h, hz, &format!("{p}.self_attn.v"), d, width);
-            let pos: Vec<f64> = (0..hz).map(|i| i as f64).collect();
-            rope_1d(&mut q, &pos, heads, hd, 10000.0);
-            rope_1d(&mut kk, &pos, heads, hd, 10000.0);
+            action_rope(&mut q, c, grid);
+            action_rope(&mut kk, c, grid);
             // Mixed-context keys and values: [k; K̃_j], [v; Ṽ_j].
             let fk: Vec<f64> = fused_k[j * s * width..(j + 1) * s * width]
                 .iter()
@@ -441,7 +495,7 @@ fn the_whole_head_matches_a_literal_f64_reference() {
             .fuse_literal(&view, &mut lk, &mut lv);
         let ef = max_rel(&head.fused_k, &f64s(&lk));
         assert!(ef <= tol, "{precision} fast vs literal docking: {ef:e}");
-        let want = reference_actions(&cfg, &lk, &lv, 8, &noise);
+        let want = reference_actions(&cfg, &lk, &lv, [2, 2, 2], &noise);
         let e = max_rel(&actions, &want);
         assert!(
             e <= tol,
@@ -764,14 +818,30 @@ fn reference_readout(
     view: &KvCacheView<'_>,
     precision: Precision,
 ) -> (Vec<f64>, Vec<f64>) {
+    let (heads, lv) = (hub.num_heads as usize, hub.num_layers as usize);
+    let mut w = RandomSource(11);
+    let logits = t(
+        &mut w,
+        "lite_kv_fusion_logits",
+        &[heads, lv, cfg.num_layers],
+    );
+    reference_readout_of(cfg, &logits, hub, view, precision)
+}
+
+/// [`reference_readout`] of given `lite_kv_fusion_logits [H, L_v, L_a]`.
+fn reference_readout_of(
+    cfg: &ActionConfig,
+    logits: &[f64],
+    hub: &KvShape,
+    view: &KvCacheView<'_>,
+    precision: Precision,
+) -> (Vec<f64>, Vec<f64>) {
     let (heads, d, lv) = (
         hub.num_heads as usize,
         hub.head_dim as usize,
         hub.num_layers as usize,
     );
     let (s, la, width) = (hub.num_tokens() as usize, cfg.num_layers, heads * d);
-    let mut w = RandomSource(11);
-    let logits = t(&mut w, "lite_kv_fusion_logits", &[heads, lv, la]);
     let weight = |h: usize, l: usize, j: usize| -> f64 {
         if cfg.readout == Some(Readout::FinalLayer) {
             return f64::from(u8::from(l == lv - 1));
@@ -818,6 +888,7 @@ fn the_authors_readouts_match_a_literal_f64_reference() {
     let readouts = [
         (Readout::LiteKvFusion, PositionInterface::Retracted1d),
         (Readout::LiteKvFusion, PositionInterface::Native3d),
+        (Readout::LiteKvFusion, PositionInterface::Lifted3d),
         (Readout::FinalLayer, PositionInterface::Native3d),
     ];
     let noise: Vec<f32> = (0..12).map(|i| ((i as f32) * 0.3).cos()).collect();
@@ -863,8 +934,8 @@ fn the_authors_readouts_match_a_literal_f64_reference() {
                     assert!(ek <= tol && ev <= tol, "{what}: fused K {ek:e}, V {ev:e}");
                     let rk32: Vec<f32> = rk.iter().map(|&x| x as f32).collect();
                     let rv32: Vec<f32> = rv.iter().map(|&x| x as f32).collect();
-                    let want =
-                        reference_actions(&cfg, &rk32, &rv32, hub.num_tokens() as usize, &noise);
+                    let grid = hub.grid.map(|g| g as usize);
+                    let want = reference_actions(&cfg, &rk32, &rv32, grid, &noise);
                     let e = max_rel(&actions, &want);
                     assert!(
                         e <= tol,
@@ -925,6 +996,46 @@ fn lite_docking_at_the_paper_shape_matches_the_reference() {
 }
 
 #[test]
+fn lifted_positions_are_the_literal_anchors_of_every_layout() {
+    // 6 heads of 12 (split 4 + 4 + 4) on a 3 x 4 grid: two and three views.
+    let hub = KvShape {
+        num_heads: 6,
+        ..hub_shape([1, 3, 4], 2)
+    };
+    for layout in [
+        CameraLayout::Horizontal,
+        CameraLayout::Libero,
+        CameraLayout::Robotwin,
+    ] {
+        let cfg = ActionConfig {
+            num_heads: 6,
+            camera_layout: Some(layout),
+            ..tiny_released(Readout::LiteKvFusion, PositionInterface::Lifted3d)
+        };
+        let table = head_worker::lite::lifted_action_rope(cfg.horizon, &hub, layout).unwrap();
+        let width = 6 * 12;
+        // Every head of a token alike: what differs after is the heads' anchors.
+        let x: Vec<f32> = (0..cfg.horizon * width)
+            .map(|i| ((i % 12) as f32 * 0.37 + (i / width) as f32).sin())
+            .collect();
+        let mut got = x.clone();
+        table.apply(&mut got, 6);
+        let mut want = f64s(&x);
+        action_rope(&mut want, &cfg, [1, 3, 4]);
+        let e = max_rel(&got, &want);
+        assert!(e <= 1e-6, "{layout:?}: {e:e}");
+        // Heads 0 and 1 sit at other views for every spatial pair; with two views, heads 0
+        // and 2 at the same.
+        assert_ne!(got[0..12], got[12..24], "{layout:?}");
+        if layout != CameraLayout::Robotwin {
+            assert_eq!(got[0..12], got[24..36], "{layout:?}");
+        }
+    }
+    let e = head_worker::lite::lifted_action_rope(4, &hub, CameraLayout::Center).unwrap_err();
+    assert!(e.contains("several cameras"), "{e}");
+}
+
+#[test]
 fn released_options_are_checked_against_the_hub_and_the_seven() {
     let hub = hub_shape([1, 2, 2], 3);
     let load = |cfg: ActionConfig| {
@@ -952,15 +1063,25 @@ fn released_options_are_checked_against_the_hub_and_the_seven() {
         e.contains("none of the authors' seven") && e.contains("Faster-WAM"),
         "{e}"
     );
-    let e = load(tiny_released(
-        Readout::LiteKvFusion,
-        PositionInterface::Lifted3d,
-    ))
+    let e = load(ActionConfig {
+        key_aggregation_order: Some(head_worker::lite::KeyAggregationOrder::FuseThenNormRope),
+        action_text_cross_attn: Some(true),
+        ..tiny_released(Readout::LiteKvFusion, PositionInterface::Native3d)
+    })
     .unwrap();
-    assert!(
-        e.contains("Lifted 3D") && e.contains("not built yet"),
-        "{e}"
-    );
+    assert!(e.contains("F→N+R") && e.contains("not built yet"), "{e}");
+    // Lifted 3D needs several cameras, and three need the heads in sixes.
+    for (layout, want) in [
+        (CameraLayout::Center, "several cameras"),
+        (CameraLayout::Robotwin, "not a multiple of 6"),
+    ] {
+        let e = load(ActionConfig {
+            camera_layout: Some(layout),
+            ..tiny_released(Readout::LiteKvFusion, PositionInterface::Lifted3d)
+        })
+        .unwrap();
+        assert!(e.contains(want), "{layout:?}: {e}");
+    }
     assert!(load(tiny_released(
         Readout::LiteKvFusion,
         PositionInterface::Retracted1d
@@ -1031,27 +1152,13 @@ fn the_released_checkpoint_loads_as_it_is() {
         );
         let (mut fk, mut fv) = (head.fused_k.clone(), head.fused_v.clone());
         head.dock.fuse(&view, &mut fk, &mut fv);
-        // The file's logits, softmaxed here in f64, head by head: K_j = RoPE3D⁻¹(Σ w·K̂_ℓ).
-        let (s, width) = (4, 64);
-        let mut want = vec![0.0f64; 2 * s * width];
-        for j in 0..2 {
-            for hh in 0..2 {
-                let z: Vec<f64> = (0..3)
-                    .map(|l| f64::from(logits[(hh * 3 + l) * 2 + j]))
-                    .collect();
-                let sum: f64 = z.iter().map(|v| v.exp()).sum();
-                for (l, zl) in z.iter().enumerate() {
-                    let k = view.k(l).to_f32_vec();
-                    for tok in 0..s {
-                        for c in hh * 32..(hh + 1) * 32 {
-                            want[(j * s + tok) * width + c] +=
-                                zl.exp() / sum * f64::from(k[tok * width + c]);
-                        }
-                    }
-                }
-            }
-        }
-        undo_rope3d(&mut want, &hub);
+        // The file's logits through the reference: K_j = RoPE3D⁻¹(Σ softmax(z)·K̂_ℓ).
+        let released = ActionConfig {
+            readout: Some(Readout::LiteKvFusion),
+            position_interface: Some(PositionInterface::Retracted1d),
+            ..cfg.clone()
+        };
+        let (want, _) = reference_readout_of(&released, &f64s(&logits), &hub, &view, precision);
         let e = max_rel(&fk, &want);
         assert!(
             e <= tol,

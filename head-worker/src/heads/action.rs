@@ -20,8 +20,8 @@ use crate::head::HeadLoadError;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{frame_noise, step_modulations_at, NoiseSource};
 use crate::lite::{
-    ActionDock, CameraLayout, FileOptions, KeyAggregationOrder, LiteDock, ModelOptions,
-    PositionInterface, Readout,
+    lifted_action_rope, ActionDock, CameraLayout, FileOptions, KeyAggregationOrder, LiteDock,
+    ModelOptions, PositionInterface, Readout,
 };
 use dit::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
 use dit::block::{BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
@@ -272,14 +272,11 @@ impl ActionHead {
         tracing::info!("action head readout: {row} ({options:?})");
         let not_built = |what: &str| {
             Err(HeadLoadError::Table(format!(
-                "{row}: {what} is not built yet (the readouts built: Faster-WAM, No TextCA, N+R→F, Final-layer, and readout = \"kv_fusion\")"
+                "{row}: {what} is not built yet (the readouts built: Faster-WAM, No TextCA, N+R→F, Lifted 3D, Final-layer, and readout = \"kv_fusion\")"
             )))
         };
         if options.key_aggregation_order == KeyAggregationOrder::FuseThenNormRope {
             return not_built("fuse_then_norm_rope (the hub's keys before their norm and RoPE)");
-        }
-        if options.position_interface == PositionInterface::Lifted3d {
-            return not_built("position_interface = \"lifted_3d\"");
         }
         let dock = if options.readout == Readout::KvFusion {
             let dock_cfg = DockConfig {
@@ -300,9 +297,7 @@ impl ActionHead {
                     options.readout, cfg.num_heads, cfg.head_dim, kv.num_heads, kv.head_dim
                 )));
             }
-            let lite = LiteDock::load(w, &options, cfg.num_layers, kv, threads)
-                .map_err(|e| HeadLoadError::Table(e.to_string()))?;
-            ActionDock::Lite(lite)
+            ActionDock::Lite(LiteDock::load(w, &options, cfg.num_layers, kv, threads)?)
         };
         let action_encoder = Linear::load(w, "action_encoder", cfg.action_dim, d, true)?;
         let time = TimeEmbedding::load(w, cfg.freq_dim, d)?;
@@ -334,8 +329,13 @@ impl ActionHead {
         let (timesteps, deltas) = schedule(cfg.steps, cfg.shift, bf16);
         let step_mod =
             step_modulations_at(&time, blocks.iter().map(|b| &b.modulation[..]), &timesteps);
-        let positions: Vec<f64> = (0..cfg.horizon).map(|i| i as f64).collect();
-        let rope_actions = RopeTable::rope_1d(&positions, cfg.head_dim, 10000.0);
+        let rope_actions = if options.position_interface == PositionInterface::Lifted3d {
+            lifted_action_rope(cfg.horizon, &kv, options.camera_layout)
+                .map_err(HeadLoadError::Table)?
+        } else {
+            let positions: Vec<f64> = (0..cfg.horizon).map(|i| i as f64).collect();
+            RopeTable::rope_1d(&positions, cfg.head_dim, 10000.0)
+        };
         let (hz, s) = (cfg.horizon, kv.num_tokens() as usize);
         let sc = Scratch {
             x: vec![0.0; hz * cfg.action_dim],
