@@ -180,6 +180,27 @@ pub fn open_vae(path: &Path) -> Result<Checkpoint, WeightError> {
     Ok(c)
 }
 
+/// How many `{prefix}blocks.N.*` a checkpoint holds (N from 0, contiguous), or an error naming
+/// the ones it has.
+pub fn count_blocks(c: &Checkpoint, prefix: &str) -> Result<usize, String> {
+    let found: std::collections::BTreeSet<usize> = c
+        .names()
+        .iter()
+        .filter_map(|n| {
+            let rest = n.strip_prefix(prefix)?.strip_prefix("blocks.")?;
+            rest.split_once('.')?.0.parse().ok()
+        })
+        .collect();
+    let n = found.len();
+    if n == 0 || found.iter().copied().ne(0..n) {
+        return Err(format!(
+            "{}: the {prefix}blocks.N are {found:?}, not 0..N",
+            c.describe_sources()
+        ));
+    }
+    Ok(n)
+}
+
 /// A MoT head's action expert from `path`: ActionDiT names, or a Fast-WAM checkpoint's
 /// `mot.mixtures.action.*`.
 pub fn open_action_expert(path: &Path) -> Result<Checkpoint, WeightError> {

@@ -21,6 +21,15 @@ pub trait HeadTable: serde::de::DeserializeOwned {
     fn validate(&self, _kv: &KvShape) -> Result<(), String> {
         Ok(())
     }
+    /// Fills keys the table leaves out from what its weights say (the action head's dims from
+    /// its tensors' shapes), before the table is parsed; `base_dir` is the pipeline file's.
+    fn complete(
+        _table: &mut toml::Table,
+        _base_dir: &std::path::Path,
+        _kv: &KvShape,
+    ) -> Result<(), String> {
+        Ok(())
+    }
 }
 
 /// `entry`'s table parsed into `C` (unknown keys refused), its paths resolved against the
@@ -30,7 +39,9 @@ pub fn parse<C: HeadTable>(entry: &HeadEntry, kv: &KvShape) -> Result<C, HeadBui
         name: entry.name.clone(),
         message,
     };
-    let mut cfg: C = toml::Value::Table(entry.table.clone())
+    let mut table = entry.table.clone();
+    C::complete(&mut table, &entry.base_dir, kv).map_err(err)?;
+    let mut cfg: C = toml::Value::Table(table)
         .try_into()
         .map_err(|e: toml::de::Error| err(e.message().to_string()))?;
     let weights = cfg.weights_mut();
@@ -101,7 +112,17 @@ macro_rules! head_table {
         $crate::head_table!($t, |_cfg, _base| {});
     };
     ($t:ty, |$cfg:ident, $base:ident| $resolve:block) => {
+        $crate::head_table!($t, |$cfg, $base| $resolve, complete = |_t, _b, _kv| Ok(()));
+    };
+    ($t:ty, |$cfg:ident, $base:ident| $resolve:block, complete = $complete:expr) => {
         impl $crate::construct::HeadTable for $t {
+            fn complete(
+                table: &mut toml::Table,
+                base_dir: &std::path::Path,
+                kv: &shm_types::KvShape,
+            ) -> Result<(), String> {
+                ($complete)(table, base_dir, kv)
+            }
             fn weights_mut(&mut self) -> &mut Option<std::path::PathBuf> {
                 &mut self.weights
             }

@@ -47,6 +47,10 @@ enum Cmd {
         kv: PathBuf,
         #[arg(long)]
         noise: Option<PathBuf>,
+        /// The head's `seed` (its noise without `--noise`: with `noise = "torch"`, the
+        /// authors' `torch.randn` from this seed).
+        #[arg(long)]
+        seed: Option<u64>,
         #[arg(long)]
         output: PathBuf,
     },
@@ -73,11 +77,20 @@ fn main() {
             weights,
             kv,
             noise,
+            seed,
             output,
-        } => once(&config, &head, weights, &kv, noise.as_deref(), &output),
+        } => once(
+            &config,
+            &head,
+            weights,
+            &kv,
+            noise.as_deref(),
+            seed,
+            &output,
+        ),
     };
     if let Err(e) = result {
-        tracing::error!("{e:#}");
+        tracing::error!("{}", wam_runtime::process::error_line(e.as_ref()));
         std::process::exit(1);
     }
 }
@@ -135,6 +148,7 @@ fn once(
     weights: Option<PathBuf>,
     kv: &std::path::Path,
     noise: Option<&std::path::Path>,
+    seed: Option<u64>,
     output: &std::path::Path,
 ) -> Result<()> {
     use dit::weights::save_safetensors;
@@ -154,6 +168,13 @@ fn once(
             "weights".into(),
             toml::Value::String(abs.display().to_string()),
         );
+    }
+    if let Some(seed) = seed {
+        let seed =
+            i64::try_from(seed).map_err(|_| anyhow!("--seed {seed}: at most {}", i64::MAX))?;
+        entry
+            .table
+            .insert("seed".into(), toml::Value::Integer(seed));
     }
     let mut file = Checkpoint::open(kv)?;
     let (kshape, k) = file.tensor_any_shape("k")?;
@@ -256,11 +277,18 @@ fn once(
             let mut actions = vec![0.0f32; hz * a];
             head.run(&view, &x0, &mut actions);
             let (la, s, da) = (head.cfg.num_layers, layout.num_tokens, head.dock.width());
-            vec![
-                ("actions".into(), vec![hz, a], actions),
+            let mut t: Tensors = vec![
                 ("fused_k".into(), vec![la, s, da], head.fused_k.clone()),
                 ("fused_v".into(), vec![la, s, da], head.fused_v.clone()),
-            ]
+            ];
+            // With statistics: the chunk in dataset units too.
+            if let Some(stats) = &head.stats {
+                let mut units = vec![0.0f32; actions.len()];
+                stats.denormalize(&actions, &mut units);
+                t.push(("actions_denormalized".into(), vec![hz, a], units));
+            }
+            t.push(("actions".into(), vec![hz, a], actions));
+            t
         }
         "mot" => {
             let mut head = head_worker::heads::mot::from_entry(&entry, shape)?;

@@ -555,7 +555,10 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
             Ok(Step::Wait(Duration::from_millis(wait)))
         },
     );
-    let error = result.as_ref().err().map(|e| format!("{e:#}"));
+    let error = result
+        .as_ref()
+        .err()
+        .map(|e| wam_runtime::process::error_line(e));
     tm.finish(error);
     tracing::info!(
         head = name,

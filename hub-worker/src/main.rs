@@ -64,7 +64,7 @@ fn main() {
         } => once(&config, &weights, vae_weights.as_deref(), &input, &output),
     };
     if let Err(e) = result {
-        tracing::error!("{e:#}");
+        tracing::error!("{}", wam_runtime::process::error_line(e.as_ref()));
         std::process::exit(1);
     }
 }

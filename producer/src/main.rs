@@ -142,7 +142,7 @@ fn main() {
         },
     });
     if let Err(e) = serve(frames, replay.as_ref(), &args) {
-        tracing::error!("{e:#}");
+        tracing::error!("{}", wam_runtime::process::error_line(e.as_ref()));
         std::process::exit(1);
     }
 }

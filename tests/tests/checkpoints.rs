@@ -618,3 +618,197 @@ fn a_converted_fastwam_pipeline_runs_with_its_prompt_cache() {
         "{hub_log}"
     );
 }
+
+/// The fixtures' hub as [`PIPELINE`] has it, and a Faster-WAM action head whose table names no
+/// dim: they come from its weights' shapes (DESIGN §13).
+fn faster_pipeline() -> String {
+    let hub = &PIPELINE[..PIPELINE.find("[hub.vae]").unwrap()];
+    format!(
+        "{hub}[heads.action]\nkind = \"action\"\nprecision = \"f32\"\nhorizon = 8\nsteps = 3\nnoise = \"torch\"\nstats = {:?}\n",
+        fixtures()
+            .join("fasterwam/faster_wam_tiny_dataset_stats.json")
+            .display()
+            .to_string()
+    )
+}
+
+/// `head-worker once --head action` of `config` on `kv` with `weights` and `--seed 42`.
+fn action_once(config: &Path, weights: &Path, kv: &Path, output: &Path) -> Output {
+    Command::new(bin_dir().join("head-worker"))
+        .args(["once", "--config"])
+        .arg(config)
+        .args(["--head", "action", "--seed", "42", "--kv"])
+        .arg(kv)
+        .arg("--weights")
+        .arg(weights)
+        .arg("--output")
+        .arg(output)
+        .output()
+        .unwrap()
+}
+
+/// Which tensors [`rewrite`] keeps, at which shapes.
+type Keep = Box<dyn Fn(&str, &[usize]) -> Option<Vec<usize>>>;
+
+/// `src` rewritten to `dst`: `keep` picks the tensors (and may reshape them), `metadata` the
+/// file's metadata.
+fn rewrite(
+    src: &Path,
+    dst: &Path,
+    keep: impl Fn(&str, &[usize]) -> Option<Vec<usize>>,
+    metadata: std::collections::HashMap<String, String>,
+) {
+    let c = dit::Checkpoint::open(src).unwrap();
+    let mut tensors = Vec::new();
+    for n in c.names() {
+        let Some(shape) = keep(n, c.shape(n).unwrap()) else {
+            continue;
+        };
+        tensors.push((
+            n.to_string(),
+            dit::weights::RawTensor {
+                dtype: c.dtype(n).unwrap().clone(),
+                shape,
+                bytes: std::borrow::Cow::Owned(c.bytes(n).unwrap().to_vec()),
+            },
+        ));
+    }
+    dit::weights::save_raw(dst, &tensors, Some(metadata)).unwrap();
+}
+
+#[test]
+fn the_released_policy_runs_from_its_pt_and_from_the_converted_files_alike() {
+    let s = Scratch::new("ckpt-faster");
+    let f = fixtures().join("fasterwam");
+    let pt = f.join("faster_wam_tiny_f32.pt");
+    let converted = s.dir.join("converted");
+    let stats = f.join("faster_wam_tiny_dataset_stats.json");
+    let out = convert(
+        "fasterwam",
+        &pt,
+        &converted,
+        &[
+            "--stats".as_ref(),
+            stats.as_os_str(),
+            "--num-heads".as_ref(),
+            "2".as_ref(),
+            "--horizon".as_ref(),
+            "8".as_ref(),
+        ],
+    );
+    assert!(out.status.success(), "{}", describe(&out));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("model options: Faster-WAM"), "{stdout}");
+    assert!(
+        stdout.contains("action.safetensors: 41 tensors: 41 F32"),
+        "{stdout}"
+    );
+    // The action file carries the checkpoint's model options and its logits.
+    let action = converted.join("action.safetensors");
+    let c = dit::Checkpoint::open(&action).unwrap();
+    assert_eq!(
+        c.metadata()
+            .get("model_options.readout")
+            .map(String::as_str),
+        Some("lite_kv_fusion")
+    );
+    assert_eq!(c.shape("lite_kv_fusion_logits"), Some(&[2, 3, 2][..]));
+    let pipeline = std::fs::read_to_string(converted.join("pipeline.toml")).unwrap();
+    for key in [
+        "weights = \"action.safetensors\"",
+        "readout = \"lite_kv_fusion\"",
+        "position_interface = \"retracted_1d\"",
+        "action_text_cross_attn = false",
+        "camera_layout = \"horizontal\"",
+        "dim = 48",
+        "num_layers = 2",
+        "action_dim = 7",
+        "horizon = 8",
+    ] {
+        assert!(pipeline.contains(key), "{key} missing from\n{pipeline}");
+    }
+    // The hub from the .pt and from the converted native file: the same cache, bit for bit.
+    let obs = observation(&s, false);
+    let config = s.config(&faster_pipeline());
+    let kv = |weights: &Path, name: &str| {
+        let kv = s.dir.join(name);
+        let out = hub_once(&config, &[weights.to_path_buf()], None, &obs, &kv);
+        assert!(out.status.success(), "{}", describe(&out));
+        kv
+    };
+    let kv_pt = kv(&pt, "kv-pt.safetensors");
+    let kv_converted = kv(
+        &converted.join("hub.safetensors"),
+        "kv-converted.safetensors",
+    );
+    assert_eq!(
+        tensors(&kv_pt, &["k", "v", "context"]),
+        tensors(&kv_converted, &["k", "v", "context"])
+    );
+    // The head from the .pt and from the converted file, its dims from the shapes: the same
+    // fused K/V and actions, bit for bit; the authors' noise from seed 42.
+    let run = |weights: &Path, name: &str| {
+        let output = s.dir.join(name);
+        let out = action_once(&config, weights, &kv_pt, &output);
+        assert!(
+            out.status.success(),
+            "{}: {}",
+            weights.display(),
+            describe(&out)
+        );
+        output
+    };
+    let names = ["actions", "actions_denormalized", "fused_k", "fused_v"];
+    let from_pt = run(&pt, "out-pt.safetensors");
+    let from_converted = run(&action, "out-converted.safetensors");
+    assert_eq!(tensors(&from_pt, &names), tensors(&from_converted, &names));
+    let actions = values(&from_pt, "actions");
+    assert_eq!(actions.len(), 8 * 7);
+    assert!(actions.iter().all(|a| a.is_finite()) && actions.iter().any(|&a| a != 0.0));
+    // A Faster-WAM file given to `convert fastwam` points to `convert fasterwam`.
+    let out = convert("fastwam", &pt, &s.dir.join("wrong"), &[]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("wamctl convert fasterwam"), "{stderr}");
+    // Bad action files, each refused with an error that names the problem.
+    let options = c.metadata().clone();
+    let with = |key: &str, value: &str| {
+        let mut m = options.clone();
+        m.insert(format!("model_options.{key}"), value.to_string());
+        m
+    };
+    let cases: Vec<(&str, Keep, _, &str)> = vec![
+        (
+            "outside the seven",
+            Box::new(|_, s| Some(s.to_vec())),
+            with("readout", "final_layer"),
+            "none of the authors' seven",
+        ),
+        (
+            "no logits",
+            Box::new(|n, s| (n != "lite_kv_fusion_logits").then(|| s.to_vec())),
+            options.clone(),
+            "lite_kv_fusion_logits",
+        ),
+        (
+            "logits of the wrong shape",
+            Box::new(|n, s| {
+                Some(if n == "lite_kv_fusion_logits" {
+                    vec![2, 6]
+                } else {
+                    s.to_vec()
+                })
+            }),
+            options.clone(),
+            "lite_kv_fusion_logits",
+        ),
+    ];
+    for (what, keep, metadata, want) in cases {
+        let bad = s.dir.join("bad.safetensors");
+        rewrite(&action, &bad, keep, metadata);
+        let out = action_once(&config, &bad, &kv_pt, &s.dir.join("bad-out.safetensors"));
+        assert!(!out.status.success(), "{what}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want), "{what}: {err}");
+    }
+}

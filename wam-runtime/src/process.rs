@@ -127,3 +127,43 @@ pub fn mark_ready(run_dir: &Path, process: &str) -> std::io::Result<()> {
     std::fs::create_dir_all(&dir)?;
     std::fs::write(dir.join(process), format!("{}\n", std::process::id()))
 }
+
+/// An error and its causes as one line, `outer: cause: root`, leaving out a cause whose text
+/// the line already holds (an error that shows its source in its own message and also keeps
+/// it as `source()`, so that it is said once).
+pub fn error_line(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut line = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let text = c.to_string();
+        if !line.contains(&text) {
+            line.push_str(": ");
+            line.push_str(&text);
+        }
+        cause = c.source();
+    }
+    line
+}
+
+#[cfg(test)]
+mod error_line_tests {
+    use super::error_line;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("outer: {0}")]
+    struct Shows(#[source] Inner);
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("outer")]
+    struct Hides(#[source] Inner);
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("the tensor is missing")]
+    struct Inner;
+
+    #[test]
+    fn each_cause_is_said_once() {
+        assert_eq!(error_line(&Shows(Inner)), "outer: the tensor is missing");
+        assert_eq!(error_line(&Hides(Inner)), "outer: the tensor is missing");
+    }
+}

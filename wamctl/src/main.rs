@@ -242,7 +242,7 @@ fn main() {
     match result {
         Ok(code) => std::process::exit(code),
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", wam_runtime::process::error_line(e.as_ref()));
             std::process::exit(2);
         }
     }

@@ -551,9 +551,116 @@ impl ActionHead {
     }
 }
 
-crate::head_table!(ActionConfig, |cfg, base| {
-    cfg.stats = cfg.stats.take().map(|p| base.join(p));
-});
+crate::head_table!(
+    ActionConfig,
+    |cfg, base| {
+        cfg.stats = cfg.stats.take().map(|p| base.join(p));
+    },
+    complete = complete_table
+);
+
+/// The action expert's sizes as its tensors' shapes give them (DESIGN §13): `dim` and
+/// `action_dim` from `action_encoder.weight [dim, action_dim]`, `ffn_dim` from
+/// `blocks.0.ffn.0.weight`, `freq_dim` from `time_embedding.0.weight`, `num_layers` from the
+/// `blocks.N`, and the attention's width from `blocks.0.self_attn.q.weight`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ExpertDims {
+    pub dim: usize,
+    pub ffn_dim: usize,
+    pub action_dim: usize,
+    pub freq_dim: usize,
+    pub num_layers: usize,
+    /// num_heads · head_dim.
+    pub width: usize,
+}
+
+impl ExpertDims {
+    /// The sizes of the action expert in `c` (its ActionDiT names after `prefix`: `""`, or a
+    /// Faster-WAM checkpoint's `mot.mixtures.action.`), or an error naming the tensor that is
+    /// missing or of too few axes.
+    pub fn of(c: &dit::Checkpoint, prefix: &str) -> Result<Self, String> {
+        let axis = |name: &str, i: usize| -> Result<usize, String> {
+            let name = format!("{prefix}{name}");
+            let name = name.as_str();
+            let shape = c.shape(name).ok_or_else(|| {
+                format!(
+                    "{}: no tensor {name:?} to take the action head's dims from",
+                    c.describe_sources()
+                )
+            })?;
+            shape.get(i).copied().ok_or_else(|| {
+                format!(
+                    "{}: tensor {name:?} has shape {shape:?}, no axis {i}",
+                    c.describe_sources()
+                )
+            })
+        };
+        let num_layers = dit::published::count_blocks(c, prefix)?;
+        Ok(Self {
+            dim: axis("action_encoder.weight", 0)?,
+            action_dim: axis("action_encoder.weight", 1)?,
+            ffn_dim: axis("blocks.0.ffn.0.weight", 0)?,
+            freq_dim: axis("time_embedding.0.weight", 1)?,
+            num_layers,
+            width: axis("blocks.0.self_attn.q.weight", 0)?,
+        })
+    }
+}
+
+/// The dims an action head table leaves out, from its `weights` (DESIGN §13: the released
+/// expert attends with the hub's heads, so `num_heads` and `head_dim` are the hub's where its
+/// attention is as wide); `horizon`, `steps`, `shift` and `eps` are not in the shapes and take
+/// DESIGN §7's 32, 10, 5.0 and 1e-6. A table without weights is left as it is.
+fn complete_table(
+    table: &mut toml::Table,
+    base_dir: &std::path::Path,
+    kv: &KvShape,
+) -> Result<(), String> {
+    const DIMS: [&str; 7] = [
+        "dim",
+        "ffn_dim",
+        "num_heads",
+        "head_dim",
+        "num_layers",
+        "action_dim",
+        "freq_dim",
+    ];
+    let Some(weights) = table.get("weights").and_then(toml::Value::as_str) else {
+        return Ok(());
+    };
+    if DIMS.iter().all(|k| table.contains_key(*k)) {
+        return Ok(());
+    }
+    let path = base_dir.join(weights);
+    let c = dit::published::open_action_expert(&path).map_err(|e| e.to_string())?;
+    let dims = ExpertDims::of(&c, "")?;
+    let (hub_heads, hub_head_dim) = (kv.num_heads as usize, kv.head_dim as usize);
+    let heads_missing = !table.contains_key("num_heads") || !table.contains_key("head_dim");
+    if heads_missing && dims.width != hub_heads * hub_head_dim {
+        return Err(format!(
+            "{}: the action expert's attention is {} wide (blocks.0.self_attn.q.weight), the hub's {hub_heads} x {hub_head_dim}: give num_heads and head_dim",
+            path.display(),
+            dims.width
+        ));
+    }
+    let int = |v: usize| toml::Value::Integer(v as i64);
+    for (key, value) in [
+        ("dim", int(dims.dim)),
+        ("ffn_dim", int(dims.ffn_dim)),
+        ("num_heads", int(hub_heads)),
+        ("head_dim", int(hub_head_dim)),
+        ("num_layers", int(dims.num_layers)),
+        ("action_dim", int(dims.action_dim)),
+        ("freq_dim", int(dims.freq_dim)),
+        ("horizon", int(32)),
+        ("steps", int(10)),
+        ("shift", toml::Value::Float(5.0)),
+        ("eps", toml::Value::Float(1e-6)),
+    ] {
+        table.entry(key).or_insert(value);
+    }
+    Ok(())
+}
 
 /// Builds an action head from its `[heads.NAME]` table.
 pub fn from_entry(entry: &HeadEntry, kv: KvShape) -> Result<ActionHead, HeadBuildError> {

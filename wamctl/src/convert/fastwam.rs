@@ -15,20 +15,21 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use wam_runtime::normalizer::{DatasetStats, NormMode};
 
+/// The arguments of `convert fastwam` and `convert fasterwam`.
 #[derive(clap::Args)]
 pub struct Args {
     pub checkpoint: PathBuf,
     #[arg(long)]
     pub out: PathBuf,
-    /// Fast-WAM's `*_dataset_stats.json` (nested `action` / `state` statistics, DESIGN §12):
+    /// The run's `*_dataset_stats.json` (nested `action` / `state` statistics, DESIGN §12):
     /// copied as DIR/stats.json, which the hub (the state) and the head (the actions) read.
     #[arg(long)]
     pub stats: Option<PathBuf>,
     /// Attention heads of the video expert (not in the weights' shapes; default dim / 128,
-    /// Wan2.2's head width).
+    /// Wan2.2's head width); a Faster-WAM action expert attends with the same.
     #[arg(long)]
     pub num_heads: Option<usize>,
-    /// Actions per chunk of the MoT head (not in the weights; default 32, DESIGN §7).
+    /// Actions per chunk (not in the weights; default 32, DESIGN §7 and LIBERO's chunk).
     #[arg(long, default_value_t = 32)]
     pub horizon: usize,
     /// Their normalization mode: `min/max` (LIBERO), `z-score` (RoboTwin), `q01/q99` or a
@@ -42,7 +43,7 @@ fn parse_mode(s: &str) -> Result<NormMode, String> {
 }
 
 /// The distinct first segments of `names` (`mot`, `optimizer`, ...), for messages.
-fn top_keys<'a>(names: &[&'a str]) -> BTreeSet<&'a str> {
+pub(super) fn top_keys<'a>(names: &[&'a str]) -> BTreeSet<&'a str> {
     names
         .iter()
         .map(|n| n.split('.').next().unwrap_or(n))
@@ -50,7 +51,7 @@ fn top_keys<'a>(names: &[&'a str]) -> BTreeSet<&'a str> {
 }
 
 /// Axis `axis` of tensor `name`'s shape, or an error naming both.
-fn axis(c: &Checkpoint, name: &str, axis: usize) -> Result<usize> {
+pub(super) fn axis(c: &Checkpoint, name: &str, axis: usize) -> Result<usize> {
     let shape = c
         .shape(name)
         .with_context(|| format!("{}: no tensor {name:?}", c.describe_sources()))?;
@@ -63,27 +64,12 @@ fn axis(c: &Checkpoint, name: &str, axis: usize) -> Result<usize> {
 }
 
 /// How many `{prefix}blocks.N.` there are (N from 0, contiguous).
-fn layers(c: &Checkpoint, prefix: &str) -> Result<usize> {
-    let found: BTreeSet<usize> = c
-        .names()
-        .iter()
-        .filter_map(|n| {
-            let rest = n.strip_prefix(prefix)?.strip_prefix("blocks.")?;
-            rest.split_once('.')?.0.parse().ok()
-        })
-        .collect();
-    let n = found.len();
-    if n == 0 || found.iter().copied().ne(0..n) {
-        bail!(
-            "{}: the {prefix}blocks.N are {found:?}, not 0..N",
-            c.describe_sources()
-        );
-    }
-    Ok(n)
+pub(super) fn layers(c: &Checkpoint, prefix: &str) -> Result<usize> {
+    dit::published::count_blocks(c, prefix).map_err(anyhow::Error::msg)
 }
 
 /// The proprio encoder's input width (0 without one).
-fn proprio_dim(c: &Checkpoint) -> Result<usize> {
+pub(super) fn proprio_dim(c: &Checkpoint) -> Result<usize> {
     if c.shape("proprio_encoder.weight").is_some() {
         axis(c, "proprio_encoder.weight", 1)
     } else {
@@ -92,7 +78,7 @@ fn proprio_dim(c: &Checkpoint) -> Result<usize> {
 }
 
 /// The `[hub.model]` table of the video expert under `prefix`.
-fn hub_model(
+pub(super) fn hub_model(
     c: &Checkpoint,
     prefix: &str,
     num_heads: Option<usize>,
@@ -159,6 +145,15 @@ fn mot_table(c: &Checkpoint, prefix: &str, hub: [usize; 3], horizon: usize) -> R
     Ok(t)
 }
 
+/// Whether `c` is a released Faster-WAM policy (DESIGN §13): a `model_options.readout` other
+/// than Fast-WAM's `interleaved`, or the Lite KV-Fusion logits.
+pub fn is_fasterwam(c: &Checkpoint) -> bool {
+    c.metadata()
+        .get("model_options.readout")
+        .is_some_and(|r| r != "interleaved")
+        || c.shape("mot.lite_kv_fusion_logits").is_some()
+}
+
 /// Checks the published statistics (`*_dataset_stats.json`, DESIGN §12) against the model's
 /// widths under `mode` (the actions at `action_dim`; the state at `proprio_dim` where the hub
 /// has a proprio row), and returns them to be written as they are.
@@ -192,23 +187,16 @@ pub fn write_stats(stats: &DatasetStats, dir: &Path, mode: NormMode) -> Result<(
     Ok(())
 }
 
-pub fn convert(a: &Args) -> Result<()> {
-    let c = Checkpoint::open(&a.checkpoint)?;
-    println!("read {}: {}", a.checkpoint.display(), describe(&c));
+/// Writes `DIR/hub.safetensors`: the video expert under `video` in native Wan names, and
+/// `proprio_encoder.*`; returns its `[hub.model]` table and `[layers, heads, head_dim]`.
+pub(super) fn write_hub(
+    c: &Checkpoint,
+    video: &str,
+    num_heads: Option<usize>,
+    out: &Path,
+) -> Result<(String, [usize; 3])> {
     let names = c.names();
-    let Some(video) = dit::published::fastwam_prefix(&c, "video") else {
-        let tops = top_keys(&names);
-        bail!(
-            "{}: not a Fast-WAM checkpoint: no mot.mixtures.video.* or dit.* tensors (its top-level keys with tensors: {tops:?})",
-            a.checkpoint.display()
-        );
-    };
-    // A legacy checkpoint (`dit`) holds the video expert only.
-    let action = dit::published::fastwam_prefix(&c, "action");
-    let video = video.as_str();
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
-    let (hub_table, hub_shape) = hub_model(&c, video, a.num_heads)?;
+    let (hub_table, hub_shape) = hub_model(c, video, num_heads)?;
     let mut hub: Vec<(String, String)> = names
         .iter()
         .filter_map(|n| {
@@ -225,7 +213,35 @@ pub fn convert(a: &Args) -> Result<()> {
         println!("note: no proprio_encoder.* in the checkpoint: the hub runs without a proprio row (proprio_dim = 0)");
     }
     hub.extend(proprio);
-    write_tensors(&c, &hub, &a.out.join("hub.safetensors"))?;
+    write_tensors(c, &hub, &out.join("hub.safetensors"))?;
+    Ok((hub_table, hub_shape))
+}
+
+pub fn convert(a: &Args) -> Result<()> {
+    let c = Checkpoint::open(&a.checkpoint)?;
+    println!("read {}: {}", a.checkpoint.display(), describe(&c));
+    let names = c.names();
+    let Some(video) = dit::published::fastwam_prefix(&c, "video") else {
+        let tops = top_keys(&names);
+        bail!(
+            "{}: not a Fast-WAM checkpoint: no mot.mixtures.video.* or dit.* tensors (its top-level keys with tensors: {tops:?})",
+            a.checkpoint.display()
+        );
+    };
+    if is_fasterwam(&c) {
+        bail!(
+            "{}: a Faster-WAM policy (model_options.readout = {:?}, mot.lite_kv_fusion_logits): convert it with `wamctl convert fasterwam {} --out DIR`",
+            a.checkpoint.display(),
+            c.metadata().get("model_options.readout").map_or("unset", String::as_str),
+            a.checkpoint.display()
+        );
+    }
+    // A legacy checkpoint (`dit`) holds the video expert only.
+    let action = dit::published::fastwam_prefix(&c, "action");
+    let video = video.as_str();
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let (hub_table, hub_shape) = write_hub(&c, video, a.num_heads, &a.out)?;
     let mot = match action {
         Some(prefix) => {
             let prefix = prefix.as_str();
@@ -270,30 +286,48 @@ pub fn convert(a: &Args) -> Result<()> {
         write_stats(&stats, &a.out, a.normalization)?;
     }
     let stats = a.stats.is_some().then_some(a.normalization);
-    let pipeline = pipeline_toml(&a.checkpoint, &hub_table, mot.as_deref(), stats);
-    let path = a.out.join("pipeline.toml");
-    std::fs::write(&path, pipeline).with_context(|| format!("cannot write {}", path.display()))?;
-    println!(
-        "wrote {}: run it with `wamctl run {}`",
-        path.display(),
-        path.display()
+    let heads = match mot.as_deref() {
+        Some(m) => {
+            let mut t = String::from(
+                "\n[heads.mot]\nkind = \"mot\"\nweights = \"mot.safetensors\"\nprecision = \"bf16\"\n",
+            );
+            t.push_str(&stats_keys(stats));
+            t.push_str(m);
+            t
+        }
+        None => "\n[heads.integrity]\nkind = \"checksum\"\n".to_string(),
+    };
+    let header = format!(
+        "wamctl convert fastwam {}`: the checkpoint's video expert as the hub and its\n# action expert as a docked MoT head.",
+        a.checkpoint.display()
     );
+    write_pipeline(&a.out, &header, &hub_table, stats, &heads)?;
     Ok(())
 }
 
-fn pipeline_toml(
-    checkpoint: &Path,
+/// The `stats` and `normalization` keys of a head table that has statistics.
+pub(super) fn stats_keys(stats: Option<NormMode>) -> String {
+    match stats {
+        Some(mode) => format!(
+            "stats = \"stats.json\"   # outputs [2, horizon, action_dim]: normalized, then in dataset units\nnormalization = \"{}\"\n",
+            mode.name()
+        ),
+        None => String::new(),
+    }
+}
+
+/// Writes `DIR/pipeline.toml`: the converted hub (`hub_model` its `[hub.model]` keys, `stats`
+/// the proprio state's normalization) and the `heads` tables, under a comment that starts
+/// with `written_by` (the command, then what runs).
+pub(super) fn write_pipeline(
+    dir: &Path,
+    written_by: &str,
     hub_model: &str,
-    mot: Option<&str>,
     stats: Option<NormMode>,
-) -> String {
+    heads: &str,
+) -> Result<()> {
     let mut t = format!(
-        "# Written by `wamctl convert fastwam {}`: the checkpoint's video expert as the hub and its\n\
-         # action expert as a docked MoT head. Frames are synthetic latents (LIBERO's 224 x 448 views,\n\
-         # 14 x 28 latent cells); give `[hub] prompts` (from `wamctl convert prompts`) for real prompt\n\
-         # embeddings, and `[hub.vae]` + `vae_weights` for camera frames (README, \"Using the published\n\
-         # checkpoints\").\n\n",
-        checkpoint.display()
+        "# Written by `{written_by}\n# Frames are synthetic latents (LIBERO's 224 x 448 views, 14 x 28 latent cells); give\n# `[hub] prompts` (from `wamctl convert prompts`) for real prompt embeddings, and `[hub.vae]` +\n# `vae_weights` for camera frames (README, \"Using the published checkpoints\").\n\n"
     );
     t.push_str("[pipeline]\nframes = 20\nrate_hz = 1.0\ndelivery = \"latest\"\nready_timeout_s = 300.0\ndrain_timeout_s = 30.0\n\n");
     t.push_str(
@@ -305,16 +339,13 @@ fn pipeline_toml(
     }
     t.push_str("\n[hub.model]\n");
     t.push_str(hub_model);
-    match mot {
-        Some(m) => {
-            t.push_str("\n[heads.mot]\nkind = \"mot\"\nweights = \"mot.safetensors\"\nprecision = \"bf16\"\n");
-            if let Some(mode) = stats {
-                t.push_str("stats = \"stats.json\"   # outputs [2, horizon, action_dim]: normalized, then in dataset units\n");
-                let _ = writeln!(t, "normalization = \"{}\"", mode.name());
-            }
-            t.push_str(m);
-        }
-        None => t.push_str("\n[heads.integrity]\nkind = \"checksum\"\n"),
-    }
-    t
+    t.push_str(heads);
+    let path = dir.join("pipeline.toml");
+    std::fs::write(&path, t).with_context(|| format!("cannot write {}", path.display()))?;
+    println!(
+        "wrote {}: run it with `wamctl run {}`",
+        path.display(),
+        path.display()
+    );
+    Ok(())
 }

@@ -4,12 +4,17 @@
 //! - `fastwam CKPT.pt --out DIR [--stats STATS.json]`: a Fast-WAM checkpoint into
 //!   `DIR/hub.safetensors` (native Wan names + `proprio_encoder.*`), `DIR/mot.safetensors`
 //!   (ActionDiT names), `DIR/stats.json` and `DIR/pipeline.toml` ([`fastwam`]);
+//! - `fasterwam CKPT.pt --out DIR [--stats dataset_stats.json]`: a released Faster-WAM policy
+//!   into `DIR/hub.safetensors`, `DIR/action.safetensors` (the action expert in ActionDiT names,
+//!   `lite_kv_fusion_logits`, `k_fused_norm.*`, its `model_options` as metadata),
+//!   `DIR/stats.json` and `DIR/pipeline.toml` ([`fasterwam`]);
 //! - `vae FILE --out vae.safetensors`: `Wan2.2_VAE.pth` (or a safetensors file in native or
 //!   `model.`-prefixed names, or a diffusers `vae/` directory) into the encoder's tensors in native
 //!   names ([`vae`]);
 //! - `prompts CACHE_DIR --out prompts.safetensors`: Fast-WAM's text-embedding cache into the hub's
 //!   prompts file ([`prompts`]).
 
+pub mod fasterwam;
 pub mod fastwam;
 pub mod prompts;
 pub mod vae;
@@ -18,7 +23,7 @@ use anyhow::{Context, Result};
 use clap::Subcommand;
 use dit::weights::{save_raw, RawTensor};
 use dit::Checkpoint;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 #[derive(Subcommand)]
@@ -26,6 +31,9 @@ pub enum ConvertCmd {
     /// A Fast-WAM training checkpoint (.pt) into hub.safetensors, mot.safetensors, stats.json and
     /// pipeline.toml in DIR.
     Fastwam(fastwam::Args),
+    /// A released Faster-WAM policy (.pt) into hub.safetensors, action.safetensors (with its
+    /// model_options), stats.json and pipeline.toml in DIR.
+    Fasterwam(fastwam::Args),
     /// The Wan2.2 VAE (Wan2.2_VAE.pth, a native or `model.`-prefixed safetensors file, or a
     /// diffusers vae/ directory) into one safetensors file of the encoder in native names.
     Vae {
@@ -47,6 +55,7 @@ pub enum ConvertCmd {
 pub fn run(cmd: ConvertCmd) -> Result<i32> {
     match cmd {
         ConvertCmd::Fastwam(args) => fastwam::convert(&args),
+        ConvertCmd::Fasterwam(args) => fasterwam::convert(&args),
         ConvertCmd::Vae { input, out } => vae::convert(&input, &out),
         ConvertCmd::Prompts {
             cache_dir,
@@ -100,6 +109,16 @@ pub fn describe(c: &Checkpoint) -> String {
 /// Writes `names` of `c` (each as `(name in c, name written)`) to `path` keeping their dtypes,
 /// and prints what it wrote.
 pub fn write_tensors(c: &Checkpoint, names: &[(String, String)], path: &Path) -> Result<()> {
+    write_tensors_with(c, names, path, None)
+}
+
+/// [`write_tensors`] with the file's `__metadata__`.
+pub fn write_tensors_with(
+    c: &Checkpoint,
+    names: &[(String, String)],
+    path: &Path,
+    metadata: Option<HashMap<String, String>>,
+) -> Result<()> {
     let mut tensors: Vec<(String, RawTensor<'_>)> = Vec::with_capacity(names.len());
     for (from, to) in names {
         let (Some(dtype), Some(shape), Some(bytes)) = (c.dtype(from), c.shape(from), c.bytes(from))
@@ -119,12 +138,20 @@ pub fn write_tensors(c: &Checkpoint, names: &[(String, String)], path: &Path) ->
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    save_written(path, &tensors)
+    save_written_with(path, &tensors, metadata)
 }
 
 /// Writes `tensors` to `path` as they are and prints what it wrote.
 pub fn save_written(path: &Path, tensors: &[(String, RawTensor<'_>)]) -> Result<()> {
-    save_raw(path, tensors, None)?;
+    save_written_with(path, tensors, None)
+}
+
+fn save_written_with(
+    path: &Path,
+    tensors: &[(String, RawTensor<'_>)],
+    metadata: Option<HashMap<String, String>>,
+) -> Result<()> {
+    save_raw(path, tensors, metadata)?;
     let rows: Vec<(&str, String, usize)> = tensors
         .iter()
         .map(|(n, t)| (n.as_str(), t.dtype.to_string(), t.bytes.len()))
