@@ -346,12 +346,16 @@ fn reference_actions(
     fused_k: &[f32],
     fused_v: &[f32],
     grid: [usize; 3],
+    view: &KvCacheView<'_>,
     noise: &[f32],
 ) -> Vec<f64> {
     let s = grid.iter().product::<usize>();
     let mut w = RandomSource(11);
     let (d, width, hz, a_dim) = (c.dim, c.num_heads * c.head_dim, c.horizon, c.action_dim);
     let (heads, hd) = (c.num_heads, c.head_dim);
+    // With action_text_cross_attn: the MoT head's cross-attention over the context section.
+    let cross = (c.action_text_cross_attn == Some(true))
+        .then(|| reference_context(&mut w, view, d, width, c.num_layers, c.eps));
     let sig: Vec<f64> = (0..=c.steps)
         .map(|k| {
             let u = 1.0 - k as f64 / c.steps as f64;
@@ -444,6 +448,18 @@ fn reference_actions(
             for i in 0..hz * d {
                 a[i] += ch(2)[i % d] * o[i];
             }
+            if let Some((ck, cv)) = &cross {
+                let rows = view.layout.context_rows;
+                reference_cross(
+                    &mut w,
+                    &p,
+                    &mut a,
+                    (&ck[j], &cv[j]),
+                    rows,
+                    (d, heads, hd),
+                    c.eps,
+                );
+            }
             let h2 = layer_norm_modulated(&a, d, c.eps, &ch(3), &ch(4));
             let f1: Vec<f64> = lin(&mut w, &h2, hz, &format!("{p}.ffn.0"), d, c.ffn_dim)
                 .into_iter()
@@ -495,7 +511,7 @@ fn the_whole_head_matches_a_literal_f64_reference() {
             .fuse_literal(&view, &mut lk, &mut lv);
         let ef = max_rel(&head.fused_k, &f64s(&lk));
         assert!(ef <= tol, "{precision} fast vs literal docking: {ef:e}");
-        let want = reference_actions(&cfg, &lk, &lv, [2, 2, 2], &noise);
+        let want = reference_actions(&cfg, &lk, &lv, [2, 2, 2], &view, &noise);
         let e = max_rel(&actions, &want);
         assert!(
             e <= tol,
@@ -545,6 +561,70 @@ fn noise_mot() -> Vec<f32> {
     (0..12).map(|i| ((i as f32) * 0.9).cos()).collect()
 }
 
+/// `text_embedding` of the cache's context section, then every block's cross-attention K
+/// (RMS-normed) and V, in f64.
+fn reference_context(
+    w: &mut RandomSource,
+    view: &KvCacheView<'_>,
+    d: usize,
+    width: usize,
+    layers: usize,
+    eps: f64,
+) -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+    let (rows, td) = (view.layout.context_rows, view.layout.text_dim);
+    let raw: Vec<f64> = view.context().iter().map(f64::from).collect();
+    let ctx: Vec<f64> = lin(w, &raw, rows, "text_embedding.0", td, d)
+        .into_iter()
+        .map(gelu)
+        .collect();
+    let ctx = lin(w, &ctx, rows, "text_embedding.2", d, d);
+    let (mut ck, mut cv) = (Vec::new(), Vec::new());
+    for i in 0..layers {
+        let mut k = lin(w, &ctx, rows, &format!("blocks.{i}.cross_attn.k"), d, width);
+        let norm = t(w, &format!("blocks.{i}.cross_attn.norm_k.weight"), &[width]);
+        rms_norm(&mut k, width, eps, &norm);
+        ck.push(k);
+        cv.push(lin(
+            w,
+            &ctx,
+            rows,
+            &format!("blocks.{i}.cross_attn.v"),
+            d,
+            width,
+        ));
+    }
+    (ck, cv)
+}
+
+/// Block `p`'s cross-attention over the context's `(K, V)` of `rows` rows, ungated, added to
+/// `a [H, d]` (after the self-attention, before the FFN).
+fn reference_cross(
+    w: &mut RandomSource,
+    p: &str,
+    a: &mut [f64],
+    (ck, cv): (&[f64], &[f64]),
+    rows: usize,
+    (d, heads, hd): (usize, usize, usize),
+    eps: f64,
+) {
+    let width = heads * hd;
+    let hz = a.len() / d;
+    let n3 = layer_norm_modulated(a, d, eps, &vec![0.0; d], &vec![0.0; d]);
+    let (nw, nb) = (
+        t(w, &format!("{p}.norm3.weight"), &[d]),
+        t(w, &format!("{p}.norm3.bias"), &[d]),
+    );
+    let hn: Vec<f64> = (0..hz * d).map(|j| n3[j] * nw[j % d] + nb[j % d]).collect();
+    let mut cq = lin(w, &hn, hz, &format!("{p}.cross_attn.q"), d, width);
+    let norm = t(w, &format!("{p}.cross_attn.norm_q.weight"), &[width]);
+    rms_norm(&mut cq, width, eps, &norm);
+    let ca = attention(&cq, ck, cv, hz, rows, heads, hd);
+    let co = lin(w, &ca, hz, &format!("{p}.cross_attn.o"), width, d);
+    for (x, o) in a.iter_mut().zip(co) {
+        *x += o;
+    }
+}
+
 fn reference_mot(
     c: &head_worker::heads::mot::MotConfig,
     view: &KvCacheView<'_>,
@@ -553,48 +633,8 @@ fn reference_mot(
     let mut w = RandomSource(13);
     let (d, width, hz, a_dim) = (c.dim, c.num_heads * c.head_dim, c.horizon, c.action_dim);
     let (heads, hd) = (c.num_heads, c.head_dim);
-    let (s, rows, td) = (
-        view.layout.num_tokens,
-        view.layout.context_rows,
-        view.layout.text_dim,
-    );
-    let raw: Vec<f64> = view.context().iter().map(f64::from).collect();
-    let ctx: Vec<f64> = lin(&mut w, &raw, rows, "text_embedding.0", td, d)
-        .into_iter()
-        .map(gelu)
-        .collect();
-    let ctx = lin(&mut w, &ctx, rows, "text_embedding.2", d, d);
-    let mut ck = Vec::new();
-    let mut cv = Vec::new();
-    for i in 0..c.num_layers {
-        let mut k = lin(
-            &mut w,
-            &ctx,
-            rows,
-            &format!("blocks.{i}.cross_attn.k"),
-            d,
-            width,
-        );
-        rms_norm(
-            &mut k,
-            width,
-            c.eps,
-            &t(
-                &mut w,
-                &format!("blocks.{i}.cross_attn.norm_k.weight"),
-                &[width],
-            ),
-        );
-        ck.push(k);
-        cv.push(lin(
-            &mut w,
-            &ctx,
-            rows,
-            &format!("blocks.{i}.cross_attn.v"),
-            d,
-            width,
-        ));
-    }
+    let (s, rows) = (view.layout.num_tokens, view.layout.context_rows);
+    let (ck, cv) = reference_context(&mut w, view, d, width, c.num_layers, c.eps);
     let sig: Vec<f64> = (0..=c.steps)
         .map(|k| {
             let u = 1.0 - k as f64 / c.steps as f64;
@@ -664,24 +704,15 @@ fn reference_mot(
             for j in 0..hz * d {
                 a[j] += ch(2)[j % d] * o[j];
             }
-            let n3 = layer_norm_modulated(&a, d, c.eps, &vec![0.0; d], &vec![0.0; d]);
-            let (nw, nb) = (
-                t(&mut w, &format!("{p}.norm3.weight"), &[d]),
-                t(&mut w, &format!("{p}.norm3.bias"), &[d]),
-            );
-            let hn: Vec<f64> = (0..hz * d).map(|j| n3[j] * nw[j % d] + nb[j % d]).collect();
-            let mut cq = lin(&mut w, &hn, hz, &format!("{p}.cross_attn.q"), d, width);
-            rms_norm(
-                &mut cq,
-                width,
+            reference_cross(
+                &mut w,
+                &p,
+                &mut a,
+                (&ck[i], &cv[i]),
+                rows,
+                (d, heads, hd),
                 c.eps,
-                &t(&mut w, &format!("{p}.cross_attn.norm_q.weight"), &[width]),
             );
-            let ca = attention(&cq, &ck[i], &cv[i], hz, rows, heads, hd);
-            let co = lin(&mut w, &ca, hz, &format!("{p}.cross_attn.o"), width, d);
-            for j in 0..hz * d {
-                a[j] += co[j];
-            }
             let h2 = layer_norm_modulated(&a, d, c.eps, &ch(3), &ch(4));
             let f1: Vec<f64> = lin(&mut w, &h2, hz, &format!("{p}.ffn.0"), d, c.ffn_dim)
                 .into_iter()
@@ -885,57 +916,43 @@ fn the_authors_readouts_match_a_literal_f64_reference() {
     let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
     let (hb, bits) = as_bf16(&hub, &h, &payload);
     let view_bf16 = KvCacheView::new(&hb, hub.layout(), KvValues::Bf16(&bits)).unwrap();
+    // Every row of the authors' table read through the cache: Faster-WAM, No TextCA, N+R→F,
+    // Lifted 3D, Final-layer.
     let readouts = [
-        (Readout::LiteKvFusion, PositionInterface::Retracted1d),
-        (Readout::LiteKvFusion, PositionInterface::Native3d),
-        (Readout::LiteKvFusion, PositionInterface::Lifted3d),
-        (Readout::FinalLayer, PositionInterface::Native3d),
+        (Readout::LiteKvFusion, PositionInterface::Retracted1d, false),
+        (Readout::LiteKvFusion, PositionInterface::Native3d, false),
+        (Readout::LiteKvFusion, PositionInterface::Native3d, true),
+        (Readout::LiteKvFusion, PositionInterface::Lifted3d, false),
+        (Readout::FinalLayer, PositionInterface::Native3d, true),
     ];
     let noise: Vec<f32> = (0..12).map(|i| ((i as f32) * 0.3).cos()).collect();
-    for (readout, position) in readouts {
+    for (readout, position, cross) in readouts {
         for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
             for threads in [1, 2] {
                 for (cache, v) in [("f32", &view), ("bf16", &view_bf16)] {
                     let what = format!(
-                        "{readout:?} {position:?} {precision} {threads} threads, {cache} cache"
+                        "{readout:?} {position:?} TextCA {cross} {precision} {threads} threads, {cache} cache"
                     );
-                    let cfg = tiny_released(readout, position);
-                    // The final-layer row of the authors' table has TextCA; the readout alone
-                    // is the same without it.
+                    let cfg = ActionConfig {
+                        action_text_cross_attn: Some(cross),
+                        ..tiny_released(readout, position)
+                    };
                     let mut source = RandomSource(11);
                     let mut w = WithPrecision::new(&mut source, precision);
-                    let loaded = ActionHead::load(&mut w, cfg.clone(), hub, threads);
-                    let mut head = match (readout, loaded) {
-                        (Readout::FinalLayer, Err(e)) => {
-                            assert!(e.to_string().contains("authors' seven"), "{what}: {e}");
-                            let cfg = ActionConfig {
-                                action_text_cross_attn: Some(true),
-                                ..cfg.clone()
-                            };
-                            let mut w = WithPrecision::new(&mut source, precision);
-                            let head = ActionHead::load(&mut w, cfg.clone(), hub, threads).unwrap();
-                            // Only the readout is compared for it here.
-                            let mut head = head;
-                            let (mut fk, mut fv) =
-                                (vec![0.0; head.fused_k.len()], vec![0.0; head.fused_v.len()]);
-                            head.dock.fuse(v, &mut fk, &mut fv);
-                            let (rk, rv) = reference_readout(&cfg_final(&cfg), &hub, v, precision);
-                            assert_eq!(max_rel(&fk, &rk), 0.0, "{what}: the last layer as it is");
-                            assert_eq!(max_rel(&fv, &rv), 0.0, "{what}");
-                            continue;
-                        }
-                        (_, loaded) => loaded.unwrap(),
-                    };
+                    let mut head = ActionHead::load(&mut w, cfg.clone(), hub, threads).unwrap();
                     let mut actions = vec![0.0; 12];
                     head.run(v, &noise, &mut actions);
                     let (rk, rv) = reference_readout(&cfg, &hub, v, precision);
                     let ek = max_rel(&head.fused_k, &rk);
                     let ev = max_rel(&head.fused_v, &rv);
                     assert!(ek <= tol && ev <= tol, "{what}: fused K {ek:e}, V {ev:e}");
+                    if readout == Readout::FinalLayer {
+                        assert!(ek == 0.0 && ev == 0.0, "{what}: the last layer as it is");
+                    }
                     let rk32: Vec<f32> = rk.iter().map(|&x| x as f32).collect();
                     let rv32: Vec<f32> = rv.iter().map(|&x| x as f32).collect();
                     let grid = hub.grid.map(|g| g as usize);
-                    let want = reference_actions(&cfg, &rk32, &rv32, grid, &noise);
+                    let want = reference_actions(&cfg, &rk32, &rv32, grid, v, &noise);
                     let e = max_rel(&actions, &want);
                     assert!(
                         e <= tol,
@@ -944,13 +961,6 @@ fn the_authors_readouts_match_a_literal_f64_reference() {
                 }
             }
         }
-    }
-}
-
-fn cfg_final(cfg: &ActionConfig) -> ActionConfig {
-    ActionConfig {
-        readout: Some(Readout::FinalLayer),
-        ..cfg.clone()
     }
 }
 
