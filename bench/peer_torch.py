@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""PyTorch peer for `wamctl bench`: the paper-width Wan block and the DoT action head written from
-DESIGN §5.1-§5.3, in f32 and in bf16, on 2 CPU threads, timed alternately with this project's own
+"""PyTorch peer for `wamctl bench`: the paper-width Wan block, the DoT action head written from
+DESIGN §5.1-§5.3 and the released Faster-WAM head written from §13, in f32 and in bf16, on 2 CPU threads, timed alternately with this project's own
 stages (`wamctl bench peer`, which prints the same stages as JSON).
 
 Not part of CI or the tests (PyTorch is a ~5 GB install). Run from the repository root:
@@ -10,7 +10,8 @@ Not part of CI or the tests (PyTorch is a ~5 GB install). Run from the repositor
     /tmp/torch/bin/python bench/peer_torch.py --wamctl target/release/wamctl --rounds 3
 
 It prints every stage's median over the rounds for both sides and each of ours as a ratio to
-PyTorch bf16 (BENCHMARKS.md keeps the figures).
+PyTorch in its faster dtype on this CPU (BENCHMARKS.md keeps the figures). Stages: the paper-width
+block, the full KV-Fusion action head, and the released Faster-WAM head (Lite KV-Fusion + 10 steps).
 """
 import argparse
 import json
@@ -119,7 +120,32 @@ class Block(torch.nn.Module):
         return x + g2 * self.ffn2(F.gelu(self.ffn0(h), approximate="tanh"))
 
 
-class ActionHead(torch.nn.Module):
+class ActionSampler(torch.nn.Module):
+    """DESIGN §5.3's action expert (one block, as the paper preset's L_a = 1) and its shift-5 Euler
+    sampler over fused video keys and values."""
+
+    def __init__(self):
+        super().__init__()
+        width = HEADS * HD
+        self.action_encoder = torch.nn.Linear(ACTION, A_DIM)
+        self.block = Block(A_DIM, width, A_FFN, cross=False)
+        self.head = torch.nn.Linear(A_DIM, ACTION)
+        s = 5.0
+        u = [1 - k / STEPS for k in range(STEPS + 1)]
+        self.sigmas = [s * x / (1 + (s - 1) * x) for x in u]
+        # The N steps' t_mod, precomputed once as ours are.
+        self.register_buffer("t_mods", torch.randn(STEPS, 6, A_DIM) * 0.1)
+
+    def sample(self, fk, fv, noise, cos_a, sin_a):
+        x = noise
+        for k in range(STEPS):
+            a = self.action_encoder(x)
+            a = self.block(a, self.t_mods[k], cos_a, sin_a, HEADS, extra_kv=(fk, fv))
+            x = x + self.head(a) * (self.sigmas[k + 1] - self.sigmas[k])
+        return x
+
+
+class ActionHead(ActionSampler):
     """DESIGN §5.2 (fast path: mix layers, undo 3D RoPE once, project per head) and §5.3."""
 
     def __init__(self):
@@ -129,14 +155,6 @@ class ActionHead(torch.nn.Module):
         self.w_v = torch.nn.Parameter(torch.randn(width, width) / width**0.5)
         self.layer_mix = torch.nn.Parameter(torch.full((HEADS, LAYERS), 1.0 / LAYERS))
         self.dock_norm = torch.nn.Parameter(torch.ones(width))
-        self.action_encoder = torch.nn.Linear(ACTION, A_DIM)
-        self.block = Block(A_DIM, width, A_FFN, cross=False)
-        self.head = torch.nn.Linear(A_DIM, ACTION)
-        s = 5.0
-        u = [1 - k / STEPS for k in range(STEPS + 1)]
-        self.sigmas = [s * x / (1 + (s - 1) * x) for x in u]
-        # The N steps' t_mod, precomputed once as ours are.
-        self.register_buffer("t_mods", torch.randn(STEPS, 6, A_DIM) * 0.1)
 
     def dock(self, k_cache, v_cache, cos3, sin3, cos1, sin1):
         width = HEADS * HD
@@ -152,12 +170,27 @@ class ActionHead(torch.nn.Module):
 
     def forward(self, k_cache, v_cache, noise, cos3, sin3, cos1_video, sin1_video, cos_a, sin_a):
         fk, fv = self.dock(k_cache, v_cache, cos3, sin3, cos1_video, sin1_video)
-        x = noise
-        for k in range(STEPS):
-            a = self.action_encoder(x)
-            a = self.block(a, self.t_mods[k], cos_a, sin_a, HEADS, extra_kv=(fk, fv))
-            x = x + self.head(a) * (self.sigmas[k + 1] - self.sigmas[k])
-        return x
+        return self.sample(fk, fv, noise, cos_a, sin_a)
+
+
+class ReleasedHead(ActionSampler):
+    """The released Faster-WAM (DESIGN §13): Lite KV-Fusion, per head a softmax over the layers of
+    `lite_kv_fusion_logits [H, L_v, L_a]` in f32, cast to the cache's dtype, the mix of K and V
+    per head, the 3D rotation undone on the mixed keys (retracted_1d; the action's position 0 has
+    phase 1), then §5.3's block and sampler."""
+
+    def __init__(self):
+        super().__init__()
+        self.logits = torch.nn.Parameter(torch.randn(HEADS, LAYERS, 1) * 0.1)
+
+    def forward(self, k_cache, v_cache, noise, cos3, sin3, cos_a, sin_a):
+        w = self.logits.float().softmax(dim=1)[..., 0].to(k_cache.dtype)  # [H, L_v]
+        kc = k_cache.view(LAYERS, S, HEADS, HD)
+        vc = v_cache.view(LAYERS, S, HEADS, HD)
+        fk = torch.einsum("hl,lshd->shd", w, kc).reshape(S, HEADS * HD)
+        fv = torch.einsum("hl,lshd->shd", w, vc).reshape(S, HEADS * HD)
+        fk = apply_rope(fk, cos3, sin3, HEADS, conj=True)
+        return self.sample(fk, fv, noise, cos_a, sin_a)
 
 
 def median_ms(f, warmup=2, iters=7):
@@ -192,6 +225,10 @@ def torch_stages():
         args = [t.to(dtype) for t in (cos3, sin3, cos1v, sin1v, cosa, sina)]
         out[f"action head {name}"] = median_ms(lambda: head(k_cache, v_cache, noise, *args))
         del head
+        released = ReleasedHead().to(dtype)
+        c3, s3, ca, sa = (t.to(dtype) for t in (cos3, sin3, cosa, sina))
+        out[f"released head {name}"] = median_ms(lambda: released(k_cache, v_cache, noise, c3, s3, ca, sa))
+        del released
     return out
 
 
@@ -215,11 +252,13 @@ def main():
         print(f"round {r + 1}: pytorch {dict((k, round(v[-1], 2)) for k, v in theirs.items())}")
         print(f"round {r + 1}: ours    {dict((k, round(v[-1], 2)) for k, v in mine.items())}")
     print(f"\nmedians over {args.rounds} alternating rounds (ms), torch {torch.__version__}, 2 threads:")
-    for stage in ("block", "action head"):
-        tb = statistics.median(theirs[f"{stage} bf16"])
+    # The peer in its faster dtype on this CPU (without bf16 hardware PyTorch's bf16 is slower).
+    for stage in ("block", "action head", "released head"):
+        fastest = min(("f32", "bf16"), key=lambda p: statistics.median(theirs[f"{stage} {p}"]))
+        tb = statistics.median(theirs[f"{stage} {fastest}"])
         for p in ("f32", "bf16"):
             t, o = statistics.median(theirs[f"{stage} {p}"]), statistics.median(mine[f"{stage} {p}"])
-            print(f"  {stage:<12} {p:<5} pytorch {t:8.2f}   ours {o:8.2f}   ours / pytorch bf16 {o / tb:5.2f}")
+            print(f"  {stage:<14} {p:<5} pytorch {t:8.2f}   ours {o:8.2f}   ours / pytorch {fastest} {o / tb:5.2f}")
 
 
 if __name__ == "__main__":

@@ -836,9 +836,83 @@ impl Mix<'_> {
     }
 }
 
+/// `out[c] += w[(c / head_dim) mod heads] · x[c]` over rows of `heads · head_dim` values: one
+/// layer's rows added into running sums at a weight per head (the Lite KV-Fusion mix, DESIGN
+/// §13, which streams each layer's rows once into sums that stay in cache), `x` f32 or bf16
+/// (widened exactly).
+pub fn add_head_scaled(out: &mut [f32], x: KvValues<'_>, w: &[f32], head_dim: usize) {
+    assert!(
+        out.len() == x.len() && head_dim > 0 && out.len().is_multiple_of(head_dim * w.len()),
+        "add_head_scaled: {} sums, {} values, {} heads of {head_dim}",
+        out.len(),
+        x.len(),
+        w.len()
+    );
+    match x {
+        KvValues::F32(x) => add_head_scaled_f32(out, x, w, head_dim),
+        KvValues::Bf16(x) => add_head_scaled_bf16(out, x, w, head_dim),
+    }
+}
+
+crate::kernels::multiversion! {
+    mix:
+    /// [`add_head_scaled`] of f32 values.
+    fn add_head_scaled_f32 / add_head_scaled_f32_on(out: &mut [f32], x: &[f32], w: &[f32], head_dim: usize) {
+        let heads = out.chunks_exact_mut(head_dim).zip(x.chunks_exact(head_dim));
+        for ((o, x), &w) in heads.zip(w.iter().cycle()) {
+            for (o, &x) in o.iter_mut().zip(x) {
+                *o += w * x;
+            }
+        }
+    }
+}
+
+crate::kernels::multiversion! {
+    mix:
+    /// [`add_head_scaled`] of bf16 values (the high half of an f32: widened by a shift).
+    fn add_head_scaled_bf16 / add_head_scaled_bf16_on(out: &mut [f32], x: &[u16], w: &[f32], head_dim: usize) {
+        let heads = out.chunks_exact_mut(head_dim).zip(x.chunks_exact(head_dim));
+        for ((o, x), &w) in heads.zip(w.iter().cycle()) {
+            for (o, &x) in o.iter_mut().zip(x) {
+                *o += w * f32::from_bits(u32::from(x) << 16);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn head_scaled_sums_match_f64_on_every_variant() {
+        // 3 rows of 2 heads x 12 (the rows longer than the weights: they cycle per row).
+        let (heads, d, rows) = (2, 12, 3);
+        let n = rows * heads * d;
+        let x: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.37).sin()).collect();
+        let bits: Vec<u16> = x.iter().map(|&v| to_bf16(v)).collect();
+        let start: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.11).cos()).collect();
+        let w = [0.25f32, -1.5];
+        for v in Variant::available_all() {
+            for bf16 in [false, true] {
+                let mut out = start.clone();
+                if bf16 {
+                    add_head_scaled_bf16_on(v, &mut out, &bits, &w, d);
+                } else {
+                    add_head_scaled_f32_on(v, &mut out, &x, &w, d);
+                }
+                for c in 0..n {
+                    let xc = if bf16 { from_bf16(bits[c]) } else { x[c] };
+                    let want = f64::from(start[c]) + f64::from(w[c / d % heads]) * f64::from(xc);
+                    assert!(
+                        (f64::from(out[c]) - want).abs() <= 1e-6,
+                        "{v:?} bf16 {bf16}, value {c}: {} vs {want}",
+                        out[c]
+                    );
+                }
+            }
+        }
+    }
 
     #[allow(clippy::too_many_arguments)]
     fn reference(

@@ -7,9 +7,11 @@
 //! cache's dtype), then `K_j[:, h] = Σ_ℓ w_j[h, ℓ]·K̂_ℓ[:, h]` and the same of V, over the cache
 //! as it lies in shared memory, in either KV dtype. With `position_interface = "retracted_1d"`
 //! the mixed keys are then rotated by `conj(video_freqs)·action_freqs[0]`: the hub's 3D rotation
-//! undone (the action's position 0 has phase 1). The rotation is the same in every layer and
-//! linear, so it is undone once on the mixed sums while they are in registers ([`mix_rows`]),
-//! which is the mix of the keys before their rotation: exact in f32 up to rounding.
+//! undone (the action's position 0 has phase 1), once on the mixed sums.
+//!
+//! The mix runs block by block of [`TOKEN_BLOCK`] tokens: each layer's rows of the block are
+//! added into the block's sums at their head's weight ([`add_head_scaled`]), so the sums stay in
+//! L2 and the cache is read once, each layer's rows in order (K on one thread, V on the other).
 //!
 //! **Final layer**: every action layer reads `K̂_{L_v−1}`, `V_{L_v−1}` as they are (widened to
 //! f32 from a bf16 cache).
@@ -19,7 +21,7 @@
 //! against 3.7 GFLOP of projections in the full KV-Fusion (`wamctl bench head`).
 
 use crate::dock::DockBuildError;
-use dit::mix::{mix_rows, MixOut, MixWeights, PairRotation};
+use dit::mix::add_head_scaled;
 use dit::rope::RopeTable;
 use dit::{Init, WeightSource};
 use serde::{Deserialize, Serialize};
@@ -438,12 +440,18 @@ pub struct LiteDock {
     pub num_layers: usize,
     pub readout: Readout,
     pub position: PositionInterface,
-    /// Per head h: `w[h] [L_a, L_v]` (row j the softmax over the layers for action layer j).
-    pub weights: Vec<MixWeights>,
-    /// Per token `[S_v, D'_v]`: the 3D RoPE's undo as two factors per value (retracted_1d).
-    undo_factors: Option<(Vec<f32>, Vec<f32>)>,
+    /// `w[j, ℓ, h]` `[L_a, L_v, H]`: the softmax over the layers ℓ of head h for action layer j
+    /// (bf16-rounded at bf16 precision).
+    pub weights: Vec<f32>,
+    /// The hub's 3D rotation, undone on the mixed keys (`retracted_1d`).
+    retract: Option<RopeTable>,
     parallel: bool,
 }
+
+/// Tokens of one block of the Lite mix: the block's f32 sums (`TOKEN_BLOCK · D'_v` per action
+/// layer, 96 KiB at D'_v = 3072) stay in L2 while each layer's rows of the block stream past
+/// once, in order.
+const TOKEN_BLOCK: usize = 8;
 
 /// `softmax_ℓ(logits[h, ℓ, j])` for every head h and action layer j, in f32 (their
 /// `.float().softmax(dim=1)`), as `[H][L_a · L_v]`.
@@ -497,27 +505,35 @@ impl LiteDock {
                         value: logits[i],
                     });
                 }
-                lite_weights(&logits, heads, lv, num_layers)
-                    .into_iter()
-                    .map(|wh| {
-                        if bf16 {
-                            let bits: Vec<u16> =
-                                wh.iter().map(|&v| dit::bf16::to_bf16(v)).collect();
-                            MixWeights::bf16(&bits, num_layers, lv)
-                        } else {
-                            MixWeights::f32(wh, num_layers, lv)
+                let per_head = lite_weights(&logits, heads, lv, num_layers);
+                let round = |v: f32| {
+                    if bf16 {
+                        dit::bf16::from_bf16(dit::bf16::to_bf16(v))
+                    } else {
+                        v
+                    }
+                };
+                let mut w = vec![0.0; num_layers * lv * heads];
+                for (h, wh) in per_head.iter().enumerate() {
+                    for j in 0..num_layers {
+                        for l in 0..lv {
+                            w[(j * lv + l) * heads + h] = round(wh[j * lv + l]);
                         }
-                    })
-                    .collect()
+                    }
+                }
+                w
             }
             _ => Vec::new(),
         };
         let retract = options.readout == Readout::LiteKvFusion
             && options.position_interface == PositionInterface::Retracted1d;
-        let undo_factors = if retract {
+        let retract = if retract {
             let grid = hub.grid.map(|g| g as usize);
-            let rope3d = RopeTable::rope_3d(grid, hub.head_dim as usize, hub.rope_theta)?;
-            Some(rope3d.undo_factor_rows(hub.kv_dim() as usize))
+            Some(RopeTable::rope_3d(
+                grid,
+                hub.head_dim as usize,
+                hub.rope_theta,
+            )?)
         } else {
             None
         };
@@ -527,7 +543,7 @@ impl LiteDock {
             readout: options.readout,
             position: options.position_interface,
             weights,
-            undo_factors,
+            retract,
             parallel: threads > 1,
         })
     }
@@ -539,6 +555,18 @@ impl LiteDock {
     /// Values of one fused K (or V): `[L_a, S_v, D'_v]`.
     pub fn fused_len(&self) -> usize {
         self.num_layers * self.tokens() * self.hub.kv_dim() as usize
+    }
+
+    /// FLOPs of one fuse: per action layer, a multiply and an add per cached value of K and V
+    /// (none for the final layer, which is copied).
+    pub fn flops(&self) -> f64 {
+        match self.readout {
+            Readout::FinalLayer => 0.0,
+            _ => {
+                4.0 * (self.num_layers * self.hub.num_layers as usize * self.tokens()) as f64
+                    * f64::from(self.hub.kv_dim())
+            }
+        }
     }
 
     /// Fills `fused_k`, `fused_v` (`[L_a, S_v, D'_v]` each) from the cache in place: K on one
@@ -570,21 +598,28 @@ impl LiteDock {
             }
             return;
         }
-        for t in 0..s {
-            for h in 0..heads {
-                let c = t * dv + h * d;
-                let rot = match (&self.undo_factors, is_k) {
-                    (Some((cos, sin)), true) => Some(PairRotation {
-                        cos: &cos[c..c + d],
-                        sin: &sin[c..c + d],
-                    }),
-                    _ => None,
-                };
-                // Head h of token t in every layer (rows 2·S_v·D'_v apart) into action layer
-                // j's row (rows S_v·D'_v apart).
-                let x = payload.slice(offset + c..payload.len());
-                let o = MixOut::F32(&mut out[c..]);
-                mix_rows(&self.weights[h], x, 2 * section, d, rot, o, section, false);
+        // Block by block of tokens: every layer's rows of the block are added into the block's
+        // sums of every action layer, so the cache is read once, each layer's rows in order.
+        for first in (0..s).step_by(TOKEN_BLOCK) {
+            let rows = first * dv..(first + TOKEN_BLOCK).min(s) * dv;
+            for j in 0..self.num_layers {
+                out[j * section..][rows.clone()].fill(0.0);
+            }
+            for l in 0..lv {
+                let at = offset + 2 * section * l;
+                let x = payload.slice(at + rows.start..at + rows.end);
+                for j in 0..self.num_layers {
+                    let w = &self.weights[(j * lv + l) * heads..][..heads];
+                    add_head_scaled(&mut out[j * section..][rows.clone()], x, w, d);
+                }
+            }
+            if let (Some(rope3d), true) = (&self.retract, is_k) {
+                for j in 0..self.num_layers {
+                    let sums = &mut out[j * section..][rows.clone()];
+                    for (t, row) in sums.chunks_exact_mut(dv).enumerate() {
+                        rope3d.undo_row(first + t, row);
+                    }
+                }
             }
         }
     }
@@ -629,6 +664,14 @@ impl ActionDock {
         match self {
             Self::Full(d) => d.cfg.width(),
             Self::Lite(d) => d.hub.kv_dim() as usize,
+        }
+    }
+
+    /// FLOPs of one docking (the full KV-Fusion's fast path, or the Lite mix).
+    pub fn flops(&self) -> f64 {
+        match self {
+            Self::Full(d) => d.flops_fast(),
+            Self::Lite(d) => d.flops(),
         }
     }
 

@@ -491,11 +491,12 @@ fn peer(threads: usize) -> Result<()> {
     use head_worker::heads::action::{ActionConfig, ActionHead};
     let mut res = serde_json::Map::new();
     let case = head_worker::paper::PaperCase::new();
-    let cfg: ActionConfig = case.head_table("action").try_into()?;
-    // The paper's full KV-Fusion docking (DESIGN §5.2), whose stages these rows time.
+    let released_cfg: ActionConfig = case.head_table("action").try_into()?;
+    // The paper's full KV-Fusion docking (DESIGN §5.2), and the released Faster-WAM's readout
+    // (the preset's, DESIGN §13).
     let cfg = ActionConfig {
         readout: Some(head_worker::lite::Readout::KvFusion),
-        ..cfg
+        ..released_cfg.clone()
     };
     let (kv, view) = (case.kv, case.view(KvDtype::Bf16));
     for precision in [Precision::F32, Precision::Bf16] {
@@ -520,6 +521,11 @@ fn peer(threads: usize) -> Result<()> {
         let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
         let t = time(2, 7, || head.run(&view, &noise, &mut actions));
         res.insert(format!("action head {precision}"), t.median_ms.into());
+        drop(head);
+        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut released = ActionHead::load(&mut w, released_cfg.clone(), kv, threads)?;
+        let t = time(2, 7, || released.run(&view, &noise, &mut actions));
+        res.insert(format!("released head {precision}"), t.median_ms.into());
     }
     println!("{}", serde_json::Value::Object(res));
     Ok(())
@@ -545,6 +551,8 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         readout: Some(head_worker::lite::Readout::KvFusion),
         ..cfg
     };
+    // The released Faster-WAM head (DESIGN §13): the preset's own readout, Lite KV-Fusion.
+    let released_cfg: ActionConfig = case.head_table("action").try_into()?;
     let mot_cfg: head_worker::heads::mot::MotConfig = case.head_table("mot").try_into()?;
     // The pipeline's default cache (bf16), and the same values in f32 for the side-by-side rows.
     let (kv, view, view_f32) = (case.kv, case.view(KvDtype::Bf16), case.view(KvDtype::F32));
@@ -656,6 +664,14 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
             mot_t.clone(),
             roof,
         ));
+        let lite = released_rows(
+            (&released_cfg, precision, threads),
+            &case,
+            (&views, kv_bytes),
+            &fast,
+            roof,
+            &mut rows,
+        )?;
         let speedup = literal.median_ms / fast.median_ms;
         let dot_vs_mot = mot_t.median_ms / whole.median_ms;
         let flop_ratio = mot_flops / flops;
@@ -665,7 +681,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         );
         summary.insert(
             precision.to_string(),
-            serde_json::json!({"whole_paired": paired, "docking_speedup": speedup, "dot_vs_mot": dot_vs_mot, "flop_ratio": flop_ratio}),
+            serde_json::json!({"whole_paired": paired, "docking_speedup": speedup, "dot_vs_mot": dot_vs_mot, "flop_ratio": flop_ratio, "released": lite}),
         );
     }
     print_rows(&rows);
@@ -683,6 +699,73 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
             "precisions": summary, "docking_bf16_over_f32_cache": summary_cache,
             "fan_out": fan, "publish_by_dtype": publish}),
     )
+}
+
+/// The released Faster-WAM head's rows (DESIGN §13: Lite KV-Fusion, 10 steps) at `precision`,
+/// beside the full KV-Fusion's just measured (`full`: its docking from the bf16 cache): the Lite
+/// docking from an f32 and from a bf16 cache, alternating, against reading the cache once at
+/// the measured bandwidth, and the whole head. Returns the ratios the targets name.
+fn released_rows(
+    (cfg, precision, threads): (&head_worker::heads::action::ActionConfig, Precision, usize),
+    case: &head_worker::paper::PaperCase,
+    (views, kv_bytes): (&[&shm_types::KvCacheView<'_>; 2], f64),
+    full: &Timing,
+    roof: Roofline,
+    rows: &mut Vec<Row>,
+) -> Result<serde_json::Value> {
+    use head_worker::heads::action::ActionHead;
+    let mut seeded = dit::Seeded::new(0);
+    let mut w = dit::WithPrecision::new(&mut seeded, precision);
+    let mut head = ActionHead::load(&mut w, cfg.clone(), case.kv, threads)?;
+    let n = head.dock.fused_len();
+    let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
+    let (from_f32, from_bf16, bf16_over_f32) =
+        time_alternating(3, 20, |i| head.dock.fuse(views[i], &mut fk, &mut fv));
+    // The mix reads the cache once and writes the fused K and V.
+    let written = (2 * n * 4) as f64;
+    let flops = head.dock.flops();
+    rows.push(row(
+        ("Lite KV-Fusion docking, from an f32 cache", precision),
+        flops,
+        2.0 * kv_bytes + written,
+        from_f32.clone(),
+        roof,
+    ));
+    rows.push(row(
+        ("Lite KV-Fusion docking (released Faster-WAM)", precision),
+        flops,
+        kv_bytes + written,
+        from_bf16.clone(),
+        roof,
+    ));
+    let read_once_ms = kv_bytes / (roof.read_gbps * 1e9) * 1e3;
+    let over_full = from_bf16.median_ms / full.median_ms;
+    let over_read = from_bf16.median_ms / read_once_ms;
+    println!(
+        "{precision}: Lite KV-Fusion docking {:.2} ms from the bf16 cache ({:.2} ms from f32, {bf16_over_f32:.2}x): {over_full:.3}x the full KV-Fusion docking (target <= 0.1x), {over_read:.2}x reading the bf16 cache once at {:.1} GB/s ({read_once_ms:.2} ms; target <= 1.5x)",
+        from_bf16.median_ms, from_f32.median_ms, roof.read_gbps
+    );
+    let step_bytes = head
+        .blocks
+        .iter()
+        .map(|b| b.linears().into_iter().map(linear_bytes).sum::<f64>())
+        .sum::<f64>()
+        + (2 * n * 4) as f64;
+    let noise = vec![0.1; cfg.horizon * cfg.action_dim];
+    let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
+    let whole = time(2, 10, || head.run(views[1], &noise, &mut actions));
+    rows.push(row(
+        ("whole released head (Lite docking + 10 steps)", precision),
+        flops + head.flops_denoise(),
+        kv_bytes + written + cfg.steps as f64 * step_bytes,
+        whole.clone(),
+        roof,
+    ));
+    Ok(serde_json::json!({
+        "lite_bf16_cache_ms": from_bf16.median_ms, "lite_f32_cache_ms": from_f32.median_ms,
+        "lite_bf16_over_f32": bf16_over_f32, "lite_over_full_docking": over_full,
+        "lite_over_reading_the_cache_once": over_read, "whole_released_head_ms": whole.median_ms,
+    }))
 }
 
 /// The whole head against a roofline measured beside each run: [`PAIRS`] runs, each between two
