@@ -219,6 +219,23 @@ impl DitBlock {
         (k, v): (&mut [f32], &mut [f32]),
         with_q: bool,
     ) {
+        self.pre_attention_raw(x, rows, m, cx, sc, (k, v), with_q, None);
+    }
+
+    /// [`Self::pre_attention`], with `raw_k` (`[rows, width]`) given also the keys before their
+    /// norm and RoPE, `W_k h + b` (the hub's raw keys section).
+    #[allow(clippy::too_many_arguments)]
+    pub fn pre_attention_raw(
+        &self,
+        x: &[f32],
+        rows: usize,
+        m: &Modulation<'_>,
+        cx: &BlockContext<'_>,
+        sc: &mut BlockScratch,
+        (k, v): (&mut [f32], &mut [f32]),
+        with_q: bool,
+        raw_k: Option<&mut [f32]>,
+    ) {
         let (dim, width) = (self.dim(), self.width());
         let (k, v) = (&mut k[..rows * width], &mut v[..rows * width]);
         let h = &mut sc.h[..rows * dim];
@@ -238,6 +255,9 @@ impl DitBlock {
             );
         } else {
             forward_shared(h, rows, [(&sa.k, &mut *k), (&sa.v, &mut *v)], cx.par);
+        }
+        if let Some(raw) = raw_k {
+            raw[..rows * width].copy_from_slice(k);
         }
         let q = &mut sc.q[..rows * width];
         let qk_norm = |x: &mut [f32], w: &[f32]| {

@@ -110,6 +110,9 @@ struct Scratch {
     self_scratch: AttentionScratch,
     /// One layer's K then V `[2, S_v, D'_v]` in f32, for a bf16 cache.
     layer_kv: Vec<f32>,
+    /// One layer's keys before their norm and RoPE `[S_v, D'_v]` (empty unless the hub
+    /// publishes them: [`WanHub::publish_raw_keys`]).
+    raw_k: Vec<f32>,
 }
 
 /// The hub model for one token grid.
@@ -205,6 +208,7 @@ impl WanHub {
             ctx_tmp: vec![0.0; d],
             self_scratch: AttentionScratch::new(cfg.num_heads, cfg.head_dim, tokens, tokens),
             layer_kv: vec![0.0; 2 * tokens * d],
+            raw_k: Vec::new(),
         };
         Ok(Self {
             cfg: cfg.clone(),
@@ -232,7 +236,15 @@ impl WanHub {
             kv_dim: self.cfg.num_heads * self.cfg.head_dim,
             context_rows: self.context_rows(),
             text_dim: self.cfg.text_dim,
+            raw_keys: !self.scratch.raw_k.is_empty(),
         }
+    }
+
+    /// From now on every frame's payload also holds every layer's keys before their norm and
+    /// RoPE (`W_k h + b_k`, `[L_v, S_v, D'_v]` after the context section: the layout's raw keys,
+    /// which a `fuse_then_norm_rope` head mixes).
+    pub fn publish_raw_keys(&mut self) {
+        self.scratch.raw_k = vec![0.0; self.tokens * self.cfg.num_heads * self.cfg.head_dim];
     }
 
     /// L_t + 1 with a proprio row, else L_t.
@@ -433,23 +445,30 @@ impl BlockStep<'_> {
     ) {
         let (start, section) = (layout.offset(l, KvPart::K, 0, 0), layout.section_len());
         debug_assert_eq!(layout.offset(l, KvPart::V, 0, 0), start + section);
+        let mut raw = std::mem::take(&mut sc.raw_k);
+        let raw_k = layout.raw_keys.then_some(&mut raw[..]);
         match kv {
             KvValuesMut::F32(kv) => {
                 let (k, v) = kv[start..start + 2 * section].split_at_mut(section);
-                self.run(b, e, sc, k, v, cross);
+                self.run(b, e, sc, k, v, raw_k, cross);
             }
             KvValuesMut::Bf16(kv) => {
                 let mut layer = std::mem::take(&mut sc.layer_kv);
                 let (k, v) = layer.split_at_mut(section);
-                self.run(b, e, sc, k, v, cross);
+                self.run(b, e, sc, k, v, raw_k, cross);
                 crate::bf16::store_bf16_par(&layer, &mut kv[start..start + 2 * section], self.par);
                 sc.layer_kv = layer;
             }
         }
+        if layout.raw_keys {
+            kv.store(layout.raw_k(l).start, &raw);
+        }
+        sc.raw_k = raw;
     }
 
     /// One block on `sc.x`: writes K̂ into `k` and V into `v`; with the block's cross-attention
     /// K/V (`cross`), runs the rest of the block too (self-attention, cross-attention, FFN).
+    #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
         b: &Block,
@@ -457,6 +476,7 @@ impl BlockStep<'_> {
         sc: &mut Scratch,
         k: &mut [f32],
         v: &mut [f32],
+        raw_k: Option<&mut [f32]>,
         cross: Option<(&[f32], &[f32])>,
     ) {
         let (cfg, s) = (self.cfg, self.tokens);
@@ -470,7 +490,7 @@ impl BlockStep<'_> {
         };
         // The last block is needed only up to its K and V: no queries, nothing after them.
         let with_q = cross.is_some();
-        b.pre_attention(&sc.x, s, &m, &cx, &mut sc.block, (k, v), with_q);
+        b.pre_attention_raw(&sc.x, s, &m, &cx, &mut sc.block, (k, v), with_q, raw_k);
         let Some((cross_k, cross_v)) = cross else {
             return;
         };

@@ -149,6 +149,7 @@ pub fn docked_shape_of(hub: &KvShape, layers: usize, heads: u32, head_dim: u32) 
         rope_theta: hub.rope_theta,
         context_rows: 0,
         text_dim: 0,
+        raw_keys: false,
     }
 }
 

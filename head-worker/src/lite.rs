@@ -13,6 +13,11 @@
 //! added into the block's sums at their head's weight ([`add_head_scaled`]), so the sums stay in
 //! L2 and the cache is read once, each layer's rows in order (K on one thread, V on the other).
 //!
+//! **F→N+R** (`key_aggregation_order = "fuse_then_norm_rope"`): the same mix over the hub's keys
+//! before their norm and RoPE (the cache's raw keys section, which the hub publishes for such a
+//! head), then per action layer j `RMSNorm(k_fused_norm.{j}.weight [D'_v])` over the full width
+//! (the authors' `_make_attn_rms_norm`: the video expert's norm_k eps) and the hub's 3D rotation.
+//!
 //! **Final layer**: every action layer reads `K̂_{L_v−1}`, `V_{L_v−1}` as they are (widened to
 //! f32 from a bf16 cache).
 //!
@@ -25,7 +30,7 @@ use dit::mix::add_head_scaled;
 use dit::rope::RopeTable;
 use dit::{Init, WeightSource};
 use serde::{Deserialize, Serialize};
-use shm_types::{KvCacheView, KvShape, KvValues};
+use shm_types::{KvCacheView, KvPart, KvShape, KvValues};
 
 /// `readout`: how the action head reads the hub's layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -443,9 +448,24 @@ pub struct LiteDock {
     /// `w[j, ℓ, h]` `[L_a, L_v, H]`: the softmax over the layers ℓ of head h for action layer j
     /// (bf16-rounded at bf16 precision).
     pub weights: Vec<f32>,
-    /// The hub's 3D rotation, undone on the mixed keys (`retracted_1d`).
-    retract: Option<RopeTable>,
+    /// What follows the mix of the keys.
+    keys_after: KeysAfterMix,
     parallel: bool,
+}
+
+/// What the Lite mix does to the mixed keys.
+enum KeysAfterMix {
+    /// Nothing: `native_3d`, `lifted_3d` (the keys keep the hub's rotation).
+    AsTheyAre,
+    /// `retracted_1d`: the hub's 3D rotation undone.
+    Retract(RopeTable),
+    /// `fuse_then_norm_rope`: the hub's raw keys were mixed; then `k_fused_norm.{j}` (RMSNorm over
+    /// `D'_v`, per action layer j) and the hub's 3D rotation.
+    NormRope {
+        rope3d: RopeTable,
+        norms: Vec<Vec<f32>>,
+        eps: f64,
+    },
 }
 
 /// Tokens of one block of the Lite mix: the block's f32 sums (`TOKEN_BLOCK · D'_v` per action
@@ -481,12 +501,14 @@ pub fn lite_weights(
 impl LiteDock {
     /// `lite_kv_fusion_logits [H, L_v, L_a]` from `w` (zero in a seeded init: a uniform mix, as
     /// the authors initialise it) for `lite_kv_fusion`; nothing for `final_layer`.
+    /// With `key_aggregation_order = "fuse_then_norm_rope"` also `k_fused_norm.{j}.weight
+    /// [D'_v]` (ones in a seeded init), applied with `eps`.
     pub fn load(
         w: &mut dyn WeightSource,
         options: &ModelOptions,
         num_layers: usize,
         hub: KvShape,
-        threads: usize,
+        (threads, eps): (usize, f64),
     ) -> Result<Self, DockBuildError> {
         let (heads, lv) = (hub.num_heads as usize, hub.num_layers as usize);
         let bf16 = w.precision() == dit::Precision::Bf16;
@@ -527,15 +549,22 @@ impl LiteDock {
         };
         let retract = options.readout == Readout::LiteKvFusion
             && options.position_interface == PositionInterface::Retracted1d;
-        let retract = if retract {
-            let grid = hub.grid.map(|g| g as usize);
-            Some(RopeTable::rope_3d(
-                grid,
-                hub.head_dim as usize,
-                hub.rope_theta,
-            )?)
+        let grid = hub.grid.map(|g| g as usize);
+        let rope3d = || RopeTable::rope_3d(grid, hub.head_dim as usize, hub.rope_theta);
+        let keys_after = if options.key_aggregation_order == KeyAggregationOrder::FuseThenNormRope {
+            let dv = hub.kv_dim() as usize;
+            let norms = (0..num_layers)
+                .map(|j| w.tensor(&format!("k_fused_norm.{j}.weight"), &[dv], Init::Const(1.0)))
+                .collect::<Result<_, _>>()?;
+            KeysAfterMix::NormRope {
+                rope3d: rope3d()?,
+                norms,
+                eps,
+            }
+        } else if retract {
+            KeysAfterMix::Retract(rope3d()?)
         } else {
-            None
+            KeysAfterMix::AsTheyAre
         };
         Ok(Self {
             hub,
@@ -543,7 +572,7 @@ impl LiteDock {
             readout: options.readout,
             position: options.position_interface,
             weights,
-            retract,
+            keys_after,
             parallel: threads > 1,
         })
     }
@@ -572,27 +601,35 @@ impl LiteDock {
     /// Fills `fused_k`, `fused_v` (`[L_a, S_v, D'_v]` each) from the cache in place: K on one
     /// thread and V on the other where the head has two.
     pub fn fuse(&self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
-        let section = self.tokens() * self.hub.kv_dim() as usize;
         if self.parallel {
             rayon::join(
-                || self.fuse_one(kv, 0, fused_k, true),
-                || self.fuse_one(kv, section, fused_v, false),
+                || self.fuse_one(kv, KvPart::K, fused_k),
+                || self.fuse_one(kv, KvPart::V, fused_v),
             );
         } else {
-            self.fuse_one(kv, 0, fused_k, true);
-            self.fuse_one(kv, section, fused_v, false);
+            self.fuse_one(kv, KvPart::K, fused_k);
+            self.fuse_one(kv, KvPart::V, fused_v);
         }
     }
 
-    /// K (`offset` 0) or V (`offset` one section) of every action layer.
-    fn fuse_one(&self, kv: &KvCacheView<'_>, offset: usize, out: &mut [f32], is_k: bool) {
+    /// Where layer ℓ's rows of `part` begin in the payload: its K̂ or V, or, for the keys of
+    /// `fuse_then_norm_rope`, its raw keys.
+    fn layer_start(&self, layout: &shm_types::KvLayout, part: KvPart, layer: usize) -> usize {
+        match (part, &self.keys_after) {
+            (KvPart::K, KeysAfterMix::NormRope { .. }) => layout.raw_k(layer).start,
+            _ => layout.offset(layer, part, 0, 0),
+        }
+    }
+
+    /// K or V of every action layer.
+    fn fuse_one(&self, kv: &KvCacheView<'_>, part: KvPart, out: &mut [f32]) {
         let (s, dv) = (self.tokens(), self.hub.kv_dim() as usize);
         let (heads, d) = (self.hub.num_heads as usize, self.hub.head_dim as usize);
         let (section, lv) = (s * dv, self.hub.num_layers as usize);
         let payload = kv.payload();
         if self.readout == Readout::FinalLayer {
-            let last = payload
-                .slice(offset + 2 * section * (lv - 1)..offset + 2 * section * (lv - 1) + section);
+            let at = kv.layout.offset(lv - 1, part, 0, 0);
+            let last = payload.slice(at..at + section);
             for j in out.chunks_exact_mut(section) {
                 widen_into(last, j);
             }
@@ -606,18 +643,26 @@ impl LiteDock {
                 out[j * section..][rows.clone()].fill(0.0);
             }
             for l in 0..lv {
-                let at = offset + 2 * section * l;
+                let at = self.layer_start(&kv.layout, part, l);
                 let x = payload.slice(at + rows.start..at + rows.end);
                 for j in 0..self.num_layers {
                     let w = &self.weights[(j * lv + l) * heads..][..heads];
                     add_head_scaled(&mut out[j * section..][rows.clone()], x, w, d);
                 }
             }
-            if let (Some(rope3d), true) = (&self.retract, is_k) {
-                for j in 0..self.num_layers {
-                    let sums = &mut out[j * section..][rows.clone()];
-                    for (t, row) in sums.chunks_exact_mut(dv).enumerate() {
-                        rope3d.undo_row(first + t, row);
+            if part == KvPart::V {
+                continue;
+            }
+            for j in 0..self.num_layers {
+                let sums = &mut out[j * section..][rows.clone()];
+                for (t, row) in sums.chunks_exact_mut(dv).enumerate() {
+                    match &self.keys_after {
+                        KeysAfterMix::AsTheyAre => {}
+                        KeysAfterMix::Retract(rope3d) => rope3d.undo_row(first + t, row),
+                        KeysAfterMix::NormRope { rope3d, norms, eps } => {
+                            dit::norm::rms_norm_inplace(row, dv, *eps, &norms[j]);
+                            rope3d.apply_row(first + t, row);
+                        }
                     }
                 }
             }

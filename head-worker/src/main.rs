@@ -204,6 +204,18 @@ fn once(
     shape.grid = [grid[0], grid[1], grid[2]];
     shape.context_rows = cshape[0] as u32;
     shape.text_dim = cshape[1] as u32;
+    // `raw_k [L_v, S_v, D'_v]`: the keys before their norm and RoPE (a hub with raw keys).
+    let raw = match file.shape("raw_k") {
+        None => None,
+        Some(rs) if rs == &kshape[..] => Some(rs.to_vec()),
+        Some(rs) => {
+            return Err(anyhow!(
+                "{}: raw_k is {rs:?}, k is {kshape:?}: they must match",
+                kv.display()
+            ))
+        }
+    };
+    shape.raw_keys = raw.is_some();
     if shape.num_tokens() as usize != kshape[1] || shape.kv_dim() as usize != kshape[2] {
         return Err(anyhow!(
             "{}: k is {kshape:?}, but grid {grid:?} and the hub's {} x {} heads imply [_, {}, {}]",
@@ -217,7 +229,8 @@ fn once(
     // The cache in the file's own dtype: BF16 tensors (`hub-worker once` of a bf16 pipeline)
     // are read bit for bit, so that the head runs its bf16 read path; anything else as f32.
     let names = ["k", "v", "context"];
-    let dtype = if names.iter().all(|n| file.is_bf16(n)) {
+    let dtype = if names.iter().all(|n| file.is_bf16(n)) && (raw.is_none() || file.is_bf16("raw_k"))
+    {
         KvDtype::Bf16
     } else {
         KvDtype::F32
@@ -225,21 +238,40 @@ fn once(
     let layout = shape.layout();
     let mut payload = KvBuffer::zeros(dtype, layout.total_len());
     // The file's [L_v, S_v, D'_v] tensors into the payload's layer-interleaved layout.
-    fn assemble<T: Copy>(layout: &KvLayout, k: &[T], v: &[T], context: &[T], out: &mut [T]) {
+    fn assemble<T: Copy>(
+        layout: &KvLayout,
+        (k, v, context): (&[T], &[T], &[T]),
+        raw_k: Option<&[T]>,
+        out: &mut [T],
+    ) {
         let sec = layout.section_len();
         for l in 0..layout.num_layers {
             out[layout.section(l, KvPart::K)].copy_from_slice(&k[l * sec..(l + 1) * sec]);
             out[layout.section(l, KvPart::V)].copy_from_slice(&v[l * sec..(l + 1) * sec]);
+            if let Some(raw) = raw_k {
+                out[layout.raw_k(l)].copy_from_slice(&raw[l * sec..(l + 1) * sec]);
+            }
         }
         out[layout.context()].copy_from_slice(context);
     }
     match &mut payload {
-        KvBuffer::F32(p) => assemble(&layout, &k, &v, &context, p),
+        KvBuffer::F32(p) => {
+            let raw_k = match &raw {
+                Some(rs) => Some(file.tensor("raw_k", rs, dit::Init::Const(0.0))?),
+                None => None,
+            };
+            assemble(&layout, (&k, &v, &context), raw_k.as_deref(), p)
+        }
         KvBuffer::Bf16(p) => {
             let mut bits =
                 |name: &str, shape: &[usize]| file.tensor_bf16(name, shape, dit::Init::Const(0.0));
             let (k, v) = (bits("k", &kshape)?, bits("v", &vshape)?);
-            assemble(&layout, &k, &v, &bits("context", &cshape)?, p);
+            let context = bits("context", &cshape)?;
+            let raw_k = match &raw {
+                Some(rs) => Some(bits("raw_k", rs)?),
+                None => None,
+            };
+            assemble(&layout, (&k, &v, &context), raw_k.as_deref(), p);
         }
     }
     let mut header = shm_types::KvHeader::default();

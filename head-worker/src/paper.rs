@@ -34,6 +34,7 @@ impl PaperCase {
             rope_theta: model.rope_theta,
             context_rows: 129,
             text_dim: model.text_dim as u32,
+            raw_keys: false,
         };
         let mut rng = dit::Seeded::new(1).rng("kv");
         let payload: Vec<f32> = (0..kv.layout().total_len())

@@ -107,6 +107,7 @@ mod tests {
             rope_theta: 10000.0,
             context_rows: 3,
             text_dim: 16,
+            raw_keys: false,
         }
     }
 

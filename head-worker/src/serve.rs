@@ -613,6 +613,7 @@ mod tests {
             rope_theta: 10000.0,
             context_rows: 1,
             text_dim: 4,
+            raw_keys: false,
         };
         let head = F32Only(shape);
         let layout = shape.layout();

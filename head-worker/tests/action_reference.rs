@@ -1,13 +1,13 @@
 //! The docking interface and the action head against literal references (DESIGN §5.2, §5.3).
 
 use dit::reference::{
-    attention, f64s, gelu, layer_norm_modulated, linear, max_rel, rms_norm, rope_1d, silu,
+    attention, f64s, gelu, layer_norm_modulated, linear, max_rel, rms_norm, rope_1d, rope_3d, silu,
 };
 use dit::rope::RopeTable;
 use dit::{Init, Precision, WeightError, WeightSource, WithPrecision};
 use head_worker::dock::{Dock, DockConfig, Fusion};
 use head_worker::heads::action::{ActionConfig, ActionHead};
-use head_worker::lite::{CameraLayout, PositionInterface, Readout};
+use head_worker::lite::{CameraLayout, KeyAggregationOrder, PositionInterface, Readout};
 use shm_types::{rope3d_split, KvCacheView, KvDtype, KvHeader, KvShape, KvValues};
 
 /// Random values for every tensor (norm weights around 1), so that no weight is trivially uniform.
@@ -60,6 +60,7 @@ fn hub_shape(grid: [u32; 3], layers: u32) -> KvShape {
         rope_theta: 10000.0,
         context_rows: 3,
         text_dim: 16,
+        raw_keys: false,
     }
 }
 
@@ -888,9 +889,16 @@ fn reference_readout_of(
             ))),
         }
     };
+    let fuse_raw = cfg.key_aggregation_order == Some(KeyAggregationOrder::FuseThenNormRope);
     let (mut fk, mut fv) = (vec![0.0; la * s * width], vec![0.0; la * s * width]);
     for l in 0..lv {
-        let (k, v) = (view.k(l).to_f32_vec(), view.v(l).to_f32_vec());
+        // F→N+R mixes the hub's keys before their norm and RoPE.
+        let k = if fuse_raw {
+            view.raw_k(l).expect("a cache with raw keys").to_f32_vec()
+        } else {
+            view.k(l).to_f32_vec()
+        };
+        let v = view.v(l).to_f32_vec();
         for j in 0..la {
             for tok in 0..s {
                 for c in 0..width {
@@ -906,35 +914,93 @@ fn reference_readout_of(
     {
         undo_rope3d(&mut fk, hub);
     }
+    if fuse_raw {
+        // k_fused_norm.{j} over the full width, then the hub's 3D rotation.
+        let mut w = RandomSource(11);
+        let grid = hub.grid.map(|g| g as usize);
+        for (j, kj) in fk.chunks_exact_mut(s * width).enumerate() {
+            let norm = t(&mut w, &format!("k_fused_norm.{j}.weight"), &[width]);
+            rms_norm(kj, width, cfg.eps, &norm);
+            rope_3d(kj, grid, heads, d, hub.rope_theta);
+        }
+    }
     (fk, fv)
 }
 
 #[test]
 fn the_authors_readouts_match_a_literal_f64_reference() {
-    let hub = hub_shape([1, 2, 3], 3);
-    let (h, payload) = random_kv(&hub, 21);
-    let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
-    let (hb, bits) = as_bf16(&hub, &h, &payload);
-    let view_bf16 = KvCacheView::new(&hb, hub.layout(), KvValues::Bf16(&bits)).unwrap();
+    // The cache as every readout reads it, and with the raw keys section (F→N+R).
+    let hubs = [false, true].map(|raw_keys| KvShape {
+        raw_keys,
+        ..hub_shape([1, 2, 3], 3)
+    });
+    let caches = hubs.map(|hub| {
+        let (h, payload) = random_kv(&hub, 21);
+        let (hb, bits) = as_bf16(&hub, &h, &payload);
+        (h, payload, hb, bits)
+    });
+    let views: Vec<[KvCacheView<'_>; 2]> = hubs
+        .iter()
+        .zip(&caches)
+        .map(|(hub, (h, payload, hb, bits))| {
+            [
+                KvCacheView::new(h, hub.layout(), KvValues::F32(payload)).unwrap(),
+                KvCacheView::new(hb, hub.layout(), KvValues::Bf16(bits)).unwrap(),
+            ]
+        })
+        .collect();
     // Every row of the authors' table read through the cache: Faster-WAM, No TextCA, N+R→F,
-    // Lifted 3D, Final-layer.
+    // Lifted 3D, F→N+R, Final-layer.
+    let (nr_f, f_nr) = (
+        KeyAggregationOrder::NormRopeThenFuse,
+        KeyAggregationOrder::FuseThenNormRope,
+    );
     let readouts = [
-        (Readout::LiteKvFusion, PositionInterface::Retracted1d, false),
-        (Readout::LiteKvFusion, PositionInterface::Native3d, false),
-        (Readout::LiteKvFusion, PositionInterface::Native3d, true),
-        (Readout::LiteKvFusion, PositionInterface::Lifted3d, false),
-        (Readout::FinalLayer, PositionInterface::Native3d, true),
+        (
+            Readout::LiteKvFusion,
+            nr_f,
+            PositionInterface::Retracted1d,
+            false,
+        ),
+        (
+            Readout::LiteKvFusion,
+            nr_f,
+            PositionInterface::Native3d,
+            false,
+        ),
+        (
+            Readout::LiteKvFusion,
+            nr_f,
+            PositionInterface::Native3d,
+            true,
+        ),
+        (
+            Readout::LiteKvFusion,
+            nr_f,
+            PositionInterface::Lifted3d,
+            false,
+        ),
+        (
+            Readout::LiteKvFusion,
+            f_nr,
+            PositionInterface::Native3d,
+            true,
+        ),
+        (Readout::FinalLayer, nr_f, PositionInterface::Native3d, true),
     ];
     let noise: Vec<f32> = (0..12).map(|i| ((i as f32) * 0.3).cos()).collect();
-    for (readout, position, cross) in readouts {
+    for (readout, order, position, cross) in readouts {
+        let raw = usize::from(order == f_nr);
+        let hub = hubs[raw];
         for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
             for threads in [1, 2] {
-                for (cache, v) in [("f32", &view), ("bf16", &view_bf16)] {
+                for (cache, v) in [("f32", &views[raw][0]), ("bf16", &views[raw][1])] {
                     let what = format!(
-                        "{readout:?} {position:?} TextCA {cross} {precision} {threads} threads, {cache} cache"
+                        "{readout:?} {order:?} {position:?} TextCA {cross} {precision} {threads} threads, {cache} cache"
                     );
                     let cfg = ActionConfig {
                         action_text_cross_attn: Some(cross),
+                        key_aggregation_order: Some(order),
                         ..tiny_released(readout, position)
                     };
                     let mut source = RandomSource(11);
@@ -976,6 +1042,7 @@ fn lite_docking_at_the_paper_shape_matches_the_reference() {
         rope_theta: 10000.0,
         context_rows: 0,
         text_dim: 0,
+        raw_keys: false,
     };
     let (h, payload) = random_kv(&hub, 5);
     let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
@@ -1079,7 +1146,10 @@ fn released_options_are_checked_against_the_hub_and_the_seven() {
         ..tiny_released(Readout::LiteKvFusion, PositionInterface::Native3d)
     })
     .unwrap();
-    assert!(e.contains("F→N+R") && e.contains("not built yet"), "{e}");
+    assert!(
+        e.contains("F→N+R") && e.contains("does not publish them") && e.contains("raw_keys"),
+        "{e}"
+    );
     // Lifted 3D needs several cameras, and three need the heads in sixes.
     for (layout, want) in [
         (CameraLayout::Center, "several cameras"),
@@ -1129,6 +1199,7 @@ fn the_released_checkpoint_loads_as_it_is() {
         rope_theta: 10000.0,
         context_rows: 0,
         text_dim: 0,
+        raw_keys: false,
     };
     let cfg = ActionConfig {
         dim: shape("action_encoder.weight")[0],

@@ -33,6 +33,7 @@ fn tiny_hub() -> KvShape {
         rope_theta: 10000.0,
         context_rows: 4,
         text_dim: 16,
+        raw_keys: false,
     }
 }
 

@@ -16,6 +16,7 @@ fn hub() -> KvShape {
         rope_theta: 10000.0,
         context_rows: 3,
         text_dim: 16,
+        raw_keys: false,
     }
 }
 

@@ -235,7 +235,11 @@ pub fn load_model(
     };
     tracing::info!("hub precision: {}", h.precision);
     let mut w = dit::WithPrecision::new(source.as_mut(), h.precision);
-    let hub = WanHub::load(&mut w, &h.model, latent, h.text_len as usize, threads)?;
+    let mut hub = WanHub::load(&mut w, &h.model, latent, h.text_len as usize, threads)?;
+    if cfg.raw_keys() {
+        tracing::info!("the cache also holds every layer's keys before their norm and RoPE (a fuse_then_norm_rope head, or [hub] raw_keys)");
+        hub.publish_raw_keys();
+    }
     let book = PromptBook::open(h.prompts.as_deref(), h.text_len as usize, h.model.text_dim)?;
     if book.is_derived() {
         tracing::info!(

@@ -443,6 +443,9 @@ fn once(
     tracing::info!("hub precision: {precision}");
     let mut w = dit::WithPrecision::new(source.as_mut(), precision);
     let mut hub = WanHub::load(&mut w, &model, latent_size, cshape[0], threads)?;
+    if wam_runtime::config::load_raw_keys(config)? {
+        hub.publish_raw_keys();
+    }
     let mut prompt = hub.prepare_prompt([0; 32], context)?;
     let layout = hub.layout();
     let kv_dtype = wam_runtime::config::load_kv_dtype(config)?;
@@ -468,6 +471,10 @@ fn once(
             kv[layout.context()].to_vec(),
         ),
     ];
+    if layout.raw_keys {
+        let raw = (0..l).flat_map(|i| kv[layout.raw_k(i)].iter().copied());
+        tensors.push(("raw_k".into(), vec![l, s, d], raw.collect()));
+    }
     if let Some((shape, z)) = encoded {
         tensors.push(("latent".into(), shape, z));
     }

@@ -126,8 +126,14 @@ fn lin(w: &W, x: &[f64], rows: usize, name: &str) -> Vec<f64> {
     linear(x, rows, &w.t(&format!("{name}.weight")), &b, b.len())
 }
 
-/// DESIGN §5.1 step by step. Returns (K̂ per layer, V per layer, context section).
-fn reference(w: &W, c: &Config, x: &Inputs) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<f64>) {
+/// DESIGN §5.1 step by step. Returns (K̂ per layer, V per layer, context section), and into
+/// `raw_ks` every layer's keys before their norm and RoPE.
+fn reference(
+    w: &W,
+    c: &Config,
+    x: &Inputs,
+    raw_ks: &mut Vec<Vec<f64>>,
+) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<f64>) {
     let d = c.dim;
     let grid = [
         LATENT[0] / c.patch[0],
@@ -218,6 +224,7 @@ fn reference(w: &W, c: &Config, x: &Inputs) -> (Vec<Vec<f64>>, Vec<Vec<f64>>, Ve
             &w.t(&format!("{p}.self_attn.norm_q.weight")),
         );
         let mut k = lin(w, &h, s, &format!("{p}.self_attn.k"));
+        raw_ks.push(k.clone());
         rms_norm(
             &mut k,
             d,
@@ -284,7 +291,8 @@ fn optimized_hub_matches_the_literal_f64_reference() {
     let path = tmp("ref.safetensors");
     save_safetensors(&path, &random_weights(&c), false, None).unwrap();
     let x = inputs(&c);
-    let (ks, vs, ctx) = reference(&W(Checkpoint::open(&path).unwrap()), &c, &x);
+    let mut raw_ks = Vec::new();
+    let (ks, vs, ctx) = reference(&W(Checkpoint::open(&path).unwrap()), &c, &x, &mut raw_ks);
     // DESIGN §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
     for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
         for threads in [1, 2] {
@@ -324,6 +332,25 @@ fn optimized_hub_matches_the_literal_f64_reference() {
                     "{precision}: bf16 cache value {i} is {:#06x}, the f32 cache's {} rounds to {:#06x}",
                     kv16[i], kv[i], rounded[i]
                 );
+            }
+            // With the raw keys section (a fuse_then_norm_rope head's hub): the same K̂, V and
+            // context, then every layer's W_k h + b_k.
+            hub.publish_raw_keys();
+            let raw_layout = hub.layout();
+            assert!(raw_layout.raw_keys);
+            let with_raw = run(&mut hub, &x);
+            assert_eq!(
+                with_raw.len(),
+                kv.len() + c.num_layers * layout.section_len()
+            );
+            assert_eq!(
+                with_raw[..kv.len()],
+                kv[..],
+                "{precision}: the rest of the cache"
+            );
+            for (l, want) in raw_ks.iter().enumerate() {
+                let e = max_rel(&with_raw[raw_layout.raw_k(l)], want);
+                assert!(e <= tol, "{precision} layer {l}: raw keys {e:e}");
             }
         }
     }

@@ -8,7 +8,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Bumped whenever a header's layout or meaning changes. Readers refuse other versions.
-pub const ABI_VERSION: u32 = 2;
+pub const ABI_VERSION: u32 = 3;
 /// Proprio values a frame header can carry (LIBERO uses 8, RoboTwin 14).
 pub const MAX_PROPRIO: usize = 32;
 /// Prompt text bytes a frame header carries beside the prompt's sha256.
@@ -173,12 +173,17 @@ pub struct KvHeader {
     /// Bit 0: the frame was rejected and this KV must not be used (outputs are flagged).
     pub frame_flags: u32,
     pub prompt_sha256: [u8; 32],
-    /// Zero; names the 4 bytes that align `payload_len`.
-    pub reserved: u32,
+    /// The payload's optional sections, as bits: [`KV_SECTION_RAW_KEYS`].
+    pub sections: u32,
     /// Number of values (of `dtype`) in the payload; the sample holds
     /// [`crate::KvDtype::words`] of them as `[f32]` storage words.
     pub payload_len: u64,
 }
+
+/// `KvHeader::sections` bit: after the context section the payload holds every layer's keys
+/// before their norm and RoPE, `W_k h + b_k` `[L_v, S_v, D'_v]` (published when a docked head
+/// mixes them: the released Faster-WAM's `fuse_then_norm_rope`, DESIGN §13).
+pub const KV_SECTION_RAW_KEYS: u32 = 1;
 
 /// `KvHeader::frame_flags` bit: the frame was refused; the payload must not be read, and every
 /// head answers with an [`OutputStatus::InputRejected`] output.
@@ -339,7 +344,7 @@ pub fn layouts() -> Vec<StructLayout> {
                 kv_source,
                 frame_flags,
                 prompt_sha256,
-                reserved,
+                sections,
                 payload_len,
             ]
         ),

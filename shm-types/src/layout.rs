@@ -2,9 +2,10 @@
 //!
 //! Layout (DESIGN §2, in values of the header's dtype, row-major): for layer ℓ, then K before V, then token j, then
 //! channel c: `offset(ℓ, kv, j, c) = ((ℓ·2 + kv)·S_v + j)·D'_v + c`, followed by the raw
-//! context section `[context_rows, text_dim]`.
+//! context section `[context_rows, text_dim]`, and, when the header's `sections` has
+//! [`KV_SECTION_RAW_KEYS`], every layer's keys before their norm and RoPE `[L_v, S_v, D'_v]`.
 
-use crate::abi::{KvHeader, ABI_VERSION};
+use crate::abi::{KvHeader, ABI_VERSION, KV_SECTION_RAW_KEYS};
 use crate::dtype::{KvDtype, KvValues};
 use std::fmt;
 
@@ -53,6 +54,9 @@ pub struct KvShape {
     pub rope_theta: f64,
     pub context_rows: u32,
     pub text_dim: u32,
+    /// The payload also holds every layer's keys before their norm and RoPE
+    /// ([`KV_SECTION_RAW_KEYS`]).
+    pub raw_keys: bool,
 }
 
 impl KvShape {
@@ -72,6 +76,7 @@ impl KvShape {
             kv_dim: self.kv_dim() as usize,
             context_rows: self.context_rows as usize,
             text_dim: self.text_dim as usize,
+            raw_keys: self.raw_keys,
         }
     }
 
@@ -116,6 +121,7 @@ impl KvShape {
             rope_theta: h.rope_theta,
             context_rows: h.context_rows,
             text_dim: h.text_dim,
+            raw_keys: h.sections & KV_SECTION_RAW_KEYS != 0,
         }
     }
 
@@ -134,6 +140,11 @@ impl KvShape {
         h.context_rows = self.context_rows;
         h.text_dim = self.text_dim;
         h.fingerprint = self.fingerprint();
+        h.sections = if self.raw_keys {
+            KV_SECTION_RAW_KEYS
+        } else {
+            0
+        };
         h.payload_len = self.layout().total_len() as u64;
     }
 
@@ -153,6 +164,7 @@ impl KvShape {
         if !fingerprint_ok
             || found.context_rows != self.context_rows
             || found.text_dim != self.text_dim
+            || found.raw_keys != self.raw_keys
         {
             return Err(DockError::ShapeMismatch {
                 expected: Box::new(*self),
@@ -181,7 +193,7 @@ impl fmt::Display for KvShape {
         write!(
             f,
             "{} layers x {} tokens (grid {}x{}x{}) x {} channels ({} heads x {}, RoPE 3D t{}/h{}/w{} theta {}), \
-             context {} x {} [fingerprint {:016x}]",
+             context {} x {}{} [fingerprint {:016x}]",
             self.num_layers,
             self.num_tokens(),
             self.grid[0],
@@ -196,6 +208,11 @@ impl fmt::Display for KvShape {
             self.rope_theta,
             self.context_rows,
             self.text_dim,
+            if self.raw_keys {
+                ", raw keys"
+            } else {
+                ""
+            },
             self.fingerprint()
         )
     }
@@ -239,6 +256,8 @@ pub struct KvLayout {
     pub kv_dim: usize,
     pub context_rows: usize,
     pub text_dim: usize,
+    /// Every layer's keys before their norm and RoPE follow the context.
+    pub raw_keys: bool,
 }
 
 impl KvLayout {
@@ -266,9 +285,30 @@ impl KvLayout {
         self.context_rows * self.text_dim
     }
 
+    /// Where the raw keys begin (after the context section).
+    pub fn raw_keys_offset(&self) -> usize {
+        self.kv_len() + self.context_len()
+    }
+
+    /// Values of the raw keys section: `L_v · S_v · D'_v`, or none.
+    pub fn raw_keys_len(&self) -> usize {
+        if self.raw_keys {
+            self.num_layers * self.section_len()
+        } else {
+            0
+        }
+    }
+
+    /// Range of layer ℓ's raw keys `[S_v, D'_v]` (the layout must have them).
+    pub fn raw_k(&self, layer: usize) -> std::ops::Range<usize> {
+        debug_assert!(self.raw_keys, "a layout without raw keys");
+        let start = self.raw_keys_offset() + layer * self.section_len();
+        start..start + self.section_len()
+    }
+
     /// Values in the whole payload.
     pub fn total_len(&self) -> usize {
-        self.kv_len() + self.context_len()
+        self.kv_len() + self.context_len() + self.raw_keys_len()
     }
 
     /// Bytes of the whole payload in `dtype`.
@@ -283,7 +323,7 @@ impl KvLayout {
     }
 
     pub fn context(&self) -> std::ops::Range<usize> {
-        self.context_offset()..self.total_len()
+        self.context_offset()..self.context_offset() + self.context_len()
     }
 }
 
@@ -339,7 +379,14 @@ impl<'a> KvCacheView<'a> {
         self.payload.slice(self.layout.context())
     }
 
-    /// The whole payload (all layers, then the context).
+    /// Layer ℓ's keys before their norm and RoPE, `[S_v, D'_v]`, where the hub publishes them.
+    pub fn raw_k(&self, layer: usize) -> Option<KvValues<'a>> {
+        self.layout
+            .raw_keys
+            .then(|| self.payload.slice(self.layout.raw_k(layer)))
+    }
+
+    /// The whole payload (all layers, then the context, then any raw keys).
     pub fn payload(&self) -> KvValues<'a> {
         self.payload
     }
@@ -364,6 +411,7 @@ mod tests {
             rope_theta: 10000.0,
             context_rows: 129,
             text_dim: 4096,
+            raw_keys: false,
         }
     }
 
@@ -497,6 +545,7 @@ mod tests {
             rope_theta: 10000.0,
             context_rows: 2,
             text_dim: 4,
+            raw_keys: false,
         };
         let layout = shape.layout();
         let payload: Vec<f32> = (0..layout.total_len()).map(|i| i as f32).collect();
@@ -509,6 +558,31 @@ mod tests {
         assert_eq!(view.context().as_f32(), Some(&payload[72..80]));
         assert_eq!(view.kv_bytes(), 72 * 4);
         assert!(KvCacheView::from_words(&h, layout, &payload[1..]).is_none());
+        assert!(view.raw_k(0).is_none());
+        // With the raw keys section: after the context, one [S_v, D'_v] block per layer.
+        let raw = KvShape {
+            raw_keys: true,
+            ..shape
+        };
+        let rl = raw.layout();
+        assert_eq!(rl.total_len(), layout.total_len() + 2 * 18);
+        assert_eq!(rl.raw_k(1), 80 + 18..80 + 36);
+        assert_eq!(rl.context(), layout.context());
+        let raw_payload: Vec<f32> = (0..rl.total_len()).map(|i| i as f32).collect();
+        let mut raw_h = KvHeader::default();
+        raw.write_header(&mut raw_h, KvDtype::F32);
+        assert_eq!(raw_h.sections, crate::abi::KV_SECTION_RAW_KEYS);
+        assert_eq!(KvShape::from_header(&raw_h), raw);
+        let raw_view = KvCacheView::from_words(&raw_h, rl, &raw_payload).unwrap();
+        assert_eq!(raw_view.raw_k(1).unwrap().get(0), 98.0);
+        assert_eq!(raw_view.context().as_f32(), Some(&raw_payload[72..80]));
+        // A head that expects the raw keys refuses a hub without them, and the other way round.
+        assert!(matches!(raw.check_dock(&raw_h, rl.total_len()), Ok(())));
+        let msg = shape
+            .check_dock(&raw_h, rl.total_len())
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("raw keys"), "{msg}");
         // The same values as bf16 (small integers are exact), two a word.
         let bits: Vec<u16> = payload.iter().map(|&v| crate::dtype::to_bf16(v)).collect();
         let words: Vec<f32> = bits

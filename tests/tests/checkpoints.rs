@@ -812,3 +812,57 @@ fn the_released_policy_runs_from_its_pt_and_from_the_converted_files_alike() {
         assert!(err.contains(want), "{what}: {err}");
     }
 }
+
+/// F→N+R end to end (DESIGN §13): a head table with `key_aggregation_order =
+/// "fuse_then_norm_rope"` makes the hub publish its raw keys (`hub-worker once` writes them as
+/// `raw_k`), and the head mixes them; a cache without them is refused, naming the fix.
+#[test]
+fn a_fuse_then_norm_rope_head_reads_the_hubs_raw_keys() {
+    let s = Scratch::new("ckpt-fnr");
+    let hub = &PIPELINE[..PIPELINE.find("[hub.vae]").unwrap()];
+    let config = s.config(&format!(
+        "{hub}[heads.fnr]\nkind = \"action\"\nprecision = \"f32\"\ndim = 48\nffn_dim = 96\nnum_heads = 2\nhead_dim = 32\nnum_layers = 2\naction_dim = 7\nhorizon = 4\nfreq_dim = 256\neps = 1e-6\nsteps = 3\nshift = 5.0\nreadout = \"lite_kv_fusion\"\nkey_aggregation_order = \"fuse_then_norm_rope\"\nposition_interface = \"native_3d\"\naction_text_cross_attn = true\n"
+    ));
+    let obs = observation(&s, false);
+    let kv = s.dir.join("kv.safetensors");
+    let out = hub_once(&config, &[], None, &obs, &kv);
+    assert!(out.status.success(), "{}", describe(&out));
+    let c = dit::Checkpoint::open(&kv).unwrap();
+    assert_eq!(c.shape("raw_k"), c.shape("k"), "raw_k beside k");
+    assert_ne!(tensors(&kv, &["raw_k"]), tensors(&kv, &["k"]));
+    let head_once = |kv: &Path, output: &Path| {
+        Command::new(bin_dir().join("head-worker"))
+            .args(["once", "--config"])
+            .arg(&config)
+            .args(["--head", "fnr", "--kv"])
+            .arg(kv)
+            .arg("--output")
+            .arg(output)
+            .output()
+            .unwrap()
+    };
+    let output = s.dir.join("out.safetensors");
+    let out = head_once(&kv, &output);
+    assert!(out.status.success(), "{}", describe(&out));
+    let fused = values(&output, "fused_k");
+    assert_eq!(fused.len(), 2 * 4 * 64);
+    assert!(fused.iter().all(|v| v.is_finite()) && fused.iter().any(|&v| v != 0.0));
+    let actions = values(&output, "actions");
+    assert!(actions.iter().all(|v| v.is_finite()) && actions.iter().any(|&v| v != 0.0));
+    // The same cache without its raw keys.
+    let bare = s.dir.join("bare.safetensors");
+    let grid = c.metadata().clone();
+    rewrite(
+        &kv,
+        &bare,
+        |n, shape| (n != "raw_k").then(|| shape.to_vec()),
+        grid,
+    );
+    let out = head_once(&bare, &s.dir.join("bare-out.safetensors"));
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("does not publish them") && err.contains("raw_keys"),
+        "{err}"
+    );
+}

@@ -179,6 +179,7 @@ fn kv_headers_and_samples() {
         rope_theta: 10000.0,
         context_rows: 4,
         text_dim: 16,
+        raw_keys: false,
     };
     let layout = shape.layout();
     let words = vec![0.5f32; layout.total_len() + 8];

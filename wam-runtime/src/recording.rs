@@ -291,6 +291,9 @@ pub struct KvMeta {
     pub kv_source: u32,
     pub frame_flags: u32,
     pub prompt_sha256: String,
+    /// The payload's optional sections (`KvHeader::sections`; recordings without it: none).
+    #[serde(default)]
+    pub sections: u32,
     pub payload_len: u64,
     pub t_intended_ns: u64,
     pub t_frame_publish_ns: u64,
@@ -320,6 +323,7 @@ impl KvMeta {
             kv_source: h.kv_source,
             frame_flags: h.frame_flags,
             prompt_sha256: to_hex(&h.prompt_sha256),
+            sections: h.sections,
             payload_len: h.payload_len,
             t_intended_ns: h.t_intended_ns,
             t_frame_publish_ns: h.t_frame_publish_ns,
@@ -356,7 +360,7 @@ impl KvMeta {
             kv_source: self.kv_source,
             frame_flags: self.frame_flags,
             prompt_sha256: from_hex(&self.prompt_sha256),
-            reserved: 0,
+            sections: self.sections,
             payload_len: self.payload_len,
         }
     }

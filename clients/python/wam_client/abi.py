@@ -6,7 +6,10 @@ side reports (`wamctl abi`): the test fails when the two drift. Keep the field o
 
 import ctypes
 
-ABI_VERSION = 2
+ABI_VERSION = 3
+# KvHeader.sections bit: after the context the payload holds every layer's keys before their
+# norm and RoPE, [L_v, S_v, D'_v] (a hub serving a fuse_then_norm_rope head).
+KV_SECTION_RAW_KEYS = 1
 MAX_PROPRIO = 32
 PROMPT_TEXT_MAX = 255
 
@@ -74,7 +77,7 @@ class KvHeader(ctypes.Structure):
         ("kv_source", ctypes.c_uint32),
         ("frame_flags", ctypes.c_uint32),
         ("prompt_sha256", ctypes.c_uint8 * 32),
-        ("reserved", ctypes.c_uint32),
+        ("sections", ctypes.c_uint32),
         ("payload_len", ctypes.c_uint64),
     ]
 

@@ -67,8 +67,8 @@ class KvCache:
 
     `dtype` is "f32" or "bf16" (the pipeline's `kv_dtype`). `payload` views every value in place:
     float32 for f32; for bf16 `ml_dtypes.bfloat16` where that package is installed, else uint16
-    (the raw bits). `k(layer)`, `v(layer)` ([S_v, D'_v]) and `context()` ([rows, text_dim]) are
-    views of it; `to_float32(a)` widens any of them into a new float32 array (for bf16, a shift of
+    (the raw bits). `k(layer)`, `v(layer)` ([S_v, D'_v]), `context()` ([rows, text_dim]) and,
+    where the hub publishes them, `raw_k(layer)` ([S_v, D'_v]) are views of it; `to_float32(a)` widens any of them into a new float32 array (for bf16, a shift of
     each value into the top half of a float32: exact). Valid until `release()` or the next
     `receive_kv()`; copy what you keep longer.
     """
@@ -85,8 +85,14 @@ class KvCache:
         self.kv_dim = int(header.kv_dim)
         self.context_rows = int(header.context_rows)
         self.text_dim = int(header.text_dim)
+        self.raw_keys = bool(int(header.sections) & abi.KV_SECTION_RAW_KEYS)
         n = int(header.payload_len)
-        want = 2 * self.num_layers * self.num_tokens * self.kv_dim + self.context_rows * self.text_dim
+        section = self.num_tokens * self.kv_dim
+        want = (
+            2 * self.num_layers * section
+            + self.context_rows * self.text_dim
+            + (self.num_layers * section if self.raw_keys else 0)
+        )
         if n != want:
             raise WamClientError(f"KV header says {n} values, its shape implies {want}")
         ctype = ctypes.c_float if self.dtype == "f32" else ctypes.c_uint16
@@ -111,7 +117,17 @@ class KvCache:
     def context(self) -> np.ndarray:
         """The raw context rows (prompt rows, then the proprio row), [rows, text_dim], in place."""
         start = 2 * self.num_layers * self.num_tokens * self.kv_dim
-        return self.payload[start:].reshape(self.context_rows, self.text_dim)
+        end = start + self.context_rows * self.text_dim
+        return self.payload[start:end].reshape(self.context_rows, self.text_dim)
+
+    def raw_k(self, layer: int) -> np.ndarray:
+        """Layer `layer`'s keys before their norm and RoPE, [S_v, D'_v], in place: only where the
+        hub publishes them (`raw_keys`, a fuse_then_norm_rope head's pipeline)."""
+        if not self.raw_keys:
+            raise WamClientError("this cache has no raw keys section (the hub publishes it for a fuse_then_norm_rope head, or with [hub] raw_keys = true)")
+        sec = self.num_tokens * self.kv_dim
+        start = 2 * self.num_layers * sec + self.context_rows * self.text_dim + self._layer(layer) * sec
+        return self.payload[start : start + sec].reshape(self.num_tokens, self.kv_dim)
 
     def _layer(self, layer: int) -> int:
         if not 0 <= layer < self.num_layers:

@@ -270,13 +270,10 @@ impl ActionHead {
             .map_err(HeadLoadError::Table)?;
         let row = options.check().map_err(HeadLoadError::Table)?;
         tracing::info!("action head readout: {row} ({options:?})");
-        let not_built = |what: &str| {
-            Err(HeadLoadError::Table(format!(
-                "{row}: {what} is not built yet (the readouts built: Faster-WAM, No TextCA, N+R→F, Lifted 3D, Final-layer, and readout = \"kv_fusion\")"
-            )))
-        };
-        if options.key_aggregation_order == KeyAggregationOrder::FuseThenNormRope {
-            return not_built("fuse_then_norm_rope (the hub's keys before their norm and RoPE)");
+        if options.key_aggregation_order == KeyAggregationOrder::FuseThenNormRope && !kv.raw_keys {
+            return Err(HeadLoadError::Table(format!(
+                "{row} (key_aggregation_order = \"fuse_then_norm_rope\") mixes the hub's keys before their norm and RoPE, and this hub does not publish them: set key_aggregation_order = \"fuse_then_norm_rope\" in the head's table (the hub then publishes them) or [hub] raw_keys = true"
+            )));
         }
         let dock = if options.readout == Readout::KvFusion {
             let dock_cfg = DockConfig {
@@ -297,7 +294,13 @@ impl ActionHead {
                     options.readout, cfg.num_heads, cfg.head_dim, kv.num_heads, kv.head_dim
                 )));
             }
-            ActionDock::Lite(LiteDock::load(w, &options, cfg.num_layers, kv, threads)?)
+            ActionDock::Lite(LiteDock::load(
+                w,
+                &options,
+                cfg.num_layers,
+                kv,
+                (threads, cfg.eps),
+            )?)
         };
         let action_encoder = Linear::load(w, "action_encoder", cfg.action_dim, d, true)?;
         let time = TimeEmbedding::load(w, cfg.freq_dim, d)?;

@@ -104,6 +104,15 @@ pub struct PipelineConfig {
     pub link: Option<LinkSection>,
 }
 
+/// A head table that mixes the hub's keys before their norm and RoPE
+/// (`key_aggregation_order = "fuse_then_norm_rope"`).
+pub(crate) fn asks_for_raw_keys(table: &toml::Table) -> bool {
+    table
+        .get("key_aggregation_order")
+        .and_then(toml::Value::as_str)
+        == Some("fuse_then_norm_rope")
+}
+
 impl PipelineConfig {
     /// Reads and checks a pipeline file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
@@ -205,6 +214,7 @@ impl PipelineConfig {
             host: hub_raw.host,
             stats: hub_raw.stats.map(|p| base.join(p)),
             normalization: hub_raw.normalization,
+            raw_keys: hub_raw.raw_keys,
         };
         let heads = match root.remove("heads") {
             None => Vec::new(),
@@ -259,6 +269,13 @@ impl PipelineConfig {
         self.hub.text_len + u32::from(self.hub.model.proprio_dim > 0)
     }
 
+    /// Whether the hub publishes the raw keys section: `[hub] raw_keys`, or a head that mixes
+    /// the keys before their norm and RoPE (`key_aggregation_order = "fuse_then_norm_rope"`,
+    /// the released Faster-WAM's F→N+R, DESIGN §13) asks for it.
+    pub fn raw_keys(&self) -> bool {
+        self.hub.raw_keys || self.heads.iter().any(|h| asks_for_raw_keys(&h.table))
+    }
+
     /// The KV shape a hub with `model` publishes for this pipeline's frames.
     pub fn kv_shape_for(&self, model: &dit::wan::Config) -> Result<KvShape, ConfigError> {
         let [f, h, w] = self.frames.latent_size;
@@ -278,6 +295,7 @@ impl PipelineConfig {
             rope_theta: model.rope_theta,
             context_rows: self.hub.text_len + u32::from(model.proprio_dim > 0),
             text_dim: model.text_dim as u32,
+            raw_keys: self.raw_keys(),
         })
     }
 

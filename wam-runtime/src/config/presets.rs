@@ -95,6 +95,27 @@ pub fn load_kv_dtype(path: &Path) -> Result<KvDtype, ConfigError> {
     }
 }
 
+/// Whether a pipeline file's hub publishes the raw keys section (`[hub] raw_keys`, or a head
+/// table with `key_aggregation_order = "fuse_then_norm_rope"`), for `hub-worker once`.
+pub fn load_raw_keys(path: &Path) -> Result<bool, ConfigError> {
+    let root = read_root(path)?;
+    let hub = match root.get("hub").and_then(|h| h.get("raw_keys")) {
+        None => false,
+        Some(v) => v.as_bool().ok_or_else(|| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            field: "hub.raw_keys".into(),
+            message: "must be true or false".into(),
+        })?,
+    };
+    let heads = root.get("heads").and_then(toml::Value::as_table);
+    Ok(hub
+        || heads.is_some_and(|t| {
+            t.values()
+                .filter_map(toml::Value::as_table)
+                .any(super::asks_for_raw_keys)
+        }))
+}
+
 pub(crate) fn resolve_model(
     preset: &Option<String>,
     inline: &Option<toml::Table>,

@@ -287,6 +287,8 @@ pub(crate) struct HubSectionRaw {
     pub(crate) stats: Option<PathBuf>,
     #[serde(default)]
     pub(crate) normalization: crate::normalizer::NormMode,
+    #[serde(default)]
+    pub(crate) raw_keys: bool,
 }
 
 /// `weights = "a.safetensors"` or `weights = ["a", "b"]`.
@@ -364,6 +366,10 @@ pub struct HubSection {
     /// How `stats` normalizes the state: `"min/max"` (default; LIBERO), `"q01/q99"`,
     /// `"z-score"` (RoboTwin) or a constant range `"a/b"`.
     pub normalization: crate::normalizer::NormMode,
+    /// Publish every layer's keys before their norm and RoPE after the context section
+    /// (`shm_types::KV_SECTION_RAW_KEYS`). Also on, whatever this says, when a head's table has
+    /// `key_aggregation_order = "fuse_then_norm_rope"` (see [`super::PipelineConfig::raw_keys`]).
+    pub raw_keys: bool,
 }
 
 /// `[heads.NAME] dock_at`: where a head's docking (layer mix, projections, key norm,
