@@ -208,24 +208,10 @@ impl DitBlock {
     /// `h = LN(x)·(1 + sc1) + sh1` into `sc.h`; `k = RoPE(RMSNorm_k(W_k h + b))` into `k`,
     /// `v = W_v h + b` into `v` (both `[rows, width]`, anywhere: the hub passes its layer's
     /// slices of the KV sample); with `with_q`, `q = RoPE(RMSNorm_q(W_q h + b))` into `sc.q`.
+    /// With `raw_k` (`[rows, width]`), also the keys before their norm and RoPE, `W_k h + b`
+    /// (the hub's raw keys section).
     #[allow(clippy::too_many_arguments)]
     pub fn pre_attention(
-        &self,
-        x: &[f32],
-        rows: usize,
-        m: &Modulation<'_>,
-        cx: &BlockContext<'_>,
-        sc: &mut BlockScratch,
-        (k, v): (&mut [f32], &mut [f32]),
-        with_q: bool,
-    ) {
-        self.pre_attention_raw(x, rows, m, cx, sc, (k, v), with_q, None);
-    }
-
-    /// [`Self::pre_attention`], with `raw_k` (`[rows, width]`) given also the keys before their
-    /// norm and RoPE, `W_k h + b` (the hub's raw keys section).
-    #[allow(clippy::too_many_arguments)]
-    pub fn pre_attention_raw(
         &self,
         x: &[f32],
         rows: usize,

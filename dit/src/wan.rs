@@ -490,7 +490,7 @@ impl BlockStep<'_> {
         };
         // The last block is needed only up to its K and V: no queries, nothing after them.
         let with_q = cross.is_some();
-        b.pre_attention_raw(&sc.x, s, &m, &cx, &mut sc.block, (k, v), with_q, raw_k);
+        b.pre_attention(&sc.x, s, &m, &cx, &mut sc.block, (k, v), with_q, raw_k);
         let Some((cross_k, cross_v)) = cross else {
             return;
         };

@@ -441,7 +441,7 @@ impl ActionHead {
         for (j, b) in self.blocks.iter().enumerate() {
             let m = Modulation::split(&self.step_mod[step][j], d);
             let blk = &mut sc.block;
-            b.pre_attention(&sc.a, hz, &m, &cx, blk, (&mut sc.k, &mut sc.v), true);
+            b.pre_attention(&sc.a, hz, &m, &cx, blk, (&mut sc.k, &mut sc.v), true, None);
             // Mixed-context attention over [k; K̃_j] and [v; Ṽ_j] (K̃_j, Ṽ_j packed by `sample`).
             let own = KvSegment {
                 k: &sc.k,

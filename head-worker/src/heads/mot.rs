@@ -239,7 +239,7 @@ impl MotHead {
         for (i, b) in self.blocks.iter().enumerate() {
             let m = Modulation::split(&self.step_mod[step][i], d);
             let blk = &mut sc.block;
-            b.pre_attention(&sc.a, hz, &m, &cx, blk, (&mut sc.k, &mut sc.v), true);
+            b.pre_attention(&sc.a, hz, &m, &cx, blk, (&mut sc.k, &mut sc.v), true, None);
             // Hub layer i's K̂ and V, as they are, where they lie in shared memory (f32), or
             // widened into the one-layer scratch (bf16: the attention's products read f32).
             let hub_k = kv.k(i).as_f32_or_widen(&mut sc.hub_k);
