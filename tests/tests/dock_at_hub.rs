@@ -15,10 +15,14 @@ fn docking_at_the_hub_gives_the_outputs_of_docking_in_the_head() {
     };
     for kv_dtype in ["f32", "bf16"] {
         // Each kind built on the docking interface, once docking itself and once at the hub.
+        // The released readout too: Lite KV-Fusion over the tiny hub's own 2 x 12 heads.
+        let lite = "readout = \"lite_kv_fusion\"\nhead_dim = 12\n";
         let heads = format!(
-            "{}{}{}{}{}{}",
+            "{}{}{}{lite}{}{lite}{}{}{}{}",
             head("own", "action", "head"),
             head("at_hub", "action", "hub"),
+            head("lite_own", "action", "head"),
+            head("lite_at_hub", "action", "hub"),
             head("progress_own", "progress", "head"),
             head("progress_at_hub", "progress", "hub"),
             head("affordance_own", "affordance", "head"),
@@ -50,6 +54,14 @@ fn docking_at_the_hub_gives_the_outputs_of_docking_in_the_head() {
         let (own, at_hub) = (of("own"), of("at_hub"));
         assert_eq!(own.len() as u64, FRAMES, "{kv_dtype}: {}", describe(&out));
         assert_eq!(own, at_hub, "{kv_dtype}: the outputs differ");
+        let lite = of("lite_own");
+        assert_eq!(lite.len() as u64, FRAMES, "lite {kv_dtype}");
+        assert_eq!(
+            lite,
+            of("lite_at_hub"),
+            "lite {kv_dtype}: the outputs differ"
+        );
+        assert_ne!(lite, own, "the Lite readout is another head");
         for kind in ["progress", "affordance"] {
             let own = of(&format!("{kind}_own"));
             assert_eq!(own.len() as u64, FRAMES, "{kind} {kv_dtype}");
