@@ -153,7 +153,8 @@ unsafe fn store_bf16_avx512(src: &[f32], dst: &mut [u16]) {
     let head = dst.as_ptr().align_offset(64).min(n);
     shm_types::dtype::round_into(&src[..head], &mut dst[..head]);
     let body = (n - head) / 32 * 32;
-    let (sp, dp) = (src.as_ptr().add(head), dst.as_mut_ptr().add(head));
+    // SAFETY: head <= n: at most one past the end of both slices.
+    let (sp, dp) = unsafe { (src.as_ptr().add(head), dst.as_mut_ptr().add(head)) };
     // packus interleaves the two vectors' 128-bit lanes: this puts the 64-bit pieces back in
     // order (lo 0-3, hi 0-3, lo 4-7, ... → lo 0-15, hi 0-15).
     let order = _mm512_set_epi64(7, 5, 3, 1, 6, 4, 2, 0);
@@ -186,7 +187,8 @@ unsafe fn store_bf16_avx2(src: &[f32], dst: &mut [u16]) {
     let head = dst.as_ptr().align_offset(64).min(n);
     shm_types::dtype::round_into(&src[..head], &mut dst[..head]);
     let body = (n - head) / 16 * 16;
-    let (sp, dp) = (src.as_ptr().add(head), dst.as_mut_ptr().add(head));
+    // SAFETY: head <= n: at most one past the end of both slices.
+    let (sp, dp) = unsafe { (src.as_ptr().add(head), dst.as_mut_ptr().add(head)) };
     for i in (0..body).step_by(16) {
         // SAFETY: i + 16 <= body <= n - head: inside both slices; dp + i is 32-byte aligned
         // (head aligned it to 64, and 16 u16 are 32 bytes).
@@ -1150,12 +1152,14 @@ mod avx2 {
     ) {
         let mine = part.rows(rows);
         let (first, rows) = (mine.start, mine.len());
-        // SAFETY (of each call): the caller's guarantees; rows r0..r0 + r lie inside rows.
-        let run = |r0: usize, r: usize, c: usize, nb: usize| unsafe {
-            if r == 2 {
-                block_rows::<2>(xb, r0, row_tiles, w, c, nb, acc)
-            } else {
-                block_rows::<1>(xb, r0, row_tiles, w, c, nb, acc)
+        let run = |r0: usize, r: usize, c: usize, nb: usize| {
+            // SAFETY: the caller's guarantees; rows r0..r0 + r lie inside rows.
+            unsafe {
+                if r == 2 {
+                    block_rows::<2>(xb, r0, row_tiles, w, c, nb, acc)
+                } else {
+                    block_rows::<1>(xb, r0, row_tiles, w, c, nb, acc)
+                }
             }
         };
         // Few blocks of features and many rows (a convolution): every block of the chunk stays
@@ -1188,12 +1192,15 @@ mod avx2 {
     /// The pair of bf16 in each 32-bit lane of `v` as f32: (even, odd).
     #[inline(always)]
     unsafe fn widen(v: __m256i) -> (__m256, __m256) {
-        let even = _mm256_castsi256_ps(_mm256_slli_epi32(v, 16));
-        let odd = _mm256_castsi256_ps(_mm256_and_si256(
-            v,
-            _mm256_set1_epi32(0xFFFF_0000u32 as i32),
-        ));
-        (even, odd)
+        // SAFETY: called only from the AVX2 kernels below, so the CPU has AVX2.
+        unsafe {
+            let even = _mm256_castsi256_ps(_mm256_slli_epi32(v, 16));
+            let odd = _mm256_castsi256_ps(_mm256_and_si256(
+                v,
+                _mm256_set1_epi32(0xFFFF_0000u32 as i32),
+            ));
+            (even, odd)
+        }
     }
 
     #[target_feature(enable = "avx2,fma")]
@@ -1561,6 +1568,7 @@ mod tests {
     /// one thread and two (splitting blocks, or row tiles).
     #[test]
     fn every_variant_matches_f64_over_every_edge() {
+        let variants = Bf16Variant::tested("bf16 products");
         let every_rows = (1..=2 * TILE_ROWS + 1).map(|r| (r, 37, 40));
         let cases: Vec<(usize, usize, usize)> = every_rows
             .chain([
@@ -1603,7 +1611,7 @@ mod tests {
             }
             // NaN past each row: a kernel reading past in_dim would spread it.
             let strided_bits: Vec<u16> = strided.iter().map(|&v| to_bf16(v)).collect();
-            for variant in Bf16Variant::available_all() {
+            for &variant in &variants {
                 for par in [Par::Seq, Par::rayon(2)] {
                     for with_bias in [true, false] {
                         let mut out = vec![7.0f32; rows * os];

@@ -57,6 +57,52 @@ impl Variant {
     fn best() -> Self {
         Self::available_all().last().unwrap_or(Variant::Portable)
     }
+
+    /// What the CPU needs to run it, as Linux's `/proc/cpuinfo` names the flags.
+    pub fn needs(self) -> &'static str {
+        match self {
+            Variant::Portable => "nothing",
+            Variant::Avx2 => "avx2 and fma",
+            Variant::Avx512 => "avx512f",
+        }
+    }
+
+    /// The variants a test of `what` runs on this CPU; says on stderr which it runs and which it
+    /// cannot, with the flags they need.
+    pub fn tested(what: &str) -> Vec<Variant> {
+        report_tested(what, &Self::ALL, |v| (v.available(), v.name(), v.needs()))
+    }
+}
+
+/// The `available` ones of `all`, with a line on stderr naming them and the others.
+fn report_tested<V: Copy>(
+    what: &str,
+    all: &[V],
+    info: impl Fn(V) -> (bool, &'static str, &'static str),
+) -> Vec<V> {
+    let (run, skipped): (Vec<V>, Vec<V>) = all.iter().partition(|v| info(**v).0);
+    let names = |vs: &[V]| -> Vec<String> {
+        vs.iter()
+            .map(|v| {
+                let (_, name, needs) = info(*v);
+                if info(*v).0 {
+                    name.to_string()
+                } else {
+                    format!("{name} (needs {needs})")
+                }
+            })
+            .collect()
+    };
+    eprintln!(
+        "{what}: ran {}; not on this CPU: {}",
+        names(&run).join(", "),
+        if skipped.is_empty() {
+            "none".to_string()
+        } else {
+            names(&skipped).join(", ")
+        }
+    );
+    run
 }
 
 impl std::fmt::Display for Variant {
@@ -133,6 +179,21 @@ impl Bf16Variant {
             Bf16Variant::Avx512Bf16 => "avx512bf16",
             Bf16Variant::Amx => "amx",
         }
+    }
+
+    /// What the CPU (and, for AMX, Linux) needs to run it, as `/proc/cpuinfo` names the flags.
+    pub fn needs(self) -> &'static str {
+        match self {
+            Bf16Variant::Portable => "nothing",
+            Bf16Variant::Avx2 => "avx2 and fma",
+            Bf16Variant::Avx512Bf16 => "avx512_bf16",
+            Bf16Variant::Amx => "amx_bf16 and Linux's grant of the tile state",
+        }
+    }
+
+    /// [`Variant::tested`] of the bf16 product family.
+    pub fn tested(what: &str) -> Vec<Bf16Variant> {
+        report_tested(what, &Self::ALL, |v| (v.available(), v.name(), v.needs()))
     }
 
     fn best() -> Self {

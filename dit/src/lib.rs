@@ -156,14 +156,18 @@ mod tests {
                 let (mut a, mut b) = (vec![0.0f32; rows * 2], vec![0.0f32; rows * 4]);
                 super::split_rows_pair((&mut a, 2), (&mut b, 4), parallel, |r0, pa, pb| {
                     assert_eq!(pa.len() / 2, pb.len() / 4);
-                    pa.iter_mut().for_each(|v| *v = r0 as f32);
+                    for (i, row) in pa.chunks_exact_mut(2).enumerate() {
+                        row.fill((r0 + i) as f32 + 1.0);
+                    }
                     for (i, row) in pb.chunks_exact_mut(4).enumerate() {
                         row.fill((r0 + i) as f32);
                     }
                 });
+                // Every row of both, each written once at its own index (none left at zero).
+                let want_a: Vec<f32> = (0..rows).flat_map(|r| [r as f32 + 1.0; 2]).collect();
                 let want_b: Vec<f32> = (0..rows).flat_map(|r| [r as f32; 4]).collect();
+                assert_eq!(a, want_a, "{rows} rows, parallel {parallel}");
                 assert_eq!(b, want_b);
-                assert!(a.iter().all(|&v| v == 0.0 || v == rows.div_ceil(2) as f32));
             }
         }
     }

@@ -363,7 +363,9 @@ macro_rules! finish_x16 {
             OutPtr::Bf16(base) => {
                 for (i, s) in $acc.iter().enumerate() {
                     let dst = base.wrapping_add(i * mix.out_stride + c);
-                    let bits = $to_bf16(*s);
+                    // SAFETY: the kernel that expands this runs with the CPU features its
+                    // converter needs.
+                    let bits = unsafe { $to_bf16(*s) };
                     // SAFETY: as above (32 bytes of bf16 at c).
                     unsafe {
                         if aligned[i] {
@@ -448,11 +450,13 @@ impl Mix<'_> {
         let bf16 = matches!(self.x, KvValues::Bf16(_));
         macro_rules! by_rows {
             ($($r:literal)*) => {
-                match (rows, bf16) {
-                    // SAFETY: the caller's guarantees are the kernel's.
-                    $(($r, false) => unsafe { self.run::<$r, false>(out) },
-                      ($r, true) => unsafe { self.run::<$r, true>(out) },)*
-                    _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows"),
+                // SAFETY: the caller's guarantees are the kernel's.
+                unsafe {
+                    match (rows, bf16) {
+                        $(($r, false) => self.run::<$r, false>(out),
+                          ($r, true) => self.run::<$r, true>(out),)*
+                        _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows"),
+                    }
                 }
             };
         }
@@ -470,11 +474,13 @@ impl Mix<'_> {
     unsafe fn avx512_dot(&self, rows: usize, chunks: usize, pairs: (&[u32], usize), out: OutPtr) {
         macro_rules! by_rows {
             ($($r:literal)*) => {
-                match (rows, chunks) {
-                    // SAFETY: the caller's guarantees are the kernel's.
-                    $(($r, 1) => unsafe { self.run_dot::<$r, 1>(pairs, out) },)*
-                    $(($r, 2) if $r <= MAX_ROWS / 2 => unsafe { self.run_dot::<$r, 2>(pairs, out) },)*
-                    _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows of one chunk, half of two"),
+                // SAFETY: the caller's guarantees are the kernel's.
+                unsafe {
+                    match (rows, chunks) {
+                        $(($r, 1) => self.run_dot::<$r, 1>(pairs, out),)*
+                        $(($r, 2) if $r <= MAX_ROWS / 2 => self.run_dot::<$r, 2>(pairs, out),)*
+                        _ => unreachable!("row groups hold 1 to {MAX_ROWS} rows of one chunk, half of two"),
+                    }
                 }
             };
         }
@@ -635,7 +641,8 @@ impl Mix<'_> {
                 };
                 let both: [__m512bh; C] = std::array::from_fn(|k| {
                     let pairs = _mm512_permutex2var_epi16(even, interleave[k], odd);
-                    std::mem::transmute::<__m512i, __m512bh>(pairs)
+                    // SAFETY: both types are 512 bits of plain lanes.
+                    unsafe { std::mem::transmute::<__m512i, __m512bh>(pairs) }
                 });
                 // Pair p of every row: R values side by side.
                 let row_pairs = pp.wrapping_add(p * stride);
@@ -644,7 +651,9 @@ impl Mix<'_> {
                 for i in 0..R {
                     // SAFETY: i < R and p < half: inside pairs (asserted above).
                     let pair = unsafe { *row_pairs.add(i) };
-                    let coef: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair as i32));
+                    // SAFETY: both types are 512 bits of plain lanes.
+                    let coef: __m512bh =
+                        unsafe { std::mem::transmute(_mm512_set1_epi32(pair as i32)) };
                     for k in 0..C {
                         acc[k][i] = _mm512_dpbf16_ps(acc[k][i], coef, both[k]);
                     }
@@ -690,12 +699,14 @@ impl Mix<'_> {
             for (r0, r) in crate::even_runs(rows, MAX_ROWS_AVX2) {
                 macro_rules! by_rows {
                     ($($r:literal)*) => {
-                        match (r, bf16) {
-                            // SAFETY: rows r0..r0 + r < rows and channels c.. lie inside A, x
-                            // and out (the caller's guarantees).
-                            $(($r, false) => unsafe { self.block_avx2::<$r, false>(c, r0, out) },
-                              ($r, true) => unsafe { self.block_avx2::<$r, true>(c, r0, out) },)*
-                            _ => unreachable!("row groups hold 1 to {MAX_ROWS_AVX2} rows"),
+                        // SAFETY: rows r0..r0 + r < rows and channels c.. lie inside A, x
+                        // and out (the caller's guarantees).
+                        unsafe {
+                            match (r, bf16) {
+                                $(($r, false) => self.block_avx2::<$r, false>(c, r0, out),
+                                  ($r, true) => self.block_avx2::<$r, true>(c, r0, out),)*
+                                _ => unreachable!("row groups hold 1 to {MAX_ROWS_AVX2} rows"),
+                            }
                         }
                     };
                 }
@@ -745,16 +756,20 @@ impl Mix<'_> {
                     xb.wrapping_add(at * size + PREFETCH_LINES * 64).cast(),
                 );
             }
-            // SAFETY (of the reads): values at..at + n lie inside x (the caller checked the
-            // rows), and only those are read.
+            // The reads: values at..at + n lie inside x (the caller checked the rows), and only
+            // those are read.
             let (x0, x1) = if BF16 {
                 let p = xb.wrapping_add(at * 2);
                 let v = if n == 16 {
+                    // SAFETY: 16 values at `at` lie inside x (above).
                     unsafe { _mm256_loadu_si256(p.cast()) }
                 } else {
                     let mut tail = [0u16; 16];
-                    unsafe { std::ptr::copy_nonoverlapping(p.cast::<u16>(), tail.as_mut_ptr(), n) };
-                    unsafe { _mm256_loadu_si256(tail.as_ptr().cast()) }
+                    // SAFETY: n values at `at` lie inside x (above); tail holds 16.
+                    unsafe {
+                        std::ptr::copy_nonoverlapping(p.cast::<u16>(), tail.as_mut_ptr(), n);
+                        _mm256_loadu_si256(tail.as_ptr().cast())
+                    }
                 };
                 // bf16 bits to f32: each 16-bit value shifted into the top half of its lane.
                 let widen = |h: __m128i| {
@@ -766,6 +781,7 @@ impl Mix<'_> {
                 )
             } else {
                 let p = xb.wrapping_add(at * 4).cast::<f32>();
+                // SAFETY: the masks load only the n values at `at`, which lie inside x (above).
                 unsafe {
                     (
                         _mm256_maskload_ps(p, m0),
@@ -893,7 +909,7 @@ mod tests {
         let bits: Vec<u16> = x.iter().map(|&v| to_bf16(v)).collect();
         let start: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.11).cos()).collect();
         let w = [0.25f32, -1.5];
-        for v in Variant::available_all() {
+        for v in Variant::tested("mix") {
             for bf16 in [false, true] {
                 let mut out = start.clone();
                 if bf16 {

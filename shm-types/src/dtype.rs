@@ -121,11 +121,13 @@ impl<'a> KvValues<'a> {
         }
         Some(match dtype {
             KvDtype::F32 => Self::F32(&words[..len]),
-            // SAFETY: the words are initialized memory of `words.len() * 4` bytes, u16 has a
-            // smaller alignment than f32 and every bit pattern is a valid u16; `len` u16s fit
-            // in `dtype.words(len)` words (checked above).
             KvDtype::Bf16 => {
-                Self::Bf16(unsafe { std::slice::from_raw_parts(words.as_ptr().cast::<u16>(), len) })
+                // SAFETY: the words are initialized memory of `words.len() * 4` bytes, u16 has a
+                // smaller alignment than f32 and every bit pattern is a valid u16; `len` u16s fit
+                // in `dtype.words(len)` words (checked above).
+                let values =
+                    unsafe { std::slice::from_raw_parts(words.as_ptr().cast::<u16>(), len) };
+                Self::Bf16(values)
             }
         })
     }

@@ -22,6 +22,14 @@ fn assert_close(got: &[f32], want: &[f64], tol: f64, what: &str) {
     }
 }
 
+/// The CPU flags of the first processor in `/proc/cpuinfo` (None where there is none).
+fn cpuinfo_flags() -> Option<Vec<String>> {
+    let text = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("flags"))?;
+    let (_, flags) = line.split_once(':')?;
+    Some(flags.split_whitespace().map(str::to_string).collect())
+}
+
 /// Row widths shorter than a vector, with tails, and long.
 const DIMS: [usize; 5] = [1, 3, 17, 130, 3072];
 
@@ -31,8 +39,38 @@ fn every_variant_runs_here_and_the_table_picks_the_best() {
     let all_bf16: Vec<Bf16Variant> = Bf16Variant::available_all().collect();
     assert_eq!(all[0], Variant::Portable);
     assert_eq!(all_bf16[0], Bf16Variant::Portable);
-    let best = KernelTable::uniform(*all.last().unwrap(), *all_bf16.last().unwrap());
-    assert_eq!(KernelTable::detect(), best);
+    // The table against the CPU's flags as Linux lists them (a source of its own, not
+    // `is_x86_feature_detected!`): the best f32 body the flags allow, and a bf16 product body no
+    // better than they allow (AMX also needs Linux's grant of the tile state).
+    if let Some(flags) = cpuinfo_flags() {
+        let has = |f: &str| flags.iter().any(|x| x == f);
+        let t = KernelTable::detect();
+        let f32_best = if has("avx512f") {
+            Variant::Avx512
+        } else if has("avx2") && has("fma") {
+            Variant::Avx2
+        } else {
+            Variant::Portable
+        };
+        assert_eq!(t.products, f32_best, "flags {flags:?}");
+        assert_eq!(t.mix, f32_best);
+        let below_amx = if has("avx512_bf16") {
+            Bf16Variant::Avx512Bf16
+        } else if has("avx2") && has("fma") {
+            Bf16Variant::Avx2
+        } else {
+            Bf16Variant::Portable
+        };
+        if has("amx_bf16") {
+            assert!(
+                [Bf16Variant::Amx, below_amx].contains(&t.products_bf16),
+                "{:?} with amx_bf16",
+                t.products_bf16
+            );
+        } else {
+            assert_eq!(t.products_bf16, below_amx, "flags {flags:?}");
+        }
+    }
     let t = KernelTable::for_request(Some("portable")).unwrap();
     assert_eq!(
         t,
@@ -70,7 +108,7 @@ fn every_variant_runs_here_and_the_table_picks_the_best() {
 #[test]
 fn norms_match_f64_on_every_variant() {
     use crate::norm::*;
-    for v in Variant::available_all() {
+    for v in Variant::tested("norms") {
         for dim in DIMS {
             let rows = 3;
             let x = values(rows * dim, 0.37);
@@ -103,7 +141,7 @@ fn norms_match_f64_on_every_variant() {
 #[test]
 fn activations_match_f64_on_every_variant() {
     use crate::act::*;
-    for v in Variant::available_all() {
+    for v in Variant::tested("activations") {
         for n in DIMS {
             let x: Vec<f32> = values(n, 0.7).iter().map(|x| x * 3.0 - 4.0).collect();
             let mut g = x.clone();
@@ -120,7 +158,7 @@ fn activations_match_f64_on_every_variant() {
 
 #[test]
 fn softmax_matches_f64_on_every_variant() {
-    for v in Variant::available_all() {
+    for v in Variant::tested("softmax") {
         for &(rows, cols, scale) in &[
             (1, 1, 1.0f32),
             (3, 5, 0.5),
@@ -164,7 +202,7 @@ fn rope_matches_f64_on_every_variant() {
     let table_1d = RopeTable::rope_1d(&positions, hd, 10000.0);
     let mut want_1d = r::f64s(&x);
     r::rope_1d(&mut want_1d, &positions, heads, hd, 10000.0);
-    for v in Variant::available_all() {
+    for v in Variant::tested("rope") {
         for (t, want, what) in [(&table, &want, "3d"), (&table_1d, &want_1d, "1d")] {
             let mut got = x.clone();
             for (row, xr) in got.chunks_exact_mut(width).enumerate() {
@@ -197,7 +235,7 @@ fn bf16_store_matches_the_scalar_rounding_on_every_variant() {
         f32::MAX,
     ];
     specials.extend(values(200, 0.3).iter().map(|v| v * 1e3));
-    for variant in Variant::available_all() {
+    for variant in Variant::tested("bf16 store") {
         for len in (0..=70).chain([97, 200]) {
             for offset in [0usize, 1, 7, 31] {
                 let src: Vec<f32> = (0..len)
