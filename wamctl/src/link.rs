@@ -45,12 +45,39 @@ pub const PEERS_DIR: &str = "peers";
 /// How often the link lists the local services and the other hosts' offers.
 const DISCOVERY_PERIOD: Duration = Duration::from_millis(100);
 
+#[derive(clap::Args)]
 pub struct LinkArgs {
+    #[arg(long)]
     pub config: PathBuf,
+    #[arg(long)]
     pub host: String,
+    #[arg(long)]
     pub ns: String,
+    #[arg(long)]
     pub run_dir: PathBuf,
-    pub cores: Vec<usize>,
+    /// Cores to pin to (comma-separated; empty: not pinned).
+    #[arg(long, default_value = "")]
+    pub cores: CoreList,
+}
+
+/// `--cores 0,1` (empty: none).
+#[derive(Debug, Clone, Default)]
+pub struct CoreList(pub Vec<usize>);
+
+impl std::str::FromStr for CoreList {
+    type Err = String;
+
+    fn from_str(list: &str) -> Result<Self, String> {
+        list.split(',')
+            .filter(|c| !c.trim().is_empty())
+            .map(|c| {
+                c.trim()
+                    .parse()
+                    .map_err(|_| format!("--cores {list:?}: {c:?} is not a core number"))
+            })
+            .collect::<Result<_, _>>()
+            .map(CoreList)
+    }
 }
 
 /// The channels of this host that cross, opened with room for the link (one more reader, one
@@ -233,7 +260,7 @@ pub fn run(args: LinkArgs) -> Result<i32> {
             std::env::set_var(process::DOMAIN_ENV, domain);
         }
     }
-    process::pin_to_cores(&args.cores).map_err(|e| anyhow!(e))?;
+    process::pin_to_cores(&args.cores.0).map_err(|e| anyhow!(e))?;
     let stop = StopFlag::install()?;
     let names = ServiceNames::new(&args.ns)?;
     let crossings = crossings_of(&cfg, &args.host);

@@ -28,68 +28,13 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Start every process of a pipeline, run it, stop it, and print the per-hop latency report.
-    Run {
-        /// Pipeline TOML (default: configs/demo.toml).
-        config: Option<PathBuf>,
-        /// Frames to publish (default: the config's [pipeline] frames or duration_s).
-        #[arg(long)]
-        frames: Option<u64>,
-        /// Where logs, histograms and the report go (default: runs/<timestamp>/).
-        #[arg(long)]
-        run_dir: Option<PathBuf>,
-        /// iceoryx2 service namespace (default: the config's [pipeline] namespace).
-        #[arg(long)]
-        ns: Option<String>,
-        /// Record the run into DIR: frames, every head's outputs and, with `[pipeline]
-        /// record_kv = true`, every KV cache (default: the config's `[pipeline] record`).
-        #[arg(long, value_name = "DIR")]
-        record: Option<PathBuf>,
-        /// A pipeline across hosts (`[pipeline.link]`): start this host's processes and its
-        /// end of the link (run `wamctl run CONFIG --host NAME` once on every host).
-        #[arg(long)]
-        host: Option<String>,
-    },
+    Run(launch::RunArgs),
     /// This host's end of a pipeline across hosts: iceoryx2's link over Zenoh for the services
     /// that cross (`wamctl run --host` starts and supervises it).
-    Link {
-        #[arg(long)]
-        config: PathBuf,
-        #[arg(long)]
-        host: String,
-        #[arg(long)]
-        ns: String,
-        #[arg(long)]
-        run_dir: PathBuf,
-        /// Cores to pin to (comma-separated; empty: not pinned).
-        #[arg(long, default_value = "")]
-        cores: String,
-    },
+    Link(link::LinkArgs),
     /// Run a recorded pipeline again on its recorded frames (or, with --kv, its recorded KV
     /// caches straight to the heads, no hub) and compare every head's outputs with the recording.
-    Replay {
-        /// A directory written by `wamctl run --record`.
-        dir: PathBuf,
-        /// Run this pipeline instead of the recorded one (other heads, other weights).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Times the recorded rate.
-        #[arg(long, default_value_t = 1.0, conflicts_with = "as_fast_as_possible")]
-        speed: f64,
-        /// Publish as fast as the pipeline takes the samples (with `latest` delivery the hub
-        /// then skips frames; skipped frames are not compared).
-        #[arg(long)]
-        as_fast_as_possible: bool,
-        /// Publish the recorded KV caches to the heads, with no hub.
-        #[arg(long)]
-        kv: bool,
-        /// Largest max|a − b| / max|b| of a frame's outputs that still passes (0: bit-identical).
-        #[arg(long, default_value_t = 0.0)]
-        tolerance: f64,
-        #[arg(long)]
-        run_dir: Option<PathBuf>,
-        #[arg(long)]
-        ns: Option<String>,
-    },
+    Replay(replay::ReplayArgs),
     /// Stop or start one docked head of a running `wamctl run` (the hub and the other heads keep
     /// serving).
     Head {
@@ -98,22 +43,11 @@ enum Cmd {
     },
     /// Re-print (and re-write) the report of a past run.
     Report { run_dir: PathBuf },
-    /// Benchmarks as ratios to a baseline measured in the same run. Suites: transport, hub, head,
-    /// kv, pipeline, fanout, link, peer (default hub); each prints a table and writes JSON (and a plot
-    /// beside it); `peer` prints one JSON line for `bench/peer_torch.py`.
-    Bench {
-        suite: Option<String>,
-        /// JSON results (default: runs/bench/<suite>.json).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// `pipeline`: the pipeline to run.
-        #[arg(long, default_value = "configs/demo.toml")]
-        config: PathBuf,
-        /// `pipeline`: how long to run it.
-        #[arg(long, default_value_t = 60.0)]
-        seconds: f64,
-    },
-    /// Convert a published checkpoint into the files the runtime reads (fastwam, vae, prompts).
+    /// Benchmarks as ratios to a baseline measured in the same run; `peer` prints one JSON line
+    /// for `bench/peer_torch.py`.
+    Bench(bench::BenchArgs),
+    /// Convert a published checkpoint into the files the runtime reads (fastwam, fasterwam,
+    /// vae, prompts).
     Convert {
         #[command(subcommand)]
         what: convert::ConvertCmd,
@@ -161,55 +95,9 @@ fn main() {
     wam_runtime::process::init_logging("wamctl");
     let cli = Cli::parse();
     let result = match cli.cmd {
-        Cmd::Run {
-            config,
-            frames,
-            run_dir,
-            ns,
-            record,
-            host,
-        } => launch::run(launch::RunArgs {
-            config: config.unwrap_or_else(|| PathBuf::from("configs/demo.toml")),
-            frames,
-            run_dir,
-            ns,
-            record,
-            replay: None,
-            host,
-        }),
-        Cmd::Link {
-            config,
-            host,
-            ns,
-            run_dir,
-            cores,
-        } => parse_cores(&cores).and_then(|cores| {
-            link::run(link::LinkArgs {
-                config,
-                host,
-                ns,
-                run_dir,
-                cores,
-            })
-        }),
-        Cmd::Replay {
-            dir,
-            config,
-            speed,
-            as_fast_as_possible,
-            kv,
-            tolerance,
-            run_dir,
-            ns,
-        } => replay::replay(replay::ReplayArgs {
-            dir,
-            config,
-            speed: (!as_fast_as_possible).then_some(speed),
-            kv,
-            tolerance,
-            run_dir,
-            ns,
-        }),
+        Cmd::Run(args) => launch::run(args),
+        Cmd::Link(args) => link::run(args),
+        Cmd::Replay(args) => replay::replay(args),
         Cmd::Head { op } => match op {
             HeadOp::Stop { name, run_dir } => launch::head_control("stop", &name, &run_dir),
             HeadOp::Start { name, run_dir } => launch::head_control("start", &name, &run_dir),
@@ -221,17 +109,7 @@ fn main() {
             } => launch::head_swap(&name, weights.as_deref(), config.as_deref(), &run_dir),
         },
         Cmd::Report { run_dir } => report(&run_dir).map(|()| 0),
-        Cmd::Bench {
-            suite,
-            out,
-            config,
-            seconds,
-        } => bench::run(bench::BenchArgs {
-            suite,
-            out,
-            config,
-            seconds,
-        }),
+        Cmd::Bench(args) => bench::run(args),
         Cmd::BenchPeer(args) => bench::transport::peer(args),
         Cmd::Convert { what } => convert::run(what),
         Cmd::Abi => {
@@ -246,18 +124,6 @@ fn main() {
             std::process::exit(2);
         }
     }
-}
-
-/// `--cores 0,1` (empty: none).
-fn parse_cores(list: &str) -> Result<Vec<usize>> {
-    list.split(',')
-        .filter(|c| !c.trim().is_empty())
-        .map(|c| {
-            c.trim()
-                .parse()
-                .map_err(|_| anyhow::anyhow!("--cores {list:?}: {c:?} is not a core number"))
-        })
-        .collect()
 }
 
 fn print_abi() {

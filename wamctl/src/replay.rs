@@ -45,17 +45,41 @@ impl Source {
     }
 }
 
+#[derive(clap::Args)]
 pub struct ReplayArgs {
+    /// A directory written by `wamctl run --record`.
     pub dir: PathBuf,
+    /// Run this pipeline instead of the recorded one (other heads, other weights).
+    #[arg(long)]
     pub config: Option<PathBuf>,
-    pub speed: Option<f64>,
+    /// Times the recorded rate.
+    #[arg(long, default_value_t = 1.0, conflicts_with = "as_fast_as_possible")]
+    pub speed: f64,
+    /// Publish as fast as the pipeline takes the samples (with `latest` delivery the hub then
+    /// skips frames; skipped frames are not compared).
+    #[arg(long)]
+    pub as_fast_as_possible: bool,
+    /// Publish the recorded KV caches to the heads, with no hub.
+    #[arg(long)]
     pub kv: bool,
+    /// Largest max|a − b| / max|b| of a frame's outputs that still passes (0: bit-identical).
+    #[arg(long, default_value_t = 0.0)]
     pub tolerance: f64,
+    #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    #[arg(long)]
     pub ns: Option<String>,
 }
 
+impl ReplayArgs {
+    /// Times the recorded rate, or none: as fast as possible.
+    fn rate(&self) -> Option<f64> {
+        (!self.as_fast_as_possible).then_some(self.speed)
+    }
+}
+
 pub fn replay(args: ReplayArgs) -> Result<i32> {
+    let rate = args.rate();
     let rec = Recording::open(&args.dir)
         .with_context(|| format!("{} is not a recording", args.dir.display()))?;
     // The recorded pipeline file where it was (its relative paths resolve there), else its copy.
@@ -94,7 +118,7 @@ pub fn replay(args: ReplayArgs) -> Result<i32> {
         "replaying {} ({frames} {} {}) through {}",
         args.dir.display(),
         if args.kv { "KV caches" } else { "frames" },
-        match args.speed {
+        match rate {
             Some(s) => format!("at {s}x the recorded rate"),
             None => "as fast as possible".into(),
         },
@@ -109,7 +133,7 @@ pub fn replay(args: ReplayArgs) -> Result<i32> {
         replay: Some(Source {
             dir: args.dir.clone(),
             kv: args.kv,
-            speed: args.speed,
+            speed: rate,
             frames,
         }),
         host: None,

@@ -50,7 +50,9 @@ fn unknown_bench_suites_are_refused_by_name() {
     let (code, err) = wamctl(&["bench", "nonsense"]);
     assert_eq!(code, 2);
     assert!(
-        err.contains("unknown benchmark suite \"nonsense\"") && err.contains("transport"),
+        err.contains("invalid value 'nonsense'")
+            && err.contains("transport")
+            && err.contains("peer"),
         "{err}"
     );
 }

@@ -17,7 +17,7 @@ pub mod link;
 pub mod pipeline;
 pub mod transport;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use dit::faer::linalg::matmul::matmul;
 use dit::faer::{Accum, MatMut, MatRef};
 use dit::simd::HugePageBuf;
@@ -946,11 +946,49 @@ fn fanout(out: &PathBuf) -> Result<()> {
 }
 
 /// What `wamctl bench` was asked for.
+/// The benchmark suites.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Suite {
+    /// The Wan2.2 hub against the GEMM roofline.
+    Hub,
+    /// The action head (full KV-Fusion and the released Lite head) and the MoT baseline.
+    Head,
+    /// One KV hop over five transports and four sizes.
+    Transport,
+    /// The demo pipeline end to end (`--config`, `--seconds`).
+    Pipeline,
+    /// The paper-shape cache across two hosts on loopback.
+    Link,
+    /// The hub's publish with 1 against 4 docked readers.
+    Fanout,
+    /// The bf16 KV cache against the f32 one: publish and docking.
+    Kv,
+    /// One JSON line of our stages for `bench/peer_torch.py`.
+    Peer,
+}
+
+impl Suite {
+    fn name(self) -> String {
+        clap::ValueEnum::to_possible_value(&self)
+            .map(|v| v.get_name().to_string())
+            .unwrap_or_default()
+    }
+}
+
+/// `wamctl bench`: benchmarks as ratios to a baseline measured in the same run; each suite
+/// prints a table and writes JSON (and a plot beside it).
+#[derive(clap::Args)]
 pub struct BenchArgs {
-    pub suite: Option<String>,
+    #[arg(value_enum, default_value = "hub")]
+    pub suite: Suite,
+    /// JSON results (default: runs/bench/<suite>.json).
+    #[arg(long)]
     pub out: Option<PathBuf>,
-    /// `pipeline` only: the pipeline file and how long to run it.
+    /// `pipeline`: the pipeline to run.
+    #[arg(long, default_value = "configs/demo.toml")]
     pub config: PathBuf,
+    /// `pipeline`: how long to run it.
+    #[arg(long, default_value_t = 60.0)]
     pub seconds: f64,
 }
 
@@ -967,20 +1005,16 @@ pub fn run(args: BenchArgs) -> Result<i32> {
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global();
-    let suite = suite.unwrap_or_else(|| "hub".into());
-    let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/bench/{suite}.json")));
-    match suite.as_str() {
-        "hub" => hub(threads, &out)?,
-        "head" => head(threads, &out)?,
-        "transport" => transport::run(&out)?,
-        "pipeline" => pipeline::run(&config, seconds, &out)?,
-        "link" => link::run(&out)?,
-        "fanout" => fanout(&out)?,
-        "kv" => kv(threads, &out)?,
-        "peer" => peer(threads)?,
-        other => bail!(
-            "unknown benchmark suite {other:?}; suites: hub, transport, head, kv, pipeline, fanout, link, peer"
-        ),
+    let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/bench/{}.json", suite.name())));
+    match suite {
+        Suite::Hub => hub(threads, &out)?,
+        Suite::Head => head(threads, &out)?,
+        Suite::Transport => transport::run(&out)?,
+        Suite::Pipeline => pipeline::run(&config, seconds, &out)?,
+        Suite::Link => link::run(&out)?,
+        Suite::Fanout => fanout(&out)?,
+        Suite::Kv => kv(threads, &out)?,
+        Suite::Peer => peer(threads)?,
     }
     Ok(0)
 }

@@ -33,16 +33,31 @@ use wam_runtime::config::{
 use wam_runtime::report::{ResourceSample, RunMeta, RunReport};
 use wam_runtime::{process, PipelineConfig, StopFlag};
 
+#[derive(clap::Args)]
 pub struct RunArgs {
+    /// Pipeline TOML.
+    #[arg(default_value = "configs/demo.toml")]
     pub config: PathBuf,
+    /// Frames to publish (default: the config's [pipeline] frames or duration_s).
+    #[arg(long)]
     pub frames: Option<u64>,
+    /// Where logs, histograms and the report go (default: runs/<timestamp>/).
+    #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// iceoryx2 service namespace (default: the config's [pipeline] namespace).
+    #[arg(long)]
     pub ns: Option<String>,
-    /// `--record DIR` (else the config's `[pipeline] record`, relative to the run directory).
+    /// Record the run into DIR: frames, every head's outputs and, with `[pipeline]
+    /// record_kv = true`, every KV cache (default: the config's `[pipeline] record`, relative
+    /// to the run directory).
+    #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
     /// `wamctl replay`: what is replayed instead of the producer's own frames.
+    #[arg(skip)]
     pub replay: Option<crate::replay::Source>,
-    /// `--host NAME`: this host of a pipeline across hosts (`[pipeline.link]`).
+    /// A pipeline across hosts (`[pipeline.link]`): start this host's processes and its end of
+    /// the link (run `wamctl run CONFIG --host NAME` once on every host).
+    #[arg(long)]
     pub host: Option<String>,
 }
 
