@@ -57,7 +57,7 @@ enum Cmd {
     Abi,
     /// The reader process of `wamctl bench transport` (internal).
     #[command(hide = true)]
-    BenchPeer(bench::transport::PeerArgs),
+    BenchReader(bench::transport::ReaderArgs),
 }
 
 #[derive(Subcommand)]
@@ -110,7 +110,7 @@ fn main() {
         },
         Cmd::Report { run_dir } => report(&run_dir).map(|()| 0),
         Cmd::Bench(args) => bench::run(args),
-        Cmd::BenchPeer(args) => bench::transport::peer(args),
+        Cmd::BenchReader(args) => bench::transport::reader(args),
         Cmd::Convert { what } => convert::run(what),
         Cmd::Abi => {
             print_abi();

@@ -487,7 +487,7 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
 /// The stages `bench/peer_torch.py` times in PyTorch, ours, in both precisions: the paper-width
 /// block (prompt K/V cached) and the whole action head (fast docking + 10 steps) on the paper
 /// cache. One JSON line of medians in ms, for the peer script to read.
-fn peer(threads: usize) -> Result<()> {
+fn peer_stages(threads: usize) -> Result<()> {
     use head_worker::heads::action::{ActionConfig, ActionHead};
     let mut res = serde_json::Map::new();
     let case = head_worker::paper::PaperCase::new();
@@ -1014,7 +1014,7 @@ pub fn run(args: BenchArgs) -> Result<i32> {
         Suite::Link => link::run(&out)?,
         Suite::Fanout => fanout(&out)?,
         Suite::Kv => kv(threads, &out)?,
-        Suite::Peer => peer(threads)?,
+        Suite::Peer => peer_stages(threads)?,
     }
     Ok(0)
 }

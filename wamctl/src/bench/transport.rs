@@ -67,9 +67,9 @@ impl Mode {
     }
 }
 
-/// The arguments of the hidden `wamctl bench-peer` (the reader process).
+/// The arguments of the hidden `wamctl bench-reader` (the reader process).
 #[derive(Debug, Clone, clap::Args)]
-pub struct PeerArgs {
+pub struct ReaderArgs {
     #[arg(long, value_enum)]
     pub mode: Mode,
     /// iceoryx2 service name, Unix socket path, or TCP address.
@@ -127,7 +127,7 @@ fn f32_at(bytes: &[u8], i: usize) -> f32 {
 }
 
 /// The reader: acknowledges every message on stdout with `ok <hop ns>`.
-pub fn peer(args: PeerArgs) -> Result<i32> {
+pub fn reader(args: ReaderArgs) -> Result<i32> {
     if let Some(c) = args.core {
         wam_runtime::process::pin_to_cores(&[c]).map_err(anyhow::Error::msg)?;
     }
@@ -234,7 +234,7 @@ impl Peer {
     fn spawn(mode: Mode, endpoint: &str, len: usize, readers: usize) -> Result<Self> {
         let exe = std::env::current_exe()?;
         let mut child = Command::new(exe)
-            .args(["bench-peer", "--mode"])
+            .args(["bench-reader", "--mode"])
             .arg(
                 clap::ValueEnum::to_possible_value(&mode)
                     .map_or_else(String::new, |v| v.get_name().to_string()),
@@ -245,7 +245,7 @@ impl Peer {
             .stdout(Stdio::piped())
             .stdin(Stdio::null())
             .spawn()
-            .context("cannot start the bench reader (wamctl bench-peer)")?;
+            .context("cannot start the bench reader (wamctl bench-reader)")?;
         let stdout = child.stdout.take().context("reader stdout")?;
         Ok(Self {
             child,
