@@ -1050,6 +1050,10 @@ mod dp {
     }
 
     /// Rows `r0..r0 + rows` of block `nb`, chunk `c`.
+    ///
+    /// # Safety
+    /// As for [`blocks`]; rows `r0..r0 + rows` (at most [`DP_ROWS`]) lie inside its rows and
+    /// their accumulator tiles are this thread's alone.
     #[allow(clippy::too_many_arguments)]
     unsafe fn block(
         x: XSource<'_>,
@@ -1072,6 +1076,10 @@ mod dp {
         rows!(1 2 3 4 5 6 7 8);
     }
 
+    /// `R` rows from `r0` of block `nb`, chunk `c`, into their accumulator tiles.
+    ///
+    /// # Safety
+    /// As for [`block`], with `R` its rows; the CPU has AVX-512F and AVX512-BF16.
     #[target_feature(enable = "avx512f,avx512bf16")]
     unsafe fn block_rows<const R: usize>(
         x: XSource<'_>,
@@ -1190,6 +1198,9 @@ mod avx2 {
     }
 
     /// The pair of bf16 in each 32-bit lane of `v` as f32: (even, odd).
+    ///
+    /// # Safety
+    /// The CPU has AVX2.
     #[inline(always)]
     unsafe fn widen(v: __m256i) -> (__m256, __m256) {
         // SAFETY: called only from the AVX2 kernels below, so the CPU has AVX2.
@@ -1203,6 +1214,11 @@ mod avx2 {
         }
     }
 
+    /// `R` rows from `r0` of block `nb`, chunk `c`, into their accumulator tiles.
+    ///
+    /// # Safety
+    /// As for [`blocks`]; rows `r0..r0 + R` lie inside its rows and their accumulator tiles
+    /// are this thread's alone; the CPU has AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     unsafe fn block_rows<const R: usize>(
         xb: &[u16],

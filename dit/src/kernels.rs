@@ -411,11 +411,15 @@ macro_rules! multiversion {
         $vis fn $on(variant: $crate::kernels::Variant, $($arg: $ty),*) {
             #[inline(always)]
             fn generic($($arg: $ty),*) $body
+            /// # Safety
+            /// The CPU has AVX-512F.
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx512f")]
             unsafe fn avx512($($arg: $ty),*) {
                 generic($($arg),*)
             }
+            /// # Safety
+            /// The CPU has AVX2 and FMA.
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx2,fma")]
             unsafe fn avx2($($arg: $ty),*) {

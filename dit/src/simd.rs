@@ -28,6 +28,10 @@ pub(crate) fn lanes_below(n: usize) -> std::arch::x86_64::__m256i {
     _mm256_cmpgt_epi32(_mm256_set1_epi32(n.min(8) as i32), lane)
 }
 
+/// Clears the upper halves of the ymm registers (after AVX code, before SSE code).
+///
+/// # Safety
+/// The CPU has AVX.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx")]
 unsafe fn zero_upper() {
