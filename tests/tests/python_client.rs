@@ -239,26 +239,32 @@ fn a_python_client_in_the_pipelines_domain_drives_it() {
 /// conversion (`read_kv.py`).
 #[test]
 fn a_python_client_reads_the_kv_cache_in_place_in_both_dtypes() {
-    for dtype in ["bf16", "f32"] {
-        let s = Scratch::new(&format!("py-kv-{dtype}"));
-        let text = PIPELINE
+    // Both dtypes, and a hub that also publishes the raw keys section (`[hub] raw_keys`).
+    for (dtype, raw) in [("bf16", false), ("f32", false), ("bf16", true)] {
+        let s = Scratch::new(&format!("py-kv-{dtype}-{raw}"));
+        let mut text = PIPELINE
             .replace(
                 "[pipeline]\n",
                 &format!("[pipeline]\nkv_dtype = \"{dtype}\"\n"),
             )
             .replace("source = \"model\"", "source = \"synthetic\"")
             .replace("[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n", "");
+        if raw {
+            text = text.replace("[hub]\n", "[hub]\nraw_keys = true\n");
+        }
         let config = s.config(&text);
         let mut client = Command::new(python());
         client
             .arg(script("read_kv.py"))
             .args([&s.ns, "20", dtype, "sum"])
+            .args(raw.then_some("raw"))
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
         let (wamctl, client) = run_beside_pipeline(&s, &config, &mut client);
         assert!(client.status.success(), "client: {}", describe(&client));
         let said = String::from_utf8_lossy(&client.stdout);
         assert!(said.contains(&format!("read 20 {dtype} caches")), "{said}");
+        assert_eq!(said.contains("with raw keys"), raw, "{said}");
         assert!(wamctl.status.success(), "wamctl: {}", describe(&wamctl));
     }
 }

@@ -1,6 +1,7 @@
 """Reads the hub's KV cache in place while sending N frames, and checks every value of it.
 
-Usage: python read_kv.py NAMESPACE N DTYPE HEAD   (a `source = "synthetic"` hub, latent 4,1,4,4)
+Usage: python read_kv.py NAMESPACE N DTYPE HEAD [raw]   (a `source = "synthetic"` hub, latent 4,1,4,4;
+`raw`: the hub publishes the raw keys section, `[hub] raw_keys = true`)
 The synthetic source writes the integrity pattern of shm-types/src/pattern.rs (rounded to bf16
 for a bf16 cache); this script recomputes it with numpy and compares every value's bits with
 the shared-memory view, then checks the float32 conversion against the same values.
@@ -42,6 +43,7 @@ def to_bf16_bits(f: np.ndarray) -> np.ndarray:
 
 def main() -> int:
     ns, n, dtype, head = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+    raw = sys.argv[5:] == ["raw"]
     client = WamClient(ns, heads=[head], lossless=True, connect_timeout_s=60, kv=True)
     rng = np.random.default_rng(0)
     for k in range(n):
@@ -86,11 +88,25 @@ def main() -> int:
         if not np.array_equal(kv.to_float32(kv.v(1)), full[kv.num_tokens * kv.kv_dim * 3 : kv.num_tokens * kv.kv_dim * 4].reshape(kv.num_tokens, kv.kv_dim)):
             print(f"frame {seq}: v(1) is not the layout's section 3")
             return 1
+        if kv.raw_keys != raw:
+            print(f"frame {seq}: raw keys section {kv.raw_keys}, expected {raw}")
+            return 1
+        if raw:
+            # After the K/V of every layer and the context: one [S_v, D'_v] block per layer.
+            sec = kv.num_tokens * kv.kv_dim
+            start = 2 * kv.num_layers * sec + kv.context_rows * kv.text_dim + sec
+            r1 = kv.raw_k(1)
+            if r1.shape != (kv.num_tokens, kv.kv_dim) or not np.shares_memory(r1, kv.payload):
+                print(f"frame {seq}: raw_k(1) of shape {r1.shape} is not a view")
+                return 1
+            if not np.array_equal(kv.to_float32(r1), full[start : start + sec].reshape(kv.num_tokens, kv.kv_dim)):
+                print(f"frame {seq}: raw_k(1) is not the layout's raw keys of layer 1")
+                return 1
         out = client.receive(head, timeout=10.0)
         if out is None or out.seq != seq or out.status != "ok":
             print(f"frame {seq}: head {head} answered {out and (out.seq, out.status)}")
             return 1
-    print(f"read {n} {dtype} caches of {kv.payload.size} values in place, every value as the pattern")
+    print(f"read {n} {dtype} caches of {kv.payload.size} values in place{' with raw keys' if raw else ''}, every value as the pattern")
     client.close()
     return 0
 
