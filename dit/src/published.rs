@@ -201,19 +201,21 @@ pub fn count_blocks(c: &Checkpoint, prefix: &str) -> Result<usize, String> {
     Ok(n)
 }
 
+/// The name a Faster-WAM policy's readout weight `name` has in the action head's file: its
+/// `mot.lite_kv_fusion_logits` and `mot.k_fused_norm.{j}.weight` sit beside the experts, at the
+/// top of `mot` (DESIGN §13), and lose the `mot.`; `None` for every other name.
+pub fn readout_weight_name(name: &str) -> Option<&str> {
+    let rest = name.strip_prefix("mot.")?;
+    (rest.starts_with("lite_kv_fusion_logits") || rest.starts_with("k_fused_norm.")).then_some(rest)
+}
+
 /// A MoT head's action expert from `path`: ActionDiT names, or a Fast-WAM checkpoint's
-/// `mot.mixtures.action.*`.
+/// `mot.mixtures.action.*` (and a Faster-WAM policy's [`readout_weight_name`]s).
 pub fn open_action_expert(path: &Path) -> Result<Checkpoint, WeightError> {
     let c = open_fastwam_expert(path, "action", Some("mot."))?;
-    // A Faster-WAM policy's readout weights sit beside the experts, at the top of `mot`
-    // (DESIGN §13): `lite_kv_fusion_logits`, `k_fused_norm.{j}.weight`.
-    c.rename(|n| match n.strip_prefix("mot.") {
-        Some(rest)
-            if rest.starts_with("lite_kv_fusion_logits") || rest.starts_with("k_fused_norm.") =>
-        {
-            Some(rest.to_string())
-        }
-        Some(_) => None,
+    c.rename(|n| match readout_weight_name(n) {
+        Some(rest) => Some(rest.to_string()),
+        None if n.starts_with("mot.") => None,
         None => Some(n.to_string()),
     })
 }

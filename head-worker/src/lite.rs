@@ -728,11 +728,12 @@ impl ActionDock {
         }
     }
 
+    /// Fills the fused K and V from `kv`, on rayon's pool.
     pub fn fuse(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
-        match self {
+        dit::on_pool(|| match self {
             Self::Full(d) => d.fuse(kv, fused_k, fused_v),
-            Self::Lite(d) => dit::on_pool(|| d.fuse(kv, fused_k, fused_v)),
-        }
+            Self::Lite(d) => d.fuse(kv, fused_k, fused_v),
+        })
     }
 
     /// The shape of the docked view (`dock_at = "hub"`): `L_a` layers of fused K and V.

@@ -19,13 +19,14 @@ use crate::dock::{Dock, DockConfig, Fusion};
 use crate::head::HeadLoadError;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{frame_noise, step_modulations_at, NoiseSource};
+use crate::heads::text_context::TextContext;
 use crate::lite::{
     lifted_action_rope, ActionDock, CameraLayout, FileOptions, KeyAggregationOrder, LiteDock,
     ModelOptions, PositionInterface, Readout,
 };
 use dit::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
-use dit::block::{BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
-use dit::modules::{TextEmbedding, TimeEmbedding};
+use dit::block::{BlockContext, BlockScratch, DitBlock, Modulation};
+use dit::modules::TimeEmbedding;
 use dit::rope::RopeTable;
 use dit::{Linear, Par, WeightError, WeightSource};
 use serde::Deserialize;
@@ -213,25 +214,14 @@ struct Scratch {
     keys: Vec<PackedKv>,
 }
 
-/// The cross-attention of `action_text_cross_attn`: `text_embedding` and, per frame, every
-/// block's context K (normed) and V.
-struct TextCrossAttention {
-    text_embedding: TextEmbedding,
-    cross_k: Vec<Vec<f32>>,
-    cross_v: Vec<Vec<f32>>,
-    ctx: Vec<f32>,
-    ctx_tmp: Vec<f32>,
-    context_raw: Vec<f32>,
-    rows: usize,
-}
-
 /// The Faster-WAM action head.
 pub struct ActionHead {
     pub cfg: ActionConfig,
     /// The options it runs (the table's and the checkpoint's `model_options`).
     pub options: ModelOptions,
     pub dock: ActionDock,
-    text: Option<TextCrossAttention>,
+    /// With `action_text_cross_attn`: the context of every block's cross-attention.
+    text: Option<TextContext>,
     pub action_encoder: Linear,
     pub time: TimeEmbedding,
     pub blocks: Vec<ActionBlock>,
@@ -316,15 +306,7 @@ impl ActionHead {
                     "action_text_cross_attn = true needs the cache's context section, and this cache has none (a docked view, or a hub without a context)".into(),
                 ));
             }
-            Some(TextCrossAttention {
-                text_embedding: TextEmbedding::load(w, kv.text_dim as usize, d)?,
-                cross_k: vec![vec![0.0; rows * width]; cfg.num_layers],
-                cross_v: vec![vec![0.0; rows * width]; cfg.num_layers],
-                ctx: vec![0.0; rows * d],
-                ctx_tmp: vec![0.0; rows * d],
-                context_raw: vec![0.0; rows * kv.text_dim as usize],
-                rows,
-            })
+            Some(TextContext::load(w, &kv, d, width, cfg.num_layers)?)
         } else {
             None
         };
@@ -406,22 +388,10 @@ impl ActionHead {
         frame_noise(self.cfg.noise, self.cfg.seed, seq, out);
     }
 
-    /// `text_embedding(C)` of the cache's context section, then every block's cross K and V.
+    /// The frame's text context (with `action_text_cross_attn`).
     fn prepare_context(&mut self, kv: &KvCacheView<'_>) {
-        let Some(t) = &mut self.text else { return };
-        let context = kv.context().as_f32_or_widen(&mut t.context_raw);
-        t.text_embedding
-            .forward(context, t.rows, &mut t.ctx_tmp, &mut t.ctx, self.par);
-        for (b, (k, v)) in self
-            .blocks
-            .iter()
-            .zip(t.cross_k.iter_mut().zip(t.cross_v.iter_mut()))
-        {
-            let ca = b
-                .cross
-                .as_ref()
-                .expect("blocks load their cross-attention with TextCA");
-            ca.context_kv(&t.ctx, t.rows, self.cfg.eps, (k, v), self.par);
+        if let Some(t) = &mut self.text {
+            t.prepare(kv, &self.blocks, self.cfg.eps, self.par);
         }
     }
 
@@ -459,11 +429,7 @@ impl ActionHead {
                 &mut sc.attention,
                 par,
             );
-            let context = self.text.as_ref().map(|t| ContextKv {
-                k: &t.cross_k[j],
-                v: &t.cross_v[j],
-                rows: t.rows,
-            });
+            let context = self.text.as_ref().map(|t| t.block(j));
             b.post_attention(&mut sc.a, hz, &m, &cx, blk, context);
         }
         self.head.forward(&sc.a, hz, &mut sc.vel, self.par);

@@ -7,4 +7,5 @@ pub mod flow;
 pub mod mot;
 pub mod progress;
 pub mod small;
+pub mod text_context;
 pub mod torch_randn;

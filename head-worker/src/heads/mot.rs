@@ -12,9 +12,10 @@
 use crate::construct::construct;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadLoadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, sigmas, step_modulations};
+use crate::heads::text_context::TextContext;
 use dit::attention::{attention, AttentionScratch, KvSegment};
-use dit::block::{BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
-use dit::modules::{TextEmbedding, TimeEmbedding};
+use dit::block::{BlockContext, BlockScratch, DitBlock, Modulation};
+use dit::modules::TimeEmbedding;
 use dit::rope::RopeTable;
 use dit::{Linear, Par, WeightSource};
 use serde::Deserialize;
@@ -90,30 +91,25 @@ struct Scratch {
     k: Vec<f32>,
     v: Vec<f32>,
     vel: Vec<f32>,
-    ctx: Vec<f32>,
-    ctx_tmp: Vec<f32>,
     block: BlockScratch,
     self_scratch: AttentionScratch,
-    /// One hub layer's K and V `[S_v, D'_v]` widened to f32, and the raw context rows, for a
-    /// bf16 cache (an f32 cache is read where it lies).
+    /// One hub layer's K and V `[S_v, D'_v]` widened to f32, for a bf16 cache (an f32 cache is
+    /// read where it lies).
     hub_k: Vec<f32>,
     hub_v: Vec<f32>,
-    context_raw: Vec<f32>,
 }
 
 pub struct MotHead {
     pub cfg: MotConfig,
     pub action_encoder: Linear,
     pub time: TimeEmbedding,
-    pub text_embedding: TextEmbedding,
+    /// `text_embedding` and, per frame, every block's cross-attention K (normed) and V.
+    pub text: TextContext,
     pub blocks: Vec<MotBlock>,
     pub head: Linear,
     step_mod: Vec<Vec<Vec<f32>>>,
     sigmas: Vec<f64>,
     rope_actions: RopeTable,
-    /// Per block, the cross-attention K (normed) and V of the frame's context `[rows, width]`.
-    cross_k: Vec<Vec<f32>>,
-    cross_v: Vec<Vec<f32>>,
     noise_buf: Vec<f32>,
     kv: KvShape,
     stats: Option<wam_runtime::normalizer::Normalizer>,
@@ -147,8 +143,7 @@ impl MotHead {
         };
         let action_encoder = Linear::load(w, "action_encoder", cfg.action_dim, d, true)?;
         let time = TimeEmbedding::load(w, cfg.freq_dim, d)?;
-        let text_dim = kv.text_dim as usize;
-        let text_embedding = TextEmbedding::load(w, text_dim, d)?;
+        let text = TextContext::load(w, &kv, d, width, cfg.num_layers)?;
         let blocks = (0..cfg.num_layers)
             .map(|i| MotBlock::load(w, &format!("blocks.{i}"), (d, width, cfg.ffn_dim), true))
             .collect::<Result<Vec<_>, _>>()?;
@@ -168,20 +163,15 @@ impl MotHead {
             k: vec![0.0; hz * width],
             v: vec![0.0; hz * width],
             vel: vec![0.0; hz * cfg.action_dim],
-            ctx: vec![0.0; rows * d],
-            ctx_tmp: vec![0.0; rows * d],
             block: BlockScratch::new(&blocks[0], cfg.num_heads, hz, rows),
             self_scratch: AttentionScratch::new(cfg.num_heads, cfg.head_dim, hz, hz + s),
             hub_k: vec![0.0; s * width],
             hub_v: vec![0.0; s * width],
-            context_raw: vec![0.0; rows * text_dim],
         };
         Ok(Self {
             action_encoder,
             time,
-            text_embedding,
-            cross_k: vec![vec![0.0; rows * width]; cfg.num_layers],
-            cross_v: vec![vec![0.0; rows * width]; cfg.num_layers],
+            text,
             blocks,
             head,
             step_mod,
@@ -209,25 +199,13 @@ impl MotHead {
 
     /// `text_embedding(C)` of the raw context section, then every block's cross K (normed) and V.
     fn prepare_context(&mut self, kv: &KvCacheView<'_>) {
-        let rows = kv.layout.context_rows;
-        let sc = &mut self.sc;
-        let context = kv.context().as_f32_or_widen(&mut sc.context_raw);
-        self.text_embedding
-            .forward(context, rows, &mut sc.ctx_tmp, &mut sc.ctx, self.par);
-        let cross = self.cross_k.iter_mut().zip(self.cross_v.iter_mut());
-        for (b, (k, v)) in self.blocks.iter().zip(cross) {
-            let ca = b
-                .cross
-                .as_ref()
-                .expect("MoT blocks load their cross-attention");
-            ca.context_kv(&sc.ctx, rows, self.cfg.eps, (k, v), self.par);
-        }
+        self.text.prepare(kv, &self.blocks, self.cfg.eps, self.par);
     }
 
     fn velocity(&mut self, step: usize, kv: &KvCacheView<'_>) {
         let cfg = &self.cfg;
         let (d, width, hz) = (cfg.dim, cfg.num_heads * cfg.head_dim, cfg.horizon);
-        let (s, rows) = (kv.layout.num_tokens, kv.layout.context_rows);
+        let s = kv.layout.num_tokens;
         let sc = &mut self.sc;
         let cx = BlockContext {
             eps: cfg.eps,
@@ -267,12 +245,7 @@ impl MotHead {
                 &mut sc.self_scratch,
                 self.parallel_heads,
             );
-            let context = ContextKv {
-                k: &self.cross_k[i],
-                v: &self.cross_v[i],
-                rows,
-            };
-            b.post_attention(&mut sc.a, hz, &m, &cx, blk, Some(context));
+            b.post_attention(&mut sc.a, hz, &m, &cx, blk, Some(self.text.block(i)));
         }
         self.head.forward(&sc.a, hz, &mut sc.vel, self.par);
     }

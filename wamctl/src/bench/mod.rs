@@ -611,14 +611,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         head.dock.fuse(&view, &mut fk, &mut fv);
         head.fused_k.copy_from_slice(&fk);
         head.fused_v.copy_from_slice(&fv);
-        // Every step streams all block weights once (they exceed the caches), plus the fused
-        // cache.
-        let step_bytes = head
-            .blocks
-            .iter()
-            .map(|b| b.linears().into_iter().map(linear_bytes).sum::<f64>())
-            .sum::<f64>()
-            + ((head.fused_k.len() + head.fused_v.len()) * 4) as f64;
+        let step_bytes = step_bytes(&head);
         let steps = cfg.steps as f64;
         let denoise = time(2, 10, || head.sample(&noise, &mut actions));
         let denoise_row = row(
@@ -701,6 +694,16 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     )
 }
 
+/// Bytes one denoising step of `head` streams: every block weight once (they exceed the
+/// caches), plus the fused cache.
+fn step_bytes(head: &head_worker::heads::action::ActionHead) -> f64 {
+    head.blocks
+        .iter()
+        .map(|b| b.linears().into_iter().map(linear_bytes).sum::<f64>())
+        .sum::<f64>()
+        + ((head.fused_k.len() + head.fused_v.len()) * 4) as f64
+}
+
 /// The released Faster-WAM head's rows (DESIGN §13: Lite KV-Fusion, 10 steps) at `precision`,
 /// beside the full KV-Fusion's just measured (`full`: its docking from the bf16 cache): the Lite
 /// docking from an f32 and from a bf16 cache, alternating, against reading the cache once at
@@ -745,12 +748,7 @@ fn released_rows(
         "{precision}: Lite KV-Fusion docking {:.2} ms from the bf16 cache ({:.2} ms from f32, {bf16_over_f32:.2}x): {over_full:.3}x the full KV-Fusion docking (target <= 0.1x), {over_read:.2}x reading the bf16 cache once at {:.1} GB/s ({read_once_ms:.2} ms; target <= 1.5x)",
         from_bf16.median_ms, from_f32.median_ms, roof.read_gbps
     );
-    let step_bytes = head
-        .blocks
-        .iter()
-        .map(|b| b.linears().into_iter().map(linear_bytes).sum::<f64>())
-        .sum::<f64>()
-        + (2 * n * 4) as f64;
+    let step_bytes = step_bytes(&head);
     let noise = vec![0.1; cfg.horizon * cfg.action_dim];
     let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
     let whole = time(2, 10, || head.run(views[1], &noise, &mut actions));

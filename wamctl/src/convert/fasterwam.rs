@@ -69,15 +69,14 @@ pub fn convert(a: &Args) -> Result<()> {
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
     // The shapes first: nothing is written for a checkpoint the head would refuse.
-    let (_, [hub_layers, heads, head_dim]) = hub_model(&c, VIDEO, a.num_heads)?;
+    let (hub_table, [hub_layers, heads, head_dim]) = hub_model(&c, VIDEO, a.num_heads)?;
     let action: Vec<(String, String)> = names
         .iter()
         .filter_map(|n| {
-            let to = n.strip_prefix(ACTION).map(str::to_string).or_else(|| {
-                let rest = n.strip_prefix("mot.")?;
-                (rest.starts_with("lite_kv_fusion_logits") || rest.starts_with("k_fused_norm."))
-                    .then(|| rest.to_string())
-            })?;
+            let to = n
+                .strip_prefix(ACTION)
+                .or_else(|| dit::published::readout_weight_name(n))?;
+            let to = to.to_string();
             Some((n.to_string(), to))
         })
         .collect();
@@ -118,7 +117,7 @@ pub fn convert(a: &Args) -> Result<()> {
             a.checkpoint.display()
         );
     }
-    let (hub_table, _) = write_hub(&c, VIDEO, a.num_heads, &a.out)?;
+    write_hub(&c, VIDEO, &a.out)?;
     let metadata = options.to_metadata().into_iter().collect();
     write_tensors_with(
         &c,

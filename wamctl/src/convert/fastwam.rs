@@ -10,6 +10,7 @@
 use super::{describe, write_tensors};
 use anyhow::{bail, Context, Result};
 use dit::Checkpoint;
+use head_worker::heads::action::ExpertDims;
 use std::collections::BTreeSet;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -121,19 +122,20 @@ pub(super) fn hub_model(
 /// The `[heads.mot]` keys of the action expert under `prefix`, docked on a hub of
 /// `[layers, heads, head_dim]`.
 fn mot_table(c: &Checkpoint, prefix: &str, hub: [usize; 3], horizon: usize) -> Result<String> {
-    let p = |n: &str| format!("{prefix}{n}");
-    let dim = axis(c, &p("action_encoder.weight"), 0)?;
-    let action_dim = axis(c, &p("action_encoder.weight"), 1)?;
-    let ffn_dim = axis(c, &p("blocks.0.ffn.0.weight"), 0)?;
-    let freq_dim = axis(c, &p("time_embedding.0.weight"), 1)?;
-    let num_layers = layers(c, prefix)?;
+    let ExpertDims {
+        dim,
+        ffn_dim,
+        action_dim,
+        freq_dim,
+        num_layers,
+        width,
+    } = ExpertDims::of(c, prefix).map_err(anyhow::Error::msg)?;
     let [hub_layers, num_heads, head_dim] = hub;
     if num_layers != hub_layers {
         bail!("the action expert has {num_layers} blocks, the video expert {hub_layers}: a MoT head runs one block per hub layer");
     }
-    let inner = axis(c, &p("blocks.0.self_attn.q.weight"), 0)?;
-    if inner != num_heads * head_dim {
-        bail!("the action expert's attention is {inner} wide, the video expert's {num_heads} x {head_dim}: check --num-heads");
+    if width != num_heads * head_dim {
+        bail!("the action expert's attention is {width} wide, the video expert's {num_heads} x {head_dim}: check --num-heads");
     }
     let mut t = String::new();
     let _ = writeln!(
@@ -188,15 +190,9 @@ pub fn write_stats(stats: &DatasetStats, dir: &Path, mode: NormMode) -> Result<(
 }
 
 /// Writes `DIR/hub.safetensors`: the video expert under `video` in native Wan names, and
-/// `proprio_encoder.*`; returns its `[hub.model]` table and `[layers, heads, head_dim]`.
-pub(super) fn write_hub(
-    c: &Checkpoint,
-    video: &str,
-    num_heads: Option<usize>,
-    out: &Path,
-) -> Result<(String, [usize; 3])> {
+/// `proprio_encoder.*`.
+pub(super) fn write_hub(c: &Checkpoint, video: &str, out: &Path) -> Result<()> {
     let names = c.names();
-    let (hub_table, hub_shape) = hub_model(c, video, num_heads)?;
     let mut hub: Vec<(String, String)> = names
         .iter()
         .filter_map(|n| {
@@ -213,8 +209,7 @@ pub(super) fn write_hub(
         println!("note: no proprio_encoder.* in the checkpoint: the hub runs without a proprio row (proprio_dim = 0)");
     }
     hub.extend(proprio);
-    write_tensors(c, &hub, &out.join("hub.safetensors"))?;
-    Ok((hub_table, hub_shape))
+    write_tensors(c, &hub, &out.join("hub.safetensors"))
 }
 
 pub fn convert(a: &Args) -> Result<()> {
@@ -241,7 +236,8 @@ pub fn convert(a: &Args) -> Result<()> {
     let video = video.as_str();
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
-    let (hub_table, hub_shape) = write_hub(&c, video, a.num_heads, &a.out)?;
+    let (hub_table, hub_shape) = hub_model(&c, video, a.num_heads)?;
+    write_hub(&c, video, &a.out)?;
     let mot = match action {
         Some(prefix) => {
             let prefix = prefix.as_str();
