@@ -28,11 +28,11 @@ fn main() -> anyhow::Result<()> {
     };
     let (kv, view) = (case.kv, case.view(kv_dtype));
     let precision = match std::env::var("PRECISION").as_deref() {
-        Ok("f32") => dit::Precision::F32,
-        _ => dit::Precision::Bf16,
+        Ok("f32") => models::Precision::F32,
+        _ => models::Precision::Bf16,
     };
-    let mut seeded = dit::Seeded::new(0);
-    let mut w = dit::WithPrecision::new(&mut seeded, precision);
+    let mut seeded = checkpoint::Seeded::new(0);
+    let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
     let mut head = ActionHead::load(&mut w, cfg.clone(), kv, threads)?;
     let n = head.dock.fused_len();
     let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
@@ -40,7 +40,7 @@ fn main() -> anyhow::Result<()> {
     let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
     if stage == "linears" {
         // The step's products in the step's order, each timed on its own.
-        let par = dit::par(threads);
+        let par = kernels::par(threads);
         let hz = cfg.horizon;
         let x = vec![0.1f32; hz * 4096];
         let mut out = vec![0.0f32; hz * 4096];
@@ -88,7 +88,9 @@ fn main() -> anyhow::Result<()> {
         // One step's mixed-context attention: 32 queries over [32 action; 98 video] keys, on
         // faer's kernels (segments read in place) and on the packed kernel (the action keys
         // packed every step, as the head does), alternating.
-        use dit::attention::{attention, attention_packed, AttentionScratch, KvSegment, PackedKv};
+        use kernels::attention::{
+            attention, attention_packed, AttentionScratch, KvSegment, PackedKv,
+        };
         let (hz, w, s) = (
             cfg.horizon,
             cfg.num_heads * cfg.head_dim,
@@ -126,7 +128,7 @@ fn main() -> anyhow::Result<()> {
             attention_packed(&q, hz, w, &packed, &mut out, &mut scratch, parallel);
             packed_ms.push(t.elapsed().as_secs_f64() * 1e3);
         }
-        let fl = dit::attention::attention_flops(hz, hz + s, cfg.num_heads, cfg.head_dim);
+        let fl = kernels::attention::attention_flops(hz, hz + s, cfg.num_heads, cfg.head_dim);
         for (name, mut t) in [
             ("faer", faer_ms),
             ("packed", packed_ms),

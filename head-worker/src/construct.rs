@@ -58,7 +58,7 @@ pub fn parse<C: HeadTable>(entry: &HeadEntry, kv: &KvShape) -> Result<C, HeadBui
 pub fn construct<C, T>(
     entry: &HeadEntry,
     kv: KvShape,
-    load: impl FnOnce(&mut dyn dit::WeightSource, C, KvShape, usize) -> Result<T, HeadLoadError>,
+    load: impl FnOnce(&mut dyn checkpoint::WeightSource, C, KvShape, usize) -> Result<T, HeadLoadError>,
 ) -> Result<T, HeadBuildError>
 where
     C: HeadTable,
@@ -69,7 +69,7 @@ where
         .unwrap_or_else(|| entry.cores.as_ref().map_or(1, Vec::len));
     let mut w = open_weights(entry, cfg.weights_mut().clone().as_deref(), cfg.seed())?;
     tracing::info!(head = entry.name, "precision: {}", entry.precision);
-    let mut w = dit::WithPrecision::new(w.as_mut(), entry.precision);
+    let mut w = checkpoint::WithPrecision::new(w.as_mut(), entry.precision);
     load(&mut w, cfg, kv, threads).map_err(|source| HeadBuildError::Load {
         name: entry.name.clone(),
         source: Box::new(source),
@@ -83,12 +83,14 @@ fn open_weights(
     entry: &HeadEntry,
     path: Option<&std::path::Path>,
     seed: u64,
-) -> Result<Box<dyn dit::WeightSource>, HeadBuildError> {
+) -> Result<Box<dyn checkpoint::WeightSource>, HeadBuildError> {
     match path {
         Some(p) => {
-            let f = dit::published::open_action_expert(p).map_err(|e| HeadBuildError::Config {
-                name: entry.name.clone(),
-                message: e.to_string(),
+            let f = checkpoint::published::open_action_expert(p).map_err(|e| {
+                HeadBuildError::Config {
+                    name: entry.name.clone(),
+                    message: e.to_string(),
+                }
             })?;
             tracing::info!(head = entry.name, "weights: {}", p.display());
             Ok(Box::new(f))
@@ -99,7 +101,7 @@ fn open_weights(
                 seed,
                 "weights: none given (weights): seeded-random init"
             );
-            Ok(Box::new(dit::Seeded::new(seed)))
+            Ok(Box::new(checkpoint::Seeded::new(seed)))
         }
     }
 }

@@ -9,7 +9,7 @@
 //!
 //! Fast path: steps 1–3 are linear and step 1 is the same rotation in every layer, so
 //! `K̃_j[:, h] = RoPE3D⁻¹(Σ_ℓ A[h,j,ℓ]·K̂_ℓ)·W_k[h rows]ᵀ`: mix layers first (per token, over the
-//! cache as it lies in shared memory, K on one thread and V on the other, on [`dit::mix`]'s kernel:
+//! cache as it lies in shared memory, K on one thread and V on the other, on [`kernels::mix`]'s kernel:
 //! the RoPE undone in registers, the rows streamed to memory), then project per head with the
 //! packed kernel reading the mixed rows in place (the threads split the heads), gather each fused
 //! row from the heads' blocks and norm and re-rotate it while in cache. At bf16 precision the
@@ -31,16 +31,18 @@
 //! 0.84-1.03x (median 0.95) as long as with the tokens split; the docking as a whole 0.81-0.91x
 //! as long as with faer's mix and the tokens split.
 
-use dit::bf16::{matmul_bf16_bits, PackedBf16};
-use dit::faer::linalg::matmul::matmul;
-use dit::faer::{Accum, MatMut, MatRef};
-use dit::gemm::PackedWeight;
-use dit::mix::{mix_rows, MixOut, MixWeights, PairRotation};
-use dit::norm::rms_norm_inplace;
-use dit::rope::{RopeSplitError, RopeTable};
-use dit::simd::HugePageBuf;
-use dit::{Init, Par, WeightError, WeightSource};
-use dit::{Precision, Weight};
+use checkpoint::{Init, WeightError, WeightSource};
+use kernels::bf16::{matmul_bf16_bits, PackedBf16};
+use kernels::faer::linalg::matmul::matmul;
+use kernels::faer::{Accum, MatMut, MatRef};
+use kernels::gemm::PackedWeight;
+use kernels::mix::{mix_rows, MixOut, MixWeights, PairRotation};
+use kernels::norm::rms_norm_inplace;
+use kernels::rope::{RopeSplitError, RopeTable};
+use kernels::simd::HugePageBuf;
+use kernels::Par;
+use kernels::Weight;
+use models::Precision;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use shm_types::{KvCacheView, KvPart, KvShape};
@@ -292,7 +294,7 @@ impl Dock {
                     .map(|i| if i % lv == lv - 1 { 1.0 } else { 0.0 })
                     .collect();
                 if bf16 {
-                    let bits: Vec<u16> = a.iter().map(|&v| dit::bf16::to_bf16(v)).collect();
+                    let bits: Vec<u16> = a.iter().map(|&v| kernels::bf16::to_bf16(v)).collect();
                     MixWeights::bf16(&bits, rows, lv)
                 } else {
                     MixWeights::f32(a, rows, lv)
@@ -331,7 +333,7 @@ impl Dock {
             projected_k: vec![0.0; la * s * da],
             projected_v: vec![0.0; la * s * da],
             token_stride,
-            par: dit::par(threads),
+            par: kernels::par(threads),
             parallel: threads > 1,
         })
     }
@@ -363,7 +365,7 @@ impl Dock {
         fused_v: &mut [f32],
         docked: &mut [f32],
     ) {
-        dit::on_pool(|| self.fuse(kv, fused_k, fused_v));
+        kernels::on_pool(|| self.fuse(kv, fused_k, fused_v));
         write_docked(&self.docked_shape(), fused_k, fused_v, docked);
     }
 
@@ -394,7 +396,7 @@ impl Dock {
 
     /// The fast path: fills `fused_k`, `fused_v` (`[L_a, S_v, D'_a]` each) from the cache in place.
     pub fn fuse(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
-        dit::on_pool(|| self.fuse_on_pool(kv, fused_k, fused_v));
+        kernels::on_pool(|| self.fuse_on_pool(kv, fused_k, fused_v));
     }
 
     fn fuse_on_pool(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
@@ -405,7 +407,7 @@ impl Dock {
     /// Step one of the fast path on its own: the layer mix into the mixed matrices (for the
     /// benchmarks that time the stages apart).
     pub fn mix(&mut self, kv: &KvCacheView<'_>) {
-        dit::on_pool(|| self.mix_on_pool(kv));
+        kernels::on_pool(|| self.mix_on_pool(kv));
     }
 
     fn mix_on_pool(&mut self, kv: &KvCacheView<'_>) {
@@ -500,7 +502,7 @@ impl Dock {
             (&self.projected_k, &mut *fused_k, true),
             (&self.projected_v, &mut *fused_v, false),
         ] {
-            dit::split_rows(out, da, self.parallel, |r0, rows| {
+            kernels::split_rows(out, da, self.parallel, |r0, rows| {
                 for (i, row) in rows.chunks_exact_mut(da).enumerate() {
                     let (j, t) = ((r0 + i) / s, (r0 + i) % s);
                     for h in 0..ha {
@@ -546,7 +548,7 @@ impl Dock {
                 1.0f32,
                 self.par,
             );
-            dit::simd::clear_upper_state();
+            kernels::simd::clear_upper_state();
             y
         };
         for l in 0..lv {

@@ -17,7 +17,7 @@ pub struct HeadOutcome {
 pub struct HeadError(pub String);
 
 /// A head docked on the hub's KV cache. `Send`: the serve loop runs `forward` on a thread of
-/// rayon's pool (`dit::on_pool`), so that the head's own parallel splits are cheap forks.
+/// rayon's pool (`kernels::on_pool`), so that the head's own parallel splits are cheap forks.
 pub trait DockedHead: Send {
     /// The config `kind` that builds it.
     fn kind(&self) -> &'static str;
@@ -122,7 +122,7 @@ pub enum HeadLoadError {
     /// A tensor is missing, of the wrong shape or of an unsupported dtype (the error names the
     /// tensor, the file and both shapes).
     #[error(transparent)]
-    Weights(#[from] dit::WeightError),
+    Weights(#[from] checkpoint::WeightError),
     /// The docking interface does not fit the hub (the error names both widths).
     #[error(transparent)]
     Dock(#[from] crate::dock::DockBuildError),

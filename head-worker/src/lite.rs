@@ -26,9 +26,9 @@
 //! against 3.7 GFLOP of projections in the full KV-Fusion (`wamctl bench head`).
 
 use crate::dock::DockBuildError;
-use dit::mix::add_head_scaled;
-use dit::rope::RopeTable;
-use dit::{Init, WeightSource};
+use checkpoint::{Init, WeightSource};
+use kernels::mix::add_head_scaled;
+use kernels::rope::RopeTable;
 use serde::{Deserialize, Serialize};
 use shm_types::{KvCacheView, KvPart, KvShape, KvValues};
 
@@ -511,7 +511,7 @@ impl LiteDock {
         (threads, eps): (usize, f64),
     ) -> Result<Self, DockBuildError> {
         let (heads, lv) = (hub.num_heads as usize, hub.num_layers as usize);
-        let bf16 = w.precision() == dit::Precision::Bf16;
+        let bf16 = w.precision() == models::Precision::Bf16;
         let weights = match options.readout {
             Readout::LiteKvFusion => {
                 let logits = w.tensor(
@@ -530,7 +530,7 @@ impl LiteDock {
                 let per_head = lite_weights(&logits, heads, lv, num_layers);
                 let round = |v: f32| {
                     if bf16 {
-                        dit::bf16::from_bf16(dit::bf16::to_bf16(v))
+                        kernels::bf16::from_bf16(kernels::bf16::to_bf16(v))
                     } else {
                         v
                     }
@@ -660,7 +660,7 @@ impl LiteDock {
                         KeysAfterMix::AsTheyAre => {}
                         KeysAfterMix::Retract(rope3d) => rope3d.undo_row(first + t, row),
                         KeysAfterMix::NormRope { rope3d, norms, eps } => {
-                            dit::norm::rms_norm_inplace(row, dv, *eps, &norms[j]);
+                            kernels::norm::rms_norm_inplace(row, dv, *eps, &norms[j]);
                             rope3d.apply_row(first + t, row);
                         }
                     }
@@ -730,7 +730,7 @@ impl ActionDock {
 
     /// Fills the fused K and V from `kv`, on rayon's pool.
     pub fn fuse(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
-        dit::on_pool(|| match self {
+        kernels::on_pool(|| match self {
             Self::Full(d) => d.fuse(kv, fused_k, fused_v),
             Self::Lite(d) => d.fuse(kv, fused_k, fused_v),
         })

@@ -60,7 +60,7 @@ fn main() {
     process::init_logging("head");
     let cli = Cli::parse();
     // The kernel table, chosen once from the CPU and WAM_KERNEL, logged before any work.
-    if let Err(e) = dit::kernels::log() {
+    if let Err(e) = kernels::table::log() {
         tracing::error!("{e}");
         std::process::exit(1);
     }
@@ -151,9 +151,9 @@ fn once(
     seed: Option<u64>,
     output: &std::path::Path,
 ) -> Result<()> {
-    use dit::weights::save_safetensors;
-    use dit::Checkpoint;
-    use dit::WeightSource;
+    use checkpoint::weights::save_safetensors;
+    use checkpoint::Checkpoint;
+    use checkpoint::WeightSource;
     use head_worker::heads::action::{from_entry, ActionHead};
     use shm_types::{KvBuffer, KvCacheView, KvDtype, KvLayout, KvPart};
     let cfg = wam_runtime::PipelineConfig::load(config)?;
@@ -257,14 +257,15 @@ fn once(
     match &mut payload {
         KvBuffer::F32(p) => {
             let raw_k = match &raw {
-                Some(rs) => Some(file.tensor("raw_k", rs, dit::Init::Const(0.0))?),
+                Some(rs) => Some(file.tensor("raw_k", rs, checkpoint::Init::Const(0.0))?),
                 None => None,
             };
             assemble(&layout, (&k, &v, &context), raw_k.as_deref(), p)
         }
         KvBuffer::Bf16(p) => {
-            let mut bits =
-                |name: &str, shape: &[usize]| file.tensor_bf16(name, shape, dit::Init::Const(0.0));
+            let mut bits = |name: &str, shape: &[usize]| {
+                file.tensor_bf16(name, shape, checkpoint::Init::Const(0.0))
+            };
             let (k, v) = (bits("k", &kshape)?, bits("v", &vshape)?);
             let context = bits("context", &cshape)?;
             let raw_k = match &raw {

@@ -36,7 +36,7 @@ impl PaperCase {
             text_dim: model.text_dim as u32,
             raw_keys: false,
         };
-        let mut rng = dit::Seeded::new(1).rng("kv");
+        let mut rng = checkpoint::Seeded::new(1).rng("kv");
         let payload: Vec<f32> = (0..kv.layout().total_len())
             .map(|_| rng.next_normal() as f32 * 0.5)
             .collect();

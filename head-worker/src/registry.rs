@@ -181,8 +181,13 @@ mod tests {
     fn a_head_load_error_keeps_its_typed_cause() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("other.safetensors");
-        dit::weights::save_safetensors(&path, &[("x".into(), vec![1], vec![0.0])], false, None)
-            .unwrap();
+        checkpoint::weights::save_safetensors(
+            &path,
+            &[("x".into(), vec![1], vec![0.0])],
+            false,
+            None,
+        )
+        .unwrap();
         let mut e = entry("progress", "seed", 1);
         e.table.insert(
             "weights".into(),
@@ -197,7 +202,7 @@ mod tests {
             matches!(
                 **source,
                 crate::head::HeadLoadError::Dock(crate::dock::DockBuildError::Weights(
-                    dit::WeightError::Missing { .. }
+                    checkpoint::WeightError::Missing { .. }
                 ))
             ),
             "{source:?}"

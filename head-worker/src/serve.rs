@@ -422,7 +422,7 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                     (Ok(view), false) => {
                         let (head, payload) = (&mut *head, out.payload_mut());
                         // On the pool: the head's parallel splits are then forks on a worker.
-                        dit::on_pool(|| head.forward(view, payload))
+                        kernels::on_pool(|| head.forward(view, payload))
                     }
                     (Err(_), _) | (_, true) => {
                         if view.is_err() {

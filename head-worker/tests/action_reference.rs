@@ -1,13 +1,14 @@
 //! The docking interface and the action head against literal references (DESIGN §5.2, §5.3).
 
-use dit::reference::{
-    attention, f64s, gelu, layer_norm_modulated, linear, max_rel, rms_norm, rope_1d, rope_3d, silu,
-};
-use dit::rope::RopeTable;
-use dit::{Init, Precision, WeightError, WeightSource, WithPrecision};
+use checkpoint::{Init, WeightError, WeightSource, WithPrecision};
 use head_worker::dock::{Dock, DockConfig, Fusion};
 use head_worker::heads::action::{ActionConfig, ActionHead};
 use head_worker::lite::{CameraLayout, KeyAggregationOrder, PositionInterface, Readout};
+use kernels::reference::{
+    attention, f64s, gelu, layer_norm_modulated, linear, max_rel, rms_norm, rope_1d, rope_3d, silu,
+};
+use kernels::rope::RopeTable;
+use models::Precision;
 use shm_types::{rope3d_split, KvCacheView, KvDtype, KvHeader, KvShape, KvValues};
 
 /// Random values for every tensor (norm weights around 1), so that no weight is trivially uniform.
@@ -20,7 +21,7 @@ impl WeightSource for RandomSource {
         shape: &[usize],
         _init: Init,
     ) -> Result<Vec<f32>, WeightError> {
-        let mut rng = dit::Seeded::new(self.0).rng(name);
+        let mut rng = checkpoint::Seeded::new(self.0).rng(name);
         let n: usize = shape.iter().product();
         let fan_in = if shape.len() >= 2 {
             *shape.last().unwrap()
@@ -93,7 +94,7 @@ fn random_kv(shape: &KvShape, seed: u64) -> (KvHeader, Vec<f32>) {
     let mut h = KvHeader::default();
     shape.write_header(&mut h, KvDtype::F32);
     h.kv_source = 1;
-    let mut rng = dit::Seeded::new(seed).rng("kv");
+    let mut rng = checkpoint::Seeded::new(seed).rng("kv");
     let payload = (0..shape.layout().total_len())
         .map(|_| rng.next_normal() as f32)
         .collect();
@@ -187,7 +188,7 @@ fn final_layer_fusion_uses_only_the_last_hub_layer() {
 fn realigned_logits_depend_only_on_the_position_difference() {
     let hub = hub_shape([2, 1, 1], 2);
     let layout = hub.layout();
-    let mut rng = dit::Seeded::new(4).rng("content");
+    let mut rng = checkpoint::Seeded::new(4).rng("content");
     let mut payload = vec![0.0f32; layout.total_len()];
     let rope3d = RopeTable::rope_3d([2, 1, 1], 12, 10000.0).unwrap();
     for l in 0..2 {
@@ -538,7 +539,7 @@ fn the_same_seed_and_frame_give_bit_identical_actions() {
     let run = |seq: u64, h: &mut KvHeader| -> Vec<f32> {
         h.seq = seq;
         let mut head = ActionHead::load(
-            &mut dit::Seeded::new(3),
+            &mut checkpoint::Seeded::new(3),
             tiny_action(Fusion::KvFusion, true),
             hub,
             1,
@@ -1176,7 +1177,7 @@ fn the_released_checkpoint_loads_as_it_is() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../tests/data/checkpoints/fasterwam");
     let pt = dir.join("faster_wam_tiny_f32.pt");
-    let raw = dit::Checkpoint::open(&pt).unwrap();
+    let raw = checkpoint::Checkpoint::open(&pt).unwrap();
     assert_eq!(
         raw.metadata()
             .get("model_options.readout")
@@ -1223,7 +1224,7 @@ fn the_released_checkpoint_loads_as_it_is() {
         ("faster_wam_tiny_f32.pt", Precision::F32, 1e-4),
         ("faster_wam_tiny_bf16.pt", Precision::Bf16, 2e-2),
     ] {
-        let mut w = dit::published::open_action_expert(&dir.join(file)).unwrap();
+        let mut w = checkpoint::published::open_action_expert(&dir.join(file)).unwrap();
         let mut w = WithPrecision::new(&mut w, precision);
         let mut head = ActionHead::load(&mut w, cfg.clone(), hub, 1).unwrap();
         assert_eq!(
@@ -1251,7 +1252,7 @@ fn the_released_checkpoint_loads_as_it_is() {
         assert!(actions.iter().all(|a| a.is_finite()), "{file}");
         fused.push(fk);
         // A table that contradicts the file is refused, naming both.
-        let mut w = dit::published::open_action_expert(&dir.join(file)).unwrap();
+        let mut w = checkpoint::published::open_action_expert(&dir.join(file)).unwrap();
         let bad = ActionConfig {
             readout: Some(Readout::FinalLayer),
             ..cfg.clone()

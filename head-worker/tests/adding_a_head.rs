@@ -53,7 +53,7 @@ pub struct MeanHead {
 impl MeanHead {
     pub fn from_entry(entry: &HeadEntry, kv: KvShape) -> Result<Self, HeadBuildError> {
         construct(entry, kv, |w, cfg: MeanConfig, kv, _threads| {
-            let scale = w.tensor("mean.scale", &[1], dit::Init::Const(1.0))?[0];
+            let scale = w.tensor("mean.scale", &[1], checkpoint::Init::Const(1.0))?[0];
             if !scale.is_finite() {
                 return Err(HeadLoadError::Table(format!("mean.scale = {scale}")));
             }
@@ -115,7 +115,7 @@ fn a_head_added_as_the_readme_says_builds_checks_and_computes() {
     std::fs::create_dir_all(&dir).unwrap();
     let kinds = registry();
     // Its weights file, relative to the pipeline file as every head's `weights`.
-    dit::weights::save_safetensors(
+    checkpoint::weights::save_safetensors(
         &dir.join("mean.safetensors"),
         &[("mean.scale".into(), vec![1], vec![2.0])],
         false,

@@ -4,7 +4,7 @@
 //! global allocator sees every allocation of this test binary (rayon's own machinery, under
 //! load, is allowed the few of [`RAYON_UNDER_LOAD`]).
 //!
-//! The serve loop enters rayon's pool once a frame (`dit::on_pool`, from the thread that owns
+//! The serve loop enters rayon's pool once a frame (`kernels::on_pool`, from the thread that owns
 //! the iceoryx2 ports, which cannot move to a worker): rayon queues that job on its injector,
 //! whose queue (crossbeam's) allocates one block of 63 slots every 63 jobs. That is the one
 //! allocation left, a block every 63 frames; the second half of the test bounds it.
@@ -59,7 +59,7 @@ fn no_head_allocates_per_frame() {
         .num_threads(2)
         .build_global();
     let shape = tiny_hub();
-    let mut rng = dit::Seeded::new(5).rng("kv");
+    let mut rng = checkpoint::Seeded::new(5).rng("kv");
     let values: Vec<f32> = (0..shape.layout().total_len())
         .map(|_| rng.next_normal() as f32)
         .collect();
@@ -78,7 +78,7 @@ fn no_head_allocates_per_frame() {
                 head.forward(&view, out).unwrap();
             };
             // The hot path itself, inside the pool: nothing.
-            let allocations = dit::on_pool(|| {
+            let allocations = kernels::on_pool(|| {
                 for seq in 0..3 {
                     run(seq, &mut out);
                 }
@@ -96,7 +96,7 @@ fn no_head_allocates_per_frame() {
             let before = GLOBAL.allocations();
             for seq in 103..203 {
                 let out = &mut out[..];
-                dit::on_pool(|| run(seq, out));
+                kernels::on_pool(|| run(seq, out));
             }
             let allocations = GLOBAL.allocations() - before;
             assert!(

@@ -5,10 +5,11 @@
 //! literal one); each from an f32 and from a bf16 cache (the same values rounded: both paths
 //! read the bf16 values exactly, so the tolerances stay).
 
-use dit::reference::{f64s, max_rel};
-use dit::{Precision, Seeded, WithPrecision};
+use checkpoint::{Seeded, WithPrecision};
 use head_worker::dock::{Dock, DockConfig, Fusion};
 use head_worker::paper::PaperCase;
+use kernels::reference::{f64s, max_rel};
+use models::Precision;
 use shm_types::KvDtype;
 
 #[test]

@@ -1,8 +1,8 @@
 //! The progress and affordance heads against literal f64 references on the literal docking.
 
-use dit::reference::{self, f64s};
 use head_worker::head::DockedHead;
 use head_worker::heads::{affordance::AffordanceHead, progress::ProgressHead};
+use kernels::reference::{self, f64s};
 use shm_types::{rope3d_split, KvCacheView, KvDtype, KvHeader, KvShape, KvValues};
 use wam_runtime::config::{HeadEntry, Precision};
 
@@ -41,7 +41,7 @@ fn entry(kind: &str) -> HeadEntry {
 fn kv(shape: &KvShape) -> (KvHeader, Vec<f32>) {
     let mut h = KvHeader::default();
     shape.write_header(&mut h, KvDtype::F32);
-    let mut rng = dit::Seeded::new(2).rng("kv");
+    let mut rng = checkpoint::Seeded::new(2).rng("kv");
     (
         h,
         (0..shape.layout().total_len())

@@ -1,6 +1,6 @@
 //! Times the VAE encoder on a 224x448 frame: `vae_time [DIM] [THREADS] [bf16|f32]` (seeded
 //! weights).
-use dit::vae::VaeEncoder;
+use models::vae::VaeEncoder;
 use std::time::Instant;
 fn main() {
     let dim: usize = std::env::args()
@@ -14,16 +14,16 @@ fn main() {
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global();
-    let cfg = dit::vae::Config {
+    let cfg = models::vae::Config {
         dim,
-        ..dit::vae::Config::wan22()
+        ..models::vae::Config::wan22()
     };
     let precision = match std::env::args().nth(3).as_deref() {
-        Some("f32") => dit::Precision::F32,
-        _ => dit::Precision::Bf16,
+        Some("f32") => models::Precision::F32,
+        _ => models::Precision::Bf16,
     };
-    let mut seeded = dit::Seeded::new(0);
-    let mut w = dit::WithPrecision::new(&mut seeded, precision);
+    let mut seeded = checkpoint::Seeded::new(0);
+    let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
     let mut vae = match VaeEncoder::load(&mut w, &cfg, (224, 448), false, threads) {
         Ok(v) => v,
         Err(e) => return eprintln!("{e}"),

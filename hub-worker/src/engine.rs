@@ -2,8 +2,8 @@
 
 use crate::prompts::{sha_hex, PromptBook, PromptError};
 use crate::synthetic::synthetic_kv;
-use dit::vae::VaeEncoder;
-use dit::wan::{HubError, PromptContext, WanHub};
+use models::vae::VaeEncoder;
+use models::wan::{HubError, PromptContext, WanHub};
 use shm_types::abi::bytes_as_f32;
 use shm_types::FrameEncoding;
 use shm_types::FrameHeader;
@@ -156,7 +156,7 @@ impl KvEngine {
                 Ok(None)
             }
             // On the pool: the model's parallel splits are then forks on a worker.
-            Self::Model(m) => dit::on_pool(|| fill_model(m, frame, payload, kv)),
+            Self::Model(m) => kernels::on_pool(|| fill_model(m, frame, payload, kv)),
         }
     }
 }
@@ -207,13 +207,13 @@ fn fill_model(
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
     #[error(transparent)]
-    Weights(#[from] dit::WeightError),
+    Weights(#[from] checkpoint::WeightError),
     #[error(transparent)]
     Model(#[from] HubError),
     #[error(transparent)]
     Prompt(#[from] PromptError),
     #[error(transparent)]
-    Vae(#[from] dit::vae::VaeError),
+    Vae(#[from] models::vae::VaeError),
     /// `[hub] stats` could not give the state's normalizer.
     #[error("[hub] stats: {0}")]
     Stats(#[source] wam_runtime::normalizer::StatsError),
@@ -227,14 +227,14 @@ pub fn load_model(
 ) -> Result<ModelEngine, LoadError> {
     let h = &cfg.hub;
     let latent = cfg.frames.latent_size.map(|d| d as usize);
-    let mut source: Box<dyn dit::WeightSource> = if h.weights.is_empty() {
+    let mut source: Box<dyn checkpoint::WeightSource> = if h.weights.is_empty() {
         tracing::info!(seed = h.seed, "hub weights: none given ([hub] weights): seeded-random init (PyTorch's default Linear init)");
-        Box::new(dit::Seeded::new(h.seed))
+        Box::new(checkpoint::Seeded::new(h.seed))
     } else {
-        Box::new(dit::published::open_dit(&h.weights)?)
+        Box::new(checkpoint::published::open_dit(&h.weights)?)
     };
     tracing::info!("hub precision: {}", h.precision);
-    let mut w = dit::WithPrecision::new(source.as_mut(), h.precision);
+    let mut w = checkpoint::WithPrecision::new(source.as_mut(), h.precision);
     let mut hub = WanHub::load(&mut w, &h.model, latent, h.text_len as usize, threads)?;
     if cfg.raw_keys() {
         tracing::info!("the cache also holds every layer's keys before their norm and RoPE (a fuse_then_norm_rope head, or [hub] raw_keys)");
@@ -261,14 +261,19 @@ pub fn load_model(
     }
     if let (Some(vcfg), Some([ih, iw])) = (&h.vae, cfg.image_size()) {
         let image = (ih as usize, iw as usize);
-        let (mut source, from_file): (Box<dyn dit::WeightSource>, bool) = match &h.vae_weights {
-            Some(p) => (Box::new(dit::published::open_vae(p)?), true),
+        let (mut source, from_file): (Box<dyn checkpoint::WeightSource>, bool) = match &h
+            .vae_weights
+        {
+            Some(p) => (Box::new(checkpoint::published::open_vae(p)?), true),
             None => {
                 tracing::info!(seed = h.seed, "VAE weights: none given ([hub] vae_weights): seeded-random init; Wan2.2's latent statistics");
-                (Box::new(dit::Seeded::new(h.seed ^ 0x7661_6500)), false)
+                (
+                    Box::new(checkpoint::Seeded::new(h.seed ^ 0x7661_6500)),
+                    false,
+                )
             }
         };
-        let mut w = dit::WithPrecision::new(source.as_mut(), h.precision);
+        let mut w = checkpoint::WithPrecision::new(source.as_mut(), h.precision);
         let vae = VaeEncoder::load(&mut w, vcfg, image, from_file, threads)?;
         let (lh, lw) = vae.latent_size();
         let latent = vec![0.0; vcfg.z_dim * lh * lw];

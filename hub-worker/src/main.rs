@@ -49,7 +49,7 @@ fn main() {
     process::init_logging("hub");
     let cli = Cli::parse();
     // The kernel table, chosen once from the CPU and WAM_KERNEL, logged before any work.
-    if let Err(e) = dit::kernels::log() {
+    if let Err(e) = kernels::table::log() {
         tracing::error!("{e}");
         std::process::exit(1);
     }
@@ -350,9 +350,9 @@ fn once(
     input: &Path,
     output: &Path,
 ) -> Result<()> {
-    use dit::wan::WanHub;
-    use dit::weights::save_safetensors_as;
-    use dit::{Checkpoint, Seeded};
+    use checkpoint::weights::save_safetensors_as;
+    use checkpoint::{Checkpoint, Seeded};
+    use models::wan::WanHub;
     use shm_types::KvPart;
     let model = wam_runtime::config::load_hub_model(config)?;
     let obs = Checkpoint::open(input)?;
@@ -377,16 +377,16 @@ fn once(
             );
         }
         let size = (ishape[1], ishape[2]);
-        let (mut source, from_file): (Box<dyn dit::WeightSource>, bool) = match vae_weights {
-            Some(p) => (Box::new(dit::published::open_vae(p)?), true),
+        let (mut source, from_file): (Box<dyn checkpoint::WeightSource>, bool) = match vae_weights {
+            Some(p) => (Box::new(checkpoint::published::open_vae(p)?), true),
             None => {
                 tracing::info!("no --vae-weights: seeded-random VAE (seed 0)");
                 (Box::new(Seeded::new(0)), false)
             }
         };
         let precision = wam_runtime::config::load_hub_precision(config)?;
-        let mut w = dit::WithPrecision::new(source.as_mut(), precision);
-        let mut vae = dit::vae::VaeEncoder::load(&mut w, &vcfg, size, from_file, threads)?;
+        let mut w = checkpoint::WithPrecision::new(source.as_mut(), precision);
+        let mut vae = models::vae::VaeEncoder::load(&mut w, &vcfg, size, from_file, threads)?;
         let (lh, lw) = vae.latent_size();
         let mut z = vec![0.0; vcfg.z_dim * lh * lw];
         vae.encode_image(&image, &mut z)?;
@@ -433,15 +433,15 @@ fn once(
             .with_context(|| format!("{}", input.display()))?;
     }
     let latent_size = [lshape[1], lshape[2], lshape[3]];
-    let mut source: Box<dyn dit::WeightSource> = if weights.is_empty() {
+    let mut source: Box<dyn checkpoint::WeightSource> = if weights.is_empty() {
         tracing::info!("no --weights: seeded-random init (seed 0)");
         Box::new(Seeded::new(0))
     } else {
-        Box::new(dit::published::open_dit(weights)?)
+        Box::new(checkpoint::published::open_dit(weights)?)
     };
     let precision = wam_runtime::config::load_hub_precision(config)?;
     tracing::info!("hub precision: {precision}");
-    let mut w = dit::WithPrecision::new(source.as_mut(), precision);
+    let mut w = checkpoint::WithPrecision::new(source.as_mut(), precision);
     let mut hub = WanHub::load(&mut w, &model, latent_size, cshape[0], threads)?;
     if wam_runtime::config::load_raw_keys(config)? {
         hub.publish_raw_keys();

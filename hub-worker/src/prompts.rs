@@ -2,7 +2,7 @@
 //! keyed by the hex sha256 of the prompt string. Without a file, a deterministic stand-in is
 //! derived from the prompt's hash so that the demo runs (and says so in the log).
 
-use dit::{Checkpoint, WeightError};
+use checkpoint::{Checkpoint, WeightError};
 use std::path::{Path, PathBuf};
 
 /// Looking up a prompt failed.
@@ -66,7 +66,7 @@ impl PromptBook {
         let (lt, td) = (self.text_len, self.text_dim);
         match &self.file {
             None => {
-                let mut rng = dit::Seeded::new(0).rng(&hex);
+                let mut rng = checkpoint::Seeded::new(0).rng(&hex);
                 Ok((0..lt * td)
                     .map(|_| (rng.next_normal() * 0.5) as f32)
                     .collect())
@@ -112,7 +112,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("prompts.safetensors");
         let known = sha("pick up the bowl");
-        dit::weights::save_safetensors(
+        checkpoint::weights::save_safetensors(
             &p,
             &[(
                 sha_hex(&known),

@@ -34,7 +34,7 @@ fn once_refuses_an_observation_without_a_latent() {
     let dir = std::env::temp_dir().join(format!("hub-cli-once-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let obs = dir.join("obs.safetensors");
-    dit::weights::save_safetensors(
+    checkpoint::weights::save_safetensors(
         &obs,
         &[("context".into(), vec![2, 16], vec![0.0; 32])],
         false,
@@ -70,8 +70,8 @@ fn once_writes_the_kv_that_the_model_computes() {
 }
 
 fn once_writes_in(kv_dtype: &str) {
-    use dit::wan::WanHub;
-    use dit::{Checkpoint, Seeded};
+    use checkpoint::{Checkpoint, Seeded};
+    use models::wan::WanHub;
     let dir =
         std::env::temp_dir().join(format!("hub-cli-once-ok-{kv_dtype}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -80,7 +80,7 @@ fn once_writes_in(kv_dtype: &str) {
     let context: Vec<f32> = (0..3 * 16).map(|i| (i as f32 * 0.11).cos()).collect();
     let proprio = vec![0.1, -0.2, 0.3];
     let obs = dir.join("obs.safetensors");
-    dit::weights::save_safetensors(
+    checkpoint::weights::save_safetensors(
         &obs,
         &[
             ("latent".into(), vec![4, 1, 4, 4], latent.clone()),
@@ -113,7 +113,7 @@ fn once_writes_in(kv_dtype: &str) {
 
     // The tiny preset leaves `[hub] precision` at its default, bf16.
     let mut seeded = Seeded::new(0);
-    let mut w = dit::WithPrecision::new(&mut seeded, dit::Precision::Bf16);
+    let mut w = checkpoint::WithPrecision::new(&mut seeded, models::Precision::Bf16);
     let mut hub_model = WanHub::load(&mut w, &model, [1, 4, 4], 3, 1).unwrap();
     let mut prompt = hub_model.prepare_prompt([0; 32], context).unwrap();
     let layout = hub_model.layout();
@@ -186,7 +186,7 @@ fn once_refuses_non_finite_inputs_like_the_pipeline() {
             }
         }
         let obs = dir.join("obs.safetensors");
-        dit::weights::save_safetensors(&obs, &tensors, false, None).unwrap();
+        checkpoint::weights::save_safetensors(&obs, &tensors, false, None).unwrap();
         let out = dir.join("kv.safetensors");
         let (ok, err) = hub(&[
             "once",

@@ -48,7 +48,7 @@ fn the_hub_allocates_nothing_per_frame() {
     ] {
         for dtype in KvDtype::ALL {
             let mut sample = vec![MaybeUninit::<f32>::new(0.0); dtype.words(layout.total_len())];
-            let allocations = dit::on_pool(|| {
+            let allocations = kernels::on_pool(|| {
                 let mut fill = |seq: u64| {
                     frame.seq = seq;
                     // The serve loop's checks first, as it runs them.

@@ -5,10 +5,11 @@
 //! f64 at a small fraction of the layer's cost; the full-width products and the packed bf16
 //! layout are what this exercises at the real shape.
 
-use dit::reference::{f64s, layer_norm_modulated, linear, max_rel, rms_norm, rope_3d, silu};
-use dit::wan::WanHub;
-use dit::weights::Recording;
-use dit::{Precision, Seeded, WithPrecision};
+use checkpoint::weights::Recording;
+use checkpoint::{Seeded, WithPrecision};
+use kernels::reference::{f64s, layer_norm_modulated, linear, max_rel, rms_norm, rope_3d, silu};
+use models::wan::WanHub;
+use models::Precision;
 use shm_types::KvPart;
 use std::collections::HashMap;
 

@@ -4,8 +4,10 @@
 //! of weights: the hub is loaded with one block (every block asks for the same names under its
 //! own index), the VAE encoder whole, from a source that records each request.
 
-use dit::names::{dit_from_diffusers, dit_to_diffusers, vae_from_diffusers, vae_to_diffusers};
-use dit::{Init, WeightError, WeightSource};
+use checkpoint::names::{
+    dit_from_diffusers, dit_to_diffusers, vae_from_diffusers, vae_to_diffusers,
+};
+use checkpoint::{Init, WeightError, WeightSource};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -79,7 +81,7 @@ fn the_hub_asks_for_exactly_the_published_dit_tensors_in_both_namings() {
     assert_eq!(layers, 30);
     model.num_layers = 1;
     let mut w = Requests::default();
-    let _hub = dit::wan::WanHub::load(&mut w, &model, [1, 14, 28], 128, 1).unwrap();
+    let _hub = models::wan::WanHub::load(&mut w, &model, [1, 14, 28], 128, 1).unwrap();
     // The requests of 30 blocks: block 0's under every index.
     let mut expected = Manifest::new();
     for (name, shape) in &w.asked {
@@ -134,12 +136,12 @@ fn the_vae_encoder_asks_for_exactly_the_published_encoder_tensors_in_both_naming
     let native = manifest("wan2.2-ti2v-5b.vae.native.json");
     let diffusers = manifest("wan2.2-ti2v-5b.vae.diffusers.json");
     assert_eq!(params(&native), 704_688_668);
-    let cfg = dit::vae::Config::wan22();
+    let cfg = models::vae::Config::wan22();
     let mut w = Requests {
         published: Some(native.clone()),
         asked: Vec::new(),
     };
-    let _vae = dit::vae::VaeEncoder::load(&mut w, &cfg, (32, 32), false, 1).unwrap();
+    let _vae = models::vae::VaeEncoder::load(&mut w, &cfg, (32, 32), false, 1).unwrap();
     let asked: Manifest = w.asked.into_iter().collect();
     let mut encoder: Manifest = native
         .iter()

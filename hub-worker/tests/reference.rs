@@ -1,10 +1,11 @@
 //! The optimized hub against a literal f64 reference of DESIGN §5.1, written here with plain
 //! loops, on the tiny preset (3 layers, a 2 x 2 x 3 token grid so that every RoPE axis moves).
 
-use dit::reference::{attention, gelu, layer_norm, linear, max_rel, rms_norm, rope_3d, silu};
-use dit::wan::{Config, HubError, WanHub};
-use dit::weights::{save_safetensors, Recording};
-use dit::{Checkpoint, Init, Precision, Seeded, WeightSource, WithPrecision};
+use checkpoint::weights::{save_safetensors, Recording};
+use checkpoint::{Checkpoint, Init, Seeded, WeightSource, WithPrecision};
+use kernels::reference::{attention, gelu, layer_norm, linear, max_rel, rms_norm, rope_3d, silu};
+use models::wan::{Config, HubError, WanHub};
+use models::Precision;
 use shm_types::KvPart;
 use shm_types::KvValuesMut;
 

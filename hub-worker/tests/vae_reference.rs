@@ -4,11 +4,12 @@
 // The reference is plain index loops on purpose: it should read like the formulas.
 #![allow(clippy::needless_range_loop)]
 
-use dit::vae::Config as VaeConfig;
-use dit::vae::{add_avg_shortcut, patchify_rgb, VaeEncoder, LATENT_MEAN, LATENT_STD};
-use dit::weights::Recording;
-use dit::{Init, Seeded, WeightError, WeightSource};
-use dit::{Precision, WithPrecision};
+use checkpoint::weights::Recording;
+use checkpoint::WithPrecision;
+use checkpoint::{Init, Seeded, WeightError, WeightSource};
+use models::vae::Config as VaeConfig;
+use models::vae::{add_avg_shortcut, patchify_rgb, VaeEncoder, LATENT_MEAN, LATENT_STD};
+use models::Precision;
 use std::collections::HashMap;
 
 /// Seeded weights whose RMS_norm γ are not all 1 (so that the test sees them).
@@ -305,7 +306,7 @@ fn the_encoder_matches_the_literal_reference() {
 fn wide_stages_take_the_im2col_path_and_match_too() {
     // dim 24: stages of 48 and 96 channels exceed SHIFTED_MAX_IN, so their 3x3 convolutions go
     // through im2col while the narrow ones skip it; both must agree with the reference.
-    const { assert!(24 * 4 > dit::vae::SHIFTED_MAX_IN && 24 < dit::vae::SHIFTED_MAX_IN) };
+    const { assert!(24 * 4 > models::vae::SHIFTED_MAX_IN && 24 < models::vae::SHIFTED_MAX_IN) };
     check_against_reference(VaeConfig { dim: 24, ..tiny() });
 }
 

@@ -4,13 +4,15 @@
 //! - [`abi`]: the `#[repr(C)]` headers that travel in front of every payload,
 //! - [`layout`]: where layer ℓ's K or V of token j, channel c lies in a KV payload, and the
 //!   model fingerprint that a docked head checks before it reads a byte,
-//! - [`dtype`]: the KV payload's element type (f32 or bf16) and typed views of it,
+//! - [`dtype`]: the KV payload's element type (f32 or bf16) and typed views of it (from the
+//!   `kv-format` crate, which the kernels and models use without the transport),
 //! - [`services`]: the iceoryx2 service names under a namespace,
 //! - [`qos`]: the delivery modes (`latest`, `lossless`) and the one function that turns them
 //!   into iceoryx2 service and port settings, plus typed helpers that open the channels.
 
 pub mod abi;
-pub mod dtype;
+/// The payload's element type and its views ([`kv_format::dtype`]).
+pub use kv_format::dtype;
 pub mod layout;
 pub mod pattern;
 pub mod qos;

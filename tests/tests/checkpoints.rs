@@ -78,7 +78,7 @@ fn observation(s: &Scratch, image: bool) -> PathBuf {
         .map(|i| ((i as f32) * 0.11).sin() * 0.5)
         .collect();
     let proprio: Vec<f32> = (0..8).map(|i| i as f32 * 0.1 - 0.3).collect();
-    dit::weights::save_safetensors(
+    checkpoint::weights::save_safetensors(
         &p,
         &[
             first,
@@ -125,7 +125,7 @@ fn convert(what: &str, input: &Path, out: &Path, extra: &[&std::ffi::OsStr]) -> 
 
 /// Every tensor of `names` in `file`, as stored bytes.
 fn tensors(file: &Path, names: &[&str]) -> Vec<Vec<u8>> {
-    let c = dit::Checkpoint::open(file).unwrap();
+    let c = checkpoint::Checkpoint::open(file).unwrap();
     names
         .iter()
         .map(|n| {
@@ -137,7 +137,7 @@ fn tensors(file: &Path, names: &[&str]) -> Vec<Vec<u8>> {
 }
 
 fn values(file: &Path, name: &str) -> Vec<f32> {
-    dit::Checkpoint::open(file)
+    checkpoint::Checkpoint::open(file)
         .unwrap()
         .tensor_any_shape(name)
         .unwrap()
@@ -380,12 +380,12 @@ fn every_published_vae_format_gives_the_same_latent() {
     // DiffSynth's layout: native names under a `model.` prefix.
     let prefixed = s.dir.join("vae-model-prefix.safetensors");
     {
-        let c = dit::Checkpoint::open(&converted).unwrap();
-        let tensors: Vec<(String, dit::weights::RawTensor<'_>)> = c
+        let c = checkpoint::Checkpoint::open(&converted).unwrap();
+        let tensors: Vec<(String, checkpoint::weights::RawTensor<'_>)> = c
             .names()
             .iter()
             .map(|n| {
-                let t = dit::weights::RawTensor {
+                let t = checkpoint::weights::RawTensor {
                     dtype: c.dtype(n).unwrap().clone(),
                     shape: c.shape(n).unwrap().to_vec(),
                     bytes: std::borrow::Cow::Borrowed(c.bytes(n).unwrap()),
@@ -393,7 +393,7 @@ fn every_published_vae_format_gives_the_same_latent() {
                 (format!("model.{n}"), t)
             })
             .collect();
-        dit::weights::save_raw(&prefixed, &tensors, None).unwrap();
+        checkpoint::weights::save_raw(&prefixed, &tensors, None).unwrap();
     }
     let hub = [f.join("fastwam_tiny_f32.pt")];
     let mut first: Option<(String, Vec<Vec<u8>>)> = None;
@@ -500,7 +500,7 @@ fn the_mot_head_runs_on_fastwam_and_converted_weights_alike() {
     let out = convert_fastwam("fastwam_tiny_bf16.pt", &converted16);
     assert!(out.status.success(), "{}", describe(&out));
     assert!(String::from_utf8_lossy(&out.stdout).contains("mot.safetensors: 95 tensors: 95 BF16"));
-    let c = dit::Checkpoint::open(&converted16.join("hub.safetensors")).unwrap();
+    let c = checkpoint::Checkpoint::open(&converted16.join("hub.safetensors")).unwrap();
     assert!(c.names().iter().all(|n| c.is_bf16(n)));
 }
 
@@ -536,13 +536,13 @@ fn a_converted_fastwam_pipeline_runs_with_its_prompt_cache() {
         "{err}"
     );
     // Each embedding is named by its file's sha256; rows whose mask is false are zero.
-    let cache = dit::Checkpoint::open(&f.join(
+    let cache = checkpoint::Checkpoint::open(&f.join(
         "text_embeds/2376ca802337eaec665c246fd7b15bd5db47355d751bc7f021b13f8a4bb8ad5f.t5_len5.wan22ti2v5b.pt",
     ))
     .unwrap();
     let (_, mask) = cache.bools_any_shape("mask").unwrap();
     let (_, raw) = cache.tensor_any_shape("context").unwrap();
-    let (shape, got) = dit::Checkpoint::open(&prompts)
+    let (shape, got) = checkpoint::Checkpoint::open(&prompts)
         .unwrap()
         .tensor_any_shape("2376ca802337eaec665c246fd7b15bd5db47355d751bc7f021b13f8a4bb8ad5f")
         .unwrap();
@@ -658,7 +658,7 @@ fn rewrite(
     keep: impl Fn(&str, &[usize]) -> Option<Vec<usize>>,
     metadata: std::collections::HashMap<String, String>,
 ) {
-    let c = dit::Checkpoint::open(src).unwrap();
+    let c = checkpoint::Checkpoint::open(src).unwrap();
     let mut tensors = Vec::new();
     for n in c.names() {
         let Some(shape) = keep(n, c.shape(n).unwrap()) else {
@@ -666,14 +666,14 @@ fn rewrite(
         };
         tensors.push((
             n.to_string(),
-            dit::weights::RawTensor {
+            checkpoint::weights::RawTensor {
                 dtype: c.dtype(n).unwrap().clone(),
                 shape,
                 bytes: std::borrow::Cow::Owned(c.bytes(n).unwrap().to_vec()),
             },
         ));
     }
-    dit::weights::save_raw(dst, &tensors, Some(metadata)).unwrap();
+    checkpoint::weights::save_raw(dst, &tensors, Some(metadata)).unwrap();
 }
 
 #[test]
@@ -705,7 +705,7 @@ fn the_released_policy_runs_from_its_pt_and_from_the_converted_files_alike() {
     );
     // The action file carries the checkpoint's model options and its logits.
     let action = converted.join("action.safetensors");
-    let c = dit::Checkpoint::open(&action).unwrap();
+    let c = checkpoint::Checkpoint::open(&action).unwrap();
     assert_eq!(
         c.metadata()
             .get("model_options.readout")
@@ -827,7 +827,7 @@ fn a_fuse_then_norm_rope_head_reads_the_hubs_raw_keys() {
     let kv = s.dir.join("kv.safetensors");
     let out = hub_once(&config, &[], None, &obs, &kv);
     assert!(out.status.success(), "{}", describe(&out));
-    let c = dit::Checkpoint::open(&kv).unwrap();
+    let c = checkpoint::Checkpoint::open(&kv).unwrap();
     assert_eq!(c.shape("raw_k"), c.shape("k"), "raw_k beside k");
     assert_ne!(tensors(&kv, &["raw_k"]), tensors(&kv, &["k"]));
     let head_once = |kv: &Path, output: &Path| {

@@ -4,7 +4,7 @@
 //! index files, and pipeline TOML (parsed, then every head table checked). Not one may panic;
 //! each is refused with an error or accepted as valid. Each test prints its counts.
 
-use dit::weights::SplitMix64;
+use checkpoint::weights::SplitMix64;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use wam_tests::Scratch;
 
@@ -211,10 +211,10 @@ fn kv_headers_and_samples() {
 
 #[test]
 fn safetensors_files_and_shard_indexes() {
-    use dit::{Checkpoint, WeightSource};
+    use checkpoint::{Checkpoint, WeightSource};
     let s = Scratch::new("fuzz-st");
     let good = s.dir.join("good.safetensors");
-    dit::weights::save_safetensors_as(
+    checkpoint::weights::save_safetensors_as(
         &good,
         &[
             ("a.weight".into(), vec![3, 4], vec![0.25; 12]),
@@ -247,7 +247,9 @@ fn safetensors_files_and_shard_indexes() {
         for n in names {
             let shape = f.shape(&n).map(<[usize]>::to_vec).unwrap_or_default();
             all_ok &= f.tensor_any_shape(&n).is_ok();
-            all_ok &= f.tensor_bf16(&n, &shape, dit::Init::Const(0.0)).is_ok();
+            all_ok &= f
+                .tensor_bf16(&n, &shape, checkpoint::Init::Const(0.0))
+                .is_ok();
             let _ = f.is_bf16(&n);
         }
         all_ok
@@ -296,15 +298,18 @@ fn torch_zip_archives_and_pickles() {
     ))
     .unwrap();
     let big = std::fs::read(dir.join("fastwam_tiny_bf16.pt")).unwrap();
-    let entries = dit::torch::zip::entries(&big).unwrap();
+    let entries = checkpoint::torch::zip::entries(&big).unwrap();
     let pkl = entries["fastwam_tiny_bf16/data.pkl"];
     let pickle = big[pkl.start..pkl.start + pkl.len].to_vec();
-    assert!(dit::torch::parse(&small).is_ok() && dit::torch::pickle::load(&pickle).is_ok());
+    assert!(
+        checkpoint::torch::parse(&small).is_ok()
+            && checkpoint::torch::pickle::load(&pickle).is_ok()
+    );
     let mut m = Mutator::new(5);
     every_case("torch zip archives and pickles", |i| {
         if i % 2 == 0 {
             let bytes = m.mutate(&small);
-            let Ok(f) = dit::torch::parse(&bytes) else {
+            let Ok(f) = checkpoint::torch::parse(&bytes) else {
                 return false;
             };
             for (_, t) in &f.tensors {
@@ -313,7 +318,7 @@ fn torch_zip_archives_and_pickles() {
             }
             true
         } else {
-            dit::torch::pickle::load(&m.mutate(&pickle)).is_ok()
+            checkpoint::torch::pickle::load(&m.mutate(&pickle)).is_ok()
         }
     });
 }

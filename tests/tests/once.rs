@@ -7,7 +7,7 @@ use wam_tests::{bin_dir, describe, Scratch};
 fn tiny_kv(s: &Scratch, config: &std::path::Path) -> std::path::PathBuf {
     let obs = s.dir.join("obs.safetensors");
     let latent: Vec<f32> = (0..64).map(|i| (i as f32 * 0.3).sin()).collect();
-    dit::weights::save_safetensors(
+    checkpoint::weights::save_safetensors(
         &obs,
         &[
             ("latent".into(), vec![4, 1, 4, 4], latent),
@@ -39,7 +39,7 @@ fn tiny_kv(s: &Scratch, config: &std::path::Path) -> std::path::PathBuf {
 fn hub_once_then_head_once_give_actions_and_fused_kv() {
     let from_f32 = chain("f32");
     let from_bf16 = chain("bf16");
-    let e = dit::reference::max_rel(&from_bf16, &dit::reference::f64s(&from_f32));
+    let e = kernels::reference::max_rel(&from_bf16, &kernels::reference::f64s(&from_f32));
     assert!(
         e <= 2e-2,
         "actions from the bf16 cache differ by {e:e}: {from_bf16:?} vs {from_f32:?}"
@@ -53,13 +53,13 @@ fn chain(kv_dtype: &str) -> Vec<f32> {
         "[pipeline]\nkv_dtype = \"{kv_dtype}\"\n[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n",
     ));
     let kv = tiny_kv(&s, &config);
-    let file = dit::Checkpoint::open(&kv).unwrap();
+    let file = checkpoint::Checkpoint::open(&kv).unwrap();
     assert!(["k", "v", "context"]
         .iter()
         .all(|n| file.is_bf16(n) == (kv_dtype == "bf16")));
     drop(file);
     let noise = s.dir.join("noise.safetensors");
-    dit::weights::save_safetensors(
+    checkpoint::weights::save_safetensors(
         &noise,
         &[("noise".into(), vec![4, 3], vec![0.3; 12])],
         false,
@@ -84,7 +84,7 @@ fn chain(kv_dtype: &str) -> Vec<f32> {
     assert!(out.status.success(), "{}", describe(&out));
     let log = String::from_utf8_lossy(&out.stderr);
     assert!(log.contains(&format!("a {kv_dtype} cache")), "{log}");
-    let f = dit::Checkpoint::open(&actions).unwrap();
+    let f = checkpoint::Checkpoint::open(&actions).unwrap();
     let (shape, a1) = f.tensor_any_shape("actions").unwrap();
     assert_eq!(shape, vec![4, 3]);
     assert!(a1.iter().all(|v| v.is_finite()));
@@ -94,7 +94,7 @@ fn chain(kv_dtype: &str) -> Vec<f32> {
     drop(f);
     // Deterministic: the same inputs give the same actions.
     assert!(run_head().status.success());
-    let (_, a2) = dit::Checkpoint::open(&actions)
+    let (_, a2) = checkpoint::Checkpoint::open(&actions)
         .unwrap()
         .tensor_any_shape("actions")
         .unwrap();
@@ -113,7 +113,7 @@ fn hub_once_encodes_an_image_with_the_vae_and_writes_its_latent() {
         .collect();
     let context = vec![0.1; 48];
     let proprio = vec![0.5, -0.5, 0.25];
-    dit::weights::save_safetensors(
+    checkpoint::weights::save_safetensors(
         &obs,
         &[
             ("image".into(), vec![3, 64, 64], image),
@@ -138,13 +138,13 @@ fn hub_once_encodes_an_image_with_the_vae_and_writes_its_latent() {
     let kv = s.dir.join("kv.safetensors");
     let out = hub_once(&config, &obs, &kv);
     assert!(out.status.success(), "{}", describe(&out));
-    let f = dit::Checkpoint::open(&kv).unwrap();
+    let f = checkpoint::Checkpoint::open(&kv).unwrap();
     let (shape, latent) = f.tensor_any_shape("latent").unwrap();
     assert_eq!(shape, [4, 1, 4, 4], "latent [z_dim, 1, H/16, W/16]");
     assert!(latent.iter().all(|v| v.is_finite()));
     // The same latent given directly gives the same KV: the image path is the VAE, then the DiT.
     let obs2 = s.dir.join("obs2.safetensors");
-    dit::weights::save_safetensors(
+    checkpoint::weights::save_safetensors(
         &obs2,
         &[
             ("latent".into(), shape, latent),
@@ -158,7 +158,7 @@ fn hub_once_encodes_an_image_with_the_vae_and_writes_its_latent() {
     let kv2 = s.dir.join("kv2.safetensors");
     let out = hub_once(&config, &obs2, &kv2);
     assert!(out.status.success(), "{}", describe(&out));
-    let f2 = dit::Checkpoint::open(&kv2).unwrap();
+    let f2 = checkpoint::Checkpoint::open(&kv2).unwrap();
     for t in ["k", "v"] {
         assert_eq!(
             f.tensor_any_shape(t).unwrap(),
@@ -213,7 +213,7 @@ fn head_once_runs_every_kind() {
         (out, output)
     };
     let read = |p: &std::path::Path, name: &str| {
-        dit::Checkpoint::open(p)
+        checkpoint::Checkpoint::open(p)
             .unwrap()
             .tensor_any_shape(name)
             .unwrap()
@@ -244,7 +244,7 @@ fn head_once_runs_every_kind() {
     );
 
     // The same cache with a short grid: refused, naming the metadata.
-    let f = dit::Checkpoint::open(&kv).unwrap();
+    let f = checkpoint::Checkpoint::open(&kv).unwrap();
     let tensors: Vec<(String, Vec<usize>, Vec<f32>)> = ["k", "v", "context"]
         .iter()
         .map(|n| {
@@ -255,7 +255,7 @@ fn head_once_runs_every_kind() {
     drop(f);
     let bad = s.dir.join("bad-grid.safetensors");
     let meta = std::collections::HashMap::from([("grid".to_string(), "1,2".to_string())]);
-    dit::weights::save_safetensors(&bad, &tensors, false, Some(meta)).unwrap();
+    checkpoint::weights::save_safetensors(&bad, &tensors, false, Some(meta)).unwrap();
     let (out, _) = head_once("progress", &bad);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);

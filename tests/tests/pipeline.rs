@@ -404,7 +404,7 @@ fn an_unknown_prompt_refuses_its_frames_and_the_heads_say_so() {
     let s = Scratch::new("prompt");
     // A prompts file that knows another prompt only (tiny: text_dim 16, text_len 5).
     let prompts = s.dir.join("prompts.safetensors");
-    dit::weights::save_safetensors(
+    checkpoint::weights::save_safetensors(
         &prompts,
         &[("00".repeat(32), vec![5, 16], vec![0.1; 80])],
         false,

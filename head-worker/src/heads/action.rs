@@ -24,11 +24,13 @@ use crate::lite::{
     lifted_action_rope, ActionDock, CameraLayout, FileOptions, KeyAggregationOrder, LiteDock,
     ModelOptions, PositionInterface, Readout,
 };
-use dit::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
-use dit::block::{BlockContext, BlockScratch, DitBlock, Modulation};
-use dit::modules::TimeEmbedding;
-use dit::rope::RopeTable;
-use dit::{Linear, Par, WeightError, WeightSource};
+use checkpoint::{WeightError, WeightSource};
+use kernels::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
+use kernels::rope::RopeTable;
+use kernels::Par;
+use models::block::{BlockContext, BlockScratch, DitBlock, Modulation};
+use models::modules::TimeEmbedding;
+use models::Linear;
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
@@ -170,7 +172,7 @@ pub fn schedule(steps: usize, shift: f64, bf16: bool) -> (Vec<f64>, Vec<f32>) {
     let s = sigmas(steps, shift);
     let round = |x: f32| {
         if bf16 {
-            dit::bf16::from_bf16(dit::bf16::to_bf16(x))
+            kernels::bf16::from_bf16(kernels::bf16::to_bf16(x))
         } else {
             x
         }
@@ -310,7 +312,7 @@ impl ActionHead {
         } else {
             None
         };
-        let bf16 = w.precision() == dit::Precision::Bf16;
+        let bf16 = w.precision() == models::Precision::Bf16;
         let (timesteps, deltas) = schedule(cfg.steps, cfg.shift, bf16);
         let step_mod =
             step_modulations_at(&time, blocks.iter().map(|b| &b.modulation[..]), &timesteps);
@@ -372,7 +374,7 @@ impl ActionHead {
             shape,
             noise_buf: vec![0.0; hz * cfg.action_dim],
             sc,
-            par: dit::par(threads),
+            par: kernels::par(threads),
             parallel_heads: threads > 1,
             cfg,
         })
@@ -437,7 +439,7 @@ impl ActionHead {
 
     /// The Euler sampler from `noise`: `x ← x + v(x, τ_k)·(σ_{k+1} − σ_k)`; writes `[H, action_dim]`.
     pub fn sample(&mut self, noise: &[f32], actions: &mut [f32]) {
-        dit::on_pool(|| self.sample_on_pool(noise, actions));
+        kernels::on_pool(|| self.sample_on_pool(noise, actions));
     }
 
     fn sample_on_pool(&mut self, noise: &[f32], actions: &mut [f32]) {
@@ -470,7 +472,7 @@ impl ActionHead {
 
     /// Docking, then sampling from `noise`: the whole head on one frame.
     pub fn run(&mut self, kv: &KvCacheView<'_>, noise: &[f32], actions: &mut [f32]) {
-        dit::on_pool(|| self.run_on_pool(kv, noise, actions));
+        kernels::on_pool(|| self.run_on_pool(kv, noise, actions));
     }
 
     fn run_on_pool(&mut self, kv: &KvCacheView<'_>, noise: &[f32], actions: &mut [f32]) {
@@ -547,7 +549,7 @@ impl ExpertDims {
     /// The sizes of the action expert in `c` (its ActionDiT names after `prefix`: `""`, or a
     /// Faster-WAM checkpoint's `mot.mixtures.action.`), or an error naming the tensor that is
     /// missing or of too few axes.
-    pub fn of(c: &dit::Checkpoint, prefix: &str) -> Result<Self, String> {
+    pub fn of(c: &checkpoint::Checkpoint, prefix: &str) -> Result<Self, String> {
         let axis = |name: &str, i: usize| -> Result<usize, String> {
             let name = format!("{prefix}{name}");
             let name = name.as_str();
@@ -564,7 +566,7 @@ impl ExpertDims {
                 )
             })
         };
-        let num_layers = dit::published::count_blocks(c, prefix)?;
+        let num_layers = checkpoint::published::count_blocks(c, prefix)?;
         Ok(Self {
             dim: axis("action_encoder.weight", 0)?,
             action_dim: axis("action_encoder.weight", 1)?,
@@ -601,7 +603,7 @@ fn complete_table(
         return Ok(());
     }
     let path = base_dir.join(weights);
-    let c = dit::published::open_action_expert(&path).map_err(|e| e.to_string())?;
+    let c = checkpoint::published::open_action_expert(&path).map_err(|e| e.to_string())?;
     let dims = ExpertDims::of(&c, "")?;
     let (hub_heads, hub_head_dim) = (kv.num_heads as usize, kv.head_dim as usize);
     let heads_missing = !table.contains_key("num_heads") || !table.contains_key("head_dim");
@@ -683,7 +685,7 @@ mod tests {
             let exact = (s[k + 1] - s[k]) as f32;
             assert_eq!(
                 *d,
-                dit::bf16::from_bf16(dit::bf16::to_bf16(exact)),
+                kernels::bf16::from_bf16(kernels::bf16::to_bf16(exact)),
                 "step {k}"
             );
         }

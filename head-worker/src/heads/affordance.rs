@@ -5,7 +5,8 @@
 use crate::dock::Dock;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::small::{build_small, load_dock};
-use dit::{Linear, Par};
+use kernels::Par;
+use models::Linear;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use wam_runtime::config::HeadEntry;
 
@@ -46,7 +47,7 @@ impl AffordanceHead {
             .forward(&self.fused_v, s, &mut self.scores, Par::Seq);
         let hw = (self.shape[0] * self.shape[1]) as usize;
         out[..hw].copy_from_slice(&self.scores[s - hw..]);
-        dit::act::softmax_rows(&mut out[..hw], hw, 1.0);
+        kernels::act::softmax_rows(&mut out[..hw], hw, 1.0);
     }
 }
 

@@ -1,7 +1,7 @@
 //! The flow-matching sampler shared by the action head and the MoT baseline (DESIGN §5.3).
 
-use dit::modules::TimeEmbedding;
-use dit::Seeded;
+use checkpoint::Seeded;
+use models::modules::TimeEmbedding;
 
 /// The shift-s schedule: `σ_k = s·u_k / (1 + (s−1)·u_k)`, `u_k = 1 − k/N`, k = 0..N.
 pub fn sigmas(steps: usize, shift: f64) -> Vec<f64> {

@@ -13,11 +13,13 @@ use crate::construct::construct;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadLoadError, HeadOutcome};
 use crate::heads::flow::{euler_step, seeded_noise, sigmas, step_modulations};
 use crate::heads::text_context::TextContext;
-use dit::attention::{attention, AttentionScratch, KvSegment};
-use dit::block::{BlockContext, BlockScratch, DitBlock, Modulation};
-use dit::modules::TimeEmbedding;
-use dit::rope::RopeTable;
-use dit::{Linear, Par, WeightSource};
+use checkpoint::WeightSource;
+use kernels::attention::{attention, AttentionScratch, KvSegment};
+use kernels::rope::RopeTable;
+use kernels::Par;
+use models::block::{BlockContext, BlockScratch, DitBlock, Modulation};
+use models::modules::TimeEmbedding;
+use models::Linear;
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
@@ -186,7 +188,7 @@ impl MotHead {
             },
             stats,
             sc,
-            par: dit::par(threads),
+            par: kernels::par(threads),
             parallel_heads: threads > 1,
             cfg,
         })
@@ -252,7 +254,7 @@ impl MotHead {
 
     /// The whole head on one frame from `noise`: context, then the Euler sampler.
     pub fn run(&mut self, kv: &KvCacheView<'_>, noise: &[f32], actions: &mut [f32]) {
-        dit::on_pool(|| self.run_on_pool(kv, noise, actions));
+        kernels::on_pool(|| self.run_on_pool(kv, noise, actions));
     }
 
     fn run_on_pool(&mut self, kv: &KvCacheView<'_>, noise: &[f32], actions: &mut [f32]) {

@@ -5,8 +5,10 @@
 use crate::dock::Dock;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::small::{build_small, load_dock};
-use dit::attention::{attention, AttentionScratch, KvSegment};
-use dit::{Init, Linear, Par};
+use checkpoint::Init;
+use kernels::attention::{attention, AttentionScratch, KvSegment};
+use kernels::Par;
+use models::Linear;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use wam_runtime::config::HeadEntry;
 
@@ -65,7 +67,7 @@ impl ProgressHead {
         );
         let mut logit = [0.0f32];
         self.out.forward(&self.attn, 1, &mut logit, Par::Seq);
-        1.0 / (1.0 + dit::act::exp(-logit[0]))
+        1.0 / (1.0 + kernels::act::exp(-logit[0]))
     }
 }
 

@@ -3,7 +3,7 @@
 use crate::construct::construct;
 use crate::dock::{Dock, DockConfig, Fusion};
 use crate::head::{HeadBuildError, HeadLoadError};
-use dit::WeightSource;
+use checkpoint::WeightSource;
 use serde::Deserialize;
 use shm_types::KvShape;
 use std::path::PathBuf;

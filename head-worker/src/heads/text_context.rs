@@ -2,9 +2,10 @@
 //! the cache's context section, then every block's cross-attention K (RMS-normed) and V of it,
 //! once per frame. The MoT head always has it; the action head with `action_text_cross_attn`.
 
-use dit::block::{ContextKv, DitBlock};
-use dit::modules::TextEmbedding;
-use dit::{Par, WeightError, WeightSource};
+use checkpoint::{WeightError, WeightSource};
+use kernels::Par;
+use models::block::{ContextKv, DitBlock};
+use models::modules::TextEmbedding;
 use shm_types::{KvCacheView, KvShape};
 
 pub struct TextContext {

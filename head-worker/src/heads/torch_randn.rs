@@ -204,7 +204,7 @@ mod tests {
     fn equals_the_real_torch_randn() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../tests/data/checkpoints/fasterwam/torch_randn_cpu.safetensors");
-        let c = dit::Checkpoint::open(&path).unwrap();
+        let c = checkpoint::Checkpoint::open(&path).unwrap();
         let mut names = c.names();
         names.sort();
         assert_eq!(names.len(), 28, "{names:?}");

@@ -49,7 +49,7 @@
 //! command = ["path/to/head", "arg"]  # a head built outside head-worker (run_head)
 //! ```
 
-pub use dit::Precision;
+pub use model_config::Precision;
 use serde::{Deserialize, Serialize};
 use shm_types::{rope3d_split, services, Delivery, KvDtype, KvShape};
 use std::path::{Path, PathBuf};
@@ -277,7 +277,7 @@ impl PipelineConfig {
     }
 
     /// The KV shape a hub with `model` publishes for this pipeline's frames.
-    pub fn kv_shape_for(&self, model: &dit::wan::Config) -> Result<KvShape, ConfigError> {
+    pub fn kv_shape_for(&self, model: &model_config::wan::Config) -> Result<KvShape, ConfigError> {
         let [f, h, w] = self.frames.latent_size;
         let grid = [
             f / model.patch[0] as u32,
@@ -372,7 +372,7 @@ kind = "checksum"
         let paper = preset_hub_model("paper").unwrap();
         assert_eq!(
             paper,
-            dit::wan::Config {
+            model_config::wan::Config {
                 dim: 3072,
                 ffn_dim: 14336,
                 num_heads: 24,
@@ -387,7 +387,7 @@ kind = "checksum"
                 rope_theta: 10000.0,
             }
         );
-        assert_eq!(paper, dit::wan::Config::wan22_ti2v_5b());
+        assert_eq!(paper, model_config::wan::Config::wan22_ti2v_5b());
         let demo = preset_hub_model("demo").unwrap();
         assert_eq!(
             (

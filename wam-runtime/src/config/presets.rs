@@ -18,7 +18,7 @@ pub(crate) fn preset_table(name: &str) -> Option<toml::Table> {
 }
 
 /// The `[hub.model]` table of a built-in preset.
-pub fn preset_hub_model(name: &str) -> Option<dit::wan::Config> {
+pub fn preset_hub_model(name: &str) -> Option<model_config::wan::Config> {
     let t = preset_table(name)?;
     let model = t.get("hub")?.get("model")?.clone();
     model.try_into().ok()
@@ -57,7 +57,7 @@ pub(crate) fn read_hub_table(
 
 /// The `[hub.model]` of a model file (a preset file, or any file with a `[hub]` table holding a
 /// `preset` key and/or a `[hub.model]` table); other tables are ignored. For `hub-worker once`.
-pub fn load_hub_model(path: &Path) -> Result<dit::wan::Config, ConfigError> {
+pub fn load_hub_model(path: &Path) -> Result<model_config::wan::Config, ConfigError> {
     let (preset, hub) = read_hub_table(path)?;
     let model = hub
         .as_ref()
@@ -120,7 +120,7 @@ pub(crate) fn resolve_model(
     preset: &Option<String>,
     inline: &Option<toml::Table>,
     path: &Path,
-) -> Result<dit::wan::Config, ConfigError> {
+) -> Result<model_config::wan::Config, ConfigError> {
     let mut table = match preset {
         None => toml::Table::new(),
         Some(name) => {
@@ -152,7 +152,7 @@ pub(crate) fn resolve_model(
 
 /// The `[hub.vae]` of a model file (preset values under an inline `[hub.vae]` table), if it has
 /// one. For `hub-worker once`.
-pub fn load_hub_vae(path: &Path) -> Result<Option<dit::vae::Config>, ConfigError> {
+pub fn load_hub_vae(path: &Path) -> Result<Option<model_config::vae::Config>, ConfigError> {
     let (preset, hub) = read_hub_table(path)?;
     match hub
         .as_ref()
@@ -168,7 +168,7 @@ pub(crate) fn resolve_vae(
     preset: &Option<String>,
     over: &toml::Table,
     path: &Path,
-) -> Result<dit::vae::Config, ConfigError> {
+) -> Result<model_config::vae::Config, ConfigError> {
     let mut table = preset
         .as_deref()
         .and_then(preset_table)

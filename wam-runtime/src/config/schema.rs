@@ -349,11 +349,11 @@ pub struct HubSection {
     pub poll_window_us: u64,
     /// What `wamctl run` does when the hub exits on its own.
     pub supervision: Supervision,
-    /// `[hub.model]`: the DiT's dimensions, defined beside the model (`dit::wan::Config`).
-    pub model: dit::wan::Config,
+    /// `[hub.model]`: the DiT's dimensions, defined beside the model (`model_config::wan::Config`).
+    pub model: model_config::wan::Config,
     /// `[hub.vae]`: with it, frames are RGB8 camera frames the hub encodes (DESIGN §5.6); an
     /// empty table takes the preset's values, keys given override them.
-    pub vae: Option<dit::vae::Config>,
+    pub vae: Option<model_config::vae::Config>,
     /// The VAE's checkpoint (`Wan2.2_VAE.pth`, a safetensors file in native or `model.`-prefixed
     /// names, or a diffusers `vae/` directory), relative to the config file; unset: seeded.
     pub vae_weights: Option<PathBuf>,

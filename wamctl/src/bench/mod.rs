@@ -18,11 +18,11 @@ pub mod pipeline;
 pub mod transport;
 
 use anyhow::Result;
-use dit::faer::linalg::matmul::matmul;
-use dit::faer::{Accum, MatMut, MatRef};
-use dit::simd::HugePageBuf;
-use dit::wan::WanHub;
-use dit::Precision;
+use kernels::faer::linalg::matmul::matmul;
+use kernels::faer::{Accum, MatMut, MatRef};
+use kernels::simd::HugePageBuf;
+use models::wan::WanHub;
+use models::Precision;
 use shm_types::{KvBuffer, KvDtype};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -99,7 +99,7 @@ fn timing_of(mut t: Vec<f64>) -> Timing {
 /// benchmark can measure the ceilings beside each of its runs (the VM's speed drifts by up to 1.6x
 /// within minutes: a ratio to a roofline measured minutes earlier carries that drift).
 /// Both on transparent huge pages, as the weights and scratch the stages stream are
-/// ([`dit::simd::HugePageBuf`]: on this VM a streaming read runs ~1.6x faster on them), so that the
+/// ([`kernels::simd::HugePageBuf`]: on this VM a streaming read runs ~1.6x faster on them), so that the
 /// ceilings are the machine's best, not its 4 KiB-page figure.
 pub struct RooflineProbe {
     /// Column-major `n × n` each.
@@ -109,7 +109,7 @@ pub struct RooflineProbe {
     n: usize,
     buf: HugePageBuf,
     /// The bf16 ceiling's operands: W `n × n` packed for the table's bf16 kernel, x `n × n`.
-    bf16_w: dit::bf16::PackedBf16,
+    bf16_w: kernels::bf16::PackedBf16,
     bf16_x: Vec<f32>,
     threads: usize,
 }
@@ -131,7 +131,7 @@ impl RooflineProbe {
             c: HugePageBuf::zeros(n * n),
             n,
             buf: filled(read_len, &|k| (k % 7) as f32),
-            bf16_w: dit::bf16::PackedBf16::from_f32(
+            bf16_w: kernels::bf16::PackedBf16::from_f32(
                 &(0..n * n)
                     .map(|k| ((k % 13) as f32 - 6.0) * 0.01)
                     .collect::<Vec<_>>(),
@@ -146,10 +146,10 @@ impl RooflineProbe {
     /// One `n × n × n` product on the table's bf16 kernel (weights hot), timed in ms: the bf16
     /// ceiling of DESIGN §11.
     fn bf16_gemm_ms(&mut self) -> f64 {
-        let par = dit::par(self.threads);
+        let par = kernels::par(self.threads);
         let n = self.n;
         let s = Instant::now();
-        dit::bf16::matmul_bf16(&self.bf16_x, n, n, &self.bf16_w, None, &mut self.c, n, par);
+        kernels::bf16::matmul_bf16(&self.bf16_x, n, n, &self.bf16_w, None, &mut self.c, n, par);
         s.elapsed().as_secs_f64() * 1e3
     }
 
@@ -159,7 +159,7 @@ impl RooflineProbe {
 
     /// One GEMM, timed in ms.
     fn gemm_ms(&mut self) -> f64 {
-        let par = dit::par(self.threads);
+        let par = kernels::par(self.threads);
         let s = Instant::now();
         let n = self.n;
         matmul(
@@ -170,7 +170,7 @@ impl RooflineProbe {
             1.0f32,
             par,
         );
-        dit::simd::clear_upper_state();
+        kernels::simd::clear_upper_state();
         s.elapsed().as_secs_f64() * 1e3
     }
 
@@ -226,7 +226,7 @@ impl RooflineProbe {
             "roofline: f32 GEMM {n}^3 (faer) {:.1} GFLOP/s ({:.1} ms), bf16 product {n}^3 ({}) {:.1} GFLOP/s ({:.1} ms), streaming read {:.1} GB/s ({:.1} ms), {} threads",
             roof.gemm_gflops,
             gt.median_ms,
-            dit::kernels::table().products_bf16,
+            kernels::table::table().products_bf16,
             roof.bf16_gflops,
             ht.median_ms,
             roof.read_gbps,
@@ -318,7 +318,7 @@ fn row(
     }
 }
 
-fn linear_bytes(l: &dit::Linear) -> f64 {
+fn linear_bytes(l: &models::Linear) -> f64 {
     l.weight.bytes() as f64
 }
 
@@ -385,7 +385,7 @@ fn write_json(out: &PathBuf, json: serde_json::Value) -> Result<()> {
 
 /// Weight bytes of a Wan block's matmuls (self q, k, v, o; cross q, o; FFN): the hub's blocks and
 /// the MoT expert's.
-fn block_weight_bytes(b: &dit::block::DitBlock) -> f64 {
+fn block_weight_bytes(b: &models::block::DitBlock) -> f64 {
     let cross = b.cross.iter().flat_map(|c| [&c.attn.q, &c.attn.o]);
     b.linears().into_iter().chain(cross).map(linear_bytes).sum()
 }
@@ -398,17 +398,17 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
     // Every stage in both precisions, side by side (DESIGN §11), each against its own ceiling.
     for precision in [Precision::F32, Precision::Bf16] {
         let demo = wam_runtime::config::preset_hub_model("demo").expect("built-in preset");
-        let mut seeded = dit::Seeded::new(0);
-        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut seeded = checkpoint::Seeded::new(0);
+        let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut hub = WanHub::load(&mut w, &demo, [1, 14, 28], 128, threads)?;
         let mut prompt = hub.prepare_prompt([1; 32], vec![0.1; 128 * demo.text_dim])?;
         // The cache in the pipeline's default dtype (`pipeline.kv_dtype = "bf16"`).
         let mut kv = KvBuffer::zeros(KvDtype::Bf16, hub.layout().total_len());
         let latent: Vec<f32> = (0..48 * 14 * 28).map(|i| (i as f32 * 0.01).sin()).collect();
         let proprio = vec![0.1; demo.proprio_dim];
-        // On rayon's pool, as the hub process runs it (`dit::on_pool`).
+        // On rayon's pool, as the hub process runs it (`kernels::on_pool`).
         let t = time(3, 30, || {
-            dit::on_pool(|| hub.forward(&latent, &proprio, &mut prompt, kv.values_mut()))
+            kernels::on_pool(|| hub.forward(&latent, &proprio, &mut prompt, kv.values_mut()))
                 .expect("shapes fixed above")
         });
         let bytes = hub.blocks.iter().map(block_weight_bytes).sum::<f64>()
@@ -427,14 +427,14 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
 
         let mut paper = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
         paper.num_layers = 1;
-        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut hub = WanHub::load(&mut w, &paper, [1, 14, 28], 128, threads)?;
         let mut prompt = hub.prepare_prompt([2; 32], vec![0.1; 128 * paper.text_dim])?;
         let mut kv = KvBuffer::zeros(KvDtype::Bf16, hub.layout().total_len());
         let proprio = vec![0.1; paper.proprio_dim];
         hub.forward(&latent, &proprio, &mut prompt, kv.values_mut())?;
         let t = time(2, 10, || {
-            dit::on_pool(|| hub.run_full_block(0, &prompt, kv.values_mut()))
+            kernels::on_pool(|| hub.run_full_block(0, &prompt, kv.values_mut()))
         });
         let bytes = block_weight_bytes(&hub.blocks[0]);
         rows.push(row(
@@ -452,26 +452,26 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
     for (label, cfg) in [
         (
             "VAE encoder, Wan2.2 (dim 160), 224x448 frame",
-            dit::vae::Config::wan22(),
+            models::vae::Config::wan22(),
         ),
         (
             "VAE encoder, demo preset (dim 8), 224x448 frame",
-            dit::vae::Config {
+            models::vae::Config {
                 dim: 8,
-                ..dit::vae::Config::wan22()
+                ..models::vae::Config::wan22()
             },
         ),
     ] {
         for precision in [Precision::F32, Precision::Bf16] {
-            let mut seeded = dit::Seeded::new(0);
-            let mut w = dit::WithPrecision::new(&mut seeded, precision);
-            let mut vae = dit::vae::VaeEncoder::load(&mut w, &cfg, (224, 448), false, threads)?;
+            let mut seeded = checkpoint::Seeded::new(0);
+            let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
+            let mut vae = models::vae::VaeEncoder::load(&mut w, &cfg, (224, 448), false, threads)?;
             let rgb: Vec<u8> = (0..224 * 448 * 3).map(|i| (i * 31 % 251) as u8).collect();
             let (lh, lw) = vae.latent_size();
             let mut z = vec![0.0; cfg.z_dim * lh * lw];
             let iters = if cfg.dim >= 64 { 3 } else { 20 };
             let t = time(1, iters, || {
-                dit::on_pool(|| vae.encode(&rgb, &mut z)).expect("sizes fixed above")
+                kernels::on_pool(|| vae.encode(&rgb, &mut z)).expect("sizes fixed above")
             });
             rows.push(row((label, precision), vae.flops(), 0.0, t, roof));
         }
@@ -502,8 +502,8 @@ fn peer_stages(threads: usize) -> Result<()> {
     for precision in [Precision::F32, Precision::Bf16] {
         let mut paper = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
         paper.num_layers = 1;
-        let mut seeded = dit::Seeded::new(0);
-        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut seeded = checkpoint::Seeded::new(0);
+        let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut hub = WanHub::load(&mut w, &paper, [1, 14, 28], 128, threads)?;
         let mut prompt = hub.prepare_prompt([2; 32], vec![0.1; 128 * paper.text_dim])?;
         let mut kvbuf = KvBuffer::zeros(KvDtype::Bf16, hub.layout().total_len());
@@ -511,18 +511,18 @@ fn peer_stages(threads: usize) -> Result<()> {
         let proprio = vec![0.1; paper.proprio_dim];
         hub.forward(&latent, &proprio, &mut prompt, kvbuf.values_mut())?;
         let t = time(2, 7, || {
-            dit::on_pool(|| hub.run_full_block(0, &prompt, kvbuf.values_mut()))
+            kernels::on_pool(|| hub.run_full_block(0, &prompt, kvbuf.values_mut()))
         });
         res.insert(format!("block {precision}"), t.median_ms.into());
         drop(hub);
-        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut head = ActionHead::load(&mut w, cfg.clone(), kv, threads)?;
         let noise = vec![0.1; cfg.horizon * cfg.action_dim];
         let mut actions = vec![0.0; cfg.horizon * cfg.action_dim];
         let t = time(2, 7, || head.run(&view, &noise, &mut actions));
         res.insert(format!("action head {precision}"), t.median_ms.into());
         drop(head);
-        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut released = ActionHead::load(&mut w, released_cfg.clone(), kv, threads)?;
         let t = time(2, 7, || released.run(&view, &noise, &mut actions));
         res.insert(format!("released head {precision}"), t.median_ms.into());
@@ -567,8 +567,8 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     let kv_bytes = layout.kv_len() as f64 * 2.0;
     // Every stage in both precisions, side by side (DESIGN §11), each against its own ceiling.
     for precision in [Precision::F32, Precision::Bf16] {
-        let mut seeded = dit::Seeded::new(0);
-        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut seeded = checkpoint::Seeded::new(0);
+        let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut head = ActionHead::load(&mut w, cfg.clone(), kv, threads)?;
         let n = head.dock.fused_len();
         let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
@@ -643,7 +643,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         rows.push(w);
         drop(head);
         // The MoT baseline on the same cache: 30 blocks, 10 steps, hub keys as they are.
-        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut mot = head_worker::heads::mot::MotHead::load(&mut w, mot_cfg.clone(), kv, threads)
             .map_err(anyhow::Error::msg)?;
         let mot_bytes =
@@ -717,8 +717,8 @@ fn released_rows(
     rows: &mut Vec<Row>,
 ) -> Result<serde_json::Value> {
     use head_worker::heads::action::ActionHead;
-    let mut seeded = dit::Seeded::new(0);
-    let mut w = dit::WithPrecision::new(&mut seeded, precision);
+    let mut seeded = checkpoint::Seeded::new(0);
+    let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
     let mut head = ActionHead::load(&mut w, cfg.clone(), case.kv, threads)?;
     let n = head.dock.fused_len();
     let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
@@ -869,8 +869,8 @@ fn kv(threads: usize, out: &PathBuf) -> Result<()> {
     let views = KvDtype::ALL.map(|d| case.view(d));
     let mut docking = serde_json::Map::new();
     for precision in [Precision::F32, Precision::Bf16] {
-        let mut seeded = dit::Seeded::new(0);
-        let mut w = dit::WithPrecision::new(&mut seeded, precision);
+        let mut seeded = checkpoint::Seeded::new(0);
+        let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut head = ActionHead::load(&mut w, cfg.clone(), case.kv, threads)?;
         let n = head.dock.fused_len();
         let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
@@ -997,7 +997,7 @@ pub fn run(args: BenchArgs) -> Result<i32> {
         config,
         seconds,
     } = args;
-    let kernels = dit::kernels::init()?;
+    let kernels = kernels::table::init()?;
     println!("kernels: {}", kernels.describe());
     let threads = wam_runtime::process::available_cores().len().max(1);
     let _ = rayon::ThreadPoolBuilder::new()

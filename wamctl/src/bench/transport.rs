@@ -400,11 +400,11 @@ impl IceoryxHop {
             // The fan-out figure: the hub's whole publish, its stores into the sample included,
             // made as the hub makes them on the machine's cores: one layer's K and V at a time
             // from a cache-warm f32 buffer, rounded by `store_bf16_par` for bf16 (as
-            // `dit::wan` does), copied in parallel for f32 (the products' stores).
+            // `models::wan` does), copied in parallel for f32 (the products' stores).
             let values = len * 4 / dtype.size();
             let mut kv = shm_types::KvValuesMut::from_words(sample.payload_mut(), dtype, values)
                 .ok_or_else(|| anyhow!("a sample of {len} words is not {values} {dtype} values"))?;
-            let par = dit::par(wam_runtime::process::available_cores().len());
+            let par = kernels::par(wam_runtime::process::available_cores().len());
             for at in (0..values).step_by(layer.len()) {
                 let n = layer.len().min(values - at);
                 match &mut kv {
@@ -417,7 +417,7 @@ impl IceoryxHop {
                             .for_each(|(d, s)| d.copy_from_slice(s));
                     }
                     shm_types::KvValuesMut::Bf16(v) => {
-                        dit::bf16::store_bf16_par(&layer[..n], &mut v[at..at + n], par)
+                        kernels::bf16::store_bf16_par(&layer[..n], &mut v[at..at + n], par)
                     }
                 }
             }

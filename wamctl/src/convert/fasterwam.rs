@@ -21,7 +21,7 @@ use super::fastwam::{
 };
 use super::write_tensors_with;
 use anyhow::{bail, Context, Result};
-use dit::Checkpoint;
+use checkpoint::Checkpoint;
 use head_worker::heads::action::ExpertDims;
 use head_worker::lite::{FileOptions, KeyAggregationOrder, ModelOptions, Readout};
 use std::fmt::Write as _;
@@ -75,7 +75,7 @@ pub fn convert(a: &Args) -> Result<()> {
         .filter_map(|n| {
             let to = n
                 .strip_prefix(ACTION)
-                .or_else(|| dit::published::readout_weight_name(n))?;
+                .or_else(|| checkpoint::published::readout_weight_name(n))?;
             let to = to.to_string();
             Some((n.to_string(), to))
         })

@@ -9,7 +9,7 @@
 
 use super::{describe, write_tensors};
 use anyhow::{bail, Context, Result};
-use dit::Checkpoint;
+use checkpoint::Checkpoint;
 use head_worker::heads::action::ExpertDims;
 use std::collections::BTreeSet;
 use std::fmt::Write as _;
@@ -66,7 +66,7 @@ pub(super) fn axis(c: &Checkpoint, name: &str, axis: usize) -> Result<usize> {
 
 /// How many `{prefix}blocks.N.` there are (N from 0, contiguous).
 pub(super) fn layers(c: &Checkpoint, prefix: &str) -> Result<usize> {
-    dit::published::count_blocks(c, prefix).map_err(anyhow::Error::msg)
+    checkpoint::published::count_blocks(c, prefix).map_err(anyhow::Error::msg)
 }
 
 /// The proprio encoder's input width (0 without one).
@@ -216,7 +216,7 @@ pub fn convert(a: &Args) -> Result<()> {
     let c = Checkpoint::open(&a.checkpoint)?;
     println!("read {}: {}", a.checkpoint.display(), describe(&c));
     let names = c.names();
-    let Some(video) = dit::published::fastwam_prefix(&c, "video") else {
+    let Some(video) = checkpoint::published::fastwam_prefix(&c, "video") else {
         let tops = top_keys(&names);
         bail!(
             "{}: not a Fast-WAM checkpoint: no mot.mixtures.video.* or dit.* tensors (its top-level keys with tensors: {tops:?})",
@@ -232,7 +232,7 @@ pub fn convert(a: &Args) -> Result<()> {
         );
     }
     // A legacy checkpoint (`dit`) holds the video expert only.
-    let action = dit::published::fastwam_prefix(&c, "action");
+    let action = checkpoint::published::fastwam_prefix(&c, "action");
     let video = video.as_str();
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
@@ -274,7 +274,7 @@ pub fn convert(a: &Args) -> Result<()> {
         );
     }
     if let Some(stats) = &a.stats {
-        let action_dim = match dit::published::fastwam_prefix(&c, "action") {
+        let action_dim = match checkpoint::published::fastwam_prefix(&c, "action") {
             Some(p) => Some(axis(&c, &format!("{p}action_encoder.weight"), 1)?),
             None => None,
         };

@@ -20,9 +20,9 @@ pub mod prompts;
 pub mod vae;
 
 use anyhow::{Context, Result};
+use checkpoint::weights::{save_raw, RawTensor};
+use checkpoint::Checkpoint;
 use clap::Subcommand;
-use dit::weights::{save_raw, RawTensor};
-use dit::Checkpoint;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 

@@ -5,8 +5,8 @@
 //! when it loads them), the dtype kept.
 
 use anyhow::{bail, Context, Result};
-use dit::weights::RawTensor;
-use dit::{Checkpoint, Dtype};
+use checkpoint::weights::RawTensor;
+use checkpoint::{Checkpoint, Dtype};
 use std::path::Path;
 
 /// The sha256 and L of a cache file's name, if it is one.

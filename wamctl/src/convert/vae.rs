@@ -9,7 +9,7 @@ use anyhow::{bail, Result};
 use std::path::Path;
 
 pub fn convert(input: &Path, out: &Path) -> Result<()> {
-    let c = dit::published::open_vae(input)?;
+    let c = checkpoint::published::open_vae(input)?;
     println!("read {}: {}", input.display(), describe(&c));
     let mut keep = Vec::new();
     let mut left = 0usize;

@@ -2,10 +2,10 @@
 //! AVX-512) and in bf16 on every bf16 kernel this CPU runs, side by side: each product hot (the
 //! same weight again), then the block's eight products in sequence over distinct weights (as a
 //! frame meets them, 290 MB in bf16). Median of 9 runs each, alternating:
-//! `cargo run --release -p dit --example bf16_compare`.
-use dit::bf16::{matmul_bf16_on, PackedBf16};
-use dit::kernels::Bf16Variant;
+//! `cargo run --release -p kernels --example bf16_compare`.
 use faer::Par;
+use kernels::bf16::{matmul_bf16_on, PackedBf16};
+use kernels::table::Bf16Variant;
 use std::time::Instant;
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -34,14 +34,14 @@ fn main() {
     for (m, k, n) in shapes {
         let x: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.01).sin()).collect();
         let w: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.013).cos()).collect();
-        let f32w = dit::gemm::PackedWeight::pack(&w, n, k);
+        let f32w = kernels::gemm::PackedWeight::pack(&w, n, k);
         let bw = PackedBf16::from_f32(&w, n, k);
         let mut out = vec![0.0f32; m * n];
         let flops = 2.0 * (m * n * k) as f64;
         let mut times = vec![Vec::new(); 1 + variants.len()];
         for _ in 0..9 {
             let t = Instant::now();
-            dit::gemm::matmul_packed(&x, m, &f32w, None, &mut out, par);
+            kernels::gemm::matmul_packed(&x, m, &f32w, None, &mut out, par);
             times[0].push(t.elapsed().as_secs_f64());
             for (i, &v) in variants.iter().enumerate() {
                 let t = Instant::now();
@@ -61,13 +61,13 @@ fn main() {
     // One block's products over distinct weights, in the order a block runs them.
     let (s, d, f) = (98, 3072, 14336);
     let block: Vec<(usize, usize)> = [(d, d); 6].into_iter().chain([(d, f), (f, d)]).collect();
-    let ws: Vec<(dit::gemm::PackedWeight, PackedBf16)> = block
+    let ws: Vec<(kernels::gemm::PackedWeight, PackedBf16)> = block
         .iter()
         .enumerate()
         .map(|(c, &(k, n))| {
             let w: Vec<f32> = (0..n * k).map(|i| ((i + c) as f32 * 0.013).cos()).collect();
             (
-                dit::gemm::PackedWeight::pack(&w, n, k),
+                kernels::gemm::PackedWeight::pack(&w, n, k),
                 PackedBf16::from_f32(&w, n, k),
             )
         })
@@ -80,7 +80,7 @@ fn main() {
     for _ in 0..9 {
         let t = Instant::now();
         for (w, &(k, _)) in ws.iter().zip(&block) {
-            dit::gemm::matmul_packed(&x[..s * k], s, &w.0, None, &mut out, par);
+            kernels::gemm::matmul_packed(&x[..s * k], s, &w.0, None, &mut out, par);
         }
         times[0].push(t.elapsed().as_secs_f64());
         for (i, &v) in variants.iter().enumerate() {

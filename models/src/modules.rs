@@ -1,6 +1,8 @@
 //! Building blocks shared by the hub and the heads, under the Wan2.2 / Fast-WAM tensor names.
 
-use crate::{act, embed, Init, Linear, Par, WeightError, WeightSource};
+use crate::Linear;
+use checkpoint::{Init, WeightError, WeightSource};
+use kernels::{act, embed, Par};
 
 /// A norm weight `<name> [dim]` (init 1).
 pub fn norm_weight(
@@ -63,10 +65,10 @@ impl FeedForward {
     pub fn forward(&self, x: &[f32], rows: usize, hidden: &mut [f32], out: &mut [f32], par: Par) {
         self.up.forward(x, rows, hidden, par);
         let f = self.up.out_dim();
-        crate::split_rows(
+        kernels::split_rows(
             &mut hidden[..rows * f],
             f,
-            crate::is_parallel(par),
+            kernels::is_parallel(par),
             |_, h| act::gelu_tanh_inplace(h),
         );
         self.down.forward(hidden, rows, out, par);
@@ -133,9 +135,12 @@ impl TextEmbedding {
     pub fn forward(&self, x: &[f32], rows: usize, tmp: &mut [f32], out: &mut [f32], par: Par) {
         let d = self.l0.out_dim();
         self.l0.forward(x, rows, tmp, par);
-        crate::split_rows(&mut tmp[..rows * d], d, crate::is_parallel(par), |_, t| {
-            act::gelu_tanh_inplace(t)
-        });
+        kernels::split_rows(
+            &mut tmp[..rows * d],
+            d,
+            kernels::is_parallel(par),
+            |_, t| act::gelu_tanh_inplace(t),
+        );
         self.l2.forward(tmp, rows, out, par);
     }
 }

@@ -9,7 +9,7 @@
 //!   Faster-WAM's `lifted_3d` action positions).
 
 /// The 3D split is defined beside the KV fingerprint (the hub's RoPE layout is part of it).
-pub use shm_types::{rope3d_split, RopeSplitError};
+pub use kv_format::{rope3d_split, RopeSplitError};
 
 /// cos and sin of every (row, pair) angle.
 #[derive(Debug, Clone)]
@@ -104,13 +104,13 @@ impl RopeTable {
 
     /// Rotates one row `x [heads·head_dim]` by the angles of table row `row`.
     fn rotate_row(&self, row: usize, x: &mut [f32], conj: bool) {
-        self.rotate_row_on(crate::kernels::table().rope, row, x, conj);
+        self.rotate_row_on(crate::table::table().rope, row, x, conj);
     }
 
     /// [`Self::rotate_row`] on one variant of the `rope` family.
     pub(crate) fn rotate_row_on(
         &self,
-        variant: crate::kernels::Variant,
+        variant: crate::table::Variant,
         row: usize,
         x: &mut [f32],
         conj: bool,
@@ -193,7 +193,7 @@ impl RopeTable {
     }
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     rope:
     /// Each head's adjacent pairs `(a, b)` of `x` (heads of `2·cos.len()` values) rotated by the
     /// angles whose cosines and sines are given: `(a·c − b·s, a·s + b·c)`, `s` times `sign`.

@@ -15,12 +15,14 @@
 //! parallel ([`crate::split_rows`]): a serial stretch between two parallel products costs more
 //! than the stretch itself.
 
-use crate::attention::{attention, AttentionScratch, KvSegment};
 use crate::linear::forward_shared;
 use crate::modules::{add_gated, AttnProjections, FeedForward};
-use crate::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
-use crate::rope::RopeTable;
-use crate::{split_rows, split_rows_pair, Init, Linear, Par, WeightError, WeightSource};
+use crate::Linear;
+use checkpoint::{Init, WeightError, WeightSource};
+use kernels::attention::{attention, AttentionScratch, KvSegment};
+use kernels::norm::{layer_norm_affine, layer_norm_modulated, rms_norm_inplace};
+use kernels::rope::RopeTable;
+use kernels::{split_rows, split_rows_pair, Par};
 
 /// One half of the 6-way modulation: `LN(x)·(1 + scale) + shift` before a sub-layer, its output
 /// times `gate` into the residual.
@@ -125,7 +127,7 @@ pub struct BlockContext<'a> {
 
 impl BlockContext<'_> {
     fn parallel(&self) -> bool {
-        crate::is_parallel(self.par)
+        kernels::is_parallel(self.par)
     }
 }
 
@@ -334,9 +336,10 @@ impl DitBlock {
         let (s, d, w) = (rows as f64, self.dim() as f64, self.width() as f64);
         let f = self.ffn.up.out_dim() as f64;
         let hd = self.width() / heads.max(1);
-        let attn = crate::attention::attention_flops(rows, keys, heads, hd);
+        let attn = kernels::attention::attention_flops(rows, keys, heads, hd);
         let cross = if context_rows > 0 {
-            2.0 * s * d * w * 2.0 + crate::attention::attention_flops(rows, context_rows, heads, hd)
+            2.0 * s * d * w * 2.0
+                + kernels::attention::attention_flops(rows, context_rows, heads, hd)
         } else {
             0.0
         };

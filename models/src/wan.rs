@@ -11,57 +11,16 @@
 //! Fast-WAM runs the video expert once per frame (`MoT.prefill_video_cache`,
 //! `src/fastwam/models/wan22/mot.py`).
 
-use crate::attention::{attention, AttentionScratch, KvSegment};
 use crate::block::{add_modulation, BlockContext, BlockScratch, ContextKv, DitBlock, Modulation};
 use crate::modules::{TextEmbedding, TimeEmbedding};
-use crate::rope::{RopeSplitError, RopeTable};
-use crate::{Init, Linear, Par, WeightError, WeightSource};
-use shm_types::{KvLayout, KvPart, KvValuesMut};
+use crate::Linear;
+use checkpoint::{Init, WeightError, WeightSource};
+use kernels::attention::{attention, AttentionScratch, KvSegment};
+use kernels::rope::{RopeSplitError, RopeTable};
+use kernels::Par;
+use kv_format::{KvLayout, KvPart, KvValuesMut};
 
-use serde::{Deserialize, Serialize};
-
-/// The DiT's dimensions: the `[hub.model]` table of a pipeline file, exactly the keys of DESIGN §7.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Config {
-    pub dim: usize,
-    pub ffn_dim: usize,
-    pub num_heads: usize,
-    pub head_dim: usize,
-    pub num_layers: usize,
-    pub in_dim: usize,
-    pub patch: [usize; 3],
-    pub text_dim: usize,
-    pub freq_dim: usize,
-    pub eps: f64,
-    /// 0: no proprio row in the context.
-    pub proprio_dim: usize,
-    pub rope_theta: f64,
-}
-
-impl Config {
-    /// Wan2.2-TI2V-5B, the paper's video expert: Wan2.2's `wan/configs/wan_ti2v_5B.py` (dim 3072,
-    /// ffn_dim 14336, 24 heads of 128, 30 layers, freq_dim 256, text_dim 4096, eps 1e-6, the
-    /// 48-channel latent of its VAE in patches of (1, 2, 2)), RoPE's θ = 10000 of `rope_params` in
-    /// `wan/modules/model.py`, and Fast-WAM's 8-dimensional proprio row (`proprio_encoder`,
-    /// `src/fastwam/models/wan22/wan_video_dit.py`). The `paper` preset's `[hub.model]`.
-    pub fn wan22_ti2v_5b() -> Self {
-        Self {
-            dim: 3072,
-            ffn_dim: 14336,
-            num_heads: 24,
-            head_dim: 128,
-            num_layers: 30,
-            in_dim: 48,
-            patch: [1, 2, 2],
-            text_dim: 4096,
-            freq_dim: 256,
-            eps: 1e-6,
-            proprio_dim: 8,
-            rope_theta: 10000.0,
-        }
-    }
-}
+pub use model_config::wan::Config;
 
 /// Building or running the hub failed.
 #[derive(Debug, thiserror::Error)]
@@ -165,7 +124,7 @@ impl WanHub {
         let patch_len = cfg.in_dim * p[0] * p[1] * p[2];
         let bound = 1.0 / (patch_len as f32).sqrt();
         let patch_embedding = Linear {
-            weight: crate::Weight::load(
+            weight: crate::linear::load_weight(
                 w,
                 "patch_embedding.weight",
                 &[d, cfg.in_dim, p[0], p[1], p[2]],
@@ -223,7 +182,7 @@ impl WanHub {
             block_mod,
             rope,
             scratch,
-            par: crate::par(threads),
+            par: kernels::par(threads),
             parallel_heads: threads > 1,
         })
     }
@@ -456,7 +415,11 @@ impl BlockStep<'_> {
                 let mut layer = std::mem::take(&mut sc.layer_kv);
                 let (k, v) = layer.split_at_mut(section);
                 self.run(b, e, sc, k, v, raw_k, cross);
-                crate::bf16::store_bf16_par(&layer, &mut kv[start..start + 2 * section], self.par);
+                kernels::bf16::store_bf16_par(
+                    &layer,
+                    &mut kv[start..start + 2 * section],
+                    self.par,
+                );
                 sc.layer_kv = layer;
             }
         }

@@ -56,7 +56,7 @@ pub fn silu(x: f32) -> f32 {
     x / (1.0 + exp(-x))
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     activations:
     pub fn gelu_tanh_inplace / gelu_tanh_inplace_on(x: &mut [f32]) {
         for v in x {
@@ -65,7 +65,7 @@ crate::kernels::multiversion! {
     }
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     activations:
     pub fn silu_inplace / silu_inplace_on(x: &mut [f32]) {
         for v in x {
@@ -74,7 +74,7 @@ crate::kernels::multiversion! {
     }
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     softmax:
     /// Softmax of every row of `x` (rows of `cols`) in place, of the logits times `scale > 0`:
     /// `exp((l − max)·scale) / Σ`, the max subtracted for stability (the same softmax as of

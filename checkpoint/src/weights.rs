@@ -65,14 +65,14 @@ pub trait WeightSource {
         Ok(self
             .tensor(name, shape, init)?
             .into_iter()
-            .map(crate::bf16::to_bf16)
+            .map(kv_format::dtype::to_bf16)
             .collect())
     }
 
     /// The precision of the products of layers loaded from this source (f32 unless wrapped in
     /// [`WithPrecision`]).
-    fn precision(&self) -> crate::Precision {
-        crate::Precision::F32
+    fn precision(&self) -> model_config::Precision {
+        model_config::Precision::F32
     }
 
     /// A string the source's file carries beside its tensors (safetensors `__metadata__`, a
@@ -86,11 +86,11 @@ pub trait WeightSource {
 /// source in it with their `precision` key.
 pub struct WithPrecision<'a> {
     pub inner: &'a mut dyn WeightSource,
-    pub precision: crate::Precision,
+    pub precision: model_config::Precision,
 }
 
 impl<'a> WithPrecision<'a> {
-    pub fn new(inner: &'a mut dyn WeightSource, precision: crate::Precision) -> Self {
+    pub fn new(inner: &'a mut dyn WeightSource, precision: model_config::Precision) -> Self {
         Self { inner, precision }
     }
 }
@@ -117,7 +117,7 @@ impl WeightSource for WithPrecision<'_> {
         self.inner.describe()
     }
 
-    fn precision(&self) -> crate::Precision {
+    fn precision(&self) -> model_config::Precision {
         self.precision
     }
 
@@ -636,7 +636,7 @@ impl WeightSource for Checkpoint {
         Ok(self
             .tensor(name, shape, init)?
             .into_iter()
-            .map(crate::bf16::to_bf16)
+            .map(kv_format::dtype::to_bf16)
             .collect())
     }
 

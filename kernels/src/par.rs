@@ -1,49 +1,7 @@
-//! Math shared by the hub and the docked heads (DESIGN §4).
-//!
-//! - [`linear`]: `Linear(x) = x·Wᵀ + b` into preallocated outputs;
-//! - [`kernels`]: the one table of kernel variants, chosen once per process and logged;
-//! - [`bf16`]: the bf16 products (AMX-BF16, AVX512-BF16, portable) on one packed layout;
-//! - [`gemm`]: the packed-weight AVX-512 product behind [`Linear`] (skinny: rows = tokens);
-//! - [`mix`]: the docking's layer mix of one token (a small fixed matrix times the token's row in
-//!   every layer, RoPE undone in registers, streamed out);
-//! - [`norm`]: LayerNorm (with and without affine) and full-width RMSNorm;
-//! - [`act`]: GELU (tanh) and SiLU;
-//! - [`embed`]: the sinusoidal timestep embedding;
-//! - [`rope`]: interleaved RoPE, 1D and 3D, and its undo;
-//! - [`block`]: the one Wan2.2 DiT block forward of the hub, MoT and the action head;
-//! - [`wan`]: the hub's Wan2.2-TI2V-5B DiT over the conditioning frame and its `[hub.model]`
-//!   config; [`vae`]: the Wan2.2 VAE encoder and its `[hub.vae]` config;
-//! - [`attention`]: multi-head attention, parallel over heads, with a stable softmax;
-//! - [`weights`]: the checkpoint store (memory-mapped safetensors, sharded or not, and torch zip
-//!   files through [`torch`]; F32, BF16, F16; several merged, renamed from diffusers names) and
-//!   the seeded default init used when there is no weights file.
+//! How the kernels share out rows: even runs for the register blocks, the two-way row split of
+//! the element-wise steps, running on rayon's pool, and faer's parallelism from a thread count.
 
-pub mod act;
-pub mod attention;
-pub mod bf16;
-pub mod block;
-pub mod embed;
-pub mod gemm;
-pub mod kernels;
-pub mod linear;
-pub mod mix;
-pub mod modules;
-pub mod names;
-pub mod norm;
-pub mod published;
-#[cfg(any(test, feature = "reference"))]
-pub mod reference;
-pub mod rope;
-pub mod simd;
-pub mod torch;
-pub mod vae;
-pub mod wan;
-pub mod weights;
-
-pub use faer;
-pub use faer::Par;
-pub use linear::{Linear, Precision, Weight};
-pub use weights::{Checkpoint, Dtype, Init, Seeded, WeightError, WeightSource, WithPrecision};
+use faer::Par;
 
 /// `n` items in `n.div_ceil(max)` runs of at most `max`, split evenly (the first `n % runs` get
 /// one more): (first, len) of each. How the kernels cut rows into the groups their registers
@@ -176,14 +134,14 @@ mod tests {
     #[test]
     fn even_runs_split_evenly_and_cover_every_item() {
         assert_eq!(
-            crate::even_runs(14, 6).collect::<Vec<_>>(),
+            super::even_runs(14, 6).collect::<Vec<_>>(),
             [(0, 5), (5, 5), (10, 4)]
         );
-        assert_eq!(crate::even_runs(98, 14).count(), 7);
-        assert_eq!(crate::even_runs(0, 4).count(), 0);
+        assert_eq!(super::even_runs(98, 14).count(), 7);
+        assert_eq!(super::even_runs(0, 4).count(), 0);
         for n in 0..60 {
             for max in 1..20 {
-                let runs: Vec<_> = crate::even_runs(n, max).collect();
+                let runs: Vec<_> = super::even_runs(n, max).collect();
                 let mut next = 0;
                 for &(at, len) in &runs {
                     assert_eq!(at, next, "{n} in runs of {max}: {runs:?}");

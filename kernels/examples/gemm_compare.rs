@@ -1,7 +1,7 @@
 //! The two products behind the layers, side by side at the hub's and the action head's shapes:
 //! faer's `matmul_xwt` (W `[out, in]` in place, column-major result + transpose) and the packed
 //! AVX-512 `gemm::matmul_packed` that `Linear` uses. Median of 14 runs each, alternating:
-//! `cargo run --release -p dit --example gemm_compare`.
+//! `cargo run --release -p kernels --example gemm_compare`.
 use faer::Par;
 use std::time::Instant;
 
@@ -25,14 +25,14 @@ fn main() {
     ] {
         let x: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.01).sin()).collect();
         let w: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.013).cos()).collect();
-        let packed = dit::gemm::PackedWeight::pack(&w, n, k);
+        let packed = kernels::gemm::PackedWeight::pack(&w, n, k);
         let mut out = vec![0.0f32; m * n];
         let flops = 2.0 * (m * n * k) as f64;
         let (a, b) = alternating_medians(
             16,
             &mut out,
-            |out| dit::linear::matmul_xwt(&x, m, &w, k, n, None, out, par),
-            |out| dit::gemm::matmul_packed(&x, m, &packed, None, out, par),
+            |out| kernels::product::matmul_xwt(&x, m, &w, k, n, None, out, par),
+            |out| kernels::gemm::matmul_packed(&x, m, &packed, None, out, par),
         );
         println!(
             "{m}x{k}x{n}: faer {:.2} ms {:.0} GFLOP/s | packed {:.2} ms {:.0} GFLOP/s",
@@ -53,7 +53,7 @@ fn main() {
         let ws: Vec<_> = (0..copies)
             .map(|c| {
                 let w: Vec<f32> = (0..n * k).map(|i| ((i + c) as f32 * 0.013).cos()).collect();
-                dit::gemm::PackedWeight::pack(&w, n, k)
+                kernels::gemm::PackedWeight::pack(&w, n, k)
             })
             .collect();
         let mut out = vec![0.0f32; m * n];
@@ -61,7 +61,7 @@ fn main() {
         for it in 0..8 {
             let t = Instant::now();
             for w in &ws {
-                dit::gemm::matmul_packed(&x, m, w, None, &mut out, par);
+                kernels::gemm::matmul_packed(&x, m, w, None, &mut out, par);
             }
             if it >= 1 {
                 t_all.push(t.elapsed().as_secs_f64() / copies as f64);
@@ -87,13 +87,13 @@ fn main() {
         .flat_map(|r| x[r * stride..r * stride + k].to_vec())
         .collect();
     let w: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.013).cos()).collect();
-    let packed = dit::gemm::PackedWeight::pack(&w, n, k);
+    let packed = kernels::gemm::PackedWeight::pack(&w, n, k);
     let mut out = vec![0.0f32; m * n];
     let (a, b) = alternating_medians(
         30,
         &mut out,
-        |out| dit::linear::matmul_xwt(&xc, m, &w, k, n, None, out, Par::Seq),
-        |out| dit::gemm::matmul_packed_rows(&x, stride, m, &packed, None, out, n, Par::Seq),
+        |out| kernels::product::matmul_xwt(&xc, m, &w, k, n, None, out, Par::Seq),
+        |out| kernels::gemm::matmul_packed_rows(&x, stride, m, &packed, None, out, n, Par::Seq),
     );
     let flops = 2.0 * (m * n * k) as f64;
     println!(

@@ -8,7 +8,7 @@
 //! for ownership first) and the undo re-read them. With those passes gone, the kernel's own
 //! instructions bound it: each output value takes only 30 multiply-adds (one per hub layer) and
 //! then its rounding and store; on one thread it mixes K's 98 tokens as fast from rows kept hot
-//! as from the cache (`cargo run --release -p dit --example mix_time`). Here the AVX-512
+//! as from the cache (`cargo run --release -p kernels --example mix_time`). Here the AVX-512
 //! kernel keeps up to 16 output rows of 16 values in registers over all layers, undoes the
 //! rotation there, and can stream the results to memory (non-temporal stores: no read for
 //! ownership, no eviction of the cache that the next step reads).
@@ -29,8 +29,8 @@
 //! groups over each 16 channels, the rotation undone in registers); elsewhere a portable loop
 //! does.
 
-use crate::kernels::{Bf16Variant, Variant};
-use shm_types::dtype::{from_bf16, to_bf16, KvValues};
+use crate::table::{Bf16Variant, Variant};
+use kv_format::dtype::{from_bf16, to_bf16, KvValues};
 
 /// The undo of a pairwise rotation over one row, as two factors per value:
 /// `y[c] = s[c]·cos[c] + s[c ^ 1]·sin[c]` (see [`crate::rope::RopeTable::undo_factors`]).
@@ -190,7 +190,7 @@ pub fn mix_rows(
     out_stride: usize,
     stream: bool,
 ) {
-    let t = crate::kernels::table();
+    let t = crate::table::table();
     #[rustfmt::skip]
     mix_rows_on((t.mix, t.mix_bf16), a, x, x_stride, width, rot, out, out_stride, stream);
 }
@@ -870,7 +870,7 @@ pub fn add_head_scaled(out: &mut [f32], x: KvValues<'_>, w: &[f32], head_dim: us
     }
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     mix:
     /// [`add_head_scaled`] of f32 values.
     fn add_head_scaled_f32 / add_head_scaled_f32_on(out: &mut [f32], x: &[f32], w: &[f32], head_dim: usize) {
@@ -883,7 +883,7 @@ crate::kernels::multiversion! {
     }
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     mix:
     /// [`add_head_scaled`] of bf16 values (the high half of an f32: widened by a shift).
     fn add_head_scaled_bf16 / add_head_scaled_bf16_on(out: &mut [f32], x: &[u16], w: &[f32], head_dim: usize) {

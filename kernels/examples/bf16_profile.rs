@@ -1,7 +1,7 @@
 //! One bf16 product shape on one kernel, repeated, for a profiler:
 //! `perf record -- target/release/examples/bf16_profile 98 3072 3072 amx [reps] [threads]`.
-use dit::bf16::{matmul_bf16_on, PackedBf16};
-use dit::kernels::Bf16Variant;
+use kernels::bf16::{matmul_bf16_on, PackedBf16};
+use kernels::table::Bf16Variant;
 
 fn main() {
     let a: Vec<String> = std::env::args().collect();
@@ -17,7 +17,7 @@ fn main() {
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build_global();
-    let par = dit::par(threads);
+    let par = kernels::par(threads);
     let x: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.01).sin()).collect();
     let w: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.013).cos()).collect();
     let bw = PackedBf16::from_f32(&w, n, k);

@@ -1,9 +1,9 @@
 //! The docking's layer mix alone at the paper shape (24 rows, 30 layers, 3072 channels, 98
 //! tokens of K) on one thread: from one token's rows kept hot, and from a whole cache, for bf16
 //! and f32 coefficients over a bf16 cache and f32 coefficients over an f32 one.
-//! `cargo run --release -p dit --example mix_time`
-use dit::mix::{mix_rows, MixOut, MixWeights};
-use shm_types::dtype::{from_bf16, to_bf16, KvValues};
+//! `cargo run --release -p kernels --example mix_time`
+use kernels::mix::{mix_rows, MixOut, MixWeights};
+use kv_format::dtype::{from_bf16, to_bf16, KvValues};
 use std::time::Instant;
 
 fn main() {
@@ -20,7 +20,7 @@ fn main() {
         .collect();
     let x_f32: Vec<f32> = x.iter().map(|&b| from_bf16(b)).collect();
     let stride = rows * dv + 32;
-    let mut out = dit::simd::HugePageBuf::<u16>::zeros(s * stride);
+    let mut out = kernels::simd::HugePageBuf::<u16>::zeros(s * stride);
     let cases: [(&str, &MixWeights, bool); 3] = [
         ("bf16 cache, bf16 A", &w_bf16, true),
         ("bf16 cache, f32 A", &w_f32, true),

@@ -293,7 +293,7 @@ fn dispatch(
         bias,
         (out, out_stride),
         par,
-        crate::kernels::table().products,
+        crate::table::table().products,
     );
 }
 
@@ -307,7 +307,7 @@ enum XIn<'a> {
 }
 
 /// Which micro-kernel computes the tiles: the table's `products` family.
-type Kernel = crate::kernels::Variant;
+type Kernel = crate::table::Variant;
 
 /// [`matmul_packed`] for `rows, in_dim, out_dim > 0` with a chosen kernel; `out` with its row
 /// stride (at least `rows - 1` strides and `out_dim` values, checked by the callers).

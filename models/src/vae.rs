@@ -9,36 +9,12 @@
 //! Upstream: Wan2.2's `Encoder3d.forward` and `WanVAE_.encode` (`wan/modules/vae2_2.py`) on a
 //! single frame (the first chunk of a video, so the temporal `time_conv`s are never reached).
 
-use crate::act::silu_inplace;
-use crate::linear::matmul_xwt;
-use crate::{Init, Par, WeightError, WeightSource};
+use checkpoint::{Init, WeightError, WeightSource};
+use kernels::act::silu_inplace;
+use kernels::product::matmul_xwt;
+use kernels::Par;
+pub use model_config::vae::Config;
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
-
-/// The encoder's dimensions: the `[hub.vae]` table of a pipeline file (DESIGN §5.6 and §7).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Config {
-    pub dim: usize,
-    pub z_dim: usize,
-    pub dim_mult: Vec<usize>,
-    pub num_res_blocks: usize,
-    pub temporal_downsample: Vec<bool>,
-}
-
-impl Config {
-    /// Wan2.2's encoder: `_video_vae`'s defaults in `wan/modules/vae2_2.py` (dim 160, z_dim 48,
-    /// dim_mult [1, 2, 4, 4], 2 residual blocks, temporal downsampling [False, True, True]).
-    pub fn wan22() -> Self {
-        Self {
-            dim: 160,
-            z_dim: 48,
-            dim_mult: vec![1, 2, 4, 4],
-            num_res_blocks: 2,
-            temporal_downsample: vec![false, true, true],
-        }
-    }
-}
 
 /// Wan2.2's per-channel latent statistics (DESIGN §10), used unless the weights file has
 /// `latents_mean` / `latents_std`.
@@ -159,8 +135,8 @@ fn gemm_channels_last(
     out: &mut [f32],
     par: Par,
 ) {
-    use crate::faer::linalg::matmul::matmul;
-    use crate::faer::{Accum, MatMut, MatRef};
+    use kernels::faer::linalg::matmul::matmul;
+    use kernels::faer::{Accum, MatMut, MatRef};
     let out = &mut out[..p * o];
     out.par_chunks_mut(o)
         .with_min_len(1024)
@@ -169,7 +145,7 @@ fn gemm_channels_last(
     let lhs = MatRef::from_row_major_slice(w, o, k);
     let rhs = MatRef::from_column_major_slice(&x[..p * k], k, p);
     matmul(dst, Accum::Add, lhs, rhs, 1.0f32, par);
-    crate::simd::clear_upper_state();
+    kernels::simd::clear_upper_state();
 }
 
 /// A convolution of a causal 3D conv (or a 2D conv) on one frame, as a GEMM.
@@ -179,7 +155,7 @@ pub struct Conv2d {
     pub weight: Vec<f32>,
     /// The same weight packed for the bf16 products, when the source's precision is bf16
     /// (DESIGN §11): the convolution is then im2col and one bf16 product.
-    pub packed: Option<crate::bf16::PackedBf16>,
+    pub packed: Option<kernels::bf16::PackedBf16>,
     pub bias: Vec<f32>,
     pub in_c: usize,
     pub out_c: usize,
@@ -239,7 +215,7 @@ impl Conv2d {
             crate::Precision::F32 => (weight, None),
             crate::Precision::Bf16 => (
                 Vec::new(),
-                Some(crate::bf16::PackedBf16::from_f32(
+                Some(kernels::bf16::PackedBf16::from_f32(
                     &weight,
                     out_c,
                     k * k * in_c,
@@ -289,7 +265,7 @@ impl Conv2d {
             match &self.packed {
                 Some(p) => {
                     let o = self.out_c;
-                    crate::bf16::matmul_bf16(x, c, n, p, Some(&self.bias), out, o, par)
+                    kernels::bf16::matmul_bf16(x, c, n, p, Some(&self.bias), out, o, par)
                 }
                 None => gemm_channels_last(x, n, c, &self.weight, self.out_c, &self.bias, out, par),
             }
@@ -314,7 +290,7 @@ impl Conv2d {
         };
         if let Some(packed) = &self.packed {
             // im2col rows gathered from x straight into the bf16 product's tiles: no f32 copy.
-            let fill = |rt: usize, tile: &mut crate::bf16::RowTile<'_>| {
+            let fill = |rt: usize, tile: &mut kernels::bf16::RowTile<'_>| {
                 for i in 0..16 {
                     let p = rt * 16 + i;
                     if p >= n {
@@ -332,7 +308,7 @@ impl Conv2d {
                 }
             };
             let o = self.out_c;
-            crate::bf16::matmul_bf16_gather(n, fill, packed, Some(&self.bias), (out, o), par);
+            kernels::bf16::matmul_bf16_gather(n, fill, packed, Some(&self.bias), (out, o), par);
             return;
         }
         let cols = &mut cols[..n * row_len];
@@ -374,8 +350,8 @@ impl Conv2d {
         out: &mut [f32],
         par: Par,
     ) -> bool {
-        use crate::faer::linalg::matmul::matmul;
-        use crate::faer::{Accum, MatMut, MatRef};
+        use kernels::faer::linalg::matmul::matmul;
+        use kernels::faer::{Accum, MatMut, MatRef};
         let (k, c, o) = (self.k, self.in_c, self.out_c);
         let pad = k / 2;
         let (hp, wp) = (h + 2 * pad, w + 2 * pad);
@@ -407,7 +383,7 @@ impl Conv2d {
                 matmul(dst, Accum::Add, lhs, rhs, 1.0f32, par);
             }
         }
-        crate::simd::clear_upper_state();
+        kernels::simd::clear_upper_state();
         for y in 0..h {
             out[y * w * o..(y + 1) * w * o].copy_from_slice(&wide[y * wp * o..][..w * o]);
         }
@@ -742,7 +718,7 @@ impl VaeEncoder {
             mean,
             std,
             image,
-            par: crate::par(threads),
+            par: kernels::par(threads),
             bufs: std::array::from_fn(|_| vec![0.0; act]),
             cols: vec![0.0; cols],
             // q, k, v and vᵀ (each pixels × c) and the scores (pixels²).
@@ -925,7 +901,7 @@ impl AttentionBlock {
         let scale = 1.0 / (c as f32).sqrt();
         scores
             .par_chunks_mut(p)
-            .for_each(|row| crate::act::softmax_rows(row, p, scale));
+            .for_each(|row| kernels::act::softmax_rows(row, p, scale));
         matmul_xwt(scores, p, vt, p, c, None, &mut t[..p * c], par);
         self.proj.forward(t, h, w, &mut [], out, par);
         add(&mut out[..p * c], &x[..p * c]);

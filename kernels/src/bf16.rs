@@ -16,8 +16,8 @@
 //! contiguous run of `kc × 32` bf16 (256 KiB at `kc` = 4096, so it stays in L2 while every row
 //! group reuses it), read as one stream by the thread that owns the block.
 
-use crate::kernels::Bf16Variant;
 use crate::simd::HugePageBuf;
+use crate::table::Bf16Variant;
 use faer::Par;
 use rayon::prelude::*;
 
@@ -38,7 +38,7 @@ const TILE: usize = 512;
 const PARALLEL_MIN_FLOPS: f64 = 4.0e6;
 
 /// The one bf16 rounding and widening, shared with the KV cache's writers and readers.
-pub use shm_types::dtype::{from_bf16, to_bf16};
+pub use kv_format::dtype::{from_bf16, to_bf16};
 
 /// `src` rounded to bf16 (to nearest, ties to even; NaN stays NaN) into `dst`, the bits of
 /// [`to_bf16`] exactly: the hub's stores of a layer's K and V into a bf16 KV cache. On AVX-512
@@ -47,7 +47,7 @@ pub use shm_types::dtype::{from_bf16, to_bf16};
 /// cores, later: no line is read for ownership first, none evicts the hub's working set); fenced
 /// before returning.
 pub fn store_bf16(src: &[f32], dst: &mut [u16]) {
-    store_bf16_on(crate::kernels::table().mix, src, dst)
+    store_bf16_on(crate::table::table().mix, src, dst)
 }
 
 /// [`store_bf16`] split over rayon's pool in 64 KiB pieces where `par` has several threads.
@@ -63,7 +63,7 @@ pub fn store_bf16_par(src: &[f32], dst: &mut [u16], par: Par) {
 }
 
 /// [`store_bf16`] on `variant` (the portable loop where the CPU lacks it).
-pub fn store_bf16_on(variant: crate::kernels::Variant, src: &[f32], dst: &mut [u16]) {
+pub fn store_bf16_on(variant: crate::table::Variant, src: &[f32], dst: &mut [u16]) {
     assert_eq!(
         src.len(),
         dst.len(),
@@ -73,7 +73,7 @@ pub fn store_bf16_on(variant: crate::kernels::Variant, src: &[f32], dst: &mut [u
     );
     #[cfg(target_arch = "x86_64")]
     {
-        if variant == crate::kernels::Variant::Avx512
+        if variant == crate::table::Variant::Avx512
             && variant.available()
             && std::arch::is_x86_feature_detected!("avx512bw")
         {
@@ -83,7 +83,7 @@ pub fn store_bf16_on(variant: crate::kernels::Variant, src: &[f32], dst: &mut [u
             crate::simd::clear_upper_state();
             return;
         }
-        if variant == crate::kernels::Variant::Avx2 && variant.available() {
+        if variant == crate::table::Variant::Avx2 && variant.available() {
             // SAFETY: AVX2 is present (checked just above); the slices have equal lengths.
             unsafe { store_bf16_avx2(src, dst) };
             crate::simd::clear_upper_state();
@@ -91,7 +91,7 @@ pub fn store_bf16_on(variant: crate::kernels::Variant, src: &[f32], dst: &mut [u
         }
     }
     let _ = variant;
-    shm_types::dtype::round_into(src, dst);
+    kv_format::dtype::round_into(src, dst);
 }
 
 /// 16 f32 rounded to bf16 as [`to_bf16`] rounds them, each in the low 16 bits of its 32-bit lane
@@ -151,7 +151,7 @@ unsafe fn store_bf16_avx512(src: &[f32], dst: &mut [u16]) {
     let n = src.len();
     // Scalar up to the first 64-byte line of dst, so that the body's stores stream.
     let head = dst.as_ptr().align_offset(64).min(n);
-    shm_types::dtype::round_into(&src[..head], &mut dst[..head]);
+    kv_format::dtype::round_into(&src[..head], &mut dst[..head]);
     let body = (n - head) / 32 * 32;
     // SAFETY: head <= n: at most one past the end of both slices.
     let (sp, dp) = unsafe { (src.as_ptr().add(head), dst.as_mut_ptr().add(head)) };
@@ -171,7 +171,7 @@ unsafe fn store_bf16_avx512(src: &[f32], dst: &mut [u16]) {
     }
     _mm_sfence();
     let done = head + body;
-    shm_types::dtype::round_into(&src[done..], &mut dst[done..]);
+    kv_format::dtype::round_into(&src[done..], &mut dst[done..]);
 }
 
 /// [`store_bf16_avx512`] in 8-lane registers: the same rounding in integer lanes, one pack and one
@@ -185,7 +185,7 @@ unsafe fn store_bf16_avx2(src: &[f32], dst: &mut [u16]) {
     use std::arch::x86_64::*;
     let n = src.len();
     let head = dst.as_ptr().align_offset(64).min(n);
-    shm_types::dtype::round_into(&src[..head], &mut dst[..head]);
+    kv_format::dtype::round_into(&src[..head], &mut dst[..head]);
     let body = (n - head) / 16 * 16;
     // SAFETY: head <= n: at most one past the end of both slices.
     let (sp, dp) = unsafe { (src.as_ptr().add(head), dst.as_mut_ptr().add(head)) };
@@ -203,7 +203,7 @@ unsafe fn store_bf16_avx2(src: &[f32], dst: &mut [u16]) {
     }
     _mm_sfence();
     let done = head + body;
-    shm_types::dtype::round_into(&src[done..], &mut dst[done..]);
+    kv_format::dtype::round_into(&src[done..], &mut dst[done..]);
 }
 
 /// W `[out_dim, in_dim]` as bf16 in the layout of the module doc.
@@ -342,7 +342,7 @@ pub fn matmul_bf16(
     out_stride: usize,
     par: Par,
 ) {
-    let variant = crate::kernels::table().products_bf16;
+    let variant = crate::table::table().products_bf16;
     #[rustfmt::skip]
     matmul_bf16_on(variant, x, x_stride, rows, w, bias, out, out_stride, par);
 }
@@ -434,7 +434,7 @@ fn for_each_run(i: usize, k0: usize, n: usize, mut f: impl FnMut(usize, usize, u
     }
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     products:
     /// [`RowTile::put`] (at the width of the table's products).
         fn put_run / put_run_on(dst: &mut [u16], i: usize, k0: usize, values: &[f32]) {
@@ -446,7 +446,7 @@ crate::kernels::multiversion! {
     }
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     products:
     /// `out = acc + b` (or `acc`) over one row's columns (at the width of the table's products).
     fn add_bias_row / add_bias_row_on(out: &mut [f32], acc: &[f32], bias: Option<&[f32]>) {
@@ -480,7 +480,7 @@ pub fn matmul_bf16_gather(
         fill(rt, &mut tile);
         tile.zero_padding(present, k, w.k_pad);
     };
-    let variant = crate::kernels::table().products_bf16;
+    let variant = crate::table::table().products_bf16;
     let mut outs = [Out {
         w,
         bias,
@@ -503,7 +503,7 @@ pub fn matmul_bf16_bits(
     (out, out_stride): (&mut [f32], usize),
     par: Par,
 ) {
-    let variant = crate::kernels::table().products_bf16;
+    let variant = crate::table::table().products_bf16;
     matmul_bf16_bits_on(
         variant,
         (x_bits, x_stride),
@@ -595,7 +595,7 @@ pub struct Out<'a> {
 /// Several products of one x (the q, k and v projections of one normed input): x is rounded
 /// and packed once, then each weight runs over it. Every weight must have x's `in_dim`.
 pub fn matmul_bf16_shared(x: &[f32], x_stride: usize, rows: usize, outs: &mut [Out<'_>], par: Par) {
-    let variant = crate::kernels::table().products_bf16;
+    let variant = crate::table::table().products_bf16;
     shared_on(variant, x, x_stride, rows, outs, par);
 }
 

@@ -403,12 +403,12 @@ macro_rules! multiversion {
         $(#[$m])*
         #[allow(dead_code)]
         $vis fn $name($($arg: $ty),*) {
-            $on($crate::kernels::table().$family, $($arg),*)
+            $on($crate::table::table().$family, $($arg),*)
         }
 
         /// The same kernel on variant `variant` (the portable body where the CPU lacks it).
         #[allow(dead_code)]
-        $vis fn $on(variant: $crate::kernels::Variant, $($arg: $ty),*) {
+        $vis fn $on(variant: $crate::table::Variant, $($arg: $ty),*) {
             #[inline(always)]
             fn generic($($arg: $ty),*) $body
             /// # Safety
@@ -427,12 +427,12 @@ macro_rules! multiversion {
             }
             #[cfg(target_arch = "x86_64")]
             {
-                if variant == $crate::kernels::Variant::Avx512 && variant.available() {
+                if variant == $crate::table::Variant::Avx512 && variant.available() {
                     // SAFETY: the CPU has AVX-512F (`available` checked it just above).
                     unsafe { avx512($($arg),*) };
                     return;
                 }
-                if variant == $crate::kernels::Variant::Avx2 && variant.available() {
+                if variant == $crate::table::Variant::Avx2 && variant.available() {
                     // SAFETY: the CPU has AVX2 and FMA (`available` checked it just above).
                     unsafe { avx2($($arg),*) };
                     return;

@@ -1,8 +1,8 @@
 //! Norms over the last axis (DESIGN §4). Statistics accumulate in f64, over 8 independent lanes
 //! (a sum folded value by value is one dependency chain and does not vectorize), and every pass
-//! runs AVX-512 wide where the CPU has it (the `norms` family of [`crate::kernels`]).
+//! runs AVX-512 wide where the CPU has it (the `norms` family of [`crate::table`]).
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     norms:
     /// LayerNorm without affine: `(x − mean) / sqrt(var + eps)` per row of `dim`.
     pub fn layer_norm / layer_norm_on(x: &[f32], out: &mut [f32], dim: usize, eps: f64) {
@@ -15,7 +15,7 @@ crate::kernels::multiversion! {
     }
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     norms:
     /// LayerNorm with affine: `LN(x)·w + b`.
     pub fn layer_norm_affine / layer_norm_affine_on(x: &[f32], out: &mut [f32], dim: usize, eps: f64, w: &[f32], b: &[f32]) {
@@ -28,7 +28,7 @@ crate::kernels::multiversion! {
     }
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     norms:
     /// Modulated LayerNorm: `LN(x)·(1 + scale) + shift` (no affine; DESIGN §5.1).
     pub fn layer_norm_modulated / layer_norm_modulated_on(
@@ -70,7 +70,7 @@ fn moments(x: &[f32], eps: f64) -> (f64, f64) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
-crate::kernels::multiversion! {
+crate::table::multiversion! {
     norms:
     /// RMSNorm over the full width, in place: `x / sqrt(mean(x²) + eps) · w`.
     pub fn rms_norm_inplace / rms_norm_inplace_on(x: &mut [f32], dim: usize, eps: f64, w: &[f32]) {

@@ -1,0 +1,17 @@
+//! Weight files as the models read them (DESIGN §6, §12): the [`WeightSource`] every model loads
+//! from, the checkpoint store (memory-mapped safetensors, sharded or not, and PyTorch zip files
+//! through [`torch`]; F32, BF16, F16; several merged, renamed from diffusers names), the seeded
+//! default init used when there is no weights file, the writers, and the published layouts.
+//!
+//! - [`weights`]: the sources, the store, the writers;
+//! - [`torch`]: PyTorch's zip format and its pickle, read without Python;
+//! - [`names`]: diffusers ↔ native Wan tensor names;
+//! - [`published`]: the published checkpoints' prefixes and files (Wan2.2, Fast-WAM, Faster-WAM).
+
+pub mod names;
+pub mod published;
+pub mod torch;
+pub mod weights;
+
+pub use model_config::Precision;
+pub use weights::{Checkpoint, Dtype, Init, Seeded, WeightError, WeightSource, WithPrecision};

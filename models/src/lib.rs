@@ -1,0 +1,17 @@
+//! The networks, each loaded once from a weight source and run into preallocated buffers on the
+//! kernels (DESIGN §5): the hub's Wan2.2-TI2V-5B DiT over the conditioning frame and the Wan2.2
+//! VAE encoder, and the layers they and the heads are built of.
+//!
+//! - [`linear`]: `Linear(x) = x·Wᵀ + b`, W of either precision behind one type;
+//! - [`modules`]: the time and text embeddings, the attention projections, the FFN;
+//! - [`block`]: the one Wan2.2 DiT block forward of the hub, MoT and the action head;
+//! - [`wan`]: the hub's DiT, writing every layer's K and V straight into the KV payload;
+//! - [`vae`]: the Wan2.2 VAE encoder.
+
+pub mod block;
+pub mod linear;
+pub mod modules;
+pub mod vae;
+pub mod wan;
+
+pub use linear::{Linear, Precision};

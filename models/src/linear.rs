@@ -1,0 +1,159 @@
+//! `Linear(x) = x·Wᵀ + b` with W given `[out, in]` as in PyTorch, into a preallocated output,
+//! loaded from a weight source at the source's precision.
+//!
+//! [`Linear`] keeps W as a [`Weight`]: packed once at load for the kernel of its precision.
+
+use checkpoint::{Init, WeightError, WeightSource};
+use kernels::product::{matmul_shared, Product, Weight};
+use kernels::Par;
+pub use model_config::Precision;
+
+/// Loads W: tensor `name` of `shape` (its elements `[out_dim, in_dim]` row-major, e.g. a
+/// convolution's `[out, in, kt, kh, kw]`) at the source's precision: as bf16 the tensor comes
+/// as bf16 bits (a BF16 file's as they are), so no f32 copy of it is ever made.
+pub fn load_weight(
+    w: &mut dyn WeightSource,
+    name: &str,
+    shape: &[usize],
+    (out_dim, in_dim): (usize, usize),
+    init: Init,
+) -> Result<Weight, WeightError> {
+    debug_assert_eq!(shape.iter().product::<usize>(), out_dim * in_dim);
+    Ok(match w.precision() {
+        Precision::F32 => Weight::pack(
+            &w.tensor(name, shape, init)?,
+            out_dim,
+            in_dim,
+            Precision::F32,
+        ),
+        Precision::Bf16 => {
+            Weight::from_bf16_bits(&w.tensor_bf16(name, shape, init)?, out_dim, in_dim)
+        }
+    })
+}
+
+/// A dense layer.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    /// W `[out_dim, in_dim]`, packed for the product (it carries both dimensions).
+    pub weight: Weight,
+    pub bias: Option<Vec<f32>>,
+}
+
+impl Linear {
+    /// An f32 layer from W `[out_dim, in_dim]` row-major and an optional bias `[out_dim]`.
+    pub fn new(weight: &[f32], bias: Option<Vec<f32>>, in_dim: usize, out_dim: usize) -> Self {
+        Self::with_precision(weight, bias, in_dim, out_dim, Precision::F32)
+    }
+
+    /// [`Linear::new`] at `precision`.
+    pub fn with_precision(
+        weight: &[f32],
+        bias: Option<Vec<f32>>,
+        in_dim: usize,
+        out_dim: usize,
+        precision: Precision,
+    ) -> Self {
+        assert!(bias.as_ref().is_none_or(|b| b.len() == out_dim));
+        Self {
+            weight: Weight::pack(weight, out_dim, in_dim, precision),
+            bias,
+        }
+    }
+
+    pub fn in_dim(&self) -> usize {
+        self.weight.in_dim()
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.weight.out_dim()
+    }
+
+    /// Loads `<prefix>.weight [out, in]` (at the source's precision) and (with `bias`)
+    /// `<prefix>.bias [out]` (f32); seeded init is PyTorch's default (uniform ±1/sqrt(in) for
+    /// both).
+    pub fn load(
+        w: &mut dyn WeightSource,
+        prefix: &str,
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+    ) -> Result<Self, WeightError> {
+        let bound = 1.0 / (in_dim as f32).sqrt();
+        let weight = load_weight(
+            w,
+            &format!("{prefix}.weight"),
+            &[out_dim, in_dim],
+            (out_dim, in_dim),
+            Init::Uniform(bound),
+        )?;
+        let bias = if bias {
+            Some(w.tensor(&format!("{prefix}.bias"), &[out_dim], Init::Uniform(bound))?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias })
+    }
+
+    /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ + b`, no allocation.
+    pub fn forward(&self, x: &[f32], rows: usize, out: &mut [f32], par: Par) {
+        let (k, n) = (self.in_dim(), self.out_dim());
+        self.weight
+            .matmul_rows(x, k, rows, self.bias.as_deref(), out, n, par);
+    }
+
+    /// FLOPs of one forward over `rows` rows (multiply-adds count 2).
+    pub fn flops(&self, rows: usize) -> f64 {
+        2.0 * rows as f64 * self.in_dim() as f64 * self.out_dim() as f64
+    }
+}
+
+/// `out_i = x · W_iᵀ + b_i` for several layers of one input (the q, k, v projections), x packed
+/// once for all of them where their precision allows it ([`matmul_shared`]). Allocates nothing.
+pub fn forward_shared<const N: usize>(
+    x: &[f32],
+    rows: usize,
+    layers: [(&Linear, &mut [f32]); N],
+    par: Par,
+) {
+    matmul_shared(
+        x,
+        rows,
+        layers.map(|(l, out)| Product {
+            weight: &l.weight,
+            bias: l.bias.as_deref(),
+            out,
+        }),
+        par,
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matches_plain_loops() {
+        for (rows, i, o) in [(5, 7, 3), (40, 9, 70), (1, 4, 33)] {
+            check(rows, i, o);
+        }
+    }
+
+    fn check(rows: usize, i: usize, o: usize) {
+        let weight: Vec<f32> = (0..o * i).map(|v| (v as f32 * 0.37).sin()).collect();
+        let bias: Vec<f32> = (0..o).map(|c| c as f32 * 0.25 - 1.0).collect();
+        let l = Linear::new(&weight, Some(bias.clone()), i, o);
+        let x: Vec<f32> = (0..rows * i).map(|v| (v as f32 * 0.11).cos()).collect();
+        let mut out = vec![0.0; rows * o];
+        l.forward(&x, rows, &mut out, Par::Seq);
+        for r in 0..rows {
+            for c in 0..o {
+                let want: f64 = (0..i)
+                    .map(|k| f64::from(x[r * i + k]) * f64::from(weight[c * i + k]))
+                    .sum::<f64>()
+                    + f64::from(bias[c]);
+                assert!((f64::from(out[r * o + c]) - want).abs() < 1e-5);
+            }
+        }
+    }
+}
