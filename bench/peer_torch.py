@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """PyTorch peer for `wamctl bench`: the paper-width Wan block, the DoT action head written from
-DESIGN §5.1-§5.3 and the released Faster-WAM head written from §13, in f32 and in bf16, on 2 CPU threads, timed alternately with this project's own
+docs/design.md §5.1-§5.3 and the released Faster-WAM head written from §13, in f32 and in bf16, on 2 CPU threads, timed alternately with this project's own
 stages (`wamctl bench peer`, which prints the same stages as JSON).
 
 Not part of CI or the tests (PyTorch is a ~5 GB install). Run from the repository root:
@@ -26,7 +26,7 @@ import torch.nn.functional as F
 torch.set_num_threads(2)
 torch.manual_seed(0)
 
-# The paper shape (DESIGN §7, §9): hub dim 3072, ffn 14336, 24 x 128 heads, 98 tokens (grid 1 x 7
+# The paper shape (docs/design.md §7, §9): hub dim 3072, ffn 14336, 24 x 128 heads, 98 tokens (grid 1 x 7
 # x 14), 129 context rows (128 prompt rows + proprio); the action head dim 1024, ffn 4096, width
 # 24 x 128, horizon 32, 30 hub layers, 10 steps.
 DIM, FFN, HEADS, HD, S, CTX = 3072, 14336, 24, 128, 98, 129
@@ -86,7 +86,7 @@ def attention(q, k, v, heads):
 
 
 class Block(torch.nn.Module):
-    """DESIGN §5.1 step 4 (one Wan block, prompt K/V cached), or §5.3's action block (no cross)."""
+    """docs/design.md §5.1 step 4 (one Wan block, prompt K/V cached), or §5.3's action block (no cross)."""
 
     def __init__(self, dim, width, ffn, cross):
         super().__init__()
@@ -121,7 +121,7 @@ class Block(torch.nn.Module):
 
 
 class ActionSampler(torch.nn.Module):
-    """DESIGN §5.3's action expert (one block, as the paper preset's L_a = 1) and its shift-5 Euler
+    """docs/design.md §5.3's action expert (one block, as the paper preset's L_a = 1) and its shift-5 Euler
     sampler over fused video keys and values."""
 
     def __init__(self):
@@ -146,7 +146,7 @@ class ActionSampler(torch.nn.Module):
 
 
 class ActionHead(ActionSampler):
-    """DESIGN §5.2 (fast path: mix layers, undo 3D RoPE once, project per head) and §5.3."""
+    """docs/design.md §5.2 (fast path: mix layers, undo 3D RoPE once, project per head) and §5.3."""
 
     def __init__(self):
         super().__init__()
@@ -174,7 +174,7 @@ class ActionHead(ActionSampler):
 
 
 class ReleasedHead(ActionSampler):
-    """The released Faster-WAM (DESIGN §13): Lite KV-Fusion, per head a softmax over the layers of
+    """The released Faster-WAM (docs/design.md §13): Lite KV-Fusion, per head a softmax over the layers of
     `lite_kv_fusion_logits [H, L_v, L_a]` in f32, cast to the cache's dtype, the mix of K and V
     per head, the 3D rotation undone on the mixed keys (retracted_1d; the action's position 0 has
     phase 1), then §5.3's block and sampler."""

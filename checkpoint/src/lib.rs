@@ -1,4 +1,4 @@
-//! Weight files as the models read them (DESIGN §6, §12): the [`WeightSource`] every model loads
+//! Weight files as the models read them (docs/design.md §6, §12): the [`WeightSource`] every model loads
 //! from, the checkpoint store (memory-mapped safetensors, sharded or not, and PyTorch zip files
 //! through [`torch`]; F32, BF16, F16; several merged, renamed from diffusers names), the seeded
 //! default init used when there is no weights file, the writers, and the published layouts.

@@ -1,4 +1,4 @@
-//! Tensor namings of the published checkpoints (DESIGN §12): Wan2.2's native names, which every
+//! Tensor namings of the published checkpoints (docs/design.md §12): Wan2.2's native names, which every
 //! loader here asks for, and the Diffusers release's (`WanTransformer3DModel`,
 //! `AutoencoderKLWan`), mapped onto them name by name. The mappings run both ways so that a test
 //! can check them against the full published tensor lists.
@@ -102,7 +102,7 @@ pub fn vae_naming<'a>(names: impl IntoIterator<Item = &'a str>) -> Result<Option
     detect(names, vae_marker, "VAE")
 }
 
-/// Native → diffusers pieces of the DiT, in DESIGN §12's order (applied to dotted segments).
+/// Native → diffusers pieces of the DiT, in docs/design.md §12's order (applied to dotted segments).
 const DIT_PAIRS: [(&str, &str); 18] = [
     (
         "time_embedding.0.",

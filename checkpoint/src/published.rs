@@ -1,4 +1,4 @@
-//! The published checkpoints (DESIGN §12) opened as the loaders ask for them: every tensor under
+//! The published checkpoints (docs/design.md §12) opened as the loaders ask for them: every tensor under
 //! its native Wan2.2 name, whatever file it came in.
 //!
 //! - the DiT ([`open_dit`]): native or diffusers names (detected; a mix is an error), one file,
@@ -203,7 +203,7 @@ pub fn count_blocks(c: &Checkpoint, prefix: &str) -> Result<usize, String> {
 
 /// The name a Faster-WAM policy's readout weight `name` has in the action head's file: its
 /// `mot.lite_kv_fusion_logits` and `mot.k_fused_norm.{j}.weight` sit beside the experts, at the
-/// top of `mot` (DESIGN §13), and lose the `mot.`; `None` for every other name.
+/// top of `mot` (docs/design.md §13), and lose the `mot.`; `None` for every other name.
 pub fn readout_weight_name(name: &str) -> Option<&str> {
     let rest = name.strip_prefix("mot.")?;
     (rest.starts_with("lite_kv_fusion_logits") || rest.starts_with("k_fused_norm.")).then_some(rest)

@@ -1,7 +1,7 @@
 //! Weights: a memory-mapped checkpoint store ([`Checkpoint`]: safetensors as one file, a sharded
 //! checkpoint's `*.safetensors.index.json` or a directory of shards, and torch `.pt`/`.pth` zip
 //! files; several merged; tensors renamed from other namings; F32, BF16 or F16 on disk) and the
-//! seeded default init used when there is no weights file (DESIGN §6, §12).
+//! seeded default init used when there is no weights file (docs/design.md §6, §12).
 
 use safetensors::tensor::{Metadata, TensorInfo};
 use safetensors::SafeTensors;
@@ -82,7 +82,7 @@ pub trait WeightSource {
     }
 }
 
-/// A source whose layers load at `precision` (DESIGN §11): the processes wrap their weight
+/// A source whose layers load at `precision` (docs/design.md §11): the processes wrap their weight
 /// source in it with their `precision` key.
 pub struct WithPrecision<'a> {
     pub inner: &'a mut dyn WeightSource,
@@ -364,7 +364,7 @@ impl Checkpoint {
         let mut tensors: Vec<(String, Entry)> = Vec::new();
         if mmap.starts_with(b"PK") {
             let t = crate::torch::parse(&mmap).map_err(corrupt)?;
-            // A released Faster-WAM policy's `model_options` (DESIGN §13), as metadata
+            // A released Faster-WAM policy's `model_options` (docs/design.md §13), as metadata
             // `model_options.<key>` (strings as they are, booleans `true`/`false`).
             self.metadata.extend(crate::torch::model_options(&t.root));
             for (name, tensor) in t.tensors {

@@ -1,4 +1,4 @@
-//! The docking interface (DESIGN §5.2): KV-Fusion and video–action RoPE realignment, for any
+//! The docking interface (docs/design.md §5.2): KV-Fusion and video–action RoPE realignment, for any
 //! head that wants the hub's cache in its own feature space.
 //!
 //! Literal definition, per head layer j = 0..L_a−1 (the reference every fast path is tested
@@ -223,7 +223,7 @@ pub struct Dock {
     pub w_k: Vec<Weight>,
     pub w_v: Vec<Weight>,
     /// `[H_a, L_a, L_v]` (one-hot on the last layer for `final_layer`), as `[H_a·L_a, L_v]`
-    /// rows; bf16 at bf16 precision (a weight of the mix's product, DESIGN §11).
+    /// rows; bf16 at bf16 precision (a weight of the mix's product, docs/design.md §11).
     pub layer_mix: MixWeights,
     /// `[L_a, D'_a]`.
     pub norm_k: Vec<f32>,
@@ -520,7 +520,7 @@ impl Dock {
         }
     }
 
-    /// The literal definition, in the order of DESIGN §5.2 (allocates: a reference, not a hot path).
+    /// The literal definition, in the order of docs/design.md §5.2 (allocates: a reference, not a hot path).
     pub fn fuse_literal(&self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
         let (s, dv, da, d) = (
             self.tokens(),

@@ -1,6 +1,6 @@
 //! The dock process of a head with `dock_at = "hub"` (`head-worker serve --head NAME --dock`,
 //! process `dock-NAME`, beside the hub): it reads the hub's whole cache in place, runs the head's
-//! docking on it ([`DockedHead::dock`]: layer mix, projections, key norm, re-rotation; DESIGN
+//! docking on it ([`DockedHead::dock`]: layer mix, projections, key norm, re-rotation; docs/design.md
 //! §5.2), and publishes the docked view, `L_a` layers of fused `[S_v, D'_a]` K̃ and Ṽ in f32, on
 //! `<ns>/heads/NAME/docked`, written straight into the loaned sample. The head reads that instead
 //! of the cache and runs the rest ([`DockedHead::forward_docked`]): the same output as docking

@@ -1,4 +1,4 @@
-//! The released Faster-WAM's readouts of the hub's cache (DESIGN §13): Lite KV-Fusion and the
+//! The released Faster-WAM's readouts of the hub's cache (docs/design.md §13): Lite KV-Fusion and the
 //! final layer, and the model options that name them.
 //!
 //! **Lite KV-Fusion**, per action layer j and per head h (the action expert has the hub's heads
@@ -41,7 +41,7 @@ pub enum Readout {
     LiteKvFusion,
     /// The authors' final-layer readout: the last layer's K̂ and V as they are.
     FinalLayer,
-    /// The paper's full form (DESIGN §5.2): channel projections, raw layer weights, a key
+    /// The paper's full form (docs/design.md §5.2): channel projections, raw layer weights, a key
     /// norm; with the keys `fusion` and `rope_align`.
     KvFusion,
 }
@@ -118,7 +118,7 @@ pub fn anchor_view(head: usize, r: usize, views: usize) -> usize {
     }
 }
 
-/// The action queries' and keys' rotation of `position_interface = "lifted_3d"` (DESIGN §13),
+/// The action queries' and keys' rotation of `position_interface = "lifted_3d"` (docs/design.md §13),
 /// per token i of the horizon and per head h, in the hub's 3D split `(d_t, d_h, d_w)` of the
 /// head dim: the temporal pairs at the action's index i (`θ^(−2k/d_t)`, the video's frame
 /// frequencies); height pair r at `a_h·H − 0.5` and width pair r at `a_w·W − 0.5` times the

@@ -141,7 +141,7 @@ fn serve(
     Ok(())
 }
 
-/// `head-worker once`: one KV file in, the head's output file out (DESIGN §8).
+/// `head-worker once`: one KV file in, the head's output file out (docs/design.md §8).
 fn once(
     config: &std::path::Path,
     name: &str,

@@ -1,4 +1,4 @@
-//! The docking interface and the action head against literal references (DESIGN §5.2, §5.3).
+//! The docking interface and the action head against literal references (docs/design.md §5.2, §5.3).
 
 use checkpoint::{Init, WeightError, WeightSource, WithPrecision};
 use head_worker::dock::{Dock, DockConfig, Fusion};
@@ -76,7 +76,7 @@ fn as_bf16(shape: &KvShape, h: &KvHeader, payload: &[f32]) -> (KvHeader, Vec<u16
     (hb, bits)
 }
 
-/// `got` (from a bf16 cache) within 2e-2 of `want` (the same head from the f32 cache, DESIGN
+/// `got` (from a bf16 cache) within 2e-2 of `want` (the same head from the f32 cache, docs/design.md
 /// §11); at f32 precision also not equal to it: the head read the rounded values. (At bf16
 /// precision a product may round its input to the same bf16 values: a one-hot layer mix does.)
 fn assert_close_to_f32_cache(got: &[f32], want: &[f32], precision: Precision, what: &str) {
@@ -289,7 +289,7 @@ fn lin(w: &mut RandomSource, x: &[f64], rows: usize, name: &str, i: usize, o: us
 }
 
 /// The action queries' and keys' rotation `x [H, heads·hd]` in f64: 1D at positions 0..H−1,
-/// or with `lifted_3d` DESIGN §13's per-head angles on the hub's `grid`, written out here.
+/// or with `lifted_3d` docs/design.md §13's per-head angles on the hub's `grid`, written out here.
 fn action_rope(x: &mut [f64], c: &ActionConfig, grid: [usize; 3]) {
     let (heads, hd) = (c.num_heads, c.head_dim);
     if c.position_interface != Some(PositionInterface::Lifted3d) {
@@ -342,7 +342,7 @@ fn action_rope(x: &mut [f64], c: &ActionConfig, grid: [usize; 3]) {
     }
 }
 
-/// DESIGN §5.3 step by step, on fused K̃, Ṽ taken from the (already verified) literal docking.
+/// docs/design.md §5.3 step by step, on fused K̃, Ṽ taken from the (already verified) literal docking.
 fn reference_actions(
     c: &ActionConfig,
     fused_k: &[f32],
@@ -490,7 +490,7 @@ fn the_whole_head_matches_a_literal_f64_reference() {
     // Another frame first: nothing of it (the packed video keys) may leak into the next.
     let (h0, payload0) = random_kv(&hub, 7);
     let earlier = KvCacheView::new(&h0, hub.layout(), KvValues::F32(&payload0)).unwrap();
-    // DESIGN §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
+    // docs/design.md §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
     let cases = [(Fusion::KvFusion, true), (Fusion::FinalLayer, false)]
         .into_iter()
         .flat_map(|c| [1, 2].map(|t| (c, t)))
@@ -557,7 +557,7 @@ fn the_same_seed_and_frame_give_bit_identical_actions() {
     assert_ne!(a, run(6, &mut h), "another frame draws other noise");
 }
 
-// ---- the MoT baseline head (DESIGN §5.4) against its literal f64 reference -----------------------
+// ---- the MoT baseline head (docs/design.md §5.4) against its literal f64 reference -----------------------
 
 fn noise_mot() -> Vec<f32> {
     (0..12).map(|i| ((i as f32) * 0.9).cos()).collect()
@@ -794,7 +794,7 @@ fn the_mot_head_matches_a_literal_f64_reference() {
     assert!(e.contains("2 x 2 x 12") && e.contains("3 x 2 x 12"), "{e}");
 }
 
-// ---- the authors' readouts (DESIGN §13) against a literal f64 reference -------------------------
+// ---- the authors' readouts (docs/design.md §13) against a literal f64 reference -------------------------
 
 /// The released head's table at the tiny hub's heads (2 x 12), three steps, two action layers.
 fn tiny_released(readout: Readout, position: PositionInterface) -> ActionConfig {
@@ -808,7 +808,7 @@ fn tiny_released(readout: Readout, position: PositionInterface) -> ActionConfig 
     }
 }
 
-/// The 3D rotation of DESIGN §4 undone in f64 on every `[S_v, D']` row block of `k`.
+/// The 3D rotation of docs/design.md §4 undone in f64 on every `[S_v, D']` row block of `k`.
 fn undo_rope3d(k: &mut [f64], hub: &KvShape) {
     let [gf, gh, gw] = hub.grid.map(|g| g as usize);
     let (heads, d) = (hub.num_heads as usize, hub.head_dim as usize);
@@ -842,7 +842,7 @@ fn undo_rope3d(k: &mut [f64], hub: &KvShape) {
     }
 }
 
-/// The readout of DESIGN §13 written out: per head the softmax over the layers of
+/// The readout of docs/design.md §13 written out: per head the softmax over the layers of
 /// `lite_kv_fusion_logits[h, ℓ, j]` (in f64, each weight rounded as the precision holds it),
 /// the mix of K̂ and V, the retraction; or the last layer as it is.
 fn reference_readout(
@@ -1170,7 +1170,7 @@ fn released_options_are_checked_against_the_hub_and_the_seven() {
     .is_none());
 }
 
-/// The released layout (DESIGN §13) as it is: the fixture's Faster-WAM `.pt`, its action expert,
+/// The released layout (docs/design.md §13) as it is: the fixture's Faster-WAM `.pt`, its action expert,
 /// its logits and its `model_options`.
 #[test]
 fn the_released_checkpoint_loads_as_it_is() {

@@ -1,6 +1,6 @@
 //! The docking at the paper shape (L_v = 30, S_v = 98, D'_v = 3072; the action head's 24 x 128,
-//! L_a = 1), fast path against the literal definition of DESIGN §5.2, in both precisions: f32 to
-//! 1e-4 (the fast path reorders exact linear maps), bf16 to 2e-2 (DESIGN §11; the two paths
+//! L_a = 1), fast path against the literal definition of docs/design.md §5.2, in both precisions: f32 to
+//! 1e-4 (the fast path reorders exact linear maps), bf16 to 2e-2 (docs/design.md §11; the two paths
 //! round different intermediates: the mixed rows on the fast path, each layer's rows on the
 //! literal one); each from an f32 and from a bf16 cache (the same values rounded: both paths
 //! read the bf16 values exactly, so the tolerances stay).

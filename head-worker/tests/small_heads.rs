@@ -20,7 +20,7 @@ fn hub() -> KvShape {
     }
 }
 
-/// The tolerance of each precision against the f64 reference (DESIGN §11).
+/// The tolerance of each precision against the f64 reference (docs/design.md §11).
 const PRECISIONS: [(Precision, f64); 2] = [(Precision::F32, 1e-5), (Precision::Bf16, 2e-2)];
 
 fn entry(kind: &str) -> HeadEntry {

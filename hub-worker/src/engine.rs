@@ -190,7 +190,7 @@ fn fill_model(
         bytes_as_f32(payload).ok_or(EngineError::Latent { seq })?
     };
     let proprio = match state_norm {
-        // Their policies see the state normalized with the dataset's statistics (DESIGN §12).
+        // Their policies see the state normalized with the dataset's statistics (docs/design.md §12).
         Some((norm, state)) => {
             state.copy_from_slice(frame.proprio());
             norm.normalize(state);

@@ -342,7 +342,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
     result
 }
 
-/// `hub-worker once`: one observation file in, one KV file out (DESIGN §8).
+/// `hub-worker once`: one observation file in, one KV file out (docs/design.md §8).
 fn once(
     config: &Path,
     weights: &[PathBuf],

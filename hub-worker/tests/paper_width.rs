@@ -1,4 +1,4 @@
-//! One paper-width hub layer in bf16 (DESIGN §11) against a literal f64 reference, on a few
+//! One paper-width hub layer in bf16 (docs/design.md §11) against a literal f64 reference, on a few
 //! tokens: dim 3072, 24 x 128 heads, the patch embedding over 48 channels, the 98-token LIBERO
 //! grid. A layer's K̂ and V rows depend on their own token alone (patch embedding, time
 //! modulation, modulated LayerNorm, projection, RMSNorm, 3D RoPE), so three tokens are checked in

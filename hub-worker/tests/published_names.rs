@@ -1,6 +1,6 @@
 //! The loaders' tensor names and shapes at `preset = "paper"` against the full published tensor
 //! lists of Wan2.2-TI2V-5B (`tests/data/checkpoints/manifests/`: made from the public Wan2.2 code
-//! on PyTorch's meta device; DESIGN §12), in native and in diffusers names, without the 20 GB
+//! on PyTorch's meta device; docs/design.md §12), in native and in diffusers names, without the 20 GB
 //! of weights: the hub is loaded with one block (every block asks for the same names under its
 //! own index), the VAE encoder whole, from a source that records each request.
 

@@ -1,4 +1,4 @@
-//! The optimized hub against a literal f64 reference of DESIGN §5.1, written here with plain
+//! The optimized hub against a literal f64 reference of docs/design.md §5.1, written here with plain
 //! loops, on the tiny preset (3 layers, a 2 x 2 x 3 token grid so that every RoPE axis moves).
 
 use checkpoint::weights::{save_safetensors, Recording};
@@ -127,7 +127,7 @@ fn lin(w: &W, x: &[f64], rows: usize, name: &str) -> Vec<f64> {
     linear(x, rows, &w.t(&format!("{name}.weight")), &b, b.len())
 }
 
-/// DESIGN §5.1 step by step. Returns (K̂ per layer, V per layer, context section), and into
+/// docs/design.md §5.1 step by step. Returns (K̂ per layer, V per layer, context section), and into
 /// `raw_ks` every layer's keys before their norm and RoPE.
 fn reference(
     w: &W,
@@ -294,7 +294,7 @@ fn optimized_hub_matches_the_literal_f64_reference() {
     let x = inputs(&c);
     let mut raw_ks = Vec::new();
     let (ks, vs, ctx) = reference(&W(Checkpoint::open(&path).unwrap()), &c, &x, &mut raw_ks);
-    // DESIGN §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
+    // docs/design.md §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
     for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
         for threads in [1, 2] {
             let mut file = Checkpoint::open(&path).unwrap();

@@ -1,4 +1,4 @@
-//! The VAE encoder against a literal f64 reference written here from DESIGN §5.6, step by step:
+//! The VAE encoder against a literal f64 reference written here from docs/design.md §5.6, step by step:
 //! direct nested-loop convolutions over NCHW arrays, no im2col, no GEMM, no channels-last.
 
 // The reference is plain index loops on purpose: it should read like the formulas.
@@ -311,7 +311,7 @@ fn wide_stages_take_the_im2col_path_and_match_too() {
 }
 
 fn check_against_reference(cfg: VaeConfig) {
-    // DESIGN §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
+    // docs/design.md §11: f32 within 1e-4 of the f64 reference, bf16 within 2e-2.
     for (precision, tol) in [(Precision::F32, 1e-4), (Precision::Bf16, 2e-2)] {
         check_at(cfg.clone(), precision, tol);
     }

@@ -1,4 +1,4 @@
-//! Activations (DESIGN §4), on an exp of our own: branch-free arithmetic that vectorizes, within
+//! Activations (docs/design.md §4), on an exp of our own: branch-free arithmetic that vectorizes, within
 //! 2 ulp of `f32::exp` (tested), and free of libm's call overhead in the softmax and FFN loops.
 
 /// `e^x` (Cephes' polynomial on a ln 2 range reduction). Inputs below −87.3 give 2^−126 instead of

@@ -1,4 +1,4 @@
-//! Multi-head attention (DESIGN §4): per head `softmax(q·kᵀ / sqrt(head_dim))·v`, bidirectional,
+//! Multi-head attention (docs/design.md §4): per head `softmax(q·kᵀ / sqrt(head_dim))·v`, bidirectional,
 //! with a max-subtracted softmax. Keys and values may come in several segments (mixed-context
 //! attention over `[k_action; K̃_video]`) without being concatenated. Heads run in parallel.
 

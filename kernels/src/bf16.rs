@@ -1,4 +1,4 @@
-//! bf16 products (DESIGN §11): `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)` with W held as
+//! bf16 products (docs/design.md §11): `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)` with W held as
 //! bf16, x rounded to bf16 as it is packed, and every sum accumulated in f32.
 //!
 //! One packed layout serves all three kernels of the table's `products_bf16` family:

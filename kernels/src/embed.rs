@@ -1,4 +1,4 @@
-//! The sinusoidal timestep embedding (DESIGN §4).
+//! The sinusoidal timestep embedding (docs/design.md §4).
 
 /// `sinusoidal(dim, p)`: `f_i = 10000^(−i/(dim/2))`, output `[cos(p·f_0..), sin(p·f_0..)]`.
 pub fn sinusoidal(dim: usize, p: f64, out: &mut [f32]) {

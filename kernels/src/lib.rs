@@ -1,4 +1,4 @@
-//! The math kernels shared by the hub, the heads and the frame encoder (DESIGN §4), chosen once
+//! The math kernels shared by the hub, the heads and the frame encoder (docs/design.md §4), chosen once
 //! per process from one table. They know no weight file and no transport: weights come to them
 //! as slices, the cache as `kv-format` values.
 //!

@@ -1,4 +1,4 @@
-//! Layer mixing, the docking's first step on its fast path (DESIGN §5.2): for one token,
+//! Layer mixing, the docking's first step on its fast path (docs/design.md §5.2): for one token,
 //! `out[i] = undo(Σ_ℓ A[i, ℓ] · x_ℓ)` with A small and fixed (`[H_a·L_a, L_v]`), `x_ℓ` the token's
 //! row in hub layer ℓ read where it lies in the KV cache (rows `x_stride` apart), and `undo` an
 //! optional pairwise rotation (the 3D RoPE's undo) applied while the sums are in registers.
@@ -853,7 +853,7 @@ impl Mix<'_> {
 }
 
 /// `out[c] += w[(c / head_dim) mod heads] · x[c]` over rows of `heads · head_dim` values: one
-/// layer's rows added into running sums at a weight per head (the Lite KV-Fusion mix, DESIGN
+/// layer's rows added into running sums at a weight per head (the Lite KV-Fusion mix, docs/design.md
 /// §13, which streams each layer's rows once into sums that stay in cache), `x` f32 or bf16
 /// (widened exactly).
 pub fn add_head_scaled(out: &mut [f32], x: KvValues<'_>, w: &[f32], head_dim: usize) {

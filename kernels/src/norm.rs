@@ -1,4 +1,4 @@
-//! Norms over the last axis (DESIGN §4). Statistics accumulate in f64, over 8 independent lanes
+//! Norms over the last axis (docs/design.md §4). Statistics accumulate in f64, over 8 independent lanes
 //! (a sum folded value by value is one dependency chain and does not vectorize), and every pass
 //! runs AVX-512 wide where the CPU has it (the `norms` family of [`crate::table`]).
 
@@ -30,7 +30,7 @@ crate::table::multiversion! {
 
 crate::table::multiversion! {
     norms:
-    /// Modulated LayerNorm: `LN(x)·(1 + scale) + shift` (no affine; DESIGN §5.1).
+    /// Modulated LayerNorm: `LN(x)·(1 + scale) + shift` (no affine; docs/design.md §5.1).
     pub fn layer_norm_modulated / layer_norm_modulated_on(
         x: &[f32],
         out: &mut [f32],

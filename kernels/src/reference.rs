@@ -1,4 +1,4 @@
-//! Literal f64 references of DESIGN §4's formulas, written straight from the text with plain
+//! Literal f64 references of docs/design.md §4's formulas, written straight from the text with plain
 //! loops: the one reference that every optimized kernel and every forward in the workspace is
 //! tested against (this crate's unit tests, the hub's and the heads' reference tests). Built for
 //! tests only (`cfg(test)`, or the `reference` feature that the other crates' dev-dependencies
@@ -9,7 +9,7 @@ pub fn f64s(x: &[f32]) -> Vec<f64> {
     x.iter().map(|&v| f64::from(v)).collect()
 }
 
-/// The parity measure of DESIGN §11: `max |a − b| / max |b|` (0 when both are all zero).
+/// The parity measure of docs/design.md §11: `max |a − b| / max |b|` (0 when both are all zero).
 pub fn max_rel(got: &[f32], want: &[f64]) -> f64 {
     assert_eq!(
         got.len(),
@@ -127,7 +127,7 @@ fn rotate(x: &mut [f64], at: usize, angle: f64) {
     x[at + 1] = a * angle.sin() + b * angle.cos();
 }
 
-/// 1D RoPE of DESIGN §4 over rows `[heads·hd]` at `positions` (one per row).
+/// 1D RoPE of docs/design.md §4 over rows `[heads·hd]` at `positions` (one per row).
 pub fn rope_1d(x: &mut [f64], positions: &[f64], heads: usize, hd: usize, theta: f64) {
     for (r, p) in positions.iter().enumerate() {
         for h in 0..heads {
@@ -139,7 +139,7 @@ pub fn rope_1d(x: &mut [f64], positions: &[f64], heads: usize, hd: usize, theta:
     }
 }
 
-/// 3D RoPE of DESIGN §4 over the tokens of `grid` (f, h, w) row-major.
+/// 3D RoPE of docs/design.md §4 over the tokens of `grid` (f, h, w) row-major.
 pub fn rope_3d(x: &mut [f64], grid: [usize; 3], heads: usize, hd: usize, theta: f64) {
     let d_hw = hd / 3;
     let d_t = hd - 2 * d_hw;

@@ -1,4 +1,4 @@
-//! Rotary position embedding, interleaved (DESIGN §4): channels (2r, 2r+1) of each head form one
+//! Rotary position embedding, interleaved (docs/design.md §4): channels (2r, 2r+1) of each head form one
 //! complex number multiplied by `e^{i·p·ω_r}`; undoing multiplies by the conjugate.
 //!
 //! - 1D, head_dim D: `ω_r = θ^(−2r/D)`.

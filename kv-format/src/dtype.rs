@@ -1,7 +1,7 @@
-//! The element type of a KV payload (DESIGN §11, `[pipeline] kv_dtype`), and typed views of it.
+//! The element type of a KV payload (docs/design.md §11, `[pipeline] kv_dtype`), and typed views of it.
 //!
 //! The `<ns>/kv` service carries `[f32]` storage words whatever the dtype (one service type, so a
-//! head of either dtype opens the same service; DESIGN §2): a bf16 payload packs two values per
+//! head of either dtype opens the same service; docs/design.md §2): a bf16 payload packs two values per
 //! word, value `i` in the low half of word `i / 2` when `i` is even (little-endian `u16`s in
 //! order), and `KvHeader::payload_len` counts values, not words.
 

@@ -1,4 +1,4 @@
-//! Where every K, V and context value lies in a KV payload (DESIGN §2, in values of the
+//! Where every K, V and context value lies in a KV payload (docs/design.md §2, in values of the
 //! payload's dtype, row-major): layer ℓ, then K before V, then token j, then channel c,
 //! `offset(ℓ, kv, j, c) = ((ℓ·2 + kv)·S_v + j)·D'_v + c`; then the raw context section
 //! `[context_rows, text_dim]`; then, when the payload has them, every layer's keys before their
@@ -25,7 +25,7 @@ pub struct RopeSplitError {
     pub d_t: u32,
 }
 
-/// The channels of a head rotated by (t, h, w): d_h = d_w = D div 3, d_t = D − 2·d_h (DESIGN §4).
+/// The channels of a head rotated by (t, h, w): d_h = d_w = D div 3, d_t = D − 2·d_h (docs/design.md §4).
 pub fn rope3d_split(head_dim: u32) -> Result<[u32; 3], RopeSplitError> {
     let d_hw = head_dim / 3;
     let d_t = head_dim.saturating_sub(2 * d_hw);

@@ -5,7 +5,7 @@
 pub mod vae;
 pub mod wan;
 
-/// How a process holds its weights and multiplies (DESIGN §11; `[hub] precision`,
+/// How a process holds its weights and multiplies (docs/design.md §11; `[hub] precision`,
 /// `[heads.NAME] precision`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]

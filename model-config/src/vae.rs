@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// The encoder's dimensions: the `[hub.vae]` table of a pipeline file (DESIGN §5.6 and §7).
+/// The encoder's dimensions: the `[hub.vae]` table of a pipeline file (docs/design.md §5.6 and §7).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {

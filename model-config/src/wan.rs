@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// The DiT's dimensions: the `[hub.model]` table of a pipeline file, exactly the keys of DESIGN §7.
+/// The DiT's dimensions: the `[hub.model]` table of a pipeline file, exactly the keys of docs/design.md §7.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {

@@ -1,4 +1,4 @@
-//! One Wan2.2 DiT block, the forward that the hub (DESIGN §5.1), the MoT baseline (§5.4) and the
+//! One Wan2.2 DiT block, the forward that the hub (docs/design.md §5.1), the MoT baseline (§5.4) and the
 //! action head (§5.3) all run. It follows Wan2.2's `WanAttentionBlock.forward`
 //! (`wan/modules/model.py`) and Fast-WAM's action expert, which reuses that block on the action
 //! tokens (`src/fastwam/models/wan22/mot.py`, `MoT`, the `mixtures.action` expert).
@@ -33,7 +33,7 @@ pub struct ModulationOut<'a> {
     pub gate: &'a [f32],
 }
 
-/// `(sh1, sc1, g1, sh2, sc2, g2) = modulation + t_mod` (DESIGN §5.1 step 4), split once.
+/// `(sh1, sc1, g1, sh2, sc2, g2) = modulation + t_mod` (docs/design.md §5.1 step 4), split once.
 #[derive(Debug, Clone, Copy)]
 pub struct Modulation<'a> {
     /// Around the self-attention.

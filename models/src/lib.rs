@@ -1,5 +1,5 @@
 //! The networks, each loaded once from a weight source and run into preallocated buffers on the
-//! kernels (DESIGN §5): the hub's Wan2.2-TI2V-5B DiT over the conditioning frame and the Wan2.2
+//! kernels (docs/design.md §5): the hub's Wan2.2-TI2V-5B DiT over the conditioning frame and the Wan2.2
 //! VAE encoder, and the layers they and the heads are built of.
 //!
 //! - [`linear`]: `Linear(x) = x·Wᵀ + b`, W of either precision behind one type;

@@ -112,7 +112,7 @@ impl TimeEmbedding {
     }
 }
 
-/// `text_embedding = Linear(text_dim→dim) → GELU → Linear(dim→dim)` (DESIGN §5.1 step 3): the
+/// `text_embedding = Linear(text_dim→dim) → GELU → Linear(dim→dim)` (docs/design.md §5.1 step 3): the
 /// hub's over the prompt and proprio rows, MoT's over the raw context section.
 pub struct TextEmbedding {
     pub l0: Linear,

@@ -1,4 +1,4 @@
-//! The Wan2.2 VAE encoder on one conditioning frame (DESIGN §5.6): RGB8 `[H, W, 3]` → the
+//! The Wan2.2 VAE encoder on one conditioning frame (docs/design.md §5.6): RGB8 `[H, W, 3]` → the
 //! normalized latent `[z_dim, 1, H/16, W/16]` that the DiT of §5.1 consumes.
 //!
 //! Activations are channels-last (`[pixels, channels]`, row-major): RMS_norm is then a
@@ -16,7 +16,7 @@ use kernels::Par;
 pub use model_config::vae::Config;
 use rayon::prelude::*;
 
-/// Wan2.2's per-channel latent statistics (DESIGN §10), used unless the weights file has
+/// Wan2.2's per-channel latent statistics (docs/design.md §10), used unless the weights file has
 /// `latents_mean` / `latents_std`.
 pub const LATENT_MEAN: [f32; 48] = [
     -0.2289, -0.0052, -0.1323, -0.2339, -0.2799, 0.0174, 0.1838, 0.1557, -0.1382, 0.0542, 0.2813,
@@ -154,7 +154,7 @@ pub struct Conv2d {
     /// `[out, k·k·in]`, columns ordered (ky, kx, c) (empty when the convolution runs in bf16).
     pub weight: Vec<f32>,
     /// The same weight packed for the bf16 products, when the source's precision is bf16
-    /// (DESIGN §11): the convolution is then im2col and one bf16 product.
+    /// (docs/design.md §11): the convolution is then im2col and one bf16 product.
     pub packed: Option<kernels::bf16::PackedBf16>,
     pub bias: Vec<f32>,
     pub in_c: usize,

@@ -1,11 +1,11 @@
-//! The Wan2.2-TI2V-5B DiT over the conditioning frame (DESIGN §5.1), writing every layer's K
+//! The Wan2.2-TI2V-5B DiT over the conditioning frame (docs/design.md §5.1), writing every layer's K
 //! (normed and 3D-rotated) and V straight into the caller's KV buffer: in the hub that buffer is
 //! the loaned shared-memory sample, so there is no intermediate KV buffer and no copy. An f32
 //! cache is written by the blocks themselves; a bf16 cache (`pipeline.kv_dtype = "bf16"`) gets
 //! each layer's K and V rounded in as soon as the block has computed them in a one-layer f32
 //! scratch, which the block's own attention reads (so the hub computes on f32 keys either way).
 //!
-//! Weights use the native Wan2.2 names (DESIGN §6) plus `proprio_encoder`; `head.*` is never run.
+//! Weights use the native Wan2.2 names (docs/design.md §6) plus `proprio_encoder`; `head.*` is never run.
 //!
 //! Upstream: Wan2.2's `WanModel.forward` (`wan/modules/model.py`) up to each block's K and V, as
 //! Fast-WAM runs the video expert once per frame (`MoT.prefill_video_cache`,

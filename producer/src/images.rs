@@ -3,7 +3,7 @@
 //! `[producer] image_dir = "DIR"`: one subdirectory per camera (sorted by name: the first is the
 //! left or top view), PNG or JPEG files in each, sorted by name; frame k shows file k mod n of every
 //! camera. Each image is resized so that it covers the view (keeping its aspect) and
-//! center-cropped to it, then the views are composed as DESIGN §10 describes:
+//! center-cropped to it, then the views are composed as docs/design.md §10 describes:
 //! `layout = "side_by_side"` (LIBERO: two 224x224 views make 224x448; as many views as fit) or
 //! `"robotwin"` (a head view on top, two wrist views of half its size below: 256x320 over
 //! 2 x 128x160 make 384x320). Every frame is decoded and composed once at start-up.

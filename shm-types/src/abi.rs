@@ -1,4 +1,4 @@
-//! Headers that travel in front of every payload (DESIGN §2).
+//! Headers that travel in front of every payload (docs/design.md §2).
 //!
 //! All timestamps are CLOCK_MONOTONIC nanoseconds, comparable across processes on one host.
 //! A header carries every stage timestamp seen so far, so the process at the end of a hop can
@@ -163,7 +163,7 @@ pub struct KvHeader {
     pub kv_dim: u32,
     pub num_heads: u32,
     pub head_dim: u32,
-    /// Channels of each head rotated by t, h and w (3D RoPE, DESIGN §4).
+    /// Channels of each head rotated by t, h and w (3D RoPE, docs/design.md §4).
     pub rope_split: [u32; 3],
     /// L_t + 1 (prompt rows plus the proprio row; L_t when proprio_dim = 0).
     pub context_rows: u32,
@@ -182,7 +182,7 @@ pub struct KvHeader {
 
 /// `KvHeader::sections` bit: after the context section the payload holds every layer's keys
 /// before their norm and RoPE, `W_k h + b_k` `[L_v, S_v, D'_v]` (published when a docked head
-/// mixes them: the released Faster-WAM's `fuse_then_norm_rope`, DESIGN §13).
+/// mixes them: the released Faster-WAM's `fuse_then_norm_rope`, docs/design.md §13).
 pub const KV_SECTION_RAW_KEYS: u32 = 1;
 
 /// `KvHeader::frame_flags` bit: the frame was refused; the payload must not be read, and every

@@ -1,6 +1,6 @@
 //! Where every K, V and context value lies in a KV payload, and the model fingerprint.
 //!
-//! Layout (DESIGN §2, in values of the header's dtype, row-major): for layer ℓ, then K before V, then token j, then
+//! Layout (docs/design.md §2, in values of the header's dtype, row-major): for layer ℓ, then K before V, then token j, then
 //! channel c: `offset(ℓ, kv, j, c) = ((ℓ·2 + kv)·S_v + j)·D'_v + c`, followed by the raw
 //! context section `[context_rows, text_dim]`, and, when the header's `sections` has
 //! [`KV_SECTION_RAW_KEYS`], every layer's keys before their norm and RoPE `[L_v, S_v, D'_v]`.
@@ -309,7 +309,7 @@ mod tests {
         let l = paper().layout();
         assert_eq!(l.section_len(), 98 * 3072);
         assert_eq!(l.kv_len(), 30 * 2 * 98 * 3072);
-        // 72.2 MB of KV (DESIGN §9) plus the context.
+        // 72.2 MB of KV (docs/design.md §9) plus the context.
         assert_eq!(l.kv_len() * 4, 72_253_440);
         assert_eq!(l.total_len(), 30 * 2 * 98 * 3072 + 129 * 4096);
         assert_eq!(l.offset(0, KvPart::K, 0, 0), 0);

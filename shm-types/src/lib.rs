@@ -1,4 +1,4 @@
-//! The shared-memory ABI of the WAM runtime (DESIGN §2).
+//! The shared-memory ABI of the WAM runtime (docs/design.md §2).
 //!
 //! Everything two processes must agree on lives here and nowhere else:
 //! - [`abi`]: the `#[repr(C)]` headers that travel in front of every payload,

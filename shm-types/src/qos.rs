@@ -1,4 +1,4 @@
-//! Delivery modes and the one place that turns them into iceoryx2 settings (DESIGN §2).
+//! Delivery modes and the one place that turns them into iceoryx2 settings (docs/design.md §2).
 //!
 //! Every process opens every channel through [`open_channel`], so the creator and the openers of
 //! a service always ask for the same settings (iceoryx2 refuses an opener whose overflow mode

@@ -1,4 +1,4 @@
-//! Service names under a namespace (DESIGN §2).
+//! Service names under a namespace (docs/design.md §2).
 //!
 //! | service | payload |
 //! |---|---|

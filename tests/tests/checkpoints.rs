@@ -1,4 +1,4 @@
-//! The published checkpoint formats (DESIGN §12), on the fixtures of `tests/data/checkpoints/`
+//! The published checkpoint formats (docs/design.md §12), on the fixtures of `tests/data/checkpoints/`
 //! (tiny models written with the real `torch.save` and diffusers' conventions; its README): every
 //! format loads, and the same weights in every format give the same hub K/V, VAE latent and MoT
 //! actions: the f32 ones bit for bit, the bf16 checkpoint to bf16 rounding.
@@ -429,7 +429,7 @@ fn the_mot_head_runs_on_fastwam_and_converted_weights_alike() {
     let converted = s.dir.join("converted");
     let out = convert_fastwam("fastwam_tiny_f32.pt", &converted);
     assert!(out.status.success(), "{}", describe(&out));
-    // The published statistics, copied as they are (the nested layout of DESIGN §12).
+    // The published statistics, copied as they are (the nested layout of docs/design.md §12).
     let read = |p: &Path| -> serde_json::Value {
         serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
     };
@@ -563,7 +563,7 @@ fn a_converted_fastwam_pipeline_runs_with_its_prompt_cache() {
         }
     }
     // The pipeline `convert fastwam` wrote, with the prompts and the task whose templated
-    // prompt (DESIGN §10) is one of the cache's: every frame gets its MoT actions.
+    // prompt (docs/design.md §10) is one of the cache's: every frame gets its MoT actions.
     let text = std::fs::read_to_string(dir.join("pipeline.toml"))
         .unwrap()
         .replace(
@@ -591,7 +591,7 @@ fn a_converted_fastwam_pipeline_runs_with_its_prompt_cache() {
             .map(|x| x.as_f64().unwrap())
             .collect();
         let (norm, units) = v.split_at(32 * 7);
-        // Their min/max normalizer undone (DESIGN §12): scale = 2 / range, offset = −1 −
+        // Their min/max normalizer undone (docs/design.md §12): scale = 2 / range, offset = −1 −
         // scale·min, x = (y − offset) / scale, with no clamp.
         let (min, max) = (-1.906392365400257, 1.8306406734119918);
         let scale = 2.0 / (max - min);
@@ -620,7 +620,7 @@ fn a_converted_fastwam_pipeline_runs_with_its_prompt_cache() {
 }
 
 /// The fixtures' hub as [`PIPELINE`] has it, and a Faster-WAM action head whose table names no
-/// dim: they come from its weights' shapes (DESIGN §13).
+/// dim: they come from its weights' shapes (docs/design.md §13).
 fn faster_pipeline() -> String {
     let hub = &PIPELINE[..PIPELINE.find("[hub.vae]").unwrap()];
     format!(
@@ -813,7 +813,7 @@ fn the_released_policy_runs_from_its_pt_and_from_the_converted_files_alike() {
     }
 }
 
-/// F→N+R end to end (DESIGN §13): a head table with `key_aggregation_order =
+/// F→N+R end to end (docs/design.md §13): a head table with `key_aggregation_order =
 /// "fuse_then_norm_rope"` makes the hub publish its raw keys (`hub-worker once` writes them as
 /// `raw_k`), and the head mixes them; a cache without them is refused, naming the fix.
 #[test]

@@ -1,4 +1,4 @@
-//! The offline one-shot modes chained: `hub-worker once` → `head-worker once` (DESIGN §8).
+//! The offline one-shot modes chained: `hub-worker once` → `head-worker once` (docs/design.md §8).
 
 use std::process::Command;
 use wam_tests::{bin_dir, describe, Scratch};
@@ -34,7 +34,7 @@ fn tiny_kv(s: &Scratch, config: &std::path::Path) -> std::path::PathBuf {
 
 /// Both once modes chained in both cache dtypes (`[pipeline] kv_dtype`): the cache file holds
 /// that dtype, the head reads it as it is, and the actions from the bf16 cache lie within 2e-2
-/// of those from the f32 cache (DESIGN §11).
+/// of those from the f32 cache (docs/design.md §11).
 #[test]
 fn hub_once_then_head_once_give_actions_and_fused_kv() {
     let from_f32 = chain("f32");

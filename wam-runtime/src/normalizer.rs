@@ -1,5 +1,5 @@
 //! Dataset statistics as Fast-WAM and Faster-WAM publish them (`*_dataset_stats.json`, the run's
-//! `dataset_stats.json`; DESIGN §12), and their linear normalizer.
+//! `dataset_stats.json`; docs/design.md §12), and their linear normalizer.
 //!
 //! The file is nested by field and key: `{"action" | "state": {KEY: {global_{min,max,q01,q99,
 //! mean,std}: [width], stepwise_{…}: [[width] per step]}}}`. Released runs have one key,

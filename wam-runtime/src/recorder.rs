@@ -1,6 +1,6 @@
 //! Per-hop latency recording into HDR histograms, written as HdrHistogram interval logs.
 //!
-//! Each process records the hops whose end it observes (DESIGN §3) into one histogram per hop
+//! Each process records the hops whose end it observes (docs/design.md §3) into one histogram per hop
 //! (ns, 3 significant digits, 1 ns .. 60 s), and appends one interval per hop to
 //! `<run_dir>/hist/<process>.hlog` about once a second and at exit, tagged with the hop name.
 //! A process that dies leaves everything up to its last flush. Recording never allocates.

@@ -1,5 +1,5 @@
 //! The run report: merges every process's interval logs and counters into the per-hop table,
-//! `summary.json` (the contract of DESIGN §3), one `.hgrm` percentile file per hop and an SVG
+//! `summary.json` (the contract of docs/design.md §3), one `.hgrm` percentile file per hop and an SVG
 //! percentile plot.
 
 use crate::recorder::{new_histogram, read_interval_log};
@@ -191,7 +191,7 @@ pub enum ReportError {
     },
 }
 
-/// The hops of a pipeline, in the order of DESIGN §3.
+/// The hops of a pipeline, in the order of docs/design.md §3.
 pub fn hop_names(heads: &[String]) -> Vec<String> {
     let mut v = vec![
         "frame.transport".to_string(),

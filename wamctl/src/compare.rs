@@ -33,7 +33,7 @@ pub fn outputs(rec: &Recording, head: &str) -> Result<Option<Outputs>> {
 pub struct FrameDiff {
     pub seq: u64,
     pub max_abs: f64,
-    /// max|a − b| / max|b|, b the reference (DESIGN §11's measure).
+    /// max|a − b| / max|b|, b the reference (docs/design.md §11's measure).
     pub rel: f64,
 }
 

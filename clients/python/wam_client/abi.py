@@ -1,4 +1,4 @@
-"""ctypes mirrors of the shared-memory headers of `shm-types/src/abi.rs` (DESIGN §2).
+"""ctypes mirrors of the shared-memory headers of `shm-types/src/abi.rs` (docs/design.md §2).
 
 `tests/check_abi.py` compares every size, alignment, field offset and type name with what the Rust
 side reports (`wamctl abi`): the test fails when the two drift. Keep the field order identical.

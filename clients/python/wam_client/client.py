@@ -20,7 +20,7 @@ import numpy as np
 from . import abi
 
 
-#: Fast-WAM's prompt template (DESIGN §10), the default of `[producer] prompt_template`.
+#: Fast-WAM's prompt template (docs/design.md §10), the default of `[producer] prompt_template`.
 PROMPT_TEMPLATE = "A video recorded from a robot's point of view executing the following instruction: {task}"
 
 #: The environment variable that names the iceoryx2 domain of a host's processes (the runtime's

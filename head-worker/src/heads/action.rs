@@ -1,4 +1,4 @@
-//! `kind = "action"`: the Faster-WAM action head (DESIGN §5.3, §13). One DiT block per head
+//! `kind = "action"`: the Faster-WAM action head (docs/design.md §5.3, §13). One DiT block per head
 //! layer whose self-attention is mixed-context over `[k; K_j]`, `[v; V_j]`, the hub's cache read
 //! through the head's `readout`: the released Lite KV-Fusion (default), the final layer, or the
 //! paper's full KV-Fusion ([`crate::lite`], [`crate::dock`]); with `action_text_cross_attn` a
@@ -37,7 +37,7 @@ use std::path::PathBuf;
 use wam_runtime::config::HeadEntry;
 use wam_runtime::normalizer::{DatasetStats, NormMode, Normalizer};
 
-/// `[heads.NAME]` of an action head: the keys of DESIGN §7, plus where its weights, statistics
+/// `[heads.NAME]` of an action head: the keys of docs/design.md §7, plus where its weights, statistics
 /// and noise seed come from.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -83,7 +83,7 @@ pub struct ActionConfig {
     /// Safetensors checkpoint (relative to the pipeline file); unset: seeded init.
     #[serde(default)]
     pub weights: Option<PathBuf>,
-    /// The published dataset statistics (`dataset_stats.json`, DESIGN §12): the output then
+    /// The published dataset statistics (`dataset_stats.json`, docs/design.md §12): the output then
     /// holds the normalized chunk and the chunk in dataset units.
     #[serde(default)]
     pub stats: Option<PathBuf>,
@@ -141,7 +141,7 @@ impl ActionConfig {
 }
 
 /// The action head's statistics (`stats`, `normalization`, `stepwise_action_norm`): the
-/// published dataset statistics' `action` field (DESIGN §12), global or one row per horizon step.
+/// published dataset statistics' `action` field (docs/design.md §12), global or one row per horizon step.
 pub fn action_normalizer(
     path: &std::path::Path,
     mode: NormMode,
@@ -166,7 +166,7 @@ pub use crate::heads::flow::sigmas;
 
 /// The sampler's timesteps `τ_k = 1000·σ_k` and Euler deltas `σ_{k+1} − σ_k`, k = 0..N−1; at
 /// bf16 precision each rounded to bf16 (from their f32 values), as the authors' bf16 runtime
-/// casts them to the latent's dtype (DESIGN §13: 1000, 980, 952, 920, 884, 832, 768, 680, 556,
+/// casts them to the latent's dtype (docs/design.md §13: 1000, 980, 952, 920, 884, 832, 768, 680, 556,
 /// 358 for N = 10).
 pub fn schedule(steps: usize, shift: f64, bf16: bool) -> (Vec<f64>, Vec<f32>) {
     let s = sigmas(steps, shift);
@@ -530,7 +530,7 @@ crate::head_table!(
     complete = complete_table
 );
 
-/// The action expert's sizes as its tensors' shapes give them (DESIGN §13): `dim` and
+/// The action expert's sizes as its tensors' shapes give them (docs/design.md §13): `dim` and
 /// `action_dim` from `action_encoder.weight [dim, action_dim]`, `ffn_dim` from
 /// `blocks.0.ffn.0.weight`, `freq_dim` from `time_embedding.0.weight`, `num_layers` from the
 /// `blocks.N`, and the attention's width from `blocks.0.self_attn.q.weight`.
@@ -578,10 +578,10 @@ impl ExpertDims {
     }
 }
 
-/// The dims an action head table leaves out, from its `weights` (DESIGN §13: the released
+/// The dims an action head table leaves out, from its `weights` (docs/design.md §13: the released
 /// expert attends with the hub's heads, so `num_heads` and `head_dim` are the hub's where its
 /// attention is as wide); `horizon`, `steps`, `shift` and `eps` are not in the shapes and take
-/// DESIGN §7's 32, 10, 5.0 and 1e-6. A table without weights is left as it is.
+/// docs/design.md §7's 32, 10, 5.0 and 1e-6. A table without weights is left as it is.
 fn complete_table(
     table: &mut toml::Table,
     base_dir: &std::path::Path,

@@ -1,4 +1,4 @@
-//! The flow-matching sampler shared by the action head and the MoT baseline (DESIGN §5.3).
+//! The flow-matching sampler shared by the action head and the MoT baseline (docs/design.md §5.3).
 
 use checkpoint::Seeded;
 use models::modules::TimeEmbedding;
@@ -21,7 +21,7 @@ pub enum NoiseSource {
     #[default]
     Seeded,
     /// `torch.randn((1, H, A), generator=torch.Generator("cpu").manual_seed(seed))`, the same
-    /// for every frame, as the authors' evaluation draws it (DESIGN §13; their seed is 42).
+    /// for every frame, as the authors' evaluation draws it (docs/design.md §13; their seed is 42).
     Torch,
 }
 

@@ -1,4 +1,4 @@
-//! `kind = "mot"`: Fast-WAM's MoT action expert (DESIGN §5.4), the baseline the DoT action head is
+//! `kind = "mot"`: Fast-WAM's MoT action expert (docs/design.md §5.4), the baseline the DoT action head is
 //! measured against. L_a = L_v blocks with the hub's heads and head_dim; block i is a Wan block on
 //! the action tokens with its own cross-attention over `text_embedding(C)` of the raw context
 //! section, and its self-attention is mixed-context over `[k_action; K̂_i]`, `[v_action; V_i]`:

@@ -1,4 +1,4 @@
-//! The context side of a sampling head's cross-attention (DESIGN §5.4): `text_embedding(C)` of
+//! The context side of a sampling head's cross-attention (docs/design.md §5.4): `text_embedding(C)` of
 //! the cache's context section, then every block's cross-attention K (RMS-normed) and V of it,
 //! once per frame. The MoT head always has it; the action head with `action_text_cross_attn`.
 

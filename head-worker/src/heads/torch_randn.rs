@@ -1,5 +1,5 @@
 //! `torch.randn(shape, generator=torch.Generator("cpu").manual_seed(seed))` in f32, value for
-//! value, so that a head fed the authors' seed samples from the authors' noise (DESIGN §13;
+//! value, so that a head fed the authors' seed samples from the authors' noise (docs/design.md §13;
 //! their sampler draws `torch.randn((1, H, A))` from seed 42).
 //!
 //! What PyTorch's CPU generator does (ATen: `CPUGeneratorImpl`, `DistributionTemplates.h`,

@@ -249,7 +249,7 @@ impl PipelineConfig {
         }
     }
 
-    /// With `[hub.vae]`: the RGB8 frame size `[H, W]` (16 pixels per latent cell, DESIGN §10).
+    /// With `[hub.vae]`: the RGB8 frame size `[H, W]` (16 pixels per latent cell, docs/design.md §10).
     pub fn image_size(&self) -> Option<[u32; 2]> {
         self.hub.vae.as_ref().map(|_| {
             let [_, h, w] = self.frames.latent_size;
@@ -271,7 +271,7 @@ impl PipelineConfig {
 
     /// Whether the hub publishes the raw keys section: `[hub] raw_keys`, or a head that mixes
     /// the keys before their norm and RoPE (`key_aggregation_order = "fuse_then_norm_rope"`,
-    /// the released Faster-WAM's F→N+R, DESIGN §13) asks for it.
+    /// the released Faster-WAM's F→N+R, docs/design.md §13) asks for it.
     pub fn raw_keys(&self) -> bool {
         self.hub.raw_keys || self.heads.iter().any(|h| asks_for_raw_keys(&h.table))
     }

@@ -1,9 +1,9 @@
-//! The presets of DESIGN §7 and the loaders that read one table of a model file (the `once`
+//! The presets of docs/design.md §7 and the loaders that read one table of a model file (the `once`
 //! modes' configs) through them.
 
 use super::*;
 
-/// The presets of DESIGN §7, compiled in from `configs/presets/` so they work from any directory.
+/// The presets of docs/design.md §7, compiled in from `configs/presets/` so they work from any directory.
 pub const PRESETS: [(&str, &str); 3] = [
     ("paper", include_str!("../../../configs/presets/paper.toml")),
     ("demo", include_str!("../../../configs/presets/demo.toml")),

@@ -1,4 +1,4 @@
-//! The pipeline file's tables as they parse: one struct per table, the defaults of DESIGN §7 and
+//! The pipeline file's tables as they parse: one struct per table, the defaults of docs/design.md §7 and
 //! of the README's configuration reference.
 
 use super::*;
@@ -15,7 +15,7 @@ pub struct PipelineSection {
     pub duration_s: Option<f64>,
     pub rate_hz: f64,
     pub delivery: Delivery,
-    /// The KV cache's values in shared memory (DESIGN §11): bf16 halves every hop's bytes.
+    /// The KV cache's values in shared memory (docs/design.md §11): bf16 halves every hop's bytes.
     pub kv_dtype: KvDtype,
     pub wakeup: Wakeup,
     pub ready_timeout_s: f64,
@@ -62,7 +62,7 @@ impl Default for FramesSection {
     }
 }
 
-/// Fast-WAM's prompt template (DESIGN §10): `{task}` is replaced by `[producer] task`.
+/// Fast-WAM's prompt template (docs/design.md §10): `{task}` is replaced by `[producer] task`.
 pub const DEFAULT_PROMPT_TEMPLATE: &str =
     "A video recorded from a robot's point of view executing the following instruction: {task}";
 
@@ -78,7 +78,7 @@ pub struct ProducerSection {
     pub prompt: Option<String>,
     /// The instruction alone (`put the black bowl on the plate`), put into `prompt_template`.
     pub task: Option<String>,
-    /// `{task}` is replaced by the task: Fast-WAM's template by default (DESIGN §10), so that a
+    /// `{task}` is replaced by the task: Fast-WAM's template by default (docs/design.md §10), so that a
     /// frame's prompt hashes exactly like Fast-WAM's cache names.
     pub prompt_template: String,
     /// JSONL file of every head output, relative to the run directory.
@@ -339,7 +339,7 @@ pub struct HubSection {
     pub seed: u64,
     /// Compute threads (default: the number of cores the hub is pinned to).
     pub threads: Option<usize>,
-    /// `bf16` (default) or `f32`: how the hub holds its weights and multiplies (DESIGN §11).
+    /// `bf16` (default) or `f32`: how the hub holds its weights and multiplies (docs/design.md §11).
     pub precision: Precision,
     /// Prompts whose context (raw rows and every block's cross K/V) the model keeps, least
     /// recently used first out: a frame with a prompt outside them recomputes its context.
@@ -351,7 +351,7 @@ pub struct HubSection {
     pub supervision: Supervision,
     /// `[hub.model]`: the DiT's dimensions, defined beside the model (`model_config::wan::Config`).
     pub model: model_config::wan::Config,
-    /// `[hub.vae]`: with it, frames are RGB8 camera frames the hub encodes (DESIGN §5.6); an
+    /// `[hub.vae]`: with it, frames are RGB8 camera frames the hub encodes (docs/design.md §5.6); an
     /// empty table takes the preset's values, keys given override them.
     pub vae: Option<model_config::vae::Config>,
     /// The VAE's checkpoint (`Wan2.2_VAE.pth`, a safetensors file in native or `model.`-prefixed
@@ -359,7 +359,7 @@ pub struct HubSection {
     pub vae_weights: Option<PathBuf>,
     /// The host it runs on (a name of `[pipeline.link.hosts]`; required with a link).
     pub host: Option<String>,
-    /// The published dataset statistics (`dataset_stats.json`, DESIGN §12), relative to the
+    /// The published dataset statistics (`dataset_stats.json`, docs/design.md §12), relative to the
     /// config file: each frame's proprio state is normalized with their `state` field before the
     /// `proprio_encoder`; unset: the state goes in as it arrives.
     pub stats: Option<PathBuf>,
@@ -373,7 +373,7 @@ pub struct HubSection {
 }
 
 /// `[heads.NAME] dock_at`: where a head's docking (layer mix, projections, key norm,
-/// re-rotation; DESIGN §5.2) runs.
+/// re-rotation; docs/design.md §5.2) runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DockAt {
@@ -398,7 +398,7 @@ pub struct HeadEntry {
     pub supervision: Supervision,
     /// Test-only: sleep this long after every forward (a slow consumer on purpose; 0: off).
     pub test_delay_ms: f64,
-    /// `bf16` (default) or `f32`: how the head holds its weights and multiplies (DESIGN §11;
+    /// `bf16` (default) or `f32`: how the head holds its weights and multiplies (docs/design.md §11;
     /// heads that multiply nothing, such as `checksum`, ignore it).
     pub precision: Precision,
     /// A head that reads the model's cache (every kind but `checksum`) answers a cache of the

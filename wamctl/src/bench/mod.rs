@@ -1,6 +1,6 @@
 //! `wamctl bench`: benchmarks reported as ratios to a baseline measured in the same run.
 //!
-//! Roofline (DESIGN §9): a stage's FLOPs over the GFLOP/s of a large faer GEMM measured in the same
+//! Roofline (docs/design.md §9): a stage's FLOPs over the GFLOP/s of a large faer GEMM measured in the same
 //! run, or the bytes it must stream over the read bandwidth measured in the same run, whichever
 //! binds; the ratio is measured time / roofline time.
 //!
@@ -9,7 +9,7 @@
 //! `head`: the action head at the paper shape: fast and literal docking, 10 denoising steps, the
 //! MoT baseline on the same cache, and the hub's publish cost with 1 and 4 docked heads.
 //! `kv`: the bf16 cache against the f32 cache side by side: the hub's publish at the paper shape
-//! and the fast docking from each (DESIGN §11, `pipeline.kv_dtype`).
+//! and the fast docking from each (docs/design.md §11, `pipeline.kv_dtype`).
 //! `transport`: one KV hop over five transports at four sizes ([`transport`]).
 //! `pipeline`: the demo pipeline end to end at 10 Hz for 60 s ([`pipeline`]).
 
@@ -144,7 +144,7 @@ impl RooflineProbe {
     }
 
     /// One `n × n × n` product on the table's bf16 kernel (weights hot), timed in ms: the bf16
-    /// ceiling of DESIGN §11.
+    /// ceiling of docs/design.md §11.
     fn bf16_gemm_ms(&mut self) -> f64 {
         let par = kernels::par(self.threads);
         let n = self.n;
@@ -255,7 +255,7 @@ fn stream_sum(buf: &[f32]) -> f32 {
 pub struct Roofline {
     /// f32: a large faer GEMM.
     pub gemm_gflops: f64,
-    /// bf16: the bf16 product kernel's own rate on a large product (DESIGN §11).
+    /// bf16: the bf16 product kernel's own rate on a large product (docs/design.md §11).
     pub bf16_gflops: f64,
     pub read_gbps: f64,
 }
@@ -395,7 +395,7 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
     let roof = Roofline::measure(threads);
     let mut rows = Vec::new();
 
-    // Every stage in both precisions, side by side (DESIGN §11), each against its own ceiling.
+    // Every stage in both precisions, side by side (docs/design.md §11), each against its own ceiling.
     for precision in [Precision::F32, Precision::Bf16] {
         let demo = wam_runtime::config::preset_hub_model("demo").expect("built-in preset");
         let mut seeded = checkpoint::Seeded::new(0);
@@ -448,7 +448,7 @@ fn hub(threads: usize, out: &PathBuf) -> Result<()> {
             roof,
         ));
     }
-    // The VAE encoder (DESIGN 5.6): Wan2.2's (dim 160) on a LIBERO frame, and the demo preset's.
+    // The VAE encoder (docs/design.md §5.6): Wan2.2's (dim 160) on a LIBERO frame, and the demo preset's.
     for (label, cfg) in [
         (
             "VAE encoder, Wan2.2 (dim 160), 224x448 frame",
@@ -492,8 +492,8 @@ fn peer_stages(threads: usize) -> Result<()> {
     let mut res = serde_json::Map::new();
     let case = head_worker::paper::PaperCase::new();
     let released_cfg: ActionConfig = case.head_table("action").try_into()?;
-    // The paper's full KV-Fusion docking (DESIGN §5.2), and the released Faster-WAM's readout
-    // (the preset's, DESIGN §13).
+    // The paper's full KV-Fusion docking (docs/design.md §5.2), and the released Faster-WAM's readout
+    // (the preset's, docs/design.md §13).
     let cfg = ActionConfig {
         readout: Some(head_worker::lite::Readout::KvFusion),
         ..released_cfg.clone()
@@ -546,12 +546,12 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     let roof = probe.measure();
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
-    // The paper's full KV-Fusion docking (DESIGN §5.2), whose stages these rows time.
+    // The paper's full KV-Fusion docking (docs/design.md §5.2), whose stages these rows time.
     let cfg = ActionConfig {
         readout: Some(head_worker::lite::Readout::KvFusion),
         ..cfg
     };
-    // The released Faster-WAM head (DESIGN §13): the preset's own readout, Lite KV-Fusion.
+    // The released Faster-WAM head (docs/design.md §13): the preset's own readout, Lite KV-Fusion.
     let released_cfg: ActionConfig = case.head_table("action").try_into()?;
     let mot_cfg: head_worker::heads::mot::MotConfig = case.head_table("mot").try_into()?;
     // The pipeline's default cache (bf16), and the same values in f32 for the side-by-side rows.
@@ -565,7 +565,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     // Bytes: the fast path reads every layer's K and V once, writes and re-reads the mixed
     // matrices, and reads W_k, W_v once; the literal path reads the cache and W_k, W_v per layer.
     let kv_bytes = layout.kv_len() as f64 * 2.0;
-    // Every stage in both precisions, side by side (DESIGN §11), each against its own ceiling.
+    // Every stage in both precisions, side by side (docs/design.md §11), each against its own ceiling.
     for precision in [Precision::F32, Precision::Bf16] {
         let mut seeded = checkpoint::Seeded::new(0);
         let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
@@ -574,7 +574,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
         let (mut fk, mut fv) = (vec![0.0; n], vec![0.0; n]);
         let dock_w = full_dock(&mut head.dock).weight_bytes() as f64;
         let mixed = full_dock(&mut head.dock).mixed_bytes() as f64;
-        // From an f32 cache and from a bf16 cache, alternating (DESIGN §11: `kv_dtype`).
+        // From an f32 cache and from a bf16 cache, alternating (docs/design.md §11: `kv_dtype`).
         let views = [&view_f32, &view];
         let (fast_f32, fast, bf16_over_f32) =
             time_alternating(2, 10, |i| head.dock.fuse(views[i], &mut fk, &mut fv));
@@ -704,7 +704,7 @@ fn step_bytes(head: &head_worker::heads::action::ActionHead) -> f64 {
         + ((head.fused_k.len() + head.fused_v.len()) * 4) as f64
 }
 
-/// The released Faster-WAM head's rows (DESIGN §13: Lite KV-Fusion, 10 steps) at `precision`,
+/// The released Faster-WAM head's rows (docs/design.md §13: Lite KV-Fusion, 10 steps) at `precision`,
 /// beside the full KV-Fusion's just measured (`full`: its docking from the bf16 cache): the Lite
 /// docking from an f32 and from a bf16 cache, alternating, against reading the cache once at
 /// the measured bandwidth, and the whole head. Returns the ratios the targets name.
@@ -861,7 +861,7 @@ fn kv(threads: usize, out: &PathBuf) -> Result<()> {
     println!("{}", publish.summary());
     let case = head_worker::paper::PaperCase::new();
     let cfg: ActionConfig = case.head_table("action").try_into()?;
-    // The paper's full KV-Fusion docking (DESIGN §5.2), whose stages these rows time.
+    // The paper's full KV-Fusion docking (docs/design.md §5.2), whose stages these rows time.
     let cfg = ActionConfig {
         readout: Some(head_worker::lite::Readout::KvFusion),
         ..cfg

@@ -35,7 +35,7 @@ use std::time::Duration;
 use wam_runtime::{monotonic_ns, serve_loop, Step, StopFlag, Wakeup};
 
 const MB: usize = 1_000_000;
-/// Sizes of DESIGN/issue: 1, 8, 72 (the paper cache, 72.2 MB) and 144 MB.
+/// Sizes (docs/design.md §9): 1, 8, 72 (the paper cache, 72.2 MB) and 144 MB.
 const SIZES_MB: [f64; 4] = [1.0, 8.0, 72.2, 144.0];
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]

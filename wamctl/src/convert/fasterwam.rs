@@ -1,4 +1,4 @@
-//! `wamctl convert fasterwam`: a released Faster-WAM policy (DESIGN §13: `{"model_options",
+//! `wamctl convert fasterwam`: a released Faster-WAM policy (docs/design.md §13: `{"model_options",
 //! "step", "torch_dtype", "mot": {mixtures.video.*, mixtures.action.*, lite_kv_fusion_logits,
 //! [k_fused_norm.*]}, "proprio_encoder"}`) into the hub's file, the action head's file and a
 //! pipeline that runs them.

@@ -1,6 +1,6 @@
 //! `wamctl convert fastwam`: a Fast-WAM training checkpoint (`{"mot": {mixtures.video.*,
 //! mixtures.action.*}, "step", "torch_dtype", "proprio_encoder": {weight, bias}, ["optimizer"]}`,
-//! or a legacy `{"dit": ...}` with the video expert only; DESIGN §12) into the hub's and the MoT
+//! or a legacy `{"dit": ...}` with the video expert only; docs/design.md §12) into the hub's and the MoT
 //! head's files, and a pipeline that runs them.
 //!
 //! The model's dimensions come from the tensors' shapes; two are not in them: the attention
@@ -22,7 +22,7 @@ pub struct Args {
     pub checkpoint: PathBuf,
     #[arg(long)]
     pub out: PathBuf,
-    /// The run's `*_dataset_stats.json` (nested `action` / `state` statistics, DESIGN §12):
+    /// The run's `*_dataset_stats.json` (nested `action` / `state` statistics, docs/design.md §12):
     /// copied as DIR/stats.json, which the hub (the state) and the head (the actions) read.
     #[arg(long)]
     pub stats: Option<PathBuf>,
@@ -30,7 +30,7 @@ pub struct Args {
     /// Wan2.2's head width); a Faster-WAM action expert attends with the same.
     #[arg(long)]
     pub num_heads: Option<usize>,
-    /// Actions per chunk (not in the weights; default 32, DESIGN §7 and LIBERO's chunk).
+    /// Actions per chunk (not in the weights; default 32, docs/design.md §7 and LIBERO's chunk).
     #[arg(long, default_value_t = 32)]
     pub horizon: usize,
     /// Their normalization mode: `min/max` (LIBERO), `z-score` (RoboTwin), `q01/q99` or a
@@ -147,7 +147,7 @@ fn mot_table(c: &Checkpoint, prefix: &str, hub: [usize; 3], horizon: usize) -> R
     Ok(t)
 }
 
-/// Whether `c` is a released Faster-WAM policy (DESIGN §13): a `model_options.readout` other
+/// Whether `c` is a released Faster-WAM policy (docs/design.md §13): a `model_options.readout` other
 /// than Fast-WAM's `interleaved`, or the Lite KV-Fusion logits.
 pub fn is_fasterwam(c: &Checkpoint) -> bool {
     c.metadata()
@@ -156,7 +156,7 @@ pub fn is_fasterwam(c: &Checkpoint) -> bool {
         || c.shape("mot.lite_kv_fusion_logits").is_some()
 }
 
-/// Checks the published statistics (`*_dataset_stats.json`, DESIGN §12) against the model's
+/// Checks the published statistics (`*_dataset_stats.json`, docs/design.md §12) against the model's
 /// widths under `mode` (the actions at `action_dim`; the state at `proprio_dim` where the hub
 /// has a proprio row), and returns them to be written as they are.
 pub fn checked_stats(

@@ -1,4 +1,4 @@
-//! `wamctl convert`: the published checkpoints (DESIGN §12) into the files the runtime reads,
+//! `wamctl convert`: the published checkpoints (docs/design.md §12) into the files the runtime reads,
 //! each keeping its dtype (a BF16 checkpoint stays BF16) and printing what it read and wrote.
 //!
 //! - `fastwam CKPT.pt --out DIR [--stats STATS.json]`: a Fast-WAM checkpoint into

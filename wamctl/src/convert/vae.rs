@@ -35,7 +35,7 @@ pub fn convert(input: &Path, out: &Path) -> Result<()> {
         println!("left out: {left} decoder tensors (decoder.*, conv2.*: the runtime only encodes)");
     }
     if !keep.iter().any(|(n, _)| n == "latents_mean") {
-        println!("note: no latents_mean / latents_std in the source: the hub applies Wan2.2's built-in statistics (DESIGN §10)");
+        println!("note: no latents_mean / latents_std in the source: the hub applies Wan2.2's built-in statistics (docs/design.md §10)");
     }
     Ok(())
 }

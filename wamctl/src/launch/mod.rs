@@ -1,7 +1,7 @@
 //! `wamctl run`: spawn, pin, wait for readiness, supervise, stop, merge, report.
 //!
 //! Supervision: every hub and head has a restart policy (`restart = "never" | "on-failure" |
-//! "always"`, `max_restarts`, `restart_backoff_s`; DESIGN §7 leaves the keys to us, see the
+//! "always"`, `max_restarts`, `restart_backoff_s`; docs/design.md §7 leaves the keys to us, see the
 //! README). A process that exits without being asked to is restarted under its policy after its
 //! backoff, and the restart is an event in the report, not a failure; without a policy (or past
 //! `max_restarts`) it is a failure. A failed head never ends the run: the hub and the other heads
