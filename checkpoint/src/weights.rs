@@ -699,12 +699,12 @@ impl WeightSource for Seeded {
 }
 
 /// Wraps a source and keeps a copy of every tensor it hands out (to save seeded weights).
-pub struct Recording<W: WeightSource> {
+pub struct Capture<W: WeightSource> {
     pub inner: W,
     pub tensors: Vec<(String, Vec<usize>, Vec<f32>)>,
 }
 
-impl<W: WeightSource> Recording<W> {
+impl<W: WeightSource> Capture<W> {
     pub fn new(inner: W) -> Self {
         Self {
             inner,
@@ -713,7 +713,7 @@ impl<W: WeightSource> Recording<W> {
     }
 }
 
-impl<W: WeightSource> WeightSource for Recording<W> {
+impl<W: WeightSource> WeightSource for Capture<W> {
     fn tensor(&mut self, name: &str, shape: &[usize], init: Init) -> Result<Vec<f32>, WeightError> {
         let t = self.inner.tensor(name, shape, init)?;
         self.tensors

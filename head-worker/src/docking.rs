@@ -50,10 +50,10 @@ pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
 
     let mut tm = Telemetry::new(Some(&run_dir), &process_name)?;
     let mut input = InputCount::new(
-        Some(tm.recorder.hop(&format!("kv.transport[{name}]"))),
+        Some(tm.hops.hop(&format!("kv.transport[{name}]"))),
         format!("kv.transport[{name}]"),
     );
-    let hop_compute = tm.recorder.hop(&format!("dock.compute[{name}]"));
+    let hop_compute = tm.hops.hop(&format!("dock.compute[{name}]"));
     let target = DockTarget::new(expected);
     let warmup = cfg.pipeline.warmup_frames;
     let mut checked = false;
@@ -124,7 +124,7 @@ pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                     Ok(_) => {
                         if measured && !rejected {
                             tm.stats.published += 1;
-                            tm.recorder.record_span(hop_compute, t_receive, t_publish);
+                            tm.hops.record_span(hop_compute, t_receive, t_publish);
                         }
                         if let Err(e) = out_notifier.notify() {
                             tracing::warn!("cannot wake the head: {e:?}");

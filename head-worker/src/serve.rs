@@ -208,7 +208,7 @@ impl InputCount {
         if measured {
             tm.stats.received += 1;
             if let Some(hop) = self.hop {
-                tm.recorder.record_span(hop, h.t_kv_publish_ns, t_receive);
+                tm.hops.record_span(hop, h.t_kv_publish_ns, t_receive);
             }
         }
         let skipped = self.seq.observe(h.kv_seq);
@@ -284,10 +284,10 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     let remote = cfg.head(name).is_some_and(|h| cfg.head_is_remote(h));
     let input_hop = if at_hub { "docked" } else { "kv" };
     let mut input = InputCount::new(
-        (!remote).then(|| tm.recorder.hop(&format!("{input_hop}.transport[{name}]"))),
+        (!remote).then(|| tm.hops.hop(&format!("{input_hop}.transport[{name}]"))),
         format!("{input_hop}.transport[{name}]"),
     );
-    let hop_compute = tm.recorder.hop(&format!("head.compute[{name}]"));
+    let hop_compute = tm.hops.hop(&format!("head.compute[{name}]"));
     let mut out_seq: u64 = 0;
     let mut docked = false;
     let target = DockTarget::new(expected);
@@ -486,7 +486,7 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                         out_seq += 1;
                         if measured {
                             tm.stats.published += 1;
-                            tm.recorder.record_span(hop_compute, t_receive, t_publish);
+                            tm.hops.record_span(hop_compute, t_receive, t_publish);
                         }
                         if let Err(e) = out_notifier.notify() {
                             tracing::warn!("cannot wake the output readers: {e:?}");

@@ -128,13 +128,13 @@ fn serve(args: &ServeArgs) -> Result<()> {
     let mut tm = Telemetry::new(Some(&run_dir), "hub")?;
     // A producer on another host stamps with another clock: `link.transport[NAME]` covers it.
     let hop_transport =
-        (cfg.producer_host() == cfg.hub_host()).then(|| tm.recorder.hop("frame.transport"));
-    let hop_queue = tm.recorder.hop("hub.queue");
-    let hop_compute = tm.recorder.hop("hub.compute");
+        (cfg.producer_host() == cfg.hub_host()).then(|| tm.hops.hop("frame.transport"));
+    let hop_queue = tm.hops.hop("hub.queue");
+    let hop_compute = tm.hops.hop("hub.compute");
     // With the VAE, hub.compute splits into hub.vae (encode) and hub.dit (the transformer).
     let vae_hops = spec
         .image
-        .map(|_| (tm.recorder.hop("hub.vae"), tm.recorder.hop("hub.dit")));
+        .map(|_| (tm.hops.hop("hub.vae"), tm.hops.hop("hub.dit")));
     let mut frame_seq = SeqTracker::default();
     let mut kv_seq: u64 = 0;
     let mut rejected_logged = 0u64;
@@ -229,7 +229,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 if measured {
                     tm.stats.received += 1;
                     if let Some(hop) = hop_transport {
-                        tm.recorder.record_span(hop, h.t_publish_ns, t_receive);
+                        tm.hops.record_span(hop, h.t_publish_ns, t_receive);
                     }
                 }
                 // Warm-up frames leave every counter, drops included: of the frames skipped
@@ -249,7 +249,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
                     }
                 });
                 if measured && verdict.is_ok() {
-                    tm.recorder.record_span(hop_queue, t_receive, t_start);
+                    tm.hops.record_span(hop_queue, t_receive, t_start);
                 }
                 // The KV is written straight into the loaned shared memory: no intermediate buffer.
                 let mut sample = kv_pub
@@ -306,10 +306,10 @@ fn serve(args: &ServeArgs) -> Result<()> {
                         kv_seq += 1;
                         if measured && refusal.is_none() {
                             tm.stats.published += 1;
-                            tm.recorder.record_span(hop_compute, t_start, t_publish);
+                            tm.hops.record_span(hop_compute, t_start, t_publish);
                             if let (Some((vae, dit)), Some(t)) = (vae_hops, vae_done) {
-                                tm.recorder.record_span(vae, t_start, t);
-                                tm.recorder.record_span(dit, t, t_publish);
+                                tm.hops.record_span(vae, t_start, t);
+                                tm.hops.record_span(dit, t, t_publish);
                             }
                         }
                         if let Err(e) = kv_notifier.notify() {

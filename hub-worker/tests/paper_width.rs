@@ -5,7 +5,7 @@
 //! f64 at a small fraction of the layer's cost; the full-width products and the packed bf16
 //! layout are what this exercises at the real shape.
 
-use checkpoint::weights::Recording;
+use checkpoint::weights::Capture;
 use checkpoint::{Seeded, WithPrecision};
 use kernels::reference::{f64s, layer_norm_modulated, linear, max_rel, rms_norm, rope_3d, silu};
 use models::wan::WanHub;
@@ -18,7 +18,7 @@ fn a_paper_width_layer_in_bf16_matches_f64_on_a_few_tokens() {
     let mut c = wam_runtime::config::preset_hub_model("paper").unwrap();
     c.num_layers = 1;
     let (latent_size, text_len) = ([1, 14, 28], 2);
-    let mut rec = Recording::new(Seeded::new(1));
+    let mut rec = Capture::new(Seeded::new(1));
     let mut w = WithPrecision::new(&mut rec, Precision::Bf16);
     let mut hub = WanHub::load(&mut w, &c, latent_size, text_len, 2).unwrap();
     let tensors: HashMap<String, Vec<f64>> = rec

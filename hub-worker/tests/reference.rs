@@ -1,7 +1,7 @@
 //! The optimized hub against a literal f64 reference of docs/design.md §5.1, written here with plain
 //! loops, on the tiny preset (3 layers, a 2 x 2 x 3 token grid so that every RoPE axis moves).
 
-use checkpoint::weights::{save_safetensors, Recording};
+use checkpoint::weights::{save_safetensors, Capture};
 use checkpoint::{Checkpoint, Init, Seeded, WeightSource, WithPrecision};
 use kernels::reference::{attention, gelu, layer_norm, linear, max_rel, rms_norm, rope_3d, silu};
 use models::wan::{Config, HubError, WanHub};
@@ -28,7 +28,7 @@ fn scratch() -> tempfile::TempDir {
 
 /// Every tensor the hub loads, with random values (norm weights away from 1, so that they count).
 fn random_weights(c: &Config) -> Vec<(String, Vec<usize>, Vec<f32>)> {
-    let mut rec = Recording::new(Seeded::new(0));
+    let mut rec = Capture::new(Seeded::new(0));
     WanHub::load(&mut rec, c, LATENT, TEXT_LEN, 1).unwrap();
     let mut rng = Seeded::new(42).rng("weights");
     rec.tensors
@@ -363,7 +363,7 @@ fn seeded_weights_saved_and_loaded_give_identical_f32_and_bf16_rounded_outputs()
     let tmp = |name: &str| dir.path().join(name);
     let c = cfg();
     let x = inputs(&c);
-    let mut rec = Recording::new(Seeded::new(5));
+    let mut rec = Capture::new(Seeded::new(5));
     let mut seeded = WanHub::load(&mut rec, &c, LATENT, TEXT_LEN, 1).unwrap();
     let want = run(&mut seeded, &x);
 

@@ -4,7 +4,7 @@
 // The reference is plain index loops on purpose: it should read like the formulas.
 #![allow(clippy::needless_range_loop)]
 
-use checkpoint::weights::Recording;
+use checkpoint::weights::Capture;
 use checkpoint::WithPrecision;
 use checkpoint::{Init, Seeded, WeightError, WeightSource};
 use models::vae::Config as VaeConfig;
@@ -319,7 +319,7 @@ fn check_against_reference(cfg: VaeConfig) {
 
 fn check_at(cfg: VaeConfig, precision: Precision, tol: f64) {
     let (h, w) = (32, 48);
-    let mut rec = Recording::new(Jittered(Seeded::new(3)));
+    let mut rec = Capture::new(Jittered(Seeded::new(3)));
     let mut src = WithPrecision::new(&mut rec, precision);
     let mut enc = VaeEncoder::load(&mut src, &cfg, (h, w), false, 2).unwrap();
     let weights = Weights(

@@ -279,10 +279,10 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
             name: h.name.clone(),
             sub: qos::subscriber(&channel, &service, &out_qos)?,
             hop_transport: (cfg.head_host(h) == cfg.producer_host())
-                .then(|| tm.recorder.hop(&format!("output.transport[{}]", h.name))),
-            hop_e2e: tm.recorder.hop(&format!("e2e[{}]", h.name)),
+                .then(|| tm.hops.hop(&format!("output.transport[{}]", h.name))),
+            hop_e2e: tm.hops.hop(&format!("e2e[{}]", h.name)),
             hop_link: (cfg.head_is_remote(h) || cfg.producer_host() != cfg.hub_host())
-                .then(|| tm.recorder.hop(&format!("link.transport[{}]", h.name))),
+                .then(|| tm.hops.hop(&format!("link.transport[{}]", h.name))),
             seq: SeqTracker::default(),
             received: 0,
             got_last: false,
@@ -472,11 +472,11 @@ fn serve(frames: Option<u64>, replay: Option<&Replay>, args: &ServeArgs) -> Resu
                         tm.stats.received += 1;
                         link.received += 1;
                         if let Some(hop) = link.hop_transport {
-                            tm.recorder.record_span(hop, h.t_head_publish_ns, t);
+                            tm.hops.record_span(hop, h.t_head_publish_ns, t);
                         }
-                        tm.recorder.record_span(link.hop_e2e, h.t_intended_ns, t);
+                        tm.hops.record_span(link.hop_e2e, h.t_intended_ns, t);
                         if let Some(hop) = link.hop_link {
-                            tm.recorder.record(hop, link_transport_ns(h, t));
+                            tm.hops.record(hop, link_transport_ns(h, t));
                         }
                     }
                     let skipped = link.seq.observe(h.out_seq);

@@ -22,7 +22,7 @@ fn seeded_weights(s: &Scratch, seed: u64) -> std::path::PathBuf {
     let entry = cfg.head("act").unwrap();
     let kv = cfg.head_expected_kv_shape(entry).unwrap();
     let table: ActionConfig = head_worker::construct::parse(entry, &kv).unwrap();
-    let mut rec = checkpoint::weights::Recording::new(checkpoint::Seeded::new(seed));
+    let mut rec = checkpoint::weights::Capture::new(checkpoint::Seeded::new(seed));
     ActionHead::load(&mut rec, table, kv, 1).unwrap();
     let path = s.dir.join(format!("act-{seed}.safetensors"));
     checkpoint::weights::save_safetensors(&path, &rec.tensors, false, None).unwrap();

@@ -2,7 +2,7 @@
 //! `summary.json` (the contract of docs/design.md §3), one `.hgrm` percentile file per hop and an SVG
 //! percentile plot.
 
-use crate::recorder::{new_histogram, read_interval_log};
+use crate::hops::{new_histogram, read_interval_log};
 use crate::stats::ProcessStats;
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
@@ -719,7 +719,7 @@ fn xml_escape(s: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::HopRecorder;
+    use crate::HopHistograms;
 
     #[test]
     fn report_merges_processes_and_counts_drops() {
@@ -736,13 +736,13 @@ mod tests {
             ..Default::default()
         };
         meta.write(&dir).unwrap();
-        let mut hub = HopRecorder::create(Some(&dir), "hub").unwrap();
+        let mut hub = HopHistograms::create(Some(&dir), "hub").unwrap();
         let c = hub.hop("hub.compute");
         for v in [1000, 2000, 3000] {
             hub.record(c, v);
         }
         hub.flush().unwrap();
-        let mut head = HopRecorder::create(Some(&dir), "head-a").unwrap();
+        let mut head = HopHistograms::create(Some(&dir), "head-a").unwrap();
         let k = head.hop("kv.transport[a]");
         head.record(k, 50_000);
         head.record(k, 70_000);
@@ -807,7 +807,7 @@ mod plot_tests {
     fn every_hop_gets_its_own_line_style() {
         let series: Vec<(String, hdrhistogram::Histogram<u64>)> = (0..14)
             .map(|i| {
-                let mut h = crate::recorder::new_histogram();
+                let mut h = crate::hops::new_histogram();
                 h.record(1000 + i).unwrap();
                 (format!("hop{i}"), h)
             })

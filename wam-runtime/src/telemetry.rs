@@ -1,15 +1,15 @@
-//! A process's hop recorder and counters, written to the run directory about once a second (so a
+//! A process's hop histograms and counters, written to the run directory about once a second (so a
 //! process that crashes leaves what it measured) and at exit, by a writer thread of its own.
 //!
 //! The compute thread never touches a file: once a second [`Telemetry::tick`] swaps the
-//! recorder's histograms for an empty set (no allocation) and hands the finished interval and a
+//! histograms for an empty set (no allocation) and hands the finished interval and a
 //! copy of the counters to the writer over a crossbeam channel; the writer compresses and appends
 //! the interval log, writes the counters, empties the histograms and hands them back. When the
 //! writer is still busy with the last interval (a slow disk), the next tick leaves the histograms
 //! recording and tries again a second later: the interval grows, nothing is lost and nobody
 //! waits. [`Telemetry::finish`] waits for the writer and writes the last interval itself.
 
-use crate::recorder::{HopHistograms, HopRecorder, IntervalLog};
+use crate::hops::{HopHistograms, IntervalLog, NamedHistograms};
 use crate::stats::ProcessStats;
 use crossbeam_channel::{bounded, Receiver, Sender};
 use std::path::{Path, PathBuf};
@@ -18,7 +18,7 @@ use std::time::{Duration, Instant, SystemTime};
 
 /// One second's worth for the writer.
 struct Job {
-    hops: HopHistograms,
+    hops: NamedHistograms,
     start: SystemTime,
     end: SystemTime,
     stats: ProcessStats,
@@ -27,15 +27,15 @@ struct Job {
 /// The writer thread and its two channels (jobs out, emptied histograms back).
 struct Writer {
     jobs: Sender<Job>,
-    back: Receiver<HopHistograms>,
+    back: Receiver<NamedHistograms>,
     thread: JoinHandle<()>,
 }
 
 pub struct Telemetry {
-    pub recorder: HopRecorder,
+    pub hops: HopHistograms,
     pub stats: ProcessStats,
     /// The empty histograms to swap in at the next tick (`None` while the writer holds them).
-    spare: Option<HopHistograms>,
+    spare: Option<NamedHistograms>,
     /// Whether the writer holds a job (and so the other set of histograms).
     in_flight: bool,
     writer: Option<Writer>,
@@ -47,7 +47,7 @@ fn write_jobs(
     mut log: Option<IntervalLog>,
     stats_dir: Option<(PathBuf, String)>,
     jobs: Receiver<Job>,
-    back: Sender<HopHistograms>,
+    back: Sender<NamedHistograms>,
 ) {
     let mut warned = false;
     for mut job in jobs {
@@ -73,20 +73,18 @@ fn write_jobs(
 
 impl Telemetry {
     pub fn new(run_dir: Option<&Path>, process: &str) -> std::io::Result<Self> {
-        let mut recorder = HopRecorder::create(run_dir, process)?;
-        let stem = recorder
-            .instance_stem()
-            .unwrap_or_else(|| process.to_string());
-        let log = recorder.take_log();
+        let mut hops = HopHistograms::create(run_dir, process)?;
+        let stem = hops.instance_stem().unwrap_or_else(|| process.to_string());
+        let log = hops.take_log();
         let stats_dir = run_dir.map(|d| (d.to_path_buf(), stem));
         // One job in flight at a time: the spare set of histograms goes back and forth.
         let (jobs, jobs_rx) = bounded::<Job>(1);
-        let (back_tx, back) = bounded::<HopHistograms>(1);
+        let (back_tx, back) = bounded::<NamedHistograms>(1);
         let thread = std::thread::Builder::new()
             .name("telemetry".into())
             .spawn(move || write_jobs(log, stats_dir, jobs_rx, back_tx))?;
         Ok(Self {
-            recorder,
+            hops,
             stats: ProcessStats::new(process),
             spare: None,
             in_flight: false,
@@ -127,13 +125,13 @@ impl Telemetry {
     }
 
     /// Ends the current interval into a job, recording going on into the spare set (one that
-    /// matches the recorder's hops: allocated at the first hand-off or after hops were added).
+    /// matches the histograms' hops: allocated at the first hand-off or after hops were added).
     fn next_job(&mut self) -> Job {
         let mut set = match self.spare.take() {
-            Some(s) if self.recorder.same_hops(&s) => s,
-            _ => self.recorder.empty_like(),
+            Some(s) if self.hops.same_hops(&s) => s,
+            _ => self.hops.empty_like(),
         };
-        let (start, end) = self.recorder.swap_interval(&mut set);
+        let (start, end) = self.hops.swap_interval(&mut set);
         Job {
             hops: set,
             start,
@@ -178,11 +176,11 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("wam-tm-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let mut tm = Telemetry::new(Some(&dir), "p").unwrap();
-        let a = tm.recorder.hop("hub.compute");
+        let a = tm.hops.hop("hub.compute");
         let mut total = 0;
         for round in 0..50u64 {
             for v in 0..(round % 7 + 1) {
-                tm.recorder.record(a, 1000 + v);
+                tm.hops.record(a, 1000 + v);
                 total += 1;
             }
             tm.stats.received += 1;
@@ -190,13 +188,13 @@ mod tests {
             tm.flush();
             if round == 25 {
                 // A hop registered later gets its own histograms in the next hand-off.
-                let b = tm.recorder.hop("hub.queue");
-                tm.recorder.record(b, 5);
+                let b = tm.hops.hop("hub.queue");
+                tm.hops.record(b, 5);
             }
         }
         tm.finish(None);
         let bytes = std::fs::read(dir.join("hist/p.hlog")).unwrap();
-        let merged = crate::recorder::read_interval_log(&bytes).unwrap();
+        let merged = crate::hops::read_interval_log(&bytes).unwrap();
         let count = |n: &str| {
             merged
                 .iter()

@@ -5,7 +5,7 @@ mod compare;
 mod convert;
 mod launch;
 mod link;
-mod record;
+mod recorder;
 mod replay;
 mod shm;
 

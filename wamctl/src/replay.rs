@@ -10,7 +10,7 @@
 
 use crate::compare::{diff, outputs, Diff};
 use crate::launch::{Launcher, RunArgs};
-use crate::record::Recorder;
+use crate::recorder::Recorder;
 use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::service::port_factory::PortFactory;
 use shm_types::qos::{self, ChannelQos};

@@ -358,7 +358,7 @@ fn write_plot(out: &Path, rows: &[Row], title: &str) -> Result<()> {
     let series: Vec<(String, hdrhistogram::Histogram<u64>)> = rows
         .iter()
         .map(|r| {
-            let mut h = wam_runtime::recorder::new_histogram();
+            let mut h = wam_runtime::hops::new_histogram();
             for &ms in &r.timing.samples_ms {
                 let _ = h.record(((ms * 1e6) as u64).max(1));
             }

@@ -593,7 +593,7 @@ struct Row {
 }
 
 fn histogram(v: &[u64]) -> Histogram<u64> {
-    let mut h = wam_runtime::recorder::new_histogram();
+    let mut h = wam_runtime::hops::new_histogram();
     for &x in v {
         let _ = h.record(x.max(1));
     }

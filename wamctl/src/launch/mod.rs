@@ -17,7 +17,7 @@ mod control;
 mod resources;
 mod supervisor;
 
-use crate::record::{RecordSpec, Recorder};
+use crate::recorder::{RecordSpec, Recorder};
 use child::{bin_dir, last_error, Program, Role, Spec};
 use control::CONTROL_DIR;
 pub use control::{head_control, head_swap};

@@ -27,12 +27,12 @@ pub fn new_histogram() -> Histogram<u64> {
     h
 }
 
-/// Index of a hop registered with [`HopRecorder::hop`].
+/// Index of a hop registered with [`HopHistograms::hop`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct HopId(usize);
 
 /// One hop's name and the histogram of its current interval.
-pub type HopHistograms = Vec<(String, Histogram<u64>)>;
+pub type NamedHistograms = Vec<(String, Histogram<u64>)>;
 
 /// The interval log file of one process start, and what writing it needs.
 pub struct IntervalLog {
@@ -45,7 +45,7 @@ impl IntervalLog {
     /// Appends one interval (`start` .. `end`) per non-empty hop.
     pub fn write(
         &mut self,
-        hops: &HopHistograms,
+        hops: &NamedHistograms,
         start: SystemTime,
         end: SystemTime,
     ) -> std::io::Result<()> {
@@ -82,15 +82,15 @@ impl IntervalLog {
 }
 
 /// The histograms of one process.
-pub struct HopRecorder {
-    hops: HopHistograms,
+pub struct HopHistograms {
+    hops: NamedHistograms,
     interval_start: SystemTime,
-    /// `None` in memory, or once [`HopRecorder::take_log`] handed it to a writer thread.
+    /// `None` in memory, or once [`HopHistograms::take_log`] handed it to a writer thread.
     log: Option<IntervalLog>,
     stem: Option<String>,
 }
 
-impl HopRecorder {
+impl HopHistograms {
     /// Records into `<run_dir>/hist/<process>.hlog` (`None`: keep in memory only).
     pub fn create(run_dir: Option<&Path>, process: &str) -> std::io::Result<Self> {
         let path = match run_dir {
@@ -181,7 +181,7 @@ impl HopRecorder {
     }
 
     /// Hands the log file to a writer (`None` in memory): from then on the caller writes the
-    /// intervals it takes with [`HopRecorder::swap_interval`].
+    /// intervals it takes with [`HopHistograms::swap_interval`].
     pub fn take_log(&mut self) -> Option<IntervalLog> {
         self.log.take()
     }
@@ -189,24 +189,24 @@ impl HopRecorder {
     /// Ends the current interval: its histograms go into `spare` (which must hold the same hops,
     /// emptied) and recording goes on into `spare`'s old ones, with no allocation. Returns the
     /// interval's start and end.
-    pub fn swap_interval(&mut self, spare: &mut HopHistograms) -> (SystemTime, SystemTime) {
+    pub fn swap_interval(&mut self, spare: &mut NamedHistograms) -> (SystemTime, SystemTime) {
         let now = SystemTime::now();
         std::mem::swap(&mut self.hops, spare);
         let start = std::mem::replace(&mut self.interval_start, now);
         (start, now)
     }
 
-    /// An empty set of this recorder's hops, to swap with (allocates: at start-up, or when hops
+    /// An empty set of these hops, to swap with (allocates: at start-up, or when hops
     /// were added since).
-    pub fn empty_like(&self) -> HopHistograms {
+    pub fn empty_like(&self) -> NamedHistograms {
         self.hops
             .iter()
             .map(|(n, _)| (n.clone(), new_histogram()))
             .collect()
     }
 
-    /// Whether `set` holds exactly this recorder's hops, in order.
-    pub fn same_hops(&self, set: &HopHistograms) -> bool {
+    /// Whether `set` holds exactly these hops, in order.
+    pub fn same_hops(&self, set: &NamedHistograms) -> bool {
         set.len() == self.hops.len() && set.iter().zip(&self.hops).all(|(a, b)| a.0 == b.0)
     }
 }
@@ -255,7 +255,7 @@ mod tests {
     #[test]
     fn intervals_round_trip_through_the_log() {
         let dir = std::env::temp_dir().join(format!("wam-rec-{}", std::process::id()));
-        let mut r = HopRecorder::create(Some(&dir), "p").unwrap();
+        let mut r = HopHistograms::create(Some(&dir), "p").unwrap();
         let a = r.hop("kv.transport[a]");
         let b = r.hop("hub.compute");
         for v in 1..=100u64 {
