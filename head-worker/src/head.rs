@@ -1,6 +1,7 @@
 //! The interface every docked head implements, and its types. The heads themselves live in
 //! `heads/`, their one construction path in `construct.rs`, the table of kinds in `registry.rs`.
 
+use crate::docked_view::DockedViewError;
 use shm_types::{KvCacheView, KvDtype, KvShape, OutputStatus};
 
 /// What a head reports about one output besides its values.
@@ -11,10 +12,22 @@ pub struct HeadOutcome {
     pub kv_bytes_read: u64,
 }
 
-/// A head failed on one frame (the process logs it, flags nothing and goes on).
+/// A head failed on one frame (the process logs it, flags the output and goes on).
 #[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-pub struct HeadError(pub String);
+pub enum HeadError {
+    /// The head was asked for a docking of its own (`dock_at = "hub"`) and has none.
+    #[error("a {kind} head docks in its own process only")]
+    DocksInOwnProcess { kind: &'static str },
+    /// The docked view it was given does not fit it.
+    #[error(transparent)]
+    DockedView(#[from] DockedViewError),
+    /// The KV header names a source the head does not know.
+    #[error("unknown KV source {0} in the KV header")]
+    UnknownKvSource(u32),
+    /// A head's own failure (for heads outside this crate), with its cause.
+    #[error(transparent)]
+    Other(Box<dyn std::error::Error + Send + Sync>),
+}
 
 /// A head docked on the hub's KV cache. `Send`: the serve loop runs `forward` on a thread of
 /// rayon's pool (`kernels::on_pool`), so that the head's own parallel splits are cheap forks.
@@ -62,10 +75,7 @@ pub trait DockedHead: Send {
     /// `docked` in the layout of [`DockedHead::docked_shape`].
     fn dock(&mut self, kv: &KvCacheView<'_>, docked: &mut [f32]) -> Result<(), HeadError> {
         let _ = (kv, docked);
-        Err(HeadError(format!(
-            "a {} head docks in its own process only",
-            self.kind()
-        )))
+        Err(HeadError::DocksInOwnProcess { kind: self.kind() })
     }
 
     /// The rest of [`DockedHead::forward`] from a docked view (the head's half): the same
@@ -76,10 +86,7 @@ pub trait DockedHead: Send {
         out: &mut [f32],
     ) -> Result<HeadOutcome, HeadError> {
         let _ = (docked, out);
-        Err(HeadError(format!(
-            "a {} head docks in its own process only",
-            self.kind()
-        )))
+        Err(HeadError::DocksInOwnProcess { kind: self.kind() })
     }
 }
 
@@ -125,7 +132,7 @@ pub enum HeadLoadError {
     Weights(#[from] checkpoint::WeightError),
     /// The docking interface does not fit the hub (the error names both widths).
     #[error(transparent)]
-    Dock(#[from] crate::dock::DockBuildError),
+    Dock(#[from] crate::fusion::DockBuildError),
     /// The head's table disagrees with itself or with the hub (the message names the key).
     #[error("{0}")]
     Table(String),
@@ -153,4 +160,43 @@ pub enum HeadBuildError {
         #[source]
         source: Box<HeadLoadError>,
     },
+}
+
+/// The `dock_at = "hub"` half of [`DockedHead`] for a head that docks through a
+/// [`crate::fusion::Dock`] into its `dock`, `fused_k` and `fused_v` fields: `docked_shape`, `dock` (the dock
+/// process fuses and writes the docked view) and `forward_docked` (the head reads the view back
+/// into its fused buffers and runs `$rest(self, seq, out)`, the part of its `forward` after the
+/// fuse). Used inside the head's `impl DockedHead`.
+#[macro_export]
+macro_rules! docks_at_hub {
+    ($rest:expr) => {
+        fn docked_shape(&self) -> Option<shm_types::KvShape> {
+            Some(self.dock.docked_shape())
+        }
+
+        fn dock(
+            &mut self,
+            kv: &shm_types::KvCacheView<'_>,
+            docked: &mut [f32],
+        ) -> Result<(), $crate::head::HeadError> {
+            self.dock
+                .fuse_docked(kv, &mut self.fused_k, &mut self.fused_v, docked);
+            Ok(())
+        }
+
+        fn forward_docked(
+            &mut self,
+            docked: &shm_types::KvCacheView<'_>,
+            out: &mut [f32],
+        ) -> Result<$crate::head::HeadOutcome, $crate::head::HeadError> {
+            self.dock
+                .read_docked(docked, &mut self.fused_k, &mut self.fused_v)?;
+            let rest: fn(&mut Self, u64, &mut [f32]) = $rest;
+            rest(self, docked.header.seq, out);
+            Ok($crate::head::HeadOutcome {
+                status: shm_types::OutputStatus::Ok,
+                kv_bytes_read: docked.kv_bytes(),
+            })
+        }
+    };
 }

@@ -122,7 +122,7 @@ fn serve(
     let expected = worker.cfg.head_expected_kv_shape(&entry)?;
     let mut head = build_head(&entry, expected)?;
     if dock {
-        head_worker::docking::run_dock(name, head.as_mut(), worker)?;
+        head_worker::dock_process::run_dock(name, head.as_mut(), worker)?;
     } else if entry.dock_at == DockAt::Hub {
         let shape = head.docked_shape().ok_or_else(|| {
             anyhow!(

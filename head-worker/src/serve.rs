@@ -38,11 +38,11 @@ impl Swap {
         let publisher = channel
             .publisher_builder()
             .create()
-            .map_err(|e| ServeError::Other(format!("cannot publish on {service}: {e}")))?;
+            .map_err(port_error(format!("cannot publish on {service}")))?;
         let subscriber = channel
             .subscriber_builder()
             .create()
-            .map_err(|e| ServeError::Other(format!("cannot subscribe to {service}: {e}")))?;
+            .map_err(port_error(format!("cannot subscribe to {service}")))?;
         Ok(Self {
             publisher,
             subscriber,
@@ -62,7 +62,7 @@ impl Swap {
         self.publisher
             .send_copy(msg)
             .map(|_| ())
-            .map_err(|e| ServeError::Other(format!("cannot send a swap message: {e:?}")))
+            .map_err(port_error("cannot send a swap message"))
     }
 
     /// The newest message of `kind` from another process (for takeovers: addressed to us).
@@ -71,7 +71,7 @@ impl Swap {
         while let Some(m) = self
             .subscriber
             .receive()
-            .map_err(|e| ServeError::Other(format!("cannot read the swap service: {e:?}")))?
+            .map_err(port_error("cannot read the swap service"))?
         {
             let m = *m.payload();
             let to_us = kind != shm_types::SWAP_TAKEOVER || m.to_pid == self.pid;
@@ -92,14 +92,43 @@ struct Kept {
 /// Serving a head failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
+    /// A channel could not be opened or set up.
     #[error(transparent)]
     Channel(#[from] ChannelError),
+    /// The run directory could not be written.
     #[error("cannot write to the run directory: {0}")]
     Io(#[from] std::io::Error),
+    /// The pipeline file is invalid.
     #[error(transparent)]
     Config(#[from] wam_runtime::ConfigError),
-    #[error("{0}")]
-    Other(String),
+    /// An iceoryx2 port failed; `action` says what the process was doing.
+    #[error("{action}: {source}")]
+    Port {
+        action: std::borrow::Cow<'static, str>,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    /// The head refuses the cache it was to dock on (the reason names both sides).
+    #[error("head {head:?} refuses to dock: {reason}")]
+    Refused { head: String, reason: String },
+    /// `dock_at = "hub"` for a head that has no docking of its own.
+    #[error("heads.{head}.dock_at = \"hub\": a {kind} head docks in its own process only")]
+    NoDockAtHub { head: String, kind: &'static str },
+    /// The WaitSet could not be set up.
+    #[error("cannot set up the WaitSet: {0}")]
+    WaitSet(String),
+}
+
+/// A [`ServeError::Port`] for an iceoryx2 failure while doing `action` (a `&'static str`
+/// costs nothing: the per-frame calls allocate only when they fail).
+pub(crate) fn port_error<E: std::error::Error + Send + Sync + 'static>(
+    action: impl Into<std::borrow::Cow<'static, str>>,
+) -> impl FnOnce(E) -> ServeError {
+    let action = action.into();
+    move |e| ServeError::Port {
+        action,
+        source: Box::new(e),
+    }
 }
 
 /// The zero-copy view of one sample (storage `words`) in its header's dtype, or why it does not
@@ -126,13 +155,13 @@ fn view_of<'a>(
 }
 
 /// The cache a process docks on: its shape, and the layout and fingerprint derived from it once.
-pub(crate) struct DockTarget {
+pub(crate) struct DockCheck {
     pub(crate) shape: KvShape,
     pub(crate) layout: shm_types::KvLayout,
     fingerprint: u64,
 }
 
-impl DockTarget {
+impl DockCheck {
     pub(crate) fn new(shape: KvShape) -> Self {
         Self {
             layout: shape.layout(),
@@ -150,7 +179,10 @@ impl DockTarget {
         words: usize,
         head: &dyn DockedHead,
     ) -> Result<KvDtype, ServeError> {
-        let refuse = |e: String| ServeError::Other(format!("head {name:?} refuses to dock: {e}"));
+        let refuse = |reason: String| ServeError::Refused {
+            head: name.to_string(),
+            reason,
+        };
         self.shape
             .check_dock(h, words)
             .map_err(|e| refuse(e.to_string()))?;
@@ -290,7 +322,7 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     let hop_compute = tm.hops.hop(&format!("head.compute[{name}]"));
     let mut out_seq: u64 = 0;
     let mut docked = false;
-    let target = DockTarget::new(expected);
+    let target = DockCheck::new(expected);
     let layout = target.layout;
     let warmup = cfg.pipeline.warmup_frames;
     let refuse_synthetic =
@@ -339,7 +371,7 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
         || -> Result<Step, ServeError> {
             while let Some(sample) = kv_sub
                 .receive()
-                .map_err(|e| ServeError::Other(format!("receiving KV failed: {e:?}")))?
+                .map_err(port_error("receiving KV failed"))?
             {
                 let t_receive = monotonic_ns();
                 if silent_logged {
@@ -412,9 +444,9 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                         );
                     }
                 }
-                let out = out_pub.loan_slice_uninit(out_len).map_err(|e| {
-                    ServeError::Other(format!("cannot loan an output sample: {e:?}"))
-                })?;
+                let out = out_pub
+                    .loan_slice_uninit(out_len)
+                    .map_err(port_error("cannot loan an output sample"))?;
                 let mut out = out.write_from_fn(|_| 0.0);
                 // A refused frame gets a flagged, all-zero output: never a value computed from it.
                 let rejected = h.frame_flags & FRAME_REJECTED != 0;
@@ -501,16 +533,15 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                     let mut published_kept = 0;
                     while let Some(k) = kept.pop_front() {
                         if k.header.seq >= m.seq {
-                            let out = out_pub.loan_slice_uninit(out_len).map_err(|e| {
-                                ServeError::Other(format!("cannot loan an output sample: {e:?}"))
-                            })?;
+                            let out = out_pub
+                                .loan_slice_uninit(out_len)
+                                .map_err(port_error("cannot loan an output sample"))?;
                             let mut out = out.write_from_slice(&k.values);
                             *out.user_header_mut() = k.header;
                             out.user_header_mut().out_seq = out_seq;
                             out.user_header_mut().t_head_publish_ns = monotonic_ns();
-                            out.send().map_err(|e| {
-                                ServeError::Other(format!("publishing a kept output failed: {e:?}"))
-                            })?;
+                            out.send()
+                                .map_err(port_error("publishing a kept output failed"))?;
                             out_seq += 1;
                             published_kept += 1;
                             if k.header.seq >= warmup {
@@ -568,7 +599,7 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     );
     result.map_err(|e| match e {
         LoopError::Step(e) => e,
-        LoopError::WaitSet(w) => ServeError::Other(format!("cannot set up the WaitSet: {w}")),
+        LoopError::WaitSet(w) => ServeError::WaitSet(w),
     })
 }
 

@@ -1,9 +1,9 @@
 //! The docking interface and the action head against literal references (docs/design.md §5.2, §5.3).
 
 use checkpoint::{Init, WeightError, WeightSource, WithPrecision};
-use head_worker::dock::{Dock, DockConfig, Fusion};
+use head_worker::fusion::{Dock, DockConfig, Fusion};
 use head_worker::heads::action::{ActionConfig, ActionHead};
-use head_worker::lite::{CameraLayout, KeyAggregationOrder, PositionInterface, Readout};
+use head_worker::lite_fusion::{CameraLayout, KeyAggregationOrder, PositionInterface, Readout};
 use kernels::reference::{
     attention, f64s, gelu, layer_norm_modulated, linear, max_rel, rms_norm, rope_1d, rope_3d, silu,
 };
@@ -255,7 +255,7 @@ fn tiny_action(fusion: Fusion, rope_align: bool) -> ActionConfig {
         eps: 1e-6,
         steps: 3,
         shift: 5.0,
-        readout: Some(head_worker::lite::Readout::KvFusion),
+        readout: Some(head_worker::lite_fusion::Readout::KvFusion),
         key_aggregation_order: None,
         position_interface: None,
         action_text_cross_attn: None,
@@ -803,7 +803,9 @@ fn tiny_released(readout: Readout, position: PositionInterface) -> ActionConfig 
         readout: Some(readout),
         position_interface: Some(position),
         action_text_cross_attn: Some(false),
-        key_aggregation_order: Some(head_worker::lite::KeyAggregationOrder::NormRopeThenFuse),
+        key_aggregation_order: Some(
+            head_worker::lite_fusion::KeyAggregationOrder::NormRopeThenFuse,
+        ),
         ..tiny_action(Fusion::KvFusion, true)
     }
 }
@@ -1090,7 +1092,8 @@ fn lifted_positions_are_the_literal_anchors_of_every_layout() {
             camera_layout: Some(layout),
             ..tiny_released(Readout::LiteKvFusion, PositionInterface::Lifted3d)
         };
-        let table = head_worker::lite::lifted_action_rope(cfg.horizon, &hub, layout).unwrap();
+        let table =
+            head_worker::lite_fusion::lifted_action_rope(cfg.horizon, &hub, layout).unwrap();
         let width = 6 * 12;
         // Every head of a token alike: what differs after is the heads' anchors.
         let x: Vec<f32> = (0..cfg.horizon * width)
@@ -1109,7 +1112,8 @@ fn lifted_positions_are_the_literal_anchors_of_every_layout() {
             assert_eq!(got[0..12], got[24..36], "{layout:?}");
         }
     }
-    let e = head_worker::lite::lifted_action_rope(4, &hub, CameraLayout::Center).unwrap_err();
+    let e =
+        head_worker::lite_fusion::lifted_action_rope(4, &hub, CameraLayout::Center).unwrap_err();
     assert!(e.contains("several cameras"), "{e}");
 }
 
@@ -1133,7 +1137,9 @@ fn released_options_are_checked_against_the_hub_and_the_seven() {
         position_interface: Some(PositionInterface::Native3d),
         action_text_cross_attn: Some(true),
         readout: Some(Readout::FinalLayer),
-        key_aggregation_order: Some(head_worker::lite::KeyAggregationOrder::FuseThenNormRope),
+        key_aggregation_order: Some(
+            head_worker::lite_fusion::KeyAggregationOrder::FuseThenNormRope,
+        ),
         ..tiny_released(Readout::FinalLayer, PositionInterface::Native3d)
     })
     .unwrap();
@@ -1142,7 +1148,9 @@ fn released_options_are_checked_against_the_hub_and_the_seven() {
         "{e}"
     );
     let e = load(ActionConfig {
-        key_aggregation_order: Some(head_worker::lite::KeyAggregationOrder::FuseThenNormRope),
+        key_aggregation_order: Some(
+            head_worker::lite_fusion::KeyAggregationOrder::FuseThenNormRope,
+        ),
         action_text_cross_attn: Some(true),
         ..tiny_released(Readout::LiteKvFusion, PositionInterface::Native3d)
     })
@@ -1229,7 +1237,7 @@ fn the_released_checkpoint_loads_as_it_is() {
         let mut head = ActionHead::load(&mut w, cfg.clone(), hub, 1).unwrap();
         assert_eq!(
             head.options,
-            head_worker::lite::ModelOptions::default(),
+            head_worker::lite_fusion::ModelOptions::default(),
             "{file}"
         );
         let (mut fk, mut fv) = (head.fused_k.clone(), head.fused_v.clone());

@@ -6,7 +6,7 @@
 //! read the bf16 values exactly, so the tolerances stay).
 
 use checkpoint::{Seeded, WithPrecision};
-use head_worker::dock::{Dock, DockConfig, Fusion};
+use head_worker::fusion::{Dock, DockConfig, Fusion};
 use head_worker::paper::PaperCase;
 use kernels::reference::{f64s, max_rel};
 use models::Precision;

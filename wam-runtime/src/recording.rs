@@ -165,53 +165,60 @@ pub struct Indexed<M> {
     pub t_recorded_ns: u64,
 }
 
-/// A frame's header fields.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct FrameMeta {
-    pub seq: u64,
-    pub frame_id: u64,
-    pub encoding: u32,
-    pub shape: [u32; 4],
-    pub ndim: u32,
-    pub proprio_bits: Vec<u32>,
-    pub payload_bytes: u64,
-    pub prompt_sha256: String,
-    pub prompt_text: String,
-    pub prompt_truncated: u32,
-    pub t_intended_ns: u64,
-    pub t_publish_ns: u64,
+/// A `#[repr(C)]` header's fields as a serde record, the copies both ways written once: `$meta`
+/// has every field of `both` (copied as they are by `of` and by `copy_into`) and of `derived`
+/// (`of` computes each from the header `h` with its expression; the caller writes it back).
+macro_rules! header_meta {
+    (
+        $(#[$doc:meta])*
+        $meta:ident of $header:ident {
+            both { $($(#[$fdoc:meta])* $field:ident: $ty:ty),* $(,)? }
+            derived |$h:ident| { $($(#[$ddoc:meta])* $dfield:ident: $dty:ty = $of:expr),* $(,)? }
+        }
+    ) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+        pub struct $meta {
+            $($(#[$fdoc])* pub $field: $ty,)*
+            $($(#[$ddoc])* pub $dfield: $dty,)*
+        }
+
+        impl $meta {
+            pub fn of($h: &$header) -> Self {
+                Self {
+                    $($field: $h.$field,)*
+                    $($dfield: $of,)*
+                }
+            }
+
+            /// Writes the fields of `both` into `h`.
+            pub fn copy_into(&self, h: &mut $header) {
+                $(h.$field = self.$field;)*
+            }
+        }
+    };
+}
+
+header_meta! {
+    /// A frame's header fields.
+    FrameMeta of FrameHeader {
+        both { seq: u64, frame_id: u64, encoding: u32, shape: [u32; 4], ndim: u32, payload_bytes: u64, prompt_truncated: u32 }
+        derived |h| {
+            proprio_bits: Vec<u32> = h.proprio().iter().map(|p| p.to_bits()).collect(),
+            prompt_sha256: String = h.prompt_sha256_hex(),
+            prompt_text: String = h.prompt_text().to_string(),
+            /// Left to the publisher when the frame is published again.
+            t_intended_ns: u64 = h.t_intended_ns,
+            t_publish_ns: u64 = h.t_publish_ns,
+        }
+    }
 }
 
 impl FrameMeta {
-    pub fn of(h: &FrameHeader) -> Self {
-        Self {
-            seq: h.seq,
-            frame_id: h.frame_id,
-            encoding: h.encoding,
-            shape: h.shape,
-            ndim: h.ndim,
-            proprio_bits: h.proprio().iter().map(|p| p.to_bits()).collect(),
-            payload_bytes: h.payload_bytes,
-            prompt_sha256: h.prompt_sha256_hex(),
-            prompt_text: h.prompt_text().to_string(),
-            prompt_truncated: h.prompt_truncated,
-            t_intended_ns: h.t_intended_ns,
-            t_publish_ns: h.t_publish_ns,
-        }
-    }
-
     /// The header this frame was published with, its timestamps left to the publisher.
     pub fn header(&self) -> FrameHeader {
-        let mut h = FrameHeader {
-            seq: self.seq,
-            frame_id: self.frame_id,
-            encoding: self.encoding,
-            shape: self.shape,
-            ndim: self.ndim,
-            payload_bytes: self.payload_bytes,
-            prompt_truncated: self.prompt_truncated,
-            ..FrameHeader::default()
-        };
+        let mut h = FrameHeader::default();
+        self.copy_into(&mut h);
         let n = self.proprio_bits.len().min(MAX_PROPRIO);
         h.proprio_len = n as u32;
         for (p, &b) in h.proprio.iter_mut().zip(&self.proprio_bits[..n]) {
@@ -226,143 +233,49 @@ impl FrameMeta {
     }
 }
 
-/// A head output's header fields.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct OutputMeta {
-    pub seq: u64,
-    pub out_seq: u64,
-    pub frame_id: u64,
-    pub status: u32,
-    pub shape: [u32; 4],
-    pub ndim: u32,
-    pub payload_len: u64,
-    pub hub_fingerprint: u64,
-    pub kv_bytes_read: u64,
-    pub t_intended_ns: u64,
-    pub t_frame_publish_ns: u64,
-    pub t_hub_receive_ns: u64,
-    pub t_hub_start_ns: u64,
-    pub t_kv_publish_ns: u64,
-    pub t_head_receive_ns: u64,
-    pub t_head_publish_ns: u64,
-}
-
-impl OutputMeta {
-    pub fn of(h: &HeadOutputHeader) -> Self {
-        Self {
-            seq: h.seq,
-            out_seq: h.out_seq,
-            frame_id: h.frame_id,
-            status: h.status,
-            shape: h.shape,
-            ndim: h.ndim,
-            payload_len: h.payload_len,
-            hub_fingerprint: h.hub_fingerprint,
-            kv_bytes_read: h.kv_bytes_read,
-            t_intended_ns: h.t_intended_ns,
-            t_frame_publish_ns: h.t_frame_publish_ns,
-            t_hub_receive_ns: h.t_hub_receive_ns,
-            t_hub_start_ns: h.t_hub_start_ns,
-            t_kv_publish_ns: h.t_kv_publish_ns,
-            t_head_receive_ns: h.t_head_receive_ns,
-            t_head_publish_ns: h.t_head_publish_ns,
+header_meta! {
+    /// A head output's header fields.
+    OutputMeta of HeadOutputHeader {
+        both {
+            seq: u64, out_seq: u64, frame_id: u64, status: u32, shape: [u32; 4], ndim: u32,
+            payload_len: u64, hub_fingerprint: u64, kv_bytes_read: u64, t_intended_ns: u64,
+            t_frame_publish_ns: u64, t_hub_receive_ns: u64, t_hub_start_ns: u64,
+            t_kv_publish_ns: u64, t_head_receive_ns: u64, t_head_publish_ns: u64,
         }
+        derived |h| {}
     }
 }
 
-/// A KV sample's header fields.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct KvMeta {
-    pub seq: u64,
-    pub kv_seq: u64,
-    pub frame_id: u64,
-    pub dtype: u32,
-    pub fingerprint: u64,
-    pub rope_theta: f64,
-    pub num_layers: u32,
-    pub num_tokens: u32,
-    pub grid: [u32; 3],
-    pub kv_dim: u32,
-    pub num_heads: u32,
-    pub head_dim: u32,
-    pub rope_split: [u32; 3],
-    pub context_rows: u32,
-    pub text_dim: u32,
-    pub kv_source: u32,
-    pub frame_flags: u32,
-    pub prompt_sha256: String,
-    /// The payload's optional sections (`KvHeader::sections`; recordings without it: none).
-    #[serde(default)]
-    pub sections: u32,
-    pub payload_len: u64,
-    pub t_intended_ns: u64,
-    pub t_frame_publish_ns: u64,
-    pub t_hub_receive_ns: u64,
-    pub t_hub_start_ns: u64,
-    pub t_kv_publish_ns: u64,
+header_meta! {
+    /// A KV sample's header fields.
+    KvMeta of KvHeader {
+        both {
+            seq: u64, kv_seq: u64, frame_id: u64, dtype: u32, fingerprint: u64, rope_theta: f64,
+            num_layers: u32, num_tokens: u32, grid: [u32; 3], kv_dim: u32, num_heads: u32,
+            head_dim: u32, rope_split: [u32; 3], context_rows: u32, text_dim: u32,
+            kv_source: u32, frame_flags: u32,
+            /// The payload's optional sections (`KvHeader::sections`; recordings without it: none).
+            #[serde(default)]
+            sections: u32,
+            payload_len: u64, t_intended_ns: u64, t_frame_publish_ns: u64,
+            t_hub_receive_ns: u64, t_hub_start_ns: u64, t_kv_publish_ns: u64,
+        }
+        derived |h| {
+            prompt_sha256: String = to_hex(&h.prompt_sha256),
+        }
+    }
 }
 
 impl KvMeta {
-    pub fn of(h: &KvHeader) -> Self {
-        Self {
-            seq: h.seq,
-            kv_seq: h.kv_seq,
-            frame_id: h.frame_id,
-            dtype: h.dtype,
-            fingerprint: h.fingerprint,
-            rope_theta: h.rope_theta,
-            num_layers: h.num_layers,
-            num_tokens: h.num_tokens,
-            grid: h.grid,
-            kv_dim: h.kv_dim,
-            num_heads: h.num_heads,
-            head_dim: h.head_dim,
-            rope_split: h.rope_split,
-            context_rows: h.context_rows,
-            text_dim: h.text_dim,
-            kv_source: h.kv_source,
-            frame_flags: h.frame_flags,
-            prompt_sha256: to_hex(&h.prompt_sha256),
-            sections: h.sections,
-            payload_len: h.payload_len,
-            t_intended_ns: h.t_intended_ns,
-            t_frame_publish_ns: h.t_frame_publish_ns,
-            t_hub_receive_ns: h.t_hub_receive_ns,
-            t_hub_start_ns: h.t_hub_start_ns,
-            t_kv_publish_ns: h.t_kv_publish_ns,
-        }
-    }
-
     /// The header this sample was published with (timestamps as recorded).
     pub fn header(&self) -> KvHeader {
-        KvHeader {
+        let mut h = KvHeader {
             abi_version: ABI_VERSION,
-            dtype: self.dtype,
-            seq: self.seq,
-            kv_seq: self.kv_seq,
-            frame_id: self.frame_id,
-            t_intended_ns: self.t_intended_ns,
-            t_frame_publish_ns: self.t_frame_publish_ns,
-            t_hub_receive_ns: self.t_hub_receive_ns,
-            t_hub_start_ns: self.t_hub_start_ns,
-            t_kv_publish_ns: self.t_kv_publish_ns,
-            fingerprint: self.fingerprint,
-            rope_theta: self.rope_theta,
-            num_layers: self.num_layers,
-            num_tokens: self.num_tokens,
-            grid: self.grid,
-            kv_dim: self.kv_dim,
-            num_heads: self.num_heads,
-            head_dim: self.head_dim,
-            rope_split: self.rope_split,
-            context_rows: self.context_rows,
-            text_dim: self.text_dim,
-            kv_source: self.kv_source,
-            frame_flags: self.frame_flags,
             prompt_sha256: from_hex(&self.prompt_sha256),
-            sections: self.sections,
-            payload_len: self.payload_len,
-        }
+            ..KvHeader::default()
+        };
+        self.copy_into(&mut h);
+        h
     }
 }
 
@@ -556,6 +469,53 @@ mod tests {
         );
         assert_eq!(b.prompt_sha256, h.prompt_sha256);
         assert_eq!(b.prompt_text(), "pick up the red block");
+    }
+
+    /// Every KV header field, each a value of its own, survives the record and comes back.
+    #[test]
+    fn a_kv_header_comes_back_field_for_field() {
+        let mut h = KvHeader {
+            abi_version: ABI_VERSION,
+            dtype: 1,
+            seq: 2,
+            kv_seq: 3,
+            frame_id: 4,
+            t_intended_ns: 5,
+            t_frame_publish_ns: 6,
+            t_hub_receive_ns: 7,
+            t_hub_start_ns: 8,
+            t_kv_publish_ns: 9,
+            fingerprint: 10,
+            rope_theta: 11.5,
+            num_layers: 12,
+            num_tokens: 13,
+            grid: [14, 15, 16],
+            kv_dim: 17,
+            num_heads: 18,
+            head_dim: 19,
+            rope_split: [20, 21, 22],
+            context_rows: 23,
+            text_dim: 24,
+            kv_source: 25,
+            frame_flags: 26,
+            sections: 27,
+            payload_len: 28,
+            ..KvHeader::default()
+        };
+        h.prompt_sha256 = std::array::from_fn(|i| i as u8 + 29);
+        let line = serde_json::to_string(&KvMeta::of(&h)).unwrap();
+        let back = serde_json::from_str::<KvMeta>(&line).unwrap().header();
+        assert_eq!(KvMeta::of(&back), KvMeta::of(&h), "{line}");
+        assert_eq!(back.abi_version, ABI_VERSION);
+        let o = HeadOutputHeader {
+            seq: 1,
+            out_seq: 2,
+            t_head_publish_ns: 3,
+            ..HeadOutputHeader::default()
+        };
+        let mut copy = HeadOutputHeader::default();
+        OutputMeta::of(&o).copy_into(&mut copy);
+        assert_eq!(OutputMeta::of(&copy), OutputMeta::of(&o));
     }
 
     #[test]

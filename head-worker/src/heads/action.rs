@@ -15,12 +15,12 @@
 //! denormalized) when dataset statistics are configured.
 
 use crate::construct::construct;
-use crate::dock::{Dock, DockConfig, Fusion};
+use crate::fusion::{Dock, DockConfig, Fusion};
 use crate::head::HeadLoadError;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::flow::{frame_noise, step_modulations_at, NoiseSource};
 use crate::heads::text_context::TextContext;
-use crate::lite::{
+use crate::lite_fusion::{
     lifted_action_rope, ActionDock, CameraLayout, FileOptions, KeyAggregationOrder, LiteDock,
     ModelOptions, PositionInterface, Readout,
 };

@@ -67,11 +67,7 @@ impl DockedHead for ChecksumHead {
         let check = match kv.header.kv_source {
             0 => pattern::check_values(kv.header.seq, kv.payload()),
             1 => finite_check(kv.payload()),
-            other => {
-                return Err(HeadError(format!(
-                    "unknown KV source {other} in the KV header"
-                )))
-            }
+            other => return Err(HeadError::UnknownKvSource(other)),
         };
         out[0] = if check.mismatches == 0 { 1.0 } else { 0.0 };
         out[1] = check.mismatches as f32;

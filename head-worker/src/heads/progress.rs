@@ -2,7 +2,7 @@
 //! hub cache (one docked layer): `p = sigmoid(out(attn(query, K̃, Ṽ)))`. The query sits at
 //! position 0, so its 1D rotation is the identity.
 
-use crate::dock::Dock;
+use crate::fusion::Dock;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::small::{build_small, load_dock};
 use checkpoint::Init;

@@ -1,7 +1,7 @@
 //! What the small docked heads (progress, affordance) share: their config table and the dock.
 
 use crate::construct::construct;
-use crate::dock::{Dock, DockConfig, Fusion};
+use crate::fusion::{Dock, DockConfig, Fusion};
 use crate::head::{HeadBuildError, HeadLoadError};
 use checkpoint::WeightSource;
 use serde::Deserialize;

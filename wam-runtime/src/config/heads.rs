@@ -1,6 +1,32 @@
 //! `[heads.NAME]` tables into [`HeadEntry`]s, process names and default core placement.
 
 use super::*;
+use serde::Deserialize;
+
+/// The runtime's own keys of a `[heads.NAME]` table (docs/design.md §7). Every other key is the
+/// head kind's, and stays in [`HeadEntry::table`] for the head to parse.
+#[derive(Debug, Deserialize)]
+struct HeadKeys {
+    kind: Option<String>,
+    cores: Option<Vec<usize>>,
+    hub_preset: Option<String>,
+    /// Test-only: sleep after every forward (a slow consumer on purpose), in [0, 60000] ms.
+    #[serde(default)]
+    test_delay_ms: f64,
+    #[serde(default)]
+    precision: Precision,
+    /// A head of its own: the program, then its arguments.
+    command: Option<Vec<String>>,
+    shadow_of: Option<String>,
+    host: Option<String>,
+    #[serde(default)]
+    dock_at: DockAt,
+    #[serde(default)]
+    accept_synthetic: bool,
+    preset: Option<String>,
+    #[serde(flatten)]
+    rest: toml::Table,
+}
 
 pub(crate) fn head_entry(
     name: String,
@@ -17,136 +43,60 @@ pub(crate) fn head_entry(
     let toml::Value::Table(mut table) = v else {
         return Err(invalid(format!("heads.{name}"), "must be a table".into()));
     };
-    let kind = match table.remove("kind") {
-        Some(toml::Value::String(k)) => k,
-        Some(_) => {
-            return Err(invalid(
-                format!("heads.{name}.kind"),
-                "must be a string".into(),
-            ))
-        }
-        None => {
-            return Err(invalid(
-                format!("heads.{name}.kind"),
-                "missing: every head needs a kind (\"checksum\", \"action\", ...)".into(),
-            ))
-        }
-    };
-    let cores = match table.remove("cores") {
-        None => None,
-        Some(v) => Some(
-            v.try_into::<Vec<usize>>()
-                .map_err(|e| invalid(format!("heads.{name}.cores"), e.message().to_string()))?,
-        ),
-    };
-    let hub_preset = match table.remove("hub_preset") {
-        None => None,
-        Some(toml::Value::String(s)) => Some(s),
-        Some(_) => {
-            return Err(invalid(
-                format!("heads.{name}.hub_preset"),
-                "must be a string".into(),
-            ))
-        }
-    };
     let supervision = Supervision::take(&mut table, &format!("heads.{name}"), path)?;
-    let test_delay_ms = match table.remove("test_delay_ms") {
-        None => 0.0,
-        Some(toml::Value::Float(f)) if f.is_finite() && (0.0..=60_000.0).contains(&f) => f,
-        Some(toml::Value::Integer(n)) if (0..=60_000).contains(&n) => n as f64,
-        Some(other) => {
+    let keys: HeadKeys = deserialize_keyed(toml::Value::Table(table)).map_err(|(key, why)| {
+        let field = key.map_or(format!("heads.{name}"), |k| format!("heads.{name}.{k}"));
+        invalid(field, why)
+    })?;
+    let field = |key: &str| format!("heads.{name}.{key}");
+    let kind = keys.kind.ok_or_else(|| {
+        invalid(
+            field("kind"),
+            "missing: every head needs a kind (\"checksum\", \"action\", ...)".into(),
+        )
+    })?;
+    if !(keys.test_delay_ms.is_finite() && (0.0..=60_000.0).contains(&keys.test_delay_ms)) {
+        return Err(invalid(
+            field("test_delay_ms"),
+            format!("{} is not a delay in [0, 60000] ms", keys.test_delay_ms),
+        ));
+    }
+    let command = match keys.command {
+        None => None,
+        Some(argv) if argv.is_empty() => {
             return Err(invalid(
-                format!("heads.{name}.test_delay_ms"),
-                format!("{other} is not a delay in [0, 60000] ms"),
+                field("command"),
+                "[] is not a non-empty array of strings (the program, then its arguments)".into(),
             ))
         }
-    };
-    let precision = match table.remove("precision") {
-        None => Precision::default(),
-        Some(v) => v.try_into::<Precision>().map_err(|_| {
-            invalid(
-                format!("heads.{name}.precision"),
-                "must be \"bf16\" or \"f32\"".into(),
-            )
-        })?,
-    };
-    let command = match table.remove("command") {
-        None => None,
-        Some(toml::Value::Array(a)) if !a.is_empty() && a.iter().all(|v| v.is_str()) => {
-            let base = path.parent().unwrap_or(Path::new("."));
-            let mut argv: Vec<String> = a
-                .iter()
-                .filter_map(|v| v.as_str().map(str::to_string))
-                .collect();
+        Some(mut argv) => {
+            // A relative program path with a directory in it is relative to the pipeline file.
             let program = Path::new(&argv[0]);
             if program.is_relative() && argv[0].contains('/') {
+                let base = path.parent().unwrap_or(Path::new("."));
                 argv[0] = base.join(program).display().to_string();
             }
             Some(argv)
         }
-        Some(other) => {
-            return Err(invalid(
-                format!("heads.{name}.command"),
-                format!(
-                    "{other} is not a non-empty array of strings (the program, then its arguments)"
-                ),
-            ))
-        }
     };
-    // A key naming another entry of the pipeline (a head, a host): a string, or an error that
-    // names the key and what it should name.
-    let mut take_name = |key: &str, what: &str| match table.remove(key) {
-        None => Ok(None),
-        Some(toml::Value::String(s)) => Ok(Some(s)),
-        Some(other) => Err(invalid(
-            format!("heads.{name}.{key}"),
-            format!("{other} is not the name of {what}"),
-        )),
-    };
-    let shadow_of = take_name("shadow_of", "a head")?;
-    let host = take_name("host", "a host of [pipeline.link.hosts]")?;
-    let dock_at = match table.remove("dock_at") {
-        None => DockAt::default(),
-        Some(v) => v.try_into::<DockAt>().map_err(|_| {
-            invalid(
-                format!("heads.{name}.dock_at"),
-                "must be \"head\" or \"hub\"".into(),
-            )
-        })?,
-    };
-    if dock_at == DockAt::Hub && command.is_some() {
+    if keys.dock_at == DockAt::Hub && command.is_some() {
         return Err(invalid(
-            format!("heads.{name}.dock_at"),
+            field("dock_at"),
             "a head of its own (`command`) docks in its own process".into(),
         ));
     }
-    let accept_synthetic = match table.remove("accept_synthetic") {
-        None => false,
-        Some(toml::Value::Boolean(b)) => b,
-        Some(other) => {
-            return Err(invalid(
-                format!("heads.{name}.accept_synthetic"),
-                format!("{other} is not true or false"),
-            ))
-        }
-    };
-    if let Some(p) = table.remove("preset") {
-        let toml::Value::String(p) = p else {
-            return Err(invalid(
-                format!("heads.{name}.preset"),
-                "must be a string".into(),
-            ));
-        };
+    let mut table = keys.rest;
+    if let Some(p) = keys.preset {
         let preset = preset_table(&p).ok_or_else(|| ConfigError::UnknownPreset {
             path: path.to_path_buf(),
-            field: format!("heads.{name}.preset"),
+            field: field("preset"),
             name: p.clone(),
         })?;
         let Some(toml::Value::Table(base)) =
             preset.get("heads").and_then(|h| h.get(&kind)).cloned()
         else {
             return Err(invalid(
-                format!("heads.{name}.preset"),
+                field("preset"),
                 format!("preset {p:?} has no [heads.{kind}] table"),
             ));
         };
@@ -159,16 +109,16 @@ pub(crate) fn head_entry(
     Ok(HeadEntry {
         name,
         kind,
-        cores,
-        hub_preset,
+        cores: keys.cores,
+        hub_preset: keys.hub_preset,
         supervision,
-        test_delay_ms,
-        precision,
-        accept_synthetic,
+        test_delay_ms: keys.test_delay_ms,
+        precision: keys.precision,
+        accept_synthetic: keys.accept_synthetic,
         command,
-        shadow_of,
-        host,
-        dock_at,
+        shadow_of: keys.shadow_of,
+        host: keys.host,
+        dock_at: keys.dock_at,
         table,
         base_dir: path.parent().unwrap_or(Path::new(".")).to_path_buf(),
     })

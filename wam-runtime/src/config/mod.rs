@@ -369,24 +369,9 @@ kind = "checksum"
 
     #[test]
     fn presets_match_the_design() {
+        // The paper's dims are written once, in `Config::wan22_ti2v_5b`; the preset file must
+        // say the same (and `paper_shape_has_98_tokens` checks the cache they make).
         let paper = preset_hub_model("paper").unwrap();
-        assert_eq!(
-            paper,
-            model_config::wan::Config {
-                dim: 3072,
-                ffn_dim: 14336,
-                num_heads: 24,
-                head_dim: 128,
-                num_layers: 30,
-                in_dim: 48,
-                patch: [1, 2, 2],
-                text_dim: 4096,
-                freq_dim: 256,
-                eps: 1e-6,
-                proprio_dim: 8,
-                rope_theta: 10000.0,
-            }
-        );
         assert_eq!(paper, model_config::wan::Config::wan22_ti2v_5b());
         let demo = preset_hub_model("demo").unwrap();
         assert_eq!(

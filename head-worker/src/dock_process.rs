@@ -10,7 +10,7 @@
 //! refused) goes on flagged `FRAME_REJECTED`, so that the head answers it with a flagged output.
 
 use crate::head::DockedHead;
-use crate::serve::{DockTarget, InputCount, ServeError};
+use crate::serve::{port_error, DockCheck, InputCount, ServeError};
 use shm_types::abi::FRAME_REJECTED;
 use shm_types::qos::{self, ChannelQos};
 use shm_types::{KvDtype, KvHeader, ABI_VERSION};
@@ -29,11 +29,9 @@ pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     } = worker;
     let process_name = dock_process_name(name);
     let expected = *head.expected_kv();
-    let docked = head.docked_shape().ok_or_else(|| {
-        ServeError::Other(format!(
-            "heads.{name}.dock_at = \"hub\": a {} head docks in its own process only",
-            head.kind()
-        ))
+    let docked = head.docked_shape().ok_or_else(|| ServeError::NoDockAtHub {
+        head: name.to_string(),
+        kind: head.kind(),
     })?;
     let delivery = cfg.pipeline.delivery;
     let kv_qos = ChannelQos::new(delivery, cfg.heads.len());
@@ -54,7 +52,7 @@ pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
         format!("kv.transport[{name}]"),
     );
     let hop_compute = tm.hops.hop(&format!("dock.compute[{name}]"));
-    let target = DockTarget::new(expected);
+    let target = DockCheck::new(expected);
     let warmup = cfg.pipeline.warmup_frames;
     let mut checked = false;
     let mut bad_samples: u64 = 0;
@@ -72,7 +70,7 @@ pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
         || -> Result<Step, ServeError> {
             while let Some(sample) = kv_sub
                 .receive()
-                .map_err(|e| ServeError::Other(format!("receiving KV failed: {e:?}")))?
+                .map_err(port_error("receiving KV failed"))?
             {
                 let t_receive = monotonic_ns();
                 let h: &KvHeader = sample.user_header();
@@ -83,9 +81,9 @@ pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                     checked = true;
                 }
                 let view = target.view(h, sample.payload(), head);
-                let out = out_pub.loan_slice_uninit(out_len).map_err(|e| {
-                    ServeError::Other(format!("cannot loan a docked sample: {e:?}"))
-                })?;
+                let out = out_pub
+                    .loan_slice_uninit(out_len)
+                    .map_err(port_error("cannot loan a docked sample"))?;
                 // SAFETY: the payload lies in shared memory the OS handed out zero-filled and that
                 // only ever holds f32 values written by this publisher, so every element is an
                 // initialized f32; `dock` then overwrites all of them, or the sample goes out
@@ -148,7 +146,7 @@ pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
     };
     tm.finish(error);
     result.map_err(|e| match e {
-        wam_runtime::wait::LoopError::WaitSet(s) => ServeError::Other(s),
+        wam_runtime::wait::LoopError::WaitSet(s) => ServeError::WaitSet(s),
         wam_runtime::wait::LoopError::Step(e) => e,
     })
 }

@@ -25,7 +25,7 @@
 //! once and multiplied once per action layer (18 M multiply-adds per action layer for K and V),
 //! against 3.7 GFLOP of projections in the full KV-Fusion (`wamctl bench head`).
 
-use crate::dock::DockBuildError;
+use crate::fusion::DockBuildError;
 use checkpoint::{Init, WeightSource};
 use kernels::mix::add_head_scaled;
 use kernels::rope::RopeTable;
@@ -685,7 +685,7 @@ fn widen_into(values: KvValues<'_>, out: &mut [f32]) {
 /// The action head's docking: the paper's full KV-Fusion ([`Dock`]) or one of the authors'
 /// readouts ([`LiteDock`]), each filling the fused `[L_a, S_v, D'_a]` K and V.
 pub enum ActionDock {
-    Full(Box<crate::dock::Dock>),
+    Full(Box<crate::fusion::Dock>),
     Lite(LiteDock),
 }
 
@@ -721,7 +721,7 @@ impl ActionDock {
     }
 
     /// The full KV-Fusion's dock (its stages, weights and FLOPs for the benchmarks).
-    pub fn full(&mut self) -> Option<&mut crate::dock::Dock> {
+    pub fn full(&mut self) -> Option<&mut crate::fusion::Dock> {
         match self {
             Self::Full(d) => Some(d),
             Self::Lite(_) => None,
@@ -740,9 +740,12 @@ impl ActionDock {
     pub fn docked_shape(&self) -> KvShape {
         match self {
             Self::Full(d) => d.docked_shape(),
-            Self::Lite(d) => {
-                crate::dock::docked_shape_of(&d.hub, d.num_layers, d.hub.num_heads, d.hub.head_dim)
-            }
+            Self::Lite(d) => crate::docked_view::docked_shape_of(
+                &d.hub,
+                d.num_layers,
+                d.hub.num_heads,
+                d.hub.head_dim,
+            ),
         }
     }
 
@@ -754,7 +757,7 @@ impl ActionDock {
         docked: &mut [f32],
     ) {
         self.fuse(kv, fused_k, fused_v);
-        crate::dock::write_docked(&self.docked_shape(), fused_k, fused_v, docked);
+        crate::docked_view::write_docked(&self.docked_shape(), fused_k, fused_v, docked);
     }
 
     pub fn read_docked(
@@ -762,8 +765,8 @@ impl ActionDock {
         docked: &KvCacheView<'_>,
         fused_k: &mut [f32],
         fused_v: &mut [f32],
-    ) -> Result<(), crate::head::HeadError> {
-        crate::dock::read_docked(docked, fused_k, fused_v)
+    ) -> Result<(), crate::docked_view::DockedViewError> {
+        crate::docked_view::read_docked(docked, fused_k, fused_v)
     }
 }
 

@@ -31,6 +31,7 @@
 //! 0.84-1.03x (median 0.95) as long as with the tokens split; the docking as a whole 0.81-0.91x
 //! as long as with faer's mix and the tokens split.
 
+use crate::docked_view::{docked_shape_of, read_docked, write_docked};
 use checkpoint::{Init, WeightError, WeightSource};
 use kernels::bf16::{matmul_bf16_bits, PackedBf16};
 use kernels::faer::linalg::matmul::matmul;
@@ -45,7 +46,7 @@ use kernels::Weight;
 use models::Precision;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use shm_types::{KvCacheView, KvPart, KvShape};
+use shm_types::{KvCacheView, KvShape};
 
 /// How the hub's layers are fused (the paper's ablation ladder).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -98,102 +99,6 @@ pub enum DockBuildError {
         action_layer: usize,
         value: f32,
     },
-}
-
-/// The `dock_at = "hub"` half of [`crate::head::DockedHead`] for a head that docks through a
-/// [`Dock`] into its `dock`, `fused_k` and `fused_v` fields: `docked_shape`, `dock` (the dock
-/// process fuses and writes the docked view) and `forward_docked` (the head reads the view back
-/// into its fused buffers and runs `$rest(self, seq, out)`, the part of its `forward` after the
-/// fuse). Used inside the head's `impl DockedHead`.
-#[macro_export]
-macro_rules! docks_at_hub {
-    ($rest:expr) => {
-        fn docked_shape(&self) -> Option<shm_types::KvShape> {
-            Some(self.dock.docked_shape())
-        }
-
-        fn dock(
-            &mut self,
-            kv: &shm_types::KvCacheView<'_>,
-            docked: &mut [f32],
-        ) -> Result<(), $crate::head::HeadError> {
-            self.dock
-                .fuse_docked(kv, &mut self.fused_k, &mut self.fused_v, docked);
-            Ok(())
-        }
-
-        fn forward_docked(
-            &mut self,
-            docked: &shm_types::KvCacheView<'_>,
-            out: &mut [f32],
-        ) -> Result<$crate::head::HeadOutcome, $crate::head::HeadError> {
-            self.dock
-                .read_docked(docked, &mut self.fused_k, &mut self.fused_v)?;
-            let rest: fn(&mut Self, u64, &mut [f32]) = $rest;
-            rest(self, docked.header.seq, out);
-            Ok($crate::head::HeadOutcome {
-                status: shm_types::OutputStatus::Ok,
-                kv_bytes_read: docked.kv_bytes(),
-            })
-        }
-    };
-}
-
-/// The docked view's shape of a docking into `layers` fused layers of `heads × head_dim` on
-/// `hub`'s token grid (no context section, no RoPE layout left to undo).
-pub fn docked_shape_of(hub: &KvShape, layers: usize, heads: u32, head_dim: u32) -> KvShape {
-    KvShape {
-        num_layers: layers as u32,
-        grid: hub.grid,
-        num_heads: heads,
-        head_dim,
-        rope_split: [0; 3],
-        rope_theta: hub.rope_theta,
-        context_rows: 0,
-        text_dim: 0,
-        raw_keys: false,
-    }
-}
-
-/// Writes the fused `[L_a, S_v, D'_a]` K and V into `docked`, a payload of `shape`'s layout.
-pub fn write_docked(shape: &KvShape, fused_k: &[f32], fused_v: &[f32], docked: &mut [f32]) {
-    let layout = shape.layout();
-    let section = layout.section_len();
-    for j in 0..layout.num_layers {
-        let rows = j * section..(j + 1) * section;
-        docked[layout.section(j, KvPart::K)].copy_from_slice(&fused_k[rows.clone()]);
-        docked[layout.section(j, KvPart::V)].copy_from_slice(&fused_v[rows]);
-    }
-}
-
-/// Reads a docked view back into `fused_k`, `fused_v`. The view is f32 (its process checked
-/// the shape when it docked).
-pub fn read_docked(
-    docked: &KvCacheView<'_>,
-    fused_k: &mut [f32],
-    fused_v: &mut [f32],
-) -> Result<(), crate::head::HeadError> {
-    let shm_types::KvValues::F32(values) = docked.payload() else {
-        return Err(crate::head::HeadError(format!(
-            "a docked view is f32, this one is {}",
-            docked.dtype()
-        )));
-    };
-    let layout = docked.layout;
-    let section = layout.section_len();
-    if layout.num_layers * section != fused_k.len() || values.len() < layout.total_len() {
-        return Err(crate::head::HeadError(format!(
-            "a docked view of {} values, the head fuses {} per K and V",
-            values.len(),
-            fused_k.len()
-        )));
-    }
-    for j in 0..layout.num_layers {
-        let rows = j * section..(j + 1) * section;
-        fused_k[rows.clone()].copy_from_slice(&values[layout.section(j, KvPart::K)]);
-        fused_v[rows].copy_from_slice(&values[layout.section(j, KvPart::V)]);
-    }
-    Ok(())
 }
 
 /// The mixed matrices of the fast path: f32, or bf16 at bf16 precision, where the projections
@@ -375,7 +280,7 @@ impl Dock {
         docked: &KvCacheView<'_>,
         fused_k: &mut [f32],
         fused_v: &mut [f32],
-    ) -> Result<(), crate::head::HeadError> {
+    ) -> Result<(), crate::docked_view::DockedViewError> {
         read_docked(docked, fused_k, fused_v)
     }
 
