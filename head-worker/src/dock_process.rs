@@ -110,7 +110,7 @@ pub fn run_dock(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
                 }
                 let oh: &mut KvHeader = out.user_header_mut();
                 *oh = *h;
-                docked.write_header(oh, KvDtype::F32);
+                oh.write_shape(&docked, KvDtype::F32);
                 oh.abi_version = ABI_VERSION;
                 if rejected {
                     oh.frame_flags |= FRAME_REJECTED;

@@ -276,7 +276,7 @@ fn once(
         }
     }
     let mut header = shm_types::KvHeader::default();
-    shape.write_header(&mut header, dtype);
+    header.write_shape(&shape, dtype);
     // The file is a model's cache (`hub-worker once`), not the synthetic pattern.
     header.kv_source = 1;
     let view = KvCacheView::new(&header, layout, payload.values())

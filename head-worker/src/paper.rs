@@ -42,7 +42,7 @@ impl PaperCase {
             .collect();
         let caches = KvDtype::ALL.map(|dtype| {
             let mut header = KvHeader::default();
-            kv.write_header(&mut header, dtype);
+            header.write_shape(&kv, dtype);
             (header, KvBuffer::from_f32(dtype, &payload))
         });
         Self { table, kv, caches }

@@ -183,8 +183,7 @@ impl DockCheck {
             head: name.to_string(),
             reason,
         };
-        self.shape
-            .check_dock(h, words)
+        h.check_dock(&self.shape, words)
             .map_err(|e| refuse(e.to_string()))?;
         // check_dock accepted the dtype code: it is a known one.
         let dtype = KvDtype::from_u32(h.dtype).unwrap_or_default();
@@ -203,8 +202,7 @@ impl DockCheck {
         head: &dyn DockedHead,
     ) -> Result<KvCacheView<'a>, String> {
         if h.fingerprint != self.fingerprint || h.abi_version != ABI_VERSION {
-            self.shape
-                .check_dock(h, words.len())
+            h.check_dock(&self.shape, words.len())
                 .map_err(|e| e.to_string())?;
         }
         view_of(h, self.layout, words, head)
@@ -650,9 +648,9 @@ mod tests {
         let layout = shape.layout();
         let words = vec![0.0f32; layout.total_len()];
         let mut h = KvHeader::default();
-        shape.write_header(&mut h, KvDtype::F32);
+        h.write_shape(&shape, KvDtype::F32);
         assert!(view_of(&h, layout, &words, &head).is_ok());
-        shape.write_header(&mut h, KvDtype::Bf16);
+        h.write_shape(&shape, KvDtype::Bf16);
         let half = &words[..KvDtype::Bf16.words(layout.total_len())];
         let msg = view_of(&h, layout, half, &head).unwrap_err();
         assert!(
@@ -660,7 +658,7 @@ mod tests {
             "{msg}"
         );
         // A sample of the wrong size for its dtype is refused with both counts.
-        shape.write_header(&mut h, KvDtype::F32);
+        h.write_shape(&shape, KvDtype::F32);
         let msg = view_of(&h, layout, half, &head).unwrap_err();
         let want = format!(
             "{} storage words, the layout needs {}",

@@ -68,7 +68,7 @@ fn hub_shape(grid: [u32; 3], layers: u32) -> KvShape {
 /// The same cache rounded to bf16 (`pipeline.kv_dtype = "bf16"`), with its own header.
 fn as_bf16(shape: &KvShape, h: &KvHeader, payload: &[f32]) -> (KvHeader, Vec<u16>) {
     let mut hb = *h;
-    shape.write_header(&mut hb, KvDtype::Bf16);
+    hb.write_shape(&shape, KvDtype::Bf16);
     let bits = payload
         .iter()
         .map(|&v| shm_types::dtype::to_bf16(v))
@@ -92,7 +92,7 @@ fn assert_close_to_f32_cache(got: &[f32], want: &[f32], precision: Precision, wh
 
 fn random_kv(shape: &KvShape, seed: u64) -> (KvHeader, Vec<f32>) {
     let mut h = KvHeader::default();
-    shape.write_header(&mut h, KvDtype::F32);
+    h.write_shape(&shape, KvDtype::F32);
     h.kv_source = 1;
     let mut rng = checkpoint::Seeded::new(seed).rng("kv");
     let payload = (0..shape.layout().total_len())
@@ -203,7 +203,7 @@ fn realigned_logits_depend_only_on_the_position_difference() {
         }
     }
     let mut h = KvHeader::default();
-    hub.write_header(&mut h, KvDtype::F32);
+    h.write_shape(&hub, KvDtype::F32);
     let view = KvCacheView::new(&h, layout, KvValues::F32(&payload)).unwrap();
     let q: Vec<f32> = (0..16).map(|_| rng.next_normal() as f32).collect();
     let logit_gap = |rope_align: bool| -> f64 {

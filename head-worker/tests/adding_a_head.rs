@@ -133,7 +133,7 @@ fn a_head_added_as_the_readme_says_builds_checks_and_computes() {
     assert_eq!(head.kind(), "mean");
 
     let mut h = KvHeader::default();
-    kv.write_header(&mut h, KvDtype::F32);
+    h.write_shape(&kv, KvDtype::F32);
     let layout = kv.layout();
     let payload: Vec<f32> = (0..layout.total_len()).map(|i| (i % 7) as f32).collect();
     let view = KvCacheView::new(&h, layout, KvValues::F32(&payload)).unwrap();

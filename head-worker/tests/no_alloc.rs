@@ -70,7 +70,7 @@ fn no_head_allocates_per_frame() {
         for dtype in KvDtype::ALL {
             let payload = KvBuffer::from_f32(dtype, &values);
             let mut header = KvHeader::default();
-            shape.write_header(&mut header, dtype);
+            header.write_shape(&shape, dtype);
             header.kv_source = 1;
             let mut run = |seq: u64, out: &mut [f32]| {
                 header.seq = seq;

@@ -288,7 +288,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
                 // A refused frame is still published, flagged, so that every head answers it with a
                 // flagged output instead of silence.
                 let out: &mut KvHeader = sample.user_header_mut();
-                shape.write_header(out, kv_dtype);
+                out.write_shape(&shape, kv_dtype);
                 out.seq = h.seq;
                 out.kv_seq = kv_seq;
                 out.frame_id = h.frame_id;

@@ -1,86 +1,23 @@
-//! Where every K, V and context value lies in a KV payload, and the model fingerprint.
+//! The KV cache's shape as the headers carry it, the dock check, and the zero-copy view of a
+//! sample: the pure layout, shape and cache types are `kv-format`'s (re-exported here).
 //!
-//! Layout (docs/design.md §2, in values of the header's dtype, row-major): for layer ℓ, then K before V, then token j, then
-//! channel c: `offset(ℓ, kv, j, c) = ((ℓ·2 + kv)·S_v + j)·D'_v + c`, followed by the raw
-//! context section `[context_rows, text_dim]`, and, when the header's `sections` has
-//! [`KV_SECTION_RAW_KEYS`], every layer's keys before their norm and RoPE `[L_v, S_v, D'_v]`.
+//! Layout (docs/design.md §2, in values of the header's dtype, row-major): for layer ℓ, then K
+//! before V, then token j, then channel c: `offset(ℓ, kv, j, c) = ((ℓ·2 + kv)·S_v + j)·D'_v + c`,
+//! followed by the raw context section `[context_rows, text_dim]`, and, when the header's
+//! `sections` has [`KV_SECTION_RAW_KEYS`], every layer's keys before their norm and RoPE
+//! `[L_v, S_v, D'_v]`.
 
 use crate::abi::{KvHeader, ABI_VERSION, KV_SECTION_RAW_KEYS};
 use crate::dtype::{KvDtype, KvValues};
 pub use kv_format::layout::{rope3d_split, KvLayout, KvPart, RopeSplitError};
-use std::fmt;
+pub use kv_format::shape::{KvCache, KvShape};
 
-/// The shape of the hub's KV cache: what a docked head must agree with before it reads.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct KvShape {
-    pub num_layers: u32,
-    /// Token grid (f, h, w).
-    pub grid: [u32; 3],
-    pub num_heads: u32,
-    pub head_dim: u32,
-    pub rope_split: [u32; 3],
-    pub rope_theta: f64,
-    pub context_rows: u32,
-    pub text_dim: u32,
-    /// The payload also holds every layer's keys before their norm and RoPE
-    /// ([`KV_SECTION_RAW_KEYS`]).
-    pub raw_keys: bool,
-}
-
-impl KvShape {
-    pub fn num_tokens(&self) -> u32 {
-        self.grid.iter().product()
-    }
-
-    /// D'_v = heads × head_dim.
-    pub fn kv_dim(&self) -> u32 {
-        self.num_heads * self.head_dim
-    }
-
-    pub fn layout(&self) -> KvLayout {
-        KvLayout {
-            num_layers: self.num_layers as usize,
-            num_tokens: self.num_tokens() as usize,
-            kv_dim: self.kv_dim() as usize,
-            context_rows: self.context_rows as usize,
-            text_dim: self.text_dim as usize,
-            raw_keys: self.raw_keys,
-        }
-    }
-
-    /// FNV-1a 64 over the hub's shape: layers, tokens (and grid), width, heads, head_dim and the
-    /// RoPE layout. The context section is checked beside it (see [`KvShape::check_dock`]).
-    pub fn fingerprint(&self) -> u64 {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        let mut eat = |bytes: &[u8]| {
-            for &b in bytes {
-                h ^= u64::from(b);
-                h = h.wrapping_mul(0x0000_0100_0000_01b3);
-            }
-        };
-        eat(b"wam-kv-fingerprint-v1");
-        for v in [
-            self.num_layers,
-            self.num_tokens(),
-            self.grid[0],
-            self.grid[1],
-            self.grid[2],
-            self.kv_dim(),
-            self.num_heads,
-            self.head_dim,
-            self.rope_split[0],
-            self.rope_split[1],
-            self.rope_split[2],
-        ] {
-            eat(&v.to_le_bytes());
-        }
-        eat(&self.rope_theta.to_bits().to_le_bytes());
-        h
-    }
-
+/// The KV cache's shape as a header carries it (docs/design.md §2).
+impl KvHeader {
     /// Reads the shape a hub wrote into a KV header.
-    pub fn from_header(h: &KvHeader) -> Self {
-        Self {
+    pub fn shape(&self) -> KvShape {
+        let h = self;
+        KvShape {
             num_layers: h.num_layers,
             grid: h.grid,
             num_heads: h.num_heads,
@@ -93,56 +30,54 @@ impl KvShape {
         }
     }
 
-    /// Writes this shape, its fingerprint, the dtype and the payload length into a KV header.
-    pub fn write_header(&self, h: &mut KvHeader, dtype: KvDtype) {
+    /// Writes `shape`, its fingerprint, the dtype and the payload length into this header.
+    pub fn write_shape(&mut self, shape: &KvShape, dtype: KvDtype) {
+        let (h, s) = (self, shape);
         h.abi_version = ABI_VERSION;
         h.dtype = dtype as u32;
-        h.num_layers = self.num_layers;
-        h.num_tokens = self.num_tokens();
-        h.grid = self.grid;
-        h.kv_dim = self.kv_dim();
-        h.num_heads = self.num_heads;
-        h.head_dim = self.head_dim;
-        h.rope_split = self.rope_split;
-        h.rope_theta = self.rope_theta;
-        h.context_rows = self.context_rows;
-        h.text_dim = self.text_dim;
-        h.fingerprint = self.fingerprint();
-        h.sections = if self.raw_keys {
-            KV_SECTION_RAW_KEYS
-        } else {
-            0
-        };
-        h.payload_len = self.layout().total_len() as u64;
+        h.num_layers = s.num_layers;
+        h.num_tokens = s.num_tokens();
+        h.grid = s.grid;
+        h.kv_dim = s.kv_dim();
+        h.num_heads = s.num_heads;
+        h.head_dim = s.head_dim;
+        h.rope_split = s.rope_split;
+        h.rope_theta = s.rope_theta;
+        h.context_rows = s.context_rows;
+        h.text_dim = s.text_dim;
+        h.fingerprint = s.fingerprint();
+        h.sections = if s.raw_keys { KV_SECTION_RAW_KEYS } else { 0 };
+        h.payload_len = s.layout().total_len() as u64;
     }
 
-    /// A head expecting `self` docks on a hub that publishes `header` only if the ABI version, the
+    /// A head expecting `expected` docks on the hub that wrote this header only if the ABI version, the
     /// fingerprint and the context section agree, the dtype is one this build knows, and the
     /// sample's `sample_words` storage words hold the values they imply.
-    pub fn check_dock(&self, header: &KvHeader, sample_words: usize) -> Result<(), DockError> {
+    pub fn check_dock(&self, expected: &KvShape, sample_words: usize) -> Result<(), DockError> {
+        let header = self;
         if header.abi_version != ABI_VERSION {
             return Err(DockError::AbiVersion {
                 expected: ABI_VERSION,
                 found: header.abi_version,
             });
         }
-        let found = KvShape::from_header(header);
-        let fingerprint_ok =
-            header.fingerprint == self.fingerprint() && found.fingerprint() == header.fingerprint;
+        let found = header.shape();
+        let fingerprint_ok = header.fingerprint == expected.fingerprint()
+            && found.fingerprint() == header.fingerprint;
         if !fingerprint_ok
-            || found.context_rows != self.context_rows
-            || found.text_dim != self.text_dim
-            || found.raw_keys != self.raw_keys
+            || found.context_rows != expected.context_rows
+            || found.text_dim != expected.text_dim
+            || found.raw_keys != expected.raw_keys
         {
             return Err(DockError::ShapeMismatch {
-                expected: Box::new(*self),
+                expected: Box::new(*expected),
                 found: Box::new(found),
             });
         }
         let dtype = KvDtype::from_u32(header.dtype).ok_or(DockError::Dtype {
             found: header.dtype,
         })?;
-        let want = self.layout().total_len();
+        let want = expected.layout().total_len();
         if sample_words != dtype.words(want) || header.payload_len != want as u64 {
             return Err(DockError::PayloadLength {
                 expected: want,
@@ -152,37 +87,6 @@ impl KvShape {
             });
         }
         Ok(())
-    }
-}
-
-impl fmt::Display for KvShape {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let [t, h, w] = self.rope_split;
-        write!(
-            f,
-            "{} layers x {} tokens (grid {}x{}x{}) x {} channels ({} heads x {}, RoPE 3D t{}/h{}/w{} theta {}), \
-             context {} x {}{} [fingerprint {:016x}]",
-            self.num_layers,
-            self.num_tokens(),
-            self.grid[0],
-            self.grid[1],
-            self.grid[2],
-            self.kv_dim(),
-            self.num_heads,
-            self.head_dim,
-            t,
-            h,
-            w,
-            self.rope_theta,
-            self.context_rows,
-            self.text_dim,
-            if self.raw_keys {
-                ", raw keys"
-            } else {
-                ""
-            },
-            self.fingerprint()
-        )
     }
 }
 
@@ -216,21 +120,21 @@ pub enum DockError {
     },
 }
 
-/// A zero-copy view of one KV cache as it lies in shared memory, in the header's dtype.
+/// A zero-copy view of one KV cache as it lies in shared memory, in the header's dtype: the
+/// header it came with, and the cache ([`KvCache`], which it dereferences to).
 #[derive(Debug, Clone, Copy)]
 pub struct KvCacheView<'a> {
     pub header: &'a KvHeader,
-    pub layout: KvLayout,
-    payload: KvValues<'a>,
+    cache: KvCache<'a>,
 }
 
 impl<'a> KvCacheView<'a> {
-    /// Checks `payload` against the layout; the caller has checked the shape (`check_dock`).
+    /// Checks `payload` against the layout; the caller has checked the shape
+    /// ([`KvHeader::check_dock`]).
     pub fn new(header: &'a KvHeader, layout: KvLayout, payload: KvValues<'a>) -> Option<Self> {
-        (payload.len() == layout.total_len()).then_some(Self {
+        Some(Self {
             header,
-            layout,
-            payload,
+            cache: KvCache::new(layout, payload)?,
         })
     }
 
@@ -238,51 +142,28 @@ impl<'a> KvCacheView<'a> {
     /// or the words are not exactly the layout's.
     pub fn from_words(header: &'a KvHeader, layout: KvLayout, words: &'a [f32]) -> Option<Self> {
         let dtype = KvDtype::from_u32(header.dtype)?;
-        if words.len() != dtype.words(layout.total_len()) {
-            return None;
-        }
-        Self::new(
+        Some(Self {
             header,
-            layout,
-            KvValues::from_words(words, dtype, layout.total_len())?,
-        )
+            cache: KvCache::from_words(layout, words, dtype)?,
+        })
     }
 
-    /// The dtype of every value.
-    pub fn dtype(&self) -> KvDtype {
-        self.payload.dtype()
-    }
-
-    /// Layer ℓ's K̂ (normed and 3D-rotated), `[S_v, D'_v]`.
-    pub fn k(&self, layer: usize) -> KvValues<'a> {
-        self.payload.slice(self.layout.section(layer, KvPart::K))
-    }
-
-    /// Layer ℓ's V, `[S_v, D'_v]`.
-    pub fn v(&self, layer: usize) -> KvValues<'a> {
-        self.payload.slice(self.layout.section(layer, KvPart::V))
-    }
-
-    /// The raw context rows `[context_rows, text_dim]`.
-    pub fn context(&self) -> KvValues<'a> {
-        self.payload.slice(self.layout.context())
-    }
-
-    /// Layer ℓ's keys before their norm and RoPE, `[S_v, D'_v]`, where the hub publishes them.
-    pub fn raw_k(&self, layer: usize) -> Option<KvValues<'a>> {
-        self.layout
-            .raw_keys
-            .then(|| self.payload.slice(self.layout.raw_k(layer)))
+    /// The cache without its header (what the models read).
+    pub fn cache(&self) -> &KvCache<'a> {
+        &self.cache
     }
 
     /// The whole payload (all layers, then the context, then any raw keys).
     pub fn payload(&self) -> KvValues<'a> {
-        self.payload
+        self.cache.values()
     }
+}
 
-    /// Bytes of every layer's K and V (the context section left out).
-    pub fn kv_bytes(&self) -> u64 {
-        (self.layout.kv_len() * self.dtype().size()) as u64
+impl<'a> std::ops::Deref for KvCacheView<'a> {
+    type Target = KvCache<'a>;
+
+    fn deref(&self) -> &KvCache<'a> {
+        &self.cache
     }
 }
 
@@ -363,26 +244,26 @@ mod tests {
     fn dock_check_names_both_shapes() {
         let hub = paper();
         let mut h = KvHeader::default();
-        hub.write_header(&mut h, KvDtype::F32);
+        h.write_shape(&hub, KvDtype::F32);
         let n = hub.layout().total_len();
-        assert_eq!(hub.check_dock(&h, n), Ok(()));
+        assert_eq!(h.check_dock(&hub, n), Ok(()));
         // bf16: half the words for the same values; the f32 word count is refused then.
         let mut hb = h;
-        hub.write_header(&mut hb, KvDtype::Bf16);
+        hb.write_shape(&hub, KvDtype::Bf16);
         assert_eq!(hb.dtype, 1);
-        assert_eq!(hub.check_dock(&hb, n.div_ceil(2)), Ok(()));
-        let msg = hub.check_dock(&hb, n).unwrap_err().to_string();
+        assert_eq!(hb.check_dock(&hub, n.div_ceil(2)), Ok(()));
+        let msg = hb.check_dock(&hub, n).unwrap_err().to_string();
         assert!(msg.contains("bf16 values"), "{msg}");
         hb.dtype = 7;
         assert_eq!(
-            hub.check_dock(&hb, n.div_ceil(2)),
+            hb.check_dock(&hub, n.div_ceil(2)),
             Err(DockError::Dtype { found: 7 })
         );
         let head = KvShape {
             num_layers: 2,
             ..hub
         };
-        let err = head.check_dock(&h, n).unwrap_err();
+        let err = h.check_dock(&head, n).unwrap_err();
         let msg = err.to_string();
         assert!(msg.contains("expects 2 layers"), "{msg}");
         assert!(msg.contains("publishes 30 layers"), "{msg}");
@@ -392,17 +273,17 @@ mod tests {
             ..hub
         };
         assert!(matches!(
-            head.check_dock(&h, n),
+            h.check_dock(&head, n),
             Err(DockError::ShapeMismatch { .. })
         ));
         // So is a payload that disagrees with the header.
         assert!(matches!(
-            hub.check_dock(&h, n - 1),
+            h.check_dock(&hub, n - 1),
             Err(DockError::PayloadLength { .. })
         ));
         h.abi_version += 1;
         assert!(matches!(
-            hub.check_dock(&h, n),
+            h.check_dock(&hub, n),
             Err(DockError::AbiVersion { .. })
         ));
     }
@@ -423,7 +304,7 @@ mod tests {
         let layout = shape.layout();
         let payload: Vec<f32> = (0..layout.total_len()).map(|i| i as f32).collect();
         let mut h = KvHeader::default();
-        shape.write_header(&mut h, KvDtype::F32);
+        h.write_shape(&shape, KvDtype::F32);
         let view = KvCacheView::from_words(&h, layout, &payload).unwrap();
         assert_eq!(view.k(0).get(0), 0.0);
         assert_eq!(view.v(0).get(0), 18.0);
@@ -443,16 +324,16 @@ mod tests {
         assert_eq!(rl.context(), layout.context());
         let raw_payload: Vec<f32> = (0..rl.total_len()).map(|i| i as f32).collect();
         let mut raw_h = KvHeader::default();
-        raw.write_header(&mut raw_h, KvDtype::F32);
+        raw_h.write_shape(&raw, KvDtype::F32);
         assert_eq!(raw_h.sections, crate::abi::KV_SECTION_RAW_KEYS);
-        assert_eq!(KvShape::from_header(&raw_h), raw);
+        assert_eq!(raw_h.shape(), raw);
         let raw_view = KvCacheView::from_words(&raw_h, rl, &raw_payload).unwrap();
         assert_eq!(raw_view.raw_k(1).unwrap().get(0), 98.0);
         assert_eq!(raw_view.context().as_f32(), Some(&raw_payload[72..80]));
         // A head that expects the raw keys refuses a hub without them, and the other way round.
-        assert!(matches!(raw.check_dock(&raw_h, rl.total_len()), Ok(())));
-        let msg = shape
-            .check_dock(&raw_h, rl.total_len())
+        assert!(matches!(raw_h.check_dock(&raw, rl.total_len()), Ok(())));
+        let msg = raw_h
+            .check_dock(&shape, rl.total_len())
             .unwrap_err()
             .to_string();
         assert!(msg.contains("raw keys"), "{msg}");
@@ -462,7 +343,7 @@ mod tests {
             .chunks(2)
             .map(|p| f32::from_bits(u32::from(p[0]) | u32::from(p[1]) << 16))
             .collect();
-        shape.write_header(&mut h, KvDtype::Bf16);
+        h.write_shape(&shape, KvDtype::Bf16);
         let view = KvCacheView::from_words(&h, layout, &words).unwrap();
         assert_eq!(view.dtype(), KvDtype::Bf16);
         assert_eq!(view.v(0).get(0), 18.0);

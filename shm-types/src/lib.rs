@@ -23,6 +23,8 @@ pub use abi::{
     MAX_PROPRIO, PROMPT_TEXT_MAX, SWAP_READY, SWAP_TAKEOVER,
 };
 pub use dtype::{KvBuffer, KvDtype, KvValues, KvValuesMut};
-pub use layout::{rope3d_split, DockError, KvCacheView, KvLayout, KvPart, KvShape, RopeSplitError};
+pub use layout::{
+    rope3d_split, DockError, KvCache, KvCacheView, KvLayout, KvPart, KvShape, RopeSplitError,
+};
 pub use qos::{ChannelError, ChannelQos, Delivery};
 pub use services::{ServiceNameError, ServiceNames};

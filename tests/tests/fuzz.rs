@@ -186,7 +186,7 @@ fn kv_headers_and_samples() {
     let mut m = Mutator::new(2);
     let bases = KvDtype::ALL.map(|d| {
         let mut h = KvHeader::default();
-        shape.write_header(&mut h, d);
+        h.write_shape(&shape, d);
         header_bytes(&h)
     });
     every_case("KV headers", |i| {
@@ -196,8 +196,8 @@ fn kv_headers_and_samples() {
             1 => layout.total_len().div_ceil(2),
             _ => m.below(words.len() + 1),
         };
-        let _ = KvShape::from_header(&h).to_string();
-        if shape.check_dock(&h, n).is_err() {
+        let _ = h.shape().to_string();
+        if h.check_dock(&shape, n).is_err() {
             return false;
         }
         let Some(view) = KvCacheView::from_words(&h, layout, &words[..n]) else {

@@ -65,7 +65,7 @@ fn bad_kv_samples_are_answered_and_the_head_keeps_serving() {
         let values = pattern::frame_values(seq);
         let mut sample = sample.write_from_fn(values);
         let h: &mut KvHeader = sample.user_header_mut();
-        shape.write_header(h, KvDtype::F32);
+        h.write_shape(&shape, KvDtype::F32);
         h.dtype = dtype_code;
         h.seq = seq;
         h.kv_seq = seq;
@@ -74,7 +74,7 @@ fn bad_kv_samples_are_answered_and_the_head_keeps_serving() {
             // The shape of another hub: one more layer.
             let mut other = shape;
             other.num_layers += 1;
-            other.write_header(h, KvDtype::F32);
+            h.write_shape(&other, KvDtype::F32);
             h.seq = seq;
             h.kv_seq = seq;
         }

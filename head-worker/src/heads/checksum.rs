@@ -126,7 +126,7 @@ mod tests {
         let s = shape();
         let layout = s.layout();
         let mut h = KvHeader::default();
-        s.write_header(&mut h, dtype);
+        h.write_shape(&s, dtype);
         h.seq = 11;
         let seed = pattern::seed_for(11);
         let values: Vec<f32> = (0..layout.total_len())
