@@ -19,7 +19,7 @@ fn main() -> anyhow::Result<()> {
     let cfg: ActionConfig = case.head_table("action").try_into()?;
     // The paper's full KV-Fusion, whose stages this profiles.
     let cfg = ActionConfig {
-        readout: Some(head_worker::lite_fusion::Readout::KvFusion),
+        readout: Some(models::fusion::lite::Readout::KvFusion),
         ..cfg
     };
     let kv_dtype = match std::env::var("KV").as_deref() {
@@ -212,7 +212,7 @@ fn main() -> anyhow::Result<()> {
 }
 
 /// The full KV-Fusion dock of the profiled head (built with `readout = "kv_fusion"`).
-fn full(d: &mut head_worker::lite_fusion::ActionDock) -> &mut head_worker::fusion::Dock {
+fn full(d: &mut models::fusion::lite::ActionDock) -> &mut models::fusion::full::Dock {
     d.full()
         .expect("the profile builds its head with readout = \"kv_fusion\"")
 }

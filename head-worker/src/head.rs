@@ -1,7 +1,7 @@
 //! The interface every docked head implements, and its types. The heads themselves live in
 //! `heads/`, their one construction path in `construct.rs`, the table of kinds in `registry.rs`.
 
-use crate::docked_view::DockedViewError;
+use models::fusion::docked::DockedViewError;
 use shm_types::{KvCacheView, KvDtype, KvShape, OutputStatus};
 
 /// What a head reports about one output besides its values.
@@ -132,7 +132,7 @@ pub enum HeadLoadError {
     Weights(#[from] checkpoint::WeightError),
     /// The docking interface does not fit the hub (the error names both widths).
     #[error(transparent)]
-    Dock(#[from] crate::fusion::DockBuildError),
+    Dock(#[from] models::fusion::full::DockBuildError),
     /// The head's table disagrees with itself or with the hub (the message names the key).
     #[error("{0}")]
     Table(String),
@@ -163,7 +163,7 @@ pub enum HeadBuildError {
 }
 
 /// The `dock_at = "hub"` half of [`DockedHead`] for a head that docks through a
-/// [`crate::fusion::Dock`] into its `dock`, `fused_k` and `fused_v` fields: `docked_shape`, `dock` (the dock
+/// [`models::fusion::full::Dock`] into its `dock`, `fused_k` and `fused_v` fields: `docked_shape`, `dock` (the dock
 /// process fuses and writes the docked view) and `forward_docked` (the head reads the view back
 /// into its fused buffers and runs `$rest(self, seq, out)`, the part of its `forward` after the
 /// fuse). Used inside the head's `impl DockedHead`.

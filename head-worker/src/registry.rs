@@ -201,7 +201,7 @@ mod tests {
         assert!(
             matches!(
                 **source,
-                crate::head::HeadLoadError::Dock(crate::fusion::DockBuildError::Weights(
+                crate::head::HeadLoadError::Dock(models::fusion::full::DockBuildError::Weights(
                     checkpoint::WeightError::Missing { .. }
                 ))
             ),

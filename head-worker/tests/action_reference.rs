@@ -1,13 +1,13 @@
 //! The docking interface and the action head against literal references (docs/design.md §5.2, §5.3).
 
 use checkpoint::{Init, WeightError, WeightSource, WithPrecision};
-use head_worker::fusion::{Dock, DockConfig, Fusion};
 use head_worker::heads::action::{ActionConfig, ActionHead};
-use head_worker::lite_fusion::{CameraLayout, KeyAggregationOrder, PositionInterface, Readout};
 use kernels::reference::{
     attention, f64s, gelu, layer_norm_modulated, linear, max_rel, rms_norm, rope_1d, rope_3d, silu,
 };
 use kernels::rope::RopeTable;
+use models::fusion::full::{Dock, DockConfig, Fusion};
+use models::fusion::lite::{CameraLayout, KeyAggregationOrder, PositionInterface, Readout};
 use models::Precision;
 use shm_types::{rope3d_split, KvCacheView, KvDtype, KvHeader, KvShape, KvValues};
 
@@ -255,7 +255,7 @@ fn tiny_action(fusion: Fusion, rope_align: bool) -> ActionConfig {
         eps: 1e-6,
         steps: 3,
         shift: 5.0,
-        readout: Some(head_worker::lite_fusion::Readout::KvFusion),
+        readout: Some(models::fusion::lite::Readout::KvFusion),
         key_aggregation_order: None,
         position_interface: None,
         action_text_cross_attn: None,
@@ -803,9 +803,7 @@ fn tiny_released(readout: Readout, position: PositionInterface) -> ActionConfig 
         readout: Some(readout),
         position_interface: Some(position),
         action_text_cross_attn: Some(false),
-        key_aggregation_order: Some(
-            head_worker::lite_fusion::KeyAggregationOrder::NormRopeThenFuse,
-        ),
+        key_aggregation_order: Some(models::fusion::lite::KeyAggregationOrder::NormRopeThenFuse),
         ..tiny_action(Fusion::KvFusion, true)
     }
 }
@@ -1092,8 +1090,7 @@ fn lifted_positions_are_the_literal_anchors_of_every_layout() {
             camera_layout: Some(layout),
             ..tiny_released(Readout::LiteKvFusion, PositionInterface::Lifted3d)
         };
-        let table =
-            head_worker::lite_fusion::lifted_action_rope(cfg.horizon, &hub, layout).unwrap();
+        let table = models::fusion::lite::lifted_action_rope(cfg.horizon, &hub, layout).unwrap();
         let width = 6 * 12;
         // Every head of a token alike: what differs after is the heads' anchors.
         let x: Vec<f32> = (0..cfg.horizon * width)
@@ -1112,8 +1109,7 @@ fn lifted_positions_are_the_literal_anchors_of_every_layout() {
             assert_eq!(got[0..12], got[24..36], "{layout:?}");
         }
     }
-    let e =
-        head_worker::lite_fusion::lifted_action_rope(4, &hub, CameraLayout::Center).unwrap_err();
+    let e = models::fusion::lite::lifted_action_rope(4, &hub, CameraLayout::Center).unwrap_err();
     assert!(e.contains("several cameras"), "{e}");
 }
 
@@ -1137,9 +1133,7 @@ fn released_options_are_checked_against_the_hub_and_the_seven() {
         position_interface: Some(PositionInterface::Native3d),
         action_text_cross_attn: Some(true),
         readout: Some(Readout::FinalLayer),
-        key_aggregation_order: Some(
-            head_worker::lite_fusion::KeyAggregationOrder::FuseThenNormRope,
-        ),
+        key_aggregation_order: Some(models::fusion::lite::KeyAggregationOrder::FuseThenNormRope),
         ..tiny_released(Readout::FinalLayer, PositionInterface::Native3d)
     })
     .unwrap();
@@ -1148,9 +1142,7 @@ fn released_options_are_checked_against_the_hub_and_the_seven() {
         "{e}"
     );
     let e = load(ActionConfig {
-        key_aggregation_order: Some(
-            head_worker::lite_fusion::KeyAggregationOrder::FuseThenNormRope,
-        ),
+        key_aggregation_order: Some(models::fusion::lite::KeyAggregationOrder::FuseThenNormRope),
         action_text_cross_attn: Some(true),
         ..tiny_released(Readout::LiteKvFusion, PositionInterface::Native3d)
     })
@@ -1237,7 +1229,7 @@ fn the_released_checkpoint_loads_as_it_is() {
         let mut head = ActionHead::load(&mut w, cfg.clone(), hub, 1).unwrap();
         assert_eq!(
             head.options,
-            head_worker::lite_fusion::ModelOptions::default(),
+            models::fusion::lite::ModelOptions::default(),
             "{file}"
         );
         let (mut fk, mut fv) = (head.fused_k.clone(), head.fused_v.clone());

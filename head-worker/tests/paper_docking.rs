@@ -6,9 +6,9 @@
 //! read the bf16 values exactly, so the tolerances stay).
 
 use checkpoint::{Seeded, WithPrecision};
-use head_worker::fusion::{Dock, DockConfig, Fusion};
 use head_worker::paper::PaperCase;
 use kernels::reference::{f64s, max_rel};
+use models::fusion::full::{Dock, DockConfig, Fusion};
 use models::Precision;
 use shm_types::KvDtype;
 

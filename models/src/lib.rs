@@ -6,11 +6,17 @@
 //! - [`modules`]: the time and text embeddings, the attention projections, the FFN;
 //! - [`block`]: the one Wan2.2 DiT block forward of the hub, MoT and the action head;
 //! - [`wan`]: the hub's DiT, writing every layer's K and V straight into the KV payload;
-//! - [`vae`]: the Wan2.2 VAE encoder.
+//! - [`vae`]: the Wan2.2 VAE encoder;
+//! - [`fusion`]: the docking math, the paper's KV-Fusion and the released Lite KV-Fusion;
+//! - [`flow`]: the flow-matching sampler of the action experts, and PyTorch's `randn`;
+//! - [`text_context`]: a head's cross-attention context from the cache's context section.
 
 pub mod block;
+pub mod flow;
+pub mod fusion;
 pub mod linear;
 pub mod modules;
+pub mod text_context;
 pub mod vae;
 pub mod wan;
 

@@ -15,21 +15,21 @@
 //! denormalized) when dataset statistics are configured.
 
 use crate::construct::construct;
-use crate::fusion::{Dock, DockConfig, Fusion};
 use crate::head::HeadLoadError;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
-use crate::heads::flow::{frame_noise, step_modulations_at, NoiseSource};
-use crate::heads::text_context::TextContext;
-use crate::lite_fusion::{
-    lifted_action_rope, ActionDock, CameraLayout, FileOptions, KeyAggregationOrder, LiteDock,
-    ModelOptions, PositionInterface, Readout,
-};
 use checkpoint::{WeightError, WeightSource};
 use kernels::attention::{attention_packed, AttentionScratch, KvSegment, PackedKv};
 use kernels::rope::RopeTable;
 use kernels::Par;
 use models::block::{BlockContext, BlockScratch, DitBlock, Modulation};
+use models::flow::{frame_noise, schedule, step_modulations_at, NoiseSource};
+use models::fusion::full::{Dock, DockConfig, Fusion};
+use models::fusion::lite::{
+    lifted_action_rope, ActionDock, CameraLayout, FileOptions, KeyAggregationOrder, LiteDock,
+    ModelOptions, PositionInterface, Readout,
+};
 use models::modules::TimeEmbedding;
+use models::text_context::TextContext;
 use models::Linear;
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
@@ -160,43 +160,6 @@ pub fn denormalize_half(stats: Option<&Normalizer>, out: &mut [f32]) {
         let (normalized, units) = out.split_at_mut(out.len() / 2);
         stats.denormalize(normalized, units);
     }
-}
-
-pub use crate::heads::flow::sigmas;
-
-/// The sampler's timesteps `τ_k = 1000·σ_k` and Euler deltas `σ_{k+1} − σ_k`, k = 0..N−1; at
-/// bf16 precision each rounded to bf16 (from their f32 values), as the authors' bf16 runtime
-/// casts them to the latent's dtype (docs/design.md §13: 1000, 980, 952, 920, 884, 832, 768, 680, 556,
-/// 358 for N = 10).
-pub fn schedule(steps: usize, shift: f64, bf16: bool) -> (Vec<f64>, Vec<f32>) {
-    let s = sigmas(steps, shift);
-    let round = |x: f32| {
-        if bf16 {
-            kernels::bf16::from_bf16(kernels::bf16::to_bf16(x))
-        } else {
-            x
-        }
-    };
-    let taus = s[..steps]
-        .iter()
-        .map(|&x| {
-            if bf16 {
-                f64::from(round((1000.0 * x) as f32))
-            } else {
-                1000.0 * x
-            }
-        })
-        .collect();
-    let deltas = (0..steps)
-        .map(|k| {
-            if bf16 {
-                round(s[k + 1] as f32 - s[k] as f32)
-            } else {
-                (s[k + 1] - s[k]) as f32
-            }
-        })
-        .collect();
-    (taus, deltas)
 }
 
 /// One action DiT block: mixed-context self-attention and an FFN, 6-way modulation (a
@@ -667,46 +630,4 @@ impl DockedHead for ActionHead {
     }
 
     crate::docks_at_hub!(|h, seq, out| h.sample_from_fused(seq, out));
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn at_bf16_the_timesteps_are_the_authors() {
-        let (taus, deltas) = schedule(10, 5.0, true);
-        assert_eq!(
-            taus,
-            [1000.0, 980.0, 952.0, 920.0, 884.0, 832.0, 768.0, 680.0, 556.0, 358.0]
-        );
-        let s = sigmas(10, 5.0);
-        for (k, d) in deltas.iter().enumerate() {
-            let exact = (s[k + 1] - s[k]) as f32;
-            assert_eq!(
-                *d,
-                kernels::bf16::from_bf16(kernels::bf16::to_bf16(exact)),
-                "step {k}"
-            );
-        }
-        let (taus, _) = schedule(10, 5.0, false);
-        assert!((taus[1] - 978.26).abs() < 0.01, "{}", taus[1]);
-    }
-
-    #[test]
-    fn the_ten_timesteps_of_the_design() {
-        let want = [
-            1000.0, 978.26, 952.38, 921.05, 882.35, 833.33, 769.23, 681.82, 555.56, 357.14,
-        ];
-        let s = sigmas(10, 5.0);
-        assert_eq!(s.len(), 11);
-        assert_eq!(s[10], 0.0);
-        for (k, w) in want.iter().enumerate() {
-            assert!(
-                (1000.0 * s[k] - w).abs() < 0.005,
-                "step {k}: {} vs {w}",
-                1000.0 * s[k]
-            );
-        }
-    }
 }

@@ -2,10 +2,10 @@
 //! (one docked layer): `s_t = score(Ṽ_t)`, and a softmax over the (h, w) tokens of the newest
 //! frame gives a heatmap `[h, w]` that sums to 1 (the grid comes from the KV header).
 
-use crate::fusion::Dock;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::small::{build_small, load_dock};
 use kernels::Par;
+use models::fusion::full::Dock;
 use models::Linear;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use wam_runtime::config::HeadEntry;

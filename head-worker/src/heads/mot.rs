@@ -11,14 +11,14 @@
 
 use crate::construct::construct;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadLoadError, HeadOutcome};
-use crate::heads::flow::{euler_step, seeded_noise, sigmas, step_modulations};
-use crate::heads::text_context::TextContext;
 use checkpoint::WeightSource;
 use kernels::attention::{attention, AttentionScratch, KvSegment};
 use kernels::rope::RopeTable;
 use kernels::Par;
 use models::block::{BlockContext, BlockScratch, DitBlock, Modulation};
+use models::flow::{euler_step, seeded_noise, sigmas, step_modulations};
 use models::modules::TimeEmbedding;
+use models::text_context::TextContext;
 use models::Linear;
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};

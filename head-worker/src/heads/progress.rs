@@ -2,12 +2,12 @@
 //! hub cache (one docked layer): `p = sigmoid(out(attn(query, K̃, Ṽ)))`. The query sits at
 //! position 0, so its 1D rotation is the identity.
 
-use crate::fusion::Dock;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadOutcome};
 use crate::heads::small::{build_small, load_dock};
 use checkpoint::Init;
 use kernels::attention::{attention, AttentionScratch, KvSegment};
 use kernels::Par;
+use models::fusion::full::Dock;
 use models::Linear;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use wam_runtime::config::HeadEntry;

@@ -1,9 +1,9 @@
 //! What the small docked heads (progress, affordance) share: their config table and the dock.
 
 use crate::construct::construct;
-use crate::fusion::{Dock, DockConfig, Fusion};
 use crate::head::{HeadBuildError, HeadLoadError};
 use checkpoint::WeightSource;
+use models::fusion::full::{Dock, DockConfig, Fusion};
 use serde::Deserialize;
 use shm_types::KvShape;
 use std::path::PathBuf;

@@ -495,7 +495,7 @@ fn peer_stages(threads: usize) -> Result<()> {
     // The paper's full KV-Fusion docking (docs/design.md §5.2), and the released Faster-WAM's readout
     // (the preset's, docs/design.md §13).
     let cfg = ActionConfig {
-        readout: Some(head_worker::lite_fusion::Readout::KvFusion),
+        readout: Some(models::fusion::lite::Readout::KvFusion),
         ..released_cfg.clone()
     };
     let (kv, view) = (case.kv, case.view(KvDtype::Bf16));
@@ -532,7 +532,7 @@ fn peer_stages(threads: usize) -> Result<()> {
 }
 
 /// The full KV-Fusion dock of a head built with `readout = "kv_fusion"`.
-fn full_dock(d: &mut head_worker::lite_fusion::ActionDock) -> &mut head_worker::fusion::Dock {
+fn full_dock(d: &mut models::fusion::lite::ActionDock) -> &mut models::fusion::full::Dock {
     d.full()
         .expect("the benchmark builds its head with readout = \"kv_fusion\"")
 }
@@ -548,7 +548,7 @@ fn head(threads: usize, out: &PathBuf) -> Result<()> {
     let cfg: ActionConfig = case.head_table("action").try_into()?;
     // The paper's full KV-Fusion docking (docs/design.md §5.2), whose stages these rows time.
     let cfg = ActionConfig {
-        readout: Some(head_worker::lite_fusion::Readout::KvFusion),
+        readout: Some(models::fusion::lite::Readout::KvFusion),
         ..cfg
     };
     // The released Faster-WAM head (docs/design.md §13): the preset's own readout, Lite KV-Fusion.
@@ -863,7 +863,7 @@ fn kv(threads: usize, out: &PathBuf) -> Result<()> {
     let cfg: ActionConfig = case.head_table("action").try_into()?;
     // The paper's full KV-Fusion docking (docs/design.md §5.2), whose stages these rows time.
     let cfg = ActionConfig {
-        readout: Some(head_worker::lite_fusion::Readout::KvFusion),
+        readout: Some(models::fusion::lite::Readout::KvFusion),
         ..cfg
     };
     let views = KvDtype::ALL.map(|d| case.view(d));

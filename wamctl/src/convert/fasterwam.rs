@@ -23,7 +23,7 @@ use super::write_tensors_with;
 use anyhow::{bail, Context, Result};
 use checkpoint::Checkpoint;
 use head_worker::heads::action::ExpertDims;
-use head_worker::lite_fusion::{FileOptions, KeyAggregationOrder, ModelOptions, Readout};
+use models::fusion::lite::{FileOptions, KeyAggregationOrder, ModelOptions, Readout};
 use std::fmt::Write as _;
 
 const ACTION: &str = "mot.mixtures.action.";

@@ -2,11 +2,11 @@
 //! the cache's context section, then every block's cross-attention K (RMS-normed) and V of it,
 //! once per frame. The MoT head always has it; the action head with `action_text_cross_attn`.
 
+use crate::block::{ContextKv, DitBlock};
+use crate::modules::TextEmbedding;
 use checkpoint::{WeightError, WeightSource};
 use kernels::Par;
-use models::block::{ContextKv, DitBlock};
-use models::modules::TextEmbedding;
-use shm_types::{KvCacheView, KvShape};
+use kv_format::{KvCache, KvShape};
 
 pub struct TextContext {
     pub text_embedding: TextEmbedding,
@@ -45,7 +45,7 @@ impl TextContext {
 
     /// Recomputes every block's context K and V from `kv`'s context section through `blocks`'
     /// cross-attention (each block must have one).
-    pub fn prepare(&mut self, kv: &KvCacheView<'_>, blocks: &[DitBlock], eps: f64, par: Par) {
+    pub fn prepare(&mut self, kv: &KvCache<'_>, blocks: &[DitBlock], eps: f64, par: Par) {
         let context = kv.context().as_f32_or_widen(&mut self.context_raw);
         self.text_embedding
             .forward(context, self.rows, &mut self.ctx_tmp, &mut self.ctx, par);

@@ -25,12 +25,12 @@
 //! once and multiplied once per action layer (18 M multiply-adds per action layer for K and V),
 //! against 3.7 GFLOP of projections in the full KV-Fusion (`wamctl bench head`).
 
-use crate::fusion::DockBuildError;
+use super::full::DockBuildError;
 use checkpoint::{Init, WeightSource};
 use kernels::mix::add_head_scaled;
 use kernels::rope::RopeTable;
+use kv_format::{KvCache, KvPart, KvShape, KvValues};
 use serde::{Deserialize, Serialize};
-use shm_types::{KvCacheView, KvPart, KvShape, KvValues};
 
 /// `readout`: how the action head reads the hub's layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -511,7 +511,7 @@ impl LiteDock {
         (threads, eps): (usize, f64),
     ) -> Result<Self, DockBuildError> {
         let (heads, lv) = (hub.num_heads as usize, hub.num_layers as usize);
-        let bf16 = w.precision() == models::Precision::Bf16;
+        let bf16 = w.precision() == crate::Precision::Bf16;
         let weights = match options.readout {
             Readout::LiteKvFusion => {
                 let logits = w.tensor(
@@ -600,7 +600,7 @@ impl LiteDock {
 
     /// Fills `fused_k`, `fused_v` (`[L_a, S_v, D'_v]` each) from the cache in place: K on one
     /// thread and V on the other where the head has two.
-    pub fn fuse(&self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
+    pub fn fuse(&self, kv: &KvCache<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
         if self.parallel {
             rayon::join(
                 || self.fuse_one(kv, KvPart::K, fused_k),
@@ -614,7 +614,7 @@ impl LiteDock {
 
     /// Where layer ℓ's rows of `part` begin in the payload: its K̂ or V, or, for the keys of
     /// `fuse_then_norm_rope`, its raw keys.
-    fn layer_start(&self, layout: &shm_types::KvLayout, part: KvPart, layer: usize) -> usize {
+    fn layer_start(&self, layout: &kv_format::KvLayout, part: KvPart, layer: usize) -> usize {
         match (part, &self.keys_after) {
             (KvPart::K, KeysAfterMix::NormRope { .. }) => layout.raw_k(layer).start,
             _ => layout.offset(layer, part, 0, 0),
@@ -622,11 +622,11 @@ impl LiteDock {
     }
 
     /// K or V of every action layer.
-    fn fuse_one(&self, kv: &KvCacheView<'_>, part: KvPart, out: &mut [f32]) {
+    fn fuse_one(&self, kv: &KvCache<'_>, part: KvPart, out: &mut [f32]) {
         let (s, dv) = (self.tokens(), self.hub.kv_dim() as usize);
         let (heads, d) = (self.hub.num_heads as usize, self.hub.head_dim as usize);
         let (section, lv) = (s * dv, self.hub.num_layers as usize);
-        let payload = kv.payload();
+        let payload = kv.values();
         if self.readout == Readout::FinalLayer {
             let at = kv.layout.offset(lv - 1, part, 0, 0);
             let last = payload.slice(at..at + section);
@@ -676,7 +676,7 @@ fn widen_into(values: KvValues<'_>, out: &mut [f32]) {
         KvValues::F32(v) => out.copy_from_slice(v),
         KvValues::Bf16(v) => {
             for (o, &b) in out.iter_mut().zip(v) {
-                *o = shm_types::dtype::from_bf16(b);
+                *o = kv_format::dtype::from_bf16(b);
             }
         }
     }
@@ -685,7 +685,7 @@ fn widen_into(values: KvValues<'_>, out: &mut [f32]) {
 /// The action head's docking: the paper's full KV-Fusion ([`Dock`]) or one of the authors'
 /// readouts ([`LiteDock`]), each filling the fused `[L_a, S_v, D'_a]` K and V.
 pub enum ActionDock {
-    Full(Box<crate::fusion::Dock>),
+    Full(Box<super::full::Dock>),
     Lite(LiteDock),
 }
 
@@ -721,7 +721,7 @@ impl ActionDock {
     }
 
     /// The full KV-Fusion's dock (its stages, weights and FLOPs for the benchmarks).
-    pub fn full(&mut self) -> Option<&mut crate::fusion::Dock> {
+    pub fn full(&mut self) -> Option<&mut super::full::Dock> {
         match self {
             Self::Full(d) => Some(d),
             Self::Lite(_) => None,
@@ -729,7 +729,7 @@ impl ActionDock {
     }
 
     /// Fills the fused K and V from `kv`, on rayon's pool.
-    pub fn fuse(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
+    pub fn fuse(&mut self, kv: &KvCache<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
         kernels::on_pool(|| match self {
             Self::Full(d) => d.fuse(kv, fused_k, fused_v),
             Self::Lite(d) => d.fuse(kv, fused_k, fused_v),
@@ -740,7 +740,7 @@ impl ActionDock {
     pub fn docked_shape(&self) -> KvShape {
         match self {
             Self::Full(d) => d.docked_shape(),
-            Self::Lite(d) => crate::docked_view::docked_shape_of(
+            Self::Lite(d) => super::docked::docked_shape_of(
                 &d.hub,
                 d.num_layers,
                 d.hub.num_heads,
@@ -751,22 +751,22 @@ impl ActionDock {
 
     pub fn fuse_docked(
         &mut self,
-        kv: &KvCacheView<'_>,
+        kv: &KvCache<'_>,
         fused_k: &mut [f32],
         fused_v: &mut [f32],
         docked: &mut [f32],
     ) {
         self.fuse(kv, fused_k, fused_v);
-        crate::docked_view::write_docked(&self.docked_shape(), fused_k, fused_v, docked);
+        super::docked::write_docked(&self.docked_shape(), fused_k, fused_v, docked);
     }
 
     pub fn read_docked(
         &self,
-        docked: &KvCacheView<'_>,
+        docked: &KvCache<'_>,
         fused_k: &mut [f32],
         fused_v: &mut [f32],
-    ) -> Result<(), crate::docked_view::DockedViewError> {
-        crate::docked_view::read_docked(docked, fused_k, fused_v)
+    ) -> Result<(), super::docked::DockedViewError> {
+        super::docked::read_docked(docked, fused_k, fused_v)
     }
 }
 

@@ -31,7 +31,8 @@
 //! 0.84-1.03x (median 0.95) as long as with the tokens split; the docking as a whole 0.81-0.91x
 //! as long as with faer's mix and the tokens split.
 
-use crate::docked_view::{docked_shape_of, read_docked, write_docked};
+use super::docked::{docked_shape_of, read_docked, write_docked};
+use crate::Precision;
 use checkpoint::{Init, WeightError, WeightSource};
 use kernels::bf16::{matmul_bf16_bits, PackedBf16};
 use kernels::faer::linalg::matmul::matmul;
@@ -43,10 +44,9 @@ use kernels::rope::{RopeSplitError, RopeTable};
 use kernels::simd::HugePageBuf;
 use kernels::Par;
 use kernels::Weight;
-use models::Precision;
+use kv_format::{KvCache, KvShape};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use shm_types::{KvCacheView, KvShape};
 
 /// How the hub's layers are fused (the paper's ablation ladder).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -265,7 +265,7 @@ impl Dock {
     /// process's half of a head with `dock_at = "hub"`.
     pub fn fuse_docked(
         &mut self,
-        kv: &KvCacheView<'_>,
+        kv: &KvCache<'_>,
         fused_k: &mut [f32],
         fused_v: &mut [f32],
         docked: &mut [f32],
@@ -277,10 +277,10 @@ impl Dock {
     /// Reads a docked view back into `fused_k`, `fused_v`: the head's half.
     pub fn read_docked(
         &self,
-        docked: &KvCacheView<'_>,
+        docked: &KvCache<'_>,
         fused_k: &mut [f32],
         fused_v: &mut [f32],
-    ) -> Result<(), crate::docked_view::DockedViewError> {
+    ) -> Result<(), super::docked::DockedViewError> {
         read_docked(docked, fused_k, fused_v)
     }
 
@@ -300,25 +300,25 @@ impl Dock {
     }
 
     /// The fast path: fills `fused_k`, `fused_v` (`[L_a, S_v, D'_a]` each) from the cache in place.
-    pub fn fuse(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
+    pub fn fuse(&mut self, kv: &KvCache<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
         kernels::on_pool(|| self.fuse_on_pool(kv, fused_k, fused_v));
     }
 
-    fn fuse_on_pool(&mut self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
+    fn fuse_on_pool(&mut self, kv: &KvCache<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
         self.mix_on_pool(kv);
         self.project_and_gather(fused_k, fused_v);
     }
 
     /// Step one of the fast path on its own: the layer mix into the mixed matrices (for the
     /// benchmarks that time the stages apart).
-    pub fn mix(&mut self, kv: &KvCacheView<'_>) {
+    pub fn mix(&mut self, kv: &KvCache<'_>) {
         kernels::on_pool(|| self.mix_on_pool(kv));
     }
 
-    fn mix_on_pool(&mut self, kv: &KvCacheView<'_>) {
+    fn mix_on_pool(&mut self, kv: &KvCache<'_>) {
         let (s, dv) = (self.tokens(), self.hub.kv_dim() as usize);
         let (section, stride) = (s * dv, self.token_stride);
-        let payload = kv.payload();
+        let payload = kv.values();
         let undo = &self.undo_factors;
         let stream = self.stream_mix;
         // Token t of every mixed matrix: [H_a·L_a, D'_v] = A · [K̂_0[t]; …; K̂_{L_v−1}[t]], the
@@ -426,7 +426,7 @@ impl Dock {
     }
 
     /// The literal definition, in the order of docs/design.md §5.2 (allocates: a reference, not a hot path).
-    pub fn fuse_literal(&self, kv: &KvCacheView<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
+    pub fn fuse_literal(&self, kv: &KvCache<'_>, fused_k: &mut [f32], fused_v: &mut [f32]) {
         let (s, dv, da, d) = (
             self.tokens(),
             self.hub.kv_dim() as usize,

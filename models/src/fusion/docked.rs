@@ -2,7 +2,7 @@
 //! head on `<ns>/heads/NAME/docked`, a cache of `L_a` layers of `[S_v, D'_a]` in f32 with no
 //! context section, and how a head writes and reads it.
 
-use shm_types::{KvCacheView, KvDtype, KvPart, KvShape};
+use kv_format::{KvCache, KvDtype, KvPart, KvShape};
 
 /// A docked view does not fit the head that reads it.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -45,11 +45,11 @@ pub fn write_docked(shape: &KvShape, fused_k: &[f32], fused_v: &[f32], docked: &
 /// Reads a docked view back into `fused_k`, `fused_v`. The view is f32 (its process checked
 /// the shape when it docked).
 pub fn read_docked(
-    docked: &KvCacheView<'_>,
+    docked: &KvCache<'_>,
     fused_k: &mut [f32],
     fused_v: &mut [f32],
 ) -> Result<(), DockedViewError> {
-    let shm_types::KvValues::F32(values) = docked.payload() else {
+    let kv_format::KvValues::F32(values) = docked.values() else {
         return Err(DockedViewError::Dtype(docked.dtype()));
     };
     let layout = docked.layout;
