@@ -1,7 +1,7 @@
 //! The interface every docked head implements, and its types. The heads themselves live in
 //! `heads/`, their one construction path in `construct.rs`, the table of kinds in `registry.rs`.
 
-use models::fusion::docked::DockedViewError;
+use models::fusion::DockedViewError;
 use shm_types::{KvCacheView, KvDtype, KvShape, OutputStatus};
 
 /// What a head reports about one output besides its values.
@@ -162,16 +162,17 @@ pub enum HeadBuildError {
     },
 }
 
-/// The `dock_at = "hub"` half of [`DockedHead`] for a head that docks through a
-/// [`models::fusion::full::Dock`] into its `dock`, `fused_k` and `fused_v` fields: `docked_shape`, `dock` (the dock
-/// process fuses and writes the docked view) and `forward_docked` (the head reads the view back
-/// into its fused buffers and runs `$rest(self, seq, out)`, the part of its `forward` after the
-/// fuse). Used inside the head's `impl DockedHead`.
+/// The `dock_at = "hub"` half of [`DockedHead`] for a head whose network docks through
+/// [`models::fusion::SplitDocking`] (the field `$net`, e.g. `expert` or `net.fused`):
+/// `docked_shape`, `dock` (the dock process fuses and writes the docked view) and
+/// `forward_docked` (the head reads the view back into its network's fused buffers and runs
+/// `$rest(self, seq, out)`, the part of its `forward` after the fuse). Used inside the head's
+/// `impl DockedHead`.
 #[macro_export]
 macro_rules! docks_at_hub {
-    ($rest:expr) => {
+    ($($net:ident).+, $rest:expr) => {
         fn docked_shape(&self) -> Option<shm_types::KvShape> {
-            Some(self.dock.docked_shape())
+            Some(models::fusion::SplitDocking::docked_shape(&self.$($net).+))
         }
 
         fn dock(
@@ -179,8 +180,7 @@ macro_rules! docks_at_hub {
             kv: &shm_types::KvCacheView<'_>,
             docked: &mut [f32],
         ) -> Result<(), $crate::head::HeadError> {
-            self.dock
-                .fuse_docked(kv, &mut self.fused_k, &mut self.fused_v, docked);
+            models::fusion::SplitDocking::fuse_docked(&mut self.$($net).+, kv, docked);
             Ok(())
         }
 
@@ -189,8 +189,7 @@ macro_rules! docks_at_hub {
             docked: &shm_types::KvCacheView<'_>,
             out: &mut [f32],
         ) -> Result<$crate::head::HeadOutcome, $crate::head::HeadError> {
-            self.dock
-                .read_docked(docked, &mut self.fused_k, &mut self.fused_v)?;
+            models::fusion::SplitDocking::read_docked(&mut self.$($net).+, docked)?;
             let rest: fn(&mut Self, u64, &mut [f32]) = $rest;
             rest(self, docked.header.seq, out);
             Ok($crate::head::HeadOutcome {
@@ -199,4 +198,25 @@ macro_rules! docks_at_hub {
             })
         }
     };
+}
+
+impl From<models::expert::ExpertLoadError> for HeadLoadError {
+    fn from(e: models::expert::ExpertLoadError) -> Self {
+        use models::expert::ExpertLoadError as E;
+        match e {
+            E::Weights(e) => Self::Weights(e),
+            E::Dock(e) => Self::Dock(e),
+            E::Mismatch(message) => Self::Table(message),
+        }
+    }
+}
+
+impl From<models::affordance::SmallLoadError> for HeadLoadError {
+    fn from(e: models::affordance::SmallLoadError) -> Self {
+        use models::affordance::SmallLoadError as E;
+        match e {
+            E::Weights(e) => Self::Weights(e),
+            E::Dock(e) => Self::Dock(e),
+        }
+    }
 }

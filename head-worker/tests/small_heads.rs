@@ -68,15 +68,15 @@ fn progress_at(precision: Precision, tol: f64) {
     let mut head = ProgressHead::from_entry(&e, shape).unwrap();
     let mut out = [0.0f32];
     head.forward(&view, &mut out).unwrap();
-    let n = head.dock.fused_len();
+    let n = head.net.fused.dock.fused_len();
     let (mut k, mut v) = (vec![0.0; n], vec![0.0; n]);
-    head.dock.fuse_literal(&view, &mut k, &mut v);
+    head.net.fused.dock.fuse_literal(&view, &mut k, &mut v);
     // p = sigmoid(out(softmax(q·K̃ᵀ/sqrt(8))·Ṽ)), per head of 8 channels.
     let (s, w) = (12, 16);
-    let o = reference::attention(&f64s(&head.query), &f64s(&k), &f64s(&v), 1, s, 2, 8);
-    let logit: f64 = f64::from(head.out.bias.as_ref().unwrap()[0])
+    let o = reference::attention(&f64s(&head.net.query), &f64s(&k), &f64s(&v), 1, s, 2, 8);
+    let logit: f64 = f64::from(head.net.out.bias.as_ref().unwrap()[0])
         + (0..w)
-            .map(|c| o[c] * f64::from(head.out.weight.get(0, c)))
+            .map(|c| o[c] * f64::from(head.net.out.weight.get(0, c)))
             .sum::<f64>();
     let want = 1.0 / (1.0 + (-logit).exp());
     assert!(
@@ -107,16 +107,16 @@ fn affordance_at(precision: Precision, tol: f64) {
     assert_eq!(head.output_shape(), &[2, 3]);
     let mut out = vec![0.0f32; 6];
     head.forward(&view, &mut out).unwrap();
-    let n = head.dock.fused_len();
+    let n = head.net.fused.dock.fused_len();
     let (mut k, mut v) = (vec![0.0; n], vec![0.0; n]);
-    head.dock.fuse_literal(&view, &mut k, &mut v);
+    head.net.fused.dock.fuse_literal(&view, &mut k, &mut v);
     // Scores of the last frame's 6 tokens (tokens 6..12 of the 2 x 2 x 3 grid), then softmax.
     let w = 16;
     let scores: Vec<f64> = (6..12)
         .map(|t| {
-            f64::from(head.score.bias.as_ref().unwrap()[0])
+            f64::from(head.net.score.bias.as_ref().unwrap()[0])
                 + (0..w)
-                    .map(|c| f64::from(v[t * w + c]) * f64::from(head.score.weight.get(0, c)))
+                    .map(|c| f64::from(v[t * w + c]) * f64::from(head.net.score.weight.get(0, c)))
                     .sum::<f64>()
         })
         .collect();

@@ -7,15 +7,23 @@
 //! - [`block`]: the one Wan2.2 DiT block forward of the hub, MoT and the action head;
 //! - [`wan`]: the hub's DiT, writing every layer's K and V straight into the KV payload;
 //! - [`vae`]: the Wan2.2 VAE encoder;
+//! - [`action`]: the Faster-WAM action expert; [`expert`]: what the action experts share;
+//! - [`mot`]: Fast-WAM's MoT expert, the baseline;
+//! - [`affordance`], [`progress`]: the small docked networks;
 //! - [`fusion`]: the docking math, the paper's KV-Fusion and the released Lite KV-Fusion;
 //! - [`flow`]: the flow-matching sampler of the action experts, and PyTorch's `randn`;
 //! - [`text_context`]: a head's cross-attention context from the cache's context section.
 
+pub mod action;
+pub mod affordance;
 pub mod block;
+pub mod expert;
 pub mod flow;
 pub mod fusion;
 pub mod linear;
 pub mod modules;
+pub mod mot;
+pub mod progress;
 pub mod text_context;
 pub mod vae;
 pub mod wan;

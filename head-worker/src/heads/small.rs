@@ -3,7 +3,7 @@
 use crate::construct::construct;
 use crate::head::{HeadBuildError, HeadLoadError};
 use checkpoint::WeightSource;
-use models::fusion::full::{Dock, DockConfig, Fusion};
+use models::fusion::full::{DockConfig, Fusion};
 use serde::Deserialize;
 use shm_types::KvShape;
 use std::path::PathBuf;
@@ -78,14 +78,4 @@ pub fn build_small<T>(
     construct(entry, kv, |w, cfg: SmallHeadConfig, kv, threads| {
         build(w, &cfg, kv, threads)
     })
-}
-
-/// The dock of a small head.
-pub fn load_dock(
-    w: &mut dyn WeightSource,
-    cfg: &SmallHeadConfig,
-    kv: KvShape,
-    threads: usize,
-) -> Result<Dock, HeadLoadError> {
-    Ok(Dock::load(w, cfg.dock_config(), kv, threads)?)
 }

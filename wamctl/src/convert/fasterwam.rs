@@ -22,7 +22,7 @@ use super::fastwam::{
 use super::write_tensors_with;
 use anyhow::{bail, Context, Result};
 use checkpoint::Checkpoint;
-use head_worker::heads::action::ExpertDims;
+use models::expert::ExpertDims;
 use models::fusion::lite::{FileOptions, KeyAggregationOrder, ModelOptions, Readout};
 use std::fmt::Write as _;
 

@@ -10,7 +10,7 @@
 use super::{describe, write_tensors};
 use anyhow::{bail, Context, Result};
 use checkpoint::Checkpoint;
-use head_worker::heads::action::ExpertDims;
+use models::expert::ExpertDims;
 use std::collections::BTreeSet;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
