@@ -57,7 +57,7 @@ enum Cmd {
     Abi,
     /// The reader process of `wamctl bench transport` (internal).
     #[command(hide = true)]
-    BenchReader(bench::transport::ReaderArgs),
+    BenchReader(bench::reader::ReaderArgs),
 }
 
 #[derive(Subcommand)]
@@ -110,7 +110,7 @@ fn main() {
         },
         Cmd::Report { run_dir } => report(&run_dir).map(|()| 0),
         Cmd::Bench(args) => bench::run(args),
-        Cmd::BenchReader(args) => bench::transport::reader(args),
+        Cmd::BenchReader(args) => bench::reader::run(args),
         Cmd::Convert { what } => convert::run(what),
         Cmd::Abi => {
             print_abi();

@@ -172,7 +172,7 @@ pub fn run(out: &Path) -> Result<()> {
     }
     let ratio = layouts[1].bytes_per_frame / layouts[0].bytes_per_frame;
     println!("docked at the hub / whole cache: {ratio:.3} of the bytes");
-    super::write_json(
+    super::harness::write_json(
         &PathBuf::from(out),
         serde_json::json!({"suite": "link", "frames": FRAMES, "rate_hz": RATE_HZ, "layouts": rows, "bytes_ratio": ratio}),
     )

@@ -55,7 +55,7 @@ pub fn run(config: &Path, seconds: f64, out: &Path) -> Result<()> {
         svg.display(),
         run_dir.display()
     );
-    super::write_json(
+    super::harness::write_json(
         &PathBuf::from(out),
         serde_json::json!({"suite": "pipeline", "config": config.display().to_string(), "seconds": seconds,
             "frames": frames, "rate_hz": cfg.pipeline.rate_hz, "exit_code": code, "hops": rows, "summary": summary}),
