@@ -98,17 +98,7 @@ mod tests {
     use super::*;
 
     fn hub() -> KvShape {
-        KvShape {
-            num_layers: 3,
-            grid: [1, 2, 2],
-            num_heads: 2,
-            head_dim: 12,
-            rope_split: shm_types::rope3d_split(12).unwrap(),
-            rope_theta: 10000.0,
-            context_rows: 3,
-            text_dim: 16,
-            raw_keys: false,
-        }
+        KvShape::wan(3, [1, 2, 2], (2, 12), (3, 16)).unwrap()
     }
 
     /// `kind`'s preset table (`tiny`) with `key = value` set.

@@ -604,7 +604,7 @@ pub fn run_head(name: &str, head: &mut dyn DockedHead, worker: Worker) -> Result
 #[cfg(test)]
 mod tests {
     use super::*;
-    use shm_types::{rope3d_split, KvShape};
+    use shm_types::KvShape;
 
     /// A head that reads f32 caches only.
     struct F32Only(KvShape);
@@ -633,17 +633,7 @@ mod tests {
 
     #[test]
     fn a_head_refuses_a_dtype_it_cannot_read_naming_both() {
-        let shape = KvShape {
-            num_layers: 1,
-            grid: [1, 1, 2],
-            num_heads: 1,
-            head_dim: 6,
-            rope_split: rope3d_split(6).unwrap(),
-            rope_theta: 10000.0,
-            context_rows: 1,
-            text_dim: 4,
-            raw_keys: false,
-        };
+        let shape = KvShape::wan(1, [1, 1, 2], (1, 6), (1, 4)).unwrap();
         let head = F32Only(shape);
         let layout = shape.layout();
         let words = vec![0.0f32; layout.total_len()];

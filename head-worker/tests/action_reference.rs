@@ -52,17 +52,7 @@ impl WeightSource for RandomSource {
 }
 
 fn hub_shape(grid: [u32; 3], layers: u32) -> KvShape {
-    KvShape {
-        num_layers: layers,
-        grid,
-        num_heads: 2,
-        head_dim: 12,
-        rope_split: rope3d_split(12).unwrap(),
-        rope_theta: 10000.0,
-        context_rows: 3,
-        text_dim: 16,
-        raw_keys: false,
-    }
+    KvShape::wan(layers, grid, (2, 12), (3, 16)).unwrap()
 }
 
 /// The same cache rounded to bf16 (`pipeline.kv_dtype = "bf16"`), with its own header.
@@ -1034,17 +1024,7 @@ fn the_authors_readouts_match_a_literal_f64_reference() {
 #[test]
 fn lite_docking_at_the_paper_shape_matches_the_reference() {
     // 30 layers, 98 tokens (7 x 14), 24 x 128.
-    let hub = KvShape {
-        num_layers: 30,
-        grid: [1, 7, 14],
-        num_heads: 24,
-        head_dim: 128,
-        rope_split: rope3d_split(128).unwrap(),
-        rope_theta: 10000.0,
-        context_rows: 0,
-        text_dim: 0,
-        raw_keys: false,
-    };
+    let hub = KvShape::wan(30, [1, 7, 14], (24, 128), (0, 0)).unwrap();
     let (h, payload) = random_kv(&hub, 5);
     let view = KvCacheView::new(&h, hub.layout(), KvValues::F32(&payload)).unwrap();
     let (hb, bits) = as_bf16(&hub, &h, &payload);
@@ -1191,17 +1171,7 @@ fn the_released_checkpoint_loads_as_it_is() {
             .unwrap()
             .to_vec()
     };
-    let hub = KvShape {
-        num_layers: 3,
-        grid: [1, 2, 2],
-        num_heads: 2,
-        head_dim: 32,
-        rope_split: rope3d_split(32).unwrap(),
-        rope_theta: 10000.0,
-        context_rows: 0,
-        text_dim: 0,
-        raw_keys: false,
-    };
+    let hub = KvShape::wan(3, [1, 2, 2], (2, 32), (0, 0)).unwrap();
     let cfg = ActionConfig {
         dim: shape("action_encoder.weight")[0],
         ffn_dim: shape("blocks.0.ffn.0.weight")[0],

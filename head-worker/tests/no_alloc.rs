@@ -9,7 +9,7 @@
 //! whose queue (crossbeam's) allocates one block of 63 slots every 63 jobs. That is the one
 //! allocation left, a block every 63 frames; the second half of the test bounds it.
 
-use shm_types::{rope3d_split, KvBuffer, KvCacheView, KvDtype, KvHeader, KvShape};
+use shm_types::{KvBuffer, KvCacheView, KvDtype, KvHeader, KvShape};
 use wam_runtime::alloc_count::CountingAllocator;
 use wam_runtime::config::HeadEntry;
 
@@ -24,17 +24,7 @@ const RAYON_UNDER_LOAD: u64 = 10;
 
 /// The tiny preset's hub shape (2 layers, 2 x 12, a 1 x 2 x 2 grid, 4 context rows).
 fn tiny_hub() -> KvShape {
-    KvShape {
-        num_layers: 2,
-        grid: [1, 2, 2],
-        num_heads: 2,
-        head_dim: 12,
-        rope_split: rope3d_split(12).unwrap(),
-        rope_theta: 10000.0,
-        context_rows: 4,
-        text_dim: 16,
-        raw_keys: false,
-    }
+    KvShape::wan(2, [1, 2, 2], (2, 12), (4, 16)).unwrap()
 }
 
 fn entry(kind: &str) -> HeadEntry {

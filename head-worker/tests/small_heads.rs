@@ -3,21 +3,11 @@
 use head_worker::head::DockedHead;
 use head_worker::heads::{affordance::AffordanceHead, progress::ProgressHead};
 use kernels::reference::{self, f64s};
-use shm_types::{rope3d_split, KvCacheView, KvDtype, KvHeader, KvShape, KvValues};
+use shm_types::{KvCacheView, KvDtype, KvHeader, KvShape, KvValues};
 use wam_runtime::config::{HeadEntry, Precision};
 
 fn hub() -> KvShape {
-    KvShape {
-        num_layers: 3,
-        grid: [2, 2, 3],
-        num_heads: 2,
-        head_dim: 12,
-        rope_split: rope3d_split(12).unwrap(),
-        rope_theta: 10000.0,
-        context_rows: 3,
-        text_dim: 16,
-        raw_keys: false,
-    }
+    KvShape::wan(3, [2, 2, 3], (2, 12), (3, 16)).unwrap()
 }
 
 /// The tolerance of each precision against the f64 reference (docs/design.md §11).

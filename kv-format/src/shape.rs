@@ -23,6 +23,28 @@ pub struct KvShape {
 }
 
 impl KvShape {
+    /// The cache of a hub with Wan's 3D RoPE (the split of [`crate::rope3d_split`], θ = 10000)
+    /// and no raw keys: `num_layers` layers on the token `grid`, `num_heads × head_dim`
+    /// channels, and a context section of `(rows, text_dim)`.
+    pub fn wan(
+        num_layers: u32,
+        grid: [u32; 3],
+        (num_heads, head_dim): (u32, u32),
+        (context_rows, text_dim): (u32, u32),
+    ) -> Result<Self, crate::RopeSplitError> {
+        Ok(Self {
+            num_layers,
+            grid,
+            num_heads,
+            head_dim,
+            rope_split: crate::rope3d_split(head_dim)?,
+            rope_theta: 10000.0,
+            context_rows,
+            text_dim,
+            raw_keys: false,
+        })
+    }
+
     pub fn num_tokens(&self) -> u32 {
         self.grid.iter().product()
     }

@@ -172,17 +172,7 @@ mod tests {
     use super::*;
 
     pub(crate) fn paper() -> KvShape {
-        KvShape {
-            num_layers: 30,
-            grid: [1, 7, 14],
-            num_heads: 24,
-            head_dim: 128,
-            rope_split: rope3d_split(128).unwrap(),
-            rope_theta: 10000.0,
-            context_rows: 129,
-            text_dim: 4096,
-            raw_keys: false,
-        }
+        KvShape::wan(30, [1, 7, 14], (24, 128), (129, 4096)).unwrap()
     }
 
     #[test]
@@ -290,17 +280,7 @@ mod tests {
 
     #[test]
     fn view_slices_the_sections() {
-        let shape = KvShape {
-            num_layers: 2,
-            grid: [1, 1, 3],
-            num_heads: 1,
-            head_dim: 6,
-            rope_split: rope3d_split(6).unwrap(),
-            rope_theta: 10000.0,
-            context_rows: 2,
-            text_dim: 4,
-            raw_keys: false,
-        };
+        let shape = KvShape::wan(2, [1, 1, 3], (1, 6), (2, 4)).unwrap();
         let layout = shape.layout();
         let payload: Vec<f32> = (0..layout.total_len()).map(|i| i as f32).collect();
         let mut h = KvHeader::default();

@@ -169,18 +169,8 @@ fn frame_headers_and_payloads() {
 
 #[test]
 fn kv_headers_and_samples() {
-    use shm_types::{pattern, rope3d_split, KvCacheView, KvDtype, KvHeader, KvShape};
-    let shape = KvShape {
-        num_layers: 2,
-        grid: [1, 2, 2],
-        num_heads: 2,
-        head_dim: 12,
-        rope_split: rope3d_split(12).unwrap(),
-        rope_theta: 10000.0,
-        context_rows: 4,
-        text_dim: 16,
-        raw_keys: false,
-    };
+    use shm_types::{pattern, KvCacheView, KvDtype, KvHeader, KvShape};
+    let shape = KvShape::wan(2, [1, 2, 2], (2, 12), (4, 16)).unwrap();
     let layout = shape.layout();
     let words = vec![0.5f32; layout.total_len() + 8];
     let mut m = Mutator::new(2);

@@ -86,20 +86,10 @@ impl DockedHead for ChecksumHead {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use shm_types::{rope3d_split, KvBuffer, KvDtype, KvHeader};
+    use shm_types::{KvBuffer, KvDtype, KvHeader};
 
     fn shape() -> KvShape {
-        KvShape {
-            num_layers: 2,
-            grid: [1, 2, 2],
-            num_heads: 2,
-            head_dim: 12,
-            rope_split: rope3d_split(12).unwrap(),
-            rope_theta: 10000.0,
-            context_rows: 3,
-            text_dim: 16,
-            raw_keys: false,
-        }
+        KvShape::wan(2, [1, 2, 2], (2, 12), (3, 16)).unwrap()
     }
 
     fn entry() -> HeadEntry {
