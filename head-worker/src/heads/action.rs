@@ -8,10 +8,11 @@
 
 use crate::construct::construct;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadLoadError, HeadOutcome};
+use crate::heads::sampling::SamplingHead;
 use checkpoint::WeightSource;
 use models::action::{ActionExpert, Docking};
 use models::expert::{ExpertConfig, ExpertDims};
-use models::flow::{frame_noise, NoiseSource};
+use models::flow::NoiseSource;
 use models::fusion::full::Fusion;
 use models::fusion::lite::{
     CameraLayout, FileOptions, KeyAggregationOrder, PositionInterface, Readout,
@@ -20,7 +21,7 @@ use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
 use wam_runtime::config::HeadEntry;
-use wam_runtime::normalizer::{DatasetStats, NormMode, Normalizer};
+use wam_runtime::normalizer::NormMode;
 
 /// `[heads.NAME]` of an action head: the keys of docs/design.md §7, plus where its weights, statistics
 /// and noise seed come from.
@@ -122,51 +123,11 @@ impl ActionConfig {
     }
 }
 
-/// The action head's statistics (`stats`, `normalization`, `stepwise_action_norm`): the
-/// published dataset statistics' `action` field (docs/design.md §12), global or one row per horizon step.
-pub fn action_normalizer(
-    path: &std::path::Path,
-    mode: NormMode,
-    stepwise: bool,
-    action_dim: usize,
-    horizon: usize,
-) -> Result<Normalizer, String> {
-    DatasetStats::load(path)
-        .and_then(|s| s.normalizer("action", mode, action_dim, stepwise.then_some(horizon)))
-        .map_err(|e| e.to_string())
-}
+/// The Faster-WAM action head: the expert behind its table, its statistics and its noise. It
+/// dereferences to its [`ActionExpert`].
+pub type ActionHead = SamplingHead<ActionConfig, ActionExpert>;
 
-/// With statistics, the second half of `out` (`[2, H, A]`) is the first half denormalized.
-pub fn denormalize_half(stats: Option<&Normalizer>, out: &mut [f32]) {
-    if let Some(stats) = stats {
-        let (normalized, units) = out.split_at_mut(out.len() / 2);
-        stats.denormalize(normalized, units);
-    }
-}
-
-/// The Faster-WAM action head: the expert, with the table it was built from, its statistics
-/// and its noise. It dereferences to its [`ActionExpert`].
-pub struct ActionHead {
-    pub cfg: ActionConfig,
-    pub expert: ActionExpert,
-    pub stats: Option<Normalizer>,
-    shape: Vec<u32>,
-    noise_buf: Vec<f32>,
-}
-
-impl std::ops::Deref for ActionHead {
-    type Target = ActionExpert;
-
-    fn deref(&self) -> &ActionExpert {
-        &self.expert
-    }
-}
-
-impl std::ops::DerefMut for ActionHead {
-    fn deref_mut(&mut self) -> &mut ActionExpert {
-        &mut self.expert
-    }
-}
+crate::sampling_table!(ActionConfig, noise = |t| t.noise);
 
 impl ActionHead {
     /// Builds the head from its table, weights and the hub's KV shape.
@@ -177,56 +138,7 @@ impl ActionHead {
         threads: usize,
     ) -> Result<Self, HeadLoadError> {
         let expert = ActionExpert::load(w, cfg.expert(), &cfg.docking(), kv, threads)?;
-        let (hz, a) = (cfg.horizon, cfg.action_dim);
-        let stats = match &cfg.stats {
-            None => None,
-            Some(p) => Some(
-                action_normalizer(p, cfg.normalization, cfg.stepwise_action_norm, a, hz)
-                    .map_err(HeadLoadError::Stats)?,
-            ),
-        };
-        Ok(Self {
-            shape: output_shape(stats.is_some(), hz, a),
-            stats,
-            noise_buf: vec![0.0; hz * a],
-            expert,
-            cfg,
-        })
-    }
-
-    /// The frame's noise `x_0 ~ N(0, I)` `[H, action_dim]` from the head's `noise` source.
-    pub fn noise(&self, seq: u64, out: &mut [f32]) {
-        frame_noise(self.cfg.noise, self.cfg.seed, seq, out);
-    }
-
-    /// The output of frame `seq` from already fused K̃, Ṽ (a docked view read back): its noise,
-    /// the sampler, the denormalized half.
-    fn sample_from_fused(&mut self, seq: u64, out: &mut [f32]) {
-        let n = self.cfg.horizon * self.cfg.action_dim;
-        let mut noise = std::mem::take(&mut self.noise_buf);
-        self.noise(seq, &mut noise);
-        self.expert.sample(&noise, &mut out[..n]);
-        self.noise_buf = noise;
-        self.denormalize_into(out);
-    }
-
-    /// With statistics, the second half of `out` is the first half denormalized.
-    fn denormalize_into(&self, out: &mut [f32]) {
-        denormalize_half(self.stats.as_ref(), &mut out[..self.output_values()]);
-    }
-
-    pub fn output_values(&self) -> usize {
-        self.shape.iter().map(|&d| d as usize).product()
-    }
-}
-
-/// `[H, A]`, or `[2, H, A]` with statistics (the normalized chunk, then in dataset units).
-pub fn output_shape(stats: bool, horizon: usize, action_dim: usize) -> Vec<u32> {
-    let chunk = [horizon as u32, action_dim as u32];
-    if stats {
-        [&[2][..], &chunk].concat()
-    } else {
-        chunk.to_vec()
+        SamplingHead::new(cfg, expert)
     }
 }
 
@@ -331,21 +243,22 @@ impl DockedHead for ActionHead {
     }
 
     fn output_shape(&self) -> &[u32] {
-        &self.shape
+        SamplingHead::output_shape(self)
     }
 
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
-        let n = self.cfg.horizon * self.cfg.action_dim;
-        let mut noise = std::mem::take(&mut self.noise_buf);
-        self.noise(kv.header.seq, &mut noise);
-        self.expert.run(kv, &noise, &mut out[..n]);
-        self.noise_buf = noise;
-        self.denormalize_into(out);
+        self.sample_frame(kv.header.seq, out, |e, noise, chunk| {
+            e.run(kv, noise, chunk)
+        });
         Ok(HeadOutcome {
             status: OutputStatus::Ok,
             kv_bytes_read: kv.kv_bytes(),
         })
     }
 
-    crate::docks_at_hub!(expert, |h, seq, out| h.sample_from_fused(seq, out));
+    crate::docks_at_hub!(expert, |h, seq, out| h.sample_frame(
+        seq,
+        out,
+        |e, noise, chunk| e.sample(noise, chunk)
+    ));
 }

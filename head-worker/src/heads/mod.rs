@@ -5,4 +5,5 @@ pub mod affordance;
 pub mod checksum;
 pub mod mot;
 pub mod progress;
+pub mod sampling;
 pub mod small;

@@ -4,16 +4,15 @@
 
 use crate::construct::construct;
 use crate::head::{DockedHead, HeadBuildError, HeadError, HeadLoadError, HeadOutcome};
-use crate::heads::action::{action_normalizer, denormalize_half, expert_config, output_shape};
+use crate::heads::action::expert_config;
+use crate::heads::sampling::SamplingHead;
 use checkpoint::WeightSource;
 use models::expert::ExpertConfig;
-use models::flow::seeded_noise;
 use models::mot::MotExpert;
 use serde::Deserialize;
 use shm_types::{KvCacheView, KvShape, OutputStatus};
 use std::path::PathBuf;
 use wam_runtime::config::HeadEntry;
-use wam_runtime::normalizer::Normalizer;
 
 /// `[heads.NAME]` of a MoT head (the action head's keys; heads, head_dim and layers must match
 /// the hub's).
@@ -61,29 +60,11 @@ impl MotConfig {
     }
 }
 
-/// The MoT head: the expert, with the table it was built from, its statistics and its noise.
-/// It dereferences to its [`MotExpert`].
-pub struct MotHead {
-    pub cfg: MotConfig,
-    pub expert: MotExpert,
-    stats: Option<Normalizer>,
-    shape: Vec<u32>,
-    noise_buf: Vec<f32>,
-}
+/// The MoT head: the expert behind its table, its statistics and its seeded noise. It
+/// dereferences to its [`MotExpert`].
+pub type MotHead = SamplingHead<MotConfig, MotExpert>;
 
-impl std::ops::Deref for MotHead {
-    type Target = MotExpert;
-
-    fn deref(&self) -> &MotExpert {
-        &self.expert
-    }
-}
-
-impl std::ops::DerefMut for MotHead {
-    fn deref_mut(&mut self) -> &mut MotExpert {
-        &mut self.expert
-    }
-}
+crate::sampling_table!(MotConfig);
 
 impl MotHead {
     /// Builds the head from its table, weights and the hub's KV shape.
@@ -93,27 +74,7 @@ impl MotHead {
         kv: KvShape,
         threads: usize,
     ) -> Result<Self, HeadLoadError> {
-        let expert = MotExpert::load(w, cfg.expert(), kv, threads)?;
-        let (hz, a) = (cfg.horizon, cfg.action_dim);
-        let stats = match &cfg.stats {
-            None => None,
-            Some(p) => Some(
-                action_normalizer(p, cfg.normalization, cfg.stepwise_action_norm, a, hz)
-                    .map_err(HeadLoadError::Stats)?,
-            ),
-        };
-        Ok(Self {
-            shape: output_shape(stats.is_some(), hz, a),
-            stats,
-            noise_buf: vec![0.0; hz * a],
-            expert,
-            cfg,
-        })
-    }
-
-    /// The frame's noise, seeded from (seed, frame sequence) like the action head's.
-    pub fn noise(&self, seq: u64, out: &mut [f32]) {
-        seeded_noise(self.cfg.seed, seq, out);
+        SamplingHead::new(cfg.clone(), MotExpert::load(w, cfg.expert(), kv, threads)?)
     }
 }
 
@@ -138,18 +99,13 @@ impl DockedHead for MotHead {
     }
 
     fn output_shape(&self) -> &[u32] {
-        &self.shape
+        SamplingHead::output_shape(self)
     }
 
     fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
-        let mut noise = std::mem::take(&mut self.noise_buf);
-        self.noise(kv.header.seq, &mut noise);
-        let n = self.cfg.horizon * self.cfg.action_dim;
-        self.expert.run(kv, &noise, &mut out[..n]);
-        self.noise_buf = noise;
-        if self.stats.is_some() {
-            denormalize_half(self.stats.as_ref(), &mut out[..2 * n]);
-        }
+        self.sample_frame(kv.header.seq, out, |e, noise, chunk| {
+            e.run(kv, noise, chunk)
+        });
         Ok(HeadOutcome {
             status: OutputStatus::Ok,
             kv_bytes_read: kv.payload().bytes() as u64,
