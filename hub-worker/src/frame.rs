@@ -1,6 +1,7 @@
 //! Checking an incoming frame before anything reads it: one bad frame is refused and counted,
 //! never allowed to take the hub down.
 
+use shm_types::abi::bytes_as_f32;
 use shm_types::{FrameEncoding, FrameHeader, ABI_VERSION};
 
 /// Why a frame was refused.
@@ -118,6 +119,21 @@ impl FrameSpec {
         Ok(())
     }
 
+    /// The hub's check of a frame before its compute: the header against the spec and the
+    /// payload, then every value (of an RGB8 frame, the proprio only: RGB8 has no non-finite
+    /// values). A latent payload that is not a whole, aligned number of f32 values passes here:
+    /// the engine refuses it with its own error.
+    pub fn check_frame(&self, h: &FrameHeader, payload: &[u8]) -> Result<(), FrameError> {
+        self.check(h, payload.len())?;
+        if self.image.is_some() {
+            return self.check_values(h, &[]);
+        }
+        match bytes_as_f32(payload) {
+            Some(latent) => self.check_values(h, latent),
+            None => Ok(()),
+        }
+    }
+
     /// Checks that every latent and proprio value is finite (after [`FrameSpec::check`]): no NaN
     /// may reach the model, and so none an action.
     pub fn check_values(&self, h: &FrameHeader, latent: &[f32]) -> Result<(), FrameError> {
@@ -214,6 +230,72 @@ mod tests {
             .check(&FrameHeader { encoding: 0, ..h }, 64 * 128 * 3)
             .unwrap_err();
         assert!(e.to_string().contains("takes rgb8"), "{e}");
+    }
+
+    /// The payload's values are read as the frame's encoding says: a latent's NaN refuses it, an
+    /// RGB8 frame's bytes are never read as f32 (only its proprio), and a misaligned latent is
+    /// left to the engine.
+    #[test]
+    fn a_frame_is_refused_by_its_values_as_its_encoding_reads_them() {
+        /// The values as the hub reads them in place: f32-aligned bytes.
+        fn as_bytes(v: &[f32]) -> &[u8] {
+            // SAFETY: viewing initialized f32s as bytes is always valid.
+            unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), size_of_val(v)) }
+        }
+        let (spec, h) = good();
+        let mut latent = vec![0.5f32; 64];
+        let check = |v: &[f32]| spec.check_frame(&h, as_bytes(v));
+        assert_eq!(check(&latent), Ok(()));
+        latent[5] = f32::NAN;
+        let e = check(&latent).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                FrameError::NonFinite {
+                    what: "latent",
+                    index: 5,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        // Misaligned by one byte: not read here.
+        let mut shifted = vec![0u8; 257];
+        shifted[1..].copy_from_slice(as_bytes(&latent));
+        let start = usize::from(shifted.as_ptr().align_offset(4) != 1);
+        assert_eq!(spec.check_frame(&h, &shifted[start..start + 256]), Ok(()));
+        // A header defect is refused before any value is read.
+        let short = spec.check_frame(&h, &as_bytes(&latent)[..252]).unwrap_err();
+        assert!(matches!(short, FrameError::PayloadLength { .. }), "{short}");
+
+        let rgb = FrameSpec {
+            image: Some([4, 8]),
+            ..spec
+        };
+        let mut frame = FrameHeader {
+            encoding: FrameEncoding::Rgb8 as u32,
+            shape: [4, 8, 3, 0],
+            ndim: 3,
+            payload_bytes: 96,
+            ..h
+        };
+        // Pixels whose bytes, read as f32, would be NaN.
+        let nan = vec![f32::NAN; 24];
+        let pixels = as_bytes(&nan);
+        assert_eq!(rgb.check_frame(&frame, pixels), Ok(()));
+        frame.proprio[1] = f32::NAN;
+        let e = rgb.check_frame(&frame, pixels).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                FrameError::NonFinite {
+                    what: "proprio",
+                    index: 1,
+                    ..
+                }
+            ),
+            "{e}"
+        );
     }
 
     #[test]

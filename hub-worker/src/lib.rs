@@ -4,11 +4,17 @@
 //! KV sources: [`models::wan`] (the Wan2.2-TI2V-5B DiT over the conditioning frame, docs/design.md §5.1) and
 //! [`synthetic`] (a deterministic pattern of any shape, for profiling and integrity checks).
 //! [`models::vae`]: the Wan2.2 VAE encoder that turns an RGB8 camera frame into the latent (docs/design.md
-//! §5.6). Both models live in `dit` beside their configs (`[hub.model]`, `[hub.vae]`).
+//! §5.6). Both models live in `models`, their configs (`[hub.model]`, `[hub.vae]`) in `model-config`.
+//!
+//! The processes: [`serve`] (`hub-worker serve`, the pipeline's hub: [`receive`] and
+//! [`handoff`] take its frames, [`frame`] checks them, [`engine`] fills their KV) and [`once`]
+//! (`hub-worker once`, one observation file in, one KV file out).
 
 pub mod engine;
 pub mod frame;
 pub mod handoff;
+pub mod once;
 pub mod prompts;
 pub mod receive;
+pub mod serve;
 pub mod synthetic;
