@@ -6,8 +6,8 @@
 //! - [`product`]: [`Weight`], a product's weight of either precision behind one type, and the
 //!   faer product on an unpacked W;
 //! - [`gemm`]: the packed-weight f32 product (skinny: rows = tokens);
-//! - [`bf16`]: the bf16 products (AMX-BF16, AVX512-BF16, portable) on one packed layout, and the
-//!   bf16 stores;
+//! - [`bf16`]: the bf16 products (AMX-BF16, AVX512-BF16, AVX2, portable) on one packed layout, and
+//!   the bf16 stores;
 //! - [`mix`]: the docking's layer mix of one token (a small fixed matrix times the token's row in
 //!   every layer, RoPE undone in registers, streamed out);
 //! - [`norm`]: LayerNorm (with and without affine) and full-width RMSNorm;

@@ -1,12 +1,13 @@
 //! bf16 products (docs/design.md §11): `out [rows, out_dim] = x [rows, in_dim] · Wᵀ (+ b)` with W held as
 //! bf16, x rounded to bf16 as it is packed, and every sum accumulated in f32.
 //!
-//! One packed layout serves all three kernels of the table's `products_bf16` family:
+//! One packed layout serves all four kernels of the table's `products_bf16` family:
 //! - AMX-BF16 (`TDPBF16PS` through `asm!`: the AMX intrinsics are unstable): C tiles of 16 rows
 //!   × 16 features in f32, A tiles of 16 rows × 32 bf16 of x, B tiles of 32 `in_dim` steps × 16
 //!   features stored VNNI-paired (16 rows of 16 pairs);
 //! - AVX512-BF16 (`VDPBF16PS`): one B tile row is exactly one register of 16 features × one pair
 //!   of `in_dim` steps, multiplied by a broadcast pair of x;
+//! - AVX2 + FMA: the pairs widened to f32 exactly (a shift and a mask) in 8-lane accumulators;
 //! - a portable loop over the same layout.
 //!
 //! Layout of a [`PackedBf16`]: `in_dim` padded with zeros to a multiple of 32 and cut into chunks
