@@ -300,25 +300,7 @@ pub fn run(args: LinkArgs) -> Result<i32> {
     for c in &crossings {
         listeners.push(qos::listener(link.node(), &c.service(&names))?);
     }
-    let helper_stop = stop.clone();
-    let helper = std::thread::Builder::new()
-        .name("link-wake".into())
-        .spawn(move || {
-            while !helper_stop.is_set() {
-                let mut woken = false;
-                match tunnel_wake.timed_wait(|_| woken = true, Duration::from_millis(100)) {
-                    Ok(_) => {
-                        if woken {
-                            let _ = wake_notifier.notify();
-                        }
-                    }
-                    Err(e) => {
-                        tracing::error!("the link's wake listener failed: {e:?}");
-                        break;
-                    }
-                }
-            }
-        })?;
+    let helper = spawn_wake_helper(tunnel_wake, wake_notifier, stop.clone())?;
 
     // The other hosts' tokens, as Zenoh reports them.
     let peers: Arc<Mutex<BTreeMap<String, bool>>> = Arc::default();
@@ -342,12 +324,7 @@ pub fn run(args: LinkArgs) -> Result<i32> {
             .wait()
             .map_err(|e| anyhow!("cannot follow the other hosts' links: {e}"))?
     };
-    let peers_dir = args.run_dir.join(PEERS_DIR);
-    std::fs::create_dir_all(&peers_dir)
-        .with_context(|| format!("cannot create {}", peers_dir.display()))?;
-    for e in std::fs::read_dir(&peers_dir)?.flatten() {
-        let _ = std::fs::remove_file(e.path());
-    }
+    let peers_dir = reset_peers_dir(&args.run_dir)?;
     process::mark_ready(&args.run_dir, LINK_PROCESS)?;
 
     // The producer starts only once every host serves: it is not waited for.
@@ -355,13 +332,12 @@ pub fn run(args: LinkArgs) -> Result<i32> {
         .into_iter()
         .filter(|p| p != "producer")
         .collect();
-    let producer_host = cfg.producer_host().map(str::to_string);
-    let waits_for_producer = producer_host.as_deref() != Some(args.host.as_str());
-    let peer_timeout = Duration::from_secs_f64(link_cfg.peer_timeout_s);
+    let mut producer = ProducerWatch::new(
+        cfg.producer_host().filter(|h| *h != args.host.as_str()),
+        Duration::from_secs_f64(link_cfg.peer_timeout_s),
+    );
     let mut token: Option<zenoh::liveliness::LivelinessToken> = None;
     let mut seen: BTreeMap<String, bool> = BTreeMap::new();
-    let mut producer_gone_since: Option<Instant> = None;
-    let mut producer_seen = false;
     let mut last_discovery: Option<Instant> = None;
     let mut failures = 0u64;
     let mut ended = false;
@@ -391,37 +367,17 @@ pub fn run(args: LinkArgs) -> Result<i32> {
                 }
                 let now_peers = peers.lock().map(|p| p.clone()).unwrap_or_default();
                 if now_peers != seen {
-                    for (host, alive) in &now_peers {
-                        let f = peers_dir.join(host);
-                        if *alive {
-                            let _ = std::fs::write(&f, b"");
-                            tracing::info!(host, "host reachable over the link");
-                        } else {
-                            let _ = std::fs::remove_file(&f);
-                            tracing::warn!(host, "host no longer reachable over the link");
-                        }
-                    }
+                    mirror_peers(&now_peers, &peers_dir);
                     seen = now_peers;
                 }
-                if waits_for_producer {
-                    let alive = producer_host
-                        .as_ref()
-                        .is_some_and(|h| seen.get(h).copied().unwrap_or(false));
-                    producer_seen |= alive;
-                    if alive {
-                        producer_gone_since = None;
-                    } else if producer_seen {
-                        let since = *producer_gone_since.get_or_insert(now);
-                        if now.duration_since(since) >= peer_timeout {
-                            tracing::info!(
-                                "the producer's host {:?} has been gone {:.1} s: the run is over",
-                                producer_host.as_deref().unwrap_or("?"),
-                                peer_timeout.as_secs_f64()
-                            );
-                            ended = true;
-                            return Ok(Step::Stop);
-                        }
-                    }
+                if producer.gone(now, &seen) {
+                    tracing::info!(
+                        "the producer's host {:?} has been gone {:.1} s: the run is over",
+                        producer.host.as_deref().unwrap_or("?"),
+                        producer.timeout.as_secs_f64()
+                    );
+                    ended = true;
+                    return Ok(Step::Stop);
                 }
             }
             if let Err(e) = link.propagate() {
@@ -449,6 +405,97 @@ pub fn run(args: LinkArgs) -> Result<i32> {
     Ok(0)
 }
 
+/// The thread that turns the tunnel's wake (a process-local service) into a notification on the
+/// link's private event, which the link's WaitSet listens to.
+fn spawn_wake_helper(
+    tunnel_wake: iceoryx2::port::listener::Listener<iceoryx2::service::local_threadsafe::Service>,
+    wake_notifier: iceoryx2::port::notifier::Notifier<qos::Ipc>,
+    stop: StopFlag,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name("link-wake".into())
+        .spawn(move || {
+            while !stop.is_set() {
+                let mut woken = false;
+                match tunnel_wake.timed_wait(|_| woken = true, Duration::from_millis(100)) {
+                    Ok(_) => {
+                        if woken {
+                            let _ = wake_notifier.notify();
+                        }
+                    }
+                    Err(e) => {
+                        tracing::error!("the link's wake listener failed: {e:?}");
+                        break;
+                    }
+                }
+            }
+        })
+}
+
+/// `<run_dir>/peers/`, emptied: one file per host reachable over the link, for `wamctl run`.
+fn reset_peers_dir(run_dir: &Path) -> Result<PathBuf> {
+    let peers_dir = run_dir.join(PEERS_DIR);
+    std::fs::create_dir_all(&peers_dir)
+        .with_context(|| format!("cannot create {}", peers_dir.display()))?;
+    for e in std::fs::read_dir(&peers_dir)?.flatten() {
+        let _ = std::fs::remove_file(e.path());
+    }
+    Ok(peers_dir)
+}
+
+/// The other hosts as Zenoh reports them, mirrored as files in `peers_dir` (and logged).
+fn mirror_peers(peers: &BTreeMap<String, bool>, peers_dir: &Path) {
+    for (host, alive) in peers {
+        let f = peers_dir.join(host);
+        if *alive {
+            let _ = std::fs::write(&f, b"");
+            tracing::info!(host, "host reachable over the link");
+        } else {
+            let _ = std::fs::remove_file(&f);
+            tracing::warn!(host, "host no longer reachable over the link");
+        }
+    }
+}
+
+/// On a host without the producer: the run is over once the producer's host, seen once, has
+/// been gone for `timeout` (the producer starts only once every host serves, so it is not
+/// waited for before it is first seen).
+struct ProducerWatch {
+    /// The producer's host, where it is another host.
+    host: Option<String>,
+    timeout: Duration,
+    seen: bool,
+    gone_since: Option<Instant>,
+}
+
+impl ProducerWatch {
+    fn new(host: Option<&str>, timeout: Duration) -> Self {
+        Self {
+            host: host.map(str::to_string),
+            timeout,
+            seen: false,
+            gone_since: None,
+        }
+    }
+
+    /// Whether the producer's host has been gone `timeout` by `now`, given the hosts alive.
+    fn gone(&mut self, now: Instant, alive: &BTreeMap<String, bool>) -> bool {
+        let Some(host) = &self.host else {
+            return false;
+        };
+        if alive.get(host).copied().unwrap_or(false) {
+            self.seen = true;
+            self.gone_since = None;
+            return false;
+        }
+        if !self.seen {
+            return false;
+        }
+        let since = *self.gone_since.get_or_insert(now);
+        now.duration_since(since) >= self.timeout
+    }
+}
+
 /// Whether this host serves: its processes are ready and every crossing service is bridged.
 fn ready_to_serve<B>(
     run_dir: &Path,
@@ -464,4 +511,28 @@ where
             .hashes
             .iter()
             .all(|(_, h)| link.bridges().contains(h))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The run ends only after the producer's host was seen and then gone for the timeout; a
+    /// host that comes back resets the clock; the producer's own host never waits for itself.
+    #[test]
+    fn the_run_ends_when_the_producer_host_has_been_gone_long_enough() {
+        let t0 = Instant::now();
+        let s = Duration::from_secs(1);
+        let alive = |up: bool| BTreeMap::from([("a".to_string(), up)]);
+        let mut w = ProducerWatch::new(Some("a"), 2 * s);
+        assert!(!w.gone(t0, &alive(false)), "never seen: not waited for");
+        assert!(!w.gone(t0 + s, &alive(true)));
+        assert!(!w.gone(t0 + 2 * s, &alive(false)));
+        assert!(!w.gone(t0 + 3 * s, &alive(true)), "back: the clock resets");
+        assert!(!w.gone(t0 + 4 * s, &alive(false)));
+        assert!(!w.gone(t0 + 5 * s, &BTreeMap::new()));
+        assert!(w.gone(t0 + 6 * s, &alive(false)));
+        let mut own = ProducerWatch::new(None, s);
+        assert!(!own.gone(t0 + 10 * s, &alive(false)));
+    }
 }
