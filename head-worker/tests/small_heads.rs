@@ -30,7 +30,7 @@ fn entry(kind: &str) -> HeadEntry {
 
 fn kv(shape: &KvShape) -> (KvHeader, Vec<f32>) {
     let mut h = KvHeader::default();
-    h.write_shape(&shape, KvDtype::F32);
+    h.write_shape(shape, KvDtype::F32);
     let mut rng = checkpoint::Seeded::new(2).rng("kv");
     (
         h,

@@ -62,7 +62,7 @@ pub fn hub_shape(grid: [u32; 3], layers: u32) -> KvShape {
 /// The same cache rounded to bf16 (`pipeline.kv_dtype = "bf16"`), with its own header.
 pub fn as_bf16(shape: &KvShape, h: &KvHeader, payload: &[f32]) -> (KvHeader, Vec<u16>) {
     let mut hb = *h;
-    hb.write_shape(&shape, KvDtype::Bf16);
+    hb.write_shape(shape, KvDtype::Bf16);
     let bits = payload
         .iter()
         .map(|&v| shm_types::dtype::to_bf16(v))
@@ -86,7 +86,7 @@ pub fn assert_close_to_f32_cache(got: &[f32], want: &[f32], precision: Precision
 
 pub fn random_kv(shape: &KvShape, seed: u64) -> (KvHeader, Vec<f32>) {
     let mut h = KvHeader::default();
-    h.write_shape(&shape, KvDtype::F32);
+    h.write_shape(shape, KvDtype::F32);
     h.kv_source = 1;
     let mut rng = checkpoint::Seeded::new(seed).rng("kv");
     let payload = (0..shape.layout().total_len())
