@@ -21,6 +21,19 @@ impl Naming {
     }
 }
 
+/// Detecting a checkpoint's naming ([`dit_naming`], [`vae_naming`]) failed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum NameError {
+    /// The tensors of one checkpoint (`model`: `DiT` or `VAE`) use both namings; `native` and
+    /// `diffusers` are the first name of each.
+    #[error("the {model} tensors mix native Wan2.2 names ({native:?}) and diffusers names ({diffusers:?}); give one checkpoint in one naming")]
+    Mixed {
+        model: &'static str,
+        native: String,
+        diffusers: String,
+    },
+}
+
 fn dit_marker(name: &str) -> Option<Naming> {
     const DIFFUSERS: [&str; 6] = [
         ".condition_embedder.",
@@ -71,8 +84,8 @@ fn vae_marker(name: &str) -> Option<Naming> {
 fn detect<'a>(
     names: impl IntoIterator<Item = &'a str>,
     marker: fn(&str) -> Option<Naming>,
-    what: &str,
-) -> Result<Option<Naming>, String> {
+    model: &'static str,
+) -> Result<Option<Naming>, NameError> {
     let (mut native, mut diffusers) = (None, None);
     for n in names {
         match marker(n) {
@@ -82,9 +95,11 @@ fn detect<'a>(
         }
     }
     match (native, diffusers) {
-        (Some(a), Some(b)) => Err(format!(
-            "the {what} tensors mix native Wan2.2 names ({a:?}) and diffusers names ({b:?}); give one checkpoint in one naming"
-        )),
+        (Some(native), Some(diffusers)) => Err(NameError::Mixed {
+            model,
+            native: native.to_string(),
+            diffusers: diffusers.to_string(),
+        }),
         (Some(_), None) => Ok(Some(Naming::Native)),
         (None, Some(_)) => Ok(Some(Naming::Diffusers)),
         (None, None) => Ok(None),
@@ -93,12 +108,16 @@ fn detect<'a>(
 
 /// The naming of a DiT checkpoint's names (`None`: no name tells, e.g. only `proprio_encoder.*`);
 /// an error when both appear.
-pub fn dit_naming<'a>(names: impl IntoIterator<Item = &'a str>) -> Result<Option<Naming>, String> {
+pub fn dit_naming<'a>(
+    names: impl IntoIterator<Item = &'a str>,
+) -> Result<Option<Naming>, NameError> {
     detect(names, dit_marker, "DiT")
 }
 
 /// The naming of a VAE checkpoint's names; an error when both appear.
-pub fn vae_naming<'a>(names: impl IntoIterator<Item = &'a str>) -> Result<Option<Naming>, String> {
+pub fn vae_naming<'a>(
+    names: impl IntoIterator<Item = &'a str>,
+) -> Result<Option<Naming>, NameError> {
     detect(names, vae_marker, "VAE")
 }
 
@@ -352,6 +371,15 @@ mod tests {
         assert_eq!(dit_naming(["proprio_encoder.weight"]), Ok(None));
         let e =
             dit_naming(["blocks.0.attn1.to_q.weight", "blocks.0.self_attn.q.weight"]).unwrap_err();
+        assert_eq!(
+            e,
+            NameError::Mixed {
+                model: "DiT",
+                native: "blocks.0.self_attn.q.weight".into(),
+                diffusers: "blocks.0.attn1.to_q.weight".into(),
+            }
+        );
+        let e = e.to_string();
         assert!(
             e.contains("blocks.0.attn1.to_q.weight") && e.contains("blocks.0.self_attn.q.weight"),
             "{e}"

@@ -77,8 +77,10 @@ pub fn open_dit(paths: &[PathBuf]) -> Result<Checkpoint, WeightError> {
     let mut named: Option<(Naming, &Path)> = None;
     for p in paths {
         let mut c = open_dit_source(p)?;
-        let naming =
-            names::dit_naming(c.names()).map_err(|e| invalid(format!("{}: {e}", p.display())))?;
+        let naming = names::dit_naming(c.names()).map_err(|source| WeightError::Naming {
+            path: p.clone(),
+            source,
+        })?;
         if let Some(n) = naming {
             match named {
                 Some((m, q)) if m != n => {
@@ -162,8 +164,10 @@ pub fn open_vae(path: &Path) -> Result<Checkpoint, WeightError> {
     if c.names().iter().any(|n| n.starts_with("model.")) {
         c = c.rename(|n| Some(n.strip_prefix("model.").unwrap_or(n).to_string()))?;
     }
-    let naming =
-        names::vae_naming(c.names()).map_err(|e| invalid(format!("{}: {e}", path.display())))?;
+    let naming = names::vae_naming(c.names()).map_err(|source| WeightError::Naming {
+        path: path.to_path_buf(),
+        source,
+    })?;
     tracing::info!(
         "VAE weights: {} ({})",
         path.display(),
@@ -180,9 +184,22 @@ pub fn open_vae(path: &Path) -> Result<Checkpoint, WeightError> {
     Ok(c)
 }
 
+/// Counting a checkpoint's blocks ([`count_blocks`]) failed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum BlockCountError {
+    /// The block indices N of the `{prefix}blocks.N.*` tensors in `sources` (the checkpoint's
+    /// files) are not `0..N`: `found` is empty, or it has a gap or does not start at 0.
+    #[error("{sources}: the {prefix}blocks.N are {found:?}, not 0..N")]
+    NotContiguous {
+        sources: String,
+        prefix: String,
+        found: std::collections::BTreeSet<usize>,
+    },
+}
+
 /// How many `{prefix}blocks.N.*` a checkpoint holds (N from 0, contiguous), or an error naming
 /// the ones it has.
-pub fn count_blocks(c: &Checkpoint, prefix: &str) -> Result<usize, String> {
+pub fn count_blocks(c: &Checkpoint, prefix: &str) -> Result<usize, BlockCountError> {
     let found: std::collections::BTreeSet<usize> = c
         .names()
         .iter()
@@ -193,10 +210,11 @@ pub fn count_blocks(c: &Checkpoint, prefix: &str) -> Result<usize, String> {
         .collect();
     let n = found.len();
     if n == 0 || found.iter().copied().ne(0..n) {
-        return Err(format!(
-            "{}: the {prefix}blocks.N are {found:?}, not 0..N",
-            c.describe_sources()
-        ));
+        return Err(BlockCountError::NotContiguous {
+            sources: c.describe_sources().to_string(),
+            prefix: prefix.to_string(),
+            found,
+        });
     }
     Ok(n)
 }

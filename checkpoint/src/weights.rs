@@ -11,12 +11,38 @@ use std::path::{Path, PathBuf};
 /// Loading a tensor failed. Every variant names the tensor or file and says what to do.
 #[derive(Debug, thiserror::Error)]
 pub enum WeightError {
+    /// A file or directory cannot be opened, mapped, read or written.
     #[error("cannot read weights {path}: {detail}")]
     Io { path: PathBuf, detail: String },
+    /// A safetensors file's header does not parse or does not fit the file.
     #[error("weights file {path} is truncated or corrupt ({detail}); re-export or re-download it")]
     Corrupt { path: PathBuf, detail: String },
+    /// A torch `.pt` / `.pth` file cannot be parsed (its zip container, its pickle or a
+    /// tensor's storage). The cause is boxed so that this variant is no larger than the others.
+    #[error("weights file {path} is truncated or corrupt ({source}); re-export or re-download it")]
+    Torch {
+        path: PathBuf,
+        #[source]
+        source: Box<crate::torch::TorchError>,
+    },
+    /// A sharded checkpoint's `*.safetensors.index.json` does not name its shards.
+    #[error("weights file {path} is truncated or corrupt ({source}); re-export or re-download it")]
+    ShardIndex {
+        path: PathBuf,
+        #[source]
+        source: ShardIndexError,
+    },
+    /// A checkpoint's tensors mix the native and the diffusers naming.
+    #[error("{path}: {source}")]
+    Naming {
+        path: PathBuf,
+        #[source]
+        source: crate::names::NameError,
+    },
+    /// The model asks for a tensor the source does not hold.
     #[error("tensor {name:?} is missing from {source_desc}; is this a checkpoint of this model?")]
     Missing { name: String, source_desc: String },
+    /// A tensor's shape is not the one the model's config gives.
     #[error("tensor {name:?} in {source_desc} has shape {found:?}, expected {expected:?}; does the config match the checkpoint?")]
     Shape {
         name: String,
@@ -24,14 +50,33 @@ pub enum WeightError {
         expected: Vec<usize>,
         found: Vec<usize>,
     },
+    /// A tensor is stored in a dtype this store does not convert.
     #[error("tensor {name:?} in {source_desc} has dtype {dtype}; supported: F32, BF16, F16")]
     Dtype {
         name: String,
         source_desc: String,
         dtype: String,
     },
+    /// The sources cannot be served as given (a tensor given twice, two names mapped to one, a
+    /// dtype safetensors cannot hold, a layout a loader does not recognize); the detail names the
+    /// tensors and files.
     #[error("{detail}")]
     Invalid { detail: String },
+}
+
+/// A sharded checkpoint's `*.safetensors.index.json` does not name its shards.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ShardIndexError {
+    /// The index has no `"weight_map"` key.
+    #[error("no weight_map in the index")]
+    NoWeightMap,
+    /// A shard file name in the weight map has no opening quote before its `.safetensors"`
+    /// (at byte `at` of the index).
+    #[error("malformed weight_map at byte {at}")]
+    Malformed { at: usize },
+    /// The weight map names no `.safetensors` file.
+    #[error("the weight_map names no .safetensors file")]
+    NoShards,
 }
 
 /// How a tensor is initialized when there is no weights file.
@@ -269,9 +314,9 @@ impl Checkpoint {
             v
         } else if path.to_string_lossy().ends_with(".json") {
             let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
-            let mut v = shard_names(&text).map_err(|detail| WeightError::Corrupt {
+            let mut v = shard_names(&text).map_err(|source| WeightError::ShardIndex {
                 path: path.to_path_buf(),
-                detail,
+                source,
             })?;
             let dir = path.parent().unwrap_or(Path::new("."));
             v.iter_mut().for_each(|f| *f = dir.join(&*f));
@@ -356,14 +401,13 @@ impl Checkpoint {
             path: path.to_path_buf(),
             detail: e.to_string(),
         })?;
-        let corrupt = |detail: String| WeightError::Corrupt {
-            path: path.to_path_buf(),
-            detail,
-        };
         let file = self.files.len();
         let mut tensors: Vec<(String, Entry)> = Vec::new();
         if mmap.starts_with(b"PK") {
-            let t = crate::torch::parse(&mmap).map_err(corrupt)?;
+            let t = crate::torch::parse(&mmap).map_err(|source| WeightError::Torch {
+                path: path.to_path_buf(),
+                source: Box::new(source),
+            })?;
             // A released Faster-WAM policy's `model_options` (docs/design.md §13), as metadata
             // `model_options.<key>` (strings as they are, booleans `true`/`false`).
             self.metadata.extend(crate::torch::model_options(&t.root));
@@ -387,7 +431,10 @@ impl Checkpoint {
             }
         } else {
             let (n, meta): (usize, Metadata) =
-                SafeTensors::read_metadata(&mmap).map_err(|e| corrupt(format!("{e:?}")))?;
+                SafeTensors::read_metadata(&mmap).map_err(|e| WeightError::Corrupt {
+                    path: path.to_path_buf(),
+                    detail: format!("{e:?}"),
+                })?;
             let at = 8 + n;
             for (name, info) in meta.tensors() {
                 let TensorInfo {
@@ -546,17 +593,19 @@ impl Checkpoint {
     }
 }
 
-fn shard_names(index_json: &str) -> Result<Vec<PathBuf>, String> {
+fn shard_names(index_json: &str) -> Result<Vec<PathBuf>, ShardIndexError> {
     // `{"weight_map": {"tensor": "file.safetensors", ...}}`: the distinct files, in order.
     let start = index_json
         .find("\"weight_map\"")
-        .ok_or("no weight_map in the index")?;
+        .ok_or(ShardIndexError::NoWeightMap)?;
     let body = &index_json[start..];
     let mut files: Vec<PathBuf> = Vec::new();
     let mut rest = body;
     while let Some(i) = rest.find(".safetensors\"") {
         let head = &rest[..i];
-        let q = head.rfind('"').ok_or("malformed weight_map")?;
+        let q = head.rfind('"').ok_or(ShardIndexError::Malformed {
+            at: index_json.len() - rest.len() + i,
+        })?;
         let f = PathBuf::from(format!("{}.safetensors", &head[q + 1..]));
         if !files.contains(&f) {
             files.push(f);
@@ -564,7 +613,7 @@ fn shard_names(index_json: &str) -> Result<Vec<PathBuf>, String> {
         rest = &rest[i + 1..];
     }
     if files.is_empty() {
-        return Err("the weight_map names no .safetensors file".into());
+        return Err(ShardIndexError::NoShards);
     }
     Ok(files)
 }
@@ -936,6 +985,47 @@ mod tests {
             .unwrap()
             .to_string()
             .contains("truncated or corrupt"));
+    }
+
+    #[test]
+    fn a_corrupt_torch_file_or_shard_index_keeps_its_cause_as_the_source() {
+        let scratch = tempfile::tempdir().unwrap();
+        let pt = scratch.path().join("cut.pt");
+        std::fs::write(&pt, b"PK\x03\x04").unwrap();
+        let e = Checkpoint::open(&pt).err().unwrap();
+        let WeightError::Torch { path, source } = &e else {
+            panic!("{e}");
+        };
+        assert_eq!(path, &pt);
+        assert_eq!(
+            **source,
+            crate::torch::TorchError::Zip(crate::torch::ZipError::TooShort { len: 4 })
+        );
+        let cause = std::error::Error::source(&e).unwrap();
+        assert_eq!(cause.to_string(), source.to_string());
+        let text = e.to_string();
+        assert!(
+            text.contains("cut.pt") && text.contains("truncated or corrupt"),
+            "{text}"
+        );
+        assert_eq!(shard_names("{}"), Err(ShardIndexError::NoWeightMap));
+        assert_eq!(
+            shard_names(r#"{"weight_map": {}}"#),
+            Err(ShardIndexError::NoShards)
+        );
+        let index = scratch.path().join("m.safetensors.index.json");
+        std::fs::write(&index, "{}").unwrap();
+        let e = Checkpoint::open(&index).err().unwrap();
+        assert!(
+            matches!(
+                e,
+                WeightError::ShardIndex {
+                    source: ShardIndexError::NoWeightMap,
+                    ..
+                }
+            ),
+            "{e}"
+        );
     }
 
     #[test]

@@ -10,7 +10,90 @@ pub mod pickle;
 pub mod zip;
 
 use crate::weights::Dtype;
-pub use pickle::{TensorRef, Value};
+pub use pickle::{PickleError, TensorRef, Value};
+pub use zip::ZipError;
+
+/// Parsing a torch file ([`parse`]) failed. The variants keep the zip or pickle error as their
+/// source and name the entry or tensor they concern.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum TorchError {
+    /// The file starts with a pickle: a torch file from before 1.6, which was not a zip archive.
+    #[error("a legacy (pre-1.6, non-zip) torch file: re-save it with a current torch.save")]
+    Legacy,
+    /// The file starts with neither a zip signature nor a pickle.
+    #[error("not a torch zip archive (no PK signature)")]
+    NotZip,
+    /// The zip container is truncated, corrupt or compressed.
+    #[error(transparent)]
+    Zip(#[from] ZipError),
+    /// The archive does not hold exactly one top-level `<name>/data.pkl`.
+    #[error("expected one <name>/data.pkl in the archive, found {found}")]
+    DataPkl { found: usize },
+    /// The archive's `<name>/byteorder` is not `little`.
+    #[error("storages saved {order:?}-endian; only little-endian files are read")]
+    ByteOrder { order: String },
+    /// The archive's pickle (`entry`, `<name>/data.pkl`) is malformed or names a refused global.
+    #[error("{entry}: {source}")]
+    Pickle {
+        entry: String,
+        #[source]
+        source: PickleError,
+    },
+    /// The pickle's object holds more than [`MAX_TENSORS`] tensors and dicts.
+    #[error("more than {MAX_TENSORS} tensors and dicts (containers shared into a huge tree)")]
+    TooManyTensors,
+    /// The tensor `name` (its dotted path in the object) cannot be placed in the archive.
+    #[error("tensor {name:?}: {source}")]
+    Tensor {
+        name: String,
+        #[source]
+        source: TensorError,
+    },
+}
+
+/// A tensor's view does not fit its storage in the archive. Each variant names the storage's
+/// entry or the view's numbers.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum TensorError {
+    /// The storage's entry `<name>/data/<key>` is not in the archive.
+    #[error("its storage {entry} is missing from the archive")]
+    MissingStorage { entry: String },
+    /// The storage's element type is one this reader does not size (`Dtype::Other`).
+    #[error("its storage {entry} has dtype {dtype}")]
+    UnsupportedDtype { entry: String, dtype: Dtype },
+    /// A storage's element count that does not fit this machine's `usize`.
+    #[error("a huge storage ({numel} elements)")]
+    HugeStorage { numel: u64 },
+    /// The storage's entry holds fewer bytes than its element count needs.
+    #[error("its storage {entry} holds {bytes} bytes, fewer than {numel} elements of {element_bytes} bytes")]
+    StorageTooSmall {
+        entry: String,
+        bytes: usize,
+        numel: usize,
+        element_bytes: usize,
+    },
+    /// The product of the shape overflows `usize`.
+    #[error("a shape {shape:?} whose size overflows")]
+    ShapeOverflow { shape: Vec<usize> },
+    /// A view offset that does not fit this machine's `usize`.
+    #[error("a huge offset ({offset})")]
+    HugeOffset { offset: u64 },
+    /// The last element the view reaches overflows `usize`.
+    #[error("strides that overflow (offset {offset}, shape {shape:?}, strides {strides:?})")]
+    StrideOverflow {
+        offset: usize,
+        shape: Vec<usize>,
+        strides: Vec<usize>,
+    },
+    /// The view reaches elements past the end of its storage.
+    #[error("the view (offset {offset}, shape {shape:?}, strides {strides:?}) reaches past its storage of {numel} elements")]
+    ViewPastStorage {
+        offset: usize,
+        shape: Vec<usize>,
+        strides: Vec<usize>,
+        numel: usize,
+    },
+}
 
 /// Where a tensor's elements lie in the archive.
 #[derive(Debug, Clone, PartialEq)]
@@ -109,12 +192,12 @@ pub fn model_options(root: &Value) -> Vec<(String, String)> {
 /// Parses a torch zip archive held in `b` (usually a memory map). Tensors inside nested dicts
 /// (string or int keys) are named by their dotted path (`mot.mixtures.video.blocks.0.ffn.0.weight`);
 /// lists and tuples are skipped (an optimizer's `param_groups`).
-pub fn parse(b: &[u8]) -> Result<TorchFile, String> {
+pub fn parse(b: &[u8]) -> Result<TorchFile, TorchError> {
     if !b.starts_with(b"PK") {
         return Err(if b.starts_with(&[0x80]) {
-            "a legacy (pre-1.6, non-zip) torch file: re-save it with a current torch.save".into()
+            TorchError::Legacy
         } else {
-            "not a torch zip archive (no PK signature)".into()
+            TorchError::NotZip
         });
     }
     let entries = zip::entries(b)?;
@@ -123,32 +206,29 @@ pub fn parse(b: &[u8]) -> Result<TorchFile, String> {
         .filter(|n| n.ends_with("/data.pkl") && n.matches('/').count() == 1)
         .collect();
     let [pkl] = pkl[..] else {
-        return Err(format!(
-            "expected one <name>/data.pkl in the archive, found {}",
-            pkl.len()
-        ));
+        return Err(TorchError::DataPkl { found: pkl.len() });
     };
     let prefix = pkl.trim_end_matches("/data.pkl").to_string();
     if let Some(e) = entries.get(&format!("{prefix}/byteorder")) {
         let order = &b[e.start..e.start + e.len];
         if order != b"little" {
-            return Err(format!(
-                "storages saved {:?}-endian; only little-endian files are read",
-                String::from_utf8_lossy(order)
-            ));
+            return Err(TorchError::ByteOrder {
+                order: String::from_utf8_lossy(order).into_owned(),
+            });
         }
     }
     let e = entries[pkl];
-    let root = pickle::load(&b[e.start..e.start + e.len]).map_err(|m| format!("{pkl}: {m}"))?;
+    let root = pickle::load(&b[e.start..e.start + e.len]).map_err(|source| TorchError::Pickle {
+        entry: pkl.clone(),
+        source,
+    })?;
     let mut tensors = Vec::new();
     let mut stack: Vec<(String, &Value)> = vec![(String::new(), &root)];
     let mut visited = 0usize;
     while let Some((path, v)) = stack.pop() {
         visited += 1;
         if visited > MAX_TENSORS {
-            return Err(format!(
-                "more than {MAX_TENSORS} tensors and dicts (containers shared into a huge tree)"
-            ));
+            return Err(TorchError::TooManyTensors);
         }
         match v {
             Value::Dict(d) => {
@@ -166,11 +246,10 @@ pub fn parse(b: &[u8]) -> Result<TorchFile, String> {
                     stack.push((name, v));
                 }
             }
-            Value::Tensor(t) => {
-                let t =
-                    locate(&entries, &prefix, t).map_err(|m| format!("tensor {path:?}: {m}"))?;
-                tensors.push((path, t));
-            }
+            Value::Tensor(t) => match locate(&entries, &prefix, t) {
+                Ok(t) => tensors.push((path, t)),
+                Err(source) => return Err(TorchError::Tensor { name: path, source }),
+            },
             _ => {}
         }
     }
@@ -185,29 +264,37 @@ fn locate(
     entries: &std::collections::HashMap<String, zip::Entry>,
     prefix: &str,
     t: &TensorRef,
-) -> Result<TorchTensor, String> {
+) -> Result<TorchTensor, TensorError> {
     let key = format!("{prefix}/data/{}", t.storage.key);
-    let e = entries
-        .get(&key)
-        .ok_or_else(|| format!("its storage {key} is missing from the archive"))?;
-    let es = t
-        .storage
-        .dtype
-        .size()
-        .ok_or_else(|| format!("its storage {key} has dtype {}", t.storage.dtype))?;
-    let numel = usize::try_from(t.storage.numel).map_err(|_| "a huge storage".to_string())?;
+    let Some(e) = entries.get(&key) else {
+        return Err(TensorError::MissingStorage { entry: key });
+    };
+    let Some(es) = t.storage.dtype.size() else {
+        return Err(TensorError::UnsupportedDtype {
+            entry: key,
+            dtype: t.storage.dtype.clone(),
+        });
+    };
+    let numel = usize::try_from(t.storage.numel).map_err(|_| TensorError::HugeStorage {
+        numel: t.storage.numel,
+    })?;
     if numel.checked_mul(es).is_none_or(|n| n > e.len) {
-        return Err(format!(
-            "its storage {key} holds {} bytes, fewer than {numel} elements of {es} bytes",
-            e.len
-        ));
+        return Err(TensorError::StorageTooSmall {
+            entry: key,
+            bytes: e.len,
+            numel,
+            element_bytes: es,
+        });
     }
     let n = t
         .shape
         .iter()
         .try_fold(1usize, |a, &d| a.checked_mul(d))
-        .ok_or("a shape whose size overflows")?;
-    let offset = usize::try_from(t.offset).map_err(|_| "a huge offset".to_string())?;
+        .ok_or_else(|| TensorError::ShapeOverflow {
+            shape: t.shape.clone(),
+        })?;
+    let offset =
+        usize::try_from(t.offset).map_err(|_| TensorError::HugeOffset { offset: t.offset })?;
     let tensor = |placement| TorchTensor {
         dtype: t.storage.dtype.clone(),
         shape: t.shape.clone(),
@@ -224,12 +311,18 @@ fn locate(
         .try_fold(offset, |a, (&d, &s)| {
             (d - 1).checked_mul(s).and_then(|x| a.checked_add(x))
         })
-        .ok_or("strides that overflow")?;
+        .ok_or_else(|| TensorError::StrideOverflow {
+            offset,
+            shape: t.shape.clone(),
+            strides: t.strides.clone(),
+        })?;
     if extent >= numel {
-        return Err(format!(
-            "the view (offset {offset}, shape {:?}, strides {:?}) reaches past its storage of {numel} elements",
-            t.shape, t.strides
-        ));
+        return Err(TensorError::ViewPastStorage {
+            offset,
+            shape: t.shape.clone(),
+            strides: t.strides.clone(),
+            numel,
+        });
     }
     let mut expected = 1usize;
     let mut contiguous = true;
@@ -309,14 +402,63 @@ mod tests {
     }
 
     #[test]
+    fn files_that_are_no_torch_zip_archive_are_refused_with_the_cause() {
+        assert!(matches!(parse(b"\x80\x02}."), Err(TorchError::Legacy)));
+        assert!(matches!(parse(b"{}"), Err(TorchError::NotZip)));
+        assert!(matches!(
+            parse(b"PK\x03\x04"),
+            Err(TorchError::Zip(ZipError::TooShort { len: 4 }))
+        ));
+        let a = zip::tests::write(&[("m/version", b"3\n")]);
+        assert!(matches!(parse(&a), Err(TorchError::DataPkl { found: 0 })));
+        let a = archive(b"\x80\x02\x01.", &[]);
+        let e = parse(&a).unwrap_err();
+        assert_eq!(
+            e,
+            TorchError::Pickle {
+                entry: "m/data.pkl".into(),
+                source: PickleError::UnknownOpcode { opcode: 1, at: 2 }
+            }
+        );
+        assert!(
+            e.to_string().starts_with("m/data.pkl: pickle opcode 0x01"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn missing_storages_and_views_past_them_are_refused() {
         let values: Vec<u8> = (0..6).flat_map(|i| (i as f32).to_le_bytes()).collect();
         let a = archive(&tensor_pickle("7", 0, &[2, 3], &[3, 1], 6), &values);
-        assert!(parse(&a).unwrap_err().contains("m/data/7 is missing"));
+        let e = parse(&a).unwrap_err();
+        assert_eq!(
+            e,
+            TorchError::Tensor {
+                name: "t".into(),
+                source: TensorError::MissingStorage {
+                    entry: "m/data/7".into()
+                }
+            }
+        );
+        assert!(e.to_string().contains("m/data/7 is missing"), "{e}");
         let a = archive(&tensor_pickle("0", 1, &[2, 3], &[3, 1], 6), &values);
-        assert!(parse(&a).unwrap_err().contains("reaches past"));
+        let e = parse(&a).unwrap_err();
+        assert!(
+            matches!(
+                &e,
+                TorchError::Tensor {
+                    source: TensorError::ViewPastStorage { offset: 1, .. },
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("reaches past"), "{e}");
         let a = archive(&tensor_pickle("0", 0, &[2, 3], &[3, 1], 9), &values);
-        assert!(parse(&a).unwrap_err().contains("fewer than 9 elements"));
+        assert!(parse(&a)
+            .unwrap_err()
+            .to_string()
+            .contains("fewer than 9 elements"));
         let mut unknown = tensor_pickle("0", 0, &[2, 3], &[3, 1], 6);
         let at = unknown
             .windows(12)
@@ -324,6 +466,17 @@ mod tests {
             .unwrap();
         unknown.splice(at..at + 12, b"ComplexFloatStorage".iter().copied());
         let a = archive(&unknown, &values);
-        assert!(parse(&a).unwrap_err().contains("torch.ComplexFloatStorage"));
+        let e = parse(&a).unwrap_err();
+        assert!(
+            matches!(
+                &e,
+                TorchError::Pickle {
+                    source: PickleError::UnsupportedGlobal { .. },
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("torch.ComplexFloatStorage"), "{e}");
     }
 }

@@ -566,7 +566,8 @@ impl ExpertDims {
                 )
             })
         };
-        let num_layers = checkpoint::published::count_blocks(c, prefix)?;
+        let num_layers =
+            checkpoint::published::count_blocks(c, prefix).map_err(|e| e.to_string())?;
         Ok(Self {
             dim: axis("action_encoder.weight", 0)?,
             action_dim: axis("action_encoder.weight", 1)?,
