@@ -3,13 +3,15 @@
 //! through [`torch`]; F32, BF16, F16; several merged, renamed from diffusers names), the seeded
 //! default init used when there is no weights file, the writers, and the published layouts.
 //!
-//! - [`weights`]: the sources, the store, the writers;
+//! - [`weights`]: the sources and the store; [`seeded`]: the seeded init; [`save`]: the writers;
 //! - [`torch`]: PyTorch's zip format and its pickle, read without Python;
 //! - [`names`]: diffusers ↔ native Wan tensor names;
 //! - [`published`]: the published checkpoints' prefixes and files (Wan2.2, Fast-WAM, Faster-WAM).
 
 pub mod names;
 pub mod published;
+pub mod save;
+pub mod seeded;
 pub mod torch;
 pub mod weights;
 
