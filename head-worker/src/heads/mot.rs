@@ -74,7 +74,8 @@ impl MotHead {
         kv: KvShape,
         threads: usize,
     ) -> Result<Self, HeadLoadError> {
-        SamplingHead::new(cfg.clone(), MotExpert::load(w, cfg.expert(), kv, threads)?)
+        let expert = MotExpert::load(w, cfg.expert(), kv, threads)?;
+        SamplingHead::new(cfg, expert)
     }
 }
 
