@@ -318,6 +318,43 @@ pub fn vae_resnets_per_block<'a>(names: impl IntoIterator<Item = &'a str>) -> us
         .unwrap_or(2)
 }
 
+/// A UMT5 encoder tensor's Wan-native name (`wan/modules/t5.py`: `token_embedding`,
+/// `blocks.N.{norm1, attn.{q,k,v,o}, pos_embedding.embedding, norm2, ffn.{gate.0, fc1, fc2}}`,
+/// `norm`) from its transformers name (`UMT5EncoderModel`). `wi_0` is the GELU branch (Wan's
+/// `gate.0`), `wi_1` the linear one (`fc1`). `encoder.embed_tokens.weight` is transformers'
+/// tied copy of `shared.weight`: `None` (dropped) where the file has `shared.weight`, else the
+/// embedding. Other names come back as they are.
+pub fn umt5_from_transformers(name: &str, has_shared: bool) -> Option<String> {
+    match name {
+        "shared.weight" => return Some("token_embedding.weight".into()),
+        "encoder.embed_tokens.weight" => {
+            return (!has_shared).then(|| "token_embedding.weight".into())
+        }
+        "encoder.final_layer_norm.weight" => return Some("norm.weight".into()),
+        _ => {}
+    }
+    let Some(rest) = name.strip_prefix("encoder.block.") else {
+        return Some(name.to_string());
+    };
+    let Some((n, rest)) = rest.split_once('.') else {
+        return Some(name.to_string());
+    };
+    let native = match rest {
+        "layer.0.layer_norm.weight" => "norm1.weight",
+        "layer.0.SelfAttention.q.weight" => "attn.q.weight",
+        "layer.0.SelfAttention.k.weight" => "attn.k.weight",
+        "layer.0.SelfAttention.v.weight" => "attn.v.weight",
+        "layer.0.SelfAttention.o.weight" => "attn.o.weight",
+        "layer.0.SelfAttention.relative_attention_bias.weight" => "pos_embedding.embedding.weight",
+        "layer.1.layer_norm.weight" => "norm2.weight",
+        "layer.1.DenseReluDense.wi_0.weight" => "ffn.gate.0.weight",
+        "layer.1.DenseReluDense.wi_1.weight" => "ffn.fc1.weight",
+        "layer.1.DenseReluDense.wo.weight" => "ffn.fc2.weight",
+        _ => return Some(name.to_string()),
+    };
+    Some(format!("blocks.{n}.{native}"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

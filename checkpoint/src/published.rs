@@ -184,6 +184,32 @@ pub fn open_vae(path: &Path) -> Result<Checkpoint, WeightError> {
     Ok(c)
 }
 
+/// A UMT5 encoder's weights from `path`, every tensor under its Wan-native name: Wan's
+/// `models_t5_umt5-xxl-enc-bf16.pth`, DiffSynth's `.safetensors` (the same names), or a
+/// transformers `UMT5EncoderModel` directory (`config.json` and its safetensors shards, or the
+/// shards' index), renamed by [`names::umt5_from_transformers`].
+pub fn open_umt5(path: &Path) -> Result<Checkpoint, WeightError> {
+    let c = Checkpoint::open(path)?;
+    let transformers = c
+        .names()
+        .iter()
+        .any(|n| *n == "shared.weight" || n.starts_with("encoder.block."));
+    tracing::info!(
+        "text encoder weights: {} ({} names)",
+        path.display(),
+        if transformers {
+            "transformers"
+        } else {
+            "Wan-native"
+        }
+    );
+    if !transformers {
+        return Ok(c);
+    }
+    let has_shared = c.names().contains(&"shared.weight");
+    c.rename(|n| names::umt5_from_transformers(n, has_shared))
+}
+
 /// Counting a checkpoint's blocks ([`count_blocks`]) failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum BlockCountError {

@@ -245,6 +245,12 @@ impl<T, F: Fn(&T) -> u64> FrameWait<T, F> {
             // A frame that comes in that lateness would be taken by the wake-up the window is
             // there to spare, so the park ends early by twice the lateness seen.
             let wake_at = open.saturating_sub(2 * self.oversleep_ns);
+            let deadline = now.saturating_add(idle.as_nanos() as u64);
+            if wake_at > deadline {
+                // The window opens after the caller's wait (frames seconds apart): park for that
+                // wait only, so the caller looks at its stop flag in between.
+                return park_until(deadline, source).unwrap_or(Err(RecvTimeoutError::Timeout));
+            }
             if now < wake_at {
                 match park_until(wake_at, source) {
                     Ok(taken) => return taken,
@@ -503,6 +509,31 @@ mod tests {
         let mut slot_first = source(rx, |_| panic!("looked with a frame in the slot"));
         assert_eq!(wait.recv(&mut slot_first, Duration::from_millis(50)), Ok(7));
         assert!(slot_first.idles.is_empty(), "not idle: a frame was waiting");
+    }
+
+    #[test]
+    fn a_window_seconds_away_parks_no_longer_than_the_callers_wait() {
+        let (tx, rx) = crossbeam_channel::bounded::<u64>(1);
+        let mut wait = FrameWait::new(|t: &u64| *t, 1000, None);
+        let mut through_slot = source(rx.clone(), |_| Look::Empty);
+        // Learn a 3 s period from stamps (the arrival clock reads them, not the wall clock), the
+        // last one now: the next window opens about 3 s from now.
+        let t0 = monotonic_ns();
+        for k in 0..6u64 {
+            tx.send(t0 - (5 - k) * 3_000 * MS)
+                .expect("the receiver is alive");
+            wait.recv(&mut through_slot, Duration::from_millis(50))
+                .expect("a frame in the slot");
+        }
+        assert!(wait.clock.period_ns().is_some_and(|p| p > 2e9));
+        // No frame comes: the wait ends after the caller's 20 ms, not at the window 3 s on (the
+        // bound is a behaviour, far from any timing noise: 1.5 s against 3 s).
+        let mut empty = source(rx, |_| Look::Empty);
+        let started = std::time::Instant::now();
+        let got = wait.recv(&mut empty, Duration::from_millis(20));
+        assert_eq!(got, Err(RecvTimeoutError::Timeout));
+        let waited = started.elapsed();
+        assert!(waited < Duration::from_millis(1500), "waited {waited:?}");
     }
 
     #[test]

@@ -8,14 +8,17 @@ use std::path::{Path, PathBuf};
 /// Looking up a prompt failed.
 #[derive(Debug, thiserror::Error)]
 pub enum PromptError {
+    /// The prompts file cannot be read.
     #[error(transparent)]
     File(#[from] WeightError),
-    #[error("unknown prompt {prompt:?} (sha256 {sha}): {file} has no tensor of that name; add its embedding (a [L_t, text_dim] tensor named by the hex sha256) or send a known prompt")]
+    /// The prompts file has no embedding for the frame's prompt.
+    #[error("unknown prompt {prompt:?} (sha256 {sha}): {file} has no tensor of that name; encode its task with the pipeline's [text_encoder] (`wamctl prompt encode \"TASK\" --config P --out DIR`, then `wamctl convert prompts` over the cache {file} was made from), add its embedding (a [L_t, text_dim] tensor named by the hex sha256), or send a known prompt")]
     Unknown {
         prompt: String,
         sha: String,
         file: PathBuf,
     },
+    /// An embedding of the wrong shape for the hub's text context.
     #[error("prompt embedding {sha} in {file} has shape {found:?}; expected [L_t <= {text_len}, {text_dim}]")]
     Shape {
         sha: String,
@@ -33,9 +36,7 @@ pub struct PromptBook {
     text_dim: usize,
 }
 
-pub fn sha_hex(sha: &[u8; 32]) -> String {
-    sha.iter().map(|b| format!("{b:02x}")).collect()
-}
+pub use shm_types::abi::sha256_hex as sha_hex;
 
 impl PromptBook {
     /// With a file: look prompts up there; without: derive them from the hash.

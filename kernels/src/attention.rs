@@ -122,24 +122,17 @@ pub fn attention(
         crate::simd::clear_upper_state();
     };
     let score_len = scratch.max_q * scratch.max_k;
-    let out_len = scratch.max_q * hd;
-    if parallel && heads > 1 {
-        scratch
-            .scores
-            .par_chunks_mut(score_len)
-            .zip(scratch.out.par_chunks_mut(out_len))
-            .zip(scratch.probs.par_chunks_mut(score_len))
-            .enumerate()
-            .for_each(|(h, ((s, o), p))| per_head(h, s, o, p));
-    } else {
-        scratch
-            .scores
-            .chunks_mut(score_len)
-            .zip(scratch.out.chunks_mut(out_len))
-            .zip(scratch.probs.chunks_mut(score_len))
-            .enumerate()
-            .for_each(|(h, ((s, o), p))| per_head(h, s, o, p));
-    }
+    let s = &mut *scratch;
+    let parallel = parallel && heads > 1;
+    for_each_head(
+        s.heads,
+        parallel,
+        &mut s.scores,
+        &mut s.out,
+        &mut s.probs,
+        score_len,
+        per_head,
+    );
     gather_heads(scratch, sq, out);
 }
 
@@ -254,26 +247,50 @@ pub fn attention_packed(
             Par::Seq,
         );
     };
-    let score_len = scratch.max_q * scratch.max_k;
-    let out_len = scratch.max_q * hd;
-    if parallel && heads > 1 {
-        scratch
-            .scores
-            .par_chunks_mut(score_len)
-            .zip(scratch.out.par_chunks_mut(out_len))
-            .zip(scratch.q.par_chunks_mut(out_len))
-            .enumerate()
-            .for_each(|(h, ((s, o), qh))| per_head(h, s, o, qh));
-    } else {
-        scratch
-            .scores
-            .chunks_mut(score_len)
-            .zip(scratch.out.chunks_mut(out_len))
-            .zip(scratch.q.chunks_mut(out_len))
-            .enumerate()
-            .for_each(|(h, ((s, o), qh))| per_head(h, s, o, qh));
-    }
+    let q_len = scratch.max_q * hd;
+    let s = &mut *scratch;
+    let parallel = parallel && heads > 1;
+    for_each_head(
+        s.heads,
+        parallel,
+        &mut s.scores,
+        &mut s.out,
+        &mut s.q,
+        q_len,
+        per_head,
+    );
     gather_heads(scratch, sq, out);
+}
+
+/// `per_head(h, scores_h, out_h, third_h)` for every head `h`, on rayon's pool when `parallel`.
+/// Each head owns its block of `scores` and `out` (their lengths over `heads`) and its
+/// `third_len` values of `third`.
+fn for_each_head(
+    heads: usize,
+    parallel: bool,
+    scores: &mut [f32],
+    out: &mut [f32],
+    third: &mut [f32],
+    third_len: usize,
+    per_head: impl Fn(usize, &mut [f32], &mut [f32], &mut [f32]) + Sync,
+) {
+    let (score_len, out_len) = (scores.len() / heads, out.len() / heads);
+    let call = |(h, ((s, o), t))| per_head(h, s, o, t);
+    if parallel {
+        scores
+            .par_chunks_mut(score_len)
+            .zip(out.par_chunks_mut(out_len))
+            .zip(third.par_chunks_mut(third_len))
+            .enumerate()
+            .for_each(call);
+    } else {
+        scores
+            .chunks_mut(score_len)
+            .zip(out.chunks_mut(out_len))
+            .zip(third.chunks_mut(third_len))
+            .enumerate()
+            .for_each(call);
+    }
 }
 
 /// Each head's `[sq, head_dim]` output into its columns of `out [sq, heads·head_dim]`.

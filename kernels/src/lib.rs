@@ -8,6 +8,8 @@
 //! - [`gemm`]: the packed-weight f32 product (skinny: rows = tokens);
 //! - [`bf16`]: the bf16 products (AMX-BF16, AVX512-BF16, AVX2, portable) on one packed layout, and
 //!   the bf16 stores;
+//! - [`conv`]: the VAE's convolutions on one frame as GEMMs (im2col, shifted, or gathered into
+//!   bf16 tiles);
 //! - [`mix`]: the docking's layer mix of one token (a small fixed matrix times the token's row in
 //!   every layer, RoPE undone in registers, streamed out);
 //! - [`norm`]: LayerNorm (with and without affine) and full-width RMSNorm;
@@ -22,6 +24,7 @@
 pub mod act;
 pub mod attention;
 pub mod bf16;
+pub mod conv;
 pub mod embed;
 pub mod gemm;
 pub mod mix;

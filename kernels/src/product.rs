@@ -2,8 +2,10 @@
 //! its kernel family, so a layer never branches on precision), and the faer product for W held
 //! `[out, in]` in a slice ([`matmul_xwt`]).
 
-use crate::bf16::{matmul_bf16, PackedBf16};
+use crate::bf16::{matmul_bf16, matmul_bf16_bits, PackedBf16};
 use crate::gemm::{matmul_packed, matmul_packed_rows, PackedWeight};
+use crate::mix::MixOut;
+use crate::simd::HugePageBuf;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 pub use model_config::Precision;
@@ -101,6 +103,100 @@ impl Weight {
             Weight::F32(w) => matmul_packed_rows(x, x_stride, rows, w, bias, out, out_stride, par),
             #[rustfmt::skip]
             Weight::Bf16(w) => matmul_bf16(x, x_stride, rows, w, bias, out, out_stride, par),
+        }
+    }
+}
+
+impl Weight {
+    /// A weight's row blocks: `w [blocks·block_rows, in_dim]` row-major, each `block_rows` rows
+    /// packed on its own at `precision` (one weight per attention head).
+    pub fn pack_blocks(
+        w: &[f32],
+        block_rows: usize,
+        in_dim: usize,
+        precision: Precision,
+    ) -> Vec<Self> {
+        w.chunks_exact(block_rows * in_dim)
+            .map(|b| Self::pack(b, block_rows, in_dim, precision))
+            .collect()
+    }
+
+    /// [`Weight::pack_blocks`] of bf16 bits (a BF16 file's, as they are).
+    pub fn blocks_from_bf16_bits(bits: &[u16], block_rows: usize, in_dim: usize) -> Vec<Self> {
+        bits.chunks_exact(block_rows * in_dim)
+            .map(|b| Self::from_bf16_bits(b, block_rows, in_dim))
+            .collect()
+    }
+
+    /// [`Weight::matmul_rows`] on rows `range` of `x`, input rows held in the dtype this
+    /// weight's kernel reads ([`InputRows::zeros`] at the weight's precision).
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul_input(
+        &self,
+        (x, range, x_stride): (&InputRows, std::ops::Range<usize>, usize),
+        rows: usize,
+        bias: Option<&[f32]>,
+        out: &mut [f32],
+        out_stride: usize,
+        par: Par,
+    ) {
+        match (x, self) {
+            (InputRows::F32(x), w) => {
+                w.matmul_rows(&x[range], x_stride, rows, bias, out, out_stride, par)
+            }
+            (InputRows::Bf16(x), Weight::Bf16(w)) => {
+                // The rows are bf16 already (the rounding the product does as it packs an f32
+                // input): multiplied where they lie.
+                matmul_bf16_bits((&x[range], x_stride), rows, w, bias, (out, out_stride), par);
+            }
+            (InputRows::Bf16(_), Weight::F32(_)) => {
+                panic!(
+                    "bf16 input rows feed bf16 weights: InputRows::zeros(weight.precision(), ..)"
+                )
+            }
+        }
+    }
+}
+
+/// Input rows of products, held in the dtype their weights' kernel reads: f32, or bf16 bits for
+/// bf16 weights, whose kernel rounds its input to bf16 as it packs it, so the same products
+/// read half the bytes. On huge pages: the full KV-Fusion's mixed matrices (58 MB in f32 at the
+/// paper shape, written once and read once a frame).
+pub enum InputRows {
+    F32(HugePageBuf<f32>),
+    Bf16(HugePageBuf<u16>),
+}
+
+impl InputRows {
+    /// `len` zeros in the input dtype of weights of `precision`.
+    pub fn zeros(precision: Precision, len: usize) -> Self {
+        match precision {
+            Precision::F32 => InputRows::F32(HugePageBuf::zeros(len)),
+            Precision::Bf16 => InputRows::Bf16(HugePageBuf::zeros(len)),
+        }
+    }
+
+    /// Bytes per value of input rows for weights of `precision`: 4 or 2.
+    pub fn bytes_per_value(precision: Precision) -> usize {
+        match precision {
+            Precision::F32 => 4,
+            Precision::Bf16 => 2,
+        }
+    }
+
+    /// Bytes per value of these rows.
+    pub fn value_bytes(&self) -> usize {
+        match self {
+            InputRows::F32(_) => 4,
+            InputRows::Bf16(_) => 2,
+        }
+    }
+
+    /// Values `range` as a mix's output (bf16 rows get the mix's sums rounded).
+    pub fn mix_out(&mut self, range: std::ops::Range<usize>) -> MixOut<'_> {
+        match self {
+            InputRows::F32(x) => MixOut::F32(&mut x[range]),
+            InputRows::Bf16(x) => MixOut::Bf16(&mut x[range]),
         }
     }
 }

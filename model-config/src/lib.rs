@@ -1,7 +1,8 @@
-//! The models' configuration as plain data: the `[hub.model]` and `[hub.vae]` tables and the
+//! The models' configuration as plain data: the `[hub.model]`, `[hub.vae]` and `[text_encoder]` tables and the
 //! precision a process computes in. The pipeline's config (`wam-runtime`) reads these without
 //! linking any of the math; the models build themselves from them.
 
+pub mod umt5;
 pub mod vae;
 pub mod wan;
 

@@ -13,6 +13,7 @@
 //! - [`fusion`]: the docking math, the paper's KV-Fusion and the released Lite KV-Fusion;
 //! - [`flow`]: the flow-matching sampler of the action experts, and PyTorch's `randn`;
 //! - [`text_context`]: a head's cross-attention context from the cache's context section.
+//! - [`umt5`]: UMT5's encoder, the prompt encoder (instructions as text).
 
 pub mod action;
 pub mod affordance;
@@ -25,6 +26,7 @@ pub mod modules;
 pub mod mot;
 pub mod progress;
 pub mod text_context;
+pub mod umt5;
 pub mod vae;
 pub mod wan;
 

@@ -4,13 +4,33 @@
 //! [`Linear`] keeps W as a [`Weight`]: packed once at load for the kernel of its precision.
 
 use checkpoint::{Init, WeightError, WeightSource};
+use kernels::mix::MixWeights;
 use kernels::product::{matmul_shared, Product, Weight};
 use kernels::Par;
+use kv_format::dtype::KvBuffer;
 pub use model_config::Precision;
 
+/// Tensor `name` of `shape` at the source's precision: as bf16 it comes as bf16 bits (a BF16
+/// file's as they are), so no f32 copy of it is ever made.
+enum AtPrecision {
+    F32(Vec<f32>),
+    Bf16(Vec<u16>),
+}
+
+fn tensor_at_precision(
+    w: &mut dyn WeightSource,
+    name: &str,
+    shape: &[usize],
+    init: Init,
+) -> Result<AtPrecision, WeightError> {
+    Ok(match w.precision() {
+        Precision::F32 => AtPrecision::F32(w.tensor(name, shape, init)?),
+        Precision::Bf16 => AtPrecision::Bf16(w.tensor_bf16(name, shape, init)?),
+    })
+}
+
 /// Loads W: tensor `name` of `shape` (its elements `[out_dim, in_dim]` row-major, e.g. a
-/// convolution's `[out, in, kt, kh, kw]`) at the source's precision: as bf16 the tensor comes
-/// as bf16 bits (a BF16 file's as they are), so no f32 copy of it is ever made.
+/// convolution's `[out, in, kt, kh, kw]`) at the source's precision.
 pub fn load_weight(
     w: &mut dyn WeightSource,
     name: &str,
@@ -19,16 +39,56 @@ pub fn load_weight(
     init: Init,
 ) -> Result<Weight, WeightError> {
     debug_assert_eq!(shape.iter().product::<usize>(), out_dim * in_dim);
-    Ok(match w.precision() {
-        Precision::F32 => Weight::pack(
-            &w.tensor(name, shape, init)?,
-            out_dim,
-            in_dim,
-            Precision::F32,
-        ),
-        Precision::Bf16 => {
-            Weight::from_bf16_bits(&w.tensor_bf16(name, shape, init)?, out_dim, in_dim)
-        }
+    Ok(match tensor_at_precision(w, name, shape, init)? {
+        AtPrecision::F32(v) => Weight::pack(&v, out_dim, in_dim, Precision::F32),
+        AtPrecision::Bf16(bits) => Weight::from_bf16_bits(&bits, out_dim, in_dim),
+    })
+}
+
+/// Loads W `[blocks·block_rows, in_dim]` as one weight per block of `block_rows` rows (a
+/// projection split by attention head), at the source's precision.
+pub fn load_weight_blocks(
+    w: &mut dyn WeightSource,
+    name: &str,
+    (out_dim, in_dim): (usize, usize),
+    block_rows: usize,
+    init: Init,
+) -> Result<Vec<Weight>, WeightError> {
+    debug_assert_eq!(out_dim % block_rows, 0);
+    Ok(
+        match tensor_at_precision(w, name, &[out_dim, in_dim], init)? {
+            AtPrecision::F32(v) => Weight::pack_blocks(&v, block_rows, in_dim, Precision::F32),
+            AtPrecision::Bf16(bits) => Weight::blocks_from_bf16_bits(&bits, block_rows, in_dim),
+        },
+    )
+}
+
+/// Loads mix coefficients `A [rows, layers]` (tensor `name` of `shape`) at the source's
+/// precision.
+pub fn load_mix(
+    w: &mut dyn WeightSource,
+    name: &str,
+    shape: &[usize],
+    (rows, layers): (usize, usize),
+    init: Init,
+) -> Result<MixWeights, WeightError> {
+    Ok(match tensor_at_precision(w, name, shape, init)? {
+        AtPrecision::F32(v) => MixWeights::f32(v, rows, layers),
+        AtPrecision::Bf16(bits) => MixWeights::bf16(&bits, rows, layers),
+    })
+}
+
+/// Loads a lookup table `[rows, width]` (an embedding) at the source's precision: as bf16 the
+/// tensor's bits (half the bytes; rows are widened as they are looked up), as f32 its values.
+pub fn load_table(
+    w: &mut dyn WeightSource,
+    name: &str,
+    (rows, width): (usize, usize),
+    init: Init,
+) -> Result<KvBuffer, WeightError> {
+    Ok(match tensor_at_precision(w, name, &[rows, width], init)? {
+        AtPrecision::F32(v) => KvBuffer::F32(v),
+        AtPrecision::Bf16(bits) => KvBuffer::Bf16(bits),
     })
 }
 

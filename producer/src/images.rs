@@ -1,78 +1,142 @@
 //! Camera frames from image files, and affordance heatmaps to PNG.
 //!
 //! `[producer] image_dir = "DIR"`: one subdirectory per camera (sorted by name: the first is the
-//! left or top view), PNG or JPEG files in each, sorted by name; frame k shows file k mod n of every
-//! camera. Each image is resized so that it covers the view (keeping its aspect) and
-//! center-cropped to it, then the views are composed as docs/design.md §10 describes:
-//! `layout = "side_by_side"` (LIBERO: two 224x224 views make 224x448; as many views as fit) or
-//! `"robotwin"` (a head view on top, two wrist views of half its size below: 256x320 over
-//! 2 x 128x160 make 384x320). Every frame is decoded and composed once at start-up.
+//! left or top view, e.g. `0_agentview`, `1_wrist`), PNG or JPEG files in each, sorted by name;
+//! frame k shows file k mod n of every camera. `camera_layout` composes them as the released
+//! policies' evaluations do (docs/design.md §10, §13), every resize Pillow's bilinear bit for bit
+//! ([`crate::pillow`]):
+//! - `horizontal`: square views of the frame's height side by side, each image resized to cover
+//!   its view and centre-cropped;
+//! - `libero`: two cameras (agent view, wrist), each rotated 180°, then as `horizontal` (two
+//!   224x224 views make 224x448);
+//! - `robotwin`: the head camera stretched over the top two thirds, the two wrist cameras each
+//!   over half of the bottom third (256x320 over 2 x 128x160 make 384x320).
+//!
+//! Every frame is decoded and composed once at start-up.
 
-use image::imageops::FilterType;
+use crate::pillow::{cover_and_crop, resize_bilinear, rotate_180};
 use image::RgbImage;
 use std::path::{Path, PathBuf};
+use wam_runtime::config::CameraLayout;
 
 /// Reading or composing camera images failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ImageSourceError {
+    /// The directory (or a camera's subdirectory) cannot be listed, or holds the wrong cameras.
     #[error("cannot read the image directory {path}: {detail}")]
     Dir { path: PathBuf, detail: String },
+    /// An image file cannot be decoded or written.
     #[error("{path}: {detail}")]
     Image { path: PathBuf, detail: String },
-    #[error("[producer] layout {layout:?} for a {h}x{w} frame: {detail}")]
+    /// The frame's size does not split into the layout's views.
+    #[error("[producer] camera_layout = {layout:?} for a {h}x{w} frame: {detail}")]
     Layout {
-        layout: String,
+        layout: &'static str,
         h: u32,
         w: u32,
         detail: String,
     },
 }
 
-/// Where each camera's view goes in the frame: (top, left, height, width).
-pub fn views(layout: &str, h: u32, w: u32) -> Result<Vec<(u32, u32, u32, u32)>, ImageSourceError> {
+/// One camera's place in the frame and how its image gets there.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct View {
+    pub top: u32,
+    pub left: u32,
+    pub h: u32,
+    pub w: u32,
+    /// Rotated by 180° first (LIBERO's renders).
+    pub rotate: bool,
+    /// Resized to cover the view and centre-cropped (else stretched to it).
+    pub cover: bool,
+}
+
+/// Where each camera's view goes in an `h x w` frame.
+pub fn views(layout: CameraLayout, h: u32, w: u32) -> Result<Vec<View>, ImageSourceError> {
     let err = |detail: &str| ImageSourceError::Layout {
-        layout: layout.into(),
+        layout: layout.name(),
         h,
         w,
         detail: detail.into(),
     };
+    let square = |i: u32, rotate: bool| View {
+        top: 0,
+        left: i * h,
+        h,
+        w: h,
+        rotate,
+        cover: true,
+    };
     match layout {
-        "side_by_side" => {
-            if !w.is_multiple_of(h) {
+        CameraLayout::Horizontal => {
+            if h == 0 || !w.is_multiple_of(h) {
                 return Err(err(
                     "the width must be a whole number of square views (H x n·H)",
                 ));
             }
-            Ok((0..w / h).map(|i| (0, i * h, h, h)).collect())
+            Ok((0..w / h).map(|i| square(i, false)).collect())
         }
-        "robotwin" => {
-            // A head view of height 2h/3 over two wrist views of half its size (256x320 / 2x128x160).
-            if !h.is_multiple_of(3) || !w.is_multiple_of(2) {
-                return Err(err("the height must split 2:1 and the width in two halves"));
+        CameraLayout::Libero => {
+            if w != 2 * h {
+                return Err(err(
+                    "two square views side by side: the frame must be H x 2H (224 x 448)",
+                ));
+            }
+            Ok(vec![square(0, true), square(1, true)])
+        }
+        CameraLayout::Robotwin => {
+            if h == 0 || !h.is_multiple_of(3) || !w.is_multiple_of(2) {
+                return Err(err(
+                    "the height must split 2:1 and the width in two halves (384 x 320)",
+                ));
             }
             let top = h * 2 / 3;
+            let stretch = |top, left, h, w| View {
+                top,
+                left,
+                h,
+                w,
+                rotate: false,
+                cover: false,
+            };
             Ok(vec![
-                (0, 0, top, w),
-                (top, 0, h - top, w / 2),
-                (top, w / 2, h - top, w / 2),
+                stretch(0, 0, top, w),
+                stretch(top, 0, h - top, w / 2),
+                stretch(top, w / 2, h - top, w / 2),
             ])
         }
-        _ => Err(err(
-            "known layouts: \"side_by_side\" (LIBERO), \"robotwin\"",
-        )),
     }
 }
 
-/// Resize `img` to cover `vh x vw` (aspect kept), then center-crop it to exactly that.
-pub fn cover_and_crop(img: &RgbImage, vh: u32, vw: u32) -> RgbImage {
-    let (iw, ih) = img.dimensions();
-    let scale = (vw as f64 / iw as f64).max(vh as f64 / ih as f64);
-    let (rw, rh) = (
-        ((iw as f64 * scale).round() as u32).max(vw),
-        ((ih as f64 * scale).round() as u32).max(vh),
-    );
-    let resized = image::imageops::resize(img, rw, rh, FilterType::Triangle);
-    image::imageops::crop_imm(&resized, (rw - vw) / 2, (rh - vh) / 2, vw, vh).to_image()
+/// One camera's image as its view shows it.
+pub fn view_image(img: &RgbImage, view: &View) -> RgbImage {
+    let rotated;
+    let img = if view.rotate {
+        rotated = rotate_180(img);
+        &rotated
+    } else {
+        img
+    };
+    if view.cover {
+        cover_and_crop(img, view.w, view.h)
+    } else {
+        resize_bilinear(img, view.w, view.h)
+    }
+}
+
+/// The composed `h x w` frame of one image per camera (in the layout's camera order).
+pub fn compose(images: &[RgbImage], places: &[View], h: u32, w: u32) -> RgbImage {
+    let mut frame = RgbImage::new(w, h);
+    for (img, view) in images.iter().zip(places) {
+        let shown = view_image(img, view);
+        image::imageops::replace(
+            &mut frame,
+            &shown,
+            i64::from(view.left),
+            i64::from(view.top),
+        );
+    }
+    frame
 }
 
 fn sorted_entries(dir: &Path, want_dirs: bool) -> Result<Vec<PathBuf>, ImageSourceError> {
@@ -100,7 +164,7 @@ fn sorted_entries(dir: &Path, want_dirs: bool) -> Result<Vec<PathBuf>, ImageSour
 /// Every composed frame of `dir` as `[h, w, 3]` bytes.
 pub fn load_frames(
     dir: &Path,
-    layout: &str,
+    layout: CameraLayout,
     h: u32,
     w: u32,
 ) -> Result<Vec<Vec<u8>>, ImageSourceError> {
@@ -110,8 +174,9 @@ pub fn load_frames(
         return Err(ImageSourceError::Dir {
             path: dir.to_path_buf(),
             detail: format!(
-                "{} camera subdirectories, the {layout} layout of a {h}x{w} frame has {} views",
+                "{} camera subdirectories, the {} layout of a {h}x{w} frame has {} views",
                 cameras.len(),
+                layout.name(),
                 places.len()
             ),
         });
@@ -129,23 +194,19 @@ pub fn load_frames(
     }
     let mut frames = Vec::with_capacity(n);
     for k in 0..n {
-        let mut frame = RgbImage::new(w, h);
-        for (cam, &(top, left, vh, vw)) in files.iter().zip(&places) {
-            let path = &cam[k % cam.len()];
-            let img = image::open(path)
-                .map_err(|e| ImageSourceError::Image {
-                    path: path.clone(),
-                    detail: e.to_string(),
-                })?
-                .to_rgb8();
-            image::imageops::replace(
-                &mut frame,
-                &cover_and_crop(&img, vh, vw),
-                left as i64,
-                top as i64,
-            );
-        }
-        frames.push(frame.into_raw());
+        let images: Vec<RgbImage> = files
+            .iter()
+            .map(|cam| {
+                let path = &cam[k % cam.len()];
+                image::open(path)
+                    .map(|i| i.to_rgb8())
+                    .map_err(|e| ImageSourceError::Image {
+                        path: path.clone(),
+                        detail: e.to_string(),
+                    })
+            })
+            .collect::<Result<_, _>>()?;
+        frames.push(compose(&images, &places, h, w).into_raw());
     }
     Ok(frames)
 }
@@ -180,19 +241,41 @@ mod tests {
 
     #[test]
     fn layouts_place_the_views_of_design_section_10() {
+        let places = |l, h, w| -> Vec<(u32, u32, u32, u32, bool, bool)> {
+            views(l, h, w)
+                .unwrap()
+                .iter()
+                .map(|v| (v.top, v.left, v.h, v.w, v.rotate, v.cover))
+                .collect()
+        };
         assert_eq!(
-            views("side_by_side", 224, 448).unwrap(),
-            [(0, 0, 224, 224), (0, 224, 224, 224)]
+            places(CameraLayout::Horizontal, 224, 672),
+            [
+                (0, 0, 224, 224, false, true),
+                (0, 224, 224, 224, false, true),
+                (0, 448, 224, 224, false, true)
+            ]
         );
         assert_eq!(
-            views("robotwin", 384, 320).unwrap(),
-            [(0, 0, 256, 320), (256, 0, 128, 160), (256, 160, 128, 160)]
+            places(CameraLayout::Libero, 224, 448),
+            [(0, 0, 224, 224, true, true), (0, 224, 224, 224, true, true)]
         );
-        assert!(views("side_by_side", 224, 300).is_err());
-        assert!(views("mosaic", 224, 448)
+        assert_eq!(
+            places(CameraLayout::Robotwin, 384, 320),
+            [
+                (0, 0, 256, 320, false, false),
+                (256, 0, 128, 160, false, false),
+                (256, 160, 128, 160, false, false)
+            ]
+        );
+        assert!(views(CameraLayout::Horizontal, 224, 300).is_err());
+        let e = views(CameraLayout::Libero, 224, 672)
             .unwrap_err()
-            .to_string()
-            .contains("known layouts"));
+            .to_string();
+        assert!(
+            e.contains("camera_layout = \"libero\"") && e.contains("224 x 448"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -212,7 +295,7 @@ mod tests {
             }
         }
         std::fs::write(dir.join("a_left").join("notes.txt"), b"ignored").unwrap();
-        let frames = load_frames(&dir, "side_by_side", 16, 32).unwrap();
+        let frames = load_frames(&dir, CameraLayout::Horizontal, 16, 32).unwrap();
         assert_eq!(frames.len(), 2);
         let px = |f: &Vec<u8>, y: usize, x: usize| {
             [
@@ -225,7 +308,7 @@ mod tests {
         assert_eq!(px(&frames[0], 8, 28), [0, 0, 255], "camera b on the right");
         assert_eq!(px(&frames[1], 8, 4), [0, 255, 0], "second file of camera a");
         assert_eq!(px(&frames[1], 2, 20), [9, 9, 9]);
-        let e = load_frames(&dir, "robotwin", 48, 32)
+        let e = load_frames(&dir, CameraLayout::Robotwin, 48, 32)
             .unwrap_err()
             .to_string();
         assert!(
@@ -233,7 +316,7 @@ mod tests {
             "{e}"
         );
         std::fs::write(dir.join("b_right").join("002.png"), b"not a png").unwrap();
-        let e = load_frames(&dir, "side_by_side", 16, 32)
+        let e = load_frames(&dir, CameraLayout::Horizontal, 16, 32)
             .unwrap_err()
             .to_string();
         assert!(e.contains("002.png"), "a corrupt file is named: {e}");
@@ -263,7 +346,7 @@ mod tests {
                 image::Rgb([0, 0, 255])
             }
         });
-        let out = cover_and_crop(&img, 10, 10);
+        let out = crate::pillow::cover_and_crop(&img, 10, 10);
         assert_eq!(out.dimensions(), (10, 10));
         // Scaled to 20x10 and cropped to the middle 10 columns: green in the centre.
         assert_eq!(out.get_pixel(5, 5)[1], 255);

@@ -105,11 +105,11 @@ impl FrameContent {
         let scene = plan.image.map(|(h, w)| RgbScene::new(h, w, plan.seed));
         let camera = match (&cfg.producer.image_dir, plan.image) {
             (Some(dir), Some((h, w))) => {
-                let frames = load_frames(dir, &cfg.producer.layout, h as u32, w as u32)?;
+                let frames = load_frames(dir, cfg.producer.camera_layout, h as u32, w as u32)?;
                 tracing::info!(
                     dir = %dir.display(),
                     frames = frames.len(),
-                    layout = cfg.producer.layout,
+                    layout = cfg.producer.camera_layout.name(),
                     "camera frames from image files"
                 );
                 Some(frames)

@@ -108,8 +108,7 @@ impl FrameHeader {
 
     /// Stores the prompt's sha256 and as much of its text as fits (cut at a char boundary).
     pub fn set_prompt(&mut self, prompt: &str) {
-        use sha2::Digest;
-        self.prompt_sha256 = sha2::Sha256::digest(prompt.as_bytes()).into();
+        self.prompt_sha256 = prompt_sha256(prompt);
         let mut end = prompt.len().min(PROMPT_TEXT_MAX);
         while !prompt.is_char_boundary(end) {
             end -= 1;
@@ -127,11 +126,20 @@ impl FrameHeader {
     }
 
     pub fn prompt_sha256_hex(&self) -> String {
-        self.prompt_sha256
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect()
+        sha256_hex(&self.prompt_sha256)
     }
+}
+
+/// The sha256 of a prompt's UTF-8 bytes: what a frame carries and what names its embedding in
+/// the hub's prompts file and in Fast-WAM's cache.
+pub fn prompt_sha256(prompt: &str) -> [u8; 32] {
+    use sha2::Digest;
+    sha2::Sha256::digest(prompt.as_bytes()).into()
+}
+
+/// A sha256 in lowercase hex.
+pub fn sha256_hex(sha: &[u8; 32]) -> String {
+    sha.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Header of `<ns>/kv`: the 30-layer KV cache of one frame, published once, read by every head.

@@ -3,7 +3,7 @@
 //! output, and it may start before the pipeline. Needs Python with the package installed:
 //! `WAM_PYTHON`, else `.venv/bin/python` at the repository root, which these tests create where
 //! it is missing (`python3 -m venv .venv && .venv/bin/pip install -e clients/python`, as
-//! `.ci/run` does; that needs Python 3.9+ with venv, and PyPI for iceoryx2 and numpy).
+//! `.ci/run` does; that needs Python 3.9+ with venv, and PyPI for iceoryx2, numpy and Pillow).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -23,13 +23,14 @@ fn python() -> PathBuf {
 }
 
 /// `.venv/bin/python` at the repository root, with the client installed: created with
-/// `python3 -m venv .venv && .venv/bin/pip install -e clients/python` where it is missing.
+/// `python3 -m venv .venv && .venv/bin/pip install -e clients/python` where it is missing, and
+/// installed again where a dependency is missing (a venv made before Pillow was one).
 fn prepare_venv() -> Result<PathBuf, String> {
     let root = repo_root();
     let venv = root.join(".venv/bin/python");
     let installed = |py: &Path| {
         Command::new(py)
-            .args(["-c", "import wam_client, iceoryx2, numpy"])
+            .args(["-c", "import wam_client, iceoryx2, numpy, PIL"])
             .output()
             .is_ok_and(|o| o.status.success())
     };
@@ -162,6 +163,23 @@ fn python_headers_match_shm_types() {
     assert!(String::from_utf8_lossy(&out.stdout).contains("ABI matches: 3 headers"));
 }
 
+/// `wam_client.embodiments` against the authors' LIBERO and RoboTwin evaluation as the script
+/// re-derives it (`check_embodiments.py`): the composed frames, the states, the executed actions,
+/// and a `WamClientError` for every bad input. Needs no pipeline.
+#[test]
+fn python_embodiments_match_the_authors_evaluation() {
+    let out = Command::new(python())
+        .arg(script("check_embodiments.py"))
+        .output()
+        .expect("run python");
+    assert!(out.status.success(), "{}", describe(&out));
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("embodiments match the authors' evaluation"),
+        "{}",
+        describe(&out)
+    );
+}
+
 #[test]
 fn a_python_client_drives_the_tiny_pipeline_and_gets_every_action_chunk() {
     let s = Scratch::new("py");
@@ -267,4 +285,143 @@ fn a_python_client_reads_the_kv_cache_in_place_in_both_dtypes() {
         assert_eq!(said.contains("with raw keys"), raw, "{said}");
         assert!(wamctl.status.success(), "wamctl: {}", describe(&wamctl));
     }
+}
+
+/// A LIBERO episode from Python against the demo pipeline with camera frames and the tiny
+/// checkpoint's dataset statistics (`drive_libero.py`): `WamClient.step` composes the two renders
+/// and the 8-dim state, the hub normalizes the state, and `ActionChunkBroker` hands out the
+/// settle actions, then each denormalized chunk's rows with the gripper mapped and binarized,
+/// replanning every 10; a head without statistics is refused. Every hop of the report sees
+/// every frame.
+#[test]
+fn a_libero_episode_from_python_executes_the_denormalized_chunks() {
+    let s = Scratch::new("py-libero");
+    let stats = repo_root().join("tests/data/checkpoints/fastwam_tiny_dataset_stats.json");
+    let stats = stats.display();
+    let config = s.config(&format!(
+        r#"
+[pipeline]
+frames = 5
+rate_hz = 50.0
+delivery = "lossless"
+drain_timeout_s = 5.0
+ready_timeout_s = 60.0
+
+[frames]
+latent_size = [1, 14, 28]
+
+[producer]
+external = true
+
+[hub]
+source = "model"
+preset = "demo"
+stats = "{stats}"
+
+[hub.vae]
+
+[heads.act]
+kind = "action"
+preset = "demo"
+stats = "{stats}"
+
+[heads.raw]
+kind = "action"
+preset = "demo"
+"#
+    ));
+    let mut client = Command::new(python());
+    client
+        .arg(script("drive_libero.py"))
+        .args([&s.ns, "4", "act", "raw"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let (wamctl, client) = run_beside_pipeline(&s, &config, &mut client);
+    assert!(client.status.success(), "client: {}", describe(&client));
+    assert!(
+        String::from_utf8_lossy(&client.stdout)
+            .contains("libero loop: 30 settle steps, 4 chunks, 40 executed actions"),
+        "{}",
+        describe(&client)
+    );
+    assert!(wamctl.status.success(), "wamctl: {}", describe(&wamctl));
+    let summary = s.summary();
+    assert_eq!(summary["frames"], 5, "{summary}");
+    for hop in ["hub.vae", "hub.compute", "e2e[act]", "e2e[raw]"] {
+        assert_eq!(summary["hops"][hop]["count"], 5, "{hop}: {summary}");
+    }
+}
+
+/// The producer's camera frames from image files (`[producer] camera_layout = "libero"` and
+/// `"robotwin"`) equal the Python client's (`wam_client.embodiments`) from the same PNGs, byte
+/// for byte (`check_camera_frames.py`): Pillow's bilinear resize, the cover crop, the 180°
+/// rotation and the tiling, on renders of the benchmarks' sizes and on sizes that crop, round
+/// and upscale.
+#[test]
+fn the_producers_camera_frames_equal_the_python_clients() {
+    use image::RgbImage;
+    use wam_runtime::config::CameraLayout;
+    let s = Scratch::new("py-frames");
+    let root = s.dir.join("cameras");
+    let mut seed = 0x9e37_79b9u32;
+    let mut noise = |w: u32, h: u32| {
+        RgbImage::from_fn(w, h, |x, y| {
+            seed ^= seed << 13;
+            seed ^= seed >> 17;
+            seed ^= seed << 5;
+            // Smooth gradients plus noise: the resize's weights all matter.
+            let n = (seed >> 24) as u8;
+            image::Rgb([(x * 255 / w) as u8 ^ (n & 15), (y * 255 / h) as u8, n])
+        })
+    };
+    /// A layout, its directory, its cameras, each camera's image sizes and the frame's size.
+    type Case<'a> = (
+        CameraLayout,
+        &'a str,
+        &'a [&'a str],
+        &'a [(u32, u32)],
+        (u32, u32),
+    );
+    let cases: [Case; 2] = [
+        (
+            CameraLayout::Libero,
+            "libero",
+            &["0_agentview", "1_wrist"],
+            &[(256, 256), (300, 200), (100, 80)],
+            (224, 448),
+        ),
+        (
+            CameraLayout::Robotwin,
+            "robotwin",
+            &["0_head", "1_left", "2_right"],
+            &[(640, 480), (320, 240), (200, 150)],
+            (384, 320),
+        ),
+    ];
+    for (layout, name, cams, sizes, (h, w)) in cases {
+        for cam in cams {
+            let dir = root.join(name).join(cam);
+            std::fs::create_dir_all(&dir).expect("camera dir");
+            for (i, &(iw, ih)) in sizes.iter().enumerate() {
+                noise(iw, ih)
+                    .save(dir.join(format!("{i:03}.png")))
+                    .expect("write png");
+            }
+        }
+        let frames = producer::images::load_frames(&root.join(name), layout, h, w)
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(frames.len(), sizes.len());
+        std::fs::write(root.join(format!("{name}.rgb")), frames.concat()).expect("write frames");
+    }
+    let out = Command::new(python())
+        .arg(script("check_camera_frames.py"))
+        .arg(&root)
+        .output()
+        .expect("run python");
+    assert!(out.status.success(), "{}", describe(&out));
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("camera frames match: 6 frames"),
+        "{}",
+        describe(&out)
+    );
 }

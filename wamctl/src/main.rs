@@ -5,6 +5,7 @@ mod compare;
 mod convert;
 mod launch;
 mod link;
+mod prompt;
 mod recorder;
 mod replay;
 mod shm;
@@ -51,6 +52,11 @@ enum Cmd {
     Convert {
         #[command(subcommand)]
         what: convert::ConvertCmd,
+    },
+    /// Instructions as text: encode a task into Fast-WAM's prompt cache, or list a cache.
+    Prompt {
+        #[command(subcommand)]
+        op: prompt::PromptCmd,
     },
     /// Print the shared-memory ABI (every header's size, alignment, type name and field offsets)
     /// as JSON, for clients in other languages and their layout tests.
@@ -112,6 +118,7 @@ fn main() {
         Cmd::Bench(args) => bench::run(args),
         Cmd::BenchReader(args) => bench::reader::run(args),
         Cmd::Convert { what } => convert::run(what),
+        Cmd::Prompt { op } => prompt::run(op),
         Cmd::Abi => {
             print_abi();
             Ok(0)

@@ -7,6 +7,7 @@
 //! `tests/tests/fuzz.rs` feeds it 10 000 mutated archives and pickles a run.
 
 pub mod pickle;
+pub mod write;
 pub mod zip;
 
 use crate::weights::Dtype;

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import inspect
 import os
 import time
 from dataclasses import dataclass
-from typing import Dict, Optional, Sequence, Tuple
+from types import ModuleType
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import iceoryx2 as iox2
 import numpy as np
@@ -161,6 +163,19 @@ except ImportError:
     _BFLOAT16 = None
 
 
+def _embodiment(embodiment: Union[str, ModuleType, None]) -> Optional[ModuleType]:
+    """`"libero"` or `"robotwin"` as its module of `wam_client.embodiments` (imported here: the
+    embodiments import this module), a module as it is, or None."""
+    if embodiment is None or isinstance(embodiment, ModuleType):
+        return embodiment
+    from . import embodiments
+
+    module = getattr(embodiments, str(embodiment), None) if embodiment in embodiments.__all__ else None
+    if module is None:
+        raise WamClientError(f"embodiment {embodiment!r} is none of {', '.join(embodiments.__all__)}")
+    return module
+
+
 def _service(name: str) -> "iox2.ServiceName":
     return iox2.ServiceName.new(name)
 
@@ -192,6 +207,9 @@ class WamClient:
     `[pipeline.link.hosts.NAME] domain = "..."` runs each host's processes in that domain. Default:
     the `WAM_IOX2_DOMAIN` environment variable (what `wamctl run --host NAME` gives the processes
     it starts), else iceoryx2's default domain.
+    `embodiment`: the robot whose observations `step()` sends and whose actions
+    `ActionChunkBroker` executes: `"libero"`, `"robotwin"` (the modules of
+    `wam_client.embodiments`) or a module with the same functions; None: `send()` only.
     """
 
     def __init__(
@@ -204,7 +222,9 @@ class WamClient:
         wait_for_sink: bool = True,
         kv: bool = False,
         domain: Optional[str] = None,
+        embodiment: Union[str, ModuleType, None] = None,
     ):
+        self.embodiment = _embodiment(embodiment)
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         self.namespace = namespace
         self.heads = list(heads)
@@ -406,6 +426,52 @@ class WamClient:
         seq = self._seq
         self._seq += 1
         return seq
+
+    def step(
+        self,
+        images: Union[Sequence[np.ndarray], Mapping[str, Any]],
+        state: Union[Sequence[float], np.ndarray, Mapping[str, Any]],
+        task: Optional[str] = None,
+        prompt: str = "",
+        t_intended_ns: Optional[int] = None,
+    ) -> int:
+        """Sends one observation of the client's `embodiment` and returns its sequence number.
+
+        `images`: the cameras in the embodiment's order (LIBERO: agent view, wrist; RoboTwin:
+        head, left wrist, right wrist), or the simulator's observation dict; they are composed
+        into one frame exactly as the authors' evaluation does (`embodiment.frame`). `state`: the
+        raw proprio vector (`embodiment.STATE_DIM` values) or the observation dict
+        (`embodiment.state`). Nothing is normalized here: the hub normalizes the state with its
+        `[hub] stats`. `task` goes into the prompt template as in `send()`.
+
+        Raises WamClientError without an embodiment, or for images or a state it cannot take.
+        """
+        emb = self.embodiment
+        if emb is None:
+            raise WamClientError(
+                "step() needs WamClient(..., embodiment=\"libero\" | \"robotwin\"); send() takes a ready frame"
+            )
+        name = emb.__name__.rsplit(".", 1)[-1]
+        if isinstance(images, Mapping):
+            frame = emb.frame_from_obs(images)
+        elif isinstance(images, (list, tuple)):
+            cameras = len(inspect.signature(emb.frame).parameters)
+            if len(images) != cameras:
+                raise WamClientError(f"step(): a {name} frame is {cameras} cameras; got {len(images)}")
+            frame = emb.frame(*images)
+        else:
+            raise WamClientError(
+                f"step(): images must be the {name} cameras as a list or tuple, or the observation dict; got {type(images).__name__}"
+            )
+        if isinstance(state, Mapping):
+            proprio = emb.state(state)
+        else:
+            proprio = np.asarray(state, dtype=np.float32).ravel()
+            if proprio.shape != (emb.STATE_DIM,) or not np.all(np.isfinite(proprio)):
+                raise WamClientError(
+                    f"step(): a {name} state is {emb.STATE_DIM} finite numbers; got {np.shape(state)}"
+                )
+        return self.send(images=frame, proprio=proprio, task=task, prompt=prompt, t_intended_ns=t_intended_ns)
 
     # -- outputs ------------------------------------------------------------------------------
 

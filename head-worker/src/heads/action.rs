@@ -7,8 +7,8 @@
 //! denormalized) when dataset statistics are configured.
 
 use crate::construct::construct;
-use crate::head::{DockedHead, HeadBuildError, HeadError, HeadLoadError, HeadOutcome};
-use crate::heads::sampling::SamplingHead;
+use crate::head::{HeadBuildError, HeadLoadError};
+use crate::heads::sampling::{SampledExpert, SamplingHead, SplitSampling};
 use checkpoint::WeightSource;
 use models::action::{ActionExpert, Docking};
 use models::expert::{ExpertConfig, ExpertDims};
@@ -17,8 +17,9 @@ use models::fusion::full::Fusion;
 use models::fusion::lite::{
     CameraLayout, FileOptions, KeyAggregationOrder, PositionInterface, Readout,
 };
+use models::fusion::SplitDocking;
 use serde::Deserialize;
-use shm_types::{KvCacheView, KvShape, OutputStatus};
+use shm_types::{KvCache, KvCacheView, KvShape};
 use std::path::PathBuf;
 use wam_runtime::config::HeadEntry;
 use wam_runtime::normalizer::NormMode;
@@ -233,32 +234,32 @@ pub fn from_entry(entry: &HeadEntry, kv: KvShape) -> Result<ActionHead, HeadBuil
     })
 }
 
-impl DockedHead for ActionHead {
-    fn kind(&self) -> &'static str {
-        "action"
+impl SampledExpert for ActionExpert {
+    const KIND: &'static str = "action";
+
+    fn hub(&self) -> &KvShape {
+        ActionExpert::hub(self)
     }
 
-    fn expected_kv(&self) -> &KvShape {
-        self.expert.hub()
+    fn run(&mut self, kv: &KvCache<'_>, noise: &[f32], chunk: &mut [f32]) {
+        ActionExpert::run(self, kv, noise, chunk)
     }
 
-    fn output_shape(&self) -> &[u32] {
-        SamplingHead::output_shape(self)
+    fn bytes_read(kv: &KvCacheView<'_>) -> u64 {
+        kv.kv_bytes()
     }
 
-    fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
-        self.sample_frame(kv.header.seq, out, |e, noise, chunk| {
-            e.run(kv, noise, chunk)
-        });
-        Ok(HeadOutcome {
-            status: OutputStatus::Ok,
-            kv_bytes_read: kv.kv_bytes(),
-        })
+    fn docked_shape(&self) -> Option<KvShape> {
+        Some(SplitDocking::docked_shape(self))
     }
 
-    crate::docks_at_hub!(expert, |h, seq, out| h.sample_frame(
-        seq,
-        out,
-        |e, noise, chunk| e.sample(noise, chunk)
-    ));
+    fn split(&mut self) -> Option<&mut dyn SplitSampling> {
+        Some(self)
+    }
+}
+
+impl SplitSampling for ActionExpert {
+    fn sample(&mut self, noise: &[f32], chunk: &mut [f32]) {
+        ActionExpert::sample(self, noise, chunk)
+    }
 }

@@ -3,14 +3,14 @@
 //! frame's seeded noise and the dataset statistics of the action head.
 
 use crate::construct::construct;
-use crate::head::{DockedHead, HeadBuildError, HeadError, HeadLoadError, HeadOutcome};
+use crate::head::{HeadBuildError, HeadLoadError};
 use crate::heads::action::expert_config;
-use crate::heads::sampling::SamplingHead;
+use crate::heads::sampling::{SampledExpert, SamplingHead};
 use checkpoint::WeightSource;
 use models::expert::ExpertConfig;
 use models::mot::MotExpert;
 use serde::Deserialize;
-use shm_types::{KvCacheView, KvShape, OutputStatus};
+use shm_types::{KvCache, KvCacheView, KvShape};
 use std::path::PathBuf;
 use wam_runtime::config::HeadEntry;
 
@@ -90,26 +90,19 @@ pub fn from_entry(entry: &HeadEntry, kv: KvShape) -> Result<MotHead, HeadBuildEr
     })
 }
 
-impl DockedHead for MotHead {
-    fn kind(&self) -> &'static str {
-        "mot"
+impl SampledExpert for MotExpert {
+    const KIND: &'static str = "mot";
+
+    fn hub(&self) -> &KvShape {
+        MotExpert::hub(self)
     }
 
-    fn expected_kv(&self) -> &KvShape {
-        self.expert.hub()
+    fn run(&mut self, kv: &KvCache<'_>, noise: &[f32], chunk: &mut [f32]) {
+        MotExpert::run(self, kv, noise, chunk)
     }
 
-    fn output_shape(&self) -> &[u32] {
-        SamplingHead::output_shape(self)
-    }
-
-    fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
-        self.sample_frame(kv.header.seq, out, |e, noise, chunk| {
-            e.run(kv, noise, chunk)
-        });
-        Ok(HeadOutcome {
-            status: OutputStatus::Ok,
-            kv_bytes_read: kv.payload().bytes() as u64,
-        })
+    /// The whole payload: the MoT expert reads the text context beside K and V.
+    fn bytes_read(kv: &KvCacheView<'_>) -> u64 {
+        kv.payload().bytes() as u64
     }
 }

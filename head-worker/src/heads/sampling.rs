@@ -2,8 +2,10 @@
 //! the MoT head): the table it was built from, the dataset statistics (the output's denormalized
 //! half), the output's shape and the frame's noise, sized once.
 
-use crate::head::HeadLoadError;
+use crate::head::{DockedHead, HeadError, HeadLoadError, HeadOutcome};
 use models::flow::{frame_noise, NoiseSource};
+use models::fusion::SplitDocking;
+use shm_types::{KvCache, KvCacheView, KvShape, OutputStatus};
 use std::path::Path;
 use wam_runtime::normalizer::{DatasetStats, NormMode, Normalizer};
 
@@ -20,6 +22,39 @@ pub trait SamplingTable {
         NoiseSource::Seeded
     }
     fn seed(&self) -> u64;
+}
+
+/// The expert inside a [`SamplingHead`]: its head's kind, the hub it was built for and one
+/// frame's chunk.
+pub trait SampledExpert: Send {
+    /// The config `kind` of its head.
+    const KIND: &'static str;
+
+    /// The hub's KV shape the expert was built for.
+    fn hub(&self) -> &KvShape;
+
+    /// The whole expert on one frame: reads `kv`, then samples `[H, A]` into `chunk` from `noise`.
+    fn run(&mut self, kv: &KvCache<'_>, noise: &[f32], chunk: &mut [f32]);
+
+    /// The bytes of a frame's cache that [`SampledExpert::run`] reads.
+    fn bytes_read(kv: &KvCacheView<'_>) -> u64;
+
+    /// The shape of its docked view, for an expert whose docking can run beside the hub.
+    fn docked_shape(&self) -> Option<KvShape> {
+        None
+    }
+
+    /// Its docking halves, for an expert whose docking can run beside the hub.
+    fn split(&mut self) -> Option<&mut dyn SplitSampling> {
+        None
+    }
+}
+
+/// An expert whose docking runs in a process of its own: once the docked view is read back
+/// ([`SplitDocking::read_docked`]), it samples from the noise alone.
+pub trait SplitSampling: SplitDocking {
+    /// Samples `[H, A]` into `chunk` from `noise` on the docked view read last.
+    fn sample(&mut self, noise: &[f32], chunk: &mut [f32]);
 }
 
 /// An expert `E` behind its table `C`: the head's output is `[H, A]`, or `[2, H, A]` (normalized,
@@ -100,6 +135,60 @@ impl<C: SamplingTable, E> SamplingHead<C, E> {
         sample(&mut self.expert, &noise, &mut out[..n]);
         self.noise_buf = noise;
         denormalize_half(self.stats.as_ref(), &mut out[..self.output_values()]);
+    }
+}
+
+impl<C: SamplingTable + Send, E: SampledExpert> DockedHead for SamplingHead<C, E> {
+    fn kind(&self) -> &'static str {
+        E::KIND
+    }
+
+    fn expected_kv(&self) -> &KvShape {
+        self.expert.hub()
+    }
+
+    fn output_shape(&self) -> &[u32] {
+        SamplingHead::output_shape(self)
+    }
+
+    fn forward(&mut self, kv: &KvCacheView<'_>, out: &mut [f32]) -> Result<HeadOutcome, HeadError> {
+        self.sample_frame(kv.header.seq, out, |e, noise, chunk| {
+            e.run(kv, noise, chunk)
+        });
+        Ok(HeadOutcome {
+            status: OutputStatus::Ok,
+            kv_bytes_read: E::bytes_read(kv),
+        })
+    }
+
+    fn docked_shape(&self) -> Option<KvShape> {
+        self.expert.docked_shape()
+    }
+
+    fn dock(&mut self, kv: &KvCacheView<'_>, docked: &mut [f32]) -> Result<(), HeadError> {
+        let split = self.expert.split();
+        let split = split.ok_or(HeadError::DocksInOwnProcess { kind: E::KIND })?;
+        split.fuse_docked(kv, docked);
+        Ok(())
+    }
+
+    fn forward_docked(
+        &mut self,
+        docked: &KvCacheView<'_>,
+        out: &mut [f32],
+    ) -> Result<HeadOutcome, HeadError> {
+        let split = self.expert.split();
+        let split = split.ok_or(HeadError::DocksInOwnProcess { kind: E::KIND })?;
+        split.read_docked(docked)?;
+        self.sample_frame(docked.header.seq, out, |e, noise, chunk| {
+            if let Some(split) = e.split() {
+                split.sample(noise, chunk);
+            }
+        });
+        Ok(HeadOutcome {
+            status: OutputStatus::Ok,
+            kv_bytes_read: docked.kv_bytes(),
+        })
     }
 }
 

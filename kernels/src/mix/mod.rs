@@ -116,6 +116,20 @@ impl MixWeights {
         }
     }
 
+    /// f32 coefficients `[rows, layers]` at `precision` (bf16: each rounded once).
+    pub fn pack(values: Vec<f32>, rows: usize, layers: usize, precision: crate::Precision) -> Self {
+        match precision {
+            crate::Precision::F32 => Self::f32(values, rows, layers),
+            crate::Precision::Bf16 => {
+                let bits: Vec<u16> = values
+                    .iter()
+                    .map(|&v| kv_format::dtype::to_bf16(v))
+                    .collect();
+                Self::bf16(&bits, rows, layers)
+            }
+        }
+    }
+
     /// The coefficients as f32 (for bf16 ones, their exact values).
     pub fn values(&self) -> &[f32] {
         &self.values

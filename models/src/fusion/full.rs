@@ -32,18 +32,15 @@
 //! as long as with faer's mix and the tokens split.
 
 use super::docked::{docked_shape_of, read_docked, write_docked};
-use crate::Precision;
+use crate::linear::{load_mix, load_weight_blocks};
 use checkpoint::{Init, WeightError, WeightSource};
-use kernels::bf16::{matmul_bf16_bits, PackedBf16};
 use kernels::faer::linalg::matmul::matmul;
 use kernels::faer::{Accum, MatMut, MatRef};
-use kernels::gemm::PackedWeight;
-use kernels::mix::{mix_rows, MixOut, MixWeights, PairRotation};
+use kernels::mix::{mix_rows, MixWeights, PairRotation};
 use kernels::norm::rms_norm_inplace;
+use kernels::product::{InputRows, Weight};
 use kernels::rope::{RopeSplitError, RopeTable};
-use kernels::simd::HugePageBuf;
 use kernels::Par;
-use kernels::Weight;
 use kv_format::{KvCache, KvShape};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -101,25 +98,6 @@ pub enum DockBuildError {
     },
 }
 
-/// The mixed matrices of the fast path: f32, or bf16 at bf16 precision, where the projections
-/// round their input to bf16 anyway: the mix rounds it instead, and the matrices (58 MB in f32
-/// at the paper shape, written once and read once a frame) take half the bytes, with the same
-/// projections' result.
-enum Mixed {
-    F32(HugePageBuf<f32>),
-    Bf16(HugePageBuf<u16>),
-}
-
-impl Mixed {
-    fn zeros(bf16: bool, len: usize) -> Self {
-        if bf16 {
-            Mixed::Bf16(HugePageBuf::zeros(len))
-        } else {
-            Mixed::F32(HugePageBuf::zeros(len))
-        }
-    }
-}
-
 /// KV-Fusion weights, RoPE tables and the scratch of the fast path.
 pub struct Dock {
     pub cfg: DockConfig,
@@ -135,9 +113,11 @@ pub struct Dock {
     rope3d: RopeTable,
     rope1d: RopeTable,
     /// `[S_v, H_a·L_a, D'_v]`, tokens `token_stride` apart: `Σ_ℓ A[h,j,ℓ]·K̂_ℓ` (then RoPE
-    /// undone) and the same of V̂; bf16 at bf16 precision (see [`Mixed`]).
-    mixed_k: Mixed,
-    mixed_v: Mixed,
+    /// undone) and the same of V̂. In the projections' input dtype: bf16 at bf16 precision,
+    /// where the projections round their input to bf16 anyway: the mix rounds it instead, with
+    /// the same projections' result.
+    mixed_k: InputRows,
+    mixed_v: InputRows,
     token_stride: usize,
     /// Per token `[S_v, D'_v]`: the 3D RoPE's undo as two factors per value
     /// ([`RopeTable::undo_factors`]), applied by the mix kernel (empty without `rope_align`).
@@ -165,45 +145,21 @@ impl Dock {
         let bound = 1.0 / (dv as f32).sqrt();
         let d = cfg.head_dim;
         // Each head's rows of the projection, packed at the source's precision.
-        let mut per_head = |name: &str| -> Result<Vec<Weight>, WeightError> {
-            let init = Init::Uniform(bound);
-            Ok(match w.precision() {
-                Precision::F32 => w
-                    .tensor(name, &[da, dv], init)?
-                    .chunks_exact(d * dv)
-                    .map(|wh| Weight::F32(PackedWeight::pack(wh, d, dv)))
-                    .collect(),
-                Precision::Bf16 => w
-                    .tensor_bf16(name, &[da, dv], init)?
-                    .chunks_exact(d * dv)
-                    .map(|wh| Weight::Bf16(PackedBf16::from_bits(wh, d, dv)))
-                    .collect(),
-            })
-        };
+        let mut per_head =
+            |name: &str| load_weight_blocks(w, name, (da, dv), d, Init::Uniform(bound));
         let w_k = per_head("dock.w_k")?;
         let w_v = per_head("dock.w_v")?;
-        let bf16 = w.precision() == Precision::Bf16;
+        let precision = w.precision();
         let rows = ha * la;
         let init = Init::Const(1.0 / lv as f32);
-        let layer_mix = match (cfg.fusion, bf16) {
-            (Fusion::KvFusion, false) => {
-                MixWeights::f32(w.tensor("dock.layer_mix", &[ha, la, lv], init)?, rows, lv)
-            }
-            (Fusion::KvFusion, true) => {
-                let a = w.tensor_bf16("dock.layer_mix", &[ha, la, lv], init)?;
-                MixWeights::bf16(&a, rows, lv)
-            }
-            (Fusion::FinalLayer, _) => {
+        let layer_mix = match cfg.fusion {
+            Fusion::KvFusion => load_mix(w, "dock.layer_mix", &[ha, la, lv], (rows, lv), init)?,
+            Fusion::FinalLayer => {
                 // A one-hot on the last hub layer: exact in either dtype.
                 let a: Vec<f32> = (0..rows * lv)
                     .map(|i| if i % lv == lv - 1 { 1.0 } else { 0.0 })
                     .collect();
-                if bf16 {
-                    let bits: Vec<u16> = a.iter().map(|&v| kernels::bf16::to_bf16(v)).collect();
-                    MixWeights::bf16(&bits, rows, lv)
-                } else {
-                    MixWeights::f32(a, rows, lv)
-                }
+                MixWeights::pack(a, rows, lv, precision)
             }
         };
         let norm_k = w.tensor("dock.norm_k.weight", &[la, da], Init::Const(1.0))?;
@@ -216,7 +172,7 @@ impl Dock {
             .collect();
         let rope1d = RopeTable::rope_1d(&frame_of, cfg.head_dim, cfg.rope_theta);
         // 64 bytes past the block: each token's block stays 64-byte aligned in either dtype.
-        let token_stride = ha * la * dv + if bf16 { 32 } else { 16 };
+        let token_stride = ha * la * dv + 64 / InputRows::bytes_per_value(precision);
         let undo_factors = if cfg.rope_align {
             rope3d.undo_factor_rows(dv)
         } else {
@@ -231,8 +187,8 @@ impl Dock {
             norm_k,
             rope3d,
             rope1d,
-            mixed_k: Mixed::zeros(bf16, s * token_stride),
-            mixed_v: Mixed::zeros(bf16, s * token_stride),
+            mixed_k: InputRows::zeros(precision, s * token_stride),
+            mixed_v: InputRows::zeros(precision, s * token_stride),
             undo_factors,
             stream_mix: true,
             projected_k: vec![0.0; la * s * da],
@@ -323,17 +279,14 @@ impl Dock {
         let stream = self.stream_mix;
         // Token t of every mixed matrix: [H_a·L_a, D'_v] = A · [K̂_0[t]; …; K̂_{L_v−1}[t]], the
         // layers' rows read where they lie, 2·S_v·D'_v apart; for K the RoPE undone in registers.
-        let mix = |offset: usize, mixed: &mut Mixed, rope: bool| {
+        let mix = |offset: usize, mixed: &mut InputRows, rope: bool| {
             for t in 0..s {
                 let rot = rope.then(|| PairRotation {
                     cos: &undo.0[t * dv..(t + 1) * dv],
                     sin: &undo.1[t * dv..(t + 1) * dv],
                 });
                 let block = t * stride..(t + 1) * stride;
-                let out = match mixed {
-                    Mixed::F32(m) => MixOut::F32(&mut m[block]),
-                    Mixed::Bf16(m) => MixOut::Bf16(&mut m[block]),
-                };
+                let out = mixed.mix_out(block);
                 let x = payload.slice(offset + t * dv..payload.len());
                 mix_rows(&self.layer_mix, x, 2 * section, dv, rot, out, dv, stream);
             }
@@ -362,19 +315,9 @@ impl Dock {
         // K̃_j[:, h] = mixed_{h,j} · W[h rows]ᵀ into head h's own [S_v, D_a] block: the threads
         // split the heads (each weight read once; splitting the tokens had both threads read
         // every weight, and measured 1.03-1.16x as long).
-        let project = |(hj, out): (usize, &mut [f32]), mixed: &Mixed, w: &[Weight]| {
+        let project = |(hj, out): (usize, &mut [f32]), mixed: &InputRows, w: &[Weight]| {
             let rows = hj * dv..(s - 1) * stride + (hj + 1) * dv;
-            match (mixed, &w[hj / la]) {
-                (Mixed::F32(m), w) => w.matmul_rows(&m[rows], stride, s, None, out, d, Par::Seq),
-                (Mixed::Bf16(m), Weight::Bf16(w)) => {
-                    // The mixed rows are bf16 already (the rounding the product would do as it
-                    // packs them, done by the mix): multiplied where they lie.
-                    matmul_bf16_bits((&m[rows], stride), s, w, None, (out, d), Par::Seq);
-                }
-                (Mixed::Bf16(_), Weight::F32(_)) => {
-                    unreachable!("the mixed matrices are bf16 only at bf16 weights")
-                }
-            }
+            w[hj / la].matmul_input((mixed, rows, stride), s, None, out, d, Par::Seq);
         };
         let (mk, mv, wk, wv) = (&self.mixed_k, &self.mixed_v, &self.w_k, &self.w_v);
         let (pk, pv) = (&mut self.projected_k, &mut self.projected_v);
@@ -491,11 +434,7 @@ impl Dock {
     pub fn mixed_bytes(&self) -> usize {
         let (ha, la) = (self.cfg.num_heads, self.cfg.num_layers);
         let values = 2 * ha * la * self.tokens() * self.hub.kv_dim() as usize;
-        values
-            * match self.mixed_k {
-                Mixed::F32(_) => 4,
-                Mixed::Bf16(_) => 2,
-            }
+        values * self.mixed_k.value_bytes()
     }
 
     /// Bytes of `dock.w_k` and `dock.w_v`.

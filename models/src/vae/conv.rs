@@ -1,284 +1,52 @@
-//! The VAE's convolutions on one frame, channels-last: each one GEMM (im2col rows of
-//! `(ky, kx, c)` times the kernel permuted once at load to the same order, or, for few input
-//! channels at stride 1, shifted products without im2col), f32 or bf16 at the source's precision.
+//! Loading the VAE's convolutions: a causal 3D conv's last temporal tap (the one a single frame
+//! sees) or a 2D conv, its kernel permuted once to the im2col order `(ky, kx, c)` of
+//! [`kernels::conv::Conv2d`], at the source's precision.
 
 use checkpoint::{Init, WeightError, WeightSource};
-use kernels::Par;
-use rayon::prelude::*;
+pub use kernels::conv::{Conv2d, SHIFTED_MAX_IN};
 
-/// `out [p, o] = x [p, k] · Wᵀ + b`, channels-last, as the product `outᵀ = W · xᵀ`: `outᵀ` is
-/// `out` read column-major and `xᵀ` is `x` read column-major, so faer gets a column-major
-/// destination and no transpose pass is needed (the bias is written first, the product added).
-#[allow(clippy::too_many_arguments)]
-fn gemm_channels_last(
-    x: &[f32],
-    p: usize,
+/// `<prefix>.weight` as `[out, in, kt, k, k]` (a causal 3D conv: its last temporal tap is the
+/// one a single frame sees) or `[out, in, k, k]` (a 2D conv), and `<prefix>.bias [out]`.
+pub fn load_conv(
+    w: &mut dyn WeightSource,
+    prefix: &str,
+    in_c: usize,
+    out_c: usize,
     k: usize,
-    w: &[f32],
-    o: usize,
-    bias: &[f32],
-    out: &mut [f32],
-    par: Par,
-) {
-    use kernels::faer::linalg::matmul::matmul;
-    use kernels::faer::{Accum, MatMut, MatRef};
-    let out = &mut out[..p * o];
-    out.par_chunks_mut(o)
-        .with_min_len(1024)
-        .for_each(|px| px.copy_from_slice(bias));
-    let dst = MatMut::from_column_major_slice_mut(out, o, p);
-    let lhs = MatRef::from_row_major_slice(w, o, k);
-    let rhs = MatRef::from_column_major_slice(&x[..p * k], k, p);
-    matmul(dst, Accum::Add, lhs, rhs, 1.0f32, par);
-    kernels::simd::clear_upper_state();
-}
-
-/// A convolution of a causal 3D conv (or a 2D conv) on one frame, as a GEMM.
-#[derive(Debug, Clone)]
-pub struct Conv2d {
-    /// `[out, k·k·in]`, columns ordered (ky, kx, c) (empty when the convolution runs in bf16).
-    pub weight: Vec<f32>,
-    /// The same weight packed for the bf16 products, when the source's precision is bf16
-    /// (docs/design.md §11): the convolution is then im2col and one bf16 product.
-    pub packed: Option<kernels::bf16::PackedBf16>,
-    pub bias: Vec<f32>,
-    pub in_c: usize,
-    pub out_c: usize,
-    pub k: usize,
-    pub stride: usize,
-}
-
-/// Up to this many input channels a stride-1 convolution skips im2col ([`Conv2d::forward`]).
-pub const SHIFTED_MAX_IN: usize = 64;
-
-/// Where the zero padding of a convolution goes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Pad {
-    /// k div 2 on every side (stride 1: same size).
-    Same,
-    /// One row and column at the bottom and right (the stride-2 downsample).
-    BottomRight,
-}
-
-impl Conv2d {
-    /// `<prefix>.weight` as `[out, in, kt, k, k]` (a causal 3D conv: its last temporal tap is the
-    /// one a single frame sees) or `[out, in, k, k]` (a 2D conv), and `<prefix>.bias [out]`.
-    pub fn load(
-        w: &mut dyn WeightSource,
-        prefix: &str,
-        in_c: usize,
-        out_c: usize,
-        k: usize,
-        temporal: bool,
-        stride: usize,
-    ) -> Result<Self, WeightError> {
-        let name = format!("{prefix}.weight");
-        let fan_in = in_c * k * k * if temporal { k } else { 1 };
-        let bound = 1.0 / (fan_in as f32).sqrt();
-        let kt = if temporal { k } else { 1 };
-        let mut shapes = vec![vec![out_c, in_c, k, k]];
-        if temporal {
-            shapes.insert(0, vec![out_c, in_c, kt, k, k]);
-        }
-        let (raw, shape) = tensor_of_shapes(w, &name, &shapes, Init::Uniform(bound))?;
-        let taps = if shape.len() == 5 { kt } else { 1 };
-        let mut weight = vec![0.0; out_c * k * k * in_c];
-        for o in 0..out_c {
-            for c in 0..in_c {
-                for ky in 0..k {
-                    for kx in 0..k {
-                        // [o][c][taps − 1][ky][kx]
-                        let src = (((o * in_c + c) * taps + taps - 1) * k + ky) * k + kx;
-                        weight[o * k * k * in_c + (ky * k + kx) * in_c + c] = raw[src];
-                    }
+    temporal: bool,
+    stride: usize,
+) -> Result<Conv2d, WeightError> {
+    let name = format!("{prefix}.weight");
+    let fan_in = in_c * k * k * if temporal { k } else { 1 };
+    let bound = 1.0 / (fan_in as f32).sqrt();
+    let kt = if temporal { k } else { 1 };
+    let mut shapes = vec![vec![out_c, in_c, k, k]];
+    if temporal {
+        shapes.insert(0, vec![out_c, in_c, kt, k, k]);
+    }
+    let (raw, shape) = tensor_of_shapes(w, &name, &shapes, Init::Uniform(bound))?;
+    let taps = if shape.len() == 5 { kt } else { 1 };
+    let mut weight = vec![0.0; out_c * k * k * in_c];
+    for o in 0..out_c {
+        for c in 0..in_c {
+            for ky in 0..k {
+                for kx in 0..k {
+                    // [o][c][taps − 1][ky][kx]
+                    let src = (((o * in_c + c) * taps + taps - 1) * k + ky) * k + kx;
+                    weight[o * k * k * in_c + (ky * k + kx) * in_c + c] = raw[src];
                 }
             }
         }
-        let bias = w.tensor(&format!("{prefix}.bias"), &[out_c], Init::Uniform(bound))?;
-        // A BF16 file's values come back exactly from f32, so rounding here keeps them as they are.
-        let (weight, packed) = match w.precision() {
-            crate::Precision::F32 => (weight, None),
-            crate::Precision::Bf16 => (
-                Vec::new(),
-                Some(kernels::bf16::PackedBf16::from_f32(
-                    &weight,
-                    out_c,
-                    k * k * in_c,
-                )),
-            ),
-        };
-        Ok(Self {
-            weight,
-            packed,
-            bias,
-            in_c,
-            out_c,
-            k,
-            stride,
-        })
     }
-
-    /// Output size of an `h × w` input.
-    pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
-        (h / self.stride, w / self.stride)
-    }
-
-    fn pad(&self) -> Pad {
-        if self.stride == 2 {
-            Pad::BottomRight
-        } else {
-            Pad::Same
-        }
-    }
-
-    /// `out [ho·wo, out_c] = conv(x [h·w, in_c])`; `cols` holds the im2col rows.
-    pub fn forward(
-        &self,
-        x: &[f32],
-        h: usize,
-        w: usize,
-        cols: &mut [f32],
-        out: &mut [f32],
-        par: Par,
-    ) {
-        let (ho, wo) = self.out_size(h, w);
-        let (k, c) = (self.k, self.in_c);
-        let n = ho * wo;
-        let out = &mut out[..n * self.out_c];
-        let row_len = k * k * c;
-        if k == 1 && self.stride == 1 {
-            match &self.packed {
-                Some(p) => {
-                    let o = self.out_c;
-                    kernels::bf16::matmul_bf16(x, c, n, p, Some(&self.bias), out, o, par)
-                }
-                None => gemm_channels_last(x, n, c, &self.weight, self.out_c, &self.bias, out, par),
-            }
-            return;
-        }
-        if self.packed.is_none()
-            && self.stride == 1
-            && c <= SHIFTED_MAX_IN
-            && self.forward_shifted(x, h, w, cols, out, par)
-        {
-            return;
-        }
-        let (pad, stride) = (self.pad(), self.stride);
-        let off = if pad == Pad::Same { k / 2 } else { 0 };
-        // The input pixel of tap (ky, kx) of output pixel p, or None in the zero padding.
-        let source = |p: usize, ky: usize, kx: usize| -> Option<usize> {
-            let (i, j) = (p / wo, p % wo);
-            let y = (i * stride + ky) as isize - off as isize;
-            let xx = (j * stride + kx) as isize - off as isize;
-            (y >= 0 && xx >= 0 && y < h as isize && xx < w as isize)
-                .then(|| y as usize * w + xx as usize)
-        };
-        if let Some(packed) = &self.packed {
-            // im2col rows gathered from x straight into the bf16 product's tiles: no f32 copy.
-            let fill = |rt: usize, tile: &mut kernels::bf16::RowTile<'_>| {
-                for i in 0..16 {
-                    let p = rt * 16 + i;
-                    if p >= n {
-                        break;
-                    }
-                    for ky in 0..k {
-                        for kx in 0..k {
-                            let at = (ky * k + kx) * c;
-                            match source(p, ky, kx) {
-                                Some(px) => tile.put(i, at, &x[px * c..(px + 1) * c]),
-                                None => tile.put_zeros(i, at, c),
-                            }
-                        }
-                    }
-                }
-            };
-            let o = self.out_c;
-            kernels::bf16::matmul_bf16_gather(n, fill, packed, Some(&self.bias), (out, o), par);
-            return;
-        }
-        let cols = &mut cols[..n * row_len];
-        cols.par_chunks_mut(row_len)
-            .enumerate()
-            .for_each(|(p, row)| {
-                for ky in 0..k {
-                    for kx in 0..k {
-                        let dst = &mut row[(ky * k + kx) * c..][..c];
-                        match source(p, ky, kx) {
-                            Some(px) => dst.copy_from_slice(&x[px * c..(px + 1) * c]),
-                            None => dst.fill(0.0),
-                        }
-                    }
-                }
-            });
-        gemm_channels_last(
-            cols,
-            n,
-            row_len,
-            &self.weight,
-            self.out_c,
-            &self.bias,
-            out,
-            par,
-        );
-    }
-
-    /// A stride-1 convolution without im2col: on a zero-padded copy of the input, the input rows
-    /// of tap (ky, kx) for every output pixel of a `h × (w + 2k')` grid are one contiguous slice,
-    /// so the convolution is k² GEMMs accumulating into that grid, which is then compacted to
-    /// `h × w`. Returns false (nothing written) when `scratch` is too small.
-    fn forward_shifted(
-        &self,
-        x: &[f32],
-        h: usize,
-        w: usize,
-        scratch: &mut [f32],
-        out: &mut [f32],
-        par: Par,
-    ) -> bool {
-        use kernels::faer::linalg::matmul::matmul;
-        use kernels::faer::{Accum, MatMut, MatRef};
-        let (k, c, o) = (self.k, self.in_c, self.out_c);
-        let pad = k / 2;
-        let (hp, wp) = (h + 2 * pad, w + 2 * pad);
-        // The last tap reads up to 2·pad pixels past the padded image: zero slack.
-        let padded_len = (hp * wp + 2 * pad) * c;
-        let grid = h * wp;
-        if scratch.len() < padded_len + grid * o {
-            return false;
-        }
-        let (padded, rest) = scratch.split_at_mut(padded_len);
-        let wide = &mut rest[..grid * o];
-        padded.fill(0.0);
-        for y in 0..h {
-            let dst = &mut padded[((y + pad) * wp + pad) * c..][..w * c];
-            dst.copy_from_slice(&x[y * w * c..(y + 1) * w * c]);
-        }
-        for px in wide.chunks_exact_mut(o) {
-            px.copy_from_slice(&self.bias);
-        }
-        let weight = MatRef::from_row_major_slice(&self.weight, o, k * k * c);
-        for ky in 0..k {
-            for kx in 0..k {
-                let tap = ky * k + kx;
-                let start = (ky * wp + kx) * c;
-                let rhs =
-                    MatRef::from_column_major_slice(&padded[start..start + grid * c], c, grid);
-                let lhs = weight.subcols(tap * c, c);
-                let dst = MatMut::from_column_major_slice_mut(wide, o, grid);
-                matmul(dst, Accum::Add, lhs, rhs, 1.0f32, par);
-            }
-        }
-        kernels::simd::clear_upper_state();
-        for y in 0..h {
-            out[y * w * o..(y + 1) * w * o].copy_from_slice(&wide[y * wp * o..][..w * o]);
-        }
-        true
-    }
-
-    pub fn flops(&self, h: usize, w: usize) -> f64 {
-        let (ho, wo) = self.out_size(h, w);
-        2.0 * (ho * wo * self.k * self.k * self.in_c * self.out_c) as f64
-    }
+    let bias = w.tensor(&format!("{prefix}.bias"), &[out_c], Init::Uniform(bound))?;
+    // A BF16 file's values come back exactly from f32, so rounding them keeps them as they are.
+    Ok(Conv2d::new(
+        weight,
+        bias,
+        (in_c, out_c, k),
+        stride,
+        w.precision(),
+    ))
 }
 
 /// The tensor `name` in the first of `shapes` the source has (seeded sources: the first).

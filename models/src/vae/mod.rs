@@ -10,7 +10,7 @@
 //! single frame (the first chunk of a video, so the temporal `time_conv`s are never reached).
 
 use checkpoint::{Init, WeightError, WeightSource};
-use conv::tensor_of_shapes;
+use conv::{load_conv, tensor_of_shapes};
 pub use conv::{Conv2d, SHIFTED_MAX_IN};
 use kernels::act::silu_inplace;
 use kernels::product::matmul_xwt;
@@ -151,11 +151,11 @@ impl ResBlock {
     ) -> Result<Self, WeightError> {
         Ok(Self {
             norm1: gamma(w, &format!("{prefix}.residual.0.gamma"), in_c)?,
-            conv1: Conv2d::load(w, &format!("{prefix}.residual.2"), in_c, out_c, 3, true, 1)?,
+            conv1: load_conv(w, &format!("{prefix}.residual.2"), in_c, out_c, 3, true, 1)?,
             norm2: gamma(w, &format!("{prefix}.residual.3.gamma"), out_c)?,
-            conv2: Conv2d::load(w, &format!("{prefix}.residual.6"), out_c, out_c, 3, true, 1)?,
+            conv2: load_conv(w, &format!("{prefix}.residual.6"), out_c, out_c, 3, true, 1)?,
             shortcut: if in_c != out_c {
-                Some(Conv2d::load(
+                Some(load_conv(
                     w,
                     &format!("{prefix}.shortcut"),
                     in_c,
@@ -304,7 +304,7 @@ impl VaeEncoder {
         let dims: Vec<usize> = std::iter::once(cfg.dim)
             .chain(cfg.dim_mult.iter().map(|m| cfg.dim * m))
             .collect();
-        let conv_in = Conv2d::load(w, "encoder.conv1", 12, cfg.dim, 3, true, 1)?;
+        let conv_in = load_conv(w, "encoder.conv1", 12, cfg.dim, 3, true, 1)?;
         let mut stages = Vec::new();
         for i in 0..stages_n {
             let (in_c, out_c) = (dims[i], dims[i + 1]);
@@ -316,7 +316,7 @@ impl VaeEncoder {
             }
             let down = i + 1 < stages_n;
             let downsample = if down {
-                Some(Conv2d::load(
+                Some(load_conv(
                     w,
                     &format!("{prefix}.{}.resample.1", cfg.num_res_blocks),
                     out_c,
@@ -353,15 +353,15 @@ impl VaeEncoder {
             ResBlock::load(w, "encoder.middle.0", c, c)?,
             AttentionBlock {
                 norm: gamma(w, "encoder.middle.1.norm.gamma", c)?,
-                to_qkv: Conv2d::load(w, "encoder.middle.1.to_qkv", c, 3 * c, 1, false, 1)?,
-                proj: Conv2d::load(w, "encoder.middle.1.proj", c, c, 1, false, 1)?,
+                to_qkv: load_conv(w, "encoder.middle.1.to_qkv", c, 3 * c, 1, false, 1)?,
+                proj: load_conv(w, "encoder.middle.1.proj", c, c, 1, false, 1)?,
             },
             ResBlock::load(w, "encoder.middle.2", c, c)?,
         );
         let z2 = 2 * cfg.z_dim;
         let head_norm = gamma(w, "encoder.head.0.gamma", c)?;
-        let head_conv = Conv2d::load(w, "encoder.head.2", c, z2, 3, true, 1)?;
-        let quant_conv = Conv2d::load(w, "conv1", z2, z2, 1, true, 1)?;
+        let head_conv = load_conv(w, "encoder.head.2", c, z2, 3, true, 1)?;
+        let quant_conv = load_conv(w, "conv1", z2, z2, 1, true, 1)?;
         let builtin = |v: &[f32; 48], what: &str| -> Result<Vec<f32>, VaeError> {
             if cfg.z_dim == 48 {
                 Ok(v.to_vec())
@@ -395,7 +395,7 @@ impl VaeEncoder {
             *act = (*act).max(h * w * conv.in_c).max(ho * wo * conv.out_c);
             // Only an f32 convolution uses the im2col scratch; bf16 ones gather into the
             // product's own tiles.
-            if conv.k > 1 && conv.packed.is_none() {
+            if conv.uses_cols() {
                 *cols = (*cols).max(ho * wo * conv.k * conv.k * conv.in_c);
             }
         };

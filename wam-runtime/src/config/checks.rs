@@ -11,9 +11,38 @@ impl PipelineConfig {
         }
     }
 
+    /// The encoder's output is the hub's text context: as wide as `[hub.model] text_dim`, and at
+    /// most `[hub] text_len` rows.
+    fn check_text_encoder(&self) -> Result<(), ConfigError> {
+        let Some(te) = &self.text_encoder else {
+            return Ok(());
+        };
+        let text_dim = self.hub.model.text_dim;
+        if te.model.dim != text_dim {
+            return Err(self.invalid(
+                "text_encoder.dim",
+                format!(
+                    "{}: the hub's context is [hub.model] text_dim = {text_dim} wide",
+                    te.model.dim
+                ),
+            ));
+        }
+        if te.model.text_len > self.hub.text_len as usize {
+            return Err(self.invalid(
+                "text_encoder.text_len",
+                format!(
+                    "{} tokens, more than the hub's [hub] text_len = {} context rows",
+                    te.model.text_len, self.hub.text_len
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     pub(crate) fn check(&self) -> Result<(), ConfigError> {
         let pl = &self.pipeline;
         self.check_link()?;
+        self.check_text_encoder()?;
         services::ServiceNames::new(&pl.namespace)
             .map_err(|e| self.invalid("pipeline.namespace", e.to_string()))?;
         if !(pl.rate_hz.is_finite() && pl.rate_hz > 0.0 && pl.rate_hz <= 100_000.0) {

@@ -61,11 +61,13 @@ mod heads;
 mod link;
 mod presets;
 mod schema;
+mod text;
 
 pub use heads::*;
 pub use link::*;
 pub use presets::*;
 pub use schema::*;
+pub use text::TextEncoderSection;
 
 /// Reading or checking a pipeline file failed.
 #[derive(Debug, thiserror::Error)]
@@ -102,6 +104,8 @@ pub struct PipelineConfig {
     pub heads: Vec<HeadEntry>,
     /// `[pipeline.link]`: the hosts of a pipeline across hosts; `None`: one host.
     pub link: Option<LinkSection>,
+    /// `[text_encoder]`: tasks given as text are encoded here; `None`: prompt embeddings only.
+    pub text_encoder: Option<TextEncoderSection>,
 }
 
 /// A head table that mixes the hub's keys before their norm and RoPE
@@ -136,13 +140,14 @@ impl PipelineConfig {
         for key in root.keys() {
             if !matches!(
                 key.as_str(),
-                "pipeline" | "frames" | "producer" | "hub" | "heads"
+                "pipeline" | "frames" | "producer" | "hub" | "heads" | "text_encoder"
             ) {
                 return Err(ConfigError::Invalid {
                     path: p.clone(),
                     field: key.clone(),
-                    message: "unknown table; expected pipeline, frames, producer, hub, heads"
-                        .into(),
+                    message:
+                        "unknown table; expected pipeline, frames, producer, hub, heads, text_encoder"
+                            .into(),
                 });
             }
         }
@@ -228,6 +233,10 @@ impl PipelineConfig {
                 ))
             }
         };
+        let text_encoder = root
+            .remove("text_encoder")
+            .map(|v| TextEncoderSection::parse(v, path))
+            .transpose()?;
         let cfg = Self {
             path: p,
             pipeline,
@@ -236,6 +245,7 @@ impl PipelineConfig {
             hub,
             heads,
             link,
+            text_encoder,
         };
         cfg.check()?;
         Ok(cfg)

@@ -97,8 +97,8 @@ pub struct ProducerSection {
     /// With `[hub.vae]`: camera images from this directory (one subdirectory per camera, PNG or
     /// JPEG files), relative to the config file, instead of the synthetic scene.
     pub image_dir: Option<PathBuf>,
-    /// How the cameras are composed into one frame: "side_by_side" (LIBERO) or "robotwin".
-    pub layout: String,
+    /// How the cameras are composed into one frame (docs/design.md §10).
+    pub camera_layout: CameraLayout,
     /// Save every affordance head's heatmap as `<dir>/<head>-<seq>.png` in the run directory.
     pub heatmaps: Option<String>,
     /// The host it runs on (a name of `[pipeline.link.hosts]`); unset: the hub's host.
@@ -137,9 +137,39 @@ impl Default for ProducerSection {
             inject_bad_length_every: None,
             external: false,
             image_dir: None,
-            layout: "side_by_side".into(),
+            camera_layout: CameraLayout::Horizontal,
             heatmaps: None,
             host: None,
+        }
+    }
+}
+
+/// How `[producer] image_dir`'s cameras make one frame (docs/design.md §10), as the released
+/// policies' evaluations compose theirs: every resize is Pillow's bilinear `Image.resize`, bit
+/// for bit, so that a frame from image files equals the Python client's from the same images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraLayout {
+    /// Square views of the frame's height side by side (H x n·H, one per camera): each image
+    /// resized to cover its view, then centre-cropped.
+    #[default]
+    Horizontal,
+    /// LIBERO (`libero_utils.py`, `eval_libero_single.py`): two cameras (agent view, wrist),
+    /// each rotated 180°, then as `horizontal`.
+    Libero,
+    /// RoboTwin (`deploy_policy.py`): the head camera stretched over the top two thirds, the
+    /// left and right wrist cameras each stretched over half of the bottom third (384x320: 256x320
+    /// over two 128x160), no crop.
+    Robotwin,
+}
+
+impl CameraLayout {
+    /// The config value.
+    pub fn name(self) -> &'static str {
+        match self {
+            CameraLayout::Horizontal => "horizontal",
+            CameraLayout::Libero => "libero",
+            CameraLayout::Robotwin => "robotwin",
         }
     }
 }

@@ -15,6 +15,8 @@
 //! - `kv` ([`kv`]): the bf16 cache against the f32 cache: the hub's publish and the docking
 //!   (docs/design.md §11, `pipeline.kv_dtype`).
 //! - `peer` ([`peer`]): our stages as one JSON line for the PyTorch peer, `bench/peer_torch.py`.
+//! - `text` ([`text`]): UMT5-XXL's encoder on a 20-token instruction, one layer at full width,
+//!   against its weights' streaming time.
 //!
 //! Shared by the suites that publish over iceoryx2: [`reader`] (the reader process,
 //! `wamctl bench-reader`, and the publisher's handle on it) and [`publish`] (the publish
@@ -30,6 +32,7 @@ mod peer;
 mod pipeline;
 mod publish;
 pub mod reader;
+mod text;
 mod transport;
 
 use anyhow::Result;
@@ -54,6 +57,8 @@ pub enum Suite {
     Kv,
     /// One JSON line of our stages for `bench/peer_torch.py`.
     Peer,
+    /// UMT5-XXL's encoder on a 20-token instruction against its weights' streaming time.
+    Text,
 }
 
 impl Suite {
@@ -104,6 +109,7 @@ pub fn run(args: BenchArgs) -> Result<i32> {
         Suite::Fanout => fanout::run(&out)?,
         Suite::Kv => kv::run(threads, &out)?,
         Suite::Peer => peer::run(threads)?,
+        Suite::Text => text::run(threads, &out)?,
     }
     Ok(0)
 }

@@ -22,14 +22,8 @@ fn parse_name(name: &str) -> Option<(String, usize)> {
     (hex && name.ends_with(".pt")).then(|| (sha.to_ascii_lowercase(), len))
 }
 
-pub fn convert(dir: &Path, out: &Path, config: Option<&Path>) -> Result<()> {
-    let fit = match config {
-        Some(p) => {
-            let cfg = wam_runtime::PipelineConfig::load(p)?;
-            Some((cfg.hub.text_len as usize, cfg.hub.model.text_dim))
-        }
-        None => None,
-    };
+/// The `*.pt` files of a prompt cache directory, sorted by name; an error where there is none.
+pub fn cache_files(dir: &Path) -> Result<Vec<std::path::PathBuf>> {
     let mut files: Vec<_> = std::fs::read_dir(dir)
         .with_context(|| format!("cannot read {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -42,6 +36,18 @@ pub fn convert(dir: &Path, out: &Path, config: Option<&Path>) -> Result<()> {
             dir.display()
         );
     }
+    Ok(files)
+}
+
+pub fn convert(dir: &Path, out: &Path, config: Option<&Path>) -> Result<()> {
+    let fit = match config {
+        Some(p) => {
+            let cfg = wam_runtime::PipelineConfig::load(p)?;
+            Some((cfg.hub.text_len as usize, cfg.hub.model.text_dim))
+        }
+        None => None,
+    };
+    let files = cache_files(dir)?;
     let mut tensors: Vec<(String, RawTensor<'static>)> = Vec::new();
     let mut width = None;
     let mut zeroed = 0usize;
