@@ -1,14 +1,14 @@
 //! The hub's KV sources behind one call: fill a loaned sample from a frame.
 
-use crate::prompts::{sha_hex, PromptBook, PromptError};
+use crate::prompt_cache::{Prompts, UsedPrompt};
+use crate::prompts::{PromptBook, PromptError};
 use crate::synthetic::synthetic_kv;
 use models::vae::VaeEncoder;
-use models::wan::{HubError, PromptContext, WanHub};
+use models::wan::{HubError, WanHub};
 use shm_types::abi::bytes_as_f32;
 use shm_types::FrameEncoding;
 use shm_types::FrameHeader;
 use shm_types::{KvDtype, KvValuesMut};
-use std::collections::VecDeque;
 use std::mem::MaybeUninit;
 use wam_runtime::normalizer::{DatasetStats, Normalizer};
 
@@ -42,13 +42,11 @@ pub enum KvEngine {
     Model(Box<ModelEngine>),
 }
 
-/// The model with its prompt book and the contexts of recent prompts.
+/// The model with its prompts and, for RGB8 frames, its VAE.
 pub struct ModelEngine {
     pub hub: WanHub,
-    pub book: PromptBook,
-    /// The contexts of the `capacity` most recently used prompts, the most recent last.
-    cache: VecDeque<PromptContext>,
-    capacity: usize,
+    /// The contexts of recent prompts and where they come from.
+    pub prompts: Prompts,
     /// The VAE encoder and the latent it writes (sized once), when frames are RGB8.
     pub vae: Option<(VaeEncoder, Vec<f32>)>,
     /// With `[hub] stats`: the state's normalizer and the normalized state (sized once).
@@ -58,12 +56,9 @@ pub struct ModelEngine {
 impl ModelEngine {
     /// `prompt_cache`: how many prompts' contexts stay cached (`hub.prompt_cache`, at least 1).
     pub fn new(hub: WanHub, book: PromptBook, prompt_cache: usize) -> Self {
-        let capacity = prompt_cache.max(1);
         Self {
             hub,
-            book,
-            cache: VecDeque::with_capacity(capacity),
-            capacity,
+            prompts: Prompts::new(book, prompt_cache),
             vae: None,
             state_norm: None,
         }
@@ -71,44 +66,17 @@ impl ModelEngine {
 
     /// The sha256 of every cached prompt, least recently used first.
     pub fn cached_prompts(&self) -> impl Iterator<Item = &[u8; 32]> {
-        self.cache.iter().map(|c| &c.sha256)
+        self.prompts.cached()
     }
 }
 
-/// The cached context of a prompt, computing (and caching) it on first use.
-/// A hit moves the prompt to the back (most recently used); a miss evicts the front when full.
-fn context<'c>(
-    hub: &WanHub,
-    book: &PromptBook,
-    cache: &'c mut VecDeque<PromptContext>,
-    capacity: usize,
-    frame: &FrameHeader,
-) -> Result<&'c mut PromptContext, EngineError> {
-    let sha = frame.prompt_sha256;
-    if let Some(i) = cache.iter().position(|c| c.sha256 == sha) {
-        // Rotating the deque moves no context's buffers: nothing is allocated on a hit.
-        if let Some(hit) = cache.remove(i) {
-            cache.push_back(hit);
-        }
-        return Ok(cache.back_mut().expect("just pushed"));
-    }
-    let rows = book.embedding(frame.prompt_text(), &sha)?;
-    let ctx = hub.prepare_prompt(sha, rows)?;
-    tracing::info!(
-        prompt = frame.prompt_text(),
-        sha256 = sha_hex(&sha),
-        "cached a new prompt context{}",
-        if book.is_derived() {
-            " (embedding derived from the prompt's hash: no prompts file)"
-        } else {
-            ""
-        }
-    );
-    if cache.len() >= capacity {
-        cache.pop_front();
-    }
-    cache.push_back(ctx);
-    Ok(cache.back_mut().expect("just pushed"))
+/// What filling one sample did beside writing it.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Filled {
+    /// When the VAE finished encoding an RGB8 frame (the `hub.vae` | `hub.dit` split).
+    pub vae_done: Option<u64>,
+    /// The prompt the model computed with (none for the synthetic source).
+    pub prompt: Option<UsedPrompt>,
 }
 
 impl KvEngine {
@@ -128,8 +96,7 @@ impl KvEngine {
     }
 
     /// Fills the sample's storage words `out` with `values` values of `dtype` for `frame`. On
-    /// `Ok`, every value has been written; the value returned is when the VAE finished encoding
-    /// an RGB8 frame (the `hub.vae` | `hub.dit` split).
+    /// `Ok`, every value has been written.
     pub fn fill(
         &mut self,
         frame: &FrameHeader,
@@ -137,7 +104,7 @@ impl KvEngine {
         out: &mut [MaybeUninit<f32>],
         dtype: KvDtype,
         values: usize,
-    ) -> Result<Option<u64>, EngineError> {
+    ) -> Result<Filled, EngineError> {
         // SAFETY: `out` lies in an iceoryx2 shared-memory segment: memory the OS handed out
         // zero-filled and that only ever holds f32 storage words, so every word is initialized
         // (any bit pattern is a valid f32 and, as two halves, two valid u16s). Both sources write
@@ -153,7 +120,7 @@ impl KvEngine {
             Self::Synthetic => {
                 let mut kv = kv;
                 kv.fill_with(synthetic_kv(frame.seq));
-                Ok(None)
+                Ok(Filled::default())
             }
             // On the pool: the model's parallel splits are then forks on a worker.
             Self::Model(m) => kernels::on_pool(|| fill_model(m, frame, payload, kv)),
@@ -162,19 +129,17 @@ impl KvEngine {
 }
 
 /// [`KvEngine::fill`] for the model source.
-fn fill_model(
+pub(crate) fn fill_model(
     m: &mut ModelEngine,
     frame: &FrameHeader,
     payload: &[u8],
     kv: KvValuesMut<'_>,
-) -> Result<Option<u64>, EngineError> {
+) -> Result<Filled, EngineError> {
     let seq = frame.seq;
     let mut vae_done = None;
     let ModelEngine {
         hub,
-        book,
-        cache,
-        capacity,
+        prompts,
         vae,
         state_norm,
     } = m;
@@ -198,9 +163,12 @@ fn fill_model(
         }
         None => frame.proprio(),
     };
-    let ctx = context(hub, book, cache, *capacity, frame)?;
+    let (ctx, used) = prompts.select(hub, frame)?;
     hub.forward(latent, proprio, ctx, kv)?;
-    Ok(vae_done)
+    Ok(Filled {
+        vae_done,
+        prompt: Some(used),
+    })
 }
 
 /// Loading the model source failed.
@@ -306,9 +274,19 @@ mod tests {
             h.proprio_len = 3;
             h
         };
+        let mut numbers = Vec::new();
         for prompt in ["a", "b", "a", "c"] {
-            fill_model(&mut m, &frame(prompt), bytes, KvValuesMut::F32(&mut kv)).unwrap();
+            let filled =
+                fill_model(&mut m, &frame(prompt), bytes, KvValuesMut::F32(&mut kv)).unwrap();
+            let used = filled
+                .prompt
+                .expect("the model source computes with a prompt");
+            assert_eq!(used.sha256, frame(prompt).prompt_sha256);
+            assert!(!used.pending);
+            numbers.push(used.seq);
         }
+        // Numbered as their contexts became ready; a hit keeps its number.
+        assert_eq!(numbers, vec![1, 2, 1, 3]);
         let (a, c) = (frame("a").prompt_sha256, frame("c").prompt_sha256);
         let cached: Vec<[u8; 32]> = m.cached_prompts().copied().collect();
         assert_eq!(cached, vec![a, c], "b was the least recently used");

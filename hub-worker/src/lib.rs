@@ -7,14 +7,17 @@
 //! §5.6). Both models live in `models`, their configs (`[hub.model]`, `[hub.vae]`) in `model-config`.
 //!
 //! The processes: [`serve`] (`hub-worker serve`, the pipeline's hub: [`receive`] and
-//! [`handoff`] take its frames, [`frame`] checks them, [`engine`] fills their KV) and [`once`]
+//! [`handoff`] take its frames, [`frame`] checks them, [`engine`] fills their KV with the prompt
+//! [`prompt_cache`] picks, asking the text encoder through [`text`] for new ones) and [`once`]
 //! (`hub-worker once`, one observation file in, one KV file out).
 
 pub mod engine;
 pub mod frame;
 pub mod handoff;
 pub mod once;
+pub mod prompt_cache;
 pub mod prompts;
 pub mod receive;
 pub mod serve;
 pub mod synthetic;
+pub mod text;

@@ -11,13 +11,31 @@ pub enum PromptError {
     /// The prompts file cannot be read.
     #[error(transparent)]
     File(#[from] WeightError),
-    /// The prompts file has no embedding for the frame's prompt.
-    #[error("unknown prompt {prompt:?} (sha256 {sha}): {file} has no tensor of that name; encode its task with the pipeline's [text_encoder] (`wamctl prompt encode \"TASK\" --config P --out DIR`, then `wamctl convert prompts` over the cache {file} was made from), add its embedding (a [L_t, text_dim] tensor named by the hex sha256), or send a known prompt")]
+    /// The prompts file has no embedding for the frame's prompt, and the pipeline has no
+    /// `[text_encoder]` to encode it.
+    #[error("unknown prompt {prompt:?} (sha256 {sha}): {file} has no tensor of that name, and the pipeline has no [text_encoder] to encode it; add a [text_encoder] table (the hub then encodes new tasks while it runs), encode the task offline (`wamctl prompt encode \"TASK\" --config P --out DIR`, then `wamctl convert prompts` over the cache {file} was made from), or send a known prompt")]
     Unknown {
         prompt: String,
         sha: String,
         file: PathBuf,
     },
+    /// The text encoder refused the frame's prompt.
+    #[error("prompt {prompt:?} (sha256 {sha}): the text encoder refused it: {message}")]
+    Refused {
+        prompt: String,
+        sha: String,
+        message: String,
+    },
+    /// The hub has no prompt yet, and the text encoder did not answer in time.
+    #[error("prompt {prompt:?} (sha256 {sha}): no answer from the text encoder within {waited_s} s, and no earlier prompt to go on with (see logs/text-encoder.log)")]
+    NotReady {
+        prompt: String,
+        sha: String,
+        waited_s: f64,
+    },
+    /// A frame without a prompt, where prompts are encoded from their text.
+    #[error("the frame carries no prompt: send its task (`[producer] task`, `WamClient.send(..., task=...)`)")]
+    Empty,
     /// An embedding of the wrong shape for the hub's text context.
     #[error("prompt embedding {sha} in {file} has shape {found:?}; expected [L_t <= {text_len}, {text_dim}]")]
     Shape {
@@ -58,6 +76,13 @@ impl PromptBook {
 
     pub fn is_derived(&self) -> bool {
         self.file.is_none()
+    }
+
+    /// Whether the prompts file holds an embedding named by `sha`.
+    pub fn has(&self, sha: &[u8; 32]) -> bool {
+        self.file
+            .as_ref()
+            .is_some_and(|(_, f)| f.shape(&sha_hex(sha)).is_some())
     }
 
     /// The `[text_len, text_dim]` rows of a prompt; shorter embeddings are padded with zero rows

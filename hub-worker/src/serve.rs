@@ -3,15 +3,17 @@
 //! receive thread ([`crate::receive`]), then for every frame taken check it, fill a loaned KV
 //! sample from it, stamp and publish it (a refused frame flagged), and count and time it.
 
-use crate::engine::{load_model, KvEngine, LoadError};
+use crate::engine::{load_model, Filled, KvEngine, LoadError};
 use crate::frame::FrameSpec;
 use crate::handoff::FrameWait;
+use crate::prompt_cache::{Online, UsedPrompt};
 use crate::receive::{receive_frames, Frame, FrameSubscriber, Handoff, HubFrames, Receiving};
+use crate::text::TextEncoderLink;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::LoanError;
-use shm_types::abi::FRAME_REJECTED;
+use shm_types::abi::{FRAME_PROMPT_PENDING, FRAME_REJECTED};
 use shm_types::qos::{self, ChannelError, ChannelQos, Ipc};
 use shm_types::{FrameHeader, KvDtype, KvHeader, KvLayout, KvShape};
 use std::path::{Path, PathBuf};
@@ -77,7 +79,7 @@ pub fn serve(args: &ServeArgs) -> Result<(), ServeError> {
     let _ = rayon::ThreadPoolBuilder::new()
         .num_threads(threads.max(1))
         .build_global();
-    let engine = load_engine(cfg, &args.config, threads)?;
+    let mut engine = load_engine(cfg, &args.config, threads)?;
     let kv = KvOut::new(shape, cfg.pipeline.kv_dtype)?;
     let spec = FrameSpec {
         latent: cfg.latent_shape(),
@@ -105,9 +107,16 @@ pub fn serve(args: &ServeArgs) -> Result<(), ServeError> {
     )?;
     let kv_notifier = qos::notifier(node, &names.kv())?;
 
+    let online = attach_text_encoder(&mut engine, &worker)?;
     let mut tm = Telemetry::new(Some(&worker.run_dir), "hub")?;
     let same_clock = cfg.producer_host() == cfg.hub_host();
-    let hops = HubHops::new(&mut tm.hops, same_clock, spec.image.is_some());
+    let mut hops = HubHops::new(&mut tm.hops, same_clock, spec.image.is_some());
+    if online {
+        hops.text_ready = Some(tm.hops.hop("text.ready"));
+        for c in PROMPT_COUNTERS {
+            tm.stats.counters.insert(c.into(), 0);
+        }
+    }
     tracing::info!(
         namespace = names.namespace(),
         delivery = delivery.name(),
@@ -141,6 +150,41 @@ pub fn compute_threads(cfg: &PipelineConfig, cores: Option<&[usize]>) -> usize {
             .or(cfg.hub.cores.as_deref())
             .map_or_else(|| process::available_cores().len(), <[usize]>::len)
     })
+}
+
+/// The counters of a hub with `[text_encoder]` (`ProcessStats::counters`).
+const PROMPT_COUNTERS: [&str; 3] = ["prompt.encoded", "prompt.refused", "prompt.previous"];
+
+/// With `[text_encoder]` and the model source: opens the text encoder's channels and asks for
+/// the producer's prompt at once (unless the prompts file has it), so that the first frame
+/// finds it ready or nearly. Returns whether prompts are encoded online.
+fn attach_text_encoder(engine: &mut KvEngine, worker: &Worker) -> Result<bool, ServeError> {
+    let (KvEngine::Model(m), Some(te)) = (engine, &worker.cfg.text_encoder) else {
+        return Ok(false);
+    };
+    let link = TextEncoderLink::open(
+        &worker.node,
+        &worker.names,
+        te.model.text_len,
+        worker.cfg.hub.model.text_dim,
+        worker.stop.shared(),
+    )?;
+    let first_wait = Duration::from_secs_f64(worker.cfg.pipeline.ready_timeout_s);
+    let mut online = Online::new(link, first_wait);
+    let cfg = &worker.cfg;
+    if !cfg.producer.external {
+        let prompt = cfg.producer.prompt();
+        if !m
+            .prompts
+            .book()
+            .has(&shm_types::abi::prompt_sha256(&prompt))
+        {
+            online.request_text(&prompt);
+        }
+    }
+    tracing::info!("prompts: tasks not in the cache are encoded by the text-encoder process ([text_encoder]); frames go on with the previous prompt meanwhile");
+    m.prompts.online = Some(online);
+    Ok(true)
 }
 
 /// The KV source `[hub] source` names; `config`: the pipeline file, for the error.
@@ -201,9 +245,17 @@ struct Taken {
 }
 
 /// Stamps the KV header `out` of the frame `taken` (all but `t_kv_publish_ns`): the cache's
-/// shape and dtype, the frame's ids and stamps, the hub's own, and `FRAME_REJECTED` where the
+/// shape and dtype, the frame's ids and stamps, the hub's own, the prompt it was computed with
+/// (`FRAME_PROMPT_PENDING` where that is the previous frame's), and `FRAME_REJECTED` where the
 /// frame was refused.
-fn stamp(out: &mut KvHeader, kv: &KvOut, taken: &Taken, kv_seq: u64, source: u32, refused: bool) {
+fn stamp(
+    out: &mut KvHeader,
+    kv: &KvOut,
+    taken: &Taken,
+    (kv_seq, source): (u64, u32),
+    prompt: Option<UsedPrompt>,
+    refused: bool,
+) {
     let h = &taken.header;
     out.write_shape(&kv.shape, kv.dtype);
     out.seq = h.seq;
@@ -216,6 +268,14 @@ fn stamp(out: &mut KvHeader, kv: &KvOut, taken: &Taken, kv_seq: u64, source: u32
     out.kv_source = source;
     out.frame_flags = if refused { FRAME_REJECTED } else { 0 };
     out.prompt_sha256 = h.prompt_sha256;
+    out.prompt_seq = 0;
+    if let (Some(p), false) = (prompt, refused) {
+        out.prompt_sha256 = p.sha256;
+        out.prompt_seq = p.seq;
+        if p.pending {
+            out.frame_flags |= FRAME_PROMPT_PENDING;
+        }
+    }
 }
 
 /// The hub's hops.
@@ -229,6 +289,8 @@ struct HubHops {
     /// With the VAE, `hub.compute` splits into `hub.vae` (encode) and `hub.dit` (the
     /// transformer).
     vae: Option<(HopId, HopId)>,
+    /// With `[text_encoder]`: a prompt asked for → its context ready in the hub.
+    text_ready: Option<HopId>,
 }
 
 impl HubHops {
@@ -238,6 +300,7 @@ impl HubHops {
             queue: hops.hop("hub.queue"),
             compute: hops.hop("hub.compute"),
             vae: vae.then(|| (hops.hop("hub.vae"), hops.hop("hub.dit"))),
+            text_ready: None,
         }
     }
 }
@@ -460,7 +523,7 @@ impl Hub {
             .kv_pub
             .loan_slice_uninit(self.kv.words)
             .map_err(ServeError::Loan)?;
-        let mut vae_done = None;
+        let mut filled = Filled::default();
         let refusal = match verdict {
             Err(e) => Some(e.to_string()),
             Ok(()) => match self.engine.fill(
@@ -470,13 +533,15 @@ impl Hub {
                 self.kv.dtype,
                 self.kv.layout.total_len(),
             ) {
-                Ok(t) => {
-                    vae_done = t;
+                Ok(f) => {
+                    filled = f;
                     None
                 }
                 Err(e) => Some(e.to_string()),
             },
         };
+        self.count_prompts();
+        let vae_done = filled.vae_done;
         drop(frame);
         // SAFETY: either `fill` returned Ok and wrote every element, or the sample is flagged
         // FRAME_REJECTED and no head reads its payload (which lies in shared memory the OS
@@ -491,7 +556,14 @@ impl Hub {
         // flagged output instead of silence.
         let out: &mut KvHeader = sample.user_header_mut();
         let (kv_seq, source) = (self.counts.kv_seq, self.engine.source_id());
-        stamp(out, &self.kv, &taken, kv_seq, source, refusal.is_some());
+        stamp(
+            out,
+            &self.kv,
+            &taken,
+            (kv_seq, source),
+            filled.prompt,
+            refusal.is_some(),
+        );
         let t_publish = monotonic_ns();
         out.t_kv_publish_ns = t_publish;
         match sample.send() {
@@ -506,6 +578,31 @@ impl Hub {
             Err(e) => tracing::warn!(seq = h.seq, "publishing KV failed: {e:?}"),
         }
         Ok(())
+    }
+
+    /// With `[text_encoder]`: the prompt counters, and the prompts made ready since the last
+    /// frame as `text.ready`.
+    fn count_prompts(&mut self) {
+        let KvEngine::Model(m) = &mut self.engine else {
+            return;
+        };
+        let Some(online) = m.prompts.online.as_mut() else {
+            return;
+        };
+        let c = online.counts;
+        for (name, value) in PROMPT_COUNTERS
+            .iter()
+            .zip([c.encoded, c.refused, c.previous])
+        {
+            if let Some(slot) = self.tm.stats.counters.get_mut(*name) {
+                *slot = value;
+            }
+        }
+        if let Some(hop) = self.counts.hops.text_ready {
+            for (from, to) in online.ready.drain(..) {
+                self.tm.hops.record_span(hop, from, to);
+            }
+        }
     }
 
     /// Writes the counters with the run's error, and says what was counted.
@@ -630,7 +727,7 @@ mod tests {
         let mut t = taken(3);
         t.header.set_prompt("open the drawer");
         let mut out = KvHeader::default();
-        stamp(&mut out, &kv, &t, 11, 1, false);
+        stamp(&mut out, &kv, &t, (11, 1), None, false);
         assert_eq!((out.seq, out.kv_seq, out.frame_id), (3, 11, 10));
         assert_eq!(out.t_intended_ns, t.header.t_intended_ns);
         assert_eq!(out.t_frame_publish_ns, t.header.t_publish_ns);
@@ -642,8 +739,25 @@ mod tests {
         assert_eq!(out.prompt_sha256, t.header.prompt_sha256);
         assert_eq!(out.dtype, KvDtype::Bf16 as u32);
         assert_eq!(out.payload_len as usize, kv.layout.total_len());
-        stamp(&mut out, &kv, &t, 12, 0, true);
+        assert_eq!(out.prompt_seq, 0);
+        // Computed with the previous frame's prompt: that one is named, and flagged.
+        let previous = UsedPrompt {
+            seq: 4,
+            sha256: [7; 32],
+            pending: true,
+        };
+        stamp(&mut out, &kv, &t, (12, 1), Some(previous), false);
+        assert_eq!((out.prompt_seq, out.prompt_sha256), (4, [7; 32]));
+        assert_eq!(out.frame_flags, FRAME_PROMPT_PENDING);
+        let own = UsedPrompt {
+            pending: false,
+            ..previous
+        };
+        stamp(&mut out, &kv, &t, (12, 1), Some(own), false);
+        assert_eq!(out.frame_flags, 0);
+        stamp(&mut out, &kv, &t, (12, 0), Some(own), true);
         assert_eq!(out.frame_flags, FRAME_REJECTED);
+        assert_eq!(out.prompt_seq, 0);
     }
 
     /// The limit is in storage words: a cache just over it in f32 fits it in bf16.

@@ -8,11 +8,13 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Bumped whenever a header's layout or meaning changes. Readers refuse other versions.
-pub const ABI_VERSION: u32 = 3;
+pub const ABI_VERSION: u32 = 4;
 /// Proprio values a frame header can carry (LIBERO uses 8, RoboTwin 14).
 pub const MAX_PROPRIO: usize = 32;
-/// Prompt text bytes a frame header carries beside the prompt's sha256.
-pub const PROMPT_TEXT_MAX: usize = 255;
+/// Prompt text bytes a frame header carries beside the prompt's sha256: room for the 128 UMT5
+/// tokens Fast-WAM keeps of a prompt (about 4 to 6 bytes a token in English), so that the hub's
+/// text encoder gets the whole of what it encodes (`text_encoder::online`).
+pub const PROMPT_TEXT_MAX: usize = 1023;
 
 /// How the bytes of a frame payload are to be read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -70,7 +72,7 @@ pub struct FrameHeader {
     pub prompt_len: u32,
     /// 1 when the prompt was longer than [`PROMPT_TEXT_MAX`] bytes and the text is cut.
     pub prompt_truncated: u32,
-    /// The prompt's first bytes, UTF-8; the 256th byte is always 0.
+    /// The prompt's first bytes, UTF-8; the last byte is always 0.
     pub prompt_text: [u8; PROMPT_TEXT_MAX + 1],
 }
 
@@ -178,14 +180,21 @@ pub struct KvHeader {
     pub text_dim: u32,
     /// 0 = synthetic pattern, 1 = the Wan2.2 model.
     pub kv_source: u32,
-    /// Bit 0: the frame was rejected and this KV must not be used (outputs are flagged).
+    /// Bit 0 ([`FRAME_REJECTED`]): the frame was rejected and this KV must not be used (outputs
+    /// are flagged). Bit 1 ([`FRAME_PROMPT_PENDING`]): the frame's own prompt was not encoded
+    /// yet; this KV used the previous one.
     pub frame_flags: u32,
+    /// The sha256 of the prompt this KV was computed with (the frame's own, unless
+    /// [`FRAME_PROMPT_PENDING`]).
     pub prompt_sha256: [u8; 32],
     /// The payload's optional sections, as bits: [`KV_SECTION_RAW_KEYS`].
     pub sections: u32,
     /// Number of values (of `dtype`) in the payload; the sample holds
     /// [`crate::KvDtype::words`] of them as `[f32]` storage words.
     pub payload_len: u64,
+    /// The number of the prompt this KV was computed with: the hub numbers its prompts 1, 2, ...
+    /// in the order their contexts became ready in this hub start (0: none, a refused frame).
+    pub prompt_seq: u64,
 }
 
 /// `KvHeader::sections` bit: after the context section the payload holds every layer's keys
@@ -196,6 +205,10 @@ pub const KV_SECTION_RAW_KEYS: u32 = 1;
 /// `KvHeader::frame_flags` bit: the frame was refused; the payload must not be read, and every
 /// head answers with an [`OutputStatus::InputRejected`] output.
 pub const FRAME_REJECTED: u32 = 1;
+
+/// `KvHeader::frame_flags` bit: the frame's prompt is being encoded (`[text_encoder]`), and the
+/// hub went on with the prompt of its previous frame (`prompt_sha256`, `prompt_seq` say which).
+pub const FRAME_PROMPT_PENDING: u32 = 2;
 
 /// What a head says about one output.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -253,9 +266,12 @@ pub struct HeadOutputHeader {
     /// Output shape, `ndim` entries used.
     pub shape: [u32; 4],
     pub ndim: u32,
-    pub reserved: u32,
+    /// The KV's `frame_flags` ([`FRAME_REJECTED`], [`FRAME_PROMPT_PENDING`]).
+    pub kv_flags: u32,
     /// Number of f32 values in the payload.
     pub payload_len: u64,
+    /// The KV's `prompt_seq`: which of the hub's prompts this output was computed with.
+    pub prompt_seq: u64,
 }
 
 impl HeadOutputHeader {
@@ -354,6 +370,7 @@ pub fn layouts() -> Vec<StructLayout> {
                 prompt_sha256,
                 sections,
                 payload_len,
+                prompt_seq,
             ]
         ),
         layout!(
@@ -376,8 +393,9 @@ pub fn layouts() -> Vec<StructLayout> {
                 kv_bytes_read,
                 shape,
                 ndim,
-                reserved,
+                kv_flags,
                 payload_len,
+                prompt_seq,
             ]
         ),
     ]
@@ -432,7 +450,7 @@ mod tests {
 
     #[test]
     fn frame_header_layout_is_pinned() {
-        assert_eq!(size_of::<FrameHeader>(), 496);
+        assert_eq!(size_of::<FrameHeader>(), 1264);
         assert_eq!(align_of::<FrameHeader>(), 8);
         assert_eq!(offset_of!(FrameHeader, seq), 8);
         assert_eq!(offset_of!(FrameHeader, t_intended_ns), 24);
@@ -450,7 +468,7 @@ mod tests {
 
     #[test]
     fn kv_header_layout_is_pinned() {
-        assert_eq!(size_of::<KvHeader>(), 192);
+        assert_eq!(size_of::<KvHeader>(), 200);
         assert_eq!(align_of::<KvHeader>(), 8);
         assert_eq!(offset_of!(KvHeader, seq), 8);
         assert_eq!(offset_of!(KvHeader, kv_seq), 16);
@@ -466,18 +484,21 @@ mod tests {
         assert_eq!(offset_of!(KvHeader, frame_flags), 144);
         assert_eq!(offset_of!(KvHeader, prompt_sha256), 148);
         assert_eq!(offset_of!(KvHeader, payload_len), 184);
+        assert_eq!(offset_of!(KvHeader, prompt_seq), 192);
     }
 
     #[test]
     fn head_output_header_layout_is_pinned() {
-        assert_eq!(size_of::<HeadOutputHeader>(), 136);
+        assert_eq!(size_of::<HeadOutputHeader>(), 144);
         assert_eq!(align_of::<HeadOutputHeader>(), 8);
         assert_eq!(offset_of!(HeadOutputHeader, out_seq), 16);
         assert_eq!(offset_of!(HeadOutputHeader, t_head_publish_ns), 80);
         assert_eq!(offset_of!(HeadOutputHeader, hub_fingerprint), 88);
         assert_eq!(offset_of!(HeadOutputHeader, kv_bytes_read), 96);
         assert_eq!(offset_of!(HeadOutputHeader, shape), 104);
+        assert_eq!(offset_of!(HeadOutputHeader, kv_flags), 124);
         assert_eq!(offset_of!(HeadOutputHeader, payload_len), 128);
+        assert_eq!(offset_of!(HeadOutputHeader, prompt_seq), 136);
     }
 
     #[test]
@@ -532,11 +553,11 @@ mod tests {
             h.prompt_sha256_hex(),
             "5fa570536d60e4cc8315878710eb151720910ba165eda3ac2d8ef985df7ed2c3"
         );
-        let long = "é".repeat(200); // 400 bytes, 2 bytes per char
+        let long = "é".repeat(600); // 1200 bytes, 2 bytes per char
         h.set_prompt(&long);
-        assert_eq!(h.prompt_len, 254);
+        assert_eq!(h.prompt_len, 1022);
         assert_eq!(h.prompt_truncated, 1);
-        assert_eq!(h.prompt_text(), "é".repeat(127));
+        assert_eq!(h.prompt_text(), "é".repeat(511));
     }
 
     #[test]

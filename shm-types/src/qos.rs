@@ -127,6 +127,17 @@ impl ChannelQos {
         Self::new(delivery, 1)
     }
 
+    /// The text encoder's channels, both ways (`<ns>/text/requests`, `<ns>/text/embeddings`):
+    /// one reader, four queued, the oldest given up when full. Nobody ever waits on them: the
+    /// hub sends what is still pending again once a second, and goes on with its previous
+    /// prompt meanwhile.
+    pub fn text() -> Self {
+        Self {
+            buffer: 4,
+            ..Self::new(Delivery::Latest, 1)
+        }
+    }
+
     /// The same channel with one more reader: `wamctl run --record` creates every channel this
     /// way before any process starts, so its recorder takes no process's reader slot (an opener
     /// asking for fewer readers than the service has is accepted).

@@ -6,6 +6,8 @@
 //! | `<ns>/kv` | [`crate::KvHeader`] + `[f32]` |
 //! | `<ns>/heads/<name>/out` | [`crate::HeadOutputHeader`] + `[f32]` |
 //! | `<ns>/heads/<name>/docked` | [`crate::KvHeader`] + `[f32]`: a head's fused K̃, Ṽ (`dock_at = "hub"`) |
+//! | `<ns>/text/requests` | [`crate::prompt::PromptRequest`] + `[u8]`: hub → text encoder |
+//! | `<ns>/text/embeddings` | [`crate::prompt::PromptEmbeddingHeader`] + `[f32]`: text encoder → hub |
 //! | `<ns>/hub/receive` | an event only: the hub's threads among themselves |
 //!
 //! Each has an event service of the same name plus `/ready` for wake-ups.
@@ -89,6 +91,16 @@ impl ServiceNames {
     /// (its event service `<ns>/pipeline/ready` is what a client waits for).
     pub fn external_ready(&self) -> String {
         format!("{}/pipeline", self.ns)
+    }
+
+    /// Prompts the hub asks the text encoder for (`[text_encoder]`).
+    pub fn text_requests(&self) -> String {
+        format!("{}/text/requests", self.ns)
+    }
+
+    /// The text encoder's answers: one prompt's text context each.
+    pub fn text_embeddings(&self) -> String {
+        format!("{}/text/embeddings", self.ns)
     }
 
     /// The hub's own: its compute thread pulls its receive thread out of its wait on the

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use std::time::{SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// The repository's root (where `configs/` and `clients/` are).
 pub fn repo_root() -> PathBuf {
@@ -22,7 +22,13 @@ pub fn bin_dir() -> PathBuf {
         .and_then(Path::parent)
         .expect("target dir")
         .to_path_buf();
-    for b in ["wamctl", "hub-worker", "head-worker", "producer"] {
+    for b in [
+        "wamctl",
+        "hub-worker",
+        "head-worker",
+        "producer",
+        "text-encoder",
+    ] {
         assert!(
             dir.join(b).exists(),
             "{} is missing: run the tests with `cargo test --workspace` (which builds every binary) \
@@ -88,6 +94,22 @@ impl Scratch {
         serde_json::from_str(&text).expect("summary.json parses")
     }
 
+    /// Waits (up to 30 s) for `<run>/ready/<process>` and returns the pid written in it.
+    pub fn wait_ready(&self, process: &str) -> i32 {
+        let file = self.run_dir().join("ready").join(process);
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            if let Some(pid) = std::fs::read_to_string(&file)
+                .ok()
+                .and_then(|t| t.trim().parse().ok())
+            {
+                return pid;
+            }
+            assert!(Instant::now() < deadline, "{process} never became ready");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
     /// Every line of the producer's outputs file.
     pub fn outputs(&self, file: &str) -> Vec<serde_json::Value> {
         let p = self.run_dir().join(file);
@@ -130,6 +152,79 @@ pub fn remove_iox2_domains(prefixes: &[&str]) {
     remove_prefixed(Path::new("/tmp/iceoryx2"), prefixes);
 }
 
+/// SIGKILL to `pid`: a crash, as far as its supervisor can tell.
+pub fn kill9(pid: i32) {
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(pid),
+        nix::sys::signal::Signal::SIGKILL,
+    )
+    .expect("kill -9");
+}
+
+/// The Python that runs the client's scripts: `WAM_PYTHON`, else `.venv/bin/python` at the
+/// repository root, created where it is missing (`python3 -m venv .venv && .venv/bin/pip install
+/// -e clients/python`, as `.ci/run` does; that needs Python 3.9+ with venv, and PyPI for
+/// iceoryx2, numpy and Pillow).
+pub fn python() -> PathBuf {
+    if let Some(p) = std::env::var_os("WAM_PYTHON") {
+        return PathBuf::from(p);
+    }
+    // Prepared once per test binary (every test of it shares one process): a fresh clone gets
+    // the client's environment the first time its tests run, as `.ci/run` makes it.
+    static VENV: std::sync::OnceLock<Result<PathBuf, String>> = std::sync::OnceLock::new();
+    VENV.get_or_init(prepare_venv)
+        .clone()
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// `.venv/bin/python` at the repository root, with the client installed: created where it is
+/// missing, and installed again where a dependency is missing (a venv made before Pillow was one).
+fn prepare_venv() -> Result<PathBuf, String> {
+    let root = repo_root();
+    let venv = root.join(".venv/bin/python");
+    let installed = |py: &Path| {
+        Command::new(py)
+            .args(["-c", "import wam_client, iceoryx2, numpy, PIL"])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if venv.exists() && installed(&venv) {
+        return Ok(venv);
+    }
+    let run = |cmd: &mut Command, what: &str| -> Result<(), String> {
+        let out = cmd
+            .current_dir(&root)
+            .output()
+            .map_err(|e| format!("{what}: {e}"))?;
+        if out.status.success() {
+            Ok(())
+        } else {
+            Err(format!(
+                "{what} failed ({}); run `python3 -m venv .venv && .venv/bin/pip install -e clients/python` \
+                 at the repository root (or set WAM_PYTHON): {}",
+                out.status,
+                String::from_utf8_lossy(&out.stderr)
+            ))
+        }
+    };
+    if !venv.exists() {
+        run(
+            Command::new("python3").args(["-m", "venv", ".venv"]),
+            "python3 -m venv .venv",
+        )?;
+    }
+    run(
+        Command::new(&venv).args(["-m", "pip", "install", "--quiet", "-e", "clients/python"]),
+        "pip install -e clients/python",
+    )?;
+    Ok(venv)
+}
+
+/// A script of the Python client's tests (`clients/python/tests/NAME`).
+pub fn client_script(name: &str) -> PathBuf {
+    repo_root().join("clients/python/tests").join(name)
+}
+
 /// stdout and stderr of a finished command, for assertion messages.
 pub fn describe(out: &Output) -> String {
     format!(
@@ -137,6 +232,30 @@ pub fn describe(out: &Output) -> String {
         out.status,
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// A `[text_encoder]` table of the tiny UMT5 fixture (`tests/data/text`: dim 64, 3 layers, its
+/// tokenizer of 504 ids) with `weights` and an embedding of `vocab` rows, at f32.
+pub fn tiny_text_encoder(weights: &Path, vocab: usize) -> String {
+    format!(
+        r#"
+[text_encoder]
+vocab = {vocab}
+dim = 64
+dim_attn = 64
+dim_ffn = 160
+num_heads = 4
+num_layers = 3
+num_buckets = 32
+max_distance = 128
+text_len = 64
+weights = "{}"
+tokenizer = "{}"
+precision = "f32"
+"#,
+        weights.display(),
+        repo_root().join("tests/data/text").display()
     )
 }
 

@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::process::{Child, Output, Stdio};
 use std::time::{Duration, Instant};
-use wam_tests::{bin_dir, describe, tiny_pipeline, Scratch};
+use wam_tests::{bin_dir, describe, kill9, tiny_pipeline, Scratch};
 
 const TWO_HEADS: &str = "[heads.a]\nkind = \"checksum\"\n\n[heads.b]\nkind = \"checksum\"\n";
 
@@ -15,30 +15,6 @@ fn start(s: &Scratch, config: &Path) -> Child {
         .stderr(Stdio::piped())
         .spawn()
         .expect("start wamctl")
-}
-
-/// Waits for `<run>/ready/<process>` and returns the pid written in it.
-fn wait_ready(s: &Scratch, process: &str) -> i32 {
-    let file = s.run_dir().join("ready").join(process);
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Some(pid) = std::fs::read_to_string(&file)
-            .ok()
-            .and_then(|t| t.trim().parse().ok())
-        {
-            return pid;
-        }
-        assert!(Instant::now() < deadline, "{process} never became ready");
-        std::thread::sleep(Duration::from_millis(10));
-    }
-}
-
-fn kill9(pid: i32) {
-    nix::sys::signal::kill(
-        nix::unistd::Pid::from_raw(pid),
-        nix::sys::signal::Signal::SIGKILL,
-    )
-    .expect("kill -9");
 }
 
 fn finish(child: Child) -> Output {
@@ -75,9 +51,9 @@ fn a_killed_head_is_restarted_and_serves_again_while_the_other_loses_nothing() {
     );
     let config = s.config(&tiny_pipeline("lossless", 400, 100.0, &heads));
     let child = start(&s, &config);
-    wait_ready(&s, "producer");
+    s.wait_ready("producer");
     std::thread::sleep(Duration::from_millis(800));
-    kill9(wait_ready(&s, "head-b"));
+    kill9(s.wait_ready("head-b"));
     let out = finish(child);
     assert!(
         out.status.success(),
@@ -144,14 +120,14 @@ fn a_head_past_its_restart_limit_is_a_failure() {
     );
     let config = s.config(&tiny_pipeline("lossless", 300, 100.0, &heads));
     let child = start(&s, &config);
-    wait_ready(&s, "producer");
+    s.wait_ready("producer");
     std::thread::sleep(Duration::from_millis(300));
-    let first = wait_ready(&s, "head-b");
+    let first = s.wait_ready("head-b");
     kill9(first);
     // Wait for the restarted instance, then kill it too.
     let deadline = Instant::now() + Duration::from_secs(20);
     let second = loop {
-        let pid = wait_ready(&s, "head-b");
+        let pid = s.wait_ready("head-b");
         if pid != first {
             break pid;
         }
@@ -183,10 +159,10 @@ fn a_killed_hub_is_restarted_and_the_heads_wait_quietly_and_pick_it_up() {
     );
     let config = s.config(&text);
     let child = start(&s, &config);
-    wait_ready(&s, "producer");
+    s.wait_ready("producer");
     std::thread::sleep(Duration::from_millis(500));
-    let heads_before = (wait_ready(&s, "head-a"), wait_ready(&s, "head-b"));
-    kill9(wait_ready(&s, "hub"));
+    let heads_before = (s.wait_ready("head-a"), s.wait_ready("head-b"));
+    kill9(s.wait_ready("hub"));
     let out = finish(child);
     assert!(out.status.success(), "{}", describe(&out));
     let summary = s.summary();
@@ -213,7 +189,7 @@ fn a_killed_hub_is_restarted_and_the_heads_wait_quietly_and_pick_it_up() {
     assert!(!s.run_dir().join("stats/head-a.1.json").exists());
     assert_eq!(
         heads_before,
-        (wait_ready(&s, "head-a"), wait_ready(&s, "head-b")),
+        (s.wait_ready("head-a"), s.wait_ready("head-b")),
         "the heads kept their processes"
     );
     let hub_again = stats(&s, "hub.1");
@@ -235,7 +211,7 @@ fn a_head_stopped_on_request_starts_again_and_re_docks() {
     let s = Scratch::new("stop-start");
     let config = s.config(&tiny_pipeline("lossless", 600, 100.0, TWO_HEADS));
     let child = start(&s, &config);
-    wait_ready(&s, "producer");
+    s.wait_ready("producer");
     std::thread::sleep(Duration::from_millis(500));
     let wamctl = |op: &str| {
         std::process::Command::new(bin_dir().join("wamctl"))

@@ -9,39 +9,11 @@ use checkpoint::Checkpoint;
 use std::path::Path;
 use std::process::{Command, Output};
 use text_encoder::prompt::{prompt_sha256, PromptEncoder};
-use wam_tests::{bin_dir, describe, repo_root, Scratch};
+use wam_tests::{bin_dir, describe, repo_root, tiny_text_encoder, Scratch};
 
 fn pipeline(weights: &Path, vocab: usize) -> String {
-    let text = repo_root().join("tests/data/text");
-    format!(
-        r#"
-[hub]
-preset = "tiny"
-text_len = 64
-
-[hub.model]
-text_dim = 64
-
-[heads.sum]
-kind = "checksum"
-
-[text_encoder]
-vocab = {vocab}
-dim = 64
-dim_attn = 64
-dim_ffn = 160
-num_heads = 4
-num_layers = 3
-num_buckets = 32
-max_distance = 128
-text_len = 64
-weights = "{}"
-tokenizer = "{}"
-precision = "f32"
-"#,
-        weights.display(),
-        text.display()
-    )
+    let hub = "[hub]\npreset = \"tiny\"\ntext_len = 64\n\n[hub.model]\ntext_dim = 64\n\n[heads.sum]\nkind = \"checksum\"\n";
+    format!("{hub}{}", tiny_text_encoder(weights, vocab))
 }
 
 /// Writes a pipeline file of its own name into the scratch directory.
@@ -182,4 +154,39 @@ fn bad_prompt_input_is_a_clear_error() {
         describe(&out)
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("64 tokens of 64"));
+}
+
+/// A prompt longer than a frame carries (`PROMPT_TEXT_MAX` bytes) is encoded from the bytes it
+/// carries exactly as the whole prompt is (both cut to `text_len` tokens), and refused where
+/// those bytes give too few tokens to be sure.
+#[test]
+fn a_prompt_cut_by_the_frame_encodes_as_the_whole_one_or_is_refused() {
+    let s = Scratch::new("prompt-cut");
+    let weights = repo_root().join("tests/data/text/umt5_tiny_enc.safetensors");
+    let config = s.config(&pipeline(&weights, 512));
+    let cfg = wam_runtime::PipelineConfig::load(&config).unwrap();
+    let mut encoder = PromptEncoder::load(cfg.text_encoder.as_ref().unwrap()).unwrap();
+    let long = "put the bowl on the plate ".repeat(385)[..10_000].to_string();
+    let mut frame = shm_types::FrameHeader::default();
+    frame.set_prompt(&long);
+    assert_eq!(frame.prompt_truncated, 1);
+    let carried = frame.prompt_text().to_string();
+    assert_eq!(carried.len(), shm_types::PROMPT_TEXT_MAX);
+    let whole = encoder.embed(&long).unwrap();
+    let cut = encoder.embed_cut(&carried).unwrap();
+    assert!(whole.total_tokens > 64 && whole.tokens == 64);
+    assert_eq!(
+        cut.context, whole.context,
+        "the carried bytes give the whole prompt's context"
+    );
+    assert_eq!(cut.mask, whole.mask);
+    // 1023 bytes of one long word: no word boundary, nothing certain.
+    let e = encoder
+        .embed_cut(&"x".repeat(1023))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("1023 bytes") && e.contains("of the 64 tokens"),
+        "{e}"
+    );
 }

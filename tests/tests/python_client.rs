@@ -5,70 +5,10 @@
 //! it is missing (`python3 -m venv .venv && .venv/bin/pip install -e clients/python`, as
 //! `.ci/run` does; that needs Python 3.9+ with venv, and PyPI for iceoryx2, numpy and Pillow).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::Duration;
-use wam_tests::{bin_dir, describe, repo_root, Scratch};
-
-fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("WAM_PYTHON") {
-        return PathBuf::from(p);
-    }
-    // Prepared once per run of this file (every test of it shares one process): a fresh clone
-    // gets the client's environment the first time its tests run, as `.ci/run` makes it.
-    static VENV: std::sync::OnceLock<Result<PathBuf, String>> = std::sync::OnceLock::new();
-    VENV.get_or_init(prepare_venv)
-        .clone()
-        .unwrap_or_else(|e| panic!("{e}"))
-}
-
-/// `.venv/bin/python` at the repository root, with the client installed: created with
-/// `python3 -m venv .venv && .venv/bin/pip install -e clients/python` where it is missing, and
-/// installed again where a dependency is missing (a venv made before Pillow was one).
-fn prepare_venv() -> Result<PathBuf, String> {
-    let root = repo_root();
-    let venv = root.join(".venv/bin/python");
-    let installed = |py: &Path| {
-        Command::new(py)
-            .args(["-c", "import wam_client, iceoryx2, numpy, PIL"])
-            .output()
-            .is_ok_and(|o| o.status.success())
-    };
-    if venv.exists() && installed(&venv) {
-        return Ok(venv);
-    }
-    let run = |cmd: &mut Command, what: &str| -> Result<(), String> {
-        let out = cmd
-            .current_dir(&root)
-            .output()
-            .map_err(|e| format!("{what}: {e}"))?;
-        if out.status.success() {
-            Ok(())
-        } else {
-            Err(format!(
-                "{what} failed ({}); run `python3 -m venv .venv && .venv/bin/pip install -e clients/python` \
-                 at the repository root (or set WAM_PYTHON): {}",
-                out.status,
-                String::from_utf8_lossy(&out.stderr)
-            ))
-        }
-    };
-    if !venv.exists() {
-        run(
-            Command::new("python3").args(["-m", "venv", ".venv"]),
-            "python3 -m venv .venv",
-        )?;
-    }
-    run(
-        Command::new(&venv).args(["-m", "pip", "install", "--quiet", "-e", "clients/python"]),
-        "pip install -e clients/python",
-    )?;
-    Ok(venv)
-}
-
-fn script(name: &str) -> PathBuf {
-    repo_root().join("clients/python/tests").join(name)
-}
+use wam_tests::{bin_dir, client_script, describe, python, repo_root, Scratch};
 
 const PIPELINE: &str = r#"
 [pipeline]
@@ -99,7 +39,7 @@ kind = "checksum"
 
 fn drive(s: &Scratch) -> Command {
     let mut c = Command::new(python());
-    c.arg(script("drive_pipeline.py"))
+    c.arg(client_script("drive_pipeline.py"))
         .args([&s.ns, "20", "act", "sum"])
         .env("WAM_LATENT", "4,1,4,4")
         .stdout(Stdio::piped())
@@ -155,7 +95,7 @@ fn check_run(s: &Scratch, wamctl: Output, client: Output) {
 #[test]
 fn python_headers_match_shm_types() {
     let out = Command::new(python())
-        .arg(script("check_abi.py"))
+        .arg(client_script("check_abi.py"))
         .arg(bin_dir().join("wamctl"))
         .output()
         .expect("run python");
@@ -169,7 +109,7 @@ fn python_headers_match_shm_types() {
 #[test]
 fn python_embodiments_match_the_authors_evaluation() {
     let out = Command::new(python())
-        .arg(script("check_embodiments.py"))
+        .arg(client_script("check_embodiments.py"))
         .output()
         .expect("run python");
     assert!(out.status.success(), "{}", describe(&out));
@@ -273,7 +213,7 @@ fn a_python_client_reads_the_kv_cache_in_place_in_both_dtypes() {
         let config = s.config(&text);
         let mut client = Command::new(python());
         client
-            .arg(script("read_kv.py"))
+            .arg(client_script("read_kv.py"))
             .args([&s.ns, "20", dtype, "sum"])
             .args(raw.then_some("raw"))
             .stdout(Stdio::piped())
@@ -332,7 +272,7 @@ preset = "demo"
     ));
     let mut client = Command::new(python());
     client
-        .arg(script("drive_libero.py"))
+        .arg(client_script("drive_libero.py"))
         .args([&s.ns, "4", "act", "raw"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
@@ -414,7 +354,7 @@ fn the_producers_camera_frames_equal_the_python_clients() {
         std::fs::write(root.join(format!("{name}.rgb")), frames.concat()).expect("write frames");
     }
     let out = Command::new(python())
-        .arg(script("check_camera_frames.py"))
+        .arg(client_script("check_camera_frames.py"))
         .arg(&root)
         .output()
         .expect("run python");

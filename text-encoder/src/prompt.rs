@@ -38,6 +38,14 @@ pub enum PromptError {
     /// The cache file could not be written.
     #[error("{path}: {detail}")]
     Write { path: PathBuf, detail: String },
+    /// A prompt longer than a frame carries whose carried text is too short to give the tokens
+    /// the encoder keeps: its encoding would depend on the bytes that were cut.
+    #[error("the prompt is longer than the {carried} bytes a frame carries, and those bytes give only {tokens} of the {text_len} tokens kept: shorten the task, or encode it offline (`wamctl prompt encode`) into the hub's prompts")]
+    CutTooShort {
+        carried: usize,
+        tokens: usize,
+        text_len: usize,
+    },
 }
 
 /// A prompt's text context.
@@ -111,6 +119,35 @@ impl PromptEncoder {
             tokens: n,
             total_tokens: tokens.total,
         })
+    }
+}
+
+impl PromptEncoder {
+    /// The text context of a prompt of which only the first bytes `carried` are known (a frame
+    /// carries at most `PROMPT_TEXT_MAX` bytes of it). Exact where the words before the last
+    /// whitespace of `carried` already give more than `text_len` tokens: the tokenizer splits
+    /// words at whitespace before it tokenizes them, so those words' tokens are the whole
+    /// prompt's first tokens, and the cut to `text_len` keeps only them. Refused otherwise
+    /// ([`PromptError::CutTooShort`]). The embedding's `sha256` is that of `carried`; the
+    /// caller names it by the whole prompt's.
+    pub fn embed_cut(&mut self, carried: &str) -> Result<PromptEmbedding, PromptError> {
+        let words = carried
+            .rfind(char::is_whitespace)
+            .map_or("", |i| &carried[..i]);
+        let text_len = self.encoder.cfg.text_len;
+        let tokens = if words.trim().is_empty() {
+            0
+        } else {
+            self.tokenizer.encode(words)?.total
+        };
+        if tokens <= text_len {
+            return Err(PromptError::CutTooShort {
+                carried: carried.len(),
+                tokens,
+                text_len,
+            });
+        }
+        self.embed(words)
     }
 }
 

@@ -241,6 +241,11 @@ header_meta! {
             payload_len: u64, hub_fingerprint: u64, kv_bytes_read: u64, t_intended_ns: u64,
             t_frame_publish_ns: u64, t_hub_receive_ns: u64, t_hub_start_ns: u64,
             t_kv_publish_ns: u64, t_head_receive_ns: u64, t_head_publish_ns: u64,
+            /// The KV's flags and prompt number (recordings without them: 0).
+            #[serde(default)]
+            kv_flags: u32,
+            #[serde(default)]
+            prompt_seq: u64,
         }
         derived |h| {}
     }
@@ -259,6 +264,9 @@ header_meta! {
             sections: u32,
             payload_len: u64, t_intended_ns: u64, t_frame_publish_ns: u64,
             t_hub_receive_ns: u64, t_hub_start_ns: u64, t_kv_publish_ns: u64,
+            /// The hub's number of the prompt used (recordings without it: 0).
+            #[serde(default)]
+            prompt_seq: u64,
         }
         derived |h| {
             prompt_sha256: String = to_hex(&h.prompt_sha256),
@@ -500,6 +508,7 @@ mod tests {
             frame_flags: 26,
             sections: 27,
             payload_len: 28,
+            prompt_seq: 30,
             ..KvHeader::default()
         };
         h.prompt_sha256 = std::array::from_fn(|i| i as u8 + 29);
@@ -511,6 +520,8 @@ mod tests {
             seq: 1,
             out_seq: 2,
             t_head_publish_ns: 3,
+            kv_flags: 4,
+            prompt_seq: 5,
             ..HeadOutputHeader::default()
         };
         let mut copy = HeadOutputHeader::default();

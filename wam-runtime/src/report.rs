@@ -159,6 +159,18 @@ pub struct HeadSummary {
     pub host: Option<String>,
 }
 
+/// `summary.json` → `prompts`: the hub's prompts of a run with `[text_encoder]`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub struct PromptSummary {
+    /// Prompts the text encoder encoded for the hub.
+    pub encoded: u64,
+    /// Prompts the text encoder refused (each frame asking for one was refused).
+    pub refused: u64,
+    /// Frames (warm-up ones included) served on the previous prompt while their own was being
+    /// encoded (their KV and outputs are flagged `FRAME_PROMPT_PENDING`).
+    pub served_on_previous: u64,
+}
+
 /// `summary.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Summary {
@@ -177,6 +189,9 @@ pub struct Summary {
     pub failures: Vec<String>,
     #[serde(default)]
     pub shadows: Vec<ShadowComparison>,
+    /// With `[text_encoder]`: what the hub's prompts did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prompts: Option<PromptSummary>,
 }
 
 /// Building a report failed.
@@ -215,7 +230,15 @@ pub fn listing_order(heads: &[String]) -> Vec<String> {
         .iter()
         .position(|n| n == "hub.compute")
         .map_or(v.len(), |i| i + 1);
-    v.splice(at..at, ["hub.vae".to_string(), "hub.dit".to_string()]);
+    v.splice(
+        at..at,
+        [
+            "hub.vae".to_string(),
+            "hub.dit".to_string(),
+            "text.encode".to_string(),
+            "text.ready".to_string(),
+        ],
+    );
     v
 }
 
@@ -351,6 +374,21 @@ impl RunReport {
                 )
             })
             .collect();
+        let counted = |name: &str| -> u64 {
+            stats
+                .iter()
+                .filter(|s| s.process == "hub")
+                .filter_map(|s| s.counters.get(name))
+                .sum()
+        };
+        let prompts = stats
+            .iter()
+            .any(|s| s.process == "hub" && s.counters.keys().any(|k| k.starts_with("prompt.")))
+            .then(|| PromptSummary {
+                encoded: counted("prompt.encoded"),
+                refused: counted("prompt.refused"),
+                served_on_previous: counted("prompt.previous"),
+            });
         let summary = Summary {
             config: meta.config.clone(),
             frames,
@@ -361,6 +399,7 @@ impl RunReport {
             resources: meta.resources.clone(),
             failures: meta.failures.clone(),
             shadows: meta.shadows.clone(),
+            prompts,
         };
         Ok(Self {
             meta,
@@ -412,6 +451,13 @@ impl RunReport {
                 s,
                 "head {name}: received {}, published {}, drops {}, missed {}, restarts {}{bound}",
                 h.received, h.published, h.drops, h.missed, h.restarts
+            );
+        }
+        if let Some(p) = &self.summary.prompts {
+            let _ = writeln!(
+                s,
+                "prompts: {} encoded, {} refused, {} frames served on the previous prompt while theirs was encoded",
+                p.encoded, p.refused, p.served_on_previous
             );
         }
         for sh in &self.summary.shadows {

@@ -39,6 +39,10 @@ pub struct ProcessStats {
     /// Per hop: samples a reader never saw (gaps in the publisher's sequence), or, for `e2e[...]`,
     /// frames that got no output at all.
     pub drops: BTreeMap<String, u64>,
+    /// What only some processes count, by name: the hub's `prompt.previous` (frames served on
+    /// the previous prompt while theirs was encoded), `prompt.encoded` and `prompt.refused`.
+    #[serde(default)]
+    pub counters: BTreeMap<String, u64>,
     /// Set when the process ends with an error.
     pub last_error: Option<String>,
     /// Set by the process's last flush on its way out: a process killed before it (SIGKILL, a

@@ -75,5 +75,6 @@ fn abi_lists_every_header() {
         names,
         ["wam::FrameHeader", "wam::KvHeader", "wam::HeadOutputHeader"]
     );
-    assert_eq!(abi["headers"][0]["size"], 496);
+    assert_eq!(abi["headers"][0]["size"], 1264);
+    assert_eq!(abi["abi_version"], 4);
 }

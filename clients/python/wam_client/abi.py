@@ -6,12 +6,16 @@ side reports (`wamctl abi`): the test fails when the two drift. Keep the field o
 
 import ctypes
 
-ABI_VERSION = 3
+ABI_VERSION = 4
 # KvHeader.sections bit: after the context the payload holds every layer's keys before their
 # norm and RoPE, [L_v, S_v, D'_v] (a hub serving a fuse_then_norm_rope head).
 KV_SECTION_RAW_KEYS = 1
+# KvHeader.frame_flags (HeadOutputHeader.kv_flags) bits: the frame was refused; the frame's own
+# prompt was still being encoded and the hub used the previous frame's (prompt_seq says which).
+FRAME_REJECTED = 1
+FRAME_PROMPT_PENDING = 2
 MAX_PROPRIO = 32
-PROMPT_TEXT_MAX = 255
+PROMPT_TEXT_MAX = 1023
 
 ENCODING_LATENT_F32 = 0
 ENCODING_RGB8 = 1
@@ -79,6 +83,7 @@ class KvHeader(ctypes.Structure):
         ("prompt_sha256", ctypes.c_uint8 * 32),
         ("sections", ctypes.c_uint32),
         ("payload_len", ctypes.c_uint64),
+        ("prompt_seq", ctypes.c_uint64),
     ]
 
     @staticmethod
@@ -106,8 +111,9 @@ class HeadOutputHeader(ctypes.Structure):
         ("kv_bytes_read", ctypes.c_uint64),
         ("shape", ctypes.c_uint32 * 4),
         ("ndim", ctypes.c_uint32),
-        ("reserved", ctypes.c_uint32),
+        ("kv_flags", ctypes.c_uint32),
         ("payload_len", ctypes.c_uint64),
+        ("prompt_seq", ctypes.c_uint64),
     ]
 
     @staticmethod

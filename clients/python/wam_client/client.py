@@ -47,7 +47,12 @@ class WamClientError(RuntimeError):
 
 @dataclass
 class Output:
-    """One head output: `values` views the shared-memory sample (valid while this object lives)."""
+    """One head output: `values` views the shared-memory sample (valid while this object lives).
+
+    `prompt_seq`: which of the hub's prompts it was computed with (numbered 1, 2, ... as they
+    became ready); `prompt_pending`: the frame's own prompt was still being encoded by the
+    pipeline's text encoder, so the hub used the previous frame's.
+    """
 
     seq: int
     status: str
@@ -55,6 +60,14 @@ class Output:
     timestamps: Dict[str, int]
     header: abi.HeadOutputHeader
     _sample: object = None
+
+    @property
+    def prompt_seq(self) -> int:
+        return int(self.header.prompt_seq)
+
+    @property
+    def prompt_pending(self) -> bool:
+        return bool(int(self.header.kv_flags) & abi.FRAME_PROMPT_PENDING)
 
     def release(self) -> None:
         """Hands the sample back to the head's pool; `values` is empty afterwards."""
@@ -364,6 +377,8 @@ class WamClient:
         if task is not None:
             if prompt:
                 raise WamClientError("send() takes prompt= (the whole string) or task=, not both")
+            if not task.strip():
+                raise WamClientError("send(task=...): the task is empty; give the instruction the robot follows")
             if "{task}" not in prompt_template:
                 raise WamClientError(f"prompt_template {prompt_template!r} has no {{task}}")
             prompt = prompt_template.replace("{task}", task)

@@ -523,6 +523,8 @@ fn stamp_output(
     oh.t_head_receive_ns = t_receive;
     oh.hub_fingerprint = h.fingerprint;
     oh.kv_bytes_read = outcome.kv_bytes_read;
+    oh.kv_flags = h.frame_flags;
+    oh.prompt_seq = h.prompt_seq;
     oh.shape = shape;
     oh.ndim = ndim;
     oh.payload_len = len as u64;

@@ -14,6 +14,17 @@ impl PipelineConfig {
     /// The encoder's output is the hub's text context: as wide as `[hub.model] text_dim`, and at
     /// most `[hub] text_len` rows.
     fn check_text_encoder(&self) -> Result<(), ConfigError> {
+        if self
+            .producer
+            .task
+            .as_deref()
+            .is_some_and(|t| t.trim().is_empty())
+        {
+            return Err(self.invalid(
+                "producer.task",
+                "empty: give the instruction the robot follows (or leave `task` out for the default)",
+            ));
+        }
         let Some(te) = &self.text_encoder else {
             return Ok(());
         };
@@ -246,6 +257,9 @@ impl PipelineConfig {
             if let Some(c) = &h.cores {
                 lists.push((format!("heads.{}.cores", h.name), c));
             }
+        }
+        if let Some(c) = self.text_encoder.as_ref().and_then(|t| t.cores.as_ref()) {
+            lists.push(("text_encoder.cores".into(), c));
         }
         for (field, cores) in lists {
             if cores.is_empty() {

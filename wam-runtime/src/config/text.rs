@@ -4,7 +4,7 @@
 //! (`UMT5EncoderModel`'s `vocab_size`, `d_model`, `num_heads · d_kv`, `d_ff`, `num_layers`,
 //! `relative_attention_num_buckets`, `relative_attention_max_distance`, `layer_norm_epsilon`).
 
-use super::{from_toml, ConfigError};
+use super::{from_toml, ConfigError, Restart, Supervision};
 use model_config::umt5;
 use model_config::Precision;
 use serde::{Deserialize, Serialize};
@@ -45,10 +45,26 @@ pub struct TextEncoderSection {
     pub precision: Precision,
     pub threads: Option<usize>,
     pub cores: Option<Vec<usize>>,
+    /// The `text-encoder` process's restart policy (`restart`, `max_restarts`,
+    /// `restart_backoff_s`). Default `restart = "on-failure"`: it is off the frames' path, and
+    /// a prompt switch waits for it.
+    #[serde(skip)]
+    pub supervision: Supervision,
 }
 
 impl TextEncoderSection {
     pub(crate) fn parse(value: toml::Value, path: &Path) -> Result<Self, ConfigError> {
+        let (value, supervision) = match value {
+            toml::Value::Table(mut t) => {
+                let restart_given = t.contains_key("restart");
+                let mut s = Supervision::take(&mut t, "text_encoder", path)?;
+                if !restart_given {
+                    s.restart = Restart::OnFailure;
+                }
+                (toml::Value::Table(t), s)
+            }
+            other => (other, Supervision::default()),
+        };
         let raw: TextEncoderRaw = from_toml(value, "text_encoder", path)?;
         let invalid = |field: &str, message: String| ConfigError::Invalid {
             path: path.to_path_buf(),
@@ -101,6 +117,7 @@ impl TextEncoderSection {
             precision: raw.precision,
             threads: raw.threads,
             cores: raw.cores,
+            supervision,
         })
     }
 }

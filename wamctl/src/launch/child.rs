@@ -16,6 +16,9 @@ pub(super) enum Role {
     Producer,
     /// This host's end of a pipeline across hosts (`wamctl link`).
     Link,
+    /// `[text_encoder]`: encodes the hub's new prompts; off the frames' path, so its failure
+    /// ends nothing (frames go on with the prompts the hub has).
+    TextEncoder,
 }
 
 /// What a process runs.

@@ -230,7 +230,8 @@ impl<'a> RunPlan<'a> {
     }
 
     /// The hub, every head, the dock processes of the heads that dock at the hub (beside it, on
-    /// its cores) and the link, those of them that run on this host.
+    /// its cores), the text encoder (on the hub's host, on its own `[text_encoder] cores` if
+    /// given) and the link, those of them that run on this host.
     fn spawn_workers(&self, l: &mut Launcher) -> Result<()> {
         let cfg = &self.cfg;
         let hub_cores = cfg
@@ -283,6 +284,18 @@ impl<'a> RunPlan<'a> {
                     config: None,
                 })?;
             }
+        }
+        if let (true, Some(te)) = (hub_here, &cfg.text_encoder) {
+            l.spawn(Spec {
+                name: "text-encoder".into(),
+                role: Role::TextEncoder,
+                program: Program::Worker("text-encoder"),
+                extra: Vec::new(),
+                // Unpinned (every core) unless given: it works only while a prompt is new.
+                cores: te.cores.clone().unwrap_or_else(|| self.available.clone()),
+                supervision: te.supervision,
+                config: None,
+            })?;
         }
         if let (Some(h), Some(link)) = (self.host, &cfg.link) {
             l.spawn(Spec {
