@@ -1,6 +1,7 @@
 """Switches the task of a running pipeline twice and records which prompt every output used.
 
 Usage: python switch_task.py NAMESPACE HEAD OUT_DIR N_A N_B N_C TASK_A TASK_B TASK_C
+(latent shape from WAM_LATENT, default "4,1,4,4"; proprio values from WAM_PROPRIO, default 3)
 
 Sends N_A frames with TASK_A, N_B with TASK_B, then writes OUT_DIR/before-c and waits for
 OUT_DIR/go (the test kills the text encoder meanwhile) before N_C frames with TASK_C. Every frame's
@@ -24,9 +25,11 @@ def main() -> int:
     ns, head, out_dir = sys.argv[1], sys.argv[2], sys.argv[3]
     counts = [int(n) for n in sys.argv[4:7]]
     tasks = sys.argv[7:10]
+    shape = tuple(int(d) for d in os.environ.get("WAM_LATENT", "4,1,4,4").split(","))
+    proprio = [0.1 * (i + 1) for i in range(int(os.environ.get("WAM_PROPRIO", "3")))]
     client = WamClient(ns, heads=[head], lossless=True, kv=True, connect_timeout_s=60)
     try:
-        client.send(latent=np.zeros((4, 1, 4, 4), np.float32), task="  ")
+        client.send(latent=np.zeros(shape, np.float32), task="  ")
         print("send() took an empty task")
         return 1
     except WamClientError as e:
@@ -43,8 +46,8 @@ def main() -> int:
                     return 1
                 time.sleep(0.01)
         for _ in range(n):
-            latent = np.full((4, 1, 4, 4), 0.01 * (seq % 7), np.float32)
-            sent = client.send(latent=latent, proprio=[0.1, 0.2, 0.3], task=task)
+            latent = np.full(shape, 0.01 * (seq % 7), np.float32)
+            sent = client.send(latent=latent, proprio=proprio, task=task)
             out = client.receive(head, timeout=30.0)
             kv = client.receive_kv(timeout=30.0)
             if out is None or kv is None:
