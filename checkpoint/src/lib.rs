@@ -16,4 +16,6 @@ pub mod torch;
 pub mod weights;
 
 pub use model_config::Precision;
-pub use weights::{Checkpoint, Dtype, Init, Seeded, WeightError, WeightSource, WithPrecision};
+pub use weights::{
+    Checkpoint, Dtype, Init, MappedBf16, Seeded, WeightError, WeightSource, WithPrecision,
+};

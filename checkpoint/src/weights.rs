@@ -7,6 +7,7 @@ use safetensors::tensor::{Metadata, TensorInfo};
 use safetensors::SafeTensors;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// Loading a tensor failed. Every variant names the tensor or file and says what to do.
 #[derive(Debug, thiserror::Error)]
@@ -125,6 +126,69 @@ pub trait WeightSource {
     fn metadata_value(&self, _key: &str) -> Option<String> {
         None
     }
+
+    /// The tensor `name` of `shape` as bf16 bits where the file's memory map holds them (a BF16
+    /// tensor stored contiguously and 2-byte aligned): read in place, shared page cache rather
+    /// than private memory. `None` where the file cannot give it so (another dtype, a strided
+    /// or seeded tensor): the caller loads it as [`WeightSource::tensor_bf16`] gives it.
+    fn tensor_bf16_in_place(
+        &mut self,
+        _name: &str,
+        _shape: &[usize],
+    ) -> Result<Option<MappedBf16>, WeightError> {
+        Ok(None)
+    }
+}
+
+/// A BF16 tensor's bits in a checkpoint's memory map: it keeps the map alive.
+#[derive(Clone)]
+pub struct MappedBf16 {
+    map: Arc<memmap2::Mmap>,
+    /// Byte offset of the first value (even).
+    start: usize,
+    values: usize,
+}
+
+impl MappedBf16 {
+    /// `None` unless `map[range]` is a whole, 2-byte-aligned run of u16 on a little-endian host
+    /// (the files store little-endian values).
+    fn new(map: Arc<memmap2::Mmap>, range: std::ops::Range<usize>) -> Option<Self> {
+        let ok = cfg!(target_endian = "little")
+            && range.end <= map.len()
+            && range.start.is_multiple_of(2)
+            && range.len().is_multiple_of(2)
+            && (map.as_ptr() as usize).is_multiple_of(2);
+        ok.then(|| Self {
+            start: range.start,
+            values: range.len() / 2,
+            map,
+        })
+    }
+
+    /// The bits, in the map.
+    pub fn bits(&self) -> &[u16] {
+        let bytes = &self.map[self.start..self.start + 2 * self.values];
+        // SAFETY: `new` checked that the bytes lie inside the map, start 2-byte aligned (the map
+        // is page-aligned, the offset even) and hold a whole number of u16; any bit pattern is
+        // a valid u16, little-endian as stored on this host; the map is read-only and lives as
+        // long as `self` holds its Arc.
+        unsafe { std::slice::from_raw_parts(bytes.as_ptr().cast::<u16>(), self.values) }
+    }
+
+    /// Bytes of the file it covers.
+    pub fn bytes(&self) -> usize {
+        2 * self.values
+    }
+}
+
+impl std::fmt::Debug for MappedBf16 {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "MappedBf16({} values at byte {})",
+            self.values, self.start
+        )
+    }
 }
 
 /// A source whose layers load at `precision` (docs/design.md §11): the processes wrap their weight
@@ -168,6 +232,18 @@ impl WeightSource for WithPrecision<'_> {
 
     fn metadata_value(&self, key: &str) -> Option<String> {
         self.inner.metadata_value(key)
+    }
+
+    /// Only at bf16: at f32 the layers want f32 values.
+    fn tensor_bf16_in_place(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+    ) -> Result<Option<MappedBf16>, WeightError> {
+        match self.precision {
+            model_config::Precision::Bf16 => self.inner.tensor_bf16_in_place(name, shape),
+            model_config::Precision::F32 => Ok(None),
+        }
     }
 }
 
@@ -263,7 +339,8 @@ impl std::fmt::Display for Dtype {
 struct MappedFile {
     path: PathBuf,
     /// `None` for a file whose tensors were parsed from it (a `config.json`'s statistics).
-    mmap: Option<memmap2::Mmap>,
+    /// Shared with the [`MappedBf16`] views read in place.
+    mmap: Option<Arc<memmap2::Mmap>>,
 }
 
 /// Where one tensor's row-major little-endian bytes are.
@@ -473,7 +550,7 @@ impl Checkpoint {
         }
         self.files.push(MappedFile {
             path: path.to_path_buf(),
-            mmap: Some(mmap),
+            mmap: Some(Arc::new(mmap)),
         });
         Ok(())
     }
@@ -699,6 +776,25 @@ impl WeightSource for Checkpoint {
 
     fn describe(&self) -> String {
         self.desc.clone()
+    }
+
+    fn tensor_bf16_in_place(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+    ) -> Result<Option<MappedBf16>, WeightError> {
+        self.check_shape(name, shape)?;
+        let e = self.entry(name)?;
+        if e.dtype != Dtype::BF16 {
+            return Ok(None);
+        }
+        let Bytes::Mapped(range) = &e.bytes else {
+            return Ok(None);
+        };
+        let Some(map) = &self.files[e.file].mmap else {
+            return Ok(None);
+        };
+        Ok(MappedBf16::new(Arc::clone(map), range.clone()))
     }
 }
 

@@ -2,7 +2,7 @@
 //! its kernel family, so a layer never branches on precision), and the faer product for W held
 //! `[out, in]` in a slice ([`matmul_xwt`]).
 
-use crate::bf16::{matmul_bf16, matmul_bf16_bits, PackedBf16};
+use crate::bf16::{matmul_bf16, matmul_bf16_bits, matmul_bf16_rows, Bf16Rows, PackedBf16};
 use crate::gemm::{matmul_packed, matmul_packed_rows, PackedWeight};
 use crate::mix::MixOut;
 use crate::simd::HugePageBuf;
@@ -17,6 +17,9 @@ pub enum Weight {
     F32(PackedWeight),
     /// For the bf16 products ([`crate::bf16`]).
     Bf16(PackedBf16),
+    /// bf16 as a file holds it, read in place ([`crate::bf16::matmul_bf16_rows`]): shared page
+    /// cache, not private memory. Only loaders that ask for it get it (the text encoder's).
+    Bf16InPlace(Bf16Rows),
 }
 
 impl Weight {
@@ -37,6 +40,7 @@ impl Weight {
         match self {
             Weight::F32(w) => w.in_dim(),
             Weight::Bf16(w) => w.in_dim(),
+            Weight::Bf16InPlace(w) => w.in_dim(),
         }
     }
 
@@ -44,13 +48,14 @@ impl Weight {
         match self {
             Weight::F32(w) => w.out_dim(),
             Weight::Bf16(w) => w.out_dim(),
+            Weight::Bf16InPlace(w) => w.out_dim(),
         }
     }
 
     pub fn precision(&self) -> Precision {
         match self {
             Weight::F32(_) => Precision::F32,
-            Weight::Bf16(_) => Precision::Bf16,
+            Weight::Bf16(_) | Weight::Bf16InPlace(_) => Precision::Bf16,
         }
     }
 
@@ -59,6 +64,7 @@ impl Weight {
         match self {
             Weight::F32(w) => w.get(o, i),
             Weight::Bf16(w) => w.get(o, i),
+            Weight::Bf16InPlace(w) => w.get(o, i),
         }
     }
 
@@ -66,9 +72,9 @@ impl Weight {
     pub fn to_row_major(&self) -> Vec<f32> {
         match self {
             Weight::F32(w) => w.to_row_major(),
-            Weight::Bf16(w) => {
-                let (n, k) = (w.out_dim(), w.in_dim());
-                (0..n * k).map(|i| w.get(i / k, i % k)).collect()
+            Weight::Bf16(_) | Weight::Bf16InPlace(_) => {
+                let (n, k) = (self.out_dim(), self.in_dim());
+                (0..n * k).map(|i| self.get(i / k, i % k)).collect()
             }
         }
     }
@@ -78,6 +84,7 @@ impl Weight {
         match self {
             Weight::F32(w) => w.bytes(),
             Weight::Bf16(w) => w.bytes(),
+            Weight::Bf16InPlace(w) => w.bytes(),
         }
     }
 
@@ -103,6 +110,8 @@ impl Weight {
             Weight::F32(w) => matmul_packed_rows(x, x_stride, rows, w, bias, out, out_stride, par),
             #[rustfmt::skip]
             Weight::Bf16(w) => matmul_bf16(x, x_stride, rows, w, bias, out, out_stride, par),
+            #[rustfmt::skip]
+            Weight::Bf16InPlace(w) => matmul_bf16_rows(x, x_stride, rows, w, bias, out, out_stride, par),
         }
     }
 }
@@ -153,6 +162,9 @@ impl Weight {
                 panic!(
                     "bf16 input rows feed bf16 weights: InputRows::zeros(weight.precision(), ..)"
                 )
+            }
+            (InputRows::Bf16(_), Weight::Bf16InPlace(_)) => {
+                panic!("in-place bf16 weights take f32 input rows (no loader of mixed rows loads in place)")
             }
         }
     }
@@ -229,7 +241,9 @@ pub fn matmul_shared<const N: usize>(x: &[f32], rows: usize, products: [Product<
             out,
             stride: w.out_dim(),
         },
-        Weight::F32(_) => unreachable!("checked above: every weight is bf16"),
+        Weight::F32(_) | Weight::Bf16InPlace(_) => {
+            unreachable!("checked above: every weight is packed bf16")
+        }
     });
     crate::bf16::matmul_bf16_shared(x, k, rows, &mut outs, par);
 }

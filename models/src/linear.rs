@@ -45,6 +45,73 @@ pub fn load_weight(
     })
 }
 
+/// A memory-mapped tensor's bits as the in-place bf16 products read them.
+#[derive(Debug)]
+struct MappedBits(checkpoint::MappedBf16);
+
+impl kernels::bf16::Bf16Bits for MappedBits {
+    fn bits(&self) -> &[u16] {
+        self.0.bits()
+    }
+}
+
+/// [`load_weight`] of W `[out_dim, in_dim]`, read in place from the file's memory map where the
+/// source gives it so (a BF16 tensor at bf16 precision: [`Weight::Bf16InPlace`]), so that the
+/// weight is shared page cache, not private memory; packed as [`load_weight`] does otherwise.
+/// For the text encoder, whose 11 GB must not be private beside the hub.
+pub fn load_weight_in_place(
+    w: &mut dyn WeightSource,
+    name: &str,
+    (out_dim, in_dim): (usize, usize),
+    init: Init,
+) -> Result<Weight, WeightError> {
+    if let Some(mapped) = w.tensor_bf16_in_place(name, &[out_dim, in_dim])? {
+        let bits = std::sync::Arc::new(MappedBits(mapped));
+        if let Some(rows) = kernels::bf16::Bf16Rows::new(bits, out_dim, in_dim) {
+            return Ok(Weight::Bf16InPlace(rows));
+        }
+    }
+    load_weight(w, name, &[out_dim, in_dim], (out_dim, in_dim), init)
+}
+
+/// A lookup table (an embedding) as [`load_table`] gives it, or read in place from the file's
+/// memory map ([`load_table_in_place`]).
+pub enum Table {
+    Loaded(KvBuffer),
+    InPlace(checkpoint::MappedBf16),
+}
+
+impl Table {
+    pub fn values(&self) -> kv_format::dtype::KvValues<'_> {
+        match self {
+            Table::Loaded(b) => b.values(),
+            Table::InPlace(m) => kv_format::dtype::KvValues::Bf16(m.bits()),
+        }
+    }
+
+    /// Bytes of private memory it holds (none in place).
+    pub fn private_bytes(&self) -> usize {
+        match self {
+            Table::Loaded(b) => b.values().bytes(),
+            Table::InPlace(_) => 0,
+        }
+    }
+}
+
+/// [`load_table`], read in place where the source gives it so (a BF16 table at bf16): a lookup
+/// then touches only the looked-up rows' pages (UMT5's 2.1 GB vocabulary, 20 rows a prompt).
+pub fn load_table_in_place(
+    w: &mut dyn WeightSource,
+    name: &str,
+    (rows, width): (usize, usize),
+    init: Init,
+) -> Result<Table, WeightError> {
+    if let Some(mapped) = w.tensor_bf16_in_place(name, &[rows, width])? {
+        return Ok(Table::InPlace(mapped));
+    }
+    Ok(Table::Loaded(load_table(w, name, (rows, width), init)?))
+}
+
 /// Loads W `[blocks·block_rows, in_dim]` as one weight per block of `block_rows` rows (a
 /// projection split by attention head), at the source's precision.
 pub fn load_weight_blocks(
@@ -153,6 +220,20 @@ impl Linear {
             None
         };
         Ok(Self { weight, bias })
+    }
+
+    /// [`Linear::load`] without a bias, W read in place where the source gives it so
+    /// ([`load_weight_in_place`]).
+    pub fn load_in_place(
+        w: &mut dyn WeightSource,
+        prefix: &str,
+        in_dim: usize,
+        out_dim: usize,
+    ) -> Result<Self, WeightError> {
+        let bound = 1.0 / (in_dim as f32).sqrt();
+        let name = format!("{prefix}.weight");
+        let weight = load_weight_in_place(w, &name, (out_dim, in_dim), Init::Uniform(bound))?;
+        Ok(Self { weight, bias: None })
     }
 
     /// `out [rows, out_dim] = x [rows, in_dim] · Wᵀ + b`, no allocation.

@@ -14,11 +14,10 @@
 //! therefore the same with or without the padded rows beside them, and Fast-WAM zeroes the
 //! padded rows of the result (its context holds zeros there). The padding costs nothing here.
 
-use crate::linear::{forward_shared, load_table, Linear};
+use crate::linear::{forward_shared, load_table_in_place, Linear, Table};
 use checkpoint::{Init, WeightError, WeightSource};
 use kernels::norm::rms_norm_inplace;
 use kernels::Par;
-use kv_format::dtype::KvBuffer;
 pub use model_config::umt5::Config;
 use rayon::prelude::*;
 
@@ -79,7 +78,7 @@ impl Block {
         let (d, da, df) = (cfg.dim, cfg.dim_attn, cfg.dim_ffn);
         let ones = Init::Const(1.0);
         let mut linear =
-            |name: &str, i: usize, o: usize| Linear::load(w, &format!("{p}.{name}"), i, o, false);
+            |name: &str, i: usize, o: usize| Linear::load_in_place(w, &format!("{p}.{name}"), i, o);
         let (q, k, v, o) = (
             linear("attn.q", d, da)?,
             linear("attn.k", d, da)?,
@@ -129,8 +128,8 @@ struct Scratch {
 /// The UMT5 encoder.
 pub struct Umt5Encoder {
     pub cfg: Config,
-    /// `token_embedding.weight [vocab, dim]` at the source's precision.
-    embedding: KvBuffer,
+    /// `token_embedding.weight [vocab, dim]` at the source's precision (a BF16 file's in place).
+    embedding: Table,
     blocks: Vec<Block>,
     norm: Vec<f32>,
     /// `bucket(j − i)` at `rel + text_len − 1`.
@@ -151,7 +150,7 @@ impl Umt5Encoder {
         cfg.check()
             .map_err(|detail| WeightError::Invalid { detail })?;
         let (d, l) = (cfg.dim, cfg.text_len);
-        let embedding = load_table(
+        let embedding = load_table_in_place(
             w,
             "token_embedding.weight",
             (cfg.vocab, d),
@@ -206,6 +205,27 @@ impl Umt5Encoder {
             .flat_map(|b| [&b.q, &b.k, &b.v, &b.o, &b.gate, &b.fc1, &b.fc2])
             .map(|l| l.weight.bytes())
             .sum()
+    }
+
+    /// Bytes of the weights held privately, and read in place from the file's memory map (page
+    /// cache, shared: a BF16 file's tensors at bf16 precision, [`Linear::load_in_place`]).
+    pub fn weight_memory(&self) -> (usize, usize) {
+        let (mut private, mut mapped) = (0, 0);
+        for l in self
+            .blocks
+            .iter()
+            .flat_map(|b| [&b.q, &b.k, &b.v, &b.o, &b.gate, &b.fc1, &b.fc2])
+        {
+            match l.weight {
+                kernels::Weight::Bf16InPlace(_) => mapped += l.weight.bytes(),
+                _ => private += l.weight.bytes(),
+            }
+        }
+        match &self.embedding {
+            Table::InPlace(m) => mapped += m.bytes(),
+            t => private += t.private_bytes(),
+        }
+        (private, mapped)
     }
 
     /// The encoder's output `[ids.len(), dim]` for a prompt's real tokens (`</s>` included,

@@ -213,6 +213,16 @@ fn the_tiny_encoder_matches_the_reference_in_every_layout_and_precision() {
                 let mut w = WithPrecision::new(&mut c, precision);
                 let mut enc = Umt5Encoder::load(&mut w, cfg.clone(), threads)
                     .unwrap_or_else(|e| panic!("{layout}: {e}"));
+                // A BF16 file at bf16 is read in place (its products on the file's rows, its
+                // embedding looked up in the map); every other pairing holds its weights. Only
+                // the first .pth is F32; the other fixtures are BF16.
+                let (private, mapped) = enc.weight_memory();
+                if layout != "umt5_tiny_enc.pth" && precision == Precision::Bf16 {
+                    assert_eq!(private, 0, "{layout}: nothing private");
+                    assert!(mapped > 0);
+                } else {
+                    assert_eq!(mapped, 0, "{layout} at {precision}: nothing in place");
+                }
                 for ids in prompts {
                     let want = reference(&t, &cfg, ids);
                     let mut got = vec![0.0f32; ids.len() * cfg.dim];

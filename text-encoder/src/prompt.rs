@@ -96,6 +96,12 @@ impl PromptEncoder {
         };
         let mut w = WithPrecision::new(source.as_mut(), te.precision);
         let encoder = Umt5Encoder::load(&mut w, te.model.clone(), threads)?;
+        let (private, mapped) = encoder.weight_memory();
+        tracing::info!(
+            "text encoder weights: {:.1} MB read in place from the file's memory map (page cache), {:.1} MB private",
+            mapped as f64 / 1e6,
+            private as f64 / 1e6
+        );
         Ok(Self { tokenizer, encoder })
     }
 

@@ -19,7 +19,8 @@
 //!
 //! The files: this one the layout, the public entry points, the product driver and its dispatch
 //! to a kernel; `portable.rs`, `avx2.rs`, `avx512.rs` (AVX512-BF16) and `amx.rs` the kernels'
-//! bodies; `input.rs` x as the kernels read it (A tiles, or bf16 rows in place); `store.rs` the
+//! bodies; `in_place.rs` the products on W as a file holds it (row-major, never packed: a
+//! memory map's page cache); `input.rs` x as the kernels read it (A tiles, or bf16 rows in place); `store.rs` the
 //! bf16 stores.
 
 use crate::simd::HugePageBuf;
@@ -27,6 +28,7 @@ use crate::table::Bf16Variant;
 use faer::Par;
 use rayon::prelude::*;
 
+mod in_place;
 mod input;
 mod portable;
 mod store;
@@ -38,6 +40,7 @@ mod avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 
+pub use in_place::{matmul_bf16_rows, matmul_bf16_rows_on, Bf16Bits, Bf16Rows};
 pub use input::RowTile;
 use input::{pack_rows, x_tile, XInput, XSource};
 #[cfg(target_arch = "x86_64")]
