@@ -59,8 +59,13 @@ enum Cmd {
         op: prompt::PromptCmd,
     },
     /// Print the shared-memory ABI (every header's size, alignment, type name and field offsets)
-    /// as JSON, for clients in other languages and their layout tests.
-    Abi,
+    /// as JSON, for clients in other languages and their layout tests; with --config, also the
+    /// pipeline's KV cache (shape, dtype, fingerprint), for a hub of one's own
+    /// (`wam_client.HubPublisher.from_config`).
+    Abi {
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
     /// The reader process of `wamctl bench transport` (internal).
     #[command(hide = true)]
     BenchReader(bench::reader::ReaderArgs),
@@ -119,10 +124,7 @@ fn main() {
         Cmd::BenchReader(args) => bench::reader::run(args),
         Cmd::Convert { what } => convert::run(what),
         Cmd::Prompt { op } => prompt::run(op),
-        Cmd::Abi => {
-            print_abi();
-            Ok(0)
-        }
+        Cmd::Abi { config } => print_abi(config.as_deref()).map(|()| 0),
     };
     match result {
         Ok(code) => std::process::exit(code),
@@ -133,7 +135,7 @@ fn main() {
     }
 }
 
-fn print_abi() {
+fn print_abi(config: Option<&Path>) -> Result<()> {
     let headers: Vec<serde_json::Value> = shm_types::abi::layouts()
         .into_iter()
         .map(|l| {
@@ -147,8 +149,29 @@ fn print_abi() {
         .iter()
         .map(|d| (d.name().to_string(), (*d as u32).into()))
         .collect();
-    let abi = serde_json::json!({"abi_version": shm_types::ABI_VERSION, "headers": headers, "kv_dtypes": kv_dtypes});
+    let mut abi = serde_json::json!({"abi_version": shm_types::ABI_VERSION, "headers": headers, "kv_dtypes": kv_dtypes});
+    if let Some(path) = config {
+        let cfg = wam_runtime::PipelineConfig::load(path)?;
+        let s = cfg.hub_kv_shape()?;
+        let dtype = cfg.pipeline.kv_dtype;
+        abi["pipeline"] = serde_json::json!({
+            "config": path.display().to_string(),
+            "namespace": cfg.pipeline.namespace,
+            "delivery": cfg.pipeline.delivery.name(),
+            "heads": cfg.heads.len(),
+            "kv_dtype": dtype.name(),
+            "kv": {
+                "num_layers": s.num_layers, "grid": s.grid, "num_heads": s.num_heads,
+                "head_dim": s.head_dim, "rope_split": s.rope_split, "rope_theta": s.rope_theta,
+                "context_rows": s.context_rows, "text_dim": s.text_dim, "raw_keys": s.raw_keys,
+                "fingerprint": s.fingerprint(), "payload_len": s.layout().total_len(),
+                "words": dtype.words(s.layout().total_len()),
+            },
+            "frames": {"latent": cfg.latent_shape(), "image": cfg.image_size(), "proprio_dim": cfg.hub.model.proprio_dim},
+        });
+    }
     println!("{}", serde_json::to_string_pretty(&abi).unwrap_or_default());
+    Ok(())
 }
 
 fn report(run_dir: &Path) -> Result<()> {

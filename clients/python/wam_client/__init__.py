@@ -12,6 +12,7 @@ from .client import (
     WamClientError,
     domain_config,
 )
+from .hub import HubFrame, HubPublisher, LoanedKv, kv_fingerprint
 
 __all__ = [
     "ActionChunkBroker",
@@ -19,12 +20,16 @@ __all__ = [
     "FrameHeader",
     "HEADERS",
     "HeadOutputHeader",
+    "HubFrame",
+    "HubPublisher",
     "KvCache",
     "KvHeader",
     "LoanedFrame",
+    "LoanedKv",
     "PROMPT_TEMPLATE",
     "Output",
     "WamClient",
     "WamClientError",
     "domain_config",
+    "kv_fingerprint",
 ]

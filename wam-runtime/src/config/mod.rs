@@ -220,6 +220,7 @@ impl PipelineConfig {
             stats: hub_raw.stats.map(|p| base.join(p)),
             normalization: hub_raw.normalization,
             raw_keys: hub_raw.raw_keys,
+            external: hub_raw.external,
         };
         let heads = match root.remove("heads") {
             None => Vec::new(),

@@ -319,6 +319,8 @@ pub(crate) struct HubSectionRaw {
     pub(crate) normalization: crate::normalizer::NormMode,
     #[serde(default)]
     pub(crate) raw_keys: bool,
+    #[serde(default)]
+    pub(crate) external: bool,
 }
 
 /// `weights = "a.safetensors"` or `weights = ["a", "b"]`.
@@ -379,6 +381,9 @@ pub struct HubSection {
     pub poll_window_us: u64,
     /// What `wamctl run` does when the hub exits on its own.
     pub supervision: Supervision,
+    /// The hub is a process of the user's own (e.g. a PyTorch hub on a GPU publishing through
+    /// `wam_client.HubPublisher`): `wamctl run` starts none and waits for its KV publisher.
+    pub external: bool,
     /// `[hub.model]`: the DiT's dimensions, defined beside the model (`model_config::wan::Config`).
     pub model: model_config::wan::Config,
     /// `[hub.vae]`: with it, frames are RGB8 camera frames the hub encodes (docs/design.md §5.6); an

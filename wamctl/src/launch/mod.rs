@@ -14,6 +14,7 @@
 
 mod child;
 mod control;
+mod external_hub;
 mod pipeline;
 mod resources;
 mod supervisor;

@@ -240,7 +240,7 @@ impl<'a> RunPlan<'a> {
             .clone()
             .unwrap_or_else(|| default_cores(&self.available, CoreRole::Hub));
         let hub_here = !self.kv_replay() && self.here(cfg.hub_host());
-        if hub_here {
+        if hub_here && !cfg.hub.external {
             l.spawn(Spec {
                 name: "hub".into(),
                 role: Role::Hub,
@@ -285,7 +285,7 @@ impl<'a> RunPlan<'a> {
                 })?;
             }
         }
-        if let (true, Some(te)) = (hub_here, &cfg.text_encoder) {
+        if let (true, false, Some(te)) = (hub_here, cfg.hub.external, &cfg.text_encoder) {
             l.spawn(Spec {
                 name: "text-encoder".into(),
                 role: Role::TextEncoder,
@@ -323,12 +323,35 @@ impl<'a> RunPlan<'a> {
         };
         let peers_dir = run_dir.join(crate::link::PEERS_DIR);
         let timeout_s = self.cfg.pipeline.ready_timeout_s;
+        let external = self.cfg.hub.external && self.here(self.cfg.hub_host());
+        let hub = if external {
+            match super::external_hub::ExternalHub::open(&self.cfg, &self.ns) {
+                Ok(h) => {
+                    println!(
+                        "[hub] external = true: waiting up to {timeout_s} s for an external hub (e.g. wam_client.HubPublisher({:?})) to read the frames and publish the KV",
+                        self.ns
+                    );
+                    Some(h)
+                }
+                Err(e) => {
+                    l.failures
+                        .push(format!("cannot open the external hub's channels: {e:#}"));
+                    return false;
+                }
+            }
+        } else {
+            None
+        };
+        let hub_ready = || hub.as_ref().is_none_or(|h| h.ready());
         let deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
         loop {
             if l.poll() || stop.is_set() {
                 return false;
             }
-            if l.all_ready() && hosts_serving.iter().all(|o| peers_dir.join(o).exists()) {
+            if l.all_ready()
+                && hub_ready()
+                && hosts_serving.iter().all(|o| peers_dir.join(o).exists())
+            {
                 return true;
             }
             if Instant::now() > deadline {
@@ -349,6 +372,9 @@ impl<'a> RunPlan<'a> {
                             .filter(|o| !peers_dir.join(o).exists())
                             .map(|o| self.host_not_serving(o)),
                     )
+                    .chain((!hub_ready()).then(|| {
+                        "the external hub ([hub] external = true: nothing read the frames and published the KV; start it with wam_client.HubPublisher)".to_string()
+                    }))
                     .collect();
                 l.failures.push(format!(
                     "not ready within {timeout_s} s: {}",

@@ -1,0 +1,89 @@
+"""An external hub and a producer in one process, against `wamctl run` with `[hub] external = true`.
+
+Usage: python external_hub.py WAMCTL CONFIG NAMESPACE KV_FILE N HEAD
+
+The hub (`HubPublisher`) answers each of N frames with the cache of KV_FILE (a `hub-worker once`
+output: k, v [L, S, D'], context [rows, text_dim], F32 or BF16); the producer (`WamClient`) sends
+the frames, receives HEAD's output and the KV the heads read, and checks that KV against the file
+bit for bit. Also checks that a K of the wrong shape is refused before anything is published.
+Prints one line per check; exits non-zero on the first failure.
+"""
+
+import json
+import struct
+import sys
+
+import numpy as np
+
+from wam_client import WamClient, WamClientError
+from wam_client.hub import HubPublisher
+
+
+def read_safetensors(path):
+    data = open(path, "rb").read()
+    n = struct.unpack("<Q", data[:8])[0]
+    header = json.loads(data[8 : 8 + n])
+    out = {}
+    for name, t in header.items():
+        if name == "__metadata__":
+            continue
+        dtype = {"F32": np.float32, "BF16": np.uint16}[t["dtype"]]
+        s, e = t["data_offsets"]
+        out[name] = np.frombuffer(data[8 + n + s : 8 + n + e], dtype=dtype).reshape(t["shape"])
+    return out
+
+
+def main() -> int:
+    wamctl, config, ns, kv_file, n, head = sys.argv[1:7]
+    n = int(n)
+    known = read_safetensors(kv_file)
+    hub = HubPublisher.from_config(config, namespace=ns, wamctl=wamctl)
+    print(f"hub up: {hub.num_layers} layers x {hub.num_tokens} tokens x {hub.kv_dim}, {hub.kv_dtype}", flush=True)
+    client = WamClient(ns, heads=[head], lossless=True, kv=True, connect_timeout_s=60)
+    shape = tuple(hub.frames_spec["latent"])
+    proprio = [0.1] * int(hub.frames_spec["proprio_dim"])
+    for i in range(n):
+        seq = client.send(latent=np.full(shape, 0.25, np.float32), proprio=proprio, prompt="pick up the bowl")
+        frame = hub.receive_frame(timeout=30)
+        if frame is None or frame.seq != seq:
+            print(f"the hub got no frame {seq}")
+            return 1
+        kv = hub.loan(frame)
+        if i == 0:
+            try:
+                kv.write_layer(0, np.zeros((hub.num_tokens + 1, hub.kv_dim), np.float32), known["v"][0])
+                print("a K of the wrong shape was taken")
+                return 1
+            except WamClientError as e:
+                print(f"a K of the wrong shape is refused: {e}", flush=True)
+        for layer in range(hub.num_layers):
+            kv.write_layer(layer, known["k"][layer], known["v"][layer])
+        kv.context()[...] = known["context"]
+        kv.publish()
+        frame.release()
+        out = client.receive(head, timeout=30)
+        seen = client.receive_kv(timeout=30)
+        if out is None or seen is None or out.seq != seq or out.status != "ok":
+            print(f"frame {seq}: output {None if out is None else (out.seq, out.status)}")
+            return 1
+        if not np.all(np.isfinite(out.values)):
+            print(f"frame {seq}: non-finite output")
+            return 1
+        for name, got in (("k", [seen.k(l) for l in range(hub.num_layers)]), ("v", [seen.v(l) for l in range(hub.num_layers)]), ("context", seen.context())):
+            want = known[name]
+            got = np.stack(got) if isinstance(got, list) else got
+            if not np.array_equal(seen.bits(got), want):
+                print(f"frame {seq}: the {name} the heads read differs from {kv_file}")
+                return 1
+        if int(seen.header.fingerprint) != hub.fingerprint:
+            print(f"frame {seq}: fingerprint {seen.header.fingerprint} != {hub.fingerprint}")
+            return 1
+        out.release()
+    print(f"{n} frames: every cache the heads read is the file's, bit for bit; {head} answered each", flush=True)
+    client.close()
+    hub.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
