@@ -259,6 +259,36 @@ precision = "f32"
     )
 }
 
+/// `hub-worker once` of the tiny hub (`text_len = 3`) on one fixed observation under `config`:
+/// the cache file it writes into the scratch directory.
+pub fn tiny_hub_cache(s: &Scratch, config: &Path) -> PathBuf {
+    let obs = s.dir.join("obs.safetensors");
+    let latent: Vec<f32> = (0..64).map(|i| (i as f32 * 0.3).sin()).collect();
+    checkpoint::weights::save_safetensors(
+        &obs,
+        &[
+            ("latent".into(), vec![4, 1, 4, 4], latent),
+            ("context".into(), vec![3, 16], vec![0.1; 48]),
+            ("proprio".into(), vec![3], vec![0.5, -0.5, 0.25]),
+        ],
+        false,
+        None,
+    )
+    .expect("write the observation");
+    let kv = s.dir.join("kv.safetensors");
+    let out = Command::new(bin_dir().join("hub-worker"))
+        .args(["once", "--config"])
+        .arg(config)
+        .arg("--input")
+        .arg(&obs)
+        .arg("--output")
+        .arg(&kv)
+        .output()
+        .expect("run hub-worker once");
+    assert!(out.status.success(), "{}", describe(&out));
+    kv
+}
+
 /// A tiny pipeline: the tiny preset on 1 x 4 x 4 latents (4 tokens), heads as given.
 pub fn tiny_pipeline(delivery: &str, frames: u64, rate_hz: f64, heads: &str) -> String {
     format!(

@@ -4,7 +4,7 @@
 //! the cache every reader sees is the file's, bit for bit, in both cache dtypes.
 
 use std::process::{Command, Stdio};
-use wam_tests::{bin_dir, client_script, describe, python, Scratch};
+use wam_tests::{bin_dir, client_script, describe, python, tiny_hub_cache, Scratch};
 
 fn pipeline(kv_dtype: &str, frames: usize) -> String {
     format!(
@@ -36,40 +36,11 @@ preset = "tiny"
     )
 }
 
-/// The tiny hub's cache of one fixed observation, as `hub-worker once` writes it.
-fn known_cache(s: &Scratch, config: &std::path::Path) -> std::path::PathBuf {
-    let obs = s.dir.join("obs.safetensors");
-    let latent: Vec<f32> = (0..64).map(|i| (i as f32 * 0.3).sin()).collect();
-    checkpoint::weights::save_safetensors(
-        &obs,
-        &[
-            ("latent".into(), vec![4, 1, 4, 4], latent),
-            ("context".into(), vec![3, 16], vec![0.1; 48]),
-            ("proprio".into(), vec![3], vec![0.5, -0.5, 0.25]),
-        ],
-        false,
-        None,
-    )
-    .unwrap();
-    let kv = s.dir.join("kv.safetensors");
-    let out = Command::new(bin_dir().join("hub-worker"))
-        .args(["once", "--config"])
-        .arg(config)
-        .arg("--input")
-        .arg(&obs)
-        .arg("--output")
-        .arg(&kv)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", describe(&out));
-    kv
-}
-
 fn serve_known_cache(kv_dtype: &str) {
     let frames = 6;
     let s = Scratch::new(&format!("external-hub-{kv_dtype}"));
     let config = s.config(&pipeline(kv_dtype, frames));
-    let kv = known_cache(&s, &config);
+    let kv = tiny_hub_cache(&s, &config);
     let wamctl = s
         .wamctl_command(&config, &[])
         .stdout(Stdio::piped())

@@ -1,36 +1,7 @@
 //! The offline one-shot modes chained: `hub-worker once` → `head-worker once` (docs/design.md §8).
 
 use std::process::Command;
-use wam_tests::{bin_dir, describe, Scratch};
-
-/// `hub-worker once` of the tiny hub on one fixed observation: the cache file it writes.
-fn tiny_kv(s: &Scratch, config: &std::path::Path) -> std::path::PathBuf {
-    let obs = s.dir.join("obs.safetensors");
-    let latent: Vec<f32> = (0..64).map(|i| (i as f32 * 0.3).sin()).collect();
-    checkpoint::weights::save_safetensors(
-        &obs,
-        &[
-            ("latent".into(), vec![4, 1, 4, 4], latent),
-            ("context".into(), vec![3, 16], vec![0.1; 48]),
-            ("proprio".into(), vec![3], vec![0.5, -0.5, 0.25]),
-        ],
-        false,
-        None,
-    )
-    .unwrap();
-    let kv = s.dir.join("kv.safetensors");
-    let out = Command::new(bin_dir().join("hub-worker"))
-        .args(["once", "--config"])
-        .arg(config)
-        .arg("--input")
-        .arg(&obs)
-        .arg("--output")
-        .arg(&kv)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", describe(&out));
-    kv
-}
+use wam_tests::{bin_dir, describe, tiny_hub_cache, Scratch};
 
 /// Both once modes chained in both cache dtypes (`[pipeline] kv_dtype`): the cache file holds
 /// that dtype, the head reads it as it is, and the actions from the bf16 cache lie within 2e-2
@@ -52,7 +23,7 @@ fn chain(kv_dtype: &str) -> Vec<f32> {
     let config = s.config(&format!(
         "[pipeline]\nkv_dtype = \"{kv_dtype}\"\n[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n[heads.act]\nkind = \"action\"\npreset = \"tiny\"\n",
     ));
-    let kv = tiny_kv(&s, &config);
+    let kv = tiny_hub_cache(&s, &config);
     let file = checkpoint::Checkpoint::open(&kv).unwrap();
     assert!(["k", "v", "context"]
         .iter()
@@ -198,7 +169,7 @@ fn head_once_runs_every_kind() {
     let config = s.config(&format!(
         "[hub]\nsource = \"model\"\npreset = \"tiny\"\ntext_len = 3\n[frames]\nlatent_size = [1, 4, 4]\n{heads}"
     ));
-    let kv = tiny_kv(&s, &config);
+    let kv = tiny_hub_cache(&s, &config);
     let head_once = |head: &str, kv: &std::path::Path| {
         let output = s.dir.join(format!("{head}.safetensors"));
         let out = Command::new(bin_dir().join("head-worker"))

@@ -189,6 +189,32 @@ def _embodiment(embodiment: Union[str, ModuleType, None]) -> Optional[ModuleType
     return module
 
 
+def open_service(node, name: str, payload, header, deadline: float, hint: str):
+    """The publish-subscribe service `name` of `Slice[payload]` with `header`, as the pipeline
+    created it, waiting for it until `deadline`; `hint` says what to start otherwise."""
+    last = None
+    while True:
+        try:
+            return node.service_builder(_service(name)).publish_subscribe(iox2.Slice[payload]).user_header(header).open()
+        except Exception as e:  # iceoryx2 raises its own error classes
+            last = e
+        if time.monotonic() > deadline:
+            raise WamClientError(f"no pipeline serves {name!r} ({last}); {hint}")
+        time.sleep(0.05)
+
+
+def open_ready_event(node, service: str, deadline: float):
+    """The wake-up event `<service>/ready`, waiting for it until `deadline`."""
+    name = f"{service}/ready"
+    while True:
+        try:
+            return node.service_builder(_service(name)).event().open_or_create()
+        except Exception as e:
+            if time.monotonic() > deadline:
+                raise WamClientError(f"cannot open event service {name!r}: {e}")
+            time.sleep(0.05)
+
+
 def _service(name: str) -> "iox2.ServiceName":
     return iox2.ServiceName.new(name)
 
@@ -295,34 +321,14 @@ class WamClient:
     # -- connection ---------------------------------------------------------------------------
 
     def _open(self, name, payload, header, deadline):
-        last = None
-        while True:
-            try:
-                return (
-                    self._node.service_builder(_service(name))
-                    .publish_subscribe(iox2.Slice[payload])
-                    .user_header(header)
-                    .open()
-                )
-            except Exception as e:  # iceoryx2 raises its own error classes
-                last = e
-            if time.monotonic() > deadline:
-                raise WamClientError(
-                    f"no pipeline serves {name!r} ({last}); start it with "
-                    f"`wamctl run CONFIG --ns {self.namespace}` (with [producer] external = true "
-                    f"when this client is the producer), or check the namespace"
-                )
-            time.sleep(0.05)
+        return open_service(
+            self._node, name, payload, header, deadline,
+            f"start it with `wamctl run CONFIG --ns {self.namespace}` (with [producer] external = true "
+            f"when this client is the producer), or check the namespace",
+        )
 
     def _event(self, service, deadline):
-        name = f"{service}/ready"
-        while True:
-            try:
-                return self._node.service_builder(_service(name)).event().open_or_create()
-            except Exception as e:
-                if time.monotonic() > deadline:
-                    raise WamClientError(f"cannot open event service {name!r}: {e}")
-                time.sleep(0.05)
+        return open_ready_event(self._node, service, deadline)
 
     def _open_event(self, name, deadline):
         while True:

@@ -22,7 +22,7 @@ import iceoryx2 as iox2
 import numpy as np
 
 from . import abi
-from .client import DOMAIN_ENV, WamClientError, _service, domain_config
+from .client import DOMAIN_ENV, WamClientError, domain_config, open_ready_event, open_service
 
 _KV_DTYPE_CODES = {name: code for code, name in abi.KV_DTYPES.items()}
 
@@ -271,33 +271,11 @@ class HubPublisher:
         return cls(namespace or pipeline["namespace"], pipeline, **kw)
 
     def _open(self, name, payload, header, deadline):
-        last = None
-        while True:
-            try:
-                return (
-                    self._node.service_builder(_service(name))
-                    .publish_subscribe(iox2.Slice[payload])
-                    .user_header(header)
-                    .open()
-                )
-            except Exception as e:  # iceoryx2 raises its own error classes
-                last = e
-            if time.monotonic() > deadline:
-                raise WamClientError(
-                    f"no pipeline serves {name!r} ({last}); start it with `wamctl run CONFIG --ns "
-                    f"{self.namespace}` and [hub] external = true"
-                )
-            time.sleep(0.05)
+        hint = f"start it with `wamctl run CONFIG --ns {self.namespace}` and [hub] external = true"
+        return open_service(self._node, name, payload, header, deadline, hint)
 
     def _event(self, service, deadline):
-        name = f"{service}/ready"
-        while True:
-            try:
-                return self._node.service_builder(_service(name)).event().open_or_create()
-            except Exception as e:
-                if time.monotonic() > deadline:
-                    raise WamClientError(f"cannot open event service {name!r}: {e}")
-                time.sleep(0.05)
+        return open_ready_event(self._node, service, deadline)
 
     def receive_frame(self, timeout: float = 1.0) -> Optional[HubFrame]:
         """The next frame, waiting at most `timeout` seconds; None on timeout."""
