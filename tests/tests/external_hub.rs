@@ -1,7 +1,8 @@
 //! `[hub] external = true`: a hub of one's own (`wam_client.HubPublisher`, numpy only) takes the
 //! Rust hub's place under `wamctl run`. It publishes a known cache (the tiny hub's `hub-worker
 //! once` output) for every frame; the Rust action head docks on it and answers every frame, and
-//! the cache every reader sees is the file's, bit for bit, in both cache dtypes.
+//! the cache every reader sees is the file's, bit for bit, in both cache dtypes; the report has
+//! the external hub's hops from the stamps it wrote.
 
 use std::process::{Command, Stdio};
 use wam_tests::{bin_dir, client_script, describe, python, tiny_hub_cache, Scratch};
@@ -72,6 +73,10 @@ fn serve_known_cache(kv_dtype: &str) {
         !s.run_dir().join("logs/hub.log").exists(),
         "wamctl started no hub of its own"
     );
+    // The external hub's hops, from the stamps it wrote (recorded by the first head).
+    for hop in ["frame.transport", "hub.queue", "hub.compute"] {
+        assert_eq!(summary["hops"][hop]["count"], frames, "{hop}: {summary}");
+    }
 }
 
 #[test]

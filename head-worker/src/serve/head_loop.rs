@@ -138,7 +138,13 @@ impl<'h> HeadLoop<'h> {
             "{}.transport[{name}]",
             if ports.at_hub { "docked" } else { "kv" }
         );
-        let input = InputCount::new((!remote).then(|| tm.hops.hop(&input_hop)), input_hop);
+        let mut input = InputCount::new((!remote).then(|| tm.hops.hop(&input_hop)), input_hop);
+        // With an external hub, the first head (on the hub's host, reading the hub itself)
+        // records the hub's hops from the stamps in the KV header.
+        let first = cfg.heads.first().is_some_and(|h| h.name == name);
+        if cfg.hub.external && first && !remote && !ports.at_hub && !standby {
+            input.record_external_hub(&mut tm.hops);
+        }
         let hop_compute = tm.hops.hop(&format!("head.compute[{name}]"));
         let expected = *head.expected_kv();
         let test_delay = entry

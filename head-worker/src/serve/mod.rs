@@ -149,6 +149,10 @@ pub(crate) struct InputCount {
     hop: Option<HopId>,
     drops_key: String,
     seq: SeqTracker,
+    /// `[hub] external = true`: the hub's own hops (`frame.transport`, `hub.queue`,
+    /// `hub.compute`), from the stamps the external hub writes into the KV header, recorded by
+    /// the pipeline's first head (no hub process of the runtime records them).
+    external_hub: Option<[HopId; 3]>,
 }
 
 impl InputCount {
@@ -157,7 +161,17 @@ impl InputCount {
             hop,
             drops_key,
             seq: SeqTracker::default(),
+            external_hub: None,
         }
+    }
+
+    /// Also records the external hub's hops ([`InputCount::external_hub`]).
+    pub(crate) fn record_external_hub(&mut self, hops: &mut wam_runtime::HopHistograms) {
+        self.external_hub = Some([
+            hops.hop("frame.transport"),
+            hops.hop("hub.queue"),
+            hops.hop("hub.compute"),
+        ]);
     }
 
     /// Counts one sample received at `t_receive`; warm-up frames (not `measured`) leave every
@@ -173,6 +187,14 @@ impl InputCount {
             tm.stats.received += 1;
             if let Some(hop) = self.hop {
                 tm.hops.record_span(hop, h.t_kv_publish_ns, t_receive);
+            }
+            if let Some([transport, queue, compute]) = self.external_hub {
+                tm.hops
+                    .record_span(transport, h.t_frame_publish_ns, h.t_hub_receive_ns);
+                tm.hops
+                    .record_span(queue, h.t_hub_receive_ns, h.t_hub_start_ns);
+                tm.hops
+                    .record_span(compute, h.t_hub_start_ns, h.t_kv_publish_ns);
             }
         }
         let skipped = self.seq.observe(h.kv_seq);

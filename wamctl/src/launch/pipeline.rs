@@ -226,6 +226,8 @@ impl<'a> RunPlan<'a> {
             exits,
             ticker: crossbeam_channel::tick(supervisor::TICK),
             exited: Vec::new(),
+            external_hub: None,
+            external_hub_down: None,
         })
     }
 
@@ -352,6 +354,7 @@ impl<'a> RunPlan<'a> {
                 && hub_ready()
                 && hosts_serving.iter().all(|o| peers_dir.join(o).exists())
             {
+                l.external_hub = hub;
                 return true;
             }
             if Instant::now() > deadline {
@@ -474,6 +477,7 @@ impl<'a> RunPlan<'a> {
         let mut last_sample = Instant::now();
         let mut latest: BTreeMap<u32, ResourceSample> = BTreeMap::new();
         while !(l.poll() || stop.is_set()) && l.alive(Role::Producer) {
+            l.watch_external_hub();
             if !warm_sampled && producer_start.elapsed() >= warm_after {
                 let warm = l.sample_resources("warm");
                 l.resources.extend(warm);

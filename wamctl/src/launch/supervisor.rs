@@ -43,6 +43,10 @@ pub(crate) struct Launcher {
     pub(super) ticker: Receiver<Instant>,
     /// Exits received by [`Launcher::wait`], handled by the next [`Launcher::poll`].
     pub(super) exited: Vec<Exit>,
+    /// `[hub] external = true`: the external hub's channels, watched while the run goes, and
+    /// since when (and under which event) it has been gone.
+    pub(super) external_hub: Option<super::external_hub::ExternalHub>,
+    pub(super) external_hub_down: Option<(Instant, usize)>,
 }
 
 impl Launcher {
@@ -142,6 +146,32 @@ impl Launcher {
             swapped_by: None,
         });
         Ok(())
+    }
+
+    /// With an external hub: an event when it stops reading the frames or publishing the KV
+    /// (the heads wait for it, as on a hub restart), and its `back_after_s` once it is back.
+    pub(super) fn watch_external_hub(&mut self) {
+        let Some(ready) = self.external_hub.as_ref().map(|h| h.ready()) else {
+            return;
+        };
+        match (ready, self.external_hub_down) {
+            (false, None) => {
+                tracing::warn!("the external hub went away (nothing reads the frames or publishes the KV); the heads wait for it");
+                let e = self.event(
+                    "external hub",
+                    "went_away",
+                    "nothing reads the frames or publishes the KV".into(),
+                );
+                self.external_hub_down = Some((Instant::now(), e));
+            }
+            (true, Some((since, e))) => {
+                let back = since.elapsed().as_secs_f64();
+                tracing::info!(process = "external hub", "serving again after {back:.2} s");
+                self.events[e].back_after_s = Some(back);
+                self.external_hub_down = None;
+            }
+            _ => {}
+        }
     }
 
     pub(crate) fn event(&mut self, process: &str, action: &str, reason: String) -> usize {
