@@ -4,8 +4,9 @@
 //! the cache every reader sees is the file's, bit for bit, in both cache dtypes; the report has
 //! the external hub's hops from the stamps it wrote.
 
-use std::process::{Command, Stdio};
-use wam_tests::{bin_dir, client_script, describe, python, tiny_hub_cache, Scratch};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use wam_tests::{bin_dir, client_script, describe, kill9, python, tiny_hub_cache, Scratch};
 
 fn pipeline(kv_dtype: &str, frames: usize) -> String {
     format!(
@@ -87,4 +88,101 @@ fn external_hub_publishes_a_known_f32_cache_the_action_head_docks_on() {
 #[test]
 fn external_hub_publishes_a_known_bf16_cache_the_action_head_docks_on() {
     serve_known_cache("bf16");
+}
+
+/// Starts `serve_known_cache.py` for the pipeline `config`; it writes its count of frames served
+/// into `served`.
+fn start_hub(
+    s: &Scratch,
+    config: &std::path::Path,
+    kv: &std::path::Path,
+    served: &std::path::Path,
+) -> Child {
+    Command::new(python())
+        .arg(client_script("serve_known_cache.py"))
+        .arg(bin_dir().join("wamctl"))
+        .arg(config)
+        .arg(&s.ns)
+        .arg(kv)
+        .arg(served)
+        .current_dir(client_script("."))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start the external hub")
+}
+
+fn wait_served(served: &std::path::Path, at_least: u64) {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let n: u64 = std::fs::read_to_string(served)
+            .ok()
+            .and_then(|t| t.trim().parse().ok())
+            .unwrap_or(0);
+        if n >= at_least {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the external hub served {n} frames, not {at_least}"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// The external hub killed (SIGKILL) mid-run and started again: the run goes on, the head
+/// resumes on the new hub, the hub's absence is an event with its return, and every frame the
+/// producer published is either answered or counted as missed.
+#[test]
+fn external_hub_killed_and_started_again_the_head_resumes() {
+    let frames = 180;
+    let s = Scratch::new("external-hub-restart");
+    let text = pipeline("f32", frames)
+        .replace(
+            "[producer]\nexternal = true",
+            "[producer]\noutputs = \"outputs.jsonl\"",
+        )
+        .replace("delivery = \"lossless\"", "delivery = \"latest\"")
+        .replace("rate_hz = 50.0", "rate_hz = 30.0");
+    let config = s.config(&text);
+    let kv = tiny_hub_cache(&s, &config);
+    let served = s.dir.join("served");
+    let mut hub = start_hub(&s, &config, &kv, &served);
+    let wamctl = s
+        .wamctl_command(&config, &[])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start wamctl");
+    wait_served(&served, 20);
+    kill9(hub.id() as i32);
+    let _ = hub.wait();
+    // Gone for a while (the frames of that while get no answer), then a new hub.
+    std::thread::sleep(Duration::from_millis(1500));
+    let _ = std::fs::remove_file(&served);
+    let mut again = start_hub(&s, &config, &kv, &served);
+    wait_served(&served, 10);
+    let run = wamctl.wait_with_output().expect("wamctl output");
+    let _ = again.kill();
+    let _ = again.wait();
+    assert!(run.status.success(), "wamctl: {}", describe(&run));
+    let summary = s.summary();
+    let act = &summary["heads"]["act"];
+    let answered = summary["hops"]["e2e[act]"]["count"].as_u64().unwrap();
+    let missed = act["missed"].as_u64().unwrap();
+    assert_eq!(
+        answered + missed,
+        frames as u64,
+        "every frame answered or counted: {summary}"
+    );
+    assert!(missed > 0 && answered > 30, "{summary}");
+    let events = summary["events"].as_array().unwrap();
+    let gone = events
+        .iter()
+        .find(|e| e["process"] == "external hub" && e["action"] == "went_away")
+        .unwrap_or_else(|| panic!("no event of the hub going away: {summary}"));
+    assert!(
+        gone["back_after_s"].as_f64().is_some_and(|b| b > 0.0),
+        "{summary}"
+    );
 }

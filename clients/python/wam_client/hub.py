@@ -287,7 +287,7 @@ class HubPublisher:
             left = deadline - time.monotonic()
             if left <= 0:
                 return None
-            self._frame_listener.timed_wait_all(iox2.Duration.from_secs_f64(min(left, 0.05)))
+            self._frame_listener.timed_wait(iox2.Duration.from_secs_f64(min(left, 0.05)))
 
     @staticmethod
     def _frame(sample) -> HubFrame:

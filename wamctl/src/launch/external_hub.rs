@@ -14,6 +14,9 @@ pub(super) struct ExternalHub {
     _node: Node<Ipc>,
     frames: Channel<u8, FrameHeader>,
     kv: Channel<f32, KvHeader>,
+    /// When the stale resources of dead nodes were last removed: an external hub that was
+    /// killed leaves its ports registered until someone does.
+    cleaned: std::time::Instant,
 }
 
 impl ExternalHub {
@@ -40,11 +43,17 @@ impl ExternalHub {
             _node: node,
             frames,
             kv,
+            cleaned: std::time::Instant::now(),
         })
     }
 
-    /// The external hub reads the frames and publishes the KV.
-    pub(super) fn ready(&self) -> bool {
+    /// The external hub reads the frames and publishes the KV. Once a second, the ports of dead
+    /// processes are removed first, so that a killed hub counts as gone.
+    pub(super) fn ready(&mut self) -> bool {
+        if self.cleaned.elapsed() >= std::time::Duration::from_secs(1) {
+            process::cleanup_stale_nodes();
+            self.cleaned = std::time::Instant::now();
+        }
         self.frames.dynamic_config().number_of_subscribers() >= 1
             && self.kv.dynamic_config().number_of_publishers() >= 1
     }

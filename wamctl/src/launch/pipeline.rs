@@ -326,7 +326,7 @@ impl<'a> RunPlan<'a> {
         let peers_dir = run_dir.join(crate::link::PEERS_DIR);
         let timeout_s = self.cfg.pipeline.ready_timeout_s;
         let external = self.cfg.hub.external && self.here(self.cfg.hub_host());
-        let hub = if external {
+        let mut hub = if external {
             match super::external_hub::ExternalHub::open(&self.cfg, &self.ns) {
                 Ok(h) => {
                     println!(
@@ -344,14 +344,16 @@ impl<'a> RunPlan<'a> {
         } else {
             None
         };
-        let hub_ready = || hub.as_ref().is_none_or(|h| h.ready());
+        let hub_ready = |hub: &mut Option<super::external_hub::ExternalHub>| {
+            hub.as_mut().is_none_or(|h| h.ready())
+        };
         let deadline = Instant::now() + Duration::from_secs_f64(timeout_s);
         loop {
             if l.poll() || stop.is_set() {
                 return false;
             }
             if l.all_ready()
-                && hub_ready()
+                && hub_ready(&mut hub)
                 && hosts_serving.iter().all(|o| peers_dir.join(o).exists())
             {
                 l.external_hub = hub;
@@ -375,7 +377,7 @@ impl<'a> RunPlan<'a> {
                             .filter(|o| !peers_dir.join(o).exists())
                             .map(|o| self.host_not_serving(o)),
                     )
-                    .chain((!hub_ready()).then(|| {
+                    .chain((!hub_ready(&mut hub)).then(|| {
                         "the external hub ([hub] external = true: nothing read the frames and published the KV; start it with wam_client.HubPublisher)".to_string()
                     }))
                     .collect();

@@ -151,9 +151,10 @@ impl Launcher {
     /// With an external hub: an event when it stops reading the frames or publishing the KV
     /// (the heads wait for it, as on a hub restart), and its `back_after_s` once it is back.
     pub(super) fn watch_external_hub(&mut self) {
-        let Some(ready) = self.external_hub.as_ref().map(|h| h.ready()) else {
+        let Some(hub) = self.external_hub.as_mut() else {
             return;
         };
+        let ready = hub.ready();
         match (ready, self.external_hub_down) {
             (false, None) => {
                 tracing::warn!("the external hub went away (nothing reads the frames or publishes the KV); the heads wait for it");
