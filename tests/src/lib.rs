@@ -2,7 +2,7 @@
 //! iceoryx2 namespace and scratch directory, run `wamctl` and read what it wrote.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// The repository's root (where `configs/` and `clients/` are).
@@ -74,6 +74,16 @@ impl Scratch {
         self.wamctl_command(config, args)
             .output()
             .expect("run wamctl")
+    }
+
+    /// `wamctl run CONFIG --ns NS --run-dir DIR ARGS...` started, its output piped (for tests
+    /// that act on the pipeline while it runs).
+    pub fn spawn_wamctl_run(&self, config: &Path, args: &[&str]) -> Child {
+        self.wamctl_command(config, args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start wamctl")
     }
 
     pub fn wamctl_command(&self, config: &Path, args: &[&str]) -> Command {

@@ -43,12 +43,7 @@ fn serve_known_cache(kv_dtype: &str) {
     let s = Scratch::new(&format!("external-hub-{kv_dtype}"));
     let config = s.config(&pipeline(kv_dtype, frames));
     let kv = tiny_hub_cache(&s, &config);
-    let wamctl = s
-        .wamctl_command(&config, &[])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start wamctl");
+    let wamctl = s.spawn_wamctl_run(&config, &[]);
     let client = Command::new(python())
         .arg(client_script("external_hub.py"))
         .arg(bin_dir().join("wamctl"))
@@ -148,12 +143,7 @@ fn external_hub_killed_and_started_again_the_head_resumes() {
     let kv = tiny_hub_cache(&s, &config);
     let served = s.dir.join("served");
     let mut hub = start_hub(&s, &config, &kv, &served);
-    let wamctl = s
-        .wamctl_command(&config, &[])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start wamctl");
+    let wamctl = s.spawn_wamctl_run(&config, &[]);
     wait_served(&served, 20);
     kill9(hub.id() as i32);
     let _ = hub.wait();

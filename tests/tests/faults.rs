@@ -2,20 +2,11 @@
 //! stopped and started on request, slow consumers in both delivery modes, and a frame whose
 //! header disagrees with its payload. Each test runs its own pipeline in its own namespace.
 
-use std::path::Path;
-use std::process::{Child, Output, Stdio};
+use std::process::{Child, Output};
 use std::time::{Duration, Instant};
 use wam_tests::{bin_dir, describe, kill9, tiny_pipeline, Scratch};
 
 const TWO_HEADS: &str = "[heads.a]\nkind = \"checksum\"\n\n[heads.b]\nkind = \"checksum\"\n";
-
-fn start(s: &Scratch, config: &Path) -> Child {
-    s.wamctl_command(config, &[])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start wamctl")
-}
 
 fn finish(child: Child) -> Output {
     let mut child = child;
@@ -50,7 +41,7 @@ fn a_killed_head_is_restarted_and_serves_again_while_the_other_loses_nothing() {
         "[heads.b]\nkind = \"checksum\"\nrestart = \"on-failure\"\nmax_restarts = 2\nrestart_backoff_s = 0.1\n",
     );
     let config = s.config(&tiny_pipeline("lossless", 400, 100.0, &heads));
-    let child = start(&s, &config);
+    let child = s.spawn_wamctl_run(&config, &[]);
     s.wait_ready("producer");
     std::thread::sleep(Duration::from_millis(800));
     kill9(s.wait_ready("head-b"));
@@ -119,7 +110,7 @@ fn a_head_past_its_restart_limit_is_a_failure() {
         "[heads.b]\nkind = \"checksum\"\nrestart = \"on-failure\"\nmax_restarts = 1\nrestart_backoff_s = 0.05\n",
     );
     let config = s.config(&tiny_pipeline("lossless", 300, 100.0, &heads));
-    let child = start(&s, &config);
+    let child = s.spawn_wamctl_run(&config, &[]);
     s.wait_ready("producer");
     std::thread::sleep(Duration::from_millis(300));
     let first = s.wait_ready("head-b");
@@ -158,7 +149,7 @@ fn a_killed_hub_is_restarted_and_the_heads_wait_quietly_and_pick_it_up() {
         "text_len = 5\nrestart = \"on-failure\"\nrestart_backoff_s = 2.5",
     );
     let config = s.config(&text);
-    let child = start(&s, &config);
+    let child = s.spawn_wamctl_run(&config, &[]);
     s.wait_ready("producer");
     std::thread::sleep(Duration::from_millis(500));
     let heads_before = (s.wait_ready("head-a"), s.wait_ready("head-b"));
@@ -210,7 +201,7 @@ fn a_killed_hub_is_restarted_and_the_heads_wait_quietly_and_pick_it_up() {
 fn a_head_stopped_on_request_starts_again_and_re_docks() {
     let s = Scratch::new("stop-start");
     let config = s.config(&tiny_pipeline("lossless", 600, 100.0, TWO_HEADS));
-    let child = start(&s, &config);
+    let child = s.spawn_wamctl_run(&config, &[]);
     s.wait_ready("producer");
     std::thread::sleep(Duration::from_millis(500));
     let wamctl = |op: &str| {

@@ -155,12 +155,7 @@ hub_preset = "demo"
 fn a_head_killed_mid_run_makes_the_run_fail_naming_it() {
     let s = Scratch::new("kill");
     let config = s.config(&tiny_pipeline("lossless", 400, 100.0, TWO_CHECKSUM_HEADS));
-    let mut child = s
-        .wamctl_command(&config, &[])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = s.spawn_wamctl_run(&config, &[]);
     let ready = s.run_dir().join("ready");
     let deadline = Instant::now() + Duration::from_secs(30);
     // Wait until the producer runs, then kill head b with SIGKILL.

@@ -49,12 +49,7 @@ fn drive(s: &Scratch) -> Command {
 
 /// Starts `wamctl run config`, runs `client` to its end meanwhile, and returns both outputs.
 fn run_beside_pipeline(s: &Scratch, config: &Path, client: &mut Command) -> (Output, Output) {
-    let wamctl = s
-        .wamctl_command(config, &[])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start wamctl");
+    let wamctl = s.spawn_wamctl_run(config, &[]);
     let client = client.output().expect("run the client");
     if !client.status.success() {
         // A failed client sends no more frames: stop the pipeline rather than wait for them.

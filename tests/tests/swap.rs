@@ -48,12 +48,7 @@ fn run_with_a_swap(
     if let Some(r) = record {
         args.extend(["--record", r.to_str().unwrap()]);
     }
-    let child = s
-        .wamctl_command(&config, &args)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let child = s.spawn_wamctl_run(&config, &args);
     let run_dir = s.run_dir();
     let deadline = Instant::now() + Duration::from_secs(60);
     while !(run_dir.join("ready/producer").exists() && run_dir.join("wamctl.pid").exists()) {

@@ -71,12 +71,7 @@ fn a_task_switched_mid_run_is_encoded_aside_and_a_killed_text_encoder_comes_back
         "put the cube on the plate",
     ];
     let config = s.config(&pipeline(n_a + n_b + n_c));
-    let wamctl = s
-        .wamctl_command(&config, &[])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start wamctl");
+    let wamctl = s.spawn_wamctl_run(&config, &[]);
     let out_dir = s.dir.join("client");
     std::fs::create_dir_all(&out_dir).unwrap();
     let mut client = Command::new(python())

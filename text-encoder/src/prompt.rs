@@ -113,6 +113,15 @@ impl PromptEncoder {
     /// `prompt`'s text context (the whole templated prompt: its sha256 names it).
     pub fn embed(&mut self, prompt: &str) -> Result<PromptEmbedding, PromptError> {
         let tokens = self.tokenizer.encode(prompt)?;
+        self.embed_tokens(prompt, &tokens)
+    }
+
+    /// The text context of `prompt` from its `tokens` ([`PromptTokenizer::encode`] of it).
+    fn embed_tokens(
+        &mut self,
+        prompt: &str,
+        tokens: &crate::tokenizer::Tokens,
+    ) -> Result<PromptEmbedding, PromptError> {
         let (l, d) = (self.encoder.cfg.text_len, self.encoder.cfg.dim);
         let n = tokens.ids.len();
         // The real tokens' rows, then zeros to `text_len`.
@@ -126,9 +135,7 @@ impl PromptEncoder {
             total_tokens: tokens.total,
         })
     }
-}
 
-impl PromptEncoder {
     /// The text context of a prompt of which only the first bytes `carried` are known (a frame
     /// carries at most `PROMPT_TEXT_MAX` bytes of it). Exact where the words before the last
     /// whitespace of `carried` already give more than `text_len` tokens: the tokenizer splits
@@ -142,18 +149,18 @@ impl PromptEncoder {
             .map_or("", |i| &carried[..i]);
         let text_len = self.encoder.cfg.text_len;
         let tokens = if words.trim().is_empty() {
-            0
+            None
         } else {
-            self.tokenizer.encode(words)?.total
+            Some(self.tokenizer.encode(words)?)
         };
-        if tokens <= text_len {
-            return Err(PromptError::CutTooShort {
+        match tokens {
+            Some(t) if t.total > text_len => self.embed_tokens(words, &t),
+            t => Err(PromptError::CutTooShort {
                 carried: carried.len(),
-                tokens,
+                tokens: t.map_or(0, |t| t.total),
                 text_len,
-            });
+            }),
         }
-        self.embed(words)
     }
 }
 
