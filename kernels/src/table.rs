@@ -217,7 +217,7 @@ impl std::fmt::Display for Bf16Variant {
 pub enum Int8Variant {
     /// Plain Rust: i32 sums per block.
     Portable,
-    /// AVX2 + FMA: `vpmaddubsw` / `vpmaddwd` on the weight's magnitudes and x signed by it.
+    /// AVX2 + FMA: `vpmaddwd` on the values widened to i16, 6 rows × 16 outputs a step.
     Avx2,
 }
 

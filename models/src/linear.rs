@@ -44,7 +44,7 @@ pub fn load_weight(
     let precision = w.precision();
     // At int8, a file's Q8_0 blocks (a GGUF tensor's) as they are, where they run along in_dim.
     if let Some((scales, qs)) = w.tensor_q8_0(name, shape)? {
-        if let Some(packed) = kernels::int8::PackedQ8::from_blocks(&scales, qs, out_dim, in_dim) {
+        if let Some(packed) = kernels::int8::PackedQ8::from_blocks(&scales, &qs, out_dim, in_dim) {
             return Ok(Weight::Q8(packed));
         }
     }

@@ -7,13 +7,20 @@
 //! `d = max|v| / 127`, `q = round(v / d)` (half away from zero; all zero where `d` is 0), and the
 //! scale stored as an f16, widened here to f32. A weight takes exactly that (a Q8_0 GGUF tensor's
 //! blocks are the same numbers); x keeps its scale in f32, so its only rounding is the one of `q`.
-//! Values lie in [−127, 127]: the AVX2 kernel's `vpmaddubsw` sums two products of at most
-//! 127 · 128 in i16 without saturating.
+//! The kernels multiply the int8 values as i16 and sum them in i32, so any int8 value a file
+//! holds (−128 included) gives the exact block sum.
 //!
-//! Layout of a [`PackedQ8`]: `in_dim` padded with zeros to a multiple of 32; the int8 values
-//! row-major `[out_dim, k_pad]` (each output's blocks one stream), the scales `[out_dim, blocks]`.
+//! Layout of a [`PackedQ8`]: the outputs in strips of [`STRIP`] (the last padded with zero
+//! outputs), `in_dim` padded with zeros to a multiple of 32. A strip holds its int8 values
+//! `[k_pad / 2, 16, 2]`: for each pair of in_dim steps, the 16 outputs' two values side by side,
+//! so one 16-byte load widened to i16 holds 8 outputs' pairs and `vpmaddwd` against a row's
+//! broadcast pair sums 8 outputs' two products at once, exactly, in i32; and its scales
+//! `[blocks, 16]` in f32. A [`QuantRows`] holds each row's int8 values widened to i16 (a pair is
+//! one 32-bit broadcast) and its scales `[rows, blocks]`.
+//!
 //! The product runs over panels of [`PANEL`] outputs in parallel, each in tiles of rows × blocks
-//! of in_dim that stay in L2 while the tile's outputs go over them.
+//! of in_dim: a tile's x stays in L2 while the panel's strips go over it, and a strip's share of
+//! the tile's blocks stays in L1 while the tile's rows go over it, [`ROW_GROUP`] rows at a time.
 //!
 //! The files: this one the layout, the quantizers and the driver; `portable.rs` and `avx2.rs`
 //! the kernels of the table's `products_int8` family.
@@ -32,12 +39,21 @@ mod tests;
 
 /// Values of one Q8_0 block (GGML's `QK8_0`).
 pub const Q8_BLOCK: usize = 32;
-/// Outputs of one panel: 64 outputs × 3072 steps of int8 are 192 KiB, in L2 while every group of
-/// rows reads them.
+/// Outputs of one strip: two 8-lane registers of i32 sums per row.
+pub(crate) const STRIP: usize = 16;
+/// Pairs of in_dim steps in one block.
+pub(crate) const PAIRS: usize = Q8_BLOCK / 2;
+/// Outputs of one panel, the unit of parallel work (4 strips).
 const PANEL: usize = 64;
-
-// The scales of a row group are read as one unaligned 128-bit load.
-const _: () = assert!(ROW_GROUP == 4);
+/// Rows the kernels take at a time: 6 rows × 2 registers of sums, the two weight registers and the
+/// broadcast pair are 15 of the 16 AVX2 registers.
+pub(crate) const ROW_GROUP: usize = 6;
+/// Rows of one tile: 48 rows × 1024 values of in_dim as i16 are 96 KiB, in L2 while the panel's
+/// strips go over them.
+const TILE_ROWS: usize = 8 * ROW_GROUP;
+/// Blocks of one tile (1024 values of in_dim): a strip's share is 16 KiB, in L1 while the tile's
+/// row groups go over it.
+const TILE_BLOCKS: usize = 32;
 /// Products below this many multiply-adds run on the calling thread.
 const PARALLEL_MIN_MACS: usize = 2_000_000;
 
@@ -50,10 +66,12 @@ pub fn f16_round(d: f32) -> f32 {
     half::f16::from_f32(d).to_f32()
 }
 
-/// W `[out_dim, in_dim]` as Q8_0 blocks, in the layout of the module doc.
+/// W `[out_dim, in_dim]` as Q8_0 blocks, in the strips of the module doc.
 #[derive(Debug, Clone)]
 pub struct PackedQ8 {
+    /// `[strips, k_pad / 2, STRIP, 2]`.
     qs: Vec<i8>,
+    /// `[strips, blocks, STRIP]`.
     d: Vec<f32>,
     in_dim: usize,
     out_dim: usize,
@@ -68,18 +86,60 @@ impl PackedQ8 {
             out_dim * in_dim,
             "weight is not [{out_dim}, {in_dim}]"
         );
+        Self::from_rows(out_dim, in_dim, |o, q, d| {
+            let row = &w[o * in_dim..(o + 1) * in_dim];
+            for (b, v) in row.chunks(Q8_BLOCK).enumerate() {
+                d[b] = f16_round(quantize_block(v, &mut q[b * Q8_BLOCK..(b + 1) * Q8_BLOCK]));
+            }
+        })
+    }
+
+    /// Q8_0 blocks as a GGUF file holds them: per output, `in_dim / 32` blocks of an f16 scale
+    /// (`scales`, bits) and 32 int8 values (`qs`, row-major `[out_dim, in_dim]`); the values are
+    /// kept as they are, placed in strips. None where the lengths disagree with the dims.
+    pub fn from_blocks(scales: &[u16], qs: &[i8], out_dim: usize, in_dim: usize) -> Option<Self> {
+        let blocks = in_dim / Q8_BLOCK;
+        if !in_dim.is_multiple_of(Q8_BLOCK)
+            || scales.len() != out_dim * blocks
+            || qs.len() != out_dim * in_dim
+        {
+            return None;
+        }
+        Some(Self::from_rows(out_dim, in_dim, |o, q, d| {
+            q.copy_from_slice(&qs[o * in_dim..(o + 1) * in_dim]);
+            for (d, &s) in d.iter_mut().zip(&scales[o * blocks..(o + 1) * blocks]) {
+                *d = half::f16::from_bits(s).to_f32();
+            }
+        }))
+    }
+
+    /// Builds the strips from each output's row of `k_pad` int8 values and `blocks` scales, as
+    /// `row(o, q, d)` fills them (q and d zeroed before; outputs past out_dim stay zero).
+    fn from_rows(
+        out_dim: usize,
+        in_dim: usize,
+        row: impl Fn(usize, &mut [i8], &mut [f32]) + Sync,
+    ) -> Self {
         let blocks = in_dim.div_ceil(Q8_BLOCK);
         let k_pad = blocks * Q8_BLOCK;
-        let mut qs = vec![0i8; out_dim * k_pad];
-        let mut d = vec![0f32; out_dim * blocks];
-        qs.par_chunks_mut(k_pad)
-            .zip(d.par_chunks_mut(blocks))
+        let strips = out_dim.div_ceil(STRIP);
+        let mut qs = vec![0i8; strips * STRIP * k_pad];
+        let mut d = vec![0f32; strips * STRIP * blocks];
+        qs.par_chunks_mut(STRIP * k_pad)
+            .zip(d.par_chunks_mut(STRIP * blocks))
             .enumerate()
-            .with_min_len(16)
-            .for_each(|(o, (q, d))| {
-                let row = &w[o * in_dim..(o + 1) * in_dim];
-                for (b, (v, q)) in row.chunks(Q8_BLOCK).zip(q.chunks_mut(Q8_BLOCK)).enumerate() {
-                    d[b] = f16_round(quantize_block(v, q));
+            .for_each(|(s, (sq, sd))| {
+                let (mut q, mut rd) = (vec![0i8; k_pad], vec![0f32; blocks]);
+                for j in 0..STRIP.min(out_dim - s * STRIP) {
+                    q.fill(0);
+                    rd.fill(0.0);
+                    row(s * STRIP + j, &mut q, &mut rd);
+                    for (i, &v) in q.iter().enumerate() {
+                        sq[(i / 2 * STRIP + j) * 2 + i % 2] = v;
+                    }
+                    for (b, &v) in rd.iter().enumerate() {
+                        sd[b * STRIP + j] = v;
+                    }
                 }
             });
         Self {
@@ -89,29 +149,6 @@ impl PackedQ8 {
             out_dim,
             blocks,
         }
-    }
-
-    /// Q8_0 blocks as a GGUF file holds them: per output, `in_dim / 32` blocks of an f16 scale
-    /// (`scales`, bits) and 32 int8 values (`qs`, row-major `[out_dim, in_dim]`, kept as they
-    /// are); `in_dim` a multiple of 32. None where the lengths disagree with the dims.
-    pub fn from_blocks(scales: &[u16], qs: Vec<i8>, out_dim: usize, in_dim: usize) -> Option<Self> {
-        let blocks = in_dim / Q8_BLOCK;
-        if !in_dim.is_multiple_of(Q8_BLOCK)
-            || scales.len() != out_dim * blocks
-            || qs.len() != out_dim * in_dim
-        {
-            return None;
-        }
-        Some(Self {
-            qs,
-            d: scales
-                .iter()
-                .map(|&b| half::f16::from_bits(b).to_f32())
-                .collect(),
-            in_dim,
-            out_dim,
-            blocks,
-        })
     }
 
     pub fn in_dim(&self) -> usize {
@@ -127,41 +164,41 @@ impl PackedQ8 {
         self.blocks * Q8_BLOCK
     }
 
+    /// Output `o`'s value `i` and the scale of its block.
+    fn held(&self, o: usize, i: usize) -> (i8, f32) {
+        let (s, j) = (o / STRIP, o % STRIP);
+        let q = self.qs[s * STRIP * self.k_pad() + (i / 2 * STRIP + j) * 2 + i % 2];
+        let d = self.d[(s * self.blocks + i / Q8_BLOCK) * STRIP + j];
+        (q, d)
+    }
+
     /// `W[o, i]` as held: `q · d`.
     pub fn get(&self, o: usize, i: usize) -> f32 {
-        f32::from(self.qs[o * self.k_pad() + i]) * self.d[o * self.blocks + i / Q8_BLOCK]
+        let (q, d) = self.held(o, i);
+        f32::from(q) * d
     }
 
-    /// The int8 values of output `o` (`k_pad` of them) and its scales.
-    fn row(&self, o: usize) -> (&[i8], &[f32]) {
-        let k = self.k_pad();
-        (
-            &self.qs[o * k..(o + 1) * k],
-            &self.d[o * self.blocks..(o + 1) * self.blocks],
-        )
+    /// Strip `s`'s int8 values and scales.
+    fn strip(&self, s: usize) -> (&[i8], &[f32]) {
+        let (q, d) = (STRIP * self.k_pad(), STRIP * self.blocks);
+        (&self.qs[s * q..(s + 1) * q], &self.d[s * d..(s + 1) * d])
     }
 
-    /// Bytes one product streams: an int8 per value and an f16 scale per block, as in a GGUF file.
+    /// Bytes one product streams: an int8 per value and an f32 scale per block, strips padded.
     pub fn bytes(&self) -> usize {
-        self.out_dim * (self.in_dim + 2 * self.blocks)
+        self.qs.len() + 4 * self.d.len()
     }
 }
 
-/// Rows of x the kernels take at a time: the quantized rows are padded with zero rows to a
-/// multiple of it.
-pub(crate) const ROW_GROUP: usize = 4;
-
-/// x quantized for a product: per row `k_pad` int8 values, and the scales block-major
-/// (`[blocks, rows_pad]`: one block's scales of a group of rows are one load), the rows padded
-/// with zero rows to a multiple of [`ROW_GROUP`].
+/// x quantized for a product, in groups of [`ROW_GROUP`] rows (the last padded with zero rows):
+/// a group's values in i16 `[k_pad / 2, ROW_GROUP, 2]` (the int8 values widened once, so a row's
+/// pair is one 32-bit broadcast and a group's pairs of one step are 24 adjacent bytes, one stream
+/// for the kernel) and its scales `[blocks, ROW_GROUP]`.
 #[derive(Debug, Default)]
 pub struct QuantRows {
-    qs: Vec<i8>,
-    /// The scales row-major `[rows, blocks]`, as the rows are quantized (then transposed).
+    qs: Vec<i16>,
     d: Vec<f32>,
-    d_t: Vec<f32>,
     rows: usize,
-    rows_pad: usize,
     blocks: usize,
 }
 
@@ -171,58 +208,72 @@ impl QuantRows {
     pub fn quantize(&mut self, x: &[f32], x_stride: usize, rows: usize, in_dim: usize, par: Par) {
         let blocks = in_dim.div_ceil(Q8_BLOCK);
         let k_pad = blocks * Q8_BLOCK;
-        let rows_pad = rows.next_multiple_of(ROW_GROUP);
-        if self.qs.len() < rows_pad * k_pad {
-            self.qs.resize(rows_pad * k_pad, 0);
+        let groups = rows.div_ceil(ROW_GROUP);
+        let (group_values, group_scales) = (ROW_GROUP * k_pad, ROW_GROUP * blocks);
+        if self.qs.len() < groups * group_values {
+            self.qs.resize(groups * group_values, 0);
         }
-        if self.d_t.len() < rows_pad * blocks {
-            self.d_t.resize(rows_pad * blocks, 0.0);
-            self.d.resize(rows_pad * blocks, 0.0);
+        if self.d.len() < groups * group_scales {
+            self.d.resize(groups * group_scales, 0.0);
         }
-        (self.rows, self.rows_pad, self.blocks) = (rows, rows_pad, blocks);
-        let quantize_row = |r: usize, (q, d): (&mut [i8], &mut [f32])| {
-            let row = &x[r * x_stride..r * x_stride + in_dim];
-            for (b, (v, q)) in row.chunks(Q8_BLOCK).zip(q.chunks_mut(Q8_BLOCK)).enumerate() {
-                d[b] = quantize_block(v, q);
+        (self.rows, self.blocks) = (rows, blocks);
+        let quantize_group = |g: usize, (q, d): (&mut [i16], &mut [f32])| {
+            let mut block = [0i8; Q8_BLOCK];
+            for i in 0..ROW_GROUP {
+                let r = g * ROW_GROUP + i;
+                if r >= rows {
+                    for b in 0..blocks {
+                        d[b * ROW_GROUP + i] = 0.0;
+                        for t in 0..Q8_BLOCK {
+                            q[((b * PAIRS + t / 2) * ROW_GROUP + i) * 2 + t % 2] = 0;
+                        }
+                    }
+                    continue;
+                }
+                let row = &x[r * x_stride..r * x_stride + in_dim];
+                for (b, v) in row.chunks(Q8_BLOCK).enumerate() {
+                    d[b * ROW_GROUP + i] = quantize_block(v, &mut block);
+                    for (t, &v) in block.iter().enumerate() {
+                        q[((b * PAIRS + t / 2) * ROW_GROUP + i) * 2 + t % 2] = i16::from(v);
+                    }
+                }
             }
         };
-        let qs = &mut self.qs[..rows_pad * k_pad];
-        qs[rows * k_pad..].fill(0);
-        let (qs, d) = (&mut qs[..rows * k_pad], &mut self.d[..rows * blocks]);
-        // Sequential (one run of all rows, on the calling thread) unless parallel and large.
-        let min_rows = if crate::is_parallel(par) && rows * in_dim >= 1 << 16 {
-            8
+        let qs = &mut self.qs[..groups * group_values];
+        let d = &mut self.d[..groups * group_scales];
+        // Sequential (one run of all groups, on the calling thread) unless parallel and large.
+        let min_groups = if crate::is_parallel(par) && rows * in_dim >= 1 << 16 {
+            2
         } else {
             usize::MAX
         };
-        qs.par_chunks_mut(k_pad)
-            .zip(d.par_chunks_mut(blocks))
+        qs.par_chunks_mut(group_values)
+            .zip(d.par_chunks_mut(group_scales))
             .enumerate()
-            .with_min_len(min_rows)
-            .for_each(|(r, p)| quantize_row(r, p));
-        let d_t = &mut self.d_t[..rows_pad * blocks];
-        d_t.fill(0.0);
-        for (r, ds) in self.d[..rows * blocks].chunks_exact(blocks).enumerate() {
-            for (b, &v) in ds.iter().enumerate() {
-                d_t[b * rows_pad + r] = v;
-            }
-        }
+            .with_min_len(min_groups)
+            .for_each(|(g, p)| quantize_group(g, p));
     }
 
-    /// Row `r`'s int8 values (`k_pad` of them).
-    fn row(&self, r: usize) -> &[i8] {
-        let k = self.blocks * Q8_BLOCK;
-        &self.qs[r * k..(r + 1) * k]
+    /// Group `g`'s values and scales (rows `g·6 .. g·6 + 6`).
+    fn group(&self, g: usize) -> (&[i16], &[f32]) {
+        let (v, d) = (ROW_GROUP * self.blocks * Q8_BLOCK, ROW_GROUP * self.blocks);
+        (&self.qs[g * v..(g + 1) * v], &self.d[g * d..(g + 1) * d])
     }
 
-    /// Row `r`'s scale of block `b`.
-    fn scale(&self, r: usize, b: usize) -> f32 {
-        self.d_t[b * self.rows_pad + r]
+    /// Row `r`'s int8 value `i` and the scale of its block.
+    fn held(&self, r: usize, i: usize) -> (i16, f32) {
+        let (q, d) = self.group(r / ROW_GROUP);
+        let row = r % ROW_GROUP;
+        (
+            q[(i / 2 * ROW_GROUP + row) * 2 + i % 2],
+            d[i / Q8_BLOCK * ROW_GROUP + row],
+        )
     }
 
     /// Row `r`'s values as the product reads them: `q · d`.
     pub fn get(&self, r: usize, i: usize) -> f32 {
-        f32::from(self.row(r)[i]) * self.scale(r, i / Q8_BLOCK)
+        let (q, d) = self.held(r, i);
+        f32::from(q) * d
     }
 }
 
@@ -318,15 +369,10 @@ pub fn matmul_q8_on(
     });
 }
 
-/// Rows of one tile: a tile's x (32 rows × 2048 int8, 64 KiB) and its panel's weights (64 outputs
-/// × 2048 int8, 128 KiB) stay in L2 while the tile's outputs go over them.
-const TILE_ROWS: usize = 32;
-/// Blocks of one tile (2048 values of in_dim).
-const TILE_BLOCKS: usize = 64;
-
-/// One panel of outputs `cols` for every row of `xq`, in tiles of [`TILE_ROWS`] rows ×
-/// [`TILE_BLOCKS`] blocks: each tile adds its blocks' sums into the outputs (the first writes
-/// them with the bias), so x and W stream from memory about once per panel and per row tile.
+/// One panel of outputs `cols` (whole strips but the last) for every row of `xq`, in tiles of
+/// [`TILE_ROWS`] rows × [`TILE_BLOCKS`] blocks; each strip of a tile goes over the tile's rows in
+/// groups of [`ROW_GROUP`] (the last group shorter), adding its blocks' sums into the outputs
+/// (the first tile of in_dim writes them with the bias).
 ///
 /// # Safety
 /// `dst` points at `xq.rows` rows of at least `cols.end` values, `dst.stride` apart, that no
@@ -339,52 +385,73 @@ unsafe fn panel_on(
     bias: Option<&[f32]>,
     dst: OutPtr,
 ) {
-    for r0 in (0..xq.rows_pad).step_by(TILE_ROWS) {
-        let rows = r0..(r0 + TILE_ROWS).min(xq.rows_pad);
+    for r0 in (0..xq.rows).step_by(TILE_ROWS) {
+        let tile_rows = r0..(r0 + TILE_ROWS).min(xq.rows);
         for b0 in (0..w.blocks).step_by(TILE_BLOCKS) {
-            let tile = Tile {
-                rows: rows.clone(),
-                cols: cols.clone(),
-                blocks: b0..(b0 + TILE_BLOCKS).min(w.blocks),
-                first: b0 == 0,
-            };
-            match variant {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: `available` said the CPU has AVX2 (checked by the caller); `dst` as
-                // promised.
-                Int8Variant::Avx2 => unsafe { avx2::tile(xq, w, &tile, bias, dst) },
-                // SAFETY: the caller's promise on `dst`.
-                _ => unsafe { portable::tile(xq, w, &tile, bias, dst) },
+            let blocks = b0..(b0 + TILE_BLOCKS).min(w.blocks);
+            for c0 in cols.clone().step_by(STRIP) {
+                for g in tile_rows.clone().step_by(ROW_GROUP) {
+                    let group = Group {
+                        rows: g..(g + ROW_GROUP).min(tile_rows.end),
+                        cols: c0..(c0 + STRIP).min(cols.end),
+                        blocks: blocks.clone(),
+                    };
+                    let mut sums = [[0f32; STRIP]; ROW_GROUP];
+                    match variant {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: `available` said the CPU has AVX2 and FMA (checked by the
+                        // caller); the group's rows, strip and blocks lie inside xq and w.
+                        Int8Variant::Avx2 => unsafe { avx2::group(xq, w, &group, &mut sums) },
+                        _ => portable::group(xq, w, &group, &mut sums),
+                    }
+                    // SAFETY: the caller's promise on `dst`; the group's rows lie below
+                    // xq.rows and its columns inside `cols`.
+                    unsafe { group.store(dst, &sums, b0 == 0, bias) };
+                }
             }
         }
     }
 }
 
-/// One tile of a panel: rows (whole row groups of the padded rows; only those below `xq.rows`
-/// are stored), outputs, blocks of in_dim; `first`: the tile writes its sums plus the bias, the
-/// others add theirs.
-struct Tile {
+/// Rows × one strip's outputs × blocks of in_dim: the unit of a kernel's work. `cols` holds up
+/// to [`STRIP`] outputs, starting at a strip's first.
+pub(crate) struct Group {
     rows: std::ops::Range<usize>,
     cols: std::ops::Range<usize>,
     blocks: std::ops::Range<usize>,
-    first: bool,
 }
 
-impl Tile {
-    /// Stores `sum` as output `(r, o)`: written with the bias by the first tile, added after.
+impl Group {
+    /// Stores the group's sums (`sums[i][j]`: row `rows.start + i`, output `cols.start + j`):
+    /// written with the bias where `first`, added to what is there after.
     ///
     /// # Safety
-    /// `(r, o)` lies inside `dst` and this thread alone writes it.
-    #[inline(always)]
-    unsafe fn store(&self, dst: OutPtr, (r, o): (usize, usize), sum: f32, bias: Option<&[f32]>) {
-        // SAFETY: the caller's promise.
-        let at = unsafe { dst.ptr.add(r * dst.stride + o) };
-        // SAFETY: as above.
-        unsafe {
-            if self.first {
-                *at = sum + bias.map_or(0.0, |b| b[o]);
-            } else {
-                *at += sum;
+    /// The group's rows × cols lie inside `dst` and this thread alone writes them.
+    unsafe fn store(
+        &self,
+        dst: OutPtr,
+        sums: &[[f32; STRIP]; ROW_GROUP],
+        first: bool,
+        bias: Option<&[f32]>,
+    ) {
+        let (c0, n) = (self.cols.start, self.cols.len());
+        for (r, sums) in self.rows.clone().zip(sums) {
+            // SAFETY: the caller's promise: row r's columns c0..c0 + n are this thread's alone.
+            let out =
+                unsafe { std::slice::from_raw_parts_mut(dst.ptr.add(r * dst.stride + c0), n) };
+            let sums = &sums[..n];
+            match (first, bias) {
+                (true, Some(b)) => {
+                    for ((o, s), b) in out.iter_mut().zip(sums).zip(&b[c0..c0 + n]) {
+                        *o = s + b;
+                    }
+                }
+                (true, None) => out.copy_from_slice(sums),
+                (false, _) => {
+                    for (o, s) in out.iter_mut().zip(sums) {
+                        *o += s;
+                    }
+                }
             }
         }
     }

@@ -1,40 +1,37 @@
-//! The portable int8 kernel: per output and row, each block's products summed in i32, scaled,
-//! the blocks summed in f32 in order.
+//! The portable int8 kernel, the AVX2 kernel's steps in plain Rust: per block, each row's
+//! products with the strip's 16 outputs summed in i32 pair by pair, then scaled by the two
+//! blocks' scales and added in f32, block after block.
 
-use super::{OutPtr, PackedQ8, QuantRows, Tile, Q8_BLOCK};
+use super::{Group, PackedQ8, QuantRows, PAIRS, ROW_GROUP, STRIP};
 
-/// # Safety
-/// As for `panel_on`: `dst` points at `xq.rows` rows of at least `tile.cols.end` values,
-/// `dst.stride` apart, that no other thread writes in columns `tile.cols`.
-pub(super) unsafe fn tile(
+/// The group's sums into `sums[i][j]` (row `rows.start + i`, output `cols.start + j`).
+pub(super) fn group(
     xq: &QuantRows,
     w: &PackedQ8,
-    tile: &Tile,
-    bias: Option<&[f32]>,
-    dst: OutPtr,
+    group: &Group,
+    sums: &mut [[f32; STRIP]; ROW_GROUP],
 ) {
-    let k = tile.blocks.start * Q8_BLOCK..tile.blocks.end * Q8_BLOCK;
-    for o in tile.cols.clone() {
-        let (wq, wd) = w.row(o);
-        for r in tile.rows.start..tile.rows.end.min(xq.rows) {
-            let xs = &xq.row(r)[k.clone()];
-            let mut acc = 0.0f32;
-            for (i, (xb, wb)) in xs
-                .chunks_exact(Q8_BLOCK)
-                .zip(wq[k.clone()].chunks_exact(Q8_BLOCK))
-                .enumerate()
-            {
-                let b = tile.blocks.start + i;
-                let dot: i32 = xb
-                    .iter()
-                    .zip(wb)
-                    .map(|(&a, &b)| i32::from(a) * i32::from(b))
-                    .sum();
-                acc += dot as f32 * (xq.scale(r, b) * wd[b]);
+    let (wq, wd) = w.strip(group.cols.start / STRIP);
+    let (xs, xd) = xq.group(group.rows.start / ROW_GROUP);
+    let rows = group.rows.len();
+    for b in group.blocks.clone() {
+        let mut dots = [[0i32; STRIP]; ROW_GROUP];
+        for p in b * PAIRS..(b + 1) * PAIRS {
+            let wp = &wq[p * 2 * STRIP..(p + 1) * 2 * STRIP];
+            let step = &xs[p * 2 * ROW_GROUP..(p + 1) * 2 * ROW_GROUP];
+            for (dots, x) in dots.iter_mut().zip(step.chunks_exact(2)).take(rows) {
+                let (x0, x1) = (i32::from(x[0]), i32::from(x[1]));
+                for (dot, w) in dots.iter_mut().zip(wp.chunks_exact(2)) {
+                    *dot += x0 * i32::from(w[0]) + x1 * i32::from(w[1]);
+                }
             }
-            // SAFETY: row r < xq.rows and column o < cols.end lie inside `dst` (the caller's
-            // promise), and this panel alone writes column o.
-            unsafe { tile.store(dst, (r, o), acc, bias) };
+        }
+        let wd = &wd[b * STRIP..(b + 1) * STRIP];
+        for (i, (sums, dots)) in sums.iter_mut().zip(&dots).enumerate().take(rows) {
+            let dx = xd[b * ROW_GROUP + i];
+            for ((sum, &dot), &dw) in sums.iter_mut().zip(dots).zip(wd) {
+                *sum += dot as f32 * (dw * dx);
+            }
         }
     }
 }

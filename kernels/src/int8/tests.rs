@@ -1,8 +1,8 @@
 //! Every int8 variant against literal f64 loops: over the quantized values as held (the i32 block
 //! sums are exact, so only the f32 sum over blocks may differ) and over the unquantized ones
 //! (the quantization's own error), on every edge of the driver: rows 1 to a row group + 1 and
-//! more, partial panels, several panels, several tiles of rows and of in_dim, in_dim not a
-//! multiple of 32, strided rows, bias or not,
+//! a row tile + 1, partial strips and panels, several panels, several tiles of in_dim, in_dim not
+//! a multiple of 32, strided rows, bias or not,
 //! values at ±127, GGUF blocks taken as they are.
 
 use super::*;
@@ -71,16 +71,18 @@ fn check(
 fn every_int8_variant_matches_the_f64_loops_on_every_edge() {
     for variant in Int8Variant::tested("int8 products") {
         for (rows, k, n) in [
+            // Every length of the last row group (1 to 6 rows), strips partial and whole.
             (1, 32, 1),
             (2, 64, 3),
             (3, 7, 5),
-            (4, 33, 64),
-            (5, 100, 65),
-            (9, 96, 130),
-            (17, 320, 129),
-            // Several tiles of in_dim (64 blocks each) and of rows (32 each).
-            (5, 2144, 3),
-            (33, 2080, 66),
+            (4, 33, 16),
+            (5, 100, 17),
+            (6, 96, 64),
+            (7, 96, 65),
+            (13, 320, 130),
+            // Several tiles of in_dim (32 blocks each) and of rows (48 each): a tile + 1.
+            (5, 1056, 3),
+            (49, 1088, 66),
         ] {
             let x = pattern(rows * k, 0.5);
             let w = pattern(n * k, 3.0);
@@ -103,6 +105,12 @@ fn every_int8_variant_matches_the_f64_loops_on_every_edge() {
                 Par::Seq,
             );
         }
+        // Every row count from 1 to a row tile + 1, on a small product.
+        for rows in 1..=TILE_ROWS + 1 {
+            let (k, n) = (40, 20);
+            let (x, w) = (pattern(rows * k, 0.2), pattern(n * k, 4.0));
+            check(variant, (rows, k, n), (k, n), &x, &w, None, Par::Seq);
+        }
         // Large enough to run in parallel over panels.
         let (rows, k, n) = (40, 288, 300);
         let (x, w) = (pattern(rows * k, 1.0), pattern(n * k, 2.0));
@@ -110,8 +118,8 @@ fn every_int8_variant_matches_the_f64_loops_on_every_edge() {
     }
 }
 
-/// Every value at ±127 (the largest magnitudes a Q8_0 block holds): each i16 pair sum of the
-/// AVX2 kernel at its largest, 2 · 127 · 127, and the block sums exact.
+/// Every value at ±127 (the largest magnitudes a Q8_0 block holds): each product at its largest
+/// and the block sums (up to 32 · 127 · 127 in i32) exact.
 #[test]
 fn values_at_127_do_not_saturate() {
     for variant in Int8Variant::tested("int8 products at ±127") {
@@ -175,17 +183,17 @@ fn gguf_blocks_are_taken_as_they_are() {
     let scales: Vec<u16> = (0..n * 2)
         .map(|i| half::f16::from_f32(0.01 * (i + 1) as f32).to_bits())
         .collect();
-    let w = PackedQ8::from_blocks(&scales, qs.clone(), n, k).expect("well-formed blocks");
+    let w = PackedQ8::from_blocks(&scales, &qs, n, k).expect("well-formed blocks");
     assert_eq!(
         w.get(1, 40),
         f32::from(qs[k + 40]) * half::f16::from_bits(scales[3]).to_f32()
     );
     assert!(
-        PackedQ8::from_blocks(&scales, qs.clone(), n, 48).is_none(),
+        PackedQ8::from_blocks(&scales, &qs, n, 48).is_none(),
         "in_dim not a multiple of 32"
     );
     assert!(
-        PackedQ8::from_blocks(&scales[1..], qs.clone(), n, k).is_none(),
+        PackedQ8::from_blocks(&scales[1..], &qs, n, k).is_none(),
         "a scale short"
     );
     let x = pattern(2 * k, 0.1);
