@@ -92,3 +92,54 @@ unsafe fn rows<const R: usize>(
         }
     }
 }
+
+/// One full block quantized as [`super::quantize_block`] does, to the same bits: `d = max|v| /
+/// 127` (NaN ignored, as `f32::max` does), `q = round(v / d)` half away from zero (`v · id`
+/// clamped to [−128, 127], then `trunc(y + copysign(0.49999997, y))`, exact for every f32 of
+/// that range), NaN to 0 as `as i8` does. Returns `d`.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn quantize_block(v: &[f32; 32], q: &mut [i8; 32]) -> f32 {
+    // SAFETY: `v` holds 32 f32, `q` 32 bytes.
+    unsafe {
+        let x: [__m256; 4] = std::array::from_fn(|i| _mm256_loadu_ps(v.as_ptr().add(8 * i)));
+        let magnitude = _mm256_set1_ps(f32::from_bits(0x7fff_ffff));
+        // maxps gives its second operand where one is NaN: the running max stays a number.
+        let mut m = _mm256_setzero_ps();
+        for x in &x {
+            m = _mm256_max_ps(_mm256_and_ps(*x, magnitude), m);
+        }
+        let m = _mm_max_ps(_mm256_castps256_ps128(m), _mm256_extractf128_ps(m, 1));
+        let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+        let m = _mm_max_ss(m, _mm_shuffle_ps(m, m, 1));
+        let amax = _mm_cvtss_f32(m);
+        let d = amax / 127.0;
+        let id = if d != 0.0 { 1.0 / d } else { 0.0 };
+        let (idv, lo, hi) = (
+            _mm256_set1_ps(id),
+            _mm256_set1_ps(-128.0),
+            _mm256_set1_ps(127.0),
+        );
+        let half = _mm256_set1_ps(0.49999997);
+        let sign = _mm256_set1_ps(-0.0);
+        let r: [__m256i; 4] = std::array::from_fn(|i| {
+            let y = _mm256_mul_ps(x[i], idv);
+            // NaN to +0 (all its bits cleared), then the clamp (as `as i8` saturates).
+            let y = _mm256_and_ps(y, _mm256_cmp_ps(y, y, _CMP_ORD_Q));
+            let y = _mm256_min_ps(_mm256_max_ps(y, lo), hi);
+            let y = _mm256_add_ps(y, _mm256_or_ps(half, _mm256_and_ps(y, sign)));
+            _mm256_cvttps_epi32(y)
+        });
+        let a = _mm256_packs_epi32(r[0], r[1]);
+        let b = _mm256_packs_epi32(r[2], r[3]);
+        // Dwords of packs_epi16(a, b) hold values 0-3, 8-11, 16-19, 24-27, 4-7, 12-15, ...
+        let c = _mm256_permutevar8x32_epi32(
+            _mm256_packs_epi16(a, b),
+            _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7),
+        );
+        _mm256_storeu_si256(q.as_mut_ptr().cast(), c);
+        d
+    }
+}

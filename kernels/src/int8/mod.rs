@@ -61,6 +61,20 @@ const PARALLEL_MIN_MACS: usize = 2_000_000;
 /// returns `d = max|v| / 127` (0 for an all-zero block).
 pub use kv_format::dtype::quantize_q8_0_block as quantize_block;
 
+/// [`quantize_block`] to the same bits, on AVX2 for a full block where the CPU has it.
+fn quantize_block_fast(v: &[f32], q: &mut [i8]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if Int8Variant::Avx2.available() {
+        if let (Some(v32), Some(q32)) = (v.first_chunk::<Q8_BLOCK>(), q.first_chunk_mut()) {
+            if v.len() == Q8_BLOCK {
+                // SAFETY: `available` said the CPU has AVX2 and FMA.
+                return unsafe { avx2::quantize_block(v32, q32) };
+            }
+        }
+    }
+    quantize_block(v, q)
+}
+
 /// The f16 an f32 scale is stored as (GGML's `GGML_FP32_TO_FP16`), back as f32.
 pub fn f16_round(d: f32) -> f32 {
     half::f16::from_f32(d).to_f32()
@@ -89,7 +103,10 @@ impl PackedQ8 {
         Self::from_rows(out_dim, in_dim, |o, q, d| {
             let row = &w[o * in_dim..(o + 1) * in_dim];
             for (b, v) in row.chunks(Q8_BLOCK).enumerate() {
-                d[b] = f16_round(quantize_block(v, &mut q[b * Q8_BLOCK..(b + 1) * Q8_BLOCK]));
+                d[b] = f16_round(quantize_block_fast(
+                    v,
+                    &mut q[b * Q8_BLOCK..(b + 1) * Q8_BLOCK],
+                ));
             }
         })
     }
@@ -232,7 +249,7 @@ impl QuantRows {
                 }
                 let row = &x[r * x_stride..r * x_stride + in_dim];
                 for (b, v) in row.chunks(Q8_BLOCK).enumerate() {
-                    d[b * ROW_GROUP + i] = quantize_block(v, &mut block);
+                    d[b * ROW_GROUP + i] = quantize_block_fast(v, &mut block);
                     for (t, &v) in block.iter().enumerate() {
                         q[((b * PAIRS + t / 2) * ROW_GROUP + i) * 2 + t % 2] = i16::from(v);
                     }

@@ -215,3 +215,65 @@ fn gguf_blocks_are_taken_as_they_are() {
         }
     }
 }
+
+/// The AVX2 quantizer gives the scalar one's bits on every kind of block: ties at every half of
+/// [−127, 127] (scale exactly 1) and the f32 just below each, random magnitudes from 1e-30 to 1e30, subnormal and zero
+/// blocks, NaN and infinities.
+#[test]
+fn the_avx2_quantizer_gives_the_scalar_ones_bits() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !Int8Variant::Avx2.available() {
+            eprintln!("the AVX2 quantizer: not on this CPU (needs avx2 and fma)");
+            return;
+        }
+        let mut blocks: Vec<[f32; 32]> = Vec::new();
+        for start in (-127..127).step_by(32) {
+            let mut v = [0.0f32; 32];
+            for (i, v) in v.iter_mut().enumerate() {
+                *v = (start + i as i32) as f32 + 0.5;
+            }
+            v[31] = 127.0;
+            blocks.push(v);
+            // Just below each half: adding 0.5 would round them up.
+            for v in &mut v[..31] {
+                *v = f32::from_bits(v.to_bits() - 1);
+            }
+            blocks.push(v);
+        }
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for n in 0..20_000 {
+            let scale = 10f32.powi((n % 61) - 30);
+            let v: [f32; 32] =
+                std::array::from_fn(|_| (next() as i64 as f32 / i64::MAX as f32) * scale);
+            blocks.push(v);
+        }
+        let mut tiny = [0.0f32; 32];
+        tiny[3] = 1e-40;
+        tiny[4] = -2e-39;
+        blocks.push(tiny);
+        blocks.push([0.0; 32]);
+        blocks.push([-0.0; 32]);
+        let mut odd = [1.0f32; 32];
+        odd[0] = f32::NAN;
+        odd[1] = 3.0;
+        blocks.push(odd);
+        odd[2] = f32::INFINITY;
+        odd[5] = f32::NEG_INFINITY;
+        blocks.push(odd);
+        for v in &blocks {
+            let (mut want, mut got) = ([0i8; 32], [0i8; 32]);
+            let dw = quantize_block(v, &mut want);
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            let dg = unsafe { avx2::quantize_block(v, &mut got) };
+            assert_eq!(dw.to_bits(), dg.to_bits(), "scale of {v:?}");
+            assert_eq!(want, got, "values of {v:?}");
+        }
+    }
+}
