@@ -70,6 +70,39 @@ pub fn time_alternating(
     (a, b, ratio)
 }
 
+/// Runs `f(0)` .. `f(n - 1)` in rounds, `warmup` rounds and then `iters` rounds timed, each round
+/// starting one variant later than the last: drift in the machine's state lands on all alike.
+/// Returns each variant's timing and, for each, the median over the rounds of its time over
+/// `f(0)`'s in the same round.
+pub fn time_rounds(
+    warmup: usize,
+    iters: usize,
+    n: usize,
+    mut f: impl FnMut(usize),
+) -> Vec<(Timing, f64)> {
+    for _ in 0..warmup {
+        (0..n).for_each(&mut f);
+    }
+    let mut ms = vec![Vec::new(); n];
+    for round in 0..iters.max(1) {
+        for i in 0..n {
+            let which = (round + i) % n;
+            let s = Instant::now();
+            f(which);
+            ms[which].push(s.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let first = ms[0].clone();
+    ms.into_iter()
+        .map(|t| {
+            let mut ratios: Vec<f64> = t.iter().zip(&first).map(|(a, b)| a / b).collect();
+            ratios.sort_by(f64::total_cmp);
+            let ratio = ratios[ratios.len() / 2];
+            (timing_of(t), ratio)
+        })
+        .collect()
+}
+
 /// The timing of `t` (milliseconds, any order).
 fn timing_of(mut t: Vec<f64>) -> Timing {
     t.sort_by(f64::total_cmp);
@@ -411,4 +444,71 @@ pub(super) fn write_json(out: &PathBuf, json: serde_json::Value) -> Result<()> {
 pub(super) fn block_weight_bytes(b: &models::block::DitBlock) -> f64 {
     let cross = b.cross.iter().flat_map(|c| [&c.attn.q, &c.attn.o]);
     b.linears().into_iter().chain(cross).map(linear_bytes).sum()
+}
+
+/// `precision = "auto"` on one stage: what it resolves to on this host for the stage's weights
+/// in f32, against the faster of the two fixed precisions measured in this run.
+#[derive(Debug, serde::Serialize)]
+pub(super) struct AutoCheck {
+    stage: String,
+    auto: Precision,
+    why: String,
+    faster: Precision,
+    auto_ms: f64,
+    faster_ms: f64,
+    /// auto took the faster precision, or the one within 3 % of it (the run's noise).
+    ok: bool,
+}
+
+/// [`AutoCheck`] for every stage with an f32 and a bf16 row, printed; a stage's f32 weights are
+/// `f32_bytes(stage)`, else its f32 row's bytes.
+pub(super) fn auto_checks(rows: &[Row], f32_bytes: impl Fn(&str) -> Option<u64>) -> Vec<AutoCheck> {
+    let median = |stage: &str, p: Precision| {
+        rows.iter()
+            .find(|r| r.stage == stage && r.precision == p)
+            .map(|r| (r.timing.median_ms, r.mbytes))
+    };
+    let mut checks = Vec::new();
+    for r in rows.iter().filter(|r| r.precision == Precision::F32) {
+        let (Some((f32_ms, f32_mb)), Some((bf16_ms, _))) = (
+            median(&r.stage, Precision::F32),
+            median(&r.stage, Precision::Bf16),
+        ) else {
+            continue;
+        };
+        let resolved = kernels::precision::resolve(
+            wam_runtime::config::PrecisionKey::Auto,
+            f32_bytes(&r.stage).unwrap_or((f32_mb * 1e6) as u64),
+        );
+        let (faster, faster_ms) = if bf16_ms < f32_ms {
+            (Precision::Bf16, bf16_ms)
+        } else {
+            (Precision::F32, f32_ms)
+        };
+        let auto_ms = if resolved.precision == Precision::Bf16 {
+            bf16_ms
+        } else {
+            f32_ms
+        };
+        let check = AutoCheck {
+            stage: r.stage.clone(),
+            auto: resolved.precision,
+            why: resolved.describe,
+            faster,
+            auto_ms,
+            faster_ms,
+            ok: auto_ms <= faster_ms * 1.03,
+        };
+        println!(
+            "auto: {}: {} ({:.2} ms), the faster fixed precision {} ({:.2} ms){}",
+            check.stage,
+            check.why,
+            check.auto_ms,
+            check.faster,
+            check.faster_ms,
+            if check.ok { "" } else { ": SLOWER" }
+        );
+        checks.push(check);
+    }
+    checks
 }

@@ -1,11 +1,11 @@
 //! `wamctl bench head`: the action head at the paper shape: fast and literal docking, 10 denoising
 //! steps, the whole head (also against a roofline measured around each run), the MoT baseline on the
-//! same cache and the released Faster-WAM head (Lite KV-Fusion), in f32 and bf16; then the hub's
+//! same cache and the released Faster-WAM head (Lite KV-Fusion), in f32, bf16 and int8, and what `auto` takes on each; then the hub's
 //! publish cost with 1 and 4 docked heads and in each cache dtype ([`super::publish`]).
 
 use super::harness::{
-    block_weight_bytes, linear_bytes, print_rows, row, time, time_alternating, write_json,
-    write_plot, Roofline, RooflineProbe, Row, Timing,
+    auto_checks, block_weight_bytes, linear_bytes, print_rows, row, time, time_alternating,
+    write_json, write_plot, Roofline, RooflineProbe, Row, Timing,
 };
 use super::publish;
 use anyhow::Result;
@@ -163,6 +163,7 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
         );
     }
     print_rows(&rows);
+    let auto = auto_checks(&rows, |_| None);
     write_plot(out, &rows, "action head and MoT stages: time by percentile")?;
     let fan = publish::fan_out()?;
     println!(
@@ -175,7 +176,7 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
         out,
         serde_json::json!({"suite": "head", "threads": threads, "roofline": roof, "rows": rows,
             "precisions": summary, "docking_bf16_over_f32_cache": summary_cache,
-            "fan_out": fan, "publish_by_dtype": publish}),
+            "fan_out": fan, "publish_by_dtype": publish, "auto": auto}),
     )
 }
 
