@@ -18,9 +18,10 @@
 //! `[blocks, 16]` in f32. A [`QuantRows`] holds each row's int8 values widened to i16 (a pair is
 //! one 32-bit broadcast) and its scales `[rows, blocks]`.
 //!
-//! The product runs over panels of [`PANEL`] outputs in parallel, each in tiles of rows × blocks
-//! of in_dim: a tile's x stays in L2 while the panel's strips go over it, and a strip's share of
-//! the tile's blocks stays in L1 while the tile's rows go over it, [`ROW_GROUP`] rows at a time.
+//! The product runs over tiles of rows × panels of [`PANEL`] outputs in parallel, each in steps
+//! of blocks of in_dim: a tile's x stays in L2 while the panel's strips go over it, and a strip's
+//! share of the step's blocks stays in L1 while the tile's rows go over it, [`ROW_GROUP`] rows at
+//! a time.
 //!
 //! The files: this one the layout, the quantizers and the driver; `portable.rs` and `avx2.rs`
 //! the kernels of the table's `products_int8` family.
@@ -299,15 +300,15 @@ thread_local! {
     static QUANT: std::cell::RefCell<QuantRows> = std::cell::RefCell::new(QuantRows::default());
 }
 
-/// Where a panel writes: `out` row-major, rows `stride` apart. Tasks write disjoint columns.
+/// Where a task writes: `out` row-major, rows `stride` apart. Tasks write disjoint rectangles.
 #[derive(Clone, Copy)]
 struct OutPtr {
     ptr: *mut f32,
     stride: usize,
 }
 
-// SAFETY: every task writes only the columns of its own panel (disjoint ranges of every row),
-// and the product waits for all of them before it returns.
+// SAFETY: every task writes only its own rows × columns (disjoint from every other task's), and
+// the product waits for all of them before it returns.
 unsafe impl Send for OutPtr {}
 // SAFETY: as for Send: no two tasks write one element.
 unsafe impl Sync for OutPtr {}
@@ -371,60 +372,63 @@ pub fn matmul_q8_on(
             ptr: out.as_mut_ptr(),
             stride: out_stride,
         };
-        let panel = |p: usize| {
+        // One task per panel and tile of rows, panel-major (a thread's run of tasks mostly
+        // shares a panel's weights): few outputs (a VAE convolution's 160) still keep every
+        // thread busy.
+        let row_tiles = rows.div_ceil(TILE_ROWS);
+        let task = |t: usize| {
+            let (p, r) = (t / row_tiles, t % row_tiles);
             let cols = p * PANEL..((p + 1) * PANEL).min(n);
-            // SAFETY: `out` holds rows × out_stride (checked above); this panel writes only
-            // columns `cols` (disjoint from every other panel's).
-            unsafe { panel_on(variant, xq, w, cols, bias, dst) };
+            let tile_rows = r * TILE_ROWS..((r + 1) * TILE_ROWS).min(rows);
+            // SAFETY: `out` holds rows × out_stride (checked above); this task writes only rows
+            // `tile_rows` × columns `cols` (disjoint from every other task's).
+            unsafe { tile_on(variant, xq, w, (tile_rows, cols), bias, dst) };
         };
-        let panels = n.div_ceil(PANEL);
-        if crate::is_parallel(par) && rows * k * n >= PARALLEL_MIN_MACS && panels > 1 {
-            (0..panels).into_par_iter().for_each(panel);
+        let tasks = n.div_ceil(PANEL) * row_tiles;
+        if crate::is_parallel(par) && rows * k * n >= PARALLEL_MIN_MACS && tasks > 1 {
+            (0..tasks).into_par_iter().for_each(task);
         } else {
-            (0..panels).for_each(panel);
+            (0..tasks).for_each(task);
         }
     });
 }
 
-/// One panel of outputs `cols` (whole strips but the last) for every row of `xq`, in tiles of
-/// [`TILE_ROWS`] rows × [`TILE_BLOCKS`] blocks; each strip of a tile goes over the tile's rows in
-/// groups of [`ROW_GROUP`] (the last group shorter), adding its blocks' sums into the outputs
-/// (the first tile of in_dim writes them with the bias).
+/// One tile of rows `tile_rows` (whole row groups but the last, below `xq.rows`) × one panel of
+/// outputs `cols` (whole strips but the last), in tiles of [`TILE_BLOCKS`] blocks; each strip
+/// goes over the tile's rows in groups of [`ROW_GROUP`] (the last group shorter), adding its
+/// blocks' sums into the outputs (the first tile of in_dim writes them with the bias).
 ///
 /// # Safety
 /// `dst` points at `xq.rows` rows of at least `cols.end` values, `dst.stride` apart, that no
-/// other thread writes in columns `cols`.
-unsafe fn panel_on(
+/// other thread writes in rows `tile_rows` × columns `cols`.
+unsafe fn tile_on(
     variant: Int8Variant,
     xq: &QuantRows,
     w: &PackedQ8,
-    cols: std::ops::Range<usize>,
+    (tile_rows, cols): (std::ops::Range<usize>, std::ops::Range<usize>),
     bias: Option<&[f32]>,
     dst: OutPtr,
 ) {
-    for r0 in (0..xq.rows).step_by(TILE_ROWS) {
-        let tile_rows = r0..(r0 + TILE_ROWS).min(xq.rows);
-        for b0 in (0..w.blocks).step_by(TILE_BLOCKS) {
-            let blocks = b0..(b0 + TILE_BLOCKS).min(w.blocks);
-            for c0 in cols.clone().step_by(STRIP) {
-                for g in tile_rows.clone().step_by(ROW_GROUP) {
-                    let group = Group {
-                        rows: g..(g + ROW_GROUP).min(tile_rows.end),
-                        cols: c0..(c0 + STRIP).min(cols.end),
-                        blocks: blocks.clone(),
-                    };
-                    let mut sums = [[0f32; STRIP]; ROW_GROUP];
-                    match variant {
-                        #[cfg(target_arch = "x86_64")]
-                        // SAFETY: `available` said the CPU has AVX2 and FMA (checked by the
-                        // caller); the group's rows, strip and blocks lie inside xq and w.
-                        Int8Variant::Avx2 => unsafe { avx2::group(xq, w, &group, &mut sums) },
-                        _ => portable::group(xq, w, &group, &mut sums),
-                    }
-                    // SAFETY: the caller's promise on `dst`; the group's rows lie below
-                    // xq.rows and its columns inside `cols`.
-                    unsafe { group.store(dst, &sums, b0 == 0, bias) };
+    for b0 in (0..w.blocks).step_by(TILE_BLOCKS) {
+        let blocks = b0..(b0 + TILE_BLOCKS).min(w.blocks);
+        for c0 in cols.clone().step_by(STRIP) {
+            for g in tile_rows.clone().step_by(ROW_GROUP) {
+                let group = Group {
+                    rows: g..(g + ROW_GROUP).min(tile_rows.end),
+                    cols: c0..(c0 + STRIP).min(cols.end),
+                    blocks: blocks.clone(),
+                };
+                let mut sums = [[0f32; STRIP]; ROW_GROUP];
+                match variant {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: `available` said the CPU has AVX2 and FMA (checked by the
+                    // caller); the group's rows, strip and blocks lie inside xq and w.
+                    Int8Variant::Avx2 => unsafe { avx2::group(xq, w, &group, &mut sums) },
+                    _ => portable::group(xq, w, &group, &mut sums),
                 }
+                // SAFETY: the caller's promise on `dst`; the group's rows lie inside
+                // `tile_rows` and its columns inside `cols`.
+                unsafe { group.store(dst, &sums, b0 == 0, bias) };
             }
         }
     }
