@@ -44,7 +44,7 @@ pub const Q8_BLOCK: usize = 32;
 pub(crate) const STRIP: usize = 16;
 /// Pairs of in_dim steps in one block.
 pub(crate) const PAIRS: usize = Q8_BLOCK / 2;
-/// Outputs of one panel, the unit of parallel work (4 strips).
+/// Outputs of one panel (4 strips); a panel and a tile of rows are one task of parallel work.
 const PANEL: usize = 64;
 /// Rows the kernels take at a time: 6 rows × 2 registers of sums, the two weight registers and the
 /// broadcast pair are 15 of the 16 AVX2 registers.
