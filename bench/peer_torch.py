@@ -1,7 +1,13 @@
 #!/usr/bin/env python3
 """PyTorch peer for `wamctl bench`: the paper-width Wan block, the DoT action head written from
-docs/design.md §5.1-§5.3 and the released Faster-WAM head written from §13, in f32 and in bf16, on 2 CPU threads, timed alternately with this project's own
-stages (`wamctl bench peer`, which prints the same stages as JSON).
+docs/design.md §5.1-§5.3 and the released Faster-WAM head written from §13, in f32, in bf16 and in
+int8, on 2 CPU threads, timed alternately with this project's own stages (`wamctl bench peer`,
+which prints the same stages as JSON).
+
+PyTorch's int8 is its dynamic quantization (`torch.ao.quantization.quantize_dynamic` of every
+`Linear` to qint8: weights per output channel, each input quantized per tensor as it comes, the
+products in int8 on fbgemm; everything else in f32), which is coarser than our Q8_0 blocks of 32
+on both sides; the figures compare speed, not numbers.
 
 Not part of CI or the tests (PyTorch is a ~5 GB install). Run from the repository root:
 
@@ -210,22 +216,24 @@ def torch_stages():
     cos3, sin3 = rope_tables(rope3d_angles(GRID, HD), HD)
     cos1v, sin1v = rope_tables(torch.zeros(S, HD // 2), HD)  # the conditioning frame: t = 0
     cosa, sina = rope_tables(rope1d_angles(HORIZON, HD), HD)
-    for dtype, name in ((torch.float32, "f32"), (torch.bfloat16, "bf16")):
-        block = Block(DIM, DIM, FFN, cross=True).to(dtype)
+    for dtype, name in ((torch.float32, "f32"), (torch.bfloat16, "bf16"), (torch.float32, "int8")):
+        # int8: every Linear quantized dynamically, the rest in f32.
+        q = (lambda m: torch.ao.quantization.quantize_dynamic(m, {torch.nn.Linear}, dtype=torch.qint8)) if name == "int8" else (lambda m: m)  # noqa: E731
+        block = q(Block(DIM, DIM, FFN, cross=True).to(dtype))
         x = torch.randn(S, DIM, dtype=dtype)
         t_mod = torch.randn(6, DIM, dtype=dtype) * 0.1
         ctx_kv = (torch.randn(CTX, DIM, dtype=dtype), torch.randn(CTX, DIM, dtype=dtype))
         c3, s3 = cos3.to(dtype), sin3.to(dtype)
         out[f"block {name}"] = median_ms(lambda: block(x, t_mod, c3, s3, HEADS, ctx_kv=ctx_kv))
         del block
-        head = ActionHead().to(dtype)
+        head = q(ActionHead().to(dtype))
         k_cache = torch.randn(LAYERS, S, DIM, dtype=dtype)
         v_cache = torch.randn(LAYERS, S, DIM, dtype=dtype)
         noise = torch.randn(HORIZON, ACTION, dtype=dtype)
         args = [t.to(dtype) for t in (cos3, sin3, cos1v, sin1v, cosa, sina)]
         out[f"action head {name}"] = median_ms(lambda: head(k_cache, v_cache, noise, *args))
         del head
-        released = ReleasedHead().to(dtype)
+        released = q(ReleasedHead().to(dtype))
         c3, s3, ca, sa = (t.to(dtype) for t in (cos3, sin3, cosa, sina))
         out[f"released head {name}"] = median_ms(lambda: released(k_cache, v_cache, noise, c3, s3, ca, sa))
         del released
@@ -252,13 +260,17 @@ def main():
         print(f"round {r + 1}: pytorch {dict((k, round(v[-1], 2)) for k, v in theirs.items())}")
         print(f"round {r + 1}: ours    {dict((k, round(v[-1], 2)) for k, v in mine.items())}")
     print(f"\nmedians over {args.rounds} alternating rounds (ms), torch {torch.__version__}, 2 threads:")
-    # The peer in its faster dtype on this CPU (without bf16 hardware PyTorch's bf16 is slower).
+    # The peer in its faster dtype on this CPU (without bf16 hardware PyTorch's bf16 is slower);
+    # its int8 beside, as a figure of its own.
     for stage in ("block", "action head", "released head"):
         fastest = min(("f32", "bf16"), key=lambda p: statistics.median(theirs[f"{stage} {p}"]))
         tb = statistics.median(theirs[f"{stage} {fastest}"])
-        for p in ("f32", "bf16"):
+        for p in ("f32", "bf16", "int8"):
             t, o = statistics.median(theirs[f"{stage} {p}"]), statistics.median(mine[f"{stage} {p}"])
-            print(f"  {stage:<14} {p:<5} pytorch {t:8.2f}   ours {o:8.2f}   ours / pytorch {fastest} {o / tb:5.2f}")
+            print(
+                f"  {stage:<14} {p:<5} pytorch {t:8.2f}   ours {o:8.2f}   ours / pytorch {fastest} {o / tb:5.2f}"
+                f"   ours / pytorch {p} {o / t:5.2f}"
+            )
 
 
 if __name__ == "__main__":

@@ -51,6 +51,7 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
     // matrices, and reads W_k, W_v once; the literal path reads the cache and W_k, W_v per layer.
     let kv_bytes = layout.kv_len() as f64 * 2.0;
     // Every stage in both precisions, side by side (docs/design.md §11), each against its own ceiling.
+    let mut mot_f32_weights = None;
     for precision in [Precision::F32, Precision::Bf16, Precision::Int8] {
         let mut seeded = checkpoint::Seeded::new(0);
         let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
@@ -131,8 +132,11 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
         let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut mot = head_worker::heads::mot::MotHead::load(&mut w, mot_cfg.clone(), kv, threads)
             .map_err(anyhow::Error::msg)?;
-        let mot_bytes =
-            mot_cfg.steps as f64 * mot.blocks.iter().map(block_weight_bytes).sum::<f64>();
+        let mot_weights = mot.blocks.iter().map(block_weight_bytes).sum::<f64>();
+        if precision == Precision::F32 {
+            mot_f32_weights = Some(mot_weights as u64);
+        }
+        let mot_bytes = mot_cfg.steps as f64 * mot_weights;
         let mot_t = time(1, 3, || mot.run(&view, &noise, &mut actions));
         let mot_flops = mot.flops();
         rows.push(row(
@@ -163,7 +167,11 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
         );
     }
     print_rows(&rows);
-    let auto = auto_checks(&rows, |_| None);
+    // auto resolves on a process's weights: the MoT baseline's blocks (its row streams them once
+    // a step); the action heads' rows stream about their weights once.
+    let auto = auto_checks(&rows, |stage| {
+        mot_f32_weights.filter(|_| stage == "MoT baseline head (30 blocks, 10 steps)")
+    });
     write_plot(out, &rows, "action head and MoT stages: time by percentile")?;
     let fan = publish::fan_out()?;
     println!(

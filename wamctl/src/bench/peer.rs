@@ -7,7 +7,7 @@ use models::wan::WanHub;
 use models::Precision;
 use shm_types::{KvBuffer, KvDtype};
 
-/// The stages `bench/peer_torch.py` times in PyTorch, ours, in both precisions: the paper-width
+/// The stages `bench/peer_torch.py` times in PyTorch, ours, in f32, bf16 and int8: the paper-width
 /// block (prompt K/V cached), the whole action head (fast docking + 10 steps) and the released
 /// head on the paper cache. One JSON line of medians in ms, for the peer script to read.
 pub(super) fn run(threads: usize) -> Result<()> {
@@ -22,7 +22,7 @@ pub(super) fn run(threads: usize) -> Result<()> {
         ..released_cfg.clone()
     };
     let (kv, view) = (case.kv, case.view(KvDtype::Bf16));
-    for precision in [Precision::F32, Precision::Bf16] {
+    for precision in [Precision::F32, Precision::Bf16, Precision::Int8] {
         let mut paper = wam_runtime::config::preset_hub_model("paper").expect("built-in preset");
         paper.num_layers = 1;
         let mut seeded = checkpoint::Seeded::new(0);
