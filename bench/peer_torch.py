@@ -5,9 +5,10 @@ int8, on 2 CPU threads, timed alternately with this project's own stages (`wamct
 which prints the same stages as JSON).
 
 PyTorch's int8 is its dynamic quantization (`torch.ao.quantization.quantize_dynamic` of every
-`Linear` to qint8: weights per output channel, each input quantized per tensor as it comes, the
-products in int8 on fbgemm; everything else in f32), which is coarser than our Q8_0 blocks of 32
-on both sides; the figures compare speed, not numbers.
+`Linear` to qint8 with its default config: one scale per weight tensor, each input quantized
+per tensor as it comes (to 7 bits: `reduce_range`), the products in int8 on fbgemm; everything
+else in f32), which is coarser than our Q8_0 blocks of 32 on both sides; the figures compare
+speed, not numbers.
 
 Not part of CI or the tests (PyTorch is a ~5 GB install). Run from the repository root:
 
