@@ -1,7 +1,8 @@
 //! The AVX2 int8 kernel: up to [`ROW_GROUP`] rows × one strip of 16 outputs. Per pair of in_dim
 //! steps, the strip's 32 int8 values load as two registers of 16 i16 (`vpmovsxbw`), each row's
 //! pair of i16 is broadcast, and `vpmaddwd` sums each output's two products in an i32 lane
-//! exactly (no saturation: both factors lie in [−127, 127]); `vpaddd` gathers a block's 16 pairs.
+//! exactly (int8 factors widened to i16: no pair sum can leave i32); `vpaddd` gathers a block's
+//! 16 pairs.
 //! At a block's end the 12 sums are widened to f32 and added with the products of the blocks'
 //! scales by one FMA each. Per pair: 2 loads of weights, 6 broadcasts, 12 `vpmaddwd` and 12
 //! `vpaddd`, 192 multiply-adds.
@@ -34,7 +35,7 @@ pub(super) unsafe fn group(
     }
 }
 
-/// [`group`] on exactly `R` rows (the sums and the rows' pointers in registers).
+/// [`group`] on exactly `R` rows (its 2·R sums in registers).
 ///
 /// # Safety
 /// As for [`group`]; `group.rows.len() == R`.
