@@ -65,15 +65,18 @@ pub use kv_format::dtype::quantize_q8_0_block as quantize_block;
 /// [`quantize_block`] to the same bits, on AVX2 for a full block where the CPU has it.
 fn quantize_block_fast(v: &[f32], q: &mut [i8]) -> f32 {
     #[cfg(target_arch = "x86_64")]
-    if Int8Variant::Avx2.available() {
-        if let (Some(v32), Some(q32)) = (v.first_chunk::<Q8_BLOCK>(), q.first_chunk_mut()) {
-            if v.len() == Q8_BLOCK {
-                // SAFETY: `available` said the CPU has AVX2 and FMA.
-                return unsafe { avx2::quantize_block(v32, q32) };
-            }
-        }
+    if let (true, Ok(v32), Ok(q32)) = (Int8Variant::Avx2.available(), v.try_into(), q.try_into()) {
+        // SAFETY: `available` said the CPU has AVX2 and FMA.
+        return unsafe { avx2::quantize_block(v32, q32) };
     }
     quantize_block(v, q)
+}
+
+/// Where value `i` of lane `j` lies in a layout of `lanes` lanes with the values in pairs
+/// (`[i / 2, lanes, 2]`): a [`PackedQ8`] strip's (lanes: its 16 outputs) and a [`QuantRows`]
+/// group's (lanes: its 6 rows).
+fn paired(i: usize, j: usize, lanes: usize) -> usize {
+    (i / 2 * lanes + j) * 2 + i % 2
 }
 
 /// The f16 an f32 scale is stored as (GGML's `GGML_FP32_TO_FP16`), back as f32.
@@ -153,7 +156,7 @@ impl PackedQ8 {
                     rd.fill(0.0);
                     row(s * STRIP + j, &mut q, &mut rd);
                     for (i, &v) in q.iter().enumerate() {
-                        sq[(i / 2 * STRIP + j) * 2 + i % 2] = v;
+                        sq[paired(i, j, STRIP)] = v;
                     }
                     for (b, &v) in rd.iter().enumerate() {
                         sd[b * STRIP + j] = v;
@@ -185,7 +188,7 @@ impl PackedQ8 {
     /// Output `o`'s value `i` and the scale of its block.
     fn held(&self, o: usize, i: usize) -> (i8, f32) {
         let (s, j) = (o / STRIP, o % STRIP);
-        let q = self.qs[s * STRIP * self.k_pad() + (i / 2 * STRIP + j) * 2 + i % 2];
+        let q = self.qs[s * STRIP * self.k_pad() + paired(i, j, STRIP)];
         let d = self.d[(s * self.blocks + i / Q8_BLOCK) * STRIP + j];
         (q, d)
     }
@@ -208,8 +211,8 @@ impl PackedQ8 {
     }
 }
 
-/// x quantized for a product, in groups of [`ROW_GROUP`] rows (the last padded with zero rows):
-/// a group's values in i16 `[k_pad / 2, ROW_GROUP, 2]` (the int8 values widened once, so a row's
+/// x quantized for a product, in groups of [`ROW_GROUP`] rows (the kernels read only the last
+/// group's rows below `rows`; its other slots are left as they were): a group's values in i16 `[k_pad / 2, ROW_GROUP, 2]` (the int8 values widened once, so a row's
 /// pair is one 32-bit broadcast and a group's pairs of one step are 24 adjacent bytes, one stream
 /// for the kernel) and its scales `[blocks, ROW_GROUP]`.
 #[derive(Debug, Default)]
@@ -237,22 +240,12 @@ impl QuantRows {
         (self.rows, self.blocks) = (rows, blocks);
         let quantize_group = |g: usize, (q, d): (&mut [i16], &mut [f32])| {
             let mut block = [0i8; Q8_BLOCK];
-            for i in 0..ROW_GROUP {
-                let r = g * ROW_GROUP + i;
-                if r >= rows {
-                    for b in 0..blocks {
-                        d[b * ROW_GROUP + i] = 0.0;
-                        for t in 0..Q8_BLOCK {
-                            q[((b * PAIRS + t / 2) * ROW_GROUP + i) * 2 + t % 2] = 0;
-                        }
-                    }
-                    continue;
-                }
+            for (i, r) in (g * ROW_GROUP..rows.min((g + 1) * ROW_GROUP)).enumerate() {
                 let row = &x[r * x_stride..r * x_stride + in_dim];
                 for (b, v) in row.chunks(Q8_BLOCK).enumerate() {
                     d[b * ROW_GROUP + i] = quantize_block_fast(v, &mut block);
                     for (t, &v) in block.iter().enumerate() {
-                        q[((b * PAIRS + t / 2) * ROW_GROUP + i) * 2 + t % 2] = i16::from(v);
+                        q[paired(b * Q8_BLOCK + t, i, ROW_GROUP)] = i16::from(v);
                     }
                 }
             }
@@ -283,7 +276,7 @@ impl QuantRows {
         let (q, d) = self.group(r / ROW_GROUP);
         let row = r % ROW_GROUP;
         (
-            q[(i / 2 * ROW_GROUP + row) * 2 + i % 2],
+            q[paired(i, row, ROW_GROUP)],
             d[i / Q8_BLOCK * ROW_GROUP + row],
         )
     }
