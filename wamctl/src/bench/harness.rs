@@ -460,25 +460,25 @@ pub(super) struct AutoCheck {
     ok: bool,
 }
 
-/// [`AutoCheck`] for every stage with an f32 and a bf16 row, printed; a stage's f32 weights are
-/// `f32_bytes(stage)`, else its f32 row's bytes.
-pub(super) fn auto_checks(rows: &[Row], f32_bytes: impl Fn(&str) -> Option<u64>) -> Vec<AutoCheck> {
-    let median = |stage: &str, p: Precision| {
-        rows.iter()
-            .find(|r| r.stage == stage && r.precision == p)
-            .map(|r| (r.timing.median_ms, r.mbytes))
-    };
+/// [`AutoCheck`] for every stage with an f32 and a bf16 row, printed. `auto` resolves on the
+/// weights of the process that runs the stage: `f32_weights(stage)`, else the stage's f32 row's
+/// bytes (right where a stage streams its weights once, as the hub's do).
+pub(super) fn auto_checks(
+    rows: &[Row],
+    f32_weights: impl Fn(&str) -> Option<u64>,
+) -> Vec<AutoCheck> {
     let mut checks = Vec::new();
     for r in rows.iter().filter(|r| r.precision == Precision::F32) {
-        let (Some((f32_ms, f32_mb)), Some((bf16_ms, _))) = (
-            median(&r.stage, Precision::F32),
-            median(&r.stage, Precision::Bf16),
-        ) else {
+        let Some(bf16) = rows
+            .iter()
+            .find(|b| b.stage == r.stage && b.precision == Precision::Bf16)
+        else {
             continue;
         };
+        let (f32_ms, bf16_ms) = (r.timing.median_ms, bf16.timing.median_ms);
         let resolved = kernels::precision::resolve(
             wam_runtime::config::PrecisionKey::Auto,
-            f32_bytes(&r.stage).unwrap_or((f32_mb * 1e6) as u64),
+            f32_weights(&r.stage).unwrap_or((r.mbytes * 1e6) as u64),
         );
         let (faster, faster_ms) = if bf16_ms < f32_ms {
             (Precision::Bf16, bf16_ms)

@@ -51,8 +51,17 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
     // matrices, and reads W_k, W_v once; the literal path reads the cache and W_k, W_v per layer.
     let kv_bytes = layout.kv_len() as f64 * 2.0;
     // Every stage in both precisions, side by side (docs/design.md §11), each against its own ceiling.
-    let mut mot_f32_weights = None;
+    // Each stage's process's weights in f32 (what `auto` resolves on), from the f32 rounds.
+    let mut f32_weights = std::collections::HashMap::new();
+    let mut note_weights = |rows: &[Row], precision: Precision, bytes: f64| {
+        if precision == Precision::F32 {
+            for r in rows {
+                f32_weights.insert(r.stage.clone(), bytes as u64);
+            }
+        }
+    };
     for precision in [Precision::F32, Precision::Bf16, Precision::Int8] {
+        let first_row = rows.len();
         let mut seeded = checkpoint::Seeded::new(0);
         let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut head = ActionHead::load(&mut w, cfg.clone(), kv, threads)?;
@@ -127,15 +136,13 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
         println!("{precision}: {}", paired.summary());
         rows.push(denoise_row);
         rows.push(w);
+        note_weights(&rows[first_row..], precision, blocks_bytes(&head) + dock_w);
         drop(head);
         // The MoT baseline on the same cache: 30 blocks, 10 steps, hub keys as they are.
         let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
         let mut mot = head_worker::heads::mot::MotHead::load(&mut w, mot_cfg.clone(), kv, threads)
             .map_err(anyhow::Error::msg)?;
         let mot_weights = mot.blocks.iter().map(block_weight_bytes).sum::<f64>();
-        if precision == Precision::F32 {
-            mot_f32_weights = Some(mot_weights as u64);
-        }
         let mot_bytes = mot_cfg.steps as f64 * mot_weights;
         let mot_t = time(1, 3, || mot.run(&view, &noise, &mut actions));
         let mot_flops = mot.flops();
@@ -146,7 +153,9 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
             mot_t.clone(),
             roof,
         ));
-        let lite = released_rows(
+        note_weights(&rows[rows.len() - 1..], precision, mot_weights);
+        let first_row = rows.len();
+        let (lite, released_weights) = released_rows(
             (&released_cfg, precision, threads),
             &case,
             (&views, kv_bytes),
@@ -154,6 +163,7 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
             roof,
             &mut rows,
         )?;
+        note_weights(&rows[first_row..], precision, released_weights);
         let speedup = literal.median_ms / fast.median_ms;
         let dot_vs_mot = mot_t.median_ms / whole.median_ms;
         let flop_ratio = mot_flops / flops;
@@ -167,11 +177,7 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
         );
     }
     print_rows(&rows);
-    // auto resolves on a process's weights: the MoT baseline's blocks (its row streams them once
-    // a step); the action heads' rows stream about their weights once.
-    let auto = auto_checks(&rows, |stage| {
-        mot_f32_weights.filter(|_| stage == "MoT baseline head (30 blocks, 10 steps)")
-    });
+    let auto = auto_checks(&rows, |stage| f32_weights.get(stage).copied());
     write_plot(out, &rows, "action head and MoT stages: time by percentile")?;
     let fan = publish::fan_out()?;
     println!(
@@ -191,17 +197,22 @@ pub(super) fn run(threads: usize, out: &PathBuf) -> Result<()> {
 /// Bytes one denoising step of `head` streams: every block weight once (they exceed the
 /// caches), plus the fused cache.
 fn step_bytes(head: &head_worker::heads::action::ActionHead) -> f64 {
+    blocks_bytes(head) + ((head.fused_k.len() + head.fused_v.len()) * 4) as f64
+}
+
+/// Bytes of `head`'s blocks' weights.
+fn blocks_bytes(head: &head_worker::heads::action::ActionHead) -> f64 {
     head.blocks
         .iter()
         .map(|b| b.linears().into_iter().map(linear_bytes).sum::<f64>())
-        .sum::<f64>()
-        + ((head.fused_k.len() + head.fused_v.len()) * 4) as f64
+        .sum()
 }
 
 /// The released Faster-WAM head's rows (docs/design.md §13: Lite KV-Fusion, 10 steps) at `precision`,
 /// beside the full KV-Fusion's just measured (`full`: its docking from the bf16 cache): the Lite
 /// docking from an f32 and from a bf16 cache, alternating, against reading the cache once at
-/// the measured bandwidth, and the whole head. Returns the ratios the targets name.
+/// the measured bandwidth, and the whole head. Returns the ratios the targets name, and the
+/// head's weight bytes.
 fn released_rows(
     (cfg, precision, threads): (&head_worker::heads::action::ActionConfig, Precision, usize),
     case: &head_worker::paper::PaperCase,
@@ -209,7 +220,7 @@ fn released_rows(
     full: &Timing,
     roof: Roofline,
     rows: &mut Vec<Row>,
-) -> Result<serde_json::Value> {
+) -> Result<(serde_json::Value, f64)> {
     use head_worker::heads::action::ActionHead;
     let mut seeded = checkpoint::Seeded::new(0);
     let mut w = checkpoint::WithPrecision::new(&mut seeded, precision);
@@ -253,11 +264,12 @@ fn released_rows(
         whole.clone(),
         roof,
     ));
-    Ok(serde_json::json!({
+    let json = serde_json::json!({
         "lite_bf16_cache_ms": from_bf16.median_ms, "lite_f32_cache_ms": from_f32.median_ms,
         "lite_bf16_over_f32": bf16_over_f32, "lite_over_full_docking": over_full,
         "lite_over_reading_the_cache_once": over_read, "whole_released_head_ms": whole.median_ms,
-    }))
+    });
+    Ok((json, blocks_bytes(&head)))
 }
 
 /// The whole head against a roofline measured beside each run: [`PAIRS`] runs, each between two
